@@ -1,0 +1,66 @@
+"""Dataset specs ``KIND:PATH[:key=value,...]`` -> list of :class:`~fgfusion.types.Sequence`.
+
+``sim:thesis``, ``sim:thesis:seed=3``, ``sim:thesis:seeds=0-4``, ``broad:../shared/data/broad``,
+``euroc:PATH``, ``repoimu:FILE``, ``slamfile:SLAM.txt:truth=GT.txt``, ``inemo:LOG``.
+Each kind's loader is ``load(path, **options) -> list[Sequence]``.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+from .registry import Entry, parse_options
+from .types import Sequence
+
+_K = [
+    Entry("sim", "fgfusion.sim:load", "simulated scenarios with ground truth (sim:thesis, ...)"),
+    Entry("broad", "fgfusion.io.broad:load", "BROAD trials (HDF5 or MAT): one file or a folder"),
+    Entry("euroc", "fgfusion.io.euroc:load", "EuRoC MAV / ASL folder layout (no magnetometer)"),
+    Entry("repoimu", "fgfusion.io.repoimu:load", "RepoIMU pendulum / TStick trial"),
+    Entry("slamfile", "fgfusion.io.slamfile:load",
+          "a SLAM trajectory file + its ground truth, with an IMU synthesised from the truth"),
+    Entry("inemo", "fgfusion.io.inemo_log:load", "a log written by `fgfusion record`"),
+]
+
+KINDS: dict[str, Entry] = {e.name: e for e in _K}
+
+DEFAULT_SPEC = "sim:thesis"
+
+
+def parse_spec(spec: str) -> tuple[str, str, dict]:
+    """Split ``KIND:PATH[:key=value,...]``; the options part is recognised by its ``=``."""
+    kind, sep, rest = spec.partition(":")
+    if not sep:
+        raise ValueError(f"dataset spec {spec!r}: expected KIND:PATH[:key=value,...] "
+                         f"with KIND one of {', '.join(KINDS)}")
+    if kind not in KINDS:
+        raise ValueError(f"dataset spec {spec!r}: unknown kind {kind!r}; known: {', '.join(KINDS)}")
+    path, opts = rest, {}
+    head, sep2, tail = rest.rpartition(":")
+    if sep2 and "=" in tail and "=" not in head.rpartition(":")[2]:
+        path, opts = head, parse_options(tail)
+    elif sep2 and "=" in tail:
+        # options may follow several ':' (e.g. Windows paths are not supported in specs)
+        first = rest.find(":")
+        path, opts = rest[:first], parse_options(rest[first + 1:].replace(":", ","))
+    if not path:
+        raise ValueError(f"dataset spec {spec!r}: empty path")
+    return kind, path, opts
+
+
+def load(spec: str, **extra_options) -> list[Sequence]:
+    """Load every sequence a spec names."""
+    kind, path, opts = parse_spec(spec)
+    opts.update(extra_options)
+    loader = KINDS[kind].load()
+    sig = inspect.signature(loader)
+    if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        accepted = [k for k in sig.parameters if k != "path"]
+        unknown = sorted(set(opts) - set(accepted))
+        if unknown:
+            raise ValueError(f"dataset kind {kind}: unknown option(s) {', '.join(unknown)}; "
+                             f"accepted: {', '.join(accepted) or 'none'}")
+    seqs = loader(path, **opts)
+    if isinstance(seqs, Sequence):
+        seqs = [seqs]
+    return list(seqs)

@@ -1,0 +1,1 @@
+"""Live acquisition: the iNEMO V2 serial protocol, a line protocol, emulator and recorder."""

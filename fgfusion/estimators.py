@@ -1,0 +1,122 @@
+"""The one registry of estimators: name -> ``run(sequence, **params) -> OrientationTrack``.
+
+Every method returns an :class:`~fgfusion.types.OrientationTrack` in the sequence's navigation
+frame (``sequence.nav_frame``), body = the IMU body frame, normally at the IMU time stamps.
+Methods take keyword parameters; a method spec on the command line is ``NAME[:key=value,...]``.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+from .registry import Entry, parse_options
+from .types import OrientationTrack, Sequence
+
+_M = [
+    # the thesis baseline (kalman_baseline, ch. 3-5)
+    Entry("ahrs-ekf", "fgfusion.methods.baseline:run_ahrs_ekf",
+          "the thesis's 7-state quaternion AHRS EKF (3.36-3.42): gyro + inclinometer + compass"),
+    Entry("slam", "fgfusion.methods.fusion:run_slam",
+          "the SLAM orientation stream alone, aligned to the navigation frame"),
+    Entry("fuse-augmented", "fgfusion.methods.fusion:run_fuse_augmented",
+          "AHRS + SLAM, augmented observation vector (4.3-4.4)"),
+    Entry("fuse-mmse", "fgfusion.methods.fusion:run_fuse_mmse",
+          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)"),
+    Entry("fuse-t2t", "fgfusion.methods.fusion:run_fuse_t2t",
+          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)"),
+    Entry("fuse-t2t-exact", "fgfusion.methods.fusion:run_fuse_t2t_exact",
+          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)"),
+    Entry("fuse-convex", "fgfusion.methods.fusion:run_fuse_convex",
+          "AHRS + SLAM, basic convex combination (4.11-4.12)"),
+    Entry("fuse-mtf", "fgfusion.methods.fusion:run_fuse_mtf",
+          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)"),
+    Entry("monoslam", "fgfusion.methods.monoslam:run_monoslam",
+          "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera"),
+    # the factor-graph smoother (GTSAM)
+    Entry("fg-batch", "fgfusion.graph.methods:run_batch",
+          "factor graph, Levenberg-Marquardt over the whole sequence (non-causal)"),
+    Entry("fg-isam2", "fgfusion.graph.methods:run_isam2",
+          "factor graph, iSAM2 updated per keyframe; each state as first solved (causal)"),
+    Entry("fg-fixed-lag", "fgfusion.graph.methods:run_fixed_lag",
+          "factor graph, incremental fixed-lag smoother; each state once the lag has passed"),
+    # peers, as comparators
+    Entry("vqf", "fgfusion.methods.peers:run_vqf", "VQF (Laidig & Seel 2023), causal", extra="peers"),
+    Entry("vqf-offline", "fgfusion.methods.peers:run_vqf_offline", "VQF offline (non-causal)", extra="peers"),
+    Entry("madgwick", "fgfusion.methods.peers:run_madgwick",
+          "Madgwick (2011) as BROAD's example code does it (own implementation)"),
+    Entry("madgwick-ahrs", "fgfusion.methods.peers:run_madgwick_ahrs", "Madgwick of the ahrs package",
+          extra="peers"),
+    Entry("mahony", "fgfusion.methods.peers:run_mahony", "Mahony of the ahrs package", extra="peers"),
+    Entry("fusion", "fgfusion.methods.peers:run_imufusion", "x-io Fusion (imufusion)", extra="peers"),
+]
+
+METHODS: dict[str, Entry] = {e.name: e for e in _M}
+
+PRESETS: dict[str, list[str]] = {
+    "thesis": ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
+               "fuse-convex", "fuse-mtf"],
+    "default": ["ahrs-ekf", "fuse-mtf", "fg-batch"],
+    "smoothers": ["fg-batch", "fg-isam2", "fg-fixed-lag"],
+    "peers": ["vqf", "vqf-offline", "madgwick", "mahony", "fusion"],
+}
+
+
+def register(entry: Entry) -> None:
+    """Add a method (for plug-ins and tests)."""
+    METHODS[entry.name] = entry
+
+
+def parse_method_list(text: str) -> list[tuple[str, dict]]:
+    """``"thesis,fuse-t2t:rho=0.3"`` -> [(name, params), ...] with presets expanded.
+
+    Options after a method name are separated by ':' (``NAME:key=value,key=value`` works only
+    for the last method of a list, so prefer one option per ``--method`` on the command line,
+    or the ``;`` separator between methods: ``"fuse-t2t:rho=0.3;fg-batch"``)."""
+    items = [s for s in (text.split(";") if ";" in text else _split_top(text)) if s]
+    out: list[tuple[str, dict]] = []
+    for item in items:
+        name, _, opts = item.partition(":")
+        name = name.strip()
+        if name in PRESETS and not opts:
+            out.extend((m, {}) for m in PRESETS[name])
+            continue
+        if name not in METHODS:
+            raise ValueError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))}; "
+                             f"presets: {', '.join(sorted(PRESETS))}")
+        out.append((name, parse_options(opts)))
+    return out
+
+
+def _split_top(text: str) -> list[str]:
+    # "a,b:x=1,y=2,c" -> a method list where options run until the next known method name
+    parts = text.split(",")
+    out: list[str] = []
+    for p in parts:
+        head = p.partition(":")[0].strip()
+        if out and ":" in out[-1] and "=" in p and head not in METHODS and head not in PRESETS:
+            out[-1] += "," + p
+        else:
+            out.append(p)
+    return out
+
+
+def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
+    """Run method ``name`` on ``sequence``; unknown parameters raise ``ValueError``."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))}")
+    func = METHODS[name].load()
+    sig = inspect.signature(func)
+    if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        accepted = [k for k in sig.parameters if k != "sequence"]
+        unknown = sorted(set(params) - set(accepted))
+        if unknown:
+            raise ValueError(f"method {name}: unknown parameter(s) {', '.join(unknown)}; "
+                             f"accepted: {', '.join(accepted) or 'none'}")
+    track = func(sequence, **params)
+    if not isinstance(track, OrientationTrack):
+        raise TypeError(f"method {name} returned {type(track).__name__}, not an OrientationTrack")
+    if track.frame != sequence.nav_frame:
+        raise ValueError(f"method {name} returned a track in frame {track.frame!r}; the sequence's "
+                         f"navigation frame is {sequence.nav_frame!r}")
+    track.name = track.name or name
+    return track

@@ -1,0 +1,1 @@
+"""GTSAM factor-graph attitude smoother: batch, iSAM2 and fixed-lag."""

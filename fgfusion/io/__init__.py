@@ -1,0 +1,1 @@
+"""Loaders and writers for recordings and trajectory files."""

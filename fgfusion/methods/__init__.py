@@ -1,0 +1,1 @@
+"""Adapters from fgfusion Sequences to the estimators (thesis baseline, peers)."""

@@ -1,0 +1,163 @@
+"""Errors against truth, the thesis's covariance metric and consistency (the one metrics module).
+
+Definitions (BROAD's, Laidig et al. 2021; z is the navigation frame's vertical axis, which holds
+for NED and ENU alike):
+
+* error quaternion in the navigation frame ``e = q_est ⊗ q_ref⁻¹``;
+* total ``2·acos|e_w|``, heading ``2·atan|e_z / e_w|``, inclination ``2·acos √(e_w² + e_z²)``;
+* RMSE over the scored samples (truth valid, and the caller's mask, e.g. BROAD's ``movement``);
+* per-axis Euler errors (the thesis's tables): ZYX angles of estimate minus truth, wrapped;
+* the thesis's metric (tables 5.2–5.8): the mean over time of the trace of the 4×4 quaternion
+  error covariance. For a 3×3 rotation-error covariance Σ, ``δq ≈ [0, δθ/2]`` gives
+  ``trace(P_q) = trace(Σ)/4`` (:func:`quat_trace_from_rotcov`);
+* NEES with the right perturbation ``q_true = q_est ⊗ Exp(δθ)``: ``δθᵀ Σ⁻¹ δθ`` (3 DoF, so its
+  mean is 3 for a consistent estimator).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from . import rotations as rot
+from .types import OrientationTrack
+
+__all__ = [
+    "error_quaternion", "total_error", "heading_error", "inclination_error", "rmse",
+    "euler_errors", "quat_trace_from_rotcov", "mean_cov_trace", "nees", "Scores", "score",
+    "resample",
+]
+
+
+def error_quaternion(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """``e = q_est ⊗ q_ref⁻¹`` (earth-frame error), sign fixed to e_w ≥ 0."""
+    return rot.canonical(rot.mul(q_est, rot.conj(q_ref)))
+
+
+def total_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    e = error_quaternion(q_est, q_ref)
+    return 2.0 * np.arccos(np.clip(np.abs(e[..., 0]), 0.0, 1.0))
+
+
+def heading_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    e = error_quaternion(q_est, q_ref)
+    return 2.0 * np.arctan(np.abs(e[..., 3] / np.maximum(np.abs(e[..., 0]), 1e-300)))
+
+
+def inclination_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    e = error_quaternion(q_est, q_ref)
+    return 2.0 * np.arccos(np.clip(np.sqrt(e[..., 0] ** 2 + e[..., 3] ** 2), 0.0, 1.0))
+
+
+def rmse(x: np.ndarray) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+
+
+def euler_errors(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """(N, 3) roll, pitch, yaw differences (rad), each wrapped to (−π, π]."""
+    return rot.wrap_angle(rot.euler_zyx(q_est) - rot.euler_zyx(q_ref))
+
+
+def quat_trace_from_rotcov(cov: np.ndarray) -> np.ndarray:
+    """Trace of the 4×4 quaternion covariance equivalent to a 3×3 rotation-error covariance."""
+    return np.trace(cov, axis1=-2, axis2=-1) / 4.0
+
+
+def mean_cov_trace(track: OrientationTrack, mask: np.ndarray | None = None) -> float | None:
+    """The thesis's metric (rad²): mean over samples of trace(P_q). A track may carry the exact
+    4×4 trace as ``extras["quat_cov_trace"]`` (the thesis EKF does); otherwise it is mapped from
+    the 3×3 covariance."""
+    if "quat_cov_trace" in track.extras:
+        tr = np.asarray(track.extras["quat_cov_trace"], dtype=float)
+    elif track.cov is not None:
+        tr = quat_trace_from_rotcov(track.cov)
+    else:
+        return None
+    if mask is not None:
+        tr = tr[mask]
+    return float(np.mean(tr)) if tr.size else None
+
+
+def nees(q_est: np.ndarray, cov: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared per sample (right perturbation)."""
+    d = rot.log(rot.mul(rot.conj(q_est), q_ref))
+    sol = np.linalg.solve(cov, d[..., None])[..., 0]
+    return np.sum(d * sol, axis=-1)
+
+
+def resample(track: OrientationTrack, t: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Quaternions (slerp) and covariances (previous sample) of ``track`` at times ``t``.
+
+    Returns ``(quat_wxyz, cov or None, inside)``; ``inside`` marks the times within the track's
+    span (outside it nothing is extrapolated and the quaternions are the end values)."""
+    t = np.asarray(t, dtype=float)
+    if track.t.shape == t.shape and np.array_equal(track.t, t):
+        return track.quat_wxyz, track.cov, np.ones(t.shape, bool)
+    inside = (t >= track.t[0]) & (t <= track.t[-1])
+    tc = np.clip(t, track.t[0], track.t[-1])
+    if len(track) == 1:
+        q = np.repeat(track.quat_wxyz, len(t), axis=0)
+    else:
+        q = rot.xyzw_to_wxyz(Slerp(track.t, Rotation.from_quat(rot.wxyz_to_xyzw(track.quat_wxyz)))(tc).as_quat())
+    cov = None
+    if track.cov is not None:
+        idx = np.clip(np.searchsorted(track.t, tc, side="right") - 1, 0, len(track) - 1)
+        cov = track.cov[idx]
+    return q, cov, inside
+
+
+@dataclass
+class Scores:
+    total_rmse_deg: float
+    heading_rmse_deg: float
+    inclination_rmse_deg: float
+    roll_rmse_deg: float
+    pitch_rmse_deg: float
+    yaw_rmse_deg: float
+    mean_cov_trace_rad2: float | None
+    nees_mean: float | None
+    samples: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | None = None) -> Scores:
+    """Score ``est`` against ``truth`` at the truth's time stamps.
+
+    Scored samples: truth ``valid``, inside the estimate's time span, and ``mask`` (truth-length,
+    e.g. BROAD's movement) where given. Both tracks must be in the same navigation frame.
+    """
+    if est.frame != truth.frame:
+        raise ValueError(f"cannot score: estimate is in frame {est.frame!r}, truth in {truth.frame!r}")
+    q, cov, inside = resample(est, truth.t)
+    use = truth.valid & inside
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != truth.t.shape:
+            raise ValueError(f"score mask: expected shape {truth.t.shape}, got {mask.shape}")
+        use &= mask
+    qe, qr = q[use], truth.quat_wxyz[use]
+    deg = np.degrees
+    eul = euler_errors(qe, qr) if use.any() else np.zeros((0, 3))
+    # covariance metric over the estimate's own samples in the scored span
+    cov_mask = None
+    if est.cov is not None or "quat_cov_trace" in est.extras:
+        cov_mask = np.ones(len(est), bool)
+    nees_mean = None
+    if cov is not None and use.any():
+        nees_mean = float(np.mean(nees(qe, cov[use], qr)))
+    return Scores(
+        total_rmse_deg=deg(rmse(total_error(qe, qr))),
+        heading_rmse_deg=deg(rmse(heading_error(qe, qr))),
+        inclination_rmse_deg=deg(rmse(inclination_error(qe, qr))),
+        roll_rmse_deg=deg(rmse(eul[:, 0])),
+        pitch_rmse_deg=deg(rmse(eul[:, 1])),
+        yaw_rmse_deg=deg(rmse(eul[:, 2])),
+        mean_cov_trace_rad2=mean_cov_trace(est, cov_mask),
+        nees_mean=nees_mean,
+        samples=int(use.sum()),
+    )

@@ -1,0 +1,63 @@
+"""Name -> implementation tables for methods and dataset kinds, resolved lazily.
+
+Entries point at ``"module:function"`` so that listing methods never imports GTSAM, OpenCV or the
+peers, and a method whose optional dependency is missing fails only when it is used, with the
+extra to install named.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Entry:
+    name: str
+    target: str  # "package.module:function"
+    summary: str
+    extra: str | None = None  # pip extra providing its optional dependencies
+
+    def load(self) -> Callable:
+        module_name, _, func_name = self.target.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name and not exc.name.startswith(("fgfusion", "kalman_baseline")) and self.extra:
+                raise RuntimeError(
+                    f"{self.name} needs the optional package {exc.name!r}: "
+                    f"pip install 'fgfusion[{self.extra}]'") from None
+            raise
+        return getattr(module, func_name)
+
+
+def parse_options(text: str) -> dict[str, object]:
+    """``"a=1,b=x,c=true"`` -> ``{"a": 1, "b": "x", "c": True}`` (int, float, bool or str)."""
+    out: dict[str, object] = {}
+    if not text:
+        return out
+    for item in text.split(","):
+        if not item:
+            continue
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"option {item!r}: expected key=value")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def parse_value(value: str) -> object:
+    low = value.lower()
+    if low in ("true", "yes", "on"):
+        return True
+    if low in ("false", "no", "off"):
+        return False
+    if low in ("none", "null"):
+        return None
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return value

@@ -1,0 +1,137 @@
+"""The one rotation-math module of ``fgfusion`` (``kalman_baseline`` has its own, transcribing the
+thesis). Quaternions are Hamilton, scalar first ``[w, x, y, z]``, arrays (..., 4). Conversions to
+other orders happen here and only here (scipy/rerun/TUM are ``[x, y, z, w]``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# q_NED_ENU: maps ENU-frame vectors to NED (x_N = y_E, y_E... swap x/y, flip z); a 180° turn about
+# (1, 1, 0)/√2. q_NED = Q_NED_FROM_ENU ⊗ q_ENU for a body-to-nav quaternion.
+Q_NED_FROM_ENU = np.array([0.0, 1.0 / np.sqrt(2.0), 1.0 / np.sqrt(2.0), 0.0])
+
+
+def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def to_rotation(q_wxyz: np.ndarray) -> Rotation:
+    return Rotation.from_quat(wxyz_to_xyzw(q_wxyz))
+
+
+def from_rotation(r: Rotation) -> np.ndarray:
+    return canonical(xyzw_to_wxyz(r.as_quat()))
+
+
+def normalize(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def canonical(q: np.ndarray) -> np.ndarray:
+    """Sign-fixed copy with w ≥ 0 (q and −q are the same rotation)."""
+    q = np.array(q, dtype=float, copy=True)
+    flip = q[..., 0] < 0
+    q[flip] *= -1
+    return q
+
+
+def conj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product p ⊗ q, broadcasting over leading dimensions."""
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    pw, px, py, pz = np.moveaxis(p, -1, 0)
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    return np.stack([
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ], axis=-1)
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """q ⊗ (0, v) ⊗ q*: body vectors into the navigation frame for q = q_nb."""
+    v = np.asarray(v, dtype=float)
+    qv = np.concatenate([np.zeros(v.shape[:-1] + (1,)), v], axis=-1)
+    return mul(mul(q, qv), conj(q))[..., 1:]
+
+
+def exp(rotvec: np.ndarray) -> np.ndarray:
+    """Quaternion of a rotation vector (rad)."""
+    rotvec = np.asarray(rotvec, dtype=float)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(a/2)/a with its series near zero
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(angle > 1e-8, np.sin(half) / np.where(angle > 0, angle, 1.0), 0.5 - angle**2 / 48.0)
+    return np.concatenate([np.cos(half), k * rotvec], axis=-1)
+
+
+def log(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of a quaternion, angle in [0, π]."""
+    q = canonical(q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(s > 1e-12, angle / np.where(s > 0, s, 1.0), 2.0 / np.maximum(q[..., :1], 1e-300))
+    return k * v
+
+
+def to_matrix(q: np.ndarray) -> np.ndarray:
+    return to_rotation(q).as_matrix()
+
+
+def from_matrix(m: np.ndarray) -> np.ndarray:
+    return from_rotation(Rotation.from_matrix(m))
+
+
+def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Angle (rad) of p ⊗ q⁻¹; q and −q compare equal."""
+    d = np.abs(np.sum(normalize(p) * normalize(q), axis=-1))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
+def euler_zyx(q: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw) rad of ``C = Rz(yaw) Ry(pitch) Rx(roll)`` — aerospace ZYX, the thesis's
+    3.4 (where θ is roll and φ pitch)."""
+    yaw, pitch, roll = np.moveaxis(to_rotation(q).as_euler("ZYX"), -1, 0)
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def from_euler_zyx(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    angles = np.stack(np.broadcast_arrays(yaw, pitch, roll), axis=-1)
+    return from_rotation(Rotation.from_euler("ZYX", angles))
+
+
+def ned_from_enu(q_enu_wxyz: np.ndarray) -> np.ndarray:
+    """Body-to-ENU quaternion -> body-to-NED (same body frame)."""
+    return mul(Q_NED_FROM_ENU, q_enu_wxyz)
+
+
+def enu_from_ned(q_ned_wxyz: np.ndarray) -> np.ndarray:
+    return mul(conj(Q_NED_FROM_ENU), q_ned_wxyz)
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Wrap to (−π, π]."""
+    return -((-np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def average(quats_wxyz: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Markley's quaternion average (sign-insensitive)."""
+    return from_rotation(to_rotation(quats_wxyz).mean(weights=weights))

@@ -1,0 +1,1 @@
+"""Viewers: the only modules importing rerun or matplotlib."""
