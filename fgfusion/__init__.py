@@ -4,7 +4,7 @@ The thesis's Kalman pipeline lives in :mod:`kalman_baseline`; the factor-graph s
 :mod:`fgfusion.graph`. Conventions: docs/conventions.md.
 """
 
-from .types import ImuData, OrientationTrack, Sequence
+from .types import CameraStream, ImuData, OrientationTrack, Sequence
 
 __version__ = "0.1.0"
-__all__ = ["ImuData", "OrientationTrack", "Sequence", "__version__"]
+__all__ = ["CameraStream", "ImuData", "OrientationTrack", "Sequence", "__version__"]

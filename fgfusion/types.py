@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ImuData", "OrientationTrack", "Sequence", "validate_time", "validate_array"]
+__all__ = ["ImuData", "OrientationTrack", "CameraStream", "Sequence", "validate_time", "validate_array"]
 
 # unit quaternions must be unit to this tolerance; loaders normalise and report before this
 _QUAT_NORM_TOL = 1e-6
@@ -179,11 +179,47 @@ class OrientationTrack:
 
 
 @dataclass(eq=False)
+class CameraStream:
+    """A monocular image stream with its calibration.
+
+    ``t`` (M,) s strictly increasing; ``frame(i)`` returns image ``i`` as a uint8 (H, W) grey array
+    (images are produced lazily: rendered or read from disk on demand). ``K`` (3, 3) pinhole
+    intrinsics in pixels; ``dist`` radial-tangential coefficients ``(k1, k2, p1, p2)`` (OpenCV order)
+    or zeros. ``q_imu_cam_wxyz`` maps camera vectors into the IMU body frame and ``p_imu_cam`` is the
+    camera centre in the IMU frame (m), when known. The camera frame is OpenCV's: x right, y down,
+    z forward (optical axis).
+    """
+
+    t: np.ndarray
+    frame: Any  # Callable[[int], np.ndarray]
+    K: np.ndarray
+    width: int
+    height: int
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    q_imu_cam_wxyz: np.ndarray | None = None
+    p_imu_cam: np.ndarray | None = None
+    name: str = "cam0"
+
+    def __post_init__(self) -> None:
+        self.t = validate_time(f"{self.name}.t", self.t)
+        self.K = validate_array(f"{self.name}.K", self.K, (3,))
+        if self.K.shape != (3, 3):
+            raise ValueError(f"{self.name}.K: expected shape (3, 3), got {self.K.shape}")
+        self.dist = np.asarray(self.dist, dtype=float).ravel()
+        if not callable(self.frame):
+            raise ValueError(f"{self.name}.frame: expected a callable index -> image")
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+
+@dataclass(eq=False)
 class Sequence:
     """One recording: IMU, optional SLAM orientation stream, optional truth, and metadata.
 
     ``slam`` is in the SLAM's own world frame (``slam.frame``); its quaternion maps the *camera*
     frame to that world frame. ``truth`` maps the IMU body frame to ``nav_frame``.
+    ``camera`` is an optional image stream (rendered or real) for the SLAM front-end.
     ``meta`` holds sensor, rate, units, licence, groups, and for simulations the true values of
     hidden parameters (``meta["sim"]``: biases, alignment rotations, …).
     """
@@ -194,6 +230,7 @@ class Sequence:
     slam: OrientationTrack | None = None
     truth: OrientationTrack | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    camera: CameraStream | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.imu, ImuData):
