@@ -66,7 +66,7 @@ def validate_time(name: str, t: Any) -> np.ndarray:
         i = int(np.flatnonzero(d <= 0)[0]) + 1
         what = "repeats" if d[i - 1] == 0 else "goes backwards"
         raise ValueError(
-            f"{name}: time stamp {what} at index {i} ({t[i - 1]!r} -> {t[i]!r}); "
+            f"{name}: time stamp {what} at index {i} ({float(t[i - 1])!r} -> {float(t[i])!r}); "
             "time must be strictly increasing")
     return t
 
