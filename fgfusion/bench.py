@@ -1,0 +1,226 @@
+"""Estimators × sequences -> a tidy table (one row per sequence and method).
+
+Rows carry the metrics of :mod:`fgfusion.metrics` against the sequence's truth (over
+``sequence.meta["score_mask"]`` when a loader sets one, e.g. BROAD's movement phases), the
+runtime and throughput, and the sequence's groups (``sequence.meta["groups"]``) for grouped means.
+A method that fails on a sequence gives a row with ``error`` set; the others still run.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import platform
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+import numpy as np
+
+from . import __version__, datasets, estimators
+from .metrics import Scores, score
+from .types import OrientationTrack, Sequence
+
+log = logging.getLogger(__name__)
+
+METRIC_KEYS = ["total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg", "roll_rmse_deg",
+               "pitch_rmse_deg", "yaw_rmse_deg", "mean_cov_trace_rad2", "nees_mean"]
+
+
+@dataclass
+class BenchResult:
+    rows: list[dict]
+    meta: dict
+    sequences: list[Sequence] = field(default_factory=list)
+    tracks: dict[str, dict[str, OrientationTrack]] = field(default_factory=dict)  # seq -> method -> track
+
+    def to_json(self) -> dict:
+        return {"rows": [_jsonable(r) for r in self.rows], "meta": _jsonable(self.meta)}
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return None if math.isnan(v) else v
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def load_sequences(specs: list[str], *, slam_file: str | None = None) -> list[Sequence]:
+    seqs: list[Sequence] = []
+    for spec in specs:
+        seqs.extend(datasets.load(spec))
+    if slam_file:
+        from .io.trajectory import read_trajectory
+        slam = read_trajectory(slam_file)
+        slam.frame = "slam"
+        slam.name = "slam"
+        for s in seqs:
+            s.slam = slam
+            s.meta["slam_source"] = slam_file
+    return seqs
+
+
+def _accepts(name: str, key: str) -> bool:
+    try:
+        sig = inspect.signature(estimators.METHODS[name].load())
+    except Exception:  # noqa: BLE001 - a method that cannot load fails later with its own message
+        return False
+    return key in sig.parameters or any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+
+
+def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
+              calibration: str | None = None, keep_tracks: bool = False,
+              progress: bool | None = None, fail_fast: bool = False) -> BenchResult:
+    """Run every method on every sequence and score it against the truth."""
+    from tqdm import tqdm
+
+    rows: list[dict] = []
+    tracks: dict[str, dict[str, OrientationTrack]] = {}
+    pairs = [(s, m, p) for s in sequences for m, p in methods]
+    bar = tqdm(pairs, disable=None if progress is None else not progress, unit="run", leave=False)
+    for seq, name, params in bar:
+        bar.set_description(f"{name} on {seq.name}")
+        params = dict(params)
+        if calibration and "calibration" not in params and _accepts(name, "calibration"):
+            params["calibration"] = calibration
+        row: dict = {"sequence": seq.name, "method": name, "params": params,
+                     "groups": list(seq.meta.get("groups", []))}
+        t0 = time.perf_counter()
+        try:
+            track = estimators.run(name, seq, **params)
+        except Exception as exc:  # noqa: BLE001 - reported in the row; the bench goes on
+            if fail_fast:
+                raise
+            log.warning("%s on %s failed: %s", name, seq.name, exc)
+            row.update({k: None for k in METRIC_KEYS})
+            row.update(runtime_s=time.perf_counter() - t0, samples=0, samples_per_s=None,
+                       error=f"{type(exc).__name__}: {exc}")
+            rows.append(row)
+            continue
+        runtime = time.perf_counter() - t0
+        if seq.truth is not None:
+            sc = score(track, seq.truth, seq.meta.get("score_mask"))
+        else:
+            sc = Scores(*([float("nan")] * 6), mean_cov_trace_rad2=None, nees_mean=None, samples=0)
+            from .metrics import mean_cov_trace
+            sc.mean_cov_trace_rad2 = mean_cov_trace(track)
+        row.update(sc.as_dict())
+        row.update(runtime_s=runtime, samples_per_s=len(seq.imu) / runtime if runtime > 0 else None,
+                   error=None)
+        for key in ("heading_free",):
+            if key in track.extras:
+                row[key] = bool(np.asarray(track.extras[key]).any())
+        rows.append(row)
+        if keep_tracks:
+            tracks.setdefault(seq.name, {})[name] = track
+    meta = {
+        "fgfusion_version": __version__,
+        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "sequences": [s.name for s in sequences],
+        "methods": [{"name": m, "params": p} for m, p in methods],
+        "calibration": calibration,
+    }
+    return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)
+
+
+def group_means(rows: list[dict], by: str | None) -> list[dict]:
+    """Mean of each metric per (group, method). ``by="broad"`` uses the rows' ``groups``; any
+    other value (or None) gives only the mean over all sequences ("all")."""
+    out: list[dict] = []
+    methods = list(dict.fromkeys(method_label(r) for r in rows))
+    groups = ["all"]
+    if by:
+        for r in rows:
+            for g in r.get("groups", []):
+                if g not in groups:
+                    groups.append(g)
+    for g in groups:
+        for m in methods:
+            sel = [r for r in rows if method_label(r) == m and r.get("error") is None
+                   and (g == "all" or g in r.get("groups", []))]
+            if not sel:
+                continue
+            agg = {"group": g, "method": m, "sequences": len(sel)}
+            for k in METRIC_KEYS + ["samples_per_s"]:
+                vals = [r[k] for r in sel if r.get(k) is not None and not _isnan(r[k])]
+                agg[k] = float(np.mean(vals)) if vals else None
+            out.append(agg)
+    return out
+
+
+def _isnan(v) -> bool:
+    return isinstance(v, float) and math.isnan(v)
+
+
+def _fmt(v, kind: str) -> str:
+    if v is None or _isnan(v):
+        return "-"
+    if kind == "deg":
+        return f"{v:.3f}"
+    if kind == "sci":
+        return f"{v:.4g}"
+    if kind == "rate":
+        return f"{v / 1e3:.1f}k" if v >= 1e3 else f"{v:.0f}"
+    if kind == "s":
+        return f"{v:.3f}"
+    return str(v)
+
+
+_COLUMNS = [("total_rmse_deg", "total°", "deg"), ("heading_rmse_deg", "head°", "deg"),
+            ("inclination_rmse_deg", "incl°", "deg"), ("roll_rmse_deg", "roll°", "deg"),
+            ("pitch_rmse_deg", "pitch°", "deg"), ("yaw_rmse_deg", "yaw°", "deg"),
+            ("mean_cov_trace_rad2", "covtrace rad²", "sci"), ("nees_mean", "NEES", "sci")]
+
+
+def format_table(rows: list[dict], *, first: str = "sequence", extra: list[tuple[str, str, str]] = ()) -> str:
+    cols = [(first, first, "str"), ("method", "method", "str")] + _COLUMNS + list(extra)
+    cells = [[h for _, h, _ in cols]]
+    for r in rows:
+        line = [_fmt(r.get(k), kind) if kind != "str" else str(r.get(k, "")) for k, _, kind in cols]
+        line[1] = method_label(r)
+        if r.get("error"):
+            line[2:] = ["failed"] + [""] * (len(cols) - 3)
+        cells.append(line)
+    widths = [max(len(c[i]) for c in cells) for i in range(len(cols))]
+    lines = []
+    for j, c in enumerate(cells):
+        lines.append("  ".join(x.ljust(w) if i < 2 else x.rjust(w) for i, (x, w) in enumerate(zip(c, widths))).rstrip())
+        if j == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def method_label(row: dict) -> str:
+    params = row.get("params") or {}
+    opts = ",".join(f"{k}={v}" for k, v in params.items() if k != "calibration")
+    return f"{row['method']}:{opts}" if opts else row["method"]
+
+
+def format_report(result: BenchResult, group_by: str | None = None) -> str:
+    rows = result.rows
+    parts = [format_table(rows, extra=[("runtime_s", "time s", "s"), ("samples_per_s", "samples/s", "rate")])]
+    errors = [r for r in rows if r.get("error")]
+    if errors:
+        parts.append("")
+        parts.extend(f"failed: {method_label(r)} on {r['sequence']}: {r['error']}" for r in errors)
+    n_seq = len({r["sequence"] for r in rows})
+    if n_seq > 1 or group_by:
+        parts.append("")
+        parts.append(f"mean over sequences{' per group' if group_by else ''}:")
+        parts.append(format_table(group_means(rows, group_by), first="group",
+                                  extra=[("sequences", "n", "str"), ("samples_per_s", "samples/s", "rate")]))
+    if any(r.get("heading_free") for r in rows):
+        parts.append("\nheading_free: the method had no heading reference (no magnetometer, no SLAM); "
+                     "only its inclination error is meaningful.")
+    return "\n".join(parts)
