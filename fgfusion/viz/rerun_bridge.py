@@ -1,0 +1,320 @@
+"""Log runs to rerun (the only fgfusion module that imports rerun).
+
+Offline runs go through :func:`log_run`, which sends whole columns (``rr.send_columns``) on one
+timeline, ``time`` (seconds, a duration): per-sample ``rr.log`` is ~500× slower (see
+``benchmarks/bench_rerun_log.py``). Live streams go through :class:`LiveLogger`.
+
+Entity tree written by :func:`log_run` (``<m>`` is a method name, escaped for rerun paths):
+
+* ``world``                       view coordinates of the navigation frame (NED: x north, y east,
+                                  z down; ENU: z up), static;
+* ``world/<m>``                   a static translation so the bodies stand side by side;
+* ``world/<m>/body``              the orientation ``q_nb`` as ``Transform3D.quaternion`` (xyzw),
+                                  with axes and a board-shaped box (static);
+  ``<m>`` is ``truth`` for the reference and ``slam_stream`` for the raw SLAM stream (the camera
+  in the SLAM's own world frame, so it is *not* aligned with the others);
+* ``plots/euler/{roll,pitch,yaw}/<m>``   ZYX Euler angles, degrees (thesis figs 5.2–5.5);
+* ``plots/error/<m>``             total error against truth, degrees (``metrics.total_error``);
+* ``plots/cov_trace/<m>``         trace of the 4×4 quaternion covariance, rad² (the thesis's
+                                  metric: ``extras["quat_cov_trace"]`` or ``trace(Σ)/4``);
+* ``plots/gyro_bias/{x,y,z}/<m>`` ``extras["gyro_bias"]`` in deg/s (and ``truth`` when the
+                                  simulator's true bias is known);
+* ``plots/innovation/<m>/<i>``    component ``i`` of ``extras["innovation"]`` as stored (rad for
+                                  the thesis's Euler-angle innovations); NaN rows (no update) skipped;
+* ``plots/nees/<m>``              NEES against truth (``metrics.nees``) where the track has a cov,
+                                  and ``plots/nees/expected`` = 3 (its mean for a consistent filter).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from .. import metrics
+from .. import rotations as rot
+from ..types import OrientationTrack, Sequence
+
+__all__ = ["log_run", "LiveLogger", "entity_part", "build_blueprint", "EULER_NAMES", "TIMELINE"]
+
+log = logging.getLogger(__name__)
+
+TIMELINE = "time"
+EULER_NAMES = ("roll", "pitch", "yaw")
+_AXES = ("x", "y", "z")
+# the bodies stand in a row along the nav frame's y axis, this far apart (m, arbitrary units)
+_SPACING = 1.6
+_BOX_HALF = (0.5, 0.3, 0.06)
+
+# tab10 plus a few; truth is drawn light grey, the raw SLAM stream orange-brown
+_PALETTE = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (23, 190, 207),
+            (227, 119, 194), (188, 189, 34), (140, 86, 75), (255, 127, 14), (127, 127, 127),
+            (0, 0, 128), (128, 0, 0)]
+_TRUTH_COLOR = (200, 200, 200)
+_SLAM_COLOR = (255, 160, 60)
+
+
+def entity_part(name: str) -> str:
+    """A method name as one rerun entity-path part (``:``, ``=``, ``/``, spaces escaped)."""
+    return rr.escape_entity_path_part(name)
+
+
+def _time(t: np.ndarray) -> list:
+    return [rr.TimeColumn(TIMELINE, duration=np.asarray(t, dtype=np.float64))]
+
+
+def _view_coordinates(frame: str):
+    f = frame.upper()
+    if f == "NED":
+        return rr.ViewCoordinates.RIGHT_HAND_Z_DOWN
+    if f == "ENU":
+        return rr.ViewCoordinates.RIGHT_HAND_Z_UP
+    return None
+
+
+class _Log:
+    """Thin helper holding the recording and the per-series styling already sent."""
+
+    def __init__(self, rec: rr.RecordingStream):
+        self.rec = rec
+
+    def series(self, path: str, t: np.ndarray, y: np.ndarray, color, name: str) -> int:
+        y = np.asarray(y, dtype=np.float64)
+        keep = np.isfinite(y)
+        if not keep.any():
+            return 0
+        if not keep.all():
+            t, y = np.asarray(t)[keep], y[keep]
+        rr.log(path, rr.SeriesLines(colors=[color], names=[name], widths=[1.5]), static=True,
+               recording=self.rec)
+        rr.send_columns(path, indexes=_time(t), columns=rr.Scalars.columns(scalars=y),
+                        recording=self.rec)
+        return int(y.shape[0])
+
+    def body(self, part: str, slot: int, t: np.ndarray, q_wxyz: np.ndarray, color, label: str) -> None:
+        base = f"world/{part}"
+        rr.log(base, rr.Transform3D(translation=[0.0, slot * _SPACING, 0.0]), static=True,
+               recording=self.rec)
+        rr.log(f"{base}/body", rr.TransformAxes3D(axis_length=0.8), static=True, recording=self.rec)
+        rr.log(f"{base}/body", rr.Boxes3D(half_sizes=[_BOX_HALF], colors=[color], labels=[label],
+                                          fill_mode="solid"), static=True, recording=self.rec)
+        rr.send_columns(f"{base}/body", indexes=_time(t),
+                        columns=rr.Transform3D.columns(quaternion=rot.wxyz_to_xyzw(q_wxyz)),
+                        recording=self.rec)
+
+    def euler(self, part: str, t: np.ndarray, q_wxyz: np.ndarray, color, label: str) -> None:
+        eul = np.degrees(rot.euler_zyx(q_wxyz))
+        for i, ang in enumerate(EULER_NAMES):
+            self.series(f"plots/euler/{ang}/{part}", t, eul[:, i], color, label)
+
+
+def _cov_trace(track: OrientationTrack) -> np.ndarray | None:
+    if "quat_cov_trace" in track.extras:
+        return np.asarray(track.extras["quat_cov_trace"], dtype=float)
+    if track.cov is not None:
+        return metrics.quat_trace_from_rotcov(track.cov)
+    return None
+
+
+def _aligned_slam(sequence: Sequence) -> np.ndarray | None:
+    """The SLAM stream mapped to the IMU body in nav with the simulator's TRUE alignment
+    (``q_nb = q_nav_slam ⊗ q_slam_cam ⊗ q_imu_cam⁻¹``), for display only; None when unknown."""
+    sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
+    if sequence.slam is None or not isinstance(sim, Mapping):
+        return None
+    if "q_nav_slam_wxyz" not in sim or "q_imu_cam_wxyz" not in sim:
+        return None
+    a = np.asarray(sim["q_nav_slam_wxyz"], dtype=float)
+    c = np.asarray(sim["q_imu_cam_wxyz"], dtype=float)
+    return rot.normalize(rot.mul(rot.mul(a[None], sequence.slam.quat_wxyz), rot.conj(c)[None]))
+
+
+def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: bool = False,
+                    has_innovation: bool = False, has_nees: bool = False, has_cov: bool = True):
+    """The default layout: 3-D bodies and the error on the left, Euler angles per axis in the
+    middle, tabs with covariance trace, bias, innovations and NEES on the right."""
+    left = [rrb.Spatial3DView(origin="/world", name="orientations (side by side)")]
+    if has_truth:
+        left.append(rrb.TimeSeriesView(origin="/plots/error", name="total error vs truth (deg)"))
+    middle = [rrb.TimeSeriesView(origin=f"/plots/euler/{a}", name=f"{a} (deg)") for a in EULER_NAMES]
+    tabs = []
+    if has_cov:
+        tabs.append(rrb.TimeSeriesView(origin="/plots/cov_trace", name="cov trace (rad²)"))
+    if has_bias:
+        tabs.append(rrb.Vertical(*[rrb.TimeSeriesView(origin=f"/plots/gyro_bias/{a}",
+                                                      name=f"gyro bias {a} (deg/s)") for a in _AXES],
+                                 name="gyro bias"))
+    if has_innovation:
+        tabs.append(rrb.TimeSeriesView(origin="/plots/innovation", name="innovations"))
+    if has_nees:
+        tabs.append(rrb.TimeSeriesView(origin="/plots/nees", name="NEES (3 expected)"))
+    parts = [rrb.Vertical(*left, row_shares=[2, 1] if len(left) == 2 else None), rrb.Vertical(*middle)]
+    if tabs:
+        parts.append(rrb.Tabs(*tabs))
+    return rrb.Blueprint(rrb.Horizontal(*parts, column_shares=[3, 3, 2][:len(parts)]),
+                         collapse_panels=False)
+
+
+def log_run(path: str, sequence: Sequence, tracks: dict[str, OrientationTrack], *,
+            application_id: str = "fgfusion", blueprint: bool = True) -> None:
+    """Write one run (a sequence and the methods' tracks) to the ``.rrd`` file ``path``.
+
+    The file is complete when this returns. Tracks must be in ``sequence.nav_frame``.
+    """
+    for name, tr in tracks.items():
+        if not isinstance(tr, OrientationTrack):
+            raise ValueError(f"log_run: tracks[{name!r}] is a {type(tr).__name__}, not an OrientationTrack")
+        if tr.frame != sequence.nav_frame:
+            raise ValueError(f"log_run: tracks[{name!r}] is in frame {tr.frame!r}, the sequence's "
+                             f"navigation frame is {sequence.nav_frame!r}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(application_id, recording_id=f"{application_id}:{sequence.name}")
+    truth = sequence.truth
+    names = list(tracks)
+    flags = dict(has_truth=truth is not None,
+                 has_bias=any("gyro_bias" in tr.extras for tr in tracks.values()),
+                 has_innovation=any("innovation" in tr.extras for tr in tracks.values()),
+                 has_nees=truth is not None and any(tr.cov is not None for tr in tracks.values()),
+                 has_cov=any(_cov_trace(tr) is not None for tr in tracks.values())
+                 or (sequence.slam is not None and sequence.slam.cov is not None))
+    bp = build_blueprint(names, **flags) if blueprint else None
+    rec.save(path, default_blueprint=bp)
+    try:
+        _log_all(_Log(rec), sequence, tracks)
+    finally:
+        rec.disconnect()
+
+
+def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) -> None:
+    rec = lg.rec
+    vc = _view_coordinates(sequence.nav_frame)
+    if vc is not None:
+        rr.log("world", vc, static=True, recording=rec)
+    truth = sequence.truth
+    slot = 0
+    if truth is not None:
+        tv = truth.t[truth.valid]
+        qv = truth.quat_wxyz[truth.valid]
+        lg.body("truth", slot, tv, qv, _TRUTH_COLOR, "truth")
+        lg.euler("truth", tv, qv, _TRUTH_COLOR, "truth")
+        slot += 1
+    sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
+    true_bias = None
+    if isinstance(sim, Mapping) and "gyro_bias_rad_s" in sim:
+        true_bias = np.degrees(np.asarray(sim["gyro_bias_rad_s"], dtype=float).reshape(3))
+    nees_span: list[float] = []
+
+    for k, (name, tr) in enumerate(tracks.items()):
+        part = entity_part(name)
+        color = _PALETTE[k % len(_PALETTE)]
+        lg.body(part, slot, tr.t, tr.quat_wxyz, color, name)
+        slot += 1
+        lg.euler(part, tr.t, tr.quat_wxyz, color, name)
+        ct = _cov_trace(tr)
+        if ct is not None:
+            lg.series(f"plots/cov_trace/{part}", tr.t, ct, color, name)
+        if "gyro_bias" in tr.extras:
+            b = np.degrees(np.asarray(tr.extras["gyro_bias"], dtype=float).reshape(len(tr), -1))
+            for i, ax in enumerate(_AXES[:b.shape[1]]):
+                lg.series(f"plots/gyro_bias/{ax}/{part}", tr.t, b[:, i], color, name)
+        if "innovation" in tr.extras:
+            v = np.asarray(tr.extras["innovation"], dtype=float).reshape(len(tr), -1)
+            for i in range(v.shape[1]):
+                lg.series(f"plots/innovation/{part}/{i}", tr.t, v[:, i], color, f"{name}[{i}]")
+        if truth is not None:
+            q, cov, inside = metrics.resample(tr, truth.t)
+            use = inside & truth.valid
+            if use.any():
+                err = np.degrees(metrics.total_error(q[use], truth.quat_wxyz[use]))
+                lg.series(f"plots/error/{part}", truth.t[use], err, color, name)
+                if cov is not None:
+                    ne = metrics.nees(q[use], cov[use], truth.quat_wxyz[use])
+                    lg.series(f"plots/nees/{part}", truth.t[use], ne, color, name)
+                    nees_span = [float(truth.t[use][0]), float(truth.t[use][-1])]
+
+    if true_bias is not None and any("gyro_bias" in tr.extras for tr in tracks.values()):
+        t = sequence.imu.t[[0, -1]]
+        for i, ax in enumerate(_AXES):
+            lg.series(f"plots/gyro_bias/{ax}/truth", t, np.full(2, true_bias[i]), _TRUTH_COLOR, "truth")
+    if nees_span:
+        lg.series("plots/nees/expected", np.array(nees_span), np.full(2, 3.0), _TRUTH_COLOR, "3 (expected)")
+
+    slam = sequence.slam
+    if slam is not None:
+        lg.body("slam_stream", slot, slam.t, slam.quat_wxyz, _SLAM_COLOR, "SLAM stream (own frame)")
+        if slam.cov is not None:
+            lg.series("plots/cov_trace/slam_stream", slam.t, metrics.quat_trace_from_rotcov(slam.cov),
+                      _SLAM_COLOR, "SLAM stream")
+        aligned = _aligned_slam(sequence)
+        if aligned is not None and "slam" not in tracks:
+            lg.euler("slam_stream", slam.t, aligned, _SLAM_COLOR, "SLAM (true alignment)")
+
+
+class LiveLogger:
+    """Per-sample logging for live streams (the device recorder's ``--live … --rerun``).
+
+    ``path_or_spawn``: a ``.rrd`` path to write, ``"spawn"`` (or ``True``) to start a viewer, or a
+    ``rerun+http://…/proxy`` URL of a running viewer. Entities as in :func:`log_run`.
+    """
+
+    def __init__(self, path_or_spawn, *, application_id: str = "fgfusion-live", nav_frame: str = "NED"):
+        self.rec = rr.RecordingStream(application_id)
+        self._seen: dict[str, int] = {}
+        target = path_or_spawn
+        if target is True or target == "spawn":
+            self.rec.spawn()
+        elif isinstance(target, str) and target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            self.rec.connect_grpc(target)
+        else:
+            Path(target).parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(str(target))
+        vc = _view_coordinates(nav_frame)
+        if vc is not None:
+            rr.log("world", vc, static=True, recording=self.rec)
+        self._closed = False
+
+    def log(self, t: float, name: str, quat_wxyz, cov=None) -> None:
+        """One sample of method ``name`` at time ``t`` (s)."""
+        if self._closed:
+            raise ValueError("LiveLogger.log: the logger is closed")
+        q = np.asarray(quat_wxyz, dtype=float).reshape(4)
+        if not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+            raise ValueError(f"LiveLogger.log({name!r}, t={t}): expected a unit quaternion [w,x,y,z], got {q}")
+        part = entity_part(name)
+        rec = self.rec
+        if name not in self._seen:
+            slot = self._seen[name] = len(self._seen)
+            color = _TRUTH_COLOR if name == "truth" else _PALETTE[slot % len(_PALETTE)]
+            rr.log(f"world/{part}", rr.Transform3D(translation=[0.0, slot * _SPACING, 0.0]), static=True,
+                   recording=rec)
+            rr.log(f"world/{part}/body", rr.TransformAxes3D(axis_length=0.8), static=True, recording=rec)
+            rr.log(f"world/{part}/body", rr.Boxes3D(half_sizes=[_BOX_HALF], colors=[color], labels=[name],
+                                                    fill_mode="solid"), static=True, recording=rec)
+            for ang in EULER_NAMES:
+                rr.log(f"plots/euler/{ang}/{part}", rr.SeriesLines(colors=[color], names=[name]),
+                       static=True, recording=rec)
+        rec.set_time(TIMELINE, duration=float(t))
+        rr.log(f"world/{part}/body", rr.Transform3D.from_fields(quaternion=rot.wxyz_to_xyzw(q)),
+               recording=rec)
+        eul = np.degrees(rot.euler_zyx(q[None])[0])
+        for i, ang in enumerate(EULER_NAMES):
+            rr.log(f"plots/euler/{ang}/{part}", rr.Scalars(float(eul[i])), recording=rec)
+        if cov is not None:
+            c = np.asarray(cov, dtype=float).reshape(3, 3)
+            rr.log(f"plots/cov_trace/{part}", rr.Scalars(float(np.trace(c) / 4.0)), recording=rec)
+
+    def close(self) -> None:
+        """Flush and finish the recording (an ``.rrd`` is complete only after this)."""
+        if not self._closed:
+            self._closed = True
+            self.rec.disconnect()
+
+    def __enter__(self) -> LiveLogger:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
