@@ -1,0 +1,82 @@
+"""Rotation helpers against scipy, and the metrics against their definitions."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fgfusion import metrics
+from fgfusion import rotations as rot
+from fgfusion.types import OrientationTrack
+
+RNG = np.random.default_rng(42)
+
+
+def test_mul_rotate_exp_log_match_scipy():
+    a, b = Rotation.random(500, random_state=1), Rotation.random(500, random_state=2)
+    qa, qb = rot.from_rotation(a), rot.from_rotation(b)
+    assert np.allclose(rot.to_rotation(rot.mul(qa, qb)).as_matrix(), (a * b).as_matrix(), atol=1e-12)
+    v = RNG.normal(size=(500, 3))
+    assert np.allclose(rot.rotate(qa, v), a.apply(v), atol=1e-12)
+    rv = a.as_rotvec()
+    assert np.allclose(rot.to_rotation(rot.exp(rv)).as_matrix(), a.as_matrix(), atol=1e-12)
+    assert np.allclose(rot.log(qa), rv, atol=1e-9)
+
+
+def test_ned_enu_and_euler_pins():
+    # identity body in ENU (x east, y north, z up) seen from NED: x->E, y->N, z->up
+    q_ned = rot.ned_from_enu(np.array([1.0, 0, 0, 0]))
+    assert np.allclose(rot.rotate(q_ned, [1, 0, 0]), [0, 1, 0], atol=1e-12)  # body x points east
+    assert np.allclose(rot.rotate(q_ned, [0, 0, 1]), [0, 0, -1], atol=1e-12)  # body z points up
+    q = rot.from_euler_zyx(0.1, -0.2, 0.3)
+    assert np.allclose(rot.euler_zyx(q), [0.1, -0.2, 0.3])
+    # +90° yaw: body x -> nav y
+    assert np.allclose(rot.rotate(rot.from_euler_zyx(0, 0, np.pi / 2), [1, 0, 0]), [0, 1, 0], atol=1e-12)
+
+
+def test_error_definitions_separate_heading_and_inclination():
+    ref = rot.from_rotation(Rotation.random(200, random_state=3))
+    yaw_err = np.radians(7.0)
+    est = rot.mul(rot.exp(np.array([0, 0, yaw_err])), ref)  # a heading error in the nav frame
+    assert np.allclose(metrics.heading_error(est, ref), yaw_err)
+    assert np.allclose(metrics.inclination_error(est, ref), 0, atol=1e-7)
+    tilt = np.radians(3.0)
+    est2 = rot.mul(rot.exp(np.array([tilt, 0, 0])), ref)
+    assert np.allclose(metrics.inclination_error(est2, ref), tilt)
+    assert np.allclose(metrics.heading_error(est2, ref), 0, atol=1e-7)
+    assert np.allclose(metrics.total_error(-est2, ref), tilt)  # q and -q compare equal
+
+
+def test_quaternion_trace_mapping_matches_sampled_quaternion_covariance():
+    q0 = rot.from_rotation(Rotation.random(random_state=4))
+    sig = np.radians([1.0, 2.0, 0.5])
+    d = RNG.normal(size=(200_000, 3)) * sig
+    q = rot.mul(q0, rot.exp(d))
+    q *= np.sign(q @ q0)[:, None]
+    emp = np.trace(np.cov(q.T))
+    assert metrics.quat_trace_from_rotcov(np.diag(sig**2)) == pytest.approx(emp, rel=0.02)
+
+
+def test_nees_is_three_for_consistent_errors():
+    n = 20_000
+    truth = rot.from_rotation(Rotation.random(n, random_state=5))
+    a = RNG.normal(size=(3, 3)) * 0.01
+    cov = a @ a.T + np.eye(3) * 1e-5
+    d = RNG.multivariate_normal(np.zeros(3), cov, size=n)
+    est = rot.mul(truth, rot.exp(-d))  # truth = est ⊗ Exp(d) to first order
+    val = metrics.nees(est, np.broadcast_to(cov, (n, 3, 3)), truth)
+    assert np.mean(val) == pytest.approx(3.0, rel=0.05)
+
+
+def test_score_resamples_and_respects_masks():
+    t = np.arange(0, 10, 0.1)
+    yaw = 0.1 * t
+    truth = OrientationTrack(t, rot.from_euler_zyx(0 * t, 0 * t, yaw), frame="NED")
+    t2 = np.arange(0, 10, 0.25)
+    est = OrientationTrack(t2, rot.from_euler_zyx(0 * t2, 0 * t2, 0.1 * t2 + 0.01), frame="NED")
+    s = metrics.score(est, truth)
+    assert s.heading_rmse_deg == pytest.approx(np.degrees(0.01), rel=1e-6)
+    assert s.samples == int(np.sum(t <= t2[-1]))
+    mask = t < 5
+    assert metrics.score(est, truth, mask).samples == int(mask.sum())
+    with pytest.raises(ValueError, match="frame"):
+        metrics.score(OrientationTrack(t2, est.quat_wxyz, frame="ENU"), truth)
