@@ -87,7 +87,26 @@ class ThesisScenario:
         if unknown:
             raise ValueError(f"sim:thesis: unknown option(s) {', '.join(unknown)}; "
                              f"accepted: {', '.join(sorted(names - {'extra'}))}")
-        return cls(**options)
+        defaults = cls()
+        for key, value in options.items():
+            ref = getattr(defaults, key)
+            if isinstance(ref, (int, float)) or (key == "duration_s"):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+                if key == "seed":
+                    ok = isinstance(value, int) and not isinstance(value, bool) and value >= 0
+                if key == "duration_s" and value is None:
+                    ok = True
+                if not ok:
+                    raise ValueError(f"sim:thesis: option {key}={value!r}: expected "
+                                     f"{'a non-negative integer' if key == 'seed' else 'a number'}")
+            elif isinstance(ref, tuple):
+                if len(np.atleast_1d(value)) != len(ref):
+                    raise ValueError(f"sim:thesis: option {key}: expected {len(ref)} numbers, got {value!r}")
+                options[key] = tuple(float(v) for v in np.atleast_1d(value))
+        sc = cls(**options)
+        if sc.rate_hz <= 0 or sc.rest_s < 0 or sc.segment_s <= 0:
+            raise ValueError("sim:thesis: rate_hz and segment_s must be positive, rest_s non-negative")
+        return sc
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:

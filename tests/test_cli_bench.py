@@ -1,0 +1,81 @@
+"""The bench and CLI: rows as documented, JSON shape, one-line errors on bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fgfusion import bench, cli, estimators
+from fgfusion.registry import Entry
+from fgfusion.types import OrientationTrack
+
+ROW_KEYS = {"sequence", "method", "total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg",
+            "roll_rmse_deg", "pitch_rmse_deg", "yaw_rmse_deg", "mean_cov_trace_rad2", "nees_mean",
+            "runtime_s", "samples"}
+
+
+def run_truth_plus_noise(sequence, *, sigma_deg=1.0):
+    """A reference 'estimator': the truth perturbed by known noise, with its true covariance."""
+    from fgfusion import rotations as rot
+    rng = np.random.default_rng(0)
+    n = len(sequence.imu)
+    s = np.radians(sigma_deg)
+    q = rot.mul(sequence.truth.quat_wxyz, rot.exp(rng.normal(0, s, (n, 3))))
+    return OrientationTrack(sequence.imu.t, q, cov=np.tile(np.eye(3) * s**2, (n, 1, 1)),
+                            frame=sequence.nav_frame)
+
+
+@pytest.fixture()
+def oracle_method():
+    estimators.register(Entry("oracle", f"{__name__}:run_truth_plus_noise", "truth + noise"))
+    yield "oracle"
+    estimators.METHODS.pop("oracle")
+
+
+def test_bench_rows_metrics_and_json(oracle_method, tmp_path, capsys):
+    out = tmp_path / "out.json"
+    rc = cli.main(["bench", "--dataset", "sim:thesis:seeds=0-1,duration_s=25", "--methods",
+                   "oracle;oracle:sigma_deg=2", "--json", str(out)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert set(data) == {"rows", "meta"} and len(data["rows"]) == 4
+    for row in data["rows"]:
+        assert ROW_KEYS <= set(row)
+        sigma = row["params"].get("sigma_deg", 1.0)
+        # total error of isotropic noise σ per axis: RMS angle = σ·√3; NEES = 3; trace/4 = 3σ²/4
+        assert row["total_rmse_deg"] == pytest.approx(sigma * np.sqrt(3), rel=0.05)
+        assert row["nees_mean"] == pytest.approx(3.0, rel=0.08)
+        assert row["mean_cov_trace_rad2"] == pytest.approx(0.75 * np.radians(sigma) ** 2, rel=1e-9)
+    text = capsys.readouterr().out
+    assert "mean over sequences" in text and "oracle:sigma_deg=2" in text
+
+
+def test_failing_method_is_reported_and_others_run(oracle_method):
+    seqs = bench.load_sequences(["sim:thesis:duration_s=22"])
+    res = bench.run_bench(seqs, [("oracle", {}), ("oracle", {"bogus": 1})], progress=False)
+    assert res.rows[0]["error"] is None
+    assert "unknown parameter" in res.rows[1]["error"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "--dataset", "nope:x"], "unknown kind 'nope'"),
+    (["bench", "--dataset", "sim:thesis", "--methods", "no-such-method"], "unknown method"),
+    (["bench", "--dataset", "sim:thesis:seed=x1"], "seed"),
+    (["run", "--dataset", "sim:thesis:seeds=0-1"], "run takes one"),
+])
+def test_cli_errors_are_one_line(argv, message):
+    proc = subprocess.run([sys.executable, "-m", "fgfusion.cli", *argv], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fgfusion: error:") and message in lines[0]
+
+
+def test_methods_and_datasets_listings(capsys):
+    assert cli.main(["methods"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in ("ahrs-ekf", "fuse-mtf", "fg-batch", "vqf"))
+    assert cli.main(["datasets"]) == 0
+    assert "broad" in capsys.readouterr().out
