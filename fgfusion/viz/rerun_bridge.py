@@ -203,9 +203,14 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         lg.euler("truth", tv, qv, _TRUTH_COLOR, "truth")
         slot += 1
     sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
-    true_bias = None
-    if isinstance(sim, Mapping) and "gyro_bias_rad_s" in sim:
-        true_bias = np.degrees(np.asarray(sim["gyro_bias_rad_s"], dtype=float).reshape(3))
+    true_bias = None  # (t, (n, 3) deg/s): the simulator's bias series, or its constant value
+    if isinstance(sim, Mapping):
+        series = sim.get("gyro_bias_series_rad_s")
+        if series is not None and np.shape(series) == (len(sequence.imu), 3):
+            true_bias = sequence.imu.t, np.degrees(np.asarray(series, dtype=float))
+        elif "gyro_bias_rad_s" in sim:
+            b = np.degrees(np.asarray(sim["gyro_bias_rad_s"], dtype=float).reshape(3))
+            true_bias = sequence.imu.t[[0, -1]], np.vstack([b, b])
     nees_span: list[float] = []
 
     for k, (name, tr) in enumerate(tracks.items()):
@@ -237,9 +242,9 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
                     nees_span = [float(truth.t[use][0]), float(truth.t[use][-1])]
 
     if true_bias is not None and any("gyro_bias" in tr.extras for tr in tracks.values()):
-        t = sequence.imu.t[[0, -1]]
+        tb, bb = true_bias
         for i, ax in enumerate(_AXES):
-            lg.series(f"plots/gyro_bias/{ax}/truth", t, np.full(2, true_bias[i]), _TRUTH_COLOR, "truth")
+            lg.series(f"plots/gyro_bias/{ax}/truth", tb, bb[:, i], _TRUTH_COLOR, "truth")
     if nees_span:
         lg.series("plots/nees/expected", np.array(nees_span), np.full(2, 3.0), _TRUTH_COLOR, "3 (expected)")
 
