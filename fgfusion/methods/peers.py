@@ -1,0 +1,242 @@
+"""Peer orientation filters as fgfusion methods (comparators), each fed in its own units and frame.
+
+Every ``run_*`` takes a :class:`~fgfusion.types.Sequence` (SI units: rad/s, m/s² specific force,
+µT) and returns an :class:`~fgfusion.types.OrientationTrack` in ``sequence.nav_frame`` (``"ENU"``
+or ``"NED"``), body = the IMU body frame, at the IMU time stamps. The conversions happen here, at
+the boundary, and are pinned by ``tests/test_peers.py``:
+
+=================  ===========================  ==========================================  =========
+method             library                      fed with                                    its frame
+=================  ===========================  ==========================================  =========
+``madgwick``       own (BROAD's example code)   rad/s, unit-free normalised acc/mag          NWU → ENU
+``vqf``            vqf ``VQF.updateBatch``      rad/s, m/s², mag (any unit)                  ENU
+``vqf-offline``    vqf ``offlineVQF``           rad/s, m/s², mag                             ENU
+``madgwick-ahrs``  ahrs ``Madgwick``            rad/s, m/s², mag in nT (ahrs's own default)  NED
+``mahony``         ahrs ``Mahony``              rad/s, m/s², mag in nT                       NED
+``fusion``         imufusion ``Ahrs``           **deg/s**, **g**, µT; convention assigned     NED / ENU
+                                                after construction (the constructor ignores it)
+=================  ===========================  ==========================================  =========
+
+Frame bookkeeping: a filter whose earth frame is F returns ``q_F_b``; the track is
+``q_nav_F ⊗ q_F_b`` with ``q_nav_F`` a constant (e.g. ``Q_NED_FROM_ENU``). The body frame is never
+changed, so the body axes of NED sequences (FRD) and of ENU sequences (the sensor's own) both work
+— every filter here only needs the accelerometer to read +g along body-up at rest.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from .. import rotations as rot
+from ..types import OrientationTrack, Sequence
+
+__all__ = ["run_madgwick", "madgwick_broad", "broad_initial_quat", "run_vqf", "run_vqf_offline",
+           "run_madgwick_ahrs", "run_mahony", "run_imufusion", "to_nav"]
+
+log = logging.getLogger(__name__)
+
+_S = 1.0 / math.sqrt(2.0)
+# constant rotations from a filter's earth frame into ENU
+Q_ENU_FROM_NWU = np.array([_S, 0.0, 0.0, _S])  # +90° about up: north (x of NWU) -> y of ENU
+Q_ENU_FROM_NED = rot.conj(rot.Q_NED_FROM_ENU)  # the 180° turn is its own inverse up to sign
+
+
+def to_nav(q_enu_b: np.ndarray, nav_frame: str) -> np.ndarray:
+    """Body-to-ENU quaternions -> body-to-``nav_frame`` (``"ENU"`` or ``"NED"``)."""
+    if nav_frame == "ENU":
+        return rot.canonical(q_enu_b)
+    if nav_frame == "NED":
+        return rot.canonical(rot.ned_from_enu(q_enu_b))
+    raise ValueError(f"navigation frame {nav_frame!r}: the peers support ENU and NED sequences")
+
+
+def _enu_from(q_f_b: np.ndarray, f: str) -> np.ndarray:
+    if f == "ENU":
+        return q_f_b
+    if f == "NED":
+        return rot.mul(Q_ENU_FROM_NED, q_f_b)
+    if f == "NWU":
+        return rot.mul(Q_ENU_FROM_NWU, q_f_b)
+    raise ValueError(f"unknown filter frame {f!r}")
+
+
+def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, **extras) -> OrientationTrack:
+    q = to_nav(rot.normalize(q_enu_b), sequence.nav_frame)
+    return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name)
+
+
+def _rate(sequence: Sequence) -> float:
+    """Sample period (s). The peers assume a constant rate; irregular time stamps use the median
+    (logged when they deviate by more than 5 %)."""
+    t = sequence.imu.t
+    if len(t) < 2:
+        raise ValueError(f"{sequence.name}: at least two IMU samples are needed")
+    d = np.diff(t)
+    ts = float(np.median(d))
+    if np.max(np.abs(d - ts)) > 0.05 * ts:
+        log.info("%s: irregular IMU time steps (%.4g..%.4g s); peers use the median %.4g s",
+                 sequence.name, d.min(), d.max(), ts)
+    return ts
+
+
+# ----------------------------------------------------------------------------------------------
+# Madgwick as BROAD's example code runs it
+
+def broad_initial_quat(acc: np.ndarray, mag: np.ndarray) -> np.ndarray:
+    """The initial state of BROAD's example code (``quatFromAccMag`` there), re-derived:
+    ``z = a``, ``x = (z × −m) × z``, ``y = z × x``; the quaternion of the matrix with columns
+    ``[x̂ ŷ ẑ]``. (That matrix holds the earth axes in body coordinates, so strictly it is the
+    earth-to-body rotation while Madgwick's state is body-to-earth; the benchmark starts from it
+    anyway, and during the ≥ 30 s unscored initial rest the filter converges.)"""
+    z = np.asarray(acc, dtype=float)
+    m = np.asarray(mag, dtype=float)
+    x = np.cross(np.cross(z, -m), z)
+    y = np.cross(z, x)
+    R = np.column_stack([x / np.linalg.norm(x), y / np.linalg.norm(y), z / np.linalg.norm(z)])
+    return rot.from_matrix(R)
+
+
+def _madgwick_step(q0, q1, q2, q3, gx, gy, gz, ax, ay, az, mx, my, mz, beta, dt, use_mag):
+    """One Madgwick (2010 report) gradient-descent step with plain floats.
+
+    State ``q`` maps body to the filter's earth frame (x = horizontal magnetic north, z = up).
+    Objective: gravity ``f_g = Rᵀ e_z − â`` (with the third row written as ``1 − 2(q1² + q2²)``)
+    and, with the magnetometer, ``f_b = ½·Rᵀ b − m̂`` for ``b = [|h_xy|, 0, h_z]``, ``h = R m̂``.
+    The ½ is what the benchmark's C code computes (its variable named ``2b_x`` holds ``b_x``); it
+    is kept because the reference results are produced with it."""
+    # gyro: qdot = ½ q ⊗ (0, ω)
+    d0 = 0.5 * (-q1 * gx - q2 * gy - q3 * gz)
+    d1 = 0.5 * (q0 * gx + q2 * gz - q3 * gy)
+    d2 = 0.5 * (q0 * gy - q1 * gz + q3 * gx)
+    d3 = 0.5 * (q0 * gz + q1 * gy - q2 * gx)
+    an = math.sqrt(ax * ax + ay * ay + az * az)
+    if an > 0.0:
+        ax /= an
+        ay /= an
+        az /= an
+        fg1 = 2.0 * (q1 * q3 - q0 * q2) - ax
+        fg2 = 2.0 * (q0 * q1 + q2 * q3) - ay
+        fg3 = 1.0 - 2.0 * (q1 * q1 + q2 * q2) - az
+        # Jᵀ f for the gravity rows (∂fg1/∂q = 2[-q2, q3, -q0, q1], ∂fg2 = 2[q1, q0, q3, q2],
+        # ∂fg3 = -4[0, q1, q2, 0])
+        s0 = -2.0 * q2 * fg1 + 2.0 * q1 * fg2
+        s1 = 2.0 * q3 * fg1 + 2.0 * q0 * fg2 - 4.0 * q1 * fg3
+        s2 = -2.0 * q0 * fg1 + 2.0 * q3 * fg2 - 4.0 * q2 * fg3
+        s3 = 2.0 * q1 * fg1 + 2.0 * q2 * fg2
+        mn = math.sqrt(mx * mx + my * my + mz * mz)
+        if use_mag and mn > 0.0:
+            mx /= mn
+            my /= mn
+            mz /= mn
+            # h = R(q) m̂ (the measured field in the earth frame)
+            hx = (mx * (q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3) + 2.0 * my * (q1 * q2 - q0 * q3)
+                  + 2.0 * mz * (q0 * q2 + q1 * q3))
+            hy = (2.0 * mx * (q1 * q2 + q0 * q3) + my * (q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3)
+                  + 2.0 * mz * (q2 * q3 - q0 * q1))
+            B = math.sqrt(hx * hx + hy * hy)
+            Z = (2.0 * mx * (q1 * q3 - q0 * q2) + 2.0 * my * (q0 * q1 + q2 * q3)
+                 + mz * (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3))
+            fb1 = B * (0.5 - q2 * q2 - q3 * q3) + Z * (q1 * q3 - q0 * q2) - mx
+            fb2 = B * (q1 * q2 - q0 * q3) + Z * (q0 * q1 + q2 * q3) - my
+            fb3 = B * (q0 * q2 + q1 * q3) + Z * (0.5 - q1 * q1 - q2 * q2) - mz
+            s0 += -Z * q2 * fb1 + (-B * q3 + Z * q1) * fb2 + B * q2 * fb3
+            s1 += Z * q3 * fb1 + (B * q2 + Z * q0) * fb2 + (B * q3 - 2.0 * Z * q1) * fb3
+            s2 += (-2.0 * B * q2 - Z * q0) * fb1 + (B * q1 + Z * q3) * fb2 + (B * q0 - 2.0 * Z * q2) * fb3
+            s3 += (-2.0 * B * q3 + Z * q1) * fb1 + (-B * q0 + Z * q2) * fb2 + B * q1 * fb3
+        sn = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3)
+        if sn > 0.0:
+            d0 -= beta * s0 / sn
+            d1 -= beta * s1 / sn
+            d2 -= beta * s2 / sn
+            d3 -= beta * s3 / sn
+    q0 += d0 * dt
+    q1 += d1 * dt
+    q2 += d2 * dt
+    q3 += d3 * dt
+    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    return q0 / qn, q1 / qn, q2 / qn, q3 / qn
+
+
+def _madgwick_loop(gyr, acc, mag, q_init, beta, dt, use_mag, out):
+    # compiled by numba (the global _step_nb is the jitted _madgwick_step, set before compiling)
+    q0, q1, q2, q3 = q_init[0], q_init[1], q_init[2], q_init[3]
+    for i in range(gyr.shape[0]):
+        q0, q1, q2, q3 = _step_nb(q0, q1, q2, q3, gyr[i, 0], gyr[i, 1], gyr[i, 2],
+                                  acc[i, 0], acc[i, 1], acc[i, 2], mag[i, 0], mag[i, 1], mag[i, 2],
+                                  beta, dt, use_mag)
+        out[i, 0] = q0
+        out[i, 1] = q1
+        out[i, 2] = q2
+        out[i, 3] = q3
+    return out
+
+
+_step_nb = None
+
+
+def _madgwick_loop_py(gyr, acc, mag, q_init, beta, dt, use_mag):
+    # plain-float loop over Python lists: ~3x faster than indexing numpy arrays element-wise
+    q0, q1, q2, q3 = (float(v) for v in q_init)
+    out = []
+    step = _madgwick_step
+    for g, a, m in zip(gyr.tolist(), acc.tolist(), mag.tolist(), strict=True):
+        q0, q1, q2, q3 = step(q0, q1, q2, q3, g[0], g[1], g[2], a[0], a[1], a[2], m[0], m[1], m[2],
+                              beta, dt, use_mag)
+        out.append((q0, q1, q2, q3))
+    return np.asarray(out, dtype=np.float64)
+
+
+_JIT = None
+
+
+def _jit_loop():
+    """numba-compiled loop (compiled once per process, ≈1 s), or None without numba."""
+    global _JIT, _step_nb
+    if _JIT is None:
+        try:
+            import numba
+        except ImportError:
+            _JIT = False
+        else:
+            _step_nb = numba.njit(_madgwick_step)
+            _JIT = numba.njit(_madgwick_loop)
+    return _JIT or None
+
+
+def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=None,
+                   engine: str = "auto") -> np.ndarray:
+    """Madgwick as BROAD's ``process_data.py`` runs it; returns body-to-ENU quaternions (N, 4).
+
+    ``mag`` None -> the IMU-only variant. ``q_init`` defaults to :func:`broad_initial_quat` of the
+    first sample (or identity without a magnetometer). ``engine``: "python" (plain floats),
+    "numba" (compiled; ≈100× faster) or "auto" (numba when importable)."""
+    gyr = np.ascontiguousarray(gyr, dtype=np.float64)
+    acc = np.ascontiguousarray(acc, dtype=np.float64)
+    use_mag = mag is not None
+    mag = np.zeros_like(acc) if mag is None else np.ascontiguousarray(mag, dtype=np.float64)
+    if q_init is None:
+        q_init = broad_initial_quat(acc[0], mag[0]) if use_mag else np.array([1.0, 0.0, 0.0, 0.0])
+    q_init = np.asarray(q_init, dtype=np.float64)
+    dt = 1.0 / float(rate_hz)
+    loop = _jit_loop() if engine in ("auto", "numba") else None
+    if engine == "numba" and loop is None:
+        raise RuntimeError("madgwick engine='numba' needs the numba package")
+    if loop is not None:
+        q = loop(gyr, acc, mag, q_init, float(beta), dt, use_mag, np.empty((len(gyr), 4)))
+    else:
+        q = _madgwick_loop_py(gyr, acc, mag, q_init, float(beta), dt, use_mag)
+    # the filter's earth frame is north-west-up (x = magnetic north); BROAD's code turns it to ENU
+    return _enu_from(q, "NWU")
+
+
+def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True,
+                 engine: str = "auto") -> OrientationTrack:
+    """Madgwick (2010) gradient descent, implemented here as BROAD's example code does it
+    (initial state from the first sample, constant rate). ``beta`` rad/s (BROAD's best over all
+    trials: 0.12). Without a magnetometer (or ``use_mag=False``) the heading is arbitrary."""
+    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
+    q = madgwick_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), beta, engine=engine)
+    return _track(sequence, q, "madgwick")

@@ -1,0 +1,82 @@
+"""The benchmark's own numbers reproduced: BROAD's example-code Madgwick (re-implemented in
+fgfusion.methods.peers), the project's BROAD loader and fgfusion.metrics.score must give the
+per-trial RMSEs of ``reference_results/results_madgwick.mat`` at β = 0.12 to 0.05°.
+
+This pins the loader (fields, movement mask, NaN truth), the frames (ENU earth, IMU body, the
+quaternion order) and the metric (error in the earth frame, heading/inclination split) at once.
+"""
+
+import importlib.util
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgfusion import estimators, metrics
+from fgfusion.io import broad
+
+DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+BROAD = DATA / "broad"
+REF = BROAD / "reference_results" / "results_madgwick.mat"
+METRICS = ("total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg")
+
+pytestmark = pytest.mark.skipif(not REF.is_file(), reason=f"BROAD data not found under {BROAD}")
+
+# a spread: .mat and .hdf5, undisturbed and disturbed, the best and the worst trials
+SUBSET = "01+07+15+26+28+32"
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+
+
+def _reference():
+    import scipy.io as sio
+
+    ref = sio.loadmat(REF, squeeze_me=True)
+    betas = np.asarray(ref["param_values"]["beta"].item(), dtype=float)
+    k = int(np.flatnonzero(np.isclose(betas, 0.12))[0])
+    return {m: {name[len("trial_"):]: float(ref[m][name].item()[k]) for name in ref[m].dtype.names}
+            for m in METRICS}
+
+
+def _check(seqs, engine):
+    ref = _reference()
+    worst = 0.0
+    for s in seqs:
+        track = estimators.run("madgwick", s, beta=0.12, engine=engine)
+        sc = metrics.score(track, s.truth, s.meta["score_mask"]).as_dict()
+        for m in METRICS:
+            d = abs(sc[m] - ref[m][s.name])
+            worst = max(worst, d)
+            assert d < 0.05, f"{s.name} {m}: {sc[m]:.4f} vs reference {ref[m][s.name]:.4f}"
+    return worst
+
+
+def test_madgwick_reproduces_reference_subset():
+    seqs = broad.load(BROAD, trials=SUBSET)
+    assert {s.meta["format"] for s in seqs} == {"mat", "hdf5"}
+    _check(seqs, "numba" if HAVE_NUMBA else "python")
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="all 22 trials only with the compiled loop (numba)")
+def test_madgwick_reproduces_reference_all_trials():
+    seqs = broad.load(BROAD)
+    assert len(seqs) == 22
+    worst = _check(seqs, "numba")
+    assert worst < 0.05
+
+
+def test_reference_check_is_sensitive():
+    # the check must be able to fail: a wrong β, or a wrong frame turn, moves trials by >> 0.05°
+    s = broad.load(BROAD, trials="07")[0]
+    ref = _reference()
+    engine = "numba" if HAVE_NUMBA else "python"
+    other = metrics.score(estimators.run("madgwick", s, beta=0.06, engine=engine), s.truth, s.meta["score_mask"])
+    assert abs(other.total_rmse_deg - ref["total_rmse_deg"][s.name]) > 0.2
+    tr = estimators.run("madgwick", s, beta=0.12, engine=engine)
+    # NWU taken for ENU (a 90° heading slip) must show up in heading, not in inclination
+    from fgfusion import rotations as rot
+    wrong = type(tr)(tr.t, rot.mul(rot.conj(np.array([np.sqrt(0.5), 0, 0, np.sqrt(0.5)])), tr.quat_wxyz),
+                     frame=tr.frame)
+    sw = metrics.score(wrong, s.truth, s.meta["score_mask"])
+    assert sw.heading_rmse_deg > 80
+    assert abs(sw.inclination_rmse_deg - ref["inclination_rmse_deg"][s.name]) < 0.05
