@@ -384,8 +384,7 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
     if backend == "auto":
         backend = "numba" if numba_available() else "python"
     if backend == "numba":
-        from ._ekf_kernel import run_kernel
-        out = run_kernel(gyr, dts, z, params)
+        out = _run_numba(gyr, dts, z, params)
     elif backend == "python":
         out = _run_python(gyr, dts, z, params)
     else:
@@ -417,3 +416,281 @@ def _run_python(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
         rc[k] = ekf.rotation_cov()
     return {"x": xs, "bias_var": bias_var, "quat_cov_trace": tr, "rot_cov": rc,
             "innovation": innov, "nis": nis}
+
+
+# -- the same loop, scalar code for numba -----------------------------------------------------
+def _kernel(gyr, dts, z, Q, R, x0, P0, exact, norm_mode, inv_pitch,
+            xs, bias_var, tr, rc, innov, nis):  # pragma: no cover - compiled
+    """Scalar transcription of AhrsEkf's predict/update/normalize (identical algorithm).
+    norm_mode: 0 project, 1 renormalize, 2 none."""
+    n = gyr.shape[0]
+    k = np.pi / 180.0
+    x = x0.copy()
+    P = P0.copy()
+    A = np.zeros((7, 7))
+    T = np.zeros((7, 7))
+    J = np.zeros((7, 7))
+    H = np.zeros((3, 7))
+    h = np.zeros(3)
+    PHt = np.zeros((7, 3))
+    S = np.zeros((3, 3))
+    Si = np.zeros((3, 3))
+    Kg = np.zeros((7, 3))
+    nu = np.zeros(3)
+    idx = np.zeros(3, np.int64)
+    qn = np.zeros(4)
+    r = np.zeros(4)
+    _normalize_k(x, P, J, T, norm_mode)
+    for i in range(n):
+        if i > 0:
+            dt = dts[i - 1]
+            wx = k * (gyr[i - 1, 0] - x[0])
+            wy = k * (gyr[i - 1, 1] - x[1])
+            wz = k * (gyr[i - 1, 2] - x[2])
+            qs, qx, qy, qz = x[3], x[4], x[5], x[6]
+            for a in range(7):
+                for b in range(7):
+                    A[a, b] = 1.0 if a == b else 0.0
+            if exact:
+                sx, sy, sz = wx * dt, wy * dt, wz * dt
+                sg = np.sqrt(sx * sx + sy * sy + sz * sz)
+                ac = np.cos(0.5 * sg)
+                if sg > 1e-6:
+                    as_ = np.sin(0.5 * sg) / sg
+                else:
+                    as_ = 0.5 - sg * sg / 48.0
+                r[0], r[1], r[2], r[3] = ac, as_ * sx, as_ * sy, as_ * sz
+                qn[0] = qs * r[0] - qx * r[1] - qy * r[2] - qz * r[3]
+                qn[1] = qs * r[1] + qx * r[0] + qy * r[3] - qz * r[2]
+                qn[2] = qs * r[2] - qx * r[3] + qy * r[0] + qz * r[1]
+                qn[3] = qs * r[3] + qx * r[2] - qy * r[1] + qz * r[0]
+                # right-product matrix P(r)
+                A[3, 3], A[3, 4], A[3, 5], A[3, 6] = r[0], -r[1], -r[2], -r[3]
+                A[4, 3], A[4, 4], A[4, 5], A[4, 6] = r[1], r[0], r[3], -r[2]
+                A[5, 3], A[5, 4], A[5, 5], A[5, 6] = r[2], -r[3], r[0], r[1]
+                A[6, 3], A[6, 4], A[6, 5], A[6, 6] = r[3], r[2], -r[1], r[0]
+                ps, px, py, pz = qn[0], qn[1], qn[2], qn[3]
+            else:
+                hx, hy, hz = 0.5 * dt * wx, 0.5 * dt * wy, 0.5 * dt * wz
+                qn[0] = qs - hx * qx - hy * qy - hz * qz
+                qn[1] = qx + hx * qs + hz * qy - hy * qz
+                qn[2] = qy + hy * qs - hz * qx + hx * qz
+                qn[3] = qz + hz * qs + hy * qx - hx * qy
+                A[3, 4], A[3, 5], A[3, 6] = -hx, -hy, -hz
+                A[4, 3], A[4, 5], A[4, 6] = hx, hz, -hy
+                A[5, 3], A[5, 4], A[5, 6] = hy, -hz, hx
+                A[6, 3], A[6, 4], A[6, 5] = hz, hy, -hx
+                ps, px, py, pz = qs, qx, qy, qz
+            c = -0.5 * k * dt
+            # ∂q/∂b = −½kΔt Ξ(q)
+            A[3, 0], A[3, 1], A[3, 2] = -c * px, -c * py, -c * pz
+            A[4, 0], A[4, 1], A[4, 2] = c * ps, -c * pz, c * py
+            A[5, 0], A[5, 1], A[5, 2] = c * pz, c * ps, -c * px
+            A[6, 0], A[6, 1], A[6, 2] = -c * py, c * px, c * ps
+            x[3], x[4], x[5], x[6] = qn[0], qn[1], qn[2], qn[3]
+            # P = A P Aᵀ + Q
+            for a in range(7):
+                for b in range(7):
+                    acc = 0.0
+                    for m in range(7):
+                        acc += A[a, m] * P[m, b]
+                    T[a, b] = acc
+            for a in range(7):
+                for b in range(a, 7):
+                    acc = 0.0
+                    for m in range(7):
+                        acc += T[a, m] * A[b, m]
+                    P[a, b] = acc + Q[a, b]
+                    P[b, a] = acc + Q[b, a]
+            _normalize_k(x, P, J, T, norm_mode)
+        # update
+        _h_and_H(x, inv_pitch, h, H)
+        m = 0
+        for j in range(3):
+            if np.isfinite(z[i, j]):
+                idx[m] = j
+                m += 1
+        for j in range(3):
+            innov[i, j] = np.nan
+        if m > 0:
+            for a in range(m):
+                ja = idx[a]
+                d = z[i, ja] - h[ja]
+                if ja == 2:
+                    d = -((-d + np.pi) % (2.0 * np.pi) - np.pi)
+                nu[a] = d
+                innov[i, ja] = d
+            for a in range(7):
+                for b in range(m):
+                    acc = 0.0
+                    for c2 in range(3, 7):
+                        acc += P[a, c2] * H[idx[b], c2]
+                    PHt[a, b] = acc
+            for a in range(m):
+                for b in range(m):
+                    acc = R[idx[a], idx[b]]
+                    for c2 in range(3, 7):
+                        acc += H[idx[a], c2] * PHt[c2, b]
+                    S[a, b] = acc
+            _inv_small(S, Si, m)
+            for a in range(7):
+                for b in range(m):
+                    acc = 0.0
+                    for c2 in range(m):
+                        acc += PHt[a, c2] * Si[c2, b]
+                    Kg[a, b] = acc
+            e = 0.0
+            for a in range(m):
+                for b in range(m):
+                    e += nu[a] * Si[a, b] * nu[b]
+            nis[i] = e
+            for a in range(7):
+                acc = 0.0
+                for b in range(m):
+                    acc += Kg[a, b] * nu[b]
+                x[a] += acc
+            # P = (I − K H) P = P − K (H P) = P − K PHtᵀ, then symmetrised
+            for a in range(7):
+                for b in range(7):
+                    acc = 0.0
+                    for c2 in range(m):
+                        acc += Kg[a, c2] * PHt[b, c2]
+                    T[a, b] = P[a, b] - acc
+            for a in range(7):
+                for b in range(7):
+                    P[a, b] = 0.5 * (T[a, b] + T[b, a])
+            _normalize_k(x, P, J, T, norm_mode)
+        else:
+            nis[i] = np.nan
+        for a in range(7):
+            xs[i, a] = x[a]
+        for a in range(3):
+            bias_var[i, a] = P[a, a]
+        tr[i] = P[3, 3] + P[4, 4] + P[5, 5] + P[6, 6]
+        # rotation-error covariance G P_q Gᵀ at the normalised quaternion
+        nq = np.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6])
+        qs, qx, qy, qz = x[3] / nq, x[4] / nq, x[5] / nq, x[6] / nq
+        G = np.empty((3, 4))
+        G[0, 0], G[0, 1], G[0, 2], G[0, 3] = -2 * qx, 2 * qs, 2 * qz, -2 * qy
+        G[1, 0], G[1, 1], G[1, 2], G[1, 3] = -2 * qy, -2 * qz, 2 * qs, 2 * qx
+        G[2, 0], G[2, 1], G[2, 2], G[2, 3] = -2 * qz, 2 * qy, -2 * qx, 2 * qs
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for c1 in range(4):
+                    for c2 in range(4):
+                        acc += G[a, c1] * P[3 + c1, 3 + c2] * G[b, c2]
+                rc[i, a, b] = acc
+
+
+def _normalize_k(x, P, J, T, norm_mode):  # pragma: no cover - compiled
+    if norm_mode == 2:
+        return
+    n = np.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6])
+    for a in range(3, 7):
+        x[a] /= n
+    if norm_mode == 1:
+        return
+    for a in range(7):
+        for b in range(7):
+            J[a, b] = 1.0 if a == b else 0.0
+    for a in range(4):
+        for b in range(4):
+            J[3 + a, 3 + b] = ((1.0 if a == b else 0.0) - x[3 + a] * x[3 + b]) / n
+    for a in range(7):
+        for b in range(7):
+            acc = 0.0
+            for m in range(7):
+                acc += J[a, m] * P[m, b]
+            T[a, b] = acc
+    for a in range(7):
+        for b in range(a, 7):
+            acc = 0.0
+            for m in range(7):
+                acc += T[a, m] * J[b, m]
+            P[a, b] = acc
+            P[b, a] = acc
+
+
+def _h_and_H(x, inv_pitch, h, H):  # pragma: no cover - compiled
+    x4, x5, x6, x7 = x[3], x[4], x[5], x[6]
+    c33 = x4 * x4 - x5 * x5 - x6 * x6 + x7 * x7
+    c32 = 2.0 * (x6 * x7 + x4 * x5)
+    c11 = x4 * x4 + x5 * x5 - x6 * x6 - x7 * x7
+    c21 = 2.0 * (x5 * x6 + x4 * x7)
+    s = 2.0 * (x4 * x6 - x5 * x7)
+    n2 = x4 * x4 + x5 * x5 + x6 * x6 + x7 * x7
+    u = s / n2 if inv_pitch else s
+    h[0] = np.arctan2(c32, c33)
+    h[1] = np.arcsin(min(1.0, max(-1.0, u)))
+    h[2] = np.arctan2(c21, c11)
+    d1 = c33 * c33 + c32 * c32
+    H[0, 3] = (2 * x5 * c33 - 2 * x4 * c32) / d1
+    H[0, 4] = (2 * x4 * c33 + 2 * x5 * c32) / d1
+    H[0, 5] = (2 * x7 * c33 + 2 * x6 * c32) / d1
+    H[0, 6] = (2 * x6 * c33 - 2 * x7 * c32) / d1
+    rt = np.sqrt(max(1e-300, 1.0 - u * u))
+    ds0, ds1, ds2, ds3 = 2 * x6, -2 * x7, 2 * x4, -2 * x5
+    if inv_pitch:
+        H[1, 3] = (ds0 * n2 - s * 2 * x4) / (n2 * n2) / rt
+        H[1, 4] = (ds1 * n2 - s * 2 * x5) / (n2 * n2) / rt
+        H[1, 5] = (ds2 * n2 - s * 2 * x6) / (n2 * n2) / rt
+        H[1, 6] = (ds3 * n2 - s * 2 * x7) / (n2 * n2) / rt
+    else:
+        H[1, 3], H[1, 4], H[1, 5], H[1, 6] = ds0 / rt, ds1 / rt, ds2 / rt, ds3 / rt
+    d3 = c11 * c11 + c21 * c21
+    H[2, 3] = (2 * x7 * c11 - 2 * x4 * c21) / d3
+    H[2, 4] = (2 * x6 * c11 - 2 * x5 * c21) / d3
+    H[2, 5] = (2 * x5 * c11 + 2 * x6 * c21) / d3
+    H[2, 6] = (2 * x4 * c11 + 2 * x7 * c21) / d3
+
+
+def _inv_small(S, Si, m):  # pragma: no cover - compiled
+    """Inverse of the leading m×m (m ≤ 3) block of S by cofactors."""
+    if m == 1:
+        Si[0, 0] = 1.0 / S[0, 0]
+    elif m == 2:
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        Si[0, 0], Si[0, 1] = S[1, 1] / det, -S[0, 1] / det
+        Si[1, 0], Si[1, 1] = -S[1, 0] / det, S[0, 0] / det
+    else:
+        a, b, c = S[0, 0], S[0, 1], S[0, 2]
+        d, e, f = S[1, 0], S[1, 1], S[1, 2]
+        g, hh, i = S[2, 0], S[2, 1], S[2, 2]
+        A0 = e * i - f * hh
+        B0 = -(d * i - f * g)
+        C0 = d * hh - e * g
+        det = a * A0 + b * B0 + c * C0
+        Si[0, 0], Si[1, 0], Si[2, 0] = A0 / det, B0 / det, C0 / det
+        Si[0, 1] = -(b * i - c * hh) / det
+        Si[1, 1] = (a * i - c * g) / det
+        Si[2, 1] = -(a * hh - b * g) / det
+        Si[0, 2] = (b * f - c * e) / det
+        Si[1, 2] = -(a * f - c * d) / det
+        Si[2, 2] = (a * e - b * d) / det
+
+
+_COMPILED = None
+
+
+def _compiled_kernel():
+    global _COMPILED
+    if _COMPILED is None:
+        import numba
+        helpers = {name: numba.njit(cache=True)(globals()[name])
+                   for name in ("_normalize_k", "_h_and_H", "_inv_small")}
+        # the kernel resolves its helpers through its globals at compile time
+        globals().update(helpers)
+        _COMPILED = numba.njit(cache=True)(_kernel)
+    return _COMPILED
+
+
+def _run_numba(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
+    n = gyr.shape[0]
+    out = {"x": np.empty((n, 7)), "bias_var": np.empty((n, 3)), "quat_cov_trace": np.empty(n),
+           "rot_cov": np.empty((n, 3, 3)), "innovation": np.empty((n, 3)), "nis": np.empty(n)}
+    mode = NORM_MODES.index(params.norm)
+    _compiled_kernel()(gyr, dts, z, params.Q, params.R, params.x0, params.P0, bool(params.exact_step),
+                       mode, bool(params.invariant_pitch), out["x"], out["bias_var"], out["quat_cov_trace"],
+                       out["rot_cov"], out["innovation"], out["nis"])
+    return out
