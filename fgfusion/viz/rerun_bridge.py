@@ -39,7 +39,7 @@ from .. import metrics
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
 
-__all__ = ["log_run", "LiveLogger", "entity_part", "build_blueprint", "EULER_NAMES", "TIMELINE"]
+__all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "EULER_NAMES", "TIMELINE"]
 
 log = logging.getLogger(__name__)
 
@@ -323,3 +323,42 @@ class LiveLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def summarize(path: str) -> list[dict]:
+    """Per entity of a ``.rrd``: temporal rows, time span (s) and components, read back with
+    rerun's own reader (for ``fgfusion view --summary`` and checks)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        reader = RrdReader(str(p))
+        if not reader.recordings():
+            raise ValueError(f"{path}: holds no rerun recording")
+        chunks = list(reader.stream())
+    except (OSError, RuntimeError) as exc:
+        raise ValueError(f"{path}: not a readable rerun recording ({exc})") from None
+    out: dict[str, dict] = {}
+    for ch in chunks:
+        ent = ch.entity_path
+        if ent.startswith("/__"):
+            continue
+        d = out.setdefault(ent, {"entity": ent, "rows": 0, "t_min": None, "t_max": None, "components": set()})
+        rb = ch.to_record_batch()
+        for name in rb.schema.names:
+            if (rb.schema.field(name).metadata or {}).get(b"rerun:kind") == b"data":
+                d["components"].add(name)
+        if ch.is_static or TIMELINE not in rb.schema.names:
+            continue
+        d["rows"] += ch.num_rows
+        ts = rb.column(TIMELINE).cast(pa.int64()).to_numpy()
+        if ts.size:
+            lo, hi = ts.min() / 1e9, ts.max() / 1e9
+            d["t_min"] = lo if d["t_min"] is None else min(d["t_min"], lo)
+            d["t_max"] = hi if d["t_max"] is None else max(d["t_max"], hi)
+    for d in out.values():
+        d["components"] = sorted(d["components"])
+    return [out[k] for k in sorted(out)]
