@@ -18,7 +18,8 @@ the measurement ``z = [θ, φ, ψ]`` (roll, pitch, yaw; rad) of the inclinometer
 * h (3.40) = 3.15–3.17 on x4..x7; H (3.41) analytic, zero on the bias columns. **Erratum**: the
   printed ∂ψ/∂qx, ``(2x5·c11 − 2x6·c21)/(c11² + c21²)``, is corrected to
   ``(2x6·c11 − 2x5·c21)/(c11² + c21²)``. All Jacobians are checked by finite differences in
-  ``tests/test_kb_ahrs_ekf.py``. R (3.42), V = I. The yaw innovation is wrapped to (−π, π].
+  ``tests/test_kb_ahrs_ekf.py``. R (3.42), V = I. The yaw innovation is wrapped to (−π, π], and so
+  is roll's (atan2: ±π for a body mounted upside down relative to FRD, e.g. z up).
 * The quaternion's norm — the thesis does not say what it did. θ and ψ (atan2 of quadratics) are
   invariant to scaling q; its φ = asin(2(x4x6 − x5x7)) is not, so the direction along q is only
   spuriously observed, and Q keeps adding σ²g along it. Choices (``norm``):
@@ -251,7 +252,7 @@ class AhrsEkf:
 
     def update(self, z, R=None) -> np.ndarray:
         """Correct with z = [θ, φ, ψ] (rad); NaN entries (e.g. no compass) are skipped.
-        Returns the innovation (yaw wrapped); R defaults to the parameters' R."""
+        Returns the innovation (roll and yaw wrapped); R defaults to the parameters' R."""
         z = np.asarray(z, dtype=float)
         R = self.params.R if R is None else np.asarray(R, dtype=float)
         use = np.flatnonzero(np.isfinite(z))
@@ -262,7 +263,7 @@ class AhrsEkf:
         if use.size == 0:
             self.last_innovation, self.last_nis = nu, np.nan
             return nu
-        wrap = [k for k, i in enumerate(use) if i == 2]
+        wrap = [k for k, i in enumerate(use) if i != 1]  # roll and yaw are atan2 angles
         nu_used = self.update_general(z[use], h[use], H[use], R[np.ix_(use, use)], wrap)
         nu[use] = nu_used
         self.last_innovation = nu
@@ -516,7 +517,7 @@ def _kernel(gyr, dts, z, Q, R, x0, P0, exact, norm_mode, inv_pitch,
             for a in range(m):
                 ja = idx[a]
                 d = z[i, ja] - h[ja]
-                if ja == 2:
+                if ja != 1:
                     d = -((-d + np.pi) % (2.0 * np.pi) - np.pi)
                 nu[a] = d
                 innov[i, ja] = d

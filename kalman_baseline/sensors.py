@@ -140,7 +140,7 @@ def characterise_rest(gyr_deg_s, acc, mag=None, dt: float | None = None, *, acc_
     ``gyr_deg_s`` (N, 3) °/s; ``acc`` (N, 3) specific force in the unit of ``g`` (mG by default:
     ``g=1000``); ``mag`` (N, 3) any unit or None; ``dt`` (s) for the bias-walk bound.
     ``acc_offset="level"`` takes the board as level at rest (the thesis's T2.5 set-up), so the
-    offset is ``mean − [0, 0, −g]``; ``"none"`` assumes no offset (a tilt and an offset are
+    offset is ``mean − [0, 0, −g]`` (``+g`` for a body whose z points up); ``"none"`` assumes no offset (a tilt and an offset are
     indistinguishable at rest, so on a board of unknown tilt no offset can be identified).
     The angles (T3.1) are measured after subtracting the offset.
 
@@ -158,7 +158,9 @@ def characterise_rest(gyr_deg_s, acc, mag=None, dt: float | None = None, *, acc_
     if acc.shape[0] != gyr.shape[0]:
         raise ValueError(f"characterise_rest: acc has {acc.shape[0]} rows, gyr {gyr.shape[0]}")
     if acc_offset == "level":
-        offset = acc.mean(axis=0) - np.array([0.0, 0.0, -g])
+        # level: gravity along the body's ±z (FRD at rest reads [0, 0, −g]; a z-up body [0, 0, +g])
+        mean = acc.mean(axis=0)
+        offset = mean - np.array([0.0, 0.0, -g if mean[2] <= 0 else g])
     elif acc_offset == "none":
         offset = np.zeros(3)
     else:

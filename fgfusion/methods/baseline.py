@@ -1,0 +1,181 @@
+"""Method ``ahrs-ekf``: the thesis's AHRS EKF (:mod:`kalman_baseline.ahrs_ekf`) on a Sequence.
+
+What the adapter does around the faithful filter:
+
+* units: SI in, the thesis's inside (gyro °/s, bias states °/s; accelerometer and magnetometer
+  only enter through ratios); the output bias is converted back to rad/s;
+* frames: the filter works in NED (its Euler measurement is NED's). The inclinometer/compass
+  formulas hold for any body frame, so the body is left as it is; for an ENU sequence (BROAD,
+  EuRoC) the result is converted at the boundary, ``q_ENU = q_NED_ENU⁻¹ ⊗ q_NED`` with
+  ``q_NED_ENU = [0, 1/√2, 1/√2, 0]``; the right-perturbation covariance is unchanged by it;
+* characterisation: from ``calibration=FILE`` (written by ``fgfusion calibrate``) or else from the
+  sequence's initial rest (``rest_s``, else ``meta["rest_s"]``, else detected), as the thesis did
+  (T2.4, T3.1 -> Q, R). A rest shorter than 2 s is not trusted: the thesis's Q and R are used;
+* accelerometer offset (T2.5): subtracted when the rest is known to be level
+  (``acc_offset="level"``, or ``"auto"`` with ``meta["rest_level"]`` true); at an unknown tilt an
+  offset cannot be told from a tilt, so ``"auto"`` otherwise subtracts nothing;
+* declination: ``declination_deg``, else ``meta["mag_declination_deg"]``, else the scenario's
+  ``field_declination_deg`` (the site's published declination), else 0 — the thesis used none;
+* no magnetometer (EuRoC): no yaw measurement; the heading is the gyro's integral from 0 (logged);
+* initialisation from the first samples' measured angles (up to 10, at rest) and a zero bias (as
+  the thesis's fig. 3.14), or the rest's mean (``init_bias="rest"``).
+
+Output: ``cov`` = 3×3 right-perturbation rotation covariance (rad²), ``extras["quat_cov_trace"]``
+the exact 4×4 trace (the thesis's metric), ``extras["gyro_bias"]`` and ``["gyro_bias_sigma"]``
+(rad/s), ``["innovation"]`` (N, 3) rad (NaN where a component was not measured), ``["nis"]``,
+``["measured_euler"]`` (N, 3) the inclinometer/compass angles (NED, rad).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from kalman_baseline import ahrs_ekf as kb_ekf
+from kalman_baseline import sensors as kb_sensors
+
+from .. import calibration as cal_mod
+from .. import rotations as rot
+from ..types import OrientationTrack, Sequence
+
+log = logging.getLogger(__name__)
+
+_MIN_REST_S = 2.0
+
+
+def _declination(seq: Sequence, declination_deg) -> float:
+    if declination_deg is not None:
+        return float(declination_deg)
+    if "mag_declination_deg" in seq.meta:
+        return float(seq.meta["mag_declination_deg"])
+    sc = seq.meta.get("scenario")
+    if isinstance(sc, dict) and "field_declination_deg" in sc:
+        return float(sc["field_declination_deg"])
+    return 0.0
+
+
+def _initial_angles(z: np.ndarray, n: int) -> np.ndarray:
+    zz = z[:max(1, n)]
+    roll = np.arctan2(np.mean(np.sin(zz[:, 0])), np.mean(np.cos(zz[:, 0])))
+    pitch = float(np.mean(zz[:, 1]))
+    yaw = zz[:, 2]
+    yaw = yaw[np.isfinite(yaw)]
+    y = float(np.arctan2(np.mean(np.sin(yaw)), np.mean(np.cos(yaw)))) if yaw.size else np.nan
+    return np.array([roll, pitch, y])
+
+
+def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
+                 noise: str = "characterised", exact_step: bool = False, bias_walk: str = "thesis",
+                 bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
+                 invariant_pitch: bool = False, acc_offset: str = "auto",
+                 declination_deg: float | None = None, init_bias: str = "zero",
+                 bias_sigma0_deg_s: float = 10.0, backend: str = "auto") -> OrientationTrack:
+    """The thesis's 7-state AHRS EKF (3.36–3.42); see the module doc.
+
+    ``noise``: ``"characterised"`` (Q, R from the calibration file or the initial rest) or
+    ``"thesis"`` (Q, R as printed, 3.39/3.42). ``bias_walk``: ``"thesis"`` (Q's bias terms =
+    the gyro's noise variance per step) or ``"characterised"`` (``K² Δt``, K in °/s/√s from the
+    characterisation's Allan bound, or ``bias_walk_deg_s_sqrt_s``). ``exact_step``: (3.24)
+    instead of (3.37). ``norm``/``invariant_pitch``: the quaternion-norm treatment
+    (:mod:`kalman_baseline.ahrs_ekf`). ``acc_offset``: ``"auto"``, ``"level"``, ``"none"``.
+    ``init_bias``: ``"zero"`` or ``"rest"``. ``bias_sigma0_deg_s``: initial bias σ (°/s).
+    ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``."""
+    imu = sequence.imu
+    nav = sequence.nav_frame
+    if nav not in ("NED", "ENU"):
+        raise ValueError(f"ahrs-ekf: navigation frame {nav!r} not supported (NED or ENU)")
+    if noise not in ("characterised", "thesis"):
+        raise ValueError(f"ahrs-ekf: noise must be 'characterised' or 'thesis', got {noise!r}")
+    if init_bias not in ("zero", "rest"):
+        raise ValueError(f"ahrs-ekf: init_bias must be 'zero' or 'rest', got {init_bias!r}")
+    if acc_offset not in ("auto", "level", "none"):
+        raise ValueError(f"ahrs-ekf: acc_offset must be 'auto', 'level' or 'none', got {acc_offset!r}")
+    if len(imu) < 2:
+        raise ValueError(f"ahrs-ekf: {sequence.name} has {len(imu)} IMU sample(s); need at least 2")
+    dec_deg = _declination(sequence, declination_deg)
+    offset_mode = acc_offset
+    if offset_mode == "auto":
+        offset_mode = "level" if sequence.meta.get("rest_level") else "none"
+
+    # -- characterisation (T2.4, T2.5, T3.1) --------------------------------------------------
+    cal = None
+    if calibration is not None:
+        cal = cal_mod.load(calibration) if not isinstance(calibration, dict) else calibration
+        acc_off = np.asarray(cal["acc_offset_m_s2"], dtype=float)
+        n_init = min(10, len(imu))
+        log.info("ahrs-ekf: calibration from %s", calibration if isinstance(calibration, str) else "dict")
+    else:
+        rest = rest_s if rest_s is not None else sequence.meta.get("rest_s")
+        if rest is None:
+            rest = cal_mod.detect_rest(imu)
+            log.info("ahrs-ekf: %s: detected an initial rest of %.2f s", sequence.name, rest)
+        n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
+        n_init = min(10, max(1, n_rest))
+        if noise == "characterised" or init_bias == "rest" or offset_mode == "level":
+            if float(rest) >= _MIN_REST_S and n_rest >= 10:
+                cal = cal_mod.characterise_imu(imu, float(rest), acc_offset=offset_mode,
+                                               declination_deg=dec_deg, source=sequence.name)
+            else:
+                log.warning("ahrs-ekf: %s: rest of %.2f s is too short to characterise; "
+                            "using the thesis's Q and R", sequence.name, float(rest))
+        acc_off = np.asarray(cal["acc_offset_m_s2"]) if cal is not None else np.zeros(3)
+
+    # -- measurements: inclinometer + compass (3.31–3.35) --------------------------------------
+    z = kb_sensors.measure_angles(imu.acc - acc_off, imu.mag, np.radians(dec_deg))
+    if imu.mag is None:
+        log.info("ahrs-ekf: %s has no magnetometer: no yaw measurement, heading from the gyro "
+                 "(starting at 0)", sequence.name)
+
+    # -- parameters -----------------------------------------------------------------------------
+    dts = np.diff(imu.t)
+    dt_med = float(np.median(dts))
+    P0 = np.diag([bias_sigma0_deg_s**2] * 3 + [1e-3] * 4)
+    opts = dict(exact_step=bool(exact_step), norm=norm, invariant_pitch=bool(invariant_pitch), P0=P0)
+    if noise == "characterised" and cal is not None:
+        c = dict(cal)
+        c["Q_diag"], c["R_diag"] = _floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
+        if bias_walk_deg_s_sqrt_s is not None:
+            c["bias_walk_deg_s_sqrt_s"] = [float(bias_walk_deg_s_sqrt_s)] * 3
+        if bias_walk == "characterised" and "bias_walk_deg_s_sqrt_s" not in c:
+            c["bias_walk_deg_s_sqrt_s"] = [0.02] * 3
+        params = kb_ekf.AhrsEkfParams.from_characterisation(c, bias_walk=bias_walk, dt=dt_med, **opts)
+    else:
+        k_walk = 0.02 if bias_walk_deg_s_sqrt_s is None else bias_walk_deg_s_sqrt_s
+        params = kb_ekf.AhrsEkfParams.thesis(bias_walk=bias_walk, bias_walk_deg_s_sqrt_s=k_walk,
+                                             dt=dt_med, **opts)
+    bias0 = np.zeros(3)
+    if init_bias == "rest":
+        if cal is None:
+            raise ValueError("ahrs-ekf: init_bias='rest' needs a rest of at least 2 s or a calibration")
+        bias0 = np.asarray(cal["gyro_bias_deg_s"], dtype=float)
+    params.x0 = kb_ekf.initial_state(_initial_angles(z, n_init), bias0)
+
+    out = kb_ekf.run(np.degrees(imu.gyr), dts, z, params, backend=backend)
+
+    q = out["quat"]
+    if nav == "ENU":
+        q = rot.enu_from_ned(q)
+    cov = 0.5 * (out["rot_cov"] + np.swapaxes(out["rot_cov"], 1, 2))
+    extras = {
+        "quat_cov_trace": out["quat_cov_trace"],
+        "gyro_bias": np.radians(out["bias_deg_s"]),
+        "gyro_bias_sigma": np.radians(np.sqrt(np.maximum(out["bias_var"], 0.0))),
+        "innovation": out["innovation"],
+        "nis": out["nis"],
+        "measured_euler": z,
+    }
+    return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf")
+
+
+def _floored(q_diag, r_diag, gyro_sigma) -> tuple[list, list]:
+    """Guard against a noise-free rest (simulations): a zero σ would give an infinite 1/σ² (3.38)
+    or a zero R; floor σ_gyro at 1e-3 °/s and R at (1e-3 °)²."""
+    q = np.array(q_diag, dtype=float)
+    r = np.array(r_diag, dtype=float)
+    if (gyro_sigma is not None and (np.asarray(gyro_sigma) < 1e-3).any()) or not np.all(np.isfinite(q)):
+        sig = np.maximum(np.asarray(gyro_sigma if gyro_sigma is not None else np.sqrt(q[:3]), float), 1e-3)
+        q = kb_sensors.process_noise_diag(sig)
+    floor = np.radians(1e-3) ** 2
+    r = np.where(np.isfinite(r), np.maximum(r, floor), r)
+    return q.tolist(), r.tolist()
