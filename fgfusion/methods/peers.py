@@ -233,10 +233,203 @@ def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=Non
 
 
 def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True,
-                 engine: str = "auto") -> OrientationTrack:
+                 init: str = "auto", engine: str = "auto") -> OrientationTrack:
     """Madgwick (2010) gradient descent, implemented here as BROAD's example code does it
-    (initial state from the first sample, constant rate). ``beta`` rad/s (BROAD's best over all
-    trials: 0.12). Without a magnetometer (or ``use_mag=False``) the heading is arbitrary."""
+    (constant rate, the C code's magnetometer weighting). ``beta`` rad/s (BROAD's best over all
+    trials: 0.12). Without a magnetometer (or ``use_mag=False``) the heading is arbitrary.
+
+    ``init``: ``"broad"`` — the benchmark's own initial state (:func:`broad_initial_quat`; it is
+    the earth-to-body rotation of a south-east-up frame, so the filter first has to turn towards
+    the truth, which the unscored ≥ 30 s rest of every BROAD trial allows); ``"first-sample"`` — a
+    correct one-sample attitude in the filter's NWU frame; ``"auto"`` (default) — ``"broad"`` on
+    BROAD sequences (``meta["dataset"] == "broad"``, so the benchmark's reference is reproduced),
+    ``"first-sample"`` elsewhere."""
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
-    q = madgwick_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), beta, engine=engine)
+    if init == "auto":
+        init = "broad" if sequence.meta.get("dataset") == "broad" else "first-sample"
+    if init == "broad":
+        q0 = None
+    elif init == "first-sample":
+        q0 = _initial_quat(sequence.imu.acc[0], None if mag is None else mag[0], "NWU")
+    else:
+        raise ValueError(f"madgwick: init={init!r}; expected auto, broad or first-sample")
+    q = madgwick_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), beta,
+                       q_init=q0, engine=engine)
     return _track(sequence, q, "madgwick")
+
+
+# ----------------------------------------------------------------------------------------------
+# VQF (Laidig & Seel 2023): ENU earth frame, w-first, rad/s, m/s², magnetometer in any unit
+
+def _vqf_inputs(sequence: Sequence, use_mag: bool):
+    gyr = np.ascontiguousarray(sequence.imu.gyr, dtype=np.float64)
+    acc = np.ascontiguousarray(sequence.imu.acc, dtype=np.float64)
+    mag = None
+    if use_mag and sequence.has_mag:
+        mag = np.ascontiguousarray(sequence.imu.mag, dtype=np.float64)
+    return gyr, acc, mag
+
+
+def _vqf_params(tau_acc, tau_mag) -> dict:
+    p = {}
+    if tau_acc is not None:
+        p["tauAcc"] = float(tau_acc)
+    if tau_mag is not None:
+        p["tauMag"] = float(tau_mag)
+    return p
+
+
+def _vqf_track(sequence: Sequence, out: dict, mag, name: str) -> OrientationTrack:
+    q = out["quat9D"] if mag is not None else out["quat6D"]
+    extras = {"gyro_bias": np.asarray(out["bias"], dtype=float)}
+    if "restDetected" in out:
+        extras["rest"] = np.asarray(out["restDetected"], dtype=bool)
+    if mag is not None and "magDistDetected" in out:
+        extras["mag_disturbed"] = np.asarray(out["magDistDetected"], dtype=bool)
+    return _track(sequence, np.asarray(q, dtype=float), name, **extras)
+
+
+def run_vqf(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
+            tau_mag: float | None = None) -> OrientationTrack:
+    """VQF (causal, ``VQF.updateBatch``), default parameters unless ``tau_acc``/``tau_mag`` (s)
+    are given. 9D when the sequence has a magnetometer (and ``use_mag``), else 6D (heading
+    arbitrary). Gyro bias estimate in ``extras["gyro_bias"]`` (rad/s, body)."""
+    from vqf import VQF
+
+    gyr, acc, mag = _vqf_inputs(sequence, use_mag)
+    f = VQF(_rate(sequence), **_vqf_params(tau_acc, tau_mag))
+    out = f.updateBatch(gyr, acc, mag) if mag is not None else f.updateBatch(gyr, acc)
+    return _vqf_track(sequence, out, mag, "vqf")
+
+
+def run_vqf_offline(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
+                    tau_mag: float | None = None) -> OrientationTrack:
+    """VQF's offline (non-causal) variant ``offlineVQF``."""
+    from vqf import offlineVQF
+
+    gyr, acc, mag = _vqf_inputs(sequence, use_mag)
+    params = _vqf_params(tau_acc, tau_mag) or None
+    out = offlineVQF(gyr, acc, mag, _rate(sequence), params)
+    return _vqf_track(sequence, out, mag, "vqf-offline")
+
+
+# ----------------------------------------------------------------------------------------------
+# the ahrs package: Madgwick (earth frame NWU: gravity +z, field in the x-z plane) and Mahony
+# (earth frame ENU: gravity +z, field reference [0, |h_xy|, h_z], i.e. north = +y)
+
+def _initial_quat(acc0: np.ndarray, mag0: np.ndarray | None, frame: str) -> np.ndarray:
+    """Body-to-``frame`` quaternion (ENU or NWU) from one accelerometer (specific force, up) and
+    magnetometer sample (TRIAD: up from acc, north from the horizontal field); without a
+    magnetometer the heading is that of the body's x axis."""
+    up = acc0 / np.linalg.norm(acc0)
+    if mag0 is not None and np.linalg.norm(np.cross(up, mag0)) > 1e-9:
+        east = np.cross(mag0, up)
+    else:
+        ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        north_guess = ref - up * (ref @ up)
+        east = np.cross(north_guess, up)
+    east /= np.linalg.norm(east)
+    north = np.cross(up, east)
+    # rows: the earth axes in body coordinates -> R_earth_body (maps body vectors to earth)
+    if frame == "ENU":
+        R = np.vstack([east, north, up])
+    elif frame == "NWU":
+        R = np.vstack([north, -east, up])
+    else:
+        raise ValueError(frame)
+    return rot.from_matrix(R)
+
+
+def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool = True) -> OrientationTrack:
+    """The ``ahrs`` package's Madgwick (its own implementation, full-weight magnetometer
+    residual), stepped here from an initial state computed in ITS earth frame (NWU): the package's
+    batch mode would start a MARG run from an NED e-compass quaternion. ``gain`` β rad/s
+    (default: BROAD's best for Madgwick, 0.12). Slow (a Python loop in the package)."""
+    from ahrs.filters import Madgwick
+
+    gyr, acc = sequence.imu.gyr, sequence.imu.acc
+    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
+    dt = _rate(sequence)
+    f = Madgwick(frequency=1.0 / dt, gain=gain)
+    q = np.empty((len(gyr), 4))
+    # the state before the first sample: a one-sample attitude (the package's q0 convention)
+    qk = _initial_quat(acc[0], None if mag is None else mag[0], "NWU")
+    for k in range(len(gyr)):
+        if mag is None:
+            qk = f.updateIMU(qk, gyr[k], acc[k], dt=dt)
+        else:
+            qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
+        q[k] = qk
+    return _track(sequence, _enu_from(q, "NWU"), "madgwick-ahrs")
+
+
+def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
+               use_mag: bool = True) -> OrientationTrack:
+    """The ``ahrs`` package's Mahony complementary filter (earth frame ENU), started from a
+    one-sample attitude. Defaults: BROAD's best Mahony gains over all trials (Kp 0.74, Ki 0.0012);
+    the package's ``k_P``/``k_I`` act like the C code's ``Kp``/``Ki`` (correction ``k_P·e``,
+    bias integral ``k_I·e``)."""
+    from ahrs.filters import Mahony
+
+    gyr, acc = sequence.imu.gyr, sequence.imu.acc
+    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
+    dt = _rate(sequence)
+    f = Mahony(frequency=1.0 / dt, k_P=k_p, k_I=k_i)
+    q = np.empty((len(gyr), 4))
+    qk = _initial_quat(acc[0], None if mag is None else mag[0], "ENU")
+    for k in range(len(gyr)):
+        if mag is None:
+            qk = f.updateIMU(qk, gyr[k], acc[k], dt=dt)
+        else:
+            qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
+        q[k] = qk
+    return _track(sequence, q, "mahony")
+
+
+# ----------------------------------------------------------------------------------------------
+# x-io Fusion (imufusion): deg/s, g, µT; earth frame set by settings.convention
+
+_G = 9.80665
+
+
+def run_imufusion(sequence: Sequence, *, gain: float = 0.5, use_mag: bool = True,
+                  acceleration_rejection_deg: float = 10.0, magnetic_rejection_deg: float = 10.0,
+                  rejection_timeout_s: float = 5.0) -> OrientationTrack:
+    """x-io Fusion AHRS (``imufusion``), fed **deg/s** and **g** (µT for the field). Its earth
+    frame is the sequence's own (``CONVENTION_ENU`` or ``CONVENTION_NED``), set on the settings
+    object after construction (the ``AhrsSettings`` constructor does not take it reliably) and
+    the sample rate likewise (``settings.sample_rate``; the update has no time step)."""
+    import imufusion
+
+    nav = sequence.nav_frame
+    if nav not in ("ENU", "NED"):
+        raise ValueError(f"fusion: navigation frame {nav!r} not supported (ENU or NED)")
+    rate = 1.0 / _rate(sequence)
+    s = imufusion.AhrsSettings()
+    s.convention = imufusion.CONVENTION_ENU if nav == "ENU" else imufusion.CONVENTION_NED
+    s.gain = float(gain)
+    s.gyroscope_range = 2000.0  # deg/s; saturation recovery only
+    s.acceleration_rejection = float(acceleration_rejection_deg)
+    s.magnetic_rejection = float(magnetic_rejection_deg)
+    s.sample_rate = float(rate)
+    s.rejection_timeout = int(round(rejection_timeout_s * rate))
+    f = imufusion.Ahrs()
+    f.set_settings(s)
+    expected = imufusion.CONVENTION_ENU if nav == "ENU" else imufusion.CONVENTION_NED
+    if s.convention != expected:  # the trap: a silently ignored convention
+        raise RuntimeError("imufusion: convention not applied to the settings")
+    gyr = np.degrees(sequence.imu.gyr)
+    acc = sequence.imu.acc / _G
+    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
+    q = np.empty((len(gyr), 4))
+    if mag is None:
+        for k in range(len(gyr)):
+            f.update_no_magnetometer(gyr[k], acc[k])
+            q[k] = f.get_quaternion()
+    else:
+        for k in range(len(gyr)):
+            f.update(gyr[k], acc[k], mag[k])
+            q[k] = f.get_quaternion()
+    # the quaternion is already body -> the sequence's frame
+    q_enu = q if nav == "ENU" else rot.enu_from_ned(q)
+    return _track(sequence, q_enu, "fusion")

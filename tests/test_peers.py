@@ -1,0 +1,115 @@
+"""Convention pins for the peers: each must return body -> the sequence's frame, ENU and NED alike.
+
+Synthetic sequences with exact truth: a static attitude with yaw 90° (plus roll and pitch), and a
+rotation at 60°/s about a known body axis. A wrong unit (deg vs rad, g vs m/s²), a wrong earth
+frame (NWU taken for ENU = a 90° heading slip; NED vs ENU), a wrong quaternion order or a sign
+flip each give errors of tens of degrees, far above the tolerances here.
+"""
+
+import numpy as np
+import pytest
+
+from fgfusion import estimators, metrics
+from fgfusion import rotations as rot
+from fgfusion.types import ImuData, OrientationTrack, Sequence
+
+pytest.importorskip("vqf")
+pytest.importorskip("ahrs")
+pytest.importorskip("imufusion")
+
+G = 9.81
+INCL = np.radians(65.0)
+B = 48.0  # µT
+
+
+def _field(nav):
+    if nav == "ENU":
+        return np.array([0.0, B * np.cos(INCL), -B * np.sin(INCL)]), np.array([0.0, 0.0, G])
+    return np.array([B * np.cos(INCL), 0.0, B * np.sin(INCL)]), np.array([0.0, 0.0, -G])
+
+
+def _sequence(nav, q_true, rate, seed=0, mag=True):
+    """IMU readings consistent with ``q_true`` (body -> nav): gyro from the right increments,
+    specific force = −gravity (+g along up), the field rotated into the body; small noise."""
+    rng = np.random.default_rng(seed)
+    n = len(q_true)
+    t = np.arange(n) / rate
+    inc = rot.log(rot.mul(rot.conj(q_true[:-1]), q_true[1:])) * rate
+    gyr = np.vstack([inc, inc[-1:]]) + rng.normal(0, 0.002, (n, 3))
+    m_n, up = _field(nav)
+    qc = rot.conj(q_true)
+    acc = rot.rotate(qc, np.broadcast_to(up, (n, 3))) + rng.normal(0, 0.02, (n, 3))
+    m = rot.rotate(qc, np.broadcast_to(m_n, (n, 3))) + rng.normal(0, 0.2, (n, 3)) if mag else None
+    truth = OrientationTrack(t, q_true, frame=nav)
+    return Sequence(ImuData(t, gyr, acc, m, frame="body"), name=f"pin-{nav}", nav_frame=nav, truth=truth)
+
+
+def _static(nav, seconds=20.0, rate=100.0):
+    q = rot.from_euler_zyx(np.radians(20.0), np.radians(-10.0), np.radians(90.0))
+    return np.repeat(q[None], int(seconds * rate), axis=0)
+
+
+def _rotating(nav, rate=100.0):
+    """10 s still at yaw 90°, then 60°/s about body x for 3 s (180°), then 3 s still."""
+    q0 = rot.from_euler_zyx(0.0, np.radians(10.0), np.radians(90.0))
+    w = np.radians(60.0)
+    n0, n1, n2 = int(10 * rate), int(3 * rate), int(3 * rate)
+    ang = np.concatenate([np.zeros(n0), np.arange(1, n1 + 1) * w / rate, np.full(n2, w * n1 / rate)])
+    steps = rot.exp(np.outer(ang, [1.0, 0.0, 0.0]))
+    return rot.mul(q0, steps), slice(n0, None)
+
+
+PEERS = ["vqf", "vqf-offline", "madgwick", "madgwick-ahrs", "mahony", "fusion"]
+
+
+@pytest.mark.parametrize("nav", ["ENU", "NED"])
+@pytest.mark.parametrize("name", PEERS)
+def test_static_yaw90(name, nav):
+    seq = _sequence(nav, _static(nav), 100.0)
+    tr = estimators.run(name, seq)
+    assert tr.frame == nav and len(tr) == len(seq.imu)
+    last = slice(-200, None)  # the last 2 s
+    err = np.degrees(metrics.total_error(tr.quat_wxyz[last], seq.truth.quat_wxyz[last]))
+    assert err.max() < 2.0, f"{name} {nav}: {err.max():.2f}°"
+    # 6D: heading arbitrary, inclination must still be right
+    tr6 = estimators.run(name, seq, use_mag=False)
+    inc = np.degrees(metrics.inclination_error(tr6.quat_wxyz[last], seq.truth.quat_wxyz[last]))
+    assert inc.max() < 1.0, f"{name} {nav} 6D: {inc.max():.2f}°"
+
+
+@pytest.mark.parametrize("nav", ["ENU", "NED"])
+@pytest.mark.parametrize("name", PEERS)
+def test_rotation_about_body_x(name, nav):
+    q, moving = _rotating(nav)
+    seq = _sequence(nav, q, 100.0, seed=1)
+    tr = estimators.run(name, seq)
+    err = np.degrees(metrics.total_error(tr.quat_wxyz[moving], seq.truth.quat_wxyz[moving]))
+    assert err.max() < 4.0, f"{name} {nav}: {err.max():.2f}°"
+    # and the estimate really turned by 180° about body x (not about another axis)
+    rel = rot.mul(rot.conj(tr.quat_wxyz[moving][0]), tr.quat_wxyz[-1])
+    axis_angle = rot.log(rel)
+    assert np.degrees(np.linalg.norm(axis_angle)) == pytest.approx(180.0, abs=5.0)
+    assert abs(axis_angle[0]) / np.linalg.norm(axis_angle) > 0.99
+
+
+def test_imufusion_units_matter():
+    # the same data fed in rad/s (the trap) would turn ~57x too slowly: check our adapter turns right
+    q, moving = _rotating("ENU")
+    seq = _sequence("ENU", q, 100.0, seed=2, mag=False)
+    tr = estimators.run("fusion", seq)
+    turned = np.degrees(rot.angle_between(tr.quat_wxyz[moving][0], tr.quat_wxyz[-1]))
+    assert turned == pytest.approx(180.0, abs=5.0)
+
+
+def test_vqf_bias_extra_and_frame_conversion():
+    # a constant gyro bias: VQF's estimate (extras) converges towards it during rest
+    q = _static("NED", seconds=30.0)
+    seq = _sequence("NED", q, 100.0, seed=3)
+    bias = np.array([0.01, -0.02, 0.005])
+    seq.imu.gyr += bias
+    tr = estimators.run("vqf", seq)
+    np.testing.assert_allclose(tr.extras["gyro_bias"][-1], bias, atol=3e-3)
+    # the NED track is exactly the ENU track turned by the constant NED<-ENU rotation
+    seq_enu = Sequence(seq.imu, nav_frame="ENU")
+    tr_enu = estimators.run("vqf", seq_enu)
+    np.testing.assert_allclose(rot.angle_between(rot.ned_from_enu(tr_enu.quat_wxyz), tr.quat_wxyz), 0, atol=1e-7)
