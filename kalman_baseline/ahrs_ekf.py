@@ -14,7 +14,10 @@ the measurement ``z = [θ, φ, ψ]`` (roll, pitch, yaw; rad) of the inclinometer
 * Q (3.38–3.39) added once per step, not scaled by Δt, as the thesis: ``diag(σ²wx, σ²wy, σ²wz,
   σ²g ×4)``; W = I. ``AhrsEkfParams.thesis(bias_walk="characterised")`` replaces the bias terms
   (the thesis's per-step random walk equal to the gyro's white-noise variance) by ``K² Δt`` with K
-  a characterised bias random walk (°/s/√s), thousands of times smaller.
+  a characterised bias random walk (°/s/√s), thousands of times smaller. Not in the thesis either:
+  ``quat_noise="gyro"`` replaces the quaternion block σ²g·I₄ by the gyro's white noise carried
+  through the process, ``G Σ_w Gᵀ`` with ``G = ½kΔt Ξ(q)`` (Σ_w = ``gyro_var_deg2_s2``, (°/s)²):
+  the noise model that the simulated (and a real) gyro actually has.
 * h (3.40) = 3.15–3.17 on x4..x7; H (3.41) analytic, zero on the bias columns. **Erratum**: the
   printed ∂ψ/∂qx, ``(2x5·c11 − 2x6·c21)/(c11² + c21²)``, is corrected to
   ``(2x6·c11 − 2x5·c21)/(c11² + c21²)``. All Jacobians are checked by finite differences in
@@ -151,7 +154,9 @@ class AhrsEkfParams:
     ``[b (°/s), q]``; ``P0`` (7×7): initial covariance in the same units (the thesis gives none:
     default bias σ 10 °/s, quaternion σ 0.03 per component); ``exact_step``: use (3.24) instead of
     (3.37); ``norm``: ``"project"`` | ``"renormalize"`` | ``"none"`` (module doc);
-    ``invariant_pitch``: scale-invariant pitch in h.
+    ``invariant_pitch``: scale-invariant pitch in h. ``quat_noise``: ``"thesis"`` (Q's quaternion
+    block, σ²g·I₄ per step) or ``"gyro"`` (``G Σ_w Gᵀ``, G = ½kΔt Ξ(q), with
+    ``gyro_var_deg2_s2`` (3,) the gyro's white-noise variances in (°/s)², module doc).
     """
 
     Q: np.ndarray
@@ -161,8 +166,14 @@ class AhrsEkfParams:
     exact_step: bool = False
     norm: str = "project"
     invariant_pitch: bool = False
+    quat_noise: str = "thesis"
+    gyro_var_deg2_s2: np.ndarray = field(
+        default_factory=lambda: np.array(sensors.THESIS_GYRO_SIGMA_DEG_S, dtype=float) ** 2)
 
     def __post_init__(self) -> None:
+        self.gyro_var_deg2_s2 = np.array(self.gyro_var_deg2_s2, dtype=float).reshape(3)
+        if self.quat_noise not in ("thesis", "gyro"):
+            raise ValueError(f"AhrsEkfParams.quat_noise: expected 'thesis' or 'gyro', got {self.quat_noise!r}")
         self.Q = np.array(self.Q, dtype=float)
         self.R = np.array(self.R, dtype=float)
         self.x0 = np.array(self.x0, dtype=float)
@@ -211,6 +222,7 @@ class AhrsEkfParams:
         r = np.array(char["R_diag"], dtype=float)
         if not np.isfinite(r[2]):
             r[2] = R_yaw_rad2 if R_yaw_rad2 is not None else sensors.THESIS_R_DIAG[2]
+        options.setdefault("gyro_var_deg2_s2", np.asarray(char["gyro_sigma_deg_s"], dtype=float) ** 2)
         return cls(Q=np.diag(q), R=np.diag(r), **options)
 
     def replace(self, **changes) -> AhrsEkfParams:
@@ -246,8 +258,13 @@ class AhrsEkf:
         """Propagate with a gyro sample (°/s) over ``dt`` (s); Q added once (3.39)."""
         p = self.params
         A = process_jacobian(self.x, gyr_deg_s, dt, p.exact_step)
+        Q = p.Q
+        if p.quat_noise == "gyro":
+            Gw = 0.5 * K * dt * xi_matrix(self.x[3:])
+            Q = Q.copy()
+            Q[3:, 3:] = Gw @ np.diag(p.gyro_var_deg2_s2) @ Gw.T
         self.x = predict_state(self.x, gyr_deg_s, dt, p.exact_step)
-        self.P = A @ self.P @ A.T + p.Q
+        self.P = A @ self.P @ A.T + Q
         self.normalize()
 
     def update(self, z, R=None) -> np.ndarray:
@@ -420,12 +437,13 @@ def _run_python(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
 
 
 # -- the same loop, scalar code for numba -----------------------------------------------------
-def _kernel(gyr, dts, z, Q, R, x0, P0, exact, norm_mode, inv_pitch,
+def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro, gvar,
             xs, bias_var, tr, rc, innov, nis):  # pragma: no cover - compiled
     """Scalar transcription of AhrsEkf's predict/update/normalize (identical algorithm).
     norm_mode: 0 project, 1 renormalize, 2 none."""
     n = gyr.shape[0]
     k = np.pi / 180.0
+    Q = Q0.copy()
     x = x0.copy()
     P = P0.copy()
     A = np.zeros((7, 7))
@@ -449,6 +467,20 @@ def _kernel(gyr, dts, z, Q, R, x0, P0, exact, norm_mode, inv_pitch,
             wy = k * (gyr[i - 1, 1] - x[1])
             wz = k * (gyr[i - 1, 2] - x[2])
             qs, qx, qy, qz = x[3], x[4], x[5], x[6]
+            if qnoise_gyro:
+                # Q_qq = G Σ_w Gᵀ, G = ½kΔt Ξ(q)
+                cg = 0.5 * k * dt
+                Xi = np.empty((4, 3))
+                Xi[0, 0], Xi[0, 1], Xi[0, 2] = -qx, -qy, -qz
+                Xi[1, 0], Xi[1, 1], Xi[1, 2] = qs, -qz, qy
+                Xi[2, 0], Xi[2, 1], Xi[2, 2] = qz, qs, -qx
+                Xi[3, 0], Xi[3, 1], Xi[3, 2] = -qy, qx, qs
+                for a in range(4):
+                    for b in range(4):
+                        acc = 0.0
+                        for m in range(3):
+                            acc += Xi[a, m] * gvar[m] * Xi[b, m]
+                        Q[3 + a, 3 + b] = cg * cg * acc
             for a in range(7):
                 for b in range(7):
                     A[a, b] = 1.0 if a == b else 0.0
@@ -692,6 +724,7 @@ def _run_numba(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
            "rot_cov": np.empty((n, 3, 3)), "innovation": np.empty((n, 3)), "nis": np.empty(n)}
     mode = NORM_MODES.index(params.norm)
     _compiled_kernel()(gyr, dts, z, params.Q, params.R, params.x0, params.P0, bool(params.exact_step),
-                       mode, bool(params.invariant_pitch), out["x"], out["bias_var"], out["quat_cov_trace"],
+                       mode, bool(params.invariant_pitch), params.quat_noise == "gyro",
+                       params.gyro_var_deg2_s2, out["x"], out["bias_var"], out["quat_cov_trace"],
                        out["rot_cov"], out["innovation"], out["nis"])
     return out

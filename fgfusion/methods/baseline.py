@@ -68,7 +68,7 @@ def _initial_angles(z: np.ndarray, n: int) -> np.ndarray:
 def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
                  noise: str = "characterised", exact_step: bool = False, bias_walk: str = "thesis",
                  bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
-                 invariant_pitch: bool = False, acc_offset: str = "auto",
+                 invariant_pitch: bool = False, quat_noise: str = "thesis", acc_offset: str = "auto",
                  declination_deg: float | None = None, init_bias: str = "zero",
                  bias_sigma0_deg_s: float = 10.0, backend: str = "auto") -> OrientationTrack:
     """The thesis's 7-state AHRS EKF (3.36–3.42); see the module doc.
@@ -78,7 +78,9 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     the gyro's noise variance per step) or ``"characterised"`` (``K² Δt``, K in °/s/√s from the
     characterisation's Allan bound, or ``bias_walk_deg_s_sqrt_s``). ``exact_step``: (3.24)
     instead of (3.37). ``norm``/``invariant_pitch``: the quaternion-norm treatment
-    (:mod:`kalman_baseline.ahrs_ekf`). ``acc_offset``: ``"auto"``, ``"level"``, ``"none"``.
+    (:mod:`kalman_baseline.ahrs_ekf`). ``quat_noise``: ``"thesis"`` (σ²g·I₄ per step, 3.39) or
+    ``"gyro"`` (the gyro's characterised white noise carried through the process, not the
+    thesis's). ``acc_offset``: ``"auto"``, ``"level"``, ``"none"``.
     ``init_bias``: ``"zero"`` or ``"rest"``. ``bias_sigma0_deg_s``: initial bias σ (°/s).
     ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``."""
     imu = sequence.imu
@@ -131,7 +133,8 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     dts = np.diff(imu.t)
     dt_med = float(np.median(dts))
     P0 = np.diag([bias_sigma0_deg_s**2] * 3 + [1e-3] * 4)
-    opts = dict(exact_step=bool(exact_step), norm=norm, invariant_pitch=bool(invariant_pitch), P0=P0)
+    opts = dict(exact_step=bool(exact_step), norm=norm, invariant_pitch=bool(invariant_pitch), P0=P0,
+                quat_noise=quat_noise)
     if noise == "characterised" and cal is not None:
         c = dict(cal)
         c["Q_diag"], c["R_diag"] = _floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
