@@ -135,3 +135,23 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 def average(quats_wxyz: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Markley's quaternion average (sign-insensitive)."""
     return from_rotation(to_rotation(quats_wxyz).mean(weights=weights))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices: ``skew(a) @ b == a × b``."""
+    v = np.asarray(v, dtype=float)
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+
+
+def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobian of SO(3) at rotation vectors ``phi`` (..., 3):
+    ``Log(Exp(φ)·Exp(δ)) ≈ φ + J_r⁻¹(φ) δ``."""
+    phi = np.asarray(phi, dtype=float)
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    k = skew(phi)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.where(th > 1e-5, 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(np.where(th > 1e-5, th, 1.0))),
+                     1.0 / 12.0)
+    return np.eye(3) + 0.5 * k + c * (k @ k)

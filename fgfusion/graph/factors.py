@@ -1,0 +1,129 @@
+"""Factor math of the attitude graph.
+
+Built-in GTSAM factors carry the IMU part (``AHRSFactor``, ``AttitudeFactorRot3``, bias
+``BetweenFactorPoint3``). Two measurements have no built-in factor and a Python ``CustomFactor``
+would be ~100× slow on the batch path (it receives a copy of all values on every call), so they are
+*linearised* here in numpy and enter the graph as C++ ``LinearContainerFactor``s (a Gaussian factor
+in the local coordinates of its linearisation point); the batch solver re-linearises them in an
+outer loop, so its fixed point is the nonlinear optimum:
+
+* the SLAM orientation factor on (X_k, A, C): residual ``r = Log(Z⁻¹ · A⁻¹ · X_k · δR · C)`` with
+  ``X_k`` the keyframe's IMU orientation (body -> nav), ``δR`` the gyro rotation from the keyframe
+  to the SLAM sample's time, ``A = R_nav_slam``, ``C = R_imu_cam`` and ``Z = R_slam_cam`` the SLAM
+  measurement (so ``R_nav_imu = A · Z · C⁻¹``). Right perturbations ``X = X̂·Exp(ξ)`` etc. give
+  ``r ≈ r0 + J_r⁻¹(r0)·(Qᵀξ − M̂ᵀα + γ)`` with ``Q = δR·Ĉ`` and ``M̂ = Â⁻¹X̂δRĈ``;
+* the heading-only magnetometer factor on X_k: ``r = wrap(atan2(h_y, h_x) − ψ_ref)``, ``h = X·m``
+  (m the measured field in the body frame), with its Jacobian projected on the rotation about the
+  navigation frame's vertical, so the magnetometer informs heading only: an error in the field's
+  assumed or actual inclination, or a disturbance, cannot leak into roll and pitch (DESIGN.md).
+  The field's inclination is then not needed; it is estimated afterwards from the solution.
+
+Every Jacobian here is checked against finite differences in tests/test_graph_factors.py.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .. import rotations as rot
+
+__all__ = ["up_vector", "heading_reference", "heading_of", "slam_residual_jacobians",
+           "heading_residual_jacobian", "whitened_linear_factor", "huber_weight", "mat", "rot3"]
+
+
+def up_vector(nav_frame: str) -> np.ndarray:
+    """The navigation frame's up direction (the accelerometer's at-rest reading, normalised)."""
+    if nav_frame.upper() == "NED":
+        return np.array([0.0, 0.0, -1.0])
+    if nav_frame.upper() == "ENU":
+        return np.array([0.0, 0.0, 1.0])
+    raise ValueError(f"nav_frame: expected 'NED' or 'ENU', got {nav_frame!r}")
+
+
+def heading_reference(nav_frame: str, declination_rad: float) -> float:
+    """atan2(y, x) of the horizontal magnetic field in the navigation frame (D positive east)."""
+    if nav_frame.upper() == "NED":
+        return float(declination_rad)
+    if nav_frame.upper() == "ENU":  # north = +y, east = +x
+        return float(np.arctan2(np.cos(declination_rad), np.sin(declination_rad)))
+    raise ValueError(f"nav_frame: expected 'NED' or 'ENU', got {nav_frame!r}")
+
+
+def mat(q_wxyz: np.ndarray) -> np.ndarray:
+    return rot.to_matrix(q_wxyz)
+
+
+def rot3(m: np.ndarray) -> gtsam.Rot3:
+    return gtsam.Rot3(np.asarray(m, dtype=float))
+
+
+def _log(m: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(m).as_rotvec()
+
+
+def heading_of(R: np.ndarray, m_b: np.ndarray) -> np.ndarray:
+    """atan2(h_y, h_x) of ``h = R·m_b`` (R (..., 3, 3), m_b (..., 3))."""
+    h = np.einsum("...ij,...j->...i", R, m_b)
+    return np.arctan2(h[..., 1], h[..., 0])
+
+
+def heading_residual_jacobian(R: np.ndarray, m_b: np.ndarray, psi_ref: float):
+    """Heading residual and its (projected) Jacobian w.r.t. the right perturbation of R.
+
+    Returns ``r0`` (...,) rad and ``J`` (..., 1, 3). ``J`` is the exact derivative's component
+    about the navigation vertical: ``J = (∂r/∂ξ · u) uᵀ`` with ``u = Rᵀ e_z`` (for which the exact
+    derivative is 1); the tilt components are dropped on purpose (see the module's docstring)."""
+    R = np.asarray(R, float)
+    r0 = rot.wrap_angle(heading_of(R, m_b) - psi_ref)
+    u = R[..., 2, :]  # Rᵀ e_z: the nav vertical in body coordinates
+    return r0, u[..., None, :]
+
+
+def heading_residual_jacobian_full(R: np.ndarray, m_b: np.ndarray, psi_ref: float):
+    """The exact (unprojected) Jacobian, for tests and documentation: ``J = g·(−R[m]×)``,
+    ``g = [−h_y, h_x, 0]/(h_x² + h_y²)``."""
+    h = np.einsum("...ij,...j->...i", R, m_b)
+    g = np.stack([-h[..., 1], h[..., 0], np.zeros(h.shape[:-1])], -1) / (h[..., 0] ** 2 + h[..., 1] ** 2)[..., None]
+    J = np.einsum("...i,...ij->...j", g, -R @ rot.skew(m_b))
+    return rot.wrap_angle(np.arctan2(h[..., 1], h[..., 0]) - psi_ref), J[..., None, :]
+
+
+def slam_residual_jacobians(X: np.ndarray, dR: np.ndarray, A: np.ndarray, C: np.ndarray, Z: np.ndarray):
+    """SLAM factor residual ``r0 = Log(Zᵀ Aᵀ X dR C)`` (M, 3) and Jacobians (M, 3, 3) w.r.t. the
+    right perturbations of X, A and C. Shapes: X, dR, Z (M, 3, 3); A, C (3, 3)."""
+    Q = dR @ C
+    Mh = np.swapaxes(A, -1, -2) @ X @ Q
+    E = np.swapaxes(Z, -1, -2) @ Mh
+    r0 = _log(E)
+    Ji = rot.right_jacobian_inv(r0)
+    JX = Ji @ np.swapaxes(Q, -1, -2)
+    JA = -Ji @ np.swapaxes(Mh, -1, -2)
+    JC = Ji
+    return r0, JX, JA, np.broadcast_to(JC, JX.shape)
+
+
+def huber_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
+    """IRLS weight of the Huber kernel (1 inside k, k/|e| outside)."""
+    e = np.asarray(whitened_norm, float)
+    return np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
+
+
+_UNIT = {1: gtsam.noiseModel.Unit.Create(1), 3: gtsam.noiseModel.Unit.Create(3)}
+
+
+def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Values) -> gtsam.LinearContainerFactor:
+    """``LinearContainerFactor`` for the residual ``r0 + Σ J_i δ_i`` whitened by ``sqrt_info``
+    (so its error is ½‖W(r0 + Σ J_i δ_i)‖²); δ_i are local coordinates at ``lin_values``."""
+    W = np.asarray(sqrt_info, float)
+    b = -W @ np.atleast_1d(r0)
+    m = b.shape[0]
+    As = [W @ J for J in jacobians]
+    if len(keys) == 1:
+        jf = gtsam.JacobianFactor(keys[0], As[0], b, _UNIT[m])
+    elif len(keys) == 2:
+        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], b, _UNIT[m])
+    else:
+        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], keys[2], As[2], b, _UNIT[m])
+    return gtsam.LinearContainerFactor(jf, lin_values)

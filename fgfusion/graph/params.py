@@ -1,0 +1,151 @@
+"""Parameters of the attitude factor graph and the rest-window characterisation they default from.
+
+Every field carries its unit in its name. ``None`` means "from the sequence": the rest-window
+characterisation (:func:`characterise`, the same ``kalman_baseline.sensors.characterise_rest`` the
+thesis EKF uses, so the comparison is fair) or the sequence's metadata.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+DEG = np.pi / 180.0
+G = 9.80665
+
+
+@dataclass
+class SmootherParams:
+    """Defaults (SI; see docs/smoother.md for the table and the reasons)."""
+
+    # --- graph layout
+    keyframe_every: int = 5                 # IMU samples per keyframe (5 at 50 Hz: 10 Hz states)
+    bias_model: str = "random_walk"         # "random_walk" (bias keys + between factors) | "constant"
+    bias_every_s: float = 1.0               # one bias key per this many seconds (random walk)
+    bias_walk_rad_s_per_sqrt_s: float = 1e-3 * DEG  # gyro bias random walk density
+    bias_prior_sigma_rad_s: float = 0.5 * DEG        # prior on the first bias, around the rest mean
+    # --- noise (None: from the rest-window characterisation)
+    gyro_sigma_rad_s: float | None = None   # per-sample white noise σ (largest axis)
+    acc_sigma_m_s2: float | None = None     # per-sample white noise σ (largest axis)
+    mag_sigma: float | None = None          # per-sample σ in the magnetometer's unit (largest axis)
+    acc_offset: str = "level"               # "level": rest mean − level gravity (thesis T2.5); "none"
+    # --- gravity direction factors (AttitudeFactorRot3, Huber)
+    gravity_floor_rad: float = 0.5 * DEG    # unmodelled accelerations: σ never below this
+    gravity_dyn_gain: float = 2.0           # σ += gain · ||f| − g| / g  (rad per unit of relative |f| error)
+    gravity_huber_k: float = 1.345
+    # --- magnetometer heading factors (linearised, heading-only, Huber by re-weighting)
+    use_mag: bool = True
+    mag_declination_rad: float | None = None  # None: sequence.meta (mag_declination_deg / scenario) or 0
+    mag_floor_rad: float = 0.5 * DEG
+    mag_huber_k: float = 2.0
+    # --- SLAM orientation factors (X_k, A = R_nav_slam, C = R_imu_cam; linearised, Huber)
+    use_slam: bool = True
+    slam_cov: str = "reported"              # "reported" (the SLAM's own) | "rest" (its jitter at rest)
+    slam_floor_rad: float = 0.05 * DEG
+    slam_huber_k: float = 2.0
+    align_prior_sigma_rad: float = 0.5      # loose priors on A and C at their initial guesses
+    # SLAM drift: the camera-side rotation C_j = C·Exp(d(t)) walks (Rot3 chain, one key per
+    # slam_drift_every_s); C_0 (the SLAM's first frame, where a SLAM has no drift yet) is the mount.
+    # 0 disables it (one constant C).
+    slam_drift_rad_per_sqrt_s: float = 0.05 * DEG
+    slam_drift_every_s: float = 1.0
+    handeye_min_rotation_rad: float = 10 * DEG  # relative rotations used for C's initial guess
+    # --- solvers
+    n_outer: int = 3                        # batch: re-linearisations of the linearised factors
+    lm_max_iterations: int = 30
+    lag_s: float = 3.0                      # fixed-lag smoother window
+    update_every: int = 1                   # iSAM2 / fixed-lag: keyframes per solver update
+    isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
+    isam2_relinearize_skip: int = 1
+    isam2_final_relinearize: bool = True    # re-linearise the linearised factors once at the end
+    # --- misc
+    rest_s: float | None = None             # characterisation window; None: meta["rest_s"] or 2 s
+    covariance: bool = True
+    init_gain: float = 0.05                 # initial-guess complementary filter gain per keyframe
+
+    @classmethod
+    def from_options(cls, **options) -> SmootherParams:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - names)
+        if unknown:
+            raise ValueError(f"smoother: unknown parameter(s) {', '.join(unknown)}; "
+                             f"accepted: {', '.join(sorted(names))}")
+        p = cls(**options)
+        p.validate()
+        return p
+
+    def validate(self) -> None:
+        if int(self.keyframe_every) < 1:
+            raise ValueError(f"keyframe_every: expected >= 1, got {self.keyframe_every}")
+        if self.bias_model not in ("random_walk", "constant"):
+            raise ValueError(f"bias_model: expected 'random_walk' or 'constant', got {self.bias_model!r}")
+        if self.slam_cov not in ("reported", "rest"):
+            raise ValueError(f"slam_cov: expected 'reported' or 'rest', got {self.slam_cov!r}")
+        if self.acc_offset not in ("level", "none"):
+            raise ValueError(f"acc_offset: expected 'level' or 'none', got {self.acc_offset!r}")
+        if self.lag_s <= 0:
+            raise ValueError(f"lag_s: expected > 0, got {self.lag_s}")
+        if int(self.update_every) < 1:
+            raise ValueError(f"update_every: expected >= 1, got {self.update_every}")
+
+
+@dataclass
+class Characterisation:
+    """Rest-window statistics in SI (gyro rad/s, acc m/s², mag in its own unit)."""
+
+    gyro_bias_rad_s: np.ndarray
+    gyro_sigma_rad_s: np.ndarray
+    acc_offset_m_s2: np.ndarray
+    acc_sigma_m_s2: np.ndarray
+    mag_sigma: np.ndarray | None
+    samples: int
+    window_s: float
+
+
+def rest_window_s(sequence, params: SmootherParams) -> float:
+    if params.rest_s is not None:
+        return float(params.rest_s)
+    if "rest_s" in sequence.meta:
+        return float(sequence.meta["rest_s"])
+    log.warning("%s: no rest window in meta; characterising from the first 2 s", sequence.name)
+    return 2.0
+
+
+def characterise(sequence, params: SmootherParams) -> Characterisation:
+    """The thesis EKF's characterisation (``kalman_baseline.sensors.characterise_rest``) of the rest
+    window, converted to SI."""
+    from kalman_baseline.sensors import characterise_rest
+
+    imu = sequence.imu
+    rest = rest_window_s(sequence, params)
+    sel = imu.t <= imu.t[0] + rest
+    if sel.sum() < 10:
+        raise ValueError(f"{sequence.name}: rest window of {rest} s holds {int(sel.sum())} IMU samples; "
+                         "need at least 10 (set rest_s)")
+    dt = float(np.median(np.diff(imu.t))) if len(imu) > 1 else None
+    c = characterise_rest(imu.gyr[sel] / DEG, imu.acc[sel], None if imu.mag is None else imu.mag[sel],
+                          dt, acc_offset=params.acc_offset, g=G)
+    return Characterisation(
+        gyro_bias_rad_s=np.asarray(c["gyro_bias_deg_s"]) * DEG,
+        gyro_sigma_rad_s=np.asarray(c["gyro_sigma_deg_s"]) * DEG,
+        acc_offset_m_s2=np.asarray(c["acc_offset"]),
+        acc_sigma_m_s2=np.asarray(c["acc_sigma"]),
+        mag_sigma=None if c["mag_sigma"] is None else np.asarray(c["mag_sigma"]),
+        samples=int(sel.sum()), window_s=rest)
+
+
+def declination_rad(sequence, params: SmootherParams) -> float:
+    """Magnetic declination (a known quantity, e.g. from a geomagnetic model at the site)."""
+    if params.mag_declination_rad is not None:
+        return float(params.mag_declination_rad)
+    meta = sequence.meta
+    if "mag_declination_deg" in meta:
+        return float(meta["mag_declination_deg"]) * DEG
+    sc = meta.get("scenario") or {}
+    if "field_declination_deg" in sc:
+        return float(sc["field_declination_deg"]) * DEG
+    return 0.0
