@@ -24,7 +24,7 @@ import numpy as np
 __all__ = [
     "IDENTITY", "rot", "mul", "conj", "norm", "normalize", "left_matrix", "right_matrix", "rotate",
     "dcm", "from_euler", "euler", "euler_near_gimbal_lock", "GimbalLockEuler", "omega",
-    "step_exact", "step_first_order", "exp_rotvec", "log",
+    "step_exact", "step_first_order", "exp_rotvec", "log", "wrap",
 ]
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -146,8 +146,13 @@ def euler_near_gimbal_lock(c: np.ndarray, frozen: float, freeze: str) -> tuple[f
     return frozen, _wrap(total - frozen)
 
 
+def wrap(a):
+    """Angle(s) wrapped to (−π, π]."""
+    return -((-np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi)
+
+
 def _wrap(a: float) -> float:
-    return float(-((-a + np.pi) % (2.0 * np.pi) - np.pi))
+    return float(wrap(a))
 
 
 class GimbalLockEuler:
