@@ -38,7 +38,7 @@ from .types import OrientationTrack
 log = logging.getLogger(__name__)
 
 __all__ = ["fit_rotation", "relative_rotation_pairs", "estimate_camera_to_imu",
-           "estimate_world_to_nav", "Alignment", "align", "apply_alignment", "auto_window"]
+           "estimate_world_to_nav", "Alignment", "align", "apply_alignment", "auto_window", "gyro_track"]
 
 
 def fit_rotation(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, float]:
@@ -144,15 +144,35 @@ def auto_window(ref: OrientationTrack, slam: OrientationTrack, *, min_s: float =
     return float(t_end - t0)
 
 
+def gyro_track(t: np.ndarray, gyr_rad_s: np.ndarray, bias_rad_s=None, frame: str = "gyro") -> OrientationTrack:
+    """Dead reckoning from identity: ``q_k+1 = q_k ⊗ Exp((ω_k − b) Δt_k)`` (sample k = the mean
+    rate over [t_k, t_k+1]). Its absolute orientation is meaningless, its relative rotations over
+    a second are accurate to the gyro noise (≈0.06° over 0.5 s at the thesis's σ), far better
+    than an AHRS whose estimate follows its noisy inclinometer/compass."""
+    t = np.asarray(t, dtype=float)
+    w = np.asarray(gyr_rad_s, dtype=float) - (0.0 if bias_rad_s is None else np.asarray(bias_rad_s))
+    steps = rot.exp(w[:-1] * np.diff(t)[:, None])
+    r = Rotation.identity()
+    out = np.empty((len(t), 4))
+    out[0] = [1.0, 0.0, 0.0, 0.0]
+    rs = rot.to_rotation(steps)
+    for k in range(len(t) - 1):
+        r = r * rs[k]
+        out[k + 1] = rot.from_rotation(r)
+    return OrientationTrack(t, rot.normalize(out), frame=frame, name="gyro")
+
+
 def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | None = None,
           t_start: float | None = None, q_imu_cam_wxyz: np.ndarray | None = None,
+          relative_ref: OrientationTrack | None = None,
           lag_s: float = 0.5, min_angle_rad: float = np.radians(2.0)) -> Alignment:
     """Estimate the alignment from an initial window.
 
     ``ref``: a body→nav orientation estimate (e.g. the AHRS EKF's) covering the window; ``slam``:
     camera→SLAM-world orientations. ``window_s`` (from ``t_start``, default the SLAM's first
     sample; ``None`` = :func:`auto_window`). ``q_imu_cam_wxyz`` known → only ``q_nav_slam`` is
-    fitted."""
+    fitted. ``relative_ref``: a body orientation track used only for the hand-eye's relative
+    rotations (e.g. :func:`gyro_track`); default ``ref``."""
     t0 = float(slam.t[0] if t_start is None else t_start)
     if window_s is None:
         window_s = auto_window(ref, slam, lag_s=lag_s, min_angle_rad=min_angle_rad)
@@ -166,7 +186,8 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
     q_nb, _, _ = resample(ref, ts)
     info: dict = {"window_samples": int(m.sum())}
     if q_imu_cam_wxyz is None:
-        he = estimate_camera_to_imu(q_nb, q_sc, ts, lag_s=lag_s, min_angle_rad=min_angle_rad)
+        q_rel = q_nb if relative_ref is None else resample(relative_ref, ts)[0]
+        he = estimate_camera_to_imu(q_rel, q_sc, ts, lag_s=lag_s, min_angle_rad=min_angle_rad)
         q_ic = he["q_imu_cam_wxyz"]
         how = "estimated"
         info.update({f"hand_eye_{k}": v for k, v in he.items() if k != "q_imu_cam_wxyz"})

@@ -127,8 +127,17 @@ def t2t_fuse(x1, P1, x2, P2, P12=None, *, rcond: float = 1e-12):
     P2 = np.asarray(P2, dtype=float)
     P12 = np.zeros_like(P1) if P12 is None else np.asarray(P12, dtype=float)
     S = P1 + P2 - P12 - P12.T
-    W = (P1 - P12) @ np.linalg.pinv(0.5 * (S + S.T), rcond=rcond, hermitian=True)
+    S = 0.5 * (S + S.T)
+    # the pseudo-inverse of the diagonally scaled S: states of very different units (°/s biases,
+    # quaternions) would otherwise set the rank threshold by the largest unit alone. The scale
+    # comes from P1 + P2 (full rank), not from S, whose null directions must stay null.
+    d = np.sqrt(np.clip(np.diag(P1) + np.diag(P2), 0.0, None))
+    d = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
+    S_inv = d[:, None] * np.linalg.pinv(d[:, None] * S * d[None, :], rcond=rcond, hermitian=True) * d[None, :]
+    W = (P1 - P12) @ S_inv
     x = x1 + W @ (x2 - x1)
+    # P = P1 − W (P1 − P21), written symmetrically as P1 − W S Wᵀ... only when W is the optimal
+    # gain; keep the thesis's form and symmetrise
     P = P1 - W @ (P1 - P12.T)
     return x, 0.5 * (P + P.T)
 
@@ -327,3 +336,231 @@ def own_time_schedule(t_imu, t_slam, valid=None, lost_after_s: float = 0.5) -> S
     idx[ks] = js
     age[ks] = t_imu[ks] - t_slam[js]
     return SlamSchedule(idx, age)
+
+
+# ================================================================================================
+# the thesis's AHRS plug-in: both sensors measure Euler angles, H = [H_AHRS; H_AHRS]
+
+YAW = 2  # index of ψ in z = [θ, φ, ψ]
+
+
+@dataclass
+class SlamMeasurements:
+    """The SLAM stream as Euler-angle measurements of the IMU body's attitude in the navigation
+    frame (already aligned), in thesis units: ``z`` (M, 3) rad, and two noise models per sample:
+    ``R_meas`` (M, 3, 3) rad² for the measurement-fusion models (from rest statistics, T5.1) and
+    ``R_track`` (M, 3, 3) rad² for the SLAM filter of the track-to-track models (the SLAM's
+    reported covariance, mapped to Euler angles)."""
+
+    z: np.ndarray
+    R_meas: np.ndarray
+    R_track: np.ndarray
+
+
+def _ekf_pair_gain(ekf, z, R):
+    """The rows of z that are finite, their h, H, R and the wrap index list (roll, yaw)."""
+    from .ahrs_ekf import measurement, measurement_jacobian
+    inv = ekf.params.invariant_pitch
+    h = measurement(ekf.x, inv)
+    H = measurement_jacobian(ekf.x, inv)
+    use = np.flatnonzero(np.isfinite(z))
+    # roll and yaw are atan2 angles (±π); the EKF wraps both innovations, so do the fusions
+    wrap = [k for k, i in enumerate(use) if i in (0, YAW)]
+    return z[use], h[use], H[use], R[np.ix_(use, use)], wrap
+
+
+def _norm_jacobian(ekf, x_unnormalised) -> np.ndarray:
+    """The Jacobian the EKF's ``normalize`` applies to P (``"project"``:
+    ``blkdiag(I₃, (I − q̂q̂ᵀ)/|q|)``), so that a cross-covariance can follow it exactly."""
+    if ekf.params.norm != "project":
+        return np.eye(7)
+    q = x_unnormalised[3:]
+    n = np.linalg.norm(q)
+    qh = q / n
+    J = np.eye(7)
+    J[3:, 3:] = (np.eye(4) - np.outer(qh, qh)) / n
+    return J
+
+
+def _update(ekf, z, R):
+    """EKF update through ``ekf.update_general``; returns ``A = J (I − K H)`` (7×7), the map of the
+    error covariance used by 4.9 and the MTF cross-covariance, including the EKF's normalisation
+    Jacobian J (identity when nothing was measured)."""
+    zu, hu, Hu, Ru, wrap = _ekf_pair_gain(ekf, np.asarray(z, dtype=float), np.asarray(R, dtype=float))
+    if zu.size == 0:
+        return np.eye(7)
+    K = kalman_gain(ekf.P, Hu, Ru)
+    A = np.eye(7) - K @ Hu
+    nu = _wrap_rows(zu - hu, wrap)
+    Jn = _norm_jacobian(ekf, ekf.x + K @ nu)
+    ekf.update_general(zu, hu, Hu, Ru, wrap)
+    return Jn @ A
+
+
+def _predict(ekf, gyr_deg_s, dt):
+    """``ekf.predict``; returns the error-covariance map ``J F`` (normalisation included)."""
+    from .ahrs_ekf import predict_state, process_jacobian
+    exact = ekf.params.exact_step
+    F = process_jacobian(ekf.x, gyr_deg_s, dt, exact)
+    Jn = _norm_jacobian(ekf, predict_state(ekf.x, gyr_deg_s, dt, exact))
+    ekf.predict(gyr_deg_s, dt)
+    return Jn @ F, Jn
+
+
+def _fuse_states(x1, P1, x2, P2, P12, q_ref):
+    """4.7–4.8 in the 6-D error state around ``q_ref`` (module doc); P12 = None: convex."""
+    e1, P61, J1 = to_error_state(x1, P1, q_ref)
+    e2, P62, J2 = to_error_state(x2, P2, q_ref)
+    P612 = None if P12 is None else J1 @ P12 @ J2.T
+    e, P6 = t2t_fuse(e1, P61, e2, P62, P612)
+    return from_error_state(e, P6, q_ref)
+
+
+def _rho_6d(P1, P2, x1, x2, rho):
+    """ρ-approximated 7×7 cross-covariance whose 6-D image is ``ρ √(P1₆ ∘ P2₆)`` (4.10 applied to
+    the error-state covariances; returned in 7-D through the pseudo-inverse charts)."""
+    _, P61, J1 = to_error_state(x1, P1, x1[3:])
+    _, P62, J2 = to_error_state(x2, P2, x2[3:])
+    P612 = rho_cross_covariance(P61, P62, rho)
+    # back to 7-D so that _fuse_states maps it again: J⁺ = blkdiag(I, ½Ξ) is J's right inverse
+    Jp1 = np.zeros((7, 6))
+    Jp1[:3, :3] = np.eye(3)
+    Jp1[3:, 3:] = 0.5 * xi_matrix(x1[3:] / np.linalg.norm(x1[3:]))
+    Jp2 = np.zeros((7, 6))
+    Jp2[:3, :3] = np.eye(3)
+    Jp2[3:, 3:] = 0.5 * xi_matrix(x2[3:] / np.linalg.norm(x2[3:]))
+    return Jp1 @ P612 @ Jp2.T
+
+
+def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
+               slam_index, *, R_ahrs=None, rho: float = 0.4) -> dict[str, np.ndarray]:
+    """Run one of :data:`MODELS` over a recording (thesis units).
+
+    ``gyr_deg_s`` (N, 3) °/s; ``dt`` scalar or (N−1,) s; ``z_ahrs`` (N, 3) rad (inclinometer +
+    compass, NaN yaw = no compass); ``params`` an :class:`~kalman_baseline.ahrs_ekf.AhrsEkfParams`
+    (both filters use its process model, Q and x0/P0); ``slam`` the SLAM measurements and
+    ``slam_index`` (N,) int: which SLAM sample is used at IMU step k (−1: none; from
+    :func:`hold_schedule` or :func:`own_time_schedule`). ``R_ahrs`` defaults to ``params.R``.
+    Step k is the AHRS EKF's: predict with ``gyr[k−1]`` over ``dt[k−1]``, then the update(s).
+
+    Models: ``ahrs`` (filter 1 alone); ``slam`` (filter 2 alone: the gyro process model corrected
+    by the SLAM only, with R_track); ``augmented`` (4.3–4.4, R_meas); ``mmse`` (4.5–4.6, R_meas);
+    ``t2t`` (4.7–4.8 with 4.10, ρ), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
+    independent filters (AHRS with R_ahrs, SLAM with R_track), fused every step, no feedback;
+    ``mtf``: the modified track-to-track fusion (common prediction from the fused estimate, the
+    AHRS correction with R_ahrs and the SLAM correction with R_track, fused with the exact
+    common-prior cross-covariance, fed back).
+
+    Returns ``x`` (N, 7), ``P`` (N, 7, 7), ``quat`` (N, 4), ``quat_cov_trace`` (N,),
+    ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool.
+    """
+    from .ahrs_ekf import AhrsEkf, rotation_error_jacobian
+
+    if model not in MODELS:
+        raise ValueError(f"run_fusion: unknown model {model!r}; known: {', '.join(MODELS)}")
+    gyr = np.asarray(gyr_deg_s, dtype=float)
+    z1s = np.asarray(z_ahrs, dtype=float)
+    n = gyr.shape[0]
+    if z1s.shape != (n, 3):
+        raise ValueError(f"run_fusion: z_ahrs must be ({n}, 3), got {z1s.shape}")
+    dts = np.broadcast_to(np.asarray(dt, dtype=float), (max(n - 1, 0),)) if np.ndim(dt) == 0 \
+        else np.asarray(dt, dtype=float)
+    idx = np.asarray(slam_index, dtype=int)
+    if idx.shape != (n,):
+        raise ValueError(f"run_fusion: slam_index must be ({n},), got {idx.shape}")
+    if slam is None:
+        idx = np.full(n, -1)
+    R1 = params.R if R_ahrs is None else np.asarray(R_ahrs, dtype=float)
+
+    f1 = AhrsEkf(params)  # the AHRS filter (or the single filter of the feedback models)
+    f2 = AhrsEkf(params)  # the SLAM filter (track-to-track models)
+    P12 = f1.P.copy()  # both start from the same prior: identical initial errors
+    x_out = np.empty((n, 7))
+    P_out = np.empty((n, 7, 7))
+    used = idx >= 0
+
+    for k in range(n):
+        j = idx[k]
+        if model in ("ahrs", "augmented", "mmse", "slam"):
+            f = f2 if model == "slam" else f1
+            if k > 0:
+                f.predict(gyr[k - 1], dts[k - 1])
+            z1 = z1s[k]
+            if model == "ahrs" or (j < 0 and model != "slam"):
+                _update(f, z1, R1)
+            elif model == "slam":
+                if j >= 0:
+                    _update(f, slam.z[j], slam.R_track[j])
+            elif model == "augmented":
+                zu1, hu1, Hu1, Ru1, w1 = _ekf_pair_gain(f, z1, R1)
+                zu2, hu2, Hu2, Ru2, w2 = _ekf_pair_gain(f, slam.z[j], slam.R_meas[j])
+                z, H, R = augment(zu1, Hu1, Ru1, zu2, Hu2, Ru2)
+                f.update_general(z, np.concatenate([hu1, hu2]), H, R, w1 + [len(zu1) + i for i in w2])
+            else:  # mmse: needs H1 = H2, so the compass-less yaw comes from the SLAM alone
+                z2, R2 = slam.z[j], slam.R_meas[j]
+                zf, Rf = mmse_measurement(np.where(np.isfinite(z1), z1, z2), R1, z2, R2, [0, YAW])
+                if not np.isfinite(z1[YAW]):
+                    zf[YAW], Rf[YAW, :], Rf[:, YAW] = z2[YAW], R2[YAW, :], R2[:, YAW]
+                _update(f, zf, Rf)
+            x_out[k], P_out[k] = f.x, f.P
+            continue
+
+        if model == "mtf":
+            if k > 0:
+                f1.predict(gyr[k - 1], dts[k - 1])
+            if j < 0:
+                _update(f1, z1s[k], R1)
+                x_out[k], P_out[k] = f1.x, f1.P
+                continue
+            # both corrections from the one prior, in the EKF's own 7-D linearisation, where the
+            # common-prior algebra is exact (S has rank 3 and x2 − x1 lies in its range); then
+            # the EKF's normalisation of the fused state
+            zu1, hu1, Hu1, Ru1, w1 = _ekf_pair_gain(f1, z1s[k], R1)
+            zu2, hu2, Hu2, Ru2, w2 = _ekf_pair_gain(f1, slam.z[j], slam.R_track[j])
+            x, P, _ = mtf_correct(f1.x, f1.P, zu1, Hu1, Ru1, zu2, Hu2, Ru2, hu1, hu2, w1, w2)
+            f1.x, f1.P = x, P  # feedback
+            f1.normalize()
+            x_out[k], P_out[k] = f1.x, f1.P
+            continue
+
+        # t2t, t2t-exact, convex: two independent filters
+        if k > 0:
+            x1_prev, x2_prev = f1.x.copy(), f2.x.copy()
+            F1, Jn1 = _predict(f1, gyr[k - 1], dts[k - 1])
+            F2, Jn2 = _predict(f2, gyr[k - 1], dts[k - 1])
+            if model == "t2t-exact":
+                # 4.9's prediction, with each filter's normalisation: J1 (F1 P12 F2ᵀ + Q12) J2ᵀ;
+                # the process noise is common (one gyro): Q12 = Q, or with quat_noise="gyro"
+                # the gyro noise through each filter's own G: G1 Σw G2ᵀ
+                P12 = F1 @ P12 @ F2.T + Jn1 @ _cross_process_noise(params, x1_prev, x2_prev, dts[k - 1]) @ Jn2.T
+        A1 = _update(f1, z1s[k], R1)
+        A2 = _update(f2, slam.z[j], slam.R_track[j]) if j >= 0 else np.eye(7)
+        if model == "t2t-exact":
+            P12 = A1 @ P12 @ A2.T
+            C = P12
+        elif model == "t2t":
+            C = _rho_6d(f1.P, f2.P, f1.x, f2.x, rho)
+        else:
+            C = None
+        x_out[k], P_out[k] = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
+
+    quat = x_out[:, 3:] / np.linalg.norm(x_out[:, 3:], axis=1, keepdims=True)
+    rot_cov = np.empty((n, 3, 3))
+    for k in range(n):
+        G = rotation_error_jacobian(quat[k])
+        rot_cov[k] = G @ P_out[k, 3:, 3:] @ G.T
+    return {"x": x_out, "P": P_out, "quat": quat, "rot_cov": 0.5 * (rot_cov + np.swapaxes(rot_cov, 1, 2)),
+            "quat_cov_trace": np.trace(P_out[:, 3:, 3:], axis1=1, axis2=2), "slam_used": used}
+
+
+def _cross_process_noise(params, x1, x2, dt):
+    """The process-noise cross term of two filters driven by the same gyro (module doc of
+    :mod:`kalman_baseline.ahrs_ekf` for ``quat_noise``)."""
+    if getattr(params, "quat_noise", "thesis") != "gyro":
+        return params.Q
+    from .ahrs_ekf import K
+    Q = params.Q.copy()
+    G1 = 0.5 * K * dt * xi_matrix(x1[3:])
+    G2 = 0.5 * K * dt * xi_matrix(x2[3:])
+    Q[3:, 3:] = G1 @ np.diag(params.gyro_var_deg2_s2) @ G2.T
+    return Q
