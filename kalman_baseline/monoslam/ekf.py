@@ -311,6 +311,10 @@ class MonoSLAM:
                                       borderMode=cv2.BORDER_REPLICATE))
         return out
 
+    def _match(self, i: int, img: np.ndarray, tmpl: np.ndarray, uv: np.ndarray, S: np.ndarray):
+        """Measurement of feature ``i`` (a seam for tests that inject outliers)."""
+        return self._search(img, tmpl, uv, S)
+
     def _search(self, img: np.ndarray, tmpl: np.ndarray, uv: np.ndarray, S: np.ndarray):
         """Best NCC match of ``tmpl`` inside the 95 % ellipse (uv, S); None if none passes."""
         import cv2
@@ -446,7 +450,7 @@ class MonoSLAM:
                     continue
                 n_searched += 1
                 self.features[i].n_search += 1
-                zk = self._search(img, tmpls[k], h[k], Sk)
+                zk = self._match(i, img, tmpls[k], h[k], Sk)
                 if zk is not None:
                     matched.append(i)
                     zs.append(zk)

@@ -1,0 +1,124 @@
+"""The thesis's monocular EKF SLAM (:mod:`kalman_baseline.monoslam`) on a sequence's images.
+
+* :func:`monoslam_track` — the raw SLAM output: camera -> SLAM-world orientation (the world is the
+  first camera frame) with its 3×3 right-perturbation covariance (rad²) per image, frame
+  ``"slam"``: exactly what ``Sequence.slam`` holds, so the fusion models and the smoother can use
+  it (:func:`with_monoslam` puts it there).
+* :func:`run_monoslam` — the registered method ``monoslam``: the same orientations mapped to the
+  IMU body in the navigation frame, ``q_nb = q_nav_slam ⊗ q_slam_cam ⊗ q_imu_cam⁻¹``, with
+  ``q_imu_cam`` from the camera calibration (or hand-eye estimated) and ``q_nav_slam`` fitted by
+  :mod:`fgfusion.alignment` against a reference over an initial window: the thesis's AHRS EKF
+  (``align="ahrs"``, default; no truth used) or the truth (``align="truth"``, an oracle for
+  judging the SLAM alone). Returned at the IMU stamps (slerp between images, so up to one image
+  interval non-causal; covariance of the previous image).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from .. import rotations as rot
+from ..alignment import align as fit_alignment
+from ..alignment import apply_alignment
+from ..metrics import resample
+from ..types import OrientationTrack, Sequence
+
+log = logging.getLogger(__name__)
+
+__all__ = ["monoslam_track", "run_monoslam", "with_monoslam"]
+
+
+def _params(**kw):
+    from kalman_baseline.monoslam import MonoSLAMParams
+
+    names = {f.name for f in dataclasses.fields(MonoSLAMParams)}
+    unknown = sorted(set(kw) - names)
+    if unknown:
+        raise ValueError(f"monoslam: unknown parameter(s) {', '.join(unknown)}; accepted: "
+                         f"{', '.join(sorted(names))}")
+    return MonoSLAMParams(**kw)
+
+
+def monoslam_track(sequence: Sequence, *, max_frames: int | None = None, **slam_params) -> OrientationTrack:
+    """Run MonoSLAM over ``sequence.camera``; the raw track in frame ``"slam"``.
+
+    ``slam_params``: any field of :class:`kalman_baseline.monoslam.MonoSLAMParams`
+    (``sigma_alpha``, ``target_visible``, ``motion_model`` …). ``max_frames`` limits the run.
+    Extras per image: ``n_features`` (map size), ``n_visible``, ``n_searched``, ``n_matched``,
+    ``n_inliers``, ``n_added``, ``position_slam`` (camera centre, SLAM units), ``seconds``
+    (processing time, image loading excluded). ``valid`` is False where fewer than 3 features
+    were inliers (the orientation there is a pure prediction).
+    """
+    from kalman_baseline.monoslam import Camera, MonoSLAM
+
+    cam = sequence.camera
+    if cam is None:
+        raise ValueError(f"{sequence.name}: monoslam needs a camera stream (sequence.camera is None); "
+                         "for the simulator use e.g. sim:thesis:camera=1")
+    params = _params(**slam_params)
+    slam = MonoSLAM(Camera(cam.K, cam.dist, cam.width, cam.height), params)
+    n = len(cam) if max_frames is None else min(len(cam), int(max_frames))
+    res = []
+    for i in range(n):
+        img = cam.frame(i)
+        if img.ndim == 3:
+            import cv2
+
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        res.append(slam.step(np.ascontiguousarray(img, np.uint8), float(cam.t[i])))
+    keys = ("n_features", "n_visible", "n_searched", "n_matched", "n_inliers", "n_added")
+    extras = {k: np.array([getattr(r, k) for r in res], int) for k in keys}
+    extras["position_slam"] = np.array([r.r for r in res])
+    extras["seconds"] = np.array([r.seconds for r in res])
+    valid = extras["n_inliers"] >= 3
+    valid[0] = True
+    q = rot.canonical(np.array([r.q_wc for r in res]))
+    cov = np.array([r.cov_rot for r in res])
+    log.info("monoslam: %d images, %.1f fps, map %d features at the end", n,
+             n / max(extras["seconds"].sum(), 1e-9), extras["n_features"][-1])
+    return OrientationTrack(cam.t[:n].copy(), q, cov, "slam", valid, extras, "monoslam")
+
+
+def with_monoslam(sequence: Sequence, **kw) -> Sequence:
+    """``sequence`` with ``slam`` replaced by MonoSLAM's own output (for fusion / smoother)."""
+    return dataclasses.replace(sequence, slam=monoslam_track(sequence, **kw))
+
+
+def run_monoslam(sequence: Sequence, *, align: str = "ahrs", window_s: float | None = None,
+                 estimate_camera_to_imu: bool = False, max_frames: int | None = None,
+                 **slam_params) -> OrientationTrack:
+    """The ``monoslam`` method: MonoSLAM's orientation as the IMU body's in the navigation frame.
+
+    ``align``: ``"ahrs"`` (fit ``q_nav_slam`` against the thesis's AHRS EKF over the initial window,
+    default ``window_s`` = the sequence's initial rest when known, else :func:`auto_window`) or
+    ``"truth"`` (oracle, for scoring the SLAM alone). ``estimate_camera_to_imu``: fit the camera
+    -> IMU rotation by hand-eye instead of using the camera's calibration.
+    """
+    track = monoslam_track(sequence, max_frames=max_frames, **slam_params)
+    if align == "truth":
+        if sequence.truth is None:
+            raise ValueError(f"{sequence.name}: monoslam align='truth' needs the sequence's truth")
+        ref = sequence.truth
+    elif align == "ahrs":
+        from .. import estimators
+
+        ref = estimators.run("ahrs-ekf", sequence)
+    else:
+        raise ValueError(f"monoslam: align={align!r}; expected 'ahrs' or 'truth'")
+    q_ic = None if estimate_camera_to_imu else sequence.camera.q_imu_cam_wxyz
+    if window_s is None and q_ic is not None:
+        rest = sequence.meta.get("sim", {}).get("rest_s") or sequence.meta.get("rest_s")
+        window_s = float(rest) if rest else min(10.0, float(track.t[-1] - track.t[0]))
+    al = fit_alignment(ref, track, window_s=window_s, q_imu_cam_wxyz=q_ic)
+    body = apply_alignment(track, al, sequence.nav_frame)
+    t = sequence.imu.t
+    q, cov, inside = resample(body, t)
+    idx = np.clip(np.searchsorted(body.t, t, side="right") - 1, 0, len(body) - 1)
+    valid = inside & body.valid[idx]
+    extras = {k: v[idx] for k, v in track.extras.items()}
+    out = OrientationTrack(t.copy(), rot.normalize(q), cov, sequence.nav_frame, valid, extras, "monoslam")
+    out.extras["alignment_q_nav_slam_wxyz"] = np.broadcast_to(al.q_nav_slam_wxyz, (len(t), 4)).copy()
+    return out
