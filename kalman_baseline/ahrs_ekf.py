@@ -10,7 +10,7 @@ the measurement ``z = [θ, φ, ψ]`` (roll, pitch, yaw; rad) of the inclinometer
 * A (3.39 text): I₃ on the biases; ``∂q/∂q = I + ½kΔt Ω(w − b)``; ``∂q/∂b = −½kΔt Ξ(q)`` with
   ``Ω(u) q = Ξ(q) u`` (rows qs, qx, qy, qz: ½kΔt·[x5, x6, x7], [−x4, x7, −x6], [−x7, −x4, x5],
   [x6, −x5, −x4], as printed). For the exact step ``∂q/∂q = P(r)`` (the right-product matrix) and
-  ``∂q/∂b ≈ −½kΔt Ξ(q_k)`` (the right Jacobian of Exp taken as I: error O(|kΔt(w − b)|²)).
+  ``∂q/∂b = −kΔt Q(q) ∂r/∂σ`` (:func:`exp_jacobian`, the derivative of 3.25–3.28).
 * Q (3.38–3.39) added once per step, not scaled by Δt, as the thesis: ``diag(σ²wx, σ²wy, σ²wz,
   σ²g ×4)``; W = I. ``AhrsEkfParams.thesis(bias_walk="characterised")`` replaces the bias terms
   (the thesis's per-step random walk equal to the gyro's white-noise variance) by ``K² Δt`` with K
@@ -54,6 +54,7 @@ from . import sensors
 
 __all__ = [
     "K", "measurement", "measurement_jacobian", "process_jacobian", "predict_state", "xi_matrix",
+    "exp_jacobian", "initial_state",
     "rotation_error_jacobian", "AhrsEkfParams", "AhrsEkf", "run", "numba_available",
 ]
 
@@ -71,6 +72,20 @@ def xi_matrix(q) -> np.ndarray:
     """Ξ(q) (4×3) with ``Ω(u) q = q ⊗ (0, u) = Ξ(q) u``."""
     qs, qx, qy, qz = q
     return np.array([[-qx, -qy, -qz], [qs, -qz, qy], [qz, qs, -qx], [-qy, qx, qs]])
+
+
+def exp_jacobian(sigma) -> np.ndarray:
+    """∂r/∂σ (4×3) of ``r = [cos(s/2), σ sin(s/2)/s]``, s = |σ| (3.25–3.28)."""
+    sigma = np.asarray(sigma, dtype=float)
+    s = float(np.linalg.norm(sigma))
+    if s > 1e-4:
+        a = np.sin(0.5 * s) / s
+        da_over_s = (0.5 * np.cos(0.5 * s) * s - np.sin(0.5 * s)) / s**3
+    else:  # series: a = ½ − s²/48, (da/ds)/s = −1/24 + s²/960
+        a = 0.5 - s * s / 48.0
+        da_over_s = -1.0 / 24.0 + s * s / 960.0
+    top = -0.5 * a * sigma  # ∂cos(s/2)/∂σ = −½ sin(s/2) σ/s = −½ a σ
+    return np.vstack([top, a * np.eye(3) + da_over_s * np.outer(sigma, sigma)])
 
 
 def measurement(x, invariant_pitch: bool = False) -> np.ndarray:
@@ -132,7 +147,7 @@ def process_jacobian(x, gyr_deg_s, dt: float, exact: bool = False) -> np.ndarray
     if exact:
         r = qm.exp_rotvec(w * dt)
         A[3:, 3:] = qm.right_matrix(r)
-        A[3:, :3] = -0.5 * K * dt * xi_matrix(qm.mul(x[3:], r))
+        A[3:, :3] = -K * dt * qm.left_matrix(x[3:]) @ exp_jacobian(w * dt)
     else:
         A[3:, 3:] += 0.5 * dt * qm.omega(w)
         A[3:, :3] = -0.5 * K * dt * xi_matrix(x[3:])
@@ -459,6 +474,7 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
     idx = np.zeros(3, np.int64)
     qn = np.zeros(4)
     r = np.zeros(4)
+    Dr = np.zeros((4, 3))
     _normalize_k(x, P, J, T, norm_mode)
     for i in range(n):
         if i > 0:
@@ -488,10 +504,12 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
                 sx, sy, sz = wx * dt, wy * dt, wz * dt
                 sg = np.sqrt(sx * sx + sy * sy + sz * sz)
                 ac = np.cos(0.5 * sg)
-                if sg > 1e-6:
+                if sg > 1e-4:
                     as_ = np.sin(0.5 * sg) / sg
+                    das = (0.5 * np.cos(0.5 * sg) * sg - np.sin(0.5 * sg)) / (sg * sg * sg)
                 else:
                     as_ = 0.5 - sg * sg / 48.0
+                    das = -1.0 / 24.0 + sg * sg / 960.0
                 r[0], r[1], r[2], r[3] = ac, as_ * sx, as_ * sy, as_ * sz
                 qn[0] = qs * r[0] - qx * r[1] - qy * r[2] - qz * r[3]
                 qn[1] = qs * r[1] + qx * r[0] + qy * r[3] - qz * r[2]
@@ -502,7 +520,20 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
                 A[4, 3], A[4, 4], A[4, 5], A[4, 6] = r[1], r[0], r[3], -r[2]
                 A[5, 3], A[5, 4], A[5, 5], A[5, 6] = r[2], -r[3], r[0], r[1]
                 A[6, 3], A[6, 4], A[6, 5], A[6, 6] = r[3], r[2], -r[1], r[0]
-                ps, px, py, pz = qn[0], qn[1], qn[2], qn[3]
+                # ∂q/∂b = −kΔt Q(q) ∂r/∂σ
+                sv0, sv1, sv2 = sx, sy, sz
+                for c1 in range(3):
+                    sc = sx if c1 == 0 else (sy if c1 == 1 else sz)
+                    Dr[0, c1] = -0.5 * as_ * sc
+                    Dr[1, c1] = das * sv0 * sc
+                    Dr[2, c1] = das * sv1 * sc
+                    Dr[3, c1] = das * sv2 * sc
+                    Dr[1 + c1, c1] += as_
+                for c1 in range(3):
+                    A[3, c1] = -k * dt * (qs * Dr[0, c1] - qx * Dr[1, c1] - qy * Dr[2, c1] - qz * Dr[3, c1])
+                    A[4, c1] = -k * dt * (qx * Dr[0, c1] + qs * Dr[1, c1] - qz * Dr[2, c1] + qy * Dr[3, c1])
+                    A[5, c1] = -k * dt * (qy * Dr[0, c1] + qz * Dr[1, c1] + qs * Dr[2, c1] - qx * Dr[3, c1])
+                    A[6, c1] = -k * dt * (qz * Dr[0, c1] - qy * Dr[1, c1] + qx * Dr[2, c1] + qs * Dr[3, c1])
             else:
                 hx, hy, hz = 0.5 * dt * wx, 0.5 * dt * wy, 0.5 * dt * wz
                 qn[0] = qs - hx * qx - hy * qy - hz * qz
@@ -513,13 +544,12 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
                 A[4, 3], A[4, 5], A[4, 6] = hx, hz, -hy
                 A[5, 3], A[5, 4], A[5, 6] = hy, -hz, hx
                 A[6, 3], A[6, 4], A[6, 5] = hz, hy, -hx
-                ps, px, py, pz = qs, qx, qy, qz
-            c = -0.5 * k * dt
-            # ∂q/∂b = −½kΔt Ξ(q)
-            A[3, 0], A[3, 1], A[3, 2] = -c * px, -c * py, -c * pz
-            A[4, 0], A[4, 1], A[4, 2] = c * ps, -c * pz, c * py
-            A[5, 0], A[5, 1], A[5, 2] = c * pz, c * ps, -c * px
-            A[6, 0], A[6, 1], A[6, 2] = -c * py, c * px, c * ps
+                c = -0.5 * k * dt
+                # ∂q/∂b = −½kΔt Ξ(q)
+                A[3, 0], A[3, 1], A[3, 2] = -c * qx, -c * qy, -c * qz
+                A[4, 0], A[4, 1], A[4, 2] = c * qs, -c * qz, c * qy
+                A[5, 0], A[5, 1], A[5, 2] = c * qz, c * qs, -c * qx
+                A[6, 0], A[6, 1], A[6, 2] = -c * qy, c * qx, c * qs
             x[3], x[4], x[5], x[6] = qn[0], qn[1], qn[2], qn[3]
             # P = A P Aᵀ + Q
             for a in range(7):
