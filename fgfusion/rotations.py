@@ -5,6 +5,8 @@ other orders happen here and only here (scipy/rerun/TUM are ``[x, y, z, w]``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -155,3 +157,26 @@ def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
         c = np.where(th > 1e-5, 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(np.where(th > 1e-5, th, 1.0))),
                      1.0 / 12.0)
     return np.eye(3) + 0.5 * k + c * (k @ k)
+
+
+def exp_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues), (..., 3) -> (..., 3, 3); plain numpy, cheap
+    for single vectors in loops (scipy's per-call overhead is ~30 µs)."""
+    v = np.asarray(rotvec, dtype=float)
+    if v.shape == (3,):  # the loop case: plain floats
+        x, y, z = float(v[0]), float(v[1]), float(v[2])
+        t2 = x * x + y * y + z * z
+        if t2 > 1e-16:
+            t = math.sqrt(t2)
+            a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t2
+        else:
+            a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+        return np.array([[1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
+                         [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
+                         [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)]])
+    th = np.linalg.norm(v, axis=-1)[..., None, None]
+    k = skew(v)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = np.where(th > 1e-8, np.sin(th) / np.where(th > 0, th, 1.0), 1.0 - th**2 / 6.0)
+        b = np.where(th > 1e-8, (1.0 - np.cos(th)) / np.where(th > 0, th, 1.0) ** 2, 0.5 - th**2 / 24.0)
+    return np.eye(3) + a * k + b * (k @ k)

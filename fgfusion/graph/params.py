@@ -61,7 +61,7 @@ class SmootherParams:
     update_every: int = 1                   # iSAM2 / fixed-lag: keyframes per solver update
     isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
     isam2_relinearize_skip: int = 1
-    isam2_final_relinearize: bool = True    # re-linearise the linearised factors once at the end
+    isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
     # --- misc
     rest_s: float | None = None             # characterisation window; None: meta["rest_s"] or 2 s
     covariance: bool = True

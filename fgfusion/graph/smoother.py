@@ -23,6 +23,7 @@ propagated with the gyro noise.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -241,19 +242,22 @@ class Problem:
         R = self.initial_orientation(self.kf_acc[0], None if mag is None else mag[0])
         out[0] = R
         up = self.up
+        acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
+        acc_u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
+        psi_ref = self.psi_ref
         for k in range(1, K):
             R = R @ dR[k - 1]
-            if abs(self.kf_acc_norm[k] - G) < 0.1 * G:
-                a = R @ self.kf_acc[k]
-                a /= np.linalg.norm(a)
+            if acc_ok[k]:
+                a = R @ acc_u[k]
                 ax = np.cross(a, up)
-                s = np.linalg.norm(ax)
+                s = math.sqrt(ax @ ax)
                 if s > 1e-12:
-                    ang = np.arctan2(s, a @ up)
-                    R = _rot_about(ax / s, g * ang) @ R
+                    R = rot.exp_matrix(ax * (g * math.atan2(s, a @ up) / s)) @ R
             if mag is not None:
-                e = rot.wrap_angle(self.psi_ref - fx.heading_of(R, mag[k]))
-                R = _rz(g * e) @ R
+                h = R @ mag[k]
+                e = (psi_ref - math.atan2(h[1], h[0]) + math.pi) % (2 * math.pi) - math.pi
+                c, s_ = math.cos(g * e), math.sin(g * e)
+                R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R
             out[k] = R
         return out
 
@@ -306,7 +310,7 @@ def _rz(a: float) -> np.ndarray:
 
 
 def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
-    return fx.mat(rot.exp(np.asarray(axis) * angle))
+    return rot.exp_matrix(np.asarray(axis) * angle)
 
 
 def _align(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -541,8 +545,9 @@ def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Value
 # ----------------------------------------------------------------------------- online (iSAM2 / fixed-lag)
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
-    """One keyframe at a time; factors exactly as the batch graph's, linearised at the causal
-    prediction. Records each keyframe's estimate (iSAM2: when first solved; fixed-lag: when it
+    """One keyframe at a time; the factors are the batch graph's, linearised causally (the
+    magnetometer's at the causal initial guess, the SLAM's at the estimates when the sample
+    arrives). Records each keyframe's estimate (iSAM2: when first solved; fixed-lag: when it
     leaves the window) and the per-update cost."""
     p = prob.p
     gb = GraphBuilder(prob)
@@ -550,177 +555,200 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     fixed_lag = mode == "fixed_lag"
     thr = gtsam.ISAM2ThresholdMap()
     base = float(p.isam2_relinearize_threshold)
-    thr.insert(ord("x"), np.full(3, base))
-    thr.insert(ord("b"), np.full(3, base * 0.1))
-    thr.insert(ord("a"), np.full(3, base * 10))
-    thr.insert(ord("c"), np.full(3, base * 10))
+    thr.insert(("x", np.full(3, base)))
+    thr.insert(("b", np.full(3, base * 0.1)))
+    thr.insert(("a", np.full(3, base * 10)))
+    thr.insert(("c", np.full(3, base * 10)))
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(thr)
     ip.relinearizeSkip = int(p.isam2_relinearize_skip)
     ip.findUnusedFactorSlots = True
-    if fixed_lag:
-        solver = gtsam.IncrementalFixedLagSmoother(float(p.lag_s), ip)
-    else:
-        solver = gtsam.ISAM2(ip)
+    solver = gtsam.IncrementalFixedLagSmoother(float(p.lag_s), ip) if fixed_lag else gtsam.ISAM2(ip)
+    view = _EstimateView(solver)
 
-    rec_q = np.zeros((K, 3, 3))
+    t_start = time.perf_counter()
+    # factors independent of the solver's state, built in bulk
+    R0 = prob.initial_guess()
+    ahrs = [gb.ahrs(k) for k in range(K - 1)]
+    grav = [gb.gravity(k) for k in range(K)]
+    mag = gb.mag_factors(np.arange(K), R0) if prob.use_mag else None
+    timings["online_build_s"] = time.perf_counter() - t_start
+
+    rec_R = np.zeros((K, 3, 3))
     rec_cov = np.zeros((K, 3, 3))
     rec_b = np.zeros((K, 3))
-    rec_A = np.full((K, 4), np.nan)
-    rec_C = np.full((K, 4), np.nan)
-    recorded = np.zeros(K, bool)
+    rec_A = np.full((K, 3, 3), np.nan)
+    rec_C = np.full((K, 3, 3), np.nan)
+    dR_all = fx.mat(prob.dRk)
     heading_free = not prob.use_mag
     use_slam = prob.use_slam
     aligned = False
-    A = C = None
-    slam_next = 0  # next SLAM sample to add
+    A = None
+    Cs: dict = {}
+    c_first = c_last = 0
+    kf_per_s = max(1, int(round(1.0 / max(float(np.median(np.diff(prob.tk))) if K > 1 else 1.0, 1e-9))))
+    slam_next = 0
     slam_pending: list[int] = []
-    lin_indices: list[tuple[str, int]] = []  # (kind, sample) of linearised factors, in order
+    lin_kinds: list[tuple[str, int]] = []
     lin_slots: list[int] = []
     update_ms = []
-    R_pred = prob.initial_orientation(prob.kf_acc[0], prob.kf_mag[0] if prob.use_mag else None)
-    cur_R = {}  # latest estimate of each keyframe in the window
+    window: dict[int, np.ndarray] = {}  # keyframes still in the solver -> latest estimate
     bias_cur = prob.b0.copy()
     last_bias_key = None
-    nf = gtsam.NonlinearFactorGraph()
-    nv = gtsam.Values()
-    stamps: dict[int, float] = {}
-    new_kinds: list[tuple[str, int]] = []
-    kf_in_batch: list[int] = []
-    t_start = time.perf_counter()
+    nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
+    R_last = R0[0]
 
-    def est_R(values, k):
-        return values.atRot3(X(k)).matrix()
+    def x_lin(i):
+        return window[i] if i in window else rec_R[i]
+
+    def record(keys):
+        for i in keys:
+            rec_R[i] = view.atRot3(X(i)).matrix()
+            rec_b[i] = np.asarray(view.atPoint3(B(int(prob.bias_of_kf[i]))))
+        if aligned and view.exists(KEY_A):
+            rec_A[keys] = view.atRot3(KEY_A).matrix()
+            rec_C[keys] = view.atRot3(ckey(c_first)).matrix()
+        if p.covariance:
+            # one marginal per update, propagated with the gyro to the rest of the (consecutive) keys
+            i0 = keys[0]
+            rec_cov[i0] = solver.marginalCovariance(X(i0))
+            for i in keys[1:]:
+                D = dR_all[i - 1]
+                rec_cov[i] = D.T @ rec_cov[i - 1] @ D + (prob.tk[i] - prob.tk[i - 1]) * prob.gyro_cov_ct
 
     for k in range(K):
-        # ---- predict X_k and add its factors
         if k > 0:
-            dR = fx.mat(prob.dRk[k - 1])
-            corr = fx.mat(rot.exp(-(bias_cur - prob.b0) * (prob.tk[k] - prob.tk[k - 1])))
-            R_pred = cur_R[k - 1] @ dR @ corr
-            nf.add(gb.ahrs(k - 1))
+            corr = rot.exp_matrix(-(bias_cur - prob.b0) * (prob.tk[k] - prob.tk[k - 1]))
+            R_pred = R_last @ dR_all[k - 1] @ corr
+            nf.add(ahrs[k - 1])
+        else:
+            R_pred = R0[0]
+        R_last = R_pred
         nv.insert(X(k), fx.rot3(R_pred))
         stamps[X(k)] = float(prob.tk[k])
-        cur_R[k] = R_pred
+        window[k] = R_pred
         j = int(prob.bias_of_kf[k])
         if j != last_bias_key:
             nv.insert(B(j), bias_cur)
-            if last_bias_key is None:
-                nf.add(gb.bias_prior(j))
-            else:
-                nf.add(gb.bias_between(last_bias_key, j))
+            nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
             last_bias_key = j
-        stamps[B(j)] = float(prob.tk[k]) + p.bias_every_s
-        nf.add(gb.gravity(k))
-        if prob.use_mag:
-            nf.add(gb.mag_factors(np.array([k]), R_pred[None])[0])
+        stamps[B(j)] = float(prob.tk[k])  # refreshed while in use (a future stamp would advance the clock)
+        nf.add(grav[k])
+        if mag is not None:
+            nf.add(mag[k])
             new_kinds.append(("m", k))
         if k == 0 and heading_free:
             nf.add(gb.heading_prior(0, R_pred))
-        # ---- SLAM samples of segment k-1 are complete now (t_s < t_k)
+        # SLAM samples of segment k-1 are complete now (t_s < t_k)
         if use_slam:
             while slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k:
                 slam_pending.append(slam_next)
                 slam_next += 1
-            if not aligned and slam_pending and (k % max(1, int(1.0 / max(prob.tk[1] - prob.tk[0], 1e-9))) == 0):
-                Rk_hist = np.array([cur_R.get(i, rec_q[i]) if i in cur_R else rec_q[i] for i in range(k + 1)])
-                A, C, ok = prob.handeye(Rk_hist, upto_t=prob.tk[k])
-                if ok:
+            if not aligned and slam_pending and k % kf_per_s == 0:
+                hist = np.array([x_lin(i) for i in range(k + 1)])
+                A, C0, ok = prob.handeye(hist, upto_t=prob.tk[k])
+                if fixed_lag:  # samples of keyframes already marginalised cannot be attached
+                    slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
+                if ok and slam_pending:
                     aligned = True
+                    c_first = c_last = int(prob.slam_cseg[slam_pending[0]])
+                    Cs = {c_first: C0}
                     nv.insert(KEY_A, fx.rot3(A))
-                    nv.insert(KEY_C, fx.rot3(C))
+                    nv.insert(ckey(c_first), fx.rot3(C0))
                     nf.add(gb.align_prior(KEY_A, A))
-                    nf.add(gb.align_prior(KEY_C, C))
+                    nf.add(gb.align_prior(ckey(c_first), C0))
             if aligned and slam_pending:
                 ss = np.array(slam_pending)
-                Xs = np.array([cur_R[int(prob.slam_kf[s])] if int(prob.slam_kf[s]) in cur_R
-                               else rec_q[int(prob.slam_kf[s])] for s in ss])
-                for s, f in zip(ss, gb.slam_factors(ss, Xs, A, C)):
+                for jc in np.unique(prob.slam_cseg[ss]):
+                    jc = int(jc)
+                    if jc > c_last:
+                        Cs[jc] = Cs[c_last]
+                        nv.insert(ckey(jc), fx.rot3(Cs[jc]))
+                        nf.add(gb.drift_between(c_last, jc))
+                        c_last = jc
+                Xs = np.array([x_lin(int(prob.slam_kf[s_])) for s_ in ss])
+                for s_, f in zip(ss, gb.slam_factors(ss, Xs, A, Cs)):
                     nf.add(f)
-                    new_kinds.append(("s", int(s)))
+                    new_kinds.append(("s", int(s_)))
                 slam_pending = []
-        if use_slam and aligned:
-            stamps[KEY_A] = float(prob.tk[k])
-            stamps[KEY_C] = float(prob.tk[k])
-        kf_in_batch.append(k)
-        if len(kf_in_batch) < int(p.update_every) and k < K - 1:
+            if aligned:
+                for key in {KEY_A, ckey(c_first), ckey(c_last)}:  # alive for the whole run (DESIGN.md)
+                    stamps[key] = float(prob.tk[k])
+        batch.append(k)
+        if len(batch) < int(p.update_every) and k < K - 1:
             continue
         # ---- solver update
         t0 = time.perf_counter()
         if fixed_lag:
-            # the keys this update will marginalise: record them now (their final estimate)
             t_now = float(prob.tk[k])
-            if k > 0:
-                est_prev = solver.calculateEstimate()
-                for i in list(cur_R):
-                    if i not in kf_in_batch and prob.tk[i] < t_now - p.lag_s:
-                        _record(i, est_prev, solver, prob, rec_q, rec_cov, rec_b, rec_A, rec_C, recorded,
-                                aligned, p.covariance)
-                        del cur_R[i]
-            res = solver.update(nf, nv, stamps)
-            est = solver.calculateEstimate()
-            new_idx = []
+            leaving = sorted(i for i in window if i < batch[0] and prob.tk[i] < t_now - p.lag_s)
+            if leaving:
+                record(leaving)  # their final estimates: this update marginalises them
+                for i in leaving:
+                    del window[i]
+            solver.update(nf, nv, stamps)
         else:
             res = solver.update(nf, nv)
-            new_idx = list(res.getNewFactorsIndices())
-            est = solver.calculateEstimate()
-        # linear-factor slots (iSAM2 final re-linearisation)
-        if not fixed_lag:
-            _track_linear_slots(nf, new_idx, new_kinds, lin_indices, lin_slots)
-        for i in kf_in_batch:
-            cur_R[i] = est_R(est, i)
-            if not fixed_lag:
-                _record(i, est, solver, prob, rec_q, rec_cov, rec_b, rec_A, rec_C, recorded, aligned,
-                        p.covariance)
-        bias_cur = np.asarray(est.atPoint3(B(last_bias_key)))
+            _track_linear_slots(nf, list(res.getNewFactorsIndices()), new_kinds, lin_kinds, lin_slots)
         if aligned:
-            A, C = est.atRot3(KEY_A).matrix(), est.atRot3(KEY_C).matrix()
+            view.keys.update((KEY_A, ckey(c_first), ckey(c_last)))
         if not fixed_lag:
-            # iSAM2 keeps everything; only the window's last keyframe is needed for prediction
-            for i in list(cur_R):
-                if i < k - 1 and (not use_slam or i < (prob.slam_kf[slam_next] if slam_next < len(prob.slam_kf) else K) - 1):
-                    del cur_R[i]
+            record(batch)
+            for i in [i for i in window if i < k - 1]:
+                del window[i]
+        R_last = view.atRot3(X(k)).matrix()
+        window[k] = R_last
+        bias_cur = np.asarray(view.atPoint3(B(last_bias_key)))
+        if aligned:
+            A = view.atRot3(KEY_A).matrix()
+            Cs = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
         update_ms.append((time.perf_counter() - t0) * 1e3)
-        nf = gtsam.NonlinearFactorGraph()
-        nv = gtsam.Values()
-        stamps = {}
-        new_kinds = []
-        kf_in_batch = []
+        nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     # ---- the end
-    est = solver.calculateEstimate()
     if fixed_lag:
-        for i in sorted(cur_R):
-            _record(i, est, solver, prob, rec_q, rec_cov, rec_b, rec_A, rec_C, recorded, aligned, p.covariance)
-    final_R = rec_q.copy()
-    final_b = rec_b.copy()
-    final_values = est
+        rest = sorted(window)
+        for i in rest:  # each with its own marginal
+            record([i])
+    est = solver.calculateEstimate()
+    final_R, final_b = rec_R.copy(), rec_b.copy()
     if not fixed_lag:
-        if p.isam2_final_relinearize and lin_indices:
-            est = _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, A is not None and aligned,
-                                     int(p.n_outer))
-        final_values = est
+        if p.isam2_final_relinearize and lin_kinds:
+            est = _isam2_relinearize(solver, gb, prob, est, lin_kinds, lin_slots, aligned, int(p.n_outer))
         final_R = _rot_matrices(est, [X(i) for i in range(K)])
         final_b = _bias_per_kf(est, prob)
     timings["online_s"] = time.perf_counter() - t_start
     um = np.array(update_ms)
-    return {"rec_R": rec_q, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
-            "rec_A": rec_A, "rec_C": rec_C, "final_R": final_R, "final_b": final_b,
-            "values": final_values, "use_slam": use_slam and aligned, "heading_free": heading_free,
-            "solver": solver,
+    okA = ~np.isnan(rec_A[:, 0, 0])
+    qA = np.full((K, 4), np.nan)
+    qC = np.full((K, 4), np.nan)
+    if okA.any():
+        qA[okA] = rot.from_matrix(rec_A[okA])
+        qC[okA] = rot.from_matrix(rec_C[okA])
+    return {"rec_R": rec_R, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
+            "rec_A": qA, "rec_C": qC, "final_R": final_R, "final_b": final_b,
+            "values": est, "use_slam": use_slam and aligned, "heading_free": heading_free,
+            "c_first": c_first, "solver": solver,
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
                      "updates": int(um.size)}}
 
 
-def _record(i, est, solver, prob, rec_q, rec_cov, rec_b, rec_A, rec_C, recorded, aligned, with_cov):
-    rec_q[i] = est.atRot3(X(i)).matrix()
-    rec_b[i] = np.asarray(est.atPoint3(B(int(prob.bias_of_kf[i]))))
-    if with_cov:
-        rec_cov[i] = solver.marginalCovariance(X(i))
-    if aligned:
-        rec_A[i] = rot.from_matrix(est.atRot3(KEY_A).matrix())
-        rec_C[i] = rot.from_matrix(est.atRot3(KEY_C).matrix())
-    recorded[i] = True
+class _EstimateView:
+    """Per-key estimates from an incremental solver (``calculateEstimate()`` of all values on every
+    update would cost O(history) and dominated the per-update time)."""
+
+    def __init__(self, solver):
+        self.solver = solver
+        self.keys: set = set()  # alignment keys known to be in the solver
+
+    def atRot3(self, key):
+        return self.solver.calculateEstimateRot3(key)
+
+    def atPoint3(self, key):
+        return self.solver.calculateEstimatePoint3(key)
+
+    def exists(self, key):
+        return key in self.keys
 
 
 def _track_linear_slots(nf, new_idx, new_kinds, lin_indices, lin_slots):
@@ -751,8 +779,9 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
                 new_f[("m", int(s))] = f
         if sk.size and aligned:
             prob.slam_dR_from_bias(_bias_per_kf(est, prob))
-            Av, Cv = est.atRot3(KEY_A).matrix(), est.atRot3(KEY_C).matrix()
-            for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], Av, Cv)):
+            Av = est.atRot3(KEY_A).matrix()
+            Cs = {int(j): est.atRot3(ckey(int(j))).matrix() for j in np.unique(prob.slam_cseg[sk])}
+            for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], Av, Cs)):
                 new_f[("s", int(s))] = f
         nf = gtsam.NonlinearFactorGraph()
         for kind in lin_indices:
@@ -807,6 +836,12 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         params = SmootherParams.from_options(**params)
     timings: dict = {}
     t0 = time.perf_counter()
+    if mode == "fixed_lag" and params.slam_drift_rad_per_sqrt_s > 0:
+        # GTSAM 4.3's IncrementalFixedLagSmoother fails on the marginalised drift chain
+        # ("Requested to eliminate a key that is not in the factors", borglab/gtsam#1752): the
+        # fixed-lag mode keeps one constant C, whose marginal prior then carries the drift
+        from dataclasses import replace
+        params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
     prob = Problem(sequence, params)
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.K
@@ -842,11 +877,11 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         qA = qC = None
         if out["use_slam"]:
             qA = rot.from_matrix(values.atRot3(KEY_A).matrix())
-            qC = rot.from_matrix(values.atRot3(KEY_C).matrix())
+            qC = rot.from_matrix(values.atRot3(ckey(out["c_first"])).matrix())
             A_hist, C_hist = out["rec_A"], out["rec_C"]
             try:
                 align_cov = {"q_nav_slam": out["solver"].marginalCovariance(KEY_A),
-                             "q_imu_cam": out["solver"].marginalCovariance(KEY_C)}
+                             "q_imu_cam": out["solver"].marginalCovariance(ckey(out["c_first"]))}
             except RuntimeError:  # pragma: no cover - marginalised alignment keys
                 align_cov = {}
     t1 = time.perf_counter()
