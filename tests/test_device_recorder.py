@@ -1,0 +1,171 @@
+"""The recorder against the emulated board with faults: nothing that survived the faults is lost
+or written twice, every injected drop is reported as a gap, the recorder survives stalls and an
+unplug, a crash loses at most a second, and the log loads as ``inemo:FILE`` in SI units."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from fgfusion import datasets
+from fgfusion.device import protocol as p
+from fgfusion.device.emulator import R_FRD_SENSOR, Faults, InemoEmulator
+from fgfusion.device.faultcheck import check
+from fgfusion.device.recorder import Recorder
+from fgfusion.io.inemo_log import read_log
+from fgfusion.sim.thesis import simulate_thesis
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_thesis(3, duration_s=150.0, rate_hz=50.0)
+
+
+def _record_until(emu: InemoEmulator, path: str, board_s: float, **kw) -> tuple:
+    rec = Recorder(emu.port, path, **kw)
+
+    def watch():
+        deadline = time.monotonic() + 60
+        while emu.board_time_s < board_s and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rec.stop()
+
+    threading.Thread(target=watch, daemon=True).start()
+    return rec, rec.run()
+
+
+@pytest.fixture(scope="module")
+def faulty_run(sim, tmp_path_factory):
+    """120 board seconds at 25x: garbage, drops, duplicates, cut frames, a short stall (a gap), a
+    long stall (the recorder reopens), an unplug; the counter starts near the u16 wrap."""
+    path = str(tmp_path_factory.mktemp("rec") / "faulty.log")
+    faults = Faults.parse("garbage=6,drop=0.01,dup=0.01,truncate=0.003,"
+                          "stall=30:0.5;50:10,disconnect=80:4")
+    emu = InemoEmulator(sim.imu, faults=faults, seed=5, speed=25, first_counter=65000)
+    with emu:
+        rec, summary = _record_until(emu, path, 120.0, stall_timeout_s=0.2, cmd_timeout_s=0.2,
+                                     reopen_backoff_s=0.05)
+    return path, emu, summary
+
+
+def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
+    path, emu, summary = faulty_run
+    r = check(path, emu.sent)
+    fates = r["fates"]
+    # the run did exercise every fault
+    for fate in ("ok", "dup", "dropped", "unverifiable", "truncated", "stalled"):
+        assert fates.get(fate, 0) > 0, (fate, fates)
+    assert r["ambiguous_payloads"] == 0
+    assert r["foreign"] == 0
+    assert r["written_twice"] == 0
+    assert r["missing_ok"] == 0 and r["must_be_on_disk"] > 4000
+    assert r["on_disk_but_faulted"] == 0
+    assert r["gap_mismatch"] == 0
+    assert r["drops_not_reported"] == 0 and r["drops_in_sessions"] >= fates["dropped"] - 5
+    # the recorder saw and survived: a long stall (reopen) and the unplug; three sessions
+    assert summary.stalls >= 1 and summary.unplugs >= 1 and summary.sessions == 3
+    assert summary.duplicates >= fates["dup"] - 2
+    assert summary.samples == r["samples_on_disk"]
+
+
+def test_counter_wrap_is_unwrapped(faulty_run):
+    path, emu, _ = faulty_run
+    d = read_log(path)
+    rows = d["rows"]
+    s1 = rows[rows[:, 0] == 1]
+    assert s1[0, 2] >= 65000 and (s1[:, 2] < 1000).any()  # the u16 counter wrapped
+    assert np.all(np.diff(s1[:, 1]) > 0) and s1[-1, 1] > 65536
+    np.testing.assert_array_equal(s1[:, 1].astype(int) % 65536, s1[:, 2].astype(int))
+
+
+def test_log_loads_in_si_and_matches_the_simulated_motion(faulty_run, sim):
+    path, emu, _ = faulty_run
+    seq = datasets.load(f"inemo:{path}:body=frd")[0]
+    imu = seq.imu
+    assert imu.frame == "FRD" and seq.nav_frame == "NED"
+    assert np.all(np.diff(imu.t) > 0)
+    # independent check of units, axes and the frame remap: back to the simulator's FRD samples
+    by_payload = {f.payload: f for f in emu.sent}
+    rows = read_log(path)["rows"]
+    mode = p.OutputMode()
+    from fgfusion.device.faultcheck import _payload
+    slots = np.array([by_payload[_payload(r, mode)].slot for r in rows])
+    k = slots % len(sim.imu)
+    gyro_lsb = np.deg2rad(1 / 4.13)
+    assert np.abs(imu.gyr - sim.imu.gyr[k]).max() <= 0.51 * gyro_lsb
+    assert np.abs(imu.acc - sim.imu.acc[k]).max() <= 0.51 * 9.80665e-3
+    # the magnetometer is held at its 30 Hz rate: within a frame or two of the output sample
+    dm = np.min([np.abs(imu.mag - sim.imu.mag[np.maximum(k - j, 0)]).max(axis=1) for j in range(3)], axis=0)
+    assert dm.max() <= 0.06  # µT: half an LSB of 1/1055 G or 1/950 G
+    # the sensor frame as streamed: level at rest the accelerometer reads +g on z
+    raw = datasets.load(f"inemo:{path}")[0]
+    assert raw.imu.frame == "inemo-sensor"
+    np.testing.assert_allclose(raw.imu.acc, imu.acc @ R_FRD_SENSOR.T, atol=1e-12)
+    assert raw.imu.acc[:100, 2].mean() > 9.0
+    # both time bases kept
+    for key in ("host_t", "counter", "index", "session"):
+        assert len(seq.meta[key]) == len(imu)
+    assert len(seq.meta["gaps"]) > 10
+
+
+def test_calibrated_mode_scales(sim, tmp_path):
+    path = str(tmp_path / "cal.log")
+    with InemoEmulator(sim.imu, seed=1, speed=20) as emu:
+        _, summary = _record_until(emu, path, 8.0, mode=p.OutputMode(raw=False), stall_timeout_s=1.0)
+    assert summary.samples > 100
+    seq = datasets.load(f"inemo:{path}:body=frd")[0]
+    rows = read_log(path)["rows"]
+    by_payload = {f.payload: f for f in emu.sent}
+    from fgfusion.device.faultcheck import _payload
+    k = np.array([by_payload[_payload(r, p.OutputMode(raw=False))].slot for r in rows]) % len(sim.imu)
+    # whole °/s: the truncation to integers the manual warns about
+    assert np.abs(seq.imu.gyr - sim.imu.gyr[k]).max() <= np.deg2rad(0.51)
+    dm = np.min([np.abs(seq.imu.mag - sim.imu.mag[np.maximum(k - j, 0)]).max(axis=1) for j in range(3)], axis=0)
+    assert dm.max() <= 0.051  # 1 mG = 0.1 µT: half an LSB, at the held 30 Hz sample
+
+
+def test_crash_loses_at_most_one_second(sim, tmp_path):
+    """SIGKILL the recording process: what reached the disk is all but the last second."""
+    path = str(tmp_path / "crash.log")
+    emu = InemoEmulator(sim.imu, seed=2, speed=1.0)
+    with emu:
+        code = ("import sys; from fgfusion.device.recorder import Recorder; "
+                f"Recorder({emu.port!r}, {path!r}).run()")
+        proc = subprocess.Popen([sys.executable, "-c", code])
+        deadline = time.monotonic() + 20
+        while (not emu.sent or emu.board_time_s - emu.sent[0].slot / 50 < 2.5) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sent_before = len([f for f in emu.sent])
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    rows = read_log(path)["rows"]
+    assert sent_before >= 100
+    assert len(rows) >= sent_before - 50 - 2  # ≤ 1 s at 50 Hz (+ the frame held for look-ahead)
+
+
+def test_ctrl_c_leaves_a_complete_file(sim, tmp_path):
+    path = str(tmp_path / "int.log")
+    with InemoEmulator(sim.imu, seed=4, speed=2.0) as emu:
+        proc = subprocess.Popen([sys.executable, "-m", "fgfusion.cli", "record", "--port", emu.port,
+                                 "--out", path, "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 20
+        while (not os.path.exists(path) or len(read_log(path)["rows"]) < 50) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err.decode()
+    assert b"recorded" in out
+    text = open(path, encoding="utf-8").read()
+    assert text.endswith("\n") and text.rstrip("\n").splitlines()[-1].startswith("E,") \
+        and ",end," in text.splitlines()[-1]
+    r = check(path, emu.sent)
+    assert r["foreign"] == 0 and r["written_twice"] == 0
+    # everything the board sent before the Stop ACK is on disk
+    assert r["missing_ok"] == 0
