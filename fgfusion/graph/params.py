@@ -117,7 +117,8 @@ def rest_window_s(sequence, params: SmootherParams) -> float:
 
 def characterise(sequence, params: SmootherParams) -> Characterisation:
     """The thesis EKF's characterisation (``kalman_baseline.sensors.characterise_rest``) of the rest
-    window, converted to SI."""
+    window, converted to SI; the accelerometer offset (``acc_offset="level"``) as the thesis's
+    T2.5, for either sign of the body's z axis."""
     from kalman_baseline.sensors import characterise_rest
 
     imu = sequence.imu
@@ -128,11 +129,21 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
                          "need at least 10 (set rest_s)")
     dt = float(np.median(np.diff(imu.t))) if len(imu) > 1 else None
     c = characterise_rest(imu.gyr[sel] / DEG, imu.acc[sel], None if imu.mag is None else imu.mag[sel],
-                          dt, acc_offset=params.acc_offset, g=G)
+                          dt, acc_offset="none", g=G)
+    offset = np.zeros(3)
+    if params.acc_offset == "level":
+        # the thesis's T2.5 set-up: level at rest, so z reads ±g (−g with z down as in FRD, +g with
+        # z up as in FLU) and every other reading is offset
+        mean = imu.acc[sel].mean(axis=0)
+        if abs(mean[2]) > 0.95 * G and np.hypot(mean[0], mean[1]) < 0.1 * G:
+            offset = mean - np.array([0.0, 0.0, np.sign(mean[2]) * G])
+        else:
+            log.warning("%s: the board is not level at rest (mean acc %s m/s²); no accelerometer offset "
+                        "is subtracted", sequence.name, np.round(mean, 3).tolist())
     return Characterisation(
         gyro_bias_rad_s=np.asarray(c["gyro_bias_deg_s"]) * DEG,
         gyro_sigma_rad_s=np.asarray(c["gyro_sigma_deg_s"]) * DEG,
-        acc_offset_m_s2=np.asarray(c["acc_offset"]),
+        acc_offset_m_s2=offset,
         acc_sigma_m_s2=np.asarray(c["acc_sigma"]),
         mag_sigma=None if c["mag_sigma"] is None else np.asarray(c["mag_sigma"]),
         samples=int(sel.sum()), window_s=rest)

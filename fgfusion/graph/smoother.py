@@ -163,17 +163,25 @@ class Problem:
         self.kf_acc_norm = accn_sum / cnt
         self.kf_mag = mag_sum / cnt[:, None] if mag is not None else None
         p, c = self.p, self.char
-        sa = c.acc_sigma_m_s2.max() if p.acc_sigma_m_s2 is None else p.acc_sigma_m_s2
+        # white noise of the direction: the accelerometer's noise across the measured direction
+        var_a = c.acc_sigma_m_s2**2 if p.acc_sigma_m_s2 is None else np.full(3, p.acc_sigma_m_s2**2)
+        u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
+        var_perp = 0.5 * (var_a.sum() - (u**2) @ var_a)
         dev = np.abs(self.kf_acc_norm - G) / G
-        self.grav_sigma = np.sqrt((sa / G) ** 2 / cnt + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
+        self.grav_sigma = np.sqrt(var_perp / G**2 / cnt + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
         if self.use_mag:
-            sm = c.mag_sigma.max() if p.mag_sigma is None else p.mag_sigma
-            self.mag_sm = sm
+            self.mag_var = c.mag_sigma**2 if p.mag_sigma is None else np.full(3, p.mag_sigma**2)
 
-    def mag_sigma_at(self, R: np.ndarray) -> np.ndarray:
-        h = np.einsum("kij,kj->ki", R, self.kf_mag)
-        hxy = np.hypot(h[:, 0], h[:, 1])
-        return np.sqrt((self.mag_sm / np.maximum(hxy, 1e-9)) ** 2 / self.kf_count + self.p.mag_floor_rad**2)
+    def mag_sigma_at(self, R: np.ndarray, ks=None) -> np.ndarray:
+        """Heading σ (rad) at orientations R of keyframes ks: the field's noise across its
+        horizontal direction over its horizontal magnitude."""
+        ks = np.arange(self.K) if ks is None else np.asarray(ks)
+        h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
+        w = np.cross(self.up, h)
+        hxy = np.linalg.norm(w, axis=1)
+        wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])
+        var = (wb**2) @ self.mag_var
+        return np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
 
     def _slam_measurements(self):
         slam = self.seq.slam
@@ -376,7 +384,7 @@ class GraphBuilder:
         """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3)."""
         prob = self.prob
         r0, J = fx.heading_residual_jacobian(R, prob.kf_mag[ks], prob.psi_ref)
-        sig = prob.mag_sigma_at(R) if len(ks) == prob.K else prob.mag_sigma_at_k(ks, R)
+        sig = prob.mag_sigma_at(R, ks)
         w = fx.huber_weight(np.abs(r0) / sig, prob.p.mag_huber_k) if weights else np.ones(len(ks))
         out = []
         for i, k in enumerate(ks):
@@ -414,15 +422,6 @@ class GraphBuilder:
         p = self.prob.p
         sig = p.slam_drift_rad_per_sqrt_s * np.sqrt(max(j1 - j0, 1) * p.slam_drift_every_s)
         return gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig))
-
-
-def _mag_sigma_at_k(self, ks, R):
-    h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
-    hxy = np.hypot(h[:, 0], h[:, 1])
-    return np.sqrt((self.mag_sm / np.maximum(hxy, 1e-9)) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
-
-
-Problem.mag_sigma_at_k = _mag_sigma_at_k
 
 
 def _rot_matrices(values: gtsam.Values, keys) -> np.ndarray:

@@ -1,0 +1,121 @@
+"""The graph's factor math against finite differences, scipy and GTSAM's own conventions."""
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+from scipy.spatial.transform import Rotation
+
+from fgfusion import rotations as rot
+from fgfusion.graph import factors as fx
+
+RNG = np.random.default_rng(42)
+
+
+def _rand_R(n=None, scale=np.pi):
+    v = RNG.normal(size=(3,) if n is None else (n, 3))
+    v *= scale / np.linalg.norm(v, axis=-1, keepdims=True) * RNG.uniform(0.1, 1.0, size=v.shape[:-1] + (1,))
+    return Rotation.from_rotvec(v).as_matrix()
+
+
+def _exp(v):
+    return Rotation.from_rotvec(v).as_matrix()
+
+
+def test_skew_exp_matrix_and_right_jacobian_inverse_against_scipy():
+    a, b = RNG.normal(size=(2, 5, 3))
+    assert np.allclose(rot.skew(a) @ b[..., None], np.cross(a, b)[..., None])
+    v = RNG.normal(size=(5, 3))
+    assert np.allclose(rot.exp_matrix(v), _exp(v), atol=1e-14)
+    for x in v:
+        assert np.allclose(rot.exp_matrix(x), _exp(x), atol=1e-14)
+    # J_r⁻¹: Log(Exp(φ) Exp(δ)) ≈ φ + J_r⁻¹(φ) δ
+    eps = 1e-7
+    for phi in RNG.normal(size=(5, 3)):
+        J = np.column_stack([(Rotation.from_matrix(_exp(phi) @ _exp(eps * e)).as_rotvec() - phi) / eps
+                             for e in np.eye(3)])
+        assert np.allclose(rot.right_jacobian_inv(phi), J, atol=1e-5)
+
+
+def _fd(f, R, eps=1e-7):
+    """Numerical Jacobian of f(R) w.r.t. the right perturbation R·Exp(δ)."""
+    f0 = np.atleast_1d(f(R))
+    return np.column_stack([(np.atleast_1d(f(R @ _exp(eps * e))) - f0) / eps for e in np.eye(3)])
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_slam_residual_jacobians_against_finite_differences(trial):
+    Xk, dR, A, C = _rand_R(), _rand_R(scale=0.2), _rand_R(), _rand_R()
+    # a measurement near the prediction (residual ~ 0.1 rad), as in use
+    Z = A.T @ Xk @ dR @ C @ _exp(RNG.normal(scale=0.05, size=3))
+
+    def r(Xk_, A_, C_):
+        return Rotation.from_matrix(Z.T @ A_.T @ Xk_ @ dR @ C_).as_rotvec()
+
+    r0, JX, JA, JC = fx.slam_residual_jacobians(Xk[None], dR[None], A, C, Z[None])
+    assert np.allclose(r0[0], r(Xk, A, C))
+    assert np.allclose(JX[0], _fd(lambda R: r(R, A, C), Xk), atol=2e-6)
+    assert np.allclose(JA[0], _fd(lambda R: r(Xk, R, C), A), atol=2e-6)
+    assert np.allclose(JC[0], _fd(lambda R: r(Xk, A, R), C), atol=2e-6)
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_heading_residual_jacobian_against_finite_differences(trial):
+    R = _rand_R(scale=0.8)
+    m = RNG.normal(size=3)
+    psi_ref = RNG.uniform(-np.pi, np.pi)
+    r0, J = fx.heading_residual_jacobian_full(R[None], m[None], psi_ref)
+    Jn = _fd(lambda R_: rot.wrap_angle(fx.heading_of(R_, m) - psi_ref), R)
+    assert np.allclose(J[0], Jn, atol=1e-5)
+    # the factor's projected Jacobian keeps exactly the derivative about the nav vertical ...
+    r0p, Jp = fx.heading_residual_jacobian(R[None], m[None], psi_ref)
+    u = R.T @ np.array([0, 0, 1.0])
+    assert r0p[0] == pytest.approx(r0[0])
+    assert (Jp[0] @ u).item() == pytest.approx((Jn @ u).item(), abs=1e-5)
+    assert (Jn @ u).item() == pytest.approx(1.0, abs=1e-5)  # heading moves 1:1 with a turn about the vertical
+    # ... and is blind to tilt: rotations about horizontal nav axes do not change it
+    for e in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0])):
+        assert abs((Jp[0] @ (R.T @ e)).item()) < 1e-12
+
+
+def test_heading_reference_ned_and_enu_agree_on_the_same_field():
+    D = np.radians(4.5)
+    I = np.radians(46.5)
+    m_ned = np.array([np.cos(I) * np.cos(D), np.cos(I) * np.sin(D), np.sin(I)])
+    m_enu = rot.rotate(rot.conj(rot.Q_NED_FROM_ENU), m_ned)  # the same vector in ENU coordinates
+    assert np.arctan2(m_ned[1], m_ned[0]) == pytest.approx(fx.heading_reference("NED", D))
+    assert np.arctan2(m_enu[1], m_enu[0]) == pytest.approx(fx.heading_reference("ENU", D))
+    assert np.allclose(fx.up_vector("NED"), [0, 0, -1]) and np.allclose(fx.up_vector("ENU"), [0, 0, 1])
+    with pytest.raises(ValueError, match="nav_frame"):
+        fx.up_vector("NWU")
+
+
+def test_whitened_linear_factor_error_is_the_linearised_residual():
+    Xk, A, C = _rand_R(), _rand_R(), _rand_R()
+    lin = gtsam.Values()
+    keys = [X(0), gtsam.symbol("a", 0), gtsam.symbol("c", 0)]
+    for k, R in zip(keys, (Xk, A, C)):
+        lin.insert(k, gtsam.Rot3(R))
+    Js = [RNG.normal(size=(3, 3)) for _ in range(3)]
+    r0 = RNG.normal(size=3) * 0.01
+    W = np.linalg.cholesky(np.linalg.inv(np.diag([1e-4, 2e-4, 4e-4]))).T
+    f = fx.whitened_linear_factor(keys, Js, r0, W, lin)
+    d = [RNG.normal(size=3) * 1e-3 for _ in range(3)]
+    v = gtsam.Values()
+    for k, R, di in zip(keys, (Xk, A, C), d):
+        v.insert(k, gtsam.Rot3(R @ _exp(di)))
+    e = W @ (r0 + sum(J @ di for J, di in zip(Js, d)))
+    assert f.error(v) == pytest.approx(0.5 * e @ e, rel=1e-9)
+    assert f.error(lin) == pytest.approx(0.5 * (W @ r0) @ (W @ r0), rel=1e-9)
+
+
+def test_attitude_factor_convention_level_ned_reads_up():
+    # level at rest in NED: specific force [0, 0, -g]; AttitudeFactorRot3(nRef=up, bMeasured=f/|f|)
+    model = gtsam.noiseModel.Isotropic.Sigma(2, 0.01)
+    f = gtsam.AttitudeFactorRot3(X(0), gtsam.Unit3(fx.up_vector("NED")), model, gtsam.Unit3(np.array([0, 0, -9.8])))
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Rot3())
+    assert np.linalg.norm(f.unwhitenedError(v)) < 1e-12
+    v2 = gtsam.Values()
+    v2.insert(X(0), gtsam.Rot3(_exp([np.radians(10), 0, 0])))
+    assert np.linalg.norm(f.unwhitenedError(v2)) == pytest.approx(np.radians(10), rel=0.02)

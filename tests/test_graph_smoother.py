@@ -1,0 +1,147 @@
+"""The attitude factor graph on sim:thesis: solver equivalence, consistency, accuracy against the
+simulator's hidden truth, causality, variants, frame conventions. Small configurations: seconds."""
+
+import numpy as np
+import pytest
+
+from fgfusion import estimators, metrics
+from fgfusion import rotations as rot
+from fgfusion.graph import SmootherParams, smooth
+from fgfusion.sim.thesis import simulate_thesis
+from fgfusion.types import ImuData, OrientationTrack, Sequence
+
+DEG = np.pi / 180
+
+
+def _short(seed=1, **kw):
+    return simulate_thesis(seed, rest_s=4.0, segment_s=4.0, **kw)
+
+
+def _without(seq, slam=False, mag=False):
+    imu = seq.imu if not mag else ImuData(seq.imu.t, seq.imu.gyr, seq.imu.acc, None, seq.imu.frame)
+    return Sequence(imu, seq.name, seq.nav_frame, None if slam else seq.slam, seq.truth, seq.meta)
+
+
+@pytest.fixture(scope="module")
+def thesis0():
+    seq = simulate_thesis(0)
+    return seq, smooth(seq, SmootherParams(), "batch")
+
+
+def test_isam2_final_estimate_equals_batch():
+    seq = _short(1)
+    p = SmootherParams(isam2_final_relinearize=True, n_outer=5, isam2_relinearize_threshold=1e-5)
+    b = smooth(seq, p, "batch")
+    i = smooth(seq, p, "isam2")
+    d = np.degrees(rot.angle_between(b.final_keyframe_quat_wxyz, i.final_keyframe_quat_wxyz))
+    assert d.max() <= 0.01
+    assert np.degrees(rot.angle_between(b.q_nav_slam_wxyz, i.q_nav_slam_wxyz)) <= 0.01
+    assert np.degrees(rot.angle_between(b.q_imu_cam_wxyz, i.q_imu_cam_wxyz)) <= 0.01
+    assert np.degrees(np.abs(b.final_bias_rad_s - i.final_bias_rad_s).max()) <= 1e-3
+    # and the causal track is not the smoothed one (it must not see the future)
+    assert np.degrees(rot.angle_between(b.final_keyframe_quat_wxyz, i.keyframe_quat_wxyz)).max() > 0.01
+
+
+def test_covariance_matches_the_spread_of_errors_over_seeds():
+    """NEES over 20 seeds with the noise model the simulator uses (white noise only: no hand
+    accelerations, no SLAM; floors off; the bias walk at the simulator's): mean near 3."""
+    p = SmootherParams(gravity_floor_rad=0.0, mag_floor_rad=0.0, gravity_dyn_gain=0.0,
+                       bias_walk_rad_s_per_sqrt_s=5e-4 * DEG)
+    per_seed = []
+    for seed in range(20):
+        s = simulate_thesis(seed, rest_s=6.0, segment_s=4.0, hand_translation_m=0.0)
+        r = smooth(_without(s, slam=True), p, "batch")
+        ne = metrics.nees(r.keyframe_quat_wxyz, r.keyframe_cov, s.truth.quat_wxyz[::p.keyframe_every])
+        per_seed.append(ne.mean())
+    m = float(np.mean(per_seed))
+    # a covariance off by a factor 1.5 in σ gives 1.3 or 6.8; chi²(60)/20's 99 % band is [1.9, 4.4]
+    assert 2.0 < m < 4.2, m
+
+
+def test_batch_on_sim_thesis_recovers_hidden_parameters(thesis0):
+    seq, r = thesis0
+    sim = seq.meta["sim"]
+    sc = metrics.score(r.track, seq.truth)
+    assert sc.total_rmse_deg < 0.35
+    assert np.degrees(rot.angle_between(r.q_nav_slam_wxyz, sim["q_nav_slam_wxyz"])) < 0.5
+    assert np.degrees(rot.angle_between(r.q_imu_cam_wxyz, sim["q_imu_cam_wxyz"])) < 0.5
+    assert np.abs(np.degrees(r.final_bias_rad_s.mean(axis=0) - sim["gyro_bias_rad_s"])).max() < 0.05
+    true_incl = np.arcsin(sim["mag_field_nav_uT"][2] / np.linalg.norm(sim["mag_field_nav_uT"]))
+    assert abs(np.degrees(r.mag_inclination_rad - true_incl)) < 0.5
+    # the track: IMU rate, nav frame, covariance and extras per sample
+    assert np.array_equal(r.track.t, seq.imu.t) and r.track.frame == "NED"
+    assert r.track.cov.shape == (len(seq.imu), 3, 3)
+    assert r.track.extras["gyro_bias"].shape == (len(seq.imu), 3)
+    assert not r.heading_free
+    # between keyframes the gyro integration holds: a sample 2 steps after a keyframe is within
+    # a few hundredths of a degree of truth as much as the keyframes are
+    err = metrics.total_error(r.track.quat_wxyz, seq.truth.quat_wxyz)
+    on_kf = np.zeros(len(err), bool)
+    on_kf[::5] = True
+    assert np.degrees(metrics.rmse(err[~on_kf]) - metrics.rmse(err[on_kf])) < 0.02
+
+
+def test_online_modes_between_batch_and_the_unsmoothed_initial_guess(thesis0):
+    seq, rb = thesis0
+    e_b = metrics.score(rb.track, seq.truth).total_rmse_deg
+    for mode in ("isam2", "fixed_lag"):
+        r = smooth(seq, SmootherParams(), mode)
+        e = metrics.score(r.track, seq.truth).total_rmse_deg
+        assert e_b <= e < 0.5, (mode, e_b, e)
+        assert r.info["updates"] > 0 and r.track.cov is not None
+
+
+def test_isam2_track_is_causal():
+    seq = _short(2)
+    full = smooth(seq, SmootherParams(), "isam2")
+    n = int(0.8 * len(seq.imu))
+    imu = seq.imu.slice(0, n)
+    t_end = imu.t[-1]
+    keep = seq.slam.t <= t_end
+    slam = OrientationTrack(seq.slam.t[keep], seq.slam.quat_wxyz[keep], seq.slam.cov[keep], "slam")
+    truth = seq.truth.subset(np.arange(n))
+    cut = smooth(Sequence(imu, seq.name, "NED", slam, truth, seq.meta), SmootherParams(), "isam2")
+    k = len(cut.keyframe_t) - 2
+    d = np.degrees(rot.angle_between(full.keyframe_quat_wxyz[:k], cut.keyframe_quat_wxyz[:k]))
+    assert d.max() < 1e-4  # float round-off only (a leak of future data would be ≫ 1e-3°)
+
+
+@pytest.mark.parametrize("mode", ["batch", "fixed_lag"])
+def test_variants_without_slam_and_without_magnetometer(mode):
+    seq = _short(3)
+    no_slam = smooth(_without(seq, slam=True), SmootherParams(), mode)
+    assert no_slam.q_nav_slam_wxyz is None and not no_slam.heading_free
+    assert metrics.score(no_slam.track, seq.truth).total_rmse_deg < 1.0
+    no_mag = smooth(_without(seq, mag=True), SmootherParams(), mode)
+    assert no_mag.heading_free and no_mag.track.extras["heading_free"].all()
+    assert no_mag.mag_inclination_rad is None
+    # the heading is a gauge freedom then (fixed at the initial guess); tilt is still observed
+    assert metrics.score(no_mag.track, seq.truth).inclination_rmse_deg < 0.5
+    neither = smooth(_without(seq, slam=True, mag=True), SmootherParams(), mode)
+    assert metrics.score(neither.track, seq.truth).inclination_rmse_deg < 0.5
+
+
+def test_enu_sequence_gives_the_ned_solution():
+    seq = _short(4)
+    t = seq.truth
+    truth_enu = OrientationTrack(t.t, rot.enu_from_ned(t.quat_wxyz), frame="ENU", name="truth")
+    enu = Sequence(seq.imu, seq.name, "ENU", seq.slam, truth_enu, seq.meta)
+    r_ned = smooth(seq, SmootherParams(), "batch")
+    r_enu = smooth(enu, SmootherParams(), "batch")
+    assert r_enu.track.frame == "ENU"
+    d = np.degrees(rot.angle_between(rot.ned_from_enu(r_enu.track.quat_wxyz), r_ned.track.quat_wxyz))
+    assert d.max() < 1e-3
+    # the SLAM alignment is nav <- slam, so it turns with the nav frame
+    assert np.degrees(rot.angle_between(rot.ned_from_enu(r_enu.q_nav_slam_wxyz), r_ned.q_nav_slam_wxyz)) < 1e-3
+
+
+def test_registry_methods_and_bad_parameters():
+    seq = _short(5)
+    tr = estimators.run("fg-batch", seq, keyframe_every=10, covariance=False)
+    assert tr.name == "fg-batch" and tr.frame == "NED" and tr.cov is None and len(tr) == len(seq.imu)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        estimators.run("fg-isam2", seq, keyframe_evry=3)
+    with pytest.raises(ValueError, match="keyframe_every"):
+        smooth(seq, {"keyframe_every": 0})
+    with pytest.raises(ValueError, match="mode"):
+        smooth(seq, None, mode="smoother")
