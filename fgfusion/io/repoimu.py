@@ -15,6 +15,9 @@ Quirks handled — reported, never silently fixed:
 * irregular steps (pendulum ≈ 90.9 Hz nominal, hundreds of gaps > 0.02 s) are kept as they are;
 * a non-finite IMU value raises ``ValueError`` naming the line.
 
+``meta["rest_s"]``/``rest_mask``: the initial stillness (first 0.1 s mean of ``|gyr|`` above
+0.1 rad/s, minus 0.5 s).
+
 Frames: body ``"repoimu_imu"`` (the IMU's axes); ``mag`` is unit-free (``mag_unit="normalised"``).
 The truth is the Vicon orientation of the marker body in the Vicon world. What the data show
 (``meta["frame_check"]``: the gyro compared with the truth's body rates, and gravity at the start):
@@ -168,7 +171,13 @@ def load(path, *, nav: str = "auto") -> list[Sequence]:
     imu = ImuData(t, gyr, acc, mag, frame=BODY_FRAME, mag_unit="normalised")
     truth = OrientationTrack(t, qn, frame=nav_frame, valid=valid, name="truth")
     d_t = np.diff(t)
+    # initial rest (s): first 0.1 s mean of |gyr| above 0.1 rad/s, minus 0.5 s (as for BROAD)
+    from .broad import _rest_duration
+
+    rest_s = _rest_duration(t, gyr, np.zeros(len(t), bool), 1.0 / float(np.median(d_t)))
     meta = {
+        "rest_s": rest_s,
+        "rest_mask": t < t[0] + rest_s,
         "dataset": "repoimu",
         "file": str(path),
         "masked_rows": masked,
