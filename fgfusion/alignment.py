@@ -152,13 +152,12 @@ def gyro_track(t: np.ndarray, gyr_rad_s: np.ndarray, bias_rad_s=None, frame: str
     t = np.asarray(t, dtype=float)
     w = np.asarray(gyr_rad_s, dtype=float) - (0.0 if bias_rad_s is None else np.asarray(bias_rad_s))
     steps = rot.exp(w[:-1] * np.diff(t)[:, None])
-    r = Rotation.identity()
     out = np.empty((len(t), 4))
-    out[0] = [1.0, 0.0, 0.0, 0.0]
-    rs = rot.to_rotation(steps)
-    for k in range(len(t) - 1):
-        r = r * rs[k]
-        out[k + 1] = rot.from_rotation(r)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    out[0] = q
+    for k in range(len(t) - 1):  # a sequential product; rot.mul on single rows is cheap enough
+        q = rot.mul(q, steps[k])
+        out[k + 1] = q
     return OrientationTrack(t, rot.normalize(out), frame=frame, name="gyro")
 
 

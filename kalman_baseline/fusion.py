@@ -369,14 +369,15 @@ def _ekf_pair_gain(ekf, z, R):
     return z[use], h[use], H[use], R[np.ix_(use, use)], wrap
 
 
-def _norm_jacobian(ekf, x_unnormalised) -> np.ndarray:
+def _norm_jacobian(ekf, x_unnormalised, norm: float | None = None) -> np.ndarray:
     """The Jacobian the EKF's ``normalize`` applies to P (``"project"``:
-    ``blkdiag(I₃, (I − q̂q̂ᵀ)/|q|)``), so that a cross-covariance can follow it exactly."""
+    ``blkdiag(I₃, (I − q̂q̂ᵀ)/|q|)``), so that a cross-covariance can follow it exactly. ``norm``:
+    |q| before normalisation when ``x_unnormalised`` is already normalised."""
     if ekf.params.norm != "project":
         return np.eye(7)
     q = x_unnormalised[3:]
-    n = np.linalg.norm(q)
-    qh = q / n
+    n = float(np.linalg.norm(q)) if norm is None else float(norm)
+    qh = q / np.linalg.norm(q)
     J = np.eye(7)
     J[3:, 3:] = (np.eye(4) - np.outer(qh, qh)) / n
     return J
@@ -398,12 +399,17 @@ def _update(ekf, z, R):
 
 
 def _predict(ekf, gyr_deg_s, dt):
-    """``ekf.predict``; returns the error-covariance map ``J F`` (normalisation included)."""
-    from .ahrs_ekf import predict_state, process_jacobian
+    """``ekf.predict``; returns the error-covariance map ``J F`` (normalisation included) and J."""
+    from .ahrs_ekf import K, process_jacobian
     exact = ekf.params.exact_step
     F = process_jacobian(ekf.x, gyr_deg_s, dt, exact)
-    Jn = _norm_jacobian(ekf, predict_state(ekf.x, gyr_deg_s, dt, exact))
+    # the predicted quaternion's norm before normalisation: 1 for the exact step (3.24); for the
+    # first-order step (3.37) Ω is skew, so |q + ½Δt Ω q| = |q| √(1 + (½Δt|ω|)²)
+    w = K * (np.asarray(gyr_deg_s, dtype=float) - ekf.x[:3])
+    n0 = float(np.linalg.norm(ekf.x[3:]))
+    norm = n0 if exact else n0 * np.sqrt(1.0 + (0.5 * dt * float(np.linalg.norm(w))) ** 2)
     ekf.predict(gyr_deg_s, dt)
+    Jn = _norm_jacobian(ekf, ekf.x, norm)
     return Jn @ F, Jn
 
 
@@ -413,7 +419,16 @@ def _fuse_states(x1, P1, x2, P2, P12, q_ref):
     e2, P62, J2 = to_error_state(x2, P2, q_ref)
     P612 = None if P12 is None else J1 @ P12 @ J2.T
     e, P6 = t2t_fuse(e1, P61, e2, P62, P612)
-    return from_error_state(e, P6, q_ref)
+    # an approximated cross-covariance (4.10) need not be consistent with P1, P2: the fused P can
+    # come out indefinite. Then its negative eigenvalues are clipped (to 1e-12 of the largest
+    # rotation variance) and the step is flagged; the exact 4.9 and P12 = 0 never need it.
+    w, V = np.linalg.eigh(P6)
+    clipped = bool(w.min() < 0)
+    if clipped:
+        floor = 1e-12 * max(np.max(np.diag(P6)[3:]), 1e-300)
+        P6 = (V * np.maximum(w, floor)) @ V.T
+    x, P = from_error_state(e, P6, q_ref)
+    return x, P, clipped
 
 
 def _rho_6d(P1, P2, x1, x2, rho):
@@ -448,11 +463,12 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     ``t2t`` (4.7–4.8 with 4.10, ρ), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
     independent filters (AHRS with R_ahrs, SLAM with R_track), fused every step, no feedback;
     ``mtf``: the modified track-to-track fusion (common prediction from the fused estimate, the
-    AHRS correction with R_ahrs and the SLAM correction with R_track, fused with the exact
+    AHRS correction with R_ahrs and the SLAM correction with R_meas, fused with the exact
     common-prior cross-covariance, fed back).
 
     Returns ``x`` (N, 7), ``P`` (N, 7, 7), ``quat`` (N, 4), ``quat_cov_trace`` (N,),
-    ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool.
+    ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool, ``cov_clipped`` (N,) bool (steps whose
+    fused covariance came out indefinite and was clipped: only with the ρ approximation).
     """
     from .ahrs_ekf import AhrsEkf, rotation_error_jacobian
 
@@ -478,6 +494,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     x_out = np.empty((n, 7))
     P_out = np.empty((n, 7, 7))
     used = idx >= 0
+    clipped = np.zeros(n, dtype=bool)
 
     for k in range(n):
         j = idx[k]
@@ -516,7 +533,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
             # common-prior algebra is exact (S has rank 3 and x2 − x1 lies in its range); then
             # the EKF's normalisation of the fused state
             zu1, hu1, Hu1, Ru1, w1 = _ekf_pair_gain(f1, z1s[k], R1)
-            zu2, hu2, Hu2, Ru2, w2 = _ekf_pair_gain(f1, slam.z[j], slam.R_track[j])
+            zu2, hu2, Hu2, Ru2, w2 = _ekf_pair_gain(f1, slam.z[j], slam.R_meas[j])
             x, P, _ = mtf_correct(f1.x, f1.P, zu1, Hu1, Ru1, zu2, Hu2, Ru2, hu1, hu2, w1, w2)
             f1.x, f1.P = x, P  # feedback
             f1.normalize()
@@ -542,7 +559,8 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
             C = _rho_6d(f1.P, f2.P, f1.x, f2.x, rho)
         else:
             C = None
-        x_out[k], P_out[k] = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
+        x_out[k], P_out[k], clip = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
+        clipped[k] = clip
 
     quat = x_out[:, 3:] / np.linalg.norm(x_out[:, 3:], axis=1, keepdims=True)
     rot_cov = np.empty((n, 3, 3))
@@ -550,7 +568,8 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         G = rotation_error_jacobian(quat[k])
         rot_cov[k] = G @ P_out[k, 3:, 3:] @ G.T
     return {"x": x_out, "P": P_out, "quat": quat, "rot_cov": 0.5 * (rot_cov + np.swapaxes(rot_cov, 1, 2)),
-            "quat_cov_trace": np.trace(P_out[:, 3:, 3:], axis1=1, axis2=2), "slam_used": used}
+            "quat_cov_trace": np.trace(P_out[:, 3:, 3:], axis1=1, axis2=2), "slam_used": used,
+            "cov_clipped": clipped}
 
 
 def _cross_process_noise(params, x1, x2, dt):

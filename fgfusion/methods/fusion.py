@@ -228,7 +228,11 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
 # the methods
 
 def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> OrientationTrack:
+    if out["cov_clipped"].any():
+        log.warning("%s on %s: the fused covariance was indefinite at %d of %d steps (clipped)", name,
+                    sequence.name, int(out["cov_clipped"].sum()), len(out["cov_clipped"]))
     extras = {"quat_cov_trace": out["quat_cov_trace"], "slam_used": out["slam_used"],
+              "cov_clipped": out["cov_clipped"],
               "gyro_bias": np.radians(out["x"][:, :3])}
     tr = OrientationTrack(sequence.imu.t, out["quat"], out["rot_cov"], sequence.nav_frame,
                           extras=extras, name=name)
@@ -308,10 +312,13 @@ def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: f
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                  lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
-    """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate."""
+    """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
+    measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
+    models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
+    model's 1.31e-5, is only reachable with it); ``slam_noise="reported"`` for the other reading."""
     return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-mtf")
+                 slam_noise=slam_noise, default_noise="rest", name="fuse-mtf")
 
 
 for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
