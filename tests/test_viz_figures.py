@@ -124,9 +124,12 @@ def test_innovation_autocorrelation(run_figs):
 
 
 def test_plot_run_writes_png_and_pdf(tmp_path):
-    seq, tracks = make_run(n=60)
-    files = figures.plot_run(tmp_path / "figs", seq, {"ahrs-ekf": tracks["ahrs-ekf"]}, formats=("png", "pdf"))
-    assert {f.suffix for f in files} == {".png", ".pdf"}
+    seq, tracks = make_run(n=30)
+    bare = Sequence(seq.imu, "bare", "NED")  # no truth, no SLAM: only the Euler figure
+    tr = tracks["ahrs-ekf"]
+    files = figures.plot_run(tmp_path / "figs", bare, {"ahrs-ekf": OrientationTrack(tr.t, tr.quat_wxyz, frame="NED")},
+                             formats=("png", "pdf"))
+    assert sorted(f.name for f in files) == ["euler_all.pdf", "euler_all.png"]
     for f in files:
         head = f.read_bytes()[:8]
         assert head.startswith(b"\x89PNG") if f.suffix == ".png" else head.startswith(b"%PDF")

@@ -51,6 +51,7 @@ def make_run(n=600, rate=100.0, methods=("ahrs-ekf", "fuse-t2t:rho=0.3", "fg-bat
             inn = rng.normal(0, 0.01, (n, 3))
             inn[1::2] = np.nan  # updates on every other sample only
             ex["innovation"] = inn
+            ex["nis"] = np.where(np.isnan(inn[:, 0]), np.nan, rng.chisquare(3, n))
         tracks[m] = OrientationTrack(t, _rot_wxyz(r_true * noise), cov=cov, frame="NED", extras=ex, name=m)
     ts = t[::4]
     slam = OrientationTrack(ts, _rot_wxyz(r_true[::4]), cov=np.tile(np.eye(3) * 1e-4, (len(ts), 1, 1)),
@@ -127,6 +128,10 @@ def test_entity_paths_and_sample_counts(logged):
         assert f"/plots/gyro_bias/{ax}/{parts[1]}" not in data
     for i in range(3):
         assert len(data[f"/plots/innovation/{parts[0]}/{i}"]["Scalars:scalars"][0]) == n // 2
+    t_nis, nis = data[f"/plots/nis/{parts[0]}"]["Scalars:scalars"]
+    nis_ref = tracks[list(tracks)[0]].extras["nis"]
+    np.testing.assert_allclose(nis, nis_ref[~np.isnan(nis_ref)])
+    np.testing.assert_allclose(t_nis, seq.imu.t[::2], atol=1e-9)
     assert len(data["/world/slam_stream/body"]["Transform3D:quaternion"][0]) == len(seq.slam)
     assert len(data["/plots/cov_trace/slam_stream"]["Scalars:scalars"][0]) == len(seq.slam)
     # the bodies stand side by side: distinct static translations
@@ -215,6 +220,7 @@ def test_live_logger_round_trip(tmp_path):
             if i % 5 == 0:
                 lg.log(0.02 * i, "truth", q[i])
     data, _ = read_rrd(path)
+    assert len(RrdReader(str(path)).blueprints()) == 1
     t, qx = data["/world/ahrs-ekf/body"]["Transform3D:quaternion"]
     np.testing.assert_allclose(t, 0.02 * np.arange(50), atol=1e-9)
     np.testing.assert_allclose(qx, r.as_quat(canonical=False), atol=2e-7)

@@ -21,6 +21,7 @@ Entity tree written by :func:`log_run` (``<m>`` is a method name, escaped for re
                                   simulator's true bias is known);
 * ``plots/innovation/<m>/<i>``    component ``i`` of ``extras["innovation"]`` as stored (rad for
                                   the thesis's Euler-angle innovations); NaN rows (no update) skipped;
+* ``plots/nis/<m>``              ``extras["nis"]`` (normalised innovation squared) as stored;
 * ``plots/nees/<m>``              NEES against truth (``metrics.nees``) where the track has a cov,
                                   and ``plots/nees/expected`` = 3 (its mean for a consistent filter).
 """
@@ -134,7 +135,8 @@ def _aligned_slam(sequence: Sequence) -> np.ndarray | None:
 
 
 def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: bool = False,
-                    has_innovation: bool = False, has_nees: bool = False, has_cov: bool = True):
+                    has_innovation: bool = False, has_nees: bool = False, has_cov: bool = True,
+                    has_nis: bool = False):
     """The default layout: 3-D bodies and the error on the left, Euler angles per axis in the
     middle, tabs with covariance trace, bias, innovations and NEES on the right."""
     left = [rrb.Spatial3DView(origin="/world", name="orientations (side by side)")]
@@ -150,6 +152,8 @@ def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: boo
                                  name="gyro bias"))
     if has_innovation:
         tabs.append(rrb.TimeSeriesView(origin="/plots/innovation", name="innovations"))
+    if has_nis:
+        tabs.append(rrb.TimeSeriesView(origin="/plots/nis", name="NIS"))
     if has_nees:
         tabs.append(rrb.TimeSeriesView(origin="/plots/nees", name="NEES (3 expected)"))
     parts = [rrb.Vertical(*left, row_shares=[2, 1] if len(left) == 2 else None), rrb.Vertical(*middle)]
@@ -178,6 +182,7 @@ def log_run(path: str, sequence: Sequence, tracks: dict[str, OrientationTrack], 
     flags = dict(has_truth=truth is not None,
                  has_bias=any("gyro_bias" in tr.extras for tr in tracks.values()),
                  has_innovation=any("innovation" in tr.extras for tr in tracks.values()),
+                 has_nis=any("nis" in tr.extras for tr in tracks.values()),
                  has_nees=truth is not None and any(tr.cov is not None for tr in tracks.values()),
                  has_cov=any(_cov_trace(tr) is not None for tr in tracks.values())
                  or (sequence.slam is not None and sequence.slam.cov is not None))
@@ -230,6 +235,9 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
             v = np.asarray(tr.extras["innovation"], dtype=float).reshape(len(tr), -1)
             for i in range(v.shape[1]):
                 lg.series(f"plots/innovation/{part}/{i}", tr.t, v[:, i], color, f"{name}[{i}]")
+        if "nis" in tr.extras:
+            lg.series(f"plots/nis/{part}", tr.t, np.asarray(tr.extras["nis"], dtype=float).reshape(len(tr)),
+                      color, name)
         if truth is not None:
             q, cov, inside = metrics.resample(tr, truth.t)
             use = inside & truth.valid
@@ -270,13 +278,15 @@ class LiveLogger:
         self.rec = rr.RecordingStream(application_id)
         self._seen: dict[str, int] = {}
         target = path_or_spawn
+        # the methods are not known yet: a layout with the 3-D bodies, the angles and the cov trace
+        bp = build_blueprint([], has_truth=False, has_cov=True)
         if target is True or target == "spawn":
-            self.rec.spawn()
+            self.rec.spawn(default_blueprint=bp)
         elif isinstance(target, str) and target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-            self.rec.connect_grpc(target)
+            self.rec.connect_grpc(target, default_blueprint=bp)
         else:
             Path(target).parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(str(target))
+            self.rec.save(str(target), default_blueprint=bp)
         vc = _view_coordinates(nav_frame)
         if vc is not None:
             rr.log("world", vc, static=True, recording=self.rec)
