@@ -62,9 +62,9 @@ def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
     # the run did exercise every fault
     for fate in ("ok", "dup", "dropped", "unverifiable", "truncated", "stalled"):
         assert fates.get(fate, 0) > 0, (fate, fates)
-    assert r["ambiguous_payloads"] == 0
-    assert r["foreign"] == 0
-    assert r["written_twice"] == 0
+    assert r["ambiguous_payloads"] == 0, r
+    assert r["foreign"] == 0, r
+    assert r["written_twice"] == 0, (r, _twice(path, emu))
     assert r["missing_ok"] == 0 and r["must_be_on_disk"] > 4000
     assert r["on_disk_but_faulted"] == 0
     assert r["gap_mismatch"] == 0
@@ -73,6 +73,17 @@ def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
     assert summary.stalls >= 1 and summary.unplugs >= 1 and summary.sessions == 3
     assert summary.duplicates >= fates["dup"] - 2
     assert summary.samples == r["samples_on_disk"]
+
+
+def _twice(path, emu):
+    from collections import Counter
+
+    from fgfusion.device.faultcheck import _payload
+    rows = read_log(path)["rows"]
+    pls = [_payload(x, p.OutputMode()) for x in rows]
+    by = {f.payload: f for f in emu.sent}
+    return [(by[pl].slot, by[pl].fate, [tuple(rows[i, :4]) for i, q in enumerate(pls) if q == pl])
+            for pl, n in Counter(pls).items() if n > 1 and pl in by]
 
 
 def test_counter_wrap_is_unwrapped(faulty_run):

@@ -215,10 +215,19 @@ class InemoEmulator:
     def _unplug(self, drain_s: float) -> None:
         if self._master < 0:
             return
-        # wait for the host to read what is in flight, then count what it never read as lost
+        # wait for the host to read what is in flight, then count what it never read as lost.
+        # Bytes written to the master pass through the pty's flip buffer before FIONREAD sees
+        # them (a kernel worker moves them; slow on a loaded machine): require "nothing unread"
+        # to hold for 0.1 s
         deadline = time.monotonic() + drain_s
-        unread = self._unread()
-        while unread > 0 and time.monotonic() < deadline:
+        unread, quiet_since = self._unread(), None
+        while time.monotonic() < deadline:
+            if unread > 0:
+                quiet_since = None
+            elif quiet_since is None:
+                quiet_since = time.monotonic()
+            elif time.monotonic() - quiet_since >= 0.1:
+                break
             time.sleep(0.005)
             unread = self._unread()
         if unread > 0:
@@ -247,8 +256,10 @@ class InemoEmulator:
             return 0
 
     def _write(self, data: bytes, idx: int | None) -> bool:
-        """Write all of ``data`` or report failure (pty full for 0.2 s: the host is not reading)."""
-        view, deadline = memoryview(data), time.monotonic() + 0.2
+        """Write all of ``data``, waiting while the pty is full (USB flow control: the board's
+        clock falls behind and catches up in a burst); after 5 s the host is taken as not reading
+        and the rest is lost (a cut frame)."""
+        view, deadline = memoryview(data), time.monotonic() + 5.0
         while view:
             try:
                 n = os.write(self._master, view)
@@ -358,7 +369,7 @@ class InemoEmulator:
         off = self._in_span(f.disconnects, t)
         if off is not None and self._master >= 0:
             self.events.append((t, "unplugged"))
-            self._unplug(drain_s=0.5)
+            self._unplug(drain_s=1.0)
             self._reset_board()
         elif off is None and self._master < 0 and not self._stop.is_set():
             self._plug()

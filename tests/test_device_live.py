@@ -1,0 +1,120 @@
+"""Live estimation: the step-by-step EKF equals the batch method on the same samples; through the
+emulator and the recorder it tracks the simulated truth; windowed methods and error isolation."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from fgfusion import datasets, metrics
+from fgfusion.device import live
+from fgfusion.device.emulator import InemoEmulator
+from fgfusion.device.recorder import Recorder
+from fgfusion.methods.baseline import run_ahrs_ekf
+from fgfusion.sim.thesis import simulate_thesis
+from fgfusion.types import Sequence
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_thesis(1, duration_s=15.0, rate_hz=50.0, rest_s=5.0)
+
+
+def _stream(est, seq: Sequence, session=None):
+    out = []
+    imu = seq.imu
+    for k in range(len(imu)):
+        out.extend(est.push(live.LiveSample(float(imu.t[k]), imu.gyr[k], imu.acc[k], imu.mag[k],
+                                            1 if session is None else int(session[k]))))
+    out.extend(est.finish())
+    return out
+
+
+@pytest.mark.parametrize("noise", ["characterised", "thesis"])
+def test_live_ekf_equals_the_batch_method(sim, noise):
+    est = live.make_estimator(f"ahrs-ekf:rest_s=5,noise={noise},declination_deg=1.5")
+    got = _stream(est, sim)
+    batch = run_ahrs_ekf(sim, rest_s=5.0, noise=noise, acc_offset="none", declination_deg=1.5,
+                         backend="python")
+    assert len(got) == len(batch)
+    t = np.array([e.t for e in got])
+    np.testing.assert_array_equal(t, batch.t)
+    q = np.array([e.quat_wxyz for e in got])
+    sign = np.sign(np.sum(q * batch.quat_wxyz, axis=1))[:, None]
+    np.testing.assert_allclose(q * sign, batch.quat_wxyz, atol=1e-10)
+    cov = np.array([e.cov for e in got])
+    np.testing.assert_allclose(cov, batch.cov, rtol=1e-6, atol=1e-15)
+
+
+def test_live_through_emulator_and_recorder(tmp_path):
+    """Board -> pty -> recorder -> live EKF: the same as the batch method on the log it wrote,
+    and close to the simulated truth (a wrong axis remap or unit would be tens of degrees off)."""
+    seq = simulate_thesis(2, duration_s=40.0, rate_hz=50.0, rest_s=8.0)
+    path = str(tmp_path / "live.log")
+    est = live.make_estimator("ahrs-ekf:rest_s=8,noise=characterised")
+    runner = live.LiveRunner(est, [])
+    got = []
+    runner.sinks.append(lambda name, e: got.append(e))
+    # speed 10: the step-by-step numpy EKF takes ~1 ms a sample, the host must keep up
+    with InemoEmulator(seq.imu, seed=0, speed=10) as emu:
+        rec = Recorder(emu.port, path, on_sample=runner.on_sample, stall_timeout_s=1.0)
+
+        def watch():
+            deadline = time.monotonic() + 30
+            while emu.board_time_s < 32 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            rec.stop()
+
+        threading.Thread(target=watch, daemon=True).start()
+        summary = rec.run()
+    runner.finish()
+    assert runner.failed is None and summary.gaps == 0
+    assert len(got) == summary.samples > 1400
+    # the batch method on the log (FRD, as the live runner feeds it) gives the same track
+    logged = datasets.load(f"inemo:{path}:body=frd")[0]
+    batch = run_ahrs_ekf(logged, rest_s=8.0, acc_offset="none", declination_deg=0.0, backend="python")
+    q = np.array([e.quat_wxyz for e in got])
+    sign = np.sign(np.sum(q * batch.quat_wxyz, axis=1))[:, None]
+    np.testing.assert_allclose(q * sign, batch.quat_wxyz, atol=1e-9)
+    # against the truth: board time index/rate -> emulator slot -> simulated truth sample
+    s0 = emu.sent[0].slot
+    idx = np.rint(np.array([e.t for e in got]) * 50).astype(int)
+    truth = seq.truth.quat_wxyz[(s0 + idx - 1) % len(seq.imu)]
+    err = np.degrees(metrics.total_error(q, truth))
+    after_rest = np.array([e.t for e in got]) > 12
+    assert np.median(err[after_rest]) < 5.0, np.median(err[after_rest])
+
+
+def test_windowed_batch_method_emits_each_sample_once(sim):
+    seq = Sequence(sim.imu.slice(0, 500), name="w", nav_frame="NED")
+    est = live.make_estimator("window:ahrs-ekf:window_s=6,every_s=2,noise=thesis,rest_s=0.5")
+    got = _stream(est, seq)
+    t = np.array([e.t for e in got])
+    assert np.all(np.diff(t) > 0)
+    assert t[-1] == seq.imu.t[-1] and len(t) >= 0.95 * len(seq.imu)
+
+
+def test_unknown_estimator_and_failures_are_contained():
+    with pytest.raises(ValueError, match="unknown online estimator"):
+        live.make_estimator("nope")
+
+    class Broken:
+        name = "broken"
+
+        def push(self, s):
+            raise RuntimeError("boom")
+
+        def finish(self):
+            return []
+
+    r = live.LiveRunner(Broken())
+
+    class S:
+        t, gyr, acc, mag, session = 0.0, np.zeros(3), np.array([0, 0, 9.8]), None, 1
+
+    r.on_sample(S())
+    r.on_sample(S())  # disabled, no exception
+    assert r.failed == "RuntimeError: boom"
