@@ -87,6 +87,27 @@ def with_monoslam(sequence: Sequence, **kw) -> Sequence:
     return dataclasses.replace(sequence, slam=monoslam_track(sequence, **kw))
 
 
+def _alignment_cov(ref: OrientationTrack, body: OrientationTrack, al, use_ref_cov: bool) -> np.ndarray:
+    """Covariance the fitted ``q_nav_slam`` adds (body frame, right perturbation, per sample).
+
+    The SLAM's own covariance is relative to its first camera frame (zero there); the aligned
+    track also carries the alignment's error, a constant nav-frame rotation ``Exp(δa)`` on the
+    left, i.e. ``R_nbᵀ δa`` on the right. ``δa`` inherits the reference's error: with the AHRS as
+    reference, its mean covariance over the window (mapped to the nav frame); with the truth,
+    the fit's RMS residual (isotropic)."""
+    t0, t1 = al.window_s
+    if use_ref_cov and ref.cov is not None:
+        m = (ref.t >= t0) & (ref.t <= t1)
+        m = m if m.any() else np.ones(len(ref), bool)
+        R = rot.to_matrix(ref.quat_wxyz[m])
+        Sa = np.mean(R @ ref.cov[m] @ np.swapaxes(R, 1, 2), axis=0)
+    else:
+        Sa = np.eye(3) * float(al.info.get("world_rms_rad", 0.0)) ** 2 / 3.0
+    Rb = rot.to_matrix(body.quat_wxyz)
+    out = np.swapaxes(Rb, 1, 2) @ Sa @ Rb
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
 def run_monoslam(sequence: Sequence, *, align: str = "ahrs", window_s: float | None = None,
                  estimate_camera_to_imu: bool = False, max_frames: int | None = None,
                  **slam_params) -> OrientationTrack:
@@ -96,6 +117,8 @@ def run_monoslam(sequence: Sequence, *, align: str = "ahrs", window_s: float | N
     default ``window_s`` = the sequence's initial rest when known, else :func:`auto_window`) or
     ``"truth"`` (oracle, for scoring the SLAM alone). ``estimate_camera_to_imu``: fit the camera
     -> IMU rotation by hand-eye instead of using the camera's calibration.
+    ``cov``: the SLAM's reported covariance (body frame) plus the alignment's
+    (:func:`_alignment_cov`).
     """
     track = monoslam_track(sequence, max_frames=max_frames, **slam_params)
     if align == "truth":
@@ -114,6 +137,7 @@ def run_monoslam(sequence: Sequence, *, align: str = "ahrs", window_s: float | N
         window_s = float(rest) if rest else min(10.0, float(track.t[-1] - track.t[0]))
     al = fit_alignment(ref, track, window_s=window_s, q_imu_cam_wxyz=q_ic)
     body = apply_alignment(track, al, sequence.nav_frame)
+    body.cov = body.cov + _alignment_cov(ref, body, al, use_ref_cov=(align == "ahrs"))
     t = sequence.imu.t
     q, cov, inside = resample(body, t)
     idx = np.clip(np.searchsorted(body.t, t, side="right") - 1, 0, len(body) - 1)
