@@ -181,3 +181,27 @@ def test_parser_of_this_test():
             "```sh\n# a comment\nfgfusion bench \\\n  --methods vqf\n```\n```text\nfgfusion nope\n```\n")
     assert cli_commands(text) == [("fgfusion methods", 0), ("fgfusion view x.rrd  # exit 1", 1),
                                   ("fgfusion bench    --methods vqf", 0)]
+
+
+def test_methods_md_names_every_method_and_parameter():
+    import dataclasses
+    import inspect
+
+    from fgfusion import estimators
+
+    text = (DOCS / "methods.md").read_text()
+    groups = re.split(r"^## ", text, flags=re.M)[1:]  # h2 sections
+    for name, entry in estimators.METHODS.items():
+        where = [g for g in groups if re.search(rf"^### `{re.escape(name)}`\s*$", g, re.M)]
+        assert len(where) == 1, f"docs/methods.md: no (single) '### `{name}`' heading"
+        try:
+            func = entry.load()
+        except ImportError as exc:  # a method whose module is not in this checkout yet
+            pytest.fail(f"method {name}: {entry.target} does not load ({exc})")
+        params = [p for p in inspect.signature(func).parameters.values() if p.name != "sequence"]
+        names = [p.name for p in params if p.kind is not p.VAR_KEYWORD]
+        if any(p.kind is p.VAR_KEYWORD for p in params) and entry.target.startswith("fgfusion.graph."):
+            from fgfusion.graph.params import SmootherParams
+            names += [f.name for f in dataclasses.fields(SmootherParams)]
+        missing = [n for n in names if f"`{n}`" not in where[0]]
+        assert not missing, f"docs/methods.md, method {name}: parameters not documented: {missing}"
