@@ -16,6 +16,8 @@ _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
     Entry("ahrs-ekf", "fgfusion.methods.baseline:run_ahrs_ekf",
           "the thesis's 7-state quaternion AHRS EKF (3.36-3.42): gyro + inclinometer + compass"),
+    Entry("ahrs-ekf-robust", "fgfusion.methods.baseline:run_ahrs_ekf_robust",
+          "ahrs-ekf with settings for real motion (gyro-noise Q, R of degrees, NIS and acc/mag gates)"),
     Entry("slam", "fgfusion.methods.fusion:run_slam",
           "the SLAM orientation stream alone, aligned to the navigation frame"),
     Entry("fuse-augmented", "fgfusion.methods.fusion:run_fuse_augmented",

@@ -172,6 +172,12 @@ class AhrsEkfParams:
     ``invariant_pitch``: scale-invariant pitch in h. ``quat_noise``: ``"thesis"`` (Q's quaternion
     block, σ²g·I₄ per step) or ``"gyro"`` (``G Σ_w Gᵀ``, G = ½kΔt Ξ(q), with
     ``gyro_var_deg2_s2`` (3,) the gyro's white-noise variances in (°/s)², module doc).
+    ``nis_gate`` (not the thesis's): an update whose NIS per measured component (νᵀS⁻¹ν / m)
+    exceeds it (e.g. 5 ≈ χ²₃ at 99.8 %) is, with ``nis_mode="inflate"`` (default), applied with R
+    scaled by NIS/(gate·m) (a Huber-like down-weighting that lets a persistent offset pull the
+    estimate back slowly while an outlier barely moves it), or with ``nis_mode="reject"`` skipped;
+    ``nis_gate_reset_samples``: in reject mode, after that many consecutive rejections the next
+    update is applied anyway (None = never).
     """
 
     Q: np.ndarray
@@ -184,9 +190,14 @@ class AhrsEkfParams:
     quat_noise: str = "thesis"
     gyro_var_deg2_s2: np.ndarray = field(
         default_factory=lambda: np.array(sensors.THESIS_GYRO_SIGMA_DEG_S, dtype=float) ** 2)
+    nis_gate: float | None = None
+    nis_mode: str = "inflate"
+    nis_gate_reset_samples: int | None = None
 
     def __post_init__(self) -> None:
         self.gyro_var_deg2_s2 = np.array(self.gyro_var_deg2_s2, dtype=float).reshape(3)
+        if self.nis_mode not in ("inflate", "reject"):
+            raise ValueError(f"AhrsEkfParams.nis_mode: expected 'inflate' or 'reject', got {self.nis_mode!r}")
         if self.quat_noise not in ("thesis", "gyro"):
             raise ValueError(f"AhrsEkfParams.quat_noise: expected 'thesis' or 'gyro', got {self.quat_noise!r}")
         self.Q = np.array(self.Q, dtype=float)
@@ -266,6 +277,8 @@ class AhrsEkf:
         self.P = params.P0.copy()
         self.last_innovation = np.full(3, np.nan)
         self.last_nis = np.nan
+        self.last_accepted = False
+        self._rejects = 0
         self.normalize()
 
     # -- the filter ---------------------------------------------------------------------------
@@ -293,18 +306,21 @@ class AhrsEkf:
         H = measurement_jacobian(self.x, inv)
         nu = np.full(3, np.nan)
         if use.size == 0:
-            self.last_innovation, self.last_nis = nu, np.nan
+            self.last_innovation, self.last_nis, self.last_accepted = nu, np.nan, False
             return nu
         wrap = [k for k, i in enumerate(use) if i != 1]  # roll and yaw are atan2 angles
-        nu_used = self.update_general(z[use], h[use], H[use], R[np.ix_(use, use)], wrap)
+        nu_used = self.update_general(z[use], h[use], H[use], R[np.ix_(use, use)], wrap,
+                                      gate=self.params.nis_gate)
         nu[use] = nu_used
         self.last_innovation = nu
         return nu
 
-    def update_general(self, z, h, H, R, wrap_indices=()) -> np.ndarray:
+    def update_general(self, z, h, H, R, wrap_indices=(), gate: float | None = None) -> np.ndarray:
         """Generic EKF update with a stacked measurement: ``z``, ``h`` (m,), ``H`` (m×7), ``R``
         (m×m); innovations at ``wrap_indices`` are wrapped to (−π, π] (angles). Returns the
-        innovation; ``last_nis`` holds νᵀS⁻¹ν. (The fusion models use H = [H_AHRS; H_AHRS].)"""
+        innovation; ``last_nis`` holds νᵀS⁻¹ν, ``last_accepted`` whether it was applied (``gate``:
+        reject when νᵀS⁻¹ν/m exceeds it, with the parameters' reset rule). (The fusion models use
+        H = [H_AHRS; H_AHRS].)"""
         z = np.asarray(z, dtype=float)
         h = np.asarray(h, dtype=float)
         H = np.asarray(H, dtype=float)
@@ -314,12 +330,24 @@ class AhrsEkf:
             nu[i] = _wrap(nu[i])
         PHt = self.P @ H.T
         S = H @ PHt + R
+        self.last_nis = float(nu @ np.linalg.solve(S, nu))
+        if gate is not None and self.last_nis > gate * len(nu):
+            if self.params.nis_mode == "inflate":
+                R = R * (self.last_nis / (gate * len(nu)))
+                S = H @ PHt + R
+            else:
+                reset = self.params.nis_gate_reset_samples
+                if reset is None or self._rejects < reset:
+                    self._rejects += 1
+                    self.last_accepted = False
+                    return nu
+        self._rejects = 0
+        self.last_accepted = True
         Kg = np.linalg.solve(S, PHt.T).T
         self.x = self.x + Kg @ nu
         IKH = np.eye(7) - Kg @ H
         self.P = IKH @ self.P  # the thesis's (I − KH)P⁻ (appendix A)
         self.P = 0.5 * (self.P + self.P.T)
-        self.last_nis = float(nu @ np.linalg.solve(S, nu))
         self.normalize()
         return nu
 
@@ -395,7 +423,7 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
 
     Returns arrays: ``x`` (N, 7), ``quat`` (N, 4) unit, ``bias_deg_s`` (N, 3), ``bias_var`` (N, 3)
     (°/s)², ``quat_cov_trace`` (N,), ``rot_cov`` (N, 3, 3) rad², ``innovation`` (N, 3) rad,
-    ``nis`` (N,).
+    ``nis`` (N,), ``accepted`` (N,) bool (the update was applied).
     """
     gyr = np.ascontiguousarray(gyr_deg_s, dtype=float)
     z = np.ascontiguousarray(z_meas, dtype=float)
@@ -438,22 +466,24 @@ def _run_python(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
     rc = np.empty((n, 3, 3))
     innov = np.full((n, 3), np.nan)
     nis = np.full(n, np.nan)
+    accepted = np.zeros(n, bool)
     for k in range(n):
         if k > 0:
             ekf.predict(gyr[k - 1], dts[k - 1])
         innov[k] = ekf.update(z[k])
         nis[k] = ekf.last_nis
+        accepted[k] = ekf.last_accepted
         xs[k] = ekf.x
         bias_var[k] = np.diag(ekf.P)[:3]
         tr[k] = ekf.quat_cov_trace()
         rc[k] = ekf.rotation_cov()
     return {"x": xs, "bias_var": bias_var, "quat_cov_trace": tr, "rot_cov": rc,
-            "innovation": innov, "nis": nis}
+            "innovation": innov, "nis": nis, "accepted": accepted}
 
 
 # -- the same loop, scalar code for numba -----------------------------------------------------
 def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro, gvar,
-            xs, bias_var, tr, rc, innov, nis):  # pragma: no cover - compiled
+            gate, gate_inflate, gate_reset, xs, bias_var, tr, rc, innov, nis, accepted):  # pragma: no cover - compiled
     """Scalar transcription of AhrsEkf's predict/update/normalize (identical algorithm).
     norm_mode: 0 project, 1 renormalize, 2 none."""
     n = gyr.shape[0]
@@ -475,6 +505,7 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
     qn = np.zeros(4)
     r = np.zeros(4)
     Dr = np.zeros((4, 3))
+    rejects = 0
     _normalize_k(x, P, J, T, norm_mode)
     for i in range(n):
         if i > 0:
@@ -607,6 +638,33 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
                 for b in range(m):
                     e += nu[a] * Si[a, b] * nu[b]
             nis[i] = e
+            apply = True
+            if gate > 0.0 and e > gate * m:
+                if gate_inflate:
+                    # R scaled by NIS/(gate·m): recompute S, S⁻¹ and K
+                    f = e / (gate * m)
+                    for a in range(m):
+                        for b in range(m):
+                            acc = R[idx[a], idx[b]] * f
+                            for c2 in range(3, 7):
+                                acc += H[idx[a], c2] * PHt[c2, b]
+                            S[a, b] = acc
+                    _inv_small(S, Si, m)
+                    for a in range(7):
+                        for b in range(m):
+                            acc = 0.0
+                            for c2 in range(m):
+                                acc += PHt[a, c2] * Si[c2, b]
+                            Kg[a, b] = acc
+                elif gate_reset < 0 or rejects < gate_reset:
+                    rejects += 1
+                    apply = False
+        else:
+            nis[i] = np.nan
+            apply = False
+        accepted[i] = apply
+        if apply:
+            rejects = 0
             for a in range(7):
                 acc = 0.0
                 for b in range(m):
@@ -623,8 +681,6 @@ def _kernel(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qnoise_gyro
                 for b in range(7):
                     P[a, b] = 0.5 * (T[a, b] + T[b, a])
             _normalize_k(x, P, J, T, norm_mode)
-        else:
-            nis[i] = np.nan
         for a in range(7):
             xs[i, a] = x[a]
         for a in range(3):
@@ -751,10 +807,13 @@ def _compiled_kernel():
 def _run_numba(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
     n = gyr.shape[0]
     out = {"x": np.empty((n, 7)), "bias_var": np.empty((n, 3)), "quat_cov_trace": np.empty(n),
-           "rot_cov": np.empty((n, 3, 3)), "innovation": np.empty((n, 3)), "nis": np.empty(n)}
+           "rot_cov": np.empty((n, 3, 3)), "innovation": np.empty((n, 3)), "nis": np.empty(n),
+           "accepted": np.zeros(n, np.bool_)}
+    gate = -1.0 if params.nis_gate is None else float(params.nis_gate)
+    reset = -1 if params.nis_gate_reset_samples is None else int(params.nis_gate_reset_samples)
     mode = NORM_MODES.index(params.norm)
     _compiled_kernel()(gyr, dts, z, params.Q, params.R, params.x0, params.P0, bool(params.exact_step),
                        mode, bool(params.invariant_pitch), params.quat_noise == "gyro",
-                       params.gyro_var_deg2_s2, out["x"], out["bias_var"], out["quat_cov_trace"],
-                       out["rot_cov"], out["innovation"], out["nis"])
+                       params.gyro_var_deg2_s2, gate, params.nis_mode == "inflate", reset, out["x"], out["bias_var"], out["quat_cov_trace"],
+                       out["rot_cov"], out["innovation"], out["nis"], out["accepted"])
     return out

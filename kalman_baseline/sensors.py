@@ -133,6 +133,14 @@ def bias_walk_bound(gyr_deg_s, dt: float) -> np.ndarray:
     return allan_deviation(x, dt, m) * np.sqrt(3.0 / tau)
 
 
+def _circular_stats(a: np.ndarray) -> tuple[float, float]:
+    """Mean and σ of angles about their circular mean (roll or yaw near ±180° must not split)."""
+    c = np.arctan2(np.mean(np.sin(a)), np.mean(np.cos(a)))
+    d = -((-(a - c) + np.pi) % (2 * np.pi) - np.pi)
+    m = c + d.mean()
+    return float(-((-m + np.pi) % (2 * np.pi) - np.pi)), float(d.std())
+
+
 def characterise_rest(gyr_deg_s, acc, mag=None, dt: float | None = None, *, acc_offset: str = "level",
                       g: float = 1000.0, declination_rad: float = 0.0) -> dict:
     """Statistics of a rest recording, in the thesis's units, and the Q, R they give.
@@ -166,16 +174,13 @@ def characterise_rest(gyr_deg_s, acc, mag=None, dt: float | None = None, *, acc_
     else:
         raise ValueError(f"characterise_rest: acc_offset must be 'level' or 'none', got {acc_offset!r}")
     z = measure_angles(acc - offset, mag, declination_rad)
-    yaw = z[:, 2]
+    roll_mean, roll_sigma = _circular_stats(z[:, 0])
     if mag is not None:
-        # yaw statistics about the circular mean (a heading near ±180° must not split in two)
-        c = np.arctan2(np.mean(np.sin(yaw)), np.mean(np.cos(yaw)))
-        dy = -((-(yaw - c) + np.pi) % (2 * np.pi) - np.pi)
-        yaw_mean, yaw_sigma = c + dy.mean(), dy.std()
+        yaw_mean, yaw_sigma = _circular_stats(z[:, 2])
     else:
         yaw_mean = yaw_sigma = np.nan
-    ang_mean = np.array([z[:, 0].mean(), z[:, 1].mean(), yaw_mean]) / DEG
-    ang_sigma = np.array([z[:, 0].std(), z[:, 1].std(), yaw_sigma]) / DEG
+    ang_mean = np.array([roll_mean, z[:, 1].mean(), yaw_mean]) / DEG
+    ang_sigma = np.array([roll_sigma, z[:, 1].std(), yaw_sigma]) / DEG
     gyro_sigma = gyr.std(axis=0)
     out = {
         "gyro_bias_deg_s": gyr.mean(axis=0).tolist(),

@@ -137,3 +137,14 @@ def test_characterise_rejects_bad_input():
         sensors.characterise_rest(np.zeros((5, 3)), np.zeros((5, 3)))
     with pytest.raises(ValueError, match="acc_offset"):
         sensors.characterise_rest(np.zeros((20, 3)), np.ones((20, 3)), acc_offset="tilted")
+
+
+def test_characterise_rest_angles_near_180_deg():
+    # a z-up board (roll ≈ 180° in NED) and a heading near ±180°: the statistics must not split
+    gyr, acc, mag, truth = _rest(4000, seed=4)
+    r = Rotation.from_euler("ZYX", [np.pi, 0.0, np.pi])
+    acc = r.inv().apply(np.array([0.0, 0.0, -1000.0])) + (acc - acc.mean(0))
+    mag = r.inv().apply(truth["m_n"]) + np.random.default_rng(5).normal(size=mag.shape) * 0.35
+    ch = sensors.characterise_rest(gyr, acc, mag, acc_offset="none")
+    assert ch["angle_sigma_deg"][0] < 0.5 and ch["angle_sigma_deg"][2] < 2.0
+    assert abs(wrap(np.radians(ch["angle_mean_deg"][0]) - np.pi)) < np.radians(0.05)

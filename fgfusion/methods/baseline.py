@@ -17,13 +17,22 @@ What the adapter does around the faithful filter:
 * declination: ``declination_deg``, else ``meta["mag_declination_deg"]``, else the scenario's
   ``field_declination_deg`` (the site's published declination), else 0 — the thesis used none;
 * no magnetometer (EuRoC): no yaw measurement; the heading is the gyro's integral from 0 (logged);
+* measurement gating (options; off by default except the gimbal gate): the thesis warns that the
+  inclinometer holds only when gravity is the only acceleration and advises giving it less weight
+  in motion (3.4.2); ``acc_gate_m_s2`` drops the roll/pitch/yaw measurement of a sample whose
+  ``| |f| − g |`` exceeds it (the compass's tilt compensation uses the same corrupted angles);
+  ``mag_gate`` drops yaw when ``|m|`` departs from its rest value by more than this fraction, and
+  ``dip_gate_deg`` when the angle between f and m departs from its rest value by more;
+  ``gimbal_gate_deg`` (default 85°) drops roll and yaw when the measured |pitch| exceeds it (the
+  Euler measurement's Jacobian grows as 1/cos²φ; 3.18–3.19's singularity);
 * initialisation from the first samples' measured angles (up to 10, at rest) and a zero bias (as
   the thesis's fig. 3.14), or the rest's mean (``init_bias="rest"``).
 
 Output: ``cov`` = 3×3 right-perturbation rotation covariance (rad²), ``extras["quat_cov_trace"]``
 the exact 4×4 trace (the thesis's metric), ``extras["gyro_bias"]`` and ``["gyro_bias_sigma"]``
 (rad/s), ``["innovation"]`` (N, 3) rad (NaN where a component was not measured), ``["nis"]``,
-``["measured_euler"]`` (N, 3) the inclinometer/compass angles (NED, rad).
+``["measured_euler"]`` (N, 3) the inclinometer/compass angles (NED, rad), ``["measurement_used"]``
+(N, 3) the components left after the gates, ``["update_accepted"]`` (N,) bool.
 """
 
 from __future__ import annotations
@@ -70,6 +79,10 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
                  bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
                  invariant_pitch: bool = False, quat_noise: str = "thesis", acc_offset: str = "auto",
                  declination_deg: float | None = None, init_bias: str = "zero",
+                 acc_gate_m_s2: float | None = None, mag_gate: float | None = None,
+                 dip_gate_deg: float | None = None, gimbal_gate_deg: float | None = 85.0,
+                 nis_gate: float | None = None, nis_mode: str = "inflate", r_sigma_deg=None,
+                 nis_gate_reset_s: float | None = None,
                  bias_sigma0_deg_s: float = 10.0, backend: str = "auto") -> OrientationTrack:
     """The thesis's 7-state AHRS EKF (3.36–3.42); see the module doc.
 
@@ -81,7 +94,11 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     (:mod:`kalman_baseline.ahrs_ekf`). ``quat_noise``: ``"thesis"`` (σ²g·I₄ per step, 3.39) or
     ``"gyro"`` (the gyro's characterised white noise carried through the process, not the
     thesis's). ``acc_offset``: ``"auto"``, ``"level"``, ``"none"``.
-    ``init_bias``: ``"zero"`` or ``"rest"``. ``bias_sigma0_deg_s``: initial bias σ (°/s).
+    ``init_bias``: ``"zero"`` or ``"rest"``. Gates (``acc_gate_m_s2``, ``mag_gate``,
+    ``dip_gate_deg``, ``gimbal_gate_deg``): see the module doc; ``None`` switches one off.
+    ``r_sigma_deg``: override R with these σ's (°; one number or roll,pitch,yaw), e.g. for real
+    motion, where the rest's R ignores the accelerations. ``nis_gate``, ``nis_mode`` (``"inflate"`` | ``"reject"``), ``nis_gate_reset_s``: innovation
+    gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s).
     ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``."""
     imu = sequence.imu
     nav = sequence.nav_frame
@@ -125,6 +142,12 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
 
     # -- measurements: inclinometer + compass (3.31–3.35) --------------------------------------
     z = kb_sensors.measure_angles(imu.acc - acc_off, imu.mag, np.radians(dec_deg))
+    n_ref = n_init if cal is None else max(n_init, int(cal.get("samples", n_init)))
+    gated = _gate(z, imu.acc - acc_off, imu.mag, n_ref, acc_gate_m_s2, mag_gate, dip_gate_deg, gimbal_gate_deg)
+    if gated.any():
+        log.info("ahrs-ekf: %s: gates dropped %d roll/pitch and %d yaw measurements of %d",
+                 sequence.name, int(gated[:, 0].sum()), int(gated[:, 2].sum()), len(z))
+    z_used = np.where(gated, np.nan, z)
     if imu.mag is None:
         log.info("ahrs-ekf: %s has no magnetometer: no yaw measurement, heading from the gyro "
                  "(starting at 0)", sequence.name)
@@ -133,8 +156,10 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     dts = np.diff(imu.t)
     dt_med = float(np.median(dts))
     P0 = np.diag([bias_sigma0_deg_s**2] * 3 + [1e-3] * 4)
+    reset = None if nis_gate_reset_s is None else max(1, int(round(float(nis_gate_reset_s) / dt_med)))
     opts = dict(exact_step=bool(exact_step), norm=norm, invariant_pitch=bool(invariant_pitch), P0=P0,
-                quat_noise=quat_noise)
+                quat_noise=quat_noise, nis_gate=None if nis_gate is None else float(nis_gate), nis_mode=nis_mode,
+                nis_gate_reset_samples=reset)
     if noise == "characterised" and cal is not None:
         c = dict(cal)
         c["Q_diag"], c["R_diag"] = _floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
@@ -147,6 +172,9 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         k_walk = 0.02 if bias_walk_deg_s_sqrt_s is None else bias_walk_deg_s_sqrt_s
         params = kb_ekf.AhrsEkfParams.thesis(bias_walk=bias_walk, bias_walk_deg_s_sqrt_s=k_walk,
                                              dt=dt_med, **opts)
+    if r_sigma_deg is not None:
+        sig = np.broadcast_to(np.asarray(_as_floats(r_sigma_deg), dtype=float), (3,))
+        params.R = np.diag(np.radians(sig) ** 2)
     bias0 = np.zeros(3)
     if init_bias == "rest":
         if cal is None:
@@ -154,7 +182,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         bias0 = np.asarray(cal["gyro_bias_deg_s"], dtype=float)
     params.x0 = kb_ekf.initial_state(_initial_angles(z, n_init), bias0)
 
-    out = kb_ekf.run(np.degrees(imu.gyr), dts, z, params, backend=backend)
+    out = kb_ekf.run(np.degrees(imu.gyr), dts, z_used, params, backend=backend)
 
     q = out["quat"]
     if nav == "ENU":
@@ -167,8 +195,40 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         "innovation": out["innovation"],
         "nis": out["nis"],
         "measured_euler": z,
+        "measurement_used": np.isfinite(z_used),
+        "update_accepted": out["accepted"],
     }
     return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf")
+
+
+def _as_floats(v):
+    if isinstance(v, str):  # from a CLI option "1+1+3" (',' separates options)
+        return [float(x) for x in v.replace("+", " ").replace("/", " ").split()]
+    return v
+
+
+def _gate(z, acc, mag, n_ref, acc_gate, mag_gate, dip_gate_deg, gimbal_gate_deg) -> np.ndarray:
+    """(N, 3) bool: measurement components to drop (module doc)."""
+    drop = np.zeros(z.shape, bool)
+    if acc_gate is not None:
+        bad = np.abs(np.linalg.norm(acc, axis=1) - cal_mod.G) > float(acc_gate)
+        drop |= bad[:, None]
+    if gimbal_gate_deg is not None:
+        bad = np.abs(z[:, 1]) > np.radians(float(gimbal_gate_deg))
+        drop[:, 0] |= bad
+        drop[:, 2] |= bad
+    if mag is not None and (mag_gate is not None or dip_gate_deg is not None):
+        n_ref = max(1, min(n_ref, len(z)))
+        mn = np.linalg.norm(mag, axis=1)
+        if mag_gate is not None:
+            ref = np.median(mn[:n_ref])
+            drop[:, 2] |= np.abs(mn / ref - 1.0) > float(mag_gate)
+        if dip_gate_deg is not None:
+            an = np.linalg.norm(acc, axis=1)
+            cosd = np.sum(acc * mag, axis=1) / np.maximum(an * mn, 1e-300)
+            dip = np.arccos(np.clip(cosd, -1, 1))
+            drop[:, 2] |= np.abs(dip - np.median(dip[:n_ref])) > np.radians(float(dip_gate_deg))
+    return drop
 
 
 def _floored(q_diag, r_diag, gyro_sigma) -> tuple[list, list]:
@@ -182,3 +242,29 @@ def _floored(q_diag, r_diag, gyro_sigma) -> tuple[list, list]:
     floor = np.radians(1e-3) ** 2
     r = np.where(np.isfinite(r), np.maximum(r, floor), r)
     return q.tolist(), r.tolist()
+
+
+# The thesis's filter made to survive real motion (BROAD): none of these are the thesis's. The
+# rest's R ignores the accelerations and magnetic disturbances of real motion, and the thesis's Q
+# makes the filter follow its (then wrong) measurement; so: the gyro's own noise on the
+# quaternion, a characterised bias walk, the rest's bias as the start, R of a few degrees, the
+# Huber-like NIS down-weighting, and acceleration / field-norm gates. Chosen on BROAD's 22
+# trials (mean total RMSE over the movement phases 4.3° vs 47.6° for the thesis's settings); see
+# docs in the report. Every value can be overridden.
+ROBUST = dict(bias_walk="characterised", quat_noise="gyro", init_bias="rest", r_sigma_deg=(5.0, 5.0, 10.0),
+              nis_gate=5.0, nis_mode="inflate", acc_gate_m_s2=1.0, mag_gate=0.05)
+
+
+def run_ahrs_ekf_robust(sequence: Sequence, **params) -> OrientationTrack:
+    """``ahrs-ekf`` with the :data:`ROBUST` settings (overridable by keyword)."""
+    import inspect
+    accepted = set(inspect.signature(run_ahrs_ekf).parameters) - {"sequence"}
+    unknown = sorted(set(params) - accepted)
+    if unknown:
+        raise ValueError(f"method ahrs-ekf-robust: unknown parameter(s) {', '.join(unknown)}; "
+                         f"accepted: {', '.join(sorted(accepted))}")
+    opts = dict(ROBUST)
+    opts.update(params)
+    track = run_ahrs_ekf(sequence, **opts)
+    track.name = "ahrs-ekf-robust"
+    return track
