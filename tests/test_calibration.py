@@ -149,3 +149,49 @@ def test_adapter_errors(seq):
     odd = Sequence(imu=seq.imu, name="odd", nav_frame="NWU")
     with pytest.raises(ValueError, match="navigation frame 'NWU'"):
         estimators.run("ahrs-ekf", odd)
+
+
+def test_adapter_gates(seq):
+    tr = estimators.run("ahrs-ekf", seq, acc_gate_m_s2=0.05, mag_gate=0.002)
+    used = tr.extras["measurement_used"]
+    acc_dev = np.abs(np.linalg.norm(seq.imu.acc, axis=1) - calibration.G)
+    # the accelerometer gate drops every component where | |f| − g | exceeds it
+    assert not used[acc_dev > 0.05].any()
+    assert used[acc_dev <= 0.05, :2].all()
+    # the field-norm gate drops yaw only
+    mn = np.linalg.norm(seq.imu.mag, axis=1)
+    n_rest = int(np.searchsorted(seq.imu.t, 20.0, side="right"))  # the reference: the rest's median
+    far = np.abs(mn / np.median(mn[:n_rest]) - 1) > 0.002
+    assert not used[far, 2].any()
+    # the gimbal gate (default 85°) never triggers on the thesis's motions (|pitch| < 40°)
+    tr2 = estimators.run("ahrs-ekf", seq)
+    assert tr2.extras["measurement_used"].all()
+
+
+def test_robust_method(seq):
+    tr = estimators.run("ahrs-ekf-robust", seq, acc_offset="level")
+    assert tr.name == "ahrs-ekf-robust"
+    assert metrics.score(tr, seq.truth).total_rmse_deg < 1.0
+    with pytest.raises(ValueError, match="unknown parameter"):
+        estimators.run("ahrs-ekf-robust", seq, colour="red")
+
+
+_BROAD = "/work/shared/data/broad"
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir(_BROAD), reason="BROAD data not present")
+def test_broad_trial_z_up_body_in_enu():
+    # a real trial: ENU, a body whose z points up at rest (roll ≈ 180° in NED); at rest the
+    # estimate must agree with the optical truth
+    import glob
+
+    from fgfusion import datasets
+    path = sorted(glob.glob(_BROAD + "/02_*"))[0]
+    s = datasets.load("broad:" + path)[0]
+    tr = estimators.run("ahrs-ekf", s)
+    assert tr.frame == "ENU"
+    rest = (s.imu.t < s.imu.t[0] + s.meta["rest_s"] - 1.0) & s.truth.valid
+    inc = np.degrees(metrics.inclination_error(tr.quat_wxyz[rest], s.truth.quat_wxyz[rest]))
+    assert np.median(inc) < 1.0
+    sc = metrics.score(tr, s.truth, s.meta.get("score_mask"))
+    assert sc.total_rmse_deg < 10.0

@@ -211,7 +211,9 @@ def test_params_validation():
 
 @pytest.mark.skipif(not E.numba_available(), reason="numba not installed")
 @pytest.mark.parametrize("opts", [{}, {"exact_step": True, "quat_noise": "gyro"},
-                                  {"norm": "none", "invariant_pitch": True}])
+                                  {"norm": "none", "invariant_pitch": True},
+                                  {"nis_gate": 2.0, "quat_noise": "gyro"},
+                                  {"nis_gate": 2.0, "nis_mode": "reject", "nis_gate_reset_samples": 5}])
 def test_numba_backend_equals_numpy_steps(opts):
     rng = np.random.default_rng(2)
     n = 300
@@ -222,7 +224,7 @@ def test_numba_backend_equals_numpy_steps(opts):
     a = E.run(gyr, rng.uniform(0.015, 0.025, n - 1), z, p, backend="numba")
     b = E.run(gyr, rng.uniform(0.015, 0.025, n - 1) * 0 + 0.02, z, p, backend="python")
     c = E.run(gyr, 0.02, z, p, backend="numba")
-    for key in ("x", "bias_var", "quat_cov_trace", "rot_cov", "nis"):
+    for key in ("x", "bias_var", "quat_cov_trace", "rot_cov", "nis", "accepted"):
         np.testing.assert_allclose(c[key], b[key], rtol=1e-9, atol=1e-13, err_msg=key)
     np.testing.assert_allclose(np.nan_to_num(c["innovation"]), np.nan_to_num(b["innovation"]), atol=1e-12)
     assert np.all(np.isfinite(a["x"]))
@@ -271,3 +273,27 @@ def test_bias_at_rest_consistent_noise_model():
     assert np.all(np.abs(err) < 3 * sig), (err, sig)
     assert np.all(sig < 0.1)
     assert 0.1 < np.mean((err / sig) ** 2) < 3.0
+
+
+def test_nis_gate_downweights_an_outlier_and_rejects_in_reject_mode():
+    base = E.AhrsEkfParams.thesis(quat_noise="gyro", bias_walk="characterised")
+    outlier = np.radians([30.0, 0.0, 0.0])
+    moved = {}
+    for mode, gate in (("none", None), ("inflate", 5.0), ("reject", 5.0)):
+        p = base.replace(nis_gate=gate, nis_mode="inflate" if mode == "none" else mode)
+        ekf = E.AhrsEkf(p)
+        for _ in range(200):  # settle at identity
+            ekf.step([0.0, 0.0, 0.0], 0.02, [0.0, 0.0, 0.0])
+        ekf.predict([0.0, 0.0, 0.0], 0.02)
+        ekf.update(outlier)
+        moved[mode] = abs(ekf.euler()[0])
+        if mode == "reject":
+            assert not ekf.last_accepted
+        else:
+            assert ekf.last_accepted
+        assert ekf.last_nis > 5.0 * 3
+    assert moved["reject"] == 0.0
+    # inflating R by NIS/(gate·m) moves the estimate far less than the plain update
+    assert moved["inflate"] < 0.05 * moved["none"]
+    with pytest.raises(ValueError, match="nis_mode"):
+        base.replace(nis_mode="maybe")
