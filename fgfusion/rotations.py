@@ -180,3 +180,21 @@ def exp_matrix(rotvec: np.ndarray) -> np.ndarray:
         a = np.where(th > 1e-8, np.sin(th) / np.where(th > 0, th, 1.0), 1.0 - th**2 / 6.0)
         b = np.where(th > 1e-8, (1.0 - np.cos(th)) / np.where(th > 0, th, 1.0) ** 2, 0.5 - th**2 / 24.0)
     return np.eye(3) + a * k + b * (k @ k)
+
+
+def log_matrix(m: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) of rotation matrices (..., 3, 3); plain numpy (scipy's
+    from_matrix re-orthogonalises and costs ~1 ms per call), scipy near π where the skew part vanishes."""
+    m = np.asarray(m, dtype=float)
+    tr = np.trace(m, axis1=-2, axis2=-1)
+    c = np.clip(0.5 * (tr - 1.0), -1.0, 1.0)
+    th = np.arccos(c)
+    w = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    s = np.sin(th)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(th > 1e-6, th / np.where(s > 0, s, 1.0), 1.0 + th**2 / 6.0)
+    out = k[..., None] * w
+    near_pi = th > np.pi - 1e-3
+    if np.any(near_pi):
+        out[near_pi] = Rotation.from_matrix(m[near_pi]).as_rotvec()
+    return out

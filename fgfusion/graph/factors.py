@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .. import rotations as rot
 
@@ -60,7 +59,7 @@ def rot3(m: np.ndarray) -> gtsam.Rot3:
 
 
 def _log(m: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(m).as_rotvec()
+    return rot.log_matrix(m)
 
 
 def heading_of(R: np.ndarray, m_b: np.ndarray) -> np.ndarray:

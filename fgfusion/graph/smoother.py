@@ -253,11 +253,16 @@ class Problem:
         acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
         acc_u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
         psi_ref = self.psi_ref
+        # corrections at ~10 Hz whatever the keyframe rate (the gain is per correction)
+        every = max(1, int(round(0.1 / max(float(np.median(np.diff(self.tk))) if K > 1 else 0.1, 1e-9))))
         for k in range(1, K):
             R = R @ dR[k - 1]
+            if k % every:
+                out[k] = R
+                continue
             if acc_ok[k]:
                 a = R @ acc_u[k]
-                ax = np.cross(a, up)
+                ax = np.array([a[1] * up[2] - a[2] * up[1], a[2] * up[0] - a[0] * up[2], a[0] * up[1] - a[1] * up[0]])
                 s = math.sqrt(ax @ ax)
                 if s > 1e-12:
                     R = rot.exp_matrix(ax * (g * math.atan2(s, a @ up) / s)) @ R
@@ -268,6 +273,12 @@ class Problem:
                 R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R
             out[k] = R
         return out
+
+    def slam_rotated(self, s0: int, s1: int) -> bool:
+        """Has the camera turned enough between SLAM samples s0..s1 for a hand-eye solution?"""
+        Z = self.slam_Z[s0:s1 + 1]
+        ang = np.arccos(np.clip(0.5 * (np.einsum("ji,kji->k", Z[0], Z) - 1.0), -1.0, 1.0))
+        return bool(ang.max() > 2 * self.p.handeye_min_rotation_rad)
 
     def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
@@ -585,7 +596,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     A = None
     Cs: dict = {}
     c_first = c_last = 0
-    kf_per_s = max(1, int(round(1.0 / max(float(np.median(np.diff(prob.tk))) if K > 1 else 1.0, 1e-9))))
+    last_attempt = -np.inf
     slam_next = 0
     slam_pending: list[int] = []
     lin_kinds: list[tuple[str, int]] = []
@@ -643,7 +654,15 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             while slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k:
                 slam_pending.append(slam_next)
                 slam_next += 1
-            if not aligned and slam_pending and k % kf_per_s == 0:
+        batch.append(k)
+        if len(batch) < int(p.update_every) and k < K - 1:
+            continue
+        # ---- SLAM factors of the samples now complete (built once per update: the numpy work
+        # has a fixed cost per call)
+        if use_slam:
+            if (not aligned and slam_pending and prob.tk[k] - last_attempt >= 1.0
+                    and prob.slam_rotated(slam_pending[0], slam_pending[-1])):
+                last_attempt = prob.tk[k]
                 hist = np.array([x_lin(i) for i in range(k + 1)])
                 A, C0, ok = prob.handeye(hist, upto_t=prob.tk[k])
                 if fixed_lag:  # samples of keyframes already marginalised cannot be attached
@@ -673,9 +692,6 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             if aligned:
                 for key in {KEY_A, ckey(c_first), ckey(c_last)}:  # alive for the whole run (DESIGN.md)
                     stamps[key] = float(prob.tk[k])
-        batch.append(k)
-        if len(batch) < int(p.update_every) and k < K - 1:
-            continue
         # ---- solver update
         t0 = time.perf_counter()
         if fixed_lag:
