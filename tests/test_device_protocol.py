@@ -93,6 +93,17 @@ def test_truncated_frame_followed_by_a_whole_one_is_not_merged():
     assert got == [f[0][3:], f[1][3:], f[3][3:], f[4][3:]]
 
 
+def test_ack_lookalike_inside_a_sample_is_not_mistaken_for_a_cut():
+    # acc x = 0x1280, acc y = 0x0152 puts "80 01 52" (an ACK of Start) inside the payload; this
+    # occurs about once in 10^4 real frames and must not cost the sample
+    mode = p.OutputMode()
+    par = p.FrameParser(mode=mode)
+    f = [p.encode_data(mode, p.RawSample(i, (0x1280, 0x0152, -1000), (1, 2, 3), (4, 5, 6))) for i in (1, 2, 3)]
+    assert bytes.fromhex("800152") in f[1]
+    got = [fr.payload for fr in par.feed(b"".join(f) + p.ack(p.MSG_STOP)) if fr.kind == "data"]
+    assert got == [x[3:] for x in f]
+
+
 def test_frame_followed_by_garbage_is_dropped_as_unverifiable():
     # without a checksum, "whole frame + 4 garbage bytes" is "frame cut 4 bytes early + 4 bytes of
     # another": the parser must not yield it; the frames around it survive

@@ -65,10 +65,10 @@ def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
     assert r["ambiguous_payloads"] == 0, r
     assert r["foreign"] == 0, r
     assert r["written_twice"] == 0, (r, _twice(path, emu))
-    assert r["missing_ok"] == 0 and r["must_be_on_disk"] > 4000
-    assert r["on_disk_but_faulted"] == 0
-    assert r["gap_mismatch"] == 0
-    assert r["drops_not_reported"] == 0 and r["drops_in_sessions"] >= fates["dropped"] - 5
+    assert r["missing_ok"] == 0 and r["must_be_on_disk"] > 4000, (r, _missing(path, emu))
+    assert r["on_disk_but_faulted"] == 0, r
+    assert r["gap_mismatch"] == 0, r
+    assert r["drops_not_reported"] == 0 and r["drops_in_sessions"] >= fates["dropped"] - 5, r
     # the recorder saw and survived: a long stall (reopen) and the unplug; three sessions
     assert summary.stalls >= 1 and summary.unplugs >= 1 and summary.sessions == 3
     assert summary.duplicates >= fates["dup"] - 2
@@ -84,6 +84,15 @@ def _twice(path, emu):
     by = {f.payload: f for f in emu.sent}
     return [(by[pl].slot, by[pl].fate, [tuple(rows[i, :4]) for i, q in enumerate(pls) if q == pl])
             for pl, n in Counter(pls).items() if n > 1 and pl in by]
+
+
+def _missing(path, emu):
+    from fgfusion.device.faultcheck import _payload
+    on_disk = {_payload(x, p.OutputMode()) for x in read_log(path)["rows"]}
+    lines = [ln[:90] for ln in open(path).read().splitlines() if ln.startswith(("E", "S"))]
+    miss = [(f.slot, f.session, f.counter, f.fate) for f in emu.sent
+            if f.fate in ("ok", "dup") and f.payload not in on_disk]
+    return miss, emu.events, lines
 
 
 def test_counter_wrap_is_unwrapped(faulty_run):

@@ -48,6 +48,11 @@ def check(log_path: str, sent: list, mode: p.OutputMode | None = None) -> dict:
     must = [f for f in sent if f.fate in ("ok", "dup")]
     out["must_be_on_disk"] = len(must)
     out["missing_ok"] = sum(1 for f in must if f.payload not in counts)
+    pos = {id(f): i for i, f in enumerate(sent)}
+    out["missing_ok_detail"] = [
+        {"slot": f.slot, "session": f.session, "counter": f.counter, "fate": f.fate,
+         "neighbours": [(g.slot, g.counter, g.fate) for g in sent[max(0, pos[id(f)] - 2):pos[id(f)] + 3]]}
+        for f in must if f.payload not in counts][:20]
     out["on_disk_but_faulted"] = sum(
         1 for f in sent if f.fate in ("dropped", "stalled", "truncated", "lost") and f.payload in counts)
     out["unverifiable_kept"] = sum(1 for f in sent if f.fate == "unverifiable" and f.payload in counts)

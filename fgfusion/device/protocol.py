@@ -455,25 +455,35 @@ class FrameParser:
 
     def _suspect_inside(self, length: int, final: bool = False) -> bool | None:
         """Does another frame's header start inside the data-frame candidate at 0? That is what a
-        frame truncated (bytes lost) and continued by another looks like. Data headers are looked
-        for from byte 1, ACK/NACK headers only from byte 5 on (a counter such as 0x8001 followed by
-        a small value would look like an ACK). None: cannot tell yet (more bytes needed).
-        ``final``: nothing will follow (flush); a lone trailing CTRL byte is then not suspect."""
+        frame truncated (bytes lost) and continued by another looks like. Any data header counts
+        (from byte 1); a plain ACK/NACK header (``80 01 id``, ``C0 02 id err``) counts from byte 5
+        on and only if a plausible header follows it: its three bytes occur inside real samples
+        about once in 10⁴ frames (a value ending in 0x80 and one of 256..511). None: cannot tell
+        yet. ``final``: nothing will follow (flush); a lone trailing CTRL byte is then not suspect."""
         buf = self._buf
         for j in range(1, length):
             c = buf[j]
-            if c in (CTRL_DATA, CTRL_DATA_QOS1) or (
-                    j >= 5 and c in (CTRL_ACK, CTRL_NACK) and (j + 1 >= len(buf) or buf[j + 1] <= 2)):
-                # (ACKs carrying a reply — version text, parameters — only answer a request;
-                # only the plain ACK/NACK shapes are looked for inside a data frame)
-                h = self._header(j)
-                if h > 0:
-                    return True
-                if h < 0:
-                    if not final:
-                        return None
-                    if len(buf) - j >= 2:
-                        return True  # CTRL and a matching LEN, cut by the end of the stream
+            is_data = c in (CTRL_DATA, CTRL_DATA_QOS1)
+            if not (is_data or (j >= 5 and c in (CTRL_ACK, CTRL_NACK)
+                                and (j + 1 >= len(buf) or buf[j + 1] <= 2))):
+                # (ACKs carrying a reply — version text, parameters — only answer a request)
+                continue
+            h = self._header(j)
+            if h < 0:
+                if not final:
+                    return None
+                if len(buf) - j >= 2:
+                    return True  # CTRL and a matching LEN, cut by the end of the stream
+                continue
+            if h == 0:
+                continue
+            if is_data:
+                return True
+            after = self._header(j + h)
+            if after > 0:
+                return True
+            if after < 0:
+                return True if final else None
         return False
 
     def feed(self, data: bytes | bytearray | Iterable[int]) -> list[Frame]:
