@@ -238,16 +238,18 @@ class InemoEmulator:
                     if idx is not None and self.sent[idx].fate in ("ok", "dup", "unverifiable"):
                         self.sent[idx].fate = "lost"
                     unread -= nbytes
+        # remove the link before closing: once closed, the pty's number can be reused at once by
+        # another emulator (another process), and a host reopening the link would talk to it
+        try:
+            os.unlink(self.port)
+        except FileNotFoundError:
+            pass
         for fd in (self._master, self._slave):
             try:
                 os.close(fd)
             except OSError:
                 pass
         self._master = self._slave = -1
-        try:
-            os.unlink(self.port)
-        except FileNotFoundError:
-            pass
 
     def _unread(self) -> int:
         try:
