@@ -74,7 +74,7 @@ def _initial_angles(z: np.ndarray, n: int) -> np.ndarray:
     return np.array([roll, pitch, y])
 
 
-def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
+def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
                  noise: str = "characterised", exact_step: bool = False, bias_walk: str = "thesis",
                  bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
                  invariant_pitch: bool = False, quat_noise: str = "thesis", acc_offset: str = "auto",
@@ -83,8 +83,11 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
                  dip_gate_deg: float | None = None, gimbal_gate_deg: float | None = 85.0,
                  nis_gate: float | None = None, nis_mode: str = "inflate", r_sigma_deg=None,
                  nis_gate_reset_s: float | None = None,
-                 bias_sigma0_deg_s: float = 10.0, backend: str = "auto") -> OrientationTrack:
-    """The thesis's 7-state AHRS EKF (3.36–3.42); see the module doc.
+                 bias_sigma0_deg_s: float = 10.0) -> dict:
+    """What :func:`run_ahrs_ekf` feeds the filter, for the fusion models (same options, same
+    defaults): ``{"gyr_deg_s", "dt", "z" (the gated measurement, NaN = not used), "z_measured",
+    "params" (AhrsEkfParams with x0 set), "rest_s", "calibration", "acc_offset_m_s2",
+    "declination_deg"}``.
 
     ``noise``: ``"characterised"`` (Q, R from the calibration file or the initial rest) or
     ``"thesis"`` (Q, R as printed, 3.39/3.42). ``bias_walk``: ``"thesis"`` (Q's bias terms =
@@ -98,8 +101,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     ``dip_gate_deg``, ``gimbal_gate_deg``): see the module doc; ``None`` switches one off.
     ``r_sigma_deg``: override R with these σ's (°; one number or roll,pitch,yaw), e.g. for real
     motion, where the rest's R ignores the accelerations. ``nis_gate``, ``nis_mode`` (``"inflate"`` | ``"reject"``), ``nis_gate_reset_s``: innovation
-    gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s).
-    ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``."""
+    gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s)."""
     imu = sequence.imu
     nav = sequence.nav_frame
     if nav not in ("NED", "ENU"):
@@ -119,6 +121,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
 
     # -- characterisation (T2.4, T2.5, T3.1) --------------------------------------------------
     cal = None
+    rest_used = None
     if calibration is not None:
         cal = cal_mod.load(calibration) if not isinstance(calibration, dict) else calibration
         acc_off = np.asarray(cal["acc_offset_m_s2"], dtype=float)
@@ -129,6 +132,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         if rest is None:
             rest = cal_mod.detect_rest(imu)
             log.info("ahrs-ekf: %s: detected an initial rest of %.2f s", sequence.name, rest)
+        rest_used = float(rest)
         n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
         n_init = min(10, max(1, n_rest))
         if noise == "characterised" or init_bias == "rest" or offset_mode == "level":
@@ -182,7 +186,44 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         bias0 = np.asarray(cal["gyro_bias_deg_s"], dtype=float)
     params.x0 = kb_ekf.initial_state(_initial_angles(z, n_init), bias0)
 
-    out = kb_ekf.run(np.degrees(imu.gyr), dts, z_used, params, backend=backend)
+    return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
+            "rest_s": None if rest_used is None else float(rest_used), "calibration": cal,
+            "acc_offset_m_s2": acc_off, "declination_deg": dec_deg}
+
+
+def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
+                 noise: str = "characterised", exact_step: bool = False, bias_walk: str = "thesis",
+                 bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
+                 invariant_pitch: bool = False, quat_noise: str = "thesis", acc_offset: str = "auto",
+                 declination_deg: float | None = None, init_bias: str = "zero",
+                 acc_gate_m_s2: float | None = None, mag_gate: float | None = None,
+                 dip_gate_deg: float | None = None, gimbal_gate_deg: float | None = 85.0,
+                 nis_gate: float | None = None, nis_mode: str = "inflate", r_sigma_deg=None,
+                 nis_gate_reset_s: float | None = None,
+                 bias_sigma0_deg_s: float = 10.0, backend: str = "auto") -> OrientationTrack:
+    """The thesis's 7-state AHRS EKF (3.36–3.42); see the module doc.
+
+    ``noise``: ``"characterised"`` (Q, R from the calibration file or the initial rest) or
+    ``"thesis"`` (Q, R as printed, 3.39/3.42). ``bias_walk``: ``"thesis"`` (Q's bias terms =
+    the gyro's noise variance per step) or ``"characterised"`` (``K² Δt``, K in °/s/√s from the
+    characterisation's Allan bound, or ``bias_walk_deg_s_sqrt_s``). ``exact_step``: (3.24)
+    instead of (3.37). ``norm``/``invariant_pitch``: the quaternion-norm treatment
+    (:mod:`kalman_baseline.ahrs_ekf`). ``quat_noise``: ``"thesis"`` (σ²g·I₄ per step, 3.39) or
+    ``"gyro"`` (the gyro's characterised white noise carried through the process, not the
+    thesis's). ``acc_offset``: ``"auto"``, ``"level"``, ``"none"``.
+    ``init_bias``: ``"zero"`` or ``"rest"``. Gates (``acc_gate_m_s2``, ``mag_gate``,
+    ``dip_gate_deg``, ``gimbal_gate_deg``): see the module doc; ``None`` switches one off.
+    ``r_sigma_deg``: override R with these σ's (°; one number or roll,pitch,yaw), e.g. for real
+    motion, where the rest's R ignores the accelerations. ``nis_gate``, ``nis_mode`` (``"inflate"`` | ``"reject"``), ``nis_gate_reset_s``: innovation
+    gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s).
+    ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``.
+    The inputs are built by :func:`thesis_inputs` (which takes every other option)."""
+    options = {k: v for k, v in locals().items() if k not in ("sequence", "backend")}
+    imu = sequence.imu
+    nav = sequence.nav_frame
+    inp = thesis_inputs(sequence, **options)
+    z, z_used = inp["z_measured"], inp["z"]
+    out = kb_ekf.run(inp["gyr_deg_s"], inp["dt"], z_used, inp["params"], backend=backend)
 
     q = out["quat"]
     if nav == "ENU":
