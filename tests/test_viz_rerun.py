@@ -38,7 +38,9 @@ def make_run(n=600, rate=100.0, methods=("ahrs-ekf", "fuse-t2t:rho=0.3", "fg-bat
     t = 3.0 + np.arange(n) / rate
     eul = np.column_stack([0.6 * np.sin(0.7 * t), 0.4 * np.sin(0.5 * t + 1), 2.8 * np.sin(0.2 * t)])
     r_true = Rotation.from_euler("ZYX", eul[:, ::-1])  # yaw, pitch, roll
-    truth = OrientationTrack(t, _rot_wxyz(r_true), frame="NED", name="truth")
+    tvalid = np.ones(n, bool)
+    tvalid[300:320] = False  # motion capture lost the body: no truth there
+    truth = OrientationTrack(t, _rot_wxyz(r_true), frame="NED", name="truth", valid=tvalid)
     tracks = {}
     for k, m in enumerate(methods):
         noise = Rotation.from_rotvec(rng.normal(0, 0.02 * (k + 1), (n, 3)))
@@ -52,7 +54,12 @@ def make_run(n=600, rate=100.0, methods=("ahrs-ekf", "fuse-t2t:rho=0.3", "fg-bat
             inn[1::2] = np.nan  # updates on every other sample only
             ex["innovation"] = inn
             ex["nis"] = np.where(np.isnan(inn[:, 0]), np.nan, rng.chisquare(3, n))
-        tracks[m] = OrientationTrack(t, _rot_wxyz(r_true * noise), cov=cov, frame="NED", extras=ex, name=m)
+        valid = None
+        if k == 2:  # e.g. a SLAM-based track that lost tracking: those samples are not shown
+            valid = np.ones(n, bool)
+            valid[100:150] = False
+        tracks[m] = OrientationTrack(t, _rot_wxyz(r_true * noise), cov=cov, frame="NED", extras=ex, name=m,
+                                     valid=valid)
     ts = t[::4]
     slam = OrientationTrack(ts, _rot_wxyz(r_true[::4]), cov=np.tile(np.eye(3) * 1e-4, (len(ts), 1, 1)),
                             frame="slam", name="slam")
@@ -110,17 +117,19 @@ def test_entity_paths_and_sample_counts(logged):
     parts = [esc(m) for m in tracks]
     expected_world = {f"/world/{p}/body" for p in parts + ["truth", "slam_stream"]}
     assert expected_world <= set(data)
-    for p in parts + ["truth"]:
+    for p, tr in zip(parts + ["truth"], list(tracks.values()) + [seq.truth], strict=True):
+        nv = int(tr.valid.sum())
+        assert nv == (n - 50 if p == parts[2] else n - 20 if p == "truth" else n)
         for ang in ("roll", "pitch", "yaw"):
-            assert len(data[f"/plots/euler/{ang}/{p}"]["Scalars:scalars"][0]) == n
+            assert len(data[f"/plots/euler/{ang}/{p}"]["Scalars:scalars"][0]) == nv
         t, q = data[f"/world/{p}/body"]["Transform3D:quaternion"]
-        assert q.shape == (n, 4)
-    for p in parts:
-        assert len(data[f"/plots/error/{p}"]["Scalars:scalars"][0]) == n
+        assert q.shape == (nv, 4)
+        if p != "truth":
+            assert len(data[f"/plots/error/{p}"]["Scalars:scalars"][0]) == int((tr.valid & seq.truth.valid).sum())
     # covariance: methods 0 and 1 have one, method 2 (no cov) gets no trace and no NEES
     for p in parts[:2]:
         assert len(data[f"/plots/cov_trace/{p}"]["Scalars:scalars"][0]) == n
-        assert len(data[f"/plots/nees/{p}"]["Scalars:scalars"][0]) == n
+        assert len(data[f"/plots/nees/{p}"]["Scalars:scalars"][0]) == n - 20
     assert f"/plots/cov_trace/{parts[2]}" not in data and f"/plots/nees/{parts[2]}" not in data
     # bias and innovations exist only for the track that carries them; NaN rows skipped
     for ax in "xyz":
@@ -144,11 +153,12 @@ def test_quaternions_equal_estimates_xyzw(logged):
     seq, tracks, _, data, _ = logged
     for name, tr in list(tracks.items()) + [("truth", seq.truth), ("slam_stream", seq.slam)]:
         t, q_xyzw = data[f"/world/{esc(name)}/body"]["Transform3D:quaternion"]
-        np.testing.assert_allclose(t, tr.t, atol=1e-9)
+        v = tr.valid
+        np.testing.assert_allclose(t, tr.t[v], atol=1e-9)
         # rerun stores xyzw, float32; compare through scipy (which is xyzw too)
-        np.testing.assert_allclose(q_xyzw, Rotation.from_quat(tr.quat_wxyz[:, [1, 2, 3, 0]]).as_quat(canonical=False),
+        np.testing.assert_allclose(q_xyzw, Rotation.from_quat(tr.quat_wxyz[v][:, [1, 2, 3, 0]]).as_quat(canonical=False),
                                    atol=2e-7)
-        assert not np.allclose(q_xyzw, tr.quat_wxyz, atol=1e-3)  # a wxyz mix-up would be caught
+        assert not np.allclose(q_xyzw, tr.quat_wxyz[v], atol=1e-3)  # a wxyz mix-up would be caught
 
 
 def test_plain_yaw_pin(tmp_path):
@@ -167,14 +177,18 @@ def test_plain_yaw_pin(tmp_path):
 
 def test_series_values_against_scipy(logged):
     seq, tracks, _, data, _ = logged
-    rt = Rotation.from_quat(seq.truth.quat_wxyz[:, [1, 2, 3, 0]])
     for name, tr in tracks.items():
         p = esc(name)
+        v = tracks[name].valid
+        tr = tr.subset(v)
         r = Rotation.from_quat(tr.quat_wxyz[:, [1, 2, 3, 0]])
         yaw_pitch_roll = np.degrees(r.as_euler("ZYX"))
         for i, ang in enumerate(("roll", "pitch", "yaw")):
             np.testing.assert_allclose(data[f"/plots/euler/{ang}/{p}"]["Scalars:scalars"][1],
                                        yaw_pitch_roll[:, 2 - i], atol=1e-9)
+        both = seq.truth.valid[v]  # same stamps here
+        rt = Rotation.from_quat(seq.truth.quat_wxyz[v][both][:, [1, 2, 3, 0]])
+        r = r[both]
         err = np.degrees((r * rt.inv()).magnitude())
         np.testing.assert_allclose(data[f"/plots/error/{p}"]["Scalars:scalars"][1], err, atol=1e-6)
         if tr.cov is not None:
@@ -182,7 +196,7 @@ def test_series_values_against_scipy(logged):
                                        np.trace(tr.cov, axis1=1, axis2=2) / 4, rtol=1e-12)
             # NEES with the right perturbation: q_true = q_est ⊗ Exp(d)
             d = (r.inv() * rt).as_rotvec()
-            ne = np.einsum("ni,nij,nj->n", d, np.linalg.inv(tr.cov), d)
+            ne = np.einsum("ni,nij,nj->n", d, np.linalg.inv(tr.cov[both]), d)
             np.testing.assert_allclose(data[f"/plots/nees/{p}"]["Scalars:scalars"][1], ne, rtol=1e-6)
     name0 = next(iter(tracks))
     np.testing.assert_allclose(data[f"/plots/gyro_bias/y/{esc(name0)}"]["Scalars:scalars"][1],
@@ -228,3 +242,12 @@ def test_live_logger_round_trip(tmp_path):
     np.testing.assert_allclose(data["/plots/cov_trace/ahrs-ekf"]["Scalars:scalars"][1], 0.75e-4)
     with pytest.raises(ValueError, match="unit quaternion"):
         rerun_bridge.LiveLogger(str(tmp_path / "b.rrd")).log(0.0, "m", [1.0, 1.0, 0, 0])
+
+
+def test_truth_interpolated_only_between_valid_samples():
+    t = np.arange(4.0)
+    q = _rot_wxyz(Rotation.from_euler("z", [[0.0], [10.0], [20.0], [30.0]], degrees=True))
+    truth = OrientationTrack(t, q, frame="NED", valid=np.array([True, True, False, True]))
+    q_at, ok = rerun_bridge._truth_at(truth, np.array([0.5, 1.5, 2.5, 3.0, 3.5]))
+    assert ok.tolist() == [True, False, False, True, False]
+    np.testing.assert_allclose(Rotation.from_quat(q_at[0][[1, 2, 3, 0]]).as_euler("ZYX", degrees=True)[0], 5.0)

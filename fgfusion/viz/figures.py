@@ -105,9 +105,28 @@ def _euler_figure(title, curves) -> Figure:
         axs[i].set_ylabel(f"{ang} (deg)")
         axs[i].grid(alpha=0.3)
     axs[-1].set_xlabel("time (s)")
-    axs[0].legend(loc="best", fontsize=8, ncol=min(4, len(curves)))
+    _legend(fig, axs[0])
     fig.suptitle(title)
     return fig
+
+
+def _legend(fig: Figure, ax) -> None:
+    """One legend outside the axes, on the right (many methods would hide the data)."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside right upper", fontsize=8, frameon=False)
+
+
+def _valid_only(tracks: Mapping[str, OrientationTrack]) -> dict[str, OrientationTrack]:
+    out = {}
+    for n, tr in tracks.items():
+        if tr.valid.all():
+            out[n] = tr
+        elif tr.valid.any():
+            out[n] = tr.subset(tr.valid)
+        else:
+            log.warning("%s: no valid sample; not drawn", n)
+    return out
 
 
 def _cov_trace(tr: OrientationTrack):
@@ -150,8 +169,10 @@ def plot_run(outdir, sequence: Sequence, tracks: Mapping[str, OrientationTrack],
 
 
 def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> dict[str, Figure]:
-    """The run's figures by file stem (see the module docstring), not yet saved."""
+    """The run's figures by file stem (see the module docstring), not yet saved. Samples a track
+    marks invalid (e.g. the SLAM while tracking is lost) are not drawn."""
     figs: dict[str, Figure] = {}
+    tracks = _valid_only(tracks)
     colors = {}
     k = 0
     for name in tracks:
@@ -197,7 +218,7 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
         ax.set_xlabel("time (s)")
         ax.set_ylabel("total error (deg)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        _legend(fig, ax)
         ax.set_title(f"{sequence.name}: total error against truth")
         figs["error"] = fig
 
@@ -205,17 +226,20 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
     covs = [c for c in covs if c[2] is not None]
     if sequence.slam is not None and sequence.slam.cov is not None:
         covs.append(("SLAM stream (reported)", sequence.slam.t, metrics.quat_trace_from_rotcov(sequence.slam.cov)))
+    stream_style = dict(color="saddlebrown", ls="--")
     if covs:
         fig = Figure(figsize=(9, 4), layout="constrained")
         ax = fig.subplots()
         for n, t, c in covs:
-            color = colors.get(n, _STYLE["ahrs"]["color"] if n == ahrs else _STYLE["slam"]["color"])
-            _plot(ax, t, np.maximum(c, 1e-300), label=f"{n} (mean {np.mean(c):.4g} rad²)", lw=0.9, color=color)
+            style = dict(color=colors.get(n, _STYLE["ahrs"]["color"] if n == ahrs else _STYLE["slam"]["color"]))
+            if n.startswith("SLAM stream"):
+                style = stream_style
+            _plot(ax, t, np.maximum(c, 1e-300), label=f"{n} (mean {np.mean(c):.4g} rad²)", lw=0.9, **style)
         ax.set_yscale("log")
         ax.set_xlabel("time (s)")
         ax.set_ylabel("trace of quaternion covariance (rad²)")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
+        _legend(fig, ax)
         ax.set_title(f"{sequence.name}: covariance trace (thesis metric)")
         figs["cov_trace"] = fig
 
@@ -244,7 +268,7 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
             axs[i].set_ylabel(f"gyro bias {ax} (deg/s)")
             axs[i].grid(alpha=0.3)
         axs[-1].set_xlabel("time (s)")
-        axs[0].legend(fontsize=8)
+        _legend(fig, axs[0])
         fig.suptitle(f"{sequence.name}: gyro bias {'at rest' if rest else 'estimates'}")
         figs["bias_rest"] = fig
 
@@ -276,7 +300,7 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
             axs[i, 1].grid(alpha=0.3)
         axs[-1, 0].set_xlabel("time (s)")
         axs[-1, 1].set_xlabel("lag (updates)")
-        axs[0, 0].legend(fontsize=8)
+        _legend(fig, axs[0, 0])
         fig.suptitle(f"{sequence.name}: innovations and whiteness (±1.96/√N band)")
         figs["innovations"] = fig
     return figs
@@ -329,6 +353,6 @@ def group_bar_figure(rows: list[Mapping], *, metric: str = "total_rmse_deg", tit
     ax.set_xticks(x, groups, rotation=30, ha="right")
     ax.set_ylabel(metric.replace("_", " ").replace(" deg", " (deg)"))
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8, ncol=min(4, len(methods)))
+    _legend(fig, ax)
     ax.set_title(title or f"{metric} per group (bar: mean, whisker: min–max over sequences)")
     return fig

@@ -9,7 +9,8 @@ Entity tree written by :func:`log_run` (``<m>`` is a method name, escaped for re
 * ``world``                       view coordinates of the navigation frame (NED: x north, y east,
                                   z down; ENU: z up), static;
 * ``world/<m>``                   a static translation so the bodies stand side by side;
-* ``world/<m>/body``              the orientation ``q_nb`` as ``Transform3D.quaternion`` (xyzw),
+* ``world/<m>/body``              the orientation ``q_nb`` as ``Transform3D.quaternion`` (xyzw;
+                                  only the samples the track marks ``valid``, as everywhere below),
                                   with axes and a board-shaped box (static);
   ``<m>`` is ``truth`` for the reference and ``slam_stream`` for the raw SLAM stream (the camera
   in the SLAM's own world frame, so it is *not* aligned with the others);
@@ -121,6 +122,18 @@ def _cov_trace(track: OrientationTrack) -> np.ndarray | None:
     return None
 
 
+def _truth_at(truth: OrientationTrack, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Truth slerped at times ``t`` and where that is meaningful (inside its span, both
+    neighbouring truth samples valid)."""
+    q, _, inside = metrics.resample(truth, t)
+    n = len(truth)
+    i0 = np.clip(np.searchsorted(truth.t, t, side="right") - 1, 0, n - 1)
+    i1 = np.minimum(i0 + 1, n - 1)
+    exact = truth.t[i0] == t
+    ok = inside & truth.valid[i0] & (exact | truth.valid[i1])
+    return q, ok
+
+
 def _aligned_slam(sequence: Sequence) -> np.ndarray | None:
     """The SLAM stream mapped to the IMU body in nav with the simulator's TRUE alignment
     (``q_nb = q_nav_slam ⊗ q_slam_cam ⊗ q_imu_cam⁻¹``), for display only; None when unknown."""
@@ -219,6 +232,12 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
     nees_span: list[float] = []
 
     for k, (name, tr) in enumerate(tracks.items()):
+        # samples the track marks invalid (e.g. SLAM tracking lost) are not shown
+        if not tr.valid.all():
+            if not tr.valid.any():
+                log.warning("%s: no valid sample; not logged", name)
+                continue
+            tr = tr.subset(tr.valid)
         part = entity_part(name)
         color = _PALETTE[k % len(_PALETTE)]
         lg.body(part, slot, tr.t, tr.quat_wxyz, color, name)
@@ -239,15 +258,17 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
             lg.series(f"plots/nis/{part}", tr.t, np.asarray(tr.extras["nis"], dtype=float).reshape(len(tr)),
                       color, name)
         if truth is not None:
-            q, cov, inside = metrics.resample(tr, truth.t)
-            use = inside & truth.valid
+            # errors at the estimate's own stamps, against the truth interpolated there (where
+            # both truth neighbours are valid)
+            q_ref, use = _truth_at(truth, tr.t)
             if use.any():
-                err = np.degrees(metrics.total_error(q[use], truth.quat_wxyz[use]))
-                lg.series(f"plots/error/{part}", truth.t[use], err, color, name)
-                if cov is not None:
-                    ne = metrics.nees(q[use], cov[use], truth.quat_wxyz[use])
-                    lg.series(f"plots/nees/{part}", truth.t[use], ne, color, name)
-                    nees_span = [float(truth.t[use][0]), float(truth.t[use][-1])]
+                err = np.degrees(metrics.total_error(tr.quat_wxyz[use], q_ref[use]))
+                lg.series(f"plots/error/{part}", tr.t[use], err, color, name)
+                if tr.cov is not None:
+                    ne = metrics.nees(tr.quat_wxyz[use], tr.cov[use], q_ref[use])
+                    lg.series(f"plots/nees/{part}", tr.t[use], ne, color, name)
+                    lo, hi = float(tr.t[use][0]), float(tr.t[use][-1])
+                    nees_span = [min(lo, nees_span[0]), max(hi, nees_span[1])] if nees_span else [lo, hi]
 
     if true_bias is not None and any("gyro_bias" in tr.extras for tr in tracks.values()):
         tb, bb = true_bias
