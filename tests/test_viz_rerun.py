@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from fgfusion.types import ImuData, OrientationTrack, Sequence  # noqa: E402
 from fgfusion.viz import rerun_bridge  # noqa: E402
+from fgfusion.viz._common import truth_at  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -248,6 +249,6 @@ def test_truth_interpolated_only_between_valid_samples():
     t = np.arange(4.0)
     q = _rot_wxyz(Rotation.from_euler("z", [[0.0], [10.0], [20.0], [30.0]], degrees=True))
     truth = OrientationTrack(t, q, frame="NED", valid=np.array([True, True, False, True]))
-    q_at, ok = rerun_bridge._truth_at(truth, np.array([0.5, 1.5, 2.5, 3.0, 3.5]))
+    q_at, ok = truth_at(truth, np.array([0.5, 1.5, 2.5, 3.0, 3.5]))
     assert ok.tolist() == [True, False, False, True, False]
     np.testing.assert_allclose(Rotation.from_quat(q_at[0][[1, 2, 3, 0]]).as_euler("ZYX", degrees=True)[0], 5.0)

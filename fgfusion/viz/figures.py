@@ -35,6 +35,7 @@ from matplotlib.figure import Figure
 from .. import metrics
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
+from ._common import aligned_slam, cov_trace, true_bias_deg_s, truth_at, valid_only
 
 __all__ = ["plot_run", "make_figures", "plot_group_bars", "group_bar_figure", "MAX_POINTS"]
 
@@ -84,12 +85,8 @@ def _slam_curve(sequence: Sequence, tracks: Mapping[str, OrientationTrack]):
     for n in SLAM_NAMES:
         if n in tracks:
             return tracks[n].t, tracks[n].quat_wxyz, "SLAM"
-    sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
-    if sequence.slam is not None and isinstance(sim, Mapping) and "q_nav_slam_wxyz" in sim \
-            and "q_imu_cam_wxyz" in sim:
-        a = np.asarray(sim["q_nav_slam_wxyz"], float)[None]
-        c = np.asarray(sim["q_imu_cam_wxyz"], float)[None]
-        q = rot.normalize(rot.mul(rot.mul(a, sequence.slam.quat_wxyz), rot.conj(c)))
+    q = aligned_slam(sequence)
+    if q is not None:
         return sequence.slam.t, q, "SLAM (true alignment)"
     return None
 
@@ -117,43 +114,10 @@ def _legend(fig: Figure, ax) -> None:
         fig.legend(handles, labels, loc="outside right upper", fontsize=8, frameon=False)
 
 
-def _valid_only(tracks: Mapping[str, OrientationTrack]) -> dict[str, OrientationTrack]:
-    out = {}
-    for n, tr in tracks.items():
-        if tr.valid.all():
-            out[n] = tr
-        elif tr.valid.any():
-            out[n] = tr.subset(tr.valid)
-        else:
-            log.warning("%s: no valid sample; not drawn", n)
-    return out
-
-
-def _cov_trace(tr: OrientationTrack):
-    if "quat_cov_trace" in tr.extras:
-        return np.asarray(tr.extras["quat_cov_trace"], float)
-    if tr.cov is not None:
-        return metrics.quat_trace_from_rotcov(tr.cov)
-    return None
-
-
 def _rest_s(sequence: Sequence) -> float | None:
     m = sequence.meta if isinstance(sequence.meta, dict) else {}
     v = m.get("rest_s", (m.get("sim") or {}).get("rest_s") if isinstance(m.get("sim"), Mapping) else None)
     return float(v) if v is not None else None
-
-
-def _true_bias(sequence: Sequence):
-    sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
-    if not isinstance(sim, Mapping):
-        return None
-    series = sim.get("gyro_bias_series_rad_s")
-    if series is not None and np.shape(series) == (len(sequence.imu), 3):
-        return sequence.imu.t, np.degrees(np.asarray(series, float))
-    if "gyro_bias_rad_s" in sim:
-        b = np.degrees(np.asarray(sim["gyro_bias_rad_s"], float).reshape(3))
-        return sequence.imu.t[[0, -1]], np.vstack([b, b])
-    return None
 
 
 def plot_run(outdir, sequence: Sequence, tracks: Mapping[str, OrientationTrack], *,
@@ -172,7 +136,7 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
     """The run's figures by file stem (see the module docstring), not yet saved. Samples a track
     marks invalid (e.g. the SLAM while tracking is lost) are not drawn."""
     figs: dict[str, Figure] = {}
-    tracks = _valid_only(tracks)
+    tracks = valid_only(tracks)
     colors = {}
     k = 0
     for name in tracks:
@@ -206,14 +170,13 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
         fig = Figure(figsize=(9, 4), layout="constrained")
         ax = fig.subplots()
         for n, tr in tracks.items():
-            q, _, inside = metrics.resample(tr, sequence.truth.t)
-            use = inside & sequence.truth.valid
+            q_ref, use = truth_at(sequence.truth, tr.t)
             if not use.any():
                 continue
-            e = np.degrees(metrics.total_error(q[use], sequence.truth.quat_wxyz[use]))
+            e = np.degrees(metrics.total_error(tr.quat_wxyz[use], q_ref[use]))
             rms = np.sqrt(np.mean(e**2))
             style = _STYLE["ahrs"] if n == ahrs else _STYLE["slam"] if n in SLAM_NAMES else dict(color=colors[n])
-            _plot(ax, sequence.truth.t[use], e, label=f"{n} (RMSE {rms:.2f}°)", lw=0.9,
+            _plot(ax, tr.t[use], e, label=f"{n} (RMSE {rms:.2f}°)", lw=0.9,
                   color=style["color"])
         ax.set_xlabel("time (s)")
         ax.set_ylabel("total error (deg)")
@@ -222,7 +185,7 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
         ax.set_title(f"{sequence.name}: total error against truth")
         figs["error"] = fig
 
-    covs = [(n, tr.t, _cov_trace(tr)) for n, tr in tracks.items()]
+    covs = [(n, tr.t, cov_trace(tr)) for n, tr in tracks.items()]
     covs = [c for c in covs if c[2] is not None]
     if sequence.slam is not None and sequence.slam.cov is not None:
         covs.append(("SLAM stream (reported)", sequence.slam.t, metrics.quat_trace_from_rotcov(sequence.slam.cov)))
@@ -250,7 +213,7 @@ def make_figures(sequence: Sequence, tracks: Mapping[str, OrientationTrack]) -> 
         t_end = t0 + rest if rest else np.inf
         fig = Figure(figsize=(9, 7), layout="constrained")
         axs = fig.subplots(3, 1, sharex=True)
-        truth_b = _true_bias(sequence)
+        truth_b = true_bias_deg_s(sequence)
         for n, tr in biased:
             b = np.degrees(np.asarray(tr.extras["gyro_bias"], float).reshape(len(tr), -1))
             sel = tr.t <= t_end

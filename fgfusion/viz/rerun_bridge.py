@@ -30,7 +30,6 @@ Entity tree written by :func:`log_run` (``<m>`` is a method name, escaped for re
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,7 @@ import rerun.blueprint as rrb
 from .. import metrics
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
+from ._common import aligned_slam, cov_trace, true_bias_deg_s, truth_at
 
 __all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "EULER_NAMES", "TIMELINE"]
 
@@ -114,39 +114,6 @@ class _Log:
             self.series(f"plots/euler/{ang}/{part}", t, eul[:, i], color, label)
 
 
-def _cov_trace(track: OrientationTrack) -> np.ndarray | None:
-    if "quat_cov_trace" in track.extras:
-        return np.asarray(track.extras["quat_cov_trace"], dtype=float)
-    if track.cov is not None:
-        return metrics.quat_trace_from_rotcov(track.cov)
-    return None
-
-
-def _truth_at(truth: OrientationTrack, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Truth slerped at times ``t`` and where that is meaningful (inside its span, both
-    neighbouring truth samples valid)."""
-    q, _, inside = metrics.resample(truth, t)
-    n = len(truth)
-    i0 = np.clip(np.searchsorted(truth.t, t, side="right") - 1, 0, n - 1)
-    i1 = np.minimum(i0 + 1, n - 1)
-    exact = truth.t[i0] == t
-    ok = inside & truth.valid[i0] & (exact | truth.valid[i1])
-    return q, ok
-
-
-def _aligned_slam(sequence: Sequence) -> np.ndarray | None:
-    """The SLAM stream mapped to the IMU body in nav with the simulator's TRUE alignment
-    (``q_nb = q_nav_slam ⊗ q_slam_cam ⊗ q_imu_cam⁻¹``), for display only; None when unknown."""
-    sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
-    if sequence.slam is None or not isinstance(sim, Mapping):
-        return None
-    if "q_nav_slam_wxyz" not in sim or "q_imu_cam_wxyz" not in sim:
-        return None
-    a = np.asarray(sim["q_nav_slam_wxyz"], dtype=float)
-    c = np.asarray(sim["q_imu_cam_wxyz"], dtype=float)
-    return rot.normalize(rot.mul(rot.mul(a[None], sequence.slam.quat_wxyz), rot.conj(c)[None]))
-
-
 def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: bool = False,
                     has_innovation: bool = False, has_nees: bool = False, has_cov: bool = True,
                     has_nis: bool = False):
@@ -197,7 +164,7 @@ def log_run(path: str, sequence: Sequence, tracks: dict[str, OrientationTrack], 
                  has_innovation=any("innovation" in tr.extras for tr in tracks.values()),
                  has_nis=any("nis" in tr.extras for tr in tracks.values()),
                  has_nees=truth is not None and any(tr.cov is not None for tr in tracks.values()),
-                 has_cov=any(_cov_trace(tr) is not None for tr in tracks.values())
+                 has_cov=any(cov_trace(tr) is not None for tr in tracks.values())
                  or (sequence.slam is not None and sequence.slam.cov is not None))
     bp = build_blueprint(names, **flags) if blueprint else None
     rec.save(path, default_blueprint=bp)
@@ -220,15 +187,7 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         lg.body("truth", slot, tv, qv, _TRUTH_COLOR, "truth")
         lg.euler("truth", tv, qv, _TRUTH_COLOR, "truth")
         slot += 1
-    sim = sequence.meta.get("sim") if isinstance(sequence.meta, dict) else None
-    true_bias = None  # (t, (n, 3) deg/s): the simulator's bias series, or its constant value
-    if isinstance(sim, Mapping):
-        series = sim.get("gyro_bias_series_rad_s")
-        if series is not None and np.shape(series) == (len(sequence.imu), 3):
-            true_bias = sequence.imu.t, np.degrees(np.asarray(series, dtype=float))
-        elif "gyro_bias_rad_s" in sim:
-            b = np.degrees(np.asarray(sim["gyro_bias_rad_s"], dtype=float).reshape(3))
-            true_bias = sequence.imu.t[[0, -1]], np.vstack([b, b])
+    true_bias = true_bias_deg_s(sequence)
     nees_span: list[float] = []
 
     for k, (name, tr) in enumerate(tracks.items()):
@@ -243,7 +202,7 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         lg.body(part, slot, tr.t, tr.quat_wxyz, color, name)
         slot += 1
         lg.euler(part, tr.t, tr.quat_wxyz, color, name)
-        ct = _cov_trace(tr)
+        ct = cov_trace(tr)
         if ct is not None:
             lg.series(f"plots/cov_trace/{part}", tr.t, ct, color, name)
         if "gyro_bias" in tr.extras:
@@ -260,7 +219,7 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         if truth is not None:
             # errors at the estimate's own stamps, against the truth interpolated there (where
             # both truth neighbours are valid)
-            q_ref, use = _truth_at(truth, tr.t)
+            q_ref, use = truth_at(truth, tr.t)
             if use.any():
                 err = np.degrees(metrics.total_error(tr.quat_wxyz[use], q_ref[use]))
                 lg.series(f"plots/error/{part}", tr.t[use], err, color, name)
@@ -283,7 +242,7 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         if slam.cov is not None:
             lg.series("plots/cov_trace/slam_stream", slam.t, metrics.quat_trace_from_rotcov(slam.cov),
                       _SLAM_COLOR, "SLAM stream")
-        aligned = _aligned_slam(sequence)
+        aligned = aligned_slam(sequence)
         if aligned is not None and "slam" not in tracks:
             lg.euler("slam_stream", slam.t, aligned, _SLAM_COLOR, "SLAM (true alignment)")
 
