@@ -29,6 +29,9 @@ def register(subparsers) -> None:
     r.add_argument("--rate", type=int, default=50, choices=RATES, metavar="HZ",
                    help=f"output rate, one of {RATES} (default 50)")
     r.add_argument("--no-mag", action="store_true", help="do not stream the magnetometer")
+    r.add_argument("--protocol", choices=["inemo", "line"], default="inemo",
+                   help="inemo: the iNEMO V2 binary protocol (default); line: CSV text lines "
+                        "t,gx,gy,gz,ax,ay,az[,mx,my,mz] with a unit header (docs/device.md)")
     r.add_argument("--live", metavar="METHOD",
                    help="estimate orientation as samples arrive: ahrs-ekf[:key=value,...] or "
                         "window:METHOD[:...] (any registered method re-run on a sliding window)")
@@ -122,8 +125,16 @@ def cmd_record(args) -> int:
         if not args.quiet and kind in ("stall", "unplug", "open", "nack", "no-reply", "discontinuity"):
             print(f"\n{kind}: {text}", file=sys.stderr, flush=True)
 
-    rec = Recorder(args.port, args.out, mode=mode, duration_s=args.duration,
-                   stall_timeout_s=args.stall_timeout, on_sample=on_sample, on_event=on_event)
+    if args.protocol == "line":
+        from .recorder import LineRecorder
+        if args.live:
+            raise ValueError("--live is supported with --protocol inemo only (the line protocol's axes "
+                             "are the device's own; load the log and run a method on it)")
+        rec = LineRecorder(args.port, args.out, duration_s=args.duration,
+                           stall_timeout_s=args.stall_timeout)
+    else:
+        rec = Recorder(args.port, args.out, mode=mode, duration_s=args.duration,
+                       stall_timeout_s=args.stall_timeout, on_sample=on_sample, on_event=on_event)
     try:
         with _Interrupt(rec.stop):
             summary = rec.run()

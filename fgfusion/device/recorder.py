@@ -374,3 +374,104 @@ class Recorder:
                                             if k != "gap_list"}, sort_keys=True))
             self.w.close()
         return self.summary
+
+
+# ---- the plain line protocol ----------------------------------------------------------------------
+LINE_LOG_MAGIC = "#fgfusion-line-log 1"
+
+
+class LineRecorder:
+    """Record a text-printing IMU (:mod:`fgfusion.device.lineproto`) to a log that loads as
+    ``inemo:FILE`` too. Log records: ``L,<session>,<t_s>,<host_t>,gx,gy,gz,ax,ay,az,mx,my,mz``
+    (SI, the device's own axes and clock) and ``E`` events as in the iNEMO log. No commands are
+    sent; a stall or an unplug is survived by reopening, like :class:`Recorder`."""
+
+    def __init__(self, port: str, out: str, *, duration_s: float | None = None,
+                 max_samples: int | None = None, stall_timeout_s: float = 2.0,
+                 reopen_backoff_s: float = 0.5, flush_interval_s: float = 0.5,
+                 on_sample: Callable | None = None, units: dict | None = None,
+                 open_port_fn: Callable = open_port):
+        from .lineproto import LineParser
+        self.port_path, self.out = port, out
+        self.duration_s, self.max_samples = duration_s, max_samples
+        self.stall_timeout_s, self.reopen_backoff_s = stall_timeout_s, reopen_backoff_s
+        self.flush_interval_s = flush_interval_s
+        self.on_sample = on_sample
+        self._open_port = open_port_fn
+        self.parser = LineParser()
+        if units:
+            self.parser.set_units(**units)
+        self._stop = threading.Event()
+        self.summary = RecordSummary()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> RecordSummary:
+        meta = {"created_unix": time.time(), "port": self.port_path, "host": platform.node(),
+                "protocol": "line", "writer": "fgfusion.device.recorder.LineRecorder"}
+        new = not os.path.exists(self.out) or os.path.getsize(self.out) == 0
+        f = open(self.out, "a", encoding="utf-8", newline="\n")
+        if not new:
+            f.write("\n")
+        f.write(LINE_LOG_MAGIC + "\n#meta " + json.dumps(meta, sort_keys=True) + "\n")
+        last_flush, t_start, port, last_data = 0.0, time.monotonic(), None, time.monotonic()
+
+        def event(kind, text=""):
+            f.write(f"E,{time.time():.6f},{kind},{text}\n")
+
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if self.duration_s is not None and now - t_start >= self.duration_s:
+                    break
+                if self.max_samples is not None and self.summary.samples >= self.max_samples:
+                    break
+                if port is None:
+                    try:
+                        port = self._open_port(self.port_path)
+                        event("open", self.port_path)
+                        last_data = time.monotonic()
+                    except PortGone:
+                        self._stop.wait(self.reopen_backoff_s)
+                        self.summary.reopens += 1
+                        continue
+                try:
+                    data = port.read(4096, 0.1)
+                except PortGone as exc:
+                    self.summary.unplugs += 1
+                    event("unplug", str(exc))
+                    port.close()
+                    port = None
+                    continue
+                if data:
+                    last_data = time.monotonic()
+                    host_t = time.time()
+                    for s in self.parser.feed(data, host_t):
+                        mag = s.mag if s.mag is not None else (np.nan,) * 3
+                        vals = ",".join(repr(float(x)) for x in (*s.gyr, *s.acc, *mag))
+                        f.write(f"L,{s.session},{float(s.t)!r},{host_t:.6f},{vals}\n")
+                        self.summary.samples += 1
+                        if self.on_sample is not None:
+                            self.on_sample(s)
+                elif time.monotonic() - last_data > self.stall_timeout_s:
+                    self.summary.stalls += 1
+                    event("stall", f"no data for {self.stall_timeout_s:g} s; reopening")
+                    port.close()
+                    port = None
+                    continue
+                if time.monotonic() - last_flush >= self.flush_interval_s:
+                    f.flush()
+                    os.fsync(f.fileno())
+                    last_flush = time.monotonic()
+        finally:
+            if port is not None:
+                port.close()
+            self.summary.sessions = self.parser.stats.sessions
+            self.summary.duplicates = self.parser.stats.duplicates
+            self.summary.parser = self.parser.stats.to_dict()
+            event("end", json.dumps(self.summary.to_dict(), sort_keys=True))
+            f.flush()
+            os.fsync(f.fileno())
+            f.close()
+        return self.summary

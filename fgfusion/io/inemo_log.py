@@ -107,9 +107,57 @@ def _to_si(block: np.ndarray, factors) -> np.ndarray:
     return block * np.asarray(factors, dtype=float)
 
 
+LINE_MAGIC = "#fgfusion-line-log"
+
+
+def load_line_log(path: str | Path) -> list[Sequence]:
+    """A log of ``fgfusion record --protocol line``: SI values in the device's own axes and
+    clock; sessions (the device restarted) are placed one after the other on the host clock."""
+    rows, events, skipped = [], [], 0
+    with open(path, encoding="utf-8", errors="replace", newline="") as f:
+        lines = f.read().split("\n")
+    if lines and lines[-1] != "":
+        skipped += 1
+    for line in lines[:-1]:
+        try:
+            if line.startswith("L,"):
+                parts = line.split(",")
+                if len(parts) != 13:
+                    raise ValueError(f"expected 13 fields, got {len(parts)}")
+                rows.append([float(x) for x in parts[1:]])
+            elif line.startswith("E,"):
+                _, host_t, k, msg = line.split(",", 3)
+                events.append((float(host_t), k, msg))
+        except ValueError:
+            skipped += 1
+    if not rows:
+        raise ValueError(f"{path}: the log holds no samples")
+    a = np.array(rows)
+    sid, t, host = a[:, 0].astype(int), a[:, 1].copy(), a[:, 2]
+    ref = host[0]
+    prev_end = prev_host = None
+    for s in dict.fromkeys(sid):  # in order of appearance
+        m = sid == s
+        ts = t[m] - t[m][0] + (host[m][0] - ref)
+        if prev_end is not None:
+            ts = ts - ts[0] + prev_end + max(host[m][0] - prev_host, 1e-3)
+        t[m] = ts
+        prev_end, prev_host = ts[-1], host[m][-1]
+    mag = a[:, 9:12]
+    imu = ImuData(t - t[0], a[:, 3:6], a[:, 6:9], None if np.isnan(mag).any() else mag, frame="device")
+    meta = {"source": str(path), "protocol": "line", "units": {"acc": "m/s^2", "gyr": "rad/s", "mag": "uT"},
+            "host_t": host, "session": sid, "events": events, "skipped_lines": skipped,
+            "t0_unix": float(ref)}
+    return [Sequence(imu=imu, name=Path(path).stem, nav_frame="NED", meta=meta)]
+
+
 def load(path: str, *, body: str = "sensor", split_sessions: bool = False) -> list[Sequence]:
     if body not in ("sensor", "frd"):
         raise ValueError(f"inemo log option body: expected 'sensor' or 'frd', got {body!r}")
+    with open(path, encoding="utf-8", errors="replace") as f:
+        head = f.read(64)
+    if head.lstrip("\n").startswith(LINE_MAGIC):
+        return load_line_log(path)
     d = read_log(path)
     rows, sessions = d["rows"], d["sessions"]
     if rows.shape[0] == 0:
