@@ -151,6 +151,17 @@ def test_calibrated_mode_scales(sim, tmp_path):
     assert dm.max() <= 0.051  # 1 mG = 0.1 µT: half an LSB, at the held 30 Hz sample
 
 
+def test_appending_continues_the_session_numbering(sim, tmp_path):
+    path = str(tmp_path / "two.log")
+    with InemoEmulator(sim.imu, seed=6, speed=20) as emu:
+        for _ in range(2):
+            _record_until(emu, path, emu.board_time_s + 3.0, stall_timeout_s=1.0)
+    seqs = datasets.load(f"inemo:{path}:split_sessions=true")
+    assert [s.name.rsplit("-s", 1)[1] for s in seqs] == ["1", "2"]
+    assert all(len(s.imu) > 50 for s in seqs)
+    assert check(path, emu.sent)["written_twice"] == 0
+
+
 def test_crash_loses_at_most_one_second(sim, tmp_path):
     """SIGKILL the recording process: what reached the disk is all but the last second."""
     path = str(tmp_path / "crash.log")

@@ -90,6 +90,16 @@ class LogWriter:
     def __init__(self, path: str, meta: dict, flush_interval_s: float = 0.5):
         self.path = path
         new = not os.path.exists(path) or os.path.getsize(path) == 0
+        # appending to an earlier recording: continue its session numbering
+        self.last_session = 0
+        if not new:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    if line.startswith("S,"):
+                        try:
+                            self.last_session = max(self.last_session, int(line.split(",", 2)[1]))
+                        except ValueError:
+                            pass
         self.f = open(path, "a", encoding="utf-8", newline="\n")
         if not new:
             self.f.write("\n")  # end a line a crash may have cut, so records stay whole
@@ -335,6 +345,7 @@ class Recorder:
                 "body_frame": BODY_FRAME, "rate_hz": self.mode.rate_hz, "mode": self.mode.to_dict(),
                 "writer": "fgfusion.device.recorder"}
         self.w = LogWriter(self.out, meta, self.flush_interval_s)
+        self._next_sid = max(self._next_sid, self.w.last_session + 1)
         t_start = time.monotonic()
         first = True
         try:
