@@ -38,6 +38,11 @@ the measurement ``z = [θ, φ, ψ]`` (roll, pitch, yaw; rad) of the inclinometer
   ``G = 2 [−q_v, qs I − [q_v]×]`` (first order of ``2·vec(q̂* ⊗ (q̂ + δq))``). On the tangent,
   ``trace(Σ_δθ) = 4 trace(P_q)`` exactly.
 
+Not in the thesis, for real motion (off by default): ``nis_gate`` down-weights (``nis_mode=
+"inflate"``: R scaled by NIS/(gate·m)) or skips (``"reject"``) an update whose normalised
+innovation is implausible; the thesis's own advice is to give the inclinometer less weight in
+motion (3.4.2). NaN components of z are simply not measured (the adapter's gates use that).
+
 The batch runner :func:`run` uses a numba-compiled loop when numba is importable (cached on disk;
 ≈10× faster) and otherwise the same algorithm on numpy, step by step (slower, identical output).
 """
