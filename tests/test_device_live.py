@@ -52,9 +52,9 @@ def test_live_ekf_equals_the_batch_method(sim, noise):
 def test_live_through_emulator_and_recorder(tmp_path):
     """Board -> pty -> recorder -> live EKF: the same as the batch method on the log it wrote,
     and close to the simulated truth (a wrong axis remap or unit would be tens of degrees off)."""
-    seq = simulate_thesis(2, duration_s=40.0, rate_hz=50.0, rest_s=8.0)
+    seq = simulate_thesis(2, duration_s=30.0, rate_hz=50.0, rest_s=6.0)
     path = str(tmp_path / "live.log")
-    est = live.make_estimator("ahrs-ekf:rest_s=8,noise=characterised")
+    est = live.make_estimator("ahrs-ekf:rest_s=6,noise=characterised")
     runner = live.LiveRunner(est, [])
     got = []
     runner.sinks.append(lambda name, e: got.append(e))
@@ -64,7 +64,7 @@ def test_live_through_emulator_and_recorder(tmp_path):
 
         def watch():
             deadline = time.monotonic() + 30
-            while emu.board_time_s < 32 and time.monotonic() < deadline:
+            while emu.board_time_s < 24 and time.monotonic() < deadline:
                 time.sleep(0.02)
             rec.stop()
 
@@ -72,10 +72,10 @@ def test_live_through_emulator_and_recorder(tmp_path):
         summary = rec.run()
     runner.finish()
     assert runner.failed is None and summary.gaps == 0
-    assert len(got) == summary.samples > 1400
+    assert len(got) == summary.samples > 1000
     # the batch method on the log (FRD, as the live runner feeds it) gives the same track
     logged = datasets.load(f"inemo:{path}:body=frd")[0]
-    batch = run_ahrs_ekf(logged, rest_s=8.0, acc_offset="none", declination_deg=0.0, backend="python")
+    batch = run_ahrs_ekf(logged, rest_s=6.0, acc_offset="none", declination_deg=0.0, backend="python")
     q = np.array([e.quat_wxyz for e in got])
     sign = np.sign(np.sum(q * batch.quat_wxyz, axis=1))[:, None]
     np.testing.assert_allclose(q * sign, batch.quat_wxyz, atol=1e-9)
@@ -84,13 +84,13 @@ def test_live_through_emulator_and_recorder(tmp_path):
     idx = np.rint(np.array([e.t for e in got]) * 50).astype(int)
     truth = seq.truth.quat_wxyz[(s0 + idx - 1) % len(seq.imu)]
     err = np.degrees(metrics.total_error(q, truth))
-    after_rest = np.array([e.t for e in got]) > 12
+    after_rest = np.array([e.t for e in got]) > 9
     assert np.median(err[after_rest]) < 5.0, np.median(err[after_rest])
 
 
 def test_windowed_batch_method_emits_each_sample_once(sim):
-    seq = Sequence(sim.imu.slice(0, 500), name="w", nav_frame="NED")
-    est = live.make_estimator("window:ahrs-ekf:window_s=6,every_s=2,noise=thesis,rest_s=0.5")
+    seq = Sequence(sim.imu.slice(0, 300), name="w", nav_frame="NED")
+    est = live.make_estimator("window:ahrs-ekf:window_s=3,every_s=2,noise=thesis,rest_s=0.5,backend=python")
     got = _stream(est, seq)
     t = np.array([e.t for e in got])
     assert np.all(np.diff(t) > 0)

@@ -43,12 +43,12 @@ def _record_until(emu: InemoEmulator, path: str, board_s: float, **kw) -> tuple:
 
 @pytest.fixture(scope="module")
 def faulty_run(sim, tmp_path_factory):
-    """120 board seconds at 25x: garbage, drops, duplicates, cut frames, a short stall (a gap), a
+    """120 board seconds at 40x: garbage, drops, duplicates, cut frames, a short stall (a gap), a
     long stall (the recorder reopens), an unplug; the counter starts near the u16 wrap."""
     path = str(tmp_path_factory.mktemp("rec") / "faulty.log")
     faults = Faults.parse("garbage=6,drop=0.01,dup=0.01,truncate=0.003,"
-                          "stall=30:0.5;50:10,disconnect=80:4")
-    emu = InemoEmulator(sim.imu, faults=faults, seed=5, speed=25, first_counter=65000)
+                          "stall=30:0.5;50:16,disconnect=80:4")
+    emu = InemoEmulator(sim.imu, faults=faults, seed=5, speed=40, first_counter=65000)
     with emu:
         rec, summary = _record_until(emu, path, 120.0, stall_timeout_s=0.2, cmd_timeout_s=0.2,
                                      reopen_backoff_s=0.05)
@@ -165,20 +165,22 @@ def test_appending_continues_the_session_numbering(sim, tmp_path):
 def test_crash_loses_at_most_one_second(sim, tmp_path):
     """SIGKILL the recording process: what reached the disk is all but the last second."""
     path = str(tmp_path / "crash.log")
-    emu = InemoEmulator(sim.imu, seed=2, speed=1.0)
+    speed = 2.0  # the flush interval is wall time: "1 s" is 100 frames at 2x
+    emu = InemoEmulator(sim.imu, seed=2, speed=speed)
     with emu:
         code = ("import sys; from fgfusion.device.recorder import Recorder; "
                 f"Recorder({emu.port!r}, {path!r}).run()")
         proc = subprocess.Popen([sys.executable, "-c", code])
         deadline = time.monotonic() + 20
-        while (not emu.sent or emu.board_time_s - emu.sent[0].slot / 50 < 2.5) and time.monotonic() < deadline:
+        while (not emu.sent or emu.board_time_s - emu.sent[0].slot / 50 < 3.0) and time.monotonic() < deadline:
             time.sleep(0.05)
         sent_before = len([f for f in emu.sent])
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     rows = read_log(path)["rows"]
     assert sent_before >= 100
-    assert len(rows) >= sent_before - 50 - 2  # ≤ 1 s at 50 Hz (+ the frame held for look-ahead)
+    # ≤ 1 s of wall time at 50 Hz x speed (+ the frame held for look-ahead)
+    assert len(rows) >= sent_before - 50 * speed - 2
 
 
 def test_ctrl_c_leaves_a_complete_file(sim, tmp_path):
