@@ -6,11 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from fgfusion import estimators, metrics
 from fgfusion import rotations as rot
 from fgfusion.sim import render
-from fgfusion.types import CameraStream, OrientationTrack
+from fgfusion.types import CameraStream
 
 cv2 = pytest.importorskip("cv2")
 from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams  # noqa: E402
@@ -141,9 +142,9 @@ def _read_euroc():
 
 def test_euroc_still_frames_stay_still():
     """The 95 EuRoC V1_01 frames with the vehicle on the ground. It is not perfectly still: the
-    Vicon truth turns by ~0.28° over these 4.7 s (and the images shift by ~1.9 px, which phase
-    correlation confirms), so the check is: no jitter, no wandering beyond what the truth did,
-    agreement with the truth's relative rotation, no feature blow-up."""
+    Vicon truth turns by ~0.28° over these 4.7 s and the images shift by ~1.9 px, so the checks
+    are: no jitter, no wandering, agreement with the rotation the images show, no feature
+    blow-up."""
     t, files, K, dist = _read_euroc()
     frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
     h, w = frames[0].shape
@@ -157,18 +158,21 @@ def test_euroc_still_frames_stay_still():
     tt = t - t[0]
     jit = [np.std(ang[:, k] - np.polyval(np.polyfit(tt, ang[:, k], 2), tt)) for k in range(3)]
     assert np.degrees(max(jit)) < 0.05, np.degrees(jit)
-    # relative rotation against the Vicon truth (body) through the camera extrinsics
-    gt = np.loadtxt(EUROC.parent / "state_groundtruth_estimate0" / "groundtruth_tum_openvins.txt")
-    ok = t >= gt[0, 0]
-    q_wb = metrics.resample(OrientationTrack(gt[:, 0], rot.normalize(rot.xyzw_to_wxyz(gt[:, 4:8])), frame="w"),
-                            t[ok])[0]
-    T_bs = np.array([0.0148655429818, -0.999880929698, 0.00414029679422, 0.999557249008, 0.0149672133247,
-                     0.025715529948, -0.0257744366974, 0.00375618835797, 0.999660727178]).reshape(3, 3)
-    q_wc_true = rot.mul(q_wb, rot.from_matrix(T_bs))
-    rel_true = rot.mul(rot.conj(q_wc_true[0]), q_wc_true)
-    i0 = int(np.flatnonzero(ok)[0])
-    rel_slam = rot.mul(rot.conj(q[i0]), q[ok])
-    assert np.degrees(rot.angle_between(rel_true, rel_slam)).max() < 0.35
+    # the rotation the images show, by an independent route: KLT on 400 corners from frame 0 and
+    # a rotation-only least-squares fit of the bearing vectors (the Vicon truth disagrees with the
+    # images by ~0.1° about the optical axis here, so it is no reference at this level)
+    p0 = cv2.goodFeaturesToTrack(frames[0], 400, 0.01, 8)
+    for i in (30, 60, 94):
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(frames[0], frames[i], p0, None, winSize=(21, 21))
+        ok = st.ravel() == 1
+        b0, b1 = (np.column_stack([cv2.undistortPoints(p[ok], K, dist)[:, 0], np.ones(ok.sum())]) for p in (p0, p1))
+        b0, b1 = b0 / np.linalg.norm(b0, axis=1, keepdims=True), b1 / np.linalg.norm(b1, axis=1, keepdims=True)
+        r, _ = Rotation.align_vectors(b0, b1)
+        keep = np.linalg.norm(b0 - r.apply(b1), axis=1) < 3 * np.median(np.linalg.norm(b0 - r.apply(b1), axis=1))
+        r, _ = Rotation.align_vectors(b0[keep], b1[keep])  # R_c0_ci
+        q_klt = rot.from_rotation(r)
+        err = np.degrees(rot.angle_between(rot.mul(rot.conj(q[0]), q[i]), q_klt))
+        assert err < 0.12, (i, err)
     n_feat = np.array([r.n_features for r in out])
     assert n_feat.max() <= 2 * slam.p.target_visible  # no feature blow-up on a still scene
     assert np.mean([r.n_inliers for r in out[1:]]) >= 10

@@ -43,7 +43,9 @@ class MonoSLAMParams:
     """Parameters (SI units; pixels where named)."""
 
     motion_model: str = "constant_velocity"  # or "constant_position" (1.11)
-    sigma_a: float = 1.0  # m/s² linear acceleration impulses (1.13); m/s for constant position
+    # m/s² linear acceleration impulses (1.13; m/s for constant position): the thesis experiment is
+    # hand-held and mostly rotation (cm of translation), so translation is kept stiff
+    sigma_a: float = 0.3
     sigma_alpha: float = 2.0  # rad/s² angular acceleration impulses (1.13); rad/s for constant position
     sigma_pixel: float = 1.0  # measurement noise, px
     min_depth_m: float = 1.0  # ρ0 = 1/(2 d_min), σρ = 1/(4 d_min): ρ ∈ [0, 1/d_min] at 95 % (1.21)
@@ -62,6 +64,7 @@ class MonoSLAMParams:
     sigma_w0: float = 0.025  # initial angular velocity std, rad/s
     min_corner_distance_px: float = 0.0  # 0: width / 16
     corner_quality: float = 0.01
+    grid: tuple[int, int] = (4, 3)  # new features go to the emptiest cells of this grid
 
     @property
     def rho0(self) -> float:
@@ -199,11 +202,11 @@ class MonoSLAM:
         md = self.p.min_corner_distance_px or max(8.0, w / 16.0)
         for u, v in np.round(avoid_uv).astype(int):
             cv2.circle(mask, (int(u), int(v)), int(md), 0, -1)
-        pts = cv2.goodFeaturesToTrack(img, maxCorners=n_new, qualityLevel=self.p.corner_quality,
+        pts = cv2.goodFeaturesToTrack(img, maxCorners=max(8 * n_new, 64), qualityLevel=self.p.corner_quality,
                                       minDistance=md, mask=mask, blockSize=5)
         if pts is None:
             return 0
-        uv = np.round(pts.reshape(-1, 2)).astype(float)
+        uv = self._spread(np.round(pts.reshape(-1, 2)).astype(float), avoid_uv, n_new, w, h)
         r, q = self.x[0:3], self.x[3:7]
         y, Jr, Jq, Juv, Jrho = g.init_feature(self.cam, r, q, uv, self.p.rho0)
         n = uv.shape[0]
@@ -234,6 +237,29 @@ class MonoSLAM:
                 self._uid, self.frame_index, last_seen=self.frame_index))
             self._uid += 1
         return n
+
+    def _spread(self, cand: np.ndarray, occupied: np.ndarray, n_new: int, w: int, h: int) -> np.ndarray:
+        """Pick ``n_new`` of the corners ``cand`` (strongest first) spread over the image: a
+        ``grid`` of cells, the emptiest cells first (Davison and Civera initialise features in
+        image regions that hold none, which keeps rotation and translation separable and every
+        axis observed)."""
+        gx, gy = self.p.grid
+        cell = lambda uv: (np.minimum((uv[:, 0] * gx / w).astype(int), gx - 1)  # noqa: E731
+                           + gx * np.minimum((uv[:, 1] * gy / h).astype(int), gy - 1))
+        count = np.bincount(cell(occupied), minlength=gx * gy) if len(occupied) else np.zeros(gx * gy, int)
+        c_cand = cell(cand)
+        taken = np.zeros(len(cand), bool)
+        chosen = []
+        while len(chosen) < n_new:
+            free = [c for c in np.unique(c_cand[~taken])]
+            if not free:
+                break
+            c = min(free, key=lambda c: count[c])
+            k = int(np.flatnonzero((c_cand == c) & ~taken)[0])  # the strongest corner there
+            taken[k] = True
+            chosen.append(k)
+            count[c] += 1
+        return cand[chosen]
 
     def _delete(self, which: list[int]) -> None:
         if not which:
