@@ -7,9 +7,7 @@ Each kind's loader is ``load(path, **options) -> list[Sequence]``.
 
 from __future__ import annotations
 
-import inspect
-
-from .registry import Entry, parse_options
+from .registry import Entry, check_keywords, parse_options
 from .types import Sequence
 
 _K = [
@@ -53,13 +51,7 @@ def load(spec: str, **extra_options) -> list[Sequence]:
     kind, path, opts = parse_spec(spec)
     opts.update(extra_options)
     loader = KINDS[kind].load()
-    sig = inspect.signature(loader)
-    if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
-        accepted = [k for k in sig.parameters if k != "path"]
-        unknown = sorted(set(opts) - set(accepted))
-        if unknown:
-            raise ValueError(f"dataset kind {kind}: unknown option(s) {', '.join(unknown)}; "
-                             f"accepted: {', '.join(accepted) or 'none'}")
+    check_keywords(loader, opts, f"dataset kind {kind}", "option")
     seqs = loader(path, **opts)
     if isinstance(seqs, Sequence):
         seqs = [seqs]

@@ -7,9 +7,7 @@ Methods take keyword parameters; a method spec on the command line is ``NAME[:ke
 
 from __future__ import annotations
 
-import inspect
-
-from .registry import Entry, parse_options
+from .registry import Entry, check_keywords, parse_options
 from .types import OrientationTrack, Sequence
 
 _M = [
@@ -107,13 +105,7 @@ def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))}")
     func = METHODS[name].load()
-    sig = inspect.signature(func)
-    if not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
-        accepted = [k for k in sig.parameters if k != "sequence"]
-        unknown = sorted(set(params) - set(accepted))
-        if unknown:
-            raise ValueError(f"method {name}: unknown parameter(s) {', '.join(unknown)}; "
-                             f"accepted: {', '.join(accepted) or 'none'}")
+    check_keywords(func, params, f"method {name}")
     track = func(sequence, **params)
     if not isinstance(track, OrientationTrack):
         raise TypeError(f"method {name} returned {type(track).__name__}, not an OrientationTrack")

@@ -8,6 +8,7 @@ extra to install named.
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -61,3 +62,15 @@ def parse_value(value: str) -> object:
         except ValueError:
             pass
     return value
+
+
+def check_keywords(func: Callable, given: dict, what: str, noun: str = "parameter") -> None:
+    """Raise ``ValueError`` naming the keywords ``func`` does not take (and those it does)."""
+    params = list(inspect.signature(func).parameters.values())
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return
+    accepted = [p.name for p in params[1:]]  # the first is the sequence / path
+    unknown = sorted(set(given) - set(accepted))
+    if unknown:
+        raise ValueError(f"{what}: unknown {noun}(s) {', '.join(unknown)}; "
+                         f"accepted: {', '.join(accepted) or 'none'}")
