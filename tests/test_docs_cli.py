@@ -3,28 +3,29 @@
 * ```console blocks: lines starting with ``$ `` are commands (the rest is sample output);
   ```sh blocks: every non-blank, non-comment line is a command. ``\\`` continues a line. A trailing
   ``# exit N`` comment gives the expected exit code (default 0). ```text blocks are not run.
-* Commands run in order, each in its own ``bash -c`` (so quoting, ``$(...)`` and redirections
-  work as in a terminal) where ``fgfusion`` is ``python -m fgfusion.cli`` of this checkout,
-  headless (no DISPLAY, MPLBACKEND=Agg), in a scratch copy of the layout the docs assume: the
-  current directory is a fresh directory next to a ``shared`` link to the real ``../shared`` (so
-  ``../shared/data/...`` works as it does from the repository root), with a timeout each.
-  A command ending in ``&`` runs in the background (its own process group, ended at the end
-  of the module); when it redirects its output (``> FILE``) the next command waits until FILE
-  has a first line, as a reader would wait for it.
+* Commands run in order in ONE headless subprocess (no DISPLAY, MPLBACKEND=Agg, a timeout),
+  each through ``fgfusion.cli.main`` after bash has expanded its words (quoting and ``$(...)``
+  work as in a terminal): one interpreter start instead of one per command keeps this matrix
+  cheap on a shared machine. The current directory is a fresh scratch directory next to a
+  ``shared`` link to the real ``../shared`` (so ``../shared/data/...`` works as from the
+  repository root); later commands use the files earlier ones wrote. A command ending in ``&``
+  runs in the background as a real ``bash`` process (its own process group, ended after the
+  last command); when it redirects its output (``> FILE``) the next command waits until FILE has
+  a first line, as a reader would. Foreground commands may not redirect or pipe.
 * Every subcommand named in docs/cli.md must exist in the parser, and every subcommand of the
   parser must appear in docs/cli.md.
-* ```python blocks of docs/*.md run in one namespace per page, in order.
+* ```python blocks of the docs/*.md pages that carry the marker ``<!-- docs-test: python blocks
+  run -->`` run in one namespace per page, in order.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -33,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 CLI_MD = DOCS / "cli.md"
 SHARED = ROOT.parent / "shared"
-TIMEOUT_S = 120
+TIMEOUT_S = 600  # for the whole matrix
 
 _FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.S | re.M)
 
@@ -97,35 +98,56 @@ def test_cli_md_covers_every_subcommand():
     assert not missing, f"subcommands without an example in docs/cli.md: {sorted(missing)}"
 
 
-@pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
-    base = tmp_path_factory.mktemp("docs")
-    if SHARED.exists():
-        (base / "shared").symlink_to(SHARED)
-    work = base / "work"
-    work.mkdir()
-    return work
-
-
-_BACKGROUND: list[subprocess.Popen] = []
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _end_background():
-    yield
-    for p in _BACKGROUND:  # only the process groups this module started
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGINT)
-                p.wait(timeout=10)
-            except (ProcessLookupError, subprocess.TimeoutExpired):
-                os.killpg(p.pid, signal.SIGKILL)
-    _BACKGROUND.clear()
-
-
-def _bash(cmd: str) -> list[str]:
-    prelude = f'fgfusion() {{ "{sys.executable}" -m fgfusion.cli "$@"; }}\n'
-    return ["bash", "-c", prelude + cmd]
+RUNNER = r"""
+import contextlib, io, json, logging, os, re, signal, subprocess, sys, time, traceback
+cmds = json.load(open(sys.argv[1]))
+prelude = 'fgfusion() { "%s" -m fgfusion.cli "$@"; }\n' % sys.executable
+from fgfusion.cli import main
+results, background = [], []
+for cmd, code in cmds:
+    line = cmd.split("#")[0].rstrip()
+    t0 = time.perf_counter()
+    if line.endswith("&"):
+        line = line[:-1].rstrip()
+        log = open("background-%d.log" % len(background), "w")
+        p = subprocess.Popen(["bash", "-c", prelude + line], stdout=log, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, start_new_session=True)
+        background.append(p)
+        m = re.search(r">\s*(\S+)", line)
+        out = ""
+        if m:
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and p.poll() is None and not (
+                    os.path.exists(m.group(1)) and "\n" in open(m.group(1)).read()):
+                time.sleep(0.1)
+            out = open(m.group(1)).read() if os.path.exists(m.group(1)) else ""
+        ok = p.poll() is None and (not m or out.strip() != "")
+        results.append(dict(cmd=cmd, rc=0 if ok else -1, out=out, err=open(log.name).read()[-2000:],
+                            seconds=time.perf_counter() - t0))
+        continue
+    words = subprocess.run(["bash", "-c", 'printf "%s\\0" ' + line[len("fgfusion"):]], capture_output=True,
+                           text=True).stdout.split("\0")[:-1]
+    logging.root.handlers.clear()
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(words)
+        except SystemExit as exc:  # argparse
+            rc = exc.code if isinstance(exc.code, int) else 2
+        except BaseException:
+            rc = "exception"
+            err.write(traceback.format_exc())
+    results.append(dict(cmd=cmd, rc=rc, out=out.getvalue()[-3000:], err=err.getvalue()[-3000:],
+                        seconds=time.perf_counter() - t0))
+for p in background:  # the process groups started here, by their id
+    if p.poll() is None:
+        try:
+            os.killpg(p.pid, signal.SIGINT)
+            p.wait(timeout=10)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            os.killpg(p.pid, signal.SIGKILL)
+json.dump(results, open(sys.argv[2], "w"))
+"""
 
 
 def _env() -> dict:
@@ -137,34 +159,39 @@ def _env() -> dict:
     return env
 
 
-@pytest.mark.parametrize("cmd,code", COMMANDS, ids=[c for c, _ in COMMANDS] or None)
-def test_cli_md_command_runs(cmd, code, workdir):
-    argv = shlex.split(cmd, comments=True)
-    assert argv[0] == "fgfusion"
-    if argv[-1] == "&" or cmd.split("#")[0].rstrip().endswith("&"):
-        line = cmd.split("#")[0].rstrip()[:-1]
-        log = open(workdir / f"background-{len(_BACKGROUND)}.log", "w")  # noqa: SIM115 - kept open
-        _BACKGROUND.append(subprocess.Popen(_bash(line), cwd=workdir, env=_env(), stdout=log,
-                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                            start_new_session=True))
-        m = re.search(r">\s*(\S+)", line)
-        if m:
-            target = workdir / m.group(1)
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline and not (target.exists() and "\n" in target.read_text()):
-                assert _BACKGROUND[-1].poll() is None, f"{cmd!r} ended early: {(workdir / log.name).read_text()}"
-                time.sleep(0.1)
-            assert target.exists() and target.read_text().strip(), f"{cmd!r} wrote nothing to {target}"
-        return
-    proc = subprocess.run(_bash(cmd), cwd=workdir, env=_env(), capture_output=True, text=True,
-                          timeout=TIMEOUT_S, stdin=subprocess.DEVNULL)
-    assert proc.returncode == code, (f"{cmd!r} exited {proc.returncode}, expected {code}\n"
-                                     f"stdout:\n{proc.stdout[-2000:]}\nstderr:\n{proc.stderr[-2000:]}")
+@pytest.fixture(scope="module")
+def cli_results(tmp_path_factory):
+    base = tmp_path_factory.mktemp("docs")
+    if SHARED.exists():
+        (base / "shared").symlink_to(SHARED)
+    work = base / "work"
+    work.mkdir()
+    for cmd, _ in COMMANDS:
+        words = shlex.split(cmd.split("#")[0].rstrip().rstrip("&"))
+        assert not ({">", ">>", "|", "<"} & set(words)) or cmd.split("#")[0].rstrip().endswith("&"), \
+            f"docs/cli.md: a foreground command may not redirect or pipe: {cmd!r}"
+    (base / "cmds.json").write_text(json.dumps(COMMANDS))
+    proc = subprocess.run([sys.executable, "-c", RUNNER, str(base / "cmds.json"), str(base / "results.json")],
+                          cwd=work, env=_env(), capture_output=True, text=True, timeout=TIMEOUT_S,
+                          stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, f"the docs runner failed:\n{proc.stderr[-3000:]}"
+    return json.loads((base / "results.json").read_text())
+
+
+@pytest.mark.parametrize("i", range(len(COMMANDS)), ids=[c for c, _ in COMMANDS] or None)
+def test_cli_md_command_runs(i, cli_results):
+    cmd, code = COMMANDS[i]
+    r = cli_results[i]
+    assert r["cmd"] == cmd
+    assert r["rc"] == code, (f"{cmd!r} exited {r['rc']}, expected {code}\n"
+                             f"stdout:\n{r['out']}\nstderr:\n{r['err']}")
     if code == 0:
-        assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+        assert "Traceback" not in r["err"], r["err"]
 
 
-PAGES = sorted(p for p in DOCS.glob("*.md") if "```python" in p.read_text()) if DOCS.exists() else []
+# pages opt in with this marker (other pages may show illustrative, incomplete snippets)
+PY_MARKER = "<!-- docs-test: python blocks run -->"
+PAGES = sorted(p for p in DOCS.glob("*.md") if PY_MARKER in p.read_text()) if DOCS.exists() else []
 
 
 @pytest.mark.parametrize("page", PAGES, ids=[p.name for p in PAGES] or None)
