@@ -69,8 +69,11 @@ def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
     assert r["on_disk_but_faulted"] == 0, r
     assert r["gap_mismatch"] == 0, r
     assert r["drops_not_reported"] == 0 and r["drops_in_sessions"] >= fates["dropped"] - 5, r
-    # the recorder saw and survived: a long stall (reopen) and the unplug; three sessions
-    assert summary.stalls >= 1 and summary.unplugs >= 1 and summary.sessions == 3
+    # the recorder saw and survived: a long stall (reopen) and the unplug; three sessions, or
+    # more when a loaded machine delayed an ACK past the command timeout (the board then streams a
+    # session the recorder did not see start: a counter discontinuity opens a session for it)
+    assert summary.stalls >= 1 and summary.unplugs >= 1
+    assert summary.sessions == 3 + summary.discontinuities, summary
     assert summary.duplicates >= fates["dup"] - 2
     assert summary.samples == r["samples_on_disk"]
 
