@@ -40,7 +40,7 @@ THESIS_SLAM_SIGMA_DEG = (0.1788, 0.1247, 0.0427)
 # ------------------------------------------------------------------------------------------------
 # the AHRS side (thesis units)
 
-def _ahrs_inputs(sequence: Sequence) -> dict:
+def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto") -> dict:
     """gyro °/s, dt, inclinometer+compass angles and the EKF parameters, as ``ahrs-ekf`` uses
     them (its adapter's helper when available, so the fusion's AHRS filter is the same filter)."""
     try:
@@ -49,11 +49,11 @@ def _ahrs_inputs(sequence: Sequence) -> dict:
     except ImportError:
         helper = None
     if helper is not None:
-        return helper(sequence)
-    return _own_ahrs_inputs(sequence)
+        return helper(sequence, acc_offset=acc_offset)
+    return _own_ahrs_inputs(sequence, acc_offset)
 
 
-def _own_ahrs_inputs(sequence: Sequence) -> dict:
+def _own_ahrs_inputs(sequence: Sequence, acc_offset: str = "auto") -> dict:
     """The inputs ``run_ahrs_ekf`` builds with its default options, rebuilt from the same helpers
     (``tests/test_fusion_methods.py`` checks that the fusion's ``ahrs`` model reproduces
     ``ahrs-ekf``'s output; if the adapter gains a public helper, :func:`_ahrs_inputs` uses it)."""
@@ -64,7 +64,11 @@ def _own_ahrs_inputs(sequence: Sequence) -> dict:
     from . import baseline as bl
     imu = sequence.imu
     dec_deg = bl._declination(sequence, None)
-    offset_mode = "level" if sequence.meta.get("rest_level") else "none"
+    if acc_offset not in ("auto", "level", "none"):
+        raise ValueError(f"acc_offset must be 'auto', 'level' or 'none', got {acc_offset!r}")
+    offset_mode = acc_offset
+    if offset_mode == "auto":
+        offset_mode = "level" if sequence.meta.get("rest_level") else "none"
     rest = sequence.meta.get("rest_s")
     if rest is None:
         rest = cal_mod.detect_rest(imu)
@@ -153,12 +157,13 @@ def _jitter_euler_cov(z: np.ndarray) -> np.ndarray:
 
 def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
             camera_to_imu: str = "estimate", sync: str = "hold", lost_after_s: float = 0.5,
-            slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported") -> FusionInputs:
+            slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
+            acc_offset: str = "auto") -> FusionInputs:
     """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc)."""
     from kalman_baseline import ahrs_ekf
     from kalman_baseline import fusion as kf
 
-    a = _ahrs_inputs(sequence)
+    a = _ahrs_inputs(sequence, acc_offset)
     ahrs = ahrs_ekf.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"])
     t = sequence.imu.t
     ref = OrientationTrack(t, ahrs["quat"], ahrs["rot_cov"], sequence.nav_frame, name="ahrs-ekf")
@@ -242,12 +247,12 @@ def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> Orien
 
 def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str, rho: float,
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
-          name: str) -> OrientationTrack:
+          name: str, acc_offset: str = "auto") -> OrientationTrack:
     from kalman_baseline import fusion as kf
     noise = slam_noise or default_noise
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
                   sync=sync, lost_after_s=lost_after_s, slam=slam, slam_noise_meas=noise,
-                  slam_noise_track=noise)
+                  slam_noise_track=noise, acc_offset=acc_offset)
     a = inp.ahrs_inputs
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
                         inp.schedule.index, rho=rho)
@@ -260,65 +265,78 @@ _DOC_PARAMS = """
     two axes), ``camera_to_imu`` ("estimate" by hand-eye, or "known" from the sequence),
     ``sync`` ("hold" | "own-time"), ``lost_after_s`` (a held SLAM sample older than this is
     tracking lost), ``rho`` (4.10), ``slam`` (a trajectory file or track instead of
-    ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model).
+    ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model),
+    ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option).
 """
 
 
 def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                        sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
-                       lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
+                       lost_after_s: float = 0.5, slam_noise: str | None = None,
+                 acc_offset: str = "auto") -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
     return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="rest", name="fuse-augmented")
+                 slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
+                 acc_offset=acc_offset)
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                   sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
-                  lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
+                  lost_after_s: float = 0.5, slam_noise: str | None = None,
+                 acc_offset: str = "auto") -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
     return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="rest", name="fuse-mmse")
+                 slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
+                 acc_offset=acc_offset)
 
 
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
-                 lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
+                 lost_after_s: float = 0.5, slam_noise: str | None = None,
+                 acc_offset: str = "auto") -> OrientationTrack:
     """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance."""
     return _fuse("t2t", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-t2t")
+                 slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
+                 acc_offset=acc_offset)
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                        sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
-                       lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
+                       lost_after_s: float = 0.5, slam_noise: str | None = None,
+                 acc_offset: str = "auto") -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
     return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact")
+                 slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
+                 acc_offset=acc_offset)
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                     sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
-                    lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
+                    lost_after_s: float = 0.5, slam_noise: str | None = None,
+                 acc_offset: str = "auto") -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
     return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-convex")
+                 slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
+                 acc_offset=acc_offset)
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
-                 lost_after_s: float = 0.5, slam_noise: str | None = None) -> OrientationTrack:
+                 lost_after_s: float = 0.5, slam_noise: str | None = None,
+                 acc_offset: str = "auto") -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
     model's 1.31e-5, is only reachable with it); ``slam_noise="reported"`` for the other reading."""
     return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="rest", name="fuse-mtf")
+                 slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
+                 acc_offset=acc_offset)
 
 
 for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
@@ -327,7 +345,7 @@ for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, 
 
 def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
              sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
-             lost_after_s: float = 0.5) -> OrientationTrack:
+             lost_after_s: float = 0.5, acc_offset: str = "auto") -> OrientationTrack:
     """The SLAM stream alone, aligned to the navigation frame, on the IMU time line by the
     zero-order hold (``sync="own-time"`` is accepted and gives the same held track: a stream alone
     has nothing to fuse with). ``valid`` is False before the first sample and while tracking is
@@ -337,7 +355,7 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
     if sync not in ("hold", "own-time"):
         raise ValueError(f"sync must be 'hold' or 'own-time', got {sync!r}")
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
-                  sync="hold", lost_after_s=lost_after_s, slam=slam)
+                  sync="hold", lost_after_s=lost_after_s, slam=slam, acc_offset=acc_offset)
     nav = inp.slam_nav
     t = sequence.imu.t
     j = np.clip(np.searchsorted(nav.t, t, side="right") - 1, 0, len(nav) - 1)
