@@ -252,3 +252,11 @@ def test_truth_interpolated_only_between_valid_samples():
     q_at, ok = truth_at(truth, np.array([0.5, 1.5, 2.5, 3.0, 3.5]))
     assert ok.tolist() == [True, False, False, True, False]
     np.testing.assert_allclose(Rotation.from_quat(q_at[0][[1, 2, 3, 0]]).as_euler("ZYX", degrees=True)[0], 5.0)
+
+
+def test_live_logger_spawn_without_display_says_how(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    with pytest.raises(ValueError, match="no display"):
+        rerun_bridge.LiveLogger("spawn")

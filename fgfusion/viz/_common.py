@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import os
+import sys
 from collections.abc import Mapping
 
 import numpy as np
@@ -75,3 +77,10 @@ def true_bias_deg_s(sequence: Sequence) -> tuple[np.ndarray, np.ndarray] | None:
         b = np.degrees(np.asarray(sim["gyro_bias_rad_s"], dtype=float).reshape(3))
         return sequence.imu.t[[0, -1]], np.vstack([b, b])
     return None
+
+
+def has_display() -> bool:
+    """Whether a native viewer window can open here (macOS/Windows, or X11/Wayland set)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))

@@ -6,11 +6,12 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from ._common import has_display
 
 RERUN_PIN = "rerun-sdk==0.41.0"
 
@@ -39,12 +40,6 @@ def register(subparsers) -> None:
                    help="row key to plot (repeatable; default total_rmse_deg)")
     p.add_argument("--formats", default="png,pdf", metavar="LIST", help="comma-separated (default png,pdf)")
     p.set_defaults(func=cmd_plots)
-
-
-def _has_display() -> bool:
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def _viewer_command() -> list[str] | None:
@@ -89,7 +84,7 @@ def cmd_view(args) -> int:
         full = cmd + ["--web-viewer", "--web-viewer-port", str(args.web_port), str(path)]
         print("serving: " + " ".join(full) + "   (Ctrl-C to stop)")
         return subprocess.call(full)
-    if not _has_display():
+    if not has_display():
         print(_how_to(path, "no display here (neither DISPLAY nor WAYLAND_DISPLAY is set)"), file=sys.stderr)
         return 1
     subprocess.Popen(cmd + [str(path)], stdin=subprocess.DEVNULL, start_new_session=True)

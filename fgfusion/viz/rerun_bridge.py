@@ -39,7 +39,7 @@ import rerun.blueprint as rrb
 from .. import metrics
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
-from ._common import aligned_slam, cov_trace, true_bias_deg_s, truth_at
+from ._common import aligned_slam, cov_trace, has_display, true_bias_deg_s, truth_at
 
 __all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "EULER_NAMES", "TIMELINE"]
 
@@ -261,6 +261,10 @@ class LiveLogger:
         # the methods are not known yet: a layout with the 3-D bodies, the angles and the cov trace
         bp = build_blueprint([], has_truth=False, has_cov=True)
         if target is True or target == "spawn":
+            if not has_display():
+                raise ValueError("LiveLogger('spawn'): no display here (DISPLAY/WAYLAND_DISPLAY unset); "
+                                 "log to a FILE.rrd and open it where a display exists, or connect to a "
+                                 "running viewer with its rerun+http://HOST:9876/proxy URL")
             self.rec.spawn(default_blueprint=bp)
         elif isinstance(target, str) and target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
             self.rec.connect_grpc(target, default_blueprint=bp)
