@@ -193,7 +193,7 @@ _JIT = None
 
 
 def _jit_loop():
-    """numba-compiled loop (compiled once per process, ≈1 s), or None without numba."""
+    """numba-compiled loop (compiled once, ≈1–5 s, then cached), or None without numba."""
     global _JIT, _step_nb
     if _JIT is None:
         try:
@@ -201,8 +201,9 @@ def _jit_loop():
         except ImportError:
             _JIT = False
         else:
-            _step_nb = numba.njit(_madgwick_step)
-            _JIT = numba.njit(_madgwick_loop)
+            # cached on disk (__pycache__ next to this module): later processes skip the compile
+            _step_nb = numba.njit(cache=True)(_madgwick_step)
+            _JIT = numba.njit(cache=True)(_madgwick_loop)
     return _JIT or None
 
 
