@@ -195,6 +195,8 @@ def test_series_values_against_scipy(logged):
         if tr.cov is not None:
             np.testing.assert_allclose(data[f"/plots/cov_trace/{p}"]["Scalars:scalars"][1],
                                        np.trace(tr.cov, axis1=1, axis2=2) / 4, rtol=1e-12)
+            np.testing.assert_allclose(10 ** data[f"/plots/cov_trace_log10/{p}"]["Scalars:scalars"][1],
+                                       np.trace(tr.cov, axis1=1, axis2=2) / 4, rtol=1e-12)
             # NEES with the right perturbation: q_true = q_est ⊗ Exp(d)
             d = (r.inv() * rt).as_rotvec()
             ne = np.einsum("ni,nij,nj->n", d, np.linalg.inv(tr.cov[both]), d)

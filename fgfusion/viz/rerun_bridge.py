@@ -17,7 +17,9 @@ Entity tree written by :func:`log_run` (``<m>`` is a method name, escaped for re
 * ``plots/euler/{roll,pitch,yaw}/<m>``   ZYX Euler angles, degrees (thesis figs 5.2–5.5);
 * ``plots/error/<m>``             total error against truth, degrees (``metrics.total_error``);
 * ``plots/cov_trace/<m>``         trace of the 4×4 quaternion covariance, rad² (the thesis's
-                                  metric: ``extras["quat_cov_trace"]`` or ``trace(Σ)/4``);
+                                  metric: ``extras["quat_cov_trace"]`` or ``trace(Σ)/4``), and
+  ``plots/cov_trace_log10/<m>``   its log10 (rerun's plots have no log axis; the traces span
+                                  orders of magnitude, so the default layout shows this one);
 * ``plots/gyro_bias/{x,y,z}/<m>`` ``extras["gyro_bias"]`` in deg/s (and ``truth`` when the
                                   simulator's true bias is known);
 * ``plots/innovation/<m>/<i>``    component ``i`` of ``extras["innovation"]`` as stored (rad for
@@ -108,6 +110,12 @@ class _Log:
                         columns=rr.Transform3D.columns(quaternion=rot.wxyz_to_xyzw(q_wxyz)),
                         recording=self.rec)
 
+    def cov(self, part: str, t: np.ndarray, trace: np.ndarray, color, label: str) -> None:
+        self.series(f"plots/cov_trace/{part}", t, trace, color, label)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lg10 = np.where(trace > 0, np.log10(trace), np.nan)
+        self.series(f"plots/cov_trace_log10/{part}", t, lg10, color, label)
+
     def euler(self, part: str, t: np.ndarray, q_wxyz: np.ndarray, color, label: str) -> None:
         eul = np.degrees(rot.euler_zyx(q_wxyz))
         for i, ang in enumerate(EULER_NAMES):
@@ -125,6 +133,7 @@ def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: boo
     middle = [rrb.TimeSeriesView(origin=f"/plots/euler/{a}", name=f"{a} (deg)") for a in EULER_NAMES]
     tabs = []
     if has_cov:
+        tabs.append(rrb.TimeSeriesView(origin="/plots/cov_trace_log10", name="log10 cov trace (rad²)"))
         tabs.append(rrb.TimeSeriesView(origin="/plots/cov_trace", name="cov trace (rad²)"))
     if has_bias:
         tabs.append(rrb.Vertical(*[rrb.TimeSeriesView(origin=f"/plots/gyro_bias/{a}",
@@ -204,7 +213,7 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         lg.euler(part, tr.t, tr.quat_wxyz, color, name)
         ct = cov_trace(tr)
         if ct is not None:
-            lg.series(f"plots/cov_trace/{part}", tr.t, ct, color, name)
+            lg.cov(part, tr.t, ct, color, name)
         if "gyro_bias" in tr.extras:
             b = np.degrees(np.asarray(tr.extras["gyro_bias"], dtype=float).reshape(len(tr), -1))
             for i, ax in enumerate(_AXES[:b.shape[1]]):
@@ -240,8 +249,7 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
     if slam is not None:
         lg.body("slam_stream", slot, slam.t, slam.quat_wxyz, _SLAM_COLOR, "SLAM stream (own frame)")
         if slam.cov is not None:
-            lg.series("plots/cov_trace/slam_stream", slam.t, metrics.quat_trace_from_rotcov(slam.cov),
-                      _SLAM_COLOR, "SLAM stream")
+            lg.cov("slam_stream", slam.t, metrics.quat_trace_from_rotcov(slam.cov), _SLAM_COLOR, "SLAM stream")
         aligned = aligned_slam(sequence)
         if aligned is not None and "slam" not in tracks:
             lg.euler("slam_stream", slam.t, aligned, _SLAM_COLOR, "SLAM (true alignment)")
