@@ -220,6 +220,9 @@ def simulate_thesis(seed: int = 0, **options) -> Sequence:
         "units": {"gyr": "rad/s", "acc": "m/s^2", "mag": "uT"},
         "licence": "generated (MIT, as the code)",
         "rest_s": sc.rest_s,
+        # what the experimenter knows: the board rested level, and the local declination
+        "rest_level": True,
+        "mag_declination_deg": sc.field_declination_deg,
         "body_frame": "FRD",
         "scenario": asdict(sc),
         "sim": {
