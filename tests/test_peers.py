@@ -22,13 +22,15 @@ INCL = np.radians(65.0)
 B = 48.0  # µT
 
 
-def _field(nav):
+def _field(nav, decl=0.0):
+    """Field (declination ``decl`` rad east of true north) and the up-pointing specific force."""
+    h = B * np.cos(INCL)
     if nav == "ENU":
-        return np.array([0.0, B * np.cos(INCL), -B * np.sin(INCL)]), np.array([0.0, 0.0, G])
-    return np.array([B * np.cos(INCL), 0.0, B * np.sin(INCL)]), np.array([0.0, 0.0, -G])
+        return np.array([h * np.sin(decl), h * np.cos(decl), -B * np.sin(INCL)]), np.array([0.0, 0.0, G])
+    return np.array([h * np.cos(decl), h * np.sin(decl), B * np.sin(INCL)]), np.array([0.0, 0.0, -G])
 
 
-def _sequence(nav, q_true, rate, seed=0, mag=True):
+def _sequence(nav, q_true, rate, seed=0, mag=True, decl_deg=0.0):
     """IMU readings consistent with ``q_true`` (body -> nav): gyro from the right increments,
     specific force = −gravity (+g along up), the field rotated into the body; small noise."""
     rng = np.random.default_rng(seed)
@@ -36,12 +38,14 @@ def _sequence(nav, q_true, rate, seed=0, mag=True):
     t = np.arange(n) / rate
     inc = rot.log(rot.mul(rot.conj(q_true[:-1]), q_true[1:])) * rate
     gyr = np.vstack([inc, inc[-1:]]) + rng.normal(0, 0.002, (n, 3))
-    m_n, up = _field(nav)
+    m_n, up = _field(nav, np.radians(decl_deg))
     qc = rot.conj(q_true)
     acc = rot.rotate(qc, np.broadcast_to(up, (n, 3))) + rng.normal(0, 0.02, (n, 3))
     m = rot.rotate(qc, np.broadcast_to(m_n, (n, 3))) + rng.normal(0, 0.2, (n, 3)) if mag else None
     truth = OrientationTrack(t, q_true, frame=nav)
-    return Sequence(ImuData(t, gyr, acc, m, frame="body"), name=f"pin-{nav}", nav_frame=nav, truth=truth)
+    meta = {"mag_declination_deg": decl_deg} if decl_deg else {}
+    return Sequence(ImuData(t, gyr, acc, m, frame="body"), name=f"pin-{nav}", nav_frame=nav, truth=truth,
+                    meta=meta)
 
 
 def _static(nav, seconds=20.0, rate=100.0):
@@ -65,7 +69,9 @@ PEERS = ["vqf", "vqf-offline", "madgwick", "madgwick-ahrs", "mahony", "fusion"]
 @pytest.mark.parametrize("nav", ["ENU", "NED"])
 @pytest.mark.parametrize("name", PEERS)
 def test_static_yaw90(name, nav):
-    seq = _sequence(nav, _static(nav), 100.0)
+    # magnetic north 15° east of true north (meta["mag_declination_deg"]): the 9D track must be
+    # turned to true north at the boundary
+    seq = _sequence(nav, _static(nav), 100.0, decl_deg=15.0)
     tr = estimators.run(name, seq)
     assert tr.frame == nav and len(tr) == len(seq.imu)
     last = slice(-200, None)  # the last 2 s

@@ -17,6 +17,10 @@ method             library                      fed with                        
                                                 after construction (the constructor ignores it)
 =================  ===========================  ==========================================  =========
 
+Declination: a magnetometer-referenced (9D) estimate points to magnetic north; every 9D peer turns
+it to true north by the declination (``declination_deg``, else ``meta["mag_declination_deg"]``, else
+the simulation's ``meta["scenario"]["field_declination_deg"]``, else 0 — BROAD's ENU is magnetic).
+
 Frame bookkeeping: a filter whose earth frame is F returns ``q_F_b``; the track is
 ``q_nav_F ⊗ q_F_b`` with ``q_nav_F`` a constant (e.g. ``Q_NED_FROM_ENU``). The body frame is never
 changed, so the body axes of NED sequences (FRD) and of ENU sequences (the sensor's own) both work
@@ -66,6 +70,27 @@ def _enu_from(q_f_b: np.ndarray, f: str) -> np.ndarray:
 def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, **extras) -> OrientationTrack:
     q = to_nav(rot.normalize(q_enu_b), sequence.nav_frame)
     return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name)
+
+
+def _declination_rad(sequence: Sequence, declination_deg: float | None) -> float:
+    """Magnetic declination (east positive): the argument, else ``meta["mag_declination_deg"]``,
+    else the scenario's ``field_declination_deg`` (simulations), else 0 (BROAD's ENU is magnetic)."""
+    if declination_deg is not None:
+        return float(np.radians(declination_deg))
+    if "mag_declination_deg" in sequence.meta:
+        return float(np.radians(sequence.meta["mag_declination_deg"]))
+    sc = sequence.meta.get("scenario")
+    if isinstance(sc, dict) and "field_declination_deg" in sc:
+        return float(np.radians(sc["field_declination_deg"]))
+    return 0.0
+
+
+def _geographic(q_enu_mag: np.ndarray, decl_rad: float) -> np.ndarray:
+    """A magnetometer-referenced filter's ENU is magnetic: its y axis is magnetic north, which lies
+    ``D`` east of true north. Turning by −D about up maps it to the geographic ENU."""
+    if decl_rad == 0.0:
+        return q_enu_mag
+    return rot.mul(rot.exp(np.array([0.0, 0.0, -decl_rad])), q_enu_mag)
 
 
 def _rate(sequence: Sequence) -> float:
@@ -234,7 +259,8 @@ def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=Non
 
 
 def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True,
-                 init: str = "auto", engine: str = "auto") -> OrientationTrack:
+                 init: str = "auto", engine: str = "auto",
+                 declination_deg: float | None = None) -> OrientationTrack:
     """Madgwick (2010) gradient descent, implemented here as BROAD's example code does it
     (constant rate, the C code's magnetometer weighting). ``beta`` rad/s (BROAD's best over all
     trials: 0.12). Without a magnetometer (or ``use_mag=False``) the heading is arbitrary.
@@ -256,6 +282,8 @@ def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True
         raise ValueError(f"madgwick: init={init!r}; expected auto, broad or first-sample")
     q = madgwick_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), beta,
                        q_init=q0, engine=engine)
+    if mag is not None:
+        q = _geographic(q, _declination_rad(sequence, declination_deg))
     return _track(sequence, q, "madgwick")
 
 
@@ -280,8 +308,10 @@ def _vqf_params(tau_acc, tau_mag) -> dict:
     return p
 
 
-def _vqf_track(sequence: Sequence, out: dict, mag, name: str) -> OrientationTrack:
+def _vqf_track(sequence: Sequence, out: dict, mag, name: str, declination_deg=None) -> OrientationTrack:
     q = out["quat9D"] if mag is not None else out["quat6D"]
+    if mag is not None:
+        q = _geographic(np.asarray(q, dtype=float), _declination_rad(sequence, declination_deg))
     extras = {"gyro_bias": np.asarray(out["bias"], dtype=float)}
     if "restDetected" in out:
         extras["rest"] = np.asarray(out["restDetected"], dtype=bool)
@@ -291,7 +321,7 @@ def _vqf_track(sequence: Sequence, out: dict, mag, name: str) -> OrientationTrac
 
 
 def run_vqf(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
-            tau_mag: float | None = None) -> OrientationTrack:
+            tau_mag: float | None = None, declination_deg: float | None = None) -> OrientationTrack:
     """VQF (causal, ``VQF.updateBatch``), default parameters unless ``tau_acc``/``tau_mag`` (s)
     are given. 9D when the sequence has a magnetometer (and ``use_mag``), else 6D (heading
     arbitrary). Gyro bias estimate in ``extras["gyro_bias"]`` (rad/s, body)."""
@@ -300,18 +330,18 @@ def run_vqf(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None =
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
     f = VQF(_rate(sequence), **_vqf_params(tau_acc, tau_mag))
     out = f.updateBatch(gyr, acc, mag) if mag is not None else f.updateBatch(gyr, acc)
-    return _vqf_track(sequence, out, mag, "vqf")
+    return _vqf_track(sequence, out, mag, "vqf", declination_deg)
 
 
 def run_vqf_offline(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
-                    tau_mag: float | None = None) -> OrientationTrack:
+                    tau_mag: float | None = None, declination_deg: float | None = None) -> OrientationTrack:
     """VQF's offline (non-causal) variant ``offlineVQF``."""
     from vqf import offlineVQF
 
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
     params = _vqf_params(tau_acc, tau_mag) or None
     out = offlineVQF(gyr, acc, mag, _rate(sequence), params)
-    return _vqf_track(sequence, out, mag, "vqf-offline")
+    return _vqf_track(sequence, out, mag, "vqf-offline", declination_deg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -341,7 +371,8 @@ def _initial_quat(acc0: np.ndarray, mag0: np.ndarray | None, frame: str) -> np.n
     return rot.from_matrix(R)
 
 
-def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool = True) -> OrientationTrack:
+def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool = True,
+                      declination_deg: float | None = None) -> OrientationTrack:
     """The ``ahrs`` package's Madgwick (its own implementation, full-weight magnetometer
     residual), stepped here from an initial state computed in ITS earth frame (NWU): the package's
     batch mode would start a MARG run from an NED e-compass quaternion. ``gain`` β rad/s
@@ -361,11 +392,14 @@ def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool =
         else:
             qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
         q[k] = qk
-    return _track(sequence, _enu_from(q, "NWU"), "madgwick-ahrs")
+    q = _enu_from(q, "NWU")
+    if mag is not None:
+        q = _geographic(q, _declination_rad(sequence, declination_deg))
+    return _track(sequence, q, "madgwick-ahrs")
 
 
 def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
-               use_mag: bool = True) -> OrientationTrack:
+               use_mag: bool = True, declination_deg: float | None = None) -> OrientationTrack:
     """The ``ahrs`` package's Mahony complementary filter (earth frame ENU), started from a
     one-sample attitude. Defaults: BROAD's best Mahony gains over all trials (Kp 0.74, Ki 0.0012);
     the package's ``k_P``/``k_I`` act like the C code's ``Kp``/``Ki`` (correction ``k_P·e``,
@@ -384,6 +418,8 @@ def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
         else:
             qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
         q[k] = qk
+    if mag is not None:
+        q = _geographic(q, _declination_rad(sequence, declination_deg))
     return _track(sequence, q, "mahony")
 
 
@@ -395,7 +431,7 @@ _G = 9.80665
 
 def run_imufusion(sequence: Sequence, *, gain: float = 0.5, use_mag: bool = True,
                   acceleration_rejection_deg: float = 10.0, magnetic_rejection_deg: float = 10.0,
-                  rejection_timeout_s: float = 5.0) -> OrientationTrack:
+                  rejection_timeout_s: float = 5.0, declination_deg: float | None = None) -> OrientationTrack:
     """x-io Fusion AHRS (``imufusion``), fed **deg/s** and **g** (µT for the field). Its earth
     frame is the sequence's own (``CONVENTION_ENU`` or ``CONVENTION_NED``), set on the settings
     object after construction (the ``AhrsSettings`` constructor does not take it reliably) and
@@ -431,6 +467,8 @@ def run_imufusion(sequence: Sequence, *, gain: float = 0.5, use_mag: bool = True
         for k in range(len(gyr)):
             f.update(gyr[k], acc[k], mag[k])
             q[k] = f.get_quaternion()
-    # the quaternion is already body -> the sequence's frame
+    # the quaternion is already body -> the sequence's (magnetic) frame
     q_enu = q if nav == "ENU" else rot.enu_from_ned(q)
+    if mag is not None:
+        q_enu = _geographic(q_enu, _declination_rad(sequence, declination_deg))
     return _track(sequence, q_enu, "fusion")
