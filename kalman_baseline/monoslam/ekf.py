@@ -123,11 +123,16 @@ class MonoSLAM:
         self.frame_index = -1
         self.t_prev = None
         self._uid = 0
+        self._offs: np.ndarray | None = None
 
     # -------------------------------------------------------------------------------- state
     def _offsets(self) -> np.ndarray:
-        sizes = np.array([f.size for f in self.features], int)
-        return 13 + np.concatenate([[0], np.cumsum(sizes)[:-1]]) if len(sizes) else np.zeros(0, int)
+        """State index of each feature's first parameter (cached until the map changes)."""
+        if self._offs is None or len(self._offs) != len(self.features):
+            sizes = np.array([f.size for f in self.features], int)
+            self._offs = (13 + np.concatenate([[0], np.cumsum(sizes)[:-1]]) if len(sizes)
+                          else np.zeros(0, int))
+        return self._offs
 
     def _gather(self, x: np.ndarray, idx: list[int], offs: np.ndarray):
         """Parameter arrays of features ``idx`` split by kind, and the order they come back in."""
@@ -169,6 +174,15 @@ class MonoSLAM:
                 H[rows, cols] = J
         return uv, hz, H
 
+    def _innovation(self, H: np.ndarray):
+        """``P Hᵀ`` and ``S = H P Hᵀ + R``, using only H's non-zero columns (camera + the
+        measured features: the rest of the map does not enter)."""
+        cols = np.flatnonzero(np.any(H != 0, axis=0))
+        Hc = H[:, cols]
+        PHt = self.P[:, cols] @ Hc.T
+        S = Hc @ PHt[cols] + self.p.sigma_pixel**2 * np.eye(H.shape[0])
+        return PHt, 0.5 * (S + S.T)
+
     def _normalise_q(self) -> None:
         q = self.x[3:7]
         Jn = g.dnormalize(q)
@@ -181,8 +195,7 @@ class MonoSLAM:
         if not idx:
             return
         h, _, H = self._measure(idx)
-        PHt = self.P @ H.T
-        S = H @ PHt + self.p.sigma_pixel**2 * np.eye(2 * len(idx))
+        PHt, S = self._innovation(H)
         K = np.linalg.solve(S, PHt.T).T
         self.x = self.x + K @ (z - h).ravel()
         self.P = self.P - K @ PHt.T
@@ -271,31 +284,45 @@ class MonoSLAM:
         self.P = self.P[np.ix_(keep, keep)]
         ws = set(which)
         self.features = [f for i, f in enumerate(self.features) if i not in ws]
+        self._offs = None
 
     def _convert_certain(self) -> int:
-        """Inverse depth -> XYZ where the linearity index says the depth is certain."""
-        n_conv = 0
-        r = self.x[0:3]
-        for i, f in enumerate(self.features):
-            if f.kind != "id":
-                continue
-            off = self._offsets()[i]
-            y = self.x[off:off + 6]
-            s_rho = float(np.sqrt(max(self.P[off + 5, off + 5], 0.0)))
-            if g.linearity_index(r, y, s_rho) >= self.p.linearity_threshold:
-                continue
-            p, J = g.id_to_xyz(y)
+        """Inverse depth -> XYZ where the linearity index says the depth is certain (Civera et al.
+        2008: ``L = 4 σ_d |cos α| / d1`` below the threshold); the covariance is transported by
+        the conversion's Jacobian (1.17), block-wise (O(N²) per conversion)."""
+        ids = [i for i, f in enumerate(self.features) if f.kind == "id"]
+        if not ids:
+            return 0
+        offs = self._offsets()
+        oi = offs[ids]
+        y = self.x[oi[:, None] + np.arange(6)]
+        rho = y[:, 5]
+        s_rho = np.sqrt(np.maximum(self.P[oi + 5, oi + 5], 0.0))
+        u = g.ray_u(y[:, 3], y[:, 4])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hw = y[:, 0:3] + u / rho[:, None] - self.x[0:3]
+            d1 = np.linalg.norm(hw, axis=1)
+            cos_a = np.einsum("ij,ij->i", u, hw) / d1
+            L = 4.0 * (s_rho / rho**2) * np.abs(cos_a) / d1
+        L = np.where(rho > 0, L, np.inf)
+        conv = [i for i, li in zip(ids, L, strict=True) if li < self.p.linearity_threshold]
+        for i in sorted(conv, reverse=True):  # from the back: earlier offsets stay valid
+            off = int(offs[i])
+            p, J = g.id_to_xyz(self.x[off:off + 6])
             N = self.x.shape[0]
-            # x' = T x with T = identity except the 6 -> 3 block
-            T = np.zeros((N - 3, N))
-            T[:off, :off] = np.eye(off)
-            T[off:off + 3, off:off + 6] = J
-            T[off + 3:, off + 6:] = np.eye(N - off - 6)
+            other = np.r_[0:off, off + 6:N]
+            onew = np.r_[0:off, off + 3:N - 3]
+            A = self.P[np.ix_(other, np.arange(off, off + 6))] @ J.T
+            Pn = np.empty((N - 3, N - 3))
+            Pn[np.ix_(onew, onew)] = self.P[np.ix_(other, other)]
+            Pn[onew, off:off + 3] = A
+            Pn[off:off + 3, onew] = A.T
+            Pn[off:off + 3, off:off + 3] = J @ self.P[off:off + 6, off:off + 6] @ J.T
+            self.P = Pn
             self.x = np.concatenate([self.x[:off], p, self.x[off + 6:]])
-            self.P = T @ self.P @ T.T
-            f.kind = "xyz"
-            n_conv += 1
-        return n_conv
+            self.features[i].kind = "xyz"
+            self._offs = None
+        return len(conv)
 
     # -------------------------------------------------------------------------------- matching
     def _templates(self, idx: list[int], uv_pred: np.ndarray) -> list[np.ndarray | None]:
@@ -466,8 +493,7 @@ class MonoSLAM:
         matched, zs = [], []
         if cand:
             h, _, H = self._measure(cand)
-            PHt = self.P @ H.T
-            S = H @ PHt + p.sigma_pixel**2 * np.eye(2 * len(cand))
+            PHt, S = self._innovation(H)
             tmpls = self._templates(cand, h)
             keep_rows = []
             for k, i in enumerate(cand):
