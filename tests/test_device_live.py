@@ -82,10 +82,18 @@ def test_live_through_emulator_and_recorder(tmp_path):
     # against the truth: board time index/rate -> emulator slot -> simulated truth sample
     s0 = emu.sent[0].slot
     idx = np.rint(np.array([e.t for e in got]) * 50).astype(int)
-    truth = seq.truth.quat_wxyz[(s0 + idx - 1) % len(seq.imu)]
-    err = np.degrees(metrics.total_error(q, truth))
+    k = (s0 + idx - 1) % len(seq.imu)
+    err = np.degrees(metrics.total_error(q, seq.truth.quat_wxyz[k]))
     after_rest = np.array([e.t for e in got]) > 9
-    assert np.median(err[after_rest]) < 5.0, np.median(err[after_rest])
+    # the batch method on the simulator's own samples (no quantisation, no transport): the live
+    # pipeline must do as well; a wrong axis remap or unit would be tens of degrees off
+    src = Sequence(seq.imu.slice(int(k[0]), int(k[-1]) + 1), name="src", nav_frame="NED")
+    ref = run_ahrs_ekf(src, rest_s=6.0, acc_offset="none", declination_deg=0.0, backend="python")
+    ref_err = np.degrees(metrics.total_error(ref.quat_wxyz, seq.truth.quat_wxyz[int(k[0]):int(k[-1]) + 1]))
+    ref_after = ref.t > ref.t[0] + 9 - idx[0] / 50
+    assert abs(np.median(err[after_rest]) - np.median(ref_err[ref_after])) < 0.5, \
+        (np.median(err[after_rest]), np.median(ref_err[ref_after]))
+    assert np.median(err[after_rest]) < 10.0
 
 
 def test_windowed_batch_method_emits_each_sample_once(sim):
