@@ -4,7 +4,7 @@ Prints, per image size: orientation RMSE against the renderer's true camera orie
 SLAM's world is its first camera frame, so the first true camera pose aligns it exactly), the
 ``monoslam`` method's nav-frame scores (aligned against the truth and against the AHRS EKF over
 the 20 s rest), feature counts over time, and frames per second of the filter alone (rendering
-excluded and timed separately). A peer runs in the same process on the same images for the
+excluded and timed separately; one BLAS thread, as the ``monoslam`` method runs). A peer runs in the same process on the same images for the
 speed and accuracy ratios: KLT tracking (``cv2.calcOpticalFlowPyrLK``) with a rotation-only fit
 per image pair, chained (the DESIGN note's "accurate under pure rotation, drifts").
 Then end to end: images + IMU -> monoslam -> fuse-mtf / fg-batch against ahrs-ekf alone.
@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion import rotations as rot
-from fgfusion.methods.monoslam import run_monoslam
+from fgfusion.methods.monoslam import _single_thread_blas, run_monoslam
 from fgfusion.types import OrientationTrack
 from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams
 
@@ -159,6 +159,11 @@ def run_euroc() -> dict | None:
 
 
 def main() -> None:
+    with _single_thread_blas():  # as the monoslam method runs (see its docstring)
+        _main()
+
+
+def _main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="30 s of the experiment, 320x240 only")
     ap.add_argument("--seed", type=int, default=0)
