@@ -299,8 +299,10 @@ def _vqf_inputs(sequence: Sequence, use_mag: bool):
     return gyr, acc, mag
 
 
-def _vqf_params(tau_acc, tau_mag) -> dict:
+def _vqf_params(tau_acc, tau_mag, bias_clip_deg_s=None) -> dict:
     p = {}
+    if bias_clip_deg_s is not None:
+        p["biasClip"] = float(bias_clip_deg_s)
     if tau_acc is not None:
         p["tauAcc"] = float(tau_acc)
     if tau_mag is not None:
@@ -321,25 +323,28 @@ def _vqf_track(sequence: Sequence, out: dict, mag, name: str, declination_deg=No
 
 
 def run_vqf(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
-            tau_mag: float | None = None, declination_deg: float | None = None) -> OrientationTrack:
+            tau_mag: float | None = None, bias_clip_deg_s: float | None = None,
+            declination_deg: float | None = None) -> OrientationTrack:
     """VQF (causal, ``VQF.updateBatch``), default parameters unless ``tau_acc``/``tau_mag`` (s)
-    are given. 9D when the sequence has a magnetometer (and ``use_mag``), else 6D (heading
+    or ``bias_clip_deg_s`` are given (VQF clips its gyro-bias estimate at 2 °/s by default: the
+    thesis device's 4–5 °/s biases in ``sim:thesis`` need e.g. 6). 9D when the sequence has a magnetometer (and ``use_mag``), else 6D (heading
     arbitrary). Gyro bias estimate in ``extras["gyro_bias"]`` (rad/s, body)."""
     from vqf import VQF
 
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
-    f = VQF(_rate(sequence), **_vqf_params(tau_acc, tau_mag))
+    f = VQF(_rate(sequence), **_vqf_params(tau_acc, tau_mag, bias_clip_deg_s))
     out = f.updateBatch(gyr, acc, mag) if mag is not None else f.updateBatch(gyr, acc)
     return _vqf_track(sequence, out, mag, "vqf", declination_deg)
 
 
 def run_vqf_offline(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
-                    tau_mag: float | None = None, declination_deg: float | None = None) -> OrientationTrack:
+                    tau_mag: float | None = None, bias_clip_deg_s: float | None = None,
+                    declination_deg: float | None = None) -> OrientationTrack:
     """VQF's offline (non-causal) variant ``offlineVQF``."""
     from vqf import offlineVQF
 
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
-    params = _vqf_params(tau_acc, tau_mag) or None
+    params = _vqf_params(tau_acc, tau_mag, bias_clip_deg_s) or None
     out = offlineVQF(gyr, acc, mag, _rate(sequence), params)
     return _vqf_track(sequence, out, mag, "vqf-offline", declination_deg)
 
