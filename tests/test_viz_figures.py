@@ -139,14 +139,15 @@ def test_group_bars_heights_are_group_means(tmp_path):
     rng = np.random.default_rng(0)
     rows = []
     for i in range(5):
-        groups = ["undisturbed", "slow"] if i < 3 else ["disturbed"]
+        groups = ["all_trials"] + (["undisturbed", "slow"] if i < 3 else ["disturbed"])
         for m in ["vqf", "madgwick"]:
             rows.append({"sequence": f"s{i}", "method": m, "params": {}, "groups": groups,
                          "total_rmse_deg": float(rng.uniform(1, 5)), "error": None})
-    rows.append({"sequence": "s9", "method": "vqf", "params": {}, "groups": ["disturbed"],
+    rows.append({"sequence": "s9", "method": "vqf", "params": {}, "groups": ["all_trials", "disturbed"],
                  "total_rmse_deg": None, "error": "RuntimeError: failed"})
     fig = figures.group_bar_figure(rows)
     ax = fig.axes[0]
+    # "all_trials" holds every row: it would repeat "all"
     assert [t.get_text() for t in ax.get_xticklabels()] == ["all", "undisturbed", "slow", "disturbed"]
     bars = {c.get_label(): [p.get_height() for p in c.patches] for c in ax.containers
             if hasattr(c, "patches")}

@@ -295,6 +295,8 @@ def group_bar_figure(rows: list[Mapping], *, metric: str = "total_rmse_deg", tit
         raise ValueError(f"plot_group_bars: no row has a finite {metric!r}")
     methods = list(dict.fromkeys(_label(r) for r in ok))
     groups = ["all"] + list(dict.fromkeys(g for r in ok for g in (r.get("groups") or [])))
+    # a group holding every row (BROAD's "all_trials") repeats "all"
+    groups = ["all"] + [g for g in groups[1:] if not all(g in (r.get("groups") or []) for r in ok)]
     mean = np.full((len(groups), len(methods)), np.nan)
     lo = np.full_like(mean, np.nan)
     hi = np.full_like(mean, np.nan)
@@ -304,7 +306,8 @@ def group_bar_figure(rows: list[Mapping], *, metric: str = "total_rmse_deg", tit
             if v:
                 mean[gi, mi], lo[gi, mi], hi[gi, mi] = np.mean(v), np.min(v), np.max(v)
     width = 0.8 / len(methods)
-    fig = Figure(figsize=(max(6.0, 1.1 * len(groups) * max(1, len(methods)) ** 0.5 + 3), 4.5), layout="constrained")
+    width_in = min(14.0, max(6.0, 0.35 * len(groups) * len(methods) + 3))
+    fig = Figure(figsize=(width_in, 4.8), layout="constrained")
     ax = fig.subplots()
     x = np.arange(len(groups))
     for mi, m in enumerate(methods):
