@@ -61,6 +61,8 @@ class SmootherParams:
     update_every: int = 1                   # iSAM2 / fixed-lag: keyframes per solver update
     isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
     isam2_relinearize_skip: int = 1
+    isam2_wildfire_threshold: float = 0.001  # GTSAM's default; back-substitution stops below it
+    isam2_history_s: float | None = None    # None: full history; else states older are marginalised
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
     # --- misc
     rest_s: float | None = None             # characterisation window; None: meta["rest_s"] or 2 s

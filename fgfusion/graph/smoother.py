@@ -563,17 +563,27 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     gb = GraphBuilder(prob)
     K = prob.K
     fixed_lag = mode == "fixed_lag"
+    # iSAM2 with a bounded history: the fixed-lag smoother's marginalisation, but each state
+    # reported when first solved (causal)
+    windowed = fixed_lag or p.isam2_history_s is not None
+    lag = float(p.lag_s if fixed_lag else (p.isam2_history_s or 0.0))
     thr = gtsam.ISAM2ThresholdMap()
     base = float(p.isam2_relinearize_threshold)
     thr.insert(("x", np.full(3, base)))
     thr.insert(("b", np.full(3, base * 0.1)))
-    thr.insert(("a", np.full(3, base * 10)))
-    thr.insert(("c", np.full(3, base * 10)))
+    # A and C enter only linearised SLAM factors (exact quadratics in their local coordinates) and
+    # weak priors/drift links: relinearising them buys nothing and would re-eliminate every SLAM
+    # factor, i.e. the whole history
+    thr.insert(("a", np.full(3, 1.0)))
+    thr.insert(("c", np.full(3, 1.0)))
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(thr)
     ip.relinearizeSkip = int(p.isam2_relinearize_skip)
     ip.findUnusedFactorSlots = True
-    solver = gtsam.IncrementalFixedLagSmoother(float(p.lag_s), ip) if fixed_lag else gtsam.ISAM2(ip)
+    gn = gtsam.ISAM2GaussNewtonParams()
+    gn.setWildfireThreshold(float(p.isam2_wildfire_threshold))
+    ip.setOptimizationParams(gn)
+    solver = gtsam.IncrementalFixedLagSmoother(lag, ip) if windowed else gtsam.ISAM2(ip)
     view = _EstimateView(solver)
 
     t_start = time.perf_counter()
@@ -665,7 +675,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 last_attempt = prob.tk[k]
                 hist = np.array([x_lin(i) for i in range(k + 1)])
                 A, C0, ok = prob.handeye(hist, upto_t=prob.tk[k])
-                if fixed_lag:  # samples of keyframes already marginalised cannot be attached
+                if windowed:  # samples of keyframes already marginalised cannot be attached
                     slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
                 if ok and slam_pending:
                     aligned = True
@@ -702,6 +712,10 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 for i in leaving:
                     del window[i]
             solver.update(nf, nv, stamps)
+        elif windowed:
+            solver.update(nf, nv, stamps)
+            for i in [i for i in window if prob.tk[i] < float(prob.tk[k]) - lag]:
+                del window[i]
         else:
             res = solver.update(nf, nv)
             _track_linear_slots(nf, list(res.getNewFactorsIndices()), new_kinds, lin_kinds, lin_slots)
@@ -726,7 +740,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             record([i])
     est = solver.calculateEstimate()
     final_R, final_b = rec_R.copy(), rec_b.copy()
-    if not fixed_lag:
+    if not windowed:
         if p.isam2_final_relinearize and lin_kinds:
             est = _isam2_relinearize(solver, gb, prob, est, lin_kinds, lin_slots, aligned, int(p.n_outer))
         final_R = _rot_matrices(est, [X(i) for i in range(K)])
@@ -851,7 +865,8 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         params = SmootherParams.from_options(**params)
     timings: dict = {}
     t0 = time.perf_counter()
-    if mode == "fixed_lag" and params.slam_drift_rad_per_sqrt_s > 0:
+    if (mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None)) \
+            and params.slam_drift_rad_per_sqrt_s > 0:
         # GTSAM 4.3's IncrementalFixedLagSmoother fails on the marginalised drift chain
         # ("Requested to eliminate a key that is not in the factors", borglab/gtsam#1752): the
         # fixed-lag mode keeps one constant C, whose marginal prior then carries the drift
