@@ -262,3 +262,21 @@ def test_live_logger_spawn_without_display_says_how(monkeypatch):
     monkeypatch.setattr("sys.platform", "linux")
     with pytest.raises(ValueError, match="no display"):
         rerun_bridge.LiveLogger("spawn")
+
+
+def test_blueprint_views_point_at_logged_data(logged):
+    _, _, path, data, _ = logged
+    reader = RrdReader(str(path))
+    views = {}
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            origin = rb.column("ViewBlueprint:space_origin").to_pylist()[0][0]
+            views[origin] = rb.column("ViewBlueprint:class_identifier").to_pylist()[0][0]
+    assert views["/world"] == "3D"
+    expected = {"/plots/error", "/plots/euler/roll", "/plots/euler/pitch", "/plots/euler/yaw",
+                "/plots/cov_trace", "/plots/cov_trace_log10", "/plots/gyro_bias/x", "/plots/innovation",
+                "/plots/nis", "/plots/nees"}
+    assert expected <= set(views)
+    for origin in views:  # no view of an empty subtree
+        assert any(e.startswith(origin + "/") for e in data), origin
