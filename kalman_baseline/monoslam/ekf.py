@@ -86,6 +86,7 @@ class Feature:
     n_search: int = 0
     n_match: int = 0
     last_seen: int = 0
+    last_searched: int = -1
 
     @property
     def size(self) -> int:
@@ -502,6 +503,7 @@ class MonoSLAM:
                     continue
                 n_searched += 1
                 self.features[i].n_search += 1
+                self.features[i].last_searched = self.frame_index
                 zk = self._match(i, img, tmpls[k], h[k], Sk)
                 if zk is not None:
                     matched.append(i)
@@ -553,7 +555,10 @@ class MonoSLAM:
             uv_c, hz_c, _ = self._measure(list(range(len(self.features))), jac=False)
             inview = ((hz_c > 0) & (uv_c[:, 0] >= mrg) & (uv_c[:, 0] < w_img - mrg)
                       & (uv_c[:, 1] >= mrg) & (uv_c[:, 1] < h_img - mrg))
-            n_vis = int(inview.sum())
+            # only features that could be searched now count as visible (one whose patch cannot
+            # be warped or whose ellipse is too wide gives no measurement); all block new corners
+            searchable = np.array([f.last_searched == self.frame_index for f in self.features])
+            n_vis = int((inview & searchable).sum())
             avoid = uv_c[inview]
         added = 0
         if n_vis < p.target_visible:
