@@ -60,9 +60,8 @@ def load_sequences(specs: list[str], *, slam_file: str | None = None) -> list[Se
         seqs.extend(datasets.load(spec))
     if slam_file:
         from .io.trajectory import read_trajectory
-        slam = read_trajectory(slam_file)
-        slam.frame = "slam"
-        slam.name = "slam"
+        # real SLAM logs repeat time stamps (re-published poses): drop the repeats, logged by the reader
+        slam = read_trajectory(slam_file, frame="slam", name="slam", on_duplicate="drop")
         for s in seqs:
             s.slam = slam
             s.meta["slam_source"] = slam_file
