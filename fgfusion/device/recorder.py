@@ -272,14 +272,19 @@ class Recorder:
         return self._on_frames(self.parser.feed(data))
 
     # ---- port and handshake --------------------------------------------------------------------
-    def _close_port(self, why: str) -> None:
+    def _close_port(self, why: str, end_of_stream: bool = True) -> None:
+        """``end_of_stream``: the device is gone (or the recording ends): decide on the frame held
+        for look-ahead and discard partial bytes. Otherwise (a stall, a failed handshake: the
+        same device is reopened) keep the parser's bytes — a frame split across the close is
+        completed by what is read after the reopen."""
         if self._port is not None:
-            # end of stream: decide on the frame held for look-ahead
-            self._on_frames(self.parser.flush())
+            if end_of_stream:
+                self._on_frames(self.parser.flush())
             self._port.close()
             self._port = None
             self._event("close", why)
-        self.parser.reset()
+        if end_of_stream:
+            self.parser.reset()
 
     def _command(self, cmd: bytes, t_start: float | None) -> p.Frame | None:
         """Send ``cmd`` and wait for its ACK/NACK, recording data that arrives meanwhile."""
@@ -336,7 +341,7 @@ class Recorder:
             self._close_port("device gone")
             self._session = None
             return False
-        self._close_port("handshake failed")
+        self._close_port("handshake failed", end_of_stream=False)
         return False
 
     # ---- main loop ----------------------------------------------------------------------------
@@ -370,7 +375,7 @@ class Recorder:
                 if time.monotonic() - self._last_data > self.stall_timeout_s:
                     self.summary.stalls += 1
                     self._event("stall", f"no data for {self.stall_timeout_s:g} s; reopening")
-                    self._close_port("stall")
+                    self._close_port("stall", end_of_stream=False)
                     continue
                 self.w.flush()
         finally:
