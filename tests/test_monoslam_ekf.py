@@ -116,7 +116,8 @@ def test_conversion_to_xyz_keeps_predictions(rendered):
 def test_registered_method_in_nav_frame(rendered):
     seq, _ = rendered
     track = estimators.run("monoslam", seq, align="truth", window_s=1.0)
-    assert track.frame == "NED" and len(track) == len(seq.imu)
+    in_span = (seq.imu.t >= seq.camera.t[0]) & (seq.imu.t <= seq.camera.t[-1])
+    assert track.frame == "NED" and np.array_equal(track.t, seq.imu.t[in_span])
     s = metrics.score(track, seq.truth)
     assert s.total_rmse_deg < 0.5, s
     assert track.cov is not None and np.all(np.isfinite(track.cov))
@@ -180,3 +181,21 @@ def test_euroc_still_frames_stay_still():
     # inverse depths stay finite and within their prior's reach (no parallax: no information)
     rho = [slam.x[o + 5] for o, f in zip(slam._offsets(), slam.features, strict=True) if f.kind == "id"]
     assert np.all(np.abs(rho) < 5.0)
+
+
+def test_raw_track_world_is_the_first_camera_frame(rendered):
+    """The raw track (frame "slam", what Sequence.slam holds): fitting its world to the truth with
+    fgfusion.alignment recovers q_nav_slam = the first true camera orientation."""
+    from fgfusion.alignment import align
+    from fgfusion.methods.monoslam import with_monoslam
+
+    seq, _ = rendered
+    s2 = with_monoslam(seq)
+    tr = s2.slam
+    assert tr.frame == "slam" and len(tr) == len(seq.camera) and tr.cov.shape == (len(tr), 3, 3)
+    al = align(seq.truth, tr, window_s=4.0, q_imu_cam_wxyz=seq.camera.q_imu_cam_wxyz)
+    q0 = seq.meta["camera_truth"]["q_nav_cam_wxyz"][0]
+    assert np.degrees(rot.angle_between(al.q_nav_slam_wxyz, q0)) < 0.3
+    # and the hand-eye fit from the images alone finds the true camera mount
+    al2 = align(seq.truth, tr, window_s=4.0)
+    assert np.degrees(rot.angle_between(al2.q_imu_cam_wxyz, seq.camera.q_imu_cam_wxyz)) < 1.0

@@ -9,8 +9,8 @@
   ``q_imu_cam`` from the camera calibration (or hand-eye estimated) and ``q_nav_slam`` fitted by
   :mod:`fgfusion.alignment` against a reference over an initial window: the thesis's AHRS EKF
   (``align="ahrs"``, default; no truth used) or the truth (``align="truth"``, an oracle for
-  judging the SLAM alone). Returned at the IMU stamps (slerp between images, so up to one image
-  interval non-causal; covariance of the previous image).
+  judging the SLAM alone). Returned at the IMU stamps inside the camera's span (slerp between
+  images, so up to one image interval non-causal; covariance of the previous image).
 """
 
 from __future__ import annotations
@@ -179,7 +179,12 @@ def run_monoslam(sequence: Sequence, *, align: str = "ahrs", window_s: float | N
     al = fit_alignment(ref, track, window_s=window_s, q_imu_cam_wxyz=q_ic)
     body = apply_alignment(track, al, sequence.nav_frame)
     body.cov = body.cov + _alignment_cov(ref, body, al, use_ref_cov=(align == "ahrs"))
+    # the IMU stamps the images cover (outside them the SLAM says nothing; scoring uses the span)
     t = sequence.imu.t
+    t = t[(t >= body.t[0]) & (t <= body.t[-1])]
+    if t.size < 2:
+        raise ValueError(f"{sequence.name}: the camera's span [{body.t[0]:.3f}, {body.t[-1]:.3f}] s holds "
+                         "fewer than two IMU samples")
     q, cov, inside = resample(body, t)
     idx = np.clip(np.searchsorted(body.t, t, side="right") - 1, 0, len(body) - 1)
     valid = inside & body.valid[idx]
