@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--keep", metavar="LOG", help="keep the recorder log here")
+    ap.add_argument("--faults", metavar="SPEC", help="replace the per-frame fault rates, e.g. "
+                    "garbage=30,drop=0.03,dup=0.02,truncate=0.01 (stalls and unplugs stay)")
     a = ap.parse_args(argv)
     dur = a.minutes * 60.0
     # faults spread over the run: short stalls (< the recorder's stall timeout in board time),
@@ -41,6 +43,10 @@ def main(argv=None) -> int:
     f = Faults(garbage_per_min=4.0, drop=0.01, dup=0.005, truncate=0.002,
                stalls=[(dur * 0.10, 0.4), (dur * 0.25, 12.0), (dur * 0.45, 0.6), (dur * 0.70, 20.0)],
                disconnects=[(dur * 0.35, 5.0), (dur * 0.85, 3.0)])
+    if a.faults:
+        extra = Faults.parse(a.faults)
+        f.garbage_per_min, f.garbage_max = extra.garbage_per_min, extra.garbage_max
+        f.drop, f.dup, f.truncate = extra.drop, extra.dup, extra.truncate
     timeout_board_s = 5.0  # the recorder's stall timeout, in board seconds
     imu = simulate_thesis(a.seed, duration_s=dur + 30, rate_hz=50.0).imu
     out = a.keep or os.path.join(tempfile.mkdtemp(prefix="bench-rec-"), "faults.log")

@@ -1,7 +1,7 @@
 """The recorder: every sample to disk as it arrives, gaps counted, stalls and unplugs survived.
 
 ``Recorder(port, out).run()`` opens the port, runs the session handshake (Stop, Connect,
-firmware version, Set output mode, Start), and appends every data frame to ``out`` (format below,
+firmware version, Set output mode, Get output mode (checked), Start), and appends every data frame to ``out`` (format below,
 loadable as ``inemo:FILE``). The file is flushed and fsynced at least every ``flush_interval_s``
 (0.5 s), so a crash loses at most about half a second. When no data arrives for
 ``stall_timeout_s`` or the port disappears, the recorder closes it, reopens it (retrying until it
@@ -316,6 +316,18 @@ class Recorder:
             elif what == "version":
                 self.summary.firmware = r.payload.decode("ascii", "replace")
                 self._event("version", self.summary.firmware)
+        # read the mode back: a board that ignored Set output mode would stream frames of
+        # another length, which the parser would drop as garbage
+        r = self._command(p.cmd_get_output(), t_start)
+        if r is not None and r.kind == "ack":
+            try:
+                got = p.OutputMode.decode(r.payload)
+            except ValueError as exc:
+                got = None
+                self._event("get-output", f"unreadable reply: {exc}")
+            if got is not None and got != self.mode:
+                self._event("mode-mismatch", f"asked {self.mode.to_dict()}, board has {got.to_dict()}")
+                return False
         self.parser.mode = self.mode
         r = self._command(p.cmd_start(), t_start)
         if r is None or r.kind != "ack":
