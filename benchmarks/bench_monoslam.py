@@ -153,7 +153,13 @@ def run_euroc() -> dict | None:
     m = (gt[:, 0] >= t[0]) & (gt[:, 0] <= t[-1])
     qg = rot.xyzw_to_wxyz(gt[m, 4:8])
     gt_spread = np.degrees(rot.angle_between(qg, rot.average(qg)[None])).max()
-    return {"frames": len(frames), "spread_deg": spread, "jitter_deg": np.degrees(jit), "truth_spread_deg": gt_spread,
+    nav = None
+    try:  # through the EuRoC loader and the registered method, against the Vicon truth
+        seq = datasets.load(f"euroc:{EUROC.parent}")[0]
+        nav = metrics.score(run_monoslam(seq, align="truth"), seq.truth)
+    except Exception as exc:  # the loader belongs to another area
+        nav = f"not available: {type(exc).__name__}: {str(exc)[:100]}"
+    return {"nav": nav, "frames": len(frames), "spread_deg": spread, "jitter_deg": np.degrees(jit), "truth_spread_deg": gt_spread,
             "max_features": max(r.n_features for r in res), "mean_inliers": np.mean([r.n_inliers for r in res[1:]]),
             "fps": len(frames) / sum(r.seconds for r in res), "size": f"{w}x{h}"}
 
@@ -208,6 +214,10 @@ def _main() -> None:
         print(f"spread {e['spread_deg']:.3f}° (Vicon truth over the same span: {e['truth_spread_deg']:.3f}°), "
               f"jitter about a quadratic trend {np.array2string(e['jitter_deg'], precision=3)}°, "
               f"map ≤ {e['max_features']}, {e['mean_inliers']:.1f} inliers/frame, {e['fps']:.1f} fps")
+        n = e["nav"]
+        print(n if isinstance(n, str) else
+              f"monoslam (align=truth) vs Vicon over the camera span: total {n.total_rmse_deg:.3f}°, "
+              f"heading {n.heading_rmse_deg:.3f}°, inclination {n.inclination_rmse_deg:.3f}°")
 
 
 if __name__ == "__main__":
