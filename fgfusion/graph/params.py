@@ -33,6 +33,8 @@ class SmootherParams:
     acc_sigma_m_s2: float | None = None     # per-sample white noise σ (largest axis)
     mag_sigma: float | None = None          # per-sample σ in the magnetometer's unit (largest axis)
     acc_offset: str = "level"               # "level": rest mean − level gravity (thesis T2.5); "none"
+    aiding_every: int | None = None         # accelerometer/magnetometer factors every this many
+                                            # keyframes (None: ~10 Hz), averaging the samples between
     # --- gravity direction factors (AttitudeFactorRot3, Huber)
     gravity_floor_rad: float = 0.5 * DEG    # unmodelled accelerations: σ never below this
     gravity_dyn_gain: float = 2.0           # σ += gain · ||f| − g| / g  (rad per unit of relative |f| error)
@@ -53,6 +55,9 @@ class SmootherParams:
     # 0 disables it (one constant C).
     slam_drift_rad_per_sqrt_s: float = 0.05 * DEG
     slam_drift_every_s: float = 1.0
+    # A_j links (with the drift chain): stiff, 1e-5 rad/√s (0.03° over an hour), so A is constant in
+    # effect while no single key touches every SLAM factor
+    nav_slam_walk_rad_per_sqrt_s: float = 1e-5
     handeye_min_rotation_rad: float = 10 * DEG  # relative rotations used for C's initial guess
     # --- solvers
     n_outer: int = 3                        # batch: re-linearisations of the linearised factors

@@ -44,6 +44,13 @@ KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_j carry t
 
 def ckey(j: int) -> int:
     return gtsam.symbol("c", int(j))
+
+
+def akey(j: int) -> int:
+    """A_j: the SLAM-world -> nav rotation, one key per drift segment linked by a very stiff walk,
+    so that no variable touches every SLAM factor (a global key made iSAM2's per-update cost
+    grow with the history)."""
+    return gtsam.symbol("a", int(j))
 G = 9.80665
 
 
@@ -158,6 +165,28 @@ class Problem:
             if mag is not None:
                 mag_sum[1:][ok] += rot.rotate(rq, mag[ic])[ok]
             cnt[1:][ok] += 1
+        # aiding keyframes (accelerometer and magnetometer factors) at ~10 Hz whatever the keyframe
+        # rate: each one averages the samples of its last `m` keyframe intervals, moved into its
+        # frame by the gyro (fewer, equally informative factors when keyframes are dense)
+        dt_kf = float(np.median(np.diff(self.tk))) if K > 1 else 0.1
+        m = int(self.p.aiding_every) if self.p.aiding_every else max(1, int(round(0.1 / max(dt_kf, 1e-9))))
+        self.aid_every = m
+        if m > 1:
+            dR = fx.mat(self.Q[:, -1])
+            sums = [acc_sum.copy(), mag_sum.copy()]
+            cnt0, accn0 = cnt.copy(), accn_sum.copy()
+            P = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
+            for q in range(1, m):
+                # P: X_{k-q} -> X_k, i.e. X_k = X_{k-q} · P
+                src = np.arange(K) - q
+                ok = src >= 0
+                P[ok] = dR[src[ok]] @ P[ok]
+                for tot, part in zip(sums, (acc_sum, mag_sum)):
+                    tot[ok] += np.einsum("kji,kj->ki", P[ok], part[src[ok]])
+                cnt[ok] += cnt0[src[ok]]
+                accn_sum[ok] += accn0[src[ok]]
+            acc_sum, mag_sum = sums
+        self.aid = (np.arange(K) % m) == 0
         self.kf_count = cnt
         self.kf_acc = acc_sum / cnt[:, None]
         self.kf_acc_norm = accn_sum / cnt
@@ -253,8 +282,8 @@ class Problem:
         acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
         acc_u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
         psi_ref = self.psi_ref
-        # corrections at ~10 Hz whatever the keyframe rate (the gain is per correction)
-        every = max(1, int(round(0.1 / max(float(np.median(np.diff(self.tk))) if K > 1 else 0.1, 1e-9))))
+        # corrections at the aiding keyframes (~10 Hz; the gain is per correction)
+        every = self.aid_every
         for k in range(1, K):
             R = R @ dR[k - 1]
             if k % every:
@@ -405,17 +434,18 @@ class GraphBuilder:
                                                  np.array([[np.sqrt(w[i]) / sig[i]]]), v))
         return out
 
-    def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, A: np.ndarray, Cs: dict) -> list:
+    def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict) -> list:
         """Linearised SLAM factors for SLAM samples ``ss`` at keyframe orientations Xk (len(ss), 3, 3),
-        A (3, 3) and the camera-side rotations ``Cs`` {segment: (3, 3)}."""
+        and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}."""
         prob = self.prob
         cseg = prob.slam_cseg[ss]
         C = np.array([Cs[int(j)] for j in cseg])
+        A = np.array([As[int(j)] for j in cseg])
         r0, JX, JA, JC = fx.slam_residual_jacobians(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss])
         W = prob.slam_W[ss]
         e = np.linalg.norm(np.einsum("mij,mj->mi", W, r0), axis=1)
         w = np.sqrt(fx.huber_weight(e, prob.p.slam_huber_k))
-        rA = fx.rot3(A)
+        rA = {j: fx.rot3(a) for j, a in As.items()}
         rC = {j: fx.rot3(c) for j, c in Cs.items()}
         out = []
         for i, s in enumerate(ss):
@@ -423,16 +453,20 @@ class GraphBuilder:
             j = int(cseg[i])
             v = gtsam.Values()
             v.insert(X(k), fx.rot3(Xk[i]))
-            v.insert(KEY_A, rA)
+            v.insert(akey(j), rA[j])
             v.insert(ckey(j), rC[j])
-            out.append(fx.whitened_linear_factor([X(k), KEY_A, ckey(j)], [JX[i], JA[i], JC[i]], r0[i],
+            out.append(fx.whitened_linear_factor([X(k), akey(j), ckey(j)], [JX[i], JA[i], JC[i]], r0[i],
                                                  w[i] * W[i], v))
         return out
 
-    def drift_between(self, j0: int, j1: int) -> gtsam.BetweenFactorRot3:
+    def drift_between(self, j0: int, j1: int) -> list:
+        """The camera-side drift walk C_j0 -> C_j1 and the (stiff) A_j0 -> A_j1 link."""
         p = self.prob.p
-        sig = p.slam_drift_rad_per_sqrt_s * np.sqrt(max(j1 - j0, 1) * p.slam_drift_every_s)
-        return gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig))
+        dt = max(j1 - j0, 1) * p.slam_drift_every_s
+        sig_c = p.slam_drift_rad_per_sqrt_s * np.sqrt(dt)
+        sig_a = p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt)
+        return [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c)),
+                gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_a))]
 
 
 def _rot_matrices(values: gtsam.Values, keys) -> np.ndarray:
@@ -450,10 +484,10 @@ def _inclination(prob: Problem, R: np.ndarray) -> float | None:
     below the horizontal, averaged over quasi-static keyframes."""
     if not prob.use_mag:
         return None
-    h = np.einsum("kij,kj->ki", R, prob.kf_mag)
+    h = np.einsum("kij,kj->ki", R[prob.aid], prob.kf_mag[prob.aid])
     down = -prob.up
     inc = np.arctan2(h @ down, np.linalg.norm(h - np.outer(h @ down, down), axis=1))
-    quiet = np.abs(prob.kf_acc_norm - G) < 0.02 * G
+    quiet = np.abs(prob.kf_acc_norm[prob.aid] - G) < 0.02 * G
     return float(np.median(inc[quiet] if quiet.sum() > 10 else inc))
 
 
@@ -481,8 +515,8 @@ def _batch(prob: Problem, timings: dict) -> dict:
         values.insert(B(int(j)), prob.b0)
     for k in range(prob.K - 1):
         graph.add(gb.ahrs(k))
-    for k in range(prob.K):
-        graph.add(gb.gravity(k))
+    for k in np.flatnonzero(prob.aid):
+        graph.add(gb.gravity(int(k)))
     graph.add(gb.bias_prior(int(gb.bias_keys[0])))
     for j0, j1 in zip(gb.bias_keys[:-1], gb.bias_keys[1:]):
         graph.add(gb.bias_between(int(j0), int(j1)))
@@ -498,14 +532,15 @@ def _batch(prob: Problem, timings: dict) -> dict:
     if heading_free:
         graph.add(gb.heading_prior(0, R0[0]))
     if use_slam:
-        values.insert(KEY_A, fx.rot3(A))
         cks = np.unique(prob.slam_cseg)
         for j in cks:
+            values.insert(akey(int(j)), fx.rot3(A))
             values.insert(ckey(int(j)), fx.rot3(C))
-        graph.add(gb.align_prior(KEY_A, A))
+        graph.add(gb.align_prior(akey(int(cks[0])), A))
         graph.add(gb.align_prior(ckey(int(cks[0])), C))
         for j0, j1 in zip(cks[:-1], cks[1:]):
-            graph.add(gb.drift_between(int(j0), int(j1)))
+            for f in gb.drift_between(int(j0), int(j1)):
+                graph.add(f)
     timings["build_s"] = time.perf_counter() - t0
 
     lin_start = graph.size()
@@ -518,13 +553,15 @@ def _batch(prob: Problem, timings: dict) -> dict:
         Rk = _rot_matrices(values, [X(int(k)) for k in kall])
         lin = []
         if prob.use_mag:
-            lin += gb.mag_factors(kall, Rk)
+            ka = kall[prob.aid]
+            lin += gb.mag_factors(ka, Rk[ka])
         if use_slam:
             bias_k = _bias_per_kf(values, prob)
             prob.slam_dR_from_bias(bias_k)
-            Av = values.atRot3(KEY_A).matrix()
-            Cs = {int(j): values.atRot3(ckey(int(j))).matrix() for j in np.unique(prob.slam_cseg)}
-            lin += gb.slam_factors(sall, Rk[prob.slam_kf], Av, Cs)
+            segs = [int(j) for j in np.unique(prob.slam_cseg)]
+            As = {j: values.atRot3(akey(j)).matrix() for j in segs}
+            Cs = {j: values.atRot3(ckey(j)).matrix() for j in segs}
+            lin += gb.slam_factors(sall, Rk[prob.slam_kf], As, Cs)
         if it == 0:
             for f in lin:
                 graph.add(f)
@@ -590,8 +627,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     # factors independent of the solver's state, built in bulk
     R0 = prob.initial_guess()
     ahrs = [gb.ahrs(k) for k in range(K - 1)]
-    grav = [gb.gravity(k) for k in range(K)]
-    mag = gb.mag_factors(np.arange(K), R0) if prob.use_mag else None
+    aid = np.flatnonzero(prob.aid)
+    grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
+    mag = dict(zip(aid.tolist(), gb.mag_factors(aid, R0[aid]))) if prob.use_mag else None
     timings["online_build_s"] = time.perf_counter() - t_start
 
     rec_R = np.zeros((K, 3, 3))
@@ -605,6 +643,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     aligned = False
     A = None
     Cs: dict = {}
+    As: dict = {}
     c_first = c_last = 0
     last_attempt = -np.inf
     slam_next = 0
@@ -625,8 +664,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         for i in keys:
             rec_R[i] = view.atRot3(X(i)).matrix()
             rec_b[i] = np.asarray(view.atPoint3(B(int(prob.bias_of_kf[i]))))
-        if aligned and view.exists(KEY_A):
-            rec_A[keys] = view.atRot3(KEY_A).matrix()
+        if aligned and view.exists(akey(c_first)):
+            rec_A[keys] = view.atRot3(akey(c_first)).matrix()
             rec_C[keys] = view.atRot3(ckey(c_first)).matrix()
         if p.covariance:
             # one marginal per update, propagated with the gyro to the rest of the (consecutive) keys
@@ -653,8 +692,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
             last_bias_key = j
         stamps[B(j)] = float(prob.tk[k])  # refreshed while in use (a future stamp would advance the clock)
-        nf.add(grav[k])
-        if mag is not None:
+        if k in grav:
+            nf.add(grav[k])
+        if mag is not None and k in mag:
             nf.add(mag[k])
             new_kinds.append(("m", k))
         if k == 0 and heading_free:
@@ -681,26 +721,29 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     aligned = True
                     c_first = c_last = int(prob.slam_cseg[slam_pending[0]])
                     Cs = {c_first: C0}
-                    nv.insert(KEY_A, fx.rot3(A))
+                    As = {c_first: A}
+                    nv.insert(akey(c_first), fx.rot3(A))
                     nv.insert(ckey(c_first), fx.rot3(C0))
-                    nf.add(gb.align_prior(KEY_A, A))
+                    nf.add(gb.align_prior(akey(c_first), A))
                     nf.add(gb.align_prior(ckey(c_first), C0))
             if aligned and slam_pending:
                 ss = np.array(slam_pending)
                 for jc in np.unique(prob.slam_cseg[ss]):
                     jc = int(jc)
                     if jc > c_last:
-                        Cs[jc] = Cs[c_last]
+                        Cs[jc], As[jc] = Cs[c_last], As[c_last]
                         nv.insert(ckey(jc), fx.rot3(Cs[jc]))
-                        nf.add(gb.drift_between(c_last, jc))
+                        nv.insert(akey(jc), fx.rot3(As[jc]))
+                        for f in gb.drift_between(c_last, jc):
+                            nf.add(f)
                         c_last = jc
                 Xs = np.array([x_lin(int(prob.slam_kf[s_])) for s_ in ss])
-                for s_, f in zip(ss, gb.slam_factors(ss, Xs, A, Cs)):
+                for s_, f in zip(ss, gb.slam_factors(ss, Xs, As, Cs)):
                     nf.add(f)
                     new_kinds.append(("s", int(s_)))
                 slam_pending = []
             if aligned:
-                for key in {KEY_A, ckey(c_first), ckey(c_last)}:  # alive for the whole run (DESIGN.md)
+                for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (DESIGN.md)
                     stamps[key] = float(prob.tk[k])
         # ---- solver update
         t0 = time.perf_counter()
@@ -720,7 +763,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             res = solver.update(nf, nv)
             _track_linear_slots(nf, list(res.getNewFactorsIndices()), new_kinds, lin_kinds, lin_slots)
         if aligned:
-            view.keys.update((KEY_A, ckey(c_first), ckey(c_last)))
+            view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
         if not fixed_lag:
             record(batch)
             for i in [i for i in window if i < k - 1]:
@@ -729,7 +772,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         window[k] = R_last
         bias_cur = np.asarray(view.atPoint3(B(last_bias_key)))
         if aligned:
-            A = view.atRot3(KEY_A).matrix()
+            As = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
             Cs = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
         update_ms.append((time.perf_counter() - t0) * 1e3)
         nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
@@ -808,9 +851,10 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
                 new_f[("m", int(s))] = f
         if sk.size and aligned:
             prob.slam_dR_from_bias(_bias_per_kf(est, prob))
-            Av = est.atRot3(KEY_A).matrix()
-            Cs = {int(j): est.atRot3(ckey(int(j))).matrix() for j in np.unique(prob.slam_cseg[sk])}
-            for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], Av, Cs)):
+            segs = [int(j) for j in np.unique(prob.slam_cseg[sk])]
+            As = {j: est.atRot3(akey(j)).matrix() for j in segs}
+            Cs = {j: est.atRot3(ckey(j)).matrix() for j in segs}
+            for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], As, Cs)):
                 new_f[("s", int(s))] = f
         nf = gtsam.NonlinearFactorGraph()
         for kind in lin_indices:
@@ -906,11 +950,11 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         align_cov = {}
         qA = qC = None
         if out["use_slam"]:
-            qA = rot.from_matrix(values.atRot3(KEY_A).matrix())
+            qA = rot.from_matrix(values.atRot3(akey(out["c_first"])).matrix())
             qC = rot.from_matrix(values.atRot3(ckey(out["c_first"])).matrix())
             A_hist, C_hist = out["rec_A"], out["rec_C"]
             try:
-                align_cov = {"q_nav_slam": out["solver"].marginalCovariance(KEY_A),
+                align_cov = {"q_nav_slam": out["solver"].marginalCovariance(akey(out["c_first"])),
                              "q_imu_cam": out["solver"].marginalCovariance(ckey(out["c_first"]))}
             except RuntimeError:  # pragma: no cover - marginalised alignment keys
                 align_cov = {}
