@@ -17,20 +17,26 @@ from fgfusion import rotations as rot
 from fgfusion.sim import parse_seeds, simulate_thesis
 
 METHODS = ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact", "fuse-convex",
-           "fuse-mtf"]
+           "fuse-mtf", "fuse-t2t[matrix]"]
+# labels with a [variant] run the method with these extra parameters
+VARIANTS = {"fuse-t2t[matrix]": ("fuse-t2t", {"rho_mode": "matrix"})}
 THESIS = {"slam": 3.2344e-4, "ahrs-ekf": 2.1029e-5, "fuse-augmented": 1.3095e-5, "fuse-mmse": 1.3213e-5,
-          "fuse-t2t": 1.9540e-5, "fuse-t2t-exact": None, "fuse-convex": 1.7874e-5, "fuse-mtf": 1.2697e-5}
+          "fuse-t2t": 1.9540e-5, "fuse-t2t-exact": None, "fuse-convex": 1.7874e-5, "fuse-mtf": 1.2697e-5,
+          "fuse-t2t[matrix]": None}
 
 
 def _scores(seq, name, **params):
+    if name in VARIANTS:
+        name, extra = VARIANTS[name]
+        params = {**params, **extra}
     tr = estimators.run(name, seq, **params)
     return metrics.score(tr, seq.truth), tr
 
 
-def _noise_check(seq):
+def _noise_check(seq, acc_offset="auto"):
     """Each input's claimed σ (per Euler axis, °) against its actual error RMS (°)."""
     from fgfusion.methods import fusion as mf
-    inp = mf.prepare(seq)
+    inp = mf.prepare(seq, acc_offset=acc_offset)
     t = seq.imu.t
     truth_e = rot.euler_zyx(seq.truth.quat_wxyz)
     # AHRS measurement (inclinometer + compass) vs truth, claimed by R_AHRS
@@ -60,7 +66,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="0-4")
     ap.add_argument("--quick", action="store_true", help="skip the alignment-off and own-time runs")
+    ap.add_argument("--acc-offset", default="auto", choices=["auto", "level", "none"],
+                    help="the AHRS's accelerometer-offset handling (ahrs-ekf's acc_offset option) for "
+                         "every method: 'level' subtracts the rest's offset, as the thesis's T2.5 did")
     args = ap.parse_args()
+    common = {"acc_offset": args.acc_offset}
     seeds = parse_seeds(args.seeds)
     rows = {m: [] for m in METHODS}
     rows_off = {m: [] for m in METHODS}
@@ -69,18 +79,18 @@ def main() -> None:
     for s in seeds:
         seq = simulate_thesis(s)
         for m in METHODS:
-            rows[m].append(_scores(seq, m)[0])
+            rows[m].append(_scores(seq, m, **common)[0])
             if not args.quick:
                 if m != "ahrs-ekf":
-                    rows_off[m].append(_scores(seq, m, align=False)[0])
-                    rows_own[m].append(_scores(seq, m, sync="own-time")[0])
-        checks.append(_noise_check(seq))
+                    rows_off[m].append(_scores(seq, m, align=False, **common)[0])
+                    rows_own[m].append(_scores(seq, m, sync="own-time", **common)[0])
+        checks.append(_noise_check(seq, args.acc_offset))
 
     def mean(rs, f):
         v = [getattr(r, f) for r in rs if getattr(r, f) is not None]
         return float(np.mean(v)) if v else float("nan")
 
-    print(f"## sim:thesis seeds {args.seeds}: means over seeds\n")
+    print(f"## sim:thesis seeds {args.seeds}, acc_offset={args.acc_offset}: means over seeds\n")
     print("| method | thesis trace (rad²) | our trace (rad²) | total RMSE ° | heading ° | inclination ° | roll ° | pitch ° | yaw ° | NEES |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for m in METHODS:
@@ -94,7 +104,7 @@ def main() -> None:
     for m in METHODS:
         print(f"  {m:15s} " + "  ".join(f"{r.total_rmse_deg:5.2f} ({r.mean_cov_trace_rad2:.2e})" for r in rows[m]))
     # orderings per seed
-    fus = [m for m in METHODS if m.startswith("fuse-")]
+    fus = [m for m in METHODS if m.startswith("fuse-") and m not in VARIANTS]
     ok = []
     for i in range(len(seeds)):
         c = {m: rows[m][i].mean_cov_trace_rad2 for m in METHODS}

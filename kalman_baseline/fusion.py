@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "wrap_angle", "kf_update", "kalman_gain", "augment", "mmse_measurement", "t2t_fuse",
-    "cross_covariance_step", "rho_cross_covariance", "mtf_correct",
+    "cross_covariance_step", "rho_cross_covariance", "rho_cross_covariance_matrix", "mtf_correct",
     "euler_rate_jacobian", "euler_cov_from_rotation_cov", "xi_matrix", "to_error_state",
     "from_error_state", "SlamSchedule", "hold_schedule", "own_time_schedule", "MODELS",
 ]
@@ -157,6 +157,14 @@ def rho_cross_covariance(P1, P2, rho: float = 0.4):
     (``sign(P1ij P2ij) √|P1ij P2ij|``), which for the diagonal is the usual ``ρ √(σ1² σ2²)``."""
     prod = np.asarray(P1, dtype=float) * np.asarray(P2, dtype=float)
     return rho * np.sign(prod) * np.sqrt(np.abs(prod))
+
+
+def rho_cross_covariance_matrix(P1, P2, rho: float = 0.4):
+    """The matrix form of 4.10, ``P12 = ρ P1^½ P2^½`` (symmetric square roots): equal to 4.10
+    when P1 and P2 are diagonal, and for |ρ| ≤ 1 always a valid cross-covariance
+    (``[[P1, P12], [P21, P2]] = blkdiag(P1^½, P2^½) [[I, ρI], [ρI, I]] blkdiag(P1^½, P2^½) ⪰ 0``),
+    which the element-wise form is not."""
+    return rho * _sqrtm_psd(np.asarray(P1, dtype=float)) @ _sqrtm_psd(np.asarray(P2, dtype=float))
 
 
 def mtf_correct(x_prior, P_prior, z1, H1, R1, z2, H2, R2, h1=None, h2=None, wrap1=None, wrap2=None):
@@ -431,12 +439,23 @@ def _fuse_states(x1, P1, x2, P2, P12, q_ref):
     return x, P, clipped
 
 
-def _rho_6d(P1, P2, x1, x2, rho):
+def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
     """ρ-approximated 7×7 cross-covariance whose 6-D image is ``ρ √(P1₆ ∘ P2₆)`` (4.10 applied to
-    the error-state covariances; returned in 7-D through the pseudo-inverse charts)."""
+    the error-state covariances; returned in 7-D through the pseudo-inverse charts).
+    ``mode="diagonal"`` keeps only its diagonal (the thesis's AHRS covariance "came out diagonal,
+    so the approximated cross-covariance was diagonal too", ch. 5); ``mode="matrix"`` uses the
+    matrix form ``ρ P1^½ P2^½`` (symmetric square roots), which equals 4.10 for diagonal P's and
+    always gives a valid joint covariance (``[[P1, P12], [P21, P2]] ⪰ 0`` for |ρ| ≤ 1)."""
     _, P61, J1 = to_error_state(x1, P1, x1[3:])
     _, P62, J2 = to_error_state(x2, P2, x2[3:])
-    P612 = rho_cross_covariance(P61, P62, rho)
+    if mode == "matrix":
+        P612 = rho_cross_covariance_matrix(P61, P62, rho)
+    else:
+        P612 = rho_cross_covariance(P61, P62, rho)
+        if mode == "diagonal":
+            P612 = np.diag(np.diag(P612))
+        elif mode != "elementwise":
+            raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {mode!r}")
     # back to 7-D so that _fuse_states maps it again: J⁺ = blkdiag(I, ½Ξ) is J's right inverse
     Jp1 = np.zeros((7, 6))
     Jp1[:3, :3] = np.eye(3)
@@ -448,7 +467,8 @@ def _rho_6d(P1, P2, x1, x2, rho):
 
 
 def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
-               slam_index, *, R_ahrs=None, rho: float = 0.4) -> dict[str, np.ndarray]:
+               slam_index, *, R_ahrs=None, rho: float = 0.4,
+               rho_mode: str = "elementwise") -> dict[str, np.ndarray]:
     """Run one of :data:`MODELS` over a recording (thesis units).
 
     ``gyr_deg_s`` (N, 3) °/s; ``dt`` scalar or (N−1,) s; ``z_ahrs`` (N, 3) rad (inclinometer +
@@ -460,7 +480,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
 
     Models: ``ahrs`` (filter 1 alone); ``slam`` (filter 2 alone: the gyro process model corrected
     by the SLAM only, with R_track); ``augmented`` (4.3–4.4, R_meas); ``mmse`` (4.5–4.6, R_meas);
-    ``t2t`` (4.7–4.8 with 4.10, ρ), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
+    ``t2t`` (4.7–4.8 with 4.10, ρ; ``rho_mode`` "elementwise" as printed or "diagonal"), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
     independent filters (AHRS with R_ahrs, SLAM with R_track), fused every step, no feedback;
     ``mtf``: the modified track-to-track fusion (common prediction from the fused estimate, the
     AHRS correction with R_ahrs and the SLAM correction with R_meas, fused with the exact
@@ -556,7 +576,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
             P12 = A1 @ P12 @ A2.T
             C = P12
         elif model == "t2t":
-            C = _rho_6d(f1.P, f2.P, f1.x, f2.x, rho)
+            C = _rho_6d(f1.P, f2.P, f1.x, f2.x, rho, rho_mode)
         else:
             C = None
         x_out[k], P_out[k], clip = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
@@ -583,3 +603,8 @@ def _cross_process_noise(params, x1, x2, dt):
     G2 = 0.5 * K * dt * xi_matrix(x2[3:])
     Q[3:, 3:] = G1 @ np.diag(params.gyro_var_deg2_s2) @ G2.T
     return Q
+
+
+def _sqrtm_psd(P):
+    w, V = np.linalg.eigh(0.5 * (P + P.T))
+    return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T

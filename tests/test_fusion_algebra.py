@@ -251,3 +251,25 @@ def test_hold_and_own_time_schedules():
     v = np.array([True, False, True, True, True])
     s2 = fu.hold_schedule(t_imu, t_slam, valid=v)
     assert 1 not in s2.index and (s2.index[(t_imu >= 0.2) & (t_imu < 0.31)] == -1).all()
+
+
+def test_rho_matrix_form_is_4_10_on_diagonals_and_always_valid():
+    rng = np.random.default_rng(11)
+    D1, D2 = np.diag([4.0, 1.0, 0.25]), np.diag([1.0, 9.0, 4.0])
+    np.testing.assert_allclose(fu.rho_cross_covariance_matrix(D1, D2, 0.4), fu.rho_cross_covariance(D1, D2, 0.4),
+                               atol=1e-12)
+    n_bad_elementwise = 0
+    for _ in range(200):
+        # strongly correlated states (like bias and attitude of one filter)
+        A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+        P1, P2 = A @ A.T + 1e-3 * np.eye(3), B @ B.T + 1e-3 * np.eye(3)
+        for rho in (0.4, 0.9):
+            C = fu.rho_cross_covariance_matrix(P1, P2, rho)
+            joint = np.block([[P1, C], [C.T, P2]])
+            assert np.linalg.eigvalsh(joint).min() > -1e-9
+            _, P = fu.t2t_fuse(np.zeros(3), P1, np.zeros(3), P2, C)
+            assert np.linalg.eigvalsh(P).min() > -1e-9
+            Ce = fu.rho_cross_covariance(P1, P2, rho)
+            n_bad_elementwise += np.linalg.eigvalsh(np.block([[P1, Ce], [Ce.T, P2]])).min() < -1e-9
+    # the printed element-wise form does produce invalid joint covariances on such matrices
+    assert n_bad_elementwise > 0

@@ -247,7 +247,7 @@ def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> Orien
 
 def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str, rho: float,
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
-          name: str, acc_offset: str = "auto") -> OrientationTrack:
+          name: str, acc_offset: str = "auto", rho_mode: str = "elementwise") -> OrientationTrack:
     from kalman_baseline import fusion as kf
     noise = slam_noise or default_noise
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
@@ -255,7 +255,7 @@ def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: 
                   slam_noise_track=noise, acc_offset=acc_offset)
     a = inp.ahrs_inputs
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
-                        inp.schedule.index, rho=rho)
+                        inp.schedule.index, rho=rho, rho_mode=rho_mode)
     return _track(sequence, out, name, inp)
 
 
@@ -295,12 +295,14 @@ def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: flo
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto") -> OrientationTrack:
-    """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance."""
+                 acc_offset: str = "auto", rho_mode: str = "elementwise") -> OrientationTrack:
+    """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
+    ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
+    or "diagonal" (its diagonal only)."""
     return _fuse("t2t", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
-                 acc_offset=acc_offset)
+                 acc_offset=acc_offset, rho_mode=rho_mode)
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
