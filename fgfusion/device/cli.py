@@ -164,12 +164,14 @@ def cmd_emulate(args) -> int:
     from .emulator import Faults, InemoEmulator, default_motion
 
     faults = Faults.parse(args.faults)
-    imu = default_motion(args.seed, duration_s=args.motion_s)
-    emu = InemoEmulator(imu, faults=faults, seed=args.seed, speed=args.speed)
+    emu = InemoEmulator(None, faults=faults, seed=args.seed, speed=args.speed)
     stop = threading.Event()
     with _Interrupt(stop.set):
-        emu.start()
+        # the port first (a script waiting for it can start the recorder), then the motion
+        emu.open()
         print(emu.port, flush=True)
+        emu.imu = default_motion(args.seed, duration_s=args.motion_s)
+        emu.start()
         print(f"emulated iNEMO V2 on {emu.port} (speed {args.speed:g}x); Ctrl-C to stop",
               file=sys.stderr, flush=True)
         try:

@@ -157,10 +157,17 @@ class InemoEmulator:
         self._units: dict[bool, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     # ---- lifecycle -----------------------------------------------------------------------------
+    def open(self) -> InemoEmulator:
+        """Create the pty and its link (``port``) without starting the board: a host may open it
+        and send commands at once; they are answered when :meth:`start` runs."""
+        if self._master < 0:
+            self._plug()
+        return self
+
     def start(self) -> InemoEmulator:
         if self.imu is None:
             self.imu = default_motion(self.seed)
-        self._plug()
+        self.open()
         self._thread = threading.Thread(target=self._run, name="inemo-emulator", daemon=True)
         self._thread.start()
         return self
