@@ -115,6 +115,8 @@ def cmd_record(args) -> int:
             progress["last"] = now
             line = f"\rsession {s.session}  samples {rec.summary.samples}  gaps {rec.summary.gaps}" \
                    f" (missing {rec.summary.missing})"
+            if runner is not None and runner.last is None and not runner.failed:
+                line += "  live: characterising the initial rest, hold the board still"
             if runner is not None and runner.last is not None:
                 from .. import rotations as rot
                 e = rot.euler_zyx(runner.last.quat_wxyz[None])[0] * 57.29577951308232
