@@ -348,20 +348,26 @@ for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, 
 def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
              sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
              lost_after_s: float = 0.5, acc_offset: str = "auto") -> OrientationTrack:
-    """The SLAM stream alone, aligned to the navigation frame, on the IMU time line by the
-    zero-order hold (``sync="own-time"`` is accepted and gives the same held track: a stream alone
-    has nothing to fuse with). ``valid`` is False before the first sample and while tracking is
-    lost (the last pose is held there, as a display would); ``cov`` is the reported covariance in
-    the body frame."""
+    """The SLAM stream alone, aligned to the navigation frame. ``sync="hold"``: on the IMU time
+    line by the zero-order hold (what the fusion models see; a held sample lags the motion by up
+    to one SLAM interval); ``valid`` is False before the first sample and while tracking is lost
+    (the last pose is held there, as a display would). ``sync="own-time"``: the aligned samples at
+    their own time stamps (the scorer interpolates between them). ``cov`` is the reported
+    covariance in the body frame (without one, the SLAM's jitter statistics)."""
     from kalman_baseline import fusion as kf
     if sync not in ("hold", "own-time"):
         raise ValueError(f"sync must be 'hold' or 'own-time', got {sync!r}")
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
                   sync="hold", lost_after_s=lost_after_s, slam=slam, acc_offset=acc_offset)
     nav = inp.slam_nav
-    t = sequence.imu.t
-    j = np.clip(np.searchsorted(nav.t, t, side="right") - 1, 0, len(nav) - 1)
-    valid = inp.schedule.index >= 0
+    if sync == "own-time":
+        t = nav.t
+        j = np.arange(len(nav))
+        valid = nav.valid.copy()
+    else:
+        t = sequence.imu.t
+        j = np.clip(np.searchsorted(nav.t, t, side="right") - 1, 0, len(nav) - 1)
+        valid = inp.schedule.index >= 0
     q = nav.quat_wxyz[j]
     if nav.cov is not None:
         cov = nav.cov[j]
