@@ -231,4 +231,5 @@ def test_methods_md_names_every_method_and_parameter():
             from fgfusion.graph.params import SmootherParams
             names += [f.name for f in dataclasses.fields(SmootherParams)]
         missing = [n for n in names if f"`{n}`" not in where[0]]
-        assert not missing, f"docs/methods.md, method {name}: parameters not documented: {missing}"
+        assert not missing, (f"docs/methods.md, method {name}: parameters not documented: {missing} "
+                             f"(add each, in backticks, to the section of '### `{name}`')")
