@@ -41,58 +41,11 @@ THESIS_SLAM_SIGMA_DEG = (0.1788, 0.1247, 0.0427)
 # the AHRS side (thesis units)
 
 def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto") -> dict:
-    """gyro °/s, dt, inclinometer+compass angles and the EKF parameters, as ``ahrs-ekf`` uses
-    them (its adapter's helper when available, so the fusion's AHRS filter is the same filter)."""
-    try:
-        from . import baseline
-        helper = getattr(baseline, "thesis_inputs", None)
-    except ImportError:
-        helper = None
-    if helper is not None:
-        return helper(sequence, acc_offset=acc_offset)
-    return _own_ahrs_inputs(sequence, acc_offset)
-
-
-def _own_ahrs_inputs(sequence: Sequence, acc_offset: str = "auto") -> dict:
-    """The inputs ``run_ahrs_ekf`` builds with its default options, rebuilt from the same helpers
-    (``tests/test_fusion_methods.py`` checks that the fusion's ``ahrs`` model reproduces
-    ``ahrs-ekf``'s output; if the adapter gains a public helper, :func:`_ahrs_inputs` uses it)."""
-    from kalman_baseline import ahrs_ekf as kb_ekf
-    from kalman_baseline import sensors as kb_sensors
-
-    from .. import calibration as cal_mod
-    from . import baseline as bl
-    imu = sequence.imu
-    dec_deg = bl._declination(sequence, None)
-    if acc_offset not in ("auto", "level", "none"):
-        raise ValueError(f"acc_offset must be 'auto', 'level' or 'none', got {acc_offset!r}")
-    offset_mode = acc_offset
-    if offset_mode == "auto":
-        offset_mode = "level" if sequence.meta.get("rest_level") else "none"
-    rest = sequence.meta.get("rest_s")
-    if rest is None:
-        rest = cal_mod.detect_rest(imu)
-    n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
-    n_init = min(10, max(1, n_rest))
-    cal = None
-    if float(rest) >= bl._MIN_REST_S and n_rest >= 10:
-        cal = cal_mod.characterise_imu(imu, float(rest), acc_offset=offset_mode, declination_deg=dec_deg,
-                                       source=sequence.name)
-    acc_off = np.asarray(cal["acc_offset_m_s2"]) if cal is not None else np.zeros(3)
-    z = kb_sensors.measure_angles(imu.acc - acc_off, imu.mag, np.radians(dec_deg))
-    dts = np.diff(imu.t)
-    dt_med = float(np.median(dts))
-    opts = dict(exact_step=False, norm="project", invariant_pitch=False,
-                P0=np.diag([10.0**2] * 3 + [1e-3] * 4), quat_noise="thesis")
-    if cal is not None:
-        c = dict(cal)
-        c["Q_diag"], c["R_diag"] = bl._floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
-        params = kb_ekf.AhrsEkfParams.from_characterisation(c, bias_walk="thesis", dt=dt_med, **opts)
-    else:
-        params = kb_ekf.AhrsEkfParams.thesis(bias_walk="thesis", dt=dt_med, **opts)
-    params.x0 = kb_ekf.initial_state(bl._initial_angles(z, n_init), np.zeros(3))
-    return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z, "params": params,
-            "rest_s": float(rest), "calibration": cal}
+    """gyro °/s, dt, inclinometer+compass angles and the EKF parameters exactly as ``ahrs-ekf``
+    builds them (its adapter's :func:`~fgfusion.methods.baseline.thesis_inputs`), so that the
+    fusion's AHRS filter is the same filter (checked in ``tests/test_fusion_methods.py``)."""
+    from .baseline import thesis_inputs
+    return thesis_inputs(sequence, acc_offset=acc_offset)
 
 
 def _detect_rest_s(sequence: Sequence) -> float:
