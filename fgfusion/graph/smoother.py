@@ -616,7 +616,11 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(thr)
     ip.relinearizeSkip = int(p.isam2_relinearize_skip)
-    ip.findUnusedFactorSlots = True
+    # slot reuse scans every factor slot on each update (O(history)); only the fixed-lag smoother
+    # (which removes factors when it marginalises) needs it
+    ip.findUnusedFactorSlots = windowed
+    # check only the cliques the update touched for relinearisation (the full check is O(history))
+    ip.enablePartialRelinearizationCheck = True
     gn = gtsam.ISAM2GaussNewtonParams()
     gn.setWildfireThreshold(float(p.isam2_wildfire_threshold))
     ip.setOptimizationParams(gn)
