@@ -69,8 +69,14 @@ def main() -> None:
     ap.add_argument("--acc-offset", default="auto", choices=["auto", "level", "none"],
                     help="the AHRS's accelerometer-offset handling (ahrs-ekf's acc_offset option) for "
                          "every method: 'level' subtracts the rest's offset, as the thesis's T2.5 did")
+    ap.add_argument("--ahrs-r-sigma-deg", default=None,
+                    help="override the AHRS's R (σ °, 'r/p/y'), e.g. its measured motion error")
+    ap.add_argument("--sync", default="hold", choices=["hold", "own-time"])
     args = ap.parse_args()
     common = {"acc_offset": args.acc_offset}
+    fusion_common = {"sync": args.sync}
+    if args.ahrs_r_sigma_deg:
+        fusion_common["ahrs_r_sigma_deg"] = args.ahrs_r_sigma_deg
     seeds = parse_seeds(args.seeds)
     rows = {m: [] for m in METHODS}
     rows_off = {m: [] for m in METHODS}
@@ -79,7 +85,11 @@ def main() -> None:
     for s in seeds:
         seq = simulate_thesis(s)
         for m in METHODS:
-            rows[m].append(_scores(seq, m, **common)[0])
+            extra = {} if m == "ahrs-ekf" else {k: v for k, v in fusion_common.items()
+                                                 if m != "slam" or k == "sync"}
+            if m == "ahrs-ekf" and args.ahrs_r_sigma_deg:
+                extra = {"r_sigma_deg": args.ahrs_r_sigma_deg}
+            rows[m].append(_scores(seq, m, **common, **extra)[0])
             if not args.quick:
                 if m != "ahrs-ekf":
                     rows_off[m].append(_scores(seq, m, align=False, **common)[0])
@@ -90,7 +100,7 @@ def main() -> None:
         v = [getattr(r, f) for r in rs if getattr(r, f) is not None]
         return float(np.mean(v)) if v else float("nan")
 
-    print(f"## sim:thesis seeds {args.seeds}, acc_offset={args.acc_offset}: means over seeds\n")
+    print(f"## sim:thesis seeds {args.seeds}, acc_offset={args.acc_offset}, {fusion_common}: means over seeds\n")
     print("| method | thesis trace (rad²) | our trace (rad²) | total RMSE ° | heading ° | inclination ° | roll ° | pitch ° | yaw ° | NEES |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for m in METHODS:

@@ -40,12 +40,12 @@ THESIS_SLAM_SIGMA_DEG = (0.1788, 0.1247, 0.0427)
 # ------------------------------------------------------------------------------------------------
 # the AHRS side (thesis units)
 
-def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto") -> dict:
+def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None) -> dict:
     """gyro °/s, dt, inclinometer+compass angles and the EKF parameters exactly as ``ahrs-ekf``
     builds them (its adapter's :func:`~fgfusion.methods.baseline.thesis_inputs`), so that the
     fusion's AHRS filter is the same filter (checked in ``tests/test_fusion_methods.py``)."""
     from .baseline import thesis_inputs
-    return thesis_inputs(sequence, acc_offset=acc_offset)
+    return thesis_inputs(sequence, acc_offset=acc_offset, r_sigma_deg=r_sigma_deg)
 
 
 def _detect_rest_s(sequence: Sequence) -> float:
@@ -111,12 +111,12 @@ def _jitter_euler_cov(z: np.ndarray) -> np.ndarray:
 def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
             camera_to_imu: str = "estimate", sync: str = "hold", lost_after_s: float = 0.5,
             slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
-            acc_offset: str = "auto") -> FusionInputs:
+            acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> FusionInputs:
     """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc)."""
     from kalman_baseline import ahrs_ekf
     from kalman_baseline import fusion as kf
 
-    a = _ahrs_inputs(sequence, acc_offset)
+    a = _ahrs_inputs(sequence, acc_offset, ahrs_r_sigma_deg)
     ahrs = ahrs_ekf.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"])
     t = sequence.imu.t
     ref = OrientationTrack(t, ahrs["quat"], ahrs["rot_cov"], sequence.nav_frame, name="ahrs-ekf")
@@ -200,12 +200,13 @@ def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> Orien
 
 def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str, rho: float,
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
-          name: str, acc_offset: str = "auto", rho_mode: str = "elementwise") -> OrientationTrack:
+          name: str, acc_offset: str = "auto", rho_mode: str = "elementwise",
+          ahrs_r_sigma_deg=None) -> OrientationTrack:
     from kalman_baseline import fusion as kf
     noise = slam_noise or default_noise
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
                   sync=sync, lost_after_s=lost_after_s, slam=slam, slam_noise_meas=noise,
-                  slam_noise_track=noise, acc_offset=acc_offset)
+                  slam_noise_track=noise, acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
     a = inp.ahrs_inputs
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
                         inp.schedule.index, rho=rho, rho_mode=rho_mode)
@@ -219,71 +220,73 @@ _DOC_PARAMS = """
     ``sync`` ("hold" | "own-time"), ``lost_after_s`` (a held SLAM sample older than this is
     tracking lost), ``rho`` (4.10), ``slam`` (a trajectory file or track instead of
     ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model),
-    ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option).
+    ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option),
+    ``ahrs_r_sigma_deg`` (override the AHRS's R with these σ's, °, as ``ahrs-ekf``'s ``r_sigma_deg``).
 """
 
 
 def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                        sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto") -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
     return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
-                 acc_offset=acc_offset)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                   sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto") -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
     return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
-                 acc_offset=acc_offset)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", rho_mode: str = "elementwise") -> OrientationTrack:
+                 acc_offset: str = "auto", rho_mode: str = "elementwise",
+                 ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
     ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
     or "diagonal" (its diagonal only)."""
     return _fuse("t2t", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
-                 acc_offset=acc_offset, rho_mode=rho_mode)
+                 acc_offset=acc_offset, rho_mode=rho_mode, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                        sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto") -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
     return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
-                 acc_offset=acc_offset)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                     sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto") -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
     return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
-                 acc_offset=acc_offset)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto") -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
@@ -291,7 +294,7 @@ def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: floa
     return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
-                 acc_offset=acc_offset)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
