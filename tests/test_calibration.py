@@ -9,6 +9,7 @@ import pytest
 from fgfusion import calibration, estimators, metrics
 from fgfusion import rotations as rot
 from fgfusion.cli import main
+from fgfusion.methods import baseline
 from fgfusion.sim.thesis import simulate_thesis
 from fgfusion.types import ImuData, OrientationTrack, Sequence
 
@@ -154,7 +155,9 @@ def test_adapter_errors(seq):
 def test_adapter_gates(seq):
     tr = estimators.run("ahrs-ekf", seq, acc_gate_m_s2=0.05, mag_gate=0.002)
     used = tr.extras["measurement_used"]
-    acc_dev = np.abs(np.linalg.norm(seq.imu.acc, axis=1) - calibration.G)
+    # the gate sees the accelerometer after the offset characterised at rest is removed
+    inputs = baseline.thesis_inputs(seq)
+    acc_dev = np.abs(np.linalg.norm(seq.imu.acc - inputs["acc_offset_m_s2"], axis=1) - calibration.G)
     # the accelerometer gate drops every component where | |f| − g | exceeds it
     assert not used[acc_dev > 0.05].any()
     assert used[acc_dev <= 0.05, :2].all()
