@@ -44,15 +44,16 @@ class MonoSLAMParams:
 
     motion_model: str = "constant_velocity"  # or "constant_position" (1.11)
     # m/s² linear acceleration impulses (1.13; m/s for constant position): the thesis experiment is
-    # hand-held and mostly rotation (cm of translation), so translation is kept stiff
-    sigma_a: float = 0.3
+    # hand-held and mostly rotation (cm of translation), so translation is kept stiffish (values
+    # 0.3–1 and 14–20 features compared on five rendered runs: benchmarks/bench_monoslam.py)
+    sigma_a: float = 0.6
     sigma_alpha: float = 2.0  # rad/s² angular acceleration impulses (1.13); rad/s for constant position
     sigma_pixel: float = 1.0  # measurement noise, px
     min_depth_m: float = 1.0  # ρ0 = 1/(2 d_min), σρ = 1/(4 d_min): ρ ∈ [0, 1/d_min] at 95 % (1.21)
     patch_half: int = 6  # matched template (2h+1)²
     source_half: int = 12  # stored patch the template is warped from
     ncc_threshold: float = 0.8
-    target_visible: int = 14  # add features while fewer are predicted in view
+    target_visible: int = 20  # add features while fewer are predicted in view
     max_new_per_frame: int = 6
     max_features: int = 60  # map cap; the least recently seen go first
     max_search_half_px: float = 60.0  # features whose ellipse is larger are not searched
@@ -537,20 +538,14 @@ class MonoSLAM:
         else:
             n_inl = 0
 
-        # map management: delete the ones that keep failing, convert certain ones, cap, add
+        # map management: delete the ones that keep failing, convert certain ones, add, cap
         bad = [i for i, f in enumerate(self.features)
                if f.n_search >= p.delete_min_searches and f.n_match < p.delete_match_ratio * f.n_search]
         self._delete(bad)
         self._convert_certain()
-        if len(self.features) > p.max_features:
-            uv_c, hz_c, _ = self._measure(list(range(len(self.features))), jac=False)
-            inview = (hz_c > 0) & (uv_c[:, 0] >= 0) & (uv_c[:, 0] < w_img) & (uv_c[:, 1] >= 0) & (uv_c[:, 1] < h_img)
-            age = np.array([self.frame_index - f.last_seen for f in self.features], float)
-            age[inview] = -1.0
-            n_drop = len(self.features) - p.max_features
-            self._delete(sorted(np.argsort(-age)[:n_drop].tolist()))
         n_vis = 0
         avoid = np.zeros((0, 2))
+        inview = np.zeros(0, bool)
         if self.features:
             uv_c, hz_c, _ = self._measure(list(range(len(self.features))), jac=False)
             inview = ((hz_c > 0) & (uv_c[:, 0] >= mrg) & (uv_c[:, 0] < w_img - mrg)
@@ -563,6 +558,13 @@ class MonoSLAM:
         added = 0
         if n_vis < p.target_visible:
             added = self._add_features(img, min(p.target_visible - n_vis, p.max_new_per_frame), avoid)
+        if len(self.features) > p.max_features:
+            # the least recently seen go first; features in view and the new ones last
+            age = np.array([self.frame_index - f.last_seen for f in self.features], float)
+            age[: len(inview)][inview] = -1.0
+            age[len(inview):] = -2.0
+            n_drop = len(self.features) - p.max_features
+            self._delete(sorted(np.argsort(-age, kind="stable")[:n_drop].tolist()))
         return self._result(t, len(cand), n_searched, len(matched), n_inl, added,
                             time.perf_counter() - tic)
 
