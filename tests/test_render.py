@@ -96,3 +96,25 @@ def test_simulator_position_is_used():
     with pytest.raises(ValueError, match="position_m"):
         seq.meta["sim"]["position_m"] = pos[:5]
         render.add_camera(seq)
+
+
+def test_thesis_dataset_with_camera_option():
+    """`sim:thesis:camera=1,...` (the simulator's loader calls add_camera): the stream uses the
+    simulator's true camera mount and position, and the options arrive."""
+    from fgfusion import datasets
+
+    seq = datasets.load("sim:thesis:camera=1,width=64,height=48,camera_rate_hz=10,k1=-0.1,duration_s=3")[0]
+    cam = seq.camera
+    assert (cam.width, cam.height) == (64, 48) and cam.dist[0] == -0.1
+    np.testing.assert_allclose(np.diff(cam.t), 0.1, atol=1e-9)
+    sim = seq.meta["sim"]
+    assert np.degrees(rot.angle_between(cam.q_imu_cam_wxyz, sim["q_imu_cam_wxyz"])) < 1e-9
+    ct = seq.meta["camera_truth"]
+    i = len(cam) - 1
+    k = int(np.abs(seq.truth.t - cam.t[i]).argmin())
+    np.testing.assert_allclose(rot.angle_between(ct["q_nav_cam_wxyz"][i],
+                                                 rot.mul(seq.truth.quat_wxyz[k], sim["q_imu_cam_wxyz"])), 0, atol=1e-6)
+    pos = np.asarray(sim["position_m"])
+    np.testing.assert_allclose(ct["p_nav_cam_m"][i], pos[k] - pos[0] + rot.rotate(seq.truth.quat_wxyz[k], cam.p_imu_cam),
+                               atol=1e-6)
+    assert cam.frame(i).shape == (48, 64)
