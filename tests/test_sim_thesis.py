@@ -92,3 +92,19 @@ def test_long_recording_repeats_the_motion():
     assert len(s.imu) == 20001
     eul = np.degrees(rot.euler_zyx(s.truth.quat_wxyz))
     assert (eul[:, 0] < -30).sum() > 2 * (eul[s.imu.t < 65, 0] < -30).sum()
+
+
+def test_random_motion_moves_all_axes_at_once_with_the_same_sensor_noise():
+    thesis, random = simulate_thesis(seed=4), load("sim:random:seed=4")[0]
+    eul = np.degrees(rot.euler_zyx(random.truth.quat_wxyz))
+    moving = random.imu.t > 25
+    assert (np.ptp(eul[moving], axis=0) > 10).all()
+    # simultaneous: within 5 s windows, roll and pitch both move
+    win = (random.imu.t > 30) & (random.imu.t < 35)
+    assert (np.ptp(eul[win, :2], axis=0) > 1).all()
+    assert np.abs(eul[:, :2]).max() < 60  # far from the ±90° pitch singularity of Euler measurements
+    # the rest, and so the characterisation, is the thesis scenario's
+    rest = random.imu.t < 20
+    assert np.array_equal(random.imu.gyr[rest], thesis.imu.gyr[rest])
+    with pytest.raises(ValueError, match="motion="):
+        simulate_thesis(seed=0, motion="zigzag")

@@ -1,7 +1,8 @@
 """Simulated scenarios with ground truth, as dataset kind ``sim``.
 
 ``sim:thesis`` (the thesis's ch. 5 experiment, :mod:`fgfusion.sim.thesis`), ``sim:rest`` (the
-same sensors at rest only, for characterisation). Options: every field of
+same sensors at rest only, for characterisation), ``sim:random`` (the same sensors and SLAM, a
+smooth rotation about all three axes at once). Options: every field of
 :class:`~fgfusion.sim.thesis.ThesisScenario` (``seed=3``, ``duration_s=3600``, ``rate_hz=100`` …),
 ``seeds=0-4`` for several seeds at once, and ``camera=1`` with ``width``, ``height``,
 ``camera_rate_hz``, ``fov_deg``, ``noise_sigma``, ``blur``, ``scene``, ``k1`` to add a rendered
@@ -18,6 +19,7 @@ __all__ = ["load", "simulate_thesis", "ThesisScenario", "SCENARIOS"]
 SCENARIOS = {
     "thesis": "the thesis's ch. 5 experiment: 20 s rest, then roll, pitch and yaw motions (NED)",
     "rest": "the thesis's sensors at rest (60 s by default), for characterisation",
+    "random": "the thesis's sensors and SLAM, smooth rotation about all axes at once after the rest",
 }
 
 _CAMERA_OPTIONS = {"width", "height", "camera_rate_hz", "fov_deg", "noise_sigma", "blur", "scene", "k1"}
@@ -43,6 +45,8 @@ def load(path: str, *, seed: int = 0, seeds=None, camera: bool = False, **option
     cam_opts = {k: options.pop(k) for k in list(options) if k in _CAMERA_OPTIONS}
     if cam_opts and not camera:
         raise ValueError(f"sim:{path}: camera option(s) {', '.join(sorted(cam_opts))} need camera=1")
+    if path == "random":
+        options.setdefault("motion", "random")
     if path == "rest":
         duration = options.pop("duration_s", 60.0)
         options.update(rest_s=duration, duration_s=duration, slam_losses=0)

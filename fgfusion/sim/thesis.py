@@ -50,6 +50,8 @@ class ThesisScenario:
     pitch_range_deg: tuple[float, float] = (-25.0, 35.0)
     yaw_swing_deg: float = -130.0
     initial_yaw_deg: float = -120.0  # the board's heading in the room (T3.1 mean yaw ≈ −120°)
+    # "thesis": roll, pitch, yaw in turn; "random": all three axes at once, smooth and seeded
+    motion: str = "thesis"
     duration_s: float | None = None  # None: rest + 3 segments; longer: the motion repeats
     # hand-held motion: small translations (sum of sinusoids), amplitude in m
     hand_translation_m: float = 0.02
@@ -99,6 +101,8 @@ class ThesisScenario:
                 if not ok:
                     raise ValueError(f"sim:thesis: option {key}={value!r}: expected "
                                      f"{'a non-negative integer' if key == 'seed' else 'a number'}")
+            elif isinstance(ref, str) and not isinstance(value, str):
+                raise ValueError(f"sim:thesis: option {key}={value!r}: expected a name")
             elif isinstance(ref, tuple):
                 if len(np.atleast_1d(value)) != len(ref):
                     raise ValueError(f"sim:thesis: option {key}: expected {len(ref)} numbers, got {value!r}")
@@ -122,7 +126,12 @@ def _pulse(t: np.ndarray, t0: float, dur: float, amplitude: float) -> np.ndarray
 
 
 def euler_profile(t: np.ndarray, sc: ThesisScenario) -> np.ndarray:
-    """(N, 3) roll, pitch, yaw (rad) of the experiment: rest, then roll, pitch and yaw in turn."""
+    """(N, 3) roll, pitch, yaw (rad) of the experiment: rest, then roll, pitch and yaw in turn
+    (``motion="thesis"``), or all three at once (``motion="random"``)."""
+    if sc.motion == "random":
+        return _random_profile(t, sc)
+    if sc.motion != "thesis":
+        raise ValueError(f"sim: motion={sc.motion!r}: expected 'thesis' or 'random'")
     roll = np.zeros_like(t)
     pitch = np.zeros_like(t)
     yaw = np.full_like(t, sc.initial_yaw_deg * DEG)
@@ -139,6 +148,24 @@ def euler_profile(t: np.ndarray, sc: ThesisScenario) -> np.ndarray:
         yaw += _pulse(t, c0 + 2 * s, s, sc.yaw_swing_deg * DEG)
         k += 1
     return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def _random_profile(t: np.ndarray, sc: ThesisScenario) -> np.ndarray:
+    """Smooth motion about all axes at once after the rest: sums of sinusoids (0.05–0.4 Hz) with
+    the thesis's amplitudes (roll and pitch within ±35°, yaw wandering ±130°). Its own random
+    stream (seed + 10⁶), so the sensors' noise of a seed is the same for either motion."""
+    rng = np.random.default_rng(sc.seed + 1_000_000)
+    env = _smoothstep((t - sc.rest_s) / 3.0)
+    out = []
+    for amp in (sc.roll_min_deg, max(np.abs(sc.pitch_range_deg)), sc.yaw_swing_deg):
+        f = rng.uniform(0.05, 0.4, 3)
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        w = rng.uniform(0.2, 1.0, 3)
+        x = np.sum(w[:, None] * (np.sin(2 * np.pi * f[:, None] * (t - sc.rest_s) + ph[:, None])
+                                 - np.sin(ph[:, None])), axis=0)
+        out.append(abs(amp) * DEG * env * x / np.sum(w))
+    roll, pitch, yaw = out
+    return np.stack([roll, pitch, yaw + sc.initial_yaw_deg * DEG], axis=-1)
 
 
 def _hand_translation(t: np.ndarray, sc: ThesisScenario, rng: np.random.Generator):
