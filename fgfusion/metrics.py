@@ -92,12 +92,15 @@ def resample(track: OrientationTrack, t: np.ndarray) -> tuple[np.ndarray, np.nda
     """Quaternions (slerp) and covariances (previous sample) of ``track`` at times ``t``.
 
     Returns ``(quat_wxyz, cov or None, inside)``; ``inside`` marks the times within the track's
-    span (outside it nothing is extrapolated and the quaternions are the end values)."""
+    span whose neighbouring samples are both ``valid`` (outside it nothing is extrapolated and
+    the quaternions are the end values)."""
     t = np.asarray(t, dtype=float)
     if track.t.shape == t.shape and np.array_equal(track.t, t):
-        return track.quat_wxyz, track.cov, np.ones(t.shape, bool)
-    inside = (t >= track.t[0]) & (t <= track.t[-1])
+        return track.quat_wxyz, track.cov, track.valid.copy()
     tc = np.clip(t, track.t[0], track.t[-1])
+    nxt = np.clip(np.searchsorted(track.t, tc, side="left"), 0, len(track) - 1)
+    prv = np.clip(np.searchsorted(track.t, tc, side="right") - 1, 0, len(track) - 1)
+    inside = (t >= track.t[0]) & (t <= track.t[-1]) & track.valid[nxt] & track.valid[prv]
     if len(track) == 1:
         q = np.repeat(track.quat_wxyz, len(t), axis=0)
     else:
@@ -128,8 +131,10 @@ class Scores:
 def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | None = None) -> Scores:
     """Score ``est`` against ``truth`` at the truth's time stamps.
 
-    Scored samples: truth ``valid``, inside the estimate's time span, and ``mask`` (truth-length,
-    e.g. BROAD's movement) where given. Both tracks must be in the same navigation frame.
+    Scored samples: truth ``valid``, estimate ``valid`` (inside its time span, both neighbours
+    valid), and ``mask`` (truth-length, e.g. BROAD's movement) where given. ``samples`` says how
+    many were scored, so an estimator that gives up on part of a sequence shows it. Both tracks
+    must be in the same navigation frame.
     """
     if est.frame != truth.frame:
         raise ValueError(f"cannot score: estimate is in frame {est.frame!r}, truth in {truth.frame!r}")

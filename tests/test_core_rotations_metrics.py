@@ -80,3 +80,21 @@ def test_score_resamples_and_respects_masks():
     assert metrics.score(est, truth, mask).samples == int(mask.sum())
     with pytest.raises(ValueError, match="frame"):
         metrics.score(OrientationTrack(t2, est.quat_wxyz, frame="ENU"), truth)
+
+
+def test_score_leaves_out_samples_the_estimate_marks_invalid():
+    t = np.arange(0, 10, 0.1)
+    truth = OrientationTrack(t, rot.from_euler_zyx(0 * t, 0 * t, 0.1 * t), frame="NED")
+    q = rot.from_euler_zyx(0 * t, 0 * t, 0.1 * t + 0.01)
+    q[50:60] = [1.0, 0, 0, 0]  # garbage where the estimator says it has nothing
+    valid = np.ones(len(t), bool)
+    valid[50:60] = False
+    est = OrientationTrack(t, q, frame="NED", valid=valid)
+    s = metrics.score(est, truth)
+    assert s.samples == len(t) - 10 and s.heading_rmse_deg == pytest.approx(np.degrees(0.01), rel=1e-6)
+    t2 = t[::2] + 0.05  # resampled: a truth time next to an invalid estimate is left out too
+    est2 = OrientationTrack(t2, rot.from_euler_zyx(0 * t2, 0 * t2, 0.1 * t2 + 0.01), frame="NED",
+                            valid=~((t2 > 5) & (t2 < 6)))
+    s2 = metrics.score(est2, truth)
+    assert s2.heading_rmse_deg == pytest.approx(np.degrees(0.01), rel=1e-4)
+    assert s2.samples < metrics.score(OrientationTrack(t2, est2.quat_wxyz, frame="NED"), truth).samples
