@@ -65,7 +65,7 @@ class SmootherParams:
     lag_s: float = 3.0                      # fixed-lag smoother window
     update_every: int = 1                   # iSAM2 / fixed-lag: keyframes per solver update
     isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
-    isam2_relinearize_skip: int = 1
+    isam2_relinearize_skip: int = 10        # GTSAM's default: relinearisation checked every 10 updates
     isam2_wildfire_threshold: float = 0.001  # GTSAM's default; back-substitution stops below it
     isam2_history_s: float | None = None    # None: full history; else states older are marginalised
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
