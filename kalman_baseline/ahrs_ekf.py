@@ -276,8 +276,11 @@ def _bias_walk(q_diag: np.ndarray, mode: str, k_deg_s_sqrt_s, dt: float) -> np.n
 class AhrsEkf:
     """The EKF, step by step (numpy). ``x`` (7,), ``P`` (7×7) are public and writable."""
 
-    def __init__(self, params: AhrsEkfParams):
+    def __init__(self, params: AhrsEkfParams, *, backend: str = "auto"):
+        if backend not in ("auto", "numba", "python"):
+            raise ValueError(f"AhrsEkf: backend must be 'auto', 'numba' or 'python', got {backend!r}")
         self.params = params
+        self.backend = ("numba" if numba_available() else "python") if backend == "auto" else backend
         self.x = params.x0.copy()
         self.P = params.P0.copy()
         self.last_innovation = np.full(3, np.nan)
@@ -795,16 +798,27 @@ def _inv_small(S, Si, m):  # pragma: no cover - compiled
 
 
 _COMPILED = None
+_HELPERS: dict | None = None
+
+
+def _compiled_helpers() -> dict:
+    """The scalar helpers compiled (also used by :mod:`kalman_baseline.fusion`'s loop)."""
+    global _HELPERS
+    if _HELPERS is None:
+        import numba
+        helpers = {name: numba.njit(cache=True)(globals()[name])
+                   for name in ("_normalize_k", "_h_and_H", "_inv_small")}
+        # the kernel resolves its helpers through its globals at compile time
+        globals().update(helpers)
+        _HELPERS = helpers
+    return _HELPERS
 
 
 def _compiled_kernel():
     global _COMPILED
     if _COMPILED is None:
         import numba
-        helpers = {name: numba.njit(cache=True)(globals()[name])
-                   for name in ("_normalize_k", "_h_and_H", "_inv_small")}
-        # the kernel resolves its helpers through its globals at compile time
-        globals().update(helpers)
+        _compiled_helpers()
         _COMPILED = numba.njit(cache=True)(_kernel)
     return _COMPILED
 

@@ -468,7 +468,7 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
 
 def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
                slam_index, *, R_ahrs=None, rho: float = 0.4,
-               rho_mode: str = "elementwise") -> dict[str, np.ndarray]:
+               rho_mode: str = "elementwise", backend: str = "auto") -> dict[str, np.ndarray]:
     """Run one of :data:`MODELS` over a recording (thesis units).
 
     ``gyr_deg_s`` (N, 3) °/s; ``dt`` scalar or (N−1,) s; ``z_ahrs`` (N, 3) rad (inclinometer +
@@ -486,11 +486,15 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     AHRS correction with R_ahrs and the SLAM correction with R_meas, fused with the exact
     common-prior cross-covariance, fed back).
 
+    ``backend``: ``"python"`` (the reference below, step by step on
+    :class:`~kalman_baseline.ahrs_ekf.AhrsEkf`), ``"numba"`` (the same algorithm compiled,
+    :func:`_fusion_kernel`; ≈100× faster, equal to ~1e-12) or ``"auto"`` (numba when importable).
+
     Returns ``x`` (N, 7), ``P`` (N, 7, 7), ``quat`` (N, 4), ``quat_cov_trace`` (N,),
     ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool, ``cov_clipped`` (N,) bool (steps whose
     fused covariance came out indefinite and was clipped: only with the ρ approximation).
     """
-    from .ahrs_ekf import AhrsEkf, rotation_error_jacobian
+    from .ahrs_ekf import NORM_MODES, AhrsEkf, numba_available
 
     if model not in MODELS:
         raise ValueError(f"run_fusion: unknown model {model!r}; known: {', '.join(MODELS)}")
@@ -507,13 +511,36 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     if slam is None:
         idx = np.full(n, -1)
     R1 = params.R if R_ahrs is None else np.asarray(R_ahrs, dtype=float)
+    if rho_mode not in _RHO_MODES:
+        raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {rho_mode!r}")
+    if backend == "auto":
+        backend = "numba" if numba_available() else "python"
+    if backend not in ("numba", "python"):
+        raise ValueError(f"run_fusion: backend must be 'auto', 'numba' or 'python', got {backend!r}")
+    used = idx >= 0
 
-    f1 = AhrsEkf(params)  # the AHRS filter (or the single filter of the feedback models)
-    f2 = AhrsEkf(params)  # the SLAM filter (track-to-track models)
+    if backend == "numba":
+        x_out = np.empty((n, 7))
+        P_out = np.empty((n, 7, 7))
+        clipped = np.zeros(n, dtype=bool)
+        if slam is None:
+            sz, srm, srt = np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 3))
+        else:
+            sz, srm, srt = (np.ascontiguousarray(a, dtype=float) for a in (slam.z, slam.R_meas, slam.R_track))
+        _compiled_fusion_kernel()(
+            MODELS.index(model), np.ascontiguousarray(gyr), np.ascontiguousarray(dts, dtype=float),
+            np.ascontiguousarray(z1s), np.ascontiguousarray(R1, dtype=float), params.Q, params.x0, params.P0,
+            bool(params.exact_step), NORM_MODES.index(params.norm), bool(params.invariant_pitch),
+            params.quat_noise == "gyro", params.gyro_var_deg2_s2, sz, srm, srt,
+            np.ascontiguousarray(idx, dtype=np.int64), float(rho), _RHO_MODES.index(rho_mode),
+            x_out, P_out, clipped)
+        return _fusion_outputs(x_out, P_out, used, clipped)
+
+    f1 = AhrsEkf(params, backend="python")  # the AHRS filter (or the single filter of the feedback models)
+    f2 = AhrsEkf(params, backend="python")  # the SLAM filter (track-to-track models)
     P12 = f1.P.copy()  # both start from the same prior: identical initial errors
     x_out = np.empty((n, 7))
     P_out = np.empty((n, 7, 7))
-    used = idx >= 0
     clipped = np.zeros(n, dtype=bool)
 
     for k in range(n):
@@ -582,11 +609,20 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         x_out[k], P_out[k], clip = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
         clipped[k] = clip
 
+    return _fusion_outputs(x_out, P_out, used, clipped)
+
+
+_RHO_MODES = ("elementwise", "diagonal", "matrix")
+
+
+def _fusion_outputs(x_out, P_out, used, clipped) -> dict[str, np.ndarray]:
+    """run_fusion's read-outs: unit quaternion, ``G P_q Gᵀ`` (rotation_error_jacobian), trace."""
     quat = x_out[:, 3:] / np.linalg.norm(x_out[:, 3:], axis=1, keepdims=True)
-    rot_cov = np.empty((n, 3, 3))
-    for k in range(n):
-        G = rotation_error_jacobian(quat[k])
-        rot_cov[k] = G @ P_out[k, 3:, 3:] @ G.T
+    qs, qx, qy, qz = quat.T
+    # G = 2 [−q_v, qs I − [q_v]×] per sample (kalman_baseline.ahrs_ekf.rotation_error_jacobian)
+    G = 2.0 * np.stack([np.stack([-qx, qs, qz, -qy], -1), np.stack([-qy, -qz, qs, qx], -1),
+                        np.stack([-qz, qy, -qx, qs], -1)], axis=-2)
+    rot_cov = G @ P_out[:, 3:, 3:] @ np.swapaxes(G, 1, 2)
     return {"x": x_out, "P": P_out, "quat": quat, "rot_cov": 0.5 * (rot_cov + np.swapaxes(rot_cov, 1, 2)),
             "quat_cov_trace": np.trace(P_out[:, 3:, 3:], axis1=1, axis2=2), "slam_used": used,
             "cov_clipped": clipped}
@@ -608,3 +644,450 @@ def _cross_process_noise(params, x1, x2, dt):
 def _sqrtm_psd(P):
     w, V = np.linalg.eigh(0.5 * (P + P.T))
     return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+
+# ================================================================================================
+# the same loop, compiled: a transcription of run_fusion's reference path for numba
+#
+# Every ``_k*`` function below mirrors one piece of the reference (named in its doc) on plain
+# arrays, with the same arithmetic; ``tests/test_fusion_algebra.py`` checks the compiled loop
+# against the reference for every model. Without numba, run_fusion uses the reference path.
+
+K = np.pi / 180.0  # the thesis's k (°/s -> rad/s), as kalman_baseline.ahrs_ekf.K
+_h_and_H = None  # the compiled kalman_baseline.ahrs_ekf._h_and_H, bound by _compiled_fusion_kernel
+
+
+def _k_wrap(a):  # pragma: no cover - compiled
+    return -((-a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _k_xi(q):  # pragma: no cover - compiled
+    """xi_matrix."""
+    X = np.empty((4, 3))
+    X[0, 0], X[0, 1], X[0, 2] = -q[1], -q[2], -q[3]
+    X[1, 0], X[1, 1], X[1, 2] = q[0], -q[3], q[2]
+    X[2, 0], X[2, 1], X[2, 2] = q[3], q[0], -q[1]
+    X[3, 0], X[3, 1], X[3, 2] = -q[2], q[1], q[0]
+    return X
+
+
+def _k_qmul(p, q):  # pragma: no cover - compiled
+    out = np.empty(4)
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
+    return out
+
+
+def _k_norm(v):  # pragma: no cover - compiled
+    return np.sqrt(np.sum(v * v))
+
+
+def _k_qlog(q):  # pragma: no cover - compiled
+    """_qlog."""
+    q = q / _k_norm(q)
+    if q[0] < 0:
+        q = -q
+    s = _k_norm(q[1:])
+    if s < 1e-12:
+        return 2.0 * q[1:]
+    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
+
+
+def _k_qexp(v):  # pragma: no cover - compiled
+    """_qexp."""
+    a = _k_norm(v)
+    q = np.empty(4)
+    if a < 1e-12:
+        q[0] = 1.0
+        q[1:] = 0.5 * v
+        return q / _k_norm(q)
+    q[0] = np.cos(a / 2)
+    q[1:] = np.sin(a / 2) * v / a
+    return q
+
+
+def _k_sym(P):  # pragma: no cover - compiled
+    return 0.5 * (P + P.T)
+
+
+def _k_process(x, gyr, dt, exact):  # pragma: no cover - compiled
+    """ahrs_ekf.predict_state and process_jacobian: (x⁺, A) of (3.37) or (3.24)."""
+    w = K * (gyr - x[:3])
+    q = x[3:].copy()
+    xn = x.copy()
+    A = np.eye(7)
+    if exact:
+        sg = w * dt
+        s = _k_norm(sg)
+        # exp_rotvec (3.25–3.28), its series below 1e-6
+        r = np.empty(4)
+        r[0] = np.cos(0.5 * s)
+        r[1:] = (np.sin(0.5 * s) / s if s > 1e-6 else 0.5 - s * s / 48.0) * sg
+        xn[3:] = _k_qmul(q, r)
+        # right-product matrix P(r)
+        A[3, 3], A[3, 4], A[3, 5], A[3, 6] = r[0], -r[1], -r[2], -r[3]
+        A[4, 3], A[4, 4], A[4, 5], A[4, 6] = r[1], r[0], r[3], -r[2]
+        A[5, 3], A[5, 4], A[5, 5], A[5, 6] = r[2], -r[3], r[0], r[1]
+        A[6, 3], A[6, 4], A[6, 5], A[6, 6] = r[3], r[2], -r[1], r[0]
+        # ∂q/∂b = −kΔt Q(q) ∂r/∂σ (exp_jacobian, series below 1e-4)
+        if s > 1e-4:
+            a = np.sin(0.5 * s) / s
+            das = (0.5 * np.cos(0.5 * s) * s - np.sin(0.5 * s)) / s**3
+        else:
+            a = 0.5 - s * s / 48.0
+            das = -1.0 / 24.0 + s * s / 960.0
+        Dr = np.empty((4, 3))
+        Dr[0, :] = -0.5 * a * sg
+        Dr[1:, :] = a * np.eye(3) + das * np.outer(sg, sg)
+        Lq = np.empty((4, 4))
+        Lq[0, 0], Lq[0, 1], Lq[0, 2], Lq[0, 3] = q[0], -q[1], -q[2], -q[3]
+        Lq[1, 0], Lq[1, 1], Lq[1, 2], Lq[1, 3] = q[1], q[0], -q[3], q[2]
+        Lq[2, 0], Lq[2, 1], Lq[2, 2], Lq[2, 3] = q[2], q[3], q[0], -q[1]
+        Lq[3, 0], Lq[3, 1], Lq[3, 2], Lq[3, 3] = q[3], -q[2], q[1], q[0]
+        A[3:, :3] = -K * dt * Lq @ Dr
+    else:
+        # (3.37): q + ½Δt Ω(w) q, Ω of (3.20)
+        Om = np.zeros((4, 4))
+        Om[0, 1], Om[0, 2], Om[0, 3] = -w[0], -w[1], -w[2]
+        Om[1, 0], Om[1, 2], Om[1, 3] = w[0], w[2], -w[1]
+        Om[2, 0], Om[2, 1], Om[2, 3] = w[1], -w[2], w[0]
+        Om[3, 0], Om[3, 1], Om[3, 2] = w[2], w[1], -w[0]
+        xn[3:] = q + 0.5 * dt * (Om @ q)
+        A[3:, 3:] += 0.5 * dt * Om
+        A[3:, :3] = -0.5 * K * dt * _k_xi(q)
+    return xn, A
+
+
+def _k_normalize(x, P, norm_mode):  # pragma: no cover - compiled
+    """AhrsEkf.normalize in place; returns its Jacobian J (identity unless "project")."""
+    J = np.eye(7)
+    if norm_mode == 2:
+        return J
+    n = _k_norm(x[3:])
+    x[3:] = x[3:] / n
+    if norm_mode == 0:
+        J[3:, 3:] = (np.eye(4) - np.outer(x[3:], x[3:])) / n
+        P[:, :] = J @ P @ J.T
+    return J
+
+
+def _k_predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar):  # pragma: no cover - compiled
+    """AhrsEkf.predict in place (Q added once, 3.39); returns (A, |q⁺| before normalisation by
+    the closed form of _predict, the normalisation Jacobian J)."""
+    k = np.pi / 180.0
+    xn, A = _k_process(x, gyr, dt, exact)
+    Q = Q0
+    if qgyro:
+        Gw = 0.5 * k * dt * _k_xi(x[3:])
+        Q = Q0.copy()
+        Q[3:, 3:] = Gw @ np.diag(gvar) @ Gw.T
+    w = k * (gyr - x[:3])
+    n0 = _k_norm(x[3:])
+    nrm = n0 if exact else n0 * np.sqrt(1.0 + (0.5 * dt * _k_norm(w)) ** 2)
+    x[:] = xn
+    P[:, :] = A @ P @ A.T + Q
+    _k_normalize(x, P, norm_mode)
+    J = np.eye(7)
+    if norm_mode == 0:
+        qh = x[3:] / _k_norm(x[3:])
+        J[3:, 3:] = (np.eye(4) - np.outer(qh, qh)) / nrm
+    return A, J
+
+
+def _k_hH(x, inv_pitch):  # pragma: no cover - compiled
+    h = np.empty(3)
+    H = np.zeros((3, 7))
+    _h_and_H(x, inv_pitch, h, H)
+    return h, H
+
+
+def _k_rows(z):  # pragma: no cover - compiled
+    """Indices of the finite components of z (the reference's np.flatnonzero(np.isfinite(z)))."""
+    idx = np.empty(z.shape[0], np.int64)
+    m = 0
+    for i in range(z.shape[0]):
+        if np.isfinite(z[i]):
+            idx[m] = i
+            m += 1
+    return idx[:m]
+
+
+def _k_pair(x, z, R, inv_pitch):  # pragma: no cover - compiled
+    """_ekf_pair_gain: (z_u, h_u, H_u, R_u, wrap flags) of the finite rows."""
+    h, H = _k_hH(x, inv_pitch)
+    use = _k_rows(z)
+    m = use.shape[0]
+    zu, hu, Hu, Ru = np.empty(m), np.empty(m), np.empty((m, 7)), np.empty((m, m))
+    wrap = np.empty(m, np.bool_)
+    for a in range(m):
+        zu[a], hu[a], Hu[a] = z[use[a]], h[use[a]], H[use[a]]
+        wrap[a] = use[a] != 1  # roll and yaw are atan2 angles
+        for b in range(m):
+            Ru[a, b] = R[use[a], use[b]]
+    return zu, hu, Hu, Ru, wrap
+
+
+def _k_innov(zu, hu, wrap):  # pragma: no cover - compiled
+    nu = zu - hu
+    for a in range(nu.shape[0]):
+        if wrap[a]:
+            nu[a] = _k_wrap(nu[a])
+    return nu
+
+
+def _k_update_general(x, P, zu, hu, Hu, Ru, wrap, norm_mode):  # pragma: no cover - compiled
+    """_update / AhrsEkf.update_general (no gate) in place; returns ``J (I − K H)``."""
+    if zu.shape[0] == 0:
+        return np.eye(7)
+    nu = _k_innov(zu, hu, wrap)
+    PHt = P @ Hu.T
+    S = Hu @ PHt + Ru
+    Kg = np.linalg.solve(S, PHt.T).T
+    x[:] = x + Kg @ nu
+    IKH = np.eye(7) - Kg @ Hu
+    P[:, :] = _k_sym(IKH @ P)
+    J = _k_normalize(x, P, norm_mode)
+    return J @ IKH
+
+
+def _k_update(x, P, z, R, inv_pitch, norm_mode):  # pragma: no cover - compiled
+    zu, hu, Hu, Ru, wrap = _k_pair(x, z, R, inv_pitch)
+    return _k_update_general(x, P, zu, hu, Hu, Ru, wrap, norm_mode)
+
+
+def _k_kf_update(x, P, zu, Hu, Ru, hu, wrap):  # pragma: no cover - compiled
+    """kf_update: (x⁺, P⁺, K)."""
+    nu = _k_innov(zu, hu, wrap)
+    S = Hu @ P @ Hu.T + Ru
+    K = np.linalg.solve(S.T, (P @ Hu.T).T).T
+    P1 = (np.eye(x.shape[0]) - K @ Hu) @ P
+    return x + K @ nu, _k_sym(P1), K
+
+
+def _k_pinv_sym(M, rcond):  # pragma: no cover - compiled
+    """np.linalg.pinv(M, rcond, hermitian=True): Σ over |λ| > rcond·max|λ| of v vᵀ/λ."""
+    w, V = np.linalg.eigh(M)
+    cut = rcond * np.max(np.abs(w))
+    out = np.zeros_like(M)
+    for i in range(w.shape[0]):
+        if np.abs(w[i]) > cut:
+            out += np.outer(V[:, i], V[:, i]) / w[i]
+    return out
+
+
+def _k_t2t_fuse(x1, P1, x2, P2, P12):  # pragma: no cover - compiled
+    """t2t_fuse (4.7–4.8) with its diagonally scaled pseudo-inverse."""
+    S = _k_sym(P1 + P2 - P12 - P12.T)
+    dd = np.diag(P1) + np.diag(P2)
+    d = np.zeros(dd.shape[0])
+    for i in range(d.shape[0]):
+        if dd[i] > 0:
+            d[i] = 1.0 / np.sqrt(dd[i])
+    Dm = np.outer(d, d)
+    S_inv = _k_pinv_sym(S * Dm, 1e-12) * Dm
+    W = (P1 - P12) @ S_inv
+    x = x1 + W @ (x2 - x1)
+    P = P1 - W @ (P1 - P12.T)
+    return x, _k_sym(P)
+
+
+def _k_err_jac(q):  # pragma: no cover - compiled
+    J = np.zeros((6, 7))
+    J[:3, :3] = np.eye(3)
+    J[3:, 3:] = 2.0 * _k_xi(q).T
+    return J
+
+
+def _k_to_error_state(x, P, q_ref):  # pragma: no cover - compiled
+    """to_error_state."""
+    q = x[3:] / _k_norm(x[3:])
+    cq = np.empty(4)
+    cq[0], cq[1], cq[2], cq[3] = q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]
+    e = np.empty(6)
+    e[:3] = x[:3]
+    e[3:] = _k_qlog(_k_qmul(cq, q))
+    J = _k_err_jac(q)
+    return e, J @ P @ J.T, J
+
+
+def _k_tangent_jac(q):  # pragma: no cover - compiled
+    """J⁺ = blkdiag(I₃, ½ Ξ(q))."""
+    Jp = np.zeros((7, 6))
+    Jp[:3, :3] = np.eye(3)
+    Jp[3:, 3:] = 0.5 * _k_xi(q)
+    return Jp
+
+
+def _k_from_error_state(e, P6, q_ref):  # pragma: no cover - compiled
+    """from_error_state."""
+    q = _k_qmul(q_ref, _k_qexp(e[3:6]))
+    q = q / _k_norm(q)
+    if q[0] < 0:
+        q = -q
+    Jp = _k_tangent_jac(q)
+    x = np.empty(7)
+    x[:3] = e[:3]
+    x[3:] = q
+    return x, _k_sym(Jp @ P6 @ Jp.T)
+
+
+def _k_fuse_states(x1, P1, x2, P2, C, have_c, q_ref):  # pragma: no cover - compiled
+    """_fuse_states: 4.7–4.8 in the 6-D error state, the eigenvalue clip; (x, P, clipped)."""
+    e1, P61, J1 = _k_to_error_state(x1, P1, q_ref)
+    e2, P62, J2 = _k_to_error_state(x2, P2, q_ref)
+    P612 = J1 @ C @ J2.T if have_c else np.zeros((6, 6))
+    e, P6 = _k_t2t_fuse(e1, P61, e2, P62, P612)
+    w, V = np.linalg.eigh(P6)
+    clipped = w.min() < 0
+    if clipped:
+        floor = 1e-12 * max(np.max(np.diag(P6)[3:]), 1e-300)
+        P6 = (V * np.maximum(w, floor)) @ V.T
+    x, P = _k_from_error_state(e, P6, q_ref)
+    return x, P, clipped
+
+
+def _k_sqrtm_psd(P):  # pragma: no cover - compiled
+    w, V = np.linalg.eigh(_k_sym(P))
+    return (V * np.sqrt(np.maximum(w, 0.0))) @ V.T
+
+
+def _k_rho_6d(P1, P2, x1, x2, rho, mode):  # pragma: no cover - compiled
+    """_rho_6d; mode 0 elementwise, 1 diagonal, 2 matrix."""
+    _, P61, J1 = _k_to_error_state(x1, P1, x1[3:])
+    _, P62, J2 = _k_to_error_state(x2, P2, x2[3:])
+    if mode == 2:
+        P612 = rho * _k_sqrtm_psd(P61) @ _k_sqrtm_psd(P62)
+    else:
+        prod = P61 * P62
+        P612 = rho * np.sign(prod) * np.sqrt(np.abs(prod))
+        if mode == 1:
+            P612 = np.diag(np.diag(P612))
+    Jp1 = _k_tangent_jac(x1[3:] / _k_norm(x1[3:]))
+    Jp2 = _k_tangent_jac(x2[3:] / _k_norm(x2[3:]))
+    return Jp1 @ P612 @ Jp2.T
+
+
+def _k_cross_q(Q0, qgyro, gvar, x1, x2, dt):  # pragma: no cover - compiled
+    """_cross_process_noise."""
+    if not qgyro:
+        return Q0
+    k = np.pi / 180.0
+    Q = Q0.copy()
+    Q[3:, 3:] = (0.5 * k * dt * _k_xi(x1[3:])) @ np.diag(gvar) @ (0.5 * k * dt * _k_xi(x2[3:])).T
+    return Q
+
+
+def _fusion_kernel(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitch, qgyro, gvar,
+                   slam_z, slam_Rm, slam_Rt, idx, rho, rho_mode, x_out, P_out, clipped):  # pragma: no cover - compiled
+    """run_fusion's loop; ``model`` = MODELS.index(name)."""
+    n = gyr.shape[0]
+    x1 = x0.copy()
+    P1 = P0.copy()
+    _k_normalize(x1, P1, norm_mode)
+    x2 = x1.copy()
+    P2 = P1.copy()
+    P12 = P1.copy()
+    for k in range(n):
+        j = idx[k]
+        z1 = z1s[k]
+        if model <= 3:  # ahrs, slam, augmented, mmse: one filter
+            x = x2 if model == 1 else x1
+            P = P2 if model == 1 else P1
+            if k > 0:
+                _k_predict(x, P, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
+            if model == 0 or (j < 0 and model != 1):
+                _k_update(x, P, z1, R1, inv_pitch, norm_mode)
+            elif model == 1:
+                if j >= 0:
+                    _k_update(x, P, slam_z[j], slam_Rt[j], inv_pitch, norm_mode)
+            elif model == 2:  # augmented (4.3–4.4)
+                zu1, hu1, Hu1, Ru1, w1 = _k_pair(x, z1, R1, inv_pitch)
+                zu2, hu2, Hu2, Ru2, w2 = _k_pair(x, slam_z[j], slam_Rm[j], inv_pitch)
+                m1, m2 = zu1.shape[0], zu2.shape[0]
+                Ra = np.zeros((m1 + m2, m1 + m2))
+                Ra[:m1, :m1] = Ru1
+                Ra[m1:, m1:] = Ru2
+                _k_update_general(x, P, np.concatenate((zu1, zu2)), np.concatenate((hu1, hu2)),
+                                  np.vstack((Hu1, Hu2)), Ra, np.concatenate((w1, w2)), norm_mode)
+            else:  # mmse (4.5–4.6); the compass-less yaw from the SLAM alone
+                z2, R2 = slam_z[j], slam_Rm[j]
+                z1p = np.where(np.isfinite(z1), z1, z2)
+                d = z2 - z1p
+                d[0], d[2] = _k_wrap(d[0]), _k_wrap(d[2])
+                zf = z1p + R1 @ np.linalg.solve(R1 + R2, d)
+                zf[0], zf[2] = _k_wrap(zf[0]), _k_wrap(zf[2])
+                Rf = _k_sym(R1 @ np.linalg.solve(R1 + R2, R2))
+                if not np.isfinite(z1[2]):
+                    zf[2] = z2[2]
+                    Rf[2, :] = R2[2, :]
+                    Rf[:, 2] = R2[:, 2]
+                _k_update(x, P, zf, Rf, inv_pitch, norm_mode)
+            x_out[k] = x
+            P_out[k] = P
+            continue
+        if model == 7:  # mtf (4.1.2.2)
+            if k > 0:
+                _k_predict(x1, P1, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
+            if j < 0:
+                _k_update(x1, P1, z1, R1, inv_pitch, norm_mode)
+            else:
+                zu1, hu1, Hu1, Ru1, w1 = _k_pair(x1, z1, R1, inv_pitch)
+                zu2, hu2, Hu2, Ru2, w2 = _k_pair(x1, slam_z[j], slam_Rm[j], inv_pitch)
+                xa, Pa, Ka = _k_kf_update(x1, P1, zu1, Hu1, Ru1, hu1, w1)
+                xb, Pb, Kb = _k_kf_update(x1, P1, zu2, Hu2, Ru2, hu2, w2)
+                Pab = (np.eye(7) - Ka @ Hu1) @ P1 @ (np.eye(7) - Kb @ Hu2).T
+                xf, Pf = _k_t2t_fuse(xa, Pa, xb, Pb, Pab)
+                x1[:] = xf
+                P1[:, :] = Pf
+                _k_normalize(x1, P1, norm_mode)
+            x_out[k] = x1
+            P_out[k] = P1
+            continue
+        # t2t (4), t2t-exact (5), convex (6): two independent filters
+        if k > 0:
+            x1p, x2p = x1.copy(), x2.copy()
+            Fa, Ja = _k_predict(x1, P1, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
+            Fb, Jb = _k_predict(x2, P2, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
+            if model == 5:  # 4.9's prediction with each filter's normalisation
+                F1 = Ja @ Fa
+                F2 = Jb @ Fb
+                P12 = F1 @ P12 @ F2.T + Ja @ _k_cross_q(Q0, qgyro, gvar, x1p, x2p, dts[k - 1]) @ Jb.T
+        A1 = _k_update(x1, P1, z1, R1, inv_pitch, norm_mode)
+        A2 = _k_update(x2, P2, slam_z[j], slam_Rt[j], inv_pitch, norm_mode) if j >= 0 else np.eye(7)
+        have_c = model != 6
+        if model == 5:
+            P12 = A1 @ P12 @ A2.T
+            C = P12
+        elif model == 4:
+            C = _k_rho_6d(P1, P2, x1, x2, rho, rho_mode)
+        else:
+            C = np.zeros((7, 7))
+        q_ref = x1[3:] / _k_norm(x1[3:])
+        xf, Pf, clip = _k_fuse_states(x1, P1, x2, P2, C, have_c, q_ref)
+        x_out[k] = xf
+        P_out[k] = Pf
+        clipped[k] = clip
+
+
+_FUSION_COMPILED = None
+_K_HELPERS = ("_k_wrap", "_k_xi", "_k_qmul", "_k_norm", "_k_qlog", "_k_qexp", "_k_sym", "_k_process",
+              "_k_normalize", "_k_predict", "_k_hH", "_k_rows", "_k_pair", "_k_innov", "_k_update_general",
+              "_k_update", "_k_kf_update", "_k_pinv_sym", "_k_t2t_fuse", "_k_err_jac", "_k_to_error_state",
+              "_k_tangent_jac", "_k_from_error_state", "_k_fuse_states", "_k_sqrtm_psd", "_k_rho_6d",
+              "_k_cross_q")
+
+
+def _compiled_fusion_kernel():
+    """Compile (once; cached on disk) the helpers in dependency order, then the loop."""
+    global _FUSION_COMPILED
+    if _FUSION_COMPILED is None:
+        import numba
+
+        from .ahrs_ekf import _compiled_helpers
+        globals()["_h_and_H"] = _compiled_helpers()["_h_and_H"]
+        for name in _K_HELPERS:
+            globals()[name] = numba.njit(cache=True)(globals()[name])
+        _FUSION_COMPILED = numba.njit(cache=True)(_fusion_kernel)
+    return _FUSION_COMPILED

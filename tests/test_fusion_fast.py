@@ -1,0 +1,63 @@
+"""The compiled fusion loop (``run_fusion(backend="numba")``) against the readable reference
+(``backend="python"``, step by step on AhrsEkf objects): same numbers for every model and the
+option paths (exact step, gyro noise, norm modes, invariant pitch, ρ modes, a missing compass,
+tracking lost), on a short simulated thesis experiment."""
+
+import numpy as np
+import pytest
+
+from fgfusion.methods import fusion as mf
+from fgfusion.sim.thesis import simulate_thesis
+from kalman_baseline import ahrs_ekf as E
+from kalman_baseline import fusion as kf
+
+pytestmark = pytest.mark.skipif(not E.numba_available(), reason="numba not installed")
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    # 3 s rest, then roll, pitch, yaw in 3-s segments: 12 s at 50 Hz
+    seq = simulate_thesis(2, rest_s=3.0, segment_s=3.0)
+    prep = mf.prepare(seq)
+    a = prep.ahrs_inputs
+    z = a["z"].copy()
+    z[::5, 2] = np.nan  # no compass at every fifth sample: the partial-measurement paths
+    idx = prep.schedule.index.copy()
+    idx[300:340] = -1  # tracking lost for 0.8 s
+    return a["gyr_deg_s"], a["dt"], z, a["params"], prep.slam, idx
+
+
+CASES = [(m, {}, {}) for m in kf.MODELS] + [
+    ("t2t", {}, {"rho_mode": "diagonal"}),
+    ("t2t", {}, {"rho_mode": "matrix", "rho": 0.3}),
+    ("t2t-exact", {"exact_step": True, "quat_noise": "gyro"}, {}),
+    ("mtf", {"exact_step": True, "quat_noise": "gyro"}, {}),
+    ("augmented", {"norm": "renormalize", "invariant_pitch": True}, {}),
+    ("mmse", {"norm": "none"}, {}),
+    ("convex", {"invariant_pitch": True}, {}),
+]
+
+
+@pytest.mark.parametrize("model,param_changes,options", CASES,
+                         ids=[f"{m}-{'-'.join(map(str, {**p, **o}.values())) or 'default'}" for m, p, o in CASES])
+def test_compiled_fusion_equals_reference(inputs, model, param_changes, options):
+    gyr, dt, z, params, slam, idx = inputs
+    p = params.replace(**param_changes)
+    ref = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="python", **options)
+    out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="numba", **options)
+    np.testing.assert_allclose(out["x"], ref["x"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out["quat"], ref["quat"], rtol=0, atol=1e-9)
+    for key in ("P", "rot_cov", "quat_cov_trace"):
+        scale = np.abs(ref[key]).max()
+        np.testing.assert_allclose(out[key], ref[key], rtol=0, atol=1e-9 * scale, err_msg=key)
+    np.testing.assert_array_equal(out["cov_clipped"], ref["cov_clipped"])
+    np.testing.assert_array_equal(out["slam_used"], ref["slam_used"])
+
+
+def test_backend_and_rho_mode_are_checked(inputs):
+    gyr, dt, z, params, slam, idx = inputs
+    with pytest.raises(ValueError, match="backend"):
+        kf.run_fusion("mtf", gyr, dt, z, params, slam, idx, backend="fortran")
+    for backend in ("python", "numba"):
+        with pytest.raises(ValueError, match="rho_mode"):
+            kf.run_fusion("t2t", gyr, dt, z, params, slam, idx, rho_mode="cubic", backend=backend)
