@@ -55,7 +55,9 @@ METHODS: dict[str, Entry] = {e.name: e for e in _M}
 PRESETS: dict[str, list[str]] = {
     "thesis": ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
                "fuse-convex", "fuse-mtf"],
-    "default": ["ahrs-ekf", "fuse-mtf", "fg-batch"],
+    # the main job: the thesis's filters next to the smoothers they are measured against
+    "default": ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
+                "fuse-convex", "fuse-mtf", "fg-batch", "fg-isam2", "fg-fixed-lag"],
     "smoothers": ["fg-batch", "fg-isam2", "fg-fixed-lag"],
     "peers": ["vqf", "vqf-offline", "madgwick", "mahony", "fusion"],
 }
