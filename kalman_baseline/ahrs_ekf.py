@@ -293,6 +293,13 @@ class AhrsEkf:
     def predict(self, gyr_deg_s, dt: float) -> None:
         """Propagate with a gyro sample (°/s) over ``dt`` (s); Q added once (3.39)."""
         p = self.params
+        if self.backend == "numba":  # the same step compiled (_k_predict)
+            x, P = np.array(self.x, dtype=float), np.array(self.P, dtype=float)
+            _compiled_helpers()["_k_predict"](x, P, np.asarray(gyr_deg_s, dtype=float), float(dt), p.Q,
+                                              bool(p.exact_step), NORM_MODES.index(p.norm),
+                                              p.quat_noise == "gyro", p.gyro_var_deg2_s2)
+            self.x, self.P = x, P
+            return
         A = process_jacobian(self.x, gyr_deg_s, dt, p.exact_step)
         Q = p.Q
         if p.quat_noise == "gyro":
@@ -308,6 +315,16 @@ class AhrsEkf:
         Returns the innovation (roll and yaw wrapped); R defaults to the parameters' R."""
         z = np.asarray(z, dtype=float)
         R = self.params.R if R is None else np.asarray(R, dtype=float)
+        p = self.params
+        if self.backend == "numba":  # the same step compiled (_k_ekf_update)
+            x, P = np.array(self.x, dtype=float), np.array(self.P, dtype=float)
+            nu, nis, acc, self._rejects = _compiled_helpers()["_k_ekf_update"](
+                x, P, z, R, bool(p.invariant_pitch), NORM_MODES.index(p.norm),
+                -1.0 if p.nis_gate is None else float(p.nis_gate), p.nis_mode == "inflate",
+                -1 if p.nis_gate_reset_samples is None else int(p.nis_gate_reset_samples), self._rejects)
+            self.x, self.P = x, P
+            self.last_innovation, self.last_nis, self.last_accepted = nu, float(nis), bool(acc)
+            return nu
         use = np.flatnonzero(np.isfinite(z))
         inv = self.params.invariant_pitch
         h = measurement(self.x, inv)
@@ -797,8 +814,238 @@ def _inv_small(S, Si, m):  # pragma: no cover - compiled
         Si[2, 2] = (a * e - b * d) / det
 
 
+# -- the EKF's steps on plain arrays, for numba (AhrsEkf's fast path, kalman_baseline.fusion's loop)
+def _k_wrap(a):  # pragma: no cover - compiled
+    return -((-a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _k_xi(q):  # pragma: no cover - compiled
+    """xi_matrix."""
+    X = np.empty((4, 3))
+    X[0, 0], X[0, 1], X[0, 2] = -q[1], -q[2], -q[3]
+    X[1, 0], X[1, 1], X[1, 2] = q[0], -q[3], q[2]
+    X[2, 0], X[2, 1], X[2, 2] = q[3], q[0], -q[1]
+    X[3, 0], X[3, 1], X[3, 2] = -q[2], q[1], q[0]
+    return X
+
+
+def _k_qmul(p, q):  # pragma: no cover - compiled
+    out = np.empty(4)
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
+    return out
+
+
+def _k_norm(v):  # pragma: no cover - compiled
+    return np.sqrt(np.sum(v * v))
+
+
+def _k_qlog(q):  # pragma: no cover - compiled
+    """_qlog."""
+    q = q / _k_norm(q)
+    if q[0] < 0:
+        q = -q
+    s = _k_norm(q[1:])
+    if s < 1e-12:
+        return 2.0 * q[1:]
+    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
+
+
+def _k_qexp(v):  # pragma: no cover - compiled
+    """_qexp."""
+    a = _k_norm(v)
+    q = np.empty(4)
+    if a < 1e-12:
+        q[0] = 1.0
+        q[1:] = 0.5 * v
+        return q / _k_norm(q)
+    q[0] = np.cos(a / 2)
+    q[1:] = np.sin(a / 2) * v / a
+    return q
+
+
+def _k_sym(P):  # pragma: no cover - compiled
+    return 0.5 * (P + P.T)
+
+
+def _k_process(x, gyr, dt, exact):  # pragma: no cover - compiled
+    """ahrs_ekf.predict_state and process_jacobian: (x⁺, A) of (3.37) or (3.24)."""
+    w = K * (gyr - x[:3])
+    q = x[3:].copy()
+    xn = x.copy()
+    A = np.eye(7)
+    if exact:
+        sg = w * dt
+        s = _k_norm(sg)
+        # exp_rotvec (3.25–3.28), its series below 1e-6
+        r = np.empty(4)
+        r[0] = np.cos(0.5 * s)
+        r[1:] = (np.sin(0.5 * s) / s if s > 1e-6 else 0.5 - s * s / 48.0) * sg
+        xn[3:] = _k_qmul(q, r)
+        # right-product matrix P(r)
+        A[3, 3], A[3, 4], A[3, 5], A[3, 6] = r[0], -r[1], -r[2], -r[3]
+        A[4, 3], A[4, 4], A[4, 5], A[4, 6] = r[1], r[0], r[3], -r[2]
+        A[5, 3], A[5, 4], A[5, 5], A[5, 6] = r[2], -r[3], r[0], r[1]
+        A[6, 3], A[6, 4], A[6, 5], A[6, 6] = r[3], r[2], -r[1], r[0]
+        # ∂q/∂b = −kΔt Q(q) ∂r/∂σ (exp_jacobian, series below 1e-4)
+        if s > 1e-4:
+            a = np.sin(0.5 * s) / s
+            das = (0.5 * np.cos(0.5 * s) * s - np.sin(0.5 * s)) / s**3
+        else:
+            a = 0.5 - s * s / 48.0
+            das = -1.0 / 24.0 + s * s / 960.0
+        Dr = np.empty((4, 3))
+        Dr[0, :] = -0.5 * a * sg
+        Dr[1:, :] = a * np.eye(3) + das * np.outer(sg, sg)
+        Lq = np.empty((4, 4))
+        Lq[0, 0], Lq[0, 1], Lq[0, 2], Lq[0, 3] = q[0], -q[1], -q[2], -q[3]
+        Lq[1, 0], Lq[1, 1], Lq[1, 2], Lq[1, 3] = q[1], q[0], -q[3], q[2]
+        Lq[2, 0], Lq[2, 1], Lq[2, 2], Lq[2, 3] = q[2], q[3], q[0], -q[1]
+        Lq[3, 0], Lq[3, 1], Lq[3, 2], Lq[3, 3] = q[3], -q[2], q[1], q[0]
+        A[3:, :3] = -K * dt * Lq @ Dr
+    else:
+        # (3.37): q + ½Δt Ω(w) q, Ω of (3.20)
+        Om = np.zeros((4, 4))
+        Om[0, 1], Om[0, 2], Om[0, 3] = -w[0], -w[1], -w[2]
+        Om[1, 0], Om[1, 2], Om[1, 3] = w[0], w[2], -w[1]
+        Om[2, 0], Om[2, 1], Om[2, 3] = w[1], -w[2], w[0]
+        Om[3, 0], Om[3, 1], Om[3, 2] = w[2], w[1], -w[0]
+        xn[3:] = q + 0.5 * dt * (Om @ q)
+        A[3:, 3:] += 0.5 * dt * Om
+        A[3:, :3] = -0.5 * K * dt * _k_xi(q)
+    return xn, A
+
+
+def _k_normalize(x, P, norm_mode):  # pragma: no cover - compiled
+    """AhrsEkf.normalize in place; returns its Jacobian J (identity unless "project")."""
+    J = np.eye(7)
+    if norm_mode == 2:
+        return J
+    n = _k_norm(x[3:])
+    x[3:] = x[3:] / n
+    if norm_mode == 0:
+        J[3:, 3:] = (np.eye(4) - np.outer(x[3:], x[3:])) / n
+        P[:, :] = J @ P @ J.T
+    return J
+
+
+def _k_predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar):  # pragma: no cover - compiled
+    """AhrsEkf.predict in place (Q added once, 3.39); returns (A, |q⁺| before normalisation by
+    the closed form of _predict, the normalisation Jacobian J)."""
+    k = np.pi / 180.0
+    xn, A = _k_process(x, gyr, dt, exact)
+    Q = Q0
+    if qgyro:
+        Gw = 0.5 * k * dt * _k_xi(x[3:])
+        Q = Q0.copy()
+        Q[3:, 3:] = Gw @ np.diag(gvar) @ Gw.T
+    w = k * (gyr - x[:3])
+    n0 = _k_norm(x[3:])
+    nrm = n0 if exact else n0 * np.sqrt(1.0 + (0.5 * dt * _k_norm(w)) ** 2)
+    x[:] = xn
+    P[:, :] = A @ P @ A.T + Q
+    _k_normalize(x, P, norm_mode)
+    J = np.eye(7)
+    if norm_mode == 0:
+        qh = x[3:] / _k_norm(x[3:])
+        J[3:, 3:] = (np.eye(4) - np.outer(qh, qh)) / nrm
+    return A, J
+
+
+def _k_hH(x, inv_pitch):  # pragma: no cover - compiled
+    h = np.empty(3)
+    H = np.zeros((3, 7))
+    _h_and_H(x, inv_pitch, h, H)
+    return h, H
+
+
+def _k_rows(z):  # pragma: no cover - compiled
+    """Indices of the finite components of z (the reference's np.flatnonzero(np.isfinite(z)))."""
+    idx = np.empty(z.shape[0], np.int64)
+    m = 0
+    for i in range(z.shape[0]):
+        if np.isfinite(z[i]):
+            idx[m] = i
+            m += 1
+    return idx[:m]
+
+
+def _k_pair(x, z, R, inv_pitch):  # pragma: no cover - compiled
+    """_ekf_pair_gain: (z_u, h_u, H_u, R_u, wrap flags) of the finite rows."""
+    h, H = _k_hH(x, inv_pitch)
+    use = _k_rows(z)
+    m = use.shape[0]
+    zu, hu, Hu, Ru = np.empty(m), np.empty(m), np.empty((m, 7)), np.empty((m, m))
+    wrap = np.empty(m, np.bool_)
+    for a in range(m):
+        zu[a], hu[a], Hu[a] = z[use[a]], h[use[a]], H[use[a]]
+        wrap[a] = use[a] != 1  # roll and yaw are atan2 angles
+        for b in range(m):
+            Ru[a, b] = R[use[a], use[b]]
+    return zu, hu, Hu, Ru, wrap
+
+
+def _k_innov(zu, hu, wrap):  # pragma: no cover - compiled
+    nu = zu - hu
+    for a in range(nu.shape[0]):
+        if wrap[a]:
+            nu[a] = _k_wrap(nu[a])
+    return nu
+
+
+def _k_update_general(x, P, zu, hu, Hu, Ru, wrap, norm_mode):  # pragma: no cover - compiled
+    """_update / AhrsEkf.update_general (no gate) in place; returns ``J (I − K H)``."""
+    if zu.shape[0] == 0:
+        return np.eye(7)
+    nu = _k_innov(zu, hu, wrap)
+    PHt = P @ Hu.T
+    S = Hu @ PHt + Ru
+    Kg = np.linalg.solve(S, PHt.T).T
+    x[:] = x + Kg @ nu
+    IKH = np.eye(7) - Kg @ Hu
+    P[:, :] = _k_sym(IKH @ P)
+    J = _k_normalize(x, P, norm_mode)
+    return J @ IKH
+
+
+def _k_update(x, P, z, R, inv_pitch, norm_mode):  # pragma: no cover - compiled
+    zu, hu, Hu, Ru, wrap = _k_pair(x, z, R, inv_pitch)
+    return _k_update_general(x, P, zu, hu, Hu, Ru, wrap, norm_mode)
+
+
+def _k_ekf_update(x, P, z, R, inv_pitch, norm_mode, gate, inflate, reset, rejects):  # pragma: no cover - compiled
+    """AhrsEkf.update with update_general's NIS gate, in place (gate < 0: none; reset < 0: never).
+    Returns (innovation (3,), NaN where not measured; NIS; accepted; consecutive rejections)."""
+    innov = np.full(3, np.nan)
+    zu, hu, Hu, Ru, wrap = _k_pair(x, z, R, inv_pitch)
+    use = _k_rows(z)
+    m = zu.shape[0]
+    if m == 0:
+        return innov, np.nan, False, rejects
+    nu = _k_innov(zu, hu, wrap)
+    for a in range(m):
+        innov[use[a]] = nu[a]
+    PHt = P @ Hu.T
+    S = Hu @ PHt + Ru
+    nis = nu @ np.linalg.solve(S, nu)
+    if gate >= 0.0 and nis > gate * m:
+        if inflate:
+            # R scaled by NIS/(gate·m)
+            S = Hu @ PHt + Ru * (nis / (gate * m))
+        elif reset < 0 or rejects < reset:
+            return innov, nis, False, rejects + 1
+    Kg = np.linalg.solve(S, PHt.T).T
+    x[:] = x + Kg @ nu
+    P[:, :] = _k_sym((np.eye(7) - Kg @ Hu) @ P)  # the thesis's (I − KH)P⁻ (appendix A)
+    _k_normalize(x, P, norm_mode)
+    return innov, nis, True, 0
+
+
 _COMPILED = None
 _HELPERS: dict | None = None
+_STEP_HELPERS = ("_k_wrap", "_k_xi", "_k_qmul", "_k_norm", "_k_qlog", "_k_qexp", "_k_sym", "_k_process", "_k_normalize", "_k_predict", "_k_hH", "_k_rows", "_k_pair", "_k_innov", "_k_update_general", "_k_update", "_k_ekf_update")
 
 
 def _compiled_helpers() -> dict:
@@ -807,7 +1054,7 @@ def _compiled_helpers() -> dict:
     if _HELPERS is None:
         import numba
         helpers = {name: numba.njit(cache=True)(globals()[name])
-                   for name in ("_normalize_k", "_h_and_H", "_inv_small")}
+                   for name in ("_normalize_k", "_h_and_H", "_inv_small") + _STEP_HELPERS}
         # the kernel resolves its helpers through its globals at compile time
         globals().update(helpers)
         _HELPERS = helpers

@@ -35,6 +35,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# the EKF's per-step functions for the compiled loop (rebound to their compiled versions there)
+from .ahrs_ekf import (
+    _k_innov,
+    _k_norm,
+    _k_normalize,
+    _k_pair,
+    _k_predict,
+    _k_qexp,
+    _k_qlog,
+    _k_qmul,
+    _k_sym,
+    _k_update,
+    _k_update_general,
+    _k_wrap,
+    _k_xi,
+)
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -649,213 +666,10 @@ def _sqrtm_psd(P):
 # ================================================================================================
 # the same loop, compiled: a transcription of run_fusion's reference path for numba
 #
-# Every ``_k*`` function below mirrors one piece of the reference (named in its doc) on plain
-# arrays, with the same arithmetic; ``tests/test_fusion_algebra.py`` checks the compiled loop
-# against the reference for every model. Without numba, run_fusion uses the reference path.
-
-K = np.pi / 180.0  # the thesis's k (°/s -> rad/s), as kalman_baseline.ahrs_ekf.K
-_h_and_H = None  # the compiled kalman_baseline.ahrs_ekf._h_and_H, bound by _compiled_fusion_kernel
-
-
-def _k_wrap(a):  # pragma: no cover - compiled
-    return -((-a + np.pi) % (2.0 * np.pi) - np.pi)
-
-
-def _k_xi(q):  # pragma: no cover - compiled
-    """xi_matrix."""
-    X = np.empty((4, 3))
-    X[0, 0], X[0, 1], X[0, 2] = -q[1], -q[2], -q[3]
-    X[1, 0], X[1, 1], X[1, 2] = q[0], -q[3], q[2]
-    X[2, 0], X[2, 1], X[2, 2] = q[3], q[0], -q[1]
-    X[3, 0], X[3, 1], X[3, 2] = -q[2], q[1], q[0]
-    return X
-
-
-def _k_qmul(p, q):  # pragma: no cover - compiled
-    out = np.empty(4)
-    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
-    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
-    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
-    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
-    return out
-
-
-def _k_norm(v):  # pragma: no cover - compiled
-    return np.sqrt(np.sum(v * v))
-
-
-def _k_qlog(q):  # pragma: no cover - compiled
-    """_qlog."""
-    q = q / _k_norm(q)
-    if q[0] < 0:
-        q = -q
-    s = _k_norm(q[1:])
-    if s < 1e-12:
-        return 2.0 * q[1:]
-    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
-
-
-def _k_qexp(v):  # pragma: no cover - compiled
-    """_qexp."""
-    a = _k_norm(v)
-    q = np.empty(4)
-    if a < 1e-12:
-        q[0] = 1.0
-        q[1:] = 0.5 * v
-        return q / _k_norm(q)
-    q[0] = np.cos(a / 2)
-    q[1:] = np.sin(a / 2) * v / a
-    return q
-
-
-def _k_sym(P):  # pragma: no cover - compiled
-    return 0.5 * (P + P.T)
-
-
-def _k_process(x, gyr, dt, exact):  # pragma: no cover - compiled
-    """ahrs_ekf.predict_state and process_jacobian: (x⁺, A) of (3.37) or (3.24)."""
-    w = K * (gyr - x[:3])
-    q = x[3:].copy()
-    xn = x.copy()
-    A = np.eye(7)
-    if exact:
-        sg = w * dt
-        s = _k_norm(sg)
-        # exp_rotvec (3.25–3.28), its series below 1e-6
-        r = np.empty(4)
-        r[0] = np.cos(0.5 * s)
-        r[1:] = (np.sin(0.5 * s) / s if s > 1e-6 else 0.5 - s * s / 48.0) * sg
-        xn[3:] = _k_qmul(q, r)
-        # right-product matrix P(r)
-        A[3, 3], A[3, 4], A[3, 5], A[3, 6] = r[0], -r[1], -r[2], -r[3]
-        A[4, 3], A[4, 4], A[4, 5], A[4, 6] = r[1], r[0], r[3], -r[2]
-        A[5, 3], A[5, 4], A[5, 5], A[5, 6] = r[2], -r[3], r[0], r[1]
-        A[6, 3], A[6, 4], A[6, 5], A[6, 6] = r[3], r[2], -r[1], r[0]
-        # ∂q/∂b = −kΔt Q(q) ∂r/∂σ (exp_jacobian, series below 1e-4)
-        if s > 1e-4:
-            a = np.sin(0.5 * s) / s
-            das = (0.5 * np.cos(0.5 * s) * s - np.sin(0.5 * s)) / s**3
-        else:
-            a = 0.5 - s * s / 48.0
-            das = -1.0 / 24.0 + s * s / 960.0
-        Dr = np.empty((4, 3))
-        Dr[0, :] = -0.5 * a * sg
-        Dr[1:, :] = a * np.eye(3) + das * np.outer(sg, sg)
-        Lq = np.empty((4, 4))
-        Lq[0, 0], Lq[0, 1], Lq[0, 2], Lq[0, 3] = q[0], -q[1], -q[2], -q[3]
-        Lq[1, 0], Lq[1, 1], Lq[1, 2], Lq[1, 3] = q[1], q[0], -q[3], q[2]
-        Lq[2, 0], Lq[2, 1], Lq[2, 2], Lq[2, 3] = q[2], q[3], q[0], -q[1]
-        Lq[3, 0], Lq[3, 1], Lq[3, 2], Lq[3, 3] = q[3], -q[2], q[1], q[0]
-        A[3:, :3] = -K * dt * Lq @ Dr
-    else:
-        # (3.37): q + ½Δt Ω(w) q, Ω of (3.20)
-        Om = np.zeros((4, 4))
-        Om[0, 1], Om[0, 2], Om[0, 3] = -w[0], -w[1], -w[2]
-        Om[1, 0], Om[1, 2], Om[1, 3] = w[0], w[2], -w[1]
-        Om[2, 0], Om[2, 1], Om[2, 3] = w[1], -w[2], w[0]
-        Om[3, 0], Om[3, 1], Om[3, 2] = w[2], w[1], -w[0]
-        xn[3:] = q + 0.5 * dt * (Om @ q)
-        A[3:, 3:] += 0.5 * dt * Om
-        A[3:, :3] = -0.5 * K * dt * _k_xi(q)
-    return xn, A
-
-
-def _k_normalize(x, P, norm_mode):  # pragma: no cover - compiled
-    """AhrsEkf.normalize in place; returns its Jacobian J (identity unless "project")."""
-    J = np.eye(7)
-    if norm_mode == 2:
-        return J
-    n = _k_norm(x[3:])
-    x[3:] = x[3:] / n
-    if norm_mode == 0:
-        J[3:, 3:] = (np.eye(4) - np.outer(x[3:], x[3:])) / n
-        P[:, :] = J @ P @ J.T
-    return J
-
-
-def _k_predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar):  # pragma: no cover - compiled
-    """AhrsEkf.predict in place (Q added once, 3.39); returns (A, |q⁺| before normalisation by
-    the closed form of _predict, the normalisation Jacobian J)."""
-    k = np.pi / 180.0
-    xn, A = _k_process(x, gyr, dt, exact)
-    Q = Q0
-    if qgyro:
-        Gw = 0.5 * k * dt * _k_xi(x[3:])
-        Q = Q0.copy()
-        Q[3:, 3:] = Gw @ np.diag(gvar) @ Gw.T
-    w = k * (gyr - x[:3])
-    n0 = _k_norm(x[3:])
-    nrm = n0 if exact else n0 * np.sqrt(1.0 + (0.5 * dt * _k_norm(w)) ** 2)
-    x[:] = xn
-    P[:, :] = A @ P @ A.T + Q
-    _k_normalize(x, P, norm_mode)
-    J = np.eye(7)
-    if norm_mode == 0:
-        qh = x[3:] / _k_norm(x[3:])
-        J[3:, 3:] = (np.eye(4) - np.outer(qh, qh)) / nrm
-    return A, J
-
-
-def _k_hH(x, inv_pitch):  # pragma: no cover - compiled
-    h = np.empty(3)
-    H = np.zeros((3, 7))
-    _h_and_H(x, inv_pitch, h, H)
-    return h, H
-
-
-def _k_rows(z):  # pragma: no cover - compiled
-    """Indices of the finite components of z (the reference's np.flatnonzero(np.isfinite(z)))."""
-    idx = np.empty(z.shape[0], np.int64)
-    m = 0
-    for i in range(z.shape[0]):
-        if np.isfinite(z[i]):
-            idx[m] = i
-            m += 1
-    return idx[:m]
-
-
-def _k_pair(x, z, R, inv_pitch):  # pragma: no cover - compiled
-    """_ekf_pair_gain: (z_u, h_u, H_u, R_u, wrap flags) of the finite rows."""
-    h, H = _k_hH(x, inv_pitch)
-    use = _k_rows(z)
-    m = use.shape[0]
-    zu, hu, Hu, Ru = np.empty(m), np.empty(m), np.empty((m, 7)), np.empty((m, m))
-    wrap = np.empty(m, np.bool_)
-    for a in range(m):
-        zu[a], hu[a], Hu[a] = z[use[a]], h[use[a]], H[use[a]]
-        wrap[a] = use[a] != 1  # roll and yaw are atan2 angles
-        for b in range(m):
-            Ru[a, b] = R[use[a], use[b]]
-    return zu, hu, Hu, Ru, wrap
-
-
-def _k_innov(zu, hu, wrap):  # pragma: no cover - compiled
-    nu = zu - hu
-    for a in range(nu.shape[0]):
-        if wrap[a]:
-            nu[a] = _k_wrap(nu[a])
-    return nu
-
-
-def _k_update_general(x, P, zu, hu, Hu, Ru, wrap, norm_mode):  # pragma: no cover - compiled
-    """_update / AhrsEkf.update_general (no gate) in place; returns ``J (I − K H)``."""
-    if zu.shape[0] == 0:
-        return np.eye(7)
-    nu = _k_innov(zu, hu, wrap)
-    PHt = P @ Hu.T
-    S = Hu @ PHt + Ru
-    Kg = np.linalg.solve(S, PHt.T).T
-    x[:] = x + Kg @ nu
-    IKH = np.eye(7) - Kg @ Hu
-    P[:, :] = _k_sym(IKH @ P)
-    J = _k_normalize(x, P, norm_mode)
-    return J @ IKH
-
-
-def _k_update(x, P, z, R, inv_pitch, norm_mode):  # pragma: no cover - compiled
-    zu, hu, Hu, Ru, wrap = _k_pair(x, z, R, inv_pitch)
-    return _k_update_general(x, P, zu, hu, Hu, Ru, wrap, norm_mode)
-
+# Every ``_k*`` function mirrors one piece of the reference (named in its doc) on plain arrays,
+# with the same arithmetic; the EKF's own steps (``_k_predict``, ``_k_update``, ``_k_pair``...)
+# are in kalman_baseline.ahrs_ekf. ``tests/test_fusion_fast.py`` checks the compiled loop against
+# the reference for every model. Without numba, run_fusion uses the reference path.
 
 def _k_kf_update(x, P, zu, Hu, Ru, hu, wrap):  # pragma: no cover - compiled
     """kf_update: (x⁺, P⁺, K)."""
@@ -1072,11 +886,7 @@ def _fusion_kernel(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_p
 
 
 _FUSION_COMPILED = None
-_K_HELPERS = ("_k_wrap", "_k_xi", "_k_qmul", "_k_norm", "_k_qlog", "_k_qexp", "_k_sym", "_k_process",
-              "_k_normalize", "_k_predict", "_k_hH", "_k_rows", "_k_pair", "_k_innov", "_k_update_general",
-              "_k_update", "_k_kf_update", "_k_pinv_sym", "_k_t2t_fuse", "_k_err_jac", "_k_to_error_state",
-              "_k_tangent_jac", "_k_from_error_state", "_k_fuse_states", "_k_sqrtm_psd", "_k_rho_6d",
-              "_k_cross_q")
+_K_HELPERS = ("_k_kf_update", "_k_pinv_sym", "_k_t2t_fuse", "_k_err_jac", "_k_to_error_state", "_k_tangent_jac", "_k_from_error_state", "_k_fuse_states", "_k_sqrtm_psd", "_k_rho_6d", "_k_cross_q")
 
 
 def _compiled_fusion_kernel():
@@ -1086,7 +896,8 @@ def _compiled_fusion_kernel():
         import numba
 
         from .ahrs_ekf import _compiled_helpers
-        globals()["_h_and_H"] = _compiled_helpers()["_h_and_H"]
+        # the EKF's per-step functions (predict, update, h/H), compiled in kalman_baseline.ahrs_ekf
+        globals().update(_compiled_helpers())
         for name in _K_HELPERS:
             globals()[name] = numba.njit(cache=True)(globals()[name])
         _FUSION_COMPILED = numba.njit(cache=True)(_fusion_kernel)

@@ -297,3 +297,37 @@ def test_nis_gate_downweights_an_outlier_and_rejects_in_reject_mode():
     assert moved["inflate"] < 0.05 * moved["none"]
     with pytest.raises(ValueError, match="nis_mode"):
         base.replace(nis_mode="maybe")
+
+
+@pytest.mark.skipif(not E.numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("opts", [{}, {"exact_step": True, "quat_noise": "gyro"},
+                                  {"norm": "renormalize", "invariant_pitch": True}, {"norm": "none"},
+                                  {"nis_gate": 2.0, "quat_noise": "gyro"},
+                                  {"nis_gate": 1.0, "nis_mode": "reject", "nis_gate_reset_samples": 3}])
+def test_compiled_steps_equal_the_numpy_steps(opts):
+    """AhrsEkf(backend="numba").predict/update (compiled) against the numpy reference, step by
+    step, with missing components, a caller-supplied R and a caller-written state."""
+    rng = np.random.default_rng(5)
+    n = 200
+    gyr = rng.normal(0, 30, (n, 3))
+    z = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0)
+    z[::6, 2] = np.nan
+    z[::17] = np.nan
+    p = E.AhrsEkfParams.thesis(**opts)
+    a, b = E.AhrsEkf(p, backend="python"), E.AhrsEkf(p, backend="numba")
+    R2 = np.diag([1e-4, 2e-4, 5e-4])
+    for k in range(n):
+        dt = 0.015 + 0.01 * rng.random()
+        a.predict(gyr[k], dt)
+        b.predict(gyr[k], dt)
+        R = R2 if k % 3 == 0 else None
+        nu_a, nu_b = a.update(z[k], R), b.update(z[k], R)
+        np.testing.assert_allclose(nu_b, nu_a, rtol=0, atol=1e-12)
+        assert (a.last_accepted, a._rejects) == (b.last_accepted, b._rejects)
+        np.testing.assert_allclose(b.last_nis, a.last_nis, rtol=1e-9)
+        np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.P, a.P, rtol=0, atol=1e-12 * np.abs(a.P).max())
+        if k == n // 2:  # the state is public: a caller may overwrite it
+            a.x = b.x = [0.1, -0.2, 0.3, 0.9, 0.1, 0.0, 0.2]
+    with pytest.raises(ValueError, match="backend"):
+        E.AhrsEkf(p, backend="cuda")

@@ -98,42 +98,21 @@ class LiveAhrsEkf:
 
     def _setup(self) -> list[Estimate]:
         """Characterise and initialise from the buffered samples, as the batch method does."""
-        from .. import calibration as cal_mod
-        from ..methods.baseline import _floored, _initial_angles
+        from ..methods.baseline import characterise_for_ekf, ekf_params
         buf = self._buf
         imu = ImuData(np.array([s.t for s in buf]), np.array([s.gyr for s in buf]),
                       np.array([s.acc for s in buf]),
                       None if buf[0].mag is None else np.array([s.mag for s in buf]), frame="FRD")
         kb = self._kb
-        cal = None
-        if self.calibration is not None:
-            cal = cal_mod.load(self.calibration)
-            self._acc_off = np.asarray(cal["acc_offset_m_s2"], dtype=float)
-            n_init = min(10, len(imu))
-        else:
-            n_rest = int(np.searchsorted(imu.t, imu.t[0] + self.rest_s, side="right"))
-            n_init = min(10, max(1, n_rest))
-            if self.noise == "characterised" or self.init_bias == "rest" or self.acc_offset == "level":
-                if self.rest_s >= 2.0 and n_rest >= 10:
-                    cal = cal_mod.characterise_imu(imu, self.rest_s, acc_offset=self.acc_offset,
-                                                   declination_deg=self.declination_deg, source="live")
-                else:
-                    log.warning("live ahrs-ekf: rest of %.2f s too short to characterise; thesis Q, R",
-                                self.rest_s)
-            self._acc_off = np.asarray(cal["acc_offset_m_s2"]) if cal is not None else np.zeros(3)
-        dt = 1.0 / self.rate_hz
-        P0 = np.diag([10.0**2] * 3 + [1e-3] * 4)
-        if self.noise == "characterised" and cal is not None:
-            c = dict(cal)
-            c["Q_diag"], c["R_diag"] = _floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
-            if self.bias_walk == "characterised" and "bias_walk_deg_s_sqrt_s" not in c:
-                c["bias_walk_deg_s_sqrt_s"] = [0.02] * 3
-            params = kb.AhrsEkfParams.from_characterisation(c, bias_walk=self.bias_walk, dt=dt, P0=P0)
-        else:
-            params = kb.AhrsEkfParams.thesis(bias_walk=self.bias_walk, dt=dt, P0=P0)
-        bias0 = np.asarray(cal["gyro_bias_deg_s"], float) if (self.init_bias == "rest" and cal) else np.zeros(3)
+        ch = characterise_for_ekf(imu, calibration=self.calibration, rest_s=self.rest_s, noise=self.noise,
+                                  init_bias=self.init_bias, acc_offset=self.acc_offset,
+                                  declination_deg=self.declination_deg, source="live")
+        cal = ch["calibration"]
+        self._acc_off = ch["acc_offset_m_s2"]
         z = np.array([self._z(s) for s in buf])
-        params.x0 = kb.initial_state(_initial_angles(z, n_init), bias0)
+        # live: the nominal rate's step; without a characterisation the bias starts at zero
+        params = ekf_params(cal, z, ch["n_init"], 1.0 / self.rate_hz, noise=self.noise, bias_walk=self.bias_walk,
+                            init_bias=self.init_bias if cal is not None else "zero")
         self.ekf = kb.AhrsEkf(params)
         out = []
         pending, self._buf = buf, []

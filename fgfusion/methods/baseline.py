@@ -74,6 +74,83 @@ def _initial_angles(z: np.ndarray, n: int) -> np.ndarray:
     return np.array([roll, pitch, y])
 
 
+def characterise_for_ekf(imu, *, calibration=None, rest_s: float | None = None,
+                         noise: str = "characterised", init_bias: str = "zero", acc_offset: str = "none",
+                         declination_deg: float = 0.0, source: str = "") -> dict:
+    """The characterisation the EKF is built from (T2.4, T2.5, T3.1): a calibration (file written
+    by ``fgfusion calibrate``, or its dict) or the initial rest of ``imu`` (``rest_s``; None =
+    detected), characterised when ``noise="characterised"``, ``init_bias="rest"`` or
+    ``acc_offset="level"`` needs it and the rest is at least 2 s (else None: the thesis's Q, R).
+
+    Returns ``{"calibration": dict | None, "acc_offset_m_s2": (3,), "n_init": samples to
+    initialise the attitude from (≤ 10, inside the rest), "rest_s": the rest used (None with a
+    calibration)}``. ``acc_offset``: ``"level"`` or ``"none"`` (already resolved from "auto")."""
+    cal = None
+    rest_used = None
+    if calibration is not None:
+        cal = cal_mod.load(calibration) if not isinstance(calibration, dict) else calibration
+        acc_off = np.asarray(cal["acc_offset_m_s2"], dtype=float)
+        n_init = min(10, len(imu))
+        log.info("ahrs-ekf: calibration from %s", calibration if isinstance(calibration, str) else "dict")
+    else:
+        rest = rest_s
+        if rest is None:
+            rest = cal_mod.detect_rest(imu)
+            log.info("ahrs-ekf: %s: detected an initial rest of %.2f s", source, rest)
+        rest_used = float(rest)
+        n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
+        n_init = min(10, max(1, n_rest))
+        if noise == "characterised" or init_bias == "rest" or acc_offset == "level":
+            if float(rest) >= _MIN_REST_S and n_rest >= 10:
+                cal = cal_mod.characterise_imu(imu, float(rest), acc_offset=acc_offset,
+                                               declination_deg=declination_deg, source=source)
+            else:
+                log.warning("ahrs-ekf: %s: rest of %.2f s is too short to characterise; "
+                            "using the thesis's Q and R", source, float(rest))
+        acc_off = np.asarray(cal["acc_offset_m_s2"]) if cal is not None else np.zeros(3)
+    return {"calibration": cal, "acc_offset_m_s2": acc_off, "n_init": n_init, "rest_s": rest_used}
+
+
+def ekf_params(cal: dict | None, z: np.ndarray, n_init: int, dt: float, *, noise: str = "characterised",
+               exact_step: bool = False, bias_walk: str = "thesis", bias_walk_deg_s_sqrt_s: float | None = None,
+               norm: str = "project", invariant_pitch: bool = False, quat_noise: str = "thesis",
+               init_bias: str = "zero", nis_gate: float | None = None, nis_mode: str = "inflate",
+               nis_gate_reset_samples: int | None = None, r_sigma_deg=None,
+               bias_sigma0_deg_s: float = 10.0) -> kb_ekf.AhrsEkfParams:
+    """The EKF's parameters from a characterisation (:func:`characterise_for_ekf`'s
+    ``calibration``; None = the thesis's Q, R, 3.39/3.42), with ``x0`` from the first ``n_init``
+    measured angles ``z`` (N, 3) and a zero bias (``init_bias="zero"``) or the rest's
+    (``"rest"``). ``dt`` (s): the step that a characterised bias walk (``K² Δt``) is scaled by.
+    The one place where ``ahrs-ekf`` (batch and live) and the fusion models build their filter;
+    the options are :func:`run_ahrs_ekf`'s."""
+    P0 = np.diag([bias_sigma0_deg_s**2] * 3 + [1e-3] * 4)
+    opts = dict(exact_step=bool(exact_step), norm=norm, invariant_pitch=bool(invariant_pitch), P0=P0,
+                quat_noise=quat_noise, nis_gate=None if nis_gate is None else float(nis_gate), nis_mode=nis_mode,
+                nis_gate_reset_samples=nis_gate_reset_samples)
+    if noise == "characterised" and cal is not None:
+        c = dict(cal)
+        c["Q_diag"], c["R_diag"] = _floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
+        if bias_walk_deg_s_sqrt_s is not None:
+            c["bias_walk_deg_s_sqrt_s"] = [float(bias_walk_deg_s_sqrt_s)] * 3
+        if bias_walk == "characterised" and "bias_walk_deg_s_sqrt_s" not in c:
+            c["bias_walk_deg_s_sqrt_s"] = [0.02] * 3
+        params = kb_ekf.AhrsEkfParams.from_characterisation(c, bias_walk=bias_walk, dt=dt, **opts)
+    else:
+        k_walk = 0.02 if bias_walk_deg_s_sqrt_s is None else bias_walk_deg_s_sqrt_s
+        params = kb_ekf.AhrsEkfParams.thesis(bias_walk=bias_walk, bias_walk_deg_s_sqrt_s=k_walk,
+                                             dt=dt, **opts)
+    if r_sigma_deg is not None:
+        sig = np.broadcast_to(np.asarray(_as_floats(r_sigma_deg), dtype=float), (3,))
+        params.R = np.diag(np.radians(sig) ** 2)
+    bias0 = np.zeros(3)
+    if init_bias == "rest":
+        if cal is None:
+            raise ValueError("ahrs-ekf: init_bias='rest' needs a rest of at least 2 s or a calibration")
+        bias0 = np.asarray(cal["gyro_bias_deg_s"], dtype=float)
+    params.x0 = kb_ekf.initial_state(_initial_angles(z, n_init), bias0)
+    return params
+
+
 def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
                  noise: str = "characterised", exact_step: bool = False, bias_walk: str = "thesis",
                  bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
@@ -120,29 +197,10 @@ def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s:
         offset_mode = "level" if sequence.meta.get("rest_level") else "none"
 
     # -- characterisation (T2.4, T2.5, T3.1) --------------------------------------------------
-    cal = None
-    rest_used = None
-    if calibration is not None:
-        cal = cal_mod.load(calibration) if not isinstance(calibration, dict) else calibration
-        acc_off = np.asarray(cal["acc_offset_m_s2"], dtype=float)
-        n_init = min(10, len(imu))
-        log.info("ahrs-ekf: calibration from %s", calibration if isinstance(calibration, str) else "dict")
-    else:
-        rest = rest_s if rest_s is not None else sequence.meta.get("rest_s")
-        if rest is None:
-            rest = cal_mod.detect_rest(imu)
-            log.info("ahrs-ekf: %s: detected an initial rest of %.2f s", sequence.name, rest)
-        rest_used = float(rest)
-        n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
-        n_init = min(10, max(1, n_rest))
-        if noise == "characterised" or init_bias == "rest" or offset_mode == "level":
-            if float(rest) >= _MIN_REST_S and n_rest >= 10:
-                cal = cal_mod.characterise_imu(imu, float(rest), acc_offset=offset_mode,
-                                               declination_deg=dec_deg, source=sequence.name)
-            else:
-                log.warning("ahrs-ekf: %s: rest of %.2f s is too short to characterise; "
-                            "using the thesis's Q and R", sequence.name, float(rest))
-        acc_off = np.asarray(cal["acc_offset_m_s2"]) if cal is not None else np.zeros(3)
+    ch = characterise_for_ekf(imu, calibration=calibration, rest_s=rest_s if rest_s is not None
+                              else sequence.meta.get("rest_s"), noise=noise, init_bias=init_bias,
+                              acc_offset=offset_mode, declination_deg=dec_deg, source=sequence.name)
+    cal, acc_off, n_init, rest_used = ch["calibration"], ch["acc_offset_m_s2"], ch["n_init"], ch["rest_s"]
 
     # -- measurements: inclinometer + compass (3.31–3.35) --------------------------------------
     z = kb_sensors.measure_angles(imu.acc - acc_off, imu.mag, np.radians(dec_deg))
@@ -159,32 +217,12 @@ def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s:
     # -- parameters -----------------------------------------------------------------------------
     dts = np.diff(imu.t)
     dt_med = float(np.median(dts))
-    P0 = np.diag([bias_sigma0_deg_s**2] * 3 + [1e-3] * 4)
     reset = None if nis_gate_reset_s is None else max(1, int(round(float(nis_gate_reset_s) / dt_med)))
-    opts = dict(exact_step=bool(exact_step), norm=norm, invariant_pitch=bool(invariant_pitch), P0=P0,
-                quat_noise=quat_noise, nis_gate=None if nis_gate is None else float(nis_gate), nis_mode=nis_mode,
-                nis_gate_reset_samples=reset)
-    if noise == "characterised" and cal is not None:
-        c = dict(cal)
-        c["Q_diag"], c["R_diag"] = _floored(c["Q_diag"], c["R_diag"], c.get("gyro_sigma_deg_s"))
-        if bias_walk_deg_s_sqrt_s is not None:
-            c["bias_walk_deg_s_sqrt_s"] = [float(bias_walk_deg_s_sqrt_s)] * 3
-        if bias_walk == "characterised" and "bias_walk_deg_s_sqrt_s" not in c:
-            c["bias_walk_deg_s_sqrt_s"] = [0.02] * 3
-        params = kb_ekf.AhrsEkfParams.from_characterisation(c, bias_walk=bias_walk, dt=dt_med, **opts)
-    else:
-        k_walk = 0.02 if bias_walk_deg_s_sqrt_s is None else bias_walk_deg_s_sqrt_s
-        params = kb_ekf.AhrsEkfParams.thesis(bias_walk=bias_walk, bias_walk_deg_s_sqrt_s=k_walk,
-                                             dt=dt_med, **opts)
-    if r_sigma_deg is not None:
-        sig = np.broadcast_to(np.asarray(_as_floats(r_sigma_deg), dtype=float), (3,))
-        params.R = np.diag(np.radians(sig) ** 2)
-    bias0 = np.zeros(3)
-    if init_bias == "rest":
-        if cal is None:
-            raise ValueError("ahrs-ekf: init_bias='rest' needs a rest of at least 2 s or a calibration")
-        bias0 = np.asarray(cal["gyro_bias_deg_s"], dtype=float)
-    params.x0 = kb_ekf.initial_state(_initial_angles(z, n_init), bias0)
+    params = ekf_params(cal, z, n_init, dt_med, noise=noise, exact_step=exact_step, bias_walk=bias_walk,
+                        bias_walk_deg_s_sqrt_s=bias_walk_deg_s_sqrt_s, norm=norm,
+                        invariant_pitch=invariant_pitch, quat_noise=quat_noise, init_bias=init_bias,
+                        nis_gate=nis_gate, nis_mode=nis_mode, nis_gate_reset_samples=reset,
+                        r_sigma_deg=r_sigma_deg, bias_sigma0_deg_s=bias_sigma0_deg_s)
 
     return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
             "rest_s": None if rest_used is None else float(rest_used), "calibration": cal,
