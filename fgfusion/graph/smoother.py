@@ -783,8 +783,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     # ---- the end
     if fixed_lag:
         rest = sorted(window)
-        for i in rest:  # each with its own marginal
-            record([i])
+        step = max(1, int(p.update_every))
+        for i in range(0, len(rest), step):  # as in the loop: one marginal per update's worth
+            record(rest[i:i + step])
     est = solver.calculateEstimate()
     final_R, final_b = rec_R.copy(), rec_b.copy()
     if not windowed:
