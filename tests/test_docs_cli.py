@@ -233,3 +233,15 @@ def test_methods_md_names_every_method_and_parameter():
         missing = [n for n in names if f"`{n}`" not in where[0]]
         assert not missing, (f"docs/methods.md, method {name}: parameters not documented: {missing} "
                              f"(add each, in backticks, to the section of '### `{name}`')")
+
+
+def test_methods_md_presets_match_the_registry():
+    from fgfusion import estimators
+
+    text = (DOCS / "methods.md").read_text()
+    for name, members in estimators.PRESETS.items():
+        row = re.search(rf"^\| `{re.escape(name)}` \|(.*)\|\s*$", text, re.M)
+        assert row, f"docs/methods.md: no preset row for {name!r}"
+        listed = re.findall(r"`([^`]+)`", row.group(1))
+        expanded = [m for x in listed for m in (estimators.PRESETS[x] if x in estimators.PRESETS else [x])]
+        assert expanded == members, f"docs/methods.md preset {name}: {expanded} != registry {members}"
