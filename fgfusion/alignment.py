@@ -153,11 +153,14 @@ def gyro_track(t: np.ndarray, gyr_rad_s: np.ndarray, bias_rad_s=None, frame: str
     w = np.asarray(gyr_rad_s, dtype=float) - (0.0 if bias_rad_s is None else np.asarray(bias_rad_s))
     steps = rot.exp(w[:-1] * np.diff(t)[:, None])
     out = np.empty((len(t), 4))
-    q = np.array([1.0, 0.0, 0.0, 0.0])
-    out[0] = q
-    for k in range(len(t) - 1):  # a sequential product; rot.mul on single rows is cheap enough
-        q = rot.mul(q, steps[k])
-        out[k + 1] = q
+    out[0] = (1.0, 0.0, 0.0, 0.0)
+    # a sequential product, written out on Python floats (rot.mul's formula, the same roundings;
+    # rot.mul on single rows costs ~30 µs a step, most of the fusion methods' time)
+    pw, px, py, pz = 1.0, 0.0, 0.0, 0.0
+    for k, (qw, qx, qy, qz) in enumerate(steps.tolist()):
+        pw, px, py, pz = (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                          pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+        out[k + 1] = (pw, px, py, pz)
     return OrientationTrack(t, rot.normalize(out), frame=frame, name="gyro")
 
 

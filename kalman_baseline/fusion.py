@@ -208,20 +208,21 @@ def euler_rate_jacobian(roll: float, pitch: float) -> np.ndarray:
     """``∂(roll, pitch, yaw)/∂δθ`` for a right (body-frame) perturbation ``C = Ĉ·Exp(δθ)`` of
     ``C = Rz(yaw) Ry(pitch) Rx(roll)`` (3.4): the inverse of the body-rate matrix ``ω = E · ė``,
     ``[[1, sinθ tanφ, cosθ tanφ], [0, cosθ, −sinθ], [0, sinθ/cosφ, cosθ/cosφ]]`` (θ roll, φ pitch,
-    the thesis's symbols). Singular at pitch ±90°."""
+    the thesis's symbols). Singular at pitch ±90°. Broadcasts: arrays of angles give (..., 3, 3)."""
     sr, cr = np.sin(roll), np.cos(roll)
     cp, tp = np.cos(pitch), np.tan(pitch)
-    return np.array([[1.0, sr * tp, cr * tp],
-                     [0.0, cr, -sr],
-                     [0.0, sr / cp, cr / cp]])
+    one, zero = np.ones_like(sr * cp), np.zeros_like(sr * cp)
+    return np.stack([np.stack([one, sr * tp, cr * tp], -1),
+                     np.stack([zero, cr * one, -sr * one], -1),
+                     np.stack([zero, sr / cp, cr / cp], -1)], -2)
 
 
-def euler_cov_from_rotation_cov(rot_cov: np.ndarray, roll: float, pitch: float) -> np.ndarray:
+def euler_cov_from_rotation_cov(rot_cov: np.ndarray, roll, pitch) -> np.ndarray:
     """Euler-angle covariance ``J Σ Jᵀ`` of a 3×3 right-perturbation rotation covariance Σ (rad²)
-    with ``J`` from :func:`euler_rate_jacobian` (first order)."""
+    with ``J`` from :func:`euler_rate_jacobian` (first order); (..., 3, 3) for arrays of them."""
     J = euler_rate_jacobian(roll, pitch)
-    C = J @ rot_cov @ J.T
-    return 0.5 * (C + C.T)
+    C = J @ rot_cov @ np.swapaxes(J, -1, -2)
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
 
 
 def xi_matrix(q: np.ndarray) -> np.ndarray:

@@ -185,14 +185,15 @@ class GimbalLockEuler:
 
 def omega(w) -> np.ndarray:
     """Ω(w) of (3.20), (..., 4, 4): ``q̇ = ½ Ω q``, i.e. ``Ω q = q ⊗ (0, w)`` (body rates)."""
-    wx, wy, wz = np.moveaxis(np.asarray(w, dtype=float), -1, 0)
-    z = np.zeros_like(wx)
-    return np.stack([
-        np.stack([z, -wx, -wy, -wz], -1),
-        np.stack([wx, z, wz, -wy], -1),
-        np.stack([wy, -wz, z, wx], -1),
-        np.stack([wz, wy, -wx, z], -1),
-    ], axis=-2)
+    w = np.asarray(w, dtype=float)
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+    # entries written into one preallocated array (nested np.stack cost ~15 µs per 4×4)
+    om = np.zeros(w.shape[:-1] + (4, 4))
+    om[..., 0, 1], om[..., 0, 2], om[..., 0, 3] = -wx, -wy, -wz
+    om[..., 1, 0], om[..., 1, 2], om[..., 1, 3] = wx, wz, -wy
+    om[..., 2, 0], om[..., 2, 1], om[..., 2, 3] = wy, -wz, wx
+    om[..., 3, 0], om[..., 3, 1], om[..., 3, 2] = wz, wy, -wx
+    return om
 
 
 def exp_rotvec(sigma) -> np.ndarray:

@@ -119,3 +119,13 @@ def test_gimbal_lock_stream_is_continuous_and_consistent():
     assert jumps < np.radians(3.0)
     plain = qm.euler(q)
     assert np.abs(qm.wrap(np.diff(plain, axis=0))).max() > np.radians(90)
+
+
+def test_omega_of_one_rate_is_the_skew_product_matrix():
+    w = np.array([0.3, -1.2, 2.5])
+    om = qm.omega(w)
+    assert om.shape == (4, 4)
+    np.testing.assert_array_equal(om, -om.T)  # (3.20) is skew
+    q = qm.normalize(np.array([0.9, 0.1, -0.3, 0.2]))
+    np.testing.assert_allclose(om @ q, qm.mul(q, np.r_[0.0, w]), atol=1e-15)
+    np.testing.assert_array_equal(qm.omega(w[None, None]), om[None, None])

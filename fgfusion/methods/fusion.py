@@ -87,7 +87,7 @@ def _known_q_imu_cam(sequence: Sequence) -> np.ndarray:
 
 def _euler_track(q: np.ndarray) -> np.ndarray:
     from kalman_baseline import quaternion as qm
-    return np.array([qm.euler(qi) for qi in q])
+    return qm.euler(np.asarray(q, dtype=float).reshape(-1, 4))
 
 
 def _rest_euler_cov(t_slam, z, t0, rest_s) -> np.ndarray | None:
@@ -145,7 +145,7 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     m = len(nav)
     # R_track: the reported covariance through the Euler Jacobian (first order)
     if slam_noise_track == "reported" and nav.cov is not None:
-        R_track = np.array([kf.euler_cov_from_rotation_cov(nav.cov[i], z2[i, 0], z2[i, 1]) for i in range(m)])
+        R_track = kf.euler_cov_from_rotation_cov(nav.cov, z2[:, 0], z2[:, 1]) if m else np.zeros((0, 3, 3))
     else:
         if slam_noise_track == "reported":
             log.info("%s: the SLAM reports no covariance; the track-to-track models use its rest "
