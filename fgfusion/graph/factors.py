@@ -29,7 +29,7 @@ import numpy as np
 from .. import rotations as rot
 
 __all__ = ["up_vector", "heading_reference", "heading_of", "slam_residual_jacobians",
-           "heading_residual_jacobian", "whitened_linear_factor", "huber_weight", "mat", "rot3"]
+           "heading_residual_jacobian", "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3"]
 
 
 def up_vector(nav_frame: str) -> np.ndarray:
@@ -107,6 +107,13 @@ def huber_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
     """IRLS weight of the Huber kernel (1 inside k, k/|e| outside)."""
     e = np.asarray(whitened_norm, float)
     return np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
+
+
+def cauchy_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
+    """IRLS weight of the Cauchy kernel, 1 / (1 + (e/k)²): large residuals (a magnetic
+    disturbance the gate missed) lose their pull altogether, unlike Huber's."""
+    e = np.asarray(whitened_norm, float)
+    return 1.0 / (1.0 + (e / k) ** 2)
 
 
 _UNIT = {1: gtsam.noiseModel.Unit.Create(1), 3: gtsam.noiseModel.Unit.Create(3)}

@@ -26,24 +26,34 @@ class SmootherParams:
     keyframe_every: int = 5                 # IMU samples per keyframe (5 at 50 Hz: 10 Hz states)
     bias_model: str = "random_walk"         # "random_walk" (bias keys + between factors) | "constant"
     bias_every_s: float = 1.0               # one bias key per this many seconds (random walk)
-    bias_walk_rad_s_per_sqrt_s: float = 1e-3 * DEG  # gyro bias random walk density
+    bias_walk_rad_s_per_sqrt_s: float | None = None  # gyro bias random walk density (profile)
     bias_prior_sigma_rad_s: float = 0.5 * DEG        # prior on the first bias, around the rest mean
     # --- noise (None: from the rest-window characterisation)
     gyro_sigma_rad_s: float | None = None   # per-sample white noise σ (largest axis)
     acc_sigma_m_s2: float | None = None     # per-sample white noise σ (largest axis)
     mag_sigma: float | None = None          # per-sample σ in the magnetometer's unit (largest axis)
-    acc_offset: str = "level"               # "level": rest mean − level gravity (thesis T2.5); "none"
+    acc_offset: str | None = None           # "level": rest mean − level gravity (thesis T2.5); "none"
+    gyro_scale_sigma: float | None = None   # relative gyro error (scale/misalignment): adds
+                                            # (s·|ω|)² to the gyro noise of each keyframe interval
     aiding_every: int | None = None         # accelerometer/magnetometer factors every this many
                                             # keyframes (None: ~10 Hz), averaging the samples between
     # --- gravity direction factors (AttitudeFactorRot3, Huber)
-    gravity_floor_rad: float = 0.5 * DEG    # unmodelled accelerations: σ never below this
-    gravity_dyn_gain: float = 2.0           # σ += gain · ||f| − g| / g  (rad per unit of relative |f| error)
-    gravity_huber_k: float = 1.345
+    gravity_floor_rad: float | None = None  # unmodelled accelerations: σ never below this
+    gravity_dyn_gain: float | None = None   # σ += gain · mean||f_i| − g| / g (rad per unit relative |f| error)
+    gravity_gyro_gain: float | None = None  # σ += gain · mean|ω| (rad per rad/s: centripetal/tangential acc)
+    gravity_kernel: str | None = None       # "huber" | "cauchy"
+    gravity_huber_k: float | None = None    # the kernel's k (whitened units)
     # --- magnetometer heading factors (linearised, heading-only, Huber by re-weighting)
     use_mag: bool = True
     mag_declination_rad: float | None = None  # None: sequence.meta (mag_declination_deg / scenario) or 0
-    mag_floor_rad: float = 0.5 * DEG
-    mag_huber_k: float = 2.0
+    mag_floor_rad: float | None = None
+    mag_kernel: str | None = None           # "huber" | "cauchy" (IRLS weights on the heading residual)
+    mag_huber_k: float | None = None
+    # disturbance gate: a keyframe's field whose norm departs from the reference by more than this
+    # fraction, or whose dip departs by more than mag_gate_dip_rad, is not used (reference: the
+    # median norm and dip over the sequence; None/0 disables)
+    mag_gate_norm: float | None = None
+    mag_gate_dip_rad: float | None = None
     # --- SLAM orientation factors (X_k, A = R_nav_slam, C = R_imu_cam; linearised, Huber)
     use_slam: bool = True
     slam_cov: str = "reported"              # "reported" (the SLAM's own) | "rest" (its jitter at rest)
@@ -69,6 +79,9 @@ class SmootherParams:
     isam2_wildfire_threshold: float = 0.001  # GTSAM's default; back-substitution stops below it
     isam2_history_s: float | None = None    # None: full history; else states older are marginalised
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
+    # --- profile: "sim" (the thesis simulator's white-noise sensors), "real" (recordings: motion,
+    # unmodelled accelerations, magnetic disturbances), "auto" ("sim" when meta holds "sim")
+    profile: str = "auto"
     # --- misc
     rest_s: float | None = None             # characterisation window; None: meta["rest_s"] or 2 s
     covariance: bool = True
@@ -85,19 +98,54 @@ class SmootherParams:
         p.validate()
         return p
 
+    def resolved(self, sequence=None) -> SmootherParams:
+        """A copy with every profile-dependent ``None`` field set from the profile
+        (``profile="auto"``: "sim" if ``sequence.meta`` holds ``"sim"``, else "real")."""
+        from dataclasses import replace
+        prof = self.profile
+        if prof == "auto":
+            prof = "sim" if (sequence is None or "sim" in (sequence.meta or {})) else "real"
+        vals = {k: v for k, v in PROFILES[prof].items() if getattr(self, k) is None}
+        out = replace(self, profile=prof, **vals)
+        out.validate()
+        return out
+
     def validate(self) -> None:
+        if self.profile not in ("auto", "sim", "real"):
+            raise ValueError(f"profile: expected 'auto', 'sim' or 'real', got {self.profile!r}")
+        for k in ("gravity_kernel", "mag_kernel"):
+            v = getattr(self, k)
+            if v is not None and v not in ("huber", "cauchy"):
+                raise ValueError(f"{k}: expected 'huber' or 'cauchy', got {v!r}")
         if int(self.keyframe_every) < 1:
             raise ValueError(f"keyframe_every: expected >= 1, got {self.keyframe_every}")
         if self.bias_model not in ("random_walk", "constant"):
             raise ValueError(f"bias_model: expected 'random_walk' or 'constant', got {self.bias_model!r}")
         if self.slam_cov not in ("reported", "rest"):
             raise ValueError(f"slam_cov: expected 'reported' or 'rest', got {self.slam_cov!r}")
-        if self.acc_offset not in ("level", "none"):
+        if self.acc_offset not in (None, "level", "none"):
             raise ValueError(f"acc_offset: expected 'level' or 'none', got {self.acc_offset!r}")
         if self.lag_s <= 0:
             raise ValueError(f"lag_s: expected > 0, got {self.lag_s}")
         if int(self.update_every) < 1:
             raise ValueError(f"update_every: expected >= 1, got {self.update_every}")
+
+
+# Profile-dependent defaults. "sim": the thesis simulator (white-noise sensors, level start, no
+# disturbances). "real": recordings (BROAD, EuRoC, the device): the board need not be level at rest
+# (so no "level" accelerometer offset: it would turn the start tilt into an offset), fast motions
+# with linear accelerations of several g (a wider gravity σ that grows with |ω| and ||f| − g|, and a
+# Cauchy kernel), gyro scale errors, a faster bias walk, and magnetic disturbances (gate + Cauchy).
+PROFILES = {
+    "sim": dict(acc_offset="level", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
+                gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
+                gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
+                mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0),
+    "real": dict(acc_offset="none", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
+                 gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
+                 gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
+                 mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG),
+}
 
 
 @dataclass

@@ -83,7 +83,7 @@ class Problem:
     """Everything about a sequence that every solver shares (vectorised numpy)."""
 
     def __init__(self, seq: Sequence, p: SmootherParams):
-        p.validate()
+        p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
         self.seq, self.p = seq, p
         imu = seq.imu
         self.t, self.gyr = imu.t, imu.gyr
@@ -143,9 +143,13 @@ class Problem:
         mag_sum = np.zeros((K, 3))
         cnt = np.zeros(K)
         accn_sum = np.zeros(K)
+        accd_sum = np.zeros(K)  # Σ ||f_i| − g|
+        gyrn_sum = np.zeros(K)  # Σ |ω_i − b0|
         mag = self.seq.imu.mag
         acc_sum[0] = self.acc[0]
         accn_sum[0] = np.linalg.norm(self.acc[0])
+        accd_sum[0] = abs(accn_sum[0] - G)
+        gyrn_sum[0] = np.linalg.norm(self.gyr[0] - self.b0)
         cnt[0] = 1
         if mag is not None:
             mag_sum[0] = mag[0]
@@ -161,7 +165,10 @@ class Problem:
             ic = np.minimum(idx, N - 1)
             a = rot.rotate(rq, self.acc[ic])
             acc_sum[1:][ok] += a[ok]
-            accn_sum[1:][ok] += np.linalg.norm(self.acc[ic], axis=1)[ok]
+            an = np.linalg.norm(self.acc[ic], axis=1)
+            accn_sum[1:][ok] += an[ok]
+            accd_sum[1:][ok] += np.abs(an - G)[ok]
+            gyrn_sum[1:][ok] += np.linalg.norm(self.gyr[ic] - self.b0, axis=1)[ok]
             if mag is not None:
                 mag_sum[1:][ok] += rot.rotate(rq, mag[ic])[ok]
             cnt[1:][ok] += 1
@@ -174,7 +181,7 @@ class Problem:
         if m > 1:
             dR = fx.mat(self.Q[:, -1])
             sums = [acc_sum.copy(), mag_sum.copy()]
-            cnt0, accn0 = cnt.copy(), accn_sum.copy()
+            cnt0, accn0, accd0, gyrn0 = cnt.copy(), accn_sum.copy(), accd_sum.copy(), gyrn_sum.copy()
             P = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
             for q in range(1, m):
                 # P: X_{k-q} -> X_k, i.e. X_k = X_{k-q} · P
@@ -185,21 +192,51 @@ class Problem:
                     tot[ok] += np.einsum("kji,kj->ki", P[ok], part[src[ok]])
                 cnt[ok] += cnt0[src[ok]]
                 accn_sum[ok] += accn0[src[ok]]
+                accd_sum[ok] += accd0[src[ok]]
+                gyrn_sum[ok] += gyrn0[src[ok]]
             acc_sum, mag_sum = sums
         self.aid = (np.arange(K) % m) == 0
         self.kf_count = cnt
         self.kf_acc = acc_sum / cnt[:, None]
         self.kf_acc_norm = accn_sum / cnt
+        self.kf_acc_absdev = accd_sum / cnt
+        self.kf_gyr_norm = gyrn_sum / cnt
         self.kf_mag = mag_sum / cnt[:, None] if mag is not None else None
         p, c = self.p, self.char
         # white noise of the direction: the accelerometer's noise across the measured direction
         var_a = c.acc_sigma_m_s2**2 if p.acc_sigma_m_s2 is None else np.full(3, p.acc_sigma_m_s2**2)
         u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
         var_perp = 0.5 * (var_a.sum() - (u**2) @ var_a)
-        dev = np.abs(self.kf_acc_norm - G) / G
-        self.grav_sigma = np.sqrt(var_perp / G**2 / cnt + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
+        # departure of |f| from g: the mean of the per-sample |‖f_i‖ − g| less what white noise alone
+        # gives (√(2/π)·σ along f), and never below the departure of the mean norm (what the thesis
+        # set-up uses); linear accelerations that oscillate within the window show in the first
+        var_par = (u**2) @ var_a
+        dev = np.maximum(self.kf_acc_absdev - np.sqrt(2 / np.pi * var_par), np.abs(self.kf_acc_norm - G)) / G
+        self.grav_sigma = (np.sqrt(var_perp / G**2 / cnt + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
+                           + p.gravity_gyro_gain * self.kf_gyr_norm)
         if self.use_mag:
             self.mag_var = c.mag_sigma**2 if p.mag_sigma is None else np.full(3, p.mag_sigma**2)
+            self.mag_norm = np.linalg.norm(self.kf_mag, axis=1)
+            self.mag_norm_ref = float(np.median(self.mag_norm[self.aid]))
+            self.mag_dip_ref = None  # set from the tilt-only initial guess (initial_guess)
+
+    def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
+        """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
+        h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
+        return np.arcsin(np.clip(h @ (-self.up) / np.maximum(np.linalg.norm(h, axis=1), 1e-12), -1, 1))
+
+    def mag_gate(self, R: np.ndarray, ks) -> np.ndarray:
+        """True where keyframe ks's field agrees with the reference (norm and dip): a magnetic
+        disturbance changes both (a nearby magnet distorts the local field; an attached one adds
+        a body-fixed offset), so a disturbed field is not used for heading."""
+        ks = np.asarray(ks)
+        ok = np.ones(len(ks), bool)
+        p = self.p
+        if p.mag_gate_norm:
+            ok &= np.abs(self.mag_norm[ks] / self.mag_norm_ref - 1.0) <= p.mag_gate_norm
+        if p.mag_gate_dip_rad and self.mag_dip_ref is not None:
+            ok &= np.abs(self.mag_dip(R, ks) - self.mag_dip_ref) <= p.mag_gate_dip_rad
+        return ok
 
     def mag_sigma_at(self, R: np.ndarray, ks=None) -> np.ndarray:
         """Heading σ (rad) at orientations R of keyframes ks: the field's noise across its
@@ -271,11 +308,23 @@ class Problem:
 
     def initial_guess(self) -> np.ndarray:
         """Keyframe orientations (K, 3, 3): gyro propagation with small accelerometer and
-        magnetometer corrections (a complementary filter over the keyframes; causal)."""
+        magnetometer corrections (a complementary filter over the keyframes; causal). With the
+        magnetometer gate on, a tilt-only pass first gives the reference dip (the median over the
+        sequence) and the gate of each keyframe's field."""
+        gate = None
+        if self.use_mag and (self.p.mag_gate_norm or self.p.mag_gate_dip_rad):
+            R1 = self._initial_guess(False, None)
+            ka = np.flatnonzero(self.aid)
+            self.mag_dip_ref = float(np.median(self.mag_dip(R1[ka], ka)))
+            gate = np.zeros(self.K, bool)
+            gate[ka] = self.mag_gate(R1[ka], ka)
+        return self._initial_guess(self.use_mag, gate)
+
+    def _initial_guess(self, use_mag: bool, gate) -> np.ndarray:
         K, g = self.K, self.p.init_gain
         dR = fx.mat(self.dRk)
         out = np.empty((K, 3, 3))
-        mag = self.kf_mag if self.use_mag else None
+        mag = self.kf_mag if use_mag else None
         R = self.initial_orientation(self.kf_acc[0], None if mag is None else mag[0])
         out[0] = R
         up = self.up
@@ -295,7 +344,7 @@ class Problem:
                 s = math.sqrt(ax @ ax)
                 if s > 1e-12:
                     R = rot.exp_matrix(ax * (g * math.atan2(s, a @ up) / s)) @ R
-            if mag is not None:
+            if mag is not None and (gate is None or gate[k]):
                 h = R @ mag[k]
                 e = (psi_ref - math.atan2(h[1], h[0]) + math.pi) % (2 * math.pi) - math.pi
                 c, s_ = math.cos(g * e), math.sin(g * e)
@@ -385,13 +434,38 @@ class GraphBuilder:
         self.pre_params = gtsam.PreintegratedRotationParams()
         self.pre_params.setGyroscopeCovariance(prob.gyro_cov_ct)
         self.nref = gtsam.Unit3(prob.up)
-        self.huber_g = gtsam.noiseModel.mEstimator.Huber.Create(p.gravity_huber_k)
+        kern = gtsam.noiseModel.mEstimator.Cauchy if p.gravity_kernel == "cauchy" else gtsam.noiseModel.mEstimator.Huber
+        self.huber_g = kern.Create(p.gravity_huber_k)
+        self._pre_cache: dict = {}
         self.bias_keys = np.unique(prob.bias_of_kf)
+        # gyro scale/misalignment error s·|ω|, correlated over ~1 s: added as the density
+        # (s·|ω̄|)²·τ, τ = 1 s, over each keyframe interval (|ω̄| its mean rate), binned (2 %)
+        if p.gyro_scale_sigma:
+            n, N = prob.n, len(prob.t)
+            w = np.zeros(prob.K)
+            for j in range(n):
+                idx = np.minimum(prob.kf + j, N - 1)
+                w += np.linalg.norm(prob.gyr[idx] - prob.b0, axis=1)
+            var_x = (p.gyro_scale_sigma * w / n) ** 2
+            v0 = float(np.max(np.diag(prob.gyro_cov_ct)))
+            self.pre_bin = np.round(np.log1p(var_x / v0) / 0.02).astype(int)
+        else:
+            self.pre_bin = np.zeros(prob.K, int)
+
+    def _pre(self, b: int):
+        if b == 0:
+            return self.pre_params
+        pp = self._pre_cache.get(b)
+        if pp is None:
+            pp = gtsam.PreintegratedRotationParams()
+            pp.setGyroscopeCovariance(self.prob.gyro_cov_ct * float(np.exp(0.02 * b)))
+            self._pre_cache[b] = pp
+        return pp
 
     def ahrs(self, k: int) -> gtsam.AHRSFactor:
         """Gyro preintegration from keyframe k to k+1 (bias linearisation point: rest mean)."""
         prob = self.prob
-        pim = gtsam.PreintegratedAhrsMeasurements(self.pre_params, prob.b0)
+        pim = gtsam.PreintegratedAhrsMeasurements(self._pre(int(self.pre_bin[k])), prob.b0)
         i0, i1 = prob.kf[k], prob.kf[k + 1]
         for i in range(i0, i1):
             pim.integrateMeasurement(prob.gyr[i], float(prob.dt[i]))
@@ -425,7 +499,15 @@ class GraphBuilder:
         prob = self.prob
         r0, J = fx.heading_residual_jacobian(R, prob.kf_mag[ks], prob.psi_ref)
         sig = prob.mag_sigma_at(R, ks)
-        w = fx.huber_weight(np.abs(r0) / sig, prob.p.mag_huber_k) if weights else np.ones(len(ks))
+        p = prob.p
+        if not weights:
+            w = np.ones(len(ks))
+        elif p.mag_kernel == "cauchy":
+            w = fx.cauchy_weight(np.abs(r0) / sig, p.mag_huber_k)
+        else:
+            w = fx.huber_weight(np.abs(r0) / sig, p.mag_huber_k)
+        if p.mag_gate_norm or p.mag_gate_dip_rad:
+            w = np.where(prob.mag_gate(R, ks), w, 1e-12)
         out = []
         for i, k in enumerate(ks):
             v = gtsam.Values()
