@@ -45,6 +45,10 @@ motion (3.4.2). NaN components of z are simply not measured (the adapter's gates
 
 The batch runner :func:`run` uses a numba-compiled loop when numba is importable (cached on disk;
 ≈10× faster) and otherwise the same algorithm on numpy, step by step (slower, identical output).
+:class:`AhrsEkf` (``backend="auto"``) steps through the compiled ``_k_predict``/``_k_ekf_update``
+(≈15× faster per call than its numpy methods, ``backend="python"``, which stay the readable
+transcription of 3.37–3.42; ``tests/test_kb_ahrs_ekf.py`` holds the two equal). The ``_k*``
+functions are also the EKF steps of :mod:`kalman_baseline.fusion`'s compiled loop.
 """
 
 from __future__ import annotations
@@ -484,7 +488,7 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
 
 def _run_python(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
     n = gyr.shape[0]
-    ekf = AhrsEkf(params)
+    ekf = AhrsEkf(params, backend="python")  # the numpy reference steps
     xs = np.empty((n, 7))
     bias_var = np.empty((n, 3))
     tr = np.empty(n)

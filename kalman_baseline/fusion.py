@@ -25,6 +25,12 @@ order, identical to the thesis's 7-D algebra. The result is mapped back to a uni
 a tangent-projected 7×7 covariance (quaternion block ``¼ Ξ(q) P_θθ Ξ(q)ᵀ``, so its trace — the
 thesis's metric — is ``trace(P_θθ)/4``).
 
+:func:`run_fusion` has two backends: the reference above (``"python"``: the generic algebra
+and :class:`~kalman_baseline.ahrs_ekf.AhrsEkf` objects, step by step, ≈1–5 k samples/s) and
+its transcription on plain arrays compiled by numba (``"numba"``, the default when numba is
+installed, extra ``fast``: ≈40–160 k samples/s; the ``_k*`` functions, each naming the piece of
+the reference it mirrors). ``tests/test_fusion_fast.py`` holds them equal for every model.
+
 Nothing here imports fgfusion: units are the thesis's (gyro °/s, angles rad).
 """
 
@@ -748,17 +754,38 @@ def _k_from_error_state(e, P6, q_ref):  # pragma: no cover - compiled
     return x, _k_sym(Jp @ P6 @ Jp.T)
 
 
+def _k_is_pd(M):  # pragma: no cover - compiled
+    """Cholesky's test: True when every pivot of the symmetric M is positive (M ≻ 0)."""
+    n = M.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            v = M[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    return True
+
+
 def _k_fuse_states(x1, P1, x2, P2, C, have_c, q_ref):  # pragma: no cover - compiled
     """_fuse_states: 4.7–4.8 in the 6-D error state, the eigenvalue clip; (x, P, clipped)."""
     e1, P61, J1 = _k_to_error_state(x1, P1, q_ref)
     e2, P62, J2 = _k_to_error_state(x2, P2, q_ref)
     P612 = J1 @ C @ J2.T if have_c else np.zeros((6, 6))
     e, P6 = _k_t2t_fuse(e1, P61, e2, P62, P612)
-    w, V = np.linalg.eigh(P6)
-    clipped = w.min() < 0
-    if clipped:
-        floor = 1e-12 * max(np.max(np.diag(P6)[3:]), 1e-300)
-        P6 = (V * np.maximum(w, floor)) @ V.T
+    clipped = False
+    if not _k_is_pd(P6):  # only then the eigendecomposition (3 µs) and the reference's test
+        w, V = np.linalg.eigh(P6)
+        clipped = w.min() < 0
+        if clipped:
+            floor = 1e-12 * max(np.max(np.diag(P6)[3:]), 1e-300)
+            P6 = (V * np.maximum(w, floor)) @ V.T
     x, P = _k_from_error_state(e, P6, q_ref)
     return x, P, clipped
 
@@ -887,7 +914,7 @@ def _fusion_kernel(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_p
 
 
 _FUSION_COMPILED = None
-_K_HELPERS = ("_k_kf_update", "_k_pinv_sym", "_k_t2t_fuse", "_k_err_jac", "_k_to_error_state", "_k_tangent_jac", "_k_from_error_state", "_k_fuse_states", "_k_sqrtm_psd", "_k_rho_6d", "_k_cross_q")
+_K_HELPERS = ("_k_kf_update", "_k_pinv_sym", "_k_t2t_fuse", "_k_is_pd", "_k_err_jac", "_k_to_error_state", "_k_tangent_jac", "_k_from_error_state", "_k_fuse_states", "_k_sqrtm_psd", "_k_rho_6d", "_k_cross_q")
 
 
 def _compiled_fusion_kernel():

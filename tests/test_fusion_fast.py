@@ -61,3 +61,15 @@ def test_backend_and_rho_mode_are_checked(inputs):
     for backend in ("python", "numba"):
         with pytest.raises(ValueError, match="rho_mode"):
             kf.run_fusion("t2t", gyr, dt, z, params, slam, idx, rho_mode="cubic", backend=backend)
+
+
+def test_euler_covariance_broadcasts_as_per_sample():
+    rng = np.random.default_rng(4)
+    roll, pitch = rng.uniform(-3, 3, 20), rng.uniform(-1.4, 1.4, 20)
+    a = rng.normal(size=(20, 3, 3))
+    cov = a @ np.swapaxes(a, 1, 2)
+    batch = kf.euler_cov_from_rotation_cov(cov, roll, pitch)
+    for i in range(20):
+        J = kf.euler_rate_jacobian(roll[i], pitch[i])
+        assert J.shape == (3, 3)
+        np.testing.assert_allclose(batch[i], J @ cov[i] @ J.T, rtol=1e-12, atol=1e-14)
