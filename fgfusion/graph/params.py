@@ -42,6 +42,10 @@ class SmootherParams:
     gravity_dyn_gain: float | None = None   # σ += gain · mean||f_i| − g| / g (rad per unit relative |f| error)
     gravity_gyro_gain: float | None = None  # σ += gain · mean|ω| (rad per rad/s: centripetal/tangential acc)
     gravity_kernel: str | None = None       # "huber" | "cauchy"
+    # long centred window (s) for the gravity direction (0: the ~0.1 s causal average): over a
+    # window the linear accelerations integrate to a bounded velocity change (smoother.py)
+    gravity_window_s: float | None = None
+    gravity_velocity_sigma_m_s: float | None = None  # σ of the velocity change over the window
     gravity_huber_k: float | None = None    # the kernel's k (whitened units)
     # --- magnetometer heading factors (linearised, heading-only, Huber by re-weighting)
     use_mag: bool = True
@@ -140,11 +144,13 @@ PROFILES = {
     "sim": dict(acc_offset="level", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
                 gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
-                mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0),
+                mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
+                gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0),
     "real": dict(acc_offset="none", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
-                 mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG),
+                 mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
+                 gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5),
 }
 
 

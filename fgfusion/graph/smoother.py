@@ -214,11 +214,47 @@ class Problem:
         dev = np.maximum(self.kf_acc_absdev - np.sqrt(2 / np.pi * var_par), np.abs(self.kf_acc_norm - G)) / G
         self.grav_sigma = (np.sqrt(var_perp / G**2 / cnt + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
                            + p.gravity_gyro_gain * self.kf_gyr_norm)
+        self.kf_grav = self.kf_acc
+        if p.gravity_window_s:
+            self._gravity_window(var_perp)
         if self.use_mag:
             self.mag_var = c.mag_sigma**2 if p.mag_sigma is None else np.full(3, p.mag_sigma**2)
             self.mag_norm = np.linalg.norm(self.kf_mag, axis=1)
             self.mag_norm_ref = float(np.median(self.mag_norm[self.aid]))
             self.mag_dip_ref = None  # set from the tilt-only initial guess (initial_guess)
+
+    def _gravity_window(self, var_perp: np.ndarray) -> None:
+        """Gravity directions from a long centred window (``gravity_window_s``): the specific force
+        rotated by the gyro into X_k's frame and integrated, ``F_k = Σ_i δR_ki f_i Δt_i``. In the
+        navigation frame ``X_k F_k = T·up_g + (v(t_b) − v(t_a))``: the linear accelerations
+        integrate to a velocity change, bounded for a hand-held or walking sensor, whereas over a
+        short window (or one sample) they may be several g. σ: the accelerometer noise, the floor,
+        the velocity change (√2·σ_v / (g·T)) and the gyro's scale error over the rotation from t_k."""
+        p, n, N = self.p, self.n, len(self.t)
+        K = self.K
+        dR = fx.mat(self.dRk)
+        P = np.empty((K, 3, 3))
+        P[0] = np.eye(3)
+        for k in range(1, K):
+            P[k] = P[k - 1] @ dR[k - 1]
+        i = np.arange(N)
+        k_of = np.minimum(i // n, K - 1)
+        W = P[k_of] @ fx.mat(self.Q[k_of, i - self.kf[k_of]])
+        f = np.einsum("nij,nj->ni", W, self.acc * self.dt[:, None])
+        S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
+        wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr - self.b0, axis=1) * self.dt)])
+        half = 0.5 * float(p.gravity_window_s)
+        a = np.searchsorted(self.t, self.tk - half, side="left")
+        b = np.searchsorted(self.t, self.tk + half, side="right")
+        F = np.einsum("kji,kj->ki", P, S[b] - S[a])
+        T = np.maximum(self.t[b - 1] - self.t[a] + self.dt[b - 1], 1e-9)
+        ns = (b - a).astype(float)
+        self.kf_grav = F / T[:, None]
+        # mean rotation between t_k and the window's samples ≈ a quarter of the window's turn
+        turn = 0.25 * (wsum[b] - wsum[a])
+        sv = float(p.gravity_velocity_sigma_m_s or 0.0)
+        self.grav_sigma = (np.sqrt(var_perp / G**2 / ns + p.gravity_floor_rad**2 + (np.sqrt(2) * sv / (G * T)) ** 2)
+                           + float(p.gyro_scale_sigma or 0.0) * turn)
 
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
         """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
@@ -325,11 +361,11 @@ class Problem:
         dR = fx.mat(self.dRk)
         out = np.empty((K, 3, 3))
         mag = self.kf_mag if use_mag else None
-        R = self.initial_orientation(self.kf_acc[0], None if mag is None else mag[0])
+        R = self.initial_orientation(self.kf_grav[0], None if mag is None else mag[0])
         out[0] = R
         up = self.up
         acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
-        acc_u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
+        acc_u = self.kf_grav / np.linalg.norm(self.kf_grav, axis=1, keepdims=True)
         psi_ref = self.psi_ref
         # corrections at the aiding keyframes (~10 Hz; the gain is per correction)
         every = self.aid_every
@@ -475,7 +511,7 @@ class GraphBuilder:
         prob = self.prob
         model = gtsam.noiseModel.Robust.Create(
             self.huber_g, gtsam.noiseModel.Isotropic.Sigma(2, float(prob.grav_sigma[k])))
-        return gtsam.AttitudeFactorRot3(X(k), self.nref, model, gtsam.Unit3(prob.kf_acc[k]))
+        return gtsam.AttitudeFactorRot3(X(k), self.nref, model, gtsam.Unit3(prob.kf_grav[k]))
 
     def bias_prior(self, j: int) -> gtsam.PriorFactorPoint3:
         return gtsam.PriorFactorPoint3(B(j), self.prob.b0,
