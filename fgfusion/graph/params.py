@@ -51,6 +51,8 @@ class SmootherParams:
     use_mag: bool = True
     mag_declination_rad: float | None = None  # None: sequence.meta (mag_declination_deg / scenario) or 0
     mag_floor_rad: float | None = None
+    # σ += gain · mean|ω| (s): a magnetometer delayed or filtered against the gyro by τ errs by τ·|ω|
+    mag_gyro_gain: float | None = None
     mag_kernel: str | None = None           # "huber" | "cauchy" (IRLS weights on the heading residual)
     mag_huber_k: float | None = None
     # disturbance gate: a keyframe's field whose norm departs from the reference by more than this
@@ -145,12 +147,12 @@ PROFILES = {
                 gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
-                gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0),
+                gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0),
     "real": dict(acc_offset="none", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
-                 gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5),
+                 gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5, mag_gyro_gain=1.0),
 }
 
 

@@ -283,7 +283,8 @@ class Problem:
         hxy = np.linalg.norm(w, axis=1)
         wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])
         var = (wb**2) @ self.mag_var
-        return np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
+        return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
+                + float(self.p.mag_gyro_gain or 0.0) * self.kf_gyr_norm[ks])
 
     def _slam_measurements(self):
         slam = self.seq.slam
