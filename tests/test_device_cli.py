@@ -28,7 +28,8 @@ def test_record_live_to_rerun(capsys, tmp_path):
     log, rrd = tmp_path / "r.log", tmp_path / "r.rrd"
     seq = simulate_thesis(0, duration_s=30.0, rate_hz=50.0)
     with InemoEmulator(seq.imu, speed=10) as emu:
-        rc = main(["record", "--port", emu.port, "--out", str(log), "--duration", "1.2", "--quiet",
+        # a generous duration: on a loaded CI machine the handshake alone can take a second
+        rc = main(["record", "--port", emu.port, "--out", str(log), "--duration", "4", "--quiet",
                    "--live", "ahrs-ekf:rest_s=0,noise=thesis", "--rerun", str(rrd)])
     out = capsys.readouterr().out
     assert rc == 0, out
