@@ -33,6 +33,9 @@ class SmootherParams:
     acc_sigma_m_s2: float | None = None     # per-sample white noise σ (largest axis)
     mag_sigma: float | None = None          # per-sample σ in the magnetometer's unit (largest axis)
     acc_offset: str | None = None           # "level": rest mean − level gravity (thesis T2.5); "none"
+    # which interval a gyro sample covers: "forward" [t_i, t_{i+1}) or "backward" (t_{i-1}, t_i]
+    # (a one-sample shift: 3° at 900 °/s at BROAD's 286 Hz)
+    gyro_interval: str | None = None
     gyro_scale_sigma: float | None = None   # relative gyro error (scale/misalignment): adds
                                             # (s·|ω|)² to the gyro noise of each keyframe interval
     aiding_every: int | None = None         # accelerometer/magnetometer factors every this many
@@ -129,6 +132,8 @@ class SmootherParams:
             raise ValueError(f"bias_model: expected 'random_walk' or 'constant', got {self.bias_model!r}")
         if self.slam_cov not in ("reported", "rest"):
             raise ValueError(f"slam_cov: expected 'reported' or 'rest', got {self.slam_cov!r}")
+        if self.gyro_interval not in (None, "forward", "backward"):
+            raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {self.gyro_interval!r}")
         if self.acc_offset not in (None, "level", "none"):
             raise ValueError(f"acc_offset: expected 'level' or 'none', got {self.acc_offset!r}")
         if self.lag_s <= 0:
@@ -143,12 +148,12 @@ class SmootherParams:
 # with linear accelerations of several g (a wider gravity σ that grows with |ω| and ||f| − g|, and a
 # Cauchy kernel), gyro scale errors, a faster bias walk, and magnetic disturbances (gate + Cauchy).
 PROFILES = {
-    "sim": dict(acc_offset="level", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
+    "sim": dict(acc_offset="level", gyro_interval="forward", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
                 gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
                 gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0),
-    "real": dict(acc_offset="none", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
+    "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,

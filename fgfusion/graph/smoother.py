@@ -87,6 +87,10 @@ class Problem:
         self.seq, self.p = seq, p
         imu = seq.imu
         self.t, self.gyr = imu.t, imu.gyr
+        if p.gyro_interval == "backward":
+            # sample i's rate covers (t_{i-1}, t_i] (as VQF and BROAD's example code integrate it:
+            # q_i includes ω_i); the integrator steps [t_i, t_{i+1}] with self.gyr[i], so shift
+            self.gyr = np.vstack([imu.gyr[1:], imu.gyr[-1:]])
         n_imu = len(imu)
         if n_imu < 2:
             raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")
