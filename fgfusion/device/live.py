@@ -92,6 +92,11 @@ class LiveAhrsEkf:
         self.ekf = None
         self._prev: LiveSample | None = None
         self._acc_off = np.zeros(3)
+        # numba compiles the filter's steps at their first call (tens of seconds on a fresh install):
+        # do it here, before the board streams, not while the recorder waits on the estimator
+        warm = kb_ekf.AhrsEkf(kb_ekf.AhrsEkfParams.thesis())
+        warm.predict(np.zeros(3), 1.0 / self.rate_hz)
+        warm.update(np.zeros(3))
 
     def _z(self, s: LiveSample) -> np.ndarray:
         return self._sensors.measure_angles(s.acc - self._acc_off, s.mag, np.radians(self.declination_deg))
