@@ -44,10 +44,11 @@ def test_fg_batch_on_broad_against_truth_and_vqf_offline(trials, idx):
     mask = s.meta["score_mask"]
     fg = metrics.score(estimators.run("fg-batch", s), s.truth, mask)
     vq = metrics.score(estimators.run("vqf-offline", s), s.truth, mask)
-    # measured: 15: 1.33° (VQF offline 2.80°), 32: 1.00° (1.71°)
-    assert fg.total_rmse_deg < 2.0, (s.name, fg.total_rmse_deg)
-    assert fg.total_rmse_deg < 1.1 * vq.total_rmse_deg, (s.name, fg.total_rmse_deg, vq.total_rmse_deg)
-    assert fg.inclination_rmse_deg < 1.5
-    # the covariance is honest within a factor of a few (was 6e5 with the rest-window noise)
-    assert 0.5 < fg.nees_mean < 10.0, (s.name, fg.nees_mean)
+    # measured: 15: 0.97° (VQF offline 2.80°), 32: 0.72° (1.71°); inclination 0.67°, 0.48°
+    assert fg.total_rmse_deg < 1.5, (s.name, fg.total_rmse_deg)
+    assert fg.total_rmse_deg < 0.8 * vq.total_rmse_deg, (s.name, fg.total_rmse_deg, vq.total_rmse_deg)
+    assert fg.inclination_rmse_deg < 1.0
+    # the covariance is honest within a factor of a few (was 6e5 with the rest-window noise;
+    # measured 1.3, 1.1)
+    assert 0.5 < fg.nees_mean < 6.0, (s.name, fg.nees_mean)
     assert fg.samples > 0.5 * int(np.sum(mask))
