@@ -208,7 +208,10 @@ def method_label(row: dict) -> str:
 
 def format_report(result: BenchResult, group_by: str | None = None) -> str:
     rows = result.rows
-    parts = [format_table(rows, extra=[("runtime_s", "time s", "s"), ("samples_per_s", "samples/s", "rate")])]
+    # "scored": samples scored against truth (an estimator without output somewhere, e.g. the SLAM
+    # while tracking is lost, is scored only where it has one: compare the counts)
+    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("runtime_s", "time s", "s"),
+                                       ("samples_per_s", "samples/s", "rate")])]
     errors = [r for r in rows if r.get("error")]
     if errors:
         parts.append("")
