@@ -87,6 +87,7 @@ class SmootherParams:
     isam2_relinearize_skip: int = 10        # GTSAM's default: relinearisation checked every 10 updates
     isam2_wildfire_threshold: float = 0.001  # GTSAM's default; back-substitution stops below it
     isam2_history_s: float | None = None    # None: full history; else states older are marginalised
+    isam2_factorization: str | None = None  # iSAM2/fixed-lag: "cholesky" | "qr" (profile)
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
     # --- profile: "sim" (the thesis simulator's white-noise sensors), "real" (recordings: motion,
     # unmodelled accelerations, magnetic disturbances), "auto" ("sim" when meta holds "sim")
@@ -132,6 +133,8 @@ class SmootherParams:
             raise ValueError(f"bias_model: expected 'random_walk' or 'constant', got {self.bias_model!r}")
         if self.slam_cov not in ("reported", "rest"):
             raise ValueError(f"slam_cov: expected 'reported' or 'rest', got {self.slam_cov!r}")
+        if self.isam2_factorization is not None and str(self.isam2_factorization).lower() not in ("cholesky", "qr"):
+            raise ValueError(f"isam2_factorization: expected 'cholesky' or 'qr', got {self.isam2_factorization!r}")
         if self.gyro_interval not in (None, "forward", "backward"):
             raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {self.gyro_interval!r}")
         if self.acc_offset not in (None, "level", "none"):
@@ -152,12 +155,14 @@ PROFILES = {
                 gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
-                gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0),
+                gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0,
+                isam2_factorization="cholesky"),
     "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
-                 gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5, mag_gyro_gain=1.0),
+                 gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5, mag_gyro_gain=1.0,
+                 isam2_factorization="qr"),
 }
 
 

@@ -82,7 +82,8 @@ class SmootherResult:
 class Problem:
     """Everything about a sequence that every solver shares (vectorised numpy)."""
 
-    def __init__(self, seq: Sequence, p: SmootherParams):
+    def __init__(self, seq: Sequence, p: SmootherParams, causal: bool = False):
+        self.causal = bool(causal)  # online modes: measurements use no sample after t_k
         p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
         self.seq, self.p = seq, p
         imu = seq.imu
@@ -247,15 +248,20 @@ class Problem:
         f = np.einsum("nij,nj->ni", W, self.acc * self.dt[:, None])
         S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
         wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr - self.b0, axis=1) * self.dt)])
-        half = 0.5 * float(p.gravity_window_s)
-        a = np.searchsorted(self.t, self.tk - half, side="left")
-        b = np.searchsorted(self.t, self.tk + half, side="right")
+        Tw = float(p.gravity_window_s)
+        if self.causal:  # online modes: the window ends at t_k (no sample from the future)
+            a = np.searchsorted(self.t, self.tk - Tw, side="left")
+            b = np.searchsorted(self.t, self.tk, side="right")
+        else:
+            a = np.searchsorted(self.t, self.tk - 0.5 * Tw, side="left")
+            b = np.searchsorted(self.t, self.tk + 0.5 * Tw, side="right")
         F = np.einsum("kji,kj->ki", P, S[b] - S[a])
         T = np.maximum(self.t[b - 1] - self.t[a] + self.dt[b - 1], 1e-9)
         ns = (b - a).astype(float)
         self.kf_grav = F / T[:, None]
-        # mean rotation between t_k and the window's samples ≈ a quarter of the window's turn
-        turn = 0.25 * (wsum[b] - wsum[a])
+        # mean rotation between t_k and the window's samples ≈ a quarter (centred) or half
+        # (trailing) of the window's turn
+        turn = (0.5 if self.causal else 0.25) * (wsum[b] - wsum[a])
         sv = float(p.gravity_velocity_sigma_m_s or 0.0)
         self.grav_sigma = (np.sqrt(var_perp / G**2 / ns + p.gravity_floor_rad**2 + (np.sqrt(2) * sv / (G * T)) ** 2)
                            + float(p.gyro_scale_sigma or 0.0) * turn)
@@ -739,6 +745,10 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(thr)
     ip.relinearizeSkip = int(p.isam2_relinearize_skip)
+    # QR on real data: BROAD's gyro (0.1 °/s at 286 Hz) gives the AHRS factors ~1e6 times the
+    # information of the priors, and iSAM2's undamped Cholesky then reported an "indeterminate
+    # system" at the second keyframe (LM's damping hides it in batch)
+    ip.setFactorization(str(p.isam2_factorization).upper())
     # slot reuse scans every factor slot on each update (O(history)); only the fixed-lag smoother
     # (which removes factors when it marginalises) needs it
     ip.findUnusedFactorSlots = windowed
@@ -1044,7 +1054,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         # fixed-lag mode keeps one constant C, whose marginal prior then carries the drift
         from dataclasses import replace
         params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
-    prob = Problem(sequence, params)
+    prob = Problem(sequence, params, causal=mode != "batch")
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.K
     A_hist = C_hist = None
