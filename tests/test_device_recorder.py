@@ -43,14 +43,16 @@ def _record_until(emu: InemoEmulator, path: str, board_s: float, **kw) -> tuple:
 
 @pytest.fixture(scope="module")
 def faulty_run(sim, tmp_path_factory):
-    """120 board seconds at 40x: garbage, drops, duplicates, cut frames, a short stall (a gap), a
-    long stall (the recorder reopens), an unplug; the counter starts near the u16 wrap."""
+    """120 board seconds at 20x: garbage, drops, duplicates, cut frames, a short stall (a gap), a
+    long stall (the recorder reopens), an unplug; the counter starts near the u16 wrap. (At 40x with
+    a 0.2 s stall timeout a loaded CI machine once starved the reader long enough to look like a
+    stall, so the recorder reopened mid-stream and lost 3 frames: a test artefact, not a 50 Hz one.)"""
     path = str(tmp_path_factory.mktemp("rec") / "faulty.log")
     faults = Faults.parse("garbage=6,drop=0.01,dup=0.01,truncate=0.003,"
                           "stall=30:0.5;50:16,disconnect=80:4")
-    emu = InemoEmulator(sim.imu, faults=faults, seed=5, speed=40, first_counter=65000)
+    emu = InemoEmulator(sim.imu, faults=faults, seed=5, speed=20, first_counter=65000)
     with emu:
-        rec, summary = _record_until(emu, path, 120.0, stall_timeout_s=0.2, cmd_timeout_s=0.2,
+        rec, summary = _record_until(emu, path, 120.0, stall_timeout_s=0.4, cmd_timeout_s=0.3,
                                      reopen_backoff_s=0.05)
     return path, emu, summary
 
