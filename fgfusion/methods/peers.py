@@ -376,6 +376,20 @@ def _initial_quat(acc0: np.ndarray, mag0: np.ndarray | None, frame: str) -> np.n
     return rot.from_matrix(R)
 
 
+
+def _run_ahrs_package_filter(f, gyr, acc, mag, dt, earth_frame: str) -> np.ndarray:
+    """Step an ``ahrs``-package filter (``updateIMU``/``updateMARG``) from a one-sample attitude
+    in its ``earth_frame``; returns its quaternions (w-first, in that frame)."""
+    q = np.empty((len(gyr), 4))
+    qk = _initial_quat(acc[0], None if mag is None else mag[0], earth_frame)
+    for k in range(len(gyr)):
+        if mag is None:
+            qk = f.updateIMU(qk, gyr[k], acc[k], dt=dt)
+        else:
+            qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
+        q[k] = qk
+    return q
+
 def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool = True,
                       declination_deg: float | None = None) -> OrientationTrack:
     """The ``ahrs`` package's Madgwick (its own implementation, full-weight magnetometer
@@ -388,15 +402,8 @@ def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool =
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
     dt = _rate(sequence)
     f = Madgwick(frequency=1.0 / dt, gain=gain)
-    q = np.empty((len(gyr), 4))
     # the state before the first sample: a one-sample attitude (the package's q0 convention)
-    qk = _initial_quat(acc[0], None if mag is None else mag[0], "NWU")
-    for k in range(len(gyr)):
-        if mag is None:
-            qk = f.updateIMU(qk, gyr[k], acc[k], dt=dt)
-        else:
-            qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
-        q[k] = qk
+    q = _run_ahrs_package_filter(f, gyr, acc, mag, dt, "NWU")
     q = _enu_from(q, "NWU")
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
@@ -415,14 +422,7 @@ def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
     dt = _rate(sequence)
     f = Mahony(frequency=1.0 / dt, k_P=k_p, k_I=k_i)
-    q = np.empty((len(gyr), 4))
-    qk = _initial_quat(acc[0], None if mag is None else mag[0], "ENU")
-    for k in range(len(gyr)):
-        if mag is None:
-            qk = f.updateIMU(qk, gyr[k], acc[k], dt=dt)
-        else:
-            qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
-        q[k] = qk
+    q = _run_ahrs_package_filter(f, gyr, acc, mag, dt, "ENU")
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
     return _track(sequence, q, "mahony")
