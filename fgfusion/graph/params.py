@@ -46,7 +46,7 @@ class SmootherParams:
     gravity_gyro_gain: float | None = None  # σ += gain · mean|ω| (rad per rad/s: centripetal/tangential acc)
     gravity_kernel: str | None = None       # "huber" | "cauchy"
     # long centred window (s) for the gravity direction (0: the ~0.1 s causal average): over a
-    # window the linear accelerations integrate to a bounded velocity change (smoother.py)
+    # window the linear accelerations integrate to a bounded velocity change (problem.py)
     gravity_window_s: float | None = None
     gravity_velocity_sigma_m_s: float | None = None  # σ of the velocity change over the window
     gravity_huber_k: float | None = None    # the kernel's k (whitened units)

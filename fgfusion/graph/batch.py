@@ -1,0 +1,115 @@
+"""The batch solver: Levenberg–Marquardt over the whole graph (non-causal), with the linearised
+magnetometer and SLAM factors re-linearised in an outer loop; marginals from one elimination."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, X
+
+from .. import rotations as rot
+from . import factors as fx
+from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
+from .params import SmootherParams
+from .problem import Problem
+
+log = logging.getLogger(__name__)
+
+
+def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setOrderingType("METIS")  # the default ordering crashed near 100k states (DESIGN.md)
+    lm.setMaxIterations(int(p.lm_max_iterations))
+    lm.setRelativeErrorTol(1e-7)
+    lm.setAbsoluteErrorTol(1e-9)
+    return lm
+
+
+def _batch(prob: Problem, timings: dict) -> dict:
+    p = prob.p
+    gb = GraphBuilder(prob)
+    t0 = time.perf_counter()
+    R0 = prob.initial_guess()
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k in range(prob.n_kf):
+        values.insert(X(k), fx.rot3(R0[k]))
+    for j in gb.bias_keys:
+        values.insert(B(int(j)), prob.bias_rest)
+    for k in range(prob.n_kf - 1):
+        graph.add(gb.ahrs(k))
+    for k in np.flatnonzero(prob.aiding):
+        graph.add(gb.gravity(int(k)))
+    graph.add(gb.bias_prior(int(gb.bias_keys[0])))
+    for j0, j1 in zip(gb.bias_keys[:-1], gb.bias_keys[1:]):
+        graph.add(gb.bias_between(int(j0), int(j1)))
+    A = C = None
+    use_slam = prob.use_slam
+    if use_slam:
+        A, C, ok = prob.handeye(R0)
+        if not ok:
+            log.warning("%s: too little rotation to initialise the camera-to-IMU rotation; "
+                        "SLAM factors dropped", prob.seq.name)
+            use_slam = False
+    heading_free = not prob.use_mag  # without a magnetometer the nav heading is a gauge freedom
+    if heading_free:
+        graph.add(gb.heading_prior(0, R0[0]))
+    if use_slam:
+        cks = np.unique(prob.slam_cseg)
+        for j in cks:
+            values.insert(akey(int(j)), fx.rot3(A))
+            values.insert(ckey(int(j)), fx.rot3(C))
+        graph.add(gb.align_prior(akey(int(cks[0])), A))
+        graph.add(gb.align_prior(ckey(int(cks[0])), C))
+        for j0, j1 in zip(cks[:-1], cks[1:]):
+            for f in gb.drift_between(int(j0), int(j1)):
+                graph.add(f)
+    timings["build_s"] = time.perf_counter() - t0
+
+    lin_start = graph.size()
+    kall = np.arange(prob.n_kf)
+    sall = np.arange(len(prob.slam_t)) if use_slam else np.zeros(0, int)
+    lm = _lm_params(p)
+    t0 = time.perf_counter()
+    iters = []
+    for it in range(max(1, int(p.n_outer))):
+        Rk = _rot_matrices(values, [X(int(k)) for k in kall])
+        lin = []
+        if prob.use_mag:
+            ka = kall[prob.aiding]
+            lin += gb.mag_factors(ka, Rk[ka])
+        if use_slam:
+            bias_k = _bias_per_kf(values, prob)
+            prob.slam_dR_from_bias(bias_k)
+            segs = [int(j) for j in np.unique(prob.slam_cseg)]
+            As = {j: values.atRot3(akey(j)).matrix() for j in segs}
+            Cs = {j: values.atRot3(ckey(j)).matrix() for j in segs}
+            lin += gb.slam_factors(sall, Rk[prob.slam_kf], As, Cs)
+        if it == 0:
+            for f in lin:
+                graph.add(f)
+        else:
+            for i, f in enumerate(lin):
+                graph.replace(lin_start + i, f)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm)
+        new = opt.optimize()
+        iters.append(opt.iterations())
+        change = max(np.max(rot.angle_between(rot.from_matrix(Rk), rot.from_matrix(
+            _rot_matrices(new, [X(int(k)) for k in kall])))), 0.0)
+        values = new
+        if change < 1e-6 and it > 0:
+            break
+    timings["solve_s"] = time.perf_counter() - t0
+    return {"values": values, "graph": graph, "use_slam": use_slam, "heading_free": heading_free,
+            "info": {"lm_iterations": iters, "outer": len(iters)}}
+
+
+def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys) -> list:
+    """Marginal covariances from one METIS-ordered multifrontal elimination (scales to 100k keys,
+    where ``gtsam.Marginals`` crashed — DESIGN.md)."""
+    gfg = graph.linearize(values)
+    bt = gfg.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(gfg))
+    return [bt.marginalCovariance(k) for k in keys]

@@ -1,0 +1,173 @@
+"""Factors of the attitude graph (:class:`GraphBuilder`) and the variables' keys, shared by the
+batch and the online solvers."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, X
+
+from . import factors as fx
+from .problem import G, Problem
+
+KEY_A = gtsam.symbol("a", 0)
+KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_j carry the SLAM drift
+
+
+def ckey(j: int) -> int:
+    return gtsam.symbol("c", int(j))
+
+
+def akey(j: int) -> int:
+    """A_j: the SLAM-world -> nav rotation, one key per drift segment linked by a very stiff walk,
+    so that no variable touches every SLAM factor (a global key made iSAM2's per-update cost
+    grow with the history)."""
+    return gtsam.symbol("a", int(j))
+
+
+class GraphBuilder:
+    """Creates the factors of the graph for keyframes and SLAM samples (shared by all solvers)."""
+
+    def __init__(self, prob: Problem):
+        self.prob = prob
+        p = prob.p
+        self.pre_params = gtsam.PreintegratedRotationParams()
+        self.pre_params.setGyroscopeCovariance(prob.gyro_cov_ct)
+        self.nref = gtsam.Unit3(prob.up)
+        kern = gtsam.noiseModel.mEstimator.Cauchy if p.gravity_kernel == "cauchy" else gtsam.noiseModel.mEstimator.Huber
+        self.huber_g = kern.Create(p.gravity_huber_k)
+        self._pre_cache: dict = {}
+        self.bias_keys = np.unique(prob.bias_of_kf)
+        # gyro scale/misalignment error s·|ω|, correlated over ~1 s: added as the density
+        # (s·|ω̄|)²·τ, τ = 1 s, over each keyframe interval (|ω̄| its mean rate), binned (2 %)
+        if p.gyro_scale_sigma:
+            n, N = prob.kf_every, len(prob.t)
+            w = np.zeros(prob.n_kf)
+            for j in range(n):
+                idx = np.minimum(prob.kf_idx + j, N - 1)
+                w += np.linalg.norm(prob.gyr[idx] - prob.bias_rest, axis=1)
+            var_x = (p.gyro_scale_sigma * w / n) ** 2
+            v0 = float(np.max(np.diag(prob.gyro_cov_ct)))
+            self.pre_bin = np.round(np.log1p(var_x / v0) / 0.02).astype(int)
+        else:
+            self.pre_bin = np.zeros(prob.n_kf, int)
+
+    def _pre(self, b: int):
+        if b == 0:
+            return self.pre_params
+        pp = self._pre_cache.get(b)
+        if pp is None:
+            pp = gtsam.PreintegratedRotationParams()
+            pp.setGyroscopeCovariance(self.prob.gyro_cov_ct * float(np.exp(0.02 * b)))
+            self._pre_cache[b] = pp
+        return pp
+
+    def ahrs(self, k: int) -> gtsam.AHRSFactor:
+        """Gyro preintegration from keyframe k to k+1 (bias linearisation point: rest mean)."""
+        prob = self.prob
+        pim = gtsam.PreintegratedAhrsMeasurements(self._pre(int(self.pre_bin[k])), prob.bias_rest)
+        i0, i1 = prob.kf_idx[k], prob.kf_idx[k + 1]
+        for i in range(i0, i1):
+            pim.integrateMeasurement(prob.gyr[i], float(prob.dt[i]))
+        return gtsam.AHRSFactor(X(k), X(k + 1), B(int(prob.bias_of_kf[k])), pim)
+
+    def gravity(self, k: int) -> gtsam.AttitudeFactorRot3:
+        prob = self.prob
+        model = gtsam.noiseModel.Robust.Create(
+            self.huber_g, gtsam.noiseModel.Isotropic.Sigma(2, float(prob.grav_sigma[k])))
+        return gtsam.AttitudeFactorRot3(X(k), self.nref, model, gtsam.Unit3(prob.kf_grav[k]))
+
+    def bias_prior(self, j: int) -> gtsam.PriorFactorPoint3:
+        return gtsam.PriorFactorPoint3(B(j), self.prob.bias_rest,
+                                       gtsam.noiseModel.Isotropic.Sigma(3, self.prob.p.bias_prior_sigma_rad_s))
+
+    def bias_between(self, j0: int, j1: int) -> gtsam.BetweenFactorPoint3:
+        p = self.prob.p
+        s = p.bias_walk_rad_s_per_sqrt_s * np.sqrt(max(j1 - j0, 1) * p.bias_every_s)
+        return gtsam.BetweenFactorPoint3(B(j0), B(j1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, s))
+
+    def align_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:
+        return gtsam.PriorFactorRot3(key, fx.rot3(R), gtsam.noiseModel.Isotropic.Sigma(3, self.prob.p.align_prior_sigma_rad))
+
+    def heading_prior(self, k: int, R: np.ndarray, sigma: float = 1e-3) -> gtsam.LinearContainerFactor:
+        v = gtsam.Values()
+        v.insert(X(k), fx.rot3(R))
+        return fx.whitened_linear_factor([X(k)], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
+
+    def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True) -> list:
+        """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3)."""
+        prob = self.prob
+        r0, J = fx.heading_residual_jacobian(R, prob.kf_mag[ks], prob.psi_ref)
+        sig = prob.mag_sigma_at(R, ks)
+        p = prob.p
+        if not weights:
+            w = np.ones(len(ks))
+        elif p.mag_kernel == "cauchy":
+            w = fx.cauchy_weight(np.abs(r0) / sig, p.mag_huber_k)
+        else:
+            w = fx.huber_weight(np.abs(r0) / sig, p.mag_huber_k)
+        if p.mag_gate_norm or p.mag_gate_dip_rad:
+            w = np.where(prob.mag_gate(R, ks), w, 1e-12)
+        out = []
+        for i, k in enumerate(ks):
+            v = gtsam.Values()
+            v.insert(X(int(k)), fx.rot3(R[i]))
+            out.append(fx.whitened_linear_factor([X(int(k))], [J[i]], r0[i:i + 1],
+                                                 np.array([[np.sqrt(w[i]) / sig[i]]]), v))
+        return out
+
+    def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict) -> list:
+        """Linearised SLAM factors for SLAM samples ``ss`` at keyframe orientations Xk (len(ss), 3, 3),
+        and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}."""
+        prob = self.prob
+        cseg = prob.slam_cseg[ss]
+        C = np.array([Cs[int(j)] for j in cseg])
+        A = np.array([As[int(j)] for j in cseg])
+        r0, JX, JA, JC = fx.slam_residual_jacobians(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss])
+        W = prob.slam_W[ss]
+        e = np.linalg.norm(np.einsum("mij,mj->mi", W, r0), axis=1)
+        w = np.sqrt(fx.huber_weight(e, prob.p.slam_huber_k))
+        rA = {j: fx.rot3(a) for j, a in As.items()}
+        rC = {j: fx.rot3(c) for j, c in Cs.items()}
+        out = []
+        for i, s in enumerate(ss):
+            k = int(prob.slam_kf[s])
+            j = int(cseg[i])
+            v = gtsam.Values()
+            v.insert(X(k), fx.rot3(Xk[i]))
+            v.insert(akey(j), rA[j])
+            v.insert(ckey(j), rC[j])
+            out.append(fx.whitened_linear_factor([X(k), akey(j), ckey(j)], [JX[i], JA[i], JC[i]], r0[i],
+                                                 w[i] * W[i], v))
+        return out
+
+    def drift_between(self, j0: int, j1: int) -> list:
+        """The camera-side drift walk C_j0 -> C_j1 and the (stiff) A_j0 -> A_j1 link."""
+        p = self.prob.p
+        dt = max(j1 - j0, 1) * p.slam_drift_every_s
+        sig_c = p.slam_drift_rad_per_sqrt_s * np.sqrt(dt)
+        sig_a = p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt)
+        return [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c)),
+                gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_a))]
+
+
+def _rot_matrices(values: gtsam.Values, keys) -> np.ndarray:
+    return np.array([values.atRot3(k).matrix() for k in keys])
+
+
+def _bias_per_kf(values: gtsam.Values, prob: Problem) -> np.ndarray:
+    uniq = np.unique(prob.bias_of_kf)
+    vals = {int(j): np.asarray(values.atPoint3(B(int(j)))) for j in uniq}
+    return np.array([vals[int(j)] for j in prob.bias_of_kf])
+
+
+def _inclination(prob: Problem, R: np.ndarray) -> float | None:
+    """Field inclination (rad, positive down) from the solution: the measured field's angle
+    below the horizontal, averaged over quasi-static keyframes."""
+    if not prob.use_mag:
+        return None
+    h = np.einsum("kij,kj->ki", R[prob.aiding], prob.kf_mag[prob.aiding])
+    down = -prob.up
+    inc = np.arctan2(h @ down, np.linalg.norm(h - np.outer(h @ down, down), axis=1))
+    quiet = np.abs(prob.kf_acc_norm[prob.aiding] - G) < 0.02 * G
+    return float(np.median(inc[quiet] if quiet.sum() > 10 else inc))

@@ -1,0 +1,301 @@
+"""The online solvers: iSAM2 (each keyframe as first solved: causal) and the incremental
+fixed-lag smoother (each keyframe once it leaves the lag window), one keyframe at a time."""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, X
+
+from .. import rotations as rot
+from . import factors as fx
+from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
+from .problem import Problem
+
+
+def _online(prob: Problem, mode: str, timings: dict) -> dict:
+    """One keyframe at a time; the factors are the batch graph's, linearised causally (the
+    magnetometer's at the causal initial guess, the SLAM's at the estimates when the sample
+    arrives). Records each keyframe's estimate (iSAM2: when first solved; fixed-lag: when it
+    leaves the window) and the per-update cost."""
+    p = prob.p
+    gb = GraphBuilder(prob)
+    K = prob.n_kf
+    fixed_lag = mode == "fixed_lag"
+    # iSAM2 with a bounded history: the fixed-lag smoother's marginalisation, but each state
+    # reported when first solved (causal)
+    windowed = fixed_lag or p.isam2_history_s is not None
+    lag = float(p.lag_s if fixed_lag else (p.isam2_history_s or 0.0))
+    thr = gtsam.ISAM2ThresholdMap()
+    base = float(p.isam2_relinearize_threshold)
+    thr.insert(("x", np.full(3, base)))
+    thr.insert(("b", np.full(3, base * 0.1)))
+    # A and C enter only linearised SLAM factors (exact quadratics in their local coordinates) and
+    # weak priors/drift links: relinearising them buys nothing and would re-eliminate every SLAM
+    # factor, i.e. the whole history
+    thr.insert(("a", np.full(3, 1.0)))
+    thr.insert(("c", np.full(3, 1.0)))
+    ip = gtsam.ISAM2Params()
+    ip.setRelinearizeThreshold(thr)
+    ip.relinearizeSkip = int(p.isam2_relinearize_skip)
+    # QR on real data: BROAD's gyro (0.1 °/s at 286 Hz) gives the AHRS factors ~1e6 times the
+    # information of the priors, and iSAM2's undamped Cholesky then reported an "indeterminate
+    # system" at the second keyframe (LM's damping hides it in batch)
+    ip.setFactorization(str(p.isam2_factorization).upper())
+    # slot reuse scans every factor slot on each update (O(history)); only the fixed-lag smoother
+    # (which removes factors when it marginalises) needs it
+    ip.findUnusedFactorSlots = windowed
+    # check only the cliques the update touched for relinearisation (the full check is O(history))
+    ip.enablePartialRelinearizationCheck = True
+    gn = gtsam.ISAM2GaussNewtonParams()
+    gn.setWildfireThreshold(float(p.isam2_wildfire_threshold))
+    ip.setOptimizationParams(gn)
+    solver = gtsam.IncrementalFixedLagSmoother(lag, ip) if windowed else gtsam.ISAM2(ip)
+    view = _EstimateView(solver)
+
+    t_start = time.perf_counter()
+    # factors independent of the solver's state, built in bulk
+    R0 = prob.initial_guess()
+    ahrs = [gb.ahrs(k) for k in range(K - 1)]
+    aid = np.flatnonzero(prob.aiding)
+    grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
+    mag = dict(zip(aid.tolist(), gb.mag_factors(aid, R0[aid]))) if prob.use_mag else None
+    timings["online_build_s"] = time.perf_counter() - t_start
+
+    rec_R = np.zeros((K, 3, 3))
+    rec_cov = np.zeros((K, 3, 3))
+    rec_b = np.zeros((K, 3))
+    rec_A = np.full((K, 3, 3), np.nan)
+    rec_C = np.full((K, 3, 3), np.nan)
+    dR_all = fx.mat(prob.kf_step_q)
+    heading_free = not prob.use_mag
+    use_slam = prob.use_slam
+    aligned = False
+    A = None
+    Cs: dict = {}
+    As: dict = {}
+    c_first = c_last = 0
+    last_attempt = -np.inf
+    slam_next = 0
+    slam_pending: list[int] = []
+    lin_kinds: list[tuple[str, int]] = []
+    lin_slots: list[int] = []
+    update_ms = []
+    window: dict[int, np.ndarray] = {}  # keyframes still in the solver -> latest estimate
+    bias_cur = prob.bias_rest.copy()
+    last_bias_key = None
+    nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
+    R_last = R0[0]
+
+    def x_lin(i):
+        return window[i] if i in window else rec_R[i]
+
+    def record(keys):
+        for i in keys:
+            rec_R[i] = view.atRot3(X(i)).matrix()
+            rec_b[i] = np.asarray(view.atPoint3(B(int(prob.bias_of_kf[i]))))
+        if aligned and view.exists(akey(c_first)):
+            rec_A[keys] = view.atRot3(akey(c_first)).matrix()
+            rec_C[keys] = view.atRot3(ckey(c_first)).matrix()
+        if p.covariance:
+            # one marginal per update, propagated with the gyro to the rest of the (consecutive) keys
+            i0 = keys[0]
+            rec_cov[i0] = solver.marginalCovariance(X(i0))
+            for i in keys[1:]:
+                D = dR_all[i - 1]
+                rec_cov[i] = D.T @ rec_cov[i - 1] @ D + (prob.kf_t[i] - prob.kf_t[i - 1]) * prob.gyro_cov_ct
+
+    for k in range(K):
+        if k > 0:
+            corr = rot.exp_matrix(-(bias_cur - prob.bias_rest) * (prob.kf_t[k] - prob.kf_t[k - 1]))
+            R_pred = R_last @ dR_all[k - 1] @ corr
+            nf.add(ahrs[k - 1])
+        else:
+            R_pred = R0[0]
+        R_last = R_pred
+        nv.insert(X(k), fx.rot3(R_pred))
+        stamps[X(k)] = float(prob.kf_t[k])
+        window[k] = R_pred
+        j = int(prob.bias_of_kf[k])
+        if j != last_bias_key:
+            nv.insert(B(j), bias_cur)
+            nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
+            last_bias_key = j
+        stamps[B(j)] = float(prob.kf_t[k])  # refreshed while in use (a future stamp would advance the clock)
+        if k in grav:
+            nf.add(grav[k])
+        if mag is not None and k in mag:
+            nf.add(mag[k])
+            new_kinds.append(("m", k))
+        if k == 0 and heading_free:
+            nf.add(gb.heading_prior(0, R_pred))
+        # SLAM samples of segment k-1 are complete now (t_s < t_k)
+        if use_slam:
+            while slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k:
+                slam_pending.append(slam_next)
+                slam_next += 1
+        batch.append(k)
+        if len(batch) < int(p.update_every) and k < K - 1:
+            continue
+        # ---- SLAM factors of the samples now complete (built once per update: the numpy work
+        # has a fixed cost per call)
+        if use_slam:
+            if (not aligned and slam_pending and prob.kf_t[k] - last_attempt >= 1.0
+                    and prob.slam_rotated(slam_pending[0], slam_pending[-1])):
+                last_attempt = prob.kf_t[k]
+                hist = np.array([x_lin(i) for i in range(k + 1)])
+                A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k])
+                if windowed:  # samples of keyframes already marginalised cannot be attached
+                    slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
+                if ok and slam_pending:
+                    aligned = True
+                    c_first = c_last = int(prob.slam_cseg[slam_pending[0]])
+                    Cs = {c_first: C0}
+                    As = {c_first: A}
+                    nv.insert(akey(c_first), fx.rot3(A))
+                    nv.insert(ckey(c_first), fx.rot3(C0))
+                    nf.add(gb.align_prior(akey(c_first), A))
+                    nf.add(gb.align_prior(ckey(c_first), C0))
+            if aligned and slam_pending:
+                ss = np.array(slam_pending)
+                for jc in np.unique(prob.slam_cseg[ss]):
+                    jc = int(jc)
+                    if jc > c_last:
+                        Cs[jc], As[jc] = Cs[c_last], As[c_last]
+                        nv.insert(ckey(jc), fx.rot3(Cs[jc]))
+                        nv.insert(akey(jc), fx.rot3(As[jc]))
+                        for f in gb.drift_between(c_last, jc):
+                            nf.add(f)
+                        c_last = jc
+                Xs = np.array([x_lin(int(prob.slam_kf[s_])) for s_ in ss])
+                for s_, f in zip(ss, gb.slam_factors(ss, Xs, As, Cs)):
+                    nf.add(f)
+                    new_kinds.append(("s", int(s_)))
+                slam_pending = []
+            if aligned:
+                for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (DESIGN.md)
+                    stamps[key] = float(prob.kf_t[k])
+        # ---- solver update
+        t0 = time.perf_counter()
+        if fixed_lag:
+            t_now = float(prob.kf_t[k])
+            leaving = sorted(i for i in window if i < batch[0] and prob.kf_t[i] < t_now - p.lag_s)
+            if leaving:
+                record(leaving)  # their final estimates: this update marginalises them
+                for i in leaving:
+                    del window[i]
+            solver.update(nf, nv, stamps)
+        elif windowed:
+            solver.update(nf, nv, stamps)
+            for i in [i for i in window if prob.kf_t[i] < float(prob.kf_t[k]) - lag]:
+                del window[i]
+        else:
+            res = solver.update(nf, nv)
+            _track_linear_slots(nf, list(res.getNewFactorsIndices()), new_kinds, lin_kinds, lin_slots)
+        if aligned:
+            view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
+        if not fixed_lag:
+            record(batch)
+            for i in [i for i in window if i < k - 1]:
+                del window[i]
+        R_last = view.atRot3(X(k)).matrix()
+        window[k] = R_last
+        bias_cur = np.asarray(view.atPoint3(B(last_bias_key)))
+        if aligned:
+            As = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
+            Cs = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
+        update_ms.append((time.perf_counter() - t0) * 1e3)
+        nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
+    # ---- the end
+    if fixed_lag:
+        rest = sorted(window)
+        step = max(1, int(p.update_every))
+        for i in range(0, len(rest), step):  # as in the loop: one marginal per update's worth
+            record(rest[i:i + step])
+    est = solver.calculateEstimate()
+    final_R, final_b = rec_R.copy(), rec_b.copy()
+    if not windowed:
+        if p.isam2_final_relinearize and lin_kinds:
+            est = _isam2_relinearize(solver, gb, prob, est, lin_kinds, lin_slots, aligned, int(p.n_outer))
+        final_R = _rot_matrices(est, [X(i) for i in range(K)])
+        final_b = _bias_per_kf(est, prob)
+    timings["online_s"] = time.perf_counter() - t_start
+    um = np.array(update_ms)
+    okA = ~np.isnan(rec_A[:, 0, 0])
+    qA = np.full((K, 4), np.nan)
+    qC = np.full((K, 4), np.nan)
+    if okA.any():
+        qA[okA] = rot.from_matrix(rec_A[okA])
+        qC[okA] = rot.from_matrix(rec_C[okA])
+    return {"rec_R": rec_R, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
+            "rec_A": qA, "rec_C": qC, "final_R": final_R, "final_b": final_b,
+            "values": est, "use_slam": use_slam and aligned, "heading_free": heading_free,
+            "c_first": c_first, "solver": solver,
+            "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
+                     "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
+                     "updates": int(um.size)}}
+
+
+class _EstimateView:
+    """Per-key estimates from an incremental solver (``calculateEstimate()`` of all values on every
+    update would cost O(history) and dominated the per-update time)."""
+
+    def __init__(self, solver):
+        self.solver = solver
+        self.keys: set = set()  # alignment keys known to be in the solver
+
+    def atRot3(self, key):
+        return self.solver.calculateEstimateRot3(key)
+
+    def atPoint3(self, key):
+        return self.solver.calculateEstimatePoint3(key)
+
+    def exists(self, key):
+        return key in self.keys
+
+
+def _track_linear_slots(nf, new_idx, new_kinds, lin_indices, lin_slots):
+    """Remember the iSAM2 slots of the linearised factors (they are the LinearContainerFactors
+    among the new factors, in insertion order)."""
+    it = iter(new_kinds)
+    for pos in range(nf.size()):
+        f = nf.at(pos)
+        if isinstance(f, gtsam.LinearContainerFactor):
+            kind = next(it, None)
+            if kind is None:
+                continue
+            lin_indices.append(kind)
+            lin_slots.append(int(new_idx[pos]))
+
+
+def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n_outer):
+    """Swap every linearised factor for one linearised at the current estimate (as the batch
+    solver's outer loop does), so that iSAM2's final estimate is the batch solution."""
+    for _ in range(max(1, n_outer - 1)):
+        K = prob.n_kf
+        Rk = _rot_matrices(est, [X(i) for i in range(K)])
+        mk = np.array([s for kind, s in lin_indices if kind == "m"], int)
+        sk = np.array([s for kind, s in lin_indices if kind == "s"], int)
+        new_f = {}
+        if mk.size:
+            for s, f in zip(mk, gb.mag_factors(mk, Rk[mk])):
+                new_f[("m", int(s))] = f
+        if sk.size and aligned:
+            prob.slam_dR_from_bias(_bias_per_kf(est, prob))
+            segs = [int(j) for j in np.unique(prob.slam_cseg[sk])]
+            As = {j: est.atRot3(akey(j)).matrix() for j in segs}
+            Cs = {j: est.atRot3(ckey(j)).matrix() for j in segs}
+            for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], As, Cs)):
+                new_f[("s", int(s))] = f
+        nf = gtsam.NonlinearFactorGraph()
+        for kind in lin_indices:
+            nf.add(new_f[kind])
+        res = solver.update(nf, gtsam.Values(), lin_slots)
+        new_idx = list(res.getNewFactorsIndices())
+        lin_slots[:] = new_idx
+        for _ in range(2):
+            solver.update()
+        est = solver.calculateEstimate()
+    return est

@@ -1,0 +1,411 @@
+"""Per-sequence preprocessing shared by every solver of the attitude graph (:class:`Problem`).
+
+Keyframes every ``keyframe_every`` IMU samples; the gyro rotations within each keyframe interval
+(``seg_q``); the accelerometer and magnetometer moved to the keyframes with the gyro (averaged
+over (t_{k-1}, t_k] in X_k's frame, or the gravity window); the magnetometer's gate and σ; the
+SLAM samples attached to keyframes; initial guesses and the hand-eye initialisation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import rotations as rot
+from ..types import Sequence
+from . import factors as fx
+from .params import SmootherParams, characterise, declination_rad
+
+G = 9.80665
+
+
+class Problem:
+    """Everything about a sequence that every solver shares (vectorised numpy)."""
+
+    def __init__(self, seq: Sequence, p: SmootherParams, causal: bool = False):
+        self.causal = bool(causal)  # online modes: measurements use no sample after t_k
+        p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
+        self.seq, self.p = seq, p
+        imu = seq.imu
+        self.t, self.gyr = imu.t, imu.gyr
+        if p.gyro_interval == "backward":
+            # sample i's rate covers (t_{i-1}, t_i] (as VQF and BROAD's example code integrate it:
+            # q_i includes ω_i); the integrator steps [t_i, t_{i+1}] with self.gyr[i], so shift
+            self.gyr = np.vstack([imu.gyr[1:], imu.gyr[-1:]])
+        n_imu = len(imu)
+        if n_imu < 2:
+            raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")
+        self.char = characterise(seq, p)
+        self.acc = imu.acc - self.char.acc_offset_m_s2
+        self.use_mag = bool(p.use_mag and imu.mag is not None)
+        self.use_slam = bool(p.use_slam and seq.slam is not None and len(seq.slam) > 0)
+        self.up = fx.up_vector(seq.nav_frame)
+        self.decl = declination_rad(seq, p) if self.use_mag else None
+        self.psi_ref = fx.heading_reference(seq.nav_frame, self.decl) if self.use_mag else 0.0
+        dt = np.diff(self.t)
+        self.dt = np.append(dt, np.median(dt))
+        self.bias_rest = self.char.gyro_bias_rad_s.copy()
+        gs = self.char.gyro_sigma_rad_s if p.gyro_sigma_rad_s is None else np.full(3, p.gyro_sigma_rad_s)
+        self.gyro_cov_ct = np.diag(gs**2 * float(np.median(dt)))  # continuous time, rad²/s
+        n = int(p.keyframe_every)
+        self.kf_every = n
+        self.kf_idx = np.arange(0, n_imu, n)
+        self.n_kf = len(self.kf_idx)
+        self.kf_t = self.t[self.kf_idx]
+        self._segments(self.bias_rest)
+        self._keyframe_measurements()
+        # bias keys
+        if p.bias_model == "constant":
+            self.bias_of_kf = np.zeros(self.n_kf, int)
+        else:
+            self.bias_of_kf = np.floor((self.kf_t - self.kf_t[0]) / p.bias_every_s + 1e-9).astype(int)
+        if self.use_slam:
+            self._slam_measurements()
+
+    # the rotation from keyframe k to each sample of its segment, with bias b (3,) or (K, 3)
+    def segment_rotations(self, bias: np.ndarray) -> np.ndarray:
+        n, K, N = self.kf_every, self.n_kf, len(self.t)
+        bias = np.broadcast_to(np.asarray(bias, float), (K, 3))
+        Q = np.zeros((K, n + 1, 4))
+        Q[:, 0, 0] = 1.0
+        for j in range(n):
+            idx = self.kf_idx + j
+            ok = idx < N
+            idx_c = np.minimum(idx, N - 1)
+            step = rot.exp((self.gyr[idx_c] - bias) * self.dt[idx_c][:, None])
+            nxt = rot.mul(Q[:, j], step)
+            Q[:, j + 1] = np.where(ok[:, None], nxt, Q[:, j])
+        return Q
+
+    def _segments(self, bias):
+        self.seg_q = self.segment_rotations(bias)
+        self.kf_step_q = self.seg_q[:, -1]  # keyframe k -> k+1 (the last one is unused)
+
+    def _keyframe_measurements(self):
+        """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""
+        n, K, N = self.kf_every, self.n_kf, len(self.t)
+        acc_sum = np.zeros((K, 3))
+        mag_sum = np.zeros((K, 3))
+        cnt = np.zeros(K)
+        accn_sum = np.zeros(K)
+        accd_sum = np.zeros(K)  # Σ ||f_i| − g|
+        gyrn_sum = np.zeros(K)  # Σ |ω_i − b0|
+        mag = self.seq.imu.mag
+        acc_sum[0] = self.acc[0]
+        accn_sum[0] = np.linalg.norm(self.acc[0])
+        accd_sum[0] = abs(accn_sum[0] - G)
+        gyrn_sum[0] = np.linalg.norm(self.gyr[0] - self.bias_rest)
+        cnt[0] = 1
+        if mag is not None:
+            mag_sum[0] = mag[0]
+        # sample kf[k-1] + j (j = 1..n) lies in (t_{k-1}, t_k]; its rotation into X_k's frame is
+        # dR_{k-1}ᵀ · Q[k-1, j]
+        dRinv = rot.conj(self.seg_q[:-1, -1])
+        for j in range(1, n + 1):
+            idx = self.kf_idx[:-1] + j
+            ok = idx < N
+            if not ok.any():
+                continue
+            rq = rot.mul(dRinv, self.seg_q[:-1, j])
+            ic = np.minimum(idx, N - 1)
+            a = rot.rotate(rq, self.acc[ic])
+            acc_sum[1:][ok] += a[ok]
+            an = np.linalg.norm(self.acc[ic], axis=1)
+            accn_sum[1:][ok] += an[ok]
+            accd_sum[1:][ok] += np.abs(an - G)[ok]
+            gyrn_sum[1:][ok] += np.linalg.norm(self.gyr[ic] - self.bias_rest, axis=1)[ok]
+            if mag is not None:
+                mag_sum[1:][ok] += rot.rotate(rq, mag[ic])[ok]
+            cnt[1:][ok] += 1
+        # aiding keyframes (accelerometer and magnetometer factors) at ~10 Hz whatever the keyframe
+        # rate: each one averages the samples of its last `m` keyframe intervals, moved into its
+        # frame by the gyro (fewer, equally informative factors when keyframes are dense)
+        dt_kf = float(np.median(np.diff(self.kf_t))) if K > 1 else 0.1
+        m = int(self.p.aiding_every) if self.p.aiding_every else max(1, int(round(0.1 / max(dt_kf, 1e-9))))
+        self.aid_every = m
+        if m > 1:
+            dR = fx.mat(self.seg_q[:, -1])
+            sums = [acc_sum.copy(), mag_sum.copy()]
+            cnt0, accn0, accd0, gyrn0 = cnt.copy(), accn_sum.copy(), accd_sum.copy(), gyrn_sum.copy()
+            P = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
+            for q in range(1, m):
+                # P: X_{k-q} -> X_k, i.e. X_k = X_{k-q} · P
+                src = np.arange(K) - q
+                ok = src >= 0
+                P[ok] = dR[src[ok]] @ P[ok]
+                for tot, part in zip(sums, (acc_sum, mag_sum)):
+                    tot[ok] += np.einsum("kji,kj->ki", P[ok], part[src[ok]])
+                cnt[ok] += cnt0[src[ok]]
+                accn_sum[ok] += accn0[src[ok]]
+                accd_sum[ok] += accd0[src[ok]]
+                gyrn_sum[ok] += gyrn0[src[ok]]
+            acc_sum, mag_sum = sums
+        self.aiding = (np.arange(K) % m) == 0
+        self.kf_count = cnt
+        self.kf_acc = acc_sum / cnt[:, None]
+        self.kf_acc_norm = accn_sum / cnt
+        self.kf_acc_absdev = accd_sum / cnt
+        self.kf_gyr_norm = gyrn_sum / cnt
+        self.kf_mag = mag_sum / cnt[:, None] if mag is not None else None
+        p, c = self.p, self.char
+        # white noise of the direction: the accelerometer's noise across the measured direction
+        var_a = c.acc_sigma_m_s2**2 if p.acc_sigma_m_s2 is None else np.full(3, p.acc_sigma_m_s2**2)
+        u = self.kf_acc / np.linalg.norm(self.kf_acc, axis=1, keepdims=True)
+        var_perp = 0.5 * (var_a.sum() - (u**2) @ var_a)
+        # departure of |f| from g: the mean of the per-sample |‖f_i‖ − g| less what white noise alone
+        # gives (√(2/π)·σ along f), and never below the departure of the mean norm (what the thesis
+        # set-up uses); linear accelerations that oscillate within the window show in the first
+        var_par = (u**2) @ var_a
+        dev = np.maximum(self.kf_acc_absdev - np.sqrt(2 / np.pi * var_par), np.abs(self.kf_acc_norm - G)) / G
+        self.grav_sigma = (np.sqrt(var_perp / G**2 / cnt + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
+                           + p.gravity_gyro_gain * self.kf_gyr_norm)
+        self.kf_grav = self.kf_acc
+        if p.gravity_window_s:
+            self._gravity_window(var_perp)
+        if self.use_mag:
+            self.mag_var = c.mag_sigma**2 if p.mag_sigma is None else np.full(3, p.mag_sigma**2)
+            self.mag_norm = np.linalg.norm(self.kf_mag, axis=1)
+            self.mag_norm_ref = float(np.median(self.mag_norm[self.aiding]))
+            self.mag_dip_ref = None  # set from the tilt-only initial guess (initial_guess)
+
+    def _gravity_window(self, var_perp: np.ndarray) -> None:
+        """Gravity directions from a long centred window (``gravity_window_s``): the specific force
+        rotated by the gyro into X_k's frame and integrated, ``F_k = Σ_i δR_ki f_i Δt_i``. In the
+        navigation frame ``X_k F_k = T·up_g + (v(t_b) − v(t_a))``: the linear accelerations
+        integrate to a velocity change, bounded for a hand-held or walking sensor, whereas over a
+        short window (or one sample) they may be several g. σ: the accelerometer noise, the floor,
+        the velocity change (√2·σ_v / (g·T)) and the gyro's scale error over the rotation from t_k."""
+        p, n, N = self.p, self.kf_every, len(self.t)
+        K = self.n_kf
+        dR = fx.mat(self.kf_step_q)
+        P = np.empty((K, 3, 3))
+        P[0] = np.eye(3)
+        for k in range(1, K):
+            P[k] = P[k - 1] @ dR[k - 1]
+        i = np.arange(N)
+        k_of = np.minimum(i // n, K - 1)
+        W = P[k_of] @ fx.mat(self.seg_q[k_of, i - self.kf_idx[k_of]])
+        f = np.einsum("nij,nj->ni", W, self.acc * self.dt[:, None])
+        S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
+        wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr - self.bias_rest, axis=1) * self.dt)])
+        Tw = float(p.gravity_window_s)
+        if self.causal:  # online modes: the window ends at t_k (no sample from the future)
+            a = np.searchsorted(self.t, self.kf_t - Tw, side="left")
+            b = np.searchsorted(self.t, self.kf_t, side="right")
+        else:
+            a = np.searchsorted(self.t, self.kf_t - 0.5 * Tw, side="left")
+            b = np.searchsorted(self.t, self.kf_t + 0.5 * Tw, side="right")
+        F = np.einsum("kji,kj->ki", P, S[b] - S[a])
+        T = np.maximum(self.t[b - 1] - self.t[a] + self.dt[b - 1], 1e-9)
+        ns = (b - a).astype(float)
+        self.kf_grav = F / T[:, None]
+        # mean rotation between t_k and the window's samples ≈ a quarter (centred) or half
+        # (trailing) of the window's turn
+        turn = (0.5 if self.causal else 0.25) * (wsum[b] - wsum[a])
+        sv = float(p.gravity_velocity_sigma_m_s or 0.0)
+        self.grav_sigma = (np.sqrt(var_perp / G**2 / ns + p.gravity_floor_rad**2 + (np.sqrt(2) * sv / (G * T)) ** 2)
+                           + float(p.gyro_scale_sigma or 0.0) * turn)
+
+    def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
+        """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
+        h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
+        return np.arcsin(np.clip(h @ (-self.up) / np.maximum(np.linalg.norm(h, axis=1), 1e-12), -1, 1))
+
+    def mag_gate(self, R: np.ndarray, ks) -> np.ndarray:
+        """True where keyframe ks's field agrees with the reference (norm and dip): a magnetic
+        disturbance changes both (a nearby magnet distorts the local field; an attached one adds
+        a body-fixed offset), so a disturbed field is not used for heading."""
+        ks = np.asarray(ks)
+        ok = np.ones(len(ks), bool)
+        p = self.p
+        if p.mag_gate_norm:
+            ok &= np.abs(self.mag_norm[ks] / self.mag_norm_ref - 1.0) <= p.mag_gate_norm
+        if p.mag_gate_dip_rad and self.mag_dip_ref is not None:
+            ok &= np.abs(self.mag_dip(R, ks) - self.mag_dip_ref) <= p.mag_gate_dip_rad
+        return ok
+
+    def mag_sigma_at(self, R: np.ndarray, ks=None) -> np.ndarray:
+        """Heading σ (rad) at orientations R of keyframes ks: the field's noise across its
+        horizontal direction over its horizontal magnitude."""
+        ks = np.arange(self.n_kf) if ks is None else np.asarray(ks)
+        h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
+        w = np.cross(self.up, h)
+        hxy = np.linalg.norm(w, axis=1)
+        wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])
+        var = (wb**2) @ self.mag_var
+        return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
+                + float(self.p.mag_gyro_gain or 0.0) * self.kf_gyr_norm[ks])
+
+    def _slam_measurements(self):
+        slam = self.seq.slam
+        ts = slam.t
+        ok = (ts >= self.t[0]) & (ts <= self.t[-1])
+        if slam.valid is not None:
+            ok &= slam.valid
+        self.slam_idx = np.flatnonzero(ok)
+        ts = ts[ok]
+        j = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 1)
+        k = np.minimum(j // self.kf_every, self.n_kf - 1)
+        jj = j - self.kf_idx[k]
+        self.slam_t = ts
+        self.slam_kf = k
+        p = self.p
+        if p.slam_drift_rad_per_sqrt_s > 0 and len(ts):
+            self.slam_cseg = np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int)
+        else:
+            self.slam_cseg = np.zeros(len(ts), int)
+        self._slam_j, self._slam_jj = j, jj
+        self.slam_Z = fx.mat(slam.quat_wxyz[ok])
+        if self.p.slam_cov == "reported" and slam.cov is not None:
+            cov = slam.cov[ok].copy()
+        else:
+            # jitter at rest: the spread of the SLAM's relative rotation over the rest window
+            rest = ts <= self.t[0] + self.char.window_s
+            if rest.sum() >= 5:
+                q = slam.quat_wxyz[ok][rest]
+                d = rot.log(rot.mul(rot.conj(rot.average(q)), q))
+                var = np.maximum(d.var(axis=0), self.p.slam_floor_rad**2)
+            else:
+                var = np.full(3, (0.5 * np.pi / 180) ** 2)
+            cov = np.broadcast_to(np.diag(var), (len(ts), 3, 3)).copy()
+        cov += np.eye(3) * self.p.slam_floor_rad**2
+        L = np.linalg.cholesky(cov)
+        self.slam_W = np.linalg.inv(L)  # whitening: W Σ Wᵀ = I
+        self.slam_dR_from_bias(self.bias_rest)
+
+    def slam_dR_from_bias(self, bias):
+        """δR from the keyframe to each SLAM time with bias (3,) or (K, 3)."""
+        bias = np.broadcast_to(np.asarray(bias, float), (self.n_kf, 3))
+        Q = self.segment_rotations(bias) if not np.allclose(bias, self.bias_rest) else self.seg_q
+        k, j, jj = self.slam_kf, self._slam_j, self._slam_jj
+        frac = (self.slam_t - self.t[j])[:, None]
+        q = rot.mul(Q[k, jj], rot.exp((self.gyr[j] - bias[k]) * frac))
+        self.slam_dR = fx.mat(q)
+
+    # ------------------------------------------------------------------ initial guesses
+    def initial_orientation(self, a_b: np.ndarray, m_b: np.ndarray | None) -> np.ndarray:
+        """TRIAD from the accelerometer (up) and the magnetometer's heading (or heading 0)."""
+        up_b = a_b / np.linalg.norm(a_b)
+        # rotation taking up_b to the nav up
+        R = _align(up_b, self.up)
+        if m_b is not None:
+            psi = fx.heading_of(R, m_b)
+            R = _rz(self.psi_ref - psi) @ R
+        return R
+
+    def initial_guess(self) -> np.ndarray:
+        """Keyframe orientations (K, 3, 3): gyro propagation with small accelerometer and
+        magnetometer corrections (a complementary filter over the keyframes; causal). With the
+        magnetometer gate on, a tilt-only pass first gives the reference dip (the median over the
+        sequence) and the gate of each keyframe's field."""
+        gate = None
+        if self.use_mag and (self.p.mag_gate_norm or self.p.mag_gate_dip_rad):
+            R1 = self._initial_guess(False, None)
+            ka = np.flatnonzero(self.aiding)
+            self.mag_dip_ref = float(np.median(self.mag_dip(R1[ka], ka)))
+            gate = np.zeros(self.n_kf, bool)
+            gate[ka] = self.mag_gate(R1[ka], ka)
+        return self._initial_guess(self.use_mag, gate)
+
+    def _initial_guess(self, use_mag: bool, gate) -> np.ndarray:
+        K, g = self.n_kf, self.p.init_gain
+        dR = fx.mat(self.kf_step_q)
+        out = np.empty((K, 3, 3))
+        mag = self.kf_mag if use_mag else None
+        R = self.initial_orientation(self.kf_grav[0], None if mag is None else mag[0])
+        out[0] = R
+        up = self.up
+        acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
+        acc_u = self.kf_grav / np.linalg.norm(self.kf_grav, axis=1, keepdims=True)
+        psi_ref = self.psi_ref
+        # corrections at the aiding keyframes (~10 Hz; the gain is per correction)
+        every = self.aid_every
+        for k in range(1, K):
+            R = R @ dR[k - 1]
+            if k % every:
+                out[k] = R
+                continue
+            if acc_ok[k]:
+                a = R @ acc_u[k]
+                ax = np.array([a[1] * up[2] - a[2] * up[1], a[2] * up[0] - a[0] * up[2], a[0] * up[1] - a[1] * up[0]])
+                s = math.sqrt(ax @ ax)
+                if s > 1e-12:
+                    R = rot.exp_matrix(ax * (g * math.atan2(s, a @ up) / s)) @ R
+            if mag is not None and (gate is None or gate[k]):
+                h = R @ mag[k]
+                e = (psi_ref - math.atan2(h[1], h[0]) + math.pi) % (2 * math.pi) - math.pi
+                c, s_ = math.cos(g * e), math.sin(g * e)
+                R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+            out[k] = R
+        return out
+
+    def slam_rotated(self, s0: int, s1: int) -> bool:
+        """Has the camera turned enough between SLAM samples s0..s1 for a hand-eye solution?"""
+        Z = self.slam_Z[s0:s1 + 1]
+        ang = np.arccos(np.clip(0.5 * (np.einsum("ji,kji->k", Z[0], Z) - 1.0), -1.0, 1.0))
+        return bool(ang.max() > 2 * self.p.handeye_min_rotation_rad)
+
+    def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
+        return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
+
+    def handeye(self, Xk: np.ndarray, upto_t: float | None = None):
+        """Initial C (camera -> IMU) by Kabsch on rotation axes of relative rotations
+        (``a_imu = C a_cam``), then A as the average of ``X C Z⁻¹``. Returns (A, C, ok)."""
+        p = self.p
+        sel = np.ones(len(self.slam_t), bool) if upto_t is None else self.slam_t <= upto_t
+        idx = np.flatnonzero(sel)
+        if len(idx) < 4:
+            return None, None, False
+        Rb = self.slam_imu_at(Xk, idx)
+        Zc = self.slam_Z[idx]
+        ts = self.slam_t[idx]
+        ab, ac = [], []
+        for lag_s in (0.5, 1.0, 2.0, 4.0):
+            jn = np.searchsorted(ts, ts + lag_s)
+            ok = jn < len(ts)
+            i0, i1 = np.flatnonzero(ok), jn[ok]
+            if len(i0) == 0:
+                continue
+            rb = fx._log(np.swapaxes(Rb[i0], 1, 2) @ Rb[i1])
+            rc = fx._log(np.swapaxes(Zc[i0], 1, 2) @ Zc[i1])
+            ang = np.linalg.norm(rb, axis=1)
+            good = (ang > p.handeye_min_rotation_rad) & (ang < 2.5)
+            ab.append(rb[good])
+            ac.append(rc[good])
+        if not ab:
+            return None, None, False
+        ab, ac = np.concatenate(ab), np.concatenate(ac)
+        if len(ab) < 5:
+            return None, None, False
+        H = ac.T @ ab
+        U, S, Vt = np.linalg.svd(H)
+        if S[1] < 0.05 * S[0]:  # one rotation axis only: C is not determined
+            return None, None, False
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        C = Vt.T @ D @ U.T
+        qa = rot.from_matrix(Rb @ C @ np.swapaxes(Zc, 1, 2))
+        A = fx.mat(rot.average(qa))
+        return A, C, True
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    return rot.exp_matrix(np.asarray(axis) * angle)
+
+
+def _align(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking unit vector u to unit vector v."""
+    ax = np.cross(u, v)
+    s, c = np.linalg.norm(ax), float(u @ v)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.array([1.0, 0, 0]) if abs(u[0]) < 0.9 else np.array([0, 1.0, 0])
+        ax = np.cross(u, perp)
+        return _rot_about(ax / np.linalg.norm(ax), np.pi)
+    return _rot_about(ax / s, np.arctan2(s, c))
