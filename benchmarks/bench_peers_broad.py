@@ -1,7 +1,7 @@
 """Throughput (IMU samples per second) and accuracy of each method on BROAD, in one process.
 
     python benchmarks/bench_peers_broad.py [--data ../shared/data/broad] [--trials 01+07+24]
-        [--methods vqf,vqf-offline,madgwick,madgwick-ahrs,mahony,fusion] [--repeat 3]
+        [--methods vqf,vqf-offline,madgwick,madgwick-ahrs,mahony,mahony-ahrs,fusion] [--repeat 3]
 
 Prints per method: the median samples/s over the trials (median over ``--repeat`` runs per trial),
 the ratio to VQF measured in the same process (timings on a shared machine are noisy; ratios
@@ -25,7 +25,7 @@ from fgfusion.io import broad
 from fgfusion.types import Sequence
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
-SLOW = {"madgwick-ahrs", "mahony"}
+SLOW = {"madgwick-ahrs", "mahony-ahrs"}
 
 
 def _head(seq: Sequence, n: int) -> Sequence:
@@ -38,7 +38,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default=str(DEFAULT_DATA))
     ap.add_argument("--trials", default=None, help="e.g. 01+07+24 (default: all)")
-    ap.add_argument("--methods", default="vqf,vqf-offline,madgwick,madgwick-ahrs,mahony,fusion")
+    ap.add_argument("--methods", default="vqf,vqf-offline,madgwick,madgwick-ahrs,mahony,mahony-ahrs,fusion")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--max-samples", type=int, default=5000,
                     help="samples timed for the slow pure-Python peers (ahrs package)")

@@ -78,8 +78,9 @@ def _accepts(name: str, key: str) -> bool:
 
 def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
               calibration: str | None = None, keep_tracks: bool = False,
-              progress: bool | None = None, fail_fast: bool = False) -> BenchResult:
-    """Run every method on every sequence and score it against the truth."""
+              progress: bool | None = None, fail_fast: bool = False, euler: bool = True) -> BenchResult:
+    """Run every method on every sequence and score it against the truth (``euler=False``: without
+    the per-axis Euler errors, see :func:`fgfusion.metrics.score`)."""
     from tqdm import tqdm
 
     rows: list[dict] = []
@@ -107,7 +108,7 @@ def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
             continue
         runtime = time.perf_counter() - t0
         if seq.truth is not None:
-            sc = score(track, seq.truth, seq.meta.get("score_mask"))
+            sc = score(track, seq.truth, seq.meta.get("score_mask"), euler=euler)
         else:
             sc = Scores(*([float("nan")] * 6), mean_cov_trace_rad2=None, nees_mean=None, samples=0)
             from .metrics import mean_cov_trace

@@ -46,7 +46,10 @@ _M = [
           "Madgwick (2011) as BROAD's example code does it (own implementation)"),
     Entry("madgwick-ahrs", "fgfusion.methods.peers:run_madgwick_ahrs", "Madgwick of the ahrs package",
           extra="peers"),
-    Entry("mahony", "fgfusion.methods.peers:run_mahony", "Mahony of the ahrs package", extra="peers"),
+    Entry("mahony", "fgfusion.methods.peers:run_mahony",
+          "Mahony (2008) as BROAD's example code does it (own implementation)"),
+    Entry("mahony-ahrs", "fgfusion.methods.peers:run_mahony_ahrs", "Mahony of the ahrs package",
+          extra="peers"),
     Entry("fusion", "fgfusion.methods.peers:run_imufusion", "x-io Fusion (imufusion)", extra="peers"),
 ]
 

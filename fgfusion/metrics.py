@@ -25,7 +25,7 @@ from . import rotations as rot
 from .types import OrientationTrack
 
 __all__ = [
-    "error_quaternion", "total_error", "heading_error", "inclination_error", "rmse",
+    "error_quaternion", "total_error", "heading_error", "inclination_error", "angle_errors", "rmse",
     "euler_errors", "quat_trace_from_rotcov", "mean_cov_trace", "nees", "Scores", "score",
     "resample",
 ]
@@ -49,6 +49,17 @@ def heading_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 def inclination_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
     e = error_quaternion(q_est, q_ref)
     return 2.0 * np.arccos(np.clip(np.sqrt(e[..., 0] ** 2 + e[..., 3] ** 2), 0.0, 1.0))
+
+
+def angle_errors(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(total, heading, inclination) errors (rad) from one error quaternion: the three functions
+    above in one pass (a tuning sweep scores tens of thousands of runs)."""
+    e = error_quaternion(q_est, q_ref)
+    w = np.abs(e[..., 0])
+    total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
+    heading = 2.0 * np.arctan(np.abs(e[..., 3]) / np.maximum(w, 1e-300))
+    incl = 2.0 * np.arccos(np.clip(np.sqrt(e[..., 0] ** 2 + e[..., 3] ** 2), 0.0, 1.0))
+    return total, heading, incl
 
 
 def rmse(x: np.ndarray) -> float:
@@ -128,13 +139,15 @@ class Scores:
         return asdict(self)
 
 
-def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | None = None) -> Scores:
+def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | None = None, *,
+          euler: bool = True) -> Scores:
     """Score ``est`` against ``truth`` at the truth's time stamps.
 
     Scored samples: truth ``valid``, estimate ``valid`` (inside its time span, both neighbours
     valid), and ``mask`` (truth-length, e.g. BROAD's movement) where given. ``samples`` says how
     many were scored, so an estimator that gives up on part of a sequence shows it. Both tracks
-    must be in the same navigation frame.
+    must be in the same navigation frame. ``euler=False`` leaves the per-axis Euler errors out
+    (NaN): a tuning sweep needs only BROAD's three and the Euler conversion is a third of the cost.
     """
     if est.frame != truth.frame:
         raise ValueError(f"cannot score: estimate is in frame {est.frame!r}, truth in {truth.frame!r}")
@@ -147,7 +160,10 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
         use &= mask
     qe, qr = q[use], truth.quat_wxyz[use]
     deg = np.degrees
-    eul = euler_errors(qe, qr) if use.any() else np.zeros((0, 3))
+    if not euler:
+        eul = np.full((1, 3), np.nan)
+    else:
+        eul = euler_errors(qe, qr) if use.any() else np.zeros((0, 3))
     # covariance metric over the estimate's own samples in the scored span
     cov_mask = None
     if est.cov is not None or "quat_cov_trace" in est.extras:
@@ -155,10 +171,11 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
     nees_mean = None
     if cov is not None and use.any():
         nees_mean = float(np.mean(nees(qe, cov[use], qr)))
+    tot, head, incl = angle_errors(qe, qr)
     return Scores(
-        total_rmse_deg=deg(rmse(total_error(qe, qr))),
-        heading_rmse_deg=deg(rmse(heading_error(qe, qr))),
-        inclination_rmse_deg=deg(rmse(inclination_error(qe, qr))),
+        total_rmse_deg=deg(rmse(tot)),
+        heading_rmse_deg=deg(rmse(head)),
+        inclination_rmse_deg=deg(rmse(incl)),
         roll_rmse_deg=deg(rmse(eul[:, 0])),
         pitch_rmse_deg=deg(rmse(eul[:, 1])),
         yaw_rmse_deg=deg(rmse(eul[:, 2])),

@@ -80,3 +80,59 @@ def test_reference_check_is_sensitive():
     sw = metrics.score(wrong, s.truth, s.meta["score_mask"])
     assert sw.heading_rmse_deg > 80
     assert abs(sw.inclination_rmse_deg - ref["inclination_rmse_deg"][s.name]) < 0.05
+
+
+# ----------------------------------------------------------------------------------------------
+# Mahony (own implementation after BROAD's C code) against results_mahony.mat: a slice of the
+# 100 x 41 grid here (the corners, the TAGP point, an interior point); the full grid on all
+# trials is benchmarks/bench_tune_broad.py.
+
+REF_MAHONY = BROAD / "reference_results" / "results_mahony.mat"
+
+
+def _mahony_reference():
+    import scipy.io as sio
+
+    ref = sio.loadmat(REF_MAHONY, squeeze_me=True)
+    kp = np.asarray(ref["param_values"]["Kp"].item(), dtype=float)
+    ki = np.asarray(ref["param_values"]["Ki"].item(), dtype=float)
+    grids = {m: {name[len("trial_"):]: np.asarray(ref[m][name].item(), dtype=float) for name in ref[m].dtype.names}
+             for m in METRICS}
+    return kp, ki, grids
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="the Mahony grid slice needs the compiled loop (numba)")
+def test_mahony_reproduces_reference_grid_slice():
+    kp, ki, ref = _mahony_reference()
+    assert ref["total_rmse_deg"]["07_undisturbed_fast_rotation_B"].shape == (len(kp), len(ki)) == (100, 41)
+    seqs = broad.load(BROAD, trials=SUBSET)
+    # (Kp index, Ki index): the four corners, the TAGP point (0.74, 0.0012) and one inside
+    points = [(0, 0), (0, 40), (99, 0), (99, 40), (36, 12), (10, 30)]
+    worst = 0.0
+    for s in seqs:
+        for a, b in points:
+            track = estimators.run("mahony", s, k_p=kp[a], k_i=ki[b], engine="numba")
+            sc = metrics.score(track, s.truth, s.meta["score_mask"]).as_dict()
+            for m in METRICS:
+                d = abs(sc[m] - ref[m][s.name][a, b])
+                worst = max(worst, d)
+                assert d < 0.05, f"{s.name} Kp={kp[a]} Ki={ki[b]} {m}: {sc[m]:.4f} vs {ref[m][s.name][a, b]:.4f}"
+
+
+def test_mahony_python_loop_equals_compiled_and_check_is_sensitive():
+    # the plain-Python loop is the reference of the compiled one; a doubled gain (Kp taken for
+    # the C code's twoKp) must move a trial far beyond the 0.05° tolerance
+    from fgfusion.methods import peers
+
+    s = broad.load(BROAD, trials="07")[0]
+    n = 3000
+    args = (s.imu.gyr[:n], s.imu.acc[:n], s.imu.mag[:n], 1.0 / float(np.median(np.diff(s.imu.t))))
+    py = peers.mahony_broad(*args, k_p=0.74, k_i=0.004, engine="python")
+    if HAVE_NUMBA:
+        nb = peers.mahony_broad(*args, k_p=0.74, k_i=0.004, engine="numba")
+        np.testing.assert_allclose(nb, py, atol=1e-12)
+    kp, ki, ref = _mahony_reference()
+    engine = "numba" if HAVE_NUMBA else "python"
+    doubled = metrics.score(estimators.run("mahony", s, k_p=2 * 0.74, k_i=2 * 0.0012, engine=engine), s.truth,
+                            s.meta["score_mask"])
+    assert abs(doubled.total_rmse_deg - ref["total_rmse_deg"][s.name][36, 12]) > 0.2

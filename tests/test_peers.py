@@ -63,7 +63,7 @@ def _rotating(nav, rate=100.0):
     return rot.mul(q0, steps), slice(n0, None)
 
 
-PEERS = ["vqf", "vqf-offline", "madgwick", "madgwick-ahrs", "mahony", "fusion"]
+PEERS = ["vqf", "vqf-offline", "madgwick", "madgwick-ahrs", "mahony", "mahony-ahrs", "fusion"]
 
 
 @pytest.mark.parametrize("nav", ["ENU", "NED"])

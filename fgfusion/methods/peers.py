@@ -12,7 +12,8 @@ method             library                      fed with                        
 ``vqf``            vqf ``VQF.updateBatch``      rad/s, m/s², mag (any unit)                  ENU
 ``vqf-offline``    vqf ``offlineVQF``           rad/s, m/s², mag                             ENU
 ``madgwick-ahrs``  ahrs ``Madgwick``            rad/s, m/s², mag in nT (ahrs's own default)  NED
-``mahony``         ahrs ``Mahony``              rad/s, m/s², mag in nT                       NED
+``mahony``         own (BROAD's example code)   rad/s, unit-free normalised acc/mag          NWU → ENU
+``mahony-ahrs``    ahrs ``Mahony``              rad/s, m/s², mag in nT                       NED
 ``fusion``         imufusion ``Ahrs``           **deg/s**, **g**, µT; convention assigned     NED / ENU
                                                 after construction (the constructor ignores it)
 =================  ===========================  ==========================================  =========
@@ -37,8 +38,8 @@ import numpy as np
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
 
-__all__ = ["run_madgwick", "madgwick_broad", "broad_initial_quat", "run_vqf", "run_vqf_offline",
-           "run_madgwick_ahrs", "run_mahony", "run_imufusion", "to_nav"]
+__all__ = ["run_madgwick", "madgwick_broad", "run_mahony", "mahony_broad", "broad_initial_quat", "run_vqf",
+           "run_vqf_offline", "run_madgwick_ahrs", "run_mahony_ahrs", "run_imufusion", "to_nav"]
 
 log = logging.getLogger(__name__)
 
@@ -185,13 +186,79 @@ def _madgwick_step(q0, q1, q2, q3, gx, gy, gz, ax, ay, az, mx, my, mz, beta, dt,
     return q0 / qn, q1 / qn, q2 / qn, q3 / qn
 
 
+def _mahony_step(q0, q1, q2, q3, ix, iy, iz, gx, gy, gz, ax, ay, az, mx, my, mz,
+                 two_kp, two_ki, dt, use_mag):
+    """One step of Mahony's complementary filter as Madgwick's C code (``MahonyAHRS.cpp``, which
+    BROAD's example code runs) writes it, with plain floats; the integral state ``i`` (rad/s)
+    is ``Ki``-scaled and added to the gyro rate.
+
+    Error: the sum of cross products between the measured and the estimated directions of
+    gravity ``v = Rᵀ e_z`` and of the field ``w = Rᵀ [|h_xy|, 0, h_z]`` (``h = R m̂``), both
+    halved as in the C code; correction ``ω + 2Kp·e/2 + i``, ``i += 2Ki·e/2·dt`` (reset to 0
+    when ``Ki = 0``, the C code's wind-up guard); earth frame x = magnetic north, z = up."""
+    an = math.sqrt(ax * ax + ay * ay + az * az)
+    if an > 0.0:
+        ax /= an
+        ay /= an
+        az /= an
+        # estimated direction of gravity (halved)
+        vx = q1 * q3 - q0 * q2
+        vy = q0 * q1 + q2 * q3
+        vz = q0 * q0 - 0.5 + q3 * q3
+        ex = ay * vz - az * vy
+        ey = az * vx - ax * vz
+        ez = ax * vy - ay * vx
+        mn = math.sqrt(mx * mx + my * my + mz * mz)
+        if use_mag and mn > 0.0:
+            mx /= mn
+            my /= mn
+            mz /= mn
+            # h = R(q) m̂, the reference b = [|h_xy|, 0, h_z], then w = Rᵀ b (halved)
+            hx = 2.0 * (mx * (0.5 - q2 * q2 - q3 * q3) + my * (q1 * q2 - q0 * q3) + mz * (q1 * q3 + q0 * q2))
+            hy = 2.0 * (mx * (q1 * q2 + q0 * q3) + my * (0.5 - q1 * q1 - q3 * q3) + mz * (q2 * q3 - q0 * q1))
+            bx = math.sqrt(hx * hx + hy * hy)
+            bz = 2.0 * (mx * (q1 * q3 - q0 * q2) + my * (q2 * q3 + q0 * q1) + mz * (0.5 - q1 * q1 - q2 * q2))
+            wx = bx * (0.5 - q2 * q2 - q3 * q3) + bz * (q1 * q3 - q0 * q2)
+            wy = bx * (q1 * q2 - q0 * q3) + bz * (q0 * q1 + q2 * q3)
+            wz = bx * (q0 * q2 + q1 * q3) + bz * (0.5 - q1 * q1 - q2 * q2)
+            ex += my * wz - mz * wy
+            ey += mz * wx - mx * wz
+            ez += mx * wy - my * wx
+        if two_ki > 0.0:
+            ix += two_ki * ex * dt
+            iy += two_ki * ey * dt
+            iz += two_ki * ez * dt
+            gx += ix
+            gy += iy
+            gz += iz
+        else:
+            ix = 0.0
+            iy = 0.0
+            iz = 0.0
+        gx += two_kp * ex
+        gy += two_kp * ey
+        gz += two_kp * ez
+    # qdot = ½ q ⊗ (0, ω), one Euler step
+    gx *= 0.5 * dt
+    gy *= 0.5 * dt
+    gz *= 0.5 * dt
+    p0 = q0 + (-q1 * gx - q2 * gy - q3 * gz)
+    p1 = q1 + (q0 * gx + q2 * gz - q3 * gy)
+    p2 = q2 + (q0 * gy - q1 * gz + q3 * gx)
+    p3 = q3 + (q0 * gz + q1 * gy - q2 * gx)
+    qn = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
+    return p0 / qn, p1 / qn, p2 / qn, p3 / qn, ix, iy, iz
+
+
+# The loops below are compiled by numba; ``_madgwick_nb`` / ``_mahony_nb`` are the jitted steps,
+# bound as globals by _kernel() before a loop is compiled (numba resolves globals at compile time).
+
 def _madgwick_loop(gyr, acc, mag, q_init, beta, dt, use_mag, out):
-    # compiled by numba (the global _step_nb is the jitted _madgwick_step, set before compiling)
     q0, q1, q2, q3 = q_init[0], q_init[1], q_init[2], q_init[3]
     for i in range(gyr.shape[0]):
-        q0, q1, q2, q3 = _step_nb(q0, q1, q2, q3, gyr[i, 0], gyr[i, 1], gyr[i, 2],
-                                  acc[i, 0], acc[i, 1], acc[i, 2], mag[i, 0], mag[i, 1], mag[i, 2],
-                                  beta, dt, use_mag)
+        q0, q1, q2, q3 = _madgwick_nb(q0, q1, q2, q3, gyr[i, 0], gyr[i, 1], gyr[i, 2],
+                                      acc[i, 0], acc[i, 1], acc[i, 2], mag[i, 0], mag[i, 1], mag[i, 2],
+                                      beta, dt, use_mag)
         out[i, 0] = q0
         out[i, 1] = q1
         out[i, 2] = q2
@@ -199,37 +266,77 @@ def _madgwick_loop(gyr, acc, mag, q_init, beta, dt, use_mag, out):
     return out
 
 
-_step_nb = None
+def _mahony_loop(gyr, acc, mag, q_init, two_kp, two_ki, dt, use_mag, out):
+    q0, q1, q2, q3 = q_init[0], q_init[1], q_init[2], q_init[3]
+    ix, iy, iz = 0.0, 0.0, 0.0
+    for i in range(gyr.shape[0]):
+        q0, q1, q2, q3, ix, iy, iz = _mahony_nb(q0, q1, q2, q3, ix, iy, iz, gyr[i, 0], gyr[i, 1], gyr[i, 2],
+                                                acc[i, 0], acc[i, 1], acc[i, 2], mag[i, 0], mag[i, 1],
+                                                mag[i, 2], two_kp, two_ki, dt, use_mag)
+        out[i, 0] = q0
+        out[i, 1] = q1
+        out[i, 2] = q2
+        out[i, 3] = q3
+    return out
 
 
-def _madgwick_loop_py(gyr, acc, mag, q_init, beta, dt, use_mag):
-    # plain-float loop over Python lists: ~3x faster than indexing numpy arrays element-wise
-    q0, q1, q2, q3 = (float(v) for v in q_init)
-    out = []
-    step = _madgwick_step
-    for g, a, m in zip(gyr.tolist(), acc.tolist(), mag.tolist(), strict=True):
-        q0, q1, q2, q3 = step(q0, q1, q2, q3, g[0], g[1], g[2], a[0], a[1], a[2], m[0], m[1], m[2],
-                              beta, dt, use_mag)
-        out.append((q0, q1, q2, q3))
-    return np.asarray(out, dtype=np.float64)
+_madgwick_nb = None
+_mahony_nb = None
+# filter -> (plain-float step, numba loop template, name of the jitted step's global, state size)
+_FILTERS = {"madgwick": (_madgwick_step, _madgwick_loop, "_madgwick_nb", 4),
+            "mahony": (_mahony_step, _mahony_loop, "_mahony_nb", 7)}
+_JIT: dict = {}
 
 
-_JIT = None
-
-
-def _jit_loop():
-    """numba-compiled loop (compiled once, ≈1–5 s, then cached), or None without numba."""
-    global _JIT, _step_nb
-    if _JIT is None:
+def _kernel(name: str):
+    """The numba-compiled loop of filter ``name`` (compiled once, ≈1–5 s, cached on disk in
+    ``__pycache__`` next to this module so later processes skip it), or None without numba."""
+    if name not in _JIT:
         try:
             import numba
         except ImportError:
-            _JIT = False
+            _JIT[name] = False
         else:
-            # cached on disk (__pycache__ next to this module): later processes skip the compile
-            _step_nb = numba.njit(cache=True)(_madgwick_step)
-            _JIT = numba.njit(cache=True)(_madgwick_loop)
-    return _JIT or None
+            step, loop, step_global, _ = _FILTERS[name]
+            globals()[step_global] = numba.njit(cache=True)(step)
+            _JIT[name] = numba.njit(cache=True)(loop)
+    return _JIT[name] or None
+
+
+def _loop_py(name, gyr, acc, mag, q_init, params, use_mag):
+    """The same loop in plain Python (the reference of the compiled one): floats over lists are
+    ~3x faster than indexing numpy arrays element-wise."""
+    step, _, _, n_state = _FILTERS[name]
+    state = tuple(float(v) for v in q_init) + (0.0,) * (n_state - 4)
+    out = []
+    for g, a, m in zip(gyr.tolist(), acc.tolist(), mag.tolist(), strict=True):
+        state = step(*state, g[0], g[1], g[2], a[0], a[1], a[2], m[0], m[1], m[2], *params, use_mag)
+        out.append(state[:4])
+    return np.asarray(out, dtype=np.float64)
+
+
+def _run_broad_filter(name, gyr, acc, mag, params, q_init, engine) -> np.ndarray:
+    """Step filter ``name`` as BROAD's example code does (initial state, constant rate, the NWU
+    earth frame turned to ENU); ``params`` are the step's trailing floats (gains, dt)."""
+    gyr = np.ascontiguousarray(gyr, dtype=np.float64)
+    acc = np.ascontiguousarray(acc, dtype=np.float64)
+    use_mag = mag is not None
+    mag = np.zeros_like(acc) if mag is None else np.ascontiguousarray(mag, dtype=np.float64)
+    if q_init is None:
+        q_init = broad_initial_quat(acc[0], mag[0]) if use_mag else np.array([1.0, 0.0, 0.0, 0.0])
+    q_init = np.asarray(q_init, dtype=np.float64)
+    if engine not in ("auto", "numba", "python"):
+        raise ValueError(f"{name}: engine={engine!r}; expected auto, numba or python")
+    loop = _kernel(name) if engine in ("auto", "numba") else None
+    if engine == "numba" and loop is None:
+        raise RuntimeError(f"{name} engine='numba' needs the numba package")
+    params = tuple(float(p) for p in params)
+    if loop is not None:
+        q = loop(gyr, acc, mag, q_init, *params, use_mag, np.empty((len(gyr), 4)))
+    else:
+        q = _loop_py(name, gyr, acc, mag, q_init, params, use_mag)
+    # the filters' earth frame is north-west-up (x = magnetic north); BROAD's code turns it to ENU
+    return _enu_from(q, "NWU")
 
 
 def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=None,
@@ -239,23 +346,27 @@ def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=Non
     ``mag`` None -> the IMU-only variant. ``q_init`` defaults to :func:`broad_initial_quat` of the
     first sample (or identity without a magnetometer). ``engine``: "python" (plain floats),
     "numba" (compiled; ≈100× faster) or "auto" (numba when importable)."""
-    gyr = np.ascontiguousarray(gyr, dtype=np.float64)
-    acc = np.ascontiguousarray(acc, dtype=np.float64)
-    use_mag = mag is not None
-    mag = np.zeros_like(acc) if mag is None else np.ascontiguousarray(mag, dtype=np.float64)
-    if q_init is None:
-        q_init = broad_initial_quat(acc[0], mag[0]) if use_mag else np.array([1.0, 0.0, 0.0, 0.0])
-    q_init = np.asarray(q_init, dtype=np.float64)
-    dt = 1.0 / float(rate_hz)
-    loop = _jit_loop() if engine in ("auto", "numba") else None
-    if engine == "numba" and loop is None:
-        raise RuntimeError("madgwick engine='numba' needs the numba package")
-    if loop is not None:
-        q = loop(gyr, acc, mag, q_init, float(beta), dt, use_mag, np.empty((len(gyr), 4)))
-    else:
-        q = _madgwick_loop_py(gyr, acc, mag, q_init, float(beta), dt, use_mag)
-    # the filter's earth frame is north-west-up (x = magnetic north); BROAD's code turns it to ENU
-    return _enu_from(q, "NWU")
+    return _run_broad_filter("madgwick", gyr, acc, mag, (beta, 1.0 / float(rate_hz)), q_init, engine)
+
+
+def mahony_broad(gyr, acc, mag, rate_hz: float, k_p: float = 0.74, k_i: float = 0.0012, q_init=None,
+                 engine: str = "auto") -> np.ndarray:
+    """Mahony as BROAD's ``process_data.py`` runs it (``MahonyAHRS(Kp, Ki, rate)``, the C code's
+    ``twoKp = 2·Kp``, ``twoKi = 2·Ki``); returns body-to-ENU quaternions (N, 4). Arguments as
+    :func:`madgwick_broad`."""
+    return _run_broad_filter("mahony", gyr, acc, mag, (2.0 * k_p, 2.0 * k_i, 1.0 / float(rate_hz)),
+                             q_init, engine)
+
+
+def _broad_init(sequence: Sequence, mag, init: str, name: str):
+    """``q_init`` for :func:`_run_broad_filter` from the ``init`` option (see run_madgwick)."""
+    if init == "auto":
+        init = "broad" if sequence.meta.get("dataset") == "broad" else "first-sample"
+    if init == "broad":
+        return None
+    if init == "first-sample":
+        return _initial_quat(sequence.imu.acc[0], None if mag is None else mag[0], "NWU")
+    raise ValueError(f"{name}: init={init!r}; expected auto, broad or first-sample")
 
 
 def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True,
@@ -272,19 +383,26 @@ def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True
     BROAD sequences (``meta["dataset"] == "broad"``, so the benchmark's reference is reproduced),
     ``"first-sample"`` elsewhere."""
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
-    if init == "auto":
-        init = "broad" if sequence.meta.get("dataset") == "broad" else "first-sample"
-    if init == "broad":
-        q0 = None
-    elif init == "first-sample":
-        q0 = _initial_quat(sequence.imu.acc[0], None if mag is None else mag[0], "NWU")
-    else:
-        raise ValueError(f"madgwick: init={init!r}; expected auto, broad or first-sample")
     q = madgwick_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), beta,
-                       q_init=q0, engine=engine)
+                       q_init=_broad_init(sequence, mag, init, "madgwick"), engine=engine)
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
     return _track(sequence, q, "madgwick")
+
+
+def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012, use_mag: bool = True,
+               init: str = "auto", engine: str = "auto",
+               declination_deg: float | None = None) -> OrientationTrack:
+    """Mahony's complementary filter, implemented here as BROAD's example code does it (Madgwick's
+    C code of it, constant rate). ``k_p`` (1/s) and ``k_i`` (1/s²) are the C code's ``Kp`` and
+    ``Ki``; defaults: BROAD's best over all trials (0.74, 0.0012). ``init``, ``engine`` and
+    ``declination_deg`` as :func:`run_madgwick`."""
+    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
+    q = mahony_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), k_p, k_i,
+                     q_init=_broad_init(sequence, mag, init, "mahony"), engine=engine)
+    if mag is not None:
+        q = _geographic(q, _declination_rad(sequence, declination_deg))
+    return _track(sequence, q, "mahony-ahrs")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -410,8 +528,8 @@ def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool =
     return _track(sequence, q, "madgwick-ahrs")
 
 
-def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
-               use_mag: bool = True, declination_deg: float | None = None) -> OrientationTrack:
+def run_mahony_ahrs(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
+                    use_mag: bool = True, declination_deg: float | None = None) -> OrientationTrack:
     """The ``ahrs`` package's Mahony complementary filter (earth frame ENU), started from a
     one-sample attitude. Defaults: BROAD's best Mahony gains over all trials (Kp 0.74, Ki 0.0012);
     the package's ``k_P``/``k_I`` act like the C code's ``Kp``/``Ki`` (correction ``k_P·e``,
@@ -425,7 +543,7 @@ def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
     q = _run_ahrs_package_filter(f, gyr, acc, mag, dt, "ENU")
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
-    return _track(sequence, q, "mahony")
+    return _track(sequence, q, "mahony-ahrs")
 
 
 # ----------------------------------------------------------------------------------------------
