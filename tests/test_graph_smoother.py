@@ -145,3 +145,23 @@ def test_registry_methods_and_bad_parameters():
         smooth(seq, {"keyframe_every": 0})
     with pytest.raises(ValueError, match="mode"):
         smooth(seq, None, mode="smoother")
+
+
+def test_mode_names_and_the_windowed_modes_refuse_a_slam_drift():
+    """The bench names select the same solver; fixed-lag keeps one constant camera mount, so an
+    explicit drift density is refused there (naming the field) rather than silently zeroed."""
+    seq = _short(5)
+    p = SmootherParams(keyframe_every=10, covariance=False)
+    a, b = smooth(seq, p, "fixed_lag"), smooth(seq, p, "fg-fixed-lag")
+    assert b.mode == "fixed_lag" and np.array_equal(a.track.quat_wxyz, b.track.quat_wxyz)
+    assert smooth(seq, p, "fixed-lag").mode == "fixed_lag"
+    with pytest.raises(ValueError, match="slam_drift_rad_per_sqrt_s"):
+        smooth(seq, SmootherParams(keyframe_every=10, slam_drift_rad_per_sqrt_s=0.001), "fixed_lag")
+    with pytest.raises(ValueError, match="slam_drift_rad_per_sqrt_s"):
+        smooth(seq, SmootherParams(keyframe_every=10, isam2_history_s=5.0, slam_drift_rad_per_sqrt_s=0.001), "isam2")
+    with pytest.raises(ValueError, match="slam_drift_rad_per_sqrt_s"):
+        SmootherParams.from_options(slam_drift_rad_per_sqrt_s=-1.0)
+    # unset, batch uses the documented default density (not 0)
+    q = {d: smooth(seq, SmootherParams(keyframe_every=10, covariance=False, slam_drift_rad_per_sqrt_s=d),
+                   "batch").track.quat_wxyz for d in (None, 0.05 * DEG, 0.0)}
+    assert np.array_equal(q[None], q[0.05 * DEG]) and not np.array_equal(q[None], q[0.0])

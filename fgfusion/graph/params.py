@@ -16,6 +16,7 @@ log = logging.getLogger(__name__)
 
 DEG = np.pi / 180.0
 G = 9.80665
+SLAM_DRIFT_DEFAULT = 0.05 * DEG  # rad/√s, the camera-side drift chain's density (batch, iSAM2)
 
 
 @dataclass
@@ -71,8 +72,10 @@ class SmootherParams:
     align_prior_sigma_rad: float = 0.5      # loose priors on A and C at their initial guesses
     # SLAM drift: the camera-side rotation C_j = C·Exp(d(t)) walks (Rot3 chain, one key per
     # slam_drift_every_s); C_0 (the SLAM's first frame, where a SLAM has no drift yet) is the mount.
-    # 0 disables it (one constant C).
-    slam_drift_rad_per_sqrt_s: float = 0.05 * DEG
+    # 0 disables it (one constant C). None: SLAM_DRIFT_DEFAULT in batch and full-history iSAM2, 0 in
+    # the windowed modes (fixed-lag, iSAM2 with isam2_history_s), which refuse a value > 0: GTSAM's
+    # IncrementalFixedLagSmoother fails on a marginalised drift chain (borglab/gtsam#1752)
+    slam_drift_rad_per_sqrt_s: float | None = None
     slam_drift_every_s: float = 1.0
     # A_j links (with the drift chain): stiff, 1e-5 rad/√s (0.03° over an hour), so A is constant in
     # effect while no single key touches every SLAM factor
@@ -116,6 +119,8 @@ class SmootherParams:
         if prof == "auto":
             prof = "sim" if (sequence is None or "sim" in (sequence.meta or {})) else "real"
         vals = {k: v for k, v in PROFILES[prof].items() if getattr(self, k) is None}
+        if self.slam_drift_rad_per_sqrt_s is None:  # smooth() resolves it per mode first
+            vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT
         out = replace(self, profile=prof, **vals)
         out.validate()
         return out
@@ -141,6 +146,8 @@ class SmootherParams:
             raise ValueError(f"acc_offset: expected 'level' or 'none', got {self.acc_offset!r}")
         if self.lag_s <= 0:
             raise ValueError(f"lag_s: expected > 0, got {self.lag_s}")
+        if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
+            raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
         if int(self.update_every) < 1:
             raise ValueError(f"update_every: expected >= 1, got {self.update_every}")
 

@@ -28,7 +28,7 @@ preprocessing every solver shares), ``builder.py`` (the factors and the variable
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from gtsam.symbol_shorthand import B, X
@@ -39,7 +39,7 @@ from . import factors as fx
 from .batch import _batch, _marginals_bayes_tree
 from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey
 from .online import _online
-from .params import Characterisation, SmootherParams
+from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams
 from .problem import Problem
 
 __all__ = ["MODES", "SmootherResult", "smooth"]
@@ -87,6 +87,8 @@ def _imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: n
 
 
 MODES = ("batch", "isam2", "fixed_lag")
+# the bench methods' names (and "fixed-lag") are accepted for the modes
+MODE_ALIASES = {"fg-batch": "batch", "fg-isam2": "isam2", "fg-fixed-lag": "fixed_lag", "fixed-lag": "fixed_lag"}
 
 
 def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode: str = "batch") -> SmootherResult:
@@ -94,26 +96,34 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
 
     ``mode``: ``"batch"`` (Levenberg–Marquardt over the whole sequence, METIS ordering, with the
     linearised factors re-linearised ``n_outer`` times), ``"isam2"`` (incremental, each keyframe as
-    first solved: causal) or ``"fixed_lag"`` (each keyframe once it leaves the ``lag_s`` window).
+    first solved: causal) or ``"fixed_lag"`` (each keyframe once it leaves the ``lag_s`` window);
+    the bench names ``"fg-batch"``, ``"fg-isam2"``, ``"fg-fixed-lag"`` (and ``"fixed-lag"``) too.
+    The windowed modes (fixed-lag, iSAM2 with ``isam2_history_s``) keep one constant camera mount:
+    they refuse ``slam_drift_rad_per_sqrt_s > 0`` (unset, it is 0 there).
     Returns a :class:`SmootherResult` whose ``track`` is at the IMU time stamps in the sequence's
     navigation frame, with covariance (right perturbation, rad²) and extras ``gyro_bias`` (rad/s),
     ``q_nav_slam_wxyz``, ``q_imu_cam_wxyz`` (per sample, the estimate as known then), and flags.
     """
+    mode = MODE_ALIASES.get(mode, mode)
     if mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
+        raise ValueError(f"mode: expected one of {', '.join(MODES + tuple(MODE_ALIASES))}, got {mode!r}")
     if params is None:
         params = SmootherParams()
     elif isinstance(params, dict):
         params = SmootherParams.from_options(**params)
     timings: dict = {}
     t0 = time.perf_counter()
-    if (mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None)) \
-            and params.slam_drift_rad_per_sqrt_s > 0:
+    drift = params.slam_drift_rad_per_sqrt_s
+    if mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None):
         # GTSAM 4.3's IncrementalFixedLagSmoother fails on the marginalised drift chain
         # ("Requested to eliminate a key that is not in the factors", borglab/gtsam#1752): the
-        # fixed-lag mode keeps one constant C, whose marginal prior then carries the drift
-        from dataclasses import replace
+        # windowed modes keep one constant C, whose marginal prior then carries the drift
+        if drift:
+            raise ValueError(f"slam_drift_rad_per_sqrt_s: the {mode} mode (a fixed-lag window) supports "
+                             f"no SLAM drift chain (GTSAM #1752); leave it unset or 0, got {drift}")
         params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
+    elif drift is None:
+        params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
     prob = Problem(sequence, params, causal=mode != "batch")
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.n_kf
