@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -26,11 +25,12 @@ from scipy.spatial.transform import Rotation
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.methods.monoslam import _single_thread_blas, run_monoslam
 from fgfusion.types import OrientationTrack
 from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams
 
-EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_v101_micro" / "mav0"
+EUROC = data_path("euroc_v101_micro", "mav0")
 
 
 class KltRotation:

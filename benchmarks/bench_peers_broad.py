@@ -1,7 +1,9 @@
 """Throughput (IMU samples per second) and accuracy of each method on BROAD, in one process.
 
-    python benchmarks/bench_peers_broad.py [--data ../shared/data/broad] [--trials 01+07+24]
+    python benchmarks/bench_peers_broad.py [--data DIR] [--trials 01+07+24]
         [--methods vqf,vqf-offline,madgwick,madgwick-ahrs,mahony,mahony-ahrs,fusion] [--repeat 3]
+
+(default ``--data``: ``<data root>/broad``, the data root being $FGFUSION_DATA or ../shared/data)
 
 Prints per method: the median samples/s over the trials (median over ``--repeat`` runs per trial),
 the ratio to VQF measured in the same process (timings on a shared machine are noisy; ratios
@@ -16,15 +18,15 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
 from fgfusion import estimators, metrics
+from fgfusion.datapath import data_path
 from fgfusion.io import broad
 from fgfusion.types import Sequence
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
+DEFAULT_DATA = data_path("broad")
 SLOW = {"madgwick-ahrs", "mahony-ahrs"}
 
 

@@ -23,9 +23,10 @@ import numpy as np
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.types import ImuData, OrientationTrack, Sequence
 
-TRIAL = "/work/shared/data/broad/02_undisturbed_slow_rotation_B.hdf5"
+TRIAL = str(data_path("broad", "02_undisturbed_slow_rotation_B.hdf5"))
 CANDIDATES = ["madgwick", "vqf", "ahrs-ekf", "mahony", "fusion", "vqf-offline"]
 
 

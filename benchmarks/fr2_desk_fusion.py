@@ -2,7 +2,7 @@
 an IMU synthesised from the sequence's ground truth with the thesis's sensor noise
 (dataset kind ``slamfile``, card ``datasets/tum_fr2_desk.md``).
 
-    python benchmarks/fr2_desk_fusion.py [--data ../shared/data/trajectories/evo_testdata] [--seed 0]
+    python benchmarks/fr2_desk_fusion.py [--data DIR (default: <data root>/trajectories/evo_testdata)] [--seed 0]
 
 Prints total / heading / inclination RMSE against the ground truth for slam, ahrs-ekf and the six
 fusion models (estimated camera-to-IMU rotation; then the known one; then own-time sync).
@@ -12,21 +12,20 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 
 METHODS = ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact", "fuse-convex",
            "fuse-mtf"]
 
 
 def main() -> None:
-    here = Path(__file__).resolve().parents[1]
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default=str(here.parent / "shared/data/trajectories/evo_testdata"))
+    ap.add_argument("--data", default=str(data_path("trajectories", "evo_testdata")))
     ap.add_argument("--slam", default="fr2_desk_ORB.txt")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", default="estimate,known,own-time")

@@ -7,21 +7,19 @@ quaternion order) and the metric (error in the earth frame, heading/inclination 
 """
 
 import importlib.util
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import estimators, metrics
+from fgfusion.datapath import data_path
 from fgfusion.io import broad
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-BROAD = DATA / "broad"
+BROAD = data_path("broad")
 REF = BROAD / "reference_results" / "results_madgwick.mat"
 METRICS = ("total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg")
 
-pytestmark = pytest.mark.skipif(not REF.is_file(), reason=f"BROAD data not found under {BROAD}")
+pytestmark = pytest.mark.needs_data(REF)
 
 # a spread: .mat and .hdf5, undisturbed and disturbed, the best and the worst trials
 SUBSET = "01+07+15+26+28+32"

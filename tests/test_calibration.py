@@ -179,18 +179,11 @@ def test_robust_method(seq):
         estimators.run("ahrs-ekf-robust", seq, colour="red")
 
 
-_BROAD = "/work/shared/data/broad"
-
-
-@pytest.mark.skipif(not __import__("os").path.isdir(_BROAD), reason="BROAD data not present")
-def test_broad_trial_z_up_body_in_enu():
+def test_broad_trial_z_up_body_in_enu(data):
     # a real trial: ENU, a body whose z points up at rest (roll ≈ 180° in NED); at rest the
     # estimate must agree with the optical truth
-    import glob
-
     from fgfusion import datasets
-    path = sorted(glob.glob(_BROAD + "/02_*"))[0]
-    s = datasets.load("broad:" + path)[0]
+    s = datasets.load(f"broad:{data('broad', '02_undisturbed_slow_rotation_B.hdf5')}")[0]
     tr = estimators.run("ahrs-ekf", s)
     assert tr.frame == "ENU"
     rest = (s.imu.t < s.imu.t[0] + s.meta["rest_s"] - 1.0) & s.truth.valid

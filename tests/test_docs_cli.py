@@ -7,8 +7,9 @@
   each through ``fgfusion.cli.main`` after bash has expanded its words (quoting and ``$(...)``
   work as in a terminal): one interpreter start instead of one per command keeps this matrix
   cheap on a shared machine. The current directory is a fresh scratch directory next to a
-  ``shared`` link to the real ``../shared`` (so ``../shared/data/...`` works as from the
-  repository root); later commands use the files earlier ones wrote. A command ending in ``&``
+  ``shared/data`` link to the data root (``fgfusion.datapath``: ``$FGFUSION_DATA`` or the real
+  ``../shared/data``), so ``../shared/data/...`` works as from the repository root; a command that
+  reads it is skipped when the data is absent (failed under ``FGFUSION_REQUIRE_DATA=1``); later commands use the files earlier ones wrote. A command ending in ``&``
   runs in the background as a real ``bash`` process (its own process group, ended after the
   last command); when it redirects its output (``> FILE``) the next command waits until FILE has
   a first line, as a reader would. Foreground commands may not redirect or pipe.
@@ -30,10 +31,11 @@ from pathlib import Path
 
 import pytest
 
+from fgfusion import datapath
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 CLI_MD = DOCS / "cli.md"
-SHARED = ROOT.parent / "shared"
 TIMEOUT_S = 600  # for the whole matrix
 
 _FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.S | re.M)
@@ -162,8 +164,9 @@ def _env() -> dict:
 @pytest.fixture(scope="module")
 def cli_results(tmp_path_factory):
     base = tmp_path_factory.mktemp("docs")
-    if SHARED.exists():
-        (base / "shared").symlink_to(SHARED)
+    (base / "shared").mkdir()
+    if datapath.data_root().is_dir():
+        (base / "shared" / "data").symlink_to(datapath.data_root())
     work = base / "work"
     work.mkdir()
     for cmd, _ in COMMANDS:
@@ -179,8 +182,10 @@ def cli_results(tmp_path_factory):
 
 
 @pytest.mark.parametrize("i", range(len(COMMANDS)), ids=[c for c, _ in COMMANDS] or None)
-def test_cli_md_command_runs(i, cli_results):
+def test_cli_md_command_runs(i, data, cli_results):
     cmd, code = COMMANDS[i]
+    if "../shared/data" in cmd:
+        data()  # skips (or fails, when the data is required) with the data root named
     r = cli_results[i]
     assert r["cmd"] == cmd
     assert r["rc"] == code, (f"{cmd!r} exited {r['rc']}, expected {code}\n"

@@ -2,20 +2,20 @@
 that truth (gyro integrates to it, the accelerometer sees gravity, the compass the field), and the
 frames of TUM RGB-D (camera optical frame in a z-up capture world)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import datasets
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.io import slamfile
 from fgfusion.io.trajectory import write_tum
 from fgfusion.sim.thesis import nominal_q_imu_cam
 from fgfusion.types import OrientationTrack
 from kalman_baseline import sensors
 
-FR2 = Path(__file__).resolve().parents[2] / "shared/data/trajectories/evo_testdata"
+FR2 = data_path("trajectories", "evo_testdata")
 
 
 def _write_pair(tmp_path, q_world_cam_fn, duration=20.0, gt_rate=100.0, slam_rate=25.0):
@@ -82,7 +82,7 @@ def test_options_are_checked(tmp_path):
         slamfile.load(s, truth=g, accel="magic")
 
 
-@pytest.mark.skipif(not (FR2 / "fr2_desk_groundtruth.txt").exists(), reason="shared data not present")
+@pytest.mark.needs_data(FR2 / "fr2_desk_groundtruth.txt", FR2 / "fr2_desk_ORB.txt")
 def test_fr2_desk_loads_as_a_dataset_spec():
     seqs = datasets.load(f"slamfile:{FR2}/fr2_desk_ORB.txt:truth=fr2_desk_groundtruth.txt")
     seq = seqs[0]

@@ -6,19 +6,17 @@ the sensor: a body-fixed disturbance of the field, |m| 23–66 µT). Before the 
 fg-batch scored 13° and 178° on them (docs/smoother.md).
 """
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import datasets, estimators, metrics
+from fgfusion.datapath import data_path
 from fgfusion.graph import SmootherParams
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-BROAD = DATA / "broad"
+BROAD = data_path("broad")
 
-pytestmark = pytest.mark.skipif(not (BROAD / "trials.json").is_file(), reason=f"BROAD data not found under {BROAD}")
+pytestmark = pytest.mark.needs_data(BROAD / "trials.json")
 
 
 @pytest.fixture(scope="module")

@@ -1,22 +1,20 @@
 """BROAD loader: both formats, truth validity, movement mask, groups, rest, frames, errors."""
 
-import os
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import datasets
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.io import broad
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-BROAD = DATA / "broad"
+BROAD = data_path("broad")
 MAT = BROAD / "01_undisturbed_slow_rotation_A.mat"
 H5 = BROAD / "02_undisturbed_slow_rotation_B.hdf5"
 
-pytestmark = pytest.mark.skipif(not MAT.is_file(), reason=f"BROAD data not found under {BROAD}")
+pytestmark = pytest.mark.needs_data(MAT, H5)
 
 
 def _raw_h5(path):

@@ -1,21 +1,19 @@
 """EuRoC / ASL loader: layout, frames (z-up world, body = imu0), truth formats, camera, errors."""
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import datasets, metrics
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.io import euroc, trajectory
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-ROOT = DATA / "euroc_v101_micro"
+ROOT = data_path("euroc_v101_micro")
 MAV0 = ROOT / "mav0"
 TUM = MAV0 / "state_groundtruth_estimate0" / "groundtruth_tum_openvins.txt"
 
-pytestmark = pytest.mark.skipif(not MAV0.is_dir(), reason=f"EuRoC data not found under {ROOT}")
+pytestmark = pytest.mark.needs_data(MAV0)
 
 
 @pytest.fixture(scope="module")

@@ -1,21 +1,20 @@
 """RepoIMU loader: glitch rows masked and reported (not fixed), repeated stamps reported, irregular
 steps kept, frames checked against the data, errors name the line."""
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import datasets, estimators, metrics
+from fgfusion.datapath import data_path
 from fgfusion.io import repoimu
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = data_path()
 PEND = DATA / "repoimu" / "ring_supplementary_pendulum"
 SEG3 = PEND / "Pendulum_Test02a_Trial1_Segment_3.csv"
 TSTICK = DATA / "repoimu" / "ahrs_tstick" / "repoIMU.csv"
 
-pytestmark = pytest.mark.skipif(not SEG3.is_file(), reason=f"RepoIMU data not found under {PEND}")
+pytestmark = pytest.mark.needs_data(SEG3)
 
 
 def _raw(path):

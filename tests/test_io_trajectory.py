@@ -1,17 +1,16 @@
 """Trajectory readers/writers: round trips, column-order pins against the real files, errors."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.io import trajectory as tj
 from fgfusion.types import OrientationTrack
 
-DATA = Path("/work/shared/data")
-EVO = DATA / "trajectories" / "evo_testdata"
+EVO = data_path("trajectories", "evo_testdata")
 
 
 def _random_track(n=50, seed=0, with_cov=False):
@@ -59,6 +58,7 @@ def test_tum_column_order_is_xyzw(tmp_path):
     assert np.isclose(Rotation.from_quat(row[4:8]).as_euler("ZYX")[0], np.pi / 2)
 
 
+@pytest.mark.needs_data(EVO / "V102_groundtruth.csv")
 def test_euroc_csv_is_w_first_real_file():
     tr = tj.read_euroc_csv(EVO / "V102_groundtruth.csv")
     # first row of the file: 1403715524907143168, p = 0.515356,1.996773,0.971104, q_w..z = 0.161996,0.789985,-0.205376,0.554528
@@ -71,6 +71,7 @@ def test_euroc_csv_is_w_first_real_file():
     assert np.median(np.diff(tr.t)) == pytest.approx(0.005, abs=1e-6)
 
 
+@pytest.mark.needs_data(EVO / "KITTI_00_gt.txt", EVO / "KITTI_00_gt_times.txt")
 def test_kitti_real_file_matches_matrix_rows():
     tr = tj.read_kitti(EVO / "KITTI_00_gt.txt", times=EVO / "KITTI_00_gt_times.txt")
     raw = np.loadtxt(EVO / "KITTI_00_gt.txt")
@@ -110,6 +111,7 @@ def test_missing_truncated_and_backwards(tmp_path):
         tj.read_tum(h)
 
 
+@pytest.mark.needs_data(EVO / "V102.txt")
 def test_duplicates_real_file():
     f = EVO / "V102.txt"
     with pytest.raises(ValueError, match="repeats"):

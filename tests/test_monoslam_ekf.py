@@ -2,7 +2,6 @@
 injected outliers (1-point RANSAC and map deletion), through the registered ``monoslam`` method,
 and on the real EuRoC V1_01 still frames (the estimate must stay still)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,13 +9,14 @@ from scipy.spatial.transform import Rotation
 
 from fgfusion import estimators, metrics
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.sim import render
 from fgfusion.types import CameraStream
 
 cv2 = pytest.importorskip("cv2")
 from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams  # noqa: E402
 
-EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_v101_micro" / "mav0" / "cam0"
+EUROC = data_path("euroc_v101_micro", "mav0", "cam0")
 
 
 @pytest.fixture(scope="module")
@@ -125,8 +125,6 @@ def test_registered_method_in_nav_frame(rendered):
 
 
 def _read_euroc():
-    if not EUROC.is_dir():
-        pytest.skip(f"EuRoC micro data not found at {EUROC}")
     rows = [ln.split(",") for ln in (EUROC / "data.csv").read_text().splitlines() if ln and ln[0] != "#"]
     t = np.array([int(r[0]) for r in rows]) * 1e-9
     files = [EUROC / "data" / r[1].strip() for r in rows]
@@ -141,6 +139,7 @@ def _read_euroc():
     return t, files, K, np.array(field("distortion_coefficients"))
 
 
+@pytest.mark.needs_data(EUROC / "data.csv", EUROC / "sensor.yaml")
 def test_euroc_still_frames_stay_still():
     """The 95 EuRoC V1_01 frames with the vehicle on the ground. It is not perfectly still: the
     Vicon truth turns by ~0.28° over these 4.7 s and the images shift by ~1.9 px, so the checks

@@ -1,0 +1,82 @@
+"""Test-wide plumbing: where the real recordings are, and what happens when they are absent.
+
+Every test that reads a recording gets its path from here (the resolver is
+:mod:`fgfusion.datapath`: ``$FGFUSION_DATA`` or ``../shared/data`` beside the repository):
+
+* the ``data_root`` fixture — the folder itself;
+* the ``data`` fixture — ``data("broad", "trials.json")`` returns the path, or skips the test with
+  the missing path as the reason;
+* the ``needs_data`` marker — ``pytestmark = pytest.mark.needs_data("broad/trials.json")`` does the
+  same for a whole module (any of the paths missing skips it).
+
+With ``FGFUSION_REQUIRE_DATA=1`` (``.ci/run`` sets it) each of these fails instead of skipping, and a
+session whose data root does not exist at all stops at once naming the folder. The run ends with the
+number of skipped tests grouped by reason.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from fgfusion import datapath
+
+
+def _absent(reason: str) -> None:
+    if datapath.data_required():
+        pytest.fail(f"{datapath.ENV_REQUIRE}=1 and {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "needs_data(*paths): paths under the data root the test reads "
+                            "(skipped when absent, failed under FGFUSION_REQUIRE_DATA=1)")
+
+
+def pytest_sessionstart(session):
+    root = datapath.data_root()
+    if datapath.data_required() and not root.is_dir():
+        pytest.exit(f"{datapath.ENV_REQUIRE}=1 but the data folder {root} does not exist "
+                    f"(set {datapath.ENV_ROOT} or place shared/data beside the repository)", returncode=1)
+
+
+def pytest_runtest_setup(item):
+    for mark in item.iter_markers("needs_data"):
+        for rel in mark.args:
+            reason = datapath.missing(rel)
+            if reason:
+                _absent(reason)
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    """The data root (may not exist; use ``data`` or ``needs_data`` to depend on a recording)."""
+    return datapath.data_root()
+
+
+@pytest.fixture
+def data():
+    """``data(*parts)`` -> the path under the data root; skips (or fails, when required) if absent."""
+    def need(*parts) -> Path:
+        reason = datapath.missing(*parts)
+        if reason:
+            _absent(reason)
+        return datapath.data_path(*parts)
+    return need
+
+
+def pytest_terminal_summary(terminalreporter):
+    skipped = terminalreporter.stats.get("skipped", [])
+    if not skipped:
+        terminalreporter.write_line("skipped: 0 tests")
+        return
+    reasons: Counter[str] = Counter()
+    for rep in skipped:
+        lr = rep.longrepr
+        reason = lr[2] if isinstance(lr, tuple) and len(lr) == 3 else str(lr)
+        reasons[reason.removeprefix("Skipped: ")] += 1
+    terminalreporter.write_sep("-", f"skipped: {len(skipped)} tests, by reason")
+    for reason, n in reasons.most_common():
+        terminalreporter.write_line(f"{n:4d}  {reason}")
