@@ -3,6 +3,9 @@
 Rows carry the metrics of :mod:`fgfusion.metrics` against the sequence's truth (over
 ``sequence.meta["score_mask"]`` when a loader sets one, e.g. BROAD's movement phases), the
 runtime and throughput, and the sequence's groups (``sequence.meta["groups"]``) for grouped means.
+``runtime_s`` and ``samples_per_s`` time the estimate only: a method's one-time costs (its
+imports, numba compilation: :meth:`fgfusion.registry.Entry.run_setup`) are paid before its first
+row and reported there as ``setup_s`` (0 on its later rows; per method in ``meta["setup_s"]``).
 A method that fails on a sequence gives a row with ``error`` set; the others still run.
 """
 
@@ -76,6 +79,17 @@ def _accepts(name: str, key: str) -> bool:
     return key in sig.parameters or any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
 
 
+def _one_time_setup(name: str) -> float:
+    """Seconds spent importing method ``name`` and doing its one-time setup; a failure here is left
+    to the timed call, which reports it in the row."""
+    t0 = time.perf_counter()
+    try:
+        estimators.METHODS[name].run_setup()
+    except Exception as exc:  # noqa: BLE001 - reported by the run itself
+        log.debug("setup of %s failed: %s", name, exc)
+    return time.perf_counter() - t0
+
+
 def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
               calibration: str | None = None, keep_tracks: bool = False,
               progress: bool | None = None, fail_fast: bool = False, euler: bool = True) -> BenchResult:
@@ -86,6 +100,7 @@ def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
     rows: list[dict] = []
     tracks: dict[str, dict[str, OrientationTrack]] = {}
     pairs = [(s, m, p) for s in sequences for m, p in methods]
+    setup_s: dict[str, float] = {}
     bar = tqdm(pairs, disable=None if progress is None else not progress, unit="run", leave=False)
     for seq, name, params in bar:
         bar.set_description(f"{name} on {seq.name}")
@@ -94,6 +109,7 @@ def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
             params["calibration"] = calibration
         row: dict = {"sequence": seq.name, "method": name, "params": params,
                      "groups": list(seq.meta.get("groups", []))}
+        row["setup_s"] = 0.0 if name in setup_s else setup_s.setdefault(name, _one_time_setup(name))
         t0 = time.perf_counter()
         try:
             track = estimators.run(name, seq, **params)
@@ -130,6 +146,7 @@ def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
         "sequences": [s.name for s in sequences],
         "methods": [{"name": m, "params": p} for m, p in methods],
         "calibration": calibration,
+        "setup_s": setup_s,
     }
     return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)
 
@@ -211,8 +228,8 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
     rows = result.rows
     # "scored": samples scored against truth (an estimator without output somewhere, e.g. the SLAM
     # while tracking is lost, is scored only where it has one: compare the counts)
-    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("runtime_s", "time s", "s"),
-                                       ("samples_per_s", "samples/s", "rate")])]
+    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("setup_s", "setup s", "s"),
+                                       ("runtime_s", "time s", "s"), ("samples_per_s", "samples/s", "rate")])]
     errors = [r for r in rows if r.get("error")]
     if errors:
         parts.append("")

@@ -10,26 +10,32 @@ from __future__ import annotations
 from .registry import Entry, check_keywords, parse_options
 from .types import OrientationTrack, Sequence
 
+# one-time setup (numba compilation), run and timed apart from the estimate by the bench
+_EKF = "kalman_baseline.ahrs_ekf:warm_up"
+_FUSION = "kalman_baseline.fusion:warm_up"
+
 _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
     Entry("ahrs-ekf", "fgfusion.methods.baseline:run_ahrs_ekf",
-          "the thesis's 7-state quaternion AHRS EKF (3.36-3.42): gyro + inclinometer + compass"),
+          "the thesis's 7-state quaternion AHRS EKF (3.36-3.42): gyro + inclinometer + compass",
+          setup=_EKF),
     Entry("ahrs-ekf-robust", "fgfusion.methods.baseline:run_ahrs_ekf_robust",
-          "ahrs-ekf with settings for real motion (gyro-noise Q, R of degrees, NIS and acc/mag gates)"),
+          "ahrs-ekf with settings for real motion (gyro-noise Q, R of degrees, NIS and acc/mag gates)",
+          setup=_EKF),
     Entry("slam", "fgfusion.methods.fusion:run_slam",
-          "the SLAM orientation stream alone, aligned to the navigation frame"),
+          "the SLAM orientation stream alone, aligned to the navigation frame", setup=_EKF),
     Entry("fuse-augmented", "fgfusion.methods.fusion:run_fuse_augmented",
-          "AHRS + SLAM, augmented observation vector (4.3-4.4)"),
+          "AHRS + SLAM, augmented observation vector (4.3-4.4)", setup=_FUSION),
     Entry("fuse-mmse", "fgfusion.methods.fusion:run_fuse_mmse",
-          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)"),
+          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)", setup=_FUSION),
     Entry("fuse-t2t", "fgfusion.methods.fusion:run_fuse_t2t",
-          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)"),
+          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)", setup=_FUSION),
     Entry("fuse-t2t-exact", "fgfusion.methods.fusion:run_fuse_t2t_exact",
-          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)"),
+          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)", setup=_FUSION),
     Entry("fuse-convex", "fgfusion.methods.fusion:run_fuse_convex",
-          "AHRS + SLAM, basic convex combination (4.11-4.12)"),
+          "AHRS + SLAM, basic convex combination (4.11-4.12)", setup=_FUSION),
     Entry("fuse-mtf", "fgfusion.methods.fusion:run_fuse_mtf",
-          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)"),
+          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)", setup=_FUSION),
     Entry("monoslam", "fgfusion.methods.monoslam:run_monoslam",
           "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera"),
     # the factor-graph smoother (GTSAM)
@@ -43,7 +49,8 @@ _M = [
     Entry("vqf", "fgfusion.methods.peers:run_vqf", "VQF (Laidig & Seel 2023), causal", extra="peers"),
     Entry("vqf-offline", "fgfusion.methods.peers:run_vqf_offline", "VQF offline (non-causal)", extra="peers"),
     Entry("madgwick", "fgfusion.methods.peers:run_madgwick",
-          "Madgwick (2011) as BROAD's example code does it (own implementation)"),
+          "Madgwick (2011) as BROAD's example code does it (own implementation)",
+          setup="fgfusion.methods.peers:warm_up_madgwick"),
     Entry("madgwick-ahrs", "fgfusion.methods.peers:run_madgwick_ahrs", "Madgwick of the ahrs package",
           extra="peers"),
     Entry("mahony", "fgfusion.methods.peers:run_mahony",

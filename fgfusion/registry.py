@@ -19,9 +19,21 @@ class Entry:
     target: str  # "package.module:function"
     summary: str
     extra: str | None = None  # pip extra providing its optional dependencies
+    # "module:function" doing the method's one-time work (e.g. compiling its numba kernels), so
+    # that a benchmark can run and time it apart from the estimate itself
+    setup: str | None = None
 
     def load(self) -> Callable:
-        module_name, _, func_name = self.target.partition(":")
+        return self._resolve(self.target)
+
+    def run_setup(self) -> None:
+        """Import the method and do its one-time setup (nothing more when it declares none)."""
+        self.load()
+        if self.setup:
+            self._resolve(self.setup)()
+
+    def _resolve(self, target: str) -> Callable:
+        module_name, _, func_name = target.partition(":")
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:

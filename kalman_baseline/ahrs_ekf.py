@@ -441,6 +441,35 @@ def numba_available() -> bool:
     return True
 
 
+def warm_up() -> None:
+    """Compile the numba kernels of :func:`run` now (no-op without numba): a one-time cost after a
+    fresh install (then cached on disk), paid here rather than inside a timed or real-time call."""
+    if numba_available():
+        with compiling("the thesis EKF's loop"):
+            run(np.zeros((2, 3)), 0.01, np.zeros((2, 3)), AhrsEkfParams.thesis(), backend="numba")
+
+
+class compiling:
+    """Context manager for a step that may compile numba code: if it lasts longer than
+    ``notice_s``, the user is told (a log warning) what is happening and roughly how long."""
+
+    def __init__(self, what: str, expect_s: str = "10-30 s", notice_s: float = 2.0):
+        self.what, self.expect_s, self.notice_s = what, expect_s, notice_s
+
+    def __enter__(self):
+        import threading
+        self._timer = threading.Timer(self.notice_s, log.warning, (
+            "compiling %s with numba: one time after a fresh install, about %s on a quiet machine "
+            "(cached on disk afterwards)", self.what, self.expect_s))
+        self._timer.daemon = True
+        self._timer.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._timer.cancel()
+        return False
+
+
 def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") -> dict[str, np.ndarray]:
     """Run the EKF over a recording.
 

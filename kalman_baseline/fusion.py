@@ -490,6 +490,22 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
     return Jp1 @ P612 @ Jp2.T
 
 
+def warm_up() -> None:
+    """Compile the numba kernels of :func:`run_fusion` (and of the AHRS EKF it starts from) now;
+    no-op without numba (module doc of :mod:`kalman_baseline.ahrs_ekf`, ``warm_up``)."""
+    from .ahrs_ekf import AhrsEkfParams, compiling, numba_available
+    from .ahrs_ekf import warm_up as ekf_warm_up
+    if not numba_available():
+        return
+    ekf_warm_up()
+    with compiling("the fusion models' loop"):
+        n = 2
+        slam = SlamMeasurements(np.zeros((1, 3)), np.tile(np.eye(3), (1, 1, 1)), np.tile(np.eye(3), (1, 1, 1)))
+        # the argument types of a real call (numba compiles per type: a per-step dt array)
+        run_fusion("ahrs", np.zeros((n, 3)), np.full(n - 1, 0.01), np.zeros((n, 3)), AhrsEkfParams.thesis(), slam,
+                   np.zeros(n, dtype=int), backend="numba")
+
+
 def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
                slam_index, *, R_ahrs=None, rho: float = 0.4,
                rho_mode: str = "elementwise", backend: str = "auto") -> dict[str, np.ndarray]:

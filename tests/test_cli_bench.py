@@ -13,7 +13,7 @@ from fgfusion.types import OrientationTrack
 
 ROW_KEYS = {"sequence", "method", "total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg",
             "roll_rmse_deg", "pitch_rmse_deg", "yaw_rmse_deg", "mean_cov_trace_rad2", "nees_mean",
-            "runtime_s", "samples"}
+            "runtime_s", "setup_s", "samples"}
 
 
 def run_truth_plus_noise(sequence, *, sigma_deg=1.0):
@@ -50,6 +50,37 @@ def test_bench_rows_metrics_and_json(oracle_method, tmp_path, capsys):
         assert row["mean_cov_trace_rad2"] == pytest.approx(0.75 * np.radians(sigma) ** 2, rel=1e-9)
     text = capsys.readouterr().out
     assert "mean over sequences" in text and "oracle:sigma_deg=2" in text
+
+
+_SETUP_CALLS: list[str] = []
+
+
+def _setup_oracle():
+    _SETUP_CALLS.append("setup")
+
+
+def run_after_setup(sequence):
+    if _SETUP_CALLS[:1] != ["setup"]:
+        raise RuntimeError("the setup did not run first")
+    _SETUP_CALLS.append("run")
+    return run_truth_plus_noise(sequence)
+
+
+def test_one_time_setup_runs_once_before_the_timed_call_and_is_reported_apart():
+    estimators.register(Entry("with-setup", f"{__name__}:run_after_setup", "oracle with a setup",
+                              setup=f"{__name__}:_setup_oracle"))
+    try:
+        _SETUP_CALLS.clear()
+        seqs = bench.load_sequences(["sim:thesis:seeds=0-1,duration_s=22"])
+        res = bench.run_bench(seqs, [("with-setup", {})], progress=False)
+    finally:
+        estimators.METHODS.pop("with-setup")
+    # once, before the first timed call
+    assert _SETUP_CALLS == ["setup", "run", "run"]
+    assert [r["error"] for r in res.rows] == [None, None]
+    assert res.rows[0]["setup_s"] > 0 and res.rows[1]["setup_s"] == 0.0
+    assert set(res.meta["setup_s"]) == {"with-setup"}
+    assert "setup s" in bench.format_report(res)
 
 
 def test_failing_method_is_reported_and_others_run(oracle_method):

@@ -339,6 +339,12 @@ def _run_broad_filter(name, gyr, acc, mag, params, q_init, engine) -> np.ndarray
     return _enu_from(q, "NWU")
 
 
+def warm_up_madgwick() -> None:
+    """Compile the numba loop of :func:`madgwick_broad` now (a one-time cost; no-op without numba)."""
+    if _jit_loop() is not None:
+        madgwick_broad(np.zeros((2, 3)), np.tile([0.0, 0.0, 9.8], (2, 1)), np.ones((2, 3)), 100.0)
+
+
 def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=None,
                    engine: str = "auto") -> np.ndarray:
     """Madgwick as BROAD's ``process_data.py`` runs it; returns body-to-ENU quaternions (N, 4).
