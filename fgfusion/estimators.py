@@ -13,6 +13,7 @@ from .types import OrientationTrack, Sequence
 # one-time setup (numba compilation), run and timed apart from the estimate by the bench
 _EKF = "kalman_baseline.ahrs_ekf:warm_up"
 _FUSION = "kalman_baseline.fusion:warm_up"
+_BROAD_FILTERS = "fgfusion.methods.peers:warm_up_broad_filters"
 
 _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
@@ -50,11 +51,11 @@ _M = [
     Entry("vqf-offline", "fgfusion.methods.peers:run_vqf_offline", "VQF offline (non-causal)", extra="peers"),
     Entry("madgwick", "fgfusion.methods.peers:run_madgwick",
           "Madgwick (2011) as BROAD's example code does it (own implementation)",
-          setup="fgfusion.methods.peers:warm_up_madgwick"),
+          setup=_BROAD_FILTERS),
     Entry("madgwick-ahrs", "fgfusion.methods.peers:run_madgwick_ahrs", "Madgwick of the ahrs package",
           extra="peers"),
     Entry("mahony", "fgfusion.methods.peers:run_mahony",
-          "Mahony (2008) as BROAD's example code does it (own implementation)"),
+          "Mahony (2008) as BROAD's example code does it (own implementation)", setup=_BROAD_FILTERS),
     Entry("mahony-ahrs", "fgfusion.methods.peers:run_mahony_ahrs", "Mahony of the ahrs package",
           extra="peers"),
     Entry("fusion", "fgfusion.methods.peers:run_imufusion", "x-io Fusion (imufusion)", extra="peers"),

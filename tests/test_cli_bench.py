@@ -83,6 +83,13 @@ def test_one_time_setup_runs_once_before_the_timed_call_and_is_reported_apart():
     assert "setup s" in bench.format_report(res)
 
 
+def test_every_declared_setup_runs():
+    # the one-time setups (numba warm-ups) of the registered methods: they must run as declared
+    for entry in estimators.METHODS.values():
+        if entry.setup:
+            entry.run_setup()
+
+
 def test_failing_method_is_reported_and_others_run(oracle_method):
     seqs = bench.load_sequences(["sim:thesis:duration_s=22"])
     res = bench.run_bench(seqs, [("oracle", {}), ("oracle", {"bogus": 1})], progress=False)

@@ -339,10 +339,13 @@ def _run_broad_filter(name, gyr, acc, mag, params, q_init, engine) -> np.ndarray
     return _enu_from(q, "NWU")
 
 
-def warm_up_madgwick() -> None:
-    """Compile the numba loop of :func:`madgwick_broad` now (a one-time cost; no-op without numba)."""
-    if _jit_loop() is not None:
-        madgwick_broad(np.zeros((2, 3)), np.tile([0.0, 0.0, 9.8], (2, 1)), np.ones((2, 3)), 100.0)
+def warm_up_broad_filters() -> None:
+    """Compile the numba loops of :func:`madgwick_broad` and :func:`mahony_broad` now (a one-time
+    cost; no-op without numba)."""
+    if _kernel("madgwick") is not None:
+        for run in (madgwick_broad, mahony_broad):
+            for mag in (np.ones((2, 3)), None):  # the argument types of both variants
+                run(np.zeros((2, 3)), np.tile([0.0, 0.0, 9.8], (2, 1)), mag, 100.0)
 
 
 def madgwick_broad(gyr, acc, mag, rate_hz: float, beta: float = 0.12, q_init=None,
