@@ -130,7 +130,8 @@ def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
             from .metrics import mean_cov_trace
             sc.mean_cov_trace_rad2 = mean_cov_trace(track)
         row.update(sc.as_dict())
-        row.update(runtime_s=runtime, samples_per_s=len(seq.imu) / runtime if runtime > 0 else None,
+        row.update(runtime_s=runtime, samples_per_s=(len(seq.imu) if seq.imu is not None else len(track)) / runtime
+                   if runtime > 0 else None,
                    error=None)
         for key in ("heading_free",):
             if key in track.extras:

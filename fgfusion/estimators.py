@@ -63,6 +63,9 @@ _M = [
 
 METHODS: dict[str, Entry] = {e.name: e for e in _M}
 
+# methods that run on a camera-only sequence (``sequence.imu is None``); the others need an IMU
+CAMERA_ONLY = {"monoslam"}
+
 PRESETS: dict[str, list[str]] = {
     "thesis": ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
                "fuse-convex", "fuse-mtf"],
@@ -117,6 +120,9 @@ def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
     """Run method ``name`` on ``sequence``; unknown parameters raise ``ValueError``."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))}")
+    if sequence.imu is None and name not in CAMERA_ONLY:
+        raise ValueError(f"method {name} needs an IMU; {sequence.name} is a camera-only recording "
+                         f"(methods for it: {', '.join(sorted(CAMERA_ONLY))})")
     func = METHODS[name].load()
     check_keywords(func, params, f"method {name}")
     track = func(sequence, **params)

@@ -217,6 +217,9 @@ class CameraStream:
 class Sequence:
     """One recording: IMU, optional SLAM orientation stream, optional truth, and metadata.
 
+    ``imu`` may be ``None`` for a camera-only recording (then ``camera`` is required); methods
+    that need an IMU refuse such a sequence (:func:`fgfusion.estimators.run`).
+
     ``slam`` is in the SLAM's own world frame (``slam.frame``); its quaternion maps the *camera*
     frame to that world frame. ``truth`` maps the IMU body frame to ``nav_frame``.
     ``camera`` is an optional image stream (rendered or real) for the SLAM front-end.
@@ -224,7 +227,7 @@ class Sequence:
     hidden parameters (``meta["sim"]``: biases, alignment rotations, …).
     """
 
-    imu: ImuData
+    imu: ImuData | None
     name: str = "sequence"
     nav_frame: str = "NED"
     slam: OrientationTrack | None = None
@@ -233,7 +236,11 @@ class Sequence:
     camera: CameraStream | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.imu, ImuData):
+        if self.imu is None:
+            if not isinstance(self.camera, CameraStream):
+                raise ValueError(f"{self.name}: imu is None and there is no camera stream; a sequence "
+                                 "needs an IMU, a camera, or both")
+        elif not isinstance(self.imu, ImuData):
             raise ValueError(f"{self.name}: imu must be an ImuData, got {type(self.imu).__name__}")
         for label in ("slam", "truth"):
             tr = getattr(self, label)
@@ -246,8 +253,9 @@ class Sequence:
 
     @property
     def has_mag(self) -> bool:
-        return self.imu.mag is not None
+        return self.imu is not None and self.imu.mag is not None
 
     @property
     def duration_s(self) -> float:
-        return float(self.imu.t[-1] - self.imu.t[0])
+        t = self.imu.t if self.imu is not None else self.camera.t
+        return float(t[-1] - t[0])

@@ -38,8 +38,13 @@ def _errors_deg(seq, q_wc):
     return np.degrees(rot.angle_between(rot.mul(qt[0], q_wc), qt))
 
 
+# the fixture's camera only rotates: a stiff translation prior (the thesis experiment's 0.6 m/s²)
+# suits it; the default (3 m/s², for real hand-held motion) gives 0.60° here instead of 0.5°
+PURE_ROTATION = MonoSLAMParams(sigma_a=0.6)
+
+
 def _run(seq, frames, params=None, hook=None):
-    slam = MonoSLAM(Camera(seq.camera.K, seq.camera.dist, 320, 240), params)
+    slam = MonoSLAM(Camera(seq.camera.K, seq.camera.dist, 320, 240), params or PURE_ROTATION)
     if hook:
         hook(slam)
     out = [slam.step(f, t) for f, t in zip(frames, seq.camera.t[: len(frames)], strict=True)]
@@ -115,7 +120,7 @@ def test_conversion_to_xyz_keeps_predictions(rendered):
 
 def test_registered_method_in_nav_frame(rendered):
     seq, _ = rendered
-    track = estimators.run("monoslam", seq, align="truth", window_s=1.0)
+    track = estimators.run("monoslam", seq, align="truth", window_s=1.0, sigma_a=PURE_ROTATION.sigma_a)
     in_span = (seq.imu.t >= seq.camera.t[0]) & (seq.imu.t <= seq.camera.t[-1])
     assert track.frame == "NED" and np.array_equal(track.t, seq.imu.t[in_span])
     s = metrics.score(track, seq.truth)
@@ -189,7 +194,7 @@ def test_raw_track_world_is_the_first_camera_frame(rendered):
     from fgfusion.methods.monoslam import with_monoslam
 
     seq, _ = rendered
-    s2 = with_monoslam(seq)
+    s2 = with_monoslam(seq, sigma_a=PURE_ROTATION.sigma_a)
     tr = s2.slam
     assert tr.frame == "slam" and len(tr) == len(seq.camera) and tr.cov.shape == (len(tr), 3, 3)
     al = align(seq.truth, tr, window_s=4.0, q_imu_cam_wxyz=seq.camera.q_imu_cam_wxyz)

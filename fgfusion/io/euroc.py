@@ -20,6 +20,10 @@ Frames and units of the sequence produced:
   lazily with OpenCV (extra ``camera``); images listed in ``data.csv`` but absent on disk are
   left out and reported (``meta["cam0_missing"]``).
 
+Camera-only recordings (``cam0`` without ``imu0``, e.g. ``../shared/data/euroc_mh01_cam0``) load
+with ``imu=None``; ground truth in ORB-SLAM3's left-camera form (TUM-shaped rows with ns stamps)
+is recognised and mapped to the body (:func:`read_orbslam3_camera_truth`).
+
 Metadata: ``rest_s`` (initial stillness on the ground, rotors running: 0.5 s moving means of
 gyr and acc stay within 0.02 rad/s and 0.15 m/s² of the first 0.5 s; minus 0.25 s),
 ``rest_mask`` (IMU-length bool), the IMU noise
@@ -39,7 +43,7 @@ from .. import rotations as rot
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from . import trajectory
 
-__all__ = ["load", "read_imu_csv", "read_sensor_yaml", "BODY_FRAME", "NAV_FRAME"]
+__all__ = ["load", "read_imu_csv", "read_sensor_yaml", "read_orbslam3_camera_truth", "BODY_FRAME", "NAV_FRAME"]
 
 log = logging.getLogger(__name__)
 
@@ -51,11 +55,12 @@ def _mav0(path: Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"EuRoC path not found: {path} (expected an ASL folder with mav0/)")
-    for cand in (path, path / "mav0"):
-        if (cand / "imu0").is_dir():
-            return cand
+    for sensor in ("imu0", "cam0"):  # a camera-only recording has cam0 and no imu0
+        for cand in (path, path / "mav0"):
+            if (cand / sensor).is_dir():
+                return cand
     raise ValueError(f"EuRoC {path}: not an ASL layout: expected {path}/mav0/imu0/data.csv "
-                     "(or {path}/imu0/data.csv)")
+                     f"or {path}/mav0/cam0/data.csv (or the same without mav0/)")
 
 
 def read_sensor_yaml(path: Path) -> dict:
@@ -144,6 +149,74 @@ def _find_groundtruth(mav0: Path, groundtruth) -> Path | None:
     return txt[0] if txt else None
 
 
+def _is_ns_tum(path: Path) -> bool:
+    """A TUM-shaped file whose first column is in nanoseconds (ORB-SLAM3's evaluation ground
+    truth writes EuRoC's ns stamps there, e.g. ``1403636580863555584.0000000000``; TUM's are s)."""
+    with path.open("r", encoding="utf-8", errors="replace") as fh:
+        for raw in fh:
+            s = raw.strip()
+            if s and not s.startswith("#"):
+                parts = s.split()
+                try:
+                    return len(parts) == 8 and float(parts[0]) > 1e14  # 1e14 s would be 3 Myr
+                except ValueError:
+                    return False
+    return False
+
+
+def read_orbslam3_camera_truth(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ORB-SLAM3's ``evaluation/Ground_truth/EuRoC_left_cam/*.txt``: rows ``t_ns tx ty tz a b c d``
+    of the **left camera** (cam0), not the body: the position is the camera centre and the
+    quaternion, read w-first ``(a, b, c, d)``, is the camera's *inverse* (world -> camera), so
+    ``q_world_cam = conj([a, b, c, d])``. Checked on MH_01: it equals EuRoC's own body truth
+    times ``T_BS`` to 3 decimals and agrees with KLT and MonoSLAM on the images (read as the
+    x-first body quaternion the images rotate about the wrong axes). Only the positions matter to
+    ORB-SLAM3's ATE script, which is how the convention went unnoticed there.
+
+    Returns ``(t s, p_world_cam (N, 3), q_world_cam_wxyz (N, 4))``; ``t`` parsed exactly from the
+    integer part of the ns stamp (a float64 rounds 19 digits)."""
+    ns, rows = [], []
+    with path.open("r", encoding="utf-8", errors="replace") as fh:
+        for lineno, raw in enumerate(fh, start=1):
+            s = raw.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = s.split()
+            if len(parts) != 8:
+                raise ValueError(f"{path}:{lineno}: expected 8 columns 't_ns tx ty tz qw qx qy qz', "
+                                 f"got {len(parts)}")
+            try:
+                ns.append(int(parts[0].split(".")[0]))
+                rows.append([float(v) for v in parts[1:]])
+            except ValueError:
+                raise ValueError(f"{path}:{lineno}: not a numeric ground-truth row: {s[:80]!r}") from None
+    if not ns:
+        raise ValueError(f"{path}: no data rows (ground truth)")
+    d = np.asarray(rows)
+    q = d[:, 3:7]
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.abs(norm - 1.0) > 1e-3
+    if bad.any():
+        raise ValueError(f"{path}: row {int(np.argmax(bad)) + 1}: quaternion norm {norm[bad][0]:.4g}, expected 1")
+    return _seconds(np.asarray(ns, dtype=np.int64)), d[:, 0:3], rot.conj(q / norm[:, None])
+
+
+def _camera_truth_to_body(t, p_wc, q_wc, T_BS: np.ndarray, path: Path) -> OrientationTrack:
+    """Body truth from the camera's: ``R_WB = R_WC · R_BSᵀ``, ``p_WB = p_WC − R_WB · t_BS``."""
+    q_bc = rot.from_matrix(T_BS[:3, :3])
+    q_wb = rot.normalize(rot.mul(q_wc, rot.conj(q_bc)))
+    p_wb = p_wc - rot.rotate(q_wb, np.broadcast_to(T_BS[:3, 3], p_wc.shape))
+    return _truth_track(t, q_wb, p_wb, path)
+
+
+def _truth_track(t, q_wb, p_wb, path: Path) -> OrientationTrack:
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    if not keep.all():
+        log.info("EuRoC %s: %d repeated ground-truth stamps dropped", path, int((~keep).sum()))
+    return OrientationTrack(t[keep], q_wb[keep], frame=NAV_FRAME, extras={"position": p_wb[keep]},
+                            name="truth")
+
+
 def _rest_duration(imu: ImuData) -> float:
     """End of the initial stillness (s). The rotors vibrate the IMU even on the ground (|gyr|
     scatter ≈ 0.05 rad/s, |acc| ≈ 0.3 m/s²), so 0.5 s moving means are compared with the first
@@ -166,7 +239,7 @@ def _rest_duration(imu: ImuData) -> float:
     return max(0.0, float(end - imu.t[0]) - 0.25)
 
 
-def _camera(mav0: Path, name: str = "cam0") -> tuple[CameraStream | None, dict]:
+def _camera(mav0: Path, name: str = "cam0", scale: float = 1.0) -> tuple[CameraStream | None, dict]:
     d = mav0 / name
     if not (d / "data.csv").is_file():
         return None, {}
@@ -204,6 +277,15 @@ def _camera(mav0: Path, name: str = "cam0") -> tuple[CameraStream | None, dict]:
     dist = np.asarray(info.get("distortion_coefficients", [0.0] * 4), dtype=float)
     T = info["T_BS"]  # camera (sensor) -> body = imu0
     width, height = (int(v) for v in info["resolution"][:2])
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"euroc: camera_scale={scale!r}; expected 0 < scale <= 1")
+    w_out, h_out = int(round(width * scale)), int(round(height * scale))
+    if scale != 1.0:
+        # pixel centres: u' + 0.5 = s (u + 0.5); the distortion acts on normalised coordinates
+        K = K.copy()
+        K[0, 0], K[1, 1] = K[0, 0] * w_out / width, K[1, 1] * h_out / height
+        K[0, 2] = (K[0, 2] + 0.5) * w_out / width - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * h_out / height - 0.5
 
     def frame(i: int, _files=tuple(files)) -> np.ndarray:
         import cv2
@@ -214,9 +296,11 @@ def _camera(mav0: Path, name: str = "cam0") -> tuple[CameraStream | None, dict]:
         if img.shape != (height, width):
             raise ValueError(f"EuRoC {name}: image {_files[i]} is {img.shape[1]}x{img.shape[0]}, "
                              f"sensor.yaml says {width}x{height}")
+        if (w_out, h_out) != (width, height):
+            img = cv2.resize(img, (w_out, h_out), interpolation=cv2.INTER_AREA)
         return img
 
-    cam = CameraStream(_seconds(np.asarray(stamps, dtype=np.int64)), frame, K, width, height, dist=dist,
+    cam = CameraStream(_seconds(np.asarray(stamps, dtype=np.int64)), frame, K, w_out, h_out, dist=dist,
                        q_imu_cam_wxyz=rot.from_matrix(T[:3, :3]), p_imu_cam=T[:3, 3].copy(), name=name)
     return cam, {f"{name}_missing": missing, f"{name}_files": [str(f) for f in files]}
 
@@ -237,23 +321,41 @@ def _rest_tilt(imu: ImuData, truth: OrientationTrack, rest_mask: np.ndarray):
     return up_acc, up_truth, float(np.degrees(np.arccos(np.clip(up_acc @ up_truth, -1.0, 1.0))))
 
 
-def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = False) -> list[Sequence]:
+def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = False,
+         groundtruth_format: str = "auto", camera_scale: float = 1.0) -> list[Sequence]:
     """``euroc:PATH`` — an ASL folder (containing ``mav0/`` or being it). ``groundtruth`` overrides
-    the truth file (EuRoC csv or TUM); ``camera=False`` skips cam0.
+    the truth file (EuRoC csv or TUM); ``camera=False`` skips cam0; ``camera_scale`` (≤ 1)
+    resizes the images on reading (area interpolation) and scales the intrinsics with them
+    (``camera_scale=0.5``: 376×240 from EuRoC's 752×480).
+
+    A folder with ``cam0`` and no ``imu0`` is a camera-only recording: ``imu`` is ``None``
+    (only camera methods run on it, e.g. ``monoslam``), ``meta["camera_only"] = True``.
+
+    ``groundtruth_format``: ``"auto"`` (EuRoC csv, TUM, or — a TUM-shaped file with ns stamps —
+    ORB-SLAM3's left-camera truth), ``"euroc"``, ``"tum"``, ``"orbslam3_cam0"``
+    (:func:`read_orbslam3_camera_truth`; mapped to the body with cam0's ``T_BS``).
 
     ``meta["truth_rest_tilt_deg"]``: at rest the truth should turn the mean specific force to the
     world's +z; on V1_01 it misses by ≈ 2.8° (a constant body-fixed offset — an IMU-to-truth
     misalignment or accelerometer bias — that every estimator then shows as inclination error).
     ``truth_tilt_fix=True`` removes it: the truth is right-multiplied by the constant rotation
     that makes it agree with the accelerometer at rest (an alignment; off by default, reported)."""
+    if groundtruth_format not in ("auto", "euroc", "tum", "orbslam3_cam0"):
+        raise ValueError(f"euroc: groundtruth_format={groundtruth_format!r}; expected auto, euroc, tum "
+                         "or orbslam3_cam0")
     mav0 = _mav0(Path(path))
     imu_csv = mav0 / "imu0" / "data.csv"
-    imu = read_imu_csv(imu_csv)
+    imu = read_imu_csv(imu_csv) if (mav0 / "imu0").is_dir() else None
     meta: dict = {"dataset": "euroc", "body_frame": BODY_FRAME, "nav_frame": NAV_FRAME,
-                  "heading_observable": False, "file": str(imu_csv),
+                  "heading_observable": False, "file": str(imu_csv if imu is not None else mav0 / "cam0"),
                   "licence": "ASL/ETH Zurich (Burri et al., IJRR 2016)", "sensor": "ADIS16448 (VI-Sensor)"}
     sy = mav0 / "imu0" / "sensor.yaml"
-    if sy.is_file():
+    if imu is None:
+        meta["camera_only"] = True
+        meta["sensor"] = "VI-Sensor cam0 (no IMU in this recording)"
+        if not camera:
+            raise ValueError(f"EuRoC {mav0}: no imu0 and camera=False: nothing to load")
+    elif sy.is_file():
         info = read_sensor_yaml(sy)
         if "T_BS" in info and not _is_identity(info["T_BS"]):
             raise ValueError(f"{sy}: T_BS is not the identity; fgfusion's EuRoC body frame is imu0 and "
@@ -265,6 +367,12 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
     else:
         log.warning("EuRoC %s: no imu0/sensor.yaml; assuming body = imu0", mav0)
         meta["sampling_rate_hz"] = imu.rate_hz
+    cam = None
+    if camera:
+        cam, cmeta = _camera(mav0, "cam0", float(camera_scale))
+        meta.update(cmeta)
+        if cam is None and imu is None:
+            raise ValueError(f"EuRoC {mav0}: no imu0 and no readable cam0 images: nothing to load")
     truth = None
     gt = _find_groundtruth(mav0, groundtruth)
     if gt is not None:
@@ -274,17 +382,31 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
             if "T_BS" in info and not _is_identity(info["T_BS"]):
                 raise ValueError(f"{gy}: ground-truth T_BS is not the identity; expected the truth of the "
                                  "body (= imu0) frame")
-        fmt = trajectory.detect_format(gt)
-        if fmt not in ("euroc", "tum"):
+        fmt = groundtruth_format
+        if fmt == "auto":
+            fmt = "orbslam3_cam0" if gt.suffix == ".txt" and _is_ns_tum(gt) else trajectory.detect_format(gt)
+        if fmt == "orbslam3_cam0":
+            cam_yaml = mav0 / "cam0" / "sensor.yaml"
+            cinfo = read_sensor_yaml(cam_yaml)
+            if "T_BS" not in cinfo:
+                raise ValueError(f"{cam_yaml}: missing T_BS (needed to map ORB-SLAM3's camera truth {gt} "
+                                 "to the body)")
+            t, p_wc, q_wc = read_orbslam3_camera_truth(gt)
+            truth = _camera_truth_to_body(t, p_wc, q_wc, cinfo["T_BS"], gt)
+            log.info("EuRoC %s: ground truth %s read as ORB-SLAM3's left-camera truth (ns stamps; "
+                     "q_world_cam = conj of the w-first quaternion), mapped to the body by cam0's T_BS",
+                     mav0, gt.name)
+        elif fmt in ("euroc", "tum"):
+            truth = trajectory.read_trajectory(gt, fmt, frame=NAV_FRAME, name="truth", on_duplicate="drop")
+        else:
             raise ValueError(f"EuRoC ground truth {gt}: format {fmt}, expected EuRoC csv or TUM order")
-        truth = trajectory.read_trajectory(gt, fmt, frame=NAV_FRAME, name="truth", on_duplicate="drop")
         meta["groundtruth_file"] = str(gt)
+        meta["groundtruth_format"] = fmt
     else:
         log.warning("EuRoC %s: no ground truth found (state_groundtruth_estimate0/)", mav0)
-    cam = None
-    if camera:
-        cam, cmeta = _camera(mav0, "cam0")
-        meta.update(cmeta)
+    name = mav0.parent.name if mav0.name == "mav0" else mav0.name
+    if imu is None:
+        return [Sequence(imu=None, name=name, nav_frame=NAV_FRAME, truth=truth, meta=meta, camera=cam)]
     rest_s = _rest_duration(imu)
     meta["rest_s"] = rest_s
     meta["rest_mask"] = imu.t < imu.t[0] + rest_s
@@ -304,5 +426,4 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
                                          valid=truth.valid, extras=truth.extras, name=truth.name)
                 meta["truth_tilt_fix_wxyz"] = q_c
                 log.info("EuRoC %s: truth corrected by a constant %.2f° body rotation (truth_tilt_fix)", mav0, deg)
-    name = mav0.parent.name if mav0.name == "mav0" else mav0.name
     return [Sequence(imu=imu, name=name, nav_frame=NAV_FRAME, truth=truth, meta=meta, camera=cam)]

@@ -149,37 +149,77 @@ def _alignment_cov(ref: OrientationTrack, body: OrientationTrack, al, use_ref_co
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-def run_monoslam(sequence: Sequence, *, align: str = "ahrs", window_s: float | None = None,
+def _first_frame_alignment(truth: OrientationTrack, track: OrientationTrack, q_ic: np.ndarray):
+    """``q_nav_slam`` from the first image alone: a monocular SLAM's world *is* its first camera
+    frame, so ``q_nav_slam = q_nb(t0) ⊗ q_imu_cam ⊗ q_slam_cam(t0)⁻¹`` (exact up to the truth's
+    own error at t0; nothing fitted afterwards, so drift shows in full)."""
+    from ..alignment import Alignment
+
+    t0 = float(track.t[0])
+    if not truth.t[0] <= t0 <= truth.t[-1]:
+        raise ValueError(f"monoslam align='first': the first image (t={t0:.3f} s) is outside the truth's "
+                         f"span [{truth.t[0]:.3f}, {truth.t[-1]:.3f}] s")
+    q_nb0 = resample(truth, np.array([t0]))[0][0]
+    q = rot.normalize(rot.mul(rot.mul(q_nb0, q_ic), rot.conj(track.quat_wxyz[0])))
+    return Alignment(q, rot.normalize(np.asarray(q_ic, float)), (t0, t0), "known", "first frame",
+                     {"world_rms_rad": 0.0})
+
+
+def run_monoslam(sequence: Sequence, *, align: str | None = None, window_s: float | None = None,
                  estimate_camera_to_imu: bool = False, max_frames: int | None = None,
                  **slam_params) -> OrientationTrack:
     """The ``monoslam`` method: MonoSLAM's orientation as the IMU body's in the navigation frame.
 
-    ``align``: ``"ahrs"`` (fit ``q_nav_slam`` against the thesis's AHRS EKF over the initial window,
-    default ``window_s`` = the sequence's initial rest when known, else :func:`auto_window`) or
-    ``"truth"`` (oracle, for scoring the SLAM alone). ``estimate_camera_to_imu``: fit the camera
-    -> IMU rotation by hand-eye instead of using the camera's calibration.
-    ``cov``: the SLAM's reported covariance (body frame) plus the alignment's
-    (:func:`_alignment_cov`).
+    ``align`` — how the SLAM's world (its first camera frame) is put into the navigation frame:
+    ``"ahrs"`` (fit ``q_nav_slam`` against the thesis's AHRS EKF over the initial window,
+    default ``window_s`` = the sequence's initial rest when known, else :func:`auto_window`; the
+    default when the sequence has an IMU; no truth used); ``"first"`` (the truth's body at the
+    first image times the camera calibration: the SLAM's world is its first camera frame; the
+    default for a camera-only recording, an oracle with one sample); ``"fit"`` (the best-fit
+    constant rotation against the truth over the whole span, an oracle that hides a constant
+    offset of the drift); ``"truth"`` (the best fit over the initial window only).
+    ``estimate_camera_to_imu``: fit the camera -> IMU rotation by hand-eye instead of using the
+    camera's calibration. ``cov``: the SLAM's reported covariance (body frame) plus the
+    alignment's (:func:`_alignment_cov`). Output at the IMU stamps inside the camera's span, or at
+    the images' stamps for a camera-only sequence.
     """
+    if align is None:
+        align = "ahrs" if sequence.imu is not None else "first"
+    if align not in ("ahrs", "truth", "first", "fit"):
+        raise ValueError(f"monoslam: align={align!r}; expected 'ahrs', 'first', 'fit' or 'truth'")
+    if align == "ahrs" and sequence.imu is None:
+        raise ValueError(f"{sequence.name}: monoslam align='ahrs' needs an IMU (camera-only recording); "
+                         "use align=first or align=fit (against the truth)")
+    if align != "ahrs" and sequence.truth is None:
+        raise ValueError(f"{sequence.name}: monoslam align={align!r} needs the sequence's truth")
     track = monoslam_track(sequence, max_frames=max_frames, **slam_params)
-    if align == "truth":
-        if sequence.truth is None:
-            raise ValueError(f"{sequence.name}: monoslam align='truth' needs the sequence's truth")
-        ref = sequence.truth
-    elif align == "ahrs":
+    if align == "ahrs":
         from .. import estimators
 
         ref = estimators.run("ahrs-ekf", sequence)
     else:
-        raise ValueError(f"monoslam: align={align!r}; expected 'ahrs' or 'truth'")
+        ref = sequence.truth
     q_ic = None if estimate_camera_to_imu else sequence.camera.q_imu_cam_wxyz
-    if window_s is None and q_ic is not None:
-        rest = sequence.meta.get("sim", {}).get("rest_s") or sequence.meta.get("rest_s")
-        window_s = float(rest) if rest else min(10.0, float(track.t[-1] - track.t[0]))
-    al = fit_alignment(ref, track, window_s=window_s, q_imu_cam_wxyz=q_ic)
+    if align == "first":
+        if q_ic is None:
+            raise ValueError(f"{sequence.name}: monoslam align='first' needs the camera-to-IMU rotation "
+                             "(the camera calibration's q_imu_cam_wxyz)")
+        al = _first_frame_alignment(ref, track, q_ic)
+    else:
+        if align == "fit":
+            window_s = float(track.t[-1] - track.t[0])
+        elif window_s is None and q_ic is not None:
+            rest = sequence.meta.get("sim", {}).get("rest_s") or sequence.meta.get("rest_s")
+            window_s = float(rest) if rest else min(10.0, float(track.t[-1] - track.t[0]))
+        al = fit_alignment(ref, track, window_s=window_s, q_imu_cam_wxyz=q_ic)
     body = apply_alignment(track, al, sequence.nav_frame)
     body.cov = body.cov + _alignment_cov(ref, body, al, use_ref_cov=(align == "ahrs"))
     # the IMU stamps the images cover (outside them the SLAM says nothing; scoring uses the span)
+    if sequence.imu is None:
+        out = body
+        out.name = "monoslam"
+        out.extras["alignment_q_nav_slam_wxyz"] = np.broadcast_to(al.q_nav_slam_wxyz, (len(out), 4)).copy()
+        return out
     t = sequence.imu.t
     t = t[(t >= body.t[0]) & (t <= body.t[-1])]
     if t.size < 2:

@@ -43,10 +43,13 @@ class MonoSLAMParams:
     """Parameters (SI units; pixels where named)."""
 
     motion_model: str = "constant_velocity"  # or "constant_position" (1.11)
-    # m/s² linear acceleration impulses (1.13; m/s for constant position): the thesis experiment is
-    # hand-held and mostly rotation (cm of translation), so translation is kept stiffish (values
-    # 0.3–1 and 14–20 features compared on five rendered runs: benchmarks/bench_monoslam.py)
-    sigma_a: float = 0.6
+    # m/s² linear acceleration impulses (1.13; m/s for constant position). Real hand-held motion
+    # near a scene a metre or two away (EuRoC MH_01's first 16 s) needs 2–4: at 0.6 (tuned on the
+    # rendered thesis experiment, which is mostly rotation) the translation cannot follow, the
+    # parallax is explained by rotation and the filter diverged after 9 s (73° RMSE; 1.5: 7.9°,
+    # 3: 0.62° at 376×240). The rendered experiment does as well at 3 as at 0.6 (0.052° vs
+    # 0.060° RMSE, 40 s, seed 0). benchmarks/bench_monoslam.py
+    sigma_a: float = 3.0
     sigma_alpha: float = 2.0  # rad/s² angular acceleration impulses (1.13); rad/s for constant position
     sigma_pixel: float = 1.0  # measurement noise, px
     min_depth_m: float = 1.0  # ρ0 = 1/(2 d_min), σρ = 1/(4 d_min): ρ ∈ [0, 1/d_min] at 95 % (1.21)

@@ -1,0 +1,147 @@
+"""MonoSLAM on real images: the camera-only EuRoC MH_01 recording (``../shared/data/
+euroc_mh01_cam0``, 320 hand-held frames) — the loader and data model, the ground truth's frame
+checked against the images themselves (OpenCV's essential matrix), and the filter on a short
+slice at half resolution against that truth. The full 16 s runs and the peers are in
+``benchmarks/bench_monoslam.py``."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgfusion import datasets, estimators, metrics
+from fgfusion import rotations as rot
+from fgfusion.io import euroc
+from fgfusion.types import Sequence
+
+cv2 = pytest.importorskip("cv2")
+
+DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+ROOT = DATA / "euroc_mh01_cam0"
+GT = ROOT / "mav0" / "state_groundtruth_estimate0" / "MH01_GT_orbslam3_eval.txt"
+
+pytestmark = pytest.mark.skipif(not ROOT.is_dir(), reason=f"EuRoC MH_01 camera data not found under {ROOT}")
+
+
+@pytest.fixture(scope="module")
+def full():
+    return datasets.load(f"euroc:{ROOT}")[0]
+
+
+@pytest.fixture(scope="module")
+def half():
+    return datasets.load(f"euroc:{ROOT}:camera_scale=0.5")[0]
+
+
+def _camera_truth(seq):
+    q_nb, _, inside = metrics.resample(seq.truth, seq.camera.t)
+    assert inside.all()
+    return rot.mul(q_nb, seq.camera.q_imu_cam_wxyz)
+
+
+def test_camera_only_recording_loads(full):
+    seq = full
+    assert seq.imu is None and seq.meta["camera_only"] is True
+    cam = seq.camera
+    assert len(cam) == 320 and (cam.width, cam.height) == (752, 480)
+    assert cam.frame(0).shape == (480, 752) and cam.frame(0).dtype == np.uint8
+    assert np.median(np.diff(cam.t)) == pytest.approx(0.05, abs=1e-6)
+    assert seq.duration_s == pytest.approx(319 * 0.05, abs=1e-3)
+    # stamps parsed exactly (19-digit ns): the truth has a sample at every image
+    first_ns = int(GT.read_text().split()[0].split(".")[0])
+    assert seq.truth.t[0] == pytest.approx(first_ns // 10**9 + (first_ns % 10**9) * 1e-9, abs=1e-7)
+    k = np.searchsorted(seq.truth.t, cam.t)
+    assert np.abs(seq.truth.t[k] - cam.t).max() < 1e-6
+    assert seq.meta["groundtruth_format"] == "orbslam3_cam0"
+
+
+def test_half_resolution_scales_the_intrinsics(half, full):
+    full = full.camera
+    cam = half.camera
+    assert (cam.width, cam.height) == (376, 240) and cam.frame(5).shape == (240, 376)
+    np.testing.assert_allclose(cam.K[0, 0], full.K[0, 0] / 2)
+    np.testing.assert_allclose(cam.K[:2, 2], (full.K[:2, 2] + 0.5) / 2 - 0.5)
+    # the same world point lands on the same place of the scene in both images
+    ray = np.array([[0.2, -0.1, 1.0]])
+    uv_full, _ = cv2.projectPoints(ray, np.zeros(3), np.zeros(3), full.K, full.dist)
+    uv_half, _ = cv2.projectPoints(ray, np.zeros(3), np.zeros(3), cam.K, cam.dist)
+    np.testing.assert_allclose((uv_half.ravel() + 0.5) * 2 - 0.5, uv_full.ravel(), atol=1e-9)
+
+
+def _essential_rotation(cam, i, j):
+    """OpenCV's two-view rotation (camera i <- camera j) from KLT tracks: an oracle independent of
+    the truth file's conventions."""
+    a, b = cam.frame(i), cam.frame(j)
+    p = cv2.goodFeaturesToTrack(a, 300, 0.01, 10)
+    n, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, winSize=(21, 21), maxLevel=3)
+    ok = st.ravel() == 1
+    xa, xb = cv2.undistortPoints(p[ok], cam.K, cam.dist), cv2.undistortPoints(n[ok], cam.K, cam.dist)
+    E, _ = cv2.findEssentialMat(xa, xb, np.eye(3), cv2.RANSAC, 0.999, 1e-3)
+    _, R, _, _ = cv2.recoverPose(E, xa, xb)
+    return rot.from_matrix(R.T)  # recoverPose: x_j = R x_i
+
+
+def test_truth_frame_agrees_with_the_images(full):
+    """The truth file is ORB-SLAM3's left-camera truth (q_world_cam = conj of its w-first
+    quaternion). Read as its ORIGIN.md says (x-first body quaternion), the images rotate about
+    other axes."""
+    q_wc = _camera_truth(full)
+    raw = np.loadtxt(GT)
+    k = np.searchsorted(raw[:, 0], full.camera.t * 1e9 - 1e3)
+    q_origin = rot.mul(rot.normalize(raw[k][:, [7, 4, 5, 6]]), full.camera.q_imu_cam_wxyz)
+    for i, j in ((20, 24), (0, 10)):
+        r_img = _essential_rotation(full.camera, i, j)
+        r_truth = rot.mul(rot.conj(q_wc[i]), q_wc[j])
+        r_origin = rot.mul(rot.conj(q_origin[i]), q_origin[j])
+        moved = np.degrees(rot.angle_between(r_truth, np.array([1.0, 0, 0, 0])))
+        assert moved > 2.0
+        assert np.degrees(rot.angle_between(r_img, r_truth)) < 0.3
+        assert np.degrees(rot.angle_between(r_img, r_origin)) > 0.5 * moved
+
+
+def test_orbslam3_truth_reader_round_trip(tmp_path):
+    """The reader's convention against a file written here from known poses."""
+    rng = np.random.default_rng(3)
+    q_wc = rot.normalize(rng.normal(size=(5, 4)))
+    p = rng.normal(size=(5, 3))
+    ns = 1403636580863555584 + 50_000_000 * np.arange(5)
+    qf = rot.conj(q_wc)
+    lines = [f"{n}.0000000000 " + " ".join(f"{v:.12f}" for v in np.r_[p[i], qf[i]]) for i, n in enumerate(ns)]
+    f = tmp_path / "gt.txt"
+    f.write_text("\n".join(lines) + "\n")
+    t, pr, qr = euroc.read_orbslam3_camera_truth(f)
+    assert t[1] - t[0] == pytest.approx(0.05, abs=1e-6) and t[0] == pytest.approx(1403636580.863555584, abs=1e-6)
+    np.testing.assert_allclose(pr, p, atol=1e-9)
+    assert np.degrees(rot.angle_between(qr, q_wc)).max() < 1e-6
+    f.write_text(lines[0] + "\n" + lines[1][:40] + "\n")
+    with pytest.raises(ValueError, match=r"gt.txt:2: expected 8 columns"):
+        euroc.read_orbslam3_camera_truth(f)
+
+
+def test_imu_methods_refuse_a_camera_only_sequence(half):
+    with pytest.raises(ValueError, match="ahrs-ekf needs an IMU; euroc_mh01_cam0 is a camera-only"):
+        estimators.run("ahrs-ekf", half)
+    with pytest.raises(ValueError, match="align='ahrs' needs an IMU"):
+        estimators.run("monoslam", half, align="ahrs", max_frames=3)
+    with pytest.raises(ValueError, match="imu is None and there is no camera"):
+        Sequence(imu=None, name="empty")
+
+
+def test_monoslam_tracks_a_real_slice(half, monkeypatch):
+    """3 s of real hand-held motion (17° from the first frame): within about 1° of the truth."""
+    import fgfusion.methods.monoslam as mm
+
+    raw = mm.monoslam_track(half, max_frames=60)
+    monkeypatch.setattr(mm, "monoslam_track", lambda *a, **k: raw)  # one SLAM run for both alignments
+    tr = estimators.run("monoslam", half)
+    assert tr.frame == "ENU" and len(tr) == 60 and tr.valid.all()
+    q_wc = _camera_truth(half)[:60]
+    assert np.degrees(rot.angle_between(q_wc, q_wc[0])).max() > 15.0
+    e = np.degrees(metrics.total_error(tr.quat_wxyz, metrics.resample(half.truth, tr.t)[0]))
+    assert e[0] < 1e-6  # align=first: exact at the first image
+    assert e.max() < 1.5 and metrics.rmse(e) < 0.8
+    fit = estimators.run("monoslam", half, align="fit")
+    e_fit = np.degrees(metrics.total_error(fit.quat_wxyz, metrics.resample(half.truth, fit.t)[0]))
+    assert metrics.rmse(e_fit) <= metrics.rmse(e) + 1e-9  # the best-fit rotation cannot do worse
+    assert np.degrees(rot.angle_between(fit.quat_wxyz, tr.quat_wxyz)).std() < 1e-6  # one constant rotation
