@@ -145,3 +145,67 @@ def test_monoslam_tracks_a_real_slice(half, monkeypatch):
     e_fit = np.degrees(metrics.total_error(fit.quat_wxyz, metrics.resample(half.truth, fit.t)[0]))
     assert metrics.rmse(e_fit) <= metrics.rmse(e) + 1e-9  # the best-fit rotation cannot do worse
     assert np.degrees(rot.angle_between(fit.quat_wxyz, tr.quat_wxyz)).std() < 1e-6  # one constant rotation
+
+
+def _read_entities(path, wanted):
+    """entity -> {time ns: {component: python value}} read back with rerun's own reader."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out = {w: {} for w in wanted}
+    for ch in RrdReader(str(path)).stream():
+        if ch.entity_path not in out or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        ts = rb.column("time").cast(pa.int64()).to_pylist()
+        for name in rb.schema.names:
+            if ":" in name:
+                for t, v in zip(ts, rb.column(name).to_pylist(), strict=True):
+                    if v is not None:
+                        out[ch.entity_path].setdefault(int(t), {})[name] = v
+    return out
+
+
+def test_rerun_feature_level_inspection(half, tmp_path):
+    """--rerun's feature-level entities, read back from the .rrd, against the SLAM's own records
+    and geometry: predicted features, 95 % ellipses (χ²₂ = 5.99 on every outline point), the
+    matches the EKF used and the RANSAC-rejected ones, the camera pose and the map."""
+    from fgfusion.viz.rerun_bridge import log_run
+
+    tr = estimators.run("monoslam", half, max_frames=12)
+    path = tmp_path / "slam.rrd"
+    log_run(str(path), half, {"monoslam": tr})
+    img = "/slam/monoslam/world/camera/image"
+    ents = [img, f"{img}/predicted", f"{img}/ellipses", f"{img}/inliers", f"{img}/rejected",
+            "/slam/monoslam/world/camera", "/slam/monoslam/world/map"]
+    got = _read_entities(path, ents)
+    for e in ents:
+        assert len(got[e]) == 12, e  # one row per image
+    recs = tr.extras["features"]
+    for r in recs[1:]:
+        t = int(round(r["t"] * 1e9))
+        k = min(got[f"{img}/predicted"], key=lambda x: abs(x - t))
+        assert abs(k - t) < 1000
+        pred = np.array(got[f"{img}/predicted"][k]["Points2D:positions"])
+        np.testing.assert_allclose(pred, r["uv_pred"], atol=1e-3)
+        # the ellipse outlines: every point at Mahalanobis distance² 5.991 from its prediction
+        strips = got[f"{img}/ellipses"][k]["LineStrips2D:strips"]
+        s = r["searched"]
+        assert len(strips) == s.sum()
+        for pts, uv, S in zip(strips, r["uv_pred"][s], r["S"][s], strict=True):
+            d = np.array(pts) - uv
+            m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(S), d)
+            np.testing.assert_allclose(m2, 5.991, rtol=1e-3)
+        inl = np.array(got[f"{img}/inliers"][k].get("Points2D:positions", [])).reshape(-1, 2)
+        rej = np.array(got[f"{img}/rejected"][k].get("Points2D:positions", [])).reshape(-1, 2)
+        assert len(inl) == tr.extras["n_inliers"][r["frame"]]
+        assert len(inl) + len(rej) == tr.extras["n_matched"][r["frame"]]
+        # the camera centre and the map points as the SLAM holds them
+        np.testing.assert_allclose(np.ravel(got["/slam/monoslam/world/camera"][k]["Transform3D:translation"]), r["r"],
+                                   atol=1e-5)
+        mp = np.array(got["/slam/monoslam/world/map"][k]["Points3D:positions"])
+        np.testing.assert_allclose(mp, r["map_xyz"], rtol=1e-5, atol=1e-5)
+    # the image and its pinhole (the frustum in 3-D) are there
+    first = next(iter(got[img].values()))
+    assert "EncodedImage:blob" in first
+    assert sum(len(v.get("Points2D:positions", [])) for v in got[f"{img}/inliers"].values()) > 100

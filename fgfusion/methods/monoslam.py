@@ -89,7 +89,10 @@ def monoslam_track(sequence: Sequence, *, max_frames: int | None = None, **slam_
     (``sigma_alpha``, ``target_visible``, ``motion_model`` …). ``max_frames`` limits the run.
     Extras per image: ``n_features`` (map size), ``n_visible``, ``n_searched``, ``n_matched``,
     ``n_inliers``, ``n_added``, ``position_slam`` (camera centre, SLAM units), ``seconds``
-    (processing time, image loading excluded). ``valid`` is False where fewer than 3 features
+    (processing time, image loading excluded), and with ``record`` (default on) ``features``:
+    per image a dict (object array) of the predicted pixels and 2×2 innovation covariances of
+    the features in view, the matches with their RANSAC verdicts, the map points and the camera
+    pose — what :func:`fgfusion.viz.rerun_bridge.log_run` draws. ``valid`` is False where fewer than 3 features
     were inliers (the orientation there is a pure prediction).
     """
     from kalman_baseline.monoslam import Camera, MonoSLAM
@@ -98,6 +101,7 @@ def monoslam_track(sequence: Sequence, *, max_frames: int | None = None, **slam_
     if cam is None:
         raise ValueError(f"{sequence.name}: monoslam needs a camera stream (sequence.camera is None); "
                          "for the simulator use e.g. sim:thesis:camera=1")
+    slam_params.setdefault("record", True)  # the feature-level details --rerun shows (cheap)
     params = _params(**slam_params)
     slam = MonoSLAM(Camera(cam.K, cam.dist, cam.width, cam.height), params)
     n = len(cam) if max_frames is None else min(len(cam), int(max_frames))
@@ -114,6 +118,11 @@ def monoslam_track(sequence: Sequence, *, max_frames: int | None = None, **slam_
     extras = {k: np.array([getattr(r, k) for r in res], int) for k in keys}
     extras["position_slam"] = np.array([r.r for r in res])
     extras["seconds"] = np.array([r.seconds for r in res])
+    if params.record:
+        feats = np.empty(n, dtype=object)
+        for i, r in enumerate(res):
+            feats[i] = dict(r.extras["features"], frame=i, t=float(cam.t[i]), r=r.r, q_wc=r.q_wc)
+        extras["features"] = feats
     valid = extras["n_inliers"] >= 3
     valid[0] = True
     q = rot.canonical(np.array([r.q_wc for r in res]))

@@ -27,6 +27,21 @@ Entity tree written by :func:`log_run` (``<m>`` is a method name, escaped for re
 * ``plots/nis/<m>``              ``extras["nis"]`` (normalised innovation squared) as stored;
 * ``plots/nees/<m>``              NEES against truth (``metrics.nees``) where the track has a cov,
                                   and ``plots/nees/expected`` = 3 (its mean for a consistent filter).
+
+A track with ``extras["features"]`` (``monoslam``'s per-image records) also gets the SLAM's
+feature-level view — what a user looks at to see why it lost track — one row per image:
+
+* ``slam/<m>/world``                     the SLAM's own world (its first camera frame; OpenCV axes);
+* ``slam/<m>/world/camera``              the camera pose (``Transform3D``: centre, ``q_wc``);
+* ``slam/<m>/world/camera/image``        ``Pinhole`` (the frustum in 3-D) and the image (JPEG);
+* ``.../image/predicted``                ``Points2D``: predicted pixel of every feature in view
+                                         (labelled by feature id; grey where not searched);
+* ``.../image/ellipses``                 ``LineStrips2D``: their 95 % search ellipses (χ²₂ = 5.99);
+* ``.../image/inliers``, ``.../image/rejected``   ``Points2D``: matched measurements the EKF used
+                                         (green) and those 1-point RANSAC rejected (red);
+* ``slam/<m>/world/map``                 ``Points3D``: the map (inverse-depth features at their
+                                         current depth; blue, converted XYZ points: yellow);
+* ``plots/slam/<m>/{searched,inliers,rejected}``  counts per image.
 """
 
 from __future__ import annotations
@@ -43,7 +58,8 @@ from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
 from ._common import aligned_slam, cov_trace, has_display, true_bias_deg_s, truth_at
 
-__all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "EULER_NAMES", "TIMELINE"]
+__all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "ellipse_points",
+           "EULER_NAMES", "TIMELINE"]
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +140,7 @@ class _Log:
 
 def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: bool = False,
                     has_innovation: bool = False, has_nees: bool = False, has_cov: bool = True,
-                    has_nis: bool = False):
+                    has_nis: bool = False, slam_features: tuple[str, ...] = ()):
     """The default layout: 3-D bodies and the error on the left, Euler angles per axis in the
     middle, tabs with covariance trace, bias, innovations and NEES on the right."""
     left = [rrb.Spatial3DView(origin="/world", name="orientations (side by side)")]
@@ -145,6 +161,11 @@ def build_blueprint(methods: list[str], *, has_truth: bool = True, has_bias: boo
         tabs.append(rrb.TimeSeriesView(origin="/plots/nis", name="NIS"))
     if has_nees:
         tabs.append(rrb.TimeSeriesView(origin="/plots/nees", name="NEES (3 expected)"))
+    for part in slam_features:
+        tabs.insert(0, rrb.Vertical(
+            rrb.Spatial2DView(origin=f"/slam/{part}/world/camera/image", name=f"{part}: image, features"),
+            rrb.Spatial3DView(origin=f"/slam/{part}/world", name=f"{part}: camera and map"),
+            rrb.TimeSeriesView(origin=f"/plots/slam/{part}", name=f"{part}: matches"), name=f"{part} features"))
     parts = [rrb.Vertical(*left, row_shares=[2, 1] if len(left) == 2 else None), rrb.Vertical(*middle)]
     if tabs:
         parts.append(rrb.Tabs(*tabs))
@@ -174,7 +195,9 @@ def log_run(path: str, sequence: Sequence, tracks: dict[str, OrientationTrack], 
                  has_nis=any("nis" in tr.extras for tr in tracks.values()),
                  has_nees=truth is not None and any(tr.cov is not None for tr in tracks.values()),
                  has_cov=any(cov_trace(tr) is not None for tr in tracks.values())
-                 or (sequence.slam is not None and sequence.slam.cov is not None))
+                 or (sequence.slam is not None and sequence.slam.cov is not None),
+                 slam_features=tuple(entity_part(n) for n, tr in tracks.items()
+                                     if "features" in tr.extras and sequence.camera is not None))
     bp = build_blueprint(names, **flags) if blueprint else None
     rec.save(path, default_blueprint=bp)
     try:
@@ -238,6 +261,10 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
                     lo, hi = float(tr.t[use][0]), float(tr.t[use][-1])
                     nees_span = [min(lo, nees_span[0]), max(hi, nees_span[1])] if nees_span else [lo, hi]
 
+    for name, tr in tracks.items():
+        if "features" in tr.extras and sequence.camera is not None:
+            _log_slam_features(rec, sequence, entity_part(name), tr.extras["features"])
+
     if true_bias is not None and any("gyro_bias" in tr.extras for tr in tracks.values()):
         tb, bb = true_bias
         for i, ax in enumerate(_AXES):
@@ -253,6 +280,55 @@ def _log_all(lg: _Log, sequence: Sequence, tracks: dict[str, OrientationTrack]) 
         aligned = aligned_slam(sequence)
         if aligned is not None and "slam" not in tracks:
             lg.euler("slam_stream", slam.t, aligned, _SLAM_COLOR, "SLAM (true alignment)")
+
+
+_ELLIPSE = np.stack([np.cos(np.linspace(0, 2 * np.pi, 25)), np.sin(np.linspace(0, 2 * np.pi, 25))], 1)
+_CHI2_2_95 = 5.991
+
+
+def ellipse_points(uv: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """(k, 25, 2) outlines of the 95 % ellipses ``(x − uv)ᵀ S⁻¹ (x − uv) = χ²₂(0.95)``."""
+    if len(uv) == 0:
+        return np.zeros((0, 25, 2))
+    L = np.linalg.cholesky(S + 1e-12 * np.eye(2))
+    return uv[:, None, :] + np.sqrt(_CHI2_2_95) * np.einsum("kij,nj->kni", L, _ELLIPSE)
+
+
+def _log_slam_features(rec: rr.RecordingStream, sequence: Sequence, part: str, records) -> None:
+    """The per-image feature records of a monocular SLAM (see the module docstring)."""
+    cam = sequence.camera
+    base = f"slam/{part}/world"
+    rr.log(base, rr.ViewCoordinates.RDF, static=True, recording=rec)  # OpenCV: x right, y down, z fwd
+    img_path = f"{base}/camera/image"
+    rr.log(img_path, rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width, cam.height],
+                                image_plane_distance=0.3), static=True, recording=rec)
+    for key, color in (("searched", (150, 150, 150)), ("inliers", (40, 200, 40)), ("rejected", (230, 30, 30))):
+        rr.log(f"plots/slam/{part}/{key}", rr.SeriesLines(colors=[color], names=[key]), static=True,
+               recording=rec)
+    seen: set[int] = set()
+    for r in records:
+        if r is None or r["frame"] in seen:  # tracks at IMU stamps repeat an image's record
+            continue
+        seen.add(r["frame"])
+        rec.set_time(TIMELINE, duration=float(r["t"]))
+        rr.log(f"{base}/camera", rr.Transform3D(translation=r["r"], quaternion=rot.wxyz_to_xyzw(r["q_wc"])),
+               recording=rec)
+        rr.log(img_path, rr.Image(cam.frame(int(r["frame"]))).compress(jpeg_quality=80), recording=rec)
+        s = r["searched"]
+        cols = np.where(s[:, None], np.array([255, 220, 0]), np.array([150, 150, 150])).astype(np.uint8)
+        rr.log(f"{img_path}/predicted", rr.Points2D(r["uv_pred"], colors=cols, radii=1.5,
+                                                    labels=[str(u) for u in r["uid"]]), recording=rec)
+        rr.log(f"{img_path}/ellipses", rr.LineStrips2D(ellipse_points(r["uv_pred"][s], r["S"][s]),
+                                                       colors=[255, 220, 0], radii=0.5), recording=rec)
+        inl = r["inlier"]
+        rr.log(f"{img_path}/inliers", rr.Points2D(r["z"][inl], colors=[40, 200, 40], radii=2.5), recording=rec)
+        rr.log(f"{img_path}/rejected", rr.Points2D(r["z"][~inl], colors=[230, 30, 30], radii=2.5), recording=rec)
+        kind = np.asarray(r["map_kind"])
+        mcol = np.where((kind == "xyz")[:, None], np.array([240, 200, 0]), np.array([60, 120, 255])).astype(np.uint8)
+        rr.log(f"{base}/map", rr.Points3D(r["map_xyz"], colors=mcol, radii=0.01,
+                                          labels=[str(u) for u in r["map_uid"]]), recording=rec)
+        for key, v in (("searched", int(s.sum())), ("inliers", int(inl.sum())), ("rejected", int((~inl).sum()))):
+            rr.log(f"plots/slam/{part}/{key}", rr.Scalars(float(v)), recording=rec)
 
 
 class LiveLogger:

@@ -68,7 +68,17 @@ class MonoSLAMParams:
     sigma_w0: float = 0.025  # initial angular velocity std, rad/s
     min_corner_distance_px: float = 0.0  # 0: width / 16
     corner_quality: float = 0.01
-    grid: tuple[int, int] = (4, 3)  # new features go to the emptiest cells of this grid
+    grid: tuple[int, int] = (4, 3)  # new features go to the emptiest cells of this grid; (1, 1): strongest corners
+    # what real images need (each switch exists to measure the error it removes on EuRoC MH_01:
+    # benchmarks/bench_monoslam.py --real): the calibrated radial-tangential distortion in the
+    # measurement model (False: a plain pinhole on the raw images); new patches initialised while
+    # features leave the view (False: only the first image's); the match score, "zncc" (zero-mean
+    # NCC: invariant to the gain and offset of an exposure change) or "ssd" (raw grey levels)
+    use_distortion: bool = True
+    reinit_features: bool = True
+    match_score: str = "zncc"
+    ssd_max_rms: float = 12.0  # "ssd": accept a match whose RMS grey-level difference is below this
+    record: bool = False  # keep per-image feature details in FrameResult.extras["features"]
 
     @property
     def rho0(self) -> float:
@@ -118,10 +128,14 @@ class MonoSLAM:
     :class:`FrameResult`."""
 
     def __init__(self, camera: g.Camera, params: MonoSLAMParams | None = None):
-        self.cam = camera
         self.p = params or MonoSLAMParams()
+        if not self.p.use_distortion and camera.has_dist:
+            camera = g.Camera(camera.K, None, camera.width, camera.height)
+        self.cam = camera
         if self.p.motion_model not in ("constant_velocity", "constant_position"):
             raise ValueError(f"MonoSLAMParams.motion_model: {self.p.motion_model!r}")
+        if self.p.match_score not in ("zncc", "ssd"):
+            raise ValueError(f"MonoSLAMParams.match_score: {self.p.match_score!r}; expected 'zncc' or 'ssd'")
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.features: list[Feature] = []
@@ -387,7 +401,13 @@ class MonoSLAM:
         u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
         if u1 - u0 < 2 * ph + 1 or v1 - v0 < 2 * ph + 1:
             return None
-        res = cv2.matchTemplate(img[v0:v1, u0:u1], tmpl, cv2.TM_CCOEFF_NORMED)
+        if self.p.match_score == "zncc":
+            res = cv2.matchTemplate(img[v0:v1, u0:u1], tmpl, cv2.TM_CCOEFF_NORMED)
+            thr = self.p.ncc_threshold
+        else:  # "ssd": 1 − RMS difference / 255, so that larger is better as for NCC
+            n_px = float(tmpl.size)
+            res = 1.0 - np.sqrt(cv2.matchTemplate(img[v0:v1, u0:u1], tmpl, cv2.TM_SQDIFF) / n_px) / 255.0
+            thr = 1.0 - self.p.ssd_max_rms / 255.0
         # centres of the result cells, gated by the ellipse
         cu = u0 + ph + np.arange(res.shape[1]) - uv[0]
         cv = v0 + ph + np.arange(res.shape[0]) - uv[1]
@@ -396,7 +416,7 @@ class MonoSLAM:
         res = np.where(d2 <= _CHI2_2_95, res, -1.0)
         iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
         best = res[iy, ix]
-        if not best >= self.p.ncc_threshold:
+        if not best >= thr:
             return None
         du = dv = 0.0
         if 0 < ix < res.shape[1] - 1 and res[iy, ix - 1] > -1 and res[iy, ix + 1] > -1:
@@ -460,7 +480,13 @@ class MonoSLAM:
         if p.motion_model == "constant_position":
             self.P[7:13, 7:13] = 0.0
         added = self._add_features(img, p.target_visible, np.zeros((0, 2)))
-        return self._result(t, 0, 0, 0, 0, added, 0.0)
+        res = self._result(t, 0, 0, 0, 0, added, 0.0)
+        if p.record:
+            res.extras["features"] = {"uid": np.zeros(0, int), "uv_pred": np.zeros((0, 2)),
+                                      "S": np.zeros((0, 2, 2)), "searched": np.zeros(0, bool),
+                                      "matched_uid": np.zeros(0, int), "z": np.zeros((0, 2)),
+                                      "inlier": np.zeros(0, bool), **self.map_points()}
+        return res
 
     def step(self, img: np.ndarray, t: float) -> FrameResult:
         tic = time.perf_counter()
@@ -496,6 +522,8 @@ class MonoSLAM:
         cand = [i for i in allidx if vis[i]]
         n_searched = 0
         matched, zs = [], []
+        inliers: list[int] = []
+        rec = {"uid": [], "uv_pred": [], "S": [], "searched": []} if p.record else None
         if cand:
             h, _, H = self._measure(cand)
             PHt, S = self._innovation(H)
@@ -503,7 +531,13 @@ class MonoSLAM:
             keep_rows = []
             for k, i in enumerate(cand):
                 Sk = S[2 * k:2 * k + 2, 2 * k:2 * k + 2]
-                if tmpls[k] is None or np.sqrt(_CHI2_2_95 * Sk.diagonal().max()) > p.max_search_half_px:
+                searchable = not (tmpls[k] is None
+                                  or np.sqrt(_CHI2_2_95 * Sk.diagonal().max()) > p.max_search_half_px)
+                if rec is not None:
+                    for key, v in (("uid", self.features[i].uid), ("uv_pred", h[k]), ("S", Sk),
+                                   ("searched", searchable)):
+                        rec[key].append(v)
+                if not searchable:
                     continue
                 n_searched += 1
                 self.features[i].n_search += 1
@@ -540,6 +574,14 @@ class MonoSLAM:
                     self.features[i].last_seen = self.frame_index
         else:
             n_inl = 0
+        if rec is not None:
+            uid = np.array([f.uid for f in self.features], int)
+            inl_set = set(inliers)
+            rec = {"uid": np.array(rec["uid"], int), "uv_pred": np.array(rec["uv_pred"]).reshape(-1, 2),
+                   "S": np.array(rec["S"]).reshape(-1, 2, 2), "searched": np.array(rec["searched"], bool),
+                   "matched_uid": uid[matched] if matched else np.zeros(0, int),
+                   "z": np.array(zs).reshape(-1, 2),
+                   "inlier": np.array([i in inl_set for i in matched], bool)}
 
         # map management: delete the ones that keep failing, convert certain ones, add, cap
         bad = [i for i, f in enumerate(self.features)
@@ -559,7 +601,7 @@ class MonoSLAM:
             n_vis = int((inview & searchable).sum())
             avoid = uv_c[inview]
         added = 0
-        if n_vis < p.target_visible:
+        if n_vis < p.target_visible and p.reinit_features:
             added = self._add_features(img, min(p.target_visible - n_vis, p.max_new_per_frame), avoid)
         if len(self.features) > p.max_features:
             # the least recently seen go first; features in view and the new ones last
@@ -568,8 +610,27 @@ class MonoSLAM:
             age[len(inview):] = -2.0
             n_drop = len(self.features) - p.max_features
             self._delete(sorted(np.argsort(-age, kind="stable")[:n_drop].tolist()))
-        return self._result(t, len(cand), n_searched, len(matched), n_inl, added,
-                            time.perf_counter() - tic)
+        res = self._result(t, len(cand), n_searched, len(matched), n_inl, added, time.perf_counter() - tic)
+        if rec is not None:
+            rec.update(self.map_points())
+            res.extras["features"] = rec
+        return res
+
+    def map_points(self) -> dict:
+        """The map now: ``uid`` (k,), ``xyz`` (k, 3) world points (an inverse-depth feature's at
+        its current depth estimate ``p0 + u/ρ``, ρ clipped at 1e-3), ``kind`` (k,) "id"/"xyz"."""
+        if not self.features:
+            return {"map_uid": np.zeros(0, int), "map_xyz": np.zeros((0, 3)), "map_kind": np.zeros(0, "<U3")}
+        offs = self._offsets()
+        pts = []
+        for f, o in zip(self.features, offs, strict=True):
+            y = self.x[o:o + f.size]
+            if f.kind == "id":
+                pts.append(y[0:3] + g.ray_u(np.array([y[3]]), np.array([y[4]]))[0] / max(y[5], 1e-3))
+            else:
+                pts.append(y)
+        return {"map_uid": np.array([f.uid for f in self.features], int), "map_xyz": np.array(pts),
+                "map_kind": np.array([f.kind for f in self.features])}
 
     def _result(self, t, n_vis, n_searched, n_matched, n_inl, added, seconds) -> FrameResult:
         q = self.x[3:7] / np.linalg.norm(self.x[3:7])
