@@ -56,13 +56,21 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run one method on one sequence; write the track as a TUM trajectory.")
     r.add_argument("--dataset", default=datasets.DEFAULT_SPEC, metavar="SPEC")
     r.add_argument("--method", default="ahrs-ekf", metavar="NAME[:key=value,...]")
-    r.add_argument("--out", metavar="FILE", help="write the estimate as a TUM trajectory (t x y z qx qy qz qw)")
+    r.add_argument("--out", metavar="FILE",
+                   help="write the estimate: .txt/.tum TUM (t x y z qx qy qz qw), .csv (quaternion, 3x3 "
+                        "covariance, gyro bias), .bag ROS 1, a folder name or .mcap ROS 2 "
+                        "(PoseWithCovarianceStamped)")
+    r.add_argument("--out-format", choices=["tum", "csv", "rosbag1", "rosbag2"],
+                   help="the --out format when the suffix does not say it")
     _add_common_run_options(r)
     r.set_defaults(func=cmd_run)
 
     m = sub.add_parser("methods", help="list the methods and presets")
     m.set_defaults(func=cmd_methods)
-    d = sub.add_parser("datasets", help="list the dataset kinds")
+    d = sub.add_parser("datasets", help="list the dataset kinds, or inspect a bag / CSV file")
+    d.add_argument("--inspect", metavar="PATH",
+                   help="a ROS bag: its topics, types, counts, rates and roles; a CSV file: the column "
+                        "mapping and units the csv kind would choose")
     d.set_defaults(func=cmd_datasets)
 
     for name in _FEATURE_MODULES:
@@ -126,9 +134,12 @@ def cmd_run(args) -> int:
     print(bench.format_report(result))
     track = result.tracks[seqs[0].name][name]
     if args.out:
-        from .io.trajectory import write_tum
-        write_tum(args.out, track)
-        print(f"wrote {args.out} ({len(track)} poses, TUM order t x y z qx qy qz qw, frame {track.frame})")
+        from .io.estimate import write_estimate
+        path, fmt = write_estimate(args.out, track, format=args.out_format, note=f"{name} on {seqs[0].name}")
+        what = {"tum": "TUM order t x y z qx qy qz qw", "csv": "CSV t, q wxyz, 3x3 cov, gyro bias, valid",
+                "rosbag1": "ROS 1 bag, PoseWithCovarianceStamped on /fgfusion/orientation",
+                "rosbag2": "ROS 2 bag, PoseWithCovarianceStamped on /fgfusion/orientation"}[fmt]
+        print(f"wrote {path} ({len(track)} poses, {what}, frame {track.frame})")
     _log_outputs(args, seqs, result.tracks)
     return 0
 
@@ -144,7 +155,38 @@ def cmd_methods(args) -> int:
     return 0
 
 
+def _inspect(path: str) -> int:
+    p = Path(path)
+    if p.suffix.lower() in (".csv", ".txt") and p.is_file():
+        seq = datasets.load(f"csv:{path}")[0]
+        m = seq.meta
+        print(f"{path}: {len(seq.imu)} samples, {seq.imu.rate_hz:.2f} Hz, {seq.duration_s:.1f} s ({m['columns_how']})")
+        for role in ("t", "gyr", "acc", "mag"):
+            if role in m["columns"]:
+                unit = m["units"].get("time" if role == "t" else role, "")
+                print(f"  {role:4s} {m['columns'][role]}  unit {unit}")
+        rep = m["repairs"]["imu"]
+        print("  repairs: " + ", ".join(f"{k} {rep[k]}" for k in ("masked", "dropped_invalid", "dropped_repeated",
+                                                                   "reordered", "bad_stamps", "gaps")))
+        for w in m["unit_warnings"]:
+            print(f"  warning: {w}")
+        return 0
+    from .io.rosbag import inspect
+    rows = inspect(path)
+    cells = [["topic", "type", "count", "rate Hz", "role"]] + [
+        [r["topic"], r["type"], str(r["count"]), "-" if r["rate_hz"] is None else f"{r['rate_hz']:.2f}", r["role"]]
+        for r in rows]
+    widths = [max(len(c[i]) for c in cells) for i in range(5)]
+    for c in cells:
+        print("  ".join(x.ljust(w) for x, w in zip(c, widths)).rstrip())
+    print("\nrates from the bag's receive times; the rosbag kind uses the header stamps. Frames: REP 103 "
+          "(bodies FLU, world ENU; nav=NAME names another world)")
+    return 0
+
+
 def cmd_datasets(args) -> int:
+    if getattr(args, "inspect", None):
+        return _inspect(args.inspect)
     width = max(len(n) for n in datasets.KINDS)
     for e in datasets.KINDS.values():
         print(f"{e.name.ljust(width)}  {e.summary}")

@@ -1,7 +1,8 @@
 """Dataset specs ``KIND:PATH[:key=value,...]`` -> list of :class:`~fgfusion.types.Sequence`.
 
 ``sim:thesis``, ``sim:thesis:seed=3``, ``sim:thesis:seeds=0-4``, ``broad:../shared/data/broad``,
-``euroc:PATH``, ``repoimu:FILE``, ``slamfile:SLAM.txt:truth=GT.txt``, ``inemo:LOG``.
+``euroc:PATH``, ``repoimu:FILE``, ``slamfile:SLAM.txt:truth=GT.txt``, ``inemo:LOG``,
+``csv:FILE[:columns=...,time=ms,gyr=deg/s,...]``, ``rosbag:BAG[:imu=TOPIC,truth=TOPIC,...]``.
 Each kind's loader is ``load(path, **options) -> list[Sequence]``.
 """
 
@@ -18,6 +19,10 @@ _K = [
     Entry("slamfile", "fgfusion.io.slamfile:load",
           "a SLAM trajectory file + its ground truth, with an IMU synthesised from the truth"),
     Entry("inemo", "fgfusion.io.inemo_log:load", "a log written by `fgfusion record`"),
+    Entry("csv", "fgfusion.io.csvfile:load",
+          "an IMU CSV file: header recognised or columns=T+GX+GY+GZ+AX+AY+AZ[+MX+MY+MZ]; units options"),
+    Entry("rosbag", "fgfusion.io.rosbag:load",
+          "a ROS 1 .bag or ROS 2 bag (sqlite3/mcap): Imu, MagneticField, poses, images", extra="rosbag"),
 ]
 
 KINDS: dict[str, Entry] = {e.name: e for e in _K}

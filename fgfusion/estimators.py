@@ -7,8 +7,15 @@ Methods take keyword parameters; a method spec on the command line is ``NAME[:ke
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+
+import numpy as np
+
 from .registry import Entry, check_keywords, parse_options
-from .types import OrientationTrack, Sequence
+from .types import ImuData, OrientationTrack, Sequence
+
+log = logging.getLogger(__name__)
 
 # one-time setup (numba compilation), run and timed apart from the estimate by the bench
 _EKF = "kalman_baseline.ahrs_ekf:warm_up"
@@ -116,8 +123,45 @@ def _split_top(text: str) -> list[str]:
     return out
 
 
+# Masked IMU samples (ImuData.mask False: filled in by the loader, fgfusion.io.repair). The loader
+# interpolates the gyro across them, so every method integrates through; these methods skip an
+# accelerometer/magnetometer update on a zero vector (VQF and x-io Fusion by their documented
+# convention, the Madgwick/Mahony implementations by their norm check, ahrs-ekf-robust by its
+# |acc| and |mag| gates), so they get zeros there: no acc/mag update at a masked sample. The others
+# (the thesis EKF and the fusion models built on it, the factor graph) have no per-sample switch
+# reachable from here and use the loader's interpolated acc/mag (logged; bridging inside those
+# filters is left to their owners).
+SKIPS_ZERO_AIDING = frozenset({"vqf", "vqf-offline", "madgwick", "madgwick-ahrs", "mahony", "fusion",
+                               "ahrs-ekf-robust"})
+
+
+def bridge_masked(name: str, sequence: Sequence) -> Sequence:
+    """The sequence a method sees when its IMU has masked samples (see ``SKIPS_ZERO_AIDING``)."""
+    mask = sequence.imu.mask
+    if mask is None:
+        return sequence
+    bad = ~mask
+    idx = np.flatnonzero(bad)
+    if name not in SKIPS_ZERO_AIDING:
+        log.warning("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated by the loader; this method "
+                    "uses the interpolated acc/mag there too", name, sequence.name, idx.size, idx[:5].tolist())
+        return sequence
+    log.info("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated, no acc/mag update there",
+             name, sequence.name, idx.size, idx[:5].tolist())
+    imu = sequence.imu
+    acc = imu.acc.copy()
+    acc[bad] = 0.0
+    mag = None
+    if imu.mag is not None:
+        mag = imu.mag.copy()
+        mag[bad] = 0.0
+    bridged = ImuData(imu.t, imu.gyr, acc, mag, imu.frame, imu.mag_unit, imu.mask)
+    return dataclasses.replace(sequence, imu=bridged)
+
+
 def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
-    """Run method ``name`` on ``sequence``; unknown parameters raise ``ValueError``."""
+    """Run method ``name`` on ``sequence``; unknown parameters raise ``ValueError``. Masked IMU
+    samples are bridged (:func:`bridge_masked`) and marked in ``track.extras["imu_masked"]``."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))}")
     if sequence.imu is None and name not in CAMERA_ONLY:
@@ -125,7 +169,10 @@ def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
                          f"(methods for it: {', '.join(sorted(CAMERA_ONLY))})")
     func = METHODS[name].load()
     check_keywords(func, params, f"method {name}")
-    track = func(sequence, **params)
+    track = func(bridge_masked(name, sequence), **params)
+    if (sequence.imu.mask is not None and isinstance(track, OrientationTrack)
+            and len(track) == len(sequence.imu) and "imu_masked" not in track.extras):
+        track.extras["imu_masked"] = ~sequence.imu.mask
     if not isinstance(track, OrientationTrack):
         raise TypeError(f"method {name} returned {type(track).__name__}, not an OrientationTrack")
     if track.frame != sequence.nav_frame:

@@ -77,6 +77,9 @@ class ImuData:
 
     ``t`` (N,) s; ``gyr`` (N, 3) rad/s; ``acc`` (N, 3) m/s² specific force; ``mag`` (N, 3) µT or
     ``None``. ``frame`` names the body frame the axes are expressed in (e.g. ``"FRD"``).
+    ``mask`` (N,) bool or ``None``: ``False`` where the sample was not measured but filled in by
+    the loader (a short NaN run bridged, see :mod:`fgfusion.io.repair`); the values there are
+    finite (gyro interpolated) and estimators use no accelerometer/magnetometer update there.
     """
 
     t: np.ndarray
@@ -85,6 +88,7 @@ class ImuData:
     mag: np.ndarray | None = None
     frame: str = "body"
     mag_unit: str = "uT"
+    mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.t = validate_time("imu.t", self.t)
@@ -93,6 +97,11 @@ class ImuData:
         self.acc = validate_array("imu.acc", self.acc, (3,), n)
         if self.mag is not None:
             self.mag = validate_array("imu.mag", self.mag, (3,), n)
+        if self.mask is not None:
+            m = np.asarray(self.mask)
+            if m.shape != (n,) or m.dtype != bool:
+                raise ValueError(f"imu.mask: expected a bool array of shape ({n},), got {m.dtype} {m.shape}")
+            self.mask = None if m.all() else m
 
     def __len__(self) -> int:
         return self.t.shape[0]
@@ -104,7 +113,8 @@ class ImuData:
 
     def slice(self, start: int, stop: int) -> ImuData:
         return ImuData(self.t[start:stop], self.gyr[start:stop], self.acc[start:stop],
-                       None if self.mag is None else self.mag[start:stop], self.frame, self.mag_unit)
+                       None if self.mag is None else self.mag[start:stop], self.frame, self.mag_unit,
+                       None if self.mask is None else self.mask[start:stop])
 
 
 @dataclass(eq=False)

@@ -119,4 +119,8 @@ def test_errors_name_the_file(tmp_path):
     text = (MAV0 / "imu0" / "data.csv").read_text().splitlines()[:50]
     (mav / "data.csv").write_text("\n".join(text) + "\n" + text[-1][:30] + "\n")  # truncated last row
     with pytest.raises(ValueError, match=r"imu0/data.csv:51: expected 7 comma-separated columns"):
-        euroc.load(tmp_path / "T")
+        euroc.load(tmp_path / "T", on_invalid="error")
+    # by default the cut row is dropped (its stamp does not parse) and counted
+    s = euroc.load(tmp_path / "T")[0]
+    assert len(s.imu) == 49 and s.meta["repairs"]["imu"]["bad_stamps"] == 1
+    assert s.meta["repairs"]["imu"]["rows"]["bad_stamps"] == [51]

@@ -93,5 +93,9 @@ def test_errors_name_the_line(tmp_path):
     bad = lines[5].split(";")
     bad[6] = "x"
     h.write_text("\n".join(lines[:5] + [";".join(bad)] + lines[6:]) + "\n")
-    with pytest.raises(ValueError, match=r"nanimu.csv:6: IMU acc"):
-        repoimu.load(h)
+    with pytest.raises(ValueError, match=r"nanimu.csv: line 6: acc is not finite"):
+        repoimu.load(h, on_invalid="error")
+    # by default the one bad sample is bridged (masked, gyro interpolated) and counted
+    s = repoimu.load(h)[0]
+    assert s.meta["repairs"]["imu"]["masked"] == 1 and s.meta["repairs"]["imu"]["rows"]["masked"] == [6]
+    assert s.imu.mask is not None and (~s.imu.mask).sum() == 1

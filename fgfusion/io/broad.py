@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import ImuData, OrientationTrack, Sequence
+from .repair import check_on_invalid, repair_imu
 
 __all__ = ["load", "load_trial", "read_trials_json", "BODY_FRAME", "NAV_FRAME"]
 
@@ -129,9 +130,13 @@ def _rest_duration(t: np.ndarray, gyr: np.ndarray, movement: np.ndarray, rate: f
     return max(0.0, float(min(candidates) - t[0]) - 0.5)
 
 
-def load_trial(path, *, trials_info: dict | None = None) -> Sequence:
-    """One BROAD trial file (``.hdf5`` or ``.mat``) -> Sequence (see the module docstring)."""
+def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask",
+               max_mask_run: int = 25) -> Sequence:
+    """One BROAD trial file (``.hdf5`` or ``.mat``) -> Sequence (see the module docstring).
+    ``on_invalid``: non-finite IMU samples masked (default), dropped or refused
+    (:mod:`fgfusion.io.repair`; counts in ``meta["repairs"]``)."""
     path = Path(path)
+    check_on_invalid(on_invalid)
     if not path.is_file():
         raise FileNotFoundError(f"BROAD trial file not found: {path}")
     suffix = path.suffix.lower()
@@ -167,13 +172,18 @@ def load_trial(path, *, trials_info: dict | None = None) -> Sequence:
     rate = float(raw["sampling_rate"])
     if not (np.isfinite(rate) and rate > 0):
         raise ValueError(f"BROAD file {path}: sampling_rate {rate!r} is not a positive number")
-    for key in ("imu_gyr", "imu_acc", "imu_mag"):
-        bad = ~np.isfinite(arrays[key])
-        if bad.any():
-            i = int(np.flatnonzero(bad.any(axis=1))[0])
-            raise ValueError(f"BROAD file {path}: {key} has a non-finite value at sample {i}")
-
     t = np.arange(n, dtype=np.float64) / rate
+    # non-finite IMU samples: bridged (mask), dropped or refused, counted (fgfusion.io.repair)
+    t, f, imu_mask, rep = repair_imu(f"BROAD file {path}", t, {"imu_gyr": arrays["imu_gyr"], "imu_acc":
+                                     arrays["imu_acc"], "imu_mag": arrays["imu_mag"]},
+                                     on_invalid=on_invalid, row_word="sample", max_mask_run=max_mask_run)
+    if rep.kept.shape[0] != n:  # on_invalid=drop removed samples: the truth and movement follow
+        arrays["opt_quat"] = arrays["opt_quat"][rep.kept]
+        movement = movement[rep.kept]
+        if "opt_pos" in raw:
+            raw["opt_pos"] = np.asarray(raw["opt_pos"])[rep.kept]
+        n = t.shape[0]
+    arrays.update(f)
     q = arrays["opt_quat"]
     norm = np.linalg.norm(q, axis=1)
     valid = np.isfinite(norm) & (np.abs(norm - 1.0) < 1e-3)
@@ -205,7 +215,8 @@ def load_trial(path, *, trials_info: dict | None = None) -> Sequence:
         log.warning("BROAD %s: no trials.json next to the file; groups = ['all_trials']", name)
 
     rest_s = _rest_duration(t, arrays["imu_gyr"], movement, rate)
-    imu = ImuData(t, arrays["imu_gyr"], arrays["imu_acc"], arrays["imu_mag"], frame=BODY_FRAME, mag_unit="uT")
+    imu = ImuData(t, arrays["imu_gyr"], arrays["imu_acc"], arrays["imu_mag"], frame=BODY_FRAME, mag_unit="uT",
+                  mask=imu_mask)
     truth = OrientationTrack(t, qn, frame=NAV_FRAME, valid=valid, name=f"{name}:truth")
     if "opt_pos" in raw:
         pos = np.asarray(raw["opt_pos"], dtype=np.float64)
@@ -228,6 +239,7 @@ def load_trial(path, *, trials_info: dict | None = None) -> Sequence:
         "sensor": "myon aktos-t; reference: OptiTrack (8 Flex13)",
         "licence": "CC BY 4.0 (Laidig et al., Data 6(7):72, 2021)",
         "dataset": "broad",
+        "repairs": {"imu": rep.as_dict()},
     }
     return Sequence(imu=imu, name=name, nav_frame=NAV_FRAME, truth=truth, meta=meta)
 
@@ -258,13 +270,13 @@ def _select(files: list[Path], trials) -> list[Path]:
     return out
 
 
-def load(path, *, trials=None) -> list[Sequence]:
+def load(path, *, trials=None, on_invalid: str = "mask", max_mask_run: int = 25) -> list[Sequence]:
     """``broad:PATH`` — a trial file, or a folder of ``NN_*.hdf5`` / ``NN_*.mat`` trials (with
     ``trials.json``). ``trials`` selects some: ``1-5``, ``01+07+24`` or a name prefix. When a trial
     exists in both formats, the HDF5 file is used (logged)."""
     path = Path(path)
     if path.is_file():
-        return [load_trial(path)]
+        return [load_trial(path, on_invalid=on_invalid, max_mask_run=max_mask_run)]
     if not path.exists():
         raise FileNotFoundError(f"BROAD path not found: {path} (expected a trial file or a folder of trials)")
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in _SUFFIXES and p.is_file())
@@ -282,4 +294,5 @@ def load(path, *, trials=None) -> list[Sequence]:
     info = read_trials_json(path)
     if info is None:
         log.warning("BROAD folder %s: no trials.json; every trial's groups = ['all_trials']", path)
-    return [load_trial(f, trials_info=info if info is not None else {"trials": {}}) for f in files]
+    return [load_trial(f, trials_info=info if info is not None else {"trials": {}}, on_invalid=on_invalid,
+                       max_mask_run=max_mask_run) for f in files]

@@ -42,6 +42,7 @@ import numpy as np
 from .. import rotations as rot
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from . import trajectory
+from .repair import check_on_invalid, repair_imu
 
 __all__ = ["load", "read_imu_csv", "read_sensor_yaml", "read_orbslam3_camera_truth", "BODY_FRAME", "NAV_FRAME"]
 
@@ -124,10 +125,49 @@ def _seconds(ns: np.ndarray) -> np.ndarray:
     return (ns // 1_000_000_000).astype(np.float64) + (ns % 1_000_000_000) * 1e-9
 
 
-def read_imu_csv(path: Path) -> ImuData:
-    """``#timestamp [ns], w_x, w_y, w_z [rad/s], a_x, a_y, a_z [m/s²]``."""
-    ns, d = _read_csv_rows(Path(path), 7, "imu0: t[ns], gyr xyz, acc xyz")
-    return ImuData(_seconds(ns), d[:, 0:3], d[:, 3:6], None, frame=BODY_FRAME)
+def read_imu_csv(path: Path, *, on_invalid: str = "mask", max_mask_run: int = 25,
+                 report: dict | None = None) -> ImuData:
+    """``#timestamp [ns], w_x, w_y, w_z [rad/s], a_x, a_y, a_z [m/s²]``. Rows that do not parse
+    (a short or garbled line) and NaN values go through :func:`fgfusion.io.repair.repair_imu`
+    (``on_invalid``); the counts land in ``report["imu"]`` when a dict is given."""
+    path = Path(path)
+    what = "imu0: t[ns], gyr xyz, acc xyz"
+    check_on_invalid(on_invalid)
+    if on_invalid == "error":
+        ns, d = _read_csv_rows(path, 7, what)
+        t, lines = _seconds(ns), np.arange(1, ns.shape[0] + 1)
+    else:
+        if not path.is_file():
+            raise FileNotFoundError(f"EuRoC {what} file not found: {path}")
+        ts, rows, lines_l, bad = [], [], [], []
+        with path.open("r", encoding="utf-8", errors="replace") as fh:
+            for lineno, raw in enumerate(fh, start=1):
+                s = raw.strip()
+                if not s or s.startswith("#"):
+                    continue
+                parts = s.split(",")
+                lines_l.append(lineno)
+                try:
+                    if len(parts) != 7:
+                        raise ValueError
+                    ns = int(parts[0])
+                    ts.append((ns // 1_000_000_000) + (ns % 1_000_000_000) * 1e-9)  # as _seconds
+                    rows.append([float(p) for p in parts[1:]])
+                except ValueError:
+                    bad.append(lineno)
+                    ts.append(np.nan)
+                    rows.append([np.nan] * 6)
+        if not rows:
+            raise ValueError(f"{path}: no data rows ({what})")
+        if bad:
+            log.warning("EuRoC %s: %d line(s) do not parse as 7 numbers (lines %s); treated as invalid",
+                        path, len(bad), bad[:10])
+        t, d, lines = np.asarray(ts), np.asarray(rows, dtype=np.float64), np.asarray(lines_l)
+    t, f, mask, rep = repair_imu(str(path), t, {"gyr": d[:, 0:3], "acc": d[:, 3:6]}, on_invalid=on_invalid,
+                                 rows=lines, row_word="line", max_mask_run=max_mask_run)
+    if report is not None:
+        report["imu"] = rep.as_dict()
+    return ImuData(t, f["gyr"], f["acc"], None, frame=BODY_FRAME, mask=mask)
 
 
 def _is_identity(T: np.ndarray, tol=1e-9) -> bool:
@@ -322,7 +362,8 @@ def _rest_tilt(imu: ImuData, truth: OrientationTrack, rest_mask: np.ndarray):
 
 
 def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = False,
-         groundtruth_format: str = "auto", camera_scale: float = 1.0) -> list[Sequence]:
+         groundtruth_format: str = "auto", camera_scale: float = 1.0, on_invalid: str = "mask",
+         max_mask_run: int = 25) -> list[Sequence]:
     """``euroc:PATH`` — an ASL folder (containing ``mav0/`` or being it). ``groundtruth`` overrides
     the truth file (EuRoC csv or TUM); ``camera=False`` skips cam0; ``camera_scale`` (≤ 1)
     resizes the images on reading (area interpolation) and scales the intrinsics with them
@@ -339,14 +380,18 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
     world's +z; on V1_01 it misses by ≈ 2.8° (a constant body-fixed offset — an IMU-to-truth
     misalignment or accelerometer bias — that every estimator then shows as inclination error).
     ``truth_tilt_fix=True`` removes it: the truth is right-multiplied by the constant rotation
-    that makes it agree with the accelerometer at rest (an alignment; off by default, reported)."""
+    that makes it agree with the accelerometer at rest (an alignment; off by default, reported).
+    ``on_invalid``: IMU rows that are NaN, garbled, repeated or swapped are repaired and counted
+    (``meta["repairs"]``, :mod:`fgfusion.io.repair`) or, with ``"error"``, refused."""
     if groundtruth_format not in ("auto", "euroc", "tum", "orbslam3_cam0"):
         raise ValueError(f"euroc: groundtruth_format={groundtruth_format!r}; expected auto, euroc, tum "
                          "or orbslam3_cam0")
     mav0 = _mav0(Path(path))
     imu_csv = mav0 / "imu0" / "data.csv"
-    imu = read_imu_csv(imu_csv) if (mav0 / "imu0").is_dir() else None
-    meta: dict = {"dataset": "euroc", "body_frame": BODY_FRAME, "nav_frame": NAV_FRAME,
+    repairs: dict = {}
+    imu = (read_imu_csv(imu_csv, on_invalid=on_invalid, max_mask_run=max_mask_run, report=repairs)
+           if (mav0 / "imu0").is_dir() else None)
+    meta: dict = {"dataset": "euroc", "body_frame": BODY_FRAME, "nav_frame": NAV_FRAME, "repairs": repairs,
                   "heading_observable": False, "file": str(imu_csv if imu is not None else mav0 / "cam0"),
                   "licence": "ASL/ETH Zurich (Burri et al., IJRR 2016)", "sensor": "ADIS16448 (VI-Sensor)"}
     sy = mav0 / "imu0" / "sensor.yaml"

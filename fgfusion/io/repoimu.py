@@ -40,6 +40,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import ImuData, OrientationTrack, Sequence
+from .repair import repair_imu
 
 __all__ = ["load", "BODY_FRAME"]
 
@@ -112,39 +113,28 @@ def _frame_check(t, q, valid, gyr, acc) -> dict:
     return out
 
 
-def load(path, *, nav: str = "auto") -> list[Sequence]:
+def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_run: int = 25) -> list[Sequence]:
     """``repoimu:FILE``. ``nav``: ``"auto"`` names the navigation frame ``"ENU"`` when the data show
     a z-up Vicon world and a truth body close to the IMU frame (TStick), else ``"repoimu_vicon"``;
-    ``"vicon"`` always uses ``"repoimu_vicon"``."""
+    ``"vicon"`` always uses ``"repoimu_vicon"``. ``on_invalid``: see :mod:`fgfusion.io.repair`
+    (the default drops repeated stamps and masks short NaN runs, counted in ``meta["repairs"]``)."""
     path = Path(path)
     if path.is_dir():
         files = sorted(path.glob("*.csv"))
         if not files:
             raise ValueError(f"RepoIMU folder {path}: no .csv trial files")
-        return [s for f in files for s in load(f, nav=nav)]
+        return [s for f in files for s in load(f, nav=nav, on_invalid=on_invalid, max_mask_run=max_mask_run)]
     d, lines, unparsable = _parse(path)
-    t = d[:, 0]
-    if not np.isfinite(t).all():
-        i = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise ValueError(f"{path}:{lines[i]}: time stamp is not a number")
-    # repeated stamps: keep the first row of each (reported); backwards time is an error
-    dtt = np.diff(t)
-    if (dtt < 0).any():
-        i = int(np.flatnonzero(dtt < 0)[0]) + 1
-        raise ValueError(f"{path}:{lines[i]}: time goes backwards ({t[i - 1]} -> {t[i]})")
-    keep = np.ones(len(t), bool)
-    keep[np.flatnonzero(dtt == 0) + 1] = False
-    dropped = lines[~keep].tolist()
-    if dropped:
-        log.warning("RepoIMU %s: %d row(s) repeat the previous time stamp and were dropped (lines %s)",
-                    path.name, len(dropped), dropped)
-    d, lines = d[keep], lines[keep]
-    t, q, acc, gyr, mag = d[:, 0], d[:, 1:5], d[:, 5:8], d[:, 8:11], d[:, 11:14]
-    for name, arr in (("acc", acc), ("gyr", gyr), ("mag", mag)):
-        bad = ~np.isfinite(arr).all(axis=1)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"{path}:{lines[i]}: IMU {name} is not a number; expected finite readings")
+    # time and IMU defects: repaired and counted, or refused (fgfusion.io.repair); the truth follows
+    t, f, imu_mask, rep = repair_imu(str(path), d[:, 0], {"acc": d[:, 5:8], "gyr": d[:, 8:11], "mag": d[:, 11:14]},
+                                     on_invalid=on_invalid, rows=lines, row_word="line",
+                                     max_mask_run=max_mask_run)
+    idx = np.searchsorted(lines, rep.kept)
+    kept = np.zeros(len(lines), bool)
+    kept[idx] = True
+    dropped = lines[~kept].tolist()
+    d, lines = d[idx], lines[idx]
+    q, acc, gyr, mag = d[:, 1:5], f["acc"], f["gyr"], f["mag"]
     norm = np.linalg.norm(q, axis=1)
     valid = np.isfinite(norm) & (np.abs(norm - 1.0) <= _NORM_TOL)
     if not valid.any():
@@ -168,7 +158,7 @@ def load(path, *, nav: str = "auto") -> list[Sequence]:
         nav_frame = "repoimu_vicon"
     else:
         raise ValueError(f"repoimu: nav={nav!r}; expected auto or vicon")
-    imu = ImuData(t, gyr, acc, mag, frame=BODY_FRAME, mag_unit="normalised")
+    imu = ImuData(t, gyr, acc, mag, frame=BODY_FRAME, mag_unit="normalised", mask=imu_mask)
     truth = OrientationTrack(t, qn, frame=nav_frame, valid=valid, name="truth")
     d_t = np.diff(t)
     # initial rest (s): first 0.1 s mean of |gyr| above 0.1 rad/s, minus 0.5 s (as for BROAD)
@@ -183,6 +173,7 @@ def load(path, *, nav: str = "auto") -> list[Sequence]:
         "masked_rows": masked,
         "unparsable_rows": unparsable,
         "dropped_rows": dropped,
+        "repairs": {"imu": rep.as_dict()},
         "body_frame": BODY_FRAME,
         "nav_frame": nav_frame,
         "truth_body_is_imu": bool(body_is_imu),

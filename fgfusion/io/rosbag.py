@@ -1,0 +1,517 @@
+"""ROS bags in and out (dataset kind ``rosbag:PATH[:imu=TOPIC,mag=TOPIC,slam=TOPIC,truth=TOPIC,camera=TOPIC]``).
+
+ROS 1 ``.bag`` files and ROS 2 bags (a folder with ``metadata.yaml`` and sqlite3 ``.db3`` or
+``.mcap`` storage) are read with the pure-Python ``rosbags`` library (extra ``rosbag``; no ROS
+install). Messages used:
+
+* ``sensor_msgs/Imu`` -> ``imu.gyr`` (``angular_velocity``, rad/s) and ``imu.acc``
+  (``linear_acceleration``, m/s², specific force); its ``orientation`` is ignored;
+* ``sensor_msgs/MagneticField`` -> ``imu.mag`` in µT (the message is in tesla, REP 145), linearly
+  interpolated onto the IMU stamps when its stamps differ (``meta["mag_resampled"]``);
+* ``geometry_msgs/PoseStamped``, ``PoseWithCovarianceStamped``, ``nav_msgs/Odometry`` -> the
+  SLAM stream (``slam=``) or the truth (``truth=``); the orientation block of a covariance
+  (rows/columns 3-5, rotations about the parent frame's fixed axes, as the message documents)
+  becomes the 3×3 right-perturbation covariance ``Rᵀ Σ R`` (all zeros = unknown = none);
+* ``sensor_msgs/Image`` (mono8, rgb8, bgr8, mono16) and ``CompressedImage`` -> the camera stream
+  for ``monoslam``, with the intrinsics of a ``sensor_msgs/CameraInfo`` topic (required).
+
+Time: the messages' **header stamps** (``header.stamp``), never the bag's receive times (a topic
+whose header stamps are all zero falls back to receive times, with a warning and
+``meta["stamp_source"]``). Each role's topic is found by its type when one topic has it, else
+named by the option; several candidates give a one-line error listing them. A pose topic whose
+name says truth (``ground_truth``, ``groundtruth``, ``gt``, ``vicon``, ``mocap``, ``optitrack``,
+``truth``) is a truth candidate, any other a SLAM candidate.
+
+Frames (REP 103): the IMU body frame is the message's ``frame_id`` (ROS bodies are FLU: x forward,
+y left, z up) and the navigation/world frame is ENU; ``nav`` names it otherwise (e.g. ``NED`` for a
+``*_ned`` world, or a mocap world); the truth is taken to map the IMU body into it.
+``meta["frames"]`` states this. IMU samples go through :func:`fgfusion.io.repair.repair_imu`
+(``on_invalid``); message numbers (0-based, per topic) name the rows. ``meta["rest_s"]``: the
+initial rest, detected (:func:`fgfusion.calibration.detect_rest`) unless ``rest_s`` is given.
+
+Writing: :func:`write_sequence` (IMU, magnetometer, truth and SLAM as ``PoseStamped``) and
+:func:`write_track` (an estimate as ``PoseWithCovarianceStamped``, so it replays next to the
+original topics) with rosbags' own writers, ROS 1 or ROS 2 (sqlite3 or mcap).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .. import rotations as rot
+from ..types import CameraStream, ImuData, OrientationTrack, Sequence
+from .repair import check_on_invalid, check_units, repair_imu
+
+__all__ = ["load", "inspect", "write_sequence", "write_track", "open_reader"]
+
+log = logging.getLogger(__name__)
+
+IMU_T = "sensor_msgs/msg/Imu"
+MAG_T = "sensor_msgs/msg/MagneticField"
+POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+              "nav_msgs/msg/Odometry")
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+INFO_T = "sensor_msgs/msg/CameraInfo"
+_TRUTH_NAME = re.compile(r"ground_?truth|(^|[/_])gt($|[/_])|vicon|mocap|optitrack|truth", re.I)
+FRAMES_NOTE = ("REP 103: IMU body = the Imu message's frame_id (ROS bodies are FLU: x forward, y left, "
+               "z up); world/navigation frame {nav}; the truth maps the IMU body into it")
+
+
+def _ros_path(path: Path) -> Path:
+    if not path.exists():
+        raise FileNotFoundError(f"ROS bag not found: {path} (a ROS 1 .bag file or a ROS 2 bag folder)")
+    if path.is_file() and path.suffix in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
+        return path.parent
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        raise ValueError(f"ROS bag {path}: a folder without metadata.yaml is not a ROS 2 bag")
+    if path.is_file() and path.suffix != ".bag":
+        raise ValueError(f"ROS bag {path}: expected a ROS 1 .bag file or a ROS 2 bag folder (with metadata.yaml)")
+    return path
+
+
+def open_reader(path):
+    """An opened ``rosbags`` AnyReader (close it, or use it as a context manager)."""
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ModuleNotFoundError:
+        raise RuntimeError("reading ROS bags needs the optional package 'rosbags': "
+                           "pip install 'fgfusion[rosbag]'") from None
+    p = _ros_path(Path(path))
+    try:
+        reader = AnyReader([p], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises many types on damaged bags
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"ROS bag {p}: cannot be read ({type(exc).__name__}: {msg}); truncated or not a bag?") from None
+    return reader
+
+
+def _topics(reader) -> dict[str, tuple[str, int]]:
+    return {name: (info.msgtype, info.msgcount) for name, info in reader.topics.items()}
+
+
+def inspect(path) -> list[dict]:
+    """Each topic: ``topic``, ``type``, ``count``, ``rate_hz`` (from the bag times) and the ``role``
+    the loader would give it by type."""
+    reader = open_reader(path)
+    try:
+        topics = _topics(reader)
+        first: dict[str, int] = {}
+        last: dict[str, int] = {}
+        try:
+            for conn, ts, _ in reader.messages():
+                first.setdefault(conn.topic, ts)
+                last[conn.topic] = ts
+        except Exception as exc:  # noqa: BLE001
+            raise ValueError(f"ROS bag {path}: cannot be read to the end ({type(exc).__name__}: {exc})") from None
+    finally:
+        reader.close()
+    out = []
+    for name, (typ, count) in sorted(topics.items()):
+        span = (last.get(name, 0) - first.get(name, 0)) * 1e-9
+        role = ("imu" if typ == IMU_T else "mag" if typ == MAG_T else "camera" if typ in IMAGE_TYPES
+                else "camera_info" if typ == INFO_T
+                else ("truth" if _TRUTH_NAME.search(name) else "slam") if typ in POSE_TYPES else "-")
+        out.append({"topic": name, "type": typ, "count": count,
+                    "rate_hz": (count - 1) / span if count > 1 and span > 0 else None, "role": role})
+    return out
+
+
+def _pick(role: str, given, candidates: list[str], topics: dict, types: tuple, path, required: bool):
+    if given:
+        if given not in topics:
+            raise ValueError(f"ROS bag {path}: {role}={given} is not a topic of the bag; topics: "
+                             f"{', '.join(f'{t} ({topics[t][0]})' for t in sorted(topics))}")
+        if topics[given][0] not in types:
+            raise ValueError(f"ROS bag {path}: {role} topic {given} is a {topics[given][0]}; expected "
+                             f"{' or '.join(types)}")
+        return given
+    if len(candidates) == 1:
+        log.info("ROS bag %s: %s topic %s (the only one of its type)", path, role, candidates[0])
+        return candidates[0]
+    if len(candidates) > 1:
+        raise ValueError(f"ROS bag {path}: several {role} topics: {', '.join(sorted(candidates))}; "
+                         f"name one with {role}=TOPIC")
+    if required:
+        raise ValueError(f"ROS bag {path}: no {' or '.join(types)} topic for {role}; topics: "
+                         f"{', '.join(f'{t} ({topics[t][0]})' for t in sorted(topics)) or 'none'}")
+    return None
+
+
+def _stamp(msg) -> int:
+    s = msg.header.stamp
+    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+
+
+def _read_topic(reader, topic: str, path) -> tuple[list, np.ndarray, np.ndarray]:
+    """(messages, header stamps ns, bag receive times ns) of one topic."""
+    conns = [c for c in reader.connections if c.topic == topic]
+    msgs, stamps, recv = [], [], []
+    try:
+        for conn, ts, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            msgs.append(msg)
+            stamps.append(_stamp(msg))
+            recv.append(ts)
+    except Exception as exc:  # noqa: BLE001 - a damaged chunk or message
+        raise ValueError(f"ROS bag {path}: topic {topic}: message {len(msgs)} cannot be read "
+                         f"({type(exc).__name__}: {str(exc)[:80]}); truncated bag?") from None
+    if not msgs:
+        raise ValueError(f"ROS bag {path}: topic {topic} has no messages")
+    return msgs, np.asarray(stamps, dtype=np.int64), np.asarray(recv, dtype=np.int64)
+
+
+def _seconds(ns: np.ndarray) -> np.ndarray:
+    return (ns // 1_000_000_000).astype(np.float64) + (ns % 1_000_000_000) * 1e-9
+
+
+def _times(topic: str, stamps: np.ndarray, recv: np.ndarray, path, stamp_source: dict) -> np.ndarray:
+    if (stamps == 0).all():
+        log.warning("ROS bag %s: topic %s has zero header stamps; using the bag's receive times", path, topic)
+        stamp_source[topic] = "bag receive time (header stamps are zero)"
+        return _seconds(recv)
+    stamp_source[topic] = "header.stamp"
+    return _seconds(stamps)
+
+
+def _vec(v) -> list[float]:
+    return [float(v.x), float(v.y), float(v.z)]
+
+
+def _pose_of(msg):
+    """(pose, 6x6 covariance or None) of a PoseStamped / PoseWithCovarianceStamped / Odometry."""
+    p = msg.pose
+    if hasattr(p, "covariance"):
+        return p.pose, np.asarray(p.covariance, dtype=float).reshape(6, 6)
+    return p, None
+
+
+def _track(msgs, t: np.ndarray, path, topic: str, frame: str, name: str) -> OrientationTrack:
+    q = np.empty((len(msgs), 4))
+    pos = np.empty((len(msgs), 3))
+    covs = np.zeros((len(msgs), 3, 3))
+    have_cov = False
+    for i, m in enumerate(msgs):
+        pose, c6 = _pose_of(m)
+        o = pose.orientation
+        q[i] = (o.w, o.x, o.y, o.z)
+        pos[i] = _vec(pose.position)
+        if c6 is not None and np.any(c6[3:, 3:] != 0):
+            covs[i] = c6[3:, 3:]
+            have_cov = True
+    norm = np.linalg.norm(q, axis=1)
+    valid = np.isfinite(norm) & (np.abs(norm - 1.0) < 1e-3)
+    if not valid.any():
+        raise ValueError(f"ROS bag {path}: {topic}: no message has a finite unit quaternion")
+    if (~valid).any():
+        bad = np.flatnonzero(~valid)
+        log.warning("ROS bag %s: %s: %d pose(s) with a non-finite or non-unit quaternion marked invalid "
+                    "(messages %s)", path, topic, bad.size, bad[:10].tolist())
+    qn = np.where(valid[:, None], q / np.where(valid, norm, 1.0)[:, None], 0.0)
+    idx = np.maximum.accumulate(np.where(valid, np.arange(len(q)), -1))
+    idx[idx < 0] = int(np.flatnonzero(valid)[0])
+    qn = qn[idx]
+    cov = None
+    if have_cov:
+        # fixed-axis (parent frame) rotation covariance -> right (body) perturbation: Rᵀ Σ R
+        R = rot.to_matrix(qn)
+        cov = np.einsum("nji,njk,nkl->nil", R, covs, R)
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return OrientationTrack(t, qn, cov, frame=frame, valid=valid, extras={"position": pos}, name=name)
+
+
+def _pose_track(reader, topic, path, frame, name, on_invalid, stamp_source) -> OrientationTrack:
+    msgs, stamps, recv = _read_topic(reader, topic, path)
+    t = _times(topic, stamps, recv, path, stamp_source)
+    # order/repeats: the pose arrays follow the stamps
+    order = np.argsort(t, kind="stable")
+    if (order != np.arange(len(t))).any() or (np.diff(t[order]) == 0).any():
+        check_on_invalid(on_invalid)
+        if on_invalid == "error":
+            d = np.diff(t)
+            i = int(np.flatnonzero(d <= 0)[0]) + 1
+            raise ValueError(f"ROS bag {path}: {topic}: message {i}: time stamp repeats or goes backwards")
+        t_sorted = t[order]
+        keep = np.concatenate([[True], np.diff(t_sorted) > 0])
+        n_moved = int((order != np.arange(len(t))).sum())
+        log.warning("ROS bag %s: %s: %d message(s) sorted by stamp, %d repeated stamp(s) dropped",
+                    path, topic, n_moved, int((~keep).sum()))
+        sel = order[keep]
+        msgs = [msgs[i] for i in sel]
+        t = t[sel]
+        stamp_source[topic + ":repairs"] = {"reordered": n_moved, "dropped_repeated": int((~keep).sum())}
+    return _track(msgs, t, path, topic, frame, name)
+
+
+def _camera(reader, topic, info_topic, path, stamp_source) -> CameraStream:
+    msgs_info, _, _ = _read_topic(reader, info_topic, path)
+    ci = msgs_info[0]
+    K = np.asarray(getattr(ci, "k", getattr(ci, "K", None)), dtype=float).reshape(3, 3)
+    dist = np.asarray(getattr(ci, "d", getattr(ci, "D", [])), dtype=float)
+    dist = np.concatenate([dist, np.zeros(4)])[:4]
+    conns = [c for c in reader.connections if c.topic == topic]
+    raws, stamps, recv, typ = [], [], [], None
+    for conn, ts, raw in reader.messages(connections=conns):
+        typ = conn.msgtype
+        msg = reader.deserialize(raw, conn.msgtype)
+        stamps.append(_stamp(msg))
+        recv.append(ts)
+        raws.append(bytes(raw))
+    t = _times(topic, np.asarray(stamps, np.int64), np.asarray(recv, np.int64), path, stamp_source)
+    deser = reader.deserialize
+    width, height = int(ci.width), int(ci.height)
+
+    def frame(i: int) -> np.ndarray:
+        import cv2
+
+        m = deser(raws[i], typ)
+        if typ.endswith("CompressedImage"):
+            img = cv2.imdecode(np.frombuffer(bytes(m.data), np.uint8), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise ValueError(f"ROS bag {path}: {topic}: message {i}: cannot decode the {m.format} image")
+            return img
+        data = np.frombuffer(bytes(m.data), np.uint8)
+        enc = m.encoding.lower()
+        if enc in ("mono8", "8uc1"):
+            return data.reshape(m.height, m.step)[:, :m.width].copy()
+        if enc in ("rgb8", "bgr8"):
+            img = data.reshape(m.height, m.step)[:, :3 * m.width].reshape(m.height, m.width, 3)
+            return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY if enc == "rgb8" else cv2.COLOR_BGR2GRAY)
+        if enc in ("mono16", "16uc1"):
+            d16 = np.frombuffer(bytes(m.data), ">u2" if m.is_bigendian else "<u2")
+            return (d16.reshape(m.height, m.step // 2)[:, :m.width] >> 8).astype(np.uint8)
+        raise ValueError(f"ROS bag {path}: {topic}: image encoding {m.encoding!r}; expected mono8, rgb8, "
+                         "bgr8 or mono16")
+
+    return CameraStream(t, frame, K, width, height, dist=dist, name=topic.strip("/").replace("/", "_") or "cam0")
+
+
+def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera_info=None,
+         nav: str = "ENU", on_invalid: str = "mask", max_mask_run: int = 25,
+         rest_s: float | None = None) -> list[Sequence]:
+    """``rosbag:PATH`` — see the module docstring."""
+    check_on_invalid(on_invalid)
+    reader = open_reader(path)
+    stamp_source: dict = {}
+    try:
+        topics = _topics(reader)
+        by_type = {}
+        for name, (typ, _) in topics.items():
+            by_type.setdefault(typ, []).append(name)
+        poses = [n for n, (typ, _) in topics.items() if typ in POSE_TYPES]
+        imu_topic = _pick("imu", imu, by_type.get(IMU_T, []), topics, (IMU_T,), path, True)
+        mag_topic = _pick("mag", mag, by_type.get(MAG_T, []), topics, (MAG_T,), path, False) if mag is not False else None
+        rest = [p for p in poses if p not in (slam, truth)]
+        truth_topic = _pick("truth", truth, [p for p in rest if _TRUTH_NAME.search(p)] if not truth else [],
+                            topics, POSE_TYPES, path, False) if truth is not False else None
+        rest = [p for p in rest if p != truth_topic]
+        slam_topic = _pick("slam", slam, [p for p in rest if not _TRUTH_NAME.search(p)] if not slam else [],
+                           topics, POSE_TYPES, path, False) if slam is not False else None
+        cam_topic = None
+        if camera is not False:
+            cams = [n for t in IMAGE_TYPES for n in by_type.get(t, [])]
+            cam_topic = _pick("camera", camera, cams, topics, IMAGE_TYPES, path, False)
+
+        msgs, stamps, recv = _read_topic(reader, imu_topic, path)
+        t = _times(imu_topic, stamps, recv, path, stamp_source)
+        gyr = np.array([_vec(m.angular_velocity) for m in msgs])
+        acc = np.array([_vec(m.linear_acceleration) for m in msgs])
+        body = msgs[0].header.frame_id or "ros_imu"
+        mag_arr, mag_resampled = None, False
+        if mag_topic:
+            mmsgs, mst, mrecv = _read_topic(reader, mag_topic, path)
+            tm = _times(mag_topic, mst, mrecv, path, stamp_source)
+            m = np.array([_vec(x.magnetic_field) for x in mmsgs]) * 1e6  # T -> µT
+            if tm.shape == t.shape and np.array_equal(tm, t):
+                mag_arr = m
+            else:
+                order = np.argsort(tm, kind="stable")
+                tm, m = tm[order], m[order]
+                ok = np.isfinite(m).all(axis=1) & np.concatenate([[True], np.diff(tm) > 0])
+                mag_arr = np.stack([np.interp(t, tm[ok], m[ok, j]) for j in range(3)], axis=1)
+                mag_resampled = True
+                log.info("ROS bag %s: %s resampled onto the %s stamps (linear)", path, mag_topic, imu_topic)
+        t, f, mask, rep = repair_imu(f"ROS bag {path}: {imu_topic}", t, {"gyr": gyr, "acc": acc, "mag": mag_arr},
+                                     on_invalid=on_invalid, row_word="message", max_mask_run=max_mask_run)
+        warnings = check_units(f"ROS bag {path}: {imu_topic}", f["gyr"], f["acc"], f["mag"])
+        imu_data = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=body, mag_unit="uT", mask=mask)
+        truth_tr = (_pose_track(reader, truth_topic, path, nav, "truth", on_invalid, stamp_source)
+                    if truth_topic else None)
+        slam_tr = (_pose_track(reader, slam_topic, path, "slam", "slam", on_invalid, stamp_source)
+                   if slam_topic else None)
+        cam = None
+        if cam_topic:
+            infos = by_type.get(INFO_T, [])
+            if camera_info is None and len(infos) > 1:
+                prefix = cam_topic.rsplit("/", 1)[0]
+                infos = [i for i in infos if i.startswith(prefix)] or infos
+            info_topic = _pick("camera_info", camera_info, infos, topics, (INFO_T,), path, bool(camera))
+            if info_topic:
+                cam = _camera(reader, cam_topic, info_topic, path, stamp_source)
+            else:
+                log.warning("ROS bag %s: image topic %s has no CameraInfo topic (intrinsics); no camera stream",
+                            path, cam_topic)
+    finally:
+        reader.close()
+    # the initial rest (characterisation window of the filters and the smoother): detected
+    from ..calibration import detect_rest
+
+    rest = float(rest_s) if rest_s is not None else detect_rest(imu_data)
+    p = Path(path)
+    meta = {"rest_s": rest, "rest_mask": imu_data.t < imu_data.t[0] + rest, "dataset": "rosbag", "file": str(p), "topics": {"imu": imu_topic, "mag": mag_topic, "truth": truth_topic,
+                                                            "slam": slam_topic, "camera": cam_topic},
+            "stamp_source": stamp_source, "frames": FRAMES_NOTE.format(nav=nav), "body_frame": body,
+            "nav_frame": nav, "mag_unit": "uT", "mag_resampled": mag_resampled,
+            "repairs": {"imu": rep.as_dict()}, "unit_warnings": warnings, "sampling_rate_hz": imu_data.rate_hz,
+            "heading_observable": mag_arr is not None}
+    name = p.stem if p.is_file() else p.name
+    return [Sequence(imu=imu_data, name=name, nav_frame=nav, slam=slam_tr, truth=truth_tr, meta=meta, camera=cam)]
+
+
+# ------------------------------------------------------------------------------------------------ writing
+
+class _BagWriter:
+    """rosbags' ROS 1 or ROS 2 writer with the message constructors of the matching type store."""
+
+    def __init__(self, path, version: int = 2, storage: str = "sqlite3"):
+        try:
+            from rosbags.typesys import Stores, get_typestore
+        except ModuleNotFoundError:
+            raise RuntimeError("writing ROS bags needs the optional package 'rosbags': "
+                               "pip install 'fgfusion[rosbag]'") from None
+        path = Path(path)
+        if path.exists():
+            raise ValueError(f"cannot write the ROS bag {path}: it exists already (rosbags never overwrites)")
+        if not path.parent.exists():
+            raise FileNotFoundError(f"cannot write {path}: folder {path.parent} does not exist")
+        self.version = int(version)
+        if self.version == 1:
+            from rosbags.rosbag1 import Writer
+
+            self.ts = get_typestore(Stores.ROS1_NOETIC)
+            self.writer = Writer(path)
+        elif self.version == 2:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+
+            plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}.get(storage)
+            if plugin is None:
+                raise ValueError(f"storage={storage!r}: expected sqlite3 or mcap")
+            self.ts = get_typestore(Stores.ROS2_HUMBLE)
+            self.writer = Writer(path, version=9, storage_plugin=plugin)
+        else:
+            raise ValueError(f"ROS version {version!r}: expected 1 or 2")
+        self.writer.open()
+        self.T = self.ts.types
+        self.seq = 0
+
+    def conn(self, topic, msgtype):
+        return self.writer.add_connection(topic, msgtype, typestore=self.ts)
+
+    def header(self, ns: int, frame_id: str):
+        stamp = self.T["builtin_interfaces/msg/Time"](sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+        if self.version == 1:
+            self.seq += 1
+            return self.T["std_msgs/msg/Header"](seq=self.seq, stamp=stamp, frame_id=frame_id)
+        return self.T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def vec(self, v):
+        return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+    def quat(self, q_wxyz):
+        return self.T["geometry_msgs/msg/Quaternion"](x=float(q_wxyz[1]), y=float(q_wxyz[2]),
+                                                      z=float(q_wxyz[3]), w=float(q_wxyz[0]))
+
+    def pose(self, p, q):
+        return self.T["geometry_msgs/msg/Pose"](position=self.T["geometry_msgs/msg/Point"](
+            x=float(p[0]), y=float(p[1]), z=float(p[2])), orientation=self.quat(q))
+
+    def write(self, conn, ns: int, msg) -> None:
+        data = (self.ts.serialize_ros1(msg, conn.msgtype) if self.version == 1
+                else self.ts.serialize_cdr(msg, conn.msgtype))
+        self.writer.write(conn, int(ns), data)
+
+    def close(self):
+        self.writer.close()
+
+
+def _ns(t: np.ndarray) -> np.ndarray:
+    """Seconds -> integer ns, splitting off whole seconds first (float64 keeps ns only below ~1e7 s)."""
+    t = np.asarray(t, dtype=np.float64)
+    sec = np.floor(t)
+    return sec.astype(np.int64) * 1_000_000_000 + np.round((t - sec) * 1e9).astype(np.int64)
+
+
+def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sqlite3", imu_topic="/imu/data",
+                   mag_topic="/imu/mag", truth_topic="/ground_truth/pose", slam_topic="/slam/pose",
+                   receive_delay_s: float = 0.0) -> Path:
+    """A sequence as a bag: ``sensor_msgs/Imu`` (+ ``MagneticField`` in tesla), the truth and the
+    SLAM stream as ``PoseStamped`` (the truth's invalid samples as NaN quaternions). Bag receive
+    times are the header stamps plus ``receive_delay_s`` (to show that readers use the stamps)."""
+    w = _BagWriter(path, version, storage)
+    try:
+        imu = seq.imu
+        ci = w.conn(imu_topic, IMU_T)
+        cm = w.conn(mag_topic, MAG_T) if imu.mag is not None else None
+        ns = _ns(imu.t)
+        delay = int(round(receive_delay_s * 1e9))
+        zero9 = np.zeros(9)
+        unknown = np.r_[-1.0, np.zeros(8)]  # orientation_covariance[0] = -1: no orientation estimate
+        frame_id = imu.frame
+        for i in range(len(imu)):
+            h = w.header(int(ns[i]), frame_id)
+            msg = w.T[IMU_T](header=h, orientation=w.quat([1.0, 0.0, 0.0, 0.0]), orientation_covariance=unknown,
+                             angular_velocity=w.vec(imu.gyr[i]), angular_velocity_covariance=zero9,
+                             linear_acceleration=w.vec(imu.acc[i]), linear_acceleration_covariance=zero9)
+            w.write(ci, int(ns[i]) + delay, msg)
+            if cm is not None:
+                scale = 1e-6 if imu.mag_unit == "uT" else 1.0
+                mm = w.T[MAG_T](header=w.header(int(ns[i]), frame_id), magnetic_field=w.vec(imu.mag[i] * scale),
+                                magnetic_field_covariance=zero9)
+                w.write(cm, int(ns[i]) + delay, mm)
+        for tr, topic, frame in ((seq.truth, truth_topic, seq.nav_frame), (seq.slam, slam_topic, "slam")):
+            if tr is None:
+                continue
+            c = w.conn(topic, "geometry_msgs/msg/PoseStamped")
+            tns = _ns(tr.t)
+            pos = tr.extras.get("position", np.zeros((len(tr), 3)))
+            for i in range(len(tr)):
+                q = tr.quat_wxyz[i] if tr.valid[i] else np.full(4, np.nan)
+                msg = w.T["geometry_msgs/msg/PoseStamped"](header=w.header(int(tns[i]), frame), pose=w.pose(pos[i], q))
+                w.write(c, int(tns[i]) + delay, msg)
+    except BaseException:
+        w.writer.close()
+        raise
+    w.close()
+    return Path(path)
+
+
+def write_track(path, track: OrientationTrack, *, version: int = 1, storage: str = "sqlite3",
+                topic: str = "/fgfusion/orientation", child_frame: str = "imu") -> Path:
+    """An estimate as ``geometry_msgs/PoseWithCovarianceStamped`` (position zero; the orientation
+    block of the covariance = ``R Σ Rᵀ``, our right-perturbation covariance turned to the message's
+    fixed axes; -1 on the position diagonal = position unknown)."""
+    w = _BagWriter(path, version, storage)
+    try:
+        c = w.conn(topic, "geometry_msgs/msg/PoseWithCovarianceStamped")
+        ns = _ns(track.t)
+        R = rot.to_matrix(track.quat_wxyz)
+        PWC = w.T["geometry_msgs/msg/PoseWithCovariance"]
+        for i in range(len(track)):
+            c6 = np.zeros((6, 6))
+            c6[0, 0] = c6[1, 1] = c6[2, 2] = -1.0
+            if track.cov is not None:
+                c6[3:, 3:] = R[i] @ track.cov[i] @ R[i].T
+            msg = w.T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+                header=w.header(int(ns[i]), track.frame),
+                pose=PWC(pose=w.pose(np.zeros(3), track.quat_wxyz[i]), covariance=c6.ravel()))
+            w.write(c, int(ns[i]), msg)
+    except BaseException:
+        w.writer.close()
+        raise
+    w.close()
+    return Path(path)
