@@ -137,7 +137,7 @@ SKIPS_ZERO_AIDING = frozenset({"vqf", "vqf-offline", "madgwick", "madgwick-ahrs"
 
 def bridge_masked(name: str, sequence: Sequence) -> Sequence:
     """The sequence a method sees when its IMU has masked samples (see ``SKIPS_ZERO_AIDING``)."""
-    mask = sequence.imu.mask
+    mask = None if sequence.imu is None else sequence.imu.mask
     if mask is None:
         return sequence
     bad = ~mask
@@ -170,7 +170,7 @@ def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
     func = METHODS[name].load()
     check_keywords(func, params, f"method {name}")
     track = func(bridge_masked(name, sequence), **params)
-    if (sequence.imu.mask is not None and isinstance(track, OrientationTrack)
+    if (sequence.imu is not None and sequence.imu.mask is not None and isinstance(track, OrientationTrack)
             and len(track) == len(sequence.imu) and "imu_masked" not in track.extras):
         track.extras["imu_masked"] = ~sequence.imu.mask
     if not isinstance(track, OrientationTrack):

@@ -7,13 +7,11 @@ sqlite3). The loaders must give the native loaders' data, and the estimators the
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fgfusion import cli, datasets, estimators
+from fgfusion import cli, datapath, datasets, estimators
 from fgfusion import rotations as rot
 from fgfusion.io import broad, csvfile, estimate, euroc, trajectory
 from fgfusion.types import Sequence
@@ -21,13 +19,15 @@ from fgfusion.types import Sequence
 pytest.importorskip("rosbags")
 from fgfusion.io import rosbag  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+DATA = datapath.data_root()
 BROAD_TRIAL = DATA / "broad" / "07_undisturbed_fast_rotation_B.hdf5"
 EUROC = DATA / "euroc_v101_micro"
 VISLAM = DATA / "trajectories" / "rpg_euroc_v101_vislam_ba" / "stamped_ba_estimate0.txt"
 XIO = DATA / "no_groundtruth_samples" / "xio_fusion" / "sensor_data.csv"
 
-pytestmark = pytest.mark.skipif(not BROAD_TRIAL.is_file(), reason="shared data not available")
+pytestmark = pytest.mark.needs_data("broad/07_undisturbed_fast_rotation_B.hdf5", "euroc_v101_micro/mav0/imu0/data.csv",
+                                    "trajectories/rpg_euroc_v101_vislam_ba/stamped_ba_estimate0.txt",
+                                    "no_groundtruth_samples/xio_fusion/sensor_data.csv")
 
 
 def _max_angle_deg(a, b) -> float:
