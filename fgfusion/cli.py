@@ -17,7 +17,7 @@ from pathlib import Path
 from . import __version__, bench, datasets, estimators
 
 # feature modules that add subcommands through register(subparsers)
-_FEATURE_MODULES = ["fgfusion.calibration", "fgfusion.viz.cli", "fgfusion.device.cli"]
+_FEATURE_MODULES = ["fgfusion.calibration", "fgfusion.viz.cli", "fgfusion.device.cli", "fgfusion.tune"]
 
 
 def _add_common_run_options(p: argparse.ArgumentParser) -> None:
@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="write {rows, meta} as JSON")
     b.add_argument("--group-by", choices=["broad"], help="print the mean per group (BROAD's groups)")
     b.add_argument("--fail-fast", action="store_true", help="stop at the first method that fails")
+    add_engine_options(b)
     _add_common_run_options(b)
     b.set_defaults(func=cmd_bench)
 
@@ -101,9 +102,43 @@ def _log_outputs(args, seqs, tracks_by_seq) -> None:
             print(f"figures: {len(files)} files in {outdir}")
 
 
+def add_engine_options(p: argparse.ArgumentParser) -> None:
+    """The engine and results-store options shared by bench and tune (fgfusion.parallel)."""
+    g = p.add_argument_group("engine (pip install 'fgfusion[parallel]' for --workers/--scheduler)")
+    g.add_argument("--workers", type=int, metavar="N",
+                   help="run the tasks on a local Dask cluster of N worker processes")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the tasks on a running Dask cluster (e.g. tcp://host:8786); see docs/cli.md")
+    g.add_argument("--store", metavar="FILE.jsonl",
+                   help="append every finished row to this results store (JSON lines)")
+    g.add_argument("--resume", action="store_true",
+                   help="skip the runs already in --store (rows without error)")
+
+
+def _bench_engine(args, specs, methods) -> int:
+    from . import parallel
+
+    if args.rerun or args.plots:
+        raise ValueError("--rerun/--plots keep the tracks: run them without --workers/--scheduler/--store")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers: expected a positive integer, got {args.workers}")
+    result = parallel.bench_parallel(specs, methods, workers=args.workers, scheduler=args.scheduler,
+                                     store=args.store, resume=args.resume, calibration=args.calibration,
+                                     slam=args.slam, fail_fast=args.fail_fast)
+    print(bench.format_report(result, args.group_by))
+    if args.store:
+        print(f"\nresults store: {args.store} ({result.meta['resumed_rows']} rows resumed)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=1))
+        print(f"\nwrote {args.json}")
+    return 1 if any(r.get("error") for r in result.rows) else 0
+
+
 def cmd_bench(args) -> int:
     specs = args.dataset or [datasets.DEFAULT_SPEC]
     methods = estimators.parse_method_list(args.methods)
+    if args.workers is not None or args.scheduler or args.store or args.resume:
+        return _bench_engine(args, specs, methods)
     seqs = bench.load_sequences(specs, slam_file=args.slam)
     keep = bool(args.rerun or args.plots)
     result = bench.run_bench(seqs, methods, calibration=args.calibration, keep_tracks=keep,

@@ -296,3 +296,27 @@ def load(path, *, trials=None, on_invalid: str = "mask", max_mask_run: int = 25)
         log.warning("BROAD folder %s: no trials.json; every trial's groups = ['all_trials']", path)
     return [load_trial(f, trials_info=info if info is not None else {"trials": {}}, on_invalid=on_invalid,
                        max_mask_run=max_mask_run) for f in files]
+
+
+def read_reference_results(path) -> tuple[list[str], dict[str, np.ndarray], dict[str, dict[str, np.ndarray]]]:
+    """BROAD's own grid results (``reference_results/results_<method>.mat`` of its example code):
+    ``(param_names, param_values, grids)`` with ``grids[metric][trial]`` an array shaped like the
+    grid (one axis per parameter, in ``param_names`` order) for the metrics ``total_rmse_deg``,
+    ``heading_rmse_deg`` and ``inclination_rmse_deg``; trial names without the file's ``trial_``
+    prefix (e.g. ``07_undisturbed_fast_rotation_B``)."""
+    import scipy.io as sio
+
+    ref = sio.loadmat(path, squeeze_me=True)
+    for k in ("param_names", "param_values", "total_rmse_deg"):
+        if k not in ref:
+            raise ValueError(f"{path}: no {k!r}; expected a results_<method>.mat of BROAD's example code")
+    names = [str(n) for n in np.atleast_1d(ref["param_names"])]
+    values = {n: np.atleast_1d(np.asarray(ref["param_values"][n].item(), dtype=float)) for n in names}
+    shape = tuple(len(values[n]) for n in names)
+    grids: dict[str, dict[str, np.ndarray]] = {}
+    for m in ("total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg"):
+        grids[m] = {}
+        for field in ref[m].dtype.names:
+            arr = np.asarray(ref[m][field].item(), dtype=float).reshape(shape)
+            grids[m][field[len("trial_"):] if field.startswith("trial_") else field] = arr
+    return names, values, grids

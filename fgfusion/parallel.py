@@ -1,0 +1,317 @@
+"""Runs of (sequence × method spec) as tasks: in this process, or on a Dask cluster.
+
+The engine behind ``fgfusion bench --workers N`` / ``--scheduler ADDRESS`` and ``fgfusion tune``.
+
+* A task names its work, never carries it: the dataset spec, the sequence's index and name in
+  it, the method (with its registry target, so a plug-in registered in the client resolves on a
+  worker that can import its module) and one or more parameter sets. The worker loads the
+  sequences itself (cached per worker process), so the data must be at the same path on every
+  machine; nothing but names and rows crosses the network.
+* Each run is :func:`fgfusion.bench.run_bench` on one sequence, the code of the serial bench,
+  so the rows are the serial rows (same numbers to the last digit; only the timings differ).
+* A method that raises gives an error row (as in the serial bench); a task whose worker dies
+  (killed, out of memory, a crash in compiled code) gives error rows for its runs, after Dask
+  retried it once on another worker; the other tasks go on.
+* With a :class:`~fgfusion.store.ResultStore` every finished task's rows are appended as they
+  arrive, and ``resume`` skips runs whose rows are already there (without error).
+
+Dask (``dask.distributed``) is imported only when a cluster is used: ``pip install
+'fgfusion[parallel]'``.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import platform
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+from . import __version__, bench, estimators
+from .registry import Entry
+from .store import ResultStore, row_key
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Task", "Engine", "run_runs", "bench_parallel"]
+
+
+@dataclass(frozen=True)
+class Task:
+    dataset: str
+    index: int  # of the sequence among the spec's sequences
+    sequence: str
+    method: str
+    target: str  # registry target "module:function"
+    params: tuple  # of dicts: one run each
+    calibration: str | None = None
+    slam: str | None = None
+    euler: bool = True
+
+    @property
+    def label(self) -> str:
+        return f"{self.method} on {self.sequence}"
+
+
+# ----------------------------------------------------------------------------------------------
+# what runs on a worker (module-level functions: Dask pickles them by reference)
+
+@functools.lru_cache(maxsize=2)
+def _loaded(dataset: str, slam: str | None):
+    return bench.load_sequences([dataset], slam_file=slam)
+
+
+def list_sequences(dataset: str, slam: str | None = None) -> list[tuple[str, list[str]]]:
+    """(name, groups) of every sequence of a spec, loaded where this runs."""
+    return [(s.name, list(s.meta.get("groups", []))) for s in _loaded(dataset, slam)]
+
+
+def execute(task: Task) -> list[dict]:
+    """The rows of one task (one per parameter set), computed by the serial bench's code."""
+    seqs = _loaded(task.dataset, task.slam)
+    seq = seqs[task.index]
+    if seq.name != task.sequence:
+        raise RuntimeError(f"{task.dataset}: sequence {task.index} is {seq.name!r} here, "
+                           f"{task.sequence!r} where the task was made (different data on this machine?)")
+    if task.method not in estimators.METHODS:
+        estimators.register(Entry(task.method, task.target, "registered by the client"))
+    runs = [(task.method, dict(p)) for p in task.params]
+    result = bench.run_bench([seq], runs, calibration=task.calibration, progress=False, euler=task.euler)
+    return result.rows
+
+
+def error_row(task: Task, params: dict, groups: list[str], message: str) -> dict:
+    """The row of a run that produced nothing (its worker died): the serial bench's error row."""
+    row = {"sequence": task.sequence, "method": task.method, "params": dict(params), "groups": list(groups)}
+    row.update({k: None for k in bench.METRIC_KEYS})
+    row.update(runtime_s=None, samples=0, samples_per_s=None, error=message)
+    return row
+
+
+# ----------------------------------------------------------------------------------------------
+# the engine
+
+
+class Engine:
+    """``Engine()`` runs in this process; ``Engine(workers=N)`` starts a local cluster of N
+    single-threaded worker processes; ``Engine(scheduler="tcp://host:8786")`` connects to a
+    running one. Use as a context manager."""
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None, *,
+                 allowed_failures: int = 1):
+        if workers is not None and scheduler is not None:
+            raise ValueError("workers and scheduler: give one (a scheduler has its own workers)")
+        if workers is not None and (not isinstance(workers, int) or workers < 1):
+            raise ValueError(f"workers: expected a positive integer, got {workers!r}")
+        self.workers, self.scheduler, self.allowed_failures = workers, scheduler, allowed_failures
+        self.client = None
+        self._cluster = None
+
+    @property
+    def distributed(self) -> bool:
+        return self.workers is not None or self.scheduler is not None
+
+    def describe(self) -> dict:
+        if self.scheduler:
+            return {"engine": "dask", "scheduler": self.scheduler}
+        if self.workers:
+            return {"engine": "dask", "workers": self.workers}
+        return {"engine": "in-process"}
+
+    def __enter__(self) -> Engine:
+        if not self.distributed:
+            return self
+        try:
+            import dask
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise RuntimeError("--workers/--scheduler need Dask: pip install 'fgfusion[parallel]'") from None
+        # Dask logs every worker start and stop at INFO: keep the CLI's output the table
+        if not logging.getLogger().isEnabledFor(logging.DEBUG):
+            logging.getLogger("distributed").setLevel(logging.WARNING)
+        if self.scheduler:
+            self.client = Client(self.scheduler)
+        else:
+            # a crashed task is retried once on another worker (a worker killed by the machine),
+            # then reported. The scheduler of a local cluster runs here, so its config is ours.
+            with dask.config.set({"distributed.scheduler.allowed-failures": self.allowed_failures}):
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                             dashboard_address=":0")  # any free port: never a clash
+                self.client = Client(self._cluster)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+        self.client = self._cluster = None
+
+    @property
+    def n_workers(self) -> int:
+        if self.client is None:
+            return 1
+        return max(1, sum(self.client.nthreads().values()))
+
+    def list_sequences(self, dataset: str, slam: str | None) -> list[tuple[str, list[str]]]:
+        if self.client is None:
+            return list_sequences(dataset, slam)
+        return self.client.submit(list_sequences, dataset, slam, pure=False).result()
+
+    def run(self, tasks: list[Task], on_done) -> None:
+        """Run ``tasks``; ``on_done(i, rows, exc)`` for each as it finishes (any order): ``rows``
+        from :func:`execute`, or ``exc`` when the task produced nothing."""
+        if self.client is None:
+            for i, t in enumerate(tasks):
+                on_done(i, execute(t), None)
+            return
+        from dask.distributed import as_completed
+
+        # as many tasks in flight as the cluster has threads, the next submitted when one is done:
+        # every task then starts on an idle worker, so a dying worker takes down only the task it
+        # was running (tasks queued behind it on that worker would be killed with it), and rows
+        # reach the store in the order of the work (tasks last ~seconds: the round trip is noise)
+        pending = iter(range(len(tasks)))
+        index: dict = {}
+
+        def submit(i: int):
+            fut = self.client.submit(execute, tasks[i], pure=False)
+            index[fut.key] = i
+            return fut
+
+        ac = as_completed([submit(i) for _, i in zip(range(self.n_workers), pending)])
+        for fut in ac:
+            i = index.pop(fut.key)
+            try:
+                rows = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a dead worker (KilledWorker) or a loading error
+                on_done(i, None, exc)
+            else:
+                on_done(i, rows, None)
+            fut.release()
+            nxt = next(pending, None)
+            if nxt is not None:
+                ac.add(submit(nxt))
+
+
+# ----------------------------------------------------------------------------------------------
+# runs -> tasks -> rows
+
+@dataclass
+class RunResult:
+    rows: list[dict]
+    meta: dict
+    sequences: list[tuple[str, str, list[str]]] = field(default_factory=list)  # (spec, name, groups)
+
+
+def run_runs(specs: list[str], runs: list[tuple[str, dict]], *, engine: Engine,
+             calibration: str | None = None, slam: str | None = None, store: ResultStore | None = None,
+             resume: bool = False, chunk: int | None = 1, euler: bool = True, progress: bool | None = None,
+             fail_fast: bool = False) -> RunResult:
+    """Every run (method, params) on every sequence of ``specs``; rows in the serial bench's order
+    (sequence-major, then ``runs``). ``chunk`` runs of one method on one sequence make a task
+    (None: :func:`default_chunk`)."""
+    from tqdm import tqdm
+
+    if resume and store is None:
+        raise ValueError("resume needs a results store (--store FILE)")
+    sequences: list[tuple[str, int, str, list[str]]] = []
+    for spec in specs:
+        for i, (name, groups) in enumerate(engine.list_sequences(spec, slam)):
+            sequences.append((spec, i, name, groups))
+    if chunk is None:
+        chunk = default_chunk(len(runs), len(sequences), engine.n_workers)
+    keys = [[row_key(spec, name, m, p, calibration=calibration, slam=slam) for m, p in runs]
+            for spec, _, name, _ in sequences]
+    rows: list[list[dict | None]] = [[None] * len(runs) for _ in sequences]
+    resumed = 0
+    tasks: list[Task] = []
+    slots: list[list[tuple[int, int]]] = []  # task -> its (sequence, run) cells
+    for si, (spec, idx, name, _) in enumerate(sequences):
+        todo: list[int] = []
+        for ri in range(len(runs)):
+            if resume and store.done(keys[si][ri]):
+                rows[si][ri] = store.rows[keys[si][ri]]
+                resumed += 1
+            else:
+                todo.append(ri)
+        # consecutive runs of one method share a task, up to `chunk` of them
+        groups_of_runs: list[list[int]] = []
+        for ri in todo:
+            if groups_of_runs and len(groups_of_runs[-1]) < chunk and runs[groups_of_runs[-1][-1]][0] == runs[ri][0]:
+                groups_of_runs[-1].append(ri)
+            else:
+                groups_of_runs.append([ri])
+        for g in groups_of_runs:
+            method = runs[g[0]][0]
+            if method not in estimators.METHODS:
+                raise ValueError(f"unknown method {method!r}")
+            tasks.append(Task(spec, idx, name, method, estimators.METHODS[method].target,
+                              tuple(dict(runs[ri][1]) for ri in g), calibration, slam, euler))
+            slots.append([(si, ri) for ri in g])
+
+    n_runs = sum(len(s) for s in slots)
+    bar = tqdm(total=n_runs, disable=None if progress is None else not progress, unit="run", leave=False)
+    failed: list[str] = []
+
+    def on_done(i: int, got: list[dict] | None, exc: BaseException | None) -> None:
+        task, cells = tasks[i], slots[i]
+        if got is None:
+            msg = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
+            log.warning("%s: no result (%s)", task.label, msg)
+            groups = sequences[cells[0][0]][3]
+            got = [error_row(task, runs[ri][1], groups, msg) for _, ri in cells]
+        items = []
+        for (si, ri), row in zip(cells, got, strict=True):
+            rows[si][ri] = row
+            items.append((keys[si][ri], row))
+            if row.get("error"):
+                failed.append(f"{task.label}: {row['error']}")
+        if store is not None:
+            store.append(items)
+        bar.update(len(cells))
+        bar.set_description(task.label)
+        if fail_fast and failed:
+            raise RuntimeError(f"fail-fast: {failed[0]}")
+
+    try:
+        engine.run(tasks, on_done)
+    finally:
+        bar.close()
+    meta = {
+        "fgfusion_version": __version__,
+        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "datasets": list(specs),
+        "sequences": [name for _, _, name, _ in sequences],
+        "methods": [{"name": m, "params": p} for m, p in runs],
+        "calibration": calibration,
+        "tasks": len(tasks),
+        "resumed_rows": resumed,
+        **engine.describe(),
+    }
+    if store is not None:
+        meta["store"] = str(store.path)
+    flat = [r for per_seq in rows for r in per_seq]
+    assert all(r is not None for r in flat)
+    return RunResult(flat, meta, [(spec, name, groups) for spec, _, name, groups in sequences])
+
+
+def bench_parallel(specs: list[str], methods: list[tuple[str, dict]], *, workers: int | None = None,
+                   scheduler: str | None = None, store: str | None = None, resume: bool = False,
+                   calibration: str | None = None, slam: str | None = None, progress: bool | None = None,
+                   fail_fast: bool = False) -> bench.BenchResult:
+    """The bench through the engine: rows as :func:`fgfusion.bench.run_bench` gives them."""
+    st = ResultStore(store) if store else None
+    with Engine(workers, scheduler) as engine:
+        res = run_runs(specs, methods, engine=engine, calibration=calibration, slam=slam, store=st,
+                       resume=resume, progress=progress, fail_fast=fail_fast)
+    return bench.BenchResult(res.rows, res.meta)
+
+
+def default_chunk(n_points: int, n_sequences: int, workers: int, cap: int = 200) -> int:
+    """Grid points per task: about 20 tasks per worker (a balanced finish, few round trips), at
+    most ``cap`` (≈ seconds of work for the fast filters: a kill loses at most that per worker)."""
+    return max(1, min(n_points, cap, math.ceil(n_points * n_sequences / (20 * max(workers, 1)))))
