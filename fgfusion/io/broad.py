@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import ImuData, OrientationTrack, Sequence
-from .repair import check_on_invalid, repair_imu
+from .repair import check_on_invalid, check_units, repair_imu
 
 __all__ = ["load", "load_trial", "read_trials_json", "BODY_FRAME", "NAV_FRAME"]
 
@@ -240,6 +240,7 @@ def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask
         "licence": "CC BY 4.0 (Laidig et al., Data 6(7):72, 2021)",
         "dataset": "broad",
         "repairs": {"imu": rep.as_dict()},
+        "unit_warnings": check_units(f"BROAD file {path}", imu.gyr, imu.acc, imu.mag, "uT"),
     }
     return Sequence(imu=imu, name=name, nav_frame=NAV_FRAME, truth=truth, meta=meta)
 

@@ -42,7 +42,7 @@ import numpy as np
 from .. import rotations as rot
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from . import trajectory
-from .repair import check_on_invalid, repair_imu
+from .repair import check_on_invalid, check_units, repair_imu
 
 __all__ = ["load", "read_imu_csv", "read_sensor_yaml", "read_orbslam3_camera_truth", "BODY_FRAME", "NAV_FRAME"]
 
@@ -394,6 +394,8 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
     meta: dict = {"dataset": "euroc", "body_frame": BODY_FRAME, "nav_frame": NAV_FRAME, "repairs": repairs,
                   "heading_observable": False, "file": str(imu_csv if imu is not None else mav0 / "cam0"),
                   "licence": "ASL/ETH Zurich (Burri et al., IJRR 2016)", "sensor": "ADIS16448 (VI-Sensor)"}
+    if imu is not None:
+        meta["unit_warnings"] = check_units(str(imu_csv), imu.gyr, imu.acc)
     sy = mav0 / "imu0" / "sensor.yaml"
     if imu is None:
         meta["camera_only"] = True

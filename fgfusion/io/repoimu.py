@@ -40,7 +40,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import ImuData, OrientationTrack, Sequence
-from .repair import repair_imu
+from .repair import check_units, repair_imu
 
 __all__ = ["load", "BODY_FRAME"]
 
@@ -174,6 +174,7 @@ def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_run: int
         "unparsable_rows": unparsable,
         "dropped_rows": dropped,
         "repairs": {"imu": rep.as_dict()},
+        "unit_warnings": check_units(str(path), imu.gyr, imu.acc, None),
         "body_frame": BODY_FRAME,
         "nav_frame": nav_frame,
         "truth_body_is_imu": bool(body_is_imu),

@@ -448,10 +448,11 @@ def _ns(t: np.ndarray) -> np.ndarray:
 
 def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sqlite3", imu_topic="/imu/data",
                    mag_topic="/imu/mag", truth_topic="/ground_truth/pose", slam_topic="/slam/pose",
-                   receive_delay_s: float = 0.0) -> Path:
+                   receive_delay_s: float = 0.0, receive_t=None) -> Path:
     """A sequence as a bag: ``sensor_msgs/Imu`` (+ ``MagneticField`` in tesla), the truth and the
     SLAM stream as ``PoseStamped`` (the truth's invalid samples as NaN quaternions). Bag receive
-    times are the header stamps plus ``receive_delay_s`` (to show that readers use the stamps)."""
+    times are the header stamps plus ``receive_delay_s`` (to show that readers use the stamps), or
+    for the IMU messages ``receive_t`` (s, one per sample: e.g. a logger's arrival order)."""
     w = _BagWriter(path, version, storage)
     try:
         imu = seq.imu
@@ -459,6 +460,7 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
         cm = w.conn(mag_topic, MAG_T) if imu.mag is not None else None
         ns = _ns(imu.t)
         delay = int(round(receive_delay_s * 1e9))
+        recv = ns + delay if receive_t is None else _ns(np.asarray(receive_t, dtype=float))
         zero9 = np.zeros(9)
         unknown = np.r_[-1.0, np.zeros(8)]  # orientation_covariance[0] = -1: no orientation estimate
         frame_id = imu.frame
@@ -467,12 +469,12 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
             msg = w.T[IMU_T](header=h, orientation=w.quat([1.0, 0.0, 0.0, 0.0]), orientation_covariance=unknown,
                              angular_velocity=w.vec(imu.gyr[i]), angular_velocity_covariance=zero9,
                              linear_acceleration=w.vec(imu.acc[i]), linear_acceleration_covariance=zero9)
-            w.write(ci, int(ns[i]) + delay, msg)
+            w.write(ci, int(recv[i]), msg)
             if cm is not None:
                 scale = 1e-6 if imu.mag_unit == "uT" else 1.0
                 mm = w.T[MAG_T](header=w.header(int(ns[i]), frame_id), magnetic_field=w.vec(imu.mag[i] * scale),
                                 magnetic_field_covariance=zero9)
-                w.write(cm, int(ns[i]) + delay, mm)
+                w.write(cm, int(recv[i]), mm)
         for tr, topic, frame in ((seq.truth, truth_topic, seq.nav_frame), (seq.slam, slam_topic, "slam")):
             if tr is None:
                 continue
