@@ -36,9 +36,7 @@ def _max_angle_deg(a, b) -> float:
 
 @pytest.fixture(scope="module")
 def broad_slice():
-    seq = broad.load_trial(BROAD_TRIAL)
-    n = int(35 * seq.meta["sampling_rate_hz"])  # 26 s of rest + 9 s of fast rotation
-    return Sequence(seq.imu.slice(0, n), seq.name, seq.nav_frame, truth=seq.truth.subset(np.arange(n)), meta={})
+    return rosbag.head(broad.load_trial(BROAD_TRIAL), 35.0)  # 26 s of rest + 9 s of fast rotation
 
 
 @pytest.fixture(scope="module")
@@ -69,12 +67,8 @@ def test_broad_bag_same_data_and_estimates_as_native(broad_slice, broad_bags, wh
 
 def test_euroc_bag_with_vislam_same_as_native(tmp_path):
     native = euroc.load(EUROC, camera=False)[0]
-    slam = trajectory.read_trajectory(VISLAM, frame="slam", name="slam", on_duplicate="drop")
-    n = 200 * 40
-    t_end = native.imu.t[n - 1]
-    ref = Sequence(native.imu.slice(0, n), native.name, native.nav_frame,
-                   slam=slam.subset(np.flatnonzero(slam.t <= t_end)),
-                   truth=native.truth.subset(np.flatnonzero(native.truth.t <= t_end)), meta={})
+    native.slam = trajectory.read_trajectory(VISLAM, frame="slam", name="slam", on_duplicate="drop")
+    ref = rosbag.head(native, 40.0)
     path = rosbag.write_sequence(tmp_path / "euroc_ros2", ref, version=2, storage="sqlite3",
                                  truth_topic="/vicon/pose", slam_topic="/vislam/pose")
     bag = datasets.load(f"rosbag:{path}")[0]

@@ -36,11 +36,14 @@ def test_short_nan_run_masked_and_interpolated():
 
 
 def test_long_run_refused_unless_dropped_and_error_mode_names_field_and_row():
+    """At 100 Hz a 20-sample run (0.21 s bridged) is masked; a 40-sample one (0.41 s) is refused."""
     t, gyr, acc, mag = _stream()
     g = gyr.copy()
+    g[100:120] = np.nan
+    assert repair_imu("x.csv", t, {"gyr": g, "acc": acc})[3].masked == 20
     g[100:140] = np.nan
-    with pytest.raises(ValueError, match=r"x.csv: lines 102-141: a run of 40 non-finite samples is longer than "
-                                         r"max_mask_run=25; pass on_invalid=drop"):
+    with pytest.raises(ValueError, match=r"x.csv: lines 102-141: a run of 40 non-finite samples \(0.41 s\) is longer "
+                                         r"than max_mask_s=0.25; pass on_invalid=drop"):
         repair_imu("x.csv", t, {"gyr": g, "acc": acc}, rows=np.arange(len(t)) + 2, row_word="line")
     t2, f, mask, rep = repair_imu("x.csv", t, {"gyr": g, "acc": acc}, on_invalid="drop")
     assert rep.dropped_invalid == 40 and len(t2) == len(t) - 40 and mask.all()

@@ -131,7 +131,7 @@ def _rest_duration(t: np.ndarray, gyr: np.ndarray, movement: np.ndarray, rate: f
 
 
 def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask",
-               max_mask_run: int = 25) -> Sequence:
+               max_mask_s: float = 0.25) -> Sequence:
     """One BROAD trial file (``.hdf5`` or ``.mat``) -> Sequence (see the module docstring).
     ``on_invalid``: non-finite IMU samples masked (default), dropped or refused
     (:mod:`fgfusion.io.repair`; counts in ``meta["repairs"]``)."""
@@ -176,7 +176,7 @@ def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask
     # non-finite IMU samples: bridged (mask), dropped or refused, counted (fgfusion.io.repair)
     t, f, imu_mask, rep = repair_imu(f"BROAD file {path}", t, {"imu_gyr": arrays["imu_gyr"], "imu_acc":
                                      arrays["imu_acc"], "imu_mag": arrays["imu_mag"]},
-                                     on_invalid=on_invalid, row_word="sample", max_mask_run=max_mask_run)
+                                     on_invalid=on_invalid, row_word="sample", max_mask_s=max_mask_s)
     if rep.kept.shape[0] != n:  # on_invalid=drop removed samples: the truth and movement follow
         arrays["opt_quat"] = arrays["opt_quat"][rep.kept]
         movement = movement[rep.kept]
@@ -271,13 +271,13 @@ def _select(files: list[Path], trials) -> list[Path]:
     return out
 
 
-def load(path, *, trials=None, on_invalid: str = "mask", max_mask_run: int = 25) -> list[Sequence]:
+def load(path, *, trials=None, on_invalid: str = "mask", max_mask_s: float = 0.25) -> list[Sequence]:
     """``broad:PATH`` — a trial file, or a folder of ``NN_*.hdf5`` / ``NN_*.mat`` trials (with
     ``trials.json``). ``trials`` selects some: ``1-5``, ``01+07+24`` or a name prefix. When a trial
     exists in both formats, the HDF5 file is used (logged)."""
     path = Path(path)
     if path.is_file():
-        return [load_trial(path, on_invalid=on_invalid, max_mask_run=max_mask_run)]
+        return [load_trial(path, on_invalid=on_invalid, max_mask_s=max_mask_s)]
     if not path.exists():
         raise FileNotFoundError(f"BROAD path not found: {path} (expected a trial file or a folder of trials)")
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in _SUFFIXES and p.is_file())
@@ -296,7 +296,7 @@ def load(path, *, trials=None, on_invalid: str = "mask", max_mask_run: int = 25)
     if info is None:
         log.warning("BROAD folder %s: no trials.json; every trial's groups = ['all_trials']", path)
     return [load_trial(f, trials_info=info if info is not None else {"trials": {}}, on_invalid=on_invalid,
-                       max_mask_run=max_mask_run) for f in files]
+                       max_mask_s=max_mask_s) for f in files]
 
 
 def read_reference_results(path) -> tuple[list[str], dict[str, np.ndarray], dict[str, dict[str, np.ndarray]]]:

@@ -197,7 +197,7 @@ def _pick_unit(given: str, hint: str | None, table: dict, what: str, path: Path,
 
 
 def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str = "auto", mag: str = "auto",
-         nav: str = "ENU", frame: str = "csv_imu", on_invalid: str = "mask", max_mask_run: int = 25,
+         nav: str = "ENU", frame: str = "csv_imu", on_invalid: str = "mask", max_mask_s: float = 0.25,
          rest_s: float | None = None) -> list[Sequence]:
     """``csv:FILE`` — see the module docstring."""
     path = Path(path)
@@ -311,7 +311,7 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
     log.info("%s: columns %s (%s); units %s", path, mapping, how, units)
     t, f, mask, rep = repair_imu(str(path), t, {"gyr": gyr_si, "acc": acc_si, "mag": mag_si},
                                  on_invalid=on_invalid, rows=np.asarray(linenos), row_word="line",
-                                 max_mask_run=max_mask_run)
+                                 max_mask_s=max_mask_s)
     warnings = check_units(str(path), f["gyr"], f["acc"], f["mag"], mag_unit)
     imu = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=frame, mag_unit=mag_unit, mask=mask)
     # the initial rest (characterisation window of the filters and the smoother): detected

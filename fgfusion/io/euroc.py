@@ -125,7 +125,7 @@ def _seconds(ns: np.ndarray) -> np.ndarray:
     return (ns // 1_000_000_000).astype(np.float64) + (ns % 1_000_000_000) * 1e-9
 
 
-def read_imu_csv(path: Path, *, on_invalid: str = "mask", max_mask_run: int = 25,
+def read_imu_csv(path: Path, *, on_invalid: str = "mask", max_mask_s: float = 0.25,
                  report: dict | None = None) -> ImuData:
     """``#timestamp [ns], w_x, w_y, w_z [rad/s], a_x, a_y, a_z [m/s²]``. Rows that do not parse
     (a short or garbled line) and NaN values go through :func:`fgfusion.io.repair.repair_imu`
@@ -164,7 +164,7 @@ def read_imu_csv(path: Path, *, on_invalid: str = "mask", max_mask_run: int = 25
                         path, len(bad), bad[:10])
         t, d, lines = np.asarray(ts), np.asarray(rows, dtype=np.float64), np.asarray(lines_l)
     t, f, mask, rep = repair_imu(str(path), t, {"gyr": d[:, 0:3], "acc": d[:, 3:6]}, on_invalid=on_invalid,
-                                 rows=lines, row_word="line", max_mask_run=max_mask_run)
+                                 rows=lines, row_word="line", max_mask_s=max_mask_s)
     if report is not None:
         report["imu"] = rep.as_dict()
     return ImuData(t, f["gyr"], f["acc"], None, frame=BODY_FRAME, mask=mask)
@@ -363,7 +363,7 @@ def _rest_tilt(imu: ImuData, truth: OrientationTrack, rest_mask: np.ndarray):
 
 def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = False,
          groundtruth_format: str = "auto", camera_scale: float = 1.0, on_invalid: str = "mask",
-         max_mask_run: int = 25) -> list[Sequence]:
+         max_mask_s: float = 0.25) -> list[Sequence]:
     """``euroc:PATH`` — an ASL folder (containing ``mav0/`` or being it). ``groundtruth`` overrides
     the truth file (EuRoC csv or TUM); ``camera=False`` skips cam0; ``camera_scale`` (≤ 1)
     resizes the images on reading (area interpolation) and scales the intrinsics with them
@@ -389,7 +389,7 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
     mav0 = _mav0(Path(path))
     imu_csv = mav0 / "imu0" / "data.csv"
     repairs: dict = {}
-    imu = (read_imu_csv(imu_csv, on_invalid=on_invalid, max_mask_run=max_mask_run, report=repairs)
+    imu = (read_imu_csv(imu_csv, on_invalid=on_invalid, max_mask_s=max_mask_s, report=repairs)
            if (mav0 / "imu0").is_dir() else None)
     meta: dict = {"dataset": "euroc", "body_frame": BODY_FRAME, "nav_frame": NAV_FRAME, "repairs": repairs,
                   "heading_observable": False, "file": str(imu_csv if imu is not None else mav0 / "cam0"),

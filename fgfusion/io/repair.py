@@ -5,7 +5,8 @@ repeated time stamp (a re-published message), two rows swapped (a logger's queue
 :func:`repair_imu` takes the raw rows of one stream and ``on_invalid``:
 
 * ``"error"`` — refuse the first defect (``ValueError`` naming the file, the field and the row);
-* ``"mask"`` (the default) — runs of non-finite samples up to ``max_mask_run`` samples long are
+* ``"mask"`` (the default) — runs of non-finite samples spanning up to ``max_mask_s`` (0.25 s:
+  50 samples at BROAD's 285 Hz) between the measured neighbours are
   filled (gyro, accelerometer and magnetometer linearly interpolated in time between the
   neighbouring measured samples, held at the ends) and marked in ``ImuData.mask``: the gyro is
   bridged, and estimators make no accelerometer/magnetometer update there (see
@@ -88,7 +89,7 @@ def _interp_fill(t: np.ndarray, x: np.ndarray, bad: np.ndarray) -> np.ndarray:
 
 
 def repair_imu(source: str, t, fields: dict[str, np.ndarray | None], *, on_invalid: str = "mask",
-               rows=None, row_word: str = "row", max_mask_run: int = 25, max_swap: int = 3,
+               rows=None, row_word: str = "row", max_mask_s: float = 0.25, max_swap: int = 3,
                gap_factor: float = 20.0):
     """Repair one IMU stream.
 
@@ -186,11 +187,16 @@ def repair_imu(source: str, t, fields: dict[str, np.ndarray | None], *, on_inval
             mask = np.ones(t.shape[0], bool)
         else:
             runs = _runs(bad)
-            longest = max(runs, key=lambda r: r[1] - r[0])
-            if longest[1] - longest[0] > max_mask_run:
+
+            def span(r):  # the time bridged: from the last measured sample before to the first after
+                a, b = r
+                return float(t[min(b, n - 1)] - t[max(a - 1, 0)])
+
+            longest = max(runs, key=span)
+            if span(longest) > max_mask_s:
                 a, b = longest
                 raise ValueError(f"{source}: {row_word}s {rows[a]}-{rows[b - 1]}: a run of {b - a} non-finite "
-                                 f"samples is longer than max_mask_run={max_mask_run}; "
+                                 f"samples ({span(longest):.3g} s) is longer than max_mask_s={max_mask_s:g}; "
                                  "pass on_invalid=drop to remove them")
             for key, v in fields.items():
                 if v is not None:

@@ -113,7 +113,7 @@ def _frame_check(t, q, valid, gyr, acc) -> dict:
     return out
 
 
-def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_run: int = 25) -> list[Sequence]:
+def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_s: float = 0.25) -> list[Sequence]:
     """``repoimu:FILE``. ``nav``: ``"auto"`` names the navigation frame ``"ENU"`` when the data show
     a z-up Vicon world and a truth body close to the IMU frame (TStick), else ``"repoimu_vicon"``;
     ``"vicon"`` always uses ``"repoimu_vicon"``. ``on_invalid``: see :mod:`fgfusion.io.repair`
@@ -123,12 +123,12 @@ def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_run: int
         files = sorted(path.glob("*.csv"))
         if not files:
             raise ValueError(f"RepoIMU folder {path}: no .csv trial files")
-        return [s for f in files for s in load(f, nav=nav, on_invalid=on_invalid, max_mask_run=max_mask_run)]
+        return [s for f in files for s in load(f, nav=nav, on_invalid=on_invalid, max_mask_s=max_mask_s)]
     d, lines, unparsable = _parse(path)
     # time and IMU defects: repaired and counted, or refused (fgfusion.io.repair); the truth follows
     t, f, imu_mask, rep = repair_imu(str(path), d[:, 0], {"acc": d[:, 5:8], "gyr": d[:, 8:11], "mag": d[:, 11:14]},
                                      on_invalid=on_invalid, rows=lines, row_word="line",
-                                     max_mask_run=max_mask_run)
+                                     max_mask_s=max_mask_s)
     idx = np.searchsorted(lines, rep.kept)
     kept = np.zeros(len(lines), bool)
     kept[idx] = True

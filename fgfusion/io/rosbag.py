@@ -46,7 +46,7 @@ from .. import rotations as rot
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from .repair import check_on_invalid, check_units, repair_imu
 
-__all__ = ["load", "inspect", "write_sequence", "write_track", "open_reader"]
+__all__ = ["load", "inspect", "write_sequence", "write_track", "open_reader", "head"]
 
 log = logging.getLogger(__name__)
 
@@ -292,7 +292,7 @@ def _camera(reader, topic, info_topic, path, stamp_source) -> CameraStream:
 
 
 def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera_info=None,
-         nav: str = "ENU", on_invalid: str = "mask", max_mask_run: int = 25,
+         nav: str = "ENU", on_invalid: str = "mask", max_mask_s: float = 0.25,
          rest_s: float | None = None) -> list[Sequence]:
     """``rosbag:PATH`` — see the module docstring."""
     check_on_invalid(on_invalid)
@@ -337,7 +337,7 @@ def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera
                 mag_resampled = True
                 log.info("ROS bag %s: %s resampled onto the %s stamps (linear)", path, mag_topic, imu_topic)
         t, f, mask, rep = repair_imu(f"ROS bag {path}: {imu_topic}", t, {"gyr": gyr, "acc": acc, "mag": mag_arr},
-                                     on_invalid=on_invalid, row_word="message", max_mask_run=max_mask_run)
+                                     on_invalid=on_invalid, row_word="message", max_mask_s=max_mask_s)
         warnings = check_units(f"ROS bag {path}: {imu_topic}", f["gyr"], f["acc"], f["mag"])
         imu_data = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=body, mag_unit="uT", mask=mask)
         truth_tr = (_pose_track(reader, truth_topic, path, nav, "truth", on_invalid, stamp_source)
@@ -444,6 +444,18 @@ def _ns(t: np.ndarray) -> np.ndarray:
     t = np.asarray(t, dtype=np.float64)
     sec = np.floor(t)
     return sec.astype(np.int64) * 1_000_000_000 + np.round((t - sec) * 1e9).astype(np.int64)
+
+
+def head(seq: Sequence, seconds: float) -> Sequence:
+    """The first ``seconds`` of a sequence (IMU, truth, SLAM; no camera, meta dropped): e.g. to write
+    a short bag of a long recording."""
+    t_end = seq.imu.t[0] + float(seconds)
+    n = int(np.searchsorted(seq.imu.t, t_end, side="right"))
+
+    def cut(tr):
+        return None if tr is None else tr.subset(np.flatnonzero(tr.t <= t_end))
+
+    return Sequence(seq.imu.slice(0, n), seq.name, seq.nav_frame, slam=cut(seq.slam), truth=cut(seq.truth), meta={})
 
 
 def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sqlite3", imu_topic="/imu/data",
