@@ -95,6 +95,9 @@ def test_topics_by_type_or_one_line_error(broad_slice, tmp_path):
         datasets.load(f"rosbag:{p}")
     s = datasets.load(f"rosbag:{p}:truth=/odom_a,slam=/odom_b")[0]
     assert s.meta["topics"]["truth"] == "/odom_a" and len(s.slam) == 50
+    ned = datasets.load(f"rosbag:{p}:truth=/odom_a,slam=/odom_b,nav=NED")[0]
+    assert ned.nav_frame == ned.truth.frame == "NED" and "world/navigation frame NED" in ned.meta["frames"]
+    assert cli.main(["run", "--dataset", f"rosbag:{p}", "--method", "vqf"]) == 2  # one line, no traceback
     with pytest.raises(ValueError, match=r"imu=/nope is not a topic of the bag; topics: /imu/data \(sensor_msgs"):
         datasets.load(f"rosbag:{p}:imu=/nope")
     with pytest.raises(ValueError, match=r"imu topic /odom_a is a geometry_msgs/msg/PoseStamped"):
@@ -196,3 +199,24 @@ def test_inspect_cli(broad_bags, capsys):
     assert "/imu/data" in out and "sensor_msgs/msg/Imu" in out and "285.71" in out
     assert cli.main(["datasets", "--inspect", str(XIO)]) == 0
     assert "deg/s (header)" in capsys.readouterr().out
+
+
+def test_camera_images_and_a_slower_magnetometer(broad_slice, tmp_path):
+    native = euroc.load(EUROC)[0]
+    seq = rosbag.head(native, 6.0)
+    seq.camera = native.camera
+    p = rosbag.write_sequence(tmp_path / "cam", seq, version=2, max_images=5)
+    bag = datasets.load(f"rosbag:{p}")[0]
+    assert bag.meta["topics"]["camera"] == "/cam0/image_raw" and len(bag.camera) == 5
+    np.testing.assert_allclose(bag.camera.t, native.camera.t[:5], atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(bag.camera.K, native.camera.K)
+    np.testing.assert_array_equal(bag.camera.dist, native.camera.dist[:4])
+    for i in (0, 4):
+        np.testing.assert_array_equal(bag.camera.frame(i), native.camera.frame(i))
+    # a magnetometer at a third of the IMU rate: linearly interpolated onto the IMU stamps
+    q = rosbag.write_sequence(tmp_path / "mag3.bag", broad_slice, version=1, mag_every=3)
+    m = datasets.load(f"rosbag:{q}")[0]
+    assert m.meta["mag_resampled"]
+    t, mag = broad_slice.imu.t, broad_slice.imu.mag
+    want = np.stack([np.interp(t, t[::3], mag[::3, j]) for j in range(3)], axis=1)
+    np.testing.assert_allclose(m.imu.mag, want, rtol=1e-12, atol=1e-9)

@@ -95,30 +95,41 @@ def read_sensor_yaml(path: Path) -> dict:
     return out
 
 
-def _read_csv_rows(path: Path, ncols: int, what: str) -> tuple[np.ndarray, np.ndarray]:
-    """(int64 ns stamps, float rows of the other columns); a short/garbled row raises naming the
-    file and line."""
+def _read_csv_rows(path: Path, ncols: int, what: str, lenient: bool = False):
+    """(int64 ns stamps, float rows of the other columns, 1-based line numbers, bad lines). A
+    short/garbled row raises naming the file and line, or with ``lenient`` becomes a NaN row (stamp
+    -1) listed in the bad lines, for :func:`fgfusion.io.repair.repair_imu` to count."""
     if not path.is_file():
         raise FileNotFoundError(f"EuRoC {what} file not found: {path}")
     ns: list[int] = []
     rows: list[list[float]] = []
+    lines: list[int] = []
+    bad: list[int] = []
     with path.open("r", encoding="utf-8", errors="replace") as fh:
         for lineno, raw in enumerate(fh, start=1):
             s = raw.strip()
             if not s or s.startswith("#"):
                 continue
             parts = s.split(",")
-            if len(parts) != ncols:
-                raise ValueError(f"{path}:{lineno}: expected {ncols} comma-separated columns ({what}), "
-                                 f"got {len(parts)} (truncated file?)")
             try:
-                ns.append(int(parts[0]))
-                rows.append([float(p) for p in parts[1:]])
+                if len(parts) != ncols:
+                    raise ValueError(f"{path}:{lineno}: expected {ncols} comma-separated columns ({what}), "
+                                     f"got {len(parts)} (truncated file?)")
+                try:
+                    row_ns, vals = int(parts[0]), [float(p) for p in parts[1:]]
+                except ValueError:
+                    raise ValueError(f"{path}:{lineno}: not a numeric {what} row: {s[:80]!r}") from None
             except ValueError:
-                raise ValueError(f"{path}:{lineno}: not a numeric {what} row: {s[:80]!r}") from None
+                if not lenient:
+                    raise
+                row_ns, vals = -1, [np.nan] * (ncols - 1)
+                bad.append(lineno)
+            ns.append(row_ns)
+            rows.append(vals)
+            lines.append(lineno)
     if not ns:
         raise ValueError(f"{path}: no data rows ({what})")
-    return np.asarray(ns, dtype=np.int64), np.asarray(rows, dtype=np.float64)
+    return np.asarray(ns, dtype=np.int64), np.asarray(rows, dtype=np.float64), np.asarray(lines), bad
 
 
 def _seconds(ns: np.ndarray) -> np.ndarray:
@@ -133,36 +144,11 @@ def read_imu_csv(path: Path, *, on_invalid: str = "mask", max_mask_s: float = 0.
     path = Path(path)
     what = "imu0: t[ns], gyr xyz, acc xyz"
     check_on_invalid(on_invalid)
-    if on_invalid == "error":
-        ns, d = _read_csv_rows(path, 7, what)
-        t, lines = _seconds(ns), np.arange(1, ns.shape[0] + 1)
-    else:
-        if not path.is_file():
-            raise FileNotFoundError(f"EuRoC {what} file not found: {path}")
-        ts, rows, lines_l, bad = [], [], [], []
-        with path.open("r", encoding="utf-8", errors="replace") as fh:
-            for lineno, raw in enumerate(fh, start=1):
-                s = raw.strip()
-                if not s or s.startswith("#"):
-                    continue
-                parts = s.split(",")
-                lines_l.append(lineno)
-                try:
-                    if len(parts) != 7:
-                        raise ValueError
-                    ns = int(parts[0])
-                    ts.append((ns // 1_000_000_000) + (ns % 1_000_000_000) * 1e-9)  # as _seconds
-                    rows.append([float(p) for p in parts[1:]])
-                except ValueError:
-                    bad.append(lineno)
-                    ts.append(np.nan)
-                    rows.append([np.nan] * 6)
-        if not rows:
-            raise ValueError(f"{path}: no data rows ({what})")
-        if bad:
-            log.warning("EuRoC %s: %d line(s) do not parse as 7 numbers (lines %s); treated as invalid",
-                        path, len(bad), bad[:10])
-        t, d, lines = np.asarray(ts), np.asarray(rows, dtype=np.float64), np.asarray(lines_l)
+    ns, d, lines, bad = _read_csv_rows(path, 7, what, lenient=on_invalid != "error")
+    t = np.where(ns >= 0, _seconds(ns), np.nan)
+    if bad:
+        log.warning("EuRoC %s: %d line(s) do not parse as 7 numbers (lines %s); treated as invalid",
+                    path, len(bad), bad[:10])
     t, f, mask, rep = repair_imu(str(path), t, {"gyr": d[:, 0:3], "acc": d[:, 3:6]}, on_invalid=on_invalid,
                                  rows=lines, row_word="line", max_mask_s=max_mask_s)
     if report is not None:

@@ -263,7 +263,9 @@ def _camera(reader, topic, info_topic, path, stamp_source) -> CameraStream:
         recv.append(ts)
         raws.append(bytes(raw))
     t = _times(topic, np.asarray(stamps, np.int64), np.asarray(recv, np.int64), path, stamp_source)
-    deser = reader.deserialize
+    # the reader's type store is reset when it closes: keep this one for the lazy frames
+    store = reader.typestore
+    deser = store.deserialize_cdr if reader.is2 else store.deserialize_ros1
     width, height = int(ci.width), int(ci.height)
 
     def frame(i: int) -> np.ndarray:
@@ -460,11 +462,15 @@ def head(seq: Sequence, seconds: float) -> Sequence:
 
 def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sqlite3", imu_topic="/imu/data",
                    mag_topic="/imu/mag", truth_topic="/ground_truth/pose", slam_topic="/slam/pose",
-                   receive_delay_s: float = 0.0, receive_t=None) -> Path:
+                   receive_delay_s: float = 0.0, receive_t=None, camera_topic="/cam0/image_raw",
+                   max_images: int | None = None, mag_every: int = 1) -> Path:
     """A sequence as a bag: ``sensor_msgs/Imu`` (+ ``MagneticField`` in tesla), the truth and the
     SLAM stream as ``PoseStamped`` (the truth's invalid samples as NaN quaternions). Bag receive
     times are the header stamps plus ``receive_delay_s`` (to show that readers use the stamps), or
-    for the IMU messages ``receive_t`` (s, one per sample: e.g. a logger's arrival order)."""
+    for the IMU messages ``receive_t`` (s, one per sample: e.g. a logger's arrival order). A camera
+    stream goes out as ``sensor_msgs/Image`` (mono8) on ``camera_topic`` with a ``CameraInfo`` per
+    image on ``<camera_topic's namespace>/camera_info`` (the first ``max_images``). ``mag_every=k``
+    writes every k-th magnetometer sample (a slower magnetometer)."""
     w = _BagWriter(path, version, storage)
     try:
         imu = seq.imu
@@ -482,7 +488,7 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
                              angular_velocity=w.vec(imu.gyr[i]), angular_velocity_covariance=zero9,
                              linear_acceleration=w.vec(imu.acc[i]), linear_acceleration_covariance=zero9)
             w.write(ci, int(recv[i]), msg)
-            if cm is not None:
+            if cm is not None and i % mag_every == 0:
                 scale = 1e-6 if imu.mag_unit == "uT" else 1.0
                 mm = w.T[MAG_T](header=w.header(int(ns[i]), frame_id), magnetic_field=w.vec(imu.mag[i] * scale),
                                 magnetic_field_covariance=zero9)
@@ -497,11 +503,35 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
                 q = tr.quat_wxyz[i] if tr.valid[i] else np.full(4, np.nan)
                 msg = w.T["geometry_msgs/msg/PoseStamped"](header=w.header(int(tns[i]), frame), pose=w.pose(pos[i], q))
                 w.write(c, int(tns[i]) + delay, msg)
+        if seq.camera is not None:
+            _write_camera(w, seq.camera, camera_topic, max_images, delay)
     except BaseException:
         w.writer.close()
         raise
     w.close()
     return Path(path)
+
+
+def _write_camera(w: _BagWriter, cam: CameraStream, topic: str, max_images: int | None, delay: int) -> None:
+    ci = w.conn(topic, "sensor_msgs/msg/Image")
+    info_topic = topic.rsplit("/", 1)[0] + "/camera_info"
+    cc = w.conn(info_topic, INFO_T)
+    k = np.asarray(cam.K, dtype=float).ravel()
+    d = np.concatenate([np.asarray(cam.dist, dtype=float).ravel()[:4], [0.0]])  # plumb_bob k1 k2 p1 p2 k3
+    P = np.column_stack([np.asarray(cam.K, dtype=float), np.zeros(3)]).ravel()
+    roi = w.T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    names = ("D", "K", "R", "P") if w.version == 1 else ("d", "k", "r", "p")
+    ns = _ns(cam.t)
+    for i in range(len(cam) if max_images is None else min(len(cam), max_images)):
+        img = np.ascontiguousarray(cam.frame(i), dtype=np.uint8)
+        h = w.header(int(ns[i]), cam.name)
+        msg = w.T["sensor_msgs/msg/Image"](header=h, height=img.shape[0], width=img.shape[1], encoding="mono8",
+                                          is_bigendian=0, step=img.shape[1], data=img.ravel())
+        w.write(ci, int(ns[i]) + delay, msg)
+        info = w.T[INFO_T](header=w.header(int(ns[i]), cam.name), height=cam.height, width=cam.width,
+                           distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi,
+                           **dict(zip(names, (d, k, np.eye(3).ravel(), P), strict=True)))
+        w.write(cc, int(ns[i]) + delay, info)
 
 
 def write_track(path, track: OrientationTrack, *, version: int = 1, storage: str = "sqlite3",
