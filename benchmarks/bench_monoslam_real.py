@@ -124,15 +124,23 @@ def drift_per(t, q_slam, q_wc, every_s=5.0) -> list[tuple[float, float, float]]:
 def run_monoslam(seq, frames, params: MonoSLAMParams | None = None):
     cam = seq.camera
     slam = MonoSLAM(Camera(cam.K, cam.dist, cam.width, cam.height), params or MonoSLAMParams())
-    res = [slam.step(f, float(t)) for f, t in zip(frames, cam.t, strict=True)]
+    res, cpu = [], []
+    for f, t in zip(frames, cam.t, strict=True):
+        c0 = time.process_time()
+        res.append(slam.step(f, float(t)))
+        cpu.append(time.process_time() - c0)
     q = rot.canonical(np.array([r.q_wc for r in res]))
     secs = np.array([r.seconds for r in res])
-    return q, secs, res
+    return q, (secs, np.array(cpu)), res
 
 
 def run_peer(peer, frames):
-    out = [peer.step(f) for f in frames]
-    return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+    out, cpu = [], []
+    for f in frames:
+        c0 = time.process_time()
+        out.append(peer.step(f))
+        cpu.append(time.process_time() - c0)
+    return np.array([o[0] for o in out]), (np.array([o[1] for o in out]), np.array(cpu))
 
 
 def fmt_drift(d) -> str:
@@ -152,19 +160,24 @@ def resolution_block(scale: float, ablations: bool) -> dict:
     rows["klt+rotation-fit"] = run_peer(klt, frames)
     ess = EssentialOdometry(cam.K, cam.dist)
     rows["essential-matrix"] = run_peer(ess, frames)
-    print(f"{'method':18s} {'RMSE first':>10s} {'RMSE fit':>9s} {'max':>7s} {'fps':>7s} {'ms/frame':>9s}  drift per 5 s")
+    # frames/s on the wall clock and on the process's CPU clock (this machine is shared: the
+    # wall clock counts the time other jobs hold the cores; the CPU clock does not)
+    print(f"{'method':18s} {'RMSE first':>10s} {'RMSE fit':>9s} {'max':>7s} {'fps':>7s} {'cpu fps':>8s} "
+          f"{'ms/frame':>9s}  drift per 5 s")
     out = {}
-    for name, (q, secs) in rows.items():
+    for name, (q, (secs, cpu)) in rows.items():
         e = errors(q, q_wc)
         fps = len(frames) / secs.sum()
-        out[name] = {**e, "fps": fps}
-        print(f"{name:18s} {e['first']:9.3f}° {e['fit']:8.3f}° {e['max']:6.2f}° {fps:7.1f} "
+        cfps = len(frames) / max(cpu.sum(), 1e-9)
+        out[name] = {**e, "fps": fps, "cpu_fps": cfps}
+        print(f"{name:18s} {e['first']:9.3f}° {e['fit']:8.3f}° {e['max']:6.2f}° {fps:7.1f} {cfps:8.1f} "
               f"{1e3 * np.median(secs):8.2f}   {fmt_drift(drift_per(t, q, q_wc))}")
     m = out["monoslam"]
     for peer in ("klt+rotation-fit", "essential-matrix"):
         p = out[peer]
         print(f"monoslam / {peer}: error x{m['first'] / p['first']:.2f} (first-frame), "
-              f"x{m['fit'] / p['fit']:.2f} (best fit); speed x{m['fps'] / p['fps']:.2f}")
+              f"x{m['fit'] / p['fit']:.2f} (best fit); speed x{m['fps'] / p['fps']:.2f} "
+              f"(CPU x{m['cpu_fps'] / p['cpu_fps']:.2f})")
     print(f"essential-matrix: {ess.failures} of {len(frames) - 1} pairs without a pose (identity step)")
     diverged = m["max"] > 5.0
     print(f"monoslam: {'DIVERGED' if diverged else 'no divergence'} (max {m['max']:.2f}°); map "

@@ -166,13 +166,27 @@ def _read_entities(path, wanted):
     return out
 
 
-def test_rerun_feature_level_inspection(half, tmp_path):
+def test_rerun_feature_level_inspection(half, tmp_path, monkeypatch):
     """--rerun's feature-level entities, read back from the .rrd, against the SLAM's own records
     and geometry: predicted features, 95 % ellipses (χ²₂ = 5.99 on every outline point), the
-    matches the EKF used and the RANSAC-rejected ones, the camera pose and the map."""
+    matches the EKF used and the RANSAC-rejected ones (two features get a match 12 px off in
+    every image: they must be drawn as rejected), the camera pose and the map."""
     from fgfusion.viz.rerun_bridge import log_run
+    from kalman_baseline.monoslam import MonoSLAM
 
+    injected = []  # (frame, z) of the wrong matches
+    orig = MonoSLAM._match
+
+    def match(self, i, img, tmpl, uv, S):
+        z = orig(self, i, img, tmpl, uv, S)
+        if self.features[i].uid in (1, 4) and z is not None:
+            z = z + np.array([12.0, -5.0])
+            injected.append((self.frame_index, z))
+        return z
+
+    monkeypatch.setattr(MonoSLAM, "_match", match)
     tr = estimators.run("monoslam", half, max_frames=12)
+    assert len(injected) >= 10
     path = tmp_path / "slam.rrd"
     log_run(str(path), half, {"monoslam": tr})
     img = "/slam/monoslam/world/camera/image"
@@ -205,6 +219,12 @@ def test_rerun_feature_level_inspection(half, tmp_path):
                                    atol=1e-5)
         mp = np.array(got["/slam/monoslam/world/map"][k]["Points3D:positions"])
         np.testing.assert_allclose(mp, r["map_xyz"], rtol=1e-5, atol=1e-5)
+    # every injected outlier is drawn as rejected, at its (wrong) position
+    by_frame = {int(r["frame"]): int(round(r["t"] * 1e9)) for r in recs}
+    for f, z in injected:
+        k = min(got[f"{img}/rejected"], key=lambda x: abs(x - by_frame[f]))
+        rej = np.array(got[f"{img}/rejected"][k].get("Points2D:positions", [])).reshape(-1, 2)
+        assert len(rej) and np.min(np.linalg.norm(rej - z, axis=1)) < 1e-3, (f, z)
     # the image and its pinhole (the frustum in 3-D) are there
     first = next(iter(got[img].values()))
     assert "EncodedImage:blob" in first
