@@ -229,3 +229,15 @@ def test_rerun_feature_level_inspection(half, tmp_path, monkeypatch):
     first = next(iter(got[img].values()))
     assert "EncodedImage:blob" in first
     assert sum(len(v.get("Points2D:positions", [])) for v in got[f"{img}/inliers"].values()) > 100
+
+
+def test_camera_truth_is_the_files_camera_pose(full):
+    """Body truth (the loader's mapping through T_BS) and back to the camera
+    (``methods.monoslam.camera_truth``, the slamfile truth) gives the file's camera pose again."""
+    from fgfusion.methods.monoslam import camera_truth
+
+    ct = camera_truth(full)
+    raw = np.loadtxt(GT)
+    np.testing.assert_allclose(ct.extras["position"], raw[:, 1:4], atol=1e-9)
+    q_file = rot.conj(rot.normalize(raw[:, 4:8]))
+    assert np.degrees(rot.angle_between(ct.quat_wxyz, q_file)).max() < 1e-5  # acos rounding

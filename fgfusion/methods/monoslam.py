@@ -31,7 +31,7 @@ from ..types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["monoslam_track", "run_monoslam", "with_monoslam"]
+__all__ = ["monoslam_track", "run_monoslam", "with_monoslam", "camera_truth"]
 
 
 @contextlib.contextmanager
@@ -130,6 +130,23 @@ def monoslam_track(sequence: Sequence, *, max_frames: int | None = None, **slam_
     log.info("monoslam: %d images, %.1f fps, map %d features at the end", n,
              n / max(extras["seconds"].sum(), 1e-9), extras["n_features"][-1])
     return OrientationTrack(cam.t[:n].copy(), q, cov, "slam", valid, extras, "monoslam")
+
+
+def camera_truth(sequence: Sequence) -> OrientationTrack:
+    """The camera's true pose at the truth's stamps: ``q_nav_cam = q_nb ⊗ q_imu_cam`` and the
+    camera centre ``p_nb + R_nb p_imu_cam`` (``extras["position"]``, when the truth has
+    positions) — the ``truth=`` file of the ``slamfile`` kind, which takes the camera's truth."""
+    cam, truth = sequence.camera, sequence.truth
+    if truth is None or cam is None or cam.q_imu_cam_wxyz is None:
+        raise ValueError(f"{sequence.name}: the camera's truth needs the truth and the camera's mount "
+                         "(camera.q_imu_cam_wxyz)")
+    q = rot.normalize(rot.mul(truth.quat_wxyz, cam.q_imu_cam_wxyz))
+    extras = {}
+    if "position" in truth.extras:
+        p_ic = np.zeros(3) if cam.p_imu_cam is None else np.asarray(cam.p_imu_cam, float)
+        extras["position"] = truth.extras["position"] + rot.rotate(truth.quat_wxyz,
+                                                                   np.broadcast_to(p_ic, (len(truth), 3)))
+    return OrientationTrack(truth.t, q, frame=truth.frame, valid=truth.valid, extras=extras, name="camera_truth")
 
 
 def with_monoslam(sequence: Sequence, **kw) -> Sequence:
