@@ -26,10 +26,11 @@ a tangent-projected 7×7 covariance (quaternion block ``¼ Ξ(q) P_θθ Ξ(q)ᵀ
 thesis's metric — is ``trace(P_θθ)/4``).
 
 :func:`run_fusion` has two backends: the reference above (``"python"``: the generic algebra
-and :class:`~kalman_baseline.ahrs_ekf.AhrsEkf` objects, step by step, ≈1–5 k samples/s) and
-its transcription on plain arrays compiled by numba (``"numba"``, the default when numba is
-installed, extra ``fast``: ≈40–160 k samples/s; the ``_k*`` functions, each naming the piece of
-the reference it mirrors). ``tests/test_fusion_fast.py`` holds them equal for every model.
+and :class:`~kalman_baseline.ahrs_ekf.AhrsEkf` objects, step by step, ≈1–5 k samples/s), the
+readable statement of the equations, and the implementation (``"numba"``, the default when numba
+is installed, extra ``fast``): :func:`kalman_baseline.kernels.fusion_loop`, the scalar
+transcription of the same loop on the EKF's compiled steps, each kernel naming the piece of the
+reference it mirrors. ``tests/test_kernels.py`` and ``tests/test_fusion_fast.py`` hold them equal.
 
 Nothing here imports fgfusion: units are the thesis's (gyro °/s, angles rad).
 """
@@ -41,22 +42,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# the EKF's per-step functions for the compiled loop (rebound to their compiled versions there)
-from .ahrs_ekf import (
-    _k_innov,
-    _k_norm,
-    _k_normalize,
-    _k_pair,
-    _k_predict,
-    _k_qexp,
-    _k_qlog,
-    _k_qmul,
-    _k_sym,
-    _k_update,
-    _k_update_general,
-    _k_wrap,
-    _k_xi,
-)
+from . import kernels
+from . import quaternion as qm
+from .ahrs_ekf import xi_matrix
 
 log = logging.getLogger(__name__)
 
@@ -231,47 +219,6 @@ def euler_cov_from_rotation_cov(rot_cov: np.ndarray, roll, pitch) -> np.ndarray:
     return 0.5 * (C + np.swapaxes(C, -1, -2))
 
 
-def xi_matrix(q: np.ndarray) -> np.ndarray:
-    """``Ξ(q)`` (4×3) with ``q ⊗ [0, v] = Ξ(q) v`` (Hamilton, scalar first). Its columns are
-    orthonormal and orthogonal to a unit ``q``; ``Ξ(q)ᵀ p`` is the vector part of ``q* ⊗ p``."""
-    s, x, y, z = q
-    return np.array([[-x, -y, -z],
-                     [s, -z, y],
-                     [z, s, -x],
-                     [-y, x, s]])
-
-
-def _qmul(p, q):
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return np.array([pw * qw - px * qx - py * qy - pz * qz,
-                     pw * qx + px * qw + py * qz - pz * qy,
-                     pw * qy - px * qz + py * qw + pz * qx,
-                     pw * qz + px * qy - py * qx + pz * qw])
-
-
-def _qconj(q):
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def _qexp(v):
-    a = float(np.linalg.norm(v))
-    if a < 1e-12:
-        q = np.concatenate([[1.0], 0.5 * np.asarray(v, dtype=float)])
-        return q / np.linalg.norm(q)
-    return np.concatenate([[np.cos(a / 2)], np.sin(a / 2) * np.asarray(v, dtype=float) / a])
-
-
-def _qlog(q):
-    q = q / np.linalg.norm(q)
-    if q[0] < 0:
-        q = -q
-    s = float(np.linalg.norm(q[1:]))
-    if s < 1e-12:
-        return 2.0 * q[1:]
-    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
-
-
 def to_error_state(x: np.ndarray, P: np.ndarray, q_ref: np.ndarray, P_cross_ref=None):
     """Map a 7-state ``x = [b (3), q (4)]`` and its covariance into the 6-D error state
     ``[b − b_ref?, δθ]`` around the reference quaternion: ``δθ = Log(q_ref* ⊗ q)`` (right
@@ -279,7 +226,7 @@ def to_error_state(x: np.ndarray, P: np.ndarray, q_ref: np.ndarray, P_cross_ref=
     for q ≈ q_ref). Returns ``(e, P6, J)`` with ``e = [b, δθ]`` (the bias is kept absolute)."""
     b = x[:3]
     q = x[3:7] / np.linalg.norm(x[3:7])
-    dtheta = _qlog(_qmul(_qconj(q_ref), q))
+    dtheta = qm.log(qm.normalize(qm.mul(qm.conj(q_ref), q)))
     J = np.zeros((6, 7))
     J[:3, :3] = np.eye(3)
     J[3:, 3:] = 2.0 * xi_matrix(q).T
@@ -289,7 +236,7 @@ def to_error_state(x: np.ndarray, P: np.ndarray, q_ref: np.ndarray, P_cross_ref=
 def from_error_state(e: np.ndarray, P6: np.ndarray, q_ref: np.ndarray):
     """Inverse of :func:`to_error_state`: ``q = q_ref ⊗ Exp(δθ)`` (unit), 7×7 covariance
     ``Jᵀ⁺ P6 J⁺ᵀ`` with ``J⁺ = blkdiag(I₃, ½ Ξ(q))`` (tangent-projected)."""
-    q = _qmul(q_ref, _qexp(e[3:6]))
+    q = qm.mul(q_ref, qm.exp_rotvec(e[3:6]))
     q = q / np.linalg.norm(q)
     if q[0] < 0:
         q = -q
@@ -492,17 +439,16 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
 
 def warm_up() -> None:
     """Compile the numba kernels of :func:`run_fusion` (and of the AHRS EKF it starts from) now;
-    no-op without numba (module doc of :mod:`kalman_baseline.ahrs_ekf`, ``warm_up``)."""
-    from .ahrs_ekf import AhrsEkfParams, compiling, numba_available
+    no-op without numba (:func:`kalman_baseline.ahrs_ekf.warm_up`)."""
+    from .ahrs_ekf import AhrsEkfParams, numba_available
     from .ahrs_ekf import warm_up as ekf_warm_up
     if not numba_available():
         return
     ekf_warm_up()
-    with compiling("the fusion models' loop"):
+    with kernels.compiling("the fusion models"):
         n = 2
         slam = SlamMeasurements(np.zeros((1, 3)), np.tile(np.eye(3), (1, 1, 1)), np.tile(np.eye(3), (1, 1, 1)))
-        # the argument types of a real call (numba compiles per type: a per-step dt array)
-        run_fusion("ahrs", np.zeros((n, 3)), np.full(n - 1, 0.01), np.zeros((n, 3)), AhrsEkfParams.thesis(), slam,
+        run_fusion("ahrs", np.zeros((n, 3)), 0.01, np.zeros((n, 3)), AhrsEkfParams.thesis(), slam,
                    np.zeros(n, dtype=int), backend="numba")
 
 
@@ -534,7 +480,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool, ``cov_clipped`` (N,) bool (steps whose
     fused covariance came out indefinite and was clipped: only with the ρ approximation).
     """
-    from .ahrs_ekf import NORM_MODES, AhrsEkf, numba_available
+    from .ahrs_ekf import AhrsEkf, _flags, numba_available
 
     if model not in MODELS:
         raise ValueError(f"run_fusion: unknown model {model!r}; known: {', '.join(MODELS)}")
@@ -566,14 +512,13 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         if slam is None:
             sz, srm, srt = np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3, 3))
         else:
-            sz, srm, srt = (np.ascontiguousarray(a, dtype=float) for a in (slam.z, slam.R_meas, slam.R_track))
-        _compiled_fusion_kernel()(
-            MODELS.index(model), np.ascontiguousarray(gyr), np.ascontiguousarray(dts, dtype=float),
-            np.ascontiguousarray(z1s), np.ascontiguousarray(R1, dtype=float), params.Q, params.x0, params.P0,
-            bool(params.exact_step), NORM_MODES.index(params.norm), bool(params.invariant_pitch),
-            params.quat_noise == "gyro", params.gyro_var_deg2_s2, sz, srm, srt,
-            np.ascontiguousarray(idx, dtype=np.int64), float(rho), _RHO_MODES.index(rho_mode),
-            x_out, P_out, clipped)
+            sz, srm, srt = slam.z, slam.R_meas, slam.R_track
+        a = kernels.as_arg
+        exact, mode, inv, qgyro, *_ = _flags(params)
+        kernels.compiled()["fusion_loop"](
+            MODELS.index(model), a(gyr), a(dts), a(z1s), a(R1), a(params.Q), a(params.x0), a(params.P0),
+            exact, mode, inv, qgyro, a(params.gyro_var_deg2_s2), a(sz), a(srm), a(srt),
+            a(idx, np.int64), float(rho), _RHO_MODES.index(rho_mode), x_out, P_out, clipped)
         return _fusion_outputs(x_out, P_out, used, clipped)
 
     f1 = AhrsEkf(params, backend="python")  # the AHRS filter (or the single filter of the feedback models)
@@ -684,265 +629,3 @@ def _cross_process_noise(params, x1, x2, dt):
 def _sqrtm_psd(P):
     w, V = np.linalg.eigh(0.5 * (P + P.T))
     return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
-
-
-# ================================================================================================
-# the same loop, compiled: a transcription of run_fusion's reference path for numba
-#
-# Every ``_k*`` function mirrors one piece of the reference (named in its doc) on plain arrays,
-# with the same arithmetic; the EKF's own steps (``_k_predict``, ``_k_update``, ``_k_pair``...)
-# are in kalman_baseline.ahrs_ekf. ``tests/test_fusion_fast.py`` checks the compiled loop against
-# the reference for every model. Without numba, run_fusion uses the reference path.
-
-def _k_kf_update(x, P, zu, Hu, Ru, hu, wrap):  # pragma: no cover - compiled
-    """kf_update: (x⁺, P⁺, K)."""
-    nu = _k_innov(zu, hu, wrap)
-    S = Hu @ P @ Hu.T + Ru
-    K = np.linalg.solve(S.T, (P @ Hu.T).T).T
-    P1 = (np.eye(x.shape[0]) - K @ Hu) @ P
-    return x + K @ nu, _k_sym(P1), K
-
-
-def _k_pinv_sym(M, rcond):  # pragma: no cover - compiled
-    """np.linalg.pinv(M, rcond, hermitian=True): Σ over |λ| > rcond·max|λ| of v vᵀ/λ."""
-    w, V = np.linalg.eigh(M)
-    cut = rcond * np.max(np.abs(w))
-    out = np.zeros_like(M)
-    for i in range(w.shape[0]):
-        if np.abs(w[i]) > cut:
-            out += np.outer(V[:, i], V[:, i]) / w[i]
-    return out
-
-
-def _k_t2t_fuse(x1, P1, x2, P2, P12):  # pragma: no cover - compiled
-    """t2t_fuse (4.7–4.8) with its diagonally scaled pseudo-inverse."""
-    S = _k_sym(P1 + P2 - P12 - P12.T)
-    dd = np.diag(P1) + np.diag(P2)
-    d = np.zeros(dd.shape[0])
-    for i in range(d.shape[0]):
-        if dd[i] > 0:
-            d[i] = 1.0 / np.sqrt(dd[i])
-    Dm = np.outer(d, d)
-    S_inv = _k_pinv_sym(S * Dm, 1e-12) * Dm
-    W = (P1 - P12) @ S_inv
-    x = x1 + W @ (x2 - x1)
-    P = P1 - W @ (P1 - P12.T)
-    return x, _k_sym(P)
-
-
-def _k_err_jac(q):  # pragma: no cover - compiled
-    J = np.zeros((6, 7))
-    J[:3, :3] = np.eye(3)
-    J[3:, 3:] = 2.0 * _k_xi(q).T
-    return J
-
-
-def _k_to_error_state(x, P, q_ref):  # pragma: no cover - compiled
-    """to_error_state."""
-    q = x[3:] / _k_norm(x[3:])
-    cq = np.empty(4)
-    cq[0], cq[1], cq[2], cq[3] = q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]
-    e = np.empty(6)
-    e[:3] = x[:3]
-    e[3:] = _k_qlog(_k_qmul(cq, q))
-    J = _k_err_jac(q)
-    return e, J @ P @ J.T, J
-
-
-def _k_tangent_jac(q):  # pragma: no cover - compiled
-    """J⁺ = blkdiag(I₃, ½ Ξ(q))."""
-    Jp = np.zeros((7, 6))
-    Jp[:3, :3] = np.eye(3)
-    Jp[3:, 3:] = 0.5 * _k_xi(q)
-    return Jp
-
-
-def _k_from_error_state(e, P6, q_ref):  # pragma: no cover - compiled
-    """from_error_state."""
-    q = _k_qmul(q_ref, _k_qexp(e[3:6]))
-    q = q / _k_norm(q)
-    if q[0] < 0:
-        q = -q
-    Jp = _k_tangent_jac(q)
-    x = np.empty(7)
-    x[:3] = e[:3]
-    x[3:] = q
-    return x, _k_sym(Jp @ P6 @ Jp.T)
-
-
-def _k_is_pd(M):  # pragma: no cover - compiled
-    """Cholesky's test: True when every pivot of the symmetric M is positive (M ≻ 0)."""
-    n = M.shape[0]
-    L = np.zeros((n, n))
-    for j in range(n):
-        d = M[j, j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if not d > 0.0:
-            return False
-        L[j, j] = np.sqrt(d)
-        for i in range(j + 1, n):
-            v = M[i, j]
-            for k in range(j):
-                v -= L[i, k] * L[j, k]
-            L[i, j] = v / L[j, j]
-    return True
-
-
-def _k_fuse_states(x1, P1, x2, P2, C, have_c, q_ref):  # pragma: no cover - compiled
-    """_fuse_states: 4.7–4.8 in the 6-D error state, the eigenvalue clip; (x, P, clipped)."""
-    e1, P61, J1 = _k_to_error_state(x1, P1, q_ref)
-    e2, P62, J2 = _k_to_error_state(x2, P2, q_ref)
-    P612 = J1 @ C @ J2.T if have_c else np.zeros((6, 6))
-    e, P6 = _k_t2t_fuse(e1, P61, e2, P62, P612)
-    clipped = False
-    if not _k_is_pd(P6):  # only then the eigendecomposition (3 µs) and the reference's test
-        w, V = np.linalg.eigh(P6)
-        clipped = w.min() < 0
-        if clipped:
-            floor = 1e-12 * max(np.max(np.diag(P6)[3:]), 1e-300)
-            P6 = (V * np.maximum(w, floor)) @ V.T
-    x, P = _k_from_error_state(e, P6, q_ref)
-    return x, P, clipped
-
-
-def _k_sqrtm_psd(P):  # pragma: no cover - compiled
-    w, V = np.linalg.eigh(_k_sym(P))
-    return (V * np.sqrt(np.maximum(w, 0.0))) @ V.T
-
-
-def _k_rho_6d(P1, P2, x1, x2, rho, mode):  # pragma: no cover - compiled
-    """_rho_6d; mode 0 elementwise, 1 diagonal, 2 matrix."""
-    _, P61, J1 = _k_to_error_state(x1, P1, x1[3:])
-    _, P62, J2 = _k_to_error_state(x2, P2, x2[3:])
-    if mode == 2:
-        P612 = rho * _k_sqrtm_psd(P61) @ _k_sqrtm_psd(P62)
-    else:
-        prod = P61 * P62
-        P612 = rho * np.sign(prod) * np.sqrt(np.abs(prod))
-        if mode == 1:
-            P612 = np.diag(np.diag(P612))
-    Jp1 = _k_tangent_jac(x1[3:] / _k_norm(x1[3:]))
-    Jp2 = _k_tangent_jac(x2[3:] / _k_norm(x2[3:]))
-    return Jp1 @ P612 @ Jp2.T
-
-
-def _k_cross_q(Q0, qgyro, gvar, x1, x2, dt):  # pragma: no cover - compiled
-    """_cross_process_noise."""
-    if not qgyro:
-        return Q0
-    k = np.pi / 180.0
-    Q = Q0.copy()
-    Q[3:, 3:] = (0.5 * k * dt * _k_xi(x1[3:])) @ np.diag(gvar) @ (0.5 * k * dt * _k_xi(x2[3:])).T
-    return Q
-
-
-def _fusion_kernel(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitch, qgyro, gvar,
-                   slam_z, slam_Rm, slam_Rt, idx, rho, rho_mode, x_out, P_out, clipped):  # pragma: no cover - compiled
-    """run_fusion's loop; ``model`` = MODELS.index(name)."""
-    n = gyr.shape[0]
-    x1 = x0.copy()
-    P1 = P0.copy()
-    _k_normalize(x1, P1, norm_mode)
-    x2 = x1.copy()
-    P2 = P1.copy()
-    P12 = P1.copy()
-    for k in range(n):
-        j = idx[k]
-        z1 = z1s[k]
-        if model <= 3:  # ahrs, slam, augmented, mmse: one filter
-            x = x2 if model == 1 else x1
-            P = P2 if model == 1 else P1
-            if k > 0:
-                _k_predict(x, P, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
-            if model == 0 or (j < 0 and model != 1):
-                _k_update(x, P, z1, R1, inv_pitch, norm_mode)
-            elif model == 1:
-                if j >= 0:
-                    _k_update(x, P, slam_z[j], slam_Rt[j], inv_pitch, norm_mode)
-            elif model == 2:  # augmented (4.3–4.4)
-                zu1, hu1, Hu1, Ru1, w1 = _k_pair(x, z1, R1, inv_pitch)
-                zu2, hu2, Hu2, Ru2, w2 = _k_pair(x, slam_z[j], slam_Rm[j], inv_pitch)
-                m1, m2 = zu1.shape[0], zu2.shape[0]
-                Ra = np.zeros((m1 + m2, m1 + m2))
-                Ra[:m1, :m1] = Ru1
-                Ra[m1:, m1:] = Ru2
-                _k_update_general(x, P, np.concatenate((zu1, zu2)), np.concatenate((hu1, hu2)),
-                                  np.vstack((Hu1, Hu2)), Ra, np.concatenate((w1, w2)), norm_mode)
-            else:  # mmse (4.5–4.6); the compass-less yaw from the SLAM alone
-                z2, R2 = slam_z[j], slam_Rm[j]
-                z1p = np.where(np.isfinite(z1), z1, z2)
-                d = z2 - z1p
-                d[0], d[2] = _k_wrap(d[0]), _k_wrap(d[2])
-                zf = z1p + R1 @ np.linalg.solve(R1 + R2, d)
-                zf[0], zf[2] = _k_wrap(zf[0]), _k_wrap(zf[2])
-                Rf = _k_sym(R1 @ np.linalg.solve(R1 + R2, R2))
-                if not np.isfinite(z1[2]):
-                    zf[2] = z2[2]
-                    Rf[2, :] = R2[2, :]
-                    Rf[:, 2] = R2[:, 2]
-                _k_update(x, P, zf, Rf, inv_pitch, norm_mode)
-            x_out[k] = x
-            P_out[k] = P
-            continue
-        if model == 7:  # mtf (4.1.2.2)
-            if k > 0:
-                _k_predict(x1, P1, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
-            if j < 0:
-                _k_update(x1, P1, z1, R1, inv_pitch, norm_mode)
-            else:
-                zu1, hu1, Hu1, Ru1, w1 = _k_pair(x1, z1, R1, inv_pitch)
-                zu2, hu2, Hu2, Ru2, w2 = _k_pair(x1, slam_z[j], slam_Rm[j], inv_pitch)
-                xa, Pa, Ka = _k_kf_update(x1, P1, zu1, Hu1, Ru1, hu1, w1)
-                xb, Pb, Kb = _k_kf_update(x1, P1, zu2, Hu2, Ru2, hu2, w2)
-                Pab = (np.eye(7) - Ka @ Hu1) @ P1 @ (np.eye(7) - Kb @ Hu2).T
-                xf, Pf = _k_t2t_fuse(xa, Pa, xb, Pb, Pab)
-                x1[:] = xf
-                P1[:, :] = Pf
-                _k_normalize(x1, P1, norm_mode)
-            x_out[k] = x1
-            P_out[k] = P1
-            continue
-        # t2t (4), t2t-exact (5), convex (6): two independent filters
-        if k > 0:
-            x1p, x2p = x1.copy(), x2.copy()
-            Fa, Ja = _k_predict(x1, P1, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
-            Fb, Jb = _k_predict(x2, P2, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar)
-            if model == 5:  # 4.9's prediction with each filter's normalisation
-                F1 = Ja @ Fa
-                F2 = Jb @ Fb
-                P12 = F1 @ P12 @ F2.T + Ja @ _k_cross_q(Q0, qgyro, gvar, x1p, x2p, dts[k - 1]) @ Jb.T
-        A1 = _k_update(x1, P1, z1, R1, inv_pitch, norm_mode)
-        A2 = _k_update(x2, P2, slam_z[j], slam_Rt[j], inv_pitch, norm_mode) if j >= 0 else np.eye(7)
-        have_c = model != 6
-        if model == 5:
-            P12 = A1 @ P12 @ A2.T
-            C = P12
-        elif model == 4:
-            C = _k_rho_6d(P1, P2, x1, x2, rho, rho_mode)
-        else:
-            C = np.zeros((7, 7))
-        q_ref = x1[3:] / _k_norm(x1[3:])
-        xf, Pf, clip = _k_fuse_states(x1, P1, x2, P2, C, have_c, q_ref)
-        x_out[k] = xf
-        P_out[k] = Pf
-        clipped[k] = clip
-
-
-_FUSION_COMPILED = None
-_K_HELPERS = ("_k_kf_update", "_k_pinv_sym", "_k_t2t_fuse", "_k_is_pd", "_k_err_jac", "_k_to_error_state", "_k_tangent_jac", "_k_from_error_state", "_k_fuse_states", "_k_sqrtm_psd", "_k_rho_6d", "_k_cross_q")
-
-
-def _compiled_fusion_kernel():
-    """Compile (once; cached on disk) the helpers in dependency order, then the loop."""
-    global _FUSION_COMPILED
-    if _FUSION_COMPILED is None:
-        import numba
-
-        from .ahrs_ekf import _compiled_helpers
-        # the EKF's per-step functions (predict, update, h/H), compiled in kalman_baseline.ahrs_ekf
-        globals().update(_compiled_helpers())
-        for name in _K_HELPERS:
-            globals()[name] = numba.njit(cache=True)(globals()[name])
-        _FUSION_COMPILED = numba.njit(cache=True)(_fusion_kernel)
-    return _FUSION_COMPILED

@@ -1,7 +1,8 @@
 """The compiled fusion loop (``run_fusion(backend="numba")``) against the readable reference
 (``backend="python"``, step by step on AhrsEkf objects): same numbers for every model and the
 option paths (exact step, gyro noise, norm modes, invariant pitch, ρ modes, a missing compass,
-tracking lost), on a short simulated thesis experiment."""
+nothing measured, tracking lost), on a short simulated thesis experiment with irregular time
+steps and gaps."""
 
 import numpy as np
 import pytest
@@ -22,9 +23,14 @@ def inputs():
     a = prep.ahrs_inputs
     z = a["z"].copy()
     z[::5, 2] = np.nan  # no compass at every fifth sample: the partial-measurement paths
+    z[::31] = np.nan  # nothing measured
     idx = prep.schedule.index.copy()
     idx[300:340] = -1  # tracking lost for 0.8 s
-    return a["gyr_deg_s"], a["dt"], z, a["params"], prep.slam, idx
+    # irregular steps (±25 %) and two gaps (0.5 s, 2 s) without IMU samples
+    n = len(z)
+    dts = 0.02 * np.random.default_rng(7).uniform(0.75, 1.25, n - 1)
+    dts[n // 3], dts[2 * n // 3] = 0.5, 2.0
+    return a["gyr_deg_s"], dts, z, a["params"], prep.slam, idx
 
 
 CASES = [(m, {}, {}) for m in kf.MODELS] + [
@@ -34,7 +40,8 @@ CASES = [(m, {}, {}) for m in kf.MODELS] + [
     ("mtf", {"exact_step": True, "quat_noise": "gyro"}, {}),
     ("augmented", {"norm": "renormalize", "invariant_pitch": True}, {}),
     ("mmse", {"norm": "none"}, {}),
-    ("convex", {"invariant_pitch": True}, {}),
+    ("convex", {"invariant_pitch": True, "quat_noise": "gyro"}, {}),
+    ("slam", {"exact_step": True}, {}),
 ]
 
 
@@ -45,11 +52,13 @@ def test_compiled_fusion_equals_reference(inputs, model, param_changes, options)
     p = params.replace(**param_changes)
     ref = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="python", **options)
     out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="numba", **options)
-    np.testing.assert_allclose(out["x"], ref["x"], rtol=0, atol=1e-9)
+    # to rounding, amplified after a gap: the first update after 2 s of prediction has a gain near
+    # H⁻¹ (P ≫ R), where the kernels' Cholesky and the reference's LU differ by ~1e-9 relative
+    np.testing.assert_allclose(out["x"], ref["x"], rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(out["quat"], ref["quat"], rtol=0, atol=1e-9)
     for key in ("P", "rot_cov", "quat_cov_trace"):
         scale = np.abs(ref[key]).max()
-        np.testing.assert_allclose(out[key], ref[key], rtol=0, atol=1e-9 * scale, err_msg=key)
+        np.testing.assert_allclose(out[key], ref[key], rtol=1e-7, atol=1e-9 * scale, err_msg=key)
     np.testing.assert_array_equal(out["cov_clipped"], ref["cov_clipped"])
     np.testing.assert_array_equal(out["slam_used"], ref["slam_used"])
 

@@ -209,27 +209,6 @@ def test_params_validation():
         E.run(g, 0.02, np.zeros((5, 3)), p)
 
 
-@pytest.mark.skipif(not E.numba_available(), reason="numba not installed")
-@pytest.mark.parametrize("opts", [{}, {"exact_step": True, "quat_noise": "gyro"},
-                                  {"norm": "none", "invariant_pitch": True},
-                                  {"nis_gate": 2.0, "quat_noise": "gyro"},
-                                  {"nis_gate": 2.0, "nis_mode": "reject", "nis_gate_reset_samples": 5}])
-def test_numba_backend_equals_numpy_steps(opts):
-    rng = np.random.default_rng(2)
-    n = 300
-    gyr = rng.normal(0, 30, (n, 3))
-    z = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0)
-    z[::7, 2] = np.nan
-    p = E.AhrsEkfParams.thesis(**opts)
-    a = E.run(gyr, rng.uniform(0.015, 0.025, n - 1), z, p, backend="numba")
-    b = E.run(gyr, rng.uniform(0.015, 0.025, n - 1) * 0 + 0.02, z, p, backend="python")
-    c = E.run(gyr, 0.02, z, p, backend="numba")
-    for key in ("x", "bias_var", "quat_cov_trace", "rot_cov", "nis", "accepted"):
-        np.testing.assert_allclose(c[key], b[key], rtol=1e-9, atol=1e-13, err_msg=key)
-    np.testing.assert_allclose(np.nan_to_num(c["innovation"]), np.nan_to_num(b["innovation"]), atol=1e-12)
-    assert np.all(np.isfinite(a["x"]))
-
-
 # -- Must show: fig. 3.14 on the simulated thesis experiment ----------------------------------
 SEEDS = range(6)
 
@@ -299,35 +278,6 @@ def test_nis_gate_downweights_an_outlier_and_rejects_in_reject_mode():
         base.replace(nis_mode="maybe")
 
 
-@pytest.mark.skipif(not E.numba_available(), reason="numba not installed")
-@pytest.mark.parametrize("opts", [{}, {"exact_step": True, "quat_noise": "gyro"},
-                                  {"norm": "renormalize", "invariant_pitch": True}, {"norm": "none"},
-                                  {"nis_gate": 2.0, "quat_noise": "gyro"},
-                                  {"nis_gate": 1.0, "nis_mode": "reject", "nis_gate_reset_samples": 3}])
-def test_compiled_steps_equal_the_numpy_steps(opts):
-    """AhrsEkf(backend="numba").predict/update (compiled) against the numpy reference, step by
-    step, with missing components, a caller-supplied R and a caller-written state."""
-    rng = np.random.default_rng(5)
-    n = 200
-    gyr = rng.normal(0, 30, (n, 3))
-    z = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0)
-    z[::6, 2] = np.nan
-    z[::17] = np.nan
-    p = E.AhrsEkfParams.thesis(**opts)
-    a, b = E.AhrsEkf(p, backend="python"), E.AhrsEkf(p, backend="numba")
-    R2 = np.diag([1e-4, 2e-4, 5e-4])
-    for k in range(n):
-        dt = 0.015 + 0.01 * rng.random()
-        a.predict(gyr[k], dt)
-        b.predict(gyr[k], dt)
-        R = R2 if k % 3 == 0 else None
-        nu_a, nu_b = a.update(z[k], R), b.update(z[k], R)
-        np.testing.assert_allclose(nu_b, nu_a, rtol=0, atol=1e-12)
-        assert (a.last_accepted, a._rejects) == (b.last_accepted, b._rejects)
-        np.testing.assert_allclose(b.last_nis, a.last_nis, rtol=1e-9)
-        np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(b.P, a.P, rtol=0, atol=1e-12 * np.abs(a.P).max())
-        if k == n // 2:  # the state is public: a caller may overwrite it
-            a.x = b.x = [0.1, -0.2, 0.3, 0.9, 0.1, 0.0, 0.2]
+def test_backend_is_checked():
     with pytest.raises(ValueError, match="backend"):
-        E.AhrsEkf(p, backend="cuda")
+        E.AhrsEkf(E.AhrsEkfParams.thesis(), backend="cuda")

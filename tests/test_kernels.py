@@ -1,0 +1,150 @@
+"""The compiled kernels (kalman_baseline.kernels, the implementation) against the numpy reference
+(ahrs_ekf.AhrsEkf's methods, fusion.run_fusion's reference path) on non-uniform time steps, gaps,
+missing components and every option; the dense algebra against numpy's LAPACK.
+
+Equal means to rounding: the kernels solve S by Cholesky where the reference uses LU, so the
+states agree to ~1e-13 relative, far below any modelling effect (a swapped sign, a missing Δt or
+a factor of two moves them by whole percent)."""
+
+import numpy as np
+import pytest
+
+from fgfusion.sim.thesis import simulate_thesis
+from kalman_baseline import ahrs_ekf as E
+from kalman_baseline import fusion as kf
+from kalman_baseline import kernels
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+
+RTOL = 1e-10
+
+
+def _dts(rng, n, base=0.02):
+    """Jittered steps (±25 %) with two gaps: 0.5 s and 2 s without samples."""
+    dts = base * rng.uniform(0.75, 1.25, n - 1)
+    dts[n // 3] = 0.5
+    dts[2 * n // 3] = 2.0
+    return dts
+
+
+EKF_OPTIONS = [{}, {"exact_step": True}, {"quat_noise": "gyro"}, {"exact_step": True, "quat_noise": "gyro"},
+               {"norm": "renormalize"}, {"norm": "none", "invariant_pitch": True},
+               {"invariant_pitch": True}, {"nis_gate": 2.0},
+               {"nis_gate": 2.0, "nis_mode": "reject"},
+               {"nis_gate": 1.0, "nis_mode": "reject", "nis_gate_reset_samples": 3},
+               {"bias_walk": "characterised", "quat_noise": "gyro", "nis_gate": 0.5}]
+
+
+def _close(actual, desired, what):
+    scale = max(1.0, float(np.nanmax(np.abs(desired))))
+    np.testing.assert_allclose(actual, desired, rtol=RTOL, atol=1e-12 * scale, err_msg=what)
+
+
+@pytest.mark.parametrize("opts", EKF_OPTIONS, ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()) or "thesis")
+def test_compiled_loop_equals_numpy_steps_on_irregular_time(opts):
+    rng = np.random.default_rng(2)
+    n = 400
+    gyr = rng.normal(0, 30, (n, 3))
+    z = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0)
+    z[::7, 2] = np.nan  # no compass
+    z[::23] = np.nan  # nothing measured
+    z[50:60, 0] = np.nan  # no inclinometer roll for a while
+    p = E.AhrsEkfParams.thesis(**opts)
+    dts = _dts(rng, n)
+    a = E.run(gyr, dts, z, p, backend="numba")
+    b = E.run(gyr, dts, z, p, backend="python")
+    for key in ("x", "bias_var", "quat_cov_trace", "rot_cov"):
+        _close(a[key], b[key], key)
+    np.testing.assert_array_equal(a["accepted"], b["accepted"])
+    np.testing.assert_array_equal(np.isnan(a["nis"]), np.isnan(b["nis"]))
+    _close(np.nan_to_num(a["nis"]), np.nan_to_num(b["nis"]), "nis")
+    np.testing.assert_array_equal(np.isnan(a["innovation"]), np.isnan(b["innovation"]))
+    _close(np.nan_to_num(a["innovation"]), np.nan_to_num(b["innovation"]), "innovation")
+    if "nis_gate" in opts:  # the gate really acted on this input
+        assert (b["nis"] > opts["nis_gate"] * 3).any()
+
+
+@pytest.mark.parametrize("opts", EKF_OPTIONS, ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()) or "thesis")
+def test_compiled_steps_equal_the_numpy_steps(opts):
+    """AhrsEkf(backend="numba").predict/update against the numpy methods, step by step, with
+    missing components, a caller-supplied R, irregular steps and a caller-written state."""
+    rng = np.random.default_rng(5)
+    n = 200
+    gyr = rng.normal(0, 30, (n, 3))
+    z = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0)
+    z[::6, 2] = np.nan
+    z[::17] = np.nan
+    dts = _dts(rng, n + 1)
+    p = E.AhrsEkfParams.thesis(**opts)
+    a, b = E.AhrsEkf(p, backend="python"), E.AhrsEkf(p, backend="numba")
+    R2 = np.diag([1e-4, 2e-4, 5e-4])
+    for k in range(n):
+        a.predict(gyr[k], dts[k])
+        b.predict(gyr[k], dts[k])
+        R = R2 if k % 3 == 0 else None
+        nu_a, nu_b = a.update(z[k], R), b.update(z[k], R)
+        np.testing.assert_array_equal(np.isnan(nu_b), np.isnan(nu_a))
+        _close(np.nan_to_num(nu_b), np.nan_to_num(nu_a), "innovation")
+        assert (a.last_accepted, a._rejects) == (b.last_accepted, b._rejects)
+        if np.isfinite(a.last_nis):
+            np.testing.assert_allclose(b.last_nis, a.last_nis, rtol=1e-9)
+        _close(b.x, a.x, "x")
+        _close(b.P, a.P, "P")
+        if k == n // 2:  # the state is public: a caller may overwrite it
+            a.x = b.x = [0.1, -0.2, 0.3, 0.9, 0.1, 0.0, 0.2]
+
+
+# the fusion loop against its reference on irregular steps and gaps: tests/test_fusion_fast.py
+
+
+# -- the dense algebra against LAPACK (numpy) --------------------------------------------------
+def _spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T + 0.1 * np.eye(n)
+
+
+@pytest.mark.parametrize("n", [1, 3, 6, 7])
+def test_cholesky_solve_and_jacobi_eigh_match_lapack(n):
+    k = kernels.compiled()
+    rng = np.random.default_rng(n)
+    S = _spd(rng, n)
+    L = np.zeros((7, 7))
+    assert k["cholesky"](S, L, n)
+    np.testing.assert_allclose(L[:n, :n], np.linalg.cholesky(S), rtol=1e-12, atol=1e-12)
+    B = rng.normal(size=(4, n))
+    X = B.copy()
+    k["chol_solve_rows"](L, X, n, 4)
+    np.testing.assert_allclose(X, np.linalg.solve(S, B.T).T, rtol=1e-10, atol=1e-12)
+    assert not k["cholesky"](-S, L, n)
+    # a rank-deficient, indefinite symmetric matrix for the eigendecomposition
+    U = np.linalg.qr(rng.normal(size=(n, n)))[0]
+    lam = np.linspace(-2.0, 3.0, n)
+    lam[: n // 3] = 0.0
+    M = (U * lam) @ U.T
+    w, V = np.zeros(7), np.zeros((7, 7))
+    Mw = M.copy()
+    k["eigh_jacobi"](Mw, w, V, n)
+    np.testing.assert_allclose(np.sort(w[:n]), np.linalg.eigvalsh(M), atol=1e-12)
+    np.testing.assert_allclose((V[:n, :n] * w[:n]) @ V[:n, :n].T, M, atol=1e-12)
+    np.testing.assert_allclose(V[:n, :n].T @ V[:n, :n], np.eye(n), atol=1e-12)
+    Pi = np.zeros((7, 7))
+    k["pinv_sym"](M.copy(), n, 1e-12, Pi, V, w)
+    np.testing.assert_allclose(Pi[:n, :n], np.linalg.pinv(M, rcond=1e-12, hermitian=True), atol=1e-10)
+
+
+def test_a_gate_must_be_positive():
+    with pytest.raises(ValueError, match="nis_gate"):
+        E.AhrsEkfParams.thesis(nis_gate=0.0)
+
+
+def test_warm_up_compiles_what_the_runs_use():
+    E.warm_up()
+    kf.warm_up()
+    k = kernels.compiled()
+    n_ahrs, n_fusion = len(k["ahrs_loop"].signatures), len(k["fusion_loop"].signatures)
+    # a real run on a sequence must not add a signature (it would compile inside the timed call)
+    seq = simulate_thesis(1, rest_s=2.0, segment_s=1.0)
+    from fgfusion import estimators
+    estimators.run("ahrs-ekf", seq)
+    estimators.run("fuse-mtf", seq)
+    assert (len(k["ahrs_loop"].signatures), len(k["fusion_loop"].signatures)) == (n_ahrs, n_fusion)
