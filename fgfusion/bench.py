@@ -90,12 +90,40 @@ def _one_time_setup(name: str) -> float:
     return time.perf_counter() - t0
 
 
-def run_bench(sequences: list[Sequence], methods: list[tuple[str, dict]], *,
+def _method_items(methods) -> list[tuple[str, dict]]:
+    """``methods`` as (name, params) pairs: names, (name, params) pairs, or a method-list string."""
+    if isinstance(methods, str):
+        return estimators.parse_method_list(methods)
+    out: list[tuple[str, dict]] = []
+    for i, m in enumerate(methods):
+        if isinstance(m, str):
+            out.append((m, {}))
+        elif isinstance(m, tuple) and len(m) == 2 and isinstance(m[0], str) and isinstance(m[1], dict):
+            out.append((m[0], dict(m[1])))
+        else:
+            raise TypeError(f"run_bench: methods[{i}]: expected a name or a (name, params dict) pair, "
+                            f"got {m!r:.80}")
+        if out[-1][0] not in estimators.METHODS:  # a typo fails before anything runs
+            raise ValueError(f"run_bench: methods[{i}]: unknown method {out[-1][0]!r}; "
+                             f"known: {', '.join(sorted(estimators.METHODS))}")
+    return out
+
+
+def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] | str, *,
               calibration: str | None = None, keep_tracks: bool = False,
               progress: bool | None = None, fail_fast: bool = False, euler: bool = True) -> BenchResult:
     """Run every method on every sequence and score it against the truth (``euler=False``: without
-    the per-axis Euler errors, see :func:`fgfusion.metrics.score`)."""
+    the per-axis Euler errors, see :func:`fgfusion.metrics.score`). ``methods``: names
+    (``["ahrs-ekf", "fg-batch"]``), ``(name, params)`` pairs, or a method-list string as on the
+    command line (``"thesis,fuse-t2t:rho=0.3"``)."""
     from tqdm import tqdm
+
+    if isinstance(sequences, Sequence):
+        sequences = [sequences]
+    for i, s in enumerate(sequences):
+        if not isinstance(s, Sequence):
+            raise TypeError(f"run_bench: sequences[{i}]: expected a Sequence, got {type(s).__name__}")
+    methods = _method_items(methods)
 
     rows: list[dict] = []
     tracks: dict[str, dict[str, OrientationTrack]] = {}

@@ -21,6 +21,7 @@ import numpy as np
 
 from kalman_baseline import sensors
 
+from .sequence_setup import G  # the one gravity constant
 from .types import ImuData, Sequence
 
 __all__ = ["G", "MG", "characterise_imu", "characterise_sequence", "detect_rest", "rest_samples",
@@ -28,7 +29,6 @@ __all__ = ["G", "MG", "characterise_imu", "characterise_sequence", "detect_rest"
 
 log = logging.getLogger(__name__)
 
-G = 9.80665
 MG = G * 1e-3  # m/s² per mG
 FORMAT = "fgfusion-calibration-1"
 _REQUIRED = ("gyro_bias_deg_s", "gyro_sigma_deg_s", "acc_offset_m_s2", "Q_diag", "R_diag")

@@ -1,8 +1,9 @@
 """``fgfusion`` command line: parsing and printing only (the work is in the library).
 
 Subcommands: ``bench``, ``run``, ``methods``, ``datasets``, and those registered by feature
-modules (``calibrate``, ``view``, ``record``, ``device``). Errors on bad input are one line on
-stderr and exit code 2; ``--debug`` shows the traceback.
+modules (``calibrate``, ``view``, ``record``, ``device``). Errors on bad input (ValueError, OSError,
+RuntimeError) are one line on stderr and exit code 2, ``--debug`` shows their traceback; any other
+exception is a programming error and shows its traceback.
 """
 
 from __future__ import annotations
@@ -242,7 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("fgfusion: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, RuntimeError, TypeError, KeyError, OSError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:
+        # the user's mistakes (bad spec, option, value, missing file or optional package) and the
+        # data's: one line. Anything else (TypeError, KeyError, ...) is a bug: its traceback shows.
         if args.debug:
             raise
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

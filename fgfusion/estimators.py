@@ -12,7 +12,7 @@ import logging
 
 import numpy as np
 
-from .registry import Entry, check_keywords, parse_options
+from .registry import Entry, check_keywords, check_types, parse_options
 from .types import ImuData, OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
@@ -21,6 +21,8 @@ log = logging.getLogger(__name__)
 _EKF = "kalman_baseline.ahrs_ekf:warm_up"
 _FUSION = "kalman_baseline.fusion:warm_up"
 _BROAD_FILTERS = "fgfusion.methods.peers:warm_up_broad_filters"
+
+_FG_FULL = "fgfusion.graph.methods:result"  # the smoother's SmootherResult
 
 _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
@@ -48,11 +50,11 @@ _M = [
           "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera"),
     # the factor-graph smoother (GTSAM)
     Entry("fg-batch", "fgfusion.graph.methods:run_batch",
-          "factor graph, Levenberg-Marquardt over the whole sequence (non-causal)"),
+          "factor graph, Levenberg-Marquardt over the whole sequence (non-causal)", full=_FG_FULL),
     Entry("fg-isam2", "fgfusion.graph.methods:run_isam2",
-          "factor graph, iSAM2 updated per keyframe; each state as first solved (causal)"),
+          "factor graph, iSAM2 updated per keyframe; each state as first solved (causal)", full=_FG_FULL),
     Entry("fg-fixed-lag", "fgfusion.graph.methods:run_fixed_lag",
-          "factor graph, incremental fixed-lag smoother; each state once the lag has passed"),
+          "factor graph, incremental fixed-lag smoother; each state once the lag has passed", full=_FG_FULL),
     # peers, as comparators
     Entry("vqf", "fgfusion.methods.peers:run_vqf", "VQF (Laidig & Seel 2023), causal", extra="peers"),
     Entry("vqf-offline", "fgfusion.methods.peers:run_vqf_offline", "VQF offline (non-causal)", extra="peers"),
@@ -159,20 +161,43 @@ def bridge_masked(name: str, sequence: Sequence) -> Sequence:
     return dataclasses.replace(sequence, imu=bridged)
 
 
-def run(name: str, sequence: Sequence, **params) -> OrientationTrack:
-    """Run method ``name`` on ``sequence``; unknown parameters raise ``ValueError``. Masked IMU
-    samples are bridged (:func:`bridge_masked`) and marked in ``track.extras["imu_masked"]``."""
+def run(name: str, sequence: Sequence, *, full: bool = False, **params):
+    """Run method ``name`` on ``sequence`` and return its :class:`OrientationTrack`; unknown
+    parameters, or values of the wrong kind, raise ``ValueError``. Masked IMU samples are bridged
+    (:func:`bridge_masked`) and marked in ``track.extras["imu_masked"]``.
+
+    ``full=True`` returns the method's whole result instead, an object whose ``track`` is that
+    track — for the smoothers (``fg-*``) the :class:`fgfusion.graph.SmootherResult` with the
+    alignment, bias and inclination estimates; other methods refuse it."""
+    if not isinstance(name, str):
+        swapped = " (arguments swapped? the method name comes first)" if isinstance(name, Sequence) else ""
+        raise TypeError(f"estimators.run(name, sequence): name must be a method name (str), "
+                        f"got {type(name).__name__}{swapped}")
+    if not isinstance(sequence, Sequence):
+        raise TypeError(f"estimators.run({name!r}, sequence): sequence must be a fgfusion.types.Sequence, "
+                        f"got {type(sequence).__name__}")
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))}")
     if sequence.imu is None and name not in CAMERA_ONLY:
         raise ValueError(f"method {name} needs an IMU; {sequence.name} is a camera-only recording "
                          f"(methods for it: {', '.join(sorted(CAMERA_ONLY))})")
-    func = METHODS[name].load()
+    entry = METHODS[name]
+    func = entry.load()
     check_keywords(func, params, f"method {name}")
-    track = func(bridge_masked(name, sequence), **params)
-    if (sequence.imu is not None and sequence.imu.mask is not None and isinstance(track, OrientationTrack)
-            and len(track) == len(sequence.imu) and "imu_masked" not in track.extras):
+    check_types(func, params, f"method {name}")
+    if full and entry.full is None:
+        have = ", ".join(n for n, e in METHODS.items() if e.full) or "none"
+        raise ValueError(f"method {name}: no full result (full=True is for: {have})")
+    seen = bridge_masked(name, sequence)
+    out = entry.load_full()(seen, name, **params) if full else func(seen, **params)
+    track = _check_track(name, getattr(out, "track", None) if full else out, sequence)
+    if (sequence.imu is not None and sequence.imu.mask is not None and len(track) == len(sequence.imu)
+            and "imu_masked" not in track.extras):
         track.extras["imu_masked"] = ~sequence.imu.mask
+    return out
+
+
+def _check_track(name: str, track, sequence: Sequence) -> OrientationTrack:
     if not isinstance(track, OrientationTrack):
         raise TypeError(f"method {name} returned {type(track).__name__}, not an OrientationTrack")
     if track.frame != sequence.nav_frame:

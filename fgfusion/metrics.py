@@ -8,7 +8,7 @@ for NED and ENU alike):
 * RMSE over the scored samples (truth valid, and the caller's mask, e.g. BROAD's ``movement``);
 * per-axis Euler errors (the thesis's tables): ZYX angles of estimate minus truth, wrapped;
 * the thesis's metric (tables 5.2–5.8): the mean over time of the trace of the 4×4 quaternion
-  error covariance. For a 3×3 rotation-error covariance Σ, ``δq ≈ [0, δθ/2]`` gives
+  error covariance, over the estimate's own samples that fall on scored samples (the RMSE's). For a 3×3 rotation-error covariance Σ, ``δq ≈ [0, δθ/2]`` gives
   ``trace(P_q) = trace(Σ)/4`` (:func:`quat_trace_from_rotcov`);
 * NEES with the right perturbation ``q_true = q_est ⊗ Exp(δθ)``: ``δθᵀ Σ⁻¹ δθ`` (3 DoF, so its
   mean is 3 for a consistent estimator).
@@ -92,6 +92,18 @@ def mean_cov_trace(track: OrientationTrack, mask: np.ndarray | None = None) -> f
     return float(np.mean(tr)) if tr.size else None
 
 
+def _scored_own_samples(est: OrientationTrack, t_ref: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """(len(est),) bool: the estimate's valid samples whose nearest reference sample is scored
+    (``use``), inside the reference's span. Same time stamps: ``use`` itself (and est.valid)."""
+    if est.t.shape == t_ref.shape and np.array_equal(est.t, t_ref):
+        return use & est.valid
+    te = est.t
+    nxt = np.clip(np.searchsorted(t_ref, te, side="left"), 0, len(t_ref) - 1)
+    prv = np.clip(nxt - 1, 0, len(t_ref) - 1)
+    nearest = np.where(np.abs(te - t_ref[prv]) <= np.abs(t_ref[nxt] - te), prv, nxt)
+    return (te >= t_ref[0]) & (te <= t_ref[-1]) & est.valid & use[nearest]
+
+
 def nees(q_est: np.ndarray, cov: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared per sample (right perturbation)."""
     d = rot.log(rot.mul(rot.conj(q_est), q_ref))
@@ -139,6 +151,23 @@ class Scores:
         return asdict(self)
 
 
+def is_truth_name(name: str) -> bool:
+    """Loaders name a ground-truth track ``"truth"`` or ``"<sequence>:truth"`` (Sequence does too)."""
+    return name == "truth" or name.endswith(":truth")
+
+
+def _check_score_arguments(est, truth) -> None:
+    for label, tr in (("est", est), ("truth", truth)):
+        if not isinstance(tr, OrientationTrack):
+            hint = f" (pass sequence.{label if label == 'truth' else 'truth as truth'})" \
+                if type(tr).__name__ == "Sequence" else ""
+            raise TypeError(f"score(est, truth): {label} must be an OrientationTrack, "
+                            f"got {type(tr).__name__}{hint}")
+    if is_truth_name(est.name) and not is_truth_name(truth.name):
+        raise ValueError(f"score(est, truth): the first argument is a truth track ({est.name!r}) and the "
+                         f"second an estimate ({truth.name!r}); the estimate comes first")
+
+
 def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | None = None, *,
           euler: bool = True) -> Scores:
     """Score ``est`` against ``truth`` at the truth's time stamps.
@@ -149,6 +178,7 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
     must be in the same navigation frame. ``euler=False`` leaves the per-axis Euler errors out
     (NaN): a tuning sweep needs only BROAD's three and the Euler conversion is a third of the cost.
     """
+    _check_score_arguments(est, truth)
     if est.frame != truth.frame:
         raise ValueError(f"cannot score: estimate is in frame {est.frame!r}, truth in {truth.frame!r}")
     q, cov, inside = resample(est, truth.t)
@@ -164,10 +194,11 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
         eul = np.full((1, 3), np.nan)
     else:
         eul = euler_errors(qe, qr) if use.any() else np.zeros((0, 3))
-    # covariance metric over the estimate's own samples in the scored span
+    # the covariance metric over the estimate's own samples that stand at scored truth samples
+    # (the same rest phases, invalid truth and caller's mask left out as for the RMSE)
     cov_mask = None
     if est.cov is not None or "quat_cov_trace" in est.extras:
-        cov_mask = np.ones(len(est), bool)
+        cov_mask = _scored_own_samples(est, truth.t, use)
     nees_mean = None
     if cov is not None and use.any():
         nees_mean = float(np.mean(nees(qe, cov[use], qr)))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -22,9 +23,18 @@ class Entry:
     # "module:function" doing the method's one-time work (e.g. compiling its numba kernels), so
     # that a benchmark can run and time it apart from the estimate itself
     setup: str | None = None
+    # "module:function" called as f(sequence, name, **params) for the method's whole result (an
+    # object with a ``track``), e.g. the smoother's SmootherResult; None: none
+    full: str | None = None
 
     def load(self) -> Callable:
         return self._resolve(self.target)
+
+    def load_full(self) -> Callable:
+        """The function giving the whole result (``full``); ValueError when there is none."""
+        if self.full is None:
+            raise ValueError(f"method {self.name}: no full result")
+        return self._resolve(self.full)
 
     def run_setup(self) -> None:
         """Import the method and do its one-time setup (nothing more when it declares none)."""
@@ -86,3 +96,37 @@ def check_keywords(func: Callable, given: dict, what: str, noun: str = "paramete
     if unknown:
         raise ValueError(f"{what}: unknown {noun}(s) {', '.join(unknown)}; "
                          f"accepted: {', '.join(accepted) or 'none'}")
+
+
+def check_types(func: Callable, given: dict, what: str) -> None:
+    """Raise ``ValueError`` naming the first keyword whose value is not of the kind ``func``
+    annotates it with (int, float, str, bool, optionally None; see :func:`check_value`)."""
+    params = inspect.signature(func).parameters
+    for key, value in given.items():
+        p = params.get(key)
+        if p is not None and p.annotation is not p.empty:
+            try:
+                check_value(key, str(p.annotation), value)
+            except ValueError as exc:
+                raise ValueError(f"{what}: {exc}") from None
+
+
+_KINDS = {"int": (numbers.Integral, "an integer"), "float": (numbers.Real, "a number"),
+          "str": (str, "a string"), "bool": (bool, "true or false")}
+
+
+def check_value(name: str, annotation: str, value) -> None:
+    """``ValueError`` unless ``value`` fits an annotation such as ``"int"`` or ``"float | None"``
+    (a bool is not a number here: ``keyframe_every=true`` is a mistake). Annotations naming other
+    types (a path, a dict, a tuple) are not checked."""
+    kinds = [k.strip() for k in annotation.split("|")]
+    if not all(k in _KINDS or k == "None" for k in kinds):
+        return
+    if value is None:
+        if "None" in kinds:
+            return
+    elif any(k in _KINDS and isinstance(value, _KINDS[k][0])
+             and (k == "bool" or not isinstance(value, bool)) for k in kinds):
+        return
+    want = " or ".join(_KINDS[k][1] if k in _KINDS else "unset (none)" for k in kinds)
+    raise ValueError(f"{name}: expected {want}, got {value!r}")

@@ -257,6 +257,9 @@ class Sequence:
             if tr is not None and not isinstance(tr, OrientationTrack):
                 raise ValueError(f"{self.name}: {label} must be an OrientationTrack, "
                                  f"got {type(tr).__name__}")
+        if self.truth is not None and not (self.truth.name == "truth" or self.truth.name.endswith(":truth")):
+            # the ground truth is named as such (metrics.score refuses it as the estimate)
+            self.truth.name = f"{self.truth.name}:truth" if self.truth.name else "truth"
         if self.truth is not None and self.truth.frame != self.nav_frame:
             raise ValueError(f"{self.name}: truth is in frame {self.truth.frame!r} but the sequence's "
                              f"navigation frame is {self.nav_frame!r}")

@@ -1,30 +1,37 @@
 """Bench methods ``fg-batch``, ``fg-isam2`` and ``fg-fixed-lag`` (registered in fgfusion/estimators.py).
 
 Each takes the :class:`~fgfusion.graph.params.SmootherParams` fields as keyword parameters
-(``fg-batch:keyframe_every=1,bias_model=constant``) and returns the smoother's track.
+(``fg-batch:keyframe_every=1,bias_model=constant``) and returns the smoother's track;
+:func:`result` returns the whole :class:`~fgfusion.graph.smoother.SmootherResult` (alignment,
+bias, inclination, timings), which ``estimators.run(name, sequence, full=True)`` gives.
 """
 
 from __future__ import annotations
 
 from ..types import OrientationTrack, Sequence
 from .params import SmootherParams
-from .smoother import smooth
+from .smoother import SmootherResult, smooth
 
 
-def _run(sequence: Sequence, mode: str, options: dict) -> OrientationTrack:
-    return smooth(sequence, SmootherParams.from_options(**options), mode=mode).track
+def result(sequence: Sequence, method: str, **options) -> SmootherResult:
+    """The whole result of bench method ``method`` (``"fg-batch"``, ``"fg-isam2"``, ``"fg-fixed-lag"``)."""
+    try:
+        params = SmootherParams.from_options(**options)
+    except ValueError as exc:  # name the method as well as the field
+        raise ValueError(f"method {method}: {exc}") from None
+    return smooth(sequence, params, mode=method)
 
 
 def run_batch(sequence: Sequence, **options) -> OrientationTrack:
     """Levenberg–Marquardt over the whole sequence (non-causal)."""
-    return _run(sequence, "batch", options)
+    return result(sequence, "fg-batch", **options).track
 
 
 def run_isam2(sequence: Sequence, **options) -> OrientationTrack:
     """iSAM2 updated per keyframe; each state as first solved (causal)."""
-    return _run(sequence, "isam2", options)
+    return result(sequence, "fg-isam2", **options).track
 
 
 def run_fixed_lag(sequence: Sequence, **options) -> OrientationTrack:
     """Incremental fixed-lag smoother; each state once the lag has passed."""
-    return _run(sequence, "fixed_lag", options)
+    return result(sequence, "fg-fixed-lag", **options).track

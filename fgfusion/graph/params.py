@@ -12,10 +12,13 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .. import sequence_setup as setup
+from ..registry import check_value
+from ..sequence_setup import G  # the one gravity constant
+
 log = logging.getLogger(__name__)
 
 DEG = np.pi / 180.0
-G = 9.80665
 SLAM_DRIFT_DEFAULT = 0.05 * DEG  # rad/√s, the camera-side drift chain's density (batch, iSAM2)
 
 
@@ -33,7 +36,8 @@ class SmootherParams:
     gyro_sigma_rad_s: float | None = None   # per-sample white noise σ (largest axis)
     acc_sigma_m_s2: float | None = None     # per-sample white noise σ (largest axis)
     mag_sigma: float | None = None          # per-sample σ in the magnetometer's unit (largest axis)
-    acc_offset: str | None = None           # "level": rest mean − level gravity (thesis T2.5); "none"
+    acc_offset: str | None = None           # "level": rest mean − level gravity (thesis T2.5); "none";
+                                            # None: the sequence's (meta["rest_level"]), as every method
     # which interval a gyro sample covers: "forward" [t_i, t_{i+1}) or "backward" (t_{i-1}, t_i]
     # (a one-sample shift: 3° at 900 °/s at BROAD's 286 Hz)
     gyro_interval: str | None = None
@@ -53,7 +57,7 @@ class SmootherParams:
     gravity_huber_k: float | None = None    # the kernel's k (whitened units)
     # --- magnetometer heading factors (linearised, heading-only, Huber by re-weighting)
     use_mag: bool = True
-    mag_declination_rad: float | None = None  # None: sequence.meta (mag_declination_deg / scenario) or 0
+    mag_declination_rad: float | None = None  # None: the sequence's (fgfusion.sequence_setup) or 0
     mag_floor_rad: float | None = None
     # σ += gain · mean|ω| (s): a magnetometer delayed or filtered against the gyro by τ errs by τ·|ω|
     mag_gyro_gain: float | None = None
@@ -96,9 +100,12 @@ class SmootherParams:
     # unmodelled accelerations, magnetic disturbances), "auto" ("sim" when meta holds "sim")
     profile: str = "auto"
     # --- misc
-    rest_s: float | None = None             # characterisation window; None: meta["rest_s"] or 2 s
+    rest_s: float | None = None             # characterisation window; None: meta["rest_s"], else detected
     covariance: bool = True
     init_gain: float = 0.05                 # initial-guess complementary filter gain per keyframe
+
+    def __post_init__(self) -> None:
+        self.validate()  # a SmootherParams that exists is a valid one (also after replace())
 
     @classmethod
     def from_options(cls, **options) -> SmootherParams:
@@ -107,9 +114,7 @@ class SmootherParams:
         if unknown:
             raise ValueError(f"smoother: unknown parameter(s) {', '.join(unknown)}; "
                              f"accepted: {', '.join(sorted(names))}")
-        p = cls(**options)
-        p.validate()
-        return p
+        return cls(**options)
 
     def resolved(self, sequence=None) -> SmootherParams:
         """A copy with every profile-dependent ``None`` field set from the profile
@@ -119,21 +124,32 @@ class SmootherParams:
         if prof == "auto":
             prof = "sim" if (sequence is None or "sim" in (sequence.meta or {})) else "real"
         vals = {k: v for k, v in PROFILES[prof].items() if getattr(self, k) is None}
+        if self.acc_offset is None and sequence is not None:
+            # the sequence's fact, as every method resolves it (a level rest is a loader's fact)
+            vals["acc_offset"] = setup.acc_offset_mode(sequence, "auto")
         if self.slam_drift_rad_per_sqrt_s is None:  # smooth() resolves it per mode first
             vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT
         out = replace(self, profile=prof, **vals)
-        out.validate()
         return out
 
     def validate(self) -> None:
+        """ValueError naming the first field of the wrong type or outside its range."""
+        for f in fields(self):
+            check_value(f.name, str(f.type), getattr(self, f.name))
+        for k in _POSITIVE:
+            v = getattr(self, k)
+            if v is not None and not v > 0:
+                raise ValueError(f"{k}: expected > 0, got {v}")
+        for k in _AT_LEAST_ONE:
+            v = getattr(self, k)
+            if v is not None and v < 1:
+                raise ValueError(f"{k}: expected >= 1, got {v}")
         if self.profile not in ("auto", "sim", "real"):
             raise ValueError(f"profile: expected 'auto', 'sim' or 'real', got {self.profile!r}")
         for k in ("gravity_kernel", "mag_kernel"):
             v = getattr(self, k)
             if v is not None and v not in ("huber", "cauchy"):
                 raise ValueError(f"{k}: expected 'huber' or 'cauchy', got {v!r}")
-        if int(self.keyframe_every) < 1:
-            raise ValueError(f"keyframe_every: expected >= 1, got {self.keyframe_every}")
         if self.bias_model not in ("random_walk", "constant"):
             raise ValueError(f"bias_model: expected 'random_walk' or 'constant', got {self.bias_model!r}")
         if self.slam_cov not in ("reported", "rest"):
@@ -144,12 +160,13 @@ class SmootherParams:
             raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {self.gyro_interval!r}")
         if self.acc_offset not in (None, "level", "none"):
             raise ValueError(f"acc_offset: expected 'level' or 'none', got {self.acc_offset!r}")
-        if self.lag_s <= 0:
-            raise ValueError(f"lag_s: expected > 0, got {self.lag_s}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
-        if int(self.update_every) < 1:
-            raise ValueError(f"update_every: expected >= 1, got {self.update_every}")
+
+
+_POSITIVE = ("bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
+             "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
+_AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
 
 
 # Profile-dependent defaults. "sim": the thesis simulator (white-noise sensors, level start, no
@@ -187,12 +204,8 @@ class Characterisation:
 
 
 def rest_window_s(sequence, params: SmootherParams) -> float:
-    if params.rest_s is not None:
-        return float(params.rest_s)
-    if "rest_s" in sequence.meta:
-        return float(sequence.meta["rest_s"])
-    log.warning("%s: no rest window in meta; characterising from the first 2 s", sequence.name)
-    return 2.0
+    """The rest window, resolved as for every method (:func:`fgfusion.sequence_setup.rest_window_s`)."""
+    return setup.rest_window_s(sequence, params.rest_s)
 
 
 def characterise(sequence, params: SmootherParams) -> Characterisation:
@@ -230,13 +243,6 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
 
 
 def declination_rad(sequence, params: SmootherParams) -> float:
-    """Magnetic declination (a known quantity, e.g. from a geomagnetic model at the site)."""
-    if params.mag_declination_rad is not None:
-        return float(params.mag_declination_rad)
-    meta = sequence.meta
-    if "mag_declination_deg" in meta:
-        return float(meta["mag_declination_deg"]) * DEG
-    sc = meta.get("scenario") or {}
-    if "field_declination_deg" in sc:
-        return float(sc["field_declination_deg"]) * DEG
-    return 0.0
+    """Magnetic declination (a known quantity, e.g. from a geomagnetic model at the site), resolved
+    as for every method (:func:`fgfusion.sequence_setup.declination_rad`)."""
+    return setup.declination_rad(sequence, params.mag_declination_rad)

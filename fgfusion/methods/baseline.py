@@ -9,13 +9,15 @@ What the adapter does around the faithful filter:
   EuRoC) the result is converted at the boundary, ``q_ENU = q_NED_ENU⁻¹ ⊗ q_NED`` with
   ``q_NED_ENU = [0, 1/√2, 1/√2, 0]``; the right-perturbation covariance is unchanged by it;
 * characterisation: from ``calibration=FILE`` (written by ``fgfusion calibrate``) or else from the
-  sequence's initial rest (``rest_s``, else ``meta["rest_s"]``, else detected), as the thesis did
+  sequence's initial rest (``rest_s``, else ``meta["rest_s"]``, else detected:
+  :mod:`fgfusion.sequence_setup`, as for every method), as the thesis did
   (T2.4, T3.1 -> Q, R). A rest shorter than 2 s is not trusted: the thesis's Q and R are used;
 * accelerometer offset (T2.5): subtracted when the rest is known to be level
   (``acc_offset="level"``, or ``"auto"`` with ``meta["rest_level"]`` true); at an unknown tilt an
   offset cannot be told from a tilt, so ``"auto"`` otherwise subtracts nothing;
 * declination: ``declination_deg``, else ``meta["mag_declination_deg"]``, else the scenario's
-  ``field_declination_deg`` (the site's published declination), else 0 — the thesis used none;
+  ``field_declination_deg`` (the site's published declination), else 0 — the thesis used none
+  (:mod:`fgfusion.sequence_setup`);
 * no magnetometer (EuRoC): no yaw measurement; the heading is the gyro's integral from 0 (logged);
 * measurement gating (options; off by default except the gimbal gate): the thesis warns that the
   inclinometer holds only when gravity is the only acceleration and advises giving it less weight
@@ -46,22 +48,13 @@ from kalman_baseline import sensors as kb_sensors
 
 from .. import calibration as cal_mod
 from .. import rotations as rot
+from .. import sequence_setup as setup
+from ..registry import check_keywords, check_types
 from ..types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
 
 _MIN_REST_S = 2.0
-
-
-def _declination(seq: Sequence, declination_deg) -> float:
-    if declination_deg is not None:
-        return float(declination_deg)
-    if "mag_declination_deg" in seq.meta:
-        return float(seq.meta["mag_declination_deg"])
-    sc = seq.meta.get("scenario")
-    if isinstance(sc, dict) and "field_declination_deg" in sc:
-        return float(sc["field_declination_deg"])
-    return 0.0
 
 
 def _initial_angles(z: np.ndarray, n: int) -> np.ndarray:
@@ -187,18 +180,17 @@ def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s:
         raise ValueError(f"ahrs-ekf: noise must be 'characterised' or 'thesis', got {noise!r}")
     if init_bias not in ("zero", "rest"):
         raise ValueError(f"ahrs-ekf: init_bias must be 'zero' or 'rest', got {init_bias!r}")
-    if acc_offset not in ("auto", "level", "none"):
+    if acc_offset not in setup.ACC_OFFSET_MODES:
         raise ValueError(f"ahrs-ekf: acc_offset must be 'auto', 'level' or 'none', got {acc_offset!r}")
     if len(imu) < 2:
         raise ValueError(f"ahrs-ekf: {sequence.name} has {len(imu)} IMU sample(s); need at least 2")
-    dec_deg = _declination(sequence, declination_deg)
-    offset_mode = acc_offset
-    if offset_mode == "auto":
-        offset_mode = "level" if sequence.meta.get("rest_level") else "none"
+    # the sequence's facts, resolved as for every other method (fgfusion.sequence_setup)
+    dec_deg = setup.declination_deg(sequence, declination_deg)
+    offset_mode = setup.acc_offset_mode(sequence, acc_offset)
+    rest = setup.rest_window_s(sequence, rest_s) if calibration is None else rest_s
 
     # -- characterisation (T2.4, T2.5, T3.1) --------------------------------------------------
-    ch = characterise_for_ekf(imu, calibration=calibration, rest_s=rest_s if rest_s is not None
-                              else sequence.meta.get("rest_s"), noise=noise, init_bias=init_bias,
+    ch = characterise_for_ekf(imu, calibration=calibration, rest_s=rest, noise=noise, init_bias=init_bias,
                               acc_offset=offset_mode, declination_deg=dec_deg, source=sequence.name)
     cal, acc_off, n_init, rest_used = ch["calibration"], ch["acc_offset_m_s2"], ch["n_init"], ch["rest_s"]
 
@@ -290,7 +282,7 @@ def _gate(z, acc, mag, n_ref, acc_gate, mag_gate, dip_gate_deg, gimbal_gate_deg)
     """(N, 3) bool: measurement components to drop (module doc)."""
     drop = np.zeros(z.shape, bool)
     if acc_gate is not None:
-        bad = np.abs(np.linalg.norm(acc, axis=1) - cal_mod.G) > float(acc_gate)
+        bad = np.abs(np.linalg.norm(acc, axis=1) - setup.G) > float(acc_gate)
         drop |= bad[:, None]
     if gimbal_gate_deg is not None:
         bad = np.abs(z[:, 1]) > np.radians(float(gimbal_gate_deg))
@@ -336,12 +328,8 @@ ROBUST = dict(bias_walk="characterised", quat_noise="gyro", init_bias="rest", r_
 
 def run_ahrs_ekf_robust(sequence: Sequence, **params) -> OrientationTrack:
     """``ahrs-ekf`` with the :data:`ROBUST` settings (overridable by keyword)."""
-    import inspect
-    accepted = set(inspect.signature(run_ahrs_ekf).parameters) - {"sequence"}
-    unknown = sorted(set(params) - accepted)
-    if unknown:
-        raise ValueError(f"method ahrs-ekf-robust: unknown parameter(s) {', '.join(unknown)}; "
-                         f"accepted: {', '.join(sorted(accepted))}")
+    check_keywords(run_ahrs_ekf, params, "method ahrs-ekf-robust")
+    check_types(run_ahrs_ekf, params, "method ahrs-ekf-robust")
     opts = dict(ROBUST)
     opts.update(params)
     track = run_ahrs_ekf(sequence, **opts)

@@ -198,9 +198,9 @@ def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> Orien
     return tr
 
 
-def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str, rho: float,
+def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str,
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
-          name: str, acc_offset: str = "auto", rho_mode: str = "elementwise",
+          name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "elementwise",
           ahrs_r_sigma_deg=None) -> OrientationTrack:
     from kalman_baseline import fusion as kf
     noise = slam_noise or default_noise
@@ -218,7 +218,7 @@ _DOC_PARAMS = """
     thesis's set-up), ``align_window_s`` (None = the shortest initial window with rotation about
     two axes), ``camera_to_imu`` ("estimate" by hand-eye, or "known" from the sequence),
     ``sync`` ("hold" | "own-time"), ``lost_after_s`` (a held SLAM sample older than this is
-    tracking lost), ``rho`` (4.10), ``slam`` (a trajectory file or track instead of
+    tracking lost), ``rho`` (4.10; ``fuse-t2t`` only), ``slam`` (a trajectory file or track instead of
     ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model),
     ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option),
     ``ahrs_r_sigma_deg`` (override the AHRS's R with these σ's, °, as ``ahrs-ekf``'s ``r_sigma_deg``).
@@ -226,22 +226,22 @@ _DOC_PARAMS = """
 
 
 def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
+                       sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
-    return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
+    return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                  sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
+                  sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
-    return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
+    return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
@@ -262,36 +262,36 @@ def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: floa
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
+                       sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
-    return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
+    return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                    sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
+                    sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
-    return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
+    return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
+                 sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
     model's 1.31e-5, is only reachable with it); ``slam_noise="reported"`` for the other reading."""
-    return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
+    return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)

@@ -20,7 +20,8 @@ method             library                      fed with                        
 
 Declination: a magnetometer-referenced (9D) estimate points to magnetic north; every 9D peer turns
 it to true north by the declination (``declination_deg``, else ``meta["mag_declination_deg"]``, else
-the simulation's ``meta["scenario"]["field_declination_deg"]``, else 0 — BROAD's ENU is magnetic).
+the simulation's ``meta["scenario"]["field_declination_deg"]``, else 0 — BROAD's ENU is magnetic),
+resolved by :mod:`fgfusion.sequence_setup` as for every method.
 
 Frame bookkeeping: a filter whose earth frame is F returns ``q_F_b``; the track is
 ``q_nav_F ⊗ q_F_b`` with ``q_nav_F`` a constant (e.g. ``Q_NED_FROM_ENU``). The body frame is never
@@ -36,6 +37,7 @@ import math
 import numpy as np
 
 from .. import rotations as rot
+from .. import sequence_setup as setup
 from ..types import OrientationTrack, Sequence
 
 __all__ = ["run_madgwick", "madgwick_broad", "run_mahony", "mahony_broad", "broad_initial_quat", "run_vqf",
@@ -74,16 +76,9 @@ def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, **extras) -> Orie
 
 
 def _declination_rad(sequence: Sequence, declination_deg: float | None) -> float:
-    """Magnetic declination (east positive): the argument, else ``meta["mag_declination_deg"]``,
-    else the scenario's ``field_declination_deg`` (simulations), else 0 (BROAD's ENU is magnetic)."""
-    if declination_deg is not None:
-        return float(np.radians(declination_deg))
-    if "mag_declination_deg" in sequence.meta:
-        return float(np.radians(sequence.meta["mag_declination_deg"]))
-    sc = sequence.meta.get("scenario")
-    if isinstance(sc, dict) and "field_declination_deg" in sc:
-        return float(np.radians(sc["field_declination_deg"]))
-    return 0.0
+    """Magnetic declination (rad, east positive), resolved as for every method
+    (:func:`fgfusion.sequence_setup.declination_deg`; the argument in degrees)."""
+    return float(np.radians(setup.declination_deg(sequence, declination_deg)))
 
 
 def _geographic(q_enu_mag: np.ndarray, decl_rad: float) -> np.ndarray:
@@ -558,8 +553,6 @@ def run_mahony_ahrs(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.001
 # ----------------------------------------------------------------------------------------------
 # x-io Fusion (imufusion): deg/s, g, µT; earth frame set by settings.convention
 
-_G = 9.80665
-
 
 def run_imufusion(sequence: Sequence, *, gain: float = 0.5, use_mag: bool = True,
                   acceleration_rejection_deg: float = 10.0, magnetic_rejection_deg: float = 10.0,
@@ -588,7 +581,7 @@ def run_imufusion(sequence: Sequence, *, gain: float = 0.5, use_mag: bool = True
     if s.convention != expected:  # the trap: a silently ignored convention
         raise RuntimeError("imufusion: convention not applied to the settings")
     gyr = np.degrees(sequence.imu.gyr)
-    acc = sequence.imu.acc / _G
+    acc = sequence.imu.acc / setup.G
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
     q = np.empty((len(gyr), 4))
     if mag is None:

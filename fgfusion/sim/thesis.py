@@ -21,9 +21,9 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from .. import rotations as rot
+from ..sequence_setup import G  # m/s², standard gravity (the one constant)
 from ..types import ImuData, OrientationTrack, Sequence
 
-G = 9.80665  # m/s², standard gravity
 MG = G * 1e-3  # one milli-g in m/s²
 DEG = np.pi / 180.0
 

@@ -1,0 +1,99 @@
+"""The per-sequence facts every estimator starts from, resolved in one place.
+
+A bench row compares estimators on one sequence; the comparison is fair only if they all start
+from the same facts. Each is resolved here, with the same precedence for every method:
+
+* the initial rest window (s): the method's ``rest_s`` option, else ``meta["rest_s"]`` (the
+  loader's), else detected from the IMU (:func:`fgfusion.calibration.detect_rest`);
+* the magnetic declination (east positive): the method's option, else ``meta["mag_declination_deg"]``,
+  else a simulation scenario's ``field_declination_deg``, else 0 (e.g. BROAD's ENU is magnetic);
+* the accelerometer offset (the thesis's T2.5): ``"level"`` (the rest mean minus level gravity is
+  an offset) only when the rest is known to be level (``meta["rest_level"]``), else ``"none"`` — at
+  an unknown tilt an offset cannot be told from a tilt;
+* the gravity constant :data:`G` (standard gravity, m/s²), the one every part uses.
+
+Used by ``ahrs-ekf`` (and the fusion models through it), the peers and the smoother's parameters
+(:mod:`fgfusion.graph.params`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from kalman_baseline.sensors import G  # 9.80665 m/s², standard gravity (the thesis's constant too)
+
+from .types import Sequence
+
+log = logging.getLogger(__name__)
+
+__all__ = ["G", "SequenceSetup", "acc_offset_mode", "declination_deg", "declination_rad", "resolve",
+           "rest_window_s"]
+
+ACC_OFFSET_MODES = ("auto", "level", "none")
+
+
+def rest_window_s(sequence: Sequence, rest_s: float | None = None) -> float:
+    """The initial rest (s): ``rest_s``, else ``meta["rest_s"]``, else detected (logged)."""
+    if rest_s is not None:
+        return float(rest_s)
+    if sequence.meta.get("rest_s") is not None:
+        return float(sequence.meta["rest_s"])
+    from .calibration import detect_rest
+    rest = detect_rest(sequence.imu)
+    log.info("%s: no rest window in meta; detected an initial rest of %.2f s", sequence.name, rest)
+    return rest
+
+
+def declination_deg(sequence: Sequence, declination: float | None = None) -> float:
+    """Magnetic declination (°, east positive): ``declination`` (°), else ``meta["mag_declination_deg"]``,
+    else the scenario's ``field_declination_deg``, else 0."""
+    if declination is not None:
+        return float(declination)
+    meta = sequence.meta
+    if "mag_declination_deg" in meta:
+        return float(meta["mag_declination_deg"])
+    sc = meta.get("scenario")
+    if isinstance(sc, dict) and "field_declination_deg" in sc:
+        return float(sc["field_declination_deg"])
+    return 0.0
+
+
+def declination_rad(sequence: Sequence, declination: float | None = None) -> float:
+    """:func:`declination_deg` in radians; ``declination`` given in radians."""
+    return float(declination) if declination is not None else float(np.radians(declination_deg(sequence)))
+
+
+def acc_offset_mode(sequence: Sequence, acc_offset: str | None = "auto") -> str:
+    """``"level"`` or ``"none"``: as given, or for ``"auto"``/None from ``meta["rest_level"]``."""
+    if acc_offset not in (*ACC_OFFSET_MODES, None):
+        raise ValueError(f"acc_offset: expected 'auto', 'level' or 'none', got {acc_offset!r}")
+    if acc_offset in ("auto", None):
+        return "level" if sequence.meta.get("rest_level") else "none"
+    return acc_offset
+
+
+@dataclass(frozen=True)
+class SequenceSetup:
+    """The resolved facts of one sequence (see the module doc)."""
+
+    rest_s: float
+    declination_deg: float
+    acc_offset: str          # "level" | "none"
+    gravity_m_s2: float = G
+
+    @property
+    def declination_rad(self) -> float:
+        return float(np.radians(self.declination_deg))
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve(sequence: Sequence, *, rest_s: float | None = None, declination: float | None = None,
+            acc_offset: str | None = "auto") -> SequenceSetup:
+    """Every fact at once (``declination`` in degrees), e.g. for a bench row's record."""
+    return SequenceSetup(rest_window_s(sequence, rest_s), declination_deg(sequence, declination),
+                         acc_offset_mode(sequence, acc_offset))
