@@ -6,7 +6,7 @@ SLAM's world is its first camera frame, so the first true camera pose aligns it 
 the 20 s rest), feature counts over time, and frames per second of the filter alone (rendering
 excluded and timed separately; one BLAS thread, as the ``monoslam`` method runs). A peer runs in the same process on the same images for the
 speed and accuracy ratios: KLT tracking (``cv2.calcOpticalFlowPyrLK``) with a rotation-only fit
-per image pair, chained (the DESIGN note's "accurate under pure rotation, drifts").
+per image pair, chained ("accurate under pure rotation, drifts": docs/conventions.md, facts).
 Then end to end: images + IMU -> monoslam -> fuse-mtf / fg-batch against ahrs-ekf alone.
 
     python benchmarks/bench_monoslam.py            # 320×240 and 640×480, whole experiment (~5 min)

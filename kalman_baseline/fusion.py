@@ -8,7 +8,7 @@ Two layers:
    :func:`kf_update`, :func:`augment` (4.3–4.4), :func:`mmse_measurement` (4.5–4.6),
    :func:`t2t_fuse` (4.7–4.8), :func:`cross_covariance_step` (4.9),
    :func:`rho_cross_covariance` (4.10), :func:`mtf_correct` (MTF, 4.1.2.2).
-2. **The thesis's AHRS plug-in** (:class:`AhrsFusion`, :func:`run_fusion`): both sensors measure
+2. **The thesis's AHRS plug-in** (:func:`run_fusion`, one function for the five models): both sensors measure
    Euler angles ``z = [θ, φ, ψ]`` (roll, pitch, yaw) with the same prediction model, so
    ``H = [H_AHRS; H_AHRS]`` (ch. 5), yaw innovations wrapped. It drives
    :class:`kalman_baseline.ahrs_ekf.AhrsEkf` objects; the track-to-track models run two of them

@@ -59,6 +59,35 @@ def test_slam_residual_jacobians_against_finite_differences(trial):
     assert np.allclose(JC[0], _fd(lambda R: r(Xk, A, R), C), atol=2e-6)
 
 
+def test_slam_residual_jacobians_batched_path_as_the_smoother_calls_it():
+    # the smoother passes M SLAM samples at once, each with its own alignment segment's A_j and
+    # C_j (drift chain), so A and C are (M, 3, 3) too; every sample must match its own
+    # finite differences and the one-sample (3, 3) call
+    M = 7
+    Xk, dR, A, C = _rand_R(M), _rand_R(M, scale=0.2), _rand_R(M), _rand_R(M)
+    Z = np.swapaxes(A, -1, -2) @ Xk @ dR @ C @ _exp(RNG.normal(scale=0.05, size=(M, 3)))
+    r0, JX, JA, JC = fx.slam_residual_jacobians(Xk, dR, A, C, Z)
+    assert r0.shape == (M, 3) and JX.shape == JA.shape == JC.shape == (M, 3, 3)
+    for i in range(M):
+        Xi, Ai, Ci, Zi, dRi = Xk[i], A[i], C[i], Z[i], dR[i]
+
+        def r(Xk_, A_, C_, Zi=Zi, dRi=dRi):
+            return Rotation.from_matrix(Zi.T @ A_.T @ Xk_ @ dRi @ C_).as_rotvec()
+
+        assert np.allclose(r0[i], r(Xi, Ai, Ci), atol=1e-12)
+        assert np.allclose(JX[i], _fd(lambda R, Ai=Ai, Ci=Ci: r(R, Ai, Ci), Xi), atol=2e-6)
+        assert np.allclose(JA[i], _fd(lambda R, Xi=Xi, Ci=Ci: r(Xi, R, Ci), Ai), atol=2e-6)
+        assert np.allclose(JC[i], _fd(lambda R, Xi=Xi, Ai=Ai: r(Xi, Ai, R), Ci), atol=2e-6)
+        one = fx.slam_residual_jacobians(Xk[i][None], dR[i][None], A[i], C[i], Z[i][None])
+        for a_, b_ in zip(one, (r0, JX, JA, JC)):
+            np.testing.assert_allclose(a_[0], b_[i], atol=1e-12)
+    # shared (3, 3) A and C broadcast against M samples as well
+    r0s, JXs, JAs, JCs = fx.slam_residual_jacobians(Xk, dR, A[0], C[0], Z)
+    r0b, JXb, JAb, JCb = fx.slam_residual_jacobians(Xk, dR, np.repeat(A[:1], M, 0), np.repeat(C[:1], M, 0), Z)
+    for a_, b_ in ((r0s, r0b), (JXs, JXb), (JAs, JAb), (JCs, JCb)):
+        np.testing.assert_allclose(a_, b_, atol=1e-12)
+
+
 @pytest.mark.parametrize("trial", range(5))
 def test_heading_residual_jacobian_against_finite_differences(trial):
     R = _rand_R(scale=0.8)

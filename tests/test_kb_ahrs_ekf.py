@@ -239,6 +239,43 @@ def test_bias_at_rest_thesis_Q_within_3_sigma_and_sigma_as_riccati_predicts():
     assert np.abs(err).max() < 1.5
 
 
+def test_bias_sigma_at_rest_is_the_riccati_steady_state():
+    # At rest the EKF is a time-invariant Kalman filter, so its bias σ must converge to the
+    # stabilising solution of the discrete algebraic Riccati equation of (F, H, Q, R) — solved
+    # here by scipy, on the error state the "project" norm treatment keeps: the bias (3) and the
+    # quaternion's tangent at the estimate (3; the norm direction is projected out every step).
+    import scipy.linalg as sl
+
+    from fgfusion import estimators
+    from fgfusion.methods import baseline
+    from fgfusion.sim.thesis import simulate_thesis
+
+    for s in (0, 3):
+        seq = simulate_thesis(s, duration_s=20.0)
+        inp = baseline.thesis_inputs(seq, acc_offset="level")
+        p = inp["params"]
+        assert p.norm == "project"
+        tr = estimators.run("ahrs-ekf", seq, acc_offset="level")
+        k = len(seq.imu.t) - 1
+        assert seq.nav_frame == "NED"  # the filter's own frame: the track's quaternion is its state's
+        x = np.concatenate([np.zeros(3), tr.quat_wxyz[k]])
+        dt = float(np.median(inp["dt"]))
+        F = E.process_jacobian(x, np.zeros(3), dt, p.exact_step)
+        H = E.measurement_jacobian(x, p.invariant_pitch)
+        T = np.zeros((6, 7))
+        T[:3, :3] = np.eye(3)
+        T[3:, 3:] = sl.null_space(x[3:][None]).T  # an orthonormal basis of the tangent at q
+        Fr, Hr, Qr = T @ F @ T.T, H @ T.T, T @ p.Q @ T.T
+        P_prior = sl.solve_discrete_are(Fr.T, Hr.T, Qr, p.R)
+        S = Hr @ P_prior @ Hr.T + p.R
+        P_post = P_prior - P_prior @ Hr.T @ np.linalg.solve(S, Hr @ P_prior)  # after the update
+        predicted = np.sqrt(np.diag(P_post)[:3])  # °/s (the bias states' unit)
+        reported = np.degrees(tr.extras["gyro_bias_sigma"][k])
+        np.testing.assert_allclose(reported, predicted, rtol=1e-3)
+        # the three axes differ (R differs per angle), so a swapped axis would show
+        assert np.ptp(predicted) > 0.3
+
+
 def test_bias_at_rest_characterised_walk_within_0p1_deg_s():
     err, sig, tr = _rest_runs(bias_walk="characterised")
     assert np.abs(err).max() < 0.1, err

@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
     lm = gtsam.LevenbergMarquardtParams()
-    lm.setOrderingType("METIS")  # the default ordering crashed near 100k states (DESIGN.md)
+    lm.setOrderingType("METIS")  # the default ordering crashed near 100k states (docs/conventions.md, facts)
     lm.setMaxIterations(int(p.lm_max_iterations))
     lm.setRelativeErrorTol(1e-7)
     lm.setAbsoluteErrorTol(1e-9)
@@ -109,7 +109,7 @@ def _batch(prob: Problem, timings: dict) -> dict:
 
 def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys) -> list:
     """Marginal covariances from one METIS-ordered multifrontal elimination (scales to 100k keys,
-    where ``gtsam.Marginals`` crashed — DESIGN.md)."""
+    where ``gtsam.Marginals`` crashed — docs/conventions.md, facts)."""
     gfg = graph.linearize(values)
     bt = gfg.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(gfg))
     return [bt.marginalCovariance(k) for k in keys]

@@ -15,7 +15,7 @@ outer loop, so its fixed point is the nonlinear optimum:
 * the heading-only magnetometer factor on X_k: ``r = wrap(atan2(h_y, h_x) − ψ_ref)``, ``h = X·m``
   (m the measured field in the body frame), with its Jacobian projected on the rotation about the
   navigation frame's vertical, so the magnetometer informs heading only: an error in the field's
-  assumed or actual inclination, or a disturbance, cannot leak into roll and pitch (DESIGN.md).
+  assumed or actual inclination, or a disturbance, cannot leak into roll and pitch (docs/conventions.md, facts).
   The field's inclination is then not needed; it is estimated afterwards from the solution.
 
 Every Jacobian here is checked against finite differences in tests/test_graph_factors.py.
@@ -91,7 +91,8 @@ def heading_residual_jacobian_full(R: np.ndarray, m_b: np.ndarray, psi_ref: floa
 
 def slam_residual_jacobians(X: np.ndarray, dR: np.ndarray, A: np.ndarray, C: np.ndarray, Z: np.ndarray):
     """SLAM factor residual ``r0 = Log(Zᵀ Aᵀ X dR C)`` (M, 3) and Jacobians (M, 3, 3) w.r.t. the
-    right perturbations of X, A and C. Shapes: X, dR, Z (M, 3, 3); A, C (3, 3)."""
+    right perturbations of X, A and C. Shapes: X, dR, Z (M, 3, 3); A, C (3, 3) or, per sample (the
+    smoother's drift-chain segments), (M, 3, 3)."""
     Q = dR @ C
     Mh = np.swapaxes(A, -1, -2) @ X @ Q
     E = np.swapaxes(Z, -1, -2) @ Mh

@@ -175,7 +175,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     new_kinds.append(("s", int(s_)))
                 slam_pending = []
             if aligned:
-                for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (DESIGN.md)
+                for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (docs/conventions.md, facts)
                     stamps[key] = float(prob.kf_t[k])
         # ---- solver update
         t0 = time.perf_counter()

@@ -157,21 +157,7 @@ def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s:
     """What :func:`run_ahrs_ekf` feeds the filter, for the fusion models (same options, same
     defaults): ``{"gyr_deg_s", "dt", "z" (the gated measurement, NaN = not used), "z_measured",
     "params" (AhrsEkfParams with x0 set), "rest_s", "calibration", "acc_offset_m_s2",
-    "declination_deg"}``.
-
-    ``noise``: ``"characterised"`` (Q, R from the calibration file or the initial rest) or
-    ``"thesis"`` (Q, R as printed, 3.39/3.42). ``bias_walk``: ``"thesis"`` (Q's bias terms =
-    the gyro's noise variance per step) or ``"characterised"`` (``K² Δt``, K in °/s/√s from the
-    characterisation's Allan bound, or ``bias_walk_deg_s_sqrt_s``). ``exact_step``: (3.24)
-    instead of (3.37). ``norm``/``invariant_pitch``: the quaternion-norm treatment
-    (:mod:`kalman_baseline.ahrs_ekf`). ``quat_noise``: ``"thesis"`` (σ²g·I₄ per step, 3.39) or
-    ``"gyro"`` (the gyro's characterised white noise carried through the process, not the
-    thesis's). ``acc_offset``: ``"auto"``, ``"level"``, ``"none"``.
-    ``init_bias``: ``"zero"`` or ``"rest"``. Gates (``acc_gate_m_s2``, ``mag_gate``,
-    ``dip_gate_deg``, ``gimbal_gate_deg``): see the module doc; ``None`` switches one off.
-    ``r_sigma_deg``: override R with these σ's (°; one number or roll,pitch,yaw), e.g. for real
-    motion, where the rest's R ignores the accelerations. ``nis_gate``, ``nis_mode`` (``"inflate"`` | ``"reject"``), ``nis_gate_reset_s``: innovation
-    gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s)."""
+    "declination_deg"}``. The options are :func:`run_ahrs_ekf`'s (documented there)."""
     imu = sequence.imu
     nav = sequence.nav_frame
     if nav not in ("NED", "ENU"):

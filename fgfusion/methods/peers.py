@@ -11,9 +11,9 @@ method             library                      fed with                        
 ``madgwick``       own (BROAD's example code)   rad/s, unit-free normalised acc/mag          NWU → ENU
 ``vqf``            vqf ``VQF.updateBatch``      rad/s, m/s², mag (any unit)                  ENU
 ``vqf-offline``    vqf ``offlineVQF``           rad/s, m/s², mag                             ENU
-``madgwick-ahrs``  ahrs ``Madgwick``            rad/s, m/s², mag in nT (ahrs's own default)  NED
+``madgwick-ahrs``  ahrs ``Madgwick``            rad/s, m/s², mag as given (it normalises)    NWU → ENU
 ``mahony``         own (BROAD's example code)   rad/s, unit-free normalised acc/mag          NWU → ENU
-``mahony-ahrs``    ahrs ``Mahony``              rad/s, m/s², mag in nT                       NED
+``mahony-ahrs``    ahrs ``Mahony``              rad/s, m/s², mag as given (it normalises)    ENU
 ``fusion``         imufusion ``Ahrs``           **deg/s**, **g**, µT; convention assigned     NED / ENU
                                                 after construction (the constructor ignores it)
 =================  ===========================  ==========================================  =========
