@@ -1,7 +1,7 @@
 """BROAD's own grids reproduced with ``fgfusion tune``, and the engine's scaling on the Mahony grid.
 
     python benchmarks/bench_tune_broad.py [--method madgwick|mahony|both] [--workers 2]
-        [--store DIR] [--scaling] [--data ../shared/data/broad]
+        [--store DIR] [--scaling] [--data DIR (default: <data root>/broad)]
 
 * Reproduction: every grid point of BROAD's example code (Madgwick β = 0.01…0.30 step 0.01: 30
   points; Mahony Kp = 0.02…2 step 0.02 × Ki = 0…0.004 step 0.0001: 4100 points) on every
@@ -23,8 +23,9 @@ import time
 from pathlib import Path
 
 from fgfusion import tune
+from fgfusion.datapath import data_path
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
+DATA = data_path("broad")
 GRIDS = {"madgwick": "beta=0.01:0.30:0.01", "mahony": "k_p=0.02:2:0.02,k_i=0:0.004:0.0001"}
 SLICE = "k_p=0.02:0.4:0.02,k_i=0:0.004:0.0004"
 

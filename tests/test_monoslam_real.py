@@ -4,24 +4,23 @@ checked against the images themselves (OpenCV's essential matrix), and the filte
 slice at half resolution against that truth. The full 16 s runs and the peers are in
 ``benchmarks/bench_monoslam.py``."""
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion import rotations as rot
+from fgfusion.datapath import data_path
 from fgfusion.io import euroc
 from fgfusion.types import Sequence
 
 cv2 = pytest.importorskip("cv2")
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = data_path()
 ROOT = DATA / "euroc_mh01_cam0"
 GT = ROOT / "mav0" / "state_groundtruth_estimate0" / "MH01_GT_orbslam3_eval.txt"
 
-pytestmark = pytest.mark.skipif(not ROOT.is_dir(), reason=f"EuRoC MH_01 camera data not found under {ROOT}")
+pytestmark = pytest.mark.needs_data(ROOT)
 
 
 @pytest.fixture(scope="module")

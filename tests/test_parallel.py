@@ -6,21 +6,21 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-from pathlib import Path
 
 import pytest
 
 from fgfusion import bench, estimators
+from fgfusion.datapath import data_path
 from fgfusion.parallel import Engine, run_runs
 from fgfusion.registry import Entry
 from fgfusion.store import ResultStore, row_key
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = data_path()
 BROAD = DATA / "broad"
 HAVE_DASK = importlib.util.find_spec("distributed") is not None
 TIMING = {"runtime_s", "samples_per_s", "setup_s"}
 
-needs_broad = pytest.mark.skipif(not (BROAD / "trials.json").is_file(), reason="BROAD data not found")
+needs_broad = pytest.mark.needs_data(BROAD / "trials.json")
 
 
 def _crash(sequence, **_):

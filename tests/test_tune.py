@@ -4,19 +4,18 @@ them, checked against BROAD's own grid results (reference_results/results_*.mat)
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.io as sio
 
 from fgfusion import cli, tune
+from fgfusion.datapath import data_path
 
-DATA = Path(os.environ.get("FGFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = data_path()
 BROAD = DATA / "broad"
 REFS = BROAD / "reference_results"
-needs_broad = pytest.mark.skipif(not (REFS / "results_mahony.mat").is_file(), reason="BROAD data not found")
+needs_broad = pytest.mark.needs_data(REFS / "results_mahony.mat")
 
 
 def _ref(method):

@@ -39,7 +39,9 @@ the exact 4×4 trace (the thesis's metric), ``extras["gyro_bias"]`` and ``["gyro
 
 from __future__ import annotations
 
+import inspect
 import logging
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -144,46 +146,51 @@ def ekf_params(cal: dict | None, z: np.ndarray, n_init: int, dt: float, *, noise
     return params
 
 
-def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s: float | None = None,
-                 noise: str = "characterised", exact_step: bool = False, bias_walk: str = "thesis",
-                 bias_walk_deg_s_sqrt_s: float | None = None, norm: str = "project",
-                 invariant_pitch: bool = False, quat_noise: str = "thesis", acc_offset: str = "auto",
-                 declination_deg: float | None = None, init_bias: str = "zero",
-                 acc_gate_m_s2: float | None = None, mag_gate: float | None = None,
-                 dip_gate_deg: float | None = None, gimbal_gate_deg: float | None = 85.0,
-                 nis_gate: float | None = None, nis_mode: str = "inflate", r_sigma_deg=None,
-                 nis_gate_reset_s: float | None = None,
-                 bias_sigma0_deg_s: float = 10.0) -> dict:
+def _ekf_options(options: dict) -> SimpleNamespace:
+    """``options`` over :func:`run_ahrs_ekf`'s defaults (unknown ones refused, kinds checked)."""
+    check_keywords(run_ahrs_ekf, options, "method ahrs-ekf")
+    check_types(run_ahrs_ekf, options, "method ahrs-ekf")
+    sig = inspect.signature(run_ahrs_ekf).parameters
+    opts = {k: p.default for k, p in sig.items() if k not in ("sequence", "backend")}
+    unused = set(options) - set(opts)
+    if unused:
+        raise ValueError(f"ahrs-ekf inputs: {', '.join(sorted(unused))} is not an input option")
+    opts.update(options)
+    return SimpleNamespace(**opts)
+
+
+def thesis_inputs(sequence: Sequence, **options) -> dict:
     """What :func:`run_ahrs_ekf` feeds the filter, for the fusion models (same options, same
     defaults): ``{"gyr_deg_s", "dt", "z" (the gated measurement, NaN = not used), "z_measured",
     "params" (AhrsEkfParams with x0 set), "rest_s", "calibration", "acc_offset_m_s2",
-    "declination_deg"}``. The options are :func:`run_ahrs_ekf`'s (documented there)."""
+    "declination_deg"}``. The options are :func:`run_ahrs_ekf`'s (its signature and docstring: written once)."""
+    o = _ekf_options(options)
     imu = sequence.imu
     nav = sequence.nav_frame
     if nav not in ("NED", "ENU"):
         raise ValueError(f"ahrs-ekf: navigation frame {nav!r} not supported (NED or ENU)")
-    if noise not in ("characterised", "thesis"):
-        raise ValueError(f"ahrs-ekf: noise must be 'characterised' or 'thesis', got {noise!r}")
-    if init_bias not in ("zero", "rest"):
-        raise ValueError(f"ahrs-ekf: init_bias must be 'zero' or 'rest', got {init_bias!r}")
-    if acc_offset not in setup.ACC_OFFSET_MODES:
-        raise ValueError(f"ahrs-ekf: acc_offset must be 'auto', 'level' or 'none', got {acc_offset!r}")
+    if o.noise not in ("characterised", "thesis"):
+        raise ValueError(f"ahrs-ekf: noise must be 'characterised' or 'thesis', got {o.noise!r}")
+    if o.init_bias not in ("zero", "rest"):
+        raise ValueError(f"ahrs-ekf: init_bias must be 'zero' or 'rest', got {o.init_bias!r}")
+    if o.acc_offset not in setup.ACC_OFFSET_MODES:
+        raise ValueError(f"ahrs-ekf: acc_offset must be 'auto', 'level' or 'none', got {o.acc_offset!r}")
     if len(imu) < 2:
         raise ValueError(f"ahrs-ekf: {sequence.name} has {len(imu)} IMU sample(s); need at least 2")
     # the sequence's facts, resolved as for every other method (fgfusion.sequence_setup)
-    dec_deg = setup.declination_deg(sequence, declination_deg)
-    offset_mode = setup.acc_offset_mode(sequence, acc_offset)
-    rest = setup.rest_window_s(sequence, rest_s) if calibration is None else rest_s
+    dec_deg = setup.declination_deg(sequence, o.declination_deg)
+    offset_mode = setup.acc_offset_mode(sequence, o.acc_offset)
+    rest = setup.rest_window_s(sequence, o.rest_s) if o.calibration is None else o.rest_s
 
     # -- characterisation (T2.4, T2.5, T3.1) --------------------------------------------------
-    ch = characterise_for_ekf(imu, calibration=calibration, rest_s=rest, noise=noise, init_bias=init_bias,
+    ch = characterise_for_ekf(imu, calibration=o.calibration, rest_s=rest, noise=o.noise, init_bias=o.init_bias,
                               acc_offset=offset_mode, declination_deg=dec_deg, source=sequence.name)
     cal, acc_off, n_init, rest_used = ch["calibration"], ch["acc_offset_m_s2"], ch["n_init"], ch["rest_s"]
 
     # -- measurements: inclinometer + compass (3.31–3.35) --------------------------------------
     z = kb_sensors.measure_angles(imu.acc - acc_off, imu.mag, np.radians(dec_deg))
     n_ref = n_init if cal is None else max(n_init, int(cal.get("samples", n_init)))
-    gated = _gate(z, imu.acc - acc_off, imu.mag, n_ref, acc_gate_m_s2, mag_gate, dip_gate_deg, gimbal_gate_deg)
+    gated = _gate(z, imu.acc - acc_off, imu.mag, n_ref, o.acc_gate_m_s2, o.mag_gate, o.dip_gate_deg, o.gimbal_gate_deg)
     if gated.any():
         log.info("ahrs-ekf: %s: gates dropped %d roll/pitch and %d yaw measurements of %d",
                  sequence.name, int(gated[:, 0].sum()), int(gated[:, 2].sum()), len(z))
@@ -195,12 +202,12 @@ def thesis_inputs(sequence: Sequence, *, calibration: str | None = None, rest_s:
     # -- parameters -----------------------------------------------------------------------------
     dts = np.diff(imu.t)
     dt_med = float(np.median(dts))
-    reset = None if nis_gate_reset_s is None else max(1, int(round(float(nis_gate_reset_s) / dt_med)))
-    params = ekf_params(cal, z, n_init, dt_med, noise=noise, exact_step=exact_step, bias_walk=bias_walk,
-                        bias_walk_deg_s_sqrt_s=bias_walk_deg_s_sqrt_s, norm=norm,
-                        invariant_pitch=invariant_pitch, quat_noise=quat_noise, init_bias=init_bias,
-                        nis_gate=nis_gate, nis_mode=nis_mode, nis_gate_reset_samples=reset,
-                        r_sigma_deg=r_sigma_deg, bias_sigma0_deg_s=bias_sigma0_deg_s)
+    reset = None if o.nis_gate_reset_s is None else max(1, int(round(float(o.nis_gate_reset_s) / dt_med)))
+    params = ekf_params(cal, z, n_init, dt_med, noise=o.noise, exact_step=o.exact_step, bias_walk=o.bias_walk,
+                        bias_walk_deg_s_sqrt_s=o.bias_walk_deg_s_sqrt_s, norm=o.norm,
+                        invariant_pitch=o.invariant_pitch, quat_noise=o.quat_noise, init_bias=o.init_bias,
+                        nis_gate=o.nis_gate, nis_mode=o.nis_mode, nis_gate_reset_samples=reset,
+                        r_sigma_deg=o.r_sigma_deg, bias_sigma0_deg_s=o.bias_sigma0_deg_s)
 
     return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
             "rest_s": None if rest_used is None else float(rest_used), "calibration": cal,
