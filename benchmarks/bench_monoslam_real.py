@@ -40,12 +40,13 @@ from bench_monoslam import KltRotation  # noqa: E402
 
 from fgfusion import datasets, estimators, metrics  # noqa: E402
 from fgfusion import rotations as rot  # noqa: E402
+from fgfusion.datapath import data_path  # noqa: E402
 from fgfusion.io.trajectory import write_openvins, write_tum  # noqa: E402
 from fgfusion.methods.monoslam import _single_thread_blas  # noqa: E402
 from fgfusion.types import OrientationTrack  # noqa: E402
 from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_mh01_cam0"
+ROOT = data_path("euroc_mh01_cam0")
 
 
 class EssentialOdometry:
