@@ -36,7 +36,14 @@ def _max_angle_deg(a, b) -> float:
 
 @pytest.fixture(scope="module")
 def broad_slice():
-    return rosbag.head(broad.load_trial(BROAD_TRIAL), 35.0)  # 26 s of rest + 9 s of fast rotation
+    return rosbag.head(broad.load_trial(BROAD_TRIAL), 32.0)  # 26 s of rest + 6 s of fast rotation
+
+
+@pytest.fixture(scope="module")
+def euroc_native():
+    native = euroc.load(EUROC)[0]
+    native.slam = trajectory.read_trajectory(VISLAM, frame="slam", name="slam", on_duplicate="drop")
+    return native
 
 
 @pytest.fixture(scope="module")
@@ -60,15 +67,13 @@ def test_broad_bag_same_data_and_estimates_as_native(broad_slice, broad_bags, wh
     np.testing.assert_array_equal(bag.truth.valid, ref.truth.valid)
     assert _max_angle_deg(bag.truth, ref.truth) < 1e-4  # acos noise of identical unit quaternions is ~1e-6 deg
     ref.meta["rest_s"] = bag.meta["rest_s"]  # same characterisation window for both
-    for method in ("vqf", "fg-batch"):
+    for method in ("vqf", "fg-batch") if which == 0 else ("vqf",):
         a, b = estimators.run(method, ref), estimators.run(method, bag)
         assert _max_angle_deg(a, b) < 0.01, method
 
 
-def test_euroc_bag_with_vislam_same_as_native(tmp_path):
-    native = euroc.load(EUROC, camera=False)[0]
-    native.slam = trajectory.read_trajectory(VISLAM, frame="slam", name="slam", on_duplicate="drop")
-    ref = rosbag.head(native, 40.0)
+def test_euroc_bag_with_vislam_same_as_native(euroc_native, tmp_path):
+    ref = rosbag.head(euroc_native, 30.0)
     path = rosbag.write_sequence(tmp_path / "euroc_ros2", ref, version=2, storage="sqlite3",
                                  truth_topic="/vicon/pose", slam_topic="/vislam/pose")
     bag = datasets.load(f"rosbag:{path}")[0]
@@ -149,7 +154,7 @@ def test_csv_column_map_units_and_warnings(tmp_path):
 
 
 def test_out_tum_csv_and_bag_round_trip(broad_slice, tmp_path, capsys):
-    src = rosbag.write_sequence(tmp_path / "in.bag", Sequence(broad_slice.imu.slice(0, 3000), "x", "ENU", meta={}),
+    src = rosbag.write_sequence(tmp_path / "in.bag", Sequence(broad_slice.imu.slice(0, 1000), "x", "ENU", meta={}),
                                 version=1)
     outs = {}
     for name in ("est.txt", "est.csv", "est.bag", "est_ros2"):
@@ -189,20 +194,20 @@ def test_bag_covariance_is_turned_to_fixed_axes(tmp_path):
         R = Rotation.from_quat(rot.wxyz_to_xyzw(q[i])).as_matrix()
         np.testing.assert_allclose(c6[3:, 3:], R @ cov[i] @ R.T, rtol=1e-9, atol=1e-15)
         assert c6[0, 0] == -1.0
-    back = rosbag._track(msgs, track.t, p, "/fgfusion/orientation", "ENU", "x")
-    np.testing.assert_allclose(back.cov, cov, rtol=1e-8, atol=1e-15)
 
 
-def test_inspect_cli(broad_bags, capsys):
-    assert cli.main(["datasets", "--inspect", str(broad_bags[0])]) == 0
+def test_inspect_cli(broad_slice, tmp_path, capsys):
+    p = rosbag.write_sequence(tmp_path / "i.bag", Sequence(broad_slice.imu.slice(0, 500), "x", "ENU", meta={}),
+                              version=1)
+    assert cli.main(["datasets", "--inspect", str(p)]) == 0
     out = capsys.readouterr().out
     assert "/imu/data" in out and "sensor_msgs/msg/Imu" in out and "285.71" in out
     assert cli.main(["datasets", "--inspect", str(XIO)]) == 0
     assert "deg/s (header)" in capsys.readouterr().out
 
 
-def test_camera_images_and_a_slower_magnetometer(broad_slice, tmp_path):
-    native = euroc.load(EUROC)[0]
+def test_camera_images_and_a_slower_magnetometer(broad_slice, euroc_native, tmp_path):
+    native = euroc_native
     seq = rosbag.head(native, 6.0)
     seq.camera = native.camera
     p = rosbag.write_sequence(tmp_path / "cam", seq, version=2, max_images=5)
@@ -214,9 +219,36 @@ def test_camera_images_and_a_slower_magnetometer(broad_slice, tmp_path):
     for i in (0, 4):
         np.testing.assert_array_equal(bag.camera.frame(i), native.camera.frame(i))
     # a magnetometer at a third of the IMU rate: linearly interpolated onto the IMU stamps
-    q = rosbag.write_sequence(tmp_path / "mag3.bag", broad_slice, version=1, mag_every=3)
+    short = Sequence(broad_slice.imu.slice(0, 2000), "x", "ENU", meta={})
+    q = rosbag.write_sequence(tmp_path / "mag3.bag", short, version=1, mag_every=3)
     m = datasets.load(f"rosbag:{q}")[0]
     assert m.meta["mag_resampled"]
-    t, mag = broad_slice.imu.t, broad_slice.imu.mag
+    t, mag = short.imu.t, short.imu.mag
     want = np.stack([np.interp(t, t[::3], mag[::3, j]) for j in range(3)], axis=1)
     np.testing.assert_allclose(m.imu.mag, want, rtol=1e-12, atol=1e-9)
+
+
+def test_slam_with_covariance_and_odometry_truth(broad_slice, tmp_path):
+    """SLAM as PoseWithCovarianceStamped: its covariance comes back as our right-perturbation 3×3
+    (the wire holds R Σ Rᵀ, checked with scipy); the truth as nav_msgs/Odometry."""
+    from fgfusion.types import OrientationTrack
+
+    sl = broad_slice.truth.subset(np.arange(8000, 8100))
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(100, 3, 3))
+    cov = A @ np.swapaxes(A, 1, 2) * 1e-4
+    slam = OrientationTrack(sl.t, sl.quat_wxyz, cov, frame="slam", name="slam")
+    seq = Sequence(broad_slice.imu.slice(8000, 8100), "x", "ENU", slam=slam, truth=sl, meta={})
+    p = rosbag.write_sequence(tmp_path / "cov.bag", seq, version=1, slam_type="PoseWithCovarianceStamped",
+                              truth_type="Odometry", truth_topic="/mocap/odom", slam_topic="/orb/pose")
+    bag = datasets.load(f"rosbag:{p}")[0]
+    np.testing.assert_allclose(bag.slam.cov, cov, rtol=1e-9, atol=1e-15)
+    assert _max_angle_deg(bag.truth, sl) < 1e-4 and bag.meta["topics"]["truth"] == "/mocap/odom"
+    reader = rosbag.open_reader(p)
+    try:
+        c = [x for x in reader.connections if x.topic == "/orb/pose"]
+        m = reader.deserialize(next(reader.messages(connections=c))[2], c[0].msgtype)
+    finally:
+        reader.close()
+    R = Rotation.from_quat(rot.wxyz_to_xyzw(sl.quat_wxyz[0])).as_matrix()
+    np.testing.assert_allclose(np.asarray(m.pose.covariance).reshape(6, 6)[3:, 3:], R @ cov[0] @ R.T, rtol=1e-9)

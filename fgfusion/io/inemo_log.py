@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import ImuData, Sequence
+from .repair import check_on_invalid, repair_imu
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +111,15 @@ def _to_si(block: np.ndarray, factors) -> np.ndarray:
 LINE_MAGIC = "#fgfusion-line-log"
 
 
-def load_line_log(path: str | Path) -> list[Sequence]:
+def _repaired(path, t, gyr, acc, mag, on_invalid: str, max_mask_s: float):
+    """The IMU arrays through :func:`fgfusion.io.repair.repair_imu` (sample indices name the rows):
+    (ImuData pieces, the kept input indices, the report)."""
+    t2, f, mask, rep = repair_imu(f"iNEMO log {path}", t, {"gyr": gyr, "acc": acc, "mag": mag},
+                                  on_invalid=on_invalid, row_word="sample", max_mask_s=max_mask_s)
+    return t2, f, mask, rep.kept, rep
+
+
+def load_line_log(path: str | Path, *, on_invalid: str = "mask", max_mask_s: float = 0.25) -> list[Sequence]:
     """A log of ``fgfusion record --protocol line``: SI values in the device's own axes and
     clock; sessions (the device restarted) are placed one after the other on the host clock."""
     rows, events, skipped = [], [], 0
@@ -144,20 +153,25 @@ def load_line_log(path: str | Path) -> list[Sequence]:
         t[m] = ts
         prev_end, prev_host = ts[-1], host[m][-1]
     mag = a[:, 9:12]
-    imu = ImuData(t - t[0], a[:, 3:6], a[:, 6:9], None if np.isnan(mag).any() else mag, frame="device")
+    t, f, mask, kept, rep = _repaired(path, t, a[:, 3:6], a[:, 6:9], None if np.isnan(mag).any() else mag,
+                                      on_invalid, max_mask_s)
+    imu = ImuData(t - t[0], f["gyr"], f["acc"], f["mag"], frame="device", mask=mask)
     meta = {"source": str(path), "protocol": "line", "units": {"acc": "m/s^2", "gyr": "rad/s", "mag": "uT"},
-            "host_t": host, "session": sid, "events": events, "skipped_lines": skipped,
-            "t0_unix": float(ref)}
+            "host_t": host[kept], "session": sid[kept], "events": events, "skipped_lines": skipped,
+            "t0_unix": float(ref), "repairs": {"imu": rep.as_dict()}}
     return [Sequence(imu=imu, name=Path(path).stem, nav_frame="NED", meta=meta)]
 
 
-def load(path: str, *, body: str = "sensor", split_sessions: bool = False) -> list[Sequence]:
+def load(path: str, *, body: str = "sensor", split_sessions: bool = False, on_invalid: str = "mask",
+         max_mask_s: float = 0.25) -> list[Sequence]:
+    """``inemo:LOG``. ``on_invalid``: see :mod:`fgfusion.io.repair` (counts in ``meta["repairs"]``)."""
+    check_on_invalid(on_invalid)
     if body not in ("sensor", "frd"):
         raise ValueError(f"inemo log option body: expected 'sensor' or 'frd', got {body!r}")
     with open(path, encoding="utf-8", errors="replace") as f:
         head = f.read(64)
     if head.lstrip("\n").startswith(LINE_MAGIC):
-        return load_line_log(path)
+        return load_line_log(path, on_invalid=on_invalid, max_mask_s=max_mask_s)
     d = read_log(path)
     rows, sessions = d["rows"], d["sessions"]
     if rows.shape[0] == 0:
@@ -233,13 +247,16 @@ def load(path: str, *, body: str = "sensor", split_sessions: bool = False) -> li
     }
 
     def make(mask: np.ndarray, name: str) -> Sequence:
-        tt = t[mask]
-        imu = ImuData(tt - tt[0] if split_sessions else tt - t0, gyr[mask], acc[mask],
-                      mag[mask] if has_mag else None, frame=frame)
+        sel = np.flatnonzero(mask)
+        tt, f, imask, kept, rep = _repaired(path, t[sel], gyr[sel], acc[sel], mag[sel] if has_mag else None,
+                                            on_invalid, max_mask_s)
+        sel = sel[kept]
+        imu = ImuData(tt - tt[0] if split_sessions else tt - t0, f["gyr"], f["acc"], f["mag"], frame=frame,
+                      mask=imask)
         meta = dict(base_meta)
-        meta.update({"t0_unix": ref + (float(tt[0]) if split_sessions else t0), "host_t": rows[mask, 3],
-                     "counter": rows[mask, 2].astype(int), "index": rows[mask, 1].astype(np.int64),
-                     "session": sid[mask]})
+        meta.update({"t0_unix": ref + (float(tt[0]) if split_sessions else t0), "host_t": rows[sel, 3],
+                     "counter": rows[sel, 2].astype(int), "index": rows[sel, 1].astype(np.int64),
+                     "session": sid[sel], "repairs": {"imu": rep.as_dict()}})
         return Sequence(imu=imu, name=name, nav_frame="NED", meta=meta)
 
     stem = Path(path).stem

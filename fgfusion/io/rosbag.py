@@ -463,14 +463,17 @@ def head(seq: Sequence, seconds: float) -> Sequence:
 def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sqlite3", imu_topic="/imu/data",
                    mag_topic="/imu/mag", truth_topic="/ground_truth/pose", slam_topic="/slam/pose",
                    receive_delay_s: float = 0.0, receive_t=None, camera_topic="/cam0/image_raw",
-                   max_images: int | None = None, mag_every: int = 1) -> Path:
+                   max_images: int | None = None, mag_every: int = 1, truth_type: str = "PoseStamped",
+                   slam_type: str = "PoseStamped") -> Path:
     """A sequence as a bag: ``sensor_msgs/Imu`` (+ ``MagneticField`` in tesla), the truth and the
     SLAM stream as ``PoseStamped`` (the truth's invalid samples as NaN quaternions). Bag receive
     times are the header stamps plus ``receive_delay_s`` (to show that readers use the stamps), or
     for the IMU messages ``receive_t`` (s, one per sample: e.g. a logger's arrival order). A camera
     stream goes out as ``sensor_msgs/Image`` (mono8) on ``camera_topic`` with a ``CameraInfo`` per
     image on ``<camera_topic's namespace>/camera_info`` (the first ``max_images``). ``mag_every=k``
-    writes every k-th magnetometer sample (a slower magnetometer)."""
+    writes every k-th magnetometer sample (a slower magnetometer). ``truth_type``/``slam_type``:
+    ``PoseStamped``, ``PoseWithCovarianceStamped`` or ``Odometry`` (see :func:`write_track` for the
+    covariance)."""
     w = _BagWriter(path, version, storage)
     try:
         imu = seq.imu
@@ -493,16 +496,10 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
                 mm = w.T[MAG_T](header=w.header(int(ns[i]), frame_id), magnetic_field=w.vec(imu.mag[i] * scale),
                                 magnetic_field_covariance=zero9)
                 w.write(cm, int(recv[i]), mm)
-        for tr, topic, frame in ((seq.truth, truth_topic, seq.nav_frame), (seq.slam, slam_topic, "slam")):
-            if tr is None:
-                continue
-            c = w.conn(topic, "geometry_msgs/msg/PoseStamped")
-            tns = _ns(tr.t)
-            pos = tr.extras.get("position", np.zeros((len(tr), 3)))
-            for i in range(len(tr)):
-                q = tr.quat_wxyz[i] if tr.valid[i] else np.full(4, np.nan)
-                msg = w.T["geometry_msgs/msg/PoseStamped"](header=w.header(int(tns[i]), frame), pose=w.pose(pos[i], q))
-                w.write(c, int(tns[i]) + delay, msg)
+        for tr, topic, frame, typ in ((seq.truth, truth_topic, seq.nav_frame, truth_type),
+                                      (seq.slam, slam_topic, "slam", slam_type)):
+            if tr is not None:
+                _write_poses(w, tr, topic, frame, typ, delay)
         if seq.camera is not None:
             _write_camera(w, seq.camera, camera_topic, max_images, delay)
     except BaseException:
@@ -541,21 +538,50 @@ def write_track(path, track: OrientationTrack, *, version: int = 1, storage: str
     fixed axes; -1 on the position diagonal = position unknown)."""
     w = _BagWriter(path, version, storage)
     try:
-        c = w.conn(topic, "geometry_msgs/msg/PoseWithCovarianceStamped")
-        ns = _ns(track.t)
-        R = rot.to_matrix(track.quat_wxyz)
-        PWC = w.T["geometry_msgs/msg/PoseWithCovariance"]
-        for i in range(len(track)):
-            c6 = np.zeros((6, 6))
-            c6[0, 0] = c6[1, 1] = c6[2, 2] = -1.0
-            if track.cov is not None:
-                c6[3:, 3:] = R[i] @ track.cov[i] @ R[i].T
-            msg = w.T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-                header=w.header(int(ns[i]), track.frame),
-                pose=PWC(pose=w.pose(np.zeros(3), track.quat_wxyz[i]), covariance=c6.ravel()))
-            w.write(c, int(ns[i]), msg)
+        _write_poses(w, track, topic, track.frame, "PoseWithCovarianceStamped", 0, zero_position=True,
+                     child_frame=child_frame)
     except BaseException:
         w.writer.close()
         raise
     w.close()
     return Path(path)
+
+
+_POSE_TYPES = {"PoseStamped": "geometry_msgs/msg/PoseStamped",
+               "PoseWithCovarianceStamped": "geometry_msgs/msg/PoseWithCovarianceStamped",
+               "Odometry": "nav_msgs/msg/Odometry"}
+
+
+def _write_poses(w: _BagWriter, tr: OrientationTrack, topic: str, frame: str, typ: str, delay: int, *,
+                 zero_position: bool = False, child_frame: str = "imu") -> None:
+    """A track's poses (invalid samples as NaN quaternions). With a covariance message the
+    orientation block is ``R Σ Rᵀ`` (our right-perturbation Σ turned to the message's fixed axes) and
+    the position block -1 on the diagonal (unknown)."""
+    if typ not in _POSE_TYPES:
+        raise ValueError(f"pose message type {typ!r}: expected one of {', '.join(_POSE_TYPES)}")
+    msgtype = _POSE_TYPES[typ]
+    c = w.conn(topic, msgtype)
+    tns = _ns(tr.t)
+    pos = np.zeros((len(tr), 3)) if zero_position else tr.extras.get("position", np.zeros((len(tr), 3)))
+    R = rot.to_matrix(tr.quat_wxyz)
+    PWC = w.T["geometry_msgs/msg/PoseWithCovariance"]
+    for i in range(len(tr)):
+        q = tr.quat_wxyz[i] if tr.valid[i] else np.full(4, np.nan)
+        h = w.header(int(tns[i]), frame)
+        pose = w.pose(pos[i], q)
+        if typ == "PoseStamped":
+            msg = w.T[msgtype](header=h, pose=pose)
+        else:
+            c6 = np.zeros((6, 6))
+            c6[0, 0] = c6[1, 1] = c6[2, 2] = -1.0
+            if tr.cov is not None:
+                c6[3:, 3:] = R[i] @ tr.cov[i] @ R[i].T
+            pwc = PWC(pose=pose, covariance=c6.ravel())
+            if typ == "PoseWithCovarianceStamped":
+                msg = w.T[msgtype](header=h, pose=pwc)
+            else:
+                z3 = w.vec(np.zeros(3))
+                twist = w.T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=w.T["geometry_msgs/msg/Twist"](linear=z3, angular=z3), covariance=np.zeros(36))
+                msg = w.T[msgtype](header=h, child_frame_id=child_frame, pose=pwc, twist=twist)
+        w.write(c, int(tns[i]) + delay, msg)
