@@ -2,8 +2,8 @@
 
     python benchmarks/bench_byo_bags.py [--out DIR] [--methods vqf,fg-batch]
 
-Writes (with rosbags' own writers) the first 35 s of BROAD trial 07 as a ROS 1 bag and a ROS 2
-mcap bag, and the first 40 s of EuRoC V1_01 with the real VI-SLAM run
+Writes (with rosbags' own writers) the first 32 s of BROAD trial 07 as a ROS 1 bag and a ROS 2
+mcap bag, and the first 30 s of EuRoC V1_01 with the real VI-SLAM run
 ``rpg_euroc_v101_vislam_ba/stamped_ba_estimate0.txt`` as ``PoseStamped`` (ROS 2 sqlite3), then
 runs the methods on each bag and on the native loader's sequence cut the same way (same
 characterisation window ``rest_s``; a bag carries no BROAD movement mask, so both are scored on
@@ -36,12 +36,12 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fgfusion-bags-"))
     out.mkdir(parents=True, exist_ok=True)
-    b07 = rosbag.head(broad.load_trial(datapath.data_path("broad", "07_undisturbed_fast_rotation_B.hdf5")), 35.0)
+    b07 = rosbag.head(broad.load_trial(datapath.data_path("broad", "07_undisturbed_fast_rotation_B.hdf5")), 32.0)
     ev = euroc.load(datapath.data_path("euroc_v101_micro"), camera=False)[0]
     ev.slam = trajectory.read_trajectory(datapath.data_path("trajectories", "rpg_euroc_v101_vislam_ba",
                                                             "stamped_ba_estimate0.txt"),
                                          frame="slam", name="slam", on_duplicate="drop")
-    ev = rosbag.head(ev, 40.0)
+    ev = rosbag.head(ev, 30.0)
     jobs = [(b07, out / "broad07_ros1.bag", dict(version=1)),
             (b07, out / "broad07_ros2_mcap", dict(version=2, storage="mcap")),
             (ev, out / "euroc_v101_vislam_ros2", dict(version=2, storage="sqlite3"))]

@@ -252,3 +252,14 @@ def test_slam_with_covariance_and_odometry_truth(broad_slice, tmp_path):
         reader.close()
     R = Rotation.from_quat(rot.wxyz_to_xyzw(sl.quat_wxyz[0])).as_matrix()
     np.testing.assert_allclose(np.asarray(m.pose.covariance).reshape(6, 6)[3:, 3:], R @ cov[0] @ R.T, rtol=1e-9)
+
+
+def test_zero_header_stamps_fall_back_to_receive_times(broad_slice, tmp_path):
+    short = Sequence(broad_slice.imu.slice(0, 300), "x", "ENU", meta={})
+    t_real = short.imu.t.copy() + 100.0
+    short.imu.t = np.zeros(300)  # a driver that never fills header.stamp (set after validation)
+    short.imu.mag = None
+    p = rosbag.write_sequence(tmp_path / "z.bag", short, version=1, receive_t=t_real)
+    s = datasets.load(f"rosbag:{p}")[0]
+    np.testing.assert_allclose(s.imu.t, t_real, atol=1e-9, rtol=0)
+    assert s.meta["stamp_source"]["/imu/data"].startswith("bag receive time")
