@@ -14,7 +14,7 @@ from .types import Sequence
 _K = [
     Entry("sim", "fgfusion.sim:load", "simulated scenarios with ground truth (sim:thesis, ...)"),
     Entry("broad", "fgfusion.io.broad:load", "BROAD trials (HDF5 or MAT): one file or a folder"),
-    Entry("euroc", "fgfusion.io.euroc:load", "EuRoC MAV / ASL folder layout (no magnetometer)"),
+    Entry("euroc", "fgfusion.io.euroc:load", "EuRoC MAV / ASL folder layout (no magnetometer; cam0-only folders too)"),
     Entry("repoimu", "fgfusion.io.repoimu:load", "RepoIMU pendulum / TStick trial"),
     Entry("slamfile", "fgfusion.io.slamfile:load",
           "a SLAM trajectory file + its ground truth, with an IMU synthesised from the truth"),

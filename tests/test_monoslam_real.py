@@ -240,3 +240,32 @@ def test_camera_truth_is_the_files_camera_pose(full):
     np.testing.assert_allclose(ct.extras["position"], raw[:, 1:4], atol=1e-9)
     q_file = rot.conj(rot.normalize(raw[:, 4:8]))
     assert np.degrees(rot.angle_between(ct.quat_wxyz, q_file)).max() < 1e-5  # acos rounding
+
+
+def test_zncc_matching_survives_an_exposure_change(full):
+    """A patch of one real image searched in the same image after a gain/offset change (0.6·I + 40,
+    an exposure step): zero-mean NCC finds it at the same pixel, raw SSD rejects it."""
+    from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams
+
+    img = full.camera.frame(40)
+    dim = np.clip(0.6 * img.astype(float) + 40.0, 0, 255).astype(np.uint8)
+    cam = Camera(full.camera.K, full.camera.dist, 752, 480)
+    corners = cv2.goodFeaturesToTrack(img, 10, 0.05, 40, mask=None).reshape(-1, 2)
+    S = np.diag([16.0, 16.0])  # a 4 px (1σ) search
+    h = MonoSLAMParams().patch_half
+    for name, want_found in (("zncc", True), ("ssd", False)):
+        slam = MonoSLAM(cam, MonoSLAMParams(match_score=name))
+        found = 0
+        for u, v in np.round(corners).astype(int):
+            if not (30 < u < 720 and 30 < v < 450):
+                continue
+            tmpl = img[v - h:v + h + 1, u - h:u + h + 1]
+            assert slam._search(img, tmpl, np.array([u + 2.0, v - 1.0]), S) is not None  # same image: always
+            z = slam._search(dim, tmpl, np.array([u + 2.0, v - 1.0]), S)
+            if z is not None:
+                assert np.abs(z - (u, v)).max() < 0.5
+                found += 1
+        assert (found >= 5) if want_found else (found == 0), (name, found)
+    with pytest.raises(ValueError, match="match_score"):
+        MonoSLAM(cam, MonoSLAMParams(match_score="ncc"))
+    assert not MonoSLAM(cam, MonoSLAMParams(use_distortion=False)).cam.has_dist
