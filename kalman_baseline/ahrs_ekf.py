@@ -448,7 +448,7 @@ def warm_up() -> None:
     numba): a one-time cost after a fresh install (then cached on disk), paid here rather than
     inside a timed or real-time call; the user is told when it takes long."""
     if numba_available():
-        with kernels.compiling("the thesis EKF"):
+        with kernels.compiling("the thesis EKF", ("ahrs_loop", "predict", "ekf_update")):
             run(np.zeros((2, 3)), 0.01, np.zeros((2, 3)), AhrsEkfParams.thesis(), backend="numba")
             AhrsEkf(AhrsEkfParams.thesis(), backend="numba").step(np.zeros(3), 0.01, np.zeros(3))
 

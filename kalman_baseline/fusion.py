@@ -445,7 +445,7 @@ def warm_up() -> None:
     if not numba_available():
         return
     ekf_warm_up()
-    with kernels.compiling("the fusion models"):
+    with kernels.compiling("the fusion models", ("fusion_loop",)):
         n = 2
         slam = SlamMeasurements(np.zeros((1, 3)), np.tile(np.eye(3), (1, 1, 1)), np.tile(np.eye(3), (1, 1, 1)))
         run_fusion("ahrs", np.zeros((n, 3)), 0.01, np.zeros((n, 3)), AhrsEkfParams.thesis(), slam,

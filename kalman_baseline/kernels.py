@@ -408,9 +408,12 @@ def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, ws, wv):  # p
             S[a, b] += Ru[a, b]
     L = ws[W_T2]
     cholesky(S, L, m)
+    Y = ws[W_T]  # S⁻¹ν as a row
     for a in range(m):
-        y[a] = nu[a]
-    chol_solve_rows(L, y.reshape((1, 7)), m, 1)
+        Y[0, a] = nu[a]
+    chol_solve_rows(L, Y, m, 1)
+    for a in range(m):
+        y[a] = Y[0, a]
     nis = 0.0
     for a in range(m):
         nis += nu[a] * y[a]
@@ -856,6 +859,7 @@ _HELPERS = ("mm", "mmt", "sandwich", "sandwich2", "symmetrize", "copy_mat", "eye
             "t2t_fuse", "fuse_states", "sqrtm_psd", "rho_cross", "cross_q", "kf_update_rows",
             "mmse_fuse", "workspace")
 _LOOPS = ("ahrs_loop", "fusion_loop")
+_CACHED = _LOOPS + ("predict", "ekf_update")  # called from Python: AhrsEkf's compiled steps
 _compiled: dict | None = None
 _lock = threading.Lock()
 
@@ -876,30 +880,50 @@ def compiled() -> dict:
         if _compiled is None:
             import numba
             out = {}
+            # only the entry points are cached on disk: their cache holds the helpers they call
+            # (serialising every helper as well cost an object-code emission each)
             for name in _HELPERS + _LOOPS:
-                out[name] = numba.njit(cache=True)(globals()[name])
+                out[name] = numba.njit(cache=name in _CACHED)(globals()[name])
             globals().update(out)
             _compiled = out
     return _compiled
 
 
-class compiling:
-    """Context manager for a call that may compile: if it lasts longer than ``notice_s`` the user
-    is told (a log warning) what is happening and roughly how long."""
+def is_cached(name: str) -> bool | None:
+    """Whether entry point ``name`` has a valid on-disk cache for the current source (None: unknown)."""
+    try:
+        return bool(compiled()[name]._cache._cache_file._load_index())
+    except Exception:  # noqa: BLE001 - numba internals; only decides whether to tell the user
+        return None
 
-    def __init__(self, what: str, expect: str = EXPECT_COMPILE, notice_s: float = 2.0):
-        self.what, self.expect, self.notice_s = what, expect, notice_s
+
+class compiling:
+    """Context manager around the first call of entry points ``names``: when one of them has no
+    disk cache (a fresh install, or the source changed), the user is told (a log warning) what is
+    being compiled and roughly how long it takes; when that is unknown, after ``notice_s``."""
+
+    def __init__(self, what: str, names: tuple[str, ...], expect: str = EXPECT_COMPILE,
+                 notice_s: float = 3.0):
+        self.what, self.names, self.expect, self.notice_s = what, names, expect, notice_s
+        self._timer = None
+
+    def _tell(self):
+        log.warning("compiling %s with numba: one time after a fresh install, about %s on a quiet "
+                    "machine (cached on disk afterwards)", self.what, self.expect)
 
     def __enter__(self):
-        self._timer = threading.Timer(self.notice_s, log.warning, (
-            "compiling %s with numba: one time after a fresh install, about %s on a quiet machine "
-            "(cached on disk afterwards)", self.what, self.expect))
-        self._timer.daemon = True
-        self._timer.start()
+        state = [is_cached(n) for n in self.names]
+        if any(s is False for s in state):
+            self._tell()
+        elif any(s is None for s in state):
+            self._timer = threading.Timer(self.notice_s, self._tell)
+            self._timer.daemon = True
+            self._timer.start()
         return self
 
     def __exit__(self, *exc):
-        self._timer.cancel()
+        if self._timer is not None:
+            self._timer.cancel()
         return False
 
 
