@@ -1,6 +1,8 @@
 """The attitude factor graph on sim:thesis: solver equivalence, consistency, accuracy against the
 simulator's hidden truth, causality, variants, frame conventions. Small configurations: seconds."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -91,6 +93,34 @@ def test_online_modes_between_batch_and_the_unsmoothed_initial_guess(thesis0):
         assert r.info["updates"] > 0 and r.track.cov is not None
 
 
+def _cut(seq, n):
+    imu = seq.imu.slice(0, n)
+    keep = seq.slam.t <= imu.t[-1]
+    slam = OrientationTrack(seq.slam.t[keep], seq.slam.quat_wxyz[keep], seq.slam.cov[keep], "slam")
+    return Sequence(imu, seq.name, "NED", slam, seq.truth.subset(np.arange(n)), seq.meta)
+
+
+@pytest.mark.parametrize("profile", ["sim", "real"])
+def test_online_modes_use_no_sample_past_their_lookahead(profile):
+    """iSAM2's keyframe estimates do not change when the sequence is cut after them (causal); the
+    fixed-lag mode's not while the cut lies beyond t_k + lag. The real profile exercises the
+    trailing/centred gravity windows, the magnetometer's delay estimate and disturbance supervisor."""
+    seq = _short(2)
+    p = SmootherParams(profile=profile, mag_delay_s="estimate", covariance=False)
+    n = int(0.8 * len(seq.imu))
+    cut_seq = _cut(seq, n)
+    for mode, reach_s, every in (("isam2", 0.0, 1), ("fixed_lag", p.lag_s, 1), ("fixed_lag", p.lag_s, 4)):
+        pm = replace(p, update_every=every)
+        full, cut = smooth(seq, pm, mode), smooth(cut_seq, pm, mode)
+        tk = cut.keyframe_t
+        k = int(np.searchsorted(tk, tk[-1] - reach_s - 0.05)) - 1
+        d = np.degrees(rot.angle_between(full.keyframe_quat_wxyz[:k], cut.keyframe_quat_wxyz[:k]))
+        assert d.max() < 1e-4, (mode, profile, d.max())  # round-off only; a leak would be >> 1e-3 deg
+        if mode == "fixed_lag":  # it does use what lies within the lag: the cut changes those states
+            late = np.degrees(rot.angle_between(full.keyframe_quat_wxyz[k + 5:len(tk) - 5], cut.keyframe_quat_wxyz[k + 5:-5]))
+            assert late.max() > 1e-3, late.max()
+
+
 def test_isam2_track_is_causal():
     seq = _short(2)
     full = smooth(seq, SmootherParams(), "isam2")
@@ -165,3 +195,45 @@ def test_mode_names_and_the_windowed_modes_refuse_a_slam_drift():
     q = {d: smooth(seq, SmootherParams(keyframe_every=10, covariance=False, slam_drift_rad_per_sqrt_s=d),
                    "batch").track.quat_wxyz for d in (None, 0.05 * DEG, 0.0)}
     assert np.array_equal(q[None], q[0.05 * DEG]) and not np.array_equal(q[None], q[0.0])
+
+
+def _brisk_rotation(tau_s, rate_hz=286.0, seconds=12.0, sub=4, seed=0):
+    """A hand-shaken sensor (body rates: sinusoids of 0.5-3 Hz, ~250 deg/s) integrated on a grid
+    ``sub`` times finer than the samples: the gyro sample is the mean rate over [t_i, t_i+1)
+    (forward), the magnetometer sample the field in the body at t_i - tau (plus noise)."""
+    rng = np.random.default_rng(seed)
+    h = 1.0 / (rate_hz * sub)
+    tf = np.arange(int(seconds * rate_hz * sub) + sub + 1) * h
+    f, a, ph = rng.uniform(0.5, 3.0, (4, 3)), rng.uniform(0.5, 2.0, (4, 3)), rng.uniform(0, 6.3, (4, 3))
+    w = np.sum(a[:, None, :] * np.sin(2 * np.pi * f[:, None, :] * tf[None, :, None] + ph[:, None, :]), axis=0)
+    q = np.empty((len(tf), 4))
+    q[0] = [1.0, 0, 0, 0]
+    steps = rot.exp(w[:-1] * h)
+    for j in range(len(tf) - 1):
+        q[j + 1] = rot.mul(q[j], steps[j])
+    q = rot.normalize(q)
+    i0 = int(round(tau_s / h)) + sub  # first sample late enough to have a field at t_i - tau
+    idx = np.arange(i0, len(tf) - sub, sub)
+    t = tf[idx]
+    gyr = rot.log(rot.mul(rot.conj(q[idx]), q[idx + sub])) * rate_hz + rng.normal(0, 0.005, (len(idx), 3))
+    field = np.array([20.0, 0.0, 40.0])
+    mag = rot.rotate(rot.conj(q[idx - int(round(tau_s / h))]), np.broadcast_to(field, (len(idx), 3)))
+    return t, gyr, mag + rng.normal(0, 0.3, mag.shape), q[idx], field, int(round(tau_s / h)) * h
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.0128, 0.025])
+def test_magnetometer_delay_estimated_from_the_gyro_and_undone(tau):
+    """The gyro/magnetometer consistency recovers a magnetometer delay without the truth, and the
+    corrected samples give the field at the sample times (against the generating rotation)."""
+    from fgfusion.graph.problem import delay_corrected_mag, estimate_mag_delay
+
+    t, gyr, mag, q, field, tau = _brisk_rotation(tau)  # tau on the generating grid
+    dt = np.append(np.diff(t), np.median(np.diff(t)))
+    run = estimate_mag_delay(t, gyr, dt, mag)
+    assert abs(run[-1] - tau) < 1e-3, (tau, run[-1])  # a 10 % delay error would show
+    assert run[0] == 0.0 and abs(run[len(t) // 2] - tau) < 2e-3  # causal: from the motion so far
+    err = {k: np.sqrt(np.mean(np.sum((rot.rotate(q, m) - field) ** 2, axis=1)))
+           for k, m in (("raw", mag), ("fixed", delay_corrected_mag(t, gyr, dt, mag, run[-1])))}
+    assert err["fixed"] < 0.6, err  # the noise (0.3 µT per axis: 0.52 rms)
+    if tau:
+        assert err["raw"] > 3 * err["fixed"], err

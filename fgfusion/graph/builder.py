@@ -77,6 +77,13 @@ class GraphBuilder:
             self.huber_g, gtsam.noiseModel.Isotropic.Sigma(2, float(prob.grav_sigma[k])))
         return gtsam.AttitudeFactorRot3(X(k), self.nref, model, gtsam.Unit3(prob.kf_grav[k]))
 
+    def rest(self, k: int) -> gtsam.BetweenFactorRot3:
+        """X_k = X_{k+1} while at rest (a zero-rotation update: with the AHRS factor it pins
+        the gyro bias on all three axes, as VQF's rest bias estimation does)."""
+        dt = float(self.prob.kf_t[k + 1] - self.prob.kf_t[k])
+        s = float(self.prob.p.rest_sigma_rad) * np.sqrt(dt)
+        return gtsam.BetweenFactorRot3(X(k), X(k + 1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, s))
+
     def bias_prior(self, j: int) -> gtsam.PriorFactorPoint3:
         return gtsam.PriorFactorPoint3(B(j), self.prob.bias_rest,
                                        gtsam.noiseModel.Isotropic.Sigma(3, self.prob.p.bias_prior_sigma_rad_s))
@@ -94,8 +101,9 @@ class GraphBuilder:
         v.insert(X(k), fx.rot3(R))
         return fx.whitened_linear_factor([X(k)], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
 
-    def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True) -> list:
-        """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3)."""
+    def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None) -> list:
+        """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3);
+        ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate."""
         prob = self.prob
         r0, J = fx.heading_residual_jacobian(R, prob.kf_mag[ks], prob.psi_ref)
         sig = prob.mag_sigma_at(R, ks)
@@ -106,7 +114,9 @@ class GraphBuilder:
             w = fx.cauchy_weight(np.abs(r0) / sig, p.mag_huber_k)
         else:
             w = fx.huber_weight(np.abs(r0) / sig, p.mag_huber_k)
-        if p.mag_gate_norm or p.mag_gate_dip_rad:
+        if gate is not None:
+            w = np.where(gate, w, 1e-12)
+        elif p.mag_gate_norm or p.mag_gate_dip_rad:
             w = np.where(prob.mag_gate(R, ks), w, 1e-12)
         out = []
         for i, k in enumerate(ks):

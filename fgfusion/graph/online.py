@@ -57,11 +57,28 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
 
     t_start = time.perf_counter()
     # factors independent of the solver's state, built in bulk
-    R0 = prob.initial_guess()
+    if p.online_mag_linearize == "initial_guess":
+        R0 = prob.initial_guess()  # (its gate's reference dip is the whole sequence's median)
+    else:
+        R0 = prob.initial_orientation(prob.kf_grav[0], prob.kf_mag[0] if prob.use_mag else None)[None]
+    sup = prob.mag_supervisor(R0[0]) if p.online_mag_linearize != "initial_guess" else None
+    t_look = float(prob.lookahead_s or 0.0)
     ahrs = [gb.ahrs(k) for k in range(K - 1)]
     aid = np.flatnonzero(prob.aiding)
     grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
-    mag = dict(zip(aid.tolist(), gb.mag_factors(aid, R0[aid]))) if prob.use_mag else None
+    if prob.use_mag and p.online_mag_linearize == "initial_guess":
+        mag = dict(zip(aid.tolist(), gb.mag_factors(aid, R0[aid])))
+    else:
+        mag = set(aid.tolist()) if prob.use_mag else None  # built when due, at the solver's estimate
+    # the aiding factors of keyframe i join the graph at keyframe due[i]: at once (iSAM2, causal)
+    # or once the look-ahead their measurements use has arrived (fixed-lag)
+    due = prob.aiding_due()
+    pending: dict[int, list[int]] = {}
+    for i in aid.tolist():
+        pending.setdefault(int(due[i]), []).append(i)
+    rest_due: dict[int, list[int]] = {}  # zero-rotation factors (k-1, k), once k's window has passed
+    for i in np.flatnonzero(prob.rest_kf[1:] & prob.rest_kf[:-1]).tolist():
+        rest_due.setdefault(int(due[i + 1]), []).append(i)
     timings["online_build_s"] = time.perf_counter() - t_start
 
     rec_R = np.zeros((K, 3, 3))
@@ -88,6 +105,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     last_bias_key = None
     nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     R_last = R0[0]
+    solved_upto = -1  # the keyframes up to this one are in the solver
 
     def x_lin(i):
         return window[i] if i in window else rec_R[i]
@@ -124,11 +142,32 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
             last_bias_key = j
         stamps[B(j)] = float(prob.kf_t[k])  # refreshed while in use (a future stamp would advance the clock)
-        if k in grav:
-            nf.add(grav[k])
-        if mag is not None and k in mag:
-            nf.add(mag[k])
-            new_kinds.append(("m", k))
+        for i in rest_due.pop(k, []):
+            nf.add(gb.rest(i))
+        now = pending.pop(k, [])
+        for i in now:
+            nf.add(grav[i])
+        if mag is not None and now:
+            if isinstance(mag, dict):
+                fs = [mag[i] for i in now]
+            else:  # linearised at the current estimate (X_k: its prediction from X_{k-1})
+                Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in now])
+                gate = None
+                if sup is not None:
+                    dips = prob.mag_dip(Rl, now)
+                    gate = []
+                    for j, i in enumerate(now):
+                        ahead = []
+                        if t_look > 0:  # the field's norm up to min_undisturbed_s past t_i (known now)
+                            hi = min(prob.kf_t[i] + min(sup.min_undist, t_look), prob.kf_t[k])
+                            sel = np.arange(i + 1, k + 1)
+                            ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
+                        gate.append(sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
+                                             float(prob.kf_gyr_norm[i]), ahead))
+                fs = gb.mag_factors(np.array(now), Rl, gate=gate)
+            for i, f in zip(now, fs):
+                nf.add(f)
+                new_kinds.append(("m", i))
         if k == 0 and heading_free:
             nf.add(gb.heading_prior(0, R_pred))
         # SLAM samples of segment k-1 are complete now (t_s < t_k)
@@ -137,7 +176,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 slam_pending.append(slam_next)
                 slam_next += 1
         batch.append(k)
-        if len(batch) < int(p.update_every) and k < K - 1:
+        # the first update waits for X_0's aiding factors (before them nothing observes the tilt)
+        if (len(batch) < int(p.update_every) or k < due[0]) and k < K - 1:
             continue
         # ---- SLAM factors of the samples now complete (built once per update: the numpy work
         # has a fixed cost per call)
@@ -179,6 +219,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     stamps[key] = float(prob.kf_t[k])
         # ---- solver update
         t0 = time.perf_counter()
+        solved_upto = k
         if fixed_lag:
             t_now = float(prob.kf_t[k])
             leaving = sorted(i for i in window if i < batch[0] and prob.kf_t[i] < t_now - p.lag_s)

@@ -61,6 +61,14 @@ class SmootherParams:
     mag_floor_rad: float | None = None
     # σ += gain · mean|ω| (s): a magnetometer delayed or filtered against the gyro by τ errs by τ·|ω|
     mag_gyro_gain: float | None = None
+    # the same for the online modes (profile): there no later rest phase smooths the heading back
+    # after a long fast motion, so the field must be used during it (with its delay corrected)
+    mag_gyro_gain_online: float | None = None
+    # the magnetometer's delay against the gyro (s; sample i measured the field at t_i − τ; it is
+    # turned to t_i with the gyro), or "estimate": from the gyro/magnetometer consistency (causal
+    # in iSAM2, within the look-ahead in fixed-lag, the whole sequence in batch). Profile "real":
+    # "estimate" in the online modes, 0 in batch unless given (its defaults were chosen without)
+    mag_delay_s: float | str | None = None
     mag_kernel: str | None = None           # "huber" | "cauchy" (IRLS weights on the heading residual)
     mag_huber_k: float | None = None
     # disturbance gate: a keyframe's field whose norm departs from the reference by more than this
@@ -68,6 +76,12 @@ class SmootherParams:
     # median norm and dip over the sequence; None/0 disables)
     mag_gate_norm: float | None = None
     mag_gate_dip_rad: float | None = None
+    # --- rest detection (online modes): X_k = X_{k+1} with σ = rest_sigma_rad·√Δt (rad/√s) where
+    # the gyro and accelerometer stay within the thresholds for rest_min_s (VQF's rule); 0: off
+    rest_sigma_rad: float = 0.0
+    rest_min_s: float = 1.5
+    rest_gyr_rad_s: float = 2 * DEG
+    rest_acc_m_s2: float = 0.5
     # --- SLAM orientation factors (X_k, A = R_nav_slam, C = R_imu_cam; linearised, Huber)
     use_slam: bool = True
     slam_cov: str = "reported"              # "reported" (the SLAM's own) | "rest" (its jitter at rest)
@@ -96,6 +110,12 @@ class SmootherParams:
     isam2_history_s: float | None = None    # None: full history; else states older are marginalised
     isam2_factorization: str | None = None  # iSAM2/fixed-lag: "cholesky" | "qr" (profile)
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
+    # online modes: the magnetometer factors linearised at the solver's estimate when they join the
+    # graph ("estimate") or at the causal complementary-filter guess ("initial_guess")
+    online_mag_linearize: str = "estimate"
+    # fixed-lag: how far past t_k the measurements of X_k's factors may reach (s; None: lag_s / 2);
+    # the gravity window is centred as far as this allows and the factors join once it has passed
+    lookahead_s: float | None = None
     # --- profile: "sim" (the thesis simulator's white-noise sensors), "real" (recordings: motion,
     # unmodelled accelerations, magnetic disturbances), "auto" ("sim" when meta holds "sim")
     profile: str = "auto"
@@ -160,6 +180,16 @@ class SmootherParams:
             raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {self.gyro_interval!r}")
         if self.acc_offset not in (None, "level", "none"):
             raise ValueError(f"acc_offset: expected 'level' or 'none', got {self.acc_offset!r}")
+        if self.mag_delay_s is not None and self.mag_delay_s != "estimate":
+            try:
+                float(self.mag_delay_s)
+            except (TypeError, ValueError):
+                raise ValueError(f"mag_delay_s: expected seconds or 'estimate', got {self.mag_delay_s!r}") from None
+        if self.online_mag_linearize not in ("estimate", "initial_guess"):
+            raise ValueError(f"online_mag_linearize: expected 'estimate' or 'initial_guess', "
+                             f"got {self.online_mag_linearize!r}")
+        if self.lookahead_s is not None and not 0 <= self.lookahead_s < self.lag_s:
+            raise ValueError(f"lookahead_s: expected 0 <= lookahead_s < lag_s ({self.lag_s}), got {self.lookahead_s}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
@@ -180,13 +210,13 @@ PROFILES = {
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
                 gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0,
-                isam2_factorization="cholesky"),
+                isam2_factorization="cholesky", mag_delay_s=0.0, mag_gyro_gain_online=0.0),
     "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
                  gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5, mag_gyro_gain=1.0,
-                 isam2_factorization="qr"),
+                 isam2_factorization="qr", mag_delay_s="estimate", mag_gyro_gain_online=0.2),
 }
 
 

@@ -8,6 +8,7 @@ SLAM samples attached to keyframes; initial guesses and the hand-eye initialisat
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -18,13 +19,17 @@ from . import factors as fx
 from .params import SmootherParams, characterise, declination_rad
 
 G = 9.80665
+log = logging.getLogger(__name__)
 
 
 class Problem:
     """Everything about a sequence that every solver shares (vectorised numpy)."""
 
-    def __init__(self, seq: Sequence, p: SmootherParams, causal: bool = False):
-        self.causal = bool(causal)  # online modes: measurements use no sample after t_k
+    def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None):
+        # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
+        # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag)
+        self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
+        self.causal = self.lookahead_s == 0.0
         p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
         self.seq, self.p = seq, p
         imu = seq.imu
@@ -39,12 +44,28 @@ class Problem:
         self.char = characterise(seq, p)
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
+        dt = np.diff(self.t)
+        self.dt = np.append(dt, np.median(dt))
+        self.mag = imu.mag
+        self.mag_delay_s = None
+        self.mag_gyro_gain = float((p.mag_gyro_gain if lookahead_s is None else p.mag_gyro_gain_online) or 0.0)
+        if self.use_mag and p.mag_delay_s:
+            if p.mag_delay_s == "estimate":
+                run = estimate_mag_delay(self.t, self.gyr, self.dt, imu.mag)
+                if self.lookahead_s is None:  # batch: the whole sequence's estimate
+                    tau = np.full(len(run), run[-1])
+                else:  # online: as known when the sample's factor is built (causal or + look-ahead)
+                    idx = np.searchsorted(self.t, self.t + self.lookahead_s, side="right") - 1
+                    tau = run[idx]
+            else:
+                tau = np.full(n_imu, float(p.mag_delay_s))
+            self.mag_delay_s = float(tau[-1])
+            log.info("%s: magnetometer delay %.1f ms against the gyro", seq.name, 1e3 * self.mag_delay_s)
+            self.mag = delay_corrected_mag(self.t, self.gyr - self.char.gyro_bias_rad_s, self.dt, imu.mag, tau)
         self.use_slam = bool(p.use_slam and seq.slam is not None and len(seq.slam) > 0)
         self.up = fx.up_vector(seq.nav_frame)
         self.decl = declination_rad(seq, p) if self.use_mag else None
         self.psi_ref = fx.heading_reference(seq.nav_frame, self.decl) if self.use_mag else 0.0
-        dt = np.diff(self.t)
-        self.dt = np.append(dt, np.median(dt))
         self.bias_rest = self.char.gyro_bias_rad_s.copy()
         gs = self.char.gyro_sigma_rad_s if p.gyro_sigma_rad_s is None else np.full(3, p.gyro_sigma_rad_s)
         self.gyro_cov_ct = np.diag(gs**2 * float(np.median(dt)))  # continuous time, rad²/s
@@ -55,6 +76,7 @@ class Problem:
         self.kf_t = self.t[self.kf_idx]
         self._segments(self.bias_rest)
         self._keyframe_measurements()
+        self.rest_kf = self._rest_detection() if p.rest_sigma_rad else np.zeros(self.n_kf, bool)
         # bias keys
         if p.bias_model == "constant":
             self.bias_of_kf = np.zeros(self.n_kf, int)
@@ -91,7 +113,7 @@ class Problem:
         accn_sum = np.zeros(K)
         accd_sum = np.zeros(K)  # Σ ||f_i| − g|
         gyrn_sum = np.zeros(K)  # Σ |ω_i − b0|
-        mag = self.seq.imu.mag
+        mag = self.mag
         acc_sum[0] = self.acc[0]
         accn_sum[0] = np.linalg.norm(self.acc[0])
         accd_sum[0] = abs(accn_sum[0] - G)
@@ -190,22 +212,53 @@ class Problem:
         S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
         wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr - self.bias_rest, axis=1) * self.dt)])
         Tw = float(p.gravity_window_s)
-        if self.causal:  # online modes: the window ends at t_k (no sample from the future)
-            a = np.searchsorted(self.t, self.kf_t - Tw, side="left")
-            b = np.searchsorted(self.t, self.kf_t, side="right")
-        else:
-            a = np.searchsorted(self.t, self.kf_t - 0.5 * Tw, side="left")
-            b = np.searchsorted(self.t, self.kf_t + 0.5 * Tw, side="right")
+        # centred, or reaching past t_k as far as the look-ahead allows (iSAM2: ends at t_k)
+        h = 0.5 * Tw if self.lookahead_s is None else min(0.5 * Tw, self.lookahead_s)
+        a = np.searchsorted(self.t, self.kf_t - (Tw - h), side="left")
+        b = np.searchsorted(self.t, self.kf_t + h, side="right")
         F = np.einsum("kji,kj->ki", P, S[b] - S[a])
         T = np.maximum(self.t[b - 1] - self.t[a] + self.dt[b - 1], 1e-9)
         ns = (b - a).astype(float)
         self.kf_grav = F / T[:, None]
-        # mean rotation between t_k and the window's samples ≈ a quarter (centred) or half
-        # (trailing) of the window's turn
-        turn = (0.5 if self.causal else 0.25) * (wsum[b] - wsum[a])
+        # mean rotation between t_k and the window's samples ≈ the window's turn times the mean
+        # |t_i − t_k| / Tw: a quarter (centred), a half (trailing)
+        turn = ((Tw - h) ** 2 + h**2) / (2 * Tw**2) * (wsum[b] - wsum[a])
         sv = float(p.gravity_velocity_sigma_m_s or 0.0)
         self.grav_sigma = (np.sqrt(var_perp / G**2 / ns + p.gravity_floor_rad**2 + (np.sqrt(2) * sv / (G * T)) ** 2)
                            + float(p.gyro_scale_sigma or 0.0) * turn)
+
+    def _rest_detection(self) -> np.ndarray:
+        """Keyframes at rest (VQF's rule, Laidig & Seel 2022): over the last ``rest_min_s`` (centred
+        where the look-ahead allows) every gyro sample within ``rest_gyr_rad_s`` of the window's
+        mean, that mean within it of the rest bias, every accelerometer sample within
+        ``rest_acc_m_s2`` of its mean (rms deviations, ×2, stand in for the maxima)."""
+        p, t = self.p, self.t
+        T = float(p.rest_min_s)
+        h = 0.5 * T if self.lookahead_s is None else min(0.5 * T, self.lookahead_s)
+        a = np.searchsorted(t, self.kf_t - (T - h), side="left")
+        b = np.searchsorted(t, self.kf_t + h, side="right")
+        n = np.maximum(b - a, 1)[:, None]
+
+        def mean_dev(x):
+            c1 = np.vstack([np.zeros(3), np.cumsum(x, axis=0)])
+            c2 = np.concatenate([[0.0], np.cumsum(np.sum(x**2, axis=1))])
+            m = (c1[b] - c1[a]) / n
+            var = (c2[b] - c2[a]) / n[:, 0] - np.sum(m**2, axis=1)
+            return m, np.sqrt(np.maximum(var, 0.0))
+
+        mg, sg = mean_dev(self.gyr)
+        _, sa = mean_dev(self.acc)
+        full = (t[np.maximum(b - 1, 0)] - t[a]) >= 0.9 * T  # a whole window (not at the start)
+        return (full & (2 * sg < p.rest_gyr_rad_s) & (np.linalg.norm(mg - self.bias_rest, axis=1) < p.rest_gyr_rad_s)
+                & (2 * sa < p.rest_acc_m_s2))
+
+    def aiding_due(self) -> np.ndarray:
+        """For each keyframe, the keyframe at which an online solver has the measurements of its
+        aiding factors: itself (causal), or the first keyframe at or past t_k + look-ahead."""
+        if not self.lookahead_s:
+            return np.arange(self.n_kf)
+        due = np.searchsorted(self.kf_t, self.kf_t + self.lookahead_s - 1e-9, side="left")
+        return np.minimum(due, self.n_kf - 1)
 
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
         """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
@@ -225,6 +278,18 @@ class Problem:
             ok &= np.abs(self.mag_dip(R, ks) - self.mag_dip_ref) <= p.mag_gate_dip_rad
         return ok
 
+    def mag_supervisor(self, R_first: np.ndarray) -> MagSupervisor | None:
+        """The online modes' disturbance state machine, its reference from the rest window (the
+        keyframes in it, at the first keyframe's orientation: at rest the body does not turn)."""
+        p = self.p
+        if not (self.use_mag and (p.mag_gate_norm or p.mag_gate_dip_rad)):
+            return None
+        ks = np.flatnonzero(self.aiding & (self.kf_t <= self.kf_t[0] + self.char.window_s))
+        if len(ks) == 0:
+            ks = np.array([0])
+        dip = self.mag_dip(np.broadcast_to(R_first, (len(ks), 3, 3)), ks)
+        return MagSupervisor(p, float(np.median(self.mag_norm[ks])), float(np.median(dip)))
+
     def mag_sigma_at(self, R: np.ndarray, ks=None) -> np.ndarray:
         """Heading σ (rad) at orientations R of keyframes ks: the field's noise across its
         horizontal direction over its horizontal magnitude."""
@@ -235,7 +300,7 @@ class Problem:
         wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])
         var = (wb**2) @ self.mag_var
         return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
-                + float(self.p.mag_gyro_gain or 0.0) * self.kf_gyr_norm[ks])
+                + self.mag_gyro_gain * self.kf_gyr_norm[ks])
 
     def _slam_measurements(self):
         slam = self.seq.slam
@@ -387,6 +452,111 @@ class Problem:
         qa = rot.from_matrix(Rb @ C @ np.swapaxes(Zc, 1, 2))
         A = fx.mat(rot.average(qa))
         return A, C, True
+
+
+def _rotation_over(t, gyr, dt, t_from, t_to) -> np.ndarray:
+    """Rotation vectors of the gyro (samples at ``t``, forward convention: rate ``gyr[i]`` over
+    [t_i, t_i + dt_i]) integrated from ``t_from`` to ``t_to``, linear within a sample; short
+    intervals (a few samples), so the increments are summed."""
+    c = np.vstack([np.zeros(3), np.cumsum(gyr * dt[:, None], axis=0)])
+    tt = np.append(t, t[-1] + dt[-1])
+    a = np.stack([np.interp(t_from, tt, c[:, j]) for j in range(3)], axis=1)
+    b = np.stack([np.interp(t_to, tt, c[:, j]) for j in range(3)], axis=1)
+    return b - a
+
+
+def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
+    """The field in the body frame at t_i when sample i measured it at t_i − τ:
+    ``R(t_i)ᵀ R(t_i − τ) m_i = Exp(−θ) m_i``, θ the gyro's rotation over (t_i − τ, t_i]."""
+    if not np.any(delay_s):
+        return mag
+    return rot.rotate(rot.exp(-_rotation_over(t, gyr, dt, t - delay_s, t)), mag)
+
+
+def estimate_mag_delay(t, gyr, dt, mag, grid_s=None) -> np.ndarray:
+    """The magnetometer's delay against the gyro (s) from their consistency alone (no truth), as
+    known at each sample (causal: from the samples up to it). A field constant in the navigation
+    frame turns in the body by the gyro's rotation, so ``m(t_i) = Exp(−θ_{i−1,i}) m(t_{i−1})`` for
+    the delayed samples when τ is right: τ minimises the squared residual summed over the samples
+    turning faster than 30 °/s so far (a grid, refined by a parabola); 0 until 200 such samples
+    have been seen (at rest the delay does not matter: the field does not turn)."""
+    N = len(t)
+    out = np.zeros(N)
+    fast = np.linalg.norm(gyr, axis=1) > np.radians(30)
+    fast[0] = False
+    i = np.flatnonzero(fast)
+    if len(i) < 200:
+        return out
+    grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
+    cost = np.empty((len(i), len(grid)))
+    for g, tau in enumerate(grid):
+        th = _rotation_over(t, gyr, dt, t[i - 1] - tau, t[i] - tau)
+        cost[:, g] = np.sum((mag[i] - rot.rotate(rot.exp(-th), mag[i - 1])) ** 2, axis=1)
+    cost = np.cumsum(cost, axis=0)
+    j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
+    r = np.arange(len(i))
+    c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
+    den = c0 - 2 * c1 + c2
+    off = np.where(den > 0, 0.5 * (c0 - c2) / np.where(den > 0, den, 1.0), 0.0)
+    est = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
+    est[:199] = 0.0
+    # each sample gets the estimate of the last fast sample at or before it
+    last = np.searchsorted(i, np.arange(N), side="right") - 1
+    out[last >= 0] = est[last[last >= 0]]
+    return out
+
+
+class MagSupervisor:
+    """The online modes' magnetic-disturbance decisions, keyframe by keyframe in time order (after
+    VQF's state machine, Laidig & Seel 2022): a field is used while its norm and dip agree with the
+    reference (``mag_gate_norm``, ``mag_gate_dip_rad``) and have agreed for ``min_undisturbed_s``;
+    the reference follows an undisturbed field slowly (τ = ``ref_tau_s``); a new field that stays
+    consistent for ``new_field_s`` of motion faster than ``new_min_gyr_rad_s`` becomes the
+    reference (a homogeneous field moved into; a body-fixed magnet's field changes with the
+    orientation and never does). The reference starts from the rest window. With a look-ahead
+    (fixed-lag), a keyframe is also refused when the norm leaves the gate within
+    ``min_undisturbed_s`` after it (the onset of a disturbance, seen before it is reached)."""
+
+    def __init__(self, p, ref_norm: float, ref_dip: float, min_undisturbed_s: float = 0.5,
+                 ref_tau_s: float = 20.0, new_field_s: float = 20.0, new_min_gyr_rad_s: float = np.radians(20)):
+        self.th_n, self.th_d = float(p.mag_gate_norm or np.inf), float(p.mag_gate_dip_rad or np.inf)
+        self.ref_n, self.ref_d = float(ref_norm), float(ref_dip)
+        self.cand_n, self.cand_d, self.cand_T = self.ref_n, self.ref_d, 0.0
+        self.undist_T = np.inf
+        self.min_undist, self.tau, self.new_T, self.new_w = min_undisturbed_s, ref_tau_s, new_field_s, new_min_gyr_rad_s
+        self.t_last = None
+        self.accepted: list[tuple[float, float, float]] = []  # (t, norm, dip) of new references
+
+    def _agrees(self, n, d, ref_n, ref_d) -> bool:
+        return abs(n / ref_n - 1.0) <= self.th_n and abs(d - ref_d) <= self.th_d
+
+    def step(self, t: float, norm: float, dip: float, gyr_norm: float, ahead_norms=()) -> bool:
+        dt = 0.0 if self.t_last is None else max(t - self.t_last, 0.0)
+        self.t_last = t
+        k = min(dt / self.tau, 1.0)
+        if self._agrees(norm, dip, self.ref_n, self.ref_d):
+            self.undist_T += dt
+            if self.undist_T >= self.min_undist:
+                self.ref_n += k * (norm - self.ref_n)
+                self.ref_d += k * (dip - self.ref_d)
+        else:
+            self.undist_T = 0.0
+        disturbed = self.undist_T < self.min_undist
+        if self._agrees(norm, dip, self.cand_n, self.cand_d):
+            if gyr_norm >= self.new_w:
+                self.cand_T += dt
+            self.cand_n += k * (norm - self.cand_n)
+            self.cand_d += k * (dip - self.cand_d)
+            if disturbed and self.cand_T >= self.new_T:
+                self.ref_n, self.ref_d = self.cand_n, self.cand_d
+                self.undist_T = self.min_undist
+                disturbed = False
+                self.accepted.append((t, self.ref_n, self.ref_d))
+        else:
+            self.cand_n, self.cand_d, self.cand_T = norm, dip, 0.0
+        if len(ahead_norms) and np.any(np.abs(np.asarray(ahead_norms) / self.ref_n - 1.0) > self.th_n):
+            return False
+        return not disturbed
 
 
 def _rz(a: float) -> np.ndarray:

@@ -124,7 +124,14 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
     elif drift is None:
         params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
-    prob = Problem(sequence, params, causal=mode != "batch")
+    if mode == "batch" and params.mag_delay_s is None:
+        params = replace(params, mag_delay_s=0.0)  # the real profile's "estimate" is for the online modes
+    look = None
+    if mode == "isam2":
+        look = 0.0
+    elif mode == "fixed_lag":
+        look = 0.5 * params.lag_s if params.lookahead_s is None else params.lookahead_s
+    prob = Problem(sequence, params, lookahead_s=look)
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.n_kf
     A_hist = C_hist = None
