@@ -1,0 +1,114 @@
+"""Throughput of every estimator as ratios to the peers, measured in one process on the same data
+(issue 12's figures).
+
+    python benchmarks/bench_speed.py                       # BROAD 02 and 11, sim:thesis, ~5-10 min
+    python benchmarks/bench_speed.py --trials 02,11,26 --repeat 5
+    python benchmarks/bench_speed.py --skip-online         # without fg-isam2 / fg-fixed-lag
+
+Protocol: each method first pays its one-time setup (imports, numba compilation: the registry's
+``Entry.run_setup``, printed as ``setup s``) and one untimed run (warm caches); then ``--repeat``
+runs, each timed on this process's CPU clock (``time.process_time``: the shared machine's wall
+clock counts other jobs; GTSAM's wheel and the kernels are single-threaded) and the median kept.
+samples/s = IMU samples / median CPU s; real-time factor = recording duration / median CPU s;
+ratios against ``vqf`` (VQF's batch C++, ``updateBatch``) on the same sequences, fg-batch also
+against ``vqf-offline``. BROAD has no SLAM stream, so the fusion models (and their peer vqf) run
+on the simulated thesis experiment. The online smoothers print their per-update latency (wall
+ms, median and p99, from ``SmootherResult.info``). Nothing here is a test: no thresholds fail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fgfusion import datasets, estimators
+
+BROAD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "broad"
+FAST = ["vqf", "vqf-offline", "ahrs-ekf", "ahrs-ekf-robust", "madgwick", "fg-batch"]
+ONLINE = ["fg-fixed-lag", "fg-isam2"]
+FUSION = ["vqf", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
+          "fuse-convex", "fuse-mtf"]
+
+
+def _broad(trials: list[str]):
+    files = sorted(p for p in BROAD_DIR.iterdir() if p.name[:2] in trials and p.suffix in (".hdf5", ".mat"))
+    seqs = []
+    for f in files:
+        seqs.extend(datasets.load(f"broad:{f}"))
+    return seqs
+
+
+def measure(name: str, seqs, repeat: int) -> dict:
+    """Setup (s), median CPU s over the sequences, samples, duration, update latencies."""
+    t0 = time.perf_counter()
+    estimators.METHODS[name].run_setup()
+    for s in seqs:  # the untimed warm run
+        estimators.run(name, s)
+    setup = time.perf_counter() - t0
+    cpu = []
+    lat = []
+    for _ in range(repeat):
+        c0 = time.process_time()
+        for s in seqs:
+            if name in ONLINE:
+                res = estimators.run(name, s, full=True)
+                lat.append(np.asarray(res.info.get("update_ms", []), dtype=float))
+            else:
+                estimators.run(name, s)
+        cpu.append(time.process_time() - c0)
+    n = sum(len(s.imu) for s in seqs)
+    dur = sum(float(s.imu.t[-1] - s.imu.t[0]) for s in seqs)
+    out = {"setup_s": setup, "cpu_s": float(np.median(cpu)), "samples": n, "duration_s": dur}
+    if lat:
+        um = np.concatenate(lat)
+        out["update_ms_median"] = float(np.median(um)) if um.size else float("nan")
+        out["update_ms_p99"] = float(np.percentile(um, 99)) if um.size else float("nan")
+    return out
+
+
+def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> None:
+    print(f"\n{title}")
+    print(f"{'method':16s} {'setup s':>8s} {'cpu s':>8s} {'samples/s':>10s} {'x ' + base:>9s} "
+          f"{'x realtime':>10s}  notes")
+    for name, r in res.items():
+        rate = r["samples"] / r["cpu_s"]
+        ratio = rate / (res[base]["samples"] / res[base]["cpu_s"])
+        notes = []
+        for other, goal in (extra_base or {}).get(name, []):
+            o = res[other]
+            notes.append(f"{rate / (o['samples'] / o['cpu_s']):.3f}x {other} (goal {goal})")
+        if "update_ms_median" in r:
+            notes.append(f"per update {r['update_ms_median']:.2f} ms median, {r['update_ms_p99']:.2f} ms p99")
+        print(f"{name:16s} {r['setup_s']:8.2f} {r['cpu_s']:8.3f} {rate:10.0f} {ratio:9.3f} "
+              f"{r['duration_s'] / r['cpu_s']:10.1f}  {'; '.join(notes)}", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", default="02,11", help="BROAD trial numbers, comma-separated")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--online-repeat", type=int, default=1)
+    ap.add_argument("--skip-online", action="store_true")
+    args = ap.parse_args()
+
+    seqs = _broad(args.trials.split(","))
+    print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")
+    res = {m: measure(m, seqs, args.repeat) for m in FAST}
+    if not args.skip_online:
+        res.update({m: measure(m, seqs, args.online_repeat) for m in ONLINE})
+    table("BROAD (CPU time, medians; ratios of samples/s)", res, "vqf", {
+        "ahrs-ekf": [("vqf", ">= 0.5, goal 1.0")], "ahrs-ekf-robust": [("vqf", ">= 0.3")],
+        "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")],
+        "fg-fixed-lag": [("vqf", "50x real time")], "fg-isam2": [("vqf", "100x real time")]})
+
+    sim = datasets.load("sim:thesis")
+    fres = {m: measure(m, sim, args.repeat) for m in FUSION}
+    table("sim:thesis with SLAM (the fusion models; CPU time, medians)", fres, "vqf",
+          {m: [("vqf", ">= 0.3")] for m in FUSION if m.startswith("fuse-")})
+
+
+if __name__ == "__main__":
+    main()
