@@ -9,7 +9,8 @@
   worst absolute difference over all (trial, point, angle) cells and the TAGP of the reference
   restricted to the same trials next to ours. The full Mahony grid is 90 200 runs. With
   ``--store DIR`` the rows go to ``DIR/<method>.jsonl`` and a rerun resumes.
-* ``--scaling``: a slice of the Mahony grid (20 Kp × 11 Ki × 22 trials = 4840 runs) with
+* ``--trials``: a subset of the trials (the reference restricted to them likewise).
+* ``--scaling``: a slice of the Mahony grid (20 Kp × 11 Ki on four trials: 880 runs) with
   ``--workers 1`` and ``--workers 2``, alternated three times in this process; medians of the
   wall times (cluster start included, printed separately). The machine is shared: read the
   ratio, not the seconds.
@@ -30,9 +31,13 @@ GRIDS = {"madgwick": "beta=0.01:0.30:0.01", "mahony": "k_p=0.02:2:0.02,k_i=0:0.0
 SLICE = "k_p=0.02:0.4:0.02,k_i=0:0.004:0.0004"
 
 
-def reproduce(method: str, data: Path, workers: int, store: Path | None) -> None:
+def _spec(data: Path, trials: str | None) -> str:
+    return f"broad:{data}" + (f":trials={trials}" if trials else "")
+
+
+def reproduce(method: str, data: Path, workers: int, store: Path | None, trials: str | None) -> None:
     t0 = time.perf_counter()
-    res = tune.tune(method, [f"broad:{data}"], tune.parse_grid(GRIDS[method]), workers=workers,
+    res = tune.tune(method, [_spec(data, trials)], tune.parse_grid(GRIDS[method]), workers=workers,
                     store=None if store is None else str(store / f"{method}.jsonl"), resume=store is not None)
     wall = time.perf_counter() - t0
     comp = tune.compare_reference(res, data / "reference_results" / f"results_{method}.mat")
@@ -47,7 +52,7 @@ def reproduce(method: str, data: Path, workers: int, store: Path | None) -> None
         print(f"{len(res.errors)} failed runs, e.g. {res.errors[0]}")
 
 
-def scaling(data: Path, repeat: int = 3) -> None:
+def scaling(data: Path, trials: str, repeat: int = 3) -> None:
     from fgfusion.parallel import Engine
 
     grid = tune.parse_grid(SLICE)
@@ -58,10 +63,9 @@ def scaling(data: Path, repeat: int = 3) -> None:
         for w in (1, 2):
             t0 = time.perf_counter()
             with Engine(workers=w):
-                pass
-            starts[w].append(time.perf_counter() - t0)
+                starts[w].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            res = tune.tune("mahony", [f"broad:{data}"], grid, workers=w, progress=False)
+            res = tune.tune("mahony", [_spec(data, trials)], grid, workers=w, progress=False)
             walls[w].append(time.perf_counter() - t0)
             rows[w] = [(r["sequence"], r["params"], r["total_rmse_deg"]) for r in res.rows]
     n = len(rows[1])
@@ -80,12 +84,14 @@ def main(argv=None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--store", type=Path, help="folder for the results stores (resumable)")
     ap.add_argument("--scaling", action="store_true", help="only the workers 1 vs 2 timing on a slice")
+    ap.add_argument("--trials", help="a subset of the trials (e.g. 01+07+15+26+28+32); default: all "
+                                     "(with --scaling: 02+07+21+32)")
     args = ap.parse_args(argv)
     if args.scaling:
-        scaling(args.data)
+        scaling(args.data, args.trials or "02+07+21+32")
         return
     for m in (["madgwick", "mahony"] if args.method == "both" else [args.method]):
-        reproduce(m, args.data, args.workers, args.store)
+        reproduce(m, args.data, args.workers, args.store, args.trials)
 
 
 if __name__ == "__main__":
