@@ -21,7 +21,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from . import __version__, datasets, estimators
+from . import __version__, datasets, estimators, sequence_setup
 from .metrics import Scores, score
 from .types import OrientationTrack, Sequence
 
@@ -175,6 +175,8 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
         "sequences": [s.name for s in sequences],
         "methods": [{"name": m, "params": p} for m, p in methods],
         "calibration": calibration,
+        # the facts every method of a row started from (each resolves them the same way)
+        "setup": {s.name: sequence_setup.resolve(s).as_dict() for s in sequences if s.imu is not None},
         "setup_s": setup_s,
     }
     return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)

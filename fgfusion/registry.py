@@ -7,6 +7,7 @@ extra to install named.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
 import numbers
@@ -96,6 +97,16 @@ def check_keywords(func: Callable, given: dict, what: str, noun: str = "paramete
     if unknown:
         raise ValueError(f"{what}: unknown {noun}(s) {', '.join(unknown)}; "
                          f"accepted: {', '.join(accepted) or 'none'}")
+
+
+def check_fields(cls, given: dict, what: str, noun: str = "parameter", hidden: tuple = ()) -> None:
+    """Raise ``ValueError`` naming the keys of ``given`` that are not fields of dataclass ``cls``
+    (and the fields that are, less ``hidden``)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(given) - names)
+    if unknown:
+        raise ValueError(f"{what}: unknown {noun}(s) {', '.join(unknown)}; "
+                         f"accepted: {', '.join(sorted(names - set(hidden)))}")
 
 
 def check_types(func: Callable, given: dict, what: str) -> None:

@@ -67,6 +67,9 @@ def test_run_bench_takes_names_pairs_or_a_list_string(seq):
     b = bench.run_bench(seq, "slam;ahrs-ekf:noise=thesis", progress=False)
     assert [r["method"] for r in a.rows] == [r["method"] for r in b.rows] == ["slam", "ahrs-ekf"]
     assert [r["total_rmse_deg"] for r in a.rows] == [r["total_rmse_deg"] for r in b.rows]
+    # the per-sequence facts the methods started from are recorded with the run
+    assert a.meta["setup"][seq.name] == {"rest_s": seq.meta["rest_s"], "acc_offset": "level",
+                                         "declination_deg": seq.meta["mag_declination_deg"], "gravity_m_s2": 9.80665}
     with pytest.raises(TypeError, match=r"methods\[0\]: expected a name or a \(name, params dict\) pair"):
         bench.run_bench([seq], [("ahrs-ekf", "noise=thesis")], progress=False)
     with pytest.raises(ValueError, match=r"methods\[1\]: unknown method 'ahrs_ekf'"):

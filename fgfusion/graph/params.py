@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .. import sequence_setup as setup
-from ..registry import check_value
+from ..registry import check_fields, check_value
 from ..sequence_setup import G  # the one gravity constant
 
 log = logging.getLogger(__name__)
@@ -129,11 +129,7 @@ class SmootherParams:
 
     @classmethod
     def from_options(cls, **options) -> SmootherParams:
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - names)
-        if unknown:
-            raise ValueError(f"smoother: unknown parameter(s) {', '.join(unknown)}; "
-                             f"accepted: {', '.join(sorted(names))}")
+        check_fields(cls, options, "smoother")
         return cls(**options)
 
     def resolved(self, sequence=None) -> SmootherParams:

@@ -16,11 +16,12 @@ so the exact quaternion step (3.24) with noise-free, bias-free samples reproduce
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from .. import rotations as rot
+from ..registry import check_fields
 from ..sequence_setup import G  # m/s², standard gravity (the one constant)
 from ..types import ImuData, OrientationTrack, Sequence
 
@@ -84,11 +85,7 @@ class ThesisScenario:
 
     @classmethod
     def from_options(cls, **options) -> ThesisScenario:
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - names)
-        if unknown:
-            raise ValueError(f"sim:thesis: unknown option(s) {', '.join(unknown)}; "
-                             f"accepted: {', '.join(sorted(names - {'extra'}))}")
+        check_fields(cls, options, "sim:thesis", "option", hidden=("extra",))
         defaults = cls()
         for key, value in options.items():
             ref = getattr(defaults, key)
