@@ -93,8 +93,9 @@ def mean_cov_trace(track: OrientationTrack, mask: np.ndarray | None = None) -> f
 
 
 def _scored_own_samples(est: OrientationTrack, t_ref: np.ndarray, use: np.ndarray) -> np.ndarray:
-    """(len(est),) bool: the estimate's valid samples whose nearest reference sample is scored
-    (``use``), inside the reference's span. Same time stamps: ``use`` itself (and est.valid)."""
+    """(len(est),) bool: the estimate's valid samples, inside the reference's span, whose nearest
+    reference sample is scored on the truth's side (``use``: valid, in the mask). Same time
+    stamps: ``use`` itself (and est.valid)."""
     if est.t.shape == t_ref.shape and np.array_equal(est.t, t_ref):
         return use & est.valid
     te = est.t
@@ -182,12 +183,13 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
     if est.frame != truth.frame:
         raise ValueError(f"cannot score: estimate is in frame {est.frame!r}, truth in {truth.frame!r}")
     q, cov, inside = resample(est, truth.t)
-    use = truth.valid & inside
+    scored_truth = truth.valid.copy()  # the truth's side: valid and in the caller's mask
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != truth.t.shape:
             raise ValueError(f"score mask: expected shape {truth.t.shape}, got {mask.shape}")
-        use &= mask
+        scored_truth &= mask
+    use = scored_truth & inside
     qe, qr = q[use], truth.quat_wxyz[use]
     deg = np.degrees
     if not euler:
@@ -198,7 +200,7 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
     # (the same rest phases, invalid truth and caller's mask left out as for the RMSE)
     cov_mask = None
     if est.cov is not None or "quat_cov_trace" in est.extras:
-        cov_mask = _scored_own_samples(est, truth.t, use)
+        cov_mask = _scored_own_samples(est, truth.t, use if est.t.shape == truth.t.shape else scored_truth)
     nees_mean = None
     if cov is not None and use.any():
         nees_mean = float(np.mean(nees(qe, cov[use], qr)))
