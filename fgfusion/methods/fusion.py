@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import rotations as rot
+from .. import sequence_setup
 from ..alignment import Alignment, align, apply_alignment, gyro_track
 from ..types import OrientationTrack, Sequence
 
@@ -46,12 +47,6 @@ def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None)
     fusion's AHRS filter is the same filter (checked in ``tests/test_fusion_methods.py``)."""
     from .baseline import thesis_inputs
     return thesis_inputs(sequence, acc_offset=acc_offset, r_sigma_deg=r_sigma_deg)
-
-
-def _detect_rest_s(sequence: Sequence) -> float:
-    from .. import calibration as cal_mod
-    rest = sequence.meta.get("rest_s")
-    return float(rest) if rest is not None else float(cal_mod.detect_rest(sequence.imu))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -152,7 +147,7 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
                      "statistics instead", sequence.name)
         R_track = None
     # R_meas: statistics at rest (T5.1), or second-difference jitter when there is no rest
-    R_rest = _rest_euler_cov(nav.t, z2, t[0], a.get("rest_s", _detect_rest_s(sequence)))
+    R_rest = _rest_euler_cov(nav.t, z2, t[0], a.get("rest_s", sequence_setup.rest_window_s(sequence)))
     how = "rest"
     if R_rest is None:
         R_rest = _jitter_euler_cov(z2)
