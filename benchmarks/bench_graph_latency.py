@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from fgfusion.datapath import data_path
 from fgfusion.graph import SmootherParams, smooth
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
+DATA = data_path("broad")
 
 
 def _vqf_per_sample_ms(seq, n: int = 20000) -> float:
