@@ -17,7 +17,8 @@ time, gyro x y z, accelerometer x y z[, magnetometer x y z] (Python: also a list
 Units (``auto`` by default): from the header's unit (``(deg/s)``, ``[rad s^-1]``, ``(g)``,
 ``[m/s^2]``, ``(uT)``, ``[gauss]``, ``[ns]``) or else from the data (time: the unit that makes
 the rate closest to 100 Hz; accelerometer: g when the median |acc| is near 1; magnetometer: by the
-magnitude of the earth's field), said in the log and in ``meta["units"]``. ``time=s|ms|us|ns``,
+magnitude of the earth's field), said in the log (a warning, so the CLI shows it, unless columns and
+units were all given) and in ``meta["units"]``. ``time=s|ms|us|ns``,
 ``gyr=rad/s|deg/s``, ``acc=m/s2|g``, ``mag=uT|T|gauss|normalised`` override; the data are then
 checked against them (:func:`fgfusion.io.repair.check_units` warns, e.g. about a deg/s gyro read as
 rad/s) and the warnings kept in ``meta["unit_warnings"]``.
@@ -308,7 +309,9 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
                "acc": [named[i] for i in cmap["acc"]]}
     if "mag" in cmap:
         mapping["mag"] = [named[i] for i in cmap["mag"]]
-    log.info("%s: columns %s (%s); units %s", path, mapping, how, units)
+    # a mapping the reader chose itself is said where the user sees it (the CLI shows warnings)
+    (log.info if how == "given" and all(v.endswith("(given)") for v in units.values()) else log.warning)(
+        "%s: columns %s (%s); units %s", path, mapping, how, units)
     t, f, mask, rep = repair_imu(str(path), t, {"gyr": gyr_si, "acc": acc_si, "mag": mag_si},
                                  on_invalid=on_invalid, rows=np.asarray(linenos), row_word="line",
                                  max_mask_s=max_mask_s)
