@@ -48,9 +48,8 @@ def _vqf_per_sample_ms(seq, n: int = 20000) -> float:
 def _row(name, seq, params, mode):
     r = smooth(seq, params, mode)
     um = np.asarray(r.info["update_ms"])
-    p = params.resolved(seq)
     dt_kf = float(np.median(np.diff(r.keyframe_t)))
-    budget = dt_kf * int(p.update_every) * 1e3
+    budget = dt_kf * int(r.info["update_every"]) * 1e3
     med, p99 = float(np.median(um)), float(np.percentile(um, 99))
     print(f"{name:34s} {len(um):7d} {med:9.2f} {p99:9.2f} {budget:9.1f} {p99 / budget:7.2f} "
           f"{'yes' if p99 < budget else 'no':>5s}")
@@ -81,7 +80,7 @@ def main(argv=None) -> None:
     for seq in seqs:
         peer = _vqf_per_sample_ms(seq)
         print(f"-- {seq.name} ({seq.imu.t[-1] - seq.imu.t[0]:.0f} s, VQF per sample {peer * 1e3:.1f} µs)")
-        for mode, kw in (("isam2", {}), ("fixed_lag", {}), ("fixed_lag", {"update_every": 5})):
+        for mode, kw in (("isam2", {}), ("fixed_lag", {"update_every": 1}), ("fixed_lag", {})):
             label = f"fg-{mode.replace('_', '-')}" + "".join(f" {k}={v}" for k, v in kw.items())
             med = _row(label, seq, SmootherParams(covariance=True, **kw), mode)
             print(f"{'':34s} median update = {med / peer:.0f}x VQF's per-sample update")

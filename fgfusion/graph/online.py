@@ -63,6 +63,10 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         R0 = prob.initial_orientation(prob.kf_grav[0], prob.kf_mag[0] if prob.use_mag else None)[None]
     sup = prob.mag_supervisor(R0[0]) if p.online_mag_linearize != "initial_guess" else None
     t_look = float(prob.lookahead_s or 0.0)
+    every = p.update_every
+    if every is None:
+        dt_kf = float(np.median(np.diff(prob.kf_t))) if K > 1 else 0.1
+        every = max(1, int(round(0.1 / dt_kf))) if fixed_lag else 1
     ahrs = [gb.ahrs(k) for k in range(K - 1)]
     aid = np.flatnonzero(prob.aiding)
     grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
@@ -177,7 +181,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 slam_next += 1
         batch.append(k)
         # the first update waits for X_0's aiding factors (before them nothing observes the tilt)
-        if (len(batch) < int(p.update_every) or k < due[0]) and k < K - 1:
+        if (len(batch) < every or k < due[0]) and k < K - 1:
             continue
         # ---- SLAM factors of the samples now complete (built once per update: the numpy work
         # has a fixed cost per call)
@@ -252,7 +256,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     # ---- the end
     if fixed_lag:
         rest = sorted(window)
-        step = max(1, int(p.update_every))
+        step = every
         for i in range(0, len(rest), step):  # as in the loop: one marginal per update's worth
             record(rest[i:i + step])
     est = solver.calculateEstimate()
@@ -276,7 +280,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             "c_first": c_first, "solver": solver,
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
-                     "updates": int(um.size)}}
+                     "updates": int(um.size), "update_every": int(every)}}
 
 
 class _EstimateView:

@@ -103,7 +103,9 @@ class SmootherParams:
     n_outer: int = 3                        # batch: re-linearisations of the linearised factors
     lm_max_iterations: int = 30
     lag_s: float = 3.0                      # fixed-lag smoother window
-    update_every: int = 1                   # iSAM2 / fixed-lag: keyframes per solver update
+    # iSAM2 / fixed-lag: keyframes per solver update (None: 1 in iSAM2; in fixed-lag ~0.1 s of
+    # keyframes: its states are reported lag_s late anyway, and one update per keyframe cost ~5x)
+    update_every: int | None = None
     isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
     isam2_relinearize_skip: int = 10        # GTSAM's default: relinearisation checked every 10 updates
     isam2_wildfire_threshold: float = 0.001  # GTSAM's default; back-substitution stops below it
