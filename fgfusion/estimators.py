@@ -127,9 +127,10 @@ def _split_top(text: str) -> list[str]:
 
 # Masked IMU samples (ImuData.mask False: filled in by the loader, fgfusion.io.repair). The loader
 # interpolates the gyro across them, so every method integrates through; these methods skip an
-# accelerometer/magnetometer update on a zero vector (VQF and x-io Fusion by their documented
-# convention, the Madgwick/Mahony implementations by their norm check, ahrs-ekf-robust by its
-# |acc| and |mag| gates), so they get zeros there: no acc/mag update at a masked sample. The others
+# accelerometer/magnetometer update on a zero vector (VQF: vqf.cpp updateAcc/updateMag "ignore
+# [0 0 0] samples", and offline VQF runs the same update; the ahrs package's Madgwick/Mahony and our
+# madgwick: their `a_norm > 0` / zero-mag checks; x-io Fusion: its zero-vector check; ahrs-ekf-robust:
+# its |acc| and |mag| gates), so they get zeros there: no acc/mag update at a masked sample. The others
 # (the thesis EKF and the fusion models built on it, the factor graph) have no per-sample switch
 # reachable from here and use the loader's interpolated acc/mag (logged; bridging inside those
 # filters is left to their owners).

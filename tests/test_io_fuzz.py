@@ -202,7 +202,57 @@ def _cases(tmp: Path):
         p = tmp / f"broad_{name}.hdf5"
         p.write_bytes(f(clean.read_bytes()))
         out.append(("broad", name, f"broad:{p}", p))
+    out += _inemo_cases(tmp)
     out += _bag_cases(tmp)
+    return out
+
+
+_INEMO_SESSION = ('{"mode": {"acc": true, "ahrs": false, "gyro": true, "mag": true, "n_samples": 0, '
+                  '"pressure": false, "rate_hz": 50, "raw": false, "temperature": false}, "note": "", "scale": '
+                  '{"acc_m_s2_per_unit": [0.00980665, 0.00980665, 0.00980665], "gyr_rad_s_per_unit": '
+                  '[0.0002, 0.0002, 0.0002], "mag_uT_per_unit": [0.1, 0.1, 0.1]}}')
+
+
+def _inemo_cases(tmp: Path):
+    """Logs in the format `fgfusion record` writes (docs/device.md), from a BROAD slice in board units."""
+    from fgfusion.io import broad
+
+    seq = broad.load_trial(DATA / "broad" / "10_undisturbed_slow_translation_A.hdf5")
+    n = 600
+    acc = np.round(seq.imu.acc[:n] / 0.00980665).astype(int)
+    gyr = np.round(seq.imu.gyr[:n] / 0.0002).astype(int)
+    mag = np.round(seq.imu.mag[:n] / 0.1).astype(int)
+    head = ["#fgfusion-inemo-log 1", "#meta {}", "S,1,100.0," + _INEMO_SESSION]
+    rows = ["D," + ",".join(str(v) for v in [1, k, k % 65536, f"{100.0 + k / 50:.3f}", *acc[k], *gyr[k], *mag[k]]) + ",,"
+            for k in range(n)]
+
+    def nan_gyro(r):
+        o = list(r)
+        c = o[300].split(",")
+        c[8] = "nan"
+        o[300] = ",".join(c)
+        return o
+
+    def dup(r):
+        return [x for i, x in enumerate(r) for _ in range(2 if i % 50 == 7 else 1)]
+
+    def swap(r):
+        o = list(r)
+        o[200], o[201] = o[201], o[200]
+        return o
+
+    muts = {"nan_gyro": nan_gyro, "repeated_rows": dup, "swapped_rows": swap, "reversed_file": lambda r: r[::-1],
+            "cut_last_line": lambda r: r[:-1] + [r[-1][:9]], "garbled_line": lambda r: r[:100] + ["D,1,x,\x00"] + r[101:]}
+    out = []
+    for name, f in muts.items():
+        p = tmp / f"inemo_{name}.log"
+        p.write_text("\n".join(head + f(rows)) + ("" if name == "cut_last_line" else "\n"))
+        out.append(("inemo", name, f"inemo:{p}", p))
+    clean = ("\n".join(head + rows) + "\n").encode()
+    for name, f in _byte_mutations().items():
+        p = tmp / f"inemo_{name}.log"
+        p.write_bytes(f(clean))
+        out.append(("inemo", name, f"inemo:{p}", p))
     return out
 
 
@@ -264,14 +314,15 @@ def _bag_cases(tmp: Path):
 
 # ------------------------------------------------------------------------------------------ the test
 
-_ROW_DEFECTS = ("nan_run_200", "nan_50_rows", "reversed_file", "reversed_stamps")
+_ROW_DEFECTS = ("nan_run_200", "nan_50_rows", "reversed_file", "reversed_stamps", "nan_gyro")
 
 
 def _repairs_counted(seq) -> int:
     rep = seq.meta.get("repairs", {}).get("imu", {})
     counted = sum(rep.get(k, 0) for k in ("masked", "dropped_invalid", "dropped_repeated", "reordered",
                                              "bad_stamps", "gaps"))
-    return counted + len(seq.meta.get("unit_warnings", [])) + int(seq.meta.get("malformed", 0))
+    return (counted + len(seq.meta.get("unit_warnings", [])) + int(seq.meta.get("malformed", 0))
+            + int(seq.meta.get("skipped_lines", 0)))
 
 
 def test_fuzz_every_loader(tmp_path, capsys):
