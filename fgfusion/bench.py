@@ -57,10 +57,24 @@ def _jsonable(obj):
     return obj
 
 
-def load_sequences(specs: list[str], *, slam_file: str | None = None) -> list[Sequence]:
+SLAM_POSES = ("unknown", "body", "camera")
+
+
+def load_sequences(specs: list[str], *, slam_file: str | None = None, slam_pose: str = "unknown",
+                   camera_calib: str | None = None) -> list[Sequence]:
+    """Load datasets; ``slam_file`` replaces their SLAM stream. ``slam_pose`` says what its poses
+    are of: "body" (the IMU's, as VIO systems write), "camera", or "unknown" (the camera-to-IMU
+    rotation is then estimated and reported); ``camera_calib`` (a Kalibr camchain-imucam.yaml or an
+    ASL sensor.yaml) gives the camera-to-IMU rotation for camera poses."""
+    if slam_pose not in SLAM_POSES:
+        raise ValueError(f"slam pose must be one of {', '.join(SLAM_POSES)}; got {slam_pose!r}")
     seqs: list[Sequence] = []
     for spec in specs:
         seqs.extend(datasets.load(spec))
+    q_ic = None
+    if camera_calib:
+        from .io.camchain import read_camera_to_imu
+        q_ic = read_camera_to_imu(camera_calib)
     if slam_file:
         from .io.trajectory import read_trajectory
         # real SLAM logs repeat time stamps (re-published poses): drop the repeats, logged by the reader
@@ -68,6 +82,11 @@ def load_sequences(specs: list[str], *, slam_file: str | None = None) -> list[Se
         for s in seqs:
             s.slam = slam
             s.meta["slam_source"] = slam_file
+            s.meta["slam_pose"] = slam_pose
+            if q_ic is not None:
+                s.meta["q_imu_cam_wxyz"] = q_ic
+                if s.camera is not None:
+                    s.camera.q_imu_cam_wxyz = q_ic
     return seqs
 
 
@@ -151,8 +170,12 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
             rows.append(row)
             continue
         runtime = time.perf_counter() - t0
+        heading_free = bool(np.asarray(track.extras.get("heading_free", False)).any())
         if seq.truth is not None:
-            sc = score(track, seq.truth, seq.meta.get("score_mask"), euler=euler)
+            # no heading reference: the heading is a gauge freedom, scored after the best constant
+            # heading offset (the "posyaw" alignment of VIO evaluations); the row says so
+            sc = score(track, seq.truth, seq.meta.get("score_mask"), align_heading=heading_free,
+                       euler=euler)
         else:
             sc = Scores(*([float("nan")] * 6), mean_cov_trace_rad2=None, nees_mean=None, samples=0)
             from .metrics import mean_cov_trace
@@ -161,9 +184,11 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
         row.update(runtime_s=runtime, samples_per_s=(len(seq.imu) if seq.imu is not None else len(track)) / runtime
                    if runtime > 0 else None,
                    error=None)
-        for key in ("heading_free",):
-            if key in track.extras:
-                row[key] = bool(np.asarray(track.extras[key]).any())
+        if "heading_free" in track.extras:
+            row["heading_free"] = heading_free
+        al = getattr(track, "alignment", None)
+        if al is not None and hasattr(al, "summary"):
+            row["slam_status"] = al.summary()
         rows.append(row)
         if keep_tracks:
             tracks.setdefault(seq.name, {})[name] = track
@@ -272,6 +297,11 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
         parts.append(format_table(group_means(rows, group_by), first="group",
                                   extra=[("sequences", "n", "str"), ("samples_per_s", "samples/s", "rate")]))
     if any(r.get("heading_free") for r in rows):
-        parts.append("\nheading_free: the method had no heading reference (no magnetometer, no SLAM); "
-                     "only its inclination error is meaningful.")
+        parts.append("\nheading_free: the method had no absolute heading reference (no magnetometer); its "
+                     "errors are scored after the best constant heading offset (as VIO evaluations' "
+                     "'posyaw' alignment), given in the JSON as heading_offset_deg.")
+    notes = [r for r in rows if r.get("slam_status")]
+    if notes:
+        parts.append("")
+        parts.extend(f"slam: {method_label(r)} on {r['sequence']}: {r['slam_status']}" for r in notes)
     return "\n".join(parts)

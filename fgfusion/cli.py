@@ -24,6 +24,12 @@ _FEATURE_MODULES = ["fgfusion.calibration", "fgfusion.viz.cli", "fgfusion.device
 def _add_common_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slam", metavar="FILE",
                    help="use this SLAM trajectory (TUM, OpenVINS TUM+cov, EuRoC csv) as the SLAM stream")
+    p.add_argument("--slam-pose", choices=bench.SLAM_POSES, default="unknown",
+                   help="what the --slam poses are of: the IMU 'body' (VIO systems), the 'camera', or "
+                        "'unknown' (default: the camera-to-IMU rotation is estimated and reported)")
+    p.add_argument("--camera-calib", metavar="YAML",
+                   help="camera-to-IMU calibration for camera poses: a Kalibr camchain-imucam.yaml or an "
+                        "ASL sensor.yaml (T_BS)")
     p.add_argument("--calibration", metavar="FILE",
                    help="sensor characterisation written by `fgfusion calibrate` (for methods that take one)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log the run to a rerun recording")
@@ -125,7 +131,8 @@ def _bench_engine(args, specs, methods) -> int:
         raise ValueError(f"--workers: expected a positive integer, got {args.workers}")
     result = parallel.bench_parallel(specs, methods, workers=args.workers, scheduler=args.scheduler,
                                      store=args.store, resume=args.resume, calibration=args.calibration,
-                                     slam=args.slam, fail_fast=args.fail_fast)
+                                     slam=(args.slam, args.slam_pose, args.camera_calib) if args.slam else None,
+                                     fail_fast=args.fail_fast)
     print(bench.format_report(result, args.group_by))
     if args.store:
         print(f"\nresults store: {args.store} ({result.meta['resumed_rows']} rows resumed)")
@@ -140,7 +147,8 @@ def cmd_bench(args) -> int:
     methods = estimators.parse_method_list(args.methods)
     if args.workers is not None or args.scheduler or args.store or args.resume:
         return _bench_engine(args, specs, methods)
-    seqs = bench.load_sequences(specs, slam_file=args.slam)
+    seqs = bench.load_sequences(specs, slam_file=args.slam, slam_pose=args.slam_pose,
+                                 camera_calib=args.camera_calib)
     keep = bool(args.rerun or args.plots)
     result = bench.run_bench(seqs, methods, calibration=args.calibration, keep_tracks=keep,
                              fail_fast=args.fail_fast)
@@ -162,7 +170,8 @@ def cmd_run(args) -> int:
     (name, params), *rest = estimators.parse_method_list(args.method)
     if rest or name in estimators.PRESETS:
         raise ValueError("run takes one method; use bench for several")
-    seqs = bench.load_sequences([args.dataset], slam_file=args.slam)
+    seqs = bench.load_sequences([args.dataset], slam_file=args.slam, slam_pose=args.slam_pose,
+                                 camera_calib=args.camera_calib)
     if len(seqs) != 1:
         raise ValueError(f"{args.dataset} holds {len(seqs)} sequences; run takes one (use bench, or name one)")
     result = bench.run_bench(seqs, [(name, params)], calibration=args.calibration, keep_tracks=True,

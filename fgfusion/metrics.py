@@ -147,6 +147,7 @@ class Scores:
     mean_cov_trace_rad2: float | None
     nees_mean: float | None
     samples: int
+    heading_offset_deg: float | None = None  # set when scored with align_heading
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -169,8 +170,22 @@ def _check_score_arguments(est, truth) -> None:
                          f"second an estimate ({truth.name!r}); the estimate comes first")
 
 
+def best_heading_offset(q_est: np.ndarray, q_ref: np.ndarray) -> float:
+    """The constant rotation about the navigation frame's vertical (z, in NED and ENU alike)
+    that best maps an estimate onto the reference, ``q_ref ≈ Rz(ψ) ⊗ q_est`` (chordal least
+    squares, :func:`fgfusion.rotations.best_z_rotation`); returns ψ (rad). What a VIO
+    evaluation's "posyaw" alignment does for the orientation: the heading of an estimate without
+    a heading reference is a gauge freedom."""
+    return rot.best_z_rotation(q_est, q_ref)
+
+
+def rotate_heading(q_wxyz: np.ndarray, psi_rad: float) -> np.ndarray:
+    """``Rz(ψ) ⊗ q``: the track turned about the navigation frame's vertical."""
+    return rot.mul(rot.z_rotation(psi_rad), np.asarray(q_wxyz, dtype=float))
+
+
 def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | None = None, *,
-          euler: bool = True) -> Scores:
+          align_heading: bool = False, euler: bool = True) -> Scores:
     """Score ``est`` against ``truth`` at the truth's time stamps.
 
     Scored samples: truth ``valid``, estimate ``valid`` (inside its time span, both neighbours
@@ -178,6 +193,10 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
     many were scored, so an estimator that gives up on part of a sequence shows it. Both tracks
     must be in the same navigation frame. ``euler=False`` leaves the per-axis Euler errors out
     (NaN): a tuning sweep needs only BROAD's three and the Euler conversion is a third of the cost.
+
+    ``align_heading``: score after turning the estimate by the best constant heading offset
+    (:func:`best_heading_offset` over the scored samples) — for estimates whose heading is a gauge
+    freedom (no magnetometer: ``extras["heading_free"]``); ``heading_offset_deg`` reports it.
     """
     _check_score_arguments(est, truth)
     if est.frame != truth.frame:
@@ -191,6 +210,10 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
         scored_truth &= mask
     use = scored_truth & inside
     qe, qr = q[use], truth.quat_wxyz[use]
+    psi = None
+    if align_heading and use.any():
+        psi = best_heading_offset(qe, qr)
+        qe = rotate_heading(qe, psi)
     deg = np.degrees
     if not euler:
         eul = np.full((1, 3), np.nan)
@@ -215,4 +238,5 @@ def score(est: OrientationTrack, truth: OrientationTrack, mask: np.ndarray | Non
         mean_cov_trace_rad2=mean_cov_trace(est, cov_mask),
         nees_mean=nees_mean,
         samples=int(use.sum()),
+        heading_offset_deg=None if psi is None else float(np.degrees(psi)),
     )

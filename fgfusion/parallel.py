@@ -58,7 +58,12 @@ class Task:
 # what runs on a worker (module-level functions: Dask pickles them by reference)
 
 @functools.lru_cache(maxsize=2)
-def _loaded(dataset: str, slam: str | None):
+def _loaded(dataset: str, slam):
+    # slam: a trajectory file, or (file, pose kind, camera calibration) as the CLI's --slam,
+    # --slam-pose, --camera-calib (a tuple: hashable for the cache, JSON-able for the store key)
+    if isinstance(slam, (tuple, list)):
+        file, pose, calib = slam
+        return bench.load_sequences([dataset], slam_file=file, slam_pose=pose, camera_calib=calib)
     return bench.load_sequences([dataset], slam_file=slam)
 
 

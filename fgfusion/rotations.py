@@ -129,6 +129,40 @@ def enu_from_ned(q_ned_wxyz: np.ndarray) -> np.ndarray:
     return mul(conj(Q_NED_FROM_ENU), q_ned_wxyz)
 
 
+def frame_from_ned(q_ned_wxyz: np.ndarray, frame: str) -> np.ndarray:
+    """A body-to-NED quaternion expressed in the navigation frame ``frame`` ("NED" or "ENU")."""
+    if frame == "NED":
+        return np.asarray(q_ned_wxyz, dtype=float)
+    if frame == "ENU":
+        return enu_from_ned(q_ned_wxyz)
+    raise ValueError(f"navigation frame {frame!r} not supported (NED or ENU)")
+
+
+def ned_from_frame(q_wxyz: np.ndarray, frame: str) -> np.ndarray:
+    """A body-to-``frame`` quaternion ("NED" or "ENU") expressed in NED."""
+    if frame == "NED":
+        return np.asarray(q_wxyz, dtype=float)
+    if frame == "ENU":
+        return ned_from_enu(q_wxyz)
+    raise ValueError(f"navigation frame {frame!r} not supported (NED or ENU)")
+
+
+def z_rotation(psi_rad: float) -> np.ndarray:
+    """The quaternion of a rotation by ``psi_rad`` about z."""
+    return np.array([np.cos(psi_rad / 2), 0.0, 0.0, np.sin(psi_rad / 2)])
+
+
+def best_z_rotation(q_from: np.ndarray, q_to: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """ψ of the constant rotation about z with ``q_to ≈ Rz(ψ) ⊗ q_from`` in the chordal
+    least-squares sense: maximise ``tr(Rz N)``, ``N = Σ w_k A_k B_kᵀ`` (``A = C(q_from)``,
+    ``B = C(q_to)``), so ``ψ = atan2(N01 − N10, N00 + N11)``."""
+    A = to_matrix(np.asarray(q_from, dtype=float).reshape(-1, 4))
+    B = to_matrix(np.asarray(q_to, dtype=float).reshape(-1, 4))
+    w = np.ones(len(A)) if weights is None else np.asarray(weights, dtype=float)
+    N = np.einsum("k,kij,klj->il", w, A, B)
+    return float(np.arctan2(N[0, 1] - N[1, 0], N[0, 0] + N[1, 1]))
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Wrap to (−π, π]."""
     return -((-np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi)

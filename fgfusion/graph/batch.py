@@ -51,8 +51,8 @@ def _batch(prob: Problem, timings: dict) -> dict:
     if use_slam:
         A, C, ok = prob.handeye(R0)
         if not ok:
-            log.warning("%s: too little rotation to initialise the camera-to-IMU rotation; "
-                        "SLAM factors dropped", prob.seq.name)
+            log.warning("%s: fewer than 4 SLAM samples inside the IMU's span; SLAM factors dropped "
+                        "(reported in the result)", prob.seq.name)
             use_slam = False
     heading_free = not prob.use_mag  # without a magnetometer the nav heading is a gauge freedom
     if heading_free:
@@ -60,7 +60,7 @@ def _batch(prob: Problem, timings: dict) -> dict:
     if use_slam:
         cks = np.unique(prob.slam_cseg)
         for j in cks:
-            values.insert(akey(int(j)), fx.rot3(A))
+            values.insert(akey(int(j)), fx.rot3(prob.reinit_A.get(prob.cseg_reinit.get(int(j), 0), A)))
             values.insert(ckey(int(j)), fx.rot3(C))
         graph.add(gb.align_prior(akey(int(cks[0])), A))
         graph.add(gb.align_prior(ckey(int(cks[0])), C))

@@ -157,8 +157,12 @@ class GraphBuilder:
         dt = max(j1 - j0, 1) * p.slam_drift_every_s
         sig_c = p.slam_drift_rad_per_sqrt_s * np.sqrt(dt)
         sig_a = p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt)
-        return [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c)),
-                gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_a))]
+        out = [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c))]
+        reinit = getattr(self.prob, "cseg_reinit", {})
+        if reinit.get(j0, 0) == reinit.get(j1, 0):  # a re-initialised SLAM's world is a new A
+            out.append(gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(),
+                                               gtsam.noiseModel.Isotropic.Sigma(3, sig_a)))
+        return out
 
 
 def _rot_matrices(values: gtsam.Values, keys) -> np.ndarray:

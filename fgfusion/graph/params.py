@@ -98,7 +98,15 @@ class SmootherParams:
     # A_j links (with the drift chain): stiff, 1e-5 rad/√s (0.03° over an hour), so A is constant in
     # effect while no single key touches every SLAM factor
     nav_slam_walk_rad_per_sqrt_s: float = 1e-5
-    handeye_min_rotation_rad: float = 10 * DEG  # relative rotations used for C's initial guess
+    handeye_min_rotation_rad: float = 10 * DEG  # (unused since the shared alignment module; kept for old specs)
+    # what the SLAM's poses are of and how its stream is prepared (fgfusion.alignment, shared with
+    # the fusion methods): camera_to_imu "auto" | "estimate" | "known" | "identity"; the clock
+    # offset "auto" (estimated on recordings in batch mode, 0 on the simulator and online) |
+    # "estimate" | "none" | seconds; slam_failures: re-initialisations get their own A, single bad
+    # poses are left out (batch mode: the check looks one sample ahead)
+    camera_to_imu: str = "auto"
+    slam_time_offset: str | float = "auto"
+    slam_failures: bool = True
     # --- solvers
     n_outer: int = 3                        # batch: re-linearisations of the linearised factors
     lm_max_iterations: int = 30
@@ -208,7 +216,7 @@ PROFILES = {
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
                 gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0,
-                isam2_factorization="cholesky", mag_delay_s=0.0, mag_gyro_gain_online=0.0),
+                isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.0),  # Cholesky: sim:thesis seed 1 indeterminate at x240
     "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,

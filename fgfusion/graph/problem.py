@@ -11,12 +11,16 @@ from __future__ import annotations
 import logging
 import math
 
+import logging
+
 import numpy as np
 
 from .. import rotations as rot
 from ..types import Sequence
 from . import factors as fx
 from .params import SmootherParams, characterise, declination_rad
+
+log = logging.getLogger(__name__)
 
 G = 9.80665
 log = logging.getLogger(__name__)
@@ -302,14 +306,33 @@ class Problem:
         return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
                 + self.mag_gyro_gain * self.kf_gyr_norm[ks])
 
+    def _prepare_slam(self):
+        """The SLAM stream's camera-to-IMU rotation, clock offset, re-initialisations and bad poses
+        (:func:`fgfusion.alignment.align` without the world fit, against the bias-corrected gyro;
+        the same rules as the fusion methods). Online modes skip the non-causal parts (the offset
+        search and the failure check look at later samples) unless an offset is given."""
+        from ..alignment import align, gyro_track, resolve_camera_to_imu, resolve_time_offset
+        seq, p = self.seq, self.p
+        q_ic, how, fallback = resolve_camera_to_imu(seq, p.camera_to_imu)
+        offset = resolve_time_offset(seq, p.slam_time_offset)
+        failures = bool(p.slam_failures)
+        if self.causal:
+            offset = "none" if offset == "auto" else offset
+            failures = False
+        rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro")
+        al = align(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, relative_ref=rel,
+                   time_offset=offset, failures=failures, fallback_q_imu_cam_wxyz=fallback, world=False)
+        log.info("%s: SLAM %s", seq.name, al.summary())
+        return al
+
     def _slam_measurements(self):
         slam = self.seq.slam
-        ts = slam.t
-        ok = (ts >= self.t[0]) & (ts <= self.t[-1])
-        if slam.valid is not None:
-            ok &= slam.valid
+        self.slam_alignment = al = self._prepare_slam()
+        ts = slam.t + al.time_offset_s
+        ok = (ts >= self.t[0]) & (ts <= self.t[-1]) & slam.valid & ~al.outlier & (al.segment >= 0)
         self.slam_idx = np.flatnonzero(ok)
         ts = ts[ok]
+        self.slam_reinit = al.segment[ok]
         j = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 1)
         k = np.minimum(j // self.kf_every, self.n_kf - 1)
         jj = j - self.kf_idx[k]
@@ -317,9 +340,13 @@ class Problem:
         self.slam_kf = k
         p = self.p
         if p.slam_drift_rad_per_sqrt_s > 0 and len(ts):
-            self.slam_cseg = np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int)
+            slot = np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int)
         else:
-            self.slam_cseg = np.zeros(len(ts), int)
+            slot = np.zeros(len(ts), int)
+        # drift segments never straddle a re-initialisation (its A is new): slot + segment number
+        # is distinct per (segment, slot) pair and increasing in time (segments follow each other)
+        self.slam_cseg = slot + self.slam_reinit
+        self.cseg_reinit = {int(c): int(r) for c, r in zip(self.slam_cseg, self.slam_reinit)}
         self._slam_j, self._slam_jj = j, jj
         self.slam_Z = fx.mat(slam.quat_wxyz[ok])
         if self.p.slam_cov == "reported" and slam.cov is not None:
@@ -415,43 +442,30 @@ class Problem:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
 
     def handeye(self, Xk: np.ndarray, upto_t: float | None = None):
-        """Initial C (camera -> IMU) by Kabsch on rotation axes of relative rotations
-        (``a_imu = C a_cam``), then A as the average of ``X C Z⁻¹``. Returns (A, C, ok)."""
-        p = self.p
+        """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
+        re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
+        ``X C Z⁻¹``, gravity-aligned when the SLAM world is). Returns (A of the first segment, C,
+        ok); ``self.reinit_A`` holds every segment's. ok is False only with fewer than 4 samples."""
+        from ..alignment import estimate_world_to_nav
         sel = np.ones(len(self.slam_t), bool) if upto_t is None else self.slam_t <= upto_t
         idx = np.flatnonzero(sel)
         if len(idx) < 4:
             return None, None, False
-        Rb = self.slam_imu_at(Xk, idx)
-        Zc = self.slam_Z[idx]
-        ts = self.slam_t[idx]
-        ab, ac = [], []
-        for lag_s in (0.5, 1.0, 2.0, 4.0):
-            jn = np.searchsorted(ts, ts + lag_s)
-            ok = jn < len(ts)
-            i0, i1 = np.flatnonzero(ok), jn[ok]
-            if len(i0) == 0:
-                continue
-            rb = fx._log(np.swapaxes(Rb[i0], 1, 2) @ Rb[i1])
-            rc = fx._log(np.swapaxes(Zc[i0], 1, 2) @ Zc[i1])
-            ang = np.linalg.norm(rb, axis=1)
-            good = (ang > p.handeye_min_rotation_rad) & (ang < 2.5)
-            ab.append(rb[good])
-            ac.append(rc[good])
-        if not ab:
-            return None, None, False
-        ab, ac = np.concatenate(ab), np.concatenate(ac)
-        if len(ab) < 5:
-            return None, None, False
-        H = ac.T @ ab
-        U, S, Vt = np.linalg.svd(H)
-        if S[1] < 0.05 * S[0]:  # one rotation axis only: C is not determined
-            return None, None, False
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        C = Vt.T @ D @ U.T
-        qa = rot.from_matrix(Rb @ C @ np.swapaxes(Zc, 1, 2))
-        A = fx.mat(rot.average(qa))
-        return A, C, True
+        q_ic = self.slam_alignment.q_imu_cam_wxyz
+        C = fx.mat(q_ic)
+        q_nb = rot.from_matrix(self.slam_imu_at(Xk, idx))
+        q_sc = rot.from_matrix(self.slam_Z[idx])
+        self.reinit_A = {}
+        for r in np.unique(self.slam_reinit[idx]):
+            m = self.slam_reinit[idx] == r
+            wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity="auto")
+            self.reinit_A[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
+            if np.degrees(wn["rms_rad"]) > 5.0:
+                log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "
+                            "body vs camera poses, the SLAM's frame)", self.seq.name,
+                            np.degrees(wn["rms_rad"]), int(r))
+        first = int(self.slam_reinit[idx][0])
+        return self.reinit_A[first], C, True
 
 
 def _rotation_over(t, gyr, dt, t_from, t_to) -> np.ndarray:

@@ -185,6 +185,14 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         extras["mag_inclination_rad"] = np.full(len(q), incl)
     track = OrientationTrack(prob.t, q, cov=cov, frame=sequence.nav_frame, extras=extras,
                              name={"batch": "fg-batch", "isam2": "fg-isam2", "fixed_lag": "fg-fixed-lag"}[mode])
+    if prob.use_slam:
+        # for reports: what the SLAM stream was found to be (the bench row's "slam:" line)
+        al = prob.slam_alignment
+        if qA is not None:
+            al.q_nav_slam_wxyz, al.q_imu_cam_wxyz, al.world_to_nav = qA, qC, "estimated (graph variable)"
+        else:
+            al.world_to_nav = "SLAM not used (too few samples)"
+        track.alignment = al
     timings["output_s"] = time.perf_counter() - t1
     timings["total_s"] = time.perf_counter() - t0
     return SmootherResult(

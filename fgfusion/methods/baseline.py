@@ -146,6 +146,55 @@ def ekf_params(cal: dict | None, z: np.ndarray, n_init: int, dt: float, *, noise
     return params
 
 
+MOUNT_LEVEL_AUTO_DEG = 45.0
+
+
+def _level_mount(sequence: Sequence, mount: str) -> np.ndarray | None:
+    """``mount``: "none", "level" or "auto". The thesis's Euler-angle filter is singular at ±90°
+    pitch (its inclinometer and 3.19) and degrades well before; it was used with the board held
+    level. A sensor mounted tilted (EuRoC's ADIS16448 sits with x near vertical) is therefore run in
+    a *levelled body frame* b': the smallest constant rotation taking the initial specific force to
+    the nearest z pole of the body (so a level board in any z-up or z-down convention is left
+    alone). "auto" levels when the initial tilt from that pole exceeds 45°. Returns ``q_b'b``
+    (b vectors → b') or None."""
+    if mount not in ("none", "level", "auto"):
+        raise ValueError(f"ahrs-ekf: mount must be 'none', 'level' or 'auto', got {mount!r}")
+    if mount == "none":
+        return None
+    imu = sequence.imu
+    n = max(2, int(np.searchsorted(imu.t, imu.t[0] + 0.5)))
+    u = imu.acc[:n].mean(axis=0)
+    u = u / np.linalg.norm(u)
+    pole = np.array([0.0, 0.0, 1.0 if u[2] >= 0 else -1.0])
+    tilt = float(np.degrees(np.arccos(np.clip(u @ pole, -1.0, 1.0))))
+    if mount == "auto" and tilt <= MOUNT_LEVEL_AUTO_DEG:
+        return None
+    axis = np.cross(u, pole)
+    q = rot.exp(axis / np.linalg.norm(axis) * np.radians(tilt)) if tilt > 1e-9 else np.array([1.0, 0, 0, 0])
+    log.info("ahrs-ekf: %s: the sensor starts %.0f° from level; the filter runs in a levelled body frame "
+             "(mount='%s'), results are rotated back", sequence.name, tilt, mount)
+    return q
+
+
+def _rotated_body(sequence: Sequence, q_level_body: np.ndarray) -> Sequence:
+    """The sequence with its IMU's vectors expressed in the levelled body frame b'."""
+    from dataclasses import replace
+
+    imu = sequence.imu
+    R = rot.to_matrix(q_level_body)
+    imu2 = replace(imu, gyr=imu.gyr @ R.T, acc=imu.acc @ R.T, mag=None if imu.mag is None else imu.mag @ R.T)
+    return replace(sequence, imu=imu2)
+
+
+def unlevel(q_nb_level: np.ndarray, rot_cov: np.ndarray, q_level_body: np.ndarray | None):
+    """The filter's output in the levelled body b' back in the sensor's body b:
+    ``q_nb = q_nb' ⊗ q_b'b`` and ``Σ_b = R_bb' Σ_b' R_bb'ᵀ`` (right perturbation)."""
+    if q_level_body is None:
+        return q_nb_level, rot_cov
+    R = rot.to_matrix(rot.conj(q_level_body))
+    return rot.mul(q_nb_level, q_level_body), R @ rot_cov @ R.T
+
+
 def _ekf_options(options: dict) -> SimpleNamespace:
     """``options`` over :func:`run_ahrs_ekf`'s defaults (unknown ones refused, kinds checked)."""
     check_keywords(run_ahrs_ekf, options, "method ahrs-ekf")
@@ -165,10 +214,13 @@ def thesis_inputs(sequence: Sequence, **options) -> dict:
     "params" (AhrsEkfParams with x0 set), "rest_s", "calibration", "acc_offset_m_s2",
     "declination_deg"}``. The options are :func:`run_ahrs_ekf`'s (its signature and docstring: written once)."""
     o = _ekf_options(options)
-    imu = sequence.imu
     nav = sequence.nav_frame
     if nav not in ("NED", "ENU"):
         raise ValueError(f"ahrs-ekf: navigation frame {nav!r} not supported (NED or ENU)")
+    q_level_body = _level_mount(sequence, o.mount)
+    if q_level_body is not None:
+        sequence = _rotated_body(sequence, q_level_body)
+    imu = sequence.imu
     if o.noise not in ("characterised", "thesis"):
         raise ValueError(f"ahrs-ekf: noise must be 'characterised' or 'thesis', got {o.noise!r}")
     if o.init_bias not in ("zero", "rest"):
@@ -210,6 +262,7 @@ def thesis_inputs(sequence: Sequence, **options) -> dict:
                         r_sigma_deg=o.r_sigma_deg, bias_sigma0_deg_s=o.bias_sigma0_deg_s)
 
     return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
+            "q_level_body": q_level_body,
             "rest_s": None if rest_used is None else float(rest_used), "calibration": cal,
             "acc_offset_m_s2": acc_off, "declination_deg": dec_deg}
 
@@ -223,7 +276,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
                  dip_gate_deg: float | None = None, gimbal_gate_deg: float | None = 85.0,
                  nis_gate: float | None = None, nis_mode: str = "inflate", r_sigma_deg=None,
                  nis_gate_reset_s: float | None = None,
-                 bias_sigma0_deg_s: float = 10.0, backend: str = "auto") -> OrientationTrack:
+                 bias_sigma0_deg_s: float = 10.0, mount: str = "auto", backend: str = "auto") -> OrientationTrack:
     """The thesis's 7-state AHRS EKF (3.36–3.42); see the module doc.
 
     ``noise``: ``"characterised"`` (Q, R from the calibration file or the initial rest) or
@@ -239,6 +292,8 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     ``r_sigma_deg``: override R with these σ's (°; one number or roll,pitch,yaw), e.g. for real
     motion, where the rest's R ignores the accelerations. ``nis_gate``, ``nis_mode`` (``"inflate"`` | ``"reject"``), ``nis_gate_reset_s``: innovation
     gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s).
+    ``mount``: "auto" | "level" | "none" — run the filter in a levelled body frame when the sensor
+    starts far from level (:func:`_level_mount`; not the thesis's, which assumed a level board).
     ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``.
     The inputs are built by :func:`thesis_inputs` (which takes every other option)."""
     options = {k: v for k, v in locals().items() if k not in ("sequence", "backend")}
@@ -248,10 +303,10 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     z, z_used = inp["z_measured"], inp["z"]
     out = kb_ekf.run(inp["gyr_deg_s"], inp["dt"], z_used, inp["params"], backend=backend)
 
-    q = out["quat"]
+    q, cov = unlevel(out["quat"], out["rot_cov"], inp["q_level_body"])
     if nav == "ENU":
         q = rot.enu_from_ned(q)
-    cov = 0.5 * (out["rot_cov"] + np.swapaxes(out["rot_cov"], 1, 2))
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     extras = {
         "quat_cov_trace": out["quat_cov_trace"],
         "gyro_bias": np.radians(out["bias_deg_s"]),
@@ -261,6 +316,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         "measured_euler": z,
         "measurement_used": np.isfinite(z_used),
         "update_accepted": out["accepted"],
+        "heading_free": np.full(len(imu), imu.mag is None),  # no compass: the heading is the gyro's, from 0
     }
     return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf")
 

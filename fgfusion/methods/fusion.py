@@ -19,14 +19,18 @@ Pipeline per call (docs/thesis-reproduction.md explains each choice):
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from .. import rotations as rot
 from .. import sequence_setup
-from ..alignment import Alignment, align, apply_alignment, gyro_track
+from ..alignment import (Alignment, align, apply_alignment, gyro_track, resolve_camera_to_imu,  # noqa: F401
+                         resolve_time_offset)
+from ..metrics import resample
 from ..types import OrientationTrack, Sequence
+from .baseline import unlevel
 
 log = logging.getLogger(__name__)
 
@@ -41,12 +45,22 @@ THESIS_SLAM_SIGMA_DEG = (0.1788, 0.1247, 0.0427)
 # ------------------------------------------------------------------------------------------------
 # the AHRS side (thesis units)
 
-def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None) -> dict:
+AHRS_KINDS = ("faithful", "robust")
+
+
+def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None, ahrs: str = "faithful") -> dict:
     """gyro °/s, dt, inclinometer+compass angles and the EKF parameters exactly as ``ahrs-ekf``
-    builds them (its adapter's :func:`~fgfusion.methods.baseline.thesis_inputs`), so that the
-    fusion's AHRS filter is the same filter (checked in ``tests/test_fusion_methods.py``)."""
-    from .baseline import thesis_inputs
-    return thesis_inputs(sequence, acc_offset=acc_offset, r_sigma_deg=r_sigma_deg)
+    (``ahrs="faithful"``) or ``ahrs-ekf-robust`` (``"robust"``) builds them (its adapter's
+    :func:`~fgfusion.methods.baseline.thesis_inputs`), so that the fusion's AHRS filter is the same
+    filter (checked in ``tests/test_fusion_methods.py``)."""
+    from .baseline import ROBUST, thesis_inputs
+    if ahrs not in AHRS_KINDS:
+        raise ValueError(f"ahrs must be one of {', '.join(AHRS_KINDS)}; got {ahrs!r}")
+    opts = dict(ROBUST) if ahrs == "robust" else {}
+    opts["acc_offset"] = acc_offset
+    if r_sigma_deg is not None or ahrs == "faithful":
+        opts["r_sigma_deg"] = r_sigma_deg
+    return thesis_inputs(sequence, **opts)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -68,16 +82,6 @@ def _slam_track(sequence: Sequence, slam) -> OrientationTrack:
         return slam
     from ..io.trajectory import read_trajectory
     return read_trajectory(Path(slam), frame="slam")
-
-
-def _known_q_imu_cam(sequence: Sequence) -> np.ndarray:
-    if sequence.camera is not None and sequence.camera.q_imu_cam_wxyz is not None:
-        return np.asarray(sequence.camera.q_imu_cam_wxyz, dtype=float)
-    for src in (sequence.meta, sequence.meta.get("sim", {})):
-        if "q_imu_cam_wxyz" in src:
-            return np.asarray(src["q_imu_cam_wxyz"], dtype=float)
-    raise ValueError(f"{sequence.name}: camera_to_imu='known' but the sequence provides no "
-                     "camera.q_imu_cam_wxyz nor meta['q_imu_cam_wxyz']")
 
 
 def _euler_track(q: np.ndarray) -> np.ndarray:
@@ -103,44 +107,69 @@ def _jitter_euler_cov(z: np.ndarray) -> np.ndarray:
     return np.diag(np.maximum(s, 1e-6) ** 2)
 
 
+HEADING_WINDOW_NO_MAG_S = 10.0
 def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
-            camera_to_imu: str = "estimate", sync: str = "hold", lost_after_s: float = 0.5,
+            camera_to_imu: str = "auto", sync: str = "hold", lost_after_s: float = 0.5,
             slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
-            acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> FusionInputs:
+            acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+            failures: bool = True, ahrs: str = "faithful") -> FusionInputs:
     """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc)."""
     from kalman_baseline import ahrs_ekf
     from kalman_baseline import fusion as kf
 
-    a = _ahrs_inputs(sequence, acc_offset, ahrs_r_sigma_deg)
+    a = _ahrs_inputs(sequence, acc_offset, ahrs_r_sigma_deg, ahrs)
     ahrs = ahrs_ekf.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"])
     t = sequence.imu.t
-    ref = OrientationTrack(t, ahrs["quat"], ahrs["rot_cov"], sequence.nav_frame, name="ahrs-ekf")
+    # The thesis's filters work in NED (their Euler measurements are NED's), whatever the sequence's
+    # frame: the SLAM is aligned to NED here and the outputs are converted at the boundary
+    # (_track, run_slam), as run_ahrs_ekf converts its own.
+    # a tilted mount runs the filter in a levelled body frame b' (baseline._level_mount): the
+    # alignment is done in the sensor's body b, the fusion's measurements are in b'
+    q_lb = a.get("q_level_body")
+    q_ref, cov_ref = unlevel(ahrs["quat"], ahrs["rot_cov"], q_lb)
+    ref = OrientationTrack(t, rot.normalize(q_ref), 0.5 * (cov_ref + np.swapaxes(cov_ref, 1, 2)), "NED",
+                           name="ahrs-ekf")
 
     track = _slam_track(sequence, slam)
-    if camera_to_imu == "known":
-        q_ic = _known_q_imu_cam(sequence)
-    elif camera_to_imu == "estimate":
-        q_ic = None
-    else:
-        raise ValueError(f"camera_to_imu must be 'estimate' or 'known', got {camera_to_imu!r}")
-    if align_world or q_ic is None:
+    q_ic, how, fallback = resolve_camera_to_imu(sequence, camera_to_imu)
+    offset = resolve_time_offset(sequence, time_offset)
+    if align_world or q_ic is None or offset == "auto" or failures:
         # the hand-eye's relative rotations from the bias-corrected gyro (rest mean, else the
         # AHRS's final bias estimate), the world fit against the AHRS estimate
         cal = a.get("calibration")
         bias = np.asarray(cal["gyro_bias_rad_s"]) if cal else np.radians(ahrs["bias_deg_s"][-1])
+        if q_lb is not None:  # the filter's (and its characterisation's) bias is in b'
+            bias = rot.rotate(rot.conj(q_lb), bias)
         rel = gyro_track(t, sequence.imu.gyr, bias, sequence.nav_frame)
-        al = align(ref, track, window_s=align_window_s, q_imu_cam_wxyz=q_ic, relative_ref=rel)
+        # without a magnetometer the AHRS's heading drifts with the gyro: fit the SLAM world's
+        # heading on the first seconds only (the heading itself is a gauge freedom then)
+        world_ref = ref
+        if not sequence.has_mag and len(track):
+            # the AHRS's heading has no reference and its bias estimate can run away in strong
+            # motion: fit the world against its attitude at the SLAM's first sample carried on by
+            # the bias-corrected gyro (the tilt comes from the SLAM when its world is gravity-aligned)
+            t_s0 = float(np.clip(track.t[track.valid][0] if track.valid.any() else track.t[0], t[0], t[-1]))
+            q0 = resample(ref, np.array([t_s0]))[0][0]
+            g0 = resample(rel, np.array([t_s0]))[0][0]
+            world_ref = OrientationTrack(t, rot.normalize(rot.mul(rot.mul(q0, rot.conj(g0)), rel.quat_wxyz)),
+                                         frame="NED", name="gyro from the AHRS at the SLAM's start")
+        al = align(world_ref, track, window_s=align_window_s, q_imu_cam_wxyz=q_ic, camera_to_imu=how,
+                   relative_ref=rel, gravity=gravity, time_offset=offset, failures=failures,
+                   heading_window_s=None if sequence.has_mag else HEADING_WINDOW_NO_MAG_S,
+                   fallback_q_imu_cam_wxyz=fallback)
     if not align_world:
         # the thesis's set-up: the SLAM's world frame taken as the navigation frame
-        al = Alignment(np.array([1.0, 0.0, 0.0, 0.0]), al.q_imu_cam_wxyz if q_ic is None else q_ic,
-                       camera_to_imu="estimated" if q_ic is None else "known", world_to_nav="identity")
-    nav = apply_alignment(track, al, sequence.nav_frame)
+        al = replace(al, q_nav_slam_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), world_to_nav="identity",
+                     segment_q_nav_slam_wxyz=None)
+    log.info("%s: SLAM %s", sequence.name, al.summary())
+    nav = apply_alignment(track, al, "NED")
+    nav_level = level(nav, q_lb)
 
-    z2 = _euler_track(nav.quat_wxyz)
+    z2 = _euler_track(nav_level.quat_wxyz)
     m = len(nav)
     # R_track: the reported covariance through the Euler Jacobian (first order)
     if slam_noise_track == "reported" and nav.cov is not None:
-        R_track = kf.euler_cov_from_rotation_cov(nav.cov, z2[:, 0], z2[:, 1]) if m else np.zeros((0, 3, 3))
+        R_track = kf.euler_cov_from_rotation_cov(nav_level.cov, z2[:, 0], z2[:, 1]) if m else np.zeros((0, 3, 3))
     else:
         if slam_noise_track == "reported":
             log.info("%s: the SLAM reports no covariance; the track-to-track models use its rest "
@@ -174,37 +203,115 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
         raise ValueError(f"sync must be 'hold' or 'own-time', got {sync!r}")
     meas = kf.SlamMeasurements(z2, R_meas_all, R_track_all)
     return FusionInputs(ahrs_inputs=a, ahrs=ahrs, alignment=al, slam_nav=nav, slam=meas,
-                        schedule=sched, R_rest=R_rest, R_rest_source=how)
+                        schedule=sched, R_rest=R_rest, R_rest_source=how, nav_frame=sequence.nav_frame)
+
+
+def level(track: OrientationTrack, q_level_body: np.ndarray | None) -> OrientationTrack:
+    """A body→nav track of the sensor's body b in the levelled body b' of the AHRS filter:
+    ``q_nb' = q_nb ⊗ q_b'b⁻¹``, ``Σ_b' = R_b'b Σ_b R_b'bᵀ`` (inverse of baseline.unlevel)."""
+    if q_level_body is None:
+        return track
+    q = rot.mul(track.quat_wxyz, rot.conj(q_level_body))
+    cov = None
+    if track.cov is not None:
+        R = rot.to_matrix(q_level_body)
+        cov = R @ track.cov @ R.T
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return OrientationTrack(track.t, rot.normalize(q), cov, track.frame, track.valid.copy(),
+                            dict(track.extras), track.name)
+
+
+def _alignment_in(al: Alignment, frame: str) -> Alignment:
+    """The alignment (fitted against NED) with ``q_nav_slam`` expressed in ``frame``."""
+    return replace(al, q_nav_slam_wxyz=rot.frame_from_ned(al.q_nav_slam_wxyz, frame))
 
 
 # ------------------------------------------------------------------------------------------------
 # the methods
 
 def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> OrientationTrack:
+    if "adaptive_sigma_deg" in out:
+        inp.alignment.info["adaptive_sigma_deg"] = out["adaptive_sigma_deg"]
     if out["cov_clipped"].any():
         log.warning("%s on %s: the fused covariance was indefinite at %d of %d steps (clipped)", name,
                     sequence.name, int(out["cov_clipped"].sum()), len(out["cov_clipped"]))
     extras = {"quat_cov_trace": out["quat_cov_trace"], "slam_used": out["slam_used"],
               "cov_clipped": out["cov_clipped"],
-              "gyro_bias": np.radians(out["x"][:, :3])}
-    tr = OrientationTrack(sequence.imu.t, out["quat"], out["rot_cov"], sequence.nav_frame,
+              "gyro_bias": np.radians(out["x"][:, :3]),
+              # without a magnetometer the nav heading is the AHRS's arbitrary one (the SLAM is
+              # aligned to it): a gauge freedom
+              "heading_free": np.full(len(sequence.imu), sequence.imu.mag is None)}
+    q, cov = unlevel(out["quat"], out["rot_cov"], inp.ahrs_inputs.get("q_level_body"))
+    q = rot.frame_from_ned(q, sequence.nav_frame)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    tr = OrientationTrack(sequence.imu.t, rot.normalize(q), cov, sequence.nav_frame,
                           extras=extras, name=name)
-    tr.alignment = inp.alignment  # for reports (not part of the track contract)
+    tr.alignment = _alignment_in(inp.alignment, sequence.nav_frame)  # for reports (not part of the track contract)
     return tr
+
+
+def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: str,
+              iterations: int = 3) -> dict:
+    """``noise="adaptive"``: the two measurement noises by covariance matching on the residuals
+    (after Mehra 1972; with post-fit residuals ``r = z − h(x̂⁺)``, for which
+    ``E[r rᵀ] = R − H P⁺ Hᵀ`` in a consistent filter, as in Myers & Tapley 1976):
+    ``R̂ = mean(r rᵀ) + mean(H P⁺ Hᵀ)`` per axis (diagonal), for the AHRS's inclinometer/compass
+    angles and for the SLAM's, starting from the faithful model and iterated ``iterations``
+    times (each a whole run of the fusion). Offline, like the thesis's own characterisation; the
+    SLAM's residuals are taken once per SLAM sample (at its first use under either schedule).
+    Not in the thesis: its R came from rest statistics, which on real motion are far too small
+    for the inclinometer (accelerations) and unrelated to a SLAM's error in motion."""
+    from copy import copy
+
+    from kalman_baseline import fusion as kf
+    a = inp.ahrs_inputs
+    params = copy(a["params"])
+    z1 = a["z"]
+    meas = inp.slam
+    idx = inp.schedule.index
+    first = (idx >= 0) & np.r_[True, idx[1:] != idx[:-1]]
+    R1 = np.array(params.R, dtype=float)
+    R2 = None
+    for _ in range(iterations):
+        e = _euler_track(out["quat"])
+        Pe = kf.euler_cov_from_rotation_cov(out["rot_cov"], e[:, 0], e[:, 1])
+        d1 = rot.wrap_angle(z1 - e)
+        R1 = R1.copy()
+        for i in range(3):
+            ok = np.isfinite(d1[:, i])
+            if ok.sum() > 10:
+                R1[i, i] = np.mean(d1[ok, i] ** 2) + np.mean(Pe[ok, i, i])
+        params.R = R1
+        if first.sum() > 3:
+            d2 = rot.wrap_angle(meas.z[idx[first]] - e[first])
+            R2 = np.diag(np.mean(d2**2, axis=0) + np.mean(np.diagonal(Pe[first], axis1=1, axis2=2), axis=0))
+            Rs = np.broadcast_to(R2, meas.R_meas.shape).copy()
+            meas = kf.SlamMeasurements(meas.z, Rs, Rs.copy())
+        out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], z1, params, meas, idx, rho=rho, rho_mode=rho_mode)
+    sig = lambda R: np.degrees(np.sqrt(np.diag(R))).round(3).tolist()  # noqa: E731
+    log.info("adaptive noise (%s): AHRS σ %s°, SLAM σ %s°", model, sig(R1), None if R2 is None else sig(R2))
+    out["adaptive_sigma_deg"] = {"ahrs": sig(R1), "slam": None if R2 is None else sig(R2)}
+    return out
 
 
 def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str,
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
           name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "elementwise",
-          ahrs_r_sigma_deg=None) -> OrientationTrack:
+          ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto", failures: bool = True,
+          noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     from kalman_baseline import fusion as kf
-    noise = slam_noise or default_noise
+    if noise not in ("faithful", "adaptive"):
+        raise ValueError(f"noise must be 'faithful' or 'adaptive', got {noise!r}")
+    slam_noise = slam_noise or default_noise
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
-                  sync=sync, lost_after_s=lost_after_s, slam=slam, slam_noise_meas=noise,
-                  slam_noise_track=noise, acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                  sync=sync, lost_after_s=lost_after_s, slam=slam, slam_noise_meas=slam_noise,
+                  slam_noise_track=slam_noise, acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg,
+                  time_offset=time_offset, gravity=gravity, failures=failures, ahrs=ahrs)
     a = inp.ahrs_inputs
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
                         inp.schedule.index, rho=rho, rho_mode=rho_mode)
+    if noise == "adaptive":
+        out = _adaptive(model, inp, out, rho, rho_mode)
     return _track(sequence, out, name, inp)
 
 
@@ -216,72 +323,88 @@ _DOC_PARAMS = """
     tracking lost), ``rho`` (4.10; ``fuse-t2t`` only), ``slam`` (a trajectory file or track instead of
     ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model),
     ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option),
-    ``ahrs_r_sigma_deg`` (override the AHRS's R with these σ's, °, as ``ahrs-ekf``'s ``r_sigma_deg``).
+    ``ahrs_r_sigma_deg`` (override the AHRS's R with these σ's, °, as ``ahrs-ekf``'s ``r_sigma_deg``),
+    ``time_offset`` ("auto": estimated on recordings, 0 on the simulator; "estimate"; "none";
+    seconds), ``gravity`` (the world fit: "auto" | "aligned" | "free"), ``failures`` (detect SLAM
+    re-initialisations and bad poses), ``noise`` ("faithful" | "adaptive": covariance matching of
+    both measurement noises, not the thesis's), ``ahrs`` ("faithful": ``ahrs-ekf``'s filter; "robust":
+    ``ahrs-ekf-robust``'s settings — not the thesis's).
 """
 
 
 def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
+                       sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
     return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                  sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
+                  sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
     return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
 
 
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "estimate",
+                 sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", rho_mode: str = "elementwise",
-                 ahrs_r_sigma_deg=None) -> OrientationTrack:
+                 ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
     ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
     or "diagonal" (its diagonal only)."""
     return _fuse("t2t", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
-                 acc_offset=acc_offset, rho_mode=rho_mode, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                 acc_offset=acc_offset, rho_mode=rho_mode, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
+                       sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
     return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                    sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
+                    sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
     return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
+                 sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None) -> OrientationTrack:
+                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
@@ -289,7 +412,8 @@ def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: floa
     return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg)
+                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
 
 
 for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
@@ -297,8 +421,9 @@ for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, 
 
 
 def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-             sync: str = "hold", slam=None, camera_to_imu: str = "estimate",
-             lost_after_s: float = 0.5, acc_offset: str = "auto") -> OrientationTrack:
+             sync: str = "hold", slam=None, camera_to_imu: str = "auto",
+             lost_after_s: float = 0.5, acc_offset: str = "auto", time_offset="auto",
+             gravity: str = "auto", failures: bool = True) -> OrientationTrack:
     """The SLAM stream alone, aligned to the navigation frame. ``sync="hold"``: on the IMU time
     line by the zero-order hold (what the fusion models see; a held sample lags the motion by up
     to one SLAM interval); ``valid`` is False before the first sample and while tracking is lost
@@ -309,7 +434,8 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
     if sync not in ("hold", "own-time"):
         raise ValueError(f"sync must be 'hold' or 'own-time', got {sync!r}")
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
-                  sync="hold", lost_after_s=lost_after_s, slam=slam, acc_offset=acc_offset)
+                  sync="hold", lost_after_s=lost_after_s, slam=slam, acc_offset=acc_offset,
+                  time_offset=time_offset, gravity=gravity, failures=failures)
     nav = inp.slam_nav
     if sync == "own-time":
         t = nav.t
@@ -319,7 +445,7 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
         t = sequence.imu.t
         j = np.clip(np.searchsorted(nav.t, t, side="right") - 1, 0, len(nav) - 1)
         valid = inp.schedule.index >= 0
-    q = nav.quat_wxyz[j]
+    q = rot.frame_from_ned(nav.quat_wxyz[j], sequence.nav_frame)
     if nav.cov is not None:
         cov = nav.cov[j]
     else:
@@ -328,12 +454,17 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
     if cov is None:
         # no reported covariance: the rest statistics' Euler covariance mapped back to rotation
         cov = np.empty((len(t), 3, 3))
+        # the rest statistics are of the NED Euler angles of the (levelled) filter body
+        q_ned = level(nav, inp.ahrs_inputs.get("q_level_body")).quat_wxyz[j]
+        q_lb = inp.ahrs_inputs.get("q_level_body")
+        R_bl = np.eye(3) if q_lb is None else rot.to_matrix(rot.conj(q_lb))
         for k in range(len(t)):
-            e = rot.euler_zyx(q[k])
+            e = rot.euler_zyx(q_ned[k])
             Jinv = np.linalg.inv(kf.euler_rate_jacobian(e[0], e[1]))
-            cov[k] = Jinv @ inp.R_rest @ Jinv.T
+            cov[k] = R_bl @ Jinv @ inp.R_rest @ Jinv.T @ R_bl.T
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     extras["slam_used"] = valid
-    tr = OrientationTrack(t, q, cov, sequence.nav_frame, valid, extras, "slam")
-    tr.alignment = inp.alignment
+    extras["heading_free"] = np.full(len(t), sequence.imu.mag is None)
+    tr = OrientationTrack(t, rot.normalize(q), cov, sequence.nav_frame, valid, extras, "slam")
+    tr.alignment = _alignment_in(inp.alignment, sequence.nav_frame)
     return tr

@@ -72,6 +72,7 @@ def _enu_from(q_f_b: np.ndarray, f: str) -> np.ndarray:
 
 def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, **extras) -> OrientationTrack:
     q = to_nav(rot.normalize(q_enu_b), sequence.nav_frame)
+    extras.setdefault("heading_free", np.full(len(sequence.imu), not sequence.has_mag))  # 6D: heading is a gauge freedom
     return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name)
 
 
