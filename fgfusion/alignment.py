@@ -32,7 +32,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import rotations as rot
-from .metrics import resample
 from .types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)

@@ -11,8 +11,6 @@ from __future__ import annotations
 import logging
 import math
 
-import logging
-
 import numpy as np
 
 from .. import rotations as rot

@@ -26,8 +26,14 @@ import numpy as np
 
 from .. import rotations as rot
 from .. import sequence_setup
-from ..alignment import (Alignment, align, apply_alignment, gyro_track, resolve_camera_to_imu,  # noqa: F401
-                         resolve_time_offset)
+from ..alignment import (  # noqa: F401
+    Alignment,
+    align,
+    apply_alignment,
+    gyro_track,
+    resolve_camera_to_imu,
+    resolve_time_offset,
+)
 from ..metrics import resample
 from ..types import OrientationTrack, Sequence
 from .baseline import unlevel
