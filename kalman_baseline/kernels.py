@@ -245,7 +245,26 @@ def normalize(x, P, norm_mode, J, T):  # pragma: no cover - compiled
     for a in range(4):
         for b in range(4):
             J[3 + a, 3 + b] = ((1.0 if a == b else 0.0) - x[3 + a] * x[3 + b]) / n
-    sandwich(J, P, T, P, 7, 7)  # T holds J P; P ← (J P) Jᵀ
+    # P ← J P Jᵀ with J = blkdiag(I₃, M), M symmetric: P_bq M, M P_qb, M P_qq M (the products
+    # by J's identity and zero blocks skipped; the same sums as the reference's)
+    for a in range(4):  # T[:4] = M P[3:7, :]
+        for c in range(7):
+            acc = 0.0
+            for b in range(4):
+                acc += J[3 + a, 3 + b] * P[3 + b, c]
+            T[a, c] = acc
+    for i in range(3):  # P_bq ← P_bq M
+        r0, r1, r2, r3 = P[i, 3], P[i, 4], P[i, 5], P[i, 6]
+        for a in range(4):
+            P[i, 3 + a] = r0 * J[3, 3 + a] + r1 * J[4, 3 + a] + r2 * J[5, 3 + a] + r3 * J[6, 3 + a]
+    for a in range(4):
+        for i in range(3):
+            P[3 + a, i] = T[a, i]
+        for b in range(4):
+            acc = 0.0
+            for c in range(4):
+                acc += T[a, 3 + c] * J[3 + b, 3 + c]
+            P[3 + a, 3 + b] = acc
 
 
 def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no cover - compiled
@@ -305,10 +324,34 @@ def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no
         A[4, 0], A[4, 1], A[4, 2] = f * qs, -f * qz, f * qy
         A[5, 0], A[5, 1], A[5, 2] = f * qz, f * qs, -f * qx
         A[6, 0], A[6, 1], A[6, 2] = -f * qy, f * qx, f * qs
-    sandwich(A, P, T, T2, 7, 7)
+    # P ← A P Aᵀ + Q with A = [[I₃, 0], [A_qb, A_qq]]: U = A[3:] P (4×7), then the blocks
+    for a in range(4):
+        for c in range(7):
+            acc = 0.0
+            for k in range(7):
+                acc += A[3 + a, k] * P[k, c]
+            T[a, c] = acc
+    for i in range(3):
+        for a in range(4):
+            acc = 0.0
+            for k in range(7):
+                acc += P[i, k] * A[3 + a, k]
+            T2[i, a] = acc
+    for a in range(4):
+        for b in range(4):
+            acc = 0.0
+            for k in range(7):
+                acc += T[a, k] * A[3 + b, k]
+            P[3 + a, 3 + b] = acc
+        for i in range(3):
+            P[3 + a, i] = T[a, i]
+    for i in range(3):
+        for a in range(4):
+            P[i, 3 + a] = T2[i, a]
     for a in range(7):
         for b in range(7):
-            P[a, b] = T2[a, b] + Q0[a, b]
+            if not (qgyro and a >= 3 and b >= 3):  # that block of Q is G Σ_w Gᵀ, below
+                P[a, b] += Q0[a, b]
     if qgyro:  # Q's quaternion block replaced by G Σ_w Gᵀ at the prior quaternion
         f = 0.5 * K * dt
         Xi = ((-qx, -qy, -qz), (qs, -qz, qy), (qz, qs, -qx), (-qy, qx, qs))
@@ -317,7 +360,7 @@ def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no
                 acc = 0.0
                 for m in range(3):
                     acc += Xi[a][m] * gvar[m] * Xi[b][m]
-                P[3 + a, 3 + b] = T2[3 + a, 3 + b] + f * f * acc
+                P[3 + a, 3 + b] += f * f * acc
     normalize(x, P, norm_mode, ws[W_J], T)
 
 
@@ -386,12 +429,12 @@ def select_rows(x, z, R, inv_pitch, row0, ws, wv):  # pragma: no cover - compile
     return m
 
 
-def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, ws, wv):  # pragma: no cover - compiled
+def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, want_a, ws, wv):  # pragma: no cover - compiled
     """AhrsEkf.update_general on the m stacked rows in the workspace (select_rows), in place:
     ν = z − h (wrapped), S = H P Hᵀ + R, NIS = νᵀS⁻¹ν, the NIS gate (``gate`` < 0: none;
     ``inflate``: R scaled by NIS/(gate·m), else skipped unless ``reset`` ≥ 0 consecutive rejects
     were reached), K = P Hᵀ S⁻¹, x ← x + K ν, P ← sym((I − K H) P) (appendix A), normalisation.
-    ws[W_A1] ← J (I − K H) (the error-covariance map of 4.9; identity if nothing applied).
+    ``want_a``: ws[W_A1] ← J (I − K H) (the error-covariance map of 4.9; identity if nothing applied).
     Returns (NIS, applied, consecutive rejections); ν in wv[V_NU]."""
     Hu, Ru, PHt, S, Kg, T, A1 = ws[W_HU], ws[W_RU], ws[W_PHT], ws[W_S], ws[W_KG], ws[W_T], ws[W_A1]
     zu, hu, wrapf, nu, y = wv[V_ZU], wv[V_HU], wv[V_WRAP], wv[V_NU], wv[V_Y]
@@ -401,8 +444,13 @@ def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, ws, wv):  # p
     for a in range(m):
         d = zu[a] - hu[a]
         nu[a] = wrap(d) if wrapf[a] != 0.0 else d
-    mmt(P, Hu, PHt, 7, 7, m)  # P Hᵀ (7×m)
-    mm(Hu, PHt, S, m, 7, m)
+    # P Hᵀ (7×m) and S = H P Hᵀ + R over H's quaternion columns (3.41: zero on the biases)
+    for a in range(7):
+        for b in range(m):
+            PHt[a, b] = P[a, 3] * Hu[b, 3] + P[a, 4] * Hu[b, 4] + P[a, 5] * Hu[b, 5] + P[a, 6] * Hu[b, 6]
+    for a in range(m):
+        for b in range(m):
+            S[a, b] = Hu[a, 3] * PHt[3, b] + Hu[a, 4] * PHt[4, b] + Hu[a, 5] * PHt[5, b] + Hu[a, 6] * PHt[6, b]
     for a in range(m):
         for b in range(m):
             S[a, b] += Ru[a, b]
@@ -420,10 +468,9 @@ def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, ws, wv):  # p
     if gate >= 0.0 and nis > gate * m:
         if inflate:
             f = nis / (gate * m)
-            mm(Hu, PHt, S, m, 7, m)
             for a in range(m):
                 for b in range(m):
-                    S[a, b] += Ru[a, b] * f
+                    S[a, b] += Ru[a, b] * (f - 1.0)
             cholesky(S, L, m)
         elif reset < 0 or rejects < reset:
             return nis, False, rejects + 1
@@ -435,18 +482,24 @@ def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, ws, wv):  # p
         for b in range(m):
             acc += Kg[a, b] * nu[b]
         x[a] += acc
-    # I − K H, P ← (I − K H) P symmetrised
-    mm(Kg, Hu, A1, 7, m, 7)
+    # P ← (I − K H) P = P − K (P Hᵀ)ᵀ (P symmetric), symmetrised
     for a in range(7):
         for b in range(7):
-            A1[a, b] = (1.0 if a == b else 0.0) - A1[a, b]
-    mm(A1, P, T, 7, 7, 7)
-    copy_mat(T, P, 7, 7)
-    symmetrize(P, 7)
+            acc = 0.0
+            for c in range(m):
+                acc += Kg[a, c] * PHt[b, c]
+            T[a, b] = P[a, b] - acc
+    for a in range(7):
+        for b in range(7):
+            P[a, b] = 0.5 * (T[a, b] + T[b, a])
     J = ws[W_J]
     normalize(x, P, norm_mode, J, T)
-    mm(J, A1, T, 7, 7, 7)
-    copy_mat(T, A1, 7, 7)
+    if want_a:
+        mm(Kg, Hu, T, 7, m, 7)
+        for a in range(7):
+            for b in range(7):
+                T[a, b] = (1.0 if a == b else 0.0) - T[a, b]
+        mm(J, T, A1, 7, 7, 7)
     return nis, True, 0
 
 
@@ -454,7 +507,7 @@ def ekf_update(x, P, z, R, inv_pitch, norm_mode, gate, inflate, reset, rejects, 
     """AhrsEkf.update: the finite components of z = [θ, φ, ψ] with R, gated. innov (3,) ← ν
     (NaN where not measured). Returns (NIS, applied, consecutive rejections)."""
     m = select_rows(x, z, R, inv_pitch, 0, ws, wv)
-    nis, applied, rejects = update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, ws, wv)
+    nis, applied, rejects = update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, 0, ws, wv)
     nu = wv[V_NU]
     k = 0
     for i in range(3):
@@ -711,7 +764,7 @@ def kf_update_rows(x, P, m, xo, Po, Ao, ws, wv):  # pragma: no cover - compiled
         xo[a] = x[a]
         for b in range(7):
             Po[a, b] = P[a, b]
-    update_rows(xo, Po, m, 2, -1.0, 0, -1, 0, ws, wv)  # norm "none": J = I, so A1 = I − KH
+    update_rows(xo, Po, m, 2, -1.0, 0, -1, 0, 1, ws, wv)  # norm "none": J = I, so A1 = I − KH
     copy_mat(ws[W_A1], Ao, 7, 7)
 
 
@@ -776,19 +829,19 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
                 predict(x, P, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, ws)
             if model == 0 or (j < 0 and model != 1):
                 m = select_rows(x, z1, R1, inv_pitch, 0, ws, wv)
-                update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+                update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, 0, ws, wv)
             elif model == 1:
                 if j >= 0:
                     m = select_rows(x, slam_z[j], slam_Rt[j], inv_pitch, 0, ws, wv)
-                    update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+                    update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, 0, ws, wv)
             elif model == 2:  # augmented (4.3–4.4): both rows stacked, R block-diagonal
                 m = select_rows(x, z1, R1, inv_pitch, 0, ws, wv)
                 m = select_rows(x, slam_z[j], slam_Rm[j], inv_pitch, m, ws, wv)
-                update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+                update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, 0, ws, wv)
             else:  # mmse (4.5–4.6)
                 mmse_fuse(z1, R1, slam_z[j], slam_Rm[j], zf, Rf, ws)
                 m = select_rows(x, zf, Rf, inv_pitch, 0, ws, wv)
-                update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+                update_rows(x, P, m, norm_mode, -1.0, 0, -1, 0, 0, ws, wv)
             x_out[k] = x
             P_out[k] = P
             continue
@@ -797,7 +850,7 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
                 predict(x1, P1, gyr[k - 1], dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, ws)
             if j < 0:
                 m = select_rows(x1, z1, R1, inv_pitch, 0, ws, wv)
-                update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+                update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, 0, 0, ws, wv)
             else:
                 m = select_rows(x1, z1, R1, inv_pitch, 0, ws, wv)
                 kf_update_rows(x1, P1, m, xa, Pa, Fa, ws, wv)
@@ -828,12 +881,13 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
                 for a in range(7):
                     for b in range(7):
                         P12[a, b] = C[a, b] + Pab[a, b]
+        want_a = 1 if model == 5 else 0  # 4.9's cross-covariance follows J (I − K H)
         m = select_rows(x1, z1, R1, inv_pitch, 0, ws, wv)
-        update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+        update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, 0, want_a, ws, wv)
         copy_mat(ws[W_A1], A1, 7, 7)
         if j >= 0:
             m = select_rows(x2, slam_z[j], slam_Rt[j], inv_pitch, 0, ws, wv)
-            update_rows(x2, P2, m, norm_mode, -1.0, 0, -1, 0, ws, wv)
+            update_rows(x2, P2, m, norm_mode, -1.0, 0, -1, 0, want_a, ws, wv)
         else:
             eye(ws[W_A1], 7)
         if model == 5:
