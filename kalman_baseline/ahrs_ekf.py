@@ -13,7 +13,7 @@ the measurement ``z = [θ, φ, ψ]`` (roll, pitch, yaw; rad) of the inclinometer
   ``∂q/∂b = −kΔt Q(q) ∂r/∂σ`` (:func:`exp_jacobian`, the derivative of 3.25–3.28).
 * Q (3.38–3.39) added once per step, not scaled by Δt, as the thesis: ``diag(σ²wx, σ²wy, σ²wz,
   σ²g ×4)``; W = I. ``AhrsEkfParams.thesis(bias_walk="characterised")`` replaces the bias terms
-  (the thesis's per-step random walk equal to the gyro's white-noise variance) by ``K² Δt`` with K
+  (the thesis's per-step random walk equal to the gyro's white-noise variance) by ``σ_bw² Δt`` with σ_bw
   a characterised bias random walk (°/s/√s), thousands of times smaller. Not in the thesis either:
   ``quat_noise="gyro"`` replaces the quaternion block σ²g·I₄ by the gyro's white noise carried
   through the process, ``G Σ_w Gᵀ`` with ``G = ½kΔt Ξ(q)`` (Σ_w = ``gyro_var_deg2_s2``, (°/s)²):
@@ -63,14 +63,14 @@ from . import kernels, sensors
 from . import quaternion as qm
 
 __all__ = [
-    "K", "measurement", "measurement_jacobian", "process_jacobian", "predict_state", "xi_matrix",
+    "DEG2RAD", "measurement", "measurement_jacobian", "process_jacobian", "predict_state", "xi_matrix",
     "exp_jacobian", "initial_state",
     "rotation_error_jacobian", "AhrsEkfParams", "AhrsEkf", "run", "numba_available",
 ]
 
 log = logging.getLogger(__name__)
 
-K = np.pi / 180.0  # the thesis's k: °/s -> rad/s
+DEG2RAD = np.pi / 180.0  # the thesis's k: °/s -> rad/s (not a gain: K is the Kalman gain)
 NORM_MODES = ("project", "renormalize", "none")
 
 
@@ -140,7 +140,7 @@ def measurement_jacobian(x, invariant_pitch: bool = False) -> np.ndarray:
 def predict_state(x, gyr_deg_s, dt: float, exact: bool = False) -> np.ndarray:
     """f(x, u): biases constant; quaternion by (3.37), or (3.24) when ``exact``; gyro in °/s."""
     x = np.asarray(x, dtype=float)
-    w = K * (np.asarray(gyr_deg_s, dtype=float) - x[:3])
+    w = DEG2RAD * (np.asarray(gyr_deg_s, dtype=float) - x[:3])
     out = x.copy()
     if exact:
         out[3:] = qm.mul(x[3:], qm.exp_rotvec(w * dt))
@@ -152,15 +152,15 @@ def predict_state(x, gyr_deg_s, dt: float, exact: bool = False) -> np.ndarray:
 def process_jacobian(x, gyr_deg_s, dt: float, exact: bool = False) -> np.ndarray:
     """A = ∂f/∂x (7×7) of the process (module doc)."""
     x = np.asarray(x, dtype=float)
-    w = K * (np.asarray(gyr_deg_s, dtype=float) - x[:3])
+    w = DEG2RAD * (np.asarray(gyr_deg_s, dtype=float) - x[:3])
     A = np.eye(7)
     if exact:
         r = qm.exp_rotvec(w * dt)
         A[3:, 3:] = qm.right_matrix(r)
-        A[3:, :3] = -K * dt * qm.left_matrix(x[3:]) @ exp_jacobian(w * dt)
+        A[3:, :3] = -DEG2RAD * dt * qm.left_matrix(x[3:]) @ exp_jacobian(w * dt)
     else:
         A[3:, 3:] += 0.5 * dt * qm.omega(w)
-        A[3:, :3] = -0.5 * K * dt * xi_matrix(x[3:])
+        A[3:, :3] = -0.5 * DEG2RAD * dt * xi_matrix(x[3:])
     return A
 
 
@@ -232,7 +232,7 @@ class AhrsEkfParams:
                **options) -> AhrsEkfParams:
         """Q and R as printed in the thesis (3.39, 3.42).
 
-        ``bias_walk="characterised"`` replaces Q's bias terms by ``K² Δt`` (K in °/s/√s, scalar or
+        ``bias_walk="characterised"`` replaces Q's bias terms by ``σ_bw² Δt`` (σ_bw in °/s/√s, scalar or
         per axis; default 0.02, the bound a 20 s rest gives, see
         :func:`kalman_baseline.sensors.bias_walk_bound`; ``dt`` the step in s)."""
         q = np.array(sensors.THESIS_Q_DIAG, dtype=float)
@@ -312,7 +312,7 @@ class AhrsEkf:
         A = process_jacobian(self.x, gyr_deg_s, dt, p.exact_step)
         Q = p.Q
         if p.quat_noise == "gyro":
-            Gw = 0.5 * K * dt * xi_matrix(self.x[3:])
+            Gw = 0.5 * DEG2RAD * dt * xi_matrix(self.x[3:])
             Q = Q.copy()
             Q[3:, 3:] = Gw @ np.diag(p.gyro_var_deg2_s2) @ Gw.T
         self.x = predict_state(self.x, gyr_deg_s, dt, p.exact_step)

@@ -379,12 +379,12 @@ def _update(ekf, z, R):
 
 def _predict(ekf, gyr_deg_s, dt):
     """``ekf.predict``; returns the error-covariance map ``J F`` (normalisation included) and J."""
-    from .ahrs_ekf import K, process_jacobian
+    from .ahrs_ekf import DEG2RAD, process_jacobian
     exact = ekf.params.exact_step
     F = process_jacobian(ekf.x, gyr_deg_s, dt, exact)
     # the predicted quaternion's norm before normalisation: 1 for the exact step (3.24); for the
     # first-order step (3.37) Ω is skew, so |q + ½Δt Ω q| = |q| √(1 + (½Δt|ω|)²)
-    w = K * (np.asarray(gyr_deg_s, dtype=float) - ekf.x[:3])
+    w = DEG2RAD * (np.asarray(gyr_deg_s, dtype=float) - ekf.x[:3])
     n0 = float(np.linalg.norm(ekf.x[3:]))
     norm = n0 if exact else n0 * np.sqrt(1.0 + (0.5 * dt * float(np.linalg.norm(w))) ** 2)
     ekf.predict(gyr_deg_s, dt)
@@ -618,10 +618,10 @@ def _cross_process_noise(params, x1, x2, dt):
     :mod:`kalman_baseline.ahrs_ekf` for ``quat_noise``)."""
     if getattr(params, "quat_noise", "thesis") != "gyro":
         return params.Q
-    from .ahrs_ekf import K
+    from .ahrs_ekf import DEG2RAD
     Q = params.Q.copy()
-    G1 = 0.5 * K * dt * xi_matrix(x1[3:])
-    G2 = 0.5 * K * dt * xi_matrix(x2[3:])
+    G1 = 0.5 * DEG2RAD * dt * xi_matrix(x1[3:])
+    G2 = 0.5 * DEG2RAD * dt * xi_matrix(x2[3:])
     Q[3:, 3:] = G1 @ np.diag(params.gyro_var_deg2_s2) @ G2.T
     return Q
 

@@ -27,7 +27,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-K = np.pi / 180.0  # the thesis's k: °/s -> rad/s
+DEG2RAD = np.pi / 180.0  # the thesis's k: °/s -> rad/s (not a gain: K is the Kalman gain)
 EXPECT_COMPILE = "10-20 s"  # measured on a quiet machine for both loops (docs/methods.md)
 
 # scratch matrices of one workspace (n, 7, 7): row-major views, sizes up to 7×7
@@ -273,7 +273,7 @@ def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no
     G = ½kΔt Ξ(q), when ``qgyro``), then the normalisation. Leaves A in ws[W_A] and the
     normalisation Jacobian in ws[W_J] (the fusion's cross-covariance follows both)."""
     A, T, T2 = ws[W_A], ws[W_T], ws[W_T2]
-    wx, wy, wz = K * (gyr[0] - x[0]), K * (gyr[1] - x[1]), K * (gyr[2] - x[2])
+    wx, wy, wz = DEG2RAD * (gyr[0] - x[0]), DEG2RAD * (gyr[1] - x[1]), DEG2RAD * (gyr[2] - x[2])
     qs, qx, qy, qz = x[3], x[4], x[5], x[6]
     eye(A, 7)
     if exact:
@@ -303,7 +303,7 @@ def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no
             d1 = das * sx * sv[c] + (a if c == 0 else 0.0)
             d2 = das * sy * sv[c] + (a if c == 1 else 0.0)
             d3 = das * sz * sv[c] + (a if c == 2 else 0.0)
-            f = -K * dt
+            f = -DEG2RAD * dt
             A[3, c] = f * (qs * d0 - qx * d1 - qy * d2 - qz * d3)
             A[4, c] = f * (qx * d0 + qs * d1 - qz * d2 + qy * d3)
             A[5, c] = f * (qy * d0 + qz * d1 + qs * d2 - qx * d3)
@@ -319,7 +319,7 @@ def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no
         A[4, 3], A[4, 5], A[4, 6] = hx, hz, -hy
         A[5, 3], A[5, 4], A[5, 6] = hy, -hz, hx
         A[6, 3], A[6, 4], A[6, 5] = hz, hy, -hx
-        f = -0.5 * K * dt
+        f = -0.5 * DEG2RAD * dt
         A[3, 0], A[3, 1], A[3, 2] = -f * qx, -f * qy, -f * qz
         A[4, 0], A[4, 1], A[4, 2] = f * qs, -f * qz, f * qy
         A[5, 0], A[5, 1], A[5, 2] = f * qz, f * qs, -f * qx
@@ -353,7 +353,7 @@ def predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, ws):  # pragma: no
             if not (qgyro and a >= 3 and b >= 3):  # that block of Q is G Σ_w Gᵀ, below
                 P[a, b] += Q0[a, b]
     if qgyro:  # Q's quaternion block replaced by G Σ_w Gᵀ at the prior quaternion
-        f = 0.5 * K * dt
+        f = 0.5 * DEG2RAD * dt
         Xi = ((-qx, -qy, -qz), (qs, -qz, qy), (qz, qs, -qx), (-qy, qx, qs))
         for a in range(4):
             for b in range(4):
@@ -744,7 +744,7 @@ def cross_q(Q0, qgyro, gvar, x1, x2, dt, Q):  # pragma: no cover - compiled
     copy_mat(Q0, Q, 7, 7)
     if not qgyro:
         return
-    f = 0.5 * K * dt
+    f = 0.5 * DEG2RAD * dt
     X1 = np.empty((4, 3))
     X2 = np.empty((4, 3))
     xi_into(x1[3:7], X1, 0, 0, f)

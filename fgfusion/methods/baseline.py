@@ -115,7 +115,7 @@ def ekf_params(cal: dict | None, z: np.ndarray, n_init: int, dt: float, *, noise
     """The EKF's parameters from a characterisation (:func:`characterise_for_ekf`'s
     ``calibration``; None = the thesis's Q, R, 3.39/3.42), with ``x0`` from the first ``n_init``
     measured angles ``z`` (N, 3) and a zero bias (``init_bias="zero"``) or the rest's
-    (``"rest"``). ``dt`` (s): the step that a characterised bias walk (``K² Δt``) is scaled by.
+    (``"rest"``). ``dt`` (s): the step that a characterised bias walk (``σ_bw² Δt``) is scaled by.
     The one place where ``ahrs-ekf`` (batch and live) and the fusion models build their filter;
     the options are :func:`run_ahrs_ekf`'s."""
     P0 = np.diag([bias_sigma0_deg_s**2] * 3 + [1e-3] * 4)
@@ -281,7 +281,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
 
     ``noise``: ``"characterised"`` (Q, R from the calibration file or the initial rest) or
     ``"thesis"`` (Q, R as printed, 3.39/3.42). ``bias_walk``: ``"thesis"`` (Q's bias terms =
-    the gyro's noise variance per step) or ``"characterised"`` (``K² Δt``, K in °/s/√s from the
+    the gyro's noise variance per step) or ``"characterised"`` (``σ_bw² Δt``, σ_bw in °/s/√s from the
     characterisation's Allan bound, or ``bias_walk_deg_s_sqrt_s``). ``exact_step``: (3.24)
     instead of (3.37). ``norm``/``invariant_pitch``: the quaternion-norm treatment
     (:mod:`kalman_baseline.ahrs_ekf`). ``quat_noise``: ``"thesis"`` (σ²g·I₄ per step, 3.39) or
