@@ -1,7 +1,7 @@
 """``fgfusion bench`` on the engine: serial vs ``--workers 1`` vs ``--workers 2``, rows and wall times.
 
     python benchmarks/bench_parallel_bench.py [--trials 02+07+21+32] [--methods madgwick,mahony,vqf,ahrs-ekf,fg-batch]
-        [--repeat 3] [--data ../shared/data/broad]
+        [--repeat 3] [--data DIR (default: <data root>/broad)]
 
 One process: the serial bench (``bench.run_bench`` on sequences loaded here) and the engine with a
 local cluster of 1 and 2 workers, alternated ``--repeat`` times; median wall times (cluster start
@@ -17,9 +17,10 @@ import time
 from pathlib import Path
 
 from fgfusion import bench, estimators
+from fgfusion.datapath import data_path
 from fgfusion.parallel import Engine, bench_parallel
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
+DATA = data_path("broad")
 TIMING = {"runtime_s", "samples_per_s", "setup_s"}
 
 

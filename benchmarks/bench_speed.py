@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
 from fgfusion import datasets, estimators
+from fgfusion.datapath import data_path
 
-BROAD_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "broad"
+BROAD_DIR = data_path("broad")
 FAST = ["vqf", "vqf-offline", "ahrs-ekf", "ahrs-ekf-robust", "madgwick", "fg-batch"]
 ONLINE = ["fg-fixed-lag", "fg-isam2"]
 FUSION = ["vqf", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
