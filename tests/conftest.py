@@ -56,9 +56,10 @@ def data_root() -> Path:
     return datapath.data_root()
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def data():
-    """``data(*parts)`` -> the path under the data root; skips (or fails, when required) if absent."""
+    """``data(*parts)`` -> the path under the data root; skips (or fails, when required) if absent.
+    Session-scoped (it holds no state), so module- and session-scoped fixtures can use it too."""
     def need(*parts) -> Path:
         reason = datapath.missing(*parts)
         if reason:

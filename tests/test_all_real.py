@@ -124,11 +124,10 @@ def test_camchain_reader(tmp_path):
 # the all-real case: EuRoC V1_01's IMU with a real VI-SLAM run
 
 @pytest.fixture(scope="module")
-def euroc(data_root):
+def euroc(data_root, data):
     from fgfusion.bench import load_sequences
     for rel in ("euroc_v101_micro/mav0/imu0/data.csv", VISLAM):
-        if not (data_root / rel).exists():
-            pytest.skip(f"missing {data_root / rel}")
+        data(rel)  # skips naming the path (fails under FGFUSION_REQUIRE_DATA=1) when absent
     return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
                           slam_file=str(data_root / VISLAM), slam_pose="body")[0]
 

@@ -69,6 +69,16 @@ def test_no_test_or_benchmark_resolves_the_data_itself():
     assert not offenders, f"resolve the data root through fgfusion.datapath instead: {offenders}"
 
 
+def test_no_test_skips_on_missing_data_by_itself():
+    # a hand-made skip on a missing recording would pass CI silently: FGFUSION_REQUIRE_DATA only
+    # turns the data/needs_data skips into failures
+    offenders = [str(f.relative_to(ROOT)) for f in ROOT.glob("tests/test_*.py")
+                 if f.name not in (Path(__file__).name, "test_docs_cli.py")  # (its skip is not about data)
+                 and re.search(r"data_root|data_path\(|DATA\b", f.read_text())
+                 and re.search(r"pytest\.skip\(|skipif\([^)]*(exists|is_file|is_dir)\(", f.read_text())]
+    assert not offenders, f"use the data fixture or the needs_data marker (tests/conftest.py): {offenders}"
+
+
 def _resolve_in_subprocess(env_extra: dict, cwd: Path) -> str:
     env = {k: v for k, v in os.environ.items() if k not in (datapath.ENV_ROOT, datapath.ENV_REQUIRE)}
     env.update(env_extra)
