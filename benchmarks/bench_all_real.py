@@ -36,11 +36,13 @@ def main() -> None:
     ap.add_argument("--runs", default="0-9")
     ap.add_argument("--raw-truth", action="store_true", help="without truth_tilt_fix")
     ap.add_argument("--online", action="store_true", help="also fg-isam2 and fg-fixed-lag")
-    ap.add_argument("--methods", help="comma list instead of the default set")
+    ap.add_argument("--methods", help="';'-separated method specs instead of the default set")
+    ap.add_argument("--detail-runs", default="0", help="runs that also get the world σ, the hand-eye check "
+                    "and the three-cornered hat (each costs two more smoother runs)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     root = datapath.data_root()
-    methods = args.methods.split(",") if args.methods else BASE + (ONLINE if args.online else [])
+    methods = args.methods.split(";") if args.methods else BASE + (ONLINE if args.online else [])
     fix = "" if args.raw_truth else ":truth_tilt_fix=true"
     table: dict[str, list[tuple[float, float]]] = {}
     for r in _runs(args.runs):
@@ -61,6 +63,15 @@ def main() -> None:
             note = al.summary() if al is not None else ""
             print(f"  {spec:45s} total {sc.total_rmse_deg:7.3f}°  incl {sc.inclination_rmse_deg:6.3f}°  "
                   f"NEES {sc.nees_mean if sc.nees_mean is not None else float('nan'):8.2f}  cpu {cpu:6.1f} s  {note}")
+        # the SLAM at its own keyframe stamps (no interpolation between keyframes)
+        slam = estimators.run("slam", seq, sync="own-time")
+        q_t, _, inside = metrics.resample(seq.truth, slam.t)
+        truth_kf = type(slam)(slam.t, q_t, frame=slam.frame, valid=inside & slam.valid, name="truth")
+        sk = metrics.score(slam, truth_kf, align_heading=True)
+        table.setdefault("slam at keyframes", []).append((sk.total_rmse_deg, sk.inclination_rmse_deg))
+        print(f"  {'slam at its keyframe stamps':45s} total {sk.total_rmse_deg:7.3f}°  incl {sk.inclination_rmse_deg:6.3f}°")
+        if r not in _runs(args.detail_runs):
+            continue
         # the world rotation the graph estimated, with its σ (the marginal of A)
         from dataclasses import replace as _replace
 
@@ -73,13 +84,6 @@ def main() -> None:
         # the camera-to-IMU rotation when the pose kind is not given (hand-eye): should be ≈ identity
         he = estimators.run("slam", _replace(seq, meta={**seq.meta, "slam_pose": "unknown"}), sync="own-time")
         print(f"  hand-eye with --slam-pose unknown: {he.alignment.summary()}")
-        # the SLAM at its own keyframe stamps (no interpolation between keyframes)
-        slam = estimators.run("slam", seq, sync="own-time")
-        q_t, _, inside = metrics.resample(seq.truth, slam.t)
-        truth_kf = type(slam)(slam.t, q_t, frame=slam.frame, valid=inside & slam.valid, name="truth")
-        sk = metrics.score(slam, truth_kf, align_heading=True)
-        table.setdefault("slam at keyframes", []).append((sk.total_rmse_deg, sk.inclination_rmse_deg))
-        print(f"  {'slam at its keyframe stamps':45s} total {sk.total_rmse_deg:7.3f}°  incl {sk.inclination_rmse_deg:6.3f}°")
         # three-cornered hat at the keyframes: truth, SLAM and the IMU-only graph are three
         # independent measurements of the inclination; their pairwise differences give each one's
         # error without trusting any of them (e_T² = (d_TS² + d_TI² − d_SI²) / 2, ...)

@@ -85,17 +85,32 @@ def _conditioning(vb: np.ndarray) -> float:
 
 
 def estimate_camera_to_imu(q_nb: np.ndarray, q_slam_cam: np.ndarray, t: np.ndarray, *,
-                           lag_s: float = 0.5, min_angle_rad: float = np.radians(2.0)) -> dict:
+                           lag_s: float | tuple = 0.5, min_angle_rad: float = np.radians(2.0),
+                           max_angle_rad: float | None = None, min_conditioning: float = 1e-3,
+                           min_pairs: int = 2) -> dict:
     """Hand-eye calibration on rotations: ``q_imu_cam`` from synchronised body (``q_nb``) and
-    camera (``q_slam_cam``) orientations at times ``t``. Returns a dict with ``q_imu_cam_wxyz``,
-    ``rms_rad`` (residual of the rotation-vector fit), ``pairs``, ``conditioning``."""
-    va, vb = relative_rotation_pairs(q_nb, q_slam_cam, t, lag_s, min_angle_rad)
+    camera (``q_slam_cam``) orientations at times ``t``. ``lag_s``: one lag or several whose
+    pairs are pooled; pairs whose camera rotation is outside ``[min_angle_rad, max_angle_rad]``
+    are left out (noise-dominated / near π, where the rotation vector is ill-defined). Fails
+    (ValueError) below ``min_pairs`` pairs or ``min_conditioning``. Returns a dict with
+    ``q_imu_cam_wxyz``, ``rms_rad`` (residual of the rotation-vector fit), ``pairs``, ``conditioning``."""
+    lags = tuple(lag_s) if isinstance(lag_s, (tuple, list)) else (float(lag_s),)
+    va, vb = [], []
+    for lag in lags:
+        a, b = relative_rotation_pairs(q_nb, q_slam_cam, t, lag, min_angle_rad)
+        if max_angle_rad is not None:
+            keep = np.linalg.norm(b, axis=1) < max_angle_rad
+            a, b = a[keep], b[keep]
+        va.append(a)
+        vb.append(b)
+    va, vb = np.concatenate(va), np.concatenate(vb)
     cond = _conditioning(vb)
-    if len(va) < 2 or cond < 1e-3:
+    if len(va) < max(2, min_pairs) or cond < min_conditioning:
         raise ValueError(
             f"camera-to-IMU rotation: the alignment window has {len(va)} usable relative rotations "
-            f"(>{np.degrees(min_angle_rad):.1f}° over {lag_s} s) with conditioning {cond:.2g}; it needs "
-            "rotation about at least two axes — lengthen the window or pass camera_to_imu='known'")
+            f"(>{np.degrees(min_angle_rad):.1f}° over {', '.join(f'{x:g}' for x in lags)} s) with conditioning "
+            f"{cond:.2g}; it needs rotation about at least two axes — lengthen the window or pass "
+            "camera_to_imu='known'")
     if cond < 0.05:
         log.warning("camera-to-IMU rotation: poorly conditioned (%.3f): the window's motion is "
                     "almost about one axis", cond)
@@ -522,7 +537,7 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
 
 
 def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, gravity: str = "auto",
-              heading_window_s: float | None = None, warn_residual_deg: float = 5.0) -> Alignment:
+              heading_window_s: float | None = None, warn_residual_deg: float = 10.0) -> Alignment:
     """Each segment's ``q_nav_slam`` (:func:`estimate_world_to_nav`) against ``ref``, with the
     alignment's camera-to-IMU rotation, time offset and segments; fills ``al`` in place."""
     q_ic, offset, segment, outlier = al.q_imu_cam_wxyz, al.time_offset_s, al.segment, al.outlier

@@ -98,7 +98,7 @@ class SmootherParams:
     # A_j links (with the drift chain): stiff, 1e-5 rad/√s (0.03° over an hour), so A is constant in
     # effect while no single key touches every SLAM factor
     nav_slam_walk_rad_per_sqrt_s: float = 1e-5
-    handeye_min_rotation_rad: float = 10 * DEG  # (unused since the shared alignment module; kept for old specs)
+    handeye_min_rotation_rad: float = 10 * DEG  # online modes: camera rotation of the pairs for C's causal estimate
     # what the SLAM's poses are of and how its stream is prepared (fgfusion.alignment, shared with
     # the fusion methods): camera_to_imu "auto" | "estimate" | "known" | "identity"; the clock
     # offset "auto" (estimated on recordings in batch mode, 0 on the simulator and online) |

@@ -444,15 +444,25 @@ class Problem:
         re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
         ``X C Z⁻¹``, gravity-aligned when the SLAM world is). Returns (A of the first segment, C,
         ok); ``self.reinit_A`` holds every segment's. ok is False only with fewer than 4 samples."""
-        from ..alignment import estimate_world_to_nav
+        from ..alignment import estimate_camera_to_imu, estimate_world_to_nav
         sel = np.ones(len(self.slam_t), bool) if upto_t is None else self.slam_t <= upto_t
         idx = np.flatnonzero(sel)
         if len(idx) < 4:
             return None, None, False
-        q_ic = self.slam_alignment.q_imu_cam_wxyz
-        C = fx.mat(q_ic)
         q_nb = rot.from_matrix(self.slam_imu_at(Xk, idx))
         q_sc = rot.from_matrix(self.slam_Z[idx])
+        q_ic = self.slam_alignment.q_imu_cam_wxyz
+        if self.slam_alignment.camera_to_imu == "estimated" and upto_t is not None:
+            # online: the mount from what is known at upto_t (causal), on the solver's keyframe
+            # estimates: relative rotations pooled over four lags, 10°–143° of camera rotation
+            # (the online modes keep C nearly fixed, so its first value matters)
+            try:
+                q_ic = estimate_camera_to_imu(q_nb, q_sc, self.slam_t[idx], lag_s=(0.5, 1.0, 2.0, 4.0),
+                                              min_angle_rad=self.p.handeye_min_rotation_rad, max_angle_rad=2.5,
+                                              min_conditioning=0.05, min_pairs=5)["q_imu_cam_wxyz"]
+            except ValueError:
+                return None, None, False
+        C = fx.mat(q_ic)
         self.reinit_A = {}
         for r in np.unique(self.slam_reinit[idx]):
             m = self.slam_reinit[idx] == r
