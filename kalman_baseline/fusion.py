@@ -474,7 +474,8 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
 
     ``backend``: ``"python"`` (the reference below, step by step on
     :class:`~kalman_baseline.ahrs_ekf.AhrsEkf`), ``"numba"`` (the same algorithm compiled,
-    :func:`_fusion_kernel`; ≈100× faster, equal to ~1e-12) or ``"auto"`` (numba when importable).
+    :func:`kalman_baseline.kernels.fusion_loop`; ≈10–30× faster, equal to rounding) or ``"auto"``
+    (numba when importable).
 
     Returns ``x`` (N, 7), ``P`` (N, 7, 7), ``quat`` (N, 4), ``quat_cov_trace`` (N,),
     ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool, ``cov_clipped`` (N,) bool (steps whose
