@@ -61,9 +61,12 @@ def main(argv=None) -> None:
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--trial", default="21")
     ap.add_argument("--seconds", type=float, default=60.0, help="first seconds of the trial (0: all)")
+    ap.add_argument("--no-sim", action="store_true", help="BROAD only")
     args = ap.parse_args(argv)
     seqs = []
-    if Path(args.data).exists():
+    if not Path(args.data).exists():
+        print(f"BROAD not found at {args.data}: skipped (--data DIR)")
+    else:
         from fgfusion.io import broad
 
         s = broad.load(args.data, trials=args.trial)[0]
@@ -75,7 +78,8 @@ def main(argv=None) -> None:
         seqs.append(s)
     from fgfusion.sim.thesis import simulate_thesis
 
-    seqs.append(simulate_thesis(0))
+    if not args.no_sim:
+        seqs.append(simulate_thesis(0))
     print(f"{'run':34s} {'updates':>7s} {'med ms':>9s} {'p99 ms':>9s} {'budget':>9s} {'p99/bud':>7s} {'keeps':>5s}")
     for seq in seqs:
         peer = _vqf_per_sample_ms(seq)
