@@ -111,5 +111,13 @@ def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Value
     """Marginal covariances from one METIS-ordered multifrontal elimination (scales to 100k keys,
     where ``gtsam.Marginals`` crashed — docs/conventions.md, facts)."""
     gfg = graph.linearize(values)
-    bt = gfg.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(gfg))
+    ordering = gtsam.Ordering.MetisGaussianFactorGraph(gfg)
+    try:
+        bt = gfg.eliminateMultifrontal(ordering)
+    except RuntimeError:
+        # Cholesky calls a nearly indeterminate system singular (e.g. a short SLAM stream turning
+        # about one axis: the mount about it rests on its loose prior next to the stiff A links);
+        # QR eliminates it (slower, same marginals where both work)
+        log.info("marginals: Cholesky found the system near-indeterminate; eliminating by QR")
+        bt = gfg.eliminateMultifrontal(ordering, gtsam.EliminateQR)
     return [bt.marginalCovariance(k) for k in keys]

@@ -95,9 +95,10 @@ class SmootherParams:
     # IncrementalFixedLagSmoother fails on a marginalised drift chain (borglab/gtsam#1752)
     slam_drift_rad_per_sqrt_s: float | None = None
     slam_drift_every_s: float = 1.0
-    # A_j links (with the drift chain): stiff, 1e-5 rad/√s (0.03° over an hour), so A is constant in
-    # effect while no single key touches every SLAM factor
-    nav_slam_walk_rad_per_sqrt_s: float = 1e-5
+    # A_j links (with the drift chain): stiff, so A is constant in effect while no single key touches
+    # every SLAM factor; 1e-4 rad/√s (0.34° over an hour): at 1e-5 the links were 1e9× stiffer than the mount's prior, and a
+    # short yaw-only SLAM stream (EuRoC's first 30 s) made the marginals' Cholesky call it indeterminate
+    nav_slam_walk_rad_per_sqrt_s: float = 1e-4
     handeye_min_rotation_rad: float = 10 * DEG  # online modes: camera rotation of the pairs for C's causal estimate
     # what the SLAM's poses are of and how its stream is prepared (fgfusion.alignment, shared with
     # the fusion methods): camera_to_imu "auto" | "estimate" | "known" | "identity"; the clock
