@@ -14,13 +14,13 @@ import math
 import numpy as np
 
 from .. import rotations as rot
+from ..sequence_setup import G  # standard gravity, defined once
 from ..types import Sequence
 from . import factors as fx
 from .params import SmootherParams, characterise, declination_rad
 
 log = logging.getLogger(__name__)
 
-G = 9.80665
 log = logging.getLogger(__name__)
 
 

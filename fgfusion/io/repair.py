@@ -220,9 +220,6 @@ def repair_imu(source: str, t, fields: dict[str, np.ndarray | None], *, on_inval
     return t, fields, mask, rep
 
 
-G = 9.80665
-
-
 def check_units(source: str, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None = None,
                 mag_unit: str = "uT") -> list[str]:
     """Unit sanity from the data (after conversion to SI): a warning per suspicious stream.
