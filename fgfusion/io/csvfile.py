@@ -38,8 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..sequence_setup import G  # standard gravity, defined once
 from ..types import ImuData, Sequence
-from .repair import G, check_on_invalid, check_units, repair_imu
+from .repair import check_on_invalid, check_units, repair_imu
 
 __all__ = ["load", "read_header", "recognise_columns"]
 
