@@ -129,22 +129,22 @@ def enu_from_ned(q_ned_wxyz: np.ndarray) -> np.ndarray:
     return mul(conj(Q_NED_FROM_ENU), q_ned_wxyz)
 
 
+def _ned_turn(frame: str) -> np.ndarray:
+    """``q_NED_frame``: body-to-``frame`` quaternions become body-to-NED by ``q_NED_frame ⊗ q``."""
+    turns = {"NED": np.array([1.0, 0.0, 0.0, 0.0]), "ENU": Q_NED_FROM_ENU}
+    if frame not in turns:
+        raise ValueError(f"navigation frame {frame!r} not supported (NED or ENU)")
+    return turns[frame]
+
+
 def frame_from_ned(q_ned_wxyz: np.ndarray, frame: str) -> np.ndarray:
     """A body-to-NED quaternion expressed in the navigation frame ``frame`` ("NED" or "ENU")."""
-    if frame == "NED":
-        return np.asarray(q_ned_wxyz, dtype=float)
-    if frame == "ENU":
-        return enu_from_ned(q_ned_wxyz)
-    raise ValueError(f"navigation frame {frame!r} not supported (NED or ENU)")
+    return mul(conj(_ned_turn(frame)), np.asarray(q_ned_wxyz, dtype=float))
 
 
 def ned_from_frame(q_wxyz: np.ndarray, frame: str) -> np.ndarray:
     """A body-to-``frame`` quaternion ("NED" or "ENU") expressed in NED."""
-    if frame == "NED":
-        return np.asarray(q_wxyz, dtype=float)
-    if frame == "ENU":
-        return ned_from_enu(q_wxyz)
-    raise ValueError(f"navigation frame {frame!r} not supported (NED or ENU)")
+    return mul(_ned_turn(frame), np.asarray(q_wxyz, dtype=float))
 
 
 def z_rotation(psi_rad: float) -> np.ndarray:
