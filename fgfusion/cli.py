@@ -2,8 +2,8 @@
 
 Subcommands: ``bench``, ``run``, ``methods``, ``datasets``, and those registered by feature
 modules (``calibrate``, ``view``, ``record``, ``device``). Errors on bad input (ValueError, OSError,
-RuntimeError) are one line on stderr and exit code 2, ``--debug`` shows their traceback; any other
-exception is a programming error and shows its traceback.
+RuntimeError) are one line on stderr and exit code 2; any other exception is a programming error:
+one line naming its type, exit code 1. ``--debug`` shows the traceback of either.
 """
 
 from __future__ import annotations
@@ -254,12 +254,19 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except (ValueError, OSError, RuntimeError) as exc:
         # the user's mistakes (bad spec, option, value, missing file or optional package) and the
-        # data's: one line. Anything else (TypeError, KeyError, ...) is a bug: its traceback shows.
+        # data's: one line. Anything else (TypeError, KeyError, ...) is a bug: said so, below.
         if args.debug:
             raise
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"fgfusion: error: {msg}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 — a bug: still one line, named as one, exit code 1
+        if args.debug:
+            raise
+        msg = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"fgfusion: internal error: {type(exc).__name__}: {msg} (a bug; run with --debug for "
+              "the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -121,3 +121,14 @@ def test_bad_options_are_reported(seq):
         mf.run_fuse_mmse(seq, sync="nearest")
     with pytest.raises(ValueError, match="camera_to_imu"):
         mf.run_fuse_mmse(seq, camera_to_imu="guess")
+
+
+def test_thesis_setup_without_failure_check_takes_the_slam_as_given(seq):
+    # align=False, camera_to_imu=identity, no clock offset, no failure check: nothing is fitted,
+    # so the SLAM stream the filters see is the recorded one, sample for sample (issue 23 item 11:
+    # this combination crashed with UnboundLocalError)
+    p = mf.prepare(seq, align_world=False, camera_to_imu="identity", time_offset="none", failures=False)
+    assert p.alignment.world_to_nav == "identity" and p.alignment.camera_to_imu == "identity"
+    np.testing.assert_array_equal(p.slam_nav.t, seq.slam.t)
+    assert np.all(rot.angle_between(p.slam_nav.quat_wxyz, seq.slam.quat_wxyz) < 1e-9)
+    np.testing.assert_array_equal(p.slam_nav.valid, seq.slam.valid)

@@ -1,5 +1,5 @@
 """Entry points catch misuse with one-line messages naming what is wrong; the CLI keeps one line
-for the user's mistakes and shows a traceback for programming errors; the registry gives the
+for any error (a bug's traceback only with --debug); the registry gives the
 smoother's whole result; every method starts from the same per-sequence facts."""
 
 import numpy as np
@@ -94,16 +94,34 @@ def test_full_result_of_the_smoother_from_the_registry():
         estimators.run("ahrs-ekf", seq, full=True)
 
 
-def test_cli_one_line_for_user_mistakes_traceback_for_bugs(capsys, monkeypatch):
+def test_cli_one_line_for_user_mistakes(capsys, monkeypatch):
     assert cli.main(["run", "--dataset", "sim:thesis:duration_s=5", "--method", "fg-batch:keyframe_every=five"]) == 2
     err = capsys.readouterr().err
     assert err.strip() == "fgfusion: error: method fg-batch: keyframe_every: expected an integer, got 'five'"
 
+
+
+def test_cli_any_exception_is_one_line_traceback_only_with_debug(capsys, monkeypatch):
     def buggy(args):
         return {}["missing"]
     monkeypatch.setattr(cli, "cmd_methods", buggy)
-    with pytest.raises(KeyError):  # a programming error is not turned into "error: 'missing'"
-        cli.main(["methods"])
+    assert cli.main(["methods"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    # a bug says it is one (its type: "error: 'missing'" alone would read as the user's mistake)
+    assert err.startswith("fgfusion: internal error: KeyError: 'missing'"), err
+    with pytest.raises(KeyError):
+        cli.main(["--debug", "methods"])
+
+
+def test_cli_runs_the_thesis_setup_with_the_failure_check_off(capsys, tmp_path):
+    # issue 23 item 11: this printed an UnboundLocalError traceback
+    out = tmp_path / "mtf.txt"
+    rc = cli.main(["run", "--dataset", "sim:thesis:duration_s=20", "--method",
+                   "fuse-mtf:align=false,camera_to_imu=identity,time_offset=none,failures=false",
+                   "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert len(out.read_text().splitlines()) > 100
 
 
 def _plain(meta, n=400, rate=100.0):

@@ -163,6 +163,12 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
                    relative_ref=rel, gravity=gravity, time_offset=offset, failures=failures,
                    heading_window_s=None if sequence.has_mag else HEADING_WINDOW_NO_MAG_S,
                    fallback_q_imu_cam_wxyz=fallback)
+    else:
+        # nothing to fit: the camera-to-IMU rotation and the clock offset are given, no failure check
+        inside = track.valid & (track.t >= t[0]) & (track.t <= t[-1])
+        al = Alignment(np.array([1.0, 0.0, 0.0, 0.0]), q_ic, camera_to_imu=how,
+                       time_offset_s=0.0 if offset == "none" else float(offset),
+                       segment=np.where(inside, 0, -1), outlier=np.zeros(len(track), bool))
     if not align_world:
         # the thesis's set-up: the SLAM's world frame taken as the navigation frame
         al = replace(al, q_nav_slam_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), world_to_nav="identity",
