@@ -70,6 +70,8 @@ class ThesisScenario:
     field_inclination_deg: float = 46.5
     field_declination_deg: float = 4.5
     mag_hard_iron_uT: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # soft iron S (row-major 3×3): the sensor reads S·m_body + hard iron (fgfusion.magcal's model)
+    mag_soft_iron: tuple = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     # camera mounting: nominal camera axes (z forward = body x) plus a small misalignment
     camera_misalignment_deg: float = 2.0
     # SLAM stream
@@ -223,9 +225,10 @@ def simulate_thesis(seed: int = 0, **options) -> Sequence:
     acc_offset = np.array(sc.acc_offset_mg) * MG
     acc = f_b + acc_offset + rng.normal(0, 1, (n, 3)) * np.array(sc.acc_sigma_mg) * MG
 
-    # magnetometer (2.3): field in body + hard iron + noise (1 mgauss = 0.1 µT)
+    # magnetometer (2.3): soft iron · field in body + hard iron + noise (1 mgauss = 0.1 µT)
     m_n = field_nav_uT(sc)
-    mag = (rot.rotate(rot.conj(q_nb), np.broadcast_to(m_n, (n, 3))) + np.array(sc.mag_hard_iron_uT)
+    S_mag = np.reshape(sc.mag_soft_iron, (3, 3))
+    mag = (rot.rotate(rot.conj(q_nb), np.broadcast_to(m_n, (n, 3))) @ S_mag.T + np.array(sc.mag_hard_iron_uT)
            + rng.normal(0, 1, (n, 3)) * np.array(sc.mag_sigma_mgauss) * 0.1)
 
     imu = ImuData(t, gyr, acc, mag, frame="FRD", mag_unit="uT")
@@ -254,6 +257,8 @@ def simulate_thesis(seed: int = 0, **options) -> Sequence:
             "gyro_bias_series_rad_s": bias,
             "acc_offset_m_s2": acc_offset,
             "mag_field_nav_uT": m_n,
+            "mag_hard_iron_uT": np.array(sc.mag_hard_iron_uT),
+            "mag_soft_iron": S_mag,
             "q_nav_slam_wxyz": q_nav_slam,
             "q_imu_cam_wxyz": q_imu_cam,
             "position_m": pos,

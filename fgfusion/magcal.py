@@ -1,0 +1,607 @@
+"""Magnetometer calibration: hard and soft iron, in one place (``fgfusion calibrate --mag``).
+
+Model: the sensor reads ``m_meas = S·m_true + b`` — ``b`` the hard-iron offset (µT, body-fixed:
+a magnet on the board), ``S`` the soft-iron matrix (symmetric 3×3: scale errors and the
+distortion of ferrous parts, principal axes possibly misaligned with the body's); the calibrated
+field is ``S⁻¹(m_meas − b)``. Parameters, in this order everywhere (covariance, σ's, names):
+``b_x, b_y, b_z, S_xx, S_yy, S_zz, S_xy, S_xz, S_yz``.
+
+Two estimators, one solver (:func:`scipy.optimize.least_squares`, robust loss, weak priors):
+
+* **ellipsoid** (no attitude): ``|S⁻¹(m_k − b)| = F`` for every sample — the classic fit: the
+  measurements lie on an ellipsoid. Started from an algebraic quadric fit (SVD), refined.
+* **attitude** (gyro + accelerometer attitude, e.g. the factor graph's IMU-only solution):
+  ``m_k = S·R_kᵀ·Rz(−ω_ψ·τ_k)·m_n + b`` with ``R_k`` the body → nav rotation, ``m_n`` the field in
+  the navigation frame (estimated: its inclination and the attitude's heading gauge are unknown)
+  and ``ω_ψ`` the attitude's heading drift rate (an IMU-only heading drifts on the gyro bias
+  left over). Each sample gives three equations instead of one, so it is far better posed when
+  the motion covers few orientations (tilts of ±30°), and the field's direction is used, not
+  only its norm.
+
+What the data cannot tell is reported, not invented. The priors (``b ~ N(0, 100 µT)``,
+``S ~ N(I, 0.5)`` per entry) are weak; a direction of the 9 parameters in which the data carry
+less information than the prior is named in ``unobservable`` and stays at the prior (b = 0,
+S = I there). Rotation about one axis only leaves the offset along it and that axis's scale
+unobserved; without a reference field magnitude (``field_uT``) the overall scale of S is never
+observed (``S·α`` and ``F/α`` fit alike) — it is fixed by the prior (S closest to I) and named.
+
+Uncertainty: the Gauss–Newton covariance of the parameters, the residual variance inflated by
+the residuals' integrated autocorrelation time (the samples are not independent: attitude errors
+and disturbances are slow), the attitude taken as known (its errors show in the residuals).
+Fit quality: the RMS residual (µT) and the spread of the field norm (std/mean, %) before and
+after the calibration.
+
+File: JSON (``save``/``load``; the name may end in .yaml: JSON is YAML 1.2, so any YAML reader
+takes it, and a hand-written YAML file is read when PyYAML is installed — no new dependency).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .types import ImuData, OrientationTrack, Sequence
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PARAM_NAMES", "FORMAT", "MagCalibration", "fit_ellipsoid", "fit_attitude", "calibrate_sequence",
+           "imu_only_attitude", "slice_sequence", "apply_to_sequence", "save", "load"]
+
+FORMAT = "fgfusion-mag-calibration-1"
+PARAM_NAMES = ("b_x", "b_y", "b_z", "S_xx", "S_yy", "S_zz", "S_xy", "S_xz", "S_yz")
+PRIOR_HARD_IRON_UT = 100.0
+PRIOR_SOFT_IRON = 0.5
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def soft_iron_matrix(s6) -> np.ndarray:
+    """S from its six parameters (S_xx, S_yy, S_zz, S_xy, S_xz, S_yz)."""
+    s = np.asarray(s6, float)
+    return np.array([[s[0], s[3], s[4]], [s[3], s[1], s[5]], [s[4], s[5], s[2]]])
+
+
+def soft_iron_params(S) -> np.ndarray:
+    S = 0.5 * (np.asarray(S, float) + np.asarray(S, float).T)
+    return np.array([S[i, j] for i, j in _SYM])
+
+
+@dataclass
+class MagCalibration:
+    """A magnetometer calibration ``m_meas = S·m_true + b`` with its covariance and fit quality."""
+
+    hard_iron_uT: np.ndarray
+    soft_iron: np.ndarray
+    cov: np.ndarray | None = None           # (9, 9) over PARAM_NAMES
+    method: str = "none"                    # "ellipsoid" | "attitude" | "none" (identity)
+    field_uT: float | None = None           # |m_true| of the fit (given or estimated)
+    field_nav_uT: np.ndarray | None = None  # the field in the attitude's navigation frame (attitude fit)
+    heading_drift_deg_s: float | None = None
+    scale: str = "prior"                    # how the overall scale was fixed: "field" (given) | "prior"
+    unobservable: list = field(default_factory=list)
+    fit: dict = field(default_factory=dict)
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        self.hard_iron_uT = np.asarray(self.hard_iron_uT, float).reshape(3)
+        self.soft_iron = np.asarray(self.soft_iron, float).reshape(3, 3)
+        if not np.allclose(self.soft_iron, self.soft_iron.T, atol=1e-9):
+            raise ValueError("soft_iron: expected a symmetric 3x3 matrix")
+        if np.linalg.eigvalsh(self.soft_iron).min() <= 0:
+            raise ValueError("soft_iron: expected a positive definite matrix (a sensor's scale is positive)")
+        if self.cov is not None:
+            self.cov = np.asarray(self.cov, float).reshape(9, 9)
+
+    @classmethod
+    def identity(cls) -> MagCalibration:
+        return cls(np.zeros(3), np.eye(3))
+
+    @property
+    def params(self) -> np.ndarray:
+        return np.concatenate([self.hard_iron_uT, soft_iron_params(self.soft_iron)])
+
+    @property
+    def sigma(self) -> np.ndarray | None:
+        return None if self.cov is None else np.sqrt(np.maximum(np.diag(self.cov), 0.0))
+
+    def apply(self, mag: np.ndarray) -> np.ndarray:
+        """The calibrated field ``S⁻¹(m − b)`` of raw samples (N, 3) (zero rows stay zero: masked samples)."""
+        mag = np.asarray(mag, float)
+        out = np.linalg.solve(self.soft_iron, (mag - self.hard_iron_uT).T).T
+        zero = ~mag.any(axis=-1)
+        if zero.any():
+            out[zero] = 0.0
+        return out
+
+    def is_identity(self, tol: float = 1e-12) -> bool:
+        return bool(np.all(np.abs(self.hard_iron_uT) <= tol) and np.allclose(self.soft_iron, np.eye(3), atol=tol))
+
+    def to_dict(self) -> dict:
+        d = {"format": FORMAT, "model": "m_meas = S * m_true + b; calibrated = inv(S) * (m_meas - b)",
+             "hard_iron_uT": self.hard_iron_uT.tolist(), "soft_iron": self.soft_iron.tolist(),
+             "param_names": list(PARAM_NAMES),
+             "sigma": None if self.cov is None else self.sigma.tolist(),
+             "cov": None if self.cov is None else self.cov.tolist(),
+             "method": self.method, "field_uT": self.field_uT,
+             "field_nav_uT": None if self.field_nav_uT is None else np.asarray(self.field_nav_uT).tolist(),
+             "heading_drift_deg_s": self.heading_drift_deg_s, "scale": self.scale,
+             "unobservable": list(self.unobservable), "fit": _plain(self.fit), "source": self.source}
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "calibration") -> MagCalibration:
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: expected a mapping with hard_iron_uT and soft_iron")
+        missing = [k for k in ("hard_iron_uT", "soft_iron") if k not in d]
+        if missing:
+            raise ValueError(f"{where}: missing field(s) {', '.join(missing)} (write it with "
+                             "`fgfusion calibrate --mag`)")
+        b = np.asarray(d["hard_iron_uT"], float)
+        S = np.asarray(d["soft_iron"], float)
+        if b.shape != (3,) or not np.isfinite(b).all():
+            raise ValueError(f"{where}: hard_iron_uT must be 3 finite numbers, got {d['hard_iron_uT']!r}")
+        if S.shape != (3, 3) or not np.isfinite(S).all():
+            raise ValueError(f"{where}: soft_iron must be a finite 3x3 matrix (3 rows of 3), got shape {S.shape}")
+        cov = d.get("cov")
+        try:
+            return cls(b, S, cov=None if cov is None else np.asarray(cov, float), method=d.get("method", "none"),
+                       field_uT=d.get("field_uT"),
+                       field_nav_uT=None if d.get("field_nav_uT") is None else np.asarray(d["field_nav_uT"], float),
+                       heading_drift_deg_s=d.get("heading_drift_deg_s"), scale=d.get("scale", "prior"),
+                       unobservable=list(d.get("unobservable") or []), fit=dict(d.get("fit") or {}),
+                       source=d.get("source", ""))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+    def report(self) -> str:
+        """The calibration, σ's and fit quality as text (the CLI prints it)."""
+        sig = self.sigma if self.sigma is not None else np.full(9, np.nan)
+        lines = [f"method: {self.method}  ({self.fit.get('samples', '?')} samples"
+                 + (f", attitude from {self.fit['attitude']}" if self.fit.get("attitude") else "") + ")"]
+        lines.append("hard iron b (uT):   " + "  ".join(f"{v:+8.3f} ± {s:.3f}" for v, s in zip(self.hard_iron_uT, sig[:3])))
+        S = self.soft_iron
+        ss = soft_iron_matrix(sig[3:])
+        lines.append("soft iron S:")
+        for i in range(3):
+            lines.append("    " + "  ".join(f"{S[i, j]:+.4f} ± {ss[i, j]:.4f}" for j in range(3)))
+        ev = np.linalg.eigvalsh(S)
+        lines.append("S eigenvalues (scales): " + "  ".join(f"{v:.4f}" for v in ev)
+                     + ("   [overall scale from the prior: give field_uT to fix it]" if self.scale == "prior" else ""))
+        if self.field_uT:
+            lines.append(f"field magnitude: {self.field_uT:.2f} uT ({'given' if self.scale == 'field' else 'estimated'})")
+        if self.field_nav_uT is not None:
+            h = np.asarray(self.field_nav_uT)
+            inc = np.degrees(np.arctan2(abs(h[2]), np.hypot(h[0], h[1])))
+            lines.append(f"field inclination (from the attitude fit): {inc:.2f} deg")
+        if self.heading_drift_deg_s is not None:
+            lines.append(f"attitude heading drift: {self.heading_drift_deg_s * 60:+.3f} deg/min (estimated with the fit)")
+        f = self.fit
+        if f:
+            lines.append(f"fit: residual RMS {f.get('residual_rms_uT', float('nan')):.3f} uT; field norm spread "
+                         f"{f.get('norm_spread_raw_pct', float('nan')):.2f} % raw -> "
+                         f"{f.get('norm_spread_cal_pct', float('nan')):.2f} % calibrated; "
+                         f"correlation time x{f.get('inflation', 1.0):.1f} (sigma inflated by its square root)")
+        if self.unobservable:
+            lines.append("NOT observed by this recording (kept at the prior, b = 0 / S = I there): "
+                         + "; ".join(self.unobservable))
+        else:
+            lines.append("all 9 parameters observed")
+        return "\n".join(lines)
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# -- the shared solver ------------------------------------------------------------------------
+def _norm_spread_pct(m: np.ndarray) -> float:
+    n = np.linalg.norm(m, axis=1)
+    return float(100.0 * np.std(n) / max(np.mean(n), 1e-12))
+
+
+def _inflation(res: np.ndarray) -> float:
+    """Integrated autocorrelation time (in samples) of residual series (N, d), ≥ 1: the factor by
+    which correlated residuals carry less information than as many independent ones."""
+    res = np.atleast_2d(res.T).T
+    taus = []
+    for x in res.T:
+        x = x - x.mean()
+        n = len(x)
+        if n < 8 or not np.any(x):
+            continue
+        f = np.fft.rfft(x, 2 * n)
+        ac = np.fft.irfft(f * np.conj(f))[:n]
+        ac = ac / ac[0]
+        neg = np.flatnonzero(ac < 0.05)
+        m = int(neg[0]) if len(neg) else n
+        taus.append(1.0 + 2.0 * float(np.sum(ac[1:m])))
+    return float(max(1.0, np.median(taus))) if taus else 1.0
+
+
+def _names_of(v: np.ndarray) -> str:
+    idx = np.argsort(-np.abs(v))
+    keep = [i for i in idx if abs(v[i]) >= 0.3 * np.abs(v).max()][:4]
+    return " + ".join(f"{v[i]:+.2f}·{PARAM_NAMES[i]}" for i in keep)
+
+
+# the precision below which a direction of the 9 parameters counts as observed: 1 µT of hard
+# iron, 1 % of soft iron (the accuracy a calibration is for; coarser is "not observed")
+PRECISION = np.array([1.0] * 3 + [0.01] * 6)
+
+
+def _solve(resid, x0: np.ndarray, n_data: int, prior_sigma: np.ndarray, prior_mean: np.ndarray,
+           extra_prior=None, scale_dir=None):
+    """Robust least squares of ``resid(x)`` (unwhitened data residuals, length n_data·d) with
+    Gaussian priors on the first 9 parameters (the calibration); the rest are free nuisances.
+
+    Observability: the data's information on the 9 parameters (the nuisances eliminated: Schur
+    complement), in units of :data:`PRECISION`; a direction with less than one unit (its σ from
+    the data alone above the precision) is *not observed*: it is named, and the solve is repeated
+    with that direction held at the prior mean (b = 0, S = I along it), so nothing is invented
+    there (a weak prior alone would let the estimate wander along a near-flat valley).
+    Returns (x, cov (9×9, from data + prior: prior-sized along unobserved directions), names, info)."""
+    x = np.asarray(x0, float)
+    x_start = x.copy()
+    r0 = resid(x)
+    sig0 = max(1.4826 * float(np.median(np.abs(r0 - np.median(r0)))), 1e-3)
+    held: list[np.ndarray] = []  # unit directions (precision-normalised) held at the prior
+
+    def full(z, s):
+        r = resid(z) / s
+        pr = (z[:9] - prior_mean) / prior_sigma
+        extra = [] if extra_prior is None else extra_prior(z)
+        hold = [1e4 * (h @ ((z[:9] - prior_mean) / PRECISION)) for h in held]
+        return np.concatenate([r, pr, extra, hold])
+
+    names: list[str] = []
+    for _attempt in range(4):
+        for _ in range(2):  # fit, then refit with the noise level of the fitted residuals
+            sol = least_squares(lambda z, s=sig0: full(z, s), x, loss="soft_l1", f_scale=3.0, x_scale="jac",
+                                max_nfev=300)
+            x = sol.x
+            r = resid(x)
+            sig0 = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-6)
+        d = len(r) // n_data
+        tau = _inflation(r.reshape(n_data, d))
+        J = sol.jac  # robust-weighted (J'J ≈ the cost's Hessian)
+        Jd = J[: len(r)]
+        H_data = (Jd.T @ Jd) / tau
+        H_nuis = np.zeros_like(H_data)
+        if extra_prior is not None:
+            ne = len(extra_prior(x))
+            Je = J[len(r) + 9: len(r) + 9 + ne]
+            H_nuis += Je.T @ Je
+        Hc = H_data + H_nuis
+        A, Bm, C = Hc[:9, :9], Hc[:9, 9:], Hc[9:, 9:]
+        schur = A - (Bm @ np.linalg.pinv(C, rcond=1e-12) @ Bm.T if C.size else 0.0)
+        Dp = np.diag(PRECISION)
+        w, V = np.linalg.eigh(Dp @ schur @ Dp)
+        new = []
+        for k in np.flatnonzero(w < 1.0):
+            v = V[:, k].copy()
+            for h in held + new:  # what is not held yet
+                v -= (h @ v) * h
+            if np.linalg.norm(v) > 0.5:
+                new.append(v / np.linalg.norm(v))
+        if not new:
+            break
+        for v in new:
+            vs = v * PRECISION / prior_sigma  # in the prior's normalisation, for the scale test
+            if scale_dir is not None and abs(vs @ scale_dir) / np.linalg.norm(vs) > 0.9:
+                names.append("overall scale of S (no reference field magnitude: give field_uT)")
+            else:
+                names.append(_names_of(v))
+        held += new
+        # restart from the initial guess with the held directions at the prior
+        x = x_start.copy()
+        y = (x[:9] - prior_mean) / PRECISION
+        for h in held:
+            y -= (h @ y) * h
+        x[:9] = prior_mean + y * PRECISION
+    H_prior = np.zeros_like(H_data)
+    H_prior[:9, :9] = np.diag(1.0 / prior_sigma**2)
+    cov_all = np.linalg.pinv(H_data + H_prior + H_nuis, rcond=1e-13)
+    info = {"residual_sigma": sig0, "inflation": tau, "nfev": int(sol.nfev),
+            "data_info_eigenvalues": w.tolist(), "held_directions": [h.tolist() for h in held]}
+    return x, cov_all[:9, :9], names, info
+
+
+def _select(n: int, max_samples: int) -> np.ndarray:
+    step = max(1, int(np.ceil(n / max_samples)))
+    return np.arange(0, n, step)
+
+
+def _algebraic_ellipsoid(m: np.ndarray):
+    """Initial guess: the quadric ``xᵀAx + 2vᵀx + c = 0`` through the samples (SVD, ‖p‖ = 1),
+    centre ``b = −A⁻¹v``; S = (A/k)^(−1/2) with the radius fixed at 1 (scaled later). None when the
+    quadric is not an ellipsoid (poor coverage)."""
+    x, y, z = m.T
+    D = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z, np.ones_like(x)])
+    D = D / np.linalg.norm(D, axis=0).clip(1e-12)
+    _, sv, Vt = np.linalg.svd(D, full_matrices=False)
+    p = Vt[-1] / np.linalg.norm(np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z,
+                                                 2 * x, 2 * y, 2 * z, np.ones_like(x)]), axis=0).clip(1e-12)
+    A = np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+    v = p[6:9]
+    if np.linalg.eigvalsh(A).max() < 0:
+        A, v, p = -A, -v, -p
+    ev = np.linalg.eigvalsh(A)
+    if ev.min() <= 0 or sv[-1] > 0.1 * sv[-2]:
+        return None
+    b = -np.linalg.solve(A, v)
+    k = b @ A @ b - p[9]
+    if k <= 0:
+        return None
+    An = A / k  # (m − b)ᵀ An (m − b) = 1
+    w, U = np.linalg.eigh(An)
+    S = U @ np.diag(1.0 / np.sqrt(w)) @ U.T  # radius-1 units: S⁻² = An
+    return b, S
+
+
+def _fit_summary(m: np.ndarray, cal_S: np.ndarray, b: np.ndarray, res: np.ndarray, n: int, info: dict) -> dict:
+    mc = np.linalg.solve(cal_S, (m - b).T).T
+    return {"samples": int(n), "residual_rms_uT": float(np.sqrt(np.mean(res**2))),
+            "norm_spread_raw_pct": _norm_spread_pct(m), "norm_spread_cal_pct": _norm_spread_pct(mc),
+            "inflation": float(info["inflation"]), "excitation": _excitation(m, b, cal_S)}
+
+
+def _excitation(m: np.ndarray, b: np.ndarray, S: np.ndarray) -> dict:
+    """How the field's direction in the body frame spread: the eigenvalues of the directions'
+    second moment about their mean (0 along an axis the sensor turned about, alone)."""
+    u = np.linalg.solve(S, (m - b).T).T
+    u = u / np.linalg.norm(u, axis=1, keepdims=True).clip(1e-12)
+    C = np.cov(u.T)
+    w, V = np.linalg.eigh(C)
+    return {"direction_spread": w.tolist(), "least_axis_body": V[:, 0].tolist()}
+
+
+def _prior(field_uT):
+    sig = np.array([PRIOR_HARD_IRON_UT] * 3 + [PRIOR_SOFT_IRON] * 6)
+    mean = np.concatenate([np.zeros(3), soft_iron_params(np.eye(3))])
+    return sig, mean
+
+
+def _scale_dir(s6: np.ndarray) -> np.ndarray:
+    """The overall-scale direction (S·α) in the prior-normalised coordinates of :func:`_solve`."""
+    v = np.concatenate([np.zeros(3), np.asarray(s6, float)]) / _prior(None)[0]
+    return v / np.linalg.norm(v)
+
+
+def fit_ellipsoid(mag: np.ndarray, *, field_uT: float | None = None, max_samples: int = 4000,
+                  source: str = "") -> MagCalibration:
+    """Calibrate from raw samples alone: ``|S⁻¹(m − b)| = F`` (``F = field_uT`` when given)."""
+    m_all = _check_mag(mag)
+    m = m_all[_select(len(m_all), max_samples)]
+    init = _algebraic_ellipsoid(m)
+    F0 = float(np.median(np.linalg.norm(m - np.median(m, axis=0), axis=1)))
+    if init is None:
+        b0, S0 = np.median(m, axis=0), np.eye(3)
+    else:
+        b0, S0 = init
+        S0 = S0 / (F0 if field_uT is None else float(field_uT))  # radius 1 -> the field's
+        # keep the prior's scale: S near I, the radius carries the size
+        c = float(np.exp(np.mean(np.log(np.linalg.eigvalsh(S0))))) if field_uT is None else 1.0
+        S0 = S0 / c
+    F_init = F0 if field_uT is None else float(field_uT)
+    if init is not None and field_uT is None:
+        F_init = float(np.median(np.linalg.norm(np.linalg.solve(S0, (m - b0).T).T, axis=1)))
+    x0 = np.concatenate([b0, soft_iron_params(S0), [F_init]])
+
+    F_ref = F_init
+
+    def resid(x):
+        # relative to F, in µT at the initial radius: invariant along the unobservable (S·α, F/α)
+        # (an absolute |u| − F would shrink as S grows, and pull S away from its prior)
+        S = soft_iron_matrix(x[3:9])
+        u = np.linalg.solve(S, (m - x[:3]).T).T
+        F = float(field_uT) if field_uT is not None else x[9]
+        return (np.linalg.norm(u, axis=1) / F - 1.0) * F_ref
+
+    psig, pmean = _prior(field_uT)
+    x, cov, unobs, info = _solve(resid, x0, len(m), psig, pmean,
+                                 scale_dir=None if field_uT is not None else _scale_dir(x0[3:9]))
+    S = soft_iron_matrix(x[3:9])
+    res = resid(x)
+    cal = MagCalibration(x[:3], S, cov, method="ellipsoid",
+                         field_uT=float(field_uT) if field_uT is not None else float(x[9]),
+                         scale="field" if field_uT is not None else "prior", unobservable=unobs,
+                         fit=_fit_summary(m, S, x[:3], res, len(m), info), source=source)
+    return cal
+
+
+def _rz(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(np.shape(a) + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def fit_attitude(mag: np.ndarray, R_nb: np.ndarray, t: np.ndarray | None = None, *,
+                 field_uT: float | None = None, heading_drift: bool = True, max_samples: int = 4000,
+                 source: str = "", attitude: str = "given") -> MagCalibration:
+    """Calibrate with the attitude known: ``m_k = S·R_kᵀ·Rz(−ω_ψ τ_k)·m_n + b``.
+
+    ``R_nb`` (N, 3, 3) body -> nav at the samples (its heading may be off by a constant, and,
+    with ``heading_drift``, drift linearly: both are estimated); ``t`` (N,) s for the drift."""
+    m_all = _check_mag(mag)
+    R_all = np.asarray(R_nb, float)
+    if R_all.shape != (len(m_all), 3, 3):
+        raise ValueError(f"R_nb: expected shape ({len(m_all)}, 3, 3), got {R_all.shape}")
+    sel = _select(len(m_all), max_samples)
+    m, R = m_all[sel], R_all[sel]
+    tau = np.zeros(len(sel)) if t is None else np.asarray(t, float)[sel] - float(np.mean(np.asarray(t)[sel]))
+    drift = heading_drift and t is not None
+    # initial guess: b from the ellipsoid (or the median), then the field in nav, then S, b linear
+    init = _algebraic_ellipsoid(m)
+    b0 = init[0] if init is not None else np.median(m, axis=0)
+    S0 = np.eye(3)
+    for _ in range(3):
+        mn = np.mean(np.einsum("kij,kj->ki", R, np.linalg.solve(S0, (m - b0).T).T), axis=0)
+        u = np.einsum("kji,j->ki", R, mn)  # R_kᵀ m_n
+        X = np.column_stack([u, np.ones(len(u))])
+        coef, *_ = np.linalg.lstsq(X, m, rcond=None)
+        S_full, b0 = coef[:3].T, coef[3]
+        S0 = 0.5 * (S_full + S_full.T)
+        if np.linalg.eigvalsh(S0).min() <= 0.05:
+            S0, b0 = np.eye(3), (init[0] if init is not None else np.median(m, axis=0))
+            break
+    c = float(np.exp(np.mean(np.log(np.linalg.eigvalsh(S0))))) if field_uT is None else 1.0
+    S0 = S0 / c
+    mn = np.mean(np.einsum("kij,kj->ki", R, np.linalg.solve(S0, (m - b0).T).T), axis=0)
+    if field_uT is not None:
+        mn = mn / np.linalg.norm(mn) * float(field_uT)
+    x0 = np.concatenate([b0, soft_iron_params(S0), mn] + ([[0.0]] if drift else []))
+
+    def resid(x):
+        S = soft_iron_matrix(x[3:9])
+        mn_ = x[9:12]
+        if drift:
+            v = np.einsum("kji,kj->ki", R, np.einsum("kij,j->ki", _rz(-x[12] * tau), mn_))
+        else:
+            v = np.einsum("kji,j->ki", R, mn_)
+        return (m - x[:3] - v @ S.T).ravel()
+
+    extra = None
+    if field_uT is not None:
+        def extra(x):
+            return np.array([(np.linalg.norm(x[9:12]) - float(field_uT)) / (1e-4 * float(field_uT))])
+    psig, pmean = _prior(field_uT)
+    x, cov, unobs, info = _solve(resid, x0, len(m), psig, pmean, extra_prior=extra,
+                                 scale_dir=None if field_uT is not None else _scale_dir(x0[3:9]))
+    S = soft_iron_matrix(x[3:9])
+    res = resid(x)
+    fit = _fit_summary(m, S, x[:3], res.reshape(-1, 3), len(m), info)
+    fit["attitude"] = attitude
+    cal = MagCalibration(x[:3], S, cov, method="attitude", field_uT=float(np.linalg.norm(x[9:12])),
+                         field_nav_uT=x[9:12], heading_drift_deg_s=float(np.degrees(x[12])) if drift else None,
+                         scale="field" if field_uT is not None else "prior", unobservable=unobs, fit=fit,
+                         source=source)
+    return cal
+
+
+def _check_mag(mag) -> np.ndarray:
+    m = np.asarray(mag, float)
+    if m.ndim != 2 or m.shape[1] != 3:
+        raise ValueError(f"mag: expected shape (N, 3), got {m.shape}")
+    if len(m) < 20:
+        raise ValueError(f"mag: {len(m)} samples; a calibration needs at least 20 (and varied orientations)")
+    bad = ~np.isfinite(m).all(axis=1)
+    if bad.any():
+        raise ValueError(f"mag: non-finite value at index {int(np.flatnonzero(bad)[0])}")
+    return m
+
+
+# -- sequences ---------------------------------------------------------------------------------
+def slice_sequence(seq: Sequence, t_from: float | None = None, t_to: float | None = None) -> Sequence:
+    """The part of ``seq`` with ``t_from <= t - t_0 <= t_to`` (s from the start; the IMU, truth and
+    the per-sample meta masks). A slice that does not start at 0 loses the initial rest."""
+    t = seq.imu.t - seq.imu.t[0]
+    a = 0 if t_from is None else int(np.searchsorted(t, float(t_from), side="left"))
+    b = len(t) if t_to is None else int(np.searchsorted(t, float(t_to), side="right"))
+    if b - a < 20:
+        raise ValueError(f"{seq.name}: the span {t_from}..{t_to} s holds {b - a} samples; need at least 20")
+    imu = seq.imu.slice(a, b)
+    meta = dict(seq.meta)
+    n = len(seq.imu)
+    for k, v in list(meta.items()):
+        if isinstance(v, np.ndarray) and v.shape[:1] == (n,):
+            meta[k] = v[a:b]
+    if a > 0:
+        meta.pop("rest_s", None)
+        meta.pop("rest_mask", None)
+    truth = None
+    if seq.truth is not None and len(seq.truth) == n:
+        truth = seq.truth.subset(np.arange(a, b))
+    return dataclasses.replace(seq, imu=imu, truth=truth, slam=None, camera=None, meta=meta,
+                               name=f"{seq.name}[{t[a]:.0f}-{t[b - 1]:.0f}s]")
+
+
+def imu_only_attitude(seq: Sequence) -> OrientationTrack:
+    """The factor graph's IMU-only solution (gyro + accelerometer; fg-batch without magnetometer or
+    SLAM): tilt from gravity, heading from the gyro (a constant gauge and a slow drift, both
+    estimated by :func:`fit_attitude`)."""
+    from .graph.params import SmootherParams
+    from .graph.smoother import smooth
+    p = SmootherParams(use_mag=False, use_slam=False, covariance=False)
+    return smooth(seq, p, mode="batch").track
+
+
+def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: OrientationTrack | None = None,
+                       field_uT: float | None = None, t_from: float | None = None, t_to: float | None = None,
+                       heading_drift: bool = True, max_samples: int = 4000) -> MagCalibration:
+    """Calibrate a sequence's magnetometer. ``method``: "attitude" (with ``attitude`` — a track at
+    the IMU stamps — or the IMU-only graph solution), "ellipsoid" (the field samples alone).
+    ``t_from``/``t_to``: the span used (s from the start). Masked IMU samples are left out."""
+    if method not in ("attitude", "ellipsoid"):
+        raise ValueError(f"method: expected 'attitude' or 'ellipsoid', got {method!r}")
+    if not seq.has_mag:
+        raise ValueError(f"{seq.name}: no magnetometer samples to calibrate")
+    part = seq if (t_from is None and t_to is None) else slice_sequence(seq, t_from, t_to)
+    ok = np.ones(len(part.imu), bool) if part.imu.mask is None else part.imu.mask.copy()
+    ok &= part.imu.mag.any(axis=1)
+    if method == "ellipsoid":
+        return fit_ellipsoid(part.imu.mag[ok], field_uT=field_uT, max_samples=max_samples, source=part.name)
+    how = "given track"
+    if attitude is None:
+        attitude = imu_only_attitude(part)
+        how = "IMU-only factor graph (fg-batch, no magnetometer)"
+    elif len(attitude) != len(seq.imu) or not np.allclose(attitude.t, seq.imu.t):
+        raise ValueError("attitude: expected a track at the sequence's IMU time stamps")
+    elif part is not seq:
+        t0 = seq.imu.t[0]
+        keep = (attitude.t - t0 >= (t_from or 0) - 1e-12) & (attitude.t - t0 <= (np.inf if t_to is None else t_to) + 1e-12)
+        attitude = attitude.subset(np.flatnonzero(keep))
+    from . import rotations as rot
+    R = rot.to_matrix(attitude.quat_wxyz)
+    return fit_attitude(part.imu.mag[ok], R[ok], part.imu.t[ok], field_uT=field_uT, heading_drift=heading_drift,
+                        max_samples=max_samples, source=part.name, attitude=how)
+
+
+def apply_to_sequence(seq: Sequence, cal: MagCalibration) -> Sequence:
+    """``seq`` with its magnetometer calibrated (a new ImuData; ``meta["mag_calibration"]`` says so)."""
+    if not seq.has_mag:
+        raise ValueError(f"{seq.name}: no magnetometer to apply a calibration to")
+    imu = seq.imu
+    new = ImuData(imu.t, imu.gyr, imu.acc, cal.apply(imu.mag), imu.frame, imu.mag_unit, imu.mask)
+    meta = dict(seq.meta)
+    meta["mag_calibration"] = {"hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
+                               "method": cal.method, "source": cal.source}
+    return dataclasses.replace(seq, imu=new, meta=meta)
+
+
+def save(cal: MagCalibration, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(cal.to_dict(), indent=2) + "\n")
+
+
+def load(path: str | Path) -> MagCalibration:
+    """Read a calibration file (JSON, or YAML when PyYAML is installed); errors name what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"magnetometer calibration {path}: no such file")
+    text = path.read_text()
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        try:
+            import yaml
+        except ImportError:
+            raise ValueError(f"magnetometer calibration {path}: not JSON ({exc}); a block-style YAML file "
+                             "needs PyYAML (pip install pyyaml)") from None
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc2:
+            raise ValueError(f"magnetometer calibration {path}: neither JSON nor YAML ({exc2})") from None
+    return MagCalibration.from_dict(data, where=f"magnetometer calibration {path}")

@@ -1,0 +1,179 @@
+"""Magnetometer calibration (fgfusion.magcal) against the simulator's true hard and soft iron.
+
+Truth: sim:random with a hard iron of 30 µT (and smaller offsets on the other axes) and a soft
+iron of 10 % scale with principal axes 5° off the body's; the field is 41 µT. An independent
+classic least-squares ellipsoid fit (ordinary LS on the quadric, written here) is the comparison.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fgfusion import datasets, magcal
+
+B_TRUE = np.array([30.0, -12.0, 8.0])
+U5 = Rotation.from_rotvec(np.radians(5.0) * np.array([1.0, 1.0, 1.0]) / np.sqrt(3)).as_matrix()
+S_TRUE = U5 @ np.diag([1.10, 1.0, 0.95]) @ U5.T
+FIELD = 41.0
+VARIED = dict(roll_min_deg=-90.0, pitch_range_deg=(-60.0, 60.0), yaw_swing_deg=180.0)
+
+
+def _sim(duration_s=180.0, **motion):
+    return datasets.load("sim:random", duration_s=duration_s, mag_hard_iron_uT=tuple(B_TRUE),
+                         mag_soft_iron=tuple(S_TRUE.ravel()), **motion)[0]
+
+
+@pytest.fixture(scope="module")
+def varied():
+    return _sim(**VARIED)
+
+
+@pytest.fixture(scope="module")
+def small_tilt():
+    return _sim()  # sim:random's own motion: roll and pitch within ±35°, yaw ±130°
+
+
+@pytest.fixture(scope="module")
+def yaw_only():
+    return _sim(roll_min_deg=0.0, pitch_range_deg=(0.0, 0.0), yaw_swing_deg=180.0)
+
+
+def classic_ellipsoid_fit(m, field_uT):
+    """Ordinary least squares on ax²+by²+cz²+2dxy+2exz+2fyz+2gx+2hy+2iz = 1; centre −A⁻¹v;
+    S = (A/k)^(−1/2)/F with k = 1 + cᵀAc (an independent, textbook implementation)."""
+    x, y, z = m.T
+    D = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z])
+    p, *_ = np.linalg.lstsq(D, np.ones(len(m)), rcond=None)
+    A = np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+    c = -np.linalg.solve(A, p[6:9])
+    k = 1.0 + c @ A @ c
+    w, V = np.linalg.eigh(A / k)
+    if w.min() <= 0:
+        return c, np.full((3, 3), np.nan)
+    return c, V @ np.diag(1.0 / np.sqrt(w)) @ V.T / field_uT
+
+
+def _errors(cal):
+    return np.abs(cal.hard_iron_uT - B_TRUE), np.abs(cal.soft_iron - S_TRUE)
+
+
+@pytest.mark.parametrize("method", ["attitude", "ellipsoid"])
+def test_recovers_hard_and_soft_iron_from_varied_rotation(varied, method):
+    cal = magcal.calibrate_sequence(varied, method=method, field_uT=FIELD)
+    eb, es = _errors(cal)
+    assert eb.max() < 1.0, eb          # within 1 µT
+    assert es.max() < 0.01, es         # within 1 %
+    assert cal.unobservable == []
+    sig = cal.sigma
+    assert np.all(sig[:3] < 0.5) and np.all(sig[3:] < 0.005)
+    # the σ's are not wildly overconfident (the errors are a few σ at most)
+    assert np.all(np.concatenate([eb, magcal.soft_iron_params(es)]) < 6 * sig + 1e-3)
+    # fit quality: the calibrated norm is the field's to its noise (0.35 µT of 41 ≈ 0.9 %)
+    assert cal.fit["norm_spread_raw_pct"] > 10 and cal.fit["norm_spread_cal_pct"] < 1.2
+    assert 0.3 < cal.fit["residual_rms_uT"] < 0.5  # the simulated sensor's noise, 0.34-0.40 µT
+
+
+def test_the_calibrated_field_is_the_true_body_field(varied):
+    cal = magcal.calibrate_sequence(varied, method="attitude", field_uT=FIELD)
+    from fgfusion import rotations as rot
+    true_b = rot.rotate(rot.conj(varied.truth.quat_wxyz), varied.meta["sim"]["mag_field_nav_uT"])
+    err = np.linalg.norm(cal.apply(varied.imu.mag) - true_b, axis=1)
+    assert np.sqrt(np.mean(err**2)) < 0.8  # the noise, √3 · 0.37 µT ≈ 0.65 µT
+    # the attitude fit's field: the simulator's inclination (46.5°) whatever the heading gauge
+    h = cal.field_nav_uT
+    assert abs(np.degrees(np.arctan2(h[2], np.hypot(h[0], h[1]))) - 46.5) < 0.3
+
+
+def test_classic_ellipsoid_fit_agrees_on_full_coverage(varied):
+    b_c, S_c = classic_ellipsoid_fit(varied.imu.mag, FIELD)
+    assert np.abs(b_c - B_TRUE).max() < 1.0 and np.abs(S_c - S_TRUE).max() < 0.01
+    cal = magcal.calibrate_sequence(varied, method="ellipsoid", field_uT=FIELD)
+    assert np.abs(cal.hard_iron_uT - b_c).max() < 0.3
+
+
+def test_attitude_fit_where_the_ellipsoid_fit_fails(small_tilt):
+    """Tilts within ±35°: the field directions cover a cap of the sphere; the classic fit is off by
+    many µT, the attitude-aided fit still recovers b within 1 µT and S within 1 %."""
+    b_c, S_c = classic_ellipsoid_fit(small_tilt.imu.mag, FIELD)
+    assert np.abs(b_c - B_TRUE).max() > 3.0  # the classic fit fails here
+    cal = magcal.calibrate_sequence(small_tilt, method="attitude", field_uT=FIELD)
+    eb, es = _errors(cal)
+    assert eb.max() < 1.0 and es.max() < 0.01, (eb, es)
+    assert cal.unobservable == []
+    # our ellipsoid fit says what it cannot tell instead of inventing it
+    ell = magcal.calibrate_sequence(small_tilt, method="ellipsoid", field_uT=FIELD)
+    assert ell.unobservable
+
+
+def test_yaw_only_names_the_unobservable_part(yaw_only):
+    """Level rotation about the vertical: the body-z field component never changes, so S_zz (and,
+    the inclination being unknown, the horizontal scale) cannot be told apart from the offset and
+    the field; they are named and kept at the prior, the horizontal offsets are recovered."""
+    cal = magcal.calibrate_sequence(yaw_only, method="attitude", field_uT=FIELD)
+    text = " ".join(cal.unobservable)
+    assert "S_zz" in text and ("S_xx" in text or "S_yy" in text)
+    assert abs(cal.soft_iron[2, 2] - 1.0) < 1e-3  # held at the prior, not invented
+    assert np.abs(cal.hard_iron_uT[:2] - B_TRUE[:2]).max() < 1.0
+    assert "NOT observed" in cal.report()
+    ell = magcal.calibrate_sequence(yaw_only, method="ellipsoid", field_uT=FIELD)
+    assert any("S_zz" in u for u in ell.unobservable)
+
+
+def test_without_a_field_magnitude_the_scale_is_named(varied):
+    cal = magcal.calibrate_sequence(varied, method="attitude")
+    assert any("overall scale" in u for u in cal.unobservable)
+    # the shape of S is observed: its eigenvalue ratios are the truth's
+    ev, ev_true = np.linalg.eigvalsh(cal.soft_iron), np.linalg.eigvalsh(S_TRUE)
+    assert np.allclose(ev / ev[-1], ev_true / ev_true[-1], atol=0.005)
+    assert np.abs(cal.hard_iron_uT - B_TRUE).max() < 1.0
+
+
+def test_heading_drift_of_the_attitude_is_estimated(varied):
+    """A gyro-only heading that drifts 2°/min (an uncorrected z bias) leaves the fit intact."""
+    from fgfusion import rotations as rot
+    t = varied.imu.t
+    drift = np.radians(2.0 / 60.0) * (t - t[0])
+    q = rot.mul(rot.exp(np.outer(drift, [0.0, 0.0, 1.0])), varied.truth.quat_wxyz)
+    track = varied.truth.__class__(t, q, frame="NED", name="drifting")
+    cal = magcal.calibrate_sequence(varied, method="attitude", attitude=track, field_uT=FIELD)
+    assert abs(abs(cal.heading_drift_deg_s) * 60 - 2.0) < 0.05
+    eb, es = _errors(cal)
+    assert eb.max() < 1.0 and es.max() < 0.01
+
+
+def test_file_round_trip_and_apply_to_sequence(varied, tmp_path):
+    cal = magcal.calibrate_sequence(varied, method="attitude", field_uT=FIELD)
+    for name in ("mag.json", "mag.yaml"):
+        p = tmp_path / name
+        magcal.save(cal, p)
+        back = magcal.load(p)
+        assert np.allclose(back.hard_iron_uT, cal.hard_iron_uT) and np.allclose(back.cov, cal.cov)
+    seq = magcal.apply_to_sequence(varied, back)
+    assert np.allclose(seq.imu.mag, cal.apply(varied.imu.mag))
+    assert varied.imu.mag is not seq.imu.mag and seq.meta["mag_calibration"]["method"] == "attitude"
+
+
+def test_block_yaml_file_is_read(tmp_path):
+    pytest.importorskip("yaml")
+    p = tmp_path / "mag.yaml"
+    p.write_text("hard_iron_uT: [1.0, 2.0, 3.0]\nsoft_iron:\n  - [1.0, 0.0, 0.0]\n  - [0.0, 1.1, 0.0]\n"
+                 "  - [0.0, 0.0, 0.9]\n")
+    cal = magcal.load(p)
+    assert np.allclose(cal.apply(np.array([[2.0, 2.0 + 1.1, 3.0]])), [[1.0, 1.0, 0.0]])
+
+
+def test_bad_files_name_the_field(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({"hard_iron_uT": [1, 2, 3]}))
+    with pytest.raises(ValueError, match="soft_iron"):
+        magcal.load(p)
+    p.write_text(json.dumps({"hard_iron_uT": [1, 2], "soft_iron": np.eye(3).tolist()}))
+    with pytest.raises(ValueError, match="hard_iron_uT"):
+        magcal.load(p)
+    p.write_text(json.dumps({"hard_iron_uT": [1, 2, 3], "soft_iron": (-np.eye(3)).tolist()}))
+    with pytest.raises(ValueError, match="positive definite"):
+        magcal.load(p)
+    with pytest.raises(FileNotFoundError):
+        magcal.load(tmp_path / "missing.json")
