@@ -21,7 +21,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from . import __version__, datasets, estimators, sequence_setup
+from . import __version__, datasets, estimators, sequence_setup, store
 from .metrics import Scores, score
 from .types import OrientationTrack, Sequence
 
@@ -203,6 +203,10 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
         # the facts every method of a row started from (each resolves them the same way)
         "setup": {s.name: sequence_setup.resolve(s).as_dict() for s in sequences if s.imu is not None},
         "setup_s": setup_s,
+        "euler": euler,
+        # what computed the numbers (fgfusion.store): the code, and each sequence's loaded content
+        "provenance": {"code": store.code_identity(), "code_digest": store.code_digest(),
+                       "data_sha256": {s.name: store.sequence_digest(s) for s in sequences}},
     }
     return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)
 

@@ -27,10 +27,11 @@ import math
 import platform
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from pathlib import Path
 
 from . import __version__, bench, estimators
 from .registry import Entry
-from .store import ResultStore, row_key
+from .store import ResultStore, code_digest, code_identity, row_key, run_identity, sequence_digest
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +58,27 @@ class Task:
 # ----------------------------------------------------------------------------------------------
 # what runs on a worker (module-level functions: Dask pickles them by reference)
 
-@functools.lru_cache(maxsize=2)
+def _stamp(dataset: str, slam) -> tuple:
+    """(path, size, mtime) of the files a spec and a SLAM option name: a cached load is reused only
+    while they are unchanged (a long-lived process whose data was edited loads it again)."""
+    parts = dataset.split(":") + [str(x) for x in (slam if isinstance(slam, (tuple, list)) else [slam]) if x]
+    out = []
+    for part in parts:
+        p = Path(part)
+        try:
+            files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else []
+            out += [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
+        except OSError:
+            continue
+    return tuple(out)
+
+
 def _loaded(dataset: str, slam):
+    return _loaded_at(dataset, slam, _stamp(dataset, slam))
+
+
+@functools.lru_cache(maxsize=2)
+def _loaded_at(dataset: str, slam, stamp):
     # slam: a trajectory file, or (file, pose kind, camera calibration) as the CLI's --slam,
     # --slam-pose, --camera-calib (a tuple: hashable for the cache, JSON-able for the store key)
     if isinstance(slam, (tuple, list)):
@@ -67,9 +87,14 @@ def _loaded(dataset: str, slam):
     return bench.load_sequences([dataset], slam_file=slam)
 
 
-def list_sequences(dataset: str, slam: str | None = None) -> list[tuple[str, list[str]]]:
-    """(name, groups) of every sequence of a spec, loaded where this runs."""
-    return [(s.name, list(s.meta.get("groups", []))) for s in _loaded(dataset, slam)]
+def list_sequences(dataset: str, slam: str | None = None) -> list[tuple[str, list[str], str]]:
+    """(name, groups, content digest) of every sequence of a spec, loaded where this runs."""
+    return [(s.name, list(s.meta.get("groups", [])), sequence_digest(s)) for s in _loaded(dataset, slam)]
+
+
+def worker_code() -> str:
+    """The code digest (fgfusion.store.code_digest) where this runs."""
+    return code_digest()
 
 
 def execute(task: Task) -> list[dict]:
@@ -159,9 +184,15 @@ class Engine:
             return 1
         return max(1, sum(self.client.nthreads().values()))
 
-    def list_sequences(self, dataset: str, slam: str | None) -> list[tuple[str, list[str]]]:
+    def list_sequences(self, dataset: str, slam: str | None) -> list[tuple[str, list[str], str]]:
         if self.client is None:
             return list_sequences(dataset, slam)
+        # the rows' keys name the client's code: a worker running other code would compute rows
+        # that the store files under the wrong code
+        there = self.client.submit(worker_code, pure=False).result()
+        if there != code_digest():
+            raise RuntimeError(f"the cluster's workers run other fgfusion code or dependencies (code digest "
+                               f"{there}, here {code_digest()}): install the same version on every machine")
         return self.client.submit(list_sequences, dataset, slam, pure=False).result()
 
     def run(self, tasks: list[Task], on_done) -> None:
@@ -222,13 +253,19 @@ def run_runs(specs: list[str], runs: list[tuple[str, dict]], *, engine: Engine,
     if resume and store is None:
         raise ValueError("resume needs a results store (--store FILE)")
     sequences: list[tuple[str, int, str, list[str]]] = []
+    digests: list[str] = []
     for spec in specs:
-        for i, (name, groups) in enumerate(engine.list_sequences(spec, slam)):
+        for i, (name, groups, digest) in enumerate(engine.list_sequences(spec, slam)):
             sequences.append((spec, i, name, groups))
+            digests.append(digest)
     if chunk is None:
         chunk = default_chunk(len(runs), len(sequences), engine.n_workers)
-    keys = [[row_key(spec, name, m, p, calibration=calibration, slam=slam) for m, p in runs]
-            for spec, _, name, _ in sequences]
+    # what every row's numbers depend on (fgfusion.store.run_identity), and its key
+    per_run = [run_identity(None, None, None, m, p, calibration=calibration, slam=slam, euler=euler)
+               for m, p in runs]  # resolved once per run, then per sequence
+    idents = [[{**r, "dataset": spec, "sequence": name, "data_sha256": digest} for r in per_run]
+              for (spec, _, name, _), digest in zip(sequences, digests)]
+    keys = [[row_key(ident) for ident in per_seq] for per_seq in idents]
     rows: list[list[dict | None]] = [[None] * len(runs) for _ in sequences]
     resumed = 0
     tasks: list[Task] = []
@@ -267,14 +304,15 @@ def run_runs(specs: list[str], runs: list[tuple[str, dict]], *, engine: Engine,
             log.warning("%s: no result (%s)", task.label, msg)
             groups = sequences[cells[0][0]][3]
             got = [error_row(task, runs[ri][1], groups, msg) for _, ri in cells]
-        items = []
+        items, item_runs = [], []
         for (si, ri), row in zip(cells, got, strict=True):
             rows[si][ri] = row
             items.append((keys[si][ri], row))
+            item_runs.append(idents[si][ri])
             if row.get("error"):
                 failed.append(f"{task.label}: {row['error']}")
         if store is not None:
-            store.append(items)
+            store.append(items, item_runs)
         bar.update(len(cells))
         bar.set_description(task.label)
         if fail_fast and failed:
@@ -293,6 +331,9 @@ def run_runs(specs: list[str], runs: list[tuple[str, dict]], *, engine: Engine,
         "sequences": [name for _, _, name, _ in sequences],
         "methods": [{"name": m, "params": p} for m, p in runs],
         "calibration": calibration,
+        "euler": euler,
+        "provenance": {"code": code_identity(), "code_digest": code_digest(),
+                       "data_sha256": {name: d for (_, _, name, _), d in zip(sequences, digests)}},
         "tasks": len(tasks),
         "resumed_rows": resumed,
         **engine.describe(),

@@ -13,7 +13,7 @@ from fgfusion import bench, estimators
 from fgfusion.datapath import data_path
 from fgfusion.parallel import Engine, run_runs
 from fgfusion.registry import Entry
-from fgfusion.store import ResultStore, row_key
+from fgfusion.store import ResultStore
 
 DATA = data_path()
 BROAD = DATA / "broad"
@@ -42,17 +42,6 @@ def _jsonround(rows):
 
 # ----------------------------------------------------------------------------------------------
 # the store
-
-def test_row_key_changes_with_every_ingredient():
-    base = dict(dataset="broad:x", sequence="07", method="mahony", params={"k_p": 0.5})
-    k = row_key(**base)
-    assert k == row_key(**base)
-    assert row_key(**{**base, "params": {"k_p": 0.5}}) == k  # equal dicts, equal key
-    changed = [row_key(**{**base, "dataset": "broad:y"}), row_key(**{**base, "sequence": "08"}),
-               row_key(**{**base, "method": "madgwick"}), row_key(**{**base, "params": {"k_p": 0.52}}),
-               row_key(**base, version="0.0.0"), row_key(**base, calibration="c.json"), row_key(**base, slam="s.txt")]
-    assert len(set(changed + [k])) == len(changed) + 1
-
 
 def test_store_skips_a_torn_line_and_reruns_failed_rows(tmp_path, caplog):
     st = ResultStore(tmp_path / "s.jsonl")

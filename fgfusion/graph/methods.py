@@ -8,6 +8,8 @@ bias, inclination, timings), which ``estimators.run(name, sequence, full=True)``
 
 from __future__ import annotations
 
+import dataclasses
+
 from ..types import OrientationTrack, Sequence
 from .params import SmootherParams
 from .smoother import SmootherResult, smooth
@@ -35,3 +37,12 @@ def run_isam2(sequence: Sequence, **options) -> OrientationTrack:
 def run_fixed_lag(sequence: Sequence, **options) -> OrientationTrack:
     """Incremental fixed-lag smoother; each state once the lag has passed."""
     return result(sequence, "fg-fixed-lag", **options).track
+
+
+def resolve_params(**options) -> dict:
+    """Every SmootherParams field as ``options`` set it (fgfusion.store keys rows on these)."""
+    return dataclasses.asdict(SmootherParams.from_options(**options))
+
+
+for _f in (run_batch, run_isam2, run_fixed_lag):
+    _f.resolve_params = resolve_params

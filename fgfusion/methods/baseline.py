@@ -384,3 +384,14 @@ def run_ahrs_ekf_robust(sequence: Sequence, **params) -> OrientationTrack:
     track = run_ahrs_ekf(sequence, **opts)
     track.name = "ahrs-ekf-robust"
     return track
+
+
+def _robust_resolved(**params) -> dict:
+    """ahrs-ekf-robust's parameters as it runs them (fgfusion.store keys rows on these)."""
+    import inspect
+
+    sig = list(inspect.signature(run_ahrs_ekf).parameters.values())[1:]
+    return {**{p.name: p.default for p in sig if p.default is not inspect.Parameter.empty}, **ROBUST, **params}
+
+
+run_ahrs_ekf_robust.resolve_params = _robust_resolved
