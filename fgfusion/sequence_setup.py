@@ -4,7 +4,7 @@ A bench row compares estimators on one sequence; the comparison is fair only if 
 from the same facts. Each is resolved here, with the same precedence for every method:
 
 * the initial rest window (s): the method's ``rest_s`` option, else ``meta["rest_s"]`` (the
-  loader's), else detected from the IMU (:func:`fgfusion.calibration.detect_rest`);
+  loader's), else detected from the IMU (:func:`fgfusion.rest.detect_rest`);
 * the magnetic declination (east positive): the method's option, else ``meta["mag_declination_deg"]``,
   else a simulation scenario's ``field_declination_deg``, else 0 (e.g. BROAD's ENU is magnetic);
 * the accelerometer offset (the thesis's T2.5): ``"level"`` (the rest mean minus level gravity is
@@ -25,6 +25,7 @@ import numpy as np
 
 from kalman_baseline.sensors import G  # 9.80665 m/s², standard gravity (the thesis's constant too)
 
+from .rest import detect_rest
 from .types import Sequence
 
 log = logging.getLogger(__name__)
@@ -41,7 +42,6 @@ def rest_window_s(sequence: Sequence, rest_s: float | None = None) -> float:
         return float(rest_s)
     if sequence.meta.get("rest_s") is not None:
         return float(sequence.meta["rest_s"])
-    from .calibration import detect_rest
     rest = detect_rest(sequence.imu)
     log.info("%s: no rest window in meta; detected an initial rest of %.2f s", sequence.name, rest)
     return rest

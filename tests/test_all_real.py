@@ -202,7 +202,7 @@ def test_one_axis_motion_names_the_axis_and_falls_back(caplog):
     with caplog.at_level("WARNING"):
         al = alignment.align(body, slam, time_offset="none", failures=False,
                              fallback_q_imu_cam_wxyz=np.array([1.0, 0, 0, 0]))
-    assert "one axis only" in caplog.text and al.camera_to_imu == "known"
+    assert "one axis only" in caplog.text and al.camera_to_imu == "fallback-identity"
     assert abs(abs(al.info["hand_eye_undetermined_axis_cam"][2]) - 1.0) < 1e-6  # the z axis
 
 

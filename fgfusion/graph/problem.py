@@ -444,7 +444,7 @@ class Problem:
         re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
         ``X C Z⁻¹``, gravity-aligned when the SLAM world is). Returns (A of the first segment, C,
         ok); ``self.reinit_A`` holds every segment's. ok is False only with fewer than 4 samples."""
-        from ..alignment import estimate_camera_to_imu, estimate_world_to_nav
+        from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav
         sel = np.ones(len(self.slam_t), bool) if upto_t is None else self.slam_t <= upto_t
         idx = np.flatnonzero(sel)
         if len(idx) < 4:
@@ -468,7 +468,7 @@ class Problem:
             m = self.slam_reinit[idx] == r
             wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity="auto")
             self.reinit_A[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
-            if np.degrees(wn["rms_rad"]) > 5.0:
+            if np.degrees(wn["rms_rad"]) > WARN_RESIDUAL_DEG:
                 log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "
                             "body vs camera poses, the SLAM's frame)", self.seq.name,
                             np.degrees(wn["rms_rad"]), int(r))

@@ -189,9 +189,9 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         # for reports: what the SLAM stream was found to be (the bench row's "slam:" line)
         al = prob.slam_alignment
         if qA is not None:
-            al.q_nav_slam_wxyz, al.q_imu_cam_wxyz, al.world_to_nav = qA, qC, "estimated (graph variable)"
+            al = replace(al, q_nav_slam_wxyz=qA, q_imu_cam_wxyz=qC, world_to_nav="graph variable")
         else:
-            al.world_to_nav = "SLAM not used (too few samples)"
+            al = replace(al, world_to_nav="not used")
         track.alignment = al
     timings["output_s"] = time.perf_counter() - t1
     timings["total_s"] = time.perf_counter() - t0

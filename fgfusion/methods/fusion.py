@@ -243,7 +243,8 @@ def _alignment_in(al: Alignment, frame: str) -> Alignment:
 
 def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> OrientationTrack:
     if "adaptive_sigma_deg" in out:
-        inp.alignment.info["adaptive_sigma_deg"] = out["adaptive_sigma_deg"]
+        inp.alignment = replace(inp.alignment, info={**inp.alignment.info,
+                                                     "adaptive_sigma_deg": out["adaptive_sigma_deg"]})
     if out["cov_clipped"].any():
         log.warning("%s on %s: the fused covariance was indefinite at %d of %d steps (clipped)", name,
                     sequence.name, int(out["cov_clipped"].sum()), len(out["cov_clipped"]))

@@ -1,0 +1,104 @@
+"""Association of a SLAM stream with the gyro: which samples pair up and what the gyro says about
+the rotation between them (evo keeps this ``sync`` step apart from ``align``; so do we).
+
+Nothing here fits a rotation: the relative-rotation pairs, the slerp of a track at arbitrary
+times, the gyro's dead reckoning and the residual of a SLAM interval against the gyro's are the
+common inputs of the clock-offset search (:mod:`.clock`), the failure check (:mod:`.failures`)
+and the hand-eye fit (:mod:`.rotation_fit`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from .. import rotations as rot
+from ..types import OrientationTrack
+
+__all__ = ["gyro_track", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals", "interpolator"]
+
+GYRO_INTERVALS = ("forward", "backward")
+
+
+def gyro_track(t: np.ndarray, gyr_rad_s: np.ndarray, bias_rad_s=None, frame: str = "gyro",
+               interval: str = "forward") -> OrientationTrack:
+    """Dead reckoning from identity, with the same gyro interval convention as the graph's
+    profiles (:attr:`fgfusion.graph.params.SmootherParams.gyro_interval`):
+
+    * ``"backward"`` (the real profile's, VQF's and BROAD's): sample k is the mean rate over
+      (t_{k−1}, t_k], so ``q_k = q_{k−1} ⊗ Exp((ω_k − b) Δt_k)``;
+    * ``"forward"`` (the simulator's): sample k covers [t_k, t_{k+1}),
+      ``q_{k+1} = q_k ⊗ Exp((ω_k − b) Δt_k)``.
+
+    Integrating a backward-stamped gyro forward shifts the track one IMU period early, and a
+    clock-offset search against it absorbs that period. Its absolute orientation is meaningless,
+    its relative rotations over a second are accurate to the gyro noise (≈0.06° over 0.5 s at the
+    thesis's σ), far better than an AHRS whose estimate follows its noisy inclinometer/compass."""
+    if interval not in GYRO_INTERVALS:
+        raise ValueError(f"gyro_track interval: expected 'forward' or 'backward', got {interval!r}")
+    t = np.asarray(t, dtype=float)
+    w = np.asarray(gyr_rad_s, dtype=float) - (0.0 if bias_rad_s is None else np.asarray(bias_rad_s))
+    rates = w[:-1] if interval == "forward" else w[1:]
+    steps = rot.exp(rates * np.diff(t)[:, None])
+    out = np.empty((len(t), 4))
+    out[0] = (1.0, 0.0, 0.0, 0.0)
+    # a sequential product, written out on Python floats (rot.mul's formula, the same roundings;
+    # rot.mul on single rows costs ~30 µs a step, most of the fusion methods' time)
+    pw, px, py, pz = 1.0, 0.0, 0.0, 0.0
+    for k, (qw, qx, qy, qz) in enumerate(steps.tolist()):
+        pw, px, py, pz = (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                          pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+        out[k + 1] = (pw, px, py, pz)
+    return OrientationTrack(t, rot.normalize(out), frame=frame, name="gyro")
+
+
+def relative_rotation_pairs(q_a: np.ndarray, q_b: np.ndarray, t: np.ndarray, lag_s: float,
+                            min_angle_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation vectors of the relative rotations ``q(t_i)⁻¹ ⊗ q(t_j)`` of two synchronised
+    orientation series, for pairs ``j`` = the first sample at least ``lag_s`` after ``i``; pairs
+    whose camera (``q_b``) rotation is below ``min_angle_rad`` are dropped (noise-dominated).
+    Returns ``(rotvec_a, rotvec_b)``."""
+    t = np.asarray(t, dtype=float)
+    j = np.searchsorted(t, t + lag_s, side="left")
+    ok = j < len(t)
+    i = np.flatnonzero(ok)
+    j = j[ok]
+    va = rot.log(rot.mul(rot.conj(q_a[i]), q_a[j]))
+    vb = rot.log(rot.mul(rot.conj(q_b[i]), q_b[j]))
+    big = np.linalg.norm(vb, axis=1) >= min_angle_rad
+    return va[big], vb[big]
+
+
+def interpolator(track: OrientationTrack):
+    """``t -> q`` by slerp (clamped to the span); cached on the track: the offset search and the
+    failure detection evaluate it hundreds of times."""
+    f = getattr(track, "_slerp_cache", None)
+    if f is None:
+        s = Slerp(track.t, Rotation.from_quat(rot.wxyz_to_xyzw(track.quat_wxyz)))
+        t0, t1 = track.t[0], track.t[-1]
+
+        def f(t):
+            return rot.xyzw_to_wxyz(s(np.clip(t, t0, t1)).as_quat())
+        track._slerp_cache = f
+    return f
+
+
+def pair_residuals(rel_ref: OrientationTrack, t_slam: np.ndarray, q_slam_cam: np.ndarray,
+                   q_imu_cam: np.ndarray, offset_s: float, i0: np.ndarray, i1: np.ndarray) -> np.ndarray:
+    """Angles between the reference's relative rotation over ``[t_i0 + δ, t_i1 + δ]`` and the
+    SLAM's over ``[t_i0, t_i1]`` mapped into the body (``q_ic B q_ic⁻¹``)."""
+    i0, i1 = np.asarray(i0, int), np.asarray(i1, int)
+    qa = interpolator(rel_ref)(np.concatenate([t_slam[i0], t_slam[i1]]) + offset_s)
+    a = rot.mul(rot.conj(qa[:len(i0)]), qa[len(i0):])
+    b = rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])), rot.conj(q_imu_cam))
+    return rot.angle_between(a, b)
+
+
+def consecutive_pairs(t: np.ndarray, valid: np.ndarray, max_pair_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs of consecutive valid samples at most ``max_pair_s`` apart."""
+    v = np.flatnonzero(valid)
+    if len(v) < 2:
+        return np.zeros(0, int), np.zeros(0, int)
+    i0, i1 = v[:-1], v[1:]
+    ok = (t[i1] - t[i0]) <= max_pair_s
+    return i0[ok], i1[ok]

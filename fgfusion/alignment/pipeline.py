@@ -1,0 +1,198 @@
+"""The alignment of a SLAM stream, step by step: camera mount (hand-eye), clock offset, failures,
+world fit; each step's result is immutable, :func:`align` gathers them into an
+:class:`~fgfusion.alignment.result.Alignment` and :func:`fit_world` returns a new one with the
+world rotations.
+
+The fits use an initial window of the sequence (the AHRS estimate there is the reference, so the
+alignment inherits the AHRS's absolute error, averaged over the window). The window's data is
+used non-causally (the thesis ran everything offline too).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+
+from .. import rotations as rot
+from ..types import OrientationTrack
+from .association import interpolator
+from .clock import estimate_time_offset
+from .failures import detect_slam_failures
+from .result import WARN_RESIDUAL_DEG, Alignment
+from .rotation_fit import auto_window, estimate_world_to_nav, robust_hand_eye, undetermined_axis
+
+log = logging.getLogger(__name__)
+
+__all__ = ["align", "fit_world"]
+
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _fallback(fallback) -> tuple[np.ndarray, str] | None:
+    """``(q, label)`` of a fallback given as such (:func:`.sources.resolve_camera_to_imu`) or as a
+    bare rotation (labelled by what it is: identity or a calibration)."""
+    if fallback is None:
+        return None
+    if isinstance(fallback, tuple):
+        q, label = fallback
+        return rot.normalize(np.asarray(q, float)), label
+    q = rot.normalize(np.asarray(fallback, float))
+    return q, ("fallback-identity" if rot.angle_between(q, IDENTITY) < 1e-12 else "fallback-known")
+
+
+def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | None = None,
+          t_start: float | None = None, q_imu_cam_wxyz: np.ndarray | None = None,
+          camera_to_imu: str | None = None, relative_ref: OrientationTrack | None = None,
+          lag_s: float = 0.5, min_angle_rad: float = np.radians(2.0), gravity: str = "auto",
+          heading_window_s: float | None = None, time_offset="none", failures: bool = True,
+          fallback_q_imu_cam_wxyz=None, warn_residual_deg: float = WARN_RESIDUAL_DEG,
+          world: bool = True) -> Alignment:
+    """Estimate the alignment of a SLAM stream to the navigation frame.
+
+    ``ref``: a body→nav orientation estimate (e.g. the AHRS EKF's); ``slam``: camera (or body)
+    →SLAM-world orientations. ``window_s`` (from ``t_start``, default the SLAM's first sample;
+    ``None`` = :func:`auto_window`) is where the hand-eye rotation is fitted.
+    ``q_imu_cam_wxyz`` known → not fitted (``camera_to_imu`` names where it came from: "known" or
+    "identity"); otherwise hand-eye, and when the motion leaves it undetermined (rotation about one
+    axis only) ``fallback_q_imu_cam_wxyz`` (a rotation, or ``(q, label)`` from
+    :func:`~fgfusion.alignment.sources.resolve_camera_to_imu`) is used with a warning naming the
+    axis and what the fallback is — without a fallback that is an error, never a silent drop.
+    ``relative_ref``: a body orientation track for the relative rotations (hand-eye, time offset,
+    failure checks; e.g. :func:`gyro_track`), default ``ref``.
+
+    ``time_offset``: "none" (0), "auto" (:func:`estimate_time_offset`) or seconds. ``failures``:
+    detect re-initialisations (each segment gets its own world rotation) and bad poses
+    (:func:`detect_slam_failures`). ``gravity``: the world fit's mode
+    (:func:`estimate_world_to_nav`). ``heading_window_s``: fit each segment's heading only on its
+    first seconds (for a reference without a magnetometer, whose heading drifts); None = all.
+    A world residual above ``warn_residual_deg`` is warned about, naming what to check.
+    ``world=False``: stop before the world fit (:func:`fit_world` does it later, e.g. against a
+    smoother's initial estimate)."""
+    rel = ref if relative_ref is None else relative_ref
+    t0 = float(slam.t[0] if t_start is None else t_start)
+    inside = slam.valid & (slam.t >= ref.t[0]) & (slam.t <= ref.t[-1])
+    if inside.sum() < 3:
+        raise ValueError(f"SLAM stream {slam.t[0]:.3f}–{slam.t[-1]:.3f} s and the IMU "
+                         f"{ref.t[0]:.3f}–{ref.t[-1]:.3f} s overlap in {int(inside.sum())} valid SLAM samples; "
+                         "at least 3 are needed (is the SLAM on the IMU's clock, in seconds?)")
+    if window_s is None:
+        window_s = auto_window(ref, slam, lag_s=lag_s, min_angle_rad=min_angle_rad)
+    t1 = t0 + float(window_s)
+    m = inside & (slam.t >= t0) & (slam.t <= t1)
+    if m.sum() < 3:
+        raise ValueError(f"alignment window [{t0:.3f}, {t1:.3f}] s holds {int(m.sum())} valid SLAM "
+                         "samples inside the reference's span; at least 3 are needed")
+    info: dict = {"window_samples": int(m.sum())}
+
+    def hand_eye(offset):
+        ts = slam.t[m]
+        q_rel = interpolator(rel)(ts + offset)
+        return robust_hand_eye(q_rel, slam.quat_wxyz[m], ts, lag_s, min_angle_rad)
+
+    def he_info(he):
+        return {f"hand_eye_{k}": he[k] for k in he.keys() if k != "q_imu_cam_wxyz"
+                and not (k == "dropped_pairs" and he[k] == 0)}
+
+    offset = 0.0 if time_offset in ("none", None) else (None if time_offset == "auto" else float(time_offset))
+    how = camera_to_imu or ("known" if q_imu_cam_wxyz is not None else "estimated")
+    if q_imu_cam_wxyz is not None:
+        q_ic = rot.normalize(np.asarray(q_imu_cam_wxyz, dtype=float))
+    else:
+        try:
+            he = hand_eye(offset or 0.0)
+        except ValueError as exc:
+            axis = undetermined_axis(slam.quat_wxyz[m], slam.t[m], lag_s, min_angle_rad)
+            msg = (f"camera-to-IMU rotation undetermined: the camera turned about one axis only "
+                   f"(camera axis {np.round(axis, 2).tolist()}), so the mount's rotation about it is not "
+                   "observable")
+            fb = _fallback(fallback_q_imu_cam_wxyz)
+            if fb is None:
+                raise ValueError(f"{msg}; pass camera_to_imu='known' (a calibration) or 'identity' "
+                                 f"(poses of the IMU body) — {exc}") from None
+            q_ic, how = fb
+            log.warning("%s; using the fallback: %s", msg,
+                        "the calibration's rotation" if how == "fallback-known"
+                        else "identity (no calibration: are the poses of the IMU body?)")
+            info["hand_eye_undetermined_axis_cam"] = axis
+        else:
+            q_ic = he.q_imu_cam_wxyz
+            info.update(he_info(he))
+    if offset is None:
+        to = estimate_time_offset(rel, slam.subset(inside) if not inside.all() else slam, q_ic)
+        offset = to.offset_s
+        info.update(time_offset_sigma_s=to.sigma_s, time_offset_pairs=to.pairs,
+                    time_offset_residual_rad=to.residual_rad)
+        if how == "estimated" and offset != 0.0:
+            he = hand_eye(offset)  # the hand-eye again on the corrected stamps
+            q_ic = he.q_imu_cam_wxyz
+            info.update(he_info(he))
+    if how == "estimated":
+        info["hand_eye_from_identity_deg"] = float(np.degrees(2 * np.arccos(min(1.0, abs(q_ic[0])))))
+
+    n = len(slam)
+    if failures:
+        fd = detect_slam_failures(rel, slam, q_ic, offset_s=offset)
+        segment, outlier, breaks, n_out = fd.segment, fd.outlier, fd.breaks, fd.outliers
+        n_valid = int(inside.sum())
+        if len(breaks) + n_out > max(3, 0.2 * n_valid):
+            # not a SLAM that failed now and then: the stream disagrees with the gyro everywhere
+            log.warning("SLAM: %d of %d poses disagree with the gyro's rotation between them; this is not "
+                        "tracking failure but a convention: check the quaternion order (wxyz vs xyzw), "
+                        "whether the poses are of the camera or the IMU body, the time unit; the stream "
+                        "is used as one segment", len(breaks) + n_out, n_valid)
+            segment, outlier = np.where(inside, 0, -1), np.zeros(n, bool)
+            breaks, n_out = [], 0
+            info["disagrees_with_gyro"] = True
+        info.update(gaps=fd.gaps, breaks=breaks)
+        for tb in breaks:
+            log.warning("SLAM re-initialised (its world jumped) at t = %.3f s: a new segment, aligned on its own", tb)
+        if n_out:
+            log.warning("SLAM: %d single poses disagree with the gyro (flipped or wild) and are left out: "
+                        "indices %s", n_out, np.flatnonzero(outlier)[:20].tolist())
+    else:
+        segment = np.where(inside, 0, -1)
+        outlier = np.zeros(n, bool)
+    al = Alignment(IDENTITY.copy(), q_ic, (t0, t1), how, "not fitted", info,
+                   time_offset_s=float(offset), segment=segment, outlier=outlier)
+    if world:
+        al = fit_world(ref, slam, al, gravity=gravity, heading_window_s=heading_window_s,
+                       warn_residual_deg=warn_residual_deg)
+    log.info("SLAM alignment over [%.1f, %.1f] s: %s", t0, t1, al.summary())
+    return al
+
+
+def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, gravity: str = "auto",
+              heading_window_s: float | None = None, warn_residual_deg: float = WARN_RESIDUAL_DEG) -> Alignment:
+    """Each segment's ``q_nav_slam`` (:func:`estimate_world_to_nav`) against ``ref``, with the
+    alignment's camera-to-IMU rotation, time offset and segments: a new :class:`Alignment`."""
+    q_ic, offset, segment, outlier = al.q_imu_cam_wxyz, al.time_offset_s, al.segment, al.outlier
+    inside = slam.valid & ~outlier & (slam.t + offset >= ref.t[0]) & (slam.t + offset <= ref.t[-1])
+    info = dict(al.info)
+    q_nb_all = interpolator(ref)(slam.t + offset)
+    seg_q, rms_all, gused = [], [], "free"
+    for sid in range(int(segment.max()) + 1 if (segment >= 0).any() else 0):
+        sm = (segment == sid) & inside
+        if sm.sum() == 0:
+            seg_q.append(IDENTITY.copy())
+            continue
+        hm = None
+        if heading_window_s is not None:
+            ts = slam.t[sm]
+            hm = ts <= ts[0] + heading_window_s
+        wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic, gravity=gravity, heading_mask=hm)
+        seg_q.append(wn.q_nav_slam_wxyz)
+        rms_all.append(wn.rms_rad)
+        if sid == 0:
+            gused = wn.gravity
+            info.update(world_tilt_deg=float(np.degrees(wn.tilt_rad)))
+    world_rms = float(rms_all[0]) if rms_all else float("nan")
+    info.update(world_rms_rad=world_rms, world_gravity=gused, segments=len(seg_q),
+                outliers=int(outlier.sum()))
+    if np.degrees(world_rms) > warn_residual_deg:
+        log.warning("SLAM alignment residual %.1f° (> %.0f°): check the quaternion order (wxyz vs xyzw), "
+                    "whether the poses are of the camera or the IMU body, and the SLAM's frame",
+                    np.degrees(world_rms), warn_residual_deg)
+    return replace(al, q_nav_slam_wxyz=seg_q[0] if seg_q else IDENTITY.copy(),
+                   segment_q_nav_slam_wxyz=np.array(seg_q), world_to_nav="estimated", info=info)
