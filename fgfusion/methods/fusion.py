@@ -18,8 +18,11 @@ Pipeline per call (docs/thesis-reproduction.md explains each choice):
 
 from __future__ import annotations
 
+import hashlib
 import logging
-from dataclasses import replace
+import threading
+from collections import OrderedDict
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +38,7 @@ from ..alignment import (  # noqa: F401
     resolve_time_offset,
 )
 from ..metrics import resample
-from ..types import OrientationTrack, Sequence
+from ..types import ImuData, OrientationTrack, Sequence
 from .baseline import unlevel
 
 log = logging.getLogger(__name__)
@@ -114,14 +117,137 @@ def _jitter_euler_cov(z: np.ndarray) -> np.ndarray:
 
 
 HEADING_WINDOW_NO_MAG_S = 10.0
-def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
-            camera_to_imu: str = "auto", sync: str = "hold", lost_after_s: float = 0.5,
-            slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
-            acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-            failures: bool = True, ahrs: str = "faithful") -> FusionInputs:
-    """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc)."""
+
+
+# ------------------------------------------------------------------------------------------------
+# the shared preparation: computed once per sequence and configuration
+
+_PREP_CACHE_SIZE = 4  # the bench runs every method of one sequence before the next sequence
+_prep_cache: OrderedDict = OrderedDict()
+_prep_lock = threading.Lock()
+_prep_stats = {"hits": 0, "misses": 0}
+
+
+class _Uncacheable(Exception):
+    """Something in the key cannot be fingerprinted faithfully: compute, do not cache."""
+
+
+def _digest(obj, h) -> None:
+    """Feed ``obj``'s full content into the hash ``h`` (every array byte, every field): two objects
+    with the same digest give the same preparation. Unknown kinds raise :class:`_Uncacheable`."""
+    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes, np.generic)):
+        h.update(f"{type(obj).__name__}:{obj!r};".encode())
+    elif isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        h.update(f"nd{a.dtype.str}{a.shape};".encode())
+        h.update(a.view(np.uint8).reshape(-1) if a.size else b"")
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"{type(obj).__name__}{len(obj)}[".encode())
+        for v in obj:
+            _digest(v, h)
+        h.update(b"]")
+    elif isinstance(obj, dict):
+        h.update(f"dict{len(obj)}{{".encode())
+        for k in sorted(obj, key=repr):
+            _digest(k, h)
+            _digest(obj[k], h)
+        h.update(b"}")
+    elif isinstance(obj, Path):
+        # a file named as an option: its content decides, not its name
+        _digest(str(obj), h)
+        _digest(obj.read_bytes() if obj.is_file() else None, h)
+    elif isinstance(obj, (ImuData, OrientationTrack)):
+        h.update(type(obj).__name__.encode())
+        for f in fields(obj):
+            _digest(f.name, h)
+            _digest(getattr(obj, f.name), h)
+    else:
+        raise _Uncacheable(type(obj).__name__)
+
+
+def _prep_key(sequence: Sequence, options: dict) -> str | None:
+    """Everything :func:`_prepare_core` reads: the IMU and SLAM samples, the sequence's frame,
+    meta data and camera mount, and every option; None when one of them cannot be fingerprinted."""
+    h = hashlib.blake2b(digest_size=20)
+    cam = sequence.camera
+    try:
+        _digest([sequence.imu, sequence.slam, sequence.nav_frame, sequence.meta,
+                 None if cam is None else [cam.q_imu_cam_wxyz, cam.p_imu_cam]], h)
+        # a trajectory file named by ``slam=``: its content is part of the key (through Path)
+        _digest({k: Path(v) if k == "slam" and isinstance(v, str) else v for k, v in options.items()}, h)
+    except (_Uncacheable, OSError) as exc:
+        log.debug("%s: preparation not cached (%s)", sequence.name, exc)
+        return None
+    return h.hexdigest()
+
+
+def _frozen(obj):
+    """A cached result made read-only (arrays, also inside dicts and tracks): a caller that writes
+    into one fails instead of changing what the next method receives."""
+    if isinstance(obj, np.ndarray):
+        v = obj.view()
+        v.flags.writeable = False
+        return v
+    if isinstance(obj, dict):
+        return {k: _frozen(v) for k, v in obj.items()}
+    if isinstance(obj, OrientationTrack):
+        for f in ("t", "quat_wxyz", "cov", "valid"):
+            a = getattr(obj, f)
+            if isinstance(a, np.ndarray):
+                a.flags.writeable = False
+        return obj
+    return obj
+
+
+def clear_prepare_cache() -> None:
+    """Forget every cached preparation (tests; a long process that wants the memory back)."""
+    with _prep_lock:
+        _prep_cache.clear()
+        _prep_stats.update(hits=0, misses=0)
+
+
+def prepare_cache_stats() -> dict:
+    """``{"hits", "misses", "entries"}`` of the shared preparation's cache in this process."""
+    with _prep_lock:
+        return dict(_prep_stats, entries=len(_prep_cache))
+
+
+def _prepare_shared(sequence: Sequence, **options) -> dict:
+    """:func:`_prepare_core` once per sequence and configuration (``options`` = its keywords): the
+    ``slam`` row and the six ``fuse-*`` rows of a bench share one AHRS pass, hand-eye, world fit,
+    clock-offset search and failure check. The key is a hash of every sample and option the
+    preparation reads (:func:`_prep_key`), so a changed sample or option is a new entry, never a
+    stale reuse; the cached arrays are read-only and the alignment is copied per caller."""
+    key = _prep_key(sequence, options)
+    if key is not None:
+        with _prep_lock:
+            core = _prep_cache.get(key)
+            if core is not None:
+                _prep_cache.move_to_end(key)
+                _prep_stats["hits"] += 1
+        if core is not None:
+            log.debug("%s: SLAM preparation reused", sequence.name)
+            return dict(core, alignment=replace(core["alignment"], info=dict(core["alignment"].info)))
+    core = _prepare_core(sequence, **options)
+    if key is not None:
+        core = {k: (v if k in ("ahrs_inputs", "alignment") else _frozen(v)) for k, v in core.items()}
+        core["ahrs_inputs"] = {k: _frozen(v) if isinstance(v, np.ndarray) else v
+                               for k, v in core["ahrs_inputs"].items()}
+        with _prep_lock:
+            _prep_stats["misses"] += 1
+            _prep_cache[key] = core
+            while len(_prep_cache) > _PREP_CACHE_SIZE:
+                _prep_cache.popitem(last=False)
+        core = dict(core, alignment=replace(core["alignment"], info=dict(core["alignment"].info)))
+    return core
+
+
+def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, camera_to_imu: str, slam,
+                  acc_offset: str, ahrs_r_sigma_deg, time_offset, gravity: str, failures: bool,
+                  ahrs: str) -> dict:
+    """The expensive, noise-model-free part of :func:`prepare`: the AHRS pass and the SLAM stream
+    aligned to NED (the steps 1-2 of the module doc)."""
     from kalman_baseline import ahrs_ekf
-    from kalman_baseline import fusion as kf
 
     a = _ahrs_inputs(sequence, acc_offset, ahrs_r_sigma_deg, ahrs)
     ahrs = ahrs_ekf.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"])
@@ -177,6 +303,25 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     nav = apply_alignment(track, al, "NED")
     nav_level = level(nav, q_lb)
 
+    return {"ahrs_inputs": a, "ahrs": ahrs, "alignment": al, "slam_nav": nav, "slam_nav_level": nav_level}
+
+
+def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
+            camera_to_imu: str = "auto", sync: str = "hold", lost_after_s: float = 0.5,
+            slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
+            acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+            failures: bool = True, ahrs: str = "faithful") -> FusionInputs:
+    """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc); steps 1-2
+    are shared between calls with the same sequence and options (:func:`_prepare_shared`)."""
+    from kalman_baseline import fusion as kf
+
+    core = _prepare_shared(sequence, align_world=align_world, align_window_s=align_window_s,
+                           camera_to_imu=camera_to_imu, slam=slam, acc_offset=acc_offset,
+                           ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset, gravity=gravity,
+                           failures=failures, ahrs=ahrs)
+    a, ahrs, al, nav, nav_level = (core[k] for k in ("ahrs_inputs", "ahrs", "alignment", "slam_nav",
+                                                     "slam_nav_level"))
+    t = sequence.imu.t
     z2 = _euler_track(nav_level.quat_wxyz)
     m = len(nav)
     # R_track: the reported covariance through the Euler Jacobian (first order)

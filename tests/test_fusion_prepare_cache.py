@@ -1,0 +1,127 @@
+"""The shared SLAM preparation (``fgfusion.methods.fusion.prepare``): computed once per sequence and
+configuration, recomputed whenever an option or a sample it reads changes, and a reused result
+equal to a fresh one."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fgfusion import estimators
+from fgfusion.methods import fusion as mf
+from fgfusion.sim.thesis import simulate_thesis
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return simulate_thesis(2, rest_s=10.0, segment_s=6.0)
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """The number of times the expensive preparation really ran."""
+    calls = []
+    real = mf._prepare_core
+
+    def core(sequence, **kw):
+        calls.append(kw)
+        return real(sequence, **kw)
+
+    monkeypatch.setattr(mf, "_prepare_core", core)
+    mf.clear_prepare_cache()
+    yield calls
+    mf.clear_prepare_cache()
+
+
+def _same_inputs(a: mf.FusionInputs, b: mf.FusionInputs) -> None:
+    np.testing.assert_array_equal(a.ahrs["quat"], b.ahrs["quat"])
+    np.testing.assert_array_equal(a.ahrs["rot_cov"], b.ahrs["rot_cov"])
+    np.testing.assert_array_equal(a.slam_nav.quat_wxyz, b.slam_nav.quat_wxyz)
+    np.testing.assert_array_equal(a.alignment.q_imu_cam_wxyz, b.alignment.q_imu_cam_wxyz)
+    np.testing.assert_array_equal(a.alignment.q_nav_slam_wxyz, b.alignment.q_nav_slam_wxyz)
+    np.testing.assert_array_equal(a.slam.z, b.slam.z)
+    np.testing.assert_array_equal(a.slam.R_meas, b.slam.R_meas)
+    np.testing.assert_array_equal(a.slam.R_track, b.slam.R_track)
+    np.testing.assert_array_equal(a.schedule.index, b.schedule.index)
+    assert a.alignment.summary() == b.alignment.summary()
+
+
+def test_every_slam_method_shares_one_preparation(seq, counted):
+    for name in ("slam", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact", "fuse-convex",
+                 "fuse-mtf"):
+        estimators.run(name, seq)
+    assert len(counted) == 1
+    assert mf.prepare_cache_stats()["hits"] == 6
+
+
+def test_a_cached_preparation_equals_a_fresh_one(seq, counted):
+    first = mf.prepare(seq, slam_noise_meas="rest")
+    again = mf.prepare(seq, slam_noise_meas="thesis")  # the noise model is not part of the shared step
+    assert len(counted) == 1
+    mf.clear_prepare_cache()
+    fresh = mf.prepare(seq, slam_noise_meas="thesis")
+    assert len(counted) == 2
+    _same_inputs(again, fresh)
+    np.testing.assert_array_equal(first.slam.R_track, fresh.slam.R_track)
+    # and the methods' outputs are the same, cached or not
+    mf.clear_prepare_cache()
+    a = estimators.run("fuse-t2t", seq)
+    b = estimators.run("fuse-t2t", seq)
+    np.testing.assert_array_equal(a.quat_wxyz, b.quat_wxyz)
+    np.testing.assert_array_equal(a.cov, b.cov)
+
+
+@pytest.mark.parametrize("option", [{"gravity": "free"}, {"failures": False}, {"time_offset": 0.02},
+                                    {"ahrs": "robust"}, {"align_world": False}, {"acc_offset": "none"}])
+def test_a_changed_option_is_recomputed(seq, counted, option):
+    mf.prepare(seq)
+    changed = mf.prepare(seq, **option)
+    assert len(counted) == 2
+    mf.clear_prepare_cache()
+    _same_inputs(changed, mf.prepare(seq, **option))
+
+
+@pytest.mark.parametrize("where", ["gyr", "acc", "mag", "slam", "meta"])
+def test_one_changed_sample_is_recomputed(seq, counted, where):
+    mf.prepare(seq)
+    if where == "slam":
+        q = seq.slam.quat_wxyz.copy()
+        q[len(q) // 2] = [0.0, 1.0, 0.0, 0.0]
+        s2 = replace(seq, slam=replace(seq.slam, quat_wxyz=q))
+    elif where == "meta":
+        s2 = replace(seq, meta=dict(seq.meta, rest_s=seq.meta["rest_s"] - 1.0))
+    else:
+        v = getattr(seq.imu, where).copy()
+        v[len(v) // 2, 0] += 1e-3
+        s2 = replace(seq, imu=replace(seq.imu, **{where: v}))
+    mf.prepare(s2)
+    assert len(counted) == 2
+    mf.prepare(s2)
+    mf.prepare(seq)
+    assert len(counted) == 2
+
+
+def test_a_trajectory_file_is_keyed_by_its_content(seq, counted, tmp_path):
+    from fgfusion.io.trajectory import write_trajectory
+
+    path = tmp_path / "slam.txt"
+    write_trajectory(path, seq.slam, "tum")
+    a = mf.prepare(seq, slam=str(path))
+    mf.prepare(seq, slam=str(path))
+    assert len(counted) == 1
+    q = seq.slam.quat_wxyz.copy()
+    q[5] = q[6]
+    write_trajectory(path, replace(seq.slam, quat_wxyz=q), "tum")  # same name, one pose changed
+    b = mf.prepare(seq, slam=str(path))
+    assert len(counted) == 2
+    assert not np.array_equal(a.slam_nav.quat_wxyz, b.slam_nav.quat_wxyz)
+
+
+def test_a_caller_cannot_change_the_cached_result(seq, counted):
+    inp = mf.prepare(seq)
+    with pytest.raises(ValueError):
+        inp.ahrs["quat"][0, 0] = 2.0
+    with pytest.raises(ValueError):
+        inp.slam_nav.quat_wxyz[0, 0] = 2.0
+    inp.alignment.info["note"] = "mine"
+    assert "note" not in mf.prepare(seq).alignment.info
