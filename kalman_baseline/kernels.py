@@ -134,6 +134,57 @@ def chol_solve_rows(L, B, n, m):  # pragma: no cover - compiled
             B[r, i] = v / L[i, i]
 
 
+def gauss_solve_rows(S, B, n, m):  # pragma: no cover - compiled
+    """B[r, :n] ← (S[:n, :n]⁻¹ B[r, :n]ᵀ)ᵀ for the m rows, by Gaussian elimination with partial
+    pivoting (LAPACK's getrf/getrs, what the reference's ``np.linalg.solve`` calls): the path for an
+    S that is not positive definite, where the Cholesky factor does not exist. Raises
+    ``LinAlgError`` on a singular S, as ``np.linalg.solve`` does."""
+    A = np.empty((n, n))
+    X = np.empty((n, m))
+    for a in range(n):
+        for b in range(n):
+            A[a, b] = S[a, b]
+        for r in range(m):
+            X[a, r] = B[r, a]
+    for j in range(n):
+        p = j
+        big = abs(A[j, j])
+        for i in range(j + 1, n):
+            if abs(A[i, j]) > big:
+                big = abs(A[i, j])
+                p = i
+        if A[p, j] == 0.0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        if p != j:
+            for b in range(n):
+                A[j, b], A[p, b] = A[p, b], A[j, b]
+            for r in range(m):
+                X[j, r], X[p, r] = X[p, r], X[j, r]
+        for i in range(j + 1, n):
+            f = A[i, j] / A[j, j]
+            for b in range(j + 1, n):
+                A[i, b] -= f * A[j, b]
+            for r in range(m):
+                X[i, r] -= f * X[j, r]
+    for r in range(m):
+        for i in range(n - 1, -1, -1):
+            v = X[i, r]
+            for k in range(i + 1, n):
+                v -= A[i, k] * X[k, r]
+            X[i, r] = v / A[i, i]
+        for a in range(n):
+            B[r, a] = X[a, r]
+
+
+def solve_rows(S, L, have_l, B, n, m):  # pragma: no cover - compiled
+    """B ← rows solved with S (``chol_solve_rows`` with its factor L when ``have_l``, the
+    Cholesky having succeeded; otherwise ``gauss_solve_rows`` on S itself)."""
+    if have_l:
+        chol_solve_rows(L, B, n, m)
+    else:
+        gauss_solve_rows(S, B, n, m)
+
+
 def eigh_jacobi(M, w, V, n):  # pragma: no cover - compiled
     """Symmetric eigendecomposition of M[:n, :n] (overwritten) by cyclic Jacobi rotations:
     ``M = V diag(w) Vᵀ``, the columns of V orthonormal. Accurate to rounding for the 6×6/7×7
@@ -455,11 +506,13 @@ def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, want_a, ws, w
         for b in range(m):
             S[a, b] += Ru[a, b]
     L = ws[W_T2]
-    cholesky(S, L, m)
+    # S ≻ 0 in a consistent filter: Cholesky; otherwise (an indefinite R, a P gone indefinite)
+    # the reference's np.linalg.solve still solves or raises, and so does gauss_solve_rows
+    have_l = cholesky(S, L, m)
     Y = ws[W_T]  # S⁻¹ν as a row
     for a in range(m):
         Y[0, a] = nu[a]
-    chol_solve_rows(L, Y, m, 1)
+    solve_rows(S, L, have_l, Y, m, 1)
     for a in range(m):
         y[a] = Y[0, a]
     nis = 0.0
@@ -471,12 +524,12 @@ def update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, want_a, ws, w
             for a in range(m):
                 for b in range(m):
                     S[a, b] += Ru[a, b] * (f - 1.0)
-            cholesky(S, L, m)
+            have_l = cholesky(S, L, m)
         elif reset < 0 or rejects < reset:
             return nis, False, rejects + 1
     # K = P Hᵀ S⁻¹, row by row (S symmetric)
     copy_mat(PHt, Kg, 7, m)
-    chol_solve_rows(L, Kg, m, 7)
+    solve_rows(S, L, have_l, Kg, m, 7)
     for a in range(7):
         acc = 0.0
         for b in range(m):
@@ -781,8 +834,8 @@ def mmse_fuse(z1, R1, z2, R2, zf, Rf, ws):  # pragma: no cover - compiled
         d[0, a] = wrap(v) if a != 1 else v
         for b in range(3):
             T[a, b] = R1[a, b] + R2[a, b]
-    cholesky(T, L, 3)
-    chol_solve_rows(L, d, 3, 1)  # (R1 + R2)⁻¹ d (symmetric)
+    have_l = cholesky(T, L, 3)
+    solve_rows(T, L, have_l, d, 3, 1)  # (R1 + R2)⁻¹ d (symmetric)
     for a in range(3):
         acc = 0.0
         for b in range(3):
@@ -791,7 +844,7 @@ def mmse_fuse(z1, R1, z2, R2, zf, Rf, ws):  # pragma: no cover - compiled
         zf[a] = wrap(v) if a != 1 else v
     # R1 (R1 + R2)⁻¹ R2 = (R2 (R1 + R2)⁻¹ R1)ᵀ: rows of R1 solved, then times R2
     copy_mat(R1, B, 3, 3)
-    chol_solve_rows(L, B, 3, 3)  # B = R1 (R1 + R2)⁻¹
+    solve_rows(T, L, have_l, B, 3, 3)  # B = R1 (R1 + R2)⁻¹
     mm(B, R2, Rf, 3, 3, 3)
     symmetrize(Rf, 3)
     if not np.isfinite(z1[2]):
@@ -907,7 +960,7 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
 # compilation: once per process, cached on disk (numba's cache=True: __pycache__ next to this file)
 
 _HELPERS = ("mm", "mmt", "sandwich", "sandwich2", "symmetrize", "copy_mat", "eye", "cholesky",
-            "chol_solve_rows", "eigh_jacobi", "from_eig", "wrap", "qmul", "xi_into", "qlog", "qexp",
+            "chol_solve_rows", "gauss_solve_rows", "solve_rows", "eigh_jacobi", "from_eig", "wrap", "qmul", "xi_into", "qlog", "qexp",
             "normalize", "predict", "measure", "select_rows", "update_rows", "ekf_update",
             "rotation_cov", "to_error_state", "tangent_jac", "from_error_state", "pinv_sym",
             "t2t_fuse", "fuse_states", "sqrtm_psd", "rho_cross", "cross_q", "kf_update_rows",

@@ -132,6 +132,58 @@ def test_cholesky_solve_and_jacobi_eigh_match_lapack(n):
     np.testing.assert_allclose(Pi[:n, :n], np.linalg.pinv(M, rcond=1e-12, hermitian=True), atol=1e-10)
 
 
+# -- an innovation covariance that is not positive definite (issue 23, item 8) -----------------
+def _short_run(n=40, seed=3):
+    rng = np.random.default_rng(seed)
+    return rng.normal(0, 20, (n, 3)), 0.02 * np.ones(n - 1), np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0)
+
+
+def test_an_indefinite_innovation_covariance_is_solved_as_numpy_does():
+    """A negative variance in R makes S = H P Hᵀ + R indefinite: no Cholesky factor exists, the
+    reference's np.linalg.solve still solves; the kernel must give the same numbers (it used the
+    stale factor of an earlier step)."""
+    gyr, dts, z = _short_run()
+    p = E.AhrsEkfParams.thesis()
+    p.R = np.diag([1e-4, -1.0, 1e-4])
+    a = E.run(gyr, dts, z, p, backend="numba")
+    b = E.run(gyr, dts, z, p, backend="python")
+    for key in ("x", "quat_cov_trace", "nis"):
+        _close(a[key], b[key], key)
+    # and the fusion's own solves (the MMSE's R1 + R2, the augmented stack) on such a SLAM noise
+    m = len(z)
+    R_bad = np.broadcast_to(np.diag([-2e-3, 1e-4, 1e-4]), (m, 3, 3)).copy()
+    meas = kf.SlamMeasurements(z + 0.01, R_bad, R_bad.copy())
+    idx = np.arange(m)
+    q = E.AhrsEkfParams.thesis()
+    for model in ("augmented", "mmse"):
+        fa = kf.run_fusion(model, gyr, dts, z, q, meas, idx, backend="numba")
+        fb = kf.run_fusion(model, gyr, dts, z, q, meas, idx, backend="python")
+        _close(fa["x"], fb["x"], model)
+
+
+def test_a_singular_innovation_covariance_raises_as_numpy_does():
+    gyr, dts, z = _short_run()
+    p = E.AhrsEkfParams.thesis()
+    p.R = np.zeros((3, 3))
+    p.P0 = np.zeros((7, 7))  # S = H P Hᵀ + R = 0 at the first update
+    with pytest.raises(np.linalg.LinAlgError):
+        E.run(gyr, dts, z, p, backend="python")
+    with pytest.raises(np.linalg.LinAlgError):
+        E.run(gyr, dts, z, p, backend="numba")
+
+
+def test_gauss_solve_matches_lapack_on_an_indefinite_matrix():
+    k = kernels.compiled()
+    rng = np.random.default_rng(4)
+    for n in (1, 3, 6, 7):
+        S = rng.normal(size=(n, n))
+        S = S + S.T  # symmetric, indefinite
+        B = rng.normal(size=(5, n))
+        X = B.copy()
+        k["gauss_solve_rows"](S, X, n, 5)
+        np.testing.assert_allclose(X, np.linalg.solve(S, B.T).T, rtol=1e-10, atol=1e-12)
+
+
 def test_a_gate_must_be_positive():
     with pytest.raises(ValueError, match="nis_gate"):
         E.AhrsEkfParams.thesis(nis_gate=0.0)
