@@ -166,8 +166,10 @@ class Engine:
             # a crashed task is retried once on another worker (a worker killed by the machine),
             # then reported. The scheduler of a local cluster runs here, so its config is ours.
             with dask.config.set({"distributed.scheduler.allowed-failures": self.allowed_failures}):
+                # this machine only (scheduler, workers, dashboard): Dask's dashboard default listens on
+                # every interface; any free port: never a clash
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                             dashboard_address=":0")  # any free port: never a clash
+                                             host="127.0.0.1", dashboard_address="127.0.0.1:0")
                 self.client = Client(self._cluster)
         return self
 

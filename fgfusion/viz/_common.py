@@ -84,3 +84,46 @@ def has_display() -> bool:
     if sys.platform in ("darwin", "win32"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+# rerun's viewer sends anonymous usage data unless told not to (`rerun analytics disable`, stored in
+# the user's rerun config); it stays off on CI (re_analytics checks the CI variable, overridden by
+# FORCE_RERUN_ANALYTICS). The viewers fgfusion starts get CI=1 unless the user opts in to rerun's
+# analytics by setting FGFUSION_RERUN_ANALYTICS=1. rerun's SDK (writing .rrd files) sends nothing.
+ANALYTICS_OPT_IN = "FGFUSION_RERUN_ANALYTICS"
+
+
+def analytics_opted_in(environ: Mapping[str, str] | None = None) -> bool:
+    env = os.environ if environ is None else environ
+    return env.get(ANALYTICS_OPT_IN, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def viewer_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment for a rerun viewer process fgfusion starts: its analytics off unless opted in."""
+    env = dict(os.environ if environ is None else environ)
+    if not analytics_opted_in(env):
+        env["CI"] = "1"
+        env.pop("FORCE_RERUN_ANALYTICS", None)
+    return env
+
+
+class viewer_env_applied:
+    """Context manager: this process's environment as :func:`viewer_env` while a library call
+    (``RecordingStream.spawn``) starts a viewer that inherits it; restored after."""
+
+    def __enter__(self):
+        self._saved = {k: os.environ.get(k) for k in ("CI", "FORCE_RERUN_ANALYTICS")}
+        new = viewer_env()
+        for k in self._saved:
+            if k in new:
+                os.environ[k] = new[k]
+            else:
+                os.environ.pop(k, None)
+        return self
+
+    def __exit__(self, *exc):
+        for k, v in self._saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

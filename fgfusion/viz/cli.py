@@ -11,7 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ._common import has_display
+from ._common import has_display, viewer_env
 
 RERUN_PIN = "rerun-sdk==0.41.0"
 
@@ -28,6 +28,11 @@ def register(subparsers) -> None:
     v.add_argument("--web", action="store_true",
                    help="serve the file to a browser (rerun --web-viewer); blocks until interrupted")
     v.add_argument("--web-port", type=int, default=9090, metavar="PORT", help="web viewer port (default 9090)")
+    v.add_argument("--grpc-port", type=int, default=9876, metavar="PORT",
+                   help="port of the viewer's data server that the web page connects to (default 9876)")
+    v.add_argument("--bind", default="127.0.0.1", metavar="ADDRESS",
+                   help="address the web viewer listens on (default 127.0.0.1: this machine only; "
+                        "0.0.0.0 or :: shares the recording with the whole network, without authentication)")
     v.set_defaults(func=cmd_view)
 
     p = subparsers.add_parser(
@@ -40,6 +45,22 @@ def register(subparsers) -> None:
                    help="row key to plot (repeatable; default total_rmse_deg)")
     p.add_argument("--formats", default="png,pdf", metavar="LIST", help="comma-separated (default png,pdf)")
     p.set_defaults(func=cmd_plots)
+
+
+def is_loopback(address: str) -> bool:
+    """Whether ``address`` (an IP or a host name) is this machine only (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+    import socket
+
+    try:
+        return ipaddress.ip_address(address.strip("[]")).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(address, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
 
 
 def _viewer_command() -> list[str] | None:
@@ -81,13 +102,19 @@ def cmd_view(args) -> int:
         print(_how_to(path, f"the rerun viewer is not installed (pip install {RERUN_PIN})"), file=sys.stderr)
         return 1
     if args.web:
-        full = cmd + ["--web-viewer", "--web-viewer-port", str(args.web_port), str(path)]
-        print("serving: " + " ".join(full) + "   (Ctrl-C to stop)")
-        return subprocess.call(full)
+        if not is_loopback(args.bind):
+            print(f"fgfusion view: warning: --bind {args.bind} serves {path.name} to every machine that can reach "
+                  f"this one, without authentication", file=sys.stderr)
+        full = cmd + ["--web-viewer", "--bind", args.bind, "--web-viewer-port", str(args.web_port),
+                      "--port", str(args.grpc_port), str(path)]
+        print("serving: " + " ".join(full) + "   (Ctrl-C to stop)", flush=True)
+        return subprocess.call(full, env=viewer_env())
     if not has_display():
         print(_how_to(path, "no display here (neither DISPLAY nor WAYLAND_DISPLAY is set)"), file=sys.stderr)
         return 1
-    subprocess.Popen(cmd + [str(path)], stdin=subprocess.DEVNULL, start_new_session=True)
+    # a native viewer listens for SDK connections too: on this machine only
+    subprocess.Popen(cmd + ["--bind", "127.0.0.1", str(path)], stdin=subprocess.DEVNULL, start_new_session=True,
+                     env=viewer_env())
     print(f"opened {path} in the rerun viewer")
     return 0
 

@@ -56,7 +56,7 @@ import rerun.blueprint as rrb
 from .. import metrics
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
-from ._common import aligned_slam, cov_trace, has_display, true_bias_deg_s, truth_at
+from ._common import aligned_slam, cov_trace, has_display, true_bias_deg_s, truth_at, viewer_env_applied
 
 __all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "ellipse_points",
            "EULER_NAMES", "TIMELINE"]
@@ -349,7 +349,8 @@ class LiveLogger:
                 raise ValueError("LiveLogger('spawn'): no display here (DISPLAY/WAYLAND_DISPLAY unset); "
                                  "log to a FILE.rrd and open it where a display exists, or connect to a "
                                  "running viewer with its rerun+http://HOST:9876/proxy URL")
-            self.rec.spawn(default_blueprint=bp)
+            with viewer_env_applied():  # the spawned viewer: rerun's analytics off unless opted in
+                self.rec.spawn(default_blueprint=bp)
         elif isinstance(target, str) and target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
             self.rec.connect_grpc(target, default_blueprint=bp)
         else:
