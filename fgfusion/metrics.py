@@ -54,11 +54,16 @@ def inclination_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 def angle_errors(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(total, heading, inclination) errors (rad) from one error quaternion: the three functions
     above in one pass (a tuning sweep scores tens of thousands of runs)."""
-    e = error_quaternion(q_est, q_ref)
-    w = np.abs(e[..., 0])
-    total = 2.0 * np.arccos(np.clip(w, 0.0, 1.0))
-    heading = 2.0 * np.arctan(np.abs(e[..., 3]) / np.maximum(w, 1e-300))
-    incl = 2.0 * np.arccos(np.clip(np.sqrt(e[..., 0] ** 2 + e[..., 3] ** 2), 0.0, 1.0))
+    # only w and z of e = q_est ⊗ q_ref* enter (the angles use |w|, so e's sign fix is moot):
+    # w = q_est · q_ref, z = the z row of the Hamilton product with the conjugate — half the work
+    # of the full product, no conjugate copy
+    pw, px, py, pz = np.moveaxis(np.asarray(q_est, dtype=float), -1, 0)
+    qw, qx, qy, qz = np.moveaxis(np.asarray(q_ref, dtype=float), -1, 0)
+    w = np.abs(pw * qw + px * qx + py * qy + pz * qz)
+    z = np.abs(-pw * qz - px * qy + py * qx + pz * qw)
+    total = 2.0 * np.arccos(np.minimum(w, 1.0))
+    heading = 2.0 * np.arctan(z / np.maximum(w, 1e-300))
+    incl = 2.0 * np.arccos(np.minimum(np.sqrt(w * w + z * z), 1.0))
     return total, heading, incl
 
 

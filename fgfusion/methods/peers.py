@@ -294,8 +294,11 @@ def _kernel(name: str):
             _JIT[name] = False
         else:
             step, loop, step_global, _ = _FILTERS[name]
-            globals()[step_global] = numba.njit(cache=True)(step)
-            _JIT[name] = numba.njit(cache=True)(loop)
+            # error_model="numpy": no Python division checks in the loop (the norms are tested
+            # before they divide), 5 % faster and bit-identical; no fastmath (it would reorder the
+            # C code's arithmetic)
+            globals()[step_global] = numba.njit(cache=True, error_model="numpy")(step)
+            _JIT[name] = numba.njit(cache=True, error_model="numpy")(loop)
     return _JIT[name] or None
 
 
