@@ -115,7 +115,11 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--workers", type=int, metavar="N",
                    help="run the tasks on a local Dask cluster of N worker processes")
     g.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run the tasks on a running Dask cluster (e.g. tcp://host:8786); see docs/cli.md")
+                   help="run the tasks on a running Dask cluster (tls://host:8786 with --security beyond "
+                        "this machine; tcp://127.0.0.1:8786); see docs/cli.md")
+    g.add_argument("--security", metavar="FILE.yaml",
+                   help="TLS for a tls:// --scheduler: Dask's configuration format (distributed.comm.tls: "
+                        "ca-file, client cert and key)")
     g.add_argument("--store", metavar="FILE.jsonl",
                    help="append every finished row to this results store (JSON lines)")
     g.add_argument("--resume", action="store_true",
@@ -130,7 +134,7 @@ def _bench_engine(args, specs, methods) -> int:
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers: expected a positive integer, got {args.workers}")
     result = parallel.bench_parallel(specs, methods, workers=args.workers, scheduler=args.scheduler,
-                                     store=args.store, resume=args.resume, calibration=args.calibration,
+                                     security=args.security, store=args.store, resume=args.resume, calibration=args.calibration,
                                      slam=(args.slam, args.slam_pose, args.camera_calib) if args.slam else None,
                                      fail_fast=args.fail_fast)
     print(bench.format_report(result, args.group_by))
@@ -145,7 +149,7 @@ def _bench_engine(args, specs, methods) -> int:
 def cmd_bench(args) -> int:
     specs = args.dataset or [datasets.DEFAULT_SPEC]
     methods = estimators.parse_method_list(args.methods)
-    if args.workers is not None or args.scheduler or args.store or args.resume:
+    if args.workers is not None or args.scheduler or args.security or args.store or args.resume:
         return _bench_engine(args, specs, methods)
     seqs = bench.load_sequences(specs, slam_file=args.slam, slam_pose=args.slam_pose,
                                  camera_calib=args.camera_calib)

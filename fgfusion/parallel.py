@@ -17,6 +17,13 @@ The engine behind ``fgfusion bench --workers N`` / ``--scheduler ADDRESS`` and `
 
 Dask (``dask.distributed``) is imported only when a cluster is used: ``pip install
 'fgfusion[parallel]'``.
+
+Nothing listens beyond this machine unless asked: a local cluster (``workers=N``) binds its
+scheduler, workers and dashboard to 127.0.0.1. A cluster across machines should use Dask's TLS
+(``tls://`` addresses, certificates signed by the cluster's own CA, checked both ways): give the
+scheduler's ``tls://`` address and a security file (:func:`load_security`); a plain ``tcp://``
+scheduler that is not on a loopback address is unencrypted and unauthenticated (whoever reaches
+its port can run code on the workers), and :class:`Engine` logs a warning for it.
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ from .store import ResultStore, code_digest, code_identity, row_key, run_identit
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Task", "Engine", "run_runs", "bench_parallel"]
+__all__ = ["Task", "Engine", "run_runs", "bench_parallel", "load_security", "is_loopback_address"]
 
 
 @dataclass(frozen=True)
@@ -120,21 +127,131 @@ def error_row(task: Task, params: dict, groups: list[str], message: str) -> dict
 
 
 # ----------------------------------------------------------------------------------------------
+# the scheduler's address and its security
+
+def is_loopback_address(address: str) -> bool:
+    """True when a Dask address (``tcp://host:port``, ``host:port``, ``tls://[::1]:port``) names
+    this machine's loopback interface: a loopback IP, ``localhost``, or a name that resolves
+    only to loopback addresses (an unresolvable name is not)."""
+    import ipaddress
+    import socket
+
+    if "://" in address:
+        scheme, rest = address.split("://", 1)
+        if scheme == "inproc":
+            return True
+    else:
+        rest = address
+    host = rest
+    if host.startswith("["):  # [IPv6]:port
+        host = host[1:].split("]", 1)[0]
+    elif host.count(":") == 1:
+        host = host.rsplit(":", 1)[0]
+    host = host.strip()
+    if not host or host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0].split("%")[0]).is_loopback for i in infos)
+
+
+# the client's keys of Dask's own configuration (distributed.yaml) -> distributed.Security's
+_TLS_CLIENT_KEYS = {"cert": "tls_client_cert", "key": "tls_client_key"}
+
+
+def load_security(path):
+    """A :class:`distributed.Security` for a client from a security file in Dask's own
+    configuration format (YAML or JSON), the section ``distributed.comm.tls`` — so that one
+    file can also configure ``dask scheduler``/``dask worker`` (``DASK_CONFIG=FILE``)::
+
+        distributed:
+          comm:
+            require-encryption: true
+            tls:
+              ca-file: ca.pem                               # the cluster's CA certificate
+              client: {cert: client.pem, key: client-key.pem}   # this client's, signed by it
+              scheduler: {cert: ..., key: ...}              # (read by dask scheduler, not here)
+              worker: {cert: ..., key: ...}                 # (read by dask worker, not here)
+
+    Relative paths are taken from the file's folder. ``key`` may be left out when the key is
+    appended to the certificate file (as in Dask). Encryption is always required."""
+    from pathlib import Path
+
+    import yaml
+    from distributed import Security
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"security file {path}: not found")
+    try:
+        conf = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        raise ValueError(f"security file {path}: not YAML/JSON ({exc})") from None
+    tls = conf
+    for part in ("distributed", "comm", "tls"):
+        if not isinstance(tls, dict) or part not in tls:
+            raise ValueError(f"security file {path}: no distributed.comm.tls section (expected Dask's "
+                             f"configuration format: distributed: comm: tls: ca-file, client: cert, key)")
+        tls = tls[part]
+    if not isinstance(tls, dict):
+        raise ValueError(f"security file {path}: distributed.comm.tls must be a mapping")
+    client = tls.get("client") or {}
+    if not isinstance(client, dict):
+        raise ValueError(f"security file {path}: distributed.comm.tls.client must be a mapping (cert, key)")
+    kwargs: dict = {}
+    for field_name, value, arg in ([("ca-file", tls.get("ca-file"), "tls_ca_file")]
+                                   + [(f"client.{k}", client.get(k), a) for k, a in _TLS_CLIENT_KEYS.items()]):
+        if value is None:
+            if field_name == "client.key":
+                continue  # appended to the certificate file
+            raise ValueError(f"security file {path}: distributed.comm.tls.{field_name} missing (a PEM file)")
+        file = Path(str(value)).expanduser()
+        file = file if file.is_absolute() else path.parent / file
+        if not file.is_file():
+            raise ValueError(f"security file {path}: distributed.comm.tls.{field_name}: {file} not found")
+        kwargs[arg] = str(file)
+    if tls.get("ciphers"):
+        kwargs["tls_ciphers"] = str(tls["ciphers"])
+    return Security(require_encryption=True, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
 # the engine
 
 
 class Engine:
     """``Engine()`` runs in this process; ``Engine(workers=N)`` starts a local cluster of N
-    single-threaded worker processes; ``Engine(scheduler="tcp://host:8786")`` connects to a
-    running one. Use as a context manager."""
+    single-threaded worker processes (on 127.0.0.1); ``Engine(scheduler="tcp://host:8786")``
+    connects to a running one, ``Engine(scheduler="tls://host:8786", security=FILE)`` over TLS
+    (``security``: a file for :func:`load_security` or a :class:`distributed.Security`; without
+    it a ``tls://`` address uses the TLS settings of the user's Dask configuration). Use as a
+    context manager."""
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None, *,
-                 allowed_failures: int = 1):
+                 security=None, allowed_failures: int = 1):
         if workers is not None and scheduler is not None:
             raise ValueError("workers and scheduler: give one (a scheduler has its own workers)")
         if workers is not None and (not isinstance(workers, int) or workers < 1):
             raise ValueError(f"workers: expected a positive integer, got {workers!r}")
+        if security is not None and scheduler is None:
+            raise ValueError("security: only with a scheduler (a local cluster listens on 127.0.0.1 only)")
+        if scheduler is not None:
+            tls = scheduler.startswith("tls://")
+            if security is not None and not tls:
+                raise ValueError(f"scheduler {scheduler}: a security file needs a tls:// address "
+                                 f"(the scheduler started with --protocol tls)")
+            if not tls and not is_loopback_address(scheduler):
+                log.warning("scheduler %s: plain TCP beyond this machine is unencrypted and "
+                            "unauthenticated (whoever reaches the port can run code on the workers); "
+                            "use a tls:// address and --security FILE (docs/cli.md)", scheduler)
         self.workers, self.scheduler, self.allowed_failures = workers, scheduler, allowed_failures
+        self.security = security
         self.client = None
         self._cluster = None
 
@@ -144,7 +261,7 @@ class Engine:
 
     def describe(self) -> dict:
         if self.scheduler:
-            return {"engine": "dask", "scheduler": self.scheduler}
+            return {"engine": "dask", "scheduler": self.scheduler, "tls": self.scheduler.startswith("tls://")}
         if self.workers:
             return {"engine": "dask", "workers": self.workers}
         return {"engine": "in-process"}
@@ -161,7 +278,17 @@ class Engine:
         if not logging.getLogger().isEnabledFor(logging.DEBUG):
             logging.getLogger("distributed").setLevel(logging.WARNING)
         if self.scheduler:
-            self.client = Client(self.scheduler)
+            sec = self.security
+            if sec is not None and not hasattr(sec, "get_connection_args"):
+                sec = load_security(sec)
+            if self.scheduler.startswith("tls://") and sec is None:
+                from distributed import Security
+
+                sec = Security()  # the user's Dask configuration (distributed.comm.tls)
+                if not sec.tls_ca_file:
+                    raise ValueError(f"scheduler {self.scheduler}: TLS needs certificates: --security FILE "
+                                     f"(or distributed.comm.tls in your Dask configuration); docs/cli.md")
+            self.client = Client(self.scheduler, security=sec)
         else:
             # a crashed task is retried once on another worker (a worker killed by the machine),
             # then reported. The scheduler of a local cluster runs here, so its config is ours.
@@ -348,12 +475,12 @@ def run_runs(specs: list[str], runs: list[tuple[str, dict]], *, engine: Engine,
 
 
 def bench_parallel(specs: list[str], methods: list[tuple[str, dict]], *, workers: int | None = None,
-                   scheduler: str | None = None, store: str | None = None, resume: bool = False,
+                   scheduler: str | None = None, security=None, store: str | None = None, resume: bool = False,
                    calibration: str | None = None, slam: str | None = None, progress: bool | None = None,
                    fail_fast: bool = False) -> bench.BenchResult:
     """The bench through the engine: rows as :func:`fgfusion.bench.run_bench` gives them."""
     st = ResultStore(store) if store else None
-    with Engine(workers, scheduler) as engine:
+    with Engine(workers, scheduler, security=security) as engine:
         res = run_runs(specs, methods, engine=engine, calibration=calibration, slam=slam, store=st,
                        resume=resume, progress=progress, fail_fast=fail_fast)
     return bench.BenchResult(res.rows, res.meta)

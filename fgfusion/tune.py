@@ -165,7 +165,7 @@ class TuneResult:
 
 
 def tune(method_spec: str, specs: list[str], grid: dict[str, list], *, workers: int | None = None,
-         scheduler: str | None = None, split: str | None = None, store: str | None = None,
+         scheduler: str | None = None, security=None, split: str | None = None, store: str | None = None,
          resume: bool = False, calibration: str | None = None, slam: str | None = None,
          chunk: int | None = None, progress: bool | None = None) -> TuneResult:
     """Run ``method_spec`` (``NAME[:fixed=value,...]``) at every grid point on every sequence."""
@@ -179,7 +179,7 @@ def tune(method_spec: str, specs: list[str], grid: dict[str, list], *, workers: 
     points = grid_points(grid)
     runs = [(name, {**fixed, **p}) for p in points]
     st = ResultStore(store) if store else None
-    with Engine(workers, scheduler) as engine:
+    with Engine(workers, scheduler, security=security) as engine:
         res = run_runs(specs, runs, engine=engine, calibration=calibration, slam=slam, store=st, resume=resume,
                        chunk=chunk, euler=False, progress=progress)
     seq_names = [n for _, n, _ in res.sequences]
@@ -359,7 +359,7 @@ def cmd_tune(args) -> int:
     if args.chunk is not None and args.chunk < 1:
         raise ValueError(f"--chunk: expected a positive integer, got {args.chunk}")
     res = tune(args.method, args.dataset, parse_grid(args.grid), workers=args.workers, scheduler=args.scheduler,
-               split=args.split, store=args.store, resume=args.resume, calibration=args.calibration,
+               security=args.security, split=args.split, store=args.store, resume=args.resume, calibration=args.calibration,
                slam=args.slam, chunk=args.chunk)
     print(format_tune(res))
     out = res.to_json()
