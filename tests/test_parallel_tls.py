@@ -17,6 +17,9 @@ from fgfusion.parallel import Engine, bench_parallel, is_loopback_address, load_
 
 HAVE_DASK = importlib.util.find_spec("distributed") is not None
 HAVE_CRYPTOGRAPHY = importlib.util.find_spec("cryptography") is not None
+HAVE_PSUTIL = importlib.util.find_spec("psutil") is not None  # a dependency of distributed
+if HAVE_PSUTIL:
+    import psutil
 TIMING = {"runtime_s", "samples_per_s", "setup_s"}
 SPECS = ["sim:thesis:seed=1,duration_s=20"]
 METHODS = [("madgwick", {}), ("mahony", {"k_p": 0.5})]
@@ -94,6 +97,9 @@ def test_tls_cluster_rows_equal_serial_and_a_stranger_is_refused(tmp_path):
         address = cluster.scheduler_address
         assert address.startswith("tls://127.0.0.1:")
         assert all(w.startswith("tls://127.0.0.1:") for w in cluster.scheduler_info["workers"])
+        if HAVE_PSUTIL:  # and nothing of it (scheduler, worker, their HTTP servers) beyond loopback
+            listening = [c.laddr.ip for c in psutil.Process().net_connections(kind="inet") if c.status == "LISTEN"]
+            assert listening and all(ipaddress.ip_address(ip).is_loopback for ip in listening), listening
         res = bench_parallel(SPECS, METHODS, scheduler=address, security=str(sec_file), progress=False)
         assert res.meta["tls"] is True
         assert _strip(res.rows) == _strip(serial.rows)
