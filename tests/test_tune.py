@@ -124,3 +124,25 @@ def test_cli_tune_bad_input_is_one_line(capsys):
     rc = cli.main(["tune", "madgwick", "--dataset", "sim:thesis", "--grid", "gain=0.1:0.2:0.1"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "unknown parameter(s) gain" in err and "beta" in err
+
+
+@needs_broad
+def test_mahony_tagp_on_all_22_trials_is_the_references():
+    # BROAD's own TAGP restricted to the 22 trials here (from the reference file alone, over the
+    # whole 100 x 41 grid) is k_p=0.64, k_i=0.0012, with neighbours within 0.003°: our grid must
+    # pick the same point among it and its neighbours (198 runs; the whole grid, 90 200 runs,
+    # is benchmarks/bench_tune_broad.py)
+    r = _ref("mahony")
+    kp = np.asarray(r["param_values"]["Kp"].item(), float)
+    ki = np.asarray(r["param_values"]["Ki"].item(), float)
+    grid = {"k_p": [0.62, 0.64, 0.66], "k_i": [0.0011, 0.0012, 0.0013]}
+    res = tune.tune("mahony", [f"broad:{BROAD}"], grid, progress=False)
+    assert len(res.sequences) == 22
+    ref = np.array([np.asarray(r["total_rmse_deg"][f"trial_{n}"].item(), float) for n in res.sequences])
+    a, b = np.unravel_index(np.argmin(ref.mean(axis=0)), ref.shape[1:])
+    assert (kp[a], ki[b]) == pytest.approx((0.64, 0.0012))
+    comp = tune.compare_reference(res, REFS / "results_mahony.mat")
+    assert comp["cells"] == 22 * 9 * 3 and comp["worst_abs_diff_deg"] < 0.05
+    t = res.tagp()
+    assert t["params"] == pytest.approx({"k_p": 0.64, "k_i": 0.0012}) and comp["same_tagp"]
+    assert t["mean_total_rmse_deg"] == pytest.approx(ref.mean(axis=0)[a, b], abs=0.005)
