@@ -443,14 +443,19 @@ def numba_available() -> bool:
     return kernels.available()
 
 
-def warm_up() -> None:
+def warm_up(wait: bool = False) -> None:
     """Compile the numba kernels of :func:`run` and of :class:`AhrsEkf`'s steps now (no-op without
     numba): a one-time cost after a fresh install (then cached on disk), paid here rather than
-    inside a timed or real-time call; the user is told when it takes long."""
-    if numba_available():
-        with kernels.compiling("the thesis EKF", ("ahrs_loop", "predict", "ekf_update")):
-            run(np.zeros((2, 3)), 0.01, np.zeros((2, 3)), AhrsEkfParams.thesis(), backend="numba")
-            AhrsEkf(AhrsEkfParams.thesis(), backend="numba").step(np.zeros(3), 0.01, np.zeros(3))
+    inside a timed or real-time call; the user is told when it takes long. Without a disk cache
+    and ``wait`` False, the compilation is started in the background instead and the short runs
+    use the numpy reference meanwhile (:func:`kalman_baseline.kernels.use_compiled`)."""
+    if not numba_available():
+        return
+    if not wait and not kernels.use_compiled("ahrs_loop", 0, "the thesis EKF"):
+        return
+    with kernels.compiling("the thesis EKF", ("ahrs_loop", "predict", "ekf_update")):
+        run(np.zeros((2, 3)), 0.01, np.zeros((2, 3)), AhrsEkfParams.thesis(), backend="numba")
+        AhrsEkf(AhrsEkfParams.thesis(), backend="numba").step(np.zeros(3), 0.01, np.zeros(3))
 
 
 def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") -> dict[str, np.ndarray]:
@@ -460,7 +465,8 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
     (N, 3) rad (NaN yaw = no compass). Sample k: predict with ``gyr[k−1]`` over ``dt[k−1]`` (the
     gyro sample holds the mean rate over the interval that follows it), then update with
     ``z[k]``; sample 0 is the update of ``params.x0``.
-    ``backend``: ``"numba"``, ``"python"`` or ``"auto"`` (numba when importable).
+    ``backend``: ``"numba"``, ``"python"`` or ``"auto"`` (numba when importable, except on a short
+    run while the kernels are not compiled yet: :func:`kalman_baseline.kernels.use_compiled`).
 
     Returns arrays: ``x`` (N, 7), ``quat`` (N, 4) unit, ``bias_deg_s`` (N, 3), ``bias_var`` (N, 3)
     (°/s)², ``quat_cov_trace`` (N,), ``rot_cov`` (N, 3, 3) rad², ``innovation`` (N, 3) rad,
@@ -484,7 +490,7 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
         i = int(np.flatnonzero(~(dts > 0))[0])
         raise ValueError(f"run: dt must be positive and finite; bad at interval {i}")
     if backend == "auto":
-        backend = "numba" if numba_available() else "python"
+        backend = "numba" if kernels.use_compiled("ahrs_loop", n, "the thesis EKF") else "python"
     if backend == "numba":
         out = _run_numba(gyr, dts, z, params)
     elif backend == "python":

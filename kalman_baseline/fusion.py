@@ -437,14 +437,16 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
     return Jp1 @ P612 @ Jp2.T
 
 
-def warm_up() -> None:
+def warm_up(wait: bool = False) -> None:
     """Compile the numba kernels of :func:`run_fusion` (and of the AHRS EKF it starts from) now;
-    no-op without numba (:func:`kalman_baseline.ahrs_ekf.warm_up`)."""
+    no-op without numba; ``wait`` as :func:`kalman_baseline.ahrs_ekf.warm_up`'s."""
     from .ahrs_ekf import AhrsEkfParams, numba_available
     from .ahrs_ekf import warm_up as ekf_warm_up
     if not numba_available():
         return
-    ekf_warm_up()
+    ekf_warm_up(wait)
+    if not wait and not kernels.use_compiled("fusion_loop", 0, "the fusion models"):
+        return
     with kernels.compiling("the fusion models", ("fusion_loop",)):
         n = 2
         slam = SlamMeasurements(np.zeros((1, 3)), np.tile(np.eye(3), (1, 1, 1)), np.tile(np.eye(3), (1, 1, 1)))
@@ -475,13 +477,14 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     ``backend``: ``"python"`` (the reference below, step by step on
     :class:`~kalman_baseline.ahrs_ekf.AhrsEkf`), ``"numba"`` (the same algorithm compiled,
     :func:`kalman_baseline.kernels.fusion_loop`; ≈10–30× faster, equal to rounding) or ``"auto"``
-    (numba when importable).
+    (numba when importable, except on a short run while the kernels are not compiled yet:
+    :func:`kalman_baseline.kernels.use_compiled`).
 
     Returns ``x`` (N, 7), ``P`` (N, 7, 7), ``quat`` (N, 4), ``quat_cov_trace`` (N,),
     ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool, ``cov_clipped`` (N,) bool (steps whose
     fused covariance came out indefinite and was clipped: only with the ρ approximation).
     """
-    from .ahrs_ekf import AhrsEkf, _flags, numba_available
+    from .ahrs_ekf import AhrsEkf, _flags
 
     if model not in MODELS:
         raise ValueError(f"run_fusion: unknown model {model!r}; known: {', '.join(MODELS)}")
@@ -501,7 +504,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     if rho_mode not in _RHO_MODES:
         raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {rho_mode!r}")
     if backend == "auto":
-        backend = "numba" if numba_available() else "python"
+        backend = "numba" if kernels.use_compiled("fusion_loop", n, "the fusion models") else "python"
     if backend not in ("numba", "python"):
         raise ValueError(f"run_fusion: backend must be 'auto', 'numba' or 'python', got {backend!r}")
     used = idx >= 0

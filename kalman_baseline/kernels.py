@@ -28,7 +28,6 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 DEG2RAD = np.pi / 180.0  # the thesis's k: °/s -> rad/s (not a gain: K is the Kalman gain)
-EXPECT_COMPILE = "10-20 s"  # measured on a quiet machine for both loops (docs/methods.md)
 
 # scratch matrices of one workspace (n, 7, 7): row-major views, sizes up to 7×7
 W_A, W_J, W_T, W_T2, W_PHT, W_S, W_KG, W_HU, W_RU, W_A1, W_A2, W_P12 = range(12)
@@ -1004,6 +1003,79 @@ def is_cached(name: str) -> bool | None:
         return None
 
 
+# ------------------------------------------------------------------------------------------------
+# the first run after a fresh install: the numpy reference on short recordings while the kernels
+# compile in a background process (measured on this project's 2-core machine, quiet: the EKF's
+# loop 25 s, the fusion models' 50 s of CPU; the reference on sim:thesis's 3 251 samples 1.4 s for
+# the EKF, 1.6-9 s per fusion model, equal to the kernels to 1e-12°)
+
+# below this many samples the reference costs less than the compilation (the slowest fusion
+# model's reference, 2.8 ms per sample, × 20 000 ≈ the fusion loop's 50 s compile)
+REFERENCE_MAX_SAMPLES = 20_000
+EXPECT_COMPILE = "25 s for the EKF, 50 s for the fusion models"  # CPU, quiet 2-core machine
+_ready: set[str] = set()
+_background = None  # the compile process this process started
+_told = False
+
+
+def _compile_in_background() -> None:
+    """Start (once per process) ``python -m kalman_baseline.kernels``, which fills the on-disk
+    cache of both loops at low priority and exits (another process already doing so: it exits at
+    once); it outlives this process if it must, so that the next run finds the cache."""
+    global _background
+    if _background is not None:
+        return
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ)  # the child imports this very package, wherever it was imported from
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    try:
+        _background = subprocess.Popen([sys.executable, "-m", "kalman_baseline.kernels"], env=env,
+                                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError as exc:  # no way to start it: the long runs compile in process as before
+        log.debug("could not start the background compilation: %s", exc)
+        _background = False
+
+
+def _built(name: str) -> bool:
+    """Entry point ``name`` is compiled in this process or (probably) cached on disk."""
+    return bool(compiled()[name].signatures) or is_cached(name) is not False
+
+
+def use_compiled(name: str, n_samples: int, what: str) -> bool:
+    """``backend="auto"``'s choice for entry point ``name`` on a run of ``n_samples``: the kernel
+    when it is compiled or cached on disk, or when the run is long (it compiles now, told by
+    :class:`compiling`, or waits for the background compilation this process started); the numpy
+    reference on a short run while there is no cache, with the compilation started in the
+    background for the next runs (told once)."""
+    global _told
+    if not available():
+        return False
+    if name in _ready:
+        return True
+    if _built(name):
+        _ready.add(name)
+        return True
+    if n_samples > REFERENCE_MAX_SAMPLES:
+        if _background:  # ours is compiling the same thing: wait for it rather than compile twice
+            with compiling(what, (name,)):
+                _background.wait()
+        return True
+    with _lock:
+        _compile_in_background()
+        if not _told:
+            _told = True
+            log.warning("the compiled kernels are not built yet (one time after a fresh install): "
+                        "recordings under %d samples run on the numpy reference meanwhile (the same "
+                        "results, ~10-100x slower: seconds on the default dataset) while they compile "
+                        "in a background process (about %s of CPU on a quiet 2-core machine); later "
+                        "runs use them", REFERENCE_MAX_SAMPLES, EXPECT_COMPILE)
+    return False
+
+
 class compiling:
     """Context manager around the first call of entry points ``names``: when one of them has no
     disk cache (a fresh install, or the source changed), the user is told (a log warning) what is
@@ -1015,8 +1087,8 @@ class compiling:
         self._timer = None
 
     def _tell(self):
-        log.warning("compiling %s with numba: one time after a fresh install, about %s on a quiet "
-                    "machine (cached on disk afterwards)", self.what, self.expect)
+        log.warning("compiling %s with numba: one time after a fresh install (%s on a quiet "
+                    "2-core machine; cached on disk afterwards)", self.what, self.expect)
 
     def __enter__(self):
         state = [is_cached(n) for n in self.names]
@@ -1034,6 +1106,29 @@ class compiling:
         return False
 
 
+def _main() -> None:
+    """The background compilation: both loops and the EKF's steps into the on-disk cache, one
+    process at a time (an exclusive lock next to the cache)."""
+    import fcntl
+    import os
+    os.nice(10)
+    path = compiled()["fusion_loop"]._cache._cache_path
+    os.makedirs(path, exist_ok=True)
+    with open(os.path.join(path, "kalman_baseline-compile.lock"), "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return  # another process is compiling
+        from . import ahrs_ekf, fusion
+        ahrs_ekf.warm_up(wait=True)
+        fusion.warm_up(wait=True)
+
+
 def as_arg(a, dtype=np.float64):
     """An array argument as the kernels are compiled for: C-contiguous, writable, ``dtype``."""
     return np.require(a, dtype=dtype, requirements=("C", "W", "A"))
+
+
+if __name__ == "__main__":  # run as a script the module is __main__: compile the importable one
+    from kalman_baseline import kernels as _k
+    _k._main()

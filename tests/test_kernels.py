@@ -200,3 +200,61 @@ def test_warm_up_compiles_what_the_runs_use():
     estimators.run("ahrs-ekf", seq)
     estimators.run("fuse-mtf", seq)
     assert (len(k["ahrs_loop"].signatures), len(k["fusion_loop"].signatures)) == (n_ahrs, n_fusion)
+
+
+# -- the first run after a fresh install (issue 22, items 2-3) -----------------------------------
+@pytest.fixture
+def no_cache(monkeypatch):
+    """The kernels as after a fresh install: nothing compiled in this process, nothing on disk; the
+    background compilation recorded instead of started."""
+    started = []
+    monkeypatch.setattr(kernels, "_ready", set())
+    monkeypatch.setattr(kernels, "_background", None)
+    monkeypatch.setattr(kernels, "_told", False)
+    monkeypatch.setattr(kernels, "_built", lambda name: False)
+
+    def popen(*args, **kw):
+        started.append(args[0])
+        return False  # "could not start": a long run then compiles in process
+
+    import subprocess
+    monkeypatch.setattr(subprocess, "Popen", popen)
+    return started
+
+
+def test_short_runs_use_the_reference_while_the_kernels_compile_in_the_background(no_cache, caplog):
+    with caplog.at_level("WARNING", logger="kalman_baseline.kernels"):
+        assert not kernels.use_compiled("ahrs_loop", 3000, "the thesis EKF")
+        assert not kernels.use_compiled("fusion_loop", 3000, "the fusion models")
+    assert len(no_cache) == 1 and no_cache[0][-1] == "kalman_baseline.kernels"  # started once
+    told = [r for r in caplog.records if "not built yet" in r.getMessage()]
+    assert len(told) == 1 and "CPU" in told[0].getMessage()  # what, how long; once
+    # a long recording still uses (and compiles) the kernel
+    assert kernels.use_compiled("ahrs_loop", kernels.REFERENCE_MAX_SAMPLES + 1, "the thesis EKF")
+
+
+def test_nothing_is_said_when_the_kernels_are_cached(monkeypatch, caplog):
+    monkeypatch.setattr(kernels, "_ready", set())
+    monkeypatch.setattr(kernels, "_built", lambda name: True)
+    with caplog.at_level("WARNING", logger="kalman_baseline.kernels"):
+        assert kernels.use_compiled("ahrs_loop", 10, "the thesis EKF")
+    assert not caplog.records
+
+
+def test_the_reference_path_gives_the_kernels_rows(no_cache):
+    """What a short run computes before the cache exists equals what it computes afterwards."""
+    from fgfusion.methods import fusion as mf
+    seq = simulate_thesis(3, rest_s=4.0, segment_s=3.0)
+    mf.clear_prepare_cache()
+    inp = mf.prepare(seq)  # the AHRS pass on the reference (no cache)
+    a = inp.ahrs_inputs
+    ref = E.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"], backend="numba")
+    np.testing.assert_allclose(inp.ahrs["x"], ref["x"], rtol=1e-10, atol=1e-12)
+    for model in kf.MODELS:
+        r = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam, inp.schedule.index)
+        k = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam, inp.schedule.index,
+                          backend="numba")
+        s = np.sign(np.sum(r["quat"] * k["quat"], axis=1))[:, None]
+        assert np.degrees(2 * np.linalg.norm(r["quat"] - s * k["quat"], axis=1)).max() < 1e-9, model
+        np.testing.assert_array_equal(r["cov_clipped"], k["cov_clipped"])
+    mf.clear_prepare_cache()
