@@ -151,6 +151,20 @@ def register(subparsers) -> None:
                         "(the thesis's T2.5 set-up); none: no offset (default: level)")
     p.add_argument("--declination-deg", type=float, default=0.0,
                    help="magnetic declination (east positive) for the yaw statistics")
+    m = p.add_argument_group("magnetometer (--mag): hard and soft iron, docs/magnetometer.md")
+    m.add_argument("--mag", action="store_true",
+                   help="calibrate the magnetometer (hard iron b, soft iron S: m_meas = S m_true + b) from the "
+                        "whole recording (a rest is not needed); --out writes the file --mag-calib / "
+                        "mag_calib= apply")
+    m.add_argument("--mag-method", choices=["attitude", "ellipsoid"], default="attitude",
+                   help="attitude: with the gyro+accelerometer attitude (the IMU-only factor graph), "
+                        "ellipsoid: the field samples alone (default: attitude)")
+    m.add_argument("--field-uT", type=float, default=None, metavar="UT",
+                   help="the local field's magnitude (e.g. from a geomagnetic model); fixes S's overall "
+                        "scale, which the data cannot tell (default: none, the scale is named unobserved)")
+    m.add_argument("--span", metavar="START:END", default=None,
+                   help="use this part of the recording: seconds from the start or percentages, e.g. "
+                        "0:50%% (the first half), 30:120")
     p.set_defaults(func=cmd_calibrate)
 
 
@@ -168,6 +182,9 @@ def _source_imu(source: str) -> tuple[ImuData, str, float | None]:
 
 
 def cmd_calibrate(args) -> int:
+    if args.mag:
+        from .magcal import cmd_calibrate_mag
+        return cmd_calibrate_mag(args)
     imu, name, meta_rest = _source_imu(args.source)
     rest = args.rest_seconds if args.rest_seconds is not None else meta_rest
     cal = characterise_imu(imu, rest, acc_offset=args.acc_offset, declination_deg=args.declination_deg,

@@ -32,6 +32,10 @@ def _add_common_run_options(p: argparse.ArgumentParser) -> None:
                         "ASL sensor.yaml (T_BS)")
     p.add_argument("--calibration", metavar="FILE",
                    help="sensor characterisation written by `fgfusion calibrate` (for methods that take one)")
+    # not --calib: argparse already reads that as an abbreviation of --calibration
+    p.add_argument("--mag-calib", metavar="FILE",
+                   help="magnetometer calibration from `fgfusion calibrate --mag`, applied to the data for "
+                        "every method (the dataset option mag_calib=FILE does the same)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="log the run to a rerun recording")
     p.add_argument("--plots", metavar="DIR", help="write the thesis-style figures (PNG and PDF) here")
 
@@ -146,8 +150,14 @@ def _bench_engine(args, specs, methods) -> int:
     return 1 if any(r.get("error") for r in result.rows) else 0
 
 
+def _specs(args, specs: list[str]) -> list[str]:
+    if getattr(args, "mag_calib", None):
+        return [datasets.with_option(s, "mag_calib", args.mag_calib) for s in specs]
+    return specs
+
+
 def cmd_bench(args) -> int:
-    specs = args.dataset or [datasets.DEFAULT_SPEC]
+    specs = _specs(args, args.dataset or [datasets.DEFAULT_SPEC])
     methods = estimators.parse_method_list(args.methods)
     if args.workers is not None or args.scheduler or args.security or args.store or args.resume:
         return _bench_engine(args, specs, methods)
@@ -174,7 +184,7 @@ def cmd_run(args) -> int:
     (name, params), *rest = estimators.parse_method_list(args.method)
     if rest or name in estimators.PRESETS:
         raise ValueError("run takes one method; use bench for several")
-    seqs = bench.load_sequences([args.dataset], slam_file=args.slam, slam_pose=args.slam_pose,
+    seqs = bench.load_sequences(_specs(args, [args.dataset]), slam_file=args.slam, slam_pose=args.slam_pose,
                                  camera_calib=args.camera_calib)
     if len(seqs) != 1:
         raise ValueError(f"{args.dataset} holds {len(seqs)} sequences; run takes one (use bench, or name one)")

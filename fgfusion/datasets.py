@@ -3,7 +3,9 @@
 ``sim:thesis``, ``sim:thesis:seed=3``, ``sim:thesis:seeds=0-4``, ``broad:../shared/data/broad``,
 ``euroc:PATH``, ``repoimu:FILE``, ``slamfile:SLAM.txt:truth=GT.txt``, ``inemo:LOG``,
 ``csv:FILE[:columns=...,time=ms,gyr=deg/s,...]``, ``rosbag:BAG[:imu=TOPIC,truth=TOPIC,...]``.
-Each kind's loader is ``load(path, **options) -> list[Sequence]``.
+Each kind's loader is ``load(path, **options) -> list[Sequence]``. Every kind also takes
+``mag_calib=FILE``: the magnetometer calibration written by ``fgfusion calibrate --mag``, applied
+to the loaded sequences (:mod:`fgfusion.magcal`), so every method sees the calibrated field.
 """
 
 from __future__ import annotations
@@ -55,9 +57,24 @@ def load(spec: str, **extra_options) -> list[Sequence]:
     """Load every sequence a spec names."""
     kind, path, opts = parse_spec(spec)
     opts.update(extra_options)
+    mag_calib = opts.pop("mag_calib", None)
     loader = KINDS[kind].load()
     check_keywords(loader, opts, f"dataset kind {kind}", "option")
     seqs = loader(path, **opts)
     if isinstance(seqs, Sequence):
         seqs = [seqs]
+    if mag_calib:
+        from . import magcal
+        cal = magcal.load(str(mag_calib))
+        for s in seqs:
+            if not s.has_mag:
+                raise ValueError(f"mag_calib: {s.name} has no magnetometer to calibrate")
+        seqs = [magcal.apply_to_sequence(s, cal) for s in seqs]
     return list(seqs)
+
+
+def with_option(spec: str, key: str, value) -> str:
+    """``spec`` with ``key=value`` added to its options (``KIND:PATH:key=value``)."""
+    kind, path, opts = parse_spec(spec)
+    opts[key] = value
+    return f"{kind}:{path}:" + ",".join(f"{k}={v}" for k, v in opts.items())

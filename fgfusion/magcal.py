@@ -86,6 +86,10 @@ class MagCalibration:
     unobservable: list = field(default_factory=list)
     fit: dict = field(default_factory=dict)
     source: str = ""
+    # set when the recording held two regimes — the rests' raw field (no iron: its norm) that the
+    # calibration does not fit, and the calibrated one (a magnet on the board for part of the
+    # time): the calibration is then applied only where it fits (:meth:`apply`)
+    raw_norm_uT: float | None = None
 
     def __post_init__(self) -> None:
         self.hard_iron_uT = np.asarray(self.hard_iron_uT, float).reshape(3)
@@ -109,10 +113,14 @@ class MagCalibration:
     def sigma(self) -> np.ndarray | None:
         return None if self.cov is None else np.sqrt(np.maximum(np.diag(self.cov), 0.0))
 
-    def apply(self, mag: np.ndarray) -> np.ndarray:
-        """The calibrated field ``S⁻¹(m − b)`` of raw samples (N, 3) (zero rows stay zero: masked samples)."""
+    def apply(self, mag: np.ndarray, rate_hz: float | None = None) -> np.ndarray:
+        """The calibrated field ``S⁻¹(m − b)`` of raw samples (N, 3) (zero rows stay zero: masked
+        samples). With two regimes (``raw_norm_uT`` set) each sample takes the calibrated or the raw
+        field as :func:`regimes` segments the recording (``rate_hz``: the samples' rate)."""
         mag = np.asarray(mag, float)
         out = np.linalg.solve(self.soft_iron, (mag - self.hard_iron_uT).T).T
+        if self.raw_norm_uT and self.field_uT:
+            out = np.where(regimes(mag, out, self.field_uT, self.raw_norm_uT, rate_hz)[:, None], out, mag)
         zero = ~mag.any(axis=-1)
         if zero.any():
             out[zero] = 0.0
@@ -130,7 +138,8 @@ class MagCalibration:
              "method": self.method, "field_uT": self.field_uT,
              "field_nav_uT": None if self.field_nav_uT is None else np.asarray(self.field_nav_uT).tolist(),
              "heading_drift_deg_s": self.heading_drift_deg_s, "scale": self.scale,
-             "unobservable": list(self.unobservable), "fit": _plain(self.fit), "source": self.source}
+             "unobservable": list(self.unobservable), "fit": _plain(self.fit), "source": self.source,
+             "raw_norm_uT": self.raw_norm_uT}
         return d
 
     @classmethod
@@ -154,7 +163,7 @@ class MagCalibration:
                        field_nav_uT=None if d.get("field_nav_uT") is None else np.asarray(d["field_nav_uT"], float),
                        heading_drift_deg_s=d.get("heading_drift_deg_s"), scale=d.get("scale", "prior"),
                        unobservable=list(d.get("unobservable") or []), fit=dict(d.get("fit") or {}),
-                       source=d.get("source", ""))
+                       source=d.get("source", ""), raw_norm_uT=d.get("raw_norm_uT"))
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
 
@@ -179,13 +188,21 @@ class MagCalibration:
             inc = np.degrees(np.arctan2(abs(h[2]), np.hypot(h[0], h[1])))
             lines.append(f"field inclination (from the attitude fit): {inc:.2f} deg")
         if self.heading_drift_deg_s is not None:
-            lines.append(f"attitude heading drift: {self.heading_drift_deg_s * 60:+.3f} deg/min (estimated with the fit)")
+            lines.append(f"attitude heading drift: {self.heading_drift_deg_s * 60:+.3f} deg/min on average "
+                         "(estimated with the fit, piecewise linear)")
         f = self.fit
+        if f.get("mag_delay_ms") is not None:
+            lines.append(f"magnetometer delay against the gyro: {f['mag_delay_ms']:.1f} ms (estimated with the fit)")
         if f:
             lines.append(f"fit: residual RMS {f.get('residual_rms_uT', float('nan')):.3f} uT; field norm spread "
                          f"{f.get('norm_spread_raw_pct', float('nan')):.2f} % raw -> "
                          f"{f.get('norm_spread_cal_pct', float('nan')):.2f} % calibrated; "
                          f"correlation time x{f.get('inflation', 1.0):.1f} (sigma inflated by its square root)")
+        if self.raw_norm_uT:
+            lines.append(f"two regimes: the rests' raw field ({self.raw_norm_uT:.1f} uT) does not fit this "
+                         f"calibration (iron on the board part of the time); applied where the calibrated norm "
+                         f"agrees better ({100 * f.get('calibrated_fraction', float('nan')):.0f} % of the moving "
+                         "samples here)")
         if self.unobservable:
             lines.append("NOT observed by this recording (kept at the prior, b = 0 / S = I there): "
                          + "; ".join(self.unobservable))
@@ -430,20 +447,33 @@ def _rz(a: np.ndarray) -> np.ndarray:
 
 
 def fit_attitude(mag: np.ndarray, R_nb: np.ndarray, t: np.ndarray | None = None, *,
-                 field_uT: float | None = None, heading_drift: bool = True, max_samples: int = 4000,
-                 source: str = "", attitude: str = "given") -> MagCalibration:
-    """Calibrate with the attitude known: ``m_k = S·R_kᵀ·Rz(−ω_ψ τ_k)·m_n + b``.
+                 field_uT: float | None = None, heading_drift: bool = True, gyr: np.ndarray | None = None,
+                 drift_knot_s: float = 20.0, max_samples: int = 3000, source: str = "",
+                 attitude: str = "given") -> MagCalibration:
+    """Calibrate with the attitude known: ``m_k = S·Exp(ω_k τ)·R_kᵀ·Rz(−ψ(t_k))·m_n + b``.
 
-    ``R_nb`` (N, 3, 3) body -> nav at the samples (its heading may be off by a constant, and,
-    with ``heading_drift``, drift linearly: both are estimated); ``t`` (N,) s for the drift."""
+    ``R_nb`` (N, 3, 3) body -> nav at the samples. Its heading may be off by a constant (absorbed
+    by the field ``m_n``) and, with ``heading_drift`` and ``t`` (N,) s, drift: ``ψ(t)`` piecewise
+    linear with knots every ``drift_knot_s`` (an IMU-only heading drifts on the gyro's left-over
+    bias and scale errors: BROAD's fast trials ~9°/min, not at a constant rate). With ``gyr`` (N, 3)
+    rad/s the magnetometer's delay τ against the attitude is estimated too (the body field at
+    t − τ is ``Exp(ω τ)`` times the one at t; BROAD's lags 13 ms: 5° at 400 °/s)."""
     m_all = _check_mag(mag)
     R_all = np.asarray(R_nb, float)
     if R_all.shape != (len(m_all), 3, 3):
         raise ValueError(f"R_nb: expected shape ({len(m_all)}, 3, 3), got {R_all.shape}")
     sel = _select(len(m_all), max_samples)
     m, R = m_all[sel], R_all[sel]
-    tau = np.zeros(len(sel)) if t is None else np.asarray(t, float)[sel] - float(np.mean(np.asarray(t)[sel]))
     drift = heading_drift and t is not None
+    n_knots = 0
+    if drift:
+        ts = np.asarray(t, float)[sel]
+        span = float(ts[-1] - ts[0])
+        n_knots = max(2, int(np.ceil(span / drift_knot_s)) + 1)
+        knots = np.linspace(ts[0], ts[-1], n_knots)
+        # hat functions of the knots 1..n-1 (knot 0's value is the constant, absorbed by m_n)
+        Hk = np.stack([np.interp(ts, knots, np.eye(n_knots)[j]) for j in range(1, n_knots)], axis=1)
+    w = None if gyr is None else np.asarray(gyr, float)[sel]
     # initial guess: b from the ellipsoid (or the median), then the field in nav, then S, b linear
     init = _algebraic_ellipsoid(m)
     b0 = init[0] if init is not None else np.median(m, axis=0)
@@ -463,15 +493,20 @@ def fit_attitude(mag: np.ndarray, R_nb: np.ndarray, t: np.ndarray | None = None,
     mn = np.mean(np.einsum("kij,kj->ki", R, np.linalg.solve(S0, (m - b0).T).T), axis=0)
     if field_uT is not None:
         mn = mn / np.linalg.norm(mn) * float(field_uT)
-    x0 = np.concatenate([b0, soft_iron_params(S0), mn] + ([[0.0]] if drift else []))
+    x0 = np.concatenate([b0, soft_iron_params(S0), mn, np.zeros(max(n_knots - 1, 0)),
+                         [0.0] if w is not None else []])
+    i_tau = 12 + max(n_knots - 1, 0)
 
     def resid(x):
         S = soft_iron_matrix(x[3:9])
         mn_ = x[9:12]
         if drift:
-            v = np.einsum("kji,kj->ki", R, np.einsum("kij,j->ki", _rz(-x[12] * tau), mn_))
+            v = np.einsum("kji,kj->ki", R, np.einsum("kij,j->ki", _rz(-(Hk @ x[12:i_tau])), mn_))
         else:
             v = np.einsum("kji,j->ki", R, mn_)
+        if w is not None:  # Exp(ω τ) v to second order (ωτ ≤ 0.1 rad)
+            wv = np.cross(w * x[i_tau], v)
+            v = v + wv + 0.5 * np.cross(w * x[i_tau], wv)
         return (m - x[:3] - v @ S.T).ravel()
 
     extra = None
@@ -485,11 +520,17 @@ def fit_attitude(mag: np.ndarray, R_nb: np.ndarray, t: np.ndarray | None = None,
     res = resid(x)
     fit = _fit_summary(m, S, x[:3], res.reshape(-1, 3), len(m), info)
     fit["attitude"] = attitude
-    cal = MagCalibration(x[:3], S, cov, method="attitude", field_uT=float(np.linalg.norm(x[9:12])),
-                         field_nav_uT=x[9:12], heading_drift_deg_s=float(np.degrees(x[12])) if drift else None,
-                         scale="field" if field_uT is not None else "prior", unobservable=unobs, fit=fit,
-                         source=source)
-    return cal
+    if w is not None:
+        fit["mag_delay_ms"] = float(1e3 * x[i_tau])
+    rate = None
+    if drift:
+        psi = Hk @ x[12:i_tau]
+        rate = float(np.degrees(psi[-1] - psi[0]) / max(ts[-1] - ts[0], 1e-9))
+        fit["heading_drift_knots_deg"] = np.degrees(np.concatenate([[0.0], x[12:i_tau]])).tolist()
+    return MagCalibration(x[:3], S, cov, method="attitude", field_uT=float(np.linalg.norm(x[9:12])),
+                          field_nav_uT=x[9:12], heading_drift_deg_s=rate,
+                          scale="field" if field_uT is not None else "prior", unobservable=unobs, fit=fit,
+                          source=source)
 
 
 def _check_mag(mag) -> np.ndarray:
@@ -539,12 +580,28 @@ def imu_only_attitude(seq: Sequence) -> OrientationTrack:
     return smooth(seq, p, mode="batch").track
 
 
+def moving_samples(imu: ImuData, *, min_rate_deg_s: float = 5.0, window_s: float = 1.0) -> np.ndarray:
+    """True where the sensor turns (the gyro's rate, less its median, averaged over ``window_s``,
+    above ``min_rate_deg_s``): a rest repeats one orientation many times and tells a calibration
+    nothing more, while its count would weigh on a robust fit (e.g. BROAD's attached-magnet trials:
+    the magnet is on the board during the motion only)."""
+    w = np.linalg.norm(imu.gyr - np.median(imu.gyr, axis=0), axis=1)
+    n = max(1, int(round(window_s * imu.rate_hz))) if len(imu) > 1 else 1
+    c = np.concatenate([[0.0], np.cumsum(w)])
+    i = np.arange(len(w))
+    a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(w))
+    return (c[b] - c[a]) / (b - a) > np.radians(min_rate_deg_s)
+
+
 def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: OrientationTrack | None = None,
                        field_uT: float | None = None, t_from: float | None = None, t_to: float | None = None,
-                       heading_drift: bool = True, max_samples: int = 4000) -> MagCalibration:
+                       heading_drift: bool = True, max_samples: int = 3000, moving_only: bool = True,
+                       delay: bool = True) -> MagCalibration:
     """Calibrate a sequence's magnetometer. ``method``: "attitude" (with ``attitude`` — a track at
     the IMU stamps — or the IMU-only graph solution), "ellipsoid" (the field samples alone).
-    ``t_from``/``t_to``: the span used (s from the start). Masked IMU samples are left out."""
+    ``t_from``/``t_to``: the span used (s from the start). Masked IMU samples are left out, and
+    with ``moving_only`` the rests (:func:`moving_samples`) unless fewer than 200 samples move;
+    ``delay``: the magnetometer's delay against the attitude is estimated with the calibration."""
     if method not in ("attitude", "ellipsoid"):
         raise ValueError(f"method: expected 'attitude' or 'ellipsoid', got {method!r}")
     if not seq.has_mag:
@@ -552,6 +609,10 @@ def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: Ori
     part = seq if (t_from is None and t_to is None) else slice_sequence(seq, t_from, t_to)
     ok = np.ones(len(part.imu), bool) if part.imu.mask is None else part.imu.mask.copy()
     ok &= part.imu.mag.any(axis=1)
+    if moving_only:
+        mv = ok & moving_samples(part.imu)
+        if mv.sum() >= 200:
+            ok = mv
     if method == "ellipsoid":
         return fit_ellipsoid(part.imu.mag[ok], field_uT=field_uT, max_samples=max_samples, source=part.name)
     how = "given track"
@@ -566,8 +627,71 @@ def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: Ori
         attitude = attitude.subset(np.flatnonzero(keep))
     from . import rotations as rot
     R = rot.to_matrix(attitude.quat_wxyz)
-    return fit_attitude(part.imu.mag[ok], R[ok], part.imu.t[ok], field_uT=field_uT, heading_drift=heading_drift,
-                        max_samples=max_samples, source=part.name, attitude=how)
+    imu = part.imu
+
+    def fit(sel):
+        return fit_attitude(imu.mag[sel], R[sel], imu.t[sel], field_uT=field_uT, heading_drift=heading_drift,
+                            gyr=imu.gyr[sel] if delay else None, max_samples=max_samples, source=part.name,
+                            attitude=how)
+    # two regimes? the rests' raw norm as the clean reference: where the moving samples' raw norm
+    # departs from it by > 5 % (over 1 s), iron is there; fit those, then refit on every moving
+    # sample the calibration explains (its inliers)
+    rest = ~moving_samples(imu) & (imu.mask if imu.mask is not None else True) & imu.mag.any(axis=1)
+    norm = np.linalg.norm(imu.mag, axis=1)
+    ref = float(np.median(norm[rest])) if rest.sum() >= 50 else None
+    sel = ok
+    if ref is not None:
+        off = _smooth(np.abs(norm / ref - 1.0), imu.rate_hz) > 0.05
+        if 0.2 < (off & ok).sum() / ok.sum() < 0.95:
+            sel = ok & off
+    cal = fit(sel)
+    if sel is not ok or ref is not None:
+        mc = np.linalg.solve(cal.soft_iron, (imu.mag - cal.hard_iron_uT).T).T
+        dev = _smooth(np.abs(np.linalg.norm(mc, axis=1) / cal.field_uT - 1.0), imu.rate_hz)
+        rest_fits = ref is None or float(np.median(dev[rest])) < 0.03
+        if not rest_fits:
+            inl = ok & regimes(imu.mag, mc, cal.field_uT, ref, imu.rate_hz)
+            if inl.sum() >= 200:
+                cal = fit(inl)
+            cal.raw_norm_uT = ref
+            cal.fit["calibrated_fraction"] = float(inl.sum() / ok.sum())
+    return cal
+
+
+def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: float, rate_hz: float | None,
+            sigma: float = 0.02, switch_s: float = 0.5) -> np.ndarray:
+    """True where the calibrated regime holds (iron on the board), False where the raw one does:
+    the two-state segmentation (Viterbi) of each sample's norm mismatch against either reference,
+    ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither), with a switch
+    costing ``switch_s`` seconds of a fully mismatched state — iron comes and goes rarely, and a
+    per-sample choice would flip wherever the raw norm matches by chance (|m + b| = |m| for
+    orientations with m·b = −|b|²/2)."""
+    c_cal = np.minimum(((np.linalg.norm(cal, axis=1) / field_uT - 1.0) / sigma) ** 2, 25.0)
+    c_raw = np.minimum(((np.linalg.norm(raw, axis=1) / raw_norm_uT - 1.0) / sigma) ** 2, 25.0)
+    n = len(c_cal)
+    pen = 25.0 * switch_s * (rate_hz or 1.0)
+    back = np.zeros((n, 2), bool)  # True: came from the other state
+    acc = np.array([c_raw[0], c_cal[0]])
+    for i in range(1, n):  # 2 states: a short loop of scalars
+        stay0, sw0 = acc[0], acc[1] + pen
+        stay1, sw1 = acc[1], acc[0] + pen
+        back[i, 0], back[i, 1] = sw0 < stay0, sw1 < stay1
+        acc = np.array([min(stay0, sw0) + c_raw[i], min(stay1, sw1) + c_cal[i]])
+    state = np.zeros(n, bool)
+    s_ = int(acc[1] < acc[0])
+    for i in range(n - 1, -1, -1):
+        state[i] = bool(s_)
+        if back[i, s_]:
+            s_ = 1 - s_
+    return state
+
+
+def _smooth(x: np.ndarray, rate_hz: float, window_s: float = 1.0) -> np.ndarray:
+    n = max(1, int(round(window_s * rate_hz)))
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    i = np.arange(len(x))
+    a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(x))
+    return (c[b] - c[a]) / (b - a)
 
 
 def apply_to_sequence(seq: Sequence, cal: MagCalibration) -> Sequence:
@@ -575,7 +699,7 @@ def apply_to_sequence(seq: Sequence, cal: MagCalibration) -> Sequence:
     if not seq.has_mag:
         raise ValueError(f"{seq.name}: no magnetometer to apply a calibration to")
     imu = seq.imu
-    new = ImuData(imu.t, imu.gyr, imu.acc, cal.apply(imu.mag), imu.frame, imu.mag_unit, imu.mask)
+    new = ImuData(imu.t, imu.gyr, imu.acc, cal.apply(imu.mag, imu.rate_hz), imu.frame, imu.mag_unit, imu.mask)
     meta = dict(seq.meta)
     meta["mag_calibration"] = {"hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
                                "method": cal.method, "source": cal.source}
@@ -605,3 +729,52 @@ def load(path: str | Path) -> MagCalibration:
         except yaml.YAMLError as exc2:
             raise ValueError(f"magnetometer calibration {path}: neither JSON nor YAML ({exc2})") from None
     return MagCalibration.from_dict(data, where=f"magnetometer calibration {path}")
+
+
+# -- `fgfusion calibrate --mag` (registered by fgfusion.calibration) ---------------------------
+def parse_span(text: str | None, duration_s: float) -> tuple[float | None, float | None]:
+    """``"0:50%"`` -> (0, duration/2); ``"30:120"`` -> (30, 120); either side may be empty."""
+    if not text:
+        return None, None
+    a, sep, b = str(text).partition(":")
+    if not sep:
+        raise ValueError(f"--span {text!r}: expected START:END (seconds or percentages, e.g. 0:50%)")
+
+    def one(v):
+        v = v.strip()
+        if not v:
+            return None
+        try:
+            return float(v[:-1]) / 100.0 * duration_s if v.endswith("%") else float(v)
+        except ValueError:
+            raise ValueError(f"--span {text!r}: {v!r} is not a number of seconds or a percentage") from None
+    lo, hi = one(a), one(b)
+    if lo is not None and hi is not None and hi <= lo:
+        raise ValueError(f"--span {text!r}: the end must come after the start")
+    return lo, hi
+
+
+def _source_sequence(source: str) -> Sequence:
+    from . import datasets
+    from .calibration import read_csv
+    kind = source.partition(":")[0]
+    if ":" in source and kind in datasets.KINDS:
+        seqs = datasets.load(source)
+        if not seqs:
+            raise ValueError(f"{source}: no sequence")
+        if len(seqs) > 1:
+            log.warning("calibrate --mag: %s has %d sequences; using the first (%s)", source, len(seqs), seqs[0].name)
+        return seqs[0]
+    return Sequence(read_csv(source), name=str(source), nav_frame="NED")
+
+
+def cmd_calibrate_mag(args) -> int:
+    seq = _source_sequence(args.source)
+    t_from, t_to = parse_span(args.span, seq.duration_s)
+    cal = calibrate_sequence(seq, method=args.mag_method, field_uT=args.field_uT, t_from=t_from, t_to=t_to)
+    print(f"source: {cal.source}")
+    print(cal.report())
+    if args.out:
+        save(cal, args.out)
+        print(f"wrote {args.out}  (apply with --mag-calib {args.out}, or the dataset option mag_calib={args.out})")
+    return 0

@@ -76,6 +76,11 @@ class SmootherParams:
     # median norm and dip over the sequence; None/0 disables)
     mag_gate_norm: float | None = None
     mag_gate_dip_rad: float | None = None
+    # hard and soft iron estimated with the attitude (fg-batch; graph/mag_calibration.py): "auto" (where
+    # the field's norm varies, and kept only where the calibration makes it constant), "on", "off".
+    # Off by default: on BROAD's attached-magnet trials it helped 35, 36 and hurt 32, 33 (docs/magnetometer.md)
+    mag_calibration: str = "off"
+    mag_calibration_iterations: int = 2     # rounds of (calibration given the attitudes, attitude solve)
     # --- rest detection (online modes): X_k = X_{k+1} with σ = rest_sigma_rad·√Δt (rad/√s) where
     # the gyro and accelerometer stay within the thresholds for rest_min_s (VQF's rule); 0: off
     rest_sigma_rad: float = 0.0
@@ -192,6 +197,8 @@ class SmootherParams:
                 float(self.mag_delay_s)
             except (TypeError, ValueError):
                 raise ValueError(f"mag_delay_s: expected seconds or 'estimate', got {self.mag_delay_s!r}") from None
+        if self.mag_calibration not in ("auto", "on", "off"):
+            raise ValueError(f"mag_calibration: expected 'auto', 'on' or 'off', got {self.mag_calibration!r}")
         if self.online_mag_linearize not in ("estimate", "initial_guess"):
             raise ValueError(f"online_mag_linearize: expected 'estimate' or 'initial_guess', "
                              f"got {self.online_mag_linearize!r}")
@@ -203,7 +210,7 @@ class SmootherParams:
 
 _POSITIVE = ("bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
-_AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
+_AT_LEAST_ONE = ("mag_calibration_iterations", "keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
 
 
 # Profile-dependent defaults. "sim": the thesis simulator (white-noise sensors, level start, no
