@@ -139,26 +139,36 @@ SKIPS_ZERO_AIDING = frozenset({"vqf", "vqf-offline", "madgwick", "madgwick-ahrs"
 
 
 def bridge_masked(name: str, sequence: Sequence) -> Sequence:
-    """The sequence a method sees when its IMU has masked samples (see ``SKIPS_ZERO_AIDING``)."""
-    mask = None if sequence.imu is None else sequence.imu.mask
-    if mask is None:
-        return sequence
-    bad = ~mask
-    idx = np.flatnonzero(bad)
-    if name not in SKIPS_ZERO_AIDING:
-        log.warning("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated by the loader; this method "
-                    "uses the interpolated acc/mag there too", name, sequence.name, idx.size, idx[:5].tolist())
-        return sequence
-    log.info("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated, no acc/mag update there",
-             name, sequence.name, idx.size, idx[:5].tolist())
+    """The sequence a method sees when its IMU has masked samples (see ``SKIPS_ZERO_AIDING``):
+    no acc/mag update where the inertial sample was filled in (``ImuData.mask``), no magnetometer
+    update where only the magnetometer was not measured (``ImuData.mag_mask``)."""
     imu = sequence.imu
+    mask = None if imu is None else imu.mask
+    mag_mask = None if imu is None else imu.mag_mask
+    if mask is None and mag_mask is None:
+        return sequence
+    bad = np.zeros(len(imu), bool) if mask is None else ~mask
+    mag_bad = bad if mag_mask is None else bad | ~mag_mask
+    idx, midx = np.flatnonzero(bad), np.flatnonzero(mag_bad & ~bad)
+    if name not in SKIPS_ZERO_AIDING:
+        if idx.size:
+            log.warning("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated by the loader; this "
+                        "method uses the interpolated acc/mag there too", name, sequence.name, idx.size,
+                        idx[:5].tolist())
+        if midx.size:
+            log.warning("%s on %s: the magnetometer was not measured at %d of %d samples (a slower "
+                        "magnetometer or dropouts); this method uses the loader's resampled values there",
+                        name, sequence.name, midx.size, len(imu))
+        return sequence
+    log.info("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated, no acc/mag update there; "
+             "%d more without a magnetometer update", name, sequence.name, idx.size, idx[:5].tolist(), midx.size)
     acc = imu.acc.copy()
     acc[bad] = 0.0
     mag = None
     if imu.mag is not None:
         mag = imu.mag.copy()
-        mag[bad] = 0.0
-    bridged = ImuData(imu.t, imu.gyr, acc, mag, imu.frame, imu.mag_unit, imu.mask)
+        mag[mag_bad] = 0.0
+    bridged = ImuData(imu.t, imu.gyr, acc, mag, imu.frame, imu.mag_unit, imu.mask, imu.mag_mask)
     return dataclasses.replace(sequence, imu=bridged)
 
 

@@ -80,6 +80,9 @@ class ImuData:
     ``mask`` (N,) bool or ``None``: ``False`` where the sample was not measured but filled in by
     the loader (a short NaN run bridged, see :mod:`fgfusion.io.repair`); the values there are
     finite (gyro interpolated) and estimators use no accelerometer/magnetometer update there.
+    ``mag_mask`` (N,) bool or ``None``: ``False`` where the magnetometer alone was not measured (a
+    slower magnetometer between its samples, a dropout): its values there are resampled between
+    the measured ones, and estimators that can skip a magnetometer update do so there.
     """
 
     t: np.ndarray
@@ -89,6 +92,7 @@ class ImuData:
     frame: str = "body"
     mag_unit: str = "uT"
     mask: np.ndarray | None = None
+    mag_mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.t = validate_time("imu.t", self.t)
@@ -102,6 +106,12 @@ class ImuData:
             if m.shape != (n,) or m.dtype != bool:
                 raise ValueError(f"imu.mask: expected a bool array of shape ({n},), got {m.dtype} {m.shape}")
             self.mask = None if m.all() else m
+        if self.mag_mask is not None:
+            m = np.asarray(self.mag_mask)
+            if self.mag is None or m.shape != (n,) or m.dtype != bool:
+                raise ValueError(f"imu.mag_mask: expected a bool array of shape ({n},) with imu.mag given, "
+                                 f"got {m.dtype} {m.shape}" + (" and no mag" if self.mag is None else ""))
+            self.mag_mask = None if m.all() else m
 
     def __len__(self) -> int:
         return self.t.shape[0]
@@ -114,7 +124,8 @@ class ImuData:
     def slice(self, start: int, stop: int) -> ImuData:
         return ImuData(self.t[start:stop], self.gyr[start:stop], self.acc[start:stop],
                        None if self.mag is None else self.mag[start:stop], self.frame, self.mag_unit,
-                       None if self.mask is None else self.mask[start:stop])
+                       None if self.mask is None else self.mask[start:stop],
+                       None if self.mag_mask is None else self.mag_mask[start:stop])
 
 
 @dataclass(eq=False)

@@ -42,7 +42,7 @@ def test_long_run_refused_unless_dropped_and_error_mode_names_field_and_row():
     g[100:120] = np.nan
     assert repair_imu("x.csv", t, {"gyr": g, "acc": acc})[3].masked == 20
     g[100:140] = np.nan
-    with pytest.raises(ValueError, match=r"x.csv: lines 102-141: a run of 40 non-finite samples \(0.41 s\) is longer "
+    with pytest.raises(ValueError, match=r"x.csv: lines 102-141: a run of 40 non-finite gyr samples \(0.41 s\) is longer "
                                          r"than max_mask_s=0.25; pass on_invalid=drop"):
         repair_imu("x.csv", t, {"gyr": g, "acc": acc}, rows=np.arange(len(t)) + 2, row_word="line")
     t2, f, mask, rep = repair_imu("x.csv", t, {"gyr": g, "acc": acc}, on_invalid="drop")
@@ -134,3 +134,58 @@ def test_estimators_bridge_masked_samples(data, tmp_path):
 
     assert float(np.degrees(rot.angle_between(a.quat_wxyz, b.quat_wxyz)).max()) < 0.5
     assert np.array_equal(b.extras["imu_masked"], bad)
+
+
+def _mixed_rate_csv(path, n=2000, every=10):
+    """A 100 Hz CSV whose magnetometer is logged at 10 Hz: empty mag cells between its samples."""
+    t, gyr, acc, mag = _stream(n)
+    mag = mag + np.column_stack([np.sin(t), np.cos(t), 0 * t])  # a field that changes, to check resampling
+    lines = ["time,gx,gy,gz,ax,ay,az,mx,my,mz"]
+    for i in range(n):
+        m = ",".join(f"{v:.9g}" for v in mag[i]) if i % every == 0 else ",,"
+        lines.append(",".join(f"{v:.9g}" for v in (t[i], *gyr[i], *acc[i])) + "," + m)
+    path.write_text("\n".join(lines) + "\n")
+    read = lambda x: np.array([[float(f"{v:.9g}") for v in r] for r in x])  # noqa: E731 — the file's values
+    return t, read(gyr), read(acc), read(mag)
+
+
+def test_slower_magnetometer_leaves_gyro_and_accelerometer_as_measured(tmp_path):
+    """Issue 23 item 1: a 100 Hz CSV with a 10 Hz magnetometer had 1 800 of its 2 000 gyro and
+    accelerometer rows replaced by interpolation ("1800 malformed rows")."""
+    from fgfusion.io import csvfile
+
+    p = tmp_path / "mixed.csv"
+    t, gyr, acc, mag = _mixed_rate_csv(p)
+    s = csvfile.load(p, gyr="rad/s", acc="m/s2", mag="uT")[0]
+    assert len(s.imu) == 2000 and s.meta["malformed"] == 0  # an empty cell is a value not logged
+    np.testing.assert_array_equal(s.imu.gyr, gyr)  # every gyro row as measured
+    np.testing.assert_array_equal(s.imu.acc, acc)
+    assert s.imu.mask is None  # no inertial sample was filled in
+    measured = np.arange(2000) % 10 == 0
+    np.testing.assert_array_equal(s.imu.mag_mask, measured)  # the magnetometer is measured at its own rows
+    np.testing.assert_array_equal(s.imu.mag[measured], mag[measured])
+    # between its samples: linear in time between them (said: resampled), held after the last
+    i = np.flatnonzero(~measured & (np.arange(2000) < 1990))
+    a, b = (i // 10) * 10, (i // 10) * 10 + 10
+    w = ((t[i] - t[a]) / (t[b] - t[a]))[:, None]
+    np.testing.assert_allclose(s.imu.mag[i], mag[a] + w * (mag[b] - mag[a]), rtol=1e-9)
+    rep = s.meta["repairs"]["imu"]
+    assert rep["masked"] == 0 and rep["not_measured"] == {"mag": 1800}
+    assert rep["slower"]["mag"] == pytest.approx({"every_rows": 10, "rate_hz": 10.0})
+
+
+def test_each_field_repaired_on_its_own():
+    t, gyr, acc, mag = _stream()
+    a = acc.copy()
+    a[100:103] = np.nan
+    m = mag.copy()
+    m[200:205] = np.nan
+    t2, f, mask, rep = repair_imu("x", t, {"gyr": gyr, "acc": a, "mag": m})
+    np.testing.assert_array_equal(f["gyr"], gyr)  # neither gap touches the gyro
+    np.testing.assert_array_equal(f["acc"][200:205], acc[200:205])  # the mag gap does not touch the acc
+    assert np.flatnonzero(~mask).tolist() == [100, 101, 102]  # no acc update where acc was not measured
+    assert rep.masked == 3 and rep.not_measured == {"acc": 3, "mag": 5}
+    assert np.flatnonzero(~rep.field_masks["mag"]).tolist() == [200, 201, 202, 203, 204]
+    # drop: only the rows whose inertial sample is missing go; a missing mag never drops a row
+    t3, f3, mask3, rep3 = repair_imu("x", t, {"gyr": gyr, "acc": a, "mag": m}, on_invalid="drop")
+    assert len(t3) == len(t) - 3 and rep3.dropped_invalid == 3 and rep3.not_measured == {"mag": 5}

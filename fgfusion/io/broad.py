@@ -216,7 +216,7 @@ def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask
 
     rest_s = _rest_duration(t, arrays["imu_gyr"], movement, rate)
     imu = ImuData(t, arrays["imu_gyr"], arrays["imu_acc"], arrays["imu_mag"], frame=BODY_FRAME, mag_unit="uT",
-                  mask=imu_mask)
+                  mask=imu_mask, mag_mask=rep.field_masks.get("imu_mag"))
     truth = OrientationTrack(t, qn, frame=NAV_FRAME, valid=valid, name=f"{name}:truth")
     if "opt_pos" in raw:
         pos = np.asarray(raw["opt_pos"], dtype=np.float64)
@@ -240,7 +240,7 @@ def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask
         "licence": "CC BY 4.0 (Laidig et al., Data 6(7):72, 2021)",
         "dataset": "broad",
         "repairs": {"imu": rep.as_dict()},
-        "unit_warnings": check_units(f"BROAD file {path}", imu.gyr, imu.acc, imu.mag, "uT"),
+        "unit_warnings": check_units(f"BROAD file {path}", imu.gyr, imu.acc, imu.mag, "uT", t=imu.t),
     }
     return Sequence(imu=imu, name=name, nav_frame=NAV_FRAME, truth=truth, meta=meta)
 

@@ -15,9 +15,13 @@ time, gyro x y z, accelerometer x y z[, magnetometer x y z] (Python: also a list
 ``t``, ``gyr``, ``acc``, ``mag``).
 
 Units (``auto`` by default): from the header's unit (``(deg/s)``, ``[rad s^-1]``, ``(g)``,
-``[m/s^2]``, ``(uT)``, ``[gauss]``, ``[ns]``) or else from the data (time: the unit that makes
-the rate closest to 100 Hz; accelerometer: g when the median |acc| is near 1; magnetometer: by the
-magnitude of the earth's field), said in the log (a warning, so the CLI shows it, unless columns and
+``[m/s^2]``, ``(uT)``, ``[gauss]``, ``[ns]``, or as the name's last tokens: ``gx_dps``,
+``gyro_x_rad_s``, ``acc_x_mps2``, ``acc_x_g``, ``mag_x_uT``, ``time_ns``) or else from the data
+(time: the unit that makes the rate closest to 100 Hz; accelerometer: g when the median |acc| is
+near 1; gyro: the unit under which its integrated rotation matches the accelerometer's tilt change,
+:func:`fgfusion.io.repair.gyro_scale_from_motion` — a slow deg/s log has rad/s magnitudes — and
+by its magnitude only when the log is too still to tell; magnetometer: by the magnitude of the
+earth's field), said in the log (a warning, so the CLI shows it, unless columns and
 units were all given) and in ``meta["units"]``. ``time=s|ms|us|ns``,
 ``gyr=rad/s|deg/s``, ``acc=m/s2|g``, ``mag=uT|T|gauss|normalised`` override; the data are then
 checked against them (:func:`fgfusion.io.repair.check_units` warns, e.g. about a deg/s gyro read as
@@ -25,7 +29,9 @@ rad/s) and the warnings kept in ``meta["unit_warnings"]``.
 
 Rows that do not parse (a cell that is not a number, too few or too many cells) become non-finite
 samples and go through :func:`fgfusion.io.repair.repair_imu` (``on_invalid``), like NaN cells, with
-their line numbers. Frames: body ``frame`` (default ``"csv_imu"``), navigation frame ``nav``
+their line numbers. An empty cell is a value not logged (NaN, not a malformed row): a magnetometer
+logged slower than the gyro leaves its cells empty between its samples, and is resampled and
+marked not measured there (``ImuData.mag_mask``) without touching the gyro and accelerometer. Frames: body ``frame`` (default ``"csv_imu"``), navigation frame ``nav``
 (default ``"ENU"``); no truth. ``meta["rest_s"]``: the initial rest, detected
 (:func:`fgfusion.calibration.detect_rest`) unless ``rest_s`` is given.
 """
@@ -40,7 +46,7 @@ import numpy as np
 
 from ..sequence_setup import G  # standard gravity, defined once
 from ..types import ImuData, Sequence
-from .repair import check_on_invalid, check_units, repair_imu
+from .repair import check_on_invalid, check_units, gyro_scale_from_motion, repair_imu
 
 __all__ = ["load", "read_header", "recognise_columns"]
 
@@ -58,6 +64,13 @@ _ACC_UNITS = {"m/s2": 1.0, "g": G}
 _MAG_UNITS = {"uT": 1.0, "T": 1e6, "gauss": 100.0, "normalised": 1.0}
 
 
+# units written as the name's last tokens (``gx_dps``, ``gyro_x_rad_s``, ``acc_x_mps2``, ``mag_x_uT``,
+# ``time_ns``): the tokens joined -> the unit text _unit_of reads
+_SUFFIX_UNITS = {"dps": "deg/s", "degs": "deg/s", "degps": "deg/s", "degsec": "deg/s", "rads": "rad/s",
+                 "radps": "rad/s", "radsec": "rad/s", "mps2": "m/s2", "ms2": "m/s2", "mss": "m/s2", "g": "g",
+                 "ut": "uT", "gauss": "gauss", "s": "s", "ms": "ms", "us": "us", "ns": "ns"}
+
+
 def _norm_name(cell: str) -> tuple[str, str]:
     """(name without unit and separators, lower case; the unit text in () or [] or '')."""
     s = cell.strip().lstrip("#").strip()
@@ -67,6 +80,16 @@ def _norm_name(cell: str) -> tuple[str, str]:
         unit = m.group(1).strip()
         s = s[:m.start()] + s[m.end():]
     return re.sub(r"[^0-9a-z]", "", s.lower()), unit
+
+
+def _suffix_unit(cell: str) -> list[tuple[str, str]]:
+    """(name, unit) readings of a cell whose last one or two ``_``/space tokens are a unit."""
+    tokens = [x for x in re.split(r"[_\s]+", cell.strip().lstrip("#").strip().lower()) if x]
+    out = []
+    for k in (2, 1):
+        if len(tokens) > k and "".join(tokens[-k:]) in _SUFFIX_UNITS:
+            out.append((re.sub(r"[^0-9a-z]", "", "".join(tokens[:-k])), _SUFFIX_UNITS["".join(tokens[-k:])]))
+    return out
 
 
 def _unit_of(text: str, role: str) -> str | None:
@@ -98,8 +121,17 @@ def recognise_columns(header: list[str]) -> tuple[dict, dict]:
     found: dict[str, dict[str, int]] = {"gyr": {}, "acc": {}, "mag": {}}
     hints: dict[str, str | None] = {}
     t_idx = None
+    def is_time(n):
+        return n in _TIME_NAMES or n.startswith("timestamp")
+
     for i, (n, unit) in enumerate(names):
-        if t_idx is None and (n in _TIME_NAMES or n.startswith("timestamp")):
+        if not unit:
+            # a unit as the last tokens (gx_dps, time_ns) when the rest of the name is a known column
+            for name, u in _suffix_unit(header[i]):
+                if is_time(name) or any(p.match(name) for p in _ROLE_PATTERNS.values()):
+                    n, unit = name, u
+                    break
+        if t_idx is None and is_time(n):
             t_idx = i
             hints["t"] = _unit_of(unit, "t")
             continue
@@ -253,8 +285,11 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
         tc = cells[want[0]].strip()
         t_int.append(int(tc) if tc.lstrip("-").isdigit() else None)
         for j, c in enumerate(want):
+            cell = cells[c].strip()
+            if not cell:
+                continue  # an empty cell is a value not logged (a slower magnetometer): NaN, not malformed
             try:
-                data[r, j] = float(cells[c])
+                data[r, j] = float(cell)
             except ValueError:
                 if linenos[r] not in malformed:
                     malformed.append(linenos[r])
@@ -281,8 +316,16 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
         return "g" if an.size and 0.5 < float(np.median(an)) < 2.0 else "m/s2"
 
     def gyr_guess():
+        # the motion decides (the gyro's rotation against the accelerometer's tilt change): a slow
+        # deg/s log has the magnitudes of a rad/s one; only a still log falls back to the magnitude
+        motion = gyro_scale_from_motion(t, g_raw, a_raw * _ACC_UNITS[a_unit])
+        if motion is not None:
+            return "deg/s" if motion["scale"] == "deg/s read as rad/s" else "rad/s"
         gn = np.linalg.norm(g_raw[np.isfinite(g_raw).all(axis=1)], axis=1)
-        return "deg/s" if gn.size and float(np.percentile(gn, 99)) > 35.0 else "rad/s"
+        unit = "deg/s" if gn.size and float(np.percentile(gn, 99)) > 35.0 else "rad/s"
+        log.warning("%s: the gyro's unit is not decidable from the motion (too little tilt change); %s by its "
+                    "magnitude — pass gyr=deg/s or gyr=rad/s", path, unit)
+        return unit
 
     def mag_guess():
         mn = np.linalg.norm(m_raw[np.isfinite(m_raw).all(axis=1)], axis=1)
@@ -295,8 +338,8 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
             return "T"
         return "uT"
 
-    g_unit, g_how = _pick_unit(gyr, hints.get("gyr"), _GYR_UNITS, "gyr", path, gyr_guess)
     a_unit, a_how = _pick_unit(acc, hints.get("acc"), _ACC_UNITS, "acc", path, acc_guess)
+    g_unit, g_how = _pick_unit(gyr, hints.get("gyr"), _GYR_UNITS, "gyr", path, gyr_guess)
     units = {"time": f"{t_unit} ({t_how})", "gyr": f"{g_unit} ({g_how})", "acc": f"{a_unit} ({a_how})"}
     mag_si, mag_unit = None, "uT"
     if m_raw is not None:
@@ -316,8 +359,9 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
     t, f, mask, rep = repair_imu(str(path), t, {"gyr": gyr_si, "acc": acc_si, "mag": mag_si},
                                  on_invalid=on_invalid, rows=np.asarray(linenos), row_word="line",
                                  max_mask_s=max_mask_s)
-    warnings = check_units(str(path), f["gyr"], f["acc"], f["mag"], mag_unit)
-    imu = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=frame, mag_unit=mag_unit, mask=mask)
+    warnings = check_units(str(path), f["gyr"], f["acc"], f["mag"], mag_unit, t=t)
+    imu = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=frame, mag_unit=mag_unit, mask=mask,
+                  mag_mask=rep.field_masks.get("mag"))
     # the initial rest (characterisation window of the filters and the smoother): detected
     from ..calibration import detect_rest
 
@@ -325,5 +369,5 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
     meta = {"rest_s": rest, "rest_mask": imu.t < imu.t[0] + rest, "dataset": "csv", "file": str(path), "columns": mapping, "columns_how": how, "units": units,
             "unit_warnings": warnings, "repairs": {"imu": rep.as_dict()}, "malformed_lines": malformed[:10],
             "malformed": len(malformed), "body_frame": frame, "nav_frame": nav, "mag_unit": mag_unit,
-            "sampling_rate_hz": imu.rate_hz, "heading_observable": mag_si is not None}
+            "sampling_rate_hz": imu.rate_hz, "heading_observable": imu.mag is not None}
     return [Sequence(imu=imu, name=path.stem, nav_frame=nav, meta=meta)]

@@ -381,7 +381,7 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
                   "heading_observable": False, "file": str(imu_csv if imu is not None else mav0 / "cam0"),
                   "licence": "ASL/ETH Zurich (Burri et al., IJRR 2016)", "sensor": "ADIS16448 (VI-Sensor)"}
     if imu is not None:
-        meta["unit_warnings"] = check_units(str(imu_csv), imu.gyr, imu.acc)
+        meta["unit_warnings"] = check_units(str(imu_csv), imu.gyr, imu.acc, t=imu.t)
     sy = mav0 / "imu0" / "sensor.yaml"
     if imu is None:
         meta["camera_only"] = True

@@ -153,9 +153,10 @@ def load_line_log(path: str | Path, *, on_invalid: str = "mask", max_mask_s: flo
         t[m] = ts
         prev_end, prev_host = ts[-1], host[m][-1]
     mag = a[:, 9:12]
-    t, f, mask, kept, rep = _repaired(path, t, a[:, 3:6], a[:, 6:9], None if np.isnan(mag).any() else mag,
+    t, f, mask, kept, rep = _repaired(path, t, a[:, 3:6], a[:, 6:9], None if np.isnan(mag).all() else mag,
                                       on_invalid, max_mask_s)
-    imu = ImuData(t - t[0], f["gyr"], f["acc"], f["mag"], frame="device", mask=mask)
+    imu = ImuData(t - t[0], f["gyr"], f["acc"], f["mag"], frame="device", mask=mask,
+                  mag_mask=rep.field_masks.get("mag"))
     meta = {"source": str(path), "protocol": "line", "units": {"acc": "m/s^2", "gyr": "rad/s", "mag": "uT"},
             "host_t": host[kept], "session": sid[kept], "events": events, "skipped_lines": skipped,
             "t0_unix": float(ref), "repairs": {"imu": rep.as_dict()}}
@@ -252,7 +253,7 @@ def load(path: str, *, body: str = "sensor", split_sessions: bool = False, on_in
                                             on_invalid, max_mask_s)
         sel = sel[kept]
         imu = ImuData(tt - tt[0] if split_sessions else tt - t0, f["gyr"], f["acc"], f["mag"], frame=frame,
-                      mask=imask)
+                      mask=imask, mag_mask=rep.field_masks.get("mag"))
         meta = dict(base_meta)
         meta.update({"t0_unix": ref + (float(tt[0]) if split_sessions else t0), "host_t": rows[sel, 3],
                      "counter": rows[sel, 2].astype(int), "index": rows[sel, 1].astype(np.int64),

@@ -158,7 +158,8 @@ def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_s: float
         nav_frame = "repoimu_vicon"
     else:
         raise ValueError(f"repoimu: nav={nav!r}; expected auto or vicon")
-    imu = ImuData(t, gyr, acc, mag, frame=BODY_FRAME, mag_unit="normalised", mask=imu_mask)
+    imu = ImuData(t, gyr, acc, mag, frame=BODY_FRAME, mag_unit="normalised", mask=imu_mask,
+                  mag_mask=rep.field_masks.get("mag"))
     truth = OrientationTrack(t, qn, frame=nav_frame, valid=valid, name="truth")
     d_t = np.diff(t)
     # initial rest (s): first 0.1 s mean of |gyr| above 0.1 rad/s, minus 0.5 s (as for BROAD)
@@ -174,7 +175,7 @@ def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_s: float
         "unparsable_rows": unparsable,
         "dropped_rows": dropped,
         "repairs": {"imu": rep.as_dict()},
-        "unit_warnings": check_units(str(path), imu.gyr, imu.acc, None),
+        "unit_warnings": check_units(str(path), imu.gyr, imu.acc, None, t=imu.t),
         "body_frame": BODY_FRAME,
         "nav_frame": nav_frame,
         "truth_body_is_imu": bool(body_is_imu),

@@ -6,8 +6,12 @@ install). Messages used:
 
 * ``sensor_msgs/Imu`` -> ``imu.gyr`` (``angular_velocity``, rad/s) and ``imu.acc``
   (``linear_acceleration``, m/s², specific force); its ``orientation`` is ignored;
-* ``sensor_msgs/MagneticField`` -> ``imu.mag`` in µT (the message is in tesla, REP 145), linearly
-  interpolated onto the IMU stamps when its stamps differ (``meta["mag_resampled"]``);
+* ``sensor_msgs/MagneticField`` -> ``imu.mag`` in µT (the message is in tesla, REP 145), in the
+  Imu messages' frame (another ``frame_id`` is refused; ``mag_frame=imu`` takes it as the IMU's
+  axes). Measured at the IMU samples within half a period of a message; elsewhere (a slower topic
+  between its messages, lost or non-finite messages, outside the topic's span) resampled (linear,
+  held at the ends) and marked not measured (``ImuData.mag_mask``), counted in
+  ``meta["repairs"]["mag"]`` and ``["imu"]["not_measured"]`` (``meta["mag_resampled"]``);
 * ``geometry_msgs/PoseStamped``, ``PoseWithCovarianceStamped``, ``nav_msgs/Odometry`` -> the
   SLAM stream (``slam=``) or the truth (``truth=``); the orientation block of a covariance
   (rows/columns 3-5, rotations about the parent frame's fixed axes, as the message documents)
@@ -293,9 +297,101 @@ def _camera(reader, topic, info_topic, path, stamp_source) -> CameraStream:
     return CameraStream(t, frame, K, width, height, dist=dist, name=topic.strip("/").replace("/", "_") or "cam0")
 
 
+MAG_FRAMES = ("check", "imu")
+
+
+def _check_mag_frame(path, topic: str, mag_msgs, imu_frame_id: str, how: str) -> str:
+    """The MagneticField messages' frame against the Imu messages': its vector is used in the IMU's
+    axes, so another frame is refused (``mag_frame=check``) unless the user says they are the same
+    axes (``mag_frame=imu``). Returns the note kept in ``meta["mag_frame"]``."""
+    if how not in MAG_FRAMES:
+        raise ValueError(f"ROS bag {path}: mag_frame={how!r}; expected one of {', '.join(MAG_FRAMES)}")
+    frames = list(dict.fromkeys(x.header.frame_id for x in mag_msgs))
+    other = [f for f in frames if f != imu_frame_id]
+    if not other:
+        return imu_frame_id
+    if not imu_frame_id or other == [""]:
+        log.warning("ROS bag %s: %s: frame_id %r vs the Imu messages' %r: an empty frame cannot be compared; "
+                    "the magnetometer is taken in the IMU's axes", path, topic, frames, imu_frame_id)
+        return f"{'/'.join(frames) or '(empty)'} (not comparable; taken as the IMU's axes)"
+    if how == "check":
+        raise ValueError(f"ROS bag {path}: {topic}: MagneticField frame_id {other[0]!r} is not the Imu messages' "
+                         f"{imu_frame_id!r}: its vector would be taken in the wrong axes (no tf is applied); "
+                         "pass mag_frame=imu if the two frames have the same axes, or mag=false to leave the "
+                         "magnetometer out")
+    log.warning("ROS bag %s: %s: MagneticField frame_id %s taken as the Imu messages' %r (mag_frame=imu)",
+                path, topic, "/".join(map(repr, other)), imu_frame_id)
+    return f"{'/'.join(other)} (taken as {imu_frame_id}: mag_frame=imu)"
+
+
+def _mag_on_imu_stamps(source: str, tm: np.ndarray, m: np.ndarray, t: np.ndarray,
+                       gap_factor: float = 2.5) -> tuple[np.ndarray | None, dict]:
+    """A MagneticField topic onto the IMU stamps ``t``: (N, 3) µT with NaN where it was not measured,
+    for :func:`fgfusion.io.repair.repair_imu` to resample and mark; and the topic's report.
+
+    An IMU sample is measured when a finite magnetometer message lies within half an IMU period of
+    it (its value: the topic interpolated there, linear); everything else — between the messages of
+    a slower topic, across lost messages (steps over ``gap_factor`` median steps: reported as gaps),
+    at non-finite messages (dropped), before and after the topic's span — is not measured."""
+    rep = {"messages": int(len(tm)), "reordered": 0, "dropped_repeated": 0, "dropped_nonfinite": 0,
+           "gaps": 0, "before_span": 0, "after_span": 0, "resampled": False, "rows": {}}
+    idx = np.arange(len(tm))
+    order = np.argsort(tm, kind="stable")
+    if (order != idx).any():
+        rep["reordered"] = int((order != idx).sum())
+        log.warning("%s: %d message(s) out of stamp order sorted", source, rep["reordered"])
+    tm, m, idx = tm[order], m[order], idx[order]
+    new = np.concatenate([[True], np.diff(tm) > 0])
+    if not new.all():
+        rep["dropped_repeated"] = int((~new).sum())
+        rep["rows"]["dropped_repeated"] = idx[~new][:10].tolist()
+        log.warning("%s: %d message(s) repeating the previous stamp dropped (messages %s)", source,
+                    rep["dropped_repeated"], idx[~new][:10].tolist())
+        tm, m, idx = tm[new], m[new], idx[new]
+    if len(tm) > 2:
+        d = np.diff(tm)
+        g = np.flatnonzero(d > gap_factor * np.median(d))
+        if g.size:
+            rep["gaps"] = int(g.size)
+            rep["rows"]["gaps"] = [[int(idx[j + 1]), float(d[j])] for j in g[:10]]
+            log.warning("%s: %d gap(s) in the topic (first before message %d: %.3g s); the magnetometer is "
+                        "marked not measured there", source, g.size, idx[g[0] + 1], d[g[0]])
+    ok = np.isfinite(m).all(axis=1)
+    if not ok.all():
+        rep["dropped_nonfinite"] = int((~ok).sum())
+        rep["rows"]["dropped_nonfinite"] = idx[~ok][:10].tolist()
+        log.warning("%s: %d message(s) with non-finite values dropped (messages %s); not measured there",
+                    source, rep["dropped_nonfinite"], idx[~ok][:10].tolist())
+    tm, m = tm[ok], m[ok]
+    if len(tm) == 0:
+        log.warning("%s: no finite message: no magnetometer", source)
+        return None, rep
+    half = 0.5 * float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    rep["before_span"] = int((t < tm[0] - half).sum())
+    rep["after_span"] = int((t > tm[-1] + half).sum())
+    if tm.shape == t.shape and np.array_equal(tm, t):
+        rep["measured"] = int(len(t))
+        return m, rep
+    j = np.clip(np.searchsorted(tm, t), 1, max(len(tm) - 1, 1))
+    near = np.minimum(np.abs(t - tm[j - 1]), np.abs(tm[np.minimum(j, len(tm) - 1)] - t))
+    measured = near <= half + 1e-9
+    out = np.full((len(t), 3), np.nan)
+    for k in range(3):
+        out[measured, k] = np.interp(t[measured], tm, m[:, k])
+    rep["resampled"] = True
+    rep["measured"] = int(measured.sum())
+    if rep["before_span"] or rep["after_span"]:
+        log.warning("%s: the topic spans %.3f-%.3f s, the IMU %.3f-%.3f s: %d IMU samples before and %d after "
+                    "its span have no magnetometer (marked not measured)", source, tm[0], tm[-1], t[0], t[-1],
+                    rep["before_span"], rep["after_span"])
+    log.info("%s: onto the IMU stamps: measured at %d of %d samples (within half an IMU period of a message)",
+             source, rep["measured"], len(t))
+    return out, rep
+
+
 def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera_info=None,
          nav: str = "ENU", on_invalid: str = "mask", max_mask_s: float = 0.25,
-         rest_s: float | None = None) -> list[Sequence]:
+         rest_s: float | None = None, mag_frame: str = "check") -> list[Sequence]:
     """``rosbag:PATH`` — see the module docstring."""
     check_on_invalid(on_invalid)
     reader = open_reader(path)
@@ -324,24 +420,19 @@ def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera
         gyr = np.array([_vec(m.angular_velocity) for m in msgs])
         acc = np.array([_vec(m.linear_acceleration) for m in msgs])
         body = msgs[0].header.frame_id or "ros_imu"
-        mag_arr, mag_resampled = None, False
+        mag_arr, mag_resampled, mag_rep, mag_frame_note = None, False, None, None
         if mag_topic:
             mmsgs, mst, mrecv = _read_topic(reader, mag_topic, path)
             tm = _times(mag_topic, mst, mrecv, path, stamp_source)
+            mag_frame_note = _check_mag_frame(path, mag_topic, mmsgs, msgs[0].header.frame_id, mag_frame)
             m = np.array([_vec(x.magnetic_field) for x in mmsgs]) * 1e6  # T -> µT
-            if tm.shape == t.shape and np.array_equal(tm, t):
-                mag_arr = m
-            else:
-                order = np.argsort(tm, kind="stable")
-                tm, m = tm[order], m[order]
-                ok = np.isfinite(m).all(axis=1) & np.concatenate([[True], np.diff(tm) > 0])
-                mag_arr = np.stack([np.interp(t, tm[ok], m[ok, j]) for j in range(3)], axis=1)
-                mag_resampled = True
-                log.info("ROS bag %s: %s resampled onto the %s stamps (linear)", path, mag_topic, imu_topic)
+            mag_arr, mag_rep = _mag_on_imu_stamps(f"ROS bag {path}: {mag_topic}", tm, m, t)
+            mag_resampled = mag_rep["resampled"]
         t, f, mask, rep = repair_imu(f"ROS bag {path}: {imu_topic}", t, {"gyr": gyr, "acc": acc, "mag": mag_arr},
                                      on_invalid=on_invalid, row_word="message", max_mask_s=max_mask_s)
-        warnings = check_units(f"ROS bag {path}: {imu_topic}", f["gyr"], f["acc"], f["mag"])
-        imu_data = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=body, mag_unit="uT", mask=mask)
+        warnings = check_units(f"ROS bag {path}: {imu_topic}", f["gyr"], f["acc"], f["mag"], t=t)
+        imu_data = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=body, mag_unit="uT", mask=mask,
+                           mag_mask=rep.field_masks.get("mag"))
         truth_tr = (_pose_track(reader, truth_topic, path, nav, "truth", on_invalid, stamp_source)
                     if truth_topic else None)
         slam_tr = (_pose_track(reader, slam_topic, path, "slam", "slam", on_invalid, stamp_source)
@@ -369,8 +460,9 @@ def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera
                                                             "slam": slam_topic, "camera": cam_topic},
             "stamp_source": stamp_source, "frames": FRAMES_NOTE.format(nav=nav), "body_frame": body,
             "nav_frame": nav, "mag_unit": "uT", "mag_resampled": mag_resampled,
-            "repairs": {"imu": rep.as_dict()}, "unit_warnings": warnings, "sampling_rate_hz": imu_data.rate_hz,
-            "heading_observable": mag_arr is not None}
+            "repairs": {"imu": rep.as_dict(), **({"mag": mag_rep} if mag_rep else {})},
+            "mag_frame": mag_frame_note, "unit_warnings": warnings, "sampling_rate_hz": imu_data.rate_hz,
+            "heading_observable": imu_data.mag is not None}
     name = p.stem if p.is_file() else p.name
     return [Sequence(imu=imu_data, name=name, nav_frame=nav, slam=slam_tr, truth=truth_tr, meta=meta, camera=cam)]
 
@@ -464,14 +556,18 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
                    mag_topic="/imu/mag", truth_topic="/ground_truth/pose", slam_topic="/slam/pose",
                    receive_delay_s: float = 0.0, receive_t=None, camera_topic="/cam0/image_raw",
                    max_images: int | None = None, mag_every: int = 1, truth_type: str = "PoseStamped",
-                   slam_type: str = "PoseStamped") -> Path:
+                   slam_type: str = "PoseStamped", mag_select=None, mag_frame_id: str | None = None,
+                   mag_values=None) -> Path:
     """A sequence as a bag: ``sensor_msgs/Imu`` (+ ``MagneticField`` in tesla), the truth and the
     SLAM stream as ``PoseStamped`` (the truth's invalid samples as NaN quaternions). Bag receive
     times are the header stamps plus ``receive_delay_s`` (to show that readers use the stamps), or
     for the IMU messages ``receive_t`` (s, one per sample: e.g. a logger's arrival order). A camera
     stream goes out as ``sensor_msgs/Image`` (mono8) on ``camera_topic`` with a ``CameraInfo`` per
     image on ``<camera_topic's namespace>/camera_info`` (the first ``max_images``). ``mag_every=k``
-    writes every k-th magnetometer sample (a slower magnetometer). ``truth_type``/``slam_type``:
+    writes every k-th magnetometer sample (a slower magnetometer); ``mag_select`` (bool per IMU
+    sample) writes those instead (e.g. lost messages); ``mag_frame_id``: the MagneticField
+    messages' frame (default the IMU's); ``mag_values`` (N, 3) in ``imu.mag_unit``: written instead
+    of ``imu.mag`` (e.g. non-finite messages). ``truth_type``/``slam_type``:
     ``PoseStamped``, ``PoseWithCovarianceStamped`` or ``Odometry`` (see :func:`write_track` for the
     covariance)."""
     w = _BagWriter(path, version, storage)
@@ -485,15 +581,18 @@ def write_sequence(path, seq: Sequence, *, version: int = 2, storage: str = "sql
         zero9 = np.zeros(9)
         unknown = np.r_[-1.0, np.zeros(8)]  # orientation_covariance[0] = -1: no orientation estimate
         frame_id = imu.frame
+        mag_frame = frame_id if mag_frame_id is None else mag_frame_id
+        write_mag = (np.arange(len(imu)) % mag_every == 0) if mag_select is None else np.asarray(mag_select, bool)
+        mag_out = imu.mag if mag_values is None else np.asarray(mag_values, dtype=float)
         for i in range(len(imu)):
             h = w.header(int(ns[i]), frame_id)
             msg = w.T[IMU_T](header=h, orientation=w.quat([1.0, 0.0, 0.0, 0.0]), orientation_covariance=unknown,
                              angular_velocity=w.vec(imu.gyr[i]), angular_velocity_covariance=zero9,
                              linear_acceleration=w.vec(imu.acc[i]), linear_acceleration_covariance=zero9)
             w.write(ci, int(recv[i]), msg)
-            if cm is not None and i % mag_every == 0:
+            if cm is not None and write_mag[i]:
                 scale = 1e-6 if imu.mag_unit == "uT" else 1.0
-                mm = w.T[MAG_T](header=w.header(int(ns[i]), frame_id), magnetic_field=w.vec(imu.mag[i] * scale),
+                mm = w.T[MAG_T](header=w.header(int(ns[i]), mag_frame), magnetic_field=w.vec(mag_out[i] * scale),
                                 magnetic_field_covariance=zero9)
                 w.write(cm, int(recv[i]), mm)
         for tr, topic, frame, typ in ((seq.truth, truth_topic, seq.nav_frame, truth_type),
