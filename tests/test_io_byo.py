@@ -133,7 +133,8 @@ def test_csv_column_map_units_and_warnings(tmp_path):
     # ms time stamps, gyro in deg/s, acc in g, mag in gauss, under names the recogniser does not know
     body = np.column_stack([raw[:, 0] * 1e3, raw[:, 1:7], raw[:, 7:10] / 100.0])
     np.savetxt(f, body, delimiter=";", header="stamp_ms;p;q;r;u;v;w;h1;h2;h3", comments="")
-    with pytest.raises(ValueError, match="no column recognised for time, gyr x/y/z, acc x/y/z; name them with columns="):
+    # stamp_ms is a time in ms (a unit as the name's last token); the others are unknown names
+    with pytest.raises(ValueError, match="no column recognised for gyr x/y/z, acc x/y/z; name them with columns="):
         csvfile.load(f)
     cols = "stamp_ms+p+q+r+u+v+w+h1+h2+h3"
     s = datasets.load(f"csv:{f}:columns={cols},time=ms,gyr=deg/s,acc=g,mag=gauss")[0]

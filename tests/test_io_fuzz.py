@@ -320,7 +320,7 @@ _ROW_DEFECTS = ("nan_run_200", "nan_50_rows", "reversed_file", "reversed_stamps"
 def _repairs_counted(seq) -> int:
     rep = seq.meta.get("repairs", {}).get("imu", {})
     counted = sum(rep.get(k, 0) for k in ("masked", "dropped_invalid", "dropped_repeated", "reordered",
-                                             "bad_stamps", "gaps"))
+                                             "bad_stamps", "gaps")) + sum(rep.get("not_measured", {}).values())
     return (counted + len(seq.meta.get("unit_warnings", [])) + int(seq.meta.get("malformed", 0))
             + int(seq.meta.get("skipped_lines", 0)))
 
