@@ -98,6 +98,14 @@ def _accepts(name: str, key: str) -> bool:
     return key in sig.parameters or any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
 
 
+def _takes(name: str, key: str) -> bool:
+    """The method names ``key`` among its parameters (not merely through ``**kwargs``)."""
+    try:
+        return key in inspect.signature(estimators.METHODS[name].load()).parameters
+    except Exception:  # noqa: BLE001 - a method that cannot load fails later with its own message
+        return False
+
+
 def _one_time_setup(name: str) -> float:
     """Seconds spent importing method ``name`` and doing its one-time setup; a failure here is left
     to the timed call, which reports it in the row."""
@@ -186,6 +194,9 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
                    error=None)
         if "heading_free" in track.extras:
             row["heading_free"] = heading_free
+        if _takes(name, "rest_calibration") and seq.imu is not None:
+            # the inputs the method ran on: the protocol's rest calibration or the raw samples
+            row["inputs"] = sequence_setup.rest_calibration_mode(seq, params.get("rest_calibration", "auto"))
         al = getattr(track, "alignment", None)
         if al is not None and hasattr(al, "summary"):
             row["slam_status"] = al.summary()
@@ -304,6 +315,20 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
         parts.append("\nheading_free: the method had no absolute heading reference (no magnetometer); its "
                      "errors are scored after the best constant heading offset (as VIO evaluations' "
                      "'posyaw' alignment), given in the JSON as heading_offset_deg.")
+    inputs: dict[str, dict[str, set]] = {}
+    for r in rows:
+        if r.get("inputs"):
+            inputs.setdefault(r["inputs"], {}).setdefault(method_label(r), set()).add(r["sequence"])
+    if inputs:
+        parts.append("")
+        what = {"rest": "the sequence's rest calibration (gyro bias, and at a level rest the accelerometer offset, "
+                        "from its initial rest subtracted, as the recording's protocol does; "
+                        "rest_calibration=raw for the raw samples)",
+                "raw": "the raw samples (the recording's protocol has no rest calibration, or rest_calibration=raw)"}
+        for mode, by_method in inputs.items():
+            n = {len(v) for v in by_method.values()}
+            on = f"{n.pop()} sequence(s)" if len(n) == 1 else "some sequences"
+            parts.append(f"inputs: {', '.join(by_method)} on {on}: {what[mode]}")
     notes = [r for r in rows if r.get("slam_status")]
     if notes:
         parts.append("")

@@ -227,6 +227,10 @@ def _inspect(path: str) -> int:
         rep = m["repairs"]["imu"]
         print("  repairs: " + ", ".join(f"{k} {rep[k]}" for k in ("masked", "dropped_invalid", "dropped_repeated",
                                                                    "reordered", "bad_stamps", "gaps")))
+        for k, n in rep.get("not_measured", {}).items():
+            slow = rep.get("slower", {}).get(k)
+            how = f" (logged at {slow['rate_hz']:.3g} Hz: resampled between its samples)" if slow else ""
+            print(f"  {k} not measured at {n} samples{how}")
         for w in m["unit_warnings"]:
             print(f"  warning: {w}")
         return 0

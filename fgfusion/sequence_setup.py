@@ -10,6 +10,11 @@ from the same facts. Each is resolved here, with the same precedence for every m
 * the accelerometer offset (the thesis's T2.5): ``"level"`` (the rest mean minus level gravity is
   an offset) only when the rest is known to be level (``meta["rest_level"]``), else ``"none"`` — at
   an unknown tilt an offset cannot be told from a tilt;
+* the rest calibration of the inputs (:func:`rest_calibration_mode`): ``"rest"`` — the gyro bias
+  (and, at a level rest, the accelerometer offset) measured over the initial rest is subtracted
+  before a method sees the samples — where the recording's protocol characterises the sensor at
+  rest (``meta["rest_calibration"]``: the thesis's protocol, ``sim:thesis``, iNEMO recordings),
+  else ``"raw"`` (e.g. BROAD, whose protocol runs the filters on the raw samples);
 * the gravity constant :data:`G` (standard gravity, m/s²), the one every part uses.
 
 Used by ``ahrs-ekf`` (and the fusion models through it), the peers and the smoother's parameters
@@ -30,7 +35,7 @@ from .types import Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["G", "SequenceSetup", "acc_offset_mode", "declination_deg", "declination_rad", "resolve",
+__all__ = ["G", "SequenceSetup", "acc_offset_mode", "rest_calibration_mode", "declination_deg", "declination_rad", "resolve",
            "rest_window_s"]
 
 ACC_OFFSET_MODES = ("auto", "level", "none")
@@ -75,6 +80,19 @@ def acc_offset_mode(sequence: Sequence, acc_offset: str | None = "auto") -> str:
     return acc_offset
 
 
+REST_CALIBRATION_MODES = ("auto", "rest", "raw")
+
+
+def rest_calibration_mode(sequence: Sequence, rest_calibration: str | None = "auto") -> str:
+    """``"rest"`` or ``"raw"``: as given, or for ``"auto"``/None the recording protocol's
+    (``meta["rest_calibration"]``)."""
+    if rest_calibration not in (*REST_CALIBRATION_MODES, None):
+        raise ValueError(f"rest_calibration: expected 'auto', 'rest' or 'raw', got {rest_calibration!r}")
+    if rest_calibration in ("auto", None):
+        return "rest" if sequence.meta.get("rest_calibration") else "raw"
+    return rest_calibration
+
+
 @dataclass(frozen=True)
 class SequenceSetup:
     """The resolved facts of one sequence (see the module doc)."""
@@ -83,6 +101,7 @@ class SequenceSetup:
     declination_deg: float
     acc_offset: str          # "level" | "none"
     gravity_m_s2: float = G
+    rest_calibration: str = "raw"  # "rest" | "raw": the inputs the peers get
 
     @property
     def declination_rad(self) -> float:
@@ -96,4 +115,4 @@ def resolve(sequence: Sequence, *, rest_s: float | None = None, declination: flo
             acc_offset: str | None = "auto") -> SequenceSetup:
     """Every fact at once (``declination`` in degrees), e.g. for a bench row's record."""
     return SequenceSetup(rest_window_s(sequence, rest_s), declination_deg(sequence, declination),
-                         acc_offset_mode(sequence, acc_offset))
+                         acc_offset_mode(sequence, acc_offset), rest_calibration=rest_calibration_mode(sequence))

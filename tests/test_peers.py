@@ -119,3 +119,59 @@ def test_vqf_bias_extra_and_frame_conversion():
     seq_enu = Sequence(seq.imu, nav_frame="ENU")
     tr_enu = estimators.run("vqf", seq_enu)
     np.testing.assert_allclose(rot.angle_between(rot.ned_from_enu(tr_enu.quat_wxyz), tr.quat_wxyz), 0, atol=1e-7)
+
+
+# ----------------------------------------------------------------------------------------------
+# the inputs (issue 23 item 12): the protocol's rest calibration where it has one
+
+@pytest.fixture(scope="module")
+def thesis():
+    from fgfusion.sim.thesis import simulate_thesis
+
+    return simulate_thesis(seed=0, duration_s=80.0)  # 20 s level rest, then the thesis's motion
+
+
+def _calibrated_by_hand(seq):
+    """The rest means subtracted (independently of the library): gyro bias = the mean rate at
+    rest; accelerometer offset = the mean specific force minus level gravity (FRD: [0, 0, −g])."""
+    imu = seq.imu
+    rest = imu.t <= imu.t[0] + seq.meta["rest_s"]
+    bias = imu.gyr[rest].mean(axis=0)
+    offset = imu.acc[rest].mean(axis=0) - np.array([0.0, 0.0, -9.80665])
+    meta = {k: v for k, v in seq.meta.items() if k != "rest_calibration"}
+    return Sequence(ImuData(imu.t, imu.gyr - bias, imu.acc - offset, imu.mag, imu.frame), seq.name,
+                    seq.nav_frame, truth=seq.truth, meta=meta)
+
+
+@pytest.mark.parametrize("name", ["vqf", "madgwick", "mahony", "fusion"])
+def test_peers_get_the_rest_calibration_where_the_protocol_has_one(thesis, name):
+    # the simulated thesis board has a ~5 deg/s gyro zero-rate offset, which the thesis removes by
+    # its rest characterisation: by default every peer starts from the same inputs
+    default = estimators.run(name, thesis)
+    err = metrics.score(default, thesis.truth).total_rmse_deg
+    assert err < 6.0, err  # before: vqf 55, madgwick 50, mahony 18, fusion 110 deg (seeds 0-4)
+    by_hand = estimators.run(name, _calibrated_by_hand(thesis))
+    assert float(np.degrees(rot.angle_between(default.quat_wxyz, by_hand.quat_wxyz)).max()) < 1e-3
+    raw = estimators.run(name, thesis, rest_calibration="raw")  # the raw comparison, one option away
+    assert metrics.score(raw, thesis.truth).total_rmse_deg > 2 * err
+
+
+def test_peers_run_raw_where_the_protocol_has_no_rest_calibration():
+    # BROAD's protocol (and any sequence without meta["rest_calibration"]) runs the peers raw
+    seq = _sequence("ENU", _static("ENU"), 100.0)
+    seq.imu.gyr[:] += np.radians([3.0, -2.0, 1.0])
+    a = estimators.run("vqf", seq)
+    b = estimators.run("vqf", seq, rest_calibration="raw")
+    np.testing.assert_array_equal(a.quat_wxyz, b.quat_wxyz)
+    c = estimators.run("vqf", seq, rest_calibration="rest")
+    assert not np.array_equal(a.quat_wxyz, c.quat_wxyz)
+
+
+def test_bench_says_which_inputs_the_peers_got(thesis):
+    from fgfusion import bench
+
+    res = bench.run_bench([thesis], "vqf;vqf:rest_calibration=raw;ahrs-ekf", progress=False)
+    assert [r.get("inputs") for r in res.rows] == ["rest", "raw", None]
+    text = bench.format_report(res)
+    assert "inputs: vqf on 1 sequence(s): the sequence's rest calibration" in text
+    assert "inputs: vqf:rest_calibration=raw on 1 sequence(s): the raw samples" in text

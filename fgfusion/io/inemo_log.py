@@ -159,7 +159,8 @@ def load_line_log(path: str | Path, *, on_invalid: str = "mask", max_mask_s: flo
                   mag_mask=rep.field_masks.get("mag"))
     meta = {"source": str(path), "protocol": "line", "units": {"acc": "m/s^2", "gyr": "rad/s", "mag": "uT"},
             "host_t": host[kept], "session": sid[kept], "events": events, "skipped_lines": skipped,
-            "t0_unix": float(ref), "repairs": {"imu": rep.as_dict()}}
+            "t0_unix": float(ref), "repairs": {"imu": rep.as_dict()},
+            "rest_calibration": True}  # the thesis's protocol: the board characterised at its initial rest
     return [Sequence(imu=imu, name=Path(path).stem, nav_frame="NED", meta=meta)]
 
 
@@ -244,6 +245,7 @@ def load(path: str, *, body: str = "sensor", split_sessions: bool = False, on_in
         "rate_hz": sorted(rates)[0] if len(rates) == 1 else sorted(rates),
         "sessions": {int(k): v for k, v in sessions.items()}, "gaps": d["gaps"], "events": d["events"],
         "skipped_lines": d["skipped_lines"], "log_meta": d["meta"], "session_time_shifts_s": shifted,
+        "rest_calibration": True,  # the thesis's protocol: the board characterised at its initial rest
         "pressure_raw": rows[:, 13], "temperature_raw": rows[:, 14],
     }
 

@@ -179,6 +179,7 @@ def load(path, *, truth, seed: int = 0, rate_hz: float = 50.0, prepend_rest_s: f
         "licence": "SLAM estimate and ground truth: see the dataset card (TUM RGB-D: CC BY 4.0)",
         "rest_s": float(prepend_rest_s) if n_rest else None,
         "rest_level": False,
+        "rest_calibration": bool(n_rest),  # the synthetic iNEMO board's rest, characterised as the thesis does
         "body_frame": "FRD",
         "q_imu_cam_wxyz": q_ic,
         "mag_declination_deg": sc.field_declination_deg,

@@ -23,6 +23,15 @@ it to true north by the declination (``declination_deg``, else ``meta["mag_decli
 the simulation's ``meta["scenario"]["field_declination_deg"]``, else 0 — BROAD's ENU is magnetic),
 resolved by :mod:`fgfusion.sequence_setup` as for every method.
 
+Inputs: every peer gets the sequence's rest calibration where the recording's protocol has one
+(``rest_calibration="auto"``, :func:`fgfusion.sequence_setup.rest_calibration_mode`): the gyro bias
+(and at a level rest the accelerometer offset, T2.5) measured over the initial rest is subtracted
+(:func:`rest_calibrated`) — what the thesis does before its filters run, so the comparison on
+``sim:thesis`` and iNEMO recordings is on the same inputs (the thesis board's ≈5 °/s zero-rate
+offset is beyond what VQF's rest detection, Madgwick's or x-io Fusion's corrections follow).
+BROAD's protocol runs the peers on the raw samples, so they run raw there. ``rest_calibration=raw``
+always runs them raw, ``rest`` always calibrates.
+
 Frame bookkeeping: a filter whose earth frame is F returns ``q_F_b``; the track is
 ``q_nav_F ⊗ q_F_b`` with ``q_nav_F`` a constant (e.g. ``Q_NED_FROM_ENU``). The body frame is never
 changed, so the body axes of NED sequences (FRD) and of ENU sequences (the sensor's own) both work
@@ -31,6 +40,7 @@ changed, so the body axes of NED sequences (FRD) and of ENU sequences (the senso
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -38,10 +48,10 @@ import numpy as np
 
 from .. import rotations as rot
 from .. import sequence_setup as setup
-from ..types import OrientationTrack, Sequence
+from ..types import ImuData, OrientationTrack, Sequence
 
 __all__ = ["run_madgwick", "madgwick_broad", "run_mahony", "mahony_broad", "broad_initial_quat", "run_vqf",
-           "run_vqf_offline", "run_madgwick_ahrs", "run_mahony_ahrs", "run_imufusion", "to_nav"]
+           "run_vqf_offline", "run_madgwick_ahrs", "run_mahony_ahrs", "run_imufusion", "to_nav", "rest_calibrated"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +84,46 @@ def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, **extras) -> Orie
     q = to_nav(rot.normalize(q_enu_b), sequence.nav_frame)
     extras.setdefault("heading_free", np.full(len(sequence.imu), not sequence.has_mag))  # 6D: heading is a gauge freedom
     return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name)
+
+
+MIN_REST_S = 2.0  # as ahrs-ekf (methods.baseline): a shorter rest is not characterised
+
+
+def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: str = "peer") -> Sequence:
+    """The sequence a peer runs on: with ``rest_calibration`` resolving to ``"rest"``
+    (:func:`fgfusion.sequence_setup.rest_calibration_mode`), the gyro bias of the initial rest
+    (its mean, T2.4) subtracted from the gyro and, when the rest is level
+    (:func:`~fgfusion.sequence_setup.acc_offset_mode`), the accelerometer offset (T2.5) from the
+    accelerometer, both computed by :func:`fgfusion.calibration.characterise_imu` on the measured
+    rest samples; masked samples (zeros for no update) are left as they are. ``"raw"``: unchanged."""
+    mode = setup.rest_calibration_mode(sequence, rest_calibration)
+    if mode == "raw":
+        return sequence
+    from ..calibration import characterise_imu
+
+    imu = sequence.imu
+    rest = setup.rest_window_s(sequence)
+    measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
+    in_rest = measured & (imu.t <= imu.t[0] + rest)
+    if rest < MIN_REST_S or in_rest.sum() < 10:
+        msg = (f"{name} on {sequence.name}: an initial rest of {rest:.2f} s ({int(in_rest.sum())} measured samples) "
+               f"is too short for the rest calibration (at least {MIN_REST_S:g} s)")
+        if rest_calibration == "rest":
+            raise ValueError(msg + "; pass rest_s or rest_calibration=raw")
+        log.warning("%s; running on the raw samples", msg)
+        return sequence
+    acc_mode = setup.acc_offset_mode(sequence)
+    sel = np.flatnonzero(in_rest)
+    cal = characterise_imu(ImuData(imu.t[sel], imu.gyr[sel], imu.acc[sel], frame=imu.frame), float(rest),
+                           acc_offset=acc_mode, source=sequence.name)
+    bias = np.asarray(cal["gyro_bias_rad_s"])
+    offset = np.asarray(cal["acc_offset_m_s2"]) if acc_mode == "level" else np.zeros(3)
+    gyr = np.where(measured[:, None], imu.gyr - bias, imu.gyr)
+    acc = np.where(measured[:, None], imu.acc - offset, imu.acc)
+    log.info("%s on %s: rest calibration over the first %.2f s: gyro bias %s deg/s, acc offset %s m/s^2 "
+             "subtracted", name, sequence.name, rest, np.round(np.degrees(bias), 3).tolist(),
+             np.round(offset, 4).tolist())
+    return dataclasses.replace(sequence, imu=dataclasses.replace(imu, gyr=gyr, acc=acc))
 
 
 def _declination_rad(sequence: Sequence, declination_deg: float | None) -> float:
@@ -379,7 +429,8 @@ def _broad_init(sequence: Sequence, mag, init: str, name: str):
 
 def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True,
                  init: str = "auto", engine: str = "auto",
-                 declination_deg: float | None = None) -> OrientationTrack:
+                 declination_deg: float | None = None,
+                 rest_calibration: str = "auto") -> OrientationTrack:
     """Madgwick (2010) gradient descent, implemented here as BROAD's example code does it
     (constant rate, the C code's magnetometer weighting). ``beta`` rad/s (BROAD's best over all
     trials: 0.12). Without a magnetometer (or ``use_mag=False``) the heading is arbitrary.
@@ -390,6 +441,7 @@ def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True
     correct one-sample attitude in the filter's NWU frame; ``"auto"`` (default) — ``"broad"`` on
     BROAD sequences (``meta["dataset"] == "broad"``, so the benchmark's reference is reproduced),
     ``"first-sample"`` elsewhere."""
+    sequence = rest_calibrated(sequence, rest_calibration, "madgwick")
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
     q = madgwick_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), beta,
                        q_init=_broad_init(sequence, mag, init, "madgwick"), engine=engine)
@@ -400,11 +452,13 @@ def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True
 
 def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012, use_mag: bool = True,
                init: str = "auto", engine: str = "auto",
-               declination_deg: float | None = None) -> OrientationTrack:
+               declination_deg: float | None = None,
+               rest_calibration: str = "auto") -> OrientationTrack:
     """Mahony's complementary filter, implemented here as BROAD's example code does it (Madgwick's
     C code of it, constant rate). ``k_p`` (1/s) and ``k_i`` (1/s²) are the C code's ``Kp`` and
     ``Ki``; defaults: BROAD's best over all trials (0.74, 0.0012). ``init``, ``engine`` and
     ``declination_deg`` as :func:`run_madgwick`."""
+    sequence = rest_calibrated(sequence, rest_calibration, "mahony")
     mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
     q = mahony_broad(sequence.imu.gyr, sequence.imu.acc, mag, 1.0 / _rate(sequence), k_p, k_i,
                      q_init=_broad_init(sequence, mag, init, "mahony"), engine=engine)
@@ -450,11 +504,13 @@ def _vqf_track(sequence: Sequence, out: dict, mag, name: str, declination_deg=No
 
 def run_vqf(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
             tau_mag: float | None = None, bias_clip_deg_s: float | None = None,
-            declination_deg: float | None = None) -> OrientationTrack:
+            declination_deg: float | None = None,
+            rest_calibration: str = "auto") -> OrientationTrack:
     """VQF (causal, ``VQF.updateBatch``), default parameters unless ``tau_acc``/``tau_mag`` (s)
     or ``bias_clip_deg_s`` are given (VQF clips its gyro-bias estimate at 2 °/s by default: the
     thesis device's 4–5 °/s biases in ``sim:thesis`` need e.g. 6). 9D when the sequence has a magnetometer (and ``use_mag``), else 6D (heading
     arbitrary). Gyro bias estimate in ``extras["gyro_bias"]`` (rad/s, body)."""
+    sequence = rest_calibrated(sequence, rest_calibration, "vqf")
     from vqf import VQF
 
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
@@ -465,8 +521,10 @@ def run_vqf(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None =
 
 def run_vqf_offline(sequence: Sequence, *, use_mag: bool = True, tau_acc: float | None = None,
                     tau_mag: float | None = None, bias_clip_deg_s: float | None = None,
-                    declination_deg: float | None = None) -> OrientationTrack:
+                    declination_deg: float | None = None,
+                    rest_calibration: str = "auto") -> OrientationTrack:
     """VQF's offline (non-causal) variant ``offlineVQF``."""
+    sequence = rest_calibrated(sequence, rest_calibration, "vqf-offline")
     from vqf import offlineVQF
 
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
@@ -517,11 +575,13 @@ def _run_ahrs_package_filter(f, gyr, acc, mag, dt, earth_frame: str) -> np.ndarr
     return q
 
 def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool = True,
-                      declination_deg: float | None = None) -> OrientationTrack:
+                      declination_deg: float | None = None,
+                      rest_calibration: str = "auto") -> OrientationTrack:
     """The ``ahrs`` package's Madgwick (its own implementation, full-weight magnetometer
     residual), stepped here from an initial state computed in ITS earth frame (NWU): the package's
     batch mode would start a MARG run from an NED e-compass quaternion. ``gain`` β rad/s
     (default: BROAD's best for Madgwick, 0.12). Slow (a Python loop in the package)."""
+    sequence = rest_calibrated(sequence, rest_calibration, "madgwick-ahrs")
     from ahrs.filters import Madgwick
 
     gyr, acc = sequence.imu.gyr, sequence.imu.acc
@@ -537,11 +597,13 @@ def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool =
 
 
 def run_mahony_ahrs(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
-                    use_mag: bool = True, declination_deg: float | None = None) -> OrientationTrack:
+                    use_mag: bool = True, declination_deg: float | None = None,
+                    rest_calibration: str = "auto") -> OrientationTrack:
     """The ``ahrs`` package's Mahony complementary filter (earth frame ENU), started from a
     one-sample attitude. Defaults: BROAD's best Mahony gains over all trials (Kp 0.74, Ki 0.0012);
     the package's ``k_P``/``k_I`` act like the C code's ``Kp``/``Ki`` (correction ``k_P·e``,
     bias integral ``k_I·e``)."""
+    sequence = rest_calibrated(sequence, rest_calibration, "mahony-ahrs")
     from ahrs.filters import Mahony
 
     gyr, acc = sequence.imu.gyr, sequence.imu.acc
@@ -560,11 +622,13 @@ def run_mahony_ahrs(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.001
 
 def run_imufusion(sequence: Sequence, *, gain: float = 0.5, use_mag: bool = True,
                   acceleration_rejection_deg: float = 10.0, magnetic_rejection_deg: float = 10.0,
-                  rejection_timeout_s: float = 5.0, declination_deg: float | None = None) -> OrientationTrack:
+                  rejection_timeout_s: float = 5.0, declination_deg: float | None = None,
+                  rest_calibration: str = "auto") -> OrientationTrack:
     """x-io Fusion AHRS (``imufusion``), fed **deg/s** and **g** (µT for the field). Its earth
     frame is the sequence's own (``CONVENTION_ENU`` or ``CONVENTION_NED``), set on the settings
     object after construction (the ``AhrsSettings`` constructor does not take it reliably) and
     the sample rate likewise (``settings.sample_rate``; the update has no time step)."""
+    sequence = rest_calibrated(sequence, rest_calibration, "fusion")
     import imufusion
 
     nav = sequence.nav_frame

@@ -249,6 +249,9 @@ def simulate_thesis(seed: int = 0, **options) -> Sequence:
         "rest_s": sc.rest_s,
         # what the experimenter knows: the board rested level, and the local declination
         "rest_level": True,
+        # the thesis's protocol characterises the board at that rest before its filters run:
+        # every method gets that calibration (sequence_setup.rest_calibration_mode)
+        "rest_calibration": True,
         "mag_declination_deg": sc.field_declination_deg,
         "body_frame": "FRD",
         "scenario": asdict(sc),
