@@ -130,5 +130,5 @@ def test_thesis_setup_without_failure_check_takes_the_slam_as_given(seq):
     p = mf.prepare(seq, align_world=False, camera_to_imu="identity", time_offset="none", failures=False)
     assert p.alignment.world_to_nav == "identity" and p.alignment.camera_to_imu == "identity"
     np.testing.assert_array_equal(p.slam_nav.t, seq.slam.t)
-    assert np.all(rot.angle_between(p.slam_nav.quat_wxyz, seq.slam.quat_wxyz) < 1e-9)
+    assert np.all(rot.angle_between(p.slam_nav.quat_wxyz, seq.slam.quat_wxyz) < 1e-6)  # arccos resolution
     np.testing.assert_array_equal(p.slam_nav.valid, seq.slam.valid)

@@ -69,7 +69,8 @@ def test_run_bench_takes_names_pairs_or_a_list_string(seq):
     assert [r["total_rmse_deg"] for r in a.rows] == [r["total_rmse_deg"] for r in b.rows]
     # the per-sequence facts the methods started from are recorded with the run
     assert a.meta["setup"][seq.name] == {"rest_s": seq.meta["rest_s"], "acc_offset": "level",
-                                         "declination_deg": seq.meta["mag_declination_deg"], "gravity_m_s2": 9.80665}
+                                         "declination_deg": seq.meta["mag_declination_deg"], "gravity_m_s2": 9.80665,
+                                         "rest_calibration": "rest"}
     with pytest.raises(TypeError, match=r"methods\[0\]: expected a name or a \(name, params dict\) pair"):
         bench.run_bench([seq], [("ahrs-ekf", "noise=thesis")], progress=False)
     with pytest.raises(ValueError, match=r"methods\[1\]: unknown method 'ahrs_ekf'"):
@@ -139,7 +140,12 @@ def test_one_setup_resolver_gives_every_method_the_same_facts():
     assert facts.declination_deg == 4.5 and facts.acc_offset == "level"
     assert 1.5 <= facts.rest_s <= 2.01  # detected: the motion starts at 2 s
     assert sequence_setup.resolve(s, rest_s=1.0, declination=-2.0, acc_offset="none").as_dict() == \
-        {"rest_s": 1.0, "declination_deg": -2.0, "acc_offset": "none", "gravity_m_s2": 9.80665}
+        {"rest_s": 1.0, "declination_deg": -2.0, "acc_offset": "none", "gravity_m_s2": 9.80665,
+         "rest_calibration": "raw"}
+    # the peers' inputs: the protocol's rest calibration only where the recording says it has one
+    assert sequence_setup.resolve(_plain({"rest_calibration": True})).rest_calibration == "rest"
+    with pytest.raises(ValueError, match="rest_calibration: expected 'auto', 'rest' or 'raw', got 'yes'"):
+        sequence_setup.rest_calibration_mode(s, "yes")
     # the smoother resolves from the same place (it used a fixed 2 s without meta["rest_s"])
     from fgfusion.graph.params import declination_rad, rest_window_s
     p = SmootherParams().resolved(s)
