@@ -304,11 +304,16 @@ def gyro_scale_from_motion(t: np.ndarray, gyr: np.ndarray, acc: np.ndarray, *, w
     Over windows of ``window_s``, the gravity direction in the body (the accelerometer smoothed
     over ``smooth_s``) at the window's start is carried to its end by the gyro integrated under
     each scale of :data:`GYRO_SCALES` and compared with the measured one. Rotation about gravity
-    changes neither, so only windows where the tilt changes by ``min_tilt_deg`` under some scale
-    count; the right scale leaves the smallest median residual (the gyro's bias and the linear
+    changes neither, and a still log says nothing, so only windows where the accelerometer's tilt
+    changes by ``min_tilt_deg`` count; the right scale leaves the smallest median residual (the gyro's bias and the linear
     acceleration give a few degrees; a wrong one 57× too much or too little rotation). Returns
     ``{"scale": name, "residual_deg": {name: median}, "windows": n}`` or None when fewer than five
     windows tilt or no scale is better than half the others' residual (the data cannot tell)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # garbage logs (1e300 values) decide nothing
+        return _gyro_scale_from_motion(t, gyr, acc, window_s, smooth_s, min_tilt_deg)
+
+
+def _gyro_scale_from_motion(t, gyr, acc, window_s, smooth_s, min_tilt_deg):
     t = np.asarray(t, dtype=float)
     ok = np.isfinite(gyr).all(axis=1) & np.isfinite(acc).all(axis=1)
     if ok.sum() < 10:
@@ -325,7 +330,7 @@ def gyro_scale_from_motion(t: np.ndarray, gyr: np.ndarray, acc: np.ndarray, *, w
     if starts.size < 5:
         return None
     # each window's body rotation from start to end, per scale: L steps, vectorised over windows
-    res, tilt = {}, {}
+    res = {}
     for name, scale in GYRO_SCALES.items():
         q = np.tile([1.0, 0.0, 0.0, 0.0], (starts.size, 1))
         for k in range(L):
@@ -334,9 +339,10 @@ def gyro_scale_from_motion(t: np.ndarray, gyr: np.ndarray, acc: np.ndarray, *, w
         # a fixed (nav) direction seen in the body: v_end = R_se^T v_start, R_se the start->end rotation
         pred = rot.rotate(rot.conj(q), u[starts])
         res[name] = np.degrees(np.arccos(np.clip(np.sum(pred * u[starts + L], axis=1), -1, 1)))
-        tilt[name] = np.degrees(np.arccos(np.clip(np.sum(pred * u[starts], axis=1), -1, 1)))
     measured_tilt = np.degrees(np.arccos(np.clip(np.sum(u[starts] * u[starts + L], axis=1), -1, 1)))
-    moving = (measured_tilt > min_tilt_deg) | np.any([tilt[n] > min_tilt_deg for n in tilt], axis=0)
+    # only where the accelerometer sees the tilt change: a still log says nothing about the unit
+    # (a wrong scale's predicted turn alone is no evidence: a bias read 57x too large predicts one)
+    moving = measured_tilt > min_tilt_deg
     if moving.sum() < 5:
         return None
     meds = {n: float(np.median(r[moving])) for n, r in res.items()}
