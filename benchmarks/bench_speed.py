@@ -4,6 +4,7 @@
     python benchmarks/bench_speed.py                       # BROAD 02 and 11, sim:thesis, ~5-10 min
     python benchmarks/bench_speed.py --trials 02,11,26 --repeat 5
     python benchmarks/bench_speed.py --skip-online         # without fg-isam2 / fg-fixed-lag
+    python benchmarks/bench_speed.py --methods vqf,vqf-offline,fg-batch --skip-fusion   # one lever, quickly
 
 Protocol: each method first pays its one-time setup (imports, numba compilation: the registry's
 ``Entry.run_setup``, printed as ``setup s``) and one untimed run (warm caches); then ``--repeat``
@@ -13,7 +14,9 @@ samples/s = IMU samples / median CPU s; real-time factor = recording duration / 
 ratios against ``vqf`` (VQF's batch C++, ``updateBatch``) on the same sequences, fg-batch also
 against ``vqf-offline``. BROAD has no SLAM stream, so the fusion models (and their peer vqf) run
 on the simulated thesis experiment. The online smoothers print their per-update latency (wall
-ms, median and p99, from ``SmootherResult.info``). Nothing here is a test: no thresholds fail.
+ms, median and p99, from ``SmootherResult.info``), and the smoothers their per-stage breakdown
+(``SmootherResult.timings``: prepare, build, solve, covariance, output; wall s summed over the
+sequences, medians over the runs). Nothing here is a test: no thresholds fail.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from fgfusion.datapath import data_path
 BROAD_DIR = data_path("broad")
 FAST = ["vqf", "vqf-offline", "ahrs-ekf", "ahrs-ekf-robust", "madgwick", "fg-batch"]
 ONLINE = ["fg-fixed-lag", "fg-isam2"]
+GRAPH = ("fg-batch", *ONLINE)
+STAGES = ("prepare_s", "build_s", "solve_s", "covariance_s", "output_s")
 FUSION = ["vqf", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact",
           "fuse-convex", "fuse-mtf"]
 
@@ -50,19 +55,30 @@ def measure(name: str, seqs, repeat: int) -> dict:
     setup = time.perf_counter() - t0
     cpu = []
     lat = []
+    stages = []
     for _ in range(repeat):
         c0 = time.process_time()
+        st: dict = {}
         for s in seqs:
-            if name in ONLINE:
+            if name in GRAPH:
                 res = estimators.run(name, s, full=True)
                 lat.append(np.asarray(res.info.get("update_ms", []), dtype=float))
+                tm = dict(res.timings)
+                if "online_s" in tm:  # the online modes build and solve keyframe by keyframe
+                    tm["build_s"] = tm.get("online_build_s", 0.0)
+                    tm["solve_s"] = tm["online_s"] - tm["build_s"]
+                for k in STAGES:
+                    st[k] = st.get(k, 0.0) + float(tm.get(k, 0.0))
             else:
                 estimators.run(name, s)
         cpu.append(time.process_time() - c0)
+        stages.append(st)
     n = sum(len(s.imu) for s in seqs)
     dur = sum(float(s.imu.t[-1] - s.imu.t[0]) for s in seqs)
     out = {"setup_s": setup, "cpu_s": float(np.median(cpu)), "samples": n, "duration_s": dur}
-    if lat:
+    if stages and stages[0]:
+        out["stages"] = {k: float(np.median([st[k] for st in stages])) for k in STAGES}
+    if any(u.size for u in lat):
         um = np.concatenate(lat)
         out["update_ms_median"] = float(np.median(um)) if um.size else float("nan")
         out["update_ms_p99"] = float(np.percentile(um, 99)) if um.size else float("nan")
@@ -84,6 +100,11 @@ def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> N
             notes.append(f"per update {r['update_ms_median']:.2f} ms median, {r['update_ms_p99']:.2f} ms p99")
         print(f"{name:16s} {r['setup_s']:8.2f} {r['cpu_s']:8.3f} {rate:10.0f} {ratio:9.3f} "
               f"{r['duration_s'] / r['cpu_s']:10.1f}  {'; '.join(notes)}", flush=True)
+    staged = {name: r["stages"] for name, r in res.items() if "stages" in r}
+    if staged:
+        print(f"\n{'stages (wall s)':16s} " + " ".join(f"{k[:-2]:>10s}" for k in STAGES) + f" {'sum':>8s}")
+        for name, st in staged.items():
+            print(f"{name:16s} " + " ".join(f"{st[k]:10.3f}" for k in STAGES) + f" {sum(st.values()):8.3f}")
 
 
 def main() -> None:
@@ -92,18 +113,23 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--online-repeat", type=int, default=1)
     ap.add_argument("--skip-online", action="store_true")
+    ap.add_argument("--skip-fusion", action="store_true", help="without the sim:thesis fusion table")
+    ap.add_argument("--methods", help="comma-separated subset of the BROAD methods (default: all)")
     args = ap.parse_args()
 
     seqs = _broad(args.trials.split(","))
     print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")
-    res = {m: measure(m, seqs, args.repeat) for m in FAST}
+    chosen = args.methods.split(",") if args.methods else FAST + ONLINE
+    res = {m: measure(m, seqs, args.repeat) for m in FAST if m in chosen}
     if not args.skip_online:
-        res.update({m: measure(m, seqs, args.online_repeat) for m in ONLINE})
+        res.update({m: measure(m, seqs, args.online_repeat) for m in ONLINE if m in chosen})
     table("BROAD (CPU time, medians; ratios of samples/s)", res, "vqf", {
         "ahrs-ekf": [("vqf", ">= 0.5, goal 1.0")], "ahrs-ekf-robust": [("vqf", ">= 0.3")],
-        "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")],
-        "fg-fixed-lag": [("vqf", "50x real time")], "fg-isam2": [("vqf", "100x real time")]})
-
+        "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")] if "vqf-offline" in res else [],
+        "fg-fixed-lag": [("vqf", ">= 100x real time, goal 300x")],
+        "fg-isam2": [("vqf", ">= 100x real time, goal 300x")]})
+    if args.skip_fusion:
+        return
     sim = datasets.load("sim:thesis")
     fres = {m: measure(m, sim, args.repeat) for m in FUSION}
     table("sim:thesis with SLAM (the fusion models; CPU time, medians)", fres, "vqf",

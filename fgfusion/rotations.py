@@ -198,6 +198,19 @@ def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * k + c * (k @ k)
 
 
+def right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3) at rotation vectors ``phi`` (..., 3): ``Exp(φ + δ) ≈ Exp(φ)·Exp(J_r(φ) δ)``,
+    ``J_r = I − (1 − cos θ)/θ²·[φ]× + (θ − sin θ)/θ³·[φ]×²`` (GTSAM's ``Rot3::Expmap`` derivative)."""
+    phi = np.asarray(phi, dtype=float)
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    k = skew(phi)
+    big = th > 1e-5
+    ts = np.where(big, th, 1.0)
+    a = np.where(big, (1.0 - np.cos(ts)) / ts**2, 0.5 - th**2 / 24.0)
+    b = np.where(big, (ts - np.sin(ts)) / ts**3, 1.0 / 6.0 - th**2 / 120.0)
+    return np.eye(3) - a * k + b * (k @ k)
+
+
 def exp_matrix(rotvec: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (Rodrigues), (..., 3) -> (..., 3, 3); plain numpy, cheap
     for single vectors in loops (scipy's per-call overhead is ~30 µs)."""

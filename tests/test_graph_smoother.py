@@ -53,7 +53,8 @@ def test_covariance_matches_the_spread_of_errors_over_seeds():
     for seed in range(20):
         s = simulate_thesis(seed, rest_s=6.0, segment_s=4.0, hand_translation_m=0.0)
         r = smooth(_without(s, slam=True), p, "batch")
-        ne = metrics.nees(r.keyframe_quat_wxyz, r.keyframe_cov, s.truth.quat_wxyz[::p.keyframe_every])
+        ne = metrics.nees(r.keyframe_quat_wxyz, r.keyframe_cov,
+                          s.truth.quat_wxyz[np.searchsorted(s.truth.t, r.keyframe_t)])
         per_seed.append(ne.mean())
     m = float(np.mean(per_seed))
     # a covariance off by a factor 1.5 in σ gives 1.3 or 6.8; chi²(60)/20's 99 % band is [1.9, 4.4]

@@ -32,7 +32,7 @@ def test_parameter_values_are_checked_naming_the_field(seq):
         estimators.run("ahrs-ekf", seq, rest_s="abc")
     with pytest.raises(ValueError, match=r"method ahrs-ekf-robust: init_bias"):
         estimators.run("ahrs-ekf-robust", seq, init_bias=3)
-    with pytest.raises(ValueError, match=r"method fg-batch: keyframe_every: expected an integer, got 'five'"):
+    with pytest.raises(ValueError, match=r"method fg-batch: keyframe_every: expected an integer or unset \(none\), got 'five'"):
         estimators.run("fg-batch", seq, keyframe_every="five")
 
 
@@ -98,7 +98,7 @@ def test_full_result_of_the_smoother_from_the_registry():
 def test_cli_one_line_for_user_mistakes(capsys, monkeypatch):
     assert cli.main(["run", "--dataset", "sim:thesis:duration_s=5", "--method", "fg-batch:keyframe_every=five"]) == 2
     err = capsys.readouterr().err
-    assert err.strip() == "fgfusion: error: method fg-batch: keyframe_every: expected an integer, got 'five'"
+    assert err.strip() == "fgfusion: error: method fg-batch: keyframe_every: expected an integer or unset (none), got 'five'"
 
 
 

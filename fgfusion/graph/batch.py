@@ -74,20 +74,20 @@ def _batch(prob: Problem, timings: dict) -> dict:
     sall = np.arange(len(prob.slam_t)) if use_slam else np.zeros(0, int)
     lm = _lm_params(p)
     t0 = time.perf_counter()
-    iters = []
+    iters, changes = [], []
     for it in range(max(1, int(p.n_outer))):
         Rk = _rot_matrices(values, [X(int(k)) for k in kall])
         lin = []
         if prob.use_mag:
             ka = kall[prob.aiding]
-            lin += gb.mag_factors(ka, Rk[ka])
+            lin += gb.mag_factors(ka, Rk[ka], lin_values=values)
         if use_slam:
             bias_k = _bias_per_kf(values, prob)
             prob.slam_dR_from_bias(bias_k)
             segs = [int(j) for j in np.unique(prob.slam_cseg)]
             As = {j: values.atRot3(akey(j)).matrix() for j in segs}
             Cs = {j: values.atRot3(ckey(j)).matrix() for j in segs}
-            lin += gb.slam_factors(sall, Rk[prob.slam_kf], As, Cs)
+            lin += gb.slam_factors(sall, Rk[prob.slam_kf], As, Cs, lin_values=values)
         if it == 0:
             for f in lin:
                 graph.add(f)
@@ -99,12 +99,13 @@ def _batch(prob: Problem, timings: dict) -> dict:
         iters.append(opt.iterations())
         change = max(np.max(rot.angle_between(rot.from_matrix(Rk), rot.from_matrix(
             _rot_matrices(new, [X(int(k)) for k in kall])))), 0.0)
+        changes.append(float(change))
         values = new
         if change < 1e-6 and it > 0:
             break
     timings["solve_s"] = time.perf_counter() - t0
     return {"values": values, "graph": graph, "use_slam": use_slam, "heading_free": heading_free,
-            "info": {"lm_iterations": iters, "outer": len(iters)}}
+            "info": {"lm_iterations": iters, "outer": len(iters), "outer_change_rad": changes}}
 
 
 def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys) -> list:

@@ -8,6 +8,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, X
 
 from . import factors as fx
+from .preintegration import preintegrate
 from .problem import G, Problem
 
 KEY_A = gtsam.symbol("a", 0)
@@ -41,16 +42,17 @@ class GraphBuilder:
         # gyro scale/misalignment error s·|ω|, correlated over ~1 s: added as the density
         # (s·|ω̄|)²·τ, τ = 1 s, over each keyframe interval (|ω̄| its mean rate), binned (2 %)
         if p.gyro_scale_sigma:
-            n, N = prob.kf_every, len(prob.t)
-            w = np.zeros(prob.n_kf)
-            for j in range(n):
-                idx = np.minimum(prob.kf_idx + j, N - 1)
-                w += np.linalg.norm(prob.gyr[idx] - prob.bias_rest, axis=1)
-            var_x = (p.gyro_scale_sigma * w / n) ** 2
+            w = np.add.reduceat(np.linalg.norm(prob.gyr - prob.bias_rest, axis=1), prob.kf_idx)
+            var_x = (p.gyro_scale_sigma * w / prob.interval_len) ** 2
             v0 = float(np.max(np.diag(prob.gyro_cov_ct)))
             self.pre_bin = np.round(np.log1p(var_x / v0) / 0.02).astype(int)
         else:
             self.pre_bin = np.zeros(prob.n_kf, int)
+        # every interval preintegrated at once (GTSAM's recursion in numpy; the factor is still
+        # GTSAM's AHRSFactor, built from the arrays)
+        K = prob.n_kf
+        self.preint = preintegrate(prob.gyr, prob.dt, prob.kf_idx[:-1], prob.interval_len[:-1], prob.bias_rest,
+                                   prob.gyro_cov_ct * np.exp(0.02 * self.pre_bin[:K - 1])[:, None, None])
 
     def _pre(self, b: int):
         if b == 0:
@@ -64,10 +66,15 @@ class GraphBuilder:
 
     def ahrs(self, k: int) -> gtsam.AHRSFactor:
         """Gyro preintegration from keyframe k to k+1 (bias linearisation point: rest mean)."""
+        pim = self.preint.measurement(k, self._pre(int(self.pre_bin[k])), self.prob.bias_rest)
+        return gtsam.AHRSFactor(X(k), X(k + 1), B(int(self.prob.bias_of_kf[k])), pim)
+
+    def ahrs_per_sample(self, k: int) -> gtsam.AHRSFactor:
+        """The same factor from GTSAM's per-sample ``integrateMeasurement`` (the reference the
+        vectorised preintegration is tested against)."""
         prob = self.prob
         pim = gtsam.PreintegratedAhrsMeasurements(self._pre(int(self.pre_bin[k])), prob.bias_rest)
-        i0, i1 = prob.kf_idx[k], prob.kf_idx[k + 1]
-        for i in range(i0, i1):
+        for i in range(prob.kf_idx[k], prob.kf_idx[k + 1]):
             pim.integrateMeasurement(prob.gyr[i], float(prob.dt[i]))
         return gtsam.AHRSFactor(X(k), X(k + 1), B(int(prob.bias_of_kf[k])), pim)
 
@@ -101,9 +108,11 @@ class GraphBuilder:
         v.insert(X(k), fx.rot3(R))
         return fx.whitened_linear_factor([X(k)], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
 
-    def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None) -> list:
+    def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None,
+                    lin_values: gtsam.Values | None = None) -> list:
         """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3);
-        ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate."""
+        ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate;
+        ``lin_values``: Values already holding X_k = R (each factor copies its own keys)."""
         prob = self.prob
         r0, J = fx.heading_residual_jacobian(R, prob.kf_mag[ks], prob.psi_ref)
         sig = prob.mag_sigma_at(R, ks)
@@ -118,17 +127,19 @@ class GraphBuilder:
             w = np.where(gate, w, 1e-12)
         elif p.mag_gate_norm or p.mag_gate_dip_rad:
             w = np.where(prob.mag_gate(R, ks), w, 1e-12)
-        out = []
-        for i, k in enumerate(ks):
-            v = gtsam.Values()
-            v.insert(X(int(k)), fx.rot3(R[i]))
-            out.append(fx.whitened_linear_factor([X(int(k))], [J[i]], r0[i:i + 1],
-                                                 np.array([[np.sqrt(w[i]) / sig[i]]]), v))
-        return out
+        W = (np.sqrt(w) / sig)[:, None, None]
+        keys = np.array([[X(int(k))] for k in ks], dtype=np.uint64).reshape(-1, 1)
+        if lin_values is None:
+            lin_values = gtsam.Values()
+            for i, k in enumerate(keys[:, 0].tolist()):
+                lin_values.insert(k, fx.rot3(R[i]))
+        return fx.whitened_linear_factors(keys, [J], r0[:, None], W, lin_values)
 
-    def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict) -> list:
+    def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict,
+                     lin_values: gtsam.Values | None = None) -> list:
         """Linearised SLAM factors for SLAM samples ``ss`` at keyframe orientations Xk (len(ss), 3, 3),
-        and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}."""
+        and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}; ``lin_values``: Values
+        already holding these (each factor copies its own keys)."""
         prob = self.prob
         cseg = prob.slam_cseg[ss]
         C = np.array([Cs[int(j)] for j in cseg])
@@ -137,19 +148,17 @@ class GraphBuilder:
         W = prob.slam_W[ss]
         e = np.linalg.norm(np.einsum("mij,mj->mi", W, r0), axis=1)
         w = np.sqrt(fx.huber_weight(e, prob.p.slam_huber_k))
-        rA = {j: fx.rot3(a) for j, a in As.items()}
-        rC = {j: fx.rot3(c) for j, c in Cs.items()}
-        out = []
-        for i, s in enumerate(ss):
-            k = int(prob.slam_kf[s])
-            j = int(cseg[i])
-            v = gtsam.Values()
-            v.insert(X(k), fx.rot3(Xk[i]))
-            v.insert(akey(j), rA[j])
-            v.insert(ckey(j), rC[j])
-            out.append(fx.whitened_linear_factor([X(k), akey(j), ckey(j)], [JX[i], JA[i], JC[i]], r0[i],
-                                                 w[i] * W[i], v))
-        return out
+        kf = prob.slam_kf[ss]
+        keys = np.array([[X(int(k)), akey(int(j)), ckey(int(j))] for k, j in zip(kf, cseg)], dtype=np.uint64)
+        keys = keys.reshape(-1, 3)
+        if lin_values is None:
+            lin_values = gtsam.Values()
+            for i in np.unique(kf, return_index=True)[1]:
+                lin_values.insert(X(int(kf[i])), fx.rot3(Xk[i]))
+            for j in np.unique(cseg).tolist():
+                lin_values.insert(akey(j), fx.rot3(As[j]))
+                lin_values.insert(ckey(j), fx.rot3(Cs[j]))
+        return fx.whitened_linear_factors(keys, [JX, JA, JC], r0, w[:, None, None] * W, lin_values)
 
     def drift_between(self, j0: int, j1: int) -> list:
         """The camera-side drift walk C_j0 -> C_j1 and the (stiff) A_j0 -> A_j1 link."""

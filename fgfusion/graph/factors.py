@@ -134,3 +134,27 @@ def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Val
     else:
         jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], keys[2], As[2], b, _UNIT[m])
     return gtsam.LinearContainerFactor(jf, lin_values)
+
+
+def whitened_linear_factors(keys: np.ndarray, jacobians: list, r0: np.ndarray, sqrt_info: np.ndarray,
+                            lin_values: gtsam.Values) -> list:
+    """:func:`whitened_linear_factor` for M factors at once (the whitening in one numpy pass):
+    ``keys`` (M, n) ints, ``jacobians`` n arrays (M, m, d), ``r0`` (M, m), ``sqrt_info`` (M, m, m);
+    ``lin_values`` holds every key (each factor copies its own)."""
+    W = np.asarray(sqrt_info, float)
+    b = -np.einsum("kij,kj->ki", W, np.asarray(r0, float).reshape(len(W), -1))
+    As = [W @ J for J in jacobians]
+    noise = _UNIT[b.shape[1]]
+    out = []
+    keys = np.asarray(keys).tolist()
+    if len(As) == 1:
+        for i, ks in enumerate(keys):
+            out.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(ks[0], As[0][i], b[i], noise), lin_values))
+    elif len(As) == 3:
+        for i, ks in enumerate(keys):
+            jf = gtsam.JacobianFactor(ks[0], As[0][i], ks[1], As[1][i], ks[2], As[2][i], b[i], noise)
+            out.append(gtsam.LinearContainerFactor(jf, lin_values))
+    else:
+        out = [whitened_linear_factor(ks, [A[i] for A in As], -b[i], np.eye(b.shape[1]), lin_values)
+               for i, ks in enumerate(keys)]
+    return out

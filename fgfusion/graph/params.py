@@ -27,7 +27,11 @@ class SmootherParams:
     """Defaults (SI; see docs/smoother.md for the table and the reasons)."""
 
     # --- graph layout
-    keyframe_every: int = 5                 # IMU samples per keyframe (5 at 50 Hz: 10 Hz states)
+    # keyframes placed by time, at the sample nearest each multiple of 1 / keyframe_rate_hz (the
+    # aiding factors' ~10 Hz: denser keyframes between them bought no accuracy on BROAD's 22 trials
+    # and cost 5.7x at 286 Hz, docs/smoother.md), or every keyframe_every IMU samples when given
+    keyframe_rate_hz: float = 10.0
+    keyframe_every: int | None = None
     bias_model: str = "random_walk"         # "random_walk" (bias keys + between factors) | "constant"
     bias_every_s: float = 1.0               # one bias key per this many seconds (random walk)
     bias_walk_rad_s_per_sqrt_s: float | None = None  # gyro bias random walk density (profile)
@@ -208,7 +212,7 @@ class SmootherParams:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
 
-_POSITIVE = ("bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
+_POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
 _AT_LEAST_ONE = ("mag_calibration_iterations", "keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
 

@@ -1,7 +1,8 @@
 """Per-sequence preprocessing shared by every solver of the attitude graph (:class:`Problem`).
 
-Keyframes every ``keyframe_every`` IMU samples; the gyro rotations within each keyframe interval
-(``seg_q``); the accelerometer and magnetometer moved to the keyframes with the gyro (averaged
+Keyframes placed by time (``keyframe_rate_hz``, the sample nearest each grid time) or every
+``keyframe_every`` IMU samples; the gyro rotations within each keyframe interval
+(``interval_q``: keyframe k's interval holds its samples up to keyframe k+1); the accelerometer and magnetometer moved to the keyframes with the gyro (averaged
 over (t_{k-1}, t_k] in X_k's frame, or the gravity window); the magnetometer's gate and σ; the
 SLAM samples attached to keyframes; initial guesses and the hand-eye initialisation.
 """
@@ -21,7 +22,18 @@ from .params import SmootherParams, characterise, declination_rad
 
 log = logging.getLogger(__name__)
 
-log = logging.getLogger(__name__)
+
+def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float) -> np.ndarray:
+    """Sample indices of the keyframes: every ``every``-th sample when given, else the sample
+    nearest each time ``t_0 + j / rate_hz`` (placed by time: the graph's size follows the
+    recording's duration, not its IMU rate; a gap in the data leaves a longer interval)."""
+    n = len(t)
+    if every:
+        return np.arange(0, n, int(every))
+    dt = float(np.median(np.diff(t)))
+    grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) * rate_hz + 1e-9)) + 1) / rate_hz
+    idx = np.unique(np.searchsorted(t, grid - 0.5 * dt, side="left"))
+    return idx[idx < n]
 
 
 class Problem:
@@ -71,12 +83,15 @@ class Problem:
         self.bias_rest = self.char.gyro_bias_rad_s.copy()
         gs = self.char.gyro_sigma_rad_s if p.gyro_sigma_rad_s is None else np.full(3, p.gyro_sigma_rad_s)
         self.gyro_cov_ct = np.diag(gs**2 * float(np.median(dt)))  # continuous time, rad²/s
-        n = int(p.keyframe_every)
-        self.kf_every = n
-        self.kf_idx = np.arange(0, n_imu, n)
+        self.kf_idx = keyframe_indices(self.t, p.keyframe_every, p.keyframe_rate_hz)
         self.n_kf = len(self.kf_idx)
         self.kf_t = self.t[self.kf_idx]
-        self._segments(self.bias_rest)
+        # keyframe k's interval: its samples kf_idx[k] .. kf_idx[k+1] − 1 (the last: to the end)
+        self.interval_len = np.diff(np.append(self.kf_idx, n_imu))
+        self.interval_max = int(self.interval_len.max())
+        self.kf_of_sample = np.repeat(np.arange(self.n_kf), self.interval_len)
+        self.interval_q = self.interval_rotations(self.bias_rest)
+        self.kf_step_q = self.interval_q[np.arange(self.n_kf), self.interval_len]  # k -> k+1 (the last unused)
         self._keyframe_measurements()
         self.rest_kf = self._rest_detection() if p.rest_sigma_rad else np.zeros(self.n_kf, bool)
         # bias keys
@@ -87,28 +102,25 @@ class Problem:
         if self.use_slam:
             self._slam_measurements()
 
-    # the rotation from keyframe k to each sample of its segment, with bias b (3,) or (K, 3)
-    def segment_rotations(self, bias: np.ndarray) -> np.ndarray:
-        n, K, N = self.kf_every, self.n_kf, len(self.t)
+    def interval_rotations(self, bias: np.ndarray) -> np.ndarray:
+        """Q (K, L + 1, 4): the gyro rotation (bias b (3,) or (K, 3)) from keyframe k to its
+        interval's sample kf_idx[k] + j (j = 0..L, held at the interval's end past it; L the longest
+        interval): Q[k, interval_len[k]] is the step k -> k+1."""
+        K, N = self.n_kf, len(self.t)
         bias = np.broadcast_to(np.asarray(bias, float), (K, 3))
-        Q = np.zeros((K, n + 1, 4))
+        Q = np.zeros((K, self.interval_max + 1, 4))
         Q[:, 0, 0] = 1.0
-        for j in range(n):
-            idx = self.kf_idx + j
-            ok = idx < N
-            idx_c = np.minimum(idx, N - 1)
+        for j in range(self.interval_max):
+            ok = j < self.interval_len
+            idx_c = np.minimum(self.kf_idx + j, N - 1)
             step = rot.exp((self.gyr[idx_c] - bias) * self.dt[idx_c][:, None])
             nxt = rot.mul(Q[:, j], step)
             Q[:, j + 1] = np.where(ok[:, None], nxt, Q[:, j])
         return Q
 
-    def _segments(self, bias):
-        self.seg_q = self.segment_rotations(bias)
-        self.kf_step_q = self.seg_q[:, -1]  # keyframe k -> k+1 (the last one is unused)
-
     def _keyframe_measurements(self):
         """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""
-        n, K, N = self.kf_every, self.n_kf, len(self.t)
+        K, N = self.n_kf, len(self.t)
         acc_sum = np.zeros((K, 3))
         mag_sum = np.zeros((K, 3))
         cnt = np.zeros(K)
@@ -123,15 +135,15 @@ class Problem:
         cnt[0] = 1
         if mag is not None:
             mag_sum[0] = mag[0]
-        # sample kf[k-1] + j (j = 1..n) lies in (t_{k-1}, t_k]; its rotation into X_k's frame is
-        # dR_{k-1}ᵀ · Q[k-1, j]
-        dRinv = rot.conj(self.seg_q[:-1, -1])
-        for j in range(1, n + 1):
+        # sample kf[k-1] + j (j = 1..interval_len[k-1]) lies in (t_{k-1}, t_k]; its rotation into
+        # X_k's frame is dR_{k-1}ᵀ · Q[k-1, j]
+        dRinv = rot.conj(self.kf_step_q[:-1])
+        for j in range(1, self.interval_max + 1):
             idx = self.kf_idx[:-1] + j
-            ok = idx < N
+            ok = (j <= self.interval_len[:-1]) & (idx < N)
             if not ok.any():
                 continue
-            rq = rot.mul(dRinv, self.seg_q[:-1, j])
+            rq = rot.mul(dRinv, self.interval_q[:-1, j])
             ic = np.minimum(idx, N - 1)
             a = rot.rotate(rq, self.acc[ic])
             acc_sum[1:][ok] += a[ok]
@@ -149,7 +161,7 @@ class Problem:
         m = int(self.p.aiding_every) if self.p.aiding_every else max(1, int(round(0.1 / max(dt_kf, 1e-9))))
         self.aid_every = m
         if m > 1:
-            dR = fx.mat(self.seg_q[:, -1])
+            dR = fx.mat(self.kf_step_q)
             sums = [acc_sum.copy(), mag_sum.copy()]
             cnt0, accn0, accd0, gyrn0 = cnt.copy(), accn_sum.copy(), accd_sum.copy(), gyrn_sum.copy()
             P = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
@@ -200,7 +212,7 @@ class Problem:
         integrate to a velocity change, bounded for a hand-held or walking sensor, whereas over a
         short window (or one sample) they may be several g. σ: the accelerometer noise, the floor,
         the velocity change (√2·σ_v / (g·T)) and the gyro's scale error over the rotation from t_k."""
-        p, n, N = self.p, self.kf_every, len(self.t)
+        p, N = self.p, len(self.t)
         K = self.n_kf
         dR = fx.mat(self.kf_step_q)
         P = np.empty((K, 3, 3))
@@ -208,8 +220,8 @@ class Problem:
         for k in range(1, K):
             P[k] = P[k - 1] @ dR[k - 1]
         i = np.arange(N)
-        k_of = np.minimum(i // n, K - 1)
-        W = P[k_of] @ fx.mat(self.seg_q[k_of, i - self.kf_idx[k_of]])
+        k_of = self.kf_of_sample
+        W = P[k_of] @ fx.mat(self.interval_q[k_of, i - self.kf_idx[k_of]])
         f = np.einsum("nij,nj->ni", W, self.acc * self.dt[:, None])
         S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
         wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr - self.bias_rest, axis=1) * self.dt)])
@@ -332,7 +344,7 @@ class Problem:
         ts = ts[ok]
         self.slam_reinit = al.segment[ok]
         j = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 1)
-        k = np.minimum(j // self.kf_every, self.n_kf - 1)
+        k = self.kf_of_sample[j]
         jj = j - self.kf_idx[k]
         self.slam_t = ts
         self.slam_kf = k
@@ -367,7 +379,7 @@ class Problem:
     def slam_dR_from_bias(self, bias):
         """δR from the keyframe to each SLAM time with bias (3,) or (K, 3)."""
         bias = np.broadcast_to(np.asarray(bias, float), (self.n_kf, 3))
-        Q = self.segment_rotations(bias) if not np.allclose(bias, self.bias_rest) else self.seg_q
+        Q = self.interval_rotations(bias) if not np.allclose(bias, self.bias_rest) else self.interval_q
         k, j, jj = self.slam_kf, self._slam_j, self._slam_jj
         frac = (self.slam_t - self.t[j])[:, None]
         q = rot.mul(Q[k, jj], rot.exp((self.gyr[j] - bias[k]) * frac))

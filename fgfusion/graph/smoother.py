@@ -1,6 +1,7 @@
 """The attitude factor graph and its three solvers behind one call, :func:`smooth`.
 
-Variables: ``X_k`` (Rot3, IMU body -> nav) at keyframes every ``keyframe_every`` IMU samples;
+Variables: ``X_k`` (Rot3, IMU body -> nav) at keyframes placed by time (``keyframe_rate_hz``,
+default 10 Hz) or every ``keyframe_every`` IMU samples;
 gyro bias keys ``B_j`` (a random walk, one key per ``bias_every_s``, or one constant key);
 ``A = R_nav_slam`` and ``C = R_imu_cam`` (Rot3) when a SLAM stream is used.
 Factors: ``AHRSFactor`` (gyro preintegration) between consecutive keyframes; bias
@@ -64,16 +65,19 @@ class SmootherResult:
     mag_declination_rad: float | None = None
     heading_free: bool = False
     characterisation: Characterisation | None = None
+    # the parameters as used: every profile default filled in (``profile`` is "sim" or "real"),
+    # and the per-sequence choices (aiding rate, rest window, declination, look-ahead, updates)
+    params: SmootherParams | None = None
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
 
 def _imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray):
     """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance."""
-    Q = prob.segment_rotations(bias_k)
+    Q = prob.interval_rotations(bias_k)
     N = len(prob.t)
     i = np.arange(N)
-    k = np.minimum(i // prob.kf_every, prob.n_kf - 1)
+    k = prob.kf_of_sample
     jj = i - prob.kf_idx[k]
     qk = rot.from_matrix(Rk)
     dq = Q[k, jj]
@@ -180,7 +184,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     q, cov, bias = _imu_rate(prob, Rk, cov_k, bias_k)
     extras = {"gyro_bias": bias, "heading_free": np.full(len(q), out["heading_free"])}
     if A_hist is not None:
-        k_of = np.minimum(np.arange(len(q)) // prob.kf_every, K - 1)
+        k_of = prob.kf_of_sample
         extras["q_nav_slam_wxyz"] = A_hist[k_of]
         extras["q_imu_cam_wxyz"] = C_hist[k_of]
     incl = _inclination(prob, final_R)
@@ -203,4 +207,17 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         keyframe_cov=cov_k, keyframe_bias_rad_s=bias_k, final_keyframe_quat_wxyz=rot.from_matrix(final_R),
         final_bias_rad_s=final_b, q_nav_slam_wxyz=qA, q_imu_cam_wxyz=qC, align_cov=align_cov,
         mag_inclination_rad=incl, mag_declination_rad=prob.decl, heading_free=out["heading_free"],
-        characterisation=prob.char, timings=timings, info=out["info"])
+        characterisation=prob.char, timings=timings, info=out["info"], params=_used_params(prob, mode, out["info"]))
+
+
+def _used_params(prob: Problem, mode: str, info: dict) -> SmootherParams:
+    """``prob.p`` (the profile's defaults already resolved) with the choices made per sequence."""
+    p = prob.p
+    used = dict(aiding_every=int(prob.aid_every), rest_s=float(prob.char.window_s))
+    if prob.use_mag:
+        used["mag_declination_rad"] = float(prob.decl)
+    if mode == "fixed_lag":
+        used["lookahead_s"] = float(prob.lookahead_s)
+    if mode != "batch" and "update_every" in info:
+        used["update_every"] = int(info["update_every"])
+    return replace(p, **used)

@@ -1,0 +1,141 @@
+"""The fast paths of the graph's construction against the per-sample references they replace:
+the vectorised gyro preintegration against GTSAM's own ``integrateMeasurement`` (same
+``AHRSFactor`` errors and Jacobians, also away from the bias linearisation point), keyframes placed
+by time, and the batch linearised factors built against one shared ``Values``."""
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import B, X
+
+from fgfusion.graph import SmootherParams
+from fgfusion.graph.builder import GraphBuilder
+from fgfusion.graph.preintegration import preintegrate
+from fgfusion.graph.problem import Problem, keyframe_indices
+from fgfusion.sim.thesis import simulate_thesis
+
+
+def _per_sample(gyr, dt, i0, n, bias_hat, cov_ct):
+    pp = gtsam.PreintegratedRotationParams()
+    pp.setGyroscopeCovariance(cov_ct)
+    pim = gtsam.PreintegratedAhrsMeasurements(pp, bias_hat)
+    for i in range(i0, i0 + n):
+        pim.integrateMeasurement(gyr[i], float(dt[i]))
+    return pp, pim
+
+
+def _random_values(rng, k0, k1, b):
+    v = gtsam.Values()
+    v.insert(X(k0), gtsam.Rot3.Expmap(rng.normal(size=3)))
+    v.insert(X(k1), gtsam.Rot3.Expmap(rng.normal(size=3)))
+    v.insert(B(b), rng.normal(scale=0.05, size=3))
+    return v
+
+
+def test_vectorised_preintegration_equals_gtsam_per_sample():
+    rng = np.random.default_rng(3)
+    N = 400
+    gyr = rng.normal(scale=6.0, size=(N, 3))  # up to ~15 rad/s: large steps, where Exp/J_r are not linear
+    dt = 1 / 286 * (1 + 0.2 * rng.uniform(-1, 1, N))
+    bias_hat = np.array([0.01, -0.02, 0.005])
+    start = np.array([0, 7, 8, 40, 100, 250])  # lengths 7, 1, 32, 60, 150, 150
+    length = np.diff(np.append(start, N))
+    cov_ct = np.diag([1e-4, 2e-4, 3e-4])
+    scale = 1 + rng.uniform(0, 2, len(start))  # one density per interval (the gyro scale bins)
+    pre = preintegrate(gyr, dt, start, length, bias_hat, cov_ct * scale[:, None, None])
+    for k in range(len(start)):
+        pp, ref = _per_sample(gyr, dt, start[k], length[k], bias_hat, cov_ct * scale[k])
+        assert pre.delta_t[k] == pytest.approx(ref.deltaTij(), abs=1e-14)
+        assert np.allclose(pre.delta_R[k], ref.deltaRij().matrix(), atol=1e-12)
+        assert np.allclose(pre.cov[k], ref.preintMeasCov(), rtol=1e-10, atol=1e-18)
+        fast = pre.measurement(k, pp, bias_hat)
+        f_ref = gtsam.AHRSFactor(X(0), X(1), B(0), ref)
+        f_new = gtsam.AHRSFactor(X(0), X(1), B(0), fast)
+        for _ in range(5):  # away from the bias linearisation point: tests ∂ΔR/∂b too
+            v = _random_values(rng, 0, 1, 0)
+            assert np.allclose(f_new.unwhitenedError(v), f_ref.unwhitenedError(v), atol=1e-10)
+            assert f_new.error(v) == pytest.approx(f_ref.error(v), rel=1e-9)
+            A_new, b_new = f_new.linearize(v).jacobian()
+            A_ref, b_ref = f_ref.linearize(v).jacobian()
+            assert np.allclose(A_new, A_ref, rtol=1e-8, atol=1e-8)
+            assert np.allclose(b_new, b_ref, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("profile", ["sim", "real"])
+def test_builder_factors_equal_the_per_sample_ones(profile):
+    seq = simulate_thesis(0, rest_s=4.0, segment_s=3.0)
+    prob = Problem(seq, SmootherParams(profile=profile, keyframe_rate_hz=7.0))
+    gb = GraphBuilder(prob)
+    rng = np.random.default_rng(0)
+    if profile == "real":
+        assert len(np.unique(gb.pre_bin)) > 1  # the gyro-scale bins are exercised
+    for k in range(0, prob.n_kf - 1, 7):
+        f, g = gb.ahrs(k), gb.ahrs_per_sample(k)
+        v = _random_values(rng, k, k + 1, int(prob.bias_of_kf[k]))
+        assert f.error(v) == pytest.approx(g.error(v), rel=1e-9)
+
+
+def test_keyframes_placed_by_time():
+    t = np.arange(0, 10.0, 0.02)  # 50 Hz
+    assert np.array_equal(keyframe_indices(t, None, 10.0), np.arange(0, 500, 5))
+    assert np.array_equal(keyframe_indices(t, 3, 10.0), np.arange(0, 500, 3))
+    t = np.arange(0, 10.0, 1 / 286)
+    idx = keyframe_indices(t, None, 10.0)
+    grid = np.arange(len(idx)) / 10.0
+    assert np.all(np.abs(t[idx] - grid) <= 0.5 / 286 + 1e-12)  # the sample nearest each grid time
+    # a 1.05 s gap: no keyframe in it; the first sample after it is one, then the grid resumes
+    t = np.concatenate([np.arange(0, 2.0, 0.01), np.arange(3.05, 5.0, 0.01)])
+    idx = keyframe_indices(t, None, 10.0)
+    assert np.all(np.diff(idx) > 0)
+    assert t[idx][19:23] == pytest.approx([1.9, 3.05, 3.1, 3.2])
+
+
+def test_batch_linearised_factors_need_no_values_of_their_own():
+    """The heading and SLAM factors built against the solver's Values equal those built with
+    their own per-factor Values (each LinearContainerFactor copies only its keys)."""
+    seq = simulate_thesis(0, rest_s=4.0, segment_s=3.0)
+    prob = Problem(seq, SmootherParams())
+    gb = GraphBuilder(prob)
+    R0 = prob.initial_guess()
+    values = gtsam.Values()
+    for k in range(prob.n_kf):
+        values.insert(X(k), gtsam.Rot3(R0[k]))
+    ka = np.flatnonzero(prob.aiding)
+    own = gb.mag_factors(ka, R0[ka])
+    shared = gb.mag_factors(ka, R0[ka], lin_values=values)
+    delta = gtsam.VectorValues()
+    for k in range(prob.n_kf):
+        delta.insert(X(k), np.array([1e-3, -2e-3, 3e-3]))
+    pert = values.retract(delta)
+    errs = [(f.error(pert), g.error(pert)) for f, g in zip(own, shared)]
+    assert np.allclose(*np.array(errs).T, rtol=1e-12)
+    assert np.array(errs).max() > 0  # the perturbation moves the heading residuals
+
+
+@pytest.mark.parametrize("mode", ["batch", "isam2", "fixed_lag"])
+def test_result_carries_the_resolved_parameters(mode):
+    from fgfusion.graph import smooth
+    from fgfusion.graph.params import PROFILES
+
+    seq = simulate_thesis(0, rest_s=4.0, segment_s=3.0)
+    res = smooth(seq, SmootherParams(mag_floor_rad=0.02, covariance=False), mode)
+    p = res.params
+    assert p.profile == "sim"  # "auto" on a simulated sequence
+    for k, v in PROFILES["sim"].items():
+        if k == "mag_floor_rad":
+            assert p.mag_floor_rad == 0.02  # given: wins over the profile
+        elif k == "mag_delay_s":
+            assert p.mag_delay_s == 0.0
+        else:
+            assert getattr(p, k) == v, k
+    assert p.slam_drift_rad_per_sqrt_s is not None
+    assert p.acc_offset in ("level", "none")
+    assert p.aiding_every >= 1 and p.rest_s == res.characterisation.window_s
+    assert p.mag_declination_rad is not None
+    if mode == "fixed_lag":
+        assert p.lookahead_s == pytest.approx(0.5 * p.lag_s)
+    if mode != "batch":
+        assert p.update_every >= 1
+    # the resolved parameters reproduce the result
+    again = smooth(seq, p, mode)
+    assert np.allclose(again.keyframe_quat_wxyz, res.keyframe_quat_wxyz, atol=1e-9)
