@@ -5,6 +5,7 @@ process, per-update costs over a 1-hour recording, and the batch solver's peak m
     python benchmarks/bench_graph_speed.py hour-fixed-lag    # 1 h at 100 Hz, keyframes at 50 Hz
     python benchmarks/bench_graph_speed.py hour-isam2 [--minutes 60]
     python benchmarks/bench_graph_speed.py hour-batch-memory # in a subprocess (peak RSS)
+    python benchmarks/bench_graph_speed.py scale [--scale-minutes 10,30,60]   # 286 Hz + 20 Hz SLAM
 
 Times are CPU seconds of this process (``time.process_time``; GTSAM's wheel is single-threaded),
 so that the figures survive a shared machine; wall seconds are printed too. Real-time factor =
@@ -127,9 +128,43 @@ def hour_batch_memory(args) -> None:
     print("(this process's own peak RSS:", f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2:.2f} GB)")
 
 
+def scale(args) -> None:
+    """fg-batch with covariances on simulated recordings of growing length at BROAD's 286 Hz with
+    a 20 Hz SLAM stream, each in its own process (peak RSS); linear cost means constant per sample."""
+    rows = []
+    for minutes in (float(m) for m in args.scale_minutes.split(",")):
+        code = (
+            "import json, resource, time\n"
+            "from fgfusion.sim.thesis import simulate_thesis\n"
+            "from fgfusion.graph import SmootherParams, smooth\n"
+            f"seq = simulate_thesis(0, duration_s={minutes * 60.0}, rate_hz=286.0, slam_rate_hz=(20.0, 20.0))\n"
+            "rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            "c0 = time.process_time()\n"
+            "r = smooth(seq, SmootherParams(), 'batch')\n"
+            "cpu = time.process_time() - c0\n"
+            "print(json.dumps({'cpu_s': cpu, 'samples': len(seq.imu), 'slam': len(seq.slam), "
+            "'keyframes': len(r.keyframe_t), 'timings': r.timings, 'rss_after_sim_kb': rss_sim, "
+            "'peak_rss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
+        )
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        d = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append((minutes, d))
+        gb = d["peak_rss_kb"] / 1024**2
+        print(f"{minutes:4.0f} min: {d['samples']} samples, {d['slam']} SLAM, {d['keyframes']} keyframes; "
+              f"cpu {d['cpu_s']:6.1f} s ({1e6 * d['cpu_s'] / d['samples']:5.2f} µs/sample), peak RSS {gb:5.2f} GB "
+              f"({d['peak_rss_kb'] / d['samples']:5.2f} kB/sample; {d['rss_after_sim_kb'] / 1024**2:.2f} GB "
+              f"after simulating); stages {({k: round(v, 1) for k, v in d['timings'].items()})}", flush=True)
+    if len(rows) > 1:
+        (m0, a), (m1, b) = rows[0], rows[-1]
+        print(f"per sample, {m1:.0f} min / {m0:.0f} min: time {b['cpu_s'] / b['samples'] / (a['cpu_s'] / a['samples']):.2f}, "
+              f"peak RSS {b['peak_rss_kb'] / b['samples'] / (a['peak_rss_kb'] / a['samples']):.2f} (goal: within 1.2; "
+              "60 min < 60 s and < 2 GB)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["thesis", "hour-fixed-lag", "hour-isam2", "hour-batch-memory"])
+    ap.add_argument("what", choices=["thesis", "hour-fixed-lag", "hour-isam2", "hour-batch-memory", "scale"])
+    ap.add_argument("--scale-minutes", default="10,30,60")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--isam2-update-every", type=int, default=1)
@@ -140,6 +175,8 @@ def main() -> None:
         hour_online(args, "fixed_lag")
     elif args.what == "hour-isam2":
         hour_online(args, "isam2")
+    elif args.what == "scale":
+        scale(args)
     else:
         hour_batch_memory(args)
 

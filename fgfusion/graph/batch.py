@@ -58,9 +58,9 @@ def _batch(prob: Problem, timings: dict) -> dict:
     if heading_free:
         graph.add(gb.heading_prior(0, R0[0]))
     if use_slam:
-        cks = np.unique(prob.slam_cseg)
+        cks = np.unique(prob.slam_drift_key)
         for j in cks:
-            values.insert(akey(int(j)), fx.rot3(prob.reinit_A.get(prob.cseg_reinit.get(int(j), 0), A)))
+            values.insert(akey(int(j)), fx.rot3(prob.reinit_A.get(prob.drift_key_segment.get(int(j), 0), A)))
             values.insert(ckey(int(j)), fx.rot3(C))
         graph.add(gb.align_prior(akey(int(cks[0])), A))
         graph.add(gb.align_prior(ckey(int(cks[0])), C))
@@ -84,7 +84,7 @@ def _batch(prob: Problem, timings: dict) -> dict:
         if use_slam:
             bias_k = _bias_per_kf(values, prob)
             prob.slam_dR_from_bias(bias_k)
-            segs = [int(j) for j in np.unique(prob.slam_cseg)]
+            segs = [int(j) for j in np.unique(prob.slam_drift_key)]
             As = {j: values.atRot3(akey(j)).matrix() for j in segs}
             Cs = {j: values.atRot3(ckey(j)).matrix() for j in segs}
             lin += gb.slam_factors(sall, Rk[prob.slam_kf], As, Cs, lin_values=values)

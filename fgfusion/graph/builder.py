@@ -141,21 +141,21 @@ class GraphBuilder:
         and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}; ``lin_values``: Values
         already holding these (each factor copies its own keys)."""
         prob = self.prob
-        cseg = prob.slam_cseg[ss]
-        C = np.array([Cs[int(j)] for j in cseg])
-        A = np.array([As[int(j)] for j in cseg])
+        dkey = prob.slam_drift_key[ss]
+        C = np.array([Cs[int(j)] for j in dkey])
+        A = np.array([As[int(j)] for j in dkey])
         r0, JX, JA, JC = fx.slam_residual_jacobians(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss])
         W = prob.slam_W[ss]
         e = np.linalg.norm(np.einsum("mij,mj->mi", W, r0), axis=1)
         w = np.sqrt(fx.huber_weight(e, prob.p.slam_huber_k))
         kf = prob.slam_kf[ss]
-        keys = np.array([[X(int(k)), akey(int(j)), ckey(int(j))] for k, j in zip(kf, cseg)], dtype=np.uint64)
+        keys = np.array([[X(int(k)), akey(int(j)), ckey(int(j))] for k, j in zip(kf, dkey)], dtype=np.uint64)
         keys = keys.reshape(-1, 3)
         if lin_values is None:
             lin_values = gtsam.Values()
             for i in np.unique(kf, return_index=True)[1]:
                 lin_values.insert(X(int(kf[i])), fx.rot3(Xk[i]))
-            for j in np.unique(cseg).tolist():
+            for j in np.unique(dkey).tolist():
                 lin_values.insert(akey(j), fx.rot3(As[j]))
                 lin_values.insert(ckey(j), fx.rot3(Cs[j]))
         return fx.whitened_linear_factors(keys, [JX, JA, JC], r0, w[:, None, None] * W, lin_values)
@@ -167,7 +167,7 @@ class GraphBuilder:
         sig_c = p.slam_drift_rad_per_sqrt_s * np.sqrt(dt)
         sig_a = p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt)
         out = [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c))]
-        reinit = getattr(self.prob, "cseg_reinit", {})
+        reinit = getattr(self.prob, "drift_key_segment", {})
         if reinit.get(j0, 0) == reinit.get(j1, 0):  # a re-initialised SLAM's world is a new A
             out.append(gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(),
                                                gtsam.noiseModel.Isotropic.Sigma(3, sig_a)))

@@ -195,7 +195,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
                 if ok and slam_pending:
                     aligned = True
-                    c_first = c_last = int(prob.slam_cseg[slam_pending[0]])
+                    c_first = c_last = int(prob.slam_drift_key[slam_pending[0]])
                     Cs = {c_first: C0}
                     As = {c_first: A}
                     nv.insert(akey(c_first), fx.rot3(A))
@@ -204,7 +204,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     nf.add(gb.align_prior(ckey(c_first), C0))
             if aligned and slam_pending:
                 ss = np.array(slam_pending)
-                for jc in np.unique(prob.slam_cseg[ss]):
+                for jc in np.unique(prob.slam_drift_key[ss]):
                     jc = int(jc)
                     if jc > c_last:
                         Cs[jc], As[jc] = Cs[c_last], As[c_last]
@@ -329,7 +329,7 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
                 new_f[("m", int(s))] = f
         if sk.size and aligned:
             prob.slam_dR_from_bias(_bias_per_kf(est, prob))
-            segs = [int(j) for j in np.unique(prob.slam_cseg[sk])]
+            segs = [int(j) for j in np.unique(prob.slam_drift_key[sk])]
             As = {j: est.atRot3(akey(j)).matrix() for j in segs}
             Cs = {j: est.atRot3(ckey(j)).matrix() for j in segs}
             for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], As, Cs)):

@@ -1,10 +1,16 @@
 """Per-sequence preprocessing shared by every solver of the attitude graph (:class:`Problem`).
 
 Keyframes placed by time (``keyframe_rate_hz``, the sample nearest each grid time) or every
-``keyframe_every`` IMU samples; the gyro rotations within each keyframe interval
-(``interval_q``: keyframe k's interval holds its samples up to keyframe k+1); the accelerometer and magnetometer moved to the keyframes with the gyro (averaged
-over (t_{k-1}, t_k] in X_k's frame, or the gravity window); the magnetometer's gate and σ; the
-SLAM samples attached to keyframes; initial guesses and the hand-eye initialisation.
+``keyframe_every`` IMU samples; the gyro rotations within each keyframe interval (``interval_q``);
+the accelerometer and magnetometer moved to the keyframes with the gyro (averaged over
+(t_{k-1}, t_k] in X_k's frame, or the gravity window); the magnetometer's gate and σ; the SLAM
+samples attached to keyframes; the initial guesses.
+
+Words (one meaning each): a keyframe *interval* is keyframe k's samples up to keyframe k+1; a
+SLAM *segment* is the stream between two re-initialisations (each with its own world, so its own
+A); a *drift key* j is one C_j / A_j pair of the SLAM drift chain (one per ``slam_drift_every_s``,
+never straddling a segment). The magnetometer's delay and disturbance supervisor live in
+``magnetometer.py``, the hand-eye initialisation of A and C in ``handeye.py``.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ from .. import rotations as rot
 from ..sequence_setup import G  # standard gravity, defined once
 from ..types import Sequence
 from . import factors as fx
+from . import handeye
+from .magnetometer import MagSupervisor, delay_corrected_mag, estimate_mag_delay
 from .params import SmootherParams, characterise, declination_rad
 
 log = logging.getLogger(__name__)
@@ -353,10 +361,11 @@ class Problem:
             slot = np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int)
         else:
             slot = np.zeros(len(ts), int)
-        # drift segments never straddle a re-initialisation (its A is new): slot + segment number
-        # is distinct per (segment, slot) pair and increasing in time (segments follow each other)
-        self.slam_cseg = slot + self.slam_reinit
-        self.cseg_reinit = {int(c): int(r) for c, r in zip(self.slam_cseg, self.slam_reinit)}
+        # a drift key (C_j, A_j: one per slam_drift_every_s) never straddles a re-initialisation
+        # (its A is new): slot + segment number is distinct per (segment, slot) pair and increasing
+        # in time (segments follow each other)
+        self.slam_drift_key = slot + self.slam_reinit
+        self.drift_key_segment = {int(c): int(r) for c, r in zip(self.slam_drift_key, self.slam_reinit)}
         self._slam_j, self._slam_jj = j, jj
         self.slam_Z = fx.mat(slam.quat_wxyz[ok])
         if self.p.slam_cov == "reported" and slam.cov is not None:
@@ -442,155 +451,15 @@ class Problem:
             out[k] = R
         return out
 
+    # the hand-eye initialisation (fgfusion/graph/handeye.py)
     def slam_rotated(self, s0: int, s1: int) -> bool:
-        """Has the camera turned enough between SLAM samples s0..s1 for a hand-eye solution?"""
-        Z = self.slam_Z[s0:s1 + 1]
-        ang = np.arccos(np.clip(0.5 * (np.einsum("ji,kji->k", Z[0], Z) - 1.0), -1.0, 1.0))
-        return bool(ang.max() > 2 * self.p.handeye_min_rotation_rad)
+        return handeye.slam_rotated(self, s0, s1)
 
     def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
 
     def handeye(self, Xk: np.ndarray, upto_t: float | None = None):
-        """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
-        re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
-        ``X C Z⁻¹``, gravity-aligned when the SLAM world is). Returns (A of the first segment, C,
-        ok); ``self.reinit_A`` holds every segment's. ok is False only with fewer than 4 samples."""
-        from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav
-        sel = np.ones(len(self.slam_t), bool) if upto_t is None else self.slam_t <= upto_t
-        idx = np.flatnonzero(sel)
-        if len(idx) < 4:
-            return None, None, False
-        q_nb = rot.from_matrix(self.slam_imu_at(Xk, idx))
-        q_sc = rot.from_matrix(self.slam_Z[idx])
-        q_ic = self.slam_alignment.q_imu_cam_wxyz
-        if self.slam_alignment.camera_to_imu == "estimated" and upto_t is not None:
-            # online: the mount from what is known at upto_t (causal), on the solver's keyframe
-            # estimates: relative rotations pooled over four lags, 10°–143° of camera rotation
-            # (the online modes keep C nearly fixed, so its first value matters)
-            try:
-                q_ic = estimate_camera_to_imu(q_nb, q_sc, self.slam_t[idx], lag_s=(0.5, 1.0, 2.0, 4.0),
-                                              min_angle_rad=self.p.handeye_min_rotation_rad, max_angle_rad=2.5,
-                                              min_conditioning=0.05, min_pairs=5)["q_imu_cam_wxyz"]
-            except ValueError:
-                return None, None, False
-        C = fx.mat(q_ic)
-        self.reinit_A = {}
-        for r in np.unique(self.slam_reinit[idx]):
-            m = self.slam_reinit[idx] == r
-            wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity="auto")
-            self.reinit_A[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
-            if np.degrees(wn["rms_rad"]) > WARN_RESIDUAL_DEG:
-                log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "
-                            "body vs camera poses, the SLAM's frame)", self.seq.name,
-                            np.degrees(wn["rms_rad"]), int(r))
-        first = int(self.slam_reinit[idx][0])
-        return self.reinit_A[first], C, True
-
-
-def _rotation_over(t, gyr, dt, t_from, t_to) -> np.ndarray:
-    """Rotation vectors of the gyro (samples at ``t``, forward convention: rate ``gyr[i]`` over
-    [t_i, t_i + dt_i]) integrated from ``t_from`` to ``t_to``, linear within a sample; short
-    intervals (a few samples), so the increments are summed."""
-    c = np.vstack([np.zeros(3), np.cumsum(gyr * dt[:, None], axis=0)])
-    tt = np.append(t, t[-1] + dt[-1])
-    a = np.stack([np.interp(t_from, tt, c[:, j]) for j in range(3)], axis=1)
-    b = np.stack([np.interp(t_to, tt, c[:, j]) for j in range(3)], axis=1)
-    return b - a
-
-
-def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
-    """The field in the body frame at t_i when sample i measured it at t_i − τ:
-    ``R(t_i)ᵀ R(t_i − τ) m_i = Exp(−θ) m_i``, θ the gyro's rotation over (t_i − τ, t_i]."""
-    if not np.any(delay_s):
-        return mag
-    return rot.rotate(rot.exp(-_rotation_over(t, gyr, dt, t - delay_s, t)), mag)
-
-
-def estimate_mag_delay(t, gyr, dt, mag, grid_s=None) -> np.ndarray:
-    """The magnetometer's delay against the gyro (s) from their consistency alone (no truth), as
-    known at each sample (causal: from the samples up to it). A field constant in the navigation
-    frame turns in the body by the gyro's rotation, so ``m(t_i) = Exp(−θ_{i−1,i}) m(t_{i−1})`` for
-    the delayed samples when τ is right: τ minimises the squared residual summed over the samples
-    turning faster than 30 °/s so far (a grid, refined by a parabola); 0 until 200 such samples
-    have been seen (at rest the delay does not matter: the field does not turn)."""
-    N = len(t)
-    out = np.zeros(N)
-    fast = np.linalg.norm(gyr, axis=1) > np.radians(30)
-    fast[0] = False
-    i = np.flatnonzero(fast)
-    if len(i) < 200:
-        return out
-    grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
-    cost = np.empty((len(i), len(grid)))
-    for g, tau in enumerate(grid):
-        th = _rotation_over(t, gyr, dt, t[i - 1] - tau, t[i] - tau)
-        cost[:, g] = np.sum((mag[i] - rot.rotate(rot.exp(-th), mag[i - 1])) ** 2, axis=1)
-    cost = np.cumsum(cost, axis=0)
-    j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
-    r = np.arange(len(i))
-    c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
-    den = c0 - 2 * c1 + c2
-    off = np.where(den > 0, 0.5 * (c0 - c2) / np.where(den > 0, den, 1.0), 0.0)
-    est = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
-    est[:199] = 0.0
-    # each sample gets the estimate of the last fast sample at or before it
-    last = np.searchsorted(i, np.arange(N), side="right") - 1
-    out[last >= 0] = est[last[last >= 0]]
-    return out
-
-
-class MagSupervisor:
-    """The online modes' magnetic-disturbance decisions, keyframe by keyframe in time order (after
-    VQF's state machine, Laidig & Seel 2022): a field is used while its norm and dip agree with the
-    reference (``mag_gate_norm``, ``mag_gate_dip_rad``) and have agreed for ``min_undisturbed_s``;
-    the reference follows an undisturbed field slowly (τ = ``ref_tau_s``); a new field that stays
-    consistent for ``new_field_s`` of motion faster than ``new_min_gyr_rad_s`` becomes the
-    reference (a homogeneous field moved into; a body-fixed magnet's field changes with the
-    orientation and never does). The reference starts from the rest window. With a look-ahead
-    (fixed-lag), a keyframe is also refused when the norm leaves the gate within
-    ``min_undisturbed_s`` after it (the onset of a disturbance, seen before it is reached)."""
-
-    def __init__(self, p, ref_norm: float, ref_dip: float, min_undisturbed_s: float = 0.5,
-                 ref_tau_s: float = 20.0, new_field_s: float = 20.0, new_min_gyr_rad_s: float = np.radians(20)):
-        self.th_n, self.th_d = float(p.mag_gate_norm or np.inf), float(p.mag_gate_dip_rad or np.inf)
-        self.ref_n, self.ref_d = float(ref_norm), float(ref_dip)
-        self.cand_n, self.cand_d, self.cand_T = self.ref_n, self.ref_d, 0.0
-        self.undist_T = np.inf
-        self.min_undist, self.tau, self.new_T, self.new_w = min_undisturbed_s, ref_tau_s, new_field_s, new_min_gyr_rad_s
-        self.t_last = None
-        self.accepted: list[tuple[float, float, float]] = []  # (t, norm, dip) of new references
-
-    def _agrees(self, n, d, ref_n, ref_d) -> bool:
-        return abs(n / ref_n - 1.0) <= self.th_n and abs(d - ref_d) <= self.th_d
-
-    def step(self, t: float, norm: float, dip: float, gyr_norm: float, ahead_norms=()) -> bool:
-        dt = 0.0 if self.t_last is None else max(t - self.t_last, 0.0)
-        self.t_last = t
-        k = min(dt / self.tau, 1.0)
-        if self._agrees(norm, dip, self.ref_n, self.ref_d):
-            self.undist_T += dt
-            if self.undist_T >= self.min_undist:
-                self.ref_n += k * (norm - self.ref_n)
-                self.ref_d += k * (dip - self.ref_d)
-        else:
-            self.undist_T = 0.0
-        disturbed = self.undist_T < self.min_undist
-        if self._agrees(norm, dip, self.cand_n, self.cand_d):
-            if gyr_norm >= self.new_w:
-                self.cand_T += dt
-            self.cand_n += k * (norm - self.cand_n)
-            self.cand_d += k * (dip - self.cand_d)
-            if disturbed and self.cand_T >= self.new_T:
-                self.ref_n, self.ref_d = self.cand_n, self.cand_d
-                self.undist_T = self.min_undist
-                disturbed = False
-                self.accepted.append((t, self.ref_n, self.ref_d))
-        else:
-            self.cand_n, self.cand_d, self.cand_T = norm, dip, 0.0
-        if len(ahead_norms) and np.any(np.abs(np.asarray(ahead_norms) / self.ref_n - 1.0) > self.th_n):
-            return False
-        return not disturbed
+        return handeye.initial_alignment(self, Xk, upto_t)
 
 
 def _rz(a: float) -> np.ndarray:

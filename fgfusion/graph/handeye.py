@@ -1,0 +1,59 @@
+"""The hand-eye initialisation of the SLAM alignment variables: the camera-to-IMU mount C (the
+prepared stream's, or estimated causally from what the online solver knows so far) and the
+SLAM-world-to-nav rotation A per SLAM re-initialisation segment, from the keyframe estimates
+(:func:`initial_alignment`); and whether the camera has turned enough for it (:func:`slam_rotated`)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .. import rotations as rot
+from . import factors as fx
+
+log = logging.getLogger(__name__)
+
+
+def slam_rotated(prob, s0: int, s1: int) -> bool:
+    """Has the camera turned enough between SLAM samples s0..s1 for a hand-eye solution?"""
+    Z = prob.slam_Z[s0:s1 + 1]
+    ang = np.arccos(np.clip(0.5 * (np.einsum("ji,kji->k", Z[0], Z) - 1.0), -1.0, 1.0))
+    return bool(ang.max() > 2 * prob.p.handeye_min_rotation_rad)
+
+
+def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None):
+    """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
+    re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
+    ``X C Z⁻¹``, gravity-aligned when the SLAM world is). Returns (A of the first segment, C,
+    ok); ``prob.reinit_A`` holds every segment's. ok is False only with fewer than 4 samples."""
+    from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav
+    sel = np.ones(len(prob.slam_t), bool) if upto_t is None else prob.slam_t <= upto_t
+    idx = np.flatnonzero(sel)
+    if len(idx) < 4:
+        return None, None, False
+    q_nb = rot.from_matrix(prob.slam_imu_at(Xk, idx))
+    q_sc = rot.from_matrix(prob.slam_Z[idx])
+    q_ic = prob.slam_alignment.q_imu_cam_wxyz
+    if prob.slam_alignment.camera_to_imu == "estimated" and upto_t is not None:
+        # online: the mount from what is known at upto_t (causal), on the solver's keyframe
+        # estimates: relative rotations pooled over four lags, 10°–143° of camera rotation
+        # (the online modes keep C nearly fixed, so its first value matters)
+        try:
+            q_ic = estimate_camera_to_imu(q_nb, q_sc, prob.slam_t[idx], lag_s=(0.5, 1.0, 2.0, 4.0),
+                                          min_angle_rad=prob.p.handeye_min_rotation_rad, max_angle_rad=2.5,
+                                          min_conditioning=0.05, min_pairs=5)["q_imu_cam_wxyz"]
+        except ValueError:
+            return None, None, False
+    C = fx.mat(q_ic)
+    prob.reinit_A = {}
+    for r in np.unique(prob.slam_reinit[idx]):
+        m = prob.slam_reinit[idx] == r
+        wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity="auto")
+        prob.reinit_A[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
+        if np.degrees(wn["rms_rad"]) > WARN_RESIDUAL_DEG:
+            log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "
+                        "body vs camera poses, the SLAM's frame)", prob.seq.name,
+                        np.degrees(wn["rms_rad"]), int(r))
+    first = int(prob.slam_reinit[idx][0])
+    return prob.reinit_A[first], C, True

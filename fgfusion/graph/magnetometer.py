@@ -1,0 +1,116 @@
+"""The magnetometer's time handling and disturbance decisions for the attitude graph: its delay
+against the gyro (estimated from their consistency, causally) and the samples turned to their
+time stamps with the gyro (:func:`delay_corrected_mag`), and the online modes' disturbance state
+machine (:class:`MagSupervisor`, after VQF's). The per-keyframe gate of the batch solver and the
+heading σ stay with the preprocessing (:class:`~fgfusion.graph.problem.Problem`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import rotations as rot
+
+
+def _rotation_over(t, gyr, dt, t_from, t_to) -> np.ndarray:
+    """Rotation vectors of the gyro (samples at ``t``, forward convention: rate ``gyr[i]`` over
+    [t_i, t_i + dt_i]) integrated from ``t_from`` to ``t_to``, linear within a sample; short
+    intervals (a few samples), so the increments are summed."""
+    c = np.vstack([np.zeros(3), np.cumsum(gyr * dt[:, None], axis=0)])
+    tt = np.append(t, t[-1] + dt[-1])
+    a = np.stack([np.interp(t_from, tt, c[:, j]) for j in range(3)], axis=1)
+    b = np.stack([np.interp(t_to, tt, c[:, j]) for j in range(3)], axis=1)
+    return b - a
+
+
+def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
+    """The field in the body frame at t_i when sample i measured it at t_i − τ:
+    ``R(t_i)ᵀ R(t_i − τ) m_i = Exp(−θ) m_i``, θ the gyro's rotation over (t_i − τ, t_i]."""
+    if not np.any(delay_s):
+        return mag
+    return rot.rotate(rot.exp(-_rotation_over(t, gyr, dt, t - delay_s, t)), mag)
+
+
+def estimate_mag_delay(t, gyr, dt, mag, grid_s=None) -> np.ndarray:
+    """The magnetometer's delay against the gyro (s) from their consistency alone (no truth), as
+    known at each sample (causal: from the samples up to it). A field constant in the navigation
+    frame turns in the body by the gyro's rotation, so ``m(t_i) = Exp(−θ_{i−1,i}) m(t_{i−1})`` for
+    the delayed samples when τ is right: τ minimises the squared residual summed over the samples
+    turning faster than 30 °/s so far (a grid, refined by a parabola); 0 until 200 such samples
+    have been seen (at rest the delay does not matter: the field does not turn)."""
+    N = len(t)
+    out = np.zeros(N)
+    fast = np.linalg.norm(gyr, axis=1) > np.radians(30)
+    fast[0] = False
+    i = np.flatnonzero(fast)
+    if len(i) < 200:
+        return out
+    grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
+    cost = np.empty((len(i), len(grid)))
+    for g, tau in enumerate(grid):
+        th = _rotation_over(t, gyr, dt, t[i - 1] - tau, t[i] - tau)
+        cost[:, g] = np.sum((mag[i] - rot.rotate(rot.exp(-th), mag[i - 1])) ** 2, axis=1)
+    cost = np.cumsum(cost, axis=0)
+    j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
+    r = np.arange(len(i))
+    c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
+    den = c0 - 2 * c1 + c2
+    off = np.where(den > 0, 0.5 * (c0 - c2) / np.where(den > 0, den, 1.0), 0.0)
+    est = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
+    est[:199] = 0.0
+    # each sample gets the estimate of the last fast sample at or before it
+    last = np.searchsorted(i, np.arange(N), side="right") - 1
+    out[last >= 0] = est[last[last >= 0]]
+    return out
+
+
+class MagSupervisor:
+    """The online modes' magnetic-disturbance decisions, keyframe by keyframe in time order (after
+    VQF's state machine, Laidig & Seel 2022): a field is used while its norm and dip agree with the
+    reference (``mag_gate_norm``, ``mag_gate_dip_rad``) and have agreed for ``min_undisturbed_s``;
+    the reference follows an undisturbed field slowly (τ = ``ref_tau_s``); a new field that stays
+    consistent for ``new_field_s`` of motion faster than ``new_min_gyr_rad_s`` becomes the
+    reference (a homogeneous field moved into; a body-fixed magnet's field changes with the
+    orientation and never does). The reference starts from the rest window. With a look-ahead
+    (fixed-lag), a keyframe is also refused when the norm leaves the gate within
+    ``min_undisturbed_s`` after it (the onset of a disturbance, seen before it is reached)."""
+
+    def __init__(self, p, ref_norm: float, ref_dip: float, min_undisturbed_s: float = 0.5,
+                 ref_tau_s: float = 20.0, new_field_s: float = 20.0, new_min_gyr_rad_s: float = np.radians(20)):
+        self.th_n, self.th_d = float(p.mag_gate_norm or np.inf), float(p.mag_gate_dip_rad or np.inf)
+        self.ref_n, self.ref_d = float(ref_norm), float(ref_dip)
+        self.cand_n, self.cand_d, self.cand_T = self.ref_n, self.ref_d, 0.0
+        self.undist_T = np.inf
+        self.min_undist, self.tau, self.new_T, self.new_w = min_undisturbed_s, ref_tau_s, new_field_s, new_min_gyr_rad_s
+        self.t_last = None
+        self.accepted: list[tuple[float, float, float]] = []  # (t, norm, dip) of new references
+
+    def _agrees(self, n, d, ref_n, ref_d) -> bool:
+        return abs(n / ref_n - 1.0) <= self.th_n and abs(d - ref_d) <= self.th_d
+
+    def step(self, t: float, norm: float, dip: float, gyr_norm: float, ahead_norms=()) -> bool:
+        dt = 0.0 if self.t_last is None else max(t - self.t_last, 0.0)
+        self.t_last = t
+        k = min(dt / self.tau, 1.0)
+        if self._agrees(norm, dip, self.ref_n, self.ref_d):
+            self.undist_T += dt
+            if self.undist_T >= self.min_undist:
+                self.ref_n += k * (norm - self.ref_n)
+                self.ref_d += k * (dip - self.ref_d)
+        else:
+            self.undist_T = 0.0
+        disturbed = self.undist_T < self.min_undist
+        if self._agrees(norm, dip, self.cand_n, self.cand_d):
+            if gyr_norm >= self.new_w:
+                self.cand_T += dt
+            self.cand_n += k * (norm - self.cand_n)
+            self.cand_d += k * (dip - self.cand_d)
+            if disturbed and self.cand_T >= self.new_T:
+                self.ref_n, self.ref_d = self.cand_n, self.cand_d
+                self.undist_T = self.min_undist
+                disturbed = False
+                self.accepted.append((t, self.ref_n, self.ref_d))
+        else:
+            self.cand_n, self.cand_d, self.cand_T = norm, dip, 0.0
+        if len(ahead_norms) and np.any(np.abs(np.asarray(ahead_norms) / self.ref_n - 1.0) > self.th_n):
+            return False
+        return not disturbed
