@@ -70,7 +70,9 @@ def load_sequences(specs: list[str], *, slam_file: str | None = None, slam_pose:
         raise ValueError(f"slam pose must be one of {', '.join(SLAM_POSES)}; got {slam_pose!r}")
     seqs: list[Sequence] = []
     for spec in specs:
-        seqs.extend(datasets.load(spec))
+        for s in datasets.load(spec):
+            s.meta.setdefault("dataset", spec)  # rows say which spec a sequence came from
+            seqs.append(s)
     q_ic = None
     if camera_calib:
         from .io.camchain import read_camera_to_imu
@@ -164,6 +166,8 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
             params["calibration"] = calibration
         row: dict = {"sequence": seq.name, "method": name, "params": params,
                      "groups": list(seq.meta.get("groups", []))}
+        if seq.meta.get("dataset"):
+            row["dataset"] = seq.meta["dataset"]
         row["setup_s"] = 0.0 if name in setup_s else setup_s.setdefault(name, _one_time_setup(name))
         t0 = time.perf_counter()
         try:

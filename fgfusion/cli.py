@@ -18,7 +18,8 @@ from pathlib import Path
 from . import __version__, bench, datasets, estimators
 
 # feature modules that add subcommands through register(subparsers)
-_FEATURE_MODULES = ["fgfusion.calibration", "fgfusion.viz.cli", "fgfusion.device.cli", "fgfusion.slam_cli", "fgfusion.tune"]
+_FEATURE_MODULES = ["fgfusion.calibration", "fgfusion.viz.cli", "fgfusion.device.cli", "fgfusion.slam_cli", "fgfusion.tune",
+                    "fgfusion.report"]
 
 
 def _add_common_run_options(p: argparse.ArgumentParser) -> None:
@@ -60,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="write {rows, meta} as JSON")
     b.add_argument("--group-by", choices=["broad"], help="print the mean per group (BROAD's groups)")
     b.add_argument("--fail-fast", action="store_true", help="stop at the first method that fails")
+    b.add_argument("--report", metavar="DIR",
+                   help="write an HTML report (DIR/index.html, with error-over-time plots) and its data "
+                        "(DIR/report-data.json); pip install 'fgfusion[report]'")
     add_engine_options(b)
     _add_common_run_options(b)
     b.set_defaults(func=cmd_bench)
@@ -147,6 +151,8 @@ def _bench_engine(args, specs, methods) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_json(), indent=1))
         print(f"\nwrote {args.json}")
+    if args.report:
+        _write_report(args.report, result, {})
     return 1 if any(r.get("error") for r in result.rows) else 0
 
 
@@ -156,6 +162,19 @@ def _specs(args, specs: list[str]) -> list[str]:
     return specs
 
 
+def _write_report(out_dir: str, result, series: dict) -> None:
+    """``--report DIR``: the bench's data (rows, meta, error series) and its HTML report."""
+    from . import report
+
+    data = {**result.to_json(), "series": series}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report-data.json").write_text(json.dumps(data, allow_nan=False))
+    page = report.write_report([report.Source(str(out / "report-data.json"), "bench", rows=data["rows"],
+                                              meta=data["meta"], series=series)], out)
+    print(f"\nreport: {page}  (data: {out / 'report-data.json'})")
+
+
 def cmd_bench(args) -> int:
     specs = _specs(args, args.dataset or [datasets.DEFAULT_SPEC])
     methods = estimators.parse_method_list(args.methods)
@@ -163,7 +182,7 @@ def cmd_bench(args) -> int:
         return _bench_engine(args, specs, methods)
     seqs = bench.load_sequences(specs, slam_file=args.slam, slam_pose=args.slam_pose,
                                  camera_calib=args.camera_calib)
-    keep = bool(args.rerun or args.plots)
+    keep = bool(args.rerun or args.plots or args.report)
     result = bench.run_bench(seqs, methods, calibration=args.calibration, keep_tracks=keep,
                              fail_fast=args.fail_fast)
     result.meta["datasets"] = specs
@@ -171,6 +190,10 @@ def cmd_bench(args) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_json(), indent=1))
         print(f"\nwrote {args.json}")
+    if args.report:
+        from .report import error_series
+        series = {s.name: error_series(s, result.tracks.get(s.name, {})) for s in seqs}
+        _write_report(args.report, result, {k: v for k, v in series.items() if v})
     if keep:
         _log_outputs(args, seqs, result.tracks)
         if args.plots and args.group_by:

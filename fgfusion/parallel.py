@@ -120,7 +120,8 @@ def execute(task: Task) -> list[dict]:
 
 def error_row(task: Task, params: dict, groups: list[str], message: str) -> dict:
     """The row of a run that produced nothing (its worker died): the serial bench's error row."""
-    row = {"sequence": task.sequence, "method": task.method, "params": dict(params), "groups": list(groups)}
+    row = {"sequence": task.sequence, "method": task.method, "params": dict(params), "groups": list(groups),
+           "dataset": task.dataset}
     row.update({k: None for k in bench.METRIC_KEYS})
     row.update(runtime_s=None, samples=0, samples_per_s=None, error=message)
     return row

@@ -168,7 +168,7 @@ def sequence_digest(sequence) -> str:
     h = hashlib.sha256()
     _feed(h, {"name": sequence.name, "nav_frame": sequence.nav_frame, "imu": sequence.imu,
               "truth": sequence.truth, "slam": sequence.slam, "camera": sequence.camera,
-              "meta": sequence.meta})
+              "meta": {k: v for k, v in sequence.meta.items() if k != "dataset"}})
     return h.hexdigest()
 
 
