@@ -125,3 +125,16 @@ def test_a_caller_cannot_change_the_cached_result(seq, counted):
         inp.slam_nav.quat_wxyz[0, 0] = 2.0
     inp.alignment.info["note"] = "mine"
     assert "note" not in mf.prepare(seq).alignment.info
+
+
+def test_ahrs_auto_is_the_thesis_filter_with_a_magnetometer_and_robust_without(seq):
+    """ahrs="auto" (the default): the thesis's filter where its sensors exist (the reproduction
+    tables do not move), ahrs-ekf-robust's where there is no compass; named on the slam: line."""
+    auto = estimators.run("fuse-mtf", seq)
+    np.testing.assert_array_equal(auto.quat_wxyz, estimators.run("fuse-mtf", seq, ahrs="faithful").quat_wxyz)
+    assert "AHRS faithful (auto: magnetometer)" in auto.alignment.summary()
+    no_mag = replace(seq, imu=replace(seq.imu, mag=None))
+    auto = estimators.run("fuse-mtf", no_mag)
+    np.testing.assert_array_equal(auto.quat_wxyz, estimators.run("fuse-mtf", no_mag, ahrs="robust").quat_wxyz)
+    assert "AHRS robust (auto: no magnetometer)" in auto.alignment.summary()
+    assert "AHRS faithful (given)" in estimators.run("fuse-mtf", no_mag, ahrs="faithful").alignment.summary()

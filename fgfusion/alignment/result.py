@@ -167,6 +167,8 @@ class Alignment:
             parts.append(f"{int(self.segment.max()) + 1} segments (re-initialisations)")
         if self.outlier is not None and self.outlier.any():
             parts.append(f"{int(self.outlier.sum())} outlier poses left out")
+        if "ahrs" in i:  # the thesis's fusion models: which AHRS filter they ran (ahrs=auto's choice)
+            parts.append(f"AHRS {i['ahrs']}")
         return "; ".join(parts)
 
 

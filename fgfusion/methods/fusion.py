@@ -54,7 +54,19 @@ THESIS_SLAM_SIGMA_DEG = (0.1788, 0.1247, 0.0427)
 # ------------------------------------------------------------------------------------------------
 # the AHRS side (thesis units)
 
-AHRS_KINDS = ("faithful", "robust")
+AHRS_KINDS = ("auto", "faithful", "robust")
+
+
+def resolve_ahrs(sequence: Sequence, ahrs: str) -> tuple[str, str]:
+    """``ahrs`` ("auto" | "faithful" | "robust") -> (the filter, how it was chosen). "auto": the
+    thesis's own filter where the thesis's sensors exist (a magnetometer: its compass measures the
+    heading), ``ahrs-ekf-robust``'s settings where not (without a compass the faithful filter's
+    bias states run away in real motion: EuRoC's flight, issue 23.13)."""
+    if ahrs not in AHRS_KINDS:
+        raise ValueError(f"ahrs must be one of {', '.join(AHRS_KINDS)}; got {ahrs!r}")
+    if ahrs != "auto":
+        return ahrs, "given"
+    return ("faithful", "auto: magnetometer") if sequence.has_mag else ("robust", "auto: no magnetometer")
 
 
 def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None, ahrs: str = "faithful") -> dict:
@@ -63,8 +75,8 @@ def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None,
     :func:`~fgfusion.methods.baseline.thesis_inputs`), so that the fusion's AHRS filter is the same
     filter (checked in ``tests/test_fusion_methods.py``)."""
     from .baseline import ROBUST, thesis_inputs
-    if ahrs not in AHRS_KINDS:
-        raise ValueError(f"ahrs must be one of {', '.join(AHRS_KINDS)}; got {ahrs!r}")
+    if ahrs not in ("faithful", "robust"):
+        raise ValueError(f"ahrs must be 'faithful' or 'robust' here (resolve_ahrs first); got {ahrs!r}")
     opts = dict(ROBUST) if ahrs == "robust" else {}
     opts["acc_offset"] = acc_offset
     if r_sigma_deg is not None or ahrs == "faithful":
@@ -249,6 +261,7 @@ def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, came
     aligned to NED (the steps 1-2 of the module doc)."""
     from kalman_baseline import ahrs_ekf
 
+    a_kind = ahrs
     a = _ahrs_inputs(sequence, acc_offset, ahrs_r_sigma_deg, ahrs)
     ahrs = ahrs_ekf.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"])
     t = sequence.imu.t
@@ -303,17 +316,20 @@ def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, came
     nav = apply_alignment(track, al, "NED")
     nav_level = level(nav, q_lb)
 
-    return {"ahrs_inputs": a, "ahrs": ahrs, "alignment": al, "slam_nav": nav, "slam_nav_level": nav_level}
+    return {"ahrs_inputs": a, "ahrs": ahrs, "alignment": al, "slam_nav": nav, "slam_nav_level": nav_level,
+            "ahrs_kind": a_kind}
 
 
 def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
             camera_to_imu: str = "auto", sync: str = "hold", lost_after_s: float = 0.5,
             slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
             acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-            failures: bool = True, ahrs: str = "faithful") -> FusionInputs:
+            failures: bool = True, ahrs: str = "auto") -> FusionInputs:
     """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc); steps 1-2
     are shared between calls with the same sequence and options (:func:`_prepare_shared`)."""
     from kalman_baseline import fusion as kf
+
+    ahrs, ahrs_how = resolve_ahrs(sequence, ahrs)
 
     core = _prepare_shared(sequence, align_world=align_world, align_window_s=align_window_s,
                            camera_to_imu=camera_to_imu, slam=slam, acc_offset=acc_offset,
@@ -321,6 +337,7 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
                            failures=failures, ahrs=ahrs)
     a, ahrs, al, nav, nav_level = (core[k] for k in ("ahrs_inputs", "ahrs", "alignment", "slam_nav",
                                                      "slam_nav_level"))
+    al.info["ahrs"] = f"{core['ahrs_kind']} ({ahrs_how})"
     t = sequence.imu.t
     z2 = _euler_track(nav_level.quat_wxyz)
     m = len(nav)
@@ -456,7 +473,7 @@ def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: 
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
           name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "elementwise",
           ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto", failures: bool = True,
-          noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+          noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     from kalman_baseline import fusion as kf
     if noise not in ("faithful", "adaptive"):
         raise ValueError(f"noise must be 'faithful' or 'adaptive', got {noise!r}")
@@ -485,8 +502,9 @@ _DOC_PARAMS = """
     ``time_offset`` ("auto": estimated on recordings, 0 on the simulator; "estimate"; "none";
     seconds), ``gravity`` (the world fit: "auto" | "aligned" | "free"), ``failures`` (detect SLAM
     re-initialisations and bad poses), ``noise`` ("faithful" | "adaptive": covariance matching of
-    both measurement noises, not the thesis's), ``ahrs`` ("faithful": ``ahrs-ekf``'s filter; "robust":
-    ``ahrs-ekf-robust``'s settings — not the thesis's).
+    both measurement noises, not the thesis's), ``ahrs`` ("auto": "faithful" with a magnetometer,
+    "robust" without; "faithful": ``ahrs-ekf``'s filter; "robust": ``ahrs-ekf-robust``'s settings —
+    not the thesis's; the choice is named on the ``slam:`` line).
 """
 
 
@@ -494,7 +512,7 @@ def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s
                        sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
     return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
@@ -507,7 +525,7 @@ def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: flo
                   sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
     return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
@@ -521,7 +539,7 @@ def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", rho_mode: str = "elementwise",
                  ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
     ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
     or "diagonal" (its diagonal only)."""
@@ -536,7 +554,7 @@ def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s
                        sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
     return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
@@ -549,7 +567,7 @@ def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: f
                     sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
     return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
@@ -562,7 +580,7 @@ def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  sync: str = "hold", slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "faithful") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
