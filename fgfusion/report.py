@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 __all__ = ["Source", "load_source", "error_series", "build_context", "write_report", "json_for_html"]
 
 ANGLES = [("total_rmse_deg", "total"), ("heading_rmse_deg", "heading"), ("inclination_rmse_deg", "inclination")]
+MAX_METHODS = 30  # columns of a per-trial table, entries of a leaderboard: a grid store has thousands
+MAX_RUNS = 2000  # rows of a store's run-identity table
 MAX_POINTS = 1500  # per error-over-time trace: enough to see, small enough to load fast (SVG)
 
 
@@ -203,7 +205,7 @@ def _leaderboard(rows: list[dict], title: str) -> dict:
     entries.sort(key=lambda e: (e["total"] is None, e["total"] if e["total"] is not None else 0.0))
     for i, e in enumerate(entries, 1):
         e["rank"] = i
-    return {"title": title, "entries": entries}
+    return {"title": title, "entries": entries[:MAX_METHODS], "omitted": max(0, len(entries) - MAX_METHODS)}
 
 
 def _trial_tables(rows: list[dict]) -> list[dict]:
@@ -213,6 +215,11 @@ def _trial_tables(rows: list[dict]) -> list[dict]:
     for ds in datasets:
         rs = [r for r in rows if r["dataset"] == ds]
         methods = list(dict.fromkeys(_label(r) for r in rs))
+        omitted = 0
+        if len(methods) > MAX_METHODS:  # a grid: the best MAX_METHODS by mean total RMSE
+            best = [e["method"] for e in _leaderboard(rs, "")["entries"]]
+            omitted = len(methods) - len(best)
+            methods = [m for m in methods if m in best]
         seqs = list(dict.fromkeys(r["sequence"] for r in rs))
         cell = {(r["sequence"], _label(r)): r for r in rs}
         for key, short in ANGLES:
@@ -229,7 +236,8 @@ def _trial_tables(rows: list[dict]) -> list[dict]:
                 for c in vals:
                     c["best"] = best is not None and c["value"] == best
                 body.append({"sequence": s, "cells": vals})
-            tables.append({"dataset": ds, "metric": short, "key": key, "methods": methods, "rows": body})
+            tables.append({"dataset": ds, "metric": short, "key": key, "methods": methods, "rows": body,
+                           "omitted": omitted})
     return tables
 
 
@@ -327,10 +335,11 @@ def _provenance(src: Source) -> dict:
                                                 "workers", "scheduler", "calibration", "euler", "store")
                      if meta.get(k) is not None],
            "datasets": meta.get("datasets") or [], "code": prov.get("code"), "code_digest": prov.get("code_digest"),
-           "data": sorted((prov.get("data_sha256") or {}).items()), "codes": [], "runs": []}
+           "data": sorted((prov.get("data_sha256") or {}).items()), "codes": [], "runs": [], "runs_omitted": 0}
     if src.kind == "store":
         out["codes"] = sorted(src.codes.items())
-        for key, row in zip(src.keys, src.rows):
+        out["runs_omitted"] = max(0, len(src.keys) - MAX_RUNS)
+        for key, row in list(zip(src.keys, src.rows))[:MAX_RUNS]:
             run = src.runs.get(key) or {}
             out["runs"].append({"key": key, "sequence": row.get("sequence"), "method": row.get("method"),
                                 "dataset": run.get("dataset"), "data": (run.get("data_sha256") or "")[:16],

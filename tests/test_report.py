@@ -292,3 +292,21 @@ def test_bench_report_writes_the_page_and_its_data_with_error_series(tmp_path, c
     # the page regenerates from its data
     assert main(["report", str(out / "report-data.json"), "-o", str(tmp_path / "again")]) == 0
     assert "report:" in capsys.readouterr().out
+
+
+def test_a_grid_shows_its_best_settings_only(tmp_path):
+    """A store of a parameter grid has thousands of settings: tables and leaderboards keep the
+    best MAX_METHODS by mean total RMSE (the page stays readable), and say how many they left out."""
+    rng = np.random.default_rng(0)
+    rows = [{"sequence": s, "method": "mahony", "params": {"k_p": k}, "dataset": "d", "groups": [],
+             "total_rmse_deg": float(rng.uniform(1, 10)), "error": None} for k in range(45) for s in ("a", "b")]
+    src = report.Source("grid.json", "bench", rows=rows)
+    ctx = report.build_context([src])
+    means = {}
+    for r in rows:
+        means.setdefault(report.bench.method_label(r), []).append(r["total_rmse_deg"])
+    best = sorted(means, key=lambda m: np.mean(means[m]))[: report.MAX_METHODS]
+    table = next(t for t in ctx["tables"] if t["key"] == "total_rmse_deg")
+    assert sorted(table["methods"]) == sorted(best) and table["omitted"] == 45 - report.MAX_METHODS
+    board = ctx["boards"][0]
+    assert [e["method"] for e in board["entries"]] == best and board["omitted"] == 45 - report.MAX_METHODS
