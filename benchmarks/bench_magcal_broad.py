@@ -62,6 +62,8 @@ def main(argv=None) -> int:
             cal = magcal.calibrate_sequence(seq, t_to=0.5 * seq.duration_s)
             seq_cal = magcal.apply_to_sequence(seq, cal)
             row["cal first half b"] = cal.hard_iron_uT.round(1).tolist()
+            row["pays"] = cal.pays
+            row["spread raw->cal"] = (round(cal.fit["norm_spread_raw_pct"], 2), round(cal.fit["norm_spread_cal_pct"], 2))
             for m in peers:
                 raw = metrics.score(estimators.run(m, seq), seq.truth, mask2).total_rmse_deg
                 calibrated = metrics.score(estimators.run(m, seq_cal), seq.truth, mask2).total_rmse_deg

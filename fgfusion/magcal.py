@@ -56,6 +56,7 @@ __all__ = ["PARAM_NAMES", "FORMAT", "MagCalibration", "fit_ellipsoid", "fit_atti
 FORMAT = "fgfusion-mag-calibration-1"
 PARAM_NAMES = ("b_x", "b_y", "b_z", "S_xx", "S_yy", "S_zz", "S_xy", "S_xz", "S_yz")
 PRIOR_HARD_IRON_UT = 100.0
+PAYS_RATIO = 0.5  # a calibration pays when the calibrated norm spread is at most this times the raw
 PRIOR_SOFT_IRON = 0.5
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
@@ -108,6 +109,16 @@ class MagCalibration:
     @property
     def params(self) -> np.ndarray:
         return np.concatenate([self.hard_iron_uT, soft_iron_params(self.soft_iron)])
+
+    @property
+    def pays(self) -> bool | None:
+        """Whether the calibration makes the field's norm markedly more constant (to at most half its
+        raw spread over the fitted samples): False for a clean magnetometer, whose norm is constant to
+        its noise already (applying such a calibration only adds its errors). None if unknown."""
+        f = self.fit
+        if "norm_spread_raw_pct" not in f or "norm_spread_cal_pct" not in f:
+            return None
+        return bool(f["norm_spread_cal_pct"] <= PAYS_RATIO * f["norm_spread_raw_pct"])
 
     @property
     def sigma(self) -> np.ndarray | None:
@@ -203,6 +214,11 @@ class MagCalibration:
                          f"calibration (iron on the board part of the time); applied where the calibrated norm "
                          f"agrees better ({100 * f.get('calibrated_fraction', float('nan')):.0f} % of the moving "
                          "samples here)")
+        if self.pays is False:
+            lines.append("verdict: does NOT pay — the field's norm is about as constant raw (a clean magnetometer); "
+                         "--mag-calib / mag_calib= leave the data raw with this file")
+        elif self.pays:
+            lines.append("verdict: pays — the calibrated norm is markedly more constant")
         if self.unobservable:
             lines.append("NOT observed by this recording (kept at the prior, b = 0 / S = I there): "
                          + "; ".join(self.unobservable))
@@ -694,10 +710,16 @@ def _smooth(x: np.ndarray, rate_hz: float, window_s: float = 1.0) -> np.ndarray:
     return (c[b] - c[a]) / (b - a)
 
 
-def apply_to_sequence(seq: Sequence, cal: MagCalibration) -> Sequence:
-    """``seq`` with its magnetometer calibrated (a new ImuData; ``meta["mag_calibration"]`` says so)."""
+def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool = True) -> Sequence:
+    """``seq`` with its magnetometer calibrated (a new ImuData; ``meta["mag_calibration"]`` says so).
+    A calibration that does not pay (:attr:`MagCalibration.pays` False: the recording's field was
+    clean) is not applied unless ``only_if_pays=False`` (logged)."""
     if not seq.has_mag:
         raise ValueError(f"{seq.name}: no magnetometer to apply a calibration to")
+    if only_if_pays and cal.pays is False:
+        log.warning("%s: the magnetometer calibration (%s) does not pay (the field was clean); data left raw",
+                    seq.name, cal.source)
+        return seq
     imu = seq.imu
     new = ImuData(imu.t, imu.gyr, imu.acc, cal.apply(imu.mag, imu.rate_hz), imu.frame, imu.mag_unit, imu.mask)
     meta = dict(seq.meta)

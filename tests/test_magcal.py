@@ -236,3 +236,13 @@ def test_fg_batch_leaves_a_clean_magnetometer_alone():
     off = estimators.run("fg-batch", seq, full=True, mag_calibration="off")
     assert auto.info["mag_calibration"]["applied"] is False and "clean" in auto.info["mag_calibration"]["reason"]
     assert np.array_equal(auto.track.quat_wxyz, off.track.quat_wxyz)
+
+
+def test_a_calibration_of_a_clean_magnetometer_is_not_applied():
+    """A clean field (no iron): the calibration does not make the norm more constant, says so, and
+    apply_to_sequence leaves the data raw (its own errors would only be added)."""
+    clean = datasets.load("sim:random", duration_s=120.0, **VARIED)[0]
+    cal = magcal.calibrate_sequence(clean, method="attitude")
+    assert cal.pays is False and "does NOT pay" in cal.report()
+    assert magcal.apply_to_sequence(clean, cal) is clean
+    assert not np.array_equal(magcal.apply_to_sequence(clean, cal, only_if_pays=False).imu.mag, clean.imu.mag)

@@ -49,7 +49,7 @@ def _norm_spread(mag: np.ndarray) -> float:
 
 def regime_calibrated(seq: Sequence, cal: magcal.MagCalibration) -> tuple[Sequence, float]:
     """``seq`` with the calibration applied (where it fits, with two regimes); and the fraction."""
-    out = magcal.apply_to_sequence(seq, cal)
+    out = magcal.apply_to_sequence(seq, cal, only_if_pays=False)  # the caller decided
     frac = float(np.mean(np.any(out.imu.mag != seq.imu.mag, axis=1)))
     return out, frac
 
