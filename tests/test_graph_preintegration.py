@@ -139,3 +139,26 @@ def test_result_carries_the_resolved_parameters(mode):
     # the resolved parameters reproduce the result
     again = smooth(seq, p, mode)
     assert np.allclose(again.keyframe_quat_wxyz, res.keyframe_quat_wxyz, atol=1e-9)
+
+
+def test_keyframe_averages_equal_a_per_sample_reference():
+    """kf_acc / kf_mag (vectorised over all samples) against a plain loop with scipy rotations:
+    the samples of (t_{k-1}, t_k] turned into X_k's frame by the gyro and averaged."""
+    from scipy.spatial.transform import Rotation
+
+    seq = simulate_thesis(2, rest_s=3.0, segment_s=2.0)
+    prob = Problem(seq, SmootherParams(profile="sim", keyframe_rate_hz=7.0, aiding_every=1))
+    b = prob.bias_rest
+    steps = Rotation.from_rotvec((prob.gyr - b) * prob.dt[:, None])  # sample i: [t_i, t_i+1]
+    for k in (1, 2, prob.n_kf // 2, prob.n_kf - 1):
+        i0, i1 = prob.kf_idx[k - 1], prob.kf_idx[k]
+        acc, mag = [], []
+        for i in range(i0 + 1, i1 + 1):
+            turn = Rotation.identity()  # body at t_i -> body at t_k: the steps i .. i1-1, inverted
+            for j in range(i, i1):
+                turn = turn * steps[j]
+            acc.append(turn.inv().apply(prob.acc[i]))
+            mag.append(turn.inv().apply(prob.mag[i]))
+        assert prob.kf_count[k] == i1 - i0
+        assert np.allclose(prob.kf_acc[k], np.mean(acc, axis=0), atol=1e-9)
+        assert np.allclose(prob.kf_mag[k], np.mean(mag, axis=0), atol=1e-9)

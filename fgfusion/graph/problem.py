@@ -128,40 +128,29 @@ class Problem:
 
     def _keyframe_measurements(self):
         """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""
-        K, N = self.n_kf, len(self.t)
-        acc_sum = np.zeros((K, 3))
-        mag_sum = np.zeros((K, 3))
-        cnt = np.zeros(K)
-        accn_sum = np.zeros(K)
-        accd_sum = np.zeros(K)  # Σ ||f_i| − g|
-        gyrn_sum = np.zeros(K)  # Σ |ω_i − b0|
+        K = self.n_kf
         mag = self.mag
-        acc_sum[0] = self.acc[0]
-        accn_sum[0] = np.linalg.norm(self.acc[0])
-        accd_sum[0] = abs(accn_sum[0] - G)
-        gyrn_sum[0] = np.linalg.norm(self.gyr[0] - self.bias_rest)
-        cnt[0] = 1
-        if mag is not None:
-            mag_sum[0] = mag[0]
-        # sample kf[k-1] + j (j = 1..interval_len[k-1]) lies in (t_{k-1}, t_k]; its rotation into
-        # X_k's frame is dR_{k-1}ᵀ · Q[k-1, j]
-        dRinv = rot.conj(self.kf_step_q[:-1])
-        for j in range(1, self.interval_max + 1):
-            idx = self.kf_idx[:-1] + j
-            ok = (j <= self.interval_len[:-1]) & (idx < N)
-            if not ok.any():
-                continue
-            rq = rot.mul(dRinv, self.interval_q[:-1, j])
-            ic = np.minimum(idx, N - 1)
-            a = rot.rotate(rq, self.acc[ic])
-            acc_sum[1:][ok] += a[ok]
-            an = np.linalg.norm(self.acc[ic], axis=1)
-            accn_sum[1:][ok] += an[ok]
-            accd_sum[1:][ok] += np.abs(an - G)[ok]
-            gyrn_sum[1:][ok] += np.linalg.norm(self.gyr[ic] - self.bias_rest, axis=1)[ok]
-            if mag is not None:
-                mag_sum[1:][ok] += rot.rotate(rq, mag[ic])[ok]
-            cnt[1:][ok] += 1
+        # sample i in (t_{k-1}, t_k] (i = kf[k-1] + j, j = 1..interval_len[k-1]) belongs to keyframe
+        # k; its rotation into X_k's frame is dR_{k-1}ᵀ · Q[k-1, j]; keyframe 0 has sample 0 alone
+        i = np.arange(1, self.kf_idx[-1] + 1)
+        k = np.searchsorted(self.kf_idx, i, side="left")
+        rq = rot.mul(rot.conj(self.kf_step_q[k - 1]), self.interval_q[k - 1, i - self.kf_idx[k - 1]])
+        i = np.concatenate([[0], i])
+        k = np.concatenate([[0], k])
+        rq = np.vstack([[1.0, 0.0, 0.0, 0.0], rq])
+
+        def per_kf(x):  # Σ over each keyframe's samples, (n,) or (n, 3)
+            if x.ndim == 1:
+                return np.bincount(k, weights=x, minlength=K)
+            return np.stack([np.bincount(k, weights=x[:, c], minlength=K) for c in range(x.shape[1])], 1)
+
+        acc_sum = per_kf(rot.rotate(rq, self.acc[i]))
+        an = np.linalg.norm(self.acc[i], axis=1)
+        accn_sum = per_kf(an)
+        accd_sum = per_kf(np.abs(an - G))  # Σ ||f_i| − g|
+        gyrn_sum = per_kf(np.linalg.norm(self.gyr[i] - self.bias_rest, axis=1))  # Σ |ω_i − b0|
+        mag_sum = per_kf(rot.rotate(rq, mag[i])) if mag is not None else np.zeros((K, 3))
+        cnt = np.bincount(k, minlength=K).astype(float)
         # aiding keyframes (accelerometer and magnetometer factors) at ~10 Hz whatever the keyframe
         # rate: each one averages the samples of its last `m` keyframe intervals, moved into its
         # frame by the gyro (fewer, equally informative factors when keyframes are dense)
