@@ -138,3 +138,21 @@ def test_ahrs_auto_is_the_thesis_filter_with_a_magnetometer_and_robust_without(s
     np.testing.assert_array_equal(auto.quat_wxyz, estimators.run("fuse-mtf", no_mag, ahrs="robust").quat_wxyz)
     assert "AHRS robust (auto: no magnetometer)" in auto.alignment.summary()
     assert "AHRS faithful (given)" in estimators.run("fuse-mtf", no_mag, ahrs="faithful").alignment.summary()
+
+
+def test_sync_auto_holds_a_camera_rate_slam_and_uses_a_keyframe_rate_one_at_its_own_time(seq):
+    """sync="auto" (the default of the fuse-* methods): the thesis's hold for its camera-rate SLAM
+    (sim:thesis: unchanged), each sample once at its own time for a keyframe-rate stream (a held
+    1 Hz keyframe is a stale pose for the next half second)."""
+    auto = estimators.run("fuse-augmented", seq)
+    np.testing.assert_array_equal(auto.quat_wxyz, estimators.run("fuse-augmented", seq, sync="hold").quat_wxyz)
+    assert "sync hold (auto: SLAM every" in auto.alignment.summary()
+    keep = np.zeros(len(seq.slam), bool)
+    keep[::15] = True  # ~1 Hz
+    s = seq.slam
+    sparse = replace(seq, slam=replace(s, t=s.t[keep], quat_wxyz=s.quat_wxyz[keep],
+                                       cov=None if s.cov is None else s.cov[keep], valid=s.valid[keep]))
+    auto = estimators.run("fuse-augmented", sparse)
+    np.testing.assert_array_equal(auto.quat_wxyz,
+                                  estimators.run("fuse-augmented", sparse, sync="own-time").quat_wxyz)
+    assert "sync own-time (auto: SLAM every" in auto.alignment.summary()

@@ -169,6 +169,8 @@ class Alignment:
             parts.append(f"{int(self.outlier.sum())} outlier poses left out")
         if "ahrs" in i:  # the thesis's fusion models: which AHRS filter they ran (ahrs=auto's choice)
             parts.append(f"AHRS {i['ahrs']}")
+        if "sync" in i:  # and how they were synchronised with the SLAM (sync=auto's choice)
+            parts.append(f"sync {i['sync']}")
         return "; ".join(parts)
 
 

@@ -57,6 +57,22 @@ THESIS_SLAM_SIGMA_DEG = (0.1788, 0.1247, 0.0427)
 AHRS_KINDS = ("auto", "faithful", "robust")
 
 
+# a SLAM sample held for longer than this goes stale (the thesis held a camera-rate SLAM, ch. 5;
+# a keyframe-rate stream, ~1 Hz, held with its rest noise pulls the fusion to a lagging pose)
+HOLD_MAX_INTERVAL_S = 0.2
+
+
+def resolve_sync(slam_nav: OrientationTrack, sync: str) -> tuple[str, str]:
+    """``sync`` ("auto" | "hold" | "own-time") -> (the schedule, how it was chosen). "auto": the
+    thesis's zero-order hold for a SLAM reporting at least every :data:`HOLD_MAX_INTERVAL_S`
+    (median interval of its valid samples), each sample at its own time for a sparser one."""
+    if sync != "auto":
+        return sync, "given"
+    tv = slam_nav.t[slam_nav.valid]
+    dt = float(np.median(np.diff(tv))) if len(tv) > 1 else 0.0
+    return ("hold" if dt <= HOLD_MAX_INTERVAL_S else "own-time"), f"auto: SLAM every {dt:.2f} s"
+
+
 def resolve_ahrs(sequence: Sequence, ahrs: str) -> tuple[str, str]:
     """``ahrs`` ("auto" | "faithful" | "robust") -> (the filter, how it was chosen). "auto": the
     thesis's own filter where the thesis's sensors exist (a magnetometer: its compass measures the
@@ -321,7 +337,7 @@ def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, came
 
 
 def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
-            camera_to_imu: str = "auto", sync: str = "hold", lost_after_s: float = 0.5,
+            camera_to_imu: str = "auto", sync: str = "auto", lost_after_s: float = 0.5,
             slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
             acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
             failures: bool = True, ahrs: str = "auto") -> FusionInputs:
@@ -369,12 +385,15 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     R_meas_all = pick(slam_noise_meas)
     R_track_all = pick(slam_noise_track)
 
+    sync, sync_how = resolve_sync(nav, sync)
+    if sync_how != "given":
+        al.info["sync"] = f"{sync} ({sync_how})"
     if sync == "hold":
         sched = kf.hold_schedule(t, nav.t, nav.valid, lost_after_s)
     elif sync == "own-time":
         sched = kf.own_time_schedule(t, nav.t, nav.valid, lost_after_s)
     else:
-        raise ValueError(f"sync must be 'hold' or 'own-time', got {sync!r}")
+        raise ValueError(f"sync must be 'auto', 'hold' or 'own-time', got {sync!r}")
     meas = kf.SlamMeasurements(z2, R_meas_all, R_track_all)
     return FusionInputs(ahrs_inputs=a, ahrs=ahrs, alignment=al, slam_nav=nav, slam=meas,
                         schedule=sched, R_rest=R_rest, R_rest_source=how, nav_frame=sequence.nav_frame)
@@ -494,7 +513,8 @@ _DOC_PARAMS = """
     Parameters: ``align`` (fit the SLAM-world→nav rotation over an initial window; False = the
     thesis's set-up), ``align_window_s`` (None = the shortest initial window with rotation about
     two axes), ``camera_to_imu`` ("estimate" by hand-eye, or "known" from the sequence),
-    ``sync`` ("hold" | "own-time"), ``lost_after_s`` (a held SLAM sample older than this is
+    ``sync`` ("auto": "hold" for a SLAM reporting at least every 0.2 s, "own-time" for a sparser one;
+    "hold" | "own-time"), ``lost_after_s`` (a held SLAM sample older than this is
     tracking lost), ``rho`` (4.10; ``fuse-t2t`` only), ``slam`` (a trajectory file or track instead of
     ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model),
     ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option),
@@ -509,7 +529,7 @@ _DOC_PARAMS = """
 
 
 def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "hold", slam=None, camera_to_imu: str = "auto",
+                       sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
@@ -522,7 +542,7 @@ def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                  sync: str = "hold", slam=None, camera_to_imu: str = "auto",
+                  sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
@@ -535,7 +555,7 @@ def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: flo
 
 
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "hold", rho: float = 0.4, slam=None, camera_to_imu: str = "auto",
+                 sync: str = "auto", rho: float = 0.4, slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", rho_mode: str = "elementwise",
                  ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
@@ -551,7 +571,7 @@ def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: floa
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "hold", slam=None, camera_to_imu: str = "auto",
+                       sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
@@ -564,7 +584,7 @@ def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                    sync: str = "hold", slam=None, camera_to_imu: str = "auto",
+                    sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
@@ -577,7 +597,7 @@ def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: f
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "hold", slam=None, camera_to_imu: str = "auto",
+                 sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
