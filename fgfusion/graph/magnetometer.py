@@ -11,15 +11,34 @@ import numpy as np
 from .. import rotations as rot
 
 
+def _gyro_integral(t, gyr, dt):
+    """(knots, cumulative gyro rotation vector at them) for :func:`_rotation_between`."""
+    return np.append(t, t[-1] + dt[-1]), np.vstack([np.zeros(3), np.cumsum(gyr * dt[:, None], axis=0)])
+
+
+def _rotation_between(integral, t_from, t_to) -> np.ndarray:
+    tt, c = integral
+    a = np.stack([np.interp(t_from, tt, c[:, j]) for j in range(3)], axis=1)
+    b = np.stack([np.interp(t_to, tt, c[:, j]) for j in range(3)], axis=1)
+    return b - a
+
+
 def _rotation_over(t, gyr, dt, t_from, t_to) -> np.ndarray:
     """Rotation vectors of the gyro (samples at ``t``, forward convention: rate ``gyr[i]`` over
     [t_i, t_i + dt_i]) integrated from ``t_from`` to ``t_to``, linear within a sample; short
     intervals (a few samples), so the increments are summed."""
-    c = np.vstack([np.zeros(3), np.cumsum(gyr * dt[:, None], axis=0)])
-    tt = np.append(t, t[-1] + dt[-1])
-    a = np.stack([np.interp(t_from, tt, c[:, j]) for j in range(3)], axis=1)
-    b = np.stack([np.interp(t_to, tt, c[:, j]) for j in range(3)], axis=1)
-    return b - a
+    return _rotation_between(_gyro_integral(t, gyr, dt), t_from, t_to)
+
+
+def _rotate_by(theta: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``Exp(θ) v`` by Rodrigues' formula on the vectors (no quaternion round trip)."""
+    th = np.linalg.norm(theta, axis=1)
+    small = th < 1e-8
+    ts = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
+    cr = np.cross(theta, v)
+    return v + a[:, None] * cr + b[:, None] * np.cross(theta, cr)
 
 
 def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
@@ -46,9 +65,10 @@ def estimate_mag_delay(t, gyr, dt, mag, grid_s=None) -> np.ndarray:
         return out
     grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
     cost = np.empty((len(i), len(grid)))
+    integral = _gyro_integral(t, gyr, dt)  # once for the whole grid
     for g, tau in enumerate(grid):
-        th = _rotation_over(t, gyr, dt, t[i - 1] - tau, t[i] - tau)
-        cost[:, g] = np.sum((mag[i] - rot.rotate(rot.exp(-th), mag[i - 1])) ** 2, axis=1)
+        th = _rotation_between(integral, t[i - 1] - tau, t[i] - tau)
+        cost[:, g] = np.sum((mag[i] - _rotate_by(-th, mag[i - 1])) ** 2, axis=1)
     cost = np.cumsum(cost, axis=0)
     j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
     r = np.arange(len(i))
