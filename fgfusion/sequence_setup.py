@@ -15,6 +15,8 @@ from the same facts. Each is resolved here, with the same precedence for every m
   before a method sees the samples — where the recording's protocol characterises the sensor at
   rest (``meta["rest_calibration"]``: the thesis's protocol, ``sim:thesis``, iNEMO recordings),
   else ``"raw"`` (e.g. BROAD, whose protocol runs the filters on the raw samples);
+* the gyro's interval convention (:func:`gyro_interval`): which interval a gyro sample's rate
+  covers — the simulator's [t_k, t_k+1), a recording's (t_k−1, t_k] (the graph's profiles agree);
 * the gravity constant :data:`G` (standard gravity, m/s²), the one every part uses.
 
 Used by ``ahrs-ekf`` (and the fusion models through it), the peers and the smoother's parameters
@@ -35,8 +37,8 @@ from .types import Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["G", "SequenceSetup", "acc_offset_mode", "rest_calibration_mode", "declination_deg", "declination_rad", "resolve",
-           "rest_window_s"]
+__all__ = ["G", "SequenceSetup", "acc_offset_mode", "rest_calibration_mode", "declination_deg", "declination_rad",
+           "gyro_interval", "resolve", "rest_window_s"]
 
 ACC_OFFSET_MODES = ("auto", "level", "none")
 
@@ -91,6 +93,18 @@ def rest_calibration_mode(sequence: Sequence, rest_calibration: str | None = "au
     if rest_calibration in ("auto", None):
         return "rest" if sequence.meta.get("rest_calibration") else "raw"
     return rest_calibration
+
+
+def gyro_interval(sequence: Sequence, interval: str | None = None) -> str:
+    """``"forward"`` (sample k is the rate over [t_k, t_k+1): the simulator's) or ``"backward"``
+    ((t_k−1, t_k]: recordings, as VQF and BROAD's code integrate them): ``interval``, else
+    ``meta["gyro_interval"]``, else by the source (the graph's "sim"/"real" profiles use the same)."""
+    interval = interval or sequence.meta.get("gyro_interval")
+    if interval is None:
+        return "forward" if "sim" in sequence.meta else "backward"
+    if interval not in ("forward", "backward"):
+        raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {interval!r}")
+    return interval
 
 
 @dataclass(frozen=True)

@@ -98,3 +98,118 @@ def test_auto_window_waits_for_two_axes():
     tr = OrientationTrack(t, q, frame="slam")
     w = al.auto_window(tr, tr)
     assert 35.0 < w < 50.0
+
+
+def _offset_case(true_offset_s, seed, sigma_deg=0.5, rate_hz=20.0, duration_s=60.0):
+    """A body turning about all three axes (truth at 200 Hz) and a SLAM at ``rate_hz`` whose stamp
+    t is the body's pose at t + δ, with ``sigma_deg`` of pose noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, duration_s, 0.005)
+
+    def motion(tt):
+        return rot.from_euler_zyx(0.5 * np.sin(2 * np.pi * 0.31 * tt), 0.4 * np.sin(2 * np.pi * 0.23 * tt + 1.0),
+                                  1.2 * np.sin(2 * np.pi * 0.11 * tt))
+    ref = OrientationTrack(t, motion(t), frame="gyro")
+    ts = np.arange(1.0, duration_s - 1.0, 1.0 / rate_hz)
+    slam = OrientationTrack(ts, _noisy(motion(ts + true_offset_s), np.radians(sigma_deg), rng), frame="slam")
+    return ref, slam
+
+
+@pytest.mark.parametrize("true_offset_s", [0.10, 0.24])
+def test_time_offset_unbiased_within_its_sigma(true_offset_s):
+    """0.5° pose noise at 20 Hz: the estimate is within 2σ of the truth, σ as reported (the trim at
+    δ = 0 kept the pairs whose noise cancelled the offset: 0.10 → 0.085, 0.24 → 0.215 s)."""
+    errs, sigmas = [], []
+    for seed in range(3):
+        ref, slam = _offset_case(true_offset_s, seed)
+        est = al.estimate_time_offset(ref, slam, np.array([1.0, 0, 0, 0]), max_offset_s=0.3)
+        errs.append(est["offset_s"] - true_offset_s)
+        sigmas.append(est["sigma_s"])
+        assert abs(errs[-1]) < 2 * est["sigma_s"], (errs[-1], est["sigma_s"])
+    assert abs(np.mean(errs)) < 2 * np.mean(sigmas) / np.sqrt(3)  # no bias left across seeds
+
+
+def test_time_offset_respects_max_offset():
+    """The true offset beyond the search bound: the answer stays inside ±max_offset_s and says it
+    hit the bound (the parabola step used to leave the interval without a word)."""
+    ref, slam = _offset_case(0.30, 0)
+    est = al.estimate_time_offset(ref, slam, np.array([1.0, 0, 0, 0]), max_offset_s=0.2)
+    assert abs(est["offset_s"]) <= 0.2 + 1e-12
+    assert est["at_bound"]
+
+
+def test_gravity_auto_is_the_sources_word_not_the_first_frames_tilt():
+    """A visual SLAM whose world happens to be 3° from level: 'auto' fits it on three axes (it
+    was levelled, the 3° becoming a permanent roll bias); a VI-SLAM's (body poses) is levelled."""
+    rng = np.random.default_rng(4)
+    t, q_nb = _motion()
+    q_ns = rot.mul(rot.z_rotation(0.8), rot.exp(np.array([np.radians(3.0), 0.0, 0.0])))
+    q_ic = rot.from_rotation(Rotation.random(random_state=12))
+    ts = t[::2]
+    q_sc = _noisy(rot.mul(rot.mul(rot.conj(q_ns), q_nb[::2]), q_ic), np.radians(0.1), rng)
+    ref = OrientationTrack(t, _noisy(q_nb, np.radians(0.3), rng), frame="NED")
+    slam = OrientationTrack(ts, q_sc, frame="slam")
+    a = al.align(ref, slam, window_s=25.0, q_imu_cam_wxyz=q_ic, gravity="auto")
+    assert a.info["world_gravity"] == "free"
+    assert np.degrees(rot.angle_between(a.q_nav_slam_wxyz, q_ns)) < 0.3
+
+    from fgfusion.alignment import resolve_gravity
+    from fgfusion.types import ImuData, Sequence
+    imu = ImuData(t, np.zeros((len(t), 3)), np.zeros((len(t), 3)))
+    seq = Sequence(imu=imu, name="s", nav_frame="NED", slam=slam, meta={})
+    assert resolve_gravity(seq) == "free"                         # unknown source: visual SLAM
+    seq.meta["slam_pose"] = "camera"
+    assert resolve_gravity(seq) == "free"
+    seq.meta["slam_pose"] = "body"                               # a VIO's poses: its world is levelled
+    assert resolve_gravity(seq) == "aligned"
+    seq.meta["slam_gravity"] = "free"                            # the loader's / user's word wins
+    assert resolve_gravity(seq) == "free" and resolve_gravity(seq, "aligned") == "aligned"
+    with pytest.raises(ValueError, match="gravity"):
+        resolve_gravity(seq, "level")
+
+
+def test_fusion_methods_decide_gravity_by_the_source():
+    """Through a method: the simulator's monocular SLAM with its world turned to 3° from level is
+    fitted on three axes (the tilt rule levelled it)."""
+    from dataclasses import replace
+
+    from fgfusion import datasets, estimators
+    seq = datasets.load("sim:thesis:seed=1")[0]
+    tilt3 = rot.exp(np.array([np.radians(3.0), 0.0, 0.0]))
+    q_x = rot.mul(rot.conj(tilt3), seq.meta["sim"]["q_nav_slam_wxyz"])
+    s = seq.slam
+    turned = OrientationTrack(s.t, rot.mul(np.broadcast_to(q_x, s.quat_wxyz.shape), s.quat_wxyz), s.cov,
+                              s.frame, s.valid, dict(s.extras), s.name)
+    track = estimators.run("slam", replace(seq, slam=turned))
+    assert track.alignment.info["world_gravity"] == "free"
+
+
+def test_gyro_track_follows_the_recordings_interval_so_the_offset_is_not_one_period_off():
+    """A recording's gyro sample k is the rate over (t_k−1, t_k]. The simulator's stream re-stamped
+    so (the same motion, the same SLAM lagging by a known 40 ms) must give the graph the offset
+    it gives on the simulator's own stream (integrated forward it absorbed one IMU period: +20 ms)."""
+    from dataclasses import replace
+
+    from fgfusion import datasets
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.types import ImuData
+
+    seq = datasets.load("sim:thesis:seed=1")[0]
+    sim = seq.meta["sim"]
+    delta = 0.04
+    s = seq.slam
+    slam = OrientationTrack(s.t - delta, s.quat_wxyz, s.cov, s.frame, s.valid, dict(s.extras), s.name)
+    p = SmootherParams(slam_time_offset="estimate", camera_to_imu="known")
+    native = Problem(replace(seq, slam=slam), p).slam_alignment  # the simulator's convention: forward
+    g = seq.imu.gyr.copy()
+    g[1:] = seq.imu.gyr[:-1]  # backward stamping: sample k carries the rate over (t_k-1, t_k]
+    imu = ImuData(seq.imu.t, g, seq.imu.acc, seq.imu.mag, frame=seq.imu.frame, mag_unit=seq.imu.mag_unit)
+    meta = {k: v for k, v in seq.meta.items() if k != "sim"}  # a recording: the real profile
+    meta.update(q_imu_cam_wxyz=sim["q_imu_cam_wxyz"], slam_pose="camera")
+    rec = Problem(replace(seq, imu=imu, slam=slam, meta=meta), p).slam_alignment
+    dt = float(np.median(np.diff(seq.imu.t)))
+    err = rec.time_offset_s - native.time_offset_s
+    sig = np.hypot(rec.info["time_offset_sigma_s"], native.info["time_offset_sigma_s"])
+    assert abs(native.time_offset_s - delta) < 0.5 * dt  # the lag is found at all
+    assert abs(err) < 0.2 * dt and abs(err) < 2 * sig, (err, dt, sig)

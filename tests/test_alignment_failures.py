@@ -107,3 +107,42 @@ def test_vectorised_check_gives_the_loops_flags_on_a_simulated_stream():
     gyro = _gyro(seq)
     _same_as_loop(gyro, seq.slam, q_ic)
     _same_as_loop(gyro, _spoiled(seq.slam, np.random.default_rng(5)), q_ic)
+
+
+def _flipped(s, idx):
+    q = s.quat_wxyz.copy()
+    flip = rot.exp(np.array([np.pi, 0.0, 0.0]))
+    for i in idx:
+        q[i] = rot.mul(q[i], flip)
+    return OrientationTrack(s.t, rot.normalize(q), frame=s.frame, valid=s.valid, name="slam")
+
+
+@pytest.mark.parametrize("idx", [(40,), (40, 41), (40, 41, 42)])
+def test_a_short_run_of_flipped_poses_is_an_outlier_run(euroc, idx):
+    """Poses 40 and 41 of the VI-SLAM run flipped: two outliers, one segment (it gave three
+    re-initialisations: '4 segments' on the bench's slam: line)."""
+    gyro = _gyro(euroc)
+    bad = _flipped(euroc.slam, idx)
+    fd = alignment.detect_slam_failures(gyro, bad, IDENTITY)
+    assert fd.segments == 1 and fd.breaks == []
+    assert fd.outliers == len(idx) and fd.outlier[list(idx)].all()
+    al = alignment.align(gyro, bad, q_imu_cam_wxyz=IDENTITY, camera_to_imu="identity", world=False)
+    assert "segments" not in al.summary() and f"{len(idx)} outlier poses" in al.summary()
+
+
+def test_a_reinitialisation_needs_the_new_world_to_persist(euroc):
+    """A jump at 80 that stays is a re-initialisation (decided once 3 more samples agree with it);
+    the same jump undone after 2 samples is an outlier run."""
+    gyro = _gyro(euroc)
+    s = euroc.slam
+    jump = rot.exp(np.array([0.3, -0.2, 0.9]))
+    q = s.quat_wxyz.copy()
+    q[80:] = rot.mul(np.broadcast_to(jump, q[80:].shape), q[80:])
+    fd = alignment.detect_slam_failures(gyro, OrientationTrack(s.t, q, frame=s.frame), IDENTITY)
+    assert fd.segments == 2 and fd.breaks == [pytest.approx(s.t[80])] and fd.outliers == 0
+    # its verdict waited for the run window (5 samples) and the new world's persistence (3)
+    assert fd.decided_t[80] == pytest.approx(s.t[85]) and fd.decided_t[79] == pytest.approx(s.t[79])
+    q = s.quat_wxyz.copy()
+    q[80:82] = rot.mul(np.broadcast_to(jump, q[80:82].shape), q[80:82])
+    fd = alignment.detect_slam_failures(gyro, OrientationTrack(s.t, q, frame=s.frame), IDENTITY)
+    assert fd.segments == 1 and fd.outliers == 2 and fd.outlier[80:82].all()

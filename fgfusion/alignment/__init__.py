@@ -13,7 +13,7 @@ evo keeps ``sync`` apart from ``align``):
 from .association import consecutive_pairs, gyro_track, interpolator, pair_residuals, relative_rotation_pairs
 from .clock import estimate_time_offset
 from .failures import detect_slam_failures
-from .pipeline import align, fit_world
+from .pipeline import align, align_causal, fit_world, preparation_time
 from .result import (
     CAMERA_TO_IMU_LABELS,
     WARN_RESIDUAL_DEG,
@@ -35,12 +35,19 @@ from .rotation_fit import (
     undetermined_axis,
     world_tilt,
 )
-from .sources import CAMERA_TO_IMU, known_q_imu_cam, resolve_camera_to_imu, resolve_time_offset
+from .sources import (
+    CAMERA_TO_IMU,
+    GRAVITY,
+    known_q_imu_cam,
+    resolve_camera_to_imu,
+    resolve_gravity,
+    resolve_time_offset,
+)
 
 __all__ = ["fit_rotation", "relative_rotation_pairs", "estimate_camera_to_imu",
            "estimate_world_to_nav", "estimate_time_offset", "detect_slam_failures", "world_tilt",
-           "Alignment", "align", "fit_world", "apply_alignment", "auto_window", "gyro_track",
-           "resolve_camera_to_imu", "resolve_time_offset", "known_q_imu_cam", "CAMERA_TO_IMU",
+           "Alignment", "align", "align_causal", "preparation_time", "fit_world", "apply_alignment", "auto_window", "gyro_track",
+           "resolve_camera_to_imu", "resolve_time_offset", "resolve_gravity", "GRAVITY", "known_q_imu_cam", "CAMERA_TO_IMU",
            "HandEye", "ClockOffset", "Failures", "WorldFit", "WARN_RESIDUAL_DEG", "WORLD_TO_NAV",
            "CAMERA_TO_IMU_LABELS", "interpolator", "pair_residuals", "consecutive_pairs",
            "conditioning", "robust_hand_eye", "undetermined_axis"]

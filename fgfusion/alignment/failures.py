@@ -8,13 +8,20 @@ from ..types import OrientationTrack
 from .association import pair_residuals
 from .result import Failures
 
-__all__ = ["detect_slam_failures"]
+__all__ = ["detect_slam_failures", "MAX_OUTLIER_RUN", "MAX_OUTLIER_RUN_S", "REINIT_PERSIST"]
+
+# A run of up to 5 bad poses within 2 s that ends with a pose agreeing with the last good one is an
+# outlier run (flipped / wild poses); a re-initialisation's new world must hold for 3 more samples.
+# (With 1, inf, 0 this is the check as first written: the next sample alone decided, and two
+# flipped poses in a row became re-initialisations.)
+MAX_OUTLIER_RUN, MAX_OUTLIER_RUN_S, REINIT_PERSIST = 5, 2.0, 3
 
 
 def detect_slam_failures(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
                          jump_rad: float = np.radians(4.0), drift_rad_per_s: float = np.radians(0.5),
-                         offset_s: float = 0.0, max_outlier_run: int = 1,
-                         max_outlier_run_s: float = np.inf, reinit_persist: int = 0) -> Failures:
+                         offset_s: float = 0.0, max_outlier_run: int = MAX_OUTLIER_RUN,
+                         max_outlier_run_s: float = MAX_OUTLIER_RUN_S,
+                         reinit_persist: int = REINIT_PERSIST) -> Failures:
     """Tracking losses, re-initialisations and bad poses, from the disagreement of consecutive
     SLAM poses with the gyro (``rel_ref``) over the same interval.
 

@@ -65,7 +65,8 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
     ``time_offset``: "none" (0), "auto" (:func:`estimate_time_offset`) or seconds. ``failures``:
     detect re-initialisations (each segment gets its own world rotation) and bad poses
     (:func:`detect_slam_failures`). ``gravity``: the world fit's mode
-    (:func:`estimate_world_to_nav`). ``heading_window_s``: fit each segment's heading only on its
+    (:func:`estimate_world_to_nav`; "auto" here, with no word about the source, is "free": a
+    sequence's is resolved by :func:`~fgfusion.alignment.sources.resolve_gravity`). ``heading_window_s``: fit each segment's heading only on its
     first seconds (for a reference without a magnetometer, whose heading drifts); None = all.
     A world residual above ``warn_residual_deg`` is warned about, naming what to check.
     ``world=False``: stop before the world fit (:func:`fit_world` does it later, e.g. against a
@@ -181,7 +182,8 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
         if heading_window_s is not None:
             ts = slam.t[sm]
             hm = ts <= ts[0] + heading_window_s
-        wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic, gravity=gravity, heading_mask=hm)
+        wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic,
+                                   gravity="free" if gravity == "auto" else gravity, heading_mask=hm)
         seg_q.append(wn.q_nav_slam_wxyz)
         rms_all.append(wn.rms_rad)
         if sid == 0:
@@ -196,3 +198,134 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
                     np.degrees(world_rms), warn_residual_deg)
     return replace(al, q_nav_slam_wxyz=seg_q[0] if seg_q else IDENTITY.copy(),
                    segment_q_nav_slam_wxyz=np.array(seg_q), world_to_nav="estimated", info=info)
+
+
+def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: bool, hand_eye: bool,
+                     min_s: float = 10.0, step_s: float = 2.0, min_intervals: int = 20,
+                     max_offset_s: float = 0.25, min_rate_rad_s: float = np.radians(2.0),
+                     lag_s: float = 0.5, min_angle_rad: float = np.radians(2.0),
+                     conditioning: float = 0.2) -> float:
+    """The IMU time from which an online consumer can prepare the SLAM stream from what has
+    arrived: the end of the shortest initial window (≥ ``min_s`` from the SLAM's first sample, in
+    ``step_s`` steps) holding ``min_intervals`` SLAM intervals turning faster than
+    ``min_rate_rad_s`` (when the clock ``offset`` is to be estimated) and rotation about two axes
+    (when the ``hand_eye`` is). Each window looks only at the samples inside it (causal); none
+    suffices → the end of the data (the SLAM then joins nothing)."""
+    t0 = max(float(rel.t[0]), float(slam.t[0]))
+    t_end = min(float(rel.t[-1]), float(slam.t[-1]) + max_offset_s)
+    if not (offset or hand_eye):
+        return t0
+    v = slam.valid
+    ts, q = slam.t, slam.quat_wxyz
+    w = min_s
+    while t0 + w <= t_end:
+        m = v & (ts >= t0) & (ts <= t0 + w - max_offset_s)
+        ok = m.sum() > 2
+        if ok and offset:
+            i = np.flatnonzero(m)
+            rate = rot.angle_between(q[i[:-1]], q[i[1:]]) / np.maximum(np.diff(ts[i]), 1e-9)
+            ok = int(np.sum(rate >= min_rate_rad_s)) >= min_intervals
+        if ok and hand_eye:
+            from .association import relative_rotation_pairs
+            from .rotation_fit import conditioning as cond_of
+            _, vb = relative_rotation_pairs(q[m], q[m], ts[m], lag_s, min_angle_rad)
+            ok = cond_of(vb) >= conditioning
+        if ok:
+            return float(t0 + w)
+        w += step_s
+    return float(rel.t[-1])
+
+
+def _causal_override(fd, inside: np.ndarray, min_valid: int = 20):
+    """The "disagrees with the gyro everywhere" test of :func:`align` as known at each sample: from
+    the first sample where the flags so far exceed max(3, 20 %) of the valid samples so far (after
+    ``min_valid`` of them), the stream is one segment on (the earlier verdicts stand: they were
+    used). Returns ``(segment, outlier, at)`` with ``at`` the index (None: never)."""
+    flag = fd.outlier.copy()
+    seg = fd.segment.copy()
+    starts = np.zeros(len(seg), bool)
+    # a segment start: a sample whose segment number is above the previous valid one's
+    valid_seg = np.flatnonzero(seg >= 0)
+    if len(valid_seg) > 1:
+        inc = np.flatnonzero(np.diff(seg[valid_seg]) > 0) + 1
+        starts[valid_seg[inc]] = True
+    n_flag = np.cumsum(flag | starts)
+    n_valid = np.cumsum(inside)
+    over = (n_valid >= min_valid) & (n_flag > np.maximum(3, 0.2 * n_valid))
+    if not over.any():
+        return seg, flag, None
+    at = int(np.argmax(over))
+    last = int(seg[:at + 1][seg[:at + 1] >= 0][-1]) if (seg[:at + 1] >= 0).any() else 0
+    seg[at + 1:] = np.where(inside[at + 1:], last, -1)
+    flag[at + 1:] = False
+    return seg, flag, at
+
+
+def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxyz=None,
+                 camera_to_imu: str | None = None, time_offset="none", failures: bool = True,
+                 fallback_q_imu_cam_wxyz=None, max_offset_s: float = 0.25) -> Alignment:
+    """:func:`align` (without the world fit) for an online consumer: every verdict from the data
+    that has arrived when it is used. ``rel``: the gyro's dead reckoning (:func:`gyro_track`).
+
+    * The camera mount (hand-eye, or the fallback when the motion leaves it undetermined) and the
+      clock offset are fitted once, on the data up to :func:`preparation_time` (IMU samples up
+      to it, SLAM samples stamped at least ``max_offset_s`` before it);
+    * the failure check (:func:`detect_slam_failures`) is causal by construction: each sample's
+      verdict looks at a bounded number of later samples, and ``decided_t`` says when it is known;
+      the "disagrees everywhere" fallback is applied from the time it is known on.
+
+    The result's ``known_t`` is, per SLAM sample, the IMU time from which it may be used:
+    the preparation time, the sample's own arrival (stamp + offset) and its failure verdict."""
+    estimate_offset = time_offset == "auto"
+    estimate_mount = q_imu_cam_wxyz is None
+    t_ready = preparation_time(rel, slam, offset=estimate_offset, hand_eye=estimate_mount,
+                               max_offset_s=max_offset_s)
+    n = len(slam)
+    if estimate_offset or estimate_mount:
+        rel_past = rel.subset(rel.t <= t_ready)
+        past = slam.valid & (slam.t <= t_ready - max_offset_s)
+        try:
+            head = align(rel_past, slam.subset(past), q_imu_cam_wxyz=q_imu_cam_wxyz,
+                         camera_to_imu=camera_to_imu, relative_ref=rel_past, time_offset=time_offset,
+                         failures=False, fallback_q_imu_cam_wxyz=fallback_q_imu_cam_wxyz, world=False)
+        except ValueError as exc:
+            # too little in the data there is: the SLAM joins nothing (said, never silent)
+            log.warning("SLAM (online): cannot prepare the stream from the data up to t = %.1f s (%s); "
+                        "the SLAM is not used", t_ready, exc)
+            return Alignment(IDENTITY.copy(), IDENTITY.copy(), (float(slam.t[0]), t_ready), "identity",
+                             "not used", {"prepared_at_s": t_ready}, segment=np.full(n, -1),
+                             outlier=np.zeros(n, bool), known_t=np.full(n, np.inf))
+        q_ic, how, offset, info = head.q_imu_cam_wxyz, head.camera_to_imu, head.time_offset_s, dict(head.info)
+    else:
+        q_ic = rot.normalize(np.asarray(q_imu_cam_wxyz, float))
+        how = camera_to_imu or "known"
+        offset = 0.0 if time_offset in ("none", None) else float(time_offset)
+        info = {}
+    info["prepared_at_s"] = t_ready
+    inside = slam.valid & (slam.t + offset >= rel.t[0]) & (slam.t + offset <= rel.t[-1])
+    if failures:
+        fd = detect_slam_failures(rel, slam, q_ic, offset_s=offset)
+        segment, outlier, at = _causal_override(fd, inside)
+        decided = fd.decided_t
+        if at is not None:
+            log.warning("SLAM (online): from t = %.3f s on, the poses disagree with the gyro's rotation too "
+                        "often for tracking failure (check the quaternion order, body vs camera poses, the "
+                        "time unit): the failure check is off from there", slam.t[at])
+            info["disagrees_with_gyro_from_s"] = float(slam.t[at])
+            decided = decided.copy()
+            decided[at + 1:] = np.where(np.isnan(decided[at + 1:]), slam.t[at + 1:], decided[at + 1:])
+        breaks = [float(slam.t[i]) for i in np.flatnonzero(np.diff(np.maximum.accumulate(
+            np.where(segment >= 0, segment, 0))) > 0) + 1]
+        info.update(gaps=fd.gaps, breaks=breaks)
+        known = np.fmax(decided, slam.t) + offset
+        known[np.isnan(decided)] = np.inf
+    else:
+        segment = np.where(inside, 0, -1)
+        outlier = np.zeros(n, bool)
+        known = slam.t + offset
+    known = np.maximum(known, t_ready)
+    al = Alignment(IDENTITY.copy(), q_ic, (float(slam.t[0]), t_ready), how, "not fitted", info,
+                   time_offset_s=float(offset), segment=segment, outlier=outlier, known_t=known)
+    log.info("SLAM alignment (online, prepared at %.1f s): %s", t_ready, al.summary())
+    return al
+

@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 __all__ = ["fit_rotation", "estimate_camera_to_imu", "robust_hand_eye", "undetermined_axis",
            "world_tilt", "estimate_world_to_nav", "auto_window", "conditioning", "GRAVITY_MODES"]
 
-GRAVITY_MODES = ("free", "aligned", "auto")
+GRAVITY_MODES = ("free", "aligned")
 
 
 def fit_rotation(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, float]:
@@ -159,15 +159,14 @@ def estimate_world_to_nav(q_nb: np.ndarray, q_slam_cam: np.ndarray, q_imu_cam: n
     (e.g. only the start, where a reference without a magnetometer has not drifted yet); default
     all."""
     if gravity not in GRAVITY_MODES:
-        raise ValueError(f"gravity: expected 'free', 'aligned' or 'auto', got {gravity!r}")
+        raise ValueError(f"gravity: expected 'free' or 'aligned' (a sequence's 'auto' is resolved by "
+                         f"fgfusion.alignment.resolve_gravity), got {gravity!r}")
     samples = rot.mul(rot.mul(q_nb, q_imu_cam), rot.conj(q_slam_cam))
     hm = np.ones(len(samples), bool) if heading_mask is None else np.asarray(heading_mask, bool)
     if hm.sum() < 1:
         hm = np.ones(len(samples), bool)
     q = rot.average(samples[hm])
     tilt, _ = world_tilt(q)
-    if gravity == "auto":
-        gravity = "aligned" if tilt <= tilt_tol_rad else "free"
     if gravity == "aligned":
         if tilt > tilt_tol_rad:
             log.warning("world alignment: the SLAM world is said to be gravity-aligned, but the free fit "

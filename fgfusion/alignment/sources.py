@@ -7,9 +7,11 @@ import numpy as np
 
 from ..types import Sequence
 
-__all__ = ["CAMERA_TO_IMU", "resolve_camera_to_imu", "resolve_time_offset", "known_q_imu_cam"]
+__all__ = ["CAMERA_TO_IMU", "GRAVITY", "resolve_camera_to_imu", "resolve_time_offset", "resolve_gravity",
+           "known_q_imu_cam"]
 
 CAMERA_TO_IMU = ("auto", "estimate", "known", "identity")
+GRAVITY = ("auto", "aligned", "free")
 
 
 def known_q_imu_cam(sequence: Sequence) -> np.ndarray:
@@ -70,3 +72,23 @@ def resolve_time_offset(sequence: Sequence, time_offset):
         return float(time_offset)
     except (TypeError, ValueError):
         raise ValueError(f"time_offset must be 'auto', 'estimate', 'none' or seconds; got {time_offset!r}") from None
+
+
+def resolve_gravity(sequence: Sequence, gravity: str = "auto") -> str:
+    """Is the SLAM's world gravity-aligned (``"aligned"``: only its heading is fitted) or not
+    (``"free"``: a three-axis fit)? Decided by what the source is, never by how level its first
+    frame happens to be (a monocular SLAM near level would keep its real tilt as a permanent
+    roll/pitch bias): ``gravity`` "aligned"/"free" (the user's word), else
+    ``meta["slam_gravity"]`` (the loader's or the user's word), else by the poses: IMU-body poses
+    (``meta["slam_pose"] == "body"``) are a VI-SLAM's / VIO's, whose world is gravity-aligned;
+    camera poses or an unknown source are a visual SLAM's, whose world is its first camera frame."""
+    if gravity not in GRAVITY:
+        raise ValueError(f"gravity must be one of {', '.join(GRAVITY)}; got {gravity!r}")
+    if gravity != "auto":
+        return gravity
+    said = sequence.meta.get("slam_gravity")
+    if said is not None:
+        if said not in ("aligned", "free"):
+            raise ValueError(f"{sequence.name}: meta['slam_gravity'] must be 'aligned' or 'free'; got {said!r}")
+        return said
+    return "aligned" if sequence.meta.get("slam_pose") == "body" else "free"

@@ -25,10 +25,13 @@ def slam_rotated(prob, s0: int, s1: int) -> bool:
 def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None):
     """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
     re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
-    ``X C Z⁻¹``, gravity-aligned when the SLAM world is). Returns (A of the first segment, C,
-    ok); ``prob.reinit_A`` holds every segment's. ok is False only with fewer than 4 samples."""
-    from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav
-    sel = np.ones(len(prob.slam_t), bool) if upto_t is None else prob.slam_t <= upto_t
+    ``X C Z⁻¹``, gravity-aligned when the SLAM source is: :func:`fgfusion.alignment.resolve_gravity`).
+    Returns (A of the first segment, C, ok); ``prob.reinit_A`` holds every segment's. ok is False
+    only with fewer than 4 samples."""
+    from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav, resolve_gravity
+    gravity = resolve_gravity(prob.seq, prob.p.slam_gravity)
+    # online: the samples that have arrived and been judged by upto_t (slam_known_t)
+    sel = np.ones(len(prob.slam_t), bool) if upto_t is None else prob.slam_known_t <= upto_t
     idx = np.flatnonzero(sel)
     if len(idx) < 4:
         return None, None, False
@@ -49,7 +52,7 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None):
     prob.reinit_A = {}
     for r in np.unique(prob.slam_reinit[idx]):
         m = prob.slam_reinit[idx] == r
-        wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity="auto")
+        wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity=gravity)
         prob.reinit_A[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
         if np.degrees(wn["rms_rad"]) > WARN_RESIDUAL_DEG:
             log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "

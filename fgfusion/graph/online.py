@@ -176,7 +176,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             nf.add(gb.heading_prior(0, R_pred))
         # SLAM samples of segment k-1 are complete now (t_s < t_k)
         if use_slam:
-            while slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k:
+            while (slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k
+                   and prob.slam_known_t[slam_next] <= prob.kf_t[k]):  # arrived and judged by t_k
                 slam_pending.append(slam_next)
                 slam_next += 1
         batch.append(k)
@@ -202,6 +203,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     nv.insert(ckey(c_first), fx.rot3(C0))
                     nf.add(gb.align_prior(akey(c_first), A))
                     nf.add(gb.align_prior(ckey(c_first), C0))
+            if aligned and windowed:  # a sample judged late may belong to a marginalised keyframe
+                slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
             if aligned and slam_pending:
                 ss = np.array(slam_pending)
                 for jc in np.unique(prob.slam_drift_key[ss]):

@@ -117,6 +117,7 @@ class SmootherParams:
     camera_to_imu: str = "auto"
     slam_time_offset: str | float = "auto"
     slam_failures: bool = True
+    slam_gravity: str = "auto"  # the SLAM world: "aligned" | "free" | "auto" (by the source: alignment.resolve_gravity)
     # --- solvers
     n_outer: int = 3                        # batch: re-linearisations of the linearised factors
     lm_max_iterations: int = 30

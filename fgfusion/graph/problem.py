@@ -51,7 +51,6 @@ class Problem:
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
-        self.causal = self.lookahead_s == 0.0
         p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
         self.seq, self.p = seq, p
         imu = seq.imu
@@ -316,19 +315,21 @@ class Problem:
     def _prepare_slam(self):
         """The SLAM stream's camera-to-IMU rotation, clock offset, re-initialisations and bad poses
         (:func:`fgfusion.alignment.align` without the world fit, against the bias-corrected gyro;
-        the same rules as the fusion methods). Online modes skip the non-causal parts (the offset
-        search and the failure check look at later samples) unless an offset is given."""
-        from ..alignment import align, gyro_track, resolve_camera_to_imu, resolve_time_offset
+        the same rules as the fusion methods). Online modes use
+        :func:`fgfusion.alignment.align_causal`: each of these from the data that has arrived when
+        a sample is used (``slam_known_t``)."""
+        from ..alignment import align, align_causal, gyro_track, resolve_camera_to_imu, resolve_time_offset
         seq, p = self.seq, self.p
         q_ic, how, fallback = resolve_camera_to_imu(seq, p.camera_to_imu)
         offset = resolve_time_offset(seq, p.slam_time_offset)
-        failures = bool(p.slam_failures)
-        if self.causal:
-            offset = "none" if offset == "auto" else offset
-            failures = False
-        rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro")
-        al = align(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, relative_ref=rel,
-                   time_offset=offset, failures=failures, fallback_q_imu_cam_wxyz=fallback, world=False)
+        rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval)
+        if self.lookahead_s is not None:
+            al = align_causal(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, time_offset=offset,
+                              failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback)
+        else:
+            al = align(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, relative_ref=rel,
+                       time_offset=offset, failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback,
+                       world=False)
         log.info("%s: SLAM %s", seq.name, al.summary())
         return al
 
@@ -338,6 +339,9 @@ class Problem:
         ts = slam.t + al.time_offset_s
         ok = (ts >= self.t[0]) & (ts <= self.t[-1]) & slam.valid & ~al.outlier & (al.segment >= 0)
         self.slam_idx = np.flatnonzero(ok)
+        # online: the IMU time from which each sample may join (its arrival, its failure verdict)
+        self.slam_known_t = (al.known_t[ok] if al.known_t is not None
+                             else np.full(int(ok.sum()), -np.inf))
         ts = ts[ok]
         self.slam_reinit = al.segment[ok]
         j = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, len(self.t) - 1)

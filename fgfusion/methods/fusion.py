@@ -35,6 +35,7 @@ from ..alignment import (  # noqa: F401
     apply_alignment,
     gyro_track,
     resolve_camera_to_imu,
+    resolve_gravity,
     resolve_time_offset,
 )
 from ..metrics import resample
@@ -301,7 +302,8 @@ def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, came
         bias = np.asarray(cal["gyro_bias_rad_s"]) if cal else np.radians(ahrs["bias_deg_s"][-1])
         if q_lb is not None:  # the filter's (and its characterisation's) bias is in b'
             bias = rot.rotate(rot.conj(q_lb), bias)
-        rel = gyro_track(t, sequence.imu.gyr, bias, sequence.nav_frame)
+        rel = gyro_track(t, sequence.imu.gyr, bias, sequence.nav_frame,
+                         interval=sequence_setup.gyro_interval(sequence))
         # without a magnetometer the AHRS's heading drifts with the gyro: fit the SLAM world's
         # heading on the first seconds only (the heading itself is a gauge freedom then)
         world_ref = ref
@@ -315,7 +317,8 @@ def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, came
             world_ref = OrientationTrack(t, rot.normalize(rot.mul(rot.mul(q0, rot.conj(g0)), rel.quat_wxyz)),
                                          frame="NED", name="gyro from the AHRS at the SLAM's start")
         al = align(world_ref, track, window_s=align_window_s, q_imu_cam_wxyz=q_ic, camera_to_imu=how,
-                   relative_ref=rel, gravity=gravity, time_offset=offset, failures=failures,
+                   relative_ref=rel, gravity=resolve_gravity(sequence, gravity), time_offset=offset,
+                   failures=failures,
                    heading_window_s=None if sequence.has_mag else HEADING_WINDOW_NO_MAG_S,
                    fallback_q_imu_cam_wxyz=fallback)
     else:
@@ -520,7 +523,8 @@ _DOC_PARAMS = """
     ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option),
     ``ahrs_r_sigma_deg`` (override the AHRS's R with these σ's, °, as ``ahrs-ekf``'s ``r_sigma_deg``),
     ``time_offset`` ("auto": estimated on recordings, 0 on the simulator; "estimate"; "none";
-    seconds), ``gravity`` (the world fit: "auto" | "aligned" | "free"), ``failures`` (detect SLAM
+    seconds), ``gravity`` (the world fit: "auto" — by what the source is,
+    :func:`fgfusion.alignment.resolve_gravity` — | "aligned" | "free"), ``failures`` (detect SLAM
     re-initialisations and bad poses), ``noise`` ("faithful" | "adaptive": covariance matching of
     both measurement noises, not the thesis's), ``ahrs`` ("auto": "faithful" with a magnetometer,
     "robust" without; "faithful": ``ahrs-ekf``'s filter; "robust": ``ahrs-ekf-robust``'s settings —
