@@ -305,7 +305,8 @@ def gyro_scale_from_motion(t: np.ndarray, gyr: np.ndarray, acc: np.ndarray, *, w
     over ``smooth_s``) at the window's start is carried to its end by the gyro integrated under
     each scale of :data:`GYRO_SCALES` and compared with the measured one. Rotation about gravity
     changes neither, and a still log says nothing, so only windows where the accelerometer's tilt
-    changes by ``min_tilt_deg`` count; the right scale leaves the smallest median residual (the gyro's bias and the linear
+    changes by ``min_tilt_deg`` count, and of those only the ones whose ends read about gravity
+    (``|f|`` within 5 % of its median: no large linear or centripetal acceleration); the right scale leaves the smallest median residual (the gyro's bias and the linear
     acceleration give a few degrees; a wrong one 57× too much or too little rotation). Returns
     ``{"scale": name, "residual_deg": {name: median}, "windows": n}`` or None when fewer than five
     windows tilt or no scale is better than half the others' residual (the data cannot tell)."""
@@ -324,7 +325,11 @@ def _gyro_scale_from_motion(t, gyr, acc, window_s, smooth_s, min_tilt_deg):
     k_s = max(1, int(round(smooth_s / med)))
     kern = np.ones(k_s) / k_s
     u = np.column_stack([np.convolve(acc[:, j], kern, mode="same") for j in range(3)])
-    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    un = np.linalg.norm(u, axis=1)
+    # the accelerometer measures the tilt only where it reads about gravity (no large linear or
+    # centripetal acceleration): |f| within 5 % of its median
+    quiet = np.abs(un - np.median(un)) < 0.05 * np.median(un)
+    u /= np.maximum(un, 1e-12)[:, None]
     L = max(2, int(round(window_s / med)))
     starts = np.arange(k_s, len(t) - L - k_s, L)
     if starts.size < 5:
@@ -342,7 +347,7 @@ def _gyro_scale_from_motion(t, gyr, acc, window_s, smooth_s, min_tilt_deg):
     measured_tilt = np.degrees(np.arccos(np.clip(np.sum(u[starts] * u[starts + L], axis=1), -1, 1)))
     # only where the accelerometer sees the tilt change: a still log says nothing about the unit
     # (a wrong scale's predicted turn alone is no evidence: a bias read 57x too large predicts one)
-    moving = measured_tilt > min_tilt_deg
+    moving = (measured_tilt > min_tilt_deg) & quiet[starts] & quiet[starts + L]
     if moving.sum() < 5:
         return None
     meds = {n: float(np.median(r[moving])) for n, r in res.items()}
