@@ -116,6 +116,10 @@ def main() -> None:
     ap.add_argument("--skip-fusion", action="store_true", help="without the sim:thesis fusion table")
     ap.add_argument("--methods", help="comma-separated subset of the BROAD methods (default: all)")
     args = ap.parse_args()
+    # the kernels compiled (or loaded) before anything is timed: without a disk cache a short run
+    # would otherwise take the numpy reference while they compile in the background
+    from kalman_baseline import fusion as kb_fusion
+    kb_fusion.warm_up(wait=True)
 
     seqs = _broad(args.trials.split(","))
     print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")
