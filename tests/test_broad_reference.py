@@ -138,14 +138,18 @@ def test_mahony_python_loop_equals_compiled_and_check_is_sensitive():
 
 @pytest.mark.skipif(not HAVE_NUMBA, reason="needs the compiled loop (numba)")
 def test_mahony_reproduces_reference_where_the_full_grid_differs_most():
-    # the cells of the whole 100 x 41 grid on all 22 trials that differ most from the reference
-    # (benchmarks/bench_tune_broad.py --method mahony, 90 200 runs: worst 0.0063°): the smallest
-    # gains, where the heading drifts longest, on the slow translation trial
+    # the cells of the whole 100 x 41 grid on the 22 trials that differ most from the reference
+    # (fgfusion tune, docs/cli.md; 90 200 runs): on the attached-magnet trial at large gains
+    # (0.042° at Kp=1.8, Ki=0.0006) and, among the undisturbed trials, at the smallest gains on
+    # the slow translation (0.0063° at Kp=0.02, Ki=0.0008)
     kp, ki, ref = _mahony_reference()
-    s = broad.load(BROAD, trials="11")[0]
-    for a, b in [(0, 8), (0, 9), (1, 3)]:  # (Kp, Ki) indices: 0.02/0.0008, 0.02/0.0009, 0.04/0.0003
-        track = estimators.run("mahony", s, k_p=kp[a], k_i=ki[b], engine="numba")
-        sc = metrics.score(track, s.truth, s.meta["score_mask"]).as_dict()
-        for m in METRICS:
-            d = abs(sc[m] - ref[m][s.name][a, b])
-            assert d < 0.05, f"{s.name} Kp={kp[a]} Ki={ki[b]} {m}: {sc[m]:.4f} vs {ref[m][s.name][a, b]:.4f}"
+    cells = {"32": [(89, 6), (72, 8)], "11": [(0, 8), (1, 3)]}  # (Kp, Ki) indices of the reference
+    assert (kp[89], ki[6], kp[72], kp[0], ki[8]) == pytest.approx((1.8, 0.0006, 1.46, 0.02, 0.0008))
+    for trial, points in cells.items():
+        s = broad.load(BROAD, trials=trial)[0]
+        for a, b in points:
+            track = estimators.run("mahony", s, k_p=kp[a], k_i=ki[b], engine="numba")
+            sc = metrics.score(track, s.truth, s.meta["score_mask"]).as_dict()
+            for m in METRICS:
+                d = abs(sc[m] - ref[m][s.name][a, b])
+                assert d < 0.05, f"{s.name} Kp={kp[a]} Ki={ki[b]} {m}: {sc[m]:.4f} vs {ref[m][s.name][a, b]:.4f}"
