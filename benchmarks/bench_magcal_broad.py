@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from fgfusion import datasets, estimators, magcal, metrics
+from fgfusion.datapath import data_path
 from fgfusion.graph import mag_calibration as gmc
 
 
@@ -29,7 +30,8 @@ def second_half_mask(seq):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="../shared/data/broad")
+    ap.add_argument("--data", default=str(data_path("broad")),
+                    help="the BROAD folder (default: the data root's broad/, fgfusion.datapath)")
     ap.add_argument("--trials", default="32+33+35+36")
     ap.add_argument("--methods", default="fg-batch,vqf", help="fg-batch and/or vqf (and other peers)")
     ap.add_argument("--spread-only", action="store_true", help="only the auto decision for every trial")
