@@ -721,7 +721,8 @@ def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool 
                     seq.name, cal.source)
         return seq
     imu = seq.imu
-    new = ImuData(imu.t, imu.gyr, imu.acc, cal.apply(imu.mag, imu.rate_hz), imu.frame, imu.mag_unit, imu.mask)
+    # replace, not a positional rebuild: every other field (the masks included) is kept as loaded
+    new = dataclasses.replace(imu, mag=cal.apply(imu.mag, imu.rate_hz))
     meta = dict(seq.meta)
     meta["mag_calibration"] = {"hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
                                "method": cal.method, "source": cal.source}

@@ -155,6 +155,24 @@ def test_file_round_trip_and_apply_to_sequence(varied, tmp_path):
     assert varied.imu.mag is not seq.imu.mag and seq.meta["mag_calibration"]["method"] == "attitude"
 
 
+def test_applying_a_calibration_keeps_every_other_imu_field(varied):
+    # a slower magnetometer's mask (False where it was not measured) and the sample mask survive
+    import dataclasses
+    n = len(varied.imu.t)
+    mag_mask = np.ones(n, bool)
+    mag_mask[1::10] = False
+    mask = np.ones(n, bool)
+    mask[5] = False
+    seq = dataclasses.replace(varied, imu=dataclasses.replace(varied.imu, mag_mask=mag_mask, mask=mask))
+    cal = magcal.calibrate_sequence(varied, method="ellipsoid", field_uT=FIELD)
+    out = magcal.apply_to_sequence(seq, cal, only_if_pays=False)
+    assert np.array_equal(out.imu.mag_mask, mag_mask) and np.array_equal(out.imu.mask, mask)
+    for f in dataclasses.fields(seq.imu):
+        if f.name not in ("mag", "mag_mask", "mask"):
+            a, b = getattr(seq.imu, f.name), getattr(out.imu, f.name)
+            assert (np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b), f.name
+
+
 def test_block_yaml_file_is_read(tmp_path):
     pytest.importorskip("yaml")
     p = tmp_path / "mag.yaml"
