@@ -168,7 +168,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_calibrate)
 
 
-def _source_imu(source: str) -> tuple[ImuData, str, float | None]:
+def source_sequence(source: str, command: str = "calibrate") -> Sequence:
+    """The one sequence a ``calibrate`` SOURCE names: a dataset spec (its first sequence, warned
+    when there are more) or a CSV file (module doc; navigation frame NED)."""
     from . import datasets
     kind = source.partition(":")[0]
     if ":" in source and kind in datasets.KINDS:
@@ -176,9 +178,15 @@ def _source_imu(source: str) -> tuple[ImuData, str, float | None]:
         if not seqs:
             raise ValueError(f"{source}: no sequence")
         if len(seqs) > 1:
-            log.warning("calibrate: %s has %d sequences; using the first (%s)", source, len(seqs), seqs[0].name)
-        return seqs[0].imu, seqs[0].name, seqs[0].meta.get("rest_s")
-    return read_csv(source), str(source), None
+            log.warning("%s: %s has %d sequences; using the first (%s)", command, source, len(seqs),
+                        seqs[0].name)
+        return seqs[0]
+    return Sequence(read_csv(source), name=str(source), nav_frame="NED")
+
+
+def _source_imu(source: str) -> tuple[ImuData, str, float | None]:
+    seq = source_sequence(source)
+    return seq.imu, seq.name, seq.meta.get("rest_s")
 
 
 def cmd_calibrate(args) -> int:

@@ -777,22 +777,9 @@ def parse_span(text: str | None, duration_s: float) -> tuple[float | None, float
     return lo, hi
 
 
-def _source_sequence(source: str) -> Sequence:
-    from . import datasets
-    from .calibration import read_csv
-    kind = source.partition(":")[0]
-    if ":" in source and kind in datasets.KINDS:
-        seqs = datasets.load(source)
-        if not seqs:
-            raise ValueError(f"{source}: no sequence")
-        if len(seqs) > 1:
-            log.warning("calibrate --mag: %s has %d sequences; using the first (%s)", source, len(seqs), seqs[0].name)
-        return seqs[0]
-    return Sequence(read_csv(source), name=str(source), nav_frame="NED")
-
-
 def cmd_calibrate_mag(args) -> int:
-    seq = _source_sequence(args.source)
+    from .calibration import source_sequence
+    seq = source_sequence(args.source, "calibrate --mag")
     t_from, t_to = parse_span(args.span, seq.duration_s)
     cal = calibrate_sequence(seq, method=args.mag_method, field_uT=args.field_uT, t_from=t_from, t_to=t_to)
     print(f"source: {cal.source}")
