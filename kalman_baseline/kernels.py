@@ -1019,7 +1019,7 @@ _told = False
 
 
 def _compile_in_background() -> None:
-    """Start (once per process) ``python -m kalman_baseline.kernels``, which fills the on-disk
+    """Start (once per process) ``python -m kalman_baseline.compile_kernels``, which fills the on-disk
     cache of both loops at low priority and exits (another process already doing so: it exits at
     once); it outlives this process if it must, so that the next run finds the cache."""
     global _background
@@ -1032,7 +1032,7 @@ def _compile_in_background() -> None:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
     try:
-        _background = subprocess.Popen([sys.executable, "-m", "kalman_baseline.kernels"], env=env,
+        _background = subprocess.Popen([sys.executable, "-m", "kalman_baseline.compile_kernels"], env=env,
                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                        stderr=subprocess.DEVNULL, start_new_session=True)
     except OSError as exc:  # no way to start it: the long runs compile in process as before
@@ -1106,29 +1106,6 @@ class compiling:
         return False
 
 
-def _main() -> None:
-    """The background compilation: both loops and the EKF's steps into the on-disk cache, one
-    process at a time (an exclusive lock next to the cache)."""
-    import fcntl
-    import os
-    os.nice(10)
-    path = compiled()["fusion_loop"]._cache._cache_path
-    os.makedirs(path, exist_ok=True)
-    with open(os.path.join(path, "kalman_baseline-compile.lock"), "w") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return  # another process is compiling
-        from . import ahrs_ekf, fusion
-        ahrs_ekf.warm_up(wait=True)
-        fusion.warm_up(wait=True)
-
-
 def as_arg(a, dtype=np.float64):
     """An array argument as the kernels are compiled for: C-contiguous, writable, ``dtype``."""
     return np.require(a, dtype=dtype, requirements=("C", "W", "A"))
-
-
-if __name__ == "__main__":  # run as a script the module is __main__: compile the importable one
-    from kalman_baseline import kernels as _k
-    _k._main()

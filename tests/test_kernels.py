@@ -226,7 +226,7 @@ def test_short_runs_use_the_reference_while_the_kernels_compile_in_the_backgroun
     with caplog.at_level("WARNING", logger="kalman_baseline.kernels"):
         assert not kernels.use_compiled("ahrs_loop", 3000, "the thesis EKF")
         assert not kernels.use_compiled("fusion_loop", 3000, "the fusion models")
-    assert len(no_cache) == 1 and no_cache[0][-1] == "kalman_baseline.kernels"  # started once
+    assert len(no_cache) == 1 and no_cache[0][-1] == "kalman_baseline.compile_kernels"  # started once
     told = [r for r in caplog.records if "not built yet" in r.getMessage()]
     assert len(told) == 1 and "CPU" in told[0].getMessage()  # what, how long; once
     # a long recording still uses (and compiles) the kernel
