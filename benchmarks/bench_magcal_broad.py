@@ -4,7 +4,7 @@ For every trial: the raw field's norm spread over the moving samples (what ``mag
 decides on: below 3 % the graph is the plain one, bit for bit). Then, on the trials given:
 
 * fg-batch with ``mag_calibration=off`` vs the default ``auto`` (total RMSE over the movement);
-* VQF on the raw field vs VQF on the field calibrated by ``fgfusion.magcal`` from the trial's
+* VQF on the raw field vs VQF on the field calibrated by ``fgfusion.magnetometer`` from the trial's
   **first half** only (attitude fit on the IMU-only factor graph, as ``fgfusion calibrate --mag
   --span 0:50%``), both scored on the **second half** of the movement.
 
@@ -18,9 +18,11 @@ import time
 
 import numpy as np
 
-from fgfusion import datasets, estimators, magcal, metrics
+from fgfusion import datasets, estimators, metrics
 from fgfusion.datapath import data_path
-from fgfusion.graph import mag_calibration as gmc
+from fgfusion.graph.imu_only import calibrate_sequence
+from fgfusion.magnetometer import joint, regimes
+from fgfusion.magnetometer.model import apply_to_sequence
 
 
 def second_half_mask(seq):
@@ -39,9 +41,9 @@ def main(argv=None) -> int:
     if args.spread_only:
         print("trial  moving-norm spread %  auto")
         for seq in datasets.load(f"broad:{args.data}"):
-            mv = magcal.moving_samples(seq.imu)
-            s = gmc._norm_spread(seq.imu.mag[mv])
-            print(f"{seq.name[:40]:40s} {s:6.2f}  {'calibrate' if s >= gmc.MIN_NORM_SPREAD_PCT else 'off (plain graph)'}")
+            mv = regimes.moving_samples(seq.imu)
+            s = regimes.norm_spread_pct(seq.imu.mag[mv])
+            print(f"{seq.name[:40]:40s} {s:6.2f}  {'calibrate' if s >= joint.MIN_NORM_SPREAD_PCT else 'off (plain graph)'}")
         return 0
     methods = args.methods.split(",")
     rows = []
@@ -61,8 +63,8 @@ def main(argv=None) -> int:
                     row["b_sigma"] = None if info.get("sigma") is None else info["sigma"][:3]
         peers = [m for m in methods if m != "fg-batch"]
         if peers:
-            cal = magcal.calibrate_sequence(seq, t_to=0.5 * seq.duration_s)
-            seq_cal = magcal.apply_to_sequence(seq, cal)
+            cal = calibrate_sequence(seq, t_to=0.5 * seq.duration_s)
+            seq_cal = apply_to_sequence(seq, cal)
             row["cal first half b"] = cal.hard_iron_uT.round(1).tolist()
             row["pays"] = cal.pays
             row["spread raw->cal"] = (round(cal.fit["norm_spread_raw_pct"], 2), round(cal.fit["norm_spread_cal_pct"], 2))

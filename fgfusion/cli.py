@@ -18,7 +18,7 @@ from pathlib import Path
 from . import __version__, bench, datasets, estimators
 
 # feature modules that add subcommands through register(subparsers)
-_FEATURE_MODULES = ["fgfusion.calibration", "fgfusion.viz.cli", "fgfusion.device.cli", "fgfusion.slam_cli", "fgfusion.tune",
+_FEATURE_MODULES = ["fgfusion.calibrate_cli", "fgfusion.viz.cli", "fgfusion.device.cli", "fgfusion.slam_cli", "fgfusion.tune",
                     "fgfusion.report"]
 
 

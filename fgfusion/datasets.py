@@ -5,7 +5,8 @@
 ``csv:FILE[:columns=...,time=ms,gyr=deg/s,...]``, ``rosbag:BAG[:imu=TOPIC,truth=TOPIC,...]``.
 Each kind's loader is ``load(path, **options) -> list[Sequence]``. Every kind also takes
 ``mag_calib=FILE``: the magnetometer calibration written by ``fgfusion calibrate --mag``, applied
-to the loaded sequences (:mod:`fgfusion.magcal`), so every method sees the calibrated field.
+to the loaded sequences (:mod:`fgfusion.magnetometer.model`: the model and its file, not the
+calibrators), so every method sees the calibrated field.
 """
 
 from __future__ import annotations
@@ -64,12 +65,12 @@ def load(spec: str, **extra_options) -> list[Sequence]:
     if isinstance(seqs, Sequence):
         seqs = [seqs]
     if mag_calib:
-        from . import magcal
-        cal = magcal.load(str(mag_calib))
+        from .magnetometer import model as mag_model
+        cal = mag_model.load(str(mag_calib))
         for s in seqs:
             if not s.has_mag:
                 raise ValueError(f"mag_calib: {s.name} has no magnetometer to calibrate")
-        seqs = [magcal.apply_to_sequence(s, cal) for s in seqs]
+        seqs = [mag_model.apply_to_sequence(s, cal) for s in seqs]
     return list(seqs)
 
 

@@ -226,7 +226,7 @@ def _brisk_rotation(tau_s, rate_hz=286.0, seconds=12.0, sub=4, seed=0):
 def test_magnetometer_delay_estimated_from_the_gyro_and_undone(tau):
     """The gyro/magnetometer consistency recovers a magnetometer delay without the truth, and the
     corrected samples give the field at the sample times (against the generating rotation)."""
-    from fgfusion.graph.magnetometer import delay_corrected_mag, estimate_mag_delay
+    from fgfusion.magnetometer.supervisor import delay_corrected_mag, estimate_mag_delay
 
     t, gyr, mag, q, field, tau = _brisk_rotation(tau)  # tau on the generating grid
     dt = np.append(np.diff(t), np.median(np.diff(t)))

@@ -1,4 +1,4 @@
-"""Magnetometer calibration (fgfusion.magcal) against the simulator's true hard and soft iron.
+"""Magnetometer calibration (fgfusion.magnetometer) against the simulator's true hard and soft iron.
 
 Truth: sim:random with a hard iron of 30 µT (and smaller offsets on the other axes) and a soft
 iron of 10 % scale with principal axes 5° off the body's; the field is 41 µT. An independent
@@ -11,7 +11,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fgfusion import datasets, magcal
+from fgfusion import datasets
+from fgfusion.calibrate_cli import parse_span
+from fgfusion.graph.imu_only import calibrate_sequence
+from fgfusion.magnetometer import model as magcal
 
 B_TRUE = np.array([30.0, -12.0, 8.0])
 U5 = Rotation.from_rotvec(np.radians(5.0) * np.array([1.0, 1.0, 1.0]) / np.sqrt(3)).as_matrix()
@@ -61,7 +64,7 @@ def _errors(cal):
 
 @pytest.mark.parametrize("method", ["attitude", "ellipsoid"])
 def test_recovers_hard_and_soft_iron_from_varied_rotation(varied, method):
-    cal = magcal.calibrate_sequence(varied, method=method, field_uT=FIELD)
+    cal = calibrate_sequence(varied, method=method, field_uT=FIELD)
     eb, es = _errors(cal)
     assert eb.max() < 1.0, eb          # within 1 µT
     assert es.max() < 0.01, es         # within 1 %
@@ -76,7 +79,7 @@ def test_recovers_hard_and_soft_iron_from_varied_rotation(varied, method):
 
 
 def test_the_calibrated_field_is_the_true_body_field(varied):
-    cal = magcal.calibrate_sequence(varied, method="attitude", field_uT=FIELD)
+    cal = calibrate_sequence(varied, method="attitude", field_uT=FIELD)
     from fgfusion import rotations as rot
     true_b = rot.rotate(rot.conj(varied.truth.quat_wxyz), varied.meta["sim"]["mag_field_nav_uT"])
     err = np.linalg.norm(cal.apply(varied.imu.mag) - true_b, axis=1)
@@ -89,7 +92,7 @@ def test_the_calibrated_field_is_the_true_body_field(varied):
 def test_classic_ellipsoid_fit_agrees_on_full_coverage(varied):
     b_c, S_c = classic_ellipsoid_fit(varied.imu.mag, FIELD)
     assert np.abs(b_c - B_TRUE).max() < 1.0 and np.abs(S_c - S_TRUE).max() < 0.01
-    cal = magcal.calibrate_sequence(varied, method="ellipsoid", field_uT=FIELD)
+    cal = calibrate_sequence(varied, method="ellipsoid", field_uT=FIELD)
     assert np.abs(cal.hard_iron_uT - b_c).max() < 0.3
 
 
@@ -98,12 +101,12 @@ def test_attitude_fit_where_the_ellipsoid_fit_fails(small_tilt):
     many µT, the attitude-aided fit still recovers b within 1 µT and S within 1 %."""
     b_c, S_c = classic_ellipsoid_fit(small_tilt.imu.mag, FIELD)
     assert np.abs(b_c - B_TRUE).max() > 3.0  # the classic fit fails here
-    cal = magcal.calibrate_sequence(small_tilt, method="attitude", field_uT=FIELD)
+    cal = calibrate_sequence(small_tilt, method="attitude", field_uT=FIELD)
     eb, es = _errors(cal)
     assert eb.max() < 1.0 and es.max() < 0.01, (eb, es)
     assert cal.unobservable == []
     # our ellipsoid fit says what it cannot tell instead of inventing it
-    ell = magcal.calibrate_sequence(small_tilt, method="ellipsoid", field_uT=FIELD)
+    ell = calibrate_sequence(small_tilt, method="ellipsoid", field_uT=FIELD)
     assert ell.unobservable
 
 
@@ -111,18 +114,18 @@ def test_yaw_only_names_the_unobservable_part(yaw_only):
     """Level rotation about the vertical: the body-z field component never changes, so S_zz (and,
     the inclination being unknown, the horizontal scale) cannot be told apart from the offset and
     the field; they are named and kept at the prior, the horizontal offsets are recovered."""
-    cal = magcal.calibrate_sequence(yaw_only, method="attitude", field_uT=FIELD)
+    cal = calibrate_sequence(yaw_only, method="attitude", field_uT=FIELD)
     text = " ".join(cal.unobservable)
     assert "S_zz" in text and ("S_xx" in text or "S_yy" in text)
     assert abs(cal.soft_iron[2, 2] - 1.0) < 0.01  # held at the prior (along the named direction), not invented
     assert np.abs(cal.hard_iron_uT[:2] - B_TRUE[:2]).max() < 1.0
     assert "NOT observed" in cal.report()
-    ell = magcal.calibrate_sequence(yaw_only, method="ellipsoid", field_uT=FIELD)
+    ell = calibrate_sequence(yaw_only, method="ellipsoid", field_uT=FIELD)
     assert any("S_zz" in u for u in ell.unobservable)
 
 
 def test_without_a_field_magnitude_the_scale_is_named(varied):
-    cal = magcal.calibrate_sequence(varied, method="attitude")
+    cal = calibrate_sequence(varied, method="attitude")
     assert any("overall scale" in u for u in cal.unobservable)
     # the shape of S is observed: its eigenvalue ratios are the truth's
     ev, ev_true = np.linalg.eigvalsh(cal.soft_iron), np.linalg.eigvalsh(S_TRUE)
@@ -137,14 +140,14 @@ def test_heading_drift_of_the_attitude_is_estimated(varied):
     drift = np.radians(2.0 / 60.0) * (t - t[0])
     q = rot.mul(rot.exp(np.outer(drift, [0.0, 0.0, 1.0])), varied.truth.quat_wxyz)
     track = varied.truth.__class__(t, q, frame="NED", name="drifting")
-    cal = magcal.calibrate_sequence(varied, method="attitude", attitude=track, field_uT=FIELD)
+    cal = calibrate_sequence(varied, method="attitude", attitude=track, field_uT=FIELD)
     assert abs(abs(cal.heading_drift_deg_s) * 60 - 2.0) < 0.1  # piecewise linear, 20 s knots
     eb, es = _errors(cal)
     assert eb.max() < 1.0 and es.max() < 0.01
 
 
 def test_file_round_trip_and_apply_to_sequence(varied, tmp_path):
-    cal = magcal.calibrate_sequence(varied, method="attitude", field_uT=FIELD)
+    cal = calibrate_sequence(varied, method="attitude", field_uT=FIELD)
     for name in ("mag.json", "mag.yaml"):
         p = tmp_path / name
         magcal.save(cal, p)
@@ -164,7 +167,7 @@ def test_applying_a_calibration_keeps_every_other_imu_field(varied):
     mask = np.ones(n, bool)
     mask[5] = False
     seq = dataclasses.replace(varied, imu=dataclasses.replace(varied.imu, mag_mask=mag_mask, mask=mask))
-    cal = magcal.calibrate_sequence(varied, method="ellipsoid", field_uT=FIELD)
+    cal = calibrate_sequence(varied, method="ellipsoid", field_uT=FIELD)
     out = magcal.apply_to_sequence(seq, cal, only_if_pays=False)
     assert np.array_equal(out.imu.mag_mask, mag_mask) and np.array_equal(out.imu.mask, mask)
     for f in dataclasses.fields(seq.imu):
@@ -223,12 +226,12 @@ def test_cli_calibrate_mag_then_every_method_gets_the_calibrated_field(small_til
 
 
 def test_cli_span_is_checked():
-    assert magcal.parse_span("0:50%", 200.0) == (0.0, 100.0)
-    assert magcal.parse_span("30:", 200.0) == (30.0, None)
+    assert parse_span("0:50%", 200.0) == (0.0, 100.0)
+    assert parse_span("30:", 200.0) == (30.0, None)
     with pytest.raises(ValueError, match="START:END"):
-        magcal.parse_span("50%", 200.0)
+        parse_span("50%", 200.0)
     with pytest.raises(ValueError, match="after the start"):
-        magcal.parse_span("60:30", 200.0)
+        parse_span("60:30", 200.0)
 
 
 # -- the graph: hard and soft iron estimated with the attitude (fg-batch) ------------------------
@@ -260,7 +263,7 @@ def test_a_calibration_of_a_clean_magnetometer_is_not_applied():
     """A clean field (no iron): the calibration does not make the norm more constant, says so, and
     apply_to_sequence leaves the data raw (its own errors would only be added)."""
     clean = datasets.load("sim:random", duration_s=120.0, **VARIED)[0]
-    cal = magcal.calibrate_sequence(clean, method="attitude")
+    cal = calibrate_sequence(clean, method="attitude")
     assert cal.pays is False and "does NOT pay" in cal.report()
     assert magcal.apply_to_sequence(clean, cal) is clean
     assert not np.array_equal(magcal.apply_to_sequence(clean, cal, only_if_pays=False).imu.mag, clean.imu.mag)

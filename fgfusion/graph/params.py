@@ -80,7 +80,7 @@ class SmootherParams:
     # median norm and dip over the sequence; None/0 disables)
     mag_gate_norm: float | None = None
     mag_gate_dip_rad: float | None = None
-    # hard and soft iron estimated with the attitude (fg-batch; graph/mag_calibration.py): "auto" (where
+    # hard and soft iron estimated with the attitude (fg-batch; magnetometer/joint.py): "auto" (where
     # the field's norm varies, and kept only where the calibration makes it constant), "on", "off".
     # Off by default: on BROAD's attached-magnet trials it helped 35, 36 and hurt 32, 33 (docs/magnetometer.md)
     mag_calibration: str = "off"

@@ -10,7 +10,7 @@ Words (one meaning each): a keyframe *interval* is keyframe k's samples up to ke
 SLAM *segment* is the stream between two re-initialisations (each with its own world, so its own
 A); a *drift key* j is one C_j / A_j pair of the SLAM drift chain (one per ``slam_drift_every_s``,
 never straddling a segment). The magnetometer's delay and disturbance supervisor live in
-``magnetometer.py``, the hand-eye initialisation of A and C in ``handeye.py``.
+:mod:`fgfusion.magnetometer.supervisor`, the hand-eye initialisation of A and C in ``handeye.py``.
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ import math
 import numpy as np
 
 from .. import rotations as rot
+from ..magnetometer.supervisor import MagSupervisor, delay_corrected_mag, estimate_mag_delay
 from ..sequence_setup import G  # standard gravity, defined once
 from ..types import Sequence
 from . import factors as fx
 from . import handeye
-from .magnetometer import MagSupervisor, delay_corrected_mag, estimate_mag_delay
 from .params import SmootherParams, characterise, declination_rad
 
 log = logging.getLogger(__name__)

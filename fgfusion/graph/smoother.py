@@ -129,7 +129,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     elif drift is None:
         params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
     if mode == "batch" and params.mag_calibration != "off" and params.use_mag and sequence.has_mag:
-        from .mag_calibration import smooth_calibrated  # hard/soft iron with the attitude
+        from ..magnetometer.joint import smooth_calibrated  # hard/soft iron with the attitude
         return smooth_calibrated(sequence, params, mode, smooth)
     if mode == "batch" and params.mag_delay_s is None:
         params = replace(params, mag_delay_s=0.0)  # the real profile's "estimate" is for the online modes

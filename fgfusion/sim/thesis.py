@@ -70,7 +70,7 @@ class ThesisScenario:
     field_inclination_deg: float = 46.5
     field_declination_deg: float = 4.5
     mag_hard_iron_uT: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    # soft iron S (row-major 3×3): the sensor reads S·m_body + hard iron (fgfusion.magcal's model)
+    # soft iron S (row-major 3×3): the sensor reads S·m_body + hard iron (fgfusion.magnetometer.model's model)
     mag_soft_iron: tuple = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     # camera mounting: nominal camera axes (z forward = body x) plus a small misalignment
     camera_misalignment_deg: float = 2.0

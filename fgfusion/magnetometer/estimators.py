@@ -1,6 +1,6 @@
-"""Magnetometer calibration: hard and soft iron, in one place (``fgfusion calibrate --mag``).
+"""The magnetometer's calibrators: hard and soft iron from a recording (``fgfusion calibrate --mag``).
 
-Model: the sensor reads ``m_meas = S·m_true + b`` — ``b`` the hard-iron offset (µT, body-fixed:
+The model (its file and its application: :mod:`fgfusion.magnetometer.model`): the sensor reads ``m_meas = S·m_true + b`` — ``b`` the hard-iron offset (µT, body-fixed:
 a magnet on the board), ``S`` the soft-iron matrix (symmetric 3×3: scale errors and the
 distortion of ferrous parts, principal axes possibly misaligned with the body's); the calibrated
 field is ``S⁻¹(m_meas − b)``. Parameters, in this order everywhere (covariance, σ's, names):
@@ -31,220 +31,33 @@ and disturbances are slow), the attitude taken as known (its errors show in the 
 Fit quality: the RMS residual (µT) and the spread of the field norm (std/mean, %) before and
 after the calibration.
 
-File: JSON (``save``/``load``; the name may end in .yaml: JSON is YAML 1.2, so any YAML reader
-takes it, and a hand-written YAML file is read when PyYAML is installed — no new dependency).
+The attitude fit needs an attitude: :func:`calibrate` takes one (a track at the IMU stamps);
+:func:`fgfusion.graph.imu_only.calibrate_sequence` calibrates with the IMU-only factor graph's
+when none is given (the graph is a layer above this package: docs/architecture.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from .types import ImuData, OrientationTrack, Sequence
+from .. import rotations as rot
+from ..types import OrientationTrack, Sequence
+from .model import PARAM_NAMES, MagCalibration, soft_iron_matrix, soft_iron_params
+from .regimes import moving_samples, norm_spread_pct, regimes, window_mean
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PARAM_NAMES", "FORMAT", "MagCalibration", "fit_ellipsoid", "fit_attitude", "calibrate_sequence",
-           "imu_only_attitude", "slice_sequence", "apply_to_sequence", "save", "load"]
+__all__ = ["fit_ellipsoid", "fit_attitude", "calibrate", "slice_sequence"]
 
-FORMAT = "fgfusion-mag-calibration-1"
-PARAM_NAMES = ("b_x", "b_y", "b_z", "S_xx", "S_yy", "S_zz", "S_xy", "S_xz", "S_yz")
 PRIOR_HARD_IRON_UT = 100.0
-PAYS_RATIO = 0.5  # a calibration pays when the calibrated norm spread is at most this times the raw
 PRIOR_SOFT_IRON = 0.5
-_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-
-
-def soft_iron_matrix(s6) -> np.ndarray:
-    """S from its six parameters (S_xx, S_yy, S_zz, S_xy, S_xz, S_yz)."""
-    s = np.asarray(s6, float)
-    return np.array([[s[0], s[3], s[4]], [s[3], s[1], s[5]], [s[4], s[5], s[2]]])
-
-
-def soft_iron_params(S) -> np.ndarray:
-    S = 0.5 * (np.asarray(S, float) + np.asarray(S, float).T)
-    return np.array([S[i, j] for i, j in _SYM])
-
-
-@dataclass
-class MagCalibration:
-    """A magnetometer calibration ``m_meas = S·m_true + b`` with its covariance and fit quality."""
-
-    hard_iron_uT: np.ndarray
-    soft_iron: np.ndarray
-    cov: np.ndarray | None = None           # (9, 9) over PARAM_NAMES
-    method: str = "none"                    # "ellipsoid" | "attitude" | "none" (identity)
-    field_uT: float | None = None           # |m_true| of the fit (given or estimated)
-    field_nav_uT: np.ndarray | None = None  # the field in the attitude's navigation frame (attitude fit)
-    heading_drift_deg_s: float | None = None
-    scale: str = "prior"                    # how the overall scale was fixed: "field" (given) | "prior"
-    unobservable: list = field(default_factory=list)
-    fit: dict = field(default_factory=dict)
-    source: str = ""
-    # set when the recording held two regimes — the rests' raw field (no iron: its norm) that the
-    # calibration does not fit, and the calibrated one (a magnet on the board for part of the
-    # time): the calibration is then applied only where it fits (:meth:`apply`)
-    raw_norm_uT: float | None = None
-
-    def __post_init__(self) -> None:
-        self.hard_iron_uT = np.asarray(self.hard_iron_uT, float).reshape(3)
-        self.soft_iron = np.asarray(self.soft_iron, float).reshape(3, 3)
-        if not np.allclose(self.soft_iron, self.soft_iron.T, atol=1e-9):
-            raise ValueError("soft_iron: expected a symmetric 3x3 matrix")
-        if np.linalg.eigvalsh(self.soft_iron).min() <= 0:
-            raise ValueError("soft_iron: expected a positive definite matrix (a sensor's scale is positive)")
-        if self.cov is not None:
-            self.cov = np.asarray(self.cov, float).reshape(9, 9)
-
-    @classmethod
-    def identity(cls) -> MagCalibration:
-        return cls(np.zeros(3), np.eye(3))
-
-    @property
-    def params(self) -> np.ndarray:
-        return np.concatenate([self.hard_iron_uT, soft_iron_params(self.soft_iron)])
-
-    @property
-    def pays(self) -> bool | None:
-        """Whether the calibration makes the field's norm markedly more constant (to at most half its
-        raw spread over the fitted samples): False for a clean magnetometer, whose norm is constant to
-        its noise already (applying such a calibration only adds its errors). None if unknown."""
-        f = self.fit
-        if "norm_spread_raw_pct" not in f or "norm_spread_cal_pct" not in f:
-            return None
-        return bool(f["norm_spread_cal_pct"] <= PAYS_RATIO * f["norm_spread_raw_pct"])
-
-    @property
-    def sigma(self) -> np.ndarray | None:
-        return None if self.cov is None else np.sqrt(np.maximum(np.diag(self.cov), 0.0))
-
-    def apply(self, mag: np.ndarray, rate_hz: float | None = None) -> np.ndarray:
-        """The calibrated field ``S⁻¹(m − b)`` of raw samples (N, 3) (zero rows stay zero: masked
-        samples). With two regimes (``raw_norm_uT`` set) each sample takes the calibrated or the raw
-        field as :func:`regimes` segments the recording (``rate_hz``: the samples' rate)."""
-        mag = np.asarray(mag, float)
-        out = np.linalg.solve(self.soft_iron, (mag - self.hard_iron_uT).T).T
-        if self.raw_norm_uT and self.field_uT:
-            out = np.where(regimes(mag, out, self.field_uT, self.raw_norm_uT, rate_hz)[:, None], out, mag)
-        zero = ~mag.any(axis=-1)
-        if zero.any():
-            out[zero] = 0.0
-        return out
-
-    def is_identity(self, tol: float = 1e-12) -> bool:
-        return bool(np.all(np.abs(self.hard_iron_uT) <= tol) and np.allclose(self.soft_iron, np.eye(3), atol=tol))
-
-    def to_dict(self) -> dict:
-        d = {"format": FORMAT, "model": "m_meas = S * m_true + b; calibrated = inv(S) * (m_meas - b)",
-             "hard_iron_uT": self.hard_iron_uT.tolist(), "soft_iron": self.soft_iron.tolist(),
-             "param_names": list(PARAM_NAMES),
-             "sigma": None if self.cov is None else self.sigma.tolist(),
-             "cov": None if self.cov is None else self.cov.tolist(),
-             "method": self.method, "field_uT": self.field_uT,
-             "field_nav_uT": None if self.field_nav_uT is None else np.asarray(self.field_nav_uT).tolist(),
-             "heading_drift_deg_s": self.heading_drift_deg_s, "scale": self.scale,
-             "unobservable": list(self.unobservable), "fit": _plain(self.fit), "source": self.source,
-             "raw_norm_uT": self.raw_norm_uT}
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict, where: str = "calibration") -> MagCalibration:
-        if not isinstance(d, dict):
-            raise ValueError(f"{where}: expected a mapping with hard_iron_uT and soft_iron")
-        missing = [k for k in ("hard_iron_uT", "soft_iron") if k not in d]
-        if missing:
-            raise ValueError(f"{where}: missing field(s) {', '.join(missing)} (write it with "
-                             "`fgfusion calibrate --mag`)")
-        b = np.asarray(d["hard_iron_uT"], float)
-        S = np.asarray(d["soft_iron"], float)
-        if b.shape != (3,) or not np.isfinite(b).all():
-            raise ValueError(f"{where}: hard_iron_uT must be 3 finite numbers, got {d['hard_iron_uT']!r}")
-        if S.shape != (3, 3) or not np.isfinite(S).all():
-            raise ValueError(f"{where}: soft_iron must be a finite 3x3 matrix (3 rows of 3), got shape {S.shape}")
-        cov = d.get("cov")
-        try:
-            return cls(b, S, cov=None if cov is None else np.asarray(cov, float), method=d.get("method", "none"),
-                       field_uT=d.get("field_uT"),
-                       field_nav_uT=None if d.get("field_nav_uT") is None else np.asarray(d["field_nav_uT"], float),
-                       heading_drift_deg_s=d.get("heading_drift_deg_s"), scale=d.get("scale", "prior"),
-                       unobservable=list(d.get("unobservable") or []), fit=dict(d.get("fit") or {}),
-                       source=d.get("source", ""), raw_norm_uT=d.get("raw_norm_uT"))
-        except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
-
-    def report(self) -> str:
-        """The calibration, σ's and fit quality as text (the CLI prints it)."""
-        sig = self.sigma if self.sigma is not None else np.full(9, np.nan)
-        lines = [f"method: {self.method}  ({self.fit.get('samples', '?')} samples"
-                 + (f", attitude from {self.fit['attitude']}" if self.fit.get("attitude") else "") + ")"]
-        lines.append("hard iron b (uT):   " + "  ".join(f"{v:+8.3f} ± {s:.3f}" for v, s in zip(self.hard_iron_uT, sig[:3])))
-        S = self.soft_iron
-        ss = soft_iron_matrix(sig[3:])
-        lines.append("soft iron S:")
-        for i in range(3):
-            lines.append("    " + "  ".join(f"{S[i, j]:+.4f} ± {ss[i, j]:.4f}" for j in range(3)))
-        ev = np.linalg.eigvalsh(S)
-        lines.append("S eigenvalues (scales): " + "  ".join(f"{v:.4f}" for v in ev)
-                     + ("   [overall scale from the prior: give field_uT to fix it]" if self.scale == "prior" else ""))
-        if self.field_uT:
-            lines.append(f"field magnitude: {self.field_uT:.2f} uT ({'given' if self.scale == 'field' else 'estimated'})")
-        if self.field_nav_uT is not None:
-            h = np.asarray(self.field_nav_uT)
-            inc = np.degrees(np.arctan2(abs(h[2]), np.hypot(h[0], h[1])))
-            lines.append(f"field inclination (from the attitude fit): {inc:.2f} deg")
-        if self.heading_drift_deg_s is not None:
-            lines.append(f"attitude heading drift: {self.heading_drift_deg_s * 60:+.3f} deg/min on average "
-                         "(estimated with the fit, piecewise linear)")
-        f = self.fit
-        if f.get("mag_delay_ms") is not None:
-            lines.append(f"magnetometer delay against the gyro: {f['mag_delay_ms']:.1f} ms (estimated with the fit)")
-        if f:
-            lines.append(f"fit: residual RMS {f.get('residual_rms_uT', float('nan')):.3f} uT; field norm spread "
-                         f"{f.get('norm_spread_raw_pct', float('nan')):.2f} % raw -> "
-                         f"{f.get('norm_spread_cal_pct', float('nan')):.2f} % calibrated; "
-                         f"correlation time x{f.get('inflation', 1.0):.1f} (sigma inflated by its square root)")
-        if self.raw_norm_uT:
-            lines.append(f"two regimes: the rests' raw field ({self.raw_norm_uT:.1f} uT) does not fit this "
-                         f"calibration (iron on the board part of the time); applied where the calibrated norm "
-                         f"agrees better ({100 * f.get('calibrated_fraction', float('nan')):.0f} % of the moving "
-                         "samples here)")
-        if self.pays is False:
-            lines.append("verdict: does NOT pay — the field's norm is about as constant raw (a clean magnetometer); "
-                         "--mag-calib / mag_calib= leave the data raw with this file")
-        elif self.pays:
-            lines.append("verdict: pays — the calibrated norm is markedly more constant")
-        if self.unobservable:
-            lines.append("NOT observed by this recording (kept at the prior, b = 0 / S = I there): "
-                         + "; ".join(self.unobservable))
-        else:
-            lines.append("all 9 parameters observed")
-        return "\n".join(lines)
-
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 # -- the shared solver ------------------------------------------------------------------------
-def _norm_spread_pct(m: np.ndarray) -> float:
-    n = np.linalg.norm(m, axis=1)
-    return float(100.0 * np.std(n) / max(np.mean(n), 1e-12))
-
-
 def _inflation(res: np.ndarray) -> float:
     """Integrated autocorrelation time (in samples) of residual series (N, d), ≥ 1: the factor by
     which correlated residuals carry less information than as many independent ones."""
@@ -387,7 +200,7 @@ def _algebraic_ellipsoid(m: np.ndarray):
 def _fit_summary(m: np.ndarray, cal_S: np.ndarray, b: np.ndarray, res: np.ndarray, n: int, info: dict) -> dict:
     mc = np.linalg.solve(cal_S, (m - b).T).T
     return {"samples": int(n), "residual_rms_uT": float(np.sqrt(np.mean(res**2))),
-            "norm_spread_raw_pct": _norm_spread_pct(m), "norm_spread_cal_pct": _norm_spread_pct(mc),
+            "norm_spread_raw_pct": norm_spread_pct(m), "norm_spread_cal_pct": norm_spread_pct(mc),
             "inflation": float(info["inflation"]), "excitation": _excitation(m, b, cal_S)}
 
 
@@ -561,6 +374,7 @@ def _check_mag(mag) -> np.ndarray:
     return m
 
 
+
 # -- sequences ---------------------------------------------------------------------------------
 def slice_sequence(seq: Sequence, t_from: float | None = None, t_to: float | None = None) -> Sequence:
     """The part of ``seq`` with ``t_from <= t - t_0 <= t_to`` (s from the start; the IMU, truth and
@@ -586,38 +400,17 @@ def slice_sequence(seq: Sequence, t_from: float | None = None, t_to: float | Non
                                name=f"{seq.name}[{t[a]:.0f}-{t[b - 1]:.0f}s]")
 
 
-def imu_only_attitude(seq: Sequence) -> OrientationTrack:
-    """The factor graph's IMU-only solution (gyro + accelerometer; fg-batch without magnetometer or
-    SLAM): tilt from gravity, heading from the gyro (a constant gauge and a slow drift, both
-    estimated by :func:`fit_attitude`)."""
-    from .graph.params import SmootherParams
-    from .graph.smoother import smooth
-    p = SmootherParams(use_mag=False, use_slam=False, covariance=False)
-    return smooth(seq, p, mode="batch").track
-
-
-def moving_samples(imu: ImuData, *, min_rate_deg_s: float = 5.0, window_s: float = 1.0) -> np.ndarray:
-    """True where the sensor turns (the gyro's rate, less its median, averaged over ``window_s``,
-    above ``min_rate_deg_s``): a rest repeats one orientation many times and tells a calibration
-    nothing more, while its count would weigh on a robust fit (e.g. BROAD's attached-magnet trials:
-    the magnet is on the board during the motion only)."""
-    w = np.linalg.norm(imu.gyr - np.median(imu.gyr, axis=0), axis=1)
-    n = max(1, int(round(window_s * imu.rate_hz))) if len(imu) > 1 else 1
-    c = np.concatenate([[0.0], np.cumsum(w)])
-    i = np.arange(len(w))
-    a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(w))
-    return (c[b] - c[a]) / (b - a) > np.radians(min_rate_deg_s)
-
-
-def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: OrientationTrack | None = None,
-                       field_uT: float | None = None, t_from: float | None = None, t_to: float | None = None,
-                       heading_drift: bool = True, max_samples: int = 3000, moving_only: bool = True,
-                       delay: bool = True) -> MagCalibration:
-    """Calibrate a sequence's magnetometer. ``method``: "attitude" (with ``attitude`` — a track at
-    the IMU stamps — or the IMU-only graph solution), "ellipsoid" (the field samples alone).
+def calibrate(seq: Sequence, *, method: str = "attitude", attitude: OrientationTrack | None = None,
+              attitude_source: str = "given track", field_uT: float | None = None, t_from: float | None = None,
+              t_to: float | None = None, heading_drift: bool = True, max_samples: int = 3000,
+              moving_only: bool = True, delay: bool = True) -> MagCalibration:
+    """Calibrate a sequence's magnetometer. ``method``: "attitude" (with ``attitude``, a track at
+    the IMU stamps, named ``attitude_source`` in the fit), "ellipsoid" (the field samples alone).
     ``t_from``/``t_to``: the span used (s from the start). Masked IMU samples are left out, and
     with ``moving_only`` the rests (:func:`moving_samples`) unless fewer than 200 samples move;
-    ``delay``: the magnetometer's delay against the attitude is estimated with the calibration."""
+    ``delay``: the magnetometer's delay against the attitude is estimated with the calibration.
+    Without an attitude, :func:`fgfusion.graph.imu_only.calibrate_sequence` takes the IMU-only
+    factor graph's."""
     if method not in ("attitude", "ellipsoid"):
         raise ValueError(f"method: expected 'attitude' or 'ellipsoid', got {method!r}")
     if not seq.has_mag:
@@ -631,17 +424,17 @@ def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: Ori
             ok = mv
     if method == "ellipsoid":
         return fit_ellipsoid(part.imu.mag[ok], field_uT=field_uT, max_samples=max_samples, source=part.name)
-    how = "given track"
+    how = attitude_source
     if attitude is None:
-        attitude = imu_only_attitude(part)
-        how = "IMU-only factor graph (fg-batch, no magnetometer)"
-    elif len(attitude) != len(seq.imu) or not np.allclose(attitude.t, seq.imu.t):
+        raise ValueError("attitude: the attitude fit needs a track at the sequence's IMU time stamps "
+                         "(fgfusion.graph.imu_only.calibrate_sequence uses the IMU-only factor graph's), "
+                         "or method='ellipsoid'")
+    if len(attitude) != len(seq.imu) or not np.allclose(attitude.t, seq.imu.t):
         raise ValueError("attitude: expected a track at the sequence's IMU time stamps")
     elif part is not seq:
         t0 = seq.imu.t[0]
         keep = (attitude.t - t0 >= (t_from or 0) - 1e-12) & (attitude.t - t0 <= (np.inf if t_to is None else t_to) + 1e-12)
         attitude = attitude.subset(np.flatnonzero(keep))
-    from . import rotations as rot
     R = rot.to_matrix(attitude.quat_wxyz)
     imu = part.imu
 
@@ -657,13 +450,13 @@ def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: Ori
     ref = float(np.median(norm[rest])) if rest.sum() >= 50 else None
     sel = ok
     if ref is not None:
-        off = _smooth(np.abs(norm / ref - 1.0), imu.rate_hz) > 0.05
+        off = window_mean(np.abs(norm / ref - 1.0), imu.rate_hz) > 0.05
         if 0.2 < (off & ok).sum() / ok.sum() < 0.95:
             sel = ok & off
     cal = fit(sel)
     if sel is not ok or ref is not None:
         mc = np.linalg.solve(cal.soft_iron, (imu.mag - cal.hard_iron_uT).T).T
-        dev = _smooth(np.abs(np.linalg.norm(mc, axis=1) / cal.field_uT - 1.0), imu.rate_hz)
+        dev = window_mean(np.abs(np.linalg.norm(mc, axis=1) / cal.field_uT - 1.0), imu.rate_hz)
         rest_fits = ref is None or float(np.median(dev[rest])) < 0.03
         if not rest_fits:
             inl = ok & regimes(imu.mag, mc, cal.field_uT, ref, imu.rate_hz)
@@ -672,119 +465,3 @@ def calibrate_sequence(seq: Sequence, *, method: str = "attitude", attitude: Ori
             cal.raw_norm_uT = ref
             cal.fit["calibrated_fraction"] = float(inl.sum() / ok.sum())
     return cal
-
-
-def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: float, rate_hz: float | None,
-            sigma: float = 0.02, switch_s: float = 0.5) -> np.ndarray:
-    """True where the calibrated regime holds (iron on the board), False where the raw one does:
-    the two-state segmentation (Viterbi) of each sample's norm mismatch against either reference,
-    ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither), with a switch
-    costing ``switch_s`` seconds of a fully mismatched state — iron comes and goes rarely, and a
-    per-sample choice would flip wherever the raw norm matches by chance (|m + b| = |m| for
-    orientations with m·b = −|b|²/2)."""
-    c_cal = np.minimum(((np.linalg.norm(cal, axis=1) / field_uT - 1.0) / sigma) ** 2, 25.0)
-    c_raw = np.minimum(((np.linalg.norm(raw, axis=1) / raw_norm_uT - 1.0) / sigma) ** 2, 25.0)
-    n = len(c_cal)
-    pen = 25.0 * switch_s * (rate_hz or 1.0)
-    back = np.zeros((n, 2), bool)  # True: came from the other state
-    acc = np.array([c_raw[0], c_cal[0]])
-    for i in range(1, n):  # 2 states: a short loop of scalars
-        stay0, sw0 = acc[0], acc[1] + pen
-        stay1, sw1 = acc[1], acc[0] + pen
-        back[i, 0], back[i, 1] = sw0 < stay0, sw1 < stay1
-        acc = np.array([min(stay0, sw0) + c_raw[i], min(stay1, sw1) + c_cal[i]])
-    state = np.zeros(n, bool)
-    s_ = int(acc[1] < acc[0])
-    for i in range(n - 1, -1, -1):
-        state[i] = bool(s_)
-        if back[i, s_]:
-            s_ = 1 - s_
-    return state
-
-
-def _smooth(x: np.ndarray, rate_hz: float, window_s: float = 1.0) -> np.ndarray:
-    n = max(1, int(round(window_s * rate_hz)))
-    c = np.concatenate([[0.0], np.cumsum(x)])
-    i = np.arange(len(x))
-    a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(x))
-    return (c[b] - c[a]) / (b - a)
-
-
-def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool = True) -> Sequence:
-    """``seq`` with its magnetometer calibrated (a new ImuData; ``meta["mag_calibration"]`` says so).
-    A calibration that does not pay (:attr:`MagCalibration.pays` False: the recording's field was
-    clean) is not applied unless ``only_if_pays=False`` (logged)."""
-    if not seq.has_mag:
-        raise ValueError(f"{seq.name}: no magnetometer to apply a calibration to")
-    if only_if_pays and cal.pays is False:
-        log.warning("%s: the magnetometer calibration (%s) does not pay (the field was clean); data left raw",
-                    seq.name, cal.source)
-        return seq
-    imu = seq.imu
-    # replace, not a positional rebuild: every other field (the masks included) is kept as loaded
-    new = dataclasses.replace(imu, mag=cal.apply(imu.mag, imu.rate_hz))
-    meta = dict(seq.meta)
-    meta["mag_calibration"] = {"hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
-                               "method": cal.method, "source": cal.source}
-    return dataclasses.replace(seq, imu=new, meta=meta)
-
-
-def save(cal: MagCalibration, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(cal.to_dict(), indent=2) + "\n")
-
-
-def load(path: str | Path) -> MagCalibration:
-    """Read a calibration file (JSON, or YAML when PyYAML is installed); errors name what is wrong."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"magnetometer calibration {path}: no such file")
-    text = path.read_text()
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        try:
-            import yaml
-        except ImportError:
-            raise ValueError(f"magnetometer calibration {path}: not JSON ({exc}); a block-style YAML file "
-                             "needs PyYAML (pip install pyyaml)") from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc2:
-            raise ValueError(f"magnetometer calibration {path}: neither JSON nor YAML ({exc2})") from None
-    return MagCalibration.from_dict(data, where=f"magnetometer calibration {path}")
-
-
-# -- `fgfusion calibrate --mag` (registered by fgfusion.calibration) ---------------------------
-def parse_span(text: str | None, duration_s: float) -> tuple[float | None, float | None]:
-    """``"0:50%"`` -> (0, duration/2); ``"30:120"`` -> (30, 120); either side may be empty."""
-    if not text:
-        return None, None
-    a, sep, b = str(text).partition(":")
-    if not sep:
-        raise ValueError(f"--span {text!r}: expected START:END (seconds or percentages, e.g. 0:50%)")
-
-    def one(v):
-        v = v.strip()
-        if not v:
-            return None
-        try:
-            return float(v[:-1]) / 100.0 * duration_s if v.endswith("%") else float(v)
-        except ValueError:
-            raise ValueError(f"--span {text!r}: {v!r} is not a number of seconds or a percentage") from None
-    lo, hi = one(a), one(b)
-    if lo is not None and hi is not None and hi <= lo:
-        raise ValueError(f"--span {text!r}: the end must come after the start")
-    return lo, hi
-
-
-def cmd_calibrate_mag(args) -> int:
-    from .calibration import source_sequence
-    seq = source_sequence(args.source, "calibrate --mag")
-    t_from, t_to = parse_span(args.span, seq.duration_s)
-    cal = calibrate_sequence(seq, method=args.mag_method, field_uT=args.field_uT, t_from=t_from, t_to=t_to)
-    print(f"source: {cal.source}")
-    print(cal.report())
-    if args.out:
-        save(cal, args.out)
-        print(f"wrote {args.out}  (apply with --mag-calib {args.out}, or the dataset option mag_calib={args.out})")
-    return 0

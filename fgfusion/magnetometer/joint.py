@@ -1,4 +1,4 @@
-"""Hard and soft iron estimated with the attitude by the batch smoother (``mag_calibration``).
+"""Hard and soft iron estimated with the attitude by an attitude smoother (the batch graph's ``mag_calibration``).
 
 The joint problem — attitudes X_k and the calibration (b, S) — is solved by alternating two exact
 sub-problems (block-coordinate descent), instead of a Python ``CustomFactor`` on (X_k, b, S)
@@ -6,7 +6,7 @@ sub-problems (block-coordinate descent), instead of a Python ``CustomFactor`` on
 
 1. the attitude graph without the magnetometer (gyro + gravity, and SLAM when present): tilt
    exact, heading from the gyro up to a constant and a slow drift;
-2. the calibration given those attitudes (:func:`fgfusion.magcal.fit_attitude`: least squares on
+2. the calibration given those attitudes (:func:`fgfusion.magnetometer.estimators.fit_attitude`: least squares on
    ``m_k = S·R_kᵀ·m_n + b`` with the field ``m_n`` and the attitude's heading drift estimated,
    weak priors on b and S, its covariance);
 3. the full graph on the calibrated field; then 2 again on its attitudes (now with the heading
@@ -23,7 +23,10 @@ noise: nothing is then estimated and the graph is the plain one, at no cost), an
 then is kept only if it makes the norm markedly more constant. A magnet attached to the board for
 part of the recording (BROAD 32–36: on during the first part of the motion only): each sample
 takes the raw or the calibrated field, whichever agrees with its reference norm (the clean rest's /
-the fit's), decided over 1 s windows (:meth:`fgfusion.magcal.MagCalibration.apply`).
+the fit's), decided over 1 s windows (:meth:`fgfusion.magnetometer.model.MagCalibration.apply`).
+
+The smoother is the caller's (``smooth``: :func:`fgfusion.graph.smoother.smooth` passes itself), so
+this package stays below the graph.
 """
 
 from __future__ import annotations
@@ -33,8 +36,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from .. import magcal
 from ..types import Sequence
+from .estimators import calibrate
+from .model import MagCalibration, apply_to_sequence
+from .regimes import moving_samples, norm_spread_pct
 
 log = logging.getLogger(__name__)
 
@@ -42,14 +47,9 @@ MIN_NORM_SPREAD_PCT = 3.0   # below: a clean magnetometer (BROAD's undisturbed t
 MIN_IMPROVEMENT = 0.5       # the calibrated norm spread must be at most this fraction of the raw
 
 
-def _norm_spread(mag: np.ndarray) -> float:
-    n = np.linalg.norm(mag, axis=1)
-    return float(100.0 * np.std(n) / max(np.mean(n), 1e-12))
-
-
-def regime_calibrated(seq: Sequence, cal: magcal.MagCalibration) -> tuple[Sequence, float]:
+def regime_calibrated(seq: Sequence, cal: MagCalibration) -> tuple[Sequence, float]:
     """``seq`` with the calibration applied (where it fits, with two regimes); and the fraction."""
-    out = magcal.apply_to_sequence(seq, cal, only_if_pays=False)  # the caller decided
+    out = apply_to_sequence(seq, cal, only_if_pays=False)  # the caller decided
     frac = float(np.mean(np.any(out.imu.mag != seq.imu.mag, axis=1)))
     return out, frac
 
@@ -59,8 +59,8 @@ def smooth_calibrated(sequence: Sequence, params, mode: str, smooth):
     the result's ``info["mag_calibration"]`` holds the estimate, its σ and covariance, and why it
     was or was not applied."""
     plain = replace(params, mag_calibration="off")
-    moving = magcal.moving_samples(sequence.imu)
-    spread = _norm_spread(sequence.imu.mag[moving] if moving.sum() > 200 else sequence.imu.mag)
+    moving = moving_samples(sequence.imu)
+    spread = norm_spread_pct(sequence.imu.mag[moving] if moving.sum() > 200 else sequence.imu.mag)
     info = {"raw_norm_spread_pct": spread}
     if params.mag_calibration == "auto" and spread < MIN_NORM_SPREAD_PCT:
         res = smooth(sequence, plain, mode)
@@ -69,7 +69,7 @@ def smooth_calibrated(sequence: Sequence, params, mode: str, smooth):
                                                  f"(< {MIN_NORM_SPREAD_PCT} %)"}
         return res
     att = smooth(sequence, replace(plain, use_mag=False, covariance=False), mode).track
-    cal = magcal.calibrate_sequence(sequence, method="attitude", attitude=att)
+    cal = calibrate(sequence, method="attitude", attitude=att)
     rounds = [cal.fit.get("residual_rms_uT")]
     if params.mag_calibration == "auto" and not (
             cal.fit["norm_spread_cal_pct"] <= MIN_IMPROVEMENT * cal.fit["norm_spread_raw_pct"]):
@@ -82,7 +82,7 @@ def smooth_calibrated(sequence: Sequence, params, mode: str, smooth):
     seq_cal, frac = regime_calibrated(sequence, cal)
     for _ in range(max(0, int(params.mag_calibration_iterations) - 1)):
         att = smooth(seq_cal, replace(plain, covariance=False), mode).track
-        cal = magcal.calibrate_sequence(sequence, method="attitude", attitude=att)
+        cal = calibrate(sequence, method="attitude", attitude=att)
         rounds.append(cal.fit.get("residual_rms_uT"))
         seq_cal, frac = regime_calibrated(sequence, cal)
     res = smooth(seq_cal, plain, mode)

@@ -1,0 +1,68 @@
+"""The magnetometer's regime decisions: where the sensor moves (:func:`moving_samples`), how constant
+the field's norm is (:func:`norm_spread_pct`), and which samples hold the calibrated regime (iron on
+the board) or the raw one (:func:`regimes`, a two-state Viterbi segmentation). Pure functions of
+arrays (numpy only): the model, the estimators and the joint calibration use them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..types import ImuData
+
+__all__ = ["moving_samples", "norm_spread_pct", "regimes", "window_mean"]
+
+
+def norm_spread_pct(m: np.ndarray) -> float:
+    """The spread of the field's norm over samples (N, 3): its standard deviation, % of its mean."""
+    n = np.linalg.norm(m, axis=1)
+    return float(100.0 * np.std(n) / max(np.mean(n), 1e-12))
+
+
+def moving_samples(imu: ImuData, *, min_rate_deg_s: float = 5.0, window_s: float = 1.0) -> np.ndarray:
+    """True where the sensor turns (the gyro's rate, less its median, averaged over ``window_s``,
+    above ``min_rate_deg_s``): a rest repeats one orientation many times and tells a calibration
+    nothing more, while its count would weigh on a robust fit (e.g. BROAD's attached-magnet trials:
+    the magnet is on the board during the motion only)."""
+    w = np.linalg.norm(imu.gyr - np.median(imu.gyr, axis=0), axis=1)
+    n = max(1, int(round(window_s * imu.rate_hz))) if len(imu) > 1 else 1
+    c = np.concatenate([[0.0], np.cumsum(w)])
+    i = np.arange(len(w))
+    a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(w))
+    return (c[b] - c[a]) / (b - a) > np.radians(min_rate_deg_s)
+
+
+def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: float, rate_hz: float | None,
+            sigma: float = 0.02, switch_s: float = 0.5) -> np.ndarray:
+    """True where the calibrated regime holds (iron on the board), False where the raw one does:
+    the two-state segmentation (Viterbi) of each sample's norm mismatch against either reference,
+    ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither), with a switch
+    costing ``switch_s`` seconds of a fully mismatched state — iron comes and goes rarely, and a
+    per-sample choice would flip wherever the raw norm matches by chance (|m + b| = |m| for
+    orientations with m·b = −|b|²/2)."""
+    c_cal = np.minimum(((np.linalg.norm(cal, axis=1) / field_uT - 1.0) / sigma) ** 2, 25.0)
+    c_raw = np.minimum(((np.linalg.norm(raw, axis=1) / raw_norm_uT - 1.0) / sigma) ** 2, 25.0)
+    n = len(c_cal)
+    pen = 25.0 * switch_s * (rate_hz or 1.0)
+    back = np.zeros((n, 2), bool)  # True: came from the other state
+    acc = np.array([c_raw[0], c_cal[0]])
+    for i in range(1, n):  # 2 states: a short loop of scalars
+        stay0, sw0 = acc[0], acc[1] + pen
+        stay1, sw1 = acc[1], acc[0] + pen
+        back[i, 0], back[i, 1] = sw0 < stay0, sw1 < stay1
+        acc = np.array([min(stay0, sw0) + c_raw[i], min(stay1, sw1) + c_cal[i]])
+    state = np.zeros(n, bool)
+    s_ = int(acc[1] < acc[0])
+    for i in range(n - 1, -1, -1):
+        state[i] = bool(s_)
+        if back[i, s_]:
+            s_ = 1 - s_
+    return state
+
+
+def window_mean(x: np.ndarray, rate_hz: float, window_s: float = 1.0) -> np.ndarray:
+    """The mean of ``x`` over a centred window of ``window_s`` (shortened at the ends)."""
+    n = max(1, int(round(window_s * rate_hz)))
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    i = np.arange(len(x))
+    a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(x))
+    return (c[b] - c[a]) / (b - a)
