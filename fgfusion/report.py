@@ -298,33 +298,81 @@ def _tune_section(src: Source, index: int) -> dict:
     tagp = tune.get("tagp") or {}
     tp = tagp.get("params") or {}
     figs = []
+    axes = [_axis(grid[n]) for n in names]
     if len(names) == 2:
-        xs, ys = [float(v) for v in grid[names[0]]], [float(v) for v in grid[names[1]]]
+        (xs, xtype), (ys, ytype) = axes
         z = [[mean.get((x, y)) for x in grid[names[0]]] for y in grid[names[1]]]
         fig = go.Figure(go.Heatmap(x=xs, y=ys, z=z, colorscale="Viridis_r",
                                    colorbar={"title": "mean total RMSE (deg)"},
                                    hovertemplate=f"{_esc(names[0])}=%{{x}}<br>{_esc(names[1])}=%{{y}}"
                                                  "<br>%{z:.3f} deg<extra></extra>"))
         if tp:
-            fig.add_trace(go.Scatter(x=[tp.get(names[0])], y=[tp.get(names[1])], mode="markers+text",
-                                     text=["TAGP"], textposition="top center", name="TAGP",
+            fig.add_trace(go.Scatter(x=[_axis_value(tp.get(names[0]), xtype)], y=[_axis_value(tp.get(names[1]), ytype)],
+                                     mode="markers+text", text=["TAGP"], textposition="top center", name="TAGP",
                                      marker={"symbol": "x", "size": 14, "color": "red"}))
         fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE over {len(seqs)} sequences"),
-                          xaxis_title=_esc(names[0]), yaxis_title=_esc(names[1]), height=520)
+                          xaxis_title=_esc(names[0]), yaxis_title=_esc(names[1]), height=520,
+                          xaxis_type=xtype, yaxis_type=ytype)
         figs.append(json.loads(fig.to_json()))
     elif len(names) == 1:
-        xs = [float(v) for v in grid[names[0]]]
+        (xs, xtype), = axes
         fig = go.Figure(go.Scatter(x=xs, y=[mean.get((x,)) for x in grid[names[0]]], mode="lines+markers",
                                    name="mean total RMSE"))
         if tp:
-            fig.add_vline(x=tp.get(names[0]), line_dash="dash", annotation_text="TAGP")
+            x = _axis_value(tp.get(names[0]), xtype)
+            fig.add_trace(go.Scatter(x=[x], y=[mean.get((tp.get(names[0]),))], mode="markers+text", text=["TAGP"],
+                                     textposition="top center", name="TAGP",
+                                     marker={"symbol": "x", "size": 14, "color": "red"}))
         fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE over {len(seqs)} sequences"),
-                          xaxis_title=_esc(names[0]), yaxis_title="deg", height=420)
+                          xaxis_title=_esc(names[0]), yaxis_title="deg", height=420, xaxis_type=xtype)
+        figs.append(json.loads(fig.to_json()))
+    elif len(names) > 2 and tp:
+        # three or more parameters: a slice through the TAGP along each one (the others at TAGP's values)
+        from plotly.subplots import make_subplots
+
+        fig = make_subplots(rows=1, cols=len(names), shared_yaxes=True, subplot_titles=[_esc(n) for n in names])
+        at = tuple(tp.get(n) for n in names)
+        for c, (n, (xs, xtype)) in enumerate(zip(names, axes), 1):
+            ys = [mean.get(at[:c - 1] + (v,) + at[c:]) for v in grid[n]]
+            fig.add_trace(go.Scatter(x=xs, y=ys, mode="lines+markers", name=_esc(n), showlegend=False), row=1, col=c)
+            fig.add_trace(go.Scatter(x=[_axis_value(at[c - 1], xtype)], y=[mean.get(at)], mode="markers",
+                                     marker={"symbol": "x", "size": 12, "color": "red"}, name="TAGP",
+                                     showlegend=c == 1), row=1, col=c)
+            fig.update_xaxes(type=xtype, row=1, col=c)
+        fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE over {len(seqs)} sequences, "
+                                     "each parameter varied with the others at the TAGP"),
+                          yaxis_title="deg", height=420)
         figs.append(json.loads(fig.to_json()))
     topt = [{"sequence": s, **(v or {})} for s, v in (tune.get("topt") or {}).items()]
     return {"index": index, "path": src.path, "method": tune["method"], "fixed": tune.get("fixed_params") or {},
             "grid_names": names, "grid_sizes": [len(grid[n]) for n in names], "tagp": tagp, "topt": topt,
             "split": tune.get("split"), "figures": figs, "sequences": len(seqs)}
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _axis_label(v) -> str:
+    """A grid value as a category label: words as written, None as "none", booleans as on the
+    command line ("true"/"false")."""
+    if v is None:
+        return "none"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return _esc(f"{v:g}" if isinstance(v, float) else str(v))
+
+
+def _axis(values: list) -> tuple[list, str]:
+    """A grid parameter's axis: numbers on a linear axis, anything else (words such as
+    ``init=auto/broad``, ``none``, booleans) as categories in the grid's order."""
+    if all(_is_number(v) for v in values):
+        return [float(v) for v in values], "linear"
+    return [_axis_label(v) for v in values], "category"
+
+
+def _axis_value(v, axis_type: str):
+    return float(v) if axis_type == "linear" and _is_number(v) else _axis_label(v)
 
 
 def _provenance(src: Source) -> dict:

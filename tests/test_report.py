@@ -310,3 +310,61 @@ def test_a_grid_shows_its_best_settings_only(tmp_path):
     assert sorted(table["methods"]) == sorted(best) and table["omitted"] == 45 - report.MAX_METHODS
     board = ctx["boards"][0]
     assert [e["method"] for e in board["entries"]] == best and board["omitted"] == 45 - report.MAX_METHODS
+
+
+def _word_tune_json(tmp_path: Path, grid: dict, name: str = "tune-words.json") -> Path:
+    """A tune JSON whose grid holds words and None (``init=auto/broad``, ``x=none/1``)."""
+    import itertools
+
+    names = list(grid)
+    rows = []
+    for s_i, s in enumerate(("trial-1", "trial-2")):
+        for j, combo in enumerate(itertools.product(*(grid[n] for n in names))):
+            tot = 1.0 + 0.1 * j + s_i
+            rows.append({"sequence": s, "params": dict(zip(names, combo)), "total_rmse_deg": tot,
+                         "heading_rmse_deg": tot * 0.8, "inclination_rmse_deg": tot * 0.3, "error": None})
+    first = dict(zip(names, (grid[n][0] for n in names)))
+    data = {"method": "fg-batch", "fixed_params": {}, "grid_values": grid, "grid": rows,
+            "tagp": {"params": first, "index": 0, "mean_total_rmse_deg": 1.5},
+            "topt": {s: {"params": first, "index": 0, "total_rmse_deg": 1.0 + i} for i, s in enumerate(("trial-1", "trial-2"))},
+            "meta": {}}
+    path = tmp_path / name
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize("grid", [{"init": ["auto", "broad"]},
+                                  {"init": ["auto", "broad"], "mag_delay_s": [None, 0.013, "estimate"]},
+                                  {"use_mag": [True, False], "k_p": [0.1, 0.2]},
+                                  {"init": ["auto", "broad"], "k_p": [0.1, 0.2], "k_i": [None, 0.0]}],
+                         ids=["one-word-axis", "words-none-and-numbers", "booleans", "three-parameters"])
+def test_report_on_a_tune_json_with_word_valued_grids(tmp_path, grid, capsys):
+    """Grids of words, None and booleans (``init=auto/broad``, ``none``) are categorical axes: the
+    report draws them with every value's label and the mean at each point (failed with a
+    ValueError / an internal error before)."""
+    path = _word_tune_json(tmp_path, grid)
+    assert main(["report", str(path), "-o", str(tmp_path / "rep")]) == 0
+    (section,) = report.build_context([report.load_source(path)])["tunes"]
+    (fig,) = section["figures"]
+    names = list(grid)
+    trace = fig["data"][0]
+    labels = [report._axis_label(v) for v in grid[names[0]]]
+    assert list(trace["x"]) == (labels if any(isinstance(v, (str, bool)) or v is None for v in grid[names[0]])
+                                else [float(v) for v in grid[names[0]]])
+    data = json.loads(path.read_text())
+    want = {}
+    for r in data["grid"]:
+        want.setdefault(tuple(r["params"][n] for n in names), []).append(r["total_rmse_deg"])
+    if len(names) == 3:  # a slice through the TAGP (every first value here) along each parameter
+        first = tuple(grid[n][0] for n in names)
+        for c, n in enumerate(names):
+            line = fig["data"][2 * c]
+            pts = [first[:c] + (v,) + first[c + 1:] for v in grid[n]]
+            assert list(line["y"]) == pytest.approx([np.mean(want[p]) for p in pts])
+    elif len(names) == 2:
+        z = trace["z"]
+        for i, v0 in enumerate(grid[names[0]]):
+            for j, v1 in enumerate(grid[names[1]]):
+                assert z[j][i] == pytest.approx(np.mean(want[(v0, v1)]))
+    else:
+        assert list(trace["y"]) == pytest.approx([np.mean(want[(v,)]) for v in grid[names[0]]])
