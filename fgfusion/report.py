@@ -154,7 +154,9 @@ def json_for_html(obj) -> str:
 
 
 def _label(row: dict) -> str:
-    return bench.method_label(row)
+    """The method column: the method with its options and calibration (bench.method_label), and
+    with ``--all-versions`` the code version that computed the row."""
+    return row.get("_label") or bench.method_label(row)
 
 
 def _num(v) -> float | None:
@@ -173,71 +175,318 @@ def _mean(vals) -> float | None:
 
 
 def _all_rows(sources: list[Source]) -> list[dict]:
-    """Bench and store rows (without error), each with a ``dataset`` (from the row, the store's run
-    identity, or the input's single dataset)."""
+    """Bench and store rows, each with a ``dataset`` (from the row, the store's run identity, or the
+    input's single dataset), the code that computed it (``_code``: the store's run identity, a
+    bench JSON's provenance) and its age (``_age``: inputs in the order given, a store's code
+    versions in the order they were first written: later is newer)."""
     out = []
+    n_codes = 0
     for src in sources:
         if src.kind == "tune":
             continue
         single = src.meta.get("datasets") if isinstance(src.meta.get("datasets"), list) else None
+        code_order = {c: i for i, c in enumerate(src.codes)}
+        bench_code = (src.meta.get("provenance") or {}).get("code_digest")
         for i, r in enumerate(src.rows):
             row = dict(r)
+            run = (src.runs.get(src.keys[i]) or {}) if src.kind == "store" else {}
             if not row.get("dataset"):
-                run = src.runs.get(src.keys[i]) if src.kind == "store" else None
-                row["dataset"] = (run or {}).get("dataset") or (single[0] if single and len(single) == 1 else "—")
+                row["dataset"] = run.get("dataset") or (single[0] if single and len(single) == 1 else "—")
+            row["_code"] = run.get("code") or bench_code
+            row["_age"] = (n_codes + code_order.get(row["_code"], len(code_order)), i)
             row["_source"] = src.path
             out.append(row)
+        n_codes += len(src.codes) + 1
     return out
 
 
-def _leaderboard(rows: list[dict], title: str) -> dict:
+def _code_names(sources: list[Source]) -> dict[str, str]:
+    """Code digest -> a short name: its git revision when known (``abc1234``, ``+dirty``), else the
+    digest's first 8 characters."""
+    out = {}
+    for src in sources:
+        idents = dict(src.codes)
+        prov = src.meta.get("provenance") or {}
+        if prov.get("code_digest"):
+            idents.setdefault(prov["code_digest"], prov.get("code") or {})
+        for digest, ident in idents.items():
+            git = (ident or {}).get("git")
+            out[digest] = (git[:7] + ("+dirty" if git.endswith("+dirty") else "")) if git else digest[:8]
+    return out
+
+
+def select_versions(rows: list[dict], *, all_versions: bool = False, names: dict | None = None) -> tuple[list[dict], dict]:
+    """One row per (dataset, sequence, method label, code): a later row of the same run (the store
+    keeps every line; data edited in between gives another key) supersedes an earlier one. Across
+    code versions: by default each (dataset, method label) shows only its newest code's rows, so a
+    method's leaderboard mean and its per-trial cells come from the same code; ``all_versions``
+    keeps every version, the method label then naming its code (``mahony @abc1234``).
+
+    Returns the rows and what was done: the code versions seen (``codes``: digest, name, rows,
+    shown), and the counts of rows superseded and of rows of older code left out."""
+    names = names or {}
+    codes: dict = {}
+    for r in rows:
+        c = codes.setdefault(r.get("_code"), {"digest": r.get("_code"), "name": names.get(r.get("_code"))
+                                                or (r.get("_code") or "unknown")[:8], "rows": 0, "age": r["_age"]})
+        c["rows"] += 1
+        c["age"] = max(c["age"], r["_age"])
+    several = len(codes) > 1
+    kept = rows
+    older = 0
+    if several and all_versions:
+        kept = [{**r, "_label": f"{bench.method_label(r)} @{codes[r.get('_code')]['name']}"} for r in rows]
+    elif several:
+        newest: dict = {}
+        for r in rows:  # the newest code holding each (dataset, method label)
+            k = (r["dataset"], bench.method_label(r))
+            if k not in newest or codes[r.get("_code")]["age"] > codes[newest[k]]["age"]:
+                newest[k] = r.get("_code")
+        kept = [r for r in rows if r.get("_code") == newest[(r["dataset"], bench.method_label(r))]]
+        older = len(rows) - len(kept)
+    last: dict = {}
+    for r in sorted(kept, key=lambda r: r["_age"]):
+        last[(r["dataset"], r["sequence"], _label(r), r.get("_code"))] = r
+    out = sorted(last.values(), key=lambda r: r["_age"])
+    shown = {r.get("_code") for r in out}
+    for c in codes.values():
+        c["shown"] = c["digest"] in shown
+    info = {"codes": sorted(codes.values(), key=lambda c: c["age"]), "several": several,
+            "all_versions": all_versions, "older_rows": older, "superseded_rows": len(kept) - len(out)}
+    return out, info
+
+
+# ----------------------------------------------------------------------------------------------
+# the leaderboard: methods x groups, as BROAD's paper arranges its figure
+
+# BROAD's groups (trials.json) in the paper's order: (parent, its groups)
+BROAD_LAYOUT = (
+    ("undisturbed", ("rotation", "translation", "combined")),
+    ("disturbed", ("tapping", "vibration", "stationary_magnet", "attached_magnet", "office_environment", "mixed")),
+)
+# BROAD's categories that cut across those (speed, breaks): not columns (the paper's figure has none)
+BROAD_CROSS = ("slow", "fast", "no_breaks", "with_breaks")
+ALL_GROUPS = ("all", "all_trials")
+SHORT = {"stationary_magnet": "stat. magnet", "attached_magnet": "att. magnet", "office_environment": "office"}
+# a causal filter next to the smoother (or offline variant) of the same model
+PAIRS = (("vqf", "vqf-offline"), ("fg-isam2", "fg-batch"), ("fg-fixed-lag", "fg-batch"))
+PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+           "#bcbd22", "#17becf")
+
+
+def _group_label(g: str) -> str:
+    return SHORT.get(g, g.replace("_", " "))
+
+
+def _columns(rows: list[dict]) -> list[dict]:
+    """The leaderboard's group columns for one dataset's rows: BROAD's groups in the paper's order
+    (a parent with its groups: ``parent`` names it), then any other group that is neither every
+    sequence nor one of BROAD's cross-cutting categories; each with its sequences. (The mean over
+    all sequences is the leaderboard's own total column; the bar chart adds it as "all".)"""
+    seqs = list(dict.fromkeys(r["sequence"] for r in rows))
+    members: dict[str, list[str]] = {}
+    for r in rows:
+        for g in r.get("groups") or []:
+            if r["sequence"] not in members.setdefault(g, []):
+                members[g].append(r["sequence"])
+    cols = []
+    used = set(ALL_GROUPS) | set(BROAD_CROSS)
+    for parent, children in BROAD_LAYOUT:
+        present = [c for c in children if c in members]
+        used |= {parent, *children}
+        if parent in members:
+            cols.append({"key": parent, "label": _group_label(parent), "parent": parent, "sequences": members[parent]})
+        cols += [{"key": c, "label": _group_label(c), "parent": parent, "sequences": members[c]} for c in present]
+    for g, ss in members.items():
+        if g not in used and set(ss) != set(seqs):
+            cols.append({"key": g, "label": _group_label(g), "parent": None, "sequences": ss})
+    return cols
+
+
+def _causal(label: str, rows: list[dict]) -> dict:
+    """Whether a method is causal: the rows' ``causal``/``lookahead_s`` when they carry them, else
+    the method registry's description ("non-causal", "offline", a lag)."""
+    from . import estimators
+
+    flags = {r.get("causal") for r in rows if r.get("causal") is not None}
+    look = [float(r["lookahead_s"]) for r in rows if _num(r.get("lookahead_s"))]
+    if flags:
+        if flags == {True}:
+            lag = max(look) if look else 0.0
+            return {"text": f"{lag:g} s ahead" if lag > 0 else "yes", "causal": True, "lookahead_s": lag,
+                    "source": "rows"}
+        return {"text": "no" if flags == {False} else "mixed", "causal": False, "source": "rows"}
+    entry = estimators.METHODS.get(rows[0]["method"])
+    summary = (entry.summary if entry is not None else "").lower()
+    if not summary:
+        return {"text": "?", "causal": None, "source": "unknown"}
+    if "non-causal" in summary or "offline" in summary:
+        return {"text": "no", "causal": False, "source": "registry"}
+    if "lag" in summary:
+        return {"text": "lag", "causal": True, "source": "registry"}
+    return {"text": "yes", "causal": True, "source": "registry"}
+
+
+def _board(ds: str, rows: list[dict]) -> dict:
+    """One dataset's leaderboard: a row per method (ranked by the mean total RMSE over all its
+    sequences), a column per group (mean total RMSE over the group's sequences), the best per column
+    marked, the number of sequences where a method misses some of the group's."""
+    cols = _columns(rows)
+    ok = [r for r in rows if not r.get("error")]
     by: dict[str, list[dict]] = {}
     for r in rows:
-        if not r.get("error"):
-            by.setdefault(_label(r), []).append(r)
+        by.setdefault(_label(r), [])
+    for r in ok:
+        by[_label(r)].append(r)
     entries = []
     for method, rs in by.items():
-        e = {"method": method, "n": len({r["sequence"] for r in rs})}
+        e = {"method": method, "n": len({r["sequence"] for r in rs}), "failed": sum(
+            1 for r in rows if _label(r) == method and r.get("error")),
+             "causal": _causal(method, [r for r in rows if _label(r) == method]), "cells": []}
         for key, short in ANGLES:
             e[short] = _mean(_num(r.get(key)) for r in rs)
-        e["nees"] = _mean(_num(r.get("nees_mean")) for r in rs)
+        for c in cols:
+            sel = [r for r in rs if r["sequence"] in c["sequences"]]
+            v = _mean(_num(r.get("total_rmse_deg")) for r in sel)
+            e["cells"].append({"value": v, "n": len(sel), "of": len(c["sequences"]), "best": False})
         entries.append(e)
     entries.sort(key=lambda e: (e["total"] is None, e["total"] if e["total"] is not None else 0.0))
+    omitted = max(0, len(entries) - MAX_METHODS)
+    entries = entries[:MAX_METHODS]
     for i, e in enumerate(entries, 1):
         e["rank"] = i
-    return {"title": title, "entries": entries[:MAX_METHODS], "omitted": max(0, len(entries) - MAX_METHODS)}
+    for j in range(len(cols)):
+        vals = [e["cells"][j]["value"] for e in entries if e["cells"][j]["value"] is not None]
+        for e in entries:
+            e["cells"][j]["best"] = bool(vals) and e["cells"][j]["value"] == min(vals)
+    for short in ("total", "heading", "inclination"):
+        vals = [e[short] for e in entries if e[short] is not None]
+        for e in entries:
+            e[f"best_{short}"] = bool(vals) and e[short] == min(vals)
+    parents = []  # the header's first row: (label, span)
+    for c in cols:
+        name = _group_label(c["parent"]) if c["parent"] else ""
+        if parents and parents[-1]["label"] == name and name:
+            parents[-1]["span"] += 1
+        else:
+            parents.append({"label": name, "span": 1})
+    return {"dataset": ds, "n": len({r["sequence"] for r in rows}),
+            "columns": [{k: v for k, v in c.items() if k != "sequences"} | {"n": len(c["sequences"])} for c in cols],
+            "parents": parents, "entries": entries, "omitted": omitted,
+            "causal_from_registry": any(e["causal"]["source"] == "registry" for e in entries)}
 
 
-def _trial_tables(rows: list[dict]) -> list[dict]:
-    """Per dataset and metric: sequences × methods, the best (lowest) per row marked."""
+def _colours(methods: list[str]) -> dict[str, str]:
+    return {m: PALETTE[i % len(PALETTE)] for i, m in enumerate(methods)}
+
+
+def _bar_figure(board: dict) -> dict | None:
+    """Mean total RMSE per method and group (BROAD's paper figure): groups on x, a bar per method."""
+    import plotly.graph_objects as go
+
+    if not board["entries"]:
+        return None
+    cols = board["columns"]
+    x = [_esc(f"all ({board['n']})")] + [_esc(f"{c['label']} ({c['n']})") for c in cols]
+    colours = _colours([e["method"] for e in board["entries"]])
+    fig = go.Figure()
+    for e in board["entries"]:
+        fig.add_trace(go.Bar(x=x, y=[e["total"]] + [c["value"] for c in e["cells"]], name=_esc(e["method"]),
+                             marker_color=colours[e["method"]],
+                             hovertemplate="%{x}: %{y:.3f} deg<extra>" + _esc(e["method"]) + "</extra>"))
+    fig.update_layout(barmode="group", title=_esc(f"mean total RMSE per group · {board['dataset']}"),
+                      yaxis_title="mean total RMSE (deg)", height=460,
+                      legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom"},
+                      margin={"l": 60, "r": 20, "t": 90, "b": 40})
+    return json.loads(fig.to_json())
+
+
+def _heatmap_figure(ds: str, rows: list[dict], methods: list[str]) -> dict | None:
+    """Total RMSE per trial (rows) and method (columns), the value written in each cell."""
+    import plotly.graph_objects as go
+
+    seqs = list(dict.fromkeys(r["sequence"] for r in rows))
+    if not seqs or not methods:
+        return None
+    cell = {(r["sequence"], _label(r)): r for r in rows}
+    z = [[None if (r := cell.get((s, m))) is None or r.get("error") else _num(r.get("total_rmse_deg"))
+          for m in methods] for s in seqs]
+    finite = [v for line in z for v in line if v is not None]
+    zmax = float(np.percentile(finite, 95)) if finite else None
+    fig = go.Figure(go.Heatmap(
+        x=[_esc(m) for m in methods], y=[_esc(s) for s in seqs], z=z, zmin=0, zmax=zmax, colorscale="YlOrRd",
+        texttemplate="%{z:.2f}", textfont={"size": 11}, xgap=1, ygap=1,
+        colorbar={"title": "deg"}, hovertemplate="%{y}<br>%{x}: %{z:.3f} deg<extra></extra>"))
+    fig.update_layout(title=_esc(f"total RMSE per trial · {ds}"), height=max(320, 24 * len(seqs) + 150),
+                      yaxis={"autorange": "reversed", "type": "category"}, xaxis={"type": "category", "side": "top"},
+                      margin={"l": 260, "r": 20, "t": 90, "b": 20})
+    return json.loads(fig.to_json())
+
+
+def _pairs(ds: str, rows: list[dict]) -> tuple[list[dict], dict | None]:
+    """Each causal filter next to its smoother / offline variant (PAIRS) where both ran: the means,
+    the ratio, on how many trials the smoother is better; a scatter of the trials (filter on x,
+    smoother on y: below the diagonal the smoother is better)."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    ok = [r for r in rows if not r.get("error") and _num(r.get("total_rmse_deg")) is not None]
+    by_method: dict[str, dict[str, dict[str, float]]] = {}
+    for r in ok:
+        by_method.setdefault(r["method"], {}).setdefault(_label(r), {})[r["sequence"]] = _num(r["total_rmse_deg"])
+    out = []
+    for f, sm in PAIRS:
+        for fl, fv in (by_method.get(f) or {}).items():
+            for sl, sv in (by_method.get(sm) or {}).items():
+                shared = sorted(set(fv) & set(sv))
+                if not shared:
+                    continue
+                a, b = [fv[s] for s in shared], [sv[s] for s in shared]
+                out.append({"filter": fl, "smoother": sl, "n": len(shared), "filter_mean": float(np.mean(a)),
+                            "smoother_mean": float(np.mean(b)), "ratio": float(np.mean(b) / np.mean(a)) if np.mean(a) else None,
+                            "smoother_better": sum(y < x for x, y in zip(a, b)), "sequences": shared, "a": a, "b": b})
+    if not out:
+        return [], None
+    fig = make_subplots(rows=1, cols=len(out), subplot_titles=[_esc(f"{p['filter']} vs {p['smoother']}") for p in out])
+    for c, p in enumerate(out, 1):
+        hi = max(p["a"] + p["b"]) * 1.05
+        fig.add_trace(go.Scatter(x=[0, hi], y=[0, hi], mode="lines", line={"dash": "dot", "color": "#999"},
+                                 showlegend=False, hoverinfo="skip"), row=1, col=c)
+        fig.add_trace(go.Scatter(x=p["a"], y=p["b"], mode="markers", text=[_esc(s) for s in p["sequences"]],
+                                 marker={"size": 8, "color": PALETTE[c - 1]}, showlegend=False,
+                                 hovertemplate="%{text}<br>filter %{x:.3f}°, smoother %{y:.3f}°<extra></extra>"),
+                      row=1, col=c)
+        fig.update_xaxes(title_text=_esc(f"{p['filter']} (deg)"), range=[0, hi], row=1, col=c)
+        fig.update_yaxes(title_text=_esc(f"{p['smoother']} (deg)"), range=[0, hi], row=1, col=c)
+    fig.update_layout(title=_esc(f"filter vs smoother per trial (total RMSE; below the diagonal the smoother is better) · {ds}"),
+                      height=380, margin={"l": 60, "r": 20, "t": 80, "b": 50})
+    for p in out:
+        del p["a"], p["b"]
+    return out, json.loads(fig.to_json())
+
+
+def _trial_tables(ds: str, rows: list[dict], methods: list[str], omitted: int) -> list[dict]:
+    """One dataset's numbers per trial, per metric: sequences × methods (the leaderboard's order and
+    selection), the best (lowest) per row marked."""
     tables = []
-    datasets = list(dict.fromkeys(r["dataset"] for r in rows))
-    for ds in datasets:
-        rs = [r for r in rows if r["dataset"] == ds]
-        methods = list(dict.fromkeys(_label(r) for r in rs))
-        omitted = 0
-        if len(methods) > MAX_METHODS:  # a grid: the best MAX_METHODS by mean total RMSE
-            best = [e["method"] for e in _leaderboard(rs, "")["entries"]]
-            omitted = len(methods) - len(best)
-            methods = [m for m in methods if m in best]
-        seqs = list(dict.fromkeys(r["sequence"] for r in rs))
-        cell = {(r["sequence"], _label(r)): r for r in rs}
-        for key, short in ANGLES:
-            body = []
-            for s in seqs:
-                vals = []
-                for m in methods:
-                    r = cell.get((s, m))
-                    v = None if r is None or r.get("error") else _num(r.get(key))
-                    vals.append({"value": v, "failed": bool(r is not None and r.get("error")),
-                                 "error": (r or {}).get("error")})
-                finite = [c["value"] for c in vals if c["value"] is not None]
-                best = min(finite) if finite else None
-                for c in vals:
-                    c["best"] = best is not None and c["value"] == best
-                body.append({"sequence": s, "cells": vals})
-            tables.append({"dataset": ds, "metric": short, "key": key, "methods": methods, "rows": body,
-                           "omitted": omitted})
+    seqs = list(dict.fromkeys(r["sequence"] for r in rows))
+    cell = {(r["sequence"], _label(r)): r for r in rows}
+    for key, short in ANGLES:
+        body = []
+        for s in seqs:
+            vals = []
+            for m in methods:
+                r = cell.get((s, m))
+                v = None if r is None or r.get("error") else _num(r.get(key))
+                vals.append({"value": v, "failed": bool(r is not None and r.get("error")),
+                             "error": (r or {}).get("error")})
+            finite = [c["value"] for c in vals if c["value"] is not None]
+            best = min(finite) if finite else None
+            for c in vals:
+                c["best"] = best is not None and c["value"] == best
+            body.append({"sequence": s, "cells": vals})
+        tables.append({"dataset": ds, "metric": short, "key": key, "methods": methods, "rows": body,
+                       "omitted": omitted})
     return tables
 
 
@@ -252,13 +501,11 @@ def _error_figure(name: str, series: dict) -> dict:
 
     fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.06,
                         subplot_titles=["total error (deg)", "heading error (deg)", "inclination error (deg)"])
-    palette = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
-               "#bcbd22", "#17becf"]
     for i, (method, s) in enumerate(series["methods"].items()):
         for j, part in enumerate(("total", "heading", "inclination"), 1):
             fig.add_trace(go.Scatter(x=series["t"], y=s[part], mode="lines", name=_esc(method),
                                        legendgroup=_esc(method), showlegend=j == 1,
-                                       line={"width": 1, "color": palette[i % len(palette)]}), row=j, col=1)
+                                       line={"width": 1, "color": PALETTE[i % len(PALETTE)]}), row=j, col=1)
     for a, b in series.get("phases", []):
         for j in (1, 2, 3):
             fig.add_vrect(x0=a, x1=b, fillcolor="#888", opacity=0.12, line_width=0, row=j, col=1)
@@ -269,10 +516,10 @@ def _error_figure(name: str, series: dict) -> dict:
     return json.loads(fig.to_json())
 
 
-def _consistency_figure(board: dict) -> dict:
+def _consistency_figure(entries: list[dict]) -> dict:
     import plotly.graph_objects as go
 
-    entries = [e for e in board["entries"] if e.get("nees") is not None]
+    entries = [e for e in entries if e.get("nees") is not None]
     fig = go.Figure(go.Bar(x=[_esc(e["method"]) for e in entries], y=[e["nees"] for e in entries],
                            marker_color="#1f77b4"))
     fig.add_hline(y=3.0, line_dash="dash", annotation_text="3 (a consistent 3-DoF estimate)")
@@ -398,32 +645,56 @@ def _provenance(src: Source) -> dict:
     return out
 
 
-def build_context(sources: list[Source]) -> dict:
-    """Everything the template shows (plain data: strings are escaped by the template)."""
-    rows = _all_rows(sources)
-    boards = []
-    for ds in dict.fromkeys(r["dataset"] for r in rows):
+def build_context(sources: list[Source], *, all_versions: bool = False) -> dict:
+    """Everything the template shows (plain data: strings are escaped by the template). Per dataset:
+    one leaderboard (methods × groups), its bar chart, the trial × method heatmap, the filter vs
+    smoother pairs and the numbers per trial; then error over time, consistency, tune grids and
+    provenance. One row per (sequence, method, code): :func:`select_versions`."""
+    rows, versions = select_versions(_all_rows(sources), all_versions=all_versions, names=_code_names(sources))
+    datasets, figures = [], {}
+    for d, ds in enumerate(dict.fromkeys(r["dataset"] for r in rows)):
         rs = [r for r in rows if r["dataset"] == ds]
-        boards.append(_leaderboard(rs, f"dataset {ds}"))
-        for g in dict.fromkeys(g for r in rs for g in r.get("groups", []) or []):
-            boards.append(_leaderboard([r for r in rs if g in (r.get("groups") or [])], f"dataset {ds} · group {g}"))
-    figures = []
+        board = _board(ds, rs)
+        methods = [e["method"] for e in board["entries"]]
+        section = {"id": d, "dataset": ds, "board": board, "n_sequences": len({r["sequence"] for r in rs}),
+                   "tables": _trial_tables(ds, rs, methods, board["omitted"]), "figures": []}
+        for kind, fig in (("bars", _bar_figure(board)), ("heatmap", _heatmap_figure(ds, rs, methods))):
+            if fig is not None:
+                figures[f"{kind}-{d}"] = fig
+                section["figures"].append({"id": f"{kind}-{d}", "kind": kind})
+        pairs, pair_fig = _pairs(ds, [r for r in rs if _label(r) in methods])
+        section["pairs"] = pairs
+        if pair_fig is not None:
+            figures[f"pairs-{d}"] = pair_fig
+            section["pairs_figure"] = f"pairs-{d}"
+        datasets.append(section)
+    error_figures = []
     series = [(name, s) for src in sources for name, s in src.series.items() if s]
     for i, (name, s) in enumerate(series):
-        figures.append({"id": f"err-{i}", "title": name, "figure": _error_figure(name, s)})
-    overall = _leaderboard(rows, "all inputs")
-    consistency = [e for e in overall["entries"]]
-    for e in consistency:
-        rs = [r for r in rows if _label(r) == e["method"] and not r.get("error")]
-        e["cov"] = _mean(_num(r.get("mean_cov_trace_rad2")) for r in rs)
+        error_figures.append({"id": f"err-{i}", "title": name})
+        figures[f"err-{i}"] = _error_figure(name, s)
+    # consistency: per method over every dataset
+    consistency = []
+    for m in dict.fromkeys(_label(r) for r in rows):
+        rs = [r for r in rows if _label(r) == m and not r.get("error")]
+        if not rs:
+            continue
+        consistency.append({"method": m, "n": len({(r["dataset"], r["sequence"]) for r in rs}),
+                            "nees": _mean(_num(r.get("nees_mean")) for r in rs),
+                            "cov": _mean(_num(r.get("mean_cov_trace_rad2")) for r in rs)})
+    consistency = [e for e in consistency if e["nees"] is not None or e["cov"] is not None]
     cons_fig = None
-    if any(e.get("nees") is not None for e in consistency):
-        cons_fig = {"id": "consistency", "figure": _consistency_figure(overall)}
+    if any(e["nees"] is not None for e in consistency):
+        cons_fig = "consistency"
+        figures[cons_fig] = _consistency_figure(consistency)
     tunes = [_tune_section(src, i) for i, src in enumerate(s for s in sources if s.kind == "tune")]
+    for t in tunes:
+        for j, fig in enumerate(t["figures"]):
+            figures[f"tune-{t['index']}-{j}"] = fig
     failed = [r for r in rows if r.get("error")]
-    return {"boards": boards, "tables": _trial_tables(rows), "error_figures": figures, "consistency": consistency,
+    return {"datasets": datasets, "error_figures": error_figures, "consistency": consistency,
             "consistency_figure": cons_fig, "tunes": tunes, "provenance": [_provenance(s) for s in sources],
-            "failed": failed, "inputs": [s.path for s in sources],
+            "failed": failed, "inputs": [s.path for s in sources], "versions": versions, "figures": figures,
             "n_rows": len(rows), "n_sequences": len({(r["dataset"], r["sequence"]) for r in rows})}
 
 
@@ -449,24 +720,22 @@ def render(context: dict) -> str:
     plotly_js = plotly.offline.get_plotlyjs()
     if "</script" in plotly_js.lower():  # would end the inline element early
         raise RuntimeError("plotly's JavaScript contains '</script': cannot inline it")
+    ctx = {k: v for k, v in context.items() if k != "figures"}
     return env.get_template("report.html.j2").render(
-        **context, plotly_js=jinja2.utils.markupsafe.Markup(plotly_js),
-        figures_json=jinja2.utils.markupsafe.Markup(json_for_html(
-            {f["id"]: f["figure"] for f in context["error_figures"]}
-            | ({context["consistency_figure"]["id"]: context["consistency_figure"]["figure"]}
-               if context["consistency_figure"] else {})
-            | {f"tune-{t['index']}-{j}": fig for t in context["tunes"] for j, fig in enumerate(t["figures"])})))
+        **ctx, plotly_js=jinja2.utils.markupsafe.Markup(plotly_js),
+        figures_json=jinja2.utils.markupsafe.Markup(json_for_html(context["figures"])))
 
 
-def write_report(inputs: list, out_dir: str | Path) -> Path:
-    """Write ``out_dir/index.html`` from ``inputs`` (paths or :class:`Source` objects); returns its path."""
+def write_report(inputs: list, out_dir: str | Path, *, all_versions: bool = False) -> Path:
+    """Write ``out_dir/index.html`` from ``inputs`` (paths or :class:`Source` objects); returns its
+    path. ``all_versions``: every code version's rows side by side (default: each method's newest)."""
     sources = [s if isinstance(s, Source) else load_source(s) for s in inputs]
     if not sources:
         raise ValueError("report: no inputs")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     page = out / "index.html"
-    page.write_text(render(build_context(sources)), encoding="utf-8")
+    page.write_text(render(build_context(sources, all_versions=all_versions)), encoding="utf-8")
     return page
 
 
@@ -477,6 +746,9 @@ def register(subparsers) -> None:
                     "files, results stores (.jsonl) and tune JSON files. pip install 'fgfusion[report]'.")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="bench JSON, results store (.jsonl) or tune JSON")
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="directory for index.html")
+    p.add_argument("--all-versions", action="store_true",
+                   help="a store holding rows of several code versions: show every version side by side "
+                        "(default: each method's newest)")
     p.set_defaults(func=cmd_report)
 
 
@@ -486,6 +758,6 @@ def cmd_report(args) -> int:
         import plotly  # noqa: F401
     except ImportError as exc:
         raise RuntimeError(f"fgfusion report needs {exc.name}: pip install 'fgfusion[report]'") from None
-    page = write_report(args.inputs, args.out)
+    page = write_report(args.inputs, args.out, all_versions=args.all_versions)
     print(f"wrote {page}")
     return 0

@@ -69,11 +69,30 @@ def _open(driver, page: Path) -> list[dict]:
     return driver.get_log("browser")
 
 
+def _open_folds_and_list_plots(driver) -> list:
+    """Open every <details> (their plots are drawn when opened), wait until every plot is drawn;
+    (id, plotly SVGs, drawn traces, height) per plot container."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver.execute_script("document.querySelectorAll('details').forEach(d => { d.open = true; })")
+    WebDriverWait(driver, 60).until(lambda d: d.execute_script(
+        "return Array.from(document.querySelectorAll('div.plot')).every(p => p.querySelector('svg.main-svg'))"))
+    return driver.execute_script(
+        "return Array.from(document.querySelectorAll('div.plot')).map(d => ["
+        "d.id, d.querySelectorAll('svg.main-svg').length, "
+        "d.querySelectorAll('.scatterlayer .trace, .barlayer .trace, .heatmaplayer .hm, image, canvas').length,"
+        "d.getBoundingClientRect().height])")
+
+
 def _screenshot(driver, name: str) -> Path:
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     path = ARTEFACTS / f"{name}.png"
+    import time
+
+    width = driver.get_window_size()["width"]  # the width the plots were drawn at
     height = driver.execute_script("return document.body.scrollHeight")
-    driver.set_window_size(1400, min(int(height) + 100, 12000))
+    driver.set_window_size(width, min(int(height) + 100, 12000))
+    time.sleep(0.5)  # plotly's responsive relayout after the resize
     driver.save_screenshot(str(path))
     print(f"screenshot: {path}")
     return path
@@ -214,7 +233,7 @@ def test_report_in_headless_chromium_tables_equal_json_plots_render_no_errors(tm
                 assert best == [v == min(vals) for v in vals]
         # the leaderboard: the mean over the trials, ranked
         board = _cells(driver, "table.leaderboard")
-        for _rank, method, n, total, *_ in board[: 2]:
+        for _rank, method, _causal, n, total, *_ in board[: 2]:
             want = np.mean([r["total_rmse_deg"] for r in data["rows"] if r["method"] == method[0]])
             assert float(total[1]) == pytest.approx(want, rel=1e-12) and n[0] == "2"
         assert [b[1][0] for b in board[:2]] == ["est-a", "est-b"]  # est-a has the smaller errors
@@ -222,13 +241,10 @@ def test_report_in_headless_chromium_tables_equal_json_plots_render_no_errors(tm
         driver.execute_script("document.querySelector('table.trials th[data-method=\"est-b\"]').click()")
         col = [float(c[2][1]) for c in _cells(driver, "table.trials[data-metric=total_rmse_deg]")]
         assert col == sorted(col)
-        # every plot rendered: a plotly SVG with drawn traces in each plot container
-        plots = driver.execute_script(
-            "return Array.from(document.querySelectorAll('div.plot')).map(d => ["
-            "d.id, d.querySelectorAll('svg.main-svg').length, "
-            "d.querySelectorAll('.scatterlayer .trace, .barlayer .trace, .heatmaplayer .hm, image, canvas').length,"
-            "d.getBoundingClientRect().height])")
-        assert len(plots) == 2 + 1 + 1  # two trials' error plots, consistency, the tune heatmap
+        # every plot rendered (those in closed folds once opened): a plotly SVG with drawn traces
+        plots = _open_folds_and_list_plots(driver)
+        # the dataset's bar chart and heatmap, two trials' error plots, consistency, the tune heatmap
+        assert len(plots) == 2 + 2 + 1 + 1
         for pid, svgs, drawn, height in plots:
             assert svgs > 0 and drawn > 0 and height > 100, (pid, svgs, drawn, height)
         # the phases are shaded on the error plots
@@ -306,9 +322,10 @@ def test_a_grid_shows_its_best_settings_only(tmp_path):
     for r in rows:
         means.setdefault(report.bench.method_label(r), []).append(r["total_rmse_deg"])
     best = sorted(means, key=lambda m: np.mean(means[m]))[: report.MAX_METHODS]
-    table = next(t for t in ctx["tables"] if t["key"] == "total_rmse_deg")
+    (section,) = ctx["datasets"]
+    table = next(t for t in section["tables"] if t["key"] == "total_rmse_deg")
     assert sorted(table["methods"]) == sorted(best) and table["omitted"] == 45 - report.MAX_METHODS
-    board = ctx["boards"][0]
+    board = section["board"]
     assert [e["method"] for e in board["entries"]] == best and board["omitted"] == 45 - report.MAX_METHODS
 
 
@@ -368,3 +385,159 @@ def test_report_on_a_tune_json_with_word_valued_grids(tmp_path, grid, capsys):
                 assert z[j][i] == pytest.approx(np.mean(want[(v0, v1)]))
     else:
         assert list(trace["y"]) == pytest.approx([np.mean(want[(v,)]) for v in grid[names[0]]])
+
+
+# ----------------------------------------------------------------------------------------------
+# a BROAD-sized report: 22 trials x 8 methods, one figure of methods x groups
+
+BROAD_TRIALS = ("01_undisturbed_slow_rotation_A", "02_undisturbed_slow_rotation_B",
+                "04_undisturbed_slow_rotation_with_breaks_A", "05_undisturbed_slow_rotation_with_breaks_B",
+                "06_undisturbed_fast_rotation_A", "07_undisturbed_fast_rotation_B",
+                "09_undisturbed_fast_rotation_with_breaks_B", "10_undisturbed_slow_translation_A",
+                "11_undisturbed_slow_translation_B", "14_undisturbed_slow_translation_with_breaks_B",
+                "15_undisturbed_fast_translation_A", "18_undisturbed_fast_translation_with_breaks_B",
+                "21_undisturbed_fast_combined", "24_disturbed_tapping_A", "26_disturbed_phone_vibration_A",
+                "28_disturbed_stationary_magnet_A", "30_disturbed_stationary_magnet_C",
+                "31_disturbed_stationary_magnet_D", "32_disturbed_attached_magnet_1cm",
+                "33_disturbed_attached_magnet_2cm", "35_disturbed_attached_magnet_4cm",
+                "36_disturbed_attached_magnet_5cm")
+BROAD_METHODS = ("vqf", "vqf-offline", "madgwick", "mahony", "ahrs-ekf", "fg-batch", "fg-isam2", "fg-fixed-lag")
+
+
+def _broad_groups(name: str) -> list[str]:
+    """The trial's groups as BROAD's trials.json gives them (from its name)."""
+    g = ["all_trials"]
+    if "_undisturbed_" in name:
+        g += ["undisturbed", next(m for m in ("rotation", "translation", "combined") if m in name),
+              "slow" if "_slow_" in name else "fast", "with_breaks" if "with_breaks" in name else "no_breaks"]
+    else:
+        g += ["disturbed", next(d for d in ("tapping", "vibration", "stationary_magnet", "attached_magnet") if d in name)]
+    return g
+
+
+def _broad_bench_json(tmp_path: Path) -> tuple[Path, list[dict]]:
+    rng = np.random.default_rng(7)
+    rows = []
+    for t in BROAD_TRIALS:
+        for k, m in enumerate(BROAD_METHODS):
+            tot = float(rng.uniform(0.5, 3.0) + 0.2 * k)
+            rows.append({"sequence": t, "method": m, "params": {}, "groups": _broad_groups(t), "dataset": "broad:b",
+                         "total_rmse_deg": tot, "heading_rmse_deg": tot * 0.8, "inclination_rmse_deg": tot * 0.4,
+                         "nees_mean": float(rng.uniform(1, 9)), "error": None})
+    path = tmp_path / "broad-bench.json"
+    path.write_text(json.dumps({"rows": rows, "meta": {"datasets": ["broad:b"]}}))
+    return path, rows
+
+
+def test_broad_report_is_one_figure_of_methods_by_groups(tmp_path):
+    """No table twice: one leaderboard with BROAD's groups as columns (not a leaderboard per group),
+    its cells the group means; the causal flag per method; the filter vs smoother pairs."""
+    path, rows = _broad_bench_json(tmp_path)
+    ctx = report.build_context([report.load_source(path)])
+    (section,) = ctx["datasets"]
+    board = section["board"]
+    keys = [c["key"] for c in board["columns"]]
+    # BROAD's paper figure: undisturbed by motion, disturbed by disturbance (speed and breaks cut across)
+    assert keys == ["undisturbed", "rotation", "translation", "combined", "disturbed", "tapping", "vibration",
+                    "stationary_magnet", "attached_magnet"]
+    assert [(p["label"], p["span"]) for p in board["parents"]] == [("undisturbed", 4), ("disturbed", 5)]
+    for e in board["entries"]:
+        for c, cell in zip(board["columns"], e["cells"]):
+            sel = [r["total_rmse_deg"] for r in rows if r["method"] == e["method"] and c["key"] in r["groups"]]
+            assert cell["value"] == pytest.approx(np.mean(sel), rel=1e-12) and cell["n"] == cell["of"] == len(sel)
+        assert e["total"] == pytest.approx(np.mean([r["total_rmse_deg"] for r in rows if r["method"] == e["method"]]))
+    causal = {e["method"]: e["causal"]["text"] for e in board["entries"]}
+    assert causal["vqf-offline"] == causal["fg-batch"] == "no" and causal["vqf"] == causal["fg-isam2"] == "yes"
+    assert causal["fg-fixed-lag"] == "lag"
+    pairs = {(p["filter"], p["smoother"]): p for p in section["pairs"]}
+    assert set(pairs) == {("vqf", "vqf-offline"), ("fg-isam2", "fg-batch"), ("fg-fixed-lag", "fg-batch")}
+    p = pairs[("fg-isam2", "fg-batch")]
+    a = {r["sequence"]: r["total_rmse_deg"] for r in rows if r["method"] == "fg-isam2"}
+    b = {r["sequence"]: r["total_rmse_deg"] for r in rows if r["method"] == "fg-batch"}
+    assert p["filter_mean"] == pytest.approx(np.mean(list(a.values()))) and p["n"] == 22
+    assert p["smoother_better"] == sum(b[s] < a[s] for s in a)
+    # rows carrying the causal flag (fgfusion's online methods) win over the registry
+    rows2 = [{**r, "causal": True, "lookahead_s": 1.5} if r["method"] == "fg-fixed-lag" else r for r in rows]
+    src = report.Source("b.json", "bench", rows=rows2)
+    (sec2,) = report.build_context([src])["datasets"]
+    assert {e["method"]: e["causal"]["text"] for e in sec2["board"]["entries"]}["fg-fixed-lag"] == "1.5 s ahead"
+
+
+def _canvas_stats(driver, element) -> tuple[float, int]:
+    """(standard deviation of the grey levels, distinct colours) of an element's pixels."""
+    import io
+
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(element.screenshot_as_png)).convert("RGB")
+    a = np.asarray(img, dtype=float)
+    return float(a.mean(axis=2).std()), len(set(map(tuple, a.reshape(-1, 3)[::7].astype(int))))
+
+
+def test_broad_report_in_headless_chromium_two_screens_numbers_charts(tmp_path):
+    """22 trials x 8 methods in the browser: the leaderboard's numbers are the group means, the bar
+    chart's bars and the heatmap's cells are the JSON's, every chart is drawn (pixels, not a blank
+    box), no table appears twice, and the leaderboard, the bar chart, the heatmap and the pairs fit
+    in two screens (1600 x 1000)."""
+    path, rows = _broad_bench_json(tmp_path)
+    page = report.write_report([path], tmp_path / "rep")
+    driver = _browser()
+    try:
+        driver.set_window_size(1600, 1000)
+        logs = _open(driver, page)
+        assert driver.execute_script("return document.querySelectorAll('table.leaderboard').length") == 1
+        heads = driver.execute_script(
+            "return Array.from(document.querySelectorAll('table.leaderboard thead tr:last-child th')).map(t => t.textContent)")
+        assert heads[:7] == ["rank", "method", "causal", "n", "total°", "heading°", "inclination°"]
+        assert heads[7:11] == ["undisturbed (13)", "rotation (7)", "translation (5)", "combined (1)"]
+        board = _cells(driver, "table.leaderboard")
+        assert len(board) == 8
+        groups = driver.execute_script(
+            "return Array.from(document.querySelectorAll('table.leaderboard th.group')).map(t => t.dataset.group)")
+        assert len(groups) == len(heads) - 7 == 9
+        for line in board:
+            method = line[1][0]
+            for g, (_text, value, _) in zip(groups, line[7:]):
+                sel = [r["total_rmse_deg"] for r in rows if r["method"] == method and (g == "all" or g in r["groups"])]
+                assert float(value) == pytest.approx(np.mean(sel), rel=1e-12), (method, g)
+        totals = [float(line[4][1]) for line in board]
+        assert totals == sorted(totals)
+        # the bar chart: a bar per method and group, the group means
+        bars = driver.execute_script(
+            "var gd = document.querySelector('div.plot.bars'); return gd.data.map(t => [t.name, t.x, t.y])")
+        assert sorted(b[0] for b in bars) == sorted(BROAD_METHODS)
+        for name, x, y in bars:
+            assert len(x) == 1 + len(groups)  # "all", then the leaderboard's groups
+            for g, v in zip(["all"] + groups, y):
+                sel = [r["total_rmse_deg"] for r in rows if r["method"] == name and (g == "all" or g in r["groups"])]
+                assert v == pytest.approx(np.mean(sel), rel=1e-12)
+        assert driver.execute_script("return document.querySelectorAll('div.plot.bars .barlayer .point').length") \
+            == 8 * len(bars[0][1])
+        # the heatmap: trial x method, the JSON's values
+        hm = driver.execute_script("var gd = document.querySelector('div.plot.heatmap'); "
+                                   "return [gd.data[0].x, gd.data[0].y, gd.data[0].z]")
+        assert hm[1] == list(BROAD_TRIALS) and sorted(hm[0]) == sorted(BROAD_METHODS)
+        for i, t in enumerate(hm[1]):
+            for j, m in enumerate(hm[0]):
+                assert hm[2][i][j] == next(r["total_rmse_deg"] for r in rows if r["sequence"] == t and r["method"] == m)
+        # every chart drawn: pixels vary inside each plot box
+        from selenium.webdriver.common.by import By
+
+        for el in driver.find_elements(By.CSS_SELECTOR, "div.plot.bars, div.plot.heatmap, div.plot.pairs"):
+            driver.execute_script("arguments[0].scrollIntoView()", el)
+            spread, colours = _canvas_stats(driver, el)
+            assert spread > 10 and colours > 20, (el.get_attribute("id"), spread, colours)
+        # no table twice
+        texts = driver.execute_script("return Array.from(document.querySelectorAll('table')).map(t => t.textContent)")
+        assert len(texts) == len(set(texts)), "a table appears twice"
+        # two screens: the figure of the results ends within 2 x 1000 px
+        bottom = driver.execute_script(
+            "return Math.max(...Array.from(document.querySelectorAll('table.leaderboard, div.plot.bars, "
+            "div.plot.heatmap, .figrow.pairs')).map(e => e.getBoundingClientRect().bottom + window.scrollY))")
+        assert bottom <= 2000, bottom
+        errors = [e for e in logs if e["level"] in ("SEVERE", "ERROR")]
+        assert not errors, errors
+        driver.execute_script("window.scrollTo(0, 0)")
+        _screenshot(driver, "report-broad")
+    finally:
+        driver.quit()
