@@ -294,8 +294,10 @@ def format_table(rows: list[dict], *, first: str = "sequence", extra: list[tuple
 
 
 def method_label(row: dict) -> str:
+    """The method with its options as given, the calibration file included (runs with different
+    calibrations are different rows of a table, never averaged together)."""
     params = row.get("params") or {}
-    opts = ",".join(f"{k}={v}" for k, v in params.items() if k != "calibration")
+    opts = ",".join(f"{k}={v}" for k, v in params.items())
     return f"{row['method']}:{opts}" if opts else row["method"]
 
 

@@ -541,3 +541,63 @@ def test_broad_report_in_headless_chromium_two_screens_numbers_charts(tmp_path):
         _screenshot(driver, "report-broad")
     finally:
         driver.quit()
+
+
+# ----------------------------------------------------------------------------------------------
+# a store used across code versions (issue 34 item 1)
+
+def _two_version_store(tmp_path: Path) -> Path:
+    """A store holding madgwick on two sequences from an old code, then again from a new one (and
+    mahony from the old code only), as a store kept across versions does."""
+    from fgfusion.store import ResultStore
+
+    st = ResultStore(tmp_path / "s.jsonl")
+    for code, total in (("old-code-digest", 5.0), ("new-code-digest", 1.0)):
+        with st.path.open("a") as f:
+            f.write(json.dumps({"code": code, "identity": {"git": code[:3] + "1234567", "dependencies": {}}}) + "\n")
+        items, runs = [], []
+        for s in ("a", "b"):
+            methods = [("madgwick", total)] + ([("mahony", 7.0)] if code.startswith("old") else [])
+            for m, v in methods:
+                items.append((f"{code}-{s}-{m}", {"sequence": s, "method": m, "params": {}, "groups": [],
+                                                  "total_rmse_deg": v + (s == "b"), "error": None}))
+                runs.append({"dataset": "d:x", "sequence": s, "method": m, "code": code})
+        st.codes[code] = {}
+        st.append(items, runs)
+    return st.path
+
+
+def test_a_store_of_two_code_versions_shows_each_method_newest_code_once(tmp_path):
+    """The leaderboard and the per-trial table agree (before: the leaderboard averaged both
+    versions, the table showed the last row); the page says the store holds two versions."""
+    src = report.load_source(_two_version_store(tmp_path))
+    ctx = report.build_context([src])
+    (section,) = ctx["datasets"]
+    board = {e["method"]: e for e in section["board"]["entries"]}
+    assert set(board) == {"madgwick", "mahony"}  # mahony: its newest (the old) code's rows
+    assert board["madgwick"]["total"] == pytest.approx(1.5) and board["mahony"]["total"] == pytest.approx(7.5)
+    table = next(t for t in section["tables"] if t["key"] == "total_rmse_deg")
+    col = table["methods"].index("madgwick")
+    assert [r["cells"][col]["value"] for r in table["rows"]] == [1.0, 2.0]
+    v = ctx["versions"]
+    assert v["several"] and [c["name"] for c in v["codes"]] == ["old1234", "new1234"] and v["older_rows"] == 2
+    page = report.render(ctx)
+    assert "2 code versions" in page and "--all-versions" in page
+
+
+def test_report_all_versions_compares_them_side_by_side(tmp_path, capsys):
+    path = _two_version_store(tmp_path)
+    ctx = report.build_context([report.load_source(path)], all_versions=True)
+    board = {e["method"]: e["total"] for e in ctx["datasets"][0]["board"]["entries"]}
+    assert board == {"madgwick @new1234": pytest.approx(1.5), "madgwick @old1234": pytest.approx(5.5),
+                     "mahony @old1234": pytest.approx(7.5)}
+    assert main(["report", str(path), "--all-versions", "-o", str(tmp_path / "rep")]) == 0
+    assert "madgwick @old1234" in (tmp_path / "rep" / "index.html").read_text()
+
+
+def test_method_label_keeps_the_calibration():
+    """Runs with different calibration files are different methods (before: merged)."""
+    a = {"method": "ahrs-ekf", "params": {"calibration": "cal-a.json"}}
+    b = {"method": "ahrs-ekf", "params": {"calibration": "cal-b.json"}}
+    assert report.bench.method_label(a) != report.bench.method_label(b)
+    assert "cal-a.json" in report.bench.method_label(a)
