@@ -956,7 +956,8 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
 
 
 # ================================================================================================
-# compilation: once per process, cached on disk (numba's cache=True: __pycache__ next to this file)
+# compilation: once per process, cached on disk (numba's cache=True) in $NUMBA_CACHE_DIR, else in
+# the user's cache folder (~/.cache/fgfusion/numba): never next to this file, inside a checkout
 
 _HELPERS = ("mm", "mmt", "sandwich", "sandwich2", "symmetrize", "copy_mat", "eye", "cholesky",
             "chol_solve_rows", "gauss_solve_rows", "solve_rows", "eigh_jacobi", "from_eig", "wrap", "qmul", "xi_into", "qlog", "qexp",
@@ -978,6 +979,25 @@ def available() -> bool:
     return True
 
 
+def cache_dir() -> str:
+    """Where the compiled kernels are cached: ``$NUMBA_CACHE_DIR`` when set, else
+    ``$XDG_CACHE_HOME/fgfusion/numba`` (``~/.cache/fgfusion/numba``). numba's own default is the
+    ``__pycache__`` beside the sources, which writes into a repository's tree."""
+    import os
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return os.environ["NUMBA_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "fgfusion", "numba")
+
+
+def use_cache_dir() -> str:
+    """Point numba's on-disk cache at :func:`cache_dir` (read when a ``cache=True`` dispatcher is
+    made: call it before making one; numba keeps a subfolder per source path). Returns the folder."""
+    import numba
+    numba.config.CACHE_DIR = path = cache_dir()
+    return path
+
+
 def compiled() -> dict:
     """name -> numba dispatcher of every function above (numba resolves a function's callees
     through this module's globals when it compiles it, so they are rebound here first)."""
@@ -985,6 +1005,7 @@ def compiled() -> dict:
     with _lock:
         if _compiled is None:
             import numba
+            use_cache_dir()
             out = {}
             # only the entry points are cached on disk: their cache holds the helpers they call
             # (serialising every helper as well cost an object-code emission each)
@@ -1031,6 +1052,7 @@ def _compile_in_background() -> None:
     env = dict(os.environ)  # the child imports this very package, wherever it was imported from
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    env["NUMBA_CACHE_DIR"] = cache_dir()  # the cache this process reads
     try:
         _background = subprocess.Popen([sys.executable, "-m", "kalman_baseline.compile_kernels"], env=env,
                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,

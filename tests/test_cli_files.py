@@ -1,6 +1,8 @@
 """Every file the command line writes goes where the user said (--out, --json, --store, --report,
 --plots, --rerun) or into the documented caches of the libraries used (issue 27 item 5): the
-commands run in an empty folder with HOME pointed at another empty one; then both are listed."""
+commands run in an empty folder with HOME and TMPDIR pointed at other empty ones; then all three
+are listed, and the repository's own tree is checked to be unchanged (numba's kernel cache and the
+detached background compile included, issue 34 item 4)."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import importlib.util
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -15,12 +18,39 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SIM = "sim:thesis:duration_s=20"
 # the caches the libraries keep under HOME, as docs/cli.md lists them: matplotlib's font cache
-# and config. Everything else under HOME fails the test.
-DOCUMENTED_HOME = (".cache/matplotlib/", ".config/matplotlib/")
+# and config, and the compiled kernels (numba's cache; $NUMBA_CACHE_DIR when set). Everything else
+# under HOME fails the test.
+DOCUMENTED_HOME = (".cache/matplotlib/", ".config/matplotlib/", ".cache/fgfusion/numba/")
+# what may stay in TMPDIR after the commands (docs/cli.md): nothing of ours; Dask's scratch space
+DOCUMENTED_TMP = ("dask-scratch-space/",)
 
 
 def _files(root: Path) -> set[str]:
     return {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()}
+
+
+def _tree(root: Path) -> dict[str, tuple[int, int]]:
+    """(size, mtime) of every file of the repository's packages (Python's bytecode aside)."""
+    out = {}
+    for pkg in ("fgfusion", "kalman_baseline"):
+        for p in (root / pkg).rglob("*"):
+            if p.is_file() and p.suffix != ".pyc":
+                st = p.stat()
+                out[p.relative_to(root).as_posix()] = (st.st_size, st.st_mtime_ns)
+    return out
+
+
+def _background_compiles(tmp: Path) -> list:
+    """The detached kernel compilations (python -m kalman_baseline.kernels) the commands started."""
+    psutil = pytest.importorskip("psutil")
+    out = []
+    for p in psutil.process_iter(["cmdline"]):
+        try:
+            if "kalman_baseline.kernels" in (p.info["cmdline"] or []) and p.environ().get("TMPDIR") == str(tmp):
+                out.append(p)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return out
 
 
 def test_cli_writes_only_where_told(tmp_path):
@@ -31,13 +61,14 @@ def test_cli_writes_only_where_told(tmp_path):
     work, home = tmp_path / "work", tmp_path / "home"
     (work / "out").mkdir(parents=True)  # --json and --out expect their folder (the others make it)
     home.mkdir()
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("XDG_", "MPLCONFIGDIR", "NUMBA_CACHE_DIR",
-                                                                    "DASK_"))}
+    # NUMBA_CACHE_DIR as the caller has it (unset: numba's default, which put the cache into the
+    # repository's tree; set: where the user told it)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XDG_", "MPLCONFIGDIR", "DASK_"))}
     env.update(HOME=str(home), PYTHONPATH=str(REPO), MPLBACKEND="Agg", TMPDIR=str(tmp_path / "tmp"))
     (tmp_path / "tmp").mkdir()
     cmds = [
         ["methods"], ["datasets"],
-        ["bench", "--dataset", SIM, "--methods", "madgwick,mahony", "--json", "out/b.json", "--report", "out/rep",
+        ["bench", "--dataset", SIM, "--methods", "madgwick,mahony,ahrs-ekf", "--json", "out/b.json", "--report", "out/rep",
          "--plots", "out/plots", "--rerun", "out/run.rrd"],
         ["run", "--dataset", SIM, "--method", "madgwick", "--out", "out/est.tum"],
         ["tune", "madgwick", "--dataset", SIM, "--grid", "beta=0.05:0.15:0.05", "--json", "out/tune.json",
@@ -49,6 +80,7 @@ def test_cli_writes_only_where_told(tmp_path):
     ]
     if importlib.util.find_spec("distributed") is not None:
         cmds.append(["bench", "--dataset", SIM, "--methods", "madgwick", "--workers", "2", "--store", "out/s.jsonl"])
+    tree = _tree(REPO)
     for argv in cmds:
         out = subprocess.run([sys.executable, "-m", "fgfusion.cli", *argv], cwd=work, env=env, capture_output=True,
                              text=True, timeout=600)
@@ -60,6 +92,25 @@ def test_cli_writes_only_where_told(tmp_path):
                   "out/tune.json", "out/tune.jsonl", "out/rep2/index.html", "out/calib.json"):
         assert named in written, named
     assert any(f.startswith("out/plots/") for f in written) and any(f.startswith("out/figs/") for f in written)
+    # a short ahrs-ekf run without a kernel cache starts the compilation in a detached process
+    # that outlives the command: once it has opened its cache (its lock file), it is stopped
+    numba_cache = Path(env["NUMBA_CACHE_DIR"]) if env.get("NUMBA_CACHE_DIR") else home / ".cache/fgfusion/numba"
+    compiles = _background_compiles(tmp_path / "tmp")
+    deadline = time.monotonic() + 120
+    while compiles and time.monotonic() < deadline and not any(numba_cache.rglob("*.lock")) \
+            and any(p.is_running() for p in compiles):
+        time.sleep(0.5)
+    for p in compiles:
+        if p.is_running():
+            p.terminate()
+            p.wait(30)
+    changed = sorted(f for f, st in _tree(REPO).items() if tree.get(f) != st)
+    assert not changed, f"written into the repository's tree: {changed}"
+    if compiles:
+        assert any(numba_cache.rglob("*.lock")), f"the background compilation did not use {numba_cache}"
     in_home = sorted(f for f in _files(home) if not f.startswith(DOCUMENTED_HOME))
     assert not in_home, in_home
-    print(f"work: {len(written)} files under out/; home: {sorted(_files(home))}")
+    in_tmp = sorted(f for f in _files(tmp_path / "tmp") if not f.startswith(DOCUMENTED_TMP))
+    assert not in_tmp, in_tmp
+    print(f"work: {len(written)} files under out/; home: {sorted(_files(home))}; "
+          f"tmp: {sorted(_files(tmp_path / 'tmp'))}; background compilations: {len(compiles)}")

@@ -335,14 +335,18 @@ _JIT: dict = {}
 
 
 def _kernel(name: str):
-    """The numba-compiled loop of filter ``name`` (compiled once, ≈1–5 s, cached on disk in
-    ``__pycache__`` next to this module so later processes skip it), or None without numba."""
+    """The numba-compiled loop of filter ``name`` (compiled once, ≈1–5 s, cached on disk with the
+    thesis's kernels, ``kalman_baseline.kernels.cache_dir()``, so later processes skip it), or None
+    without numba."""
     if name not in _JIT:
         try:
             import numba
         except ImportError:
             _JIT[name] = False
         else:
+            from kalman_baseline.kernels import use_cache_dir
+
+            use_cache_dir()  # never __pycache__ beside this file (inside a checkout)
             step, loop, step_global, _ = _FILTERS[name]
             # error_model="numpy": no Python division checks in the loop (the norms are tested
             # before they divide), 5 % faster and bit-identical; no fastmath (it would reorder the
