@@ -21,7 +21,8 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from . import __version__, datasets, estimators, sequence_setup, store
+from . import __version__, datasets, estimators, sequence_setup
+from .fingerprints import code_digest, code_identity, jsonable, sequence_digest
 from .metrics import Scores, score
 from .types import OrientationTrack, Sequence
 
@@ -39,22 +40,7 @@ class BenchResult:
     tracks: dict[str, dict[str, OrientationTrack]] = field(default_factory=dict)  # seq -> method -> track
 
     def to_json(self) -> dict:
-        return {"rows": [_jsonable(r) for r in self.rows], "meta": _jsonable(self.meta)}
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return None if math.isnan(v) else v
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
+        return {"rows": [jsonable(r) for r in self.rows], "meta": jsonable(self.meta)}
 
 
 SLAM_POSES = ("unknown", "body", "camera")
@@ -219,9 +205,9 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
         "setup": {s.name: sequence_setup.resolve(s).as_dict() for s in sequences if s.imu is not None},
         "setup_s": setup_s,
         "euler": euler,
-        # what computed the numbers (fgfusion.store): the code, and each sequence's loaded content
-        "provenance": {"code": store.code_identity(), "code_digest": store.code_digest(),
-                       "data_sha256": {s.name: store.sequence_digest(s) for s in sequences}},
+        # what computed the numbers (fgfusion.fingerprints): the code, and each sequence's loaded content
+        "provenance": {"code": code_identity(), "code_digest": code_digest(),
+                       "data_sha256": {s.name: sequence_digest(s) for s in sequences}},
     }
     return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)
 

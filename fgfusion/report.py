@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from . import bench
+from .fingerprints import jsonable
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +149,7 @@ def error_series(sequence, tracks: dict, max_points: int = MAX_POINTS) -> dict |
 
 def json_for_html(obj) -> str:
     """JSON safe inside a ``<script>`` element and HTML: ``<``, ``>``, ``&``, U+2028/9 escaped."""
-    text = obj if isinstance(obj, str) else json.dumps(bench._jsonable(obj), allow_nan=False, default=str)
+    text = obj if isinstance(obj, str) else json.dumps(jsonable(obj), allow_nan=False, default=str)
     return (text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
             .replace("\u2028", "\\u2028").replace("\u2029", "\\u2029"))
 

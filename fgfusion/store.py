@@ -24,21 +24,24 @@ append first cuts it off, so the new lines start on a line of their own.
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import importlib.metadata
 import inspect
 import json
 import logging
 import os
-import platform
-import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from . import __version__
+from .fingerprints import (
+    NUMERICAL_DEPENDENCIES,
+    code_digest,
+    code_identity,
+    file_identity,
+    json_digest,
+    jsonable,
+    package_roots,
+    sequence_digest,
+    source_hash,
+)
 
 log = logging.getLogger(__name__)
 
@@ -47,154 +50,6 @@ __all__ = ["ResultStore", "code_identity", "code_digest", "run_identity", "row_k
 
 # the distributions whose version can change a number in a row (solvers, filters, loaders, numba's
 # compiled kernels); a missing one is recorded as None
-NUMERICAL_DEPENDENCIES = ("numpy", "scipy", "gtsam", "numba", "h5py", "vqf", "imufusion", "ahrs",
-                          "opencv-python-headless", "rosbags")
-
-_PACKAGES = ("fgfusion", "kalman_baseline")
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def source_hash(roots: list[Path] | None = None) -> str:
-    """SHA-256 over the relative paths and contents of every ``*.py`` file under ``roots`` (default:
-    the installed ``fgfusion`` and ``kalman_baseline`` packages): changes with any code change,
-    committed or not, with or without git."""
-    if roots is None:
-        roots = _package_roots()
-    h = hashlib.sha256()
-    for root in roots:
-        root = Path(root)
-        for p in sorted(root.rglob("*.py")):
-            if "__pycache__" in p.parts:
-                continue
-            h.update(f"{root.name}/{p.relative_to(root).as_posix()}\0".encode())
-            h.update(p.read_bytes())
-            h.update(b"\0")
-    return h.hexdigest()
-
-
-def _git_revision() -> str | None:
-    """The checkout's commit (``+dirty`` with uncommitted changes to the packages), or None."""
-    here = Path(__file__).resolve().parent
-    try:
-        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(here.parent), "status", "--porcelain", "--", *_PACKAGES],
-                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return rev + ("+dirty" if dirty else "") if rev else None
-
-
-def _version(dist: str) -> str | None:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-@functools.cache
-def code_identity() -> dict:
-    """What code computes a row here: package version, source hash, git revision (provenance only:
-    the key uses the source hash), Python, and the numerical dependencies' versions."""
-    return {"fgfusion": __version__, "source_sha256": source_hash(), "git": _git_revision(),
-            "python": platform.python_version(), "platform": f"{sys.platform}-{platform.machine()}",
-            "dependencies": {d: _version(d) for d in NUMERICAL_DEPENDENCIES}}
-
-
-def _digest(obj) -> str:
-    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:24]
-
-
-def code_digest(identity: dict | None = None) -> str:
-    """Digest of :func:`code_identity` less the git revision (the source hash already says it)."""
-    ident = dict(code_identity() if identity is None else identity)
-    ident.pop("git", None)
-    return _digest(ident)
-
-
-# ----------------------------------------------------------------------------------------------
-# the data's content
-
-def _feed(h, obj, depth: int = 0) -> None:
-    """Feed ``obj`` to hash ``h`` by value: arrays by dtype, shape and bytes, containers in order
-    (dicts by sorted key), dataclass-like objects by their fields; callables by name only."""
-    if depth > 8:
-        return
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        h.update(repr(obj).encode())
-    elif isinstance(obj, np.ndarray):
-        a = np.ascontiguousarray(obj)
-        h.update(f"nd{a.dtype.str}{a.shape}".encode())
-        if a.dtype.hasobject:
-            for v in a.ravel():
-                _feed(h, v, depth + 1)
-        else:
-            h.update(a.tobytes())
-    elif isinstance(obj, np.generic):
-        h.update(repr(obj.item()).encode())
-    elif isinstance(obj, dict):
-        h.update(b"{")
-        for k in sorted(obj, key=str):
-            h.update(str(k).encode() + b":")
-            _feed(h, obj[k], depth + 1)
-        h.update(b"}")
-    elif isinstance(obj, (list, tuple)):
-        h.update(b"[")
-        for v in obj:
-            _feed(h, v, depth + 1)
-        h.update(b"]")
-    elif callable(obj):  # e.g. a camera stream's frame reader: its images are read from files
-        h.update(f"callable {getattr(obj, '__qualname__', type(obj).__name__)}".encode())
-    elif hasattr(obj, "__dict__"):
-        h.update(type(obj).__name__.encode())
-        _feed(h, vars(obj), depth + 1)
-    else:
-        h.update(repr(obj).encode())
-
-
-def sequence_digest(sequence) -> str:
-    """SHA-256 of a loaded sequence's content: every IMU, truth and SLAM array, the camera stream's
-    description, the name, navigation frame and metadata (score mask, groups, repairs...). Hashing
-    what the loader produced, not the files' paths: edited or replaced data changes it, moved data
-    does not, and a loader's reading of the files is covered by the source hash."""
-    h = hashlib.sha256()
-    _feed(h, {"name": sequence.name, "nav_frame": sequence.nav_frame, "imu": sequence.imu,
-              "truth": sequence.truth, "slam": sequence.slam, "camera": sequence.camera,
-              "meta": {k: v for k, v in sequence.meta.items() if k != "dataset"}})
-    return h.hexdigest()
-
-
-@functools.lru_cache(maxsize=64)
-def _file_sha(path: str, size: int, mtime_ns: int) -> str:
-    return _sha256_file(Path(path))
-
-
-def file_identity(path) -> dict | None:
-    """``{"path", "sha256"}`` of a file (a folder: of its files), None for None."""
-    if path is None:
-        return None
-    p = Path(path)
-    if p.is_file():
-        st = p.stat()
-        return {"path": str(path), "sha256": _file_sha(str(p.resolve()), st.st_size, st.st_mtime_ns)}
-    if p.is_dir():
-        h = hashlib.sha256()
-        for f in sorted(q for q in p.rglob("*") if q.is_file()):
-            st = f.stat()
-            h.update(f"{f.relative_to(p).as_posix()}\0{_file_sha(str(f.resolve()), st.st_size, st.st_mtime_ns)}\0"
-                     .encode())
-        return {"path": str(path), "sha256": h.hexdigest()}
-    return {"path": str(path), "sha256": None}  # missing: the run reports it
-
-
 def _with_file_hashes(value):
     """A parameter value naming an existing file (a calibration, a SLAM log) as the file's identity."""
     if isinstance(value, str) and len(value) < 4096 and ("/" in value or "." in value):
@@ -240,11 +95,6 @@ def resolved_params(method: str, params: dict) -> dict:
     return {k: _with_file_hashes(v) for k, v in out.items()}
 
 
-def _package_roots() -> list[Path]:
-    import kalman_baseline
-
-    return [Path(__file__).resolve().parent, Path(kalman_baseline.__file__).resolve().parent]
-
 
 def _plugin_source(method: str) -> str | None:
     """SHA-256 of a method's module when it lives outside the hashed packages (a plug-in)."""
@@ -256,7 +106,7 @@ def _plugin_source(method: str) -> str | None:
     if not file:
         return None
     path = Path(file).resolve()
-    if any(path.is_relative_to(root) for root in _package_roots()):
+    if any(path.is_relative_to(root) for root in package_roots()):
         return None
     return file_identity(path)["sha256"]
 
@@ -282,7 +132,7 @@ def run_identity(dataset: str, sequence: str, data_sha256: str | None, method: s
 
 def row_key(identity: dict) -> str:
     """Hex digest of a :func:`run_identity`."""
-    return _digest(identity)
+    return json_digest(identity)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -367,7 +217,6 @@ class ResultStore:
         """Append ``(key, row)`` pairs (one finished task's rows), with their run identities
         (:func:`run_identity`, in the same order) when given; the code identity they name is
         written first when the store does not hold it yet."""
-        from .bench import _jsonable
 
         lines = []
         for i, (key, row) in enumerate(items):
@@ -381,7 +230,7 @@ class ResultStore:
                                             separators=(",", ":")) + "\n")
                 rec["run"] = run
                 self.runs[key] = run
-            rec["row"] = _jsonable(row)
+            rec["row"] = jsonable(row)
             self.rows[key] = row
             lines.append(json.dumps(rec, separators=(",", ":")) + "\n")
         self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -142,7 +142,7 @@ class TuneResult:
         return float(self.table[self._idx(names), k, 0].mean())
 
     def to_json(self) -> dict:
-        from .bench import _jsonable
+        from .fingerprints import jsonable
 
         grid_rows = []
         for r in self.rows:
@@ -161,7 +161,7 @@ class TuneResult:
             out["split"] = {"development": dev, "held_out": held,
                             "held_out_mean_total_rmse_deg": self.mean_at(t["index"], held),
                             "held_out_best": best_held}
-        return _jsonable(out)
+        return jsonable(out)
 
 
 def tune(method_spec: str, specs: list[str], grid: dict[str, list], *, workers: int | None = None,

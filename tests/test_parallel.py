@@ -11,6 +11,7 @@ import pytest
 
 from fgfusion import bench, estimators
 from fgfusion.datapath import data_path
+from fgfusion.fingerprints import jsonable
 from fgfusion.parallel import Engine, run_runs
 from fgfusion.registry import Entry
 from fgfusion.store import ResultStore
@@ -37,7 +38,7 @@ def _strip(rows):
 
 
 def _jsonround(rows):
-    return json.loads(json.dumps([bench._jsonable(r) for r in rows]))
+    return json.loads(json.dumps([jsonable(r) for r in rows]))
 
 
 # ----------------------------------------------------------------------------------------------

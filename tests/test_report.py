@@ -132,7 +132,7 @@ def _bench_json(tmp_path: Path, seq_names=("trial-1", "trial-2"), methods=("est-
                          "dataset": "tiny:set", **sc.as_dict(), "error": None})
         series[name] = report.error_series(seq, tracks)
     path = tmp_path / "bench.json"
-    path.write_text(json.dumps({"rows": report.bench._jsonable(rows),
+    path.write_text(json.dumps({"rows": report.jsonable(rows),
                                 "meta": {"datasets": ["tiny:set"], "fgfusion_version": "test"},
                                 "series": series}))
     return path

@@ -1,0 +1,200 @@
+"""Fingerprints: what identifies the code, the data and a file, and the JSON form values take.
+
+One place for each: :func:`jsonable` (a row, a meta dict, as JSON takes them), :func:`code_identity`
+/ :func:`code_digest` (the package version, a hash of the packages' source, Python, the numerical
+dependencies), :func:`sequence_digest` (a loaded sequence's content), :func:`file_identity` (a
+file's or folder's content hash). The bench records them as provenance, the results store keys its
+rows with them (:mod:`fgfusion.store`). Below both: imports the standard library and numpy only.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import json
+import math
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+__all__ = ["jsonable", "code_identity", "code_digest", "json_digest", "source_hash", "sequence_digest",
+           "file_identity", "NUMERICAL_DEPENDENCIES"]
+
+
+def jsonable(obj):
+    """``obj`` as JSON takes it: numpy scalars and arrays as Python numbers and lists, tuples as
+    lists, NaN as None (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return None if math.isnan(v) else v
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    return obj
+
+
+NUMERICAL_DEPENDENCIES = ("numpy", "scipy", "gtsam", "numba", "h5py", "vqf", "imufusion", "ahrs",
+                          "opencv-python-headless", "rosbags")
+
+_PACKAGES = ("fgfusion", "kalman_baseline")
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def source_hash(roots: list[Path] | None = None) -> str:
+    """SHA-256 over the relative paths and contents of every ``*.py`` file under ``roots`` (default:
+    the installed ``fgfusion`` and ``kalman_baseline`` packages): changes with any code change,
+    committed or not, with or without git."""
+    if roots is None:
+        roots = package_roots()
+    h = hashlib.sha256()
+    for root in roots:
+        root = Path(root)
+        for p in sorted(root.rglob("*.py")):
+            if "__pycache__" in p.parts:
+                continue
+            h.update(f"{root.name}/{p.relative_to(root).as_posix()}\0".encode())
+            h.update(p.read_bytes())
+            h.update(b"\0")
+    return h.hexdigest()
+
+
+def _git_revision() -> str | None:
+    """The checkout's commit (``+dirty`` with uncommitted changes to the packages), or None."""
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here.parent), "status", "--porcelain", "--", *_PACKAGES],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("+dirty" if dirty else "") if rev else None
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+@functools.cache
+def code_identity() -> dict:
+    """What code computes a row here: package version, source hash, git revision (provenance only:
+    the key uses the source hash), Python, and the numerical dependencies' versions."""
+    return {"fgfusion": __version__, "source_sha256": source_hash(), "git": _git_revision(),
+            "python": platform.python_version(), "platform": f"{sys.platform}-{platform.machine()}",
+            "dependencies": {d: _version(d) for d in NUMERICAL_DEPENDENCIES}}
+
+
+def json_digest(obj) -> str:
+    """A short digest (24 hex digits of SHA-256) of a JSON-able value, keys sorted."""
+    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def code_digest(identity: dict | None = None) -> str:
+    """Digest of :func:`code_identity` less the git revision (the source hash already says it)."""
+    ident = dict(code_identity() if identity is None else identity)
+    ident.pop("git", None)
+    return json_digest(ident)
+
+
+# ----------------------------------------------------------------------------------------------
+# the data's content
+
+def _feed(h, obj, depth: int = 0) -> None:
+    """Feed ``obj`` to hash ``h`` by value: arrays by dtype, shape and bytes, containers in order
+    (dicts by sorted key), dataclass-like objects by their fields; callables by name only."""
+    if depth > 8:
+        return
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        h.update(repr(obj).encode())
+    elif isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        h.update(f"nd{a.dtype.str}{a.shape}".encode())
+        if a.dtype.hasobject:
+            for v in a.ravel():
+                _feed(h, v, depth + 1)
+        else:
+            h.update(a.tobytes())
+    elif isinstance(obj, np.generic):
+        h.update(repr(obj.item()).encode())
+    elif isinstance(obj, dict):
+        h.update(b"{")
+        for k in sorted(obj, key=str):
+            h.update(str(k).encode() + b":")
+            _feed(h, obj[k], depth + 1)
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[")
+        for v in obj:
+            _feed(h, v, depth + 1)
+        h.update(b"]")
+    elif callable(obj):  # e.g. a camera stream's frame reader: its images are read from files
+        h.update(f"callable {getattr(obj, '__qualname__', type(obj).__name__)}".encode())
+    elif hasattr(obj, "__dict__"):
+        h.update(type(obj).__name__.encode())
+        _feed(h, vars(obj), depth + 1)
+    else:
+        h.update(repr(obj).encode())
+
+
+def sequence_digest(sequence) -> str:
+    """SHA-256 of a loaded sequence's content: every IMU, truth and SLAM array, the camera stream's
+    description, the name, navigation frame and metadata (score mask, groups, repairs...). Hashing
+    what the loader produced, not the files' paths: edited or replaced data changes it, moved data
+    does not, and a loader's reading of the files is covered by the source hash."""
+    h = hashlib.sha256()
+    _feed(h, {"name": sequence.name, "nav_frame": sequence.nav_frame, "imu": sequence.imu,
+              "truth": sequence.truth, "slam": sequence.slam, "camera": sequence.camera,
+              "meta": {k: v for k, v in sequence.meta.items() if k != "dataset"}})
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=64)
+def _file_sha(path: str, size: int, mtime_ns: int) -> str:
+    return _sha256_file(Path(path))
+
+
+def file_identity(path) -> dict | None:
+    """``{"path", "sha256"}`` of a file (a folder: of its files), None for None."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_file():
+        st = p.stat()
+        return {"path": str(path), "sha256": _file_sha(str(p.resolve()), st.st_size, st.st_mtime_ns)}
+    if p.is_dir():
+        h = hashlib.sha256()
+        for f in sorted(q for q in p.rglob("*") if q.is_file()):
+            st = f.stat()
+            h.update(f"{f.relative_to(p).as_posix()}\0{_file_sha(str(f.resolve()), st.st_size, st.st_mtime_ns)}\0"
+                     .encode())
+        return {"path": str(path), "sha256": h.hexdigest()}
+    return {"path": str(path), "sha256": None}  # missing: the run reports it
+
+
+
+def package_roots() -> list[Path]:
+    import kalman_baseline
+
+    return [Path(__file__).resolve().parent, Path(kalman_baseline.__file__).resolve().parent]
