@@ -56,6 +56,7 @@ class Task:
     calibration: str | None = None
     slam: str | None = None
     euler: bool = True
+    code: str | None = None  # the client's code digest: checked where the task runs
 
     @property
     def label(self) -> str:
@@ -65,22 +66,46 @@ class Task:
 # ----------------------------------------------------------------------------------------------
 # what runs on a worker (module-level functions: Dask pickles them by reference)
 
-def _stamp(dataset: str, slam) -> tuple:
-    """(path, size, mtime) of the files a spec and a SLAM option name: a cached load is reused only
-    while they are unchanged (a long-lived process whose data was edited loads it again)."""
-    parts = dataset.split(":") + [str(x) for x in (slam if isinstance(slam, (tuple, list)) else [slam]) if x]
+def _named_files(dataset: str, slam) -> list[Path]:
+    """The files and folders a spec names: its path, every option value naming one (``mag_calib=FILE``,
+    ``truth=GT.txt``: as given, or beside the spec's path as slamfile resolves it), and the SLAM
+    option's files."""
+    from .datasets import parse_spec
+
+    try:
+        _, path, opts = parse_spec(dataset)
+    except ValueError:  # the load reports it
+        return []
+    names = [path] + [str(v) for v in opts.values() if isinstance(v, str)]
+    names += [str(x) for x in (slam if isinstance(slam, (tuple, list)) else [slam]) if x]
     out = []
-    for part in parts:
-        p = Path(part)
+    for name in names:
+        for p in (Path(name), Path(path).parent / name):
+            try:
+                if p.exists():
+                    out.append(p)
+                    break
+            except OSError:
+                continue
+    return out
+
+
+def _stamp(dataset: str, slam) -> tuple:
+    """(path, size, mtime) of every file a spec names (:func:`_named_files`; a folder: its files): a
+    cached load is reused only while they are unchanged (a long-lived process whose data, truth or
+    calibration file was edited loads it again)."""
+    out = []
+    for p in _named_files(dataset, slam):
         try:
-            files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else []
+            files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file())
             out += [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
         except OSError:
             continue
     return tuple(out)
 
 
-def _loaded(dataset: str, slam):
+def _loaded(dataset: str, slam) -> tuple[list, list[str]]:
+    """The spec's sequences as loaded here and their content digests (both cached per process)."""
     return _loaded_at(dataset, slam, _stamp(dataset, slam))
 
 
@@ -90,13 +115,16 @@ def _loaded_at(dataset: str, slam, stamp):
     # --slam-pose, --camera-calib (a tuple: hashable for the cache, JSON-able for the store key)
     if isinstance(slam, (tuple, list)):
         file, pose, calib = slam
-        return bench.load_sequences([dataset], slam_file=file, slam_pose=pose, camera_calib=calib)
-    return bench.load_sequences([dataset], slam_file=slam)
+        seqs = bench.load_sequences([dataset], slam_file=file, slam_pose=pose, camera_calib=calib)
+    else:
+        seqs = bench.load_sequences([dataset], slam_file=slam)
+    return seqs, [sequence_digest(s) for s in seqs]
 
 
 def list_sequences(dataset: str, slam: str | None = None) -> list[tuple[str, list[str], str]]:
     """(name, groups, content digest) of every sequence of a spec, loaded where this runs."""
-    return [(s.name, list(s.meta.get("groups", [])), sequence_digest(s)) for s in _loaded(dataset, slam)]
+    seqs, digests = _loaded(dataset, slam)
+    return [(s.name, list(s.meta.get("groups", [])), d) for s, d in zip(seqs, digests)]
 
 
 def worker_code() -> str:
@@ -104,9 +132,16 @@ def worker_code() -> str:
     return code_digest()
 
 
-def execute(task: Task) -> list[dict]:
-    """The rows of one task (one per parameter set), computed by the serial bench's code."""
-    seqs = _loaded(task.dataset, task.slam)
+def execute(task: Task) -> tuple[list[dict], str]:
+    """The rows of one task (one per parameter set), computed by the serial bench's code, and the
+    content digest of the sequence they were computed from (the data as read where this runs).
+    A task made by a client running other code fails here: its rows would be filed under the
+    client's code."""
+    here = code_digest()
+    if task.code is not None and here != task.code:
+        raise RuntimeError(f"this worker runs other fgfusion code or dependencies (code digest {here}, the "
+                           f"client's {task.code}): install the same version on every machine")
+    seqs, digests = _loaded(task.dataset, task.slam)
     seq = seqs[task.index]
     if seq.name != task.sequence:
         raise RuntimeError(f"{task.dataset}: sequence {task.index} is {seq.name!r} here, "
@@ -115,7 +150,7 @@ def execute(task: Task) -> list[dict]:
         estimators.register(Entry(task.method, task.target, "registered by the client"))
     runs = [(task.method, dict(p)) for p in task.params]
     result = bench.run_bench([seq], runs, calibration=task.calibration, progress=False, euler=task.euler)
-    return result.rows
+    return result.rows, digests[task.index]
 
 
 def error_row(task: Task, params: dict, groups: list[str], message: str) -> dict:
@@ -318,16 +353,19 @@ class Engine:
         if self.client is None:
             return list_sequences(dataset, slam)
         # the rows' keys name the client's code: a worker running other code would compute rows
-        # that the store files under the wrong code
-        there = self.client.submit(worker_code, pure=False).result()
-        if there != code_digest():
-            raise RuntimeError(f"the cluster's workers run other fgfusion code or dependencies (code digest "
-                               f"{there}, here {code_digest()}): install the same version on every machine")
+        # that the store files under the wrong code. Every worker is asked now (a clear stop
+        # before any work); each task checks again where it runs (a worker joining later)
+        here = code_digest()
+        other = {w: d for w, d in self.client.run(worker_code).items() if d != here}
+        if other:
+            raise RuntimeError(f"{len(other)} of the cluster's workers run other fgfusion code or dependencies "
+                               f"({', '.join(f'{w}: {d}' for w, d in sorted(other.items()))}; here {here}): "
+                               f"install the same version on every machine")
         return self.client.submit(list_sequences, dataset, slam, pure=False).result()
 
     def run(self, tasks: list[Task], on_done) -> None:
-        """Run ``tasks``; ``on_done(i, rows, exc)`` for each as it finishes (any order): ``rows``
-        from :func:`execute`, or ``exc`` when the task produced nothing."""
+        """Run ``tasks``; ``on_done(i, result, exc)`` for each as it finishes (any order): ``result``
+        from :func:`execute` (rows, data digest), or ``exc`` when the task produced nothing."""
         if self.client is None:
             for i, t in enumerate(tasks):
                 on_done(i, execute(t), None)
@@ -420,25 +458,33 @@ def run_runs(specs: list[str], runs: list[tuple[str, dict]], *, engine: Engine,
             if method not in estimators.METHODS:
                 raise ValueError(f"unknown method {method!r}")
             tasks.append(Task(spec, idx, name, method, estimators.METHODS[method].target,
-                              tuple(dict(runs[ri][1]) for ri in g), calibration, slam, euler))
+                              tuple(dict(runs[ri][1]) for ri in g), calibration, slam, euler, code_digest()))
             slots.append([(si, ri) for ri in g])
 
     n_runs = sum(len(s) for s in slots)
     bar = tqdm(total=n_runs, disable=None if progress is None else not progress, unit="run", leave=False)
     failed: list[str] = []
 
-    def on_done(i: int, got: list[dict] | None, exc: BaseException | None) -> None:
+    def on_done(i: int, result: tuple[list[dict], str] | None, exc: BaseException | None) -> None:
         task, cells = tasks[i], slots[i]
-        if got is None:
+        listed = digests[cells[0][0]]
+        if result is None:
             msg = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
             log.warning("%s: no result (%s)", task.label, msg)
             groups = sequences[cells[0][0]][3]
-            got = [error_row(task, runs[ri][1], groups, msg) for _, ri in cells]
+            got, read = [error_row(task, runs[ri][1], groups, msg) for _, ri in cells], listed
+        else:
+            got, read = result
+        if read != listed:  # the data where the task ran is not the data listed: key the rows on it
+            log.warning("%s: the sequence's content where the task ran (%s) differs from where it was "
+                        "listed (%s): its rows are stored under the data they were computed from",
+                        task.label, read[:12], listed[:12])
         items, item_runs = [], []
         for (si, ri), row in zip(cells, got, strict=True):
             rows[si][ri] = row
-            items.append((keys[si][ri], row))
-            item_runs.append(idents[si][ri])
+            ident = idents[si][ri] if read == listed else {**idents[si][ri], "data_sha256": read}
+            items.append((row_key(ident), row))
+            item_runs.append(ident)
             if row.get("error"):
                 failed.append(f"{task.label}: {row['error']}")
         if store is not None:

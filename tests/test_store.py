@@ -3,6 +3,7 @@ never serves a row computed from other parameters, defaults, data, scoring or co
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -13,6 +14,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fgfusion import estimators, store
@@ -222,3 +224,104 @@ def test_every_stored_row_records_what_produced_it(tmp_path):
     assert rows[1]["run"]["params"]["k_p"] == 0.5 and rows[1]["run"]["params"]["k_i"] == 0.0012
     again = ResultStore(st.path)
     assert again.codes == {lines[0]["code"]: store.code_identity()} and len(again.runs) == 2
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs the key missed (issue 34 item 1)
+
+def _tum(path: Path, rate: float, seconds: float = 12.0, wobble: float = 0.4) -> None:
+    """A TUM trajectory of a camera turning about the world's z and tilting a little."""
+    from scipy.spatial.transform import Rotation
+
+    t = np.arange(0.0, seconds, 1.0 / 30)
+    r = Rotation.from_euler("zyx", np.column_stack([rate * t, wobble * np.sin(t), 0.2 * np.cos(0.7 * t)]))
+    q = r.as_quat()  # x y z w
+    lines = [f"{ti:.6f} 0 0 1.5 {x:.9f} {y:.9f} {z:.9f} {w:.9f}" for ti, (x, y, z, w) in zip(t, q)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_resume_sees_an_edited_file_named_inside_the_spec_options(tmp_path):
+    """``slamfile:SLAM:truth=GT``: the truth file is named inside the options. Edited in place, the
+    sequence is loaded again and its rows run again (before: the process's sequence cache stamped
+    only the spec's path parts, so the old sequence and its stored row were served)."""
+    slam, gt = tmp_path / "slam.txt", tmp_path / "gt.txt"
+    _tum(slam, 0.3)
+    _tum(gt, 0.3)
+    spec = f"slamfile:{slam}:truth={gt},prepend_rest_s=2"
+    st = ResultStore(tmp_path / "s.jsonl")
+    first = _run(spec, [("madgwick", {})], st)
+    assert _run(spec, [("madgwick", {})], ResultStore(st.path), resume=True).meta["resumed_rows"] == 1
+    _tum(gt, 0.5, wobble=0.1)  # another truth, same path
+    again = _run(spec, [("madgwick", {})], ResultStore(st.path), resume=True)
+    assert again.meta["resumed_rows"] == 0
+    assert again.rows[0]["total_rmse_deg"] != first.rows[0]["total_rmse_deg"]
+    runs = list(ResultStore(st.path).runs.values())
+    assert len({r["data_sha256"] for r in runs}) == 2
+
+
+def test_a_row_is_keyed_on_the_data_where_it_was_read(tmp_path, monkeypatch):
+    """The data hash of a row is the one of the sequence its task loaded, not the one of the
+    listing (on a cluster another machine: before, a worker reading other data filed its rows under
+    the listing's hash)."""
+    from fgfusion import parallel
+
+    listed = Engine.list_sequences
+
+    def list_then_change_the_data(self, dataset, slam):
+        out = listed(self, dataset, slam)
+        # the tasks load the data again, and find other content (as a worker on another machine)
+        monkeypatch.setattr(parallel, "sequence_digest", lambda seq: "f" * 64)
+        parallel._loaded_at.cache_clear()
+        return out
+
+    monkeypatch.setattr(Engine, "list_sequences", list_then_change_the_data)
+    st = ResultStore(tmp_path / "s.jsonl")
+    res = _run(SIM, [("madgwick", {})], st)
+    assert res.rows[0]["error"] is None
+    (key, run), = ResultStore(st.path).runs.items()
+    assert run["data_sha256"] == "f" * 64 and key == row_key(run)
+
+
+def _pretend_other_code() -> None:
+    """Run on a worker: from now on it reports another code digest (as a worker with other code)."""
+    import fgfusion.parallel
+    import fgfusion.store
+
+    other = lambda identity=None: "0" * 24  # noqa: E731
+    fgfusion.store.code_digest = other
+    fgfusion.parallel.code_digest = other
+
+
+needs_dask = pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="needs dask.distributed")
+
+
+@needs_dask
+def test_a_worker_running_other_code_gives_no_row_under_the_clients_code(tmp_path, monkeypatch):
+    """The code digest is checked where each task runs: workers whose code changed after the run's
+    start (or joined with other code) give error rows, which the store never serves (before: the
+    run checked one task on one worker at the start, and filed the others' rows under its digest)."""
+    listed = Engine.list_sequences
+
+    def list_then_change_the_workers(self, dataset, slam):
+        out = listed(self, dataset, slam)
+        self.client.run(_pretend_other_code)
+        return out
+
+    monkeypatch.setattr(Engine, "list_sequences", list_then_change_the_workers)
+    st = ResultStore(tmp_path / "s.jsonl")
+    with Engine(workers=2) as eng:
+        res = run_runs([SIM], [("madgwick", {}), ("mahony", {})], engine=eng, store=st, progress=False)
+    assert all(r["error"] and "other fgfusion code" in r["error"] for r in res.rows), [r["error"] for r in res.rows]
+    again = ResultStore(st.path)
+    assert len(again.rows) == 2 and not any(again.done(k) for k in again.rows)
+
+
+@needs_dask
+def test_the_run_stops_at_once_when_any_worker_runs_other_code(tmp_path, monkeypatch):
+    """Before the run every worker is asked for its code digest (before: one task on one worker)."""
+    with Engine(workers=2) as eng:
+        worker = sorted(eng.client.scheduler_info()["workers"])[1]
+        eng.client.run(_pretend_other_code, workers=[worker])
+        with pytest.raises(RuntimeError, match="other fgfusion code") as exc:
+            run_runs([SIM], [("madgwick", {})], engine=eng, progress=False)
+    assert worker in str(exc.value)
