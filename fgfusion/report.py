@@ -530,66 +530,81 @@ def _consistency_figure(entries: list[dict]) -> dict:
 
 
 def _tune_section(src: Source, index: int) -> dict:
+    """A tune JSON's figures: the mean total RMSE per grid point (the TAGP criterion) over the
+    sequences, and with a split over the development half (where TAGP was chosen) and, next to
+    it, the held-out half; a heatmap for two parameters (cells labelled), a curve for one, and for
+    three or more a slice through the TAGP along each parameter."""
     import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
 
     tune = src.tune
     grid = tune.get("grid_values") or {}
     names = list(grid)
     seqs = list(dict.fromkeys(r["sequence"] for r in tune["grid"]))
-    # mean total RMSE over the sequences per grid point (the TAGP criterion)
-    acc: dict[tuple, list] = {}
-    for r in tune["grid"]:
-        point = tuple(r["params"].get(n) for n in names)
-        acc.setdefault(point, []).append(_num(r.get("total_rmse_deg")))
-    mean = {p: (None if any(v is None for v in vs) or len(vs) < len(seqs) else float(np.mean(vs)))
-            for p, vs in acc.items()}
+    split = tune.get("split") or {}
+    parts = [("development", split.get("development") or []), ("held out", split.get("held_out") or [])] \
+        if split.get("development") else [("all", seqs)]
+    means = []
+    for _, part in parts:
+        acc: dict[tuple, list] = {}
+        for r in tune["grid"]:
+            if r["sequence"] in part:
+                acc.setdefault(tuple(r["params"].get(n) for n in names), []).append(_num(r.get("total_rmse_deg")))
+        means.append({p: (None if any(v is None for v in vs) or len(vs) < len(part) else float(np.mean(vs)))
+                      for p, vs in acc.items()})
+    titles = [f"{label} ({len(part)} sequences)" for label, part in parts]
     tagp = tune.get("tagp") or {}
     tp = tagp.get("params") or {}
+    at = tuple(tp.get(n) for n in names)
     figs = []
     axes = [_axis(grid[n]) for n in names]
+    marker = {"symbol": "x", "size": 14, "color": "red"}
+    title = _esc(f"{tune['method']}: mean total RMSE per grid point" + (" (TAGP chosen on the development half)"
+                                                                      if split else ""))
     if len(names) == 2:
-        (xs, xtype), (ys, ytype) = axes
-        z = [[mean.get((x, y)) for x in grid[names[0]]] for y in grid[names[1]]]
-        fig = go.Figure(go.Heatmap(x=xs, y=ys, z=z, colorscale="Viridis_r",
-                                   colorbar={"title": "mean total RMSE (deg)"},
-                                   hovertemplate=f"{_esc(names[0])}=%{{x}}<br>{_esc(names[1])}=%{{y}}"
-                                                 "<br>%{z:.3f} deg<extra></extra>"))
-        if tp:
-            fig.add_trace(go.Scatter(x=[_axis_value(tp.get(names[0]), xtype)], y=[_axis_value(tp.get(names[1]), ytype)],
-                                     mode="markers+text", text=["TAGP"], textposition="top center", name="TAGP",
-                                     marker={"symbol": "x", "size": 14, "color": "red"}))
-        fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE over {len(seqs)} sequences"),
-                          xaxis_title=_esc(names[0]), yaxis_title=_esc(names[1]), height=520,
-                          xaxis_type=xtype, yaxis_type=ytype)
+        # grid points are discrete: categories, each cell labelled with its value
+        xs, ys = ([_axis_label(v) for v in grid[n]] for n in names)
+        fig = make_subplots(rows=1, cols=len(parts), subplot_titles=titles, horizontal_spacing=0.12)
+        for c, mean in enumerate(means, 1):
+            z = [[mean.get((x, y)) for x in grid[names[0]]] for y in grid[names[1]]]
+            right = (c / len(parts)) - (0.06 if c < len(parts) else 0.0)  # the subplot's right edge
+            fig.add_trace(go.Heatmap(x=xs, y=ys, z=z, colorscale="Viridis_r", texttemplate="%{z:.3f}",
+                                     colorbar={"title": "deg", "x": right + 0.005, "len": 0.9, "thickness": 12},
+                                     hovertemplate=f"{_esc(names[0])}=%{{x}}<br>{_esc(names[1])}=%{{y}}"
+                                                   "<br>%{z:.3f} deg<extra></extra>"), row=1, col=c)
+            if tp:
+                fig.add_trace(go.Scatter(x=[_axis_label(at[0])], y=[_axis_label(at[1])], mode="markers", name="TAGP",
+                                         marker={"symbol": "square-open", "size": 34, "color": "red",
+                                                 "line": {"width": 3}}, showlegend=c == 1), row=1, col=c)
+            fig.update_xaxes(title_text=_esc(names[0]), type="category", row=1, col=c)
+            fig.update_yaxes(title_text=_esc(names[1]), type="category", row=1, col=c)
+        fig.update_layout(title=title, height=480)
         figs.append(json.loads(fig.to_json()))
     elif len(names) == 1:
         (xs, xtype), = axes
-        fig = go.Figure(go.Scatter(x=xs, y=[mean.get((x,)) for x in grid[names[0]]], mode="lines+markers",
-                                   name="mean total RMSE"))
+        fig = go.Figure()
+        for (label, _), mean in zip(parts, means):
+            fig.add_trace(go.Scatter(x=xs, y=[mean.get((x,)) for x in grid[names[0]]], mode="lines+markers",
+                                     name=_esc(label)))
         if tp:
-            x = _axis_value(tp.get(names[0]), xtype)
-            fig.add_trace(go.Scatter(x=[x], y=[mean.get((tp.get(names[0]),))], mode="markers+text", text=["TAGP"],
-                                     textposition="top center", name="TAGP",
-                                     marker={"symbol": "x", "size": 14, "color": "red"}))
-        fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE over {len(seqs)} sequences"),
-                          xaxis_title=_esc(names[0]), yaxis_title="deg", height=420, xaxis_type=xtype)
+            fig.add_trace(go.Scatter(x=[_axis_value(at[0], xtype)], y=[means[0].get(at)], mode="markers+text",
+                                     text=["TAGP"], textposition="top center", name="TAGP", marker=marker))
+        fig.update_layout(title=title, xaxis_title=_esc(names[0]), yaxis_title="mean total RMSE (deg)", height=420,
+                          xaxis_type=xtype)
         figs.append(json.loads(fig.to_json()))
     elif len(names) > 2 and tp:
         # three or more parameters: a slice through the TAGP along each one (the others at TAGP's values)
-        from plotly.subplots import make_subplots
-
         fig = make_subplots(rows=1, cols=len(names), shared_yaxes=True, subplot_titles=[_esc(n) for n in names])
-        at = tuple(tp.get(n) for n in names)
         for c, (n, (xs, xtype)) in enumerate(zip(names, axes), 1):
-            ys = [mean.get(at[:c - 1] + (v,) + at[c:]) for v in grid[n]]
-            fig.add_trace(go.Scatter(x=xs, y=ys, mode="lines+markers", name=_esc(n), showlegend=False), row=1, col=c)
-            fig.add_trace(go.Scatter(x=[_axis_value(at[c - 1], xtype)], y=[mean.get(at)], mode="markers",
-                                     marker={"symbol": "x", "size": 12, "color": "red"}, name="TAGP",
-                                     showlegend=c == 1), row=1, col=c)
+            for k, ((label, _), mean) in enumerate(zip(parts, means)):
+                ys = [mean.get(at[:c - 1] + (v,) + at[c:]) for v in grid[n]]
+                fig.add_trace(go.Scatter(x=xs, y=ys, mode="lines+markers", name=_esc(label), legendgroup=label,
+                                         line={"color": PALETTE[k]}, showlegend=c == 1), row=1, col=c)
+            fig.add_trace(go.Scatter(x=[_axis_value(at[c - 1], xtype)], y=[means[0].get(at)], mode="markers",
+                                     marker=marker, name="TAGP", showlegend=c == 1), row=1, col=c)
             fig.update_xaxes(type=xtype, row=1, col=c)
-        fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE over {len(seqs)} sequences, "
-                                     "each parameter varied with the others at the TAGP"),
-                          yaxis_title="deg", height=420)
+        fig.update_layout(title=_esc(f"{tune['method']}: mean total RMSE, each parameter varied with the others "
+                                     "at the TAGP"), yaxis_title="deg", height=420)
         figs.append(json.loads(fig.to_json()))
     topt = [{"sequence": s, **(v or {})} for s, v in (tune.get("topt") or {}).items()]
     return {"index": index, "path": src.path, "method": tune["method"], "fixed": tune.get("fixed_params") or {},

@@ -366,8 +366,8 @@ def test_report_on_a_tune_json_with_word_valued_grids(tmp_path, grid, capsys):
     names = list(grid)
     trace = fig["data"][0]
     labels = [report._axis_label(v) for v in grid[names[0]]]
-    assert list(trace["x"]) == (labels if any(isinstance(v, (str, bool)) or v is None for v in grid[names[0]])
-                                else [float(v) for v in grid[names[0]]])
+    categorical = len(names) == 2 or any(isinstance(v, (str, bool)) or v is None for v in grid[names[0]])
+    assert list(trace["x"]) == (labels if categorical else [float(v) for v in grid[names[0]]])
     data = json.loads(path.read_text())
     want = {}
     for r in data["grid"]:
@@ -601,3 +601,23 @@ def test_method_label_keeps_the_calibration():
     b = {"method": "ahrs-ekf", "params": {"calibration": "cal-b.json"}}
     assert report.bench.method_label(a) != report.bench.method_label(b)
     assert "cal-a.json" in report.bench.method_label(a)
+
+
+def test_a_split_tune_json_shows_the_development_and_the_held_out_half(tmp_path):
+    """With --split the grid's means are drawn per half: the development half (where TAGP was
+    chosen) and the held-out one, each its own sequences' mean (before: one mean over both)."""
+    path = _tune_json(tmp_path)
+    data = json.loads(path.read_text())
+    data["split"] = {"development": ["trial-1"], "held_out": ["trial-2"], "held_out_mean_total_rmse_deg": 2.0}
+    path.write_text(json.dumps(data))
+    (section,) = report.build_context([report.load_source(path)])["tunes"]
+    (fig,) = section["figures"]
+    heat = [t for t in fig["data"] if t["type"] == "heatmap"]
+    assert len(heat) == 2
+    for trace, seq in zip(heat, ("trial-1", "trial-2")):
+        for i, kp in enumerate(data["grid_values"]["k_p"]):
+            for j, ki in enumerate(data["grid_values"]["k_i"]):
+                want = next(r["total_rmse_deg"] for r in data["grid"] if r["sequence"] == seq
+                            and r["params"] == {"k_p": kp, "k_i": ki})
+                assert trace["z"][j][i] == pytest.approx(want)
+    assert [a["text"] for a in fig["layout"]["annotations"]][:2] == ["development (1 sequences)", "held out (1 sequences)"]
