@@ -2,7 +2,7 @@
 
 Every import is counted, those inside functions too (grimp parses the whole module), the
 ``TYPE_CHECKING`` ones included. A circle is a strongly connected set of modules (more than one
-module reaching each other); each is printed with one cycle through it.
+module reaching each other); each is printed with one cycle through it, and any fails (exit 1).
 
     python .ci/import_graph.py [--top N]
 """
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
         if f.is_file():
             sizes.append((len(f.read_text().splitlines()), m))
     print("biggest modules: " + ", ".join(f"{m} {n}" for n, m in sorted(sizes, reverse=True)[:a.top]))
-    return 0
+    return 1 if comps else 0  # a circle fails CI (the layer contract forbids them too)
 
 
 if __name__ == "__main__":

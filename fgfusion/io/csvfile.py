@@ -363,7 +363,7 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
     imu = ImuData(t, f["gyr"], f["acc"], f["mag"], frame=frame, mag_unit=mag_unit, mask=mask,
                   mag_mask=rep.field_masks.get("mag"))
     # the initial rest (characterisation window of the filters and the smoother): detected
-    from ..calibration import detect_rest
+    from ..rest import detect_rest
 
     rest = float(rest_s) if rest_s is not None else detect_rest(imu)
     meta = {"rest_s": rest, "rest_mask": imu.t < imu.t[0] + rest, "dataset": "csv", "file": str(path), "columns": mapping, "columns_how": how, "units": units,

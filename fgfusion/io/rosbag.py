@@ -452,7 +452,7 @@ def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera
     finally:
         reader.close()
     # the initial rest (characterisation window of the filters and the smoother): detected
-    from ..calibration import detect_rest
+    from ..rest import detect_rest
 
     rest = float(rest_s) if rest_s is not None else detect_rest(imu_data)
     p = Path(path)
