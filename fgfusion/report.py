@@ -304,19 +304,19 @@ def _columns(rows: list[dict]) -> list[dict]:
     return cols
 
 
-def _causal(label: str, rows: list[dict]) -> dict:
-    """Whether a method is causal: the rows' ``causal``/``lookahead_s`` when they carry them, else
-    the method registry's description ("non-causal", "offline", a lag)."""
+def _causal(rows: list[dict]) -> dict:
+    """Whether a method is causal: the rows' ``causal``/``lookahead_s`` when they carry them (a
+    look-ahead shows as "N s ahead"), else the method registry's description ("non-causal",
+    "offline", a lag)."""
     from . import estimators
 
     flags = {r.get("causal") for r in rows if r.get("causal") is not None}
     look = [float(r["lookahead_s"]) for r in rows if _num(r.get("lookahead_s"))]
+    if look and max(look) > 0:
+        return {"text": f"{max(look):g} s ahead", "causal": flags == {True}, "lookahead_s": max(look), "source": "rows"}
     if flags:
-        if flags == {True}:
-            lag = max(look) if look else 0.0
-            return {"text": f"{lag:g} s ahead" if lag > 0 else "yes", "causal": True, "lookahead_s": lag,
-                    "source": "rows"}
-        return {"text": "no" if flags == {False} else "mixed", "causal": False, "source": "rows"}
+        text = "yes" if flags == {True} else "no" if flags == {False} else "mixed"
+        return {"text": text, "causal": flags == {True}, "source": "rows"}
     entry = estimators.METHODS.get(rows[0]["method"])
     summary = (entry.summary if entry is not None else "").lower()
     if not summary:
@@ -343,7 +343,7 @@ def _board(ds: str, rows: list[dict]) -> dict:
     for method, rs in by.items():
         e = {"method": method, "n": len({r["sequence"] for r in rs}), "failed": sum(
             1 for r in rows if _label(r) == method and r.get("error")),
-             "causal": _causal(method, [r for r in rows if _label(r) == method]), "cells": []}
+             "causal": _causal([r for r in rows if _label(r) == method]), "cells": []}
         for key, short in ANGLES:
             e[short] = _mean(_num(r.get(key)) for r in rs)
         for c in cols:
