@@ -381,6 +381,22 @@ def _colours(methods: list[str]) -> dict[str, str]:
     return {m: PALETTE[i % len(PALETTE)] for i, m in enumerate(methods)}
 
 
+def _axis_cap(board: dict) -> float | None:
+    """The bar chart's top: a method far worse than the others (overall mean above 3× the median
+    method's) would flatten every other bar to the floor; the axis then ends just above the rest,
+    and the worse bars are cut there (their values written on them)."""
+    totals = [e["total"] for e in board["entries"] if e["total"] is not None]
+    if len(totals) < 3:
+        return None
+    limit = 3 * float(np.median(totals))
+    kept = [v for e in board["entries"] if e["total"] is not None and e["total"] <= limit
+            for v in [e["total"]] + [c["value"] for c in e["cells"]] if v is not None]
+    everything = [v for e in board["entries"] for v in [e["total"]] + [c["value"] for c in e["cells"]] if v is not None]
+    if not kept or max(everything) <= 1.15 * max(kept):
+        return None
+    return 1.15 * max(kept)
+
+
 def _bar_figure(board: dict) -> dict | None:
     """Mean total RMSE per method and group (BROAD's paper figure): groups on x, a bar per method."""
     import plotly.graph_objects as go
@@ -390,34 +406,51 @@ def _bar_figure(board: dict) -> dict | None:
     cols = board["columns"]
     x = [_esc(f"all ({board['n']})")] + [_esc(f"{c['label']} ({c['n']})") for c in cols]
     colours = _colours([e["method"] for e in board["entries"]])
+    cap = _axis_cap(board)
     fig = go.Figure()
     for e in board["entries"]:
-        fig.add_trace(go.Bar(x=x, y=[e["total"]] + [c["value"] for c in e["cells"]], name=_esc(e["method"]),
-                             marker_color=colours[e["method"]],
+        y = [e["total"]] + [c["value"] for c in e["cells"]]
+        cut = [f"{v:.0f}" if cap is not None and v is not None and v > cap else "" for v in y]
+        fig.add_trace(go.Bar(x=x, y=y, name=_esc(e["method"]), marker_color=colours[e["method"]],
+                             text=cut, textposition="inside", insidetextanchor="end", textangle=-90,
+                             textfont={"size": 10},
                              hovertemplate="%{x}: %{y:.3f} deg<extra>" + _esc(e["method"]) + "</extra>"))
-    fig.update_layout(barmode="group", title=_esc(f"mean total RMSE per group · {board['dataset']}"),
+    title = f"mean total RMSE per group · {board['dataset']}"
+    if cap is not None:
+        title += f" (axis cut at {cap:.1f}°: the bars above are cut, their values on them)"
+    fig.update_layout(barmode="group", title=_esc(title), title_font_size=14,
                       yaxis_title="mean total RMSE (deg)", height=460,
+                      yaxis_range=[0, cap] if cap is not None else None,
                       legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom"},
                       margin={"l": 60, "r": 20, "t": 90, "b": 40})
     return json.loads(fig.to_json())
 
 
 def _heatmap_figure(ds: str, rows: list[dict], methods: list[str]) -> dict | None:
-    """Total RMSE per trial (rows) and method (columns), the value written in each cell."""
+    """Total RMSE per trial (rows) and method (columns), the value written in each cell; coloured on
+    a log scale (0.5° against 1° matters as much as 5° against 10°, and one failing method does not
+    wash out the others)."""
     import plotly.graph_objects as go
 
     seqs = list(dict.fromkeys(r["sequence"] for r in rows))
     if not seqs or not methods:
         return None
     cell = {(r["sequence"], _label(r)): r for r in rows}
-    z = [[None if (r := cell.get((s, m))) is None or r.get("error") else _num(r.get("total_rmse_deg"))
-          for m in methods] for s in seqs]
-    finite = [v for line in z for v in line if v is not None]
-    zmax = float(np.percentile(finite, 95)) if finite else None
+    vals = [[None if (r := cell.get((s, m))) is None or r.get("error") else _num(r.get("total_rmse_deg"))
+             for m in methods] for s in seqs]
+    finite = [v for line in vals for v in line if v is not None and v > 0]
+    if not finite:
+        return None
+    lo, hi = min(finite), max(finite)
+    ticks = [t for t in (0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200) if lo / 2 <= t <= hi * 2]
+    z = [[None if v is None else float(np.log10(max(v, lo))) for v in line] for line in vals]
     fig = go.Figure(go.Heatmap(
-        x=[_esc(m) for m in methods], y=[_esc(s) for s in seqs], z=z, zmin=0, zmax=zmax, colorscale="YlOrRd",
-        texttemplate="%{z:.2f}", textfont={"size": 11}, xgap=1, ygap=1,
-        colorbar={"title": "deg"}, hovertemplate="%{y}<br>%{x}: %{z:.3f} deg<extra></extra>"))
+        x=[_esc(m) for m in methods], y=[_esc(s) for s in seqs], z=z, customdata=vals, colorscale="YlOrRd",
+        zmin=float(np.log10(lo)), zmax=float(np.log10(hi)),
+        text=[[None if v is None else f"{v:.2f}" for v in line] for line in vals], texttemplate="%{text}",
+        textfont={"size": 11}, xgap=1, ygap=1,
+        colorbar={"title": "deg", "tickvals": [float(np.log10(t)) for t in ticks], "ticktext": [f"{t:g}" for t in ticks]},
+        hovertemplate="%{y}<br>%{x}: %{customdata:.3f} deg<extra></extra>"))
     fig.update_layout(title=_esc(f"total RMSE per trial · {ds}"), height=max(320, 24 * len(seqs) + 150),
                       yaxis={"autorange": "reversed", "type": "category"}, xaxis={"type": "category", "side": "top"},
                       margin={"l": 260, "r": 20, "t": 90, "b": 20})

@@ -515,11 +515,12 @@ def test_broad_report_in_headless_chromium_two_screens_numbers_charts(tmp_path):
             == 8 * len(bars[0][1])
         # the heatmap: trial x method, the JSON's values
         hm = driver.execute_script("var gd = document.querySelector('div.plot.heatmap'); "
-                                   "return [gd.data[0].x, gd.data[0].y, gd.data[0].z]")
+                                   "return [gd.data[0].x, gd.data[0].y, gd.data[0].customdata, gd.data[0].z]")
         assert hm[1] == list(BROAD_TRIALS) and sorted(hm[0]) == sorted(BROAD_METHODS)
         for i, t in enumerate(hm[1]):
             for j, m in enumerate(hm[0]):
-                assert hm[2][i][j] == next(r["total_rmse_deg"] for r in rows if r["sequence"] == t and r["method"] == m)
+                want = next(r["total_rmse_deg"] for r in rows if r["sequence"] == t and r["method"] == m)
+                assert hm[2][i][j] == want and hm[3][i][j] == pytest.approx(np.log10(want))  # coloured on a log scale
         # every chart drawn: pixels vary inside each plot box
         from selenium.webdriver.common.by import By
 
