@@ -6,12 +6,16 @@ writes, which adds the error-over-time series), results stores (``--store``, JSO
 JSON (``fgfusion tune --json``). The report is one ``index.html`` that works from ``file://``
 without a network: plotly's JavaScript is inlined, every figure's data is embedded.
 
-Sections: a leaderboard per dataset and per BROAD group (mean RMSE over the sequences, ranked);
-per-trial tables (total, heading and inclination RMSE; the best per row marked; columns sortable);
-error over time per trial and method (total, heading, inclination; the scored phases — BROAD's
-movement phases — shaded; zoomable); consistency per method (NEES, covariance trace); tune
-heatmaps with BROAD's TAGP and TOPT; and the provenance of every input (code, dependencies,
-data hashes, each stored row's run identity).
+Sections, per dataset first the figure of the results, as BROAD's paper draws it: one
+leaderboard (a row per method with its causal flag, ranked by the mean total RMSE; the mean total,
+heading and inclination RMSE; BROAD's groups as columns — undisturbed rotation/translation/
+combined, disturbed tapping/vibration/magnets), a bar chart of the mean total RMSE per method and
+group, a trial × method heatmap, the filter-vs-smoother pairs; the numbers per trial (folded);
+then error over time per trial and method (folded, drawn when opened; the scored phases shaded);
+consistency per method (NEES, covariance trace); tune grids with BROAD's TAGP (development and
+held-out halves with a split) and TOPT; and the provenance of every input (code, dependencies,
+data hashes, each stored row's run identity). One row per (sequence, method, code):
+:func:`select_versions`.
 
 Escaping: every string from the inputs reaches the page through Jinja2 with autoescape (HTML) or
 as JSON inside ``<script type="application/json">`` with ``<``, ``>``, ``&``, U+2028 and U+2029

@@ -497,9 +497,10 @@ def test_broad_report_in_headless_chromium_two_screens_numbers_charts(tmp_path):
         assert len(groups) == len(heads) - 7 == 9
         for line in board:
             method = line[1][0]
-            for g, (_text, value, _) in zip(groups, line[7:]):
+            for g, (text, value, _) in zip(groups, line[7:]):
                 sel = [r["total_rmse_deg"] for r in rows if r["method"] == method and (g == "all" or g in r["groups"])]
                 assert float(value) == pytest.approx(np.mean(sel), rel=1e-12), (method, g)
+                assert float(text) == pytest.approx(np.mean(sel), abs=0.0051)  # shown to 2 decimals
         totals = [float(line[4][1]) for line in board]
         assert totals == sorted(totals)
         # the bar chart: a bar per method and group, the group means
