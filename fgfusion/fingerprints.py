@@ -9,6 +9,7 @@ rows with them (:mod:`fgfusion.store`). Below both: imports the standard library
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import importlib.metadata
@@ -24,7 +25,7 @@ import numpy as np
 from . import __version__
 
 __all__ = ["jsonable", "code_identity", "code_digest", "json_digest", "source_hash", "sequence_digest",
-           "file_identity", "NUMERICAL_DEPENDENCIES"]
+           "feed", "content_digest", "Unhashable", "file_identity", "file_stamps", "NUMERICAL_DEPENDENCIES"]
 
 
 def jsonable(obj):
@@ -121,41 +122,76 @@ def code_digest(identity: dict | None = None) -> str:
 # ----------------------------------------------------------------------------------------------
 # the data's content
 
-def _feed(h, obj, depth: int = 0) -> None:
-    """Feed ``obj`` to hash ``h`` by value: arrays by dtype, shape and bytes, containers in order
-    (dicts by sorted key), dataclass-like objects by their fields; callables by name only."""
-    if depth > 8:
-        return
-    if obj is None or isinstance(obj, (bool, int, float, str)):
+class Unhashable(TypeError):
+    """A value :func:`feed` cannot fingerprint faithfully (``strict``): compute, do not cache."""
+
+
+def feed(h, obj, *, strict: bool = False, _open: tuple = ()) -> None:
+    """Feed ``obj`` to hash ``h`` by value: the one content hash of fgfusion (the results store's
+    data digests, the SLAM preparation's cache keys). Arrays by dtype, shape and bytes, containers
+    in order (dicts by sorted key), dataclass-like objects by their fields, a :class:`~pathlib.Path`
+    by the content of the file it names (its :func:`file_identity`). ``strict``: a callable, an
+    unknown kind or a container that contains itself raises :class:`Unhashable` (a cache key must
+    not be approximate); otherwise a callable is fed by its name (e.g. a camera stream's frame
+    reader: its images are read from files) and anything else by its ``repr``. Nothing is cut off:
+    nesting is followed to the end (a cycle is named, or raises when ``strict``)."""
+    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
         h.update(repr(obj).encode())
-    elif isinstance(obj, np.ndarray):
+        return
+    if isinstance(obj, np.generic):
+        h.update(repr(obj.item()).encode())
+        return
+    if isinstance(obj, Path):
+        h.update(f"path {obj}:".encode())
+        ident = file_identity(obj)
+        h.update(str(ident["sha256"]).encode())
+        return
+    if id(obj) in _open:
+        if strict:
+            raise Unhashable(f"a {type(obj).__name__} that contains itself")
+        h.update(b"<cycle>")
+        return
+    inner = _open + (id(obj),)
+    if isinstance(obj, np.ndarray):
         a = np.ascontiguousarray(obj)
         h.update(f"nd{a.dtype.str}{a.shape}".encode())
         if a.dtype.hasobject:
             for v in a.ravel():
-                _feed(h, v, depth + 1)
+                feed(h, v, strict=strict, _open=inner)
         else:
             h.update(a.tobytes())
-    elif isinstance(obj, np.generic):
-        h.update(repr(obj.item()).encode())
     elif isinstance(obj, dict):
         h.update(b"{")
         for k in sorted(obj, key=str):
             h.update(str(k).encode() + b":")
-            _feed(h, obj[k], depth + 1)
+            feed(h, obj[k], strict=strict, _open=inner)
         h.update(b"}")
     elif isinstance(obj, (list, tuple)):
         h.update(b"[")
         for v in obj:
-            _feed(h, v, depth + 1)
+            feed(h, v, strict=strict, _open=inner)
         h.update(b"]")
-    elif callable(obj):  # e.g. a camera stream's frame reader: its images are read from files
+    elif callable(obj):
+        if strict:
+            raise Unhashable(f"callable {getattr(obj, '__qualname__', type(obj).__name__)}")
         h.update(f"callable {getattr(obj, '__qualname__', type(obj).__name__)}".encode())
+    elif dataclasses.is_dataclass(obj):  # its declared fields: what it holds, not what was attached
+        h.update(type(obj).__name__.encode())
+        feed(h, {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}, strict=strict, _open=inner)
     elif hasattr(obj, "__dict__"):
         h.update(type(obj).__name__.encode())
-        _feed(h, vars(obj), depth + 1)
+        feed(h, vars(obj), strict=strict, _open=inner)
+    elif strict:
+        raise Unhashable(type(obj).__name__)
     else:
         h.update(repr(obj).encode())
+
+
+def content_digest(obj, *, strict: bool = False) -> str:
+    """SHA-256 (hex) of ``obj``'s content (:func:`feed`)."""
+    h = hashlib.sha256()
+    feed(h, obj, strict=strict)
+    return h.hexdigest()
 
 
 def sequence_digest(sequence) -> str:
@@ -164,10 +200,27 @@ def sequence_digest(sequence) -> str:
     what the loader produced, not the files' paths: edited or replaced data changes it, moved data
     does not, and a loader's reading of the files is covered by the source hash."""
     h = hashlib.sha256()
-    _feed(h, {"name": sequence.name, "nav_frame": sequence.nav_frame, "imu": sequence.imu,
+    feed(h, {"name": sequence.name, "nav_frame": sequence.nav_frame, "imu": sequence.imu,
               "truth": sequence.truth, "slam": sequence.slam, "camera": sequence.camera,
               "meta": {k: v for k, v in sequence.meta.items() if k != "dataset"}})
     return h.hexdigest()
+
+
+def file_stamps(path) -> tuple[tuple[str, int, int], ...]:
+    """``(path, size, mtime_ns)`` of a file, or of every file under a folder (sorted); ``()`` for
+    a path that names neither. The one file stamp: a content hash is reused while the stamp holds
+    (:func:`file_identity`), a loaded dataset is reloaded when it changes
+    (:mod:`fgfusion.parallel`)."""
+    p = Path(path)
+    try:
+        files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else []
+        out = []
+        for f in files:
+            st = f.stat()
+            out.append((str(f), st.st_size, st.st_mtime_ns))
+        return tuple(out)
+    except OSError:
+        return ()
 
 
 @functools.lru_cache(maxsize=64)
@@ -180,18 +233,16 @@ def file_identity(path) -> dict | None:
     if path is None:
         return None
     p = Path(path)
-    if p.is_file():
-        st = p.stat()
-        return {"path": str(path), "sha256": _file_sha(str(p.resolve()), st.st_size, st.st_mtime_ns)}
+    if p.is_file() and file_stamps(p):
+        _, size, mtime = file_stamps(p)[0]
+        return {"path": str(path), "sha256": _file_sha(str(p.resolve()), size, mtime)}
     if p.is_dir():
         h = hashlib.sha256()
-        for f in sorted(q for q in p.rglob("*") if q.is_file()):
-            st = f.stat()
-            h.update(f"{f.relative_to(p).as_posix()}\0{_file_sha(str(f.resolve()), st.st_size, st.st_mtime_ns)}\0"
-                     .encode())
+        for f, size, mtime in file_stamps(p):
+            f = Path(f)
+            h.update(f"{f.relative_to(p).as_posix()}\0{_file_sha(str(f.resolve()), size, mtime)}\0".encode())
         return {"path": str(path), "sha256": h.hexdigest()}
     return {"path": str(path), "sha256": None}  # missing: the run reports it
-
 
 
 def package_roots() -> list[Path]:

@@ -37,8 +37,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from . import __version__, bench, estimators
+from .fingerprints import code_digest, code_identity, file_stamps, sequence_digest
+from .network import is_loopback as is_loopback_address
 from .registry import Entry
-from .store import ResultStore, code_digest, code_identity, row_key, run_identity, sequence_digest
+from .store import ResultStore, row_key, run_identity
 
 log = logging.getLogger(__name__)
 
@@ -91,17 +93,11 @@ def _named_files(dataset: str, slam) -> list[Path]:
 
 
 def _stamp(dataset: str, slam) -> tuple:
-    """(path, size, mtime) of every file a spec names (:func:`_named_files`; a folder: its files): a
-    cached load is reused only while they are unchanged (a long-lived process whose data, truth or
-    calibration file was edited loads it again)."""
-    out = []
-    for p in _named_files(dataset, slam):
-        try:
-            files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file())
-            out += [(str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
-        except OSError:
-            continue
-    return tuple(out)
+    """The :func:`~fgfusion.fingerprints.file_stamps` of every file a spec names
+    (:func:`_named_files`; a folder: its files): a cached load is reused only while they are
+    unchanged (a long-lived process whose data, truth or calibration file was edited loads it
+    again)."""
+    return tuple(s for p in _named_files(dataset, slam) for s in file_stamps(p))
 
 
 def _loaded(dataset: str, slam) -> tuple[list, list[str]]:
@@ -164,38 +160,6 @@ def error_row(task: Task, params: dict, groups: list[str], message: str) -> dict
 
 # ----------------------------------------------------------------------------------------------
 # the scheduler's address and its security
-
-def is_loopback_address(address: str) -> bool:
-    """True when a Dask address (``tcp://host:port``, ``host:port``, ``tls://[::1]:port``) names
-    this machine's loopback interface: a loopback IP, ``localhost``, or a name that resolves
-    only to loopback addresses (an unresolvable name is not)."""
-    import ipaddress
-    import socket
-
-    if "://" in address:
-        scheme, rest = address.split("://", 1)
-        if scheme == "inproc":
-            return True
-    else:
-        rest = address
-    host = rest
-    if host.startswith("["):  # [IPv6]:port
-        host = host[1:].split("]", 1)[0]
-    elif host.count(":") == 1:
-        host = host.rsplit(":", 1)[0]
-    host = host.strip()
-    if not host or host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        pass
-    try:
-        infos = socket.getaddrinfo(host, None)
-    except OSError:
-        return False
-    return bool(infos) and all(ipaddress.ip_address(i[4][0].split("%")[0]).is_loopback for i in infos)
-
 
 # the client's keys of Dask's own configuration (distributed.yaml) -> distributed.Security's
 _TLS_CLIENT_KEYS = {"cert": "tls_client_cert", "key": "tls_client_key"}

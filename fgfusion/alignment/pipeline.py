@@ -21,7 +21,14 @@ from .association import interpolator
 from .clock import estimate_time_offset
 from .failures import detect_slam_failures
 from .result import WARN_RESIDUAL_DEG, Alignment
-from .rotation_fit import auto_window, estimate_world_to_nav, robust_hand_eye, undetermined_axis
+from .rotation_fit import (
+    auto_window,
+    estimate_world_to_nav,
+    growing_window,
+    hand_eye_conditioning,
+    robust_hand_eye,
+    undetermined_axis,
+)
 
 log = logging.getLogger(__name__)
 
@@ -217,8 +224,8 @@ def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: b
         return t0
     v = slam.valid
     ts, q = slam.t, slam.quat_wxyz
-    w = min_s
-    while t0 + w <= t_end:
+
+    def accept(w):
         m = v & (ts >= t0) & (ts <= t0 + w - max_offset_s)
         ok = m.sum() > 2
         if ok and offset:
@@ -226,14 +233,10 @@ def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: b
             rate = rot.angle_between(q[i[:-1]], q[i[1:]]) / np.maximum(np.diff(ts[i]), 1e-9)
             ok = int(np.sum(rate >= min_rate_rad_s)) >= min_intervals
         if ok and hand_eye:
-            from .association import relative_rotation_pairs
-            from .rotation_fit import conditioning as cond_of
-            _, vb = relative_rotation_pairs(q[m], q[m], ts[m], lag_s, min_angle_rad)
-            ok = cond_of(vb) >= conditioning
-        if ok:
-            return float(t0 + w)
-        w += step_s
-    return float(rel.t[-1])
+            ok = hand_eye_conditioning(q[m], ts[m], lag_s, min_angle_rad) >= conditioning
+        return ok
+    w = growing_window(t0, t_end, accept, min_s=min_s, step_s=step_s)
+    return float(rel.t[-1]) if w is None else float(t0 + w)
 
 
 def _causal_override(fd, inside: np.ndarray, min_valid: int = 20):

@@ -34,7 +34,8 @@ from .result import WARN_RESIDUAL_DEG, HandEye, WorldFit
 log = logging.getLogger(__name__)
 
 __all__ = ["fit_rotation", "estimate_camera_to_imu", "robust_hand_eye", "undetermined_axis",
-           "world_tilt", "estimate_world_to_nav", "auto_window", "conditioning", "GRAVITY_MODES"]
+           "world_tilt", "estimate_world_to_nav", "auto_window", "growing_window", "hand_eye_conditioning",
+           "conditioning", "GRAVITY_MODES"]
 
 GRAVITY_MODES = ("free", "aligned")
 
@@ -179,21 +180,39 @@ def estimate_world_to_nav(q_nb: np.ndarray, q_slam_cam: np.ndarray, q_imu_cam: n
     return WorldFit(q, float(np.sqrt(np.mean(ang**2))), len(samples), tilt, gravity)
 
 
+def growing_window(t0: float, t_end: float, accept, *, min_s: float = 10.0, step_s: float = 2.0) -> float | None:
+    """The shortest initial window ``w`` = ``min_s``, ``min_s + step_s``, ... (with ``t0 + w ≤
+    t_end``) that ``accept(w)`` takes; None when none does. The one growing-window search: the
+    hand-eye fit's window (:func:`auto_window`) and the online preparation's start
+    (:func:`fgfusion.alignment.pipeline.preparation_time`)."""
+    w = min_s
+    while t0 + w <= t_end:
+        if accept(w):
+            return float(w)
+        w += step_s
+    return None
+
+
+def hand_eye_conditioning(q_wxyz: np.ndarray, t: np.ndarray, lag_s: float = 0.5,
+                          min_angle_rad: float = np.radians(2.0)) -> float:
+    """:func:`conditioning` of a stream's relative rotations (pairs ``lag_s`` apart turning more
+    than ``min_angle_rad``): ≥ 0.2 when it turned about two axes, enough for a hand-eye fit."""
+    _, vb = relative_rotation_pairs(q_wxyz, q_wxyz, t, lag_s, min_angle_rad)
+    return _conditioning(vb)
+
+
 def auto_window(ref: OrientationTrack, slam: OrientationTrack, *, min_s: float = 10.0,
                 step_s: float = 2.0, conditioning: float = 0.2, lag_s: float = 0.5,
                 min_angle_rad: float = np.radians(2.0)) -> float:
     """The shortest initial window (≥ ``min_s``, from the SLAM's first sample) whose camera
-    motion makes the hand-eye problem well conditioned (:func:`conditioning` ≥ ``conditioning``,
-    i.e. rotation about two axes); the whole overlap when none is."""
+    motion makes the hand-eye problem well conditioned (:func:`hand_eye_conditioning` ≥
+    ``conditioning``, i.e. rotation about two axes); the whole overlap when none is."""
     t0 = max(ref.t[0], slam.t[0])
     t_end = min(ref.t[-1], slam.t[-1])
     q_sc = slam.quat_wxyz
-    w = min_s
-    while t0 + w < t_end:
+
+    def accept(w):
         m = (slam.t >= t0) & (slam.t <= t0 + w) & slam.valid
-        if m.sum() > 2:
-            _, vb = relative_rotation_pairs(q_sc[m], q_sc[m], slam.t[m], lag_s, min_angle_rad)
-            if _conditioning(vb) >= conditioning:
-                return float(w)
-        w += step_s
-    return float(t_end - t0)
+        return m.sum() > 2 and hand_eye_conditioning(q_sc[m], slam.t[m], lag_s, min_angle_rad) >= conditioning
+    w = growing_window(t0, t_end, accept, min_s=min_s, step_s=step_s)
+    return float(t_end - t0) if w is None else w

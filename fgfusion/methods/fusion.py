@@ -18,11 +18,10 @@ Pipeline per call (docs/thesis-reproduction.md explains each choice):
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 from collections import OrderedDict
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -38,8 +37,9 @@ from ..alignment import (  # noqa: F401
     resolve_gravity,
     resolve_time_offset,
 )
+from ..fingerprints import Unhashable, content_digest
 from ..metrics import resample
-from ..types import ImuData, OrientationTrack, Sequence
+from ..types import OrientationTrack, Sequence
 from .baseline import unlevel
 
 log = logging.getLogger(__name__)
@@ -157,57 +157,20 @@ _prep_lock = threading.Lock()
 _prep_stats = {"hits": 0, "misses": 0}
 
 
-class _Uncacheable(Exception):
-    """Something in the key cannot be fingerprinted faithfully: compute, do not cache."""
-
-
-def _digest(obj, h) -> None:
-    """Feed ``obj``'s full content into the hash ``h`` (every array byte, every field): two objects
-    with the same digest give the same preparation. Unknown kinds raise :class:`_Uncacheable`."""
-    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes, np.generic)):
-        h.update(f"{type(obj).__name__}:{obj!r};".encode())
-    elif isinstance(obj, np.ndarray):
-        a = np.ascontiguousarray(obj)
-        h.update(f"nd{a.dtype.str}{a.shape};".encode())
-        h.update(a.view(np.uint8).reshape(-1) if a.size else b"")
-    elif isinstance(obj, (list, tuple)):
-        h.update(f"{type(obj).__name__}{len(obj)}[".encode())
-        for v in obj:
-            _digest(v, h)
-        h.update(b"]")
-    elif isinstance(obj, dict):
-        h.update(f"dict{len(obj)}{{".encode())
-        for k in sorted(obj, key=repr):
-            _digest(k, h)
-            _digest(obj[k], h)
-        h.update(b"}")
-    elif isinstance(obj, Path):
-        # a file named as an option: its content decides, not its name
-        _digest(str(obj), h)
-        _digest(obj.read_bytes() if obj.is_file() else None, h)
-    elif isinstance(obj, (ImuData, OrientationTrack)):
-        h.update(type(obj).__name__.encode())
-        for f in fields(obj):
-            _digest(f.name, h)
-            _digest(getattr(obj, f.name), h)
-    else:
-        raise _Uncacheable(type(obj).__name__)
-
-
 def _prep_key(sequence: Sequence, options: dict) -> str | None:
     """Everything :func:`_prepare_core` reads: the IMU and SLAM samples, the sequence's frame,
-    meta data and camera mount, and every option; None when one of them cannot be fingerprinted."""
-    h = hashlib.blake2b(digest_size=20)
+    meta data and camera mount, and every option (:func:`fgfusion.fingerprints.content_digest`,
+    strict); None when one of them cannot be fingerprinted."""
     cam = sequence.camera
     try:
-        _digest([sequence.imu, sequence.slam, sequence.nav_frame, sequence.meta,
-                 None if cam is None else [cam.q_imu_cam_wxyz, cam.p_imu_cam]], h)
         # a trajectory file named by ``slam=``: its content is part of the key (through Path)
-        _digest({k: Path(v) if k == "slam" and isinstance(v, str) else v for k, v in options.items()}, h)
-    except (_Uncacheable, OSError) as exc:
+        return content_digest([sequence.imu, sequence.slam, sequence.nav_frame, sequence.meta,
+                               None if cam is None else [cam.q_imu_cam_wxyz, cam.p_imu_cam],
+                               {k: Path(v) if k == "slam" and isinstance(v, str) else v for k, v in options.items()}],
+                              strict=True)
+    except (Unhashable, OSError) as exc:
         log.debug("%s: preparation not cached (%s)", sequence.name, exc)
         return None
-    return h.hexdigest()
 
 
 def _frozen(obj):

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ..network import is_loopback
 from ._common import has_display, viewer_env
 
 RERUN_PIN = "rerun-sdk==0.41.0"
@@ -45,22 +46,6 @@ def register(subparsers) -> None:
                    help="row key to plot (repeatable; default total_rmse_deg)")
     p.add_argument("--formats", default="png,pdf", metavar="LIST", help="comma-separated (default png,pdf)")
     p.set_defaults(func=cmd_plots)
-
-
-def is_loopback(address: str) -> bool:
-    """Whether ``address`` (an IP or a host name) is this machine only (127.0.0.0/8, ::1, localhost)."""
-    import ipaddress
-    import socket
-
-    try:
-        return ipaddress.ip_address(address.strip("[]")).is_loopback
-    except ValueError:
-        pass
-    try:
-        infos = socket.getaddrinfo(address, None)
-    except OSError:
-        return False
-    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
 
 
 def _viewer_command() -> list[str] | None:
