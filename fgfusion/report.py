@@ -461,28 +461,37 @@ def _heatmap_figure(ds: str, rows: list[dict], methods: list[str]) -> dict | Non
     return json.loads(fig.to_json())
 
 
-def _pairs(ds: str, rows: list[dict]) -> tuple[list[dict], dict | None]:
+def _pairs(ds: str, rows: list[dict], ranked: list[str]) -> tuple[list[dict], dict | None]:
     """Each causal filter next to its smoother / offline variant (PAIRS) where both ran: the means,
     the ratio, on how many trials the smoother is better; a scatter of the trials (filter on x,
-    smoother on y: below the diagonal the smoother is better)."""
+    smoother on y: below the diagonal the smoother is better). A method run with several settings
+    (a grid) is represented by its best-ranked one (``ranked``: the leaderboard's order)."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
     ok = [r for r in rows if not r.get("error") and _num(r.get("total_rmse_deg")) is not None]
-    by_method: dict[str, dict[str, dict[str, float]]] = {}
+    by_label: dict[str, dict[str, float]] = {}
+    method_of: dict[str, str] = {}
     for r in ok:
-        by_method.setdefault(r["method"], {}).setdefault(_label(r), {})[r["sequence"]] = _num(r["total_rmse_deg"])
+        by_label.setdefault(_label(r), {})[r["sequence"]] = _num(r["total_rmse_deg"])
+        method_of[_label(r)] = r["method"]
+    best: dict[str, str] = {}
+    for label in ranked:
+        if label in method_of:
+            best.setdefault(method_of[label], label)
     out = []
     for f, sm in PAIRS:
-        for fl, fv in (by_method.get(f) or {}).items():
-            for sl, sv in (by_method.get(sm) or {}).items():
-                shared = sorted(set(fv) & set(sv))
-                if not shared:
-                    continue
-                a, b = [fv[s] for s in shared], [sv[s] for s in shared]
-                out.append({"filter": fl, "smoother": sl, "n": len(shared), "filter_mean": float(np.mean(a)),
-                            "smoother_mean": float(np.mean(b)), "ratio": float(np.mean(b) / np.mean(a)) if np.mean(a) else None,
-                            "smoother_better": sum(y < x for x, y in zip(a, b)), "sequences": shared, "a": a, "b": b})
+        if f not in best or sm not in best:
+            continue
+        fl, sl = best[f], best[sm]
+        fv, sv = by_label[fl], by_label[sl]
+        shared = [s for s in fv if s in sv]
+        if not shared:
+            continue
+        a, b = [fv[s] for s in shared], [sv[s] for s in shared]
+        out.append({"filter": fl, "smoother": sl, "n": len(shared), "filter_mean": float(np.mean(a)),
+                    "smoother_mean": float(np.mean(b)), "ratio": float(np.mean(b) / np.mean(a)) if np.mean(a) else None,
+                    "smoother_better": sum(y < x for x, y in zip(a, b)), "sequences": shared, "a": a, "b": b})
     if not out:
         return [], None
     fig = make_subplots(rows=1, cols=len(out), subplot_titles=[_esc(f"{p['filter']} vs {p['smoother']}") for p in out])
@@ -491,7 +500,7 @@ def _pairs(ds: str, rows: list[dict]) -> tuple[list[dict], dict | None]:
         fig.add_trace(go.Scatter(x=[0, hi], y=[0, hi], mode="lines", line={"dash": "dot", "color": "#999"},
                                  showlegend=False, hoverinfo="skip"), row=1, col=c)
         fig.add_trace(go.Scatter(x=p["a"], y=p["b"], mode="markers", text=[_esc(s) for s in p["sequences"]],
-                                 marker={"size": 8, "color": PALETTE[c - 1]}, showlegend=False,
+                                 marker={"size": 8, "color": PALETTE[(c - 1) % len(PALETTE)]}, showlegend=False,
                                  hovertemplate="%{text}<br>filter %{x:.3f}°, smoother %{y:.3f}°<extra></extra>"),
                       row=1, col=c)
         fig.update_xaxes(title_text=_esc(f"{p['filter']} (deg)"), range=[0, hi], row=1, col=c)
@@ -715,7 +724,7 @@ def build_context(sources: list[Source], *, all_versions: bool = False) -> dict:
             if fig is not None:
                 figures[f"{kind}-{d}"] = fig
                 section["figures"].append({"id": f"{kind}-{d}", "kind": kind})
-        pairs, pair_fig = _pairs(ds, [r for r in rs if _label(r) in methods])
+        pairs, pair_fig = _pairs(ds, rs, methods)
         section["pairs"] = pairs
         if pair_fig is not None:
             figures[f"pairs-{d}"] = pair_fig

@@ -623,3 +623,17 @@ def test_a_split_tune_json_shows_the_development_and_the_held_out_half(tmp_path)
                             and r["params"] == {"k_p": kp, "k_i": ki})
                 assert trace["z"][j][i] == pytest.approx(want)
     assert [a["text"] for a in fig["layout"]["annotations"]][:2] == ["development (1 sequences)", "held out (1 sequences)"]
+
+
+def test_a_grid_of_smoother_settings_pairs_its_best_setting_once(tmp_path):
+    """A store of two tune grids (fg-isam2 x 9, fg-batch x 18 settings): one pair, of each method's
+    best-ranked setting (before: a pair per combination of settings, and an IndexError past ten)."""
+    rows = []
+    for m, n in (("fg-isam2", 9), ("fg-batch", 18)):
+        for k in range(n):
+            for s in ("a", "b"):
+                rows.append({"sequence": s, "method": m, "params": {"k": k}, "groups": [], "dataset": "d",
+                             "total_rmse_deg": 1.0 + k + (m == "fg-isam2") + (s == "b"), "error": None})
+    (section,) = report.build_context([report.Source("grid.json", "bench", rows=rows)])["datasets"]
+    assert [(p["filter"], p["smoother"]) for p in section["pairs"]] == [("fg-isam2:k=0", "fg-batch:k=0")]
+    assert section["pairs"][0]["smoother_better"] == 2
