@@ -6,7 +6,7 @@
     python benchmarks/bench_speed.py --skip-online         # without fg-isam2 / fg-fixed-lag
     python benchmarks/bench_speed.py --methods vqf,vqf-offline,fg-batch --skip-fusion   # one lever, quickly
 
-Protocol: each method first pays its one-time setup (imports, numba compilation: the registry's
+Protocol: each method first pays its one-time setup (imports, the kernels' load or build: the registry's
 ``Entry.run_setup``, printed as ``setup s``) and one untimed run (warm caches); then ``--repeat``
 runs, each timed on this process's CPU clock (``time.process_time``: the shared machine's wall
 clock counts other jobs; GTSAM's wheel and the kernels are single-threaded) and the median kept.
@@ -116,10 +116,8 @@ def main() -> None:
     ap.add_argument("--skip-fusion", action="store_true", help="without the sim:thesis fusion table")
     ap.add_argument("--methods", help="comma-separated subset of the BROAD methods (default: all)")
     args = ap.parse_args()
-    # the kernels compiled (or loaded) before anything is timed: without a disk cache a short run
-    # would otherwise take the numpy reference while they compile in the background
-    from kalman_baseline import fusion as kb_fusion
-    kb_fusion.warm_up(wait=True)
+    from kalman_baseline import kernels
+    print(f"thesis filters: {kernels.library().describe()}")
 
     seqs = _broad(args.trials.split(","))
     print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")

@@ -4,7 +4,7 @@ Rows carry the metrics of :mod:`fgfusion.metrics` against the sequence's truth (
 ``sequence.meta["score_mask"]`` when a loader sets one, e.g. BROAD's movement phases), the
 runtime and throughput, and the sequence's groups (``sequence.meta["groups"]``) for grouped means.
 ``runtime_s`` and ``samples_per_s`` time the estimate only: a method's one-time costs (its
-imports, numba compilation: :meth:`fgfusion.registry.Entry.run_setup`) are paid before its first
+imports, loading compiled kernels, numba compilation: :meth:`fgfusion.registry.Entry.run_setup`) are paid before its first
 row and reported there as ``setup_s`` (0 on its later rows; per method in ``meta["setup_s"]``).
 A method that fails on a sequence gives a row with ``error`` set; the others still run.
 """

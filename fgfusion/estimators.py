@@ -17,9 +17,9 @@ from .types import ImuData, OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
 
-# one-time setup (numba compilation), run and timed apart from the estimate by the bench
-_EKF = "kalman_baseline.ahrs_ekf:warm_up"
-_FUSION = "kalman_baseline.fusion:warm_up"
+# one-time setup, run and timed apart from the estimate by the bench: loading the thesis filters'
+# compiled kernels (building them first when a source tree was not installed), numba compilation
+_KERNELS = "kalman_baseline.kernels:library"
 _BROAD_FILTERS = "fgfusion.methods.peers:warm_up_broad_filters"
 
 _FG_FULL = "fgfusion.graph.methods:result"  # the smoother's SmootherResult
@@ -28,24 +28,24 @@ _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
     Entry("ahrs-ekf", "fgfusion.methods.baseline:run_ahrs_ekf",
           "the thesis's 7-state quaternion AHRS EKF (3.36-3.42): gyro + inclinometer + compass",
-          setup=_EKF),
+          setup=_KERNELS),
     Entry("ahrs-ekf-robust", "fgfusion.methods.baseline:run_ahrs_ekf_robust",
           "ahrs-ekf with settings for real motion (gyro-noise Q, R of degrees, NIS and acc/mag gates)",
-          setup=_EKF),
+          setup=_KERNELS),
     Entry("slam", "fgfusion.methods.fusion:run_slam",
-          "the SLAM orientation stream alone, aligned to the navigation frame", setup=_EKF),
+          "the SLAM orientation stream alone, aligned to the navigation frame", setup=_KERNELS),
     Entry("fuse-augmented", "fgfusion.methods.fusion:run_fuse_augmented",
-          "AHRS + SLAM, augmented observation vector (4.3-4.4)", setup=_FUSION),
+          "AHRS + SLAM, augmented observation vector (4.3-4.4)", setup=_KERNELS),
     Entry("fuse-mmse", "fgfusion.methods.fusion:run_fuse_mmse",
-          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)", setup=_FUSION),
+          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)", setup=_KERNELS),
     Entry("fuse-t2t", "fgfusion.methods.fusion:run_fuse_t2t",
-          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)", setup=_FUSION),
+          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)", setup=_KERNELS),
     Entry("fuse-t2t-exact", "fgfusion.methods.fusion:run_fuse_t2t_exact",
-          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)", setup=_FUSION),
+          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)", setup=_KERNELS),
     Entry("fuse-convex", "fgfusion.methods.fusion:run_fuse_convex",
-          "AHRS + SLAM, basic convex combination (4.11-4.12)", setup=_FUSION),
+          "AHRS + SLAM, basic convex combination (4.11-4.12)", setup=_KERNELS),
     Entry("fuse-mtf", "fgfusion.methods.fusion:run_fuse_mtf",
-          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)", setup=_FUSION),
+          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)", setup=_KERNELS),
     Entry("monoslam", "fgfusion.methods.monoslam:run_monoslam",
           "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera"),
     # the factor-graph smoother (GTSAM)

@@ -21,7 +21,7 @@ class Entry:
     target: str  # "package.module:function"
     summary: str
     extra: str | None = None  # pip extra providing its optional dependencies
-    # "module:function" doing the method's one-time work (e.g. compiling its numba kernels), so
+    # "module:function" doing the method's one-time work (e.g. loading its compiled kernels), so
     # that a benchmark can run and time it apart from the estimate itself
     setup: str | None = None
     # "module:function" called as f(sequence, name, **params) for the method's whole result (an

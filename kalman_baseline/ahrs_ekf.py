@@ -44,12 +44,11 @@ innovation is implausible; the thesis's own advice is to give the inclinometer l
 motion (3.4.2). NaN components of z are simply not measured (the adapter's gates use that).
 
 This module is the readable reference: numpy, one method per equation. The implementation that
-runs by default (numba installed, extra ``fast``) is its scalar transcription in
-:mod:`kalman_baseline.kernels` — the same steps (``kernels.predict``, ``kernels.ekf_update``) drive
-:func:`run`'s loop, :class:`AhrsEkf` (``backend="auto"``/``"numba"``) and the fusion models' loop;
+runs by default is its scalar transcription in C (:mod:`kalman_baseline.kernels`, built by pip
+at install) — the same steps (``predict``, ``ekf_update``) drive :func:`run`'s loop,
+:class:`AhrsEkf` (``backend="auto"``/``"compiled"``) and the fusion models' loop;
 ``tests/test_kernels.py`` holds them equal to the numpy methods (``backend="python"``) on
-non-uniform time steps, gaps and every option. :func:`warm_up` compiles them ahead of a timed
-or real-time call.
+non-uniform time steps, gaps and every option.
 """
 
 from __future__ import annotations
@@ -65,7 +64,7 @@ from . import quaternion as qm
 __all__ = [
     "DEG2RAD", "measurement", "measurement_jacobian", "process_jacobian", "predict_state", "xi_matrix",
     "exp_jacobian", "initial_state",
-    "rotation_error_jacobian", "AhrsEkfParams", "AhrsEkf", "run", "numba_available",
+    "rotation_error_jacobian", "AhrsEkfParams", "AhrsEkf", "run", "BACKENDS", "resolve_backend",
 ]
 
 log = logging.getLogger(__name__)
@@ -284,29 +283,27 @@ class AhrsEkf:
     """The EKF, step by step (numpy). ``x`` (7,), ``P`` (7×7) are public and writable."""
 
     def __init__(self, params: AhrsEkfParams, *, backend: str = "auto"):
-        if backend not in ("auto", "numba", "python"):
-            raise ValueError(f"AhrsEkf: backend must be 'auto', 'numba' or 'python', got {backend!r}")
         self.params = params
-        self.backend = ("numba" if numba_available() else "python") if backend == "auto" else backend
+        self.backend = resolve_backend(backend, "AhrsEkf")
         self.x = params.x0.copy()
         self.P = params.P0.copy()
         self.last_innovation = np.full(3, np.nan)
         self.last_nis = np.nan
         self.last_accepted = False
         self._rejects = 0
-        self._work = kernels.workspace() if self.backend == "numba" else None
+        self._work = kernels.workspace() if self.backend == "compiled" else None
         self.normalize()
 
     # -- the filter ---------------------------------------------------------------------------
     def predict(self, gyr_deg_s, dt: float) -> None:
         """Propagate with a gyro sample (°/s) over ``dt`` (s); Q added once (3.39)."""
         p = self.params
-        if self.backend == "numba":  # the same step compiled (kernels.predict)
+        if self.backend == "compiled":  # the same step compiled (kernels.predict)
             x, P = np.array(self.x, dtype=float), np.array(self.P, dtype=float)
             exact, mode, _, qgyro, *_ = _flags(p)
-            kernels.compiled()["predict"](x, P, np.array(gyr_deg_s, dtype=float).reshape(3), float(dt),
-                                          kernels.as_arg(p.Q), exact, mode, qgyro,
-                                          kernels.as_arg(p.gyro_var_deg2_s2), self._work[0])
+            kernels.predict(x, P, np.array(gyr_deg_s, dtype=float).reshape(3), float(dt),
+                            kernels.as_arg(p.Q), exact, mode, qgyro, kernels.as_arg(p.gyro_var_deg2_s2),
+                            self._work)
             self.x, self.P = x, P
             return
         A = process_jacobian(self.x, gyr_deg_s, dt, p.exact_step)
@@ -325,13 +322,13 @@ class AhrsEkf:
         z = np.asarray(z, dtype=float)
         R = self.params.R if R is None else np.asarray(R, dtype=float)
         p = self.params
-        if self.backend == "numba":  # the same step compiled (kernels.ekf_update)
+        if self.backend == "compiled":  # the same step compiled (kernels.ekf_update)
             x, P = np.array(self.x, dtype=float), np.array(self.P, dtype=float)
             _, mode, inv, _, gate, inflate, reset = _flags(p)
             nu = np.empty(3)
-            nis, acc, self._rejects = kernels.compiled()["ekf_update"](
-                x, P, np.array(z, dtype=float).reshape(3), np.array(R, dtype=float), inv, mode, gate,
-                inflate, reset, int(self._rejects), nu, *self._work)
+            nis, acc, self._rejects = kernels.ekf_update(
+                x, P, np.array(z, dtype=float).reshape(3), np.array(R, dtype=float).reshape(3, 3), inv, mode,
+                gate, inflate, reset, int(self._rejects), nu, self._work)
             self.x, self.P = x, P
             self.last_innovation, self.last_nis, self.last_accepted = nu, float(nis), bool(acc)
             return nu
@@ -439,23 +436,19 @@ def initial_state(z0, bias_deg_s=(0.0, 0.0, 0.0)) -> np.ndarray:
     return np.concatenate([np.asarray(bias_deg_s, dtype=float), q])
 
 
-def numba_available() -> bool:
-    return kernels.available()
+BACKENDS = ("auto", "compiled", "python")
 
 
-def warm_up(wait: bool = False) -> None:
-    """Compile the numba kernels of :func:`run` and of :class:`AhrsEkf`'s steps now (no-op without
-    numba): a one-time cost after a fresh install (then cached on disk), paid here rather than
-    inside a timed or real-time call; the user is told when it takes long. Without a disk cache
-    and ``wait`` False, the compilation is started in the background instead and the short runs
-    use the numpy reference meanwhile (:func:`kalman_baseline.kernels.use_compiled`)."""
-    if not numba_available():
-        return
-    if not wait and not kernels.use_compiled("ahrs_loop", 0, "the thesis EKF"):
-        return
-    with kernels.compiling("the thesis EKF", ("ahrs_loop", "predict", "ekf_update")):
-        run(np.zeros((2, 3)), 0.01, np.zeros((2, 3)), AhrsEkfParams.thesis(), backend="numba")
-        AhrsEkf(AhrsEkfParams.thesis(), backend="numba").step(np.zeros(3), 0.01, np.zeros(3))
+def resolve_backend(backend: str, who: str) -> str:
+    """``"compiled"`` (the C kernels, :mod:`kalman_baseline.kernels`) or ``"python"`` (this numpy
+    reference) for a ``backend`` option; ``"auto"``: compiled when the kernels are available in
+    this process (built at install, or at first use from a source tree), else the reference."""
+    if backend not in BACKENDS:
+        hint = " ('numba' was replaced by 'compiled': the kernels are C now)" if backend == "numba" else ""
+        raise ValueError(f"{who}: backend must be 'auto', 'compiled' or 'python', got {backend!r}{hint}")
+    if backend == "auto":
+        return "compiled" if kernels.available() else "python"
+    return backend
 
 
 def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") -> dict[str, np.ndarray]:
@@ -465,8 +458,8 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
     (N, 3) rad (NaN yaw = no compass). Sample k: predict with ``gyr[k−1]`` over ``dt[k−1]`` (the
     gyro sample holds the mean rate over the interval that follows it), then update with
     ``z[k]``; sample 0 is the update of ``params.x0``.
-    ``backend``: ``"numba"``, ``"python"`` or ``"auto"`` (numba when importable, except on a short
-    run while the kernels are not compiled yet: :func:`kalman_baseline.kernels.use_compiled`).
+    ``backend``: ``"compiled"``, ``"python"`` or ``"auto"`` (:func:`resolve_backend`); the one that
+    ran is ``out["backend"]``.
 
     Returns arrays: ``x`` (N, 7), ``quat`` (N, 4) unit, ``bias_deg_s`` (N, 3), ``bias_var`` (N, 3)
     (°/s)², ``quat_cov_trace`` (N,), ``rot_cov`` (N, 3, 3) rad², ``innovation`` (N, 3) rad,
@@ -489,18 +482,13 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
     if (dts <= 0).any() or not np.all(np.isfinite(dts)):
         i = int(np.flatnonzero(~(dts > 0))[0])
         raise ValueError(f"run: dt must be positive and finite; bad at interval {i}")
-    if backend == "auto":
-        backend = "numba" if kernels.use_compiled("ahrs_loop", n, "the thesis EKF") else "python"
-    if backend == "numba":
-        out = _run_numba(gyr, dts, z, params)
-    elif backend == "python":
-        out = _run_python(gyr, dts, z, params)
-    else:
-        raise ValueError(f"run: backend must be 'auto', 'numba' or 'python', got {backend!r}")
+    backend = resolve_backend(backend, "run")
+    out = _run_compiled(gyr, dts, z, params) if backend == "compiled" else _run_python(gyr, dts, z, params)
     x = out["x"]
     qn = x[:, 3:] / np.linalg.norm(x[:, 3:], axis=1, keepdims=True)
     out["quat"] = qn
     out["bias_deg_s"] = x[:, :3].copy()
+    out["backend"] = backend
     return out
 
 
@@ -537,14 +525,14 @@ def _flags(params: AhrsEkfParams) -> tuple:
             -1 if params.nis_gate_reset_samples is None else int(params.nis_gate_reset_samples))
 
 
-def _run_numba(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
+def _run_compiled(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
     n = gyr.shape[0]
     out = {"x": np.empty((n, 7)), "bias_var": np.empty((n, 3)), "quat_cov_trace": np.empty(n),
            "rot_cov": np.empty((n, 3, 3)), "innovation": np.empty((n, 3)), "nis": np.empty(n),
            "accepted": np.zeros(n, np.bool_)}
     exact, mode, inv, qgyro, gate, inflate, reset = _flags(params)
     a = kernels.as_arg
-    kernels.compiled()["ahrs_loop"](
+    kernels.ahrs_loop(
         a(gyr), a(dts), a(z), a(params.Q), a(params.R), a(params.x0), a(params.P0), exact, mode, inv,
         qgyro, a(params.gyro_var_deg2_s2), gate, inflate, reset, out["x"], out["bias_var"],
         out["quat_cov_trace"], out["rot_cov"], out["innovation"], out["nis"], out["accepted"])

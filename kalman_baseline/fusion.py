@@ -27,9 +27,9 @@ thesis's metric — is ``trace(P_θθ)/4``).
 
 :func:`run_fusion` has two backends: the reference above (``"python"``: the generic algebra
 and :class:`~kalman_baseline.ahrs_ekf.AhrsEkf` objects, step by step, ≈1–5 k samples/s), the
-readable statement of the equations, and the implementation (``"numba"``, the default when numba
-is installed, extra ``fast``): :func:`kalman_baseline.kernels.fusion_loop`, the scalar
-transcription of the same loop on the EKF's compiled steps, each kernel naming the piece of the
+readable statement of the equations, and the implementation (``"compiled"``, the default: C built
+by pip at install, :func:`kalman_baseline.kernels.fusion_loop`), the scalar transcription of
+the same loop on the EKF's compiled steps, each kernel naming the piece of the
 reference it mirrors. ``tests/test_kernels.py`` and ``tests/test_fusion_fast.py`` hold them equal.
 
 Nothing here imports fgfusion: units are the thesis's (gyro °/s, angles rad).
@@ -44,7 +44,7 @@ import numpy as np
 
 from . import kernels
 from . import quaternion as qm
-from .ahrs_ekf import xi_matrix
+from .ahrs_ekf import resolve_backend, xi_matrix
 
 log = logging.getLogger(__name__)
 
@@ -437,23 +437,6 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
     return Jp1 @ P612 @ Jp2.T
 
 
-def warm_up(wait: bool = False) -> None:
-    """Compile the numba kernels of :func:`run_fusion` (and of the AHRS EKF it starts from) now;
-    no-op without numba; ``wait`` as :func:`kalman_baseline.ahrs_ekf.warm_up`'s."""
-    from .ahrs_ekf import AhrsEkfParams, numba_available
-    from .ahrs_ekf import warm_up as ekf_warm_up
-    if not numba_available():
-        return
-    ekf_warm_up(wait)
-    if not wait and not kernels.use_compiled("fusion_loop", 0, "the fusion models"):
-        return
-    with kernels.compiling("the fusion models", ("fusion_loop",)):
-        n = 2
-        slam = SlamMeasurements(np.zeros((1, 3)), np.tile(np.eye(3), (1, 1, 1)), np.tile(np.eye(3), (1, 1, 1)))
-        run_fusion("ahrs", np.zeros((n, 3)), 0.01, np.zeros((n, 3)), AhrsEkfParams.thesis(), slam,
-                   np.zeros(n, dtype=int), backend="numba")
-
-
 def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
                slam_index, *, R_ahrs=None, rho: float = 0.4,
                rho_mode: str = "elementwise", backend: str = "auto") -> dict[str, np.ndarray]:
@@ -475,10 +458,9 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     common-prior cross-covariance, fed back).
 
     ``backend``: ``"python"`` (the reference below, step by step on
-    :class:`~kalman_baseline.ahrs_ekf.AhrsEkf`), ``"numba"`` (the same algorithm compiled,
-    :func:`kalman_baseline.kernels.fusion_loop`; ≈10–30× faster, equal to rounding) or ``"auto"``
-    (numba when importable, except on a short run while the kernels are not compiled yet:
-    :func:`kalman_baseline.kernels.use_compiled`).
+    :class:`~kalman_baseline.ahrs_ekf.AhrsEkf`), ``"compiled"`` (the same algorithm in C,
+    :func:`kalman_baseline.kernels.fusion_loop`; ≈100× faster, equal to rounding) or ``"auto"``
+    (:func:`kalman_baseline.ahrs_ekf.resolve_backend`); the one that ran is ``out["backend"]``.
 
     Returns ``x`` (N, 7), ``P`` (N, 7, 7), ``quat`` (N, 4), ``quat_cov_trace`` (N,),
     ``rot_cov`` (N, 3, 3) rad², ``slam_used`` (N,) bool, ``cov_clipped`` (N,) bool (steps whose
@@ -503,13 +485,10 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     R1 = params.R if R_ahrs is None else np.asarray(R_ahrs, dtype=float)
     if rho_mode not in _RHO_MODES:
         raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {rho_mode!r}")
-    if backend == "auto":
-        backend = "numba" if kernels.use_compiled("fusion_loop", n, "the fusion models") else "python"
-    if backend not in ("numba", "python"):
-        raise ValueError(f"run_fusion: backend must be 'auto', 'numba' or 'python', got {backend!r}")
+    backend = resolve_backend(backend, "run_fusion")
     used = idx >= 0
 
-    if backend == "numba":
+    if backend == "compiled":
         x_out = np.empty((n, 7))
         P_out = np.empty((n, 7, 7))
         clipped = np.zeros(n, dtype=bool)
@@ -519,11 +498,11 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
             sz, srm, srt = slam.z, slam.R_meas, slam.R_track
         a = kernels.as_arg
         exact, mode, inv, qgyro, *_ = _flags(params)
-        kernels.compiled()["fusion_loop"](
+        kernels.fusion_loop(
             MODELS.index(model), a(gyr), a(dts), a(z1s), a(R1), a(params.Q), a(params.x0), a(params.P0),
             exact, mode, inv, qgyro, a(params.gyro_var_deg2_s2), a(sz), a(srm), a(srt),
             a(idx, np.int64), float(rho), _RHO_MODES.index(rho_mode), x_out, P_out, clipped)
-        return _fusion_outputs(x_out, P_out, used, clipped)
+        return _fusion_outputs(x_out, P_out, used, clipped, backend)
 
     f1 = AhrsEkf(params, backend="python")  # the AHRS filter (or the single filter of the feedback models)
     f2 = AhrsEkf(params, backend="python")  # the SLAM filter (track-to-track models)
@@ -598,13 +577,13 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         x_out[k], P_out[k], clip = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
         clipped[k] = clip
 
-    return _fusion_outputs(x_out, P_out, used, clipped)
+    return _fusion_outputs(x_out, P_out, used, clipped, "python")
 
 
 _RHO_MODES = ("elementwise", "diagonal", "matrix")
 
 
-def _fusion_outputs(x_out, P_out, used, clipped) -> dict[str, np.ndarray]:
+def _fusion_outputs(x_out, P_out, used, clipped, backend: str) -> dict[str, np.ndarray]:
     """run_fusion's read-outs: unit quaternion, ``G P_q Gᵀ`` (rotation_error_jacobian), trace."""
     quat = x_out[:, 3:] / np.linalg.norm(x_out[:, 3:], axis=1, keepdims=True)
     qs, qx, qy, qz = quat.T
@@ -614,7 +593,7 @@ def _fusion_outputs(x_out, P_out, used, clipped) -> dict[str, np.ndarray]:
     rot_cov = G @ P_out[:, 3:, 3:] @ np.swapaxes(G, 1, 2)
     return {"x": x_out, "P": P_out, "quat": quat, "rot_cov": 0.5 * (rot_cov + np.swapaxes(rot_cov, 1, 2)),
             "quat_cov_trace": np.trace(P_out[:, 3:, 3:], axis1=1, axis2=2), "slam_used": used,
-            "cov_clipped": clipped}
+            "cov_clipped": clipped, "backend": backend}
 
 
 def _cross_process_noise(params, x1, x2, dt):

@@ -84,7 +84,7 @@ def test_one_time_setup_runs_once_before_the_timed_call_and_is_reported_apart():
 
 
 def test_every_declared_setup_runs():
-    # the one-time setups (numba warm-ups) of the registered methods: they must run as declared
+    # the one-time setups (kernel loads, numba warm-ups) of the registered methods: they must run as declared
     for entry in estimators.METHODS.values():
         if entry.setup:
             entry.run_setup()

@@ -2,7 +2,7 @@
 --plots, --rerun) or into the documented caches of the libraries used (issue 27 item 5): the
 commands run in an empty folder with HOME and TMPDIR pointed at other empty ones; then all three
 are listed, and the repository's own tree is checked to be unchanged (numba's kernel cache and the
-detached background compile included, issue 34 item 4)."""
+thesis filters' C kernels built at first use included, issues 34 item 4 and 32 item 4)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import importlib.util
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -18,9 +17,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SIM = "sim:thesis:duration_s=20"
 # the caches the libraries keep under HOME, as docs/cli.md lists them: matplotlib's font cache
-# and config, and the compiled kernels (numba's cache; $NUMBA_CACHE_DIR when set). Everything else
-# under HOME fails the test.
-DOCUMENTED_HOME = (".cache/matplotlib/", ".config/matplotlib/", ".cache/fgfusion/numba/")
+# and config, and what fgfusion compiles (the C kernels of an uninstalled tree; numba's cache,
+# $NUMBA_CACHE_DIR when set). Everything else under HOME fails the test.
+DOCUMENTED_HOME = (".cache/matplotlib/", ".config/matplotlib/", ".cache/fgfusion/numba/",
+                   ".cache/fgfusion/kernels/")
 # what may stay in TMPDIR after the commands (docs/cli.md): nothing of ours; Dask's scratch space
 DOCUMENTED_TMP = ("dask-scratch-space/",)
 
@@ -37,19 +37,6 @@ def _tree(root: Path) -> dict[str, tuple[int, int]]:
             if p.is_file() and p.suffix != ".pyc":
                 st = p.stat()
                 out[p.relative_to(root).as_posix()] = (st.st_size, st.st_mtime_ns)
-    return out
-
-
-def _background_compiles(tmp: Path) -> list:
-    """The detached kernel compilations (python -m kalman_baseline.kernels) the commands started."""
-    psutil = pytest.importorskip("psutil")
-    out = []
-    for p in psutil.process_iter(["cmdline"]):
-        try:
-            if "kalman_baseline.kernels" in (p.info["cmdline"] or []) and p.environ().get("TMPDIR") == str(tmp):
-                out.append(p)
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
     return out
 
 
@@ -92,25 +79,11 @@ def test_cli_writes_only_where_told(tmp_path):
                   "out/tune.json", "out/tune.jsonl", "out/rep2/index.html", "out/calib.json"):
         assert named in written, named
     assert any(f.startswith("out/plots/") for f in written) and any(f.startswith("out/figs/") for f in written)
-    # a short ahrs-ekf run without a kernel cache starts the compilation in a detached process
-    # that outlives the command: once it has opened its cache (its lock file), it is stopped
-    numba_cache = Path(env["NUMBA_CACHE_DIR"]) if env.get("NUMBA_CACHE_DIR") else home / ".cache/fgfusion/numba"
-    compiles = _background_compiles(tmp_path / "tmp")
-    deadline = time.monotonic() + 120
-    while compiles and time.monotonic() < deadline and not any(numba_cache.rglob("*.lock")) \
-            and any(p.is_running() for p in compiles):
-        time.sleep(0.5)
-    for p in compiles:
-        if p.is_running():
-            p.terminate()
-            p.wait(30)
     changed = sorted(f for f, st in _tree(REPO).items() if tree.get(f) != st)
     assert not changed, f"written into the repository's tree: {changed}"
-    if compiles:
-        assert any(numba_cache.rglob("*.lock")), f"the background compilation did not use {numba_cache}"
     in_home = sorted(f for f in _files(home) if not f.startswith(DOCUMENTED_HOME))
     assert not in_home, in_home
     in_tmp = sorted(f for f in _files(tmp_path / "tmp") if not f.startswith(DOCUMENTED_TMP))
     assert not in_tmp, in_tmp
     print(f"work: {len(written)} files under out/; home: {sorted(_files(home))}; "
-          f"tmp: {sorted(_files(tmp_path / 'tmp'))}; background compilations: {len(compiles)}")
+          f"tmp: {sorted(_files(tmp_path / 'tmp'))}")

@@ -1,4 +1,4 @@
-"""The compiled fusion loop (``run_fusion(backend="numba")``) against the readable reference
+"""The compiled fusion loop (``run_fusion(backend="compiled")``) against the readable reference
 (``backend="python"``, step by step on AhrsEkf objects): same numbers for every model and the
 option paths (exact step, gyro noise, norm modes, invariant pitch, ρ modes, a missing compass,
 nothing measured, tracking lost), on a short simulated thesis experiment with irregular time
@@ -9,10 +9,9 @@ import pytest
 
 from fgfusion.methods import fusion as mf
 from fgfusion.sim.thesis import simulate_thesis
-from kalman_baseline import ahrs_ekf as E
 from kalman_baseline import fusion as kf
 
-pytestmark = pytest.mark.skipif(not E.numba_available(), reason="numba not installed")
+# no skip without the kernels: gcc is part of the supported setup (kalman_baseline.kernels)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +50,7 @@ def test_compiled_fusion_equals_reference(inputs, model, param_changes, options)
     gyr, dt, z, params, slam, idx = inputs
     p = params.replace(**param_changes)
     ref = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="python", **options)
-    out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="numba", **options)
+    out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="compiled", **options)
     # to rounding, amplified after a gap: the first update after 2 s of prediction has a gain near
     # H⁻¹ (P ≫ R), where the kernels' Cholesky and the reference's LU differ by ~1e-9 relative
     np.testing.assert_allclose(out["x"], ref["x"], rtol=1e-7, atol=1e-9)
@@ -67,7 +66,7 @@ def test_backend_and_rho_mode_are_checked(inputs):
     gyr, dt, z, params, slam, idx = inputs
     with pytest.raises(ValueError, match="backend"):
         kf.run_fusion("mtf", gyr, dt, z, params, slam, idx, backend="fortran")
-    for backend in ("python", "numba"):
+    for backend in ("python", "compiled"):
         with pytest.raises(ValueError, match="rho_mode"):
             kf.run_fusion("t2t", gyr, dt, z, params, slam, idx, rho_mode="cubic", backend=backend)
 

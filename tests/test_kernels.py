@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from fgfusion.sim.thesis import simulate_thesis
+from kalman_baseline import _build, kernels
 from kalman_baseline import ahrs_ekf as E
 from kalman_baseline import fusion as kf
-from kalman_baseline import kernels
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
-
+# no skip without the kernels: gcc is part of the supported setup, so a missing library fails here
 RTOL = 1e-10
 
 
@@ -51,7 +50,7 @@ def test_compiled_loop_equals_numpy_steps_on_irregular_time(opts):
     z[50:60, 0] = np.nan  # no inclinometer roll for a while
     p = E.AhrsEkfParams.thesis(**opts)
     dts = _dts(rng, n)
-    a = E.run(gyr, dts, z, p, backend="numba")
+    a = E.run(gyr, dts, z, p, backend="compiled")
     b = E.run(gyr, dts, z, p, backend="python")
     for key in ("x", "bias_var", "quat_cov_trace", "rot_cov"):
         _close(a[key], b[key], key)
@@ -66,7 +65,7 @@ def test_compiled_loop_equals_numpy_steps_on_irregular_time(opts):
 
 @pytest.mark.parametrize("opts", EKF_OPTIONS, ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()) or "thesis")
 def test_compiled_steps_equal_the_numpy_steps(opts):
-    """AhrsEkf(backend="numba").predict/update against the numpy methods, step by step, with
+    """AhrsEkf(backend="compiled").predict/update against the numpy methods, step by step, with
     missing components, a caller-supplied R, irregular steps and a caller-written state."""
     rng = np.random.default_rng(5)
     n = 200
@@ -76,7 +75,7 @@ def test_compiled_steps_equal_the_numpy_steps(opts):
     z[::17] = np.nan
     dts = _dts(rng, n + 1)
     p = E.AhrsEkfParams.thesis(**opts)
-    a, b = E.AhrsEkf(p, backend="python"), E.AhrsEkf(p, backend="numba")
+    a, b = E.AhrsEkf(p, backend="python"), E.AhrsEkf(p, backend="compiled")
     R2 = np.diag([1e-4, 2e-4, 5e-4])
     for k in range(n):
         a.predict(gyr[k], dts[k])
@@ -105,31 +104,26 @@ def _spd(rng, n):
 
 @pytest.mark.parametrize("n", [1, 3, 6, 7])
 def test_cholesky_solve_and_jacobi_eigh_match_lapack(n):
-    k = kernels.compiled()
     rng = np.random.default_rng(n)
     S = _spd(rng, n)
-    L = np.zeros((7, 7))
-    assert k["cholesky"](S, L, n)
+    L = kernels.cholesky(S, n)
+    assert L is not None
     np.testing.assert_allclose(L[:n, :n], np.linalg.cholesky(S), rtol=1e-12, atol=1e-12)
     B = rng.normal(size=(4, n))
-    X = B.copy()
-    k["chol_solve_rows"](L, X, n, 4)
+    X = kernels.chol_solve_rows(L, B)
     np.testing.assert_allclose(X, np.linalg.solve(S, B.T).T, rtol=1e-10, atol=1e-12)
-    assert not k["cholesky"](-S, L, n)
+    assert kernels.cholesky(-S, n) is None
     # a rank-deficient, indefinite symmetric matrix for the eigendecomposition
     U = np.linalg.qr(rng.normal(size=(n, n)))[0]
     lam = np.linspace(-2.0, 3.0, n)
     lam[: n // 3] = 0.0
     M = (U * lam) @ U.T
-    w, V = np.zeros(7), np.zeros((7, 7))
-    Mw = M.copy()
-    k["eigh_jacobi"](Mw, w, V, n)
-    np.testing.assert_allclose(np.sort(w[:n]), np.linalg.eigvalsh(M), atol=1e-12)
-    np.testing.assert_allclose((V[:n, :n] * w[:n]) @ V[:n, :n].T, M, atol=1e-12)
-    np.testing.assert_allclose(V[:n, :n].T @ V[:n, :n], np.eye(n), atol=1e-12)
-    Pi = np.zeros((7, 7))
-    k["pinv_sym"](M.copy(), n, 1e-12, Pi, V, w)
-    np.testing.assert_allclose(Pi[:n, :n], np.linalg.pinv(M, rcond=1e-12, hermitian=True), atol=1e-10)
+    w, V = kernels.eigh_jacobi(M)
+    np.testing.assert_allclose(np.sort(w), np.linalg.eigvalsh(M), atol=1e-12)
+    np.testing.assert_allclose((V * w) @ V.T, M, atol=1e-12)
+    np.testing.assert_allclose(V.T @ V, np.eye(n), atol=1e-12)
+    Pi = kernels.pinv_sym(M, 1e-12)
+    np.testing.assert_allclose(Pi, np.linalg.pinv(M, rcond=1e-12, hermitian=True), atol=1e-10)
 
 
 # -- an innovation covariance that is not positive definite (issue 23, item 8) -----------------
@@ -145,7 +139,7 @@ def test_an_indefinite_innovation_covariance_is_solved_as_numpy_does():
     gyr, dts, z = _short_run()
     p = E.AhrsEkfParams.thesis()
     p.R = np.diag([1e-4, -1.0, 1e-4])
-    a = E.run(gyr, dts, z, p, backend="numba")
+    a = E.run(gyr, dts, z, p, backend="compiled")
     b = E.run(gyr, dts, z, p, backend="python")
     for key in ("x", "quat_cov_trace", "nis"):
         _close(a[key], b[key], key)
@@ -156,7 +150,7 @@ def test_an_indefinite_innovation_covariance_is_solved_as_numpy_does():
     idx = np.arange(m)
     q = E.AhrsEkfParams.thesis()
     for model in ("augmented", "mmse"):
-        fa = kf.run_fusion(model, gyr, dts, z, q, meas, idx, backend="numba")
+        fa = kf.run_fusion(model, gyr, dts, z, q, meas, idx, backend="compiled")
         fb = kf.run_fusion(model, gyr, dts, z, q, meas, idx, backend="python")
         _close(fa["x"], fb["x"], model)
 
@@ -169,19 +163,19 @@ def test_a_singular_innovation_covariance_raises_as_numpy_does():
     with pytest.raises(np.linalg.LinAlgError):
         E.run(gyr, dts, z, p, backend="python")
     with pytest.raises(np.linalg.LinAlgError):
-        E.run(gyr, dts, z, p, backend="numba")
+        E.run(gyr, dts, z, p, backend="compiled")
 
 
 def test_gauss_solve_matches_lapack_on_an_indefinite_matrix():
-    k = kernels.compiled()
     rng = np.random.default_rng(4)
     for n in (1, 3, 6, 7):
         S = rng.normal(size=(n, n))
         S = S + S.T  # symmetric, indefinite
         B = rng.normal(size=(5, n))
-        X = B.copy()
-        k["gauss_solve_rows"](S, X, n, 5)
+        X = kernels.gauss_solve_rows(S, B)
         np.testing.assert_allclose(X, np.linalg.solve(S, B.T).T, rtol=1e-10, atol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        kernels.gauss_solve_rows(np.zeros((3, 3)), B[:, :3])
 
 
 def test_a_gate_must_be_positive():
@@ -189,72 +183,103 @@ def test_a_gate_must_be_positive():
         E.AhrsEkfParams.thesis(nis_gate=0.0)
 
 
-def test_warm_up_compiles_what_the_runs_use():
-    E.warm_up()
-    kf.warm_up()
-    k = kernels.compiled()
-    n_ahrs, n_fusion = len(k["ahrs_loop"].signatures), len(k["fusion_loop"].signatures)
-    # a real run on a sequence must not add a signature (it would compile inside the timed call)
-    seq = simulate_thesis(1, rest_s=2.0, segment_s=1.0)
+
+
+# -- where the compiled kernels come from (issue 32, items 4-5) ---------------------------------
+def _source_copy(tmp_path):
+    src = tmp_path / "src" / "_kernels.c"
+    src.parent.mkdir()
+    src.write_bytes(_build.SOURCE.read_bytes())
+    return src
+
+
+def test_a_source_tree_builds_its_library_once_and_finds_it_afterwards(tmp_path):
+    src = _source_copy(tmp_path)
+    first = kernels.load([tmp_path / "lib"], source=src)
+    assert first.how == "built" and first.available and first.build_s > 0
+    assert first.path.parent == tmp_path / "lib" and "built now" in first.describe()
+    assert first.handle.fgk_work_size() == 12 * 49 + 6 * 7  # kernels.workspace's Work struct
+    again = kernels.load([tmp_path / "lib"], source=src)
+    assert (again.how, again.path, again.build_s) == ("found", first.path, 0.0)
+
+
+def test_a_library_built_from_other_source_is_never_loaded(tmp_path):
+    src = _source_copy(tmp_path)
+    old = kernels.load([tmp_path / "lib"], source=src)
+    src.write_text(src.read_text() + "\n/* changed */\n")
+    stale = kernels.load([tmp_path / "lib"], build=False, source=src)
+    assert not stale.available and "not built" in stale.reason
+    new = kernels.load([tmp_path / "lib"], source=src)
+    assert new.how == "built" and new.path != old.path
+    assert not old.path.exists()  # the stale library is removed when its successor is built
+
+
+def test_a_compiler_error_is_a_reason_not_a_crash(tmp_path):
+    src = _source_copy(tmp_path)
+    src.write_text(src.read_text() + "\nthis is not C;\n")
+    lib = kernels.load([tmp_path / "lib"], source=src)
+    assert not lib.available and "failed" in lib.reason and "numpy reference" in lib.describe()
+
+
+def test_without_a_compiler_the_reference_runs_and_says_so_once(tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(_build, "compiler", lambda: None)
+    monkeypatch.setattr(kernels, "PACKAGE_DIR", tmp_path / "package")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setattr(kernels, "_library", None)
+    with caplog.at_level("WARNING", logger="kalman_baseline.kernels"):
+        assert not kernels.available()
+        gyr, dts, z = _short_run()
+        out = E.run(gyr, dts, z, E.AhrsEkfParams.thesis())
+        assert not kernels.available()
+    assert out["backend"] == "python"
+    told = [r for r in caplog.records if "no compiled kernels" in r.getMessage()]
+    assert len(told) == 1 and "no C compiler" in told[0].getMessage()
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        E.run(gyr, dts, z, E.AhrsEkfParams.thesis(), backend="compiled")
+
+
+def test_numba_as_a_backend_is_refused_with_its_successor_named():
+    gyr, dts, z = _short_run()
+    with pytest.raises(ValueError, match="'compiled'"):
+        E.run(gyr, dts, z, E.AhrsEkfParams.thesis(), backend="numba")
+
+
+def test_setup_loads_what_the_runs_use(tmp_path, monkeypatch):
+    """From a cold start (no library in this process, none on disk) the registry's one-time
+    setup pays the build, so that the timed runs after it build nothing."""
     from fgfusion import estimators
-    estimators.run("ahrs-ekf", seq)
-    estimators.run("fuse-mtf", seq)
-    assert (len(k["ahrs_loop"].signatures), len(k["fusion_loop"].signatures)) == (n_ahrs, n_fusion)
+    monkeypatch.setattr(kernels, "PACKAGE_DIR", tmp_path / "package")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setattr(kernels, "_library", None)
+    builds = []
+    real_build = _build.build
+    monkeypatch.setattr(_build, "build", lambda *a, **kw: builds.append(a) or real_build(*a, **kw))
+    seq = simulate_thesis(1, rest_s=2.0, segment_s=1.0)
+    for name in ("ahrs-ekf", "fuse-mtf"):
+        estimators.METHODS[name].run_setup()
+    lib = kernels.library()
+    assert len(builds) == 1 and lib.how == "built"
+    assert lib.path.parent == tmp_path / "cache" / "fgfusion" / "kernels"  # never into the checkout
+    for name in ("ahrs-ekf", "fuse-mtf"):
+        estimators.run(name, seq)
+    assert len(builds) == 1
 
 
-# -- the first run after a fresh install (issue 22, items 2-3) -----------------------------------
-@pytest.fixture
-def no_cache(monkeypatch):
-    """The kernels as after a fresh install: nothing compiled in this process, nothing on disk; the
-    background compilation recorded instead of started."""
-    started = []
-    monkeypatch.setattr(kernels, "_ready", set())
-    monkeypatch.setattr(kernels, "_background", None)
-    monkeypatch.setattr(kernels, "_told", False)
-    monkeypatch.setattr(kernels, "_built", lambda name: False)
-
-    def popen(*args, **kw):
-        started.append(args[0])
-        return False  # "could not start": a long run then compiles in process
-
-    import subprocess
-    monkeypatch.setattr(subprocess, "Popen", popen)
-    return started
-
-
-def test_short_runs_use_the_reference_while_the_kernels_compile_in_the_background(no_cache, caplog):
-    with caplog.at_level("WARNING", logger="kalman_baseline.kernels"):
-        assert not kernels.use_compiled("ahrs_loop", 3000, "the thesis EKF")
-        assert not kernels.use_compiled("fusion_loop", 3000, "the fusion models")
-    assert len(no_cache) == 1 and no_cache[0][-1] == "kalman_baseline.compile_kernels"  # started once
-    told = [r for r in caplog.records if "not built yet" in r.getMessage()]
-    assert len(told) == 1 and "CPU" in told[0].getMessage()  # what, how long; once
-    # a long recording still uses (and compiles) the kernel
-    assert kernels.use_compiled("ahrs_loop", kernels.REFERENCE_MAX_SAMPLES + 1, "the thesis EKF")
-
-
-def test_nothing_is_said_when_the_kernels_are_cached(monkeypatch, caplog):
-    monkeypatch.setattr(kernels, "_ready", set())
-    monkeypatch.setattr(kernels, "_built", lambda name: True)
-    with caplog.at_level("WARNING", logger="kalman_baseline.kernels"):
-        assert kernels.use_compiled("ahrs_loop", 10, "the thesis EKF")
-    assert not caplog.records
-
-
-def test_the_reference_path_gives_the_kernels_rows(no_cache):
-    """What a short run computes before the cache exists equals what it computes afterwards."""
+def test_every_fusion_model_gives_the_same_rows_on_both_backends():
+    """What the reference computes equals what the kernels compute, model by model, on the
+    prepared thesis experiment (the path a run without the kernels takes)."""
     from fgfusion.methods import fusion as mf
     seq = simulate_thesis(3, rest_s=4.0, segment_s=3.0)
-    mf.clear_prepare_cache()
-    inp = mf.prepare(seq)  # the AHRS pass on the reference (no cache)
+    inp = mf.prepare(seq)
     a = inp.ahrs_inputs
-    ref = E.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"], backend="numba")
+    ref = E.run(a["gyr_deg_s"], a["dt"], a["z"], a["params"], backend="python")
     np.testing.assert_allclose(inp.ahrs["x"], ref["x"], rtol=1e-10, atol=1e-12)
     for model in kf.MODELS:
-        r = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam, inp.schedule.index)
+        r = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam, inp.schedule.index,
+                          backend="python")
         k = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam, inp.schedule.index,
-                          backend="numba")
+                          backend="compiled")
+        assert (r["backend"], k["backend"]) == ("python", "compiled")
         s = np.sign(np.sum(r["quat"] * k["quat"], axis=1))[:, None]
         assert np.degrees(2 * np.linalg.norm(r["quat"] - s * k["quat"], axis=1)).max() < 1e-9, model
         np.testing.assert_array_equal(r["cov_clipped"], k["cov_clipped"])
-    mf.clear_prepare_cache()

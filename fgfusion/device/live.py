@@ -92,8 +92,8 @@ class LiveAhrsEkf:
         self.ekf = None
         self._prev: LiveSample | None = None
         self._acc_off = np.zeros(3)
-        # numba compiles the filter's steps at their first call (tens of seconds on a fresh install):
-        # do it here, before the board streams, not while the recorder waits on the estimator
+        # the filter's compiled kernels load (or, from an uninstalled source tree, build: ~1 s) at
+        # their first call: here, before the board streams, not while the recorder waits
         warm = kb_ekf.AhrsEkf(kb_ekf.AhrsEkfParams.thesis())
         warm.predict(np.zeros(3), 1.0 / self.rate_hz)
         warm.update(np.zeros(3))

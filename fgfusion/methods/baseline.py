@@ -294,7 +294,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     gating of :class:`kalman_baseline.ahrs_ekf.AhrsEkfParams` (not the thesis's). ``bias_sigma0_deg_s``: initial bias σ (°/s).
     ``mount``: "auto" | "level" | "none" — run the filter in a levelled body frame when the sensor
     starts far from level (:func:`_level_mount`; not the thesis's, which assumed a level board).
-    ``backend``: ``"auto"`` (numba when installed), ``"numba"``, ``"python"``.
+    ``backend``: ``"auto"`` (the compiled kernels when available), ``"compiled"``, ``"python"``.
     The inputs are built by :func:`thesis_inputs` (which takes every other option)."""
     options = {k: v for k, v in locals().items() if k not in ("sequence", "backend")}
     imu = sequence.imu

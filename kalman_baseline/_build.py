@@ -1,0 +1,85 @@
+"""Building the compiled kernels (``_kernels.c``) into a shared library: standard library only,
+because pip's build hook (``hatch_build.py``) loads this file by path in its isolated build
+environment, where neither numpy nor this package is importable.
+
+The library's file name carries a digest of the C source and of the compiler flags, so a library
+built from other source (an older install, another branch) is never loaded: :func:`library_name`.
+One C compiler call (~1 s on the project's 2-core machine, measured), nothing else: no Python
+headers (the library is plain C, loaded through ctypes), no extra package.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shlex
+import shutil
+import subprocess
+import sysconfig
+import tempfile
+from pathlib import Path
+
+SOURCE = Path(__file__).with_name("_kernels.c")
+# -ffp-contract=off: no fused multiply-add, so the sums round as the numpy reference's do
+FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared", "-std=c99")
+LIBS = ("-lm",)
+PREFIX = "_kernels-"
+SUFFIX = ".so"
+
+
+def digest(source: Path = SOURCE) -> str:
+    """The library's identity: the C source's bytes and the compiler flags."""
+    h = hashlib.sha256(source.read_bytes())
+    h.update(" ".join(FLAGS + LIBS).encode())
+    return h.hexdigest()[:16]
+
+
+def library_name(source: Path = SOURCE) -> str:
+    return f"{PREFIX}{digest(source)}{SUFFIX}"
+
+
+def compiler() -> list[str] | None:
+    """The C compiler command: ``$CC``, else the one Python was built with, else ``cc``/``gcc``;
+    None when none is on PATH."""
+    for cand in (os.environ.get("CC"), sysconfig.get_config_var("CC"), "cc", "gcc"):
+        if not cand:
+            continue
+        cmd = shlex.split(cand)
+        if cmd and shutil.which(cmd[0]):
+            return cmd
+    return None
+
+
+class BuildError(RuntimeError):
+    pass
+
+
+def build(directory: Path, source: Path = SOURCE) -> Path:
+    """Compile ``source`` into ``directory/library_name()`` (atomically: a temporary file renamed,
+    so that concurrent builds and loads never see half a library); older libraries of this
+    source's name in ``directory`` are removed. Raises :class:`BuildError` with the compiler's
+    message when there is no compiler or it fails."""
+    cc = compiler()
+    if cc is None:
+        raise BuildError("no C compiler found ($CC, Python's CC, cc or gcc on PATH)")
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    target = directory / library_name(source)
+    fd, tmp = tempfile.mkstemp(prefix=".building-", suffix=SUFFIX, dir=directory)
+    os.close(fd)
+    try:
+        proc = subprocess.run([*cc, *FLAGS, "-o", tmp, str(source), *LIBS], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise BuildError(f"{' '.join(cc)} failed on {source.name}: {proc.stderr.strip()[-2000:]}")
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    for old in directory.glob(f"{PREFIX}*{SUFFIX}"):
+        if old != target:
+            try:
+                old.unlink()
+            except OSError:
+                pass  # another user's file, or already gone: harmless, it is never loaded
+    return target

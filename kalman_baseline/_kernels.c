@@ -1,0 +1,1017 @@
+/* The compiled implementation of the thesis's AHRS EKF and fusion models (C, loaded by
+ * kalman_baseline/kernels.py through ctypes; built by pip at install, or at first use from a
+ * source tree: kernels.py says which).
+ *
+ * Each function is the scalar transcription of one piece of the numpy reference, named in its
+ * comment: kalman_baseline.ahrs_ekf.AhrsEkf (3.37-3.42) and the reference path of
+ * kalman_baseline.fusion.run_fusion (4.3-4.12). The reference stays the readable statement of
+ * the equations; tests/test_kernels.py and tests/test_fusion_fast.py hold the two equal on
+ * non-uniform time steps, gaps, missing components and every option.
+ *
+ * Conventions: every matrix is row-major double with a leading dimension of 7 (a 7x7 buffer
+ * serves every size up to 7x7) unless its parameter says otherwise (the 3x3 noise matrices and
+ * rotation covariances: ld 3); norm_mode 0 project, 1 renormalize, 2 none (ahrs_ekf.NORM_MODES).
+ * A singular innovation covariance makes the entry points return FGK_SINGULAR (the reference's
+ * np.linalg.solve raises LinAlgError there: kernels.py raises it too).
+ *
+ * No FMA contraction (-ffp-contract=off at build time): the sums are those of the reference's
+ * order, so that the two agree to rounding.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define FGK_OK 0
+#define FGK_SINGULAR 1
+
+#define PI 3.141592653589793238462643383279502884 /* np.pi, rounded to the same double */
+#define DEG2RAD (PI / 180.0) /* the thesis's k: deg/s -> rad/s */
+#define E7(A, i, j) ((A)[(i) * 7 + (j)])
+
+/* scratch matrices of one workspace (12 of 7x7) and vectors (6 of 7): kernels.WORK_SIZE */
+enum { W_A, W_J, W_T, W_T2, W_PHT, W_S, W_KG, W_HU, W_RU, W_A1, W_A2, W_P12, N_WORK };
+enum { V_H, V_ZU, V_HU, V_NU, V_WRAP, V_Y, N_VEC };
+
+typedef struct {
+    double m[N_WORK][49];
+    double v[N_VEC][7];
+} Work;
+
+/* ============================================================================================
+ * small dense algebra */
+
+static void mm(const double *A, const double *B, double *C, int n, int k, int m)
+{ /* C[:n, :m] = A[:n, :k] @ B[:k, :m] */
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < m; b++) {
+            double acc = 0.0;
+            for (int c = 0; c < k; c++) acc += E7(A, a, c) * E7(B, c, b);
+            E7(C, a, b) = acc;
+        }
+}
+
+static void mmt(const double *A, const double *B, double *C, int n, int k, int m)
+{ /* C[:n, :m] = A[:n, :k] @ B[:m, :k]^T */
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < m; b++) {
+            double acc = 0.0;
+            for (int c = 0; c < k; c++) acc += E7(A, a, c) * E7(B, b, c);
+            E7(C, a, b) = acc;
+        }
+}
+
+static void sandwich(const double *A, const double *P, double *T, double *out, int n, int k)
+{ /* out[:n, :n] = A[:n, :k] P[:k, :k] A[:n, :k]^T (T scratch, n x k) */
+    mm(A, P, T, n, k, k);
+    mmt(T, A, out, n, k, n);
+}
+
+static void sandwich2(const double *A, const double *P, const double *B, double *T, double *out,
+                      int n, int k, int m)
+{ /* out[:n, :m] = A[:n, :k] P[:k, :k] B[:m, :k]^T */
+    mm(A, P, T, n, k, k);
+    mmt(T, B, out, n, k, m);
+}
+
+static void symmetrize(double *P, int n)
+{
+    for (int a = 0; a < n; a++)
+        for (int b = a + 1; b < n; b++) {
+            double v = 0.5 * (E7(P, a, b) + E7(P, b, a));
+            E7(P, a, b) = v;
+            E7(P, b, a) = v;
+        }
+}
+
+static void copy_mat(const double *src, double *dst, int n, int m)
+{
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < m; b++) E7(dst, a, b) = E7(src, a, b);
+}
+
+static void eye(double *M, int n)
+{
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) E7(M, a, b) = a == b ? 1.0 : 0.0;
+}
+
+static int cholesky(const double *S, double *L, int n)
+{ /* L (lower) with L L^T = S[:n, :n] from its lower triangle; 0 when S is not > 0 */
+    for (int j = 0; j < n; j++) {
+        double d = E7(S, j, j);
+        for (int k = 0; k < j; k++) d -= E7(L, j, k) * E7(L, j, k);
+        if (!(d > 0.0)) return 0;
+        E7(L, j, j) = sqrt(d);
+        for (int i = j + 1; i < n; i++) {
+            double v = E7(S, i, j);
+            for (int k = 0; k < j; k++) v -= E7(L, i, k) * E7(L, j, k);
+            E7(L, i, j) = v / E7(L, j, j);
+        }
+        for (int i = 0; i < j; i++) E7(L, i, j) = 0.0;
+    }
+    return 1;
+}
+
+static void chol_solve_rows(const double *L, double *B, int n, int m)
+{ /* B[:m, :n] <- B[:m, :n] S^-1 (S = L L^T), row by row: the gain P H^T S^-1 */
+    for (int r = 0; r < m; r++) {
+        for (int i = 0; i < n; i++) { /* forward: L y = b */
+            double v = E7(B, r, i);
+            for (int k = 0; k < i; k++) v -= E7(L, i, k) * E7(B, r, k);
+            E7(B, r, i) = v / E7(L, i, i);
+        }
+        for (int i = n - 1; i >= 0; i--) { /* back: L^T x = y */
+            double v = E7(B, r, i);
+            for (int k = i + 1; k < n; k++) v -= E7(L, k, i) * E7(B, r, k);
+            E7(B, r, i) = v / E7(L, i, i);
+        }
+    }
+}
+
+static int gauss_solve_rows(const double *S, double *B, int n, int m)
+{ /* B[r, :n] <- (S^-1 B[r, :n]^T)^T for the m rows, Gaussian elimination with partial pivoting
+   * (LAPACK's getrf/getrs, what the reference's np.linalg.solve calls): the path for an S that
+   * is not positive definite. FGK_SINGULAR on a singular S, where np.linalg.solve raises. */
+    double A[49], X[49];
+    for (int a = 0; a < n; a++) {
+        for (int b = 0; b < n; b++) E7(A, a, b) = E7(S, a, b);
+        for (int r = 0; r < m; r++) E7(X, a, r) = E7(B, r, a);
+    }
+    for (int j = 0; j < n; j++) {
+        int p = j;
+        double big = fabs(E7(A, j, j));
+        for (int i = j + 1; i < n; i++)
+            if (fabs(E7(A, i, j)) > big) {
+                big = fabs(E7(A, i, j));
+                p = i;
+            }
+        if (E7(A, p, j) == 0.0) return FGK_SINGULAR;
+        if (p != j) {
+            for (int b = 0; b < n; b++) {
+                double t = E7(A, j, b);
+                E7(A, j, b) = E7(A, p, b);
+                E7(A, p, b) = t;
+            }
+            for (int r = 0; r < m; r++) {
+                double t = E7(X, j, r);
+                E7(X, j, r) = E7(X, p, r);
+                E7(X, p, r) = t;
+            }
+        }
+        for (int i = j + 1; i < n; i++) {
+            double f = E7(A, i, j) / E7(A, j, j);
+            for (int b = j + 1; b < n; b++) E7(A, i, b) -= f * E7(A, j, b);
+            for (int r = 0; r < m; r++) E7(X, i, r) -= f * E7(X, j, r);
+        }
+    }
+    for (int r = 0; r < m; r++) {
+        for (int i = n - 1; i >= 0; i--) {
+            double v = E7(X, i, r);
+            for (int k = i + 1; k < n; k++) v -= E7(A, i, k) * E7(X, k, r);
+            E7(X, i, r) = v / E7(A, i, i);
+        }
+        for (int a = 0; a < n; a++) E7(B, r, a) = E7(X, a, r);
+    }
+    return FGK_OK;
+}
+
+static int solve_rows(const double *S, const double *L, int have_l, double *B, int n, int m)
+{ /* chol_solve_rows with the factor L when the Cholesky succeeded, else gauss_solve_rows on S */
+    if (have_l) {
+        chol_solve_rows(L, B, n, m);
+        return FGK_OK;
+    }
+    return gauss_solve_rows(S, B, n, m);
+}
+
+static void eigh_jacobi(double *M, double *w, double *V, int n)
+{ /* M[:n, :n] (overwritten) = V diag(w) V^T by cyclic Jacobi rotations (np.linalg.eigh) */
+    eye(V, n);
+    for (int it = 0; it < 100; it++) {
+        double off = 0.0, scale = 0.0;
+        for (int a = 0; a < n; a++) {
+            scale += E7(M, a, a) * E7(M, a, a);
+            for (int b = a + 1; b < n; b++) off += E7(M, a, b) * E7(M, a, b);
+        }
+        if (off <= 1e-36 * scale || off == 0.0) break;
+        for (int p = 0; p < n - 1; p++)
+            for (int q = p + 1; q < n; q++) {
+                double apq = E7(M, p, q);
+                if (apq == 0.0) continue;
+                double theta = (E7(M, q, q) - E7(M, p, p)) / (2.0 * apq);
+                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                double c = 1.0 / sqrt(t * t + 1.0);
+                double s = t * c;
+                for (int k = 0; k < n; k++) {
+                    double mkp = E7(M, k, p), mkq = E7(M, k, q);
+                    E7(M, k, p) = c * mkp - s * mkq;
+                    E7(M, k, q) = s * mkp + c * mkq;
+                }
+                for (int k = 0; k < n; k++) {
+                    double mpk = E7(M, p, k), mqk = E7(M, q, k);
+                    E7(M, p, k) = c * mpk - s * mqk;
+                    E7(M, q, k) = s * mpk + c * mqk;
+                }
+                for (int k = 0; k < n; k++) {
+                    double vkp = E7(V, k, p), vkq = E7(V, k, q);
+                    E7(V, k, p) = c * vkp - s * vkq;
+                    E7(V, k, q) = s * vkp + c * vkq;
+                }
+            }
+    }
+    for (int a = 0; a < n; a++) w[a] = E7(M, a, a);
+}
+
+static void from_eig(const double *V, const double *f, double *out, int n)
+{ /* out = V diag(f) V^T */
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) {
+            double acc = 0.0;
+            for (int k = 0; k < n; k++) acc += E7(V, a, k) * f[k] * E7(V, b, k);
+            E7(out, a, b) = acc;
+        }
+}
+
+static double py_mod(double x, double y)
+{ /* Python's float %: the sign of the divisor */
+    double r = fmod(x, y);
+    if (r != 0.0) {
+        if ((y < 0) != (r < 0)) r += y;
+    } else {
+        r = copysign(0.0, y);
+    }
+    return r;
+}
+
+static double wrap(double a)
+{ /* to (-pi, pi] (ahrs_ekf._wrap) */
+    return -(py_mod(-a + PI, 2.0 * PI) - PI);
+}
+
+static double fmax_py(double a, double b) { return b > a ? b : a; } /* Python's max(a, b) */
+static double fmin_py(double a, double b) { return b < a ? b : a; } /* Python's min(a, b) */
+
+/* ============================================================================================
+ * quaternions (kalman_baseline.quaternion) */
+
+static void qmul(const double *p, const double *q, double *out)
+{ /* out = p (x) q (3.10); out may not alias p or q */
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3];
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2];
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1];
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0];
+}
+
+static void xi_into(const double *q, double *X, int r0, int c0, double f)
+{ /* X[r0:r0+4, c0:c0+3] = f Xi(q) (ahrs_ekf.xi_matrix: Omega(u) q = Xi(q) u) */
+    double qs = q[0], qx = q[1], qy = q[2], qz = q[3];
+    E7(X, r0, c0) = -f * qx, E7(X, r0, c0 + 1) = -f * qy, E7(X, r0, c0 + 2) = -f * qz;
+    E7(X, r0 + 1, c0) = f * qs, E7(X, r0 + 1, c0 + 1) = -f * qz, E7(X, r0 + 1, c0 + 2) = f * qy;
+    E7(X, r0 + 2, c0) = f * qz, E7(X, r0 + 2, c0 + 1) = f * qs, E7(X, r0 + 2, c0 + 2) = -f * qx;
+    E7(X, r0 + 3, c0) = -f * qy, E7(X, r0 + 3, c0 + 1) = f * qx, E7(X, r0 + 3, c0 + 2) = f * qs;
+}
+
+static void qlog(const double *q, double *out)
+{ /* rotation vector of q/|q| (quaternion.log, the shorter way round) */
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    double sg = q[0] >= 0 ? 1.0 : -1.0;
+    double w = sg * q[0] / n, x = sg * q[1] / n, y = sg * q[2] / n, z = sg * q[3] / n;
+    double s = sqrt(x * x + y * y + z * z);
+    double k = s > 1e-12 ? 2.0 * atan2(s, w) / s : 2.0 / fmax_py(w, 1e-300);
+    out[0] = k * x, out[1] = k * y, out[2] = k * z;
+}
+
+static void qexp(const double *v, double *out)
+{ /* quaternion.exp_rotvec (3.25-3.28), the series of sin(s/2)/s below 1e-6 */
+    double s = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    double a = s > 1e-6 ? sin(0.5 * s) / s : 0.5 - s * s / 48.0;
+    out[0] = cos(0.5 * s);
+    out[1] = a * v[0], out[2] = a * v[1], out[3] = a * v[2];
+}
+
+/* ============================================================================================
+ * the EKF (kalman_baseline.ahrs_ekf: AhrsEkf.predict / update / update_general / normalize) */
+
+static void normalize(double *x, double *P, int norm_mode, double *J, double *T)
+{ /* AhrsEkf.normalize in place; J <- its Jacobian blkdiag(I3, (I - q q^T)/|q|) ("project"),
+   * the identity otherwise */
+    eye(J, 7);
+    if (norm_mode == 2) return;
+    double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+    for (int a = 3; a < 7; a++) x[a] /= n;
+    if (norm_mode == 1) return;
+    for (int a = 0; a < 4; a++)
+        for (int b = 0; b < 4; b++) E7(J, 3 + a, 3 + b) = ((a == b ? 1.0 : 0.0) - x[3 + a] * x[3 + b]) / n;
+    /* P <- J P J^T with J = blkdiag(I3, M), M symmetric: P_bq M, M P_qb, M P_qq M */
+    for (int a = 0; a < 4; a++) /* T[:4] = M P[3:7, :] */
+        for (int c = 0; c < 7; c++) {
+            double acc = 0.0;
+            for (int b = 0; b < 4; b++) acc += E7(J, 3 + a, 3 + b) * E7(P, 3 + b, c);
+            E7(T, a, c) = acc;
+        }
+    for (int i = 0; i < 3; i++) { /* P_bq <- P_bq M */
+        double r0 = E7(P, i, 3), r1 = E7(P, i, 4), r2 = E7(P, i, 5), r3 = E7(P, i, 6);
+        for (int a = 0; a < 4; a++)
+            E7(P, i, 3 + a) = r0 * E7(J, 3, 3 + a) + r1 * E7(J, 4, 3 + a) + r2 * E7(J, 5, 3 + a)
+                              + r3 * E7(J, 6, 3 + a);
+    }
+    for (int a = 0; a < 4; a++) {
+        for (int i = 0; i < 3; i++) E7(P, 3 + a, i) = E7(T, a, i);
+        for (int b = 0; b < 4; b++) {
+            double acc = 0.0;
+            for (int c = 0; c < 4; c++) acc += E7(T, a, 3 + c) * E7(J, 3 + b, 3 + c);
+            E7(P, 3 + a, 3 + b) = acc;
+        }
+    }
+}
+
+static void predict(double *x, double *P, const double *gyr, double dt, const double *Q0, int exact,
+                    int norm_mode, int qgyro, const double *gvar, Work *w)
+{ /* AhrsEkf.predict in place: f and A of (3.37) (or the exact step 3.24 with A from
+   * exp_jacobian), P <- A P A^T + Q (3.39; its quaternion block G Sigma_w G^T, G = 1/2 k dt Xi(q),
+   * when qgyro), then the normalisation. Leaves A in W_A and the normalisation Jacobian in W_J. */
+    double *A = w->m[W_A], *T = w->m[W_T], *T2 = w->m[W_T2];
+    double wx = DEG2RAD * (gyr[0] - x[0]), wy = DEG2RAD * (gyr[1] - x[1]), wz = DEG2RAD * (gyr[2] - x[2]);
+    double qs = x[3], qx = x[4], qy = x[5], qz = x[6];
+    eye(A, 7);
+    if (exact) {
+        double sx = wx * dt, sy = wy * dt, sz = wz * dt;
+        double sg = sqrt(sx * sx + sy * sy + sz * sz);
+        double as_r = sg > 1e-6 ? sin(0.5 * sg) / sg : 0.5 - sg * sg / 48.0; /* exp_rotvec */
+        double r0 = cos(0.5 * sg), r1 = as_r * sx, r2 = as_r * sy, r3 = as_r * sz;
+        x[3] = qs * r0 - qx * r1 - qy * r2 - qz * r3;
+        x[4] = qs * r1 + qx * r0 + qy * r3 - qz * r2;
+        x[5] = qs * r2 - qx * r3 + qy * r0 + qz * r1;
+        x[6] = qs * r3 + qx * r2 - qy * r1 + qz * r0;
+        /* dq/dq = P(r), the right-product matrix */
+        E7(A, 3, 3) = r0, E7(A, 3, 4) = -r1, E7(A, 3, 5) = -r2, E7(A, 3, 6) = -r3;
+        E7(A, 4, 3) = r1, E7(A, 4, 4) = r0, E7(A, 4, 5) = r3, E7(A, 4, 6) = -r2;
+        E7(A, 5, 3) = r2, E7(A, 5, 4) = -r3, E7(A, 5, 5) = r0, E7(A, 5, 6) = r1;
+        E7(A, 6, 3) = r3, E7(A, 6, 4) = r2, E7(A, 6, 5) = -r1, E7(A, 6, 6) = r0;
+        /* dq/db = -k dt Q(q) dr/dsigma (exp_jacobian, its series below 1e-4) */
+        double a, das;
+        if (sg > 1e-4) {
+            a = sin(0.5 * sg) / sg;
+            das = (0.5 * cos(0.5 * sg) * sg - sin(0.5 * sg)) / (sg * sg * sg);
+        } else {
+            a = 0.5 - sg * sg / 48.0;
+            das = -1.0 / 24.0 + sg * sg / 960.0;
+        }
+        double sv[3] = {sx, sy, sz};
+        for (int c = 0; c < 3; c++) {
+            double d0 = -0.5 * a * sv[c];
+            double d1 = das * sx * sv[c] + (c == 0 ? a : 0.0);
+            double d2 = das * sy * sv[c] + (c == 1 ? a : 0.0);
+            double d3 = das * sz * sv[c] + (c == 2 ? a : 0.0);
+            double f = -DEG2RAD * dt;
+            E7(A, 3, c) = f * (qs * d0 - qx * d1 - qy * d2 - qz * d3);
+            E7(A, 4, c) = f * (qx * d0 + qs * d1 - qz * d2 + qy * d3);
+            E7(A, 5, c) = f * (qy * d0 + qz * d1 + qs * d2 - qx * d3);
+            E7(A, 6, c) = f * (qz * d0 - qy * d1 + qx * d2 + qs * d3);
+        }
+    } else {
+        /* (3.37): q + 1/2 dt Omega(w) q, Omega of (3.20); dq/dq = I + 1/2 dt Omega(w); dq/db = -1/2 k dt Xi(q) */
+        double hx = 0.5 * dt * wx, hy = 0.5 * dt * wy, hz = 0.5 * dt * wz;
+        x[3] = qs - hx * qx - hy * qy - hz * qz;
+        x[4] = qx + hx * qs + hz * qy - hy * qz;
+        x[5] = qy + hy * qs - hz * qx + hx * qz;
+        x[6] = qz + hz * qs + hy * qx - hx * qy;
+        E7(A, 3, 4) = -hx, E7(A, 3, 5) = -hy, E7(A, 3, 6) = -hz;
+        E7(A, 4, 3) = hx, E7(A, 4, 5) = hz, E7(A, 4, 6) = -hy;
+        E7(A, 5, 3) = hy, E7(A, 5, 4) = -hz, E7(A, 5, 6) = hx;
+        E7(A, 6, 3) = hz, E7(A, 6, 4) = hy, E7(A, 6, 5) = -hx;
+        double f = -0.5 * DEG2RAD * dt;
+        E7(A, 3, 0) = -f * qx, E7(A, 3, 1) = -f * qy, E7(A, 3, 2) = -f * qz;
+        E7(A, 4, 0) = f * qs, E7(A, 4, 1) = -f * qz, E7(A, 4, 2) = f * qy;
+        E7(A, 5, 0) = f * qz, E7(A, 5, 1) = f * qs, E7(A, 5, 2) = -f * qx;
+        E7(A, 6, 0) = -f * qy, E7(A, 6, 1) = f * qx, E7(A, 6, 2) = f * qs;
+    }
+    /* P <- A P A^T + Q with A = [[I3, 0], [A_qb, A_qq]]: U = A[3:] P (4x7), then the blocks */
+    for (int a = 0; a < 4; a++)
+        for (int c = 0; c < 7; c++) {
+            double acc = 0.0;
+            for (int k = 0; k < 7; k++) acc += E7(A, 3 + a, k) * E7(P, k, c);
+            E7(T, a, c) = acc;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int a = 0; a < 4; a++) {
+            double acc = 0.0;
+            for (int k = 0; k < 7; k++) acc += E7(P, i, k) * E7(A, 3 + a, k);
+            E7(T2, i, a) = acc;
+        }
+    for (int a = 0; a < 4; a++) {
+        for (int b = 0; b < 4; b++) {
+            double acc = 0.0;
+            for (int k = 0; k < 7; k++) acc += E7(T, a, k) * E7(A, 3 + b, k);
+            E7(P, 3 + a, 3 + b) = acc;
+        }
+        for (int i = 0; i < 3; i++) E7(P, 3 + a, i) = E7(T, a, i);
+    }
+    for (int i = 0; i < 3; i++)
+        for (int a = 0; a < 4; a++) E7(P, i, 3 + a) = E7(T2, i, a);
+    for (int a = 0; a < 7; a++)
+        for (int b = 0; b < 7; b++)
+            if (!(qgyro && a >= 3 && b >= 3)) E7(P, a, b) += E7(Q0, a, b); /* that block: G Sigma G^T */
+    if (qgyro) { /* Q's quaternion block replaced by G Sigma_w G^T at the prior quaternion */
+        double f = 0.5 * DEG2RAD * dt;
+        double Xi[4][3] = {{-qx, -qy, -qz}, {qs, -qz, qy}, {qz, qs, -qx}, {-qy, qx, qs}};
+        for (int a = 0; a < 4; a++)
+            for (int b = 0; b < 4; b++) {
+                double acc = 0.0;
+                for (int m = 0; m < 3; m++) acc += Xi[a][m] * gvar[m] * Xi[b][m];
+                E7(P, 3 + a, 3 + b) += f * f * acc;
+            }
+    }
+    normalize(x, P, norm_mode, w->m[W_J], T);
+}
+
+static void measure(const double *x, int inv_pitch, double *h, double *H)
+{ /* h (3.40) and H (3.41, the dpsi/dqx erratum corrected) at x: ahrs_ekf.measurement and
+   * measurement_jacobian. H's bias columns are zero. */
+    double x4 = x[3], x5 = x[4], x6 = x[5], x7 = x[6];
+    double c33 = x4 * x4 - x5 * x5 - x6 * x6 + x7 * x7;
+    double c32 = 2.0 * (x6 * x7 + x4 * x5);
+    double c11 = x4 * x4 + x5 * x5 - x6 * x6 - x7 * x7;
+    double c21 = 2.0 * (x5 * x6 + x4 * x7);
+    double s = 2.0 * (x4 * x6 - x5 * x7);
+    double n2 = x4 * x4 + x5 * x5 + x6 * x6 + x7 * x7;
+    double u = inv_pitch ? s / n2 : s;
+    h[0] = atan2(c32, c33);
+    h[1] = asin(fmin_py(1.0, fmax_py(-1.0, u)));
+    h[2] = atan2(c21, c11);
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 7; b++) E7(H, a, b) = 0.0;
+    double d1 = c33 * c33 + c32 * c32;
+    E7(H, 0, 3) = (2 * x5 * c33 - 2 * x4 * c32) / d1;
+    E7(H, 0, 4) = (2 * x4 * c33 + 2 * x5 * c32) / d1;
+    E7(H, 0, 5) = (2 * x7 * c33 + 2 * x6 * c32) / d1;
+    E7(H, 0, 6) = (2 * x6 * c33 - 2 * x7 * c32) / d1;
+    double rt = sqrt(fmax_py(1e-300, 1.0 - u * u));
+    double ds0 = 2 * x6, ds1 = -2 * x7, ds2 = 2 * x4, ds3 = -2 * x5;
+    if (inv_pitch) {
+        E7(H, 1, 3) = (ds0 * n2 - s * 2 * x4) / (n2 * n2) / rt;
+        E7(H, 1, 4) = (ds1 * n2 - s * 2 * x5) / (n2 * n2) / rt;
+        E7(H, 1, 5) = (ds2 * n2 - s * 2 * x6) / (n2 * n2) / rt;
+        E7(H, 1, 6) = (ds3 * n2 - s * 2 * x7) / (n2 * n2) / rt;
+    } else {
+        E7(H, 1, 3) = ds0 / rt, E7(H, 1, 4) = ds1 / rt, E7(H, 1, 5) = ds2 / rt, E7(H, 1, 6) = ds3 / rt;
+    }
+    double d3 = c11 * c11 + c21 * c21;
+    E7(H, 2, 3) = (2 * x7 * c11 - 2 * x4 * c21) / d3;
+    E7(H, 2, 4) = (2 * x6 * c11 - 2 * x5 * c21) / d3; /* corrected (erratum) */
+    E7(H, 2, 5) = (2 * x5 * c11 + 2 * x6 * c21) / d3;
+    E7(H, 2, 6) = (2 * x4 * c11 + 2 * x7 * c21) / d3;
+}
+
+static int select_rows(const double *x, const double *z, const double *R /* ld 3 */, int inv_pitch,
+                       int row0, Work *w)
+{ /* fusion._ekf_pair_gain: the finite components of z, with h, H, R at x, appended at row
+   * row0 of the stacked (zu, hu, Hu, Ru, wrap) in the workspace; R's cross terms with earlier
+   * rows left zero (blkdiag, 4.4). Returns the new row count. Roll and yaw (atan2) are wrapped. */
+    double *Hu = w->m[W_HU], *Ru = w->m[W_RU], *H = w->m[W_T2];
+    double *h = w->v[V_H], *zu = w->v[V_ZU], *hu = w->v[V_HU], *wrapf = w->v[V_WRAP];
+    measure(x, inv_pitch, h, H);
+    int m = row0;
+    for (int i = 0; i < 3; i++) {
+        if (!isfinite(z[i])) continue;
+        zu[m] = z[i], hu[m] = h[i];
+        wrapf[m] = i != 1 ? 1.0 : 0.0;
+        for (int b = 0; b < 7; b++) E7(Hu, m, b) = E7(H, i, b);
+        int mj = row0;
+        for (int j = 0; j < 3; j++)
+            if (isfinite(z[j])) {
+                E7(Ru, m, mj) = R[i * 3 + j];
+                mj++;
+            }
+        for (int b = 0; b < row0; b++) {
+            E7(Ru, m, b) = 0.0;
+            E7(Ru, b, m) = 0.0;
+        }
+        m++;
+    }
+    return m;
+}
+
+static int update_rows(double *x, double *P, int m, int norm_mode, double gate, int inflate, int reset,
+                       int *rejects, int want_a, Work *w, double *nis_out, int *applied)
+{ /* AhrsEkf.update_general on the m stacked rows (select_rows), in place: nu = z - h (wrapped),
+   * S = H P H^T + R, NIS = nu^T S^-1 nu, the NIS gate (gate < 0: none; inflate: R scaled by
+   * NIS/(gate m), else skipped unless reset >= 0 consecutive rejects were reached), K = P H^T S^-1,
+   * x <- x + K nu, P <- sym((I - K H) P) (appendix A), normalisation. want_a: W_A1 <- J (I - K H)
+   * (the error-covariance map of 4.9; identity if nothing applied). nu in V_NU. */
+    double *Hu = w->m[W_HU], *Ru = w->m[W_RU], *PHt = w->m[W_PHT], *S = w->m[W_S], *Kg = w->m[W_KG];
+    double *T = w->m[W_T], *A1 = w->m[W_A1], *L = w->m[W_T2];
+    double *zu = w->v[V_ZU], *hu = w->v[V_HU], *wrapf = w->v[V_WRAP], *nu = w->v[V_NU], *y = w->v[V_Y];
+    eye(A1, 7);
+    *applied = 0;
+    if (m == 0) {
+        *nis_out = NAN;
+        return FGK_OK;
+    }
+    for (int a = 0; a < m; a++) {
+        double d = zu[a] - hu[a];
+        nu[a] = wrapf[a] != 0.0 ? wrap(d) : d;
+    }
+    /* P H^T (7 x m) and S = H P H^T + R over H's quaternion columns (3.41: zero on the biases) */
+    for (int a = 0; a < 7; a++)
+        for (int b = 0; b < m; b++)
+            E7(PHt, a, b) = E7(P, a, 3) * E7(Hu, b, 3) + E7(P, a, 4) * E7(Hu, b, 4)
+                            + E7(P, a, 5) * E7(Hu, b, 5) + E7(P, a, 6) * E7(Hu, b, 6);
+    for (int a = 0; a < m; a++)
+        for (int b = 0; b < m; b++)
+            E7(S, a, b) = E7(Hu, a, 3) * E7(PHt, 3, b) + E7(Hu, a, 4) * E7(PHt, 4, b)
+                          + E7(Hu, a, 5) * E7(PHt, 5, b) + E7(Hu, a, 6) * E7(PHt, 6, b);
+    for (int a = 0; a < m; a++)
+        for (int b = 0; b < m; b++) E7(S, a, b) += E7(Ru, a, b);
+    /* S > 0 in a consistent filter: Cholesky; otherwise the reference's np.linalg.solve still
+     * solves or raises, and so does gauss_solve_rows */
+    int have_l = cholesky(S, L, m);
+    double *Y = T; /* S^-1 nu as a row */
+    for (int a = 0; a < m; a++) E7(Y, 0, a) = nu[a];
+    if (solve_rows(S, L, have_l, Y, m, 1)) return FGK_SINGULAR;
+    for (int a = 0; a < m; a++) y[a] = E7(Y, 0, a);
+    double nis = 0.0;
+    for (int a = 0; a < m; a++) nis += nu[a] * y[a];
+    *nis_out = nis;
+    if (gate >= 0.0 && nis > gate * m) {
+        if (inflate) {
+            double f = nis / (gate * m);
+            for (int a = 0; a < m; a++)
+                for (int b = 0; b < m; b++) E7(S, a, b) += E7(Ru, a, b) * (f - 1.0);
+            have_l = cholesky(S, L, m);
+        } else if (reset < 0 || *rejects < reset) {
+            *rejects += 1;
+            return FGK_OK;
+        }
+    }
+    /* K = P H^T S^-1, row by row (S symmetric) */
+    copy_mat(PHt, Kg, 7, m);
+    if (solve_rows(S, L, have_l, Kg, m, 7)) return FGK_SINGULAR;
+    for (int a = 0; a < 7; a++) {
+        double acc = 0.0;
+        for (int b = 0; b < m; b++) acc += E7(Kg, a, b) * nu[b];
+        x[a] += acc;
+    }
+    /* P <- (I - K H) P = P - K (P H^T)^T (P symmetric), symmetrised */
+    for (int a = 0; a < 7; a++)
+        for (int b = 0; b < 7; b++) {
+            double acc = 0.0;
+            for (int c = 0; c < m; c++) acc += E7(Kg, a, c) * E7(PHt, b, c);
+            E7(T, a, b) = E7(P, a, b) - acc;
+        }
+    for (int a = 0; a < 7; a++)
+        for (int b = 0; b < 7; b++) E7(P, a, b) = 0.5 * (E7(T, a, b) + E7(T, b, a));
+    double *J = w->m[W_J];
+    normalize(x, P, norm_mode, J, T);
+    if (want_a) {
+        mm(Kg, Hu, T, 7, m, 7);
+        for (int a = 0; a < 7; a++)
+            for (int b = 0; b < 7; b++) E7(T, a, b) = (a == b ? 1.0 : 0.0) - E7(T, a, b);
+        mm(J, T, A1, 7, 7, 7);
+    }
+    *applied = 1;
+    *rejects = 0;
+    return FGK_OK;
+}
+
+static void rotation_cov(const double *x, const double *P, double *out /* 3x3, ld 3 */)
+{ /* AhrsEkf.rotation_cov: G P_q G^T at the normalised q, G = 2 [-q_v, qs I - [q_v]x] */
+    double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+    double qs = x[3] / n, qx = x[4] / n, qy = x[5] / n, qz = x[6] / n;
+    double G[3][4] = {{-2 * qx, 2 * qs, 2 * qz, -2 * qy},
+                      {-2 * qy, -2 * qz, 2 * qs, 2 * qx},
+                      {-2 * qz, 2 * qy, -2 * qx, 2 * qs}};
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) {
+            double acc = 0.0;
+            for (int c1 = 0; c1 < 4; c1++)
+                for (int c2 = 0; c2 < 4; c2++) acc += G[a][c1] * E7(P, 3 + c1, 3 + c2) * G[b][c2];
+            out[a * 3 + b] = acc;
+        }
+}
+
+/* ============================================================================================
+ * the fusion models (kalman_baseline.fusion's reference path of run_fusion) */
+
+static void to_error_state(const double *x, const double *P, const double *q_ref, double *e, double *P6,
+                           double *J6, double *T)
+{ /* fusion.to_error_state: e = [b, Log(q_ref* (x) q)], J = blkdiag(I3, 2 Xi(q)^T), P6 = J P J^T */
+    double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+    double q[4] = {x[3] / n, x[4] / n, x[5] / n, x[6] / n};
+    double cq[4] = {q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]};
+    double d[4];
+    qmul(cq, q, d);
+    e[0] = x[0], e[1] = x[1], e[2] = x[2];
+    qlog(d, e + 3);
+    for (int a = 0; a < 6; a++)
+        for (int b = 0; b < 7; b++) E7(J6, a, b) = 0.0;
+    E7(J6, 0, 0) = E7(J6, 1, 1) = E7(J6, 2, 2) = 1.0;
+    double Xi[4][3] = {{-q[1], -q[2], -q[3]}, {q[0], -q[3], q[2]}, {q[3], q[0], -q[1]}, {-q[2], q[1], q[0]}};
+    for (int a = 0; a < 3; a++) /* 2 Xi(q)^T: rows of Xi as columns */
+        for (int b = 0; b < 4; b++) E7(J6, 3 + a, 3 + b) = 2.0 * Xi[b][a];
+    sandwich(J6, P, T, P6, 6, 7);
+}
+
+static void tangent_jac(const double *q, double *Jp)
+{ /* J+ = blkdiag(I3, 1/2 Xi(q)) (7x6) */
+    for (int a = 0; a < 7; a++)
+        for (int b = 0; b < 6; b++) E7(Jp, a, b) = 0.0;
+    E7(Jp, 0, 0) = E7(Jp, 1, 1) = E7(Jp, 2, 2) = 1.0;
+    xi_into(q, Jp, 3, 3, 0.5);
+}
+
+static void from_error_state(const double *e, const double *P6, const double *q_ref, double *x, double *P,
+                             double *Jp, double *T)
+{ /* fusion.from_error_state: q = q_ref (x) Exp(dtheta) (unit, qs >= 0), P = sym(J+ P6 J+^T) */
+    double r[4], q[4];
+    qexp(e + 3, r);
+    qmul(q_ref, r, q);
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    double sg = q[0] >= 0 ? 1.0 / n : -1.0 / n;
+    for (int a = 0; a < 4; a++) q[a] *= sg;
+    tangent_jac(q, Jp);
+    x[0] = e[0], x[1] = e[1], x[2] = e[2];
+    x[3] = q[0], x[4] = q[1], x[5] = q[2], x[6] = q[3];
+    sandwich(Jp, P6, T, P, 7, 6);
+    symmetrize(P, 7);
+}
+
+static void pinv_sym(double *M, int n, double rcond, double *out, double *V, double *w)
+{ /* np.linalg.pinv(M, rcond, hermitian=True): sum over |l| > rcond max|l| of v v^T / l */
+    eigh_jacobi(M, w, V, n);
+    double cut = 0.0;
+    for (int a = 0; a < n; a++) cut = fmax_py(cut, fabs(w[a]));
+    cut *= rcond;
+    for (int a = 0; a < n; a++) w[a] = fabs(w[a]) > cut ? 1.0 / w[a] : 0.0;
+    from_eig(V, w, out, n);
+}
+
+static void t2t_fuse(const double *x1, const double *P1, const double *x2, const double *P2,
+                     const double *P12, int n, double *x, double *P, Work *ws)
+{ /* fusion.t2t_fuse (4.7-4.8) on n-D states, with its diagonally scaled pseudo-inverse:
+   * x = x1 + W (x2 - x1), P = sym(P1 - W (P1 - P21)), W = (P1 - P12) (P1 + P2 - P12 - P21)^+ */
+    double *S = ws->m[W_T], *Sinv = ws->m[W_T2], *V = ws->m[W_A], *W = ws->m[W_KG], *T = ws->m[W_S];
+    double d[7], w[7];
+    for (int a = 0; a < n; a++) {
+        double dd = E7(P1, a, a) + E7(P2, a, a);
+        d[a] = dd > 0 ? 1.0 / sqrt(dd) : 0.0;
+    }
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) {
+            double sab = 0.5 * ((E7(P1, a, b) + E7(P2, a, b) - E7(P12, a, b) - E7(P12, b, a))
+                                + (E7(P1, b, a) + E7(P2, b, a) - E7(P12, b, a) - E7(P12, a, b)));
+            E7(S, a, b) = d[a] * sab * d[b];
+        }
+    pinv_sym(S, n, 1e-12, Sinv, V, w);
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) {
+            E7(Sinv, a, b) *= d[a] * d[b];
+            E7(T, a, b) = E7(P1, a, b) - E7(P12, a, b);
+        }
+    mm(T, Sinv, W, n, n, n);
+    for (int a = 0; a < n; a++) {
+        double acc = 0.0;
+        for (int b = 0; b < n; b++) acc += E7(W, a, b) * (x2[b] - x1[b]);
+        x[a] = x1[a] + acc;
+    }
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) E7(T, a, b) = E7(P1, a, b) - E7(P12, b, a);
+    mm(W, T, S, n, n, n);
+    for (int a = 0; a < n; a++)
+        for (int b = 0; b < n; b++) E7(P, a, b) = E7(P1, a, b) - E7(S, a, b);
+    symmetrize(P, n);
+}
+
+static int fuse_states(const double *x1, const double *P1, const double *x2, const double *P2, const double *C,
+                       int have_c, const double *q_ref, double *x, double *P, Work *ws, double (*ws2)[49])
+{ /* fusion._fuse_states: 4.7-4.8 in the 6-D error state around q_ref (no C when not have_c:
+   * convex), negative eigenvalues of the fused P6 clipped. Returns whether it clipped. */
+    double e1[6], e2[6], e[6];
+    double *P61 = ws2[0], *P62 = ws2[1], *P612 = ws2[2], *P6 = ws2[3], *J1 = ws2[4], *J2 = ws2[5], *T = ws2[6];
+    to_error_state(x1, P1, q_ref, e1, P61, J1, T);
+    to_error_state(x2, P2, q_ref, e2, P62, J2, T);
+    if (have_c) {
+        sandwich2(J1, C, J2, T, P612, 6, 7, 6);
+    } else {
+        for (int a = 0; a < 6; a++)
+            for (int b = 0; b < 6; b++) E7(P612, a, b) = 0.0;
+    }
+    t2t_fuse(e1, P61, e2, P62, P612, 6, e, P6, ws);
+    int clipped = 0;
+    if (!cholesky(P6, ws2[7], 6)) { /* only then the eigendecomposition and the reference's test */
+        double *M = ws2[8], *V = ws2[9], w[6];
+        copy_mat(P6, M, 6, 6);
+        eigh_jacobi(M, w, V, 6);
+        double wmin = w[0];
+        for (int a = 0; a < 6; a++) wmin = fmin_py(wmin, w[a]);
+        if (wmin < 0) {
+            clipped = 1;
+            double floor_ = 1e-300;
+            for (int a = 3; a < 6; a++) floor_ = fmax_py(floor_, E7(P6, a, a));
+            floor_ *= 1e-12;
+            for (int a = 0; a < 6; a++) w[a] = fmax_py(w[a], floor_);
+            from_eig(V, w, P6, 6);
+        }
+    }
+    from_error_state(e, P6, q_ref, x, P, ws2[10], T);
+    return clipped;
+}
+
+static void sqrtm_psd(double *M, double *out, double *V, double *w, int n)
+{ /* fusion._sqrtm_psd: V sqrt(max(l, 0)) V^T of sym(M) (M overwritten) */
+    symmetrize(M, n);
+    eigh_jacobi(M, w, V, n);
+    for (int a = 0; a < n; a++) w[a] = sqrt(fmax_py(w[a], 0.0));
+    from_eig(V, w, out, n);
+}
+
+static void rho_cross(const double *P1, const double *P2, const double *x1, const double *x2, double rho,
+                      int mode, double *C, double (*ws2)[49])
+{ /* fusion._rho_6d: the 7x7 cross-covariance whose 6-D image is 4.10 (mode 0 elementwise,
+   * 1 its diagonal, 2 the matrix form rho P1^1/2 P2^1/2) */
+    double e[6], w[6], q1[4], q2[4];
+    double *P61 = ws2[0], *P62 = ws2[1], *P612 = ws2[2], *J1 = ws2[4], *T = ws2[6], *V = ws2[8];
+    double *S1 = ws2[9], *S2 = ws2[7], *Jp1 = ws2[10], *Jp2 = ws2[11];
+    double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
+    double n2 = sqrt(x2[3] * x2[3] + x2[4] * x2[4] + x2[5] * x2[5] + x2[6] * x2[6]);
+    for (int a = 0; a < 4; a++) {
+        q1[a] = x1[3 + a];
+        q2[a] = x2[3 + a];
+    }
+    to_error_state(x1, P1, q1, e, P61, J1, T);
+    to_error_state(x2, P2, q2, e, P62, J1, T);
+    if (mode == 2) {
+        sqrtm_psd(P61, S1, V, w, 6);
+        sqrtm_psd(P62, S2, V, w, 6);
+        mm(S1, S2, P612, 6, 6, 6);
+        for (int a = 0; a < 6; a++)
+            for (int b = 0; b < 6; b++) E7(P612, a, b) *= rho;
+    } else {
+        for (int a = 0; a < 6; a++)
+            for (int b = 0; b < 6; b++) {
+                double pr = E7(P61, a, b) * E7(P62, a, b);
+                double sgn = isnan(pr) ? pr : (double)((pr > 0) - (pr < 0)); /* np.sign */
+                double v = rho * sgn * sqrt(fabs(pr));
+                E7(P612, a, b) = (mode == 0 || a == b) ? v : 0.0;
+            }
+    }
+    for (int a = 0; a < 4; a++) {
+        q1[a] /= n1;
+        q2[a] /= n2;
+    }
+    tangent_jac(q1, Jp1);
+    tangent_jac(q2, Jp2);
+    sandwich2(Jp1, P612, Jp2, T, C, 7, 6, 7);
+}
+
+static void cross_q(const double *Q0, int qgyro, const double *gvar, const double *x1, const double *x2,
+                    double dt, double *Q)
+{ /* fusion._cross_process_noise: Q, or with qgyro its quaternion block G1 Sigma_w G2^T */
+    copy_mat(Q0, Q, 7, 7);
+    if (!qgyro) return;
+    double f = 0.5 * DEG2RAD * dt;
+    double X1[49], X2[49];
+    xi_into(x1 + 3, X1, 0, 0, f);
+    xi_into(x2 + 3, X2, 0, 0, f);
+    for (int a = 0; a < 4; a++)
+        for (int b = 0; b < 4; b++) {
+            double acc = 0.0;
+            for (int m = 0; m < 3; m++) acc += E7(X1, a, m) * gvar[m] * E7(X2, b, m);
+            E7(Q, 3 + a, 3 + b) = acc;
+        }
+}
+
+static int kf_update_rows(const double *x, const double *P, int m, double *xo, double *Po, double *Ao, Work *w)
+{ /* fusion.kf_update on the m stacked rows (no normalisation): xo = x + K nu,
+   * Po = sym((I - K H) P), Ao = I - K H */
+    double nis;
+    int applied, rejects = 0;
+    memcpy(xo, x, 7 * sizeof(double));
+    memcpy(Po, P, 49 * sizeof(double));
+    /* norm "none": J = I, so A1 = I - K H */
+    if (update_rows(xo, Po, m, 2, -1.0, 0, -1, &rejects, 1, w, &nis, &applied)) return FGK_SINGULAR;
+    copy_mat(w->m[W_A1], Ao, 7, 7);
+    return FGK_OK;
+}
+
+static int mmse_fuse(const double *z1, const double *R1, const double *z2, const double *R2, double *zf,
+                     double *Rf, Work *w)
+{ /* fusion.mmse_measurement (4.5-4.6) for the angle triple (roll and yaw wrapped), the
+   * compass-less yaw (NaN in z1) taken from the SLAM alone, as the reference's caller does.
+   * R1, R2, Rf: 3x3, ld 3. */
+    double *L = w->m[W_T], *B = w->m[W_T2], *T = w->m[W_S];
+    double z1p[3], d[49];
+    for (int a = 0; a < 3; a++) z1p[a] = isfinite(z1[a]) ? z1[a] : z2[a];
+    for (int a = 0; a < 3; a++) {
+        double v = z2[a] - z1p[a];
+        E7(d, 0, a) = a != 1 ? wrap(v) : v;
+        for (int b = 0; b < 3; b++) E7(T, a, b) = R1[a * 3 + b] + R2[a * 3 + b];
+    }
+    int have_l = cholesky(T, L, 3);
+    if (solve_rows(T, L, have_l, d, 3, 1)) return FGK_SINGULAR; /* (R1 + R2)^-1 d */
+    for (int a = 0; a < 3; a++) {
+        double acc = 0.0;
+        for (int b = 0; b < 3; b++) acc += R1[a * 3 + b] * E7(d, 0, b);
+        double v = z1p[a] + acc;
+        zf[a] = a != 1 ? wrap(v) : v;
+    }
+    /* R1 (R1 + R2)^-1 R2: rows of R1 solved, then times R2 */
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) E7(B, a, b) = R1[a * 3 + b];
+    if (solve_rows(T, L, have_l, B, 3, 3)) return FGK_SINGULAR; /* B = R1 (R1 + R2)^-1 */
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) {
+            double acc = 0.0;
+            for (int c = 0; c < 3; c++) acc += E7(B, a, c) * R2[c * 3 + b];
+            Rf[a * 3 + b] = acc;
+        }
+    for (int a = 0; a < 3; a++) /* symmetrize */
+        for (int b = a + 1; b < 3; b++) {
+            double v = 0.5 * (Rf[a * 3 + b] + Rf[b * 3 + a]);
+            Rf[a * 3 + b] = v;
+            Rf[b * 3 + a] = v;
+        }
+    if (!isfinite(z1[2])) {
+        zf[2] = z2[2];
+        for (int a = 0; a < 3; a++) {
+            Rf[2 * 3 + a] = R2[2 * 3 + a];
+            Rf[a * 3 + 2] = R2[a * 3 + 2];
+        }
+    }
+    return FGK_OK;
+}
+
+/* ============================================================================================
+ * entry points (ctypes: kernels.py declares their argument types) */
+
+int fgk_work_size(void) { return (int)(sizeof(Work) / sizeof(double)); }
+
+int fgk_predict(double *x, double *P, const double *gyr, double dt, const double *Q0, int exact, int norm_mode,
+                int qgyro, const double *gvar, double *work)
+{
+    predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, (Work *)work);
+    return FGK_OK;
+}
+
+int fgk_ekf_update(double *x, double *P, const double *z, const double *R, int inv_pitch, int norm_mode,
+                   double gate, int inflate, int reset, int *rejects, double *innov, double *nis, int *applied,
+                   double *work)
+{ /* AhrsEkf.update: the finite components of z = [theta, phi, psi] with R (ld 3), gated.
+   * innov (3,) <- nu (NaN where not measured). */
+    Work *w = (Work *)work;
+    int m = select_rows(x, z, R, inv_pitch, 0, w);
+    if (update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, 0, w, nis, applied)) return FGK_SINGULAR;
+    int k = 0;
+    for (int i = 0; i < 3; i++) innov[i] = isfinite(z[i]) ? w->v[V_NU][k++] : NAN;
+    return FGK_OK;
+}
+
+int fgk_ahrs_loop(int64_t n, const double *gyr, const double *dts, const double *z, const double *Q0,
+                  const double *R, const double *x0, const double *P0, int exact, int norm_mode, int inv_pitch,
+                  int qgyro, const double *gvar, double gate, int inflate, int reset, double *xs,
+                  double *bias_var, double *tr, double *rc, double *innov, double *nis, uint8_t *accepted)
+{ /* ahrs_ekf._run_python: sample k predicts with gyr[k-1] over dts[k-1], then updates with z[k] */
+    Work w;
+    memset(&w, 0, sizeof w);
+    double x[7], P[49];
+    memcpy(x, x0, sizeof x);
+    memcpy(P, P0, sizeof P);
+    normalize(x, P, norm_mode, w.m[W_J], w.m[W_T]);
+    int rejects = 0;
+    for (int64_t i = 0; i < n; i++) {
+        if (i > 0) predict(x, P, gyr + 3 * (i - 1), dts[i - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+        int applied;
+        if (fgk_ekf_update(x, P, z + 3 * i, R, inv_pitch, norm_mode, gate, inflate, reset, &rejects,
+                           innov + 3 * i, nis + i, &applied, (double *)&w))
+            return FGK_SINGULAR;
+        accepted[i] = (uint8_t)applied;
+        memcpy(xs + 7 * i, x, sizeof x);
+        for (int a = 0; a < 3; a++) bias_var[3 * i + a] = E7(P, a, a);
+        tr[i] = E7(P, 3, 3) + E7(P, 4, 4) + E7(P, 5, 5) + E7(P, 6, 6);
+        rotation_cov(x, P, rc + 9 * i);
+    }
+    return FGK_OK;
+}
+
+#define CHECK(call) \
+    do { \
+        if (call) return FGK_SINGULAR; \
+    } while (0)
+
+int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, const double *z1s,
+                    const double *R1, const double *Q0, const double *x0, const double *P0, int exact,
+                    int norm_mode, int inv_pitch, int qgyro, const double *gvar, const double *slam_z,
+                    const double *slam_Rm, const double *slam_Rt, const int64_t *idx, double rho, int rho_mode,
+                    double *x_out, double *P_out, uint8_t *clipped)
+{ /* fusion.run_fusion's reference loop; model = fusion.MODELS.index(name) */
+    static const double NO_C[49] = {0};
+    Work w;
+    double ws2[12][49];
+    memset(&w, 0, sizeof w);
+    memset(ws2, 0, sizeof ws2);
+    double x1[7], P1[49], x2[7], P2[49], P12[49];
+    memcpy(x1, x0, sizeof x1);
+    memcpy(P1, P0, sizeof P1);
+    normalize(x1, P1, norm_mode, w.m[W_J], w.m[W_T]);
+    memcpy(x2, x1, sizeof x2);
+    memcpy(P2, P1, sizeof P2);
+    memcpy(P12, P1, sizeof P12);
+    double xa[7], xb[7], xf[7], Pa[49], Pb[49], Pf[49], Pab[49], Fa[49], Ja[49], Fb[49], Jb[49];
+    double A1[49], Qc[49], C[49] = {0}, x1p[7], x2p[7], qref[4], Rf[9], zf[3];
+    double nis;
+    int applied, rejects = 0;
+    for (int64_t k = 0; k < n; k++) {
+        int64_t j = idx[k];
+        const double *z1 = z1s + 3 * k, *gk = k > 0 ? gyr + 3 * (k - 1) : gyr;
+        if (model <= 3) { /* ahrs (0), slam (1), augmented (2), mmse (3): one filter */
+            double *x = model == 1 ? x2 : x1, *P = model == 1 ? P2 : P1;
+            if (k > 0) predict(x, P, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            int m = -1;
+            if (model == 0 || (j < 0 && model != 1)) {
+                m = select_rows(x, z1, R1, inv_pitch, 0, &w);
+            } else if (model == 1) {
+                if (j >= 0) m = select_rows(x, slam_z + 3 * j, slam_Rt + 9 * j, inv_pitch, 0, &w);
+            } else if (model == 2) { /* augmented (4.3-4.4): both rows stacked, R block-diagonal */
+                m = select_rows(x, z1, R1, inv_pitch, 0, &w);
+                m = select_rows(x, slam_z + 3 * j, slam_Rm + 9 * j, inv_pitch, m, &w);
+            } else { /* mmse (4.5-4.6) */
+                CHECK(mmse_fuse(z1, R1, slam_z + 3 * j, slam_Rm + 9 * j, zf, Rf, &w));
+                m = select_rows(x, zf, Rf, inv_pitch, 0, &w);
+            }
+            if (m >= 0) CHECK(update_rows(x, P, m, norm_mode, -1.0, 0, -1, &rejects, 0, &w, &nis, &applied));
+            memcpy(x_out + 7 * k, x, 7 * sizeof(double));
+            memcpy(P_out + 49 * k, P, 49 * sizeof(double));
+            continue;
+        }
+        if (model == 7) { /* mtf (4.1.2.2): two corrections of one prior, fused, fed back */
+            if (k > 0) predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            if (j < 0) {
+                int m = select_rows(x1, z1, R1, inv_pitch, 0, &w);
+                CHECK(update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, &rejects, 0, &w, &nis, &applied));
+            } else {
+                int m = select_rows(x1, z1, R1, inv_pitch, 0, &w);
+                CHECK(kf_update_rows(x1, P1, m, xa, Pa, Fa, &w));
+                m = select_rows(x1, slam_z + 3 * j, slam_Rm + 9 * j, inv_pitch, 0, &w);
+                CHECK(kf_update_rows(x1, P1, m, xb, Pb, Fb, &w));
+                sandwich2(Fa, P1, Fb, w.m[W_T], Pab, 7, 7, 7); /* (I - K1 H1) P- (I - K2 H2)^T */
+                t2t_fuse(xa, Pa, xb, Pb, Pab, 7, xf, Pf, &w);
+                memcpy(x1, xf, sizeof x1);
+                memcpy(P1, Pf, sizeof P1);
+                normalize(x1, P1, norm_mode, w.m[W_J], w.m[W_T]);
+            }
+            memcpy(x_out + 7 * k, x1, sizeof x1);
+            memcpy(P_out + 49 * k, P1, sizeof P1);
+            continue;
+        }
+        /* t2t (4), t2t-exact (5), convex (6): two independent filters, fused every step */
+        if (k > 0) {
+            memcpy(x1p, x1, sizeof x1p);
+            memcpy(x2p, x2, sizeof x2p);
+            predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            mm(w.m[W_J], w.m[W_A], Fa, 7, 7, 7);
+            copy_mat(w.m[W_J], Ja, 7, 7);
+            predict(x2, P2, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            mm(w.m[W_J], w.m[W_A], Fb, 7, 7, 7);
+            copy_mat(w.m[W_J], Jb, 7, 7);
+            if (model == 5) { /* 4.9's prediction with each filter's normalisation */
+                cross_q(Q0, qgyro, gvar, x1p, x2p, dts[k - 1], Qc);
+                sandwich2(Fa, P12, Fb, w.m[W_T], C, 7, 7, 7);
+                sandwich2(Ja, Qc, Jb, w.m[W_T], Pab, 7, 7, 7);
+                for (int a = 0; a < 49; a++) P12[a] = C[a] + Pab[a];
+            }
+        }
+        int want_a = model == 5; /* 4.9's cross-covariance follows J (I - K H) */
+        int m = select_rows(x1, z1, R1, inv_pitch, 0, &w);
+        CHECK(update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, &rejects, want_a, &w, &nis, &applied));
+        copy_mat(w.m[W_A1], A1, 7, 7);
+        if (j >= 0) {
+            m = select_rows(x2, slam_z + 3 * j, slam_Rt + 9 * j, inv_pitch, 0, &w);
+            CHECK(update_rows(x2, P2, m, norm_mode, -1.0, 0, -1, &rejects, want_a, &w, &nis, &applied));
+        } else {
+            eye(w.m[W_A1], 7);
+        }
+        if (model == 5) {
+            sandwich2(A1, P12, w.m[W_A1], w.m[W_T], C, 7, 7, 7);
+            copy_mat(C, P12, 7, 7);
+        } else if (model == 4) {
+            rho_cross(P1, P2, x1, x2, rho, rho_mode, C, ws2);
+        }
+        double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
+        for (int a = 0; a < 4; a++) qref[a] = x1[3 + a] / n1;
+        clipped[k] = (uint8_t)fuse_states(x1, P1, x2, P2, model != 6 ? C : NO_C, model != 6, qref, xf, Pf,
+                                          &w, ws2);
+        memcpy(x_out + 7 * k, xf, sizeof xf);
+        memcpy(P_out + 49 * k, Pf, sizeof Pf);
+    }
+    return FGK_OK;
+}
+
+/* the dense algebra on its own, for tests/test_kernels.py (7x7 buffers) */
+int fgk_cholesky(const double *S, double *L, int n) { return cholesky(S, L, n); }
+void fgk_chol_solve_rows(const double *L, double *B, int n, int m) { chol_solve_rows(L, B, n, m); }
+int fgk_gauss_solve_rows(const double *S, double *B, int n, int m) { return gauss_solve_rows(S, B, n, m); }
+void fgk_eigh_jacobi(double *M, double *w, double *V, int n) { eigh_jacobi(M, w, V, n); }
+void fgk_pinv_sym(double *M, int n, double rcond, double *out, double *V, double *w)
+{
+    pinv_sym(M, n, rcond, out, V, w);
+}
