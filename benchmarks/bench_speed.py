@@ -7,8 +7,9 @@
     python benchmarks/bench_speed.py --methods vqf,vqf-offline,fg-batch --skip-fusion   # one lever, quickly
 
 Protocol: each method first pays its one-time setup (imports, the kernels' load or build: the registry's
-``Entry.run_setup``, printed as ``setup s``) and one untimed run (warm caches); then ``--repeat``
-runs, each timed on this process's CPU clock (``time.process_time``: the shared machine's wall
+``Entry.run_setup``, printed as ``setup s``), then one cold run from empty caches (the fusion
+models' shared SLAM preparation cleared first, so each fuse-* row pays it: ``cold s``, CPU); then
+``--repeat`` warm runs (the preparation a cache hit), each timed on this process's CPU clock (``time.process_time``: the shared machine's wall
 clock counts other jobs; GTSAM's wheel and the kernels are single-threaded) and the median kept.
 samples/s = IMU samples / median CPU s; real-time factor = recording duration / median CPU s;
 ratios against ``vqf`` (VQF's batch C++, ``updateBatch``) on the same sequences, fg-batch also
@@ -46,13 +47,25 @@ def _broad(trials: list[str]):
     return seqs
 
 
+def _clear_shared_caches() -> None:
+    """Empty the caches one method's run fills for the next (the fusion models' SLAM preparation)."""
+    from fgfusion.methods import fusion as mf
+    clear = getattr(mf, "clear_prepare_cache", None)
+    if clear is not None:
+        clear()
+
+
 def measure(name: str, seqs, repeat: int) -> dict:
-    """Setup (s), median CPU s over the sequences, samples, duration, update latencies."""
+    """Setup (s), the cold run's CPU s, median warm CPU s over the sequences, samples, duration,
+    update latencies."""
     t0 = time.perf_counter()
     estimators.METHODS[name].run_setup()
-    for s in seqs:  # the untimed warm run
-        estimators.run(name, s)
     setup = time.perf_counter() - t0
+    _clear_shared_caches()
+    c0 = time.process_time()
+    for s in seqs:  # the cold run (its preparation included); it warms the caches
+        track = estimators.run(name, s)
+    cold = time.process_time() - c0
     cpu = []
     lat = []
     stages = []
@@ -75,7 +88,8 @@ def measure(name: str, seqs, repeat: int) -> dict:
         stages.append(st)
     n = sum(len(s.imu) for s in seqs)
     dur = sum(float(s.imu.t[-1] - s.imu.t[0]) for s in seqs)
-    out = {"setup_s": setup, "cpu_s": float(np.median(cpu)), "samples": n, "duration_s": dur}
+    out = {"setup_s": setup, "cold_s": cold, "cpu_s": float(np.median(cpu)), "samples": n, "duration_s": dur,
+           "backend": track.backend}
     if stages and stages[0]:
         out["stages"] = {k: float(np.median([st[k] for st in stages])) for k in STAGES}
     if any(u.size for u in lat):
@@ -87,8 +101,8 @@ def measure(name: str, seqs, repeat: int) -> dict:
 
 def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> None:
     print(f"\n{title}")
-    print(f"{'method':16s} {'setup s':>8s} {'cpu s':>8s} {'samples/s':>10s} {'x ' + base:>9s} "
-          f"{'x realtime':>10s}  notes")
+    print(f"{'method':16s} {'backend':>15s} {'setup s':>8s} {'cold s':>8s} {'cpu s':>8s} {'samples/s':>10s} "
+          f"{'x ' + base:>9s} {'x realtime':>10s}  notes")
     for name, r in res.items():
         rate = r["samples"] / r["cpu_s"]
         ratio = rate / (res[base]["samples"] / res[base]["cpu_s"])
@@ -98,7 +112,8 @@ def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> N
             notes.append(f"{rate / (o['samples'] / o['cpu_s']):.3f}x {other} (goal {goal})")
         if "update_ms_median" in r:
             notes.append(f"per update {r['update_ms_median']:.2f} ms median, {r['update_ms_p99']:.2f} ms p99")
-        print(f"{name:16s} {r['setup_s']:8.2f} {r['cpu_s']:8.3f} {rate:10.0f} {ratio:9.3f} "
+        print(f"{name:16s} {r['backend'] or '-':>15s} {r['setup_s']:8.2f} {r['cold_s']:8.3f} {r['cpu_s']:8.3f} "
+              f"{rate:10.0f} {ratio:9.3f} "
               f"{r['duration_s'] / r['cpu_s']:10.1f}  {'; '.join(notes)}", flush=True)
     staged = {name: r["stages"] for name, r in res.items() if "stages" in r}
     if staged:

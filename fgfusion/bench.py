@@ -5,7 +5,12 @@ Rows carry the metrics of :mod:`fgfusion.metrics` against the sequence's truth (
 runtime and throughput, and the sequence's groups (``sequence.meta["groups"]``) for grouped means.
 ``runtime_s`` and ``samples_per_s`` time the estimate only: a method's one-time costs (its
 imports, loading compiled kernels, numba compilation: :meth:`fgfusion.registry.Entry.run_setup`) are paid before its first
-row and reported there as ``setup_s`` (0 on its later rows; per method in ``meta["setup_s"]``).
+row and reported there as ``setup_s`` (0 on its later rows; per method in ``meta["setup_s"]``); a
+setup several methods share (the thesis filters' kernels) is paid by the first of them (the others'
+rows time their own imports only), and the report says which row paid it for which
+(``meta["setup_shared"]``). Each row
+names the implementation that computed it (``backend``: the track's, e.g. compiled C or the
+numpy reference for the thesis filters).
 A method that fails on a sequence gives a row with ``error`` set; the others still run.
 """
 
@@ -144,6 +149,7 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
     tracks: dict[str, dict[str, OrientationTrack]] = {}
     pairs = [(s, m, p) for s in sequences for m, p in methods]
     setup_s: dict[str, float] = {}
+    setup_paid: dict[str, list[str]] = {}  # setup target -> the methods using it, the payer first
     bar = tqdm(pairs, disable=None if progress is None else not progress, unit="run", leave=False)
     for seq, name, params in bar:
         bar.set_description(f"{name} on {seq.name}")
@@ -154,7 +160,15 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
                      "groups": list(seq.meta.get("groups", []))}
         if seq.meta.get("dataset"):
             row["dataset"] = seq.meta["dataset"]
-        row["setup_s"] = 0.0 if name in setup_s else setup_s.setdefault(name, _one_time_setup(name))
+        if name not in setup_s:
+            # a setup shared with an earlier method is already done (its call returns at once): the
+            # row then times only this method's own imports
+            setup_s[name] = _one_time_setup(name)
+            if estimators.METHODS[name].setup:
+                setup_paid.setdefault(estimators.METHODS[name].setup, []).append(name)
+            row["setup_s"] = setup_s[name]
+        else:
+            row["setup_s"] = 0.0
         t0 = time.perf_counter()
         try:
             track = estimators.run(name, seq, **params)
@@ -182,6 +196,7 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
         row.update(runtime_s=runtime, samples_per_s=(len(seq.imu) if seq.imu is not None else len(track)) / runtime
                    if runtime > 0 else None,
                    error=None)
+        row["backend"] = track.backend or None
         if "heading_free" in track.extras:
             row["heading_free"] = heading_free
         if _takes(name, "rest_calibration") and seq.imu is not None:
@@ -204,6 +219,7 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
         # the facts every method of a row started from (each resolves them the same way)
         "setup": {s.name: sequence_setup.resolve(s).as_dict() for s in sequences if s.imu is not None},
         "setup_s": setup_s,
+        "setup_shared": {t: m for t, m in setup_paid.items() if len(m) > 1},
         "euler": euler,
         # what computed the numbers (fgfusion.fingerprints): the code, and each sequence's loaded content
         "provenance": {"code": code_identity(), "code_digest": code_digest(),
@@ -265,7 +281,7 @@ def format_table(rows: list[dict], *, first: str = "sequence", extra: list[tuple
     cols = [(first, first, "str"), ("method", "method", "str")] + _COLUMNS + list(extra)
     cells = [[h for _, h, _ in cols]]
     for r in rows:
-        line = [_fmt(r.get(k), kind) if kind != "str" else str(r.get(k, "")) for k, _, kind in cols]
+        line = [_fmt(r.get(k), kind) if kind != "str" else ("" if r.get(k) is None else str(r[k])) for k, _, kind in cols]
         line[1] = method_label(r)
         if r.get("error"):
             line[2:] = ["failed"] + [""] * (len(cols) - 3)
@@ -291,8 +307,12 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
     rows = result.rows
     # "scored": samples scored against truth (an estimator without output somewhere, e.g. the SLAM
     # while tracking is lost, is scored only where it has one: compare the counts)
-    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("setup_s", "setup s", "s"),
-                                       ("runtime_s", "time s", "s"), ("samples_per_s", "samples/s", "rate")])]
+    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("backend", "backend", "str"),
+                                       ("setup_s", "setup s", "s"), ("runtime_s", "time s", "s"),
+                                       ("samples_per_s", "samples/s", "rate")])]
+    for target, names in (result.meta.get("setup_shared") or {}).items():
+        parts.append(f"setup {target}: paid on the first {names[0]} row "
+                     f"({result.meta['setup_s'][names[0]]:.2f} s), shared by {', '.join(names[1:])}")
     errors = [r for r in rows if r.get("error")]
     if errors:
         parts.append("")

@@ -137,6 +137,8 @@ class OrientationTrack:
     ``valid`` (N,) bool: samples to score (``False`` where e.g. motion capture lost tracking; the
     quaternion there is still finite, normally the last good one, and must not be used).
     ``extras`` holds named per-sample arrays (first dimension N), e.g. ``gyro_bias`` (N, 3) rad/s.
+    ``backend``: the implementation that computed it, as its method says (e.g. ``"compiled C"`` or
+    ``"numpy reference"`` for the thesis filters, ``"GTSAM"``; ``""`` when the method does not say).
     """
 
     t: np.ndarray
@@ -146,6 +148,7 @@ class OrientationTrack:
     valid: np.ndarray | None = None
     extras: dict[str, np.ndarray] = field(default_factory=dict)
     name: str = ""
+    backend: str = ""
 
     def __post_init__(self) -> None:
         self.t = validate_time(f"{self._label}.t", self.t)
@@ -196,7 +199,7 @@ class OrientationTrack:
         idx = np.asarray(mask_or_index)
         return OrientationTrack(
             self.t[idx], self.quat_wxyz[idx], None if self.cov is None else self.cov[idx],
-            self.frame, self.valid[idx], {k: v[idx] for k, v in self.extras.items()}, self.name)
+            self.frame, self.valid[idx], {k: v[idx] for k, v in self.extras.items()}, self.name, self.backend)
 
 
 @dataclass(eq=False)

@@ -439,6 +439,10 @@ def initial_state(z0, bias_deg_s=(0.0, 0.0, 0.0)) -> np.ndarray:
 BACKENDS = ("auto", "compiled", "python")
 
 
+# how a result names the backend that computed it (the bench rows' "backend")
+BACKEND_LABELS = {"compiled": "compiled C", "python": "numpy reference"}
+
+
 def resolve_backend(backend: str, who: str) -> str:
     """``"compiled"`` (the C kernels, :mod:`kalman_baseline.kernels`) or ``"python"`` (this numpy
     reference) for a ``backend`` option; ``"auto"``: compiled when the kernels are available in

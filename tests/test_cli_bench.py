@@ -117,3 +117,20 @@ def test_methods_and_datasets_listings(capsys):
     assert all(name in out for name in ("ahrs-ekf", "fuse-mtf", "fg-batch", "vqf"))
     assert cli.main(["datasets"]) == 0
     assert "broad" in capsys.readouterr().out
+
+
+def test_rows_name_their_backend_and_a_shared_setup_is_paid_once():
+    """Issue 32 item 5: each row says what computed it; the thesis filters' kernels (one setup for
+    all of them) are loaded on the first row that needs them, and the report says who shared it."""
+    from kalman_baseline import kernels
+    seqs = bench.load_sequences(["sim:thesis:duration_s=22"])
+    res = bench.run_bench(seqs, ["ahrs-ekf", "fuse-mtf", "fg-batch"], progress=False)
+    by = {r["method"]: r for r in res.rows}
+    label = "compiled C" if kernels.available() else "numpy reference"
+    assert (by["ahrs-ekf"]["backend"], by["fuse-mtf"]["backend"], by["fg-batch"]["backend"]) == \
+        (label, label, "GTSAM")
+    assert res.meta["setup_shared"] == {"kalman_baseline.kernels:library": ["ahrs-ekf", "fuse-mtf"]}
+    text = bench.format_report(res)
+    assert "backend" in text and "paid on the first ahrs-ekf row" in text and "shared by fuse-mtf" in text
+    ref = bench.run_bench(seqs, [("ahrs-ekf", {"backend": "python"})], progress=False)
+    assert ref.rows[0]["backend"] == "numpy reference"

@@ -191,7 +191,8 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     if incl is not None:
         extras["mag_inclination_rad"] = np.full(len(q), incl)
     track = OrientationTrack(prob.t, q, cov=cov, frame=sequence.nav_frame, extras=extras,
-                             name={"batch": "fg-batch", "isam2": "fg-isam2", "fixed_lag": "fg-fixed-lag"}[mode])
+                             name={"batch": "fg-batch", "isam2": "fg-isam2", "fixed_lag": "fg-fixed-lag"}[mode],
+                             backend="GTSAM")
     if prob.use_slam:
         # for reports: what the SLAM stream was found to be (the bench row's "slam:" line)
         al = prob.slam_alignment

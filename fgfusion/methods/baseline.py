@@ -318,7 +318,8 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         "update_accepted": out["accepted"],
         "heading_free": np.full(len(imu), imu.mag is None),  # no compass: the heading is the gyro's, from 0
     }
-    return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf")
+    return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf",
+                            backend=kb_ekf.BACKEND_LABELS[out["backend"]])
 
 
 def _as_floats(v):

@@ -377,7 +377,7 @@ def level(track: OrientationTrack, q_level_body: np.ndarray | None) -> Orientati
         cov = R @ track.cov @ R.T
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     return OrientationTrack(track.t, rot.normalize(q), cov, track.frame, track.valid.copy(),
-                            dict(track.extras), track.name)
+                            dict(track.extras), track.name, track.backend)
 
 
 def _alignment_in(al: Alignment, frame: str) -> Alignment:
@@ -389,6 +389,7 @@ def _alignment_in(al: Alignment, frame: str) -> Alignment:
 # the methods
 
 def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> OrientationTrack:
+    from kalman_baseline.ahrs_ekf import BACKEND_LABELS
     if "adaptive_sigma_deg" in out:
         inp.alignment = replace(inp.alignment, info={**inp.alignment.info,
                                                      "adaptive_sigma_deg": out["adaptive_sigma_deg"]})
@@ -405,7 +406,7 @@ def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> Orien
     q = rot.frame_from_ned(q, sequence.nav_frame)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     tr = OrientationTrack(sequence.imu.t, rot.normalize(q), cov, sequence.nav_frame,
-                          extras=extras, name=name)
+                          extras=extras, name=name, backend=BACKEND_LABELS[out["backend"]])
     tr.alignment = _alignment_in(inp.alignment, sequence.nav_frame)  # for reports (not part of the track contract)
     return tr
 
@@ -628,6 +629,7 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     extras["slam_used"] = valid
     extras["heading_free"] = np.full(len(t), sequence.imu.mag is None)
-    tr = OrientationTrack(t, rot.normalize(q), cov, sequence.nav_frame, valid, extras, "slam")
+    tr = OrientationTrack(t, rot.normalize(q), cov, sequence.nav_frame, valid, extras, "slam",
+                          backend="numpy")  # the aligned SLAM stream itself: no filter runs
     tr.alignment = _alignment_in(inp.alignment, sequence.nav_frame)
     return tr

@@ -80,10 +80,22 @@ def _enu_from(q_f_b: np.ndarray, f: str) -> np.ndarray:
     raise ValueError(f"unknown filter frame {f!r}")
 
 
-def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, **extras) -> OrientationTrack:
+# what computes each peer (the bench rows' "backend"); the BROAD filters say their engine
+_PEER_BACKENDS = {"vqf": "C++ (vqf)", "vqf-offline": "C++ (vqf)", "fusion": "C (imufusion)",
+                  "madgwick-ahrs": "numpy (ahrs)", "mahony-ahrs": "numpy (ahrs)"}
+
+
+def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, backend: str | None = None,
+           **extras) -> OrientationTrack:
     q = to_nav(rot.normalize(q_enu_b), sequence.nav_frame)
     extras.setdefault("heading_free", np.full(len(sequence.imu), not sequence.has_mag))  # 6D: heading is a gauge freedom
-    return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name)
+    return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name,
+                            backend=_PEER_BACKENDS.get(name, "") if backend is None else backend)
+
+
+def _engine_label(name: str, engine: str) -> str:
+    """The engine a BROAD filter ran on (as :func:`_run_broad_filter` chooses it)."""
+    return "numba" if engine in ("auto", "numba") and _kernel(name) is not None else "python"
 
 
 MIN_REST_S = 2.0  # as ahrs-ekf (methods.baseline): a shorter rest is not characterised
@@ -451,7 +463,7 @@ def run_madgwick(sequence: Sequence, *, beta: float = 0.12, use_mag: bool = True
                        q_init=_broad_init(sequence, mag, init, "madgwick"), engine=engine)
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
-    return _track(sequence, q, "madgwick")
+    return _track(sequence, q, "madgwick", _engine_label("madgwick", engine))
 
 
 def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012, use_mag: bool = True,
@@ -468,7 +480,7 @@ def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012, us
                      q_init=_broad_init(sequence, mag, init, "mahony"), engine=engine)
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
-    return _track(sequence, q, "mahony-ahrs")
+    return _track(sequence, q, "mahony-ahrs", _engine_label("mahony", engine))
 
 
 # ----------------------------------------------------------------------------------------------
