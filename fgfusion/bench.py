@@ -201,7 +201,7 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
             row["heading_free"] = heading_free
         if _takes(name, "rest_calibration") and seq.imu is not None:
             # the inputs the method ran on: the protocol's rest calibration or the raw samples
-            row["inputs"] = sequence_setup.rest_calibration_mode(seq, params.get("rest_calibration", "auto"))
+            row["inputs"] = sequence_setup.rest_inputs(seq, params.get("rest_calibration", "auto"))
         al = getattr(track, "alignment", None)
         if al is not None and hasattr(al, "summary"):
             row["slam_status"] = al.summary()
@@ -336,7 +336,9 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
         what = {"rest": "the sequence's rest calibration (gyro bias, and at a level rest the accelerometer offset, "
                         "from its initial rest subtracted, as the recording's protocol does; "
                         "rest_calibration=raw for the raw samples)",
-                "raw": "the raw samples (the recording's protocol has no rest calibration, or rest_calibration=raw)"}
+                "raw": "the raw samples (the recording's protocol has no rest calibration, or rest_calibration=raw)",
+                sequence_setup.SHORT_REST: "the raw samples: the initial rest was too short for the protocol's "
+                                           f"rest calibration (under {sequence_setup.MIN_REST_S:g} s; pass rest_s=S)"}
         for mode, by_method in inputs.items():
             n = {len(v) for v in by_method.values()}
             on = f"{n.pop()} sequence(s)" if len(n) == 1 else "some sequences"

@@ -54,6 +54,30 @@ def rest_window_s(sequence: Sequence, rest_s: float | None = None) -> float:
     return rest
 
 
+MIN_REST_S = 2.0  # a shorter initial rest is not characterised (too few samples for a bias)
+MIN_REST_SAMPLES = 10
+SHORT_REST = "raw: rest too short"  # the protocol calibrates at the rest, but this one is too short
+
+
+def measured_rest(sequence: Sequence) -> tuple[float, np.ndarray]:
+    """The initial rest (:func:`rest_window_s`) and its measured samples (``ImuData.mask`` True)."""
+    imu = sequence.imu
+    rest = rest_window_s(sequence)
+    measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
+    return rest, measured & (imu.t <= imu.t[0] + rest)
+
+
+def rest_inputs(sequence: Sequence, rest_calibration: str | None = "auto") -> str:
+    """What a method taking the protocol's rest calibration runs on (the bench row's ``inputs``):
+    ``"rest"`` (the rest's gyro bias and acc offset subtracted), ``"raw"`` (:func:`rest_calibration_mode`
+    says raw), or :data:`SHORT_REST` (it says rest, but the rest is shorter than :data:`MIN_REST_S`
+    or holds fewer than :data:`MIN_REST_SAMPLES` measured samples: the method runs raw)."""
+    if rest_calibration_mode(sequence, rest_calibration) == "raw":
+        return "raw"
+    rest, in_rest = measured_rest(sequence)
+    return "rest" if rest >= MIN_REST_S and in_rest.sum() >= MIN_REST_SAMPLES else SHORT_REST
+
+
 def declination_deg(sequence: Sequence, declination: float | None = None) -> float:
     """Magnetic declination (°, east positive): ``declination`` (°), else ``meta["mag_declination_deg"]``,
     else the scenario's ``field_declination_deg``, else 0."""

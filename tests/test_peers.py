@@ -175,3 +175,39 @@ def test_bench_says_which_inputs_the_peers_got(thesis):
     text = bench.format_report(res)
     assert "inputs: vqf on 1 sequence(s): the sequence's rest calibration" in text
     assert "inputs: vqf:rest_calibration=raw on 1 sequence(s): the raw samples" in text
+
+
+def test_rest_calibration_subtracts_the_gyro_bias_at_bridged_samples_too(thesis):
+    """A bridged sample (ImuData.mask False: the loader interpolated the gyro across a short gap)
+    is integrated like any other, so it needs the bias subtracted too; before, it kept the raw
+    ~5 deg/s offset of the simulated board (failed before the fix). The accelerometer there is
+    left as it is (no update at a bridged sample: zeros for the peers that skip zero aiding)."""
+    from dataclasses import replace
+
+    from fgfusion.methods.peers import rest_calibrated
+
+    imu = thesis.imu
+    mask = np.ones(len(imu), bool)
+    mask[len(imu) // 2: len(imu) // 2 + 25] = False  # after the rest: a gap the loader bridged
+    seq = replace(thesis, imu=replace(imu, mask=mask))
+    out = rest_calibrated(seq, "rest", "test")
+    rest = imu.t <= imu.t[0] + thesis.meta["rest_s"]
+    bias = imu.gyr[rest].mean(axis=0)  # the rest's mean rate (T2.4), independently of the library
+    assert np.degrees(np.linalg.norm(bias)) > 3.0  # the board's zero-rate offset is there to remove
+    np.testing.assert_allclose(out.imu.gyr, imu.gyr - bias, atol=1e-12)  # bridged samples included
+    np.testing.assert_array_equal(out.imu.acc[~mask], imu.acc[~mask])
+
+
+def test_a_rest_too_short_to_calibrate_says_raw_in_inputs(thesis):
+    """The protocol calibrates at the rest, but a 1 s rest is too short (MIN_REST_S): the peer runs
+    on the raw samples and the row says so, instead of ``inputs: rest`` (failed before the fix)."""
+    from dataclasses import replace
+
+    from fgfusion import bench
+
+    short = replace(thesis, meta={**thesis.meta, "rest_s": 1.0})
+    res = bench.run_bench([short], "vqf;vqf:rest_calibration=raw", progress=False)
+    assert [r.get("inputs") for r in res.rows] == ["raw: rest too short", "raw"]
+    raw = estimators.run("vqf", short, rest_calibration="raw")
+    np.testing.assert_array_equal(estimators.run("vqf", short).quat_wxyz, raw.quat_wxyz)
+    assert "inputs: vqf on 1 sequence(s): the raw samples: the initial rest" in bench.format_report(res)

@@ -280,3 +280,25 @@ def test_blueprint_views_point_at_logged_data(logged):
     assert expected <= set(views)
     for origin in views:  # no view of an empty subtree
         assert any(e.startswith(origin + "/") for e in data), origin
+
+
+def test_live_logger_spawns_a_viewer_bound_to_loopback(monkeypatch):
+    """``record --live --rerun spawn``: the viewer it starts listens for the SDK on 127.0.0.1 only
+    (as ``fgfusion view`` starts it), and the logger connects there. rerun's ``spawn()`` takes no
+    bind address (its gRPC port listened beyond this machine): failed before the fix."""
+    import subprocess
+
+    started, connected = [], []
+    monkeypatch.setattr("fgfusion.viz.rerun_bridge.has_display", lambda: True)
+    monkeypatch.setattr("fgfusion.viz._common.viewer_command", lambda: ["rerun"], raising=False)
+    monkeypatch.setattr("fgfusion.viz.rerun_bridge._listening", lambda port: False, raising=False)
+    monkeypatch.delenv("FGFUSION_RERUN_ANALYTICS", raising=False)
+    monkeypatch.setattr(subprocess, "Popen", lambda cmd, **kw: started.append((cmd, kw)))
+    monkeypatch.setattr(rr.RecordingStream, "spawn", lambda self, **kw: started.append((["rr.spawn()"], kw)))
+    monkeypatch.setattr(rr.RecordingStream, "connect_grpc", lambda self, url=None, **kw: connected.append(url))
+    rerun_bridge.LiveLogger("spawn")
+    (cmd, kw), = started
+    assert cmd[0] == "rerun" and cmd[cmd.index("--bind") + 1] == "127.0.0.1", cmd
+    port = cmd[cmd.index("--port") + 1]
+    assert kw["env"]["CI"] == "1"  # the viewer environment: rerun's analytics off
+    assert connected == [f"rerun+http://127.0.0.1:{port}/proxy"]

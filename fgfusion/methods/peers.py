@@ -98,39 +98,38 @@ def _engine_label(name: str, engine: str) -> str:
     return "numba" if engine in ("auto", "numba") and _kernel(name) is not None else "python"
 
 
-MIN_REST_S = 2.0  # as ahrs-ekf (methods.baseline): a shorter rest is not characterised
-
-
 def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: str = "peer") -> Sequence:
-    """The sequence a peer runs on: with ``rest_calibration`` resolving to ``"rest"``
-    (:func:`fgfusion.sequence_setup.rest_calibration_mode`), the gyro bias of the initial rest
-    (its mean, T2.4) subtracted from the gyro and, when the rest is level
-    (:func:`~fgfusion.sequence_setup.acc_offset_mode`), the accelerometer offset (T2.5) from the
-    accelerometer, both computed by :func:`fgfusion.calibration.characterise_imu` on the measured
-    rest samples; masked samples (zeros for no update) are left as they are. ``"raw"``: unchanged."""
-    mode = setup.rest_calibration_mode(sequence, rest_calibration)
-    if mode == "raw":
+    """The sequence a peer runs on: with :func:`fgfusion.sequence_setup.rest_inputs` ``"rest"``,
+    the gyro bias of the initial rest (its mean, T2.4) subtracted from the gyro and, when the rest
+    is level (:func:`~fgfusion.sequence_setup.acc_offset_mode`), the accelerometer offset (T2.5)
+    from the accelerometer, both computed by :func:`fgfusion.calibration.characterise_imu` on the
+    measured rest samples. The bias is subtracted at every sample, the bridged ones
+    (``ImuData.mask`` False: a gyro the loader interpolated, integrated like the others) included;
+    the offset only where the accelerometer was measured (a bridged sample gets no update: zeros
+    for the peers that skip zero aiding). ``"raw"``, or a rest too short (``rest_inputs`` says so,
+    and so does the bench row's ``inputs``): unchanged."""
+    inputs = setup.rest_inputs(sequence, rest_calibration)
+    if inputs == "raw":
         return sequence
     from ..calibration import characterise_imu
 
     imu = sequence.imu
-    rest = setup.rest_window_s(sequence)
-    measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
-    in_rest = measured & (imu.t <= imu.t[0] + rest)
-    if rest < MIN_REST_S or in_rest.sum() < 10:
+    rest, in_rest = setup.measured_rest(sequence)
+    if inputs == setup.SHORT_REST:
         msg = (f"{name} on {sequence.name}: an initial rest of {rest:.2f} s ({int(in_rest.sum())} measured samples) "
-               f"is too short for the rest calibration (at least {MIN_REST_S:g} s)")
+               f"is too short for the rest calibration (at least {setup.MIN_REST_S:g} s)")
         if rest_calibration == "rest":
             raise ValueError(msg + "; pass rest_s or rest_calibration=raw")
         log.warning("%s; running on the raw samples", msg)
         return sequence
+    measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
     acc_mode = setup.acc_offset_mode(sequence)
     sel = np.flatnonzero(in_rest)
     cal = characterise_imu(ImuData(imu.t[sel], imu.gyr[sel], imu.acc[sel], frame=imu.frame), float(rest),
                            acc_offset=acc_mode, source=sequence.name)
     bias = np.asarray(cal["gyro_bias_rad_s"])
     offset = np.asarray(cal["acc_offset_m_s2"]) if acc_mode == "level" else np.zeros(3)
-    gyr = np.where(measured[:, None], imu.gyr - bias, imu.gyr)
+    gyr = imu.gyr - bias
     acc = np.where(measured[:, None], imu.acc - offset, imu.acc)
     log.info("%s on %s: rest calibration over the first %.2f s: gyro bias %s deg/s, acc offset %s m/s^2 "
              "subtracted", name, sequence.name, rest, np.round(np.degrees(bias), 3).tolist(),

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
+import shutil
+import subprocess
 import sys
 from collections.abc import Mapping
 
@@ -93,6 +96,28 @@ def has_display() -> bool:
 ANALYTICS_OPT_IN = "FGFUSION_RERUN_ANALYTICS"
 
 
+def viewer_command() -> list[str] | None:
+    """How to start the rerun viewer here (its ``rerun`` executable, or rerun-sdk's CLI module), or
+    None when it is not installed."""
+    exe = shutil.which("rerun")
+    if exe:
+        return [exe]
+    if importlib.util.find_spec("rerun_cli") is not None:
+        return [sys.executable, "-m", "rerun_cli"]
+    return None
+
+
+def start_viewer(args: list[str]):
+    """Start a rerun viewer process with ``args``: detached, in the viewer environment
+    (:func:`viewer_env`), listening for SDK connections on this machine only (``--bind 127.0.0.1``,
+    the one place fgfusion starts a viewer). ValueError when the viewer is not installed."""
+    cmd = viewer_command()
+    if cmd is None:
+        raise ValueError("the rerun viewer is not installed (pip install 'fgfusion[viz]')")
+    return subprocess.Popen(cmd + ["--bind", "127.0.0.1", *args], stdin=subprocess.DEVNULL,
+                            start_new_session=True, env=viewer_env())
+
+
 def analytics_opted_in(environ: Mapping[str, str] | None = None) -> bool:
     env = os.environ if environ is None else environ
     return env.get(ANALYTICS_OPT_IN, "").strip().lower() in ("1", "true", "yes", "on")
@@ -105,25 +130,3 @@ def viewer_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
         env["CI"] = "1"
         env.pop("FORCE_RERUN_ANALYTICS", None)
     return env
-
-
-class viewer_env_applied:
-    """Context manager: this process's environment as :func:`viewer_env` while a library call
-    (``RecordingStream.spawn``) starts a viewer that inherits it; restored after."""
-
-    def __enter__(self):
-        self._saved = {k: os.environ.get(k) for k in ("CI", "FORCE_RERUN_ANALYTICS")}
-        new = viewer_env()
-        for k in self._saved:
-            if k in new:
-                os.environ[k] = new[k]
-            else:
-                os.environ.pop(k, None)
-        return self
-
-    def __exit__(self, *exc):
-        for k, v in self._saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v

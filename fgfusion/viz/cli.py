@@ -4,15 +4,14 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 from ..network import is_loopback
-from ._common import has_display, viewer_env
+from ._common import has_display, start_viewer, viewer_env
+from ._common import viewer_command as _viewer_command
 
 RERUN_PIN = "rerun-sdk==0.41.0"
 
@@ -46,15 +45,6 @@ def register(subparsers) -> None:
                    help="row key to plot (repeatable; default total_rmse_deg)")
     p.add_argument("--formats", default="png,pdf", metavar="LIST", help="comma-separated (default png,pdf)")
     p.set_defaults(func=cmd_plots)
-
-
-def _viewer_command() -> list[str] | None:
-    exe = shutil.which("rerun")
-    if exe:
-        return [exe]
-    if importlib.util.find_spec("rerun_cli") is not None:
-        return [sys.executable, "-m", "rerun_cli"]
-    return None
 
 
 def _how_to(path: Path, reason: str) -> str:
@@ -98,8 +88,7 @@ def cmd_view(args) -> int:
         print(_how_to(path, "no display here (neither DISPLAY nor WAYLAND_DISPLAY is set)"), file=sys.stderr)
         return 1
     # a native viewer listens for SDK connections too: on this machine only
-    subprocess.Popen(cmd + ["--bind", "127.0.0.1", str(path)], stdin=subprocess.DEVNULL, start_new_session=True,
-                     env=viewer_env())
+    start_viewer([str(path)])
     print(f"opened {path} in the rerun viewer")
     return 0
 

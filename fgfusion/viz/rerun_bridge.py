@@ -56,7 +56,8 @@ import rerun.blueprint as rrb
 from .. import metrics
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
-from ._common import aligned_slam, cov_trace, has_display, true_bias_deg_s, truth_at, viewer_env_applied
+from . import _common
+from ._common import aligned_slam, cov_trace, has_display, true_bias_deg_s, truth_at
 
 __all__ = ["log_run", "LiveLogger", "summarize", "entity_part", "build_blueprint", "ellipse_points",
            "EULER_NAMES", "TIMELINE"]
@@ -331,6 +332,20 @@ def _log_slam_features(rec: rr.RecordingStream, sequence: Sequence, part: str, r
             rr.log(f"plots/slam/{part}/{key}", rr.Scalars(float(v)), recording=rec)
 
 
+VIEWER_PORT = 9876  # the rerun viewer's default gRPC port (rr.spawn's)
+
+
+def _listening(port: int) -> bool:
+    """Whether something accepts connections on 127.0.0.1:``port`` (a viewer already running)."""
+    import socket
+
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
 class LiveLogger:
     """Per-sample logging for live streams (the device recorder's ``--live … --rerun``).
 
@@ -349,8 +364,11 @@ class LiveLogger:
                 raise ValueError("LiveLogger('spawn'): no display here (DISPLAY/WAYLAND_DISPLAY unset); "
                                  "log to a FILE.rrd and open it where a display exists, or connect to a "
                                  "running viewer with its rerun+http://HOST:9876/proxy URL")
-            with viewer_env_applied():  # the spawned viewer: rerun's analytics off unless opted in
-                self.rec.spawn(default_blueprint=bp)
+            # not rr.spawn(): it takes no bind address, and its viewer's gRPC port listened on every
+            # interface; started as `fgfusion view` starts one, on this machine only
+            if not _listening(VIEWER_PORT):  # a viewer already running there: log to it
+                _common.start_viewer(["--port", str(VIEWER_PORT)])
+            self.rec.connect_grpc(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy", default_blueprint=bp)
         elif isinstance(target, str) and target.startswith(("rerun://", "rerun+http://", "rerun+https://")):
             self.rec.connect_grpc(target, default_blueprint=bp)
         else:
