@@ -27,7 +27,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from . import __version__, datasets, estimators, sequence_setup
-from .fingerprints import code_digest, code_identity, jsonable, sequence_digest
+from .fingerprints import ContentCache, caching, code_digest, code_identity, jsonable, sequence_digest
 from .metrics import Scores, score
 from .types import OrientationTrack, Sequence
 
@@ -131,11 +131,20 @@ def _method_items(methods) -> list[tuple[str, dict]]:
 
 def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] | str, *,
               calibration: str | None = None, keep_tracks: bool = False,
-              progress: bool | None = None, fail_fast: bool = False, euler: bool = True) -> BenchResult:
+              progress: bool | None = None, fail_fast: bool = False, euler: bool = True,
+              cache: ContentCache | None = None) -> BenchResult:
     """Run every method on every sequence and score it against the truth (``euler=False``: without
     the per-axis Euler errors, see :func:`fgfusion.metrics.score`). ``methods``: names
     (``["ahrs-ekf", "fg-batch"]``), ``(name, params)`` pairs, or a method-list string as on the
-    command line (``"thesis,fuse-t2t:rho=0.3"``)."""
+    command line (``"thesis,fuse-t2t:rho=0.3"``). ``cache``: what the methods may share (the SLAM
+    preparation of ``slam`` and ``fuse-*``; content-keyed, so no row depends on which ran
+    before): a new one for this run unless given (a parallel worker passes its own)."""
+    with caching(cache if cache is not None else ContentCache()):
+        return _run_bench(sequences, methods, calibration=calibration, keep_tracks=keep_tracks,
+                          progress=progress, fail_fast=fail_fast, euler=euler)
+
+
+def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_fast, euler) -> BenchResult:
     from tqdm import tqdm
 
     if isinstance(sequences, Sequence):

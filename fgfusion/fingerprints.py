@@ -9,6 +9,8 @@ rows with them (:mod:`fgfusion.store`). Below both: imports the standard library
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import functools
 import hashlib
@@ -18,6 +20,8 @@ import math
 import platform
 import subprocess
 import sys
+import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +29,8 @@ import numpy as np
 from . import __version__
 
 __all__ = ["jsonable", "code_identity", "code_digest", "json_digest", "source_hash", "sequence_digest",
-           "feed", "content_digest", "Unhashable", "file_identity", "file_stamps", "NUMERICAL_DEPENDENCIES"]
+           "feed", "content_digest", "Unhashable", "file_identity", "file_stamps", "NUMERICAL_DEPENDENCIES",
+           "ContentCache", "caching", "active_cache"]
 
 
 def jsonable(obj):
@@ -243,6 +248,67 @@ def file_identity(path) -> dict | None:
             h.update(f"{f.relative_to(p).as_posix()}\0{_file_sha(str(f.resolve()), size, mtime)}\0".encode())
         return {"path": str(path), "sha256": h.hexdigest()}
     return {"path": str(path), "sha256": None}  # missing: the run reports it
+
+
+class ContentCache:
+    """Values by content key (a :func:`content_digest` of everything the value was computed from),
+    the least recently used dropped beyond ``size``: a memo its caller owns and passes — the
+    bench one per run (the SLAM preparation its ``slam`` and ``fuse-*`` rows share), a parallel
+    worker one per process. Thread-safe; ``stats()``: hits, misses, entries."""
+
+    def __init__(self, size: int = 4):
+        if size < 1:
+            raise ValueError(f"ContentCache size: expected at least 1, got {size}")
+        self.size = int(size)
+        self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+        self._hits = self._misses = 0
+
+    def get(self, key: str):
+        with self._lock:
+            v = self._items.get(key)
+            if v is not None:
+                self._items.move_to_end(key)
+                self._hits += 1
+            return v
+
+    def put(self, key: str, value) -> None:
+        with self._lock:
+            self._misses += 1
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self._hits = self._misses = 0
+
+    def stats(self) -> dict:
+        with self._lock:
+            return {"hits": self._hits, "misses": self._misses, "entries": len(self._items)}
+
+
+# the cache a caller made active for what runs inside its ``with caching(cache):`` (None outside:
+# nothing is cached). A context variable, so threads and tasks see their own caller's cache.
+_ACTIVE: contextvars.ContextVar = contextvars.ContextVar("fgfusion_active_cache", default=None)
+
+
+@contextlib.contextmanager
+def caching(cache: ContentCache | None):
+    """Make ``cache`` the one the code inside uses (the estimators the bench runs find it with
+    :func:`active_cache`); the previous one (usually none) is restored after."""
+    token = _ACTIVE.set(cache)
+    try:
+        yield cache
+    finally:
+        _ACTIVE.reset(token)
+
+
+def active_cache() -> ContentCache | None:
+    """The cache of the innermost :func:`caching` block, or None."""
+    return _ACTIVE.get()
 
 
 def package_roots() -> list[Path]:

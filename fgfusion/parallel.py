@@ -37,7 +37,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from . import __version__, bench, estimators
-from .fingerprints import code_digest, code_identity, file_stamps, sequence_digest
+from .fingerprints import ContentCache, code_digest, code_identity, file_stamps, sequence_digest
 from .network import is_loopback as is_loopback_address
 from .registry import Entry
 from .store import ResultStore, row_key, run_identity
@@ -128,6 +128,11 @@ def worker_code() -> str:
     return code_digest()
 
 
+# this worker process's memo, shared by the tasks it runs (the SLAM preparation of one sequence's
+# slam and fuse-* tasks): content-keyed, so a task never gets what another's data would give
+_WORKER_CACHE = ContentCache(size=4)
+
+
 def execute(task: Task) -> tuple[list[dict], str]:
     """The rows of one task (one per parameter set), computed by the serial bench's code, and the
     content digest of the sequence they were computed from (the data as read where this runs).
@@ -145,7 +150,8 @@ def execute(task: Task) -> tuple[list[dict], str]:
     if task.method not in estimators.METHODS:
         estimators.register(Entry(task.method, task.target, "registered by the client"))
     runs = [(task.method, dict(p)) for p in task.params]
-    result = bench.run_bench([seq], runs, calibration=task.calibration, progress=False, euler=task.euler)
+    result = bench.run_bench([seq], runs, calibration=task.calibration, progress=False, euler=task.euler,
+                             cache=_WORKER_CACHE)
     return result.rows, digests[task.index]
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fgfusion import estimators
+from fgfusion.fingerprints import ContentCache, caching
 from fgfusion.methods import fusion as mf
 from fgfusion.sim.thesis import simulate_thesis
 
@@ -28,9 +29,8 @@ def counted(monkeypatch):
         return real(sequence, **kw)
 
     monkeypatch.setattr(mf, "_prepare_core", core)
-    mf.clear_prepare_cache()
-    yield calls
-    mf.clear_prepare_cache()
+    with caching(ContentCache()):  # the caller's cache, as the bench owns one per run
+        yield calls
 
 
 def _same_inputs(a: mf.FusionInputs, b: mf.FusionInputs) -> None:
@@ -156,3 +156,23 @@ def test_sync_auto_holds_a_camera_rate_slam_and_uses_a_keyframe_rate_one_at_its_
     np.testing.assert_array_equal(auto.quat_wxyz,
                                   estimators.run("fuse-augmented", sparse, sync="own-time").quat_wxyz)
     assert "sync own-time (auto: SLAM every" in auto.alignment.summary()
+
+
+def test_one_caller_cannot_change_another_callers_alignment(seq, counted):
+    """Each caller owns its Alignment: arrays read-only, ``info`` (its lists too) a copy of its own.
+    Before, a shallow replace shared the cached alignment's arrays and the lists inside ``info``:
+    a method appending to ``info["breaks"]`` or writing ``segment`` changed what the next method got
+    (failed before the fix)."""
+    first = mf.prepare(seq).alignment
+    seg0 = first.segment.copy()
+    try:
+        first.segment[:] = 7
+    except ValueError:
+        pass
+    first.info["breaks"].append(-1.0)
+    again = mf.prepare(seq).alignment
+    assert len(counted) == 1  # the same cached preparation
+    np.testing.assert_array_equal(again.segment, seg0)
+    assert -1.0 not in again.info["breaks"]
+    with pytest.raises(ValueError):
+        again.outlier[0] = True

@@ -9,6 +9,7 @@ Each step returns its own frozen record (:class:`HandEye`, :class:`ClockOffset`,
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -134,6 +135,15 @@ class Alignment:
     known_t: np.ndarray | None = None
 
     def __post_init__(self):
+        # deep-immutable: every array a read-only copy of its own and ``info`` a deep copy, so a
+        # replace() or a caller never shares (and never changes) another alignment's state
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v = np.array(v, copy=True)
+                v.flags.writeable = False
+                object.__setattr__(self, f.name, v)
+        object.__setattr__(self, "info", copy.deepcopy(self.info))
         if self.camera_to_imu not in CAMERA_TO_IMU_LABELS:
             raise ValueError(f"Alignment.camera_to_imu: expected one of {', '.join(CAMERA_TO_IMU_LABELS)}, "
                              f"got {self.camera_to_imu!r}")

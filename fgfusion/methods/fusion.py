@@ -19,8 +19,6 @@ Pipeline per call (docs/thesis-reproduction.md explains each choice):
 from __future__ import annotations
 
 import logging
-import threading
-from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,7 +35,7 @@ from ..alignment import (  # noqa: F401
     resolve_gravity,
     resolve_time_offset,
 )
-from ..fingerprints import Unhashable, content_digest
+from ..fingerprints import ContentCache, Unhashable, active_cache, content_digest
 from ..metrics import resample
 from ..types import OrientationTrack, Sequence
 from .baseline import unlevel
@@ -151,12 +149,6 @@ HEADING_WINDOW_NO_MAG_S = 10.0
 # ------------------------------------------------------------------------------------------------
 # the shared preparation: computed once per sequence and configuration
 
-_PREP_CACHE_SIZE = 4  # the bench runs every method of one sequence before the next sequence
-_prep_cache: OrderedDict = OrderedDict()
-_prep_lock = threading.Lock()
-_prep_stats = {"hits": 0, "misses": 0}
-
-
 def _prep_key(sequence: Sequence, options: dict) -> str | None:
     """Everything :func:`_prepare_core` reads: the IMU and SLAM samples, the sequence's frame,
     meta data and camera mount, and every option (:func:`fgfusion.fingerprints.content_digest`,
@@ -192,45 +184,38 @@ def _frozen(obj):
 
 
 def clear_prepare_cache() -> None:
-    """Forget every cached preparation (tests; a long process that wants the memory back)."""
-    with _prep_lock:
-        _prep_cache.clear()
-        _prep_stats.update(hits=0, misses=0)
+    """Empty the active cache (:func:`fgfusion.fingerprints.caching`), if there is one."""
+    cache = active_cache()
+    if cache is not None:
+        cache.clear()
 
 
 def prepare_cache_stats() -> dict:
-    """``{"hits", "misses", "entries"}`` of the shared preparation's cache in this process."""
-    with _prep_lock:
-        return dict(_prep_stats, entries=len(_prep_cache))
+    """``{"hits", "misses", "entries"}`` of the active cache (zeros without one)."""
+    cache = active_cache()
+    return cache.stats() if cache is not None else {"hits": 0, "misses": 0, "entries": 0}
 
 
-def _prepare_shared(sequence: Sequence, **options) -> dict:
-    """:func:`_prepare_core` once per sequence and configuration (``options`` = its keywords): the
-    ``slam`` row and the six ``fuse-*`` rows of a bench share one AHRS pass, hand-eye, world fit,
-    clock-offset search and failure check. The key is a hash of every sample and option the
-    preparation reads (:func:`_prep_key`), so a changed sample or option is a new entry, never a
-    stale reuse; the cached arrays are read-only and the alignment is copied per caller."""
-    key = _prep_key(sequence, options)
+def _prepare_shared(sequence: Sequence, cache: ContentCache | None, **options) -> dict:
+    """:func:`_prepare_core` once per sequence and configuration (``options`` = its keywords) in
+    ``cache`` (the caller's: the bench owns one per run, so the ``slam`` row and the six
+    ``fuse-*`` rows share one AHRS pass, hand-eye, world fit, clock-offset search and failure
+    check; None: computed). The key is a hash of every sample and option the preparation reads
+    (:func:`_prep_key`), so a changed sample or option is a new entry, never a stale reuse; the
+    cached arrays are read-only and each caller gets its own alignment (deep-immutable)."""
+    key = None if cache is None else _prep_key(sequence, options)
     if key is not None:
-        with _prep_lock:
-            core = _prep_cache.get(key)
-            if core is not None:
-                _prep_cache.move_to_end(key)
-                _prep_stats["hits"] += 1
+        core = cache.get(key)
         if core is not None:
             log.debug("%s: SLAM preparation reused", sequence.name)
-            return dict(core, alignment=replace(core["alignment"], info=dict(core["alignment"].info)))
+            return dict(core, alignment=replace(core["alignment"]))
     core = _prepare_core(sequence, **options)
     if key is not None:
         core = {k: (v if k in ("ahrs_inputs", "alignment") else _frozen(v)) for k, v in core.items()}
         core["ahrs_inputs"] = {k: _frozen(v) if isinstance(v, np.ndarray) else v
                                for k, v in core["ahrs_inputs"].items()}
-        with _prep_lock:
-            _prep_stats["misses"] += 1
-            _prep_cache[key] = core
-            while len(_prep_cache) > _PREP_CACHE_SIZE:
-                _prep_cache.popitem(last=False)
-        core = dict(core, alignment=replace(core["alignment"], info=dict(core["alignment"].info)))
+        cache.put(key, core)
+        core = dict(core, alignment=replace(core["alignment"]))
     return core
 
 
@@ -306,14 +291,17 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
             camera_to_imu: str = "auto", sync: str = "auto", lost_after_s: float = 0.5,
             slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
             acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-            failures: bool = True, ahrs: str = "auto") -> FusionInputs:
+            failures: bool = True, ahrs: str = "auto", cache: ContentCache | None = None) -> FusionInputs:
     """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc); steps 1-2
-    are shared between calls with the same sequence and options (:func:`_prepare_shared`)."""
+    are shared between calls with the same sequence and options in ``cache`` (the caller's; None:
+    the active one, :func:`fgfusion.fingerprints.caching` — the bench's —, or none)
+    (:func:`_prepare_shared`)."""
     from kalman_baseline import fusion as kf
 
     ahrs, ahrs_how = resolve_ahrs(sequence, ahrs)
 
-    core = _prepare_shared(sequence, align_world=align_world, align_window_s=align_window_s,
+    core = _prepare_shared(sequence, cache if cache is not None else active_cache(),
+                           align_world=align_world, align_window_s=align_window_s,
                            camera_to_imu=camera_to_imu, slam=slam, acc_offset=acc_offset,
                            ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset, gravity=gravity,
                            failures=failures, ahrs=ahrs)
