@@ -163,9 +163,16 @@ class OrientationTrack:
         self.quat_wxyz = q / norm[:, None]
         if self.cov is not None:
             c = validate_array(f"{self._label}.cov", self.cov, (3, 3), n)
-            asym = np.abs(c - np.swapaxes(c, 1, 2)).max(axis=(1, 2))
-            scale = np.maximum(np.abs(c).max(axis=(1, 2)), 1e-300)
-            badsym = asym > 1e-6 * scale
+            # |C − Cᵀ| is largest at one of the three off-diagonal pairs; the scale (the largest
+            # |entry|) is needed only where they differ at all (numpy's max over two small trailing
+            # axes costs ~30x these: it dominated the thesis filters' adapters, issue 32)
+            asym = np.maximum(np.maximum(np.abs(c[:, 0, 1] - c[:, 1, 0]), np.abs(c[:, 0, 2] - c[:, 2, 0])),
+                              np.abs(c[:, 1, 2] - c[:, 2, 1]))
+            badsym = asym > 0
+            if badsym.any():
+                rows = np.flatnonzero(badsym)
+                scale = np.maximum(np.abs(c[rows].reshape(len(rows), 9)).max(axis=1), 1e-300)
+                badsym[rows] = asym[rows] > 1e-6 * scale
             if badsym.any():
                 i = int(np.flatnonzero(badsym)[0])
                 raise ValueError(f"{self._label}.cov: not symmetric at index {i}")

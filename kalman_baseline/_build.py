@@ -20,8 +20,10 @@ import tempfile
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("_kernels.c")
-# -ffp-contract=off: no fused multiply-add, so the sums round as the numpy reference's do
-FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared", "-std=c99")
+# -ffp-contract=off: no fused multiply-add, so the sums round as the numpy reference's do;
+# -funroll-loops: the fixed 7x7 loops, 12 % off the EKF loop (-O3: the same run time, 4x the
+# compile time: 4 s of CPU, measured)
+FLAGS = ("-O2", "-funroll-loops", "-ffp-contract=off", "-fPIC", "-shared", "-std=c99")
 LIBS = ("-lm",)
 PREFIX = "_kernels-"
 SUFFIX = ".so"
@@ -56,8 +58,7 @@ class BuildError(RuntimeError):
 
 def build(directory: Path, source: Path = SOURCE) -> Path:
     """Compile ``source`` into ``directory/library_name()`` (atomically: a temporary file renamed,
-    so that concurrent builds and loads never see half a library); older libraries of this
-    source's name in ``directory`` are removed. Raises :class:`BuildError` with the compiler's
+    so that concurrent builds and loads never see half a library). Raises :class:`BuildError` with the compiler's
     message when there is no compiler or it fails."""
     cc = compiler()
     if cc is None:
@@ -76,10 +77,6 @@ def build(directory: Path, source: Path = SOURCE) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    for old in directory.glob(f"{PREFIX}*{SUFFIX}"):
-        if old != target:
-            try:
-                old.unlink()
-            except OSError:
-                pass  # another user's file, or already gone: harmless, it is never loaded
+    # libraries of other sources stay: another checkout or install of another version may use this
+    # folder too (removing them made two checkouts rebuild each other's in turn); ~50 kB each
     return target

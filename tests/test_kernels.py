@@ -211,7 +211,8 @@ def test_a_library_built_from_other_source_is_never_loaded(tmp_path):
     assert not stale.available and "not built" in stale.reason
     new = kernels.load([tmp_path / "lib"], source=src)
     assert new.how == "built" and new.path != old.path
-    assert not old.path.exists()  # the stale library is removed when its successor is built
+    assert old.path.exists()  # kept: another checkout of the old source may share the folder
+    assert kernels.load([tmp_path / "lib"], source=src).path == new.path
 
 
 def test_a_compiler_error_is_a_reason_not_a_crash(tmp_path):
