@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 
 import numpy as np
 
@@ -23,51 +24,54 @@ _KERNELS = "kalman_baseline.kernels:library"
 _BROAD_FILTERS = "fgfusion.methods.peers:warm_up_broad_filters"
 
 _FG_FULL = "fgfusion.graph.methods:result"  # the smoother's SmootherResult
+# an offline method's estimate at t reads the whole recording; a SLAM stream aligned to the
+# navigation frame by a fit over the recording (slam, the fusion models, monoslam) counts so too
+_WHOLE = math.inf
 
 _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
     Entry("ahrs-ekf", "fgfusion.methods.baseline:run_ahrs_ekf",
           "the thesis's 7-state quaternion AHRS EKF (3.36-3.42): gyro + inclinometer + compass",
-          setup=_KERNELS),
+          setup=_KERNELS, lookahead_s=0.0),
     Entry("ahrs-ekf-robust", "fgfusion.methods.baseline:run_ahrs_ekf_robust",
           "ahrs-ekf with settings for real motion (gyro-noise Q, R of degrees, NIS and acc/mag gates)",
-          setup=_KERNELS),
+          setup=_KERNELS, lookahead_s=0.0),
     Entry("slam", "fgfusion.methods.fusion:run_slam",
-          "the SLAM orientation stream alone, aligned to the navigation frame", setup=_KERNELS),
+          "the SLAM orientation stream alone, aligned to the navigation frame", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("fuse-augmented", "fgfusion.methods.fusion:run_fuse_augmented",
-          "AHRS + SLAM, augmented observation vector (4.3-4.4)", setup=_KERNELS),
+          "AHRS + SLAM, augmented observation vector (4.3-4.4)", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("fuse-mmse", "fgfusion.methods.fusion:run_fuse_mmse",
-          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)", setup=_KERNELS),
+          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("fuse-t2t", "fgfusion.methods.fusion:run_fuse_t2t",
-          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)", setup=_KERNELS),
+          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("fuse-t2t-exact", "fgfusion.methods.fusion:run_fuse_t2t_exact",
-          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)", setup=_KERNELS),
+          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("fuse-convex", "fgfusion.methods.fusion:run_fuse_convex",
-          "AHRS + SLAM, basic convex combination (4.11-4.12)", setup=_KERNELS),
+          "AHRS + SLAM, basic convex combination (4.11-4.12)", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("fuse-mtf", "fgfusion.methods.fusion:run_fuse_mtf",
-          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)", setup=_KERNELS),
+          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)", setup=_KERNELS, lookahead_s=_WHOLE),
     Entry("monoslam", "fgfusion.methods.monoslam:run_monoslam",
-          "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera"),
+          "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera", lookahead_s=_WHOLE),
     # the factor-graph smoother (GTSAM)
     Entry("fg-batch", "fgfusion.graph.methods:run_batch",
-          "factor graph, Levenberg-Marquardt over the whole sequence (non-causal)", full=_FG_FULL),
+          "factor graph, Levenberg-Marquardt over the whole sequence (non-causal)", full=_FG_FULL, lookahead_s=_WHOLE),
     Entry("fg-isam2", "fgfusion.graph.methods:run_isam2",
-          "factor graph, iSAM2 updated per keyframe; each state as first solved (causal)", full=_FG_FULL),
+          "factor graph, iSAM2 updated per keyframe; each state as first solved (causal)", full=_FG_FULL, lookahead_s=0.0),
     Entry("fg-fixed-lag", "fgfusion.graph.methods:run_fixed_lag",
           "factor graph, incremental fixed-lag smoother; each state once the lag has passed", full=_FG_FULL),
     # peers, as comparators
-    Entry("vqf", "fgfusion.methods.peers:run_vqf", "VQF (Laidig & Seel 2023), causal", extra="peers"),
-    Entry("vqf-offline", "fgfusion.methods.peers:run_vqf_offline", "VQF offline (non-causal)", extra="peers"),
+    Entry("vqf", "fgfusion.methods.peers:run_vqf", "VQF (Laidig & Seel 2023), causal", extra="peers", lookahead_s=0.0),
+    Entry("vqf-offline", "fgfusion.methods.peers:run_vqf_offline", "VQF offline (non-causal)", extra="peers", lookahead_s=_WHOLE),
     Entry("madgwick", "fgfusion.methods.peers:run_madgwick",
           "Madgwick (2011) as BROAD's example code does it (own implementation)",
-          setup=_BROAD_FILTERS),
+          setup=_BROAD_FILTERS, lookahead_s=0.0),
     Entry("madgwick-ahrs", "fgfusion.methods.peers:run_madgwick_ahrs", "Madgwick of the ahrs package",
-          extra="peers"),
+          extra="peers", lookahead_s=0.0),
     Entry("mahony", "fgfusion.methods.peers:run_mahony",
-          "Mahony (2008) as BROAD's example code does it (own implementation)", setup=_BROAD_FILTERS),
+          "Mahony (2008) as BROAD's example code does it (own implementation)", setup=_BROAD_FILTERS, lookahead_s=0.0),
     Entry("mahony-ahrs", "fgfusion.methods.peers:run_mahony_ahrs", "Mahony of the ahrs package",
-          extra="peers"),
-    Entry("fusion", "fgfusion.methods.peers:run_imufusion", "x-io Fusion (imufusion)", extra="peers"),
+          extra="peers", lookahead_s=0.0),
+    Entry("fusion", "fgfusion.methods.peers:run_imufusion", "x-io Fusion (imufusion)", extra="peers", lookahead_s=0.0),
 ]
 
 METHODS: dict[str, Entry] = {e.name: e for e in _M}
@@ -202,6 +206,10 @@ def run(name: str, sequence: Sequence, *, full: bool = False, **params):
     seen = bridge_masked(name, sequence)
     out = entry.load_full()(seen, name, **params) if full else func(seen, **params)
     track = _check_track(name, getattr(out, "track", None) if full else out, sequence)
+    if track.lookahead_s is None:
+        track.lookahead_s = entry.lookahead_s
+    if track.causal is None and track.lookahead_s is not None:
+        track.causal = track.lookahead_s == 0.0
     if (sequence.imu is not None and sequence.imu.mask is not None and len(track) == len(sequence.imu)
             and "imu_masked" not in track.extras):
         track.extras["imu_masked"] = ~sequence.imu.mask

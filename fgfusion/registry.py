@@ -27,6 +27,10 @@ class Entry:
     # "module:function" called as f(sequence, name, **params) for the method's whole result (an
     # object with a ``track``), e.g. the smoother's SmootherResult; None: none
     full: str | None = None
+    # how far past t its estimate at t reads (s): 0 for a causal filter, inf for an offline method
+    # (the whole recording); None: the method says it on its track (a fixed lag); stamped on the
+    # track by :func:`fgfusion.estimators.run` (OrientationTrack.lookahead_s, causal)
+    lookahead_s: float | None = None
 
     def load(self) -> Callable:
         return self._resolve(self.target)

@@ -12,7 +12,45 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["detect_rest", "rest_samples"]
+__all__ = ["causal_rest", "detect_rest", "rest_samples"]
+
+
+def _rest_end(imu: ImuData, window_s: float, max_s: float, use_mag: bool) -> tuple[int, int, bool] | None:
+    """(end, known, departed): the rest's end (sample index), the index of the last sample the
+    decision read, and whether a window departed (else the rest ran to the samples' end or
+    ``max_s``); None when fewer than two windows fit.
+    Windows of ``window_s`` are at rest while the gyro's and the accelerometer's (and with
+    ``use_mag`` the magnetometer's) window means stay within 6σ/√n (plus a floor) of the first
+    window's and their σ's within 3× the first window's; the first departing window ends it. A
+    decision from the windows in time order: known once that window has arrived (a prefix)."""
+    rate = imu.rate_hz if len(imu) > 1 else 1.0
+    w = max(5, int(round(window_s * rate)))
+    n_max = len(imu) if np.isinf(max_s) else min(len(imu), int(max_s * rate))
+    if n_max < 2 * w:
+        return None
+    sig = [(imu.gyr, 1e-4, np.radians(0.2), 1e-3), (imu.acc, 1e-3, 0.02, 0.01)]
+    if use_mag and imu.mag is not None:
+        # floors relative to the field's norm (µT, Gauss or normalised alike); only the measured
+        # samples of a slower magnetometer (the others repeat or interpolate)
+        m = imu.mag if imu.mag_mask is None else np.where(imu.mag_mask[:, None], imu.mag, np.nan)
+        f = float(np.nanmedian(np.linalg.norm(m[:w], axis=1))) if np.isfinite(m[:w]).any() else 1.0
+        sig.append((m, 1e-3 * f, 0.02 * f, 0.005 * f))
+    ref = []
+    for x, s_floor, _, _ in sig:
+        x0 = x[:w]
+        ref.append((np.nanmean(x0, 0), np.maximum(np.nanstd(x0, 0), s_floor)))
+    end = w
+    for s in range(w, n_max - w + 1, w):
+        for (x, _, m_floor, s_floor), (m0, s0) in zip(sig, ref):
+            win = x[s:s + w]
+            if np.isnan(win).all():
+                continue
+            with np.errstate(invalid="ignore"):
+                mean, std = np.nanmean(win, 0), np.nanstd(win, 0)
+            if (np.abs(mean - m0) > 6 * s0 / np.sqrt(w) + m_floor).any() or (std > 3 * s0 + s_floor).any():
+                return end, s + w - 1, True
+        end = s + w
+    return end, min(end, n_max) - 1, False
 
 
 def detect_rest(imu: ImuData, *, window_s: float = 0.5, max_s: float = 60.0, min_s: float = 1.0) -> float:
@@ -20,24 +58,37 @@ def detect_rest(imu: ImuData, *, window_s: float = 0.5, max_s: float = 60.0, min
     the accelerometer's window means stay within 6σ/√n (plus a floor) of the first window's and
     their σ's within 3× the first window's. Returns at least ``min_s`` (the first samples)."""
     t = imu.t
-    rate = imu.rate_hz if len(imu) > 1 else 1.0
-    w = max(5, int(round(window_s * rate)))
-    n_max = min(len(imu), int(max_s * rate))
-    if n_max < 2 * w:
-        return float(min(t[-1] - t[0], min_s)) if len(imu) > 1 else 0.0
-    g0, a0 = imu.gyr[:w], imu.acc[:w]
-    gm, gs = g0.mean(0), np.maximum(g0.std(0), 1e-4)
-    am, as_ = a0.mean(0), np.maximum(a0.std(0), 1e-3)
-    end = w
-    for s in range(w, n_max - w + 1, w):
-        g, a = imu.gyr[s:s + w], imu.acc[s:s + w]
-        tol_g = 6 * gs / np.sqrt(w) + np.radians(0.2)
-        tol_a = 6 * as_ / np.sqrt(w) + 0.02
-        if (np.abs(g.mean(0) - gm) > tol_g).any() or (np.abs(a.mean(0) - am) > tol_a).any() \
-                or (g.std(0) > 3 * gs + 1e-3).any() or (a.std(0) > 3 * as_ + 0.01).any():
-            break
-        end = s + w
-    return float(max(min_s, t[min(end, len(t) - 1)] - t[0]))
+    if len(imu) < 2:
+        return 0.0
+    found = _rest_end(imu, window_s, max_s, use_mag=False)
+    if found is None:
+        return float(min(t[-1] - t[0], min_s))
+    return float(max(min_s, t[min(found[0], len(t) - 1)] - t[0]))
+
+
+def causal_rest(imu: ImuData, rest_s: float | None = None, *, window_s: float = 0.5,
+                max_s: float = 60.0) -> tuple[float, float]:
+    """The initial rest as an online method can know it: ``(rest, known_at)`` in seconds from the
+    first sample. The rest ends at ``rest_s`` (the protocol's, when given) or where the sensor is
+    first seen to leave it — the gyro, the accelerometer or the magnetometer departs from the first
+    window (a magnet brought to a board at rest changes nothing else) — whichever comes first;
+    ``known_at`` is when that is decided (the departing window's end, or ``rest_s``): the online
+    methods' preparation time. A recording that ends inside its rest: its whole length, known at
+    its end."""
+    t = imu.t
+    if len(imu) < 2:
+        return 0.0, 0.0
+    limit = max_s if rest_s is None else min(float(rest_s), t[-1] - t[0])
+    # only windows that lie inside the protocol's rest may end it (the motion after it would)
+    found = _rest_end(imu.slice(0, int(np.searchsorted(t, t[0] + limit, side="right"))), window_s, np.inf,
+                      use_mag=True)
+    if found is None:
+        return float(limit), float(limit)
+    end, known, departed = found
+    if departed:
+        return float(t[min(end, len(t) - 1)] - t[0]), float(t[known] - t[0])
+    span = float(t[min(end, len(t) - 1)] - t[0]) if rest_s is None else limit
+    return span, span
 
 
 def rest_samples(imu: ImuData, rest_s: float) -> int:

@@ -4,7 +4,10 @@ A bench row compares estimators on one sequence; the comparison is fair only if 
 from the same facts. Each is resolved here, with the same precedence for every method:
 
 * the initial rest window (s): the method's ``rest_s`` option, else ``meta["rest_s"]`` (the
-  loader's), else detected from the IMU (:func:`fgfusion.rest.detect_rest`);
+  loader's), else detected from the IMU (:func:`fgfusion.rest.detect_rest`); for an online method
+  (:func:`rest_preparation`) the part of it known as it comes: it ends where the sensor is first
+  seen to leave it (gyro, accelerometer or magnetometer), and the time that is decided is the
+  method's preparation time (``OrientationTrack.preparation_s``);
 * the magnetic declination (east positive): the method's option, else ``meta["mag_declination_deg"]``,
   else a simulation scenario's ``field_declination_deg``, else 0 (e.g. BROAD's ENU is magnetic);
 * the accelerometer offset (the thesis's T2.5): ``"level"`` (the rest mean minus level gravity is
@@ -32,13 +35,13 @@ import numpy as np
 
 from kalman_baseline.sensors import G  # 9.80665 m/s², standard gravity (the thesis's constant too)
 
-from .rest import detect_rest
+from .rest import causal_rest, detect_rest
 from .types import Sequence
 
 log = logging.getLogger(__name__)
 
 __all__ = ["G", "SequenceSetup", "acc_offset_mode", "rest_calibration_mode", "declination_deg", "declination_rad",
-           "gyro_interval", "resolve", "rest_window_s"]
+           "gyro_interval", "resolve", "rest_preparation", "rest_window_s"]
 
 ACC_OFFSET_MODES = ("auto", "level", "none")
 
@@ -76,6 +79,21 @@ def rest_inputs(sequence: Sequence, rest_calibration: str | None = "auto") -> st
         return "raw"
     rest, in_rest = measured_rest(sequence)
     return "rest" if rest >= MIN_REST_S and in_rest.sum() >= MIN_REST_SAMPLES else SHORT_REST
+
+
+def rest_preparation(sequence: Sequence, rest_s: float | None = None) -> tuple[float, float]:
+    """The initial rest for an online (causal) method and when it is known: ``(rest, known_at)``,
+    s from the first sample. ``rest_s`` (the method's option) as given, known at its end; else
+    :func:`fgfusion.rest.causal_rest` within ``meta["rest_s"]`` (the protocol's rest, which a
+    loader may take from an annotation of the whole recording: BROAD 33's 45.6 s hold the magnet
+    brought to the board at ~40.5 s) or, without one, from the samples alone."""
+    if rest_s is not None:
+        return float(rest_s), float(rest_s)
+    rest, known = causal_rest(sequence.imu, sequence.meta.get("rest_s"))
+    if sequence.meta.get("rest_s") is not None and rest < float(sequence.meta["rest_s"]) - 1e-9:
+        log.info("%s: the sensor leaves its rest at %.2f s (seen at %.2f s), before the protocol's %.2f s: "
+                 "an online method's rest ends there", sequence.name, rest, known, float(sequence.meta["rest_s"]))
+    return rest, known
 
 
 def declination_deg(sequence: Sequence, declination: float | None = None) -> float:

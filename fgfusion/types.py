@@ -149,6 +149,14 @@ class OrientationTrack:
     extras: dict[str, np.ndarray] = field(default_factory=dict)
     name: str = ""
     backend: str = ""
+    # what the estimate at time t was computed from (None: not declared): ``lookahead_s`` — the
+    # samples up to t + this (0: causal; a fixed lag; inf: the whole recording, offline);
+    # ``causal``: lookahead_s == 0; ``preparation_s`` — an online method's preparation (its
+    # initial rest: bias, noise, field reference) was decided on the first this many seconds, so
+    # its estimates before then read up to there (after it, only the look-ahead)
+    causal: bool | None = None
+    lookahead_s: float | None = None
+    preparation_s: float | None = None
 
     def __post_init__(self) -> None:
         self.t = validate_time(f"{self._label}.t", self.t)
@@ -206,7 +214,8 @@ class OrientationTrack:
         idx = np.asarray(mask_or_index)
         return OrientationTrack(
             self.t[idx], self.quat_wxyz[idx], None if self.cov is None else self.cov[idx],
-            self.frame, self.valid[idx], {k: v[idx] for k, v in self.extras.items()}, self.name, self.backend)
+            self.frame, self.valid[idx], {k: v[idx] for k, v in self.extras.items()}, self.name, self.backend,
+            self.causal, self.lookahead_s, self.preparation_s)
 
 
 @dataclass(eq=False)

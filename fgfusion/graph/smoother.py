@@ -35,6 +35,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
+from .. import sequence_setup
 from ..types import OrientationTrack, Sequence
 from . import factors as fx
 from .batch import _batch, _marginals_bayes_tree
@@ -133,6 +134,11 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         return smooth_calibrated(sequence, params, mode, smooth)
     if mode == "batch" and params.mag_delay_s is None:
         params = replace(params, mag_delay_s=0.0)  # the real profile's "estimate" is for the online modes
+    prep_s = None
+    if mode != "batch":
+        # the rest window as an online method knows it, decided on a prefix (its preparation)
+        rest_s, prep_s = sequence_setup.rest_preparation(sequence, params.rest_s)
+        params = replace(params, rest_s=rest_s)
     look = None
     if mode == "isam2":
         look = 0.0
@@ -193,6 +199,12 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     track = OrientationTrack(prob.t, q, cov=cov, frame=sequence.nav_frame, extras=extras,
                              name={"batch": "fg-batch", "isam2": "fg-isam2", "fixed_lag": "fg-fixed-lag"}[mode],
                              backend="GTSAM")
+    if mode == "batch":
+        track.lookahead_s = np.inf
+    else:
+        track.lookahead_s = _estimate_lookahead_s(prob, mode, int(out["info"]["update_every"]))
+        track.preparation_s = prep_s
+    track.causal = track.lookahead_s == 0.0
     if prob.use_slam:
         # for reports: what the SLAM stream was found to be (the bench row's "slam:" line)
         al = prob.slam_alignment
@@ -209,6 +221,18 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         final_bias_rad_s=final_b, q_nav_slam_wxyz=qA, q_imu_cam_wxyz=qC, align_cov=align_cov,
         mag_inclination_rad=incl, mag_declination_rad=prob.decl, heading_free=out["heading_free"],
         characterisation=prob.char, timings=timings, info=out["info"], params=_used_params(prob, mode, out["info"]))
+
+
+def _estimate_lookahead_s(prob: Problem, mode: str, every: int) -> float:
+    """How far past t an online mode's estimate at t reads: iSAM2 records the keyframes of an
+    update when it is solved (``update_every`` keyframes at a time: all but the last read ahead);
+    fixed-lag a keyframe at the first update more than ``lag_s`` after it (the update's samples end
+    at its keyframe; updates every ``update_every`` keyframes), and an IMU-rate sample from the
+    keyframe before it."""
+    dt_kf = float(np.median(np.diff(prob.kf_t))) if prob.n_kf > 1 else 0.1
+    if mode == "fixed_lag":
+        return float(prob.p.lag_s + (every + 1) * dt_kf)
+    return float((every - 1) * dt_kf)
 
 
 def _used_params(prob: Problem, mode: str, info: dict) -> SmootherParams:

@@ -232,7 +232,8 @@ def thesis_inputs(sequence: Sequence, **options) -> dict:
     # the sequence's facts, resolved as for every other method (fgfusion.sequence_setup)
     dec_deg = setup.declination_deg(sequence, o.declination_deg)
     offset_mode = setup.acc_offset_mode(sequence, o.acc_offset)
-    rest = setup.rest_window_s(sequence, o.rest_s) if o.calibration is None else o.rest_s
+    # a causal filter: the rest as known when it ends (a prefix decision: its preparation time)
+    rest, prep = setup.rest_preparation(sequence, o.rest_s) if o.calibration is None else (o.rest_s, 0.0)
 
     # -- characterisation (T2.4, T2.5, T3.1) --------------------------------------------------
     ch = characterise_for_ekf(imu, calibration=o.calibration, rest_s=rest, noise=o.noise, init_bias=o.init_bias,
@@ -263,7 +264,7 @@ def thesis_inputs(sequence: Sequence, **options) -> dict:
 
     return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
             "q_level_body": q_level_body,
-            "rest_s": None if rest_used is None else float(rest_used), "calibration": cal,
+            "rest_s": None if rest_used is None else float(rest_used), "preparation_s": prep, "calibration": cal,
             "acc_offset_m_s2": acc_off, "declination_deg": dec_deg}
 
 
@@ -319,7 +320,8 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         "heading_free": np.full(len(imu), imu.mag is None),  # no compass: the heading is the gyro's, from 0
     }
     return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf",
-                            backend=kb_ekf.BACKEND_LABELS[out["backend"]])
+                            backend=kb_ekf.BACKEND_LABELS[out["backend"]],
+                            causal=True, lookahead_s=0.0, preparation_s=inp["preparation_s"])
 
 
 def _as_floats(v):

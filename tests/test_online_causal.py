@@ -1,0 +1,119 @@
+"""Every online method is causal, its preparation included (issue 30 item 1): the recording cut
+right after a disturbance starts gives, before the cut (less the look-ahead the method declares on
+its track), the estimates of the uncut recording. On BROAD 33 (a magnet attached to the board at
+rest, ~40.5 s: inside the protocol's 45.6 s rest; a two-regime magnetometer calibration applied, as
+``--mag-calib`` does, the cut 0.2 s after its regime switch) and on the all-real case (EuRoC
+V1_01's IMU and a real VI-SLAM, both cut)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fgfusion import estimators, magcal
+from fgfusion import rotations as rot
+from fgfusion.types import OrientationTrack
+
+BROAD33 = ("broad", "33_disturbed_attached_magnet_2cm.hdf5")
+VISLAM = "trajectories/rpg_euroc_v101_vislam_ba/stamped_ba_estimate0.txt"
+ONLINE = ["vqf", "madgwick", "mahony", "ahrs-ekf", "fg-isam2", "fg-fixed-lag",
+          "madgwick-ahrs", "mahony-ahrs", "fusion", "ahrs-ekf-robust"]  # every method declared causal
+
+
+def cut(seq, t_cut: float):
+    """``seq`` up to ``t_cut`` (s from its first IMU sample): IMU, SLAM and truth."""
+    t0 = seq.imu.t[0]
+    n = int(np.searchsorted(seq.imu.t, t0 + t_cut, side="right"))
+    out = replace(seq, imu=seq.imu.slice(0, n),
+                  truth=None if seq.truth is None else seq.truth.subset(seq.truth.t <= t0 + t_cut))
+    if seq.slam is not None:
+        s = seq.slam
+        keep = s.t <= t0 + t_cut
+        out.slam = OrientationTrack(s.t[keep], s.quat_wxyz[keep], None if s.cov is None else s.cov[keep], s.frame,
+                                    s.valid[keep], {}, s.name)
+    if "score_mask" in seq.meta:
+        out.meta = dict(seq.meta, score_mask=np.asarray(seq.meta["score_mask"])[:n])
+    return out
+
+
+def change_before_cut(method: str, seq, t_cut: float, prep=lambda s: s) -> tuple[float, OrientationTrack]:
+    """The largest change (°) of ``method``'s estimates at t ≤ t_cut − its look-ahead when the
+    recording is cut at ``t_cut``; ``prep``: what is done to a recording before the method sees
+    it (a calibration applied), to the whole and to the cut alike."""
+    full = estimators.run(method, prep(seq))
+    part = estimators.run(method, prep(cut(seq, t_cut)))
+    assert full.lookahead_s is not None and np.isfinite(full.lookahead_s), (method, full.lookahead_s)
+    t0 = seq.imu.t[0]
+    upto = t_cut - full.lookahead_s
+    sel = part.t - t0 <= upto
+    assert sel.sum() > 0.5 * len(part)
+    d = np.degrees(rot.angle_between(full.quat_wxyz[:len(part)][sel], part.quat_wxyz[sel]))
+    return float(d.max()), full
+
+
+@pytest.fixture(scope="module")
+def broad33(data):
+    """BROAD 33's first 50 s (the rest, the magnet attached, 4 s of motion), a two-regime
+    calibration (made beforehand, as a calibration file is) and the time its regime
+    switches on the whole (the cut goes 0.2 s after it: within the decision's old look-ahead)."""
+    from fgfusion.io.broad import load
+    whole = load(data(*BROAD33))[0]
+    seq = cut(whole, 50.0)
+    # the magnet's hard iron from the two rests (before and after it came: the body does not turn,
+    # so the difference is the body-fixed field it adds), the field without it as the reference
+    t = seq.imu.t - seq.imu.t[0]
+    mag = seq.imu.mag
+    before, after = mag[(t > 30.0) & (t < 39.5)], mag[(t > 42.5) & (t < 44.0)]
+    clean = float(np.median(np.linalg.norm(before, axis=1)))
+    cal = magcal.MagCalibration(np.median(after, 0) - np.median(before, 0), np.eye(3), method="attitude",
+                                field_uT=clean, raw_norm_uT=clean, source="BROAD 33's rests")
+    assert np.linalg.norm(cal.hard_iron_uT) > 10.0  # µT: the magnet
+    on = np.flatnonzero(np.linalg.norm(magcal.apply_to_sequence(seq, cal, only_if_pays=False).imu.mag
+                                       - seq.imu.mag, axis=1) > 0)
+    t_switch = float(t[on[0]])
+    assert 40.0 < t_switch < 43.0  # the magnet comes from ~40.5 s (the field settles at ~42 s)
+    return seq, cal, t_switch
+
+
+# the calibration's regime decision still backtracks from the last sample (the next commit)
+_REGIME = pytest.mark.xfail(strict=True, reason="two-regime decision made backwards")
+_MAGNET = [pytest.param(m, marks=_REGIME) if m in ("vqf", "madgwick", "mahony", "ahrs-ekf", "madgwick-ahrs",
+                                                   "mahony-ahrs") else m for m in ONLINE]
+
+
+@pytest.mark.parametrize("method", _MAGNET)
+def test_online_estimates_before_a_cut_after_a_magnet_attaches_do_not_change(broad33, method):
+    seq, cal, t_switch = broad33
+    t_cut = t_switch + 0.2
+    d, full = change_before_cut(method, seq, t_cut, lambda s: magcal.apply_to_sequence(s, cal, only_if_pays=False))
+    assert d < 1e-4, (method, d)  # round-off only: the leaks were 0.01-2.4°
+    assert full.causal is (full.lookahead_s == 0.0)
+    if method in ("ahrs-ekf", "ahrs-ekf-robust", "fg-isam2", "fg-fixed-lag"):  # they characterise the rest
+        assert full.preparation_s is not None and full.preparation_s < t_cut  # decided before the cut
+
+
+@pytest.fixture(scope="module")
+def euroc(data_root, data):
+    from fgfusion.bench import load_sequences
+    for rel in ("euroc_v101_micro/mav0/imu0/data.csv", VISLAM):
+        data(rel)
+    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
+                          slam_file=str(data_root / VISLAM), slam_pose="body")[0]
+
+
+@pytest.mark.parametrize("method", ONLINE)
+def test_online_estimates_before_a_cut_of_imu_and_slam_do_not_change(euroc, method):
+    d, full = change_before_cut(method, euroc, 110.0)  # the SLAM joined the online graph before it
+    if method.startswith("fg-"):
+        assert full.alignment.world_to_nav == "graph variable"
+    assert d < 1e-4, (method, d)
+
+
+def test_offline_methods_say_they_read_the_whole_recording(broad33):
+    seq = broad33[0]
+    short = cut(seq, 40.0)
+    for method in ("fg-batch", "vqf-offline"):
+        tr = estimators.run(method, short)
+        assert tr.causal is False and tr.lookahead_s == np.inf, method
