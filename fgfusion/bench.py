@@ -211,6 +211,7 @@ def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_f
         if _takes(name, "rest_calibration") and seq.imu is not None:
             # the inputs the method ran on: the protocol's rest calibration or the raw samples
             row["inputs"] = sequence_setup.rest_inputs(seq, params.get("rest_calibration", "auto"))
+        row.update(estimate_reach(track))
         al = getattr(track, "alignment", None)
         if al is not None and hasattr(al, "summary"):
             row["slam_status"] = al.summary()
@@ -235,6 +236,20 @@ def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_f
                        "data_sha256": {s.name: sequence_digest(s) for s in sequences}},
     }
     return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)
+
+
+def estimate_reach(track: OrientationTrack) -> dict:
+    """What a track's estimate at t read, for a row: ``causal`` (samples up to t only),
+    ``lookahead_s`` (up to t + this; None: the whole recording, an offline method), ``preparation_s``
+    (an online method's preparation decided on this prefix) and ``lookahead`` (the table's cell:
+    "causal", "3.2 s", "whole")."""
+    la = track.lookahead_s
+    if la is None:
+        return {"causal": track.causal, "lookahead_s": None, "preparation_s": track.preparation_s, "lookahead": "?"}
+    whole = math.isinf(la)
+    cell = "whole" if whole else ("causal" if la == 0 else f"{la:.2g} s")
+    return {"causal": bool(track.causal), "lookahead_s": None if whole else float(la),
+            "preparation_s": track.preparation_s, "lookahead": cell}
 
 
 def group_means(rows: list[dict], by: str | None) -> list[dict]:
@@ -316,7 +331,8 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
     rows = result.rows
     # "scored": samples scored against truth (an estimator without output somewhere, e.g. the SLAM
     # while tracking is lost, is scored only where it has one: compare the counts)
-    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("backend", "backend", "str"),
+    parts = [format_table(rows, extra=[("samples", "scored", "str"), ("lookahead", "look-ahead", "str"),
+                                       ("backend", "backend", "str"),
                                        ("setup_s", "setup s", "s"), ("runtime_s", "time s", "s"),
                                        ("samples_per_s", "samples/s", "rate")])]
     for target, names in (result.meta.get("setup_shared") or {}).items():
@@ -352,6 +368,13 @@ def format_report(result: BenchResult, group_by: str | None = None) -> str:
             n = {len(v) for v in by_method.values()}
             on = f"{n.pop()} sequence(s)" if len(n) == 1 else "some sequences"
             parts.append(f"inputs: {', '.join(by_method)} on {on}: {what[mode]}")
+    if any(r.get("lookahead") not in (None, "?") for r in rows):
+        prep = sorted({(method_label(r), r["preparation_s"]) for r in rows if r.get("preparation_s") is not None},
+                      key=lambda x: x[0])
+        parts.append("\nlook-ahead: how far past t each estimate at t read — causal (samples up to t), a "
+                     "fixed lag, or the whole recording (offline)" + (
+                         "; online methods' preparation (the initial rest, decided on a prefix; estimates "
+                         "before it read up to it): " + ", ".join(sorted({m for m, _ in prep})) if prep else ""))
     notes = [r for r in rows if r.get("slam_status")]
     if notes:
         parts.append("")

@@ -12,8 +12,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fgfusion import estimators, magcal
+from fgfusion import estimators
 from fgfusion import rotations as rot
+from fgfusion.magnetometer import model as magcal
+from fgfusion.magnetometer.regimes import regimes
 from fgfusion.types import OrientationTrack
 
 BROAD33 = ("broad", "33_disturbed_attached_magnet_2cm.hdf5")
@@ -70,20 +72,14 @@ def broad33(data):
     cal = magcal.MagCalibration(np.median(after, 0) - np.median(before, 0), np.eye(3), method="attitude",
                                 field_uT=clean, raw_norm_uT=clean, source="BROAD 33's rests")
     assert np.linalg.norm(cal.hard_iron_uT) > 10.0  # µT: the magnet
-    on = np.flatnonzero(np.linalg.norm(magcal.apply_to_sequence(seq, cal, only_if_pays=False).imu.mag
-                                       - seq.imu.mag, axis=1) > 0)
+    on = np.flatnonzero(np.linalg.norm(magcal.apply_to_sequence(seq, cal, only_if_pays=False, decision="smoothed")
+                                       .imu.mag - seq.imu.mag, axis=1) > 0)
     t_switch = float(t[on[0]])
     assert 40.0 < t_switch < 43.0  # the magnet comes from ~40.5 s (the field settles at ~42 s)
     return seq, cal, t_switch
 
 
-# the calibration's regime decision still backtracks from the last sample (the next commit)
-_REGIME = pytest.mark.xfail(strict=True, reason="two-regime decision made backwards")
-_MAGNET = [pytest.param(m, marks=_REGIME) if m in ("vqf", "madgwick", "mahony", "ahrs-ekf", "madgwick-ahrs",
-                                                   "mahony-ahrs") else m for m in ONLINE]
-
-
-@pytest.mark.parametrize("method", _MAGNET)
+@pytest.mark.parametrize("method", ONLINE)
 def test_online_estimates_before_a_cut_after_a_magnet_attaches_do_not_change(broad33, method):
     seq, cal, t_switch = broad33
     t_cut = t_switch + 0.2
@@ -92,6 +88,26 @@ def test_online_estimates_before_a_cut_after_a_magnet_attaches_do_not_change(bro
     assert full.causal is (full.lookahead_s == 0.0)
     if method in ("ahrs-ekf", "ahrs-ekf-robust", "fg-isam2", "fg-fixed-lag"):  # they characterise the rest
         assert full.preparation_s is not None and full.preparation_s < t_cut  # decided before the cut
+
+
+def test_the_forward_regime_decision_is_that_of_every_prefix_and_lags_the_smoothed_one(broad33):
+    """The two-regime decision fed to online methods is the Viterbi's filtering pass: a prefix
+    gives the same decisions; the backtracked (offline) one changed 0.2 s after its switch."""
+    seq, cal, t_switch = broad33
+    mag, rate = seq.imu.mag, seq.imu.rate_hz
+    mc = np.linalg.solve(cal.soft_iron, (mag - cal.hard_iron_uT).T).T
+    t = seq.imu.t - seq.imu.t[0]
+    args = (cal.field_uT, cal.raw_norm_uT, rate)
+    fwd, smo = regimes(mag, mc, *args, decision="forward"), regimes(mag, mc, *args, decision="smoothed")
+    n = int(np.searchsorted(t, t_switch + 0.2, side="right"))
+    assert (regimes(mag[:n], mc[:n], *args, decision="smoothed") != smo[:n]).sum() > 10  # the leak
+    for m in (n, n + 7, n + 300):
+        assert np.array_equal(regimes(mag[:m], mc[:m], *args, decision="forward"), fwd[:m])
+    t_fwd = t[np.flatnonzero(fwd)[0]]
+    assert t_switch <= t_fwd <= t_switch + 1.5  # seen late (here 1.1 s: the mismatch is not full as the magnet comes)
+    assert fwd[-1] and smo[-1] and 0.9 < np.mean(fwd == smo)
+    with pytest.raises(ValueError, match="decision"):
+        regimes(mag, mc, *args, decision="backward")
 
 
 @pytest.fixture(scope="module")

@@ -49,7 +49,8 @@ MIN_IMPROVEMENT = 0.5       # the calibrated norm spread must be at most this fr
 
 def regime_calibrated(seq: Sequence, cal: MagCalibration) -> tuple[Sequence, float]:
     """``seq`` with the calibration applied (where it fits, with two regimes); and the fraction."""
-    out = apply_to_sequence(seq, cal, only_if_pays=False)  # the caller decided
+    # the caller decided; the batch smoother reads the whole recording: the smoothed regimes
+    out = apply_to_sequence(seq, cal, only_if_pays=False, decision="smoothed")
     frac = float(np.mean(np.any(out.imu.mag != seq.imu.mag, axis=1)))
     return out, frac
 

@@ -102,14 +102,17 @@ class MagCalibration:
     def sigma(self) -> np.ndarray | None:
         return None if self.cov is None else np.sqrt(np.maximum(np.diag(self.cov), 0.0))
 
-    def apply(self, mag: np.ndarray, rate_hz: float | None = None) -> np.ndarray:
+    def apply(self, mag: np.ndarray, rate_hz: float | None = None, decision: str = "forward") -> np.ndarray:
         """The calibrated field ``S⁻¹(m − b)`` of raw samples (N, 3) (zero rows stay zero: masked
         samples). With two regimes (``raw_norm_uT`` set) each sample takes the calibrated or the raw
-        field as :func:`regimes` segments the recording (``rate_hz``: the samples' rate)."""
+        field as :func:`regimes` segments the recording (``rate_hz``: the samples' rate;
+        ``decision``: "forward", each sample's regime from the samples up to it — what an online
+        method may be fed — or "smoothed", from the whole recording)."""
         mag = np.asarray(mag, float)
         out = np.linalg.solve(self.soft_iron, (mag - self.hard_iron_uT).T).T
         if self.raw_norm_uT and self.field_uT:
-            out = np.where(regimes(mag, out, self.field_uT, self.raw_norm_uT, rate_hz)[:, None], out, mag)
+            on = regimes(mag, out, self.field_uT, self.raw_norm_uT, rate_hz, decision=decision)
+            out = np.where(on[:, None], out, mag)
         zero = ~mag.any(axis=-1)
         if zero.any():
             out[zero] = 0.0
@@ -218,10 +221,13 @@ def _plain(obj):
 
 
 
-def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool = True) -> Sequence:
+def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool = True,
+                      decision: str = "forward") -> Sequence:
     """``seq`` with its magnetometer calibrated (a new ImuData; ``meta["mag_calibration"]`` says so).
     A calibration that does not pay (:attr:`MagCalibration.pays` False: the recording's field was
-    clean) is not applied unless ``only_if_pays=False`` (logged)."""
+    clean) is not applied unless ``only_if_pays=False`` (logged). ``decision``: how a two-regime
+    calibration decides each sample's regime (:meth:`MagCalibration.apply`): "forward" (causal,
+    the default: the calibrated sequence feeds online methods too) or "smoothed"."""
     if not seq.has_mag:
         raise ValueError(f"{seq.name}: no magnetometer to apply a calibration to")
     if only_if_pays and cal.pays is False:
@@ -230,10 +236,12 @@ def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool 
         return seq
     imu = seq.imu
     # replace, not a positional rebuild: every other field (the masks included) is kept as loaded
-    new = dataclasses.replace(imu, mag=cal.apply(imu.mag, imu.rate_hz))
+    new = dataclasses.replace(imu, mag=cal.apply(imu.mag, imu.rate_hz, decision=decision))
     meta = dict(seq.meta)
     meta["mag_calibration"] = {"hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
                                "method": cal.method, "source": cal.source}
+    if cal.raw_norm_uT and cal.field_uT:
+        meta["mag_calibration"]["regime_decision"] = decision
     return dataclasses.replace(seq, imu=new, meta=meta)
 
 

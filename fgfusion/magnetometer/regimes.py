@@ -9,7 +9,7 @@ import numpy as np
 
 from ..types import ImuData
 
-__all__ = ["moving_samples", "norm_spread_pct", "regimes", "window_mean"]
+__all__ = ["REGIME_DECISIONS", "moving_samples", "norm_spread_pct", "regimes", "window_mean"]
 
 
 def norm_spread_pct(m: np.ndarray) -> float:
@@ -31,25 +31,42 @@ def moving_samples(imu: ImuData, *, min_rate_deg_s: float = 5.0, window_s: float
     return (c[b] - c[a]) / (b - a) > np.radians(min_rate_deg_s)
 
 
+REGIME_DECISIONS = ("forward", "smoothed")
+
+
 def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: float, rate_hz: float | None,
-            sigma: float = 0.02, switch_s: float = 0.5) -> np.ndarray:
+            sigma: float = 0.02, switch_s: float = 0.5, decision: str = "forward") -> np.ndarray:
     """True where the calibrated regime holds (iron on the board), False where the raw one does:
     the two-state segmentation (Viterbi) of each sample's norm mismatch against either reference,
     ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither), with a switch
     costing ``switch_s`` seconds of a fully mismatched state — iron comes and goes rarely, and a
     per-sample choice would flip wherever the raw norm matches by chance (|m + b| = |m| for
-    orientations with m·b = −|b|²/2)."""
+    orientations with m·b = −|b|²/2).
+
+    ``decision``: ``"forward"`` — each sample's regime as known when it arrives, the filtering
+    pass (the state whose best path ends at the sample at the lower cost): causal, for what feeds
+    an online method; a switch is taken once the new regime's evidence has paid for it (≤
+    ``switch_s`` after it at a full mismatch). ``"smoothed"`` — the best path over the whole
+    recording (a backtrack from the last sample: each sample decided from up to ~``switch_s``
+    after it), for an offline use."""
+    if decision not in REGIME_DECISIONS:
+        raise ValueError(f"decision: expected one of {', '.join(REGIME_DECISIONS)}, got {decision!r}")
     c_cal = np.minimum(((np.linalg.norm(cal, axis=1) / field_uT - 1.0) / sigma) ** 2, 25.0)
     c_raw = np.minimum(((np.linalg.norm(raw, axis=1) / raw_norm_uT - 1.0) / sigma) ** 2, 25.0)
     n = len(c_cal)
     pen = 25.0 * switch_s * (rate_hz or 1.0)
     back = np.zeros((n, 2), bool)  # True: came from the other state
+    ahead = np.zeros(n, bool)      # the filtering decision: the calibrated path is the cheaper so far
     acc = np.array([c_raw[0], c_cal[0]])
+    ahead[0] = acc[1] < acc[0]
     for i in range(1, n):  # 2 states: a short loop of scalars
         stay0, sw0 = acc[0], acc[1] + pen
         stay1, sw1 = acc[1], acc[0] + pen
         back[i, 0], back[i, 1] = sw0 < stay0, sw1 < stay1
         acc = np.array([min(stay0, sw0) + c_raw[i], min(stay1, sw1) + c_cal[i]])
+        ahead[i] = acc[1] < acc[0]
+    if decision == "forward":
+        return ahead
     state = np.zeros(n, bool)
     s_ = int(acc[1] < acc[0])
     for i in range(n - 1, -1, -1):
