@@ -702,10 +702,13 @@ static int fuse_states(const double *x1, const double *P1, const double *x2, con
         double *M = ws2[8], *V = ws2[9], w[6];
         copy_mat(P6, M, 6, 6);
         eigh_jacobi(M, w, V, 6);
-        double wmin = w[0];
-        for (int a = 0; a < 6; a++) wmin = fmin_py(wmin, w[a]);
+        double wmin = w[0], wabs = 1e-300;
+        for (int a = 0; a < 6; a++) {
+            wmin = fmin_py(wmin, w[a]);
+            wabs = fmax_py(wabs, fabs(w[a]));
+        }
         if (wmin < 0) {
-            clipped = 1;
+            clipped = wmin < -1e-8 * wabs; /* fusion._fuse_states: 4.8's rounding floored, not flagged */
             double floor_ = 1e-300;
             for (int a = 3; a < 6; a++) floor_ = fmax_py(floor_, E7(P6, a, a));
             floor_ *= 1e-12;
@@ -893,6 +896,15 @@ int fgk_ahrs_loop(int64_t n, const double *gyr, const double *dts, const double 
     return FGK_OK;
 }
 
+static void add_heading_noise(const double *x, double *P, double h)
+{ /* fusion._add_heading_noise: P_q += h v v^T, v = 1/2 (0, e_z) (x) q */
+    if (h <= 0.0) return;
+    double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+    double v[4] = {-0.5 * x[6] / n, -0.5 * x[5] / n, 0.5 * x[4] / n, 0.5 * x[3] / n};
+    for (int a = 0; a < 4; a++)
+        for (int b = 0; b < 4; b++) E7(P, 3 + a, 3 + b) += h * v[a] * v[b];
+}
+
 #define CHECK(call) \
     do { \
         if (call) return FGK_SINGULAR; \
@@ -902,8 +914,10 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
                     const double *R1, const double *Q0, const double *x0, const double *P0, int exact,
                     int norm_mode, int inv_pitch, int qgyro, const double *gvar, const double *slam_z,
                     const double *slam_Rm, const double *slam_Rt, const int64_t *idx, double rho, int rho_mode,
-                    double *x_out, double *P_out, uint8_t *clipped)
-{ /* fusion.run_fusion's reference loop; model = fusion.MODELS.index(name) */
+                    const double *hq, double *x_out, double *P_out, uint8_t *clipped)
+{ /* fusion.run_fusion's reference loop; model = fusion.MODELS.index(name); hq (n,): the AHRS
+   * filter's heading noise per predict (fusion._add_heading_noise; zero for the models whose
+   * filter takes the SLAM's updates) */
     static const double NO_C[49] = {0};
     Work w;
     double ws2[12][49];
@@ -925,7 +939,10 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
         const double *z1 = z1s + 3 * k, *gk = k > 0 ? gyr + 3 * (k - 1) : gyr;
         if (model <= 3) { /* ahrs (0), slam (1), augmented (2), mmse (3): one filter */
             double *x = model == 1 ? x2 : x1, *P = model == 1 ? P2 : P1;
-            if (k > 0) predict(x, P, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            if (k > 0) {
+                predict(x, P, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+                if (model == 0) add_heading_noise(x, P, hq[k - 1]);
+            }
             int m = -1;
             if (model == 0 || (j < 0 && model != 1)) {
                 m = select_rows(x, z1, R1, inv_pitch, 0, &w);
@@ -968,6 +985,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
             memcpy(x1p, x1, sizeof x1p);
             memcpy(x2p, x2, sizeof x2p);
             predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            add_heading_noise(x1, P1, hq[k - 1]); /* filter 1's own noise: P12 (4.9) unchanged */
             mm(w.m[W_J], w.m[W_A], Fa, 7, 7, 7);
             copy_mat(w.m[W_J], Ja, 7, 7);
             predict(x2, P2, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);

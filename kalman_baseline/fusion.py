@@ -439,7 +439,7 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
 
 def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
                slam_index, *, R_ahrs=None, rho: float = 0.4,
-               rho_mode: str = "elementwise", backend: str = "auto") -> dict[str, np.ndarray]:
+               rho_mode: str = "elementwise", heading_noise=None, backend: str = "auto") -> dict[str, np.ndarray]:
     """Run one of :data:`MODELS` over a recording (thesis units).
 
     ``gyr_deg_s`` (N, 3) °/s; ``dt`` scalar or (N−1,) s; ``z_ahrs`` (N, 3) rad (inclinometer +
@@ -451,11 +451,20 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
 
     Models: ``ahrs`` (filter 1 alone); ``slam`` (filter 2 alone: the gyro process model corrected
     by the SLAM only, with R_track); ``augmented`` (4.3–4.4, R_meas); ``mmse`` (4.5–4.6, R_meas);
-    ``t2t`` (4.7–4.8 with 4.10, ρ; ``rho_mode`` "elementwise" as printed or "diagonal"), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
+    ``t2t`` (4.7–4.8 with 4.10, ρ; ``rho_mode``: "elementwise" as printed, "diagonal", or "matrix" —
+    ``ρ P1^½ P2^½``, 4.10 for the diagonal covariances the thesis had and a valid joint covariance
+    for any, :func:`rho_cross_covariance_matrix`), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
     independent filters (AHRS with R_ahrs, SLAM with R_track), fused every step, no feedback;
     ``mtf``: the modified track-to-track fusion (common prediction from the fused estimate, the
     AHRS correction with R_ahrs and the SLAM correction with R_meas, fused with the exact
     common-prior cross-covariance, fed back).
+
+    ``heading_noise`` (N−1,) rad² or None: extra process noise of the AHRS filter (filter 1 of
+    ``ahrs``, ``t2t``, ``t2t-exact``, ``convex``) on the rotation about the navigation vertical at
+    each predict, ``P_q += h_k v vᵀ`` with ``v = ½ (0, e_z) ⊗ q`` (= ``½ Ξ(q) C_nbᵀ e_z``): the heading
+    variance of an AHRS without a compass grown as its gyro's bias uncertainty integrates
+    (:func:`open_loop_heading_noise`; not the thesis's, whose AHRS had a compass). None: the
+    faithful filters.
 
     ``backend``: ``"python"`` (the reference below, step by step on
     :class:`~kalman_baseline.ahrs_ekf.AhrsEkf`), ``"compiled"`` (the same algorithm in C,
@@ -483,6 +492,11 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
     if slam is None:
         idx = np.full(n, -1)
     R1 = params.R if R_ahrs is None else np.asarray(R_ahrs, dtype=float)
+    hq = np.zeros(max(n - 1, 0)) if heading_noise is None else np.asarray(heading_noise, dtype=float)
+    if hq.shape != (max(n - 1, 0),) or not np.all(np.isfinite(hq)) or (hq < 0).any():
+        raise ValueError(f"run_fusion: heading_noise must be ({max(n - 1, 0)},) finite and >= 0")
+    if model not in ("ahrs", "t2t", "t2t-exact", "convex"):
+        hq = np.zeros_like(hq)  # the other models' one filter takes the SLAM's heading updates itself
     if rho_mode not in _RHO_MODES:
         raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {rho_mode!r}")
     backend = resolve_backend(backend, "run_fusion")
@@ -501,7 +515,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         kernels.fusion_loop(
             MODELS.index(model), a(gyr), a(dts), a(z1s), a(R1), a(params.Q), a(params.x0), a(params.P0),
             exact, mode, inv, qgyro, a(params.gyro_var_deg2_s2), a(sz), a(srm), a(srt),
-            a(idx, np.int64), float(rho), _RHO_MODES.index(rho_mode), x_out, P_out, clipped)
+            a(idx, np.int64), float(rho), _RHO_MODES.index(rho_mode), a(np.r_[hq, 0.0]), x_out, P_out, clipped)
         return _fusion_outputs(x_out, P_out, used, clipped, backend)
 
     f1 = AhrsEkf(params, backend="python")  # the AHRS filter (or the single filter of the feedback models)
@@ -517,6 +531,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
             f = f2 if model == "slam" else f1
             if k > 0:
                 f.predict(gyr[k - 1], dts[k - 1])
+                _add_heading_noise(f, hq[k - 1])
             z1 = z1s[k]
             if model == "ahrs" or (j < 0 and model != "slam"):
                 _update(f, z1, R1)
@@ -559,6 +574,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         if k > 0:
             x1_prev, x2_prev = f1.x.copy(), f2.x.copy()
             F1, Jn1 = _predict(f1, gyr[k - 1], dts[k - 1])
+            _add_heading_noise(f1, hq[k - 1])  # filter 1's own noise: P12 (4.9) is unchanged
             F2, Jn2 = _predict(f2, gyr[k - 1], dts[k - 1])
             if model == "t2t-exact":
                 # 4.9's prediction, with each filter's normalisation: J1 (F1 P12 F2ᵀ + Q12) J2ᵀ;
@@ -581,6 +597,37 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
 
 
 _RHO_MODES = ("elementwise", "diagonal", "matrix")
+
+
+def _add_heading_noise(ekf, h: float) -> None:
+    """``P_q += h v vᵀ``, ``v = ½ (0, e_z) ⊗ q``: variance h (rad²) on the rotation about the
+    navigation vertical (run_fusion's ``heading_noise``); v ⟂ q, so P stays on the tangent."""
+    if h <= 0.0:
+        return
+    qs, qx, qy, qz = ekf.x[3:] / np.linalg.norm(ekf.x[3:])
+    v = 0.5 * np.array([-qz, -qy, qx, qs])
+    ekf.P[3:, 3:] += h * np.outer(v, v)
+
+
+def open_loop_heading_noise(t, params) -> np.ndarray:
+    """Per-step heading variance increments (N−1,) rad² of an AHRS without a compass: its heading
+    is the gyro integrated, so its error variance grows as ``v(t) = σ_b0² t² + σ_bw² t³ / 3``
+    (t from the first sample; σ_b0² the prior bias variance, the mean of ``P0``'s bias block;
+    σ_bw² the bias random walk per second, Q's bias terms over the median step), the gyro's
+    white noise being in Q already. An EKF whose tilt measurements appear to observe the
+    vertical bias in motion (accelerations read as tilt) shrinks its heading variance below
+    this; the fusion models add the difference of v between steps to the AHRS filter's heading,
+    so 4.7–4.8 hand the heading to the SLAM as it goes stale (issue 31)."""
+    from .ahrs_ekf import DEG2RAD
+    t = np.asarray(t, dtype=float)
+    if t.size < 2:
+        return np.zeros(0)
+    dt = float(np.median(np.diff(t)))
+    sb0 = float(np.mean(np.diag(params.P0)[:3])) * DEG2RAD**2
+    sbw = float(np.mean(np.diag(params.Q)[:3])) * DEG2RAD**2 / max(dt, 1e-12)
+    s = t - t[0]
+    v = sb0 * s**2 + sbw * s**3 / 3.0
+    return np.maximum(np.diff(v), 0.0)
 
 
 def _fusion_outputs(x_out, P_out, used, clipped, backend: str) -> dict[str, np.ndarray]:

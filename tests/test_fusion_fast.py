@@ -41,6 +41,12 @@ CASES = [(m, {}, {}) for m in kf.MODELS] + [
     ("mmse", {"norm": "none"}, {}),
     ("convex", {"invariant_pitch": True, "quat_noise": "gyro"}, {}),
     ("slam", {"exact_step": True}, {}),
+    # the heading noise of an AHRS without a compass (issue 31): filter 1 of ahrs / t2t / convex
+    ("t2t", {}, {"rho_mode": "matrix", "heading_noise": "gyro"}),
+    ("t2t-exact", {}, {"heading_noise": "gyro"}),
+    ("convex", {"quat_noise": "gyro"}, {"heading_noise": "gyro"}),
+    ("ahrs", {}, {"heading_noise": "gyro"}),
+    ("mtf", {}, {"heading_noise": "gyro"}),
 ]
 
 
@@ -49,6 +55,8 @@ CASES = [(m, {}, {}) for m in kf.MODELS] + [
 def test_compiled_fusion_equals_reference(inputs, model, param_changes, options):
     gyr, dt, z, params, slam, idx = inputs
     p = params.replace(**param_changes)
+    if options.get("heading_noise") == "gyro":
+        options = {**options, "heading_noise": kf.open_loop_heading_noise(np.r_[0.0, np.cumsum(dt)], p)}
     ref = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="python", **options)
     out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="compiled", **options)
     # to rounding, amplified after a gap: the first update after 2 s of prediction has a gain near
