@@ -181,6 +181,8 @@ class Alignment:
             parts.append(f"AHRS {i['ahrs']}")
         if "sync" in i:  # and how they were synchronised with the SLAM (sync=auto's choice)
             parts.append(f"sync {i['sync']}")
+        if "heading" in i:  # the track-to-track models' AHRS heading (heading=auto's choice)
+            parts.append(f"heading: {i['heading']}")
         return "; ".join(parts)
 
 

@@ -72,6 +72,32 @@ def resolve_sync(slam_nav: OrientationTrack, sync: str) -> tuple[str, str]:
     return ("hold" if dt <= HOLD_MAX_INTERVAL_S else "own-time"), f"auto: SLAM every {dt:.2f} s"
 
 
+HEADING_KINDS = ("auto", "gyro", "faithful")
+TRACK_MODELS = ("t2t", "t2t-exact", "convex")  # an AHRS filter of its own, fused with the SLAM's
+
+
+def resolve_heading(sequence: Sequence, heading: str, model: str, params) -> tuple[np.ndarray | None, str]:
+    """``heading`` ("auto" | "gyro" | "faithful") -> (the AHRS filter's heading noise per step for
+    :func:`kalman_baseline.fusion.run_fusion`, or None; how it was chosen, "" when it does not
+    apply). "gyro": without a compass the AHRS's heading is its gyro integrated, and its variance
+    grows as the gyro's bias uncertainty integrates (:func:`kalman_baseline.fusion.open_loop_heading_noise`),
+    so 4.7–4.8 hand the heading to the SLAM; "faithful": the thesis's filters (its AHRS had a
+    compass). "auto": "gyro" without a magnetometer, "faithful" with one. Only the models with an
+    AHRS filter of their own (t2t, t2t-exact, convex) take it: the others' one filter is corrected
+    by the SLAM's heading directly."""
+    if heading not in HEADING_KINDS:
+        raise ValueError(f"heading must be one of {', '.join(HEADING_KINDS)}; got {heading!r}")
+    if model not in TRACK_MODELS:
+        return None, ""
+    kind, how = (heading, "given") if heading != "auto" else \
+        (("faithful", "auto: magnetometer") if sequence.has_mag else ("gyro", "auto: no magnetometer"))
+    if kind == "faithful":
+        return None, f"faithful ({how})"
+    from kalman_baseline import fusion as kf
+    hq = kf.open_loop_heading_noise(sequence.imu.t, params)
+    return hq, f"AHRS heading σ grown by its gyro ({how})"
+
+
 def resolve_ahrs(sequence: Sequence, ahrs: str) -> tuple[str, str]:
     """``ahrs`` ("auto" | "faithful" | "robust") -> (the filter, how it was chosen). "auto": the
     thesis's own filter where the thesis's sensors exist (a magnetometer: its compass measures the
@@ -340,8 +366,7 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     R_track_all = pick(slam_noise_track)
 
     sync, sync_how = resolve_sync(nav, sync)
-    if sync_how != "given":
-        al.info["sync"] = f"{sync} ({sync_how})"
+    al.info["sync"] = f"{sync} ({sync_how})"
     if sync == "hold":
         sched = kf.hold_schedule(t, nav.t, nav.valid, lost_after_s)
     elif sync == "own-time":
@@ -399,7 +424,7 @@ def _track(sequence: Sequence, out: dict, name: str, inp: FusionInputs) -> Orien
     return tr
 
 
-def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: str,
+def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: str, heading_noise=None,
               iterations: int = 3) -> dict:
     """``noise="adaptive"``: the two measurement noises by covariance matching on the residuals
     (after Mehra 1972; with post-fit residuals ``r = z − h(x̂⁺)``, for which
@@ -436,7 +461,8 @@ def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: st
             R2 = np.diag(np.mean(d2**2, axis=0) + np.mean(np.diagonal(Pe[first], axis1=1, axis2=2), axis=0))
             Rs = np.broadcast_to(R2, meas.R_meas.shape).copy()
             meas = kf.SlamMeasurements(meas.z, Rs, Rs.copy())
-        out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], z1, params, meas, idx, rho=rho, rho_mode=rho_mode)
+        out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], z1, params, meas, idx, rho=rho, rho_mode=rho_mode,
+                            heading_noise=heading_noise)
     sig = lambda R: np.degrees(np.sqrt(np.diag(R))).round(3).tolist()  # noqa: E731
     log.info("adaptive noise (%s): AHRS σ %s°, SLAM σ %s°", model, sig(R1), None if R2 is None else sig(R2))
     out["adaptive_sigma_deg"] = {"ahrs": sig(R1), "slam": None if R2 is None else sig(R2)}
@@ -445,9 +471,9 @@ def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: st
 
 def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str,
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
-          name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "elementwise",
+          name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "matrix",
           ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto", failures: bool = True,
-          noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+          noise: str = "faithful", ahrs: str = "auto", heading: str = "auto") -> OrientationTrack:
     from kalman_baseline import fusion as kf
     if noise not in ("faithful", "adaptive"):
         raise ValueError(f"noise must be 'faithful' or 'adaptive', got {noise!r}")
@@ -457,10 +483,13 @@ def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: 
                   slam_noise_track=slam_noise, acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg,
                   time_offset=time_offset, gravity=gravity, failures=failures, ahrs=ahrs)
     a = inp.ahrs_inputs
+    hq, heading_how = resolve_heading(sequence, heading, model, a["params"])
+    if heading_how:
+        inp.alignment.info["heading"] = heading_how
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
-                        inp.schedule.index, rho=rho, rho_mode=rho_mode)
+                        inp.schedule.index, rho=rho, rho_mode=rho_mode, heading_noise=hq)
     if noise == "adaptive":
-        out = _adaptive(model, inp, out, rho, rho_mode)
+        out = _adaptive(model, inp, out, rho, rho_mode, hq)
     return _track(sequence, out, name, inp)
 
 
@@ -480,7 +509,12 @@ _DOC_PARAMS = """
     re-initialisations and bad poses), ``noise`` ("faithful" | "adaptive": covariance matching of
     both measurement noises, not the thesis's), ``ahrs`` ("auto": "faithful" with a magnetometer,
     "robust" without; "faithful": ``ahrs-ekf``'s filter; "robust": ``ahrs-ekf-robust``'s settings —
-    not the thesis's; the choice is named on the ``slam:`` line).
+    not the thesis's; the choice is named on the ``slam:`` line), ``heading`` ("auto": "gyro" without
+    a magnetometer, "faithful" with one; "gyro": the AHRS filter's heading variance grown as its
+    gyro's bias uncertainty integrates, so t2t / t2t-exact / convex take the heading from the SLAM —
+    not the thesis's; named on the ``slam:`` line), ``rho_mode`` (``fuse-t2t``: "matrix" by default,
+    ``ρ P1^½ P2^½``, which is 4.10 for the diagonal covariances the thesis had and keeps the joint
+    covariance valid; "elementwise" is 4.10 as printed).
 """
 
 
@@ -488,34 +522,39 @@ def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s
                        sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
+                 heading: str = "auto") -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
     return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
+                 heading=heading)
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                   sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
+                 heading: str = "auto") -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
     return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
+                 heading=heading)
 
 
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "auto", rho: float = 0.4, slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", rho_mode: str = "elementwise",
+                 acc_offset: str = "auto", rho_mode: str = "matrix",
                  ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
+                 heading: str = "auto") -> OrientationTrack:
     """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
     ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
     or "diagonal" (its diagonal only)."""
@@ -523,40 +562,46 @@ def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
                  acc_offset=acc_offset, rho_mode=rho_mode, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
+                 heading=heading)
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                        sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
+                 heading: str = "auto") -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
     return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
+                 heading=heading)
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                     sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
+                 heading: str = "auto") -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
     return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
+                 heading=heading)
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
                  sync: str = "auto", slam=None, camera_to_imu: str = "auto",
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto") -> OrientationTrack:
+                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
+                 heading: str = "auto") -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
@@ -565,7 +610,8 @@ def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs)
+                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
+                 heading=heading)
 
 
 for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
@@ -620,4 +666,5 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
     tr = OrientationTrack(t, rot.normalize(q), cov, sequence.nav_frame, valid, extras, "slam",
                           backend="numpy")  # the aligned SLAM stream itself: no filter runs
     tr.alignment = _alignment_in(inp.alignment, sequence.nav_frame)
+    tr.alignment.info["sync"] = f"{sync} (given)"  # the stream's own schedule, not prepare's hold
     return tr
