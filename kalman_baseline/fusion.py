@@ -400,10 +400,14 @@ def _fuse_states(x1, P1, x2, P2, P12, q_ref):
     e, P6 = t2t_fuse(e1, P61, e2, P62, P612)
     # an approximated cross-covariance (4.10) need not be consistent with P1, P2: the fused P can
     # come out indefinite. Then its negative eigenvalues are clipped (to 1e-12 of the largest
-    # rotation variance) and the step is flagged; the exact 4.9 and P12 = 0 never need it.
+    # rotation variance) and the step is flagged; the exact 4.9 and P12 = 0 never need it, but 4.8
+    # rounds: at 4.9's first step the two tracks share their prior (P1 − P12 = 0 up to the EKF's
+    # normalisation), and the pseudo-inverse of the rank-2 S turns that rounding into an eigenvalue
+    # of −2e-9 of the largest (EuRoC). Within 1e-8 of the largest below zero it is floored without
+    # a flag; 4.10's invalid cross-covariances (~1e-3) are flagged as before
     w, V = np.linalg.eigh(P6)
-    clipped = bool(w.min() < 0)
-    if clipped:
+    clipped = bool(w.min() < -1e-8 * max(np.abs(w).max(), 1e-300))
+    if w.min() < 0:
         floor = 1e-12 * max(np.max(np.diag(P6)[3:]), 1e-300)
         P6 = (V * np.maximum(w, floor)) @ V.T
     x, P = from_error_state(e, P6, q_ref)
