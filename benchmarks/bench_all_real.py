@@ -12,7 +12,7 @@ constant heading, as VIO evaluations' "posyaw"; every method scored over the SLA
 that the SLAM alone and the fusion are measured on the same samples), the SLAM also at its own pose
 stamps, and what the preparation found (camera-to-IMU, world, clock offset ± σ, sync, AHRS); then
 one table per run kind: every method per run and mean, and each fusion model's ratio to the better
-input (the SLAM interpolated, the SLAM at its own stamps, ahrs-ekf; goal ≤ 0.7). The split the
+input (the SLAM interpolated onto the IMU time line, ahrs-ekf; goal ≤ 0.7). The split the
 fusion defaults were decided on (issue 31): keyframe runs 0–4 and camera run 1 (dev), keyframe runs
 5–9 and camera runs 2 and 4 held out; the table marks the held-out columns with ``*``.
 ``--shift-ms D``: every fusion model on the first camera run again with the SLAM stamps shifted by
@@ -34,7 +34,10 @@ from fgfusion.bench import load_sequences
 FUSION = ["fuse-mtf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact", "fuse-convex"]
 BASE = ["slam:sync=own-time", "ahrs-ekf", *FUSION, "fg-batch"]
 ONLINE = ["fg-isam2", "fg-fixed-lag"]
-INPUTS = ("slam:sync=own-time", "slam at its stamps", "ahrs-ekf")
+# the inputs a fusion model is compared with: the SLAM alone on the IMU time line (interpolated
+# between its poses) and the AHRS alone; "slam at its stamps" is scored on other samples (its own
+# pose times only) and is printed, not used for the ratio
+INPUTS = ("slam:sync=own-time", "ahrs-ekf")
 DEV = {"keyframe": {0, 1, 2, 3, 4}, "camera": {1}}
 
 

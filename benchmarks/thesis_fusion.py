@@ -17,12 +17,12 @@ from fgfusion import rotations as rot
 from fgfusion.sim import parse_seeds, simulate_thesis
 
 METHODS = ["slam", "ahrs-ekf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact", "fuse-convex",
-           "fuse-mtf", "fuse-t2t[matrix]"]
+           "fuse-mtf", "fuse-t2t[elementwise]"]
 # labels with a [variant] run the method with these extra parameters
-VARIANTS = {"fuse-t2t[matrix]": ("fuse-t2t", {"rho_mode": "matrix"})}
+VARIANTS = {"fuse-t2t[elementwise]": ("fuse-t2t", {"rho_mode": "elementwise"})}  # 4.10 as printed
 THESIS = {"slam": 3.2344e-4, "ahrs-ekf": 2.1029e-5, "fuse-augmented": 1.3095e-5, "fuse-mmse": 1.3213e-5,
           "fuse-t2t": 1.9540e-5, "fuse-t2t-exact": None, "fuse-convex": 1.7874e-5, "fuse-mtf": 1.2697e-5,
-          "fuse-t2t[matrix]": None}
+          "fuse-t2t[elementwise]": 1.9540e-5}
 
 
 def _scores(seq, name, **params):

@@ -61,15 +61,27 @@ AHRS_KINDS = ("auto", "faithful", "robust")
 HOLD_MAX_INTERVAL_S = 0.2
 
 
-def resolve_sync(slam_nav: OrientationTrack, sync: str) -> tuple[str, str]:
+# the SLAM measurement σ floor when no rest window characterises it (prepare; issue 31: decided on
+# the dev runs, EuRoC keyframe runs 0-4 and camera-rate run 1)
+SLAM_SIGMA_FLOOR_DEG = 1.5
+
+
+def resolve_sync(slam_nav: OrientationTrack, sync: str, rest: bool = True) -> tuple[str, str]:
     """``sync`` ("auto" | "hold" | "own-time") -> (the schedule, how it was chosen). "auto": the
-    thesis's zero-order hold for a SLAM reporting at least every :data:`HOLD_MAX_INTERVAL_S`
-    (median interval of its valid samples), each sample at its own time for a sparser one."""
+    thesis's set-up — a SLAM characterised at rest (``rest``: its R from the rest statistics,
+    T5.1) reporting at least every :data:`HOLD_MAX_INTERVAL_S` (median interval of its valid
+    samples) — gets the thesis's zero-order hold; anything else each sample once at its own time
+    (a held sample is a repeated measurement and lags the motion: on EuRoC's 20 Hz VI-SLAM the
+    hold cost every model 0.05-0.2°)."""
     if sync != "auto":
         return sync, "given"
     tv = slam_nav.t[slam_nav.valid]
     dt = float(np.median(np.diff(tv))) if len(tv) > 1 else 0.0
-    return ("hold" if dt <= HOLD_MAX_INTERVAL_S else "own-time"), f"auto: SLAM every {dt:.2f} s"
+    if dt > HOLD_MAX_INTERVAL_S:
+        return "own-time", f"auto: SLAM every {dt:.2f} s"
+    if not rest:
+        return "own-time", f"auto: SLAM every {dt:.2f} s, no rest window"
+    return "hold", f"auto: SLAM every {dt:.2f} s"
 
 
 HEADING_KINDS = ("auto", "gyro", "faithful")
@@ -122,7 +134,20 @@ def _ahrs_inputs(sequence: Sequence, acc_offset: str = "auto", r_sigma_deg=None,
     opts["acc_offset"] = acc_offset
     if r_sigma_deg is not None or ahrs == "faithful":
         opts["r_sigma_deg"] = r_sigma_deg
-    return thesis_inputs(sequence, **opts)
+    a = thesis_inputs(sequence, **opts)
+    cal = a.get("calibration")
+    if ahrs == "robust" and cal and cal.get("rest_s") and cal.get("rate_hz"):
+        # the robust filter starts from the rest's bias (init_bias="rest"): its prior σ is that
+        # mean's standard error, σ_gyro/√N, not ahrs-ekf-robust's loose 10 °/s. Without a compass
+        # the vertical bias is observed only through tilt, i.e. through accelerations read as tilt
+        # in motion: with the loose prior it ran away (EuRoC V1_01: 1.8 -> 24 °/s over the
+        # flight) and took the heading between SLAM samples with it (issue 31)
+        n = max(1.0, float(cal["rest_s"]) * float(cal["rate_hz"]))
+        b0 = float(np.max(np.asarray(cal["gyro_sigma_deg_s"], dtype=float))) / np.sqrt(n)
+        P0 = np.array(a["params"].P0, dtype=float)
+        P0[:3, :3] = np.eye(3) * b0**2
+        a = dict(a, params=a["params"].replace(P0=P0), bias_sigma0_deg_s=b0)
+    return a
 
 
 # ------------------------------------------------------------------------------------------------
@@ -334,6 +359,8 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     a, ahrs, al, nav, nav_level = (core[k] for k in ("ahrs_inputs", "ahrs", "alignment", "slam_nav",
                                                      "slam_nav_level"))
     al.info["ahrs"] = f"{core['ahrs_kind']} ({ahrs_how})"
+    if "bias_sigma0_deg_s" in a:
+        al.info["ahrs"] += f", bias prior σ {a['bias_sigma0_deg_s']:.3f} °/s (the rest's mean)"
     t = sequence.imu.t
     z2 = _euler_track(nav_level.quat_wxyz)
     m = len(nav)
@@ -349,8 +376,12 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     R_rest = _rest_euler_cov(nav.t, z2, t[0], a.get("rest_s", sequence_setup.rest_window_s(sequence)))
     how = "rest"
     if R_rest is None:
-        R_rest = _jitter_euler_cov(z2)
-        how = "jitter (no rest window)"
+        # no rest to characterise the SLAM (the thesis's T5.1): its jitter from second
+        # differences, which sees only the high-frequency part of a SLAM's error; in motion that
+        # error is mostly slow (EuRoC's camera-rate VI-SLAM: 1.26° total, 0.05° per axis above
+        # 4 Hz), and a 0.05° R makes every model copy the SLAM. Floored at SLAM_SIGMA_FLOOR_DEG.
+        R_rest = np.diag(np.maximum(np.diag(_jitter_euler_cov(z2)), (SLAM_SIGMA_FLOOR_DEG * DEG) ** 2))
+        how = f"jitter (no rest window), σ ≥ {SLAM_SIGMA_FLOOR_DEG:g}°"
     R_thesis = np.diag((np.array(THESIS_SLAM_SIGMA_DEG) * DEG) ** 2)
 
     def pick(choice):
@@ -365,8 +396,9 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     R_meas_all = pick(slam_noise_meas)
     R_track_all = pick(slam_noise_track)
 
-    sync, sync_how = resolve_sync(nav, sync)
+    sync, sync_how = resolve_sync(nav, sync, rest=how == "rest")
     al.info["sync"] = f"{sync} ({sync_how})"
+    al.info["slam_noise"] = how
     if sync == "hold":
         sched = kf.hold_schedule(t, nav.t, nav.valid, lost_after_s)
     elif sync == "own-time":
