@@ -39,7 +39,7 @@ def test_heading_noise_is_added_about_the_navigation_vertical_only():
     f.x[3:] = np.roll(q.as_quat(), 1)
     f.P = np.zeros((7, 7))
     kf._add_heading_noise(f, 0.01)
-    out = kf._fusion_outputs(f.x[None], f.P[None], np.zeros(1, bool), np.zeros(1, bool))
+    out = kf._fusion_outputs(f.x[None], f.P[None], np.zeros(1, bool), np.zeros(1, bool), "python")
     R = q.as_matrix()
     nav = R @ out["rot_cov"][0] @ R.T  # body-frame (right) perturbation -> navigation frame
     np.testing.assert_allclose(nav, np.diag([0.0, 0.0, 0.01]), atol=1e-12)
