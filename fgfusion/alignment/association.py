@@ -84,11 +84,14 @@ def interpolator(track: OrientationTrack):
 
 
 def pair_residuals(rel_ref: OrientationTrack, t_slam: np.ndarray, q_slam_cam: np.ndarray,
-                   q_imu_cam: np.ndarray, offset_s: float, i0: np.ndarray, i1: np.ndarray) -> np.ndarray:
+                   q_imu_cam: np.ndarray, offset_s, i0: np.ndarray, i1: np.ndarray) -> np.ndarray:
     """Angles between the reference's relative rotation over ``[t_i0 + δ, t_i1 + δ]`` and the
-    SLAM's over ``[t_i0, t_i1]`` mapped into the body (``q_ic B q_ic⁻¹``)."""
+    SLAM's over ``[t_i0, t_i1]`` mapped into the body (``q_ic B q_ic⁻¹``). ``offset_s``: one δ, or
+    one per SLAM sample (a running estimate): a pair then takes its later sample's δ for both ends
+    (a change of δ inside a pair is no rotation)."""
     i0, i1 = np.asarray(i0, int), np.asarray(i1, int)
-    qa = interpolator(rel_ref)(np.concatenate([t_slam[i0], t_slam[i1]]) + offset_s)
+    d = offset_s if np.ndim(offset_s) == 0 else np.tile(np.asarray(offset_s, float)[i1], 2)
+    qa = interpolator(rel_ref)(np.concatenate([t_slam[i0], t_slam[i1]]) + d)
     a = rot.mul(rot.conj(qa[:len(i0)]), qa[len(i0):])
     b = rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])), rot.conj(q_imu_cam))
     return rot.angle_between(a, b)

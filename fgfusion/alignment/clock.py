@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -13,12 +14,13 @@ from .result import ClockOffset
 
 log = logging.getLogger(__name__)
 
-__all__ = ["estimate_time_offset"]
+__all__ = ["estimate_time_offset", "running_time_offset", "RunningOffset"]
 
 
 def estimate_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
                          max_offset_s: float = 0.25, max_pair_s: float = 2.0,
-                         min_rate_rad_s: float = np.radians(2.0)) -> ClockOffset:
+                         min_rate_rad_s: float = np.radians(2.0), around_s: float | None = None,
+                         half_width_s: float | None = None, warn: bool = True) -> ClockOffset:
     """The SLAM-to-IMU clock offset δ (s): the pose the SLAM stamps ``t`` is the body's at IMU
     time ``t + δ`` (Kalibr's ``timeshift_cam_imu`` sign). A 1-D search: δ minimises the summed
     squared angle between the gyro's relative rotations (``rel_ref``, e.g. :func:`gyro_track`)
@@ -29,7 +31,9 @@ def estimate_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_im
     ``min_rate_rad_s`` carry no timing information and are left out; the 10 % largest residuals
     at the optimum too (outlier poses: trimmed at the first pass's optimum, then searched again).
 
-    ``sigma_s`` is from the cost's curvature and its residual (a Gauss-Newton variance)."""
+    ``sigma_s`` is from the cost's curvature and its residual (a Gauss-Newton variance).
+    ``around_s``/``half_width_s``: search only ``around_s ± half_width_s`` (inside the bounds; a
+    re-run that starts from an earlier estimate, :func:`running_time_offset`)."""
     t = slam.t
     i0, i1 = consecutive_pairs(t, slam.valid & (t >= rel_ref.t[0] + max_offset_s)
                                & (t <= rel_ref.t[-1] - max_offset_s), max_pair_s)
@@ -48,27 +52,37 @@ def estimate_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_im
 
     # the trim is made at the first pass's optimum, then the search is run again on what is kept:
     # trimmed at δ = 0 it kept the pairs whose noise cancelled the offset (a bias toward 0)
-    best, _, _ = _search(lambda d: cost(d, i0, i1), max_offset_s)
+    lo, hi = -max_offset_s, max_offset_s
+    if around_s is not None and half_width_s is not None:
+        lo, hi = max(lo, around_s - half_width_s), min(hi, around_s + half_width_s)
+    best, _, _ = _search(lambda d: cost(d, i0, i1), max_offset_s, lo=lo, hi=hi)
     for _ in range(2):
         r = pair_residuals(rel_ref, t, q, q_imu_cam, best, i0, i1)
         keep = r <= np.quantile(r, 0.9)
         k0, k1 = i0[keep], i1[keep]
-        best, curv, at_bound = _search(lambda d, a=k0, b=k1: cost(d, a, b), max_offset_s)
+        best, curv, at_bound = _search(lambda d, a=k0, b=k1: cost(d, a, b), max_offset_s, lo=lo, hi=hi)
+    # at the edge of a narrowed search (not of ±max_offset_s): the offset moved, search it all again
+    if at_bound and (lo > -max_offset_s or hi < max_offset_s) and abs(best) < max_offset_s - 1e-9:
+        return estimate_time_offset(rel_ref, slam, q_imu_cam, max_offset_s=max_offset_s, max_pair_s=max_pair_s,
+                                    min_rate_rad_s=min_rate_rad_s, warn=warn)
     n = len(k0)
     res = cost(best, k0, k1)
     sigma = float(np.sqrt(2.0 * res / max(n - 1, 1) / curv)) if curv > 0 else float("inf")
-    if at_bound:
+    if at_bound and warn:
         log.warning("time offset: the best offset is at the search bound %+.3f s (the true one may be "
                     "beyond: raise max_offset_s, or give the offset)", best)
     return ClockOffset(float(best), sigma, n, float(np.sqrt(res / n)), at_bound)
 
 
-def _search(cost, max_offset_s: float, step: float = 0.002) -> tuple[float, float, bool]:
-    """Minimise ``cost(δ)`` over ``[−max_offset_s, max_offset_s]``: a ``step`` grid, then a parabola
-    through the best point and its neighbours, refined twice on a grid 8× finer. Returns
-    ``(δ, d²cost/dδ² at δ, at_bound)``; δ never leaves the interval (at a bound it stays there)."""
-    grid = np.arange(-max_offset_s, max_offset_s + step / 2, step)
-    grid = np.clip(grid, -max_offset_s, max_offset_s)
+def _search(cost, max_offset_s: float, step: float = 0.002, lo: float | None = None,
+            hi: float | None = None) -> tuple[float, float, bool]:
+    """Minimise ``cost(δ)`` over ``[lo, hi]`` (default ``±max_offset_s``): a ``step`` grid, then a
+    parabola through the best point and its neighbours, refined twice on a grid 8× finer. Returns
+    ``(δ, d²cost/dδ² at δ, at_bound)``; δ never leaves ``±max_offset_s`` (at a bound it stays there)."""
+    lo = -max_offset_s if lo is None else lo
+    hi = max_offset_s if hi is None else hi
+    grid = np.arange(lo, hi + step / 2, step)
+    grid = np.clip(grid, lo, hi)
     c = np.array([cost(d) for d in grid])
     j = int(np.argmin(c))
     if j in (0, len(grid) - 1):
@@ -87,3 +101,85 @@ def _search(cost, max_offset_s: float, step: float = 0.002) -> tuple[float, floa
         c = np.array([cost(d) for d in grid])
         j = int(np.clip(np.argmin(c), 1, len(grid) - 2))
     return float(np.clip(best, -max_offset_s, max_offset_s)), curv, False
+
+
+@dataclass(frozen=True)
+class RunningOffset:
+    """The clock offset as known over time (:func:`running_time_offset`): estimate j was made at
+    IMU time ``t_known[j]`` from the data up to it. ``at(t)`` gives, per time, the latest
+    estimate known by then (``offset_s``, ``sigma_s``, ``t_known``), and the prior (0, its σ,
+    −inf) before the first."""
+
+    t_known: np.ndarray
+    offset_s: np.ndarray
+    sigma_s: np.ndarray
+    pairs: np.ndarray
+    prior_sigma_s: float
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.asarray(t, float)
+        j = np.searchsorted(self.t_known, t, side="right") - 1
+        have = j >= 0
+        jj = np.maximum(j, 0)
+        off = np.where(have, self.offset_s[jj] if len(self.offset_s) else 0.0, 0.0)
+        sig = np.where(have, self.sigma_s[jj] if len(self.sigma_s) else self.prior_sigma_s, self.prior_sigma_s)
+        tk = np.where(have, self.t_known[jj] if len(self.t_known) else -np.inf, -np.inf)
+        return off, sig, tk
+
+    def table(self) -> list[tuple[float, float, float, int]]:
+        """``(t_known, offset_s, sigma_s, pairs)`` per estimate (for reports)."""
+        return [(float(a), float(b), float(c), int(d)) for a, b, c, d in
+                zip(self.t_known, self.offset_s, self.sigma_s, self.pairs)]
+
+
+def running_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu_cam, *,
+                        max_offset_s: float = 0.25, prior_sigma_s: float = 0.05, first_s: float = 1.0,
+                        growth: float = 1.25, sigma_floor_s: float = 0.5e-3, min_pairs: int = 30,
+                        max_sigma_s: float = 0.01) -> RunningOffset:
+    """:func:`estimate_time_offset` re-run as SLAM poses arrive (causal): at IMU times
+    ``T_j = t_0 + max_offset_s + first_s·growth^j`` (t_0 the SLAM's first stamp), each from the gyro
+    up to T_j and the SLAM samples stamped up to ``T_j − max_offset_s`` (so every shifted interval
+    lies inside the gyro data known), until the stream ends. A geometric schedule: the estimate
+    settles fast at first and is refreshed ever less often (a re-run from a firm estimate, σ ≤ 2 ms
+    from ≥ 100 intervals, searches ±10σ around it, never less than ±20 ms; else all of ±max_offset_s). Before the first estimate (too few turning intervals) the
+    offset is the prior: 0 ± ``prior_sigma_s``; each estimate's σ is at least ``sigma_floor_s``.
+    An estimate is taken once it is settled: ``min_pairs`` turning intervals, inside the bounds,
+    σ below ``max_sigma_s`` (the search's warning about the bound is quiet until then; a
+    keyframe-rate stream's first estimates from 16 intervals were 0.24 s off at σ 24 ms).
+    ``q_imu_cam``: the mount, or a function of T giving the mount known then."""
+    mount = q_imu_cam if callable(q_imu_cam) else (lambda T: q_imu_cam)
+    t = slam.t
+    v = slam.valid
+    if not v.any():
+        return RunningOffset(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, int), prior_sigma_s)
+    t0 = float(t[v][0])
+    t_end = float(min(t[v][-1] + max_offset_s, rel_ref.t[-1]))
+    times, d = [], first_s
+    while t0 + max_offset_s + d < t_end:
+        times.append(t0 + max_offset_s + d)
+        d *= growth
+    times.append(t_end)
+    out_t, out_d, out_s, out_n = [], [], [], []
+    prev = None
+    for T in times:
+        past = v & (t <= T - max_offset_s)
+        if past.sum() < 6:
+            continue
+        rel = rel_ref.subset(rel_ref.t <= T)
+        try:
+            if prev is None or prev.sigma_s > 2e-3 or prev.pairs < 100:  # a narrowed search only from a firm one
+                est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s, warn=False)
+            else:
+                est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s,
+                                           around_s=prev.offset_s, half_width_s=max(0.02, 10 * prev.sigma_s),
+                                           warn=False)
+        except ValueError:
+            continue  # too few turning intervals yet
+        if not np.isfinite(est.sigma_s) or est.at_bound or est.pairs < min_pairs or est.sigma_s > max_sigma_s:
+            continue  # not settled yet: an optimum at the bound, too few pairs, or vaguer than the prior
+        prev = est
+        out_t.append(T)
+        out_d.append(est.offset_s)
+        out_s.append(max(est.sigma_s, sigma_floor_s))
+        out_n.append(est.pairs)
+    return RunningOffset(np.array(out_t), np.array(out_d), np.array(out_s), np.array(out_n, int), prior_sigma_s)

@@ -264,52 +264,122 @@ def _causal_override(fd, inside: np.ndarray, min_valid: int = 20):
     return seg, flag, at
 
 
+def _choose_mount(rel: OrientationTrack, slam: OrientationTrack, candidates: list, max_offset_s: float,
+                  min_pairs: int = 5, min_angle_rad: float = np.radians(3.0), ratio: float = 0.5):
+    """The first IMU time T (in 1 s steps from the SLAM's first stamp) at which, on the consecutive
+    SLAM intervals stamped up to T − ``max_offset_s`` turning by ≥ ``min_angle_rad`` (at least
+    ``min_pairs``), one candidate mount's median disagreement with the gyro is below ``ratio`` ×
+    every other's; ``(T, that mount)``. None decides: ``(end of the data, the first candidate)``."""
+    from .association import consecutive_pairs, pair_residuals
+    uniq = [candidates[0]] + [q for q in candidates[1:] if rot.angle_between(q, candidates[0]) > np.radians(5.0)]
+    if len(uniq) == 1:
+        return float(slam.t[0]), uniq[0]
+    v = slam.valid & (slam.t >= rel.t[0] + max_offset_s)
+    i0, i1 = consecutive_pairs(slam.t, v, 2.0)
+    if not len(i0):
+        return float(rel.t[-1]), uniq[0]
+    turn = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) >= min_angle_rad
+    i0, i1 = i0[turn], i1[turn]
+    T = float(slam.t[0]) + max_offset_s + 1.0
+    while T <= rel.t[-1]:
+        m = slam.t[i1] <= T - max_offset_s
+        if m.sum() >= min_pairs:
+            r = np.array([np.median(pair_residuals(rel, slam.t, slam.quat_wxyz, q, 0.0, i0[m], i1[m])) for q in uniq])
+            b = int(np.argmin(r))
+            if np.all(r[b] < ratio * np.delete(r, b)):
+                return T, uniq[b]
+        T += 1.0
+    return float(rel.t[-1]), uniq[0]
+
+
 def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxyz=None,
                  camera_to_imu: str | None = None, time_offset="none", failures: bool = True,
-                 fallback_q_imu_cam_wxyz=None, max_offset_s: float = 0.25) -> Alignment:
+                 fallback_q_imu_cam_wxyz=None, max_offset_s: float = 0.25,
+                 offset_prior_sigma_s: float = 0.05) -> Alignment:
     """:func:`align` (without the world fit) for an online consumer: every verdict from the data
-    that has arrived when it is used. ``rel``: the gyro's dead reckoning (:func:`gyro_track`).
+    that has arrived when it is used, and the stream usable from its first pose on.
+    ``rel``: the gyro's dead reckoning (:func:`gyro_track`).
 
-    * The camera mount (hand-eye, or the fallback when the motion leaves it undetermined) and the
-      clock offset are fitted once, on the data up to :func:`preparation_time` (IMU samples up
-      to it, SLAM samples stamped at least ``max_offset_s`` before it);
-    * the failure check (:func:`detect_slam_failures`) is causal by construction: each sample's
+    * The clock offset ("auto"): :func:`running_time_offset`, re-run as poses arrive; each sample
+      takes the latest estimate known at its stamp (before the first: 0 ± ``offset_prior_sigma_s``),
+      ``time_offset_track`` / ``time_offset_sigma_track`` per sample, the estimates over time in
+      ``info["time_offset_history"]`` (known at, offset, σ, pairs).
+    * The camera mount, when estimated: a provisional one (the fallback: the calibration or
+      identity) from the first pose, the consumer refining it (the graph's variable C); the
+      hand-eye once the motion determines it (:func:`preparation_time`: rotation about two axes,
+      fitted on the data up to then) is in ``info`` and serves the offset search from then on
+      (the failure check keeps the provisional mount: its verdicts must not change meaning midway).
+    * The failure check (:func:`detect_slam_failures`) is causal by construction: each sample's
       verdict looks at a bounded number of later samples, and ``decided_t`` says when it is known;
       the "disagrees everywhere" fallback is applied from the time it is known on.
 
-    The result's ``known_t`` is, per SLAM sample, the IMU time from which it may be used:
-    the preparation time, the sample's own arrival (stamp + offset) and its failure verdict."""
+    The result's ``known_t`` is, per SLAM sample, the IMU time from which it may be used: its own
+    arrival (stamp + offset), its offset's estimate and its failure verdict."""
+    from .clock import running_time_offset
     estimate_offset = time_offset == "auto"
-    estimate_mount = q_imu_cam_wxyz is None
-    t_ready = preparation_time(rel, slam, offset=estimate_offset, hand_eye=estimate_mount,
-                               max_offset_s=max_offset_s)
     n = len(slam)
-    if estimate_offset or estimate_mount:
-        rel_past = rel.subset(rel.t <= t_ready)
-        past = slam.valid & (slam.t <= t_ready - max_offset_s)
-        try:
-            head = align(rel_past, slam.subset(past), q_imu_cam_wxyz=q_imu_cam_wxyz,
-                         camera_to_imu=camera_to_imu, relative_ref=rel_past, time_offset=time_offset,
-                         failures=False, fallback_q_imu_cam_wxyz=fallback_q_imu_cam_wxyz, world=False)
-        except ValueError as exc:
-            # too little in the data there is: the SLAM joins nothing (said, never silent)
-            log.warning("SLAM (online): cannot prepare the stream from the data up to t = %.1f s (%s); "
-                        "the SLAM is not used", t_ready, exc)
-            return Alignment(IDENTITY.copy(), IDENTITY.copy(), (float(slam.t[0]), t_ready), "identity",
-                             "not used", {"prepared_at_s": t_ready}, segment=np.full(n, -1),
-                             outlier=np.zeros(n, bool), known_t=np.full(n, np.inf))
-        q_ic, how, offset, info = head.q_imu_cam_wxyz, head.camera_to_imu, head.time_offset_s, dict(head.info)
+    info: dict = {}
+    t_first = float(slam.t[slam.valid][0]) if slam.valid.any() else float(rel.t[-1])
+    if q_imu_cam_wxyz is None:  # estimated: provisional until the hand-eye is determined
+        q_prov, how = _fallback(fallback_q_imu_cam_wxyz) or (IDENTITY.copy(), "fallback-identity")
+        how = "estimated"
+        t_he = preparation_time(rel, slam, offset=False, hand_eye=True, max_offset_s=max_offset_s)
+        q_he = None
+        if t_he < rel.t[-1]:
+            rel_past = rel.subset(rel.t <= t_he)
+            past = slam.valid & (slam.t <= t_he - max_offset_s)
+            try:
+                head = align(rel_past, slam.subset(past), camera_to_imu=camera_to_imu, relative_ref=rel_past,
+                             time_offset=time_offset, failures=False, fallback_q_imu_cam_wxyz=fallback_q_imu_cam_wxyz,
+                             world=False)
+            except ValueError as exc:
+                log.warning("SLAM (online): no hand-eye from the data up to t = %.1f s (%s); the provisional "
+                            "mount stays (the graph refines it)", t_he, exc)
+            else:
+                if head.camera_to_imu == "estimated":
+                    q_he = head.q_imu_cam_wxyz
+                    info.update({k: v for k, v in head.info.items() if k.startswith("hand_eye")})
+                    info["hand_eye_at_s"] = t_he
+                    info["q_imu_cam_hand_eye_wxyz"] = q_he
+        # the provisional mount: the fallback or identity (a calibration given for body poses, or
+        # none for camera poses, is 90° off), whichever the gyro agrees with first
+        t_choice, q_prov = _choose_mount(rel, slam, [q_prov, IDENTITY.copy()], max_offset_s)
+        info["provisional_mount_at_s"] = t_choice
+        q_ic = q_prov
+        switch = t_he if q_he is not None else np.inf
+
+        def mount_at(T):
+            return q_he if T >= switch else q_prov
     else:
         q_ic = rot.normalize(np.asarray(q_imu_cam_wxyz, float))
         how = camera_to_imu or "known"
+        switch = np.inf
+
+        def mount_at(T):
+            return q_ic
+    inside = slam.valid & (slam.t >= rel.t[0]) & (slam.t <= rel.t[-1])
+    track = sigma_track = None
+    if estimate_offset:
+        ro = running_time_offset(rel, slam, mount_at, max_offset_s=max_offset_s, prior_sigma_s=offset_prior_sigma_s)
+        track, sigma_track, t_est = ro.at(slam.t)
+        offset = float(ro.offset_s[-1]) if len(ro.offset_s) else 0.0
+        info["time_offset_history"] = ro.table()
+        info["time_offset_sigma_s"] = float(ro.sigma_s[-1]) if len(ro.sigma_s) else offset_prior_sigma_s
+        if len(ro.pairs):
+            info["time_offset_pairs"] = int(ro.pairs[-1])
+        t_ready = float(ro.t_known[0]) if len(ro.t_known) else float(rel.t[-1])
+        off_used = track
+    else:
         offset = 0.0 if time_offset in ("none", None) else float(time_offset)
-        info = {}
+        t_est = np.full(n, -np.inf)
+        t_ready = t_first
+        off_used = offset
     info["prepared_at_s"] = t_ready
-    inside = slam.valid & (slam.t + offset >= rel.t[0]) & (slam.t + offset <= rel.t[-1])
     if failures:
-        fd = detect_slam_failures(rel, slam, q_ic, offset_s=offset)
+        fd = detect_slam_failures(rel, slam, q_ic, offset_s=off_used)
+        segment, outlier, decided = fd.segment, fd.outlier, fd.decided_t
+        gaps = fd.gaps
         segment, outlier, at = _causal_override(fd, inside)
-        decided = fd.decided_t
         if at is not None:
             log.warning("SLAM (online): from t = %.3f s on, the poses disagree with the gyro's rotation too "
                         "often for tracking failure (check the quaternion order, body vs camera poses, the "
@@ -319,16 +389,19 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
             decided[at + 1:] = np.where(np.isnan(decided[at + 1:]), slam.t[at + 1:], decided[at + 1:])
         breaks = [float(slam.t[i]) for i in np.flatnonzero(np.diff(np.maximum.accumulate(
             np.where(segment >= 0, segment, 0))) > 0) + 1]
-        info.update(gaps=fd.gaps, breaks=breaks)
-        known = np.fmax(decided, slam.t) + offset
+        info.update(gaps=gaps, breaks=breaks)
+        known = np.fmax(decided, slam.t) + off_used
         known[np.isnan(decided)] = np.inf
     else:
         segment = np.where(inside, 0, -1)
         outlier = np.zeros(n, bool)
-        known = slam.t + offset
-    known = np.maximum(known, t_ready)
+        known = slam.t + off_used
+    known = np.maximum(known, t_est)  # the offset a sample uses was estimated by then
+    if q_imu_cam_wxyz is None:
+        known = np.maximum(known, t_choice)  # and its mount chosen
     al = Alignment(IDENTITY.copy(), q_ic, (float(slam.t[0]), t_ready), how, "not fitted", info,
-                   time_offset_s=float(offset), segment=segment, outlier=outlier, known_t=known)
-    log.info("SLAM alignment (online, prepared at %.1f s): %s", t_ready, al.summary())
+                   time_offset_s=float(offset), segment=segment, outlier=outlier, known_t=known,
+                   time_offset_track=None if track is None else np.asarray(track, float),
+                   time_offset_sigma_track=None if sigma_track is None else np.asarray(sigma_track, float))
+    log.info("SLAM alignment (online, from the first pose; offset first known at %.1f s): %s", t_ready, al.summary())
     return al
-

@@ -133,6 +133,10 @@ class Alignment:
     segment_q_nav_slam_wxyz: np.ndarray | None = None
     outlier: np.ndarray | None = None
     known_t: np.ndarray | None = None
+    # online: per sample, the clock offset it uses (the running estimate known at its stamp) and
+    # that estimate's σ (None: ``time_offset_s`` for every sample)
+    time_offset_track: np.ndarray | None = None
+    time_offset_sigma_track: np.ndarray | None = None
 
     def __post_init__(self):
         # deep-immutable: every array a read-only copy of its own and ``info`` a deep copy, so a

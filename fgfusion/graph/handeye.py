@@ -47,7 +47,9 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None):
                                           min_angle_rad=prob.p.handeye_min_rotation_rad, max_angle_rad=2.5,
                                           min_conditioning=0.05, min_pairs=5)["q_imu_cam_wxyz"]
         except ValueError:
-            return None, None, False
+            # not determined by the motion so far: the stream's provisional mount (the graph's C
+            # refines it as rotation accumulates)
+            q_ic = prob.slam_alignment.q_imu_cam_wxyz
     C = fx.mat(q_ic)
     prob.reinit_A = {}
     for r in np.unique(prob.slam_reinit[idx]):

@@ -109,6 +109,12 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     last_bias_key = None
     nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     R_last = R0[0]
+    hp_pos = hp_slot = None  # X_0's heading prior: its position in the first update, its slot
+    C_ref = None  # the mount estimate at which the SLAM factors were last linearised
+    # (only an estimated mount moves far: a known one is refined by tenths of a degree)
+    relin_thr = (float(p.online_slam_relinearize_rad or 0.0)
+                 if not windowed and use_slam and prob.slam_alignment.camera_to_imu == "estimated" else 0.0)
+    relins: list[float] = []
     solved_upto = -1  # the keyframes up to this one are in the solver
 
     def x_lin(i):
@@ -173,6 +179,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 nf.add(f)
                 new_kinds.append(("m", i))
         if k == 0 and heading_free:
+            hp_pos = nf.size()
             nf.add(gb.heading_prior(0, R_pred))
         # SLAM samples of segment k-1 are complete now (t_s < t_k)
         if use_slam:
@@ -187,8 +194,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         # ---- SLAM factors of the samples now complete (built once per update: the numpy work
         # has a fixed cost per call)
         if use_slam:
-            if (not aligned and slam_pending and prob.kf_t[k] - last_attempt >= 1.0
-                    and prob.slam_rotated(slam_pending[0], slam_pending[-1])):
+            # A and C join with the first poses (C: the hand-eye on what is known, else the stream's
+            # provisional mount, weakly held and refined by the graph)
+            if not aligned and slam_pending and prob.kf_t[k] - last_attempt >= 1.0:
                 last_attempt = prob.kf_t[k]
                 hist = np.array([x_lin(i) for i in range(k + 1)])
                 A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k])
@@ -203,6 +211,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     nv.insert(ckey(c_first), fx.rot3(C0))
                     nf.add(gb.align_prior(akey(c_first), A))
                     nf.add(gb.align_prior(ckey(c_first), C0))
+                    C_ref = C0
             if aligned and windowed:  # a sample judged late may belong to a marginalised keyframe
                 slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
             if aligned and slam_pending:
@@ -240,8 +249,25 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             for i in [i for i in window if prob.kf_t[i] < float(prob.kf_t[k]) - lag]:
                 del window[i]
         else:
-            res = solver.update(nf, nv)
-            _track_linear_slots(nf, list(res.getNewFactorsIndices()), new_kinds, lin_kinds, lin_slots)
+            # the heading gauge passes from X_0's prior to A's once the SLAM joins (else the gyro's
+            # dead reckoning from X_0 would pull A, and the reported heading, as the bias is learnt)
+            drop = [hp_slot] if (hp_slot is not None and aligned) else []
+            res = solver.update(nf, nv, drop)
+            if drop:
+                hp_slot = None
+            new_idx = list(res.getNewFactorsIndices())
+            if hp_pos is not None:
+                hp_slot, hp_pos = int(new_idx[hp_pos]), None
+            _track_linear_slots(nf, new_idx, new_kinds, lin_kinds, lin_slots)
+            if aligned and relin_thr > 0:
+                # the SLAM factors were linearised at the A and C known when they joined: once the
+                # estimate has moved (the provisional mount refined as rotation accumulates), all
+                # of them again at the current estimate (causal: what is known now)
+                C_now = view.atRot3(ckey(c_last)).matrix()
+                if _angle(C_now, C_ref) > relin_thr:
+                    _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots)
+                    C_ref = view.atRot3(ckey(c_last)).matrix()
+                    relins.append(float(prob.kf_t[k]))
         if aligned:
             view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
         if not fixed_lag:
@@ -283,7 +309,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             "c_first": c_first, "solver": solver,
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
-                     "updates": int(um.size), "update_every": int(every)}}
+                     "updates": int(um.size), "update_every": int(every),
+                     "slam_relinearized_at_s": relins}}
 
 
 class _EstimateView:
@@ -302,6 +329,29 @@ class _EstimateView:
 
     def exists(self, key):
         return key in self.keys
+
+
+def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return float(np.arccos(np.clip(0.5 * (np.trace(Ra.T @ Rb) - 1.0), -1.0, 1.0)))
+
+
+def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots) -> None:
+    """Swap iSAM2's SLAM factors for ones linearised at its current estimate (X, A, C)."""
+    pos = [i for i, (kind, _) in enumerate(lin_kinds) if kind == "s"]
+    if not pos:
+        return
+    est = solver.calculateEstimate()
+    sk = np.array([lin_kinds[i][1] for i in pos], int)
+    Xk = _rot_matrices(est, [X(int(i)) for i in prob.slam_kf[sk]])
+    keys = [int(j) for j in np.unique(prob.slam_drift_key[sk])]
+    As = {j: est.atRot3(akey(j)).matrix() for j in keys}
+    Cs = {j: est.atRot3(ckey(j)).matrix() for j in keys}
+    nf = gtsam.NonlinearFactorGraph()
+    for f in gb.slam_factors(sk, Xk, As, Cs):
+        nf.add(f)
+    res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos])
+    for i, slot in zip(pos, list(res.getNewFactorsIndices())):
+        lin_slots[i] = int(slot)
 
 
 def _track_linear_slots(nf, new_idx, new_kinds, lin_indices, lin_slots):

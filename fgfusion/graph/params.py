@@ -109,6 +109,10 @@ class SmootherParams:
     # short yaw-only SLAM stream (EuRoC's first 30 s) made the marginals' Cholesky call it indeterminate
     nav_slam_walk_rad_per_sqrt_s: float = 1e-4
     handeye_min_rotation_rad: float = 10 * DEG  # online modes: camera rotation of the pairs for C's causal estimate
+    # iSAM2 (full history), an estimated mount: all SLAM factors linearised again at the current
+    # estimate once C has moved this far from where they were last linearised (rad; 0: never).
+    # EuRoC V1_01 + keyframe-rate run 0, poses of unknown kind: 5.49 -> 3.39° over the SLAM span
+    online_slam_relinearize_rad: float = 0.5 * DEG
     # what the SLAM's poses are of and how its stream is prepared (fgfusion.alignment, shared with
     # the fusion methods): camera_to_imu "auto" | "estimate" | "known" | "identity"; the clock
     # offset "auto" (estimated on recordings in batch mode, 0 on the simulator and online) |

@@ -336,7 +336,8 @@ class Problem:
     def _slam_measurements(self):
         slam = self.seq.slam
         self.slam_alignment = al = self._prepare_slam()
-        ts = slam.t + al.time_offset_s
+        # online: each sample with the running offset known at its stamp (alignment.align_causal)
+        ts = slam.t + (al.time_offset_s if al.time_offset_track is None else al.time_offset_track)
         ok = (ts >= self.t[0]) & (ts <= self.t[-1]) & slam.valid & ~al.outlier & (al.segment >= 0)
         self.slam_idx = np.flatnonzero(ok)
         # online: the IMU time from which each sample may join (its arrival, its failure verdict)
@@ -351,7 +352,8 @@ class Problem:
         self.slam_kf = k
         p = self.p
         if p.slam_drift_rad_per_sqrt_s > 0 and len(ts):
-            slot = np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int)
+            # non-decreasing in stream order (a running offset may move a stamp back)
+            slot = np.maximum.accumulate(np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int))
         else:
             slot = np.zeros(len(ts), int)
         # a drift key (C_j, A_j: one per slam_drift_every_s) never straddles a re-initialisation
@@ -374,6 +376,13 @@ class Problem:
                 var = np.full(3, (0.5 * np.pi / 180) ** 2)
             cov = np.broadcast_to(np.diag(var), (len(ts), 3, 3)).copy()
         cov += np.eye(3) * self.p.slam_floor_rad**2
+        if al.time_offset_sigma_track is not None:
+            # the running offset's uncertainty σ_δ: a pose stamped δ off is the body's turned by ω·δ
+            # (camera frame: Cᵀω·δ), so Σ += σ_δ² (Cᵀω)(Cᵀω)ᵀ — before the offset is known a pose
+            # counts only where the camera turns slowly
+            w = (self.gyr[j] - self.bias_rest) @ fx.mat(al.q_imu_cam_wxyz)  # rows: (Cᵀω)ᵀ
+            sd = al.time_offset_sigma_track[ok]
+            cov += (sd**2)[:, None, None] * np.einsum("ni,nj->nij", w, w)
         L = np.linalg.cholesky(cov)
         self.slam_W = np.linalg.inv(L)  # whitening: W Σ Wᵀ = I
         self.slam_dR_from_bias(self.bias_rest)

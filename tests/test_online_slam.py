@@ -1,0 +1,72 @@
+"""The online graph modes use a SLAM stream from its first poses, with a running clock offset
+(issue 30 items 2 and 3), on the real camera-rate VI-SLAM of EuRoC V1_01 (20 Hz, ~52 ms behind
+the IMU) and a keyframe-rate one whose poses' kind is not said."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fgfusion.graph import SmootherParams
+from fgfusion.graph.problem import Problem
+
+CAMERA_RATE = "trajectories/rpg_euroc_v101_vislam_rp/stamped_traj_estimate1.txt"
+KEYFRAME_RATE = "trajectories/rpg_euroc_v101_vislam_ba/stamped_ba_estimate0.txt"
+
+
+def _load(data_root, data, rel, pose):
+    from fgfusion.bench import load_sequences
+    for f in ("euroc_v101_micro/mav0/imu0/data.csv", rel):
+        data(f)
+    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
+                          slam_file=str(data_root / rel), slam_pose=pose)[0]
+
+
+@pytest.fixture(scope="module")
+def camera_rate(data_root, data):
+    return _load(data_root, data, CAMERA_RATE, "body")
+
+
+def test_running_offset_is_batchs_within_5_ms_after_30_s(camera_rate):
+    """Old code: one offset fitted at a preparation time 10 s after the first pose, every sample
+    waiting for it; now a running estimate, reported over time, each sample with the one known
+    at its stamp."""
+    p = SmootherParams(covariance=False)
+    online = Problem(camera_rate, p, lookahead_s=0.0).slam_alignment
+    batch = Problem(camera_rate, p).slam_alignment.time_offset_s
+    assert -0.06 < batch < -0.045  # the stream's ~52 ms lag (ORIGIN.md)
+    hist = online.info["time_offset_history"]
+    t0 = float(camera_rate.slam.t[0])
+    assert len(hist) >= 5 and hist[0][0] - t0 < 5.0  # refined as poses come, the first within 5 s
+    late = [d for tk, d, _, _ in hist if tk - t0 >= 30.0]
+    assert late and max(abs(d - batch) for d in late) < 0.005
+    # per sample: the estimate known at its stamp (never a later one), σ the prior's before any
+    track, sig = online.time_offset_track, online.time_offset_sigma_track
+    tk = np.array([h[0] for h in hist])
+    j = np.searchsorted(tk, camera_rate.slam.t, side="right") - 1
+    assert np.all(track[j < 0] == 0.0) and np.all(sig[j < 0] == 0.05)
+    assert np.allclose(track[j >= 0], np.array([h[1] for h in hist])[j[j >= 0]])
+    assert np.all(online.known_t[j >= 0] >= tk[j[j >= 0]])
+
+
+def test_poses_join_from_the_first_seconds(camera_rate):
+    """Old code: no sample usable before the preparation time (10 s of SLAM); now a sample is
+    usable once it has arrived and been judged (a few poses later), its offset's uncertainty in
+    its noise."""
+    al = Problem(camera_rate, SmootherParams(covariance=False), lookahead_s=0.0).slam_alignment
+    t = camera_rate.slam.t
+    first = t <= t[0] + 5.0
+    usable = np.isfinite(al.known_t) & (al.known_t <= t + 1.0)
+    assert usable[first].mean() > 0.9
+
+
+def test_mount_of_unsaid_poses_chosen_from_the_first_turns(data_root, data):
+    """Poses whose kind is not said: the EuRoC calibration (the camera's mount) is the fallback, but
+    these are the IMU body's poses; the gyro tells within seconds (old code: the SLAM waited for a
+    hand-eye fit, which this flight determines only after ~100 s)."""
+    seq = _load(data_root, data, KEYFRAME_RATE, "unknown")
+    al = Problem(seq, SmootherParams(covariance=False), lookahead_s=0.0).slam_alignment
+    assert al.camera_to_imu == "estimated"
+    assert np.degrees(2 * np.arccos(min(1.0, abs(al.q_imu_cam_wxyz[0])))) < 1e-6  # identity chosen
+    assert al.info["provisional_mount_at_s"] - seq.slam.t[0] < 10.0
+    assert al.outlier.sum() <= 2  # the check with the right mount flags (almost) nothing
