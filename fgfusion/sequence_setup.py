@@ -19,7 +19,9 @@ from the same facts. Each is resolved here, with the same precedence for every m
   rest (``meta["rest_calibration"]``: the thesis's protocol, ``sim:thesis``, iNEMO recordings),
   else ``"raw"`` (e.g. BROAD, whose protocol runs the filters on the raw samples);
 * the gyro's interval convention (:func:`gyro_interval`): which interval a gyro sample's rate
-  covers — the simulator's [t_k, t_k+1), a recording's (t_k−1, t_k] (the graph's profiles agree);
+  covers — the simulator's [t_k, t_k+1), a recording's (t_k−1, t_k] (the graph's profiles agree) —
+  and the samples as each integrator must get them (:func:`gyro_rates`: every method that
+  integrates the gyro takes them from there);
 * the gravity constant :data:`G` (standard gravity, m/s²), the one every part uses.
 
 Used by ``ahrs-ekf`` (and the fusion models through it), the peers and the smoother's parameters
@@ -41,7 +43,7 @@ from .types import Sequence
 log = logging.getLogger(__name__)
 
 __all__ = ["G", "SequenceSetup", "acc_offset_mode", "rest_calibration_mode", "declination_deg", "declination_rad",
-           "gyro_interval", "resolve", "rest_preparation", "rest_window_s"]
+           "gyro_interval", "gyro_rates", "resolve", "rest_preparation", "rest_window_s"]
 
 ACC_OFFSET_MODES = ("auto", "level", "none")
 
@@ -147,6 +149,32 @@ def gyro_interval(sequence: Sequence, interval: str | None = None) -> str:
     if interval not in ("forward", "backward"):
         raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {interval!r}")
     return interval
+
+
+def gyro_rates(sequence: Sequence, integrator: str, interval: str | None = None) -> np.ndarray:
+    """The gyro samples (rad/s, (N, 3)) as an integrator of the ``integrator`` convention must get
+    them so that it integrates the sequence's (:func:`gyro_interval`; ``interval`` overrides it) —
+    the one place the convention is applied (docs/conventions.md, time):
+
+    * ``"forward"`` integrators step [t_k, t_k+1] with sample k (the thesis's EKF, 3.37; the
+      fusion models; the graph's preintegration);
+    * ``"backward"`` integrators step (t_k−1, t_k] with sample k: q_k includes ω_k (VQF, Madgwick
+      and Mahony as BROAD's code, x-io Fusion, the ``ahrs`` package).
+
+    The same convention: the samples as they are. Backward data to a forward integrator: sample
+    k+1 drives step k (the last repeated); forward data to a backward integrator: sample k−1
+    drives step k (the first repeated). Fed unshifted, the estimate runs one IMU period late (or
+    early), which a clock-offset search against it absorbs: the fuse-* filters met the SLAM's poses
+    one period late on recordings."""
+    if integrator not in ("forward", "backward"):
+        raise ValueError(f"gyro_rates integrator: expected 'forward' or 'backward', got {integrator!r}")
+    gyr = sequence.imu.gyr
+    data = gyro_interval(sequence, interval)
+    if data == integrator or len(gyr) < 2:
+        return gyr
+    if integrator == "forward":  # backward data: step [t_k, t_k+1] is sample k+1's interval
+        return np.vstack([gyr[1:], gyr[-1:]])
+    return np.vstack([gyr[:1], gyr[:-1]])  # forward data, backward integrator
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,8 @@ def _stream(est, seq: Sequence, session=None):
 
 @pytest.mark.parametrize("noise", ["characterised", "thesis"])
 def test_live_ekf_equals_the_batch_method(sim, noise):
-    est = live.make_estimator(f"ahrs-ekf:rest_s=5,noise={noise},declination_deg=1.5")
+    # a simulated stream: its gyro sample covers the interval after it (the board's: before it)
+    est = live.make_estimator(f"ahrs-ekf:rest_s=5,noise={noise},declination_deg=1.5,gyro_interval=forward")
     got = _stream(est, sim)
     batch = run_ahrs_ekf(sim, rest_s=5.0, noise=noise, acc_offset="none", declination_deg=1.5,
                          backend="python")

@@ -194,7 +194,9 @@ def test_rest_calibration_subtracts_the_gyro_bias_at_bridged_samples_too(thesis)
     rest = imu.t <= imu.t[0] + thesis.meta["rest_s"]
     bias = imu.gyr[rest].mean(axis=0)  # the rest's mean rate (T2.4), independently of the library
     assert np.degrees(np.linalg.norm(bias)) > 3.0  # the board's zero-rate offset is there to remove
-    np.testing.assert_allclose(out.imu.gyr, imu.gyr - bias, atol=1e-12)  # bridged samples included
+    g = imu.gyr - bias  # at every sample, the bridged ones included; presented to the peers'
+    g = np.vstack([g[:1], g[:-1]])  # backward integrators (sim:thesis's gyro is forward: one step)
+    np.testing.assert_allclose(out.imu.gyr, g, atol=1e-12)
     np.testing.assert_array_equal(out.imu.acc[~mask], imu.acc[~mask])
 
 

@@ -68,14 +68,20 @@ class LiveAhrsEkf:
     ``acc_offset="level"``) and to initialise from; shorter than 2 s, or ``noise="thesis"``,
     uses the thesis's Q and R. ``calibration``: a file written by ``fgfusion calibrate`` (then no
     rest is needed). A pause longer than ``max_dt_s`` (an unplug, a new session) re-initialises
-    the attitude from the next measurement, keeping the bias.
+    the attitude from the next measurement, keeping the bias. ``gyro_interval``: the interval a
+    streamed gyro sample covers (docs/conventions.md, time): ``"backward"`` (the board's, a
+    recording's: up to its stamp) or ``"forward"`` (a simulated stream's: the interval after it).
     """
 
     name = "ahrs-ekf"
 
     def __init__(self, *, rest_s: float = 20.0, noise: str = "characterised", calibration: str | None = None,
                  acc_offset: str = "none", declination_deg: float = 0.0, bias_walk: str = "thesis",
-                 init_bias: str = "zero", max_dt_s: float = 1.0, rate_hz: float = 50.0):
+                 init_bias: str = "zero", max_dt_s: float = 1.0, rate_hz: float = 50.0,
+                 gyro_interval: str = "backward"):
+        if gyro_interval not in ("forward", "backward"):
+            raise ValueError(f"gyro_interval: expected 'forward' or 'backward', got {gyro_interval!r}")
+        self.gyro_interval = gyro_interval
         from kalman_baseline import ahrs_ekf as kb_ekf
         from kalman_baseline import sensors as kb_sensors
         self._kb, self._sensors = kb_ekf, kb_sensors
@@ -134,8 +140,11 @@ class LiveAhrsEkf:
                 ekf.x[3:] = self._kb.initial_state(z, ekf.x[:3])[3:]
                 log.info("live ahrs-ekf: pause of %.2f s: attitude re-initialised", dt)
             else:
-                # the gyro sample holds the mean rate over the interval that follows it
-                ekf.predict(np.degrees(self._prev.gyr), dt)
+                # the step to t_k, as the batch method feeds it (sequence_setup.gyro_rates): the
+                # sample just arrived where it covers the interval up to it (the board's
+                # "backward" convention, docs/conventions.md: time), else the one before
+                w = s.gyr if self.gyro_interval == "backward" else self._prev.gyr
+                ekf.predict(np.degrees(w), dt)
         ekf.update(z)
         self._prev = s
         return [Estimate(s.t, ekf.quaternion.copy(), ekf.rotation_cov(),

@@ -22,7 +22,10 @@ import numpy as np
 
 from .. import rotations as rot
 from ..magnetometer.supervisor import MagSupervisor, delay_corrected_mag, estimate_mag_delay
-from ..sequence_setup import G  # standard gravity, defined once
+from ..sequence_setup import (
+    G,  # standard gravity, defined once
+    gyro_rates,
+)
 from ..types import Sequence
 from . import factors as fx
 from . import handeye
@@ -54,11 +57,9 @@ class Problem:
         p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
         self.seq, self.p = seq, p
         imu = seq.imu
-        self.t, self.gyr = imu.t, imu.gyr
-        if p.gyro_interval == "backward":
-            # sample i's rate covers (t_{i-1}, t_i] (as VQF and BROAD's example code integrate it:
-            # q_i includes ω_i); the integrator steps [t_i, t_{i+1}] with self.gyr[i], so shift
-            self.gyr = np.vstack([imu.gyr[1:], imu.gyr[-1:]])
+        # the integrator steps [t_i, t_{i+1}] with self.gyr[i] (forward); a backward recording's
+        # sample i covers (t_{i-1}, t_i] (sequence_setup.gyro_rates shifts it)
+        self.t, self.gyr = imu.t, gyro_rates(seq, "forward", p.gyro_interval)
         n_imu = len(imu)
         if n_imu < 2:
             raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")

@@ -262,7 +262,9 @@ def thesis_inputs(sequence: Sequence, **options) -> dict:
                         nis_gate=o.nis_gate, nis_mode=o.nis_mode, nis_gate_reset_samples=reset,
                         r_sigma_deg=o.r_sigma_deg, bias_sigma0_deg_s=o.bias_sigma0_deg_s)
 
-    return {"gyr_deg_s": np.degrees(imu.gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
+    # the EKF integrates forward (3.37: sample k over [t_k, t_k+1]); a recording's gyro is backward
+    gyr = setup.gyro_rates(sequence, "forward")
+    return {"gyr_deg_s": np.degrees(gyr), "dt": dts, "z": z_used, "z_measured": z, "params": params,
             "q_level_body": q_level_body,
             "rest_s": None if rest_used is None else float(rest_used), "preparation_s": prep, "calibration": cal,
             "acc_offset_m_s2": acc_off, "declination_deg": dec_deg}

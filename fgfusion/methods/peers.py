@@ -98,6 +98,15 @@ def _engine_label(name: str, engine: str) -> str:
     return "numba" if engine in ("auto", "numba") and _kernel(name) is not None else "python"
 
 
+def _backward_gyro(sequence: Sequence) -> Sequence:
+    """The peers integrate backward (q_k includes ω_k): the gyro as such an integrator must get it
+    (:func:`fgfusion.sequence_setup.gyro_rates`; a forward sequence's samples move one step)."""
+    gyr = setup.gyro_rates(sequence, "backward")
+    if gyr is sequence.imu.gyr:
+        return sequence
+    return dataclasses.replace(sequence, imu=dataclasses.replace(sequence.imu, gyr=gyr))
+
+
 def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: str = "peer") -> Sequence:
     """The sequence a peer runs on: with :func:`fgfusion.sequence_setup.rest_inputs` ``"rest"``,
     the gyro bias of the initial rest (its mean, T2.4) subtracted from the gyro and, when the rest
@@ -107,7 +116,13 @@ def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: st
     (``ImuData.mask`` False: a gyro the loader interpolated, integrated like the others) included;
     the offset only where the accelerometer was measured (a bridged sample gets no update: zeros
     for the peers that skip zero aiding). ``"raw"``, or a rest too short (``rest_inputs`` says so,
-    and so does the bench row's ``inputs``): unchanged."""
+    and so does the bench row's ``inputs``): no calibration. Every peer starts here, so the gyro is
+    then presented in the peers' (backward) interval convention (:func:`_backward_gyro`; the rest's
+    statistics are the measured samples', before that)."""
+    return _backward_gyro(_rest_calibrated(sequence, rest_calibration, name))
+
+
+def _rest_calibrated(sequence: Sequence, rest_calibration: str, name: str) -> Sequence:
     inputs = setup.rest_inputs(sequence, rest_calibration)
     if inputs == "raw":
         return sequence
