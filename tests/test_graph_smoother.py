@@ -238,3 +238,21 @@ def test_magnetometer_delay_estimated_from_the_gyro_and_undone(tau):
     assert err["fixed"] < 0.6, err  # the noise (0.3 µT per axis: 0.52 rms)
     if tau:
         assert err["raw"] > 3 * err["fixed"], err
+
+
+def test_the_hand_eye_step_writes_nothing_into_the_problem(thesis0):
+    """The hand-eye initialisation returns every segment's world rotation to its caller (the batch
+    solver passes its own dict) instead of storing ``reinit_A`` on the Problem: before, a second
+    call (the online modes call it at every keyframe until it succeeds) replaced what the first
+    had left there (failed before the fix)."""
+    from fgfusion.graph.problem import Problem
+
+    prob = Problem(thesis0[0], SmootherParams(covariance=False))
+    Xk = prob.initial_guess()
+    before = set(vars(prob))
+    worlds: dict = {}
+    A, C, ok = prob.handeye(Xk, segments=worlds)
+    assert ok and set(vars(prob)) == before
+    first = int(prob.slam_reinit[0])
+    np.testing.assert_array_equal(worlds[first], A)
+    assert all(R.shape == (3, 3) for R in worlds.values())

@@ -49,7 +49,8 @@ def _batch(prob: Problem, timings: dict) -> dict:
     A = C = None
     use_slam = prob.use_slam
     if use_slam:
-        A, C, ok = prob.handeye(R0)
+        segment_A: dict = {}  # each re-initialisation segment's initial world rotation
+        A, C, ok = prob.handeye(R0, segments=segment_A)
         if not ok:
             log.warning("%s: fewer than 4 SLAM samples inside the IMU's span; SLAM factors dropped "
                         "(reported in the result)", prob.seq.name)
@@ -60,7 +61,7 @@ def _batch(prob: Problem, timings: dict) -> dict:
     if use_slam:
         cks = np.unique(prob.slam_drift_key)
         for j in cks:
-            values.insert(akey(int(j)), fx.rot3(prob.reinit_A.get(prob.drift_key_segment.get(int(j), 0), A)))
+            values.insert(akey(int(j)), fx.rot3(segment_A.get(prob.drift_key_segment.get(int(j), 0), A)))
             values.insert(ckey(int(j)), fx.rot3(C))
         graph.add(gb.align_prior(akey(int(cks[0])), A))
         graph.add(gb.align_prior(ckey(int(cks[0])), C))

@@ -22,11 +22,12 @@ def slam_rotated(prob, s0: int, s1: int) -> bool:
     return bool(ang.max() > 2 * prob.p.handeye_min_rotation_rad)
 
 
-def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None):
+def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None):
     """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
     re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
     ``X C Z⁻¹``, gravity-aligned when the SLAM source is: :func:`fgfusion.alignment.resolve_gravity`).
-    Returns (A of the first segment, C, ok); ``prob.reinit_A`` holds every segment's. ok is False
+    Returns (A of the first segment, C, ok); every segment's A goes into the caller's ``segments``
+    (re-initialisation index -> 3x3), when given: nothing is written into ``prob``. ok is False
     only with fewer than 4 samples."""
     from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav, resolve_gravity
     gravity = resolve_gravity(prob.seq, prob.p.slam_gravity)
@@ -51,14 +52,15 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None):
             # refines it as rotation accumulates)
             q_ic = prob.slam_alignment.q_imu_cam_wxyz
     C = fx.mat(q_ic)
-    prob.reinit_A = {}
+    worlds = {}
     for r in np.unique(prob.slam_reinit[idx]):
         m = prob.slam_reinit[idx] == r
         wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity=gravity)
-        prob.reinit_A[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
+        worlds[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
         if np.degrees(wn["rms_rad"]) > WARN_RESIDUAL_DEG:
             log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "
                         "body vs camera poses, the SLAM's frame)", prob.seq.name,
                         np.degrees(wn["rms_rad"]), int(r))
-    first = int(prob.slam_reinit[idx][0])
-    return prob.reinit_A[first], C, True
+    if segments is not None:
+        segments.update(worlds)
+    return worlds[int(prob.slam_reinit[idx][0])], C, True

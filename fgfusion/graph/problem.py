@@ -461,8 +461,8 @@ class Problem:
     def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
 
-    def handeye(self, Xk: np.ndarray, upto_t: float | None = None):
-        return handeye.initial_alignment(self, Xk, upto_t)
+    def handeye(self, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None):
+        return handeye.initial_alignment(self, Xk, upto_t, segments)
 
 
 def _rz(a: float) -> np.ndarray:
