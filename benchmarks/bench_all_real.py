@@ -30,6 +30,7 @@ import numpy as np
 
 from fgfusion import datapath, estimators, metrics
 from fgfusion.bench import load_sequences
+from fgfusion.registry import parse_options
 
 FUSION = ["fuse-mtf", "fuse-augmented", "fuse-mmse", "fuse-t2t", "fuse-t2t-exact", "fuse-convex"]
 BASE = ["slam:sync=own-time", "ahrs-ekf", *FUSION, "fg-batch"]
@@ -68,7 +69,7 @@ def slam_span_mask(seq) -> np.ndarray:
 
 def run_method(spec: str, seq, mask):
     name, _, opts = spec.partition(":")
-    kw = dict(kv.split("=") for kv in opts.split(",")) if opts else {}
+    kw = parse_options(opts)  # numbers as numbers (a raw split gave '0' to a float option)
     t0 = time.process_time()
     track = estimators.run(name, seq, **kw)
     cpu = time.process_time() - t0

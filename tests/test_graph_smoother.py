@@ -256,3 +256,19 @@ def test_the_hand_eye_step_writes_nothing_into_the_problem(thesis0):
     first = int(prob.slam_reinit[0])
     np.testing.assert_array_equal(worlds[first], A)
     assert all(R.shape == (3, 3) for R in worlds.values())
+
+
+def test_batch_stops_re_linearising_once_the_point_stops_moving():
+    """Issue 32 item 1: the outer passes end when a pass moved no keyframe by more than
+    outer_tol_rad (0: all n_outer passes), and the early stop costs nothing measurable."""
+    seq = _short(2)
+    full = smooth(seq, SmootherParams(n_outer=4, outer_tol_rad=0.0), "batch")
+    ch = full.info["outer_change_rad"]
+    assert full.info["outer"] == 4 and ch[0] > ch[1] > ch[2]  # the point converges pass by pass
+    tol = 0.5 * (ch[1] + ch[2])  # between the second and third passes' moves
+    early = smooth(seq, SmootherParams(n_outer=4, outer_tol_rad=tol), "batch")
+    assert early.info["outer"] == 3 and early.info["outer_change_rad"] == pytest.approx(ch[:3], rel=1e-9)
+    d = np.degrees(rot.angle_between(early.final_keyframe_quat_wxyz, full.final_keyframe_quat_wxyz))
+    assert d.max() < max(0.01, 10 * np.degrees(ch[2]))
+    with pytest.raises(ValueError, match="outer_tol_rad"):
+        SmootherParams(outer_tol_rad=-1.0).validate()

@@ -102,7 +102,10 @@ def _batch(prob: Problem, timings: dict) -> dict:
             _rot_matrices(new, [X(int(k)) for k in kall])))), 0.0)
         changes.append(float(change))
         values = new
-        if change < 1e-6 and it > 0:
+        # the pass's linearisation point (this pass's start) and its optimum differ by ``change``:
+        # below the tolerance, re-linearising there again moves the optimum by ~change² (measured on
+        # BROAD 02: 0.08 / 1e-3 / 1e-4 rad over three passes)
+        if change < max(float(p.outer_tol_rad), 1e-6):
             break
     timings["solve_s"] = time.perf_counter() - t0
     return {"values": values, "graph": graph, "use_slam": use_slam, "heading_free": heading_free,

@@ -123,7 +123,10 @@ class SmootherParams:
     slam_failures: bool = True
     slam_gravity: str = "auto"  # the SLAM world: "aligned" | "free" | "auto" (by the source: alignment.resolve_gravity)
     # --- solvers
-    n_outer: int = 3                        # batch: re-linearisations of the linearised factors
+    n_outer: int = 3                        # batch: re-linearisations of the linearised factors (at most)
+    # batch: no further re-linearisation once a pass moved no keyframe's rotation by more than this
+    # (rad): the linearisation point has stopped moving (0: always n_outer passes)
+    outer_tol_rad: float = 6e-3
     lm_max_iterations: int = 30
     lag_s: float = 3.0                      # fixed-lag smoother window
     # iSAM2 / fixed-lag: keyframes per solver update (None: 1 in iSAM2; in fixed-lag ~0.1 s of
@@ -213,6 +216,8 @@ class SmootherParams:
                              f"got {self.online_mag_linearize!r}")
         if self.lookahead_s is not None and not 0 <= self.lookahead_s < self.lag_s:
             raise ValueError(f"lookahead_s: expected 0 <= lookahead_s < lag_s ({self.lag_s}), got {self.lookahead_s}")
+        if not self.outer_tol_rad >= 0:
+            raise ValueError(f"outer_tol_rad: expected >= 0, got {self.outer_tol_rad}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
