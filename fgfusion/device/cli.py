@@ -33,7 +33,8 @@ def register(subparsers) -> None:
                    help="inemo: the iNEMO V2 binary protocol (default); line: CSV text lines "
                         "t,gx,gy,gz,ax,ay,az[,mx,my,mz] with a unit header (docs/device.md)")
     r.add_argument("--live", metavar="METHOD",
-                   help="estimate orientation as samples arrive: ahrs-ekf[:key=value,...] or "
+                   help="estimate orientation as samples arrive: ahrs-ekf[:key=value,...], fg-isam2, "
+                        "fg-fixed-lag[:lag_s=3,rest_s=5,...] (the factor graph, IMU-only) or "
                         "window:METHOD[:...] (any registered method re-run on a sliding window)")
     r.add_argument("--rerun", metavar="FILE.rrd",
                    help="stream the live estimate to rerun (a .rrd path, 'spawn', or a rerun+http URL)")
@@ -153,7 +154,15 @@ def cmd_record(args) -> int:
           f"{summary.gaps} gap(s), {summary.missing} sample(s) missing, {summary.duplicates} duplicate(s) "
           f"dropped, {summary.stalls} stall(s), {summary.unplugs} unplug(s)")
     if runner is not None:
-        print(f"live {runner.estimator.name}: {runner.estimates} estimates"
+        f = runner.figures()
+        expected = summary.samples + summary.missing
+        lag = f" (lag {f['lookahead_s']:g} s)" if f.get("lookahead_s") else ""
+        print(f"live {runner.estimator.name}{lag}: {runner.estimates} estimates for {f['samples']} samples "
+              f"({f['estimated_pct']:.1f} %); recorded {summary.samples} of {expected} "
+              f"({100.0 * summary.samples / max(expected, 1):.1f} %); latency per sample p50 "
+              f"{f['latency_ms_p50']:.3f} ms, p99 {f['latency_ms_p99']:.3f} ms"
+              + (f"; solver update p50 {f['update_ms_p50']:.2f} ms, p99 {f['update_ms_p99']:.2f} ms"
+                 if "update_ms_p50" in f else "")
               + (f" (failed: {runner.failed})" if runner.failed else ""))
     print(json.dumps(d, sort_keys=True))
     if summary.samples == 0:

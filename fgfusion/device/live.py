@@ -22,6 +22,7 @@ Samples reach the estimators in the project's FRD body frame (the board's sensor
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -213,6 +214,8 @@ class WindowedMethod:
 
 
 LIVE_METHODS = {"ahrs-ekf": LiveAhrsEkf}
+# the factor graph live (fgfusion.device.live_graph.LiveGraph): name -> its mode
+LIVE_GRAPH = {"fg-isam2": "isam2", "fg-fixed-lag": "fixed_lag"}
 
 
 def make_estimator(spec: str, rate_hz: float = 50.0) -> OnlineEstimator:
@@ -221,9 +224,14 @@ def make_estimator(spec: str, rate_hz: float = 50.0) -> OnlineEstimator:
     if name == "window":
         method, _, opts_text = opts_text.partition(":")
         return WindowedMethod(method, **parse_options(opts_text))
+    if name in LIVE_GRAPH:
+        from .live_graph import LiveGraph  # GTSAM only when asked for
+        opts = parse_options(opts_text)
+        opts.setdefault("rate_hz", rate_hz)
+        return LiveGraph(LIVE_GRAPH[name], **opts)
     if name not in LIVE_METHODS:
         raise ValueError(f"--live {spec!r}: unknown online estimator {name!r}; known: "
-                         f"{', '.join(LIVE_METHODS)}, window:METHOD (any registered method, windowed)")
+                         f"{', '.join([*LIVE_METHODS, *LIVE_GRAPH])}, window:METHOD (any registered method, windowed)")
     opts = parse_options(opts_text)
     if name == "ahrs-ekf":
         opts.setdefault("rate_hz", rate_hz)
@@ -250,16 +258,22 @@ class LiveRunner:
         self.estimator = estimator
         self.sinks = list(sinks)
         self.estimates = 0
+        self.samples = 0
+        self.latency_ms: list[float] = []  # per sample: the estimator's push, its solver update included
         self.last: Estimate | None = None
         self.failed: str | None = None
 
     def on_sample(self, s) -> None:
         if self.failed or s.gyr is None or s.acc is None:
             return
+        self.samples += 1
         ls = LiveSample(s.t, R_FRD_SENSOR @ s.gyr, R_FRD_SENSOR @ s.acc,
                         None if s.mag is None else R_FRD_SENSOR @ s.mag, s.session)
         try:
-            self._emit(self.estimator.push(ls))
+            t0 = time.perf_counter()
+            ests = self.estimator.push(ls)
+            self.latency_ms.append((time.perf_counter() - t0) * 1e3)
+            self._emit(ests)
         except Exception as exc:  # noqa: BLE001 - never let live estimation stop the recorder
             self.failed = f"{type(exc).__name__}: {exc}"
             log.error("live estimation %s failed and is disabled: %s", self.estimator.name, self.failed)
@@ -270,6 +284,23 @@ class LiveRunner:
             self.last = e
             for sink in self.sinks:
                 sink(self.estimator.name, e)
+
+    def figures(self) -> dict:
+        """What the live run did: samples pushed, estimates emitted (and the share), the per-sample
+        latency of the estimator (p50, p99, max, ms) and, for the graph, its per-update cost."""
+        lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
+        out = {"samples": self.samples, "estimates": self.estimates,
+               "estimated_pct": 100.0 * min(self.estimates, self.samples) / max(self.samples, 1),
+               "latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99)),
+               "latency_ms_max": float(lat.max())}
+        upd = getattr(self.estimator, "update_ms", None)
+        if upd:
+            out.update(update_ms_p50=float(np.percentile(upd, 50)), update_ms_p99=float(np.percentile(upd, 99)),
+                       updates=len(upd))
+        la = getattr(self.estimator, "lookahead_s", None)
+        if la is not None:
+            out["lookahead_s"] = float(la)
+        return out
 
     def finish(self) -> None:
         if not self.failed:
