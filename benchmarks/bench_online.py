@@ -1,6 +1,6 @@
 """The online graph modes (fg-isam2, fg-fixed-lag) against their peers, on every real case (issue 30).
 
-    python benchmarks/bench_online.py [--sections all-real,offset,broad] [--kf-runs 0-9] [--rp-runs 1,2,4]
+    python benchmarks/bench_online.py [--sections all-real,offset,broad,future-cut,live] [--kf-runs 0-9] [--rp-runs 1,2,4]
         [--pose body|unknown] [--trials 01+02+...] [--broad-methods vqf,fg-batch,fg-isam2,fg-fixed-lag]
 
 * **all-real**: EuRoC V1_01's real IMU with the real VI-SLAM runs, keyframe rate
@@ -15,6 +15,13 @@
   against fg-batch's whole-recording estimate.
 * **broad**: BROAD's shared trials, total RMSE over its movement phases, the split the graph's
   settings were chosen on (dev: 01 04 06 10 15 21 24 26 28 30 32) and the rest held out.
+* **future-cut**: every online method's largest change of its estimates before a cut (less its
+  declared look-ahead) against the uncut recording: BROAD 33's first 50 s (a magnet brought to
+  the board at ~40.5 s, inside the protocol's rest; a two-regime calibration applied, the cut
+  0.2 s after its switch) and EuRoC V1_01 + a keyframe-rate VI-SLAM cut at 110 s. 0 up to
+  round-off is causal (issue 30 item 1; tests/test_online_causal.py asserts < 1e-4°).
+* **live**: ``fgfusion record --live fg-isam2 | fg-fixed-lag --rate 400`` against the emulated
+  board at real time (speed 1, ``--live-s`` s): recorded %, estimated %, latency p50/p99.
 """
 
 from __future__ import annotations
@@ -132,6 +139,52 @@ def broad(trials: str | None, methods: list[str]) -> None:
         print("fg-isam2 more than 0.5° worse than VQF on: " + (", ".join(f"{n} (+{d:.2f})" for n, d in worse) or "none"))
 
 
+def future_cut() -> None:
+    from fgfusion.bench import cut_sequence, future_cut_change
+    from fgfusion.io import broad as broad_io
+    from fgfusion.magnetometer import model as magmodel
+    methods = ["vqf", "madgwick", "mahony", "ahrs-ekf", "fg-isam2", "fg-fixed-lag", "madgwick-ahrs", "mahony-ahrs",
+               "fusion", "ahrs-ekf-robust"]
+    whole = broad_io.load(datapath.data_path("broad", "33_disturbed_attached_magnet_2cm.hdf5"))[0]
+    seq = cut_sequence(whole, 50.0)
+    t = seq.imu.t - seq.imu.t[0]
+    before, after = seq.imu.mag[(t > 30.0) & (t < 39.5)], seq.imu.mag[(t > 42.5) & (t < 44.0)]
+    clean = float(np.median(np.linalg.norm(before, axis=1)))
+    cal = magmodel.MagCalibration(np.median(after, 0) - np.median(before, 0), np.eye(3), method="attitude",
+                                  field_uT=clean, raw_norm_uT=clean, source="BROAD 33's rests")
+    on = np.flatnonzero(np.any(magmodel.apply_to_sequence(seq, cal, only_if_pays=False, decision="smoothed").imu.mag
+                               != seq.imu.mag, axis=1))
+    t_cut = float(t[on[0]]) + 0.2
+    euroc = _euroc("keyframe", 0, "body")
+    print("\n## future cut: max change (°) of the estimates before the cut less the look-ahead")
+    print(f"{'method':>16s} {'look-ahead':>10s} {'prep s':>7s} {f'BROAD 33 @ {t_cut:.2f} s':>18s} {'EuRoC+VI-SLAM @ 110 s':>22s}")
+    for m in methods:
+        d_b, tr = future_cut_change(m, seq, t_cut, lambda s: magmodel.apply_to_sequence(s, cal, only_if_pays=False))
+        d_e, _ = future_cut_change(m, euroc, 110.0)
+        prep = "-" if tr.preparation_s is None else f"{tr.preparation_s:.2f}"
+        print(f"{m:>16s} {tr.lookahead_s:>10.2f} {prep:>7s} {d_b:>18.2e} {d_e:>22.2e}", flush=True)
+
+
+def live_figures(seconds: float) -> None:
+    import io
+    from contextlib import redirect_stdout
+    from tempfile import TemporaryDirectory
+
+    from fgfusion.cli import main as cli_main
+    from fgfusion.device.emulator import InemoEmulator
+    from fgfusion.sim.thesis import simulate_thesis
+    seq = simulate_thesis(1, duration_s=seconds + 20.0, rate_hz=400.0, rest_s=3.0)
+    print(f"\n## live: record --live METHOD --rate 400 against the emulated board, speed 1, {seconds:g} s")
+    with TemporaryDirectory() as tmp:
+        for m in ("fg-isam2", "fg-fixed-lag"):
+            buf = io.StringIO()
+            with InemoEmulator(seq.imu, speed=1) as emu, redirect_stdout(buf):
+                cli_main(["record", "--port", emu.port, "--out", f"{tmp}/{m}.log", "--duration", str(seconds),
+                          "--quiet", "--rate", "400", "--live", f"{m}:rest_s=3,declination_deg=4.5",
+                          "--rerun", f"{tmp}/{m}.rrd"])
+            print(next(s for s in buf.getvalue().splitlines() if s.startswith("live ")), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sections", default="all-real,offset,broad")
@@ -141,6 +194,7 @@ def main() -> None:
     ap.add_argument("--offset-run", type=int, default=1)
     ap.add_argument("--trials", default=None, help="BROAD trials, e.g. 01+02 (default: all)")
     ap.add_argument("--broad-methods", default="vqf,fg-batch,fg-isam2,fg-fixed-lag")
+    ap.add_argument("--live-s", type=float, default=15.0, help="board seconds of the live section")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     sections = args.sections.split(",")
@@ -150,6 +204,10 @@ def main() -> None:
         offset_over_time(args.offset_run)
     if "broad" in sections:
         broad(args.trials, args.broad_methods.split(","))
+    if "future-cut" in sections:
+        future_cut()
+    if "live" in sections:
+        live_figures(args.live_s)
 
 
 if __name__ == "__main__":

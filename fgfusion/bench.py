@@ -21,12 +21,13 @@ import logging
 import math
 import platform
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 
 import numpy as np
 
 from . import __version__, datasets, estimators, sequence_setup
+from . import rotations as rot
 from .fingerprints import ContentCache, caching, code_digest, code_identity, jsonable, sequence_digest
 from .metrics import Scores, score
 from .types import OrientationTrack, Sequence
@@ -236,6 +237,39 @@ def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_f
                        "data_sha256": {s.name: sequence_digest(s) for s in sequences}},
     }
     return BenchResult(rows, meta, sequences if keep_tracks else [], tracks)
+
+
+def cut_sequence(seq: Sequence, t_cut: float) -> Sequence:
+    """``seq`` up to ``t_cut`` (s from its first IMU sample): IMU, SLAM and truth."""
+    t0 = seq.imu.t[0]
+    n = int(np.searchsorted(seq.imu.t, t0 + t_cut, side="right"))
+    out = replace(seq, imu=seq.imu.slice(0, n),
+                  truth=None if seq.truth is None else seq.truth.subset(seq.truth.t <= t0 + t_cut))
+    if seq.slam is not None:
+        s = seq.slam
+        keep = s.t <= t0 + t_cut
+        out.slam = OrientationTrack(s.t[keep], s.quat_wxyz[keep], None if s.cov is None else s.cov[keep], s.frame,
+                                    s.valid[keep], {}, s.name)
+    if "score_mask" in seq.meta:
+        out.meta = dict(seq.meta, score_mask=np.asarray(seq.meta["score_mask"])[:n])
+    return out
+
+
+def future_cut_change(method: str, seq, t_cut: float, prep=lambda s: s) -> tuple[float, OrientationTrack]:
+    """The largest change (°) of ``method``'s estimates at t ≤ t_cut − its look-ahead when the
+    recording is cut at ``t_cut`` (the future-cut test of an online method: 0 up to round-off when
+    it is causal, its preparation included); ``prep``: what is done to a recording before the
+    method sees it (a calibration applied), to the whole and to the cut alike. Returns the change
+    and the uncut track."""
+    full = estimators.run(method, prep(seq))
+    part = estimators.run(method, prep(cut_sequence(seq, t_cut)))
+    if full.lookahead_s is None or not np.isfinite(full.lookahead_s):
+        raise ValueError(f"{method}: its estimate reads {full.lookahead_s} s ahead (offline): no future cut to test")
+    t0 = seq.imu.t[0]
+    upto = t_cut - full.lookahead_s
+    sel = part.t - t0 <= upto
+    d = np.degrees(rot.angle_between(full.quat_wxyz[:len(part)][sel], part.quat_wxyz[sel]))
+    return float(d.max()), full
 
 
 def estimate_reach(track: OrientationTrack) -> dict:

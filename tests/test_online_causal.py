@@ -7,52 +7,19 @@ V1_01's IMU and a real VI-SLAM, both cut)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
 from fgfusion import estimators
-from fgfusion import rotations as rot
+from fgfusion.bench import cut_sequence as cut
+from fgfusion.bench import future_cut_change
 from fgfusion.magnetometer import model as magcal
 from fgfusion.magnetometer.regimes import regimes
-from fgfusion.types import OrientationTrack
 
 BROAD33 = ("broad", "33_disturbed_attached_magnet_2cm.hdf5")
 VISLAM = "trajectories/rpg_euroc_v101_vislam_ba/stamped_ba_estimate0.txt"
 ONLINE = ["vqf", "madgwick", "mahony", "ahrs-ekf", "fg-isam2", "fg-fixed-lag",
           "madgwick-ahrs", "mahony-ahrs", "fusion", "ahrs-ekf-robust"]  # every method declared causal
-
-
-def cut(seq, t_cut: float):
-    """``seq`` up to ``t_cut`` (s from its first IMU sample): IMU, SLAM and truth."""
-    t0 = seq.imu.t[0]
-    n = int(np.searchsorted(seq.imu.t, t0 + t_cut, side="right"))
-    out = replace(seq, imu=seq.imu.slice(0, n),
-                  truth=None if seq.truth is None else seq.truth.subset(seq.truth.t <= t0 + t_cut))
-    if seq.slam is not None:
-        s = seq.slam
-        keep = s.t <= t0 + t_cut
-        out.slam = OrientationTrack(s.t[keep], s.quat_wxyz[keep], None if s.cov is None else s.cov[keep], s.frame,
-                                    s.valid[keep], {}, s.name)
-    if "score_mask" in seq.meta:
-        out.meta = dict(seq.meta, score_mask=np.asarray(seq.meta["score_mask"])[:n])
-    return out
-
-
-def change_before_cut(method: str, seq, t_cut: float, prep=lambda s: s) -> tuple[float, OrientationTrack]:
-    """The largest change (°) of ``method``'s estimates at t ≤ t_cut − its look-ahead when the
-    recording is cut at ``t_cut``; ``prep``: what is done to a recording before the method sees
-    it (a calibration applied), to the whole and to the cut alike."""
-    full = estimators.run(method, prep(seq))
-    part = estimators.run(method, prep(cut(seq, t_cut)))
-    assert full.lookahead_s is not None and np.isfinite(full.lookahead_s), (method, full.lookahead_s)
-    t0 = seq.imu.t[0]
-    upto = t_cut - full.lookahead_s
-    sel = part.t - t0 <= upto
-    assert sel.sum() > 0.5 * len(part)
-    d = np.degrees(rot.angle_between(full.quat_wxyz[:len(part)][sel], part.quat_wxyz[sel]))
-    return float(d.max()), full
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +50,7 @@ def broad33(data):
 def test_online_estimates_before_a_cut_after_a_magnet_attaches_do_not_change(broad33, method):
     seq, cal, t_switch = broad33
     t_cut = t_switch + 0.2
-    d, full = change_before_cut(method, seq, t_cut, lambda s: magcal.apply_to_sequence(s, cal, only_if_pays=False))
+    d, full = future_cut_change(method, seq, t_cut, lambda s: magcal.apply_to_sequence(s, cal, only_if_pays=False))
     assert d < 1e-4, (method, d)  # round-off only: the leaks were 0.01-2.4°
     assert full.causal is (full.lookahead_s == 0.0)
     if method in ("ahrs-ekf", "ahrs-ekf-robust", "fg-isam2", "fg-fixed-lag"):  # they characterise the rest
@@ -121,7 +88,7 @@ def euroc(data_root, data):
 
 @pytest.mark.parametrize("method", ONLINE)
 def test_online_estimates_before_a_cut_of_imu_and_slam_do_not_change(euroc, method):
-    d, full = change_before_cut(method, euroc, 110.0)  # the SLAM joined the online graph before it
+    d, full = future_cut_change(method, euroc, 110.0)  # the SLAM joined the online graph before it
     if method.startswith("fg-"):
         assert full.alignment.world_to_nav == "graph variable"
     assert d < 1e-4, (method, d)
