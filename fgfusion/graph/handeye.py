@@ -1,7 +1,7 @@
 """The hand-eye initialisation of the SLAM alignment variables: the camera-to-IMU mount C (the
 prepared stream's, or estimated causally from what the online solver knows so far) and the
 SLAM-world-to-nav rotation A per SLAM re-initialisation segment, from the keyframe estimates
-(:func:`initial_alignment`); and whether the camera has turned enough for it (:func:`slam_rotated`)."""
+(:func:`initial_alignment`)."""
 
 from __future__ import annotations
 
@@ -13,13 +13,6 @@ from .. import rotations as rot
 from . import factors as fx
 
 log = logging.getLogger(__name__)
-
-
-def slam_rotated(prob, s0: int, s1: int) -> bool:
-    """Has the camera turned enough between SLAM samples s0..s1 for a hand-eye solution?"""
-    Z = prob.slam_Z[s0:s1 + 1]
-    ang = np.arccos(np.clip(0.5 * (np.einsum("ji,kji->k", Z[0], Z) - 1.0), -1.0, 1.0))
-    return bool(ang.max() > 2 * prob.p.handeye_min_rotation_rad)
 
 
 def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None):

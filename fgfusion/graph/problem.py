@@ -455,9 +455,6 @@ class Problem:
         return out
 
     # the hand-eye initialisation (fgfusion/graph/handeye.py)
-    def slam_rotated(self, s0: int, s1: int) -> bool:
-        return handeye.slam_rotated(self, s0, s1)
-
     def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
 
