@@ -1,28 +1,39 @@
-"""Magnetometer calibration on BROAD (issue 25): the graph's joint calibration and VQF given a calibration.
+"""Magnetometer calibration on BROAD and in simulation (issues 25, 33): the graph's joint
+calibration, the filters given a calibration, the simulated recovery, a slower magnetometer.
 
-For every trial: the raw field's norm spread over the moving samples (what ``mag_calibration="auto"``
-decides on: below 3 % the graph is the plain one, bit for bit). Then, on the trials given:
+Tables (``--tables``, comma-separated; all by default):
 
-* fg-batch with ``mag_calibration=off`` vs the default ``auto`` (total RMSE over the movement);
-* VQF on the raw field vs VQF on the field calibrated by ``fgfusion.magnetometer`` from the trial's
-  **first half** only (attitude fit on the IMU-only factor graph, as ``fgfusion calibrate --mag
-  --span 0:50%``), both scored on the **second half** of the movement.
+* ``magnet``: the attached-magnet trials (32+33+35+36): fg-batch with ``mag_calibration=off`` and
+  ``auto`` (hard and soft iron as variables of the graph, graph/iron.py; total RMSE over the
+  movement), fg-isam2; the peers (VQF, Madgwick, Mahony) on the raw field and on the field
+  calibrated by ``fgfusion.magnetometer`` from the trial's **first half** only (``calibrate --mag
+  --span 0:50%``), both scored on the **second half** of the movement;
+* ``clean``: every other trial: the moving samples' norm spread (what ``auto`` decides on) and
+  fg-batch ``off`` vs ``auto``;
+* ``sim``: simulated recovery of a known hard and soft iron (sim:random, varied rotation):
+  the attitude fit's and fg-batch's joint estimate;
+* ``mixed``: a 10 Hz magnetometer on a 200 Hz IMU in a CSV with empty cells against the same
+  recording at 200 Hz (tests/test_mag_mask.py's case).
 
-    python benchmarks/bench_magcal_broad.py --trials 32+33+35+36 [--methods fg-batch,vqf]
+    python benchmarks/bench_magcal_broad.py [--tables magnet,clean,sim,mixed] [--trials 32+33+35+36]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion.datapath import data_path
-from fgfusion.graph.imu_only import calibrate_sequence
-from fgfusion.magnetometer import joint, regimes
-from fgfusion.magnetometer.model import apply_to_sequence
+
+MAGNET = "32+33+35+36"
+B_TRUE = np.array([30.0, -12.0, 8.0])
+S_TRUE = np.diag([1.08, 1.0, 0.95])
 
 
 def second_half_mask(seq):
@@ -30,57 +41,132 @@ def second_half_mask(seq):
     return np.asarray(seq.meta["score_mask"], bool) & (t > 0.5 * seq.duration_s)
 
 
+def _total(track, seq, mask=None):
+    return metrics.score(track, seq.truth, seq.meta["score_mask"] if mask is None else mask).total_rmse_deg
+
+
+def _table(rows, title):
+    keys = [k for k in rows[0] if k != "trial"]
+    print(f"\n{title}\n\n| trial | " + " | ".join(keys) + " |")
+    print("|---|" + "---|" * len(keys))
+    for r in rows:
+        print(f"| {r['trial']} | " + " | ".join(f"{r[k]:.2f}" if isinstance(r[k], float) else str(r[k])
+                                               for k in keys) + " |")
+    num = [k for k in keys if all(isinstance(r[k], float) for r in rows)]
+    print("| mean | " + " | ".join(f"{np.mean([r[k] for r in rows]):.2f}" if k in num else "" for k in keys) + " |")
+
+
+def magnet_table(data, trials, peers):
+    rows = []
+    for seq in datasets.load(f"broad:{data}:trials={trials}"):
+        row = {"trial": seq.name[:2]}
+        t0 = time.perf_counter()
+        row["fg-batch off"] = _total(estimators.run("fg-batch", seq, mag_calibration="off"), seq)
+        t1 = time.perf_counter()
+        res = estimators.run("fg-batch", seq, full=True, mag_calibration="auto")
+        t2 = time.perf_counter()
+        row["fg-batch auto"] = _total(res.track, seq)
+        row["time s off/auto"] = f"{t1 - t0:.1f}/{t2 - t1:.1f}"
+        mc = res.mag_calibration
+        row["applied"] = mc.get("applied")
+        if mc.get("hard_iron_uT") is not None:
+            sig = mc.get("sigma") or [np.nan] * 3
+            row["b (uT) ± σ"] = " ".join(f"{v:+.1f}±{s:.2f}" for v, s in zip(mc["hard_iron_uT"], sig[:3]))
+        row["fg-isam2"] = _total(estimators.run("fg-isam2", seq), seq)
+        if peers:
+            cal = calibrate_sequence(seq, t_to=0.5 * seq.duration_s)
+            seq_cal = model.apply_to_sequence(seq, cal)
+            row["1st-half pays"] = cal.pays
+            mask2 = second_half_mask(seq)
+            for m in peers:
+                row[f"{m} raw (2nd half)"] = _total(estimators.run(m, seq), seq, mask2)
+                row[f"{m} cal (2nd half)"] = _total(estimators.run(m, seq_cal), seq, mask2)
+        rows.append(row)
+        print(row, file=sys.stderr, flush=True)
+    _table(rows, "Attached-magnet trials, total RMSE (deg)")
+
+
+def clean_table(data, exclude):
+    rows = []
+    for seq in datasets.load(f"broad:{data}"):
+        if seq.name[:2] in exclude:
+            continue
+        mv = regimes.moving_samples(seq.imu) & regimes.measured_mag(seq.imu)
+        spread = regimes.norm_spread_pct(seq.imu.mag[mv])
+        off = _total(estimators.run("fg-batch", seq, mag_calibration="off"), seq)
+        if model.worth_trying(spread):
+            res = estimators.run("fg-batch", seq, full=True, mag_calibration="auto")
+            auto, applied = _total(res.track, seq), res.mag_calibration.get("applied")
+        else:
+            auto, applied = off, "none (clean: the plain graph, bit for bit)"
+        rows.append({"trial": seq.name[:2], "norm spread %": spread, "fg-batch off": off, "fg-batch auto": auto,
+                     "auto - off": auto - off, "applied": applied})
+        print(rows[-1], file=sys.stderr, flush=True)
+    _table(rows, "The other trials: fg-batch off vs auto, total RMSE (deg)")
+
+
+def _sim(rate_hz=50.0, **motion):
+    return datasets.load("sim:random", duration_s=180.0, rate_hz=rate_hz, mag_hard_iron_uT=tuple(B_TRUE),
+                         mag_soft_iron=tuple(S_TRUE.ravel()), **motion)[0]
+
+
+def _errs(b, S):
+    return (np.abs(np.asarray(b) - B_TRUE).max(), np.abs(model.soft_iron_params(S) - model.soft_iron_params(S_TRUE)).max())
+
+
+def sim_table():
+    seq = _sim(roll_min_deg=-90.0, pitch_range_deg=(-60.0, 60.0), yaw_swing_deg=180.0)
+    rows = []
+    cal = calibrate_sequence(seq, method="attitude", field_uT=41.0)
+    eb, es = _errs(cal.hard_iron_uT, cal.soft_iron)
+    rows.append({"trial": "varied", "estimator": "magcal attitude fit (field given)", "max |b err| uT": eb,
+                 "max |S err|": f"{es:.4f}"})
+    res = estimators.run("fg-batch", seq, full=True, mag_calibration="auto", use_slam=False)
+    mc = res.mag_calibration
+    eb, es = _errs(mc["hard_iron_uT"], np.array(mc["soft_iron"]))
+    rows.append({"trial": "varied", "estimator": "fg-batch joint (no field given)", "max |b err| uT": eb,
+                 "max |S err|": f"{es:.4f}"})
+    _table(rows, "Simulated recovery (truth b = (30, -12, 8) uT, S = diag(1.08, 1, 0.95))")
+
+
+def mixed_table():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_mag_mask import EVERY, _write_csv
+    sim = datasets.load("sim:random", duration_s=120.0, rate_hz=200.0, mag_hard_iron_uT=tuple(B_TRUE),
+                        mag_soft_iron=tuple(S_TRUE.ravel()), roll_min_deg=-120.0, pitch_range_deg=(-60.0, 60.0),
+                        yaw_swing_deg=540.0)[0]
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for every in (1, EVERY):
+            p = Path(d) / f"imu_every{every}.csv"
+            _write_csv(sim, p, every)
+            seq = datasets.load(f"csv:{p}:time=s,gyr=rad/s,acc=m/s2,mag=uT,nav=NED,rest_s={sim.meta['rest_s']}")[0]
+            for method in ("attitude", "ellipsoid"):
+                cal = calibrate_sequence(seq, method=method, field_uT=41.0)
+                eb, es = _errs(cal.hard_iron_uT, cal.soft_iron)
+                rows.append({"trial": f"{200 // every} Hz mag", "fit": method, "samples": cal.fit["samples"],
+                             "max |b err| uT": eb, "max |S err|": f"{es:.4f}",
+                             "norm spread cal %": cal.fit["norm_spread_cal_pct"]})
+    _table(rows, "A 10 Hz magnetometer on a 200 Hz IMU (CSV with empty cells) against 200 Hz")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(data_path("broad")),
                     help="the BROAD folder (default: the data root's broad/, fgfusion.datapath)")
-    ap.add_argument("--trials", default="32+33+35+36")
-    ap.add_argument("--methods", default="fg-batch,vqf", help="fg-batch and/or vqf (and other peers)")
-    ap.add_argument("--spread-only", action="store_true", help="only the auto decision for every trial")
+    ap.add_argument("--trials", default=MAGNET, help="the attached-magnet trials")
+    ap.add_argument("--peers", default="vqf,madgwick,mahony", help="filters given the first half's calibration")
+    ap.add_argument("--tables", default="magnet,clean,sim,mixed")
     args = ap.parse_args(argv)
-    if args.spread_only:
-        print("trial  moving-norm spread %  auto")
-        for seq in datasets.load(f"broad:{args.data}"):
-            mv = regimes.moving_samples(seq.imu)
-            s = regimes.norm_spread_pct(seq.imu.mag[mv])
-            print(f"{seq.name[:40]:40s} {s:6.2f}  {'calibrate' if s >= joint.MIN_NORM_SPREAD_PCT else 'off (plain graph)'}")
-        return 0
-    methods = args.methods.split(",")
-    rows = []
-    for seq in datasets.load(f"broad:{args.data}:trials={args.trials}"):
-        row = {"trial": seq.name[:2]}
-        mask2 = second_half_mask(seq)
-        if "fg-batch" in methods:
-            for mc in ("off", "auto"):
-                t0 = time.perf_counter()
-                res = estimators.run("fg-batch", seq, full=True, mag_calibration=mc)
-                row[f"fg-batch {mc}"] = metrics.score(res.track, seq.truth, seq.meta["score_mask"]).total_rmse_deg
-                row[f"fg-batch {mc} s"] = time.perf_counter() - t0
-                if mc == "auto":
-                    info = res.info.get("mag_calibration", {})
-                    row["applied"] = info.get("applied")
-                    row["b"] = info.get("hard_iron_uT")
-                    row["b_sigma"] = None if info.get("sigma") is None else info["sigma"][:3]
-        peers = [m for m in methods if m != "fg-batch"]
-        if peers:
-            cal = calibrate_sequence(seq, t_to=0.5 * seq.duration_s)
-            seq_cal = apply_to_sequence(seq, cal)
-            row["cal first half b"] = cal.hard_iron_uT.round(1).tolist()
-            row["pays"] = cal.pays
-            row["spread raw->cal"] = (round(cal.fit["norm_spread_raw_pct"], 2), round(cal.fit["norm_spread_cal_pct"], 2))
-            for m in peers:
-                raw = metrics.score(estimators.run(m, seq), seq.truth, mask2).total_rmse_deg
-                calibrated = metrics.score(estimators.run(m, seq_cal), seq.truth, mask2).total_rmse_deg
-                row[f"{m} raw (2nd half)"] = raw
-                row[f"{m} calibrated (2nd half)"] = calibrated
-        rows.append(row)
-        print(row, flush=True)
-    keys = [k for k in rows[0] if isinstance(rows[0][k], float)]
-    print("\n| trial | " + " | ".join(keys) + " |")
-    print("|---|" + "---|" * len(keys))
-    for r in rows:
-        print(f"| {r['trial']} | " + " | ".join(f"{r[k]:.2f}" for k in keys) + " |")
-    print("| mean | " + " | ".join(f"{np.mean([r[k] for r in rows]):.2f}" for k in keys) + " |")
+    tables = args.tables.split(",")
+    if "magnet" in tables:
+        magnet_table(args.data, args.trials, [m for m in args.peers.split(",") if m])
+    if "clean" in tables:
+        clean_table(args.data, set(args.trials.split("+")))
+    if "sim" in tables:
+        sim_table()
+    if "mixed" in tables:
+        mixed_table()
     return 0
 
 

@@ -130,6 +130,20 @@ def _method_items(methods) -> list[tuple[str, dict]]:
     return out
 
 
+def mag_calibration_summary(seq, track) -> dict | None:
+    """The magnetometer calibration the method's field had (the bench row's ``mag_calibration``):
+    the graph's own estimate or refusal (``track.mag_calibration``), else a file applied at load
+    (``meta["mag_calibration"]``); None without a magnetometer."""
+    mc = getattr(track, "mag_calibration", None)
+    if mc is None:
+        if seq.imu is None or seq.imu.mag is None:
+            return None
+        mc = seq.meta.get("mag_calibration")
+        mc = mc or {"applied": "none"}
+    keys = ("applied", "file", "source", "method", "hard_iron_uT", "soft_iron", "sigma", "reason")
+    return {k: mc[k] for k in keys if k in mc}
+
+
 def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] | str, *,
               calibration: str | None = None, keep_tracks: bool = False,
               progress: bool | None = None, fail_fast: bool = False, euler: bool = True,
@@ -216,6 +230,9 @@ def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_f
         al = getattr(track, "alignment", None)
         if al is not None and hasattr(al, "summary"):
             row["slam_status"] = al.summary()
+        mc = mag_calibration_summary(seq, track)
+        if mc is not None:
+            row["mag_calibration"] = mc
         rows.append(row)
         if keep_tracks:
             tracks.setdefault(seq.name, {})[name] = track

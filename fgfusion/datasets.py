@@ -70,7 +70,7 @@ def load(spec: str, **extra_options) -> list[Sequence]:
         for s in seqs:
             if not s.has_mag:
                 raise ValueError(f"mag_calib: {s.name} has no magnetometer to calibrate")
-        seqs = [mag_model.apply_to_sequence(s, cal) for s in seqs]
+        seqs = [mag_model.apply_to_sequence(s, cal, file=str(mag_calib)) for s in seqs]
     return list(seqs)
 
 

@@ -140,6 +140,9 @@ def _split_top(text: str) -> list[str]:
 # filters is left to their owners).
 SKIPS_ZERO_AIDING = frozenset({"vqf", "vqf-offline", "madgwick", "madgwick-ahrs", "mahony", "fusion",
                                "ahrs-ekf-robust"})
+# methods that read ``ImuData.mag_mask`` themselves (the factor graph: its magnetometer factors
+# average the measured samples only, fgfusion.graph.problem)
+READS_MAG_MASK = frozenset({"fg-batch", "fg-isam2", "fg-fixed-lag"})
 
 
 def bridge_masked(name: str, sequence: Sequence) -> Sequence:
@@ -159,7 +162,7 @@ def bridge_masked(name: str, sequence: Sequence) -> Sequence:
             log.warning("%s on %s: %d masked IMU sample(s) (first %s): gyro interpolated by the loader; this "
                         "method uses the interpolated acc/mag there too", name, sequence.name, idx.size,
                         idx[:5].tolist())
-        if midx.size:
+        if midx.size and name not in READS_MAG_MASK:
             log.warning("%s on %s: the magnetometer was not measured at %d of %d samples (a slower "
                         "magnetometer or dropouts); this method uses the loader's resampled values there",
                         name, sequence.name, midx.size, len(imu))

@@ -148,3 +148,43 @@ def test_attitude_factor_convention_level_ned_reads_up():
     v2 = gtsam.Values()
     v2.insert(X(0), gtsam.Rot3(_exp([np.radians(10), 0, 0])))
     assert np.linalg.norm(f.unwhitenedError(v2)) == pytest.approx(np.radians(10), rel=0.02)
+
+
+@pytest.mark.parametrize("trial", range(4))
+def test_calibrated_field_residual_jacobians_against_finite_differences(trial):
+    """The joint hard/soft-iron factor: its t and c Jacobians exact (the residual is linear in
+    them), its X Jacobian the exact one's component about the nav vertical (for which it is the
+    derivative: rotating X about e_z), the tilt part dropped on purpose."""
+    M = 3
+    R = _rand_R(M)
+    dR = _rand_R(M, scale=0.2)  # the samples' rotations into X_k's frame (two samples per keyframe)
+    m = RNG.normal(scale=40.0, size=(M, 2, 3))
+    G = 0.5 * (fx.soft_iron_design(m[:, 0]) + np.einsum("kij,kjl->kil", dR, fx.soft_iron_design(m[:, 1])))
+    P = 0.5 * (np.eye(3) + dR)
+    t6 = np.array([1.05, 0.98, 0.95, 0.02, -0.01, 0.03])
+    c = np.array([20.0, -5.0, 8.0])
+    m_n = np.array([15.0, 2.0, 40.0])
+    T = np.array([[t6[0], t6[3], t6[4]], [t6[3], t6[1], t6[5]], [t6[4], t6[5], t6[2]]])
+
+    def r(R_, t_, c_):  # from the samples directly: the average of their calibrated fields in X_k's frame
+        T_ = np.array([[t_[0], t_[3], t_[4]], [t_[3], t_[1], t_[5]], [t_[4], t_[5], t_[2]]])
+        return np.array([R_[k] @ (0.5 * (T_ @ m[k, 0] - c_) + 0.5 * dR[k] @ (T_ @ m[k, 1] - c_)) - m_n
+                         for k in range(M)])
+
+    r0, JX, Jt, Jc = fx.calibrated_field_residual_jacobians(R, G, P, t6, c, m_n)
+    assert np.allclose(r0, r(R, t6, c))
+    assert np.allclose(fx.soft_iron_design(m[0, 0]) @ t6, T @ m[0, 0])
+    eps = 1e-6
+    for k in range(M):
+        Jt_fd = np.column_stack([(r(R, t6 + eps * e, c)[k] - r0[k]) / eps for e in np.eye(6)])
+        Jc_fd = np.column_stack([(r(R, t6, c + eps * e)[k] - r0[k]) / eps for e in np.eye(3)])
+        assert np.allclose(Jt[k], Jt_fd, atol=1e-4) and np.allclose(Jc[k], Jc_fd, atol=1e-5)
+        full = _fd(lambda Rk, k=k: Rk @ (G[k] @ t6 - P[k] @ c) - m_n, R[k])
+        u = R[k][2, :]
+        # along u (a rotation about the nav vertical): the exact derivative
+        assert np.allclose(JX[k] @ u, full @ u, atol=1e-4)
+        # and nothing across it (tilt is not informed by the field)
+        for v in np.linalg.svd(u[None])[2][1:]:
+            assert np.allclose(JX[k] @ v, 0.0, atol=1e-12)
+        # the rotation about the vertical moves the residual horizontally only
+        assert abs((JX[k] @ u)[2]) < 1e-12

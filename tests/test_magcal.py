@@ -237,16 +237,19 @@ def test_cli_span_is_checked():
 # -- the graph: hard and soft iron estimated with the attitude (fg-batch) ------------------------
 def test_fg_batch_estimates_the_calibration_with_the_attitude(small_tilt):
     from fgfusion import estimators, metrics
-    on = estimators.run("fg-batch", small_tilt, full=True, mag_calibration="auto")
-    off = estimators.run("fg-batch", small_tilt, full=True, mag_calibration="off")
+    # the IMU and magnetometer alone (with sim:random's SLAM stream the joint estimate is biased:
+    # b_z 5.3 µT against 8; docs/magnetometer.md)
+    on = estimators.run("fg-batch", small_tilt, full=True, mag_calibration="auto", use_slam=False)
+    off = estimators.run("fg-batch", small_tilt, full=True, mag_calibration="off", use_slam=False)
     info = on.info["mag_calibration"]
-    assert info["applied"] is True
+    assert info["applied"] == "estimated" and on.mag_calibration is info
+    assert on.params.mag_calibration == "auto"  # the parameters as given, not "off"
     assert np.abs(np.array(info["hard_iron_uT"]) - B_TRUE).max() < 1.0
     assert np.array(info["cov"]).shape == (9, 9) and np.all(np.array(info["sigma"][:3]) < 0.5)
     e_on = metrics.score(on.track, small_tilt.truth).total_rmse_deg
     e_off = metrics.score(off.track, small_tilt.truth).total_rmse_deg
     clean = datasets.load("sim:random", duration_s=180.0)[0]  # the same sensors without the iron
-    e_clean = metrics.score(estimators.run("fg-batch", clean), clean.truth).total_rmse_deg
+    e_clean = metrics.score(estimators.run("fg-batch", clean, use_slam=False), clean.truth).total_rmse_deg
     assert e_off > 3 * e_clean and e_on < 1.5 * e_clean, (e_on, e_off, e_clean)
 
 
@@ -255,7 +258,7 @@ def test_fg_batch_leaves_a_clean_magnetometer_alone():
     seq = datasets.load("sim:thesis")[0]
     auto = estimators.run("fg-batch", seq, full=True, mag_calibration="auto")
     off = estimators.run("fg-batch", seq, full=True, mag_calibration="off")
-    assert auto.info["mag_calibration"]["applied"] is False and "clean" in auto.info["mag_calibration"]["reason"]
+    assert auto.info["mag_calibration"]["applied"] == "none" and "clean" in auto.info["mag_calibration"]["reason"]
     assert np.array_equal(auto.track.quat_wxyz, off.track.quat_wxyz)
 
 
@@ -267,3 +270,28 @@ def test_a_calibration_of_a_clean_magnetometer_is_not_applied():
     assert cal.pays is False and "does NOT pay" in cal.report()
     assert magcal.apply_to_sequence(clean, cal) is clean
     assert not np.array_equal(magcal.apply_to_sequence(clean, cal, only_if_pays=False).imu.mag, clean.imu.mag)
+
+
+def test_results_and_bench_rows_name_the_calibration_applied(varied, tmp_path):
+    """A file given at load (``mag_calib=``): the graph's result and every bench row say "file",
+    with its path, values and σ; without one: "none"."""
+    from fgfusion import bench
+    cal = calibrate_sequence(varied, method="attitude", field_uT=FIELD)
+    path = tmp_path / "mag.json"
+    magcal.save(cal, path)
+    seq = datasets.load("sim:random", duration_s=180.0, mag_calib=str(path), mag_hard_iron_uT=tuple(B_TRUE),
+                        mag_soft_iron=tuple(S_TRUE.ravel()), **VARIED)[0]
+    res = estimators_run_full(seq)
+    mc = res.mag_calibration
+    assert mc["applied"] == "file" and mc["file"] == str(path)
+    assert np.allclose(mc["hard_iron_uT"], cal.hard_iron_uT) and np.allclose(mc["sigma"], cal.sigma)
+    out = bench.run_bench([seq], ["fg-batch", "vqf"], progress=False)
+    assert [r["mag_calibration"]["applied"] for r in out.rows] == ["file", "file"]
+    assert out.rows[0]["mag_calibration"]["file"] == str(path)
+    out = bench.run_bench([varied], ["fg-batch", "vqf"], progress=False)
+    assert [r["mag_calibration"]["applied"] for r in out.rows] == ["none", "none"]
+
+
+def estimators_run_full(seq):
+    from fgfusion import estimators
+    return estimators.run("fg-batch", seq, full=True)

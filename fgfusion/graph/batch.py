@@ -17,6 +17,7 @@ from .params import SmootherParams
 from .problem import Problem
 
 log = logging.getLogger(__name__)
+IRON_EXTRA_OUTER = 5
 
 
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
@@ -28,17 +29,25 @@ def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
     return lm
 
 
-def _batch(prob: Problem, timings: dict) -> dict:
+def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None = None) -> dict:
+    """``iron``: the hard/soft-iron variable and its regimes (graph/iron.py), estimated with the
+    attitudes; ``start``: initial values of the keyframes and biases (else the initial guess)."""
     p = prob.p
     gb = GraphBuilder(prob)
     t0 = time.perf_counter()
     R0 = prob.initial_guess()
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
+    if start is not None:
+        R0 = _rot_matrices(start, [X(k) for k in range(prob.n_kf)])
     for k in range(prob.n_kf):
         values.insert(X(k), fx.rot3(R0[k]))
     for j in gb.bias_keys:
-        values.insert(B(int(j)), prob.bias_rest)
+        values.insert(B(int(j)), prob.bias_rest if start is None else np.asarray(start.atPoint3(B(int(j)))))
+    if iron is not None:
+        from .iron import KEY_IRON
+        values.insert(KEY_IRON, iron.theta0)
+        graph.add(iron.prior())
     for k in range(prob.n_kf - 1):
         graph.add(gb.ahrs(k))
     for k in np.flatnonzero(prob.aiding):
@@ -76,12 +85,22 @@ def _batch(prob: Problem, timings: dict) -> dict:
     lm = _lm_params(p)
     t0 = time.perf_counter()
     iters, changes = [], []
-    for it in range(max(1, int(p.n_outer))):
+    # the iron variable moves the heading of the whole graph: more re-linearisations to settle
+    for it in range(max(1, int(p.n_outer)) + (IRON_EXTRA_OUTER if iron is not None else 0)):
         Rk = _rot_matrices(values, [X(int(k)) for k in kall])
         lin = []
-        if prob.use_mag:
-            ka = kall[prob.aiding]
+        if prob.use_mag and iron is None:
+            ka = kall[prob.mag_aiding]
             lin += gb.mag_factors(ka, Rk[ka], lin_values=values)
+        elif prob.use_mag:  # the clean regime's heading factors, then the iron regime's
+            from .iron import KEY_IRON
+            theta = np.asarray(values.atVector(KEY_IRON))
+            if it > 0:
+                iron.decide(theta)
+            ka = kall[prob.mag_aiding & ~iron.regime]
+            ki = kall[prob.mag_aiding & iron.regime]
+            lin += gb.mag_factors(ka, Rk[ka], lin_values=values) if len(ka) else []
+            lin += iron.factors(ki, Rk[ki], theta, values) if len(ki) else []
         if use_slam:
             bias_k = _bias_per_kf(values, prob)
             prob.slam_dR_from_bias(bias_k)

@@ -189,8 +189,8 @@ def _inclination(prob: Problem, R: np.ndarray) -> float | None:
     below the horizontal, averaged over quasi-static keyframes."""
     if not prob.use_mag:
         return None
-    h = np.einsum("kij,kj->ki", R[prob.aiding], prob.kf_mag[prob.aiding])
+    h = np.einsum("kij,kj->ki", R[prob.mag_aiding], prob.kf_mag[prob.mag_aiding])
     down = -prob.up
     inc = np.arctan2(h @ down, np.linalg.norm(h - np.outer(h @ down, down), axis=1))
-    quiet = np.abs(prob.kf_acc_norm[prob.aiding] - G) < 0.02 * G
+    quiet = np.abs(prob.kf_acc_norm[prob.mag_aiding] - G) < 0.02 * G
     return float(np.median(inc[quiet] if quiet.sum() > 10 else inc))

@@ -18,6 +18,16 @@ outer loop, so its fixed point is the nonlinear optimum:
   assumed or actual inclination, or a disturbance, cannot leak into roll and pitch (docs/conventions.md, facts).
   The field's inclination is then not needed; it is estimated afterwards from the solution.
 
+* the calibrated-field factor on (X_k, t, c) (hard and soft iron estimated with the attitude,
+  graph/iron.py): ``r = X·h(t, c) − m_n`` in the navigation frame, ``h = T·m − c``
+  the calibrated field in the body frame — the correction ``T = S⁻¹`` (symmetric, its six
+  entries ``t``) and ``c = S⁻¹·b`` of the model ``m = S·m_true + b`` — averaged over the keyframe's
+  window like the heading factor's field, ``h_k = G_k·t − P_k·c`` (linear in the calibration:
+  ``G_k``, ``P_k`` sums of the samples' rotations into X_k's frame, :func:`soft_iron_design`);
+  ``m_n`` the Earth's field in the navigation frame (known from the clean regime). Its Jacobian
+  on X_k is projected on the rotation about the vertical as the heading factor's, so the field's
+  three components calibrate the iron and inform X_k's heading only.
+
 Every Jacobian here is checked against finite differences in tests/test_graph_factors.py.
 """
 
@@ -29,7 +39,8 @@ import numpy as np
 from .. import rotations as rot
 
 __all__ = ["up_vector", "heading_reference", "heading_of", "slam_residual_jacobians",
-           "heading_residual_jacobian", "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3"]
+           "heading_residual_jacobian", "soft_iron_design", "calibrated_field_residual_jacobians",
+           "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3"]
 
 
 def up_vector(nav_frame: str) -> np.ndarray:
@@ -87,6 +98,33 @@ def heading_residual_jacobian_full(R: np.ndarray, m_b: np.ndarray, psi_ref: floa
     g = np.stack([-h[..., 1], h[..., 0], np.zeros(h.shape[:-1])], -1) / (h[..., 0] ** 2 + h[..., 1] ** 2)[..., None]
     J = np.einsum("...i,...ij->...j", g, -R @ rot.skew(m_b))
     return rot.wrap_angle(np.arctan2(h[..., 1], h[..., 0]) - psi_ref), J[..., None, :]
+
+
+def soft_iron_design(m: np.ndarray) -> np.ndarray:
+    """L(m) (..., 3, 6) with ``T·m = L(m)·t`` for the symmetric T of ``t = (T_xx, T_yy, T_zz,
+    T_xy, T_xz, T_yz)`` (the order of fgfusion.magnetometer's soft-iron parameters)."""
+    m = np.asarray(m, float)
+    L = np.zeros(m.shape[:-1] + (3, 6))
+    x, y, z = m[..., 0], m[..., 1], m[..., 2]
+    L[..., 0, 0], L[..., 0, 3], L[..., 0, 4] = x, y, z
+    L[..., 1, 1], L[..., 1, 3], L[..., 1, 5] = y, x, z
+    L[..., 2, 2], L[..., 2, 4], L[..., 2, 5] = z, x, y
+    return L
+
+
+def calibrated_field_residual_jacobians(R: np.ndarray, G: np.ndarray, P: np.ndarray, t6: np.ndarray,
+                                        c: np.ndarray, m_n: np.ndarray):
+    """Calibrated-field residual ``r0 = R·(G·t − P·c) − m_n`` (M, 3) and its Jacobians w.r.t. the
+    right perturbation of R (projected on the rotation about the nav vertical ``e_z``: (M, 3, 3)),
+    t (M, 3, 6) and c (M, 3, 3). Shapes: R, P (M, 3, 3); G (M, 3, 6); t6 (6,), c (3,), m_n (3,)."""
+    h = np.einsum("kij,j->ki", G, t6) - np.einsum("kij,j->ki", P, c)
+    hn = np.einsum("kij,kj->ki", R, h)
+    r0 = hn - m_n
+    u = R[..., 2, :]  # Rᵀ e_z: the nav vertical in body coordinates
+    # d(R·Exp(α u) h)/dα = R (u × h) = e_z × (R h)
+    d = np.cross(np.array([0.0, 0.0, 1.0]), hn)
+    JX = d[..., :, None] * u[..., None, :]
+    return r0, JX, R @ G, -(R @ P)
 
 
 def slam_residual_jacobians(X: np.ndarray, dR: np.ndarray, A: np.ndarray, C: np.ndarray, Z: np.ndarray):

@@ -71,9 +71,10 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     aid = np.flatnonzero(prob.aiding)
     grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
     if prob.use_mag and p.online_mag_linearize == "initial_guess":
-        mag = dict(zip(aid.tolist(), gb.mag_factors(aid, R0[aid])))
-    else:
-        mag = set(aid.tolist()) if prob.use_mag else None  # built when due, at the solver's estimate
+        aid_m = np.flatnonzero(prob.mag_aiding)
+        mag = dict(zip(aid_m.tolist(), gb.mag_factors(aid_m, R0[aid_m])))
+    else:  # built when due, at the solver's estimate
+        mag = set(np.flatnonzero(prob.mag_aiding).tolist()) if prob.use_mag else None
     # the aiding factors of keyframe i join the graph at keyframe due[i]: at once (iSAM2, causal)
     # or once the look-ahead their measurements use has arrived (fixed-lag)
     due = prob.aiding_due()
@@ -157,25 +158,27 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         now = pending.pop(k, [])
         for i in now:
             nf.add(grav[i])
-        if mag is not None and now:
+        now_m = [i for i in now if mag is not None and i in mag]  # a measured field in the window
+        if now_m:
             if isinstance(mag, dict):
-                fs = [mag[i] for i in now]
+                fs = [mag[i] for i in now_m]
             else:  # linearised at the current estimate (X_k: its prediction from X_{k-1})
-                Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in now])
+                Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in now_m])
                 gate = None
                 if sup is not None:
-                    dips = prob.mag_dip(Rl, now)
+                    dips = prob.mag_dip(Rl, now_m)
                     gate = []
-                    for j, i in enumerate(now):
+                    for j, i in enumerate(now_m):
                         ahead = []
                         if t_look > 0:  # the field's norm up to min_undisturbed_s past t_i (known now)
                             hi = min(prob.kf_t[i] + min(sup.min_undist, t_look), prob.kf_t[k])
                             sel = np.arange(i + 1, k + 1)
+                            sel = sel[prob.kf_mag_count[sel] > 0]
                             ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
                         gate.append(sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
                                              float(prob.kf_gyr_norm[i]), ahead))
-                fs = gb.mag_factors(np.array(now), Rl, gate=gate)
-            for i, f in zip(now, fs):
+                fs = gb.mag_factors(np.array(now_m), Rl, gate=gate)
+            for i, f in zip(now_m, fs):
                 nf.add(f)
                 new_kinds.append(("m", i))
         if k == 0 and heading_free:

@@ -80,11 +80,14 @@ class SmootherParams:
     # median norm and dip over the sequence; None/0 disables)
     mag_gate_norm: float | None = None
     mag_gate_dip_rad: float | None = None
-    # hard and soft iron estimated with the attitude (fg-batch; magnetometer/joint.py): "auto" (where
-    # the field's norm varies, and kept only where the calibration makes it constant), "on", "off".
-    # Off by default: on BROAD's attached-magnet trials it helped 35, 36 and hurt 32, 33 (docs/magnetometer.md)
+    # hard and soft iron as variables of the batch graph, with the iron's regime decided by the graph
+    # (fg-batch; graph/iron.py): "auto" (where the field's norm varies, kept where it pays:
+    # fgfusion.magnetometer.model.pays), "on", "off"
     mag_calibration: str = "off"
-    mag_calibration_iterations: int = 2     # rounds of (calibration given the attitudes, attitude solve)
+    # the heading σ floor of the calibrated field in the iron regime (rad, added to mag_floor_rad);
+    # None: it informs the calibration and the regime only, the heading bridges on the gyro there
+    # (on BROAD 32-36 every floor from 2 to 40 deg cost accuracy against None: docs/magnetometer.md)
+    mag_iron_heading_floor_rad: float | None = None
     # --- rest detection (online modes): X_k = X_{k+1} with σ = rest_sigma_rad·√Δt (rad/√s) where
     # the gyro and accelerometer stay within the thresholds for rest_min_s (VQF's rule); 0: off
     rest_sigma_rad: float = 0.0
@@ -224,7 +227,7 @@ class SmootherParams:
 
 _POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
-_AT_LEAST_ONE = ("mag_calibration_iterations", "keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
+_AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
 
 
 # Profile-dependent defaults. "sim": the thesis simulator (white-noise sensors, level start, no
@@ -281,6 +284,13 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
     dt = float(np.median(np.diff(imu.t))) if len(imu) > 1 else None
     c = characterise_rest(imu.gyr[sel] / DEG, imu.acc[sel], None if imu.mag is None else imu.mag[sel],
                           dt, acc_offset="none", g=G)
+    mag_sigma = None if c["mag_sigma"] is None else np.asarray(c["mag_sigma"])
+    if mag_sigma is not None and imu.mag_mask is not None:
+        # a slower magnetometer: its noise from its own samples (the loader's interpolations
+        # between them average the noise down)
+        ms = sel & imu.mag_mask
+        if ms.sum() >= 5:
+            mag_sigma = np.std(imu.mag[ms], axis=0)
     offset = np.zeros(3)
     if params.acc_offset == "level":
         # the thesis's T2.5 set-up: level at rest, so z reads ±g (−g with z down as in FRD, +g with
@@ -296,7 +306,7 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
         gyro_sigma_rad_s=np.asarray(c["gyro_sigma_deg_s"]) * DEG,
         acc_offset_m_s2=offset,
         acc_sigma_m_s2=np.asarray(c["acc_sigma"]),
-        mag_sigma=None if c["mag_sigma"] is None else np.asarray(c["mag_sigma"]),
+        mag_sigma=mag_sigma,
         samples=int(sel.sum()), window_s=rest)
 
 

@@ -69,11 +69,16 @@ class Problem:
         dt = np.diff(self.t)
         self.dt = np.append(dt, np.median(dt))
         self.mag = imu.mag
+        # True where the magnetometer measured (False: a slower magnetometer between its samples)
+        self.mag_measured = (np.ones(n_imu, bool) if imu.mag_mask is None else imu.mag_mask.copy()) \
+            if imu.mag is not None else None
+        if imu.mag is not None and imu.mask is not None:
+            self.mag_measured &= imu.mask
         self.mag_delay_s = None
         self.mag_gyro_gain = float((p.mag_gyro_gain if lookahead_s is None else p.mag_gyro_gain_online) or 0.0)
         if self.use_mag and p.mag_delay_s:
             if p.mag_delay_s == "estimate":
-                run = estimate_mag_delay(self.t, self.gyr, self.dt, imu.mag)
+                run = estimate_mag_delay(self.t, self.gyr, self.dt, imu.mag, measured=self.mag_measured)
                 if self.lookahead_s is None:  # batch: the whole sequence's estimate
                     tau = np.full(len(run), run[-1])
                 else:  # online: as known when the sample's factor is built (causal or + look-ahead)
@@ -138,6 +143,7 @@ class Problem:
         i = np.concatenate([[0], i])
         k = np.concatenate([[0], k])
         rq = np.vstack([[1.0, 0.0, 0.0, 0.0], rq])
+        self._kf_samples = (i, k, rq)  # for iron_design
 
         def per_kf(x):  # Σ over each keyframe's samples, (n,) or (n, 3)
             if x.ndim == 1:
@@ -149,7 +155,11 @@ class Problem:
         accn_sum = per_kf(an)
         accd_sum = per_kf(np.abs(an - G))  # Σ ||f_i| − g|
         gyrn_sum = per_kf(np.linalg.norm(self.gyr[i] - self.bias_rest, axis=1))  # Σ |ω_i − b0|
-        mag_sum = per_kf(rot.rotate(rq, mag[i])) if mag is not None else np.zeros((K, 3))
+        # the magnetometer's measured samples only (``ImuData.mag_mask``: a slower magnetometer's
+        # rows between its samples hold the loader's interpolations, chords of the turning field)
+        measured = self.mag_measured[i] if mag is not None else np.zeros(len(i), bool)
+        mag_sum = per_kf(rot.rotate(rq, mag[i]) * measured[:, None]) if mag is not None else np.zeros((K, 3))
+        mag_cnt = per_kf(measured.astype(float))
         cnt = np.bincount(k, minlength=K).astype(float)
         # aiding keyframes (accelerometer and magnetometer factors) at ~10 Hz whatever the keyframe
         # rate: each one averages the samples of its last `m` keyframe intervals, moved into its
@@ -160,7 +170,7 @@ class Problem:
         if m > 1:
             dR = fx.mat(self.kf_step_q)
             sums = [acc_sum.copy(), mag_sum.copy()]
-            cnt0, accn0, accd0, gyrn0 = cnt.copy(), accn_sum.copy(), accd_sum.copy(), gyrn_sum.copy()
+            cnt0, accn0, accd0, gyrn0, magc0 = cnt.copy(), accn_sum.copy(), accd_sum.copy(), gyrn_sum.copy(), mag_cnt.copy()
             P = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
             for q in range(1, m):
                 # P: X_{k-q} -> X_k, i.e. X_k = X_{k-q} · P
@@ -173,6 +183,7 @@ class Problem:
                 accn_sum[ok] += accn0[src[ok]]
                 accd_sum[ok] += accd0[src[ok]]
                 gyrn_sum[ok] += gyrn0[src[ok]]
+                mag_cnt[ok] += magc0[src[ok]]
             acc_sum, mag_sum = sums
         self.aiding = (np.arange(K) % m) == 0
         self.kf_count = cnt
@@ -180,7 +191,10 @@ class Problem:
         self.kf_acc_norm = accn_sum / cnt
         self.kf_acc_absdev = accd_sum / cnt
         self.kf_gyr_norm = gyrn_sum / cnt
-        self.kf_mag = mag_sum / cnt[:, None] if mag is not None else None
+        self.kf_mag_count = mag_cnt
+        self.kf_mag = mag_sum / np.maximum(mag_cnt, 1.0)[:, None] if mag is not None else None
+        # the aiding keyframes with a magnetometer factor: those whose window holds a measured sample
+        self.mag_aiding = self.aiding & (mag_cnt > 0)
         p, c = self.p, self.char
         # white noise of the direction: the accelerometer's noise across the measured direction
         var_a = c.acc_sigma_m_s2**2 if p.acc_sigma_m_s2 is None else np.full(3, p.acc_sigma_m_s2**2)
@@ -199,8 +213,32 @@ class Problem:
         if self.use_mag:
             self.mag_var = c.mag_sigma**2 if p.mag_sigma is None else np.full(3, p.mag_sigma**2)
             self.mag_norm = np.linalg.norm(self.kf_mag, axis=1)
-            self.mag_norm_ref = float(np.median(self.mag_norm[self.aiding]))
+            self.mag_norm_ref = float(np.median(self.mag_norm[self.mag_aiding]))
             self.mag_dip_ref = None  # set from the tilt-only initial guess (initial_guess)
+
+    def iron_design(self) -> tuple[np.ndarray, np.ndarray]:
+        """(G (K, 3, 6), P (K, 3, 3)): the keyframe field calibrated by ``T = S⁻¹`` (six entries
+        t) and ``c = S⁻¹·b`` is ``G_k·t − P_k·c`` — the average over the keyframe's window of the
+        measured samples' ``T·m_i − c`` rotated into X_k's frame (as :attr:`kf_mag` averages
+        ``m_i``: ``kf_mag = G_k·t(I)``); for the calibrated-field factor (factors.py)."""
+        i, k, rq = self._kf_samples
+        K = self.n_kf
+        w = self.mag_measured[i].astype(float)
+        Rq = fx.mat(rq) * w[:, None, None]
+        D = np.concatenate([Rq @ fx.soft_iron_design(self.mag[i]), Rq], axis=2)  # (n, 3, 9)
+        tot = np.zeros((K, 3, 9))
+        np.add.at(tot, k, D)
+        m = self.aid_every
+        if m > 1:  # the aiding window: the last m keyframe intervals, moved into X_k's frame
+            dR = fx.mat(self.kf_step_q)
+            part, Pm = tot.copy(), np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
+            for q in range(1, m):
+                src = np.arange(K) - q
+                ok = src >= 0
+                Pm[ok] = dR[src[ok]] @ Pm[ok]
+                tot[ok] += np.swapaxes(Pm[ok], 1, 2) @ part[src[ok]]
+        tot /= np.maximum(self.kf_mag_count, 1.0)[:, None, None]
+        return tot[:, :, :6], tot[:, :, 6:]
 
     def _gravity_window(self, var_perp: np.ndarray) -> None:
         """Gravity directions from a long centred window (``gravity_window_s``): the specific force
@@ -295,7 +333,7 @@ class Problem:
         p = self.p
         if not (self.use_mag and (p.mag_gate_norm or p.mag_gate_dip_rad)):
             return None
-        ks = np.flatnonzero(self.aiding & (self.kf_t <= self.kf_t[0] + self.char.window_s))
+        ks = np.flatnonzero(self.mag_aiding & (self.kf_t <= self.kf_t[0] + self.char.window_s))
         if len(ks) == 0:
             ks = np.array([0])
         dip = self.mag_dip(np.broadcast_to(R_first, (len(ks), 3, 3)), ks)
@@ -310,7 +348,8 @@ class Problem:
         hxy = np.linalg.norm(w, axis=1)
         wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])
         var = (wb**2) @ self.mag_var
-        return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / self.kf_count[ks] + self.p.mag_floor_rad**2)
+        return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / np.maximum(self.kf_mag_count[ks], 1.0)
+                        + self.p.mag_floor_rad**2)
                 + self.mag_gyro_gain * self.kf_gyr_norm[ks])
 
     def _prepare_slam(self):
@@ -416,7 +455,7 @@ class Problem:
         gate = None
         if self.use_mag and (self.p.mag_gate_norm or self.p.mag_gate_dip_rad):
             R1 = self._initial_guess(False, None)
-            ka = np.flatnonzero(self.aiding)
+            ka = np.flatnonzero(self.mag_aiding)
             self.mag_dip_ref = float(np.median(self.mag_dip(R1[ka], ka)))
             gate = np.zeros(self.n_kf, bool)
             gate[ka] = self.mag_gate(R1[ka], ka)
@@ -427,7 +466,9 @@ class Problem:
         dR = fx.mat(self.kf_step_q)
         out = np.empty((K, 3, 3))
         mag = self.kf_mag if use_mag else None
-        R = self.initial_orientation(self.kf_grav[0], None if mag is None else mag[0])
+        # heading from the first measured field (at rest: the first keyframe's orientation)
+        k_m = int(np.argmax(self.kf_mag_count > 0)) if mag is not None else 0
+        R = self.initial_orientation(self.kf_grav[0], None if mag is None or not self.kf_mag_count[k_m] else mag[k_m])
         out[0] = R
         up = self.up
         acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
@@ -446,7 +487,7 @@ class Problem:
                 s = math.sqrt(ax @ ax)
                 if s > 1e-12:
                     R = rot.exp_matrix(ax * (g * math.atan2(s, a @ up) / s)) @ R
-            if mag is not None and (gate is None or gate[k]):
+            if mag is not None and self.mag_aiding[k] and (gate is None or gate[k]):
                 h = R @ mag[k]
                 e = (psi_ref - math.atan2(h[1], h[0]) + math.pi) % (2 * math.pi) - math.pi
                 c, s_ = math.cos(g * e), math.sin(g * e)

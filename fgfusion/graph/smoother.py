@@ -40,6 +40,7 @@ from ..types import OrientationTrack, Sequence
 from . import factors as fx
 from .batch import _batch, _marginals_bayes_tree
 from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey
+from .iron import KEY_IRON, theta_to_calibration
 from .online import _online
 from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams
 from .problem import Problem
@@ -69,6 +70,9 @@ class SmootherResult:
     # the parameters as used: every profile default filled in (``profile`` is "sim" or "real"),
     # and the per-sequence choices (aiding rate, rest window, declination, look-ahead, updates)
     params: SmootherParams | None = None
+    # the magnetometer calibration the field had: {"applied": "estimated" | "file" | "none", ...}
+    # with the estimate's hard_iron_uT, soft_iron, sigma (b, S: fgfusion.magnetometer.model.PARAM_NAMES) and cov
+    mag_calibration: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
@@ -129,9 +133,6 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
     elif drift is None:
         params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
-    if mode == "batch" and params.mag_calibration != "off" and params.use_mag and sequence.has_mag:
-        from ..magnetometer.joint import smooth_calibrated  # hard/soft iron with the attitude
-        return smooth_calibrated(sequence, params, mode, smooth)
     if mode == "batch" and params.mag_delay_s is None:
         params = replace(params, mag_delay_s=0.0)  # the real profile's "estimate" is for the online modes
     prep_s = None
@@ -150,6 +151,9 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     A_hist = C_hist = None
     if mode == "batch":
         out = _batch(prob, timings)
+        if params.mag_calibration != "off" and prob.use_mag:
+            from .iron import joint_solve  # hard and soft iron with the attitudes (graph/iron.py)
+            out = joint_solve(prob, out, timings)
         values, graph = out["values"], out["graph"]
         Rk = _rot_matrices(values, [X(k) for k in range(K)])
         bias_k = _bias_per_kf(values, prob)
@@ -159,10 +163,13 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         if params.covariance:
             keys = [X(k) for k in range(K)]
             extra = [KEY_A, KEY_C] if out["use_slam"] else []
-            covs = _marginals_bayes_tree(graph, values, keys + extra + [B(int(prob.bias_of_kf[-1]))])
+            iron_key = [KEY_IRON] if "iron_model" in out else []
+            covs = _marginals_bayes_tree(graph, values, keys + extra + iron_key + [B(int(prob.bias_of_kf[-1]))])
             cov_k = np.array(covs[:K])
             if extra:
                 align_cov = {"q_nav_slam": covs[K], "q_imu_cam": covs[K + 1]}
+            if iron_key:
+                _iron_sigma(out["iron"], np.asarray(values.atVector(KEY_IRON)), covs[K + len(extra)])
             align_cov["gyro_bias_last"] = covs[-1]
         timings["covariance_s"] = time.perf_counter() - t1
         final_R, final_b = Rk, bias_k
@@ -215,12 +222,40 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         track.alignment = al
     timings["output_s"] = time.perf_counter() - t1
     timings["total_s"] = time.perf_counter() - t0
+    mag_cal = _mag_calibration_used(sequence, prob, out)
+    track.mag_calibration = mag_cal  # for the bench row (its "mag calibration" column)
+    info = {**out["info"], "mag_calibration": mag_cal}
     return SmootherResult(
         track=track, mode=mode, keyframe_t=prob.kf_t, keyframe_quat_wxyz=rot.from_matrix(Rk),
         keyframe_cov=cov_k, keyframe_bias_rad_s=bias_k, final_keyframe_quat_wxyz=rot.from_matrix(final_R),
         final_bias_rad_s=final_b, q_nav_slam_wxyz=qA, q_imu_cam_wxyz=qC, align_cov=align_cov,
         mag_inclination_rad=incl, mag_declination_rad=prob.decl, heading_free=out["heading_free"],
-        characterisation=prob.char, timings=timings, info=out["info"], params=_used_params(prob, mode, out["info"]))
+        characterisation=prob.char, timings=timings, info=info, params=_used_params(prob, mode, out["info"]),
+        mag_calibration=mag_cal)
+
+
+def _iron_sigma(info: dict, theta: np.ndarray, cov_theta: np.ndarray) -> None:
+    """The estimated calibration's covariance and σ (b, S's six entries: the order of
+    fgfusion.magnetometer.model.PARAM_NAMES) from θ's marginal, into ``info``."""
+    _, _, cov = theta_to_calibration(theta, cov_theta)
+    info["cov"] = cov.tolist()
+    info["sigma"] = np.sqrt(np.maximum(np.diag(cov), 0.0)).tolist()
+
+
+def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
+    """What calibration the magnetometer's field had: "estimated" (by this solve, with its values
+    and σ), "file" (applied at load: ``mag_calib=``; "given": by fgfusion.magnetometer.model.apply_to_sequence),
+    or "none"."""
+    est = out.get("iron")
+    if est is not None and est.get("applied") == "estimated":
+        return est
+    meta = (sequence.meta or {}).get("mag_calibration")
+    if meta:
+        return {**meta, **({"estimate_refused": est} if est else {})}
+    base = {"applied": "none"}
+    if not prob.use_mag:
+        base["reason"] = "no magnetometer used"
+    return {**base, **(est or {})}
 
 
 def _estimate_lookahead_s(prob: Problem, mode: str, every: int) -> float:

@@ -6,8 +6,6 @@
   on a sequence given an attitude;
 * :mod:`~fgfusion.magnetometer.regimes`: the decisions on the field: moving samples, the norm's
   spread, the two-regime segmentation (iron on the board part of the time);
-* :mod:`~fgfusion.magnetometer.joint`: the calibration estimated with the attitude, alternating
-  with an attitude smoother the caller passes (the batch graph's);
 * :mod:`~fgfusion.magnetometer.supervisor`: the delay against the gyro and the online
   disturbance state machine.
 

@@ -47,7 +47,7 @@ from scipy.optimize import least_squares
 from .. import rotations as rot
 from ..types import OrientationTrack, Sequence
 from .model import PARAM_NAMES, MagCalibration, soft_iron_matrix, soft_iron_params
-from .regimes import moving_samples, norm_spread_pct, regimes, window_mean
+from .regimes import measured_mag, moving_samples, norm_spread_pct, regimes, window_mean
 
 log = logging.getLogger(__name__)
 
@@ -406,7 +406,8 @@ def calibrate(seq: Sequence, *, method: str = "attitude", attitude: OrientationT
               moving_only: bool = True, delay: bool = True) -> MagCalibration:
     """Calibrate a sequence's magnetometer. ``method``: "attitude" (with ``attitude``, a track at
     the IMU stamps, named ``attitude_source`` in the fit), "ellipsoid" (the field samples alone).
-    ``t_from``/``t_to``: the span used (s from the start). Masked IMU samples are left out, and
+    ``t_from``/``t_to``: the span used (s from the start). Samples the magnetometer did not measure
+    (:func:`~fgfusion.magnetometer.regimes.measured_mag`) are left out, and
     with ``moving_only`` the rests (:func:`moving_samples`) unless fewer than 200 samples move;
     ``delay``: the magnetometer's delay against the attitude is estimated with the calibration.
     Without an attitude, :func:`fgfusion.graph.imu_only.calibrate_sequence` takes the IMU-only
@@ -416,8 +417,8 @@ def calibrate(seq: Sequence, *, method: str = "attitude", attitude: OrientationT
     if not seq.has_mag:
         raise ValueError(f"{seq.name}: no magnetometer samples to calibrate")
     part = seq if (t_from is None and t_to is None) else slice_sequence(seq, t_from, t_to)
-    ok = np.ones(len(part.imu), bool) if part.imu.mask is None else part.imu.mask.copy()
-    ok &= part.imu.mag.any(axis=1)
+    measured = measured_mag(part.imu)
+    ok = measured.copy()
     if moving_only:
         mv = ok & moving_samples(part.imu)
         if mv.sum() >= 200:
@@ -445,7 +446,7 @@ def calibrate(seq: Sequence, *, method: str = "attitude", attitude: OrientationT
     # two regimes? the rests' raw norm as the clean reference: where the moving samples' raw norm
     # departs from it by > 5 % (over 1 s), iron is there; fit those, then refit on every moving
     # sample the calibration explains (its inliers)
-    rest = ~moving_samples(imu) & (imu.mask if imu.mask is not None else True) & imu.mag.any(axis=1)
+    rest = ~moving_samples(imu) & measured
     norm = np.linalg.norm(imu.mag, axis=1)
     ref = float(np.median(norm[rest])) if rest.sum() >= 50 else None
     sel = ok

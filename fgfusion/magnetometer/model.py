@@ -36,6 +36,21 @@ __all__ = ["PARAM_NAMES", "FORMAT", "MagCalibration", "soft_iron_matrix", "soft_
 FORMAT = "fgfusion-mag-calibration-1"
 PARAM_NAMES = ("b_x", "b_y", "b_z", "S_xx", "S_yy", "S_zz", "S_xy", "S_xz", "S_yz")
 PAYS_RATIO = 0.5  # a calibration pays when the calibrated norm spread is at most this times the raw
+MIN_NORM_SPREAD_PCT = 3.0  # below: a clean magnetometer (BROAD's undisturbed trials: ~1-3 %)
+
+
+def pays(raw_spread_pct: float, cal_spread_pct: float) -> bool:
+    """The one rule: a calibration pays when it makes the field's norm markedly more constant —
+    its spread (std/mean, %) at most PAYS_RATIO of the raw one over the same samples (a clean
+    magnetometer's norm is constant to its noise already: a calibration then only adds its errors)."""
+    return bool(np.isfinite(raw_spread_pct) and np.isfinite(cal_spread_pct)
+                and cal_spread_pct <= PAYS_RATIO * raw_spread_pct)
+
+
+def worth_trying(raw_spread_pct: float) -> bool:
+    """Whether a recording's field varies enough for an estimated calibration to be tried
+    (``mag_calibration="auto"``): its moving samples' norm spread at least MIN_NORM_SPREAD_PCT."""
+    return bool(raw_spread_pct >= MIN_NORM_SPREAD_PCT)
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
@@ -96,7 +111,7 @@ class MagCalibration:
         f = self.fit
         if "norm_spread_raw_pct" not in f or "norm_spread_cal_pct" not in f:
             return None
-        return bool(f["norm_spread_cal_pct"] <= PAYS_RATIO * f["norm_spread_raw_pct"])
+        return pays(f["norm_spread_raw_pct"], f["norm_spread_cal_pct"])
 
     @property
     def sigma(self) -> np.ndarray | None:
@@ -222,7 +237,7 @@ def _plain(obj):
 
 
 def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool = True,
-                      decision: str = "forward") -> Sequence:
+                      decision: str = "forward", file: str | None = None) -> Sequence:
     """``seq`` with its magnetometer calibrated (a new ImuData; ``meta["mag_calibration"]`` says so).
     A calibration that does not pay (:attr:`MagCalibration.pays` False: the recording's field was
     clean) is not applied unless ``only_if_pays=False`` (logged). ``decision``: how a two-regime
@@ -238,7 +253,10 @@ def apply_to_sequence(seq: Sequence, cal: MagCalibration, *, only_if_pays: bool 
     # replace, not a positional rebuild: every other field (the masks included) is kept as loaded
     new = dataclasses.replace(imu, mag=cal.apply(imu.mag, imu.rate_hz, decision=decision))
     meta = dict(seq.meta)
-    meta["mag_calibration"] = {"hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
+    # what was applied (results and bench rows name it): "file" (``mag_calib=FILE``) or "given"
+    meta["mag_calibration"] = {"applied": "file" if file else "given", "file": file,
+                               "hard_iron_uT": cal.hard_iron_uT.tolist(), "soft_iron": cal.soft_iron.tolist(),
+                               "sigma": None if cal.sigma is None else cal.sigma.tolist(),
                                "method": cal.method, "source": cal.source}
     if cal.raw_norm_uT and cal.field_uT:
         meta["mag_calibration"]["regime_decision"] = decision

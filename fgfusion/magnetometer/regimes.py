@@ -31,6 +31,18 @@ def moving_samples(imu: ImuData, *, min_rate_deg_s: float = 5.0, window_s: float
     return (c[b] - c[a]) / (b - a) > np.radians(min_rate_deg_s)
 
 
+def measured_mag(imu: ImuData) -> np.ndarray:
+    """True where the magnetometer measured: the sample measured (``mask``), the magnetometer too
+    (``mag_mask``: a slower magnetometer's rows between its samples hold the loader's
+    interpolations — chords of the turning field, shorter than it), and not a zero row."""
+    ok = imu.mag.any(axis=1)
+    if imu.mask is not None:
+        ok &= imu.mask
+    if imu.mag_mask is not None:
+        ok &= imu.mag_mask
+    return ok
+
+
 REGIME_DECISIONS = ("forward", "smoothed")
 
 

@@ -49,26 +49,36 @@ def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
     return rot.rotate(rot.exp(-_rotation_over(t, gyr, dt, t - delay_s, t)), mag)
 
 
-def estimate_mag_delay(t, gyr, dt, mag, grid_s=None) -> np.ndarray:
+def estimate_mag_delay(t, gyr, dt, mag, grid_s=None, measured=None, max_gap_s: float = 0.05) -> np.ndarray:
     """The magnetometer's delay against the gyro (s) from their consistency alone (no truth), as
     known at each sample (causal: from the samples up to it). A field constant in the navigation
     frame turns in the body by the gyro's rotation, so ``m(t_i) = Exp(−θ_{i−1,i}) m(t_{i−1})`` for
     the delayed samples when τ is right: τ minimises the squared residual summed over the samples
     turning faster than 30 °/s so far (a grid, refined by a parabola); 0 until 200 such samples
-    have been seen (at rest the delay does not matter: the field does not turn)."""
+    have been seen (at rest the delay does not matter: the field does not turn). ``measured`` (N,)
+    bool: the magnetometer's own samples (``ImuData.mag_mask``); each is paired with the measured
+    one before it, within ``max_gap_s`` (the gyro's rotation between them summed as increments)."""
     N = len(t)
     out = np.zeros(N)
     fast = np.linalg.norm(gyr, axis=1) > np.radians(30)
+    prev = np.arange(N) - 1
+    if measured is not None and not np.all(measured):
+        m_idx = np.flatnonzero(measured)
+        prev = np.full(N, -1)
+        prev[m_idx[1:]] = m_idx[:-1]
+        fast &= measured
+        fast &= (prev >= 0) & (t - t[np.maximum(prev, 0)] <= max_gap_s)
     fast[0] = False
     i = np.flatnonzero(fast)
+    ip = prev[i]
     if len(i) < 200:
         return out
     grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
     cost = np.empty((len(i), len(grid)))
     integral = _gyro_integral(t, gyr, dt)  # once for the whole grid
     for g, tau in enumerate(grid):
-        th = _rotation_between(integral, t[i - 1] - tau, t[i] - tau)
-        cost[:, g] = np.sum((mag[i] - _rotate_by(-th, mag[i - 1])) ** 2, axis=1)
+        th = _rotation_between(integral, t[ip] - tau, t[i] - tau)
+        cost[:, g] = np.sum((mag[i] - _rotate_by(-th, mag[ip])) ** 2, axis=1)
     cost = np.cumsum(cost, axis=0)
     j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
     r = np.arange(len(i))
