@@ -30,6 +30,8 @@ import numpy as np
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion.datapath import data_path
+from fgfusion.graph.imu_only import calibrate_sequence
+from fgfusion.magnetometer import model, regimes
 
 MAGNET = "32+33+35+36"
 B_TRUE = np.array([30.0, -12.0, 8.0])

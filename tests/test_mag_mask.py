@@ -13,8 +13,10 @@ gives what the 200 Hz one gives, within the noise of 20 times fewer samples.
 import numpy as np
 import pytest
 
-from fgfusion import datasets, estimators, magcal
+from fgfusion import datasets, estimators
 from fgfusion import rotations as rot
+from fgfusion.graph.imu_only import calibrate_sequence
+from fgfusion.magnetometer import model as magcal
 
 B_TRUE = np.array([30.0, -12.0, 8.0])
 S_TRUE = np.diag([1.08, 1.0, 0.95])
