@@ -42,3 +42,13 @@ def test_an_import_back_up_breaks_it(lint_available, tmp_path):
     out = _lint(tmp_path)
     assert out.returncode != 0, out.stdout
     assert "fgfusion.metrics -> fgfusion.graph.smoother" in out.stdout, out.stdout
+
+
+def test_no_import_circle_anywhere():
+    """Every import counted, those inside functions too (.ci/import_graph.py): the contract above allows
+    a circle inside one layer (graph.batch <-> graph.iron, device.live <-> device.live_graph landed that
+    way, and only CI's separate step saw them); this test is the same check inside the test command."""
+    out = subprocess.run([sys.executable, str(ROOT / ".ci" / "import_graph.py")], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert " 0 circles" in out.stdout, out.stdout

@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -32,25 +31,9 @@ import numpy as np
 from ..registry import parse_options
 from ..types import ImuData, Sequence
 from .emulator import R_FRD_SENSOR
+from .samples import Estimate, LiveSample
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class LiveSample:
-    t: float  # board clock, s
-    gyr: np.ndarray  # rad/s, FRD
-    acc: np.ndarray  # m/s², FRD, specific force
-    mag: np.ndarray | None  # µT, FRD
-    session: int = 1
-
-
-@dataclass(frozen=True)
-class Estimate:
-    t: float
-    quat_wxyz: np.ndarray  # q_nb, body (FRD) -> NED
-    cov: np.ndarray | None = None  # 3×3 right-perturbation rotation covariance, rad²
-    extras: dict = field(default_factory=dict)
 
 
 class OnlineEstimator(Protocol):

@@ -35,7 +35,7 @@ from ..graph.params import SmootherParams, characterise
 from ..magnetometer.supervisor import MagSupervisor
 from ..sequence_setup import G
 from ..types import ImuData, Sequence
-from .live import Estimate, LiveSample
+from .samples import Estimate, LiveSample
 
 
 class LiveGraph:

@@ -45,8 +45,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     for j in gb.bias_keys:
         values.insert(B(int(j)), prob.bias_rest if start is None else np.asarray(start.atPoint3(B(int(j)))))
     if iron is not None:
-        from .iron import KEY_IRON
-        values.insert(KEY_IRON, iron.theta0)
+        values.insert(iron.key, iron.theta0)
         graph.add(iron.prior())
     for k in range(prob.n_kf - 1):
         graph.add(gb.ahrs(k))
@@ -93,8 +92,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
             ka = kall[prob.mag_aiding]
             lin += gb.mag_factors(ka, Rk[ka], lin_values=values)
         elif prob.use_mag:  # the clean regime's heading factors, then the iron regime's
-            from .iron import KEY_IRON
-            theta = np.asarray(values.atVector(KEY_IRON))
+            theta = np.asarray(values.atVector(iron.key))
             if it > 0:
                 iron.decide(theta)
             ka = kall[prob.mag_aiding & ~iron.regime]

@@ -7,6 +7,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, X
 
+from .. import rotations as rot
 from . import factors as fx
 from .preintegration import preintegrate
 from .problem import G, Problem
@@ -194,3 +195,21 @@ def _inclination(prob: Problem, R: np.ndarray) -> float | None:
     inc = np.arctan2(h @ down, np.linalg.norm(h - np.outer(h @ down, down), axis=1))
     quiet = np.abs(prob.kf_acc_norm[prob.mag_aiding] - G) < 0.02 * G
     return float(np.median(inc[quiet] if quiet.sum() > 10 else inc))
+
+
+def _imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray):
+    """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance."""
+    Q = prob.interval_rotations(bias_k)
+    N = len(prob.t)
+    i = np.arange(N)
+    k = prob.kf_of_sample
+    jj = i - prob.kf_idx[k]
+    qk = rot.from_matrix(Rk)
+    dq = Q[k, jj]
+    q = rot.normalize(rot.mul(qk[k], dq))
+    cov = None
+    if cov_k is not None:
+        D = fx.mat(dq)
+        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return q, cov, bias_k[k]

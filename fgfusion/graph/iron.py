@@ -63,6 +63,8 @@ def theta_to_calibration(theta: np.ndarray, cov: np.ndarray | None = None):
 class Iron:
     """The iron variable's factors and regime decisions for one :class:`Problem`."""
 
+    key = KEY_IRON  # the batch solver reads the variable through this (graph.batch imports nothing of here)
+
     def __init__(self, prob, m_n: np.ndarray, theta0: np.ndarray, regime: np.ndarray, regimes_fn,
                  heading_from_iron: bool = False):
         self.prob = prob
@@ -188,8 +190,7 @@ def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz):
 def _plain_track(prob, out: dict):
     from gtsam.symbol_shorthand import X
 
-    from .builder import _bias_per_kf, _rot_matrices
-    from .smoother import _imu_rate
+    from .builder import _bias_per_kf, _imu_rate, _rot_matrices
     R = _rot_matrices(out["values"], [X(k) for k in range(prob.n_kf)])
     return _imu_rate(prob, R, None, _bias_per_kf(out["values"], prob))
 

@@ -37,9 +37,8 @@ from gtsam.symbol_shorthand import B, X
 from .. import rotations as rot
 from .. import sequence_setup
 from ..types import OrientationTrack, Sequence
-from . import factors as fx
 from .batch import _batch, _marginals_bayes_tree
-from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey
+from .builder import KEY_A, KEY_C, _bias_per_kf, _imu_rate, _inclination, _rot_matrices, akey, ckey
 from .iron import KEY_IRON, theta_to_calibration
 from .online import _online
 from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams
@@ -75,24 +74,6 @@ class SmootherResult:
     mag_calibration: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
-
-
-def _imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray):
-    """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance."""
-    Q = prob.interval_rotations(bias_k)
-    N = len(prob.t)
-    i = np.arange(N)
-    k = prob.kf_of_sample
-    jj = i - prob.kf_idx[k]
-    qk = rot.from_matrix(Rk)
-    dq = Q[k, jj]
-    q = rot.normalize(rot.mul(qk[k], dq))
-    cov = None
-    if cov_k is not None:
-        D = fx.mat(dq)
-        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
-        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    return q, cov, bias_k[k]
 
 
 MODES = ("batch", "isam2", "fixed_lag")
