@@ -81,3 +81,13 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_sep("-", f"skipped: {len(skipped)} tests, by reason")
     for reason, n in reasons.most_common():
         terminalreporter.write_line(f"{n:4d}  {reason}")
+
+
+def load_all_real(data_root: Path, data, slam_rel: str):
+    """EuRoC V1_01's real IMU (truth tilt fixed) with the real SLAM run ``slam_rel`` (a path under the
+    data root), body poses: the all-real case, loaded as the bench loads it."""
+    from fgfusion.bench import load_sequences
+    for rel in ("euroc_v101_micro/mav0/imu0/data.csv", slam_rel):
+        data(rel)
+    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
+                          slam_file=str(data_root / slam_rel), slam_pose="body")[0]

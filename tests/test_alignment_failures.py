@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import load_all_real
 
 from fgfusion import alignment, datasets
 from fgfusion import rotations as rot
@@ -52,11 +53,7 @@ def _loop_reference(rel_ref, slam, q_imu_cam, jump_rad=JUMP, drift_rad_per_s=DRI
 
 @pytest.fixture(scope="module")
 def euroc(data_root, data):
-    from fgfusion.bench import load_sequences
-    for rel in ("euroc_v101_micro/mav0/imu0/data.csv", VISLAM):
-        data(rel)
-    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
-                          slam_file=str(data_root / VISLAM), slam_pose="body")[0]
+    return load_all_real(data_root, data, VISLAM)
 
 
 def _gyro(seq):

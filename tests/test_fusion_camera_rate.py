@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import load_all_real
 
 from fgfusion import estimators, metrics
 
@@ -20,11 +21,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def camera(data_root, data):
-    from fgfusion.bench import load_sequences
-    for rel in ("euroc_v101_micro/mav0/imu0/data.csv", CAMERA_RUN):
-        data(rel)
-    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
-                          slam_file=str(data_root / CAMERA_RUN), slam_pose="body")[0]
+    return load_all_real(data_root, data, CAMERA_RUN)
 
 
 def _run(seq, method):

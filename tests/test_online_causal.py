@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import load_all_real
 
 from fgfusion import estimators
 from fgfusion.bench import cut_sequence as cut
@@ -79,11 +80,7 @@ def test_the_forward_regime_decision_is_that_of_every_prefix_and_lags_the_smooth
 
 @pytest.fixture(scope="module")
 def euroc(data_root, data):
-    from fgfusion.bench import load_sequences
-    for rel in ("euroc_v101_micro/mav0/imu0/data.csv", VISLAM):
-        data(rel)
-    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
-                          slam_file=str(data_root / VISLAM), slam_pose="body")[0]
+    return load_all_real(data_root, data, VISLAM)
 
 
 @pytest.mark.parametrize("method", ONLINE)

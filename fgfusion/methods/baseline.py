@@ -56,8 +56,6 @@ from ..types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
 
-_MIN_REST_S = 2.0
-
 
 def _initial_angles(z: np.ndarray, n: int) -> np.ndarray:
     zz = z[:max(1, n)]
@@ -96,7 +94,7 @@ def characterise_for_ekf(imu, *, calibration=None, rest_s: float | None = None,
         n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
         n_init = min(10, max(1, n_rest))
         if noise == "characterised" or init_bias == "rest" or acc_offset == "level":
-            if float(rest) >= _MIN_REST_S and n_rest >= 10:
+            if float(rest) >= setup.MIN_REST_S and n_rest >= 10:
                 cal = cal_mod.characterise_imu(imu, float(rest), acc_offset=acc_offset,
                                                declination_deg=declination_deg, source=source)
             else:
