@@ -105,14 +105,15 @@ def _offset_case(true_offset_s, seed, sigma_deg=0.5, rate_hz=20.0, duration_s=60
     t is the body's pose at t + δ, with ``sigma_deg`` of pose noise."""
     rng = np.random.default_rng(seed)
     t = np.arange(0, duration_s, 0.005)
-
-    def motion(tt):
-        return rot.from_euler_zyx(0.5 * np.sin(2 * np.pi * 0.31 * tt), 0.4 * np.sin(2 * np.pi * 0.23 * tt + 1.0),
-                                  1.2 * np.sin(2 * np.pi * 0.11 * tt))
-    ref = OrientationTrack(t, motion(t), frame="gyro")
+    ref = OrientationTrack(t, _offset_motion(t), frame="gyro")
     ts = np.arange(1.0, duration_s - 1.0, 1.0 / rate_hz)
-    slam = OrientationTrack(ts, _noisy(motion(ts + true_offset_s), np.radians(sigma_deg), rng), frame="slam")
+    slam = OrientationTrack(ts, _noisy(_offset_motion(ts + true_offset_s), np.radians(sigma_deg), rng), frame="slam")
     return ref, slam
+
+
+def _offset_motion(tt):
+    return rot.from_euler_zyx(0.5 * np.sin(2 * np.pi * 0.31 * tt), 0.4 * np.sin(2 * np.pi * 0.23 * tt + 1.0),
+                              1.2 * np.sin(2 * np.pi * 0.11 * tt))
 
 
 @pytest.mark.parametrize("true_offset_s", [0.10, 0.24])
@@ -136,6 +137,48 @@ def test_time_offset_respects_max_offset():
     est = al.estimate_time_offset(ref, slam, np.array([1.0, 0, 0, 0]), max_offset_s=0.2)
     assert abs(est["offset_s"]) <= 0.2 + 1e-12
     assert est["at_bound"]
+
+
+def test_an_interpolated_track_carries_nothing_and_is_read_afresh():
+    """A track's behaviour does not depend on whether something interpolated it before: it pickles
+    (a Dask worker returns it) and compares the same, and a track changed afterwards is read as it is
+    now. Before, the slerp was cached on the track (``_slerp_cache``, a closure): the track no longer
+    pickled, and the offset search on the changed track used its old rotations (failed before)."""
+    import copy
+    import pickle
+
+    ref, slam = _offset_case(0.10, 0)
+    before = dict(vars(ref))
+    first = al.estimate_time_offset(ref, slam, np.array([1.0, 0, 0, 0]), max_offset_s=0.3)
+    assert vars(ref).keys() == before.keys()
+    again = pickle.loads(pickle.dumps(ref))
+    np.testing.assert_array_equal(again.quat_wxyz, ref.quat_wxyz)
+    copy.deepcopy(ref)
+    # the same track object, its motion replaced by one 0.05 s later: the SLAM's stamp t is then
+    # this reference at t + 0.15, and the estimate follows
+    ref.quat_wxyz = _offset_motion(ref.t - 0.05)
+    moved = al.estimate_time_offset(ref, slam, np.array([1.0, 0, 0, 0]), max_offset_s=0.3)
+    assert abs(moved["offset_s"] - first["offset_s"] - 0.05) < 3 * first["sigma_s"]
+
+
+def test_an_interpolator_is_its_own_copy_of_the_track():
+    """:class:`TrackInterpolator`: the slerp of the track (scipy's, clamped to its span), unchanged by
+    later writes into the track's arrays; one built by the caller gives the same residuals as the
+    track itself."""
+    from scipy.spatial.transform import Slerp
+
+    ref, slam = _offset_case(0.10, 0)
+    at = al.TrackInterpolator(ref)
+    ts = np.array([ref.t[0] - 1.0, 0.3337, 5.01, ref.t[-1] + 2.0])
+    want = Slerp(ref.t, Rotation.from_quat(rot.wxyz_to_xyzw(ref.quat_wxyz)))(np.clip(ts, ref.t[0], ref.t[-1]))
+    assert np.all(rot.angle_between(at(ts), rot.from_rotation(want)) < 1e-12)
+    kept = at(ts)
+    ref.quat_wxyz[:] = (1.0, 0.0, 0.0, 0.0)
+    np.testing.assert_array_equal(at(ts), kept)
+    i0, i1 = np.arange(0, 50), np.arange(1, 51)
+    np.testing.assert_array_equal(al.pair_residuals(at, slam.t, slam.quat_wxyz, np.array([1.0, 0, 0, 0]), 0.1, i0, i1),
+                                  al.pair_residuals(_offset_case(0.10, 0)[0], slam.t, slam.quat_wxyz,
+                                                    np.array([1.0, 0, 0, 0]), 0.1, i0, i1))
 
 
 def test_gravity_auto_is_the_sources_word_not_the_first_frames_tilt():

@@ -9,7 +9,7 @@ from conftest import load_all_real
 
 from fgfusion import alignment, datasets
 from fgfusion import rotations as rot
-from fgfusion.alignment.association import pair_residuals
+from fgfusion.alignment.association import TrackInterpolator, pair_residuals
 from fgfusion.types import OrientationTrack
 
 VISLAM = "trajectories/rpg_euroc_v101_vislam_ba/stamped_ba_estimate0.txt"
@@ -27,9 +27,10 @@ def _loop_reference(rel_ref, slam, q_imu_cam, jump_rad=JUMP, drift_rad_per_s=DRI
     outlier = np.zeros(n, bool)
     v = list(np.flatnonzero(valid))
     seg = np.full(n, -1, int)
+    rel_at = TrackInterpolator(rel_ref)  # built once for the many pairs
 
     def bad(i, j):
-        r = pair_residuals(rel_ref, t, q, q_imu_cam, offset_s, np.array([i]), np.array([j]))[0]
+        r = pair_residuals(rel_at, t, q, q_imu_cam, offset_s, np.array([i]), np.array([j]))[0]
         return r > jump_rad + drift_rad_per_s * (t[j] - t[i])
 
     cur, s_id, breaks = v[0], 0, []

@@ -10,7 +10,13 @@ evo keeps ``sync`` apart from ``align``):
 * :mod:`.pipeline` — :func:`align` and :func:`fit_world`, the steps in order.
 """
 
-from .association import consecutive_pairs, gyro_track, interpolator, pair_residuals, relative_rotation_pairs
+from .association import (
+    TrackInterpolator,
+    consecutive_pairs,
+    gyro_track,
+    pair_residuals,
+    relative_rotation_pairs,
+)
 from .clock import estimate_time_offset
 from .failures import detect_slam_failures
 from .pipeline import align, align_causal, fit_world, preparation_time
@@ -49,5 +55,5 @@ __all__ = ["fit_rotation", "relative_rotation_pairs", "estimate_camera_to_imu",
            "Alignment", "align", "align_causal", "preparation_time", "fit_world", "apply_alignment", "auto_window", "gyro_track",
            "resolve_camera_to_imu", "resolve_time_offset", "resolve_gravity", "GRAVITY", "known_q_imu_cam", "CAMERA_TO_IMU",
            "HandEye", "ClockOffset", "Failures", "WorldFit", "WARN_RESIDUAL_DEG", "WORLD_TO_NAV",
-           "CAMERA_TO_IMU_LABELS", "interpolator", "pair_residuals", "consecutive_pairs",
+           "CAMERA_TO_IMU_LABELS", "TrackInterpolator", "pair_residuals", "consecutive_pairs",
            "conditioning", "robust_hand_eye", "undetermined_axis"]

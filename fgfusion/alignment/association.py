@@ -15,7 +15,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from .. import rotations as rot
 from ..types import OrientationTrack
 
-__all__ = ["gyro_track", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals", "interpolator"]
+__all__ = ["gyro_track", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
+           "TrackInterpolator", "as_interpolator"]
 
 GYRO_INTERVALS = ("forward", "backward")
 
@@ -69,29 +70,41 @@ def relative_rotation_pairs(q_a: np.ndarray, q_b: np.ndarray, t: np.ndarray, lag
     return va[big], vb[big]
 
 
-def interpolator(track: OrientationTrack):
-    """``t -> q`` by slerp (clamped to the span); cached on the track: the offset search and the
-    failure detection evaluate it hundreds of times."""
-    f = getattr(track, "_slerp_cache", None)
-    if f is None:
-        s = Slerp(track.t, Rotation.from_quat(rot.wxyz_to_xyzw(track.quat_wxyz)))
-        t0, t1 = track.t[0], track.t[-1]
+class TrackInterpolator:
+    """``t -> q`` of one track by slerp, clamped to its span ``[t0, t1]``. Built once (O(N)) by the
+    caller and passed to what evaluates it many times (the offset search, the failure check, the
+    hand-eye: hundreds of calls). It keeps its own copy of the track's stamps and rotations: a
+    track changed afterwards does not change it, and the track itself carries nothing (it stays
+    equal, copyable and picklable whether or not it was interpolated)."""
 
-        def f(t):
-            return rot.xyzw_to_wxyz(s(np.clip(t, t0, t1)).as_quat())
-        track._slerp_cache = f
-    return f
+    __slots__ = ("t0", "t1", "_slerp")
+
+    def __init__(self, track: OrientationTrack):
+        t = np.array(track.t, dtype=float)
+        self._slerp = Slerp(t, Rotation.from_quat(rot.wxyz_to_xyzw(np.array(track.quat_wxyz, dtype=float))))
+        self.t0, self.t1 = float(t[0]), float(t[-1])
+
+    def __call__(self, t) -> np.ndarray:
+        return rot.xyzw_to_wxyz(self._slerp(np.clip(t, self.t0, self.t1)).as_quat())
 
 
-def pair_residuals(rel_ref: OrientationTrack, t_slam: np.ndarray, q_slam_cam: np.ndarray,
+def as_interpolator(ref: OrientationTrack | TrackInterpolator) -> TrackInterpolator:
+    """``ref`` itself when it is an interpolator (the caller's, built once), else a new one of the track."""
+    return ref if isinstance(ref, TrackInterpolator) else TrackInterpolator(ref)
+
+
+def pair_residuals(rel_ref: TrackInterpolator | OrientationTrack, t_slam: np.ndarray, q_slam_cam: np.ndarray,
                    q_imu_cam: np.ndarray, offset_s, i0: np.ndarray, i1: np.ndarray) -> np.ndarray:
     """Angles between the reference's relative rotation over ``[t_i0 + δ, t_i1 + δ]`` and the
     SLAM's over ``[t_i0, t_i1]`` mapped into the body (``q_ic B q_ic⁻¹``). ``offset_s``: one δ, or
     one per SLAM sample (a running estimate): a pair then takes its later sample's δ for both ends
-    (a change of δ inside a pair is no rotation)."""
+    (a change of δ inside a pair is no rotation). ``rel_ref``: the caller's
+    :class:`TrackInterpolator` of the reference, built once for its many calls (a track is
+    interpolated anew on each call)."""
+    rel_ref = as_interpolator(rel_ref)
     i0, i1 = np.asarray(i0, int), np.asarray(i1, int)
     d = offset_s if np.ndim(offset_s) == 0 else np.tile(np.asarray(offset_s, float)[i1], 2)
-    qa = interpolator(rel_ref)(np.concatenate([t_slam[i0], t_slam[i1]]) + d)
+    qa = rel_ref(np.concatenate([t_slam[i0], t_slam[i1]]) + d)
     a = rot.mul(rot.conj(qa[:len(i0)]), qa[len(i0):])
     b = rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])), rot.conj(q_imu_cam))
     return rot.angle_between(a, b)

@@ -9,7 +9,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import OrientationTrack
-from .association import consecutive_pairs, pair_residuals
+from .association import TrackInterpolator, as_interpolator, consecutive_pairs, pair_residuals
 from .result import ClockOffset
 
 log = logging.getLogger(__name__)
@@ -17,7 +17,7 @@ log = logging.getLogger(__name__)
 __all__ = ["estimate_time_offset", "running_time_offset", "RunningOffset"]
 
 
-def estimate_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
+def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
                          max_offset_s: float = 0.25, max_pair_s: float = 2.0,
                          min_rate_rad_s: float = np.radians(2.0), around_s: float | None = None,
                          half_width_s: float | None = None, warn: bool = True) -> ClockOffset:
@@ -33,10 +33,13 @@ def estimate_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_im
 
     ``sigma_s`` is from the cost's curvature and its residual (a Gauss-Newton variance).
     ``around_s``/``half_width_s``: search only ``around_s ± half_width_s`` (inside the bounds; a
-    re-run that starts from an earlier estimate, :func:`running_time_offset`)."""
+    re-run that starts from an earlier estimate, :func:`running_time_offset`). ``rel_ref``: a
+    track, or the caller's :class:`~.association.TrackInterpolator` of it (built once when the
+    caller also checks failures or fits the hand-eye against it)."""
+    rel_ref = as_interpolator(rel_ref)
     t = slam.t
-    i0, i1 = consecutive_pairs(t, slam.valid & (t >= rel_ref.t[0] + max_offset_s)
-                               & (t <= rel_ref.t[-1] - max_offset_s), max_pair_s)
+    i0, i1 = consecutive_pairs(t, slam.valid & (t >= rel_ref.t0 + max_offset_s)
+                               & (t <= rel_ref.t1 - max_offset_s), max_pair_s)
     if len(i0) >= 3:
         rate = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) / (t[i1] - t[i0])
         fast = rate >= min_rate_rad_s

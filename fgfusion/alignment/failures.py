@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..types import OrientationTrack
-from .association import pair_residuals
+from .association import TrackInterpolator, as_interpolator, pair_residuals
 from .result import Failures
 
 __all__ = ["detect_slam_failures", "MAX_OUTLIER_RUN", "MAX_OUTLIER_RUN_S", "REINIT_PERSIST"]
@@ -17,7 +17,7 @@ __all__ = ["detect_slam_failures", "MAX_OUTLIER_RUN", "MAX_OUTLIER_RUN_S", "REIN
 MAX_OUTLIER_RUN, MAX_OUTLIER_RUN_S, REINIT_PERSIST = 5, 2.0, 3
 
 
-def detect_slam_failures(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
+def detect_slam_failures(rel_ref: OrientationTrack | TrackInterpolator, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
                          jump_rad: float = np.radians(4.0), drift_rad_per_s: float = np.radians(0.5),
                          offset_s: float = 0.0, max_outlier_run: int = MAX_OUTLIER_RUN,
                          max_outlier_run_s: float = MAX_OUTLIER_RUN_S,
@@ -37,10 +37,12 @@ def detect_slam_failures(rel_ref: OrientationTrack, slam: OrientationTrack, q_im
     One residual pass over the consecutive pairs; the sequential walk only visits the flagged
     ones. Each verdict looks at most at the samples named above, so it is causal once its
     ``decided_t`` (the last SLAM stamp looked at) has arrived. ``gaps``: intervals longer than 5×
-    the median (tracking lost); ``breaks``: the times at which new segments start."""
+    the median (tracking lost); ``breaks``: the times at which new segments start. ``rel_ref``: a
+    track or the caller's :class:`~.association.TrackInterpolator` of it."""
+    rel_ref = as_interpolator(rel_ref)
     t, q = slam.t, slam.quat_wxyz
     n = len(t)
-    valid = slam.valid & (t + offset_s >= rel_ref.t[0]) & (t + offset_s <= rel_ref.t[-1])
+    valid = slam.valid & (t + offset_s >= rel_ref.t0) & (t + offset_s <= rel_ref.t1)
     outlier = np.zeros(n, bool)
     seg = np.full(n, -1, int)
     decided = np.full(n, np.nan)

@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import OrientationTrack
-from .association import interpolator
+from .association import TrackInterpolator
 from .clock import estimate_time_offset
 from .failures import detect_slam_failures
 from .result import WARN_RESIDUAL_DEG, Alignment
@@ -93,10 +93,13 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
         raise ValueError(f"alignment window [{t0:.3f}, {t1:.3f}] s holds {int(m.sum())} valid SLAM "
                          "samples inside the reference's span; at least 3 are needed")
     info: dict = {"window_samples": int(m.sum())}
+    # one interpolator of the relative reference for the hand-eye, the offset search and the
+    # failure check (each evaluates it many times)
+    rel_at = TrackInterpolator(rel)
 
     def hand_eye(offset):
         ts = slam.t[m]
-        q_rel = interpolator(rel)(ts + offset)
+        q_rel = rel_at(ts + offset)
         return robust_hand_eye(q_rel, slam.quat_wxyz[m], ts, lag_s, min_angle_rad)
 
     def he_info(he):
@@ -128,7 +131,7 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
             q_ic = he.q_imu_cam_wxyz
             info.update(he_info(he))
     if offset is None:
-        to = estimate_time_offset(rel, slam.subset(inside) if not inside.all() else slam, q_ic)
+        to = estimate_time_offset(rel_at, slam.subset(inside) if not inside.all() else slam, q_ic)
         offset = to.offset_s
         info.update(time_offset_sigma_s=to.sigma_s, time_offset_pairs=to.pairs,
                     time_offset_residual_rad=to.residual_rad)
@@ -141,7 +144,7 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
 
     n = len(slam)
     if failures:
-        fd = detect_slam_failures(rel, slam, q_ic, offset_s=offset)
+        fd = detect_slam_failures(rel_at, slam, q_ic, offset_s=offset)
         segment, outlier, breaks, n_out = fd.segment, fd.outlier, fd.breaks, fd.outliers
         n_valid = int(inside.sum())
         if len(breaks) + n_out > max(3, 0.2 * n_valid):
@@ -178,7 +181,7 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
     q_ic, offset, segment, outlier = al.q_imu_cam_wxyz, al.time_offset_s, al.segment, al.outlier
     inside = slam.valid & ~outlier & (slam.t + offset >= ref.t[0]) & (slam.t + offset <= ref.t[-1])
     info = dict(al.info)
-    q_nb_all = interpolator(ref)(slam.t + offset)
+    q_nb_all = TrackInterpolator(ref)(slam.t + offset)
     seg_q, rms_all, gused = [], [], "free"
     for sid in range(int(segment.max()) + 1 if (segment >= 0).any() else 0):
         sm = (segment == sid) & inside
@@ -271,6 +274,7 @@ def _choose_mount(rel: OrientationTrack, slam: OrientationTrack, candidates: lis
     ``min_pairs``), one candidate mount's median disagreement with the gyro is below ``ratio`` ×
     every other's; ``(T, that mount)``. None decides: ``(end of the data, the first candidate)``."""
     from .association import consecutive_pairs, pair_residuals
+    rel_at = TrackInterpolator(rel)
     uniq = [candidates[0]] + [q for q in candidates[1:] if rot.angle_between(q, candidates[0]) > np.radians(5.0)]
     if len(uniq) == 1:
         return float(slam.t[0]), uniq[0]
@@ -284,7 +288,7 @@ def _choose_mount(rel: OrientationTrack, slam: OrientationTrack, candidates: lis
     while T <= rel.t[-1]:
         m = slam.t[i1] <= T - max_offset_s
         if m.sum() >= min_pairs:
-            r = np.array([np.median(pair_residuals(rel, slam.t, slam.quat_wxyz, q, 0.0, i0[m], i1[m])) for q in uniq])
+            r = np.array([np.median(pair_residuals(rel_at, slam.t, slam.quat_wxyz, q, 0.0, i0[m], i1[m])) for q in uniq])
             b = int(np.argmin(r))
             if np.all(r[b] < ratio * np.delete(r, b)):
                 return T, uniq[b]
