@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__, datasets, estimators, sequence_setup
 from . import rotations as rot
-from .fingerprints import ContentCache, caching, code_digest, code_identity, jsonable, sequence_digest
+from .fingerprints import ContentCache, code_digest, code_identity, jsonable, sequence_digest
 from .metrics import Scores, score
 from .types import OrientationTrack, Sequence
 
@@ -154,13 +154,9 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
     command line (``"thesis,fuse-t2t:rho=0.3"``). ``cache``: what the methods may share (the SLAM
     preparation of ``slam`` and ``fuse-*``; content-keyed, so no row depends on which ran
     before): a new one for this run unless given (a parallel worker passes its own)."""
-    with caching(cache if cache is not None else ContentCache()):
-        return _run_bench(sequences, methods, calibration=calibration, keep_tracks=keep_tracks,
-                          progress=progress, fail_fast=fail_fast, euler=euler)
-
-
-def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_fast, euler) -> BenchResult:
     from tqdm import tqdm
+
+    cache = cache if cache is not None else ContentCache()
 
     if isinstance(sequences, Sequence):
         sequences = [sequences]
@@ -195,7 +191,7 @@ def _run_bench(sequences, methods, *, calibration, keep_tracks, progress, fail_f
             row["setup_s"] = 0.0
         t0 = time.perf_counter()
         try:
-            track = estimators.run(name, seq, **params)
+            track = estimators.run(name, seq, cache=cache, **params)
         except Exception as exc:  # noqa: BLE001 - reported in the row; the bench goes on
             if fail_fast:
                 raise

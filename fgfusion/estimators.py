@@ -8,11 +8,13 @@ Methods take keyword parameters; a method spec on the command line is ``NAME[:ke
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import math
 
 import numpy as np
 
+from .fingerprints import ContentCache
 from .registry import Entry, check_keywords, check_types, parse_options
 from .types import ImuData, OrientationTrack, Sequence
 
@@ -179,10 +181,15 @@ def bridge_masked(name: str, sequence: Sequence) -> Sequence:
     return dataclasses.replace(sequence, imu=bridged)
 
 
-def run(name: str, sequence: Sequence, *, full: bool = False, **params):
+def run(name: str, sequence: Sequence, *, full: bool = False, cache: ContentCache | None = None, **params):
     """Run method ``name`` on ``sequence`` and return its :class:`OrientationTrack`; unknown
     parameters, or values of the wrong kind, raise ``ValueError``. Masked IMU samples are bridged
     (:func:`bridge_masked`) and marked in ``track.extras["imu_masked"]``.
+
+    ``cache``: the caller's :class:`~fgfusion.fingerprints.ContentCache` (the bench's one per run,
+    a parallel worker's one per process), handed to the methods that share work through one (a
+    ``cache`` parameter: the SLAM preparation of ``slam`` and ``fuse-*``); the others ignore it.
+    None: nothing is shared.
 
     ``full=True`` returns the method's whole result instead, an object whose ``track`` is that
     track — for the smoothers (``fg-*``) the :class:`fgfusion.graph.SmootherResult` with the
@@ -199,10 +206,15 @@ def run(name: str, sequence: Sequence, *, full: bool = False, **params):
     if sequence.imu is None and name not in CAMERA_ONLY:
         raise ValueError(f"method {name} needs an IMU; {sequence.name} is a camera-only recording "
                          f"(methods for it: {', '.join(sorted(CAMERA_ONLY))})")
+    if cache is not None and not isinstance(cache, ContentCache):
+        raise TypeError(f"estimators.run({name!r}): cache must be a fgfusion.fingerprints.ContentCache or None, "
+                        f"got {type(cache).__name__}")
     entry = METHODS[name]
     func = entry.load()
     check_keywords(func, params, f"method {name}")
     check_types(func, params, f"method {name}")
+    if cache is not None and "cache" in inspect.signature(func).parameters:
+        params = dict(params, cache=cache)
     if full and entry.full is None:
         have = ", ".join(n for n, e in METHODS.items() if e.full) or "none"
         raise ValueError(f"method {name}: no full result (full=True is for: {have})")

@@ -9,8 +9,6 @@ rows with them (:mod:`fgfusion.store`). Below both: imports the standard library
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import dataclasses
 import functools
 import hashlib
@@ -30,7 +28,7 @@ from . import __version__
 
 __all__ = ["jsonable", "code_identity", "code_digest", "json_digest", "source_hash", "sequence_digest",
            "feed", "content_digest", "Unhashable", "file_identity", "file_stamps", "NUMERICAL_DEPENDENCIES",
-           "ContentCache", "caching", "active_cache"]
+           "ContentCache"]
 
 
 def jsonable(obj):
@@ -288,27 +286,6 @@ class ContentCache:
     def stats(self) -> dict:
         with self._lock:
             return {"hits": self._hits, "misses": self._misses, "entries": len(self._items)}
-
-
-# the cache a caller made active for what runs inside its ``with caching(cache):`` (None outside:
-# nothing is cached). A context variable, so threads and tasks see their own caller's cache.
-_ACTIVE: contextvars.ContextVar = contextvars.ContextVar("fgfusion_active_cache", default=None)
-
-
-@contextlib.contextmanager
-def caching(cache: ContentCache | None):
-    """Make ``cache`` the one the code inside uses (the estimators the bench runs find it with
-    :func:`active_cache`); the previous one (usually none) is restored after."""
-    token = _ACTIVE.set(cache)
-    try:
-        yield cache
-    finally:
-        _ACTIVE.reset(token)
-
-
-def active_cache() -> ContentCache | None:
-    """The cache of the innermost :func:`caching` block, or None."""
-    return _ACTIVE.get()
 
 
 def package_roots() -> list[Path]:

@@ -35,7 +35,7 @@ from ..alignment import (  # noqa: F401
     resolve_gravity,
     resolve_time_offset,
 )
-from ..fingerprints import ContentCache, Unhashable, active_cache, content_digest
+from ..fingerprints import ContentCache, Unhashable, content_digest
 from ..metrics import resample
 from ..types import OrientationTrack, Sequence
 from .baseline import unlevel
@@ -234,19 +234,6 @@ def _frozen(obj):
     return obj
 
 
-def clear_prepare_cache() -> None:
-    """Empty the active cache (:func:`fgfusion.fingerprints.caching`), if there is one."""
-    cache = active_cache()
-    if cache is not None:
-        cache.clear()
-
-
-def prepare_cache_stats() -> dict:
-    """``{"hits", "misses", "entries"}`` of the active cache (zeros without one)."""
-    cache = active_cache()
-    return cache.stats() if cache is not None else {"hits": 0, "misses": 0, "entries": 0}
-
-
 def _prepare_shared(sequence: Sequence, cache: ContentCache | None, **options) -> dict:
     """:func:`_prepare_core` once per sequence and configuration (``options`` = its keywords) in
     ``cache`` (the caller's: the bench owns one per run, so the ``slam`` row and the six
@@ -344,14 +331,14 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
             acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
             failures: bool = True, ahrs: str = "auto", cache: ContentCache | None = None) -> FusionInputs:
     """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc); steps 1-2
-    are shared between calls with the same sequence and options in ``cache`` (the caller's; None:
-    the active one, :func:`fgfusion.fingerprints.caching` — the bench's —, or none)
+    are shared between calls with the same sequence and options in ``cache`` (the caller's, passed
+    explicitly: the bench owns one per run, a parallel worker one per process; None: computed)
     (:func:`_prepare_shared`)."""
     from kalman_baseline import fusion as kf
 
     ahrs, ahrs_how = resolve_ahrs(sequence, ahrs)
 
-    core = _prepare_shared(sequence, cache if cache is not None else active_cache(),
+    core = _prepare_shared(sequence, cache,
                            align_world=align_world, align_window_s=align_window_s,
                            camera_to_imu=camera_to_imu, slam=slam, acc_offset=acc_offset,
                            ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset, gravity=gravity,
@@ -505,7 +492,8 @@ def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: 
           slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
           name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "matrix",
           ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto", failures: bool = True,
-          noise: str = "faithful", ahrs: str = "auto", heading: str = "auto") -> OrientationTrack:
+          noise: str = "faithful", ahrs: str = "auto", heading: str = "auto",
+          cache: ContentCache | None = None) -> OrientationTrack:
     from kalman_baseline import fusion as kf
     if noise not in ("faithful", "adaptive"):
         raise ValueError(f"noise must be 'faithful' or 'adaptive', got {noise!r}")
@@ -513,7 +501,7 @@ def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: 
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
                   sync=sync, lost_after_s=lost_after_s, slam=slam, slam_noise_meas=slam_noise,
                   slam_noise_track=slam_noise, acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg,
-                  time_offset=time_offset, gravity=gravity, failures=failures, ahrs=ahrs)
+                  time_offset=time_offset, gravity=gravity, failures=failures, ahrs=ahrs, cache=cache)
     a = inp.ahrs_inputs
     hq, heading_how = resolve_heading(sequence, heading, model, a["params"])
     if heading_how:
@@ -546,7 +534,9 @@ _DOC_PARAMS = """
     gyro's bias uncertainty integrates, so t2t / t2t-exact / convex take the heading from the SLAM —
     not the thesis's; named on the ``slam:`` line), ``rho_mode`` (``fuse-t2t``: "matrix" by default,
     ``ρ P1^½ P2^½``, which is 4.10 for the diagonal covariances the thesis had and keeps the joint
-    covariance valid; "elementwise" is 4.10 as printed).
+    covariance valid; "elementwise" is 4.10 as printed). ``cache``: the caller's
+    :class:`~fgfusion.fingerprints.ContentCache` for the SLAM preparation (steps 1-2), shared by
+    the ``slam`` and ``fuse-*`` calls given the same one (the bench passes its run's).
 """
 
 
@@ -555,14 +545,14 @@ def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto") -> OrientationTrack:
+                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
     """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
     return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
                  gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading)
+                 heading=heading, cache=cache)
 
 
 def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
@@ -570,14 +560,14 @@ def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: flo
                   lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto") -> OrientationTrack:
+                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
     """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
     return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
                  gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading)
+                 heading=heading, cache=cache)
 
 
 def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
@@ -586,7 +576,7 @@ def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  acc_offset: str = "auto", rho_mode: str = "matrix",
                  ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto") -> OrientationTrack:
+                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
     """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
     ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
     or "diagonal" (its diagonal only)."""
@@ -595,7 +585,7 @@ def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
                  acc_offset=acc_offset, rho_mode=rho_mode, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
                  gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading)
+                 heading=heading, cache=cache)
 
 
 def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
@@ -603,14 +593,14 @@ def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s
                        lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto") -> OrientationTrack:
+                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
     """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
     return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
                  gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading)
+                 heading=heading, cache=cache)
 
 
 def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
@@ -618,14 +608,14 @@ def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: f
                     lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto") -> OrientationTrack:
+                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
     """Basic convex combination, P12 = 0 (4.11–4.12)."""
     return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync,
                  slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
                  slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
                  gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading)
+                 heading=heading, cache=cache)
 
 
 def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
@@ -633,7 +623,7 @@ def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  lost_after_s: float = 0.5, slam_noise: str | None = None,
                  acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
                  failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto") -> OrientationTrack:
+                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
     """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
     measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
     models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
@@ -643,7 +633,7 @@ def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: floa
                  slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
                  acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
                  gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading)
+                 heading=heading, cache=cache)
 
 
 for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
@@ -653,7 +643,7 @@ for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, 
 def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
              sync: str = "hold", slam=None, camera_to_imu: str = "auto",
              lost_after_s: float = 0.5, acc_offset: str = "auto", time_offset="auto",
-             gravity: str = "auto", failures: bool = True) -> OrientationTrack:
+             gravity: str = "auto", failures: bool = True, cache: ContentCache | None = None) -> OrientationTrack:
     """The SLAM stream alone, aligned to the navigation frame. ``sync="hold"``: on the IMU time
     line by the zero-order hold (what the fusion models see; a held sample lags the motion by up
     to one SLAM interval); ``valid`` is False before the first sample and while tracking is lost
@@ -665,7 +655,7 @@ def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | 
         raise ValueError(f"sync must be 'hold' or 'own-time', got {sync!r}")
     inp = prepare(sequence, align_world=align, align_window_s=align_window_s, camera_to_imu=camera_to_imu,
                   sync="hold", lost_after_s=lost_after_s, slam=slam, acc_offset=acc_offset,
-                  time_offset=time_offset, gravity=gravity, failures=failures)
+                  time_offset=time_offset, gravity=gravity, failures=failures, cache=cache)
     nav = inp.slam_nav
     if sync == "own-time":
         t = nav.t
