@@ -30,6 +30,16 @@ _FG_FULL = "fgfusion.graph.methods:result"  # the smoother's SmootherResult
 # navigation frame by a fit over the recording (slam, the fusion models, monoslam) counts so too
 _WHOLE = math.inf
 
+# the thesis's fusion models (ch. 4; kalman_baseline.fusion), one bench method each
+_FUSION_MODELS = [
+    ("augmented", "augmented observation vector (4.3-4.4)"),
+    ("mmse", "MMSE measurement fusion (4.5-4.6)"),
+    ("t2t", "track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)"),
+    ("t2t-exact", "track-to-track fusion, recursive cross-covariance (4.7-4.9)"),
+    ("convex", "basic convex combination (4.11-4.12)"),
+    ("mtf", "modified track-to-track fusion (4.1.2.2)"),
+]
+
 _M = [
     # the thesis baseline (kalman_baseline, ch. 3-5)
     Entry("ahrs-ekf", "fgfusion.methods.baseline:run_ahrs_ekf",
@@ -40,18 +50,8 @@ _M = [
           setup=_KERNELS, lookahead_s=0.0),
     Entry("slam", "fgfusion.methods.fusion:run_slam",
           "the SLAM orientation stream alone, aligned to the navigation frame", setup=_KERNELS, lookahead_s=_WHOLE),
-    Entry("fuse-augmented", "fgfusion.methods.fusion:run_fuse_augmented",
-          "AHRS + SLAM, augmented observation vector (4.3-4.4)", setup=_KERNELS, lookahead_s=_WHOLE),
-    Entry("fuse-mmse", "fgfusion.methods.fusion:run_fuse_mmse",
-          "AHRS + SLAM, MMSE measurement fusion (4.5-4.6)", setup=_KERNELS, lookahead_s=_WHOLE),
-    Entry("fuse-t2t", "fgfusion.methods.fusion:run_fuse_t2t",
-          "AHRS + SLAM, track-to-track fusion, rho-approximated cross-covariance (4.7-4.8, 4.10)", setup=_KERNELS, lookahead_s=_WHOLE),
-    Entry("fuse-t2t-exact", "fgfusion.methods.fusion:run_fuse_t2t_exact",
-          "AHRS + SLAM, track-to-track fusion, recursive cross-covariance (4.7-4.9)", setup=_KERNELS, lookahead_s=_WHOLE),
-    Entry("fuse-convex", "fgfusion.methods.fusion:run_fuse_convex",
-          "AHRS + SLAM, basic convex combination (4.11-4.12)", setup=_KERNELS, lookahead_s=_WHOLE),
-    Entry("fuse-mtf", "fgfusion.methods.fusion:run_fuse_mtf",
-          "AHRS + SLAM, modified track-to-track fusion (4.1.2.2)", setup=_KERNELS, lookahead_s=_WHOLE),
+    *(Entry(f"fuse-{model}", f"fgfusion.methods.fusion:run_fuse_{model.replace('-', '_')}", f"AHRS + SLAM, {how}",
+            setup=_KERNELS, lookahead_s=_WHOLE) for model, how in _FUSION_MODELS),
     Entry("monoslam", "fgfusion.methods.monoslam:run_monoslam",
           "the thesis's monocular EKF SLAM (inverse depth) on the sequence's images", extra="camera", lookahead_s=_WHOLE),
     # the factor-graph smoother (GTSAM)

@@ -18,6 +18,7 @@ Pipeline per call (docs/thesis-reproduction.md explains each choice):
 
 from __future__ import annotations
 
+import inspect
 import logging
 from dataclasses import replace
 from pathlib import Path
@@ -488,9 +489,9 @@ def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: st
     return out
 
 
-def _fuse(model: str, sequence: Sequence, *, align: bool, align_window_s, sync: str,
-          slam, camera_to_imu: str, lost_after_s: float, slam_noise: str | None, default_noise: str,
-          name: str, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "matrix",
+def _fuse(model: str, sequence: Sequence, *, default_noise: str, name: str, align: bool = True,
+          align_window_s: float | None = None, sync: str = "auto", slam=None, camera_to_imu: str = "auto",
+          lost_after_s: float = 0.5, slam_noise: str | None = None, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "matrix",
           ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto", failures: bool = True,
           noise: str = "faithful", ahrs: str = "auto", heading: str = "auto",
           cache: ContentCache | None = None) -> OrientationTrack:
@@ -540,104 +541,41 @@ _DOC_PARAMS = """
 """
 
 
-def run_fuse_augmented(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "auto", slam=None, camera_to_imu: str = "auto",
-                       lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
-    """Augmented observation vector (4.3–4.4); SLAM noise from its rest statistics."""
-    return _fuse("augmented", sequence, align=align, align_window_s=align_window_s, sync=sync,
-                 slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="rest", name="fuse-augmented",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading, cache=cache)
+def _fusion_method(model: str, name: str, default_noise: str, doc: str, takes_rho: bool = False):
+    """The bench method of one fusion model: :func:`_fuse` with its model, name and default SLAM
+    noise; its signature is :func:`_fuse`'s keywords (``rho`` and ``rho_mode``: ``fuse-t2t``'s
+    only), so the registry checks and documents the options as for a function written out."""
+    hidden = {"model", "default_noise", "name"} | (set() if takes_rho else {"rho", "rho_mode"})
+    sig = inspect.signature(_fuse)
+    signature = sig.replace(parameters=[p for p in sig.parameters.values() if p.name not in hidden])
+
+    def run(sequence, **options):
+        signature.bind(sequence, **options)  # an option this model does not take: TypeError
+        return _fuse(model, sequence, default_noise=default_noise, name=name, **options)
+
+    run.__signature__ = signature
+    run.__name__ = run.__qualname__ = "run_" + name.replace("-", "_")
+    run.__doc__ = doc + _DOC_PARAMS
+    return run
 
 
-def run_fuse_mmse(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                  sync: str = "auto", slam=None, camera_to_imu: str = "auto",
-                  lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
-    """MMSE measurement fusion (4.5–4.6); SLAM noise from its rest statistics."""
-    return _fuse("mmse", sequence, align=align, align_window_s=align_window_s, sync=sync,
-                 slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="rest", name="fuse-mmse",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading, cache=cache)
-
-
-def run_fuse_t2t(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "auto", rho: float = 0.4, slam=None, camera_to_imu: str = "auto",
-                 lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", rho_mode: str = "matrix",
-                 ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
-    """Track-to-track fusion with P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance.
-    ``rho_mode``: "elementwise" (4.10 as printed, on every element of the error-state covariances)
-    or "diagonal" (its diagonal only)."""
-    return _fuse("t2t", sequence, align=align, align_window_s=align_window_s, sync=sync, rho=rho,
-                 slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-t2t",
-                 acc_offset=acc_offset, rho_mode=rho_mode, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading, cache=cache)
-
-
-def run_fuse_t2t_exact(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                       sync: str = "auto", slam=None, camera_to_imu: str = "auto",
-                       lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
-    """Track-to-track fusion with the recursive cross-covariance (4.7–4.9)."""
-    return _fuse("t2t-exact", sequence, align=align, align_window_s=align_window_s, sync=sync,
-                 slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-t2t-exact",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading, cache=cache)
-
-
-def run_fuse_convex(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                    sync: str = "auto", slam=None, camera_to_imu: str = "auto",
-                    lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
-    """Basic convex combination, P12 = 0 (4.11–4.12)."""
-    return _fuse("convex", sequence, align=align, align_window_s=align_window_s, sync=sync,
-                 slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="reported", name="fuse-convex",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading, cache=cache)
-
-
-def run_fuse_mtf(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
-                 sync: str = "auto", slam=None, camera_to_imu: str = "auto",
-                 lost_after_s: float = 0.5, slam_noise: str | None = None,
-                 acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-                 failures: bool = True, noise: str = "faithful", ahrs: str = "auto",
-                 heading: str = "auto", cache: ContentCache | None = None) -> OrientationTrack:
-    """Modified track-to-track fusion (4.1.2.2): common prediction from the fused estimate, two
-    measurement corrections with R^m — the SLAM's from its rest statistics, as the measurement-fusion
-    models (its R^m is a measurement noise, and the thesis's MTF figure, 1.27e-5 ≈ the augmented
-    model's 1.31e-5, is only reachable with it); ``slam_noise="reported"`` for the other reading."""
-    return _fuse("mtf", sequence, align=align, align_window_s=align_window_s, sync=sync,
-                 slam=slam, camera_to_imu=camera_to_imu, lost_after_s=lost_after_s,
-                 slam_noise=slam_noise, default_noise="rest", name="fuse-mtf",
-                 acc_offset=acc_offset, ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset,
-                 gravity=gravity, failures=failures, noise=noise, ahrs=ahrs,
-                 heading=heading, cache=cache)
-
-
-for _f in (run_fuse_augmented, run_fuse_mmse, run_fuse_t2t, run_fuse_t2t_exact, run_fuse_convex, run_fuse_mtf):
-    _f.__doc__ = (_f.__doc__ or "") + _DOC_PARAMS
+run_fuse_augmented = _fusion_method("augmented", "fuse-augmented", "rest", """Augmented observation vector
+    (4.3–4.4); SLAM noise from its rest statistics.""")
+run_fuse_mmse = _fusion_method("mmse", "fuse-mmse", "rest", """MMSE measurement fusion (4.5–4.6); SLAM
+    noise from its rest statistics.""")
+run_fuse_t2t = _fusion_method("t2t", "fuse-t2t", "reported", """Track-to-track fusion with
+    P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance. ``rho_mode``: "elementwise"
+    (4.10 as printed, on every element of the error-state covariances) or "diagonal" (its
+    diagonal only).""", takes_rho=True)
+run_fuse_t2t_exact = _fusion_method("t2t-exact", "fuse-t2t-exact", "reported", """Track-to-track fusion
+    with the recursive cross-covariance (4.7–4.9).""")
+run_fuse_convex = _fusion_method("convex", "fuse-convex", "reported", """Basic convex combination,
+    P12 = 0 (4.11–4.12).""")
+run_fuse_mtf = _fusion_method("mtf", "fuse-mtf", "rest", """Modified track-to-track fusion (4.1.2.2):
+    common prediction from the fused estimate, two measurement corrections with R^m — the SLAM's
+    from its rest statistics, as the measurement-fusion models (its R^m is a measurement noise, and
+    the thesis's MTF figure, 1.27e-5 ≈ the augmented model's 1.31e-5, is only reachable with it);
+    ``slam_noise="reported"`` for the other reading.""")
 
 
 def run_slam(sequence: Sequence, *, align: bool = True, align_window_s: float | None = None,
