@@ -143,6 +143,14 @@ def _calibrated_by_hand(seq):
                     seq.nav_frame, truth=seq.truth, meta=meta)
 
 
+@pytest.mark.parametrize("name", PEERS)
+def test_a_peers_track_is_named_after_its_method(name):
+    """The track (its ``name``: the viewer's and the report's label) names the method that ran;
+    ``mahony``'s said "mahony-ahrs", the ahrs package's filter (failed before)."""
+    seq = _sequence("ENU", _static("ENU", seconds=5.0), 100.0)
+    assert estimators.run(name, seq).name == name
+
+
 @pytest.mark.parametrize("name", ["vqf", "madgwick", "mahony", "fusion"])
 def test_peers_get_the_rest_calibration_where_the_protocol_has_one(thesis, name):
     # the simulated thesis board has a ~5 deg/s gyro zero-rate offset, which the thesis removes by

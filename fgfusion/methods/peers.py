@@ -494,7 +494,7 @@ def run_mahony(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012, us
                      q_init=_broad_init(sequence, mag, init, "mahony"), engine=engine)
     if mag is not None:
         q = _geographic(q, _declination_rad(sequence, declination_deg))
-    return _track(sequence, q, "mahony-ahrs", _engine_label("mahony", engine))
+    return _track(sequence, q, "mahony", _engine_label("mahony", engine))
 
 
 # ----------------------------------------------------------------------------------------------
