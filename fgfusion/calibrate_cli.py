@@ -11,6 +11,7 @@ import logging
 
 from . import datasets
 from .calibration import characterise_imu, read_csv, save
+from .commands import add_command, output_file
 from .types import ImuData, Sequence
 
 __all__ = ["register", "source_sequence", "parse_span", "cmd_calibrate", "cmd_calibrate_mag"]
@@ -19,18 +20,14 @@ log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "calibrate", help="characterise a rest recording: biases, sigmas, the EKF's Q and R",
-        description="Characterise the initial rest of a recording (thesis T2.4-2.6, 3.1): gyro "
-                    "biases and noise, accelerometer offset, the measured angles' statistics, and "
-                    "the AHRS EKF's Q (3.38) and R (3.42). Writes a JSON file that method "
-                    "ahrs-ekf accepts (calibration=FILE or --calibration FILE).")
+    p = add_command(subparsers, "calibrate", cmd_calibrate,
+                    "characterise a rest recording: biases, sigmas, the EKF's Q and R")
     p.add_argument("source", metavar="SOURCE",
                    help="a dataset spec (e.g. sim:rest, sim:thesis:seed=1) or a CSV file "
                         "t,gx,gy,gz,ax,ay,az[,mx,my,mz] (SI, FRD body, one header line)")
     p.add_argument("--rest-seconds", type=float, default=None, metavar="S",
                    help="length of the rest at the start (default: the dataset's, or detected)")
-    p.add_argument("--out", metavar="FILE", help="write the calibration JSON here")
+    p.add_argument("--out", metavar="FILE", type=output_file, help="write the calibration JSON here")
     p.add_argument("--acc-offset", choices=["level", "none"], default="level",
                    help="level: the board lay level at rest, so mean - [0,0,-g] is the offset "
                         "(the thesis's T2.5 set-up); none: no offset (default: level)")
@@ -50,7 +47,6 @@ def register(subparsers) -> None:
     m.add_argument("--span", metavar="START:END", default=None,
                    help="use this part of the recording: seconds from the start or percentages, e.g. "
                         "0:50%% (the first half), 30:120")
-    p.set_defaults(func=cmd_calibrate)
 
 
 def source_sequence(source: str, command: str = "calibrate") -> Sequence:
@@ -74,6 +70,10 @@ def _source_imu(source: str) -> tuple[ImuData, str, float | None]:
 
 
 def cmd_calibrate(args) -> int:
+    """Characterise the initial rest of a recording (thesis T2.4-2.6, 3.1): gyro biases and noise,
+    accelerometer offset, the measured angles' statistics, and the AHRS EKF's Q (3.38) and R
+    (3.42). Writes a JSON file that method ahrs-ekf accepts (calibration=FILE or --calibration
+    FILE). With --mag: the magnetometer's hard and soft iron instead (docs/magnetometer.md)."""
     if args.mag:
         return cmd_calibrate_mag(args)
     imu, name, meta_rest = _source_imu(args.source)

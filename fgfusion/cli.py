@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from . import __version__, bench, datasets, estimators
+from .commands import add_command, output_file
 
 # feature modules that add subcommands through register(subparsers)
 _FEATURE_MODULES = ["fgfusion.calibrate_cli", "fgfusion.viz.cli", "fgfusion.device.cli", "fgfusion.slam_cli", "fgfusion.tune",
@@ -50,15 +51,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    b = sub.add_parser("bench", help="run methods on datasets and print the error table",
-                       description="Run methods on datasets, score them against the truth, print a table.")
+    b = add_command(sub, "bench", cmd_bench, "run methods on datasets and print the error table")
     b.add_argument("--dataset", action="append", metavar="SPEC",
                    help=f"KIND:PATH[:key=value,...] (repeatable; default {datasets.DEFAULT_SPEC})")
     b.add_argument("--methods", default="default", metavar="LIST",
                    help="comma-separated methods or presets (%s); options as NAME:key=value, "
                         "use ';' between methods when options contain commas (default: default)"
                         % ", ".join(f"{k}" for k in estimators.PRESETS))
-    b.add_argument("--json", metavar="FILE", help="write {rows, meta} as JSON")
+    b.add_argument("--json", metavar="FILE", type=output_file, help="write {rows, meta} as JSON")
     b.add_argument("--group-by", choices=["broad"], help="print the mean per group (BROAD's groups)")
     b.add_argument("--fail-fast", action="store_true", help="stop at the first method that fails")
     b.add_argument("--report", metavar="DIR",
@@ -66,28 +66,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "(DIR/report-data.json); pip install 'fgfusion[report]'")
     add_engine_options(b)
     _add_common_run_options(b)
-    b.set_defaults(func=cmd_bench)
 
-    r = sub.add_parser("run", help="run one method on one sequence and write its track",
-                       description="Run one method on one sequence; write the track as a TUM trajectory.")
+    r = add_command(sub, "run", cmd_run, "run one method on one sequence and write its track")
     r.add_argument("--dataset", default=datasets.DEFAULT_SPEC, metavar="SPEC")
     r.add_argument("--method", default="ahrs-ekf", metavar="NAME[:key=value,...]")
-    r.add_argument("--out", metavar="FILE",
+    r.add_argument("--out", metavar="FILE", type=output_file,
                    help="write the estimate: .txt/.tum TUM (t x y z qx qy qz qw), .csv (quaternion, 3x3 "
                         "covariance, gyro bias), .bag ROS 1, a folder name or .mcap ROS 2 "
                         "(PoseWithCovarianceStamped)")
     r.add_argument("--out-format", choices=["tum", "csv", "rosbag1", "rosbag2"],
                    help="the --out format when the suffix does not say it")
     _add_common_run_options(r)
-    r.set_defaults(func=cmd_run)
 
-    m = sub.add_parser("methods", help="list the methods and presets")
-    m.set_defaults(func=cmd_methods)
-    d = sub.add_parser("datasets", help="list the dataset kinds, or inspect a bag / CSV file")
+    add_command(sub, "methods", cmd_methods, "list the methods and presets")
+    d = add_command(sub, "datasets", cmd_datasets, "list the dataset kinds, or inspect a bag / CSV file")
     d.add_argument("--inspect", metavar="PATH",
                    help="a ROS bag: its topics, types, counts, rates and roles; a CSV file: the column "
                         "mapping and units the csv kind would choose")
-    d.set_defaults(func=cmd_datasets)
 
     for name in _FEATURE_MODULES:
         try:
@@ -176,6 +171,7 @@ def _write_report(out_dir: str, result, series: dict) -> None:
 
 
 def cmd_bench(args) -> int:
+    """Run methods on datasets, score them against the truth, print a table."""
     specs = _specs(args, args.dataset or [datasets.DEFAULT_SPEC])
     methods = estimators.parse_method_list(args.methods)
     if args.workers is not None or args.scheduler or args.security or args.store or args.resume:
@@ -204,6 +200,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_run(args) -> int:
+    """Run one method on one sequence; write the track as a TUM trajectory."""
     (name, params), *rest = estimators.parse_method_list(args.method)
     if rest or name in estimators.PRESETS:
         raise ValueError("run takes one method; use bench for several")
@@ -227,6 +224,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_methods(args) -> int:
+    """List the methods (name, summary, the pip extra they need) and the presets."""
     width = max(len(n) for n in estimators.METHODS)
     for e in estimators.METHODS.values():
         extra = f"  [extra: {e.extra}]" if e.extra else ""
@@ -271,6 +269,7 @@ def _inspect(path: str) -> int:
 
 
 def cmd_datasets(args) -> int:
+    """List the dataset kinds (KIND:PATH[:key=value,...]), or inspect a ROS bag or CSV file."""
     if getattr(args, "inspect", None):
         return _inspect(args.inspect)
     width = max(len(n) for n in datasets.KINDS)

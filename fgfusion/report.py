@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from . import bench
+from .commands import add_command
 from .fingerprints import jsonable
 
 log = logging.getLogger(__name__)
@@ -802,19 +803,18 @@ def write_report(inputs: list, out_dir: str | Path, *, all_versions: bool = Fals
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "report", help="an HTML report (leaderboards, per-trial tables, plots, provenance) from results",
-        description="Write a static, self-contained HTML report (works from file:// offline) of bench JSON "
-                    "files, results stores (.jsonl) and tune JSON files. pip install 'fgfusion[report]'.")
+    p = add_command(subparsers, "report", cmd_report,
+                    "an HTML report (leaderboards, per-trial tables, plots, provenance) from results")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="bench JSON, results store (.jsonl) or tune JSON")
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="directory for index.html")
     p.add_argument("--all-versions", action="store_true",
                    help="a store holding rows of several code versions: show every version side by side "
                         "(default: each method's newest)")
-    p.set_defaults(func=cmd_report)
 
 
 def cmd_report(args) -> int:
+    """Write a static, self-contained HTML report (works from file:// offline) of bench JSON files,
+    results stores (.jsonl) and tune JSON files. pip install 'fgfusion[report]'."""
     try:
         import jinja2  # noqa: F401
         import plotly  # noqa: F401

@@ -7,26 +7,26 @@ camera's truth — so that the ``slamfile`` kind can take them as a real camera'
 from __future__ import annotations
 
 from . import datasets
+from .commands import add_command, output_file
 from .registry import parse_options
 
 
 def register(subparsers) -> None:
-    s = subparsers.add_parser(
-        "slam-track", help="run MonoSLAM on a sequence's images; write its raw track (for slamfile:)",
-        description="Run the thesis's MonoSLAM on the images of one sequence and write the camera's "
-                    "orientation and position in the SLAM's own world with the 3x3 rotation covariance "
-                    "(OpenVINS order: TUM + 12 covariance columns); --truth-out also writes the camera's "
-                    "truth (TUM). Both feed `slamfile:SLAM.txt:truth=TRUTH.txt`.")
+    s = add_command(subparsers, "slam-track", cmd_slam_track,
+                    "run MonoSLAM on a sequence's images; write its raw track (for slamfile:)")
     s.add_argument("--dataset", required=True, metavar="SPEC", help="a sequence with a camera stream")
-    s.add_argument("--out", required=True, metavar="FILE", help="the SLAM track (OpenVINS format)")
-    s.add_argument("--truth-out", metavar="FILE",
+    s.add_argument("--out", required=True, metavar="FILE", type=output_file, help="the SLAM track (OpenVINS format)")
+    s.add_argument("--truth-out", metavar="FILE", type=output_file,
                    help="the camera's truth, TUM order (the truth's world must be z-up, as slamfile assumes)")
     s.add_argument("--options", default="", metavar="KEY=VALUE,...",
                    help="MonoSLAM parameters (MonoSLAMParams fields, max_frames)")
-    s.set_defaults(func=cmd_slam_track)
 
 
 def cmd_slam_track(args) -> int:
+    """Run the thesis's MonoSLAM on the images of one sequence and write the camera's orientation
+    and position in the SLAM's own world with the 3x3 rotation covariance (OpenVINS order: TUM +
+    12 covariance columns); --truth-out also writes the camera's truth (TUM). Both feed
+    `slamfile:SLAM.txt:truth=TRUTH.txt`."""
     from .io.trajectory import write_openvins, write_tum
     from .methods.monoslam import camera_truth, monoslam_track
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import estimators
+from .commands import add_command, output_file
 from .parallel import Engine, run_runs
 from .registry import parse_value
 from .store import ResultStore
@@ -331,10 +332,7 @@ def format_tune(res: TuneResult) -> str:
 def register(sub) -> None:
     from .cli import add_engine_options
 
-    p = sub.add_parser("tune", help="BROAD's tuning protocol: a parameter grid, TAGP and TOPT",
-                       description="Run a method at every grid point on every sequence; print the trial-"
-                                   "agnostic best point (TAGP: lowest mean total RMSE) and each "
-                                   "sequence's own best (TOPT), as BROAD's paper defines them.")
+    p = add_command(sub, "tune", cmd_tune, "BROAD's tuning protocol: a parameter grid, TAGP and TOPT")
     p.add_argument("method", metavar="METHOD", help="NAME[:fixed=value,...], e.g. madgwick or mahony:use_mag=false")
     p.add_argument("--dataset", action="append", required=True, metavar="SPEC", help="KIND:PATH[:...] (repeatable)")
     p.add_argument("--grid", required=True, metavar="NAME=START:STOP:STEP[,...]",
@@ -343,16 +341,18 @@ def register(sub) -> None:
                    help="choose TAGP on a development part, score it on the rest: half, other-half or "
                         "NAME+NAME+... (the development sequences by name prefix)")
     p.add_argument("--chunk", type=int, metavar="N", help="grid points per task (default: ~20 tasks per worker)")
-    p.add_argument("--json", metavar="FILE", help="write grid rows, tagp and topt as JSON")
+    p.add_argument("--json", metavar="FILE", type=output_file, help="write grid rows, tagp and topt as JSON")
     p.add_argument("--reference", metavar="FILE.mat",
                    help="compare with BROAD's own grid results (reference_results/results_<method>.mat)")
     p.add_argument("--calibration", metavar="FILE", help="sensor characterisation (methods that take one)")
     p.add_argument("--slam", metavar="FILE", help="SLAM trajectory for the sequences")
     add_engine_options(p)
-    p.set_defaults(func=cmd_tune)
 
 
 def cmd_tune(args) -> int:
+    """Run a method at every grid point on every sequence; print the trial-agnostic best point
+    (TAGP: lowest mean total RMSE) and each sequence's own best (TOPT), as BROAD's paper defines
+    them."""
     import json
     from pathlib import Path
 

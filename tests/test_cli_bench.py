@@ -34,6 +34,25 @@ def oracle_method():
     estimators.METHODS.pop("oracle")
 
 
+def test_output_files_get_their_folder_made_before_the_run(oracle_method, tmp_path, capsys):
+    """--json / --out into a folder that does not exist yet: made (before the run, so a path that
+    cannot be written fails at once); a folder where a file is expected: a one-line error. Before,
+    `bench --json out/x.json` ran the whole bench and then failed on the missing out/ (failed
+    before)."""
+    out = tmp_path / "out" / "new" / "x.json"
+    assert cli.main(["bench", "--dataset", "sim:thesis:duration_s=25", "--methods", "oracle",
+                     "--json", str(out)]) == 0
+    assert len(json.loads(out.read_text())["rows"]) == 1
+    est = tmp_path / "other" / "est.tum"
+    assert cli.main(["run", "--dataset", "sim:thesis:duration_s=25", "--method", "oracle", "--out", str(est)]) == 0
+    assert est.stat().st_size > 0
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["bench", "--methods", "oracle", "--json", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "is a folder" in capsys.readouterr().err
+
+
 def test_bench_rows_metrics_and_json(oracle_method, tmp_path, capsys):
     out = tmp_path / "out.json"
     rc = cli.main(["bench", "--dataset", "sim:thesis:seeds=0-1,duration_s=25", "--methods",

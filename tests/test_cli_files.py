@@ -46,7 +46,7 @@ def test_cli_writes_only_where_told(tmp_path):
     pytest.importorskip("jinja2")
     pytest.importorskip("plotly")
     work, home = tmp_path / "work", tmp_path / "home"
-    (work / "out").mkdir(parents=True)  # --json and --out expect their folder (the others make it)
+    work.mkdir()  # out/ is made by the first command writing into it (--json, --out, --report, ...)
     home.mkdir()
     # NUMBA_CACHE_DIR as the caller has it (unset: numba's default, which put the cache into the
     # repository's tree; set: where the user told it)

@@ -8,20 +8,16 @@ import sys
 import threading
 import time
 
+from ..commands import add_command, output_file
 from . import protocol as p
 
 RATES = sorted(p.FREQ_CODES)
 
 
 def register(subparsers) -> None:
-    r = subparsers.add_parser(
-        "record", help="record an iNEMO V2 board to a log file (loads as inemo:FILE)",
-        description="Record an iNEMO V2 board: every sample is appended to FILE as it arrives "
-                    "(flushed every 0.5 s), gaps are counted from the sample counter, a stall or an "
-                    "unplug is survived by reopening the port. Ctrl-C stops with the file complete. "
-                    "Load the result with --dataset inemo:FILE (docs/device.md).")
+    r = add_command(subparsers, "record", cmd_record, "record an iNEMO V2 board to a log file (loads as inemo:FILE)")
     r.add_argument("--port", required=True, help="serial port (/dev/ttyACM0, COM3, or a pty path)")
-    r.add_argument("--out", required=True, metavar="FILE", help="log file (appended to if it exists)")
+    r.add_argument("--out", required=True, metavar="FILE", type=output_file, help="log file (appended to if it exists)")
     r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     r.add_argument("--mode", choices=["raw", "calibrated"], default="raw",
                    help="raw: ADC values, scaled on the host (gyro 0.24 °/s resolution; default); "
@@ -41,15 +37,10 @@ def register(subparsers) -> None:
     r.add_argument("--stall-timeout", type=float, default=2.0, metavar="S",
                    help="reopen the port after S seconds without data (default 2)")
     r.add_argument("--quiet", action="store_true", help="no progress line on stderr")
-    r.set_defaults(func=cmd_record)
 
-    d = subparsers.add_parser("device", help="device tools (an emulated iNEMO board)")
+    d = add_command(subparsers, "device", cmd_device, "device tools (an emulated iNEMO board)")
     dsub = d.add_subparsers(dest="device_command", metavar="SUBCOMMAND")
-    e = dsub.add_parser(
-        "emulate", help="run an emulated iNEMO V2 board on a pseudo-terminal",
-        description="An emulated iNEMO V2 board on a pseudo-terminal: prints the port path, answers "
-                    "the protocol, streams the simulated thesis experiment, injects faults. Runs "
-                    "until Ctrl-C or --duration (board seconds).")
+    e = add_command(dsub, "emulate", cmd_emulate, "run an emulated iNEMO V2 board on a pseudo-terminal")
     e.add_argument("--faults", default="", metavar="SPEC",
                    help="e.g. garbage=2,drop=0.01,dup=0.005,truncate=0.001,stall=120:3;300:1,"
                         "disconnect=200:2 (garbage bursts per minute; stall/disconnect START_S:DURATION_S)")
@@ -58,9 +49,9 @@ def register(subparsers) -> None:
     e.add_argument("--duration", type=float, metavar="S", help="stop after S board seconds")
     e.add_argument("--motion-s", type=float, default=600.0, metavar="S",
                    help="length of the simulated motion, looped (default 600)")
-    e.add_argument("--json", metavar="FILE", help="write the per-frame ground truth (fates) as JSON at exit")
-    e.set_defaults(func=cmd_emulate)
-    d.set_defaults(func=lambda args: (d.print_help(), 2)[1])
+    e.add_argument("--json", metavar="FILE", type=output_file,
+                   help="write the per-frame ground truth (fates) as JSON at exit")
+    d.set_defaults(parser=d)
 
 
 class _Interrupt:
@@ -91,7 +82,17 @@ class _Interrupt:
                 signal.signal(signal.SIGTERM, self.old_term)
 
 
+def cmd_device(args) -> int:
+    """Device tools: `fgfusion device emulate` runs an emulated iNEMO V2 board (docs/device.md)."""
+    args.parser.print_help()
+    return 2
+
+
 def cmd_record(args) -> int:
+    """Record an iNEMO V2 board: every sample is appended to FILE as it arrives (flushed every
+    0.5 s), gaps are counted from the sample counter, a stall or an unplug is survived by reopening
+    the port. Ctrl-C stops with the file complete. Load the result with --dataset inemo:FILE
+    (docs/device.md)."""
     from .live import LiveRunner, make_estimator, rerun_sink
     from .recorder import Recorder
 
@@ -172,6 +173,9 @@ def cmd_record(args) -> int:
 
 
 def cmd_emulate(args) -> int:
+    """An emulated iNEMO V2 board on a pseudo-terminal: prints the port path, answers the protocol,
+    streams the simulated thesis experiment, injects faults. Runs until Ctrl-C or --duration
+    (board seconds)."""
     from .emulator import Faults, InemoEmulator, default_motion
 
     faults = Faults.parse(args.faults)

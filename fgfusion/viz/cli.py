@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ..commands import add_command
 from ..network import is_loopback
 from ._common import has_display, start_viewer, viewer_env
 from ._common import viewer_command as _viewer_command
@@ -17,11 +18,7 @@ RERUN_PIN = "rerun-sdk==0.41.0"
 
 
 def register(subparsers) -> None:
-    v = subparsers.add_parser(
-        "view", help="open a rerun recording (.rrd) in the viewer, or say how to",
-        description="Open a recording written by `--rerun FILE.rrd` in the rerun viewer. Without a display "
-                    "it prints how to open the file elsewhere and exits with code 1; --summary lists "
-                    "what the file holds without a viewer.")
+    v = add_command(subparsers, "view", cmd_view, "open a rerun recording (.rrd) in the viewer, or say how to")
     v.add_argument("file", metavar="FILE.rrd")
     v.add_argument("--summary", action="store_true",
                    help="print the entities, their sample counts and time spans (no viewer needed)")
@@ -33,18 +30,13 @@ def register(subparsers) -> None:
     v.add_argument("--bind", default="127.0.0.1", metavar="ADDRESS",
                    help="address the web viewer listens on (default 127.0.0.1: this machine only; "
                         "0.0.0.0 or :: shares the recording with the whole network, without authentication)")
-    v.set_defaults(func=cmd_view)
 
-    p = subparsers.add_parser(
-        "plots", help="bar chart per group and method from a bench JSON (PNG, PDF)",
-        description="Draw the per-group error bar chart (BROAD-style results) from the JSON that "
-                    "`fgfusion bench --json FILE` writes.")
+    p = add_command(subparsers, "plots", cmd_plots, "bar chart per group and method from a bench JSON (PNG, PDF)")
     p.add_argument("json", metavar="BENCH.json")
     p.add_argument("--out", required=True, metavar="DIR", help="directory for the figures")
     p.add_argument("--metric", action="append", metavar="KEY",
                    help="row key to plot (repeatable; default total_rmse_deg)")
     p.add_argument("--formats", default="png,pdf", metavar="LIST", help="comma-separated (default png,pdf)")
-    p.set_defaults(func=cmd_plots)
 
 
 def _how_to(path: Path, reason: str) -> str:
@@ -61,6 +53,9 @@ def _how_to(path: Path, reason: str) -> str:
 
 
 def cmd_view(args) -> int:
+    """Open a recording written by `--rerun FILE.rrd` in the rerun viewer. Without a display it
+    prints how to open the file elsewhere and exits with code 1; --summary lists what the file
+    holds without a viewer."""
     from .rerun_bridge import summarize
 
     path = Path(args.file)
@@ -94,6 +89,8 @@ def cmd_view(args) -> int:
 
 
 def cmd_plots(args) -> int:
+    """Draw the per-group error bar chart (BROAD-style results) from the JSON that
+    `fgfusion bench --json FILE` writes."""
     from .figures import plot_group_bars
 
     path = Path(args.json)
