@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import load_all_real
 
+from fgfusion import estimators, metrics
+from fgfusion import rotations as rot
 from fgfusion.graph import SmootherParams
 from fgfusion.graph.problem import Problem
 
@@ -70,3 +73,21 @@ def test_mount_of_unsaid_poses_chosen_from_the_first_turns(data_root, data):
     assert np.degrees(2 * np.arccos(min(1.0, abs(al.q_imu_cam_wxyz[0])))) < 1e-6  # identity chosen
     assert al.info["provisional_mount_at_s"] - seq.slam.t[0] < 10.0
     assert al.outlier.sum() <= 2  # the check with the right mount flags (almost) nothing
+
+
+def test_isam2_heading_gauge_stays_on_the_slam_world(data_root, data):
+    """Without a magnetometer the heading is a gauge. Once the SLAM joins, iSAM2 drops X_0's
+    heading prior; with only A's loose (0.5 rad) prior left, the solver let the near-null
+    heading direction wander: A's heading moved by degrees as the bias was learnt and each
+    keyframe was reported in a different gauge (old code: keyframe-rate run 0, A's heading spread
+    11.2°, total 1.86° after the best constant heading). The gauge now passes to a prior on A's
+    heading, so the reported SLAM world keeps its heading."""
+    seq = load_all_real(data_root, data, KEYFRAME_RATE)
+    track = estimators.run("fg-isam2", seq)
+    qA = track.extras["q_nav_slam_wxyz"]
+    ok = np.isfinite(qA[:, 0])
+    assert ok.mean() > 0.5  # the SLAM joined
+    R = rot.to_matrix(qA[ok])
+    psi = np.degrees(np.unwrap(np.arctan2(R[:, 1, 0], R[:, 0, 0])))
+    assert np.ptp(psi) < 0.5
+    assert metrics.score(track, seq.truth, align_heading=True).total_rmse_deg < 1.4

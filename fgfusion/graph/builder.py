@@ -104,10 +104,12 @@ class GraphBuilder:
     def align_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:
         return gtsam.PriorFactorRot3(key, fx.rot3(R), gtsam.noiseModel.Isotropic.Sigma(3, self.prob.p.align_prior_sigma_rad))
 
-    def heading_prior(self, k: int, R: np.ndarray, sigma: float = 1e-3) -> gtsam.LinearContainerFactor:
+    def heading_prior(self, k: int, R: np.ndarray, sigma: float = 1e-3, key: int | None = None) -> gtsam.LinearContainerFactor:
+        """The heading gauge: X_k's (or ``key``'s) rotation about the nav vertical held at R's."""
+        key = X(k) if key is None else key
         v = gtsam.Values()
-        v.insert(X(k), fx.rot3(R))
-        return fx.whitened_linear_factor([X(k)], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
+        v.insert(key, fx.rot3(R))
+        return fx.whitened_linear_factor([key], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
 
     def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None,
                     lin_values: gtsam.Values | None = None) -> list:

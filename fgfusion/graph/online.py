@@ -110,6 +110,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     last_bias_key = None
     nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     R_last = R0[0]
+    gauge_to_A = False
     hp_pos = hp_slot = None  # X_0's heading prior: its position in the first update, its slot
     C_ref = None  # the mount estimate at which the SLAM factors were last linearised
     # (only an estimated mount moves far: a known one is refined by tenths of a degree)
@@ -215,6 +216,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     nf.add(gb.align_prior(akey(c_first), A))
                     nf.add(gb.align_prior(ckey(c_first), C0))
                     C_ref = C0
+                    gauge_to_A = heading_free and not windowed  # X_0's prior is dropped (below)
             if aligned and windowed:  # a sample judged late may belong to a marginalised keyframe
                 slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
             if aligned and slam_pending:
@@ -233,6 +235,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     nf.add(f)
                     new_kinds.append(("s", int(s_)))
                 slam_pending = []
+            if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
+                nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
+                gauge_to_A = False
             if aligned:
                 for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (docs/conventions.md, facts)
                     stamps[key] = float(prob.kf_t[k])
@@ -252,8 +257,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             for i in [i for i in window if prob.kf_t[i] < float(prob.kf_t[k]) - lag]:
                 del window[i]
         else:
-            # the heading gauge passes from X_0's prior to A's once the SLAM joins (else the gyro's
-            # dead reckoning from X_0 would pull A, and the reported heading, as the bias is learnt)
+            # the heading gauge passes from X_0's prior to one on A once the SLAM joins (else the
+            # gyro's dead reckoning from X_0 would pull A, and the reported heading, as the bias is learnt)
             drop = [hp_slot] if (hp_slot is not None and aligned) else []
             res = solver.update(nf, nv, drop)
             if drop:
