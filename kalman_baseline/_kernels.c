@@ -913,7 +913,7 @@ static void add_heading_noise(const double *x, double *P, double h)
 int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, const double *z1s,
                     const double *R1, const double *Q0, const double *x0, const double *P0, int exact,
                     int norm_mode, int inv_pitch, int qgyro, const double *gvar, const double *slam_z,
-                    const double *slam_Rm, const double *slam_Rt, const int64_t *idx, double rho, int rho_mode,
+                    const double *slam_Rm, const double *slam_Rt, const int64_t *idx, const double *rho, int rho_mode,
                     const double *hq, double *x_out, double *P_out, uint8_t *clipped)
 { /* fusion.run_fusion's reference loop; model = fusion.MODELS.index(name); hq (n,): the AHRS
    * filter's heading noise per predict (fusion._add_heading_noise; zero for the models whose
@@ -1012,7 +1012,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
             sandwich2(A1, P12, w.m[W_A1], w.m[W_T], C, 7, 7, 7);
             copy_mat(C, P12, 7, 7);
         } else if (model == 4) {
-            rho_cross(P1, P2, x1, x2, rho, rho_mode, C, ws2);
+            rho_cross(P1, P2, x1, x2, rho[k], rho_mode, C, ws2); /* rho (n,): one per step */
         }
         double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
         for (int a = 0; a < 4; a++) qref[a] = x1[3 + a] / n1;

@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "wrap_angle", "kf_update", "kalman_gain", "augment", "mmse_measurement", "t2t_fuse",
-    "cross_covariance_step", "rho_cross_covariance", "rho_cross_covariance_matrix", "mtf_correct",
+    "cross_covariance_step", "rho_cross_covariance", "rho_cross_covariance_matrix", "matched_rho", "mtf_correct",
     "euler_rate_jacobian", "euler_cov_from_rotation_cov", "xi_matrix", "to_error_state",
     "from_error_state", "SlamSchedule", "hold_schedule", "own_time_schedule", "MODELS",
 ]
@@ -442,7 +442,7 @@ def _rho_6d(P1, P2, x1, x2, rho, mode="elementwise"):
 
 
 def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements | None,
-               slam_index, *, R_ahrs=None, rho: float = 0.4,
+               slam_index, *, R_ahrs=None, rho=0.4,
                rho_mode: str = "elementwise", heading_noise=None, backend: str = "auto") -> dict[str, np.ndarray]:
     """Run one of :data:`MODELS` over a recording (thesis units).
 
@@ -455,7 +455,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
 
     Models: ``ahrs`` (filter 1 alone); ``slam`` (filter 2 alone: the gyro process model corrected
     by the SLAM only, with R_track); ``augmented`` (4.3–4.4, R_meas); ``mmse`` (4.5–4.6, R_meas);
-    ``t2t`` (4.7–4.8 with 4.10, ρ; ``rho_mode``: "elementwise" as printed, "diagonal", or "matrix" —
+    ``t2t`` (4.7–4.8 with 4.10, ρ — a scalar, or (N,) one per step as :func:`matched_rho` gives; ``rho_mode``: "elementwise" as printed, "diagonal", or "matrix" —
     ``ρ P1^½ P2^½``, 4.10 for the diagonal covariances the thesis had and a valid joint covariance
     for any, :func:`rho_cross_covariance_matrix`), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
     independent filters (AHRS with R_ahrs, SLAM with R_track), fused every step, no feedback;
@@ -503,6 +503,10 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         hq = np.zeros_like(hq)  # the other models' one filter takes the SLAM's heading updates itself
     if rho_mode not in _RHO_MODES:
         raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {rho_mode!r}")
+    rhos = np.broadcast_to(np.asarray(rho, dtype=float), (n,)).copy() if np.ndim(rho) == 0 \
+        else np.asarray(rho, dtype=float)
+    if rhos.shape != (n,) or not np.all(np.isfinite(rhos)) or (np.abs(rhos) > 1.0).any():
+        raise ValueError(f"run_fusion: rho must be a number or ({n},), finite, |rho| <= 1")
     backend = resolve_backend(backend, "run_fusion")
     used = idx >= 0
 
@@ -519,7 +523,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         kernels.fusion_loop(
             MODELS.index(model), a(gyr), a(dts), a(z1s), a(R1), a(params.Q), a(params.x0), a(params.P0),
             exact, mode, inv, qgyro, a(params.gyro_var_deg2_s2), a(sz), a(srm), a(srt),
-            a(idx, np.int64), float(rho), _RHO_MODES.index(rho_mode), a(np.r_[hq, 0.0]), x_out, P_out, clipped)
+            a(idx, np.int64), a(rhos), _RHO_MODES.index(rho_mode), a(np.r_[hq, 0.0]), x_out, P_out, clipped)
         return _fusion_outputs(x_out, P_out, used, clipped, backend)
 
     f1 = AhrsEkf(params, backend="python")  # the AHRS filter (or the single filter of the feedback models)
@@ -591,7 +595,7 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
             P12 = A1 @ P12 @ A2.T
             C = P12
         elif model == "t2t":
-            C = _rho_6d(f1.P, f2.P, f1.x, f2.x, rho, rho_mode)
+            C = _rho_6d(f1.P, f2.P, f1.x, f2.x, rhos[k], rho_mode)
         else:
             C = None
         x_out[k], P_out[k], clip = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
@@ -634,6 +638,48 @@ def open_loop_heading_noise(t, params) -> np.ndarray:
     return np.maximum(np.diff(v), 0.0)
 
 
+RHO_MAX = 0.95  # matched_rho's upper bound: 4.10's joint covariance is valid to 1, S singular there
+
+
+def matched_rho(track1: dict, track2: dict, slam_used, tau_steps: float, rho_max: float = RHO_MAX) -> np.ndarray:
+    """4.10's ρ per step, estimated causally from the two tracks of the track-to-track models
+    (``track1`` the AHRS filter's, ``track2`` the SLAM filter's :func:`run_fusion` outputs — the
+    ``ahrs`` and ``slam`` models, which are t2t's two filters: t2t has no feedback) by covariance
+    matching on their difference, not the thesis's (its ρ = 0.4 is a fixed guess).
+
+    The difference ``d = Log(q1⁻¹ ⊗ q2)`` of two tracks with covariances P1, P2 (rotation blocks)
+    and cross-covariance ``P12 = ρ P1^½ P2^½`` (4.10, matrix form) has
+    ``E[d dᵀ] = P1 + P2 − ρ C`` with ``C = P1^½ P2^½ + (P1^½ P2^½)ᵀ``; whitened by
+    ``S0 = P1 + P2``: ``E[dᵀ S0⁻¹ d] = 3 − ρ tr(S0⁻¹ C)``, so
+    ``ρ̂_k = (3 − ⟨dᵀ S0⁻¹ d⟩_k) / ⟨tr(S0⁻¹ C)⟩_k``, the means exponentially weighted over the
+    steps up to k (time constant ``tau_steps``), from the first step the SLAM filter was
+    corrected (0 before: nothing to match), clipped to ``[0, rho_max]``. Two tracks whose
+    difference is larger than their covariances allow (overconfident, or correlated negatively)
+    get ρ̂ = 0: the basic convex combination (4.11–4.12). Returns (N,)."""
+    from .quaternion import conj, log, mul, normalize
+    q1, q2 = track1["quat"], track2["quat"]
+    P1, P2 = track1["rot_cov"], track2["rot_cov"]
+    n = len(q1)
+    d = log(normalize(mul(conj(q1), q2)))
+    S0 = P1 + P2
+    C = _sqrtm_psd(P1) @ _sqrtm_psd(P2)
+    C = C + np.swapaxes(C, 1, 2)
+    Si = np.linalg.inv(S0)
+    nis = np.einsum("ni,nij,nj->n", d, Si, d)
+    trc = np.einsum("nij,nji->n", Si, C)
+    used = np.asarray(slam_used, dtype=bool)
+    rho = np.zeros(n)
+    if not used.any():
+        return rho
+    k0 = int(np.flatnonzero(used)[0])
+    # the exponentially weighted means from k0 on: y_k = a y_{k−1} + (1 − a) x_k, y_{k0} = x_{k0}
+    from scipy.signal import lfilter
+    a = float(np.exp(-1.0 / max(tau_steps, 1.0)))
+    nis_mean, trc_mean = (lfilter([1.0 - a], [1.0, -a], x, zi=[a * x[0]])[0] for x in (nis[k0:], trc[k0:]))
+    rho[k0:] = (3.0 - nis_mean) / np.maximum(trc_mean, 1e-12)
+    return np.clip(rho, 0.0, rho_max)
+
+
 def _fusion_outputs(x_out, P_out, used, clipped, backend: str) -> dict[str, np.ndarray]:
     """run_fusion's read-outs: unit quaternion, ``G P_q Gᵀ`` (rotation_error_jacobian), trace."""
     quat = x_out[:, 3:] / np.linalg.norm(x_out[:, 3:], axis=1, keepdims=True)
@@ -661,5 +707,6 @@ def _cross_process_noise(params, x1, x2, dt):
 
 
 def _sqrtm_psd(P):
-    w, V = np.linalg.eigh(0.5 * (P + P.T))
-    return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+    """The symmetric square root of the PSD part of P (..., n, n)."""
+    w, V = np.linalg.eigh(0.5 * (P + np.swapaxes(P, -1, -2)))
+    return (V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]) @ np.swapaxes(V, -1, -2)

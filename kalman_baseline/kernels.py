@@ -52,7 +52,7 @@ _SIGNATURES = {  # name -> (restype, argtypes): the prototypes of _kernels.c's e
     "fgk_ahrs_loop": (_I, [_L, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _D, _I, _I,
                            _P, _P, _P, _P, _P, _P, _P]),
     "fgk_fusion_loop": (_I, [_I, _L, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P,
-                             _P, _D, _I, _P, _P, _P, _P]),
+                             _P, _P, _I, _P, _P, _P, _P]),
     "fgk_cholesky": (_I, [_P, _P, _I]),
     "fgk_chol_solve_rows": (None, [_P, _P, _I, _I]),
     "fgk_gauss_solve_rows": (_I, [_P, _P, _I, _I]),
@@ -228,12 +228,12 @@ def ahrs_loop(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qgyro, gv
 
 def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitch, qgyro, gvar,
                 slam_z, slam_Rm, slam_Rt, idx, rho, rho_mode, hq, x_out, P_out, clipped) -> None:
-    """fusion.run_fusion's reference loop; ``model`` = fusion.MODELS.index(name), idx int64; ``hq``
-    (n,) the AHRS filter's heading noise per predict (fusion._add_heading_noise)."""
+    """fusion.run_fusion's reference loop; ``model`` = fusion.MODELS.index(name), idx int64; ``rho``
+    (n,) 4.10's ρ per step; ``hq`` (n,) the AHRS filter's heading noise per predict (fusion._add_heading_noise)."""
     _check(_fn("fgk_fusion_loop")(
         model, gyr.shape[0], _ptr(gyr), _ptr(dts), _ptr(z1s), _ptr(R1), _ptr(Q0), _ptr(x0), _ptr(P0),
         exact, norm_mode, inv_pitch, qgyro, _ptr(gvar), _ptr(slam_z), _ptr(slam_Rm), _ptr(slam_Rt),
-        _ptr(idx), rho, rho_mode, _ptr(hq), _ptr(x_out), _ptr(P_out), _ptr(clipped)))
+        _ptr(idx), _ptr(rho), rho_mode, _ptr(hq), _ptr(x_out), _ptr(P_out), _ptr(clipped)))
 
 
 # -- the dense algebra on its own (tests/test_kernels.py against LAPACK); 7×7 buffers ----------

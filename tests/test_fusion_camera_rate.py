@@ -14,7 +14,9 @@ from conftest import load_all_real
 from fgfusion import estimators, metrics
 
 CAMERA_RUN = "trajectories/rpg_euroc_v101_vislam_rp/stamped_traj_estimate1.txt"
-MODELS = ["fuse-mtf", "fuse-t2t-exact", "fuse-convex"]
+# fuse-t2t with the thesis's fixed ρ = 0.4 was above the SLAM alone here (1.40° vs 1.26°): its
+# default without a magnetometer estimates ρ (rho=auto, issue 31)
+MODELS = ["fuse-mtf", "fuse-t2t-exact", "fuse-convex", "fuse-t2t"]
 
 pytestmark = pytest.mark.slow
 

@@ -35,6 +35,8 @@ def inputs():
 CASES = [(m, {}, {}) for m in kf.MODELS] + [
     ("t2t", {}, {"rho_mode": "diagonal"}),
     ("t2t", {}, {"rho_mode": "matrix", "rho": 0.3}),
+    # one ρ per step (rho="estimate", kalman_baseline.fusion.matched_rho)
+    ("t2t", {}, {"rho_mode": "matrix", "rho": "ramp"}),
     ("t2t-exact", {"exact_step": True, "quat_noise": "gyro"}, {}),
     ("mtf", {"exact_step": True, "quat_noise": "gyro"}, {}),
     ("augmented", {"norm": "renormalize", "invariant_pitch": True}, {}),
@@ -57,6 +59,8 @@ def test_compiled_fusion_equals_reference(inputs, model, param_changes, options)
     p = params.replace(**param_changes)
     if options.get("heading_noise") == "gyro":
         options = {**options, "heading_noise": kf.open_loop_heading_noise(np.r_[0.0, np.cumsum(dt)], p)}
+    if options.get("rho") == "ramp":
+        options = {**options, "rho": np.linspace(0.0, 0.9, len(z))}
     ref = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="python", **options)
     out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="compiled", **options)
     # to rounding, amplified after a gap: the first update after 2 s of prediction has a gain near
@@ -77,6 +81,9 @@ def test_backend_and_rho_mode_are_checked(inputs):
     for backend in ("python", "compiled"):
         with pytest.raises(ValueError, match="rho_mode"):
             kf.run_fusion("t2t", gyr, dt, z, params, slam, idx, rho_mode="cubic", backend=backend)
+        for bad in (1.5, np.zeros(3), np.full(len(z), np.nan)):
+            with pytest.raises(ValueError, match="rho"):
+                kf.run_fusion("t2t", gyr, dt, z, params, slam, idx, rho=bad, backend=backend)
 
 
 def test_euler_covariance_broadcasts_as_per_sample():

@@ -83,3 +83,52 @@ def test_fuse_t2t_default_clips_no_step_on_the_main_job(tracks, caplog):
     with caplog.at_level(logging.WARNING, logger="fgfusion.methods.fusion"):
         printed = estimators.run("fuse-t2t", seq, rho_mode="elementwise")
     assert printed.extras["cov_clipped"].sum() > 300 and "indefinite" in caplog.text
+
+
+def _correlated_tracks(rho, scale2, n=40000, seed=3):
+    """Two tracks' errors drawn jointly Gaussian with 4.10's matrix-form cross-covariance ρ P1^½ P2^½
+    (an independent draw: numpy's multivariate normal), as run_fusion outputs (quat, rot_cov)."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(3, 3))
+    P1 = 1e-4 * (A @ A.T + np.eye(3))
+    B = rng.normal(size=(3, 3))
+    P2 = scale2 * 1e-4 * (B @ B.T + np.eye(3))
+    C = rho * kf._sqrtm_psd(P1) @ kf._sqrtm_psd(P2)
+    joint = np.block([[P1, C], [C.T, P2]])
+    e = rng.multivariate_normal(np.zeros(6), joint, size=n)
+    truth = Rotation.random(n, random_state=seed)
+
+    def track(err, P):
+        q = (truth * Rotation.from_rotvec(err)).as_quat()[:, [3, 0, 1, 2]]
+        return {"quat": q, "rot_cov": np.broadcast_to(P, (n, 3, 3))}
+    return track(e[:, :3], P1), track(e[:, 3:], P2)
+
+
+@pytest.mark.parametrize("rho,scale2", [(0.0, 1.0), (0.3, 1.0), (0.6, 4.0), (0.85, 0.5)])
+def test_matched_rho_recovers_the_correlation_of_two_tracks(rho, scale2):
+    t1, t2 = _correlated_tracks(rho, scale2)
+    used = np.zeros(len(t1["quat"]), bool)
+    used[100:] = True
+    r = kf.matched_rho(t1, t2, used, tau_steps=4000.0)
+    assert (r[:100] == 0).all()  # before the SLAM filter's first correction: nothing to match
+    tail = r[20000:]
+    assert abs(np.median(tail) - rho) < 0.05, (np.median(tail), rho)
+    assert (r >= 0).all() and (r <= kf.RHO_MAX).all()
+
+
+def test_matched_rho_is_zero_for_tracks_more_apart_than_their_covariances_allow():
+    t1, t2 = _correlated_tracks(0.0, 1.0)
+    # both tracks claim a tenth of their real error variance (the all-real streams: 10-25x)
+    t1["rot_cov"], t2["rot_cov"] = 0.1 * t1["rot_cov"], 0.1 * t2["rot_cov"]
+    r = kf.matched_rho(t1, t2, np.ones(len(t1["quat"]), bool), tau_steps=2000.0)
+    assert (r[2000:] == 0).all()
+
+
+def test_matched_rho_is_causal():
+    t1, t2 = _correlated_tracks(0.3, 1.0, n=6000)
+    used = np.ones(6000, bool)
+    full = kf.matched_rho(t1, t2, used, tau_steps=500.0)
+    cut = kf.matched_rho({k: v[:3000] for k, v in t1.items()}, {k: v[:3000] for k, v in t2.items()},
+                         used[:3000], tau_steps=500.0)
+    np.testing.assert_array_equal(full[:3000], cut)

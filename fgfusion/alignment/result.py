@@ -187,6 +187,10 @@ class Alignment:
             parts.append(f"sync {i['sync']}")
         if "heading" in i:  # the track-to-track models' AHRS heading (heading=auto's choice)
             parts.append(f"heading: {i['heading']}")
+        if "rho" in i:  # fuse-t2t's 4.10 ρ (rho=auto's choice)
+            parts.append(f"rho {i['rho']}")
+        if "slam_noise" in i:  # the SLAM's measurement noise: rest statistics or estimated in motion
+            parts.append(f"SLAM noise {i['slam_noise']}")
         return "; ".join(parts)
 
 

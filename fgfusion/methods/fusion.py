@@ -111,6 +111,43 @@ def resolve_heading(sequence: Sequence, heading: str, model: str, params) -> tup
     return hq, f"AHRS heading σ grown by its gyro ({how})"
 
 
+THESIS_RHO = 0.4  # 4.10's ρ as the thesis chose it
+RHO_WINDOW_S = 10.0  # the time constant of the estimated ρ's running means (fuse-t2t, rho="estimate")
+
+
+def resolve_rho(sequence: Sequence, rho, model: str, inp, heading_noise) -> tuple[object, str]:
+    """``rho`` ("auto" | "estimate" | a number) -> (4.10's ρ for
+    :func:`kalman_baseline.fusion.run_fusion`: a number or one per step; how it was chosen, ""
+    when the model has none). "estimate": matched causally on the two tracks' difference
+    (:func:`kalman_baseline.fusion.matched_rho`, running means over :data:`RHO_WINDOW_S`) — not
+    the thesis's. "auto": the thesis's 0.4 with a magnetometer (the thesis's sensors, for which it
+    chose it), "estimate" without (on EuRoC's flight with a real VI-SLAM the two tracks differ by
+    10–25× what P1 + P2 allow, so no positive correlation is supported: ρ̂ = 0, and the fixed 0.4
+    put fuse-t2t above the SLAM alone at camera rate, issue 31)."""
+    if model != "t2t":
+        return THESIS_RHO, ""  # not used by the other models
+    if isinstance(rho, bool) or not (isinstance(rho, int | float) or rho in ("auto", "estimate")):
+        raise ValueError(f"rho must be 'auto', 'estimate' or a number in [-1, 1]; got {rho!r}")
+    if not isinstance(rho, str):
+        return float(rho), f"{float(rho):g} (given)"
+    kind, how = (rho, "given") if rho == "estimate" else \
+        (("thesis", "auto: magnetometer") if sequence.has_mag else ("estimate", "auto: no magnetometer"))
+    if kind == "thesis":
+        return THESIS_RHO, f"{THESIS_RHO:g}, the thesis's ({how})"
+    from kalman_baseline import fusion as kf
+    a = inp.ahrs_inputs
+    run = lambda m, **kw: kf.run_fusion(m, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,  # noqa: E731
+                                        inp.schedule.index, **kw)
+    t = sequence.imu.t
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    r = kf.matched_rho(run("ahrs", heading_noise=heading_noise), run("slam"), inp.schedule.index >= 0,
+                       RHO_WINDOW_S / dt)
+    used = inp.schedule.index >= 0
+    tail = r[np.flatnonzero(used)[0]:] if used.any() else r
+    return r, (f"estimated ({how}): median {np.median(tail):.2f}, "
+               f"{100 * np.mean(tail > 0):.0f} % of the steps above 0")
+
+
 def resolve_ahrs(sequence: Sequence, ahrs: str) -> tuple[str, str]:
     """``ahrs`` ("auto" | "faithful" | "robust") -> (the filter, how it was chosen). "auto": the
     thesis's own filter where the thesis's sensors exist (a magnetometer: its compass measures the
@@ -491,7 +528,8 @@ def _adaptive(model: str, inp: FusionInputs, out: dict, rho: float, rho_mode: st
 
 def _fuse(model: str, sequence: Sequence, *, default_noise: str, name: str, align: bool = True,
           align_window_s: float | None = None, sync: str = "auto", slam=None, camera_to_imu: str = "auto",
-          lost_after_s: float = 0.5, slam_noise: str | None = None, acc_offset: str = "auto", rho: float = 0.4, rho_mode: str = "matrix",
+          lost_after_s: float = 0.5, slam_noise: str | None = None, acc_offset: str = "auto",
+          rho: float | str = "auto", rho_mode: str = "matrix",
           ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto", failures: bool = True,
           noise: str = "faithful", ahrs: str = "auto", heading: str = "auto",
           cache: ContentCache | None = None) -> OrientationTrack:
@@ -507,6 +545,9 @@ def _fuse(model: str, sequence: Sequence, *, default_noise: str, name: str, alig
     hq, heading_how = resolve_heading(sequence, heading, model, a["params"])
     if heading_how:
         inp.alignment.info["heading"] = heading_how
+    rho, rho_how = resolve_rho(sequence, rho, model, inp, hq)
+    if rho_how:
+        inp.alignment.info["rho"] = rho_how
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
                         inp.schedule.index, rho=rho, rho_mode=rho_mode, heading_noise=hq)
     if noise == "adaptive":
@@ -520,7 +561,9 @@ _DOC_PARAMS = """
     two axes), ``camera_to_imu`` ("estimate" by hand-eye, or "known" from the sequence),
     ``sync`` ("auto": "hold" for a SLAM reporting at least every 0.2 s, "own-time" for a sparser one;
     "hold" | "own-time"), ``lost_after_s`` (a held SLAM sample older than this is
-    tracking lost), ``rho`` (4.10; ``fuse-t2t`` only), ``slam`` (a trajectory file or track instead of
+    tracking lost), ``rho`` (4.10; ``fuse-t2t`` only: "auto" — the thesis's 0.4 with a
+    magnetometer, "estimate" without —, "estimate": matched causally on the two tracks' difference,
+    not the thesis's; or a number; named on the ``slam:`` line), ``slam`` (a trajectory file or track instead of
     ``sequence.slam``), ``slam_noise`` ("rest" | "reported" | "thesis"; default per model),
     ``acc_offset`` (the AHRS's accelerometer-offset handling, as ``ahrs-ekf``'s option),
     ``ahrs_r_sigma_deg`` (override the AHRS's R with these σ's, °, as ``ahrs-ekf``'s ``r_sigma_deg``),
@@ -564,7 +607,8 @@ run_fuse_augmented = _fusion_method("augmented", "fuse-augmented", "rest", """Au
 run_fuse_mmse = _fusion_method("mmse", "fuse-mmse", "rest", """MMSE measurement fusion (4.5–4.6); SLAM
     noise from its rest statistics.""")
 run_fuse_t2t = _fusion_method("t2t", "fuse-t2t", "reported", """Track-to-track fusion with
-    P12 = ρ√(P1∘P2) (4.7–4.8, 4.10); the SLAM's reported covariance. ``rho_mode``: "elementwise"
+    P12 = ρ√(P1∘P2) (4.7–4.8, 4.10; ``rho``: the thesis's 0.4 with a magnetometer, matched on the
+    tracks without one); the SLAM's reported covariance. ``rho_mode``: "elementwise"
     (4.10 as printed, on every element of the error-state covariances) or "diagonal" (its
     diagonal only).""", takes_rho=True)
 run_fuse_t2t_exact = _fusion_method("t2t-exact", "fuse-t2t-exact", "reported", """Track-to-track fusion
