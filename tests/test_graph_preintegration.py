@@ -12,6 +12,7 @@ from fgfusion.graph import SmootherParams
 from fgfusion.graph.builder import GraphBuilder
 from fgfusion.graph.preintegration import preintegrate
 from fgfusion.graph.problem import Problem, keyframe_indices
+from fgfusion.sequence_setup import G
 from fgfusion.sim.thesis import simulate_thesis
 
 
@@ -162,3 +163,55 @@ def test_keyframe_averages_equal_a_per_sample_reference():
         assert prob.kf_count[k] == i1 - i0
         assert np.allclose(prob.kf_acc[k], np.mean(acc, axis=0), atol=1e-9)
         assert np.allclose(prob.kf_mag[k], np.mean(mag, axis=0), atol=1e-9)
+
+
+@pytest.mark.parametrize("options", [dict(profile="real"), dict(profile="real", keyframe_rate_hz=50.0),
+                                     dict(profile="sim", use_mag=False)])
+def test_initial_guess_equals_the_filter_with_both_corrections_in_turn(options):
+    """The initial guess (a tilt-only pass, then a scalar heading recursion: the magnetometer's
+    turns about the vertical commute with the tilt corrections) against the complementary filter
+    written out: per keyframe the gyro step, the accelerometer's tilt correction, then the
+    magnetometer's heading correction, with scipy rotations (the gate's reference dip from a
+    tilt-only run of the same loop)."""
+    from scipy.spatial.transform import Rotation
+
+    seq = simulate_thesis(1, rest_s=3.0, segment_s=2.0)
+    prob = Problem(seq, SmootherParams(**options))
+    got = prob.initial_guess()
+    up, g, every = prob.up, prob.p.init_gain, prob.aid_every
+    dR = Rotation.from_quat(prob.kf_step_q[:, [1, 2, 3, 0]])
+
+    def reference(use_mag, gate):
+        R = Rotation.from_matrix(prob.initial_orientation(prob.kf_grav[0], None))
+        k_m = int(np.argmax(prob.kf_mag_count > 0)) if use_mag else 0
+        if use_mag and prob.kf_mag_count[k_m]:
+            h = R.apply(prob.kf_mag[k_m])
+            R = Rotation.from_rotvec([0.0, 0.0, prob.psi_ref - np.arctan2(h[1], h[0])]) * R
+        out = [R.as_matrix()]
+        for k in range(1, prob.n_kf):
+            R = R * dR[k - 1]
+            if k % every == 0:
+                if abs(prob.kf_acc_norm[k] - G) < 0.1 * G:
+                    a = R.apply(prob.kf_grav[k] / np.linalg.norm(prob.kf_grav[k]))
+                    ax = np.cross(a, up)
+                    s = np.linalg.norm(ax)
+                    if s > 1e-12:
+                        R = Rotation.from_rotvec(ax / s * g * np.arctan2(s, a @ up)) * R
+                if use_mag and prob.mag_aiding[k] and (gate is None or gate[k]):
+                    h = R.apply(prob.kf_mag[k])
+                    e = (prob.psi_ref - np.arctan2(h[1], h[0]) + np.pi) % (2 * np.pi) - np.pi
+                    R = Rotation.from_rotvec([0.0, 0.0, g * e]) * R
+            out.append(R.as_matrix())
+        return np.array(out)
+
+    gate = None
+    if prob.use_mag and (prob.p.mag_gate_norm or prob.p.mag_gate_dip_rad):
+        tilt = reference(False, None)
+        ka = np.flatnonzero(prob.mag_aiding)
+        assert prob.mag_dip_ref == pytest.approx(np.median(prob.mag_dip(tilt[ka], ka)), abs=1e-12)
+        gate = np.zeros(prob.n_kf, bool)
+        gate[ka] = prob.mag_gate(tilt[ka], ka)
+        assert 0 < gate[ka].sum()
+    want = reference(prob.use_mag, gate)
+    assert np.abs(got - want).max() < 1e-9
+    assert np.abs(got - got[0]).max() > 0.5  # the filter turned

@@ -450,49 +450,87 @@ class Problem:
     def initial_guess(self) -> np.ndarray:
         """Keyframe orientations (K, 3, 3): gyro propagation with small accelerometer and
         magnetometer corrections (a complementary filter over the keyframes; causal). With the
-        magnetometer gate on, a tilt-only pass first gives the reference dip (the median over the
-        sequence) and the gate of each keyframe's field."""
-        gate = None
-        if self.use_mag and (self.p.mag_gate_norm or self.p.mag_gate_dip_rad):
-            R1 = self._initial_guess(False, None)
-            ka = np.flatnonzero(self.mag_aiding)
-            self.mag_dip_ref = float(np.median(self.mag_dip(R1[ka], ka)))
-            gate = np.zeros(self.n_kf, bool)
-            gate[ka] = self.mag_gate(R1[ka], ka)
-        return self._initial_guess(self.use_mag, gate)
+        magnetometer gate on, the tilt-only pass gives the reference dip (the median over the
+        sequence) and the gate of each keyframe's field.
 
-    def _initial_guess(self, use_mag: bool, gate) -> np.ndarray:
-        K, g = self.n_kf, self.p.init_gain
-        dR = fx.mat(self.kf_step_q)
-        out = np.empty((K, 3, 3))
-        mag = self.kf_mag if use_mag else None
-        # heading from the first measured field (at rest: the first keyframe's orientation)
-        k_m = int(np.argmax(self.kf_mag_count > 0)) if mag is not None else 0
-        R = self.initial_orientation(self.kf_grav[0], None if mag is None or not self.kf_mag_count[k_m] else mag[k_m])
-        out[0] = R
-        up = self.up
-        acc_ok = np.abs(self.kf_acc_norm - G) < 0.1 * G
-        acc_u = self.kf_grav / np.linalg.norm(self.kf_grav, axis=1, keepdims=True)
-        psi_ref = self.psi_ref
-        # corrections at the aiding keyframes (~10 Hz; the gain is per correction)
+        The magnetometer's corrections turn about the navigation vertical, which the tilt
+        corrections commute with (a turn about the vertical leaves ``up`` and the tilt error in
+        place), so the filter is ``Rz(ψ_k)·T_k``: T_k the tilt-only pass, ψ_k a scalar heading
+        recursion on the headings of the fields ``T_k·m_k`` (the same values as the two corrections
+        applied in turn, to rounding)."""
+        T = self._tilt_pass()
+        if not self.use_mag:
+            return T
+        ka = np.flatnonzero(self.mag_aiding)
+        gate = None
+        if self.p.mag_gate_norm or self.p.mag_gate_dip_rad:
+            self.mag_dip_ref = float(np.median(self.mag_dip(T[ka], ka)))
+            gate = np.zeros(self.n_kf, bool)
+            gate[ka] = self.mag_gate(T[ka], ka)
+        psi = self._heading_pass(T, gate)
+        c, s = np.cos(psi), np.sin(psi)
+        Rz = np.zeros((self.n_kf, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        return Rz @ T
+
+    def _tilt_pass(self) -> np.ndarray:
+        """The filter without the magnetometer (heading 0 at the first keyframe): (K, 3, 3). Plain
+        floats in the loop (quaternions): a numpy call per 3-vector costs more than its arithmetic."""
+        K, g = self.n_kf, float(self.p.init_gain)
+        q0 = rot.from_matrix(self.initial_orientation(self.kf_grav[0], None))
+        acc_ok = (np.abs(self.kf_acc_norm - G) < 0.1 * G).tolist()
+        acc_u = (self.kf_grav / np.linalg.norm(self.kf_grav, axis=1, keepdims=True)).tolist()
+        steps = self.kf_step_q.tolist()
+        ux, uy, uz = (float(v) for v in self.up)
         every = self.aid_every
+        out = np.empty((K, 4))
+        w, x, y, z = (float(v) for v in q0)
+        out[0] = w, x, y, z
+        rows = [None] * K
         for k in range(1, K):
-            R = R @ dR[k - 1]
-            if k % every:
-                out[k] = R
-                continue
-            if acc_ok[k]:
-                a = R @ acc_u[k]
-                ax = np.array([a[1] * up[2] - a[2] * up[1], a[2] * up[0] - a[0] * up[2], a[0] * up[1] - a[1] * up[0]])
-                s = math.sqrt(ax @ ax)
-                if s > 1e-12:
-                    R = rot.exp_matrix(ax * (g * math.atan2(s, a @ up) / s)) @ R
-            if mag is not None and self.mag_aiding[k] and (gate is None or gate[k]):
-                h = R @ mag[k]
-                e = (psi_ref - math.atan2(h[1], h[0]) + math.pi) % (2 * math.pi) - math.pi
-                c, s_ = math.cos(g * e), math.sin(g * e)
-                R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R
-            out[k] = R
+            dw, dx, dy, dz = steps[k - 1]
+            w, x, y, z = (w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
+                          w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw)
+            if k % every == 0 and acc_ok[k]:
+                vx, vy, vz = acc_u[k]
+                # a = R(q)·v: t = 2 (q_v × v), a = v + w t + q_v × t
+                tx, ty, tz = 2 * (y * vz - z * vy), 2 * (z * vx - x * vz), 2 * (x * vy - y * vx)
+                ax_, ay_, az_ = (vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
+                                 vz + w * tz + x * ty - y * tx)
+                # the turn taking a towards up by the gain's share of the angle between them
+                cx, cy, cz = ay_ * uz - az_ * uy, az_ * ux - ax_ * uz, ax_ * uy - ay_ * ux
+                sn = math.sqrt(cx * cx + cy * cy + cz * cz)
+                if sn > 1e-12:
+                    half = 0.5 * g * math.atan2(sn, ax_ * ux + ay_ * uy + az_ * uz)
+                    cw, k_ = math.cos(half), math.sin(half) / sn
+                    cx, cy, cz = k_ * cx, k_ * cy, k_ * cz
+                    w, x, y, z = (cw * w - cx * x - cy * y - cz * z, cw * x + cx * w + cy * z - cz * y,
+                                  cw * y - cx * z + cy * w + cz * x, cw * z + cx * y - cy * x + cz * w)
+            rows[k] = (w, x, y, z)
+        if K > 1:
+            out[1:] = rows[1:]
+        return fx.mat(out)
+
+    def _heading_pass(self, T: np.ndarray, gate) -> np.ndarray:
+        """ψ_k (K,): the heading corrections of the filter on the tilt-only pass ``T``: the first
+        measured field sets ψ_0, each aiding keyframe (its field measured and passing the gate)
+        turns it by the gain's share of the heading error ``ψ_ref − (ψ + heading of T_k·m_k)``."""
+        K, g = self.n_kf, float(self.p.init_gain)
+        phi = fx.heading_of(T, self.kf_mag).tolist()
+        k_m = int(np.argmax(self.kf_mag_count > 0))
+        # heading from the first measured field (at rest: the first keyframe's orientation)
+        psi = float(self.psi_ref - fx.heading_of(T[0], self.kf_mag[k_m])) if self.kf_mag_count[k_m] else 0.0
+        use = (self.mag_aiding & (np.arange(K) % self.aid_every == 0)) if gate is None else \
+            (self.mag_aiding & gate & (np.arange(K) % self.aid_every == 0))
+        use = use.tolist()
+        out = np.empty(K)
+        ref, two_pi = float(self.psi_ref), 2 * math.pi
+        rows = [psi] * K
+        for k in range(1, K):
+            if use[k]:
+                psi += g * ((ref - psi - phi[k] + math.pi) % two_pi - math.pi)
+            rows[k] = psi
+        out[:] = rows
         return out
 
     # the hand-eye initialisation (fgfusion/graph/handeye.py)
