@@ -27,6 +27,12 @@
 #define PI 3.141592653589793238462643383279502884 /* np.pi, rounded to the same double */
 #define DEG2RAD (PI / 180.0) /* the thesis's k: deg/s -> rad/s */
 #define E7(A, i, j) ((A)[(i) * 7 + (j)])
+/* the fixed-size algebra inlined where its sizes are constants, so that its loops unroll */
+#if defined(__GNUC__)
+#define FGK_INLINE static inline __attribute__((always_inline))
+#else
+#define FGK_INLINE static inline
+#endif
 
 /* scratch matrices of one workspace (12 of 7x7) and vectors (6 of 7): kernels.WORK_SIZE */
 enum { W_A, W_J, W_T, W_T2, W_PHT, W_S, W_KG, W_HU, W_RU, W_A1, W_A2, W_P12, N_WORK };
@@ -95,35 +101,39 @@ static void eye(double *M, int n)
         for (int b = 0; b < n; b++) E7(M, a, b) = a == b ? 1.0 : 0.0;
 }
 
-static int cholesky(const double *S, double *L, int n)
+FGK_INLINE int cholesky(const double *S, double *L, int n)
 { /* L (lower) with L L^T = S[:n, :n] from its lower triangle; 0 when S is not > 0 */
     for (int j = 0; j < n; j++) {
         double d = E7(S, j, j);
         for (int k = 0; k < j; k++) d -= E7(L, j, k) * E7(L, j, k);
         if (!(d > 0.0)) return 0;
         E7(L, j, j) = sqrt(d);
+        double inv = 1.0 / E7(L, j, j);
         for (int i = j + 1; i < n; i++) {
             double v = E7(S, i, j);
             for (int k = 0; k < j; k++) v -= E7(L, i, k) * E7(L, j, k);
-            E7(L, i, j) = v / E7(L, j, j);
+            E7(L, i, j) = v * inv;
         }
         for (int i = 0; i < j; i++) E7(L, i, j) = 0.0;
     }
     return 1;
 }
 
-static void chol_solve_rows(const double *L, double *B, int n, int m)
-{ /* B[:m, :n] <- B[:m, :n] S^-1 (S = L L^T), row by row: the gain P H^T S^-1 */
+FGK_INLINE void chol_solve_rows(const double *L, double *B, int n, int m)
+{ /* B[:m, :n] <- B[:m, :n] S^-1 (S = L L^T), row by row: the gain P H^T S^-1 (n divisions,
+   * not 2 n m: a division costs ~10 multiplications) */
+    double inv[7];
+    for (int i = 0; i < n; i++) inv[i] = 1.0 / E7(L, i, i);
     for (int r = 0; r < m; r++) {
         for (int i = 0; i < n; i++) { /* forward: L y = b */
             double v = E7(B, r, i);
             for (int k = 0; k < i; k++) v -= E7(L, i, k) * E7(B, r, k);
-            E7(B, r, i) = v / E7(L, i, i);
+            E7(B, r, i) = v * inv[i];
         }
         for (int i = n - 1; i >= 0; i--) { /* back: L^T x = y */
             double v = E7(B, r, i);
             for (int k = i + 1; k < n; k++) v -= E7(L, k, i) * E7(B, r, k);
-            E7(B, r, i) = v / E7(L, i, i);
+            E7(B, r, i) = v * inv[i];
         }
     }
 }
@@ -175,7 +185,7 @@ static int gauss_solve_rows(const double *S, double *B, int n, int m)
     return FGK_OK;
 }
 
-static int solve_rows(const double *S, const double *L, int have_l, double *B, int n, int m)
+FGK_INLINE int solve_rows(const double *S, const double *L, int have_l, double *B, int n, int m)
 { /* chol_solve_rows with the factor L when the Cholesky succeeded, else gauss_solve_rows on S */
     if (have_l) {
         chol_solve_rows(L, B, n, m);
@@ -244,8 +254,10 @@ static double py_mod(double x, double y)
 }
 
 static double wrap(double a)
-{ /* to (-pi, pi] (ahrs_ekf._wrap) */
-    return -(py_mod(-a + PI, 2.0 * PI) - PI);
+{ /* to (-pi, pi] (ahrs_ekf._wrap), bit for bit; the modulo only when it changes something */
+    double b = -a + PI;
+    if (b >= 0.0 && b < 2.0 * PI) return -(b - PI);
+    return -(py_mod(b, 2.0 * PI) - PI);
 }
 
 static double fmax_py(double a, double b) { return b > a ? b : a; } /* Python's max(a, b) */
@@ -292,48 +304,76 @@ static void qexp(const double *v, double *out)
 /* ============================================================================================
  * the EKF (kalman_baseline.ahrs_ekf: AhrsEkf.predict / update / update_general / normalize) */
 
-static void normalize(double *x, double *P, int norm_mode, double *J, double *T)
-{ /* AhrsEkf.normalize in place; J <- its Jacobian blkdiag(I3, (I - q q^T)/|q|) ("project"),
-   * the identity otherwise */
-    eye(J, 7);
+static void normalize(double *x, double *P, int norm_mode, double *J)
+{ /* AhrsEkf.normalize in place. "project": q <- q/|q|, P <- J P J^T with J = blkdiag(I3, M),
+   * M = (I - q q^T)/|q| (q the normalised quaternion) written out by its structure: with
+   * v = P_bq q, u = P_qq q, s = q^T u, P_bq <- (P_bq - v q^T)/|q| and
+   * P_qq <- (P_qq - q u^T - u q^T + s q q^T)/|q|^2, symmetric by construction (P symmetric in,
+   * as the filter keeps it). J (when not NULL) <- that Jacobian, the identity for the other modes. */
+    if (J) eye(J, 7);
     if (norm_mode == 2) return;
     double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
     for (int a = 3; a < 7; a++) x[a] /= n;
     if (norm_mode == 1) return;
-    for (int a = 0; a < 4; a++)
-        for (int b = 0; b < 4; b++) E7(J, 3 + a, 3 + b) = ((a == b ? 1.0 : 0.0) - x[3 + a] * x[3 + b]) / n;
-    /* P <- J P J^T with J = blkdiag(I3, M), M symmetric: P_bq M, M P_qb, M P_qq M */
-    for (int a = 0; a < 4; a++) /* T[:4] = M P[3:7, :] */
-        for (int c = 0; c < 7; c++) {
-            double acc = 0.0;
-            for (int b = 0; b < 4; b++) acc += E7(J, 3 + a, 3 + b) * E7(P, 3 + b, c);
-            E7(T, a, c) = acc;
-        }
-    for (int i = 0; i < 3; i++) { /* P_bq <- P_bq M */
-        double r0 = E7(P, i, 3), r1 = E7(P, i, 4), r2 = E7(P, i, 5), r3 = E7(P, i, 6);
+    const double *q = x + 3, inv_n = 1.0 / n;
+    if (J)
         for (int a = 0; a < 4; a++)
-            E7(P, i, 3 + a) = r0 * E7(J, 3, 3 + a) + r1 * E7(J, 4, 3 + a) + r2 * E7(J, 5, 3 + a)
-                              + r3 * E7(J, 6, 3 + a);
-    }
-    for (int a = 0; a < 4; a++) {
-        for (int i = 0; i < 3; i++) E7(P, 3 + a, i) = E7(T, a, i);
+            for (int b = 0; b < 4; b++) E7(J, 3 + a, 3 + b) = ((a == b ? 1.0 : 0.0) - q[a] * q[b]) / n;
+    for (int i = 0; i < 3; i++) {
+        double *r = P + 7 * i + 3;
+        double v = r[0] * q[0] + r[1] * q[1] + r[2] * q[2] + r[3] * q[3];
         for (int b = 0; b < 4; b++) {
-            double acc = 0.0;
-            for (int c = 0; c < 4; c++) acc += E7(T, a, 3 + c) * E7(J, 3 + b, 3 + c);
-            E7(P, 3 + a, 3 + b) = acc;
+            double e = (r[b] - v * q[b]) * inv_n;
+            r[b] = e;
+            E7(P, 3 + b, i) = e;
+        }
+    }
+    double u[4];
+    for (int a = 0; a < 4; a++)
+        u[a] = E7(P, 3 + a, 3) * q[0] + E7(P, 3 + a, 4) * q[1] + E7(P, 3 + a, 5) * q[2] + E7(P, 3 + a, 6) * q[3];
+    double s = q[0] * u[0] + q[1] * u[1] + q[2] * u[2] + q[3] * u[3];
+    double inv_n2 = inv_n * inv_n;
+    for (int a = 0; a < 4; a++)
+        for (int b = a; b < 4; b++) {
+            double e = (E7(P, 3 + a, 3 + b) - q[a] * u[b] - u[a] * q[b] + s * q[a] * q[b]) * inv_n2;
+            E7(P, 3 + a, 3 + b) = e;
+            E7(P, 3 + b, 3 + a) = e;
+        }
+}
+
+static void propagate_cov(double *P, const double B[4][3], const double F[4][4])
+{ /* P <- A P A^T for A = [[I3, 0], [B, F]] (3.39's A: the bias rows are the identity): with
+   * T = A[3:] P (4x7), P_qb <- T[:, :3], P_qq <- T[:, :3] B^T + T[:, 3:] F^T (its upper triangle,
+   * mirrored), P_bb unchanged */
+    double T[4][7];
+    for (int a = 0; a < 4; a++)
+        for (int c = 0; c < 7; c++)
+            T[a][c] = B[a][0] * E7(P, 0, c) + B[a][1] * E7(P, 1, c) + B[a][2] * E7(P, 2, c)
+                      + F[a][0] * E7(P, 3, c) + F[a][1] * E7(P, 4, c) + F[a][2] * E7(P, 5, c)
+                      + F[a][3] * E7(P, 6, c);
+    for (int a = 0; a < 4; a++) {
+        for (int b = a; b < 4; b++) {
+            double e = T[a][0] * B[b][0] + T[a][1] * B[b][1] + T[a][2] * B[b][2] + T[a][3] * F[b][0]
+                       + T[a][4] * F[b][1] + T[a][5] * F[b][2] + T[a][6] * F[b][3];
+            E7(P, 3 + a, 3 + b) = e;
+            E7(P, 3 + b, 3 + a) = e;
+        }
+        for (int i = 0; i < 3; i++) {
+            E7(P, 3 + a, i) = T[a][i];
+            E7(P, i, 3 + a) = T[a][i];
         }
     }
 }
 
 static void predict(double *x, double *P, const double *gyr, double dt, const double *Q0, int exact,
-                    int norm_mode, int qgyro, const double *gvar, Work *w)
+                    int norm_mode, int qgyro, const double *gvar, Work *w, int want_maps)
 { /* AhrsEkf.predict in place: f and A of (3.37) (or the exact step 3.24 with A from
    * exp_jacobian), P <- A P A^T + Q (3.39; its quaternion block G Sigma_w G^T, G = 1/2 k dt Xi(q),
-   * when qgyro), then the normalisation. Leaves A in W_A and the normalisation Jacobian in W_J. */
-    double *A = w->m[W_A], *T = w->m[W_T], *T2 = w->m[W_T2];
+   * when qgyro), then the normalisation. A = [[I3, 0], [B, F]] is kept as its two blocks;
+   * want_maps: A in W_A and the normalisation Jacobian in W_J (fusion.py's 4.9). */
+    double B[4][3], F[4][4];
     double wx = DEG2RAD * (gyr[0] - x[0]), wy = DEG2RAD * (gyr[1] - x[1]), wz = DEG2RAD * (gyr[2] - x[2]);
     double qs = x[3], qx = x[4], qy = x[5], qz = x[6];
-    eye(A, 7);
     if (exact) {
         double sx = wx * dt, sy = wy * dt, sz = wz * dt;
         double sg = sqrt(sx * sx + sy * sy + sz * sz);
@@ -344,10 +384,10 @@ static void predict(double *x, double *P, const double *gyr, double dt, const do
         x[5] = qs * r2 - qx * r3 + qy * r0 + qz * r1;
         x[6] = qs * r3 + qx * r2 - qy * r1 + qz * r0;
         /* dq/dq = P(r), the right-product matrix */
-        E7(A, 3, 3) = r0, E7(A, 3, 4) = -r1, E7(A, 3, 5) = -r2, E7(A, 3, 6) = -r3;
-        E7(A, 4, 3) = r1, E7(A, 4, 4) = r0, E7(A, 4, 5) = r3, E7(A, 4, 6) = -r2;
-        E7(A, 5, 3) = r2, E7(A, 5, 4) = -r3, E7(A, 5, 5) = r0, E7(A, 5, 6) = r1;
-        E7(A, 6, 3) = r3, E7(A, 6, 4) = r2, E7(A, 6, 5) = -r1, E7(A, 6, 6) = r0;
+        F[0][0] = r0, F[0][1] = -r1, F[0][2] = -r2, F[0][3] = -r3;
+        F[1][0] = r1, F[1][1] = r0, F[1][2] = r3, F[1][3] = -r2;
+        F[2][0] = r2, F[2][1] = -r3, F[2][2] = r0, F[2][3] = r1;
+        F[3][0] = r3, F[3][1] = r2, F[3][2] = -r1, F[3][3] = r0;
         /* dq/db = -k dt Q(q) dr/dsigma (exp_jacobian, its series below 1e-4) */
         double a, das;
         if (sg > 1e-4) {
@@ -364,10 +404,10 @@ static void predict(double *x, double *P, const double *gyr, double dt, const do
             double d2 = das * sy * sv[c] + (c == 1 ? a : 0.0);
             double d3 = das * sz * sv[c] + (c == 2 ? a : 0.0);
             double f = -DEG2RAD * dt;
-            E7(A, 3, c) = f * (qs * d0 - qx * d1 - qy * d2 - qz * d3);
-            E7(A, 4, c) = f * (qx * d0 + qs * d1 - qz * d2 + qy * d3);
-            E7(A, 5, c) = f * (qy * d0 + qz * d1 + qs * d2 - qx * d3);
-            E7(A, 6, c) = f * (qz * d0 - qy * d1 + qx * d2 + qs * d3);
+            B[0][c] = f * (qs * d0 - qx * d1 - qy * d2 - qz * d3);
+            B[1][c] = f * (qx * d0 + qs * d1 - qz * d2 + qy * d3);
+            B[2][c] = f * (qy * d0 + qz * d1 + qs * d2 - qx * d3);
+            B[3][c] = f * (qz * d0 - qy * d1 + qx * d2 + qs * d3);
         }
     } else {
         /* (3.37): q + 1/2 dt Omega(w) q, Omega of (3.20); dq/dq = I + 1/2 dt Omega(w); dq/db = -1/2 k dt Xi(q) */
@@ -376,39 +416,25 @@ static void predict(double *x, double *P, const double *gyr, double dt, const do
         x[4] = qx + hx * qs + hz * qy - hy * qz;
         x[5] = qy + hy * qs - hz * qx + hx * qz;
         x[6] = qz + hz * qs + hy * qx - hx * qy;
-        E7(A, 3, 4) = -hx, E7(A, 3, 5) = -hy, E7(A, 3, 6) = -hz;
-        E7(A, 4, 3) = hx, E7(A, 4, 5) = hz, E7(A, 4, 6) = -hy;
-        E7(A, 5, 3) = hy, E7(A, 5, 4) = -hz, E7(A, 5, 6) = hx;
-        E7(A, 6, 3) = hz, E7(A, 6, 4) = hy, E7(A, 6, 5) = -hx;
+        F[0][0] = 1.0, F[0][1] = -hx, F[0][2] = -hy, F[0][3] = -hz;
+        F[1][0] = hx, F[1][1] = 1.0, F[1][2] = hz, F[1][3] = -hy;
+        F[2][0] = hy, F[2][1] = -hz, F[2][2] = 1.0, F[2][3] = hx;
+        F[3][0] = hz, F[3][1] = hy, F[3][2] = -hx, F[3][3] = 1.0;
         double f = -0.5 * DEG2RAD * dt;
-        E7(A, 3, 0) = -f * qx, E7(A, 3, 1) = -f * qy, E7(A, 3, 2) = -f * qz;
-        E7(A, 4, 0) = f * qs, E7(A, 4, 1) = -f * qz, E7(A, 4, 2) = f * qy;
-        E7(A, 5, 0) = f * qz, E7(A, 5, 1) = f * qs, E7(A, 5, 2) = -f * qx;
-        E7(A, 6, 0) = -f * qy, E7(A, 6, 1) = f * qx, E7(A, 6, 2) = f * qs;
+        B[0][0] = -f * qx, B[0][1] = -f * qy, B[0][2] = -f * qz;
+        B[1][0] = f * qs, B[1][1] = -f * qz, B[1][2] = f * qy;
+        B[2][0] = f * qz, B[2][1] = f * qs, B[2][2] = -f * qx;
+        B[3][0] = -f * qy, B[3][1] = f * qx, B[3][2] = f * qs;
     }
-    /* P <- A P A^T + Q with A = [[I3, 0], [A_qb, A_qq]]: U = A[3:] P (4x7), then the blocks */
-    for (int a = 0; a < 4; a++)
-        for (int c = 0; c < 7; c++) {
-            double acc = 0.0;
-            for (int k = 0; k < 7; k++) acc += E7(A, 3 + a, k) * E7(P, k, c);
-            E7(T, a, c) = acc;
-        }
-    for (int i = 0; i < 3; i++)
+    if (want_maps) {
+        double *A = w->m[W_A];
+        eye(A, 7);
         for (int a = 0; a < 4; a++) {
-            double acc = 0.0;
-            for (int k = 0; k < 7; k++) acc += E7(P, i, k) * E7(A, 3 + a, k);
-            E7(T2, i, a) = acc;
+            for (int c = 0; c < 3; c++) E7(A, 3 + a, c) = B[a][c];
+            for (int c = 0; c < 4; c++) E7(A, 3 + a, 3 + c) = F[a][c];
         }
-    for (int a = 0; a < 4; a++) {
-        for (int b = 0; b < 4; b++) {
-            double acc = 0.0;
-            for (int k = 0; k < 7; k++) acc += E7(T, a, k) * E7(A, 3 + b, k);
-            E7(P, 3 + a, 3 + b) = acc;
-        }
-        for (int i = 0; i < 3; i++) E7(P, 3 + a, i) = E7(T, a, i);
     }
-    for (int i = 0; i < 3; i++)
-        for (int a = 0; a < 4; a++) E7(P, i, 3 + a) = E7(T2, i, a);
+    propagate_cov(P, B, F);
     for (int a = 0; a < 7; a++)
         for (int b = 0; b < 7; b++)
             if (!(qgyro && a >= 3 && b >= 3)) E7(P, a, b) += E7(Q0, a, b); /* that block: G Sigma G^T */
@@ -416,13 +442,14 @@ static void predict(double *x, double *P, const double *gyr, double dt, const do
         double f = 0.5 * DEG2RAD * dt;
         double Xi[4][3] = {{-qx, -qy, -qz}, {qs, -qz, qy}, {qz, qs, -qx}, {-qy, qx, qs}};
         for (int a = 0; a < 4; a++)
-            for (int b = 0; b < 4; b++) {
+            for (int b = a; b < 4; b++) {
                 double acc = 0.0;
                 for (int m = 0; m < 3; m++) acc += Xi[a][m] * gvar[m] * Xi[b][m];
                 E7(P, 3 + a, 3 + b) += f * f * acc;
+                if (b != a) E7(P, 3 + b, 3 + a) += f * f * acc;
             }
     }
-    normalize(x, P, norm_mode, w->m[W_J], T);
+    normalize(x, P, norm_mode, want_maps ? w->m[W_J] : NULL);
 }
 
 static void measure(const double *x, int inv_pitch, double *h, double *H)
@@ -465,52 +492,49 @@ static void measure(const double *x, int inv_pitch, double *h, double *H)
 
 static int select_rows(const double *x, const double *z, const double *R /* ld 3 */, int inv_pitch,
                        int row0, Work *w)
-{ /* fusion._ekf_pair_gain: the finite components of z, with h, H, R at x, appended at row
-   * row0 of the stacked (zu, hu, Hu, Ru, wrap) in the workspace; R's cross terms with earlier
-   * rows left zero (blkdiag, 4.4). Returns the new row count. Roll and yaw (atan2) are wrapped. */
+{ /* fusion._ekf_pair_gain: z's three components, with h, H, R at x, appended at rows row0..row0+2
+   * of the stacked (zu, hu, Hu, Ru, wrap) in the workspace; R's cross terms with earlier rows
+   * left zero (blkdiag, 4.4). Returns the new row count (row0 + 3). Roll and yaw (atan2) are
+   * wrapped (wrap flag 1). A component that is not measured (not finite) is a padded row: H
+   * and the innovation zero, R the identity on it and zero across (wrap flag -1), which the
+   * update's algebra carries as exact zeros (Cholesky, solves, gain, P), so the result is the
+   * update with that row left out, bit for bit, and every update has a fixed size the
+   * compiler unrolls (3, or 6 stacked). */
     double *Hu = w->m[W_HU], *Ru = w->m[W_RU], *H = w->m[W_T2];
     double *h = w->v[V_H], *zu = w->v[V_ZU], *hu = w->v[V_HU], *wrapf = w->v[V_WRAP];
     measure(x, inv_pitch, h, H);
-    int m = row0;
     for (int i = 0; i < 3; i++) {
-        if (!isfinite(z[i])) continue;
-        zu[m] = z[i], hu[m] = h[i];
-        wrapf[m] = i != 1 ? 1.0 : 0.0;
-        for (int b = 0; b < 7; b++) E7(Hu, m, b) = E7(H, i, b);
-        int mj = row0;
+        int m = row0 + i, used = isfinite(z[i]);
+        zu[m] = used ? z[i] : 0.0, hu[m] = used ? h[i] : 0.0;
+        wrapf[m] = !used ? -1.0 : i != 1 ? 1.0 : 0.0;
+        for (int b = 0; b < 7; b++) E7(Hu, m, b) = used ? E7(H, i, b) : 0.0;
         for (int j = 0; j < 3; j++)
-            if (isfinite(z[j])) {
-                E7(Ru, m, mj) = R[i * 3 + j];
-                mj++;
-            }
+            E7(Ru, m, row0 + j) = used && isfinite(z[j]) ? R[i * 3 + j] : (i == j ? 1.0 : 0.0);
         for (int b = 0; b < row0; b++) {
             E7(Ru, m, b) = 0.0;
             E7(Ru, b, m) = 0.0;
         }
-        m++;
     }
-    return m;
+    return row0 + 3;
 }
 
-static int update_rows(double *x, double *P, int m, int norm_mode, double gate, int inflate, int reset,
-                       int *rejects, int want_a, Work *w, double *nis_out, int *applied)
-{ /* AhrsEkf.update_general on the m stacked rows (select_rows), in place: nu = z - h (wrapped),
-   * S = H P H^T + R, NIS = nu^T S^-1 nu, the NIS gate (gate < 0: none; inflate: R scaled by
-   * NIS/(gate m), else skipped unless reset >= 0 consecutive rejects were reached), K = P H^T S^-1,
-   * x <- x + K nu, P <- sym((I - K H) P) (appendix A), normalisation. want_a: W_A1 <- J (I - K H)
-   * (the error-covariance map of 4.9; identity if nothing applied). nu in V_NU. */
+FGK_INLINE int update_m(double *x, double *P, const int m, int norm_mode, double gate, int inflate, int reset,
+                        int *rejects, int want_a, Work *w, double *nis_out, int *applied)
+{ /* update_rows for m rows, inlined where m is a constant (3, 6) so that its loops unroll */
     double *Hu = w->m[W_HU], *Ru = w->m[W_RU], *PHt = w->m[W_PHT], *S = w->m[W_S], *Kg = w->m[W_KG];
     double *T = w->m[W_T], *A1 = w->m[W_A1], *L = w->m[W_T2];
     double *zu = w->v[V_ZU], *hu = w->v[V_HU], *wrapf = w->v[V_WRAP], *nu = w->v[V_NU], *y = w->v[V_Y];
-    eye(A1, 7);
+    if (want_a) eye(A1, 7);
     *applied = 0;
-    if (m == 0) {
+    int used = 0;
+    for (int a = 0; a < m; a++) used += wrapf[a] >= 0.0;
+    if (used == 0) {
         *nis_out = NAN;
         return FGK_OK;
     }
     for (int a = 0; a < m; a++) {
         double d = zu[a] - hu[a];
-        nu[a] = wrapf[a] != 0.0 ? wrap(d) : d;
+        nu[a] = wrapf[a] > 0.0 ? wrap(d) : d;
     }
     /* P H^T (7 x m) and S = H P H^T + R over H's quaternion columns (3.41: zero on the biases) */
     for (int a = 0; a < 7; a++)
@@ -520,9 +544,7 @@ static int update_rows(double *x, double *P, int m, int norm_mode, double gate, 
     for (int a = 0; a < m; a++)
         for (int b = 0; b < m; b++)
             E7(S, a, b) = E7(Hu, a, 3) * E7(PHt, 3, b) + E7(Hu, a, 4) * E7(PHt, 4, b)
-                          + E7(Hu, a, 5) * E7(PHt, 5, b) + E7(Hu, a, 6) * E7(PHt, 6, b);
-    for (int a = 0; a < m; a++)
-        for (int b = 0; b < m; b++) E7(S, a, b) += E7(Ru, a, b);
+                          + E7(Hu, a, 5) * E7(PHt, 5, b) + E7(Hu, a, 6) * E7(PHt, 6, b) + E7(Ru, a, b);
     /* S > 0 in a consistent filter: Cholesky; otherwise the reference's np.linalg.solve still
      * solves or raises, and so does gauss_solve_rows */
     int have_l = cholesky(S, L, m);
@@ -533,9 +555,9 @@ static int update_rows(double *x, double *P, int m, int norm_mode, double gate, 
     double nis = 0.0;
     for (int a = 0; a < m; a++) nis += nu[a] * y[a];
     *nis_out = nis;
-    if (gate >= 0.0 && nis > gate * m) {
+    if (gate >= 0.0 && nis > gate * used) {
         if (inflate) {
-            double f = nis / (gate * m);
+            double f = nis / (gate * used);
             for (int a = 0; a < m; a++)
                 for (int b = 0; b < m; b++) E7(S, a, b) += E7(Ru, a, b) * (f - 1.0);
             have_l = cholesky(S, L, m);
@@ -552,17 +574,18 @@ static int update_rows(double *x, double *P, int m, int norm_mode, double gate, 
         for (int b = 0; b < m; b++) acc += E7(Kg, a, b) * nu[b];
         x[a] += acc;
     }
-    /* P <- (I - K H) P = P - K (P H^T)^T (P symmetric), symmetrised */
+    /* P <- sym((I - K H) P) = sym(P) - K (P H^T)^T: K (P H^T)^T = P H^T S^-1 H P is symmetric, so
+     * its upper triangle, mirrored */
     for (int a = 0; a < 7; a++)
-        for (int b = 0; b < 7; b++) {
+        for (int b = a; b < 7; b++) {
             double acc = 0.0;
             for (int c = 0; c < m; c++) acc += E7(Kg, a, c) * E7(PHt, b, c);
-            E7(T, a, b) = E7(P, a, b) - acc;
+            double e = 0.5 * (E7(P, a, b) + E7(P, b, a)) - acc;
+            E7(P, a, b) = e;
+            E7(P, b, a) = e;
         }
-    for (int a = 0; a < 7; a++)
-        for (int b = 0; b < 7; b++) E7(P, a, b) = 0.5 * (E7(T, a, b) + E7(T, b, a));
     double *J = w->m[W_J];
-    normalize(x, P, norm_mode, J, T);
+    normalize(x, P, norm_mode, want_a ? J : NULL);
     if (want_a) {
         mm(Kg, Hu, T, 7, m, 7);
         for (int a = 0; a < 7; a++)
@@ -574,6 +597,19 @@ static int update_rows(double *x, double *P, int m, int norm_mode, double gate, 
     return FGK_OK;
 }
 
+static int update_rows(double *x, double *P, int m, int norm_mode, double gate, int inflate, int reset,
+                       int *rejects, int want_a, Work *w, double *nis_out, int *applied)
+{ /* AhrsEkf.update_general on the m stacked rows (select_rows), in place: nu = z - h (wrapped),
+   * S = H P H^T + R, NIS = nu^T S^-1 nu, the NIS gate on the rows measured (gate < 0: none;
+   * inflate: R scaled by NIS/(gate m), else skipped unless reset >= 0 consecutive rejects were
+   * reached), K = P H^T S^-1, x <- x + K nu, P <- sym((I - K H) P) (appendix A), normalisation.
+   * want_a: W_A1 <- J (I - K H) (the error-covariance map of 4.9; identity if nothing applied).
+   * nu in V_NU. */
+    if (m == 3) return update_m(x, P, 3, norm_mode, gate, inflate, reset, rejects, want_a, w, nis_out, applied);
+    if (m == 6) return update_m(x, P, 6, norm_mode, gate, inflate, reset, rejects, want_a, w, nis_out, applied);
+    return update_m(x, P, m, norm_mode, gate, inflate, reset, rejects, want_a, w, nis_out, applied);
+}
+
 static void rotation_cov(const double *x, const double *P, double *out /* 3x3, ld 3 */)
 { /* AhrsEkf.rotation_cov: G P_q G^T at the normalised q, G = 2 [-q_v, qs I - [q_v]x] */
     double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
@@ -581,12 +617,16 @@ static void rotation_cov(const double *x, const double *P, double *out /* 3x3, l
     double G[3][4] = {{-2 * qx, 2 * qs, 2 * qz, -2 * qy},
                       {-2 * qy, -2 * qz, 2 * qs, 2 * qx},
                       {-2 * qz, 2 * qy, -2 * qx, 2 * qs}};
+    double GP[3][4]; /* G P_q, then (G P_q) G^T's upper triangle, mirrored */
     for (int a = 0; a < 3; a++)
-        for (int b = 0; b < 3; b++) {
-            double acc = 0.0;
-            for (int c1 = 0; c1 < 4; c1++)
-                for (int c2 = 0; c2 < 4; c2++) acc += G[a][c1] * E7(P, 3 + c1, 3 + c2) * G[b][c2];
-            out[a * 3 + b] = acc;
+        for (int c = 0; c < 4; c++)
+            GP[a][c] = G[a][0] * E7(P, 3, 3 + c) + G[a][1] * E7(P, 4, 3 + c) + G[a][2] * E7(P, 5, 3 + c)
+                       + G[a][3] * E7(P, 6, 3 + c);
+    for (int a = 0; a < 3; a++)
+        for (int b = a; b < 3; b++) {
+            double e = GP[a][0] * G[b][0] + GP[a][1] * G[b][1] + GP[a][2] * G[b][2] + GP[a][3] * G[b][3];
+            out[a * 3 + b] = e;
+            out[b * 3 + a] = e;
         }
 }
 
@@ -852,7 +892,7 @@ int fgk_work_size(void) { return (int)(sizeof(Work) / sizeof(double)); }
 int fgk_predict(double *x, double *P, const double *gyr, double dt, const double *Q0, int exact, int norm_mode,
                 int qgyro, const double *gvar, double *work)
 {
-    predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, (Work *)work);
+    predict(x, P, gyr, dt, Q0, exact, norm_mode, qgyro, gvar, (Work *)work, 0);
     return FGK_OK;
 }
 
@@ -864,8 +904,7 @@ int fgk_ekf_update(double *x, double *P, const double *z, const double *R, int i
     Work *w = (Work *)work;
     int m = select_rows(x, z, R, inv_pitch, 0, w);
     if (update_rows(x, P, m, norm_mode, gate, inflate, reset, rejects, 0, w, nis, applied)) return FGK_SINGULAR;
-    int k = 0;
-    for (int i = 0; i < 3; i++) innov[i] = isfinite(z[i]) ? w->v[V_NU][k++] : NAN;
+    for (int i = 0; i < 3; i++) innov[i] = isfinite(z[i]) ? w->v[V_NU][i] : NAN;
     return FGK_OK;
 }
 
@@ -879,10 +918,10 @@ int fgk_ahrs_loop(int64_t n, const double *gyr, const double *dts, const double 
     double x[7], P[49];
     memcpy(x, x0, sizeof x);
     memcpy(P, P0, sizeof P);
-    normalize(x, P, norm_mode, w.m[W_J], w.m[W_T]);
+    normalize(x, P, norm_mode, NULL);
     int rejects = 0;
     for (int64_t i = 0; i < n; i++) {
-        if (i > 0) predict(x, P, gyr + 3 * (i - 1), dts[i - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+        if (i > 0) predict(x, P, gyr + 3 * (i - 1), dts[i - 1], Q0, exact, norm_mode, qgyro, gvar, &w, 0);
         int applied;
         if (fgk_ekf_update(x, P, z + 3 * i, R, inv_pitch, norm_mode, gate, inflate, reset, &rejects,
                            innov + 3 * i, nis + i, &applied, (double *)&w))
@@ -926,7 +965,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
     double x1[7], P1[49], x2[7], P2[49], P12[49];
     memcpy(x1, x0, sizeof x1);
     memcpy(P1, P0, sizeof P1);
-    normalize(x1, P1, norm_mode, w.m[W_J], w.m[W_T]);
+    normalize(x1, P1, norm_mode, NULL);
     memcpy(x2, x1, sizeof x2);
     memcpy(P2, P1, sizeof P2);
     memcpy(P12, P1, sizeof P12);
@@ -940,7 +979,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
         if (model <= 3) { /* ahrs (0), slam (1), augmented (2), mmse (3): one filter */
             double *x = model == 1 ? x2 : x1, *P = model == 1 ? P2 : P1;
             if (k > 0) {
-                predict(x, P, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+                predict(x, P, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w, 0);
                 if (model == 0) add_heading_noise(x, P, hq[k - 1]);
             }
             int m = -1;
@@ -961,7 +1000,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
             continue;
         }
         if (model == 7) { /* mtf (4.1.2.2): two corrections of one prior, fused, fed back */
-            if (k > 0) predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            if (k > 0) predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w, 0);
             if (j < 0) {
                 int m = select_rows(x1, z1, R1, inv_pitch, 0, &w);
                 CHECK(update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, &rejects, 0, &w, &nis, &applied));
@@ -974,7 +1013,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
                 t2t_fuse(xa, Pa, xb, Pb, Pab, 7, xf, Pf, &w);
                 memcpy(x1, xf, sizeof x1);
                 memcpy(P1, Pf, sizeof P1);
-                normalize(x1, P1, norm_mode, w.m[W_J], w.m[W_T]);
+                normalize(x1, P1, norm_mode, NULL);
             }
             memcpy(x_out + 7 * k, x1, sizeof x1);
             memcpy(P_out + 49 * k, P1, sizeof P1);
@@ -984,13 +1023,18 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
         if (k > 0) {
             memcpy(x1p, x1, sizeof x1p);
             memcpy(x2p, x2, sizeof x2p);
-            predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
+            int maps = model == 5; /* 4.9's prediction maps each filter's error by J A */
+            predict(x1, P1, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w, maps);
             add_heading_noise(x1, P1, hq[k - 1]); /* filter 1's own noise: P12 (4.9) unchanged */
-            mm(w.m[W_J], w.m[W_A], Fa, 7, 7, 7);
-            copy_mat(w.m[W_J], Ja, 7, 7);
-            predict(x2, P2, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w);
-            mm(w.m[W_J], w.m[W_A], Fb, 7, 7, 7);
-            copy_mat(w.m[W_J], Jb, 7, 7);
+            if (maps) {
+                mm(w.m[W_J], w.m[W_A], Fa, 7, 7, 7);
+                copy_mat(w.m[W_J], Ja, 7, 7);
+            }
+            predict(x2, P2, gk, dts[k - 1], Q0, exact, norm_mode, qgyro, gvar, &w, maps);
+            if (maps) {
+                mm(w.m[W_J], w.m[W_A], Fb, 7, 7, 7);
+                copy_mat(w.m[W_J], Jb, 7, 7);
+            }
             if (model == 5) { /* 4.9's prediction with each filter's normalisation */
                 cross_q(Q0, qgyro, gvar, x1p, x2p, dts[k - 1], Qc);
                 sandwich2(Fa, P12, Fb, w.m[W_T], C, 7, 7, 7);

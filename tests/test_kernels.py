@@ -15,7 +15,7 @@ from kalman_baseline import ahrs_ekf as E
 from kalman_baseline import fusion as kf
 
 # no skip without the kernels: gcc is part of the supported setup, so a missing library fails here
-RTOL = 1e-10
+RTOL = 1e-12
 
 
 def _dts(rng, n, base=0.02):
