@@ -34,7 +34,7 @@ class KernelsBuildHook(BuildHookInterface):
         b = _build_module(root)
         out = root / "kalman_baseline" if version == "editable" else Path(tempfile.mkdtemp())
         try:
-            lib = b.build(out)
+            lib = b.build(out, shared=False)  # the package's folder, or a fresh temporary one
         except b.BuildError as exc:
             self.app.display_warning(f"fgfusion: the compiled kernels were not built ({exc}); the thesis "
                                      "filters will run on the numpy reference")

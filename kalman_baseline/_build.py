@@ -17,6 +17,7 @@ import shutil
 import subprocess
 import sysconfig
 import tempfile
+import time
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("_kernels.c")
@@ -27,6 +28,9 @@ FLAGS = ("-O2", "-funroll-loops", "-ffp-contract=off", "-fPIC", "-shared", "-std
 LIBS = ("-lm",)
 PREFIX = "_kernels-"
 SUFFIX = ".so"
+# a shared folder's library that no checkout or install has loaded for this long is pruned when
+# another is built there (a load marks its library used: :func:`mark_used`)
+KEEP_UNUSED_DAYS = 14.0
 
 
 def digest(source: Path = SOURCE) -> str:
@@ -56,10 +60,12 @@ class BuildError(RuntimeError):
     pass
 
 
-def build(directory: Path, source: Path = SOURCE) -> Path:
+def build(directory: Path, source: Path = SOURCE, *, shared: bool = True) -> Path:
     """Compile ``source`` into ``directory/library_name()`` (atomically: a temporary file renamed,
-    so that concurrent builds and loads never see half a library). Raises :class:`BuildError` with the compiler's
-    message when there is no compiler or it fails."""
+    so that concurrent builds and loads never see half a library), then :func:`prune` the folder's
+    other libraries (``shared``: a folder several checkouts or versions may load from, the user's
+    cache; False: a package's own folder, e.g. an editable install's source tree). Raises
+    :class:`BuildError` with the compiler's message when there is no compiler or it fails."""
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler found ($CC, Python's CC, cc or gcc on PATH)")
@@ -77,6 +83,35 @@ def build(directory: Path, source: Path = SOURCE) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    # libraries of other sources stay: another checkout or install of another version may use this
-    # folder too (removing them made two checkouts rebuild each other's in turn); ~50 kB each
+    prune(directory, target.name, shared=shared)
     return target
+
+
+def prune(directory: Path, keep: str, *, shared: bool) -> list[Path]:
+    """Remove the libraries of other sources from ``directory`` (not ``keep``), returning them: in
+    a package's own folder (``shared`` False: one source tree, so another digest is its own past)
+    every one; in a shared folder only those unused for :data:`KEEP_UNUSED_DAYS` — another checkout
+    or an install of another version may load from it too (removing its library made two
+    checkouts rebuild each other's in turn). A file that cannot be removed is left."""
+    gone = []
+    now = time.time()
+    for p in Path(directory).glob(f"{PREFIX}*{SUFFIX}"):
+        if p.name == keep:
+            continue
+        try:
+            if shared and now - p.stat().st_mtime < KEEP_UNUSED_DAYS * 86400.0:
+                continue
+            p.unlink()
+        except OSError:
+            continue
+        gone.append(p)
+    return gone
+
+
+def mark_used(path: Path) -> None:
+    """Mark a library as in use (its modification time: what :func:`prune` keeps a shared folder's
+    libraries by); a read-only folder is left as it is."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass

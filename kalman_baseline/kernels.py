@@ -111,7 +111,9 @@ def load(directories: list[Path] | None = None, *, build: bool = True, source: P
     for d in dirs:
         if (d / name).exists():
             try:
-                return Library("found", d / name, handle=_open(d / name))
+                lib = Library("found", d / name, handle=_open(d / name))
+                _build.mark_used(d / name)  # a shared folder keeps what is in use (_build.prune)
+                return lib
             except OSError as exc:  # a truncated or foreign file: rebuilt below
                 log.debug("could not load %s: %s", d / name, exc)
     if not build:
@@ -125,10 +127,15 @@ def load(directories: list[Path] | None = None, *, build: bool = True, source: P
         writable = False
     target = directory if writable else Path(tempfile.mkdtemp(prefix="kalman_baseline-"))
     try:
-        path = _build.build(target, source)
+        path = _build.build(target, source, shared=target != PACKAGE_DIR)
         lib = _open(path)
     except (_build.BuildError, OSError) as exc:
         return Library("unavailable", reason=str(exc))
+    # a new source: the package folder's libraries of its older sources (left by an editable
+    # install, whose source then changed) are this tree's past
+    for d in dirs[:-1]:
+        if d == PACKAGE_DIR:
+            _build.prune(d, name, shared=False)
     return Library("built", path, time.perf_counter() - t0, handle=lib)
 
 

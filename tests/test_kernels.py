@@ -284,3 +284,34 @@ def test_every_fusion_model_gives_the_same_rows_on_both_backends():
         s = np.sign(np.sum(r["quat"] * k["quat"], axis=1))[:, None]
         assert np.degrees(2 * np.linalg.norm(r["quat"] - s * k["quat"], axis=1)).max() < 1e-9, model
         np.testing.assert_array_equal(r["cov_clipped"], k["cov_clipped"])
+
+
+def test_a_new_build_prunes_the_libraries_of_older_sources(tmp_path, monkeypatch):
+    """An editable install builds its library into the package's folder; once the C source changes,
+    the new one is built into the user's cache and the package folder's older ones are its own past:
+    removed. The shared cache keeps what another checkout may load (used within KEEP_UNUSED_DAYS: a
+    load marks its library used) and drops what nobody loaded for longer. Before, every old
+    `_kernels-<digest>.so` stayed in both folders (failed before)."""
+    import os
+    import time
+
+    pkg, cache = tmp_path / "package", tmp_path / "cache" / "fgfusion" / "kernels"
+    pkg.mkdir()
+    cache.mkdir(parents=True)
+    monkeypatch.setattr(kernels, "PACKAGE_DIR", pkg)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    old_here = pkg / f"{_build.PREFIX}0000000000000000{_build.SUFFIX}"  # the editable install's, older source
+    in_use = cache / f"{_build.PREFIX}1111111111111111{_build.SUFFIX}"  # another checkout's, loaded yesterday
+    stale = cache / f"{_build.PREFIX}2222222222222222{_build.SUFFIX}"  # loaded 30 days ago
+    for p in (old_here, in_use, stale):
+        p.write_bytes(b"not a library")
+    day = 86400.0
+    os.utime(in_use, (time.time() - day, time.time() - day))
+    os.utime(stale, (time.time() - 30 * day, time.time() - 30 * day))
+    lib = kernels.load()
+    assert lib.how == "built" and lib.path.parent == cache
+    assert not old_here.exists() and not stale.exists()
+    assert in_use.exists()
+    os.utime(lib.path, (time.time() - 30 * day, time.time() - 30 * day))
+    again = kernels.load()
+    assert again.how == "found" and time.time() - again.path.stat().st_mtime < day  # marked used
