@@ -221,7 +221,8 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
             row["heading_free"] = heading_free
         if _takes(name, "rest_calibration") and seq.imu is not None:
             # the inputs the method ran on: the protocol's rest calibration or the raw samples
-            row["inputs"] = sequence_setup.rest_inputs(seq, params.get("rest_calibration", "auto"))
+            row["inputs"] = sequence_setup.rest_inputs(seq, params.get("rest_calibration", "auto"),
+                                                       causal=bool(track.causal))
         row.update(estimate_reach(track))
         al = getattr(track, "alignment", None)
         if al is not None and hasattr(al, "summary"):

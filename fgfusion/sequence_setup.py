@@ -64,22 +64,25 @@ MIN_REST_SAMPLES = 10
 SHORT_REST = "raw: rest too short"  # the protocol calibrates at the rest, but this one is too short
 
 
-def measured_rest(sequence: Sequence) -> tuple[float, np.ndarray]:
-    """The initial rest (:func:`rest_window_s`) and its measured samples (``ImuData.mask`` True)."""
+def measured_rest(sequence: Sequence, causal: bool = False) -> tuple[float, np.ndarray]:
+    """The initial rest and its measured samples (``ImuData.mask`` True): the protocol's
+    (:func:`rest_window_s`), or for an online method (``causal``) the part of it known as it comes
+    (:func:`rest_preparation`: it ends where the sensor is first seen to leave it)."""
     imu = sequence.imu
-    rest = rest_window_s(sequence)
+    rest = rest_preparation(sequence)[0] if causal else rest_window_s(sequence)
     measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
     return rest, measured & (imu.t <= imu.t[0] + rest)
 
 
-def rest_inputs(sequence: Sequence, rest_calibration: str | None = "auto") -> str:
+def rest_inputs(sequence: Sequence, rest_calibration: str | None = "auto", causal: bool = False) -> str:
     """What a method taking the protocol's rest calibration runs on (the bench row's ``inputs``):
     ``"rest"`` (the rest's gyro bias and acc offset subtracted), ``"raw"`` (:func:`rest_calibration_mode`
     says raw), or :data:`SHORT_REST` (it says rest, but the rest is shorter than :data:`MIN_REST_S`
-    or holds fewer than :data:`MIN_REST_SAMPLES` measured samples: the method runs raw)."""
+    or holds fewer than :data:`MIN_REST_SAMPLES` measured samples: the method runs raw).
+    ``causal``: the rest an online method knows (:func:`measured_rest`)."""
     if rest_calibration_mode(sequence, rest_calibration) == "raw":
         return "raw"
-    rest, in_rest = measured_rest(sequence)
+    rest, in_rest = measured_rest(sequence, causal)
     return "rest" if rest >= MIN_REST_S and in_rest.sum() >= MIN_REST_SAMPLES else SHORT_REST
 
 

@@ -131,13 +131,20 @@ def thesis():
     return simulate_thesis(seed=0, duration_s=80.0)  # 20 s level rest, then the thesis's motion
 
 
-def _calibrated_by_hand(seq):
+def _calibrated_by_hand(seq, causal=False):
     """The rest means subtracted (independently of the library): gyro bias = the mean rate at
-    rest; accelerometer offset = the mean specific force minus level gravity (FRD: [0, 0, −g])."""
+    rest; accelerometer offset = the mean specific force minus level gravity (FRD: [0, 0, −g]).
+    ``causal`` (an online peer's growing rest): sample k inside the rest gets the means of the
+    rest's samples up to k, one mean per sample."""
     imu = seq.imu
     rest = imu.t <= imu.t[0] + seq.meta["rest_s"]
-    bias = imu.gyr[rest].mean(axis=0)
-    offset = imu.acc[rest].mean(axis=0) - np.array([0.0, 0.0, -9.80665])
+    level = np.array([0.0, 0.0, -9.80665])
+    bias = np.tile(imu.gyr[rest].mean(axis=0), (len(imu), 1))
+    offset = np.tile(imu.acc[rest].mean(axis=0) - level, (len(imu), 1))
+    if causal:
+        for k in np.flatnonzero(rest):
+            bias[k] = imu.gyr[: k + 1].mean(axis=0)
+            offset[k] = imu.acc[: k + 1].mean(axis=0) - level
     meta = {k: v for k, v in seq.meta.items() if k != "rest_calibration"}
     return Sequence(ImuData(imu.t, imu.gyr - bias, imu.acc - offset, imu.mag, imu.frame), seq.name,
                     seq.nav_frame, truth=seq.truth, meta=meta)
@@ -158,7 +165,7 @@ def test_peers_get_the_rest_calibration_where_the_protocol_has_one(thesis, name)
     default = estimators.run(name, thesis)
     err = metrics.score(default, thesis.truth).total_rmse_deg
     assert err < 6.0, err  # before: vqf 55, madgwick 50, mahony 18, fusion 110 deg (seeds 0-4)
-    by_hand = estimators.run(name, _calibrated_by_hand(thesis))
+    by_hand = estimators.run(name, _calibrated_by_hand(thesis, causal=True))  # online: the growing rest
     assert float(np.degrees(rot.angle_between(default.quat_wxyz, by_hand.quat_wxyz)).max()) < 1e-3
     raw = estimators.run(name, thesis, rest_calibration="raw")  # the raw comparison, one option away
     assert metrics.score(raw, thesis.truth).total_rmse_deg > 2 * err
@@ -198,7 +205,7 @@ def test_rest_calibration_subtracts_the_gyro_bias_at_bridged_samples_too(thesis)
     mask = np.ones(len(imu), bool)
     mask[len(imu) // 2: len(imu) // 2 + 25] = False  # after the rest: a gap the loader bridged
     seq = replace(thesis, imu=replace(imu, mask=mask))
-    out = rest_calibrated(seq, "rest", "test")
+    out = rest_calibrated(seq, "rest", "test", causal=False)  # the whole rest's bias at every sample
     rest = imu.t <= imu.t[0] + thesis.meta["rest_s"]
     bias = imu.gyr[rest].mean(axis=0)  # the rest's mean rate (T2.4), independently of the library
     assert np.degrees(np.linalg.norm(bias)) > 3.0  # the board's zero-rate offset is there to remove
@@ -221,3 +228,21 @@ def test_a_rest_too_short_to_calibrate_says_raw_in_inputs(thesis):
     raw = estimators.run("vqf", short, rest_calibration="raw")
     np.testing.assert_array_equal(estimators.run("vqf", short).quat_wxyz, raw.quat_wxyz)
     assert "inputs: vqf on 1 sequence(s): the raw samples: the initial rest" in bench.format_report(res)
+
+
+@pytest.mark.parametrize("name", ["vqf", "madgwick", "mahony", "madgwick-ahrs", "mahony-ahrs", "fusion"])
+def test_online_peers_rest_calibration_is_causal(thesis, name):
+    """An online peer on a rest-calibrated recording (sim:thesis: a 20 s rest) reads no sample after
+    its estimate's, its rest calibration included: cut inside the rest (at 8 s) or after it (at
+    30 s), the estimates before the cut are those of the whole recording; the rest's end is
+    decided at its end (preparation_s 20 s). Before, every sample got the whole 20 s rest's bias:
+    cut at 8 s, the estimates before it changed (failed before: 0.01-0.6 deg)."""
+    from fgfusion.bench import future_cut_change
+
+    for t_cut in (8.0, 30.0):
+        d, full = future_cut_change(name, thesis, t_cut)
+        assert d < 1e-4, (name, t_cut, d)  # round-off only
+        assert full.causal and full.lookahead_s == 0.0
+        assert full.preparation_s == pytest.approx(thesis.meta["rest_s"])
+    # the offline variant keeps the protocol's whole rest from the first sample
+    assert estimators.run("vqf-offline", thesis).preparation_s is None

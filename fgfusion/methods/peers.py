@@ -90,7 +90,8 @@ def _track(sequence: Sequence, q_enu_b: np.ndarray, name: str, backend: str | No
     q = to_nav(rot.normalize(q_enu_b), sequence.nav_frame)
     extras.setdefault("heading_free", np.full(len(sequence.imu), not sequence.has_mag))  # 6D: heading is a gauge freedom
     return OrientationTrack(sequence.imu.t.copy(), q, frame=sequence.nav_frame, extras=extras, name=name,
-                            backend=_PEER_BACKENDS.get(name, "") if backend is None else backend)
+                            backend=_PEER_BACKENDS.get(name, "") if backend is None else backend,
+                            preparation_s=sequence.meta.get("rest_calibration_known_s"))
 
 
 def _engine_label(name: str, engine: str) -> str:
@@ -107,7 +108,8 @@ def _backward_gyro(sequence: Sequence) -> Sequence:
     return dataclasses.replace(sequence, imu=dataclasses.replace(sequence.imu, gyr=gyr))
 
 
-def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: str = "peer") -> Sequence:
+def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: str = "peer",
+                    causal: bool = True) -> Sequence:
     """The sequence a peer runs on: with :func:`fgfusion.sequence_setup.rest_inputs` ``"rest"``,
     the gyro bias of the initial rest (its mean, T2.4) subtracted from the gyro and, when the rest
     is level (:func:`~fgfusion.sequence_setup.acc_offset_mode`), the accelerometer offset (T2.5)
@@ -118,25 +120,36 @@ def rest_calibrated(sequence: Sequence, rest_calibration: str = "auto", name: st
     for the peers that skip zero aiding). ``"raw"``, or a rest too short (``rest_inputs`` says so,
     and so does the bench row's ``inputs``): no calibration. Every peer starts here, so the gyro is
     then presented in the peers' (backward) interval convention (:func:`_backward_gyro`; the rest's
-    statistics are the measured samples', before that)."""
-    return _backward_gyro(_rest_calibrated(sequence, rest_calibration, name))
+    statistics are the measured samples', before that).
+
+    ``causal`` (an online peer; ``vqf-offline`` passes False): the rest as it is known when it
+    comes (:func:`fgfusion.sequence_setup.rest_preparation`: it ends where the sensor is first seen
+    to leave it), and a **growing rest** inside it: sample k gets the mean of the rest's measured
+    samples up to k (T2.4 and T2.5 on the rest so far), each sample after the rest the whole rest's;
+    so no estimate reads a sample after its own, but for the rest's end and the short-rest verdict,
+    decided at the rest's ``known_at`` — the track's ``preparation_s``. Otherwise the protocol's
+    whole rest from the first sample."""
+    return _backward_gyro(_rest_calibrated(sequence, rest_calibration, name, causal))
 
 
-def _rest_calibrated(sequence: Sequence, rest_calibration: str, name: str) -> Sequence:
-    inputs = setup.rest_inputs(sequence, rest_calibration)
+def _rest_calibrated(sequence: Sequence, rest_calibration: str, name: str, causal: bool) -> Sequence:
+    inputs = setup.rest_inputs(sequence, rest_calibration, causal)
     if inputs == "raw":
         return sequence
     from ..calibration import characterise_imu
 
     imu = sequence.imu
-    rest, in_rest = setup.measured_rest(sequence)
+    rest, in_rest = setup.measured_rest(sequence, causal)
+    # what the calibration's verdicts read: the rest's end, known at (the online methods' preparation)
+    meta = dict(sequence.meta, rest_calibration_known_s=setup.rest_preparation(sequence)[1]) if causal \
+        else sequence.meta
     if inputs == setup.SHORT_REST:
         msg = (f"{name} on {sequence.name}: an initial rest of {rest:.2f} s ({int(in_rest.sum())} measured samples) "
                f"is too short for the rest calibration (at least {setup.MIN_REST_S:g} s)")
         if rest_calibration == "rest":
             raise ValueError(msg + "; pass rest_s or rest_calibration=raw")
         log.warning("%s; running on the raw samples", msg)
-        return sequence
+        return dataclasses.replace(sequence, meta=meta)
     measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
     acc_mode = setup.acc_offset_mode(sequence)
     sel = np.flatnonzero(in_rest)
@@ -144,12 +157,38 @@ def _rest_calibrated(sequence: Sequence, rest_calibration: str, name: str) -> Se
                            acc_offset=acc_mode, source=sequence.name)
     bias = np.asarray(cal["gyro_bias_rad_s"])
     offset = np.asarray(cal["acc_offset_m_s2"]) if acc_mode == "level" else np.zeros(3)
+    if causal:
+        bias, offset = _growing_rest(imu, in_rest, bias, offset)
     gyr = imu.gyr - bias
     acc = np.where(measured[:, None], imu.acc - offset, imu.acc)
-    log.info("%s on %s: rest calibration over the first %.2f s: gyro bias %s deg/s, acc offset %s m/s^2 "
-             "subtracted", name, sequence.name, rest, np.round(np.degrees(bias), 3).tolist(),
-             np.round(offset, 4).tolist())
-    return dataclasses.replace(sequence, imu=dataclasses.replace(imu, gyr=gyr, acc=acc))
+    log.info("%s on %s: rest calibration over the first %.2f s%s: gyro bias %s deg/s, acc offset %s m/s^2 "
+             "subtracted", name, sequence.name, rest, " (growing inside it)" if causal else "",
+             np.round(np.degrees(np.atleast_2d(bias)[-1]), 3).tolist(), np.round(np.atleast_2d(offset)[-1], 4).tolist())
+    return dataclasses.replace(sequence, imu=dataclasses.replace(imu, gyr=gyr, acc=acc), meta=meta)
+
+
+def _growing_rest(imu: ImuData, in_rest: np.ndarray, bias: np.ndarray, offset: np.ndarray):
+    """Per-sample gyro bias and acc offset of a growing rest: at sample k inside the rest the
+    means over the rest's measured samples up to k (the same statistics as the whole rest's, T2.4
+    and T2.5: the offset is the mean specific force less the level reference the whole rest's
+    offset was taken against), after it the whole rest's ``bias`` and ``offset``; before the
+    first measured sample none (zeros)."""
+    n = len(imu)
+    b, o = np.tile(bias, (n, 1)), np.tile(offset, (n, 1))
+    idx = np.flatnonzero(in_rest)
+    if not len(idx):
+        return b, o
+    end = idx[-1] + 1
+    count = np.cumsum(in_rest[:end])[:, None]
+    seen = count > 0
+    w = in_rest[:end, None]
+    mean_g = np.cumsum(np.where(w, imu.gyr[:end], 0.0), axis=0) / np.maximum(count, 1)
+    b[:end] = np.where(seen, mean_g, 0.0)
+    if np.any(offset):
+        reference = imu.acc[idx].mean(axis=0) - offset  # the level specific force the offset is against
+        mean_a = np.cumsum(np.where(w, imu.acc[:end], 0.0), axis=0) / np.maximum(count, 1)
+        o[:end] = np.where(seen, mean_a - reference, 0.0)
+    return b, o
 
 
 def _declination_rad(sequence: Sequence, declination_deg: float | None) -> float:
@@ -173,7 +212,10 @@ def _rate(sequence: Sequence) -> float:
     if len(t) < 2:
         raise ValueError(f"{sequence.name}: at least two IMU samples are needed")
     d = np.diff(t)
-    ts = float(np.median(d))
+    # rounded to the picosecond: a prefix of the recording gives the same period (the median of
+    # float stamps moves by ~1e-16 s with the samples it sees, which moved VQF's estimate by 0.03°
+    # on sim:thesis cut at 8 s: a sample's estimate must not depend on how long the recording is)
+    ts = float(np.round(np.median(d), 12))
     if np.max(np.abs(d - ts)) > 0.05 * ts:
         log.info("%s: irregular IMU time steps (%.4g..%.4g s); peers use the median %.4g s",
                  sequence.name, d.min(), d.max(), ts)
@@ -554,7 +596,7 @@ def run_vqf_offline(sequence: Sequence, *, use_mag: bool = True, tau_acc: float 
                     declination_deg: float | None = None,
                     rest_calibration: str = "auto") -> OrientationTrack:
     """VQF's offline (non-causal) variant ``offlineVQF``."""
-    sequence = rest_calibrated(sequence, rest_calibration, "vqf-offline")
+    sequence = rest_calibrated(sequence, rest_calibration, "vqf-offline", causal=False)
     from vqf import offlineVQF
 
     gyr, acc, mag = _vqf_inputs(sequence, use_mag)
