@@ -105,21 +105,28 @@ def hour_online(args, mode: str) -> None:
     print(f"last block / first block median: {rows[-1][1] / rows[0][1]:.2f}")
 
 
-def hour_batch_memory(args) -> None:
+def _batch_in_own_process(simulate_args: str) -> dict:
+    """fg-batch with covariances on ``simulate_thesis(0, <simulate_args>)`` in a fresh process (so
+    its peak RSS is its own): cpu_s, samples, slam, keyframes, timings, rss_after_sim_kb, peak_rss_kb."""
     code = (
         "import json, resource, time\n"
         "from fgfusion.sim.thesis import simulate_thesis\n"
         "from fgfusion.graph import SmootherParams, smooth\n"
-        f"seq = simulate_thesis(0, duration_s={args.minutes * 60.0}, rate_hz=100.0)\n"
+        f"seq = simulate_thesis(0, {simulate_args})\n"
         "rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
         "c0 = time.process_time()\n"
         "r = smooth(seq, SmootherParams(), 'batch')\n"
         "cpu = time.process_time() - c0\n"
-        "print(json.dumps({'cpu_s': cpu, 'keyframes': len(r.keyframe_t), 'timings': r.timings,\n"
-        "  'rss_after_sim_kb': rss_sim, 'peak_rss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
+        "print(json.dumps({'cpu_s': cpu, 'samples': len(seq.imu), 'slam': len(seq.slam or ()), "
+        "'keyframes': len(r.keyframe_t), 'timings': r.timings, 'rss_after_sim_kb': rss_sim, "
+        "'peak_rss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    d = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def hour_batch_memory(args) -> None:
+    d = _batch_in_own_process(f"duration_s={args.minutes * 60.0}, rate_hz=100.0")
     gb = d["peak_rss_kb"] / 1024**2
     print(f"fg-batch on {args.minutes:.0f} min at 100 Hz ({d['keyframes']} keyframes, covariances included): "
           f"cpu {d['cpu_s']:.1f} s (real-time x{args.minutes * 60 / d['cpu_s']:.0f}), "
@@ -133,21 +140,7 @@ def scale(args) -> None:
     a 20 Hz SLAM stream, each in its own process (peak RSS); linear cost means constant per sample."""
     rows = []
     for minutes in (float(m) for m in args.scale_minutes.split(",")):
-        code = (
-            "import json, resource, time\n"
-            "from fgfusion.sim.thesis import simulate_thesis\n"
-            "from fgfusion.graph import SmootherParams, smooth\n"
-            f"seq = simulate_thesis(0, duration_s={minutes * 60.0}, rate_hz=286.0, slam_rate_hz=(20.0, 20.0))\n"
-            "rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-            "c0 = time.process_time()\n"
-            "r = smooth(seq, SmootherParams(), 'batch')\n"
-            "cpu = time.process_time() - c0\n"
-            "print(json.dumps({'cpu_s': cpu, 'samples': len(seq.imu), 'slam': len(seq.slam), "
-            "'keyframes': len(r.keyframe_t), 'timings': r.timings, 'rss_after_sim_kb': rss_sim, "
-            "'peak_rss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
-        )
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-        d = json.loads(out.stdout.strip().splitlines()[-1])
+        d = _batch_in_own_process(f"duration_s={minutes * 60.0}, rate_hz=286.0, slam_rate_hz=(20.0, 20.0)")
         rows.append((minutes, d))
         gb = d["peak_rss_kb"] / 1024**2
         print(f"{minutes:4.0f} min: {d['samples']} samples, {d['slam']} SLAM, {d['keyframes']} keyframes; "

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from fgfusion import datasets, estimators, metrics
 from fgfusion import rotations as rot
 from fgfusion.datapath import data_path
+from fgfusion.io.euroc import read_sensor_yaml
 from fgfusion.methods.monoslam import _single_thread_blas, run_monoslam
 from fgfusion.types import OrientationTrack
 from kalman_baseline.monoslam import Camera, MonoSLAM, MonoSLAMParams
@@ -132,15 +133,10 @@ def run_euroc() -> dict | None:
     rows = [ln.split(",") for ln in (cam0 / "data.csv").read_text().splitlines() if ln and ln[0] != "#"]
     t = np.array([int(r[0]) for r in rows]) * 1e-9
     frames = [cv2.imread(str(cam0 / "data" / r[1].strip()), cv2.IMREAD_GRAYSCALE) for r in rows]
-    txt = (cam0 / "sensor.yaml").read_text()
-
-    def field(name):
-        line = next(ln for ln in txt.splitlines() if ln.strip().startswith(name + ":"))
-        return [float(v) for v in line.split("[")[1].split("]")[0].split(",")]
-
-    fu, fv, cu, cv = field("intrinsics")
+    info = read_sensor_yaml(cam0 / "sensor.yaml")
+    fu, fv, cu, cv = info["intrinsics"]
     K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1.0]])
-    dist = np.array(field("distortion_coefficients"))
+    dist = np.array(info["distortion_coefficients"])
     h, w = frames[0].shape
     slam = MonoSLAM(Camera(K, dist, w, h))
     res = [slam.step(f, ti - t[0]) for f, ti in zip(frames, t, strict=True)]

@@ -133,21 +133,27 @@ def main() -> None:
     rank_err = sorted(METHODS, key=lambda m: mean(rows[m], "total_rmse_deg"))
     print(f"\nranking by covariance: {rank_cov}\nranking by total RMSE: {rank_err}")
     if not args.quick:
-        print("\n## alignment off (align=False: the SLAM's world taken as NED), means over seeds\n")
-        print("| method | total RMSE ° | heading ° | inclination ° | trace (rad²) | NEES |")
-        print("|---|---|---|---|---|---|")
-        for m in METHODS:
-            if rows_off[m]:
-                print(f"| {m} | {mean(rows_off[m], 'total_rmse_deg'):.2f} | {mean(rows_off[m], 'heading_rmse_deg'):.2f} | "
-                      f"{mean(rows_off[m], 'inclination_rmse_deg'):.2f} | {mean(rows_off[m], 'mean_cov_trace_rad2'):.3e} | "
-                      f"{mean(rows_off[m], 'nees_mean'):.0f} |")
-        print("\n## sync='own-time' (each SLAM sample once), means over seeds\n")
-        print("| method | total RMSE ° | trace (rad²) | trace, hold (rad²) |")
-        print("|---|---|---|---|")
-        for m in METHODS:
-            if rows_own[m]:
-                print(f"| {m} | {mean(rows_own[m], 'total_rmse_deg'):.2f} | {mean(rows_own[m], 'mean_cov_trace_rad2'):.3e} | "
-                      f"{mean(rows[m], 'mean_cov_trace_rad2'):.3e} |")
+        def table(title, columns, runs, cells):
+            """A markdown table of the means over seeds, one row per method that ran."""
+            print(f"\n## {title}, means over seeds\n")
+            print("| method | " + " | ".join(columns) + " |")
+            print("|" + "---|" * (len(columns) + 1))
+            for m in METHODS:
+                if runs[m]:
+                    print(f"| {m} | " + " | ".join(cells(m)) + " |")
+
+        def off(m, key, fmt):
+            return format(mean(rows_off[m], key), fmt)
+
+        table("alignment off (align=False: the SLAM's world taken as NED)",
+              ["total RMSE °", "heading °", "inclination °", "trace (rad²)", "NEES"], rows_off,
+              lambda m: [off(m, "total_rmse_deg", ".2f"), off(m, "heading_rmse_deg", ".2f"),
+                         off(m, "inclination_rmse_deg", ".2f"), off(m, "mean_cov_trace_rad2", ".3e"),
+                         off(m, "nees_mean", ".0f")])
+        table("sync='own-time' (each SLAM sample once)", ["total RMSE °", "trace (rad²)", "trace, hold (rad²)"],
+              rows_own, lambda m: [format(mean(rows_own[m], "total_rmse_deg"), ".2f"),
+                                   format(mean(rows_own[m], "mean_cov_trace_rad2"), ".3e"),
+                                   format(mean(rows[m], "mean_cov_trace_rad2"), ".3e")])
     print("\n## noise models: claimed σ vs actual error RMS per Euler axis (roll, pitch, yaw) °, mean over seeds\n")
     for k in ("ahrs_meas_claim", "ahrs_meas_rest", "ahrs_meas_motion", "ahrs_meas_mean", "slam_rest_claim",
               "slam_reported_claim", "slam_actual", "slam_mean"):

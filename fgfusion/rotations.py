@@ -10,6 +10,10 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+# the Hamilton product written once, as the thesis's (3.10) in kalman_baseline (which imports
+# nothing of fgfusion): the same formula, so the same roundings in both packages
+from kalman_baseline.quaternion import mul as _hamilton
+
 # q_NED_ENU: maps ENU-frame vectors to NED (x_N = y_E, y_E... swap x/y, flip z); a 180° turn about
 # (1, 1, 0)/√2. q_NED = Q_NED_FROM_ENU ⊗ q_ENU for a body-to-nav quaternion.
 Q_NED_FROM_ENU = np.array([0.0, 1.0 / np.sqrt(2.0), 1.0 / np.sqrt(2.0), 0.0])
@@ -60,14 +64,7 @@ def mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
         # matrix product, ~4x faster than the broadcast below
         w, x, y, z = p
         return q @ np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]).T
-    pw, px, py, pz = np.moveaxis(p, -1, 0)
-    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
-    return np.stack([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ], axis=-1)
+    return _hamilton(p, q)
 
 
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from fgfusion import estimators, metrics
 from fgfusion import rotations as rot
 from fgfusion.datapath import data_path
+from fgfusion.io.euroc import read_sensor_yaml
 from fgfusion.sim import render
 from fgfusion.types import CameraStream
 
@@ -133,15 +134,10 @@ def _read_euroc():
     rows = [ln.split(",") for ln in (EUROC / "data.csv").read_text().splitlines() if ln and ln[0] != "#"]
     t = np.array([int(r[0]) for r in rows]) * 1e-9
     files = [EUROC / "data" / r[1].strip() for r in rows]
-    txt = (EUROC / "sensor.yaml").read_text()
-
-    def field(name):
-        line = next(ln for ln in txt.splitlines() if ln.strip().startswith(name + ":"))
-        return [float(v) for v in line.split("[")[1].split("]")[0].split(",")]
-
-    fu, fv, cu, cv = field("intrinsics")
+    info = read_sensor_yaml(EUROC / "sensor.yaml")  # the loader's reader of the ASL format
+    fu, fv, cu, cv = info["intrinsics"]
     K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1.0]])
-    return t, files, K, np.array(field("distortion_coefficients"))
+    return t, files, K, np.array(info["distortion_coefficients"])
 
 
 @pytest.mark.needs_data(EUROC / "data.csv", EUROC / "sensor.yaml")

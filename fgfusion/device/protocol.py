@@ -25,6 +25,7 @@ Random bytes pass the header and the look-ahead with probability ≈ 2⁻⁴⁸ 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import struct
@@ -187,36 +188,14 @@ def command(msg_id: int, payload: bytes = b"") -> bytes:
     return encode_frame(CTRL_COMMAND, msg_id, payload)
 
 
-def cmd_connect() -> bytes:
-    return command(MSG_CONNECT)
-
-
-def cmd_disconnect() -> bytes:
-    return command(MSG_DISCONNECT)
-
-
-def cmd_firmware_version() -> bytes:
-    return command(MSG_FW_VERSION)
-
-
-def cmd_hardware_version() -> bytes:
-    return command(MSG_HW_VERSION)
+# the host's commands without a payload, each ``command`` of its message id
+cmd_connect, cmd_disconnect, cmd_firmware_version, cmd_hardware_version, cmd_get_output, cmd_start, cmd_stop = (
+    functools.partial(command, m)
+    for m in (MSG_CONNECT, MSG_DISCONNECT, MSG_FW_VERSION, MSG_HW_VERSION, MSG_GET_OUTPUT, MSG_START, MSG_STOP))
 
 
 def cmd_set_output(mode: OutputMode) -> bytes:
     return command(MSG_SET_OUTPUT, mode.encode())
-
-
-def cmd_get_output() -> bytes:
-    return command(MSG_GET_OUTPUT)
-
-
-def cmd_start() -> bytes:
-    return command(MSG_START)
-
-
-def cmd_stop() -> bytes:
-    return command(MSG_STOP)
 
 
 def ack(msg_id: int, payload: bytes = b"") -> bytes:

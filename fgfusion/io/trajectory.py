@@ -134,14 +134,19 @@ def _keep(data: np.ndarray, lines: list[int], keep: np.ndarray) -> tuple[np.ndar
     return data[keep], [ln for ln, k in zip(lines, keep, strict=True) if k]
 
 
+def _tum_rows(path: Path, columns: int, what: str, on_duplicate: str):
+    """The rows of a TUM-order file (``t tx ty tz qx qy qz qw`` first) with at least ``columns``
+    columns, stamps and quaternions checked: ``(data, t, q_wxyz)``."""
+    data, lines, _ = _read_rows(path, None)
+    _need_cols(path, data, columns, what, lines)
+    data, lines = _keep(data, lines, _checked_times(path, data[:, 0], lines, on_duplicate))
+    return data, data[:, 0], _checked_quats(path, rot.xyzw_to_wxyz(data[:, 4:8]), lines)
+
+
 def read_tum(path, *, frame: str = "world", name: str = "", on_duplicate: str = "error") -> OrientationTrack:
     """``t tx ty tz qx qy qz qw`` per line."""
     path = Path(path)
-    data, lines, _ = _read_rows(path, None)
-    _need_cols(path, data, 8, "TUM", lines)
-    data, lines = _keep(data, lines, _checked_times(path, data[:, 0], lines, on_duplicate))
-    t = data[:, 0]
-    q = _checked_quats(path, rot.xyzw_to_wxyz(data[:, 4:8]), lines)
+    data, t, q = _tum_rows(path, 8, "TUM", on_duplicate)
     return OrientationTrack(t, q, frame=frame, extras={"position": data[:, 1:4].copy()},
                             name=name or path.stem)
 
@@ -149,11 +154,7 @@ def read_tum(path, *, frame: str = "world", name: str = "", on_duplicate: str = 
 def read_openvins(path, *, frame: str = "world", name: str = "", on_duplicate: str = "error") -> OrientationTrack:
     """TUM order + 12 covariance columns (see the module docstring)."""
     path = Path(path)
-    data, lines, _ = _read_rows(path, None)
-    _need_cols(path, data, 20, "OpenVINS (TUM + 12 covariance)", lines)
-    data, lines = _keep(data, lines, _checked_times(path, data[:, 0], lines, on_duplicate))
-    t = data[:, 0]
-    q = _checked_quats(path, rot.xyzw_to_wxyz(data[:, 4:8]), lines)
+    data, t, q = _tum_rows(path, 20, "OpenVINS (TUM + 12 covariance)", on_duplicate)
     return OrientationTrack(t, q, cov=_sym_from_upper(data[:, 8:14]), frame=frame,
                             extras={"position": data[:, 1:4].copy(),
                                     "position_cov": _sym_from_upper(data[:, 14:20])},
