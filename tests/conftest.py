@@ -91,3 +91,20 @@ def load_all_real(data_root: Path, data, slam_rel: str):
         data(rel)
     return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
                           slam_file=str(data_root / slam_rel), slam_pose="body")[0]
+
+
+def tiny_recording(path: Path, method: str, step: int = 1) -> Path:
+    """A 2 s rerun recording at ``path`` (the viewer's tests): a still sequence's truth and one
+    method's track (every ``step``-th sample)."""
+    import numpy as np
+
+    from fgfusion.types import ImuData, OrientationTrack, Sequence
+    from fgfusion.viz.rerun_bridge import log_run
+
+    n = 40
+    t = np.arange(n) * 0.05
+    q = np.tile([1.0, 0, 0, 0], (n, 1))
+    seq = Sequence(ImuData(t, np.zeros((n, 3)), np.zeros((n, 3))), "tiny", "NED",
+                   truth=OrientationTrack(t, q, frame="NED"))
+    log_run(str(path), seq, {method: OrientationTrack(t[::step], q[::step], frame="NED")})
+    return path

@@ -14,8 +14,8 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+from conftest import tiny_recording
 
 from fgfusion.cli import main
 from fgfusion.viz import _common
@@ -33,17 +33,7 @@ def _free_port() -> int:
 @pytest.fixture()
 def rrd(tmp_path):
     pytest.importorskip("rerun")
-    from fgfusion.types import ImuData, OrientationTrack, Sequence
-    from fgfusion.viz.rerun_bridge import log_run
-
-    n = 40
-    t = np.arange(n) * 0.05
-    q = np.tile([1.0, 0, 0, 0], (n, 1))
-    seq = Sequence(ImuData(t, np.zeros((n, 3)), np.zeros((n, 3))), "tiny", "NED",
-                   truth=OrientationTrack(t, q, frame="NED"))
-    path = tmp_path / "tiny.rrd"
-    log_run(str(path), seq, {"madgwick": OrientationTrack(t, q, frame="NED")})
-    return path
+    return tiny_recording(tmp_path / "tiny.rrd", "madgwick")
 
 
 def _listening(pid: int) -> set[tuple[str, int]]:

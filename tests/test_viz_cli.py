@@ -4,27 +4,19 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 pytest.importorskip("rerun")
 pytest.importorskip("matplotlib")
 
+from conftest import tiny_recording  # noqa: E402
+
 from fgfusion.cli import main  # noqa: E402
-from fgfusion.types import ImuData, OrientationTrack, Sequence  # noqa: E402
-from fgfusion.viz.rerun_bridge import log_run  # noqa: E402
 
 
 @pytest.fixture()
 def rrd(tmp_path):
-    n = 40
-    t = np.arange(n) * 0.05
-    q = np.tile([1.0, 0, 0, 0], (n, 1))
-    seq = Sequence(ImuData(t, np.zeros((n, 3)), np.zeros((n, 3))), "tiny", "NED",
-                   truth=OrientationTrack(t, q, frame="NED"))
-    path = tmp_path / "tiny.rrd"
-    log_run(str(path), seq, {"ahrs-ekf": OrientationTrack(t[::2], q[::2], frame="NED")})
-    return path
+    return tiny_recording(tmp_path / "tiny.rrd", "ahrs-ekf", step=2)
 
 
 def test_view_without_display_says_how(rrd, monkeypatch, capsys):
