@@ -118,6 +118,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                  if not windowed and use_slam and prob.slam_alignment.camera_to_imu == "estimated" else 0.0)
     relins: list[float] = []
     solved_upto = -1  # the keyframes up to this one are in the solver
+    was_aligned = False
 
     def x_lin(i):
         return window[i] if i in window else rec_R[i]
@@ -260,7 +261,16 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             # the heading gauge passes from X_0's prior to one on A once the SLAM joins (else the
             # gyro's dead reckoning from X_0 would pull A, and the reported heading, as the bias is learnt)
             drop = [hp_slot] if (hp_slot is not None and aligned) else []
-            res = solver.update(nf, nv, drop)
+            newest = [X(k), B(last_bias_key)]
+            if aligned:
+                newest += [akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)]
+            # the update in which the SLAM's backlog joins: only the newest states to the root (by
+            # default iSAM2 puts every key of the new factors last, i.e. hundreds of keyframes in
+            # one dense root clique: that update and the marginal after it took 2.8 s and 6.4 s on
+            # sim:thesis, 9 of the run's 9.7 s)
+            backlog = aligned and not was_aligned
+            was_aligned = aligned
+            res = solver.update(nf, nv, drop, _newest_last(newest) if backlog else None)
             if drop:
                 hp_slot = None
             new_idx = list(res.getNewFactorsIndices())
@@ -273,7 +283,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 # of them again at the current estimate (causal: what is known now)
                 C_now = view.atRot3(ckey(c_last)).matrix()
                 if _angle(C_now, C_ref) > relin_thr:
-                    _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots)
+                    _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
                     C_ref = view.atRot3(ckey(c_last)).matrix()
                     relins.append(float(prob.kf_t[k]))
         if aligned:
@@ -343,8 +353,19 @@ def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.arccos(np.clip(0.5 * (np.trace(Ra.T @ Rb) - 1.0), -1.0, 1.0)))
 
 
-def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots) -> None:
-    """Swap iSAM2's SLAM factors for ones linearised at its current estimate (X, A, C)."""
+def _newest_last(keys) -> gtsam.KeyGroupMap:
+    """iSAM2's ordering constraint: these keys eliminated last (the root clique), the rest as
+    COLAMD orders them. For an update whose factors reach far into the past (the SLAM's backlog, a
+    re-linearisation of every SLAM factor): iSAM2's default puts every key they touch last."""
+    groups = gtsam.KeyGroupMap()
+    for key in dict.fromkeys(keys):
+        groups.insert2(key, 1)
+    return groups
+
+
+def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> None:
+    """Swap iSAM2's SLAM factors for ones linearised at its current estimate (X, A, C);
+    ``newest``: the keys kept at the root (the latest keyframe's)."""
     pos = [i for i, (kind, _) in enumerate(lin_kinds) if kind == "s"]
     if not pos:
         return
@@ -357,7 +378,7 @@ def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots) -> None:
     nf = gtsam.NonlinearFactorGraph()
     for f in gb.slam_factors(sk, Xk, As, Cs):
         nf.add(f)
-    res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos])
+    res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos], _newest_last(newest))
     for i, slot in zip(pos, list(res.getNewFactorsIndices())):
         lin_slots[i] = int(slot)
 
