@@ -8,6 +8,8 @@ them they imported each other.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from .types import ImuData
@@ -35,21 +37,26 @@ def _rest_end(imu: ImuData, window_s: float, max_s: float, use_mag: bool) -> tup
         m = imu.mag if imu.mag_mask is None else np.where(imu.mag_mask[:, None], imu.mag, np.nan)
         f = float(np.nanmedian(np.linalg.norm(m[:w], axis=1))) if np.isfinite(m[:w]).any() else 1.0
         sig.append((m, 1e-3 * f, 0.02 * f, 0.005 * f))
-    ref = []
-    for x, s_floor, _, _ in sig:
+    # every window after the first at once (windows k = 1..n_win: samples [k w, (k + 1) w)), then
+    # the first that departs: the same decision as walking them in time order
+    n_win = (n_max - w) // w
+    departs = np.zeros(n_win, bool)
+    for x, ref_floor, mean_floor, std_floor in sig:
         x0 = x[:w]
-        ref.append((np.nanmean(x0, 0), np.maximum(np.nanstd(x0, 0), s_floor)))
-    end = w
-    for s in range(w, n_max - w + 1, w):
-        for (x, _, m_floor, s_floor), (m0, s0) in zip(sig, ref):
-            win = x[s:s + w]
-            if np.isnan(win).all():
-                continue
-            with np.errstate(invalid="ignore"):
-                mean, std = np.nanmean(win, 0), np.nanstd(win, 0)
-            if (np.abs(mean - m0) > 6 * s0 / np.sqrt(w) + m_floor).any() or (std > 3 * s0 + s_floor).any():
-                return end, s + w - 1, True
-        end = s + w
+        m0, s0 = np.nanmean(x0, 0), np.maximum(np.nanstd(x0, 0), ref_floor)
+        win = x[w:w + n_win * w].reshape(n_win, w, -1)
+        if np.isnan(win).any():
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN window (column) reads as NaN
+                mean, std = np.nanmean(win, 1), np.nanstd(win, 1)
+        else:  # no NaN: the plain reductions, without the nan* copies
+            mean, std = win.mean(1), win.std(1)
+        out = (np.abs(mean - m0) > 6 * s0 / np.sqrt(w) + mean_floor).any(1) | (std > 3 * s0 + std_floor).any(1)
+        departs |= out & ~np.isnan(win).all(axis=(1, 2))  # a window without samples of it says nothing
+    if departs.any():
+        k = int(np.argmax(departs)) + 1  # the first departing window
+        return k * w, (k + 1) * w - 1, True
+    end = (n_win + 1) * w
     return end, min(end, n_max) - 1, False
 
 

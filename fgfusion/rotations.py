@@ -61,9 +61,11 @@ def mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     if p.ndim == 1 and q.ndim > 1:
         # one quaternion times many (a frame turn of a track): its 4x4 left-product matrix in one
-        # matrix product, ~4x faster than the broadcast below
+        # product, ~2x faster than the broadcast below. einsum, not `@`: a matrix product this
+        # size goes to the multithreaded BLAS, whose threads then spin for ~0.1 s of CPU after it
+        # (it doubled ahrs-ekf's CPU time on BROAD, issue 32)
         w, x, y, z = p
-        return q @ np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]).T
+        return np.einsum("ij,kj->ik", q, np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]))
     return _hamilton(p, q)
 
 

@@ -489,8 +489,8 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
     backend = resolve_backend(backend, "run")
     out = _run_compiled(gyr, dts, z, params) if backend == "compiled" else _run_python(gyr, dts, z, params)
     x = out["x"]
-    qn = x[:, 3:] / np.linalg.norm(x[:, 3:], axis=1, keepdims=True)
-    out["quat"] = qn
+    q = x[:, 3:]
+    out["quat"] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]  # np.linalg.norm(axis=1): 3x slower
     out["bias_deg_s"] = x[:, :3].copy()
     out["backend"] = backend
     return out

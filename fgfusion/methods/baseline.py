@@ -307,7 +307,10 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
     q, cov = unlevel(out["quat"], out["rot_cov"], inp["q_level_body"])
     if nav == "ENU":
         q = rot.enu_from_ned(q)
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    if inp["q_level_body"] is not None or out["backend"] != "compiled":
+        # the kernels' G P Gᵀ is symmetric by construction; numpy's products and the unlevelling
+        # are symmetric to rounding only
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     extras = {
         "quat_cov_trace": out["quat_cov_trace"],
         "gyro_bias": np.radians(out["bias_deg_s"]),
@@ -319,7 +322,7 @@ def run_ahrs_ekf(sequence: Sequence, *, calibration: str | None = None, rest_s: 
         "update_accepted": out["accepted"],
         "heading_free": np.full(len(imu), imu.mag is None),  # no compass: the heading is the gyro's, from 0
     }
-    return OrientationTrack(imu.t, rot.normalize(q), cov=cov, frame=nav, extras=extras, name="ahrs-ekf",
+    return OrientationTrack(imu.t, q, cov=cov, frame=nav, extras=extras, name="ahrs-ekf",  # it normalises q
                             backend=kb_ekf.BACKEND_LABELS[out["backend"]],
                             causal=True, lookahead_s=0.0, preparation_s=inp["preparation_s"])
 

@@ -1,0 +1,74 @@
+"""The initial-rest detector (fgfusion.rest): its windows judged all at once give the decision of
+the window-by-window walk in time order (the walk it replaced, issue 32 item 3, kept here as the
+reference), on recordings and on constructed edge cases (a departure in one signal, NaN
+windows of a slower magnetometer, a recording that ends at rest)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fgfusion import datasets, rest
+from fgfusion.sim.thesis import simulate_thesis
+
+
+def _walk(imu, window_s, max_s, use_mag):
+    """rest._rest_end as it was: the windows in time order, the first departing one ends the rest."""
+    rate = imu.rate_hz if len(imu) > 1 else 1.0
+    w = max(5, int(round(window_s * rate)))
+    n_max = len(imu) if np.isinf(max_s) else min(len(imu), int(max_s * rate))
+    if n_max < 2 * w:
+        return None
+    sig = [(imu.gyr, 1e-4, np.radians(0.2), 1e-3), (imu.acc, 1e-3, 0.02, 0.01)]
+    if use_mag and imu.mag is not None:
+        m = imu.mag if imu.mag_mask is None else np.where(imu.mag_mask[:, None], imu.mag, np.nan)
+        f = float(np.nanmedian(np.linalg.norm(m[:w], axis=1))) if np.isfinite(m[:w]).any() else 1.0
+        sig.append((m, 1e-3 * f, 0.02 * f, 0.005 * f))
+    ref = []
+    for x, s_floor, _, _ in sig:
+        x0 = x[:w]
+        ref.append((np.nanmean(x0, 0), np.maximum(np.nanstd(x0, 0), s_floor)))
+    end = w
+    for s in range(w, n_max - w + 1, w):
+        for (x, _, m_floor, s_floor), (m0, s0) in zip(sig, ref):
+            win = x[s:s + w]
+            if np.isnan(win).all():
+                continue
+            with np.errstate(invalid="ignore"):
+                mean, std = np.nanmean(win, 0), np.nanstd(win, 0)
+            if (np.abs(mean - m0) > 6 * s0 / np.sqrt(w) + m_floor).any() or (std > 3 * s0 + s_floor).any():
+                return end, s + w - 1, True
+        end = s + w
+    return end, min(end, n_max) - 1, False
+
+
+def _cases():
+    seq = simulate_thesis(2, rest_s=6.0, segment_s=3.0)
+    imu = seq.imu
+    yield "sim", imu
+    still = simulate_thesis(1, rest_s=20.0, segment_s=1.0).imu
+    yield "ends at rest", still.slice(0, int(15 * still.rate_hz))
+    mag = imu.mag.copy()
+    k = int(3.2 * imu.rate_hz)
+    mag[k:] += 0.3 * np.linalg.norm(mag[0])  # a magnet: only the magnetometer departs
+    yield "magnet", replace(imu, mag=mag)
+    mask = np.zeros(len(imu), bool)
+    mask[::10] = True
+    mask[int(1.0 * imu.rate_hz):int(2.5 * imu.rate_hz)] = False  # whole windows without a magnetometer sample
+    yield "slow magnetometer", replace(imu, mag_mask=mask)
+
+
+@pytest.mark.parametrize("use_mag", [False, True])
+@pytest.mark.parametrize("window_s,max_s", [(0.5, 60.0), (0.5, np.inf), (0.3, 4.0)])
+def test_all_windows_at_once_decide_as_the_walk(use_mag, window_s, max_s):
+    for name, imu in _cases():
+        assert rest._rest_end(imu, window_s, max_s, use_mag) == _walk(imu, window_s, max_s, use_mag), name
+
+
+def test_the_same_rests_on_broad(data):
+    for trial in ("02_undisturbed_slow_rotation_B.hdf5", "11_undisturbed_slow_translation_B.hdf5"):
+        for seq in datasets.load(f"broad:{data('broad', trial)}"):
+            for use_mag in (False, True):
+                got = rest._rest_end(seq.imu, 0.5, np.inf, use_mag)
+                assert got == _walk(seq.imu, 0.5, np.inf, use_mag), (trial, use_mag)
+                assert got[2]  # the board really leaves its rest: the walk stops early there
