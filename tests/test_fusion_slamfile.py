@@ -94,3 +94,22 @@ def test_fr2_desk_loads_as_a_dataset_spec():
     # the camera looks down at the desk: pitch between −50° and −10° throughout
     pitch = np.degrees(rot.euler_zyx(seq.truth.quat_wxyz)[:, 1])
     assert -50 < pitch.min() and pitch.max() < -10
+
+
+@pytest.mark.needs_data(FR2 / "fr2_desk_groundtruth.txt", FR2 / "fr2_desk_ORB.txt")
+def test_slam_noise_floor_follows_the_ahrs_it_is_weighed_against():
+    """Without a rest window the SLAM's jitter R is floored relative to the AHRS's inclinometer σ
+    (issue 31). Failed with the fixed 1.5° floor: fr2/desk's AHRS is the thesis's (0.16°), and every
+    model followed it (fuse-mtf 2.39° against the AHRS's 2.44° and the SLAM's 1.30°)."""
+    from fgfusion import estimators, metrics
+    from fgfusion.methods import fusion as mf
+    seq = datasets.load(f"slamfile:{FR2}/fr2_desk_ORB.txt:truth=fr2_desk_groundtruth.txt,seed=0")[0]
+    inp = mf.prepare(seq)
+    assert inp.R_rest_source.startswith("jitter (no rest window)")
+    sigma_ahrs = np.sqrt(np.mean(np.diag(inp.ahrs_inputs["params"].R)[:2]))
+    assert np.sqrt(np.diag(inp.R_rest)).min() >= mf.SLAM_SIGMA_FLOOR_OF_AHRS * sigma_ahrs * (1 - 1e-12)
+    # an AHRS told its inclinometer is 10x noisier: the floor moves with it
+    loose = mf.prepare(seq, ahrs_r_sigma_deg=(5.0, 5.0, 10.0))
+    np.testing.assert_allclose(np.degrees(np.sqrt(np.diag(loose.R_rest))), 1.5, rtol=1e-9)
+    err = {m: metrics.score(estimators.run(m, seq), seq.truth).total_rmse_deg for m in ("ahrs-ekf", "fuse-mtf")}
+    assert err["fuse-mtf"] < 0.75 * err["ahrs-ekf"], err

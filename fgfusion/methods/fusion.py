@@ -62,9 +62,11 @@ AHRS_KINDS = ("auto", "faithful", "robust")
 HOLD_MAX_INTERVAL_S = 0.2
 
 
-# the SLAM measurement σ floor when no rest window characterises it (prepare; issue 31: decided on
-# the dev runs, EuRoC keyframe runs 0-4 and camera-rate run 1)
-SLAM_SIGMA_FLOOR_DEG = 1.5
+# the SLAM measurement σ floor when no rest window characterises it, as a fraction of the AHRS's own
+# inclinometer σ (prepare; issue 31: decided on the dev runs, EuRoC keyframe runs 0-4 and camera-rate
+# run 1, where the robust AHRS's 5° makes it the 1.5° fixed before; on fr2/desk, whose AHRS is the
+# thesis's with a 0.16° inclinometer, the fixed 1.5° made every model follow the AHRS: 1.58 -> 2.39°)
+SLAM_SIGMA_FLOOR_OF_AHRS = 0.3
 
 
 def resolve_sync(slam_nav: OrientationTrack, sync: str, rest: bool = True) -> tuple[str, str]:
@@ -404,9 +406,13 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
         # no rest to characterise the SLAM (the thesis's T5.1): its jitter from second
         # differences, which sees only the high-frequency part of a SLAM's error; in motion that
         # error is mostly slow (EuRoC's camera-rate VI-SLAM: 1.26° total, 0.05° per axis above
-        # 4 Hz), and a 0.05° R makes every model copy the SLAM. Floored at SLAM_SIGMA_FLOOR_DEG.
-        R_rest = np.diag(np.maximum(np.diag(_jitter_euler_cov(z2)), (SLAM_SIGMA_FLOOR_DEG * DEG) ** 2))
-        how = f"jitter (no rest window), σ ≥ {SLAM_SIGMA_FLOOR_DEG:g}°"
+        # 4 Hz), and a 0.05° R makes every model copy the SLAM. Floored relative to the other input:
+        # SLAM_SIGMA_FLOOR_OF_AHRS × the AHRS's inclinometer σ (roll, pitch), what the fusion weighs
+        # the SLAM against — a fixed floor in degrees was right for one AHRS only
+        floor = SLAM_SIGMA_FLOOR_OF_AHRS * float(np.sqrt(np.mean(np.diag(np.asarray(a["params"].R))[:2])))
+        R_rest = np.diag(np.maximum(np.diag(_jitter_euler_cov(z2)), floor**2))
+        how = (f"jitter (no rest window), σ ≥ {np.degrees(floor):.2f}° "
+               f"({SLAM_SIGMA_FLOOR_OF_AHRS:g} × the AHRS's inclinometer σ)")
     R_thesis = np.diag((np.array(THESIS_SLAM_SIGMA_DEG) * DEG) ** 2)
 
     def pick(choice):
