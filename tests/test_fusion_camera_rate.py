@@ -39,6 +39,8 @@ def test_slam_stamps_shifted_50_ms_change_the_fused_error_by_less_than_0_1_deg(c
     for m, (track, err) in base.items():
         line = track.alignment.summary()
         assert "time offset" in line and "sync own-time" in line, line
+        if m == "fuse-t2t":
+            assert "rho estimated (auto: no magnetometer)" in line, line
         assert err < slam_err, (m, err, slam_err)  # below the SLAM alone
         # no step flagged: 4.9 is exact, and the rounding of 4.8 at the first step (P1 − P12 = 0)
         # is not an indefinite covariance (flagged, with a warning, before: 1 of 29120 steps)

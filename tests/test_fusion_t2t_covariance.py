@@ -132,3 +132,16 @@ def test_matched_rho_is_causal():
     cut = kf.matched_rho({k: v[:3000] for k, v in t1.items()}, {k: v[:3000] for k, v in t2.items()},
                          used[:3000], tau_steps=500.0)
     np.testing.assert_array_equal(full[:3000], cut)
+
+
+def test_rho_auto_keeps_the_thesis_value_with_a_magnetometer_and_names_it(tracks):
+    seq, _, _ = tracks
+    auto = estimators.run("fuse-t2t", seq)
+    assert "rho 0.4, the thesis's (auto: magnetometer)" in auto.alignment.summary()
+    given = estimators.run("fuse-t2t", seq, rho=0.4)
+    np.testing.assert_array_equal(auto.quat_wxyz, given.quat_wxyz)
+    assert "rho 0.4 (given)" in given.alignment.summary()
+    est = estimators.run("fuse-t2t", seq, rho="estimate")
+    assert "rho estimated (given)" in est.alignment.summary()
+    with pytest.raises(ValueError, match="rho must be"):
+        estimators.run("fuse-t2t", seq, rho="guess")
