@@ -199,15 +199,24 @@ def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
 
 def right_jacobian(phi: np.ndarray) -> np.ndarray:
     """Right Jacobian of SO(3) at rotation vectors ``phi`` (..., 3): ``Exp(φ + δ) ≈ Exp(φ)·Exp(J_r(φ) δ)``,
-    ``J_r = I − (1 − cos θ)/θ²·[φ]× + (θ − sin θ)/θ³·[φ]×²`` (GTSAM's ``Rot3::Expmap`` derivative)."""
+    ``J_r = I − (1 − cos θ)/θ²·[φ]× + (θ − sin θ)/θ³·[φ]×²`` (GTSAM's ``Rot3::Expmap`` derivative),
+    written entry by entry with ``[φ]×² = φφᵀ − θ²·I`` (no per-vector matrix product)."""
     phi = np.asarray(phi, dtype=float)
-    th = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = skew(phi)
+    th2 = np.einsum("...i,...i->...", phi, phi)
+    th = np.sqrt(th2)
     big = th > 1e-5
     ts = np.where(big, th, 1.0)
-    a = np.where(big, (1.0 - np.cos(ts)) / ts**2, 0.5 - th**2 / 24.0)
-    b = np.where(big, (ts - np.sin(ts)) / ts**3, 1.0 / 6.0 - th**2 / 120.0)
-    return np.eye(3) - a * k + b * (k @ k)
+    a = np.where(big, (1.0 - np.cos(ts)) / ts**2, 0.5 - th2 / 24.0)
+    b = np.where(big, (ts - np.sin(ts)) / ts**3, 1.0 / 6.0 - th2 / 120.0)
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    d = 1.0 - b * th2
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    out = np.empty(phi.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = d + b * x * x, d + b * y * y, d + b * z * z
+    out[..., 0, 1], out[..., 1, 0] = a * z + bxy, -a * z + bxy
+    out[..., 0, 2], out[..., 2, 0] = -a * y + bxz, a * y + bxz
+    out[..., 1, 2], out[..., 2, 1] = a * x + byz, -a * x + byz
+    return out
 
 
 def exp_matrix(rotvec: np.ndarray) -> np.ndarray:

@@ -35,6 +35,13 @@ def test_skew_exp_matrix_and_right_jacobian_inverse_against_scipy():
         J = np.column_stack([(Rotation.from_matrix(_exp(phi) @ _exp(eps * e)).as_rotvec() - phi) / eps
                              for e in np.eye(3)])
         assert np.allclose(rot.right_jacobian_inv(phi), J, atol=1e-5)
+        # J_r: Exp(φ + δ) ≈ Exp(φ) Exp(J_r(φ) δ), also near zero (the series branch)
+        for ph in (phi, 1e-6 * phi):
+            Jr = np.column_stack([Rotation.from_matrix(_exp(ph).T @ _exp(ph + eps * e)).as_rotvec() / eps
+                                  for e in np.eye(3)])
+            assert np.allclose(rot.right_jacobian(ph), Jr, atol=1e-6)
+    batch = RNG.normal(size=(4, 2, 3))  # any leading shape
+    assert np.allclose(rot.right_jacobian(batch)[1, 0], rot.right_jacobian(batch[1, 0]), atol=1e-15)
 
 
 def _fd(f, R, eps=1e-7):

@@ -6,7 +6,7 @@ per sample position j within an interval), gives the arrays from which GTSAM's o
 ``PreintegratedAhrsMeasurements(params, biasHat, deltaTij, deltaRij, delRdelBiasOmega,
 preintMeasCov)`` builds the identical measurement, so the factor stays GTSAM's built-in one.
 Per sample (``PreintegratedRotation::integrateGyroMeasurement`` and the AHRS covariance update),
-with ``φ = (ω − b̂)·Δt``, ``E = Exp(φ)``:
+with ``φ = (ω − b̂)·Δt``, ``E = Exp(φ)`` (evaluated in closed form: :func:`preintegrate`):
 
     ΔR ← ΔR·E,   ∂ΔR/∂b ← Eᵀ·∂ΔR/∂b − J_r(φ)·Δt,   Σ ← Eᵀ·Σ·E + Σ_gyro·Δt,   ΔT ← ΔT + Δt
 
@@ -43,30 +43,47 @@ def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.
                  gyro_cov_ct: np.ndarray) -> Preintegrated:
     """Preintegrate the intervals ``start[k] .. start[k] + length[k] − 1`` of samples ``gyr`` (N, 3)
     rad/s with steps ``dt`` (N,) s, bias linearisation point ``bias_hat`` (3,), gyro covariance
-    density ``gyro_cov_ct`` (3, 3) or one per interval (K, 3, 3), rad²/s."""
+    density ``gyro_cov_ct`` (3, 3) or one per interval (K, 3, 3), rad²/s.
+
+    The recursion in closed form: with ``P_j = E_1···E_j`` (the rotation after the interval's
+    j-th sample), ``P_j·∂ΔR_j/∂b = P_{j−1}·∂ΔR_{j−1}/∂b − P_j·J_r(φ_j)·Δt_j`` and
+    ``P_j·Σ_j·P_jᵀ = P_{j−1}·Σ_{j−1}·P_{j−1}ᵀ + P_j·Σ_gyro·P_jᵀ·Δt_j``, so per interval
+    ``∂ΔR/∂b = −P_Lᵀ·Σ_j P_j·J_r(φ_j)·Δt_j`` and ``Σ = P_Lᵀ·(Σ_j P_j·Σ_gyro·P_jᵀ·Δt_j)·P_L``: one
+    product per sample and a sum per interval (only the rotations P_j are a running product)."""
     start = np.asarray(start, int)
     length = np.asarray(length, int)
-    K, N = len(start), len(gyr)
+    K = len(start)
     cov_ct = np.broadcast_to(np.asarray(gyro_cov_ct, float), (K, 3, 3))
     dR = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
     D = np.zeros((K, 3, 3))
     S = np.zeros((K, 3, 3))
     T = np.zeros(K)
-    if K == 0:
+    full = np.flatnonzero(length > 0)  # an empty interval keeps the identity and zeros
+    if len(full) == 0:
         return Preintegrated(T, dR, D, S)
-    # every sample's step at once (one vectorised Exp and J_r), then the recursion per position j
-    phi_all = (gyr - bias_hat) * dt[:, None]
-    E_all = rot.exp_matrix(phi_all)
-    JrDt_all = rot.right_jacobian(phi_all) * dt[:, None, None]
-    eye = np.eye(3)
-    for j in range(int(length.max())):
-        idx = np.minimum(start + j, N - 1)
-        on = j < length  # past an interval's end: a zero step (E = I)
-        h = np.where(on, dt[idx], 0.0)
-        E = np.where(on[:, None, None], E_all[idx], eye)
-        Et = np.swapaxes(E, 1, 2)
-        D = Et @ D - np.where(on[:, None, None], JrDt_all[idx], 0.0)
-        S = Et @ S @ E + cov_ct * h[:, None, None]
-        dR = dR @ E
-        T += h
+    n = length[full]
+    # the intervals' samples, flat and in order: interval full[m]'s at first[m] .. first[m] + n[m] − 1
+    first = np.concatenate([[0], np.cumsum(n)[:-1]])
+    m_of = np.repeat(np.arange(len(full)), n)
+    i = start[full][m_of] + np.arange(len(m_of)) - first[m_of]
+    h = dt[i]
+    phi = (gyr[i] - bias_hat) * h[:, None]
+    step = rot.exp(phi)
+    # P_j, the running product within each interval: one quaternion product per position j
+    Pq = np.empty_like(step)
+    Pq[first] = step[first]
+    for j in range(1, int(n.max())):
+        run = first[n > j]
+        Pq[run + j] = rot.mul(Pq[run + j - 1], step[run + j])
+    P = rot.to_matrix(Pq)
+    last = first + n - 1
+    PL = P[last]
+    PLt = np.swapaxes(PL, 1, 2)
+    sum_J = np.add.reduceat(P @ rot.right_jacobian(phi) * h[:, None, None], first, axis=0)
+    Pt = np.ascontiguousarray(np.swapaxes(P, 1, 2))  # a strided operand takes numpy's slow matmul
+    sum_S = np.add.reduceat((P @ cov_ct[full][m_of]) @ Pt * h[:, None, None], first, axis=0)
+    dR[full] = PL
+    D[full] = -PLt @ sum_J
+    S[full] = PLt @ sum_S @ PL
+    T[full] = np.add.reduceat(h, first)
     return Preintegrated(T, dR, D, S)
