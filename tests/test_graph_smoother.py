@@ -258,17 +258,40 @@ def test_the_hand_eye_step_writes_nothing_into_the_problem(thesis0):
     assert all(R.shape == (3, 3) for R in worlds.values())
 
 
-def test_batch_stops_re_linearising_once_the_point_stops_moving():
-    """Issue 32 item 1: the outer passes end when a pass moved no keyframe by more than
-    outer_tol_rad (0: all n_outer passes), and the early stop costs nothing measurable."""
+def test_batch_re_linearises_at_each_step_while_the_point_converges_fast(monkeypatch):
+    """Issue 32 item 1: single LM steps, each re-linearising the linearised factors, while each
+    step shrinks fast; stopped once the point is estimated within STEP_TOL_RAD of the fixed point,
+    which a run converged to the end (every step, then whole passes to outer_tol_rad = 0) confirms."""
+    from fgfusion.graph import batch
+
+    seq = _short(2)
+    res = smooth(seq, SmootherParams(), "batch")
+    it, ch = res.info["lm_iterations"], res.info["outer_change_rad"]
+    assert it[:2] == [1, 1] and ch[1] < batch.STEP_RATIO_MAX * ch[0]  # Newton-fast: single steps
+    tol = batch.STEP_TOL_RAD
+    monkeypatch.setattr(batch, "STEP_TOL_RAD", 0.0)
+    ref = smooth(seq, SmootherParams(n_outer=4, outer_tol_rad=0.0), "batch")
+    assert len(ref.info["outer_change_rad"]) > len(ch) and ref.info["outer_change_rad"][-1] < 1e-6
+    d = rot.angle_between(res.final_keyframe_quat_wxyz, ref.final_keyframe_quat_wxyz)
+    assert d.max() < 3 * tol
+
+
+def test_batch_whole_passes_stop_once_the_point_stops_moving(monkeypatch):
+    """Once the steps converge slowly (here: at once), whole LM passes; they end when a pass moved
+    no keyframe by more than outer_tol_rad (0: all n_outer passes), and the early stop costs
+    nothing measurable."""
+    from fgfusion.graph import batch
+
+    monkeypatch.setattr(batch, "STEP_RATIO_MAX", -1.0)  # whole passes after the first two steps
     seq = _short(2)
     full = smooth(seq, SmootherParams(n_outer=4, outer_tol_rad=0.0), "batch")
-    ch = full.info["outer_change_rad"]
-    assert full.info["outer"] == 4 and ch[0] > ch[1] > ch[2]  # the point converges pass by pass
-    tol = 0.5 * (ch[1] + ch[2])  # between the second and third passes' moves
+    ch = full.info["outer_change_rad"][2:]  # the whole passes'
+    assert full.info["lm_iterations"][:2] == [1, 1] and len(ch) >= 3
+    assert ch[0] > ch[1] > ch[2]  # the point converges pass by pass
+    tol = 0.5 * (ch[0] + ch[1])  # between the first and second passes' moves
     early = smooth(seq, SmootherParams(n_outer=4, outer_tol_rad=tol), "batch")
-    assert early.info["outer"] == 3 and early.info["outer_change_rad"] == pytest.approx(ch[:3], rel=1e-9)
+    assert early.info["outer"] == 4 and early.info["outer_change_rad"][2:] == pytest.approx(ch[:2], rel=1e-9)
     d = np.degrees(rot.angle_between(early.final_keyframe_quat_wxyz, full.final_keyframe_quat_wxyz))
-    assert d.max() < max(0.01, 10 * np.degrees(ch[2]))
+    assert d.max() < max(0.01, 10 * np.degrees(ch[1]))
     with pytest.raises(ValueError, match="outer_tol_rad"):
         SmootherParams(outer_tol_rad=-1.0).validate()

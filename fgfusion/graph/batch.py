@@ -1,5 +1,6 @@
 """The batch solver: Levenberg–Marquardt over the whole graph (non-causal), with the linearised
-magnetometer and SLAM factors re-linearised in an outer loop; marginals from one elimination."""
+magnetometer and SLAM factors re-linearised in an outer loop — at every LM step while the point
+converges fast, by whole LM passes once it crawls; marginals from one elimination."""
 
 from __future__ import annotations
 
@@ -18,6 +19,13 @@ from .problem import Problem
 
 log = logging.getLogger(__name__)
 IRON_EXTRA_OUTER = 5
+# single LM steps, each re-linearising the linearised factors, until the point is estimated
+# within STEP_TOL_RAD of the fixed point, or until a step is more than STEP_RATIO_MAX of the one
+# before (then whole LM passes, as the outer loop had): on BROAD 02 / 11 two / three steps instead
+# of 5 / 7 LM iterations; the fast and disturbed trials (15, 21, 28) crawl under the robust
+# kernels and go on with whole passes (the steps alone left 21 at +0.45 deg)
+STEP_TOL_RAD = 1e-4
+STEP_RATIO_MAX = 0.3
 
 
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
@@ -81,12 +89,18 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     lin_start = graph.size()
     kall = np.arange(prob.n_kf)
     sall = np.arange(len(prob.slam_t)) if use_slam else np.zeros(0, int)
-    lm = _lm_params(p)
+    lm_pass = _lm_params(p)
+    lm_step = _lm_params(p)
+    lm_step.setMaxIterations(1)
+    # single steps while the point converges fast; the iron path decides its regimes per whole pass
+    single = iron is None
     t0 = time.perf_counter()
     iters, changes = [], []
     # the iron variable moves the heading of the whole graph: more re-linearisations to settle
-    for it in range(max(1, int(p.n_outer)) + (IRON_EXTRA_OUTER if iron is not None else 0)):
-        Rk = _rot_matrices(values, [X(int(k)) for k in kall])
+    n_pass = max(1, int(p.n_outer)) + (IRON_EXTRA_OUTER if iron is not None else 0)
+    whole = 0
+    Rk = _rot_matrices(values, [X(int(k)) for k in kall])
+    for it in range(int(p.lm_max_iterations) + n_pass):
         lin = []
         if prob.use_mag and iron is None:
             ka = kall[prob.mag_aiding]
@@ -109,20 +123,35 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         if it == 0:
             for f in lin:
                 graph.add(f)
+            # one fill-reducing ordering for every pass (the graph's structure stays)
+            ordering = gtsam.Ordering.MetisNonlinearFactorGraph(graph)
+            lm_pass.setOrdering(ordering)
+            lm_step.setOrdering(ordering)
         else:
             for i, f in enumerate(lin):
                 graph.replace(lin_start + i, f)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_step if single else lm_pass)
         new = opt.optimize()
         iters.append(opt.iterations())
-        change = max(np.max(rot.angle_between(rot.from_matrix(Rk), rot.from_matrix(
-            _rot_matrices(new, [X(int(k)) for k in kall])))), 0.0)
+        Rn = _rot_matrices(new, [X(int(k)) for k in kall])
+        change = max(np.max(rot.angle_between(rot.from_matrix(Rk), rot.from_matrix(Rn))), 0.0)
         changes.append(float(change))
-        values = new
+        values, Rk = new, Rn
+        if single:
+            # one LM step per re-linearisation: converging as Newton's method does, the point is
+            # within ~change·ρ/(1 − ρ) of the fixed point (ρ the ratio of the last two steps)
+            if it >= 1:
+                rho = change / max(changes[-2], 1e-300)
+                if (rho < 1 and change * rho / (1 - rho) < STEP_TOL_RAD) or change < 1e-9:
+                    break
+                if rho > STEP_RATIO_MAX:  # the robust kernels' slow descent: whole LM passes from here
+                    single = False
+            continue
+        whole += 1
         # the pass's linearisation point (this pass's start) and its optimum differ by ``change``:
         # below the tolerance, re-linearising there again moves the optimum by ~change² (measured on
         # BROAD 02: 0.08 / 1e-3 / 1e-4 rad over three passes)
-        if change < max(float(p.outer_tol_rad), 1e-6):
+        if change < max(float(p.outer_tol_rad), 1e-6) or whole >= n_pass:
             break
     timings["solve_s"] = time.perf_counter() - t0
     return {"values": values, "graph": graph, "use_slam": use_slam, "heading_free": heading_free,

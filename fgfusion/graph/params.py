@@ -126,7 +126,7 @@ class SmootherParams:
     slam_failures: bool = True
     slam_gravity: str = "auto"  # the SLAM world: "aligned" | "free" | "auto" (by the source: alignment.resolve_gravity)
     # --- solvers
-    n_outer: int = 3                        # batch: re-linearisations of the linearised factors (at most)
+    n_outer: int = 3                        # batch: whole LM passes re-linearising the linearised factors (at most; after the single steps)
     # batch: no further re-linearisation once a pass moved no keyframe's rotation by more than this
     # (rad): the linearisation point has stopped moving (0: always n_outer passes)
     outer_tol_rad: float = 6e-3
