@@ -204,15 +204,17 @@ class LiveGraph:
             mk = self.R_rel.T @ (self.m_sum / n)
             h = R_pred @ mk
             ok = True
+            s_dist = 0.0
             if self.sup is not None:
                 dip = float(np.arcsin(np.clip(h @ (-self.up) / max(np.linalg.norm(h), 1e-12), -1, 1)))
+                s_dist = self.sup.heading_sigma(float(np.linalg.norm(mk)), dip, float(p.mag_disturbance_gain or 0.0))
                 ok = self.sup.step(t - self.t0, float(np.linalg.norm(mk)), dip, self.w_sum / n)
             r0, J = fx.heading_residual_jacobian(R_pred[None], mk[None], self.psi_ref)
             wv = np.cross(self.up, h)
             hxy = max(float(np.linalg.norm(wv)), 1e-12)
             wb = R_pred.T @ (wv / hxy)
             sm = (np.sqrt((wb**2) @ self.mag_var / hxy**2 / n + p.mag_floor_rad**2)
-                  + float(p.mag_gyro_gain_online or 0.0) * self.w_sum / n)
+                  + float(p.mag_gyro_gain_online or 0.0) * self.w_sum / n + s_dist)
             wt = fx.cauchy_weight(np.abs(r0) / sm, p.mag_huber_k) if ok else np.full(1, 1e-12)
             v = gtsam.Values()
             v.insert(X(k), fx.rot3(R_pred))

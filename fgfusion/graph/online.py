@@ -62,6 +62,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     else:
         R0 = prob.initial_orientation(prob.kf_grav[0], prob.kf_mag[0] if prob.use_mag else None)[None]
     sup = prob.mag_supervisor(R0[0]) if p.online_mag_linearize != "initial_guess" else None
+    dist_gain = float(p.mag_disturbance_gain or 0.0)
     t_look = float(prob.lookahead_s or 0.0)
     every = p.update_every
     if every is None:
@@ -166,11 +167,12 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 fs = [mag[i] for i in now_m]
             else:  # linearised at the current estimate (X_k: its prediction from X_{k-1})
                 Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in now_m])
-                gate = None
+                gate = extra = None
                 if sup is not None:
                     dips = prob.mag_dip(Rl, now_m)
-                    gate = []
+                    gate, extra = [], []
                     for j, i in enumerate(now_m):
+                        extra.append(sup.heading_sigma(float(prob.mag_norm[i]), float(dips[j]), dist_gain))
                         ahead = []
                         if t_look > 0:  # the field's norm up to min_undisturbed_s past t_i (known now)
                             hi = min(prob.kf_t[i] + min(sup.min_undist, t_look), prob.kf_t[k])
@@ -179,7 +181,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                             ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
                         gate.append(sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
                                              float(prob.kf_gyr_norm[i]), ahead))
-                fs = gb.mag_factors(np.array(now_m), Rl, gate=gate)
+                fs = gb.mag_factors(np.array(now_m), Rl, gate=gate, extra_sigma=extra)
             for i, f in zip(now_m, fs):
                 nf.add(f)
                 new_kinds.append(("m", i))

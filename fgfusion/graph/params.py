@@ -68,6 +68,11 @@ class SmootherParams:
     # the same for the online modes (profile): there no later rest phase smooths the heading back
     # after a long fast motion, so the field must be used during it (with its delay corrected)
     mag_gyro_gain_online: float | None = None
+    # online modes: heading σ += gain · |seen disturbance| / |horizontal field|, the seen disturbance
+    # the field's departure (µT) from the disturbance supervisor's reference in norm and in dip,
+    # short of the gate: a disturbance that moves the norm or dip by that much may turn the field's
+    # horizontal direction by as much, unseen (MagSupervisor.heading_sigma; profile; 0: off)
+    mag_disturbance_gain: float | None = None
     # the magnetometer's delay against the gyro (s; sample i measured the field at t_i − τ; it is
     # turned to t_i with the gyro), or "estimate": from the gyro/magnetometer consistency (causal
     # in iSAM2, within the look-ahead in fixed-lag, the whole sequence in batch). Profile "real":
@@ -241,13 +246,15 @@ PROFILES = {
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
                 gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0,
-                isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.0),  # Cholesky: sim:thesis seed 1 indeterminate at x240
+                isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.0,
+                mag_disturbance_gain=0.0),  # Cholesky: sim:thesis seed 1 indeterminate at x240
     "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
                  gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5, mag_gyro_gain=1.0,
-                 isam2_factorization="qr", mag_delay_s="estimate", mag_gyro_gain_online=0.2),
+                 isam2_factorization="qr", mag_delay_s="estimate", mag_gyro_gain_online=0.2,
+                 mag_disturbance_gain=2.0),
 }
 
 

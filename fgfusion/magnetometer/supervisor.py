@@ -108,6 +108,7 @@ class MagSupervisor:
                  ref_tau_s: float = 20.0, new_field_s: float = 20.0, new_min_gyr_rad_s: float = np.radians(20)):
         self.th_n, self.th_d = float(p.mag_gate_norm or np.inf), float(p.mag_gate_dip_rad or np.inf)
         self.ref_n, self.ref_d = float(ref_norm), float(ref_dip)
+        self.ref_first = (self.ref_n, self.ref_d)  # the rest window's
         self.cand_n, self.cand_d, self.cand_T = self.ref_n, self.ref_d, 0.0
         self.undist_T = np.inf
         self.min_undist, self.tau, self.new_T, self.new_w = min_undisturbed_s, ref_tau_s, new_field_s, new_min_gyr_rad_s
@@ -116,6 +117,20 @@ class MagSupervisor:
 
     def _agrees(self, n, d, ref_n, ref_d) -> bool:
         return abs(n / ref_n - 1.0) <= self.th_n and abs(d - ref_d) <= self.th_d
+
+    def heading_sigma(self, norm: float, dip: float, gain: float) -> float:
+        """The heading σ (rad) of a disturbance the gate lets through: the field's departure from
+        the nearest reference in norm and in dip (µT: ``|m|·Δdip`` for the dip), over the horizontal field,
+        times ``gain`` — a disturbance that moves the norm or the dip by this much may turn the
+        horizontal direction by as much, and that part is unseen. Call before :meth:`step` (the
+        reference this sample is judged against)."""
+        if not gain:
+            return 0.0
+        # against every field found homogeneous so far (the rest's, each accepted new one, the
+        # current reference): a field back to one of them is not disturbed
+        refs = [(self.ref_n, self.ref_d), self.ref_first] + [(n, d) for _, n, d in self.accepted]
+        seen = min(np.hypot(norm - n, norm * (dip - d)) for n, d in refs)
+        return float(gain * seen / max(norm * np.cos(dip), 1e-12))
 
     def step(self, t: float, norm: float, dip: float, gyr_norm: float, ahead_norms=()) -> bool:
         dt = 0.0 if self.t_last is None else max(t - self.t_last, 0.0)
