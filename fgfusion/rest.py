@@ -14,17 +14,14 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["causal_rest", "detect_rest", "rest_samples"]
+__all__ = ["causal_rest", "detect_rest", "rest_samples", "rest_windows"]
 
 
-def _rest_end(imu: ImuData, window_s: float, max_s: float, use_mag: bool) -> tuple[int, int, bool] | None:
-    """(end, known, departed): the rest's end (sample index), the index of the last sample the
-    decision read, and whether a window departed (else the rest ran to the samples' end or
-    ``max_s``); None when fewer than two windows fit.
-    Windows of ``window_s`` are at rest while the gyro's and the accelerometer's (and with
-    ``use_mag`` the magnetometer's) window means stay within 6σ/√n (plus a floor) of the first
-    window's and their σ's within 3× the first window's; the first departing window ends it. A
-    decision from the windows in time order: known once that window has arrived (a prefix)."""
+def rest_windows(imu: ImuData, window_s: float, max_s: float, use_mag: bool):
+    """What the rest's windows are judged on: ``(w, n_max, signals)`` — the window length
+    (samples), how many samples may be rest, and per signal ``(samples, σ floor, mean floor,
+    σ-change floor)`` (gyro, accelerometer, and with ``use_mag`` the magnetometer's measured
+    samples); None when fewer than two windows fit."""
     rate = imu.rate_hz if len(imu) > 1 else 1.0
     w = max(5, int(round(window_s * rate)))
     n_max = len(imu) if np.isinf(max_s) else min(len(imu), int(max_s * rate))
@@ -37,6 +34,21 @@ def _rest_end(imu: ImuData, window_s: float, max_s: float, use_mag: bool) -> tup
         m = imu.mag if imu.mag_mask is None else np.where(imu.mag_mask[:, None], imu.mag, np.nan)
         f = float(np.nanmedian(np.linalg.norm(m[:w], axis=1))) if np.isfinite(m[:w]).any() else 1.0
         sig.append((m, 1e-3 * f, 0.02 * f, 0.005 * f))
+    return w, n_max, sig
+
+
+def _rest_end(imu: ImuData, window_s: float, max_s: float, use_mag: bool) -> tuple[int, int, bool] | None:
+    """(end, known, departed): the rest's end (sample index), the index of the last sample the
+    decision read, and whether a window departed (else the rest ran to the samples' end or
+    ``max_s``); None when fewer than two windows fit.
+    Windows of ``window_s`` are at rest while the gyro's and the accelerometer's (and with
+    ``use_mag`` the magnetometer's) window means stay within 6σ/√n (plus a floor) of the first
+    window's and their σ's within 3× the first window's; the first departing window ends it. A
+    decision from the windows in time order: known once that window has arrived (a prefix)."""
+    setup = rest_windows(imu, window_s, max_s, use_mag)
+    if setup is None:
+        return None
+    w, n_max, sig = setup
     # every window after the first at once (windows k = 1..n_win: samples [k w, (k + 1) w)), then
     # the first that departs: the same decision as walking them in time order
     n_win = (n_max - w) // w

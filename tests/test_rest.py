@@ -13,17 +13,12 @@ from fgfusion.sim.thesis import simulate_thesis
 
 
 def _walk(imu, window_s, max_s, use_mag):
-    """rest._rest_end as it was: the windows in time order, the first departing one ends the rest."""
-    rate = imu.rate_hz if len(imu) > 1 else 1.0
-    w = max(5, int(round(window_s * rate)))
-    n_max = len(imu) if np.isinf(max_s) else min(len(imu), int(max_s * rate))
-    if n_max < 2 * w:
+    """rest._rest_end as it was: the windows in time order, the first departing one ends the rest
+    (on the same windows and thresholds, rest.rest_windows: what is compared is the decision)."""
+    setup = rest.rest_windows(imu, window_s, max_s, use_mag)
+    if setup is None:
         return None
-    sig = [(imu.gyr, 1e-4, np.radians(0.2), 1e-3), (imu.acc, 1e-3, 0.02, 0.01)]
-    if use_mag and imu.mag is not None:
-        m = imu.mag if imu.mag_mask is None else np.where(imu.mag_mask[:, None], imu.mag, np.nan)
-        f = float(np.nanmedian(np.linalg.norm(m[:w], axis=1))) if np.isfinite(m[:w]).any() else 1.0
-        sig.append((m, 1e-3 * f, 0.02 * f, 0.005 * f))
+    w, n_max, sig = setup
     ref = []
     for x, s_floor, _, _ in sig:
         x0 = x[:w]
