@@ -69,8 +69,8 @@ class SmootherParams:
     # after a long fast motion, so the field must be used during it (with its delay corrected)
     mag_gyro_gain_online: float | None = None
     # online modes: heading σ += gain · |seen disturbance| / |horizontal field|, the seen disturbance
-    # the field's departure (µT) from the disturbance supervisor's reference in norm and in dip,
-    # short of the gate: a disturbance that moves the norm or dip by that much may turn the field's
+    # the field's departure (µT) in norm and in dip from the nearest field the disturbance supervisor
+    # has found homogeneous, short of the gate: a disturbance that moves the norm or dip by that much may turn the field's
     # horizontal direction by as much, unseen (MagSupervisor.heading_sigma; profile; 0: off)
     mag_disturbance_gain: float | None = None
     # the magnetometer's delay against the gyro (s; sample i measured the field at t_i − τ; it is
