@@ -520,18 +520,15 @@ class Problem:
         k_m = int(np.argmax(self.kf_mag_count > 0))
         # heading from the first measured field (at rest: the first keyframe's orientation)
         psi = float(self.psi_ref - fx.heading_of(T[0], self.kf_mag[k_m])) if self.kf_mag_count[k_m] else 0.0
-        use = (self.mag_aiding & (np.arange(K) % self.aid_every == 0)) if gate is None else \
-            (self.mag_aiding & gate & (np.arange(K) % self.aid_every == 0))
+        use = self.mag_aiding if gate is None else self.mag_aiding & gate  # (aiding: every aid_every-th)
         use = use.tolist()
-        out = np.empty(K)
         ref, two_pi = float(self.psi_ref), 2 * math.pi
-        rows = [psi] * K
+        out = [psi] * K
         for k in range(1, K):
             if use[k]:
                 psi += g * ((ref - psi - phi[k] + math.pi) % two_pi - math.pi)
-            rows[k] = psi
-        out[:] = rows
-        return out
+            out[k] = psi
+        return np.array(out)
 
     # the hand-eye initialisation (fgfusion/graph/handeye.py)
     def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
