@@ -5,7 +5,8 @@ Tables (``--tables``, comma-separated; all by default):
 
 * ``magnet``: the attached-magnet trials (32+33+35+36): fg-batch with ``mag_calibration=off`` and
   ``auto`` (hard and soft iron as variables of the graph, graph/iron.py; total RMSE over the
-  movement), fg-isam2; the peers (VQF, Madgwick, Mahony) on the raw field and on the field
+  movement), fg-isam2 with its online calibration off and on (the default; graph/iron.OnlineIron:
+  from when it is in use, and what), fg-fixed-lag; the peers (VQF, Madgwick, Mahony) on the raw field and on the field
   calibrated by ``fgfusion.magnetometer`` from the trial's **first half** only (``calibrate --mag
   --span 0:50%``), both scored on the **second half** of the movement;
 * ``clean``: every other trial: the moving samples' norm spread (what ``auto`` decides on) and
@@ -74,7 +75,13 @@ def magnet_table(data, trials, peers):
         if mc.get("hard_iron_uT") is not None:
             sig = mc.get("sigma") or [np.nan] * 3
             row["b (uT) ± σ"] = " ".join(f"{v:+.1f}±{s:.2f}" for v, s in zip(mc["hard_iron_uT"], sig[:3]))
-        row["fg-isam2"] = _total(estimators.run("fg-isam2", seq), seq)
+        row["fg-isam2 online cal off"] = _total(estimators.run("fg-isam2", seq, online_mag_calibration="off"), seq)
+        on = estimators.run("fg-isam2", seq, full=True)  # the online calibration (default "auto")
+        row["fg-isam2"] = _total(on.track, seq)
+        omc = on.mag_calibration
+        row["isam2 cal in use from s"] = (f"{omc['in_use_from_s']:.1f} ({omc['kind']})"
+                                          if omc.get("applied") == "estimated online" else "none")
+        row["fg-fixed-lag"] = _total(estimators.run("fg-fixed-lag", seq), seq)
         if peers:
             cal = calibrate_sequence(seq, t_to=0.5 * seq.duration_s)
             seq_cal = model.apply_to_sequence(seq, cal)

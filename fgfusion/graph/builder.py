@@ -112,14 +112,18 @@ class GraphBuilder:
         return fx.whitened_linear_factor([key], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
 
     def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None,
-                    lin_values: gtsam.Values | None = None, extra_sigma=None) -> list:
+                    lin_values: gtsam.Values | None = None, extra_sigma=None, field=None) -> list:
         """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3);
         ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate;
-        ``extra_sigma`` (rad per keyframe): added to the heading σ (the online modes' seen disturbance);
-        ``lin_values``: Values already holding X_k = R (each factor copies its own keys)."""
+        ``extra_sigma`` (rad per keyframe): added to the heading σ (the online modes' seen disturbance,
+        or the online calibration's own error);
+        ``lin_values``: Values already holding X_k = R (each factor copies its own keys);
+        ``field`` (len(ks), 3): the body field to use instead of the raw keyframe field (the online
+        calibration's, graph/iron.OnlineIron)."""
         prob = self.prob
-        r0, J = fx.heading_residual_jacobian(R, prob.kf_mag[ks], prob.psi_ref)
-        sig = prob.mag_sigma_at(R, ks)
+        m_b = prob.kf_mag[ks] if field is None else np.asarray(field, float)
+        r0, J = fx.heading_residual_jacobian(R, m_b, prob.psi_ref)
+        sig = prob.mag_sigma_at(R, ks, field=field)
         if extra_sigma is not None:
             sig = sig + np.asarray(extra_sigma, float)
         p = prob.p

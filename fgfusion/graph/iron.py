@@ -39,6 +39,8 @@ THETA_IDENTITY = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 PRIOR_T = 0.5          # σ of T's entries (as the calibration's soft-iron prior)
 PRIOR_C_UT = 100.0     # σ of c (µT; as the hard-iron prior)
 MIN_IRON_KEYFRAMES = 50  # at 10 Hz aiding: 5 s of the iron regime (below: nothing to calibrate on)
+REGIME_NORM_SIGMA = 0.02  # the online regime decision's norm mismatch scale (as fgfusion.magnetometer.regimes)
+REGIME_DIP_SIGMA_RAD = np.radians(2.0)
 LAG_S = 0.015  # the magnetometer's lag behind the gyro (BROAD: 13-15 ms; fgfusion calibrate --mag estimates it)
 
 
@@ -306,3 +308,249 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
     out["iron_model"] = iron
     out["info"] = {**out["info"], "plain_info": plain["info"]}
     return out
+
+
+class OnlineIron:
+    """The online modes' hard and soft iron (fg-isam2, fg-fixed-lag; ``online_mag_calibration``):
+    a causal recursive calibration feeding the graph's heading factors, with its own disturbance
+    decision — after the raw field's (:class:`~fgfusion.magnetometer.supervisor.MagSupervisor`).
+
+    Where the raw field is not clean (its supervisor refuses it, or the regime below is the iron's),
+    the keyframe joins the current *episode*: its row of the calibrated-field model
+    ``X_k·(G_k·t − P_k·c) = m_n`` (the batch's, :meth:`Problem.iron_design`) at the orientation
+    the solver holds for it when it arrives (tilt from gravity; heading from the gyro since the
+    field was refused, then from the calibrated field: σ ``heading_sigma_rad`` across the
+    horizontal field, the noise, floor and lag along it and vertically). Every ``refit_every``
+    rows θ is fitted again on the episode's last ``max_rows`` rows (weighted least squares, Cauchy
+    re-weighted, the batch variable's prior): hard and soft iron once both are observed (every
+    σ below ``max_sigma_c_uT`` / ``max_sigma_t``), before that the hard iron alone (T held) once
+    it is — a magnet's offset is observed after a few seconds of turning, its soft iron (~1 %)
+    much later; either must be plausible and pay (the one rule,
+    :func:`fgfusion.magnetometer.model.pays`, over the episode's keyframes) to be taken in use.
+
+    With θ in use each keyframe's regime (iron on the board or not) is the forward pass of a
+    two-state Viterbi on the raw and calibrated fields' norm and dip mismatch with the Earth's
+    (:meth:`step`); the calibrated field ``T·m − c`` is used where the raw one is refused or the
+    regime is the iron's, if a second supervisor — the same state machine, gated at
+    ``cal_gate_norm`` / ``cal_gate_dip_rad``, on the calibrated field against ``m_n`` — accepts
+    it; its heading σ adds ``iron_rel_sigma`` of the hard iron's field across the horizontal
+    field (a taped magnet shifts on the board: BROAD 33 calibrated on 45-60 s scores 1.37°, on
+    45-95 s 2.11°). Each keyframe is decided from the keyframes up to it (θ fitted before it
+    arrives): causal.
+
+    An episode ends when the raw field has been clean for ``episode_gap_s``; the next refusal
+    starts a new one (its rows only), the last θ staying in use until the new one is.
+
+    Why not θ as a variable of the incremental graph: its factors would be linearised at the θ
+    known when they join (far from the truth at an onset: the hard iron is unknown then) and
+    iSAM2 does not re-linearise linearised factors; the recursive fit re-fits on its rows (a
+    bounded cost: ``max_rows``) and leaves the solver's update as it is."""
+
+    def __init__(self, prob, m_n: np.ndarray, supervisor_cls, refit_every: int = 10,
+                 min_keyframes: int = MIN_IRON_KEYFRAMES, heading_sigma_rad: float = np.radians(3.0),
+                 max_sigma_c_uT: float = 1.0, max_sigma_t: float = 0.02, episode_gap_s: float = 30.0,
+                 switch_s: float = 0.5, iron_rel_sigma: float = 0.02, cal_gate_norm: float | None = 0.04,
+                 cal_gate_dip_rad: float | None = np.radians(4.0), max_rows: int = 3000):
+        self.prob = prob
+        self._design = None  # Problem.iron_design, made at the first refusal (a clean recording needs none)
+        self.m_n = np.asarray(m_n, float)
+        self.F = float(np.linalg.norm(self.m_n))
+        up = prob.up
+        self.H_n = float(np.linalg.norm(np.cross(up, self.m_n)))
+        self.dip_n = float(np.arcsin(np.clip(self.m_n @ (-up) / self.F, -1, 1)))
+        h = self.m_n - (self.m_n @ up) * up  # its horizontal part
+        self.e_par = h / max(np.linalg.norm(h), 1e-12)
+        self.e_perp = np.cross(up, self.e_par)
+        self.up = up
+        self.sup_cls = supervisor_cls
+        self.refit_every, self.min_kf = int(refit_every), int(min_keyframes)
+        self.heading_sigma = float(heading_sigma_rad)
+        self.max_sc, self.max_st = float(max_sigma_c_uT), float(max_sigma_t)
+        self.gap = float(episode_gap_s)
+        self.switch_s = float(switch_s)
+        self.max_rows = int(max_rows)
+        ka = np.flatnonzero(prob.mag_aiding)
+        self.dt_aid = float(np.median(np.diff(prob.kf_t[ka]))) if len(ka) > 1 else 0.1
+        self.acc = (0.0, 25.0 * self.switch_s / max(self.dt_aid, 1e-9))  # starts in the raw regime
+        self.rows: list[np.ndarray] = []   # the episode's (3, 9) rows R·[G, −P], whitened
+        self.ys: list[np.ndarray] = []     # and their whitened m_n
+        self.ks: list[int] = []
+        self.theta = None                  # in use (None: none yet)
+        self.kind = None                   # the θ in use: "hard and soft" | "hard"
+        self.iron_rel_sigma = float(iron_rel_sigma)
+        self.cal_gate = (cal_gate_norm, cal_gate_dip_rad)
+        self.cal_sup = None                # the calibrated field's supervisor (per θ in use)
+        self.t_clean = -np.inf             # since when the raw field is accepted
+        self.in_episode = False
+        self.episodes: list[float] = []    # the episodes' start times
+        self.history: list[dict] = []      # each θ taken in use: t, b, S, keyframes
+        self.n_used = 0
+
+    @property
+    def G(self) -> np.ndarray:
+        if self._design is None:
+            self._design = self.prob.iron_design()
+        return self._design[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        if self._design is None:
+            self._design = self.prob.iron_design()
+        return self._design[1]
+
+    def _whiten(self, k: int) -> np.ndarray:
+        """The row's square-root information: across the horizontal field the heading's σ (the
+        orientation's heading is the gyro's since the raw field was refused), along it and
+        vertically (norm and dip: heading-free) the noise, the floor and the lag at the gyro's rate."""
+        prob = self.prob
+        var = float(np.mean(prob.mag_var)) / max(float(prob.kf_mag_count[k]), 1.0)
+        w = float(prob.kf_gyr_norm[k])
+        s_other = np.sqrt(var + (self.F * prob.p.mag_floor_rad) ** 2) + self.F * LAG_S * w
+        s_perp = np.hypot(s_other, self.H_n * self.heading_sigma)
+        return np.stack([self.e_perp / s_perp, self.e_par / s_other, self.up / s_other])
+
+    def heading_sigma_extra(self) -> float:
+        """The calibrated field's own heading error (rad): the iron's instability — a fraction
+        ``iron_rel_sigma`` of the hard iron's field (a taped magnet shifts on the board) across the
+        horizontal field."""
+        b = theta_to_calibration(self.theta)[0] if self.theta is not None else np.zeros(3)
+        return float(self.iron_rel_sigma * np.linalg.norm(b) / max(self.H_n, 1e-9))
+
+    def calibrated(self, theta: np.ndarray, k: int) -> np.ndarray:
+        return self.G[k] @ theta[:6] - self.P[k] @ theta[6:]
+
+    def _solve(self, A, y, prior_t: float, t_prior: np.ndarray):
+        """θ by weighted least squares with the prior (T's entries σ ``prior_t`` about ``t_prior``),
+        Cauchy re-weighted; with its covariance (scaled by the residuals' variance when above 1)."""
+        prior_w = 1.0 / np.array([prior_t] * 6 + [PRIOR_C_UT] * 3) ** 2
+        mean = np.concatenate([t_prior, np.zeros(3)])
+        w = np.ones(len(y))
+        for _ in range(5):
+            Aw = A * w[:, None]
+            H = Aw.T @ A + np.diag(prior_w)
+            theta = np.linalg.solve(H, Aw.T @ y + prior_w * mean)
+            e_n = np.linalg.norm((A @ theta - y).reshape(-1, 3), axis=1) / np.sqrt(3.0)
+            w = np.repeat(fx.cauchy_weight(e_n, 2.0), 3)
+        r = (A @ theta - y) * np.sqrt(w)
+        cov = np.linalg.inv(H) * max(float(r @ r) / max(len(y) - 9, 1), 1.0)
+        return theta, cov
+
+    def _fit(self) -> None:
+        """θ on the episode's rows: hard and soft iron where both are observed, else the hard iron
+        alone (T held where it is: the identity, or the soft iron found before) — a magnet's
+        offset is observed after a few seconds of turning, its soft iron (~1 %) much later."""
+        from ..magnetometer import model, regimes
+        A = np.concatenate(self.rows)          # (3n, 9)
+        y = np.concatenate(self.ys)
+        ks = np.array(self.ks)
+        raw_pct = regimes.norm_spread_pct(self.prob.kf_mag[ks])
+        t_held = THETA_IDENTITY[:6] if self.theta is None else self.theta[:6]
+        for kind, prior_t, t_prior in (("hard and soft", PRIOR_T, THETA_IDENTITY[:6]), ("hard", 1e-5, t_held)):
+            if kind == "hard" and self.kind == "hard and soft":
+                return  # (never back from a full calibration to an offset alone)
+            theta, cov = self._solve(A, y, prior_t, t_prior)
+            b, S, cov_bs = theta_to_calibration(theta, cov)
+            sig = np.sqrt(np.maximum(np.diag(cov_bs), 0.0))
+            cal_pct = regimes.norm_spread_pct(self.G[ks] @ theta[:6] - self.P[ks] @ theta[6:])
+            ev = np.linalg.eigvalsh(S)
+            ok = (sig[:3].max() <= self.max_sc and (kind == "hard" or sig[3:].max() <= self.max_st)
+                  and 0.5 < ev.min() and ev.max() < 2.0 and model.pays(raw_pct, cal_pct))
+            self.last_fit = dict(kind=kind, sig_c=float(sig[:3].max()), sig_t=float(sig[3:].max()),
+                                 ev=ev.round(3).tolist(), raw_pct=raw_pct, cal_pct=cal_pct, b=b.round(2).tolist())
+            if ok:
+                self.theta, self.kind = theta, kind
+                self.history.append({"t_s": float(self.prob.kf_t[ks[-1]] - self.prob.kf_t[0]), "kind": kind,
+                                     "episode": len(self.episodes), "keyframes": int(len(ks)),
+                                     "hard_iron_uT": b.tolist(), "soft_iron": S.tolist(), "sigma": sig.tolist(),
+                                     "norm_spread_raw_pct": raw_pct, "norm_spread_cal_pct": cal_pct})
+                return
+
+    def _mismatch(self, hn: np.ndarray) -> float:
+        """A field's (nav frame) mismatch with the Earth's: norm (σ ``REGIME_NORM_SIGMA``) and dip
+        (σ ``REGIME_DIP_SIGMA_RAD``), each squared and clipped at 25 (as the offline regimes)."""
+        n = float(np.linalg.norm(hn))
+        dip = float(np.arcsin(np.clip(hn @ (-self.up) / max(n, 1e-12), -1, 1)))
+        return (min(((n / self.F - 1.0) / REGIME_NORM_SIGMA) ** 2, 25.0)
+                + min(((dip - self.dip_n) / REGIME_DIP_SIGMA_RAD) ** 2, 25.0))
+
+    def step(self, k: int, R: np.ndarray, raw_ok: bool, t: float, gyr_norm: float):
+        """Keyframe k (in time order) at the solver's orientation R, its raw field accepted or not:
+        the calibrated field to use for it (body frame), or None (the raw field's decision stands).
+
+        The regime (iron on the board or not) is the forward pass of a two-state Viterbi on the raw
+        and the calibrated field's mismatch with the Earth's (each keyframe's state as known when it
+        arrives; a switch costs ``switch_s`` of full mismatch): in the iron regime the calibrated
+        field is used where its supervisor accepts it, even where the raw one's accepts the raw
+        field (a weak magnet's field passes the raw gate at some orientations)."""
+        iron = False
+        h = None
+        if self.theta is not None:
+            h = self.calibrated(self.theta, k)
+            c_cal = self._mismatch(R @ h)
+            c_raw = self._mismatch(R @ self.prob.kf_mag[k])
+            pen = 25.0 * self.switch_s / max(self.dt_aid, 1e-9)
+            a0, a1 = self.acc
+            self.acc = (min(a0, a1 + pen) + c_raw, min(a1, a0 + pen) + c_cal)
+            m = min(self.acc)
+            self.acc = (self.acc[0] - m, self.acc[1] - m)  # (only the difference matters)
+            iron = self.acc[1] < self.acc[0]
+            if self.cal_sup is None:
+                from dataclasses import replace
+                gn, gd = self.cal_gate
+                pp = replace(self.prob.p, **({} if gn is None else {"mag_gate_norm": gn}),
+                             **({} if gd is None else {"mag_gate_dip_rad": gd}))
+                self.cal_sup = self.sup_cls(pp, self.F, self.dip_n)
+            hn = R @ h
+            n = float(np.linalg.norm(hn))
+            dip = float(np.arcsin(np.clip(hn @ (-self.up) / max(n, 1e-12), -1, 1)))
+            cal_ok = self.cal_sup.step(t, n, dip, gyr_norm)
+        clean = raw_ok and not iron
+        if clean:
+            if not np.isfinite(self.t_clean):
+                self.t_clean = t
+            if self.in_episode and t - self.t_clean >= self.gap:
+                self.in_episode = False
+        else:
+            self.t_clean = -np.inf
+            if not self.in_episode:  # a new episode: its own rows
+                self.in_episode = True
+                self.episodes.append(float(t - self.prob.kf_t[0]))
+                self.rows, self.ys, self.ks = [], [], []
+        out = None
+        if h is not None and cal_ok and (iron or not raw_ok):
+            out = h
+            self.n_used += 1
+        if not clean:
+            W = self._whiten(k)
+            A = np.concatenate([R @ self.G[k], -(R @ self.P[k])], axis=1)
+            self.rows.append(W @ A)
+            self.ys.append(W @ self.m_n)
+            self.ks.append(int(k))
+            if len(self.ks) > self.max_rows:
+                del self.rows[0], self.ys[0], self.ks[0]
+            if len(self.ks) >= self.min_kf and len(self.ks) % self.refit_every == 0:
+                self._fit()
+        return out
+
+    def summary(self) -> dict:
+        """What was estimated and used (the result's ``mag_calibration``)."""
+        if not self.history:
+            return {"applied": "none", "reason": "online: no disturbance episode gave a calibration that pays",
+                    "episodes": len(self.episodes)}
+        last = self.history[-1]
+        return {"applied": "estimated online", "kind": last["kind"],
+                "hard_iron_uT": last["hard_iron_uT"], "soft_iron": last["soft_iron"],
+                "sigma": last["sigma"], "in_use_from_s": self.history[0]["t_s"], "keyframes_used": int(self.n_used),
+                "episodes": len(self.episodes), "refits": len(self.history),
+                "norm_spread_raw_pct": last["norm_spread_raw_pct"], "norm_spread_cal_pct": last["norm_spread_cal_pct"]}
+
+
+def online_iron(prob, sup) -> OnlineIron | None:
+    """The online calibration for an online solve whose raw field is supervised by ``sup``: the
+    Earth's field from the supervisor's reference (the rest window's norm and dip) at the
+    declination's heading."""
+    if sup is None or not prob.use_mag:
+        return None
+    horiz = np.array([np.cos(prob.psi_ref), np.sin(prob.psi_ref), 0.0])
+    m_n = sup.ref_n * (np.cos(sup.ref_d) * horiz + np.sin(sup.ref_d) * (-prob.up))
+    return OnlineIron(prob, m_n, type(sup))

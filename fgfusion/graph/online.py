@@ -12,6 +12,7 @@ from gtsam.symbol_shorthand import B, X
 from .. import rotations as rot
 from . import factors as fx
 from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
+from .iron import online_iron
 from .problem import Problem
 
 
@@ -63,6 +64,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         R0 = prob.initial_orientation(prob.kf_grav[0], prob.kf_mag[0] if prob.use_mag else None)[None]
     sup = prob.mag_supervisor(R0[0]) if p.online_mag_linearize != "initial_guess" else None
     dist_gain = float(p.mag_disturbance_gain or 0.0)
+    iron = online_iron(prob, sup) if sup is not None and p.online_mag_calibration == "auto" else None
     t_look = float(prob.lookahead_s or 0.0)
     every = p.update_every
     if every is None:
@@ -167,10 +169,11 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 fs = [mag[i] for i in now_m]
             else:  # linearised at the current estimate (X_k: its prediction from X_{k-1})
                 Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in now_m])
-                gate = extra = None
+                gate = extra = field = None
                 if sup is not None:
                     dips = prob.mag_dip(Rl, now_m)
                     gate, extra = [], []
+                    field = prob.kf_mag[now_m].copy()
                     for j, i in enumerate(now_m):
                         extra.append(sup.heading_sigma(float(prob.mag_norm[i]), float(dips[j]), dist_gain))
                         ahead = []
@@ -179,9 +182,14 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                             sel = np.arange(i + 1, k + 1)
                             sel = sel[prob.kf_mag_count[sel] > 0]
                             ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
-                        gate.append(sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
-                                             float(prob.kf_gyr_norm[i]), ahead))
-                fs = gb.mag_factors(np.array(now_m), Rl, gate=gate, extra_sigma=extra)
+                        ok = sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
+                                      float(prob.kf_gyr_norm[i]), ahead)
+                        if iron is not None:  # the online calibration's field where its regime and supervisor say so
+                            h = iron.step(i, Rl[j], ok, float(prob.kf_t[i]), float(prob.kf_gyr_norm[i]))
+                            if h is not None:
+                                field[j], extra[j], ok = h, iron.heading_sigma_extra(), True
+                        gate.append(ok)
+                fs = gb.mag_factors(np.array(now_m), Rl, gate=gate, extra_sigma=extra, field=field)
             for i, f in zip(now_m, fs):
                 nf.add(f)
                 new_kinds.append(("m", i))
@@ -326,7 +334,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     return {"rec_R": rec_R, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
             "rec_A": qA, "rec_C": qC, "final_R": final_R, "final_b": final_b,
             "values": est, "use_slam": use_slam and aligned, "heading_free": heading_free,
-            "c_first": c_first, "solver": solver,
+            "c_first": c_first, "solver": solver, "iron": iron.summary() if iron is not None else None,
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
                      "updates": int(um.size), "update_every": int(every),

@@ -149,6 +149,10 @@ class SmootherParams:
     # online modes: the magnetometer factors linearised at the solver's estimate when they join the
     # graph ("estimate") or at the causal complementary-filter guess ("initial_guess")
     online_mag_linearize: str = "estimate"
+    # online modes: hard and soft iron estimated causally where the raw field is refused and used
+    # where the calibrated field passes its own supervisor (graph/iron.OnlineIron): "auto" (in use
+    # once it is observed and pays: fgfusion.magnetometer.model.pays), "off"
+    online_mag_calibration: str = "auto"
     # fixed-lag: how far past t_k the measurements of X_k's factors may reach (s; None: lag_s / 2);
     # the gravity window is centred as far as this allows and the factors join once it has passed
     lookahead_s: float | None = None
@@ -219,6 +223,8 @@ class SmootherParams:
                 raise ValueError(f"mag_delay_s: expected seconds or 'estimate', got {self.mag_delay_s!r}") from None
         if self.mag_calibration not in ("auto", "on", "off"):
             raise ValueError(f"mag_calibration: expected 'auto', 'on' or 'off', got {self.mag_calibration!r}")
+        if self.online_mag_calibration not in ("auto", "off"):
+            raise ValueError(f"online_mag_calibration: expected 'auto' or 'off', got {self.online_mag_calibration!r}")
         if self.online_mag_linearize not in ("estimate", "initial_guess"):
             raise ValueError(f"online_mag_linearize: expected 'estimate' or 'initial_guess', "
                              f"got {self.online_mag_linearize!r}")

@@ -339,11 +339,12 @@ class Problem:
         dip = self.mag_dip(np.broadcast_to(R_first, (len(ks), 3, 3)), ks)
         return MagSupervisor(p, float(np.median(self.mag_norm[ks])), float(np.median(dip)))
 
-    def mag_sigma_at(self, R: np.ndarray, ks=None) -> np.ndarray:
+    def mag_sigma_at(self, R: np.ndarray, ks=None, field=None) -> np.ndarray:
         """Heading σ (rad) at orientations R of keyframes ks: the field's noise across its
-        horizontal direction over its horizontal magnitude."""
+        horizontal direction over its horizontal magnitude (``field``: the body field used instead
+        of the raw keyframe field)."""
         ks = np.arange(self.n_kf) if ks is None else np.asarray(ks)
-        h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
+        h = np.einsum("kij,kj->ki", R, self.kf_mag[ks] if field is None else field)
         w = np.cross(self.up, h)
         hxy = np.linalg.norm(w, axis=1)
         wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])

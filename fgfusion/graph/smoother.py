@@ -225,10 +225,11 @@ def _iron_sigma(info: dict, theta: np.ndarray, cov_theta: np.ndarray) -> None:
 
 def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
     """What calibration the magnetometer's field had: "estimated" (by this solve, with its values
+    and σ; "estimated online": by the online modes' causal calibration, graph/iron.OnlineIron, its last values
     and σ), "file" (applied at load: ``mag_calib=``; "given": by fgfusion.magnetometer.model.apply_to_sequence),
     or "none"."""
     est = out.get("iron")
-    if est is not None and est.get("applied") == "estimated":
+    if est is not None and est.get("applied") in ("estimated", "estimated online"):
         return est
     meta = (sequence.meta or {}).get("mag_calibration")
     if meta:
