@@ -379,8 +379,8 @@ class OnlineIron:
         self.kind = None                   # the θ in use: "hard and soft" | "hard"
         self.iron_rel_sigma = float(iron_rel_sigma)
         self.cal_gate = (cal_gate_norm, cal_gate_dip_rad)
-        self.cal_sup = None                # the calibrated field's supervisor (per θ in use)
-        self.t_clean = -np.inf             # since when the raw field is accepted
+        self.cal_sup = None                # the calibrated field's supervisor (from the first θ in use)
+        self.t_clean = -np.inf             # since when the raw field is clean
         self.in_episode = False
         self.episodes: list[float] = []    # the episodes' start times
         self.history: list[dict] = []      # each θ taken in use: t, b, S, keyframes
@@ -465,11 +465,13 @@ class OnlineIron:
                                      "norm_spread_raw_pct": raw_pct, "norm_spread_cal_pct": cal_pct})
                 return
 
-    def _mismatch(self, hn: np.ndarray) -> float:
-        """A field's (nav frame) mismatch with the Earth's: norm (σ ``REGIME_NORM_SIGMA``) and dip
-        (σ ``REGIME_DIP_SIGMA_RAD``), each squared and clipped at 25 (as the offline regimes)."""
+    def _norm_dip(self, hn: np.ndarray) -> tuple[float, float]:
         n = float(np.linalg.norm(hn))
-        dip = float(np.arcsin(np.clip(hn @ (-self.up) / max(n, 1e-12), -1, 1)))
+        return n, float(np.arcsin(np.clip(hn @ (-self.up) / max(n, 1e-12), -1, 1)))
+
+    def _mismatch(self, n: float, dip: float) -> float:
+        """A field's mismatch with the Earth's: norm (σ ``REGIME_NORM_SIGMA``) and dip (σ
+        ``REGIME_DIP_SIGMA_RAD``), each squared and clipped at 25 (as the offline regimes)."""
         return (min(((n / self.F - 1.0) / REGIME_NORM_SIGMA) ** 2, 25.0)
                 + min(((dip - self.dip_n) / REGIME_DIP_SIGMA_RAD) ** 2, 25.0))
 
@@ -486,8 +488,9 @@ class OnlineIron:
         h = None
         if self.theta is not None:
             h = self.calibrated(self.theta, k)
-            c_cal = self._mismatch(R @ h)
-            c_raw = self._mismatch(R @ self.prob.kf_mag[k])
+            n, dip = self._norm_dip(R @ h)
+            c_cal = self._mismatch(n, dip)
+            c_raw = self._mismatch(*self._norm_dip(R @ self.prob.kf_mag[k]))
             pen = 25.0 * self.switch_s / max(self.dt_aid, 1e-9)
             a0, a1 = self.acc
             self.acc = (min(a0, a1 + pen) + c_raw, min(a1, a0 + pen) + c_cal)
@@ -500,9 +503,6 @@ class OnlineIron:
                 pp = replace(self.prob.p, **({} if gn is None else {"mag_gate_norm": gn}),
                              **({} if gd is None else {"mag_gate_dip_rad": gd}))
                 self.cal_sup = self.sup_cls(pp, self.F, self.dip_n)
-            hn = R @ h
-            n = float(np.linalg.norm(hn))
-            dip = float(np.arcsin(np.clip(hn @ (-self.up) / max(n, 1e-12), -1, 1)))
             cal_ok = self.cal_sup.step(t, n, dip, gyr_norm)
         clean = raw_ok and not iron
         if clean:
