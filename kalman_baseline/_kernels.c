@@ -686,6 +686,34 @@ static void pinv_sym(double *M, int n, double rcond, double *out, double *V, dou
     from_eig(V, w, out, n);
 }
 
+static int inv_well_conditioned(const double *S, int n, double rcond, double *out, double *L)
+{ /* out = S^-1 by Cholesky when that is what pinv_sym(S, rcond) gives: S > 0 and no eigenvalue
+   * below rcond times the largest, shown without the eigendecomposition by
+   * l_min >= 1/|S^-1|_F and l_max <= trace(S). 0 (out unset) when that is not shown. */
+    if (!cholesky(S, L, n)) return 0;
+    double Li[49] = {0}; /* L^-1, lower triangular */
+    for (int j = 0; j < n; j++) {
+        Li[j * 7 + j] = 1.0 / E7(L, j, j);
+        for (int i = j + 1; i < n; i++) {
+            double v = 0.0;
+            for (int k = j; k < i; k++) v -= E7(L, i, k) * Li[k * 7 + j];
+            Li[i * 7 + j] = v / E7(L, i, i);
+        }
+    }
+    double f2 = 0.0, tr = 0.0;
+    for (int a = 0; a < n; a++) {
+        tr += E7(S, a, a);
+        for (int b = a; b < n; b++) { /* S^-1 = L^-T L^-1 */
+            double acc = 0.0;
+            for (int k = b; k < n; k++) acc += Li[k * 7 + a] * Li[k * 7 + b];
+            E7(out, a, b) = acc;
+            E7(out, b, a) = acc;
+            f2 += a == b ? acc * acc : 2.0 * acc * acc;
+        }
+    }
+    return 1.0 / sqrt(f2) > rcond * tr;
+}
+
 static void t2t_fuse(const double *x1, const double *P1, const double *x2, const double *P2,
                      const double *P12, int n, double *x, double *P, Work *ws)
 { /* fusion.t2t_fuse (4.7-4.8) on n-D states, with its diagonally scaled pseudo-inverse:
@@ -702,7 +730,7 @@ static void t2t_fuse(const double *x1, const double *P1, const double *x2, const
                                 + (E7(P1, b, a) + E7(P2, b, a) - E7(P12, b, a) - E7(P12, a, b)));
             E7(S, a, b) = d[a] * sab * d[b];
         }
-    pinv_sym(S, n, 1e-12, Sinv, V, w);
+    if (!inv_well_conditioned(S, n, 1e-12, Sinv, V)) pinv_sym(S, n, 1e-12, Sinv, V, w);
     for (int a = 0; a < n; a++)
         for (int b = 0; b < n; b++) {
             E7(Sinv, a, b) *= d[a] * d[b];
