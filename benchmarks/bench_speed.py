@@ -6,18 +6,25 @@
     python benchmarks/bench_speed.py --skip-online         # without fg-isam2 / fg-fixed-lag
     python benchmarks/bench_speed.py --methods vqf,vqf-offline,fg-batch --skip-fusion   # one lever, quickly
 
-Protocol: each method first pays its one-time setup (imports, the kernels' load or build: the registry's
-``Entry.run_setup``, printed as ``setup s``), then one cold run from empty caches (the fusion
-models' shared SLAM preparation cleared first, so each fuse-* row pays it: ``cold s``, CPU); then
-``--repeat`` warm runs (the preparation a cache hit), each timed on this process's CPU clock (``time.process_time``: the shared machine's wall
-clock counts other jobs; GTSAM's wheel and the kernels are single-threaded) and the median kept.
+Protocol: the thesis filters' compiled kernels are loaded (or built: a source tree without
+``pip install``) once, first, and printed as their own line with the rows that share them. Each
+method then pays its remaining one-time setup (imports: the registry's ``Entry.run_setup``,
+``setup s``), one cold run (``cold s``, CPU: its caches empty, its preparation included), then
+``--repeat`` warm runs, each timed on this process's CPU clock (``time.process_time``: the
+shared machine's wall clock counts other jobs; GTSAM's wheel and the kernels are
+single-threaded) and the median kept (``cpu s``).
 samples/s = IMU samples / median CPU s; real-time factor = recording duration / median CPU s;
 ratios against ``vqf`` (VQF's batch C++, ``updateBatch``) on the same sequences, fg-batch also
-against ``vqf-offline``. BROAD has no SLAM stream, so the fusion models (and their peer vqf) run
-on the simulated thesis experiment. The online smoothers print their per-update latency (wall
-ms, median and p99, from ``SmootherResult.info``), and the smoothers their per-stage breakdown
-(``SmootherResult.timings``: prepare, build, solve, covariance, output; wall s summed over the
-sequences, medians over the runs). Nothing here is a test: no thresholds fail.
+against ``vqf-offline``. BROAD has no SLAM stream, so the fusion models (and their peers vqf and
+ahrs-ekf) run on the simulated thesis experiment, in one cache the bench owns (as ``fgfusion
+bench`` does): the SLAM preparation (the AHRS pass, hand-eye, world fit, clock offset, failure
+check) is paid once per sequence and shared by ``slam`` and every ``fuse-*`` row; its own line
+says what it costs (cold, median of ``--repeat``) against the ahrs-ekf row. A fuse-* row's cold
+run starts from an empty cache (what running that one method costs); its warm runs reuse the
+preparation (the model itself, per sample, once prepared). The online smoothers print their
+per-update latency (wall ms, median and p99, from ``SmootherResult.info``), and the smoothers
+their per-stage breakdown (``SmootherResult.timings``: prepare, build, solve, covariance, output;
+wall s summed over the sequences, medians over the runs). Nothing here is a test: no thresholds fail.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import numpy as np
 
 from fgfusion import datasets, estimators
 from fgfusion.datapath import data_path
+from fgfusion.fingerprints import ContentCache
 
 BROAD_DIR = data_path("broad")
 FAST = ["vqf", "vqf-offline", "ahrs-ekf", "ahrs-ekf-robust", "madgwick", "fg-batch"]
@@ -47,24 +55,17 @@ def _broad(trials: list[str]):
     return seqs
 
 
-def _clear_shared_caches() -> None:
-    """Empty the caches one method's run fills for the next (the fusion models' SLAM preparation)."""
-    from fgfusion.methods import fusion as mf
-    clear = getattr(mf, "clear_prepare_cache", None)
-    if clear is not None:
-        clear()
-
-
-def measure(name: str, seqs, repeat: int) -> dict:
-    """Setup (s), the cold run's CPU s, median warm CPU s over the sequences, samples, duration,
-    update latencies."""
+def measure(name: str, seqs, repeat: int, cache: ContentCache | None = None) -> dict:
+    """Setup (s), the cold run's CPU s (``cache`` emptied first), median warm CPU s over the
+    sequences, samples, duration, update latencies."""
     t0 = time.perf_counter()
     estimators.METHODS[name].run_setup()
     setup = time.perf_counter() - t0
-    _clear_shared_caches()
+    if cache is not None:
+        cache.clear()
     c0 = time.process_time()
     for s in seqs:  # the cold run (its preparation included); it warms the caches
-        track = estimators.run(name, s)
+        track = estimators.run(name, s, cache=cache)
     cold = time.process_time() - c0
     cpu = []
     lat = []
@@ -83,7 +84,7 @@ def measure(name: str, seqs, repeat: int) -> dict:
                 for k in STAGES:
                     st[k] = st.get(k, 0.0) + float(tm.get(k, 0.0))
             else:
-                estimators.run(name, s)
+                estimators.run(name, s, cache=cache)
         cpu.append(time.process_time() - c0)
         stages.append(st)
     n = sum(len(s.imu) for s in seqs)
@@ -97,6 +98,30 @@ def measure(name: str, seqs, repeat: int) -> dict:
         out["update_ms_median"] = float(np.median(um)) if um.size else float("nan")
         out["update_ms_p99"] = float(np.percentile(um, 99)) if um.size else float("nan")
     return out
+
+
+def slam_preparation(seqs, repeat: int) -> float:
+    """Median CPU s of the fusion models' shared preparation over the sequences, from an empty
+    cache each time (:func:`fgfusion.methods.fusion.prepare`: what a fuse-* row's cold run pays
+    on top of its model)."""
+    from fgfusion.methods import fusion as mf
+    cpu = []
+    for _ in range(repeat):
+        c0 = time.process_time()
+        for s in seqs:
+            mf.prepare(s, cache=ContentCache())
+        cpu.append(time.process_time() - c0)
+    return float(np.median(cpu))
+
+
+def load_kernels() -> None:
+    """The compiled kernels loaded (or built) now, timed, and printed once with the rows that share them."""
+    from kalman_baseline import kernels
+    t0 = time.perf_counter()
+    lib = kernels.library()
+    took = time.perf_counter() - t0
+    users = [e.name for e in estimators.METHODS.values() if (e.setup or "").startswith("kalman_baseline.kernels:")]
+    print(f"thesis filters: {lib.describe()}; loaded in {took:.3f} s wall, once, shared by {', '.join(users)}")
 
 
 def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> None:
@@ -131,8 +156,7 @@ def main() -> None:
     ap.add_argument("--skip-fusion", action="store_true", help="without the sim:thesis fusion table")
     ap.add_argument("--methods", help="comma-separated subset of the BROAD methods (default: all)")
     args = ap.parse_args()
-    from kalman_baseline import kernels
-    print(f"thesis filters: {kernels.library().describe()}")
+    load_kernels()
 
     seqs = _broad(args.trials.split(","))
     print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")
@@ -148,9 +172,16 @@ def main() -> None:
     if args.skip_fusion:
         return
     sim = datasets.load("sim:thesis")
-    fres = {m: measure(m, sim, args.repeat) for m in FUSION}
-    table("sim:thesis with SLAM (the fusion models; CPU time, medians)", fres, "vqf",
+    cache = ContentCache()  # the bench's, as fgfusion bench owns one per run
+    fres = {m: measure(m, sim, args.repeat, cache if m.startswith("fuse-") else None) for m in FUSION}
+    table("sim:thesis with SLAM (the fusion models; CPU time, medians; fuse-*: cold from an empty cache, "
+          "warm with the preparation shared)", fres, "vqf",
           {m: [("vqf", ">= 0.3")] for m in FUSION if m.startswith("fuse-")})
+    prep = slam_preparation(sim, args.repeat)
+    shared = [m for m in estimators.METHODS if m == "slam" or m.startswith("fuse-")]
+    print(f"\nSLAM preparation (AHRS pass, hand-eye, world fit, clock offset, failure check), paid once per "
+          f"sequence and shared by {', '.join(shared)}: {prep:.4f} s CPU = "
+          f"{prep / fres['ahrs-ekf']['cpu_s']:.1f}x the ahrs-ekf row (goal <= 10x, 3x)")
 
 
 if __name__ == "__main__":

@@ -258,8 +258,11 @@ def test_setup_loads_what_the_runs_use(tmp_path, monkeypatch):
     seq = simulate_thesis(1, rest_s=2.0, segment_s=1.0)
     for name in ("ahrs-ekf", "fuse-mtf"):
         estimators.METHODS[name].run_setup()
+    # the setup itself built and loaded it: asked before anything else could (kernels.library()
+    # here would build it too, and a setup that did nothing would pass: the review's (0, 0) == (0, 0))
+    assert len(builds) == 1 and kernels._library is not None
     lib = kernels.library()
-    assert len(builds) == 1 and lib.how == "built"
+    assert lib.how == "built"
     assert lib.path.parent == tmp_path / "cache" / "fgfusion" / "kernels"  # never into the checkout
     for name in ("ahrs-ekf", "fuse-mtf"):
         estimators.run(name, seq)
