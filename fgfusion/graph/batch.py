@@ -154,15 +154,18 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         if change < max(float(p.outer_tol_rad), 1e-6) or whole >= n_pass:
             break
     timings["solve_s"] = time.perf_counter() - t0
-    return {"values": values, "graph": graph, "use_slam": use_slam, "heading_free": heading_free,
+    return {"values": values, "graph": graph, "ordering": ordering, "use_slam": use_slam, "heading_free": heading_free,
             "info": {"lm_iterations": iters, "outer": len(iters), "outer_change_rad": changes}}
 
 
-def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys) -> list:
+def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys,
+                          ordering: gtsam.Ordering | None = None) -> list:
     """Marginal covariances from one METIS-ordered multifrontal elimination (scales to 100k keys,
-    where ``gtsam.Marginals`` crashed — docs/conventions.md, facts)."""
+    where ``gtsam.Marginals`` crashed — docs/conventions.md, facts); ``ordering``: the solver's
+    (the same graph's structure), else computed here."""
     gfg = graph.linearize(values)
-    ordering = gtsam.Ordering.MetisGaussianFactorGraph(gfg)
+    if ordering is None:
+        ordering = gtsam.Ordering.MetisGaussianFactorGraph(gfg)
     try:
         bt = gfg.eliminateMultifrontal(ordering)
     except RuntimeError:

@@ -145,7 +145,8 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
             keys = [X(k) for k in range(K)]
             extra = [KEY_A, KEY_C] if out["use_slam"] else []
             iron_key = [KEY_IRON] if "iron_model" in out else []
-            covs = _marginals_bayes_tree(graph, values, keys + extra + iron_key + [B(int(prob.bias_of_kf[-1]))])
+            covs = _marginals_bayes_tree(graph, values, keys + extra + iron_key + [B(int(prob.bias_of_kf[-1]))],
+                                         out.get("ordering"))
             cov_k = np.array(covs[:K])
             if extra:
                 align_cov = {"q_nav_slam": covs[K], "q_imu_cam": covs[K + 1]}
