@@ -135,6 +135,11 @@ def sim_table():
     eb, es = _errs(mc["hard_iron_uT"], np.array(mc["soft_iron"]))
     rows.append({"trial": "varied", "estimator": "fg-batch joint (no field given)", "max |b err| uT": eb,
                  "max |S err|": f"{es:.4f}"})
+    mc = estimators.run("fg-batch", seq, full=True, mag_calibration="auto", use_slam=False,
+                        mag_field_uT=41.0).mag_calibration
+    eb, es = _errs(mc["hard_iron_uT"], np.array(mc["soft_iron"]))
+    rows.append({"trial": "varied", "estimator": "fg-batch joint (mag_field_uT=41 given)", "max |b err| uT": eb,
+                 "max |S err|": f"{es:.4f}"})
     _table(rows, "Simulated recovery (truth b = (30, -12, 8) uT, S = diag(1.08, 1, 0.95))")
 
 

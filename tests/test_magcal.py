@@ -295,3 +295,22 @@ def test_results_and_bench_rows_name_the_calibration_applied(varied, tmp_path):
 def estimators_run_full(seq):
     from fgfusion import estimators
     return estimators.run("fg-batch", seq, full=True)
+
+
+def test_fg_batch_joint_calibration_takes_the_field_magnitude_for_the_scale():
+    """With the iron on the board throughout, S's overall scale is not observed (the field's
+    magnitude is then the prior-scaled fit's: S 1.3 % off on this recording); the local field's
+    magnitude given (``mag_field_uT``, a geomagnetic model's) fixes it."""
+    from fgfusion import estimators
+    seq = _sim(roll_min_deg=-90.0, pitch_range_deg=(-60.0, 60.0), yaw_swing_deg=180.0)
+    errs = {}
+    for field in (None, 41.0):
+        mc = estimators.run("fg-batch", seq, full=True, mag_calibration="auto", use_slam=False,
+                            mag_field_uT=field).mag_calibration
+        assert mc["applied"] == "estimated"
+        errs[field] = (np.abs(np.array(mc["hard_iron_uT"]) - B_TRUE).max(),
+                       np.abs(magcal.soft_iron_params(np.array(mc["soft_iron"])) - magcal.soft_iron_params(S_TRUE)).max())
+    assert errs[41.0][0] < 0.3 and errs[41.0][1] < 0.003, errs
+    assert errs[41.0][1] < 0.5 * errs[None][1], errs
+    with pytest.raises(ValueError, match="mag_field_uT"):
+        estimators.run("fg-batch", seq, mag_field_uT=-1.0)

@@ -243,7 +243,7 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
     prob_imu = Problem(prob.seq, replace(p, use_mag=False), lookahead_s=prob.lookahead_s)
     q, _, _ = _plain_track(prob_imu, _batch(prob_imu, {}))
     pre = estimators.calibrate(prob.seq, attitude=OrientationTrack(prob.t, q, frame=prob.seq.nav_frame),
-                               attitude_source="IMU-only factor graph")
+                               attitude_source="IMU-only factor graph", field_uT=p.mag_field_uT)
     two = bool(pre.raw_norm_uT)
     log.info("%s: iron %s (the calibration given the IMU-only attitudes: b = %s uT)", prob.seq.name,
              "part of the time" if two else "throughout", np.round(pre.hard_iron_uT, 2).tolist())

@@ -89,6 +89,10 @@ class SmootherParams:
     # (fg-batch; graph/iron.py): "auto" (where the field's norm varies, kept where it pays:
     # fgfusion.magnetometer.model.pays), "on", "off"
     mag_calibration: str = "off"
+    # the local Earth field's magnitude (µT, e.g. from a geomagnetic model at the site) for the joint
+    # calibration (mag_calibration): fixes S's overall scale where the iron is on the board throughout
+    # (no clean rest to take it from); None: the attitude fit's, whose scale is the prior's
+    mag_field_uT: float | None = None
     # the heading σ floor of the calibrated field in the iron regime (rad, added to mag_floor_rad);
     # None: it informs the calibration and the regime only, the heading bridges on the gyro there
     # (on BROAD 32-36 every floor from 2 to 40 deg cost accuracy against None: docs/magnetometer.md)
@@ -237,6 +241,7 @@ class SmootherParams:
 
 
 _POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
+             "mag_field_uT",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
 _AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
 
