@@ -1,5 +1,6 @@
 """Hard and soft iron as variables of the batch graph, estimated with the attitudes and the gyro
-bias in one nonlinear solve (``mag_calibration``, fg-batch).
+bias in one nonlinear solve (``mag_calibration``, fg-batch); and the online modes' causal recursive calibration
+(:class:`OnlineIron`, ``online_mag_calibration``, fg-isam2 / fg-fixed-lag).
 
 The calibration is one variable ``θ = (t, c)`` (Vector 9): the correction ``T = S⁻¹`` (symmetric,
 its six entries ``t``) and ``c = S⁻¹·b`` of the model ``m = S·m_true + b``, so the calibrated
@@ -334,8 +335,8 @@ class OnlineIron:
     regime is the iron's, if a second supervisor — the same state machine, gated at
     ``cal_gate_norm`` / ``cal_gate_dip_rad``, on the calibrated field against ``m_n`` — accepts
     it; its heading σ adds ``iron_rel_sigma`` of the hard iron's field across the horizontal
-    field (a taped magnet shifts on the board: BROAD 33 calibrated on 45-60 s scores 1.37°, on
-    45-95 s 2.11°). Each keyframe is decided from the keyframes up to it (θ fitted before it
+    field (a taped magnet shifts on the board: BROAD 33 calibrated with the truth's attitudes on
+    45-60 s and held fixed scores 1.37°, on 45-95 s 2.11°). Each keyframe is decided from the keyframes up to it (θ fitted before it
     arrives): causal.
 
     An episode ends when the raw field has been clean for ``episode_gap_s``; the next refusal
