@@ -468,26 +468,27 @@ static void measure(const double *x, int inv_pitch, double *h, double *H)
     h[2] = atan2(c21, c11);
     for (int a = 0; a < 3; a++)
         for (int b = 0; b < 7; b++) E7(H, a, b) = 0.0;
-    double d1 = c33 * c33 + c32 * c32;
-    E7(H, 0, 3) = (2 * x5 * c33 - 2 * x4 * c32) / d1;
-    E7(H, 0, 4) = (2 * x4 * c33 + 2 * x5 * c32) / d1;
-    E7(H, 0, 5) = (2 * x7 * c33 + 2 * x6 * c32) / d1;
-    E7(H, 0, 6) = (2 * x6 * c33 - 2 * x7 * c32) / d1;
-    double rt = sqrt(fmax_py(1e-300, 1.0 - u * u));
+    /* one reciprocal per row instead of four divisions (a division costs ~10 multiplications) */
+    double d1 = 1.0 / (c33 * c33 + c32 * c32);
+    E7(H, 0, 3) = (2 * x5 * c33 - 2 * x4 * c32) * d1;
+    E7(H, 0, 4) = (2 * x4 * c33 + 2 * x5 * c32) * d1;
+    E7(H, 0, 5) = (2 * x7 * c33 + 2 * x6 * c32) * d1;
+    E7(H, 0, 6) = (2 * x6 * c33 - 2 * x7 * c32) * d1;
+    double rt = 1.0 / sqrt(fmax_py(1e-300, 1.0 - u * u)), n4 = 1.0 / (n2 * n2);
     double ds0 = 2 * x6, ds1 = -2 * x7, ds2 = 2 * x4, ds3 = -2 * x5;
     if (inv_pitch) {
-        E7(H, 1, 3) = (ds0 * n2 - s * 2 * x4) / (n2 * n2) / rt;
-        E7(H, 1, 4) = (ds1 * n2 - s * 2 * x5) / (n2 * n2) / rt;
-        E7(H, 1, 5) = (ds2 * n2 - s * 2 * x6) / (n2 * n2) / rt;
-        E7(H, 1, 6) = (ds3 * n2 - s * 2 * x7) / (n2 * n2) / rt;
+        E7(H, 1, 3) = (ds0 * n2 - s * 2 * x4) * n4 * rt;
+        E7(H, 1, 4) = (ds1 * n2 - s * 2 * x5) * n4 * rt;
+        E7(H, 1, 5) = (ds2 * n2 - s * 2 * x6) * n4 * rt;
+        E7(H, 1, 6) = (ds3 * n2 - s * 2 * x7) * n4 * rt;
     } else {
-        E7(H, 1, 3) = ds0 / rt, E7(H, 1, 4) = ds1 / rt, E7(H, 1, 5) = ds2 / rt, E7(H, 1, 6) = ds3 / rt;
+        E7(H, 1, 3) = ds0 * rt, E7(H, 1, 4) = ds1 * rt, E7(H, 1, 5) = ds2 * rt, E7(H, 1, 6) = ds3 * rt;
     }
-    double d3 = c11 * c11 + c21 * c21;
-    E7(H, 2, 3) = (2 * x7 * c11 - 2 * x4 * c21) / d3;
-    E7(H, 2, 4) = (2 * x6 * c11 - 2 * x5 * c21) / d3; /* corrected (erratum) */
-    E7(H, 2, 5) = (2 * x5 * c11 + 2 * x6 * c21) / d3;
-    E7(H, 2, 6) = (2 * x4 * c11 + 2 * x7 * c21) / d3;
+    double d3 = 1.0 / (c11 * c11 + c21 * c21);
+    E7(H, 2, 3) = (2 * x7 * c11 - 2 * x4 * c21) * d3;
+    E7(H, 2, 4) = (2 * x6 * c11 - 2 * x5 * c21) * d3; /* corrected (erratum) */
+    E7(H, 2, 5) = (2 * x5 * c11 + 2 * x6 * c21) * d3;
+    E7(H, 2, 6) = (2 * x4 * c11 + 2 * x7 * c21) * d3;
 }
 
 static int select_rows(const double *x, const double *z, const double *R /* ld 3 */, int inv_pitch,
