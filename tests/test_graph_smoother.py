@@ -110,13 +110,20 @@ def test_online_modes_use_no_sample_past_their_lookahead(profile):
     p = SmootherParams(profile=profile, mag_delay_s="estimate", covariance=False)
     n = int(0.8 * len(seq.imu))
     cut_seq = _cut(seq, n)
-    for mode, reach_s, every in (("isam2", 0.0, 1), ("fixed_lag", p.lag_s, 1), ("fixed_lag", p.lag_s, 4)):
+    for mode, reach_s, every in (("isam2", 0.0, 1), ("isam2", 0.0, 4), ("fixed_lag", p.lag_s, 1),
+                                 ("fixed_lag", p.lag_s, 4)):
+        # iSAM2 every 4 keyframes: the 3 between its updates predicted with the gyro (recorded at
+        # their solve, they had read up to 3 keyframes ahead: failed before)
         pm = replace(p, update_every=every)
         full, cut = smooth(seq, pm, mode), smooth(cut_seq, pm, mode)
         tk = cut.keyframe_t
         k = int(np.searchsorted(tk, tk[-1] - reach_s - 0.05)) - 1
+        if mode == "isam2":  # all but the cut's last keyframe (solved there, predicted in the full run)
+            k = len(tk) - 1
         d = np.degrees(rot.angle_between(full.keyframe_quat_wxyz[:k], cut.keyframe_quat_wxyz[:k]))
         assert d.max() < 1e-4, (mode, profile, d.max())  # round-off only; a leak would be >> 1e-3 deg
+        if mode == "isam2":
+            assert full.track.causal and full.track.lookahead_s == 0.0 and full.info["update_every"] == every
         if mode == "fixed_lag":  # it does use what lies within the lag: the cut changes those states
             late = np.degrees(rot.angle_between(full.keyframe_quat_wxyz[k + 5:len(tk) - 5], cut.keyframe_quat_wxyz[k + 5:-5]))
             assert late.max() > 1e-3, late.max()

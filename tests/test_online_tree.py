@@ -30,4 +30,4 @@ def test_the_slams_backlog_joining_isam2_keeps_the_tree_sparse(monkeypatch):
     monkeypatch.setattr(online.gtsam, "ISAM2", Counting)
     out = online._online(prob, "isam2", {})
     assert out["use_slam"]  # the SLAM did join
-    assert len(nnz) == prob.n_kf and max(nnz) < 150 * prob.n_kf, (max(nnz), int(np.argmax(nnz)))
+    assert nnz and max(nnz) < 150 * prob.n_kf, (max(nnz), int(np.argmax(nnz)))

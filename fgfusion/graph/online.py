@@ -1,5 +1,6 @@
-"""The online solvers: iSAM2 (each keyframe as first solved: causal) and the incremental
-fixed-lag smoother (each keyframe once it leaves the lag window), one keyframe at a time."""
+"""The online solvers: iSAM2 (a solve every ``update_every`` keyframes, each solved keyframe as
+first solved and those between predicted with the gyro: causal) and the incremental fixed-lag
+smoother (each keyframe once it leaves the lag window)."""
 
 from __future__ import annotations
 
@@ -19,8 +20,8 @@ from .problem import Problem
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
     """One keyframe at a time; the factors are the batch graph's, linearised causally (the
     magnetometer's at the causal initial guess, the SLAM's at the estimates when the sample
-    arrives). Records each keyframe's estimate (iSAM2: when first solved; fixed-lag: when it
-    leaves the window) and the per-update cost."""
+    arrives). Records each keyframe's estimate (iSAM2: when first solved, or the gyro's prediction
+    from the last solve; fixed-lag: when it leaves the window) and the per-update cost."""
     p = prob.p
     gb = GraphBuilder(prob)
     K = prob.n_kf
@@ -69,7 +70,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     every = p.update_every
     if every is None:
         dt_kf = float(np.median(np.diff(prob.kf_t))) if K > 1 else 0.1
-        every = max(1, int(round(0.1 / dt_kf))) if fixed_lag else 1
+        # iSAM2: a solve every 3 keyframes, the 2 between predicted with the gyro (causal; BROAD 22
+        # trials 2.024 -> 2.020 deg, sim:thesis 0.245 -> 0.250, 1.8x the throughput; every 5: 2.039)
+        every = max(1, int(round(0.1 / dt_kf))) if fixed_lag else 3
     ahrs = [gb.ahrs(k) for k in range(K - 1)]
     aid = np.flatnonzero(prob.aiding)
     grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
@@ -122,9 +125,49 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     relins: list[float] = []
     solved_upto = -1  # the keyframes up to this one are in the solver
     was_aligned = False
+    mag_due: list[tuple[int, int]] = []  # (keyframe, keyframe at which its field became usable)
 
     def x_lin(i):
         return window[i] if i in window else rec_R[i]
+
+    def mag_factors_now(items):
+        """The magnetometer factors of keyframes i that became due at keyframe k ((i, k) in time
+        order), linearised at the current estimate (a keyframe not solved yet: its prediction)."""
+        ks = [i for i, _ in items]
+        if isinstance(mag, dict):
+            return [mag[i] for i in ks]
+        Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in ks])
+        gate = extra = field = None
+        if sup is not None:
+            dips = prob.mag_dip(Rl, ks)
+            gate, extra = [], []
+            field = prob.kf_mag[ks].copy()
+            for j, (i, k_due) in enumerate(items):
+                extra.append(sup.heading_sigma(float(prob.mag_norm[i]), float(dips[j]), dist_gain))
+                ahead = []
+                if t_look > 0:  # the field's norm up to min_undisturbed_s past t_i (known at k_due)
+                    hi = min(prob.kf_t[i] + min(sup.min_undist, t_look), prob.kf_t[k_due])
+                    sel = np.arange(i + 1, k_due + 1)
+                    sel = sel[prob.kf_mag_count[sel] > 0]
+                    ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
+                ok = sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
+                              float(prob.kf_gyr_norm[i]), ahead)
+                if iron is not None:  # the online calibration's field where its regime and supervisor say so
+                    h = iron.step(i, Rl[j], ok, float(prob.kf_t[i]), float(prob.kf_gyr_norm[i]))
+                    if h is not None:
+                        field[j], extra[j], ok = h, iron.heading_sigma_extra(), True
+                gate.append(ok)
+        return gb.mag_factors(np.array(ks), Rl, gate=gate, extra_sigma=extra, field=field)
+
+    def predict(k):
+        """iSAM2's record of a keyframe it does not solve (updates every ``every`` keyframes):
+        the gyro's prediction from the last solved one, its covariance propagated (causal)."""
+        rec_R[k] = window[k]
+        rec_b[k] = bias_cur
+        rec_A[k], rec_C[k] = rec_A[k - 1], rec_C[k - 1]
+        if p.covariance:
+            D = dR_all[k - 1]
+            rec_cov[k] = D.T @ rec_cov[k - 1] @ D + (prob.kf_t[k] - prob.kf_t[k - 1]) * prob.gyro_cov_ct
 
     def record(keys):
         for i in keys:
@@ -163,39 +206,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         now = pending.pop(k, [])
         for i in now:
             nf.add(grav[i])
-        now_m = [i for i in now if mag is not None and i in mag]  # a measured field in the window
-        if now_m:
-            if isinstance(mag, dict):
-                fs = [mag[i] for i in now_m]
-            else:  # linearised at the current estimate (X_k: its prediction from X_{k-1})
-                Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in now_m])
-                gate = extra = field = None
-                if sup is not None:
-                    dips = prob.mag_dip(Rl, now_m)
-                    gate, extra = [], []
-                    field = prob.kf_mag[now_m].copy()
-                    for j, i in enumerate(now_m):
-                        extra.append(sup.heading_sigma(float(prob.mag_norm[i]), float(dips[j]), dist_gain))
-                        ahead = []
-                        if t_look > 0:  # the field's norm up to min_undisturbed_s past t_i (known now)
-                            hi = min(prob.kf_t[i] + min(sup.min_undist, t_look), prob.kf_t[k])
-                            sel = np.arange(i + 1, k + 1)
-                            sel = sel[prob.kf_mag_count[sel] > 0]
-                            ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
-                        ok = sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
-                                      float(prob.kf_gyr_norm[i]), ahead)
-                        if iron is not None:  # the online calibration's field where its regime and supervisor say so
-                            h = iron.step(i, Rl[j], ok, float(prob.kf_t[i]), float(prob.kf_gyr_norm[i]))
-                            if h is not None:
-                                field[j], extra[j], ok = h, iron.heading_sigma_extra(), True
-                        gate.append(ok)
-                fs = gb.mag_factors(np.array(now_m), Rl, gate=gate, extra_sigma=extra, field=field)
-            for i, f in zip(now_m, fs):
-                nf.add(f)
-                new_kinds.append(("m", i))
-        if k == 0 and heading_free:
-            hp_pos = nf.size()
-            nf.add(gb.heading_prior(0, R_pred))
+        # a measured field in the window: its factor is built at the update (all of an update's
+        # at once), at the estimate known then, which is the one known now
+        mag_due.extend((i, k) for i in now if mag is not None and i in mag)
         # SLAM samples of segment k-1 are complete now (t_s < t_k)
         if use_slam:
             while (slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k
@@ -204,8 +217,21 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                 slam_next += 1
         batch.append(k)
         # the first update waits for X_0's aiding factors (before them nothing observes the tilt)
-        if (len(batch) < every or k < due[0]) and k < K - 1:
+        scheduled = len(batch) >= every and k >= due[0]
+        if not fixed_lag:
+            scheduled = scheduled or solved_upto < 0  # iSAM2 solves its first keyframe at once
+            if not scheduled:  # also the last keyframe: its estimate must not depend on the recording ending
+                predict(k)
+        if not scheduled and k < K - 1:
             continue
+        if mag_due:
+            for (i, _), f in zip(mag_due, mag_factors_now(mag_due)):
+                nf.add(f)
+                new_kinds.append(("m", i))
+            mag_due = []
+        if heading_free and solved_upto < 0:
+            hp_pos = nf.size()
+            nf.add(gb.heading_prior(0, window[0]))
         # ---- SLAM factors of the samples now complete (built once per update: the numpy work
         # has a fixed cost per call)
         if use_slam:
@@ -299,7 +325,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         if aligned:
             view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
         if not fixed_lag:
-            record(batch)
+            if scheduled:
+                record([k])  # the others of the update were predicted when they came
             for i in [i for i in window if i < k - 1]:
                 del window[i]
         R_last = view.atRot3(X(k)).matrix()

@@ -242,15 +242,15 @@ def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
 
 
 def _estimate_lookahead_s(prob: Problem, mode: str, every: int) -> float:
-    """How far past t an online mode's estimate at t reads: iSAM2 records the keyframes of an
-    update when it is solved (``update_every`` keyframes at a time: all but the last read ahead);
-    fixed-lag a keyframe at the first update more than ``lag_s`` after it (the update's samples end
-    at its keyframe; updates every ``update_every`` keyframes), and an IMU-rate sample from the
-    keyframe before it."""
-    dt_kf = float(np.median(np.diff(prob.kf_t))) if prob.n_kf > 1 else 0.1
+    """How far past t an online mode's estimate at t reads: iSAM2 none (it solves every
+    ``update_every`` keyframes and predicts the keyframes between with the gyro); fixed-lag a
+    keyframe at the first update more than ``lag_s`` after it (the update's samples end at its
+    keyframe; updates every ``update_every`` keyframes), and an IMU-rate sample from the keyframe
+    before it."""
     if mode == "fixed_lag":
+        dt_kf = float(np.median(np.diff(prob.kf_t))) if prob.n_kf > 1 else 0.1
         return float(prob.p.lag_s + (every + 1) * dt_kf)
-    return float((every - 1) * dt_kf)
+    return 0.0
 
 
 def _used_params(prob: Problem, mode: str, info: dict) -> SmootherParams:
