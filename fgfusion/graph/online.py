@@ -71,7 +71,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     if every is None:
         dt_kf = float(np.median(np.diff(prob.kf_t))) if K > 1 else 0.1
         # iSAM2: a solve every 3 keyframes, the 2 between predicted with the gyro (causal; BROAD 22
-        # trials 2.024 -> 2.020 deg, sim:thesis 0.245 -> 0.250, 1.8x the throughput; every 5: 2.039)
+        # trials 2.024 -> 2.020 deg on 4422e39, 1.743 -> 1.775 on 13a4f00; sim:thesis 0.245 -> 0.250;
+        # 1.8x the throughput; every 5: 2.039)
         every = max(1, int(round(0.1 / dt_kf))) if fixed_lag else 3
     ahrs = [gb.ahrs(k) for k in range(K - 1)]
     aid = np.flatnonzero(prob.aiding)
