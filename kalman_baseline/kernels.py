@@ -112,7 +112,8 @@ def load(directories: list[Path] | None = None, *, build: bool = True, source: P
         if (d / name).exists():
             try:
                 lib = Library("found", d / name, handle=_open(d / name))
-                _build.mark_used(d / name)  # a shared folder keeps what is in use (_build.prune)
+                if d != PACKAGE_DIR:  # the package folder is the user's tree: never written on a load
+                    _build.mark_used(d / name)  # a shared folder keeps what is in use (_build.prune)
                 return lib
             except OSError as exc:  # a truncated or foreign file: rebuilt below
                 log.debug("could not load %s: %s", d / name, exc)

@@ -318,3 +318,24 @@ def test_a_new_build_prunes_the_libraries_of_older_sources(tmp_path, monkeypatch
     os.utime(lib.path, (time.time() - 30 * day, time.time() - 30 * day))
     again = kernels.load()
     assert again.how == "found" and time.time() - again.path.stat().st_mtime < day  # marked used
+
+
+def test_loading_the_package_folders_library_leaves_the_tree_untouched(tmp_path, monkeypatch):
+    """An editable install's library lives in the source tree (kalman_baseline/); loading it must
+    not write there — the tree stays as the user checked it out (test_cli_files checks that a run
+    writes only where told). Only a shared cache's libraries are marked used (their mtime is what
+    _build.prune keeps them by); the package folder's are pruned by digest alone. Before, every
+    load touched the tree's library (failed before: its mtime moved to the load's time, and the
+    fresh-clone CI's test_cli_writes_only_where_told failed on it)."""
+    import os
+    import time
+
+    pkg, cache = tmp_path / "package", tmp_path / "cache"
+    built = _build.build(pkg, shared=False)  # as the editable install's build hook does
+    monkeypatch.setattr(kernels, "PACKAGE_DIR", pkg)
+    old = time.time() - 30 * 86400.0
+    os.utime(built, (old, old))
+    lib = kernels.load([pkg, cache])
+    assert lib.how == "found" and lib.path == built
+    assert abs(built.stat().st_mtime - old) < 1.0
+    assert not cache.exists() or not any(cache.iterdir())
