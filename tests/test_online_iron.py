@@ -77,3 +77,48 @@ def test_online_mag_calibration_is_checked():
     seq = datasets.load("sim:random", duration_s=5.0)[0]
     with pytest.raises(ValueError, match="online_mag_calibration"):
         estimators.run("fg-isam2", seq, online_mag_calibration="on")
+
+
+def test_the_calibrated_fields_heading_sigma_is_its_error_against_the_truth(data):
+    """The heading σ the online calibration gives its field (its misfit in norm and dip, taken as
+    large across the horizontal field) against that field's heading error measured with the
+    truth's orientations (the motion capture) while the magnet is on the board, per keyframe: BROAD
+    35, 4.7° vs 6.1° RMS. The fixed 2 % of the hard iron's field this replaced gave 0.67° (the
+    field weighted ~80 times too strongly; the misfit was not reported)."""
+    from fgfusion.io.broad import load
+    from fgfusion.magnetometer.supervisor import delay_corrected_mag, estimate_mag_delay
+    from fgfusion.types import OrientationTrack
+    seq = load(data(*BROAD35))[0]
+    mc = estimators.run("fg-isam2", seq, full=True).mag_calibration
+    assert mc["applied"] == "estimated online"
+    imu = seq.imu
+    t = imu.t - imu.t[0]
+    q, _, ok = metrics.resample(OrientationTrack(seq.truth.t, seq.truth.quat_wxyz), imu.t)
+    R = rot.to_matrix(q)
+    rest = ok & (t > 5.0) & (t < 30.0)
+    up = np.median(np.einsum("kij,kj->ki", R[rest], imu.acc[rest]), axis=0)
+    up /= np.linalg.norm(up)
+
+    def horizontal(m):
+        v = np.einsum("kij,kj->ki", R, m)
+        return v - (v @ up)[:, None] * up
+    h0 = np.median(horizontal(imu.mag)[rest], axis=0)  # the Earth's field's heading in the truth's frame
+    n_rest = np.median(np.linalg.norm(imu.mag[rest], axis=1))
+    on = np.abs(np.linalg.norm(imu.mag, axis=1) / n_rest - 1.0) > 0.05  # the magnet on the board
+    score = np.interp(imu.t, seq.truth.t, seq.meta["score_mask"].astype(float)) > 0.5
+    cal = np.linalg.solve(np.array(mc["soft_iron"]), (imu.mag - np.array(mc["hard_iron_uT"])).T).T
+    fits = np.abs(np.linalg.norm(cal, axis=1) / n_rest - 1.0) < 0.04  # where the calibrated field is used
+    # the magnetometer's delay against the gyro turned back (~10 ms: 2° at BROAD's 230 °/s)
+    dt = np.append(np.diff(imu.t), np.median(np.diff(imu.t)))
+    tau = estimate_mag_delay(imu.t, imu.gyr, dt, imu.mag)[-1]
+    cal = delay_corrected_mag(imu.t, imu.gyr, dt, cal, tau)
+    use = ok & on & fits & score & (t >= mc["in_use_from_s"])
+    assert use.sum() > 10000
+    v = horizontal(cal)[use]
+    err = np.arctan2(np.cross(h0, v) @ up, v @ h0)
+    # per keyframe (0.1 s: what one heading factor holds), the sample noise averaged as there
+    kf = np.floor(t[use] / 0.1).astype(int)
+    err_kf = np.bincount(kf - kf[0], err) / np.maximum(np.bincount(kf - kf[0]), 1)
+    err_kf = err_kf[np.bincount(kf - kf[0]) > 0]
+    actual = np.degrees(np.sqrt(np.mean(err_kf**2)))
+    assert 0.5 < mc["heading_sigma_deg"] / actual < 2.0, (mc["heading_sigma_deg"], actual)

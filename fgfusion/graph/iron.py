@@ -334,10 +334,11 @@ class OnlineIron:
     (:meth:`step`); the calibrated field ``T·m − c`` is used where the raw one is refused or the
     regime is the iron's, if a second supervisor — the same state machine, gated at
     ``cal_gate_norm`` / ``cal_gate_dip_rad``, on the calibrated field against ``m_n`` — accepts
-    it; its heading σ adds ``iron_rel_sigma`` of the hard iron's field across the horizontal
-    field (a taped magnet shifts on the board: BROAD 33 calibrated with the truth's attitudes on
-    45-60 s and held fixed scores 1.37°, on 45-95 s 2.11°). Each keyframe is decided from the keyframes up to it (θ fitted before it
-    arrives): causal.
+    it; its heading σ adds the calibration's own misfit (:meth:`heading_sigma_extra`: what the
+    model does not explain in the heading-free part of the field is taken to be as large across
+    it; a taped magnet shifts on the board: BROAD 33 calibrated with the truth's attitudes on
+    45-60 s and held fixed scores 1.37°, on 45-95 s 2.11°). Each keyframe is decided from the
+    keyframes up to it (θ fitted before it arrives): causal.
 
     An episode ends when the raw field has been clean for ``episode_gap_s``; the next refusal
     starts a new one (its rows only), the last θ staying in use until the new one is.
@@ -350,7 +351,7 @@ class OnlineIron:
     def __init__(self, prob, m_n: np.ndarray, supervisor_cls, refit_every: int = 10,
                  min_keyframes: int = MIN_IRON_KEYFRAMES, heading_sigma_rad: float = np.radians(3.0),
                  max_sigma_c_uT: float = 1.0, max_sigma_t: float = 0.02, episode_gap_s: float = 30.0,
-                 switch_s: float = 0.5, iron_rel_sigma: float = 0.02, cal_gate_norm: float | None = 0.04,
+                 switch_s: float = 0.5, cal_gate_norm: float | None = 0.04,
                  cal_gate_dip_rad: float | None = np.radians(4.0), max_rows: int = 3000):
         self.prob = prob
         self._design = None  # Problem.iron_design, made at the first refusal (a clean recording needs none)
@@ -376,9 +377,10 @@ class OnlineIron:
         self.rows: list[np.ndarray] = []   # the episode's (3, 9) rows R·[G, −P], whitened
         self.ys: list[np.ndarray] = []     # and their whitened m_n
         self.ks: list[int] = []
+        self.Rs: list[np.ndarray] = []     # and the orientations they were made at
         self.theta = None                  # in use (None: none yet)
         self.kind = None                   # the θ in use: "hard and soft" | "hard"
-        self.iron_rel_sigma = float(iron_rel_sigma)
+        self.misfit_uT = 0.0               # the θ in use: its field's RMS departure from m_n (norm, dip)
         self.cal_gate = (cal_gate_norm, cal_gate_dip_rad)
         self.cal_sup = None                # the calibrated field's supervisor (from the first θ in use)
         self.t_clean = -np.inf             # since when the raw field is clean
@@ -411,14 +413,29 @@ class OnlineIron:
         return np.stack([self.e_perp / s_perp, self.e_par / s_other, self.up / s_other])
 
     def heading_sigma_extra(self) -> float:
-        """The calibrated field's own heading error (rad): the iron's instability — a fraction
-        ``iron_rel_sigma`` of the hard iron's field (a taped magnet shifts on the board) across the
-        horizontal field."""
-        b = theta_to_calibration(self.theta)[0] if self.theta is not None else np.zeros(3)
-        return float(self.iron_rel_sigma * np.linalg.norm(b) / max(self.H_n, 1e-9))
+        """The calibrated field's own heading error (rad): the misfit of the θ in use — the RMS
+        departure (µT) of its calibrated field from the Earth's in norm and dip over the episode's
+        rows, at the orientations they were made at (the heading-free part of the field, the
+        part the orientation does not hide) — taken as large across the horizontal field, over
+        it. A magnet that shifts on the board, or a model short of the truth, shows there.
+        BROAD 32/33/35/36: 3.9 / 3.6 / 1.3 / 1.0 µT at the end of the episode; fg-isam2
+        1.738 / 1.445 / 0.912 / 1.814° with the fixed 2 % of the hard iron this replaced, 1.428 /
+        1.181 / 0.917 / 1.835° with the misfit (the clean trials unchanged)."""
+        return float(self.misfit_uT / max(self.H_n, 1e-9))
+
+    def _misfit(self, theta: np.ndarray, ks: np.ndarray) -> float:
+        """The RMS departure (µT) of θ's calibrated field on the episode's rows from m_n: norm and
+        ``F·Δdip`` (the departure :meth:`MagSupervisor.heading_sigma` measures for the raw field)."""
+        h = np.einsum("kij,kj->ki", np.array(self.Rs), self.calibrated_all(theta, ks))
+        n = np.linalg.norm(h, axis=1)
+        dip = np.arcsin(np.clip(h @ (-self.up) / np.maximum(n, 1e-12), -1, 1))
+        return float(np.sqrt(np.mean((n - self.F) ** 2 + (self.F * (dip - self.dip_n)) ** 2)))
 
     def calibrated(self, theta: np.ndarray, k: int) -> np.ndarray:
         return self.G[k] @ theta[:6] - self.P[k] @ theta[6:]
+
+    def calibrated_all(self, theta: np.ndarray, ks: np.ndarray) -> np.ndarray:
+        return self.G[ks] @ theta[:6] - self.P[ks] @ theta[6:]
 
     def _solve(self, A, y, prior_t: float, t_prior: np.ndarray):
         """θ by weighted least squares with the prior (T's entries σ ``prior_t`` about ``t_prior``),
@@ -452,7 +469,7 @@ class OnlineIron:
             theta, cov = self._solve(A, y, prior_t, t_prior)
             b, S, cov_bs = theta_to_calibration(theta, cov)
             sig = np.sqrt(np.maximum(np.diag(cov_bs), 0.0))
-            cal_pct = regimes.norm_spread_pct(self.G[ks] @ theta[:6] - self.P[ks] @ theta[6:])
+            cal_pct = regimes.norm_spread_pct(self.calibrated_all(theta, ks))
             ev = np.linalg.eigvalsh(S)
             ok = (sig[:3].max() <= self.max_sc and (kind == "hard" or sig[3:].max() <= self.max_st)
                   and 0.5 < ev.min() and ev.max() < 2.0 and model.pays(raw_pct, cal_pct))
@@ -460,10 +477,12 @@ class OnlineIron:
                                  ev=ev.round(3).tolist(), raw_pct=raw_pct, cal_pct=cal_pct, b=b.round(2).tolist())
             if ok:
                 self.theta, self.kind = theta, kind
+                self.misfit_uT = self._misfit(theta, ks)
                 self.history.append({"t_s": float(self.prob.kf_t[ks[-1]] - self.prob.kf_t[0]), "kind": kind,
                                      "episode": len(self.episodes), "keyframes": int(len(ks)),
                                      "hard_iron_uT": b.tolist(), "soft_iron": S.tolist(), "sigma": sig.tolist(),
-                                     "norm_spread_raw_pct": raw_pct, "norm_spread_cal_pct": cal_pct})
+                                     "norm_spread_raw_pct": raw_pct, "norm_spread_cal_pct": cal_pct,
+                                     "misfit_uT": self.misfit_uT})
                 return
 
     def _norm_dip(self, hn: np.ndarray) -> tuple[float, float]:
@@ -516,7 +535,7 @@ class OnlineIron:
             if not self.in_episode:  # a new episode: its own rows
                 self.in_episode = True
                 self.episodes.append(float(t - self.prob.kf_t[0]))
-                self.rows, self.ys, self.ks = [], [], []
+                self.rows, self.ys, self.ks, self.Rs = [], [], [], []
         out = None
         if h is not None and cal_ok and (iron or not raw_ok):
             out = h
@@ -527,8 +546,9 @@ class OnlineIron:
             self.rows.append(W @ A)
             self.ys.append(W @ self.m_n)
             self.ks.append(int(k))
+            self.Rs.append(R)
             if len(self.ks) > self.max_rows:
-                del self.rows[0], self.ys[0], self.ks[0]
+                del self.rows[0], self.ys[0], self.ks[0], self.Rs[0]
             if len(self.ks) >= self.min_kf and len(self.ks) % self.refit_every == 0:
                 self._fit()
         return out
@@ -543,7 +563,8 @@ class OnlineIron:
                 "hard_iron_uT": last["hard_iron_uT"], "soft_iron": last["soft_iron"],
                 "sigma": last["sigma"], "in_use_from_s": self.history[0]["t_s"], "keyframes_used": int(self.n_used),
                 "episodes": len(self.episodes), "refits": len(self.history),
-                "norm_spread_raw_pct": last["norm_spread_raw_pct"], "norm_spread_cal_pct": last["norm_spread_cal_pct"]}
+                "norm_spread_raw_pct": last["norm_spread_raw_pct"], "norm_spread_cal_pct": last["norm_spread_cal_pct"],
+                "misfit_uT": last["misfit_uT"], "heading_sigma_deg": float(np.degrees(self.heading_sigma_extra()))}
 
 
 def online_iron(prob, sup) -> OnlineIron | None:
