@@ -1,6 +1,6 @@
 """The batch solver: Levenberg–Marquardt over the whole graph (non-causal), with the linearised
 magnetometer and SLAM factors re-linearised in an outer loop — at every LM step while the point
-converges fast, by whole LM passes once it crawls; marginals from one elimination."""
+converges fast, by whole LM passes once it crawls; marginals in one pass along the chain."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from gtsam.symbol_shorthand import B, X
 from .. import rotations as rot
 from . import factors as fx
 from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
+from .marginals import chain_marginals
 from .params import SmootherParams
 from .problem import Problem
 
@@ -158,12 +159,23 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
             "info": {"lm_iterations": iters, "outer": len(iters), "outer_change_rad": changes}}
 
 
-def _marginals_bayes_tree(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys,
-                          ordering: gtsam.Ordering | None = None) -> list:
+def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys,
+               ordering: gtsam.Ordering | None = None) -> list:
+    """Marginal covariances of ``keys`` at ``values``: in one pass along the chain where the graph
+    is one (graph/marginals.py: the keyframes, biases and SLAM drift keys in time, the far-reaching
+    variables as a border; exact), else per key on the Bayes tree."""
+    gfg = graph.linearize(values)
+    covs = chain_marginals(gfg, values, keys)
+    if covs is None:
+        log.info("marginals: not a chain (or not positive definite); per key on the Bayes tree")
+        covs = _marginals_bayes_tree(gfg, keys, ordering)
+    return covs
+
+
+def _marginals_bayes_tree(gfg: gtsam.GaussianFactorGraph, keys, ordering: gtsam.Ordering | None = None) -> list:
     """Marginal covariances from one METIS-ordered multifrontal elimination (scales to 100k keys,
     where ``gtsam.Marginals`` crashed — docs/conventions.md, facts); ``ordering``: the solver's
     (the same graph's structure), else computed here."""
-    gfg = graph.linearize(values)
     if ordering is None:
         ordering = gtsam.Ordering.MetisGaussianFactorGraph(gfg)
     try:

@@ -37,7 +37,7 @@ from gtsam.symbol_shorthand import B, X
 from .. import rotations as rot
 from .. import sequence_setup
 from ..types import OrientationTrack, Sequence
-from .batch import _batch, _marginals_bayes_tree
+from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _imu_rate, _inclination, _rot_matrices, akey, ckey
 from .iron import KEY_IRON, theta_to_calibration
 from .online import _online
@@ -145,7 +145,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
             keys = [X(k) for k in range(K)]
             extra = [KEY_A, KEY_C] if out["use_slam"] else []
             iron_key = [KEY_IRON] if "iron_model" in out else []
-            covs = _marginals_bayes_tree(graph, values, keys + extra + iron_key + [B(int(prob.bias_of_kf[-1]))],
+            covs = _marginals(graph, values, keys + extra + iron_key + [B(int(prob.bias_of_kf[-1]))],
                                          out.get("ordering"))
             cov_k = np.array(covs[:K])
             if extra:

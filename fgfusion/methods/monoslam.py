@@ -15,60 +15,21 @@
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import dataclasses
 import logging
-import re
 
 import numpy as np
 
 from .. import rotations as rot
 from ..alignment import align as fit_alignment
 from ..alignment import apply_alignment
+from ..blas import single_thread_blas
 from ..metrics import resample
 from ..types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
 
 __all__ = ["monoslam_track", "run_monoslam", "with_monoslam", "camera_truth"]
-
-
-@contextlib.contextmanager
-def _single_thread_blas():
-    """Run with one BLAS thread. The EKF's matrices are a few hundred wide: OpenBLAS's threads
-    only contend there, and on this shared 2-core machine they made the filter 3× slower
-    (10 vs 34 fps with a 60-feature map). threadpoolctl when installed, else the OpenBLAS
-    libraries already loaded (numpy's bundled one included); a no-op when neither works."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        threadpool_limits = None
-    if threadpool_limits is not None:
-        with threadpool_limits(1, user_api="blas"):
-            yield
-        return
-    restore = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", fh.read())))
-        for path in libs:
-            lib = ctypes.CDLL(path)
-            for get, set_ in (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                              ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-                              ("openblas_get_num_threads", "openblas_set_num_threads")):
-                if hasattr(lib, get) and hasattr(lib, set_):
-                    n = int(getattr(lib, get)())
-                    getattr(lib, set_)(1)
-                    restore.append((getattr(lib, set_), n))
-                    break
-    except OSError:
-        pass
-    try:
-        yield
-    finally:
-        for set_, n in restore:
-            set_(n)
 
 
 def _params(**kw):
@@ -106,7 +67,7 @@ def monoslam_track(sequence: Sequence, *, max_frames: int | None = None, **slam_
     slam = MonoSLAM(Camera(cam.K, cam.dist, cam.width, cam.height), params)
     n = len(cam) if max_frames is None else min(len(cam), int(max_frames))
     res = []
-    with _single_thread_blas():
+    with single_thread_blas():
         for i in range(n):
             img = cam.frame(i)
             if img.ndim == 3:

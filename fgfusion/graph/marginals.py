@@ -1,0 +1,186 @@
+"""Marginal covariances of a chain-like linear system in one pass (exact, no per-key elimination).
+
+The batch graph over time is a chain: each keyframe touches its neighbours, its bias key and
+its SLAM drift keys, all close in time; only a few variables reach far (a constant bias, the
+hard/soft-iron variable, a constant camera mount). Ordered by reverse Cuthill–McKee (bandwidth
+reducing: for a chain, time order) the information matrix ``H = JᵀJ`` of the chain's variables is
+block tridiagonal, ``D_q`` on the diagonal and ``U_q`` above it, and the diagonal blocks of its
+inverse follow from one forward and one backward sweep (the Rauch–Tung–Striebel recursion in
+information form; Takahashi's selected inversion for a block-tridiagonal matrix):
+
+    S_0 = D_0,  F_q = S_q⁻¹ U_q,  S_{q+1} = D_{q+1} − U_qᵀ F_q
+    Σ_last = S_last⁻¹,  Σ_q = S_q⁻¹ + F_q Σ_{q+1} F_qᵀ
+
+The far-reaching variables form a border, eliminated by its Schur complement:
+``Σ_BB = (H_BB − WᵀT⁻¹W)⁻¹`` and each chain block gains ``Y_q Σ_BB Y_qᵀ``, ``Y = T⁻¹W`` (solved
+with the same factorisation, T the chain's block of H and W its coupling to the border). Equal to
+GTSAM's per-key ``marginalCovariance`` on the Bayes tree to rounding
+(``tests/test_graph_marginals.py``); :func:`chain_marginals` returns ``None`` where the structure
+is not a chain (a block or the border too large), and the caller eliminates as before.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import lapack
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from ..blas import single_thread_blas
+
+# a variable with more neighbours than this joins the border (a keyframe has ~6, a 1 s bias or
+# SLAM drift key ~15–40, a constant bias or the iron variable every keyframe)
+BORDER_DEGREE = 64
+MAX_BORDER_DIM = 60
+MAX_BLOCK_DIM = 240   # larger diagonal blocks: the per-key elimination is cheaper
+MIN_BLOCK_DIM = 36    # merge small blocks (fewer Python steps; still exact)
+
+
+def _spd_inverse(S: np.ndarray) -> np.ndarray:
+    """S⁻¹ for symmetric positive-definite S by Cholesky (LAPACK potrf/potri); raises
+    ``np.linalg.LinAlgError`` where S is not positive definite."""
+    c, info = lapack.dpotrf(S, lower=0, clean=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("not positive definite")
+    inv, info = lapack.dpotri(c, lower=0)  # the upper triangle (the lower: potrf's cleaned zeros)
+    if info != 0:
+        raise np.linalg.LinAlgError("singular")
+    full = inv + inv.T
+    full.flat[::len(S) + 1] *= 0.5
+    return full
+
+
+def chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys) -> list | None:
+    """The marginal covariance of each of ``keys`` under the linear system ``gfg`` (the graph
+    linearised at ``values``, whose ``dims()`` give each key's dimension), or ``None`` where
+    the system is not chain-like or not positive definite (then eliminate on the Bayes tree)."""
+    with single_thread_blas():  # 36-wide blocks: OpenBLAS's threads only contend (fgfusion/blas.py)
+        return _chain_marginals(gfg, values, keys)
+
+
+def _chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys) -> list | None:
+    all_keys = sorted(gfg.keys())
+    dims_of = values.dims()
+    dims = np.array([dims_of[k] for k in all_keys])
+    nvar, n = len(all_keys), int(dims.sum())
+    col0 = np.concatenate([[0], np.cumsum(dims)])
+    # the whitened Jacobian as triplets, 1-indexed; GTSAM's columns: the keys in sorted order,
+    # the right-hand side last (dropped); exact zeros are not listed
+    rows, cols, vals = gfg.sparseJacobian_()
+    rows, cols = rows.astype(np.int64) - 1, cols.astype(np.int64) - 1
+    keep = cols < n
+    rows, cols, vals = rows[keep], cols[keep], vals[keep]
+    m = int(rows.max()) + 1 if len(rows) else 0
+    var_of_col = np.repeat(np.arange(nvar), dims)
+    # variable adjacency: which variables share a row (a factor)
+    inc = sp.csr_matrix((np.ones(len(rows)), (rows, var_of_col[cols])), shape=(m, nvar))
+    inc.data[:] = 1.0
+    adj = (inc.T @ inc).tocsr()
+    degree = np.diff(adj.indptr) - 1
+    border = degree > BORDER_DEGREE
+    if dims[border].sum() > MAX_BORDER_DIM:
+        return None
+    chain = np.flatnonzero(~border)
+    if len(chain) == 0:
+        return None
+    sub = adj[chain][:, chain]
+    order = chain[reverse_cuthill_mckee(sub.tocsr(), symmetric_mode=True)]
+    order = np.concatenate([order, np.flatnonzero(border)])
+    pos = np.empty(nvar, np.int64)
+    pos[order] = np.arange(nvar)
+    n_chain = len(chain)
+    # blocks over the chain's variables (in their new order): block q+1 reaches as far as any
+    # variable of block q does, so that H is block tridiagonal
+    sub_o = adj[order[:n_chain]][:, order[:n_chain]].tocoo()
+    reach = np.full(n_chain, -1)
+    np.maximum.at(reach, sub_o.row, sub_o.col)
+    reach = np.maximum.accumulate(np.maximum(reach, np.arange(n_chain)))
+    dims_o = dims[order]
+    sc0 = np.concatenate([[0], np.cumsum(dims_o)])  # scalar offset of each variable, new order
+    bounds = [0]
+    while bounds[-1] < n_chain:
+        s0 = bounds[-1]
+        e = s0 + 1 if s0 == 0 else reach[s0 - 1] + 1
+        e = max(e, int(np.searchsorted(sc0, sc0[s0] + MIN_BLOCK_DIM)), s0 + 1)
+        bounds.append(min(e, n_chain))
+    vb = np.array(bounds)
+    sb = sc0[vb]  # scalar bounds
+    size = np.diff(sb)
+    if len(size) and size.max() > MAX_BLOCK_DIM:
+        return None
+    n_t = int(sc0[n_chain])
+    # the scalar columns in the new order; H = AᵀA
+    new_col = (sc0[pos[var_of_col]] + (np.arange(n) - col0[var_of_col]))
+    A = sp.csc_matrix((vals, (rows, new_col[cols])), shape=(m, n))
+    H = (A.T @ A).tocoo()
+    r, c, h = H.row, H.col, H.data
+    nb = len(size)
+    M = int(size.max()) if nb else 0
+    Dp = np.zeros((nb, M, M))
+    Up = np.zeros((nb, M, M))
+    tt = (r < n_t) & (c < n_t)  # the chain part
+    rt, ct, ht = r[tt], c[tt], h[tt]
+    rq = np.searchsorted(sb, rt, side="right") - 1
+    cq = np.searchsorted(sb, ct, side="right") - 1
+    if np.any(np.abs(cq - rq) > 1):  # pragma: no cover - guaranteed by the blocks' construction
+        return None
+    same, nxt = cq == rq, cq == rq + 1  # (the blocks below the diagonal: Uᵀ, by symmetry)
+    Dp[rq[same], rt[same] - sb[rq[same]], ct[same] - sb[rq[same]]] = ht[same]
+    Up[rq[nxt], rt[nxt] - sb[rq[nxt]], ct[nxt] - sb[rq[nxt] + 1]] = ht[nxt]
+    n_b = n - n_t
+    if n_b:
+        bt = (r < n_t) & (c >= n_t)
+        W = np.zeros((n_t, n_b))
+        W[r[bt], c[bt] - n_t] = h[bt]
+        bb = (r >= n_t) & (c >= n_t)
+        Hbb = np.zeros((n_b, n_b))
+        Hbb[r[bb] - n_t, c[bb] - n_t] = h[bb]
+    try:
+        Sinv, F = [], []
+        S = Dp[0, :size[0], :size[0]]
+        for q in range(nb):
+            mq = size[q]
+            if q:
+                U = Up[q - 1, :size[q - 1], :mq]
+                S = Dp[q, :mq, :mq] - U.T @ F[q - 1]
+            Si = _spd_inverse(S)
+            Sinv.append(Si)
+            if q + 1 < nb:
+                F.append(Si @ Up[q, :mq, :size[q + 1]])
+        Sig = [None] * nb
+        Sig[-1] = Sinv[-1]
+        for q in range(nb - 2, -1, -1):
+            Sig[q] = Sinv[q] + F[q] @ Sig[q + 1] @ F[q].T
+        if n_b:
+            # Y = T⁻¹W with the same factorisation: T = L·diag(S_q)·Lᵀ, L's sub-diagonal F_qᵀ
+            Z = [W[sb[0]:sb[1]]]
+            for q in range(1, nb):
+                Z.append(W[sb[q]:sb[q + 1]] - F[q - 1].T @ Z[q - 1])
+            Y = [None] * nb
+            Y[-1] = Sinv[-1] @ Z[-1]
+            for q in range(nb - 2, -1, -1):
+                Y[q] = Sinv[q] @ Z[q] - F[q] @ Y[q + 1]
+            Yall = np.vstack(Y)
+            Sbb = _spd_inverse(Hbb - W.T @ Yall)
+            for q in range(nb):
+                Sig[q] = Sig[q] + Y[q] @ Sbb @ Y[q].T
+    except np.linalg.LinAlgError:
+        return None
+    blk_of_var = np.searchsorted(vb, np.arange(n_chain), side="right") - 1
+    index = {k: i for i, k in enumerate(all_keys)}
+    out = []
+    for key in keys:
+        if key not in index:
+            raise KeyError(f"key {gtsam.DefaultKeyFormatter(key)} is not in the graph")
+        v = pos[index[key]]
+        d = int(dims_o[v])
+        if v < n_chain:
+            q = blk_of_var[v]
+            o = int(sc0[v] - sb[q])
+            out.append(Sig[q][o:o + d, o:o + d].copy())
+        else:
+            o = int(sc0[v] - n_t)
+            out.append(Sbb[o:o + d, o:o + d].copy())
+    return out
+
