@@ -138,10 +138,10 @@ class GraphBuilder:
         elif p.mag_gate_norm or p.mag_gate_dip_rad:
             w = np.where(prob.mag_gate(R, ks), w, 1e-12)
         W = (np.sqrt(w) / sig)[:, None, None]
-        keys = np.array([[X(int(k))] for k in ks], dtype=np.uint64).reshape(-1, 1)
+        keys = [[X(k)] for k in np.asarray(ks).tolist()]
         if lin_values is None:
             lin_values = gtsam.Values()
-            for i, k in enumerate(keys[:, 0].tolist()):
+            for i, (k,) in enumerate(keys):
                 lin_values.insert(k, fx.rot3(R[i]))
         return fx.whitened_linear_factors(keys, [J], r0[:, None], W, lin_values)
 

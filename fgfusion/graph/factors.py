@@ -177,14 +177,19 @@ def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Val
 def whitened_linear_factors(keys: np.ndarray, jacobians: list, r0: np.ndarray, sqrt_info: np.ndarray,
                             lin_values: gtsam.Values) -> list:
     """:func:`whitened_linear_factor` for M factors at once (the whitening in one numpy pass):
-    ``keys`` (M, n) ints, ``jacobians`` n arrays (M, m, d), ``r0`` (M, m), ``sqrt_info`` (M, m, m);
+    ``keys`` (M, n) ints (an array or nested lists), ``jacobians`` n arrays (M, m, d), ``r0`` (M, m), ``sqrt_info`` (M, m, m);
     ``lin_values`` holds every key (each factor copies its own)."""
     W = np.asarray(sqrt_info, float)
-    b = -np.einsum("kij,kj->ki", W, np.asarray(r0, float).reshape(len(W), -1))
-    As = [W @ J for J in jacobians]
+    if W.shape[1:] == (1, 1):  # a scalar whitening (the heading factor): the same products, fewer calls
+        w1 = W[:, 0]
+        b = -(w1 * np.asarray(r0, float).reshape(len(W), 1))
+        As = [w1[:, :, None] * J for J in jacobians]
+    else:
+        b = -np.einsum("kij,kj->ki", W, np.asarray(r0, float).reshape(len(W), -1))
+        As = [W @ J for J in jacobians]
     noise = _UNIT[b.shape[1]]
     out = []
-    keys = np.asarray(keys).tolist()
+    keys = keys.tolist() if isinstance(keys, np.ndarray) else keys
     if len(As) == 1:
         for i, ks in enumerate(keys):
             out.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(ks[0], As[0][i], b[i], noise), lin_values))

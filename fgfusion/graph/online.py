@@ -158,7 +158,10 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     if h is not None:
                         field[j], extra[j], ok = h, iron.heading_sigma_extra(), True
                 gate.append(ok)
-        return gb.mag_factors(np.array(ks), Rl, gate=gate, extra_sigma=extra, field=field)
+        # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
+        # causal case: every one), so the factors copy their linearisation points from there
+        lin = nv if ks[0] > solved_upto else None
+        return gb.mag_factors(np.array(ks), Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin)
 
     def predict(k):
         """iSAM2's record of a keyframe it does not solve (updates every ``every`` keyframes):
@@ -227,8 +230,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             continue
         if mag_due:
             for (i, _), f in zip(mag_due, mag_factors_now(mag_due)):
+                new_kinds.append((("m", i), nf.size()))
                 nf.add(f)
-                new_kinds.append(("m", i))
             mag_due = []
         if heading_free and solved_upto < 0:
             hp_pos = nf.size()
@@ -269,9 +272,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                             nf.add(f)
                         c_last = jc
                 Xs = np.array([x_lin(int(prob.slam_kf[s_])) for s_ in ss])
-                for s_, f in zip(ss, gb.slam_factors(ss, Xs, As, Cs)):
+                for s_, f in zip(ss.tolist(), gb.slam_factors(ss, Xs, As, Cs)):
+                    new_kinds.append((("s", s_), nf.size()))
                     nf.add(f)
-                    new_kinds.append(("s", int(s_)))
                 slam_pending = []
             if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
                 nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
@@ -313,7 +316,9 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             new_idx = list(res.getNewFactorsIndices())
             if hp_pos is not None:
                 hp_slot, hp_pos = int(new_idx[hp_pos]), None
-            _track_linear_slots(nf, new_idx, new_kinds, lin_kinds, lin_slots)
+            for kind, pos in new_kinds:  # the iSAM2 slots of the linearised factors
+                lin_kinds.append(kind)
+                lin_slots.append(int(new_idx[pos]))
             if aligned and relin_thr > 0:
                 # the SLAM factors were linearised at the A and C known when they joined: once the
                 # estimate has moved (the provisional mount refined as rotation accumulates), all
@@ -419,20 +424,6 @@ def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> None:
     res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos], _newest_last(newest))
     for i, slot in zip(pos, list(res.getNewFactorsIndices())):
         lin_slots[i] = int(slot)
-
-
-def _track_linear_slots(nf, new_idx, new_kinds, lin_indices, lin_slots):
-    """Remember the iSAM2 slots of the linearised factors (they are the LinearContainerFactors
-    among the new factors, in insertion order)."""
-    it = iter(new_kinds)
-    for pos in range(nf.size()):
-        f = nf.at(pos)
-        if isinstance(f, gtsam.LinearContainerFactor):
-            kind = next(it, None)
-            if kind is None:
-                continue
-            lin_indices.append(kind)
-            lin_slots.append(int(new_idx[pos]))
 
 
 def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n_outer):

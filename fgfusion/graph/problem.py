@@ -91,6 +91,7 @@ class Problem:
             self.mag = delay_corrected_mag(self.t, self.gyr - self.char.gyro_bias_rad_s, self.dt, imu.mag, tau)
         self.use_slam = bool(p.use_slam and seq.slam is not None and len(seq.slam) > 0)
         self.up = fx.up_vector(seq.nav_frame)
+        self._up_cross_t = rot.skew(self.up).T  # h @ this = up × h
         self.decl = declination_rad(seq, p) if self.use_mag else None
         self.psi_ref = fx.heading_reference(seq.nav_frame, self.decl) if self.use_mag else 0.0
         self.bias_rest = self.char.gyro_bias_rad_s.copy()
@@ -312,7 +313,10 @@ class Problem:
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
         """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
         h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
-        return np.arcsin(np.clip(h @ (-self.up) / np.maximum(np.linalg.norm(h, axis=1), 1e-12), -1, 1))
+        # (np.minimum/maximum for np.clip and norm: the same numbers at a fraction of the per-call
+        # cost; the online modes call this for the 1-3 keyframes of each update)
+        s = h @ (-self.up) / np.maximum(np.sqrt(np.add.reduce(h * h, axis=1)), 1e-12)
+        return np.arcsin(np.minimum(np.maximum(s, -1.0), 1.0))
 
     def mag_gate(self, R: np.ndarray, ks) -> np.ndarray:
         """True where keyframe ks's field agrees with the reference (norm and dip): a magnetic
@@ -345,12 +349,13 @@ class Problem:
         of the raw keyframe field)."""
         ks = np.arange(self.n_kf) if ks is None else np.asarray(ks)
         h = np.einsum("kij,kj->ki", R, self.kf_mag[ks] if field is None else field)
-        w = np.cross(self.up, h)
-        hxy = np.linalg.norm(w, axis=1)
-        wb = np.einsum("kji,kj->ki", R, w / np.maximum(hxy, 1e-12)[:, None])
+        # up × h as a product with up's cross matrix (np.cross's axis handling cost ~50 µs a call,
+        # the online modes call this once per update; up = ±e_z: one term each, the same numbers)
+        w = h @ self._up_cross_t
+        hxy = np.maximum(np.sqrt(np.add.reduce(w * w, axis=1)), 1e-12)
+        wb = np.einsum("kji,kj->ki", R, w / hxy[:, None])
         var = (wb**2) @ self.mag_var
-        return (np.sqrt(var / np.maximum(hxy, 1e-12) ** 2 / np.maximum(self.kf_mag_count[ks], 1.0)
-                        + self.p.mag_floor_rad**2)
+        return (np.sqrt(var / hxy**2 / np.maximum(self.kf_mag_count[ks], 1.0) + self.p.mag_floor_rad**2)
                 + self.mag_gyro_gain * self.kf_gyr_norm[ks])
 
     def _prepare_slam(self):
