@@ -30,15 +30,21 @@ def _rotation_over(t, gyr, dt, t_from, t_to) -> np.ndarray:
     return _rotation_between(_gyro_integral(t, gyr, dt), t_from, t_to)
 
 
-def _rotate_by(theta: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``Exp(θ) v`` by Rodrigues' formula on the vectors (no quaternion round trip)."""
-    th = np.linalg.norm(theta, axis=1)
+def _rotate_by(theta, v):
+    """``Exp(θ) v`` by Rodrigues' formula, on components: ``theta``, ``v`` each a tuple of three
+    (n,) arrays (contiguous rows: the (n, 3) layout's strided columns and np.cross's axis handling
+    cost more than the arithmetic); returns the tuple of ``Exp(θ) v``'s components."""
+    x, y, z = theta
+    vx, vy, vz = v
+    th2 = x * x + y * y + z * z
+    th = np.sqrt(th2)
     small = th < 1e-8
     ts = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(ts) / ts)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
-    cr = np.cross(theta, v)
-    return v + a[:, None] * cr + b[:, None] * np.cross(theta, cr)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx  # θ × v
+    dx, dy, dz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx  # θ × (θ × v)
+    return vx + a * cx + b * dx, vy + a * cy + b * dy, vz + a * cz + b * dz
 
 
 def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
@@ -74,12 +80,18 @@ def estimate_mag_delay(t, gyr, dt, mag, grid_s=None, measured=None, max_gap_s: f
     if len(i) < 200:
         return out
     grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
-    cost = np.empty((len(i), len(grid)))
-    integral = _gyro_integral(t, gyr, dt)  # once for the whole grid
+    cost = np.empty((len(grid), len(i)))  # one contiguous row per delay
+    tt, c = _gyro_integral(t, gyr, dt)  # once for the whole grid
+    c = [np.ascontiguousarray(c[:, j]) for j in range(3)]
+    m_now = [np.ascontiguousarray(mag[i, j]) for j in range(3)]
+    m_prev = [np.ascontiguousarray(mag[ip, j]) for j in range(3)]
+    t_prev, t_now = t[ip], t[i]
     for g, tau in enumerate(grid):
-        th = _rotation_between(integral, t[ip] - tau, t[i] - tau)
-        cost[:, g] = np.sum((mag[i] - _rotate_by(-th, mag[ip])) ** 2, axis=1)
-    cost = np.cumsum(cost, axis=0)
+        # −θ, θ the gyro's rotation from t_prev − τ to t_now − τ (np.interp per component)
+        neg_th = [np.interp(t_prev - tau, tt, cj) - np.interp(t_now - tau, tt, cj) for cj in c]
+        ex, ey, ez = (mn - mr for mn, mr in zip(m_now, _rotate_by(neg_th, m_prev)))
+        cost[g] = ex * ex + ey * ey + ez * ez
+    cost = np.cumsum(cost, axis=1).T
     j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
     r = np.arange(len(i))
     c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
