@@ -853,19 +853,6 @@ static void cross_q(const double *Q0, int qgyro, const double *gvar, const doubl
         }
 }
 
-static int kf_update_rows(const double *x, const double *P, int m, double *xo, double *Po, double *Ao, Work *w)
-{ /* fusion.kf_update on the m stacked rows (no normalisation): xo = x + K nu,
-   * Po = sym((I - K H) P), Ao = I - K H */
-    double nis;
-    int applied, rejects = 0;
-    memcpy(xo, x, 7 * sizeof(double));
-    memcpy(Po, P, 49 * sizeof(double));
-    /* norm "none": J = I, so A1 = I - K H */
-    if (update_rows(xo, Po, m, 2, -1.0, 0, -1, &rejects, 1, w, &nis, &applied)) return FGK_SINGULAR;
-    copy_mat(w->m[W_A1], Ao, 7, 7);
-    return FGK_OK;
-}
-
 static int mmse_fuse(const double *z1, const double *R1, const double *z2, const double *R2, double *zf,
                      double *Rf, Work *w)
 { /* fusion.mmse_measurement (4.5-4.6) for the angle triple (roll and yaw wrapped), the
@@ -910,6 +897,102 @@ static int mmse_fuse(const double *z1, const double *R1, const double *z2, const
             Rf[a * 3 + 2] = R2[a * 3 + 2];
         }
     }
+    return FGK_OK;
+}
+
+static int inv_masked_3(const double G[3][3], const double *R /* ld 3 */, const int *mask, double E[3][3],
+                        Work *w)
+{ /* E = (G + R)^-1 over the components in mask, zero elsewhere (fusion.mtf_correct_common_h's
+   * E_m): the padded S of select_rows (identity off the mask) solved for the identity rows */
+    double *S = w->m[W_S], *L = w->m[W_T2], *B = w->m[W_T];
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) {
+            E7(S, a, b) = mask[a] && mask[b] ? G[a][b] + R[a * 3 + b] : (a == b ? 1.0 : 0.0);
+            E7(B, a, b) = a == b ? 1.0 : 0.0;
+        }
+    int have_l = cholesky(S, L, 3);
+    if (solve_rows(S, L, have_l, B, 3, 3)) return FGK_SINGULAR;
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) E[a][b] = mask[a] && mask[b] ? E7(B, a, b) : 0.0;
+    return FGK_OK;
+}
+
+static int mtf_fuse(double *x, double *P, const double *z1, const double *R1, const double *z2, const double *R2,
+                    int inv_pitch, Work *w)
+{ /* fusion.mtf_correct_common_h: the modified track-to-track fusion (4.1.2.2) of the two
+   * corrections of the prior (x, P) (in place, before the normalisation), in the measurement
+   * space: with U = P H^T, G = H P H^T, E_m = S_m^-1 on the components z_m has,
+   * x1 = x + U E1 nu1, P1 = sym(P) - U E1 U^T, B = E1 + E2 - E1 G E2 - E2 G E1,
+   * C = (I - E1 G) E2, c = E2 nu2 - E1 nu1: x = x1 + U C B^-1 c, P = P1 - U C B^-1 C^T U^T.
+   * Equal to 4.7-4.8 on the two 7-D corrections (mtf_correct, its pseudo-inverse of the rank-3 S),
+   * without an eigendecomposition. */
+    double h[3], H[49], nu1[3], nu2[3], U[7][3], G[3][3], E1[3][3], E2[3][3], EG[3][3], B[3][3], C[3][3];
+    int m1[3], m2[3], either[3];
+    measure(x, inv_pitch, h, H);
+    for (int i = 0; i < 3; i++) {
+        m1[i] = isfinite(z1[i]), m2[i] = isfinite(z2[i]), either[i] = m1[i] || m2[i];
+        double d1 = m1[i] ? z1[i] - h[i] : 0.0, d2 = m2[i] ? z2[i] - h[i] : 0.0;
+        nu1[i] = i != 1 ? wrap(d1) : d1; /* roll and yaw (atan2) wrapped, as select_rows */
+        nu2[i] = i != 1 ? wrap(d2) : d2;
+    }
+    /* U = P H^T and G = H U over H's quaternion columns (3.41: zero on the biases) */
+    for (int a = 0; a < 7; a++)
+        for (int b = 0; b < 3; b++)
+            U[a][b] = either[b] ? E7(P, a, 3) * E7(H, b, 3) + E7(P, a, 4) * E7(H, b, 4) + E7(P, a, 5) * E7(H, b, 5)
+                                      + E7(P, a, 6) * E7(H, b, 6)
+                                : 0.0;
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++)
+            G[a][b] = E7(H, a, 3) * U[3][b] + E7(H, a, 4) * U[4][b] + E7(H, a, 5) * U[5][b] + E7(H, a, 6) * U[6][b];
+    if (inv_masked_3(G, R1, m1, E1, w) || inv_masked_3(G, R2, m2, E2, w)) return FGK_SINGULAR;
+    double y1[3], c[3];
+    for (int a = 0; a < 3; a++) {
+        double v1 = 0.0, v2 = 0.0;
+        for (int b = 0; b < 3; b++) v1 += E1[a][b] * nu1[b], v2 += E2[a][b] * nu2[b];
+        y1[a] = v1, c[a] = v2 - v1;
+    }
+    /* E1 G, then B and C */
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) EG[a][b] = E1[a][0] * G[0][b] + E1[a][1] * G[1][b] + E1[a][2] * G[2][b];
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) C[a][b] = E2[a][b] - (EG[a][0] * E2[0][b] + EG[a][1] * E2[1][b] + EG[a][2] * E2[2][b]);
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) /* E1 G E2 = E1 - ... as C: B = E1 + C - (E2 G E1) = E1 + C - (E1 G E2)^T */
+            B[a][b] = E1[a][b] + C[a][b] - (E2[b][a] - C[b][a]);
+    double *Bm = w->m[W_S], *L = w->m[W_T2], *X = w->m[W_T];
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) {
+            E7(Bm, a, b) = either[a] && either[b] ? 0.5 * (B[a][b] + B[b][a]) : (a == b ? 1.0 : 0.0);
+            E7(X, a, b) = C[a][b];
+        }
+    /* X = C B^-1, row by row (B symmetric, > 0 over the components measured) */
+    int have_l = cholesky(Bm, L, 3);
+    if (have_l) {
+        chol_solve_rows(L, X, 3, 3);
+    } else if (gauss_solve_rows(Bm, X, 3, 3)) { /* the pseudo-inverse, as the 7-D form takes */
+        double *Bi = w->m[W_KG], *V = w->m[W_A], wv[7];
+        pinv_sym(Bm, 3, 1e-12, Bi, V, wv);
+        for (int a = 0; a < 3; a++)
+            for (int b = 0; b < 3; b++) E7(X, a, b) = C[a][0] * E7(Bi, 0, b) + C[a][1] * E7(Bi, 1, b) + C[a][2] * E7(Bi, 2, b);
+    }
+    double XU[7][3], M[3][3], v[3];
+    for (int a = 0; a < 3; a++) {
+        v[a] = y1[a] + (E7(X, a, 0) * c[0] + E7(X, a, 1) * c[1] + E7(X, a, 2) * c[2]);
+        for (int b = 0; b < 3; b++) /* E1 + X C^T: P1's and the fusion's terms in one */
+            M[a][b] = E1[a][b] + (E7(X, a, 0) * C[b][0] + E7(X, a, 1) * C[b][1] + E7(X, a, 2) * C[b][2]);
+    }
+    for (int a = 0; a < 3; a++)
+        for (int b = a + 1; b < 3; b++) M[a][b] = M[b][a] = 0.5 * (M[a][b] + M[b][a]);
+    for (int a = 0; a < 7; a++) {
+        x[a] += U[a][0] * v[0] + U[a][1] * v[1] + U[a][2] * v[2];
+        for (int b = 0; b < 3; b++) XU[a][b] = U[a][0] * M[0][b] + U[a][1] * M[1][b] + U[a][2] * M[2][b];
+    }
+    for (int a = 0; a < 7; a++)
+        for (int b = a; b < 7; b++) {
+            double e = 0.5 * (E7(P, a, b) + E7(P, b, a)) - (XU[a][0] * U[b][0] + XU[a][1] * U[b][1] + XU[a][2] * U[b][2]);
+            E7(P, a, b) = e;
+            E7(P, b, a) = e;
+        }
     return FGK_OK;
 }
 
@@ -998,7 +1081,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
     memcpy(x2, x1, sizeof x2);
     memcpy(P2, P1, sizeof P2);
     memcpy(P12, P1, sizeof P12);
-    double xa[7], xb[7], xf[7], Pa[49], Pb[49], Pf[49], Pab[49], Fa[49], Ja[49], Fb[49], Jb[49];
+    double xf[7], Pf[49], Pab[49], Fa[49], Ja[49], Fb[49], Jb[49];
     double A1[49], Qc[49], C[49] = {0}, x1p[7], x2p[7], qref[4], Rf[9], zf[3];
     double nis;
     int applied, rejects = 0;
@@ -1034,14 +1117,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
                 int m = select_rows(x1, z1, R1, inv_pitch, 0, &w);
                 CHECK(update_rows(x1, P1, m, norm_mode, -1.0, 0, -1, &rejects, 0, &w, &nis, &applied));
             } else {
-                int m = select_rows(x1, z1, R1, inv_pitch, 0, &w);
-                CHECK(kf_update_rows(x1, P1, m, xa, Pa, Fa, &w));
-                m = select_rows(x1, slam_z + 3 * j, slam_Rm + 9 * j, inv_pitch, 0, &w);
-                CHECK(kf_update_rows(x1, P1, m, xb, Pb, Fb, &w));
-                sandwich2(Fa, P1, Fb, w.m[W_T], Pab, 7, 7, 7); /* (I - K1 H1) P- (I - K2 H2)^T */
-                t2t_fuse(xa, Pa, xb, Pb, Pab, 7, xf, Pf, &w);
-                memcpy(x1, xf, sizeof x1);
-                memcpy(P1, Pf, sizeof P1);
+                CHECK(mtf_fuse(x1, P1, z1, R1, slam_z + 3 * j, slam_Rm + 9 * j, inv_pitch, &w));
                 normalize(x1, P1, norm_mode, NULL);
             }
             memcpy(x_out + 7 * k, x1, sizeof x1);

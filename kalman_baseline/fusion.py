@@ -30,7 +30,9 @@ and :class:`~kalman_baseline.ahrs_ekf.AhrsEkf` objects, step by step, ≈1–5 k
 readable statement of the equations, and the implementation (``"compiled"``, the default: C built
 by pip at install, :func:`kalman_baseline.kernels.fusion_loop`), the scalar transcription of
 the same loop on the EKF's compiled steps, each kernel naming the piece of the
-reference it mirrors. ``tests/test_kernels.py`` and ``tests/test_fusion_fast.py`` hold them equal.
+reference it mirrors. The MTF step is the one place the kernel's algebra differs from the
+reference's (not its result): :func:`mtf_correct_common_h`, 3×3 solves in the measurement space
+instead of the pseudo-inverse of the rank-3 7-D S (an eigendecomposition per SLAM step). ``tests/test_kernels.py`` and ``tests/test_fusion_fast.py`` hold them equal.
 
 Nothing here imports fgfusion: units are the thesis's (gyro °/s, angles rad).
 """
@@ -50,7 +52,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "wrap_angle", "kf_update", "kalman_gain", "augment", "mmse_measurement", "t2t_fuse",
-    "cross_covariance_step", "rho_cross_covariance", "rho_cross_covariance_matrix", "matched_rho", "mtf_correct",
+    "cross_covariance_step", "rho_cross_covariance", "rho_cross_covariance_matrix", "matched_rho", "mtf_correct", "mtf_correct_common_h",
     "euler_rate_jacobian", "euler_cov_from_rotation_cov", "xi_matrix", "to_error_state",
     "from_error_state", "SlamSchedule", "hold_schedule", "own_time_schedule", "MODELS",
 ]
@@ -192,6 +194,51 @@ def mtf_correct(x_prior, P_prior, z1, H1, R1, z2, H2, R2, h1=None, h2=None, wrap
     P12 = A1 @ P_prior @ A2.T
     x, P = t2t_fuse(x1, P1, x2, P2, P12)
     return x, P, (x1, P1, x2, P2, P12)
+
+
+def mtf_correct_common_h(x_prior, P_prior, H, z1, R1, z2, R2, h=None, wrap_indices=None):
+    """:func:`mtf_correct` for two measurements of the same rows ``H`` (m×n) at one prior — the
+    AHRS's and the SLAM's Euler angles, linearised at the common prediction (run_fusion's ``mtf``)
+    — in the m-dimensional measurement space, without a pseudo-inverse. Components of ``z1``/``z2``
+    that are not finite are not measured (their rows left out of that correction); ``h`` (default
+    ``H x⁻``) the predicted measurement, ``wrap_indices`` the innovations wrapped to (−π, π].
+
+    With ``U = P⁻Hᵀ``, ``G = H P⁻ Hᵀ`` and ``E_m = S_m⁻¹`` on the components measurement m has
+    (zero elsewhere): ``x_m = x⁻ + U E_m ν_m``, ``P_m = P⁻ − U E_m Uᵀ``,
+    ``P12 = P⁻ − U (E1 + E2 − E1 G E2) Uᵀ``; so 4.7's ``P1 + P2 − P12 − P21 = U B Uᵀ`` with
+    ``B = E1 + E2 − E1 G E2 − E2 G E1``, ``P1 − P12 = U C Uᵀ`` with ``C = (I − E1 G) E2``, and
+    ``x2 − x1 = U c``, ``c = E2 ν2 − E1 ν1``: everything lies in U's column space (why the n-D
+    S has rank ≤ m), and 4.7–4.8 become ``x = x1 + U C B⁻¹ c``, ``P = P1 − U C B⁻¹ Cᵀ Uᵀ`` (B
+    inverted over the components either measurement has; U of full column rank there). Returns
+    ``(x, P)``, P symmetrised; ``tests/test_fusion_algebra.py`` holds it equal to
+    :func:`mtf_correct`."""
+    x = np.asarray(x_prior, dtype=float)
+    P = np.asarray(P_prior, dtype=float)
+    H = np.atleast_2d(np.asarray(H, dtype=float))
+    z1, z2 = np.asarray(z1, dtype=float), np.asarray(z2, dtype=float)
+    R1, R2 = np.atleast_2d(np.asarray(R1, dtype=float)), np.atleast_2d(np.asarray(R2, dtype=float))
+    hx = H @ x if h is None else np.asarray(h, dtype=float)
+    m1, m2 = np.isfinite(z1), np.isfinite(z2)
+    U = P @ H.T
+    G = H @ U
+
+    def inv_on(mask, R):
+        E = np.zeros_like(G)
+        i = np.flatnonzero(mask)
+        E[np.ix_(i, i)] = np.linalg.inv(G[np.ix_(i, i)] + R[np.ix_(i, i)])
+        return E
+
+    E1, E2 = inv_on(m1, R1), inv_on(m2, R2)
+    nu1 = _wrap_rows(np.where(m1, z1 - hx, 0.0), wrap_indices)
+    nu2 = _wrap_rows(np.where(m2, z2 - hx, 0.0), wrap_indices)
+    C = E2 - E1 @ G @ E2
+    B = E1 + E2 - E1 @ G @ E2 - E2 @ G @ E1
+    i = np.flatnonzero(m1 | m2)
+    X = np.zeros_like(G)
+    X[:, i] = np.linalg.solve(B[np.ix_(i, i)], C[:, i].T).T  # C B⁻¹ (B symmetric)
+    x_new = x + U @ (E1 @ nu1 + X @ (E2 @ nu2 - E1 @ nu1))
+    P_new = 0.5 * (P + P.T) - U @ (E1 + X @ C.T) @ U.T
+    return x_new, 0.5 * (P_new + P_new.T)
 
 
 # ================================================================================================

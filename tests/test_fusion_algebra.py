@@ -178,6 +178,32 @@ def test_mtf_cross_covariance_and_fusion_on_common_prior():
         assert np.linalg.eigvalsh(D).min() > -1e-12
 
 
+@pytest.mark.parametrize("missing", [(), (2,), (0, 2)], ids=["all", "no-yaw-1", "one-each"])
+def test_mtf_in_the_measurement_space_equals_the_pseudo_inverse_form(missing):
+    """The compiled fuse-mtf's algebra (mtf_correct_common_h: 3×3 solves) against 4.7–4.8 on the
+    two n-D corrections with the pseudo-inverse of their rank-m S (mtf_correct), on a prior that
+    is singular along one direction as the EKF's is along q after its unit-norm projection;
+    components missing from one measurement (a compass-less sample) or one from each."""
+    rng = np.random.default_rng(3)
+    n = 7
+    A = rng.normal(size=(n, n - 1)) * np.r_[np.full(3, 0.3), np.full(3, 0.02)][None, :]
+    P = A @ A.T  # rank 6
+    x = rng.normal(size=n)
+    H = np.zeros((3, n))
+    H[:, 3:] = rng.normal(size=(3, 4))
+    R1, R2 = _spd(rng, 3, 1e-3), np.diag([2e-4, 1e-4, 5e-4])
+    z1, z2 = H @ x + rng.normal(scale=0.05, size=3), H @ x + rng.normal(scale=0.02, size=3)
+    z1[list(missing[:1])] = np.nan
+    z2[list(missing[1:])] = np.nan
+    use1, use2 = np.flatnonzero(np.isfinite(z1)), np.flatnonzero(np.isfinite(z2))
+    xr, Pr, _ = fu.mtf_correct(x, P, z1[use1], H[use1], R1[np.ix_(use1, use1)], z2[use2], H[use2],
+                               R2[np.ix_(use2, use2)])
+    xm, Pm = fu.mtf_correct_common_h(x, P, H, z1, R1, z2, R2)
+    np.testing.assert_allclose(xm, xr, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(Pm, Pr, rtol=0, atol=1e-10 * np.abs(Pr).max())
+    assert np.abs(xm - x).max() > 1e-3 and np.abs(Pm - P).max() > 1e-3 * np.abs(P).max()  # not a no-op
+
+
 def test_rho_cross_covariance_is_elementwise_geometric_mean():
     P1 = np.array([[4.0, -1.0], [-1.0, 9.0]])
     P2 = np.array([[1.0, 2.0], [2.0, 16.0]])
