@@ -634,9 +634,8 @@ static void rotation_cov(const double *x, const double *P, double *out /* 3x3, l
 /* ============================================================================================
  * the fusion models (kalman_baseline.fusion's reference path of run_fusion) */
 
-static void to_error_state(const double *x, const double *P, const double *q_ref, double *e, double *P6,
-                           double *J6, double *T)
-{ /* fusion.to_error_state: e = [b, Log(q_ref* (x) q)], J = blkdiag(I3, 2 Xi(q)^T), P6 = J P J^T */
+static void error_vec(const double *x, const double *q_ref, double *e)
+{ /* fusion.to_error_state's e = [b, Log(q_ref* (x) q)], q = x's quaternion normalised */
     double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
     double q[4] = {x[3] / n, x[4] / n, x[5] / n, x[6] / n};
     double cq[4] = {q_ref[0], -q_ref[1], -q_ref[2], -q_ref[3]};
@@ -644,13 +643,33 @@ static void to_error_state(const double *x, const double *P, const double *q_ref
     qmul(cq, q, d);
     e[0] = x[0], e[1] = x[1], e[2] = x[2];
     qlog(d, e + 3);
+}
+
+static void error_cov(const double *x, const double *P, double *P6, double *J6)
+{ /* fusion.to_error_state's P6 = J P J^T, J = blkdiag(I3, 2 Xi(q)^T) (in J6, 6x7): the sandwich
+   * over J's nonzero entries only, in the dense product's order (the same sums, bit for bit) */
+    double n = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+    double q[4] = {x[3] / n, x[4] / n, x[5] / n, x[6] / n};
     for (int a = 0; a < 6; a++)
         for (int b = 0; b < 7; b++) E7(J6, a, b) = 0.0;
     E7(J6, 0, 0) = E7(J6, 1, 1) = E7(J6, 2, 2) = 1.0;
     double Xi[4][3] = {{-q[1], -q[2], -q[3]}, {q[0], -q[3], q[2]}, {q[3], q[0], -q[1]}, {-q[2], q[1], q[0]}};
-    for (int a = 0; a < 3; a++) /* 2 Xi(q)^T: rows of Xi as columns */
-        for (int b = 0; b < 4; b++) E7(J6, 3 + a, 3 + b) = 2.0 * Xi[b][a];
-    sandwich(J6, P, T, P6, 6, 7);
+    double Jq[3][4]; /* 2 Xi(q)^T: rows of Xi as columns */
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 4; b++) E7(J6, 3 + a, 3 + b) = Jq[a][b] = 2.0 * Xi[b][a];
+    double T[3][7]; /* rows 3..5 of J P */
+    for (int a = 0; a < 3; a++)
+        for (int c = 0; c < 7; c++)
+            T[a][c] = Jq[a][0] * E7(P, 3, c) + Jq[a][1] * E7(P, 4, c) + Jq[a][2] * E7(P, 5, c) + Jq[a][3] * E7(P, 6, c);
+    for (int a = 0; a < 3; a++) {
+        for (int b = 0; b < 3; b++) {
+            E7(P6, a, b) = E7(P, a, b);
+            E7(P6, a, 3 + b) = E7(P, a, 3) * Jq[b][0] + E7(P, a, 4) * Jq[b][1] + E7(P, a, 5) * Jq[b][2]
+                               + E7(P, a, 6) * Jq[b][3];
+            E7(P6, 3 + a, b) = T[a][b];
+            E7(P6, 3 + a, 3 + b) = T[a][3] * Jq[b][0] + T[a][4] * Jq[b][1] + T[a][5] * Jq[b][2] + T[a][6] * Jq[b][3];
+        }
+    }
 }
 
 static void tangent_jac(const double *q, double *Jp)
@@ -754,14 +773,19 @@ static void t2t_fuse(const double *x1, const double *P1, const double *x2, const
 static int fuse_states(const double *x1, const double *P1, const double *x2, const double *P2, const double *C,
                        int have_c, const double *q_ref, double *x, double *P, Work *ws, double (*ws2)[49])
 { /* fusion._fuse_states: 4.7-4.8 in the 6-D error state around q_ref (no C when not have_c:
-   * convex), negative eigenvalues of the fused P6 clipped. Returns whether it clipped. */
+   * convex; have_c 2: the 6-D P61, P62 and P612 are in ws2[0..2] already, rho_cross's),
+   * negative eigenvalues of the fused P6 clipped. Returns whether it clipped. */
     double e1[6], e2[6], e[6];
     double *P61 = ws2[0], *P62 = ws2[1], *P612 = ws2[2], *P6 = ws2[3], *J1 = ws2[4], *J2 = ws2[5], *T = ws2[6];
-    to_error_state(x1, P1, q_ref, e1, P61, J1, T);
-    to_error_state(x2, P2, q_ref, e2, P62, J2, T);
-    if (have_c) {
+    error_vec(x1, q_ref, e1);
+    error_vec(x2, q_ref, e2);
+    if (have_c != 2) {
+        error_cov(x1, P1, P61, J1);
+        error_cov(x2, P2, P62, J2);
+    }
+    if (have_c == 1) {
         sandwich2(J1, C, J2, T, P612, 6, 7, 6);
-    } else {
+    } else if (have_c == 0) {
         for (int a = 0; a < 6; a++)
             for (int b = 0; b < 6; b++) E7(P612, a, b) = 0.0;
     }
@@ -789,32 +813,42 @@ static int fuse_states(const double *x1, const double *P1, const double *x2, con
     return clipped;
 }
 
-static void sqrtm_psd(double *M, double *out, double *V, double *w, int n)
-{ /* fusion._sqrtm_psd: V sqrt(max(l, 0)) V^T of sym(M) (M overwritten) */
-    symmetrize(M, n);
-    eigh_jacobi(M, w, V, n);
+static void sqrtm_psd_from(const double *M0, double *out, double *V, int n, double (*scratch)[49])
+{ /* fusion._sqrtm_psd of M0: U sqrt(max(l, 0)) U^T of sym(M0) = U diag(l) U^T. V (in) the
+   * eigenvectors of a nearby matrix (the previous step's; the identity to start), (out) U: the
+   * Jacobi rotations start from V^T sym(M0) V, nearly diagonal, so they converge in a sweep or
+   * two instead of ~6 (the square root is the same matrix whichever basis they start in) */
+    double *M = scratch[0], *T = scratch[1], *Vr = scratch[2], w[7];
+    copy_mat(M0, T, n, n);
+    symmetrize(T, n);
+    mm(T, V, M, n, n, n);
+    for (int a = 0; a < n; a++) /* V^T (T V), its upper triangle mirrored */
+        for (int b = a; b < n; b++) {
+            double acc = 0.0;
+            for (int c = 0; c < n; c++) acc += E7(V, c, a) * E7(M, c, b);
+            E7(T, a, b) = acc;
+            E7(T, b, a) = acc;
+        }
+    eigh_jacobi(T, w, Vr, n);
+    mm(V, Vr, M, n, n, n);
+    copy_mat(M, V, n, n);
     for (int a = 0; a < n; a++) w[a] = sqrt(fmax_py(w[a], 0.0));
     from_eig(V, w, out, n);
 }
 
 static void rho_cross(const double *P1, const double *P2, const double *x1, const double *x2, double rho,
-                      int mode, double *C, double (*ws2)[49])
-{ /* fusion._rho_6d: the 7x7 cross-covariance whose 6-D image is 4.10 (mode 0 elementwise,
-   * 1 its diagonal, 2 the matrix form rho P1^1/2 P2^1/2) */
-    double e[6], w[6], q1[4], q2[4];
-    double *P61 = ws2[0], *P62 = ws2[1], *P612 = ws2[2], *J1 = ws2[4], *T = ws2[6], *V = ws2[8];
-    double *S1 = ws2[9], *S2 = ws2[7], *Jp1 = ws2[10], *Jp2 = ws2[11];
-    double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
-    double n2 = sqrt(x2[3] * x2[3] + x2[4] * x2[4] + x2[5] * x2[5] + x2[6] * x2[6]);
-    for (int a = 0; a < 4; a++) {
-        q1[a] = x1[3 + a];
-        q2[a] = x2[3 + a];
-    }
-    to_error_state(x1, P1, q1, e, P61, J1, T);
-    to_error_state(x2, P2, q2, e, P62, J1, T);
+                      int mode, double (*ws2)[49], double *V1, double *V2)
+{ /* fusion._rho_6d: 4.10 on the 6-D error-state covariances (mode 0 elementwise, 1 its
+   * diagonal, 2 the matrix form rho P1^1/2 P2^1/2), left with them in ws2[0..2] (P61, P62,
+   * P612) for fuse_states: the reference's round trip through 7-D (J+ then J, J J+ = I) is the
+   * identity, to rounding. V1, V2: the two square roots' eigenvectors, carried over the steps */
+    double *P61 = ws2[0], *P62 = ws2[1], *P612 = ws2[2], *J1 = ws2[4];
+    double *S1 = ws2[9], *S2 = ws2[7];
+    error_cov(x1, P1, P61, J1);
+    error_cov(x2, P2, P62, J1);
     if (mode == 2) {
-        sqrtm_psd(P61, S1, V, w, 6);
-        sqrtm_psd(P62, S2, V, w, 6);
+        sqrtm_psd_from(P61, S1, V1, 6, ws2 + 10);
+        sqrtm_psd_from(P62, S2, V2, 6, ws2 + 10);
         mm(S1, S2, P612, 6, 6, 6);
         for (int a = 0; a < 6; a++)
             for (int b = 0; b < 6; b++) E7(P612, a, b) *= rho;
@@ -827,13 +861,6 @@ static void rho_cross(const double *P1, const double *P2, const double *x1, cons
                 E7(P612, a, b) = (mode == 0 || a == b) ? v : 0.0;
             }
     }
-    for (int a = 0; a < 4; a++) {
-        q1[a] /= n1;
-        q2[a] /= n2;
-    }
-    tangent_jac(q1, Jp1);
-    tangent_jac(q2, Jp2);
-    sandwich2(Jp1, P612, Jp2, T, C, 7, 6, 7);
 }
 
 static void cross_q(const double *Q0, int qgyro, const double *gvar, const double *x1, const double *x2,
@@ -1071,7 +1098,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
    * filter takes the SLAM's updates) */
     static const double NO_C[49] = {0};
     Work w;
-    double ws2[12][49];
+    double ws2[13][49], V1[49], V2[49];
     memset(&w, 0, sizeof w);
     memset(ws2, 0, sizeof ws2);
     double x1[7], P1[49], x2[7], P2[49], P12[49];
@@ -1161,16 +1188,32 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
             sandwich2(A1, P12, w.m[W_A1], w.m[W_T], C, 7, 7, 7);
             copy_mat(C, P12, 7, 7);
         } else if (model == 4) {
-            rho_cross(P1, P2, x1, x2, rho[k], rho_mode, C, ws2); /* rho (n,): one per step */
+            if (k % 256 == 0) { /* the carried eigenvectors restarted now and then: their rounding bounded */
+                eye(V1, 6);
+                eye(V2, 6);
+            }
+            rho_cross(P1, P2, x1, x2, rho[k], rho_mode, ws2, V1, V2); /* rho (n,): one per step */
         }
         double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
         for (int a = 0; a < 4; a++) qref[a] = x1[3 + a] / n1;
-        clipped[k] = (uint8_t)fuse_states(x1, P1, x2, P2, model != 6 ? C : NO_C, model != 6, qref, xf, Pf,
+        clipped[k] = (uint8_t)fuse_states(x1, P1, x2, P2, model != 6 ? C : NO_C, model == 4 ? 2 : model != 6, qref, xf, Pf,
                                           &w, ws2);
         memcpy(x_out + 7 * k, xf, sizeof xf);
         memcpy(P_out + 49 * k, Pf, sizeof Pf);
     }
     return FGK_OK;
+}
+
+void fgk_track_outputs(int64_t n, const double *xs, const double *Ps, double *quat, double *rc, double *tr)
+{ /* fusion._fusion_outputs of the loop's states: the unit quaternion, G P_q G^T (rotation_cov)
+   * and trace(P_q) per step */
+    for (int64_t k = 0; k < n; k++) {
+        const double *x = xs + 7 * k, *P = Ps + 49 * k;
+        double nq = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+        for (int a = 0; a < 4; a++) quat[4 * k + a] = x[3 + a] / nq;
+        rotation_cov(x, P, rc + 9 * k);
+        tr[k] = E7(P, 3, 3) + E7(P, 4, 4) + E7(P, 5, 5) + E7(P, 6, 6);
+    }
 }
 
 /* the dense algebra on its own, for tests/test_kernels.py (7x7 buffers) */

@@ -728,7 +728,12 @@ def matched_rho(track1: dict, track2: dict, slam_used, tau_steps: float, rho_max
 
 
 def _fusion_outputs(x_out, P_out, used, clipped, backend: str) -> dict[str, np.ndarray]:
-    """run_fusion's read-outs: unit quaternion, ``G P_q Gᵀ`` (rotation_error_jacobian), trace."""
+    """run_fusion's read-outs: unit quaternion, ``G P_q Gᵀ`` (rotation_error_jacobian), trace
+    (the compiled backend's by :func:`kalman_baseline.kernels.track_outputs`, the same sums)."""
+    if backend == "compiled":
+        quat, rot_cov, trace = kernels.track_outputs(x_out, P_out)
+        return {"x": x_out, "P": P_out, "quat": quat, "rot_cov": rot_cov, "quat_cov_trace": trace,
+                "slam_used": used, "cov_clipped": clipped, "backend": backend}
     quat = x_out[:, 3:] / np.linalg.norm(x_out[:, 3:], axis=1, keepdims=True)
     qs, qx, qy, qz = quat.T
     # G = 2 [−q_v, qs I − [q_v]×] per sample (kalman_baseline.ahrs_ekf.rotation_error_jacobian)

@@ -53,6 +53,7 @@ _SIGNATURES = {  # name -> (restype, argtypes): the prototypes of _kernels.c's e
                            _P, _P, _P, _P, _P, _P, _P]),
     "fgk_fusion_loop": (_I, [_I, _L, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P,
                              _P, _P, _I, _P, _P, _P, _P]),
+    "fgk_track_outputs": (None, [_L, _P, _P, _P, _P, _P]),
     "fgk_cholesky": (_I, [_P, _P, _I]),
     "fgk_chol_solve_rows": (None, [_P, _P, _I, _I]),
     "fgk_gauss_solve_rows": (_I, [_P, _P, _I, _I]),
@@ -242,6 +243,15 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
         model, gyr.shape[0], _ptr(gyr), _ptr(dts), _ptr(z1s), _ptr(R1), _ptr(Q0), _ptr(x0), _ptr(P0),
         exact, norm_mode, inv_pitch, qgyro, _ptr(gvar), _ptr(slam_z), _ptr(slam_Rm), _ptr(slam_Rt),
         _ptr(idx), _ptr(rho), rho_mode, _ptr(hq), _ptr(x_out), _ptr(P_out), _ptr(clipped)))
+
+
+def track_outputs(x_out, P_out):
+    """fusion._fusion_outputs' read-outs of a loop's states (n, 7), (n, 7, 7): (quat (n, 4) unit,
+    rot_cov (n, 3, 3) = G P_q Gᵀ, quat_cov_trace (n,))."""
+    n = x_out.shape[0]
+    quat, rc, tr = np.empty((n, 4)), np.empty((n, 3, 3)), np.empty(n)
+    _fn("fgk_track_outputs")(n, _ptr(x_out), _ptr(P_out), _ptr(quat), _ptr(rc), _ptr(tr))
+    return quat, rc, tr
 
 
 # -- the dense algebra on its own (tests/test_kernels.py against LAPACK); 7×7 buffers ----------
