@@ -5,6 +5,7 @@
     python benchmarks/bench_speed.py --trials 02,11,26 --repeat 5
     python benchmarks/bench_speed.py --skip-online         # without fg-isam2 / fg-fixed-lag
     python benchmarks/bench_speed.py --methods vqf,vqf-offline,fg-batch --skip-fusion   # one lever, quickly
+    python benchmarks/bench_speed.py --methods vqf,fg-isam2,fg-fixed-lag --skip-fusion  # the online modes (BROAD, sim:thesis)
 
 Protocol: the thesis filters' compiled kernels are loaded (or built: a source tree without
 ``pip install``) once, first, and printed as their own line with the rows that share them. Each
@@ -22,7 +23,8 @@ check) is paid once per sequence and shared by ``slam`` and every ``fuse-*`` row
 says what it costs (cold, median of ``--repeat``) against the ahrs-ekf row. A fuse-* row's cold
 run starts from an empty cache (what running that one method costs); its warm runs reuse the
 preparation (the model itself, per sample, once prepared). The online smoothers print their
-per-update latency (wall ms, median and p99, from ``SmootherResult.info``), and the smoothers
+per-update latency (wall ms, median and p99, from ``SmootherResult.info``), also on sim:thesis
+with its SLAM stream (their own table, against vqf there), and the smoothers
 their per-stage breakdown (``SmootherResult.timings``: prepare, build, solve, covariance, output;
 wall s summed over the sequences, medians over the runs). Nothing here is a test: no thresholds fail.
 """
@@ -169,6 +171,13 @@ def main() -> None:
         "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")] if "vqf-offline" in res else [],
         "fg-fixed-lag": [("vqf", ">= 100x real time, goal 300x")],
         "fg-isam2": [("vqf", ">= 100x real time, goal 300x")]})
+    if not args.skip_online and any(m in chosen for m in ONLINE):
+        # the online modes with a SLAM stream (the hand-eye, its factors, the alignment keys)
+        sim = datasets.load("sim:thesis")
+        ores = {m: measure(m, sim, max(args.online_repeat, args.repeat)) for m in ["vqf", *ONLINE]
+                if m == "vqf" or m in chosen}
+        table("sim:thesis with SLAM (the online modes; CPU time, medians)", ores, "vqf",
+              {"fg-isam2": [("vqf", ">= 20 k samples/s")]})
     if args.skip_fusion:
         return
     sim = datasets.load("sim:thesis")

@@ -94,6 +94,23 @@ def test_online_modes_between_batch_and_the_unsmoothed_initial_guess(thesis0):
         assert r.info["updates"] > 0 and r.track.cov is not None
 
 
+def test_fixed_lag_covariances_of_a_span_are_taken_at_its_first_departure():
+    """covariance_every_s: the marginals of the keyframes leaving the window within it all come from
+    the solver's state at the first one's departure (the tree's cached marginals make the later
+    ones cheap): the estimates are untouched, each covariance is that of less data (never smaller
+    than at its own departure, a few per cent larger where the last updates brought information)."""
+    seq = _short(1)
+    own = smooth(seq, SmootherParams(covariance_every_s=0.0), "fixed_lag")
+    span = smooth(seq, SmootherParams(covariance_every_s=0.3), "fixed_lag")
+    assert np.array_equal(own.keyframe_quat_wxyz, span.keyframe_quat_wxyz)
+    rel = np.trace(span.keyframe_cov, axis1=1, axis2=2) / np.trace(own.keyframe_cov, axis1=1, axis2=2) - 1.0
+    assert rel.min() > -1e-6, rel.min()
+    assert np.median(rel) < 0.01 and rel.max() < 0.5, (np.median(rel), rel.max())
+    assert rel.max() > 1e-3  # the later keyframes of a span do miss what came after the first's departure
+    with pytest.raises(ValueError, match="covariance_every_s"):
+        SmootherParams(covariance_every_s=-1.0)
+
+
 def _cut(seq, n):
     imu = seq.imu.slice(0, n)
     keep = seq.slam.t <= imu.t[-1]
@@ -114,7 +131,8 @@ def test_online_modes_use_no_sample_past_their_lookahead(profile):
                                  ("fixed_lag", p.lag_s, 4)):
         # iSAM2 every 4 keyframes: the 3 between its updates predicted with the gyro (recorded at
         # their solve, they had read up to 3 keyframes ahead: failed before)
-        pm = replace(p, update_every=every)
+        # fixed-lag with covariances: a span's are taken at its first keyframe's departure (no later)
+        pm = replace(p, update_every=every, covariance=mode == "fixed_lag")
         full, cut = smooth(seq, pm, mode), smooth(cut_seq, pm, mode)
         tk = cut.keyframe_t
         k = int(np.searchsorted(tk, tk[-1] - reach_s - 0.05)) - 1
@@ -122,6 +140,8 @@ def test_online_modes_use_no_sample_past_their_lookahead(profile):
             k = len(tk) - 1
         d = np.degrees(rot.angle_between(full.keyframe_quat_wxyz[:k], cut.keyframe_quat_wxyz[:k]))
         assert d.max() < 1e-4, (mode, profile, d.max())  # round-off only; a leak would be >> 1e-3 deg
+        if pm.covariance:
+            np.testing.assert_allclose(full.keyframe_cov[:k], cut.keyframe_cov[:k], rtol=1e-4, atol=1e-12)
         if mode == "isam2":
             assert full.track.causal and full.track.lookahead_s == 0.0 and full.info["update_every"] == every
         if mode == "fixed_lag":  # it does use what lies within the lag: the cut changes those states

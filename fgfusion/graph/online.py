@@ -127,6 +127,8 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
     solved_upto = -1  # the keyframes up to this one are in the solver
     was_aligned = False
     mag_due: list[tuple[int, int]] = []  # (keyframe, keyframe at which its field became usable)
+    cov_every_s = float(p.covariance_every_s)
+    cov_upto = -1  # fixed-lag: the keyframes up to this one hold their covariance
 
     def x_lin(i):
         return window[i] if i in window else rec_R[i]
@@ -181,12 +183,28 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             rec_A[keys] = view.atRot3(akey(c_first)).matrix()
             rec_C[keys] = view.atRot3(ckey(c_first)).matrix()
         if p.covariance:
-            # one marginal per update, propagated with the gyro to the rest of the (consecutive) keys
-            i0 = keys[0]
-            rec_cov[i0] = solver.marginalCovariance(X(i0))
-            for i in keys[1:]:
-                D = dR_all[i - 1]
-                rec_cov[i] = D.T @ rec_cov[i - 1] @ D + (prob.kf_t[i] - prob.kf_t[i - 1]) * prob.gyro_cov_ct
+            nonlocal cov_upto
+            if fixed_lag:
+                # the marginals of the keyframes leaving within covariance_every_s, all from the
+                # state at the first one's record (after the first, the tree's cached separator
+                # marginals make each cheap): 0.1-0.2 s less of the future than at their own
+                for i in keys:
+                    if i <= cov_upto:
+                        continue
+                    j = i
+                    while (j + 1 <= solved_upto and j + 1 in window
+                           and prob.kf_t[j + 1] - prob.kf_t[i] < cov_every_s - 1e-9):
+                        j += 1
+                    for m in range(i, j + 1):
+                        rec_cov[m] = solver.marginalCovariance(X(m))
+                    cov_upto = j
+            else:
+                # one marginal per update, propagated with the gyro to the rest of the (consecutive) keys
+                i0 = keys[0]
+                rec_cov[i0] = solver.marginalCovariance(X(i0))
+                for i in keys[1:]:
+                    D = dR_all[i - 1]
+                    rec_cov[i] = D.T @ rec_cov[i - 1] @ D + (prob.kf_t[i] - prob.kf_t[i - 1]) * prob.gyro_cov_ct
 
     for k in range(K):
         if k > 0:

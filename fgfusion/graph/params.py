@@ -167,6 +167,11 @@ class SmootherParams:
     # --- misc
     rest_s: float | None = None             # characterisation window; None: meta["rest_s"], else detected
     covariance: bool = True
+    # fixed-lag: the covariances of the keyframes leaving the window within this much time, all
+    # computed at the first one's departure (a marginal at the window's old end cost 0.5 ms, a
+    # quarter of the smoother's time on BROAD; those after it reuse the tree's cached marginals);
+    # 0: each at its own departure
+    covariance_every_s: float = 0.3
     init_gain: float = 0.05                 # initial-guess complementary filter gain per keyframe
 
     def __post_init__(self) -> None:
@@ -237,6 +242,8 @@ class SmootherParams:
             raise ValueError(f"lookahead_s: expected 0 <= lookahead_s < lag_s ({self.lag_s}), got {self.lookahead_s}")
         if not self.outer_tol_rad >= 0:
             raise ValueError(f"outer_tol_rad: expected >= 0, got {self.outer_tol_rad}")
+        if not self.covariance_every_s >= 0:
+            raise ValueError(f"covariance_every_s: expected >= 0, got {self.covariance_every_s}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
