@@ -195,3 +195,40 @@ def test_calibrated_field_residual_jacobians_against_finite_differences(trial):
             assert np.allclose(JX[k] @ v, 0.0, atol=1e-12)
         # the rotation about the vertical moves the residual horizontally only
         assert abs((JX[k] @ u)[2]) < 1e-12
+
+
+@pytest.mark.parametrize("profile", ["sim", "real"])
+def test_heading_factors_of_a_few_keyframes_equal_the_vectorised_ones(profile, monkeypatch):
+    """GraphBuilder.mag_factors in plain floats (an online update's 1-8 keyframes) gives the
+    vectorised path's factors: residual, Jacobian, σ (disturbance gates, gyro gain, extra σ, a
+    replaced field), the kernel's weight (sim: Huber, real: Cauchy)."""
+    from dataclasses import replace
+
+    from fgfusion.graph import builder
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(3, rest_s=4.0, segment_s=4.0)
+    p = SmootherParams(profile=profile, mag_delay_s=0.0)
+    prob = Problem(seq, replace(p, rest_s=4.0), lookahead_s=0.0)
+    gb = builder.GraphBuilder(prob)
+    ks = np.array([3, 17, 40, 41, 90])
+    R = _rand_R(len(ks))
+    R[1] = prob.initial_guess()[17]  # one near the truth (a residual inside the kernel's k)
+    field = prob.kf_mag[ks] * RNG.uniform(0.8, 1.2, size=(len(ks), 1))
+    cases = [dict(), dict(gate=[True, False, True, True, False], extra_sigma=RNG.uniform(0, 0.2, len(ks)),
+                          field=field), dict(weights=False)]
+    for kw in cases:
+        few = gb.mag_factors(ks, R, **kw)
+        monkeypatch.setattr(builder, "FEW_MAG_FACTORS", 0)
+        vec = gb.mag_factors(ks, R, **kw)
+        monkeypatch.setattr(builder, "FEW_MAG_FACTORS", 8)
+        lin = gtsam.Values()
+        for k, Rk in zip(ks, R):
+            lin.insert(X(int(k)), gtsam.Rot3(Rk))
+        for a, b in zip(few, vec):
+            ja, jb = a.linearize(lin), b.linearize(lin)
+            assert list(ja.keys()) == list(jb.keys())
+            np.testing.assert_allclose(ja.jacobian()[0], jb.jacobian()[0], rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(ja.jacobian()[1], jb.jacobian()[1], rtol=1e-12, atol=1e-15)

@@ -3,6 +3,8 @@ batch and the online solvers."""
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, X
@@ -14,6 +16,7 @@ from .problem import G, Problem
 
 KEY_A = gtsam.symbol("a", 0)
 KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_j carry the SLAM drift
+FEW_MAG_FACTORS = 8  # mag_factors for up to this many keyframes: plain floats (GraphBuilder._mag_factors_few)
 
 
 def ckey(j: int) -> int:
@@ -120,6 +123,8 @@ class GraphBuilder:
         ``lin_values``: Values already holding X_k = R (each factor copies its own keys);
         ``field`` (len(ks), 3): the body field to use instead of the raw keyframe field (the online
         calibration's, graph/iron.OnlineIron)."""
+        if len(ks) <= FEW_MAG_FACTORS:
+            return self._mag_factors_few(ks, R, weights, gate, lin_values, extra_sigma, field)
         prob = self.prob
         m_b = prob.kf_mag[ks] if field is None else np.asarray(field, float)
         r0, J = fx.heading_residual_jacobian(R, m_b, prob.psi_ref)
@@ -144,6 +149,58 @@ class GraphBuilder:
             for i, (k,) in enumerate(keys):
                 lin_values.insert(k, fx.rot3(R[i]))
         return fx.whitened_linear_factors(keys, [J], r0[:, None], W, lin_values)
+
+    def _mag_factors_few(self, ks, R, weights, gate, lin_values, extra_sigma, field) -> list:
+        """:meth:`mag_factors` in plain floats, keyframe by keyframe, for the few keyframes of an
+        online update (numpy's per-call cost made the vectorised path ~6x dearer there): the same
+        arithmetic as :func:`~fgfusion.graph.factors.heading_residual_jacobian`,
+        :meth:`Problem.mag_sigma_at` and the kernels' weights (tests/test_graph_factors.py holds
+        the two paths equal)."""
+        prob = self.prob
+        p = prob.p
+        ks = [int(k) for k in np.atleast_1d(ks)]
+        if gate is None and (p.mag_gate_norm or p.mag_gate_dip_rad):
+            gate = prob.mag_gate(R, np.array(ks, int))
+        ux, uy, uz = prob.up.tolist()
+        vx, vy, vz = prob.mag_var.tolist()
+        floor2 = p.mag_floor_rad**2
+        gain, kern, psi = prob.mag_gyro_gain, p.mag_huber_k, prob.psi_ref
+        m_b = (prob.kf_mag[ks] if field is None else np.asarray(field, float)).tolist()
+        count, gyr = prob.kf_mag_count[ks].tolist(), prob.kf_gyr_norm[ks].tolist()
+        keys = [X(k) for k in ks]
+        if lin_values is None:
+            lin_values = gtsam.Values()
+            for j, key in enumerate(keys):
+                lin_values.insert(key, fx.rot3(R[j]))
+        noise = fx.UNIT_NOISE[1]
+        out = []
+        for j, key in enumerate(keys):
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R[j], float).tolist()
+            mx, my, mz = m_b[j]
+            hx, hy, hz = r00 * mx + r01 * my + r02 * mz, r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz
+            r0 = -((-(math.atan2(hy, hx) - psi) + math.pi) % (2.0 * math.pi) - math.pi)  # rot.wrap_angle
+            wx, wy, wz = uy * hz - uz * hy, uz * hx - ux * hz, ux * hy - uy * hx  # up × h
+            hxy = max(math.sqrt(wx * wx + wy * wy + wz * wz), 1e-12)
+            ax, ay, az = wx / hxy, wy / hxy, wz / hxy
+            bx, by, bz = r00 * ax + r10 * ay + r20 * az, r01 * ax + r11 * ay + r21 * az, r02 * ax + r12 * ay + r22 * az
+            var = bx * bx * vx + by * by * vy + bz * bz * vz
+            sig = math.sqrt(var / (hxy * hxy) / max(count[j], 1.0) + floor2) + gain * gyr[j]
+            if extra_sigma is not None:
+                sig += float(extra_sigma[j])
+            if not weights:
+                w = 1.0
+            elif p.mag_kernel == "cauchy":
+                q = abs(r0) / sig / kern
+                w = 1.0 / (1.0 + q * q)
+            else:
+                e = abs(r0) / sig
+                w = 1.0 if e <= kern else kern / max(e, 1e-300)
+            if gate is not None and not gate[j]:
+                w = 1e-12
+            W = math.sqrt(w) / sig
+            jf = gtsam.JacobianFactor(key, np.array([[W * r20, W * r21, W * r22]]), np.array([-(W * r0)]), noise)
+            out.append(gtsam.LinearContainerFactor(jf, lin_values))
+        return out
 
     def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict,
                      lin_values: gtsam.Values | None = None) -> list:

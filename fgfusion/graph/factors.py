@@ -155,7 +155,7 @@ def cauchy_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
     return 1.0 / (1.0 + (e / k) ** 2)
 
 
-_UNIT = {1: gtsam.noiseModel.Unit.Create(1), 3: gtsam.noiseModel.Unit.Create(3)}
+UNIT_NOISE = {1: gtsam.noiseModel.Unit.Create(1), 3: gtsam.noiseModel.Unit.Create(3)}
 
 
 def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Values) -> gtsam.LinearContainerFactor:
@@ -166,11 +166,11 @@ def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Val
     m = b.shape[0]
     As = [W @ J for J in jacobians]
     if len(keys) == 1:
-        jf = gtsam.JacobianFactor(keys[0], As[0], b, _UNIT[m])
+        jf = gtsam.JacobianFactor(keys[0], As[0], b, UNIT_NOISE[m])
     elif len(keys) == 2:
-        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], b, _UNIT[m])
+        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], b, UNIT_NOISE[m])
     else:
-        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], keys[2], As[2], b, _UNIT[m])
+        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], keys[2], As[2], b, UNIT_NOISE[m])
     return gtsam.LinearContainerFactor(jf, lin_values)
 
 
@@ -187,7 +187,7 @@ def whitened_linear_factors(keys: np.ndarray, jacobians: list, r0: np.ndarray, s
     else:
         b = -np.einsum("kij,kj->ki", W, np.asarray(r0, float).reshape(len(W), -1))
         As = [W @ J for J in jacobians]
-    noise = _UNIT[b.shape[1]]
+    noise = UNIT_NOISE[b.shape[1]]
     out = []
     keys = keys.tolist() if isinstance(keys, np.ndarray) else keys
     if len(As) == 1:
