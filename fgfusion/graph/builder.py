@@ -11,7 +11,6 @@ from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
 from . import factors as fx
-from .preintegration import preintegrate
 from .problem import G, Problem
 
 KEY_A = gtsam.symbol("a", 0)
@@ -43,20 +42,7 @@ class GraphBuilder:
         self.huber_g = kern.Create(p.gravity_huber_k)
         self._pre_cache: dict = {}
         self.bias_keys = np.unique(prob.bias_of_kf)
-        # gyro scale/misalignment error s·|ω|, correlated over ~1 s: added as the density
-        # (s·|ω̄|)²·τ, τ = 1 s, over each keyframe interval (|ω̄| its mean rate), binned (2 %)
-        if p.gyro_scale_sigma:
-            w = np.add.reduceat(np.linalg.norm(prob.gyr - prob.bias_rest, axis=1), prob.kf_idx)
-            var_x = (p.gyro_scale_sigma * w / prob.interval_len) ** 2
-            v0 = float(np.max(np.diag(prob.gyro_cov_ct)))
-            self.pre_bin = np.round(np.log1p(var_x / v0) / 0.02).astype(int)
-        else:
-            self.pre_bin = np.zeros(prob.n_kf, int)
-        # every interval preintegrated at once (GTSAM's recursion in numpy; the factor is still
-        # GTSAM's AHRSFactor, built from the arrays)
-        K = prob.n_kf
-        self.preint = preintegrate(prob.gyr, prob.dt, prob.kf_idx[:-1], prob.interval_len[:-1], prob.bias_rest,
-                                   prob.gyro_cov_ct * np.exp(0.02 * self.pre_bin[:K - 1])[:, None, None])
+        self.pre_bin, self.preint = prob.preintegrated()
 
     def _pre(self, b: int):
         if b == 0:

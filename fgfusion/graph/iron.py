@@ -389,6 +389,11 @@ class OnlineIron:
         self.history: list[dict] = []      # each θ taken in use: t, b, S, keyframes
         self.n_used = 0
 
+    def use_problem(self, prob) -> None:
+        """Read the keyframes from ``prob`` from now on (live: the recording so far, grown; its
+        keyframes before the same)."""
+        self.prob, self._design = prob, None
+
     @property
     def G(self) -> np.ndarray:
         if self._design is None:

@@ -4,6 +4,7 @@ smoother (each keyframe once it leaves the lag window)."""
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import gtsam
@@ -18,12 +19,63 @@ from .problem import Problem
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
+    """One keyframe at a time over a whole recording (:class:`OnlineGraph` fed once)."""
+    graph = OnlineGraph(prob, mode, timings)
+    graph.advance(prob, final=True)
+    return graph.finish()
+
+
+class OnlineGraph:
+    """The online graph with a ``push``-style interface: :meth:`advance` takes a
+    :class:`Problem` and adds its keyframes not yet in the graph (iSAM2: each recorded as it is
+    added; fixed-lag: once it leaves the window), :meth:`finish` returns the result. The problem
+    may be a longer one each call (live, ``fgfusion.device.live_graph``: the recording so far)
+    whose keyframes already added are the same; ``final`` says the recording ends with it (its
+    last keyframe's update is then done even when not due)."""
+
+    def __init__(self, prob: Problem, mode: str, timings: dict | None = None):
+        self.timings = {} if timings is None else timings
+        self.prob = prob
+        self.result: dict | None = None
+        self._loop = _online_loop(prob, mode, self.timings)
+        next(self._loop)  # the solver and the supervisors set up from the first problem
+        self._state: dict = {"n_recorded": 0}
+
+    @property
+    def recorded(self) -> dict:
+        """The records so far: ``rec_R`` (K, 3, 3), ``rec_b`` (K, 3), ``rec_cov`` (or None),
+        ``update_ms``; keyframes 0 .. ``n_recorded`` − 1 hold their final record (iSAM2: every
+        keyframe added; fixed-lag: those that left the window)."""
+        return self._state
+
+    def advance(self, prob: Problem, final: bool = False) -> int:
+        """Add ``prob``'s keyframes not in the graph yet; returns ``n_recorded``."""
+        if self.result is not None:
+            raise RuntimeError("the online graph has finished (advance after final=True)")
+        self.prob = prob
+        try:
+            self._state = self._loop.send((prob, final))
+        except StopIteration as stop:
+            self.result = stop.value
+            self._state = {**self.result, "n_recorded": prob.n_kf, "update_ms": list(self.result["info"]["update_ms"]),
+                           "update_every": self.result["info"]["update_every"]}
+        return int(self._state["n_recorded"])
+
+    def finish(self) -> dict:
+        """The result (``_online``'s dict); ends the recording with the last problem given."""
+        if self.result is None:
+            self.advance(self.prob, final=True)
+        return self.result
+
+
+def _online_loop(prob: Problem, mode: str, timings: dict):
     """One keyframe at a time; the factors are the batch graph's, linearised causally (the
     magnetometer's at the causal initial guess, the SLAM's at the estimates when the sample
     arrives). Records each keyframe's estimate (iSAM2: when first solved, or the gyro's prediction
-    from the last solve; fixed-lag: when it leaves the window) and the per-update cost."""
+    from the last solve; fixed-lag: when it leaves the window) and the per-update cost. A
+    generator (:class:`OnlineGraph`): it yields its records when it has added every keyframe of
+    the problem it holds and is sent ``(problem, final)``, the next (a longer recording's)."""
     p = prob.p
-    gb = GraphBuilder(prob)
     K = prob.n_kf
     fixed_lag = mode == "fixed_lag"
     # iSAM2 with a bounded history: the fixed-lag smoother's marginalisation, but each state
@@ -74,31 +126,57 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         # trials 2.024 -> 2.020 deg on 4422e39, 1.743 -> 1.775 on 13a4f00; sim:thesis 0.245 -> 0.250;
         # 1.8x the throughput; every 5: 2.039)
         every = max(1, int(round(0.1 / dt_kf))) if fixed_lag else 3
-    ahrs = [gb.ahrs(k) for k in range(K - 1)]
-    aid = np.flatnonzero(prob.aiding)
-    grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
-    if prob.use_mag and p.online_mag_linearize == "initial_guess":
-        aid_m = np.flatnonzero(prob.mag_aiding)
-        mag = dict(zip(aid_m.tolist(), gb.mag_factors(aid_m, R0[aid_m])))
-    else:  # built when due, at the solver's estimate
-        mag = set(np.flatnonzero(prob.mag_aiding).tolist()) if prob.use_mag else None
-    # the aiding factors of keyframe i join the graph at keyframe due[i]: at once (iSAM2, causal)
-    # or once the look-ahead their measurements use has arrived (fixed-lag)
-    due = prob.aiding_due()
-    pending: dict[int, list[int]] = {}
-    for i in aid.tolist():
-        pending.setdefault(int(due[i]), []).append(i)
-    rest_due: dict[int, list[int]] = {}  # zero-rotation factors (k-1, k), once k's window has passed
-    for i in np.flatnonzero(prob.rest_kf[1:] & prob.rest_kf[:-1]).tolist():
-        rest_due.setdefault(int(due[i + 1]), []).append(i)
-    timings["online_build_s"] = time.perf_counter() - t_start
+    first_prob = prob
+    rec_R, rec_cov, rec_b = np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
+    rec_A, rec_C = np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
 
-    rec_R = np.zeros((K, 3, 3))
-    rec_cov = np.zeros((K, 3, 3))
-    rec_b = np.zeros((K, 3))
-    rec_A = np.full((K, 3, 3), np.nan)
-    rec_C = np.full((K, 3, 3), np.nan)
-    dR_all = fx.mat(prob.kf_step_q)
+    def build(k_from: int, final: bool):
+        """The factors independent of the solver's state for keyframes k_from on (in bulk), and
+        the records grown to the problem's keyframes (live: each call a longer recording)."""
+        nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, rec_R, rec_cov, rec_b, rec_A, rec_C
+        t_b = time.perf_counter()
+        if prob is not first_prob and p.online_mag_linearize == "initial_guess":
+            raise ValueError("online_mag_linearize='initial_guess' needs the whole recording (not live)")
+        gb = GraphBuilder(prob)
+        K = prob.n_kf
+        ahrs = {k: gb.ahrs(k) for k in range(max(k_from - 1, 0), K - 1)}
+        # the aiding factors of keyframe i join the graph at keyframe due[i]: at once (iSAM2, causal)
+        # or once the look-ahead their measurements use has arrived (fixed-lag; a recording that
+        # goes on: not before it has)
+        due = prob.aiding_due()
+        if not final and t_look > 0:
+            due[(due == K - 1) & (prob.kf_t[K - 1] < prob.kf_t + t_look - 1e-9)] = K
+        # (only those not in the graph yet: keyframes within the look-ahead before k_from on)
+        i_lo = 0 if k_from == 0 else int(np.searchsorted(prob.kf_t, prob.kf_t[k_from - 1] - t_look - 1e-6))
+        aid = i_lo + np.flatnonzero(prob.aiding[i_lo:])
+        aid = aid[due[aid] >= k_from]
+        grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
+        if prob.use_mag and p.online_mag_linearize == "initial_guess":
+            aid_m = np.flatnonzero(prob.mag_aiding)
+            mag = dict(zip(aid_m.tolist(), gb.mag_factors(aid_m, R0[aid_m])))
+        else:  # built when due, at the solver's estimate
+            mag = set((i_lo + np.flatnonzero(prob.mag_aiding[i_lo:])).tolist()) if prob.use_mag else None
+        pending = {}
+        for i in aid.tolist():
+            pending.setdefault(int(due[i]), []).append(i)
+        rest_due = {}  # zero-rotation factors (k-1, k), once k's window has passed
+        for i in (i_lo + np.flatnonzero(prob.rest_kf[i_lo + 1:] & prob.rest_kf[i_lo:-1])).tolist():
+            if due[i + 1] >= k_from:
+                rest_due.setdefault(int(due[i + 1]), []).append(i)
+        n = K - len(rec_R)
+        rec_R = np.concatenate([rec_R, np.zeros((n, 3, 3))])
+        rec_cov = np.concatenate([rec_cov, np.zeros((n, 3, 3))])
+        rec_b = np.concatenate([rec_b, np.zeros((n, 3))])
+        rec_A = np.concatenate([rec_A, np.full((n, 3, 3), np.nan)])
+        rec_C = np.concatenate([rec_C, np.full((n, 3, 3), np.nan)])
+        dR_all = fx.mat(prob.kf_step_q)
+        if iron is not None:
+            iron.use_problem(prob)
+        timings["online_build_s"] = timings.get("online_build_s", 0.0) + time.perf_counter() - t_b
+
+    gb = ahrs = grav = mag = due = pending = rest_due = dR_all = None
+    prob, final = yield None  # the caller's first problem (OnlineGraph.advance)
+    build(0, final)
     heading_free = not prob.use_mag
     use_slam = prob.use_slam
     aligned = False
@@ -206,7 +284,14 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
                     D = dR_all[i - 1]
                     rec_cov[i] = D.T @ rec_cov[i - 1] @ D + (prob.kf_t[i] - prob.kf_t[i - 1]) * prob.gyro_cov_ct
 
-    for k in range(K):
+    for k in itertools.count():
+        while k >= K and not final:  # every keyframe of this problem is in: the caller's next one
+            n_rec = (min(window) if window else K) if fixed_lag else K
+            prob, final = yield {"rec_R": rec_R, "rec_b": rec_b, "rec_cov": rec_cov if p.covariance else None,
+                                 "n_recorded": n_rec, "update_ms": update_ms, "update_every": int(every)}
+            build(k, final)
+        if k >= K:
+            break
         if k > 0:
             corr = rot.exp_matrix(-(bias_cur - prob.bias_rest) * (prob.kf_t[k] - prob.kf_t[k - 1]))
             R_pred = R_last @ dR_all[k - 1] @ corr
@@ -244,7 +329,7 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
             scheduled = scheduled or solved_upto < 0  # iSAM2 solves its first keyframe at once
             if not scheduled:  # also the last keyframe: its estimate must not depend on the recording ending
                 predict(k)
-        if not scheduled and k < K - 1:
+        if not scheduled and (k < K - 1 or not final):
             continue
         if mag_due:
             for (i, _), f in zip(mag_due, mag_factors_now(mag_due)):
@@ -362,6 +447,13 @@ def _online(prob: Problem, mode: str, timings: dict) -> dict:
         update_ms.append((time.perf_counter() - t0) * 1e3)
         nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     # ---- the end
+    if batch:  # keyframes after the last update (live, OnlineGraph.finish: offline the last one's update is forced)
+        t0 = time.perf_counter()
+        if windowed:
+            solver.update(nf, nv, stamps)
+        else:
+            solver.update(nf, nv)
+        update_ms.append((time.perf_counter() - t0) * 1e3)
     if fixed_lag:
         rest = sorted(window)
         step = every

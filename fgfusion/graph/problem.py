@@ -29,20 +29,28 @@ from ..sequence_setup import (
 from ..types import Sequence
 from . import factors as fx
 from . import handeye
-from .params import SmootherParams, characterise, declination_rad
+from .params import Characterisation, SmootherParams, characterise, declination_rad
+from .preintegration import Preintegrated, preintegrate
 
 log = logging.getLogger(__name__)
 
 
-def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float) -> np.ndarray:
+def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float, origin_t: float | None = None) -> np.ndarray:
     """Sample indices of the keyframes: every ``every``-th sample when given, else the sample
     nearest each time ``t_0 + j / rate_hz`` (placed by time: the graph's size follows the
-    recording's duration, not its IMU rate; a gap in the data leaves a longer interval)."""
+    recording's duration, not its IMU rate; a gap in the data leaves a longer interval).
+    ``origin_t``: the grid's t_0 when ``t`` is the end of a longer recording starting there (live,
+    ``fgfusion.device.live_graph``; ``t[0]`` one of its keyframes)."""
     n = len(t)
     if every:
+        if origin_t is not None:
+            raise ValueError("keyframe_every: keyframes by sample count need the whole recording (not origin_t)")
         return np.arange(0, n, int(every))
     dt = float(np.median(np.diff(t)))
-    grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) * rate_hz + 1e-9)) + 1) / rate_hz
+    t0 = t[0] if origin_t is None else float(origin_t)
+    grid = t0 + np.arange(int(np.floor((t[-1] - t0) * rate_hz + 1e-9)) + 1) / rate_hz
+    if origin_t is not None:
+        grid = grid[grid >= t[0] - 0.5 * dt]
     idx = np.unique(np.searchsorted(t, grid - 0.5 * dt, side="left"))
     return idx[idx < n]
 
@@ -50,7 +58,8 @@ def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float) -> np.nda
 class Problem:
     """Everything about a sequence that every solver shares (vectorised numpy)."""
 
-    def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None):
+    def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None, *,
+                 char: Characterisation | None = None, origin_t: float | None = None):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
@@ -63,7 +72,9 @@ class Problem:
         n_imu = len(imu)
         if n_imu < 2:
             raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")
-        self.char = characterise(seq, p)
+        # (live: the end of a longer recording, with its rest's characterisation and its start
+        # ``origin_t``, the keyframe grid's and the bias keys' origin: fgfusion.device.live_graph)
+        self.char = characterise(seq, p) if char is None else char
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
         dt = np.diff(self.t)
@@ -97,7 +108,7 @@ class Problem:
         self.bias_rest = self.char.gyro_bias_rad_s.copy()
         gs = self.char.gyro_sigma_rad_s if p.gyro_sigma_rad_s is None else np.full(3, p.gyro_sigma_rad_s)
         self.gyro_cov_ct = np.diag(gs**2 * float(np.median(dt)))  # continuous time, rad²/s
-        self.kf_idx = keyframe_indices(self.t, p.keyframe_every, p.keyframe_rate_hz)
+        self.kf_idx = keyframe_indices(self.t, p.keyframe_every, p.keyframe_rate_hz, origin_t)
         self.n_kf = len(self.kf_idx)
         self.kf_t = self.t[self.kf_idx]
         # keyframe k's interval: its samples kf_idx[k] .. kf_idx[k+1] − 1 (the last: to the end)
@@ -112,7 +123,8 @@ class Problem:
         if p.bias_model == "constant":
             self.bias_of_kf = np.zeros(self.n_kf, int)
         else:
-            self.bias_of_kf = np.floor((self.kf_t - self.kf_t[0]) / p.bias_every_s + 1e-9).astype(int)
+            t0 = self.kf_t[0] if origin_t is None else float(origin_t)
+            self.bias_of_kf = np.floor((self.kf_t - t0) / p.bias_every_s + 1e-9).astype(int)
         if self.use_slam:
             self._slam_measurements()
 
@@ -131,6 +143,24 @@ class Problem:
             nxt = rot.mul(Q[:, j], step)
             Q[:, j + 1] = np.where(ok[:, None], nxt, Q[:, j])
         return Q
+
+    def preintegrated(self) -> tuple[np.ndarray, Preintegrated]:
+        """(the gyro noise bin of each keyframe interval (K,), every interval k -> k+1 preintegrated
+        at once (K − 1)) for the graph's AHRS factors (GraphBuilder)."""
+        p = self.p
+        # gyro scale/misalignment error s·|ω|, correlated over ~1 s: added as the density
+        # (s·|ω̄|)²·τ, τ = 1 s, over each keyframe interval (|ω̄| its mean rate), binned (2 %)
+        if p.gyro_scale_sigma:
+            w = np.add.reduceat(np.linalg.norm(self.gyr - self.bias_rest, axis=1), self.kf_idx)
+            var_x = (p.gyro_scale_sigma * w / self.interval_len) ** 2
+            v0 = float(np.max(np.diag(self.gyro_cov_ct)))
+            pre_bin = np.round(np.log1p(var_x / v0) / 0.02).astype(int)
+        else:
+            pre_bin = np.zeros(self.n_kf, int)
+        # GTSAM's recursion in numpy (the factor is still GTSAM's AHRSFactor, built from the arrays)
+        K = self.n_kf
+        return pre_bin, preintegrate(self.gyr, self.dt, self.kf_idx[:-1], self.interval_len[:-1], self.bias_rest,
+                                     self.gyro_cov_ct * np.exp(0.02 * pre_bin[:K - 1])[:, None, None])
 
     def _keyframe_measurements(self):
         """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""

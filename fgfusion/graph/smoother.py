@@ -81,28 +81,10 @@ MODES = ("batch", "isam2", "fixed_lag")
 MODE_ALIASES = {"fg-batch": "batch", "fg-isam2": "isam2", "fg-fixed-lag": "fixed_lag", "fixed-lag": "fixed_lag"}
 
 
-def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode: str = "batch") -> SmootherResult:
-    """Estimate the orientation of ``sequence`` with the attitude factor graph.
-
-    ``mode``: ``"batch"`` (Levenberg–Marquardt over the whole sequence, METIS ordering, with the
-    linearised factors re-linearised ``n_outer`` times), ``"isam2"`` (incremental, each keyframe as
-    first solved: causal) or ``"fixed_lag"`` (each keyframe once it leaves the ``lag_s`` window);
-    the bench names ``"fg-batch"``, ``"fg-isam2"``, ``"fg-fixed-lag"`` (and ``"fixed-lag"``) too.
-    The windowed modes (fixed-lag, iSAM2 with ``isam2_history_s``) keep one constant camera mount:
-    they refuse ``slam_drift_rad_per_sqrt_s > 0`` (unset, it is 0 there).
-    Returns a :class:`SmootherResult` whose ``track`` is at the IMU time stamps in the sequence's
-    navigation frame, with covariance (right perturbation, rad²) and extras ``gyro_bias`` (rad/s),
-    ``q_nav_slam_wxyz``, ``q_imu_cam_wxyz`` (per sample, the estimate as known then), and flags.
-    """
-    mode = MODE_ALIASES.get(mode, mode)
-    if mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(MODES + tuple(MODE_ALIASES))}, got {mode!r}")
-    if params is None:
-        params = SmootherParams()
-    elif isinstance(params, dict):
-        params = SmootherParams.from_options(**params)
-    timings: dict = {}
-    t0 = time.perf_counter()
+def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[SmootherParams, float | None, float | None]:
+    """(params as the mode uses them, its look-ahead (s; None: batch), the online preparation's
+    rest window (s) or None): shared by :func:`smooth` and the live graph
+    (``fgfusion.device.live_graph``)."""
     drift = params.slam_drift_rad_per_sqrt_s
     if mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None):
         # GTSAM 4.3's IncrementalFixedLagSmoother fails on the marginalised drift chain
@@ -126,6 +108,32 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         look = 0.0
     elif mode == "fixed_lag":
         look = 0.5 * params.lag_s if params.lookahead_s is None else params.lookahead_s
+    return params, look, prep_s
+
+
+def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode: str = "batch") -> SmootherResult:
+    """Estimate the orientation of ``sequence`` with the attitude factor graph.
+
+    ``mode``: ``"batch"`` (Levenberg–Marquardt over the whole sequence, METIS ordering, with the
+    linearised factors re-linearised ``n_outer`` times), ``"isam2"`` (incremental, each keyframe as
+    first solved: causal) or ``"fixed_lag"`` (each keyframe once it leaves the ``lag_s`` window);
+    the bench names ``"fg-batch"``, ``"fg-isam2"``, ``"fg-fixed-lag"`` (and ``"fixed-lag"``) too.
+    The windowed modes (fixed-lag, iSAM2 with ``isam2_history_s``) keep one constant camera mount:
+    they refuse ``slam_drift_rad_per_sqrt_s > 0`` (unset, it is 0 there).
+    Returns a :class:`SmootherResult` whose ``track`` is at the IMU time stamps in the sequence's
+    navigation frame, with covariance (right perturbation, rad²) and extras ``gyro_bias`` (rad/s),
+    ``q_nav_slam_wxyz``, ``q_imu_cam_wxyz`` (per sample, the estimate as known then), and flags.
+    """
+    mode = MODE_ALIASES.get(mode, mode)
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {', '.join(MODES + tuple(MODE_ALIASES))}, got {mode!r}")
+    if params is None:
+        params = SmootherParams()
+    elif isinstance(params, dict):
+        params = SmootherParams.from_options(**params)
+    timings: dict = {}
+    t0 = time.perf_counter()
+    params, look, prep_s = mode_params(sequence, params, mode)
     prob = Problem(sequence, params, lookahead_s=look)
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.n_kf

@@ -63,46 +63,85 @@ def estimate_mag_delay(t, gyr, dt, mag, grid_s=None, measured=None, max_gap_s: f
     turning faster than 30 °/s so far (a grid, refined by a parabola); 0 until 200 such samples
     have been seen (at rest the delay does not matter: the field does not turn). ``measured`` (N,)
     bool: the magnetometer's own samples (``ImuData.mag_mask``); each is paired with the measured
-    one before it, within ``max_gap_s`` (the gyro's rotation between them summed as increments)."""
-    N = len(t)
-    out = np.zeros(N)
-    fast = np.linalg.norm(gyr, axis=1) > np.radians(30)
-    prev = np.arange(N) - 1
-    if measured is not None and not np.all(measured):
-        m_idx = np.flatnonzero(measured)
-        prev = np.full(N, -1)
-        prev[m_idx[1:]] = m_idx[:-1]
-        fast &= measured
-        fast &= (prev >= 0) & (t - t[np.maximum(prev, 0)] <= max_gap_s)
-    fast[0] = False
-    i = np.flatnonzero(fast)
-    ip = prev[i]
-    if len(i) < 200:
+    one before it, within ``max_gap_s`` (the gyro's rotation between them summed as increments).
+    A growing recording: :class:`MagDelayEstimate` (this is its one call on the whole)."""
+    return MagDelayEstimate(grid_s, max_gap_s).update(t, gyr, dt, mag, measured, len(t))
+
+
+class MagDelayEstimate:
+    """:func:`estimate_mag_delay` over a recording that grows (live): each :meth:`update` adds the
+    samples up to ``upto`` to the running sums and returns their delays. A sample's residual
+    reads the gyro up to ``−min(grid)`` (20 ms) past it (a negative delay), so a caller adds a
+    sample once that much has arrived after it (:attr:`reach_s`)."""
+
+    MIN_FAST = 200
+
+    def __init__(self, grid_s=None, max_gap_s: float = 0.05):
+        self.grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
+        self.reach_s = max(0.0, -float(self.grid.min()))
+        self.back_s = max(0.0, float(self.grid.max())) + max_gap_s  # how far before a sample it reads
+        self.max_gap_s = float(max_gap_s)
+        self.cost = np.zeros(len(self.grid))  # the residuals summed over the fast samples so far
+        self.n_fast = 0
+        self.last = 0.0                       # the estimate at the last fast sample
+        self.done = 0                          # samples added (the recording's index of the next)
+
+    def update(self, t, gyr, dt, mag, measured=None, upto=None, first: int = 0) -> np.ndarray:
+        """Samples ``first ..`` of the recording in ``t, gyr, dt, mag, measured`` (index 0 of the
+        arrays is the recording's sample ``first``; they reach back :attr:`back_s` before sample
+        :attr:`done`); adds samples :attr:`done` .. ``upto`` − 1 (``upto``: the recording's index,
+        default the arrays' end) and returns their delays."""
+        N = len(t)
+        upto = first + N if upto is None else int(upto)
+        lo, hi = self.done - first, upto - first  # the new samples, as indices into the arrays
+        out = np.zeros(max(hi - lo, 0))
+        if hi <= lo:
+            return out
+        fast = np.linalg.norm(gyr, axis=1) > np.radians(30)
+        prev = np.arange(N) - 1
+        if measured is not None and not np.all(measured):
+            m_idx = np.flatnonzero(measured)
+            prev = np.full(N, -1)
+            prev[m_idx[1:]] = m_idx[:-1]
+            fast &= measured
+            fast &= (prev >= 0) & (t - t[np.maximum(prev, 0)] <= self.max_gap_s)
+        if first == 0:
+            fast[0] = False
+        fast[:lo] = False
+        fast[hi:] = False
+        i = np.flatnonzero(fast)
+        ip = prev[i]
+        grid = self.grid
+        if len(i):
+            cost = np.empty((len(grid), len(i)))  # one contiguous row per delay
+            tt, c = _gyro_integral(t, gyr, dt)  # once for the whole grid
+            c = [np.ascontiguousarray(c[:, j]) for j in range(3)]
+            m_now = [np.ascontiguousarray(mag[i, j]) for j in range(3)]
+            m_prev = [np.ascontiguousarray(mag[ip, j]) for j in range(3)]
+            t_prev, t_now = t[ip], t[i]
+            for g, tau in enumerate(grid):
+                # −θ, θ the gyro's rotation from t_prev − τ to t_now − τ (np.interp per component)
+                neg_th = [np.interp(t_prev - tau, tt, cj) - np.interp(t_now - tau, tt, cj) for cj in c]
+                ex, ey, ez = (mn - mr for mn, mr in zip(m_now, _rotate_by(neg_th, m_prev)))
+                cost[g] = ex * ex + ey * ey + ez * ez
+            cost = np.cumsum(cost, axis=1).T + self.cost
+            j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
+            r = np.arange(len(i))
+            c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
+            den = c0 - 2 * c1 + c2
+            off = np.where(den > 0, 0.5 * (c0 - c2) / np.where(den > 0, den, 1.0), 0.0)
+            est = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
+            est[: max(self.MIN_FAST - 1 - self.n_fast, 0)] = 0.0  # 0 until MIN_FAST fast samples
+            self.cost = cost[-1].copy()
+            self.n_fast += len(i)
+        # each sample gets the estimate of the last fast sample at or before it
+        out[:] = self.last
+        if len(i):
+            last = np.searchsorted(i, np.arange(lo, hi), side="right") - 1
+            out[last >= 0] = est[last[last >= 0]]
+            self.last = float(est[-1])
+        self.done = upto
         return out
-    grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
-    cost = np.empty((len(grid), len(i)))  # one contiguous row per delay
-    tt, c = _gyro_integral(t, gyr, dt)  # once for the whole grid
-    c = [np.ascontiguousarray(c[:, j]) for j in range(3)]
-    m_now = [np.ascontiguousarray(mag[i, j]) for j in range(3)]
-    m_prev = [np.ascontiguousarray(mag[ip, j]) for j in range(3)]
-    t_prev, t_now = t[ip], t[i]
-    for g, tau in enumerate(grid):
-        # −θ, θ the gyro's rotation from t_prev − τ to t_now − τ (np.interp per component)
-        neg_th = [np.interp(t_prev - tau, tt, cj) - np.interp(t_now - tau, tt, cj) for cj in c]
-        ex, ey, ez = (mn - mr for mn, mr in zip(m_now, _rotate_by(neg_th, m_prev)))
-        cost[g] = ex * ex + ey * ey + ez * ez
-    cost = np.cumsum(cost, axis=1).T
-    j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
-    r = np.arange(len(i))
-    c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
-    den = c0 - 2 * c1 + c2
-    off = np.where(den > 0, 0.5 * (c0 - c2) / np.where(den > 0, den, 1.0), 0.0)
-    est = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
-    est[:199] = 0.0
-    # each sample gets the estimate of the last fast sample at or before it
-    last = np.searchsorted(i, np.arange(N), side="right") - 1
-    out[last >= 0] = est[last[last >= 0]]
-    return out
 
 
 class MagSupervisor:
