@@ -124,8 +124,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         dt_kf = float(np.median(np.diff(prob.kf_t))) if K > 1 else 0.1
         # iSAM2: a solve every 3 keyframes, the 2 between predicted with the gyro (causal; BROAD 22
         # trials 2.024 -> 2.020 deg on 4422e39, 1.743 -> 1.775 on 13a4f00; sim:thesis 0.245 -> 0.250;
-        # 1.8x the throughput; every 5: 2.039)
-        every = max(1, int(round(0.1 / dt_kf))) if fixed_lag else 3
+        # 1.8x the throughput; every 5: 2.039). Fixed-lag: one update per ~0.3 s of keyframes (its
+        # states are reported lag_s late anyway; BROAD 22 trials 1.573 -> 1.561 deg against ~0.1 s,
+        # held-out half 1.142 -> 1.142, 1.4x the throughput)
+        every = max(1, int(round(0.3 / dt_kf))) if fixed_lag else 3
     first_prob = prob
     rec_R, rec_cov, rec_b = np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
     rec_A, rec_C = np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
