@@ -219,7 +219,11 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         ks = [i for i, _ in items]
         if isinstance(mag, dict):
             return [mag[i] for i in ks]
-        Rl = np.array([view.atRot3(X(i)).matrix() if i <= solved_upto else window[i] for i in ks])
+        # fixed-lag: the window's estimate in one call (~40 keys) holds them all, the factors copy
+        # their linearisation points from it (no Values of Rot3 built: 18 us an insert)
+        est = solver.calculateEstimate() if windowed and ks[-1] <= solved_upto else None
+        Rl = np.array([(est if est is not None else view).atRot3(X(i)).matrix() if i <= solved_upto else window[i]
+                       for i in ks])
         gate = extra = field = None
         if sup is not None:
             dips = prob.mag_dip(Rl, ks)
@@ -242,7 +246,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 gate.append(ok)
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
-        lin = nv if ks[0] > solved_upto else None
+        lin = nv if ks[0] > solved_upto else est
         return gb.mag_factors(np.array(ks), Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin)
 
     def predict(k):
