@@ -1088,6 +1088,36 @@ static void add_heading_noise(const double *x, double *P, double h)
         if (call) return FGK_SINGULAR; \
     } while (0)
 
+static uint8_t t2t_step(int64_t k, const double *x1, const double *P1, const double *x2, const double *P2,
+                        double rho, int rho_mode, double *V1, double *V2, double *xf, double *Pf, Work *w,
+                        double (*ws2)[49])
+{ /* run_fusion's t2t fusion of step k (4.7-4.8 with 4.10's rho) of the two filters' states; V1,
+   * V2 the square roots' eigenvectors carried from step k - 1. Returns whether it clipped. */
+    double qref[4];
+    if (k % 256 == 0) { /* the carried eigenvectors restarted now and then: their rounding bounded */
+        eye(V1, 6);
+        eye(V2, 6);
+    }
+    rho_cross(P1, P2, x1, x2, rho, rho_mode, ws2, V1, V2);
+    double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
+    for (int a = 0; a < 4; a++) qref[a] = x1[3 + a] / n1;
+    return (uint8_t)fuse_states(x1, P1, x2, P2, NULL, 2, qref, xf, Pf, w, ws2);
+}
+
+int fgk_t2t_tracks(int64_t n, const double *x1s, const double *P1s, const double *x2s, const double *P2s,
+                   const double *rho, int rho_mode, double *x_out, double *P_out, uint8_t *clipped)
+{ /* the t2t model's fusion (fgk_fusion_loop's model 4) of its two filters' tracks, run before as
+   * the ahrs and slam models (run_fusion with rho a function of those tracks, matched_rho) */
+    Work w;
+    double ws2[13][49], V1[49], V2[49];
+    memset(&w, 0, sizeof w);
+    memset(ws2, 0, sizeof ws2);
+    for (int64_t k = 0; k < n; k++)
+        clipped[k] = t2t_step(k, x1s + 7 * k, P1s + 49 * k, x2s + 7 * k, P2s + 49 * k, rho[k], rho_mode, V1, V2,
+                              x_out + 7 * k, P_out + 49 * k, &w, ws2);
+    return FGK_OK;
+}
+
 int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, const double *z1s,
                     const double *R1, const double *Q0, const double *x0, const double *P0, int exact,
                     int norm_mode, int inv_pitch, int qgyro, const double *gvar, const double *slam_z,
@@ -1187,17 +1217,15 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
         if (model == 5) {
             sandwich2(A1, P12, w.m[W_A1], w.m[W_T], C, 7, 7, 7);
             copy_mat(C, P12, 7, 7);
-        } else if (model == 4) {
-            if (k % 256 == 0) { /* the carried eigenvectors restarted now and then: their rounding bounded */
-                eye(V1, 6);
-                eye(V2, 6);
-            }
-            rho_cross(P1, P2, x1, x2, rho[k], rho_mode, ws2, V1, V2); /* rho (n,): one per step */
         }
-        double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
-        for (int a = 0; a < 4; a++) qref[a] = x1[3 + a] / n1;
-        clipped[k] = (uint8_t)fuse_states(x1, P1, x2, P2, model != 6 ? C : NO_C, model == 4 ? 2 : model != 6, qref, xf, Pf,
-                                          &w, ws2);
+        if (model == 4) {
+            clipped[k] = t2t_step(k, x1, P1, x2, P2, rho[k], rho_mode, V1, V2, xf, Pf, &w, ws2);
+        } else {
+            double n1 = sqrt(x1[3] * x1[3] + x1[4] * x1[4] + x1[5] * x1[5] + x1[6] * x1[6]);
+            for (int a = 0; a < 4; a++) qref[a] = x1[3 + a] / n1;
+            clipped[k] = (uint8_t)fuse_states(x1, P1, x2, P2, model != 6 ? C : NO_C, model != 6, qref, xf, Pf, &w,
+                                              ws2);
+        }
         memcpy(x_out + 7 * k, xf, sizeof xf);
         memcpy(P_out + 49 * k, Pf, sizeof Pf);
     }

@@ -502,7 +502,10 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
 
     Models: ``ahrs`` (filter 1 alone); ``slam`` (filter 2 alone: the gyro process model corrected
     by the SLAM only, with R_track); ``augmented`` (4.3–4.4, R_meas); ``mmse`` (4.5–4.6, R_meas);
-    ``t2t`` (4.7–4.8 with 4.10, ρ — a scalar, or (N,) one per step as :func:`matched_rho` gives; ``rho_mode``: "elementwise" as printed, "diagonal", or "matrix" —
+    ``t2t`` (4.7–4.8 with 4.10, ρ — a scalar, (N,) one per step, or a function of t2t's two
+    filters' tracks (the ``ahrs`` and ``slam`` models' outputs, ``heading_noise`` on the first)
+    returning (N,), e.g. :func:`matched_rho`: the two filters are then run once, for ρ and the
+    fusion both, and ``out["rho"]`` is what it gave; ``rho_mode``: "elementwise" as printed, "diagonal", or "matrix" —
     ``ρ P1^½ P2^½``, 4.10 for the diagonal covariances the thesis had and a valid joint covariance
     for any, :func:`rho_cross_covariance_matrix`), ``t2t-exact`` (4.7–4.9), ``convex`` (4.11–4.12): two
     independent filters (AHRS with R_ahrs, SLAM with R_track), fused every step, no feedback;
@@ -550,12 +553,27 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         hq = np.zeros_like(hq)  # the other models' one filter takes the SLAM's heading updates itself
     if rho_mode not in _RHO_MODES:
         raise ValueError(f"rho_mode must be 'elementwise', 'diagonal' or 'matrix', got {rho_mode!r}")
+    backend = resolve_backend(backend, "run_fusion")
+    tracks = None
+    if callable(rho):  # 4.10's ρ from t2t's two filters, run once here and handed on (matched_rho)
+        if model != "t2t":
+            rho = 0.4  # not used by the other models (the default)
+        else:
+            run = lambda m, **kw: run_fusion(m, gyr, dts, z1s, params, slam, idx, R_ahrs=R_ahrs,  # noqa: E731
+                                             backend=backend, **kw)
+            tracks = run("ahrs", heading_noise=heading_noise), run("slam")
+            rho = rho(*tracks)
     rhos = np.broadcast_to(np.asarray(rho, dtype=float), (n,)).copy() if np.ndim(rho) == 0 \
         else np.asarray(rho, dtype=float)
     if rhos.shape != (n,) or not np.all(np.isfinite(rhos)) or (np.abs(rhos) > 1.0).any():
-        raise ValueError(f"run_fusion: rho must be a number or ({n},), finite, |rho| <= 1")
-    backend = resolve_backend(backend, "run_fusion")
+        raise ValueError(f"run_fusion: rho must be a number, ({n},) or a function of the two tracks giving "
+                         f"that, finite, |rho| <= 1")
     used = idx >= 0
+
+    if backend == "compiled" and tracks is not None:  # the two filters ran above: only the fusion
+        x_out, P_out, clipped = kernels.t2t_tracks(tracks[0]["x"], tracks[0]["P"], tracks[1]["x"],
+                                                   tracks[1]["P"], rhos, _RHO_MODES.index(rho_mode))
+        return dict(_fusion_outputs(x_out, P_out, used, clipped, backend), rho=rhos)
 
     if backend == "compiled":
         x_out = np.empty((n, 7))
@@ -648,7 +666,8 @@ def run_fusion(model: str, gyr_deg_s, dt, z_ahrs, params, slam: SlamMeasurements
         x_out[k], P_out[k], clip = _fuse_states(f1.x, f1.P, f2.x, f2.P, C, f1.quaternion)
         clipped[k] = clip
 
-    return _fusion_outputs(x_out, P_out, used, clipped, "python")
+    out = _fusion_outputs(x_out, P_out, used, clipped, "python")
+    return out if tracks is None else dict(out, rho=rhos)
 
 
 _RHO_MODES = ("elementwise", "diagonal", "matrix")

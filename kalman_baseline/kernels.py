@@ -54,6 +54,7 @@ _SIGNATURES = {  # name -> (restype, argtypes): the prototypes of _kernels.c's e
     "fgk_fusion_loop": (_I, [_I, _L, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P,
                              _P, _P, _I, _P, _P, _P, _P]),
     "fgk_track_outputs": (None, [_L, _P, _P, _P, _P, _P]),
+    "fgk_t2t_tracks": (_I, [_L, _P, _P, _P, _P, _P, _I, _P, _P, _P]),
     "fgk_cholesky": (_I, [_P, _P, _I]),
     "fgk_chol_solve_rows": (None, [_P, _P, _I, _I]),
     "fgk_gauss_solve_rows": (_I, [_P, _P, _I, _I]),
@@ -243,6 +244,16 @@ def fusion_loop(model, gyr, dts, z1s, R1, Q0, x0, P0, exact, norm_mode, inv_pitc
         model, gyr.shape[0], _ptr(gyr), _ptr(dts), _ptr(z1s), _ptr(R1), _ptr(Q0), _ptr(x0), _ptr(P0),
         exact, norm_mode, inv_pitch, qgyro, _ptr(gvar), _ptr(slam_z), _ptr(slam_Rm), _ptr(slam_Rt),
         _ptr(idx), _ptr(rho), rho_mode, _ptr(hq), _ptr(x_out), _ptr(P_out), _ptr(clipped)))
+
+
+def t2t_tracks(x1s, P1s, x2s, P2s, rho, rho_mode: int):
+    """fusion.run_fusion's t2t fusion of its two filters' tracks (n, 7), (n, 7, 7), already run
+    (the ahrs and slam models); ``rho`` (n,). Returns (x (n, 7), P (n, 7, 7), clipped (n,) bool)."""
+    n = x1s.shape[0]
+    x_out, P_out, clipped = np.empty((n, 7)), np.empty((n, 7, 7)), np.zeros(n, dtype=bool)
+    args = [as_arg(v) for v in (x1s, P1s, x2s, P2s, rho)]  # held until the call returns
+    _fn("fgk_t2t_tracks")(n, *map(_ptr, args), rho_mode, _ptr(x_out), _ptr(P_out), _ptr(clipped))
+    return x_out, P_out, clipped
 
 
 def track_outputs(x_out, P_out):

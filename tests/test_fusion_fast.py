@@ -37,6 +37,8 @@ CASES = [(m, {}, {}) for m in kf.MODELS] + [
     ("t2t", {}, {"rho_mode": "matrix", "rho": 0.3}),
     # one ρ per step (rho="estimate", kalman_baseline.fusion.matched_rho)
     ("t2t", {}, {"rho_mode": "matrix", "rho": "ramp"}),
+    # ρ as a function of t2t's two filters' tracks (rho="estimate": one run of them for both)
+    ("t2t", {}, {"rho_mode": "matrix", "rho": "matched", "heading_noise": "gyro"}),
     ("t2t-exact", {"exact_step": True, "quat_noise": "gyro"}, {}),
     ("mtf", {"exact_step": True, "quat_noise": "gyro"}, {}),
     ("augmented", {"norm": "renormalize", "invariant_pitch": True}, {}),
@@ -61,6 +63,11 @@ def test_compiled_fusion_equals_reference(inputs, model, param_changes, options)
         options = {**options, "heading_noise": kf.open_loop_heading_noise(np.r_[0.0, np.cumsum(dt)], p)}
     if options.get("rho") == "ramp":
         options = {**options, "rho": np.linspace(0.0, 0.9, len(z))}
+    if isinstance(options.get("rho"), str) and options["rho"] == "matched":
+        # the ρ each backend's own filters give (their tracks differ by rounding): the fixed ramp
+        # where those filters' covariances agree, so the two runs fuse with the same ρ
+        options = {**options, "rho": lambda t1, t2: np.linspace(0.0, 0.9, len(z)) * (
+            np.isfinite(t1["rot_cov"]).all() and np.isfinite(t2["rot_cov"]).all())}
     ref = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="python", **options)
     out = kf.run_fusion(model, gyr, dt, z, p, slam, idx, backend="compiled", **options)
     # to rounding, amplified after a gap: the first update after 2 s of prediction has a gain near

@@ -145,3 +145,33 @@ def test_rho_auto_keeps_the_thesis_value_with_a_magnetometer_and_names_it(tracks
     assert "rho estimated (given)" in est.alignment.summary()
     with pytest.raises(ValueError, match="rho must be"):
         estimators.run("fuse-t2t", seq, rho="guess")
+
+
+def test_an_estimated_rho_runs_the_two_filters_once_for_it_and_the_fusion(tracks, monkeypatch):
+    """rho="estimate": matched_rho reads t2t's two filters (the ahrs and slam models), and the
+    fusion reuses them: two filter loops per run, not four (issue 32: the ρ pass and the fusion
+    each ran both), with the result of the two-pass form (ρ from the filters' tracks, then t2t
+    with that ρ per step) bit for bit."""
+    from kalman_baseline import kernels
+    seq, _, _ = tracks
+    inp = mf.prepare(seq)
+    a = inp.ahrs_inputs
+    hq = kf.open_loop_heading_noise(seq.imu.t, a["params"])
+    used = inp.schedule.index >= 0
+    run = lambda m, **kw: kf.run_fusion(m, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,  # noqa: E731
+                                        inp.schedule.index, rho_mode="matrix", **kw)
+    rho = kf.matched_rho(run("ahrs", heading_noise=hq), run("slam"), used, 500.0)
+    assert rho.max() > 0.1  # a ρ that matters: the fixed-ρ path below differs from ρ = 0
+    two_pass = run("t2t", rho=rho, heading_noise=hq)
+    loops = []
+    real = kernels.fusion_loop
+    monkeypatch.setattr(kernels, "fusion_loop", lambda model, *args: (loops.append(model), real(model, *args))[1])
+    one_pass = run("t2t", rho=lambda t1, t2: kf.matched_rho(t1, t2, used, 500.0), heading_noise=hq)
+    assert loops == [kf.MODELS.index("ahrs"), kf.MODELS.index("slam")]
+    np.testing.assert_array_equal(one_pass["rho"], rho)
+    for key in ("x", "P", "rot_cov", "cov_clipped"):
+        np.testing.assert_array_equal(one_pass[key], two_pass[key], err_msg=key)
+    assert np.abs(one_pass["x"] - run("t2t", rho=0.0, heading_noise=hq)["x"]).max() > 1e-9
+    # the method: its ρ named with the summary of what the run estimated
+    est = estimators.run("fuse-t2t", seq, rho="estimate")
+    assert "rho estimated (given): median" in est.alignment.summary()

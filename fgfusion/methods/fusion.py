@@ -117,9 +117,10 @@ THESIS_RHO = 0.4  # 4.10's ρ as the thesis chose it
 RHO_WINDOW_S = 10.0  # the time constant of the estimated ρ's running means (fuse-t2t, rho="estimate")
 
 
-def resolve_rho(sequence: Sequence, rho, model: str, inp, heading_noise) -> tuple[object, str]:
+def resolve_rho(sequence: Sequence, rho, model: str, inp) -> tuple[object, str]:
     """``rho`` ("auto" | "estimate" | a number) -> (4.10's ρ for
-    :func:`kalman_baseline.fusion.run_fusion`: a number or one per step; how it was chosen, ""
+    :func:`kalman_baseline.fusion.run_fusion`: a number, or for "estimate" a function of t2t's two
+    filters' tracks, which run_fusion runs once for it and the fusion both; how it was chosen, ""
     when the model has none). "estimate": matched causally on the two tracks' difference
     (:func:`kalman_baseline.fusion.matched_rho`, running means over :data:`RHO_WINDOW_S`) — not
     the thesis's. "auto": the thesis's 0.4 with a magnetometer (the thesis's sensors, for which it
@@ -137,17 +138,18 @@ def resolve_rho(sequence: Sequence, rho, model: str, inp, heading_noise) -> tupl
     if kind == "thesis":
         return THESIS_RHO, f"{THESIS_RHO:g}, the thesis's ({how})"
     from kalman_baseline import fusion as kf
-    a = inp.ahrs_inputs
-    run = lambda m, **kw: kf.run_fusion(m, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,  # noqa: E731
-                                        inp.schedule.index, **kw)
     t = sequence.imu.t
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    r = kf.matched_rho(run("ahrs", heading_noise=heading_noise), run("slam"), inp.schedule.index >= 0,
-                       RHO_WINDOW_S / dt)
     used = inp.schedule.index >= 0
-    tail = r[np.flatnonzero(used)[0]:] if used.any() else r
-    return r, (f"estimated ({how}): median {np.median(tail):.2f}, "
-               f"{100 * np.mean(tail > 0):.0f} % of the steps above 0")
+    # a function of t2t's two filters' tracks: run_fusion runs them once for ρ and the fusion both
+    return (lambda track1, track2: kf.matched_rho(track1, track2, used, RHO_WINDOW_S / dt)), f"estimated ({how})"
+
+
+def _rho_summary(rho: np.ndarray, used: np.ndarray) -> str:
+    """The estimated ρ per step, for the ``slam:`` line: its median and share above 0 from the
+    first SLAM update on."""
+    tail = rho[np.flatnonzero(used)[0]:] if used.any() else rho
+    return f"median {np.median(tail):.2f}, {100 * np.mean(tail > 0):.0f} % of the steps above 0"
 
 
 def resolve_ahrs(sequence: Sequence, ahrs: str) -> tuple[str, str]:
@@ -551,11 +553,14 @@ def _fuse(model: str, sequence: Sequence, *, default_noise: str, name: str, alig
     hq, heading_how = resolve_heading(sequence, heading, model, a["params"])
     if heading_how:
         inp.alignment.info["heading"] = heading_how
-    rho, rho_how = resolve_rho(sequence, rho, model, inp, hq)
-    if rho_how:
-        inp.alignment.info["rho"] = rho_how
+    rho, rho_how = resolve_rho(sequence, rho, model, inp)
     out = kf.run_fusion(model, a["gyr_deg_s"], a["dt"], a["z"], a["params"], inp.slam,
                         inp.schedule.index, rho=rho, rho_mode=rho_mode, heading_noise=hq)
+    if "rho" in out:  # estimated: the adaptive iterations below keep it, as the faithful filters gave it
+        rho = out["rho"]
+        rho_how += ": " + _rho_summary(rho, inp.schedule.index >= 0)
+    if rho_how:
+        inp.alignment.info["rho"] = rho_how
     if noise == "adaptive":
         out = _adaptive(model, inp, out, rho, rho_mode, hq)
     return _track(sequence, out, name, inp)
