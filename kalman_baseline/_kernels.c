@@ -1050,8 +1050,10 @@ int fgk_ekf_update(double *x, double *P, const double *z, const double *R, int i
 int fgk_ahrs_loop(int64_t n, const double *gyr, const double *dts, const double *z, const double *Q0,
                   const double *R, const double *x0, const double *P0, int exact, int norm_mode, int inv_pitch,
                   int qgyro, const double *gvar, double gate, int inflate, int reset, double *xs,
-                  double *bias_var, double *tr, double *rc, double *innov, double *nis, uint8_t *accepted)
-{ /* ahrs_ekf._run_python: sample k predicts with gyr[k-1] over dts[k-1], then updates with z[k] */
+                  double *quat, double *bias_var, double *tr, double *rc, double *innov, double *nis,
+                  uint8_t *accepted)
+{ /* ahrs_ekf._run_python: sample k predicts with gyr[k-1] over dts[k-1], then updates with z[k];
+   * quat (n, 4): the unit quaternion of each state (ahrs_ekf.run's) */
     Work w;
     memset(&w, 0, sizeof w);
     double x[7], P[49];
@@ -1067,6 +1069,8 @@ int fgk_ahrs_loop(int64_t n, const double *gyr, const double *dts, const double 
             return FGK_SINGULAR;
         accepted[i] = (uint8_t)applied;
         memcpy(xs + 7 * i, x, sizeof x);
+        double nq = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6]);
+        for (int a = 0; a < 4; a++) quat[4 * i + a] = x[3 + a] / nq;
         for (int a = 0; a < 3; a++) bias_var[3 * i + a] = E7(P, a, a);
         tr[i] = E7(P, 3, 3) + E7(P, 4, 4) + E7(P, 5, 5) + E7(P, 6, 6);
         rotation_cov(x, P, rc + 9 * i);

@@ -489,8 +489,9 @@ def run(gyr_deg_s, dt, z_meas, params: AhrsEkfParams, *, backend: str = "auto") 
     backend = resolve_backend(backend, "run")
     out = _run_compiled(gyr, dts, z, params) if backend == "compiled" else _run_python(gyr, dts, z, params)
     x = out["x"]
-    q = x[:, 3:]
-    out["quat"] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]  # np.linalg.norm(axis=1): 3x slower
+    if "quat" not in out:  # the kernels' loop writes it
+        q = x[:, 3:]
+        out["quat"] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]  # np.linalg.norm(axis=1): 3x slower
     out["bias_deg_s"] = x[:, :3].copy()
     out["backend"] = backend
     return out
@@ -531,13 +532,13 @@ def _flags(params: AhrsEkfParams) -> tuple:
 
 def _run_compiled(gyr, dts, z, params: AhrsEkfParams) -> dict[str, np.ndarray]:
     n = gyr.shape[0]
-    out = {"x": np.empty((n, 7)), "bias_var": np.empty((n, 3)), "quat_cov_trace": np.empty(n),
+    out = {"x": np.empty((n, 7)), "quat": np.empty((n, 4)), "bias_var": np.empty((n, 3)), "quat_cov_trace": np.empty(n),
            "rot_cov": np.empty((n, 3, 3)), "innovation": np.empty((n, 3)), "nis": np.empty(n),
            "accepted": np.zeros(n, np.bool_)}
     exact, mode, inv, qgyro, gate, inflate, reset = _flags(params)
     a = kernels.as_arg
     kernels.ahrs_loop(
         a(gyr), a(dts), a(z), a(params.Q), a(params.R), a(params.x0), a(params.P0), exact, mode, inv,
-        qgyro, a(params.gyro_var_deg2_s2), gate, inflate, reset, out["x"], out["bias_var"],
+        qgyro, a(params.gyro_var_deg2_s2), gate, inflate, reset, out["x"], out["quat"], out["bias_var"],
         out["quat_cov_trace"], out["rot_cov"], out["innovation"], out["nis"], out["accepted"])
     return out

@@ -50,7 +50,7 @@ _SIGNATURES = {  # name -> (restype, argtypes): the prototypes of _kernels.c's e
     "fgk_predict": (_I, [_P, _P, _P, _D, _P, _I, _I, _I, _P, _P]),
     "fgk_ekf_update": (_I, [_P, _P, _P, _P, _I, _I, _D, _I, _I, _P, _P, _P, _P, _P]),
     "fgk_ahrs_loop": (_I, [_L, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _D, _I, _I,
-                           _P, _P, _P, _P, _P, _P, _P]),
+                           _P, _P, _P, _P, _P, _P, _P, _P]),
     "fgk_fusion_loop": (_I, [_I, _L, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P,
                              _P, _P, _I, _P, _P, _P, _P]),
     "fgk_track_outputs": (None, [_L, _P, _P, _P, _P, _P]),
@@ -228,11 +228,12 @@ def ekf_update(x, P, z, R, inv_pitch, norm_mode, gate, inflate, reset, rejects, 
 
 
 def ahrs_loop(gyr, dts, z, Q0, R, x0, P0, exact, norm_mode, inv_pitch, qgyro, gvar, gate, inflate,
-              reset, xs, bias_var, tr, rc, innov, nis, accepted) -> None:
-    """ahrs_ekf._run_python's loop: sample k predicts with gyr[k−1] over dts[k−1], then updates with z[k]."""
+              reset, xs, quat, bias_var, tr, rc, innov, nis, accepted) -> None:
+    """ahrs_ekf._run_python's loop: sample k predicts with gyr[k−1] over dts[k−1], then updates with
+    z[k]; ``quat`` (n, 4) ← each state's unit quaternion."""
     _check(_fn("fgk_ahrs_loop")(
         gyr.shape[0], _ptr(gyr), _ptr(dts), _ptr(z), _ptr(Q0), _ptr(R), _ptr(x0), _ptr(P0), exact,
-        norm_mode, inv_pitch, qgyro, _ptr(gvar), gate, inflate, reset, _ptr(xs), _ptr(bias_var),
+        norm_mode, inv_pitch, qgyro, _ptr(gvar), gate, inflate, reset, _ptr(xs), _ptr(quat), _ptr(bias_var),
         _ptr(tr), _ptr(rc), _ptr(innov), _ptr(nis), _ptr(accepted)))
 
 

@@ -51,34 +51,58 @@ THESIS_R_DIAG = (1.2461e-6, 1.8057e-6, 5.4578e-4)
 def inclinometer(acc) -> tuple[np.ndarray, np.ndarray]:
     """(roll θ, pitch φ) in rad from specific force (3.31–3.32); valid when gravity is the only
     acceleration. ``acc`` (..., 3), any unit."""
-    a = np.asarray(acc, dtype=float)
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    roll = np.arctan2(-ay, -az)
-    pitch = np.arctan(ax / np.maximum(np.hypot(ay, az), 1e-300))
+    roll, pitch, _ = _inclinometer(np.asarray(acc, dtype=float))
     return roll, pitch
+
+
+def _inclinometer(a: np.ndarray):
+    """(roll, pitch, √(ay² + az²)) of (3.31–3.32)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    h = np.hypot(ay, az)
+    return np.arctan2(-ay, -az), np.arctan(ax / np.maximum(h, 1e-300)), h
 
 
 def compass(mag, roll, pitch, declination_rad: float = 0.0) -> np.ndarray:
     """Tilt-compensated yaw ψ (rad, wrapped to (−π, π]) of (3.34–3.35) in FRD/NED (module doc).
 
     ``declination_rad`` (D, east positive) turns magnetic into true heading; the thesis used none."""
-    m = np.asarray(mag, dtype=float)
+    return _compass(np.asarray(mag, dtype=float), np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch),
+                    declination_rad)
+
+
+def _compass(m: np.ndarray, sr, cr, sp, cp, declination_rad: float) -> np.ndarray:
+    """:func:`compass` from the sines and cosines of roll and pitch."""
     hx, hy, hz = m[..., 0], m[..., 1], m[..., 2]
-    sr, cr = np.sin(roll), np.cos(roll)
-    sp, cp = np.sin(pitch), np.cos(pitch)
     xh = hx * cp + sp * (hy * sr + hz * cr)
     yh = hy * cr - hz * sr
     yaw = np.arctan2(-yh, xh) + declination_rad
-    return -((-yaw + np.pi) % (2.0 * np.pi) - np.pi)
+    # -((-yaw + π) mod 2π − π), the modulo only where it changes something (the same numbers)
+    b = -yaw + np.pi
+    out = (b < 0.0) | (b >= 2.0 * np.pi)
+    if out.any():
+        b[out] = b[out] % (2.0 * np.pi)
+    return -(b - np.pi)
 
 
 def measure_angles(acc, mag=None, declination_rad: float = 0.0) -> np.ndarray:
     """(..., 3) the EKF's measurement z = [θ, φ, ψ] (rad); ψ is NaN without a magnetometer."""
-    roll, pitch = inclinometer(acc)
+    a = np.asarray(acc, dtype=float)
+    roll, pitch, h = _inclinometer(a)
     if mag is None:
         yaw = np.full_like(roll, np.nan)
     else:
-        yaw = compass(mag, roll, pitch, declination_rad)
+        # the compass's sines and cosines of roll and pitch from the specific force itself
+        # (3.31–3.32: sin θ = −ay/h, cos θ = −az/h, tan φ = ax/h with h = √(ay² + az²)), not by
+        # trigonometry of the angles: the same numbers to rounding, four transcendental calls fewer
+        # per sample. h = 0 (no tilt information) keeps the trigonometry.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.hypot(h, a[..., 0])
+            sr, cr, sp, cp = -a[..., 1] / h, -a[..., 2] / h, a[..., 0] / r, h / r
+        flat = h == 0.0
+        if flat.any():
+            sr[flat], cr[flat] = np.sin(roll[flat]), np.cos(roll[flat])
+            sp[flat], cp[flat] = np.sin(pitch[flat]), np.cos(pitch[flat])
+        yaw = _compass(np.asarray(mag, dtype=float), sr, cr, sp, cp, declination_rad)
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
