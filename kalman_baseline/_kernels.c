@@ -209,8 +209,12 @@ static void eigh_jacobi(double *M, double *w, double *V, int n)
                 double apq = E7(M, p, q);
                 if (apq == 0.0) continue;
                 double theta = (E7(M, q, q) - E7(M, p, p)) / (2.0 * apq);
-                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
-                double c = 1.0 / sqrt(t * t + 1.0);
+                /* a small rotation (|theta| > 1e8, the sweeps after the first from a nearby basis):
+                 * sqrt(theta^2 + 1) is |theta| and c = 1/sqrt(t^2 + 1) is 1 in double, so two
+                 * square roots and a division fewer */
+                double t = fabs(theta) > 1e8 ? 0.5 / theta
+                                             : (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                double c = fabs(t) < 1e-8 ? 1.0 : 1.0 / sqrt(t * t + 1.0);
                 double s = t * c;
                 for (int k = 0; k < n; k++) {
                     double mkp = E7(M, k, p), mkq = E7(M, k, q);
