@@ -134,7 +134,7 @@ def test_result_carries_the_resolved_parameters(mode):
     assert p.aiding_every >= 1 and p.rest_s == res.characterisation.window_s
     assert p.mag_declination_rad is not None
     if mode == "fixed_lag":
-        assert p.lookahead_s == pytest.approx(0.5 * p.lag_s)
+        assert p.lookahead_s == pytest.approx(min(1.0, 0.5 * p.lag_s))
     if mode != "batch":
         assert p.update_every >= 1
     # the resolved parameters reproduce the result

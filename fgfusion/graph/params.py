@@ -158,8 +158,9 @@ class SmootherParams:
     # where the calibrated field passes its own supervisor (graph/iron.OnlineIron): "auto" (in use
     # once it is observed and pays: fgfusion.magnetometer.model.pays), "off"
     online_mag_calibration: str = "auto"
-    # fixed-lag: how far past t_k the measurements of X_k's factors may reach (s; None: lag_s / 2);
-    # the gravity window is centred as far as this allows and the factors join once it has passed
+    # fixed-lag: how far past t_k the measurements of X_k's factors may reach (s; None:
+    # default_lookahead_s(lag_s), 1 s); the gravity window is centred as far as this allows and the
+    # factors join once it has passed
     lookahead_s: float | None = None
     # --- profile: "sim" (the thesis simulator's white-noise sensors), "real" (recordings: motion,
     # unmodelled accelerations, magnetic disturbances), "auto" ("sim" when meta holds "sim")
@@ -288,6 +289,15 @@ class Characterisation:
     mag_sigma: np.ndarray | None
     samples: int
     window_s: float
+
+
+def default_lookahead_s(lag_s: float) -> float:
+    """The fixed-lag mode's look-ahead when none is given: the reach of its measurements (the real
+    profile's centred 2 s gravity window, 1 s past t_k; the magnetometer gate's 0.5 s), at most
+    half the lag. A later join only leaves less of the window to smooth each factor in: BROAD's
+    development half, lag 3 s, look-ahead 0.5 / 1.0 / 1.5 / 2.0 s: 2.076 / 1.998 / 2.056 / 2.110°
+    (docs/smoother.md)."""
+    return min(1.0, 0.5 * float(lag_s))
 
 
 def rest_window_s(sequence, params: SmootherParams) -> float:

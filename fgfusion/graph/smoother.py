@@ -41,7 +41,7 @@ from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _imu_rate, _inclination, _rot_matrices, akey, ckey
 from .iron import KEY_IRON, theta_to_calibration
 from .online import _online
-from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams
+from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams, default_lookahead_s
 from .problem import Problem
 
 __all__ = ["MODES", "SmootherResult", "smooth"]
@@ -107,7 +107,7 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
     if mode == "isam2":
         look = 0.0
     elif mode == "fixed_lag":
-        look = 0.5 * params.lag_s if params.lookahead_s is None else params.lookahead_s
+        look = default_lookahead_s(params.lag_s) if params.lookahead_s is None else params.lookahead_s
     return params, look, prep_s
 
 
