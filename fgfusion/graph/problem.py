@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from .. import rotations as rot
-from ..magnetometer.supervisor import MagSupervisor, delay_corrected_mag, estimate_mag_delay
+from ..magnetometer.supervisor import MagSupervisor, delay_rotation, estimate_mag_delay
 from ..sequence_setup import (
     G,  # standard gravity, defined once
     gyro_rates,
@@ -80,6 +80,8 @@ class Problem:
         dt = np.diff(self.t)
         self.dt = np.append(dt, np.median(dt))
         self.mag = imu.mag
+        self.mag_raw = imu.mag       # as measured (self.mag: turned to its time stamp, below)
+        self.mag_delay_q = None      # that turn per sample (wxyz), None: none
         # True where the magnetometer measured (False: a slower magnetometer between its samples)
         self.mag_measured = (np.ones(n_imu, bool) if imu.mag_mask is None else imu.mag_mask.copy()) \
             if imu.mag is not None else None
@@ -99,7 +101,9 @@ class Problem:
                 tau = np.full(n_imu, float(p.mag_delay_s))
             self.mag_delay_s = float(tau[-1])
             log.info("%s: magnetometer delay %.1f ms against the gyro", seq.name, 1e3 * self.mag_delay_s)
-            self.mag = delay_corrected_mag(self.t, self.gyr - self.char.gyro_bias_rad_s, self.dt, imu.mag, tau)
+            if np.any(tau):  # (the turn kept: a calibration applies to the field as measured, iron_design)
+                self.mag_delay_q = delay_rotation(self.t, self.gyr - self.char.gyro_bias_rad_s, self.dt, tau)
+                self.mag = rot.rotate(self.mag_delay_q, imu.mag)
         self.use_slam = bool(p.use_slam and seq.slam is not None and len(seq.slam) > 0)
         self.up = fx.up_vector(seq.nav_frame)
         self._up_cross_t = rot.skew(self.up).T  # h @ this = up × h
@@ -256,7 +260,9 @@ class Problem:
         K = self.n_kf
         w = self.mag_measured[i].astype(float)
         Rq = fx.mat(rq) * w[:, None, None]
-        D = np.concatenate([Rq @ fx.soft_iron_design(self.mag[i]), Rq], axis=2)  # (n, 3, 9)
+        if self.mag_delay_q is not None:  # the calibrated field turned to its time stamp (the iron turns with the body)
+            Rq = Rq @ fx.mat(self.mag_delay_q[i])
+        D = np.concatenate([Rq @ fx.soft_iron_design(self.mag_raw[i]), Rq], axis=2)  # (n, 3, 9)
         tot = np.zeros((K, 3, 9))
         np.add.at(tot, k, D)
         m = self.aid_every

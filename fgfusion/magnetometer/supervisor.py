@@ -47,12 +47,21 @@ def _rotate_by(theta, v):
     return vx + a * cx + b * dx, vy + a * cy + b * dy, vz + a * cz + b * dz
 
 
+def delay_rotation(t, gyr, dt, delay_s) -> np.ndarray:
+    """(N, 4) wxyz: ``Exp(−θ_i)``, θ_i the gyro's rotation over (t_i − τ_i, t_i] — what turns a
+    body-frame vector measured at t_i − τ_i into the body frame at t_i
+    (:func:`delay_corrected_mag`)."""
+    return rot.exp(-_rotation_over(t, gyr, dt, t - delay_s, t))
+
+
 def delay_corrected_mag(t, gyr, dt, mag, delay_s: float) -> np.ndarray:
     """The field in the body frame at t_i when sample i measured it at t_i − τ:
-    ``R(t_i)ᵀ R(t_i − τ) m_i = Exp(−θ) m_i``, θ the gyro's rotation over (t_i − τ, t_i]."""
+    ``R(t_i)ᵀ R(t_i − τ) m_i = Exp(−θ) m_i``, θ the gyro's rotation over (t_i − τ, t_i]. (The
+    measured field: a body-fixed iron turns with the body, so a calibration applies to the
+    samples as measured, before this turn — :meth:`Problem.iron_design`.)"""
     if not np.any(delay_s):
         return mag
-    return rot.rotate(rot.exp(-_rotation_over(t, gyr, dt, t - delay_s, t)), mag)
+    return rot.rotate(delay_rotation(t, gyr, dt, delay_s), mag)
 
 
 def estimate_mag_delay(t, gyr, dt, mag, grid_s=None, measured=None, max_gap_s: float = 0.05) -> np.ndarray:
