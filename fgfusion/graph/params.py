@@ -75,8 +75,10 @@ class SmootherParams:
     mag_disturbance_gain: float | None = None
     # the magnetometer's delay against the gyro (s; sample i measured the field at t_i − τ; it is
     # turned to t_i with the gyro), or "estimate": from the gyro/magnetometer consistency (causal
-    # in iSAM2, within the look-ahead in fixed-lag, the whole sequence in batch). Profile "real":
-    # "estimate" in the online modes, 0 in batch unless given (its defaults were chosen without)
+    # in iSAM2, within the look-ahead in fixed-lag, the whole sequence in batch). Both profiles: 0
+    # (BROAD: the estimate, 12.7-13.0 ms, makes the raw field agree with the truth in fast motion,
+    # but the online modes scored worse with it on both halves: the consistent field is then
+    # weighted more and its remaining orientation-dependent error pulls the heading; docs/smoother.md)
     mag_delay_s: float | str | None = None
     mag_kernel: str | None = None           # "huber" | "cauchy" (IRLS weights on the heading residual)
     mag_huber_k: float | None = None
@@ -273,7 +275,7 @@ PROFILES = {
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
                  gravity_window_s=2.0, gravity_velocity_sigma_m_s=0.5, mag_gyro_gain=1.0,
-                 isam2_factorization="qr", mag_delay_s="estimate", mag_gyro_gain_online=0.2,
+                 isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.2,
                  mag_disturbance_gain=2.0),
 }
 

@@ -96,8 +96,6 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
         params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
     elif drift is None:
         params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
-    if mode == "batch" and params.mag_delay_s is None:
-        params = replace(params, mag_delay_s=0.0)  # the real profile's "estimate" is for the online modes
     prep_s = None
     if mode != "batch":
         # the rest window as an online method knows it, decided on a prefix (its preparation)
