@@ -193,8 +193,9 @@ def _fn(name: str):
 
 
 def as_arg(a, dtype=np.float64):
-    """An array argument as the kernels take it: C-contiguous, ``dtype``."""
-    return np.require(a, dtype=dtype, requirements=("C", "W", "A"))
+    """An input array as the kernels take it: C-contiguous, aligned, ``dtype`` (read-only is fine:
+    the kernels' inputs are ``const``; a cached, frozen array is not copied)."""
+    return np.require(a, dtype=dtype, requirements=("C", "A"))
 
 
 def _ptr(a: np.ndarray) -> int:

@@ -219,3 +219,22 @@ def test_two_callers_caches_do_not_see_each_other(seq, counted):
     assert all(c.stats()["hits"] == 1 for c in caches)
     with pytest.raises(TypeError, match="ContentCache"):
         estimators.run("slam", seq, cache={})
+
+
+def test_the_measurements_are_kept_per_noise_and_sync_options(seq, cache, monkeypatch):
+    """prepare's SLAM measurements (Euler angles, R_meas, R_track, the schedule) computed once per
+    preparation and option set, equal to fresh ones, read-only; another option set computed anew."""
+    calls = []
+    real = mf._slam_measurements
+    monkeypatch.setattr(mf, "_slam_measurements", lambda *a, **kw: (calls.append(a[4:]), real(*a, **kw))[1])
+    first = mf.prepare(seq, cache=cache)
+    again = mf.prepare(seq, cache=cache)
+    assert len(calls) == 1
+    _same_inputs(first, again)
+    _same_inputs(again, mf.prepare(seq))  # no cache: computed (a second call)
+    held = mf.prepare(seq, sync="own-time", slam_noise_meas="thesis", cache=cache)
+    assert len(calls) == 3 and not np.array_equal(held.slam.R_meas, first.slam.R_meas)
+    assert "own-time (given)" in held.alignment.summary() and "hold" in again.alignment.summary()
+    for a in (again.slam.z, again.slam.R_meas, again.schedule.index):
+        with pytest.raises(ValueError):
+            a[0] = 0

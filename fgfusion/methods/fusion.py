@@ -294,6 +294,7 @@ def _prepare_shared(sequence: Sequence, cache: ContentCache | None, **options) -
         core = {k: (v if k in ("ahrs_inputs", "alignment") else _frozen(v)) for k, v in core.items()}
         core["ahrs_inputs"] = {k: _frozen(v) if isinstance(v, np.ndarray) else v
                                for k, v in core["ahrs_inputs"].items()}
+        core["measurements"] = {}  # prepare's, per noise and synchronisation options
         cache.put(key, core)
         core = dict(core, alignment=replace(core["alignment"]))
     return core
@@ -367,29 +368,11 @@ def _prepare_core(sequence: Sequence, *, align_world: bool, align_window_s, came
             "ahrs_kind": a_kind}
 
 
-def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
-            camera_to_imu: str = "auto", sync: str = "auto", lost_after_s: float = 0.5,
-            slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
-            acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
-            failures: bool = True, ahrs: str = "auto", cache: ContentCache | None = None) -> FusionInputs:
-    """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc); steps 1-2
-    are shared between calls with the same sequence and options in ``cache`` (the caller's, passed
-    explicitly: the bench owns one per run, a parallel worker one per process; None: computed)
-    (:func:`_prepare_shared`)."""
+def _slam_measurements(sequence: Sequence, a: dict, nav: OrientationTrack, nav_level: OrientationTrack,
+                       slam_noise_meas: str, slam_noise_track: str, sync: str, lost_after_s: float) -> tuple:
+    """:func:`prepare`'s SLAM measurements from the shared preparation: the Euler angles, their two
+    noise models (R_meas, R_track) and the synchronisation onto the IMU time line."""
     from kalman_baseline import fusion as kf
-
-    ahrs, ahrs_how = resolve_ahrs(sequence, ahrs)
-
-    core = _prepare_shared(sequence, cache,
-                           align_world=align_world, align_window_s=align_window_s,
-                           camera_to_imu=camera_to_imu, slam=slam, acc_offset=acc_offset,
-                           ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset, gravity=gravity,
-                           failures=failures, ahrs=ahrs)
-    a, ahrs, al, nav, nav_level = (core[k] for k in ("ahrs_inputs", "ahrs", "alignment", "slam_nav",
-                                                     "slam_nav_level"))
-    al.info["ahrs"] = f"{core['ahrs_kind']} ({ahrs_how})"
-    if "bias_sigma0_deg_s" in a:
-        al.info["ahrs"] += f", bias prior σ {a['bias_sigma0_deg_s']:.3f} °/s (the rest's mean)"
     t = sequence.imu.t
     z2 = _euler_track(nav_level.quat_wxyz)
     m = len(nav)
@@ -430,14 +413,54 @@ def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: flo
     R_track_all = pick(slam_noise_track)
 
     sync, sync_how = resolve_sync(nav, sync, rest=how == "rest")
-    al.info["sync"] = f"{sync} ({sync_how})"
-    al.info["slam_noise"] = how
     if sync == "hold":
         sched = kf.hold_schedule(t, nav.t, nav.valid, lost_after_s)
     elif sync == "own-time":
         sched = kf.own_time_schedule(t, nav.t, nav.valid, lost_after_s)
     else:
         raise ValueError(f"sync must be 'auto', 'hold' or 'own-time', got {sync!r}")
+    return z2, R_meas_all, R_track_all, R_rest, how, sched, sync, sync_how
+
+
+def prepare(sequence: Sequence, *, align_world: bool = True, align_window_s: float | None = None,
+            camera_to_imu: str = "auto", sync: str = "auto", lost_after_s: float = 0.5,
+            slam=None, slam_noise_meas: str = "rest", slam_noise_track: str = "reported",
+            acc_offset: str = "auto", ahrs_r_sigma_deg=None, time_offset="auto", gravity: str = "auto",
+            failures: bool = True, ahrs: str = "auto", cache: ContentCache | None = None) -> FusionInputs:
+    """Inputs of :func:`kalman_baseline.fusion.run_fusion` for a sequence (module doc); steps 1-2
+    are shared between calls with the same sequence and options in ``cache`` (the caller's, passed
+    explicitly: the bench owns one per run, a parallel worker one per process; None: computed)
+    (:func:`_prepare_shared`)."""
+    from kalman_baseline import fusion as kf
+
+    ahrs, ahrs_how = resolve_ahrs(sequence, ahrs)
+
+    core = _prepare_shared(sequence, cache,
+                           align_world=align_world, align_window_s=align_window_s,
+                           camera_to_imu=camera_to_imu, slam=slam, acc_offset=acc_offset,
+                           ahrs_r_sigma_deg=ahrs_r_sigma_deg, time_offset=time_offset, gravity=gravity,
+                           failures=failures, ahrs=ahrs)
+    a, ahrs, al, nav, nav_level = (core[k] for k in ("ahrs_inputs", "ahrs", "alignment", "slam_nav",
+                                                     "slam_nav_level"))
+    al.info["ahrs"] = f"{core['ahrs_kind']} ({ahrs_how})"
+    if "bias_sigma0_deg_s" in a:
+        al.info["ahrs"] += f", bias prior σ {a['bias_sigma0_deg_s']:.3f} °/s (the rest's mean)"
+    # the measurements from it, once per preparation and noise / synchronisation options (kept
+    # with the cached preparation: every fuse-* row of a bench shares one of two)
+    memo = core.get("measurements")
+    mkey = (slam_noise_meas, slam_noise_track, sync, lost_after_s)
+    got = None if memo is None else memo.get(mkey)
+    if got is None:
+        got = _slam_measurements(sequence, a, nav, nav_level, slam_noise_meas, slam_noise_track, sync, lost_after_s)
+        if memo is not None:
+            z2, R_meas_all, R_track_all, R_rest, how, sched, sync, sync_how = got
+            sched = kf.SlamSchedule(_frozen(sched.index), _frozen(sched.age_s))
+            got = (_frozen(z2), _frozen(R_meas_all), _frozen(R_track_all), _frozen(R_rest), how, sched, sync,
+                   sync_how)
+            memo[mkey] = got
+    z2, R_meas_all, R_track_all, R_rest, how, sched, sync, sync_how = got
+    al.info["sync"] = f"{sync} ({sync_how})"
+    al.info["slam_noise"] = how
     meas = kf.SlamMeasurements(z2, R_meas_all, R_track_all)
     return FusionInputs(ahrs_inputs=a, ahrs=ahrs, alignment=al, slam_nav=nav, slam=meas,
                         schedule=sched, R_rest=R_rest, R_rest_source=how, nav_frame=sequence.nav_frame)
