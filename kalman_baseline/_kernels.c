@@ -236,6 +236,70 @@ static void eigh_jacobi(double *M, double *w, double *V, int n)
     for (int a = 0; a < n; a++) w[a] = E7(M, a, a);
 }
 
+FGK_INLINE int jacobi_angle(const double *M, int p, int q, double *c_out, double *s_out)
+{ /* eigh_jacobi's rotation of (p, q): 0 when M_pq is zero (no rotation) */
+    double apq = E7(M, p, q);
+    if (apq == 0.0) return 0;
+    double theta = (E7(M, q, q) - E7(M, p, p)) / (2.0 * apq);
+    double t = fabs(theta) > 1e8 ? 0.5 / theta
+                                 : (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+    double c = fabs(t) < 1e-8 ? 1.0 : 1.0 / sqrt(t * t + 1.0);
+    *c_out = c, *s_out = t * c;
+    return 1;
+}
+
+FGK_INLINE void jacobi_rotate(double *M, double *V, int p, int q, double c, double s, int n)
+{ /* eigh_jacobi's update of M (columns, then rows p, q) and V (columns p, q) */
+    for (int k = 0; k < n; k++) {
+        double mkp = E7(M, k, p), mkq = E7(M, k, q);
+        E7(M, k, p) = c * mkp - s * mkq;
+        E7(M, k, q) = s * mkp + c * mkq;
+    }
+    for (int k = 0; k < n; k++) {
+        double mpk = E7(M, p, k), mqk = E7(M, q, k);
+        E7(M, p, k) = c * mpk - s * mqk;
+        E7(M, q, k) = s * mpk + c * mqk;
+    }
+    for (int k = 0; k < n; k++) {
+        double vkp = E7(V, k, p), vkq = E7(V, k, q);
+        E7(V, k, p) = c * vkp - s * vkq;
+        E7(V, k, q) = s * vkp + c * vkq;
+    }
+}
+
+FGK_INLINE int jacobi_converged(const double *M, int n)
+{ /* eigh_jacobi's stopping rule */
+    double off = 0.0, scale = 0.0;
+    for (int a = 0; a < n; a++) {
+        scale += E7(M, a, a) * E7(M, a, a);
+        for (int b = a + 1; b < n; b++) off += E7(M, a, b) * E7(M, a, b);
+    }
+    return off <= 1e-36 * scale || off == 0.0;
+}
+
+static void eigh_jacobi_pair(double *M1, double *w1, double *V1, double *M2, double *w2, double *V2)
+{ /* eigh_jacobi of two independent 6x6 matrices in lockstep (each matrix's rotations and sums
+   * its own call's): a rotation's angle is a dependent chain of divisions and square roots, and
+   * the two chains overlap. V1, V2 (in) the bases M1, M2 are expressed in, (out) rotated by the
+   * same rotations: V M V^T on the way in is V' diag(w) V'^T on the way out */
+    const int n = 6;
+    int done1 = 0, done2 = 0;
+    for (int it = 0; it < 100; it++) {
+        done1 = done1 || jacobi_converged(M1, n);
+        done2 = done2 || jacobi_converged(M2, n);
+        if (done1 && done2) break;
+        for (int p = 0; p < n - 1; p++)
+            for (int q = p + 1; q < n; q++) {
+                double c1 = 1.0, s1 = 0.0, c2 = 1.0, s2 = 0.0;
+                int r1 = !done1 && jacobi_angle(M1, p, q, &c1, &s1);
+                int r2 = !done2 && jacobi_angle(M2, p, q, &c2, &s2);
+                if (r1) jacobi_rotate(M1, V1, p, q, c1, s1, n);
+                if (r2) jacobi_rotate(M2, V2, p, q, c2, s2, n);
+            }
+    }
+    for (int a = 0; a < n; a++) w1[a] = E7(M1, a, a), w2[a] = E7(M2, a, a);
+}
+
 static void from_eig(const double *V, const double *f, double *out, int n)
 { /* out = V diag(f) V^T */
     for (int a = 0; a < n; a++)
@@ -817,27 +881,40 @@ static int fuse_states(const double *x1, const double *P1, const double *x2, con
     return clipped;
 }
 
-static void sqrtm_psd_from(const double *M0, double *out, double *V, int n, double (*scratch)[49])
-{ /* fusion._sqrtm_psd of M0: U sqrt(max(l, 0)) U^T of sym(M0) = U diag(l) U^T. V (in) the
-   * eigenvectors of a nearby matrix (the previous step's; the identity to start), (out) U: the
-   * Jacobi rotations start from V^T sym(M0) V, nearly diagonal, so they converge in a sweep or
-   * two instead of ~6 (the square root is the same matrix whichever basis they start in) */
-    double *M = scratch[0], *T = scratch[1], *Vr = scratch[2], w[7];
+static void sqrtm_start(const double *M0, const double *V, double *T, double *M, int n)
+{ /* T = V^T sym(M0) V, its upper triangle mirrored (M scratch) */
     copy_mat(M0, T, n, n);
     symmetrize(T, n);
     mm(T, V, M, n, n, n);
-    for (int a = 0; a < n; a++) /* V^T (T V), its upper triangle mirrored */
+    for (int a = 0; a < n; a++)
         for (int b = a; b < n; b++) {
             double acc = 0.0;
             for (int c = 0; c < n; c++) acc += E7(V, c, a) * E7(M, c, b);
             E7(T, a, b) = acc;
             E7(T, b, a) = acc;
         }
-    eigh_jacobi(T, w, Vr, n);
-    mm(V, Vr, M, n, n, n);
-    copy_mat(M, V, n, n);
+}
+
+static void sqrtm_finish(double *out, const double *V, double *w, int n)
+{ /* out = V sqrt(max(w, 0)) V^T */
     for (int a = 0; a < n; a++) w[a] = sqrt(fmax_py(w[a], 0.0));
     from_eig(V, w, out, n);
+}
+
+static void sqrtm_psd_pair(const double *A1, double *S1, double *V1, const double *A2, double *S2, double *V2,
+                           double (*scratch)[49])
+{ /* fusion._sqrtm_psd of the 6x6 A1 and A2: U sqrt(max(l, 0)) U^T of sym(A) = U diag(l) U^T. V1,
+   * V2 (in) the eigenvectors of nearby matrices (the previous step's; the identity to start),
+   * (out) these U: the Jacobi rotations start from V^T sym(A) V, nearly diagonal, so they converge
+   * in two sweeps instead of ~6 (the square root is the same matrix whichever basis they start
+   * in); the two decompositions in lockstep (eigh_jacobi_pair) */
+    double *T1 = scratch[0], *T2 = scratch[1], *M = scratch[4];
+    double w1[7], w2[7];
+    sqrtm_start(A1, V1, T1, M, 6);
+    sqrtm_start(A2, V2, T2, M, 6);
+    eigh_jacobi_pair(T1, w1, V1, T2, w2, V2); /* the rotations applied to V itself: V <- V Vr */
+    sqrtm_finish(S1, V1, w1, 6);
+    sqrtm_finish(S2, V2, w2, 6);
 }
 
 static void rho_cross(const double *P1, const double *P2, const double *x1, const double *x2, double rho,
@@ -851,8 +928,7 @@ static void rho_cross(const double *P1, const double *P2, const double *x1, cons
     error_cov(x1, P1, P61, J1);
     error_cov(x2, P2, P62, J1);
     if (mode == 2) {
-        sqrtm_psd_from(P61, S1, V1, 6, ws2 + 10);
-        sqrtm_psd_from(P62, S2, V2, 6, ws2 + 10);
+        sqrtm_psd_pair(P61, S1, V1, P62, S2, V2, ws2 + 10);
         mm(S1, S2, P612, 6, 6, 6);
         for (int a = 0; a < 6; a++)
             for (int b = 0; b < 6; b++) E7(P612, a, b) *= rho;
@@ -1117,7 +1193,7 @@ int fgk_t2t_tracks(int64_t n, const double *x1s, const double *P1s, const double
 { /* the t2t model's fusion (fgk_fusion_loop's model 4) of its two filters' tracks, run before as
    * the ahrs and slam models (run_fusion with rho a function of those tracks, matched_rho) */
     Work w;
-    double ws2[13][49], V1[49], V2[49];
+    double ws2[15][49], V1[49], V2[49];
     memset(&w, 0, sizeof w);
     memset(ws2, 0, sizeof ws2);
     for (int64_t k = 0; k < n; k++)
@@ -1136,7 +1212,7 @@ int fgk_fusion_loop(int model, int64_t n, const double *gyr, const double *dts, 
    * filter takes the SLAM's updates) */
     static const double NO_C[49] = {0};
     Work w;
-    double ws2[13][49], V1[49], V2[49];
+    double ws2[15][49], V1[49], V2[49];
     memset(&w, 0, sizeof w);
     memset(ws2, 0, sizeof ws2);
     double x1[7], P1[49], x2[7], P2[49], P12[49];
