@@ -3,14 +3,15 @@ calibration, the filters given a calibration, the simulated recovery, a slower m
 
 Tables (``--tables``, comma-separated; all by default):
 
-* ``magnet``: the attached-magnet trials (32+33+35+36): fg-batch with ``mag_calibration=off`` and
-  ``auto`` (hard and soft iron as variables of the graph, graph/iron.py; total RMSE over the
-  movement), fg-isam2 with its online calibration off and on (the default; graph/iron.OnlineIron:
+* ``magnet``: the attached-magnet trials (32+33+35+36): fg-batch with ``mag_calibration=off``,
+  ``auto`` with one θ for the whole recording (as before the slowly varying iron) and ``auto`` as
+  the defaults say (hard and soft iron as variables of the graph, graph/iron.py; total RMSE over
+  the movement; ``--batch-only``: these columns alone), fg-isam2 with its online calibration off and on (the default; graph/iron.OnlineIron:
   from when it is in use, and what), fg-fixed-lag; the peers (VQF, Madgwick, Mahony) on the raw field and on the field
   calibrated by ``fgfusion.magnetometer`` from the trial's **first half** only (``calibrate --mag
   --span 0:50%``), both scored on the **second half** of the movement;
 * ``clean``: every other trial: the moving samples' norm spread (what ``auto`` decides on) and
-  fg-batch ``off`` vs ``auto``;
+  fg-batch ``off`` vs ``auto`` one θ (before) vs ``auto`` (now);
 * ``sim``: simulated recovery of a known hard and soft iron (sim:random, varied rotation):
   the attitude fit's and fg-batch's joint estimate;
 * ``mixed``: a 10 Hz magnetometer on a 200 Hz IMU in a CSV with empty cells against the same
@@ -59,22 +60,36 @@ def _table(rows, title):
     print("| mean | " + " | ".join(f"{np.mean([r[k] for r in rows]):.2f}" if k in num else "" for k in keys) + " |")
 
 
-def magnet_table(data, trials, peers):
+# fg-batch's joint calibration as it was before the slowly varying iron (one θ for the whole
+# recording, the calibrated field not used for heading where a clean regime holds it): the "before" column
+ONE_THETA = dict(mag_iron_segment_s=None, mag_iron_heading_floor_rad=None)
+
+
+def magnet_table(data, trials, peers, batch_only=False):
     rows = []
     for seq in datasets.load(f"broad:{data}:trials={trials}"):
         row = {"trial": seq.name[:2]}
         t0 = time.perf_counter()
         row["fg-batch off"] = _total(estimators.run("fg-batch", seq, mag_calibration="off"), seq)
         t1 = time.perf_counter()
-        res = estimators.run("fg-batch", seq, full=True, mag_calibration="auto")
+        row["fg-batch auto one θ"] = _total(estimators.run("fg-batch", seq, mag_calibration="auto", **ONE_THETA), seq)
         t2 = time.perf_counter()
+        res = estimators.run("fg-batch", seq, full=True, mag_calibration="auto")
+        t3 = time.perf_counter()
         row["fg-batch auto"] = _total(res.track, seq)
-        row["time s off/auto"] = f"{t1 - t0:.1f}/{t2 - t1:.1f}"
+        row["time s off/one θ/auto"] = f"{t1 - t0:.1f}/{t2 - t1:.1f}/{t3 - t2:.1f}"
         mc = res.mag_calibration
         row["applied"] = mc.get("applied")
         if mc.get("hard_iron_uT") is not None:
             sig = mc.get("sigma") or [np.nan] * 3
             row["b (uT) ± σ"] = " ".join(f"{v:+.1f}±{s:.2f}" for v, s in zip(mc["hard_iron_uT"], sig[:3]))
+        if mc.get("knots"):  # the slowly varying iron: its hard iron's range over the knots the iron keyframes hold
+            bk = np.array([k["hard_iron_uT"] for k in mc["knots"] if k["iron_keyframes"] >= 20])
+            row["b range over knots (uT)"] = " ".join(f"{lo:+.1f}..{hi:+.1f}" for lo, hi in zip(bk.min(0), bk.max(0)))
+        if batch_only:
+            rows.append(row)
+            print(row, file=sys.stderr, flush=True)
+            continue
         row["fg-isam2 online cal off"] = _total(estimators.run("fg-isam2", seq, online_mag_calibration="off"), seq)
         on = estimators.run("fg-isam2", seq, full=True)  # the online calibration (default "auto")
         row["fg-isam2"] = _total(on.track, seq)
@@ -104,12 +119,14 @@ def clean_table(data, exclude):
         spread = regimes.norm_spread_pct(seq.imu.mag[mv])
         off = _total(estimators.run("fg-batch", seq, mag_calibration="off"), seq)
         if model.worth_trying(spread):
+            one = _total(estimators.run("fg-batch", seq, mag_calibration="auto", **ONE_THETA), seq)
             res = estimators.run("fg-batch", seq, full=True, mag_calibration="auto")
             auto, applied = _total(res.track, seq), res.mag_calibration.get("applied")
         else:
-            auto, applied = off, "none (clean: the plain graph, bit for bit)"
-        rows.append({"trial": seq.name[:2], "norm spread %": spread, "fg-batch off": off, "fg-batch auto": auto,
-                     "auto - off": auto - off, "applied": applied})
+            one = auto = off
+            applied = "none (clean: the plain graph, bit for bit)"
+        rows.append({"trial": seq.name[:2], "norm spread %": spread, "fg-batch off": off, "fg-batch auto one θ": one,
+                     "fg-batch auto": auto, "auto - off": auto - off, "applied": applied})
         print(rows[-1], file=sys.stderr, flush=True)
     _table(rows, "The other trials: fg-batch off vs auto, total RMSE (deg)")
 
@@ -171,10 +188,12 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", default=MAGNET, help="the attached-magnet trials")
     ap.add_argument("--peers", default="vqf,madgwick,mahony", help="filters given the first half's calibration")
     ap.add_argument("--tables", default="magnet,clean,sim,mixed")
+    ap.add_argument("--batch-only", action="store_true",
+                    help="the magnet table's fg-batch columns only (no online modes, no peers)")
     args = ap.parse_args(argv)
     tables = args.tables.split(",")
     if "magnet" in tables:
-        magnet_table(args.data, args.trials, [m for m in args.peers.split(",") if m])
+        magnet_table(args.data, args.trials, [m for m in args.peers.split(",") if m], batch_only=args.batch_only)
     if "clean" in tables:
         clean_table(args.data, set(args.trials.split("+")))
     if "sim" in tables:

@@ -314,3 +314,74 @@ def test_fg_batch_joint_calibration_takes_the_field_magnitude_for_the_scale():
     assert errs[41.0][1] < 0.5 * errs[None][1], errs
     with pytest.raises(ValueError, match="mag_field_uT"):
         estimators.run("fg-batch", seq, mag_field_uT=-1.0)
+
+
+def _magnet_attached(t_on=30.0, t_off=150.0, amp_uT=(4.0, -2.0, 0.0), period_s=60.0):
+    """sim:random (varied rotation, a clean magnetometer) with a magnet on the board from ``t_on``
+    to ``t_off`` (the two regimes of BROAD 32-36): a hard iron B_TRUE that wanders by
+    ``amp·sin(2π (t − t_on) / period)`` (body frame); and the truth b(t)."""
+    import dataclasses
+    seq = datasets.load("sim:random", duration_s=180.0, **VARIED)[0]
+    t = seq.imu.t - seq.imu.t[0]
+
+    def b_at(tk):
+        tk = np.asarray(tk, float)
+        return B_TRUE + np.outer(np.sin(2 * np.pi * (tk - t_on) / period_s), amp_uT)
+    on = (t >= t_on) & (t < t_off)
+    mag = seq.imu.mag + np.where(on[:, None], b_at(t), 0.0)
+    return dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, mag=mag)), b_at, (t_on, t_off)
+
+
+def test_fg_batch_follows_a_slowly_varying_hard_iron():
+    """A magnet on the board for part of the recording whose hard iron wanders by ±4 µT (a
+    magnet shifting on the board, truth known): one calibration per 5 s knot joined by a random
+    walk (``mag_iron_segment_s``, the default) follows it — every knot inside the magnet's stay
+    within 1 µT of the truth at its time — where one θ for the whole stay is off by up to 4 µT;
+    and the heading is better for it."""
+    from fgfusion import estimators, metrics
+    seq, b_at, (t_on, t_off) = _magnet_attached()
+    common = dict(full=True, mag_calibration="auto", use_slam=False)
+    one = estimators.run("fg-batch", seq, mag_iron_segment_s=None, mag_iron_heading_floor_rad=None, **common)
+    var = estimators.run("fg-batch", seq, **common)
+    mc = var.mag_calibration
+    assert mc["applied"] == "estimated" and mc["segment_s"] == 5.0, mc.get("reason")
+    tk = np.array([k["t_s"] for k in mc["knots"]])
+    inside = (tk >= t_on + 5.0) & (tk <= t_off - 5.0)
+    err = np.abs(np.array([k["hard_iron_uT"] for k in mc["knots"]]) - b_at(tk)).max(axis=1)
+    assert err[inside].max() < 1.0, err
+    # the reported knot's value is its own, and its σ the marginal's
+    j = int(np.argmin(np.abs(tk - mc["reported_knot_s"])))
+    assert np.allclose(mc["hard_iron_uT"], mc["knots"][j]["hard_iron_uT"]) and np.array(mc["cov"]).shape == (9, 9)
+    b_one = np.array(one.mag_calibration["hard_iron_uT"])
+    assert np.abs(b_at(tk[inside]) - b_one).max() > 3.0  # one θ: the stay's average
+    e_one = metrics.score(one.track, seq.truth).total_rmse_deg
+    e_var = metrics.score(var.track, seq.truth).total_rmse_deg
+    assert e_var < 0.8 * e_one, (e_var, e_one)
+
+
+def test_the_pays_rule_decides_on_the_norm_spread():
+    """The one rule (fgfusion.magnetometer.model): tried where the moving field's norm varies by
+    ≥ 3 %, kept where it makes that spread at most half."""
+    assert not magcal.worth_trying(2.99) and magcal.worth_trying(3.0)
+    assert magcal.pays(10.0, 5.0) and not magcal.pays(10.0, 5.01)
+    assert not magcal.pays(float("nan"), 1.0) and not magcal.pays(10.0, float("nan"))
+
+
+def test_fg_batch_refuses_a_calibration_that_does_not_pay():
+    """A disturbance that is no body-fixed iron (a field fixed in the navigation frame that comes
+    and goes every few seconds: a magnet beside the path) makes the norm vary, so the joint
+    calibration is tried; no hard and soft iron makes that norm constant, so it is refused and the
+    result is the plain graph's, bit for bit."""
+    import dataclasses
+
+    from fgfusion import estimators, rotations
+    seq = datasets.load("sim:random", duration_s=120.0, **VARIED)[0]
+    t = seq.imu.t - seq.imu.t[0]
+    d_n = np.where((np.sin(2 * np.pi * t / 7.0) > 0.3)[:, None] & (t > 20.0)[:, None], [15.0, -10.0, 5.0], 0.0)
+    mag = seq.imu.mag + rotations.rotate(rotations.conj(seq.truth.quat_wxyz), d_n)
+    seq = dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, mag=mag))
+    auto = estimators.run("fg-batch", seq, full=True, mag_calibration="auto", use_slam=False)
+    off = estimators.run("fg-batch", seq, full=True, mag_calibration="off", use_slam=False)
+    mc = auto.mag_calibration
+    assert mc["applied"] == "none" and "clean" not in mc["reason"], mc["reason"]
+    assert np.array_equal(auto.track.quat_wxyz, off.track.quat_wxyz)

@@ -53,9 +53,8 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         values.insert(X(k), fx.rot3(R0[k]))
     for j in gb.bias_keys:
         values.insert(B(int(j)), prob.bias_rest if start is None else np.asarray(start.atPoint3(B(int(j)))))
-    if iron is not None:
-        values.insert(iron.key, iron.theta0)
-        graph.add(iron.prior())
+    if iron is not None:  # its knots, their prior and random walk (graph/iron.py)
+        iron.insert(values, graph)
     for k in range(prob.n_kf - 1):
         graph.add(gb.ahrs(k))
     for k in np.flatnonzero(prob.aiding):
@@ -107,9 +106,9 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
             ka = kall[prob.mag_aiding]
             lin += gb.mag_factors(ka, Rk[ka], lin_values=values)
         elif prob.use_mag:  # the clean regime's heading factors, then the iron regime's
-            theta = np.asarray(values.atVector(iron.key))
+            theta = iron.theta_of(values)  # each keyframe's
             if it > 0:
-                iron.decide(theta)
+                iron.decide(theta, Rk)
             ka = kall[prob.mag_aiding & ~iron.regime]
             ki = kall[prob.mag_aiding & iron.regime]
             lin += gb.mag_factors(ka, Rk[ka], lin_values=values) if len(ka) else []

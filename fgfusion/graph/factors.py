@@ -116,8 +116,11 @@ def calibrated_field_residual_jacobians(R: np.ndarray, G: np.ndarray, P: np.ndar
                                         c: np.ndarray, m_n: np.ndarray):
     """Calibrated-field residual ``r0 = R·(G·t − P·c) − m_n`` (M, 3) and its Jacobians w.r.t. the
     right perturbation of R (projected on the rotation about the nav vertical ``e_z``: (M, 3, 3)),
-    t (M, 3, 6) and c (M, 3, 3). Shapes: R, P (M, 3, 3); G (M, 3, 6); t6 (6,), c (3,), m_n (3,)."""
-    h = np.einsum("kij,j->ki", G, t6) - np.einsum("kij,j->ki", P, c)
+    t (M, 3, 6) and c (M, 3, 3). Shapes: R, P (M, 3, 3); G (M, 3, 6); t6 (6,) or, per row (a
+    slowly varying calibration), (M, 6); c (3,) or (M, 3); m_n (3,)."""
+    t6, c = np.asarray(t6, float), np.asarray(c, float)
+    h = (np.einsum("kij,j->ki", G, t6) if t6.ndim == 1 else np.einsum("kij,kj->ki", G, t6)) \
+        - (np.einsum("kij,j->ki", P, c) if c.ndim == 1 else np.einsum("kij,kj->ki", P, c))
     hn = np.einsum("kij,kj->ki", R, h)
     r0 = hn - m_n
     u = R[..., 2, :]  # Rᵀ e_z: the nav vertical in body coordinates

@@ -10,7 +10,12 @@ keyframe with the iron on the board (the *iron regime*) gets the calibrated-fiel
 of the clean regime keep the plain heading factor on the raw field. Linearised, like the
 heading and SLAM factors, and re-linearised in the batch's outer loop, where the regime of every
 keyframe is decided again from the current calibration — the graph decides the regime with the
-estimate (a two-state Viterbi on the norms, fgfusion.magnetometer.regimes).
+estimate (a two-state Viterbi on the norms and, at the current attitudes, the dips,
+fgfusion.magnetometer.regimes).
+
+Where a clean regime holds the heading (two regimes) the iron may vary slowly (``mag_iron_segment_s``):
+one θ per knot, each keyframe's θ linear between its two knots, the knots joined by a random walk
+(:class:`Iron`) — a magnet taped to the board shifts (BROAD 33); with the iron throughout, one θ.
 
 ``m_n``, the Earth's field in the navigation frame: its magnitude from the rest window's raw
 field (the clean regime: BROAD's magnet trials rest without the magnet), its dip from the plain
@@ -64,12 +69,16 @@ def theta_to_calibration(theta: np.ndarray, cov: np.ndarray | None = None):
 
 
 class Iron:
-    """The iron variable's factors and regime decisions for one :class:`Problem`."""
+    """The iron variable's factors and regime decisions for one :class:`Problem`.
 
-    key = KEY_IRON  # the batch solver reads the variable through this (graph.batch imports nothing of here)
+    ``segment_s`` (``mag_iron_segment_s``): θ may vary slowly — one θ per knot every ``segment_s``
+    over the recording, each keyframe's θ linear between its two knots, successive knots joined by
+    a random walk (GTSAM ``BetweenFactorVector``, σ ``walk`` per √s: T's entries, c in µT; a taped
+    magnet shifts on the board, BROAD 33). None: one θ for the whole recording."""
 
     def __init__(self, prob, m_n: np.ndarray, theta0: np.ndarray, regime: np.ndarray, regimes_fn,
-                 heading_from_iron: bool = False):
+                 heading_from_iron: bool = False, segment_s: float | None = None,
+                 walk: tuple[float, float] = (0.0, 0.0)):
         self.prob = prob
         # the calibrated field informs heading (iron throughout: no clean regime to hold it) or,
         # with a clean regime, as mag_iron_heading_floor_rad says
@@ -84,21 +93,77 @@ class Iron:
         up = prob.up
         self.H_n = float(np.linalg.norm(np.cross(up, self.m_n)))  # the horizontal field
         self.dip_n = float(np.arcsin(np.clip(self.m_n @ (-up) / self.F, -1, 1)))
+        self.walk = (float(walk[0]), float(walk[1]))
+        t = prob.kf_t - prob.kf_t[0]
+        span = float(t[-1]) if len(t) else 0.0
+        n_knots = 1 if not segment_s or span <= segment_s else int(np.ceil(span / segment_s)) + 1
+        self.knot_t = np.arange(n_knots) * (float(segment_s) if n_knots > 1 else 0.0)
+        self.keys = [gtsam.symbol("m", j) for j in range(n_knots)]
+        if n_knots > 1:  # each keyframe between knots j0 and j0 + 1, at fraction alpha
+            self.j0 = np.clip((t // segment_s).astype(int), 0, n_knots - 2)
+            self.alpha = np.clip((t - self.knot_t[self.j0]) / float(segment_s), 0.0, 1.0)
+        else:
+            self.j0, self.alpha = np.zeros(len(t), int), np.zeros(len(t))
+        self.key = self.keys[0]  # the knot whose θ (and marginal) the result reports (set after the solve)
+
+    @property
+    def n_knots(self) -> int:
+        return len(self.keys)
+
+    def insert(self, values: gtsam.Values, graph: gtsam.NonlinearFactorGraph) -> None:
+        """The knots' start values, the prior on the first knot and the random walk between knots."""
+        th0 = np.broadcast_to(self.theta0, (self.n_knots, 9)) if self.theta0.ndim == 1 else self.theta0
+        for key, th in zip(self.keys, th0):
+            values.insert(key, np.asarray(th, float))
+        graph.add(self.prior())
+        sig = np.array([self.walk[0]] * 6 + [self.walk[1]] * 3)
+        for j in range(self.n_knots - 1):
+            dt = float(self.knot_t[j + 1] - self.knot_t[j])
+            graph.add(gtsam.BetweenFactorVector(self.keys[j], self.keys[j + 1], np.zeros(9),
+                                                gtsam.noiseModel.Diagonal.Sigmas(sig * np.sqrt(dt))))
+
+    def knots(self, values: gtsam.Values) -> np.ndarray:
+        """The knots' θ (n_knots, 9) in ``values``."""
+        return np.array([np.asarray(values.atVector(k)) for k in self.keys])
+
+    def theta_per_keyframe(self, knots: np.ndarray) -> np.ndarray:
+        """Each keyframe's θ (K, 9): linear between its knots."""
+        knots = np.atleast_2d(knots)
+        if len(knots) == 1:
+            return np.broadcast_to(knots[0], (len(self.j0), 9))
+        a = self.alpha[:, None]
+        return (1.0 - a) * knots[self.j0] + a * knots[self.j0 + 1]
+
+    def theta_of(self, values: gtsam.Values) -> np.ndarray:
+        return self.theta_per_keyframe(self.knots(values))
 
     def calibrated(self, theta: np.ndarray, ks=None) -> np.ndarray:
+        """The keyframes' calibrated field; ``theta`` one θ (9,) or each keyframe's (K, 9)."""
         ks = slice(None) if ks is None else ks
-        return np.einsum("kij,j->ki", self.G[ks], theta[:6]) - np.einsum("kij,j->ki", self.P[ks], theta[6:])
+        theta = np.asarray(theta, float)
+        if theta.ndim == 1:
+            return np.einsum("kij,j->ki", self.G[ks], theta[:6]) - np.einsum("kij,j->ki", self.P[ks], theta[6:])
+        th = theta[ks]
+        return np.einsum("kij,kj->ki", self.G[ks], th[:, :6]) - np.einsum("kij,kj->ki", self.P[ks], th[:, 6:])
 
-    def decide(self, theta: np.ndarray) -> None:
-        """Each measured keyframe's regime from its raw and calibrated norms (the Viterbi of
-        fgfusion.magnetometer: iron comes and goes rarely)."""
+    def _dip_err(self, R: np.ndarray, h: np.ndarray) -> np.ndarray:
+        hn = np.einsum("kij,kj->ki", R, h)
+        n = np.maximum(np.linalg.norm(hn, axis=1), 1e-12)
+        return np.arcsin(np.clip(hn @ (-self.prob.up) / n, -1, 1)) - self.dip_n
+
+    def decide(self, theta: np.ndarray, R: np.ndarray | None = None) -> None:
+        """Each measured keyframe's regime from its raw and calibrated norms and, given the
+        keyframes' attitudes R (K, 3, 3), their dips (the Viterbi of fgfusion.magnetometer: iron
+        comes and goes rarely; the dip is the tilt's, which gravity holds, not the heading's)."""
         prob = self.prob
         if self.fixed_regime:
             return
         ka = np.flatnonzero(prob.mag_aiding)
         rate = 1.0 / max(float(np.median(np.diff(prob.kf_t[ka]))), 1e-9)
+        cal = self.calibrated(theta, ka)
+        dip = None if R is None else (self._dip_err(R[ka], prob.kf_mag[ka]), self._dip_err(R[ka], cal))
         self.regime[:] = False
-        self.regime[ka] = self._regimes(prob.kf_mag[ka], self.calibrated(theta, ka), self.F, self.F, rate)
+        self.regime[ka] = self._regimes(prob.kf_mag[ka], cal, self.F, self.F, rate, dip)
 
     def whitening(self, R: np.ndarray, ks, theta: np.ndarray) -> np.ndarray:
         """Square-root information (M, 3, 3) of the calibrated field's residual at R and θ. Across the
@@ -145,20 +210,28 @@ class Iron:
         """Linearised calibrated-field factors on (X_k, θ) for keyframes ``ks`` at R and θ."""
         from gtsam.symbol_shorthand import X
         p = self.prob.p
-        r0, JX, Jt, Jc = fx.calibrated_field_residual_jacobians(R, self.G[ks], self.P[ks], theta[:6], theta[6:],
+        th = np.asarray(theta, float)
+        th = th if th.ndim == 1 else th[ks]
+        r0, JX, Jt, Jc = fx.calibrated_field_residual_jacobians(R, self.G[ks], self.P[ks], th[..., :6], th[..., 6:],
                                                                 self.m_n)
         W = self.whitening(R, ks, theta)
         e = np.linalg.norm(np.einsum("kij,kj->ki", W, r0), axis=1) / np.sqrt(3.0)
         w = fx.cauchy_weight(e, p.mag_huber_k) if p.mag_kernel == "cauchy" else fx.huber_weight(e, p.mag_huber_k)
         w = np.where(self.gate(R, ks, theta), w, 1e-12)
         W = np.sqrt(w)[:, None, None] * W
-        keys = np.array([[X(int(k)), KEY_IRON] for k in ks], dtype=np.uint64).reshape(-1, 2)
         Jth = np.concatenate([Jt, Jc], axis=2)
-        return fx.whitened_linear_factors(keys, [JX, Jth], r0, W, lin_values)
+        if self.n_knots == 1:
+            keys = np.array([[X(int(k)), self.keys[0]] for k in ks], dtype=np.uint64).reshape(-1, 2)
+            return fx.whitened_linear_factors(keys, [JX, Jth], r0, W, lin_values)
+        kk = np.asarray(self.keys, dtype=np.uint64)
+        j0 = self.j0[ks]
+        keys = np.stack([np.array([X(int(k)) for k in ks], dtype=np.uint64), kk[j0], kk[j0 + 1]], axis=1)
+        a = self.alpha[ks][:, None, None]
+        return fx.whitened_linear_factors(keys, [JX, (1.0 - a) * Jth, a * Jth], r0, W, lin_values)
 
     def prior(self) -> gtsam.PriorFactorVector:
         sig = np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3)
-        return gtsam.PriorFactorVector(KEY_IRON, THETA_IDENTITY, gtsam.noiseModel.Diagonal.Sigmas(sig))
+        return gtsam.PriorFactorVector(self.keys[0], THETA_IDENTITY, gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
 def fit_given_attitudes(iron: Iron, R: np.ndarray, ks: np.ndarray, iterations: int = 8,
@@ -183,11 +256,12 @@ def fit_given_attitudes(iron: Iron, R: np.ndarray, ks: np.ndarray, iterations: i
     return theta
 
 
-def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz):
+def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, dip_err_rad=None):
     """The batch graph's regime decision: the Viterbi's best path over the whole recording
-    (offline; fgfusion.magnetometer.regimes)."""
+    (offline; fgfusion.magnetometer.regimes), on the norms and, where given, the dips."""
     from ..magnetometer.regimes import regimes
-    return regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, decision="smoothed")
+    return regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, decision="smoothed", dip_err_rad=dip_err_rad,
+                   dip_sigma_rad=REGIME_DIP_SIGMA_RAD)
 
 
 def _plain_track(prob, out: dict):
@@ -264,7 +338,11 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
         dip = float(np.median(np.arcsin(np.clip(h @ (-prob.up) / np.linalg.norm(h, axis=1), -1, 1))))
         horiz = np.array([np.cos(prob.psi_ref), np.sin(prob.psi_ref), 0.0])
         m_n = float(pre.field_uT) * (np.cos(dip) * horiz + np.sin(dip) * (-prob.up))
-    iron = Iron(prob, m_n, THETA_IDENTITY, np.zeros(K, bool), _smoothed_regimes, heading_from_iron=not two)
+    # the slowly varying iron where a clean regime holds the heading (two regimes): with the iron
+    # throughout, the calibrated field is the only heading reference and one θ keeps it (a loose
+    # walk would trade the heading for the iron)
+    iron = Iron(prob, m_n, THETA_IDENTITY, np.zeros(K, bool), _smoothed_regimes, heading_from_iron=not two,
+                segment_s=p.mag_iron_segment_s if two else None, walk=(p.mag_iron_walk_t, p.mag_iron_walk_c_uT))
     # the start: the calibration given the plain attitudes, scaled to the Earth's magnitude
     T0 = np.linalg.inv(pre.soft_iron) * (float(np.linalg.norm(m_n)) / float(pre.field_uT))
     theta0 = np.concatenate([[T0[0, 0], T0[1, 1], T0[2, 2], T0[0, 1], T0[0, 2], T0[1, 2]], T0 @ pre.hard_iron_uT])
@@ -276,7 +354,7 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
         return plain
     iron.theta0 = theta0
     if two:
-        iron.decide(theta0)
+        iron.decide(theta0, R)
     else:
         iron.regime[ka] = True
         iron.fixed_regime = True
@@ -288,17 +366,31 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
     tj: dict = {}
     out = _batch(prob, tj, iron=iron, start=start)
     timings["iron_solve_s"] = tj.get("solve_s", 0.0)
-    theta = np.asarray(out["values"].atVector(KEY_IRON))
+    knots = iron.knots(out["values"])
+    theta = iron.theta_per_keyframe(knots)
     ki = np.flatnonzero(prob.mag_aiding & iron.regime)
+    # the knot the result reports (values and marginal σ): the one nearest the iron keyframes' middle
+    if len(ki) and iron.n_knots > 1:
+        iron.key = iron.keys[int(np.argmin(np.abs(iron.knot_t - np.median(prob.kf_t[ki] - prob.kf_t[0]))))]
+    theta_rep = knots[iron.keys.index(iron.key)]
     mov = prob.kf_gyr_norm[ki] > np.radians(5.0)
     sel = ki[mov] if mov.sum() > 20 else ki
     raw_pct = regimes.norm_spread_pct(prob.kf_mag[sel]) if len(sel) else float("nan")
     cal_pct = regimes.norm_spread_pct(iron.calibrated(theta, sel)) if len(sel) else float("nan")
-    b, S, _ = theta_to_calibration(theta)
-    est = {"theta": theta.tolist(), "hard_iron_uT": b.tolist(), "soft_iron": S.tolist(),
+    b, S, _ = theta_to_calibration(theta_rep)
+    est = {"theta": theta_rep.tolist(), "hard_iron_uT": b.tolist(), "soft_iron": S.tolist(),
            "field_nav_uT": m_n.tolist(), "iron_fraction": float(len(ki) / max(len(ka), 1)),
            "iron_keyframes": int(len(ki)), "norm_spread_raw_pct": raw_pct, "norm_spread_cal_pct": cal_pct,
            "start_hard_iron_uT": theta_to_calibration(theta0)[0].tolist()}
+    if iron.n_knots > 1:  # the slowly varying calibration: each knot's time and hard iron
+        est["segment_s"] = float(iron.knot_t[1])
+        est["reported_knot_s"] = float(iron.knot_t[iron.keys.index(iron.key)])
+        # (each knot's share of the iron keyframes: the keyframes either side of it, by their weights)
+        share = np.zeros(iron.n_knots)
+        np.add.at(share, iron.j0[ki], 1.0 - iron.alpha[ki])
+        np.add.at(share, iron.j0[ki] + 1, iron.alpha[ki])
+        est["knots"] = [{"t_s": float(tk), "hard_iron_uT": theta_to_calibration(th)[0].tolist(),
+                         "iron_keyframes": float(w)} for tk, th, w in zip(iron.knot_t, knots, share)]
     pays = len(ki) >= MIN_IRON_KEYFRAMES and model.pays(raw_pct, cal_pct)
     if p.mag_calibration == "auto" and not pays:
         info.update(est, reason=f"does not pay: over the {len(ki)} iron keyframes the norm spread is "

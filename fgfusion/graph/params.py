@@ -97,8 +97,16 @@ class SmootherParams:
     mag_field_uT: float | None = None
     # the heading σ floor of the calibrated field in the iron regime (rad, added to mag_floor_rad);
     # None: it informs the calibration and the regime only, the heading bridges on the gyro there
-    # (on BROAD 32-36 every floor from 2 to 40 deg cost accuracy against None: docs/magnetometer.md)
-    mag_iron_heading_floor_rad: float | None = None
+    # (with one θ for the whole recording every floor from 2 to 40 deg cost accuracy against None on
+    # BROAD 32-36; with the slowly varying iron below, 0 pays: docs/magnetometer.md)
+    mag_iron_heading_floor_rad: float | None = 0.0
+    # a slowly varying iron (mag_calibration): one calibration per knot every mag_iron_segment_s
+    # (s; None: one for the whole recording), linear between knots, successive knots joined by a
+    # random walk of σ mag_iron_walk_t (T = S⁻¹'s entries) and mag_iron_walk_c_uT (c = S⁻¹·b, µT) per √s
+    # (loose: a taped magnet's field is re-fitted every few seconds from the rotation within them)
+    mag_iron_segment_s: float | None = 5.0
+    mag_iron_walk_t: float = 0.04
+    mag_iron_walk_c_uT: float = 4.0
     # --- rest detection (online modes): X_k = X_{k+1} with σ = rest_sigma_rad·√Δt (rad/√s) where
     # the gyro and accelerometer stay within the thresholds for rest_min_s (VQF's rule); 0: off
     rest_sigma_rad: float = 0.0
@@ -252,7 +260,7 @@ class SmootherParams:
 
 
 _POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
-             "mag_field_uT",
+             "mag_field_uT", "mag_iron_segment_s", "mag_iron_walk_t", "mag_iron_walk_c_uT",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
 _AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
 

@@ -39,7 +39,7 @@ from .. import sequence_setup
 from ..types import OrientationTrack, Sequence
 from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _imu_rate, _inclination, _rot_matrices, akey, ckey
-from .iron import KEY_IRON, theta_to_calibration
+from .iron import theta_to_calibration
 from .online import _online
 from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams, default_lookahead_s
 from .problem import Problem
@@ -150,14 +150,14 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         if params.covariance:
             keys = [X(k) for k in range(K)]
             extra = [KEY_A, KEY_C] if out["use_slam"] else []
-            iron_key = [KEY_IRON] if "iron_model" in out else []
+            iron_key = [out["iron_model"].key] if "iron_model" in out else []  # its reported knot
             covs = _marginals(graph, values, keys + extra + iron_key + [B(int(prob.bias_of_kf[-1]))],
                                          out.get("ordering"))
             cov_k = np.array(covs[:K])
             if extra:
                 align_cov = {"q_nav_slam": covs[K], "q_imu_cam": covs[K + 1]}
             if iron_key:
-                _iron_sigma(out["iron"], np.asarray(values.atVector(KEY_IRON)), covs[K + len(extra)])
+                _iron_sigma(out["iron"], np.asarray(values.atVector(iron_key[0])), covs[K + len(extra)])
             align_cov["gyro_bias_last"] = covs[-1]
         timings["covariance_s"] = time.perf_counter() - t1
         final_R, final_b = Rk, bias_k

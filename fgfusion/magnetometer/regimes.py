@@ -47,7 +47,8 @@ REGIME_DECISIONS = ("forward", "smoothed")
 
 
 def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: float, rate_hz: float | None,
-            sigma: float = 0.02, switch_s: float = 0.5, decision: str = "forward") -> np.ndarray:
+            sigma: float = 0.02, switch_s: float = 0.5, decision: str = "forward",
+            dip_err_rad: tuple[np.ndarray, np.ndarray] | None = None, dip_sigma_rad: float = np.radians(2.0)) -> np.ndarray:
     """True where the calibrated regime holds (iron on the board), False where the raw one does:
     the two-state segmentation (Viterbi) of each sample's norm mismatch against either reference,
     ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither), with a switch
@@ -60,11 +61,20 @@ def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: floa
     an online method; a switch is taken once the new regime's evidence has paid for it (≤
     ``switch_s`` after it at a full mismatch). ``"smoothed"`` — the best path over the whole
     recording (a backtrack from the last sample: each sample decided from up to ~``switch_s``
-    after it), for an offline use."""
+    after it), for an offline use.
+
+    ``dip_err_rad``: where the attitude is known (the graph), each sample's raw and calibrated
+    field's dip less the Earth's (rad): their mismatch ``((dip err)/dip_sigma_rad)²``, clipped at
+    25, adds to the norm's — the norm alone cannot tell the regimes apart where the raw norm
+    matches by chance (BROAD 33 at the magnet's removal: the raw field passes, the calibrated
+    one's norm still matches, its dip does not)."""
     if decision not in REGIME_DECISIONS:
         raise ValueError(f"decision: expected one of {', '.join(REGIME_DECISIONS)}, got {decision!r}")
     c_cal = np.minimum(((np.linalg.norm(cal, axis=1) / field_uT - 1.0) / sigma) ** 2, 25.0)
     c_raw = np.minimum(((np.linalg.norm(raw, axis=1) / raw_norm_uT - 1.0) / sigma) ** 2, 25.0)
+    if dip_err_rad is not None:
+        c_raw = c_raw + np.minimum((np.asarray(dip_err_rad[0]) / dip_sigma_rad) ** 2, 25.0)
+        c_cal = c_cal + np.minimum((np.asarray(dip_err_rad[1]) / dip_sigma_rad) ** 2, 25.0)
     n = len(c_cal)
     pen = 25.0 * switch_s * (rate_hz or 1.0)
     back = np.zeros((n, 2), bool)  # True: came from the other state
