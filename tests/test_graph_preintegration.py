@@ -76,6 +76,20 @@ def test_builder_factors_equal_the_per_sample_ones(profile):
         assert f.error(v) == pytest.approx(g.error(v), rel=1e-9)
 
 
+@pytest.mark.parametrize("profile", ["sim", "real"])
+def test_builder_preintegration_reuses_the_problems_interval_rotations_exactly(profile):
+    """The builder hands the problem's running rotations (the same samples and bias) to the
+    preintegration instead of integrating them again: the same numbers, bit for bit."""
+    seq = simulate_thesis(0, rest_s=4.0, segment_s=3.0)
+    prob = Problem(seq, SmootherParams(profile=profile, keyframe_rate_hz=7.0))
+    gb = GraphBuilder(prob)
+    K = prob.n_kf
+    own = preintegrate(prob.gyr, prob.dt, prob.kf_idx[:-1], prob.interval_len[:-1], prob.bias_rest,
+                       prob.gyro_cov_ct * np.exp(0.02 * gb.pre_bin[:K - 1])[:, None, None])
+    for name in ("delta_t", "delta_R", "dR_dbias", "cov"):
+        assert np.array_equal(getattr(gb.preint, name), getattr(own, name)), name
+
+
 def test_keyframes_placed_by_time():
     t = np.arange(0, 10.0, 0.02)  # 50 Hz
     assert np.array_equal(keyframe_indices(t, None, 10.0), np.arange(0, 500, 5))

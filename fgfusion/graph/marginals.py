@@ -21,6 +21,8 @@ is not a chain (a block or the border too large), and the caller eliminates as b
 
 from __future__ import annotations
 
+import bisect
+
 import gtsam
 import numpy as np
 import scipy.sparse as sp
@@ -64,70 +66,74 @@ def _chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys)
     dims_of = values.dims()
     dims = np.array([dims_of[k] for k in all_keys])
     nvar, n = len(all_keys), int(dims.sum())
+    if nvar == 0:
+        return None
     col0 = np.concatenate([[0], np.cumsum(dims)])
     # the whitened Jacobian as triplets, 1-indexed; GTSAM's columns: the keys in sorted order,
     # the right-hand side last (dropped); exact zeros are not listed
     rows, cols, vals = gfg.sparseJacobian_()
-    rows, cols = rows.astype(np.int64) - 1, cols.astype(np.int64) - 1
-    keep = cols < n
-    rows, cols, vals = rows[keep], cols[keep], vals[keep]
+    keep = cols <= n
+    rows, cols, vals = rows[keep].astype(np.int64) - 1, cols[keep].astype(np.int64) - 1, vals[keep]
     m = int(rows.max()) + 1 if len(rows) else 0
+    A = sp.csc_matrix((vals, (rows, cols)), shape=(m, n))
+    H = (A.T @ A).tocoo()
     var_of_col = np.repeat(np.arange(nvar), dims)
-    # variable adjacency: which variables share a row (a factor)
-    inc = sp.csr_matrix((np.ones(len(rows)), (rows, var_of_col[cols])), shape=(m, nvar))
-    inc.data[:] = 1.0
-    adj = (inc.T @ inc).tocsr()
+    # variable adjacency (which variables share a factor): H's pattern per variable; a variable
+    # whose factors' entries are all exact zeros still neighbours itself
+    vr, vc = var_of_col[H.row], var_of_col[H.col]
+    adj = sp.csr_matrix((np.ones(len(vr) + nvar), (np.append(vr, np.arange(nvar)), np.append(vc, np.arange(nvar)))),
+                        shape=(nvar, nvar))
     degree = np.diff(adj.indptr) - 1
     border = degree > BORDER_DEGREE
     if dims[border].sum() > MAX_BORDER_DIM:
         return None
     chain = np.flatnonzero(~border)
-    if len(chain) == 0:
+    n_chain = len(chain)
+    if n_chain == 0:
         return None
-    sub = adj[chain][:, chain]
-    order = chain[reverse_cuthill_mckee(sub.tocsr(), symmetric_mode=True)]
+    order = chain[reverse_cuthill_mckee(adj[chain][:, chain].tocsr(), symmetric_mode=True)]
     order = np.concatenate([order, np.flatnonzero(border)])
     pos = np.empty(nvar, np.int64)
     pos[order] = np.arange(nvar)
-    n_chain = len(chain)
     # blocks over the chain's variables (in their new order): block q+1 reaches as far as any
     # variable of block q does, so that H is block tridiagonal
-    sub_o = adj[order[:n_chain]][:, order[:n_chain]].tocoo()
-    reach = np.full(n_chain, -1)
-    np.maximum.at(reach, sub_o.row, sub_o.col)
-    reach = np.maximum.accumulate(np.maximum(reach, np.arange(n_chain)))
+    pr, pc = pos[vr], pos[vc]
+    inner = (pr < n_chain) & (pc < n_chain)
+    reach = np.arange(n_chain)
+    np.maximum.at(reach, pr[inner], pc[inner])
+    reach = np.maximum.accumulate(reach).tolist()
     dims_o = dims[order]
     sc0 = np.concatenate([[0], np.cumsum(dims_o)])  # scalar offset of each variable, new order
+    sc0_list = sc0.tolist()
     bounds = [0]
     while bounds[-1] < n_chain:
         s0 = bounds[-1]
         e = s0 + 1 if s0 == 0 else reach[s0 - 1] + 1
-        e = max(e, int(np.searchsorted(sc0, sc0[s0] + MIN_BLOCK_DIM)), s0 + 1)
+        e = max(e, bisect.bisect_left(sc0_list, sc0_list[s0] + MIN_BLOCK_DIM), s0 + 1)
         bounds.append(min(e, n_chain))
     vb = np.array(bounds)
     sb = sc0[vb]  # scalar bounds
     size = np.diff(sb)
-    if len(size) and size.max() > MAX_BLOCK_DIM:
+    nb = len(size)
+    if size.max() > MAX_BLOCK_DIM:
         return None
     n_t = int(sc0[n_chain])
-    # the scalar columns in the new order; H = AᵀA
-    new_col = (sc0[pos[var_of_col]] + (np.arange(n) - col0[var_of_col]))
-    A = sp.csc_matrix((vals, (rows, new_col[cols])), shape=(m, n))
-    H = (A.T @ A).tocoo()
-    r, c, h = H.row, H.col, H.data
-    nb = len(size)
-    M = int(size.max()) if nb else 0
+    # H's entries at the new scalar positions
+    new_col = sc0[pos[var_of_col]] + (np.arange(n) - col0[var_of_col])
+    r, c, h = new_col[H.row], new_col[H.col], H.data
+    blk = np.repeat(np.arange(nb), size)  # the block of each chain scalar
+    M = int(size.max())
     Dp = np.zeros((nb, M, M))
     Up = np.zeros((nb, M, M))
     tt = (r < n_t) & (c < n_t)  # the chain part
     rt, ct, ht = r[tt], c[tt], h[tt]
-    rq = np.searchsorted(sb, rt, side="right") - 1
-    cq = np.searchsorted(sb, ct, side="right") - 1
+    rq, cq = blk[rt], blk[ct]
     if np.any(np.abs(cq - rq) > 1):  # pragma: no cover - guaranteed by the blocks' construction
         return None
+    ro = rt - sb[rq]
     same, nxt = cq == rq, cq == rq + 1  # (the blocks below the diagonal: Uᵀ, by symmetry)
-    Dp[rq[same], rt[same] - sb[rq[same]], ct[same] - sb[rq[same]]] = ht[same]
-    Up[rq[nxt], rt[nxt] - sb[rq[nxt]], ct[nxt] - sb[rq[nxt] + 1]] = ht[nxt]
+    Dp[rq[same], ro[same], ct[same] - sb[rq[same]]] = ht[same]
+    Up[rq[nxt], ro[nxt], ct[nxt] - sb[rq[nxt] + 1]] = ht[nxt]
     n_b = n - n_t
     if n_b:
         bt = (r < n_t) & (c >= n_t)
@@ -136,22 +142,23 @@ def _chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys)
         bb = (r >= n_t) & (c >= n_t)
         Hbb = np.zeros((n_b, n_b))
         Hbb[r[bb] - n_t, c[bb] - n_t] = h[bb]
+    size_l = size.tolist()
     try:
         Sinv, F = [], []
-        S = Dp[0, :size[0], :size[0]]
+        S = Dp[0, :size_l[0], :size_l[0]]
         for q in range(nb):
-            mq = size[q]
+            mq = size_l[q]
             if q:
-                U = Up[q - 1, :size[q - 1], :mq]
-                S = Dp[q, :mq, :mq] - U.T @ F[q - 1]
+                S = Dp[q, :mq, :mq] - Up[q - 1, :size_l[q - 1], :mq].T @ F[q - 1]
             Si = _spd_inverse(S)
             Sinv.append(Si)
             if q + 1 < nb:
-                F.append(Si @ Up[q, :mq, :size[q + 1]])
-        Sig = [None] * nb
-        Sig[-1] = Sinv[-1]
+                F.append(Si @ Up[q, :mq, :size_l[q + 1]])
+        Sig = np.zeros((nb, M, M))
+        Sig[-1, :size_l[-1], :size_l[-1]] = nxt_sig = Sinv[-1]
         for q in range(nb - 2, -1, -1):
-            Sig[q] = Sinv[q] + F[q] @ Sig[q + 1] @ F[q].T
+            nxt_sig = Sinv[q] + F[q] @ nxt_sig @ F[q].T
+            Sig[q, :size_l[q], :size_l[q]] = nxt_sig
         if n_b:
             # Y = T⁻¹W with the same factorisation: T = L·diag(S_q)·Lᵀ, L's sub-diagonal F_qᵀ
             Z = [W[sb[0]:sb[1]]]
@@ -161,26 +168,28 @@ def _chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys)
             Y[-1] = Sinv[-1] @ Z[-1]
             for q in range(nb - 2, -1, -1):
                 Y[q] = Sinv[q] @ Z[q] - F[q] @ Y[q + 1]
-            Yall = np.vstack(Y)
-            Sbb = _spd_inverse(Hbb - W.T @ Yall)
+            Sbb = _spd_inverse(Hbb - W.T @ np.vstack(Y))
             for q in range(nb):
-                Sig[q] = Sig[q] + Y[q] @ Sbb @ Y[q].T
+                Sig[q, :size_l[q], :size_l[q]] += Y[q] @ Sbb @ Y[q].T
     except np.linalg.LinAlgError:
         return None
-    blk_of_var = np.searchsorted(vb, np.arange(n_chain), side="right") - 1
     index = {k: i for i, k in enumerate(all_keys)}
-    out = []
-    for key in keys:
-        if key not in index:
-            raise KeyError(f"key {gtsam.DefaultKeyFormatter(key)} is not in the graph")
-        v = pos[index[key]]
-        d = int(dims_o[v])
-        if v < n_chain:
-            q = blk_of_var[v]
-            o = int(sc0[v] - sb[q])
-            out.append(Sig[q][o:o + d, o:o + d].copy())
-        else:
-            o = int(sc0[v] - n_t)
-            out.append(Sbb[o:o + d, o:o + d].copy())
+    missing = [k for k in keys if k not in index]
+    if missing:
+        raise KeyError(f"key {gtsam.DefaultKeyFormatter(missing[0])} is not in the graph")
+    v = pos[[index[k] for k in keys]]
+    d = dims_o[v]
+    out = [None] * len(v)
+    in_chain = v < n_chain
+    for dd in np.unique(d[in_chain]):  # the chain's keys of one dimension at once
+        sel = np.flatnonzero(in_chain & (d == dd))
+        q = blk[sc0[v[sel]]]
+        o = sc0[v[sel]] - sb[q]
+        a = o[:, None] + np.arange(dd)
+        got = Sig[q[:, None, None], a[:, :, None], a[:, None, :]]
+        for i, g in zip(sel.tolist(), got):
+            out[i] = g
+    for i in np.flatnonzero(~in_chain).tolist():
+        o = int(sc0[v[i]] - n_t)
+        out[i] = Sbb[o:o + d[i], o:o + d[i]].copy()
     return out
-

@@ -40,10 +40,13 @@ class Preintegrated:
 
 
 def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.ndarray, bias_hat: np.ndarray,
-                 gyro_cov_ct: np.ndarray) -> Preintegrated:
+                 gyro_cov_ct: np.ndarray, running_q: np.ndarray | None = None) -> Preintegrated:
     """Preintegrate the intervals ``start[k] .. start[k] + length[k] − 1`` of samples ``gyr`` (N, 3)
     rad/s with steps ``dt`` (N,) s, bias linearisation point ``bias_hat`` (3,), gyro covariance
-    density ``gyro_cov_ct`` (3, 3) or one per interval (K, 3, 3), rad²/s.
+    density ``gyro_cov_ct`` (3, 3) or one per interval (K, 3, 3), rad²/s. ``running_q``
+    (K, ≥ max(length) + 1, 4): the running rotations already computed from the same samples and
+    bias (``Problem.interval_q``: ``running_q[k, j]`` after the interval's first j samples), else
+    computed here.
 
     The recursion in closed form: with ``P_j = E_1···E_j`` (the rotation after the interval's
     j-th sample), ``P_j·∂ΔR_j/∂b = P_{j−1}·∂ΔR_{j−1}/∂b − P_j·J_r(φ_j)·Δt_j`` and
@@ -68,13 +71,16 @@ def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.
     i = start[full][m_of] + np.arange(len(m_of)) - first[m_of]
     h = dt[i]
     phi = (gyr[i] - bias_hat) * h[:, None]
-    step = rot.exp(phi)
-    # P_j, the running product within each interval: one quaternion product per position j
-    Pq = np.empty_like(step)
-    Pq[first] = step[first]
-    for j in range(1, int(n.max())):
-        run = first[n > j]
-        Pq[run + j] = rot.mul(Pq[run + j - 1], step[run + j])
+    if running_q is not None:
+        Pq = running_q[full[m_of], np.arange(len(m_of)) - first[m_of] + 1]
+    else:
+        step = rot.exp(phi)
+        # P_j, the running product within each interval: one quaternion product per position j
+        Pq = np.empty_like(step)
+        Pq[first] = step[first]
+        for j in range(1, int(n.max())):
+            run = first[n > j]
+            Pq[run + j] = rot.mul(Pq[run + j - 1], step[run + j])
     P = rot.to_matrix(Pq)
     last = first + n - 1
     PL = P[last]

@@ -161,10 +161,12 @@ class Problem:
             pre_bin = np.round(np.log1p(var_x / v0) / 0.02).astype(int)
         else:
             pre_bin = np.zeros(self.n_kf, int)
-        # GTSAM's recursion in numpy (the factor is still GTSAM's AHRSFactor, built from the arrays)
+        # GTSAM's recursion in numpy (the factor is still GTSAM's AHRSFactor, built from the arrays);
+        # its running rotations are the interval rotations (the same samples and bias: the same numbers)
         K = self.n_kf
         return pre_bin, preintegrate(self.gyr, self.dt, self.kf_idx[:-1], self.interval_len[:-1], self.bias_rest,
-                                     self.gyro_cov_ct * np.exp(0.02 * pre_bin[:K - 1])[:, None, None])
+                                     self.gyro_cov_ct * np.exp(0.02 * pre_bin[:K - 1])[:, None, None],
+                                     running_q=self.interval_q[:-1])
 
     def _keyframe_measurements(self):
         """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""
