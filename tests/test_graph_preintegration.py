@@ -33,7 +33,10 @@ def _random_values(rng, k0, k1, b):
     return v
 
 
-def test_vectorised_preintegration_equals_gtsam_per_sample():
+@pytest.mark.parametrize("density", ["per-interval", "diagonal-scaled", "full"])
+def test_vectorised_preintegration_equals_gtsam_per_sample(density):
+    """One density per interval (K, 3, 3); the builder's diagonal density with per-interval
+    scales (one product per sample); a full (non-diagonal) density."""
     rng = np.random.default_rng(3)
     N = 400
     gyr = rng.normal(scale=6.0, size=(N, 3))  # up to ~15 rad/s: large steps, where Exp/J_r are not linear
@@ -42,8 +45,13 @@ def test_vectorised_preintegration_equals_gtsam_per_sample():
     start = np.array([0, 7, 8, 40, 100, 250])  # lengths 7, 1, 32, 60, 150, 150
     length = np.diff(np.append(start, N))
     cov_ct = np.diag([1e-4, 2e-4, 3e-4])
+    if density == "full":
+        cov_ct = cov_ct + 0.5e-4 * (np.ones((3, 3)) - np.eye(3))
     scale = 1 + rng.uniform(0, 2, len(start))  # one density per interval (the gyro scale bins)
-    pre = preintegrate(gyr, dt, start, length, bias_hat, cov_ct * scale[:, None, None])
+    if density == "per-interval":
+        pre = preintegrate(gyr, dt, start, length, bias_hat, cov_ct * scale[:, None, None])
+    else:
+        pre = preintegrate(gyr, dt, start, length, bias_hat, cov_ct, cov_scale=scale)
     for k in range(len(start)):
         pp, ref = _per_sample(gyr, dt, start[k], length[k], bias_hat, cov_ct * scale[k])
         assert pre.delta_t[k] == pytest.approx(ref.deltaTij(), abs=1e-14)
@@ -85,7 +93,7 @@ def test_builder_preintegration_reuses_the_problems_interval_rotations_exactly(p
     gb = GraphBuilder(prob)
     K = prob.n_kf
     own = preintegrate(prob.gyr, prob.dt, prob.kf_idx[:-1], prob.interval_len[:-1], prob.bias_rest,
-                       prob.gyro_cov_ct * np.exp(0.02 * gb.pre_bin[:K - 1])[:, None, None])
+                       prob.gyro_cov_ct, cov_scale=np.exp(0.02 * gb.pre_bin[:K - 1]))
     for name in ("delta_t", "delta_R", "dR_dbias", "cov"):
         assert np.array_equal(getattr(gb.preint, name), getattr(own, name)), name
 

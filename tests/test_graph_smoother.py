@@ -322,3 +322,33 @@ def test_batch_whole_passes_stop_once_the_point_stops_moving(monkeypatch):
     assert d.max() < max(0.01, 10 * np.degrees(ch[1]))
     with pytest.raises(ValueError, match="outer_tol_rad"):
         SmootherParams(outer_tol_rad=-1.0).validate()
+
+
+def test_the_modes_share_one_magnetometer_delay_estimate_per_recording(monkeypatch):
+    """With the caller's cache (the bench's), the magnetometer's delay is estimated once per
+    recording and every fg-* mode reuses it: the same track as computed alone; a recording with
+    one sample changed is a new estimate (content-keyed, never a stale reuse)."""
+    from fgfusion.fingerprints import ContentCache
+    from fgfusion.graph import problem
+
+    calls = []
+    real = problem.estimate_mag_delay
+    monkeypatch.setattr(problem, "estimate_mag_delay", lambda *a, **k: calls.append(1) or real(*a, **k))
+    seq = _short(2)
+    opts = dict(mag_delay_s="estimate", keyframe_every=10)
+    cache = ContentCache()
+    a = estimators.run("fg-isam2", seq, full=True, cache=cache, **opts)
+    b = estimators.run("fg-fixed-lag", seq, full=True, cache=cache, **opts)
+    c = estimators.run("fg-batch", seq, full=True, cache=cache, **opts)
+    assert len(calls) == 1
+    assert (a.info["mag_delay_reused"], b.info["mag_delay_reused"], c.info["mag_delay_reused"]) == (False, True, True)
+    alone = estimators.run("fg-fixed-lag", seq, full=True, **opts)
+    assert len(calls) == 2 and alone.info["mag_delay_reused"] is False
+    assert np.array_equal(b.track.quat_wxyz, alone.track.quat_wxyz) and np.array_equal(b.track.cov, alone.track.cov)
+    mag = seq.imu.mag.copy()
+    mag[100, 0] += 1.0
+    other = Sequence(ImuData(seq.imu.t, seq.imu.gyr, seq.imu.acc, mag, seq.imu.frame), seq.name, seq.nav_frame,
+                     seq.slam, seq.truth, seq.meta)
+    d = estimators.run("fg-fixed-lag", other, full=True, cache=cache, **opts)
+    assert len(calls) == 3 and d.info["mag_delay_reused"] is False
+    assert "mag_delay_reused" not in estimators.run("fg-batch", seq, full=True, cache=cache).info  # not estimated

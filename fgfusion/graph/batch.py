@@ -27,6 +27,20 @@ IRON_EXTRA_OUTER = 5
 # kernels and go on with whole passes (the steps alone left 21 at +0.45 deg)
 STEP_TOL_RAD = 1e-4
 STEP_RATIO_MAX = 0.3
+# COLAMD's elimination ordering up to this many variables (a fifth of where its deep Bayes tree
+# overflowed the stack), METIS above (_ordering)
+COLAMD_MAX_KEYS = 20_000
+
+
+def _ordering(graph: gtsam.NonlinearFactorGraph, n_keys: int) -> gtsam.Ordering:
+    """The elimination ordering: COLAMD up to ``COLAMD_MAX_KEYS`` variables, METIS above. On the
+    attitude chain COLAMD's elimination is ~2x faster (BROAD 02, 2 051 keys: 13 vs 30 ms, an LM
+    step 32 vs 60 ms), but its Bayes tree is as deep as the chain is long: GTSAM's recursion
+    overflowed the stack near 100k states (docs/conventions.md, facts; a Rot3 chain: 50k fine,
+    100k a segmentation fault), where METIS's nested dissection stays shallow."""
+    if n_keys <= COLAMD_MAX_KEYS:
+        return gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    return gtsam.Ordering.MetisNonlinearFactorGraph(graph)
 
 
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
@@ -42,8 +56,8 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     """``iron``: the hard/soft-iron variable and its regimes (graph/iron.py), estimated with the
     attitudes; ``start``: initial values of the keyframes and biases (else the initial guess)."""
     p = prob.p
-    gb = GraphBuilder(prob)
     t0 = time.perf_counter()
+    gb = GraphBuilder(prob)  # the preintegration: part of the build
     R0 = prob.initial_guess()
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -124,7 +138,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
             for f in lin:
                 graph.add(f)
             # one fill-reducing ordering for every pass (the graph's structure stays)
-            ordering = gtsam.Ordering.MetisNonlinearFactorGraph(graph)
+            ordering = _ordering(graph, values.size())
             lm_pass.setOrdering(ordering)
             lm_step.setOrdering(ordering)
         else:

@@ -10,33 +10,35 @@ from __future__ import annotations
 
 import dataclasses
 
+from ..fingerprints import ContentCache
 from ..types import OrientationTrack, Sequence
 from .params import SmootherParams
 from .smoother import SmootherResult, smooth
 
 
-def result(sequence: Sequence, method: str, **options) -> SmootherResult:
-    """The whole result of bench method ``method`` (``"fg-batch"``, ``"fg-isam2"``, ``"fg-fixed-lag"``)."""
+def result(sequence: Sequence, method: str, cache: ContentCache | None = None, **options) -> SmootherResult:
+    """The whole result of bench method ``method`` (``"fg-batch"``, ``"fg-isam2"``, ``"fg-fixed-lag"``);
+    ``cache``: the caller's, for what the three share per recording (:func:`smooth`)."""
     try:
         params = SmootherParams.from_options(**options)
     except ValueError as exc:  # name the method as well as the field
         raise ValueError(f"method {method}: {exc}") from None
-    return smooth(sequence, params, mode=method)
+    return smooth(sequence, params, mode=method, cache=cache)
 
 
-def run_batch(sequence: Sequence, **options) -> OrientationTrack:
+def run_batch(sequence: Sequence, cache: ContentCache | None = None, **options) -> OrientationTrack:
     """Levenberg–Marquardt over the whole sequence (non-causal)."""
-    return result(sequence, "fg-batch", **options).track
+    return result(sequence, "fg-batch", cache=cache, **options).track
 
 
-def run_isam2(sequence: Sequence, **options) -> OrientationTrack:
+def run_isam2(sequence: Sequence, cache: ContentCache | None = None, **options) -> OrientationTrack:
     """iSAM2 updated per keyframe; each state as first solved (causal)."""
-    return result(sequence, "fg-isam2", **options).track
+    return result(sequence, "fg-isam2", cache=cache, **options).track
 
 
-def run_fixed_lag(sequence: Sequence, **options) -> OrientationTrack:
+def run_fixed_lag(sequence: Sequence, cache: ContentCache | None = None, **options) -> OrientationTrack:
     """Incremental fixed-lag smoother; each state once the lag has passed."""
-    return result(sequence, "fg-fixed-lag", **options).track
+    return result(sequence, "fg-fixed-lag", cache=cache, **options).track
 
 
 def resolve_params(**options) -> dict:

@@ -40,10 +40,13 @@ class Preintegrated:
 
 
 def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.ndarray, bias_hat: np.ndarray,
-                 gyro_cov_ct: np.ndarray, running_q: np.ndarray | None = None) -> Preintegrated:
+                 gyro_cov_ct: np.ndarray, running_q: np.ndarray | None = None,
+                 cov_scale: np.ndarray | None = None) -> Preintegrated:
     """Preintegrate the intervals ``start[k] .. start[k] + length[k] − 1`` of samples ``gyr`` (N, 3)
     rad/s with steps ``dt`` (N,) s, bias linearisation point ``bias_hat`` (3,), gyro covariance
-    density ``gyro_cov_ct`` (3, 3) or one per interval (K, 3, 3), rad²/s. ``running_q``
+    density ``gyro_cov_ct`` (3, 3) or one per interval (K, 3, 3), rad²/s, times ``cov_scale[k]``
+    (K,) when given (the gyro-scale bins); a diagonal (3, 3) density takes one product per sample
+    (``P·diag(s)·Pᵀ`` from P's scaled columns) instead of two. ``running_q``
     (K, ≥ max(length) + 1, 4): the running rotations already computed from the same samples and
     bias (``Problem.interval_q``: ``running_q[k, j]`` after the interval's first j samples), else
     computed here.
@@ -56,7 +59,9 @@ def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.
     start = np.asarray(start, int)
     length = np.asarray(length, int)
     K = len(start)
-    cov_ct = np.broadcast_to(np.asarray(gyro_cov_ct, float), (K, 3, 3))
+    base = np.asarray(gyro_cov_ct, float)
+    diagonal = base.shape == (3, 3) and not np.any(base - np.diag(np.diag(base)))
+    cov_ct = np.broadcast_to(base, (K, 3, 3))
     dR = np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
     D = np.zeros((K, 3, 3))
     S = np.zeros((K, 3, 3))
@@ -87,7 +92,12 @@ def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.
     PLt = np.swapaxes(PL, 1, 2)
     sum_J = np.add.reduceat(P @ rot.right_jacobian(phi) * h[:, None, None], first, axis=0)
     Pt = np.ascontiguousarray(np.swapaxes(P, 1, 2))  # a strided operand takes numpy's slow matmul
-    sum_S = np.add.reduceat((P @ cov_ct[full][m_of]) @ Pt * h[:, None, None], first, axis=0)
+    if diagonal:
+        sum_S = np.add.reduceat((P * (np.diag(base) * h[:, None])[:, None, :]) @ Pt, first, axis=0)
+    else:
+        sum_S = np.add.reduceat((P @ cov_ct[full][m_of]) @ Pt * h[:, None, None], first, axis=0)
+    if cov_scale is not None:
+        sum_S *= np.asarray(cov_scale, float)[full][:, None, None]
     dR[full] = PL
     D[full] = -PLt @ sum_J
     S[full] = PLt @ sum_S @ PL

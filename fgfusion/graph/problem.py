@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from .. import rotations as rot
+from ..fingerprints import ContentCache, content_digest
 from ..magnetometer.supervisor import MagSupervisor, delay_rotation, estimate_mag_delay
 from ..sequence_setup import (
     G,  # standard gravity, defined once
@@ -59,9 +60,12 @@ class Problem:
     """Everything about a sequence that every solver shares (vectorised numpy)."""
 
     def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None, *,
-                 char: Characterisation | None = None, origin_t: float | None = None):
+                 char: Characterisation | None = None, origin_t: float | None = None,
+                 cache: ContentCache | None = None):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
-        # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag)
+        # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag);
+        # ``cache``: the caller's, for what every mode computes alike per recording (the
+        # magnetometer's running delay estimate)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
         p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
         self.seq, self.p = seq, p
@@ -88,10 +92,11 @@ class Problem:
         if imu.mag is not None and imu.mask is not None:
             self.mag_measured &= imu.mask
         self.mag_delay_s = None
+        self.mag_delay_reused = None  # the delay estimate taken from ``cache`` (None: not estimated)
         self.mag_gyro_gain = float((p.mag_gyro_gain if lookahead_s is None else p.mag_gyro_gain_online) or 0.0)
         if self.use_mag and p.mag_delay_s:
             if p.mag_delay_s == "estimate":
-                run = estimate_mag_delay(self.t, self.gyr, self.dt, imu.mag, measured=self.mag_measured)
+                run = self._mag_delay_estimate(cache)
                 if self.lookahead_s is None:  # batch: the whole sequence's estimate
                     tau = np.full(len(run), run[-1])
                 else:  # online: as known when the sample's factor is built (causal or + look-ahead)
@@ -132,19 +137,38 @@ class Problem:
         if self.use_slam:
             self._slam_measurements()
 
+    def _mag_delay_estimate(self, cache: ContentCache | None) -> np.ndarray:
+        """The magnetometer's running delay estimate (:func:`estimate_mag_delay`; causal, so every
+        mode indexes the same array): from ``cache`` when a mode has computed it on the same
+        samples (the key: a digest of everything it reads), else computed (and put there)."""
+        args = (self.t, self.gyr, self.dt, self.seq.imu.mag, self.mag_measured)
+        key = None
+        if cache is not None:
+            key = content_digest(["graph.problem.estimate_mag_delay", *args], strict=True)
+            run = cache.get(key)
+            if run is not None:
+                self.mag_delay_reused = True
+                return run
+        run = estimate_mag_delay(*args[:4], measured=args[4])
+        self.mag_delay_reused = False
+        if key is not None:
+            run.flags.writeable = False  # shared: a caller that writes into it fails
+            cache.put(key, run)
+        return run
+
     def interval_rotations(self, bias: np.ndarray) -> np.ndarray:
         """Q (K, L + 1, 4): the gyro rotation (bias b (3,) or (K, 3)) from keyframe k to its
         interval's sample kf_idx[k] + j (j = 0..L, held at the interval's end past it; L the longest
         interval): Q[k, interval_len[k]] is the step k -> k+1."""
         K, N = self.n_kf, len(self.t)
         bias = np.broadcast_to(np.asarray(bias, float), (K, 3))
+        # every sample's step at once, with its own keyframe's bias
+        steps = rot.exp((self.gyr - bias[self.kf_of_sample]) * self.dt[:, None])
         Q = np.zeros((K, self.interval_max + 1, 4))
         Q[:, 0, 0] = 1.0
         for j in range(self.interval_max):
             ok = j < self.interval_len
-            idx_c = np.minimum(self.kf_idx + j, N - 1)
-            step = rot.exp((self.gyr[idx_c] - bias) * self.dt[idx_c][:, None])
-            nxt = rot.mul(Q[:, j], step)
+            nxt = rot.mul(Q[:, j], steps[np.minimum(self.kf_idx + j, N - 1)])
             Q[:, j + 1] = np.where(ok[:, None], nxt, Q[:, j])
         return Q
 
@@ -165,8 +189,8 @@ class Problem:
         # its running rotations are the interval rotations (the same samples and bias: the same numbers)
         K = self.n_kf
         return pre_bin, preintegrate(self.gyr, self.dt, self.kf_idx[:-1], self.interval_len[:-1], self.bias_rest,
-                                     self.gyro_cov_ct * np.exp(0.02 * pre_bin[:K - 1])[:, None, None],
-                                     running_q=self.interval_q[:-1])
+                                     self.gyro_cov_ct, running_q=self.interval_q[:-1],
+                                     cov_scale=np.exp(0.02 * pre_bin[:K - 1]))
 
     def _keyframe_measurements(self):
         """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""

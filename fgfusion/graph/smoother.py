@@ -36,6 +36,7 @@ from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
 from .. import sequence_setup
+from ..fingerprints import ContentCache
 from ..types import OrientationTrack, Sequence
 from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _imu_rate, _inclination, _rot_matrices, akey, ckey
@@ -109,7 +110,8 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
     return params, look, prep_s
 
 
-def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode: str = "batch") -> SmootherResult:
+def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode: str = "batch",
+           cache: ContentCache | None = None) -> SmootherResult:
     """Estimate the orientation of ``sequence`` with the attitude factor graph.
 
     ``mode``: ``"batch"`` (Levenberg–Marquardt over the whole sequence, METIS ordering, with the
@@ -121,6 +123,10 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     Returns a :class:`SmootherResult` whose ``track`` is at the IMU time stamps in the sequence's
     navigation frame, with covariance (right perturbation, rad²) and extras ``gyro_bias`` (rad/s),
     ``q_nav_slam_wxyz``, ``q_imu_cam_wxyz`` (per sample, the estimate as known then), and flags.
+    ``cache``: the caller's :class:`~fgfusion.fingerprints.ContentCache` (the bench's, one per run):
+    what every mode computes alike from the same recording — the magnetometer's delay estimate
+    (``mag_delay_s="estimate"``) — is computed once per recording and reused (content-keyed;
+    ``info["mag_delay_reused"]`` says so).
     """
     mode = MODE_ALIASES.get(mode, mode)
     if mode not in MODES:
@@ -132,7 +138,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     timings: dict = {}
     t0 = time.perf_counter()
     params, look, prep_s = mode_params(sequence, params, mode)
-    prob = Problem(sequence, params, lookahead_s=look)
+    prob = Problem(sequence, params, lookahead_s=look, cache=cache)
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.n_kf
     A_hist = C_hist = None
@@ -213,6 +219,8 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     mag_cal = _mag_calibration_used(sequence, prob, out)
     track.mag_calibration = mag_cal  # for the bench row (its "mag calibration" column)
     info = {**out["info"], "mag_calibration": mag_cal}
+    if prob.mag_delay_reused is not None:
+        info["mag_delay_reused"] = prob.mag_delay_reused
     return SmootherResult(
         track=track, mode=mode, keyframe_t=prob.kf_t, keyframe_quat_wxyz=rot.from_matrix(Rk),
         keyframe_cov=cov_k, keyframe_bias_rad_s=bias_k, final_keyframe_quat_wxyz=rot.from_matrix(final_R),
