@@ -186,9 +186,9 @@ def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys,
 
 
 def _marginals_bayes_tree(gfg: gtsam.GaussianFactorGraph, keys, ordering: gtsam.Ordering | None = None) -> list:
-    """Marginal covariances from one METIS-ordered multifrontal elimination (scales to 100k keys,
-    where ``gtsam.Marginals`` crashed — docs/conventions.md, facts); ``ordering``: the solver's
-    (the same graph's structure), else computed here."""
+    """Marginal covariances from one multifrontal elimination (scales to 100k keys, where
+    ``gtsam.Marginals`` crashed — docs/conventions.md, facts); ``ordering``: the solver's (the same
+    graph's structure: COLAMD up to 20k variables, METIS above), else METIS computed here."""
     if ordering is None:
         ordering = gtsam.Ordering.MetisGaussianFactorGraph(gfg)
     try:
