@@ -39,6 +39,27 @@ def test_heading_sigma_is_the_seen_departure_over_the_horizontal_field():
     assert sup.heading_sigma(n1, d2, 0.0) == 0.0  # gain 0: off
 
 
+
+def test_heading_sigma_stays_while_the_reference_creeps_to_a_field_under_the_gates():
+    """A field 7 % stronger (under the 10 % gate) for 60 s of motion: the supervisor's current
+    reference follows it (τ 20 s), but it was never found homogeneous (no new field accepted), so
+    its σ stays the departure from the rest's field. Old code: the σ measured against the creeping
+    reference fell to 5 % of its first value (the field then pulled the heading at full weight)."""
+    n0, d0 = 45.0, np.radians(60.0)
+    sup = _supervisor(n0, d0)
+    for i in range(50):  # the rest
+        assert sup.step(0.1 * i, n0, d0, 0.0)
+    n1 = 1.07 * n0
+    sig = []
+    for i in range(50, 650):
+        sig.append(sup.heading_sigma(n1, d0, 2.0))
+        sup.step(0.1 * i, n1, d0, np.radians(30.0))
+    assert not sup.accepted and abs(sup.ref_n - n1) < 0.1 * abs(n1 - n0)  # the reference crept to it
+    assert sig[0] == pytest.approx(2.0 * (n1 - n0) / (n1 * np.cos(d0)), rel=1e-12)
+    assert sig[-1] == pytest.approx(sig[0], rel=1e-12)
+    assert sup.heading_sigma(n0, d0, 2.0) == 0.0  # back in the rest's field: not disturbed
+
+
 def _disturbed_sim(t0=40.0, t1=55.0):
     """sim:thesis with the field's horizontal direction turned by 8° and its norm 7 % up from
     t0 to t1 (a room's field that differs where the board is moved: under the gates)."""

@@ -186,9 +186,12 @@ class MagSupervisor:
         reference this sample is judged against)."""
         if not gain:
             return 0.0
-        # against every field found homogeneous so far (the rest's, each accepted new one, the
-        # current reference): a field back to one of them is not disturbed
-        refs = [(self.ref_n, self.ref_d), self.ref_first] + [(n, d) for _, n, d in self.accepted]
+        # against every field found homogeneous so far (the rest's, each accepted new one): a field
+        # back to one of them is not disturbed. Not the current reference: it creeps (τ ref_tau_s)
+        # towards any field under the gates, so a different field met where the board is moved
+        # (BROAD 10, 15: +8 %, its direction ~3° off) had its σ back to the floor within ~30 s and
+        # pulled the heading (fg-fixed-lag 15: 2.69 -> 1.77°, docs/smoother.md)
+        refs = [self.ref_first] + [(n, d) for _, n, d in self.accepted]
         seen = min(np.hypot(norm - n, norm * (dip - d)) for n, d in refs)
         return float(gain * seen / max(norm * np.cos(dip), 1e-12))
 
