@@ -252,7 +252,10 @@ def _brisk_rotation(tau_s, rate_hz=286.0, seconds=12.0, sub=4, seed=0):
 @pytest.mark.parametrize("tau", [0.0, 0.0128, 0.025])
 def test_magnetometer_delay_estimated_from_the_gyro_and_undone(tau):
     """The gyro/magnetometer consistency recovers a magnetometer delay without the truth, and the
-    corrected samples give the field at the sample times (against the generating rotation)."""
+    corrected samples give the field at the sample times (against the generating rotation). A
+    hard iron on the board (58 µT: BROAD 32's magnet) changes the estimate by < 0.2 ms: it turns
+    with the body, so the residual is taken at the best constant hard iron so far (before: 0 /
+    13.1 / 25.3 ms came out as 2.3 / 13.9 / 25.8 ms with it, −0.2 / 12.3 / 24.4 ms without)."""
     from fgfusion.magnetometer.supervisor import delay_corrected_mag, estimate_mag_delay
 
     t, gyr, mag, q, field, tau = _brisk_rotation(tau)  # tau on the generating grid
@@ -260,6 +263,8 @@ def test_magnetometer_delay_estimated_from_the_gyro_and_undone(tau):
     run = estimate_mag_delay(t, gyr, dt, mag)
     assert abs(run[-1] - tau) < 1e-3, (tau, run[-1])  # a 10 % delay error would show
     assert run[0] == 0.0 and abs(run[len(t) // 2] - tau) < 2e-3  # causal: from the motion so far
+    with_iron = estimate_mag_delay(t, gyr, dt, mag + np.array([30.0, -20.0, 45.0]))
+    assert np.abs(with_iron - run).max() < 2e-4, np.abs(with_iron - run).max()
     err = {k: np.sqrt(np.mean(np.sum((rot.rotate(q, m) - field) ** 2, axis=1)))
            for k, m in (("raw", mag), ("fixed", delay_corrected_mag(t, gyr, dt, mag, run[-1])))}
     assert err["fixed"] < 0.6, err  # the noise (0.3 µT per axis: 0.52 rms)

@@ -124,6 +124,23 @@ def test_the_calibrated_fields_heading_sigma_is_its_error_against_the_truth(data
     assert 0.5 < mc["heading_sigma_deg"] / actual < 2.0, (mc["heading_sigma_deg"], actual)
 
 
+def _late_field_with_iron(b, tau):
+    """sim:thesis at 200 Hz, its magnetometer τ late and a hard iron b on the board (no noise)."""
+    from scipy.spatial.transform import Slerp
+
+    from fgfusion.sim.thesis import simulate_thesis
+    from fgfusion.types import ImuData
+    seq = simulate_thesis(0, rate_hz=200.0, mag_hard_iron_uT=tuple(b), mag_sigma_mgauss=(0.0, 0.0, 0.0))
+    imu, tr = seq.imu, seq.truth
+    m_n = rot.rotate(tr.quat_wxyz[:1], imu.mag[:1] - b)[0]
+    # the field each sample measured τ earlier, the iron with it
+    slerp = Slerp(imu.t, rot.to_rotation(tr.quat_wxyz))
+    q_meas = rot.from_rotation(slerp(np.clip(imu.t - tau, imu.t[0], imu.t[-1])))
+    late = rot.rotate(rot.conj(q_meas), np.broadcast_to(m_n, (len(imu), 3))) + b
+    imu = ImuData(imu.t, imu.gyr, imu.acc, late, frame=imu.frame, mag_unit=imu.mag_unit)
+    return type(seq)(**{**seq.__dict__, "imu": imu}), m_n, slerp
+
+
 def test_the_calibrated_field_is_turned_to_its_time_stamp_after_the_calibration():
     """A magnetometer τ late, a hard iron on the board: the delay's turn (the gyro's rotation over
     τ) applies to the Earth's part of the field — the calibrated one — and not to the iron, which
@@ -131,27 +148,15 @@ def test_the_calibrated_field_is_turned_to_its_time_stamp_after_the_calibration(
     gives the Earth's field in X_k's frame (0.03 µT); calibrating the turned raw field erred by θ×b
     (0.77 µT here: 58 µT of hard iron, 30 ms; BROAD 32's 58 µT at 9 ms and 4 rad/s: ~2 µT, ~8° of
     heading)."""
-    from scipy.spatial.transform import Slerp
-
     from fgfusion.graph import SmootherParams
     from fgfusion.graph.problem import Problem
-    from fgfusion.sim.thesis import simulate_thesis
-    from fgfusion.types import ImuData
     b, tau = np.array([30.0, -20.0, 45.0]), 0.03
-    seq = simulate_thesis(0, rate_hz=200.0, mag_hard_iron_uT=tuple(b), mag_sigma_mgauss=(0.0, 0.0, 0.0))
-    imu, tr = seq.imu, seq.truth
-    m_n = rot.rotate(tr.quat_wxyz[:1], imu.mag[:1] - b)[0]
-    # the field each sample measured τ earlier, the iron with it
-    t_meas = np.clip(imu.t - tau, imu.t[0], imu.t[-1])
-    q_meas = rot.from_rotation(Slerp(imu.t, rot.to_rotation(tr.quat_wxyz))(t_meas))
-    late = rot.rotate(rot.conj(q_meas), np.broadcast_to(m_n, (len(imu), 3))) + b
-    seq = type(seq)(**{**seq.__dict__, "imu": ImuData(imu.t, imu.gyr, imu.acc, late, frame=imu.frame,
-                                                          mag_unit=imu.mag_unit)})
+    seq, m_n, slerp = _late_field_with_iron(b, tau)
     prob = Problem(seq, SmootherParams(profile="real", mag_delay_s=tau), lookahead_s=0.0)
     G, P = prob.iron_design()
     cal = G @ np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) - P @ b  # T = I, c = b: the true iron
     ks = np.flatnonzero(prob.kf_mag_count > 0)
-    R_kf = rot.to_matrix(rot.from_rotation(Slerp(imu.t, rot.to_rotation(tr.quat_wxyz))(prob.kf_t[ks])))
+    R_kf = rot.to_matrix(rot.from_rotation(slerp(prob.kf_t[ks])))
     earth = np.einsum("kji,j->ki", R_kf, m_n)  # the Earth's field in X_k's frame
     err = np.linalg.norm(cal[ks] - earth, axis=1)
     assert err.max() < 0.05, err.max()

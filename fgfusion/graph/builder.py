@@ -104,7 +104,8 @@ class GraphBuilder:
                     lin_values: gtsam.Values | None = None, extra_sigma=None, field=None) -> list:
         """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3);
         ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate;
-        ``extra_sigma`` (rad per keyframe): added to the heading σ (the online modes' seen disturbance,
+        ``extra_sigma`` (rad per keyframe): added to the heading σ, linearly (the one σ rule:
+        :meth:`MagSupervisor.heading_sigma`; the online modes' seen disturbance,
         or the online calibration's own error);
         ``lin_values``: Values already holding X_k = R (each factor copies its own keys);
         ``field`` (len(ks), 3): the body field to use instead of the raw keyframe field (the online

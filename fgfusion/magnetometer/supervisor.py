@@ -70,11 +70,30 @@ def estimate_mag_delay(t, gyr, dt, mag, grid_s=None, measured=None, max_gap_s: f
     frame turns in the body by the gyro's rotation, so ``m(t_i) = Exp(−θ_{i−1,i}) m(t_{i−1})`` for
     the delayed samples when τ is right: τ minimises the squared residual summed over the samples
     turning faster than 30 °/s so far (a grid, refined by a parabola); 0 until 200 such samples
-    have been seen (at rest the delay does not matter: the field does not turn). ``measured`` (N,)
+    have been seen (at rest the delay does not matter: the field does not turn). A hard iron b
+    (a magnet on the board) turns with the body, so the residual is taken with the best constant
+    b so far at each τ: ``min_b Σ |e_i − (I − Exp(−θ_i)) b|²``, to first order in θ ``Σ|e|² −
+    vᵀA⁻¹v`` with ``A = Σ(|θ|²I − θθᵀ)``, ``v = Σ θ×e`` (without it BROAD 32's 58 µT magnet took
+    the estimate from 9 ms to the grid's edge, −17.5 ms; 33's to 4 ms). ``measured`` (N,)
     bool: the magnetometer's own samples (``ImuData.mag_mask``); each is paired with the measured
     one before it, within ``max_gap_s`` (the gyro's rotation between them summed as increments).
     A growing recording: :class:`MagDelayEstimate` (this is its one call on the whole)."""
     return MagDelayEstimate(grid_s, max_gap_s).update(t, gyr, dt, mag, measured, len(t))
+
+
+def _min_over_hard_iron(sums: np.ndarray, ridge: float = 1e-4) -> np.ndarray:
+    """``Σ|e|² − vᵀ(A + ridge·I)⁻¹v`` for sums (..., 10, n) as :class:`MagDelayEstimate` keeps
+    them (the 3×3 solve by its adjugate; the ridge, a fraction of one fast sample's A, keeps b
+    bounded while the rotations have spanned too little to observe it)."""
+    c, vx, vy, vz, axx, ayy, azz, axy, axz, ayz = (sums[:, j] for j in range(10))
+    axx, ayy, azz = axx + ridge, ayy + ridge, azz + ridge
+    # adjugate of the symmetric A
+    cxx, cyy, czz = ayy * azz - ayz * ayz, axx * azz - axz * axz, axx * ayy - axy * axy
+    cxy, cxz, cyz = axz * ayz - axy * azz, axy * ayz - axz * ayy, axy * axz - axx * ayz
+    det = axx * cxx + axy * cxy + axz * cxz
+    quad = (vx * (cxx * vx + cxy * vy + cxz * vz) + vy * (cxy * vx + cyy * vy + cyz * vz)
+            + vz * (cxz * vx + cyz * vy + czz * vz))
+    return c - quad / det
 
 
 class MagDelayEstimate:
@@ -84,13 +103,15 @@ class MagDelayEstimate:
     sample once that much has arrived after it (:attr:`reach_s`)."""
 
     MIN_FAST = 200
+    BLOCK = 8192  # fast samples per block (the sums' memory: 10 per delay and sample)
 
     def __init__(self, grid_s=None, max_gap_s: float = 0.05):
         self.grid = np.arange(-0.02, 0.0601, 0.0025) if grid_s is None else np.asarray(grid_s, float)
         self.reach_s = max(0.0, -float(self.grid.min()))
         self.back_s = max(0.0, float(self.grid.max())) + max_gap_s  # how far before a sample it reads
         self.max_gap_s = float(max_gap_s)
-        self.cost = np.zeros(len(self.grid))  # the residuals summed over the fast samples so far
+        # the residuals' sums over the fast samples so far, per delay: Σ|e|², v (3), A (6: xx yy zz xy xz yz)
+        self.sums = np.zeros((len(self.grid), 10))
         self.n_fast = 0
         self.last = 0.0                       # the estimate at the last fast sample
         self.done = 0                          # samples added (the recording's index of the next)
@@ -121,28 +142,36 @@ class MagDelayEstimate:
         i = np.flatnonzero(fast)
         ip = prev[i]
         grid = self.grid
+        est = np.empty(len(i))
         if len(i):
-            cost = np.empty((len(grid), len(i)))  # one contiguous row per delay
             tt, c = _gyro_integral(t, gyr, dt)  # once for the whole grid
             c = [np.ascontiguousarray(c[:, j]) for j in range(3)]
-            m_now = [np.ascontiguousarray(mag[i, j]) for j in range(3)]
-            m_prev = [np.ascontiguousarray(mag[ip, j]) for j in range(3)]
-            t_prev, t_now = t[ip], t[i]
+        for s0 in range(0, len(i), self.BLOCK):  # in blocks: ten running sums per delay and sample
+            ib, ipb = i[s0:s0 + self.BLOCK], ip[s0:s0 + self.BLOCK]
+            terms = np.empty((len(grid), 10, len(ib)))  # per delay: |e|², n×e, |n|²I − nnᵀ
+            m_now = [np.ascontiguousarray(mag[ib, j]) for j in range(3)]
+            m_prev = [np.ascontiguousarray(mag[ipb, j]) for j in range(3)]
+            t_prev, t_now = t[ipb], t[ib]
             for g, tau in enumerate(grid):
-                # −θ, θ the gyro's rotation from t_prev − τ to t_now − τ (np.interp per component)
+                # n = −θ, θ the gyro's rotation from t_prev − τ to t_now − τ (np.interp per component)
                 neg_th = [np.interp(t_prev - tau, tt, cj) - np.interp(t_now - tau, tt, cj) for cj in c]
                 ex, ey, ez = (mn - mr for mn, mr in zip(m_now, _rotate_by(neg_th, m_prev)))
-                cost[g] = ex * ex + ey * ey + ez * ez
-            cost = np.cumsum(cost, axis=1).T + self.cost
+                nx, ny, nz = neg_th  # a hard iron's residual (I − Exp(n))·b ≈ −n × b
+                q = nx * nx + ny * ny + nz * nz
+                terms[g] = (ex * ex + ey * ey + ez * ez, ny * ez - nz * ey, nz * ex - nx * ez, nx * ey - ny * ex,
+                            q - nx * nx, q - ny * ny, q - nz * nz, -nx * ny, -nx * nz, -ny * nz)
+            sums = np.cumsum(terms, axis=2) + self.sums[:, :, None]
+            cost = _min_over_hard_iron(sums).T  # (block, grid)
             j = np.clip(np.argmin(cost, axis=1), 1, len(grid) - 2)
-            r = np.arange(len(i))
+            r = np.arange(len(ib))
             c0, c1, c2 = cost[r, j - 1], cost[r, j], cost[r, j + 1]
             den = c0 - 2 * c1 + c2
             off = np.where(den > 0, 0.5 * (c0 - c2) / np.where(den > 0, den, 1.0), 0.0)
-            est = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
-            est[: max(self.MIN_FAST - 1 - self.n_fast, 0)] = 0.0  # 0 until MIN_FAST fast samples
-            self.cost = cost[-1].copy()
-            self.n_fast += len(i)
+            eb = grid[j] + np.clip(off, -1, 1) * (grid[1] - grid[0])
+            eb[: max(self.MIN_FAST - 1 - self.n_fast, 0)] = 0.0  # 0 until MIN_FAST fast samples
+            est[s0:s0 + len(ib)] = eb
+            self.sums = sums[:, :, -1].copy()
+            self.n_fast += len(ib)
         # each sample gets the estimate of the last fast sample at or before it
         out[:] = self.last
         if len(i):
@@ -183,7 +212,13 @@ class MagSupervisor:
         the nearest reference in norm and in dip (µT: ``|m|·Δdip`` for the dip), over the horizontal field,
         times ``gain`` — a disturbance that moves the norm or the dip by this much may turn the
         horizontal direction by as much, and that part is unseen. Call before :meth:`step` (the
-        reference this sample is judged against)."""
+        reference this sample is judged against).
+
+        The one σ rule: this term, like the online calibration's own
+        (:meth:`~fgfusion.graph.iron.OnlineIron.heading_sigma_extra`), is *added* to the factor's
+        σ (:meth:`~fgfusion.graph.builder.GraphBuilder.mag_factors`), not in quadrature —
+        measured on BROAD's 22 trials: fg-isam2 1.750° added vs 1.760° in quadrature, fg-fixed-lag
+        1.573° vs 1.589° (each trial moves by up to 0.2° either way)."""
         if not gain:
             return 0.0
         # against every field found homogeneous so far (the rest's, each accepted new one): a field
