@@ -21,7 +21,8 @@
   0.2 s after its switch) and EuRoC V1_01 + a keyframe-rate VI-SLAM cut at 110 s. 0 up to
   round-off is causal (issue 30 item 1; tests/test_online_causal.py asserts < 1e-4°).
 * **live**: ``fgfusion record --live fg-isam2 | fg-fixed-lag --rate 400`` against the emulated
-  board at real time (speed 1, ``--live-s`` s): recorded %, estimated %, latency p50/p99.
+  board at real time (speed 1, ``--live-s`` s): recorded %, estimated %, latency p50/p99; the same
+  samples pushed one by one against the offline mode on them (max difference) and the truth.
 """
 
 from __future__ import annotations
@@ -183,6 +184,31 @@ def live_figures(seconds: float) -> None:
                           "--quiet", "--rate", "400", "--live", f"{m}:rest_s=3,declination_deg=4.5",
                           "--rerun", f"{tmp}/{m}.rrd"])
             print(next(s for s in buf.getvalue().splitlines() if s.startswith("live ")), flush=True)
+    # the same samples pushed one by one: against the offline mode on them and the simulated truth
+    import numpy as np
+
+    from fgfusion import rotations as rot
+    from fgfusion.device import live
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.smoother import smooth
+    from fgfusion.types import ImuData, Sequence
+    imu = seq.imu.slice(0, int(400 * min(seconds + 3.0, seq.imu.t[-1])))
+    truth = seq.truth.quat_wxyz[:len(imu)]
+    src = Sequence(ImuData(imu.t - imu.t[0], imu.gyr, imu.acc, imu.mag, frame="FRD"), name="live", nav_frame="NED",
+                   meta={"rest_s": 3.0})
+    print(f"{'method':>14s} {'live vs offline max °':>22s} {'median error live °':>20s} {'offline °':>10s}")
+    for m, mode in (("fg-isam2", "isam2"), ("fg-fixed-lag", "fixed_lag")):
+        est = live.make_estimator(f"{m}:rest_s=3,declination_deg=4.5", rate_hz=400)
+        got = []
+        for k in range(len(imu)):
+            got.extend(est.push(live.LiveSample(float(imu.t[k]), imu.gyr[k], imu.acc[k], imu.mag[k])))
+        got.extend(est.finish())
+        q = np.array([e.quat_wxyz for e in got])
+        ref = smooth(src, SmootherParams(rest_s=3.0, mag_declination_rad=np.radians(4.5), profile="real"), mode=mode)
+        d = np.degrees(rot.angle_between(q, ref.track.quat_wxyz))
+        e_live = np.median(np.degrees(rot.angle_between(q, truth)))
+        e_off = np.median(np.degrees(rot.angle_between(ref.track.quat_wxyz, truth)))
+        print(f"{m:>14s} {d.max():>22.2e} {e_live:>20.3f} {e_off:>10.3f}", flush=True)
 
 
 def main() -> None:

@@ -108,3 +108,24 @@ def tiny_recording(path: Path, method: str, step: int = 1) -> Path:
                    truth=OrientationTrack(t, q, frame="NED"))
     log_run(str(path), seq, {method: OrientationTrack(t[::step], q[::step], frame="NED")})
     return path
+
+
+
+def record_until(emu, path: str, board_s: float, **recorder_options) -> tuple:
+    """Record the emulated board ``emu`` to ``path`` until ``board_s`` board seconds (at most 60 s
+    of host time); returns ``(recorder, summary)``."""
+    import threading
+    import time
+
+    from fgfusion.device.recorder import Recorder
+
+    rec = Recorder(emu.port, path, **recorder_options)
+
+    def watch():
+        deadline = time.monotonic() + 60
+        while emu.board_time_s < board_s and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rec.stop()
+
+    threading.Thread(target=watch, daemon=True).start()
+    return rec, rec.run()

@@ -3,16 +3,13 @@ emulator and the recorder it tracks the simulated truth; windowed methods and er
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
+from conftest import record_until
 
 from fgfusion import datasets, metrics
 from fgfusion.device import live
 from fgfusion.device.emulator import InemoEmulator
-from fgfusion.device.recorder import Recorder
 from fgfusion.methods.baseline import run_ahrs_ekf
 from fgfusion.sim.thesis import simulate_thesis
 from fgfusion.types import Sequence
@@ -61,16 +58,7 @@ def test_live_through_emulator_and_recorder(tmp_path):
     runner.sinks.append(lambda name, e: got.append(e))
     # speed 10: the step-by-step numpy EKF takes ~1 ms a sample, the host must keep up
     with InemoEmulator(seq.imu, seed=0, speed=10) as emu:
-        rec = Recorder(emu.port, path, on_sample=runner.on_sample, stall_timeout_s=1.0)
-
-        def watch():
-            deadline = time.monotonic() + 30
-            while emu.board_time_s < 24 and time.monotonic() < deadline:
-                time.sleep(0.02)
-            rec.stop()
-
-        threading.Thread(target=watch, daemon=True).start()
-        summary = rec.run()
+        _, summary = record_until(emu, path, 24.0, on_sample=runner.on_sample, stall_timeout_s=1.0)
     runner.finish()
     assert runner.failed is None and summary.gaps == 0
     assert len(got) == summary.samples > 1000

@@ -8,17 +8,16 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
+from conftest import record_until
 
 from fgfusion import datasets
 from fgfusion.device import protocol as p
 from fgfusion.device.emulator import R_FRD_SENSOR, Faults, InemoEmulator
 from fgfusion.device.faultcheck import check
-from fgfusion.device.recorder import Recorder
 from fgfusion.io.inemo_log import read_log
 from fgfusion.sim.thesis import simulate_thesis
 
@@ -26,19 +25,6 @@ from fgfusion.sim.thesis import simulate_thesis
 @pytest.fixture(scope="module")
 def sim():
     return simulate_thesis(3, duration_s=150.0, rate_hz=50.0)
-
-
-def _record_until(emu: InemoEmulator, path: str, board_s: float, **kw) -> tuple:
-    rec = Recorder(emu.port, path, **kw)
-
-    def watch():
-        deadline = time.monotonic() + 60
-        while emu.board_time_s < board_s and time.monotonic() < deadline:
-            time.sleep(0.02)
-        rec.stop()
-
-    threading.Thread(target=watch, daemon=True).start()
-    return rec, rec.run()
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +38,7 @@ def faulty_run(sim, tmp_path_factory):
                           "stall=30:0.5;50:16,disconnect=80:4")
     emu = InemoEmulator(sim.imu, faults=faults, seed=5, speed=20, first_counter=65000)
     with emu:
-        rec, summary = _record_until(emu, path, 120.0, stall_timeout_s=0.4, cmd_timeout_s=0.3,
+        rec, summary = record_until(emu, path, 120.0, stall_timeout_s=0.4, cmd_timeout_s=0.3,
                                      reopen_backoff_s=0.05)
     return path, emu, summary
 
@@ -143,7 +129,7 @@ def test_log_loads_in_si_and_matches_the_simulated_motion(faulty_run, sim):
 def test_calibrated_mode_scales(sim, tmp_path):
     path = str(tmp_path / "cal.log")
     with InemoEmulator(sim.imu, seed=1, speed=20) as emu:
-        _, summary = _record_until(emu, path, 8.0, mode=p.OutputMode(raw=False), stall_timeout_s=1.0)
+        _, summary = record_until(emu, path, 8.0, mode=p.OutputMode(raw=False), stall_timeout_s=1.0)
     assert summary.samples > 100
     seq = datasets.load(f"inemo:{path}:body=frd")[0]
     rows = read_log(path)["rows"]
@@ -160,7 +146,7 @@ def test_appending_continues_the_session_numbering(sim, tmp_path):
     path = str(tmp_path / "two.log")
     with InemoEmulator(sim.imu, seed=6, speed=20) as emu:
         for _ in range(2):
-            _record_until(emu, path, emu.board_time_s + 3.0, stall_timeout_s=1.0)
+            record_until(emu, path, emu.board_time_s + 3.0, stall_timeout_s=1.0)
     seqs = datasets.load(f"inemo:{path}:split_sessions=true")
     assert [s.name.rsplit("-s", 1)[1] for s in seqs] == ["1", "2"]
     assert all(len(s.imu) > 50 for s in seqs)

@@ -1,46 +1,122 @@
 """The factor graph live (``record --live fg-isam2`` / ``fg-fixed-lag``): :class:`LiveGraph`.
 
-The online graph of :mod:`fgfusion.graph.online` is built from a whole :class:`~fgfusion.graph.problem.Problem`
-(every keyframe's measurements prepared at once, vectorised); a board streams one sample at a time.
-This adapter keeps its own incremental GTSAM solver (iSAM2, or the incremental fixed-lag smoother
-with its lag) and adds, keyframe by keyframe, the IMU-only factors of the same model with the same
-parameters (:class:`~fgfusion.graph.params.SmootherParams`, the "real" profile): the gyro
-preintegration (GTSAM's ``AHRSFactor``, per sample), the bias random walk, the gravity direction
-(the specific force over the keyframe interval in X_k's frame, Cauchy, σ from the accelerometer
-noise, the floor, ``|‖f‖ − g|`` and ``|ω|``), the heading from the magnetometer linearised at the
-prediction and gated by the online modes' disturbance supervisor
-(:class:`~fgfusion.magnetometer.supervisor.MagSupervisor`). The characterisation is the graph's
-(:func:`~fgfusion.graph.params.characterise`) of the first ``rest_s`` seconds (hold the board still:
-the preparation). Not here (yet): the 2 s gravity window, the rest factors, the magnetometer delay
-and the SLAM — an IMU-only live estimate.
+A thin user of the online modes' loop (:class:`fgfusion.graph.online.OnlineGraph`): samples are
+pushed as they arrive; at each keyframe the recording so far is prepared as the offline modes
+prepare it (:class:`~fgfusion.graph.problem.Problem`, the parameters of
+:func:`fgfusion.graph.smoother.mode_params`) and the graph is advanced by the new keyframes, so
+live has the online modes' factors, σ rules, magnetometer supervisor and online iron
+(``graph/iron.OnlineIron``), ``update_every``, rest factors, 2 s gravity window and (an option)
+the magnetometer delay — and over the same samples gives the offline ``fg-isam2`` / ``fg-fixed-lag`` estimates
+(``tests/test_device_live_graph.py``).
 
-Each sample gets an estimate: iSAM2 — the last solved keyframe propagated with the bias-corrected
-gyro to the sample (causal, at once); fixed-lag — the samples of a keyframe interval once it
-leaves the lag (``lag_s`` late), from the smoothed keyframe. ``update_ms`` holds the solver's
-per-update cost.
+The cost stays bounded: each keyframe's Problem is built on the last few seconds only (what a
+keyframe's factors read: the gravity window, the rest detection, the look-ahead) with the initial
+rest's characterisation and the recording's keyframe grid (``Problem(char=, origin_t=)``); the
+keyframes' prepared values are kept in :class:`_Keyframes` (a Problem holding keyframes only, which
+the loop reads), and the magnetometer's running delay estimate is carried
+(:class:`~fgfusion.magnetometer.supervisor.MagDelayEstimate`).
+
+Each sample's estimate is the offline one (its keyframe's record propagated with the gyro),
+emitted once its keyframe is recorded: iSAM2 — at the next keyframe (≤ 1 / ``keyframe_rate_hz``;
++ 20 ms with ``mag_delay_s="estimate"``: the delay estimate reads 20 ms past a sample);
+fixed-lag — once it leaves the lag (the ``lookahead_s`` named on the ``record`` line). Where live
+may differ from offline, by what it cannot know yet: with ``mag_delay_s="estimate"``, fixed-lag's
+magnetometer-delay estimate for the samples within the look-ahead
+of an update (offline reads it up to ``lookahead_s`` later: the disturbance supervisor's look at
+the field ahead; on BROAD 33 no difference shows). ``update_ms`` holds the solver's per-update
+cost.
 """
 
 from __future__ import annotations
 
-import time
-
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, X
-from scipy.spatial.transform import Rotation
 
-from .. import rotations as rot
-from ..graph import factors as fx
-from ..graph.params import SmootherParams, characterise
-from ..magnetometer.supervisor import MagSupervisor
-from ..sequence_setup import G
+from ..graph.builder import _imu_rate
+from ..graph.online import OnlineGraph
+from ..graph.params import SmootherParams
+from ..graph.preintegration import Preintegrated
+from ..graph.problem import Problem
+from ..graph.smoother import _estimate_lookahead_s, mode_params
+from ..magnetometer.supervisor import MagDelayEstimate
+from ..sequence_setup import gyro_rates
 from ..types import ImuData, Sequence
 from .samples import Estimate, LiveSample
+
+# per-keyframe arrays of a Problem about its own samples (indices, the intervals' rotations over them)
+_SAMPLE_BOUND = ("kf_idx", "interval_len", "interval_q")
+
+
+class _Keyframes(Problem):
+    """The keyframes prepared so far (a :class:`Problem` without its samples): what each
+    keyframe's Problem gave for it (every per-keyframe array of a Problem: those of length
+    ``n_kf``), its interval's preintegration and its online-iron design rows; the rest of a
+    Problem's state (parameters, characterisation, references: one per recording) from the first."""
+
+    def __init__(self, first: Problem):  # noqa: D107 - no Problem.__init__: keyframes only
+        K, N = first.n_kf, len(first.t)
+        if K == N:
+            raise ValueError("live graph: a keyframe per sample (keyframe_rate_hz at the IMU's rate) is not supported")
+        self.per_kf = []
+        for name, v in vars(first).items():
+            if name in _SAMPLE_BOUND:
+                continue
+            if isinstance(v, np.ndarray) and v.ndim and len(v) == K:
+                self.per_kf.append(name)
+                setattr(self, name, v[:0].copy())
+            elif not (isinstance(v, np.ndarray) and v.ndim and len(v) == N) and not name.startswith("_kf_samples"):
+                setattr(self, name, v)  # one per recording (per-sample arrays left out)
+        self.use_slam = False
+        self.n_kf = 0
+        self.kf_sample = np.zeros(0, int)  # each keyframe's sample (the recording's index)
+        self.pre_bin = np.zeros(0, int)
+        self.pre = Preintegrated(np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+        self.iron_G, self.iron_P = np.zeros((0, 3, 6)), np.zeros((0, 3, 3))
+
+    def put(self, prob: Problem, local: np.ndarray, glob: np.ndarray, samples: np.ndarray, iron: bool) -> None:
+        """Keyframes ``local`` of ``prob`` are the recording's keyframes ``glob`` (consecutive, the
+        first at most ``n_kf``), at its samples ``samples``."""
+        if not len(local):
+            return
+        g0 = int(glob[0])
+        if g0 > self.n_kf or np.any(np.diff(glob) != 1):
+            raise RuntimeError("live graph: keyframes must be added in order")
+
+        def put_rows(cur, new):
+            """``cur`` (a view of its first rows into a store that doubles) with rows g0.. = new."""
+            size = max(len(cur), g0 + len(new))
+            base = cur.base if cur.base is not None else cur
+            if len(base) < size or base.shape[1:] != cur.shape[1:]:
+                grown = np.zeros((max(2 * len(base), size, 16),) + cur.shape[1:], cur.dtype)
+                grown[:len(cur)] = cur
+                base = grown
+            base[g0:g0 + len(new)] = new
+            return base[:size]
+
+        for name in self.per_kf:
+            setattr(self, name, put_rows(getattr(self, name), getattr(prob, name)[local]))
+        self.kf_sample = put_rows(self.kf_sample, samples)
+        pre_bin, pre = prob.preintegrated()
+        self.pre_bin = put_rows(self.pre_bin, pre_bin[local])
+        whole = local[local < prob.n_kf - 1]  # interval k -> k+1: where keyframe k+1 is in prob
+        self.pre = Preintegrated(*(put_rows(getattr(self.pre, f), getattr(pre, f)[whole])
+                                   for f in ("delta_t", "delta_R", "dR_dbias", "cov")))
+        if iron:
+            G, P = prob.iron_design()
+            self.iron_G, self.iron_P = put_rows(self.iron_G, G[local]), put_rows(self.iron_P, P[local])
+        self.n_kf = max(self.n_kf, g0 + len(local))
+
+    def preintegrated(self):
+        return self.pre_bin, self.pre
+
+    def iron_design(self):
+        return self.iron_G, self.iron_P
 
 
 class LiveGraph:
     """``mode``: "isam2" or "fixed_lag" (module doc). ``rest_s``: the initial rest characterised
-    (the preparation: no estimate before it ends, then the rest's samples at once)."""
+    (the preparation: no estimate before it ends, then the rest's samples at once); ``lag_s``,
+    ``declination_deg``, ``use_mag`` and any :class:`SmootherParams` field as options (the
+    "real" profile's defaults)."""
 
     def __init__(self, mode: str = "isam2", *, rest_s: float = 5.0, lag_s: float = 3.0, use_mag: bool = True,
                  declination_deg: float = 0.0, rate_hz: float = 400.0, **options):
@@ -48,234 +124,237 @@ class LiveGraph:
             raise ValueError(f"live graph: mode must be 'isam2' or 'fixed_lag', got {mode!r}")
         self.mode = mode
         self.name = "fg-isam2" if mode == "isam2" else "fg-fixed-lag"
-        self.rest_s, self.use_mag = float(rest_s), bool(use_mag)
-        self.p = SmootherParams(lag_s=float(lag_s), mag_declination_rad=float(np.radians(declination_deg)),
-                                profile="real", **options)
+        options.setdefault("profile", "real")
+        self.params = SmootherParams.from_options(lag_s=float(lag_s), rest_s=float(rest_s), use_mag=bool(use_mag),
+                                                  mag_declination_rad=float(np.radians(declination_deg)), **options)
+        if self.params.online_mag_linearize == "initial_guess":
+            raise ValueError("live graph: online_mag_linearize='initial_guess' needs the whole recording")
+        self.rest_s = float(rest_s)
         self.rate_hz = float(rate_hz)
-        self.lookahead_s = 0.0 if mode == "isam2" else float(lag_s) + 2.0 / self.p.keyframe_rate_hz
-        self._buf: list[LiveSample] = []
-        self.ready = False
-        self.update_ms: list[float] = []
-
-    # ---- preparation ----------------------------------------------------------------------------
-    def _setup(self) -> list[Estimate]:
-        buf = self._buf
-        mag = None if (not self.use_mag or buf[0].mag is None) else np.array([s.mag for s in buf])
-        imu = ImuData(np.array([s.t for s in buf]), np.array([s.gyr for s in buf]), np.array([s.acc for s in buf]),
-                      mag, frame="FRD")
-        seq = Sequence(imu, name="live", nav_frame="NED", meta={"rest_s": self.rest_s})
-        p = self.p.resolved(seq)
-        self.p = p
-        c = characterise(seq, p)
-        self.bias0 = c.gyro_bias_rad_s.copy()
-        self.bias = self.bias0.copy()
-        gs = c.gyro_sigma_rad_s if p.gyro_sigma_rad_s is None else np.full(3, p.gyro_sigma_rad_s)
-        dt = 1.0 / self.rate_hz
-        self.gyro_cov_ct = np.diag(gs**2 * dt)
-        self.var_a = c.acc_sigma_m_s2**2
-        self.mag_var = None if c.mag_sigma is None else c.mag_sigma**2
-        self.up = fx.up_vector("NED")
-        self.psi_ref = fx.heading_reference("NED", float(p.mag_declination_rad or 0.0))
-        self.nref = gtsam.Unit3(self.up)
-        self.cauchy = gtsam.noiseModel.mEstimator.Cauchy.Create(p.gravity_huber_k)
-        self.pre_params = gtsam.PreintegratedRotationParams()
-        self.pre_params.setGyroscopeCovariance(self.gyro_cov_ct)
-        # TRIAD from the rest's mean specific force (up) and field (north, horizontal)
-        f = imu.acc.mean(0)
-        u_b = f / np.linalg.norm(f)
-        vecs_b, vecs_n = [u_b], [self.up]
-        if mag is not None:
-            m = mag.mean(0)
-            h = m - (m @ u_b) * u_b
-            vecs_b.append(h / np.linalg.norm(h))
-            vecs_n.append(np.array([np.cos(self.psi_ref), np.sin(self.psi_ref), 0.0]))
-        else:
-            vecs_b.append(np.cross(u_b, [0.0, 1.0, 0.0]) if abs(u_b[1]) < 0.9 else np.cross(u_b, [1.0, 0.0, 0.0]))
-            vecs_n.append(np.cross(self.up, [0.0, 1.0, 0.0]))
-        R0 = Rotation.align_vectors(np.array(vecs_n), np.array(vecs_b), weights=[1e6, 1.0])[0].as_matrix()
-        self.sup = None
-        if mag is not None and (p.mag_gate_norm or p.mag_gate_dip_rad):
-            hn = R0 @ mag.mean(0)
-            dip = float(np.arcsin(np.clip(hn @ (-self.up) / np.linalg.norm(hn), -1, 1)))
-            self.sup = MagSupervisor(p, float(np.median(np.linalg.norm(mag, axis=1))), dip)
-        ip = gtsam.ISAM2Params()
-        thr = gtsam.ISAM2ThresholdMap()
-        thr.insert(("x", np.full(3, p.isam2_relinearize_threshold)))
-        thr.insert(("b", np.full(3, p.isam2_relinearize_threshold * 0.1)))
-        ip.setRelinearizeThreshold(thr)
-        ip.relinearizeSkip = int(p.isam2_relinearize_skip)
-        ip.setFactorization(str(p.isam2_factorization).upper())
-        ip.findUnusedFactorSlots = self.mode == "fixed_lag"
-        self.solver = (gtsam.IncrementalFixedLagSmoother(p.lag_s, ip) if self.mode == "fixed_lag"
-                       else gtsam.ISAM2(ip))
-        self.t0 = buf[0].t
-        self.k = 0
-        self.bias_key = 0
-        self.R_kf = R0          # the last solved keyframe (iSAM2) / the prediction's start
-        self.R_pred = R0        # the gyro prediction at the current sample
-        self.R_out = R0         # iSAM2's output: the solved keyframe propagated
-        nf, nv = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        nv.insert(X(0), fx.rot3(R0))
-        nv.insert(B(0), self.bias0)
-        nf.add(gtsam.PriorFactorPoint3(B(0), self.bias0,
-                                       gtsam.noiseModel.Isotropic.Sigma(3, p.bias_prior_sigma_rad_s)))
-        # the rest's TRIAD holds X_0 (its tilt from the mean specific force; its heading from the
-        # field, or fixed: without a magnetometer the heading is free)
-        nf.add(gtsam.PriorFactorRot3(X(0), fx.rot3(R0), gtsam.noiseModel.Isotropic.Sigma(
-            3, float(p.gravity_floor_rad) if mag is not None else 1e-3)))
-        # the first keyframe's gravity (and heading) from the rest
-        self._kf_t = [buf[0].t]
-        self._kf_R: dict[int, np.ndarray] = {}
-        self._update(nf, nv, {X(0): 0.0, B(0): 0.0}, 0)
-        self._new_interval()
-        self._pending_kf: dict[int, list[tuple[float, np.ndarray]]] = {}
-        self.ready = True
-        pending, self._buf = buf[1:], []
-        out = [Estimate(buf[0].t, rot.from_matrix(R0), extras={"preparation": True})]
-        for s in pending:
-            out.extend(self._step(s, prev_t=None))
-        return out
-
-    def _new_interval(self):
-        self.pim = gtsam.PreintegratedAhrsMeasurements(self.pre_params, self.bias0)
-        self.R_rel = np.eye(3)
-        self.f_sum = np.zeros(3)
-        self.m_sum = np.zeros(3)
-        self.fn_sum = self.fd_sum = self.w_sum = 0.0
+        cap = 1 << 12
+        self._t, self._gyr, self._acc, self._mag = np.zeros(cap), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros((cap, 3))
+        self._stamp = np.zeros(cap)  # the samples' own stamps (the estimates carry them)
+        self._has_mag: bool | None = None
+        self.t0: float | None = None  # the first sample's time: the recording is held from 0 (as a loaded log)
         self.n = 0
-        self._interval: list[tuple[float, np.ndarray]] = []
+        self.graph: OnlineGraph | None = None
+        self.kf: _Keyframes | None = None
+        self.ready = False
+        self.lookahead_s = 0.0 if mode == "isam2" else None
+        self.update_ms: list[float] = []
+        self._emitted = 0    # samples emitted
+        self._final = 0      # keyframes whose prepared values are final
+        self._next_check = -np.inf
 
-    # ---- one sample -------------------------------------------------------------------------------
-    def _step(self, s: LiveSample, prev_t) -> list[Estimate]:
-        last = self._last_t if hasattr(self, "_last_t") else self.t0
-        dt = s.t - last
-        self._last_t = s.t
-        if dt <= 0:
-            return []
-        # the sample's rate covers (t_{i-1}, t_i] (the real profile's "backward" interval)
-        w = s.gyr - self.bias
-        dR = rot.exp_matrix(w * dt)
-        self.pim.integrateMeasurement(s.gyr, dt)
-        self.R_rel = self.R_rel @ dR
-        self.R_out = self.R_out @ dR
-        self.f_sum += self.R_rel @ s.acc
-        fn = float(np.linalg.norm(s.acc))
-        self.fn_sum += fn
-        self.fd_sum += abs(fn - G)
-        self.w_sum += float(np.linalg.norm(s.gyr - self.bias0))
-        if s.mag is not None and self.use_mag:
-            self.m_sum += self.R_rel @ s.mag
+    # ---- the recording so far ----------------------------------------------------------------
+    def _append(self, s: LiveSample) -> None:
+        if self.n == len(self._t):
+            grow = len(self._t)
+            self._t = np.concatenate([self._t, np.zeros(grow)])
+            self._stamp = np.concatenate([self._stamp, np.zeros(grow)])
+            for name in ("_gyr", "_acc", "_mag"):
+                setattr(self, name, np.concatenate([getattr(self, name), np.zeros((grow, 3))]))
+        if self.t0 is None:
+            self.t0 = float(s.t)
+            self._has_mag = s.mag is not None and self.params.use_mag
+        i = self.n
+        self._t[i], self._stamp[i], self._gyr[i], self._acc[i] = s.t - self.t0, s.t, s.gyr, s.acc
+        if self._has_mag:
+            if s.mag is None:
+                raise ValueError(f"live graph: the sample at t = {s.t} s has no magnetometer field (the first had one)")
+            self._mag[i] = s.mag
         self.n += 1
-        self._interval.append((s.t, s.gyr))
-        out = []
-        if self.mode == "isam2":
-            out.append(Estimate(s.t, rot.from_matrix(self.R_out), extras={"gyro_bias": self.bias.copy()}))
-        if s.t - self._kf_t[-1] >= 1.0 / self.p.keyframe_rate_hz - 0.25 * dt:
-            out.extend(self._keyframe(s.t))
-        return out
 
-    def _keyframe(self, t: float) -> list[Estimate]:
-        p = self.p
-        k = self.k + 1
-        nf, nv = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        R_pred = self.R_kf @ self.R_rel
-        nv.insert(X(k), fx.rot3(R_pred))
-        stamps = {X(k): t - self.t0}
-        j = int(np.floor((t - self.t0) / p.bias_every_s + 1e-9))
-        if j != self.bias_key:
-            nv.insert(B(j), self.bias)
-            sb = p.bias_walk_rad_s_per_sqrt_s * np.sqrt(max(j - self.bias_key, 1) * p.bias_every_s)
-            nf.add(gtsam.BetweenFactorPoint3(B(self.bias_key), B(j), np.zeros(3),
-                                             gtsam.noiseModel.Isotropic.Sigma(3, sb)))
-        stamps[B(j)] = t - self.t0
-        nf.add(gtsam.AHRSFactor(X(self.k), X(k), B(self.bias_key), self.pim))
-        n = self.n
-        # gravity: the interval's specific force in X_k's frame (problem.py's _keyframe_measurements)
-        fk = self.R_rel.T @ (self.f_sum / n)
-        u = fk / np.linalg.norm(fk)
-        var_perp = 0.5 * (self.var_a.sum() - (u**2) @ self.var_a)
-        var_par = (u**2) @ self.var_a
-        dev = max(self.fd_sum / n - np.sqrt(2 / np.pi * var_par), abs(self.fn_sum / n - G)) / G
-        sig = (np.sqrt(var_perp / G**2 / n + p.gravity_floor_rad**2) + p.gravity_dyn_gain * dev
-               + p.gravity_gyro_gain * self.w_sum / n)
-        model = gtsam.noiseModel.Robust.Create(self.cauchy, gtsam.noiseModel.Isotropic.Sigma(2, float(sig)))
-        nf.add(gtsam.AttitudeFactorRot3(X(k), self.nref, model, gtsam.Unit3(fk)))
-        if self.use_mag and self.mag_var is not None and np.any(self.m_sum):
-            mk = self.R_rel.T @ (self.m_sum / n)
-            h = R_pred @ mk
-            ok = True
-            s_dist = 0.0
-            if self.sup is not None:
-                dip = float(np.arcsin(np.clip(h @ (-self.up) / max(np.linalg.norm(h), 1e-12), -1, 1)))
-                s_dist = self.sup.heading_sigma(float(np.linalg.norm(mk)), dip, float(p.mag_disturbance_gain or 0.0))
-                ok = self.sup.step(t - self.t0, float(np.linalg.norm(mk)), dip, self.w_sum / n)
-            r0, J = fx.heading_residual_jacobian(R_pred[None], mk[None], self.psi_ref)
-            wv = np.cross(self.up, h)
-            hxy = max(float(np.linalg.norm(wv)), 1e-12)
-            wb = R_pred.T @ (wv / hxy)
-            sm = (np.sqrt((wb**2) @ self.mag_var / hxy**2 / n + p.mag_floor_rad**2)
-                  + float(p.mag_gyro_gain_online or 0.0) * self.w_sum / n + s_dist)
-            wt = fx.cauchy_weight(np.abs(r0) / sm, p.mag_huber_k) if ok else np.full(1, 1e-12)
-            v = gtsam.Values()
-            v.insert(X(k), fx.rot3(R_pred))
-            keys = np.array([[X(k)]], dtype=np.uint64)
-            nf.add(fx.whitened_linear_factors(keys, [J], r0[:, None], (np.sqrt(wt) / sm)[:, None, None], v)[0])
-        interval = self._interval
-        self._kf_t.append(t)
-        self.k, self.bias_key = k, j
-        self._update(nf, nv, stamps, k)
-        out = []
-        if self.mode == "fixed_lag":
-            self._pending_kf[k - 1] = interval
-            out = self._release(t)
-        self._new_interval()
-        return out
+    def _seq(self, idx: np.ndarray, mag: np.ndarray | None) -> Sequence:
+        imu = ImuData(self._t[idx], self._gyr[idx], self._acc[idx], mag, frame="FRD")
+        return Sequence(imu, name="live", nav_frame="NED", meta={"rest_s": self.rest_s})
 
-    def _update(self, nf, nv, stamps, k):
-        t0 = time.perf_counter()
-        if self.mode == "fixed_lag":
-            st = {key: float(v) for key, v in stamps.items()}
-            self.solver.update(nf, nv, st)
+    # ---- preparation -------------------------------------------------------------------------
+    def _setup(self, final: bool = False) -> None:
+        idx = np.arange(self.n)
+        seq = self._seq(idx, self._mag[idx] if self._has_mag else None)
+        self.p, self.look, _ = mode_params(seq, self.params, self.mode)
+        prob = Problem(seq, self.p, lookahead_s=self.look)  # the resolved profile and the characterisation
+        self.pr, self.bias0, self.char = prob.p, prob.bias_rest.copy(), prob.char
+        if self.pr.keyframe_every:
+            raise ValueError("live graph: keyframe_every (keyframes by sample count) is not supported live; "
+                             "use keyframe_rate_hz")
+        # the magnetometer's delay as Problem models it (mag_delay_s="estimate": its running estimate,
+        # carried here and given to each keyframe's problem)
+        self.delay = MagDelayEstimate() if self._has_mag and self.pr.mag_delay_s == "estimate" else None
+        self.reach_s = self.delay.reach_s if self.delay is not None else 0.0
+        self._tau_run = np.zeros(0)
+        Tw, look = float(self.pr.gravity_window_s or 0.0), float(self.look or 0.0)
+        h_g = min(0.5 * Tw, look)
+        h_r = min(0.5 * self.pr.rest_min_s, look)
+        dt_kf = 1.0 / self.pr.keyframe_rate_hz
+        # how far before a keyframe its factors read (the gravity window, the rest detection, the
+        # aiding window, the magnetometer delay), with a margin
+        self.back_s = max(Tw - h_g, self.pr.rest_min_s - h_r, 0.1) + 0.2 + 3 * dt_kf
+        self.ready = True
+        self._advance(final)
+
+    def _delay_track(self, lo: int) -> np.ndarray | None:
+        """The magnetometer's delay for samples lo .. n − 1 as Problem would have it (its running
+        estimate, carried: known at t + look-ahead, at most what has arrived); None: Problem's own
+        (a fixed delay, or none)."""
+        n, t = self.n, self._t
+        if self.delay is None:
+            return None
+        if self.delay.done < n:
+            # the window it reads: back_s before the first sample not yet added, up to the newest
+            w0 = int(np.searchsorted(t[:n], t[self.delay.done] - self.delay.back_s - 0.01, side="left"))
+            w0 = max(min(w0, self.delay.done - 1), 0)
+            idx = np.arange(w0, n)
+            gyr = gyro_rates(self._seq(idx, None), "forward", self.pr.gyro_interval)
+            tw = t[w0:n]
+            dt = np.append(np.diff(tw), np.median(np.diff(tw)) if n - w0 > 1 else 0.0)
+            if len(self._tau_run) < n:
+                self._tau_run = np.concatenate([self._tau_run, np.zeros(len(self._t) - len(self._tau_run))])
+            ready = int(np.searchsorted(t[:n], t[n - 1] - self.reach_s + 1e-12, side="right"))  # rows whose gyro is in
+            if ready > self.delay.done:
+                start = self.delay.done
+                self._tau_run[start:ready] = self.delay.update(tw, gyr, dt, self._mag[w0:n], None, ready, first=w0)
+        known = self.delay.done
+        if not known:
+            return np.zeros(n - lo)
+        j = np.searchsorted(t[:known], t[lo:n] + float(self.look or 0.0), side="right") - 1
+        return self._tau_run[np.clip(j, 0, known - 1)]
+
+    # ---- each keyframe -----------------------------------------------------------------------
+    def _advance(self, final: bool = False) -> None:
+        """Prepare the keyframes that have arrived (a Problem on the last seconds, with the rest's
+        characterisation) and add them to the graph (``final``: the recording ends with them)."""
+        n, t, kf = self.n, self._t, self.kf
+        t_end = t[n - 1]
+        need = self.back_s + self._emit_back_s() + 0.5  # the tail each keyframe's problem is built on
+        tail0 = 0
+        if kf is not None and kf.n_kf and t_end - t[0] > need + 1.0:
+            g = int(np.searchsorted(kf.kf_t[:kf.n_kf], t_end - need, side="right")) - 1
+            g = max(g - g % max(int(kf.aid_every or 1), 1), 0)  # the aiding keyframes' phase kept
+            tail0 = int(kf.kf_sample[g])
+        idx = np.arange(tail0, n)
+        # the rest's characterisation and the recording's start (the keyframe grid, the bias keys)
+        prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.p, lookahead_s=self.look,
+                       char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0))
+        samples = idx[prob.kf_idx]
+        # the keyframe's sample, the one after it (a backward gyro sample's rate is the interval's up
+        # to it: keyframe k's |ω| reads sample k + 1's) and the delay estimate's reach have arrived
+        usable = ((prob.kf_idx < len(idx) - 1) | final) & (prob.kf_t <= t_end - self.reach_s + 1e-12)
+        if not final and self.look and usable.any():
+            # fixed-lag: the newest keyframe waits for the next (were it the recording's last, the
+            # aiding factors still waiting for their look-ahead would join at its update)
+            usable[np.flatnonzero(usable)[-1]:] = False
+        if tail0 == 0:
+            glob = np.arange(prob.n_kf)
+            valid = usable
         else:
-            self.solver.update(nf, nv)
-        self.R_kf = self.solver.calculateEstimateRot3(X(k)).matrix()
-        self._kf_R[k] = self.R_kf
-        self.bias = np.asarray(self.solver.calculateEstimatePoint3(B(self.bias_key)))
-        self.update_ms.append((time.perf_counter() - t0) * 1e3)
-        self.R_out = self.R_kf
+            g0 = int(np.searchsorted(kf.kf_sample[:kf.n_kf], tail0))
+            if samples[0] != tail0 or g0 >= kf.n_kf or kf.kf_sample[g0] != tail0:
+                raise RuntimeError("live graph: the tail's keyframes do not continue the recording's")
+            glob = g0 + np.arange(prob.n_kf)
+            valid = usable & (prob.kf_t >= t[tail0] + self.back_s - 0.3)  # the factors' windows inside the tail
+        if kf is None:
+            kf = self.kf = _Keyframes(prob)
+            self._iron = bool(prob.use_mag and self.pr.online_mag_calibration == "auto")
+        # written: those whose values are not final yet, and the last one (its interval's gyro is complete now)
+        write = valid & (glob >= min(self._final, max(kf.n_kf - 1, 0)))
+        local = np.flatnonzero(write)
+        if len(local):
+            if glob[local[0]] > kf.n_kf:
+                raise RuntimeError("live graph: a keyframe was skipped (the tail too short)")
+            kf.put(prob, local, glob[local], samples[local], self._iron)
+        self._final = int(np.searchsorted(kf.kf_t[:kf.n_kf], t_end - float(self.look or 0.0) - self.reach_s + 1e-12,
+                                          side="right"))
+        self._prob, self._idx = prob, idx
+        if self.graph is None:
+            self.graph = OnlineGraph(kf, self.mode)
+        self.graph.advance(kf, final=final)
+        # the next keyframe's sample (the one after the newest used) and the delay's reach
+        last = int(np.flatnonzero(usable)[-1]) if usable.any() else -1
+        self._next_check = (prob.kf_t[last] + (2.0 if self.look else 1.0) / self.pr.keyframe_rate_hz
+                            + self.reach_s + 0.5 / self.rate_hz) if last >= 0 else t_end
+        self.update_ms = self.graph.recorded.get("update_ms", [])
+        if self.lookahead_s is None:
+            every = self.graph.recorded.get("update_every")
+            self.lookahead_s = _estimate_lookahead_s(kf, self.mode, int(every)) + self.reach_s
 
-    def _release(self, t_now: float, all_: bool = False) -> list[Estimate]:
-        """Fixed-lag: the samples of the keyframe intervals about to leave the window, propagated
-        from their smoothed keyframe."""
-        out = []
-        for i in sorted(self._pending_kf):
-            if not all_ and self._kf_t[i] >= t_now - self.p.lag_s + 1.0 / self.p.keyframe_rate_hz:
-                break
-            try:
-                R = self.solver.calculateEstimateRot3(X(i)).matrix()
-            except (RuntimeError, IndexError):  # already marginalised (a late keyframe): its last estimate
-                R = self._kf_R.get(i, self.R_kf)
-            b = self.bias
-            t_prev = self._kf_t[i]
-            for ts, g in self._pending_kf.pop(i):
-                R = R @ rot.exp_matrix((g - b) * (ts - t_prev))
-                t_prev = ts
-                out.append(Estimate(ts, rot.from_matrix(R)))
-        return out
+    def _emit_back_s(self) -> float:
+        """How long ago the oldest sample not yet emitted arrived (the tail must hold its keyframe)."""
+        if self.kf is None or self._emitted >= self.n:
+            return 0.0
+        return float(self._t[self.n - 1] - self._t[self._emitted]) + 2.0 / self.pr.keyframe_rate_hz
 
-    # ---- the interface ----------------------------------------------------------------------------
+    def _emit(self) -> list[Estimate]:
+        """The samples whose keyframe holds its record, as the offline modes give them (the
+        keyframe's record propagated with the gyro: builder._imu_rate)."""
+        if self.graph is None:
+            return []
+        rec = self.graph.recorded
+        n_rec = int(rec["n_recorded"])
+        prob, idx, kf = self._prob, self._idx, self.kf
+        samples = idx[prob.kf_idx]
+        g = np.minimum(np.searchsorted(kf.kf_sample[:kf.n_kf], samples), max(kf.n_kf - 1, 0))
+        ok = (kf.kf_sample[g] == samples) & (g < n_rec)
+        start = self._emitted
+        # up to the first keyframe (at or after the first sample to emit) without its record
+        waiting = samples[~ok & (samples >= start)]
+        stop = int(waiting.min()) if len(waiting) else self.n
+        if stop <= start:
+            return []
+        pos = np.searchsorted(idx, np.arange(start, stop))
+        if pos[-1] >= len(idx) or not np.array_equal(idx[pos], np.arange(start, stop)):
+            raise RuntimeError("live graph: the samples to emit are not in the keyframes' problem")
+        L = prob.n_kf
+        Rk = np.broadcast_to(np.eye(3), (L, 3, 3)).copy()
+        bk = np.broadcast_to(self.bias0, (L, 3)).copy()
+        Rk[ok], bk[ok] = rec["rec_R"][g[ok]], rec["rec_b"][g[ok]]
+        ck = None
+        if rec.get("rec_cov") is not None:
+            ck = np.zeros((L, 3, 3))
+            ck[ok] = rec["rec_cov"][g[ok]]
+        q, cov, bias = _imu_rate(prob, Rk, ck, bk)
+        if not np.all(ok[prob.kf_of_sample[pos]]):
+            raise RuntimeError("live graph: a sample's keyframe has no record")
+        self._emitted = stop
+        return [Estimate(float(self._stamp[i]), q[j], None if cov is None else cov[j], {"gyro_bias": bias[j]})
+                for i, j in zip(range(start, stop), pos.tolist())]
+
+    # ---- the interface -----------------------------------------------------------------------
     def push(self, sample: LiveSample) -> list[Estimate]:
-        if self.ready:
-            return self._step(sample, None)
-        self._buf.append(sample)
-        if sample.t - self._buf[0].t >= self.rest_s and len(self._buf) >= 10:
-            return self._setup()
-        return []
+        """One sample in (board clock, FRD, SI); the estimates that became available out. A sample
+        that does not follow the last (a new session: the board replugged) is refused (ValueError:
+        the live runner then stops live estimation; the log loads as one recording)."""
+        if self.n and sample.t - self.t0 <= self._t[self.n - 1]:
+            raise ValueError(f"live graph: the sample at t = {sample.t} s does not follow the last "
+                             f"({self._t[self.n - 1] + self.t0} s)")
+        self._append(sample)
+        t = self._t[self.n - 1]
+        if not self.ready:
+            # the rest's keyframes all in (the supervisor's reference), with the one after (fixed-lag
+            # holds the newest back) and the delay's reach
+            if t >= self.rest_s + 2.0 / self.params.keyframe_rate_hz + 0.05 and self.n >= 10:
+                self._setup()
+                return self._emit()
+            return []
+        if t < self._next_check:
+            return []
+        self._advance()
+        if t >= self._next_check:  # no new keyframe (a gap in the data): look again a little later
+            self._next_check = t + 0.25 / self.pr.keyframe_rate_hz
+        return self._emit()
 
     def finish(self) -> list[Estimate]:
+        """The recording has ended: its last keyframes added (the last update done as offline) and
+        every sample's estimate that is still held."""
         if not self.ready:
-            return self._setup() if len(self._buf) >= 10 else []
-        if self.mode == "fixed_lag":
-            self._pending_kf[self.k] = self._interval
-            return self._release(np.inf, all_=True)
-        return []
+            if self.n < 10:
+                return []
+            self._setup(final=True)
+        else:
+            self.reach_s = 0.0  # nothing more to wait for
+            self._advance(final=True)
+        if self.graph.result is None:
+            self.graph.finish()
+        self.update_ms = self.graph.recorded.get("update_ms", [])
+        return self._emit()

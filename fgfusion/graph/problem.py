@@ -61,7 +61,7 @@ class Problem:
 
     def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None, *,
                  char: Characterisation | None = None, origin_t: float | None = None,
-                 cache: ContentCache | None = None):
+                 cache: ContentCache | None = None, mag_delay_track: np.ndarray | None = None):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag);
         # ``cache``: the caller's, for what every mode computes alike per recording (the
@@ -76,8 +76,9 @@ class Problem:
         n_imu = len(imu)
         if n_imu < 2:
             raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")
-        # (live: the end of a longer recording, with its rest's characterisation and its start
-        # ``origin_t``, the keyframe grid's and the bias keys' origin: fgfusion.device.live_graph)
+        # (live: the end of a longer recording, with its rest's characterisation, its start
+        # ``origin_t`` (the keyframe grid's and the bias keys' origin) and the magnetometer delay
+        # per sample as known (``mag_delay_track``): fgfusion.device.live_graph)
         self.char = characterise(seq, p) if char is None else char
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
@@ -94,8 +95,10 @@ class Problem:
         self.mag_delay_s = None
         self.mag_delay_reused = None  # the delay estimate taken from ``cache`` (None: not estimated)
         self.mag_gyro_gain = float((p.mag_gyro_gain if lookahead_s is None else p.mag_gyro_gain_online) or 0.0)
-        if self.use_mag and p.mag_delay_s:
-            if p.mag_delay_s == "estimate":
+        if self.use_mag and (p.mag_delay_s or mag_delay_track is not None):
+            if mag_delay_track is not None:  # (live: the running estimate as known, carried)
+                tau = np.asarray(mag_delay_track, float)
+            elif p.mag_delay_s == "estimate":
                 run = self._mag_delay_estimate(cache)
                 if self.lookahead_s is None:  # batch: the whole sequence's estimate
                     tau = np.full(len(run), run[-1])
