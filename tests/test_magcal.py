@@ -289,7 +289,8 @@ def test_results_and_bench_rows_name_the_calibration_applied(varied, tmp_path):
     assert [r["mag_calibration"]["applied"] for r in out.rows] == ["file", "file"]
     assert out.rows[0]["mag_calibration"]["file"] == str(path)
     out = bench.run_bench([varied], ["fg-batch", "vqf"], progress=False)
-    assert [r["mag_calibration"]["applied"] for r in out.rows] == ["none", "none"]
+    # without a file: fg-batch estimates it (mag_calibration "auto", the default), VQF has none
+    assert [r["mag_calibration"]["applied"] for r in out.rows] == ["estimated", "none"]
 
 
 def estimators_run_full(seq):

@@ -90,7 +90,7 @@ class SmootherParams:
     # hard and soft iron as variables of the batch graph, with the iron's regime decided by the graph
     # (fg-batch; graph/iron.py): "auto" (where the field's norm varies, kept where it pays:
     # fgfusion.magnetometer.model.pays), "on", "off"
-    mag_calibration: str = "off"
+    mag_calibration: str = "auto"
     # the local Earth field's magnitude (µT, e.g. from a geomagnetic model at the site) for the joint
     # calibration (mag_calibration): fixes S's overall scale where the iron is on the board throughout
     # (no clean rest to take it from); None: the attitude fit's, whose scale is the prior's
