@@ -194,53 +194,14 @@ FGK_INLINE int solve_rows(const double *S, const double *L, int have_l, double *
     return gauss_solve_rows(S, B, n, m);
 }
 
-static void eigh_jacobi(double *M, double *w, double *V, int n)
-{ /* M[:n, :n] (overwritten) = V diag(w) V^T by cyclic Jacobi rotations (np.linalg.eigh) */
-    eye(V, n);
-    for (int it = 0; it < 100; it++) {
-        double off = 0.0, scale = 0.0;
-        for (int a = 0; a < n; a++) {
-            scale += E7(M, a, a) * E7(M, a, a);
-            for (int b = a + 1; b < n; b++) off += E7(M, a, b) * E7(M, a, b);
-        }
-        if (off <= 1e-36 * scale || off == 0.0) break;
-        for (int p = 0; p < n - 1; p++)
-            for (int q = p + 1; q < n; q++) {
-                double apq = E7(M, p, q);
-                if (apq == 0.0) continue;
-                double theta = (E7(M, q, q) - E7(M, p, p)) / (2.0 * apq);
-                /* a small rotation (|theta| > 1e8, the sweeps after the first from a nearby basis):
-                 * sqrt(theta^2 + 1) is |theta| and c = 1/sqrt(t^2 + 1) is 1 in double, so two
-                 * square roots and a division fewer */
-                double t = fabs(theta) > 1e8 ? 0.5 / theta
-                                             : (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
-                double c = fabs(t) < 1e-8 ? 1.0 : 1.0 / sqrt(t * t + 1.0);
-                double s = t * c;
-                for (int k = 0; k < n; k++) {
-                    double mkp = E7(M, k, p), mkq = E7(M, k, q);
-                    E7(M, k, p) = c * mkp - s * mkq;
-                    E7(M, k, q) = s * mkp + c * mkq;
-                }
-                for (int k = 0; k < n; k++) {
-                    double mpk = E7(M, p, k), mqk = E7(M, q, k);
-                    E7(M, p, k) = c * mpk - s * mqk;
-                    E7(M, q, k) = s * mpk + c * mqk;
-                }
-                for (int k = 0; k < n; k++) {
-                    double vkp = E7(V, k, p), vkq = E7(V, k, q);
-                    E7(V, k, p) = c * vkp - s * vkq;
-                    E7(V, k, q) = s * vkp + c * vkq;
-                }
-            }
-    }
-    for (int a = 0; a < n; a++) w[a] = E7(M, a, a);
-}
-
 FGK_INLINE int jacobi_angle(const double *M, int p, int q, double *c_out, double *s_out)
 { /* eigh_jacobi's rotation of (p, q): 0 when M_pq is zero (no rotation) */
     double apq = E7(M, p, q);
     if (apq == 0.0) return 0;
     double theta = (E7(M, q, q) - E7(M, p, p)) / (2.0 * apq);
+    /* a small rotation (|theta| > 1e8, the sweeps after the first from a nearby basis):
+     * sqrt(theta^2 + 1) is |theta| and c = 1/sqrt(t^2 + 1) is 1 in double, so two
+     * square roots and a division fewer */
     double t = fabs(theta) > 1e8 ? 0.5 / theta
                                  : (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
     double c = fabs(t) < 1e-8 ? 1.0 : 1.0 / sqrt(t * t + 1.0);
@@ -275,6 +236,20 @@ FGK_INLINE int jacobi_converged(const double *M, int n)
         for (int b = a + 1; b < n; b++) off += E7(M, a, b) * E7(M, a, b);
     }
     return off <= 1e-36 * scale || off == 0.0;
+}
+
+static void eigh_jacobi(double *M, double *w, double *V, int n)
+{ /* M[:n, :n] (overwritten) = V diag(w) V^T by cyclic Jacobi rotations (np.linalg.eigh) */
+    eye(V, n);
+    for (int it = 0; it < 100; it++) {
+        if (jacobi_converged(M, n)) break;
+        for (int p = 0; p < n - 1; p++)
+            for (int q = p + 1; q < n; q++) {
+                double c, s;
+                if (jacobi_angle(M, p, q, &c, &s)) jacobi_rotate(M, V, p, q, c, s, n);
+            }
+    }
+    for (int a = 0; a < n; a++) w[a] = E7(M, a, a);
 }
 
 static void eigh_jacobi_pair(double *M1, double *w1, double *V1, double *M2, double *w2, double *V2)
