@@ -36,6 +36,7 @@ import logging
 import gtsam
 import numpy as np
 
+from ..magnetometer.regimes import MISMATCH_CLIP, field_mismatch
 from . import factors as fx
 
 log = logging.getLogger(__name__)
@@ -45,8 +46,6 @@ THETA_IDENTITY = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 PRIOR_T = 0.5          # σ of T's entries (as the calibration's soft-iron prior)
 PRIOR_C_UT = 100.0     # σ of c (µT; as the hard-iron prior)
 MIN_IRON_KEYFRAMES = 50  # at 10 Hz aiding: 5 s of the iron regime (below: nothing to calibrate on)
-REGIME_NORM_SIGMA = 0.02  # the online regime decision's norm mismatch scale (as fgfusion.magnetometer.regimes)
-REGIME_DIP_SIGMA_RAD = np.radians(2.0)
 LAG_S = 0.015  # the magnetometer's lag behind the gyro (BROAD: 13-15 ms; fgfusion calibrate --mag estimates it)
 
 
@@ -260,8 +259,7 @@ def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, dip_err_rad=None
     """The batch graph's regime decision: the Viterbi's best path over the whole recording
     (offline; fgfusion.magnetometer.regimes), on the norms and, where given, the dips."""
     from ..magnetometer.regimes import regimes
-    return regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, decision="smoothed", dip_err_rad=dip_err_rad,
-                   dip_sigma_rad=REGIME_DIP_SIGMA_RAD)
+    return regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, decision="smoothed", dip_err_rad=dip_err_rad)
 
 
 def _plain_track(prob, out: dict):
@@ -465,7 +463,7 @@ class OnlineIron:
         self.max_rows = int(max_rows)
         ka = np.flatnonzero(prob.mag_aiding)
         self.dt_aid = float(np.median(np.diff(prob.kf_t[ka]))) if len(ka) > 1 else 0.1
-        self.acc = (0.0, 25.0 * self.switch_s / max(self.dt_aid, 1e-9))  # starts in the raw regime
+        self.acc = (0.0, MISMATCH_CLIP * self.switch_s / max(self.dt_aid, 1e-9))  # starts in the raw regime
         self.rows: list[np.ndarray] = []   # the episode's (3, 9) rows R·[G, −P], whitened
         self.ys: list[np.ndarray] = []     # and their whitened m_n
         self.ks: list[int] = []
@@ -587,10 +585,9 @@ class OnlineIron:
         return n, float(np.arcsin(np.clip(hn @ (-self.up) / max(n, 1e-12), -1, 1)))
 
     def _mismatch(self, n: float, dip: float) -> float:
-        """A field's mismatch with the Earth's: norm (σ ``REGIME_NORM_SIGMA``) and dip (σ
-        ``REGIME_DIP_SIGMA_RAD``), each squared and clipped at 25 (as the offline regimes)."""
-        return (min(((n / self.F - 1.0) / REGIME_NORM_SIGMA) ** 2, 25.0)
-                + min(((dip - self.dip_n) / REGIME_DIP_SIGMA_RAD) ** 2, 25.0))
+        """A field's (norm n, dip) mismatch with the Earth's: the regime decisions' one cost
+        (:func:`fgfusion.magnetometer.regimes.field_mismatch`, as the offline regimes)."""
+        return float(field_mismatch(n, self.F, dip - self.dip_n))
 
     def step(self, k: int, R: np.ndarray, raw_ok: bool, t: float, gyr_norm: float):
         """Keyframe k (in time order) at the solver's orientation R, its raw field accepted or not:
@@ -608,7 +605,7 @@ class OnlineIron:
             n, dip = self._norm_dip(R @ h)
             c_cal = self._mismatch(n, dip)
             c_raw = self._mismatch(*self._norm_dip(R @ self.prob.kf_mag[k]))
-            pen = 25.0 * self.switch_s / max(self.dt_aid, 1e-9)
+            pen = MISMATCH_CLIP * self.switch_s / max(self.dt_aid, 1e-9)
             a0, a1 = self.acc
             self.acc = (min(a0, a1 + pen) + c_raw, min(a1, a0 + pen) + c_cal)
             m = min(self.acc)

@@ -9,7 +9,8 @@ import numpy as np
 
 from ..types import ImuData
 
-__all__ = ["REGIME_DECISIONS", "moving_samples", "norm_spread_pct", "regimes", "window_mean"]
+__all__ = ["DIP_SIGMA_RAD", "MISMATCH_CLIP", "NORM_SIGMA", "REGIME_DECISIONS", "field_mismatch", "moving_samples",
+           "norm_spread_pct", "regimes", "window_mean"]
 
 
 def norm_spread_pct(m: np.ndarray) -> float:
@@ -44,14 +45,29 @@ def measured_mag(imu: ImuData) -> np.ndarray:
 
 
 REGIME_DECISIONS = ("forward", "smoothed")
+NORM_SIGMA = 0.02                # a field's norm mismatch scale (relative)
+DIP_SIGMA_RAD = np.radians(2.0)  # its dip mismatch scale
+MISMATCH_CLIP = 25.0             # each term's cap: a passing disturbance fits neither regime
+
+
+def field_mismatch(norm, ref_norm: float, dip_err_rad=None, sigma: float = NORM_SIGMA,
+                   dip_sigma_rad: float = DIP_SIGMA_RAD):
+    """A field's mismatch with a reference field (the regime decisions' cost: :func:`regimes`, and
+    the online calibration's forward pass, :class:`fgfusion.graph.iron.OnlineIron`): its norm's
+    ``((|m|/ref − 1)/σ)²`` and, where given, its dip error's ``(Δdip/dip_σ)²``, each clipped at
+    :data:`MISMATCH_CLIP`. Scalars or arrays (elementwise)."""
+    c = np.minimum(((norm / ref_norm - 1.0) / sigma) ** 2, MISMATCH_CLIP)
+    if dip_err_rad is not None:
+        c = c + np.minimum((dip_err_rad / dip_sigma_rad) ** 2, MISMATCH_CLIP)
+    return c
 
 
 def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: float, rate_hz: float | None,
-            sigma: float = 0.02, switch_s: float = 0.5, decision: str = "forward",
-            dip_err_rad: tuple[np.ndarray, np.ndarray] | None = None, dip_sigma_rad: float = np.radians(2.0)) -> np.ndarray:
+            sigma: float = NORM_SIGMA, switch_s: float = 0.5, decision: str = "forward",
+            dip_err_rad: tuple[np.ndarray, np.ndarray] | None = None, dip_sigma_rad: float = DIP_SIGMA_RAD) -> np.ndarray:
     """True where the calibrated regime holds (iron on the board), False where the raw one does:
     the two-state segmentation (Viterbi) of each sample's norm mismatch against either reference,
-    ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither), with a switch
+    ``((|m|/ref − 1)/σ)²`` clipped at 25 (a passing disturbance fits neither; :func:`field_mismatch`), with a switch
     costing ``switch_s`` seconds of a fully mismatched state — iron comes and goes rarely, and a
     per-sample choice would flip wherever the raw norm matches by chance (|m + b| = |m| for
     orientations with m·b = −|b|²/2).
@@ -70,13 +86,11 @@ def regimes(raw: np.ndarray, cal: np.ndarray, field_uT: float, raw_norm_uT: floa
     one's norm still matches, its dip does not)."""
     if decision not in REGIME_DECISIONS:
         raise ValueError(f"decision: expected one of {', '.join(REGIME_DECISIONS)}, got {decision!r}")
-    c_cal = np.minimum(((np.linalg.norm(cal, axis=1) / field_uT - 1.0) / sigma) ** 2, 25.0)
-    c_raw = np.minimum(((np.linalg.norm(raw, axis=1) / raw_norm_uT - 1.0) / sigma) ** 2, 25.0)
-    if dip_err_rad is not None:
-        c_raw = c_raw + np.minimum((np.asarray(dip_err_rad[0]) / dip_sigma_rad) ** 2, 25.0)
-        c_cal = c_cal + np.minimum((np.asarray(dip_err_rad[1]) / dip_sigma_rad) ** 2, 25.0)
+    dip_raw, dip_cal = (None, None) if dip_err_rad is None else (np.asarray(d) for d in dip_err_rad)
+    c_cal = field_mismatch(np.linalg.norm(cal, axis=1), field_uT, dip_cal, sigma, dip_sigma_rad)
+    c_raw = field_mismatch(np.linalg.norm(raw, axis=1), raw_norm_uT, dip_raw, sigma, dip_sigma_rad)
     n = len(c_cal)
-    pen = 25.0 * switch_s * (rate_hz or 1.0)
+    pen = MISMATCH_CLIP * switch_s * (rate_hz or 1.0)
     back = np.zeros((n, 2), bool)  # True: came from the other state
     ahead = np.zeros(n, bool)      # the filtering decision: the calibrated path is the cheaper so far
     acc = np.array([c_raw[0], c_cal[0]])
