@@ -107,9 +107,11 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
 
 
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Angle (rad) of p ⊗ q⁻¹; q and −q compare equal."""
-    d = np.abs(np.sum(normalize(p) * normalize(q), axis=-1))
-    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+    """Angle (rad) of p ⊗ q⁻¹; q and −q compare equal. ``2·atan2(|v|, |w|)`` of the product
+    (the arccos of the dot product is blind below ~1e-6°: the future-cut and live-vs-offline
+    tests compare estimates that agree to round-off)."""
+    d = mul(normalize(p), conj(normalize(q)))
+    return 2.0 * np.arctan2(np.linalg.norm(d[..., 1:], axis=-1), np.abs(d[..., 0]))
 
 
 def euler_zyx(q: np.ndarray) -> np.ndarray:

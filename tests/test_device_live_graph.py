@@ -25,8 +25,8 @@ from fgfusion.sim.thesis import simulate_thesis
 from fgfusion.types import ImuData, Sequence
 
 MODES = {"fg-isam2": "isam2", "fg-fixed-lag": "fixed_lag"}
-# quaternions equal to round-off differ by ~1e-8 rad in angle_between's arccos
-ROUND_OFF_DEG = 1e-5
+# the same estimates to round-off (angle_between's atan2: ~1e-14°; its former arccos saw 1e-6°)
+ROUND_OFF_DEG = 1e-9
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +67,7 @@ def test_live_graph_equals_the_offline_mode_on_the_same_samples(sim400, method):
     assert len(est.update_ms) == ref.info["updates"]
     assert np.array_equal(est.kf.kf_t, ref.keyframe_t)
     if method == "fg-fixed-lag":
-        assert est.lookahead_s == pytest.approx(ref.track.lookahead_s + est.reach_s)  # + the delay estimate's 20 ms, if on
+        assert est.lookahead_s == pytest.approx(ref.track.lookahead_s)  # (the delay estimate's reach inside it)
 
 
 def test_live_graph_on_an_attached_magnet_runs_the_online_iron_as_offline(data):

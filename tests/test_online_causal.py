@@ -12,6 +12,7 @@ import pytest
 from conftest import load_all_real
 
 from fgfusion import estimators
+from fgfusion import rotations as rot
 from fgfusion.bench import cut_sequence as cut
 from fgfusion.bench import future_cut_change
 from fgfusion.magnetometer import model as magcal
@@ -97,3 +98,52 @@ def test_offline_methods_say_they_read_the_whole_recording(broad33):
     for method in ("fg-batch", "vqf-offline"):
         tr = estimators.run(method, short)
         assert tr.causal is False and tr.lookahead_s == np.inf, method
+
+
+FAST = ("broad", "07_undisturbed_fast_rotation_B.hdf5")
+CUT_AT_KEYFRAME = [("fg-isam2", {}), ("fg-isam2", {"mag_delay_s": "estimate"}), ("fg-fixed-lag", {}),
+                   ("fg-fixed-lag", {"mag_delay_s": "estimate"}), ("vqf", {}), ("madgwick", {}), ("mahony", {}),
+                   ("ahrs-ekf", {})]
+
+
+@pytest.fixture(scope="module")
+def fast_rotation(data):
+    """BROAD 07's first 35 s (its fast rotation, ~1000 °/s, from 27 s; a backward gyro: sample
+    i + 1 drives the integrator's step from t_i) and the samples of six consecutive fg-isam2
+    keyframes at ~30 s (two of them solved, the others predicted; three a sample before their grid
+    time, the others on or after it)."""
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+    from fgfusion.io.broad import load
+    seq = cut(load(data(*FAST))[0], 35.0)
+    p, look, _ = mode_params(seq, SmootherParams.from_options(profile="real"), "isam2")
+    prob = Problem(seq, p, lookahead_s=look)
+    ks = np.flatnonzero(prob.kf_t - seq.imu.t[0] > 29.95)[:6]
+    assert np.all(np.linalg.norm(seq.imu.gyr[prob.kf_idx[ks]], axis=1) > 4.0)  # rad/s: in fast motion
+    return seq, prob.kf_t[ks]
+
+
+@pytest.mark.parametrize(("method", "options"), CUT_AT_KEYFRAME)
+def test_the_estimate_at_a_keyframe_reads_no_sample_after_it(fast_rotation, method, options):
+    """Cut right after keyframe k's sample (fixed-lag: the sample at t_k + its declared look-ahead),
+    the estimates up to it (less the look-ahead) are the uncut recording's, to round-off. Before:
+    fg-isam2 0.95° and 0.20° at two keyframes a sample before their grid time (whether the sample
+    was a keyframe depended on the next), 5e-5° at a solved keyframe (its |ω| read the next sample:
+    the backward gyro shifted for the integrator); with the magnetometer delay estimated its
+    negative delays read the gyro 20 ms ahead (BROAD 02 at 60 s: 4e-13°; here hidden by the rest)."""
+    seq, kf_t = fast_rotation
+    t, t0 = seq.imu.t, seq.imu.t[0]
+    full = estimators.run(method, seq, **options)
+    assert full.causal is (method != "fg-fixed-lag")
+    worst = 0.0
+    for tk in kf_t:
+        i = int(np.searchsorted(t, tk + full.lookahead_s - 1e-9, side="left"))  # the sample at t_k (+ look-ahead)
+        t_cut = 0.5 * (t[i] + t[i + 1]) - t0  # right after sample i
+        part = estimators.run(method, cut(seq, t_cut), **options)
+        assert len(part.t) == i + 1
+        sel = part.t - t0 <= t_cut - full.lookahead_s
+        assert part.t[sel][-1] >= tk  # keyframe k's own estimate compared
+        d = np.degrees(rot.angle_between(full.quat_wxyz[:i + 1][sel], part.quat_wxyz[sel]))
+        worst = max(worst, float(d.max()))
+    assert worst < 1e-9, (method, options, worst)

@@ -18,8 +18,8 @@ the loop reads), and the magnetometer's running delay estimate is carried
 
 Each sample's estimate is the offline one (its keyframe's record propagated with the gyro),
 emitted once its keyframe is recorded: iSAM2 — at the next keyframe (≤ 1 / ``keyframe_rate_hz``;
-+ 20 ms with ``mag_delay_s="estimate"``: the delay estimate reads 20 ms past a sample);
-fixed-lag — once it leaves the lag (the ``lookahead_s`` named on the ``record`` line). Where live
+a keyframe is taken with its own sample: its factors read none after it, the magnetometer delay
+estimate as known ``reach_s`` before each sample, as offline); fixed-lag — once it leaves the lag (the ``lookahead_s`` named on the ``record`` line). Where live
 may differ from offline, by what it cannot know yet: with ``mag_delay_s="estimate"``, fixed-lag's
 magnetometer-delay estimate for the samples within the look-ahead
 of an update (offline reads it up to ``lookahead_s`` later: the disturbance supervisor's look at
@@ -176,6 +176,7 @@ class LiveGraph:
         self.p, self.look, _ = mode_params(seq, self.params, self.mode)
         prob = Problem(seq, self.p, lookahead_s=self.look)  # the resolved profile and the characterisation
         self.pr, self.bias0, self.char = prob.p, prob.bias_rest.copy(), prob.char
+        self._dt_nom = prob.dt_nominal  # the rest's median period (keyframe_indices' dt)
         if self.pr.keyframe_every:
             raise ValueError("live graph: keyframe_every (keyframes by sample count) is not supported live; "
                              "use keyframe_rate_hz")
@@ -218,8 +219,9 @@ class LiveGraph:
         known = self.delay.done
         if not known:
             return np.zeros(n - lo)
-        j = np.searchsorted(t[:known], t[lo:n] + float(self.look or 0.0), side="right") - 1
-        return self._tau_run[np.clip(j, 0, known - 1)]
+        # (as Problem indexes the recording's run: sample j's estimate known from t_j + reach_s on)
+        j = np.searchsorted(t[:known], t[lo:n] + float(self.look or 0.0) - self.reach_s, side="right") - 1
+        return np.where(j >= 0, self._tau_run[np.clip(j, 0, known - 1)], 0.0)
 
     # ---- each keyframe -----------------------------------------------------------------------
     def _advance(self, final: bool = False) -> None:
@@ -238,9 +240,9 @@ class LiveGraph:
         prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.p, lookahead_s=self.look,
                        char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0))
         samples = idx[prob.kf_idx]
-        # the keyframe's sample, the one after it (a backward gyro sample's rate is the interval's up
-        # to it: keyframe k's |ω| reads sample k + 1's) and the delay estimate's reach have arrived
-        usable = ((prob.kf_idx < len(idx) - 1) | final) & (prob.kf_t <= t_end - self.reach_s + 1e-12)
+        # every keyframe whose sample has arrived (its factors read no sample after it: Problem's
+        # ``gyr_at``; the delay estimate as known at its samples, ``_delay_track``)
+        usable = np.ones(prob.n_kf, bool)
         if not final and self.look and usable.any():
             # fixed-lag: the newest keyframe waits for the next (were it the recording's last, the
             # aiding factors still waiting for their look-ahead would join at its update)
@@ -264,20 +266,21 @@ class LiveGraph:
             if glob[local[0]] > kf.n_kf:
                 raise RuntimeError("live graph: a keyframe was skipped (the tail too short)")
             kf.put(prob, local, glob[local], samples[local], self._iron)
-        self._final = int(np.searchsorted(kf.kf_t[:kf.n_kf], t_end - float(self.look or 0.0) - self.reach_s + 1e-12,
-                                          side="right"))
+        self._final = int(np.searchsorted(kf.kf_t[:kf.n_kf], t_end - float(self.look or 0.0) + 1e-12, side="right"))
         self._prob, self._idx = prob, idx
         if self.graph is None:
             self.graph = OnlineGraph(kf, self.mode)
         self.graph.advance(kf, final=final)
-        # the next keyframe's sample (the one after the newest used) and the delay's reach
+        # the next keyframe to use (fixed-lag: the one after the next) arrives with the first sample
+        # at or after its grid time less half a period (keyframe_indices; the grid from t = 0)
         last = int(np.flatnonzero(usable)[-1]) if usable.any() else -1
-        self._next_check = (prob.kf_t[last] + (2.0 if self.look else 1.0) / self.pr.keyframe_rate_hz
-                            + self.reach_s + 0.5 / self.rate_hz) if last >= 0 else t_end
+        kfr = float(self.pr.keyframe_rate_hz)
+        self._next_check = ((round(float(prob.kf_t[last]) * kfr) + (2 if self.look else 1)) / kfr
+                            - 0.5 * self._dt_nom - 1e-9) if last >= 0 else t_end
         self.update_ms = self.graph.recorded.get("update_ms", [])
         if self.lookahead_s is None:
             every = self.graph.recorded.get("update_every")
-            self.lookahead_s = _estimate_lookahead_s(kf, self.mode, int(every)) + self.reach_s
+            self.lookahead_s = _estimate_lookahead_s(kf, self.mode, int(every))
 
     def _emit_back_s(self) -> float:
         """How long ago the oldest sample not yet emitted arrived (the tail must hold its keyframe)."""
@@ -340,8 +343,8 @@ class LiveGraph:
         if t < self._next_check:
             return []
         self._advance()
-        if t >= self._next_check:  # no new keyframe (a gap in the data): look again a little later
-            self._next_check = t + 0.25 / self.pr.keyframe_rate_hz
+        if t >= self._next_check:  # no new keyframe (a time stamp on the grid's edge): the next sample
+            self._next_check = t + 0.5 * self._dt_nom
         return self._emit()
 
     def finish(self) -> list[Estimate]:

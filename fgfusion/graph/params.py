@@ -299,6 +299,9 @@ class Characterisation:
     mag_sigma: np.ndarray | None
     samples: int
     window_s: float
+    # the rest window's median sample period (s): the nominal period an online mode knows once its
+    # preparation is done (not the whole recording's median)
+    dt_s: float | None = None
 
 
 def default_lookahead_s(lag_s: float) -> float:
@@ -327,7 +330,7 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
     if sel.sum() < 10:
         raise ValueError(f"{sequence.name}: rest window of {rest} s holds {int(sel.sum())} IMU samples; "
                          "need at least 10 (set rest_s)")
-    dt = float(np.median(np.diff(imu.t))) if len(imu) > 1 else None
+    dt = float(np.median(np.diff(imu.t[sel])))  # (the rest's: causal for the online modes)
     c = characterise_rest(imu.gyr[sel] / DEG, imu.acc[sel], None if imu.mag is None else imu.mag[sel],
                           dt, acc_offset="none", g=G)
     mag_sigma = None if c["mag_sigma"] is None else np.asarray(c["mag_sigma"])
@@ -353,7 +356,7 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
         acc_offset_m_s2=offset,
         acc_sigma_m_s2=np.asarray(c["acc_sigma"]),
         mag_sigma=mag_sigma,
-        samples=int(sel.sum()), window_s=rest)
+        samples=int(sel.sum()), window_s=rest, dt_s=dt)
 
 
 def declination_rad(sequence, params: SmootherParams) -> float:

@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..fingerprints import ContentCache, content_digest
-from ..magnetometer.supervisor import MagSupervisor, delay_rotation, estimate_mag_delay
+from ..magnetometer.supervisor import MagDelayEstimate, MagSupervisor, delay_rotation, estimate_mag_delay
 from ..sequence_setup import (
     G,  # standard gravity, defined once
     gyro_rates,
@@ -36,20 +36,24 @@ from .preintegration import Preintegrated, preintegrate
 log = logging.getLogger(__name__)
 
 
-def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float, origin_t: float | None = None) -> np.ndarray:
+def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float, origin_t: float | None = None,
+                     dt: float | None = None) -> np.ndarray:
     """Sample indices of the keyframes: every ``every``-th sample when given, else the sample
     nearest each time ``t_0 + j / rate_hz`` (placed by time: the graph's size follows the
     recording's duration, not its IMU rate; a gap in the data leaves a longer interval).
     ``origin_t``: the grid's t_0 when ``t`` is the end of a longer recording starting there (live,
-    ``fgfusion.device.live_graph``; ``t[0]`` one of its keyframes)."""
+    ``fgfusion.device.live_graph``; ``t[0]`` one of its keyframes); ``dt``: the nominal sample
+    period (default the median of ``t``'s; the online modes give the rest window's, as known)."""
     n = len(t)
     if every:
         if origin_t is not None:
             raise ValueError("keyframe_every: keyframes by sample count need the whole recording (not origin_t)")
         return np.arange(0, n, int(every))
-    dt = float(np.median(np.diff(t)))
+    dt = float(np.median(np.diff(t))) if dt is None else float(dt)
     t0 = t[0] if origin_t is None else float(origin_t)
-    grid = t0 + np.arange(int(np.floor((t[-1] - t0) * rate_hz + 1e-9)) + 1) / rate_hz
+    # the grid times whose nearest sample has arrived (up to t[-1] + dt/2: a keyframe's sample
+    # may precede its grid time, and whether it is one must not wait for the time itself)
+    grid = t0 + np.arange(int(np.floor((t[-1] + 0.5 * dt - t0) * rate_hz + 1e-9)) + 1) / rate_hz
     if origin_t is not None:
         grid = grid[grid >= t[0] - 0.5 * dt]
     idx = np.unique(np.searchsorted(t, grid - 0.5 * dt, side="left"))
@@ -71,8 +75,12 @@ class Problem:
         self.seq, self.p = seq, p
         imu = seq.imu
         # the integrator steps [t_i, t_{i+1}] with self.gyr[i] (forward); a backward recording's
-        # sample i covers (t_{i-1}, t_i] (sequence_setup.gyro_rates shifts it)
+        # sample i covers (t_{i-1}, t_i] (sequence_setup.gyro_rates shifts it: its self.gyr[i] is
+        # sample i + 1, stamped after t_i). What is measured *at* t_i (a keyframe's |ω|, the rest
+        # detection, the gravity window's turn) reads ``gyr_at``, the samples as stamped, so that
+        # X_k's factors read no sample after t_k (causal; issue 30 item 1)
         self.t, self.gyr = imu.t, gyro_rates(seq, "forward", p.gyro_interval)
+        self.gyr_at = imu.gyr
         n_imu = len(imu)
         if n_imu < 2:
             raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")
@@ -83,7 +91,13 @@ class Problem:
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
         dt = np.diff(self.t)
-        self.dt = np.append(dt, np.median(dt))
+        # the nominal period: the rest window's (known once the preparation is done; the whole
+        # recording's median would be a read of its future)
+        self.dt_nominal = dt_nom = float(self.char.dt_s) if self.char.dt_s else float(np.median(dt))
+        self.dt = np.append(dt, dt_nom)
+        # each sample's own interval (t_{i-1}, t_i] (the first: the nominal period), the weight of
+        # a sample in means over windows that end at a keyframe
+        self.dt_back = np.insert(dt, 0, dt_nom)
         self.mag = imu.mag
         self.mag_raw = imu.mag       # as measured (self.mag: turned to its time stamp, below)
         self.mag_delay_q = None      # that turn per sample (wxyz), None: none
@@ -102,11 +116,19 @@ class Problem:
                 run = self._mag_delay_estimate(cache)
                 if self.lookahead_s is None:  # batch: the whole sequence's estimate
                     tau = np.full(len(run), run[-1])
-                else:  # online: as known when the sample's factor is built (causal or + look-ahead)
-                    idx = np.searchsorted(self.t, self.t + self.lookahead_s, side="right") - 1
-                    tau = run[idx]
+                else:
+                    # online: as known when the sample's factor is built (at t_i, or + look-ahead):
+                    # sample j's estimate reads the gyro up to ``reach_s`` past t_j (a negative
+                    # delay), so it is known from t_j + reach_s on; 0 before any is
+                    idx = np.searchsorted(self.t, self.t + self.lookahead_s - MagDelayEstimate().reach_s,
+                                          side="right") - 1
+                    tau = np.where(idx >= 0, run[np.maximum(idx, 0)], 0.0)
             else:
                 tau = np.full(n_imu, float(p.mag_delay_s))
+            if self.lookahead_s is not None:
+                # a negative delay turns the field with the gyro after t_i: online, no further than
+                # the look-ahead (iSAM2: no negative delay)
+                tau = np.maximum(tau, -self.lookahead_s)
             self.mag_delay_s = float(tau[-1])
             log.info("%s: magnetometer delay %.1f ms against the gyro", seq.name, 1e3 * self.mag_delay_s)
             if np.any(tau):  # (the turn kept: a calibration applies to the field as measured, iron_design)
@@ -119,8 +141,8 @@ class Problem:
         self.psi_ref = fx.heading_reference(seq.nav_frame, self.decl) if self.use_mag else 0.0
         self.bias_rest = self.char.gyro_bias_rad_s.copy()
         gs = self.char.gyro_sigma_rad_s if p.gyro_sigma_rad_s is None else np.full(3, p.gyro_sigma_rad_s)
-        self.gyro_cov_ct = np.diag(gs**2 * float(np.median(dt)))  # continuous time, rad²/s
-        self.kf_idx = keyframe_indices(self.t, p.keyframe_every, p.keyframe_rate_hz, origin_t)
+        self.gyro_cov_ct = np.diag(gs**2 * dt_nom)  # continuous time, rad²/s
+        self.kf_idx = keyframe_indices(self.t, p.keyframe_every, p.keyframe_rate_hz, origin_t, dt=dt_nom)
         self.n_kf = len(self.kf_idx)
         self.kf_t = self.t[self.kf_idx]
         # keyframe k's interval: its samples kf_idx[k] .. kf_idx[k+1] − 1 (the last: to the end)
@@ -218,7 +240,7 @@ class Problem:
         an = np.linalg.norm(self.acc[i], axis=1)
         accn_sum = per_kf(an)
         accd_sum = per_kf(np.abs(an - G))  # Σ ||f_i| − g|
-        gyrn_sum = per_kf(np.linalg.norm(self.gyr[i] - self.bias_rest, axis=1))  # Σ |ω_i − b0|
+        gyrn_sum = per_kf(np.linalg.norm(self.gyr_at[i] - self.bias_rest, axis=1))  # Σ |ω_i − b0|
         # the magnetometer's measured samples only (``ImuData.mag_mask``: a slower magnetometer's
         # rows between its samples hold the loader's interpolations, chords of the turning field)
         measured = self.mag_measured[i] if mag is not None else np.zeros(len(i), bool)
@@ -323,16 +345,19 @@ class Problem:
         i = np.arange(N)
         k_of = self.kf_of_sample
         W = P[k_of] @ fx.mat(self.interval_q[k_of, i - self.kf_idx[k_of]])
-        f = np.einsum("nij,nj->ni", W, self.acc * self.dt[:, None])
+        # each sample weighted by its own interval (t_{i-1}, t_i] (a window ending at t_k reads no
+        # stamp after it)
+        f = np.einsum("nij,nj->ni", W, self.acc * self.dt_back[:, None])
         S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
-        wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr - self.bias_rest, axis=1) * self.dt)])
+        wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr_at - self.bias_rest, axis=1) * self.dt_back)])
+        tsum = np.concatenate([[0.0], np.cumsum(self.dt_back)])
         Tw = float(p.gravity_window_s)
         # centred, or reaching past t_k as far as the look-ahead allows (iSAM2: ends at t_k)
         h = 0.5 * Tw if self.lookahead_s is None else min(0.5 * Tw, self.lookahead_s)
         a = np.searchsorted(self.t, self.kf_t - (Tw - h), side="left")
         b = np.searchsorted(self.t, self.kf_t + h, side="right")
         F = np.einsum("kji,kj->ki", P, S[b] - S[a])
-        T = np.maximum(self.t[b - 1] - self.t[a] + self.dt[b - 1], 1e-9)
+        T = np.maximum(tsum[b] - tsum[a], 1e-9)
         ns = (b - a).astype(float)
         self.kf_grav = F / T[:, None]
         # mean rotation between t_k and the window's samples ≈ the window's turn times the mean
@@ -361,7 +386,7 @@ class Problem:
             var = (c2[b] - c2[a]) / n[:, 0] - np.sum(m**2, axis=1)
             return m, np.sqrt(np.maximum(var, 0.0))
 
-        mg, sg = mean_dev(self.gyr)
+        mg, sg = mean_dev(self.gyr_at)
         _, sa = mean_dev(self.acc)
         full = (t[np.maximum(b - 1, 0)] - t[a]) >= 0.9 * T  # a whole window (not at the start)
         return (full & (2 * sg < p.rest_gyr_rad_s) & (np.linalg.norm(mg - self.bias_rest, axis=1) < p.rest_gyr_rad_s)
