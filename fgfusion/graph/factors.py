@@ -40,7 +40,7 @@ from .. import rotations as rot
 
 __all__ = ["up_vector", "heading_reference", "heading_of", "slam_residual_jacobians",
            "heading_residual_jacobian", "soft_iron_design", "calibrated_field_residual_jacobians",
-           "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3"]
+           "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3", "insert_rot3"]
 
 
 def up_vector(nav_frame: str) -> np.ndarray:
@@ -67,6 +67,13 @@ def mat(q_wxyz: np.ndarray) -> np.ndarray:
 
 def rot3(m: np.ndarray) -> gtsam.Rot3:
     return gtsam.Rot3(np.asarray(m, dtype=float))
+
+
+def insert_rot3(values: gtsam.Values, key: int, m: np.ndarray) -> None:
+    """``values.insert(key, Rot3(m))`` with the overload named (``rot3=``): pybind then skips the
+    twelve overloads before ``Rot3``'s instead of trying each (17 -> 5 µs an insert; the online
+    modes insert a key per keyframe)."""
+    values.insert(j=key, rot3=gtsam.Rot3(np.asarray(m, dtype=float)))
 
 
 def _log(m: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ from .params import Characterisation, SmootherParams, characterise, declination_
 from .preintegration import Preintegrated, preintegrate
 
 log = logging.getLogger(__name__)
+FEW_KEYFRAMES = 8  # Problem.mag_dip in plain floats for up to this many keyframes (an online update's)
 
 
 def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float, origin_t: float | None = None,
@@ -402,6 +403,15 @@ class Problem:
 
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
         """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
+        if len(ks) <= 8:  # the online modes' few keyframes per update: plain floats (~10x cheaper there)
+            dx, dy, dz = (-self.up).tolist()
+            out = []
+            for Rj, (mx, my, mz) in zip(np.asarray(R, float).tolist(), self.kf_mag[ks].tolist()):
+                (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rj
+                hx, hy, hz = r00 * mx + r01 * my + r02 * mz, r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz
+                s = (hx * dx + hy * dy + hz * dz) / max(math.sqrt(hx * hx + hy * hy + hz * hz), 1e-12)
+                out.append(math.asin(min(max(s, -1.0), 1.0)))
+            return np.array(out)
         h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
         # (np.minimum/maximum for np.clip and norm: the same numbers at a fraction of the per-call
         # cost; the online modes call this for the 1-3 keyframes of each update)
