@@ -304,9 +304,9 @@ def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, dip_err_rad=None
 def _plain_track(prob, out: dict):
     from gtsam.symbol_shorthand import X
 
-    from .builder import _bias_per_kf, _imu_rate, _rot_matrices
+    from .builder import _bias_per_kf, _rot_matrices, imu_rate
     R = _rot_matrices(out["values"], [X(k) for k in range(prob.n_kf)])
-    return _imu_rate(prob, R, None, _bias_per_kf(out["values"], prob))
+    return imu_rate(prob, R, None, _bias_per_kf(out["values"], prob))
 
 
 def nav_field(prob, R: np.ndarray, clean: np.ndarray) -> np.ndarray:

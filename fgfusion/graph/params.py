@@ -207,6 +207,8 @@ class SmootherParams:
             vals["acc_offset"] = setup.acc_offset_mode(sequence, "auto")
         if self.slam_drift_rad_per_sqrt_s is None:  # smooth() resolves it per mode first
             vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT
+        if not vals and prof == self.profile:
+            return self  # resolved already (live resolves once; a copy costs a validation, ~1 ms)
         out = replace(self, profile=prof, **vals)
         return out
 
