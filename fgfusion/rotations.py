@@ -106,6 +106,16 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
     return from_rotation(Rotation.from_matrix(m))
 
 
+def angle_between_matrices(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (rad) of aᵀb for rotation matrices (..., 3, 3): ``‖a − b‖_F² = 8·sin²(θ/2)``, so
+    ``θ = 2·asin(‖a − b‖_F / √8)`` — as precise as :func:`angle_between` for small angles (no
+    cancellation) without two conversions to quaternions (scipy's from_matrix, ~1 ms each per
+    2 000 matrices)."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    s = np.sqrt(np.einsum("...ij,...ij->...", d, d) / 8.0)
+    return 2.0 * np.arcsin(np.minimum(s, 1.0))
+
+
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Angle (rad) of p ⊗ q⁻¹; q and −q compare equal. ``2·atan2(|v|, |w|)`` of the product
     (the arccos of the dot product is blind below ~1e-6°: the future-cut and live-vs-offline

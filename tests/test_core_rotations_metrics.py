@@ -22,6 +22,18 @@ def test_mul_rotate_exp_log_match_scipy():
     assert np.allclose(rot.log(qa), rv, atol=1e-9)
 
 
+def test_angle_between_matrices_is_scipys_magnitude_down_to_round_off():
+    """rot.angle_between_matrices against scipy's magnitude of aᵀb, from 1e-10 rad to near π."""
+    rng = np.random.default_rng(3)
+    a = Rotation.random(60, random_state=4)
+    angles = np.concatenate([np.logspace(-10, 0, 40), rng.uniform(1.0, 3.1, 20)])
+    axes = rng.normal(size=(60, 3))
+    turn = Rotation.from_rotvec(axes / np.linalg.norm(axes, axis=1, keepdims=True) * angles[:, None])
+    got = rot.angle_between_matrices(a.as_matrix(), (a * turn).as_matrix())
+    np.testing.assert_allclose(got, angles, rtol=1e-6, atol=1e-15)
+    np.testing.assert_allclose(got, (a.inv() * (a * turn)).magnitude(), rtol=1e-6, atol=1e-15)
+
+
 def test_ned_enu_and_euler_pins():
     # identity body in ENU (x east, y north, z up) seen from NED: x->E, y->N, z->up
     q_ned = rot.ned_from_enu(np.array([1.0, 0, 0, 0]))

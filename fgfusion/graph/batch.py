@@ -43,6 +43,22 @@ def _ordering(graph: gtsam.NonlinearFactorGraph, n_keys: int) -> gtsam.Ordering:
     return gtsam.Ordering.MetisNonlinearFactorGraph(graph)
 
 
+def _gauss_newton_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                       ordering: gtsam.Ordering) -> gtsam.Values | None:
+    """One Gauss–Newton step (linearise, solve, retract), or None where it raised the cost or the
+    system is indeterminate: there the caller takes LM's damped step instead. The single steps'
+    LM (one iteration from λ = 1e-5) took the same step (BROAD 02 and 11: estimates within
+    2.4e-6°, angle_between's floor) for 1.4x the time: its damped system (a prior per variable) and
+    its error passes (BROAD 02: 28 vs 20 ms a step)."""
+    try:
+        new = values.retract(graph.linearize(values).optimize(ordering))
+    except RuntimeError:  # an indeterminate system (BROAD 26 at its first step): LM damps it
+        return None
+    if graph.error(new) > graph.error(values):
+        return None
+    return new
+
+
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
     lm = gtsam.LevenbergMarquardtParams()
     lm.setOrderingType("METIS")  # the default ordering crashed near 100k states (docs/conventions.md, facts)
@@ -64,7 +80,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     if start is not None:
         R0 = _rot_matrices(start, [X(k) for k in range(prob.n_kf)])
     for k in range(prob.n_kf):
-        values.insert(X(k), fx.rot3(R0[k]))
+        fx.insert_rot3(values, X(k), R0[k])
     for j in gb.bias_keys:
         values.insert(B(int(j)), prob.bias_rest if start is None else np.asarray(start.atPoint3(B(int(j)))))
     if iron is not None:  # its knots, their prior and random walk (graph/iron.py)
@@ -91,8 +107,8 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     if use_slam:
         cks = np.unique(prob.slam_drift_key)
         for j in cks:
-            values.insert(akey(int(j)), fx.rot3(segment_A.get(prob.drift_key_segment.get(int(j), 0), A)))
-            values.insert(ckey(int(j)), fx.rot3(C))
+            fx.insert_rot3(values, akey(int(j)), segment_A.get(prob.drift_key_segment.get(int(j), 0), A))
+            fx.insert_rot3(values, ckey(int(j)), C)
         graph.add(gb.align_prior(akey(int(cks[0])), A))
         graph.add(gb.align_prior(ckey(int(cks[0])), C))
         for j0, j1 in zip(cks[:-1], cks[1:]):
@@ -144,11 +160,15 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         else:
             for i, f in enumerate(lin):
                 graph.replace(lin_start + i, f)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_step if single else lm_pass)
-        new = opt.optimize()
-        iters.append(opt.iterations())
+        new = _gauss_newton_step(graph, values, ordering) if single else None
+        if new is None:  # a whole pass, or the step raised the cost: LM's damped step(s)
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_step if single else lm_pass)
+            new = opt.optimize()
+            iters.append(opt.iterations())
+        else:
+            iters.append(1)
         Rn = _rot_matrices(new, [X(int(k)) for k in kall])
-        change = max(np.max(rot.angle_between(rot.from_matrix(Rk), rot.from_matrix(Rn))), 0.0)
+        change = max(np.max(rot.angle_between_matrices(Rk, Rn)), 0.0)
         changes.append(float(change))
         values, Rk = new, Rn
         if single:

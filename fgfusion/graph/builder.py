@@ -97,7 +97,7 @@ class GraphBuilder:
         """The heading gauge: X_k's (or ``key``'s) rotation about the nav vertical held at R's."""
         key = X(k) if key is None else key
         v = gtsam.Values()
-        v.insert(key, fx.rot3(R))
+        fx.insert_rot3(v, key, R)
         return fx.whitened_linear_factor([key], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
 
     def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None,
@@ -134,7 +134,7 @@ class GraphBuilder:
         if lin_values is None:
             lin_values = gtsam.Values()
             for i, (k,) in enumerate(keys):
-                lin_values.insert(k, fx.rot3(R[i]))
+                fx.insert_rot3(lin_values, k, R[i])
         return fx.whitened_linear_factors(keys, [J], r0[:, None], W, lin_values)
 
     def _mag_factors_few(self, ks, R, weights, gate, lin_values, extra_sigma, field) -> list:
@@ -158,7 +158,7 @@ class GraphBuilder:
         if lin_values is None:
             lin_values = gtsam.Values()
             for j, key in enumerate(keys):
-                lin_values.insert(key, fx.rot3(R[j]))
+                fx.insert_rot3(lin_values, key, R[j])
         noise = fx.UNIT_NOISE[1]
         out = []
         for j, key in enumerate(keys):
@@ -208,10 +208,10 @@ class GraphBuilder:
         if lin_values is None:
             lin_values = gtsam.Values()
             for i in np.unique(kf, return_index=True)[1]:
-                lin_values.insert(X(int(kf[i])), fx.rot3(Xk[i]))
+                fx.insert_rot3(lin_values, X(int(kf[i])), Xk[i])
             for j in np.unique(dkey).tolist():
-                lin_values.insert(akey(j), fx.rot3(As[j]))
-                lin_values.insert(ckey(j), fx.rot3(Cs[j]))
+                fx.insert_rot3(lin_values, akey(j), As[j])
+                fx.insert_rot3(lin_values, ckey(j), Cs[j])
         return fx.whitened_linear_factors(keys, [JX, JA, JC], r0, w[:, None, None] * W, lin_values)
 
     def drift_between(self, j0: int, j1: int) -> list:
@@ -250,25 +250,19 @@ def _inclination(prob: Problem, R: np.ndarray) -> float | None:
     return float(np.median(inc[quiet] if quiet.sum() > 10 else inc))
 
 
-def imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray,
-             samples: np.ndarray | None = None):
-    """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance;
-    ``samples``: those samples only (live: the ones to emit; the same numbers as all's)."""
-    if samples is None:
-        i = np.arange(len(prob.t))
-        k = prob.kf_of_sample
-        Q, row = prob.interval_rotations(bias_k), k
-    else:
-        i = np.asarray(samples, int)
-        k = prob.kf_of_sample[i]
-        ks, row = np.unique(k, return_inverse=True)  # only their keyframes' rotations
-        Q = prob.interval_rotations(bias_k, rows=ks)
+def _imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray):
+    """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance."""
+    Q = prob.interval_rotations(bias_k)
+    N = len(prob.t)
+    i = np.arange(N)
+    k = prob.kf_of_sample
     jj = i - prob.kf_idx[k]
-    dq = Q[row, jj]
-    q = rot.normalize(rot.mul(rot.from_matrix(Rk)[k], dq))
+    qk = rot.from_matrix(Rk)
+    dq = Q[k, jj]
+    q = rot.normalize(rot.mul(qk[k], dq))
     cov = None
     if cov_k is not None:
         D = fx.mat(dq)
-        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t[i] - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
+        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     return q, cov, bias_k[k]

@@ -254,7 +254,6 @@ class MagSupervisor:
                 self.accepted.append((t, self.ref_n, self.ref_d))
         else:
             self.cand_n, self.cand_d, self.cand_T = norm, dip, 0.0
-        # (in plain floats: the online modes pass the few norms ahead, or their two extremes)
-        if any(abs(float(n) / self.ref_n - 1.0) > self.th_n for n in ahead_norms):
+        if len(ahead_norms) and np.any(np.abs(np.asarray(ahead_norms) / self.ref_n - 1.0) > self.th_n):
             return False
         return not disturbed
