@@ -181,6 +181,50 @@ def test_an_interpolator_is_its_own_copy_of_the_track():
                                                     np.array([1.0, 0, 0, 0]), 0.1, i0, i1))
 
 
+def test_the_offset_search_grid_in_one_pass_equals_one_offset_at_a_time():
+    """:meth:`TrackInterpolator.many` (numpy, any shape of times) is scipy's slerp to round-off, and
+    :func:`pair_residuals_at_offsets` (a grid of offsets in one pass, the offset search's) is
+    :func:`pair_residuals` called once per offset."""
+    from fgfusion.alignment.association import pair_residuals_at_offsets
+
+    ref, slam = _offset_case(0.10, 1)
+    at = al.TrackInterpolator(ref)
+    ts = np.concatenate([[ref.t[0] - 1.0, ref.t[0], ref.t[-1], ref.t[-1] + 2.0], np.linspace(0.0, 59.0, 997)])
+    many = at.many(np.stack([ts, ts[::-1]]))
+    assert many.shape == (2, len(ts), 4)
+    for got, want in ((many[0], at(ts)), (many[1], at(ts[::-1]))):  # (componentwise: q and −q alike)
+        assert np.max(np.abs(got * np.sign(np.sum(got * want, axis=1))[:, None] - want)) < 1e-14
+    q_ic = rot.from_rotation(Rotation.random(random_state=5))
+    i0, i1 = np.arange(20, 600), np.arange(21, 601)
+    offsets = np.linspace(-0.25, 0.25, 41)
+    grid = pair_residuals_at_offsets(at, slam.t, slam.quat_wxyz, q_ic, offsets, i0, i1, block=7)
+    one = np.array([al.pair_residuals(at, slam.t, slam.quat_wxyz, q_ic, d, i0, i1) for d in offsets])
+    assert grid.shape == one.shape and np.max(np.abs(grid - one)) < 1e-9  # (arccos near 0: √ε of round-off)
+
+
+def test_the_running_offset_reuses_what_it_computed_and_gives_the_same_estimates():
+    """The running offset's re-runs on growing prefixes (one interpolator viewed ``upto`` each T,
+    the pairs' coarse-grid residuals kept in a memo across them, per mount) give each prefix's
+    estimate from scratch (its own track's interpolator, no memo) — to round-off."""
+    from fgfusion.alignment.clock import estimate_time_offset, running_time_offset
+
+    ref, slam = _offset_case(0.08, 2, duration_s=40.0)
+    at = al.TrackInterpolator(ref)
+    memo: dict = {}
+    q_a, q_b = np.array([1.0, 0, 0, 0]), rot.exp(np.array([0.0, 0.0, 0.02]))
+    for T, q_ic in ((8.0, q_a), (12.0, q_a), (20.0, q_b), (30.0, q_a), (39.0, q_b)):
+        past = slam.t <= T - 0.25
+        fresh = estimate_time_offset(ref.subset(ref.t <= T), slam.subset(past), q_ic, warn=False)
+        reused = estimate_time_offset(at.upto(T), slam.subset(past), q_ic, warn=False, memo=memo)
+        # (σ: a second difference of the cost at a 31 µs step, whose round-off is ~1e-5 of it)
+        assert abs(fresh.offset_s - reused.offset_s) < 1e-9 and abs(fresh.sigma_s / reused.sigma_s - 1) < 1e-4
+        assert fresh.pairs == reused.pairs
+        assert at.upto(T).t1 == ref.t[ref.t <= T][-1]
+    assert len(memo) == 2  # one coarse grid per mount
+    ro = running_time_offset(ref, slam, q_a)
+    assert len(ro.offset_s) >= 1 and abs(ro.offset_s[-1] - 0.08) < 3 * ro.sigma_s[-1]
+
+
 def test_gravity_auto_is_the_sources_word_not_the_first_frames_tilt():
     """A visual SLAM whose world happens to be 3° from level: 'auto' fits it on three axes (it
     was levelled, the 3° becoming a permanent roll bias); a VI-SLAM's (body poses) is levelled."""

@@ -232,3 +232,59 @@ def test_heading_factors_of_a_few_keyframes_equal_the_vectorised_ones(profile, m
             assert list(ja.keys()) == list(jb.keys())
             np.testing.assert_allclose(ja.jacobian()[0], jb.jacobian()[0], rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(ja.jacobian()[1], jb.jacobian()[1], rtol=1e-12, atol=1e-15)
+
+
+def test_field_dip_of_a_few_keyframes_equals_the_vectorised_one(monkeypatch):
+    """Problem.mag_dip in plain floats (an online update's 1-8 keyframes) gives the vectorised
+    path's dips, and both the angle of R·m below the horizontal computed independently."""
+    from fgfusion.graph import problem as problem_mod
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(3, rest_s=4.0, segment_s=4.0)
+    prob = Problem(seq, SmootherParams(rest_s=4.0, mag_delay_s=0.0), lookahead_s=0.0)
+    for ks in (np.array([5]), np.array([3, 17, 40]), np.arange(60, 68)):
+        R = _rand_R(len(ks))
+        few = prob.mag_dip(R, ks)
+        monkeypatch.setattr(problem_mod, "FEW_KEYFRAMES", 0)
+        vec = prob.mag_dip(R, ks)
+        monkeypatch.setattr(problem_mod, "FEW_KEYFRAMES", 8)
+        np.testing.assert_allclose(few, vec, rtol=1e-12, atol=1e-15)
+        h = Rotation.from_matrix(R).apply(prob.kf_mag[ks])
+        down = -prob.up
+        ref = np.arctan2(h @ down, np.linalg.norm(np.cross(h, down), axis=1))
+        np.testing.assert_allclose(few, ref, atol=1e-12)
+
+
+def test_norms_ahead_are_the_extremes_of_the_norms_the_supervisor_reads():
+    """graph/online._norms_ahead (every keyframe at once) against the per-keyframe selection the
+    online loop made before: the norms of keyframes i+1 .. due[i] with a field and at most the
+    span after t_i; their lowest and highest, or none."""
+    from fgfusion.graph.online import _norms_ahead
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(3, rest_s=4.0, segment_s=4.0)
+    prob = Problem(seq, SmootherParams(rest_s=4.0, mag_delay_s=0.0), lookahead_s=1.0)
+    prob.kf_mag_count = prob.kf_mag_count.copy()
+    prob.kf_mag_count[RNG.random(prob.n_kf) < 0.3] = 0  # keyframes without a field sample
+    prob.mag_norm = prob.mag_norm * RNG.uniform(0.9, 1.1, prob.n_kf)
+    due = prob.aiding_due()
+    due[-30:] = prob.n_kf - 1  # the end of the recording: due at the last keyframe
+    span = 0.5
+    lo, hi = _norms_ahead(prob, due, span)
+    t = prob.kf_t
+    n_some = 0
+    for i in range(prob.n_kf):
+        top = min(t[i] + span, t[due[i]])
+        sel = np.arange(i + 1, due[i] + 1)
+        sel = sel[prob.kf_mag_count[sel] > 0]
+        ahead = prob.mag_norm[sel[t[sel] <= top]]
+        if len(ahead):
+            n_some += 1
+            assert lo[i] == ahead.min() and hi[i] == ahead.max(), i
+        else:
+            assert lo[i] > hi[i], i
+    assert 0.5 * prob.n_kf < n_some < prob.n_kf

@@ -357,3 +357,34 @@ def test_the_modes_share_one_magnetometer_delay_estimate_per_recording(monkeypat
     d = estimators.run("fg-fixed-lag", other, full=True, cache=cache, **opts)
     assert len(calls) == 3 and d.info["mag_delay_reused"] is False
     assert "mag_delay_reused" not in estimators.run("fg-batch", seq, full=True, cache=cache).info  # not estimated
+
+
+def test_isam2_keyframes_between_its_solves_carry_the_gyro_prediction():
+    """iSAM2 every 4 keyframes: the 3 between its solves are recorded with the last solve's bias,
+    the orientation predicted with the gyro and the covariance propagated keyframe by keyframe,
+    ``Σ_k = D_kᵀ·Σ_{k−1}·D_k + Δt_k·Σ_gyro`` (the records completed in bulk once the keyframes are
+    handed out: each equals this per-keyframe recursion)."""
+    from fgfusion.graph.problem import Problem
+
+    seq = _short(1)
+    res = smooth(seq, SmootherParams(update_every=4), "isam2")
+    prob = Problem(seq, res.params, lookahead_s=0.0)
+    K = prob.n_kf
+    assert len(res.keyframe_t) == K and np.array_equal(res.keyframe_t, prob.kf_t)
+    D = rot.to_matrix(prob.kf_step_q)
+    R = rot.to_matrix(res.keyframe_quat_wxyz)
+    cov, b = res.keyframe_cov, res.keyframe_bias_rad_s
+    predicted = [k for k in range(1, K) if k % 4]
+    assert len(predicted) > 50
+    for k in predicted:
+        k0 = k - k % 4  # the last solve
+        np.testing.assert_array_equal(b[k], b[k0])
+        dt = prob.kf_t[k] - prob.kf_t[k - 1]
+        expect = D[k - 1].T @ cov[k - 1] @ D[k - 1] + dt * prob.gyro_cov_ct
+        np.testing.assert_allclose(cov[k], expect, rtol=1e-12, atol=1e-18)
+        R_pred = R[k - 1] @ D[k - 1] @ rot.exp_matrix(-(b[k0] - prob.bias_rest) * dt)
+        assert np.degrees(rot.angle_between(rot.from_matrix(R_pred), res.keyframe_quat_wxyz[k])) < 1e-5  # (angle_between: arccos round-off)
+    # and the solved ones are not (a marginal of their own: smaller than the prediction's)
+    solved = [k for k in range(4, K - 1, 4)]
+    grow = [np.trace(cov[k]) / np.trace(D[k - 1].T @ cov[k - 1] @ D[k - 1]) for k in solved]
+    assert np.median(grow) < 1.0

@@ -360,6 +360,60 @@ def test_fg_batch_follows_a_slowly_varying_hard_iron():
     assert e_var < 0.8 * e_one, (e_var, e_one)
 
 
+def test_knot_heading_sigma_is_the_heading_free_marginal_and_weak_where_few_keyframes_hold_it():
+    """The slowly varying iron's heading σ (graph/iron.Iron.heading_sigma_uT): each iron keyframe's
+    calibrated field across the horizontal field, its σ from the knots' marginal given what does
+    not turn with heading (the norm and dip rows, the walk, the prior) — equal to the same
+    marginal computed here from the stacked dense Jacobian by least squares (an independent
+    assembly); and the keyframes of a knot at the magnet's edge (held by ~1 s of the stay) get a
+    weaker heading than the stay's middle."""
+    from fgfusion.graph import iron as gi
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+    seq, _, (t_on, t_off) = _magnet_attached(t_on=31.0)
+    p, look, _ = mode_params(seq, SmootherParams(use_slam=False), "batch")
+    prob = Problem(seq, p, lookahead_s=look)
+    t = prob.kf_t - prob.kf_t[0]
+    ks = np.flatnonzero(prob.mag_aiding & (t >= t_on) & (t < t_off))
+    m_n = np.array([20.0, 0.0, 36.8])  # the Earth's field (NED-like: down positive), |m_n| ≈ 41.9 µT
+    it = gi.Iron(prob, m_n, gi.THETA_IDENTITY, np.zeros(prob.n_kf, bool), gi._smoothed_regimes,
+                 segment_s=5.0, walk=(0.01, 4.0))
+    R = prob.initial_guess()[ks]
+    theta = np.tile(gi.THETA_IDENTITY, (prob.n_kf, 1))
+    B = it._basis(R, ks, theta)
+    s_other = np.full(len(ks), 1.5)
+    sig = it.heading_sigma_uT(R, ks, B, s_other)
+    # the independent assembly: one dense row per measurement, prior and walk (whitened), then
+    # the covariance of the least-squares estimate, (JᵀJ)⁻¹, and its projection per keyframe
+    nk, n = it.n_knots, 9 * it.n_knots
+    rows, vs = [], []
+    for i, k in enumerate(ks):
+        A = np.hstack([R[i] @ it.G[k], -R[i] @ it.P[k]])
+        place = np.zeros((9, n))
+        j0, a = int(it.j0[k]), float(it.alpha[k])
+        place[:, 9 * j0:9 * j0 + 9] = (1.0 - a) * np.eye(9)
+        place[:, 9 * j0 + 9:9 * j0 + 18] = a * np.eye(9)
+        rows += list((B[i, 1:] @ A @ place) / 1.5)
+        vs.append(B[i, 0] @ A @ place)
+    prior = np.zeros((9, n))
+    prior[:, :9] = np.diag(1.0 / np.array([gi.PRIOR_T] * 6 + [gi.PRIOR_C_UT] * 3))
+    rows += list(prior)
+    step = 1.0 / (np.array([0.01] * 6 + [4.0] * 3) * np.sqrt(5.0))
+    for j in range(nk - 1):
+        w = np.zeros((9, n))
+        w[:, 9 * j:9 * j + 9], w[:, 9 * j + 9:9 * j + 18] = -np.diag(step), np.diag(step)
+        rows += list(w)
+    J = np.array(rows)
+    C = np.linalg.pinv(J.T @ J)
+    ref = np.sqrt([v @ C @ v for v in vs])
+    assert np.allclose(sig, ref, rtol=1e-6), np.abs(sig / ref - 1).max()
+    # the magnet comes 1 s before the knot at 35 s: the knot at 30 s is held by that second alone
+    edge = t[ks] < t_on + 0.5
+    middle = (t[ks] > t_on + 30.0) & (t[ks] < t_off - 30.0)
+    assert np.median(sig[edge]) > 2.0 * np.median(sig[middle]), (np.median(sig[edge]), np.median(sig[middle]))
+
+
 def test_the_pays_rule_decides_on_the_norm_spread():
     """The one rule (fgfusion.magnetometer.model): tried where the moving field's norm varies by
     ≥ 3 %, kept where it makes that spread at most half."""

@@ -16,7 +16,7 @@ from .. import rotations as rot
 from ..types import OrientationTrack
 
 __all__ = ["gyro_track", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
-           "TrackInterpolator", "as_interpolator"]
+           "pair_residuals_at_offsets", "TrackInterpolator", "as_interpolator"]
 
 GYRO_INTERVALS = ("forward", "backward")
 
@@ -77,15 +77,44 @@ class TrackInterpolator:
     track changed afterwards does not change it, and the track itself carries nothing (it stays
     equal, copyable and picklable whether or not it was interpolated)."""
 
-    __slots__ = ("t0", "t1", "_slerp")
+    __slots__ = ("t0", "t1", "_slerp", "_arrays")
 
     def __init__(self, track: OrientationTrack):
         t = np.array(track.t, dtype=float)
         self._slerp = Slerp(t, Rotation.from_quat(rot.wxyz_to_xyzw(np.array(track.quat_wxyz, dtype=float))))
         self.t0, self.t1 = float(t[0]), float(t[-1])
+        self._arrays = None
 
     def __call__(self, t) -> np.ndarray:
         return rot.xyzw_to_wxyz(self._slerp(np.clip(t, self.t0, self.t1)).as_quat())
+
+    def upto(self, t_end: float) -> TrackInterpolator:
+        """The interpolator of the track's samples up to ``t_end`` (what has arrived by then: the
+        same slerp on them, clamped to the last), sharing this one's arrays (a running estimate
+        re-run as data arrives builds no new one)."""
+        arrays = self._numpy_arrays()
+        view = TrackInterpolator.__new__(TrackInterpolator)
+        view._slerp, view._arrays, view.t0 = self._slerp, arrays, self.t0
+        view.t1 = float(arrays[0][max(int(np.searchsorted(arrays[0], t_end, side="right")) - 1, 0)])
+        return view
+
+    def _numpy_arrays(self):
+        if self._arrays is None:
+            s = self._slerp
+            self._arrays = (np.asarray(s.times, float), np.asarray(s.timedelta, float),
+                            rot.xyzw_to_wxyz(s.rotations.as_quat()), np.asarray(s.rotvecs, float))
+        return self._arrays
+
+    def many(self, t) -> np.ndarray:
+        """The same slerp at times of any shape (..., ) -> (..., 4), written in numpy (scipy's
+        takes 1-D times, at ~0.1 ms a call): the offset search's grid of offsets × pairs in one
+        call. scipy's arithmetic (the interval's start times ``Exp(α·log(q_i⁻¹ q_{i+1}))``), equal
+        to :meth:`__call__` to round-off (tests/test_alignment.py)."""
+        times, dt, q_lo, steps = self._numpy_arrays()
+        t = np.clip(np.asarray(t, float), self.t0, self.t1)
+        ind = np.maximum(np.searchsorted(times, t) - 1, 0)  # (t = t0: the first interval, as scipy)
+        alpha = (t - times[ind]) / dt[ind]
+        return rot.mul(q_lo[ind], rot.exp(steps[ind] * alpha[..., None]))
 
 
 def as_interpolator(ref: OrientationTrack | TrackInterpolator) -> TrackInterpolator:
@@ -108,6 +137,29 @@ def pair_residuals(rel_ref: TrackInterpolator | OrientationTrack, t_slam: np.nda
     a = rot.mul(rot.conj(qa[:len(i0)]), qa[len(i0):])
     b = rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])), rot.conj(q_imu_cam))
     return rot.angle_between(a, b)
+
+
+def pair_residuals_at_offsets(rel_ref: TrackInterpolator | OrientationTrack, t_slam: np.ndarray,
+                              q_slam_cam: np.ndarray, q_imu_cam: np.ndarray, offsets_s: np.ndarray,
+                              i0: np.ndarray, i1: np.ndarray, block: int = 32) -> np.ndarray:
+    """:func:`pair_residuals` at each of several offsets (G,): (G, len(i0)), in blocks of
+    ``block`` offsets (the offset search's grid in one numpy pass instead of a call per offset;
+    equal to it to round-off, tests/test_alignment.py)."""
+    rel_ref = as_interpolator(rel_ref)
+    i0, i1 = np.asarray(i0, int), np.asarray(i1, int)
+    offsets_s = np.atleast_1d(np.asarray(offsets_s, float))
+    n = len(i0)
+    b = rot.normalize(rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])),
+                              rot.conj(q_imu_cam)))
+    ts = np.concatenate([t_slam[i0], t_slam[i1]])
+    out = np.empty((len(offsets_s), n))
+    for g in range(0, len(offsets_s), block):
+        qa = rel_ref.many(ts[None, :] + offsets_s[g:g + block, None])
+        a = rot.mul(rot.conj(qa[:, :n]), qa[:, n:])
+        # rot.angle_between's arithmetic (b normalised once)
+        d = np.abs(np.einsum("gni,ni->gn", rot.normalize(a), b))
+        out[g:g + block] = 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+    return out
 
 
 def consecutive_pairs(t: np.ndarray, valid: np.ndarray, max_pair_s: float) -> tuple[np.ndarray, np.ndarray]:

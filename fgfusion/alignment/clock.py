@@ -9,7 +9,7 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import OrientationTrack
-from .association import TrackInterpolator, as_interpolator, consecutive_pairs, pair_residuals
+from .association import TrackInterpolator, as_interpolator, consecutive_pairs, pair_residuals_at_offsets
 from .result import ClockOffset
 
 log = logging.getLogger(__name__)
@@ -20,7 +20,8 @@ __all__ = ["estimate_time_offset", "running_time_offset", "RunningOffset"]
 def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: OrientationTrack, q_imu_cam: np.ndarray, *,
                          max_offset_s: float = 0.25, max_pair_s: float = 2.0,
                          min_rate_rad_s: float = np.radians(2.0), around_s: float | None = None,
-                         half_width_s: float | None = None, warn: bool = True) -> ClockOffset:
+                         half_width_s: float | None = None, warn: bool = True,
+                         memo: dict | None = None) -> ClockOffset:
     """The SLAM-to-IMU clock offset δ (s): the pose the SLAM stamps ``t`` is the body's at IMU
     time ``t + δ`` (Kalibr's ``timeshift_cam_imu`` sign). A 1-D search: δ minimises the summed
     squared angle between the gyro's relative rotations (``rel_ref``, e.g. :func:`gyro_track`)
@@ -35,7 +36,14 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
     ``around_s``/``half_width_s``: search only ``around_s ± half_width_s`` (inside the bounds; a
     re-run that starts from an earlier estimate, :func:`running_time_offset`). ``rel_ref``: a
     track, or the caller's :class:`~.association.TrackInterpolator` of it (built once when the
-    caller also checks failures or fits the hand-eye against it)."""
+    caller also checks failures or fits the hand-eye against it).
+
+    Each grid is evaluated for all its offsets in one numpy pass
+    (:func:`~.association.pair_residuals_at_offsets`); the coarse grid's residuals of every pair
+    once, the trimmed passes summing the kept pairs' (the same residuals). ``memo``: the caller's
+    dict, kept across calls on growing prefixes of one stream (:func:`running_time_offset`): a
+    pair's coarse-grid residuals, computed once per mount, are reused by the later calls (they
+    depend only on the pair, the mount and the grid)."""
     rel_ref = as_interpolator(rel_ref)
     t = slam.t
     i0, i1 = consecutive_pairs(t, slam.valid & (t >= rel_ref.t0 + max_offset_s)
@@ -48,28 +56,44 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
         raise ValueError(f"time offset: {len(i0)} SLAM intervals with rotation (> "
                          f"{np.degrees(min_rate_rad_s):.0f}°/s) inside the IMU's span; at least 5 are needed")
     q = slam.quat_wxyz
+    q_imu_cam = np.asarray(q_imu_cam, float)
+    stamps = t[i1]  # a pair's key across the calls of one memo: its later sample's stamp
 
-    def cost(d, i0, i1):
-        r = pair_residuals(rel_ref, t, q, q_imu_cam, d, i0, i1)
-        return float(np.sum(r**2))
+    def residuals(d, keep):
+        return pair_residuals_at_offsets(rel_ref, t, q, q_imu_cam, d, i0[keep], i1[keep])
+
+    grids: dict = {}  # this call's coarse grids: the residuals of every pair (the trims drop columns)
+
+    def coarse(d):
+        key = d.tobytes()
+        if key not in grids:
+            if memo is None:
+                grids[key] = residuals(d, slice(None))
+            else:
+                grids[key] = _memo_residuals(memo, (q_imu_cam.tobytes(), key), stamps, residuals, d)
+        return grids[key]
+
+    def costs(d, keep, is_coarse=False):
+        R = coarse(d)[:, keep] if is_coarse else residuals(d, keep)
+        return np.sum(R**2, axis=1)
 
     # the trim is made at the first pass's optimum, then the search is run again on what is kept:
     # trimmed at δ = 0 it kept the pairs whose noise cancelled the offset (a bias toward 0)
     lo, hi = -max_offset_s, max_offset_s
     if around_s is not None and half_width_s is not None:
         lo, hi = max(lo, around_s - half_width_s), min(hi, around_s + half_width_s)
-    best, _, _ = _search(lambda d: cost(d, i0, i1), max_offset_s, lo=lo, hi=hi)
+    every = np.ones(len(i0), bool)
+    best, _, _ = _search(lambda d, c=False: costs(d, every, c), max_offset_s, lo=lo, hi=hi)
     for _ in range(2):
-        r = pair_residuals(rel_ref, t, q, q_imu_cam, best, i0, i1)
+        r = residuals(np.array([best]), every)[0]
         keep = r <= np.quantile(r, 0.9)
-        k0, k1 = i0[keep], i1[keep]
-        best, curv, at_bound = _search(lambda d, a=k0, b=k1: cost(d, a, b), max_offset_s, lo=lo, hi=hi)
+        best, curv, at_bound = _search(lambda d, c=False, k=keep: costs(d, k, c), max_offset_s, lo=lo, hi=hi)
     # at the edge of a narrowed search (not of ±max_offset_s): the offset moved, search it all again
     if at_bound and (lo > -max_offset_s or hi < max_offset_s) and abs(best) < max_offset_s - 1e-9:
         return estimate_time_offset(rel_ref, slam, q_imu_cam, max_offset_s=max_offset_s, max_pair_s=max_pair_s,
-                                    min_rate_rad_s=min_rate_rad_s, warn=warn)
-    n = len(k0)
-    res = cost(best, k0, k1)
+                                    min_rate_rad_s=min_rate_rad_s, warn=warn, memo=memo)
+    n = int(keep.sum())
+    res = float(costs(np.array([best]), keep)[0])
     sigma = float(np.sqrt(2.0 * res / max(n - 1, 1) / curv)) if curv > 0 else float("inf")
     if at_bound and warn:
         log.warning("time offset: the best offset is at the search bound %+.3f s (the true one may be "
@@ -77,16 +101,35 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
     return ClockOffset(float(best), sigma, n, float(np.sqrt(res / n)), at_bound)
 
 
+def _memo_residuals(memo: dict, key, stamps: np.ndarray, residuals, d: np.ndarray) -> np.ndarray:
+    """The coarse grid's residuals of the pairs keyed by ``stamps`` (increasing), those already in
+    ``memo[key]`` (from an earlier prefix) reused, the rest computed and added."""
+    have_t, have_R = memo.get(key, (np.zeros(0), np.zeros((len(d), 0))))
+    pos = np.searchsorted(have_t, stamps)
+    known = (pos < len(have_t)) & (have_t[np.minimum(pos, len(have_t) - 1)] == stamps) if len(have_t) else \
+        np.zeros(len(stamps), bool)
+    R = np.empty((len(d), len(stamps)))
+    R[:, known] = have_R[:, pos[known]]
+    new = ~known
+    if new.any():
+        R[:, new] = residuals(d, new)
+        all_t = np.concatenate([have_t, stamps[new]])
+        order = np.argsort(all_t, kind="stable")
+        memo[key] = (all_t[order], np.concatenate([have_R, R[:, new]], axis=1)[:, order])
+    return R
+
+
 def _search(cost, max_offset_s: float, step: float = 0.002, lo: float | None = None,
             hi: float | None = None) -> tuple[float, float, bool]:
-    """Minimise ``cost(δ)`` over ``[lo, hi]`` (default ``±max_offset_s``): a ``step`` grid, then a
-    parabola through the best point and its neighbours, refined twice on a grid 8× finer. Returns
-    ``(δ, d²cost/dδ² at δ, at_bound)``; δ never leaves ``±max_offset_s`` (at a bound it stays there)."""
+    """Minimise ``cost`` over ``[lo, hi]`` (default ``±max_offset_s``): a ``step`` grid, then a
+    parabola through the best point and its neighbours, refined twice on a grid 8× finer. ``cost``
+    takes an array of offsets and returns their costs (a grid in one call; ``cost(grid, True)``
+    for the coarse grid, the one a caller may keep residuals of). Returns ``(δ,
+    d²cost/dδ² at δ, at_bound)``; δ never leaves ``±max_offset_s`` (at a bound it stays there)."""
     lo = -max_offset_s if lo is None else lo
     hi = max_offset_s if hi is None else hi
-    grid = np.arange(lo, hi + step / 2, step)
-    grid = np.clip(grid, lo, hi)
-    c = np.array([cost(d) for d in grid])
+    grid = np.clip(np.arange(lo, hi + step / 2, step), lo, hi)
+    c = np.asarray(cost(grid, True), float)
     j = int(np.argmin(c))
     if j in (0, len(grid) - 1):
         jj = 1 if j == 0 else len(grid) - 2
@@ -101,7 +144,7 @@ def _search(cost, max_offset_s: float, step: float = 0.002, lo: float | None = N
         curv = den / step**2
         step /= 8
         grid = np.clip(best + step * np.arange(-8, 9), -max_offset_s, max_offset_s)
-        c = np.array([cost(d) for d in grid])
+        c = np.asarray(cost(grid), float)
         j = int(np.clip(np.argmin(c), 1, len(grid) - 2))
     return float(np.clip(best, -max_offset_s, max_offset_s)), curv, False
 
@@ -164,18 +207,25 @@ def running_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu
     times.append(t_end)
     out_t, out_d, out_s, out_n = [], [], [], []
     prev = None
+    # incremental: one interpolator of the gyro track, each re-run on what has arrived by T
+    # (``upto``), and the pairs' coarse-grid residuals kept across the re-runs (a pair's are the
+    # same in every prefix holding it: ~14 k residual passes over every pair so far took ~15 s
+    # of CPU on a 20 Hz EuRoC run)
+    rel_at = TrackInterpolator(rel_ref)
+    memo: dict = {}
     for T in times:
         past = v & (t <= T - max_offset_s)
         if past.sum() < 6:
             continue
-        rel = rel_ref.subset(rel_ref.t <= T)
+        rel = rel_at.upto(T)
         try:
             if prev is None or prev.sigma_s > 2e-3 or prev.pairs < 100:  # a narrowed search only from a firm one
-                est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s, warn=False)
+                est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s, warn=False,
+                                           memo=memo)
             else:
                 est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s,
                                            around_s=prev.offset_s, half_width_s=max(0.02, 10 * prev.sigma_s),
-                                           warn=False)
+                                           warn=False, memo=memo)
         except ValueError:
             continue  # too few turning intervals yet
         if not np.isfinite(est.sigma_s) or est.at_bound or est.pairs < min_pairs or est.sigma_s > max_sigma_s:

@@ -14,7 +14,11 @@ keyframe's factors read: the gravity window, the rest detection, the look-ahead)
 rest's characterisation and the recording's keyframe grid (``Problem(char=, origin_t=)``); the
 keyframes' prepared values are kept in :class:`_Keyframes` (a Problem holding keyframes only, which
 the loop reads), and the magnetometer's running delay estimate is carried
-(:class:`~fgfusion.magnetometer.supervisor.MagDelayEstimate`).
+(:class:`~fgfusion.magnetometer.supervisor.MagDelayEstimate`). What a keyframe's Problem would
+compute again for the keyframes before it is not: their interval rotations are taken from the
+store (``Problem(known_interval_q=)``, complete intervals: the same samples, the same numbers), the
+preintegration and the online iron's design rows are made for the new keyframes only, the output
+for the samples to emit only (``imu_rate(samples=)``).
 
 Each sample's estimate is the offline one (its keyframe's record propagated with the gyro),
 emitted once its keyframe is recorded: iSAM2 — at the next keyframe (≤ 1 / ``keyframe_rate_hz``;
@@ -31,12 +35,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..graph.builder import _imu_rate
+from ..graph.builder import imu_rate
 from ..graph.online import OnlineGraph
 from ..graph.params import SmootherParams
 from ..graph.preintegration import Preintegrated
 from ..graph.problem import Problem
-from ..graph.smoother import _estimate_lookahead_s, mode_params
+from ..graph.smoother import estimate_lookahead_s, mode_params
 from ..magnetometer.supervisor import MagDelayEstimate
 from ..sequence_setup import gyro_rates
 from ..types import ImuData, Sequence
@@ -71,6 +75,25 @@ class _Keyframes(Problem):
         self.pre_bin = np.zeros(0, int)
         self.pre = Preintegrated(np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
         self.iron_G, self.iron_P = np.zeros((0, 3, 6)), np.zeros((0, 3, 3))
+        # keyframe g's interval rotations (its row of Problem.interval_q, to its interval's end) once
+        # its interval is complete: the next problems' first keyframes take them (known_interval_q)
+        self.interval_rows: list[np.ndarray | None] = []
+
+    def known_interval_q(self, g0: int) -> np.ndarray | None:
+        """The interval rotations of keyframes g0, g0 + 1, ... as far as they are complete
+        (Problem's ``known_interval_q``, padded as its rows: held at the interval's end)."""
+        rows = []
+        for r in self.interval_rows[g0:]:
+            if r is None:
+                break
+            rows.append(r)
+        if not rows:
+            return None
+        L = max(len(r) for r in rows)
+        out = np.empty((len(rows), L, 4))
+        for j, r in enumerate(rows):
+            out[j, :len(r)], out[j, len(r):] = r, r[-1]
+        return out
 
     def put(self, prob: Problem, local: np.ndarray, glob: np.ndarray, samples: np.ndarray, iron: bool) -> None:
         """Keyframes ``local`` of ``prob`` are the recording's keyframes ``glob`` (consecutive, the
@@ -95,21 +118,28 @@ class _Keyframes(Problem):
         for name in self.per_kf:
             setattr(self, name, put_rows(getattr(self, name), getattr(prob, name)[local]))
         self.kf_sample = put_rows(self.kf_sample, samples)
-        pre_bin, pre = prob.preintegrated()
-        self.pre_bin = put_rows(self.pre_bin, pre_bin[local])
         whole = local[local < prob.n_kf - 1]  # interval k -> k+1: where keyframe k+1 is in prob
-        self.pre = Preintegrated(*(put_rows(getattr(self.pre, f), getattr(pre, f)[whole])
+        pre_bin, pre = prob.preintegrated(rows=whole)  # (those intervals only)
+        self.pre_bin = put_rows(self.pre_bin, pre_bin[local])
+        self.pre = Preintegrated(*(put_rows(getattr(self.pre, f), getattr(pre, f))
                                    for f in ("delta_t", "delta_R", "dR_dbias", "cov")))
+        if len(self.interval_rows) < g0 + len(local):
+            self.interval_rows.extend([None] * (g0 + len(local) - len(self.interval_rows)))
+        for k, g in zip(local.tolist(), glob.tolist()):
+            self.interval_rows[g] = (prob.interval_q[k, :prob.interval_len[k] + 1].copy()
+                                     if k < prob.n_kf - 1 else None)
         if iron:
-            G, P = prob.iron_design()
-            self.iron_G, self.iron_P = put_rows(self.iron_G, G[local]), put_rows(self.iron_P, P[local])
+            G, P = prob.iron_design(rows=local)  # (those keyframes only)
+            self.iron_G, self.iron_P = put_rows(self.iron_G, G), put_rows(self.iron_P, P)
         self.n_kf = max(self.n_kf, g0 + len(local))
 
-    def preintegrated(self):
-        return self.pre_bin, self.pre
+    def preintegrated(self, rows=None):
+        if rows is None:
+            return self.pre_bin, self.pre
+        return self.pre_bin, Preintegrated(*(getattr(self.pre, f)[rows] for f in ("delta_t", "delta_R", "dR_dbias", "cov")))
 
-    def iron_design(self):
-        return self.iron_G, self.iron_P
+    def iron_design(self, rows=None):
+        return (self.iron_G, self.iron_P) if rows is None else (self.iron_G[rows], self.iron_P[rows])
 
 
 class LiveGraph:
@@ -237,8 +267,11 @@ class LiveGraph:
             tail0 = int(kf.kf_sample[g])
         idx = np.arange(tail0, n)
         # the rest's characterisation and the recording's start (the keyframe grid, the bias keys)
-        prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.p, lookahead_s=self.look,
-                       char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0))
+        # (the interval rotations of the keyframes already prepared with a complete interval: kept)
+        known = kf.known_interval_q(g) if tail0 else None
+        prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.pr, lookahead_s=self.look,
+                       char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0),
+                       known_interval_q=known)
         samples = idx[prob.kf_idx]
         # every keyframe whose sample has arrived (its factors read no sample after it: Problem's
         # ``gyr_at``; the delay estimate as known at its samples, ``_delay_track``)
@@ -280,7 +313,7 @@ class LiveGraph:
         self.update_ms = self.graph.recorded.get("update_ms", [])
         if self.lookahead_s is None:
             every = self.graph.recorded.get("update_every")
-            self.lookahead_s = _estimate_lookahead_s(kf, self.mode, int(every))
+            self.lookahead_s = estimate_lookahead_s(kf, self.mode, int(every))
 
     def _emit_back_s(self) -> float:
         """How long ago the oldest sample not yet emitted arrived (the tail must hold its keyframe)."""
@@ -290,7 +323,7 @@ class LiveGraph:
 
     def _emit(self) -> list[Estimate]:
         """The samples whose keyframe holds its record, as the offline modes give them (the
-        keyframe's record propagated with the gyro: builder._imu_rate)."""
+        keyframe's record propagated with the gyro: builder.imu_rate)."""
         if self.graph is None:
             return []
         rec = self.graph.recorded
@@ -316,12 +349,12 @@ class LiveGraph:
         if rec.get("rec_cov") is not None:
             ck = np.zeros((L, 3, 3))
             ck[ok] = rec["rec_cov"][g[ok]]
-        q, cov, bias = _imu_rate(prob, Rk, ck, bk)
         if not np.all(ok[prob.kf_of_sample[pos]]):
             raise RuntimeError("live graph: a sample's keyframe has no record")
+        q, cov, bias = imu_rate(prob, Rk, ck, bk, samples=pos)  # (those samples only)
         self._emitted = stop
         return [Estimate(float(self._stamp[i]), q[j], None if cov is None else cov[j], {"gyro_bias": bias[j]})
-                for i, j in zip(range(start, stop), pos.tolist())]
+                for j, i in enumerate(range(start, stop))]
 
     # ---- the interface -----------------------------------------------------------------------
     def push(self, sample: LiveSample) -> list[Estimate]:

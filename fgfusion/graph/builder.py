@@ -250,19 +250,25 @@ def _inclination(prob: Problem, R: np.ndarray) -> float | None:
     return float(np.median(inc[quiet] if quiet.sum() > 10 else inc))
 
 
-def _imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray):
-    """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance."""
-    Q = prob.interval_rotations(bias_k)
-    N = len(prob.t)
-    i = np.arange(N)
-    k = prob.kf_of_sample
+def imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray,
+             samples: np.ndarray | None = None):
+    """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance;
+    ``samples``: those samples only (live: the ones to emit; the same numbers as all's)."""
+    if samples is None:
+        i = np.arange(len(prob.t))
+        k = prob.kf_of_sample
+        Q, row = prob.interval_rotations(bias_k), k
+    else:
+        i = np.asarray(samples, int)
+        k = prob.kf_of_sample[i]
+        ks, row = np.unique(k, return_inverse=True)  # only their keyframes' rotations
+        Q = prob.interval_rotations(bias_k, rows=ks)
     jj = i - prob.kf_idx[k]
-    qk = rot.from_matrix(Rk)
-    dq = Q[k, jj]
-    q = rot.normalize(rot.mul(qk[k], dq))
+    dq = Q[row, jj]
+    q = rot.normalize(rot.mul(rot.from_matrix(Rk)[k], dq))
     cov = None
     if cov_k is not None:
         D = fx.mat(dq)
-        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
+        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t[i] - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     return q, cov, bias_k[k]

@@ -70,10 +70,10 @@ def rot3(m: np.ndarray) -> gtsam.Rot3:
 
 
 def insert_rot3(values: gtsam.Values, key: int, m: np.ndarray) -> None:
-    """``values.insert(key, Rot3(m))`` by keyword: pybind tries ``Values.insert``'s overloads in
-    turn and Rot3's is the 13th of 46; named, the others are passed over at once (3.7 vs 15 µs a
-    key, a quarter of fg-batch's build on BROAD)."""
-    values.insert(j=key, rot3=rot3(m))
+    """``values.insert(key, Rot3(m))`` with the overload named (``rot3=``): pybind then skips the
+    twelve overloads before ``Rot3``'s instead of trying each (17 -> 5 µs an insert; the online
+    modes insert a key per keyframe)."""
+    values.insert(j=key, rot3=gtsam.Rot3(np.asarray(m, dtype=float)))
 
 
 def _log(m: np.ndarray) -> np.ndarray:

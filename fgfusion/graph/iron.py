@@ -182,6 +182,14 @@ class Iron:
             s_perp = (np.sqrt(var + (self.H_n * prob.p.mag_floor_rad) ** 2 + (self.H_n * floor) ** 2)
                       + self.H_n * prob.mag_gyro_gain * w)
         s_other = np.sqrt(var + (self.F * prob.p.mag_floor_rad) ** 2) + self.F * LAG_S * w
+        B = self._basis(R, ks, theta)
+        if floor is not None and self.n_knots > 1:  # the slowly varying iron: as well as its knots hold it
+            s_perp = s_perp + self.heading_sigma_uT(R, ks, B, s_other)
+        return B / np.stack([s_perp, s_other, s_other], axis=1)[:, :, None]
+
+    def _basis(self, R: np.ndarray, ks, theta: np.ndarray) -> np.ndarray:
+        """Per keyframe (M, 3, 3) the rows e_perp, e_par, e_z: across the horizontal calibrated
+        field (what heading turns), along it and the vertical (norm and dip)."""
         hn = np.einsum("kij,kj->ki", R, self.calibrated(theta, ks))
         ez = np.array([0.0, 0.0, 1.0])
         e_perp = np.cross(ez, hn)
@@ -189,8 +197,39 @@ class Iron:
         n = np.linalg.norm(e_perp, axis=1)
         e_perp = np.where(n[:, None] > 1e-9, e_perp / np.maximum(n, 1e-12)[:, None], np.array([1.0, 0.0, 0.0]))
         e_par = np.cross(e_perp, ez)
-        B = np.stack([e_perp, e_par, np.broadcast_to(ez, e_perp.shape)], axis=1)  # rows: the basis
-        return B / np.stack([s_perp, s_other, s_other], axis=1)[:, :, None]
+        return np.stack([e_perp, e_par, np.broadcast_to(ez, e_perp.shape)], axis=1)  # rows: the basis
+
+    def heading_sigma_uT(self, R: np.ndarray, ks, B: np.ndarray, s_other: np.ndarray) -> np.ndarray:
+        """Per keyframe of ``ks`` (the iron keyframes, at attitudes R; B: :meth:`_basis`) the σ (µT,
+        across the horizontal field) its calibrated field has from its knots' uncertainty given
+        what does not turn with heading: the norm and dip rows of the iron keyframes (σ
+        ``s_other``), the knots' walk and the prior — the knots' joint marginal from the
+        heading-free information, taken at the keyframe's interpolation. A knot held by few or
+        little-turning keyframes (at a magnet's edges, in a fast motion whose lag inflates
+        ``s_other``) gives its keyframes a weak heading; the heading factor's σ rule adds it
+        (linearly, as every σ term: MagSupervisor.heading_sigma). Slowly varying iron only (with
+        one θ over the whole recording it is held by every keyframe)."""
+        nk = self.n_knots
+        A = np.concatenate([np.einsum("kij,kjl->kil", R, self.G[ks]), -np.einsum("kij,kjl->kil", R, self.P[ks])],
+                           axis=2)  # d(X_k·h_k)/dθ (M, 3, 9)
+        j0, al = self.j0[ks], self.alpha[ks][:, None]
+        Aw = np.einsum("kij,kjl->kil", B[:, 1:, :], A) / s_other[:, None, None]  # norm and dip rows (M, 2, 9)
+        Jw = np.concatenate([(1.0 - al)[:, :, None] * Aw, al[:, :, None] * Aw], axis=2)  # on knots j0, j0+1
+        pair = np.zeros((nk - 1, 18, 18))
+        np.add.at(pair, j0, np.einsum("kia,kib->kab", Jw, Jw))
+        H = np.zeros((9 * nk, 9 * nk))
+        walk = np.diag(1.0 / np.array([self.walk[0]] * 6 + [self.walk[1]] * 3) ** 2)
+        link = np.block([[walk, -walk], [-walk, walk]])
+        for j in range(nk - 1):
+            dt = float(self.knot_t[j + 1] - self.knot_t[j])
+            H[9 * j:9 * j + 18, 9 * j:9 * j + 18] += pair[j] + link / dt
+        H[:9, :9] += np.diag(1.0 / np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3) ** 2)
+        C = np.linalg.inv(H)
+        a_perp = np.einsum("ki,kil->kl", B[:, 0, :], A)  # the heading row (M, 9)
+        v = np.concatenate([(1.0 - al) * a_perp, al * a_perp], axis=1)  # (M, 18)
+        idx = (9 * j0)[:, None] + np.arange(18)[None, :]
+        Cb = C[idx[:, :, None], idx[:, None, :]]
+        return np.sqrt(np.maximum(np.einsum("ka,kab,kb->k", v, Cb, v), 0.0))
 
     def gate(self, R: np.ndarray, ks, theta: np.ndarray) -> np.ndarray:
         """The calibrated field's norm and dip against the Earth's (as the plain gate, prob.mag_gate)."""
@@ -265,9 +304,9 @@ def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, dip_err_rad=None
 def _plain_track(prob, out: dict):
     from gtsam.symbol_shorthand import X
 
-    from .builder import _bias_per_kf, _imu_rate, _rot_matrices
+    from .builder import _bias_per_kf, _rot_matrices, imu_rate
     R = _rot_matrices(out["values"], [X(k) for k in range(prob.n_kf)])
-    return _imu_rate(prob, R, None, _bias_per_kf(out["values"], prob))
+    return imu_rate(prob, R, None, _bias_per_kf(out["values"], prob))
 
 
 def nav_field(prob, R: np.ndarray, clean: np.ndarray) -> np.ndarray:
@@ -286,6 +325,15 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
     """The batch solution with the iron estimated (module doc), or ``plain`` where there is no
     iron regime or its calibration does not pay (``mag_calibration="auto"``); ``out["iron"]`` says
     which, and holds the estimate."""
+    from ..blas import single_thread_blas
+    # one BLAS thread: the attitude fit's least squares factor a few thousand rows by ~20 columns
+    # (an SVD per step), which OpenBLAS's threads made ~7x slower on the shared 2-core machine
+    # (73 vs 10 ms; fgfusion/blas.py)
+    with single_thread_blas():
+        return _joint_solve(prob, plain, timings)
+
+
+def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     from gtsam.symbol_shorthand import X
 
     from ..magnetometer import estimators, model, regimes
@@ -313,7 +361,11 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
 
     from ..types import OrientationTrack
     from .problem import Problem
-    prob_imu = Problem(prob.seq, replace(p, use_mag=False), lookahead_s=prob.lookahead_s)
+    # (one LM pass: the fit estimates the heading's drift itself, piecewise linear; the graph's
+    # further passes crawl along its weakly held direction, the vertical gyro bias — BROAD 36:
+    # heading up to 36 deg apart after 32 and 92 LM iterations — and changed no figure on
+    # 26/32/33/35/36 to 0.001 deg, at 1-3 s of the joint path's cost)
+    prob_imu = Problem(prob.seq, replace(p, use_mag=False, n_outer=1), lookahead_s=prob.lookahead_s)
     q, _, _ = _plain_track(prob_imu, _batch(prob_imu, {}))
     pre = estimators.calibrate(prob.seq, attitude=OrientationTrack(prob.t, q, frame=prob.seq.nav_frame),
                                attitude_source="IMU-only factor graph", field_uT=p.mag_field_uT)
@@ -339,8 +391,12 @@ def joint_solve(prob, plain: dict, timings: dict) -> dict:
     # the slowly varying iron where a clean regime holds the heading (two regimes): with the iron
     # throughout, the calibrated field is the only heading reference and one θ keeps it (a loose
     # walk would trade the heading for the iron)
+    # (T's walk in proportion to the magnet's field, |b| / |m_n| up to 1: what moves the sensor's
+    # scales is the magnet's field — a weak one, BROAD 35/36's 6-9 uT, barely — while a walk as
+    # loose as a 58 uT magnet's lets each 5 s knot trade soft iron for heading)
+    walk_t = p.mag_iron_walk_t * min(1.0, float(np.linalg.norm(pre.hard_iron_uT)) / float(np.linalg.norm(m_n)))
     iron = Iron(prob, m_n, THETA_IDENTITY, np.zeros(K, bool), _smoothed_regimes, heading_from_iron=not two,
-                segment_s=p.mag_iron_segment_s if two else None, walk=(p.mag_iron_walk_t, p.mag_iron_walk_c_uT))
+                segment_s=p.mag_iron_segment_s if two else None, walk=(walk_t, p.mag_iron_walk_c_uT))
     # the start: the calibration given the plain attitudes, scaled to the Earth's magnitude
     T0 = np.linalg.inv(pre.soft_iron) * (float(np.linalg.norm(m_n)) / float(pre.field_uT))
     theta0 = np.concatenate([[T0[0, 0], T0[1, 1], T0[2, 2], T0[0, 1], T0[0, 2], T0[1, 2]], T0 @ pre.hard_iron_uT])

@@ -17,6 +17,8 @@ from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron import online_iron
 from .problem import Problem
 
+FIXED_LAG_UPDATE_S = 0.3  # fixed-lag: one solver update per this much of keyframes (update_every=None)
+
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
     """One keyframe at a time over a whole recording (:class:`OnlineGraph` fed once)."""
@@ -127,7 +129,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         # 1.8x the throughput; every 5: 2.039). Fixed-lag: one update per ~0.3 s of keyframes (its
         # states are reported lag_s late anyway; BROAD 22 trials 1.573 -> 1.561 deg against ~0.1 s,
         # held-out half 1.142 -> 1.142, 1.4x the throughput)
-        every = max(1, int(round(0.3 / dt_kf))) if fixed_lag else 3
+        every = max(1, int(round(FIXED_LAG_UPDATE_S / dt_kf))) if fixed_lag else 3
     first_prob = prob
     rec_R, rec_cov, rec_b = np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
     rec_A, rec_C = np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
@@ -135,7 +137,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     def build(k_from: int, final: bool):
         """The factors independent of the solver's state for keyframes k_from on (in bulk), and
         the records grown to the problem's keyframes (live: each call a longer recording)."""
-        nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, rec_R, rec_cov, rec_b, rec_A, rec_C
+        nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, dt_kf, dQ, rec_R, rec_cov, rec_b, rec_A, rec_C
+        nonlocal kf_t, mag_norm, gyr_norm, ahead_due, ahead_lo, ahead_hi
         t_b = time.perf_counter()
         if prob is not first_prob and p.online_mag_linearize == "initial_guess":
             raise ValueError("online_mag_linearize='initial_guess' needs the whole recording (not live)")
@@ -172,11 +175,22 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         rec_A = np.concatenate([rec_A, np.full((n, 3, 3), np.nan)])
         rec_C = np.concatenate([rec_C, np.full((n, 3, 3), np.nan)])
         dR_all = fx.mat(prob.kf_step_q)
+        dt_kf = np.diff(prob.kf_t)
+        dQ = dt_kf[:, None, None] * prob.gyro_cov_ct  # the gyro's covariance over each keyframe step
+        dt_kf = dt_kf.tolist()
+        # per-keyframe numbers the loop reads one at a time, as Python floats
+        kf_t, gyr_norm = prob.kf_t.tolist(), prob.kf_gyr_norm.tolist()
+        mag_norm = prob.mag_norm.tolist() if prob.use_mag else None
+        if sup is not None and t_look > 0:
+            ahead_due = np.minimum(due, K - 1)
+            ahead_lo, ahead_hi = _norms_ahead(prob, ahead_due, min(sup.min_undist, t_look))
+            ahead_due, ahead_lo, ahead_hi = ahead_due.tolist(), ahead_lo.tolist(), ahead_hi.tolist()
         if iron is not None:
             iron.use_problem(prob)
         timings["online_build_s"] = timings.get("online_build_s", 0.0) + time.perf_counter() - t_b
 
-    gb = ahrs = grav = mag = due = pending = rest_due = dR_all = None
+    gb = ahrs = grav = mag = due = pending = rest_due = dR_all = dt_kf = dQ = None
+    kf_t = mag_norm = gyr_norm = ahead_due = ahead_lo = ahead_hi = None
     prob, final = yield None  # the caller's first problem (OnlineGraph.advance)
     build(0, final)
     heading_free = not prob.use_mag
@@ -194,6 +208,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     update_ms = []
     window: dict[int, np.ndarray] = {}  # keyframes still in the solver -> latest estimate
     bias_cur = prob.bias_rest.copy()
+    bias_turn = -(bias_cur - prob.bias_rest)  # the prediction's bias correction per second
     last_bias_key = None
     nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     R_last = R0[0]
@@ -210,6 +225,14 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     cov_every_s = float(p.covariance_every_s)
     cov_upto = -1  # fixed-lag: the keyframes up to this one hold their covariance
 
+    est_now = None  # windowed: the solver's whole estimate (the window's), once per update
+
+    def estimate_now():
+        nonlocal est_now
+        if est_now is None:
+            est_now = solver.calculateEstimate()
+        return est_now
+
     def x_lin(i):
         return window[i] if i in window else rec_R[i]
 
@@ -221,7 +244,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             return [mag[i] for i in ks]
         # fixed-lag: the window's estimate in one call (~40 keys) holds them all, the factors copy
         # their linearisation points from it (no Values of Rot3 built: 18 us an insert)
-        est = solver.calculateEstimate() if windowed and ks[-1] <= solved_upto else None
+        est = estimate_now() if windowed and ks[-1] <= solved_upto else None
         Rl = np.array([(est if est is not None else view).atRot3(X(i)).matrix() if i <= solved_upto else window[i]
                        for i in ks])
         gate = extra = field = None
@@ -230,17 +253,20 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             gate, extra = [], []
             field = prob.kf_mag[ks].copy()
             for j, (i, k_due) in enumerate(items):
-                extra.append(sup.heading_sigma(float(prob.mag_norm[i]), float(dips[j]), dist_gain))
-                ahead = []
+                dip = float(dips[j])
+                extra.append(sup.heading_sigma(mag_norm[i], dip, dist_gain))
+                ahead = ()
                 if t_look > 0:  # the field's norm up to min_undisturbed_s past t_i (known at k_due)
-                    hi = min(prob.kf_t[i] + min(sup.min_undist, t_look), prob.kf_t[k_due])
-                    sel = np.arange(i + 1, k_due + 1)
-                    sel = sel[prob.kf_mag_count[sel] > 0]
-                    ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
-                ok = sup.step(float(prob.kf_t[i]), float(prob.mag_norm[i]), float(dips[j]),
-                              float(prob.kf_gyr_norm[i]), ahead)
+                    if k_due == ahead_due[i]:  # its extremes, found for every keyframe in bulk (build)
+                        ahead = (ahead_lo[i], ahead_hi[i]) if ahead_lo[i] <= ahead_hi[i] else ()
+                    else:  # pragma: no cover - an item due at another keyframe than the problem says
+                        hi = min(kf_t[i] + min(sup.min_undist, t_look), kf_t[k_due])
+                        sel = np.arange(i + 1, k_due + 1)
+                        sel = sel[prob.kf_mag_count[sel] > 0]
+                        ahead = prob.mag_norm[sel[prob.kf_t[sel] <= hi]]
+                ok = sup.step(kf_t[i], mag_norm[i], dip, gyr_norm[i], ahead)
                 if iron is not None:  # the online calibration's field where its regime and supervisor say so
-                    h = iron.step(i, Rl[j], ok, float(prob.kf_t[i]), float(prob.kf_gyr_norm[i]))
+                    h = iron.step(i, Rl[j], ok, kf_t[i], gyr_norm[i])
                     if h is not None:
                         field[j], extra[j], ok = h, iron.heading_sigma_extra(), True
                 gate.append(ok)
@@ -249,20 +275,41 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         lin = nv if ks[0] > solved_upto else est
         return gb.mag_factors(np.array(ks), Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin)
 
+    predicted: list[int] = []  # keyframes predicted since the last flush_predicted
+
     def predict(k):
         """iSAM2's record of a keyframe it does not solve (updates every ``every`` keyframes):
-        the gyro's prediction from the last solved one, its covariance propagated (causal)."""
+        the gyro's prediction from the last solved one (the rest of its record in bulk:
+        :func:`flush_predicted`)."""
         rec_R[k] = window[k]
-        rec_b[k] = bias_cur
-        rec_A[k], rec_C[k] = rec_A[k - 1], rec_C[k - 1]
-        if p.covariance:
-            D = dR_all[k - 1]
-            rec_cov[k] = D.T @ rec_cov[k - 1] @ D + (prob.kf_t[k] - prob.kf_t[k - 1]) * prob.gyro_cov_ct
+        predicted.append(k)
+
+    def flush_predicted():
+        """The rest of the records of the keyframes predicted since the last call, all at once (one
+        numpy step per position in a run of predictions, not per keyframe): the bias and the
+        alignment of the keyframe before (what was known when each was predicted: the last
+        solve's), the covariance propagated with the gyro from the keyframe before (causal). Done
+        before the records are handed out."""
+        if not predicted:
+            return
+        ks = np.array(predicted)
+        predicted.clear()
+        # position in its run of consecutive predictions (the keyframe before a run was solved)
+        idx = np.arange(len(ks))
+        pos = idx - np.maximum.accumulate(np.where(np.r_[True, np.diff(ks) != 1], idx, 0))
+        for d in range(int(pos.max()) + 1):
+            sel = ks[pos == d]
+            rec_b[sel] = rec_b[sel - 1]
+            rec_A[sel], rec_C[sel] = rec_A[sel - 1], rec_C[sel - 1]
+            if p.covariance:
+                D = dR_all[sel - 1]
+                rec_cov[sel] = np.swapaxes(D, 1, 2) @ rec_cov[sel - 1] @ D + dQ[sel - 1]
 
     def record(keys):
+        src = estimate_now() if fixed_lag else view  # (fixed-lag: several keys, read from one estimate)
         for i in keys:
-            rec_R[i] = view.atRot3(X(i)).matrix()
-            rec_b[i] = np.asarray(view.atPoint3(B(int(prob.bias_of_kf[i]))))
+            rec_R[i] = src.atRot3(X(i)).matrix()
+            rec_b[i] = np.asarray(src.atPoint3(B(int(prob.bias_of_kf[i]))))
         if aligned and view.exists(akey(c_first)):
             rec_A[keys] = view.atRot3(akey(c_first)).matrix()
             rec_C[keys] = view.atRot3(ckey(c_first)).matrix()
@@ -288,29 +335,30 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 rec_cov[i0] = solver.marginalCovariance(X(i0))
                 for i in keys[1:]:
                     D = dR_all[i - 1]
-                    rec_cov[i] = D.T @ rec_cov[i - 1] @ D + (prob.kf_t[i] - prob.kf_t[i - 1]) * prob.gyro_cov_ct
+                    rec_cov[i] = D.T @ rec_cov[i - 1] @ D + dQ[i - 1]
 
     for k in itertools.count():
         while k >= K and not final:  # every keyframe of this problem is in: the caller's next one
             n_rec = (min(window) if window else K) if fixed_lag else K
+            flush_predicted()
             prob, final = yield {"rec_R": rec_R, "rec_b": rec_b, "rec_cov": rec_cov if p.covariance else None,
                                  "n_recorded": n_rec, "update_ms": update_ms, "update_every": int(every)}
             build(k, final)
         if k >= K:
             break
         if k > 0:
-            corr = rot.exp_matrix(-(bias_cur - prob.bias_rest) * (prob.kf_t[k] - prob.kf_t[k - 1]))
+            corr = rot.exp_matrix(bias_turn * dt_kf[k - 1])
             R_pred = R_last @ dR_all[k - 1] @ corr
             nf.add(ahrs[k - 1])
         else:
             R_pred = R0[0]
         R_last = R_pred
-        nv.insert(X(k), fx.rot3(R_pred))
+        fx.insert_rot3(nv, X(k), R_pred)
         stamps[X(k)] = float(prob.kf_t[k])
         window[k] = R_pred
         j = int(prob.bias_of_kf[k])
         if j != last_bias_key:
-            nv.insert(B(j), bias_cur)
+            nv.insertPoint3(B(j), bias_cur)
             nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
             last_bias_key = j
         stamps[B(j)] = float(prob.kf_t[k])  # refreshed while in use (a future stamp would advance the clock)
@@ -361,8 +409,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     c_first = c_last = int(prob.slam_drift_key[slam_pending[0]])
                     Cs = {c_first: C0}
                     As = {c_first: A}
-                    nv.insert(akey(c_first), fx.rot3(A))
-                    nv.insert(ckey(c_first), fx.rot3(C0))
+                    fx.insert_rot3(nv, akey(c_first), A)
+                    fx.insert_rot3(nv, ckey(c_first), C0)
                     nf.add(gb.align_prior(akey(c_first), A))
                     nf.add(gb.align_prior(ckey(c_first), C0))
                     C_ref = C0
@@ -375,8 +423,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     jc = int(jc)
                     if jc > c_last:
                         Cs[jc], As[jc] = Cs[c_last], As[c_last]
-                        nv.insert(ckey(jc), fx.rot3(Cs[jc]))
-                        nv.insert(akey(jc), fx.rot3(As[jc]))
+                        fx.insert_rot3(nv, ckey(jc), Cs[jc])
+                        fx.insert_rot3(nv, akey(jc), As[jc])
                         for f in gb.drift_between(c_last, jc):
                             nf.add(f)
                         c_last = jc
@@ -444,14 +492,19 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 record([k])  # the others of the update were predicted when they came
             for i in [i for i in window if i < k - 1]:
                 del window[i]
-        R_last = view.atRot3(X(k)).matrix()
+        if not fixed_lag and scheduled:  # just read by record (X_k's bias key is the last)
+            R_last, bias_cur = rec_R[k].copy(), rec_b[k].copy()
+        else:
+            R_last = view.atRot3(X(k)).matrix()
+            bias_cur = np.asarray(view.atPoint3(B(last_bias_key)))
         window[k] = R_last
-        bias_cur = np.asarray(view.atPoint3(B(last_bias_key)))
+        bias_turn = -(bias_cur - prob.bias_rest)
         if aligned:
             As = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
             Cs = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
         update_ms.append((time.perf_counter() - t0) * 1e3)
         nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
+        est_now = None
     # ---- the end
     if batch:  # keyframes after the last update (live, OnlineGraph.finish: offline the last one's update is forced)
         t0 = time.perf_counter()
@@ -460,11 +513,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         else:
             solver.update(nf, nv)
         update_ms.append((time.perf_counter() - t0) * 1e3)
+        est_now = None
     if fixed_lag:
         rest = sorted(window)
         step = every
         for i in range(0, len(rest), step):  # as in the loop: one marginal per update's worth
             record(rest[i:i + step])
+    flush_predicted()
     est = solver.calculateEstimate()
     final_R, final_b = rec_R.copy(), rec_b.copy()
     if not windowed:
@@ -488,6 +543,26 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
                      "updates": int(um.size), "update_every": int(every),
                      "slam_relinearized_at_s": relins}}
+
+
+def _norms_ahead(prob: Problem, due: np.ndarray, span_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each keyframe i, the lowest and the highest field norm of the keyframes after it with a
+    field, up to ``due[i]`` and at most ``span_s`` after t_i (lowest > highest where there is none):
+    the norms the magnetometer supervisor checks ahead of a keyframe (fixed-lag's look-ahead), as
+    their extremes — ``|n/ref − 1| > th`` holds for one of them exactly when it holds for the
+    lowest or the highest (the test is monotone on either side of ``ref``)."""
+    t = prob.kf_t
+    K = len(t)
+    idx = np.arange(K)
+    last = np.minimum(np.searchsorted(t, np.minimum(t + span_s, t[due]), side="right") - 1, due)
+    lo, hi = np.full(K, np.inf), np.full(K, -np.inf)
+    has = prob.kf_mag_count > 0
+    for d in range(1, int((last - idx).max(initial=0)) + 1):
+        i = idx[last >= idx + d]
+        i = i[has[i + d]]
+        lo[i] = np.minimum(lo[i], prob.mag_norm[i + d])
+        hi[i] = np.maximum(hi[i], prob.mag_norm[i + d])
+    return lo, hi
 
 
 class _EstimateView:

@@ -102,7 +102,8 @@ class SmootherParams:
     mag_iron_heading_floor_rad: float | None = 0.0
     # a slowly varying iron (mag_calibration): one calibration per knot every mag_iron_segment_s
     # (s; None: one for the whole recording), linear between knots, successive knots joined by a
-    # random walk of σ mag_iron_walk_t (T = S⁻¹'s entries) and mag_iron_walk_c_uT (c = S⁻¹·b, µT) per √s
+    # random walk of σ mag_iron_walk_t (T = S⁻¹'s entries, times the magnet's share of the field |b|/|m_n|
+    # up to 1: a weak magnet barely moves the sensor's scales) and mag_iron_walk_c_uT (c = S⁻¹·b, µT) per √s
     # (loose: a taped magnet's field is re-fitted every few seconds from the rotation within them)
     mag_iron_segment_s: float | None = 5.0
     mag_iron_walk_t: float = 0.04
@@ -206,6 +207,8 @@ class SmootherParams:
             vals["acc_offset"] = setup.acc_offset_mode(sequence, "auto")
         if self.slam_drift_rad_per_sqrt_s is None:  # smooth() resolves it per mode first
             vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT
+        if not vals and prof == self.profile:
+            return self  # resolved already (live resolves once; a copy costs a validation, ~1 ms)
         out = replace(self, profile=prof, **vals)
         return out
 

@@ -34,6 +34,7 @@ from .params import Characterisation, SmootherParams, characterise, declination_
 from .preintegration import Preintegrated, preintegrate
 
 log = logging.getLogger(__name__)
+FEW_KEYFRAMES = 8  # Problem.mag_dip in plain floats for up to this many keyframes (an online update's)
 
 
 def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float, origin_t: float | None = None,
@@ -65,7 +66,8 @@ class Problem:
 
     def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None, *,
                  char: Characterisation | None = None, origin_t: float | None = None,
-                 cache: ContentCache | None = None, mag_delay_track: np.ndarray | None = None):
+                 cache: ContentCache | None = None, mag_delay_track: np.ndarray | None = None,
+                 known_interval_q: np.ndarray | None = None):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag);
         # ``cache``: the caller's, for what every mode computes alike per recording (the
@@ -85,8 +87,9 @@ class Problem:
         if n_imu < 2:
             raise ValueError(f"{seq.name}: imu has {n_imu} sample(s); the smoother needs at least 2")
         # (live: the end of a longer recording, with its rest's characterisation, its start
-        # ``origin_t`` (the keyframe grid's and the bias keys' origin) and the magnetometer delay
-        # per sample as known (``mag_delay_track``): fgfusion.device.live_graph)
+        # ``origin_t`` (the keyframe grid's and the bias keys' origin), the magnetometer delay
+        # per sample as known (``mag_delay_track``) and the interval rotations of its first
+        # keyframes already computed (``known_interval_q``): fgfusion.device.live_graph)
         self.char = characterise(seq, p) if char is None else char
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
@@ -149,7 +152,7 @@ class Problem:
         self.interval_len = np.diff(np.append(self.kf_idx, n_imu))
         self.interval_max = int(self.interval_len.max())
         self.kf_of_sample = np.repeat(np.arange(self.n_kf), self.interval_len)
-        self.interval_q = self.interval_rotations(self.bias_rest)
+        self.interval_q = self._rest_interval_rotations(known_interval_q)
         self.kf_step_q = self.interval_q[np.arange(self.n_kf), self.interval_len]  # k -> k+1 (the last unused)
         self._keyframe_measurements()
         self.rest_kf = self._rest_detection() if p.rest_sigma_rad else np.zeros(self.n_kf, bool)
@@ -161,6 +164,21 @@ class Problem:
             self.bias_of_kf = np.floor((self.kf_t - t0) / p.bias_every_s + 1e-9).astype(int)
         if self.use_slam:
             self._slam_measurements()
+
+    def _rest_interval_rotations(self, known: np.ndarray | None) -> np.ndarray:
+        """:attr:`interval_q` (the rest bias's); ``known`` (n, L' + 1, 4): its first n rows as
+        computed before (live: a longer recording's keyframes whose intervals were complete; the
+        same samples, so the same numbers), the others computed."""
+        if known is None or not len(known):
+            return self.interval_rotations(self.bias_rest)
+        n = min(len(known), self.n_kf)
+        new = self.interval_rotations(self.bias_rest, rows=np.arange(n, self.n_kf))
+        Q = np.empty((self.n_kf, self.interval_max + 1, 4))
+        for rows, part in ((slice(0, n), known[:n]), (slice(n, None), new)):
+            c = min(part.shape[1], Q.shape[1])
+            Q[rows, :c] = part[:, :c]
+            Q[rows, c:] = part[:, c - 1:c]  # held at the interval's end
+        return Q
 
     def _mag_delay_estimate(self, cache: ContentCache | None) -> np.ndarray:
         """The magnetometer's running delay estimate (:func:`estimate_mag_delay`; causal, so every
@@ -181,12 +199,39 @@ class Problem:
             cache.put(key, run)
         return run
 
-    def interval_rotations(self, bias: np.ndarray) -> np.ndarray:
+    def interval_rotations(self, bias: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Q (K, L + 1, 4): the gyro rotation (bias b (3,) or (K, 3)) from keyframe k to its
         interval's sample kf_idx[k] + j (j = 0..L, held at the interval's end past it; L the longest
-        interval): Q[k, interval_len[k]] is the step k -> k+1."""
+        interval): Q[k, interval_len[k]] is the step k -> k+1. ``rows``: those keyframes only
+        (Q (len(rows), L + 1, 4), L their longest interval; the same numbers as their rows of all)."""
         K, N = self.n_kf, len(self.t)
         bias = np.broadcast_to(np.asarray(bias, float), (K, 3))
+        if rows is not None:
+            ks = np.asarray(rows, int)
+            lens = self.interval_len[ks]
+            L = int(lens.max()) if len(ks) else 0
+            idx = np.minimum(self.kf_idx[ks][:, None] + np.arange(L), N - 1)  # (n, L) their samples
+            steps = rot.exp(((self.gyr[idx] - bias[ks][:, None]) * self.dt[idx][..., None]).reshape(-1, 3))
+            steps = steps.reshape(len(ks), L, 4)
+            Q = np.zeros((len(ks), L + 1, 4))
+            Q[:, 0, 0] = 1.0
+            if len(ks) > 4:
+                for j in range(L):
+                    Q[:, j + 1] = np.where((j < lens)[:, None], rot.mul(Q[:, j], steps[:, j]), Q[:, j])
+                return Q
+            # a few rows (live: the new keyframes): the running product in plain floats, a numpy
+            # call per quaternion costs more than its arithmetic (the Hamilton product as
+            # rotations.mul writes it, in its order: the same numbers)
+            for r, (n_r, st) in enumerate(zip(lens.tolist(), steps.tolist())):
+                qs, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+                out = [(qs, qx, qy, qz)]
+                for ps, px, py, pz in st[:n_r]:
+                    qs, qx, qy, qz = (qs * ps - qx * px - qy * py - qz * pz, qs * px + qx * ps + qy * pz - qz * py,
+                                      qs * py - qx * pz + qy * ps + qz * px, qs * pz + qx * py - qy * px + qz * ps)
+                    out.append((qs, qx, qy, qz))
+                Q[r, :n_r + 1] = out
+                Q[r, n_r + 1:] = out[-1]
+            return Q
         # every sample's step at once, with its own keyframe's bias
         steps = rot.exp((self.gyr - bias[self.kf_of_sample]) * self.dt[:, None])
         L = self.interval_max
@@ -210,9 +255,10 @@ class Problem:
             out[3] = qs * pz + qx * py - qy * px + qz * ps
         return np.ascontiguousarray(Q.transpose(2, 0, 1))
 
-    def preintegrated(self) -> tuple[np.ndarray, Preintegrated]:
+    def preintegrated(self, rows: np.ndarray | None = None) -> tuple[np.ndarray, Preintegrated]:
         """(the gyro noise bin of each keyframe interval (K,), every interval k -> k+1 preintegrated
-        at once (K − 1)) for the graph's AHRS factors (GraphBuilder)."""
+        at once (K − 1)) for the graph's AHRS factors (GraphBuilder); ``rows``: intervals
+        ``rows`` (< K − 1) only (the bins still of every keyframe)."""
         p = self.p
         # gyro scale/misalignment error s·|ω|, correlated over ~1 s: added as the density
         # (s·|ω̄|)²·τ, τ = 1 s, over each keyframe interval (|ω̄| its mean rate), binned (2 %)
@@ -225,10 +271,10 @@ class Problem:
             pre_bin = np.zeros(self.n_kf, int)
         # GTSAM's recursion in numpy (the factor is still GTSAM's AHRSFactor, built from the arrays);
         # its running rotations are the interval rotations (the same samples and bias: the same numbers)
-        K = self.n_kf
-        return pre_bin, preintegrate(self.gyr, self.dt, self.kf_idx[:-1], self.interval_len[:-1], self.bias_rest,
-                                     self.gyro_cov_ct, running_q=self.interval_q[:-1],
-                                     cov_scale=np.exp(0.02 * pre_bin[:K - 1]))
+        ks = slice(0, self.n_kf - 1) if rows is None else np.asarray(rows, int)  # (a slice: no copy)
+        return pre_bin, preintegrate(self.gyr, self.dt, self.kf_idx[ks], self.interval_len[ks], self.bias_rest,
+                                     self.gyro_cov_ct, running_q=self.interval_q[ks],
+                                     cov_scale=np.exp(0.02 * pre_bin[ks]))
 
     def _keyframe_measurements(self):
         """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""
@@ -318,13 +364,23 @@ class Problem:
             self.mag_norm_ref = float(np.median(self.mag_norm[self.mag_aiding]))
             self.mag_dip_ref = None  # set from the tilt-only initial guess (initial_guess)
 
-    def iron_design(self) -> tuple[np.ndarray, np.ndarray]:
+    def iron_design(self, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(G (K, 3, 6), P (K, 3, 3)): the keyframe field calibrated by ``T = S⁻¹`` (six entries
         t) and ``c = S⁻¹·b`` is ``G_k·t − P_k·c`` — the average over the keyframe's window of the
         measured samples' ``T·m_i − c`` rotated into X_k's frame (as :attr:`kf_mag` averages
-        ``m_i``: ``kf_mag = G_k·t(I)``); for the calibrated-field factor (factors.py)."""
+        ``m_i``: ``kf_mag = G_k·t(I)``); for the calibrated-field factor (factors.py). ``rows``:
+        those keyframes only (live: the new ones; the same numbers as their rows of all)."""
         i, k, rq = self._kf_samples
-        K = self.n_kf
+        lo, hi = 0, self.n_kf
+        if rows is not None:
+            rows = np.asarray(rows, int)
+            if not len(rows):
+                return np.zeros((0, 3, 6)), np.zeros((0, 3, 3))
+            # the keyframes their aiding windows reach back to, and those windows' samples
+            lo, hi = max(int(rows.min()) - self.aid_every + 1, 0), int(rows.max()) + 1
+            sel = (k >= lo) & (k < hi)
+            i, k, rq = i[sel], k[sel] - lo, rq[sel]
+        K = hi - lo
         w = self.mag_measured[i].astype(float)
         Rq = fx.mat(rq) * w[:, None, None]
         if self.mag_delay_q is not None:  # the calibrated field turned to its time stamp (the iron turns with the body)
@@ -334,14 +390,16 @@ class Problem:
         np.add.at(tot, k, D)
         m = self.aid_every
         if m > 1:  # the aiding window: the last m keyframe intervals, moved into X_k's frame
-            dR = fx.mat(self.kf_step_q)
+            dR = fx.mat(self.kf_step_q[lo:hi])
             part, Pm = tot.copy(), np.broadcast_to(np.eye(3), (K, 3, 3)).copy()
             for q in range(1, m):
                 src = np.arange(K) - q
                 ok = src >= 0
                 Pm[ok] = dR[src[ok]] @ Pm[ok]
                 tot[ok] += np.swapaxes(Pm[ok], 1, 2) @ part[src[ok]]
-        tot /= np.maximum(self.kf_mag_count, 1.0)[:, None, None]
+        tot /= np.maximum(self.kf_mag_count[lo:hi], 1.0)[:, None, None]
+        if rows is not None:
+            tot = tot[rows - lo]
         return tot[:, :, :6], tot[:, :, 6:]
 
     def _gravity_window(self, var_perp: np.ndarray) -> None:
@@ -419,6 +477,15 @@ class Problem:
 
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
         """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
+        if len(ks) <= 8:  # the online modes' few keyframes per update: plain floats (~10x cheaper there)
+            dx, dy, dz = (-self.up).tolist()
+            out = []
+            for Rj, (mx, my, mz) in zip(np.asarray(R, float).tolist(), self.kf_mag[ks].tolist()):
+                (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rj
+                hx, hy, hz = r00 * mx + r01 * my + r02 * mz, r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz
+                s = (hx * dx + hy * dy + hz * dz) / max(math.sqrt(hx * hx + hy * hy + hz * hz), 1e-12)
+                out.append(math.asin(min(max(s, -1.0), 1.0)))
+            return np.array(out)
         h = np.einsum("kij,kj->ki", R, self.kf_mag[ks])
         # (np.minimum/maximum for np.clip and norm: the same numbers at a fraction of the per-call
         # cost; the online modes call this for the 1-3 keyframes of each update)

@@ -39,7 +39,7 @@ from .. import sequence_setup
 from ..fingerprints import ContentCache
 from ..types import OrientationTrack, Sequence
 from .batch import _batch, _marginals
-from .builder import KEY_A, KEY_C, _bias_per_kf, _imu_rate, _inclination, _rot_matrices, akey, ckey
+from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey, imu_rate
 from .iron import theta_to_calibration
 from .online import _online
 from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams, default_lookahead_s
@@ -188,7 +188,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
             except RuntimeError:  # pragma: no cover - marginalised alignment keys
                 align_cov = {}
     t1 = time.perf_counter()
-    q, cov, bias = _imu_rate(prob, Rk, cov_k, bias_k)
+    q, cov, bias = imu_rate(prob, Rk, cov_k, bias_k)
     extras = {"gyro_bias": bias, "heading_free": np.full(len(q), out["heading_free"])}
     if A_hist is not None:
         k_of = prob.kf_of_sample
@@ -203,7 +203,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     if mode == "batch":
         track.lookahead_s = np.inf
     else:
-        track.lookahead_s = _estimate_lookahead_s(prob, mode, int(out["info"]["update_every"]))
+        track.lookahead_s = estimate_lookahead_s(prob, mode, int(out["info"]["update_every"]))
         track.preparation_s = prep_s
     track.causal = track.lookahead_s == 0.0
     if prob.use_slam:
@@ -255,7 +255,7 @@ def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
     return {**base, **(est or {})}
 
 
-def _estimate_lookahead_s(prob: Problem, mode: str, every: int) -> float:
+def estimate_lookahead_s(prob: Problem, mode: str, every: int) -> float:
     """How far past t an online mode's estimate at t reads: iSAM2 none (it solves every
     ``update_every`` keyframes and predicts the keyframes between with the gyro); fixed-lag a
     keyframe at the first update more than ``lag_s`` after it (the update's samples end at its

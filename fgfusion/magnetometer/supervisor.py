@@ -254,6 +254,7 @@ class MagSupervisor:
                 self.accepted.append((t, self.ref_n, self.ref_d))
         else:
             self.cand_n, self.cand_d, self.cand_T = norm, dip, 0.0
-        if len(ahead_norms) and np.any(np.abs(np.asarray(ahead_norms) / self.ref_n - 1.0) > self.th_n):
+        # (in plain floats: the online modes pass the few norms ahead, or their two extremes)
+        if any(abs(float(n) / self.ref_n - 1.0) > self.th_n for n in ahead_norms):
             return False
         return not disturbed
