@@ -17,7 +17,7 @@ from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron import online_iron
 from .problem import Problem
 
-FIXED_LAG_UPDATE_S = 0.3  # fixed-lag: one solver update per this much of keyframes (update_every=None)
+FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
@@ -126,9 +126,12 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         dt_kf = float(np.median(np.diff(prob.kf_t))) if K > 1 else 0.1
         # iSAM2: a solve every 3 keyframes, the 2 between predicted with the gyro (causal; BROAD 22
         # trials 2.024 -> 2.020 deg on 4422e39, 1.743 -> 1.775 on 13a4f00; sim:thesis 0.245 -> 0.250;
-        # 1.8x the throughput; every 5: 2.039). Fixed-lag: one update per ~0.3 s of keyframes (its
-        # states are reported lag_s late anyway; BROAD 22 trials 1.573 -> 1.561 deg against ~0.1 s,
-        # held-out half 1.142 -> 1.142, 1.4x the throughput)
+        # 1.8x the throughput; every 5: 2.039). Fixed-lag: one update per ~0.6 s of keyframes (its
+        # states are reported lag_s late anyway; BROAD 22 trials 1.573 -> 1.561 deg from ~0.1 to
+        # ~0.3 s, held-out half 1.142 -> 1.142, 1.4x the throughput; ~0.6 s: 1.401 -> 1.393, dev
+        # 1.765 -> 1.736, held out 1.038 -> 1.050, all-real keyframe rate 0.954 -> 0.956, camera
+        # rate 1.112 -> 1.080, 1.35x the throughput: half the updates and half the marginals at
+        # the window's old end, each of which walks the whole window)
         every = max(1, int(round(FIXED_LAG_UPDATE_S / dt_kf))) if fixed_lag else 3
     first_prob = prob
     rec_R, rec_cov, rec_b = np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))

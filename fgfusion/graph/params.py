@@ -153,7 +153,7 @@ class SmootherParams:
     lm_max_iterations: int = 30
     lag_s: float = 3.0                      # fixed-lag smoother window
     # iSAM2 / fixed-lag: keyframes per solver update (None: 3 in iSAM2, the keyframes between its
-    # updates predicted with the gyro from the last solved one: causal; in fixed-lag ~0.3 s of
+    # updates predicted with the gyro from the last solved one: causal; in fixed-lag ~0.6 s of
     # keyframes: its states are reported lag_s late anyway, and one update per keyframe cost ~5x)
     update_every: int | None = None
     isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
