@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from .. import rotations as rot
 from ..types import OrientationTrack
 
-__all__ = ["gyro_track", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
+__all__ = ["gyro_track", "lag_pairs", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
            "pair_residuals_at_offsets", "TrackInterpolator", "as_interpolator"]
 
 GYRO_INTERVALS = ("forward", "backward")
@@ -53,17 +53,22 @@ def gyro_track(t: np.ndarray, gyr_rad_s: np.ndarray, bias_rad_s=None, frame: str
     return OrientationTrack(t, rot.normalize(out), frame=frame, name="gyro")
 
 
+def lag_pairs(t: np.ndarray, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(i, j)``: ``j`` the first sample at least ``lag_s`` after ``i`` (those with
+    one). A prefix's pairs (the first n samples) are the ones with ``j < n``."""
+    t = np.asarray(t, dtype=float)
+    j = np.searchsorted(t, t + lag_s, side="left")
+    ok = j < len(t)
+    return np.flatnonzero(ok), j[ok]
+
+
 def relative_rotation_pairs(q_a: np.ndarray, q_b: np.ndarray, t: np.ndarray, lag_s: float,
                             min_angle_rad: float) -> tuple[np.ndarray, np.ndarray]:
     """Rotation vectors of the relative rotations ``q(t_i)⁻¹ ⊗ q(t_j)`` of two synchronised
     orientation series, for pairs ``j`` = the first sample at least ``lag_s`` after ``i``; pairs
     whose camera (``q_b``) rotation is below ``min_angle_rad`` are dropped (noise-dominated).
     Returns ``(rotvec_a, rotvec_b)``."""
-    t = np.asarray(t, dtype=float)
-    j = np.searchsorted(t, t + lag_s, side="left")
-    ok = j < len(t)
-    i = np.flatnonzero(ok)
-    j = j[ok]
+    i, j = lag_pairs(t, lag_s)
     va = rot.log(rot.mul(rot.conj(q_a[i]), q_a[j]))
     vb = rot.log(rot.mul(rot.conj(q_b[i]), q_b[j]))
     big = np.linalg.norm(vb, axis=1) >= min_angle_rad

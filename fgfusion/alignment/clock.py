@@ -178,7 +178,7 @@ class RunningOffset:
                 zip(self.t_known, self.offset_s, self.sigma_s, self.pairs)]
 
 
-def running_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu_cam, *,
+def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: OrientationTrack, q_imu_cam, *,
                         max_offset_s: float = 0.25, prior_sigma_s: float = 0.05, first_s: float = 1.0,
                         growth: float = 1.25, sigma_floor_s: float = 0.5e-3, min_pairs: int = 30,
                         max_sigma_s: float = 0.01) -> RunningOffset:
@@ -192,14 +192,16 @@ def running_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu
     An estimate is taken once it is settled: ``min_pairs`` turning intervals, inside the bounds,
     σ below ``max_sigma_s`` (the search's warning about the bound is quiet until then; a
     keyframe-rate stream's first estimates from 16 intervals were 0.24 s off at σ 24 ms).
-    ``q_imu_cam``: the mount, or a function of T giving the mount known then."""
+    ``q_imu_cam``: the mount, or a function of T giving the mount known then. ``rel_ref``: a
+    track, or the caller's :class:`~.association.TrackInterpolator` of it."""
     mount = q_imu_cam if callable(q_imu_cam) else (lambda T: q_imu_cam)
     t = slam.t
     v = slam.valid
     if not v.any():
         return RunningOffset(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, int), prior_sigma_s)
     t0 = float(t[v][0])
-    t_end = float(min(t[v][-1] + max_offset_s, rel_ref.t[-1]))
+    rel_at = as_interpolator(rel_ref)
+    t_end = float(min(t[v][-1] + max_offset_s, rel_at.t1))
     times, d = [], first_s
     while t0 + max_offset_s + d < t_end:
         times.append(t0 + max_offset_s + d)
@@ -211,7 +213,6 @@ def running_time_offset(rel_ref: OrientationTrack, slam: OrientationTrack, q_imu
     # (``upto``), and the pairs' coarse-grid residuals kept across the re-runs (a pair's are the
     # same in every prefix holding it: ~14 k residual passes over every pair so far took ~15 s
     # of CPU on a 20 Hz EuRoC run)
-    rel_at = TrackInterpolator(rel_ref)
     memo: dict = {}
     for T in times:
         past = v & (t <= T - max_offset_s)

@@ -17,15 +17,15 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import OrientationTrack
-from .association import TrackInterpolator
+from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
 from .failures import detect_slam_failures
 from .result import WARN_RESIDUAL_DEG, Alignment
 from .rotation_fit import (
+    PrefixConditioning,
     auto_window,
     estimate_world_to_nav,
     growing_window,
-    hand_eye_conditioning,
     robust_hand_eye,
     undetermined_axis,
 )
@@ -94,8 +94,8 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
                          "samples inside the reference's span; at least 3 are needed")
     info: dict = {"window_samples": int(m.sum())}
     # one interpolator of the relative reference for the hand-eye, the offset search and the
-    # failure check (each evaluates it many times)
-    rel_at = TrackInterpolator(rel)
+    # failure check (each evaluates it many times; the caller's when it passes one)
+    rel_at = as_interpolator(rel)
 
     def hand_eye(offset):
         ts = slam.t[m]
@@ -225,18 +225,20 @@ def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: b
     t_end = min(float(rel.t[-1]), float(slam.t[-1]) + max_offset_s)
     if not (offset or hand_eye):
         return t0
-    v = slam.valid
-    ts, q = slam.t, slam.quat_wxyz
+    # each window's samples are a prefix of the valid ones from t0: what each asks of them (the
+    # turning intervals so far, the hand-eye conditioning) computed once for the whole stream
+    sel = slam.valid & (slam.t >= t0)
+    ts, q = slam.t[sel], slam.quat_wxyz[sel]
+    fast = np.cumsum(rot.angle_between(q[:-1], q[1:]) / np.maximum(np.diff(ts), 1e-9) >= min_rate_rad_s)
+    cond = PrefixConditioning(q, ts, lag_s, min_angle_rad) if hand_eye else None
 
     def accept(w):
-        m = v & (ts >= t0) & (ts <= t0 + w - max_offset_s)
-        ok = m.sum() > 2
+        n = int(np.searchsorted(ts, t0 + w - max_offset_s, side="right"))
+        ok = n > 2
         if ok and offset:
-            i = np.flatnonzero(m)
-            rate = rot.angle_between(q[i[:-1]], q[i[1:]]) / np.maximum(np.diff(ts[i]), 1e-9)
-            ok = int(np.sum(rate >= min_rate_rad_s)) >= min_intervals
+            ok = int(fast[n - 2]) >= min_intervals  # (the n − 1 intervals of the first n samples)
         if ok and hand_eye:
-            ok = hand_eye_conditioning(q[m], ts[m], lag_s, min_angle_rad) >= conditioning
+            ok = cond(n) >= conditioning
         return ok
     w = growing_window(t0, t_end, accept, min_s=min_s, step_s=step_s)
     return float(rel.t[-1]) if w is None else float(t0 + w)
@@ -267,33 +269,34 @@ def _causal_override(fd, inside: np.ndarray, min_valid: int = 20):
     return seg, flag, at
 
 
-def _choose_mount(rel: OrientationTrack, slam: OrientationTrack, candidates: list, max_offset_s: float,
+def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates: list, max_offset_s: float,
                   min_pairs: int = 5, min_angle_rad: float = np.radians(3.0), ratio: float = 0.5):
     """The first IMU time T (in 1 s steps from the SLAM's first stamp) at which, on the consecutive
     SLAM intervals stamped up to T − ``max_offset_s`` turning by ≥ ``min_angle_rad`` (at least
     ``min_pairs``), one candidate mount's median disagreement with the gyro is below ``ratio`` ×
     every other's; ``(T, that mount)``. None decides: ``(end of the data, the first candidate)``."""
     from .association import consecutive_pairs, pair_residuals
-    rel_at = TrackInterpolator(rel)
     uniq = [candidates[0]] + [q for q in candidates[1:] if rot.angle_between(q, candidates[0]) > np.radians(5.0)]
     if len(uniq) == 1:
         return float(slam.t[0]), uniq[0]
-    v = slam.valid & (slam.t >= rel.t[0] + max_offset_s)
+    v = slam.valid & (slam.t >= rel_at.t0 + max_offset_s)
     i0, i1 = consecutive_pairs(slam.t, v, 2.0)
     if not len(i0):
-        return float(rel.t[-1]), uniq[0]
+        return float(rel_at.t1), uniq[0]
     turn = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) >= min_angle_rad
     i0, i1 = i0[turn], i1[turn]
+    # each T's intervals are a prefix of these (in time order): their residuals once per candidate
+    res = [pair_residuals(rel_at, slam.t, slam.quat_wxyz, q, 0.0, i0, i1) for q in uniq]
     T = float(slam.t[0]) + max_offset_s + 1.0
-    while T <= rel.t[-1]:
-        m = slam.t[i1] <= T - max_offset_s
-        if m.sum() >= min_pairs:
-            r = np.array([np.median(pair_residuals(rel_at, slam.t, slam.quat_wxyz, q, 0.0, i0[m], i1[m])) for q in uniq])
+    while T <= rel_at.t1:
+        n = int(np.searchsorted(slam.t[i1], T - max_offset_s, side="right"))
+        if n >= min_pairs:
+            r = np.array([np.median(rq[:n]) for rq in res])
             b = int(np.argmin(r))
             if np.all(r[b] < ratio * np.delete(r, b)):
                 return T, uniq[b]
         T += 1.0
-    return float(rel.t[-1]), uniq[0]
+    return float(rel_at.t1), uniq[0]
 
 
 def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxyz=None,
@@ -324,6 +327,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
     n = len(slam)
     info: dict = {}
     t_first = float(slam.t[slam.valid][0]) if slam.valid.any() else float(rel.t[-1])
+    rel_at = TrackInterpolator(rel)  # one for every step below (a view ``upto`` a time where one needs the past)
     if q_imu_cam_wxyz is None:  # estimated: provisional until the hand-eye is determined
         q_prov, how = _fallback(fallback_q_imu_cam_wxyz) or (IDENTITY.copy(), "fallback-identity")
         how = "estimated"
@@ -333,7 +337,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
             rel_past = rel.subset(rel.t <= t_he)
             past = slam.valid & (slam.t <= t_he - max_offset_s)
             try:
-                head = align(rel_past, slam.subset(past), camera_to_imu=camera_to_imu, relative_ref=rel_past,
+                head = align(rel_past, slam.subset(past), camera_to_imu=camera_to_imu, relative_ref=rel_at.upto(t_he),
                              time_offset=time_offset, failures=False, fallback_q_imu_cam_wxyz=fallback_q_imu_cam_wxyz,
                              world=False)
             except ValueError as exc:
@@ -347,7 +351,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
                     info["q_imu_cam_hand_eye_wxyz"] = q_he
         # the provisional mount: the fallback or identity (a calibration given for body poses, or
         # none for camera poses, is 90° off), whichever the gyro agrees with first
-        t_choice, q_prov = _choose_mount(rel, slam, [q_prov, IDENTITY.copy()], max_offset_s)
+        t_choice, q_prov = _choose_mount(rel_at, slam, [q_prov, IDENTITY.copy()], max_offset_s)
         info["provisional_mount_at_s"] = t_choice
         q_ic = q_prov
         switch = t_he if q_he is not None else np.inf
@@ -364,7 +368,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
     inside = slam.valid & (slam.t >= rel.t[0]) & (slam.t <= rel.t[-1])
     track = sigma_track = None
     if estimate_offset:
-        ro = running_time_offset(rel, slam, mount_at, max_offset_s=max_offset_s, prior_sigma_s=offset_prior_sigma_s)
+        ro = running_time_offset(rel_at, slam, mount_at, max_offset_s=max_offset_s, prior_sigma_s=offset_prior_sigma_s)
         track, sigma_track, t_est = ro.at(slam.t)
         offset = float(ro.offset_s[-1]) if len(ro.offset_s) else 0.0
         info["time_offset_history"] = ro.table()
@@ -380,7 +384,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
         off_used = offset
     info["prepared_at_s"] = t_ready
     if failures:
-        fd = detect_slam_failures(rel, slam, q_ic, offset_s=off_used)
+        fd = detect_slam_failures(rel_at, slam, q_ic, offset_s=off_used)
         segment, outlier, decided = fd.segment, fd.outlier, fd.decided_t
         gaps = fd.gaps
         segment, outlier, at = _causal_override(fd, inside)

@@ -28,13 +28,13 @@ from scipy.spatial.transform import Rotation
 
 from .. import rotations as rot
 from ..types import OrientationTrack
-from .association import relative_rotation_pairs
+from .association import lag_pairs, relative_rotation_pairs
 from .result import WARN_RESIDUAL_DEG, HandEye, WorldFit
 
 log = logging.getLogger(__name__)
 
 __all__ = ["fit_rotation", "estimate_camera_to_imu", "robust_hand_eye", "undetermined_axis",
-           "world_tilt", "estimate_world_to_nav", "auto_window", "growing_window", "hand_eye_conditioning",
+           "world_tilt", "estimate_world_to_nav", "auto_window", "growing_window", "hand_eye_conditioning", "PrefixConditioning",
            "conditioning", "GRAVITY_MODES"]
 
 GRAVITY_MODES = ("free", "aligned")
@@ -201,6 +201,24 @@ def hand_eye_conditioning(q_wxyz: np.ndarray, t: np.ndarray, lag_s: float = 0.5,
     return _conditioning(vb)
 
 
+class PrefixConditioning:
+    """:func:`hand_eye_conditioning` of every prefix (the first ``n`` samples) of one stream, from
+    its relative-rotation pairs computed once: a growing window (:func:`auto_window`,
+    :func:`~fgfusion.alignment.pipeline.preparation_time`) asks it of ever longer prefixes. The
+    same numbers as ``hand_eye_conditioning(q[:n], t[:n], ...)``: a prefix's pairs are the
+    stream's whose later sample lies within it (:func:`~.association.lag_pairs`)."""
+
+    def __init__(self, q_wxyz: np.ndarray, t: np.ndarray, lag_s: float = 0.5,
+                 min_angle_rad: float = np.radians(2.0)):
+        i, j = lag_pairs(t, lag_s)
+        vb = rot.log(rot.mul(rot.conj(q_wxyz[i]), q_wxyz[j]))
+        big = np.linalg.norm(vb, axis=1) >= min_angle_rad
+        self._vb, self._j = vb[big], j[big]
+
+    def __call__(self, n: int) -> float:
+        return _conditioning(self._vb[self._j < n])
+
+
 def auto_window(ref: OrientationTrack, slam: OrientationTrack, *, min_s: float = 10.0,
                 step_s: float = 2.0, conditioning: float = 0.2, lag_s: float = 0.5,
                 min_angle_rad: float = np.radians(2.0)) -> float:
@@ -209,10 +227,12 @@ def auto_window(ref: OrientationTrack, slam: OrientationTrack, *, min_s: float =
     ``conditioning``, i.e. rotation about two axes); the whole overlap when none is."""
     t0 = max(ref.t[0], slam.t[0])
     t_end = min(ref.t[-1], slam.t[-1])
-    q_sc = slam.quat_wxyz
+    sel = (slam.t >= t0) & slam.valid
+    ts = slam.t[sel]
+    cond = PrefixConditioning(slam.quat_wxyz[sel], ts, lag_s, min_angle_rad)
 
     def accept(w):
-        m = (slam.t >= t0) & (slam.t <= t0 + w) & slam.valid
-        return m.sum() > 2 and hand_eye_conditioning(q_sc[m], slam.t[m], lag_s, min_angle_rad) >= conditioning
+        n = int(np.searchsorted(ts, t0 + w, side="right"))  # the window's samples: a prefix
+        return n > 2 and cond(n) >= conditioning
     w = growing_window(t0, t_end, accept, min_s=min_s, step_s=step_s)
     return float(t_end - t0) if w is None else w
