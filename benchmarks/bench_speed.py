@@ -6,6 +6,7 @@
     python benchmarks/bench_speed.py --skip-online         # without fg-isam2 / fg-fixed-lag
     python benchmarks/bench_speed.py --methods vqf,vqf-offline,fg-batch --skip-fusion   # one lever, quickly
     python benchmarks/bench_speed.py --methods vqf,fg-isam2,fg-fixed-lag --skip-fusion  # the online modes (BROAD, sim:thesis)
+    python benchmarks/bench_speed.py --methods vqf,fg-isam2,fg-fixed-lag --skip-fusion --skip-broad  # with SLAM only
 
 Protocol: the thesis filters' compiled kernels are loaded (or built: a source tree without
 ``pip install``) once, first, and printed as their own line with the rows that share them. Each
@@ -24,7 +25,9 @@ says what it costs (cold, median of ``--repeat``) against the ahrs-ekf row. A fu
 run starts from an empty cache (what running that one method costs); its warm runs reuse the
 preparation (the model itself, per sample, once prepared). The online smoothers print their
 per-update latency (wall ms, median and p99, from ``SmootherResult.info``), also on sim:thesis
-with its SLAM stream (their own table, against vqf there), and the smoothers
+with its SLAM stream (their own table, against vqf there; in a cache the bench owns, as the
+fusion table: the cold run from an empty cache, the warm runs with the SLAM preparation fg-isam2
+and fg-fixed-lag share, that preparation its own line and each row's rate with it paid again), and the smoothers
 their per-stage breakdown (``SmootherResult.timings``: prepare, build, solve, covariance, output;
 wall s summed over the sequences, medians over the runs). Nothing here is a test: no thresholds fail.
 """
@@ -77,7 +80,7 @@ def measure(name: str, seqs, repeat: int, cache: ContentCache | None = None) -> 
         st: dict = {}
         for s in seqs:
             if name in GRAPH:
-                res = estimators.run(name, s, full=True)
+                res = estimators.run(name, s, full=True, cache=cache)
                 lat.append(np.asarray(res.info.get("update_ms", []), dtype=float))
                 tm = dict(res.timings)
                 if "online_s" in tm:  # the online modes build and solve keyframe by keyframe
@@ -116,6 +119,23 @@ def slam_preparation(seqs, repeat: int) -> float:
     return float(np.median(cpu))
 
 
+def online_slam_preparation(seqs, repeat: int) -> float:
+    """Median CPU s of the online modes' shared SLAM preparation over the sequences, from an empty
+    cache each time (``Problem``'s causal one: the gyro's dead reckoning, the hand-eye, the
+    provisional mount, the running clock offset, the failure check — what fg-isam2 and
+    fg-fixed-lag's cold runs pay and their warm runs with the bench's cache reuse)."""
+    from fgfusion.graph import SmootherParams, smoother
+    from fgfusion.graph.problem import Problem
+    cpu = []
+    for _ in range(repeat):
+        c = 0.0
+        for s in seqs:
+            params, look, _ = smoother.mode_params(s, SmootherParams(), "isam2")
+            c += Problem(s, params, lookahead_s=look, cache=ContentCache()).slam_preparation_cpu_s
+        cpu.append(c)
+    return float(np.median(cpu))
+
+
 def load_kernels() -> None:
     """The compiled kernels loaded (or built) now, timed, and printed once with the rows that share them."""
     from kalman_baseline import kernels
@@ -126,7 +146,7 @@ def load_kernels() -> None:
     print(f"thesis filters: {lib.describe()}; loaded in {took:.3f} s wall, once, shared by {', '.join(users)}")
 
 
-def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> None:
+def table(title: str, res: dict, base: str, extra_base: dict | None = None, extra_notes: dict | None = None) -> None:
     print(f"\n{title}")
     print(f"{'method':16s} {'backend':>15s} {'setup s':>8s} {'cold s':>8s} {'cpu s':>8s} {'samples/s':>10s} "
           f"{'x ' + base:>9s} {'x realtime':>10s}  notes")
@@ -137,6 +157,7 @@ def table(title: str, res: dict, base: str, extra_base: dict | None = None) -> N
         for other, goal in (extra_base or {}).get(name, []):
             o = res[other]
             notes.append(f"{rate / (o['samples'] / o['cpu_s']):.3f}x {other} (goal {goal})")
+        notes += (extra_notes or {}).get(name, [])
         if "update_ms_median" in r:
             notes.append(f"per update {r['update_ms_median']:.2f} ms median, {r['update_ms_p99']:.2f} ms p99")
         print(f"{name:16s} {r['backend'] or '-':>15s} {r['setup_s']:8.2f} {r['cold_s']:8.3f} {r['cpu_s']:8.3f} "
@@ -155,29 +176,45 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--online-repeat", type=int, default=1)
     ap.add_argument("--skip-online", action="store_true")
+    ap.add_argument("--skip-broad", action="store_true", help="without the BROAD table (the sim:thesis ones only)")
     ap.add_argument("--skip-fusion", action="store_true", help="without the sim:thesis fusion table")
     ap.add_argument("--methods", help="comma-separated subset of the BROAD methods (default: all)")
     args = ap.parse_args()
     load_kernels()
 
-    seqs = _broad(args.trials.split(","))
-    print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")
     chosen = args.methods.split(",") if args.methods else FAST + ONLINE
-    res = {m: measure(m, seqs, args.repeat) for m in FAST if m in chosen}
-    if not args.skip_online:
-        res.update({m: measure(m, seqs, args.online_repeat) for m in ONLINE if m in chosen})
-    table("BROAD (CPU time, medians; ratios of samples/s)", res, "vqf", {
-        "ahrs-ekf": [("vqf", ">= 0.5, goal 1.0")], "ahrs-ekf-robust": [("vqf", ">= 0.3")],
-        "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")] if "vqf-offline" in res else [],
-        "fg-fixed-lag": [("vqf", ">= 100x real time, goal 300x")],
-        "fg-isam2": [("vqf", ">= 100x real time, goal 300x")]})
+    if not args.skip_broad:
+        seqs = _broad(args.trials.split(","))
+        print(f"BROAD trials {args.trials}: {len(seqs)} sequences, {sum(len(s.imu) for s in seqs)} samples")
+        res = {m: measure(m, seqs, args.repeat) for m in FAST if m in chosen}
+        if not args.skip_online:
+            res.update({m: measure(m, seqs, args.online_repeat) for m in ONLINE if m in chosen})
+        table("BROAD (CPU time, medians; ratios of samples/s)", res, "vqf", {
+            "ahrs-ekf": [("vqf", ">= 0.5, goal 1.0")], "ahrs-ekf-robust": [("vqf", ">= 0.3")],
+            "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")] if "vqf-offline" in res else [],
+            "fg-fixed-lag": [("vqf", ">= 100x real time, goal 300x")],
+            "fg-isam2": [("vqf", ">= 100x real time, goal 300x")]})
     if not args.skip_online and any(m in chosen for m in ONLINE):
-        # the online modes with a SLAM stream (the hand-eye, its factors, the alignment keys)
+        # the online modes with a SLAM stream (the hand-eye, its factors, the alignment keys), in one
+        # ContentCache the bench owns (as fgfusion bench does): a cold run from an empty cache (its
+        # SLAM preparation included), the warm runs with the preparation shared (fg-isam2 and
+        # fg-fixed-lag prepare the stream alike); the preparation its own line, and each row's rate
+        # with it paid again
         sim = datasets.load("sim:thesis")
-        ores = {m: measure(m, sim, max(args.online_repeat, args.repeat)) for m in ["vqf", *ONLINE]
+        ocache = ContentCache()
+        nrep = max(args.online_repeat, args.repeat)
+        ores = {m: measure(m, sim, nrep, ocache if m in ONLINE else None) for m in ["vqf", *ONLINE]
                 if m == "vqf" or m in chosen}
-        table("sim:thesis with SLAM (the online modes; CPU time, medians)", ores, "vqf",
-              {"fg-isam2": [("vqf", ">= 20 k samples/s")]})
+        oprep = online_slam_preparation(sim, nrep)
+        n_sim = sum(len(s.imu) for s in sim)
+        table("sim:thesis with SLAM (the online modes; CPU time, medians; cold: from an empty cache, warm: the "
+              "SLAM preparation shared)", ores, "vqf", None,
+              extra_notes={m: [f"{n_sim / (ores[m]['cpu_s'] + oprep) / 1e3:.1f} k samples/s with the SLAM "
+                               "preparation paid again" + (" (goal >= 20 k samples/s)" if m == "fg-isam2" else "")]
+                           for m in ores if m in ONLINE})
+        shared = [m for m in ONLINE if m in ores]
+        print(f"\nSLAM preparation (online, causal: dead reckoning, hand-eye, provisional mount, running clock "
+              f"offset, failure check), paid once per sequence and shared by {', '.join(shared)}: {oprep:.4f} s CPU")
     if args.skip_fusion:
         return
     sim = datasets.load("sim:thesis")

@@ -329,6 +329,38 @@ def test_batch_whole_passes_stop_once_the_point_stops_moving(monkeypatch):
         SmootherParams(outer_tol_rad=-1.0).validate()
 
 
+def test_the_online_modes_share_one_slam_preparation_per_recording(monkeypatch):
+    """With the caller's cache, fg-isam2 and fg-fixed-lag prepare a SLAM stream once (the causal
+    preparation: hand-eye, provisional mount, failure check) and the second reuses it: the same
+    track as prepared alone; fg-batch prepares its own (not causal); a stream with one pose changed
+    is prepared anew (content-keyed, never a stale reuse)."""
+    from fgfusion import alignment
+    from fgfusion.fingerprints import ContentCache
+
+    calls = []
+    real = alignment.align_causal
+    monkeypatch.setattr(alignment, "align_causal", lambda *a, **k: calls.append(1) or real(*a, **k))
+    seq = _short(3)
+    opts = dict(keyframe_every=10)
+    cache = ContentCache()
+    a = estimators.run("fg-isam2", seq, full=True, cache=cache, **opts)
+    b = estimators.run("fg-fixed-lag", seq, full=True, cache=cache, **opts)
+    c = estimators.run("fg-batch", seq, full=True, cache=cache, **opts)
+    assert len(calls) == 1
+    assert (a.info["slam_preparation_reused"], b.info["slam_preparation_reused"],
+            c.info["slam_preparation_reused"]) == (False, True, False)
+    assert a.info["slam_preparation_cpu_s"] > 10 * b.info["slam_preparation_cpu_s"]  # (what the reuse saves)
+    alone = estimators.run("fg-fixed-lag", seq, full=True, **opts)
+    assert len(calls) == 2 and "slam_preparation_reused" not in alone.info
+    assert np.array_equal(b.track.quat_wxyz, alone.track.quat_wxyz) and np.array_equal(b.track.cov, alone.track.cov)
+    q = seq.slam.quat_wxyz.copy()
+    q[50] = rot.mul(q[50], rot.exp(np.array([0.0, 0.0, 1e-3])))
+    slam = OrientationTrack(seq.slam.t, q, frame=seq.slam.frame)
+    other = Sequence(seq.imu, seq.name, seq.nav_frame, slam, seq.truth, seq.meta)
+    d = estimators.run("fg-fixed-lag", other, full=True, cache=cache, **opts)
+    assert len(calls) == 3 and d.info["slam_preparation_reused"] is False
+
+
 def test_the_modes_share_one_magnetometer_delay_estimate_per_recording(monkeypatch):
     """With the caller's cache (the bench's), the magnetometer's delay is estimated once per
     recording and every fg-* mode reuses it: the same track as computed alone; a recording with

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 
@@ -111,6 +112,8 @@ class Problem:
             self.mag_measured &= imu.mask
         self.mag_delay_s = None
         self.mag_delay_reused = None  # the delay estimate taken from ``cache`` (None: not estimated)
+        # the SLAM preparation taken from ``cache`` (None: no cache or no SLAM) and its CPU s here
+        self.slam_preparation_reused, self.slam_preparation_cpu_s = None, 0.0
         self.mag_gyro_gain = float((p.mag_gyro_gain if lookahead_s is None else p.mag_gyro_gain_online) or 0.0)
         if self.use_mag and (p.mag_delay_s or mag_delay_track is not None):
             if mag_delay_track is not None:  # (live: the running estimate as known, carried)
@@ -163,7 +166,7 @@ class Problem:
             t0 = self.kf_t[0] if origin_t is None else float(origin_t)
             self.bias_of_kf = np.floor((self.kf_t - t0) / p.bias_every_s + 1e-9).astype(int)
         if self.use_slam:
-            self._slam_measurements()
+            self._slam_measurements(cache)
 
     def _rest_interval_rotations(self, known: np.ndarray | None) -> np.ndarray:
         """:attr:`interval_q` (the rest bias's); ``known`` (n, L' + 1, 4): its first n rows as
@@ -532,18 +535,34 @@ class Problem:
         return (np.sqrt(var / hxy**2 / np.maximum(self.kf_mag_count[ks], 1.0) + self.p.mag_floor_rad**2)
                 + self.mag_gyro_gain * self.kf_gyr_norm[ks])
 
-    def _prepare_slam(self):
+    def _prepare_slam(self, cache: ContentCache | None = None):
         """The SLAM stream's camera-to-IMU rotation, clock offset, re-initialisations and bad poses
         (:func:`fgfusion.alignment.align` without the world fit, against the bias-corrected gyro;
         the same rules as the fusion methods). Online modes use
         :func:`fgfusion.alignment.align_causal`: each of these from the data that has arrived when
-        a sample is used (``slam_known_t``)."""
+        a sample is used (``slam_known_t``). From ``cache`` when a mode has prepared the same
+        stream alike (the key: a digest of everything the preparation reads; fg-isam2 and
+        fg-fixed-lag prepare it alike: the same causal rules and rest-window bias), else prepared
+        (and put there); ``slam_preparation_reused`` / ``slam_preparation_cpu_s`` say which, and
+        what it cost here."""
         from ..alignment import align, align_causal, gyro_track, resolve_camera_to_imu, resolve_time_offset
         seq, p = self.seq, self.p
+        c0 = time.process_time()
         q_ic, how, fallback = resolve_camera_to_imu(seq, p.camera_to_imu)
         offset = resolve_time_offset(seq, p.slam_time_offset)
+        causal = self.lookahead_s is not None
+        key = None
+        if cache is not None:
+            sl = seq.slam
+            key = content_digest(["graph.problem.prepare_slam", causal, seq.imu.t, seq.imu.gyr, self.bias_rest,
+                                  p.gyro_interval, sl.t, sl.quat_wxyz, sl.valid, q_ic, how, fallback, offset,
+                                  bool(p.slam_failures)], strict=True)
+            al = cache.get(key)
+            if al is not None:  # (an Alignment is deep-immutable: shared safely)
+                self.slam_preparation_reused, self.slam_preparation_cpu_s = True, time.process_time() - c0
+                return al
         rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval)
-        if self.lookahead_s is not None:
+        if causal:
             al = align_causal(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, time_offset=offset,
                               failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback)
         else:
@@ -551,11 +570,15 @@ class Problem:
                        time_offset=offset, failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback,
                        world=False)
         log.info("%s: SLAM %s", seq.name, al.summary())
+        if key is not None:
+            cache.put(key, al)
+        self.slam_preparation_reused = False if key is not None else None
+        self.slam_preparation_cpu_s = time.process_time() - c0
         return al
 
-    def _slam_measurements(self):
+    def _slam_measurements(self, cache: ContentCache | None = None):
         slam = self.seq.slam
-        self.slam_alignment = al = self._prepare_slam()
+        self.slam_alignment = al = self._prepare_slam(cache)
         # online: each sample with the running offset known at its stamp (alignment.align_causal)
         ts = slam.t + (al.time_offset_s if al.time_offset_track is None else al.time_offset_track)
         ok = (ts >= self.t[0]) & (ts <= self.t[-1]) & slam.valid & ~al.outlier & (al.segment >= 0)

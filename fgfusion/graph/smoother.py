@@ -125,8 +125,10 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     ``q_nav_slam_wxyz``, ``q_imu_cam_wxyz`` (per sample, the estimate as known then), and flags.
     ``cache``: the caller's :class:`~fgfusion.fingerprints.ContentCache` (the bench's, one per run):
     what every mode computes alike from the same recording — the magnetometer's delay estimate
-    (``mag_delay_s="estimate"``) — is computed once per recording and reused (content-keyed;
-    ``info["mag_delay_reused"]`` says so).
+    (``mag_delay_s="estimate"``), the SLAM stream's preparation (fg-isam2 and fg-fixed-lag's causal
+    one alike; fg-batch's its own) — is computed once per recording and reused (content-keyed;
+    ``info["mag_delay_reused"]``, ``info["slam_preparation_reused"]`` say so, and
+    ``info["slam_preparation_cpu_s"]`` what the preparation cost in this run).
     """
     mode = MODE_ALIASES.get(mode, mode)
     if mode not in MODES:
@@ -221,6 +223,10 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     info = {**out["info"], "mag_calibration": mag_cal}
     if prob.mag_delay_reused is not None:
         info["mag_delay_reused"] = prob.mag_delay_reused
+    if prob.slam_preparation_reused is not None:
+        info["slam_preparation_reused"] = prob.slam_preparation_reused
+    if prob.use_slam:
+        info["slam_preparation_cpu_s"] = prob.slam_preparation_cpu_s
     return SmootherResult(
         track=track, mode=mode, keyframe_t=prob.kf_t, keyframe_quat_wxyz=rot.from_matrix(Rk),
         keyframe_cov=cov_k, keyframe_bias_rad_s=bias_k, final_keyframe_quat_wxyz=rot.from_matrix(final_R),
