@@ -160,3 +160,32 @@ def test_the_calibrated_field_is_turned_to_its_time_stamp_after_the_calibration(
     earth = np.einsum("kji,j->ki", R_kf, m_n)  # the Earth's field in X_k's frame
     err = np.linalg.norm(cal[ks] - earth, axis=1)
     assert err.max() < 0.05, err.max()
+
+
+def test_the_calibrated_fields_heading_information_is_per_orientation_not_per_keyframe():
+    """The calibrated field's error is the model's at the field's direction in the body, so the
+    keyframes that see one orientation repeat it: over a rest (up to ``error_max_s``) or a slow
+    turn of less than ``error_angle_rad`` its heading factors together hold the heading as one
+    orientation's σ does (their information 1/σ² sums to one orientation's), while in fast motion
+    each keyframe is a new orientation (the σ per orientation). Before, each keyframe of a rest
+    counted as an independent measurement (BROAD 36's 89 s pause, a calibrated field 2° off at
+    the truth's attitude, turned the heading by 3° within a second)."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.iron import online_iron
+    from fgfusion.graph.problem import Problem
+    seq, _, _ = _late_field_with_iron(np.array([30.0, -20.0, 45.0]), 0.0)
+    prob = Problem(seq, SmootherParams(profile="real"), lookahead_s=0.0)
+    iron = online_iron(prob, prob.mag_supervisor(np.eye(3)))
+    iron.misfit_uT = 2.0
+    s0 = iron.heading_sigma_extra()  # per orientation
+    assert s0 == pytest.approx(2.0 / iron.H_n)
+    dt = iron.dt_aid
+    # a rest: error_max_s of keyframes hold one orientation's information
+    n_rest = int(round(iron.error_max_s / dt))
+    assert n_rest / iron.heading_sigma_extra(0.0) ** 2 == pytest.approx(1.0 / s0**2)
+    # a slow turn at w: the keyframes within error_angle hold one orientation's information
+    for w in (np.radians(20.0), np.radians(60.0), np.radians(150.0)):
+        n_turn = iron.error_angle / (w * dt)
+        assert n_turn / iron.heading_sigma_extra(w) ** 2 == pytest.approx(1.0 / s0**2)
+    # fast: a new orientation each keyframe
+    assert iron.heading_sigma_extra(2.0 * iron.error_angle / dt) == pytest.approx(s0)

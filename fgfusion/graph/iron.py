@@ -498,7 +498,8 @@ class OnlineIron:
                  min_keyframes: int = MIN_IRON_KEYFRAMES, heading_sigma_rad: float = np.radians(3.0),
                  max_sigma_c_uT: float = 1.0, max_sigma_t: float = 0.02, episode_gap_s: float = 30.0,
                  switch_s: float = 0.5, cal_gate_norm: float | None = 0.04,
-                 cal_gate_dip_rad: float | None = np.radians(4.0), max_rows: int = 3000):
+                 cal_gate_dip_rad: float | None = np.radians(4.0), max_rows: int = 3000,
+                 error_angle_rad: float = np.radians(30.0), error_max_s: float = 10.0):
         self.prob = prob
         self._design = None  # Problem.iron_design, made at the first refusal (a clean recording needs none)
         self.m_n = np.asarray(m_n, float)
@@ -517,6 +518,7 @@ class OnlineIron:
         self.gap = float(episode_gap_s)
         self.switch_s = float(switch_s)
         self.max_rows = int(max_rows)
+        self.error_angle, self.error_max_s = float(error_angle_rad), float(error_max_s)
         ka = np.flatnonzero(prob.mag_aiding)
         self.dt_aid = float(np.median(np.diff(prob.kf_t[ka]))) if len(ka) > 1 else 0.1
         self.acc = (0.0, MISMATCH_CLIP * self.switch_s / max(self.dt_aid, 1e-9))  # starts in the raw regime
@@ -534,6 +536,7 @@ class OnlineIron:
         self.episodes: list[float] = []    # the episodes' start times
         self.history: list[dict] = []      # each θ taken in use: t, b, S, keyframes
         self.n_used = 0
+        self.iron_regime = False           # the last keyframe's regime (True: iron on the board)
 
     def use_problem(self, prob) -> None:
         """Read the keyframes from ``prob`` from now on (live: the recording so far, grown; its
@@ -563,7 +566,7 @@ class OnlineIron:
         s_perp = np.hypot(s_other, self.H_n * self.heading_sigma)
         return np.stack([self.e_perp / s_perp, self.e_par / s_other, self.up / s_other])
 
-    def heading_sigma_extra(self) -> float:
+    def heading_sigma_extra(self, gyr_norm: float | None = None) -> float:
         """The calibrated field's own heading error (rad): the misfit of the θ in use — the RMS
         departure (µT) of its calibrated field from the Earth's in norm and dip over the episode's
         rows, at the orientations they were made at (the heading-free part of the field, the
@@ -571,8 +574,25 @@ class OnlineIron:
         it. A magnet that shifts on the board, or a model short of the truth, shows there.
         BROAD 32/33/35/36: 3.9 / 3.6 / 1.3 / 1.0 µT at the end of the episode; fg-isam2
         1.738 / 1.445 / 0.912 / 1.814° with the fixed 2 % of the hard iron this replaced, 1.428 /
-        1.181 / 0.917 / 1.835° with the misfit (the clean trials unchanged)."""
-        return float(self.misfit_uT / max(self.H_n, 1e-9))
+        1.181 / 0.917 / 1.835° with the misfit (the clean trials unchanged).
+
+        That error is the model's at the field's direction in the body, so keyframes that see one
+        orientation repeat it (the raw clean field's noise, by contrast, is new each sample): with
+        the keyframe's gyro rate ``gyr_norm`` (rad/s) the σ is of one keyframe among the ``n``
+        consecutive aiding keyframes (every ``dt_aid`` s) that turn by less than
+        ``error_angle_rad``, ``n = error_angle / (|ω|·dt_aid)`` within [1, ``error_max_s`` /
+        ``dt_aid``], i.e. the misfit's σ times √n — so a slow phase or a rest in the iron regime
+        holds the heading as one orientation does, not as n independent ones (BROAD 36 at 89 s:
+        a pause whose calibrated field was 2° off at the truth's attitude turned the heading by
+        3° within a second; fg-isam2 32/33/35/36 1.399 / 1.195 / 0.972 / 1.332 → 1.369 / 1.139 /
+        0.970 / 1.193°, angle 30° and at most 10 s chosen on them: 10°/2 s 1.387 / 1.152 / 0.995 /
+        1.249, 20°/5 s 1.368 / 1.137 / 0.986 / 1.201). None: the σ per orientation (the
+        result's ``heading_sigma_deg``)."""
+        s = float(self.misfit_uT / max(self.H_n, 1e-9))
+        if gyr_norm is None:
+            return s
+        n = max(min(self.error_angle / max(float(gyr_norm) * self.dt_aid, 1e-12), self.error_max_s / self.dt_aid), 1.0)
+        return s * float(np.sqrt(n))
 
     def _misfit(self, theta: np.ndarray, ks: np.ndarray) -> float:
         """The RMS departure (µT) of θ's calibrated field on the episode's rows from m_n: norm and
@@ -674,6 +694,7 @@ class OnlineIron:
                              **({} if gd is None else {"mag_gate_dip_rad": gd}))
                 self.cal_sup = self.sup_cls(pp, self.F, self.dip_n)
             cal_ok = self.cal_sup.step(t, n, dip, gyr_norm)
+        self.iron_regime = iron
         clean = raw_ok and not iron
         if clean:
             if not np.isfinite(self.t_clean):

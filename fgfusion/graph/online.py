@@ -271,7 +271,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 if iron is not None:  # the online calibration's field where its regime and supervisor say so
                     h = iron.step(i, Rl[j], ok, kf_t[i], gyr_norm[i])
                     if h is not None:
-                        field[j], extra[j], ok = h, iron.heading_sigma_extra(), True
+                        field[j], extra[j], ok = h, iron.heading_sigma_extra(float(prob.kf_gyr_norm[i])), True
                 gate.append(ok)
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
