@@ -536,7 +536,6 @@ class OnlineIron:
         self.episodes: list[float] = []    # the episodes' start times
         self.history: list[dict] = []      # each θ taken in use: t, b, S, keyframes
         self.n_used = 0
-        self.iron_regime = False           # the last keyframe's regime (True: iron on the board)
 
     def use_problem(self, prob) -> None:
         """Read the keyframes from ``prob`` from now on (live: the recording so far, grown; its
@@ -694,7 +693,6 @@ class OnlineIron:
                              **({} if gd is None else {"mag_gate_dip_rad": gd}))
                 self.cal_sup = self.sup_cls(pp, self.F, self.dip_n)
             cal_ok = self.cal_sup.step(t, n, dip, gyr_norm)
-        self.iron_regime = iron
         clean = raw_ok and not iron
         if clean:
             if not np.isfinite(self.t_clean):
