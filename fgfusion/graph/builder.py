@@ -161,8 +161,8 @@ class GraphBuilder:
                 fx.insert_rot3(lin_values, key, R[j])
         noise = fx.UNIT_NOISE[1]
         out = []
-        for j, key in enumerate(keys):
-            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R[j], float).tolist()
+        for j, (key, Rj) in enumerate(zip(keys, np.asarray(R, float).tolist())):
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rj
             mx, my, mz = m_b[j]
             hx, hy, hz = r00 * mx + r01 * my + r02 * mz, r10 * mx + r11 * my + r12 * mz, r20 * mx + r21 * my + r22 * mz
             r0 = -((-(math.atan2(hy, hx) - psi) + math.pi) % (2.0 * math.pi) - math.pi)  # rot.wrap_angle

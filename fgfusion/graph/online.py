@@ -212,6 +212,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     window: dict[int, np.ndarray] = {}  # keyframes still in the solver -> latest estimate
     bias_cur = prob.bias_rest.copy()
     bias_turn = -(bias_cur - prob.bias_rest)  # the prediction's bias correction per second
+    corr_of_dt: dict = {}  # its rotation over a keyframe step, per step length (a few distinct ones)
     last_bias_key = None
     nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
     R_last = R0[0]
@@ -254,7 +255,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         if sup is not None:
             dips = prob.mag_dip(Rl, ks)
             gate, extra = [], []
-            field = prob.kf_mag[ks].copy()
+            field = prob.kf_mag[ks].copy() if iron is not None else None  # (None: the keyframes' own)
             for j, (i, k_due) in enumerate(items):
                 dip = float(dips[j])
                 extra.append(sup.heading_sigma(mag_norm[i], dip, dist_gain))
@@ -350,7 +351,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         if k >= K:
             break
         if k > 0:
-            corr = rot.exp_matrix(bias_turn * dt_kf[k - 1])
+            dt = dt_kf[k - 1]
+            corr = corr_of_dt.get(dt)
+            if corr is None:
+                corr = corr_of_dt[dt] = rot.exp_matrix(bias_turn * dt)
             R_pred = R_last @ dR_all[k - 1] @ corr
             nf.add(ahrs[k - 1])
         else:
@@ -372,7 +376,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             nf.add(grav[i])
         # a measured field in the window: its factor is built at the update (all of an update's
         # at once), at the estimate known then, which is the one known now
-        mag_due.extend((i, k) for i in now if mag is not None and i in mag)
+        if now and mag is not None:
+            mag_due.extend((i, k) for i in now if i in mag)
         # SLAM samples of segment k-1 are complete now (t_s < t_k)
         if use_slam:
             while (slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k
@@ -446,8 +451,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         t0 = time.perf_counter()
         solved_upto = k
         if fixed_lag:
-            t_now = float(prob.kf_t[k])
-            leaving = sorted(i for i in window if i < batch[0] and prob.kf_t[i] < t_now - p.lag_s)
+            t_now = kf_t[k]
+            t_old = t_now - p.lag_s
+            leaving = sorted(i for i in window if i < batch[0] and kf_t[i] < t_old)
             if leaving:
                 record(leaving)  # their final estimates: this update marginalises them
                 for i in leaving:
@@ -502,6 +508,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             bias_cur = np.asarray(view.atPoint3(B(last_bias_key)))
         window[k] = R_last
         bias_turn = -(bias_cur - prob.bias_rest)
+        corr_of_dt = {}
         if aligned:
             As = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
             Cs = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
