@@ -269,9 +269,11 @@ class LiveGraph:
         # the rest's characterisation and the recording's start (the keyframe grid, the bias keys)
         # (the interval rotations of the keyframes already prepared with a complete interval: kept)
         known = kf.known_interval_q(g) if tail0 else None
+        # (only the keyframes to be written below are measured: those not final yet and the last)
+        first_written = float(kf.kf_t[min(self._final, kf.n_kf - 1)]) if tail0 else None
         prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.pr, lookahead_s=self.look,
                        char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0),
-                       known_interval_q=known)
+                       known_interval_q=known, prepare_from_t=first_written)
         samples = idx[prob.kf_idx]
         # every keyframe whose sample has arrived (its factors read no sample after it: Problem's
         # ``gyr_at``; the delay estimate as known at its samples, ``_delay_track``)

@@ -68,7 +68,7 @@ class Problem:
     def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None, *,
                  char: Characterisation | None = None, origin_t: float | None = None,
                  cache: ContentCache | None = None, mag_delay_track: np.ndarray | None = None,
-                 known_interval_q: np.ndarray | None = None):
+                 known_interval_q: np.ndarray | None = None, prepare_from_t: float | None = None):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag);
         # ``cache``: the caller's, for what every mode computes alike per recording (the
@@ -90,7 +90,8 @@ class Problem:
         # (live: the end of a longer recording, with its rest's characterisation, its start
         # ``origin_t`` (the keyframe grid's and the bias keys' origin), the magnetometer delay
         # per sample as known (``mag_delay_track``) and the interval rotations of its first
-        # keyframes already computed (``known_interval_q``): fgfusion.device.live_graph)
+        # keyframes already computed (``known_interval_q``); the keyframes before ``prepare_from_t``
+        # prepared before, so their measurements are not made again (NaN): fgfusion.device.live_graph)
         self.char = characterise(seq, p) if char is None else char
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
@@ -157,7 +158,8 @@ class Problem:
         self.kf_of_sample = np.repeat(np.arange(self.n_kf), self.interval_len)
         self.interval_q = self._rest_interval_rotations(known_interval_q)
         self.kf_step_q = self.interval_q[np.arange(self.n_kf), self.interval_len]  # k -> k+1 (the last unused)
-        self._keyframe_measurements()
+        self._keyframe_measurements(0 if prepare_from_t is None
+                                    else int(np.searchsorted(self.kf_t, prepare_from_t - 1e-9)))
         self.rest_kf = self._rest_detection() if p.rest_sigma_rad else np.zeros(self.n_kf, bool)
         # bias keys
         if p.bias_model == "constant":
@@ -279,18 +281,26 @@ class Problem:
                                      self.gyro_cov_ct, running_q=self.interval_q[ks],
                                      cov_scale=np.exp(0.02 * pre_bin[ks]))
 
-    def _keyframe_measurements(self):
-        """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal)."""
+    def _keyframe_measurements(self, from_k: int = 0):
+        """Average acc (and mag) over (t_{k-1}, t_k] in X_k's frame (causal). ``from_k``: the
+        keyframes before it left unprepared (NaN; live: prepared by an earlier problem)."""
         K = self.n_kf
         mag = self.mag
+        # aiding keyframes (accelerometer and magnetometer factors) at ~10 Hz whatever the keyframe
+        # rate: each one averages the samples of its last `m` keyframe intervals, moved into its
+        # frame by the gyro (fewer, equally informative factors when keyframes are dense)
+        dt_kf = float(np.median(np.diff(self.kf_t))) if K > 1 else 0.1
+        m = int(self.p.aiding_every) if self.p.aiding_every else max(1, int(round(0.1 / max(dt_kf, 1e-9))))
         # sample i in (t_{k-1}, t_k] (i = kf[k-1] + j, j = 1..interval_len[k-1]) belongs to keyframe
         # k; its rotation into X_k's frame is dR_{k-1}ᵀ · Q[k-1, j]; keyframe 0 has sample 0 alone
-        i = np.arange(1, self.kf_idx[-1] + 1)
+        k_lo = max(int(from_k) - m + 1, 0)  # the first keyframe whose samples an aiding window reads
+        i = np.arange(1 if k_lo == 0 else self.kf_idx[k_lo - 1] + 1, self.kf_idx[-1] + 1)
         k = np.searchsorted(self.kf_idx, i, side="left")
         rq = rot.mul(rot.conj(self.kf_step_q[k - 1]), self.interval_q[k - 1, i - self.kf_idx[k - 1]])
-        i = np.concatenate([[0], i])
-        k = np.concatenate([[0], k])
-        rq = np.vstack([[1.0, 0.0, 0.0, 0.0], rq])
+        if k_lo == 0:
+            i = np.concatenate([[0], i])
+            k = np.concatenate([[0], k])
+            rq = np.vstack([[1.0, 0.0, 0.0, 0.0], rq])
         self._kf_samples = (i, k, rq)  # for iron_design
 
         def per_kf(x):  # Σ over each keyframe's samples, (n,) or (n, 3)
@@ -312,11 +322,8 @@ class Problem:
         mag_sum = per_kf(np.einsum("nij,nj->ni", Rq, mag[i]) * measured[:, None]) if mag is not None else np.zeros((K, 3))
         mag_cnt = per_kf(measured.astype(float))
         cnt = np.bincount(k, minlength=K).astype(float)
-        # aiding keyframes (accelerometer and magnetometer factors) at ~10 Hz whatever the keyframe
-        # rate: each one averages the samples of its last `m` keyframe intervals, moved into its
-        # frame by the gyro (fewer, equally informative factors when keyframes are dense)
-        dt_kf = float(np.median(np.diff(self.kf_t))) if K > 1 else 0.1
-        m = int(self.p.aiding_every) if self.p.aiding_every else max(1, int(round(0.1 / max(dt_kf, 1e-9))))
+        if k_lo:
+            cnt[:k_lo] = np.nan  # (unprepared: NaN, not a division by zero)
         self.aid_every = m
         if m > 1:
             dR = fx.mat(self.kf_step_q)
