@@ -141,7 +141,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         """The factors independent of the solver's state for keyframes k_from on (in bulk), and
         the records grown to the problem's keyframes (live: each call a longer recording)."""
         nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, dt_kf, dQ, rec_R, rec_cov, rec_b, rec_A, rec_C
-        nonlocal kf_t, mag_norm, gyr_norm, ahead_due, ahead_lo, ahead_hi
+        nonlocal kf_t, mag_norm, gyr_norm, bias_of_kf, ahead_due, ahead_lo, ahead_hi
         t_b = time.perf_counter()
         if prob is not first_prob and p.online_mag_linearize == "initial_guess":
             raise ValueError("online_mag_linearize='initial_guess' needs the whole recording (not live)")
@@ -182,7 +182,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         dQ = dt_kf[:, None, None] * prob.gyro_cov_ct  # the gyro's covariance over each keyframe step
         dt_kf = dt_kf.tolist()
         # per-keyframe numbers the loop reads one at a time, as Python floats
-        kf_t, gyr_norm = prob.kf_t.tolist(), prob.kf_gyr_norm.tolist()
+        kf_t, gyr_norm, bias_of_kf = prob.kf_t.tolist(), prob.kf_gyr_norm.tolist(), prob.bias_of_kf.tolist()
         mag_norm = prob.mag_norm.tolist() if prob.use_mag else None
         if sup is not None and t_look > 0:
             ahead_due = np.minimum(due, K - 1)
@@ -193,7 +193,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         timings["online_build_s"] = timings.get("online_build_s", 0.0) + time.perf_counter() - t_b
 
     gb = ahrs = grav = mag = due = pending = rest_due = dR_all = dt_kf = dQ = None
-    kf_t = mag_norm = gyr_norm = ahead_due = ahead_lo = ahead_hi = None
+    kf_t = mag_norm = gyr_norm = bias_of_kf = ahead_due = ahead_lo = ahead_hi = None
     prob, final = yield None  # the caller's first problem (OnlineGraph.advance)
     build(0, final)
     heading_free = not prob.use_mag
@@ -361,14 +361,16 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             R_pred = R0[0]
         R_last = R_pred
         fx.insert_rot3(nv, X(k), R_pred)
-        stamps[X(k)] = float(prob.kf_t[k])
+        if windowed:  # (the windowed solvers' clock)
+            stamps[X(k)] = kf_t[k]
         window[k] = R_pred
-        j = int(prob.bias_of_kf[k])
+        j = bias_of_kf[k]
         if j != last_bias_key:
             nv.insertPoint3(B(j), bias_cur)
             nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
             last_bias_key = j
-        stamps[B(j)] = float(prob.kf_t[k])  # refreshed while in use (a future stamp would advance the clock)
+        if windowed:
+            stamps[B(j)] = kf_t[k]  # refreshed while in use (a future stamp would advance the clock)
         for i in rest_due.pop(k, []):
             nf.add(gb.rest(i))
         now = pending.pop(k, [])
