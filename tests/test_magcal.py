@@ -414,6 +414,25 @@ def test_knot_heading_sigma_is_the_heading_free_marginal_and_weak_where_few_keyf
     assert np.median(sig[edge]) > 2.0 * np.median(sig[middle]), (np.median(sig[edge]), np.median(sig[middle]))
 
 
+def test_chain_pair_marginals_are_the_dense_inverse_blocks():
+    """graph/iron._chain_pair_marginals (the knots' marginals in two sweeps along the chain)
+    against numpy's dense inverse of the same block-tridiagonal information matrix."""
+    from fgfusion.graph.iron import _chain_pair_marginals
+    rng = np.random.default_rng(3)
+    n, m = 12, 4
+    J = np.zeros((3 * n * m, n * m))
+    for j in range(n - 1):  # random factors on neighbouring pairs only (a chain)
+        J[3 * m * j:3 * m * (j + 1), m * j:m * (j + 2)] = rng.normal(size=(3 * m, 2 * m))
+    J[3 * m * (n - 1):3 * m * (n - 1) + m, :m] = np.eye(m) * 0.1  # a prior on the first
+    H = J.T @ J
+    D = np.array([H[m * j:m * (j + 1), m * j:m * (j + 1)] for j in range(n)])
+    U = np.array([H[m * j:m * (j + 1), m * (j + 1):m * (j + 2)] for j in range(n - 1)])
+    C = np.linalg.inv(H)
+    got = _chain_pair_marginals(D, U)
+    for j in range(n - 1):
+        assert np.allclose(got[j], C[m * j:m * (j + 2), m * j:m * (j + 2)], rtol=1e-8, atol=1e-10)
+
+
 def test_the_pays_rule_decides_on_the_norm_spread():
     """The one rule (fgfusion.magnetometer.model): tried where the moving field's norm varies by
     ≥ 3 %, kept where it makes that spread at most half."""

@@ -217,19 +217,20 @@ class Iron:
         Jw = np.concatenate([(1.0 - al)[:, :, None] * Aw, al[:, :, None] * Aw], axis=2)  # on knots j0, j0+1
         pair = np.zeros((nk - 1, 18, 18))
         np.add.at(pair, j0, np.einsum("kia,kib->kab", Jw, Jw))
-        H = np.zeros((9 * nk, 9 * nk))
         walk = np.diag(1.0 / np.array([self.walk[0]] * 6 + [self.walk[1]] * 3) ** 2)
-        link = np.block([[walk, -walk], [-walk, walk]])
-        for j in range(nk - 1):
-            dt = float(self.knot_t[j + 1] - self.knot_t[j])
-            H[9 * j:9 * j + 18, 9 * j:9 * j + 18] += pair[j] + link / dt
-        H[:9, :9] += np.diag(1.0 / np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3) ** 2)
-        C = np.linalg.inv(H)
+        dt = np.diff(self.knot_t)
+        # the information is block tridiagonal along the knots: diagonal blocks D_j, D_j's right
+        # neighbour U_j; the marginal's blocks on (j, j+1) by the two-sweep recursion (O(knots),
+        # where the dense inverse is cubic: a 1 h recording has 720 knots)
+        D = np.zeros((nk, 9, 9))
+        D[:-1] += pair[:, :9, :9] + walk / dt[:, None, None]
+        D[1:] += pair[:, 9:, 9:] + walk / dt[:, None, None]
+        D[0] += np.diag(1.0 / np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3) ** 2)
+        U = pair[:, :9, 9:] - walk / dt[:, None, None]
+        Cb = _chain_pair_marginals(D, U)
         a_perp = np.einsum("ki,kil->kl", B[:, 0, :], A)  # the heading row (M, 9)
         v = np.concatenate([(1.0 - al) * a_perp, al * a_perp], axis=1)  # (M, 18)
-        idx = (9 * j0)[:, None] + np.arange(18)[None, :]
-        Cb = C[idx[:, :, None], idx[:, None, :]]
-        return np.sqrt(np.maximum(np.einsum("ka,kab,kb->k", v, Cb, v), 0.0))
+        return np.sqrt(np.maximum(np.einsum("ka,kab,kb->k", v, Cb[j0], v), 0.0))
 
     def gate(self, R: np.ndarray, ks, theta: np.ndarray) -> np.ndarray:
         """The calibrated field's norm and dip against the Earth's (as the plain gate, prob.mag_gate)."""
@@ -270,6 +271,28 @@ class Iron:
     def prior(self) -> gtsam.PriorFactorVector:
         sig = np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3)
         return gtsam.PriorFactorVector(self.keys[0], THETA_IDENTITY, gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
+def _chain_pair_marginals(D: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """The covariance blocks on each pair of neighbours (n − 1, 2m, 2m) of a block-tridiagonal
+    information matrix (diagonal blocks D (n, m, m), D_j's right neighbour U (n − 1, m, m)): the
+    Schur complements from the left, then the marginals from the right (Σ_{j,j+1} = −S_j⁻¹ U_j
+    Σ_{j+1}, Σ_j = S_j⁻¹ − Σ_{j,j+1} U_jᵀ S_j⁻¹)."""
+    n, m = D.shape[0], D.shape[1]
+    Sinv = np.empty_like(D)
+    S = D[0]
+    for j in range(n):
+        if j:
+            S = D[j] - U[j - 1].T @ Sinv[j - 1] @ U[j - 1]
+        Sinv[j] = np.linalg.inv(S)
+    out = np.empty((n - 1, 2 * m, 2 * m))
+    Sig = Sinv[n - 1]
+    for j in range(n - 2, -1, -1):
+        off = -Sinv[j] @ U[j] @ Sig  # Σ_{j, j+1}
+        diag = Sinv[j] - off @ U[j].T @ Sinv[j]
+        out[j, :m, :m], out[j, :m, m:], out[j, m:, :m], out[j, m:, m:] = diag, off, off.T, Sig
+        Sig = diag
+    return out
 
 
 def fit_given_attitudes(iron: Iron, R: np.ndarray, ks: np.ndarray, iterations: int = 8,
@@ -361,11 +384,13 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
 
     from ..types import OrientationTrack
     from .problem import Problem
-    # (one LM pass: the fit estimates the heading's drift itself, piecewise linear; the graph's
-    # further passes crawl along its weakly held direction, the vertical gyro bias — BROAD 36:
-    # heading up to 36 deg apart after 32 and 92 LM iterations — and changed no figure on
-    # 26/32/33/35/36 to 0.001 deg, at 1-3 s of the joint path's cost)
-    prob_imu = Problem(prob.seq, replace(p, use_mag=False, n_outer=1), lookahead_s=prob.lookahead_s)
+    # (one LM pass of at most 10 iterations: the fit estimates the heading's drift itself,
+    # piecewise linear; the graph's further iterations crawl along its weakly held direction, the
+    # vertical gyro bias — BROAD 36: heading up to 36 deg apart after 32 and 92 LM iterations, 59
+    # after 12 — and changed no figure on 26/32/33/35/36 to 0.001 deg, at 1.5-3.5 s of the joint
+    # path's cost)
+    prob_imu = Problem(prob.seq, replace(p, use_mag=False, n_outer=1, lm_max_iterations=min(int(p.lm_max_iterations), 10)),
+                       lookahead_s=prob.lookahead_s)
     q, _, _ = _plain_track(prob_imu, _batch(prob_imu, {}))
     pre = estimators.calibrate(prob.seq, attitude=OrientationTrack(prob.t, q, frame=prob.seq.nav_frame),
                                attitude_source="IMU-only factor graph", field_uT=p.mag_field_uT)
