@@ -23,7 +23,8 @@ for the samples to emit only (``imu_rate(samples=)``).
 Each sample's estimate is the offline one (its keyframe's record propagated with the gyro),
 emitted once its keyframe is recorded: iSAM2 — at the next keyframe (≤ 1 / ``keyframe_rate_hz``;
 a keyframe is taken with its own sample: its factors read none after it, the magnetometer delay
-estimate as known ``reach_s`` before each sample, as offline); fixed-lag — once it leaves the lag (the ``lookahead_s`` named on the ``record`` line). Where live
+estimate as known ``reach_s`` before each sample, as offline); fixed-lag — once it leaves the lag
+(the ``lookahead_s`` named on the ``record`` line). Where live
 may differ from offline, by what it cannot know yet: with ``mag_delay_s="estimate"``, fixed-lag's
 magnetometer-delay estimate for the samples within the look-ahead
 of an update (offline reads it up to ``lookahead_s`` later: the disturbance supervisor's look at
@@ -249,8 +250,9 @@ class LiveGraph:
         known = self.delay.done
         if not known:
             return np.zeros(n - lo)
-        # (as Problem indexes the recording's run: sample j's estimate known from t_j + reach_s on)
-        j = np.searchsorted(t[:known], t[lo:n] + float(self.look or 0.0) - self.reach_s, side="right") - 1
+        # (as Problem indexes the recording's run: sample j's estimate known from t_j + its reach on,
+        # also at the end, where nothing more is waited for)
+        j = np.searchsorted(t[:known], t[lo:n] + float(self.look or 0.0) - self.delay.reach_s, side="right") - 1
         return np.where(j >= 0, self._tau_run[np.clip(j, 0, known - 1)], 0.0)
 
     # ---- each keyframe -----------------------------------------------------------------------
