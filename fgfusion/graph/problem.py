@@ -211,44 +211,26 @@ class Problem:
         (Q (len(rows), L + 1, 4), L their longest interval; the same numbers as their rows of all)."""
         K, N = self.n_kf, len(self.t)
         bias = np.broadcast_to(np.asarray(bias, float), (K, 3))
-        if rows is not None:
+        if rows is None:
+            lens, L = self.interval_len, self.interval_max
+            # every sample's step at once, with its own keyframe's bias; position j of each interval
+            steps = rot.exp((self.gyr - bias[self.kf_of_sample]) * self.dt[:, None])
+            S = steps[np.minimum(self.kf_idx[:, None] + np.arange(L), N - 1)]  # (K, L, 4)
+        else:
             ks = np.asarray(rows, int)
             lens = self.interval_len[ks]
             L = int(lens.max()) if len(ks) else 0
             idx = np.minimum(self.kf_idx[ks][:, None] + np.arange(L), N - 1)  # (n, L) their samples
-            steps = rot.exp(((self.gyr[idx] - bias[ks][:, None]) * self.dt[idx][..., None]).reshape(-1, 3))
-            steps = steps.reshape(len(ks), L, 4)
-            Q = np.zeros((len(ks), L + 1, 4))
-            Q[:, 0, 0] = 1.0
-            if len(ks) > 4:
-                for j in range(L):
-                    Q[:, j + 1] = np.where((j < lens)[:, None], rot.mul(Q[:, j], steps[:, j]), Q[:, j])
-                return Q
-            # a few rows (live: the new keyframes): the running product in plain floats, a numpy
-            # call per quaternion costs more than its arithmetic (the Hamilton product as
-            # rotations.mul writes it, in its order: the same numbers)
-            for r, (n_r, st) in enumerate(zip(lens.tolist(), steps.tolist())):
-                qs, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
-                out = [(qs, qx, qy, qz)]
-                for ps, px, py, pz in st[:n_r]:
-                    qs, qx, qy, qz = (qs * ps - qx * px - qy * py - qz * pz, qs * px + qx * ps + qy * pz - qz * py,
-                                      qs * py - qx * pz + qy * ps + qz * px, qs * pz + qx * py - qy * px + qz * ps)
-                    out.append((qs, qx, qy, qz))
-                Q[r, :n_r + 1] = out
-                Q[r, n_r + 1:] = out[-1]
-            return Q
-        # every sample's step at once, with its own keyframe's bias
-        steps = rot.exp((self.gyr - bias[self.kf_of_sample]) * self.dt[:, None])
-        L = self.interval_max
-        j = np.arange(L)
-        # position j of every interval at once, the identity past its end (q ⊗ 1 = q exactly: the
-        # rotation is held there), components first: each Hamilton product (3.10, the formula of
-        # rot.mul, the same roundings) on contiguous rows, ~8x faster than (K, 4) slices
-        past = j[None, :] >= self.interval_len[:, None]
-        S = steps[np.minimum(self.kf_idx[:, None] + j, N - 1)]
-        S[past] = (1.0, 0.0, 0.0, 0.0)
-        S = np.ascontiguousarray(S.transpose(1, 2, 0))  # (L, 4, K)
-        Q = np.empty((L + 1, 4, K))
+            S = rot.exp(((self.gyr[idx] - bias[ks][:, None]) * self.dt[idx][..., None]).reshape(-1, 3))
+            S = S.reshape(len(ks), L, 4)
+            if len(ks) <= 4:
+                return self._few_interval_rotations(lens, S)
+        # the identity past an interval's end (q ⊗ 1 = q exactly: the rotation is held there), the
+        # components first: each Hamilton product (3.10, the formula of rot.mul in its order: the
+        # same numbers) on contiguous rows of every interval, ~2x faster than on (K, 4) slices
+        S[np.arange(L)[None, :] >= lens[:, None]] = (1.0, 0.0, 0.0, 0.0)
+        S = np.ascontiguousarray(S.transpose(1, 2, 0))  # (L, 4, n)
+        Q = np.empty((L + 1, 4, len(lens)))
         Q[0] = ((1.0,), (0.0,), (0.0,), (0.0,))
         for j in range(L):
             qs, qx, qy, qz = Q[j]
@@ -259,6 +241,22 @@ class Problem:
             out[2] = qs * py - qx * pz + qy * ps + qz * px
             out[3] = qs * pz + qx * py - qy * px + qz * ps
         return np.ascontiguousarray(Q.transpose(2, 0, 1))
+
+    @staticmethod
+    def _few_interval_rotations(lens: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """:meth:`interval_rotations` of a few rows (live: the new keyframes) in plain floats: a
+        numpy call per quaternion costs more than its arithmetic (the same formula and order)."""
+        Q = np.zeros((len(lens), steps.shape[1] + 1, 4))
+        for r, (n_r, st) in enumerate(zip(lens.tolist(), steps.tolist())):
+            qs, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+            out = [(qs, qx, qy, qz)]
+            for ps, px, py, pz in st[:n_r]:
+                qs, qx, qy, qz = (qs * ps - qx * px - qy * py - qz * pz, qs * px + qx * ps + qy * pz - qz * py,
+                                  qs * py - qx * pz + qy * ps + qz * px, qs * pz + qx * py - qy * px + qz * ps)
+                out.append((qs, qx, qy, qz))
+            Q[r, :n_r + 1] = out
+            Q[r, n_r + 1:] = out[-1]
+        return Q
 
     def preintegrated(self, rows: np.ndarray | None = None) -> tuple[np.ndarray, Preintegrated]:
         """(the gyro noise bin of each keyframe interval (K,), every interval k -> k+1 preintegrated
