@@ -102,8 +102,7 @@ def test_offline_methods_say_they_read_the_whole_recording(broad33):
 
 FAST = ("broad", "07_undisturbed_fast_rotation_B.hdf5")
 CUT_AT_KEYFRAME = [("fg-isam2", {}), ("fg-isam2", {"mag_delay_s": "estimate"}), ("fg-fixed-lag", {}),
-                   ("fg-fixed-lag", {"mag_delay_s": "estimate"}), ("vqf", {}), ("madgwick", {}), ("mahony", {}),
-                   ("ahrs-ekf", {})]
+                   ("fg-fixed-lag", {"mag_delay_s": "estimate"})] + [(m, {}) for m in ONLINE if not m.startswith("fg-")]
 
 
 @pytest.fixture(scope="module")
