@@ -419,7 +419,8 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     # (T's walk in proportion to the magnet's field, |b| / |m_n| up to 1: what moves the sensor's
     # scales is the magnet's field — a weak one, BROAD 35/36's 6-9 uT, barely — while a walk as
     # loose as a 58 uT magnet's lets each 5 s knot trade soft iron for heading)
-    walk_t = p.mag_iron_walk_t * min(1.0, float(np.linalg.norm(pre.hard_iron_uT)) / float(np.linalg.norm(m_n)))
+    # (at least 1 % of it: a walk of zero would make the knots' information infinite)
+    walk_t = p.mag_iron_walk_t * float(np.clip(np.linalg.norm(pre.hard_iron_uT) / np.linalg.norm(m_n), 0.01, 1.0))
     iron = Iron(prob, m_n, THETA_IDENTITY, np.zeros(K, bool), _smoothed_regimes, heading_from_iron=not two,
                 segment_s=p.mag_iron_segment_s if two else None, walk=(walk_t, p.mag_iron_walk_c_uT))
     # the start: the calibration given the plain attitudes, scaled to the Earth's magnitude
