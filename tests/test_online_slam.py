@@ -91,3 +91,63 @@ def test_isam2_heading_gauge_stays_on_the_slam_world(data_root, data):
     psi = np.degrees(np.unwrap(np.arctan2(R[:, 1, 0], R[:, 0, 0])))
     assert np.ptp(psi) < 0.5
     assert metrics.score(track, seq.truth, align_heading=True).total_rmse_deg < 1.4
+
+
+def test_poses_before_the_first_offset_estimate_wait_for_it(camera_rate):
+    """A pose stamped before the running clock offset's first estimate joins with the prior's
+    offset (0 ± 50 ms; this stream lags 52 ms: fg-isam2's heading jumps by 3.3° in the SLAM's
+    first second on camera-rate run 1). With ``slam_offset_wait_s`` (off by default) such a pose
+    takes the first estimate, known from then (causal: it joins late); those stamped longer
+    before it than the wait keep the prior's."""
+    p = SmootherParams(covariance=False, slam_offset_wait_s=3.0)
+    al = Problem(camera_rate, p, lookahead_s=0.0).slam_alignment
+    hist = al.info["time_offset_history"]
+    t_first, d_first = hist[0][0], hist[0][1]
+    t = camera_rate.slam.t
+    before = t < t_first
+    assert before.sum() > 20  # ~2 s of poses at 20 Hz
+    waits = before & (t_first - t <= 3.0)
+    assert np.all(al.time_offset_track[waits] == d_first)
+    assert np.all(al.known_t[waits] >= t_first)
+    assert np.all(al.time_offset_track[before & ~waits] == 0.0)
+
+
+def test_slam_heading_walk_is_about_the_vertical_only(camera_rate):
+    """The A chain's link with a heading walk: a turn of A_j1 about the nav vertical costs
+    θ/σ_h (σ_h = walk·√Δt), a tilt of it as much as the stiff link's θ/σ_a."""
+    import gtsam
+
+    from fgfusion.graph.builder import GraphBuilder, akey
+    walk = 0.3 * np.pi / 180
+    p = SmootherParams(covariance=False, slam_heading_walk_rad_per_sqrt_s=walk)
+    prob = Problem(camera_rate, p, lookahead_s=0.0)
+    assert prob.slam_heading_walk and set(prob.slam_heading_walk.values()) == {walk}
+    A = rot.to_matrix(rot.exp(np.array([0.05, -0.1, 1.3])))  # a tilted world: the vertical is Aᵀ·up
+    f = GraphBuilder(prob).drift_between(0, 1, A)[-1]
+    dt = p.slam_drift_every_s
+    theta = 1e-3
+    u = A.T @ prob.up
+    tilt = np.cross(u, [1.0, 0.0, 0.0])
+    tilt /= np.linalg.norm(tilt)
+    for axis, sigma in ((u, walk * np.sqrt(dt)), (tilt, p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt))):
+        v = gtsam.Values()
+        v.insert(akey(0), gtsam.Rot3(A))
+        v.insert(akey(1), gtsam.Rot3(A @ rot.exp_matrix(theta * axis)))
+        assert np.isclose(np.sqrt(2 * f.error(v)), theta / sigma, rtol=1e-3)
+
+
+def test_slam_heading_walk_estimate_from_the_poses_against_the_gyro(camera_rate, data_root, data):
+    """``"estimate"``: the SLAM's heading walk measured against the gyro. The camera-rate stream's
+    relative heading error against the truth grows 0.39° -> 0.56° rms from 1 s to 2 s apart (a
+    walk of ~0.40°/√s); the keyframe-rate (bundle-adjusted) stream's is within the gyro's own
+    (its relative heading against the gyro: 0.19° -> 0.23°)."""
+    p = SmootherParams(covariance=False, slam_heading_walk_rad_per_sqrt_s="estimate")
+    cam = Problem(camera_rate, p).slam_heading_walk  # batch: the whole stream's
+    kf = Problem(_load(data_root, data, KEYFRAME_RATE, "body"), p).slam_heading_walk
+    deg = 180 / np.pi
+    assert 0.3 < deg * cam[max(cam)] < 0.55
+    assert deg * kf[max(kf)] < 0.2
+    # online: causal, stiff (0) until 20 pairs of each span are known, from the known pairs after
+    on = Problem(camera_rate, p, lookahead_s=0.0).slam_heading_walk
+    vals = np.array([on[j] for j in sorted(on)])
+    assert vals[0] == 0.0 and np.all(vals[20:] > 0) and abs(vals[-1] - cam[max(cam)]) < 0.02 / deg

@@ -154,7 +154,9 @@ class RunningOffset:
     """The clock offset as known over time (:func:`running_time_offset`): estimate j was made at
     IMU time ``t_known[j]`` from the data up to it. ``at(t)`` gives, per time, the latest
     estimate known by then (``offset_s``, ``sigma_s``, ``t_known``), and the prior (0, its σ,
-    −inf) before the first."""
+    −inf) before the first; with ``wait_s`` a time up to ``wait_s`` before the first estimate
+    takes that one, known from its ``t_known`` (a consumer that waits for the first estimate
+    rather than use a pose stamped with the prior's offset: causal, the pose joins late)."""
 
     t_known: np.ndarray
     offset_s: np.ndarray
@@ -162,9 +164,11 @@ class RunningOffset:
     pairs: np.ndarray
     prior_sigma_s: float
 
-    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def at(self, t: np.ndarray, wait_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = np.asarray(t, float)
         j = np.searchsorted(self.t_known, t, side="right") - 1
+        if len(self.t_known) and wait_s > 0:
+            j = np.where((j < 0) & (self.t_known[0] - t <= wait_s), 0, j)
         have = j >= 0
         jj = np.maximum(j, 0)
         off = np.where(have, self.offset_s[jj] if len(self.offset_s) else 0.0, 0.0)

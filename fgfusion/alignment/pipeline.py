@@ -302,7 +302,7 @@ def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates:
 def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxyz=None,
                  camera_to_imu: str | None = None, time_offset="none", failures: bool = True,
                  fallback_q_imu_cam_wxyz=None, max_offset_s: float = 0.25,
-                 offset_prior_sigma_s: float = 0.05) -> Alignment:
+                 offset_prior_sigma_s: float = 0.05, offset_wait_s: float = 0.0) -> Alignment:
     """:func:`align` (without the world fit) for an online consumer: every verdict from the data
     that has arrived when it is used, and the stream usable from its first pose on.
     ``rel``: the gyro's dead reckoning (:func:`gyro_track`).
@@ -369,7 +369,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
     track = sigma_track = None
     if estimate_offset:
         ro = running_time_offset(rel_at, slam, mount_at, max_offset_s=max_offset_s, prior_sigma_s=offset_prior_sigma_s)
-        track, sigma_track, t_est = ro.at(slam.t)
+        track, sigma_track, t_est = ro.at(slam.t, offset_wait_s)
         offset = float(ro.offset_s[-1]) if len(ro.offset_s) else 0.0
         info["time_offset_history"] = ro.table()
         info["time_offset_sigma_s"] = float(ro.sigma_s[-1]) if len(ro.sigma_s) else offset_prior_sigma_s

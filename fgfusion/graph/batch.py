@@ -112,7 +112,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         graph.add(gb.align_prior(akey(int(cks[0])), A))
         graph.add(gb.align_prior(ckey(int(cks[0])), C))
         for j0, j1 in zip(cks[:-1], cks[1:]):
-            for f in gb.drift_between(int(j0), int(j1)):
+            for f in gb.drift_between(int(j0), int(j1), segment_A.get(prob.drift_key_segment.get(int(j0), 0), A)):
                 graph.add(f)
     timings["build_s"] = time.perf_counter() - t0
 

@@ -214,8 +214,11 @@ class GraphBuilder:
                 fx.insert_rot3(lin_values, ckey(j), Cs[j])
         return fx.whitened_linear_factors(keys, [JX, JA, JC], r0, w[:, None, None] * W, lin_values)
 
-    def drift_between(self, j0: int, j1: int) -> list:
-        """The camera-side drift walk C_j0 -> C_j1 and the (stiff) A_j0 -> A_j1 link."""
+    def drift_between(self, j0: int, j1: int, A: np.ndarray | None = None) -> list:
+        """The camera-side drift walk C_j0 -> C_j1 and the A_j0 -> A_j1 link: stiff, but about
+        the nav vertical a walk of ``slam_heading_walk_rad_per_sqrt_s`` when set (the SLAM's
+        heading error wanders: its relative heading over seconds is worse than the gyro's),
+        the vertical taken in A's local frame at ``A`` (R_nav_slam, the estimate known then)."""
         p = self.prob.p
         dt = max(j1 - j0, 1) * p.slam_drift_every_s
         sig_c = p.slam_drift_rad_per_sqrt_s * np.sqrt(dt)
@@ -223,8 +226,16 @@ class GraphBuilder:
         out = [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c))]
         reinit = getattr(self.prob, "drift_key_segment", {})
         if reinit.get(j0, 0) == reinit.get(j1, 0):  # a re-initialised SLAM's world is a new A
-            out.append(gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(),
-                                               gtsam.noiseModel.Isotropic.Sigma(3, sig_a)))
+            walk_h = float((getattr(self.prob, "slam_heading_walk", None) or {}).get(int(j1), 0.0))
+            if walk_h > 0 and A is not None:
+                # Between's error is Log(A_j0⁻¹ A_j1), in A's local frame: the vertical there is Aᵀ·up
+                u = np.asarray(A, float).T @ self.prob.up
+                sig_h = walk_h * np.sqrt(dt)
+                cov = sig_a**2 * np.eye(3) + (sig_h**2 - sig_a**2) * np.outer(u, u)
+                model = gtsam.noiseModel.Gaussian.Covariance(cov)
+            else:
+                model = gtsam.noiseModel.Isotropic.Sigma(3, sig_a)
+            out.append(gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(), model))
         return out
 
 

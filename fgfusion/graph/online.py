@@ -435,7 +435,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         Cs[jc], As[jc] = Cs[c_last], As[c_last]
                         fx.insert_rot3(nv, ckey(jc), Cs[jc])
                         fx.insert_rot3(nv, akey(jc), As[jc])
-                        for f in gb.drift_between(c_last, jc):
+                        for f in gb.drift_between(c_last, jc, As[c_last]):
                             nf.add(f)
                         c_last = jc
                 Xs = np.array([x_lin(int(prob.slam_kf[s_])) for s_ in ss])

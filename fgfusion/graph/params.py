@@ -131,6 +131,11 @@ class SmootherParams:
     # every SLAM factor; 1e-4 rad/√s (0.34° over an hour): at 1e-5 the links were 1e9× stiffer than the mount's prior, and a
     # short yaw-only SLAM stream (EuRoC's first 30 s) made the marginals' Cholesky call it indeterminate
     nav_slam_walk_rad_per_sqrt_s: float = 1e-4
+    # the A chain's walk about the nav vertical (rad/√s; needs the drift chain): the SLAM's heading
+    # error wanders (camera-rate VI-SLAM: its relative heading over 1-2 s ~0.4°/√s worse than the
+    # gyro's); "estimate": measured from the poses against the gyro (Problem._slam_heading_walk,
+    # causal online); None or 0: stiff (off)
+    slam_heading_walk_rad_per_sqrt_s: str | float | None = None
     handeye_min_rotation_rad: float = 10 * DEG  # online modes: camera rotation of the pairs for C's causal estimate
     # iSAM2 (full history), an estimated mount: all SLAM factors linearised again at the current
     # estimate once C has moved this far from where they were last linearised (rad; 0: never).
@@ -143,6 +148,10 @@ class SmootherParams:
     # poses are left out (batch mode: the check looks one sample ahead)
     camera_to_imu: str = "auto"
     slam_time_offset: str | float = "auto"
+    # online: a pose stamped before the running clock offset's first estimate waits for it up to
+    # this long (s) instead of joining with the prior's offset (0 ± 50 ms). 0 (off): camera-rate
+    # iSAM2 1.350 -> 1.258° on run 1 at 3 s but 1.521 -> 1.736° and 1.052 -> 1.116° on runs 2 and 4
+    slam_offset_wait_s: float = 0.0
     slam_failures: bool = True
     slam_gravity: str = "auto"  # the SLAM world: "aligned" | "free" | "auto" (by the source: alignment.resolve_gravity)
     # --- solvers
@@ -258,6 +267,11 @@ class SmootherParams:
             raise ValueError(f"outer_tol_rad: expected >= 0, got {self.outer_tol_rad}")
         if not self.covariance_every_s >= 0:
             raise ValueError(f"covariance_every_s: expected >= 0, got {self.covariance_every_s}")
+        if not self.slam_offset_wait_s >= 0:
+            raise ValueError(f"slam_offset_wait_s: expected >= 0 s, got {self.slam_offset_wait_s}")
+        w = self.slam_heading_walk_rad_per_sqrt_s
+        if w is not None and w != "estimate" and (isinstance(w, str) or not w >= 0):
+            raise ValueError(f"slam_heading_walk_rad_per_sqrt_s: expected 'estimate' or >= 0 rad/√s, got {w!r}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 

@@ -561,7 +561,7 @@ class Problem:
             sl = seq.slam
             key = content_digest(["graph.problem.prepare_slam", causal, seq.imu.t, seq.imu.gyr, self.bias_rest,
                                   p.gyro_interval, sl.t, sl.quat_wxyz, sl.valid, q_ic, how, fallback, offset,
-                                  bool(p.slam_failures)], strict=True)
+                                  bool(p.slam_failures), float(p.slam_offset_wait_s)], strict=True)
             al = cache.get(key)
             if al is not None:  # (an Alignment is deep-immutable: shared safely)
                 self.slam_preparation_reused, self.slam_preparation_cpu_s = True, time.process_time() - c0
@@ -569,7 +569,8 @@ class Problem:
         rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval)
         if causal:
             al = align_causal(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, time_offset=offset,
-                              failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback)
+                              failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback,
+                              offset_wait_s=float(p.slam_offset_wait_s))
         else:
             al = align(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, relative_ref=rel,
                        time_offset=offset, failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback,
@@ -634,6 +635,71 @@ class Problem:
         L = np.linalg.cholesky(cov)
         self.slam_W = np.linalg.inv(L)  # whitening: W Σ Wᵀ = I
         self.slam_dR_from_bias(self.bias_rest)
+        self.slam_heading_walk = self._slam_heading_walk(np.asarray(al.q_imu_cam_wxyz, float))
+
+    def _slam_heading_walk(self, q_imu_cam: np.ndarray) -> dict | None:
+        """The A chain's heading walk (rad/√s) per drift key j (the link into j), or None (none).
+        ``slam_heading_walk_rad_per_sqrt_s`` "estimate": the SLAM's heading error as a random walk
+        measured against the gyro: over pairs of poses ~1 s and ~2 s apart, the relative rotation's
+        component about the vertical (the keyframe's gravity direction) less the gyro's, its
+        square's growth with the pair's span (a line fitted over both spans: the slope is the
+        walk's density plus the gyro's noise, which is taken off; the intercept the poses' white
+        part). Causal online: the link into key j takes the estimate from the pairs known when
+        j's first sample is (``slam_known_t``), 0 (stiff) before 20 pairs of each span; batch:
+        the whole stream's."""
+        p = self.p
+        spec = p.slam_heading_walk_rad_per_sqrt_s
+        keys = np.unique(self.slam_drift_key)
+        if spec is None or spec == 0 or len(keys) < 2:
+            return None
+        if spec != "estimate":
+            return {int(j): float(spec) for j in keys}
+        ts, n = self.slam_t, len(self.slam_t)
+        # the gyro's orientation (dead reckoning, rest bias) and the SLAM's body orientation at each pose
+        from ..alignment import gyro_track
+        rel = gyro_track(self.seq.imu.t, self.seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval).quat_wxyz
+        j = self._slam_j
+        G = rot.mul(rel[j], rot.exp((self.gyr[j] - self.bias_rest) * (ts - self.t[j])[:, None]))
+        Zb = rot.mul(rot.from_matrix(self.slam_Z), rot.conj(q_imu_cam)[None])  # R_slam_imu
+        up_b = self.kf_grav[self.slam_kf]
+        up_b = up_b / np.maximum(np.linalg.norm(up_b, axis=1, keepdims=True), 1e-12)
+        rows = []
+        for span in (1.0, 2.0):
+            k = np.searchsorted(ts, ts + span)
+            i = np.flatnonzero(k < n)
+            k = k[i]
+            H = ts[k] - ts[i]
+            keep = (H <= 1.5 * span) & (self.slam_reinit[i] == self.slam_reinit[k])
+            i, k, H = i[keep], k[keep], H[keep]
+            dg = rot.mul(rot.conj(G[i]), G[k])
+            dz = rot.mul(rot.conj(Zb[i]), Zb[k])
+            e = rot.log(rot.mul(rot.conj(dg), dz))  # body frame at k
+            ez = np.einsum("ij,ij->i", e, up_b[k])
+            ok = np.abs(ez) < np.radians(3.0)  # a failure the check missed is not the walk
+            rows.append((i[ok], k[ok], H[ok], ez[ok] ** 2, np.full(int(ok.sum()), span)))
+        i, k, H, e2, sp = (np.concatenate(c) for c in zip(*rows))
+        q_gyro = float(self.up @ self.gyro_cov_ct @ self.up)  # the gyro's heading noise (rad²/s, ~isotropic)
+        if self.lookahead_s is None:
+            known = np.zeros(len(k))
+            at = {int(jj): 1.0 for jj in keys}
+        else:
+            known = self.slam_known_t[k]
+            first = np.searchsorted(self.slam_drift_key, keys)
+            at = {int(jj): float(self.slam_known_t[f]) for jj, f in zip(keys, first)}
+        order = np.argsort(known, kind="stable")
+        known, H, e2, sp = known[order], H[order], e2[order], sp[order]
+        c = {name: np.cumsum(v) for name, v in (("n1", sp == 1.0), ("n2", sp == 2.0), ("h", H), ("hh", H * H),
+                                                 ("e", e2), ("he", H * e2))}
+        out = {}
+        for jj in keys.tolist():
+            m = int(np.searchsorted(known, at[jj], side="right"))
+            if m == 0 or c["n1"][m - 1] < 20 or c["n2"][m - 1] < 20:
+                out[jj] = 0.0
+                continue
+            sh, shh, se, she = c["h"][m - 1], c["hh"][m - 1], c["e"][m - 1], c["he"][m - 1]
+            slope = (m * she - sh * se) / max(m * shh - sh * sh, 1e-300)
+            out[jj] = float(np.sqrt(max(slope - q_gyro, 0.0)))
+        return out
 
     def slam_dR_from_bias(self, bias):
         """δR from the keyframe to each SLAM time with bias (3,) or (K, 3)."""
