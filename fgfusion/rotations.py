@@ -199,14 +199,26 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     """Inverse right Jacobian of SO(3) at rotation vectors ``phi`` (..., 3):
-    ``Log(Exp(φ)·Exp(δ)) ≈ φ + J_r⁻¹(φ) δ``."""
+    ``Log(Exp(φ)·Exp(δ)) ≈ φ + J_r⁻¹(φ) δ``, ``J_r⁻¹ = I + ½[φ]× + c·[φ]×²`` with
+    ``c = 1/θ² − (1 + cos θ)/(2θ sin θ)`` (1/12 near 0), written entry by entry with
+    ``[φ]×² = φφᵀ − θ²·I`` (as :func:`right_jacobian`: no per-vector matrix product; the SLAM
+    factors take one per sample per online update)."""
     phi = np.asarray(phi, dtype=float)
-    th = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = skew(phi)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        c = np.where(th > 1e-5, 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(np.where(th > 1e-5, th, 1.0))),
-                     1.0 / 12.0)
-    return np.eye(3) + 0.5 * k + c * (k @ k)
+    th2 = np.einsum("...i,...i->...", phi, phi)
+    th = np.sqrt(th2)
+    big = th > 1e-5
+    ts = np.where(big, th, 1.0)
+    c = np.where(big, 1.0 / ts**2 - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)), 1.0 / 12.0)
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    d = 1.0 - c * th2
+    hx, hy, hz = 0.5 * x, 0.5 * y, 0.5 * z
+    cxy, cxz, cyz = c * x * y, c * x * z, c * y * z
+    out = np.empty(phi.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = d + c * x * x, d + c * y * y, d + c * z * z
+    out[..., 0, 1], out[..., 1, 0] = -hz + cxy, hz + cxy
+    out[..., 0, 2], out[..., 2, 0] = hy + cxz, -hy + cxz
+    out[..., 1, 2], out[..., 2, 1] = -hx + cyz, hx + cyz
+    return out
 
 
 def right_jacobian(phi: np.ndarray) -> np.ndarray:

@@ -95,6 +95,45 @@ def test_slam_residual_jacobians_batched_path_as_the_smoother_calls_it():
         np.testing.assert_allclose(a_, b_, atol=1e-12)
 
 
+def test_slam_whitened_system_is_the_whitened_jacobians_and_the_keys_are_gtsams():
+    """The SLAM factors' one-pass system (slam_whitened_system: (W J_r⁻¹) Qᵀ, the Huber weight in
+    W, J_r⁻¹ entry by entry) equals whitening slam_residual_jacobians' Jacobians sample by sample
+    with the kernel's weight (the path before) to 1e-12; J_r⁻¹ equals I + ½[φ]× + c[φ]×² as a
+    matrix product; GraphBuilder.slam_keys equals gtsam's symbols."""
+    M = 9
+    Xk, dR, A, C = _rand_R(M), _rand_R(M, scale=0.2), _rand_R(M), _rand_R(M)
+    Z = np.swapaxes(A, -1, -2) @ Xk @ dR @ C @ _exp(RNG.normal(scale=0.05, size=(M, 3)))
+    L = np.linalg.cholesky(np.einsum("mij,mkj->mik", G := RNG.normal(scale=0.02, size=(M, 3, 3)), G)
+                           + 1e-4 * np.eye(3))
+    W = np.linalg.inv(L)
+    for A_, C_ in ((A, C), (A[0], C[0])):  # per sample, and one shared (a single drift key)
+        r0o, JX, JA, JC = fx.slam_residual_jacobians(Xk, dR, A_, C_, Z)
+        e = np.linalg.norm(np.einsum("mij,mj->mi", W, r0o), axis=1)
+        k = float(np.median(e))  # (half the samples each side of the kernel's corner)
+        r0, (BX, BA, BC), b = fx.slam_whitened_system(Xk, dR, A_, C_, Z, W, k)
+        w = np.sqrt(fx.huber_weight(e, k))
+        assert np.any(w < 1.0) and np.any(w == 1.0)  # both sides of the kernel
+        Ww = w[:, None, None] * W
+        np.testing.assert_allclose(r0, r0o, rtol=0, atol=1e-12)
+        for got, J in ((BX, JX), (BA, JA), (BC, JC)):
+            np.testing.assert_allclose(got, Ww @ J, rtol=0, atol=1e-12 * np.abs(Ww @ J).max())
+        np.testing.assert_allclose(b, -np.einsum("mij,mj->mi", Ww, r0o), rtol=0, atol=1e-12 * np.abs(b).max())
+    phi = RNG.normal(size=(50, 3)) * np.repeat([1e-7, 1e-3, 0.3, 1.0, 2.5], 10)[:, None]
+    k = rot.skew(phi)
+    th = np.linalg.norm(phi, axis=1)[:, None, None]
+    c = np.where(th > 1e-5, 1 / th**2 - (1 + np.cos(th)) / (2 * th * np.sin(np.maximum(th, 1e-5))), 1 / 12)
+    np.testing.assert_allclose(rot.right_jacobian_inv(phi), np.eye(3) + 0.5 * k + c * (k @ k), rtol=0, atol=1e-12)
+    from fgfusion.graph.builder import GraphBuilder, akey, ckey
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    prob = Problem(simulate_thesis(0, rest_s=4.0, segment_s=4.0), SmootherParams(slam_drift_rad_per_sqrt_s=0.05))
+    assert len(np.unique(prob.slam_drift_key)) > 1
+    want = [[X(int(k_)), akey(int(j)), ckey(int(j))] for k_, j in zip(prob.slam_kf, prob.slam_drift_key)]
+    assert GraphBuilder(prob).slam_keys.tolist() == want
+
+
 @pytest.mark.parametrize("trial", range(5))
 def test_heading_residual_jacobian_against_finite_differences(trial):
     R = _rand_R(scale=0.8)

@@ -42,6 +42,7 @@ class GraphBuilder:
         self.huber_g = kern.Create(p.gravity_huber_k)
         self._pre_cache: dict = {}
         self.bias_keys = np.unique(prob.bias_of_kf)
+        self._slam_keys = None  # (slam_keys: built on first use)
         self.pre_bin, self.preint = prob.preintegrated()
 
     def _pre(self, b: int):
@@ -193,26 +194,42 @@ class GraphBuilder:
                      lin_values: gtsam.Values | None = None) -> list:
         """Linearised SLAM factors for SLAM samples ``ss`` at keyframe orientations Xk (len(ss), 3, 3),
         and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}; ``lin_values``: Values
-        already holding these (each factor copies its own keys)."""
+        already holding these (each factor copies its own keys). What does not depend on the
+        linearisation point (each sample's keys, dR, Z, W) is the Problem's, per sample, built
+        before any call; a call (the online modes': one per update, a few samples) computes the
+        residuals, the Huber weights and the whitened blocks in one numpy pass
+        (:func:`~fgfusion.graph.factors.slam_whitened_system`)."""
         prob = self.prob
+        ss = np.asarray(ss, int)
         dkey = prob.slam_drift_key[ss]
-        C = np.array([Cs[int(j)] for j in dkey])
-        A = np.array([As[int(j)] for j in dkey])
-        r0, JX, JA, JC = fx.slam_residual_jacobians(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss])
-        W = prob.slam_W[ss]
-        e = np.linalg.norm(np.einsum("mij,mj->mi", W, r0), axis=1)
-        w = np.sqrt(fx.huber_weight(e, prob.p.slam_huber_k))
+        uk, inv = np.unique(dkey, return_inverse=True)
+        if len(uk) == 1:  # (one drift key: the usual online update) one A and C for all
+            A, C = As[int(uk[0])], Cs[int(uk[0])]
+        else:
+            A = np.array([As[int(j)] for j in uk])[inv]
+            C = np.array([Cs[int(j)] for j in uk])[inv]
+        r0, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
+                                                prob.p.slam_huber_k)
         kf = prob.slam_kf[ss]
-        keys = np.array([[X(int(k)), akey(int(j)), ckey(int(j))] for k, j in zip(kf, dkey)], dtype=np.uint64)
-        keys = keys.reshape(-1, 3)
         if lin_values is None:
             lin_values = gtsam.Values()
-            for i in np.unique(kf, return_index=True)[1]:
+            for i in np.unique(kf, return_index=True)[1].tolist():
                 fx.insert_rot3(lin_values, X(int(kf[i])), Xk[i])
-            for j in np.unique(dkey).tolist():
+            for j in uk.tolist():
                 fx.insert_rot3(lin_values, akey(j), As[j])
                 fx.insert_rot3(lin_values, ckey(j), Cs[j])
-        return fx.whitened_linear_factors(keys, [JX, JA, JC], r0, w[:, None, None] * W, lin_values)
+        return fx.linear_factors(self.slam_keys[ss], blocks, b, lin_values)
+
+    @property
+    def slam_keys(self) -> np.ndarray:
+        """(n_slam, 3) the keys (X_k, A_j, C_j) of each SLAM sample's factor, for every sample at
+        once (a Symbol is its character in the top byte and its index below: no per-key call)."""
+        if self._slam_keys is None:
+            prob = self.prob
+            self._slam_keys = np.stack([np.uint64(X(0)) + prob.slam_kf.astype(np.uint64),
+                                        np.uint64(akey(0)) + prob.slam_drift_key.astype(np.uint64),
+                                        np.uint64(ckey(0)) + prob.slam_drift_key.astype(np.uint64)], axis=1)
+        return self._slam_keys
 
     def drift_between(self, j0: int, j1: int, A: np.ndarray | None = None) -> list:
         """The camera-side drift walk C_j0 -> C_j1 and the A_j0 -> A_j1 link: stiff, but about

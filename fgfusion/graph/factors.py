@@ -152,6 +152,24 @@ def slam_residual_jacobians(X: np.ndarray, dR: np.ndarray, A: np.ndarray, C: np.
     return r0, JX, JA, np.broadcast_to(JC, JX.shape)
 
 
+def slam_whitened_system(X: np.ndarray, dR: np.ndarray, A: np.ndarray, C: np.ndarray, Z: np.ndarray,
+                         W: np.ndarray, huber_k: float):
+    """The SLAM factors' linear system, whitened and Huber-weighted, in one pass: ``r0`` (M, 3)
+    (:func:`slam_residual_jacobians`' residual), the blocks ``[WJ_X, WJ_A, WJ_C]`` (M, 3, 3) and
+    ``b = −W r0`` (M, 3), with ``W`` the sample's whitening (M, 3, 3) times the square root of its
+    Huber weight at ``‖W r0‖``. The same products as whitening :func:`slam_residual_jacobians`'
+    Jacobians (``J_X = J_r⁻¹ Qᵀ``, ``J_A = −J_r⁻¹ M̂ᵀ``, ``J_C = J_r⁻¹``), associated as
+    ``(W J_r⁻¹) Qᵀ``: one 3×3 product fewer per sample (equal to round-off, tests/test_graph_factors.py)."""
+    Q = dR @ C
+    Mh = np.swapaxes(A, -1, -2) @ X @ Q
+    r0 = _log(np.swapaxes(Z, -1, -2) @ Mh)
+    Wr = np.einsum("mij,mj->mi", W, r0)
+    w = np.sqrt(huber_weight(np.sqrt(np.einsum("mi,mi->m", Wr, Wr)), huber_k))
+    Ww = w[:, None, None] * W
+    WJ = Ww @ rot.right_jacobian_inv(r0)
+    return r0, [WJ @ np.swapaxes(Q, -1, -2), -(WJ @ np.swapaxes(Mh, -1, -2)), WJ], -(w[:, None] * Wr)
+
+
 def huber_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
     """IRLS weight of the Huber kernel (1 inside k, k/|e| outside)."""
     e = np.asarray(whitened_norm, float)
@@ -184,6 +202,27 @@ def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Val
     return gtsam.LinearContainerFactor(jf, lin_values)
 
 
+def linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.Values) -> list:
+    """``LinearContainerFactor``s of already whitened systems ``Σ_i blocks_i δ_i = b`` (unit
+    noise): ``keys`` (M, n) ints (an array or nested lists), ``blocks`` n arrays (M, m, d),
+    ``b`` (M, m); ``lin_values`` holds every key (each factor copies its own)."""
+    noise = UNIT_NOISE[b.shape[1]]
+    keys = keys.tolist() if isinstance(keys, np.ndarray) else keys
+    out = []
+    if len(blocks) == 1:
+        for i, ks in enumerate(keys):
+            out.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(ks[0], blocks[0][i], b[i], noise), lin_values))
+    elif len(blocks) == 3:
+        B0, B1, B2 = blocks
+        for i, ks in enumerate(keys):
+            jf = gtsam.JacobianFactor(ks[0], B0[i], ks[1], B1[i], ks[2], B2[i], b[i], noise)
+            out.append(gtsam.LinearContainerFactor(jf, lin_values))
+    else:
+        out = [whitened_linear_factor(ks, [B[i] for B in blocks], -b[i], np.eye(b.shape[1]), lin_values)
+               for i, ks in enumerate(keys)]
+    return out
+
+
 def whitened_linear_factors(keys: np.ndarray, jacobians: list, r0: np.ndarray, sqrt_info: np.ndarray,
                             lin_values: gtsam.Values) -> list:
     """:func:`whitened_linear_factor` for M factors at once (the whitening in one numpy pass):
@@ -197,17 +236,4 @@ def whitened_linear_factors(keys: np.ndarray, jacobians: list, r0: np.ndarray, s
     else:
         b = -np.einsum("kij,kj->ki", W, np.asarray(r0, float).reshape(len(W), -1))
         As = [W @ J for J in jacobians]
-    noise = UNIT_NOISE[b.shape[1]]
-    out = []
-    keys = keys.tolist() if isinstance(keys, np.ndarray) else keys
-    if len(As) == 1:
-        for i, ks in enumerate(keys):
-            out.append(gtsam.LinearContainerFactor(gtsam.JacobianFactor(ks[0], As[0][i], b[i], noise), lin_values))
-    elif len(As) == 3:
-        for i, ks in enumerate(keys):
-            jf = gtsam.JacobianFactor(ks[0], As[0][i], ks[1], As[1][i], ks[2], As[2][i], b[i], noise)
-            out.append(gtsam.LinearContainerFactor(jf, lin_values))
-    else:
-        out = [whitened_linear_factor(ks, [A[i] for A in As], -b[i], np.eye(b.shape[1]), lin_values)
-               for i, ks in enumerate(keys)]
-    return out
+    return linear_factors(keys, As, b, lin_values)

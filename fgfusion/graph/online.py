@@ -219,6 +219,14 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     gauge_to_A = False
     hp_pos = hp_slot = None  # X_0's heading prior: its position in the first update, its slot
     C_ref = None  # the mount estimate at which the SLAM factors were last linearised
+    ac_solved = None  # (A, C) of c_first as the solver last estimated them (None: not in the solver yet)
+
+    def read_alignment():
+        """As, Cs of the drift keys in use and (A, C) of c_first, from the solver's estimate: once
+        per update (the records, the re-linearisation check and the next factors use them)."""
+        A_now = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
+        C_now = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
+        return A_now, C_now, (A_now[c_first], C_now[c_first])
     # (only an estimated mount moves far: a known one is refined by tenths of a degree)
     relin_thr = (float(p.online_slam_relinearize_rad or 0.0)
                  if not windowed and use_slam and prob.slam_alignment.camera_to_imu == "estimated" else 0.0)
@@ -314,9 +322,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         for i in keys:
             rec_R[i] = src.atRot3(X(i)).matrix()
             rec_b[i] = np.asarray(src.atPoint3(B(int(prob.bias_of_kf[i]))))
-        if aligned and view.exists(akey(c_first)):
-            rec_A[keys] = view.atRot3(akey(c_first)).matrix()
-            rec_C[keys] = view.atRot3(ckey(c_first)).matrix()
+        if ac_solved is not None:  # A and C as the solver last estimated them (read once per update)
+            rec_A[keys], rec_C[keys] = ac_solved
         if p.covariance:
             nonlocal cov_upto
             if fixed_lag:
@@ -487,17 +494,21 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             for kind, pos in new_kinds:  # the iSAM2 slots of the linearised factors
                 lin_kinds.append(kind)
                 lin_slots.append(int(new_idx[pos]))
+            if aligned:
+                As, Cs, ac_solved = read_alignment()
             if aligned and relin_thr > 0:
                 # the SLAM factors were linearised at the A and C known when they joined: once the
                 # estimate has moved (the provisional mount refined as rotation accumulates), all
                 # of them again at the current estimate (causal: what is known now)
-                C_now = view.atRot3(ckey(c_last)).matrix()
-                if _angle(C_now, C_ref) > relin_thr:
+                if _angle(Cs[c_last], C_ref) > relin_thr:
                     _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
-                    C_ref = view.atRot3(ckey(c_last)).matrix()
+                    As, Cs, ac_solved = read_alignment()
+                    C_ref = Cs[c_last]
                     relins.append(float(prob.kf_t[k]))
         if aligned:
             view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
+            if fixed_lag or windowed:
+                As, Cs, ac_solved = read_alignment()
         if not fixed_lag:
             if scheduled:
                 record([k])  # the others of the update were predicted when they came
@@ -511,9 +522,6 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         window[k] = R_last
         bias_turn = -(bias_cur - prob.bias_rest)
         corr_of_dt = {}
-        if aligned:
-            As = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
-            Cs = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
         update_ms.append((time.perf_counter() - t0) * 1e3)
         nf, nv, stamps, new_kinds, batch = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [], []
         est_now = None
@@ -526,6 +534,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             solver.update(nf, nv)
         update_ms.append((time.perf_counter() - t0) * 1e3)
         est_now = None
+        if aligned:
+            view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
+            As, Cs, ac_solved = read_alignment()
     if fixed_lag:
         rest = sorted(window)
         step = every
