@@ -132,9 +132,11 @@ class Problem:
                     tau = np.where(idx >= 0, run[np.maximum(idx, 0)], 0.0)
             else:
                 tau = np.full(n_imu, float(p.mag_delay_s))
-            if self.lookahead_s is not None:
+            if self.lookahead_s is not None and np.any(tau < -self.lookahead_s):
                 # a negative delay turns the field with the gyro after t_i: online, no further than
                 # the look-ahead (iSAM2: no negative delay)
+                log.info("%s: magnetometer delays below −%.1f ms (the look-ahead) held there online: a negative "
+                         "delay reads the gyro after the sample", seq.name, 1e3 * self.lookahead_s)
                 tau = np.maximum(tau, -self.lookahead_s)
             self.mag_delay_s = float(tau[-1])
             log.info("%s: magnetometer delay %.1f ms against the gyro", seq.name, 1e3 * self.mag_delay_s)
