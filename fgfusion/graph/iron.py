@@ -525,7 +525,7 @@ class OnlineIron:
                  max_sigma_c_uT: float = 1.0, max_sigma_t: float = 0.02, episode_gap_s: float = 30.0,
                  switch_s: float = 0.5, cal_gate_norm: float | None = 0.04,
                  cal_gate_dip_rad: float | None = np.radians(4.0), max_rows: int = 3000,
-                 error_angle_rad: float = np.radians(30.0), error_max_s: float = 10.0):
+                 error_angle_rad: float = np.radians(20.0), error_max_s: float = 10.0):
         self.prob = prob
         self._design = None  # Problem.iron_design, made at the first refusal (a clean recording needs none)
         self.m_n = np.asarray(m_n, float)
@@ -609,10 +609,11 @@ class OnlineIron:
         ``dt_aid``], i.e. the misfit's σ times √n — so a slow phase or a rest in the iron regime
         holds the heading as one orientation does, not as n independent ones (BROAD 36 at 89 s:
         a pause whose calibrated field was 2° off at the truth's attitude turned the heading by
-        3° within a second; fg-isam2 32/33/35/36 1.399 / 1.195 / 0.972 / 1.332 → 1.369 / 1.139 /
-        0.970 / 1.193°, angle 30° and at most 10 s chosen on them: 10°/2 s 1.387 / 1.152 / 0.995 /
-        1.249, 20°/5 s 1.368 / 1.137 / 0.986 / 1.201). None: the σ per orientation (the
-        result's ``heading_sigma_deg``)."""
+        3° within a second; on main 76ab280 fg-isam2 32/33/35/36 1.399 / 1.196 / 0.972 / 1.332 →
+        1.369 / 1.138 / 0.986 / 1.201°, fg-fixed-lag 0.840 / 0.955 / 0.805 / 1.175 → 0.907 /
+        0.967 / 0.782 / 1.067°; the angle chosen on them with both modes, means fg-isam2 /
+        fg-fixed-lag: 15° 1.182 / 0.921, 20° 1.174 / 0.931, 30° 1.168 / 0.947; at most 10 s: 20 s
+        the same). None: the σ per orientation (the result's ``heading_sigma_deg``)."""
         s = float(self.misfit_uT / max(self.H_n, 1e-9))
         if gyr_norm is None:
             return s
