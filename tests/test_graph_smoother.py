@@ -32,7 +32,9 @@ def thesis0():
 
 def test_isam2_final_estimate_equals_batch():
     seq = _short(1)
-    p = SmootherParams(isam2_final_relinearize=True, n_outer=5, isam2_relinearize_threshold=1e-5)
+    # (the same graph in both: the batch's default heading walk of the SLAM world set alike)
+    p = SmootherParams(isam2_final_relinearize=True, n_outer=5, isam2_relinearize_threshold=1e-5,
+                       slam_heading_walk_rad_per_sqrt_s=0.0)
     b = smooth(seq, p, "batch")
     i = smooth(seq, p, "isam2")
     d = np.degrees(rot.angle_between(b.final_keyframe_quat_wxyz, i.final_keyframe_quat_wxyz))

@@ -288,14 +288,14 @@ _AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_itera
 # with linear accelerations of several g (a wider gravity σ that grows with |ω| and ||f| − g|, and a
 # Cauchy kernel), gyro scale errors, a faster bias walk, and magnetic disturbances (gate + Cauchy).
 PROFILES = {
-    "sim": dict(acc_offset="level", gyro_interval="forward", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
+    "sim": dict(slam_heading_walk_rad_per_sqrt_s=0.0, acc_offset="level", gyro_interval="forward", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
                 gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
                 gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0,
                 isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.0,
                 mag_disturbance_gain=0.0),  # Cholesky: sim:thesis seed 1 indeterminate at x240
-    "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
+    "real": dict(slam_heading_walk_rad_per_sqrt_s="estimate", acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
