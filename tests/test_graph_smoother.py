@@ -317,6 +317,7 @@ def test_batch_whole_passes_stop_once_the_point_stops_moving(monkeypatch):
     from fgfusion.graph import batch
 
     monkeypatch.setattr(batch, "STEP_RATIO_MAX", -1.0)  # whole passes after the first two steps
+    monkeypatch.setattr(batch, "STEP_TOL_RAD", 0.0)  # (and not the steps' own stop before them)
     seq = _short(2)
     full = smooth(seq, SmootherParams(n_outer=4, outer_tol_rad=0.0), "batch")
     ch = full.info["outer_change_rad"][2:]  # the whole passes'

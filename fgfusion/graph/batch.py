@@ -20,12 +20,14 @@ from .problem import Problem
 
 log = logging.getLogger(__name__)
 IRON_EXTRA_OUTER = 5
-# single LM steps, each re-linearising the linearised factors, until the point is estimated
-# within STEP_TOL_RAD of the fixed point, or until a step is more than STEP_RATIO_MAX of the one
-# before (then whole LM passes, as the outer loop had): on BROAD 02 / 11 two / three steps instead
-# of 5 / 7 LM iterations; the fast and disturbed trials (15, 21, 28) crawl under the robust
-# kernels and go on with whole passes (the steps alone left 21 at +0.45 deg)
-STEP_TOL_RAD = 1e-4
+# single Gauss-Newton steps, each re-linearising the linearised factors, until the point is
+# estimated within STEP_TOL_RAD of the fixed point, or until a step is more than STEP_RATIO_MAX of
+# the one before (then whole LM passes, as the outer loop had): on BROAD 02 / 11 two steps each
+# instead of 5 / 7 LM iterations; the fast and disturbed trials (15, 21, 28) crawl under the
+# robust kernels and go on with whole passes (the steps alone left 21 at +0.45 deg). 1e-3 rad
+# (0.06 deg; 1e-4 until issue 32's third round): one step fewer on BROAD 11, the 22 trials within
+# 0.015 deg of 1e-4's (mean 1.2705 -> 1.2697, NEES 1.9305 -> 1.9288), the keyframe runs 0.889 both
+STEP_TOL_RAD = 1e-3
 STEP_RATIO_MAX = 0.3
 # COLAMD's elimination ordering up to this many variables (a fifth of where its deep Bayes tree
 # overflowed the stack), METIS above (_ordering)
