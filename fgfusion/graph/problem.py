@@ -680,7 +680,8 @@ class Problem:
             ok = np.abs(ez) < np.radians(3.0)  # a failure the check missed is not the walk
             rows.append((i[ok], k[ok], H[ok], ez[ok] ** 2, np.full(int(ok.sum()), span)))
         i, k, H, e2, sp = (np.concatenate(c) for c in zip(*rows))
-        q_gyro = float(self.up @ self.gyro_cov_ct @ self.up)  # the gyro's heading noise (rad²/s, ~isotropic)
+        # the gyro's noise about the vertical (rad²/s): its body-frame covariance along the poses' up
+        q_gyro = float(np.mean(np.einsum("ni,ij,nj->n", up_b, self.gyro_cov_ct, up_b)))
         if self.lookahead_s is None:
             known = np.zeros(len(k))
             at = {int(jj): 1.0 for jj in keys}
