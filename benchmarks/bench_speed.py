@@ -191,9 +191,9 @@ def main() -> None:
             res.update({m: measure(m, seqs, args.online_repeat) for m in ONLINE if m in chosen})
         table("BROAD (CPU time, medians; ratios of samples/s)", res, "vqf", {
             "ahrs-ekf": [("vqf", ">= 0.5, goal 1.0")], "ahrs-ekf-robust": [("vqf", ">= 0.3")],
-            "fg-batch": [("vqf-offline", ">= 0.1, goal 0.2")] if "vqf-offline" in res else [],
-            "fg-fixed-lag": [("vqf", ">= 100x real time, goal 300x")],
-            "fg-isam2": [("vqf", ">= 100x real time, goal 300x")]})
+            "fg-batch": [("vqf-offline", ">= 0.2, goal 0.5 (issue 32)")] if "vqf-offline" in res else [],
+            "fg-fixed-lag": [("vqf", ">= 300x real time, goal 1000x (issue 32)")],
+            "fg-isam2": [("vqf", ">= 300x real time, goal 1000x (issue 32)")]})
     if not args.skip_online and any(m in chosen for m in ONLINE):
         # the online modes with a SLAM stream (the hand-eye, its factors, the alignment keys), in one
         # ContentCache the bench owns (as fgfusion bench does): a cold run from an empty cache (its
