@@ -415,9 +415,9 @@ def test_knot_heading_sigma_is_the_heading_free_marginal_and_weak_where_few_keyf
 
 
 def test_chain_pair_marginals_are_the_dense_inverse_blocks():
-    """graph/iron._chain_pair_marginals (the knots' marginals in two sweeps along the chain)
+    """graph/marginals.chain_pair_marginals (the knots' marginals in two sweeps along the chain)
     against numpy's dense inverse of the same block-tridiagonal information matrix."""
-    from fgfusion.graph.iron import _chain_pair_marginals
+    from fgfusion.graph.marginals import chain_pair_marginals
     rng = np.random.default_rng(3)
     n, m = 12, 4
     J = np.zeros((3 * n * m, n * m))
@@ -428,7 +428,7 @@ def test_chain_pair_marginals_are_the_dense_inverse_blocks():
     D = np.array([H[m * j:m * (j + 1), m * j:m * (j + 1)] for j in range(n)])
     U = np.array([H[m * j:m * (j + 1), m * (j + 1):m * (j + 2)] for j in range(n - 1)])
     C = np.linalg.inv(H)
-    got = _chain_pair_marginals(D, U)
+    got = chain_pair_marginals(D, U)
     for j in range(n - 1):
         assert np.allclose(got[j], C[m * j:m * (j + 2), m * j:m * (j + 2)], rtol=1e-8, atol=1e-10)
 

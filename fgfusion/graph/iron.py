@@ -38,6 +38,7 @@ import numpy as np
 
 from ..magnetometer.regimes import MISMATCH_CLIP, field_mismatch
 from . import factors as fx
+from .marginals import chain_pair_marginals
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +228,7 @@ class Iron:
         D[1:] += pair[:, 9:, 9:] + walk / dt[:, None, None]
         D[0] += np.diag(1.0 / np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3) ** 2)
         U = pair[:, :9, 9:] - walk / dt[:, None, None]
-        Cb = _chain_pair_marginals(D, U)
+        Cb = chain_pair_marginals(D, U)
         a_perp = np.einsum("ki,kil->kl", B[:, 0, :], A)  # the heading row (M, 9)
         v = np.concatenate([(1.0 - al) * a_perp, al * a_perp], axis=1)  # (M, 18)
         return np.sqrt(np.maximum(np.einsum("ka,kab,kb->k", v, Cb[j0], v), 0.0))
@@ -271,28 +272,6 @@ class Iron:
     def prior(self) -> gtsam.PriorFactorVector:
         sig = np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3)
         return gtsam.PriorFactorVector(self.keys[0], THETA_IDENTITY, gtsam.noiseModel.Diagonal.Sigmas(sig))
-
-
-def _chain_pair_marginals(D: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """The covariance blocks on each pair of neighbours (n − 1, 2m, 2m) of a block-tridiagonal
-    information matrix (diagonal blocks D (n, m, m), D_j's right neighbour U (n − 1, m, m)): the
-    Schur complements from the left, then the marginals from the right (Σ_{j,j+1} = −S_j⁻¹ U_j
-    Σ_{j+1}, Σ_j = S_j⁻¹ − Σ_{j,j+1} U_jᵀ S_j⁻¹)."""
-    n, m = D.shape[0], D.shape[1]
-    Sinv = np.empty_like(D)
-    S = D[0]
-    for j in range(n):
-        if j:
-            S = D[j] - U[j - 1].T @ Sinv[j - 1] @ U[j - 1]
-        Sinv[j] = np.linalg.inv(S)
-    out = np.empty((n - 1, 2 * m, 2 * m))
-    Sig = Sinv[n - 1]
-    for j in range(n - 2, -1, -1):
-        off = -Sinv[j] @ U[j] @ Sig  # Σ_{j, j+1}
-        diag = Sinv[j] - off @ U[j].T @ Sinv[j]
-        out[j, :m, :m], out[j, :m, m:], out[j, m:, :m], out[j, m:, m:] = diag, off, off.T, Sig
-        Sig = diag
-    return out
 
 
 def fit_given_attitudes(iron: Iron, R: np.ndarray, ks: np.ndarray, iterations: int = 8,

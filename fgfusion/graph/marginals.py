@@ -53,6 +53,30 @@ def _spd_inverse(S: np.ndarray) -> np.ndarray:
     return full
 
 
+def chain_pair_marginals(D: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """The covariance blocks on each pair of neighbours (n − 1, 2m, 2m) of a block-tridiagonal
+    information matrix (diagonal blocks D (n, m, m), D_j's right neighbour U (n − 1, m, m)): the
+    Schur complements from the left, then the marginals from the right (Σ_{j,j+1} = −S_j⁻¹ U_j
+    Σ_{j+1}, Σ_j = S_j⁻¹ − Σ_{j,j+1} U_jᵀ S_j⁻¹). The module's recursion (above) with equal blocks and
+    the neighbours' cross blocks too: graph/iron.Iron.heading_sigma_uT's knots (a dense D, U
+    already, where :func:`chain_marginals` starts from a factor graph and returns diagonal blocks)."""
+    n, m = D.shape[0], D.shape[1]
+    Sinv = np.empty_like(D)
+    S = D[0]
+    for j in range(n):
+        if j:
+            S = D[j] - U[j - 1].T @ Sinv[j - 1] @ U[j - 1]
+        Sinv[j] = np.linalg.inv(S)
+    out = np.empty((n - 1, 2 * m, 2 * m))
+    Sig = Sinv[n - 1]
+    for j in range(n - 2, -1, -1):
+        off = -Sinv[j] @ U[j] @ Sig  # Σ_{j, j+1}
+        diag = Sinv[j] - off @ U[j].T @ Sinv[j]
+        out[j, :m, :m], out[j, :m, m:], out[j, m:, :m], out[j, m:, m:] = diag, off, off.T, Sig
+        Sig = diag
+    return out
+
+
 def chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys) -> list | None:
     """The marginal covariance of each of ``keys`` under the linear system ``gfg`` (the graph
     linearised at ``values``, whose ``dims()`` give each key's dimension), or ``None`` where

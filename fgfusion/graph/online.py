@@ -507,7 +507,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     relins.append(float(prob.kf_t[k]))
         if aligned:
             view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
-            if fixed_lag or windowed:
+            if windowed:  # (fixed-lag is windowed)
                 As, Cs, ac_solved = read_alignment()
         if not fixed_lag:
             if scheduled:
