@@ -487,7 +487,7 @@ class Problem:
 
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
         """The measured field's angle below the horizontal (rad) at orientations R of keyframes ks."""
-        if len(ks) <= 8:  # the online modes' few keyframes per update: plain floats (~10x cheaper there)
+        if len(ks) <= FEW_KEYFRAMES:  # the online modes' few keyframes per update: plain floats (~10x cheaper there)
             dx, dy, dz = (-self.up).tolist()
             out = []
             for Rj, (mx, my, mz) in zip(np.asarray(R, float).tolist(), self.kf_mag[ks].tolist()):
