@@ -134,6 +134,24 @@ def _plain(meta, n=400, rate=100.0):
     return Sequence(ImuData(t, gyr, acc, np.tile([0.2, 0.0, 0.4], (n, 1))), "plain", "NED", meta=meta)
 
 
+def test_the_slam_heading_walk_default_is_one_per_profile_and_mode():
+    # one default (params.SLAM_HEADING_WALK_DEFAULT), the same for smooth(), the live graph and a
+    # Problem built directly: "estimate" only in batch on recordings; a value given is kept
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+    real, sim = _plain({}), _plain({"sim": True})
+    walk = "slam_heading_walk_rad_per_sqrt_s"
+    assert getattr(SmootherParams().resolved(real), walk) == "estimate"
+    assert getattr(SmootherParams().resolved(sim), walk) == 0.0
+    assert getattr(SmootherParams().resolved(real, online=True), walk) == 0.0
+    for mode, want in (("batch", "estimate"), ("isam2", 0.0), ("fixed_lag", 0.0)):
+        p, look, _ = mode_params(real, SmootherParams(covariance=False), mode)
+        assert getattr(Problem(real, p, lookahead_s=look).p, walk) == want, mode
+        assert getattr(Problem(real, SmootherParams(covariance=False), lookahead_s=look).p, walk) == want, mode
+        given = SmootherParams(covariance=False, slam_heading_walk_rad_per_sqrt_s=0.01)
+        assert getattr(Problem(real, mode_params(real, given, mode)[0], lookahead_s=look).p, walk) == 0.01
+
+
 def test_one_setup_resolver_gives_every_method_the_same_facts():
     s = _plain({"mag_declination_deg": 4.5, "rest_level": True})
     facts = sequence_setup.resolve(s)

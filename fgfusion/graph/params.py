@@ -134,7 +134,7 @@ class SmootherParams:
     # the A chain's walk about the nav vertical (rad/√s; needs the drift chain): the SLAM's heading
     # error wanders (camera-rate VI-SLAM: its relative heading over 1-2 s ~0.4°/√s worse than the
     # gyro's); "estimate": measured from the poses against the gyro (Problem._slam_heading_walk,
-    # causal online); None or 0: stiff (off)
+    # causal online); 0: stiff (off); None: SLAM_HEADING_WALK_DEFAULT (by profile, batch or online)
     slam_heading_walk_rad_per_sqrt_s: str | float | None = None
     handeye_min_rotation_rad: float = 10 * DEG  # online modes: camera rotation of the pairs for C's causal estimate
     # iSAM2 (full history), an estimated mount: all SLAM factors linearised again at the current
@@ -203,9 +203,11 @@ class SmootherParams:
         check_fields(cls, options, "smoother")
         return cls(**options)
 
-    def resolved(self, sequence=None) -> SmootherParams:
+    def resolved(self, sequence=None, online: bool = False) -> SmootherParams:
         """A copy with every profile-dependent ``None`` field set from the profile
-        (``profile="auto"``: "sim" if ``sequence.meta`` holds ``"sim"``, else "real")."""
+        (``profile="auto"``: "sim" if ``sequence.meta`` holds ``"sim"``, else "real");
+        ``online``: for an online mode (a look-ahead: fg-isam2, fg-fixed-lag), whose defaults
+        differ where SLAM_HEADING_WALK_DEFAULT says."""
         from dataclasses import replace
         prof = self.profile
         if prof == "auto":
@@ -214,6 +216,8 @@ class SmootherParams:
         if self.acc_offset is None and sequence is not None:
             # the sequence's fact, as every method resolves it (a level rest is a loader's fact)
             vals["acc_offset"] = setup.acc_offset_mode(sequence, "auto")
+        if self.slam_heading_walk_rad_per_sqrt_s is None:
+            vals["slam_heading_walk_rad_per_sqrt_s"] = SLAM_HEADING_WALK_DEFAULT["online" if online else "batch"][prof]
         if self.slam_drift_rad_per_sqrt_s is None:  # smooth() resolves it per mode first
             vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT
         if not vals and prof == self.profile:
@@ -288,14 +292,14 @@ _AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_itera
 # with linear accelerations of several g (a wider gravity σ that grows with |ω| and ||f| − g|, and a
 # Cauchy kernel), gyro scale errors, a faster bias walk, and magnetic disturbances (gate + Cauchy).
 PROFILES = {
-    "sim": dict(slam_heading_walk_rad_per_sqrt_s=0.0, acc_offset="level", gyro_interval="forward", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
+    "sim": dict(acc_offset="level", gyro_interval="forward", bias_walk_rad_s_per_sqrt_s=1e-3 * DEG, gyro_scale_sigma=0.0,
                 gravity_floor_rad=0.5 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.0,
                 gravity_kernel="huber", gravity_huber_k=1.345, mag_floor_rad=0.5 * DEG,
                 mag_kernel="huber", mag_huber_k=2.0, mag_gate_norm=0.0, mag_gate_dip_rad=0.0,
                 gravity_window_s=0.0, gravity_velocity_sigma_m_s=0.0, mag_gyro_gain=0.0,
                 isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.0,
                 mag_disturbance_gain=0.0),  # Cholesky: sim:thesis seed 1 indeterminate at x240
-    "real": dict(slam_heading_walk_rad_per_sqrt_s="estimate", acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
+    "real": dict(acc_offset="none", gyro_interval="backward", bias_walk_rad_s_per_sqrt_s=1e-2 * DEG, gyro_scale_sigma=0.005,
                  gravity_floor_rad=2.0 * DEG, gravity_dyn_gain=2.0, gravity_gyro_gain=0.05,
                  gravity_kernel="cauchy", gravity_huber_k=2.0, mag_floor_rad=2.0 * DEG,
                  mag_kernel="cauchy", mag_huber_k=2.0, mag_gate_norm=0.1, mag_gate_dip_rad=10 * DEG,
@@ -303,6 +307,15 @@ PROFILES = {
                  isam2_factorization="qr", mag_delay_s=0.0, mag_gyro_gain_online=0.2,
                  mag_disturbance_gain=2.0),
 }
+
+
+# slam_heading_walk_rad_per_sqrt_s when None (its one default; SmootherParams.resolved applies it):
+# batch on recordings "estimate", the walk measured from the whole stream (camera-rate runs 1 / 2* / 4*
+# 1.069 / 1.288 / 0.865 -> 0.919 / 0.908 / 0.783 deg, keyframe-rate mean 0.889 -> 0.871); off on the
+# simulator, whose SLAM error is no walk by construction (sim:thesis's A 0.50 -> 0.53 deg with it);
+# off in the online modes (fg-isam2, fg-fixed-lag): the causal estimate's early values scatter the
+# camera runs (docs/smoother.md)
+SLAM_HEADING_WALK_DEFAULT = {"batch": {"real": "estimate", "sim": 0.0}, "online": {"real": 0.0, "sim": 0.0}}
 
 
 @dataclass

@@ -74,7 +74,8 @@ class Problem:
         # ``cache``: the caller's, for what every mode computes alike per recording (the
         # magnetometer's running delay estimate)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
-        p = p.resolved(seq)  # the profile's defaults ("auto": "real" unless meta holds "sim")
+        # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they differ
+        p = p.resolved(seq, online=self.lookahead_s is not None)
         self.seq, self.p = seq, p
         imu = seq.imu
         # the integrator steps [t_i, t_{i+1}] with self.gyr[i] (forward); a backward recording's

@@ -97,14 +97,6 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
         params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
     elif drift is None:
         params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
-    if params.slam_heading_walk_rad_per_sqrt_s is None:
-        # batch: the SLAM's heading walk estimated from the whole stream (camera-rate runs 1 / 2* / 4*
-        # 1.069 / 1.288 / 0.865 -> 0.919 / 0.908 / 0.783 deg, keyframe-rate mean 0.889 -> 0.871);
-        # iSAM2: off (the causal estimate's early values scatter the camera runs, docs/smoother.md)
-        # (the batch's resolved by the profile: "estimate" on recordings, off on the simulator,
-        # whose SLAM error is no walk by construction: sim:thesis's A 0.50 -> 0.53 deg with it)
-        if mode != "batch":
-            params = replace(params, slam_heading_walk_rad_per_sqrt_s=0.0)
     prep_s = None
     if mode != "batch":
         # the rest window as an online method knows it, decided on a prefix (its preparation)
