@@ -332,6 +332,27 @@ def test_batch_whole_passes_stop_once_the_point_stops_moving(monkeypatch):
         SmootherParams(outer_tol_rad=-1.0).validate()
 
 
+def test_fg_batchs_joint_iron_path_prepares_the_slam_stream_once(monkeypatch):
+    """The joint iron path's IMU-only graph (graph/iron.py) reuses the batch Problem's SLAM
+    preparation and rest characterisation (it prepared the stream a second time), with or without
+    the caller's cache; the caller sees the reuse flags of its own Problem only (none: no cache)."""
+    from fgfusion import alignment
+    from fgfusion.graph.params import characterise as real_char
+    from fgfusion.graph import problem
+
+    aligned, characterised = [], []
+    real = alignment.align
+    monkeypatch.setattr(alignment, "align", lambda *a, **k: aligned.append(1) or real(*a, **k))
+    monkeypatch.setattr(problem, "characterise", lambda seq, p: characterised.append(seq) or real_char(seq, p))
+    seq = _short(0, mag_hard_iron_uT=(30.0, -12.0, 8.0))
+    res = smooth(seq, SmootherParams(covariance=False), mode="batch")
+    assert res.mag_calibration["applied"] == "estimated"  # the joint path ran
+    assert len(aligned) == 1  # (was 3: the IMU-only graph's and the field-calibrated start's)
+    # the IMU-only graph's rest the batch's; the calibrated start's (iron throughout) its own field's
+    assert len(characterised) == len({id(q) for q in characterised}) >= 1
+    assert "slam_preparation_reused" not in res.info
+
+
 def test_the_online_modes_share_one_slam_preparation_per_recording(monkeypatch):
     """With the caller's cache, fg-isam2 and fg-fixed-lag prepare a SLAM stream once (the causal
     preparation: hand-eye, provisional mount, failure check) and the second reuses it: the same

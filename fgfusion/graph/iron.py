@@ -369,7 +369,7 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     # after 12 — and changed no figure on 26/32/33/35/36 to 0.001 deg, at 1.5-3.5 s of the joint
     # path's cost)
     prob_imu = Problem(prob.seq, replace(p, use_mag=False, n_outer=1, lm_max_iterations=min(int(p.lm_max_iterations), 10)),
-                       lookahead_s=prob.lookahead_s)
+                       lookahead_s=prob.lookahead_s, char=prob.char, cache=prob.cache)  # (prepared once)
     q, _, _ = _plain_track(prob_imu, _batch(prob_imu, {}))
     pre = estimators.calibrate(prob.seq, attitude=OrientationTrack(prob.t, q, frame=prob.seq.nav_frame),
                                attitude_source="IMU-only factor graph", field_uT=p.mag_field_uT)
@@ -421,7 +421,7 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     if not two:  # no clean heading: start from the graph on the field calibrated as found
         from .problem import Problem
         seq_c = model.apply_to_sequence(prob.seq, pre, only_if_pays=False, decision="smoothed")
-        start = _batch(Problem(seq_c, prob.p, lookahead_s=prob.lookahead_s), {})["values"]
+        start = _batch(Problem(seq_c, prob.p, lookahead_s=prob.lookahead_s, cache=prob.cache), {})["values"]
     tj: dict = {}
     out = _batch(prob, tj, iron=iron, start=start)
     timings["iron_solve_s"] = tj.get("solve_s", 0.0)

@@ -74,6 +74,10 @@ class Problem:
         # ``cache``: the caller's, for what every mode computes alike per recording (the
         # magnetometer's running delay estimate)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
+        # the SLAM preparation's memo: the caller's, else this Problem's own, so that a Problem made
+        # from this one (graph/iron's IMU-only graph: cache=prob.cache) prepares the stream once
+        self.cache = cache if cache is not None else ContentCache(1)
+        self._cache_given = cache is not None
         # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they differ
         p = p.resolved(seq, online=self.lookahead_s is not None)
         self.seq, self.p = seq, p
@@ -171,7 +175,7 @@ class Problem:
             t0 = self.kf_t[0] if origin_t is None else float(origin_t)
             self.bias_of_kf = np.floor((self.kf_t - t0) / p.bias_every_s + 1e-9).astype(int)
         if self.use_slam:
-            self._slam_measurements(cache)
+            self._slam_measurements(self.cache)
 
     def _rest_interval_rotations(self, known: np.ndarray | None) -> np.ndarray:
         """:attr:`interval_q` (the rest bias's); ``known`` (n, L' + 1, 4): its first n rows as
@@ -567,7 +571,8 @@ class Problem:
                                   bool(p.slam_failures), float(p.slam_offset_wait_s)], strict=True)
             al = cache.get(key)
             if al is not None:  # (an Alignment is deep-immutable: shared safely)
-                self.slam_preparation_reused, self.slam_preparation_cpu_s = True, time.process_time() - c0
+                self.slam_preparation_reused = True if self._cache_given else None
+                self.slam_preparation_cpu_s = time.process_time() - c0
                 return al
         rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval)
         if causal:
@@ -581,7 +586,7 @@ class Problem:
         log.info("%s: SLAM %s", seq.name, al.summary())
         if key is not None:
             cache.put(key, al)
-        self.slam_preparation_reused = False if key is not None else None
+        self.slam_preparation_reused = False if key is not None and self._cache_given else None
         self.slam_preparation_cpu_s = time.process_time() - c0
         return al
 
