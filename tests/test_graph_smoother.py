@@ -337,8 +337,8 @@ def test_fg_batchs_joint_iron_path_prepares_the_slam_stream_once(monkeypatch):
     preparation and rest characterisation (it prepared the stream a second time), with or without
     the caller's cache; the caller sees the reuse flags of its own Problem only (none: no cache)."""
     from fgfusion import alignment
-    from fgfusion.graph.params import characterise as real_char
     from fgfusion.graph import problem
+    from fgfusion.graph.params import characterise as real_char
 
     aligned, characterised = [], []
     real = alignment.align
