@@ -569,12 +569,16 @@ class Problem:
             key = content_digest(["graph.problem.prepare_slam", causal, seq.imu.t, seq.imu.gyr, self.bias_rest,
                                   p.gyro_interval, sl.t, sl.quat_wxyz, sl.valid, q_ic, how, fallback, offset,
                                   bool(p.slam_failures), float(p.slam_offset_wait_s)], strict=True)
-            al = cache.get(key)
-            if al is not None:  # (an Alignment is deep-immutable: shared safely)
+            hit = cache.get(key)
+            if hit is not None:  # (an Alignment is deep-immutable, the track read only: shared safely)
+                al, self.gyro_dead_reckoning = hit
                 self.slam_preparation_reused = True if self._cache_given else None
                 self.slam_preparation_cpu_s = time.process_time() - c0
                 return al
-        rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval)
+        # the gyro's orientation (dead reckoning from identity, rest bias): the preparation's and
+        # the SLAM heading walk's estimate's
+        self.gyro_dead_reckoning = rel = gyro_track(seq.imu.t, seq.imu.gyr, self.bias_rest, "gyro",
+                                                    interval=p.gyro_interval)
         if causal:
             al = align_causal(rel, seq.slam, q_imu_cam_wxyz=q_ic, camera_to_imu=how, time_offset=offset,
                               failures=bool(p.slam_failures), fallback_q_imu_cam_wxyz=fallback,
@@ -585,7 +589,7 @@ class Problem:
                        world=False)
         log.info("%s: SLAM %s", seq.name, al.summary())
         if key is not None:
-            cache.put(key, al)
+            cache.put(key, (al, rel))
         self.slam_preparation_reused = False if key is not None and self._cache_given else None
         self.slam_preparation_cpu_s = time.process_time() - c0
         return al
@@ -663,9 +667,8 @@ class Problem:
         if spec != "estimate":
             return {int(j): float(spec) for j in keys}
         ts, n = self.slam_t, len(self.slam_t)
-        # the gyro's orientation (dead reckoning, rest bias) and the SLAM's body orientation at each pose
-        from ..alignment import gyro_track
-        rel = gyro_track(self.seq.imu.t, self.seq.imu.gyr, self.bias_rest, "gyro", interval=p.gyro_interval).quat_wxyz
+        # the gyro's orientation (the SLAM preparation's dead reckoning) and the SLAM's body orientation at each pose
+        rel = self.gyro_dead_reckoning.quat_wxyz
         j = self._slam_j
         G = rot.mul(rel[j], rot.exp((self.gyr[j] - self.bias_rest) * (ts - self.t[j])[:, None]))
         Zb = rot.mul(rot.from_matrix(self.slam_Z), rot.conj(q_imu_cam)[None])  # R_slam_imu
