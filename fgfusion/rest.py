@@ -14,7 +14,19 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["causal_rest", "detect_rest", "rest_samples", "rest_windows"]
+__all__ = ["TIME_TOL_S", "causal_rest", "detect_rest", "rest_samples", "rest_windows", "samples_within"]
+
+# a sample this close to a window's end is inside it: timestamps are sums or differences of
+# floats (index / rate, less the first stamp), so a sample meant to lie exactly on the boundary
+# (6.000 s after the first at 50 Hz) lands 1e-15 s either side of it depending on where the
+# recording's counter started; 1 µs is far below any IMU's period
+TIME_TOL_S = 1e-6
+
+
+def samples_within(t: np.ndarray, span_s: float) -> int:
+    """How many of the (sorted) times ``t`` lie within ``span_s`` of the first, the boundary
+    included up to :data:`TIME_TOL_S`: the same count however the clock was offset."""
+    return int(np.searchsorted(t, t[0] + float(span_s) + TIME_TOL_S, side="right"))
 
 
 def rest_windows(imu: ImuData, window_s: float, max_s: float, use_mag: bool):
@@ -99,7 +111,7 @@ def causal_rest(imu: ImuData, rest_s: float | None = None, *, window_s: float = 
         return 0.0, 0.0
     limit = max_s if rest_s is None else min(float(rest_s), t[-1] - t[0])
     # only windows that lie inside the protocol's rest may end it (the motion after it would)
-    found = _rest_end(imu.slice(0, int(np.searchsorted(t, t[0] + limit, side="right"))), window_s, np.inf,
+    found = _rest_end(imu.slice(0, samples_within(t, limit)), window_s, np.inf,
                       use_mag=True)
     if found is None:
         return float(limit), float(limit)
@@ -111,7 +123,7 @@ def causal_rest(imu: ImuData, rest_s: float | None = None, *, window_s: float = 
 
 
 def rest_samples(imu: ImuData, rest_s: float) -> int:
-    n = int(np.searchsorted(imu.t, imu.t[0] + rest_s, side="right"))
+    n = samples_within(imu.t, rest_s)
     if n < 10:
         raise ValueError(f"rest: {n} samples in the first {rest_s:g} s; need at least 10 at rest")
     return n

@@ -67,3 +67,22 @@ def test_the_same_rests_on_broad(data):
                 got = rest._rest_end(seq.imu, 0.5, np.inf, use_mag)
                 assert got == _walk(seq.imu, 0.5, np.inf, use_mag), (trial, use_mag)
                 assert got[2]  # the board really leaves its rest: the walk stops early there
+
+
+def test_the_rest_window_does_not_depend_on_where_the_clock_started():
+    """A live board's stamps are its counter / rate (the counter starts where the host caught it),
+    the log's the same less the first: a sample 6.000 s after the first lands 1e-15 s either side
+    of a 6 s rest's end depending on the counter's start. It failed: the EKF's characterisation
+    took 300 or 301 samples (test_device_live saw the live EKF 6e-6 off the batch run on its log)."""
+    from fgfusion.methods.baseline import run_ahrs_ekf
+    seq = simulate_thesis(2, duration_s=20.0, rate_hz=50.0, rest_s=6.0)
+    n = len(seq.imu)
+    for rest_s in (5.0, 6.0, 10.0):
+        counts = {rest.samples_within((np.arange(n) + k) / 50.0, rest_s) for k in range(200)}
+        assert counts == {int(rest_s * 50) + 1}
+    ref = run_ahrs_ekf(seq, rest_s=6.0, acc_offset="none", backend="python")
+    # a counter start that puts the 6 s boundary a round-off below or above the sample (47 did)
+    for k in (47, 72):
+        shifted = replace(seq, imu=replace(seq.imu, t=(np.arange(n) + k) / 50.0))
+        got = run_ahrs_ekf(shifted, rest_s=6.0, acc_offset="none", backend="python")
+        np.testing.assert_allclose(np.abs(np.sum(got.quat_wxyz * ref.quat_wxyz, axis=1)), 1.0, atol=1e-14)

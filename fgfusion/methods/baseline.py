@@ -52,6 +52,7 @@ from .. import calibration as cal_mod
 from .. import rotations as rot
 from .. import sequence_setup as setup
 from ..registry import check_keywords, check_types
+from ..rest import samples_within
 from ..types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
@@ -91,7 +92,7 @@ def characterise_for_ekf(imu, *, calibration=None, rest_s: float | None = None,
             rest = cal_mod.detect_rest(imu)
             log.info("ahrs-ekf: %s: detected an initial rest of %.2f s", source, rest)
         rest_used = float(rest)
-        n_rest = int(np.searchsorted(imu.t, imu.t[0] + float(rest), side="right"))
+        n_rest = samples_within(imu.t, float(rest))
         n_init = min(10, max(1, n_rest))
         if noise == "characterised" or init_bias == "rest" or acc_offset == "level":
             if float(rest) >= setup.MIN_REST_S and n_rest >= 10:
