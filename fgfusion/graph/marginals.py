@@ -53,27 +53,48 @@ def _spd_inverse(S: np.ndarray) -> np.ndarray:
     return full
 
 
+def block_tridiagonal_marginals(D: np.ndarray, U: np.ndarray, size: list, pairs: bool = False):
+    """The module's recursion (above) on padded blocks: the information matrix's diagonal blocks
+    ``D`` (nb, M, M) and each one's right neighbour ``U`` (≥ nb − 1, M, M), block q's dimension
+    ``size[q]`` ≤ M (its top-left corner; the padding is never read). Returns ``(Sinv, F, Sig,
+    off)``: the Schur complements' inverses S_q⁻¹ and F_q = S_q⁻¹ U_q (lists of unpadded blocks,
+    for a border's solve), the marginals' diagonal blocks Σ_q (nb, M, M, zero-padded) and, with
+    ``pairs``, the neighbours' cross blocks Σ_{q,q+1} = −F_q Σ_{q+1} (nb − 1, M, M; else None).
+    Raises ``np.linalg.LinAlgError`` where a Schur complement is not positive definite."""
+    nb, M = len(size), D.shape[1]
+    Sinv, F = [], []
+    S = D[0, :size[0], :size[0]]
+    for q in range(nb):
+        mq = size[q]
+        if q:
+            S = D[q, :mq, :mq] - U[q - 1, :size[q - 1], :mq].T @ F[q - 1]
+        Si = _spd_inverse(S)
+        Sinv.append(Si)
+        if q + 1 < nb:
+            F.append(Si @ U[q, :mq, :size[q + 1]])
+    Sig = np.zeros((nb, M, M))
+    off = np.zeros((nb - 1, M, M)) if pairs else None
+    Sig[-1, :size[-1], :size[-1]] = nxt_sig = Sinv[-1]
+    for q in range(nb - 2, -1, -1):
+        G = F[q] @ nxt_sig  # −Σ_{q,q+1}
+        if pairs:
+            off[q, :size[q], :size[q + 1]] = -G
+        nxt_sig = Sinv[q] + G @ F[q].T
+        Sig[q, :size[q], :size[q]] = nxt_sig
+    return Sinv, F, Sig, off
+
+
 def chain_pair_marginals(D: np.ndarray, U: np.ndarray) -> np.ndarray:
     """The covariance blocks on each pair of neighbours (n − 1, 2m, 2m) of a block-tridiagonal
-    information matrix (diagonal blocks D (n, m, m), D_j's right neighbour U (n − 1, m, m)): the
-    Schur complements from the left, then the marginals from the right (Σ_{j,j+1} = −S_j⁻¹ U_j
-    Σ_{j+1}, Σ_j = S_j⁻¹ − Σ_{j,j+1} U_jᵀ S_j⁻¹). The module's recursion (above) with equal blocks and
-    the neighbours' cross blocks too: graph/iron.Iron.heading_sigma_uT's knots (a dense D, U
-    already, where :func:`chain_marginals` starts from a factor graph and returns diagonal blocks)."""
+    information matrix (diagonal blocks D (n, m, m), D_j's right neighbour U (n − 1, m, m)):
+    :func:`block_tridiagonal_marginals` with equal blocks, the neighbours' cross blocks too
+    (graph/iron.Iron.heading_sigma_uT's knots: a dense D, U already, where :func:`chain_marginals`
+    starts from a factor graph and returns diagonal blocks)."""
     n, m = D.shape[0], D.shape[1]
-    Sinv = np.empty_like(D)
-    S = D[0]
-    for j in range(n):
-        if j:
-            S = D[j] - U[j - 1].T @ Sinv[j - 1] @ U[j - 1]
-        Sinv[j] = np.linalg.inv(S)
+    _, _, Sig, off = block_tridiagonal_marginals(D, U, [m] * n, pairs=True)
     out = np.empty((n - 1, 2 * m, 2 * m))
-    Sig = Sinv[n - 1]
-    for j in range(n - 2, -1, -1):
-        off = -Sinv[j] @ U[j] @ Sig  # Σ_{j, j+1}
-        diag = Sinv[j] - off @ U[j].T @ Sinv[j]
-        out[j, :m, :m], out[j, :m, m:], out[j, m:, :m], out[j, m:, m:] = diag, off, off.T, Sig
-        Sig = diag
+    out[:, :m, :m], out[:, :m, m:], out[:, m:, m:] = Sig[:-1], off, Sig[1:]
+    out[:, m:, :m] = np.swapaxes(off, 1, 2)
     return out
 
 
@@ -168,21 +189,7 @@ def _chain_marginals(gfg: gtsam.GaussianFactorGraph, values: gtsam.Values, keys)
         Hbb[r[bb] - n_t, c[bb] - n_t] = h[bb]
     size_l = size.tolist()
     try:
-        Sinv, F = [], []
-        S = Dp[0, :size_l[0], :size_l[0]]
-        for q in range(nb):
-            mq = size_l[q]
-            if q:
-                S = Dp[q, :mq, :mq] - Up[q - 1, :size_l[q - 1], :mq].T @ F[q - 1]
-            Si = _spd_inverse(S)
-            Sinv.append(Si)
-            if q + 1 < nb:
-                F.append(Si @ Up[q, :mq, :size_l[q + 1]])
-        Sig = np.zeros((nb, M, M))
-        Sig[-1, :size_l[-1], :size_l[-1]] = nxt_sig = Sinv[-1]
-        for q in range(nb - 2, -1, -1):
-            nxt_sig = Sinv[q] + F[q] @ nxt_sig @ F[q].T
-            Sig[q, :size_l[q], :size_l[q]] = nxt_sig
+        Sinv, F, Sig, _ = block_tridiagonal_marginals(Dp, Up, size_l)
         if n_b:
             # Y = T⁻¹W with the same factorisation: T = L·diag(S_q)·Lᵀ, L's sub-diagonal F_qᵀ
             Z = [W[sb[0]:sb[1]]]
