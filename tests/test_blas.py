@@ -27,3 +27,29 @@ def test_one_thread_inside_previous_counts_after():
         with pytest.raises(RuntimeError, match="inside"), single_thread_blas():
             raise RuntimeError("inside")
         assert _blas_threads() == before
+
+
+def test_the_libraries_are_found_once_while_no_module_is_imported(monkeypatch):
+    """Finding the loaded libraries walks every shared object of the process (~4 ms in a bench
+    process, each marginals pass paid it): found once, again only after an import."""
+    import sys
+
+    import fgfusion.blas as blas
+
+    found = []
+    real = blas.ThreadpoolController
+
+    def counting():
+        found.append(1)
+        return real()
+
+    monkeypatch.setattr(blas, "ThreadpoolController", counting)
+    monkeypatch.setattr(blas, "_controller", None)
+    for _ in range(3):
+        with single_thread_blas():
+            assert all(n == 1 for n in _blas_threads().values())
+    assert len(found) == 1
+    monkeypatch.setitem(sys.modules, "_fgfusion_test_new_module", None)  # an import since
+    with single_thread_blas():
+        assert all(n == 1 for n in _blas_threads().values())
+    assert len(found) == 2
