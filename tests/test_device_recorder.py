@@ -86,6 +86,58 @@ def _missing(path, emu):
     return miss, emu.events, lines
 
 
+class _FastBoard:
+    """A port whose board answers each command at once and, on Start, has streamed its first
+    frames before the host reads again: Start's ACK and frames 10, 11, … arrive in one read (what
+    a loaded host sees; the emulator at 20x did it at load ~4)."""
+
+    def __init__(self, first=10, burst=5):
+        self.mode, self.counter, self.burst = p.OutputMode(), first, burst
+        self.out, self.cmds = bytearray(), p.FrameParser(mode=None, accept_commands=True)
+        self.streaming = False
+
+    def _frame(self):
+        s = p.RawSample(self.counter, (1, 2, 3), (4, 5, 6), (7, 8, 9), pressure=10132, temperature=250)
+        self.out += p.encode_data(self.mode, s)
+        self.counter += 1
+
+    def write(self, data, timeout=1.0):
+        for fr in self.cmds.feed(data):
+            payload = {p.MSG_GET_OUTPUT: self.mode.encode(), p.MSG_FW_VERSION: b"fast board"}.get(fr.msg_id, b"")
+            self.out += p.ack(fr.msg_id, payload)
+            if fr.msg_id == p.MSG_START:
+                self.streaming = True
+                for _ in range(self.burst):
+                    self._frame()
+            elif fr.msg_id == p.MSG_STOP:
+                self.streaming = False
+
+    def read(self, n=4096, timeout=0.1):
+        if self.streaming:
+            self._frame()
+        data = bytes(self.out[:n])
+        del self.out[:n]
+        return data
+
+    def close(self):
+        pass
+
+
+def test_frames_read_with_the_start_ack_are_the_sessions_first_samples(tmp_path):
+    """A session opens at Start's ACK in stream order: the frames read with the ACK were ignored
+    (counted as before the start; no gap could report them: lost silently — the faulty run's rare
+    missing_ok 1-2 at a session's start under load)."""
+    from fgfusion.device.recorder import Recorder
+
+    path = str(tmp_path / "fast.log")
+    rec = Recorder("fast", path, max_samples=20, open_port_fn=lambda _: _FastBoard(first=10))
+    summary = rec.run()
+    rows = read_log(path)["rows"]
+    assert summary.ignored_before_start == 0 and summary.gaps == 0, summary
+    assert rows[0, 2] == 10 and np.array_equal(rows[:, 2], 10 + np.arange(len(rows))), rows[:, 2]
+    assert len(rows) == summary.samples >= 20
+
+
 def test_counter_wrap_is_unwrapped(faulty_run):
     path, emu, _ = faulty_run
     d = read_log(path)

@@ -185,6 +185,7 @@ class Recorder:
         self._next_sid = 1
         self._host_t = 0.0
         self._last_data = time.monotonic()
+        self._starting = False  # Start sent, its ACK not yet read
 
     # ---- control ------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -211,13 +212,20 @@ class Recorder:
 
     # ---- frames -------------------------------------------------------------------------------
     def _on_frames(self, frames: list[p.Frame]) -> list[p.Frame]:
-        """Write data frames; return the control frames."""
+        """Write data frames; return the control frames. In stream order: the session opens at
+        Start's ACK, so data frames read with it (a board faster than the host: the ACK and its
+        first frames in one read) are that session's first samples, not ignored (they were: lost
+        with no gap to say so, the counter's first value unknown)."""
         ctrl = []
         for fr in frames:
             if fr.kind == "data":
                 self._on_data(fr)
-            else:
-                ctrl.append(fr)
+                continue
+            if self._starting and fr.kind == "ack" and fr.msg_id == p.MSG_START:
+                self._starting = False
+                self._new_session("start")
+                self._last_data = time.monotonic()
+            ctrl.append(fr)
         return ctrl
 
     def _new_session(self, note: str) -> None:
@@ -329,12 +337,14 @@ class Recorder:
                 self._event("mode-mismatch", f"asked {self.mode.to_dict()}, board has {got.to_dict()}")
                 return False
         self.parser.mode = self.mode
-        r = self._command(p.cmd_start(), t_start)
+        self._starting = True  # (the session opens at the ACK, in stream order: _on_frames)
+        try:
+            r = self._command(p.cmd_start(), t_start)
+        finally:
+            self._starting = False
         if r is None or r.kind != "ack":
             self._event("no-start", "no reply" if r is None else r.nack_error())
             return False
-        self._new_session("start")
-        self._last_data = time.monotonic()
         return True
 
     def _connect(self, t_start: float) -> bool:
