@@ -194,12 +194,16 @@ def test_the_offset_search_grid_in_one_pass_equals_one_offset_at_a_time():
     assert many.shape == (2, len(ts), 4)
     for got, want in ((many[0], at(ts)), (many[1], at(ts[::-1]))):  # (componentwise: q and −q alike)
         assert np.max(np.abs(got * np.sign(np.sum(got * want, axis=1))[:, None] - want)) < 1e-14
-    q_ic = rot.from_rotation(Rotation.random(random_state=5))
     i0, i1 = np.arange(20, 600), np.arange(21, 601)
     offsets = np.linspace(-0.25, 0.25, 41)
-    grid = pair_residuals_at_offsets(at, slam.t, slam.quat_wxyz, q_ic, offsets, i0, i1, block=7)
-    one = np.array([al.pair_residuals(at, slam.t, slam.quat_wxyz, q_ic, d, i0, i1) for d in offsets])
-    assert grid.shape == one.shape and np.max(np.abs(grid - one)) < 1e-9  # (arccos near 0: √ε of round-off)
+    # a noisy SLAM seen through a mount, and a noise-free one at its true offset (residuals ~1e-7 rad:
+    # the grid's arccos of the dot product was ~1e-8 rad off pair_residuals' 2·atan2(|v|, |w|) there)
+    exact = _offset_case(0.10, 1, sigma_deg=0.0)[1]
+    for seq, q_ic, grid_at in ((slam, rot.from_rotation(Rotation.random(random_state=5)), offsets),
+                               (exact, np.array([1.0, 0, 0, 0]), np.append(offsets, 0.10))):
+        grid = pair_residuals_at_offsets(at, seq.t, seq.quat_wxyz, q_ic, grid_at, i0, i1, block=7)
+        one = np.array([al.pair_residuals(at, seq.t, seq.quat_wxyz, q_ic, d, i0, i1) for d in grid_at])
+        assert grid.shape == one.shape and np.max(np.abs(grid - one)) < 1e-12
 
 
 def test_the_running_offset_reuses_what_it_computed_and_gives_the_same_estimates():

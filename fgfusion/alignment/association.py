@@ -154,16 +154,13 @@ def pair_residuals_at_offsets(rel_ref: TrackInterpolator | OrientationTrack, t_s
     i0, i1 = np.asarray(i0, int), np.asarray(i1, int)
     offsets_s = np.atleast_1d(np.asarray(offsets_s, float))
     n = len(i0)
-    b = rot.normalize(rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])),
-                              rot.conj(q_imu_cam)))
+    b = rot.mul(rot.mul(q_imu_cam, rot.mul(rot.conj(q_slam_cam[i0]), q_slam_cam[i1])), rot.conj(q_imu_cam))
     ts = np.concatenate([t_slam[i0], t_slam[i1]])
     out = np.empty((len(offsets_s), n))
     for g in range(0, len(offsets_s), block):
         qa = rel_ref.many(ts[None, :] + offsets_s[g:g + block, None])
         a = rot.mul(rot.conj(qa[:, :n]), qa[:, n:])
-        # rot.angle_between's arithmetic (b normalised once)
-        d = np.abs(np.einsum("gni,ni->gn", rot.normalize(a), b))
-        out[g:g + block] = 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+        out[g:g + block] = rot.angle_between(a, b)  # (b broadcast over the block's offsets)
     return out
 
 
