@@ -37,8 +37,7 @@ def error_quaternion(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def total_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    e = error_quaternion(q_est, q_ref)
-    return 2.0 * np.arccos(np.clip(np.abs(e[..., 0]), 0.0, 1.0))
+    return rot.angle_between(q_est, q_ref)  # the angle of e = q_est ⊗ q_ref⁻¹
 
 
 def heading_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:

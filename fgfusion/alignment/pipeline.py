@@ -140,7 +140,7 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
             q_ic = he.q_imu_cam_wxyz
             info.update(he_info(he))
     if how == "estimated":
-        info["hand_eye_from_identity_deg"] = float(np.degrees(2 * np.arccos(min(1.0, abs(q_ic[0])))))
+        info["hand_eye_from_identity_deg"] = float(np.degrees(rot.angle_between(q_ic, np.array([1.0, 0.0, 0.0, 0.0]))))
 
     n = len(slam)
     if failures:

@@ -500,7 +500,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 # the SLAM factors were linearised at the A and C known when they joined: once the
                 # estimate has moved (the provisional mount refined as rotation accumulates), all
                 # of them again at the current estimate (causal: what is known now)
-                if _angle(Cs[c_last], C_ref) > relin_thr:
+                if rot.angle_between_matrices(Cs[c_last], C_ref) > relin_thr:
                     _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
                     As, Cs, ac_solved = read_alignment()
                     C_ref = Cs[c_last]
@@ -604,10 +604,6 @@ class _EstimateView:
 
     def exists(self, key):
         return key in self.keys
-
-
-def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    return float(np.arccos(np.clip(0.5 * (np.trace(Ra.T @ Rb) - 1.0), -1.0, 1.0)))
 
 
 def _newest_last(keys) -> gtsam.KeyGroupMap:
