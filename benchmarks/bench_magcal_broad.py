@@ -14,10 +14,13 @@ Tables (``--tables``, comma-separated; all by default):
   fg-batch ``off`` vs ``auto`` one θ (before) vs ``auto`` (now);
 * ``sim``: simulated recovery of a known hard and soft iron (sim:random, varied rotation):
   the attitude fit's and fg-batch's joint estimate;
+* ``heldout``: a held-out magnet: clean trials (``--heldout``, 02+07+21) with a known synthetic
+  hard and soft iron added over 25-65 % of the movement (a weak magnet like 35/36, a strong one
+  like 32): fg-batch on the clean original, off and auto on the perturbed recording;
 * ``mixed``: a 10 Hz magnetometer on a 200 Hz IMU in a CSV with empty cells against the same
   recording at 200 Hz (tests/test_mag_mask.py's case).
 
-    python benchmarks/bench_magcal_broad.py [--tables magnet,clean,sim,mixed] [--trials 32+33+35+36]
+    python benchmarks/bench_magcal_broad.py [--tables magnet,clean,sim,mixed,heldout] [--trials 32+33+35+36]
 """
 
 from __future__ import annotations
@@ -110,6 +113,48 @@ def magnet_table(data, trials, peers, batch_only=False):
     _table(rows, "Attached-magnet trials, total RMSE (deg)")
 
 
+# a synthetic attached magnet for the held-out table: hard and soft iron (model m = S·m_true + b)
+# added to a clean trial's field over the middle of its movement (the trial's truth and motion as
+# recorded; none of the four magnet trials): a weak one like BROAD 35/36 (|b| ~ 8 uT) and a strong
+# one like 32 (~ 60 uT)
+SYNTH_MAGNETS = {"weak": (np.array([3.0, -2.0, -7.0]), np.diag([1.015, 1.0, 0.985])),
+                 "strong": (np.array([-6.0, -2.0, 55.0]), np.diag([1.12, 1.02, 1.08]))}
+HELD_OUT = "02+07+21"
+
+
+def synthetic_magnet(seq, b, S, start=0.25, stop=0.65):
+    """``seq`` with ``m = S·m + b`` over [start, stop] of its movement's span (fractions)."""
+    import dataclasses
+    t = seq.imu.t
+    mv = np.flatnonzero(np.asarray(seq.meta["score_mask"], bool))
+    t0, t1 = t[mv[0]], t[mv[-1]]
+    on = (t >= t0 + start * (t1 - t0)) & (t <= t0 + stop * (t1 - t0))
+    mag = seq.imu.mag.copy()
+    mag[on] = mag[on] @ S.T + b
+    return dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, mag=mag)), on
+
+
+def heldout_table(data, trials):
+    """A held-out magnet: clean trials with a known synthetic magnet over part of the movement
+    (:data:`SYNTH_MAGNETS`): fg-batch on the clean original, then off and auto on the perturbed
+    recording; the estimate's hard iron against the one added."""
+    rows = []
+    for seq in datasets.load(f"broad:{data}:trials={trials}"):
+        clean = _total(estimators.run("fg-batch", seq, mag_calibration="off"), seq)
+        for name, (b, S) in SYNTH_MAGNETS.items():
+            pert, on = synthetic_magnet(seq, b, S)
+            off = _total(estimators.run("fg-batch", pert, mag_calibration="off"), seq)
+            res = estimators.run("fg-batch", pert, full=True, mag_calibration="auto")
+            mc = res.mag_calibration
+            err = (np.abs(np.asarray(mc["hard_iron_uT"]) - b).max() if mc.get("hard_iron_uT") is not None
+                   else float("nan"))
+            rows.append({"trial": f"{seq.name[:2]} {name}", "clean original": clean, "fg-batch off": off,
+                         "fg-batch auto": _total(res.track, seq), "applied": mc.get("applied"),
+                         "max |b err| uT (reported knot)": err})
+            print(rows[-1], file=sys.stderr, flush=True)
+    _table(rows, "Held out: clean trials with a synthetic magnet over 25-65 % of the movement, total RMSE (deg)")
+
+
 def clean_table(data, exclude):
     rows = []
     for seq in datasets.load(f"broad:{data}"):
@@ -187,7 +232,8 @@ def main(argv=None) -> int:
                     help="the BROAD folder (default: the data root's broad/, fgfusion.datapath)")
     ap.add_argument("--trials", default=MAGNET, help="the attached-magnet trials")
     ap.add_argument("--peers", default="vqf,madgwick,mahony", help="filters given the first half's calibration")
-    ap.add_argument("--tables", default="magnet,clean,sim,mixed")
+    ap.add_argument("--tables", default="magnet,clean,sim,mixed,heldout")
+    ap.add_argument("--heldout", default=HELD_OUT, help="the clean trials the held-out table adds a magnet to")
     ap.add_argument("--batch-only", action="store_true",
                     help="the magnet table's fg-batch columns only (no online modes, no peers)")
     args = ap.parse_args(argv)
@@ -198,6 +244,8 @@ def main(argv=None) -> int:
         clean_table(args.data, set(args.trials.split("+")))
     if "sim" in tables:
         sim_table()
+    if "heldout" in tables:
+        heldout_table(args.data, args.heldout)
     if "mixed" in tables:
         mixed_table()
     return 0
