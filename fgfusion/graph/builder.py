@@ -43,6 +43,7 @@ class GraphBuilder:
         self._pre_cache: dict = {}
         self.bias_keys = np.unique(prob.bias_of_kf)
         self._slam_keys = None  # (slam_keys: built on first use)
+        self._mag_lists = None  # (_mag_factors_few's per-keyframe numbers as Python floats: on first use)
         self.pre_bin, self.preint = prob.preintegrated()
 
     def _pre(self, b: int):
@@ -113,6 +114,7 @@ class GraphBuilder:
         calibration's, graph/iron.OnlineIron)."""
         if len(ks) <= FEW_MAG_FACTORS:
             return self._mag_factors_few(ks, R, weights, gate, lin_values, extra_sigma, field)
+        ks = np.asarray(ks, int)
         prob = self.prob
         m_b = prob.kf_mag[ks] if field is None else np.asarray(field, float)
         r0, J = fx.heading_residual_jacobian(R, m_b, prob.psi_ref)
@@ -146,15 +148,17 @@ class GraphBuilder:
         the two paths equal)."""
         prob = self.prob
         p = prob.p
-        ks = [int(k) for k in np.atleast_1d(ks)]
+        ks = ks if isinstance(ks, list) else np.atleast_1d(ks).astype(int).tolist()
         if gate is None and (p.mag_gate_norm or p.mag_gate_dip_rad):
             gate = prob.mag_gate(R, np.array(ks, int))
-        ux, uy, uz = prob.up.tolist()
-        vx, vy, vz = prob.mag_var.tolist()
+        if self._mag_lists is None:  # (the keyframes' fields, counts and gyro norms, read per call)
+            self._mag_lists = (prob.up.tolist(), prob.mag_var.tolist(), prob.kf_mag.tolist(),
+                               prob.kf_mag_count.tolist(), prob.kf_gyr_norm.tolist())
+        (ux, uy, uz), (vx, vy, vz), kf_mag, kf_count, kf_gyr = self._mag_lists
         floor2 = p.mag_floor_rad**2
         gain, kern, psi = prob.mag_gyro_gain, p.mag_huber_k, prob.psi_ref
-        m_b = (prob.kf_mag[ks] if field is None else np.asarray(field, float)).tolist()
-        count, gyr = prob.kf_mag_count[ks].tolist(), prob.kf_gyr_norm[ks].tolist()
+        m_b = [kf_mag[k] for k in ks] if field is None else np.asarray(field, float).tolist()
+        count, gyr = [kf_count[k] for k in ks], [kf_gyr[k] for k in ks]
         keys = [X(k) for k in ks]
         if lin_values is None:
             lin_values = gtsam.Values()
@@ -202,10 +206,11 @@ class GraphBuilder:
         prob = self.prob
         ss = np.asarray(ss, int)
         dkey = prob.slam_drift_key[ss]
-        uk, inv = np.unique(dkey, return_inverse=True)
-        if len(uk) == 1:  # (one drift key: the usual online update) one A and C for all
+        if (dkey == dkey[0]).all():  # (one drift key: the usual online update) one A and C for all
+            uk = dkey[:1]
             A, C = As[int(uk[0])], Cs[int(uk[0])]
         else:
+            uk, inv = np.unique(dkey, return_inverse=True)
             A = np.array([As[int(j)] for j in uk])[inv]
             C = np.array([Cs[int(j)] for j in uk])[inv]
         r0, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
@@ -213,8 +218,9 @@ class GraphBuilder:
         kf = prob.slam_kf[ss]
         if lin_values is None:
             lin_values = gtsam.Values()
+            kfl = kf.tolist()
             for i in np.unique(kf, return_index=True)[1].tolist():
-                fx.insert_rot3(lin_values, X(int(kf[i])), Xk[i])
+                fx.insert_rot3(lin_values, X(kfl[i]), Xk[i])
             for j in uk.tolist():
                 fx.insert_rot3(lin_values, akey(j), As[j])
                 fx.insert_rot3(lin_values, ckey(j), Cs[j])

@@ -141,7 +141,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         """The factors independent of the solver's state for keyframes k_from on (in bulk), and
         the records grown to the problem's keyframes (live: each call a longer recording)."""
         nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, dt_kf, dQ, rec_R, rec_cov, rec_b, rec_A, rec_C
-        nonlocal kf_t, mag_norm, gyr_norm, bias_of_kf, ahead_due, ahead_lo, ahead_hi
+        nonlocal kf_t, mag_norm, gyr_norm, bias_of_kf, ahead_due, ahead_lo, ahead_hi, slam_kf, slam_known_t
         t_b = time.perf_counter()
         if prob is not first_prob and p.online_mag_linearize == "initial_guess":
             raise ValueError("online_mag_linearize='initial_guess' needs the whole recording (not live)")
@@ -183,6 +183,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         dt_kf = dt_kf.tolist()
         # per-keyframe numbers the loop reads one at a time, as Python floats
         kf_t, gyr_norm, bias_of_kf = prob.kf_t.tolist(), prob.kf_gyr_norm.tolist(), prob.bias_of_kf.tolist()
+        if prob.use_slam:  # each sample's keyframe and the time it is judged by
+            slam_kf, slam_known_t = prob.slam_kf.tolist(), prob.slam_known_t.tolist()
         mag_norm = prob.mag_norm.tolist() if prob.use_mag else None
         if sup is not None and t_look > 0:
             ahead_due = np.minimum(due, K - 1)
@@ -193,7 +195,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         timings["online_build_s"] = timings.get("online_build_s", 0.0) + time.perf_counter() - t_b
 
     gb = ahrs = grav = mag = due = pending = rest_due = dR_all = dt_kf = dQ = None
-    kf_t = mag_norm = gyr_norm = bias_of_kf = ahead_due = ahead_lo = ahead_hi = None
+    kf_t = mag_norm = gyr_norm = bias_of_kf = ahead_due = ahead_lo = ahead_hi = slam_kf = slam_known_t = None
     prob, final = yield None  # the caller's first problem (OnlineGraph.advance)
     build(0, final)
     heading_free = not prob.use_mag
@@ -245,8 +247,14 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             est_now = solver.calculateEstimate()
         return est_now
 
-    def x_lin(i):
-        return window[i] if i in window else rec_R[i]
+    def x_lin(idx):
+        """The linearisation points of keyframes ``idx`` (an int array), in one array: the
+        window's latest estimate where it holds one, else the record."""
+        out = rec_R[idx]
+        for j, i in enumerate(idx.tolist()):
+            if i in window:
+                out[j] = window[i]
+        return out
 
     def mag_factors_now(items):
         """The magnetometer factors of keyframes i that became due at keyframe k ((i, k) in time
@@ -285,7 +293,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
         lin = nv if ks[0] > solved_upto else est
-        return gb.mag_factors(np.array(ks), Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin)
+        return gb.mag_factors(ks, Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin)
 
     predicted: list[int] = []  # keyframes predicted since the last flush_predicted
 
@@ -321,7 +329,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         src = estimate_now() if fixed_lag else view  # (fixed-lag: several keys, read from one estimate)
         for i in keys:
             rec_R[i] = src.atRot3(X(i)).matrix()
-            rec_b[i] = np.asarray(src.atPoint3(B(int(prob.bias_of_kf[i]))))
+            rec_b[i] = np.asarray(src.atPoint3(B(bias_of_kf[i])))
         if ac_solved is not None:  # A and C as the solver last estimated them (read once per update)
             rec_A[keys], rec_C[keys] = ac_solved
         if p.covariance:
@@ -389,8 +397,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             mag_due.extend((i, k) for i in now if i in mag)
         # SLAM samples of segment k-1 are complete now (t_s < t_k)
         if use_slam:
-            while (slam_next < len(prob.slam_t) and prob.slam_kf[slam_next] < k
-                   and prob.slam_known_t[slam_next] <= prob.kf_t[k]):  # arrived and judged by t_k
+            while (slam_next < len(slam_kf) and slam_kf[slam_next] < k
+                   and slam_known_t[slam_next] <= kf_t[k]):  # arrived and judged by t_k
                 slam_pending.append(slam_next)
                 slam_next += 1
         batch.append(k)
@@ -417,7 +425,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             # provisional mount, weakly held and refined by the graph)
             if not aligned and slam_pending and prob.kf_t[k] - last_attempt >= 1.0:
                 last_attempt = prob.kf_t[k]
-                hist = np.array([x_lin(i) for i in range(k + 1)])
+                hist = x_lin(np.arange(k + 1))
                 A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k])
                 if windowed:  # samples of keyframes already marginalised cannot be attached
                     slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
@@ -445,7 +453,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         for f in gb.drift_between(c_last, jc, As[c_last]):
                             nf.add(f)
                         c_last = jc
-                Xs = np.array([x_lin(int(prob.slam_kf[s_])) for s_ in ss])
+                Xs = x_lin(prob.slam_kf[ss])
                 for s_, f in zip(ss.tolist(), gb.slam_factors(ss, Xs, As, Cs)):
                     new_kinds.append((("s", s_), nf.size()))
                     nf.add(f)
@@ -453,9 +461,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
                 nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
                 gauge_to_A = False
-            if aligned:
+            if aligned and windowed:  # (the windowed solvers' clock)
                 for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (docs/conventions.md, facts)
-                    stamps[key] = float(prob.kf_t[k])
+                    stamps[key] = kf_t[k]
         # ---- solver update
         t0 = time.perf_counter()
         solved_upto = k
