@@ -302,7 +302,23 @@ def imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np
     q = rot.normalize(rot.mul(rot.from_matrix(Rk)[k], dq))
     cov = None
     if cov_k is not None:
-        D = fx.mat(dq)
-        cov = np.swapaxes(D, 1, 2) @ cov_k[k] @ D + (prob.t[i] - prob.kf_t[k])[:, None, None] * prob.gyro_cov_ct
-        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        cov = _propagated_cov(fx.mat(dq), cov_k, k, prob.t[i] - prob.kf_t[k], prob.gyro_cov_ct)
     return q, cov, bias_k[k]
+
+
+def _propagated_cov(D: np.ndarray, cov_k: np.ndarray, k: np.ndarray, dt: np.ndarray, gyro_cov_ct: np.ndarray) -> np.ndarray:
+    """``Dᵀ·Σ_k·D + Δt·Σ_gyro`` per sample (D (N, 3, 3) the gyro rotation from its keyframe k,
+    Σ_k = ``cov_k[k]``, Δt (N,) from the keyframe): on the entries' contiguous rows (N each, the
+    products written out; numpy's stacked 3×3 matmul pays a call per matrix, ~3x slower), the six
+    entries of the symmetric result once (equal to the products to round-off, symmetric exactly)."""
+    Ds = np.ascontiguousarray(np.moveaxis(D, 0, -1))  # (3, 3, N)
+    Cs = np.moveaxis(cov_k, 0, -1)[:, :, k]  # (3, 3, N)
+    Mc = [[Cs[a, 0] * Ds[0, j] + Cs[a, 1] * Ds[1, j] + Cs[a, 2] * Ds[2, j] for j in range(3)] for a in range(3)]  # Σ_k·D
+    G = 0.5 * (np.asarray(gyro_cov_ct, float) + np.asarray(gyro_cov_ct, float).T)
+    out = np.empty((3, 3, len(dt)))
+    for a in range(3):
+        for b in range(a, 3):
+            out[a, b] = Ds[0, a] * Mc[0][b] + Ds[1, a] * Mc[1][b] + Ds[2, a] * Mc[2][b] + dt * G[a, b]
+            if b != a:
+                out[b, a] = out[a, b]
+    return np.ascontiguousarray(np.moveaxis(out, -1, 0))
