@@ -90,11 +90,27 @@ def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.
     last = first + n - 1
     PL = P[last]
     PLt = np.swapaxes(PL, 1, 2)
-    sum_J = np.add.reduceat(P @ rot.right_jacobian(phi) * h[:, None, None], first, axis=0)
-    Pt = np.ascontiguousarray(np.swapaxes(P, 1, 2))  # a strided operand takes numpy's slow matmul
-    if diagonal:
-        sum_S = np.add.reduceat((P * (np.diag(base) * h[:, None])[:, None, :]) @ Pt, first, axis=0)
+    # the per-sample products on the entries' contiguous rows (3, 3, N), written out: numpy's
+    # stacked 3×3 matmul pays a call per matrix (~3x slower; the same sums to round-off)
+    Ps = np.ascontiguousarray(np.moveaxis(P, 0, -1))
+    Js = np.moveaxis(rot.right_jacobian(phi), 0, -1)
+    PJ = np.empty((3, 3, len(h)))
+    for a in range(3):
+        for b in range(3):
+            PJ[a, b] = (Ps[a, 0] * Js[0, b] + Ps[a, 1] * Js[1, b] + Ps[a, 2] * Js[2, b]) * h
+    sum_J = np.moveaxis(np.add.reduceat(PJ, first, axis=2), -1, 0)
+    if diagonal:  # P·diag(s·h)·Pᵀ: its six entries
+        sh = [s_l * h for s_l in np.diag(base).tolist()]
+        PS = np.empty((3, 3, len(h)))
+        for a in range(3):
+            Pa = [Ps[a, 0] * sh[0], Ps[a, 1] * sh[1], Ps[a, 2] * sh[2]]
+            for b in range(a, 3):
+                PS[a, b] = Pa[0] * Ps[b, 0] + Pa[1] * Ps[b, 1] + Pa[2] * Ps[b, 2]
+                if b != a:
+                    PS[b, a] = PS[a, b]
+        sum_S = np.moveaxis(np.add.reduceat(PS, first, axis=2), -1, 0)
     else:
+        Pt = np.ascontiguousarray(np.swapaxes(P, 1, 2))  # a strided operand takes numpy's slow matmul
         sum_S = np.add.reduceat((P @ cov_ct[full][m_of]) @ Pt * h[:, None, None], first, axis=0)
     if cov_scale is not None:
         sum_S *= np.asarray(cov_scale, float)[full][:, None, None]
