@@ -85,6 +85,37 @@ def test_builder_factors_equal_the_per_sample_ones(profile):
 
 
 @pytest.mark.parametrize("profile", ["sim", "real"])
+def test_the_builders_factor_lists_are_its_per_keyframe_factors(profile):
+    """GraphBuilder.ahrs_factors / gravity_factors (the batch's: lists read once, keys by
+    arithmetic, rotations from floats) against ahrs(k) / gravity(k): the same keys, errors and
+    linearisations, bit for bit, at random values; fx.insert_rot3s the same rotations as insert_rot3."""
+    from fgfusion.graph import factors as fx
+    seq = simulate_thesis(0, rest_s=4.0, segment_s=3.0)
+    prob = Problem(seq, SmootherParams(profile=profile, keyframe_rate_hz=7.0))
+    gb = GraphBuilder(prob)
+    rng = np.random.default_rng(1)
+    K = prob.n_kf
+    R = np.array([gtsam.Rot3.Expmap(rng.normal(size=3)).matrix() for _ in range(K)])
+    v, v1 = gtsam.Values(), gtsam.Values()
+    fx.insert_rot3s(v, [X(k) for k in range(K)], R)
+    for k in range(K):
+        fx.insert_rot3(v1, X(k), R[k])
+        assert np.array_equal(v.atRot3(X(k)).matrix(), v1.atRot3(X(k)).matrix())
+    for j in np.unique(prob.bias_of_kf):
+        v.insert(B(int(j)), rng.normal(scale=0.05, size=3))
+    ks = np.arange(0, K - 1, 3)
+    aid = np.flatnonzero(prob.aiding)
+    assert len(aid) > 3
+    pairs = list(zip(gb.ahrs_factors(ks), [gb.ahrs(int(k)) for k in ks]))
+    pairs += list(zip(gb.gravity_factors(aid), [gb.gravity(int(k)) for k in aid]))
+    for f, g in pairs:
+        assert list(f.keys()) == list(g.keys())
+        assert f.error(v) == g.error(v)
+        lf, lg = f.linearize(v), g.linearize(v)
+        assert np.array_equal(lf.jacobian()[0], lg.jacobian()[0]) and np.array_equal(lf.jacobian()[1], lg.jacobian()[1])
+
+
+@pytest.mark.parametrize("profile", ["sim", "real"])
 def test_builder_preintegration_reuses_the_problems_interval_rotations_exactly(profile):
     """The builder hands the problem's running rotations (the same samples and bias) to the
     preintegration instead of integrating them again: the same numbers, bit for bit."""

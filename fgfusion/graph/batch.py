@@ -46,19 +46,20 @@ def _ordering(graph: gtsam.NonlinearFactorGraph, n_keys: int) -> gtsam.Ordering:
 
 
 def _gauss_newton_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                       ordering: gtsam.Ordering) -> gtsam.Values | None:
-    """One Gauss–Newton step (linearise, solve, retract), or None where it raised the cost or the
-    system is indeterminate: there the caller takes LM's damped step instead. The single steps'
-    LM (one iteration from λ = 1e-5) took the same step (BROAD 02 and 11: estimates within
-    2.4e-6°, angle_between's floor) for 1.4x the time: its damped system (a prior per variable) and
-    its error passes (BROAD 02: 28 vs 20 ms a step)."""
+                       ordering: gtsam.Ordering) -> tuple[gtsam.Values, gtsam.VectorValues] | None:
+    """One Gauss–Newton step (linearise, solve, retract): (the new values, the step), or None
+    where it raised the cost or the system is indeterminate: there the caller takes LM's damped
+    step instead. The single steps' LM (one iteration from λ = 1e-5) took the same step (BROAD 02
+    and 11: estimates within 2.4e-6°, angle_between's floor) for 1.4x the time: its damped system
+    (a prior per variable) and its error passes (BROAD 02: 28 vs 20 ms a step)."""
     try:
-        new = values.retract(graph.linearize(values).optimize(ordering))
+        delta = graph.linearize(values).optimize(ordering)
     except RuntimeError:  # an indeterminate system (BROAD 26 at its first step): LM damps it
         return None
+    new = values.retract(delta)
     if graph.error(new) > graph.error(values):
         return None
-    return new
+    return new, delta
 
 
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
@@ -79,18 +80,18 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     R0 = prob.initial_guess()
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
+    xkeys = (np.uint64(X(0)) + np.arange(prob.n_kf, dtype=np.uint64)).tolist()  # X(k): its index in the low bits
     if start is not None:
-        R0 = _rot_matrices(start, [X(k) for k in range(prob.n_kf)])
-    for k in range(prob.n_kf):
-        fx.insert_rot3(values, X(k), R0[k])
+        R0 = _rot_matrices(start, xkeys)
+    fx.insert_rot3s(values, xkeys, R0)
     for j in gb.bias_keys:
         values.insert(B(int(j)), prob.bias_rest if start is None else np.asarray(start.atPoint3(B(int(j)))))
     if iron is not None:  # its knots, their prior and random walk (graph/iron.py)
         iron.insert(values, graph)
-    for k in range(prob.n_kf - 1):
-        graph.add(gb.ahrs(k))
-    for k in np.flatnonzero(prob.aiding):
-        graph.add(gb.gravity(int(k)))
+    for f in gb.ahrs_factors(np.arange(prob.n_kf - 1)):
+        graph.add(f)
+    for f in gb.gravity_factors(np.flatnonzero(prob.aiding)):
+        graph.add(f)
     graph.add(gb.bias_prior(int(gb.bias_keys[0])))
     for j0, j1 in zip(gb.bias_keys[:-1], gb.bias_keys[1:]):
         graph.add(gb.bias_between(int(j0), int(j1)))
@@ -131,7 +132,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     # the iron variable moves the heading of the whole graph: more re-linearisations to settle
     n_pass = max(1, int(p.n_outer)) + (IRON_EXTRA_OUTER if iron is not None else 0)
     whole = 0
-    Rk = _rot_matrices(values, [X(int(k)) for k in kall])
+    Rk = _rot_matrices(values, xkeys)
     for it in range(int(p.lm_max_iterations) + n_pass):
         lin = []
         if prob.use_mag and iron is None:
@@ -162,14 +163,18 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         else:
             for i, f in enumerate(lin):
                 graph.replace(lin_start + i, f)
-        new = _gauss_newton_step(graph, values, ordering) if single else None
-        if new is None:  # a whole pass, or the step raised the cost: LM's damped step(s)
+        step = _gauss_newton_step(graph, values, ordering) if single else None
+        if step is None:  # a whole pass, or the step raised the cost: LM's damped step(s)
             opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_step if single else lm_pass)
             new = opt.optimize()
             iters.append(opt.iterations())
+            Rn = _rot_matrices(new, xkeys)
         else:
+            # the keyframes' new rotations from the step in numpy (X·Exp(δ), Rot3's retract; equal to
+            # GTSAM's to round-off) instead of one Values read per keyframe
+            new, delta = step
             iters.append(1)
-        Rn = _rot_matrices(new, [X(int(k)) for k in kall])
+            Rn = Rk @ rot.exp_matrix(np.asarray(delta.vector(xkeys)).reshape(-1, 3))
         change = max(np.max(rot.angle_between_matrices(Rk, Rn)), 0.0)
         changes.append(float(change))
         values, Rk = new, Rn

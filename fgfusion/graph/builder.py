@@ -70,11 +70,36 @@ class GraphBuilder:
             pim.integrateMeasurement(prob.gyr[i], float(prob.dt[i]))
         return gtsam.AHRSFactor(X(k), X(k + 1), B(int(prob.bias_of_kf[k])), pim)
 
+    def ahrs_factors(self, ks) -> list:
+        """:meth:`ahrs` for each keyframe of ``ks`` (the batch's every interval): the arrays read as
+        lists once, the keys by arithmetic (a Symbol's index is its low bits), the rotation from
+        nine floats — the same factors (tests/test_graph_preintegration.py), ~15 % cheaper a factor."""
+        prob = self.prob
+        ks = np.asarray(ks, int)
+        pims = self.preint.measurements(ks, [self._pre(b) for b in self.pre_bin[ks].tolist()], prob.bias_rest)
+        xk = (np.uint64(X(0)) + ks.astype(np.uint64)).tolist()
+        bk = (np.uint64(B(0)) + prob.bias_of_kf[ks].astype(np.uint64)).tolist()
+        factor = gtsam.AHRSFactor
+        return [factor(x, x + 1, b, pim) for x, b, pim in zip(xk, bk, pims)]
+
     def gravity(self, k: int) -> gtsam.AttitudeFactorRot3:
         prob = self.prob
-        model = gtsam.noiseModel.Robust.Create(
-            self.huber_g, gtsam.noiseModel.Isotropic.Sigma(2, float(prob.grav_sigma[k])))
-        return gtsam.AttitudeFactorRot3(X(k), self.nref, model, gtsam.Unit3(prob.kf_grav[k]))
+        return self._gravity(X(k), float(prob.grav_sigma[k]), prob.kf_grav[k].tolist())
+
+    def gravity_factors(self, ks) -> list:
+        """:meth:`gravity` for each keyframe of ``ks``: the arrays read as lists once (pybind's
+        per-call array conversions were a third of the cost; the same factors)."""
+        prob = self.prob
+        ks = np.asarray(ks, int)
+        keys = (np.uint64(X(0)) + ks.astype(np.uint64)).tolist()
+        return [self._gravity(key, sig, g) for key, sig, g in zip(keys, prob.grav_sigma[ks].tolist(),
+                                                                  prob.kf_grav[ks].tolist())]
+
+    def _gravity(self, key: int, sigma: float, g: list) -> gtsam.AttitudeFactorRot3:
+        """The gravity direction factor on ``key``: measured direction ``g`` (x, y, z floats; Unit3
+        normalises), σ ``sigma`` rad under the robust kernel."""
+        model = gtsam.noiseModel.Robust.Create(self.huber_g, gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        return gtsam.AttitudeFactorRot3(key, self.nref, model, gtsam.Unit3(*g))
 
     def rest(self, k: int) -> gtsam.BetweenFactorRot3:
         """X_k = X_{k+1} while at rest (a zero-rotation update: with the AHRS factor it pins

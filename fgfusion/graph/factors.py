@@ -40,7 +40,7 @@ from .. import rotations as rot
 
 __all__ = ["up_vector", "heading_reference", "heading_of", "slam_residual_jacobians",
            "heading_residual_jacobian", "soft_iron_design", "calibrated_field_residual_jacobians",
-           "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3", "insert_rot3"]
+           "whitened_linear_factor", "huber_weight", "cauchy_weight", "mat", "rot3", "insert_rot3", "insert_rot3s"]
 
 
 def up_vector(nav_frame: str) -> np.ndarray:
@@ -74,6 +74,14 @@ def insert_rot3(values: gtsam.Values, key: int, m: np.ndarray) -> None:
     twelve overloads before ``Rot3``'s instead of trying each (17 -> 5 µs an insert; the online
     modes insert a key per keyframe)."""
     values.insert(j=key, rot3=gtsam.Rot3(np.asarray(m, dtype=float)))
+
+
+def insert_rot3s(values: gtsam.Values, keys, m: np.ndarray) -> None:
+    """:func:`insert_rot3` for each of ``keys`` (ints) and rotation matrices ``m`` (len(keys), 3, 3):
+    each Rot3 from nine floats (the same matrix; the array's conversion was a fifth of an insert)."""
+    rot3 = gtsam.Rot3
+    for key, r in zip(keys, np.asarray(m, dtype=float).reshape(-1, 9).tolist()):
+        values.insert(j=key, rot3=rot3(*r))
 
 
 def _log(m: np.ndarray) -> np.ndarray:

@@ -38,6 +38,15 @@ class Preintegrated:
         return gtsam.PreintegratedAhrsMeasurements(params, bias_hat, float(self.delta_t[k]), gtsam.Rot3(self.delta_R[k]),
                                                    self.dR_dbias[k], self.cov[k])
 
+    def measurements(self, ks, params: list, bias_hat: np.ndarray) -> list:
+        """:meth:`measurement` for each interval of ``ks`` (``params`` one per interval): the
+        arrays read as lists once, the rotation from nine floats (the same matrix: bit for bit)."""
+        ks = np.asarray(ks, int)
+        meas, rot3 = gtsam.PreintegratedAhrsMeasurements, gtsam.Rot3
+        return [meas(pp, bias_hat, t, rot3(*r), d, c) for pp, t, r, d, c in
+                zip(params, self.delta_t[ks].tolist(), self.delta_R[ks].reshape(-1, 9).tolist(), self.dR_dbias[ks],
+                    self.cov[ks])]
+
 
 def preintegrate(gyr: np.ndarray, dt: np.ndarray, start: np.ndarray, length: np.ndarray, bias_hat: np.ndarray,
                  gyro_cov_ct: np.ndarray, running_q: np.ndarray | None = None,
