@@ -66,6 +66,18 @@ def test_live_graph_equals_the_offline_mode_on_the_same_samples(sim400, method):
     # the whole recording's, and so is what the solver did
     assert len(est.update_ms) == ref.info["updates"]
     assert np.array_equal(est.kf.kf_t, ref.keyframe_t)
+    # the gravity window from the recording's running sums (graph.problem.GravitySums, extended by
+    # each keyframe's problem): the offline numbers to the bit (a sum over each problem's last
+    # seconds was not: round-off apart)
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+    seq = Sequence(ImuData(imu.t - imu.t[0], imu.gyr, imu.acc, imu.mag, frame="FRD"), name="live",
+                   nav_frame="NED", meta={"rest_s": 3.0})
+    p, look, _ = mode_params(seq, SmootherParams(rest_s=3.0, mag_declination_rad=np.radians(4.5), profile="real"),
+                             MODES[method])
+    off = Problem(seq, p, lookahead_s=look)
+    K = est.kf.n_kf
+    assert np.array_equal(est.kf.kf_grav[:K], off.kf_grav) and np.array_equal(est.kf.grav_sigma[:K], off.grav_sigma)
     if method == "fg-fixed-lag":
         assert est.lookahead_s == pytest.approx(ref.track.lookahead_s)  # (the delay estimate's reach inside it)
 

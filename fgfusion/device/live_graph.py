@@ -9,8 +9,10 @@ live has the online modes' factors, σ rules, magnetometer supervisor and online
 the magnetometer delay — and over the same samples gives the offline ``fg-isam2`` / ``fg-fixed-lag`` estimates
 (``tests/test_device_live_graph.py``).
 
-The cost stays bounded: each keyframe's Problem is built on the last few seconds only (what a
-keyframe's factors read: the gravity window, the rest detection, the look-ahead) with the initial
+The cost stays bounded: each keyframe's Problem is built on the last ~1.4 s only (what a
+keyframe's factors read: the aiding window, the rest detection when on, the look-ahead; the 2 s
+gravity window from the recording's running sums, :class:`~fgfusion.graph.problem.GravitySums`,
+which each problem extends: the offline numbers) with the initial
 rest's characterisation and the recording's keyframe grid (``Problem(char=, origin_t=)``); the
 keyframes' prepared values are kept in :class:`_Keyframes` (a Problem holding keyframes only, which
 the loop reads), and the magnetometer's running delay estimate is carried
@@ -40,7 +42,7 @@ from ..graph.builder import imu_rate
 from ..graph.online import OnlineGraph
 from ..graph.params import SmootherParams
 from ..graph.preintegration import Preintegrated
-from ..graph.problem import Problem
+from ..graph.problem import GravitySums, Problem
 from ..graph.smoother import estimate_lookahead_s, mode_params
 from ..magnetometer.supervisor import MagDelayEstimate
 from ..sequence_setup import gyro_rates
@@ -217,12 +219,14 @@ class LiveGraph:
         self.reach_s = self.delay.reach_s if self.delay is not None else 0.0
         self._tau_run = np.zeros(0)
         Tw, look = float(self.pr.gravity_window_s or 0.0), float(self.look or 0.0)
-        h_g = min(0.5 * Tw, look)
+        # the gravity window from the recording's running sums, extended by each keyframe's problem
+        # (the same numbers as offline): its 2 s are not read again each keyframe
+        self.gravity_sums = GravitySums() if Tw else None
         h_r = min(0.5 * self.pr.rest_min_s, look)
         dt_kf = 1.0 / self.pr.keyframe_rate_hz
-        # how far before a keyframe its factors read (the gravity window, the rest detection, the
-        # aiding window, the magnetometer delay), with a margin
-        self.back_s = max(Tw - h_g, self.pr.rest_min_s - h_r, 0.1) + 0.2 + 3 * dt_kf
+        # how far before a keyframe its factors read (the rest detection when on, the aiding window,
+        # the magnetometer delay), with a margin
+        self.back_s = max(self.pr.rest_min_s - h_r if self.pr.rest_sigma_rad else 0.0, 0.1) + 0.2 + 3 * dt_kf
         self.ready = True
         self._advance(final)
 
@@ -275,7 +279,8 @@ class LiveGraph:
         first_written = float(kf.kf_t[min(self._final, kf.n_kf - 1)]) if tail0 else None
         prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.pr, lookahead_s=self.look,
                        char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0),
-                       known_interval_q=known, prepare_from_t=first_written)
+                       known_interval_q=known, prepare_from_t=first_written,
+                       gravity_sums=self.gravity_sums, offsets=(tail0, g if tail0 else 0))
         samples = idx[prob.kf_idx]
         # every keyframe whose sample has arrived (its factors read no sample after it: Problem's
         # ``gyr_at``; the delay estimate as known at its samples, ``_delay_track``)

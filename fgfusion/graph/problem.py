@@ -62,13 +62,102 @@ def keyframe_indices(t: np.ndarray, every: int | None, rate_hz: float, origin_t:
     return idx[idx < n]
 
 
+class GravitySums:
+    """The gravity window's running sums over a recording (:meth:`Problem._gravity_window`): per
+    sample Σ δR_i f_i Δt_i in the first keyframe's frame X_0 (S), Σ |ω_i − b0| Δt_i (W) and Σ Δt_i
+    (T), with the stamps; per keyframe the chain X_0 → X_k (P). :meth:`of`: a whole recording's
+    (offline); live (``fgfusion.device.live_graph``), one object per recording that each keyframe's
+    problem on the recording's last seconds extends by its new samples and keyframes
+    (:meth:`extend`), so a window reads the sums instead of its 2 s of samples again: one running
+    sum from the first sample, one chain from the first keyframe — the offline arithmetic, in the
+    same order (numpy's cumulative sums and products row by row), so the same numbers."""
+
+    def __init__(self):
+        self.n = 0    # samples summed
+        self.n_kf = 0  # keyframes chained
+        self._t, self._S, self._W, self._T = np.zeros(16), np.zeros((17, 3)), np.zeros(17), np.zeros(17)
+        self._P = np.zeros((16, 3, 3))
+
+    @staticmethod
+    def _rows(prob: Problem, i: np.ndarray, P_of: np.ndarray):
+        """Samples i's specific force into X_0 (its keyframe's frame, then by P_of (len(i), 3, 3)),
+        each weighted by its own interval (t_{i-1}, t_i] (a window ending at t_k reads no stamp
+        after it), and their |ω − b0| Δt and Δt: two matrix-vector products (a 3x3 matrix product
+        per sample first cost 4x as much)."""
+        k_of = prob.kf_of_sample[i]
+        f = np.einsum("nij,nj->ni", fx.mat(prob.interval_q[k_of, i - prob.kf_idx[k_of]]),
+                      prob.acc[i] * prob.dt_back[i, None])
+        f = np.einsum("nij,nj->ni", P_of, f)
+        return f, np.linalg.norm(prob.gyr_at[i] - prob.bias_rest, axis=1) * prob.dt_back[i], prob.dt_back[i]
+
+    @staticmethod
+    def _chain(P: np.ndarray, steps: np.ndarray, k0: int, k1: int) -> None:
+        """P[k] = P[k − 1]·dR[k − 1] for k0 <= k < k1 (steps: the matrices of steps k0 − 1 .. k1 − 2)."""
+        for k in range(max(k0, 1), k1):
+            P[k] = P[k - 1] @ steps[k - 1 - (k0 - 1)]
+
+    @classmethod
+    def of(cls, prob: Problem):
+        """(P, S, W, T, t) of ``prob``'s whole recording (S, W, T with a leading 0: S[b] − S[a] is
+        the sum over samples a .. b − 1)."""
+        K = prob.n_kf
+        P = np.empty((K, 3, 3))
+        P[0] = np.eye(3)
+        cls._chain(P, fx.mat(prob.kf_step_q), 1, K)
+        f, w, dt = cls._rows(prob, np.arange(len(prob.t)), P[prob.kf_of_sample])
+        return (P, np.vstack([np.zeros(3), np.cumsum(f, axis=0)]), np.concatenate([[0.0], np.cumsum(w)]),
+                np.concatenate([[0.0], np.cumsum(dt)]), prob.t)
+
+    def extend(self, prob: Problem, sample0: int, kf0: int):
+        """Add ``prob``'s samples and keyframes not summed yet (``prob``: the recording from its
+        sample ``sample0``, whose keyframe ``kf0`` is its first; every earlier sample and keyframe
+        summed already, its samples' stamps the recording's); (P of prob's keyframes, S, W, T, t)
+        as :meth:`of` would give them on the whole recording."""
+        N, K = len(prob.t), prob.n_kf
+        if sample0 > self.n or (kf0 > 0 and kf0 >= self.n_kf):  # (its first keyframe's step from the one before: chained)
+            raise RuntimeError("gravity sums: a problem must continue the samples and keyframes summed")
+
+        def room(a, size):
+            if len(a) >= size:
+                return a
+            out = np.zeros((max(2 * len(a), size),) + a.shape[1:])
+            out[:len(a)] = a
+            return out
+
+        k1 = kf0 + K
+        if k1 > self.n_kf:  # the chain to the new keyframes (their steps from the one before: complete)
+            k0 = self.n_kf
+            self._P = room(self._P, k1)
+            if k0 == 0:
+                self._P[0] = np.eye(3)
+            self._chain(self._P, fx.mat(prob.kf_step_q[max(k0 - 1 - kf0, 0):K - 1]), max(k0, 1), k1)
+            self.n_kf = k1
+        n1 = sample0 + N
+        if n1 > self.n:
+            i = np.arange(self.n - sample0, N)
+            f, w, dt = self._rows(prob, i, self._P[kf0 + prob.kf_of_sample[i]])
+            n0 = self.n
+            self._t, self._S, self._W, self._T = (room(self._t, n1), room(self._S, n1 + 1), room(self._W, n1 + 1),
+                                                  room(self._T, n1 + 1))
+            self._t[n0:n1] = prob.t[i]
+            # (the running sums continued: the cumulative sum of the last total and the new rows is
+            # the sequential sum the whole recording's cumsum makes)
+            self._S[n0:n1 + 1] = np.cumsum(np.vstack([self._S[n0], f]), axis=0)
+            self._W[n0:n1 + 1] = np.cumsum(np.concatenate([[self._W[n0]], w]))
+            self._T[n0:n1 + 1] = np.cumsum(np.concatenate([[self._T[n0]], dt]))
+            self.n = n1
+        n = self.n
+        return self._P[kf0:k1], self._S[:n + 1], self._W[:n + 1], self._T[:n + 1], self._t[:n]
+
+
 class Problem:
     """Everything about a sequence that every solver shares (vectorised numpy)."""
 
     def __init__(self, seq: Sequence, p: SmootherParams, lookahead_s: float | None = None, *,
                  char: Characterisation | None = None, origin_t: float | None = None,
                  cache: ContentCache | None = None, mag_delay_track: np.ndarray | None = None,
-                 known_interval_q: np.ndarray | None = None, prepare_from_t: float | None = None):
+                 known_interval_q: np.ndarray | None = None, prepare_from_t: float | None = None,
+                 gravity_sums: GravitySums | None = None, offsets: tuple[int, int] = (0, 0)):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag);
         # ``cache``: the caller's, for what every mode computes alike per recording (the
@@ -96,7 +185,10 @@ class Problem:
         # ``origin_t`` (the keyframe grid's and the bias keys' origin), the magnetometer delay
         # per sample as known (``mag_delay_track``) and the interval rotations of its first
         # keyframes already computed (``known_interval_q``); the keyframes before ``prepare_from_t``
-        # prepared before, so their measurements are not made again (NaN): fgfusion.device.live_graph)
+        # prepared before, so their measurements are not made again (NaN); the gravity window from
+        # the recording's running sums (``gravity_sums``, extended here; ``offsets``: this problem's
+        # first sample and keyframe in the recording): fgfusion.device.live_graph)
+        self._gravity_sums, self._offsets = gravity_sums, (int(offsets[0]), int(offsets[1]))
         self.char = characterise(seq, p) if char is None else char
         self.acc = imu.acc - self.char.acc_offset_m_s2
         self.use_mag = bool(p.use_mag and imu.mag is not None)
@@ -424,28 +516,16 @@ class Problem:
         integrate to a velocity change, bounded for a hand-held or walking sensor, whereas over a
         short window (or one sample) they may be several g. σ: the accelerometer noise, the floor,
         the velocity change (√2·σ_v / (g·T)) and the gyro's scale error over the rotation from t_k."""
-        p, N = self.p, len(self.t)
-        K = self.n_kf
-        dR = fx.mat(self.kf_step_q)
-        P = np.empty((K, 3, 3))
-        P[0] = np.eye(3)
-        for k in range(1, K):
-            P[k] = P[k - 1] @ dR[k - 1]
-        i = np.arange(N)
-        k_of = self.kf_of_sample
-        # each sample weighted by its own interval (t_{i-1}, t_i] (a window ending at t_k reads no
-        # stamp after it); into its keyframe's frame, then X_0's: two matrix-vector products (a
-        # 3x3 matrix product per sample first cost 4x as much)
-        f = np.einsum("nij,nj->ni", fx.mat(self.interval_q[k_of, i - self.kf_idx[k_of]]), self.acc * self.dt_back[:, None])
-        f = np.einsum("nij,nj->ni", P[k_of], f)
-        S = np.vstack([np.zeros(3), np.cumsum(f, axis=0)])
-        wsum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(self.gyr_at - self.bias_rest, axis=1) * self.dt_back)])
-        tsum = np.concatenate([[0.0], np.cumsum(self.dt_back)])
+        p = self.p
+        if self._gravity_sums is None:
+            P, S, wsum, tsum, t = GravitySums.of(self)
+        else:  # (live: the recording's sums, this problem's new samples added)
+            P, S, wsum, tsum, t = self._gravity_sums.extend(self, *self._offsets)
         Tw = float(p.gravity_window_s)
         # centred, or reaching past t_k as far as the look-ahead allows (iSAM2: ends at t_k)
         h = 0.5 * Tw if self.lookahead_s is None else min(0.5 * Tw, self.lookahead_s)
-        a = np.searchsorted(self.t, self.kf_t - (Tw - h), side="left")
-        b = np.searchsorted(self.t, self.kf_t + h, side="right")
+        a = np.searchsorted(t, self.kf_t - (Tw - h), side="left")
+        b = np.searchsorted(t, self.kf_t + h, side="right")
         F = np.einsum("kji,kj->ki", P, S[b] - S[a])
         T = np.maximum(tsum[b] - tsum[a], 1e-9)
         ns = (b - a).astype(float)
