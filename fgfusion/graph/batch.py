@@ -53,7 +53,10 @@ def _gauss_newton_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     and 11: estimates within 2.4e-6°, angle_between's floor) for 1.4x the time: its damped system
     (a prior per variable) and its error passes (BROAD 02: 28 vs 20 ms a step)."""
     try:
-        delta = graph.linearize(values).optimize(ordering)
+        # sequential elimination (a Bayes net): the chain's cliques are a keyframe or two, and the
+        # multifrontal Bayes tree's bookkeeping cost more than it saved (BROAD 02: 8.5 vs 11.5 ms a
+        # solve; the same step to 1e-18)
+        delta = graph.linearize(values).eliminateSequential(ordering).optimize()
     except RuntimeError:  # an indeterminate system (BROAD 26 at its first step): LM damps it
         return None
     new = values.retract(delta)
@@ -65,6 +68,7 @@ def _gauss_newton_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
 def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
     lm = gtsam.LevenbergMarquardtParams()
     lm.setOrderingType("METIS")  # the default ordering crashed near 100k states (docs/conventions.md, facts)
+    lm.setLinearSolverType("SEQUENTIAL_CHOLESKY")  # as the single steps (_gauss_newton_step)
     lm.setMaxIterations(int(p.lm_max_iterations))
     lm.setRelativeErrorTol(1e-7)
     lm.setAbsoluteErrorTol(1e-9)
