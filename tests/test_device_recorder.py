@@ -61,7 +61,7 @@ def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
     # more when a loaded machine delayed an ACK past the command timeout (the board then streams a
     # session the recorder did not see start: a counter discontinuity opens a session for it)
     assert summary.stalls >= 1 and summary.unplugs >= 1
-    assert summary.sessions == 3 + summary.discontinuities, summary
+    assert summary.sessions == 3 + summary.discontinuities + summary.late_starts, summary
     assert summary.duplicates >= fates["dup"] - 2
     assert summary.samples == r["samples_on_disk"]
 
@@ -91,30 +91,53 @@ class _FastBoard:
     frames before the host reads again: Start's ACK and frames 10, 11, … arrive in one read (what
     a loaded host sees; the emulator at 20x did it at load ~4)."""
 
-    def __init__(self, first=10, burst=5):
-        self.mode, self.counter, self.burst = p.OutputMode(), first, burst
+    def __init__(self, first=10, burst=5, start_ack_delays_s=()):
+        self.mode, self.first, self.counter, self.burst = p.OutputMode(), first, first, burst
         self.out, self.cmds = bytearray(), p.FrameParser(mode=None, accept_commands=True)
         self.streaming = False
+        self.delays, self.start_at = list(start_ack_delays_s), None  # (a Start's ACK held back this long)
+        self.held = bytearray()
+        self.sent = []  # the counters streamed, per start
 
     def _frame(self):
         s = p.RawSample(self.counter, (1, 2, 3), (4, 5, 6), (7, 8, 9), pressure=10132, temperature=250)
         self.out += p.encode_data(self.mode, s)
+        self.sent[-1].append(self.counter)
         self.counter += 1
 
+    def _start(self):
+        self.out += p.ack(p.MSG_START)
+        self.streaming, self.counter, self.start_at = True, self.first, None
+        self.sent.append([])
+        for _ in range(self.burst):
+            self._frame()
+
     def write(self, data, timeout=1.0):
+        if self.start_at is not None:  # (what the host sends after it is read after the held ACK)
+            self.held += data
+            return
         for fr in self.cmds.feed(data):
+            if fr.msg_id == p.MSG_START:
+                delay = self.delays.pop(0) if self.delays else 0.0
+                if delay:
+                    self.start_at = time.monotonic() + delay
+                else:
+                    self._start()
+                continue
             payload = {p.MSG_GET_OUTPUT: self.mode.encode(), p.MSG_FW_VERSION: b"fast board"}.get(fr.msg_id, b"")
             self.out += p.ack(fr.msg_id, payload)
-            if fr.msg_id == p.MSG_START:
-                self.streaming = True
-                for _ in range(self.burst):
-                    self._frame()
-            elif fr.msg_id == p.MSG_STOP:
+            if fr.msg_id == p.MSG_STOP:
                 self.streaming = False
 
     def read(self, n=4096, timeout=0.1):
-        if self.streaming:
+        if self.start_at is not None and time.monotonic() >= self.start_at:
+            self._start()
+            held, self.held = bytes(self.held), bytearray()
+            self.write(held)
+        elif self.streaming:
             self._frame()
+        else:
+            time.sleep(0.001)
         data = bytes(self.out[:n])
         del self.out[:n]
         return data
@@ -136,6 +159,27 @@ def test_frames_read_with_the_start_ack_are_the_sessions_first_samples(tmp_path)
     assert summary.ignored_before_start == 0 and summary.gaps == 0, summary
     assert rows[0, 2] == 10 and np.array_equal(rows[:, 2], 10 + np.arange(len(rows))), rows[:, 2]
     assert len(rows) == summary.samples >= 20
+
+
+def test_a_start_ack_read_after_its_command_timed_out_starts_a_session(tmp_path):
+    """A Start whose ACK the host reads only after the command's timeout (a loaded host): the board
+    streams from then on, and the handshake is run again (whose Stop ends that stream). The frames
+    in between are a session of their own, reported as a late start, not ignored (they were: lost
+    with no gap, only counted as ignored before a start)."""
+    from fgfusion.device.recorder import Recorder
+
+    board = _FastBoard(first=10, start_ack_delays_s=(0.12,))
+    path = str(tmp_path / "late.log")
+    rec = Recorder("late", path, max_samples=40, cmd_timeout_s=0.05, reopen_backoff_s=0.01,
+                   open_port_fn=lambda _: board)
+    summary = rec.run()
+    d = read_log(path)
+    rows = d["rows"]
+    assert summary.ignored_before_start == 0 and summary.gaps == 0 and summary.late_starts == 1, summary
+    assert summary.sessions == len(board.sent) == 2 and [e[1] for e in d["events"]].count("late-start") == 1
+    for sid, counters in zip((1, 2), board.sent):  # every frame streamed, in its session, once
+        got = rows[rows[:, 0] == sid, 2].astype(int).tolist()
+        assert got == counters[:len(got)] and len(got) >= len(counters) - 1, (sid, got, counters)
 
 
 def test_counter_wrap_is_unwrapped(faulty_run):

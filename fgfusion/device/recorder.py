@@ -71,6 +71,7 @@ class RecordSummary:
     duplicates: int = 0
     ignored_before_start: int = 0
     discontinuities: int = 0
+    late_starts: int = 0  # Start ACKs read after the command had timed out (a session started then)
     reopens: int = 0
     stalls: int = 0
     unplugs: int = 0
@@ -186,6 +187,7 @@ class Recorder:
         self._host_t = 0.0
         self._last_data = time.monotonic()
         self._starting = False  # Start sent, its ACK not yet read
+        self._awaiting: int | None = None  # the command whose reply is being waited for
 
     # ---- control ------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -223,7 +225,12 @@ class Recorder:
                 continue
             if self._starting and fr.kind == "ack" and fr.msg_id == p.MSG_START:
                 self._starting = False
-                self._new_session("start")
+                if self._awaiting != p.MSG_START:
+                    # after its command timed out (a loaded host): the board streams since, so the
+                    # session starts here too (its frames were ignored, with no gap to report them)
+                    self.summary.late_starts += 1
+                    self._event("late-start", "Start's ACK after the command timed out: a session from here")
+                self._new_session("start" if self._awaiting == p.MSG_START else "start (late ACK)")
                 self._last_data = time.monotonic()
             ctrl.append(fr)
         return ctrl
@@ -299,11 +306,15 @@ class Recorder:
         mid = cmd[2]
         self._port.write(cmd)
         deadline = time.monotonic() + self.cmd_timeout_s
-        while time.monotonic() < deadline and not self._done(t_start):
-            for fr in self._read(0.05):
-                if fr.msg_id == mid and fr.kind in ("ack", "nack"):
-                    return fr
-        return None
+        self._awaiting = mid
+        try:
+            while time.monotonic() < deadline and not self._done(t_start):
+                for fr in self._read(0.05):
+                    if fr.msg_id == mid and fr.kind in ("ack", "nack"):
+                        return fr
+            return None
+        finally:
+            self._awaiting = None
 
     def _handshake(self, t_start: float) -> bool:
         # Stop first: a board left streaming would bury the Connect ACK (NACK "not connected" is
@@ -337,11 +348,12 @@ class Recorder:
                 self._event("mode-mismatch", f"asked {self.mode.to_dict()}, board has {got.to_dict()}")
                 return False
         self.parser.mode = self.mode
-        self._starting = True  # (the session opens at the ACK, in stream order: _on_frames)
-        try:
-            r = self._command(p.cmd_start(), t_start)
-        finally:
-            self._starting = False
+        # the session opens at the ACK, in stream order (_on_frames): also one read after the
+        # command timed out (the handshake then fails and is run again; Stop ends that session)
+        self._starting = True
+        r = self._command(p.cmd_start(), t_start)
+        if r is not None and r.kind != "ack":
+            self._starting = False  # (NACK: no start)
         if r is None or r.kind != "ack":
             self._event("no-start", "no reply" if r is None else r.nack_error())
             return False
@@ -361,7 +373,7 @@ class Recorder:
             self._event("unplug", str(exc))
             self.summary.unplugs += 1
             self._close_port("device gone")
-            self._session = None
+            self._session, self._starting = None, False
             return False
         self._close_port("handshake failed", end_of_stream=False)
         return False
@@ -392,7 +404,7 @@ class Recorder:
                     self.summary.unplugs += 1
                     self._event("unplug", str(exc))
                     self._close_port("device gone")
-                    self._session = None  # the board resets when replugged
+                    self._session, self._starting = None, False  # the board resets when replugged
                     continue
                 if time.monotonic() - self._last_data > self.stall_timeout_s:
                     self.summary.stalls += 1
