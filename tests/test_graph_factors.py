@@ -273,6 +273,44 @@ def test_heading_factors_of_a_few_keyframes_equal_the_vectorised_ones(profile, m
             np.testing.assert_allclose(ja.jacobian()[1], jb.jacobian()[1], rtol=1e-12, atol=1e-15)
 
 
+def test_stacked_heading_rows_are_the_per_keyframe_factors():
+    """mag_factors(stacked=True): each three consecutive keyframes' heading rows in one factor
+    carry the same Gaussian as their factors one by one (the same augmented Hessian over the
+    keys, at the linearisation point and away from it: the containers' re-linearisation too)."""
+    from fgfusion.graph import builder
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(3, rest_s=4.0, segment_s=4.0)
+    prob = Problem(seq, SmootherParams(rest_s=4.0, mag_delay_s=0.0), lookahead_s=0.0)
+    gb = builder.GraphBuilder(prob)
+    for ks in ([5], [7, 8], [20, 21, 22], [30, 31, 32, 33, 34]):
+        R = _rand_R(len(ks))
+        lin = gtsam.Values()
+        for k, Rk in zip(ks, R):
+            lin.insert(X(k), gtsam.Rot3(Rk))
+        one = gb.mag_factors(ks, R, lin_values=lin)
+        stacked = gb.mag_factors(ks, R, lin_values=lin, stacked=True)
+        assert len(one) == len(ks) and len(stacked) == -(-len(ks) // 3)
+        away = gtsam.Values()
+        for k, Rk in zip(ks, R):
+            away.insert(X(k), gtsam.Rot3(Rk @ _exp(RNG.normal(scale=0.05, size=3))))
+        order = gtsam.Ordering()
+        for k in ks:
+            order.push_back(X(k))
+        for at in (lin, away):
+            ga, gb_ = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
+            for f in one:
+                ga.push_back(f.linearize(at))
+            for f in stacked:
+                gb_.push_back(f.linearize(at))
+            np.testing.assert_allclose(gb_.augmentedHessian(order), ga.augmentedHessian(order), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="stacked"):
+        gb.mag_factors(list(range(40, 40 + builder.FEW_MAG_FACTORS + 1)), _rand_R(builder.FEW_MAG_FACTORS + 1),
+                       stacked=True)
+
+
 def test_field_dip_of_a_few_keyframes_equals_the_vectorised_one(monkeypatch):
     """Problem.mag_dip in plain floats (an online update's 1-8 keyframes) gives the vectorised
     path's dips, and both the angle of R·m below the horizontal computed independently."""

@@ -128,7 +128,8 @@ class GraphBuilder:
         return fx.whitened_linear_factor([key], [R[2, :][None, :]], np.zeros(1), np.array([[1.0 / sigma]]), v)
 
     def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None,
-                    lin_values: gtsam.Values | None = None, extra_sigma=None, field=None) -> list:
+                    lin_values: gtsam.Values | None = None, extra_sigma=None, field=None,
+                    stacked: bool = False) -> list:
         """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3);
         ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate;
         ``extra_sigma`` (rad per keyframe): added to the heading σ, linearly (the one σ rule:
@@ -136,9 +137,13 @@ class GraphBuilder:
         or the online calibration's own error);
         ``lin_values``: Values already holding X_k = R (each factor copies its own keys);
         ``field`` (len(ks), 3): the body field to use instead of the raw keyframe field (the online
-        calibration's, graph/iron.OnlineIron)."""
+        calibration's, graph/iron.OnlineIron); ``stacked`` (at most FEW_MAG_FACTORS keyframes):
+        the rows of each three consecutive keyframes in one factor (the same Gaussian, a third of
+        the GTSAM objects: iSAM2's update of three keyframes)."""
         if len(ks) <= FEW_MAG_FACTORS:
-            return self._mag_factors_few(ks, R, weights, gate, lin_values, extra_sigma, field)
+            return self._mag_factors_few(ks, R, weights, gate, lin_values, extra_sigma, field, stacked)
+        if stacked:
+            raise ValueError(f"mag_factors: stacked rows for at most {FEW_MAG_FACTORS} keyframes, got {len(ks)}")
         ks = np.asarray(ks, int)
         prob = self.prob
         m_b = prob.kf_mag[ks] if field is None else np.asarray(field, float)
@@ -165,7 +170,7 @@ class GraphBuilder:
                 fx.insert_rot3(lin_values, k, R[i])
         return fx.whitened_linear_factors(keys, [J], r0[:, None], W, lin_values)
 
-    def _mag_factors_few(self, ks, R, weights, gate, lin_values, extra_sigma, field) -> list:
+    def _mag_factors_few(self, ks, R, weights, gate, lin_values, extra_sigma, field, stacked=False) -> list:
         """:meth:`mag_factors` in plain floats, keyframe by keyframe, for the few keyframes of an
         online update (numpy's per-call cost made the vectorised path ~6x dearer there): the same
         arithmetic as :func:`~fgfusion.graph.factors.heading_residual_jacobian`,
@@ -191,6 +196,7 @@ class GraphBuilder:
                 fx.insert_rot3(lin_values, key, R[j])
         noise = fx.UNIT_NOISE[1]
         out = []
+        rows = []  # stacked: (key, whitened Jacobian row, whitened right-hand side) per keyframe
         for j, (key, Rj) in enumerate(zip(keys, np.asarray(R, float).tolist())):
             (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rj
             mx, my, mz = m_b[j]
@@ -215,8 +221,13 @@ class GraphBuilder:
             if gate is not None and not gate[j]:
                 w = 1e-12
             W = math.sqrt(w) / sig
+            if stacked:
+                rows.append((key, (W * r20, W * r21, W * r22), -(W * r0)))
+                continue
             jf = gtsam.JacobianFactor(key, np.array([[W * r20, W * r21, W * r22]]), np.array([-(W * r0)]), noise)
             out.append(gtsam.LinearContainerFactor(jf, lin_values))
+        for c in range(0, len(rows), 3):
+            out.append(gtsam.LinearContainerFactor(fx.block_rows_factor(rows[c:c + 3]), lin_values))
         return out
 
     def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict,

@@ -210,6 +210,30 @@ def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Val
     return gtsam.LinearContainerFactor(jf, lin_values)
 
 
+def block_rows_factor(rows) -> gtsam.JacobianFactor:
+    """One JacobianFactor of up to three one-row systems on distinct keys, ``rows`` of
+    ``(key, a (3,), b)`` (already whitened): row j is ``a_j·δ_j = b_j`` (zeros in the other
+    keys' blocks; unit noise): the same Gaussian as the rows' separate factors."""
+    n = len(rows)
+    blocks = np.zeros((n, n, 3))
+    for j, (_, a, _) in enumerate(rows):
+        blocks[j, j] = a
+    b = np.array([r[2] for r in rows])
+    if n == 1:
+        return gtsam.JacobianFactor(rows[0][0], blocks[0], b, UNIT_NOISE[1])
+    if n == 2:
+        return gtsam.JacobianFactor(rows[0][0], blocks[0], rows[1][0], blocks[1], b, unit_noise(2))
+    return gtsam.JacobianFactor(rows[0][0], blocks[0], rows[1][0], blocks[1], rows[2][0], blocks[2], b, UNIT_NOISE[3])
+
+
+def unit_noise(m: int):
+    """GTSAM's unit noise model of dimension m, one per dimension (shared by the factors)."""
+    noise = UNIT_NOISE.get(m)
+    if noise is None:
+        noise = UNIT_NOISE[m] = gtsam.noiseModel.Unit.Create(m)
+    return noise
+
+
 def linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.Values) -> list:
     """``LinearContainerFactor``s of already whitened systems ``Σ_i blocks_i δ_i = b`` (unit
     noise): ``keys`` (M, n) ints (an array or nested lists), ``blocks`` n arrays (M, m, d),

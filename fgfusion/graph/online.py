@@ -13,11 +13,14 @@ from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
 from . import factors as fx
-from .builder import GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
+from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron import online_iron
 from .problem import Problem
 
 FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)
+# iSAM2: the heading rows of each three keyframes of an update in one factor (the same Gaussian, a
+# third of the GTSAM objects). False: a factor per keyframe (the equality test's reference)
+STACK_HEADING_ROWS = True
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
@@ -261,7 +264,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         order), linearised at the current estimate (a keyframe not solved yet: its prediction)."""
         ks = [i for i, _ in items]
         if isinstance(mag, dict):
-            return [mag[i] for i in ks]
+            return [mag[i] for i in ks], 1
         # fixed-lag: the window's estimate in one call (~40 keys) holds them all, the factors copy
         # their linearisation points from it (no Values of Rot3 built: 18 us an insert)
         est = estimate_now() if windowed and ks[-1] <= solved_upto else None
@@ -293,7 +296,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
         lin = nv if ks[0] > solved_upto else est
-        return gb.mag_factors(ks, Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin)
+        stacked = STACK_HEADING_ROWS and not windowed and len(ks) <= FEW_MAG_FACTORS
+        return gb.mag_factors(ks, Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin,
+                              stacked=stacked), (3 if stacked else 1)
 
     predicted: list[int] = []  # keyframes predicted since the last flush_predicted
 
@@ -411,8 +416,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         if not scheduled and (k < K - 1 or not final):
             continue
         if mag_due:
-            for (i, _), f in zip(mag_due, mag_factors_now(mag_due)):
-                new_kinds.append((("m", i), nf.size()))
+            fs, per = mag_factors_now(mag_due)  # (per: keyframes a factor)
+            for c, f in zip(range(0, len(mag_due), per), fs):
+                new_kinds.append((("m", tuple(i for i, _ in mag_due[c:c + per])), nf.size()))
                 nf.add(f)
             mag_due = []
         if heading_free and solved_upto < 0:
@@ -650,12 +656,16 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
     for _ in range(max(1, n_outer - 1)):
         K = prob.n_kf
         Rk = _rot_matrices(est, [X(i) for i in range(K)])
-        mk = np.array([s for kind, s in lin_indices if kind == "m"], int)
+        groups = [g for kind, g in lin_indices if kind == "m"]  # (each a tuple of keyframes: one factor)
         sk = np.array([s for kind, s in lin_indices if kind == "s"], int)
         new_f = {}
-        if mk.size:
-            for s, f in zip(mk, gb.mag_factors(mk, Rk[mk])):
-                new_f[("m", int(s))] = f
+        if groups and max(map(len, groups)) == 1:
+            mk = np.array([g[0] for g in groups], int)
+            for g, f in zip(groups, gb.mag_factors(mk, Rk[mk])):
+                new_f[("m", g)] = f
+        else:  # the stacked rows, three keyframes a factor as they joined
+            for g in groups:
+                new_f[("m", g)], = gb.mag_factors(list(g), Rk[list(g)], stacked=True)
         if sk.size and aligned:
             prob.slam_dR_from_bias(_bias_per_kf(est, prob))
             segs = [int(j) for j in np.unique(prob.slam_drift_key[sk])]

@@ -1,0 +1,72 @@
+"""iSAM2's stacked rows (graph/online.py ``STACK_HEADING_ROWS``: the heading rows of an update's
+three keyframes in one factor) give the estimates of a factor per row: on sim:thesis (with its
+SLAM stream) and on a BROAD trial (no SLAM).
+
+The same Gaussian in fewer factors changes the Bayes tree's cliques, and iSAM2's back-substitution
+stops where a change falls under its wildfire threshold (1e-3 rad by default): the estimates of
+keys away from the newest (the final estimate of old keyframes, the first drift segment's A and C
+reported with each sample) then depend on the tree's shape to within that threshold, whichever
+factors built it. So: the causal track (each keyframe as first solved, at the root; its
+covariance) with the default threshold, and everything with the threshold at 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fgfusion import datasets, estimators
+from fgfusion.bench import cut_sequence
+from fgfusion.graph import online
+
+
+def _angle(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Rotation angle between unit quaternions (rad), exact near 0 (no arccos)."""
+    return 2.0 * np.minimum(np.linalg.norm(qa - qb, axis=-1), np.linalg.norm(qa + qb, axis=-1))
+
+
+def _both(monkeypatch, seq, **options):
+    out = {}
+    for stacked in (False, True):
+        monkeypatch.setattr(online, "STACK_HEADING_ROWS", stacked)
+        out[stacked] = estimators.run("fg-isam2", seq, full=True, **options)
+    return out[False], out[True]
+
+
+def _assert_track_equal(a, b):
+    assert _angle(a.track.quat_wxyz, b.track.quat_wxyz).max() < 1e-9
+    assert _angle(a.keyframe_quat_wxyz, b.keyframe_quat_wxyz).max() < 1e-9
+    np.testing.assert_allclose(b.track.cov, a.track.cov, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(b.keyframe_bias_rad_s, a.keyframe_bias_rad_s, rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def thesis():
+    return datasets.load("sim:thesis")[0]
+
+
+@pytest.fixture(scope="module")
+def broad(data):
+    from fgfusion.io.broad import load
+    return cut_sequence(load(data("broad", "02_undisturbed_slow_rotation_B.hdf5"))[0], 60.0)
+
+
+@pytest.mark.parametrize("wildfire", [None, 0.0])
+def test_stacked_heading_rows_give_the_per_row_estimates_with_a_slam_stream(monkeypatch, thesis, wildfire):
+    a, b = _both(monkeypatch, thesis, **({} if wildfire is None else {"isam2_wildfire_threshold": wildfire}))
+    assert a.info["updates"] == b.info["updates"] and a.q_nav_slam_wxyz is not None
+    _assert_track_equal(a, b)
+    ea, eb = a.track.extras, b.track.extras
+    on = ~np.isnan(ea["q_nav_slam_wxyz"][:, 0])
+    assert on.any() and np.array_equal(on, ~np.isnan(eb["q_nav_slam_wxyz"][:, 0]))
+    tol = 1e-9 if wildfire == 0.0 else 2e-3  # (the wildfire threshold, 1e-3 rad, and its sum over a few keys)
+    for name in ("q_nav_slam_wxyz", "q_imu_cam_wxyz"):
+        assert _angle(ea[name][on], eb[name][on]).max() < tol
+    assert _angle(a.final_keyframe_quat_wxyz, b.final_keyframe_quat_wxyz).max() < (1e-9 if wildfire == 0.0 else 5e-3)
+
+
+def test_stacked_heading_rows_give_the_per_row_estimates_on_broad(monkeypatch, broad):
+    a, b = _both(monkeypatch, broad)
+    _assert_track_equal(a, b)
+    a0, b0 = _both(monkeypatch, broad, isam2_wildfire_threshold=0.0)
+    assert _angle(a0.final_keyframe_quat_wxyz, b0.final_keyframe_quat_wxyz).max() < 1e-9
