@@ -459,3 +459,79 @@ def test_fg_batch_refuses_a_calibration_that_does_not_pay():
     mc = auto.mag_calibration
     assert mc["applied"] == "none" and "clean" not in mc["reason"], mc["reason"]
     assert np.array_equal(auto.track.quat_wxyz, off.track.quat_wxyz)
+
+
+def _soft_magnet(S, t_on=30.0, t_off=150.0):
+    """_magnet_attached with a constant hard iron and a soft iron S too (m = S·m + b while on)."""
+    import dataclasses
+    seq = datasets.load("sim:random", duration_s=180.0, **VARIED)[0]
+    t = seq.imu.t - seq.imu.t[0]
+    on = (t >= t_on) & (t < t_off)
+    mag = np.where(on[:, None], seq.imu.mag @ S.T + B_TRUE, seq.imu.mag)
+    return dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, mag=mag)), (t_on, t_off)
+
+
+def test_heading_free_fit_recovers_the_soft_iron_where_the_attitudes_heading_is_off_per_knot():
+    """graph/iron.fit_heading_free: at the TRUE attitudes turned by a different heading error per
+    5 s knot (±4°, as a graph's gyro-bridged heading is), the whole calibrated vector with one
+    heading offset per knot as a nuisance recovers the true soft and hard iron (S within 0.002,
+    b within 0.3 µT) where the fit that trusts the heading (fit_given_attitudes, the old start)
+    takes the heading errors for iron."""
+    from fgfusion import rotations as rot
+    from fgfusion.graph import iron as gi
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+    S = np.diag([1.02, 1.0, 0.98])
+    seq, (t_on, t_off) = _soft_magnet(S)
+    p, look, _ = mode_params(seq, SmootherParams(use_slam=False), "batch")
+    prob = Problem(seq, p, lookahead_s=look)
+    t = prob.kf_t - prob.kf_t[0]
+    ks = np.flatnonzero(prob.mag_aiding & (t >= t_on + 1.0) & (t < t_off - 1.0))
+    R_true = rot.to_matrix(seq.truth.quat_wxyz[prob.kf_idx])
+    # the Earth's field in the truth's frame: the clean field's mean at the true attitudes
+    clean = np.flatnonzero(prob.mag_aiding & (t < t_on - 1.0))
+    m_n = np.mean(np.einsum("kij,kj->ki", R_true[clean], prob.kf_mag[clean]), axis=0)
+    it = gi.Iron(prob, m_n, gi.THETA_IDENTITY, np.zeros(prob.n_kf, bool), gi._smoothed_regimes,
+                 segment_s=5.0, walk=(1e-4, 4.0))
+    err = np.radians(4.0) * np.sin(np.arange(it.n_knots) * 1.7)  # per knot, up to ±4°
+    up = prob.up
+    Rerr = Rotation.from_rotvec(err[it.j0][:, None] * up).as_matrix()
+    R = Rerr[ks] @ R_true[ks]
+    G, P = prob.iron_design()
+    knots = gi.fit_heading_free(it, R, ks, G, P, gi.THETA_IDENTITY)
+    b, S_est, _ = gi.theta_to_calibration(knots[it.j0[ks[len(ks) // 2]]])
+    assert np.abs(S_est - S).max() < 0.002, S_est
+    assert np.abs(b - B_TRUE).max() < 0.3, b
+    old = gi.fit_given_attitudes(it, R, ks)
+    b_old, S_old, _ = gi.theta_to_calibration(old)
+    assert np.abs(S_old - S).max() > 2 * np.abs(S_est - S).max() or np.abs(b_old - B_TRUE).max() > 1.0, (S_old, b_old)
+
+
+@pytest.mark.needs_data("broad/trials.json")
+def test_fg_batch_recovers_a_synthetic_magnet_on_a_real_trial(data):
+    """A held-out magnet (bench_magcal_broad --tables heldout): BROAD 02 (clean, slow rotation) with
+    a known strong hard and soft iron (b = (−6, −2, 55) µT, S = diag(1.12, 1.02, 1.08)) over 25-65 %
+    of the movement. fg-batch's joint estimate (the reported knot) is within 3.5 µT and 0.025 of
+    the truth and its attitude within 0.25° of the plain graph's. Before the heading-free fit and
+    the held soft iron (graph/iron.fit_heading_free, SOFT_IRON_HOLD) it was 4.56 µT, 0.033 and
+    +0.30° (fails on the old code); now 2.86 µT, 0.019, +0.19°."""
+    import sys
+    from pathlib import Path
+
+    from fgfusion import estimators, metrics
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_magcal_broad import SYNTH_MAGNETS, synthetic_magnet
+    seq = datasets.load(f"broad:{data('broad', 'trials.json').parent}:trials=02")[0]
+    b, S = SYNTH_MAGNETS["strong"]
+    pert, _ = synthetic_magnet(seq, b, S)
+    res = estimators.run("fg-batch", pert, full=True, mag_calibration="auto")
+    mc = res.mag_calibration
+    assert mc["applied"] == "estimated", mc.get("reason")
+    assert np.abs(np.asarray(mc["hard_iron_uT"]) - b).max() < 3.5, mc["hard_iron_uT"]
+    assert np.abs(np.asarray(mc["soft_iron"]) - S).max() < 0.025, mc["soft_iron"]
+    off = estimators.run("fg-batch", pert, mag_calibration="off")
+    mask = seq.meta["score_mask"]
+    e_auto = metrics.score(res.track, seq.truth, mask).total_rmse_deg
+    e_off = metrics.score(off, seq.truth, mask).total_rmse_deg
+    assert e_auto < e_off + 0.25, (e_auto, e_off)

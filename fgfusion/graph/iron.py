@@ -24,8 +24,12 @@ overall scale is observed (the calibrated field must have it).
 
 Stages: (1) the plain graph (the iron regime's keyframes fail its norm and dip gate and are
 bridged on the gyro); (2) the calibration given its attitudes (linear least squares, Cauchy
-re-weighted) on the keyframes the gate refused, which starts θ and the regimes; (3) the joint
-solve. The calibration is kept where it pays (:func:`fgfusion.magnetometer.model.pays` over the iron
+re-weighted) on the keyframes the gate refused, which starts the regimes; (2b) on the regime's
+keyframes, the whole calibrated vector with each knot's heading a nuisance and the magnetometer's
+lag turned back (:func:`fit_heading_free`), which starts the knots and gives the soft iron the
+joint solve holds (``SOFT_IRON_HOLD``; the norm and dip alone, all the joint solve has at speed,
+left S 1-2 % off on BROAD 35/36 and a synthetic magnet on clean trials worse than no calibration:
+docs/magnetometer.md); (3) the joint solve. The calibration is kept where it pays (:func:`fgfusion.magnetometer.model.pays` over the iron
 keyframes), else the plain solution is the result.
 """
 
@@ -47,6 +51,13 @@ THETA_IDENTITY = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 PRIOR_T = 0.5          # σ of T's entries (as the calibration's soft-iron prior)
 PRIOR_C_UT = 100.0     # σ of c (µT; as the hard-iron prior)
 MIN_IRON_KEYFRAMES = 50  # at 10 Hz aiding: 5 s of the iron regime (below: nothing to calibrate on)
+# the heading-free fit's walk of c between successive knots (µT per knot; the start of the joint
+# solve, which re-estimates c with its own walk): BROAD 35/36's magnet, fitted per 5 s at the
+# truth's attitudes, wanders by ±0.3-0.5 µT
+FIT_WALK_C_UT = 0.5
+# σ of the prior that holds the soft iron (T's entries) at the heading-free fit in the joint solve:
+# that fit's S from the plain graph's attitudes and from the truth's differ by <= 0.002 (BROAD 35/36)
+SOFT_IRON_HOLD = 0.002
 LAG_S = 0.015  # the magnetometer's lag behind the gyro (BROAD: 13-15 ms; fgfusion calibrate --mag estimates it)
 
 
@@ -105,6 +116,7 @@ class Iron:
         else:
             self.j0, self.alpha = np.zeros(len(t), int), np.zeros(len(t))
         self.key = self.keys[0]  # the knot whose θ (and marginal) the result reports (set after the solve)
+        self.soft_iron_prior = None  # (T's six entries, σ): the first knot's prior on T, else PRIOR_T about I
 
     @property
     def n_knots(self) -> int:
@@ -271,7 +283,11 @@ class Iron:
 
     def prior(self) -> gtsam.PriorFactorVector:
         sig = np.array([PRIOR_T] * 6 + [PRIOR_C_UT] * 3)
-        return gtsam.PriorFactorVector(self.keys[0], THETA_IDENTITY, gtsam.noiseModel.Diagonal.Sigmas(sig))
+        mean = THETA_IDENTITY
+        if self.soft_iron_prior is not None:  # T where the heading-free fit put it (_joint_solve)
+            mean = np.concatenate([self.soft_iron_prior[0], THETA_IDENTITY[6:]])
+            sig = np.array([self.soft_iron_prior[1]] * 6 + [PRIOR_C_UT] * 3)
+        return gtsam.PriorFactorVector(self.keys[0], mean, gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
 def fit_given_attitudes(iron: Iron, R: np.ndarray, ks: np.ndarray, iterations: int = 8,
@@ -294,6 +310,87 @@ def fit_given_attitudes(iron: Iron, R: np.ndarray, ks: np.ndarray, iterations: i
                                      np.einsum("kia,a->ki", A, theta) - iron.m_n), axis=1) / np.sqrt(3.0)
         w = fx.cauchy_weight(e, 2.0)
     return theta
+
+
+def lagged_design(prob) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Problem.iron_design` with the field turned back by the gyro over the magnetometer's
+    lag (:data:`LAG_S`; none further where the Problem turns a delay of its own, ``mag_delay_s``),
+    for the calibration's fit only: at BROAD 36's ~230 °/s an unturned 15 ms lag moves the hard iron
+    fitted at the truth's attitudes by 0.7 µT and S_xx by 0.01 (b_x 1.22 → 0.49 µT, S_xx 1.027 → 1.016)."""
+    if prob.mag_delay_q is not None:
+        return prob.iron_design()
+    from ..magnetometer.supervisor import delay_rotation
+    q = delay_rotation(prob.t, prob.gyr - prob.char.gyro_bias_rad_s, prob.dt, np.full(len(prob.t), LAG_S))
+    return prob.iron_design(turn_q=q)
+
+
+def fit_heading_free(iron: Iron, R: np.ndarray, ks: np.ndarray, G: np.ndarray, P: np.ndarray,
+                     start: np.ndarray, walk_c_uT: float = FIT_WALK_C_UT, iterations: int = 12) -> np.ndarray:
+    """The knots' θ (n_knots, 9) from keyframes ``ks`` at attitudes R whose heading is trusted only
+    relative, within each knot's segment: the whole calibrated vector ``Rz(δ_j)·R_k·h_k(θ) − m_n``
+    (all three rows with the norm and dip rows' σ) with one heading offset δ_j per segment as a
+    nuisance; T (soft iron) one for the stay, c per knot (linear between knots as
+    :meth:`Iron.theta_per_keyframe`) joined by a walk of ``walk_c_uT`` per segment; Cauchy
+    re-weighted, alternating δ (closed form) and θ (linear). ``G``, ``P``: the keyframes' design
+    (:func:`lagged_design`). Why: the joint solve's heading row is given up at speed (σ ∝ 1 s × |ω|),
+    so its soft iron came from the norm and dip alone, 1-2 % off on BROAD 35/36 — at a 69° dip a
+    1 % scale moves ~0.4 µT of the vertical field across a 16 µT horizontal one."""
+    nk = iron.n_knots
+    A = np.concatenate([np.einsum("kij,kjl->kil", R, G[ks]), -np.einsum("kij,kjl->kil", R, P[ks])], axis=2)
+    j0, al = iron.j0[ks], iron.alpha[ks]
+    seg = j0
+    n_un = 6 + 3 * nk
+    theta = np.asarray(start, float)
+    delta = np.zeros(nk)
+    mn = iron.m_n
+    w = np.ones(len(ks))
+    s_other = 1.0 / np.maximum(np.linalg.norm(iron.whitening(R, ks, theta)[:, 1, :], axis=1), 1e-12)
+    prior = np.zeros(n_un)
+    prior[:6] = 1.0 / PRIOR_T ** 2
+    prior[6:9] = 1.0 / PRIOR_C_UT ** 2
+    prior_mean = np.concatenate([THETA_IDENTITY[:6], np.tile(THETA_IDENTITY[6:], nk)])
+    Hwalk = np.zeros((n_un, n_un))
+    for j in range(nk - 1):
+        a, b = 6 + 3 * j, 6 + 3 * (j + 1)
+        wt = np.eye(3) / walk_c_uT ** 2
+        Hwalk[a:a + 3, a:a + 3] += wt
+        Hwalk[b:b + 3, b:b + 3] += wt
+        Hwalk[a:a + 3, b:b + 3] -= wt
+        Hwalk[b:b + 3, a:a + 3] -= wt
+    x = prior_mean.copy()
+    x[:6] = theta[:6]
+    x[6:] = np.tile(theta[6:], nk)
+    for _ in range(iterations):
+        c, s = np.cos(delta[seg]), np.sin(delta[seg])
+        Rz = np.zeros((len(ks), 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        Ad = Rz @ A
+        M = np.zeros((len(ks), 3, n_un))
+        M[:, :, :6] = Ad[:, :, :6]
+        cols = 6 + 3 * j0[:, None] + np.arange(3)
+        rows = np.arange(len(ks))[:, None]
+        for i in range(3):  # the hard iron on the keyframe's two knots
+            M[rows, i, cols] += (1.0 - al)[:, None] * Ad[:, i, 6:]
+            if nk > 1:
+                M[rows, i, cols + 3] += al[:, None] * Ad[:, i, 6:]
+        sw = np.sqrt(w) / s_other
+        Mw = M * sw[:, None, None]
+        H = np.einsum("kia,kib->ab", Mw, Mw) + np.diag(prior) + Hwalk
+        g = np.einsum("kia,ki->a", Mw, np.broadcast_to(mn, (len(ks), 3)) * sw[:, None]) + prior * prior_mean
+        x = np.linalg.solve(H, g)
+        th_k = np.concatenate([np.broadcast_to(x[:6], (len(ks), 6)),
+                               (1.0 - al)[:, None] * x[6:].reshape(nk, 3)[j0]
+                               + al[:, None] * x[6:].reshape(nk, 3)[np.minimum(j0 + 1, nk - 1)]], axis=1)
+        h = np.einsum("kia,ka->ki", A, th_k)  # R_k·h_k before the offsets
+        wh = w / s_other ** 2
+        cross, dot = np.zeros(nk), np.zeros(nk)
+        np.add.at(cross, seg, wh * (h[:, 0] * mn[1] - h[:, 1] * mn[0]))
+        np.add.at(dot, seg, wh * (h[:, 0] * mn[0] + h[:, 1] * mn[1]))
+        delta = np.arctan2(cross, np.maximum(dot, 1e-12))
+        c, s = np.cos(delta[seg]), np.sin(delta[seg])
+        r = np.stack([c * h[:, 0] - s * h[:, 1], s * h[:, 0] + c * h[:, 1], h[:, 2]], axis=1) - mn
+        w = fx.cauchy_weight(np.linalg.norm(r, axis=1) / s_other / np.sqrt(3.0), 2.0)
+    return np.concatenate([np.broadcast_to(x[:6], (nk, 6)), x[6:].reshape(nk, 3)], axis=1)
 
 
 def _smoothed_regimes(raw, cal, field_uT, raw_norm_uT, rate_hz, dip_err_rad=None):
@@ -396,8 +493,8 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     # throughout, the calibrated field is the only heading reference and one θ keeps it (a loose
     # walk would trade the heading for the iron)
     # (T's walk in proportion to the magnet's field, |b| / |m_n| up to 1: what moves the sensor's
-    # scales is the magnet's field — a weak one, BROAD 35/36's 6-9 uT, barely — while a walk as
-    # loose as a 58 uT magnet's lets each 5 s knot trade soft iron for heading)
+    # scales is the magnet's field; by default ~0 — the soft iron is the heading-free fit's, held by
+    # SOFT_IRON_HOLD: a walk as loose as 0.04 per √s let each 5 s knot trade soft iron for heading)
     # (at least 1 % of it: a walk of zero would make the knots' information infinite)
     walk_t = p.mag_iron_walk_t * float(np.clip(np.linalg.norm(pre.hard_iron_uT) / np.linalg.norm(m_n), 0.01, 1.0))
     iron = Iron(prob, m_n, THETA_IDENTITY, np.zeros(K, bool), _smoothed_regimes, heading_from_iron=not two,
@@ -414,6 +511,15 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     iron.theta0 = theta0
     if two:
         iron.decide(theta0, R)
+        # the start and the soft iron: the whole calibrated vector with each knot's heading a
+        # nuisance, at the plain attitudes with the lag turned back (fit_heading_free); the joint
+        # solve keeps that S (SOFT_IRON_HOLD, the T walk ~0) and re-estimates the hard iron per knot
+        kr = np.flatnonzero(prob.mag_aiding & iron.regime)
+        if len(kr) >= MIN_IRON_KEYFRAMES:
+            G_lag, P_lag = lagged_design(prob)
+            knots0 = fit_heading_free(iron, R[kr], kr, G_lag, P_lag, theta0)
+            iron.theta0 = knots0
+            iron.soft_iron_prior = (knots0[0, :6].copy(), SOFT_IRON_HOLD)
     else:
         iron.regime[ka] = True
         iron.fixed_regime = True

@@ -104,9 +104,12 @@ class SmootherParams:
     # (s; None: one for the whole recording), linear between knots, successive knots joined by a
     # random walk of σ mag_iron_walk_t (T = S⁻¹'s entries, times the magnet's share of the field |b|/|m_n|
     # up to 1: a weak magnet barely moves the sensor's scales) and mag_iron_walk_c_uT (c = S⁻¹·b, µT) per √s
-    # (loose: a taped magnet's field is re-fitted every few seconds from the rotation within them)
+    # (loose: a taped magnet's field is re-fitted every few seconds from the rotation within them;
+    # T's walk ~0 since the soft iron comes from the heading-free fit, graph/iron.fit_heading_free:
+    # 0.04 let each knot trade soft iron for heading — on the held-out synthetic magnets 0.0004 is
+    # 0.93 / 0.81 / 1.36 / 1.35 deg against 0.92 / 0.90 / 1.70 / 1.68: docs/magnetometer.md)
     mag_iron_segment_s: float | None = 5.0
-    mag_iron_walk_t: float = 0.04
+    mag_iron_walk_t: float = 0.0004
     mag_iron_walk_c_uT: float = 4.0
     # --- rest detection (online modes): X_k = X_{k+1} with σ = rest_sigma_rad·√Δt (rad/√s) where
     # the gyro and accelerometer stay within the thresholds for rest_min_s (VQF's rule); 0: off

@@ -471,12 +471,14 @@ class Problem:
             self.mag_norm_ref = float(np.median(self.mag_norm[self.mag_aiding]))
             self.mag_dip_ref = None  # set from the tilt-only initial guess (initial_guess)
 
-    def iron_design(self, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def iron_design(self, rows: np.ndarray | None = None, turn_q: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(G (K, 3, 6), P (K, 3, 3)): the keyframe field calibrated by ``T = S⁻¹`` (six entries
         t) and ``c = S⁻¹·b`` is ``G_k·t − P_k·c`` — the average over the keyframe's window of the
         measured samples' ``T·m_i − c`` rotated into X_k's frame (as :attr:`kf_mag` averages
         ``m_i``: ``kf_mag = G_k·t(I)``); for the calibrated-field factor (factors.py). ``rows``:
-        those keyframes only (live: the new ones; the same numbers as their rows of all)."""
+        those keyframes only (live: the new ones; the same numbers as their rows of all). ``turn_q``
+        (N, 4) wxyz: each sample's field turned by it first, instead of :attr:`mag_delay_q` (the
+        batch calibration's fit turns the magnetometer's lag back: graph/iron.lagged_design)."""
         i, k, rq = self._kf_samples
         lo, hi = 0, self.n_kf
         if rows is not None:
@@ -490,8 +492,9 @@ class Problem:
         K = hi - lo
         w = self.mag_measured[i].astype(float)
         Rq = fx.mat(rq) * w[:, None, None]
-        if self.mag_delay_q is not None:  # the calibrated field turned to its time stamp (the iron turns with the body)
-            Rq = Rq @ fx.mat(self.mag_delay_q[i])
+        turn = self.mag_delay_q if turn_q is None else turn_q
+        if turn is not None:  # the calibrated field turned to its time stamp (the iron turns with the body)
+            Rq = Rq @ fx.mat(turn[i])
         D = np.concatenate([Rq @ fx.soft_iron_design(self.mag_raw[i]), Rq], axis=2)  # (n, 3, 9)
         tot = np.zeros((K, 3, 9))
         np.add.at(tot, k, D)
