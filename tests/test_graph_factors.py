@@ -311,6 +311,44 @@ def test_stacked_heading_rows_are_the_per_keyframe_factors():
                        stacked=True)
 
 
+def test_paired_heading_rows_are_the_per_keyframe_factors():
+    """mag_factors(pairs=True) (the batch's): the rows of consecutive keyframes two by two in one
+    factor, a keyframe without a consecutive neighbour alone; the same Gaussian as the factors one
+    by one (the same augmented Hessian to round-off, at the linearisation point and away from it)."""
+    from fgfusion.graph import builder
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(3, rest_s=4.0, segment_s=4.0)
+    prob = Problem(seq, SmootherParams(rest_s=4.0, mag_delay_s=0.0), lookahead_s=0.0)
+    gb = builder.GraphBuilder(prob)
+    ks = np.array([3, 4, 5, 9, 11, 12, 13, 14, 20, 22, 23, 30])  # runs of 3, 1, 4, 1, 2, 1
+    R = _rand_R(len(ks))
+    lin = gtsam.Values()
+    for k, Rk in zip(ks, R):
+        lin.insert(X(int(k)), gtsam.Rot3(Rk))
+    one = gb.mag_factors(ks, R, lin_values=lin)
+    paired = gb.mag_factors(ks, R, lin_values=lin, pairs=True)
+    assert len(one) == len(ks) and len(paired) == 2 + 1 + 2 + 1 + 1 + 1
+    assert [len(f.keys()) for f in paired] == [2, 1, 1, 2, 2, 1, 2, 1]
+    assert all(int(f.keys()[-1]) - int(f.keys()[0]) <= 1 for f in paired)  # consecutive keyframes only
+    away = gtsam.Values()
+    for k, Rk in zip(ks, R):
+        away.insert(X(int(k)), gtsam.Rot3(Rk @ _exp(RNG.normal(scale=0.05, size=3))))
+    order = gtsam.Ordering()
+    for k in ks:
+        order.push_back(X(int(k)))
+    for at in (lin, away):
+        ga, gp = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
+        for f in one:
+            ga.push_back(f.linearize(at))
+        for f in paired:
+            gp.push_back(f.linearize(at))
+        np.testing.assert_allclose(gp.augmentedHessian(order), ga.augmentedHessian(order), rtol=1e-14, atol=1e-13)
+        assert sum(f.error(at) for f in paired) == pytest.approx(sum(f.error(at) for f in one), rel=1e-14)
+
+
 def test_field_dip_of_a_few_keyframes_equals_the_vectorised_one(monkeypatch):
     """Problem.mag_dip in plain floats (an online update's 1-8 keyframes) gives the vectorised
     path's dips, and both the angle of R·m below the horizontal computed independently."""

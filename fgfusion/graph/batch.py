@@ -141,7 +141,9 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         lin = []
         if prob.use_mag and iron is None:
             ka = kall[prob.mag_aiding]
-            lin += gb.mag_factors(ka, Rk[ka], lin_values=values)
+            # the rows of consecutive keyframes in pairs (half the factors to build, linearise and
+            # eliminate; the iron path's split changes per pass, so one row per factor there)
+            lin += gb.mag_factors(ka, Rk[ka], lin_values=values, pairs=True)
         elif prob.use_mag:  # the clean regime's heading factors, then the iron regime's
             theta = iron.theta_of(values)  # each keyframe's
             if it > 0:

@@ -129,7 +129,7 @@ class GraphBuilder:
 
     def mag_factors(self, ks: np.ndarray, R: np.ndarray, weights: bool = True, gate=None,
                     lin_values: gtsam.Values | None = None, extra_sigma=None, field=None,
-                    stacked: bool = False) -> list:
+                    stacked: bool = False, pairs: bool = False) -> list:
         """Linearised heading factors for keyframes ``ks`` at orientations R (len(ks), 3, 3);
         ``gate`` (bool per keyframe): the disturbance decisions, else the batch's gate;
         ``extra_sigma`` (rad per keyframe): added to the heading σ, linearly (the one σ rule:
@@ -139,7 +139,9 @@ class GraphBuilder:
         ``field`` (len(ks), 3): the body field to use instead of the raw keyframe field (the online
         calibration's, graph/iron.OnlineIron); ``stacked`` (at most FEW_MAG_FACTORS keyframes):
         the rows of each three consecutive keyframes in one factor (the same Gaussian, a third of
-        the GTSAM objects: iSAM2's update of three keyframes)."""
+        the GTSAM objects: iSAM2's update of three keyframes); ``pairs`` (more keyframes: the
+        batch's): the rows of consecutive keyframes two by two in one factor
+        (:func:`~fgfusion.graph.factors.paired_rows_factors`: the same Gaussian, half the objects)."""
         if len(ks) <= FEW_MAG_FACTORS:
             return self._mag_factors_few(ks, R, weights, gate, lin_values, extra_sigma, field, stacked)
         if stacked:
@@ -163,12 +165,14 @@ class GraphBuilder:
         elif p.mag_gate_norm or p.mag_gate_dip_rad:
             w = np.where(prob.mag_gate(R, ks), w, 1e-12)
         W = (np.sqrt(w) / sig)[:, None, None]
-        keys = [[X(k)] for k in np.asarray(ks).tolist()]
+        xk = (np.uint64(X(0)) + ks.astype(np.uint64)).tolist()
         if lin_values is None:
             lin_values = gtsam.Values()
-            for i, (k,) in enumerate(keys):
-                fx.insert_rot3(lin_values, k, R[i])
-        return fx.whitened_linear_factors(keys, [J], r0[:, None], W, lin_values)
+            fx.insert_rot3s(lin_values, xk, R)
+        if pairs:  # the whitening as whitened_linear_factors' (the same products)
+            w1 = W[:, 0, 0]
+            return fx.paired_rows_factors(xk, ks, w1[:, None] * J[:, 0, :], -(w1 * r0), lin_values)
+        return fx.whitened_linear_factors([[k] for k in xk], [J], r0[:, None], W, lin_values)
 
     def _mag_factors_few(self, ks, R, weights, gate, lin_values, extra_sigma, field, stacked=False) -> list:
         """:meth:`mag_factors` in plain floats, keyframe by keyframe, for the few keyframes of an

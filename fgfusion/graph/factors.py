@@ -234,6 +234,39 @@ def unit_noise(m: int):
     return noise
 
 
+def paired_rows_factors(keys, ks: np.ndarray, a: np.ndarray, b: np.ndarray, lin_values: gtsam.Values) -> list:
+    """``LinearContainerFactor``s of one-row whitened systems ``a_i·δ_i = b_i`` on ``keys[i]``
+    (keyframe ``ks[i]``; ``a`` (M, 3), ``b`` (M,), unit noise), those of consecutive keyframes
+    (``ks[i+1] = ks[i] + 1``) two by two in one factor, each row zero in the other's block: the same
+    Gaussian in half the GTSAM objects (the batch's heading rows), in the rows' order; consecutive
+    keyframes already share their AHRS factor, so the pairs add no fill to the elimination."""
+    M = len(ks)
+    nxt = np.append(np.diff(np.asarray(ks, int)) == 1, False).tolist()
+    first, i = [], 0
+    while i < M:  # greedy: i with i + 1 where they are consecutive, else i alone
+        first.append(i)
+        i += 2 if nxt[i] else 1
+    first = np.array(first, int)
+    two = np.append(first[1:], M) - first == 2
+    f = first[two]
+    A1 = np.zeros((len(f), 2, 3))
+    A2 = np.zeros((len(f), 2, 3))
+    A1[:, 0], A2[:, 1] = a[f], a[f + 1]
+    b2 = np.stack([b[f], b[f + 1]], axis=1)
+    a1 = a[:, None, :]
+    b1 = b[:, None]
+    n1, n2 = UNIT_NOISE[1], unit_noise(2)
+    jf, lcf = gtsam.JacobianFactor, gtsam.LinearContainerFactor
+    out, p = [], 0
+    for i, pair in zip(first.tolist(), two.tolist()):
+        if pair:
+            out.append(lcf(jf(keys[i], A1[p], keys[i + 1], A2[p], b2[p], n2), lin_values))
+            p += 1
+        else:
+            out.append(lcf(jf(keys[i], a1[i], b1[i], n1), lin_values))
+    return out
+
+
 def linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.Values) -> list:
     """``LinearContainerFactor``s of already whitened systems ``Σ_i blocks_i δ_i = b`` (unit
     noise): ``keys`` (M, n) ints (an array or nested lists), ``blocks`` n arrays (M, m, d),
