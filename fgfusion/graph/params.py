@@ -107,7 +107,7 @@ class SmootherParams:
     # (loose: a taped magnet's field is re-fitted every few seconds from the rotation within them;
     # T's walk ~0 since the soft iron comes from the heading-free fit, graph/iron.fit_heading_free:
     # 0.04 let each knot trade soft iron for heading — on the held-out synthetic magnets 0.0004 is
-    # 0.93 / 0.81 / 1.36 / 1.35 deg against 0.92 / 0.90 / 1.70 / 1.68: docs/magnetometer.md)
+    # 0.79 / 0.79 / 1.49 / 1.47 deg against 0.92 / 0.90 / 1.70 / 1.68: docs/magnetometer.md)
     mag_iron_segment_s: float | None = 5.0
     mag_iron_walk_t: float = 0.0004
     mag_iron_walk_c_uT: float = 4.0
