@@ -119,18 +119,26 @@ def magnet_table(data, trials, peers, batch_only=False):
 # one like 32 (~ 60 uT)
 SYNTH_MAGNETS = {"weak": (np.array([3.0, -2.0, -7.0]), np.diag([1.015, 1.0, 0.985])),
                  "strong": (np.array([-6.0, -2.0, 55.0]), np.diag([1.12, 1.02, 1.08]))}
+# and the strong one shifting on the board: its hard iron wanders by (2, −1.5, 1)·sin(2π t / 40 s)
+# about b (BROAD 32/33's per-5 s hard iron at the truth wanders by ±1-2 µT); the b error is then
+# against the stay's mean
+SHIFT_UT, SHIFT_PERIOD_S = np.array([2.0, -1.5, 1.0]), 40.0
 HELD_OUT = "02+07+21"
 
 
-def synthetic_magnet(seq, b, S, start=0.25, stop=0.65):
-    """``seq`` with ``m = S·m + b`` over [start, stop] of its movement's span (fractions)."""
+def synthetic_magnet(seq, b, S, start=0.25, stop=0.65, shift_uT=None):
+    """``seq`` with ``m = S·m + b`` over [start, stop] of its movement's span (fractions); with
+    ``shift_uT`` b wanders by ``shift_uT·sin(2π (t − t_on) / SHIFT_PERIOD_S)`` (a magnet shifting)."""
     import dataclasses
     t = seq.imu.t
     mv = np.flatnonzero(np.asarray(seq.meta["score_mask"], bool))
     t0, t1 = t[mv[0]], t[mv[-1]]
     on = (t >= t0 + start * (t1 - t0)) & (t <= t0 + stop * (t1 - t0))
     mag = seq.imu.mag.copy()
-    mag[on] = mag[on] @ S.T + b
+    bt = np.broadcast_to(b, (on.sum(), 3))
+    if shift_uT is not None:
+        bt = bt + np.outer(np.sin(2 * np.pi * (t[on] - t[on][0]) / SHIFT_PERIOD_S), shift_uT)
+    mag[on] = mag[on] @ S.T + bt
     return dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, mag=mag)), on
 
 
@@ -141,8 +149,9 @@ def heldout_table(data, trials):
     rows = []
     for seq in datasets.load(f"broad:{data}:trials={trials}"):
         clean = _total(estimators.run("fg-batch", seq, mag_calibration="off"), seq)
-        for name, (b, S) in SYNTH_MAGNETS.items():
-            pert, on = synthetic_magnet(seq, b, S)
+        for name, (b, S, shift) in [(n, (b, S, None)) for n, (b, S) in SYNTH_MAGNETS.items()] + [
+                ("strong shifting", (*SYNTH_MAGNETS["strong"], SHIFT_UT))]:
+            pert, on = synthetic_magnet(seq, b, S, shift_uT=shift)
             off = _total(estimators.run("fg-batch", pert, mag_calibration="off"), seq)
             res = estimators.run("fg-batch", pert, full=True, mag_calibration="auto")
             mc = res.mag_calibration
