@@ -16,7 +16,7 @@ from fgfusion.graph import batch
 from fgfusion.graph.batch import _batch, _marginals_bayes_tree
 from fgfusion.graph.builder import KEY_A, KEY_C
 from fgfusion.graph.marginals import chain_marginals
-from fgfusion.graph.params import SLAM_DRIFT_DEFAULT, SmootherParams
+from fgfusion.graph.params import SmootherParams
 from fgfusion.graph.problem import Problem
 from fgfusion.sim.thesis import simulate_thesis
 
@@ -90,8 +90,6 @@ def test_a_graph_that_is_no_chain_is_left_to_the_bayes_tree():
 
 def _batch_graph(seq, **kw):
     p = replace(SmootherParams(**kw), mag_delay_s=0.0)
-    if p.slam_drift_rad_per_sqrt_s is None:
-        p = replace(p, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
     prob = Problem(seq, p)
     out = _batch(prob, {})
     keys = [X(k) for k in range(prob.n_kf)] + [B(int(j)) for j in np.unique(prob.bias_of_kf)]

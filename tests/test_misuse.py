@@ -2,6 +2,8 @@
 for any error (a bug's traceback only with --debug); the registry gives the
 smoother's whole result; every method starts from the same per-sequence facts."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -150,6 +152,34 @@ def test_the_slam_heading_walk_default_is_one_per_profile_and_mode():
         assert getattr(Problem(real, SmootherParams(covariance=False), lookahead_s=look).p, walk) == want, mode
         given = SmootherParams(covariance=False, slam_heading_walk_rad_per_sqrt_s=0.01)
         assert getattr(Problem(real, mode_params(real, given, mode)[0], lookahead_s=look).p, walk) == 0.01
+
+
+def test_the_slam_drift_default_is_one_per_mode():
+    # one default (params.SLAM_DRIFT_DEFAULT): a chain in batch and full-history iSAM2, none in the
+    # windowed modes (fixed-lag, iSAM2 with isam2_history_s), for smooth() (mode_params) as for a
+    # Problem built from its params; a value given is kept, and a windowed mode refuses one > 0
+    from fgfusion.graph.params import DEG
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+    real, sim = _plain({}), _plain({"sim": True})
+    drift = "slam_drift_rad_per_sqrt_s"
+    for seq in (real, sim):
+        assert getattr(SmootherParams().resolved(seq), drift) == 0.05 * DEG
+        assert getattr(SmootherParams().resolved(seq, online=True), drift) == 0.05 * DEG
+        assert getattr(SmootherParams().resolved(seq, online=True, windowed=True), drift) == 0.0
+    cases = (("batch", {}, 0.05 * DEG), ("isam2", {}, 0.05 * DEG), ("isam2", {"isam2_history_s": 5.0}, 0.0),
+             ("fixed_lag", {}, 0.0))
+    for mode, kw, want in cases:
+        p, look, _ = mode_params(real, SmootherParams(covariance=False, **kw), mode)
+        assert getattr(p, drift) == want, (mode, kw)
+        assert getattr(Problem(real, p, lookahead_s=look).p, drift) == want, (mode, kw)
+        given = SmootherParams(covariance=False, slam_drift_rad_per_sqrt_s=0.0, **kw)
+        assert getattr(mode_params(real, given, mode)[0], drift) == 0.0
+        if want:
+            assert getattr(mode_params(real, replace(given, slam_drift_rad_per_sqrt_s=0.01), mode)[0], drift) == 0.01
+        else:
+            with pytest.raises(ValueError, match=drift):
+                mode_params(real, replace(given, slam_drift_rad_per_sqrt_s=0.01), mode)
 
 
 def test_one_setup_resolver_gives_every_method_the_same_facts():

@@ -19,7 +19,11 @@ from ..sequence_setup import G  # the one gravity constant
 log = logging.getLogger(__name__)
 
 DEG = np.pi / 180.0
-SLAM_DRIFT_DEFAULT = 0.05 * DEG  # rad/√s, the camera-side drift chain's density (batch, iSAM2)
+# slam_drift_rad_per_sqrt_s when None (its one default; SmootherParams.resolved applies it), rad/√s:
+# the camera-side drift chain in batch and full-history iSAM2; none in the windowed modes (fixed-lag,
+# iSAM2 with isam2_history_s), which refuse one: GTSAM's IncrementalFixedLagSmoother fails on a
+# marginalised drift chain (borglab/gtsam#1752)
+SLAM_DRIFT_DEFAULT = {"full_history": 0.05 * DEG, "windowed": 0.0}
 
 
 @dataclass
@@ -125,9 +129,8 @@ class SmootherParams:
     align_prior_sigma_rad: float = 0.5      # loose priors on A and C at their initial guesses
     # SLAM drift: the camera-side rotation C_j = C·Exp(d(t)) walks (Rot3 chain, one key per
     # slam_drift_every_s); C_0 (the SLAM's first frame, where a SLAM has no drift yet) is the mount.
-    # 0 disables it (one constant C). None: SLAM_DRIFT_DEFAULT in batch and full-history iSAM2, 0 in
-    # the windowed modes (fixed-lag, iSAM2 with isam2_history_s), which refuse a value > 0: GTSAM's
-    # IncrementalFixedLagSmoother fails on a marginalised drift chain (borglab/gtsam#1752)
+    # 0 disables it (one constant C). None: SLAM_DRIFT_DEFAULT (in batch and full-history iSAM2 a
+    # chain, 0 in the windowed modes: fixed-lag, iSAM2 with isam2_history_s, which refuse a value > 0)
     slam_drift_rad_per_sqrt_s: float | None = None
     slam_drift_every_s: float = 1.0
     # A_j links (with the drift chain): stiff, so A is constant in effect while no single key touches
@@ -206,11 +209,13 @@ class SmootherParams:
         check_fields(cls, options, "smoother")
         return cls(**options)
 
-    def resolved(self, sequence=None, online: bool = False) -> SmootherParams:
+    def resolved(self, sequence=None, online: bool = False, windowed: bool = False) -> SmootherParams:
         """A copy with every profile-dependent ``None`` field set from the profile
         (``profile="auto"``: "sim" if ``sequence.meta`` holds ``"sim"``, else "real");
         ``online``: for an online mode (a look-ahead: fg-isam2, fg-fixed-lag), whose defaults
-        differ where SLAM_HEADING_WALK_DEFAULT says."""
+        differ where SLAM_HEADING_WALK_DEFAULT says; ``windowed``: for a windowed mode (fixed-lag,
+        iSAM2 with ``isam2_history_s``), where SLAM_DRIFT_DEFAULT says (``smoother.mode_params``
+        passes both; a Problem alone knows only ``online``)."""
         from dataclasses import replace
         prof = self.profile
         if prof == "auto":
@@ -221,8 +226,8 @@ class SmootherParams:
             vals["acc_offset"] = setup.acc_offset_mode(sequence, "auto")
         if self.slam_heading_walk_rad_per_sqrt_s is None:
             vals["slam_heading_walk_rad_per_sqrt_s"] = SLAM_HEADING_WALK_DEFAULT["online" if online else "batch"][prof]
-        if self.slam_drift_rad_per_sqrt_s is None:  # smooth() resolves it per mode first
-            vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT
+        if self.slam_drift_rad_per_sqrt_s is None:
+            vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT["windowed" if windowed else "full_history"]
         if not vals and prof == self.profile:
             return self  # resolved already (live resolves once; a copy costs a validation, ~1 ms)
         out = replace(self, profile=prof, **vals)

@@ -42,7 +42,7 @@ from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey, imu_rate
 from .iron import theta_to_calibration
 from .online import _online
-from .params import SLAM_DRIFT_DEFAULT, Characterisation, SmootherParams, default_lookahead_s
+from .params import Characterisation, SmootherParams, default_lookahead_s
 from .problem import Problem
 
 __all__ = ["MODES", "SmootherResult", "smooth"]
@@ -87,16 +87,15 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
     rest window (s) or None): shared by :func:`smooth` and the live graph
     (``fgfusion.device.live_graph``)."""
     drift = params.slam_drift_rad_per_sqrt_s
-    if mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None):
+    windowed = mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None)
+    if windowed and drift:
         # GTSAM 4.3's IncrementalFixedLagSmoother fails on the marginalised drift chain
         # ("Requested to eliminate a key that is not in the factors", borglab/gtsam#1752): the
         # windowed modes keep one constant C, whose marginal prior then carries the drift
-        if drift:
-            raise ValueError(f"slam_drift_rad_per_sqrt_s: the {mode} mode (a fixed-lag window) supports "
-                             f"no SLAM drift chain (GTSAM #1752); leave it unset or 0, got {drift}")
-        params = replace(params, slam_drift_rad_per_sqrt_s=0.0)
-    elif drift is None:
-        params = replace(params, slam_drift_rad_per_sqrt_s=SLAM_DRIFT_DEFAULT)
+        raise ValueError(f"slam_drift_rad_per_sqrt_s: the {mode} mode (a fixed-lag window) supports "
+                         f"no SLAM drift chain (GTSAM #1752); leave it unset or 0, got {drift}")
+    # the profile's and the mode's defaults (params.SLAM_DRIFT_DEFAULT, SLAM_HEADING_WALK_DEFAULT)
+    params = params.resolved(sequence, online=mode != "batch", windowed=windowed)
     prep_s = None
     if mode != "batch":
         # the rest window as an online method knows it, decided on a prefix (its preparation)
