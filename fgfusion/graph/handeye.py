@@ -46,14 +46,33 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
             q_ic = prob.slam_alignment.q_imu_cam_wxyz
     C = fx.mat(q_ic)
     worlds = {}
+    q_gyro = None  # the keyframes' gyro-and-gravity orientations (the tilt pass), when a residual needs them
     for r in np.unique(prob.slam_reinit[idx]):
         m = prob.slam_reinit[idx] == r
         wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity=gravity)
         worlds[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
-        if np.degrees(wn["rms_rad"]) > WARN_RESIDUAL_DEG:
-            log.warning("%s: SLAM alignment residual %.1f° on segment %d (check the quaternion order, "
-                        "body vs camera poses, the SLAM's frame)", prob.seq.name,
-                        np.degrees(wn["rms_rad"]), int(r))
+        res_deg = float(np.degrees(wn["rms_rad"]))
+        if res_deg <= WARN_RESIDUAL_DEG:
+            continue
+        # the residual says X·C·Z⁻¹ is not one rotation: either the SLAM stream is misread, or the
+        # keyframes' heading is not the gyro's (a magnetometer with uncalibrated iron bends it as the
+        # body turns; the batch's first guess and the online history use it). The same fit on the
+        # orientations without the magnetometer (the causal tilt pass: gyro and gravity; its heading
+        # drifts with the gyro only) tells the two apart
+        gyro_deg = None
+        if prob.use_mag:
+            if q_gyro is None:
+                q_gyro = rot.from_matrix(prob.slam_imu_at(prob._tilt_pass(), idx))
+            gyro_deg = float(np.degrees(estimate_world_to_nav(q_gyro[m], q_sc[m], q_ic, gravity=gravity)["rms_rad"]))
+        if gyro_deg is not None and gyro_deg <= WARN_RESIDUAL_DEG:
+            log.warning("%s: SLAM alignment residual %.1f° on segment %d with the magnetometer's heading, "
+                        "%.1f° on the gyro's: the magnetometer disagrees with the gyro and the SLAM "
+                        "(uncalibrated hard/soft iron or a disturbance); the SLAM stream agrees with the IMU",
+                        prob.seq.name, res_deg, int(r), gyro_deg)
+        else:
+            log.warning("%s: SLAM alignment residual %.1f° on segment %d%s (check the quaternion order, "
+                        "body vs camera poses, the SLAM's frame)", prob.seq.name, res_deg, int(r),
+                        "" if gyro_deg is None else f", {gyro_deg:.1f}° on the gyro's heading alone")
     if segments is not None:
         segments.update(worlds)
     return worlds[int(prob.slam_reinit[idx][0])], C, True
