@@ -138,15 +138,17 @@ def _plain(meta, n=400, rate=100.0):
 
 def test_the_slam_heading_walk_default_is_one_per_profile_and_mode():
     # one default (params.SLAM_HEADING_WALK_DEFAULT), the same for smooth(), the live graph and a
-    # Problem built directly: "estimate" only in batch on recordings; a value given is kept
+    # Problem built directly: "estimate" in batch on recordings, "camera-rate" online (fg-fixed-lag
+    # has no A chain to walk); a value given is kept
     from fgfusion.graph.problem import Problem
     from fgfusion.graph.smoother import mode_params
     real, sim = _plain({}), _plain({"sim": True})
     walk = "slam_heading_walk_rad_per_sqrt_s"
     assert getattr(SmootherParams().resolved(real), walk) == "estimate"
     assert getattr(SmootherParams().resolved(sim), walk) == 0.0
-    assert getattr(SmootherParams().resolved(real, online=True), walk) == 0.0
-    for mode, want in (("batch", "estimate"), ("isam2", 0.0), ("fixed_lag", 0.0)):
+    assert getattr(SmootherParams().resolved(real, online=True), walk) == "camera-rate"
+    assert getattr(SmootherParams().resolved(sim, online=True), walk) == 0.0
+    for mode, want in (("batch", "estimate"), ("isam2", "camera-rate"), ("fixed_lag", "camera-rate")):
         p, look, _ = mode_params(real, SmootherParams(covariance=False), mode)
         assert getattr(Problem(real, p, lookahead_s=look).p, walk) == want, mode
         assert getattr(Problem(real, SmootherParams(covariance=False), lookahead_s=look).p, walk) == want, mode

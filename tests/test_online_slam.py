@@ -151,3 +151,32 @@ def test_slam_heading_walk_estimate_from_the_poses_against_the_gyro(camera_rate,
     on = Problem(camera_rate, p, lookahead_s=0.0).slam_heading_walk
     vals = np.array([on[j] for j in sorted(on)])
     assert vals[0] == 0.0 and np.all(vals[20:] > 0) and abs(vals[-1] - cam[max(cam)]) < 0.02 / deg
+
+
+def test_camera_rate_heading_walk_from_the_first_link_only_on_camera_rate_poses(camera_rate, data_root, data):
+    """fg-isam2's default ``"camera-rate"``: a 20 Hz tracker's poses get the fixed walk on every A
+    link, from the first (decided on the poses known when it joins: causal); a keyframe-rate
+    (~1.5 Hz, bundle-adjusted) stream none — the keyframe runs as before."""
+    from fgfusion.graph.params import SLAM_HEADING_WALK_CAMERA_RATE
+    p = SmootherParams(covariance=False).resolved(camera_rate, online=True)
+    assert p.slam_heading_walk_rad_per_sqrt_s == "camera-rate"
+    on = Problem(camera_rate, p, lookahead_s=0.0)
+    keys = sorted(on.slam_heading_walk)
+    assert len(keys) > 90 and set(on.slam_heading_walk.values()) == {SLAM_HEADING_WALK_CAMERA_RATE}
+    # the decision reads the poses known when the first link joins (~1 s of the stream): a cut there
+    first = int(np.searchsorted(on.slam_drift_key, keys[1]))
+    assert on.slam_known_t[first] - on.slam_t[0] < 2.0
+    kf = Problem(_load(data_root, data, KEYFRAME_RATE, "body"), p, lookahead_s=0.0)
+    assert kf.slam_heading_walk is None
+
+
+def test_isam2_at_or_below_the_slam_on_the_camera_rate_run(camera_rate):
+    """Issue 30 item 2 on the dev camera-rate run: fg-isam2 over the SLAM's span at or below the
+    SLAM (best constant heading). Old code (a stiff SLAM world: the heading follows the SLAM's slow
+    heading error, 0.94° against its 0.74°): 1.350° against 1.259° (1.07x); now 1.233° (0.98x),
+    its heading 0.76°."""
+    slam = estimators.run("slam", camera_rate, sync="own-time")
+    span = (camera_rate.truth.t >= slam.t[0]) & (camera_rate.truth.t <= slam.t[-1])
+    ref = metrics.score(slam, camera_rate.truth, span, align_heading=True).total_rmse_deg
+    est = metrics.score(estimators.run("fg-isam2", camera_rate), camera_rate.truth, span, align_heading=True)
+    assert est.total_rmse_deg < 0.99 * ref

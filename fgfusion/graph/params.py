@@ -140,7 +140,10 @@ class SmootherParams:
     # the A chain's walk about the nav vertical (rad/√s; needs the drift chain): the SLAM's heading
     # error wanders (camera-rate VI-SLAM: its relative heading over 1-2 s ~0.4°/√s worse than the
     # gyro's); "estimate": measured from the poses against the gyro (Problem._slam_heading_walk,
-    # causal online); 0: stiff (off); None: SLAM_HEADING_WALK_DEFAULT (by profile, batch or online)
+    # causal online); "camera-rate": SLAM_HEADING_WALK_CAMERA_RATE from the SLAM's first link where
+    # its poses come at a camera's rate (>= SLAM_CAMERA_RATE_HZ: a frame-to-frame tracker's heading
+    # walks), stiff on a keyframe-rate stream (bundle-adjusted: as good as the gyro's over seconds);
+    # 0: stiff (off); None: SLAM_HEADING_WALK_DEFAULT (by profile, batch or online)
     slam_heading_walk_rad_per_sqrt_s: str | float | None = None
     handeye_min_rotation_rad: float = 10 * DEG  # online modes: camera rotation of the pairs for C's causal estimate
     # iSAM2 (full history), an estimated mount: all SLAM factors linearised again at the current
@@ -282,8 +285,9 @@ class SmootherParams:
         if not self.slam_offset_wait_s >= 0:
             raise ValueError(f"slam_offset_wait_s: expected >= 0 s, got {self.slam_offset_wait_s}")
         w = self.slam_heading_walk_rad_per_sqrt_s
-        if w is not None and w != "estimate" and (isinstance(w, str) or not w >= 0):
-            raise ValueError(f"slam_heading_walk_rad_per_sqrt_s: expected 'estimate' or >= 0 rad/√s, got {w!r}")
+        if w is not None and w not in HEADING_WALK_RULES and (isinstance(w, str) or not w >= 0):
+            raise ValueError(f"slam_heading_walk_rad_per_sqrt_s: expected 'estimate', 'camera-rate' or >= 0 rad/√s, "
+                             f"got {w!r}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
@@ -321,9 +325,18 @@ PROFILES = {
 # batch on recordings "estimate", the walk measured from the whole stream (camera-rate runs 1 / 2* / 4*
 # 1.069 / 1.288 / 0.865 -> 0.919 / 0.908 / 0.783 deg, keyframe-rate mean 0.889 -> 0.871); off on the
 # simulator, whose SLAM error is no walk by construction (sim:thesis's A 0.50 -> 0.53 deg with it);
-# off in the online modes (fg-isam2, fg-fixed-lag): the causal estimate's early values scatter the
-# camera runs (docs/smoother.md)
-SLAM_HEADING_WALK_DEFAULT = {"batch": {"real": "estimate", "sim": 0.0}, "online": {"real": 0.0, "sim": 0.0}}
+# online on recordings "camera-rate" (fg-isam2; fg-fixed-lag has no A chain): the causal estimate's
+# early values scatter the camera runs (a walk switched on mid-stream locks the heading at the SLAM's
+# error of that moment), a fixed walk from the first link does not (docs/smoother.md)
+SLAM_HEADING_WALK_DEFAULT = {"batch": {"real": "estimate", "sim": 0.0}, "online": {"real": "camera-rate", "sim": 0.0}}
+HEADING_WALK_RULES = ("estimate", "camera-rate")
+# "camera-rate": the walk (rad/√s) and the pose rate (Hz) from which a stream counts as camera-rate.
+# 0.45 deg/√s chosen on camera-rate run 1 (dev) from 0.15-0.6, where runs 1 / 2* / 4* move smoothly
+# (1.065 / 1.066 / 1.074 x the SLAM at 0.15 -> 0.979 / 0.979 / 1.064 at 0.45 -> 0.988 / 0.958 / 1.088 at
+# 0.6); the streams' relative heading error against the truth grows ~0.4 deg/√s from 1 to 2 s. 10 Hz:
+# EuRoC's camera-rate runs are 20 Hz, its keyframe-rate ones ~1.5 Hz
+SLAM_HEADING_WALK_CAMERA_RATE = 0.45 * DEG
+SLAM_CAMERA_RATE_HZ = 10.0
 
 
 @dataclass

@@ -747,6 +747,8 @@ class Problem:
         keys = np.unique(self.slam_drift_key)
         if spec is None or spec == 0 or len(keys) < 2:
             return None
+        if spec == "camera-rate":
+            return self._camera_rate_walk(keys)
         if spec != "estimate":
             return {int(j): float(spec) for j in keys}
         ts, n = self.slam_t, len(self.slam_t)
@@ -795,6 +797,24 @@ class Problem:
             slope = (m * she - sh * se) / max(m * shh - sh * sh, 1e-300)
             out[jj] = float(np.sqrt(max(slope - q_gyro, 0.0)))
         return out
+
+    def _camera_rate_walk(self, keys: np.ndarray) -> dict | None:
+        """``"camera-rate"``: SLAM_HEADING_WALK_CAMERA_RATE on every link where the SLAM's poses
+        come at a camera's rate, None (stiff) where they do not. The rate: the median interval of
+        the poses known when the first link (into keys[1]) joins (online: ``slam_known_t``, causal;
+        batch: the whole stream's), so the walk holds from the first link (switched on later, it
+        locks the heading at the SLAM's error of that moment: docs/smoother.md)."""
+        from .params import SLAM_CAMERA_RATE_HZ, SLAM_HEADING_WALK_CAMERA_RATE
+        ts = self.slam_t
+        if self.lookahead_s is None:
+            known = np.ones(len(ts), bool)
+        else:
+            first = int(np.searchsorted(self.slam_drift_key, keys[1]))
+            known = self.slam_known_t <= self.slam_known_t[first]
+        dt = np.diff(ts[known])
+        if len(dt) < 2 or not np.median(dt) <= 1.0 / SLAM_CAMERA_RATE_HZ:
+            return None
+        return {int(j): SLAM_HEADING_WALK_CAMERA_RATE for j in keys}
 
     def slam_dR_from_bias(self, bias):
         """δR from the keyframe to each SLAM time with bias (3,) or (K, 3)."""
