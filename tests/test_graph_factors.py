@@ -349,6 +349,52 @@ def test_paired_heading_rows_are_the_per_keyframe_factors():
         assert sum(f.error(at) for f in paired) == pytest.approx(sum(f.error(at) for f in one), rel=1e-14)
 
 
+def test_stacked_slam_rows_are_the_per_sample_factors():
+    """slam_factors(runs=slam_runs(ss)): the samples of one keyframe and drift segment in one
+    factor carry the same Gaussian as a factor per sample (the same augmented Hessian over every
+    key, at the linearisation point and away from it), one factor per run of shared keys."""
+    from fgfusion.graph import builder
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(0)
+    prob = Problem(seq, SmootherParams(mag_delay_s=0.0, slam_drift_rad_per_sqrt_s=1e-3), lookahead_s=0.0)
+    gb = builder.GraphBuilder(prob)
+    kf, dk = prob.slam_kf, prob.slam_drift_key
+    # a span with keyframes holding one, two and three samples, across a drift segment's end
+    j = int(np.flatnonzero(np.diff(dk) > 0)[2])
+    ss = np.arange(j - 12, j + 12)
+    runs = gb.slam_runs(ss)
+    assert len(runs) == len({(int(a), int(b)) for a, b in zip(kf[ss], dk[ss])}) < len(ss)
+    assert np.bincount(np.diff(np.r_[runs, len(ss)])).nonzero()[0].tolist()[-1] >= 2
+    segs = np.unique(dk[ss]).tolist()
+    Xk, As, Cs = _rand_R(len(ss)), {s: _rand_R() for s in segs}, {s: _rand_R() for s in segs}
+    Xk = Xk[np.searchsorted(kf[ss], kf[ss])]  # one orientation per keyframe
+    one = gb.slam_factors(ss, Xk, As, Cs)
+    stacked = gb.slam_factors(ss, Xk, As, Cs, runs=runs)
+    assert len(one) == len(ss) and len(stacked) == len(runs)
+    lin, away = gtsam.Values(), gtsam.Values()
+    keys = [X(int(k)) for k in np.unique(kf[ss])] + [builder.akey(s) for s in segs] + [builder.ckey(s) for s in segs]
+    for i in np.unique(kf[ss], return_index=True)[1]:
+        lin.insert(X(int(kf[ss][i])), gtsam.Rot3(Xk[i]))
+    for s in segs:
+        lin.insert(builder.akey(s), gtsam.Rot3(As[s]))
+        lin.insert(builder.ckey(s), gtsam.Rot3(Cs[s]))
+    for key in keys:
+        away.insert(key, lin.atRot3(key).compose(gtsam.Rot3.Expmap(RNG.normal(scale=0.05, size=3))))
+    order = gtsam.Ordering()
+    for key in keys:
+        order.push_back(key)
+    for at in (lin, away):
+        ga, gs = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
+        for f in one:
+            ga.push_back(f.linearize(at))
+        for f in stacked:
+            gs.push_back(f.linearize(at))
+        np.testing.assert_allclose(gs.augmentedHessian(order), ga.augmentedHessian(order), rtol=1e-11, atol=1e-9)
+
+
 def test_field_dip_of_a_few_keyframes_equals_the_vectorised_one(monkeypatch):
     """Problem.mag_dip in plain floats (an online update's 1-8 keyframes) gives the vectorised
     path's dips, and both the angle of R·m below the horizontal computed independently."""

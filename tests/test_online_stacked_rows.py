@@ -1,6 +1,7 @@
 """iSAM2's stacked rows (graph/online.py ``STACK_HEADING_ROWS``: the heading rows of an update's
-three keyframes in one factor) give the estimates of a factor per row: on sim:thesis (with its
-SLAM stream) and on a BROAD trial (no SLAM).
+three keyframes in one factor; ``STACK_SLAM_ROWS``: the SLAM samples of one keyframe and drift
+segment in one factor) give the estimates of a factor per row: on sim:thesis (with its SLAM
+stream) and on a BROAD trial (no SLAM).
 
 The same Gaussian in fewer factors changes the Bayes tree's cliques, and iSAM2's back-substitution
 stops where a change falls under its wildfire threshold (1e-3 rad by default): the estimates of
@@ -29,6 +30,7 @@ def _both(monkeypatch, seq, **options):
     out = {}
     for stacked in (False, True):
         monkeypatch.setattr(online, "STACK_HEADING_ROWS", stacked)
+        monkeypatch.setattr(online, "STACK_SLAM_ROWS", stacked)
         out[stacked] = estimators.run("fg-isam2", seq, full=True, **options)
     return out[False], out[True]
 
@@ -52,7 +54,7 @@ def broad(data):
 
 
 @pytest.mark.parametrize("wildfire", [None, 0.0])
-def test_stacked_heading_rows_give_the_per_row_estimates_with_a_slam_stream(monkeypatch, thesis, wildfire):
+def test_stacked_rows_give_the_per_row_estimates_with_a_slam_stream(monkeypatch, thesis, wildfire):
     a, b = _both(monkeypatch, thesis, **({} if wildfire is None else {"isam2_wildfire_threshold": wildfire}))
     assert a.info["updates"] == b.info["updates"] and a.q_nav_slam_wxyz is not None
     _assert_track_equal(a, b)
@@ -70,3 +72,14 @@ def test_stacked_heading_rows_give_the_per_row_estimates_on_broad(monkeypatch, b
     _assert_track_equal(a, b)
     a0, b0 = _both(monkeypatch, broad, isam2_wildfire_threshold=0.0)
     assert _angle(a0.final_keyframe_quat_wxyz, b0.final_keyframe_quat_wxyz).max() < 1e-9
+
+
+def test_stacked_rows_are_re_linearised_as_they_joined(monkeypatch, thesis):
+    """The SLAM factors re-linearised as the mount estimate moves, and every linearised factor
+    at the end (isam2_final_relinearize), rebuilt with the rows stacked as they joined."""
+    opts = dict(online_slam_relinearize_rad=0.002, isam2_final_relinearize=True, isam2_wildfire_threshold=0.0)
+    a, b = _both(monkeypatch, thesis, **opts)
+    assert len(a.info["slam_relinearized_at_s"]) > 0
+    assert a.info["slam_relinearized_at_s"] == b.info["slam_relinearized_at_s"]
+    _assert_track_equal(a, b)
+    assert _angle(a.final_keyframe_quat_wxyz, b.final_keyframe_quat_wxyz).max() < 1e-9

@@ -235,14 +235,16 @@ class GraphBuilder:
         return out
 
     def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict,
-                     lin_values: gtsam.Values | None = None) -> list:
+                     lin_values: gtsam.Values | None = None, runs=None) -> list:
         """Linearised SLAM factors for SLAM samples ``ss`` at keyframe orientations Xk (len(ss), 3, 3),
         and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}; ``lin_values``: Values
         already holding these (each factor copies its own keys). What does not depend on the
         linearisation point (each sample's keys, dR, Z, W) is the Problem's, per sample, built
         before any call; a call (the online modes': one per update, a few samples) computes the
         residuals, the Huber weights and the whitened blocks in one numpy pass
-        (:func:`~fgfusion.graph.factors.slam_whitened_system`)."""
+        (:func:`~fgfusion.graph.factors.slam_whitened_system`). ``runs``: None, a factor per
+        sample; else where in ``ss`` each run of samples sharing their keys starts
+        (:meth:`slam_runs`), a factor per run with its samples' rows stacked (the same Gaussian)."""
         prob = self.prob
         ss = np.asarray(ss, int)
         dkey = prob.slam_drift_key[ss]
@@ -264,7 +266,15 @@ class GraphBuilder:
             for j in uk.tolist():
                 fx.insert_rot3(lin_values, akey(j), As[j])
                 fx.insert_rot3(lin_values, ckey(j), Cs[j])
+        if runs is not None:
+            return fx.stacked_linear_factors(self.slam_keys[ss], blocks, b, lin_values, runs)
         return fx.linear_factors(self.slam_keys[ss], blocks, b, lin_values)
+
+    def slam_runs(self, ss: np.ndarray) -> np.ndarray:
+        """Where in ``ss`` (SLAM samples in time order) each run of samples of one keyframe and
+        drift segment (one factor's keys) starts."""
+        kf, dk = self.prob.slam_kf[ss], self.prob.slam_drift_key[ss]
+        return np.flatnonzero(np.r_[True, (kf[1:] != kf[:-1]) | (dk[1:] != dk[:-1])])
 
     @property
     def slam_keys(self) -> np.ndarray:

@@ -288,6 +288,27 @@ def linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.Values) 
     return out
 
 
+def stacked_linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.Values, starts) -> list:
+    """:func:`linear_factors` (three blocks) with the rows of each run of systems stacked into one
+    factor: run r is systems ``starts[r]`` up to ``starts[r + 1]`` (the last up to M), which share
+    their keys (``keys[starts[r]]``). The same Gaussian in fewer factors."""
+    m = b.shape[1]
+    keys = keys.tolist() if isinstance(keys, np.ndarray) else keys
+    B0, B1, B2 = blocks
+    bounds = np.append(np.asarray(starts, int), b.shape[0]).tolist()
+    out = []
+    for s0, s1 in zip(bounds[:-1], bounds[1:]):
+        ks = keys[s0]
+        if s1 - s0 == 1:
+            jf = gtsam.JacobianFactor(ks[0], B0[s0], ks[1], B1[s0], ks[2], B2[s0], b[s0], unit_noise(m))
+        else:
+            n = (s1 - s0) * m
+            jf = gtsam.JacobianFactor(ks[0], B0[s0:s1].reshape(n, -1), ks[1], B1[s0:s1].reshape(n, -1),
+                                      ks[2], B2[s0:s1].reshape(n, -1), b[s0:s1].reshape(n), unit_noise(n))
+        out.append(gtsam.LinearContainerFactor(jf, lin_values))
+    return out
+
+
 def whitened_linear_factors(keys: np.ndarray, jacobians: list, r0: np.ndarray, sqrt_info: np.ndarray,
                             lin_values: gtsam.Values) -> list:
     """:func:`whitened_linear_factor` for M factors at once (the whitening in one numpy pass):

@@ -21,6 +21,9 @@ FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyfra
 # iSAM2: the heading rows of each three keyframes of an update in one factor (the same Gaussian, a
 # third of the GTSAM objects). False: a factor per keyframe (the equality test's reference)
 STACK_HEADING_ROWS = True
+# the SLAM samples of one keyframe and drift segment that join in one update: one factor, their
+# rows stacked (the same Gaussian). False: a factor per sample
+STACK_SLAM_ROWS = True
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
@@ -150,7 +153,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             raise ValueError("online_mag_linearize='initial_guess' needs the whole recording (not live)")
         gb = GraphBuilder(prob)
         K = prob.n_kf
-        ahrs = {k: gb.ahrs(k) for k in range(max(k_from - 1, 0), K - 1)}
+        k_ahrs = np.arange(max(k_from - 1, 0), K - 1)
+        ahrs = dict(zip(k_ahrs.tolist(), gb.ahrs_factors(k_ahrs))) if k_ahrs.size else {}
         # the aiding factors of keyframe i join the graph at keyframe due[i]: at once (iSAM2, causal)
         # or once the look-ahead their measurements use has arrived (fixed-lag; a recording that
         # goes on: not before it has)
@@ -161,7 +165,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         i_lo = 0 if k_from == 0 else int(np.searchsorted(prob.kf_t, prob.kf_t[k_from - 1] - t_look - 1e-6))
         aid = i_lo + np.flatnonzero(prob.aiding[i_lo:])
         aid = aid[due[aid] >= k_from]
-        grav = dict(zip(aid.tolist(), (gb.gravity(int(k)) for k in aid)))
+        grav = dict(zip(aid.tolist(), gb.gravity_factors(aid))) if aid.size else {}
         if prob.use_mag and p.online_mag_linearize == "initial_guess":
             aid_m = np.flatnonzero(prob.mag_aiding)
             mag = dict(zip(aid_m.tolist(), gb.mag_factors(aid_m, R0[aid_m])))
@@ -460,8 +464,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                             nf.add(f)
                         c_last = jc
                 Xs = x_lin(prob.slam_kf[ss])
-                for s_, f in zip(ss.tolist(), gb.slam_factors(ss, Xs, As, Cs)):
-                    new_kinds.append((("s", s_), nf.size()))
+                runs = gb.slam_runs(ss) if STACK_SLAM_ROWS else np.arange(len(ss))
+                for run, f in zip(np.split(ss, runs[1:]), gb.slam_factors(ss, Xs, As, Cs, runs=runs)):
+                    new_kinds.append((("s", tuple(run.tolist())), nf.size()))
                     nf.add(f)
                 slam_pending = []
             if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
@@ -637,17 +642,25 @@ def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> None:
     if not pos:
         return
     est = solver.calculateEstimate()
-    sk = np.array([lin_kinds[i][1] for i in pos], int)
+    sk, runs = _slam_runs_of(lin_kinds[i][1] for i in pos)
     Xk = _rot_matrices(est, [X(int(i)) for i in prob.slam_kf[sk]])
     keys = [int(j) for j in np.unique(prob.slam_drift_key[sk])]
     As = {j: est.atRot3(akey(j)).matrix() for j in keys}
     Cs = {j: est.atRot3(ckey(j)).matrix() for j in keys}
     nf = gtsam.NonlinearFactorGraph()
-    for f in gb.slam_factors(sk, Xk, As, Cs):
+    for f in gb.slam_factors(sk, Xk, As, Cs, runs=runs):
         nf.add(f)
     res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos], _newest_last(newest))
     for i, slot in zip(pos, list(res.getNewFactorsIndices())):
         lin_slots[i] = int(slot)
+
+
+def _slam_runs_of(groups) -> tuple[np.ndarray, np.ndarray]:
+    """The samples of SLAM factors' kinds (each a tuple of samples: one factor) in one array, and
+    where each factor's run starts in it (``GraphBuilder.slam_factors``' ``runs``)."""
+    groups = list(groups)
+    sizes = np.array([len(g) for g in groups], int)
+    return np.fromiter(itertools.chain.from_iterable(groups), int), np.cumsum(sizes) - sizes
 
 
 def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n_outer):
@@ -657,7 +670,8 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
         K = prob.n_kf
         Rk = _rot_matrices(est, [X(i) for i in range(K)])
         groups = [g for kind, g in lin_indices if kind == "m"]  # (each a tuple of keyframes: one factor)
-        sk = np.array([s for kind, s in lin_indices if kind == "s"], int)
+        sgroups = [g for kind, g in lin_indices if kind == "s"]
+        sk, runs = _slam_runs_of(sgroups)
         new_f = {}
         if groups and max(map(len, groups)) == 1:
             mk = np.array([g[0] for g in groups], int)
@@ -671,8 +685,8 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
             segs = [int(j) for j in np.unique(prob.slam_drift_key[sk])]
             As = {j: est.atRot3(akey(j)).matrix() for j in segs}
             Cs = {j: est.atRot3(ckey(j)).matrix() for j in segs}
-            for s, f in zip(sk, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], As, Cs)):
-                new_f[("s", int(s))] = f
+            for g, f in zip(sgroups, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], As, Cs, runs=runs)):
+                new_f[("s", g)] = f
         nf = gtsam.NonlinearFactorGraph()
         for kind in lin_indices:
             nf.add(new_f[kind])
