@@ -4,7 +4,8 @@ Definitions (BROAD's, Laidig et al. 2021; z is the navigation frame's vertical a
 for NED and ENU alike):
 
 * error quaternion in the navigation frame ``e = q_est ⊗ q_ref⁻¹``;
-* total ``2·acos|e_w|``, heading ``2·atan|e_z / e_w|``, inclination ``2·acos √(e_w² + e_z²)``;
+* total ``2·acos|e_w|`` (computed as ``2·atan2(|e_v|, |e_w|)``: exact at tiny angles), heading
+  ``2·atan|e_z / e_w|``, inclination ``2·acos √(e_w² + e_z²)``;
 * RMSE over the scored samples (truth valid, and the caller's mask, e.g. BROAD's ``movement``);
 * per-axis Euler errors (the thesis's tables): ZYX angles of estimate minus truth, wrapped;
 * the thesis's metric (tables 5.2–5.8): the mean over time of the trace of the 4×4 quaternion
@@ -52,15 +53,14 @@ def inclination_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 def angle_errors(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(total, heading, inclination) errors (rad) from one error quaternion: the three functions
-    above in one pass (a tuning sweep scores tens of thousands of runs)."""
-    # only w and z of e = q_est ⊗ q_ref* enter (the angles use |w|, so e's sign fix is moot):
-    # w = q_est · q_ref, z = the z row of the Hamilton product with the conjugate — half the work
-    # of the full product, no conjugate copy
-    pw, px, py, pz = np.moveaxis(np.asarray(q_est, dtype=float), -1, 0)
-    qw, qx, qy, qz = np.moveaxis(np.asarray(q_ref, dtype=float), -1, 0)
-    w = np.abs(pw * qw + px * qx + py * qy + pz * qz)
-    z = np.abs(-pw * qz - px * qy + py * qx + pz * qw)
-    total = 2.0 * np.arccos(np.minimum(w, 1.0))
+    above in one pass (a tuning sweep scores tens of thousands of runs). The total as
+    :func:`total_error` (``rotations.rotation_angle``: exact to round-off at tiny angles, where
+    ``2·acos|e_w|`` is blind below ~1e-6°)."""
+    # e = q_est ⊗ q_ref* component by component (rotations.relative_parts); the angles use |w|,
+    # so e's sign fix is moot
+    w, x, y, z = rot.relative_parts(q_est, q_ref)
+    w, z = np.abs(w), np.abs(z)
+    total = rot.rotation_angle(w, np.sqrt(x * x + y * y + z * z))
     heading = 2.0 * np.arctan(z / np.maximum(w, 1e-300))
     incl = 2.0 * np.arccos(np.minimum(np.sqrt(w * w + z * z), 1.0))
     return total, heading, incl

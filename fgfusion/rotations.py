@@ -118,10 +118,29 @@ def angle_between_matrices(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Angle (rad) of p ⊗ q⁻¹; q and −q compare equal. ``2·atan2(|v|, |w|)`` of the product
-    (the arccos of the dot product is blind below ~1e-6°: the future-cut and live-vs-offline
-    tests compare estimates that agree to round-off)."""
+    (:func:`rotation_angle`)."""
     d = mul(normalize(p), conj(normalize(q)))
-    return 2.0 * np.arctan2(np.linalg.norm(d[..., 1:], axis=-1), np.abs(d[..., 0]))
+    return rotation_angle(d[..., 0], np.linalg.norm(d[..., 1:], axis=-1))
+
+
+def rotation_angle(w: np.ndarray, vector_norm: np.ndarray) -> np.ndarray:
+    """The angle (rad) of a quaternion from its scalar part and its vector part's norm:
+    ``2·atan2(|v|, |w|)`` in [0, π] (q and −q alike; any common scale cancels). The arccos of
+    |w| is blind below ~1e-6° (the future-cut and live-vs-offline tests compare estimates that
+    agree to round-off)."""
+    return 2.0 * np.arctan2(vector_norm, np.abs(w))
+
+
+def relative_parts(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The components (w, x, y, z) of ``p ⊗ q*`` (q⁻¹ for a unit q), each (...,) and written out
+    (no normalisation, stacking or conjugate copy): for several angles of one error rotation over
+    10⁵ samples (``metrics.angle_errors``), where :func:`angle_between`'s arrays cost 3x."""
+    pw, px, py, pz = np.moveaxis(np.asarray(p, dtype=float), -1, 0)
+    qw, qx, qy, qz = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    return (pw * qw + px * qx + py * qy + pz * qz,
+            -pw * qx + px * qw - py * qz + pz * qy,
+            -pw * qy + px * qz + py * qw - pz * qx,
+            -pw * qz - px * qy + py * qx + pz * qw)
 
 
 def euler_zyx(q: np.ndarray) -> np.ndarray:

@@ -34,6 +34,29 @@ def test_angle_between_matrices_is_scipys_magnitude_down_to_round_off():
     np.testing.assert_allclose(got, (a.inv() * (a * turn)).magnitude(), rtol=1e-6, atol=1e-15)
 
 
+@pytest.mark.parametrize("angle", [1e-9, 1e-4, 1.0, 3.1])
+def test_angle_errors_total_is_scipys_magnitude_at_tiny_and_large_angles(angle):
+    """metrics.angle_errors's total (score()'s) against scipy's magnitude of the error rotation
+    and metrics.total_error: the one-pass 2·acos|w| it was read 4e-8 rad (2e-6°) for a 1e-9 rad
+    error (and 2e-7 relative at 1e-4): 2·atan2(|v|, |w|) (rotations.rotation_angle) now."""
+    rng = np.random.default_rng(5)
+    ref = Rotation.random(200, random_state=6)
+    axes = rng.normal(size=(200, 3))
+    turn = Rotation.from_rotvec(axes / np.linalg.norm(axes, axis=1, keepdims=True) * angle)
+    q_est, q_ref = rot.from_rotation(turn * ref), rot.from_rotation(ref)
+    total, heading, incl = metrics.angle_errors(q_est, q_ref)
+    want = (turn * ref * ref.inv()).magnitude()
+    np.testing.assert_allclose(total, want, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(total, metrics.total_error(q_est, q_ref), rtol=1e-9, atol=1e-15)  # (it normalises)
+    np.testing.assert_array_equal(metrics.angle_errors(-q_est, q_ref)[0], total)  # q and -q alike
+    # the heading and inclination as their own functions (unchanged)
+    np.testing.assert_allclose(heading, metrics.heading_error(q_est, q_ref), rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(incl, metrics.inclination_error(q_est, q_ref), rtol=1e-12, atol=1e-300)
+    # rotations.relative_parts is p ⊗ q* as the Hamilton product gives it
+    np.testing.assert_allclose(np.stack(rot.relative_parts(q_est, q_ref), axis=-1),
+                               rot.mul(q_est, rot.conj(q_ref)), rtol=0, atol=1e-15)
+
+
 def test_ned_enu_and_euler_pins():
     # identity body in ENU (x east, y north, z up) seen from NED: x->E, y->N, z->up
     q_ned = rot.ned_from_enu(np.array([1.0, 0, 0, 0]))
