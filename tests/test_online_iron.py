@@ -18,6 +18,7 @@ from fgfusion.bench import cut_sequence, future_cut_change
 
 BROAD33 = ("broad", "33_disturbed_attached_magnet_2cm.hdf5")
 BROAD35 = ("broad", "35_disturbed_attached_magnet_4cm.hdf5")
+BROAD32 = ("broad", "32_disturbed_attached_magnet_1cm.hdf5")
 
 
 def _total(track, seq):
@@ -189,3 +190,25 @@ def test_the_calibrated_fields_heading_information_is_per_orientation_not_per_ke
         assert n_turn / iron.heading_sigma_extra(w) ** 2 == pytest.approx(1.0 / s0**2)
     # fast: a new orientation each keyframe
     assert iron.heading_sigma_extra(2.0 * iron.error_angle / dt) == pytest.approx(s0)
+
+
+
+def test_a_slower_online_gyro_bias_walk_holds_the_heading_through_a_biased_motion(data):
+    """BROAD 32 (a 58 µT magnet on the board through ~40-95 s of ~130 °/s, then the raw field): the
+    field's heading is biased in fast motion (its ~13 ms lag, the calibrated field's model error:
+    −1…−2° against the truth), and with the batch's walk (1e-2 °/s/√s, the default) fg-isam2's
+    heading drifts to +2.4° through 60-120 s (1.369°); with ``bias_walk_online_rad_s_per_sqrt_s``
+    3e-3 the rest's bias holds (1.06°). Not the default: BROAD 04 and 11 lose 0.23 / 0.25°
+    (docs/magnetometer.md). The batch keeps its walk whatever the online one."""
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.io.broad import load
+    seq = load(data(*BROAD32))[0]
+    slow = np.radians(3e-3)
+    walked = _total(estimators.run("fg-isam2", seq, bias_walk_online_rad_s_per_sqrt_s=slow), seq)
+    default = _total(estimators.run("fg-isam2", seq), seq)
+    assert walked < 1.15 and walked < default - 0.2, (walked, default)
+    p = SmootherParams(bias_walk_online_rad_s_per_sqrt_s=slow)
+    assert Problem(seq, p).bias_walk == pytest.approx(np.radians(1e-2))  # batch: its own walk
+    assert Problem(seq, p, lookahead_s=0.0).bias_walk == slow
+    assert Problem(seq, SmootherParams(), lookahead_s=0.0).bias_walk == pytest.approx(np.radians(1e-2))

@@ -114,7 +114,7 @@ class GraphBuilder:
 
     def bias_between(self, j0: int, j1: int) -> gtsam.BetweenFactorPoint3:
         p = self.prob.p
-        s = p.bias_walk_rad_s_per_sqrt_s * np.sqrt(max(j1 - j0, 1) * p.bias_every_s)
+        s = self.prob.bias_walk * np.sqrt(max(j1 - j0, 1) * p.bias_every_s)
         return gtsam.BetweenFactorPoint3(B(j0), B(j1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, s))
 
     def align_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:

@@ -39,6 +39,10 @@ class SmootherParams:
     bias_model: str = "random_walk"         # "random_walk" (bias keys + between factors) | "constant"
     bias_every_s: float = 1.0               # one bias key per this many seconds (random walk)
     bias_walk_rad_s_per_sqrt_s: float | None = None  # gyro bias random walk density (profile)
+    # the same for the online modes (None: bias_walk_rad_s_per_sqrt_s): a filter cannot take back a
+    # bias that walked to follow the field's fast-motion heading bias; BROAD at 3e-3 °/s/√s: 32/33/35/36
+    # 1.369/1.138/0.982/1.201 -> 1.062/1.005/0.938/1.216°, but 04/11 +0.23/+0.25° (docs/magnetometer.md)
+    bias_walk_online_rad_s_per_sqrt_s: float | None = None
     bias_prior_sigma_rad_s: float = 0.5 * DEG        # prior on the first bias, around the rest mean
     # --- noise (None: from the rest-window characterisation)
     gyro_sigma_rad_s: float | None = None   # per-sample white noise σ (largest axis)
@@ -292,7 +296,7 @@ class SmootherParams:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
 
-_POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
+_POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_walk_online_rad_s_per_sqrt_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
              "mag_field_uT", "mag_iron_segment_s", "mag_iron_walk_t", "mag_iron_walk_c_uT",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
 _AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")

@@ -213,6 +213,9 @@ class Problem:
         # the SLAM preparation taken from ``cache`` (None: no cache or no SLAM) and its CPU s here
         self.slam_preparation_reused, self.slam_preparation_cpu_s = None, 0.0
         self.mag_gyro_gain = float((p.mag_gyro_gain if lookahead_s is None else p.mag_gyro_gain_online) or 0.0)
+        # the gyro bias's random walk density (rad/s/√s): the online modes' own where given
+        online_walk = None if lookahead_s is None else p.bias_walk_online_rad_s_per_sqrt_s
+        self.bias_walk = float(p.bias_walk_rad_s_per_sqrt_s if online_walk is None else online_walk)
         if self.use_mag and (p.mag_delay_s or mag_delay_track is not None):
             if mag_delay_track is not None:  # (live: the running estimate as known, carried)
                 tau = np.asarray(mag_delay_track, float)
