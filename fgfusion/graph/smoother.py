@@ -28,6 +28,7 @@ preprocessing every solver shares), ``builder.py`` (the factors and the variable
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field, replace
 
@@ -44,6 +45,8 @@ from .iron import theta_to_calibration
 from .online import _online
 from .params import Characterisation, SmootherParams, default_lookahead_s
 from .problem import Problem
+
+log = logging.getLogger(__name__)
 
 __all__ = ["MODES", "SmootherResult", "smooth"]
 
@@ -218,6 +221,8 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     timings["output_s"] = time.perf_counter() - t1
     timings["total_s"] = time.perf_counter() - t0
     mag_cal = _mag_calibration_used(sequence, prob, out)
+    if mode != "batch":
+        _warn_uncalibrated_online(track.name, sequence, prob, mag_cal)
     track.mag_calibration = mag_cal  # for the bench row (its "mag calibration" column)
     info = {**out["info"], "mag_calibration": mag_cal}
     if prob.mag_delay_reused is not None:
@@ -258,6 +263,34 @@ def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
     if not prob.use_mag:
         base["reason"] = "no magnetometer used"
     return {**base, **(est or {})}
+
+
+def _warn_uncalibrated_online(name: str, sequence: Sequence, prob: Problem, mag_cal: dict) -> None:
+    """An online mode that used a magnetometer whose norm varies over the motion as an iron's does
+    (the batch's rule: :func:`fgfusion.magnetometer.model.worth_trying`) with no calibration given
+    and none estimated online that paid: its heading is the raw field's where the field was taken
+    — an iron on the board from the start is in the rest's reference field too, so neither the
+    supervisor nor the online calibration (fitted against that reference) can tell: sim:thesis
+    with a 30 µT hard iron, fg-isam2 ~65° off. Said in the log and in ``mag_calibration["warning"]``
+    (a diagnostic of the whole run, not an input of the estimate)."""
+    if not prob.use_mag or mag_cal.get("applied") != "none":
+        return
+    from ..magnetometer import model, regimes
+    imu = sequence.imu
+    measured = prob.mag_measured
+    moving = regimes.moving_samples(imu) & measured
+    spread = regimes.norm_spread_pct(imu.mag[moving] if moving.sum() > 200 else imu.mag[measured])
+    if not model.worth_trying(spread):
+        return
+    text = (f"{sequence.name}: {name}: the magnetometer's norm varies by {spread:.1f} % over the motion and "
+            "no calibration was given or estimated online that pays: a disturbed room (refused where the "
+            "supervisor sees it) or an iron on the board from the start, which it cannot see (the rest's "
+            "reference holds it): then the heading is off by up to tens of degrees. Calibrate the "
+            "magnetometer (`fgfusion calibrate --mag`, then `--mag-calib FILE`), or run fg-batch, which "
+            "estimates the iron jointly")
+    log.warning(text)
+    mag_cal["warning"] = text
+    mag_cal["raw_norm_spread_pct"] = spread
 
 
 def estimate_lookahead_s(prob: Problem, mode: str, every: int) -> float:
