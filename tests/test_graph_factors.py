@@ -273,6 +273,21 @@ def test_heading_factors_of_a_few_keyframes_equal_the_vectorised_ones(profile, m
             np.testing.assert_allclose(ja.jacobian()[1], jb.jacobian()[1], rtol=1e-12, atol=1e-15)
 
 
+def _same_gaussian(factors_a, factors_b, keys, points, rtol, atol):
+    """The two sets of linearised factors carry the same Gaussian over ``keys``: equal augmented
+    Hessians when linearised at each Values of ``points`` (the containers' re-linearisation)."""
+    order = gtsam.Ordering()
+    for key in keys:
+        order.push_back(key)
+    for at in points:
+        ga, gb = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
+        for f in factors_a:
+            ga.push_back(f.linearize(at))
+        for f in factors_b:
+            gb.push_back(f.linearize(at))
+        np.testing.assert_allclose(gb.augmentedHessian(order), ga.augmentedHessian(order), rtol=rtol, atol=atol)
+
+
 def test_stacked_heading_rows_are_the_per_keyframe_factors():
     """mag_factors(stacked=True): each three consecutive keyframes' heading rows in one factor
     carry the same Gaussian as their factors one by one (the same augmented Hessian over the
@@ -296,16 +311,7 @@ def test_stacked_heading_rows_are_the_per_keyframe_factors():
         away = gtsam.Values()
         for k, Rk in zip(ks, R):
             away.insert(X(k), gtsam.Rot3(Rk @ _exp(RNG.normal(scale=0.05, size=3))))
-        order = gtsam.Ordering()
-        for k in ks:
-            order.push_back(X(k))
-        for at in (lin, away):
-            ga, gb_ = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
-            for f in one:
-                ga.push_back(f.linearize(at))
-            for f in stacked:
-                gb_.push_back(f.linearize(at))
-            np.testing.assert_allclose(gb_.augmentedHessian(order), ga.augmentedHessian(order), rtol=1e-12, atol=1e-12)
+        _same_gaussian(one, stacked, [X(k) for k in ks], (lin, away), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="stacked"):
         gb.mag_factors(list(range(40, 40 + builder.FEW_MAG_FACTORS + 1)), _rand_R(builder.FEW_MAG_FACTORS + 1),
                        stacked=True)
@@ -336,16 +342,8 @@ def test_paired_heading_rows_are_the_per_keyframe_factors():
     away = gtsam.Values()
     for k, Rk in zip(ks, R):
         away.insert(X(int(k)), gtsam.Rot3(Rk @ _exp(RNG.normal(scale=0.05, size=3))))
-    order = gtsam.Ordering()
-    for k in ks:
-        order.push_back(X(int(k)))
+    _same_gaussian(one, paired, [X(int(k)) for k in ks], (lin, away), rtol=1e-14, atol=1e-13)
     for at in (lin, away):
-        ga, gp = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
-        for f in one:
-            ga.push_back(f.linearize(at))
-        for f in paired:
-            gp.push_back(f.linearize(at))
-        np.testing.assert_allclose(gp.augmentedHessian(order), ga.augmentedHessian(order), rtol=1e-14, atol=1e-13)
         assert sum(f.error(at) for f in paired) == pytest.approx(sum(f.error(at) for f in one), rel=1e-14)
 
 
@@ -383,16 +381,7 @@ def test_stacked_slam_rows_are_the_per_sample_factors():
         lin.insert(builder.ckey(s), gtsam.Rot3(Cs[s]))
     for key in keys:
         away.insert(key, lin.atRot3(key).compose(gtsam.Rot3.Expmap(RNG.normal(scale=0.05, size=3))))
-    order = gtsam.Ordering()
-    for key in keys:
-        order.push_back(key)
-    for at in (lin, away):
-        ga, gs = gtsam.GaussianFactorGraph(), gtsam.GaussianFactorGraph()
-        for f in one:
-            ga.push_back(f.linearize(at))
-        for f in stacked:
-            gs.push_back(f.linearize(at))
-        np.testing.assert_allclose(gs.augmentedHessian(order), ga.augmentedHessian(order), rtol=1e-11, atol=1e-9)
+    _same_gaussian(one, stacked, keys, (lin, away), rtol=1e-11, atol=1e-9)
 
 
 def test_field_dip_of_a_few_keyframes_equals_the_vectorised_one(monkeypatch):
