@@ -193,21 +193,28 @@ def test_the_calibrated_fields_heading_information_is_per_orientation_not_per_ke
 
 
 
-def test_a_slower_online_gyro_bias_walk_holds_the_heading_through_a_biased_motion(data):
+
+def test_the_gyro_bias_walks_slower_in_a_disturbance_episode(data, monkeypatch):
     """BROAD 32 (a 58 µT magnet on the board through ~40-95 s of ~130 °/s, then the raw field): the
-    field's heading is biased in fast motion (its ~13 ms lag, the calibrated field's model error:
-    −1…−2° against the truth), and with the batch's walk (1e-2 °/s/√s, the default) fg-isam2's
-    heading drifts to +2.4° through 60-120 s (1.369°); with ``bias_walk_online_rad_s_per_sqrt_s``
-    3e-3 the rest's bias holds (1.06°). Not the default: BROAD 04 and 11 lose 0.23 / 0.25°
-    (docs/magnetometer.md). The batch keeps its walk whatever the online one."""
+    heading factors are biased in that motion (the calibrated field's model error, then the raw
+    field's ~13 ms lag: −1…−2° against the truth), and with the batch's walk (1e-2 °/s/√s)
+    fg-isam2's gyro bias followed them: its heading drifted to +2.4° through 60-120 s (1.369°; the
+    old code). In a disturbance episode the walk is 3e-3 (graph/iron.EPISODE_BIAS_WALK): 1.16°.
+    ``bias_walk_online_rad_s_per_sqrt_s`` 3e-3 (everywhere online, an option: BROAD 04 and 11 lose
+    0.23 / 0.25° with it, docs/magnetometer.md) gives 1.06°; the batch keeps its walk."""
+    from fgfusion.graph import iron
     from fgfusion.graph.params import SmootherParams
     from fgfusion.graph.problem import Problem
     from fgfusion.io.broad import load
     seq = load(data(*BROAD32))[0]
     slow = np.radians(3e-3)
-    walked = _total(estimators.run("fg-isam2", seq, bias_walk_online_rad_s_per_sqrt_s=slow), seq)
-    default = _total(estimators.run("fg-isam2", seq), seq)
-    assert walked < 1.15 and walked < default - 0.2, (walked, default)
+    episode = _total(estimators.run("fg-isam2", seq), seq)
+    everywhere = _total(estimators.run("fg-isam2", seq, bias_walk_online_rad_s_per_sqrt_s=slow), seq)
+    monkeypatch.setattr(iron, "EPISODE_BIAS_WALK", None)
+    before = _total(estimators.run("fg-isam2", seq), seq)
+    assert before > 1.3  # the test has power: the old code's drift
+    assert episode < before - 0.15, (episode, before)
+    assert everywhere < episode, (everywhere, episode)
     p = SmootherParams(bias_walk_online_rad_s_per_sqrt_s=slow)
     assert Problem(seq, p).bias_walk == pytest.approx(np.radians(1e-2))  # batch: its own walk
     assert Problem(seq, p, lookahead_s=0.0).bias_walk == slow

@@ -112,9 +112,10 @@ class GraphBuilder:
         return gtsam.PriorFactorPoint3(B(j), self.prob.bias_rest,
                                        gtsam.noiseModel.Isotropic.Sigma(3, self.prob.p.bias_prior_sigma_rad_s))
 
-    def bias_between(self, j0: int, j1: int) -> gtsam.BetweenFactorPoint3:
+    def bias_between(self, j0: int, j1: int, walk: float | None = None) -> gtsam.BetweenFactorPoint3:
+        """The bias random walk from key j0 to j1 (``walk``: its density, rad/s/√s, instead of the problem's)."""
         p = self.prob.p
-        s = self.prob.bias_walk * np.sqrt(max(j1 - j0, 1) * p.bias_every_s)
+        s = (self.prob.bias_walk if walk is None else float(walk)) * np.sqrt(max(j1 - j0, 1) * p.bias_every_s)
         return gtsam.BetweenFactorPoint3(B(j0), B(j1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, s))
 
     def align_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:

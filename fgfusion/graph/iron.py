@@ -59,6 +59,9 @@ FIT_WALK_C_UT = 0.5
 # that fit's S from the plain graph's attitudes and from the truth's differ by <= 0.002 (BROAD 35/36)
 SOFT_IRON_HOLD = 0.002
 LAG_S = 0.015  # the magnetometer's lag behind the gyro (BROAD: 13-15 ms; fgfusion calibrate --mag estimates it)
+# the online modes' gyro bias walk during a disturbance episode (rad/s/√s; OnlineIron.bias_walk): BROAD
+# 32/33/35/36 fg-isam2 1.369/1.138/0.982/1.201 -> 1.157/1.042/0.945/1.204 (docs/magnetometer.md)
+EPISODE_BIAS_WALK: float | None = np.radians(3e-3)
 
 
 def theta_to_calibration(theta: np.ndarray, cov: np.ndarray | None = None):
@@ -675,6 +678,18 @@ class OnlineIron:
         s_other = np.sqrt(var + (self.F * prob.p.mag_floor_rad) ** 2) + self.F * LAG_S * w
         s_perp = np.hypot(s_other, self.H_n * self.heading_sigma)
         return np.stack([self.e_perp / s_perp, self.e_par / s_other, self.up / s_other])
+
+    def bias_walk(self) -> float | None:
+        """The gyro bias's walk density (rad/s/√s) for the bias key that starts now: while an episode
+        is on (the raw field refused, or clean for less than ``episode_gap_s``) :data:`EPISODE_BIAS_WALK`
+        (or the problem's, if slower), else None (the problem's). In an episode the heading factors
+        read the calibrated field, whose error is the model's at each orientation, and the raw field
+        after a magnet goes, in the same fast motion (BROAD's field lags the gyro by ~13 ms: −1…−2°
+        at the truth on 32): a bias that walks to follow them is a filter's heading drift it cannot
+        take back (BROAD 32: +2.4° through 60-120 s). Decided from the keyframes so far (causal)."""
+        if EPISODE_BIAS_WALK is None or not self.in_episode:
+            return None
+        return min(float(EPISODE_BIAS_WALK), float(self.prob.bias_walk))
 
     def heading_sigma_extra(self, gyr_norm: float | None = None) -> float:
         """The calibrated field's own heading error (rad): the misfit of the θ in use — the RMS

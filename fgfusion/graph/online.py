@@ -391,7 +391,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         j = bias_of_kf[k]
         if j != last_bias_key:
             nv.insertPoint3(B(j), bias_cur)
-            nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j))
+            walk = None if iron is None else iron.bias_walk()  # (slower while the field is disturbed)
+            nf.add(gb.bias_prior(j) if last_bias_key is None else gb.bias_between(last_bias_key, j, walk))
             last_bias_key = j
         if windowed:
             stamps[B(j)] = kf_t[k]  # refreshed while in use (a future stamp would advance the clock)
