@@ -444,8 +444,7 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     p = prob.p
     imu = prob.seq.imu
     measured = prob.mag_measured
-    moving = regimes.moving_samples(imu) & measured
-    spread = regimes.norm_spread_pct(imu.mag[moving] if moving.sum() > 200 else imu.mag[measured])
+    spread = regimes.moving_norm_spread_pct(imu, measured)
     info = {"raw_norm_spread_pct": spread, "applied": "none"}
     plain = dict(plain)
     plain["iron"] = info

@@ -276,10 +276,7 @@ def _warn_uncalibrated_online(name: str, sequence: Sequence, prob: Problem, mag_
     if not prob.use_mag or mag_cal.get("applied") != "none":
         return
     from ..magnetometer import model, regimes
-    imu = sequence.imu
-    measured = prob.mag_measured
-    moving = regimes.moving_samples(imu) & measured
-    spread = regimes.norm_spread_pct(imu.mag[moving] if moving.sum() > 200 else imu.mag[measured])
+    spread = regimes.moving_norm_spread_pct(sequence.imu, prob.mag_measured)
     if not model.worth_trying(spread):
         return
     text = (f"{sequence.name}: {name}: the magnetometer's norm varies by {spread:.1f} % over the motion and "

@@ -10,7 +10,7 @@ import numpy as np
 from ..types import ImuData
 
 __all__ = ["DIP_SIGMA_RAD", "MISMATCH_CLIP", "NORM_SIGMA", "REGIME_DECISIONS", "field_mismatch", "moving_samples",
-           "norm_spread_pct", "regimes", "window_mean"]
+           "moving_norm_spread_pct", "norm_spread_pct", "regimes", "window_mean"]
 
 
 def norm_spread_pct(m: np.ndarray) -> float:
@@ -30,6 +30,14 @@ def moving_samples(imu: ImuData, *, min_rate_deg_s: float = 5.0, window_s: float
     i = np.arange(len(w))
     a, b = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, len(w))
     return (c[b] - c[a]) / (b - a) > np.radians(min_rate_deg_s)
+
+
+def moving_norm_spread_pct(imu: ImuData, measured: np.ndarray) -> float:
+    """The field's norm spread (:func:`norm_spread_pct`) over the ``measured`` samples where the
+    sensor turns (all measured ones when fewer than 200 turn): what the "worth trying" rule
+    (:func:`fgfusion.magnetometer.model.worth_trying`) is judged on."""
+    moving = moving_samples(imu) & measured
+    return norm_spread_pct(imu.mag[moving] if moving.sum() > 200 else imu.mag[measured])
 
 
 def measured_mag(imu: ImuData) -> np.ndarray:
