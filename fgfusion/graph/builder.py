@@ -199,7 +199,7 @@ class GraphBuilder:
             lin_values = gtsam.Values()
             for j, key in enumerate(keys):
                 fx.insert_rot3(lin_values, key, R[j])
-        noise = fx.UNIT_NOISE[1]
+        noise = fx.unit_noise(1)
         out = []
         rows = []  # stacked: (key, whitened Jacobian row, whitened right-hand side) per keyframe
         for j, (key, Rj) in enumerate(zip(keys, np.asarray(R, float).tolist())):

@@ -191,7 +191,16 @@ def cauchy_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
     return 1.0 / (1.0 + (e / k) ** 2)
 
 
-UNIT_NOISE = {1: gtsam.noiseModel.Unit.Create(1), 3: gtsam.noiseModel.Unit.Create(3)}
+_UNIT_NOISE: dict = {}
+
+
+def unit_noise(m: int):
+    """GTSAM's unit noise model of dimension m, one per dimension (shared by the factors: every
+    whitened system here, and the builder's, reads its noise model through this)."""
+    noise = _UNIT_NOISE.get(m)
+    if noise is None:
+        noise = _UNIT_NOISE[m] = gtsam.noiseModel.Unit.Create(m)
+    return noise
 
 
 def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Values) -> gtsam.LinearContainerFactor:
@@ -202,42 +211,50 @@ def whitened_linear_factor(keys, jacobians, r0, sqrt_info, lin_values: gtsam.Val
     m = b.shape[0]
     As = [W @ J for J in jacobians]
     if len(keys) == 1:
-        jf = gtsam.JacobianFactor(keys[0], As[0], b, UNIT_NOISE[m])
+        jf = gtsam.JacobianFactor(keys[0], As[0], b, unit_noise(m))
     elif len(keys) == 2:
-        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], b, UNIT_NOISE[m])
+        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], b, unit_noise(m))
     else:
-        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], keys[2], As[2], b, UNIT_NOISE[m])
+        jf = gtsam.JacobianFactor(keys[0], As[0], keys[1], As[1], keys[2], As[2], b, unit_noise(m))
     return gtsam.LinearContainerFactor(jf, lin_values)
+
+
+def block_diagonal_factors(keys, a, b) -> list:
+    """JacobianFactors of P groups of n one-row whitened systems on n distinct keys, each group
+    in one factor: group p's row j is ``a[j][p]·δ = b[p, j]`` on ``keys[p][j]``, zero in the
+    group's other keys' blocks (unit noise): the same Gaussian as the rows' separate factors in
+    1/n of the GTSAM objects. ``keys`` (P, n) (nested lists), ``a`` n arrays (P, 3) (the groups'
+    j-th rows; (3,) for one group), ``b`` (P, n); n ≤ 3. The one builder of block-diagonal rows
+    (:func:`block_rows_factor`: iSAM2's update; :func:`paired_rows_factors`: the batch's
+    consecutive keyframes), vectorised over the groups."""
+    n = len(a)
+    if not 1 <= n <= 3:
+        raise ValueError(f"block_diagonal_factors: 1 to 3 rows a factor, got {n}")
+    b = np.asarray(b, float)
+    blocks = np.zeros((n, b.shape[0], n, 3))  # blocks[j, p]: key j's (n, 3) block of group p, its row j
+    for j in range(n):
+        blocks[j, :, j] = a[j]
+    noise, jf = unit_noise(n), gtsam.JacobianFactor
+    if n == 1:
+        B0 = blocks[0]
+        return [jf(ks[0], B0[p], b[p], noise) for p, ks in enumerate(keys)]
+    if n == 2:
+        B0, B1 = blocks[0], blocks[1]
+        return [jf(ks[0], B0[p], ks[1], B1[p], b[p], noise) for p, ks in enumerate(keys)]
+    B0, B1, B2 = blocks[0], blocks[1], blocks[2]
+    return [jf(ks[0], B0[p], ks[1], B1[p], ks[2], B2[p], b[p], noise) for p, ks in enumerate(keys)]
 
 
 def block_rows_factor(rows) -> gtsam.JacobianFactor:
     """One JacobianFactor of up to three one-row systems on distinct keys, ``rows`` of
-    ``(key, a (3,), b)`` (already whitened): row j is ``a_j·δ_j = b_j`` (zeros in the other
-    keys' blocks; unit noise): the same Gaussian as the rows' separate factors."""
-    n = len(rows)
-    blocks = np.zeros((n, n, 3))
-    for j, (_, a, _) in enumerate(rows):
-        blocks[j, j] = a
-    b = np.array([r[2] for r in rows])
-    if n == 1:
-        return gtsam.JacobianFactor(rows[0][0], blocks[0], b, UNIT_NOISE[1])
-    if n == 2:
-        return gtsam.JacobianFactor(rows[0][0], blocks[0], rows[1][0], blocks[1], b, unit_noise(2))
-    return gtsam.JacobianFactor(rows[0][0], blocks[0], rows[1][0], blocks[1], rows[2][0], blocks[2], b, UNIT_NOISE[3])
-
-
-def unit_noise(m: int):
-    """GTSAM's unit noise model of dimension m, one per dimension (shared by the factors)."""
-    noise = UNIT_NOISE.get(m)
-    if noise is None:
-        noise = UNIT_NOISE[m] = gtsam.noiseModel.Unit.Create(m)
-    return noise
+    ``(key, a (3,), b)`` (already whitened): :func:`block_diagonal_factors` for one group."""
+    return block_diagonal_factors([[r[0] for r in rows]], [r[1] for r in rows], [[r[2] for r in rows]])[0]
 
 
 def paired_rows_factors(keys, ks: np.ndarray, a: np.ndarray, b: np.ndarray, lin_values: gtsam.Values) -> list:
     """``LinearContainerFactor``s of one-row whitened systems ``a_i·δ_i = b_i`` on ``keys[i]``
     (keyframe ``ks[i]``; ``a`` (M, 3), ``b`` (M,), unit noise), those of consecutive keyframes
-    (``ks[i+1] = ks[i] + 1``) two by two in one factor, each row zero in the other's block: the same
+    (``ks[i+1] = ks[i] + 1``) two by two in one factor (:func:`block_diagonal_factors`): the same
     Gaussian in half the GTSAM objects (the batch's heading rows), in the rows' order; consecutive
     keyframes already share their AHRS factor, so the pairs add no fill to the elimination."""
     M = len(ks)
@@ -248,30 +265,20 @@ def paired_rows_factors(keys, ks: np.ndarray, a: np.ndarray, b: np.ndarray, lin_
         i += 2 if nxt[i] else 1
     first = np.array(first, int)
     two = np.append(first[1:], M) - first == 2
-    f = first[two]
-    A1 = np.zeros((len(f), 2, 3))
-    A2 = np.zeros((len(f), 2, 3))
-    A1[:, 0], A2[:, 1] = a[f], a[f + 1]
-    b2 = np.stack([b[f], b[f + 1]], axis=1)
-    a1 = a[:, None, :]
-    b1 = b[:, None]
-    n1, n2 = UNIT_NOISE[1], unit_noise(2)
-    jf, lcf = gtsam.JacobianFactor, gtsam.LinearContainerFactor
-    out, p = [], 0
-    for i, pair in zip(first.tolist(), two.tolist()):
-        if pair:
-            out.append(lcf(jf(keys[i], A1[p], keys[i + 1], A2[p], b2[p], n2), lin_values))
-            p += 1
-        else:
-            out.append(lcf(jf(keys[i], a1[i], b1[i], n1), lin_values))
-    return out
+    f, s = first[two], first[~two]
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    pairs = iter(block_diagonal_factors([[keys[i], keys[i + 1]] for i in f.tolist()], [a[f], a[f + 1]],
+                                        np.stack([b[f], b[f + 1]], axis=1)))
+    singles = iter(block_diagonal_factors([[keys[i]] for i in s.tolist()], [a[s]], b[s, None]))
+    lcf = gtsam.LinearContainerFactor  # in the rows' order
+    return [lcf(next(pairs) if pair else next(singles), lin_values) for pair in two.tolist()]
 
 
 def linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.Values) -> list:
     """``LinearContainerFactor``s of already whitened systems ``Σ_i blocks_i δ_i = b`` (unit
     noise): ``keys`` (M, n) ints (an array or nested lists), ``blocks`` n arrays (M, m, d),
     ``b`` (M, m); ``lin_values`` holds every key (each factor copies its own)."""
-    noise = UNIT_NOISE[b.shape[1]]
+    noise = unit_noise(b.shape[1])
     keys = keys.tolist() if isinstance(keys, np.ndarray) else keys
     out = []
     if len(blocks) == 1:
