@@ -86,3 +86,23 @@ def test_the_rest_window_does_not_depend_on_where_the_clock_started():
         shifted = replace(seq, imu=replace(seq.imu, t=(np.arange(n) + k) / 50.0))
         got = run_ahrs_ekf(shifted, rest_s=6.0, acc_offset="none", backend="python")
         np.testing.assert_allclose(np.abs(np.sum(got.quat_wxyz * ref.quat_wxyz, axis=1)), 1.0, atol=1e-14)
+
+
+def test_the_level_mount_window_does_not_depend_on_where_the_clock_started():
+    """ahrs-ekf's levelled body frame (methods/baseline._level_mount) is the mean specific force
+    over the first 0.5 s: the window cut by :func:`rest.samples_within` like the rest's, so a
+    sample 0.5 s after the first is in it whatever the board's counter started at. It failed: a
+    bare searchsorted at t[0] + 0.5 took 25 or 26 samples depending on the counter's start."""
+    from fgfusion import rotations as rot
+    from fgfusion.methods.baseline import _level_mount
+
+    seq = simulate_thesis(2, duration_s=10.0, rate_hz=50.0, rest_s=6.0)
+    n = len(seq.imu)
+    tilt = rot.to_matrix(rot.exp(np.radians([60.0, 20.0, 0.0])))  # a board mounted far from level
+    imu = replace(seq.imu, acc=seq.imu.acc @ tilt.T)
+    qs = [_level_mount(replace(seq, imu=replace(imu, t=(np.arange(n) + k) / 50.0)), "level") for k in range(200)]
+    u = imu.acc[:26].mean(axis=0)  # the samples 0 to 0.5 s, both ends included
+    pole = [0.0, 0.0, np.sign(u[2])]  # the nearest z pole of the body
+    for q in qs:
+        np.testing.assert_allclose(rot.to_matrix(q) @ u / np.linalg.norm(u), pole, atol=1e-12)
+        np.testing.assert_allclose(q, qs[0], rtol=0, atol=1e-15)

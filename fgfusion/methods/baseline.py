@@ -161,7 +161,7 @@ def _level_mount(sequence: Sequence, mount: str) -> np.ndarray | None:
     if mount == "none":
         return None
     imu = sequence.imu
-    n = max(2, int(np.searchsorted(imu.t, imu.t[0] + 0.5)))
+    n = max(2, samples_within(imu.t, 0.5))  # the first 0.5 s, its end included whatever the clock's start
     u = imu.acc[:n].mean(axis=0)
     u = u / np.linalg.norm(u)
     pole = np.array([0.0, 0.0, 1.0 if u[2] >= 0 else -1.0])
