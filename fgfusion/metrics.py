@@ -5,7 +5,8 @@ for NED and ENU alike):
 
 * error quaternion in the navigation frame ``e = q_est ⊗ q_ref⁻¹``;
 * total ``2·acos|e_w|`` (computed as ``2·atan2(|e_v|, |e_w|)``: exact at tiny angles), heading
-  ``2·atan|e_z / e_w|``, inclination ``2·acos √(e_w² + e_z²)``;
+  ``2·atan|e_z / e_w|``, inclination ``2·acos √(e_w² + e_z²)`` (computed as
+  ``2·atan2(√(e_x² + e_y²), √(e_w² + e_z²))``, likewise);
 * RMSE over the scored samples (truth valid, and the caller's mask, e.g. BROAD's ``movement``);
 * per-axis Euler errors (the thesis's tables): ZYX angles of estimate minus truth, wrapped;
 * the thesis's metric (tables 5.2–5.8): the mean over time of the trace of the 4×4 quaternion
@@ -47,22 +48,27 @@ def heading_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def inclination_error(q_est: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """BROAD's ``2·acos √(e_w² + e_z²)``, computed as ``2·atan2(√(e_x² + e_y²), √(e_w² + e_z²))``
+    (``rotations.rotation_angle``: the arccos is blind below ~1e-6°): the angle by which e tilts
+    the vertical."""
     e = error_quaternion(q_est, q_ref)
-    return 2.0 * np.arccos(np.clip(np.sqrt(e[..., 0] ** 2 + e[..., 3] ** 2), 0.0, 1.0))
+    w, x, y, z = np.moveaxis(e, -1, 0)
+    return rot.rotation_angle(np.sqrt(w * w + z * z), np.sqrt(x * x + y * y))
 
 
 def angle_errors(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(total, heading, inclination) errors (rad) from one error quaternion: the three functions
     above in one pass (a tuning sweep scores tens of thousands of runs). The total as
-    :func:`total_error` (``rotations.rotation_angle``: exact to round-off at tiny angles, where
-    ``2·acos|e_w|`` is blind below ~1e-6°)."""
+    :func:`total_error` and the inclination as :func:`inclination_error` (``rotations.rotation_angle``:
+    exact to round-off at tiny angles, where ``2·acos|e_w|`` is blind below ~1e-6°)."""
     # e = q_est ⊗ q_ref* component by component (rotations.relative_parts); the angles use |w|,
     # so e's sign fix is moot
     w, x, y, z = rot.relative_parts(q_est, q_ref)
     w, z = np.abs(w), np.abs(z)
-    total = rot.rotation_angle(w, np.sqrt(x * x + y * y + z * z))
+    xy2 = x * x + y * y
+    total = rot.rotation_angle(w, np.sqrt(xy2 + z * z))
     heading = 2.0 * np.arctan(z / np.maximum(w, 1e-300))
-    incl = 2.0 * np.arccos(np.minimum(np.sqrt(w * w + z * z), 1.0))
+    incl = rot.rotation_angle(np.sqrt(w * w + z * z), np.sqrt(xy2))
     return total, heading, incl
 
 

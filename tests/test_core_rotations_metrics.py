@@ -57,6 +57,27 @@ def test_angle_errors_total_is_scipys_magnitude_at_tiny_and_large_angles(angle):
                                rot.mul(q_est, rot.conj(q_ref)), rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("angle", [1e-9, 1e-6, 1e-4, 1.0, 3.1])
+def test_inclination_is_the_tilt_of_the_vertical_at_tiny_and_large_angles(angle):
+    """metrics.inclination_error and angle_errors's inclination against an independent formula: the
+    angle by which the error rotation (scipy) tilts the vertical, atan2(|z × e z|, z · e z). The
+    2·acos √(e_w² + e_z²) of before read 0 or 2e-8 rad for a 1e-9 rad tilt (blind below ~1e-6°);
+    2·atan2(√(e_x² + e_y²), √(e_w² + e_z²)) (rotations.rotation_angle) now."""
+    rng = np.random.default_rng(7)
+    ref = Rotation.random(200, random_state=8)
+    axes = rng.normal(size=(200, 3))
+    axes[:100, 2] = 0.0  # half of them pure tilts (a horizontal axis), half with heading too
+    turn = Rotation.from_rotvec(axes / np.linalg.norm(axes, axis=1, keepdims=True) * angle)
+    q_est, q_ref = rot.from_rotation(turn * ref), rot.from_rotation(ref)
+    up = turn.apply([0.0, 0.0, 1.0])  # the vertical as the error rotation carries it
+    want = np.arctan2(np.hypot(up[:, 0], up[:, 1]), up[:, 2])
+    np.testing.assert_allclose(want[:100], angle, rtol=1e-9)  # (the reference itself, for pure tilts)
+    # (to the round-off of composing q_est and q_ref: ~3e-16 rad, 4e-7 of a 1e-9 rad tilt)
+    np.testing.assert_allclose(metrics.inclination_error(q_est, q_ref), want, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(metrics.angle_errors(q_est, q_ref)[2], want, rtol=1e-6, atol=0)
+    np.testing.assert_array_equal(metrics.inclination_error(-q_est, q_ref), metrics.inclination_error(q_est, q_ref))
+
+
 def test_ned_enu_and_euler_pins():
     # identity body in ENU (x east, y north, z up) seen from NED: x->E, y->N, z->up
     q_ned = rot.ned_from_enu(np.array([1.0, 0, 0, 0]))
@@ -73,7 +94,7 @@ def test_error_definitions_separate_heading_and_inclination():
     yaw_err = np.radians(7.0)
     est = rot.mul(rot.exp(np.array([0, 0, yaw_err])), ref)  # a heading error in the nav frame
     assert np.allclose(metrics.heading_error(est, ref), yaw_err)
-    assert np.allclose(metrics.inclination_error(est, ref), 0, atol=1e-7)
+    assert np.allclose(metrics.inclination_error(est, ref), 0, atol=1e-15)
     tilt = np.radians(3.0)
     est2 = rot.mul(rot.exp(np.array([tilt, 0, 0])), ref)
     assert np.allclose(metrics.inclination_error(est2, ref), tilt)
