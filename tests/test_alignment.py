@@ -304,3 +304,37 @@ def test_gyro_track_follows_the_recordings_interval_so_the_offset_is_not_one_per
     sig = np.hypot(rec.info["time_offset_sigma_s"], native.info["time_offset_sigma_s"])
     assert abs(native.time_offset_s - delta) < 0.5 * dt  # the lag is found at all
     assert abs(err) < 0.2 * dt and abs(err) < 2 * sig, (err, dt, sig)
+
+
+def _world_warnings(caplog, seq):
+    import logging
+
+    from fgfusion import estimators
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="fgfusion.alignment.pipeline"):
+        estimators.run("slam", seq)
+    return [r.getMessage() for r in caplog.records if "alignment residual" in r.getMessage()]
+
+
+def test_the_world_residual_names_the_magnetometer_when_the_gyro_agrees(caplog):
+    """fit_world's residual warning (the fusion models' and ``slam``'s alignment, against the AHRS
+    EKF): 30 µT of hard iron bends the EKF's magnetometer heading as the body turns, so the world fit
+    on it leaves 53°, while the SLAM agrees with the gyro (0.5° on its rotations carried from the
+    EKF's start). It said "check the quaternion order (wxyz vs xyzw), whether the poses are of the
+    camera or the IMU body" (failed on the old code); a stream that no IMU orientation explains
+    (turned 20°/s about its world's z) keeps that advice, with the gyro's residual."""
+    from dataclasses import replace
+
+    from fgfusion.sim.thesis import simulate_thesis
+
+    iron = simulate_thesis(0, rest_s=4.0, segment_s=4.0, mag_hard_iron_uT=(30.0, 0.0, 0.0))
+    msgs = _world_warnings(caplog, iron)
+    assert len(msgs) == 1 and "disagrees with the gyro and the SLAM" in msgs[0], msgs
+    assert "quaternion order" not in msgs[0] and "ahrs-ekf" in msgs[0]
+    seq = simulate_thesis(0, rest_s=4.0, segment_s=4.0)
+    assert _world_warnings(caplog, seq) == []  # without the iron: no warning
+    a = np.radians(20.0) * (seq.slam.t - seq.slam.t[0])
+    qz = np.stack([np.cos(a / 2), 0 * a, 0 * a, np.sin(a / 2)], axis=1)
+    turned = replace(seq, slam=replace(seq.slam, quat_wxyz=rot.mul(qz, seq.slam.quat_wxyz)))
+    msgs = _world_warnings(caplog, turned)
+    assert len(msgs) == 1 and "quaternion order" in msgs[0] and "against the gyro's rotations alone" in msgs[0], msgs

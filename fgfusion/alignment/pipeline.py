@@ -169,20 +169,25 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
                    time_offset_s=float(offset), segment=segment, outlier=outlier)
     if world:
         al = fit_world(ref, slam, al, gravity=gravity, heading_window_s=heading_window_s,
-                       warn_residual_deg=warn_residual_deg)
+                       warn_residual_deg=warn_residual_deg, relative_ref=None if relative_ref is None else rel_at)
     log.info("SLAM alignment over [%.1f, %.1f] s: %s", t0, t1, al.summary())
     return al
 
 
 def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, gravity: str = "auto",
-              heading_window_s: float | None = None, warn_residual_deg: float = WARN_RESIDUAL_DEG) -> Alignment:
+              heading_window_s: float | None = None, warn_residual_deg: float = WARN_RESIDUAL_DEG,
+              relative_ref: OrientationTrack | TrackInterpolator | None = None) -> Alignment:
     """Each segment's ``q_nav_slam`` (:func:`estimate_world_to_nav`) against ``ref``, with the
-    alignment's camera-to-IMU rotation, time offset and segments: a new :class:`Alignment`."""
+    alignment's camera-to-IMU rotation, time offset and segments: a new :class:`Alignment`.
+    A residual above ``warn_residual_deg`` is warned about; with ``relative_ref`` (the gyro's
+    rotations, :func:`align`'s) the warning says whether ``ref`` or the SLAM stream is the suspect
+    (:func:`_warn_world_residual`)."""
     q_ic, offset, segment, outlier = al.q_imu_cam_wxyz, al.time_offset_s, al.segment, al.outlier
     inside = slam.valid & ~outlier & (slam.t + offset >= ref.t[0]) & (slam.t + offset <= ref.t[-1])
     info = dict(al.info)
     q_nb_all = TrackInterpolator(ref)(slam.t + offset)
     seg_q, rms_all, gused = [], [], "free"
+    first = None  # the samples of the first segment fitted (the residual warned about is its)
     for sid in range(int(segment.max()) + 1 if (segment >= 0).any() else 0):
         sm = (segment == sid) & inside
         if sm.sum() == 0:
@@ -196,6 +201,8 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
                                    gravity="free" if gravity == "auto" else gravity, heading_mask=hm)
         seg_q.append(wn.q_nav_slam_wxyz)
         rms_all.append(wn.rms_rad)
+        if first is None:
+            first = (sm, hm)
         if sid == 0:
             gused = wn.gravity
             info.update(world_tilt_deg=float(np.degrees(wn.tilt_rad)))
@@ -203,11 +210,36 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
     info.update(world_rms_rad=world_rms, world_gravity=gused, segments=len(seg_q),
                 outliers=int(outlier.sum()))
     if np.degrees(world_rms) > warn_residual_deg:
-        log.warning("SLAM alignment residual %.1f° (> %.0f°): check the quaternion order (wxyz vs xyzw), "
-                    "whether the poses are of the camera or the IMU body, and the SLAM's frame",
-                    np.degrees(world_rms), warn_residual_deg)
+        _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, gravity, world_rms, warn_residual_deg)
     return replace(al, q_nav_slam_wxyz=seg_q[0] if seg_q else IDENTITY.copy(),
                    segment_q_nav_slam_wxyz=np.array(seg_q), world_to_nav="estimated", info=info)
+
+
+def _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, gravity, rms_rad, warn_deg) -> None:
+    """The world fit's residual says ``ref``·C·Z⁻¹ is not one rotation: either the SLAM stream is
+    misread (quaternion order, camera vs body poses, its frame), or ``ref``'s orientation is not
+    the gyro's (an AHRS's heading from a magnetometer with uncalibrated hard/soft iron, or in a
+    disturbance, is bent as the body turns). The same fit on the gyro's rotations (``relative_ref``,
+    carried from ``ref``'s orientation at the segment's first sample) tells the two apart, as the
+    graph's hand-eye does (graph/handeye.py)."""
+    res_deg = float(np.degrees(rms_rad))
+    gyro_deg = None
+    if relative_ref is not None and first is not None:
+        sm, hm = first
+        q_g = as_interpolator(relative_ref)(slam.t[sm] + al.time_offset_s)
+        q_nb = rot.mul(rot.mul(q_nb_all[sm][0], rot.conj(q_g[0])), q_g)
+        wn = estimate_world_to_nav(q_nb, slam.quat_wxyz[sm], al.q_imu_cam_wxyz,
+                                   gravity="free" if gravity == "auto" else gravity, heading_mask=hm)
+        gyro_deg = float(np.degrees(wn.rms_rad))
+    if gyro_deg is not None and gyro_deg <= warn_deg:
+        log.warning("SLAM alignment residual %.1f° (> %.0f°) against %s, %.1f° against the gyro's rotations: "
+                    "%s disagrees with the gyro and the SLAM (its magnetometer: uncalibrated hard/soft iron "
+                    "or a disturbance); the SLAM stream agrees with the IMU", res_deg, warn_deg, ref.name,
+                    gyro_deg, ref.name)
+    else:
+        log.warning("SLAM alignment residual %.1f° (> %.0f°)%s: check the quaternion order (wxyz vs xyzw), "
+                    "whether the poses are of the camera or the IMU body, and the SLAM's frame", res_deg, warn_deg,
+                    "" if gyro_deg is None else f", {gyro_deg:.1f}° against the gyro's rotations alone")
 
 
 def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: bool, hand_eye: bool,
