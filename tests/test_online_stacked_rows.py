@@ -83,3 +83,33 @@ def test_stacked_rows_are_re_linearised_as_they_joined(monkeypatch, thesis):
     assert a.info["slam_relinearized_at_s"] == b.info["slam_relinearized_at_s"]
     _assert_track_equal(a, b)
     assert _angle(a.final_keyframe_quat_wxyz, b.final_keyframe_quat_wxyz).max() < 1e-9
+
+
+@pytest.fixture(scope="module")
+def camera_rate(data_root, data):
+    """EuRoC V1_01 with the real camera-rate VI-SLAM run 1, cut at 110 s (the SLAM from ~38 s; by
+    then the default partial check's stacked and per-row runs are 0.011 rad apart)."""
+    from fgfusion.bench import load_sequences
+    rel = "trajectories/rpg_euroc_v101_vislam_rp/stamped_traj_estimate1.txt"
+    for f in ("euroc_v101_micro/mav0/imu0/data.csv", rel):
+        data(f)
+    seq = load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
+                         slam_file=str(data_root / rel), slam_pose="body")[0]
+    return cut_sequence(seq, 110.0)
+
+
+def test_stacked_rows_give_the_per_row_run_with_relinearisation_on_a_real_slam_stream(monkeypatch, camera_rate):
+    """The relinearisation keys chosen by every variable's own change (the full check) and every
+    change back-substituted (wildfire 0): the same run whichever factors hold the rows, with
+    relinearisation on. (The default partial check looks only at the cliques an update touched,
+    so which keys are relinearised follows the tree's shape: that is where the EuRoC camera runs'
+    stacked and per-row paths parted, not round-off; docs/smoother.md.)"""
+    opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False)
+    a, b = _both(monkeypatch, camera_rate, **opts)
+    assert a.q_nav_slam_wxyz is not None
+    assert _angle(a.track.quat_wxyz, b.track.quat_wxyz).max() < 1e-9
+    assert _angle(a.final_keyframe_quat_wxyz, b.final_keyframe_quat_wxyz).max() < 1e-9
+    np.testing.assert_allclose(b.keyframe_bias_rad_s, a.keyframe_bias_rad_s, rtol=0, atol=1e-12)
+    # relinearisation did act: without it the run is another
+    off = estimators.run("fg-isam2", camera_rate, full=True, isam2_relinearize_threshold=1e6, **opts)
+    assert _angle(off.track.quat_wxyz, b.track.quat_wxyz).max() > 1e-4

@@ -109,8 +109,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     # slot reuse scans every factor slot on each update (O(history)); only the fixed-lag smoother
     # (which removes factors when it marginalises) needs it
     ip.findUnusedFactorSlots = windowed
-    # check only the cliques the update touched for relinearisation (the full check is O(history))
-    ip.enablePartialRelinearizationCheck = True
+    # check only the cliques the update touched for relinearisation (the full check is O(history);
+    # the partial one makes the keys relinearised depend on the tree's shape: docs/smoother.md)
+    ip.enablePartialRelinearizationCheck = bool(p.isam2_partial_relinearize_check)
     gn = gtsam.ISAM2GaussNewtonParams()
     gn.setWildfireThreshold(float(p.isam2_wildfire_threshold))
     ip.setOptimizationParams(gn)

@@ -181,6 +181,11 @@ class SmootherParams:
     isam2_relinearize_threshold: float = 0.01   # rad; alignment/bias keys use 10× that
     isam2_relinearize_skip: int = 10        # GTSAM's default: relinearisation checked every 10 updates
     isam2_wildfire_threshold: float = 0.001  # GTSAM's default; back-substitution stops below it
+    # iSAM2: check only the cliques an update touched for relinearisation (True, O(update)) or
+    # every variable (False, O(history)); with the partial check the keys relinearised depend on
+    # the Bayes tree's shape, i.e. on how the rows are grouped into factors: EuRoC camera run 1
+    # stacked vs per-row SLAM rows 1.157 vs 1.233 deg; full check and wildfire 0: equal to 1e-11 deg
+    isam2_partial_relinearize_check: bool = True
     isam2_history_s: float | None = None    # None: full history; else states older are marginalised
     isam2_factorization: str | None = None  # iSAM2/fixed-lag: "cholesky" | "qr" (profile)
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
