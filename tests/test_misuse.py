@@ -175,6 +175,9 @@ def test_the_slam_drift_default_is_one_per_mode():
         p, look, _ = mode_params(real, SmootherParams(covariance=False, **kw), mode)
         assert getattr(p, drift) == want, (mode, kw)
         assert getattr(Problem(real, p, lookahead_s=look).p, drift) == want, (mode, kw)
+        # a Problem built directly with the mode's look-ahead, from unresolved params: the same (it
+        # gave fixed-lag and windowed iSAM2 the full-history chain, 0.05°/√s, before)
+        assert getattr(Problem(real, SmootherParams(covariance=False, **kw), lookahead_s=look).p, drift) == want, (mode, kw)
         given = SmootherParams(covariance=False, slam_drift_rad_per_sqrt_s=0.0, **kw)
         assert getattr(mode_params(real, given, mode)[0], drift) == 0.0
         if want:

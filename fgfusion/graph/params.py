@@ -227,7 +227,7 @@ class SmootherParams:
         ``online``: for an online mode (a look-ahead: fg-isam2, fg-fixed-lag), whose defaults
         differ where SLAM_HEADING_WALK_DEFAULT says; ``windowed``: for a windowed mode (fixed-lag,
         iSAM2 with ``isam2_history_s``), where SLAM_DRIFT_DEFAULT says (``smoother.mode_params``
-        passes both; a Problem alone knows only ``online``)."""
+        passes both from the mode; a Problem from its look-ahead: > 0 fixed-lag, 0 iSAM2)."""
         from dataclasses import replace
         prof = self.profile
         if prof == "auto":

@@ -167,8 +167,12 @@ class Problem:
         # from this one (graph/iron's IMU-only graph: cache=prob.cache) prepares the stream once
         self.cache = cache if cache is not None else ContentCache(1)
         self._cache_given = cache is not None
-        # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they differ
-        p = p.resolved(seq, online=self.lookahead_s is not None)
+        # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they
+        # differ, the windowed modes' as smoother.mode_params tells them, here from the look-ahead:
+        # > 0 is fixed-lag's, 0 iSAM2's (windowed with isam2_history_s)
+        look = self.lookahead_s
+        p = p.resolved(seq, online=look is not None,
+                       windowed=look is not None and (look > 0 or p.isam2_history_s is not None))
         self.seq, self.p = seq, p
         imu = seq.imu
         # the integrator steps [t_i, t_{i+1}] with self.gyr[i] (forward); a backward recording's
