@@ -18,9 +18,18 @@ Tables (``--tables``, comma-separated; all by default):
   hard and soft iron added over 25-65 % of the movement (a weak magnet like 35/36, a strong one
   like 32): fg-batch on the clean original, off and auto on the perturbed recording;
 * ``mixed``: a 10 Hz magnetometer on a 200 Hz IMU in a CSV with empty cells against the same
-  recording at 200 Hz (tests/test_mag_mask.py's case).
+  recording at 200 Hz (tests/test_mag_mask.py's case);
+* ``reference`` (not in the default set: a diagnosis against the truth, issue 33 item 1): what of
+  fg-batch's error is the **field reference** rather than the estimator — per trial (the magnet
+  trials and ``--heldout``'s clean ones) the raw field's heading at the truth's attitudes over the
+  first and last rests against the truth's north (BROAD's optical frame against the room's field
+  where the board lies), fg-batch's total / heading / inclination RMSE, its total after the best
+  constant heading turn (``metrics.score(align_heading=True)``: the part a reference offset
+  explains; and after the turn the first rest's field heading says, known only with the truth)
+  and its total scored :data:`TRUTH_LEAD_S` earlier (every estimate lags BROAD's optical
+  reference by ~2-3 ms: how much of the gap that explains; the benchmark's scoring is not changed).
 
-    python benchmarks/bench_magcal_broad.py [--tables magnet,clean,sim,mixed,heldout] [--trials 32+33+35+36]
+    python benchmarks/bench_magcal_broad.py [--tables magnet,clean,sim,mixed,heldout,reference] [--trials 32+33+35+36]
 """
 
 from __future__ import annotations
@@ -235,6 +244,55 @@ def mixed_table():
     _table(rows, "A 10 Hz magnetometer on a 200 Hz IMU (CSV with empty cells) against 200 Hz")
 
 
+# the estimates' lag behind BROAD's optical reference (every method alike; the gyro's rate matches the
+# truth's ~0.75 samples = 2.6 ms later than the recordings' convention says: docs/magnetometer.md)
+TRUTH_LEAD_S = 0.0025
+
+
+def _rest_field_heading_deg(seq, psi_north: float) -> tuple[float, float]:
+    """The raw field's heading at the truth's attitudes, median over the first and the last rest
+    (samples more than 1 s before the movement's first / after its last), minus the truth's magnetic
+    north (°): where the board lies, the room's field against BROAD's optical frame."""
+    from fgfusion import rotations as rot
+    tr, imu = seq.truth, seq.imu
+    if len(tr.t) != len(imu.t) or not np.allclose(tr.t, imu.t):
+        return float("nan"), float("nan")
+    mv = np.flatnonzero(np.asarray(seq.meta["score_mask"], bool))
+    ok = tr.valid & np.isfinite(tr.quat_wxyz).all(axis=1) & regimes.measured_mag(imu)
+    h = np.einsum("kij,kj->ki", rot.to_matrix(tr.quat_wxyz[ok]), imu.mag[ok])
+    psi = np.degrees(rot.wrap_angle(np.arctan2(h[:, 1], h[:, 0]) - psi_north))
+    t = imu.t[ok]
+    first, last = t < imu.t[mv[0]] - 1.0, t > imu.t[mv[-1]] + 1.0
+    return (float(np.median(psi[first])) if first.any() else float("nan"),
+            float(np.median(psi[last])) if last.any() else float("nan"))
+
+
+def reference_table(data, trials):
+    """The field reference's share of fg-batch's error (module doc, ``reference``)."""
+    import dataclasses
+
+    from fgfusion.graph.factors import heading_reference
+    from fgfusion.sequence_setup import declination_rad
+    rows = []
+    for seq in datasets.load(f"broad:{data}:trials={trials}"):
+        res = estimators.run("fg-batch", seq, full=True)
+        m = seq.meta["score_mask"]
+        sc = metrics.score(res.track, seq.truth, m)
+        al = metrics.score(res.track, seq.truth, m, align_heading=True)
+        lead = dataclasses.replace(res.track, t=res.track.t - TRUTH_LEAD_S)
+        r1, r2 = _rest_field_heading_deg(seq, heading_reference(seq.nav_frame, declination_rad(seq)))
+        turned = dataclasses.replace(res.track, quat_wxyz=metrics.rotate_heading(res.track.quat_wxyz, np.radians(r1)))
+        rows.append({"trial": seq.name[:2], "rest field heading first / last (deg)": f"{r1:+.2f} / {r2:+.2f}",
+                     "total": sc.total_rmse_deg, "heading": sc.heading_rmse_deg,
+                     "inclination": sc.inclination_rmse_deg, "total, constant heading turn": al.total_rmse_deg,
+                     "the turn (deg)": f"{al.heading_offset_deg:+.2f}",
+                     "total, turned by the first rest's": metrics.score(turned, seq.truth, m).total_rmse_deg,
+                     f"total, scored {TRUTH_LEAD_S * 1e3:g} ms earlier": metrics.score(lead, seq.truth, m).total_rmse_deg,
+                     "applied": res.mag_calibration.get("applied")})
+        print(rows[-1], file=sys.stderr, flush=True)
+    _table(rows, "The field reference against BROAD's truth (fg-batch, defaults), RMSE over the movement (deg)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(data_path("broad")),
@@ -257,6 +315,8 @@ def main(argv=None) -> int:
         heldout_table(args.data, args.heldout)
     if "mixed" in tables:
         mixed_table()
+    if "reference" in tables:
+        reference_table(args.data, f"{args.trials}+{args.heldout}")
     return 0
 
 

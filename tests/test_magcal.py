@@ -535,3 +535,42 @@ def test_fg_batch_recovers_a_synthetic_magnet_on_a_real_trial(data):
     e_auto = metrics.score(res.track, seq.truth, mask).total_rmse_deg
     e_off = metrics.score(off, seq.truth, mask).total_rmse_deg
     assert e_auto < e_off + 0.25, (e_auto, e_off)
+
+
+@pytest.mark.needs_data("broad/trials.json")
+def test_rest_field_heading_against_the_truth_recovers_a_known_turn(data):
+    """bench_magcal_broad --tables reference: the raw field's heading at the truth's attitudes over
+    the rests, against the truth's north. BROAD 02 with its field replaced by the Earth's field
+    turned by a known +2° (first rest) and −3° (last rest) about the vertical, seen through the
+    truth's attitudes (scipy's Rotation, independent of fgfusion.rotations): the function returns
+    those turns (to 1e-9°); on the recorded field it reports the room's field against BROAD's
+    optical north where the board lies (−0.58° / −0.37° on 02)."""
+    import dataclasses
+    import sys
+    from pathlib import Path
+
+    from scipy.spatial.transform import Rotation
+
+    from fgfusion.graph.factors import heading_reference
+    from fgfusion.sequence_setup import declination_rad
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_magcal_broad import _rest_field_heading_deg
+    seq = datasets.load(f"broad:{data('broad', 'trials.json').parent}:trials=02")[0]
+    north = heading_reference(seq.nav_frame, declination_rad(seq))
+    r1, r2 = _rest_field_heading_deg(seq, north)
+    assert -1.0 < r1 < -0.2 and -1.0 < r2 < 0.0, (r1, r2)  # as measured: −0.58 / −0.37
+    mv = np.flatnonzero(np.asarray(seq.meta["score_mask"], bool))
+    t = seq.imu.t
+    turn = np.where(t < t[mv[0]], 2.0, np.where(t > t[mv[-1]], -3.0, 0.0))
+    dip = np.radians(68.0)
+    m_n = 45.0 * np.array([np.cos(dip) * np.cos(north), np.cos(dip) * np.sin(north), -np.sin(dip)])  # ENU: down = −z
+    assert seq.nav_frame.upper() == "ENU"
+    q = seq.truth.quat_wxyz.copy()
+    bad = ~np.isfinite(q).all(axis=1)
+    q[bad] = [1.0, 0.0, 0.0, 0.0]
+    R_true = Rotation.from_quat(q[:, [1, 2, 3, 0]])
+    m_turned = Rotation.from_euler("z", turn[:, None], degrees=True).apply(m_n)
+    mag = R_true.inv().apply(m_turned)
+    pert = dataclasses.replace(seq, imu=dataclasses.replace(seq.imu, mag=mag))
+    r1, r2 = _rest_field_heading_deg(pert, north)
+    assert abs(r1 - 2.0) < 1e-9 and abs(r2 + 3.0) < 1e-9, (r1, r2)
