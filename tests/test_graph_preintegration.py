@@ -78,17 +78,20 @@ def test_builder_factors_equal_the_per_sample_ones(profile):
     rng = np.random.default_rng(0)
     if profile == "real":
         assert len(np.unique(gb.pre_bin)) > 1  # the gyro-scale bins are exercised
-    for k in range(0, prob.n_kf - 1, 7):
-        f, g = gb.ahrs(k), gb.ahrs_per_sample(k)
+    ks = np.arange(0, prob.n_kf - 1, 7)
+    for k, f in zip(ks.tolist(), gb.ahrs_factors(ks)):
+        g = gb.ahrs_per_sample(k)
         v = _random_values(rng, k, k + 1, int(prob.bias_of_kf[k]))
         assert f.error(v) == pytest.approx(g.error(v), rel=1e-9)
 
 
 @pytest.mark.parametrize("profile", ["sim", "real"])
 def test_the_builders_factor_lists_are_its_per_keyframe_factors(profile):
-    """GraphBuilder.ahrs_factors / gravity_factors (the batch's: lists read once, keys by
-    arithmetic, rotations from floats) against ahrs(k) / gravity(k): the same keys, errors and
-    linearisations, bit for bit, at random values; fx.insert_rot3s the same rotations as insert_rot3."""
+    """GraphBuilder.ahrs_factors / gravity_factors (lists read once, keys by arithmetic, rotations
+    from floats) against each keyframe's factor built from the arrays one at a time (GTSAM's
+    Symbol keys, the keyframe's preintegrated measurement, its σ and direction): the same keys,
+    errors and linearisations, bit for bit, at random values; fx.insert_rot3s the same rotations
+    as insert_rot3."""
     from fgfusion.graph import factors as fx
     seq = simulate_thesis(0, rest_s=4.0, segment_s=3.0)
     prob = Problem(seq, SmootherParams(profile=profile, keyframe_rate_hz=7.0))
@@ -106,8 +109,16 @@ def test_the_builders_factor_lists_are_its_per_keyframe_factors(profile):
     ks = np.arange(0, K - 1, 3)
     aid = np.flatnonzero(prob.aiding)
     assert len(aid) > 3
-    pairs = list(zip(gb.ahrs_factors(ks), [gb.ahrs(int(k)) for k in ks]))
-    pairs += list(zip(gb.gravity_factors(aid), [gb.gravity(int(k)) for k in aid]))
+    def ahrs(k):
+        pim = gb.preint.measurement(k, gb._pre(int(gb.pre_bin[k])), prob.bias_rest)
+        return gtsam.AHRSFactor(X(k), X(k + 1), B(int(prob.bias_of_kf[k])), pim)
+
+    def gravity(k):
+        model = gtsam.noiseModel.Robust.Create(gb.huber_g, gtsam.noiseModel.Isotropic.Sigma(2, prob.grav_sigma[k]))
+        return gtsam.AttitudeFactorRot3(X(k), gtsam.Unit3(prob.up), model, gtsam.Unit3(prob.kf_grav[k]))
+
+    pairs = list(zip(gb.ahrs_factors(ks), [ahrs(int(k)) for k in ks]))
+    pairs += list(zip(gb.gravity_factors(aid), [gravity(int(k)) for k in aid]))
     for f, g in pairs:
         assert list(f.keys()) == list(g.keys())
         assert f.error(v) == g.error(v)

@@ -1,7 +1,7 @@
-"""iSAM2's stacked rows (graph/online.py ``STACK_HEADING_ROWS``: the heading rows of an update's
-three keyframes in one factor; ``STACK_SLAM_ROWS``: the SLAM samples of one keyframe and drift
-segment in one factor) give the estimates of a factor per row: on sim:thesis (with its SLAM
-stream) and on a BROAD trial (no SLAM).
+"""iSAM2's stacked rows (``online_stacked_rows``, on by default: the heading rows of an update's
+three keyframes in one factor, the SLAM samples of one keyframe and drift segment in one factor)
+give the estimates of a factor per row (``online_stacked_rows=False``): on sim:thesis (with its
+SLAM stream) and on a BROAD trial (no SLAM).
 
 The same Gaussian in fewer factors changes the Bayes tree's cliques, and iSAM2's back-substitution
 stops where a change falls under its wildfire threshold (1e-3 rad by default): the estimates of
@@ -18,7 +18,6 @@ import pytest
 
 from fgfusion import datasets, estimators
 from fgfusion.bench import cut_sequence
-from fgfusion.graph import online
 
 
 def _angle(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
@@ -26,13 +25,10 @@ def _angle(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return 2.0 * np.minimum(np.linalg.norm(qa - qb, axis=-1), np.linalg.norm(qa + qb, axis=-1))
 
 
-def _both(monkeypatch, seq, **options):
-    out = {}
-    for stacked in (False, True):
-        monkeypatch.setattr(online, "STACK_HEADING_ROWS", stacked)
-        monkeypatch.setattr(online, "STACK_SLAM_ROWS", stacked)
-        out[stacked] = estimators.run("fg-isam2", seq, full=True, **options)
-    return out[False], out[True]
+def _both(seq, **options):
+    """fg-isam2 with a factor per row (the reference) and with the rows stacked (the default)."""
+    per_row = estimators.run("fg-isam2", seq, full=True, online_stacked_rows=False, **options)
+    return per_row, estimators.run("fg-isam2", seq, full=True, **options)
 
 
 def _assert_track_equal(a, b):
@@ -54,9 +50,10 @@ def broad(data):
 
 
 @pytest.mark.parametrize("wildfire", [None, 0.0])
-def test_stacked_rows_give_the_per_row_estimates_with_a_slam_stream(monkeypatch, thesis, wildfire):
-    a, b = _both(monkeypatch, thesis, **({} if wildfire is None else {"isam2_wildfire_threshold": wildfire}))
+def test_stacked_rows_give_the_per_row_estimates_with_a_slam_stream(thesis, wildfire):
+    a, b = _both(thesis, **({} if wildfire is None else {"isam2_wildfire_threshold": wildfire}))
     assert a.info["updates"] == b.info["updates"] and a.q_nav_slam_wxyz is not None
+    assert b.info["factors"] < 0.8 * a.info["factors"]  # (the rows are stacked: fewer factors)
     _assert_track_equal(a, b)
     ea, eb = a.track.extras, b.track.extras
     on = ~np.isnan(ea["q_nav_slam_wxyz"][:, 0])
@@ -67,18 +64,19 @@ def test_stacked_rows_give_the_per_row_estimates_with_a_slam_stream(monkeypatch,
     assert _angle(a.final_keyframe_quat_wxyz, b.final_keyframe_quat_wxyz).max() < (1e-9 if wildfire == 0.0 else 5e-3)
 
 
-def test_stacked_heading_rows_give_the_per_row_estimates_on_broad(monkeypatch, broad):
-    a, b = _both(monkeypatch, broad)
+def test_stacked_heading_rows_give_the_per_row_estimates_on_broad(broad):
+    a, b = _both(broad)
+    assert b.info["factors"] < 0.8 * a.info["factors"]
     _assert_track_equal(a, b)
-    a0, b0 = _both(monkeypatch, broad, isam2_wildfire_threshold=0.0)
+    a0, b0 = _both(broad, isam2_wildfire_threshold=0.0)
     assert _angle(a0.final_keyframe_quat_wxyz, b0.final_keyframe_quat_wxyz).max() < 1e-9
 
 
-def test_stacked_rows_are_re_linearised_as_they_joined(monkeypatch, thesis):
+def test_stacked_rows_are_re_linearised_as_they_joined(thesis):
     """The SLAM factors re-linearised as the mount estimate moves, and every linearised factor
     at the end (isam2_final_relinearize), rebuilt with the rows stacked as they joined."""
     opts = dict(online_slam_relinearize_rad=0.002, isam2_final_relinearize=True, isam2_wildfire_threshold=0.0)
-    a, b = _both(monkeypatch, thesis, **opts)
+    a, b = _both(thesis, **opts)
     assert len(a.info["slam_relinearized_at_s"]) > 0
     assert a.info["slam_relinearized_at_s"] == b.info["slam_relinearized_at_s"]
     _assert_track_equal(a, b)

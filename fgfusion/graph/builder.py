@@ -56,14 +56,9 @@ class GraphBuilder:
             self._pre_cache[b] = pp
         return pp
 
-    def ahrs(self, k: int) -> gtsam.AHRSFactor:
-        """Gyro preintegration from keyframe k to k+1 (bias linearisation point: rest mean)."""
-        pim = self.preint.measurement(k, self._pre(int(self.pre_bin[k])), self.prob.bias_rest)
-        return gtsam.AHRSFactor(X(k), X(k + 1), B(int(self.prob.bias_of_kf[k])), pim)
-
     def ahrs_per_sample(self, k: int) -> gtsam.AHRSFactor:
-        """The same factor from GTSAM's per-sample ``integrateMeasurement`` (the reference the
-        vectorised preintegration is tested against)."""
+        """:meth:`ahrs_factors`' factor of keyframe k from GTSAM's per-sample
+        ``integrateMeasurement`` (the reference the vectorised preintegration is tested against)."""
         prob = self.prob
         pim = gtsam.PreintegratedAhrsMeasurements(self._pre(int(self.pre_bin[k])), prob.bias_rest)
         for i in range(prob.kf_idx[k], prob.kf_idx[k + 1]):
@@ -71,9 +66,10 @@ class GraphBuilder:
         return gtsam.AHRSFactor(X(k), X(k + 1), B(int(prob.bias_of_kf[k])), pim)
 
     def ahrs_factors(self, ks) -> list:
-        """:meth:`ahrs` for each keyframe of ``ks`` (the batch's every interval): the arrays read as
-        lists once, the keys by arithmetic (a Symbol's index is its low bits), the rotation from
-        nine floats — the same factors (tests/test_graph_preintegration.py), ~15 % cheaper a factor."""
+        """The gyro preintegration factors from keyframe k to k+1 for each k of ``ks`` (bias
+        linearisation point: the rest mean), every solver's (the batch's every interval, the
+        online modes' as keyframes arrive, built in bulk): the arrays read as lists once, the keys
+        by arithmetic (a Symbol's index is its low bits), the rotation from nine floats."""
         prob = self.prob
         ks = np.asarray(ks, int)
         pims = self.preint.measurements(ks, [self._pre(b) for b in self.pre_bin[ks].tolist()], prob.bias_rest)
@@ -82,13 +78,9 @@ class GraphBuilder:
         factor = gtsam.AHRSFactor
         return [factor(x, x + 1, b, pim) for x, b, pim in zip(xk, bk, pims)]
 
-    def gravity(self, k: int) -> gtsam.AttitudeFactorRot3:
-        prob = self.prob
-        return self._gravity(X(k), float(prob.grav_sigma[k]), prob.kf_grav[k].tolist())
-
     def gravity_factors(self, ks) -> list:
-        """:meth:`gravity` for each keyframe of ``ks``: the arrays read as lists once (pybind's
-        per-call array conversions were a third of the cost; the same factors)."""
+        """The gravity direction factors of keyframes ``ks`` (σ ``grav_sigma``, the robust kernel):
+        the arrays read as lists once (pybind's per-call array conversions were a third of the cost)."""
         prob = self.prob
         ks = np.asarray(ks, int)
         keys = (np.uint64(X(0)) + ks.astype(np.uint64)).tolist()

@@ -18,12 +18,6 @@ from .iron import online_iron
 from .problem import Problem
 
 FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)
-# iSAM2: the heading rows of each three keyframes of an update in one factor (the same Gaussian, a
-# third of the GTSAM objects). False: a factor per keyframe (the equality test's reference)
-STACK_HEADING_ROWS = True
-# the SLAM samples of one keyframe and drift segment that join in one update: one factor, their
-# rows stacked (the same Gaussian). False: a factor per sample
-STACK_SLAM_ROWS = True
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
@@ -128,6 +122,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     dist_gain = float(p.mag_disturbance_gain or 0.0)
     iron = online_iron(prob, sup) if sup is not None and p.online_mag_calibration == "auto" else None
     t_look = float(prob.lookahead_s or 0.0)
+    # each keyframe's SLAM samples of an update in one factor, and (iSAM2) its heading rows three
+    # keyframes a factor: the same Gaussian in fewer GTSAM objects; else a factor per row
+    stack_rows = bool(p.online_stacked_rows)
     every = p.update_every
     if every is None:
         dt_kf = float(np.median(np.diff(prob.kf_t))) if K > 1 else 0.1
@@ -301,7 +298,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
         lin = nv if ks[0] > solved_upto else est
-        stacked = STACK_HEADING_ROWS and not windowed and len(ks) <= FEW_MAG_FACTORS
+        stacked = stack_rows and not windowed and len(ks) <= FEW_MAG_FACTORS
         return gb.mag_factors(ks, Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin,
                               stacked=stacked), (3 if stacked else 1)
 
@@ -466,7 +463,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                             nf.add(f)
                         c_last = jc
                 Xs = x_lin(prob.slam_kf[ss])
-                runs = gb.slam_runs(ss) if STACK_SLAM_ROWS else np.arange(len(ss))
+                runs = gb.slam_runs(ss) if stack_rows else np.arange(len(ss))
                 for run, f in zip(np.split(ss, runs[1:]), gb.slam_factors(ss, Xs, As, Cs, runs=runs)):
                     new_kinds.append((("s", tuple(run.tolist())), nf.size()))
                     nf.add(f)
@@ -586,7 +583,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
                      "updates": int(um.size), "update_every": int(every),
-                     "slam_relinearized_at_s": relins}}
+                     "slam_relinearized_at_s": relins,
+                     # (iSAM2: the factors in its graph, the stacked rows' count of GTSAM objects)
+                     "factors": None if windowed else int(solver.getFactorsUnsafe().nrFactors())}}
 
 
 def _norms_ahead(prob: Problem, due: np.ndarray, span_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -189,6 +189,10 @@ class SmootherParams:
     isam2_history_s: float | None = None    # None: full history; else states older are marginalised
     isam2_factorization: str | None = None  # iSAM2/fixed-lag: "cholesky" | "qr" (profile)
     isam2_final_relinearize: bool = False   # re-linearise the linearised factors at the end (final = batch)
+    # online modes: the SLAM samples of one keyframe and drift segment in one factor, and (iSAM2) the
+    # heading rows of an update's three keyframes in one (the same Gaussian in fewer GTSAM objects);
+    # False: a factor per row (the reference the stacked rows are tested against)
+    online_stacked_rows: bool = True
     # online modes: the magnetometer factors linearised at the solver's estimate when they join the
     # graph ("estimate") or at the causal complementary-filter guess ("initial_guess")
     online_mag_linearize: str = "estimate"
