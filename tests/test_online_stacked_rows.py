@@ -96,14 +96,14 @@ def camera_rate(data_root, data):
     return cut_sequence(seq, 110.0)
 
 
-def test_stacked_rows_give_the_per_row_run_with_relinearisation_on_a_real_slam_stream(monkeypatch, camera_rate):
+def test_stacked_rows_give_the_per_row_run_with_relinearisation_on_a_real_slam_stream(camera_rate):
     """The relinearisation keys chosen by every variable's own change (the full check) and every
     change back-substituted (wildfire 0): the same run whichever factors hold the rows, with
     relinearisation on. (The default partial check looks only at the cliques an update touched,
     so which keys are relinearised follows the tree's shape: that is where the EuRoC camera runs'
     stacked and per-row paths parted, not round-off; docs/smoother.md.)"""
     opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False)
-    a, b = _both(monkeypatch, camera_rate, **opts)
+    a, b = _both(camera_rate, **opts)
     assert a.q_nav_slam_wxyz is not None
     assert _angle(a.track.quat_wxyz, b.track.quat_wxyz).max() < 1e-9
     assert _angle(a.final_keyframe_quat_wxyz, b.final_keyframe_quat_wxyz).max() < 1e-9
