@@ -633,10 +633,18 @@ def _initial_quat(acc0: np.ndarray, mag0: np.ndarray | None, frame: str) -> np.n
 
 
 
-def _run_ahrs_package_filter(f, gyr, acc, mag, dt, earth_frame: str) -> np.ndarray:
-    """Step an ``ahrs``-package filter (``updateIMU``/``updateMARG``) from a one-sample attitude
-    in its ``earth_frame``; returns its quaternions (w-first, in that frame)."""
+def _ahrs_package_track(sequence: Sequence, make_filter, earth_frame: str, name: str, use_mag: bool,
+                        declination_deg: float | None, rest_calibration: str) -> OrientationTrack:
+    """An ``ahrs``-package filter (``make_filter(rate_hz)``, stepped by ``updateIMU``/``updateMARG``)
+    over the rest-calibrated sequence from a one-sample attitude in its ``earth_frame``; the
+    track in ENU (geographic with a magnetometer)."""
+    sequence = rest_calibrated(sequence, rest_calibration, name)
+    gyr, acc = sequence.imu.gyr, sequence.imu.acc
+    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
+    dt = _rate(sequence)
+    f = make_filter(1.0 / dt)
     q = np.empty((len(gyr), 4))
+    # the state before the first sample: a one-sample attitude (the package's q0 convention)
     qk = _initial_quat(acc[0], None if mag is None else mag[0], earth_frame)
     for k in range(len(gyr)):
         if mag is None:
@@ -644,7 +652,11 @@ def _run_ahrs_package_filter(f, gyr, acc, mag, dt, earth_frame: str) -> np.ndarr
         else:
             qk = f.updateMARG(qk, gyr[k], acc[k], mag[k], dt=dt)
         q[k] = qk
-    return q
+    q = _enu_from(q, earth_frame)
+    if mag is not None:
+        q = _geographic(q, _declination_rad(sequence, declination_deg))
+    return _track(sequence, q, name)
+
 
 def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool = True,
                       declination_deg: float | None = None,
@@ -653,19 +665,10 @@ def run_madgwick_ahrs(sequence: Sequence, *, gain: float = 0.12, use_mag: bool =
     residual), stepped here from an initial state computed in ITS earth frame (NWU): the package's
     batch mode would start a MARG run from an NED e-compass quaternion. ``gain`` β rad/s
     (default: BROAD's best for Madgwick, 0.12). Slow (a Python loop in the package)."""
-    sequence = rest_calibrated(sequence, rest_calibration, "madgwick-ahrs")
     from ahrs.filters import Madgwick
 
-    gyr, acc = sequence.imu.gyr, sequence.imu.acc
-    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
-    dt = _rate(sequence)
-    f = Madgwick(frequency=1.0 / dt, gain=gain)
-    # the state before the first sample: a one-sample attitude (the package's q0 convention)
-    q = _run_ahrs_package_filter(f, gyr, acc, mag, dt, "NWU")
-    q = _enu_from(q, "NWU")
-    if mag is not None:
-        q = _geographic(q, _declination_rad(sequence, declination_deg))
-    return _track(sequence, q, "madgwick-ahrs")
+    return _ahrs_package_track(sequence, lambda rate_hz: Madgwick(frequency=rate_hz, gain=gain), "NWU",
+                               "madgwick-ahrs", use_mag, declination_deg, rest_calibration)
 
 
 def run_mahony_ahrs(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.0012,
@@ -675,17 +678,10 @@ def run_mahony_ahrs(sequence: Sequence, *, k_p: float = 0.74, k_i: float = 0.001
     one-sample attitude. Defaults: BROAD's best Mahony gains over all trials (Kp 0.74, Ki 0.0012);
     the package's ``k_P``/``k_I`` act like the C code's ``Kp``/``Ki`` (correction ``k_P·e``,
     bias integral ``k_I·e``)."""
-    sequence = rest_calibrated(sequence, rest_calibration, "mahony-ahrs")
     from ahrs.filters import Mahony
 
-    gyr, acc = sequence.imu.gyr, sequence.imu.acc
-    mag = sequence.imu.mag if (use_mag and sequence.has_mag) else None
-    dt = _rate(sequence)
-    f = Mahony(frequency=1.0 / dt, k_P=k_p, k_I=k_i)
-    q = _run_ahrs_package_filter(f, gyr, acc, mag, dt, "ENU")
-    if mag is not None:
-        q = _geographic(q, _declination_rad(sequence, declination_deg))
-    return _track(sequence, q, "mahony-ahrs")
+    return _ahrs_package_track(sequence, lambda rate_hz: Mahony(frequency=rate_hz, k_P=k_p, k_I=k_i), "ENU",
+                               "mahony-ahrs", use_mag, declination_deg, rest_calibration)
 
 
 # ----------------------------------------------------------------------------------------------
