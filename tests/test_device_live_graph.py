@@ -190,3 +190,40 @@ def test_the_running_magnetometer_delay_fed_in_pieces_is_the_whole_recordings(da
         out.append(est.update(t[lo:hi], gyr[lo:hi], dt[lo:hi], mag[lo:hi], None, upto, first=lo))
         done = upto
     np.testing.assert_allclose(np.concatenate(out), ref, atol=1e-12)
+
+
+def test_live_graph_calibrates_an_iron_on_the_board_from_the_start_and_warns_until_then(caplog):
+    """A raw board with a 30 µT hard iron (sim:thesis): live fg-isam2 warns, from what has arrived,
+    while no online calibration can pay (the old code warned only at the end of an offline run, and
+    never live), takes the warning back once the calibration with the Earth's field unknown is in
+    use (graph/iron.OnlineIron), and gives the offline estimates — the records turned back from the
+    graph's heading frame included."""
+    import logging
+
+    from fgfusion.bench import cut_sequence
+    full = datasets.load("sim:thesis", mag_hard_iron_uT=(30.0, 0.0, 0.0))[0]
+    rest = 15.0
+    for t_cut, calibrated in ((42.0, False), (65.0, True)):
+        imu = cut_sequence(full, t_cut).imu
+        est = live.make_estimator(f"fg-isam2:rest_s={rest},declination_deg=4.5", rate_hz=50)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="fgfusion.device.live_graph"):
+            pushed = []
+            for k in range(len(imu)):
+                pushed.extend(est.push(live.LiveSample(float(imu.t[k]), imu.gyr[k], imu.acc[k], imu.mag[k])))
+            said_live = [r.getMessage() for r in caplog.records if "calibrate --mag" in r.getMessage()]
+            got = pushed + est.finish()
+        assert len(said_live) == 1 and "norm varies by" in said_live[0]  # before the end
+        assert 36.0 < est.mag_warning_t < 43.0
+        ref = _offline(imu, "isam2", rest, 4.5)
+        live_iron = est.graph.result["iron"]
+        assert live_iron["applied"] == ref.mag_calibration["applied"]
+        if calibrated:
+            assert est.mag_warning is None and any("pays from" in r.getMessage() for r in caplog.records)
+            assert live_iron["from_start"] and live_iron["in_use_from_s"] == pytest.approx(
+                ref.mag_calibration["in_use_from_s"], abs=1e-9)
+        else:
+            assert est.mag_warning == said_live[0] and "warning" in ref.mag_calibration
+        q = np.array([e.quat_wxyz for e in got])
+        d = np.degrees(rot.angle_between(q, ref.track.quat_wxyz))
+        assert d.max() < ROUND_OFF_DEG, (t_cut, d.max(), imu.t[np.argmax(d)])

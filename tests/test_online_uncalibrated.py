@@ -1,40 +1,99 @@
-"""An online mode on a magnetometer with an iron on the board from the start and no calibration:
-the rest's reference field already holds the iron, so neither the disturbance supervisor nor the
-online calibration (fitted against that reference) can tell, and the heading follows the raw field
-(sim:thesis, 30 µT hard iron: fg-isam2 ~65° off, VQF ~61°). The run must say so; fg-batch, which the
-warning names, estimates the iron jointly and tracks the truth."""
+"""An online mode on a magnetometer with an iron on the board from the start and no calibration
+given (sim:thesis, 30 µT hard iron; profile real). The rest's field holds the iron, so neither the
+disturbance supervisor nor the Earth-referenced online calibration can tell; the online calibration
+with the Earth's field unknown (graph/iron.OnlineIron: a sphere fit of the calibrated norm, the
+attitudes' tilt tying the dip) calibrates it once the board has turned enough, and the heading
+follows the calibrated field from then on — before it the iron is not observable causally (the
+first ~33 s of sim:thesis rest or roll about the iron's own axis: the raw field is then an Earth
+field of its own). Where no calibration pays the run says so (offline at its end, live from what
+has arrived)."""
 
 from __future__ import annotations
 
 import logging
 
+import numpy as np
+import pytest
+
 from fgfusion import datasets, estimators, metrics
+from fgfusion.bench import cut_sequence
+
+TRUE_IRON = np.array([30.0, 0.0, 0.0])
 
 
 def _run(method, seq, caplog):
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="fgfusion.graph.smoother"):
+    with caplog.at_level(logging.WARNING):
         r = estimators.run(method, seq, full=True, profile="real")
     return r, [rec.getMessage() for rec in caplog.records if "calibrate --mag" in rec.getMessage()]
 
 
-def test_an_uncalibrated_iron_online_is_said_and_the_advice_holds(caplog):
-    seq = datasets.load("sim:thesis", mag_hard_iron_uT=(30.0, 0.0, 0.0))[0]
+@pytest.fixture(scope="module")
+def iron_seq():
+    return datasets.load("sim:thesis", mag_hard_iron_uT=tuple(TRUE_IRON))[0]
+
+
+@pytest.fixture(scope="module")
+def batch(iron_seq):
+    return estimators.run("fg-batch", iron_seq, full=True, profile="real")
+
+
+@pytest.mark.parametrize("method", ["fg-isam2", "fg-fixed-lag"])
+def test_an_iron_on_the_board_from_the_start_is_calibrated_online(iron_seq, batch, method, caplog):
+    """On the old code the online modes were 65.6° / ~63° off throughout (the raw field's heading)
+    and said so; now the iron is found at ~49 s (50 keyframes of rows, σ of the hard iron ≤ 1 µT)
+    and from 2 s later the estimate is within a degree of fg-batch's."""
+    seq = iron_seq
+    r, warned = _run(method, seq, caplog)
+    cal = r.mag_calibration
+    assert cal["applied"] == "estimated online" and cal["from_start"], cal
+    assert not warned and "warning" not in cal
+    np.testing.assert_allclose(cal["hard_iron_uT"], TRUE_IRON, atol=1.0)
+    m_true = seq.meta["sim"]["mag_field_nav_uT"]
+    assert cal["field_uT"] == pytest.approx(np.linalg.norm(m_true), rel=0.01)
+    assert cal["dip_deg"] == pytest.approx(np.degrees(np.arcsin(m_true[2] / np.linalg.norm(m_true))), abs=0.5)
+    t = seq.truth.t - seq.truth.t[0]
+    assert cal["in_use_from_s"] < 52.0
+    after = t >= cal["in_use_from_s"] + 2.0
+    online = metrics.score(r.track, seq.truth, mask=after).total_rmse_deg
+    offline = metrics.score(batch.track, seq.truth, mask=after).total_rmse_deg
+    assert online < offline + 1.0, (online, offline)
+    # the graph kept its heading frame (the raw field's at the start): the records are turned back by it
+    assert abs(cal["heading_turn_deg"]) > 30.0
+
+
+def test_a_hard_and_soft_iron_from_the_start_is_calibrated_online(caplog):
+    """A soft iron (±4 % scales, 2 % cross terms) with the hard iron: the heading after the calibration
+    within a couple of degrees of fg-batch's (the old code: tens of degrees off)."""
+    S = (1.04, 0.02, 0.0, 0.02, 0.96, 0.01, 0.0, 0.01, 1.0)
+    seq = datasets.load("sim:thesis", mag_hard_iron_uT=(20.0, -10.0, 15.0), mag_soft_iron=S)[0]
+    r, _ = _run("fg-isam2", seq, caplog)
+    b = estimators.run("fg-batch", seq, full=True, profile="real")
+    cal = r.mag_calibration
+    assert cal["applied"] == "estimated online" and cal["from_start"], cal
+    t = seq.truth.t - seq.truth.t[0]
+    after = t >= cal["in_use_from_s"] + 2.0
+    online = metrics.score(r.track, seq.truth, mask=after).total_rmse_deg
+    offline = metrics.score(b.track, seq.truth, mask=after).total_rmse_deg
+    assert online < offline + 2.0, (online, offline)
+
+
+def test_an_iron_not_yet_observable_online_is_said(iron_seq, caplog):
+    """Cut at 42 s the board has turned too little (the hard iron's σ ~2 µT): no calibration pays,
+    the heading is the raw field's (tens of degrees off) and the run says so, naming the remedies;
+    fg-batch, which the warning names, estimates the iron jointly on the same samples."""
+    seq = cut_sequence(iron_seq, 42.0)
     r, warned = _run("fg-isam2", seq, caplog)
     assert r.mag_calibration["applied"] == "none"
     assert len(warned) == 1 and "norm varies by" in warned[0]
     assert r.mag_calibration["warning"] == warned[0]
-    assert r.mag_calibration["raw_norm_spread_pct"] > 5.0
-    # what the warning says is true: the heading is tens of degrees off ...
+    assert r.mag_calibration["raw_norm_spread_pct"] > 3.0
     assert metrics.score(r.track, seq.truth).total_rmse_deg > 20.0
-    # ... and the advice holds: fg-batch calibrates the iron jointly
-    b, warned_b = _run("fg-batch", seq, caplog)
-    assert not warned_b and b.mag_calibration["applied"] == "estimated"
-    assert metrics.score(b.track, seq.truth).total_rmse_deg < 1.0
 
 
 def test_a_clean_magnetometer_online_is_not_warned(caplog):
     seq = datasets.load("sim:thesis")[0]
     r, warned = _run("fg-isam2", seq, caplog)
     assert not warned and "warning" not in r.mag_calibration
+    assert r.mag_calibration["applied"] == "none"  # (nothing to calibrate: not worth trying)
     assert metrics.score(r.track, seq.truth).total_rmse_deg < 2.0

@@ -36,6 +36,8 @@ cost.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from ..graph.builder import imu_rate
@@ -43,11 +45,18 @@ from ..graph.online import OnlineGraph
 from ..graph.params import SmootherParams
 from ..graph.preintegration import Preintegrated
 from ..graph.problem import GravitySums, Problem
-from ..graph.smoother import estimate_lookahead_s, mode_params
+from ..graph.smoother import estimate_lookahead_s, mode_params, uncalibrated_online_warning
+from ..magnetometer.regimes import measured_mag
 from ..magnetometer.supervisor import MagDelayEstimate
 from ..sequence_setup import gyro_rates
 from ..types import ImuData, Sequence
 from .samples import Estimate, LiveSample
+
+log = logging.getLogger(__name__)
+
+# how often (board seconds) the live graph checks what has arrived for a magnetometer that no online
+# calibration pays for (LiveGraph.mag_warning)
+MAG_CHECK_EVERY_S = 5.0
 
 # per-keyframe arrays of a Problem about its own samples (indices, the intervals' rotations over them)
 _SAMPLE_BOUND = ("kf_idx", "interval_len", "interval_q")
@@ -178,6 +187,11 @@ class LiveGraph:
         self._emitted = 0    # samples emitted
         self._final = 0      # keyframes whose prepared values are final
         self._next_check = -np.inf
+        # the offline modes' end-of-run warning (an uncalibrated magnetometer), said live from what has
+        # arrived: its text once said (also in the log), else None
+        self.mag_warning: str | None = None
+        self.mag_warning_t: float | None = None
+        self._next_mag_check = 0.0
 
     # ---- the recording so far ----------------------------------------------------------------
     def _append(self, s: LiveSample) -> None:
@@ -320,9 +334,38 @@ class LiveGraph:
         self._next_check = ((round(float(prob.kf_t[last]) * kfr) + (2 if self.look else 1)) / kfr
                             - 0.5 * self._dt_nom - 1e-9) if last >= 0 else t_end
         self.update_ms = self.graph.recorded.get("update_ms", [])
+        self._check_mag_calibration(float(t_end), final)
         if self.lookahead_s is None:
             every = self.graph.recorded.get("update_every")
             self.lookahead_s = estimate_lookahead_s(kf, self.mode, int(every))
+
+    def _check_mag_calibration(self, t_end: float, final: bool = False) -> None:
+        """Every :data:`MAG_CHECK_EVERY_S` of board time: the warning the offline modes give at the
+        end of a run (:func:`~fgfusion.graph.smoother.uncalibrated_online_warning`: the field's norm
+        varies over the motion as an iron's does and no calibration pays), on the samples so far —
+        once the online calibration has had its rows and could not pay (``iron_state``: none in use,
+        a fit refused; with the online calibration off, at once), and at the end. Said once
+        (``mag_warning``, ``mag_warning_t``: the board time; the log), and taken back (``mag_warning``
+        None, said in the log) once a calibration pays — an iron on the board from the start is
+        calibrated once the board has turned enough (graph/iron.OnlineIron)."""
+        if not self._has_mag or self.graph is None or (t_end < self._next_mag_check and not final):
+            return
+        self._next_mag_check = t_end + MAG_CHECK_EVERY_S
+        state = self.graph.recorded.get("iron_state")
+        if self.mag_warning is not None:  # said: until a calibration pays
+            if state is not None and state["paid"]:
+                log.info("live: %s: the online calibration pays from t = %.1f s on (the warning at %.1f s no "
+                         "longer holds)", self.name, t_end, self.mag_warning_t)
+                self.mag_warning = None
+            return
+        if state is not None and (state["paid"] or not state["refused"]):
+            return
+        n = self.n
+        imu = ImuData(self._t[:n], self._gyr[:n], self._acc[:n], self._mag[:n], frame="FRD")
+        text, _ = uncalibrated_online_warning("live", self.name, imu, measured_mag(imu))
+        if text is not None:
+            log.warning(text)
+            self.mag_warning, self.mag_warning_t = text, t_end
 
     def _emit_back_s(self) -> float:
         """How long ago the oldest sample not yet emitted arrived (the tail must hold its keyframe)."""

@@ -14,7 +14,7 @@ from gtsam.symbol_shorthand import B, X
 from .. import rotations as rot
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
-from .iron import online_iron
+from .iron import online_iron, to_nav_frame
 from .problem import Problem
 
 FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)
@@ -140,11 +140,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     first_prob = prob
     rec_R, rec_cov, rec_b = np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
     rec_A, rec_C = np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
+    rec_turn = np.zeros(0)  # the graph's heading frame less the nav's when each record was made (OnlineIron.turn)
 
     def build(k_from: int, final: bool):
         """The factors independent of the solver's state for keyframes k_from on (in bulk), and
         the records grown to the problem's keyframes (live: each call a longer recording)."""
         nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, dt_kf, dQ, rec_R, rec_cov, rec_b, rec_A, rec_C
+        nonlocal rec_turn
         nonlocal kf_t, mag_norm, gyr_norm, bias_of_kf, ahead_due, ahead_lo, ahead_hi, slam_kf, slam_known_t
         t_b = time.perf_counter()
         if prob is not first_prob and p.online_mag_linearize == "initial_guess":
@@ -182,6 +184,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         rec_b = np.concatenate([rec_b, np.zeros((n, 3))])
         rec_A = np.concatenate([rec_A, np.full((n, 3, 3), np.nan)])
         rec_C = np.concatenate([rec_C, np.full((n, 3, 3), np.nan)])
+        rec_turn = np.concatenate([rec_turn, np.zeros(n)])
         dR_all = fx.mat(prob.kf_step_q)
         dt_kf = np.diff(prob.kf_t)
         dQ = dt_kf[:, None, None] * prob.gyro_cov_ct  # the gyro's covariance over each keyframe step
@@ -294,6 +297,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     h = iron.step(i, Rl[j], ok, kf_t[i], gyr_norm[i])
                     if h is not None:
                         field[j], extra[j], ok = h, iron.heading_sigma_extra(float(prob.kf_gyr_norm[i])), True
+                    elif not iron.raw_usable:  # (an iron on the board from the start: in the raw field too)
+                        ok = False
                 gate.append(ok)
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
@@ -309,6 +314,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         the gyro's prediction from the last solved one (the rest of its record in bulk:
         :func:`flush_predicted`)."""
         rec_R[k] = window[k]
+        rec_turn[k] = iron.turn if iron is not None else 0.0
         predicted.append(k)
 
     def flush_predicted():
@@ -337,6 +343,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         for i in keys:
             rec_R[i] = src.atRot3(X(i)).matrix()
             rec_b[i] = np.asarray(src.atPoint3(B(bias_of_kf[i])))
+        rec_turn[keys] = iron.turn if iron is not None else 0.0
         if ac_solved is not None:  # A and C as the solver last estimated them (read once per update)
             rec_A[keys], rec_C[keys] = ac_solved
         if p.covariance:
@@ -367,8 +374,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         while k >= K and not final:  # every keyframe of this problem is in: the caller's next one
             n_rec = (min(window) if window else K) if fixed_lag else K
             flush_predicted()
-            prob, final = yield {"rec_R": rec_R, "rec_b": rec_b, "rec_cov": rec_cov if p.covariance else None,
-                                 "n_recorded": n_rec, "update_ms": update_ms, "update_every": int(every)}
+            prob, final = yield {"rec_R": to_nav_frame(rec_R, rec_turn), "rec_b": rec_b, "rec_cov": rec_cov if p.covariance else None,
+                                 "n_recorded": n_rec, "update_ms": update_ms, "update_every": int(every),
+                                 "iron_state": iron.state() if iron is not None else None}
             build(k, final)
         if k >= K:
             break
@@ -570,6 +578,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         final_b = _bias_per_kf(est, prob)
     timings["online_s"] = time.perf_counter() - t_start
     um = np.array(update_ms)
+    # the records in the nav frame (an iron on the board from the start: the graph's heading frame was turned)
+    turn_last = iron.turn if iron is not None else 0.0
+    final_R = to_nav_frame(final_R, np.full(K, turn_last))
+    rec_R, rec_A = to_nav_frame(rec_R, rec_turn), to_nav_frame(rec_A, rec_turn)
     okA = ~np.isnan(rec_A[:, 0, 0])
     qA = np.full((K, 4), np.nan)
     qC = np.full((K, 4), np.nan)
@@ -579,7 +591,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     return {"rec_R": rec_R, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
             "rec_A": qA, "rec_C": qC, "final_R": final_R, "final_b": final_b,
             "values": est, "use_slam": use_slam and aligned, "heading_free": heading_free,
-            "c_first": c_first, "solver": solver, "iron": iron.summary() if iron is not None else None,
+            "c_first": c_first, "solver": solver, "heading_turn_rad": turn_last,
+            "iron_state": iron.state() if iron is not None else None, "iron": iron.summary() if iron is not None else None,
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
                      "updates": int(um.size), "update_every": int(every),

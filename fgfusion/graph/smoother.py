@@ -41,7 +41,7 @@ from ..fingerprints import ContentCache
 from ..types import OrientationTrack, Sequence
 from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey, imu_rate
-from .iron import theta_to_calibration
+from .iron import theta_to_calibration, to_nav_frame
 from .online import _online
 from .params import Characterisation, SmootherParams, default_lookahead_s
 from .problem import Problem
@@ -183,7 +183,9 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         align_cov = {}
         qA = qC = None
         if out["use_slam"]:
-            qA = rot.from_matrix(values.atRot3(akey(out["c_first"])).matrix())
+            # (A in the nav frame: the graph's heading frame turned back, graph/iron.to_nav_frame)
+            qA = rot.from_matrix(to_nav_frame(values.atRot3(akey(out["c_first"])).matrix()[None],
+                                              np.array([out.get("heading_turn_rad", 0.0)]))[0])
             qC = rot.from_matrix(values.atRot3(ckey(out["c_first"])).matrix())
             A_hist, C_hist = out["rec_A"], out["rec_C"]
             try:
@@ -265,26 +267,35 @@ def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
     return {**base, **(est or {})}
 
 
+def uncalibrated_online_warning(seq_name: str, method: str, imu, measured: np.ndarray) -> tuple[str | None, float]:
+    """The warning of an online mode that used a magnetometer whose norm varies over the motion as
+    an iron's does (the batch's rule: :func:`fgfusion.magnetometer.model.worth_trying`, over the
+    moving ``measured`` samples of ``imu``) with no calibration given and none estimated online that
+    pays — a disturbed room (refused where the supervisor sees it), or an iron the online
+    calibration could not calibrate (graph/iron.OnlineIron: it calibrates an iron on the board from
+    the start once the board has turned enough, the Earth's field unknown); None where the norm is
+    constant. With the norm spread (%). The offline modes' end (:func:`_warn_uncalibrated_online`) and the live graph's, from
+    what has arrived (fgfusion.device.live_graph), say the same."""
+    from ..magnetometer import model, regimes
+    spread = regimes.moving_norm_spread_pct(imu, measured)
+    if not model.worth_trying(spread):
+        return None, spread
+    return (f"{seq_name}: {method}: the magnetometer's norm varies by {spread:.1f} % over the motion and "
+            "no calibration was given or estimated online that pays: a disturbed room (refused where the "
+            "supervisor sees it) or an iron on the board the online calibration could not calibrate (too "
+            "little turning so far): then the heading is off by up to tens of degrees. Calibrate the "
+            "magnetometer (`fgfusion calibrate --mag`, then `--mag-calib FILE`), or run fg-batch, which "
+            "estimates the iron jointly"), spread
+
+
 def _warn_uncalibrated_online(name: str, sequence: Sequence, prob: Problem, mag_cal: dict) -> None:
-    """An online mode that used a magnetometer whose norm varies over the motion as an iron's does
-    (the batch's rule: :func:`fgfusion.magnetometer.model.worth_trying`) with no calibration given
-    and none estimated online that paid: its heading is the raw field's where the field was taken
-    — an iron on the board from the start is in the rest's reference field too, so neither the
-    supervisor nor the online calibration (fitted against that reference) can tell: sim:thesis
-    with a 30 µT hard iron, fg-isam2 ~65° off. Said in the log and in ``mag_calibration["warning"]``
-    (a diagnostic of the whole run, not an input of the estimate)."""
+    """:func:`uncalibrated_online_warning` for an online run, at its end: said in the log and in
+    ``mag_calibration["warning"]`` (a diagnostic of the whole run, not an input of the estimate)."""
     if not prob.use_mag or mag_cal.get("applied") != "none":
         return
-    from ..magnetometer import model, regimes
-    spread = regimes.moving_norm_spread_pct(sequence.imu, prob.mag_measured)
-    if not model.worth_trying(spread):
+    text, spread = uncalibrated_online_warning(sequence.name, name, sequence.imu, prob.mag_measured)
+    if text is None:
         return
-    text = (f"{sequence.name}: {name}: the magnetometer's norm varies by {spread:.1f} % over the motion and "
-            "no calibration was given or estimated online that pays: a disturbed room (refused where the "
-            "supervisor sees it) or an iron on the board from the start, which it cannot see (the rest's "
-            "reference holds it): then the heading is off by up to tens of degrees. Calibrate the "
-            "magnetometer (`fgfusion calibrate --mag`, then `--mag-calib FILE`), or run fg-batch, which "
-            "estimates the iron jointly")
     log.warning(text)
     mag_cal["warning"] = text
     mag_cal["raw_norm_spread_pct"] = spread
