@@ -131,6 +131,15 @@ def rotation_angle(w: np.ndarray, vector_norm: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(vector_norm, np.abs(w))
 
 
+def angle_between_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angle (rad, in [0, π]) between the directions of vectors ``a`` and ``b`` (..., 3):
+    ``atan2(|a × b|, a · b)``, of any length (no normalisation or clip) and exact to round-off at
+    tiny angles, where the arccos of the unit vectors' dot product is blind below ~1e-6°."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+
 def relative_parts(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The components (w, x, y, z) of ``p ⊗ q*`` (q⁻¹ for a unit q), each (...,) and written out
     (no normalisation, stacking or conjugate copy): for several angles of one error rotation over

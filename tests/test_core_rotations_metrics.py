@@ -78,6 +78,40 @@ def test_inclination_is_the_tilt_of_the_vertical_at_tiny_and_large_angles(angle)
     np.testing.assert_array_equal(metrics.inclination_error(-q_est, q_ref), metrics.inclination_error(q_est, q_ref))
 
 
+@pytest.mark.parametrize("angle", [1e-9, 1e-6, 1e-4, 1.0, 3.1])
+def test_angle_between_vectors_at_tiny_and_large_angles(angle):
+    """rotations.angle_between_vectors (atan2(|a × b|, a · b)) against the angle scipy turned a
+    vector by about an axis perpendicular to it (any lengths), and its users at a tilt that small:
+    alignment.world_tilt read 0 for a 1e-9 rad tilt with the arccos of the dot product (failed
+    before), ahrs-ekf's levelled body frame (mount='level') left the specific force 1e-9 rad off
+    its pole at a 1e-7 rad tilt."""
+    from fgfusion import alignment
+    from fgfusion.methods.baseline import _level_mount
+    from fgfusion.sim.thesis import simulate_thesis
+
+    rng = np.random.default_rng(9)
+    a = rng.normal(size=(100, 3))
+    perp = np.cross(a, rng.normal(size=(100, 3)))
+    turn = Rotation.from_rotvec(perp / np.linalg.norm(perp, axis=1, keepdims=True) * angle)
+    b = turn.apply(a) * rng.uniform(0.1, 10.0, (100, 1))
+    np.testing.assert_allclose(rot.angle_between_vectors(a, b), angle, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(rot.angle_between_vectors(b, a), angle, rtol=1e-6, atol=0)
+    if angle < 1.0:
+        for flip, sign in ((np.array([1.0, 0, 0, 0]), 1), (np.array([0.0, 1.0, 0, 0]), -1)):  # z-up in z-down too
+            tilt, got_sign = alignment.world_tilt(rot.mul(rot.exp(np.array([angle, 0.0, 0.0])), flip))
+            assert got_sign == sign and tilt == pytest.approx(angle, rel=1e-6)
+        seq = simulate_thesis(2, duration_s=2.0, rest_s=1.0)
+        n = len(seq.imu)
+        up = Rotation.from_rotvec([angle, 0.0, 0.0]).apply([0.0, 0.0, 9.81])
+        q = _level_mount(_with_acc(seq, np.tile(up, (n, 1))), "level")
+        np.testing.assert_allclose(rot.rotate(q, up / 9.81), [0.0, 0.0, 1.0], rtol=0, atol=2e-16 if angle < 1e-6 else 1e-15)
+
+
+def _with_acc(seq, acc):
+    from dataclasses import replace
+    return replace(seq, imu=replace(seq.imu, acc=acc))
+
+
 def test_ned_enu_and_euler_pins():
     # identity body in ENU (x east, y north, z up) seen from NED: x->E, y->N, z->up
     q_ned = rot.ned_from_enu(np.array([1.0, 0, 0, 0]))

@@ -130,7 +130,7 @@ def world_tilt(q_nav_slam: np.ndarray) -> tuple[float, int]:
     SLAM world in a z-down NED frame)."""
     z = rot.to_matrix(np.asarray(q_nav_slam, dtype=float))[:, 2]
     sign = 1 if z[2] >= 0 else -1
-    return float(np.arccos(np.clip(sign * z[2], -1.0, 1.0))), sign
+    return float(rot.angle_between_vectors(z, [0.0, 0.0, float(sign)])), sign
 
 
 def _level(q_nav_slam: np.ndarray) -> np.ndarray:

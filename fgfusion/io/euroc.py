@@ -344,7 +344,7 @@ def _rest_tilt(imu: ImuData, truth: OrientationTrack, rest_mask: np.ndarray):
     up_truth /= np.linalg.norm(up_truth)
     up_acc = imu.acc[use].mean(axis=0)
     up_acc /= np.linalg.norm(up_acc)
-    return up_acc, up_truth, float(np.degrees(np.arccos(np.clip(up_acc @ up_truth, -1.0, 1.0))))
+    return up_acc, up_truth, float(np.degrees(rot.angle_between_vectors(up_acc, up_truth)))
 
 
 def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = False,

@@ -165,7 +165,7 @@ def _level_mount(sequence: Sequence, mount: str) -> np.ndarray | None:
     u = imu.acc[:n].mean(axis=0)
     u = u / np.linalg.norm(u)
     pole = np.array([0.0, 0.0, 1.0 if u[2] >= 0 else -1.0])
-    tilt = float(np.degrees(np.arccos(np.clip(u @ pole, -1.0, 1.0))))
+    tilt = float(np.degrees(rot.angle_between_vectors(u, pole)))
     if mount == "auto" and tilt <= MOUNT_LEVEL_AUTO_DEG:
         return None
     axis = np.cross(u, pole)
