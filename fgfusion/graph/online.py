@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Mapping
 
 import gtsam
 import numpy as np
@@ -588,8 +589,12 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     if okA.any():
         qA[okA] = rot.from_matrix(rec_A[okA])
         qC[okA] = rot.from_matrix(rec_C[okA])
+    # the final A and C of the first drift segment (the reported alignment): their covariance read
+    # from the solver when asked for
+    align_keys = {"q_nav_slam": akey(c_first), "q_imu_cam": ckey(c_first)} if use_slam and aligned else {}
     return {"rec_R": rec_R, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
             "rec_A": qA, "rec_C": qC, "final_R": final_R, "final_b": final_b,
+            "align_cov": FinalMarginals(solver, align_keys),
             "values": est, "use_slam": use_slam and aligned, "heading_free": heading_free,
             "c_first": c_first, "solver": solver, "heading_turn_rad": turn_last,
             "iron_state": iron.state() if iron is not None else None, "iron": iron.summary() if iron is not None else None,
@@ -619,6 +624,39 @@ def _norms_ahead(prob: Problem, due: np.ndarray, span_s: float) -> tuple[np.ndar
         lo[i] = np.minimum(lo[i], prob.mag_norm[i + d])
         hi[i] = np.maximum(hi[i], prob.mag_norm[i + d])
     return lo, hi
+
+
+class FinalMarginals(Mapping):
+    """The marginal covariances of a finished solver's keys (``{name: key}``), each computed when
+    first read: a key deep in the Bayes tree (the first drift segment's A and C once the SLAM has
+    run a while) needs the separator marginals from the root down to its clique (sim:thesis:
+    ~4 ms, 2–4 % of fg-isam2's run) for a figure few callers read. The solver is not updated
+    after the run, so the value is the one computed at its end. Empty where the solver cannot give
+    them (keys marginalised by a windowed solver)."""
+
+    def __init__(self, solver, keys: dict):
+        self._solver, self._keys, self._cov = solver, dict(keys), None
+
+    def _marginals(self) -> dict:
+        if self._cov is None:
+            try:
+                self._cov = {name: self._solver.marginalCovariance(key) for name, key in self._keys.items()}
+            except RuntimeError:  # pragma: no cover - marginalised alignment keys
+                self._cov = {}
+            self._solver = None  # (the solver's memory goes with the result's records)
+        return self._cov
+
+    def __getitem__(self, name):
+        return self._marginals()[name]
+
+    def __iter__(self):
+        return iter(self._marginals())
+
+    def __len__(self) -> int:
+        return len(self._marginals())
+
+    def __repr__(self) -> str:
+        return repr(self._marginals()) if self._cov is not None else f"FinalMarginals({list(self._keys)}, not read yet)"
 
 
 class _EstimateView:

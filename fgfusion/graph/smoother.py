@@ -65,6 +65,8 @@ class SmootherResult:
     final_bias_rad_s: np.ndarray            # final estimate per keyframe
     q_nav_slam_wxyz: np.ndarray | None      # final estimates of the alignment rotations
     q_imu_cam_wxyz: np.ndarray | None
+    # covariances of the alignment (q_nav_slam, q_imu_cam) and fg-batch's last bias key; the online
+    # modes' a Mapping computed when first read (online.FinalMarginals)
     align_cov: dict = field(default_factory=dict)
     mag_inclination_rad: float | None = None
     mag_declination_rad: float | None = None
@@ -180,7 +182,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         Rk, cov_k, bias_k = out["rec_R"], out["rec_cov"], out["rec_b"]
         final_R, final_b = out["final_R"], out["final_b"]
         values = out["values"]
-        align_cov = {}
+        align_cov = out["align_cov"]  # (online.FinalMarginals: read from the solver when asked for)
         qA = qC = None
         if out["use_slam"]:
             # (A in the nav frame: the graph's heading frame turned back, graph/iron.to_nav_frame)
@@ -188,11 +190,6 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
                                               np.array([out.get("heading_turn_rad", 0.0)]))[0])
             qC = rot.from_matrix(values.atRot3(ckey(out["c_first"])).matrix())
             A_hist, C_hist = out["rec_A"], out["rec_C"]
-            try:
-                align_cov = {"q_nav_slam": out["solver"].marginalCovariance(akey(out["c_first"])),
-                             "q_imu_cam": out["solver"].marginalCovariance(ckey(out["c_first"]))}
-            except RuntimeError:  # pragma: no cover - marginalised alignment keys
-                align_cov = {}
     t1 = time.perf_counter()
     q, cov, bias = imu_rate(prob, Rk, cov_k, bias_k)
     extras = {"gyro_bias": bias, "heading_free": np.full(len(q), out["heading_free"])}
