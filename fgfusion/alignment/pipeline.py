@@ -187,7 +187,8 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
     info = dict(al.info)
     q_nb_all = TrackInterpolator(ref)(slam.t + offset)
     seg_q, rms_all, gused = [], [], "free"
-    first = None  # the samples of the first segment fitted (the residual warned about is its)
+    first = None  # the first fitted segment's samples (the residual warned about is that segment's)
+    mode = "free" if gravity == "auto" else gravity
     for sid in range(int(segment.max()) + 1 if (segment >= 0).any() else 0):
         sm = (segment == sid) & inside
         if sm.sum() == 0:
@@ -197,8 +198,7 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
         if heading_window_s is not None:
             ts = slam.t[sm]
             hm = ts <= ts[0] + heading_window_s
-        wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic,
-                                   gravity="free" if gravity == "auto" else gravity, heading_mask=hm)
+        wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic, gravity=mode, heading_mask=hm)
         seg_q.append(wn.q_nav_slam_wxyz)
         rms_all.append(wn.rms_rad)
         if first is None:
@@ -210,26 +210,25 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
     info.update(world_rms_rad=world_rms, world_gravity=gused, segments=len(seg_q),
                 outliers=int(outlier.sum()))
     if np.degrees(world_rms) > warn_residual_deg:
-        _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, gravity, world_rms, warn_residual_deg)
+        _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, mode, world_rms, warn_residual_deg)
     return replace(al, q_nav_slam_wxyz=seg_q[0] if seg_q else IDENTITY.copy(),
                    segment_q_nav_slam_wxyz=np.array(seg_q), world_to_nav="estimated", info=info)
 
 
-def _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, gravity, rms_rad, warn_deg) -> None:
+def _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, mode, rms_rad, warn_deg) -> None:
     """The world fit's residual says ``ref``·C·Z⁻¹ is not one rotation: either the SLAM stream is
     misread (quaternion order, camera vs body poses, its frame), or ``ref``'s orientation is not
     the gyro's (an AHRS's heading from a magnetometer with uncalibrated hard/soft iron, or in a
     disturbance, is bent as the body turns). The same fit on the gyro's rotations (``relative_ref``,
     carried from ``ref``'s orientation at the segment's first sample) tells the two apart, as the
-    graph's hand-eye does (graph/handeye.py)."""
+    graph's hand-eye does (graph/handeye.py). ``mode``: the world fit's gravity mode."""
     res_deg = float(np.degrees(rms_rad))
     gyro_deg = None
     if relative_ref is not None and first is not None:
         sm, hm = first
         q_g = as_interpolator(relative_ref)(slam.t[sm] + al.time_offset_s)
         q_nb = rot.mul(rot.mul(q_nb_all[sm][0], rot.conj(q_g[0])), q_g)
-        wn = estimate_world_to_nav(q_nb, slam.quat_wxyz[sm], al.q_imu_cam_wxyz,
-                                   gravity="free" if gravity == "auto" else gravity, heading_mask=hm)
+        wn = estimate_world_to_nav(q_nb, slam.quat_wxyz[sm], al.q_imu_cam_wxyz, gravity=mode, heading_mask=hm)
         gyro_deg = float(np.degrees(wn.rms_rad))
     if gyro_deg is not None and gyro_deg <= warn_deg:
         log.warning("SLAM alignment residual %.1f° (> %.0f°) against %s, %.1f° against the gyro's rotations: "
