@@ -441,6 +441,37 @@ def test_the_pays_rule_decides_on_the_norm_spread():
     assert not magcal.pays(float("nan"), 1.0) and not magcal.pays(10.0, float("nan"))
 
 
+def test_the_pays_rule_refuses_an_iron_the_gate_already_bridged():
+    """An estimator that gates the raw field and bridges the rest on the gyro: with the iron on the
+    board part of the time, a calibration pays only where the gate let at least MIN_GATE_PASSED of
+    the iron samples through (those bent its heading); None: the norm rule alone."""
+    assert magcal.pays(10.0, 5.0, gate_passed_fraction=magcal.MIN_GATE_PASSED)
+    assert not magcal.pays(10.0, 5.0, gate_passed_fraction=0.99 * magcal.MIN_GATE_PASSED)
+    assert not magcal.pays(10.0, 6.0, gate_passed_fraction=1.0)
+    assert magcal.pays(10.0, 5.0, gate_passed_fraction=None) == magcal.pays(10.0, 5.0)
+
+
+@pytest.mark.needs_data("broad/trials.json")
+def test_fg_batch_keeps_the_plain_bridge_where_the_gate_refused_the_magnet(data):
+    """BROAD 32 (a magnet 1 cm from the IMU, 58 µT): the plain graph's gate refuses the raw field
+    at every iron keyframe and bridges the magnet on the gyro (0.75°); the joint calibration's
+    heading there added its own error (0.81°). With the gate's share in the pays rule the result
+    is the plain graph's, bit for bit, the estimate reported with the reason; on 35 (4 cm, 8 µT),
+    whose raw field passes the gate at a third of the iron keyframes, the calibration is applied
+    (1.18 → 1.03°). Fails on the old code (32 applied "estimated")."""
+    from fgfusion import estimators
+    root = data("broad", "trials.json").parent
+    seq = datasets.load(f"broad:{root}:trials=32")[0]
+    auto = estimators.run("fg-batch", seq, full=True)
+    mc = auto.mag_calibration
+    assert mc["applied"] == "none" and "bridged the iron on the gyro" in mc["reason"], mc.get("reason")
+    assert mc["raw_gate_passed_fraction"] < 0.05 and abs(mc["hard_iron_uT"][2] - 58.0) < 3.0, mc
+    off = estimators.run("fg-batch", seq, mag_calibration="off")
+    assert np.array_equal(auto.track.quat_wxyz, off.quat_wxyz)
+    mc35 = estimators.run("fg-batch", datasets.load(f"broad:{root}:trials=35")[0], full=True).mag_calibration
+    assert mc35["applied"] == "estimated" and mc35["raw_gate_passed_fraction"] > 0.3, mc35.get("reason")
+
+
 def test_fg_batch_refuses_a_calibration_that_does_not_pay():
     """A disturbance that is no body-fixed iron (a field fixed in the navigation frame that comes
     and goes every few seconds: a magnet beside the path) makes the norm vary, so the joint
@@ -515,7 +546,9 @@ def test_fg_batch_recovers_a_synthetic_magnet_on_a_real_trial(data):
     of the movement. fg-batch's joint estimate (the reported knot) is within 3.5 µT and 0.025 of
     the truth and its attitude within 0.25° of the plain graph's. Before the heading-free fit and
     the held soft iron (graph/iron.fit_heading_free, SOFT_IRON_HOLD) it was 4.56 µT, 0.033 and
-    +0.30° (fails on the old code); now 2.86 µT, 0.019, +0.19°."""
+    +0.30° (fails on the old code); now 2.86 µT, 0.019, +0.19°. (``mag_calibration="on"``: by
+    default the plain graph's gate refused this strong magnet everywhere and bridged it on the
+    gyro, so "auto" keeps the plain result: model.MIN_GATE_PASSED.)"""
     import sys
     from pathlib import Path
 
@@ -525,7 +558,7 @@ def test_fg_batch_recovers_a_synthetic_magnet_on_a_real_trial(data):
     seq = datasets.load(f"broad:{data('broad', 'trials.json').parent}:trials=02")[0]
     b, S = SYNTH_MAGNETS["strong"]
     pert, _ = synthetic_magnet(seq, b, S)
-    res = estimators.run("fg-batch", pert, full=True, mag_calibration="auto")
+    res = estimators.run("fg-batch", pert, full=True, mag_calibration="on")
     mc = res.mag_calibration
     assert mc["applied"] == "estimated", mc.get("reason")
     assert np.abs(np.asarray(mc["hard_iron_uT"]) - b).max() < 3.5, mc["hard_iron_uT"]

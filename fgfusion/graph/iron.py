@@ -620,10 +620,19 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
         np.add.at(share, iron.j0[ki] + 1, iron.alpha[ki])
         est["knots"] = [{"t_s": float(tk), "hard_iron_uT": theta_to_calibration(th)[0].tolist(),
                          "iron_keyframes": float(w)} for tk, th, w in zip(iron.knot_t, knots, share)]
-    pays = len(ki) >= MIN_IRON_KEYFRAMES and model.pays(raw_pct, cal_pct)
+    # (two regimes: the share of the iron keyframes whose raw field the plain graph's gate let
+    # through, at its attitudes — where it refused them all, it bridged the iron on the gyro)
+    passed = float(np.mean(prob.mag_gate(R[ki], ki))) if two and len(ki) else None
+    est["raw_gate_passed_fraction"] = passed
+    pays = len(ki) >= MIN_IRON_KEYFRAMES and model.pays(raw_pct, cal_pct, gate_passed_fraction=passed)
     if p.mag_calibration == "auto" and not pays:
-        info.update(est, reason=f"does not pay: over the {len(ki)} iron keyframes the norm spread is "
-                                f"{cal_pct:.2f} % calibrated against {raw_pct:.2f} % raw")
+        if len(ki) >= MIN_IRON_KEYFRAMES and model.pays(raw_pct, cal_pct):
+            why = (f"the plain graph's gate refused the raw field at {1.0 - passed:.1%} of the {len(ki)} iron "
+                   f"keyframes (let through < {model.MIN_GATE_PASSED:.0%}): it bridged the iron on the gyro")
+        else:
+            why = (f"over the {len(ki)} iron keyframes the norm spread is {cal_pct:.2f} % calibrated against "
+                   f"{raw_pct:.2f} % raw")
+        info.update(est, reason=f"does not pay: {why}")
         return plain
     info.update(est, applied="estimated", reason="estimated with the attitudes (joint solve)")
     out["iron"] = info

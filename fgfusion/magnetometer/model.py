@@ -39,12 +39,28 @@ PAYS_RATIO = 0.5  # a calibration pays when the calibrated norm spread is at mos
 MIN_NORM_SPREAD_PCT = 3.0  # below: a clean magnetometer (BROAD's undisturbed trials: ~1-3 %)
 
 
-def pays(raw_spread_pct: float, cal_spread_pct: float) -> bool:
+# an estimator that gates the raw field (norm and dip) and bridges what it refuses on the gyro: an
+# iron that only part of the time was on the board pays to calibrate where the gate let at least this
+# share of its samples through (those bent the heading); below, the iron was bridged undisturbed and
+# the calibrated field's heading only adds its own errors. Chosen on BROAD's magnet trials (share
+# 32 / 33 / 35 / 36: 0.000 / 0.049 / 0.336 / 0.566; fg-batch off against the joint calibration
+# 0.75 / 0.74 / 1.18 / 1.50 against 0.81 / 0.78 / 1.03 / 0.85 deg), held out on the synthetic magnets
+# of bench_magcal_broad --tables heldout (0 / 0.036 on the four strong and 07's weak, where off
+# was better in all five; 0.33 on 02's weak, where the calibration was): docs/magnetometer.md
+MIN_GATE_PASSED = 0.15
+
+
+def pays(raw_spread_pct: float, cal_spread_pct: float, gate_passed_fraction: float | None = None) -> bool:
     """The one rule: a calibration pays when it makes the field's norm markedly more constant —
     its spread (std/mean, %) at most PAYS_RATIO of the raw one over the same samples (a clean
-    magnetometer's norm is constant to its noise already: a calibration then only adds its errors)."""
+    magnetometer's norm is constant to its noise already: a calibration then only adds its errors).
+    ``gate_passed_fraction`` (an estimator that gates the raw field and bridges the rest on the
+    gyro, with the iron on the board part of the time): the share of the iron samples whose raw
+    field its gate let through; the calibration pays only where that is at least MIN_GATE_PASSED
+    (else the estimator bridged the iron undisturbed). None: not such an estimator."""
     return bool(np.isfinite(raw_spread_pct) and np.isfinite(cal_spread_pct)
-                and cal_spread_pct <= PAYS_RATIO * raw_spread_pct)
+                and cal_spread_pct <= PAYS_RATIO * raw_spread_pct
+                and (gate_passed_fraction is None or gate_passed_fraction >= MIN_GATE_PASSED))
 
 
 def worth_trying(raw_spread_pct: float) -> bool:
