@@ -106,3 +106,22 @@ def test_the_level_mount_window_does_not_depend_on_where_the_clock_started():
     for q in qs:
         np.testing.assert_allclose(rot.to_matrix(q) @ u / np.linalg.norm(u), pole, atol=1e-12)
         np.testing.assert_allclose(q, qs[0], rtol=0, atol=1e-15)
+
+
+def test_the_graph_and_protocol_rest_windows_do_not_depend_on_where_the_clock_started():
+    """The graph's characterisation (graph/params.characterise: every graph mode's bias, noise and
+    accelerometer offset) and the protocol's measured rest (sequence_setup.measured_rest: the
+    peers' rest calibration) cut the rest by rest.samples_within, as the rest detector and ahrs-ekf
+    do. It failed: `t <= t[0] + rest` took 1001 or 1000 samples of a 20 s rest at 50 Hz depending
+    on the counter's start (fg-batch on sim:thesis moved by 2.8e-4° between starts 0 and 113)."""
+    from fgfusion import sequence_setup
+    from fgfusion.graph.params import SmootherParams, characterise
+
+    seq = simulate_thesis(0, duration_s=30.0, rest_s=20.0)
+    n = len(seq.imu)
+    p = SmootherParams(rest_s=20.0).resolved(seq)
+    for k in (0, 1, 47, 72, 113, 138, 163, 188):  # 113 + 25 j put the 20 s end a round-off below the sample
+        shifted = replace(seq, imu=replace(seq.imu, t=(np.arange(n) + k) / 50.0), meta={**seq.meta, "rest_s": 20.0})
+        assert characterise(shifted, p).samples == 1001, k
+        rest_s, mask = sequence_setup.measured_rest(shifted)
+        assert rest_s == 20.0 and mask.sum() == 1001 and mask[:1001].all(), k
