@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgfusion import datasets, estimators
+from fgfusion import datasets, estimators, metrics
 from fgfusion.bench import cut_sequence
 
 
@@ -84,16 +84,21 @@ def test_stacked_rows_are_re_linearised_as_they_joined(thesis):
 
 
 @pytest.fixture(scope="module")
-def camera_rate(data_root, data):
-    """EuRoC V1_01 with the real camera-rate VI-SLAM run 1, cut at 110 s (the SLAM from ~38 s; by
-    then the default partial check's stacked and per-row runs are 0.011 rad apart)."""
+def camera_rate_whole(data_root, data):
+    """EuRoC V1_01 with the real camera-rate VI-SLAM run 1 (the SLAM from ~38 s to ~139 s)."""
     from fgfusion.bench import load_sequences
     rel = "trajectories/rpg_euroc_v101_vislam_rp/stamped_traj_estimate1.txt"
     for f in ("euroc_v101_micro/mav0/imu0/data.csv", rel):
         data(f)
-    seq = load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
-                         slam_file=str(data_root / rel), slam_pose="body")[0]
-    return cut_sequence(seq, 110.0)
+    return load_sequences([f"euroc:{data_root / 'euroc_v101_micro'}:truth_tilt_fix=true"],
+                          slam_file=str(data_root / rel), slam_pose="body")[0]
+
+
+@pytest.fixture(scope="module")
+def camera_rate(camera_rate_whole):
+    """The same cut at 110 s (by then the default partial check's stacked and per-row runs are
+    0.011 rad apart)."""
+    return cut_sequence(camera_rate_whole, 110.0)
 
 
 def test_stacked_rows_give_the_per_row_run_with_relinearisation_on_a_real_slam_stream(camera_rate):
@@ -111,3 +116,27 @@ def test_stacked_rows_give_the_per_row_run_with_relinearisation_on_a_real_slam_s
     # relinearisation did act: without it the run is another
     off = estimators.run("fg-isam2", camera_rate, full=True, isam2_relinearize_threshold=1e6, **opts)
     assert _angle(off.track.quat_wxyz, b.track.quat_wxyz).max() > 1e-4
+
+
+def test_slam_factors_relinearised_at_a_cadence_follow_the_relinearised_keyframes(camera_rate_whole):
+    """With every key relinearised when it moves (full check, wildfire 0) the keyframes' AHRS and
+    gravity factors follow the estimate but the SLAM factors stay linearised where they joined;
+    fg-isam2's heading then leaves the SLAM's over the run's last 30 s (1.94 deg over the SLAM's
+    span). The SLAM factors linearised again every 2 s of keyframes (online_slam_relinearize_every_s;
+    old code: no such parameter, and a known mount is never relinearised) keep the solve consistent:
+    1.26 deg, the SLAM's own 1.259. Scored against the truth, best constant heading."""
+    seq = camera_rate_whole
+    opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False)
+    slam = estimators.run("slam", seq, sync="own-time")
+    span = (seq.truth.t >= slam.t[0]) & (seq.truth.t <= slam.t[-1])
+
+    def err(r):
+        return metrics.score(r.track, seq.truth, span, align_heading=True).total_rmse_deg
+
+    stale = estimators.run("fg-isam2", seq, full=True, **opts)
+    assert stale.info["slam_relinearized_at_s"] == []  # (a known mount: never, as before)
+    fresh = estimators.run("fg-isam2", seq, full=True, online_slam_relinearize_every_s=2.0, **opts)
+    at = np.array(fresh.info["slam_relinearized_at_s"])
+    assert len(at) >= 40 and np.diff(at).min() >= 2.0 - 1e-9 and at[0] >= slam.t[0]
+    assert err(fresh) < err(stale) - 0.4
+    assert err(fresh) < 1.05 * metrics.score(slam, seq.truth, span, align_heading=True).total_rmse_deg

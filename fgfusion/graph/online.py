@@ -241,6 +241,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     # (only an estimated mount moves far: a known one is refined by tenths of a degree)
     relin_thr = (float(p.online_slam_relinearize_rad or 0.0)
                  if not windowed and use_slam and prob.slam_alignment.camera_to_imu == "estimated" else 0.0)
+    # (and every relin_every_s of keyframes whatever the mount: the SLAM factors then follow the X
+    # keys iSAM2 relinearises, which otherwise meet them linearised where they joined)
+    relin_every_s = float(p.online_slam_relinearize_every_s or 0.0) if not windowed and use_slam else 0.0
     relins: list[float] = []
     solved_upto = -1  # the keyframes up to this one are in the solver
     was_aligned = False
@@ -523,11 +526,12 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 lin_slots.append(int(new_idx[pos]))
             if aligned:
                 As, Cs, ac_solved = read_alignment()
-            if aligned and relin_thr > 0:
+            if aligned and (relin_thr > 0 or relin_every_s > 0):
                 # the SLAM factors were linearised at the A and C known when they joined: once the
                 # estimate has moved (the provisional mount refined as rotation accumulates), all
                 # of them again at the current estimate (causal: what is known now)
-                if rot.angle_between_matrices(Cs[c_last], C_ref) > relin_thr:
+                due_relin = relin_every_s > 0 and kf_t[k] - (relins[-1] if relins else kf_t[0]) >= relin_every_s
+                if due_relin or (relin_thr > 0 and rot.angle_between_matrices(Cs[c_last], C_ref) > relin_thr):
                     _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
                     As, Cs, ac_solved = read_alignment()
                     C_ref = Cs[c_last]

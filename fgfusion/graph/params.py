@@ -155,6 +155,12 @@ class SmootherParams:
     # estimate once C has moved this far from where they were last linearised (rad; 0: never).
     # EuRoC V1_01 + keyframe-rate run 0, poses of unknown kind: 5.49 -> 3.39° over the SLAM span
     online_slam_relinearize_rad: float = 0.5 * DEG
+    # full-history iSAM2 with a SLAM stream: every SLAM factor linearised again at the current
+    # estimate every this many seconds of keyframes (0: only on the mount's move above). With
+    # isam2_partial_relinearize_check=False and wildfire 0 the online solve is then consistent
+    # (its X keys and the SLAM factors on them relinearised alike): EuRoC camera run 1 1.939 ->
+    # 1.260 deg at 2 s, but the default's 1.157 is not reached (docs/smoother.md); ~2.5x the CPU
+    online_slam_relinearize_every_s: float = 0.0
     # what the SLAM's poses are of and how its stream is prepared (fgfusion.alignment, shared with
     # the fusion methods): camera_to_imu "auto" | "estimate" | "known" | "identity"; the clock
     # offset "auto" (estimated on recordings in batch mode, 0 on the simulator and online) |
@@ -262,6 +268,8 @@ class SmootherParams:
             v = getattr(self, k)
             if v is not None and v < 1:
                 raise ValueError(f"{k}: expected >= 1, got {v}")
+        if self.online_slam_relinearize_every_s < 0:
+            raise ValueError(f"online_slam_relinearize_every_s: expected >= 0 (0: off), got {self.online_slam_relinearize_every_s}")
         if self.profile not in ("auto", "sim", "real"):
             raise ValueError(f"profile: expected 'auto', 'sim' or 'real', got {self.profile!r}")
         for k in ("gravity_kernel", "mag_kernel"):
