@@ -140,3 +140,9 @@ def test_slam_factors_relinearised_at_a_cadence_follow_the_relinearised_keyframe
     assert len(at) >= 40 and np.diff(at).min() >= 2.0 - 1e-9 and at[0] >= slam.t[0]
     assert err(fresh) < err(stale) - 0.4
     assert err(fresh) < 1.05 * metrics.score(slam, seq.truth, span, align_heading=True).total_rmse_deg
+
+
+def test_a_negative_slam_relinearisation_cadence_is_refused():
+    from fgfusion.graph import SmootherParams
+    with pytest.raises(ValueError, match="online_slam_relinearize_every_s: expected >= 0"):
+        SmootherParams(online_slam_relinearize_every_s=-1.0).validate()
