@@ -250,12 +250,11 @@ class GraphBuilder:
             C = np.array([Cs[int(j)] for j in uk])[inv]
         r0, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
                                                 prob.p.slam_huber_k)
-        kf = prob.slam_kf[ss]
         if lin_values is None:
             lin_values = gtsam.Values()
-            kfl = kf.tolist()
-            for i in np.unique(kf, return_index=True)[1].tolist():
-                fx.insert_rot3(lin_values, X(kfl[i]), Xk[i])
+            kf = prob.slam_kf[ss]
+            first = np.unique(kf, return_index=True)[1]  # (each keyframe's X once)
+            fx.insert_rot3s(lin_values, (np.uint64(X(0)) + kf[first].astype(np.uint64)).tolist(), Xk[first])
             for j in uk.tolist():
                 fx.insert_rot3(lin_values, akey(j), As[j])
                 fx.insert_rot3(lin_values, ckey(j), Cs[j])

@@ -476,8 +476,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         c_last = jc
                 Xs = x_lin(prob.slam_kf[ss])
                 runs = gb.slam_runs(ss) if stack_rows else np.arange(len(ss))
-                for run, f in zip(np.split(ss, runs[1:]), gb.slam_factors(ss, Xs, As, Cs, runs=runs)):
-                    new_kinds.append((("s", tuple(run.tolist())), nf.size()))
+                bounds = runs.tolist() + [len(ss)]  # (each factor's samples as a slice of the list)
+                for s0, s1, f in zip(bounds, bounds[1:], gb.slam_factors(ss, Xs, As, Cs, runs=runs)):
+                    new_kinds.append((("s", tuple(slam_pending[s0:s1])), nf.size()))
                     nf.add(f)
                 slam_pending = []
             if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
