@@ -208,6 +208,8 @@ def test_the_gyro_bias_walks_slower_in_a_disturbance_episode(data, monkeypatch):
     from fgfusion.io.broad import load
     seq = load(data(*BROAD32))[0]
     slow = np.radians(3e-3)
+    # (the walk alone: the episode's wider gravity σ, its own test below, off)
+    monkeypatch.setattr(iron, "EPISODE_GRAVITY_SIGMA_SCALE", 1.0)
     episode = _total(estimators.run("fg-isam2", seq), seq)
     everywhere = _total(estimators.run("fg-isam2", seq, bias_walk_online_rad_s_per_sqrt_s=slow), seq)
     monkeypatch.setattr(iron, "EPISODE_BIAS_WALK", None)
@@ -219,3 +221,19 @@ def test_the_gyro_bias_walks_slower_in_a_disturbance_episode(data, monkeypatch):
     assert Problem(seq, p).bias_walk == pytest.approx(np.radians(1e-2))  # batch: its own walk
     assert Problem(seq, p, lookahead_s=0.0).bias_walk == slow
     assert Problem(seq, SmootherParams(), lookahead_s=0.0).bias_walk == pytest.approx(np.radians(1e-2))
+
+
+def test_the_gravity_sigma_is_wider_in_a_disturbance_episode_online(data, monkeypatch):
+    """BROAD 32: in a disturbance episode fg-isam2's gravity factors (its window trailing: no
+    look-ahead) take 1.6 times their σ (graph/iron.EPISODE_GRAVITY_SIGMA_SCALE): 1.157 → 0.89°
+    (the old code's 1.157 is the scale 1); fg-fixed-lag, whose window is centred within its
+    look-ahead, is left as it was (bit for bit), and so is a clean trial (no episode)."""
+    from fgfusion.graph import iron
+    from fgfusion.io.broad import load
+    seq = load(data(*BROAD32))[0]
+    now = {m: estimators.run(m, seq) for m in ("fg-isam2", "fg-fixed-lag")}
+    monkeypatch.setattr(iron, "EPISODE_GRAVITY_SIGMA_SCALE", 1.0)
+    old = {m: estimators.run(m, seq) for m in ("fg-isam2", "fg-fixed-lag")}
+    assert _total(old["fg-isam2"], seq) > 1.1  # the test has power: the old code's figure
+    assert _total(now["fg-isam2"], seq) < 0.95, _total(now["fg-isam2"], seq)
+    np.testing.assert_array_equal(now["fg-fixed-lag"].quat_wxyz, old["fg-fixed-lag"].quat_wxyz)

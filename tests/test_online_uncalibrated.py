@@ -97,3 +97,13 @@ def test_a_clean_magnetometer_online_is_not_warned(caplog):
     assert not warned and "warning" not in r.mag_calibration
     assert r.mag_calibration["applied"] == "none"  # (nothing to calibrate: not worth trying)
     assert metrics.score(r.track, seq.truth).total_rmse_deg < 2.0
+
+
+def test_the_warning_says_when_the_online_calibration_was_off(iron_seq, caplog):
+    """With ``online_mag_calibration="off"`` nothing could calibrate the iron: the warning says that,
+    not "too little turning" (the old text said "an iron on the board from the start, which it
+    cannot see" in every case)."""
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        r = estimators.run("fg-isam2", iron_seq, full=True, profile="real", online_mag_calibration="off")
+    assert "online calibration is off" in r.mag_calibration["warning"]

@@ -362,7 +362,8 @@ class LiveGraph:
             return
         n = self.n
         imu = ImuData(self._t[:n], self._gyr[:n], self._acc[:n], self._mag[:n], frame="FRD")
-        text, _ = uncalibrated_online_warning("live", self.name, imu, measured_mag(imu))
+        text, _ = uncalibrated_online_warning("live", self.name, imu, measured_mag(imu),
+                                              self.pr.online_mag_calibration == "auto")
         if text is not None:
             log.warning(text)
             self.mag_warning, self.mag_warning_t = text, t_end

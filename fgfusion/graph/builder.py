@@ -78,14 +78,15 @@ class GraphBuilder:
         factor = gtsam.AHRSFactor
         return [factor(x, x + 1, b, pim) for x, b, pim in zip(xk, bk, pims)]
 
-    def gravity_factors(self, ks) -> list:
-        """The gravity direction factors of keyframes ``ks`` (σ ``grav_sigma``, the robust kernel):
-        the arrays read as lists once (pybind's per-call array conversions were a third of the cost)."""
+    def gravity_factors(self, ks, sigma_scale: float = 1.0) -> list:
+        """The gravity direction factors of keyframes ``ks`` (σ ``grav_sigma`` times ``sigma_scale``,
+        the robust kernel): the arrays read as lists once (pybind's per-call array conversions were a
+        third of the cost)."""
         prob = self.prob
         ks = np.asarray(ks, int)
         keys = (np.uint64(X(0)) + ks.astype(np.uint64)).tolist()
-        return [self._gravity(key, sig, g) for key, sig, g in zip(keys, prob.grav_sigma[ks].tolist(),
-                                                                  prob.kf_grav[ks].tolist())]
+        sig = prob.grav_sigma[ks] if sigma_scale == 1.0 else prob.grav_sigma[ks] * float(sigma_scale)
+        return [self._gravity(key, s_, g) for key, s_, g in zip(keys, sig.tolist(), prob.kf_grav[ks].tolist())]
 
     def _gravity(self, key: int, sigma: float, g: list) -> gtsam.AttitudeFactorRot3:
         """The gravity direction factor on ``key``: measured direction ``g`` (x, y, z floats; Unit3

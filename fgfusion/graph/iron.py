@@ -62,6 +62,11 @@ LAG_S = 0.015  # the magnetometer's lag behind the gyro (BROAD: 13-15 ms; fgfusi
 # the online modes' gyro bias walk during a disturbance episode (rad/s/√s; OnlineIron.bias_walk): BROAD
 # 32/33/35/36 fg-isam2 1.369/1.138/0.982/1.201 -> 1.157/1.042/0.945/1.204 (docs/magnetometer.md)
 EPISODE_BIAS_WALK: float | None = np.radians(3e-3)
+# and the gravity factors' σ times this during an episode, where the gravity window is trailing (iSAM2: no
+# look-ahead; OnlineIron.gravity_sigma_scale). BROAD, fg-isam2, over 1 / 1.3 / 1.6 / 2.0 / 3.0 on the magnet trials:
+# 32 (dev) 1.157 / 0.968 / 0.890 / 0.848 / 0.824, held out 33 1.042 / 0.962 / 0.936 / 0.927 / 0.923, 35 0.945 /
+# 0.883 / 0.871 / 0.869 / 0.900, 36 1.204 / 1.205 / 1.233 / 1.266 / 1.359 (docs/magnetometer.md)
+EPISODE_GRAVITY_SIGMA_SCALE = 1.6
 # the online calibration with the Earth's field unknown (OnlineIron, an iron on the board from the start): its
 # rows are the keyframes that turn faster than this (a rest repeats one orientation) ...
 START_MIN_RATE_RAD_S = np.radians(5.0)
@@ -789,6 +794,20 @@ class OnlineIron:
         if EPISODE_BIAS_WALK is None or not self.in_episode:
             return None
         return min(float(EPISODE_BIAS_WALK), float(self.prob.bias_walk))
+
+    def gravity_sigma_scale(self) -> float:
+        """The gravity factors' σ scale for the keyframes whose factors join now: while an episode is on
+        (:meth:`bias_walk`'s decision, from the keyframes so far) and the gravity window is trailing
+        (iSAM2, no look-ahead: the window's velocity change over the 2 s before t_k is one-sided),
+        :data:`EPISODE_GRAVITY_SIGMA_SCALE`, else 1. The episode's slower bias walk holds the gyro
+        bias, so the gyro carries the tilt through the fast motion, and the trailing window's
+        velocity change (at BROAD's ~200 °/s hand-held motion) pulls it more than the gyro drifts:
+        fg-isam2 on BROAD's magnet trials 32/33/35/36 1.157 / 1.042 / 0.945 / 1.204 → 0.890 / 0.936 /
+        0.871 / 1.233°, their inclination the larger part of the gap to fg-fixed-lag (0.71-0.88°
+        against 0.55-0.63°), whose window is centred (within its look-ahead: unchanged)."""
+        if not self.in_episode or float(self.prob.lookahead_s or 0.0) > 0.0:
+            return 1.0
+        return float(EPISODE_GRAVITY_SIGMA_SCALE)
 
     def heading_sigma_extra(self, gyr_norm: float | None = None) -> float:
         """The calibrated field's own heading error (rad): the misfit of the θ in use — the RMS

@@ -264,23 +264,26 @@ def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
     return {**base, **(est or {})}
 
 
-def uncalibrated_online_warning(seq_name: str, method: str, imu, measured: np.ndarray) -> tuple[str | None, float]:
+def uncalibrated_online_warning(seq_name: str, method: str, imu, measured: np.ndarray,
+                                online_calibration: bool = True) -> tuple[str | None, float]:
     """The warning of an online mode that used a magnetometer whose norm varies over the motion as
     an iron's does (the batch's rule: :func:`fgfusion.magnetometer.model.worth_trying`, over the
     moving ``measured`` samples of ``imu``) with no calibration given and none estimated online that
     pays — a disturbed room (refused where the supervisor sees it), or an iron the online
     calibration could not calibrate (graph/iron.OnlineIron: it calibrates an iron on the board from
     the start once the board has turned enough, the Earth's field unknown); None where the norm is
-    constant. With the norm spread (%). The offline modes' end (:func:`_warn_uncalibrated_online`) and the live graph's, from
+    constant. With the norm spread (%). ``online_calibration``: whether the online calibration ran
+    (``online_mag_calibration="auto"``; else the text says it was off). The offline modes' end (:func:`_warn_uncalibrated_online`) and the live graph's, from
     what has arrived (fgfusion.device.live_graph), say the same."""
     from ..magnetometer import model, regimes
     spread = regimes.moving_norm_spread_pct(imu, measured)
     if not model.worth_trying(spread):
         return None, spread
+    why = ("an iron on the board the online calibration could not calibrate (too little turning so far)"
+           if online_calibration else "an iron on the board (the online calibration is off: online_mag_calibration)")
     return (f"{seq_name}: {method}: the magnetometer's norm varies by {spread:.1f} % over the motion and "
             "no calibration was given or estimated online that pays: a disturbed room (refused where the "
-            "supervisor sees it) or an iron on the board the online calibration could not calibrate (too "
-            "little turning so far): then the heading is off by up to tens of degrees. Calibrate the "
+            f"supervisor sees it) or {why}: then the heading is off by up to tens of degrees. Calibrate the "
             "magnetometer (`fgfusion calibrate --mag`, then `--mag-calib FILE`), or run fg-batch, which "
             "estimates the iron jointly"), spread
 
@@ -290,7 +293,8 @@ def _warn_uncalibrated_online(name: str, sequence: Sequence, prob: Problem, mag_
     ``mag_calibration["warning"]`` (a diagnostic of the whole run, not an input of the estimate)."""
     if not prob.use_mag or mag_cal.get("applied") != "none":
         return
-    text, spread = uncalibrated_online_warning(sequence.name, name, sequence.imu, prob.mag_measured)
+    text, spread = uncalibrated_online_warning(sequence.name, name, sequence.imu, prob.mag_measured,
+                                               prob.p.online_mag_calibration == "auto")
     if text is None:
         return
     log.warning(text)
