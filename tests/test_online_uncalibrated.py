@@ -107,3 +107,20 @@ def test_the_warning_says_when_the_online_calibration_was_off(iron_seq, caplog):
     with caplog.at_level(logging.WARNING):
         r = estimators.run("fg-isam2", iron_seq, full=True, profile="real", online_mag_calibration="off")
     assert "online calibration is off" in r.mag_calibration["warning"]
+
+
+@pytest.mark.parametrize("method", ["fg-isam2"])
+def test_the_calibration_from_the_start_reads_no_future_sample(iron_seq, method):
+    """Cut 3 s after the iron is found (at 46 s): the estimates up to the cut are those of the whole
+    recording — the fit, the frame turn and the records that carry it are causal (1.9e-13°).
+    (fg-fixed-lag on this cut fails in GTSAM, on the old code too: an indeterminate system at the
+    SLAM mount's key c0.)"""
+    from dataclasses import replace
+
+    from fgfusion.bench import future_cut_change
+
+    def real(s):  # (profile "auto" reads a recording without the simulator's meta as "real")
+        return replace(s, meta={k: v for k, v in s.meta.items() if k != "sim"})
+    change, full = future_cut_change(method, iron_seq, 46.0, prep=real)
+    assert full.mag_calibration["from_start"]
+    assert change < 1e-6, change
