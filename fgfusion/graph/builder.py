@@ -15,6 +15,8 @@ from .problem import G, Problem
 
 KEY_A = gtsam.symbol("a", 0)
 KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_j carry the SLAM drift
+# the σ (rad) of a drift link whose walk is 0: rigid for the estimate (0.0006°), finite for the solver
+STIFF_LINK_RAD = 1e-5
 FEW_MAG_FACTORS = 8  # mag_factors for up to this many keyframes: plain floats (GraphBuilder._mag_factors_few)
 
 
@@ -287,8 +289,10 @@ class GraphBuilder:
         the vertical taken in A's local frame at ``A`` (R_nav_slam, the estimate known then)."""
         p = self.prob.p
         dt = max(j1 - j0, 1) * p.slam_drift_every_s
-        sig_c = p.slam_drift_rad_per_sqrt_s * np.sqrt(dt)
-        sig_a = p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt)
+        # (a drift of 0 — the windowed modes' default — holds the keys together at STIFF_LINK_RAD:
+        # a σ of 0 is an infinite information iSAM2 cannot eliminate, "indeterminate system")
+        sig_c = max(p.slam_drift_rad_per_sqrt_s * np.sqrt(dt), STIFF_LINK_RAD)
+        sig_a = max(p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt), STIFF_LINK_RAD)
         out = [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c))]
         reinit = getattr(self.prob, "drift_key_segment", {})
         if reinit.get(j0, 0) == reinit.get(j1, 0):  # a re-initialised SLAM's world is a new A

@@ -486,8 +486,14 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
                 gauge_to_A = False
             if aligned and windowed:  # (the windowed solvers' clock)
-                for key in {akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)}:  # alive (docs/conventions.md, facts)
-                    stamps[key] = kf_t[k]
+                # every drift key's A and C alive, not only the first and last: a re-initialised
+                # SLAM's new segment chains C_j to C_j-1, and GTSAM's fixed-lag smoother fails
+                # marginalising such a chain ("Requested to eliminate a key that is not in the
+                # factors", borglab/gtsam#1752; mode_params); the keys are few (one per segment)
+                for jc in range(c_first, c_last + 1):  # alive (docs/conventions.md, facts)
+                    for key in (akey(jc), ckey(jc)):
+                        if jc in Cs:
+                            stamps[key] = kf_t[k]
         # ---- solver update
         t0 = time.perf_counter()
         solved_upto = k
