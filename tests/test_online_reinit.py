@@ -35,8 +35,30 @@ def test_the_stream_is_split_into_segments(as_recording):
 def test_fixed_lag_runs_through_a_re_initialised_slam(as_recording):
     r = estimators.run("fg-fixed-lag", as_recording, full=True)
     t = as_recording.truth.t - as_recording.truth.t[0]
-    joined = t >= 53.5  # (the SLAM joins at 53.2 s here)
-    err = metrics.score(r.track, as_recording.truth, mask=joined).total_rmse_deg
+    split = t >= 53.5  # (the re-initialisations: 52.2-63 s)
+    err = metrics.score(r.track, as_recording.truth, mask=split).total_rmse_deg
     assert np.all(np.isfinite(r.track.quat_wxyz))
-    assert err < 3.0, err  # (2.10°; fg-isam2 0.79°: fixed-lag trails before the SLAM already)
+    assert err < 1.0, err  # (0.64°; fg-isam2 0.72°; 2.04° when it joined at the unchecked mount, below)
+
+
+def test_fixed_lag_waits_for_a_mount_the_motion_determines(as_recording):
+    """No camera calibration: the provisional mount is identity, unchecked (nothing to choose it
+    against), here 120° off the simulator's. The old code joined the SLAM at it from the first
+    pose; the fixed-lag window marginalised the SLAM factors linearised there, and its C stayed 68°
+    off after the hand-eye (20-40 s / 40-53 s 2.38° / 4.57°, IMU and magnetometer only 0.20° /
+    0.41°). Now the windowed modes join at the hand-eye's mount (34 s here: C within 2.8°)."""
+    al = Problem(as_recording, mode_params(as_recording, SmootherParams(), "fixed_lag")[0],
+                 lookahead_s=1.0).slam_alignment
+    assert al.camera_to_imu == "estimated" and not al.info.get("provisional_mount_checked")
+    tr = estimators.run("fg-fixed-lag", as_recording)
+    q_true = np.asarray(datasets.load("sim:thesis")[0].meta["sim"]["q_imu_cam_wxyz"], float)
+    qc = tr.extras["q_imu_cam_wxyz"]
+    joined = ~np.isnan(qc[:, 0])
+    assert joined.any()
+    mount_err = np.degrees(metrics.total_error(qc[joined], np.tile(q_true, (int(joined.sum()), 1))))
+    assert mount_err.max() < 5.0, mount_err.max()  # (old: 68-123°)
+    t = as_recording.truth.t - as_recording.truth.t[0]
+    before = (t >= 20.0) & (t < 53.0)  # motion, before the re-initialisations
+    err = metrics.score(tr, as_recording.truth, mask=before).total_rmse_deg
+    assert err < 1.0, err  # (0.51°; old 3.42°)
 

@@ -72,6 +72,7 @@ def test_mount_of_unsaid_poses_chosen_from_the_first_turns(data_root, data):
     assert al.camera_to_imu == "estimated"
     assert np.degrees(2 * np.arccos(min(1.0, abs(al.q_imu_cam_wxyz[0])))) < 1e-6  # identity chosen
     assert al.info["provisional_mount_at_s"] - seq.slam.t[0] < 10.0
+    assert al.info["provisional_mount_checked"]  # (chosen by the gyro: the windowed modes join at it)
     assert al.outlier.sum() <= 2  # the check with the right mount flags (almost) nothing
 
 

@@ -305,15 +305,16 @@ def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates:
     """The first IMU time T (in 1 s steps from the SLAM's first stamp) at which, on the consecutive
     SLAM intervals stamped up to T − ``max_offset_s`` turning by ≥ ``min_angle_rad`` (at least
     ``min_pairs``), one candidate mount's median disagreement with the gyro is below ``ratio`` ×
-    every other's; ``(T, that mount)``. None decides: ``(end of the data, the first candidate)``."""
+    every other's; ``(T, that mount, True)``. None decides: ``(end of the data, the first candidate,
+    False)``; a single distinct candidate: ``(the first stamp, it, False)`` (nothing to choose)."""
     from .association import consecutive_pairs, pair_residuals
     uniq = [candidates[0]] + [q for q in candidates[1:] if rot.angle_between(q, candidates[0]) > np.radians(5.0)]
     if len(uniq) == 1:
-        return float(slam.t[0]), uniq[0]
+        return float(slam.t[0]), uniq[0], False
     v = slam.valid & (slam.t >= rel_at.t0 + max_offset_s)
     i0, i1 = consecutive_pairs(slam.t, v, 2.0)
     if not len(i0):
-        return float(rel_at.t1), uniq[0]
+        return float(rel_at.t1), uniq[0], False
     turn = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) >= min_angle_rad
     i0, i1 = i0[turn], i1[turn]
     # each T's intervals are a prefix of these (in time order): their residuals once per candidate
@@ -325,9 +326,9 @@ def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates:
             r = np.array([np.median(rq[:n]) for rq in res])
             b = int(np.argmin(r))
             if np.all(r[b] < ratio * np.delete(r, b)):
-                return T, uniq[b]
+                return T, uniq[b], True
         T += 1.0
-    return float(rel_at.t1), uniq[0]
+    return float(rel_at.t1), uniq[0], False
 
 
 def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxyz=None,
@@ -382,8 +383,11 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
                     info["q_imu_cam_hand_eye_wxyz"] = q_he
         # the provisional mount: the fallback or identity (a calibration given for body poses, or
         # none for camera poses, is 90° off), whichever the gyro agrees with first
-        t_choice, q_prov = _choose_mount(rel_at, slam, [q_prov, IDENTITY.copy()], max_offset_s)
+        t_choice, q_prov, checked = _choose_mount(rel_at, slam, [q_prov, IDENTITY.copy()], max_offset_s)
         info["provisional_mount_at_s"] = t_choice
+        # whether the gyro chose it (from provisional_mount_at_s on): with no calibration there is
+        # no other candidate and identity is taken unchecked (the windowed solvers wait for the hand-eye)
+        info["provisional_mount_checked"] = checked
         q_ic = q_prov
         switch = t_he if q_he is not None else np.inf
 

@@ -15,13 +15,16 @@ from . import factors as fx
 log = logging.getLogger(__name__)
 
 
-def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None):
+def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
+                      mount_required: bool = False):
     """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
     re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
     ``X C Z⁻¹``, gravity-aligned when the SLAM source is: :func:`fgfusion.alignment.resolve_gravity`).
     Returns (A of the first segment, C, ok); every segment's A goes into the caller's ``segments``
     (re-initialisation index -> 3x3), when given: nothing is written into ``prob``. ok is False
-    only with fewer than 4 samples."""
+    with fewer than 4 samples, and (``mount_required``, online) while an estimated mount is not
+    determined by the motion so far: the provisional one is then no starting point (a windowed
+    solver cannot re-linearise the factors it marginalised at it)."""
     from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav, resolve_gravity
     gravity = resolve_gravity(prob.seq, prob.p.slam_gravity)
     # online: the samples that have arrived and been judged by upto_t (slam_known_t)
@@ -41,6 +44,10 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
                                           min_angle_rad=prob.p.handeye_min_rotation_rad, max_angle_rad=2.5,
                                           min_conditioning=0.05, min_pairs=5)["q_imu_cam_wxyz"]
         except ValueError:
+            info = prob.slam_alignment.info
+            if mount_required and not (info.get("provisional_mount_checked")
+                                       and upto_t >= info["provisional_mount_at_s"]):
+                return None, None, False
             # not determined by the motion so far: the stream's provisional mount (the graph's C
             # refines it as rotation accumulates)
             q_ic = prob.slam_alignment.q_imu_cam_wxyz

@@ -448,7 +448,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             if not aligned and slam_pending and prob.kf_t[k] - last_attempt >= 1.0:
                 last_attempt = prob.kf_t[k]
                 hist = x_lin(np.arange(k + 1))
-                A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k])
+                # (windowed: not at a provisional mount, whose error the marginalised SLAM factors
+                # would keep: sim:thesis as a recording, identity 120 deg off, C stayed 68 deg off)
+                A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k], mount_required=windowed)
                 if windowed:  # samples of keyframes already marginalised cannot be attached
                     slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
                 if ok and slam_pending:

@@ -930,8 +930,9 @@ class Problem:
     def slam_imu_at(self, Xk: np.ndarray, sel=slice(None)) -> np.ndarray:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
 
-    def handeye(self, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None):
-        return handeye.initial_alignment(self, Xk, upto_t, segments)
+    def handeye(self, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
+                mount_required: bool = False):
+        return handeye.initial_alignment(self, Xk, upto_t, segments, mount_required)
 
 
 def _rz(a: float) -> np.ndarray:
