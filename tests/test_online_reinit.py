@@ -38,7 +38,7 @@ def test_fixed_lag_runs_through_a_re_initialised_slam(as_recording):
     split = t >= 53.5  # (the re-initialisations: 52.2-63 s)
     err = metrics.score(r.track, as_recording.truth, mask=split).total_rmse_deg
     assert np.all(np.isfinite(r.track.quat_wxyz))
-    assert err < 1.0, err  # (0.64°; fg-isam2 0.72°; 2.04° when it joined at the unchecked mount, below)
+    assert err < 1.0, err  # (0.68°; fg-isam2 0.63°; 2.04° when it joined at the unchecked mount, below)
 
 
 def test_fixed_lag_waits_for_a_mount_the_motion_determines(as_recording):
@@ -46,7 +46,7 @@ def test_fixed_lag_waits_for_a_mount_the_motion_determines(as_recording):
     against), here 120° off the simulator's. The old code joined the SLAM at it from the first
     pose; the fixed-lag window marginalised the SLAM factors linearised there, and its C stayed 68°
     off after the hand-eye (20-40 s / 40-53 s 2.38° / 4.57°, IMU and magnetometer only 0.20° /
-    0.41°). Now the windowed modes join at the hand-eye's mount (34 s here: C within 2.8°)."""
+    0.41°). Now the windowed modes join at the hand-eye's mount (34 s here: C within 2.4°)."""
     al = Problem(as_recording, mode_params(as_recording, SmootherParams(), "fixed_lag")[0],
                  lookahead_s=1.0).slam_alignment
     assert al.camera_to_imu == "estimated" and not al.info.get("provisional_mount_checked")
@@ -60,5 +60,17 @@ def test_fixed_lag_waits_for_a_mount_the_motion_determines(as_recording):
     t = as_recording.truth.t - as_recording.truth.t[0]
     before = (t >= 20.0) & (t < 53.0)  # motion, before the re-initialisations
     err = metrics.score(tr, as_recording.truth, mask=before).total_rmse_deg
-    assert err < 1.0, err  # (0.51°; old 3.42°)
+    assert err < 1.0, err  # (0.47°; old 3.42°)
 
+
+
+def test_no_clock_offset_from_an_unchecked_mount(as_recording):
+    """The running clock offset needs the mount: with the unchecked identity (120° off) the old
+    code took estimates from 4 s on (-0.24 s at 23 s, -0.12 s at 36 s; the simulator's offset is
+    0), which the poses then carried. Now the first estimate waits for the hand-eye (38 s):
+    fg-isam2 20-53 s 0.87 -> 0.62°, fg-fixed-lag 0.51 -> 0.47°."""
+    p, lookahead, _ = mode_params(as_recording, SmootherParams(), "fixed_lag")
+    info = Problem(as_recording, p, lookahead_s=lookahead).slam_alignment.info
+    first_known = info["time_offset_history"][0][0]
+    assert first_known >= info["hand_eye_at_s"], (first_known, info["hand_eye_at_s"])
+    assert all(abs(off) < 0.1 for _, off, _, _ in info["time_offset_history"])

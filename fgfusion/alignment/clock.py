@@ -196,7 +196,8 @@ def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Ori
     An estimate is taken once it is settled: ``min_pairs`` turning intervals, inside the bounds,
     σ below ``max_sigma_s`` (the search's warning about the bound is quiet until then; a
     keyframe-rate stream's first estimates from 16 intervals were 0.24 s off at σ 24 ms).
-    ``q_imu_cam``: the mount, or a function of T giving the mount known then. ``rel_ref``: a
+    ``q_imu_cam``: the mount, or a function of T giving the mount known then (None: none yet, no
+    estimate at T). ``rel_ref``: a
     track, or the caller's :class:`~.association.TrackInterpolator` of it."""
     mount = q_imu_cam if callable(q_imu_cam) else (lambda T: q_imu_cam)
     t = slam.t
@@ -222,13 +223,16 @@ def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Ori
         past = v & (t <= T - max_offset_s)
         if past.sum() < 6:
             continue
+        q_T = mount(T)
+        if q_T is None:
+            continue  # no mount known yet (an unchecked provisional one)
         rel = rel_at.upto(T)
         try:
             if prev is None or prev.sigma_s > 2e-3 or prev.pairs < 100:  # a narrowed search only from a firm one
-                est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s, warn=False,
+                est = estimate_time_offset(rel, slam.subset(past), q_T, max_offset_s=max_offset_s, warn=False,
                                            memo=memo)
             else:
-                est = estimate_time_offset(rel, slam.subset(past), mount(T), max_offset_s=max_offset_s,
+                est = estimate_time_offset(rel, slam.subset(past), q_T, max_offset_s=max_offset_s,
                                            around_s=prev.offset_s, half_width_s=max(0.02, 10 * prev.sigma_s),
                                            warn=False, memo=memo)
         except ValueError:

@@ -391,8 +391,8 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
         q_ic = q_prov
         switch = t_he if q_he is not None else np.inf
 
-        def mount_at(T):
-            return q_he if T >= switch else q_prov
+        def mount_at(T):  # (None: no mount to estimate the offset with yet)
+            return q_he if T >= switch else (q_prov if checked else None)
     else:
         q_ic = rot.normalize(np.asarray(q_imu_cam_wxyz, float))
         how = camera_to_imu or "known"
