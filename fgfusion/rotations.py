@@ -196,6 +196,15 @@ def z_rotation(psi_rad: float) -> np.ndarray:
     return np.array([np.cos(psi_rad / 2), 0.0, 0.0, np.sin(psi_rad / 2)])
 
 
+def z_rotation_matrix(psi_rad) -> np.ndarray:
+    """The matrices of rotations by ``psi_rad`` (rad; scalar → (3, 3), (K,) → (K, 3, 3)) about z."""
+    a = np.asarray(psi_rad, float)
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
 def best_z_rotation(q_from: np.ndarray, q_to: np.ndarray, weights: np.ndarray | None = None) -> float:
     """ψ of the constant rotation about z with ``q_to ≈ Rz(ψ) ⊗ q_from`` in the chordal
     least-squares sense: maximise ``tr(Rz N)``, ``N = Σ w_k A_k B_kᵀ`` (``A = C(q_from)``,

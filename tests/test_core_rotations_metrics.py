@@ -188,3 +188,10 @@ def test_score_leaves_out_samples_the_estimate_marks_invalid():
     s2 = metrics.score(est2, truth)
     assert s2.heading_rmse_deg == pytest.approx(np.degrees(0.01), rel=1e-4)
     assert s2.samples < metrics.score(OrientationTrack(t2, est2.quat_wxyz, frame="NED"), truth).samples
+
+
+def test_z_rotation_matrix_matches_scipy_and_the_quaternion():
+    a = np.array([-3.0, -0.4, 0.0, 1e-9, 0.7, 2.9])
+    np.testing.assert_allclose(rot.z_rotation_matrix(a), Rotation.from_euler("z", a[:, None]).as_matrix(), atol=1e-15)
+    np.testing.assert_allclose(rot.z_rotation_matrix(0.7), rot.to_matrix(rot.z_rotation(0.7)), atol=1e-15)
+    assert rot.z_rotation_matrix(0.7).shape == (3, 3)

@@ -40,6 +40,7 @@ import logging
 import gtsam
 import numpy as np
 
+from .. import rotations as rot
 from ..magnetometer.regimes import MISMATCH_CLIP, field_mismatch
 from . import factors as fx
 from .marginals import chain_pair_marginals
@@ -753,7 +754,7 @@ class OnlineIron:
         when the calibration was found (its Earth field at ψ_ref + turn) instead of turning the
         whole history by ``turn`` (a jump that the heading kernel refuses and the past factors
         resist); the records are turned back to the nav frame (:func:`to_nav_frame`)."""
-        return R.T @ (_rot_z(-self.turn) @ (R @ h))
+        return R.T @ (rot.z_rotation_matrix(-self.turn) @ (R @ h))
 
     def use_problem(self, prob) -> None:
         """Read the keyframes from ``prob`` from now on (live: the recording so far, grown; its
@@ -1055,9 +1056,7 @@ class OnlineIron:
             first = not self.from_start
             self.theta, self.kind = theta, kind
             self._set_earth_field(F * (np.cos(dip) * horiz + np.sin(dip) * down))
-            hn = np.einsum("kij,kj->ki", R, h)
-            n = np.linalg.norm(hn, axis=1)
-            d = np.arcsin(np.clip(hn @ down / np.maximum(n, 1e-12), -1, 1))
+            hn, n, d = _nav_norm_dip(R, h, down)
             self.misfit_uT = float(np.sqrt(np.average((n - F) ** 2 + (F * (d - dip)) ** 2, weights=w)))
             if first:
                 self.from_start, self.in_episode, self.cal_sup = True, False, None
@@ -1096,19 +1095,16 @@ def _mean_mismatch(R: np.ndarray, field: np.ndarray, F: float, dip: float, down:
                    weights: np.ndarray | None = None) -> float:
     """The mean (``weights``: weighted) mismatch (:func:`~fgfusion.magnetometer.regimes.field_mismatch`)
     of body fields (M, 3) at attitudes R (M, 3, 3) with an Earth field of norm F and dip ``dip`` (rad)."""
-    hn = np.einsum("kij,kj->ki", R, field)
-    n = np.linalg.norm(hn, axis=1)
-    d = np.arcsin(np.clip(hn @ down / np.maximum(n, 1e-12), -1, 1))
+    _, n, d = _nav_norm_dip(R, field, down)
     return float(np.average(field_mismatch(n, F, d - dip), weights=weights))
 
 
-def _rot_z(a):
-    """Rotations by ``a`` (rad; scalar or (K,)) about the nav frame's z axis (heading atan2(y, x) + a)."""
-    a = np.asarray(a, float)
-    c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
-    return R
+def _nav_norm_dip(R: np.ndarray, field: np.ndarray, down: np.ndarray):
+    """Body fields (M, 3) at attitudes R (M, 3, 3) in the nav frame: the fields (M, 3), their norms
+    and their dips (rad, positive along ``down``)."""
+    hn = np.einsum("kij,kj->ki", R, field)
+    n = np.linalg.norm(hn, axis=1)
+    return hn, n, np.arcsin(np.clip(hn @ down / np.maximum(n, 1e-12), -1, 1))
 
 
 def to_nav_frame(R: np.ndarray, turn: np.ndarray) -> np.ndarray:
@@ -1120,7 +1116,7 @@ def to_nav_frame(R: np.ndarray, turn: np.ndarray) -> np.ndarray:
     if not len(sel):
         return R
     out = np.array(R, copy=True)
-    out[sel] = _rot_z(-turn[sel]) @ R[sel]
+    out[sel] = rot.z_rotation_matrix(-turn[sel]) @ R[sel]
     return out
 
 

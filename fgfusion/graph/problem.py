@@ -840,7 +840,7 @@ class Problem:
         R = _align(up_b, self.up)
         if m_b is not None:
             psi = fx.heading_of(R, m_b)
-            R = _rz(self.psi_ref - psi) @ R
+            R = rot.z_rotation_matrix(self.psi_ref - psi) @ R
         return R
 
     def initial_guess(self) -> np.ndarray:
@@ -933,11 +933,6 @@ class Problem:
     def handeye(self, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
                 mount_required: bool = False):
         return handeye.initial_alignment(self, Xk, upto_t, segments, mount_required)
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:

@@ -268,13 +268,6 @@ def fit_ellipsoid(mag: np.ndarray, *, field_uT: float | None = None, max_samples
     return cal
 
 
-def _rz(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    R = np.zeros(np.shape(a) + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
-    return R
-
-
 def fit_attitude(mag: np.ndarray, R_nb: np.ndarray, t: np.ndarray | None = None, *,
                  field_uT: float | None = None, heading_drift: bool = True, gyr: np.ndarray | None = None,
                  drift_knot_s: float = 20.0, max_samples: int = 3000, source: str = "",
@@ -330,7 +323,7 @@ def fit_attitude(mag: np.ndarray, R_nb: np.ndarray, t: np.ndarray | None = None,
         S = soft_iron_matrix(x[3:9])
         mn_ = x[9:12]
         if drift:
-            v = np.einsum("kji,kj->ki", R, np.einsum("kij,j->ki", _rz(-(Hk @ x[12:i_tau])), mn_))
+            v = np.einsum("kji,kj->ki", R, np.einsum("kij,j->ki", rot.z_rotation_matrix(-(Hk @ x[12:i_tau])), mn_))
         else:
             v = np.einsum("kji,j->ki", R, mn_)
         if w is not None:  # Exp(ω τ) v to second order (ωτ ≤ 0.1 rad)
