@@ -1,5 +1,5 @@
-"""The windowed online modes on a SLAM stream split into segments (a re-initialised SLAM: each
-segment a world of its own, its A_j new and its C_j linked to the last): sim:thesis read as a
+"""The graph on a SLAM stream split into segments (a re-initialised SLAM: each segment a world of
+its own, its A_j new, the camera mount C one across them): sim:thesis read as a
 recording (its simulator meta removed: the clock offset, the mount and the failure check are
 then the recordings', and the check splits its stream into eight segments). On the old code
 fg-fixed-lag raised in GTSAM — first an "indeterminate system" at c0 (the mount link of zero
@@ -15,6 +15,7 @@ import pytest
 
 from fgfusion import datasets, estimators, metrics
 from fgfusion.graph import SmootherParams
+from fgfusion.graph.builder import GraphBuilder, akey, ckey
 from fgfusion.graph.problem import Problem
 from fgfusion.graph.smoother import mode_params
 
@@ -29,7 +30,40 @@ def test_the_stream_is_split_into_segments(as_recording):
     p, lookahead, _ = mode_params(as_recording, SmootherParams(), "fixed_lag")
     prob = Problem(as_recording, p, lookahead_s=lookahead)
     assert p.slam_drift_rad_per_sqrt_s == 0.0  # the windowed modes' default: no drift chain
-    assert len(np.unique(prob.slam_reinit)) > 1  # (what makes this case: new worlds, C_j linked)
+    assert len(np.unique(prob.slam_reinit)) > 1  # (what makes this case: new worlds, one mount)
+
+
+@pytest.mark.parametrize("mode", ["isam2", "fixed_lag"])
+def test_one_mount_key_across_re_initialisations(as_recording, mode):
+    """The mount does not change when the SLAM re-initialises: each segment has a world A_j of
+    its own but every SLAM factor shares one C (no mount drift: the windowed modes' default, and
+    iSAM2 with ``slam_drift_rad_per_sqrt_s=0``; batch's alignment keeps one segment here). The old code gave each segment its own
+    C_j, tied to the last by a zero-drift link floored at STIFF_LINK_RAD (1e-5 rad): eight C keys
+    here, their estimates apart by the link's give."""
+    p, lookahead, _ = mode_params(as_recording, SmootherParams(slam_drift_rad_per_sqrt_s=0.0), mode)
+    prob = Problem(as_recording, p, lookahead_s=lookahead)
+    keys = GraphBuilder(prob).slam_keys
+    n_worlds = len(np.unique(prob.slam_reinit))
+    assert len(np.unique(keys[:, 1])) == n_worlds > 1  # an A per segment
+    assert np.unique(keys[:, 2]).tolist() == [ckey(0)]  # one C (old: 8)
+
+
+def test_the_mount_drift_chain_goes_on_across_re_initialisations(as_recording):
+    """With the camera-side drift chain (full-history iSAM2's default) C_j is one per drift slot of
+    the stream's time, whatever the segment: a re-initialisation starts a new A (a world of its
+    own), not a new C. The old code keyed C by slot + segment, a new C at each re-initialisation."""
+    p, lookahead, _ = mode_params(as_recording, SmootherParams(), "isam2")
+    assert p.slam_drift_rad_per_sqrt_s > 0
+    prob = Problem(as_recording, p, lookahead_s=lookahead)
+    keys = GraphBuilder(prob).slam_keys
+    t = prob.slam_t
+    slot = np.floor((t - t[0]) / p.slam_drift_every_s + 1e-9).astype(int)
+    new_c = np.flatnonzero(np.diff(keys[:, 2].astype(np.int64)) != 0)
+    new_slot = np.flatnonzero(np.diff(slot) != 0)
+    assert new_c.tolist() == new_slot.tolist()  # C moves with time alone
+    reinit = np.flatnonzero(np.diff(prob.slam_reinit) != 0)
+    assert len(reinit) and (np.diff(keys[:, 1].astype(np.int64))[reinit] != 0).all()  # a new A there
+    assert keys[0, 1] == akey(int(prob.slam_drift_key[0])) and keys[0, 2] == ckey(0)
 
 
 def test_fixed_lag_runs_through_a_re_initialised_slam(as_recording):

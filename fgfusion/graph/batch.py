@@ -115,9 +115,10 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         cks = np.unique(prob.slam_drift_key)
         for j in cks:
             fx.insert_rot3(values, akey(int(j)), segment_A.get(prob.drift_key_segment.get(int(j), 0), A))
-            fx.insert_rot3(values, ckey(int(j)), C)
+        for m in np.unique(prob.slam_mount_key):
+            fx.insert_rot3(values, ckey(int(m)), C)
         graph.add(gb.align_prior(akey(int(cks[0])), A))
-        graph.add(gb.align_prior(ckey(int(cks[0])), C))
+        graph.add(gb.align_prior(ckey(prob.drift_key_mount[int(cks[0])]), C))
         for j0, j1 in zip(cks[:-1], cks[1:]):
             for f in gb.drift_between(int(j0), int(j1), segment_A.get(prob.drift_key_segment.get(int(j0), 0), A)):
                 graph.add(f)
@@ -155,9 +156,8 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         if use_slam:
             bias_k = _bias_per_kf(values, prob)
             prob.slam_dR_from_bias(bias_k)
-            segs = [int(j) for j in np.unique(prob.slam_drift_key)]
-            As = {j: values.atRot3(akey(j)).matrix() for j in segs}
-            Cs = {j: values.atRot3(ckey(j)).matrix() for j in segs}
+            As = {int(j): values.atRot3(akey(int(j))).matrix() for j in np.unique(prob.slam_drift_key)}
+            Cs = {int(m): values.atRot3(ckey(int(m))).matrix() for m in np.unique(prob.slam_mount_key)}
             lin += gb.slam_factors(sall, Rk[prob.slam_kf], As, Cs, lin_values=values)
         if it == 0:
             for f in lin:

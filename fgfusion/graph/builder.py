@@ -14,14 +14,16 @@ from . import factors as fx
 from .problem import G, Problem
 
 KEY_A = gtsam.symbol("a", 0)
-KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_j carry the SLAM drift
+KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_m carry the SLAM drift
 # the σ (rad) of a drift link whose walk is 0: rigid for the estimate (0.0006°), finite for the solver
 STIFF_LINK_RAD = 1e-5
 FEW_MAG_FACTORS = 8  # mag_factors for up to this many keyframes: plain floats (GraphBuilder._mag_factors_few)
 
 
-def ckey(j: int) -> int:
-    return gtsam.symbol("c", int(j))
+def ckey(m: int) -> int:
+    """C_m: the camera-to-IMU mount, one key per mount key m (``Problem.slam_mount_key``: one
+    without a drift chain, else one per drift slot; the same across SLAM re-initialisations)."""
+    return gtsam.symbol("c", int(m))
 
 
 def akey(j: int) -> int:
@@ -233,7 +235,7 @@ class GraphBuilder:
     def slam_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict,
                      lin_values: gtsam.Values | None = None, runs=None) -> list:
         """Linearised SLAM factors for SLAM samples ``ss`` at keyframe orientations Xk (len(ss), 3, 3),
-        and the alignment rotations ``As``, ``Cs`` {segment: (3, 3)}; ``lin_values``: Values
+        and the alignment rotations ``As`` {drift key: (3, 3)}, ``Cs`` {mount key: (3, 3)}; ``lin_values``: Values
         already holding these (each factor copies its own keys). What does not depend on the
         linearisation point (each sample's keys, dR, Z, W) is the Problem's, per sample, built
         before any call; a call (the online modes': one per update, a few samples) computes the
@@ -244,13 +246,15 @@ class GraphBuilder:
         prob = self.prob
         ss = np.asarray(ss, int)
         dkey = prob.slam_drift_key[ss]
+        mkey = prob.slam_mount_key[ss]
         if (dkey == dkey[0]).all():  # (one drift key: the usual online update) one A and C for all
-            uk = dkey[:1]
-            A, C = As[int(uk[0])], Cs[int(uk[0])]
+            uk, um = dkey[:1], mkey[:1]
+            A, C = As[int(uk[0])], Cs[int(um[0])]
         else:
             uk, inv = np.unique(dkey, return_inverse=True)
             A = np.array([As[int(j)] for j in uk])[inv]
-            C = np.array([Cs[int(j)] for j in uk])[inv]
+            um, inv = np.unique(mkey, return_inverse=True)
+            C = np.array([Cs[int(m)] for m in um])[inv]
         r0, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
                                                 prob.p.slam_huber_k)
         if lin_values is None:
@@ -260,46 +264,53 @@ class GraphBuilder:
             fx.insert_rot3s(lin_values, (np.uint64(X(0)) + kf[first].astype(np.uint64)).tolist(), Xk[first])
             for j in uk.tolist():
                 fx.insert_rot3(lin_values, akey(j), As[j])
-                fx.insert_rot3(lin_values, ckey(j), Cs[j])
+            for m in um.tolist():
+                fx.insert_rot3(lin_values, ckey(m), Cs[m])
         if runs is not None:
             return fx.stacked_linear_factors(self.slam_keys[ss], blocks, b, lin_values, runs)
         return fx.linear_factors(self.slam_keys[ss], blocks, b, lin_values)
 
     def slam_runs(self, ss: np.ndarray) -> np.ndarray:
         """Where in ``ss`` (SLAM samples in time order) each run of samples of one keyframe and
-        drift segment (one factor's keys) starts."""
+        drift key (one factor's keys: a drift key has one mount key) starts."""
         kf, dk = self.prob.slam_kf[ss], self.prob.slam_drift_key[ss]
         return np.flatnonzero(np.r_[True, (kf[1:] != kf[:-1]) | (dk[1:] != dk[:-1])])
 
     @property
     def slam_keys(self) -> np.ndarray:
-        """(n_slam, 3) the keys (X_k, A_j, C_j) of each SLAM sample's factor, for every sample at
+        """(n_slam, 3) the keys (X_k, A_j, C_m) of each SLAM sample's factor, for every sample at
         once (a Symbol is its character in the top byte and its index below: no per-key call)."""
         if self._slam_keys is None:
             prob = self.prob
             self._slam_keys = np.stack([np.uint64(X(0)) + prob.slam_kf.astype(np.uint64),
                                         np.uint64(akey(0)) + prob.slam_drift_key.astype(np.uint64),
-                                        np.uint64(ckey(0)) + prob.slam_drift_key.astype(np.uint64)], axis=1)
+                                        np.uint64(ckey(0)) + prob.slam_mount_key.astype(np.uint64)], axis=1)
         return self._slam_keys
 
     def drift_between(self, j0: int, j1: int, A: np.ndarray | None = None) -> list:
-        """The camera-side drift walk C_j0 -> C_j1 and the A_j0 -> A_j1 link: stiff, but about
-        the nav vertical a walk of ``slam_heading_walk_rad_per_sqrt_s`` when set (the SLAM's
-        heading error wanders: its relative heading over seconds is worse than the gyro's),
-        the vertical taken in A's local frame at ``A`` (R_nav_slam, the estimate known then)."""
-        p = self.prob.p
-        dt = max(j1 - j0, 1) * p.slam_drift_every_s
-        # (a drift of 0 — the windowed modes' default — holds the keys together at STIFF_LINK_RAD:
-        # a σ of 0 is an infinite information iSAM2 cannot eliminate, "indeterminate system")
-        sig_c = max(p.slam_drift_rad_per_sqrt_s * np.sqrt(dt), STIFF_LINK_RAD)
-        sig_a = max(p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt), STIFF_LINK_RAD)
-        out = [gtsam.BetweenFactorRot3(ckey(j0), ckey(j1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c))]
-        reinit = getattr(self.prob, "drift_key_segment", {})
-        if reinit.get(j0, 0) == reinit.get(j1, 0):  # a re-initialised SLAM's world is a new A
-            walk_h = float((getattr(self.prob, "slam_heading_walk", None) or {}).get(int(j1), 0.0))
+        """The links from drift key j0 to the next one in use, j1: the camera-side drift walk
+        C_m0 -> C_m1 of their mount keys where those differ (a drift slot passed; none where only
+        the SLAM re-initialised: the mount is the same), and the A_j0 -> A_j1 link within a
+        segment (a re-initialised SLAM's world is a new A): stiff, but about the nav vertical a
+        walk of ``slam_heading_walk_rad_per_sqrt_s`` when set (the SLAM's heading error wanders:
+        its relative heading over seconds is worse than the gyro's), the vertical taken in A's
+        local frame at ``A`` (R_nav_slam, the estimate known then)."""
+        prob = self.prob
+        p = prob.p
+        out = []
+        m0, m1 = prob.drift_key_mount[int(j0)], prob.drift_key_mount[int(j1)]
+        if m1 != m0:
+            # (no drift chain, one mount key: no link; a walk of 0 would be an infinite
+            # information iSAM2 cannot eliminate, "indeterminate system")
+            sig_c = max(p.slam_drift_rad_per_sqrt_s * np.sqrt((m1 - m0) * p.slam_drift_every_s), STIFF_LINK_RAD)
+            out.append(gtsam.BetweenFactorRot3(ckey(m0), ckey(m1), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, sig_c)))
+        if prob.drift_key_segment[int(j0)] == prob.drift_key_segment[int(j1)]:
+            dt = max(j1 - j0, 1) * p.slam_drift_every_s
+            sig_a = max(p.nav_slam_walk_rad_per_sqrt_s * np.sqrt(dt), STIFF_LINK_RAD)
+            walk_h = float((getattr(prob, "slam_heading_walk", None) or {}).get(int(j1), 0.0))
             if walk_h > 0 and A is not None:
                 # Between's error is Log(A_j0⁻¹ A_j1), in A's local frame: the vertical there is Aᵀ·up
-                u = np.asarray(A, float).T @ self.prob.up
+                u = np.asarray(A, float).T @ prob.up
                 sig_h = walk_h * np.sqrt(dt)
                 cov = sig_a**2 * np.eye(3) + (sig_h**2 - sig_a**2) * np.outer(u, u)
                 model = gtsam.noiseModel.Gaussian.Covariance(cov)
@@ -307,7 +318,6 @@ class GraphBuilder:
                 model = gtsam.noiseModel.Isotropic.Sigma(3, sig_a)
             out.append(gtsam.BetweenFactorRot3(akey(j0), akey(j1), gtsam.Rot3(), model))
         return out
-
 
 def _rot_matrices(values: gtsam.Values, keys) -> np.ndarray:
     return np.array([values.atRot3(k).matrix() for k in keys])

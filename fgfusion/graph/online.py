@@ -211,9 +211,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     use_slam = prob.use_slam
     aligned = False
     A = None
-    Cs: dict = {}
-    As: dict = {}
-    c_first = c_last = 0
+    Cs: dict = {}  # mount key -> C
+    As: dict = {}  # drift key -> A
+    c_first = c_last = 0  # the first and the last drift key in use
+    mount = getattr(prob, "drift_key_mount", {})  # drift key -> mount key (Cs are by mount key)
     last_attempt = -np.inf
     slam_next = 0
     slam_pending: list[int] = []
@@ -236,8 +237,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         """As, Cs of the drift keys in use and (A, C) of c_first, from the solver's estimate: once
         per update (the records, the re-linearisation check and the next factors use them)."""
         A_now = {jc: view.atRot3(akey(jc)).matrix() for jc in {c_first, c_last}}
-        C_now = {jc: view.atRot3(ckey(jc)).matrix() for jc in {c_first, c_last}}
-        return A_now, C_now, (A_now[c_first], C_now[c_first])
+        C_now = {m: view.atRot3(ckey(m)).matrix() for m in {mount[c_first], mount[c_last]}}
+        return A_now, C_now, (A_now[c_first], C_now[mount[c_first]])
     # (only an estimated mount moves far: a known one is refined by tenths of a degree)
     relin_thr = (float(p.online_slam_relinearize_rad or 0.0)
                  if not windowed and use_slam and prob.slam_alignment.camera_to_imu == "estimated" else 0.0)
@@ -382,6 +383,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                                  "n_recorded": n_rec, "update_ms": update_ms, "update_every": int(every),
                                  "iron_state": iron.state() if iron is not None else None}
             build(k, final)
+            mount = getattr(prob, "drift_key_mount", {})  # (live: the problem grown by what arrived)
         if k >= K:
             break
         if k > 0:
@@ -456,12 +458,12 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 if ok and slam_pending:
                     aligned = True
                     c_first = c_last = int(prob.slam_drift_key[slam_pending[0]])
-                    Cs = {c_first: C0}
+                    Cs = {mount[c_first]: C0}
                     As = {c_first: A}
                     fx.insert_rot3(nv, akey(c_first), A)
-                    fx.insert_rot3(nv, ckey(c_first), C0)
+                    fx.insert_rot3(nv, ckey(mount[c_first]), C0)
                     nf.add(gb.align_prior(akey(c_first), A))
-                    nf.add(gb.align_prior(ckey(c_first), C0))
+                    nf.add(gb.align_prior(ckey(mount[c_first]), C0))
                     C_ref = C0
                     gauge_to_A = heading_free and not windowed  # X_0's prior is dropped (below)
             if aligned and windowed:  # a sample judged late may belong to a marginalised keyframe
@@ -471,8 +473,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 for jc in np.unique(prob.slam_drift_key[ss]):
                     jc = int(jc)
                     if jc > c_last:
-                        Cs[jc], As[jc] = Cs[c_last], As[c_last]
-                        fx.insert_rot3(nv, ckey(jc), Cs[jc])
+                        if mount[jc] not in Cs:  # (a drift slot passed: not a re-initialisation alone)
+                            Cs[mount[jc]] = Cs[mount[c_last]]
+                            fx.insert_rot3(nv, ckey(mount[jc]), Cs[mount[jc]])
+                        As[jc] = As[c_last]
                         fx.insert_rot3(nv, akey(jc), As[jc])
                         for f in gb.drift_between(c_last, jc, As[c_last]):
                             nf.add(f)
@@ -488,14 +492,15 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
                 gauge_to_A = False
             if aligned and windowed:  # (the windowed solvers' clock)
-                # every drift key's A and C alive, not only the first and last: a re-initialised
-                # SLAM's new segment chains C_j to C_j-1, and GTSAM's fixed-lag smoother fails
-                # marginalising such a chain ("Requested to eliminate a key that is not in the
-                # factors", borglab/gtsam#1752; mode_params); the keys are few (one per segment)
-                for jc in range(c_first, c_last + 1):  # alive (docs/conventions.md, facts)
-                    for key in (akey(jc), ckey(jc)):
-                        if jc in Cs:
-                            stamps[key] = kf_t[k]
+                # the drift keys' A in use and the one mount C alive (docs/conventions.md, facts):
+                # the windowed modes have no drift chain (GTSAM's fixed-lag smoother fails
+                # marginalising one, borglab/gtsam#1752; mode_params), a re-initialised SLAM's new
+                # world an A of its own, unlinked, and every segment the one C
+                for jc in range(c_first, c_last + 1):
+                    if jc in As:
+                        stamps[akey(jc)] = kf_t[k]
+                for m in Cs:
+                    stamps[ckey(m)] = kf_t[k]
         # ---- solver update
         t0 = time.perf_counter()
         solved_upto = k
@@ -518,7 +523,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             drop = [hp_slot] if (hp_slot is not None and aligned) else []
             newest = [X(k), B(last_bias_key)]
             if aligned:
-                newest += [akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)]
+                newest += [akey(c_first), ckey(mount[c_first]), akey(c_last), ckey(mount[c_last])]
             # the update in which the SLAM's backlog joins: only the newest states to the root (by
             # default iSAM2 puts every key of the new factors last, i.e. hundreds of keyframes in
             # one dense root clique: that update and the marginal after it took 2.8 s and 6.4 s on
@@ -541,13 +546,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 # estimate has moved (the provisional mount refined as rotation accumulates), all
                 # of them again at the current estimate (causal: what is known now)
                 due_relin = relin_every_s > 0 and kf_t[k] - (relins[-1] if relins else kf_t[0]) >= relin_every_s
-                if due_relin or (relin_thr > 0 and rot.angle_between_matrices(Cs[c_last], C_ref) > relin_thr):
+                if due_relin or (relin_thr > 0 and rot.angle_between_matrices(Cs[mount[c_last]], C_ref) > relin_thr):
                     _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
                     As, Cs, ac_solved = read_alignment()
-                    C_ref = Cs[c_last]
+                    C_ref = Cs[mount[c_last]]
                     relins.append(float(prob.kf_t[k]))
         if aligned:
-            view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
+            view.keys.update((akey(c_first), ckey(mount[c_first]), akey(c_last), ckey(mount[c_last])))
             if windowed:  # (fixed-lag is windowed)
                 As, Cs, ac_solved = read_alignment()
         if not fixed_lag:
@@ -576,7 +581,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         update_ms.append((time.perf_counter() - t0) * 1e3)
         est_now = None
         if aligned:
-            view.keys.update((akey(c_first), ckey(c_first), akey(c_last), ckey(c_last)))
+            view.keys.update((akey(c_first), ckey(mount[c_first]), akey(c_last), ckey(mount[c_last])))
             As, Cs, ac_solved = read_alignment()
     if fixed_lag:
         rest = sorted(window)
@@ -605,12 +610,12 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         qC[okA] = rot.from_matrix(rec_C[okA])
     # the final A and C of the first drift segment (the reported alignment): their covariance read
     # from the solver when asked for
-    align_keys = {"q_nav_slam": akey(c_first), "q_imu_cam": ckey(c_first)} if use_slam and aligned else {}
+    align_keys = {"q_nav_slam": akey(c_first), "q_imu_cam": ckey(mount[c_first])} if use_slam and aligned else {}
     return {"rec_R": rec_R, "rec_cov": rec_cov if p.covariance else None, "rec_b": rec_b,
             "rec_A": qA, "rec_C": qC, "final_R": final_R, "final_b": final_b,
             "align_cov": FinalMarginals(solver, align_keys),
             "values": est, "use_slam": use_slam and aligned, "heading_free": heading_free,
-            "c_first": c_first, "solver": solver, "heading_turn_rad": turn_last,
+            "c_first": c_first, "m_first": mount[c_first] if use_slam and aligned else 0, "solver": solver, "heading_turn_rad": turn_last,
             "iron_state": iron.state() if iron is not None else None, "iron": iron.summary() if iron is not None else None,
             "info": {"update_ms": um, "update_ms_median": float(np.median(um)) if um.size else 0.0,
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
@@ -710,9 +715,8 @@ def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> None:
     est = solver.calculateEstimate()
     sk, runs = _slam_runs_of(lin_kinds[i][1] for i in pos)
     Xk = _rot_matrices(est, [X(int(i)) for i in prob.slam_kf[sk]])
-    keys = [int(j) for j in np.unique(prob.slam_drift_key[sk])]
-    As = {j: est.atRot3(akey(j)).matrix() for j in keys}
-    Cs = {j: est.atRot3(ckey(j)).matrix() for j in keys}
+    As = {int(j): est.atRot3(akey(int(j))).matrix() for j in np.unique(prob.slam_drift_key[sk])}
+    Cs = {int(m): est.atRot3(ckey(int(m))).matrix() for m in np.unique(prob.slam_mount_key[sk])}
     nf = gtsam.NonlinearFactorGraph()
     for f in gb.slam_factors(sk, Xk, As, Cs, runs=runs):
         nf.add(f)
@@ -748,9 +752,8 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
                 new_f[("m", g)], = gb.mag_factors(list(g), Rk[list(g)], stacked=True)
         if sk.size and aligned:
             prob.slam_dR_from_bias(_bias_per_kf(est, prob))
-            segs = [int(j) for j in np.unique(prob.slam_drift_key[sk])]
-            As = {j: est.atRot3(akey(j)).matrix() for j in segs}
-            Cs = {j: est.atRot3(ckey(j)).matrix() for j in segs}
+            As = {int(j): est.atRot3(akey(int(j))).matrix() for j in np.unique(prob.slam_drift_key[sk])}
+            Cs = {int(m): est.atRot3(ckey(int(m))).matrix() for m in np.unique(prob.slam_mount_key[sk])}
             for g, f in zip(sgroups, gb.slam_factors(sk, Rk[prob.slam_kf[sk]], As, Cs, runs=runs)):
                 new_f[("s", g)] = f
         nf = gtsam.NonlinearFactorGraph()

@@ -8,8 +8,10 @@ samples attached to keyframes; the initial guesses.
 
 Words (one meaning each): a keyframe *interval* is keyframe k's samples up to keyframe k+1; a
 SLAM *segment* is the stream between two re-initialisations (each with its own world, so its own
-A); a *drift key* j is one C_j / A_j pair of the SLAM drift chain (one per ``slam_drift_every_s``,
-never straddling a segment). The magnetometer's delay and disturbance supervisor live in
+A); a *drift key* j is one A_j of the SLAM drift chain (one per ``slam_drift_every_s``, never
+straddling a segment); a *mount key* m is one C_m (one per ``slam_drift_every_s`` of the stream's
+time, whatever the segment: the mount does not change when the SLAM re-initialises; one C without
+a drift chain). The magnetometer's delay and disturbance supervisor live in
 :mod:`fgfusion.magnetometer.supervisor`, the hand-eye initialisation of A and C in ``handeye.py``.
 """
 
@@ -707,11 +709,14 @@ class Problem:
             slot = np.maximum.accumulate(np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int))
         else:
             slot = np.zeros(len(ts), int)
-        # a drift key (C_j, A_j: one per slam_drift_every_s) never straddles a re-initialisation
-        # (its A is new): slot + segment number is distinct per (segment, slot) pair and increasing
-        # in time (segments follow each other)
+        # a drift key (A_j: one per slam_drift_every_s) never straddles a re-initialisation (its A
+        # is new): slot + segment number is distinct per (segment, slot) pair and increasing in
+        # time (segments follow each other); the mount key (C_m) is the slot alone: a
+        # re-initialised SLAM has a new world, not a new mount (no drift chain: one C)
         self.slam_drift_key = slot + self.slam_reinit
+        self.slam_mount_key = slot
         self.drift_key_segment = {int(c): int(r) for c, r in zip(self.slam_drift_key, self.slam_reinit)}
+        self.drift_key_mount = {int(c): int(m) for c, m in zip(self.slam_drift_key, slot)}
         self._slam_j, self._slam_jj = j, jj
         self.slam_Z = fx.mat(slam.quat_wxyz[ok])
         if self.p.slam_cov == "reported" and slam.cov is not None:

@@ -188,7 +188,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
             # (A in the nav frame: the graph's heading frame turned back, graph/iron.to_nav_frame)
             qA = rot.from_matrix(to_nav_frame(values.atRot3(akey(out["c_first"])).matrix()[None],
                                               np.array([out.get("heading_turn_rad", 0.0)]))[0])
-            qC = rot.from_matrix(values.atRot3(ckey(out["c_first"])).matrix())
+            qC = rot.from_matrix(values.atRot3(ckey(out["m_first"])).matrix())
             A_hist, C_hist = out["rec_A"], out["rec_C"]
     t1 = time.perf_counter()
     q, cov, bias = imu_rate(prob, Rk, cov_k, bias_k)
