@@ -311,7 +311,7 @@ def _world_warnings(caplog, seq):
 
     from fgfusion import estimators
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="fgfusion.alignment.pipeline"):
+    with caplog.at_level(logging.WARNING, logger="fgfusion.alignment.rotation_fit"):
         estimators.run("slam", seq)
     return [r.getMessage() for r in caplog.records if "alignment residual" in r.getMessage()]
 

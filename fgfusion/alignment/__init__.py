@@ -39,6 +39,7 @@ from .rotation_fit import (
     fit_rotation,
     robust_hand_eye,
     undetermined_axis,
+    warn_world_residual,
     world_tilt,
 )
 from .sources import (
@@ -56,4 +57,4 @@ __all__ = ["fit_rotation", "relative_rotation_pairs", "estimate_camera_to_imu",
            "resolve_camera_to_imu", "resolve_time_offset", "resolve_gravity", "GRAVITY", "known_q_imu_cam", "CAMERA_TO_IMU",
            "HandEye", "ClockOffset", "Failures", "WorldFit", "WARN_RESIDUAL_DEG", "WORLD_TO_NAV",
            "CAMERA_TO_IMU_LABELS", "TrackInterpolator", "pair_residuals", "consecutive_pairs",
-           "conditioning", "robust_hand_eye", "undetermined_axis"]
+           "conditioning", "robust_hand_eye", "undetermined_axis", "warn_world_residual"]

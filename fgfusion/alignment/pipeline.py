@@ -28,6 +28,7 @@ from .rotation_fit import (
     growing_window,
     robust_hand_eye,
     undetermined_axis,
+    warn_world_residual,
 )
 
 log = logging.getLogger(__name__)
@@ -181,7 +182,7 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
     alignment's camera-to-IMU rotation, time offset and segments: a new :class:`Alignment`.
     A residual above ``warn_residual_deg`` is warned about; with ``relative_ref`` (the gyro's
     rotations, :func:`align`'s) the warning says whether ``ref`` or the SLAM stream is the suspect
-    (:func:`_warn_world_residual`)."""
+    (:func:`~fgfusion.alignment.rotation_fit.warn_world_residual`)."""
     q_ic, offset, segment, outlier = al.q_imu_cam_wxyz, al.time_offset_s, al.segment, al.outlier
     inside = slam.valid & ~outlier & (slam.t + offset >= ref.t[0]) & (slam.t + offset <= ref.t[-1])
     info = dict(al.info)
@@ -209,36 +210,18 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
     world_rms = float(rms_all[0]) if rms_all else float("nan")
     info.update(world_rms_rad=world_rms, world_gravity=gused, segments=len(seg_q),
                 outliers=int(outlier.sum()))
-    if np.degrees(world_rms) > warn_residual_deg:
-        _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, mode, world_rms, warn_residual_deg)
+    if first is not None:
+        sm, hm = first
+
+        def on_the_gyro():
+            """The gyro's rotations (``relative_ref``) at the first segment's samples, carried from
+            ``ref``'s orientation at its first sample."""
+            q_g = as_interpolator(relative_ref)(slam.t[sm] + offset)
+            return rot.mul(rot.mul(q_nb_all[sm][0], rot.conj(q_g[0])), q_g)
+        warn_world_residual(world_rms, ref.name, None if relative_ref is None else on_the_gyro,
+                            slam.quat_wxyz[sm], q_ic, gravity=mode, heading_mask=hm, warn_deg=warn_residual_deg)
     return replace(al, q_nav_slam_wxyz=seg_q[0] if seg_q else IDENTITY.copy(),
                    segment_q_nav_slam_wxyz=np.array(seg_q), world_to_nav="estimated", info=info)
-
-
-def _warn_world_residual(ref, relative_ref, slam, al, q_nb_all, first, mode, rms_rad, warn_deg) -> None:
-    """The world fit's residual says ``ref``·C·Z⁻¹ is not one rotation: either the SLAM stream is
-    misread (quaternion order, camera vs body poses, its frame), or ``ref``'s orientation is not
-    the gyro's (an AHRS's heading from a magnetometer with uncalibrated hard/soft iron, or in a
-    disturbance, is bent as the body turns). The same fit on the gyro's rotations (``relative_ref``,
-    carried from ``ref``'s orientation at the segment's first sample) tells the two apart, as the
-    graph's hand-eye does (graph/handeye.py). ``mode``: the world fit's gravity mode."""
-    res_deg = float(np.degrees(rms_rad))
-    gyro_deg = None
-    if relative_ref is not None and first is not None:
-        sm, hm = first
-        q_g = as_interpolator(relative_ref)(slam.t[sm] + al.time_offset_s)
-        q_nb = rot.mul(rot.mul(q_nb_all[sm][0], rot.conj(q_g[0])), q_g)
-        wn = estimate_world_to_nav(q_nb, slam.quat_wxyz[sm], al.q_imu_cam_wxyz, gravity=mode, heading_mask=hm)
-        gyro_deg = float(np.degrees(wn.rms_rad))
-    if gyro_deg is not None and gyro_deg <= warn_deg:
-        log.warning("SLAM alignment residual %.1f° (> %.0f°) against %s, %.1f° against the gyro's rotations: "
-                    "%s disagrees with the gyro and the SLAM (its magnetometer: uncalibrated hard/soft iron "
-                    "or a disturbance); the SLAM stream agrees with the IMU", res_deg, warn_deg, ref.name,
-                    gyro_deg, ref.name)
-    else:
-        log.warning("SLAM alignment residual %.1f° (> %.0f°)%s: check the quaternion order (wxyz vs xyzw), "
-                    "whether the poses are of the camera or the IMU body, and the SLAM's frame", res_deg, warn_deg,
-                    "" if gyro_deg is None else f", {gyro_deg:.1f}° against the gyro's rotations alone")
 
 
 def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: bool, hand_eye: bool,

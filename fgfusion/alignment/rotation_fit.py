@@ -34,7 +34,7 @@ from .result import WARN_RESIDUAL_DEG, HandEye, WorldFit
 log = logging.getLogger(__name__)
 
 __all__ = ["fit_rotation", "estimate_camera_to_imu", "robust_hand_eye", "undetermined_axis",
-           "world_tilt", "estimate_world_to_nav", "auto_window", "growing_window", "hand_eye_conditioning", "PrefixConditioning",
+           "world_tilt", "estimate_world_to_nav", "warn_world_residual", "auto_window", "growing_window", "hand_eye_conditioning", "PrefixConditioning",
            "conditioning", "GRAVITY_MODES"]
 
 GRAVITY_MODES = ("free", "aligned")
@@ -178,6 +178,40 @@ def estimate_world_to_nav(q_nb: np.ndarray, q_slam_cam: np.ndarray, q_imu_cam: n
         q = rot.normalize(rot.mul(rot.z_rotation(psi), level))
     ang = rot.angle_between(samples[hm], q[None])  # over the samples the fit used
     return WorldFit(q, float(np.sqrt(np.mean(ang**2))), len(samples), tilt, gravity)
+
+
+def warn_world_residual(rms_rad: float, reference: str, q_nb_gyro, q_slam_cam: np.ndarray,
+                        q_imu_cam: np.ndarray, *, gravity: str = "free", heading_mask: np.ndarray | None = None,
+                        where: str = "", warn_deg: float = WARN_RESIDUAL_DEG) -> str | None:
+    """The one judgement of a world fit's residual (the fusion models' :func:`fit_world`, the
+    graph's hand-eye initialisation): above ``warn_deg`` ``reference``·C·Z⁻¹ is not one rotation —
+    either the SLAM stream is misread (quaternion order, camera vs body poses, its frame), or the
+    reference's heading is not the gyro's (a magnetometer with uncalibrated hard/soft iron, or in a
+    disturbance, bends it as the body turns). The same fit on the gyro's rotations at the same
+    samples (``q_nb_gyro``: an array, a callable giving it — called only when the residual is
+    large — or None: none known) tells the two apart. ``reference``: what the fit ran on, as the
+    message names it; ``where``: the sequence's name, the segment. Logs the warning and returns
+    its text (None: no warning)."""
+    res_deg = float(np.degrees(rms_rad))
+    if not res_deg > warn_deg:
+        return None
+    if callable(q_nb_gyro):
+        q_nb_gyro = q_nb_gyro()
+    gyro_deg = None
+    if q_nb_gyro is not None:
+        fit = estimate_world_to_nav(q_nb_gyro, q_slam_cam, q_imu_cam, gravity=gravity, heading_mask=heading_mask)
+        gyro_deg = float(np.degrees(fit.rms_rad))
+    head = f"{where + ': ' if where else ''}SLAM alignment residual {res_deg:.1f}° (> {warn_deg:.0f}°) against {reference}"
+    if gyro_deg is not None and gyro_deg <= warn_deg:
+        msg = (f"{head} but {gyro_deg:.1f}° against the gyro's rotations: the magnetometer disagrees with the gyro "
+               f"and the SLAM (uncalibrated hard/soft iron or a disturbance bends the heading of {reference}); the SLAM "
+               "stream agrees with the IMU")
+    else:
+        gyro = "" if gyro_deg is None else f", {gyro_deg:.1f}° against the gyro's rotations alone"
+        msg = (f"{head}{gyro}: check the quaternion order (wxyz vs xyzw), whether the poses are of the camera "
+               "or the IMU body, and the SLAM's frame")
+    log.warning("%s", msg)
+    return msg
 
 
 def growing_window(t0: float, t_end: float, accept, *, min_s: float = 10.0, step_s: float = 2.0) -> float | None:

@@ -25,7 +25,12 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
     with fewer than 4 samples, and (``mount_required``, online) while an estimated mount is not
     determined by the motion so far: the provisional one is then no starting point (a windowed
     solver cannot re-linearise the factors it marginalised at it)."""
-    from ..alignment import WARN_RESIDUAL_DEG, estimate_camera_to_imu, estimate_world_to_nav, resolve_gravity
+    from ..alignment import (
+        estimate_camera_to_imu,
+        estimate_world_to_nav,
+        resolve_gravity,
+        warn_world_residual,
+    )
     gravity = resolve_gravity(prob.seq, prob.p.slam_gravity)
     # online: the samples that have arrived and been judged by upto_t (slam_known_t)
     sel = np.ones(len(prob.slam_t), bool) if upto_t is None else prob.slam_known_t <= upto_t
@@ -54,32 +59,22 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
     C = fx.mat(q_ic)
     worlds = {}
     q_gyro = None  # the keyframes' gyro-and-gravity orientations (the tilt pass), when a residual needs them
+
+    def on_the_gyro(m):
+        """The orientations without the magnetometer (the causal tilt pass: gyro and gravity; its
+        heading drifts with the gyro only) at the samples ``m`` of ``idx``: the residual's other fit
+        (the keyframes' heading, the batch's first guess and the online history, is the
+        magnetometer's where one is used)."""
+        nonlocal q_gyro
+        if q_gyro is None:
+            q_gyro = rot.from_matrix(prob.slam_imu_at(prob._tilt_pass(), idx))
+        return q_gyro[m]
     for r in np.unique(prob.slam_reinit[idx]):
         m = prob.slam_reinit[idx] == r
         wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity=gravity)
         worlds[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
-        res_deg = float(np.degrees(wn["rms_rad"]))
-        if res_deg <= WARN_RESIDUAL_DEG:
-            continue
-        # the residual says X·C·Z⁻¹ is not one rotation: either the SLAM stream is misread, or the
-        # keyframes' heading is not the gyro's (a magnetometer with uncalibrated iron bends it as the
-        # body turns; the batch's first guess and the online history use it). The same fit on the
-        # orientations without the magnetometer (the causal tilt pass: gyro and gravity; its heading
-        # drifts with the gyro only) tells the two apart
-        gyro_deg = None
-        if prob.use_mag:
-            if q_gyro is None:
-                q_gyro = rot.from_matrix(prob.slam_imu_at(prob._tilt_pass(), idx))
-            gyro_deg = float(np.degrees(estimate_world_to_nav(q_gyro[m], q_sc[m], q_ic, gravity=gravity)["rms_rad"]))
-        if gyro_deg is not None and gyro_deg <= WARN_RESIDUAL_DEG:
-            log.warning("%s: SLAM alignment residual %.1f° on segment %d with the magnetometer's heading, "
-                        "%.1f° on the gyro's: the magnetometer disagrees with the gyro and the SLAM "
-                        "(uncalibrated hard/soft iron or a disturbance); the SLAM stream agrees with the IMU",
-                        prob.seq.name, res_deg, int(r), gyro_deg)
-        else:
-            log.warning("%s: SLAM alignment residual %.1f° on segment %d%s (check the quaternion order, "
-                        "body vs camera poses, the SLAM's frame)", prob.seq.name, res_deg, int(r),
-                        "" if gyro_deg is None else f", {gyro_deg:.1f}° on the gyro's heading alone")
+        warn_world_residual(wn["rms_rad"], "the graph's keyframes", (lambda m=m: on_the_gyro(m)) if prob.use_mag else None,
+                            q_sc[m], q_ic, gravity=gravity, where=f"{prob.seq.name}, segment {int(r)}")
     if segments is not None:
         segments.update(worlds)
     return worlds[int(prob.slam_reinit[idx][0])], C, True
