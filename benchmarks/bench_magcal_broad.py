@@ -5,8 +5,8 @@ Tables (``--tables``, comma-separated; all by default):
 
 * ``magnet``: the attached-magnet trials (32+33+35+36): fg-batch with ``mag_calibration=off``,
   ``auto`` with one θ for the whole recording (as before the slowly varying iron) and ``auto`` as
-  the defaults say (hard and soft iron as variables of the graph, graph/iron.py; total RMSE over
-  the movement; ``--batch-only``: these columns alone), fg-isam2 with its online calibration off and on (the default; graph/iron.OnlineIron:
+  the defaults say (hard and soft iron as variables of the graph, graph/iron_joint.py; total RMSE over
+  the movement; ``--batch-only``: these columns alone), fg-isam2 with its online calibration off and on (the default; graph/iron_online.OnlineIron:
   from when it is in use, and what), fg-fixed-lag; the peers (VQF, Madgwick, Mahony) on the raw field and on the field
   calibrated by ``fgfusion.magnetometer`` from the trial's **first half** only (``calibrate --mag
   --span 0:50%``), both scored on the **second half** of the movement;

@@ -84,7 +84,7 @@ def test_live_graph_equals_the_offline_mode_on_the_same_samples(sim400, method):
 
 def test_live_graph_on_an_attached_magnet_runs_the_online_iron_as_offline(data):
     """BROAD 33 (a magnet taped to the board at ~40.5 s): live fg-isam2 estimates the magnetometer's
-    delay (``mag_delay_s=estimate``) and the hard/soft iron online (graph/iron.OnlineIron) as the
+    delay (``mag_delay_s=estimate``) and the hard/soft iron online (graph/iron_online.OnlineIron) as the
     offline mode does — the same calibration in use from the same time, the same estimates."""
     from fgfusion.bench import cut_sequence
     from fgfusion.io.broad import load
@@ -196,7 +196,7 @@ def test_live_graph_calibrates_an_iron_on_the_board_from_the_start_and_warns_unt
     """A raw board with a 30 µT hard iron (sim:thesis): live fg-isam2 warns, from what has arrived,
     while no online calibration can pay (the old code warned only at the end of an offline run, and
     never live), takes the warning back once the calibration with the Earth's field unknown is in
-    use (graph/iron.OnlineIron), and gives the offline estimates — the records turned back from the
+    use (graph/iron_online.OnlineIron), and gives the offline estimates — the records turned back from the
     graph's heading frame included."""
     import logging
 

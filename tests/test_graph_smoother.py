@@ -333,7 +333,7 @@ def test_batch_whole_passes_stop_once_the_point_stops_moving(monkeypatch):
 
 
 def test_fg_batchs_joint_iron_path_prepares_the_slam_stream_once(monkeypatch):
-    """The joint iron path's IMU-only graph (graph/iron.py) reuses the batch Problem's SLAM
+    """The joint iron path's IMU-only graph (graph/iron_joint.py) reuses the batch Problem's SLAM
     preparation and rest characterisation (it prepared the stream a second time), with or without
     the caller's cache; the caller sees the reuse flags of its own Problem only (none: no cache)."""
     from fgfusion import alignment

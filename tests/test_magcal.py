@@ -361,13 +361,13 @@ def test_fg_batch_follows_a_slowly_varying_hard_iron():
 
 
 def test_knot_heading_sigma_is_the_heading_free_marginal_and_weak_where_few_keyframes_hold_it():
-    """The slowly varying iron's heading σ (graph/iron.Iron.heading_sigma_uT): each iron keyframe's
+    """The slowly varying iron's heading σ (graph/iron_joint.Iron.heading_sigma_uT): each iron keyframe's
     calibrated field across the horizontal field, its σ from the knots' marginal given what does
     not turn with heading (the norm and dip rows, the walk, the prior) — equal to the same
     marginal computed here from the stacked dense Jacobian by least squares (an independent
     assembly); and the keyframes of a knot at the magnet's edge (held by ~1 s of the stay) get a
     weaker heading than the stay's middle."""
-    from fgfusion.graph import iron as gi
+    from fgfusion.graph import iron_joint as gi
     from fgfusion.graph.params import SmootherParams
     from fgfusion.graph.problem import Problem
     from fgfusion.graph.smoother import mode_params
@@ -503,13 +503,13 @@ def _soft_magnet(S, t_on=30.0, t_off=150.0):
 
 
 def test_heading_free_fit_recovers_the_soft_iron_where_the_attitudes_heading_is_off_per_knot():
-    """graph/iron.fit_heading_free: at the TRUE attitudes turned by a different heading error per
+    """graph/iron_joint.fit_heading_free: at the TRUE attitudes turned by a different heading error per
     5 s knot (±4°, as a graph's gyro-bridged heading is), the whole calibrated vector with one
     heading offset per knot as a nuisance recovers the true soft and hard iron (S within 0.002,
     b within 0.3 µT) where the fit that trusts the heading (fit_given_attitudes, the old start)
     takes the heading errors for iron."""
     from fgfusion import rotations as rot
-    from fgfusion.graph import iron as gi
+    from fgfusion.graph import iron_joint as gi
     from fgfusion.graph.params import SmootherParams
     from fgfusion.graph.problem import Problem
     from fgfusion.graph.smoother import mode_params
@@ -545,7 +545,7 @@ def test_fg_batch_recovers_a_synthetic_magnet_on_a_real_trial(data):
     a known strong hard and soft iron (b = (−6, −2, 55) µT, S = diag(1.12, 1.02, 1.08)) over 25-65 %
     of the movement. fg-batch's joint estimate (the reported knot) is within 3.5 µT and 0.025 of
     the truth and its attitude within 0.25° of the plain graph's. Before the heading-free fit and
-    the held soft iron (graph/iron.fit_heading_free, SOFT_IRON_HOLD) it was 4.56 µT, 0.033 and
+    the held soft iron (graph/iron_joint.fit_heading_free, SOFT_IRON_HOLD) it was 4.56 µT, 0.033 and
     +0.30° (fails on the old code); now 2.86 µT, 0.019, +0.19°. (``mag_calibration="on"``: by
     default the plain graph's gate refused this strong magnet everywhere and bridged it on the
     gyro, so "auto" keeps the plain result: model.MIN_GATE_PASSED.)"""

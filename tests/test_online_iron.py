@@ -1,4 +1,4 @@
-"""The online modes' hard and soft iron (issue 30 item 5; graph/iron.OnlineIron): a causal
+"""The online modes' hard and soft iron (issue 30 item 5; graph/iron_online.OnlineIron): a causal
 recursive calibration where the raw field is refused, with its own regime decision, feeding
 fg-isam2 / fg-fixed-lag's heading factors — no calibration given.
 
@@ -172,7 +172,7 @@ def test_the_calibrated_fields_heading_information_is_per_orientation_not_per_ke
     counted as an independent measurement (BROAD 36's 89 s pause, a calibrated field 2° off at
     the truth's attitude, turned the heading by 3° within a second)."""
     from fgfusion.graph import SmootherParams
-    from fgfusion.graph.iron import online_iron
+    from fgfusion.graph.iron_online import online_iron
     from fgfusion.graph.problem import Problem
     seq, _, _ = _late_field_with_iron(np.array([30.0, -20.0, 45.0]), 0.0)
     prob = Problem(seq, SmootherParams(profile="real"), lookahead_s=0.0)
@@ -199,10 +199,10 @@ def test_the_gyro_bias_walks_slower_in_a_disturbance_episode(data, monkeypatch):
     heading factors are biased in that motion (the calibrated field's model error, then the raw
     field's ~13 ms lag: −1…−2° against the truth), and with the batch's walk (1e-2 °/s/√s)
     fg-isam2's gyro bias followed them: its heading drifted to +2.4° through 60-120 s (1.369°; the
-    old code). In a disturbance episode the walk is 3e-3 (graph/iron.EPISODE_BIAS_WALK): 1.16°.
+    old code). In a disturbance episode the walk is 3e-3 (graph/iron_online.EPISODE_BIAS_WALK): 1.16°.
     ``bias_walk_online_rad_s_per_sqrt_s`` 3e-3 (everywhere online, an option: BROAD 04 and 11 lose
     0.23 / 0.25° with it, docs/magnetometer.md) gives 1.06°; the batch keeps its walk."""
-    from fgfusion.graph import iron
+    from fgfusion.graph import iron_online as iron
     from fgfusion.graph.params import SmootherParams
     from fgfusion.graph.problem import Problem
     from fgfusion.io.broad import load
@@ -225,10 +225,10 @@ def test_the_gyro_bias_walks_slower_in_a_disturbance_episode(data, monkeypatch):
 
 def test_the_gravity_sigma_is_wider_in_a_disturbance_episode_online(data, monkeypatch):
     """BROAD 32: in a disturbance episode fg-isam2's gravity factors (its window trailing: no
-    look-ahead) take 1.6 times their σ (graph/iron.EPISODE_GRAVITY_SIGMA_SCALE): 1.157 → 0.89°
+    look-ahead) take 1.6 times their σ (graph/iron_online.EPISODE_GRAVITY_SIGMA_SCALE): 1.157 → 0.89°
     (the old code's 1.157 is the scale 1); fg-fixed-lag, whose window is centred within its
     look-ahead, is left as it was (bit for bit), and so is a clean trial (no episode)."""
-    from fgfusion.graph import iron
+    from fgfusion.graph import iron_online as iron
     from fgfusion.io.broad import load
     seq = load(data(*BROAD32))[0]
     now = {m: estimators.run(m, seq) for m in ("fg-isam2", "fg-fixed-lag")}

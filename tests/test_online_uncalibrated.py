@@ -1,7 +1,7 @@
 """An online mode on a magnetometer with an iron on the board from the start and no calibration
 given (sim:thesis, 30 µT hard iron; profile real). The rest's field holds the iron, so neither the
 disturbance supervisor nor the Earth-referenced online calibration can tell; the online calibration
-with the Earth's field unknown (graph/iron.OnlineIron: a sphere fit of the calibrated norm, the
+with the Earth's field unknown (graph/iron_online.OnlineIron: a sphere fit of the calibrated norm, the
 attitudes' tilt tying the dip) calibrates it once the board has turned enough, and the heading
 follows the calibrated field from then on — before it the iron is not observable causally (the
 first ~33 s of sim:thesis rest or roll about the iron's own axis: the raw field is then an Earth

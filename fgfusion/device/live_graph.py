@@ -5,7 +5,7 @@ pushed as they arrive; at each keyframe the recording so far is prepared as the 
 prepare it (:class:`~fgfusion.graph.problem.Problem`, the parameters of
 :func:`fgfusion.graph.smoother.mode_params`) and the graph is advanced by the new keyframes, so
 live has the online modes' factors, σ rules, magnetometer supervisor and online iron
-(``graph/iron.OnlineIron``), ``update_every``, rest factors, 2 s gravity window and (an option)
+(``graph/iron_online.OnlineIron``), ``update_every``, rest factors, 2 s gravity window and (an option)
 the magnetometer delay — and over the same samples gives the offline ``fg-isam2`` / ``fg-fixed-lag`` estimates
 (``tests/test_device_live_graph.py``).
 
@@ -347,7 +347,7 @@ class LiveGraph:
         a fit refused; with the online calibration off, at once), and at the end. Said once
         (``mag_warning``, ``mag_warning_t``: the board time; the log), and taken back (``mag_warning``
         None, said in the log) once a calibration pays — an iron on the board from the start is
-        calibrated once the board has turned enough (graph/iron.OnlineIron)."""
+        calibrated once the board has turned enough (graph/iron_online.OnlineIron)."""
         if not self._has_mag or self.graph is None or (t_end < self._next_mag_check and not final):
             return
         self._next_mag_check = t_end + MAG_CHECK_EVERY_S

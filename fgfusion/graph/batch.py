@@ -76,7 +76,7 @@ def _lm_params(p: SmootherParams) -> gtsam.LevenbergMarquardtParams:
 
 
 def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None = None) -> dict:
-    """``iron``: the hard/soft-iron variable and its regimes (graph/iron.py), estimated with the
+    """``iron``: the hard/soft-iron variable and its regimes (graph/iron_joint.py), estimated with the
     attitudes; ``start``: initial values of the keyframes and biases (else the initial guess)."""
     p = prob.p
     t0 = time.perf_counter()
@@ -90,7 +90,7 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     fx.insert_rot3s(values, xkeys, R0)
     for j in gb.bias_keys:
         values.insert(B(int(j)), prob.bias_rest if start is None else np.asarray(start.atPoint3(B(int(j)))))
-    if iron is not None:  # its knots, their prior and random walk (graph/iron.py)
+    if iron is not None:  # its knots, their prior and random walk (graph/iron_joint.py)
         iron.insert(values, graph)
     for f in gb.ahrs_factors(np.arange(prob.n_kf - 1)):
         graph.add(f)

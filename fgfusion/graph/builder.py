@@ -135,7 +135,7 @@ class GraphBuilder:
         or the online calibration's own error);
         ``lin_values``: Values already holding X_k = R (each factor copies its own keys);
         ``field`` (len(ks), 3): the body field to use instead of the raw keyframe field (the online
-        calibration's, graph/iron.OnlineIron); ``stacked`` (at most FEW_MAG_FACTORS keyframes):
+        calibration's, graph/iron_online.OnlineIron); ``stacked`` (at most FEW_MAG_FACTORS keyframes):
         the rows of each three consecutive keyframes in one factor (the same Gaussian, a third of
         the GTSAM objects: iSAM2's update of three keyframes); ``pairs`` (more keyframes: the
         batch's): the rows of consecutive keyframes two by two in one factor

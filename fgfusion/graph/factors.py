@@ -19,7 +19,7 @@ outer loop, so its fixed point is the nonlinear optimum:
   The field's inclination is then not needed; it is estimated afterwards from the solution.
 
 * the calibrated-field factor on (X_k, t, c) (hard and soft iron estimated with the attitude,
-  graph/iron.py): ``r = X·h(t, c) − m_n`` in the navigation frame, ``h = T·m − c``
+  graph/iron_joint.py): ``r = X·h(t, c) − m_n`` in the navigation frame, ``h = T·m − c``
   the calibrated field in the body frame — the correction ``T = S⁻¹`` (symmetric, its six
   entries ``t``) and ``c = S⁻¹·b`` of the model ``m = S·m_true + b`` — averaged over the keyframe's
   window like the heading factor's field, ``h_k = G_k·t − P_k·c`` (linear in the calibration:

@@ -88,7 +88,7 @@ def chain_pair_marginals(D: np.ndarray, U: np.ndarray) -> np.ndarray:
     """The covariance blocks on each pair of neighbours (n − 1, 2m, 2m) of a block-tridiagonal
     information matrix (diagonal blocks D (n, m, m), D_j's right neighbour U (n − 1, m, m)):
     :func:`block_tridiagonal_marginals` with equal blocks, the neighbours' cross blocks too
-    (graph/iron.Iron.heading_sigma_uT's knots: a dense D, U already, where :func:`chain_marginals`
+    (graph/iron_joint.Iron.heading_sigma_uT's knots: a dense D, U already, where :func:`chain_marginals`
     starts from a factor graph and returns diagonal blocks)."""
     n, m = D.shape[0], D.shape[1]
     _, _, Sig, off = block_tridiagonal_marginals(D, U, [m] * n, pairs=True)

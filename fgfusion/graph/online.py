@@ -15,7 +15,7 @@ from gtsam.symbol_shorthand import B, X
 from .. import rotations as rot
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
-from .iron import online_iron, to_nav_frame
+from .iron_online import online_iron, to_nav_frame
 from .problem import Problem
 
 FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)

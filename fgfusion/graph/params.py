@@ -97,7 +97,7 @@ class SmootherParams:
     mag_gate_norm: float | None = None
     mag_gate_dip_rad: float | None = None
     # hard and soft iron as variables of the batch graph, with the iron's regime decided by the graph
-    # (fg-batch; graph/iron.py): "auto" (where the field's norm varies, kept where it pays:
+    # (fg-batch; graph/iron_joint.py): "auto" (where the field's norm varies, kept where it pays:
     # fgfusion.magnetometer.model.pays), "on", "off"
     mag_calibration: str = "auto"
     # the local Earth field's magnitude (µT, e.g. from a geomagnetic model at the site) for the joint
@@ -114,7 +114,7 @@ class SmootherParams:
     # random walk of σ mag_iron_walk_t (T = S⁻¹'s entries, times the magnet's share of the field |b|/|m_n|
     # up to 1: a weak magnet barely moves the sensor's scales) and mag_iron_walk_c_uT (c = S⁻¹·b, µT) per √s
     # (loose: a taped magnet's field is re-fitted every few seconds from the rotation within them;
-    # T's walk ~0 since the soft iron comes from the heading-free fit, graph/iron.fit_heading_free:
+    # T's walk ~0 since the soft iron comes from the heading-free fit, graph/iron_joint.fit_heading_free:
     # 0.04 let each knot trade soft iron for heading — on the held-out synthetic magnets 0.0004 is
     # 0.79 / 0.79 / 1.49 / 1.47 deg against 0.92 / 0.90 / 1.70 / 1.68: docs/magnetometer.md)
     mag_iron_segment_s: float | None = 5.0
@@ -204,7 +204,7 @@ class SmootherParams:
     # graph ("estimate") or at the causal complementary-filter guess ("initial_guess")
     online_mag_linearize: str = "estimate"
     # online modes: hard and soft iron estimated causally where the raw field is refused and used
-    # where the calibrated field passes its own supervisor (graph/iron.OnlineIron): "auto" (in use
+    # where the calibrated field passes its own supervisor (graph/iron_online.OnlineIron): "auto" (in use
     # once it is observed and pays: fgfusion.magnetometer.model.pays), "off"
     online_mag_calibration: str = "auto"
     # fixed-lag: how far past t_k the measurements of X_k's factors may reach (s; None:

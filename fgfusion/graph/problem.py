@@ -166,7 +166,7 @@ class Problem:
         # magnetometer's running delay estimate)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
         # the SLAM preparation's memo: the caller's, else this Problem's own, so that a Problem made
-        # from this one (graph/iron's IMU-only graph: cache=prob.cache) prepares the stream once
+        # from this one (graph/iron_joint's IMU-only graph: cache=prob.cache) prepares the stream once
         self.cache = cache if cache is not None else ContentCache(1)
         self._cache_given = cache is not None
         # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they
@@ -487,7 +487,7 @@ class Problem:
         ``m_i``: ``kf_mag = G_k·t(I)``); for the calibrated-field factor (factors.py). ``rows``:
         those keyframes only (live: the new ones; the same numbers as their rows of all). ``turn_q``
         (N, 4) wxyz: each sample's field turned by it first, instead of :attr:`mag_delay_q` (the
-        batch calibration's fit turns the magnetometer's lag back: graph/iron.lagged_design)."""
+        batch calibration's fit turns the magnetometer's lag back: graph/iron_joint.lagged_design)."""
         i, k, rq = self._kf_samples
         lo, hi = 0, self.n_kf
         if rows is not None:

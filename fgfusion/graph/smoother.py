@@ -41,7 +41,8 @@ from ..fingerprints import ContentCache
 from ..types import OrientationTrack, Sequence
 from .batch import _batch, _marginals
 from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, akey, ckey, imu_rate
-from .iron import theta_to_calibration, to_nav_frame
+from .iron_joint import theta_to_calibration
+from .iron_online import to_nav_frame
 from .online import _online
 from .params import Characterisation, SmootherParams, default_lookahead_s
 from .problem import Problem
@@ -151,7 +152,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     if mode == "batch":
         out = _batch(prob, timings)
         if params.mag_calibration != "off" and prob.use_mag:
-            from .iron import joint_solve  # hard and soft iron with the attitudes (graph/iron.py)
+            from .iron_joint import joint_solve  # hard and soft iron with the attitudes
             out = joint_solve(prob, out, timings)
         values, graph = out["values"], out["graph"]
         Rk = _rot_matrices(values, [X(k) for k in range(K)])
@@ -185,7 +186,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         align_cov = out["align_cov"]  # (online.FinalMarginals: read from the solver when asked for)
         qA = qC = None
         if out["use_slam"]:
-            # (A in the nav frame: the graph's heading frame turned back, graph/iron.to_nav_frame)
+            # (A in the nav frame: the graph's heading frame turned back, graph/iron_online.to_nav_frame)
             qA = rot.from_matrix(to_nav_frame(values.atRot3(akey(out["c_first"])).matrix()[None],
                                               np.array([out.get("heading_turn_rad", 0.0)]))[0])
             qC = rot.from_matrix(values.atRot3(ckey(out["m_first"])).matrix())
@@ -249,7 +250,7 @@ def _iron_sigma(info: dict, theta: np.ndarray, cov_theta: np.ndarray) -> None:
 
 def _mag_calibration_used(sequence: Sequence, prob: Problem, out: dict) -> dict:
     """What calibration the magnetometer's field had: "estimated" (by this solve, with its values
-    and σ; "estimated online": by the online modes' causal calibration, graph/iron.OnlineIron, its last values
+    and σ; "estimated online": by the online modes' causal calibration, graph/iron_online.OnlineIron, its last values
     and σ), "file" (applied at load: ``mag_calib=``; "given": by fgfusion.magnetometer.model.apply_to_sequence),
     or "none"."""
     est = out.get("iron")
@@ -270,7 +271,7 @@ def uncalibrated_online_warning(seq_name: str, method: str, imu, measured: np.nd
     an iron's does (the batch's rule: :func:`fgfusion.magnetometer.model.worth_trying`, over the
     moving ``measured`` samples of ``imu``) with no calibration given and none estimated online that
     pays — a disturbed room (refused where the supervisor sees it), or an iron the online
-    calibration could not calibrate (graph/iron.OnlineIron: it calibrates an iron on the board from
+    calibration could not calibrate (graph/iron_online.OnlineIron: it calibrates an iron on the board from
     the start once the board has turned enough, the Earth's field unknown); None where the norm is
     constant. With the norm spread (%). ``online_calibration``: whether the online calibration ran
     (``online_mag_calibration="auto"``; else the text says it was off). The offline modes' end (:func:`_warn_uncalibrated_online`) and the live graph's, from

@@ -61,7 +61,7 @@ MISMATCH_CLIP = 25.0             # each term's cap: a passing disturbance fits n
 def field_mismatch(norm, ref_norm: float, dip_err_rad=None, sigma: float = NORM_SIGMA,
                    dip_sigma_rad: float = DIP_SIGMA_RAD):
     """A field's mismatch with a reference field (the regime decisions' cost: :func:`regimes`, and
-    the online calibration's forward pass, :class:`fgfusion.graph.iron.OnlineIron`): its norm's
+    the online calibration's forward pass, :class:`fgfusion.graph.iron_online.OnlineIron`): its norm's
     ``((|m|/ref − 1)/σ)²`` and, where given, its dip error's ``(Δdip/dip_σ)²``, each clipped at
     :data:`MISMATCH_CLIP`. Scalars or arrays (elementwise)."""
     c = np.minimum(((norm / ref_norm - 1.0) / sigma) ** 2, MISMATCH_CLIP)

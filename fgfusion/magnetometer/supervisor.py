@@ -215,7 +215,7 @@ class MagSupervisor:
         reference this sample is judged against).
 
         The one σ rule: this term, like the online calibration's own
-        (:meth:`~fgfusion.graph.iron.OnlineIron.heading_sigma_extra`), is *added* to the factor's
+        (:meth:`~fgfusion.graph.iron_online.OnlineIron.heading_sigma_extra`), is *added* to the factor's
         σ (:meth:`~fgfusion.graph.builder.GraphBuilder.mag_factors`), not in quadrature —
         measured on BROAD's 22 trials: fg-isam2 1.750° added vs 1.760° in quadrature, fg-fixed-lag
         1.573° vs 1.589° (each trial moves by up to 0.2° either way)."""
