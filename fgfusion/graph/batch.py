@@ -103,7 +103,8 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
     use_slam = prob.use_slam
     if use_slam:
         segment_A: dict = {}  # each re-initialisation segment's initial world rotation
-        A, C, ok = prob.handeye(R0, segments=segment_A)
+        segment_tilt: dict = {}  # and its free fit's tilt from level
+        A, C, ok = prob.handeye(R0, segments=segment_A, tilts=segment_tilt)
         if not ok:
             log.warning("%s: fewer than 4 SLAM samples inside the IMU's span; SLAM factors dropped "
                         "(reported in the result)", prob.seq.name)
@@ -118,7 +119,15 @@ def _batch(prob: Problem, timings: dict, iron=None, start: gtsam.Values | None =
         for m in np.unique(prob.slam_mount_key):
             fx.insert_rot3(values, ckey(int(m)), C)
         graph.add(gb.align_prior(akey(int(cks[0])), A))
-        graph.add(gb.align_prior(ckey(prob.drift_key_mount[int(cks[0])]), C))
+        graph.add(gb.mount_prior(ckey(prob.drift_key_mount[int(cks[0])]), C))
+        last_seg = None
+        for j in cks:  # a gravity-aligned SLAM world: each segment's vertical (on its first key)
+            seg = prob.drift_key_segment.get(int(j), 0)
+            if seg != last_seg:
+                f = gb.world_tilt_prior(akey(int(j)), segment_A.get(seg, A), segment_tilt.get(seg, np.inf))
+                if f is not None:
+                    graph.add(f)
+            last_seg = seg
         for j0, j1 in zip(cks[:-1], cks[1:]):
             for f in gb.drift_between(int(j0), int(j1), segment_A.get(prob.drift_key_segment.get(int(j0), 0), A)):
                 graph.add(f)

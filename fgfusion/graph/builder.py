@@ -3,6 +3,7 @@ batch and the online solvers."""
 
 from __future__ import annotations
 
+import logging
 import math
 
 import gtsam
@@ -13,6 +14,7 @@ from .. import rotations as rot
 from . import factors as fx
 from .problem import G, Problem
 
+log = logging.getLogger(__name__)
 KEY_A = gtsam.symbol("a", 0)
 KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_m carry the SLAM drift
 # the σ (rad) of a drift link whose walk is 0: rigid for the estimate (0.0006°), finite for the solver
@@ -47,6 +49,7 @@ class GraphBuilder:
         self._pre_cache: dict = {}
         self.bias_keys = np.unique(prob.bias_of_kf)
         self._slam_keys = None  # (slam_keys: built on first use)
+        self._world_aligned = None  # (world_aligned: resolved on first use)
         self._mag_lists = None  # (_mag_factors_few's per-keyframe numbers as Python floats: on first use)
         self.pre_bin, self.preint = prob.preintegrated()
 
@@ -117,6 +120,46 @@ class GraphBuilder:
 
     def align_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:
         return gtsam.PriorFactorRot3(key, fx.rot3(R), gtsam.noiseModel.Isotropic.Sigma(3, self.prob.p.align_prior_sigma_rad))
+
+    def mount_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:
+        """C_0's prior at ``R``: ``slam_known_mount_sigma_rad`` where the mount is known (the poses
+        are of the IMU body, or the calibration's: ``camera_to_imu`` resolved "identity" / "known"),
+        else the loose ``align_prior_sigma_rad`` of an estimated one. A loose C beside a level A
+        leaves a near-null direction (C about the body's vertical against the heading) while the
+        SLAM has turned little: at its join on EuRoC keyframe run 0 fg-isam2's C went 12° off."""
+        s = float(self.prob.p.slam_known_mount_sigma_rad or 0.0)
+        if s > 0 and self.prob.slam_alignment.camera_to_imu in ("identity", "known"):
+            return gtsam.PriorFactorRot3(key, fx.rot3(R), gtsam.noiseModel.Isotropic.Sigma(3, s))
+        return self.align_prior(key, R)
+
+    def world_tilt_prior(self, key: int, A: np.ndarray, free_tilt_rad: float) -> gtsam.AttitudeFactorRot3 | None:
+        """A gravity-aligned SLAM world's vertical held on the nav vertical: A_j (R_nav_slam) maps the
+        SLAM world's up (its ±z, the sign that A's initial guess gives it) onto the nav up, σ
+        ``slam_world_tilt_sigma_rad`` (tilt only: A's heading stays with its loose prior). None where
+        the source's world is not gravity-aligned (``alignment.resolve_gravity``: a visual SLAM's
+        world is its first camera frame, tilted as that frame was), the σ is 0 (off), or the
+        segment's free fit (``free_tilt_rad``, the hand-eye's) tilts it more than WARN_RESIDUAL_DEG
+        from level: the data contradict the source's word (the hand-eye warned), so its tilt is left
+        to the graph rather than held wrong."""
+        sigma = float(self.prob.p.slam_world_tilt_sigma_rad or 0.0)
+        if sigma <= 0 or not self.world_aligned:
+            return None
+        from ..alignment import WARN_RESIDUAL_DEG
+        if not free_tilt_rad <= np.radians(WARN_RESIDUAL_DEG):
+            log.warning("%s: the SLAM world is said to be gravity-aligned but tilts %.1f° from the vertical: "
+                        "its tilt is estimated, not held level", self.prob.seq.name, np.degrees(free_tilt_rad))
+            return None
+        s_up = np.asarray(A, float).T @ self.prob.up  # the SLAM world's up, per A's initial guess
+        z = np.array([0.0, 0.0, 1.0 if s_up[2] >= 0 else -1.0])
+        return gtsam.AttitudeFactorRot3(key, self.nref, gtsam.noiseModel.Isotropic.Sigma(2, sigma), gtsam.Unit3(z))
+
+    @property
+    def world_aligned(self) -> bool:
+        """Is the SLAM source's world gravity-aligned (:func:`fgfusion.alignment.resolve_gravity`)?"""
+        if self._world_aligned is None:
+            from ..alignment import resolve_gravity
+            self._world_aligned = resolve_gravity(self.prob.seq, self.prob.p.slam_gravity) == "aligned"
+        return self._world_aligned
 
     def heading_prior(self, k: int, R: np.ndarray, sigma: float = 1e-3, key: int | None = None) -> gtsam.LinearContainerFactor:
         """The heading gauge: X_k's (or ``key``'s) rotation about the nav vertical held at R's."""

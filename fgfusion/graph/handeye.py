@@ -16,12 +16,14 @@ log = logging.getLogger(__name__)
 
 
 def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
-                      mount_required: bool = False):
+                      mount_required: bool = False, tilts: dict | None = None):
     """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
     re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
     ``X C Z⁻¹``, gravity-aligned when the SLAM source is: :func:`fgfusion.alignment.resolve_gravity`).
     Returns (A of the first segment, C, ok); every segment's A goes into the caller's ``segments``
-    (re-initialisation index -> 3x3), when given: nothing is written into ``prob``. ok is False
+    (re-initialisation index -> 3x3), when given, and each segment's free fit's tilt from the
+    nav vertical (rad: how far the data put its world from level) into ``tilts``: nothing is
+    written into ``prob``. ok is False
     with fewer than 4 samples, and (``mount_required``, online) while an estimated mount is not
     determined by the motion so far: the provisional one is then no starting point (a windowed
     solver cannot re-linearise the factors it marginalised at it)."""
@@ -73,6 +75,8 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
         m = prob.slam_reinit[idx] == r
         wn = estimate_world_to_nav(q_nb[m], q_sc[m], q_ic, gravity=gravity)
         worlds[int(r)] = fx.mat(wn["q_nav_slam_wxyz"])
+        if tilts is not None:
+            tilts[int(r)] = float(wn["tilt_rad"])
         warn_world_residual(wn["rms_rad"], "the graph's keyframes", (lambda m=m: on_the_gyro(m)) if prob.use_mag else None,
                             q_sc[m], q_ic, gravity=gravity, where=f"{prob.seq.name}, segment {int(r)}")
     if segments is not None:

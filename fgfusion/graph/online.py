@@ -452,7 +452,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 hist = x_lin(np.arange(k + 1))
                 # (windowed: not at a provisional mount, whose error the marginalised SLAM factors
                 # would keep: sim:thesis as a recording, identity 120 deg off, C stayed 68 deg off)
-                A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k], mount_required=windowed)
+                tilts: dict = {}  # (each segment's free fit's tilt from level)
+                A, C0, ok = prob.handeye(hist, upto_t=prob.kf_t[k], mount_required=windowed, tilts=tilts)
                 if windowed:  # samples of keyframes already marginalised cannot be attached
                     slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
                 if ok and slam_pending:
@@ -463,7 +464,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     fx.insert_rot3(nv, akey(c_first), A)
                     fx.insert_rot3(nv, ckey(mount[c_first]), C0)
                     nf.add(gb.align_prior(akey(c_first), A))
-                    nf.add(gb.align_prior(ckey(mount[c_first]), C0))
+                    nf.add(gb.mount_prior(ckey(mount[c_first]), C0))
+                    # (a gravity-aligned SLAM world: its vertical, A's segment's, the first known; a
+                    # re-initialised segment joins at the last A, no fit of its own to check its level
+                    # against: not held)
+                    tilt = gb.world_tilt_prior(akey(c_first), A, tilts[min(tilts)])
+                    if tilt is not None:
+                        nf.add(tilt)
                     C_ref = C0
                     gauge_to_A = heading_free and not windowed  # X_0's prior is dropped (below)
             if aligned and windowed:  # a sample judged late may belong to a marginalised keyframe

@@ -25,6 +25,16 @@ DEG = np.pi / 180.0
 # iSAM2 with isam2_history_s), which refuse one: GTSAM's IncrementalFixedLagSmoother fails on a
 # marginalised drift chain (borglab/gtsam#1752)
 SLAM_DRIFT_DEFAULT = {"full_history": 0.05 * DEG, "windowed": 0.0}
+# slam_world_tilt_sigma_rad and slam_known_mount_sigma_rad when None (SmootherParams.resolved), rad:
+# in batch and full-history iSAM2 a gravity-aligned SLAM world's vertical is held at 0.03° (a VI-SLAM's
+# gravity error is ~0.05°: EuRoC V1_01's camera-rate run 4, its world against the truth's; the accelerometer's
+# world tilt is off by 0.3-0.5° there, a body-fixed error in flight, and its gravity factors, taken as
+# independent, claim ~0.09° on the world's tilt together, so a looser σ leaves the tilt to them) and a known
+# mount (poses of the IMU body, or a calibration) at 1°; neither in the windowed modes, whose A and C,
+# constant without a drift chain, absorb the SLAM's slow excursions (held, fixed-lag lost 0.4-0.9°:
+# docs/smoother.md)
+SLAM_WORLD_TILT_DEFAULT = {"full_history": 0.03 * DEG, "windowed": 0.0}
+SLAM_KNOWN_MOUNT_DEFAULT = {"full_history": 1.0 * DEG, "windowed": 0.0}
 
 
 @dataclass
@@ -174,6 +184,15 @@ class SmootherParams:
     slam_offset_wait_s: float = 0.0
     slam_failures: bool = True
     slam_gravity: str = "auto"  # the SLAM world: "aligned" | "free" | "auto" (by the source: alignment.resolve_gravity)
+    # a gravity-aligned SLAM world (slam_gravity resolved "aligned": a VI-SLAM's, VIO's): each segment's
+    # first A holds the SLAM world's vertical on the nav vertical with this σ (rad), a tilt-only factor
+    # beside A's loose prior; 0: off (A's tilt free, as for a visual SLAM's world, whose vertical is its
+    # first camera frame's); None: SLAM_WORLD_TILT_DEFAULT (by mode)
+    slam_world_tilt_sigma_rad: float | None = None
+    # a known mount (camera_to_imu resolved "identity" or "known": poses of the IMU body, a calibration):
+    # C_0's prior σ (rad) instead of align_prior_sigma_rad's; 0: the loose prior; None:
+    # SLAM_KNOWN_MOUNT_DEFAULT (by mode)
+    slam_known_mount_sigma_rad: float | None = None
     # --- solvers
     n_outer: int = 3                        # batch: whole LM passes re-linearising the linearised factors (at most; after the single steps)
     # batch: no further re-linearisation once a pass moved no keyframe's rotation by more than this
@@ -251,6 +270,10 @@ class SmootherParams:
             vals["slam_heading_walk_rad_per_sqrt_s"] = SLAM_HEADING_WALK_DEFAULT["online" if online else "batch"][prof]
         if self.slam_drift_rad_per_sqrt_s is None:
             vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT["windowed" if windowed else "full_history"]
+        for name, default in (("slam_world_tilt_sigma_rad", SLAM_WORLD_TILT_DEFAULT),
+                              ("slam_known_mount_sigma_rad", SLAM_KNOWN_MOUNT_DEFAULT)):
+            if getattr(self, name) is None:
+                vals[name] = default["windowed" if windowed else "full_history"]
         if not vals and prof == self.profile:
             return self  # resolved already (live resolves once; a copy costs a validation, ~1 ms)
         out = replace(self, profile=prof, **vals)
@@ -310,6 +333,10 @@ class SmootherParams:
         if w is not None and w not in HEADING_WALK_RULES and (isinstance(w, str) or not w >= 0):
             raise ValueError(f"slam_heading_walk_rad_per_sqrt_s: expected 'estimate', 'camera-rate' or >= 0 rad/√s, "
                              f"got {w!r}")
+        for k in ("slam_world_tilt_sigma_rad", "slam_known_mount_sigma_rad"):
+            v = getattr(self, k)
+            if v is not None and not v >= 0:
+                raise ValueError(f"{k}: expected >= 0 rad (0: off) or None (by mode), got {v}")
         if self.slam_drift_rad_per_sqrt_s is not None and not self.slam_drift_rad_per_sqrt_s >= 0:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 

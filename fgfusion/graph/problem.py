@@ -936,8 +936,8 @@ class Problem:
         return Xk[self.slam_kf[sel]] @ self.slam_dR[sel]
 
     def handeye(self, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
-                mount_required: bool = False):
-        return handeye.initial_alignment(self, Xk, upto_t, segments, mount_required)
+                mount_required: bool = False, tilts: dict | None = None):
+        return handeye.initial_alignment(self, Xk, upto_t, segments, mount_required, tilts)
 
 
 def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
