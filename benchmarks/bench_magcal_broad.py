@@ -77,6 +77,19 @@ def _table(rows, title):
 ONE_THETA = dict(mag_iron_segment_s=None, mag_iron_heading_floor_rad=None)
 
 
+def _hard_iron_cell(mc: dict) -> str:
+    """The magnet table's hard iron: the estimate ± its σ where applied; a refused estimate's values
+    without σ (none is computed for it: "refused"); a solve skipped before it ran (the plain
+    gate's share below the rule) its start, the calibration given the plain attitudes."""
+    if mc.get("hard_iron_uT") is not None:
+        b = " ".join(f"{v:+.1f}" + (f"±{s:.2f}" if mc.get("sigma") else "") for v, s in
+                     zip(mc["hard_iron_uT"], (mc.get("sigma") or [None] * 3)[:3]))
+        return b if mc.get("sigma") else f"{b} (refused)"
+    if mc.get("joint_solve") == "skipped":
+        return "— (refused, solve skipped; start " + " ".join(f"{v:+.1f}" for v in mc["start_hard_iron_uT"]) + ")"
+    return "—"
+
+
 def magnet_table(data, trials, peers, batch_only=False):
     rows = []
     for seq in datasets.load(f"broad:{data}:trials={trials}"):
@@ -92,9 +105,8 @@ def magnet_table(data, trials, peers, batch_only=False):
         row["time s off/one θ/auto"] = f"{t1 - t0:.1f}/{t2 - t1:.1f}/{t3 - t2:.1f}"
         mc = res.mag_calibration
         row["applied"] = mc.get("applied")
-        if mc.get("hard_iron_uT") is not None:
-            sig = mc.get("sigma") or [np.nan] * 3
-            row["b (uT) ± σ"] = " ".join(f"{v:+.1f}±{s:.2f}" for v, s in zip(mc["hard_iron_uT"], sig[:3]))
+        row["b (uT) ± σ"] = _hard_iron_cell(mc)
+        row["b range over knots (uT)"] = "—"
         if mc.get("knots"):  # the slowly varying iron: its hard iron's range over the knots the iron keyframes hold
             bk = np.array([k["hard_iron_uT"] for k in mc["knots"] if k["iron_keyframes"] >= 20])
             row["b range over knots (uT)"] = " ".join(f"{lo:+.1f}..{hi:+.1f}" for lo, hi in zip(bk.min(0), bk.max(0)))
@@ -165,7 +177,7 @@ def heldout_table(data, trials):
             res = estimators.run("fg-batch", pert, full=True, mag_calibration="auto")
             mc = res.mag_calibration
             err = (np.abs(np.asarray(mc["hard_iron_uT"]) - b).max() if mc.get("hard_iron_uT") is not None
-                   else float("nan"))
+                   else "— (solve skipped)" if mc.get("joint_solve") == "skipped" else "—")
             rows.append({"trial": f"{seq.name[:2]} {name}", "clean original": clean, "fg-batch off": off,
                          "fg-batch auto": _total(res.track, seq), "applied": mc.get("applied"),
                          "max |b err| uT (reported knot)": err})

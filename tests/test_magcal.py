@@ -458,14 +458,22 @@ def test_fg_batch_keeps_the_plain_bridge_where_the_gate_refused_the_magnet(data)
     heading there added its own error (0.81°). With the gate's share in the pays rule the result
     is the plain graph's, bit for bit, the estimate reported with the reason; on 35 (4 cm, 8 µT),
     whose raw field passes the gate at a third of the iron keyframes, the calibration is applied
-    (1.18 → 1.03°). Fails on the old code (32 applied "estimated")."""
+    (1.18 → 1.03°). Fails on the old code (32 applied "estimated").
+
+    The gate's share is known before the joint solve (over the start regime's iron keyframes, at
+    the plain attitudes): below the rule the solve is skipped (~1.4 s of the path), the result the
+    plain graph's all the same, and the reason says what it would have needed. The old code ran
+    the solve first and refused it after (its ``iron_solve_s``)."""
     from fgfusion import estimators
+    from fgfusion.magnetometer import model
     root = data("broad", "trials.json").parent
     seq = datasets.load(f"broad:{root}:trials=32")[0]
     auto = estimators.run("fg-batch", seq, full=True)
     mc = auto.mag_calibration
     assert mc["applied"] == "none" and "bridged the iron on the gyro" in mc["reason"], mc.get("reason")
-    assert mc["raw_gate_passed_fraction"] < 0.05 and abs(mc["hard_iron_uT"][2] - 58.0) < 3.0, mc
+    assert f"at least {model.MIN_GATE_PASSED:.0%} needed" in mc["reason"], mc["reason"]
+    assert mc["raw_gate_passed_fraction"] < 0.05 and abs(mc["start_hard_iron_uT"][2] - 58.0) < 3.0, mc
+    assert mc.get("joint_solve") == "skipped" and "iron_solve_s" not in auto.timings, (mc, auto.timings)
     off = estimators.run("fg-batch", seq, mag_calibration="off")
     assert np.array_equal(auto.track.quat_wxyz, off.quat_wxyz)
     mc35 = estimators.run("fg-batch", datasets.load(f"broad:{root}:trials=35")[0], full=True).mag_calibration

@@ -511,6 +511,20 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     iron.theta0 = theta0
     if two:
         iron.decide(theta0, R)
+        # the plain gate's share over the start regime's iron keyframes (the one rule's, model.pays):
+        # below MIN_GATE_PASSED the calibration cannot pay whatever the joint solve finds — the plain
+        # graph bridged the iron on the gyro — so the solve is skipped (BROAD 32/33: the plain result)
+        k0 = np.flatnonzero(prob.mag_aiding & iron.regime)
+        passed0 = float(np.mean(prob.mag_gate(R[k0], k0))) if len(k0) else 1.0
+        if p.mag_calibration == "auto" and len(k0) >= MIN_IRON_KEYFRAMES and passed0 < model.MIN_GATE_PASSED:
+            info.update(field_nav_uT=m_n.tolist(), iron_fraction=float(len(k0) / max(len(ka), 1)),
+                        iron_keyframes=int(len(k0)), start_hard_iron_uT=theta_to_calibration(theta0)[0].tolist(),
+                        raw_gate_passed_fraction=passed0, joint_solve="skipped",
+                        reason=(f"does not pay: the plain graph's gate refused the raw field at {1.0 - passed0:.1%} of "
+                                f"the {len(k0)} iron keyframes (let through {passed0:.1%}, at least "
+                                f"{model.MIN_GATE_PASSED:.0%} needed): it bridged the iron on the gyro (the start "
+                                "regime's keyframes; the joint solve skipped)"))
+            return plain
         # the start and the soft iron: the whole calibrated vector with each knot's heading a
         # nuisance, at the plain attitudes with the lag turned back (fit_heading_free); the joint
         # solve keeps that S (SOFT_IRON_HOLD, the T walk ~0) and re-estimates the hard iron per knot
