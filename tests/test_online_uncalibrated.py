@@ -124,3 +124,24 @@ def test_the_calibration_from_the_start_reads_no_future_sample(iron_seq, method)
     change, full = future_cut_change(method, iron_seq, 46.0, prep=real)
     assert full.mag_calibration["from_start"]
     assert change < 1e-6, change
+
+
+def test_the_final_re_linearisation_keeps_the_online_calibrations_field(iron_seq):
+    """``isam2_final_relinearize``: every linearised factor swapped for one at the final estimate
+    (as the batch's outer loop). Where the run used the online calibration's field (here from 43 s:
+    the iron on the board from the start, the raw field never used after), the old code rebuilt
+    the heading factors on the raw field, the iron's, at the batch's gate: the final keyframes
+    after it 0.53 -> 0.63° RMS against the truth. Now the factors the calibration decided are
+    re-linearised as they were built (their field, their σ, the run's refusals): 0.555° (the rest
+    are the batch's as before — final = batch, tests/test_graph_smoother.py — here the raw field's
+    before 43 s at the batch's gate, not the supervisor's)."""
+    from fgfusion.alignment import TrackInterpolator
+    seq = iron_seq
+    t0 = seq.truth.t[0]
+    out = {}
+    for relin in (False, True):
+        r = estimators.run("fg-isam2", seq, full=True, profile="real", isam2_final_relinearize=relin)
+        after = r.keyframe_t - t0 >= r.mag_calibration["in_use_from_s"] + 2.0
+        err = np.degrees(metrics.total_error(r.final_keyframe_quat_wxyz, TrackInterpolator(seq.truth)(r.keyframe_t)))
+        out[relin] = float(np.sqrt(np.mean(err[after] ** 2)))
+    assert out[True] < out[False] + 0.05, out  # (old: 0.63 against 0.53; now 0.555)

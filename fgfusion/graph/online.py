@@ -302,8 +302,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     h = iron.step(i, Rl[j], ok, kf_t[i], gyr_norm[i])
                     if h is not None:
                         field[j], extra[j], ok = h, iron.heading_sigma_extra(float(prob.kf_gyr_norm[i])), True
+                        calibrated_used[i] = (h, extra[j])
                     elif not iron.raw_usable:  # (an iron on the board from the start: in the raw field too)
                         ok = False
+                        calibrated_used[i] = None
                 gate.append(ok)
         # keyframes not solved yet are in this update's new values at their prediction (iSAM2's
         # causal case: every one), so the factors copy their linearisation points from there
@@ -312,6 +314,10 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         return gb.mag_factors(ks, Rl, gate=gate, extra_sigma=extra, field=field, lin_values=lin,
                               stacked=stacked), (3 if stacked else 1)
 
+    # the keyframes whose heading factor the online calibration decided: its field and σ, or None
+    # (refused: an iron on the board from the start is in the raw field too) — kept for the final
+    # re-linearisation (_isam2_relinearize), which rebuilds the others as the batch's
+    calibrated_used: dict[int, tuple | None] = {}
     predicted: list[int] = []  # keyframes predicted since the last flush_predicted
 
     def predict(k):
@@ -600,7 +606,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     final_R, final_b = rec_R.copy(), rec_b.copy()
     if not windowed:
         if p.isam2_final_relinearize and lin_kinds:
-            est = _isam2_relinearize(solver, gb, prob, est, lin_kinds, lin_slots, aligned, int(p.n_outer))
+            est = _isam2_relinearize(solver, gb, prob, est, lin_kinds, lin_slots, aligned, int(p.n_outer),
+                                     calibrated_used)
         final_R = _rot_matrices(est, [X(i) for i in range(K)])
         final_b = _bias_per_kf(est, prob)
     timings["online_s"] = time.perf_counter() - t_start
@@ -740,9 +747,33 @@ def _slam_runs_of(groups) -> tuple[np.ndarray, np.ndarray]:
     return np.fromiter(itertools.chain.from_iterable(groups), int), np.cumsum(sizes) - sizes
 
 
-def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n_outer):
+def _calibrated_inputs(prob, ks, R: np.ndarray, calibrated_used: dict) -> dict:
+    """The heading factors' inputs (``GraphBuilder.mag_factors``' gate, extra_sigma, field) of
+    keyframes ``ks`` at orientations R as re-linearised: the batch's (none given: final = batch)
+    unless the online calibration decided one of them — its field and σ, or its refusal — the
+    others then at the batch's gate on the raw field."""
+    ks = list(ks)
+    if not any(i in calibrated_used for i in ks):
+        return {}
+    p = prob.p
+    gate = (np.array(prob.mag_gate(R, np.array(ks, int)), bool) if (p.mag_gate_norm or p.mag_gate_dip_rad)
+            else np.ones(len(ks), bool))
+    extra, field = np.zeros(len(ks)), prob.kf_mag[ks].copy()
+    for j, i in enumerate(ks):
+        if i in calibrated_used:
+            used = calibrated_used[i]
+            gate[j] = used is not None
+            if used is not None:
+                field[j], extra[j] = used
+    return {"gate": gate, "extra_sigma": extra, "field": field}
+
+
+def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n_outer, calibrated_used=None):
     """Swap every linearised factor for one linearised at the current estimate (as the batch
-    solver's outer loop does), so that iSAM2's final estimate is the batch solution."""
+    solver's outer loop does), so that iSAM2's final estimate is the batch solution — the heading
+    factors of the keyframes the online calibration decided kept as they were built (its field,
+    σ or refusal: ``calibrated_used``, keyframe -> (field, extra σ) or None)."""
+    calibrated_used = calibrated_used or {}
     for _ in range(max(1, n_outer - 1)):
         K = prob.n_kf
         Rk = _rot_matrices(est, [X(i) for i in range(K)])
@@ -752,11 +783,13 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
         new_f = {}
         if groups and max(map(len, groups)) == 1:
             mk = np.array([g[0] for g in groups], int)
-            for g, f in zip(groups, gb.mag_factors(mk, Rk[mk])):
+            for g, f in zip(groups, gb.mag_factors(mk, Rk[mk], **_calibrated_inputs(prob, mk.tolist(), Rk[mk],
+                                                                                  calibrated_used))):
                 new_f[("m", g)] = f
         else:  # the stacked rows, three keyframes a factor as they joined
             for g in groups:
-                new_f[("m", g)], = gb.mag_factors(list(g), Rk[list(g)], stacked=True)
+                new_f[("m", g)], = gb.mag_factors(list(g), Rk[list(g)], stacked=True,
+                                                  **_calibrated_inputs(prob, g, Rk[list(g)], calibrated_used))
         if sk.size and aligned:
             prob.slam_dR_from_bias(_bias_per_kf(est, prob))
             As = {int(j): est.atRot3(akey(int(j))).matrix() for j in np.unique(prob.slam_drift_key[sk])}
