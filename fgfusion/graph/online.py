@@ -418,8 +418,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             nf.add(gb.rest(i))
         now = pending.pop(k, [])
         g_scale = iron.gravity_sigma_scale() if iron is not None else 1.0  # (wider in an episode: iSAM2)
-        for i in now:
-            nf.add(grav[i] if g_scale == 1.0 else gb.gravity_factors([i], sigma_scale=g_scale)[0])
+        # (in an episode the keyframes' factors rebuilt at the scale, in one call)
+        for f in ([grav[i] for i in now] if g_scale == 1.0 or not now else gb.gravity_factors(now, sigma_scale=g_scale)):
+            nf.add(f)
         # a measured field in the window: its factor is built at the update (all of an update's
         # at once), at the estimate known then, which is the one known now
         if now and mag is not None:
