@@ -34,11 +34,12 @@ def _tilt_deg(track) -> float:
     return float(np.degrees(world_tilt(track.alignment.q_nav_slam_wxyz)[0]))
 
 
-@pytest.mark.parametrize("method", ["fg-batch", "fg-isam2"])
+@pytest.mark.parametrize("method", ["fg-batch", "fg-isam2", "fg-fixed-lag"])
 def test_gravity_aligned_world_stays_level(keyframe_run, method):
-    """Old code (A's tilt under its 0.5 rad prior only): the final A tilted 0.27° (fg-batch), 0.35° (fg-isam2) as the graph's
-    world followed the accelerometer's; now the SLAM's vertical holds it (σ 0.03°), and the mean
-    tilt error about nav x shrinks (old −0.33°)."""
+    """Old code (A's tilt under its 0.5 rad prior only): the final A tilted 0.27° (fg-batch), 0.35°
+    (fg-isam2) as the graph's world followed the accelerometer's; now the SLAM's vertical holds it
+    (σ 0.03°; fg-fixed-lag once the poses fill its window), and the mean tilt error about nav x
+    shrinks (old −0.33°)."""
     track = estimators.run(method, keyframe_run)
     assert _tilt_deg(track) < 0.1
     slam = estimators.run("slam", keyframe_run, sync="own-time")
@@ -85,10 +86,12 @@ def test_world_tilt_factor_is_the_tilt_only(keyframe_run):
                 err = np.linalg.norm(f.unwhitenedError(v))
                 assert err == pytest.approx(np.sin(tilt), abs=1e-9), (psi, tilt)  # (Unit3: the sine)
     # not for a world the data tilt from level by more than the hand-eye's warning (the source's word
-    # contradicted), a free world, with the σ 0 (off), nor in the windowed modes by default
+    # contradicted), a free world, nor with the σ 0 (off)
     assert gb.world_tilt_prior(akey(0), np.eye(3), np.radians(6.0)) is None
     free = replace(keyframe_run, meta={**keyframe_run.meta, "slam_gravity": "free"})
     assert GraphBuilder(Problem(free, SmootherParams(covariance=False))).world_tilt_prior(akey(0), np.eye(3), 0.0) is None
     off = Problem(keyframe_run, SmootherParams(covariance=False, slam_world_tilt_sigma_rad=0.0))
     assert GraphBuilder(off).world_tilt_prior(akey(0), np.eye(3), 0.0) is None
-    assert Problem(keyframe_run, SmootherParams(covariance=False), lookahead_s=1.0).p.slam_world_tilt_sigma_rad == 0.0
+    windowed = Problem(keyframe_run, SmootherParams(covariance=False), lookahead_s=1.0).p
+    assert windowed.slam_world_tilt_sigma_rad == pytest.approx(np.radians(0.03))
+    assert windowed.slam_known_mount_sigma_rad == 0.0  # (the windowed modes' C stays loose)

@@ -248,6 +248,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     relins: list[float] = []
     solved_upto = -1  # the keyframes up to this one are in the solver
     was_aligned = False
+    tilt_due = None  # windowed: (from when, the SLAM world's vertical), held once the poses fill the window
     mag_due: list[tuple[int, int]] = []  # (keyframe, keyframe at which its field became usable)
     cov_every_s = float(p.covariance_every_s)
     cov_upto = -1  # fixed-lag: the keyframes up to this one hold their covariance
@@ -476,7 +477,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     # re-initialised segment joins at the last A, no fit of its own to check its level
                     # against: not held)
                     tilt = gb.world_tilt_prior(akey(c_first), A, tilts[min(tilts)])
-                    if tilt is not None:
+                    if tilt is not None and windowed:
+                        # (windowed: once the poses have filled the window; in the join's update, with
+                        # C and the heading set by its first poses, the tilt's pull went into C about
+                        # the body's vertical and the heading, marginalised there: camera run 1
+                        # fixed-lag 1.140 -> 1.674°, a window later 1.098°)
+                        tilt_due = (float(prob.kf_t[k]) + lag, tilt)
+                    elif tilt is not None:
                         nf.add(tilt)
                     C_ref = C0
                     gauge_to_A = heading_free and not windowed  # X_0's prior is dropped (below)
@@ -515,6 +522,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         stamps[akey(jc)] = kf_t[k]
                 for m in Cs:
                     stamps[ckey(m)] = kf_t[k]
+        if tilt_due is not None and kf_t[k] >= tilt_due[0]:
+            nf.add(tilt_due[1])
+            tilt_due = None
         # ---- solver update
         t0 = time.perf_counter()
         solved_upto = k

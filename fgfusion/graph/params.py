@@ -26,14 +26,14 @@ DEG = np.pi / 180.0
 # marginalised drift chain (borglab/gtsam#1752)
 SLAM_DRIFT_DEFAULT = {"full_history": 0.05 * DEG, "windowed": 0.0}
 # slam_world_tilt_sigma_rad and slam_known_mount_sigma_rad when None (SmootherParams.resolved), rad:
-# in batch and full-history iSAM2 a gravity-aligned SLAM world's vertical is held at 0.03° (a VI-SLAM's
-# gravity error is ~0.05°: EuRoC V1_01's camera-rate run 4, its world against the truth's; the accelerometer's
-# world tilt is off by 0.3-0.5° there, a body-fixed error in flight, and its gravity factors, taken as
-# independent, claim ~0.09° on the world's tilt together, so a looser σ leaves the tilt to them) and a known
-# mount (poses of the IMU body, or a calibration) at 1°; neither in the windowed modes, whose A and C,
-# constant without a drift chain, absorb the SLAM's slow excursions (held, fixed-lag lost 0.4-0.9°:
-# docs/smoother.md)
-SLAM_WORLD_TILT_DEFAULT = {"full_history": 0.03 * DEG, "windowed": 0.0}
+# a gravity-aligned SLAM world's vertical is held at 0.03° (a VI-SLAM's gravity error is ~0.05°: EuRoC
+# V1_01's camera-rate run 4, its world against the truth's; the accelerometer's world tilt is off by
+# 0.3-0.5° there, a body-fixed error in flight, and its gravity factors, taken as independent, claim
+# ~0.09° on the world's tilt together, so a looser σ leaves the tilt to them; the windowed modes hold it
+# once the poses have filled the window) and, in batch and full-history iSAM2, a known mount (poses of
+# the IMU body, or a calibration) at 1°; not in the windowed modes, whose C, constant without a drift
+# chain, absorbs the SLAM's slow excursions (held at 1°, fixed-lag lost 0.4-0.7°: docs/smoother.md)
+SLAM_WORLD_TILT_DEFAULT = {"full_history": 0.03 * DEG, "windowed": 0.03 * DEG}
 SLAM_KNOWN_MOUNT_DEFAULT = {"full_history": 1.0 * DEG, "windowed": 0.0}
 
 
