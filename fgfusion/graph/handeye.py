@@ -5,14 +5,10 @@ SLAM-world-to-nav rotation A per SLAM re-initialisation segment, from the keyfra
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from .. import rotations as rot
 from . import factors as fx
-
-log = logging.getLogger(__name__)
 
 
 def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
