@@ -181,3 +181,50 @@ def test_isam2_at_or_below_the_slam_on_the_camera_rate_run(camera_rate):
     ref = metrics.score(slam, camera_rate.truth, span, align_heading=True).total_rmse_deg
     est = metrics.score(estimators.run("fg-isam2", camera_rate), camera_rate.truth, span, align_heading=True)
     assert est.total_rmse_deg < 0.99 * ref
+
+
+def test_isam2_below_the_slam_on_the_camera_rate_run_whatever_the_tree(camera_rate):
+    """Issue 30 item 2, robustly: fg-isam2 on the dev camera-rate run at most 0.92x the SLAM with
+    either grouping of the rows into factors and the keyframes' relinearisation threshold 20 %
+    either side of its default. iSAM2's partial relinearisation check chooses the keys it
+    relinearises from the cliques an update touched, i.e. from the tree's shape; its AHRS and
+    gravity factors follow them, the SLAM factors (linearised) stayed where their poses joined,
+    and the solve's heading went wherever that left it: on the old code 1.019 / 1.062 (a factor
+    per row) / 1.406 (threshold 0.008) / 1.102° (0.012) against the SLAM's 1.259 (0.81-1.12x).
+    Now the SLAM factors follow the keys iSAM2 relinearises (``online_slam_follow_rad``), with
+    the camera-rate heading walk 0.25°/√s and the gyro bias walk 1e-3°/s/√s: 1.048 / 1.037 /
+    1.120 / 1.046° (0.82-0.89x; covariance off as here: with it the 0.008 run is 1.092). Scored against the truth over the SLAM's span, best constant
+    heading."""
+    slam = estimators.run("slam", camera_rate, sync="own-time")
+    span = (camera_rate.truth.t >= slam.t[0]) & (camera_rate.truth.t <= slam.t[-1])
+    ref = metrics.score(slam, camera_rate.truth, span, align_heading=True).total_rmse_deg
+    errs, followed = [], []
+    for opts in ({}, {"online_stacked_rows": False}, {"isam2_relinearize_threshold": 0.008},
+                 {"isam2_relinearize_threshold": 0.012}):
+        r = estimators.run("fg-isam2", camera_rate, full=True, covariance=False, **opts)
+        errs.append(metrics.score(r.track, camera_rate.truth, span, align_heading=True).total_rmse_deg)
+        followed.append(r.info.get("slam_factors_followed", 0))
+    assert max(errs) < 0.92 * ref, errs
+    assert max(errs) - min(errs) < 0.1, errs
+    assert min(followed) > 0  # (the SLAM factors did follow their keys)
+
+
+def test_slam_factors_follow_only_in_the_camera_rate_regime(camera_rate, data_root, data):
+    """The SLAM factors follow their keys by default only where the camera-rate heading walk is on
+    (fg-isam2 on a camera-rate stream), and the gyro bias walk is the camera-rate one there only: a
+    keyframe-rate stream (no walk), fg-fixed-lag (no A chain) and the simulator (no walk) run as
+    before; an explicit threshold turns it on anywhere, 0 off."""
+    from fgfusion.graph.params import DEG
+    p = SmootherParams(covariance=False).resolved(camera_rate, online=True)
+    on = Problem(camera_rate, p, lookahead_s=0.0)
+    assert on.slam_camera_rate and on.bias_walk == pytest.approx(1e-3 * DEG)
+    kf_seq = _load(data_root, data, KEYFRAME_RATE, "body")
+    kf = Problem(kf_seq, SmootherParams(covariance=False).resolved(kf_seq, online=True), lookahead_s=0.0)
+    assert not kf.slam_camera_rate and kf.bias_walk == pytest.approx(p.bias_walk_rad_s_per_sqrt_s)
+    assert estimators.run("fg-isam2", kf_seq, full=True, covariance=False).info["slam_factors_followed"] == 0
+    off = estimators.run("fg-isam2", camera_rate, full=True, covariance=False, online_slam_follow_rad=0.0)
+    assert off.info["slam_factors_followed"] == 0
+    forced = estimators.run("fg-isam2", camera_rate, full=True, covariance=False, online_slam_follow_rad=0.003)
+    assert forced.info["slam_factors_followed"] > 59  # (the default's threshold, 0.01 rad: 59 factors)
+    with pytest.raises(ValueError, match="online_slam_follow_rad: expected None or >= 0"):
+        SmootherParams(online_slam_follow_rad=-0.01)

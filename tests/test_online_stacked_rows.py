@@ -106,8 +106,11 @@ def test_stacked_rows_give_the_per_row_run_with_relinearisation_on_a_real_slam_s
     change back-substituted (wildfire 0): the same run whichever factors hold the rows, with
     relinearisation on. (The default partial check looks only at the cliques an update touched,
     so which keys are relinearised follows the tree's shape: that is where the EuRoC camera runs'
-    stacked and per-row paths parted, not round-off; docs/smoother.md.)"""
-    opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False)
+    stacked and per-row paths parted, not round-off; docs/smoother.md.) The SLAM factors held where
+    they joined (online_slam_follow_rad 0): following the keys an update marked, they follow a set
+    that includes the tree's fluid cliques, i.e. its shape (0.0017 rad apart at 110 s)."""
+    opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False,
+                online_slam_follow_rad=0.0)
     a, b = _both(camera_rate, **opts)
     assert a.q_nav_slam_wxyz is not None
     assert _angle(a.track.quat_wxyz, b.track.quat_wxyz).max() < 1e-9
@@ -124,9 +127,13 @@ def test_slam_factors_relinearised_at_a_cadence_follow_the_relinearised_keyframe
     fg-isam2's heading then leaves the SLAM's over the run's last 30 s (1.94 deg over the SLAM's
     span). The SLAM factors linearised again every 2 s of keyframes (online_slam_relinearize_every_s;
     old code: no such parameter, and a known mount is never relinearised) keep the solve consistent:
-    1.26 deg, the SLAM's own 1.259. Scored against the truth, best constant heading."""
+    1.26 deg, the SLAM's own 1.259. Scored against the truth, best constant heading. (The SLAM
+    factors otherwise held where they joined: online_slam_follow_rad 0, and the heading walk and
+    bias walk of before this camera-rate regime's, 0.45 deg/√s and the profile's.)"""
     seq = camera_rate_whole
-    opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False)
+    opts = dict(isam2_partial_relinearize_check=False, isam2_wildfire_threshold=0.0, covariance=False,
+                online_slam_follow_rad=0.0, slam_heading_walk_rad_per_sqrt_s=0.45 * np.pi / 180,
+                bias_walk_camera_rate_rad_s_per_sqrt_s=None)
     slam = estimators.run("slam", seq, sync="own-time")
     span = (seq.truth.t >= slam.t[0]) & (seq.truth.t <= slam.t[-1])
 

@@ -246,6 +246,14 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     # keys iSAM2 relinearises, which otherwise meet them linearised where they joined)
     relin_every_s = float(p.online_slam_relinearize_every_s or 0.0) if not windowed and use_slam else 0.0
     relins: list[float] = []
+    # (and each factor once a key of it the update touched has moved follow_thr from the factor's
+    # linearisation point: the SLAM factors follow the keys iSAM2 itself relinearises)
+    follow_thr = p.online_slam_follow_rad
+    if follow_thr is None:
+        follow_thr = float(p.isam2_relinearize_threshold) if prob.slam_camera_rate else 0.0
+    follow_thr = float(follow_thr) if not windowed and use_slam else 0.0
+    follow = _SlamFollow(follow_thr) if follow_thr > 0 else None
+    new_slam_lin: list = []  # (position in new_kinds, keyframe, drift key, mount key, X, A, C at linearisation)
     solved_upto = -1  # the keyframes up to this one are in the solver
     was_aligned = False
     tilt_due = None  # windowed: (from when, the SLAM world's vertical), held once the poses fill the window
@@ -508,6 +516,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 for s0, s1, f in zip(bounds, bounds[1:], gb.slam_factors(ss, Xs, As, Cs, runs=runs)):
                     new_kinds.append((("s", tuple(slam_pending[s0:s1])), nf.size()))
                     nf.add(f)
+                    if follow is not None:
+                        jd, md = int(prob.slam_drift_key[ss[s0]]), int(prob.slam_mount_key[ss[s0]])
+                        new_slam_lin.append((len(new_kinds) - 1, int(prob.slam_kf[ss[s0]]), jd, md, Xs[s0], As[jd], Cs[md]))
                 slam_pending = []
             if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
                 nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
@@ -554,15 +565,23 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             # sim:thesis, 9 of the run's 9.7 s)
             backlog = aligned and not was_aligned
             was_aligned = aligned
-            res = solver.update(nf, nv, drop, _newest_last(newest) if backlog else None)
+            swap = follow.add_stale(gb, prob, view, lin_kinds, lin_slots, nf) if follow is not None else None
+            res = solver.update(nf, nv, drop + (swap[0] if swap else []), _newest_last(newest) if backlog else None)
             if drop:
                 hp_slot = None
             new_idx = list(res.getNewFactorsIndices())
             if hp_pos is not None:
                 hp_slot, hp_pos = int(new_idx[hp_pos]), None
+            n_lin = len(lin_kinds)
             for kind, pos in new_kinds:  # the iSAM2 slots of the linearised factors
                 lin_kinds.append(kind)
                 lin_slots.append(int(new_idx[pos]))
+            if follow is not None:
+                if swap:
+                    follow.swapped(swap, new_idx, lin_slots)
+                follow.register(n_lin, new_slam_lin)
+                new_slam_lin = []
+                follow.check(res.getMarkedKeys(), view)
             if aligned:
                 As, Cs, ac_solved = read_alignment()
             if aligned and (relin_thr > 0 or relin_every_s > 0):
@@ -571,7 +590,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 # of them again at the current estimate (causal: what is known now)
                 due_relin = relin_every_s > 0 and kf_t[k] - (relins[-1] if relins else kf_t[0]) >= relin_every_s
                 if due_relin or (relin_thr > 0 and rot.angle_between_matrices(Cs[mount[c_last]], C_ref) > relin_thr):
-                    _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
+                    est_relin = _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest)
+                    if follow is not None and est_relin is not None:
+                        follow.relinearized_all(est_relin)
                     As, Cs, ac_solved = read_alignment()
                     C_ref = Cs[mount[c_last]]
                     relins.append(float(prob.kf_t[k]))
@@ -646,6 +667,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                      "update_ms_p99": float(np.percentile(um, 99)) if um.size else 0.0,
                      "updates": int(um.size), "update_every": int(every),
                      "slam_relinearized_at_s": relins,
+                     "slam_factors_followed": follow.n_swapped if follow is not None else 0,
                      # (iSAM2: the factors in its graph, the stacked rows' count of GTSAM objects)
                      "factors": None if windowed else int(solver.getFactorsUnsafe().nrFactors())}}
 
@@ -731,12 +753,13 @@ def _newest_last(keys) -> gtsam.KeyGroupMap:
     return groups
 
 
-def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> None:
+def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> gtsam.Values | None:
     """Swap iSAM2's SLAM factors for ones linearised at its current estimate (X, A, C);
-    ``newest``: the keys kept at the root (the latest keyframe's)."""
+    ``newest``: the keys kept at the root (the latest keyframe's). Returns that estimate (None:
+    no SLAM factor yet)."""
     pos = [i for i, (kind, _) in enumerate(lin_kinds) if kind == "s"]
     if not pos:
-        return
+        return None
     est = solver.calculateEstimate()
     sk, runs = _slam_runs_of(lin_kinds[i][1] for i in pos)
     Xk = _rot_matrices(est, [X(int(i)) for i in prob.slam_kf[sk]])
@@ -748,6 +771,75 @@ def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> None:
     res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos], _newest_last(newest))
     for i, slot in zip(pos, list(res.getNewFactorsIndices())):
         lin_slots[i] = int(slot)
+    return est
+
+
+class _SlamFollow:
+    """Full-history iSAM2's SLAM factors relinearised with their keys: each SLAM factor (a
+    linearised Gaussian on X_k, A_j, C_m) remembers where it was linearised; after each update, the
+    factors on the keys the update touched (iSAM2's marked keys: those it re-eliminated, among them
+    every key it relinearised) whose key has moved more than ``thr`` (rad) from there are swapped,
+    in the next update, for ones linearised at the estimate (the Huber weight with them). So the
+    SLAM factors follow the estimate as iSAM2's own relinearisation moves the AHRS and gravity
+    factors' (nonlinear) linearisation points, at a cost proportional to what the update touched
+    (docs/smoother.md, camera rate)."""
+
+    def __init__(self, thr: float):
+        self.cos_thr = float(np.cos(thr))  # (the angle test on the trace: cos θ = (tr − 1) / 2)
+        self.lin: dict[int, list] = {}  # lin index -> [keyframe, drift key, mount key, X, A, C at linearisation]
+        self.of_key: dict[int, list[tuple[int, int]]] = {}  # key -> [(lin index, its slot in lin: 3 X, 4 A, 5 C)]
+        self.stale: set[int] = set()
+        self.n_swapped = 0
+
+    def register(self, base: int, items) -> None:
+        """The SLAM factors just added: ``items`` (position among the update's linearised factors,
+        keyframe, drift key, mount key, X, A, C), their lin indices from ``base``."""
+        for pos, kf, j, m, Xl, Al, Cl in items:
+            i = base + pos
+            self.lin[i] = [kf, j, m, Xl, Al, Cl]
+            for key, slot in ((X(kf), 3), (akey(j), 4), (ckey(m), 5)):
+                self.of_key.setdefault(key, []).append((i, slot))
+
+    def check(self, marked, view) -> None:
+        """The factors on a touched key that has moved past the threshold: stale (swapped next update)."""
+        for key in marked:
+            ids = self.of_key.get(key)
+            if ids:
+                R = view.atRot3(key).matrix()
+                lin, c = self.lin, 2.0 * self.cos_thr + 1.0
+                self.stale.update(i for i, slot in ids if float(np.einsum("ij,ij->", lin[i][slot], R)) < c)
+
+    def add_stale(self, gb, prob, view, lin_kinds, lin_slots, nf):
+        """The stale factors' replacements (linearised at the estimate now) added to ``nf``;
+        returns (their slots to remove, [(lin index, position in nf)]) or None."""
+        if not self.stale:
+            return None
+        ids = sorted(self.stale)
+        self.stale.clear()
+        sk, runs = _slam_runs_of(lin_kinds[i][1] for i in ids)
+        rows = [self.lin[i] for i in ids]
+        Xd = {k: view.atRot3(X(k)).matrix() for k in {r[0] for r in rows}}
+        Ad = {j: view.atRot3(akey(j)).matrix() for j in {r[1] for r in rows}}
+        Cd = {m: view.atRot3(ckey(m)).matrix() for m in {r[2] for r in rows}}
+        Xk = np.array([Xd[int(k)] for k in prob.slam_kf[sk]])
+        placed = []
+        for i, r, f in zip(ids, rows, gb.slam_factors(sk, Xk, Ad, Cd, runs=runs)):
+            placed.append((i, nf.size()))
+            nf.add(f)
+            r[3:] = Xd[r[0]], Ad[r[1]], Cd[r[2]]
+        self.n_swapped += len(ids)
+        return [lin_slots[i] for i in ids], placed
+
+    @staticmethod
+    def swapped(swap, new_idx, lin_slots) -> None:
+        for i, pos in swap[1]:
+            lin_slots[i] = int(new_idx[pos])
+
+    def relinearized_all(self, est) -> None:
+        """Every SLAM factor was linearised again at ``est`` (_relinearize_slam)."""
+        for r in self.lin.values():
+            r[3:] = est.atRot3(X(r[0])).matrix(), est.atRot3(akey(r[1])).matrix(), est.atRot3(ckey(r[2])).matrix()
+        self.stale.clear()
 
 
 def _slam_runs_of(groups) -> tuple[np.ndarray, np.ndarray]:

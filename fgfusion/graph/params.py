@@ -54,6 +54,10 @@ class SmootherParams:
     # bias that walked to follow the field's fast-motion heading bias; BROAD at 3e-3 °/s/√s: 32/33/35/36
     # 1.369/1.138/0.982/1.201 -> 1.062/1.005/0.938/1.216°, but 04/11 +0.23/+0.25° (docs/magnetometer.md)
     bias_walk_online_rad_s_per_sqrt_s: float | None = None
+    # the same where the SLAM's heading walks at a camera's rate (slam_heading_walk "camera-rate" on:
+    # fg-isam2 on recordings): the gyro's vertical bias then holds the heading over tens of seconds,
+    # and the real profile's walk (a consumer IMU's) let it follow the SLAM's excursions. None: as above
+    bias_walk_camera_rate_rad_s_per_sqrt_s: float | None = 1e-3 * DEG
     bias_prior_sigma_rad_s: float = 0.5 * DEG        # prior on the first bias, around the rest mean
     # --- noise (None: from the rest-window characterisation)
     gyro_sigma_rad_s: float | None = None   # per-sample white noise σ (largest axis)
@@ -171,6 +175,15 @@ class SmootherParams:
     # (its X keys and the SLAM factors on them relinearised alike): EuRoC camera run 1 1.939 ->
     # 1.260 deg at 2 s, but the default's 1.157 is not reached (docs/smoother.md); ~2.5x the CPU
     online_slam_relinearize_every_s: float = 0.0
+    # full-history iSAM2 with a SLAM stream: a SLAM factor linearised again at the current estimate
+    # once one of its keys (X_k, A_j, C_m) that an update touched has moved this far (rad) from
+    # where the factor was linearised, so that the SLAM factors follow the keys iSAM2 relinearises
+    # (its AHRS and gravity factors are nonlinear: they follow by themselves). None: the keyframes'
+    # isam2_relinearize_threshold where the "camera-rate" heading walk is on (EuRoC camera runs
+    # 1/2*/4*: with the camera-rate walk and bias walk 0.810/0.960/0.946 -> 0.833/0.935/0.914 x the SLAM,
+    # and no longer at the mercy of how the rows are grouped: docs/smoother.md), else 0 (off:
+    # sim:thesis's SLAM, joining with a backlog, took 3.3x the time for it); 0: off
+    online_slam_follow_rad: float | None = None
     # what the SLAM's poses are of and how its stream is prepared (fgfusion.alignment, shared with
     # the fusion methods): camera_to_imu "auto" | "estimate" | "known" | "identity"; the clock
     # offset "auto" (estimated on recordings in batch mode, 0 on the simulator and online) |
@@ -291,6 +304,8 @@ class SmootherParams:
             v = getattr(self, k)
             if v is not None and v < 1:
                 raise ValueError(f"{k}: expected >= 1, got {v}")
+        if self.online_slam_follow_rad is not None and not self.online_slam_follow_rad >= 0:
+            raise ValueError(f"online_slam_follow_rad: expected None or >= 0 rad (0: off), got {self.online_slam_follow_rad}")
         if self.online_slam_relinearize_every_s < 0:
             raise ValueError(f"online_slam_relinearize_every_s: expected >= 0 (0: off), got {self.online_slam_relinearize_every_s}")
         if self.profile not in ("auto", "sim", "real"):
@@ -341,7 +356,8 @@ class SmootherParams:
             raise ValueError(f"slam_drift_rad_per_sqrt_s: expected >= 0, got {self.slam_drift_rad_per_sqrt_s}")
 
 
-_POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_walk_online_rad_s_per_sqrt_s", "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
+_POSITIVE = ("keyframe_rate_hz", "bias_every_s", "bias_walk_online_rad_s_per_sqrt_s", "bias_walk_camera_rate_rad_s_per_sqrt_s",
+             "bias_prior_sigma_rad_s", "gyro_sigma_rad_s", "acc_sigma_m_s2", "mag_sigma",
              "mag_field_uT", "mag_iron_segment_s", "mag_iron_walk_t", "mag_iron_walk_c_uT",
              "align_prior_sigma_rad", "slam_drift_every_s", "lag_s", "rest_s")
 _AT_LEAST_ONE = ("keyframe_every", "aiding_every", "update_every", "lm_max_iterations", "isam2_relinearize_skip")
@@ -380,11 +396,14 @@ PROFILES = {
 SLAM_HEADING_WALK_DEFAULT = {"batch": {"real": "estimate", "sim": 0.0}, "online": {"real": "camera-rate", "sim": 0.0}}
 HEADING_WALK_RULES = ("estimate", "camera-rate")
 # "camera-rate": the walk (rad/√s) and the pose rate (Hz) from which a stream counts as camera-rate.
-# 0.45 deg/√s chosen on camera-rate run 1 (dev) from 0.15-0.6, where runs 1 / 2* / 4* move smoothly
-# (1.065 / 1.066 / 1.074 x the SLAM at 0.15 -> 0.979 / 0.979 / 1.064 at 0.45 -> 0.988 / 0.958 / 1.088 at
-# 0.6); the streams' relative heading error against the truth grows ~0.4 deg/√s from 1 to 2 s. 10 Hz:
-# EuRoC's camera-rate runs are 20 Hz, its keyframe-rate ones ~1.5 Hz
-SLAM_HEADING_WALK_CAMERA_RATE = 0.45 * DEG
+# 0.25 deg/√s chosen on camera-rate run 1 (dev) with the SLAM factors following their keys
+# (online_slam_follow_rad) and the camera-rate bias walk, from 0.25-0.6 x bias walk 1e-3 / 2e-3 / the
+# profile's (run 1: 0.82-0.96x the SLAM over that grid, both row groupings; 0.25 with 1e-3 the lowest
+# on both, 0.833 / 0.824x); before (stale SLAM factors) 0.45 had been chosen from 0.15-0.6 at 0.979 /
+# 0.979 / 1.064x on runs 1 / 2* / 4*, figures that moved by +-0.1 with the tree's shape. The streams'
+# relative heading error against the truth grows ~0.4 deg/√s from 1 to 2 s. 10 Hz: EuRoC's
+# camera-rate runs are 20 Hz, its keyframe-rate ones ~1.5 Hz
+SLAM_HEADING_WALK_CAMERA_RATE = 0.25 * DEG
 SLAM_CAMERA_RATE_HZ = 10.0
 
 

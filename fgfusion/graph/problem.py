@@ -222,6 +222,7 @@ class Problem:
         # the gyro bias's random walk density (rad/s/√s): the online modes' own where given
         online_walk = None if lookahead_s is None else p.bias_walk_online_rad_s_per_sqrt_s
         self.bias_walk = float(p.bias_walk_rad_s_per_sqrt_s if online_walk is None else online_walk)
+        self.slam_camera_rate = False  # the "camera-rate" SLAM heading walk on (set with the SLAM stream)
         if self.use_mag and (p.mag_delay_s or mag_delay_track is not None):
             if mag_delay_track is not None:  # (live: the running estimate as known, carried)
                 tau = np.asarray(mag_delay_track, float)
@@ -743,6 +744,11 @@ class Problem:
         self.slam_W = np.linalg.inv(L)  # whitening: W Σ Wᵀ = I
         self.slam_dR_from_bias(self.bias_rest)
         self.slam_heading_walk = self._slam_heading_walk(np.asarray(al.q_imu_cam_wxyz, float))
+        # where the SLAM's heading is taken to walk at a camera's rate, the gyro's vertical bias is what
+        # holds the heading over tens of seconds: its own walk (bias_walk_camera_rate_rad_s_per_sqrt_s)
+        self.slam_camera_rate = p.slam_heading_walk_rad_per_sqrt_s == "camera-rate" and self.slam_heading_walk is not None
+        if self.slam_camera_rate and p.bias_walk_camera_rate_rad_s_per_sqrt_s is not None:
+            self.bias_walk = float(p.bias_walk_camera_rate_rad_s_per_sqrt_s)
 
     def _slam_heading_walk(self, q_imu_cam: np.ndarray) -> dict | None:
         """The A chain's heading walk (rad/√s) per drift key j (the link into j), or None (none).
