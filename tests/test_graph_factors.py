@@ -317,6 +317,15 @@ def test_stacked_heading_rows_are_the_per_keyframe_factors():
                        stacked=True)
 
 
+def test_insert_rot3_holds_the_matrix_rot3_holds():
+    """insert_rot3 (the Rot3 from nine floats) holds exactly the matrix Rot3(m) holds."""
+    R = _rand_R(5)
+    v = gtsam.Values()
+    for j, Rj in enumerate(R):
+        fx.insert_rot3(v, X(j), Rj)
+        assert np.array_equal(v.atRot3(X(j)).matrix(), gtsam.Rot3(Rj).matrix())
+
+
 def test_paired_heading_rows_are_the_per_keyframe_factors():
     """mag_factors(pairs=True) (the batch's): the rows of consecutive keyframes two by two in one
     factor, a keyframe without a consecutive neighbour alone; the same Gaussian as the factors one
@@ -382,6 +391,62 @@ def test_stacked_slam_rows_are_the_per_sample_factors():
     for key in keys:
         away.insert(key, lin.atRot3(key).compose(gtsam.Rot3.Expmap(RNG.normal(scale=0.05, size=3))))
     _same_gaussian(one, stacked, keys, (lin, away), rtol=1e-11, atol=1e-9)
+
+
+def test_slam_factors_of_a_few_samples_equal_the_vectorised_ones(monkeypatch):
+    """An online update's few SLAM samples in plain floats (slam_whitened_rows_few, up to
+    FEW_SLAM_SAMPLES) give the numpy path's system to round-off: on random rotations and
+    whitenings with the Huber kernel on both sides, and as GraphBuilder.slam_factors builds them
+    (one factor per sample and per run, across a drift segment's end: the same keys, augmented
+    Jacobians equal to 1e-12); a residual near π is left to the numpy path (None)."""
+    from fgfusion.graph import builder
+    from fgfusion.graph.params import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.sim.thesis import simulate_thesis
+
+    M = 9
+    Xk, dR, A, C = _rand_R(M), _rand_R(M, scale=0.2), _rand_R(M), _rand_R(M)
+    Z = np.swapaxes(A, -1, -2) @ Xk @ dR @ C @ _exp(RNG.normal(scale=0.05, size=(M, 3)))
+    G = RNG.normal(scale=0.02, size=(M, 3, 3))
+    W = np.linalg.inv(np.linalg.cholesky(np.einsum("mij,mkj->mik", G, G) + 1e-4 * np.eye(3)))
+    r0, _, _, _ = fx.slam_residual_jacobians(Xk, dR, A, C, Z)
+    k = float(np.median(np.linalg.norm(np.einsum("mij,mj->mi", W, r0), axis=1)))  # both sides of the kernel
+    _, blocks, b = fx.slam_whitened_system(Xk, dR, A, C, Z, W, k)
+    nine = [v.reshape(-1, 9).tolist() for v in (Xk, dR, A, C, Z, W)]
+    few = fx.slam_whitened_rows_few(*nine, k)
+    for m, (bx, ba, bc, bb) in enumerate(few):
+        for got, want in zip((bx, ba, bc), blocks):
+            np.testing.assert_allclose(np.reshape(got, (3, 3)), want[m], rtol=0, atol=1e-12 * np.abs(want[m]).max())
+        np.testing.assert_allclose(bb, b[m], rtol=0, atol=1e-12 * np.abs(b[m]).max())
+    near_pi = Z.copy()
+    near_pi[0] = np.swapaxes(A[0], 0, 1) @ Xk[0] @ dR[0] @ C[0] @ _exp(np.array([0.0, 0.0, np.pi - 1e-4]))
+    assert fx.slam_whitened_rows_few(*[v.reshape(-1, 9).tolist() for v in (Xk, dR, A, C, near_pi, W)], k) is None
+
+    seq = simulate_thesis(0)
+    prob = Problem(seq, SmootherParams(mag_delay_s=0.0, slam_drift_rad_per_sqrt_s=1e-3), lookahead_s=0.0)
+    gb = builder.GraphBuilder(prob)
+    kf, dk = prob.slam_kf, prob.slam_drift_key
+    j = int(np.flatnonzero(np.diff(dk) > 0)[2])
+    for ss in (np.arange(j, j + 1), np.arange(j - 2, j + 3), np.arange(j - 6, j + builder.FEW_SLAM_SAMPLES - 6)):
+        assert len(ss) <= builder.FEW_SLAM_SAMPLES
+        segs = np.unique(dk[ss]).tolist()
+        mounts = np.unique(prob.slam_mount_key[ss]).tolist()
+        Xs = _rand_R(len(ss))[np.searchsorted(kf[ss], kf[ss])]  # one orientation per keyframe
+        As, Cs = {s_: _rand_R() for s_ in segs}, {m_: _rand_R() for m_ in mounts}
+        for runs in (None, gb.slam_runs(ss)):
+            got = gb.slam_factors(ss, Xs, As, Cs, runs=runs)
+            with monkeypatch.context() as mp:
+                mp.setattr(builder, "FEW_SLAM_SAMPLES", 0)
+                want = gb.slam_factors(ss, Xs, As, Cs, runs=runs)
+            assert len(got) == len(want) == (len(ss) if runs is None else len(runs))
+            away = gtsam.Values()  # (the factors' linearisation points: their error away from them)
+            for key in {int(x) for f in want for x in f.keys()}:
+                away.insert(key, gtsam.Rot3.Expmap(RNG.normal(size=3)))
+            for fg, fw in zip(got, want):
+                assert list(fg.keys()) == list(fw.keys())
+                for jg, jw in ((fg.toJacobian(), fw.toJacobian()), (fg.linearize(away), fw.linearize(away))):
+                    aw = jw.augmentedJacobian()
+                    np.testing.assert_allclose(jg.augmentedJacobian(), aw, rtol=0, atol=1e-12 * np.abs(aw).max())
 
 
 def test_field_dip_of_a_few_keyframes_equals_the_vectorised_one(monkeypatch):

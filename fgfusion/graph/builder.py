@@ -20,6 +20,7 @@ KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_m carry t
 # the σ (rad) of a drift link whose walk is 0: rigid for the estimate (0.0006°), finite for the solver
 STIFF_LINK_RAD = 1e-5
 FEW_MAG_FACTORS = 8  # mag_factors for up to this many keyframes: plain floats (GraphBuilder._mag_factors_few)
+FEW_SLAM_SAMPLES = 12  # slam_factors for up to this many samples: plain floats (factors.slam_whitened_rows_few)
 
 
 def ckey(m: int) -> int:
@@ -298,8 +299,18 @@ class GraphBuilder:
             A = np.array([As[int(j)] for j in uk])[inv]
             um, inv = np.unique(mkey, return_inverse=True)
             C = np.array([Cs[int(m)] for m in um])[inv]
-        r0, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
-                                                prob.p.slam_huber_k)
+        few = None
+        if len(ss) <= FEW_SLAM_SAMPLES:  # (an online update's few samples: plain floats)
+            A9 = np.asarray(A, float).reshape(-1, 9).tolist()
+            C9 = np.asarray(C, float).reshape(-1, 9).tolist()
+            few = fx.slam_whitened_rows_few(np.asarray(Xk, float).reshape(-1, 9).tolist(),
+                                            prob.slam_dR[ss].reshape(-1, 9).tolist(),
+                                            A9 * len(ss) if len(A9) == 1 else A9, C9 * len(ss) if len(C9) == 1 else C9,
+                                            prob.slam_Z[ss].reshape(-1, 9).tolist(), prob.slam_W[ss].reshape(-1, 9).tolist(),
+                                            prob.p.slam_huber_k)
+        if few is None:
+            r0, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
+                                                    prob.p.slam_huber_k)
         if lin_values is None:
             lin_values = gtsam.Values()
             kf = prob.slam_kf[ss]
@@ -309,6 +320,9 @@ class GraphBuilder:
                 fx.insert_rot3(lin_values, akey(j), As[j])
             for m in um.tolist():
                 fx.insert_rot3(lin_values, ckey(m), Cs[m])
+        if few is not None:
+            return fx.stacked_rows_factors(self.slam_keys[ss].tolist(), few, lin_values,
+                                           range(len(ss)) if runs is None else runs)
         if runs is not None:
             return fx.stacked_linear_factors(self.slam_keys[ss], blocks, b, lin_values, runs)
         return fx.linear_factors(self.slam_keys[ss], blocks, b, lin_values)

@@ -33,6 +33,8 @@ Every Jacobian here is checked against finite differences in tests/test_graph_fa
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
@@ -72,8 +74,9 @@ def rot3(m: np.ndarray) -> gtsam.Rot3:
 def insert_rot3(values: gtsam.Values, key: int, m: np.ndarray) -> None:
     """``values.insert(key, Rot3(m))`` with the overload named (``rot3=``): pybind then skips the
     twelve overloads before ``Rot3``'s instead of trying each (17 -> 5 µs an insert; the online
-    modes insert a key per keyframe)."""
-    values.insert(j=key, rot3=gtsam.Rot3(np.asarray(m, dtype=float)))
+    modes insert a key per keyframe); the Rot3 from nine floats (the same matrix: 19 k -> 7 k
+    instructions, pybind's array conversion and Rot3's overloads skipped)."""
+    values.insert(j=key, rot3=gtsam.Rot3(*np.asarray(m, dtype=float).ravel().tolist()))
 
 
 def insert_rot3s(values: gtsam.Values, keys, m: np.ndarray) -> None:
@@ -176,6 +179,80 @@ def slam_whitened_system(X: np.ndarray, dR: np.ndarray, A: np.ndarray, C: np.nda
     Ww = w[:, None, None] * W
     WJ = Ww @ rot.right_jacobian_inv(r0)
     return r0, [WJ @ np.swapaxes(Q, -1, -2), -(WJ @ np.swapaxes(Mh, -1, -2)), WJ], -(w[:, None] * Wr)
+
+
+def _mul(a, b):
+    """a·b of two 3×3 matrices given as nine row-major floats (lists)."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return [a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8]
+
+
+def _mul_t(a, b):
+    """a·bᵀ (nine row-major floats each)."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return [a0 * b0 + a1 * b1 + a2 * b2, a0 * b3 + a1 * b4 + a2 * b5, a0 * b6 + a1 * b7 + a2 * b8,
+            a3 * b0 + a4 * b1 + a5 * b2, a3 * b3 + a4 * b4 + a5 * b5, a3 * b6 + a4 * b7 + a5 * b8,
+            a6 * b0 + a7 * b1 + a8 * b2, a6 * b3 + a7 * b4 + a8 * b5, a6 * b6 + a7 * b7 + a8 * b8]
+
+
+def _t_mul(a, b):
+    """aᵀ·b (nine row-major floats each)."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return [a0 * b0 + a3 * b3 + a6 * b6, a0 * b1 + a3 * b4 + a6 * b7, a0 * b2 + a3 * b5 + a6 * b8,
+            a1 * b0 + a4 * b3 + a7 * b6, a1 * b1 + a4 * b4 + a7 * b7, a1 * b2 + a4 * b5 + a7 * b8,
+            a2 * b0 + a5 * b3 + a8 * b6, a2 * b1 + a5 * b4 + a8 * b7, a2 * b2 + a5 * b5 + a8 * b8]
+
+
+def slam_whitened_rows_few(X, dR, A, C, Z, W, huber_k: float):
+    """:func:`slam_whitened_system` in plain floats, sample by sample, for the few samples of an
+    online update (numpy's per-call cost made the stacked 3×3 products ~3x dearer there): every
+    argument a list with one nine-float row-major matrix per sample (A and C the sample's). The
+    same arithmetic (the matrices associated alike, :func:`~fgfusion.rotations.log_matrix`,
+    :func:`~fgfusion.rotations.right_jacobian_inv`, :func:`huber_weight`), equal to round-off
+    (numpy's matrix products add in another order: tests/test_graph_factors.py). Returns per
+    sample ``(WJ_X, WJ_A, WJ_C, b)`` as lists of rows, or None where a residual is within 1e-3 rad
+    of π (the caller then takes the numpy path, whose log has scipy's branch there)."""
+    out = []
+    for x, d, a, c, z, w in zip(X, dR, A, C, Z, W):
+        q = _mul(d, c)
+        mh = _mul(_t_mul(a, x), q)
+        e = _t_mul(z, mh)
+        # the rotation vector of e (rotations.log_matrix)
+        cth = min(max(0.5 * (e[0] + e[4] + e[8] - 1.0), -1.0), 1.0)
+        th = math.acos(cth)
+        if th > math.pi - 1e-3:
+            return None
+        k = th / math.sin(th) if th > 1e-6 else 1.0 + th * th / 6.0
+        rx, ry, rz = k * (0.5 * (e[7] - e[5])), k * (0.5 * (e[2] - e[6])), k * (0.5 * (e[3] - e[1]))
+        # whitened residual, its Huber weight
+        w0, w1, w2, w3, w4, w5, w6, w7, w8 = w
+        wr0, wr1, wr2 = w0 * rx + w1 * ry + w2 * rz, w3 * rx + w4 * ry + w5 * rz, w6 * rx + w7 * ry + w8 * rz
+        nrm = math.sqrt(wr0 * wr0 + wr1 * wr1 + wr2 * wr2)
+        hw = math.sqrt(1.0 if nrm <= huber_k else huber_k / max(nrm, 1e-300))
+        ww = [hw * v for v in w]
+        # J_r⁻¹ at r0 (rotations.right_jacobian_inv)
+        th2 = rx * rx + ry * ry + rz * rz
+        t = math.sqrt(th2)
+        if t > 1e-5:
+            cj = 1.0 / t**2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))
+        else:
+            cj = 1.0 / 12.0
+        dd = 1.0 - cj * th2
+        hx, hy, hz = 0.5 * rx, 0.5 * ry, 0.5 * rz
+        cxy, cxz, cyz = cj * rx * ry, cj * rx * rz, cj * ry * rz
+        ji = [dd + cj * rx * rx, -hz + cxy, hy + cxz,
+              hz + cxy, dd + cj * ry * ry, -hx + cyz,
+              -hy + cxz, hx + cyz, dd + cj * rz * rz]
+        wj = _mul(ww, ji)
+        bx = _mul_t(wj, q)
+        ba = [-v for v in _mul_t(wj, mh)]
+        out.append((bx, ba, wj, [-(hw * wr0), -(hw * wr1), -(hw * wr2)]))
+    return out
 
 
 def huber_weight(whitened_norm: np.ndarray, k: float) -> np.ndarray:
@@ -313,6 +390,23 @@ def stacked_linear_factors(keys, blocks: list, b: np.ndarray, lin_values: gtsam.
             jf = gtsam.JacobianFactor(ks[0], B0[s0:s1].reshape(n, -1), ks[1], B1[s0:s1].reshape(n, -1),
                                       ks[2], B2[s0:s1].reshape(n, -1), b[s0:s1].reshape(n), unit_noise(n))
         out.append(gtsam.LinearContainerFactor(jf, lin_values))
+    return out
+
+
+def stacked_rows_factors(keys, rows, lin_values: gtsam.Values, starts) -> list:
+    """:func:`stacked_linear_factors` from :func:`slam_whitened_rows_few`'s per-system rows
+    (``rows[i]`` = three nine-float blocks and three right-hand sides): run r is systems
+    ``starts[r]`` up to ``starts[r + 1]`` (the last up to len(rows)), which share their keys."""
+    bounds = list(starts) + [len(rows)]
+    out = []
+    jf, lcf = gtsam.JacobianFactor, gtsam.LinearContainerFactor
+    for s0, s1 in zip(bounds[:-1], bounds[1:]):
+        k0, k1, k2 = keys[s0]
+        n = 3 * (s1 - s0)
+        run = rows[s0:s1]
+        blocks = [np.array([r[j] for r in run]).reshape(n, 3) for j in range(3)]
+        b = np.array([r[3] for r in run]).reshape(n)
+        out.append(lcf(jf(k0, blocks[0], k1, blocks[1], k2, blocks[2], b, unit_noise(n)), lin_values))
     return out
 
 

@@ -146,7 +146,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     def build(k_from: int, final: bool):
         """The factors independent of the solver's state for keyframes k_from on (in bulk), and
         the records grown to the problem's keyframes (live: each call a longer recording)."""
-        nonlocal gb, K, ahrs, grav, mag, due, pending, rest_due, dR_all, dt_kf, dQ, rec_R, rec_cov, rec_b, rec_A, rec_C
+        nonlocal gb, K, ahrs, grav, mag, due, due_first, pending, rest_due, dR_all, dt_kf, dQ, rec_R, rec_cov, rec_b, rec_A, rec_C
         nonlocal rec_turn
         nonlocal kf_t, mag_norm, gyr_norm, bias_of_kf, ahead_due, ahead_lo, ahead_hi, slam_kf, slam_known_t
         t_b = time.perf_counter()
@@ -162,6 +162,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         due = prob.aiding_due()
         if not final and t_look > 0:
             due[(due == K - 1) & (prob.kf_t[K - 1] < prob.kf_t + t_look - 1e-9)] = K
+        due_first = int(due[0])  # (the first update waits for it: read per keyframe)
         # (only those not in the graph yet: keyframes within the look-ahead before k_from on)
         i_lo = 0 if k_from == 0 else int(np.searchsorted(prob.kf_t, prob.kf_t[k_from - 1] - t_look - 1e-6))
         aid = i_lo + np.flatnonzero(prob.aiding[i_lo:])
@@ -203,7 +204,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             iron.use_problem(prob)
         timings["online_build_s"] = timings.get("online_build_s", 0.0) + time.perf_counter() - t_b
 
-    gb = ahrs = grav = mag = due = pending = rest_due = dR_all = dt_kf = dQ = None
+    gb = ahrs = grav = mag = due = due_first = pending = rest_due = dR_all = dt_kf = dQ = None
     kf_t = mag_norm = gyr_norm = bias_of_kf = ahead_due = ahead_lo = ahead_hi = slam_kf = slam_known_t = None
     prob, final = yield None  # the caller's first problem (OnlineGraph.advance)
     build(0, final)
@@ -334,7 +335,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         the gyro's prediction from the last solved one (the rest of its record in bulk:
         :func:`flush_predicted`)."""
         rec_R[k] = window[k]
-        rec_turn[k] = iron.turn if iron is not None else 0.0
+        if iron is not None:  # (else 0, as the records were grown)
+            rec_turn[k] = iron.turn
         predicted.append(k)
 
     def flush_predicted():
@@ -363,7 +365,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         for i in keys:
             rec_R[i] = src.atRot3(X(i)).matrix()
             rec_b[i] = np.asarray(src.atPoint3(B(bias_of_kf[i])))
-        rec_turn[keys] = iron.turn if iron is not None else 0.0
+        if iron is not None:  # (else 0, as the records were grown)
+            rec_turn[keys] = iron.turn
         if ac_solved is not None:  # A and C as the solver last estimated them (read once per update)
             rec_A[keys], rec_C[keys] = ac_solved
         if p.covariance:
@@ -442,7 +445,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                 slam_next += 1
         batch.append(k)
         # the first update waits for X_0's aiding factors (before them nothing observes the tilt)
-        scheduled = len(batch) >= every and k >= due[0]
+        scheduled = len(batch) >= every and k >= due_first
         if not fixed_lag:
             scheduled = scheduled or solved_upto < 0  # iSAM2 solves its first keyframe at once
             if not scheduled:  # also the last keyframe: its estimate must not depend on the recording ending
