@@ -174,8 +174,9 @@ def test_camera_rate_heading_walk_from_the_first_link_only_on_camera_rate_poses(
 def test_isam2_at_or_below_the_slam_on_the_camera_rate_run(camera_rate):
     """Issue 30 item 2 on the dev camera-rate run: fg-isam2 over the SLAM's span at or below the
     SLAM (best constant heading). Old code (a stiff SLAM world: the heading follows the SLAM's slow
-    heading error, 0.94° against its 0.74°): 1.350° against 1.259° (1.07x); now 1.233° (0.98x),
-    its heading 0.76°."""
+    heading error, 0.94° against its 0.74°): 1.350° against 1.259° (1.07x); with the camera-rate
+    heading walk 1.233° (0.98x), its heading 0.76°; with the world's tilt held and the SLAM factors
+    following their keys 1.048° (0.83x)."""
     slam = estimators.run("slam", camera_rate, sync="own-time")
     span = (camera_rate.truth.t >= slam.t[0]) & (camera_rate.truth.t <= slam.t[-1])
     ref = metrics.score(slam, camera_rate.truth, span, align_heading=True).total_rmse_deg
