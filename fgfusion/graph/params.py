@@ -173,7 +173,8 @@ class SmootherParams:
     # estimate every this many seconds of keyframes (0: only on the mount's move above). With
     # isam2_partial_relinearize_check=False and wildfire 0 the online solve is then consistent
     # (its X keys and the SLAM factors on them relinearised alike): EuRoC camera run 1 1.939 ->
-    # 1.260 deg at 2 s, but the default's 1.157 is not reached (docs/smoother.md); ~2.5x the CPU
+    # 1.260 deg at 2 s, against the stale-factor default's 1.157 then (docs/smoother.md); ~2.5x the
+    # CPU; online_slam_follow_rad (below) is the cheaper consistent path, 1.048 deg there
     online_slam_relinearize_every_s: float = 0.0
     # full-history iSAM2 with a SLAM stream: a SLAM factor linearised again at the current estimate
     # once one of its keys (X_k, A_j, C_m) that an update touched has moved this far (rad) from
