@@ -108,3 +108,21 @@ def test_no_clock_offset_from_an_unchecked_mount(as_recording):
     first_known = info["time_offset_history"][0][0]
     assert first_known >= info["hand_eye_at_s"], (first_known, info["hand_eye_at_s"])
     assert all(abs(off) < 0.1 for _, off, _, _ in info["time_offset_history"])
+
+
+@pytest.mark.parametrize("interval, expected_s", [("backward", -0.02), ("forward", 0.0)])
+def test_running_clock_offset_after_the_hand_eye(as_recording, interval, expected_s):
+    """The simulator's SLAM has no clock offset; read as a recording the gyro is integrated
+    backward (the real profile's convention, its forward-stamped samples then one IMU period,
+    20 ms, early), forward as the simulator stamps them: the offset the search should find is
+    -20 ms and 0. The old code compared consecutive SLAM samples (10-30 Hz): on this slow motion
+    (minimum-jerk turns, <= 6 deg/s^2, after 20 s of rest whose jitter passed the rate gate) their
+    timing signal is below the SLAM's jitter and the gyro's noise, and it read -58.7 / -18.7 / -31.5
+    ms at 45 / 56 / 65 s (backward) at a claimed sigma of ~2 ms; over 0.5 s intervals -18.7 / -18.8 / -20.3."""
+    p, lookahead, _ = mode_params(as_recording, SmootherParams(gyro_interval=interval), "fixed_lag")
+    info = Problem(as_recording, p, lookahead_s=lookahead).slam_alignment.info
+    hist = info["time_offset_history"]
+    assert len(hist) >= 3 and hist[0][0] >= info["hand_eye_at_s"]
+    worst = max(abs(off - expected_s) for _, off, _, _ in hist)
+    assert worst < 0.004, [(round(tk, 1), round(1e3 * off, 1)) for tk, off, _, _ in hist]
+    assert all(abs(off - expected_s) < 3 * sd for _, off, sd, _ in hist)  # its sigma covers the error

@@ -9,7 +9,13 @@ import numpy as np
 
 from .. import rotations as rot
 from ..types import OrientationTrack
-from .association import TrackInterpolator, as_interpolator, consecutive_pairs, pair_residuals_at_offsets
+from .association import (
+    TrackInterpolator,
+    as_interpolator,
+    consecutive_pairs,
+    lag_pairs,
+    pair_residuals_at_offsets,
+)
 from .result import ClockOffset
 
 log = logging.getLogger(__name__)
@@ -21,7 +27,7 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
                          max_offset_s: float = 0.25, max_pair_s: float = 2.0,
                          min_rate_rad_s: float = np.radians(2.0), around_s: float | None = None,
                          half_width_s: float | None = None, warn: bool = True,
-                         memo: dict | None = None) -> ClockOffset:
+                         memo: dict | None = None, pair_s: float = 0.0) -> ClockOffset:
     """The SLAM-to-IMU clock offset δ (s): the pose the SLAM stamps ``t`` is the body's at IMU
     time ``t + δ`` (Kalibr's ``timeshift_cam_imu`` sign). A 1-D search: δ minimises the summed
     squared angle between the gyro's relative rotations (``rel_ref``, e.g. :func:`gyro_track`)
@@ -32,7 +38,15 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
     ``min_rate_rad_s`` carry no timing information and are left out; the 10 % largest residuals
     at the optimum too (outlier poses: trimmed at the first pass's optimum, then searched again).
 
-    ``sigma_s`` is from the cost's curvature and its residual (a Gauss-Newton variance).
+    ``pair_s``: 0 compares consecutive SLAM samples; > 0 pairs each sample with the first at
+    least ``pair_s`` later (overlapping intervals; :func:`running_time_offset`'s). An interval's
+    timing signal is the change of rate across it (≈ angular acceleration × its length), its
+    noise the SLAM's jitter and the gyro's noise at its two ends, whatever its length: a slowly
+    accelerating motion seen at 10–30 Hz (sim:thesis) is noise-dominated over consecutive samples.
+
+    ``sigma_s`` is from the cost's curvature and its residual (a Gauss-Newton variance), inflated
+    by √(the intervals' mean overlap) when they overlap (``pair_s`` > 0: their residuals share
+    samples; consecutive intervals: 1).
     ``around_s``/``half_width_s``: search only ``around_s ± half_width_s`` (inside the bounds; a
     re-run that starts from an earlier estimate, :func:`running_time_offset`). ``rel_ref``: a
     track, or the caller's :class:`~.association.TrackInterpolator` of it (built once when the
@@ -46,8 +60,8 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
     depend only on the pair, the mount and the grid)."""
     rel_ref = as_interpolator(rel_ref)
     t = slam.t
-    i0, i1 = consecutive_pairs(t, slam.valid & (t >= rel_ref.t0 + max_offset_s)
-                               & (t <= rel_ref.t1 - max_offset_s), max_pair_s)
+    i0, i1 = _intervals(t, slam.valid & (t >= rel_ref.t0 + max_offset_s) & (t <= rel_ref.t1 - max_offset_s),
+                        max_pair_s, pair_s)
     if len(i0) >= 3:
         rate = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) / (t[i1] - t[i0])
         fast = rate >= min_rate_rad_s
@@ -57,7 +71,7 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
                          f"{np.degrees(min_rate_rad_s):.0f}°/s) inside the IMU's span; at least 5 are needed")
     q = slam.quat_wxyz
     q_imu_cam = np.asarray(q_imu_cam, float)
-    stamps = t[i1]  # a pair's key across the calls of one memo: its later sample's stamp
+    stamps = t[i0]  # a pair's key across the calls of one memo: its first sample's stamp (one pair each)
 
     def residuals(d, keep):
         return pair_residuals_at_offsets(rel_ref, t, q, q_imu_cam, d, i0[keep], i1[keep])
@@ -70,7 +84,7 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
             if memo is None:
                 grids[key] = residuals(d, slice(None))
             else:
-                grids[key] = _memo_residuals(memo, (q_imu_cam.tobytes(), key), stamps, residuals, d)
+                grids[key] = _memo_residuals(memo, (q_imu_cam.tobytes(), key, pair_s), stamps, residuals, d)
         return grids[key]
 
     def costs(d, keep, is_coarse=False):
@@ -91,14 +105,30 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
     # at the edge of a narrowed search (not of ±max_offset_s): the offset moved, search it all again
     if at_bound and (lo > -max_offset_s or hi < max_offset_s) and abs(best) < max_offset_s - 1e-9:
         return estimate_time_offset(rel_ref, slam, q_imu_cam, max_offset_s=max_offset_s, max_pair_s=max_pair_s,
-                                    min_rate_rad_s=min_rate_rad_s, warn=warn, memo=memo)
+                                    min_rate_rad_s=min_rate_rad_s, warn=warn, memo=memo, pair_s=pair_s)
     n = int(keep.sum())
     res = float(costs(np.array([best]), keep)[0])
     sigma = float(np.sqrt(2.0 * res / max(n - 1, 1) / curv)) if curv > 0 else float("inf")
+    if pair_s > 0:  # overlapping intervals: how many start, on average, inside one of them
+        a, b = t[i0[keep]], t[i1[keep]]
+        sigma *= float(np.sqrt(np.mean(np.searchsorted(a, b, side="left") - np.arange(len(a)))))
     if at_bound and warn:
         log.warning("time offset: the best offset is at the search bound %+.3f s (the true one may be "
                     "beyond: raise max_offset_s, or give the offset)", best)
     return ClockOffset(float(best), sigma, n, float(np.sqrt(res / n)), at_bound)
+
+
+def _intervals(t: np.ndarray, valid: np.ndarray, max_pair_s: float, pair_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The SLAM intervals the search compares: consecutive valid samples (``pair_s`` 0), or each
+    valid sample with the first valid one at least ``pair_s`` later; at most ``max_pair_s`` long.
+    A pair depends only on samples up to its second: the same in every prefix that holds it."""
+    if pair_s <= 0:
+        return consecutive_pairs(t, valid, max_pair_s)
+    v = np.flatnonzero(valid)
+    a, b = lag_pairs(t[v], pair_s)
+    i0, i1 = v[a], v[b]
+    ok = (t[i1] - t[i0]) <= max_pair_s
+    return i0[ok], i1[ok]
 
 
 def _memo_residuals(memo: dict, key, stamps: np.ndarray, residuals, d: np.ndarray) -> np.ndarray:
@@ -185,7 +215,7 @@ class RunningOffset:
 def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: OrientationTrack, q_imu_cam, *,
                         max_offset_s: float = 0.25, prior_sigma_s: float = 0.05, first_s: float = 1.0,
                         growth: float = 1.25, sigma_floor_s: float = 0.5e-3, min_pairs: int = 30,
-                        max_sigma_s: float = 0.01) -> RunningOffset:
+                        max_sigma_s: float = 0.01, pair_s: float = 0.5) -> RunningOffset:
     """:func:`estimate_time_offset` re-run as SLAM poses arrive (causal): at IMU times
     ``T_j = t_0 + max_offset_s + first_s·growth^j`` (t_0 the SLAM's first stamp), each from the gyro
     up to T_j and the SLAM samples stamped up to ``T_j − max_offset_s`` (so every shifted interval
@@ -198,7 +228,16 @@ def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Ori
     keyframe-rate stream's first estimates from 16 intervals were 0.24 s off at σ 24 ms).
     ``q_imu_cam``: the mount, or a function of T giving the mount known then (None: none yet, no
     estimate at T). ``rel_ref``: a
-    track, or the caller's :class:`~.association.TrackInterpolator` of it."""
+    track, or the caller's :class:`~.association.TrackInterpolator` of it.
+
+    ``pair_s``: on a dense stream (median interval below ``pair_s``/2 in the poses so far) the
+    search compares intervals of at least this length (overlapping, one from each SLAM sample;
+    :func:`estimate_time_offset`); a sparser one, consecutive samples. Over consecutive samples sim:thesis read as a
+    recording (10–30 Hz, 0.2° jitter, minimum-jerk turns of ≤ 6°/s², 20 s of rest whose jitter
+    passes the 2°/s gate) read −58.7 / −18.7 / −31.5 ms at 45 / 56 / 65 s at a claimed σ of 2 ms,
+    the offset there −20 ms (one IMU period: its forward-stamped gyro integrated backward); over
+    0.5 s −18.7 / −18.8 / −20.3 ms. EuRoC's camera-rate runs (20 Hz, brisk) stay within 1 ms of
+    fg-batch's −52.5 ms after 30 s of SLAM (consecutive: 0.1 ms)."""
     mount = q_imu_cam if callable(q_imu_cam) else (lambda T: q_imu_cam)
     t = slam.t
     v = slam.valid
@@ -227,14 +266,17 @@ def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Ori
         if q_T is None:
             continue  # no mount known yet (an unchecked provisional one)
         rel = rel_at.upto(T)
+        # long intervals for a dense stream only: a keyframe-rate one's (EuRoC's ~0.65 s) are that
+        # long already, and merged where shorter its first estimate came 25 s later (too few pairs)
+        ps = pair_s if np.median(np.diff(t[past])) < pair_s / 2 else 0.0
         try:
             if prev is None or prev.sigma_s > 2e-3 or prev.pairs < 100:  # a narrowed search only from a firm one
                 est = estimate_time_offset(rel, slam.subset(past), q_T, max_offset_s=max_offset_s, warn=False,
-                                           memo=memo)
+                                           memo=memo, pair_s=ps)
             else:
                 est = estimate_time_offset(rel, slam.subset(past), q_T, max_offset_s=max_offset_s,
                                            around_s=prev.offset_s, half_width_s=max(0.02, 10 * prev.sigma_s),
-                                           warn=False, memo=memo)
+                                           warn=False, memo=memo, pair_s=ps)
         except ValueError:
             continue  # too few turning intervals yet
         if not np.isfinite(est.sigma_s) or est.at_bound or est.pairs < min_pairs or est.sigma_s > max_sigma_s:
