@@ -20,7 +20,7 @@ KEY_C = gtsam.symbol("c", 0)  # the camera-to-IMU mount (C_0); later C_m carry t
 # the σ (rad) of a drift link whose walk is 0: rigid for the estimate (0.0006°), finite for the solver
 STIFF_LINK_RAD = 1e-5
 FEW_MAG_FACTORS = 8  # mag_factors for up to this many keyframes: plain floats (GraphBuilder._mag_factors_few)
-FEW_SLAM_SAMPLES = 12  # slam_factors for up to this many samples: plain floats (factors.slam_whitened_rows_few)
+FEW_SLAM_SAMPLES = 6  # slam_factors for up to this many samples: plain floats (factors.slam_whitened_rows_few; iSAM2 updates hold 3-6 on sim:thesis, fixed-lag ~9: there numpy costs fewer instructions)
 
 
 def ckey(m: int) -> int:
