@@ -190,22 +190,10 @@ def _mul(a, b):
             a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8]
 
 
-def _mul_t(a, b):
-    """a·bᵀ (nine row-major floats each)."""
+def _transposed(a):
+    """aᵀ (nine row-major floats): with :func:`_mul`, a·bᵀ and aᵀ·b as the same sums in the same order."""
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
-    return [a0 * b0 + a1 * b1 + a2 * b2, a0 * b3 + a1 * b4 + a2 * b5, a0 * b6 + a1 * b7 + a2 * b8,
-            a3 * b0 + a4 * b1 + a5 * b2, a3 * b3 + a4 * b4 + a5 * b5, a3 * b6 + a4 * b7 + a5 * b8,
-            a6 * b0 + a7 * b1 + a8 * b2, a6 * b3 + a7 * b4 + a8 * b5, a6 * b6 + a7 * b7 + a8 * b8]
-
-
-def _t_mul(a, b):
-    """aᵀ·b (nine row-major floats each)."""
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
-    return [a0 * b0 + a3 * b3 + a6 * b6, a0 * b1 + a3 * b4 + a6 * b7, a0 * b2 + a3 * b5 + a6 * b8,
-            a1 * b0 + a4 * b3 + a7 * b6, a1 * b1 + a4 * b4 + a7 * b7, a1 * b2 + a4 * b5 + a7 * b8,
-            a2 * b0 + a5 * b3 + a8 * b6, a2 * b1 + a5 * b4 + a8 * b7, a2 * b2 + a5 * b5 + a8 * b8]
+    return [a0, a3, a6, a1, a4, a7, a2, a5, a8]
 
 
 def slam_whitened_rows_few(X, dR, A, C, Z, W, huber_k: float):
@@ -220,8 +208,8 @@ def slam_whitened_rows_few(X, dR, A, C, Z, W, huber_k: float):
     out = []
     for x, d, a, c, z, w in zip(X, dR, A, C, Z, W):
         q = _mul(d, c)
-        mh = _mul(_t_mul(a, x), q)
-        e = _t_mul(z, mh)
+        mh = _mul(_mul(_transposed(a), x), q)
+        e = _mul(_transposed(z), mh)
         # the rotation vector of e (rotations.log_matrix)
         cth = min(max(0.5 * (e[0] + e[4] + e[8] - 1.0), -1.0), 1.0)
         th = math.acos(cth)
@@ -249,8 +237,8 @@ def slam_whitened_rows_few(X, dR, A, C, Z, W, huber_k: float):
               hz + cxy, dd + cj * ry * ry, -hx + cyz,
               -hy + cxz, hx + cyz, dd + cj * rz * rz]
         wj = _mul(ww, ji)
-        bx = _mul_t(wj, q)
-        ba = [-v for v in _mul_t(wj, mh)]
+        bx = _mul(wj, _transposed(q))
+        ba = [-v for v in _mul(wj, _transposed(mh))]
         out.append((bx, ba, wj, [-(hw * wr0), -(hw * wr1), -(hw * wr2)]))
     return out
 
