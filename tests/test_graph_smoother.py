@@ -8,7 +8,8 @@ import pytest
 
 from fgfusion import estimators, metrics
 from fgfusion import rotations as rot
-from fgfusion.graph import SmootherParams, smooth
+from fgfusion.graph import SmootherParams, online, smooth
+from fgfusion.graph.problem import Problem
 from fgfusion.sim.thesis import simulate_thesis
 from fgfusion.types import ImuData, OrientationTrack, Sequence
 
@@ -444,3 +445,22 @@ def test_isam2_keyframes_between_its_solves_carry_the_gyro_prediction():
     solved = [k for k in range(4, K - 1, 4)]
     grow = [np.trace(cov[k]) / np.trace(D[k - 1].T @ cov[k - 1] @ D[k - 1]) for k in solved]
     assert np.median(grow) < 1.0
+
+
+def test_fixed_lag_with_no_look_ahead_is_windowed_in_problem_and_loop_alike():
+    """Whether a run is windowed is decided once, from the mode (params.windowed_mode): fixed-lag with
+    ``lookahead_s=0`` is windowed (no full-history SLAM follow) in what ``Problem`` reports as in what the
+    online loop does; failed before (Problem decided it from the look-ahead, took the run for iSAM2 and
+    reported the follow threshold the loop did not apply)."""
+    seq = _short(5)
+    p = SmootherParams(keyframe_every=10, covariance=False, lookahead_s=0.0, online_slam_follow_rad=0.01)
+    r = smooth(seq, p, "fixed_lag")
+    assert r.info["slam_regime"]["follow_rad"] == 0.0 and r.params.online_slam_follow_rad == 0.0
+    assert smooth(seq, p, "isam2").info["slam_regime"]["follow_rad"] == 0.01  # full-history iSAM2 follows
+    prob = Problem(seq, p.resolved(seq, online=True, windowed=True), lookahead_s=0.0, mode="fixed_lag")
+    assert prob.mode == "fixed_lag" and prob.windowed
+    assert Problem(seq, p, lookahead_s=0.0).mode == "isam2"  # (no mode given: from the look-ahead, as before)
+    with pytest.raises(ValueError, match="mode"):
+        online._online(prob, "isam2", {})  # a loop told another mode than its problem's
+    with pytest.raises(ValueError, match="lookahead_s"):
+        Problem(seq, p, lookahead_s=None, mode="fixed_lag")

@@ -221,7 +221,7 @@ class LiveGraph:
         idx = np.arange(self.n)
         seq = self._seq(idx, self._mag[idx] if self._has_mag else None)
         self.p, self.look, _ = mode_params(seq, self.params, self.mode)
-        prob = Problem(seq, self.p, lookahead_s=self.look)  # the resolved profile and the characterisation
+        prob = Problem(seq, self.p, lookahead_s=self.look, mode=self.mode)  # the resolved profile and the characterisation
         self.pr, self.bias0, self.char = prob.p, prob.bias_rest.copy(), prob.char
         self._dt_nom = prob.dt_nominal  # the rest's median period (keyframe_indices' dt)
         if self.pr.keyframe_every:
@@ -292,6 +292,7 @@ class LiveGraph:
         # (only the keyframes to be written below are measured: those not final yet and the last)
         first_written = float(kf.kf_t[min(self._final, kf.n_kf - 1)]) if tail0 else None
         prob = Problem(self._seq(idx, self._mag[idx] if self._has_mag else None), self.pr, lookahead_s=self.look,
+                       mode=self.mode,
                        char=self.char, origin_t=0.0, mag_delay_track=self._delay_track(tail0),
                        known_interval_q=known, prepare_from_t=first_written,
                        gravity_sums=self.gravity_sums, offsets=(tail0, g if tail0 else 0))

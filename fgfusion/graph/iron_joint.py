@@ -466,7 +466,7 @@ def _joint_solve(prob, plain: dict, timings: dict) -> dict:
     # after 12 — and changed no figure on 26/32/33/35/36 to 0.001 deg, at 1.5-3.5 s of the joint
     # path's cost)
     prob_imu = Problem(prob.seq, replace(p, use_mag=False, n_outer=1, lm_max_iterations=min(int(p.lm_max_iterations), 10)),
-                       lookahead_s=prob.lookahead_s, char=prob.char, cache=prob.cache)  # (prepared once)
+                       lookahead_s=prob.lookahead_s, char=prob.char, cache=prob.cache, mode=prob.mode)  # (prepared once)
     q, _, _ = _plain_track(prob_imu, _batch(prob_imu, {}))
     pre = estimators.calibrate(prob.seq, attitude=OrientationTrack(prob.t, q, frame=prob.seq.nav_frame),
                                attitude_source="IMU-only factor graph", field_uT=p.mag_field_uT)

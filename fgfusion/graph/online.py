@@ -80,10 +80,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
     the problem it holds and is sent ``(problem, final)``, the next (a longer recording's)."""
     p = prob.p
     K = prob.n_kf
+    if mode != prob.mode:
+        raise ValueError(f"online loop: mode {mode!r}, but its problem was prepared for {prob.mode!r} "
+                         "(Problem(..., mode=))")
     fixed_lag = mode == "fixed_lag"
     # iSAM2 with a bounded history: the fixed-lag smoother's marginalisation, but each state
-    # reported when first solved (causal)
-    windowed = fixed_lag or p.isam2_history_s is not None
+    # reported when first solved (causal); decided once, in Problem (params.windowed_mode)
+    windowed = prob.windowed
     lag = float(p.lag_s if fixed_lag else (p.isam2_history_s or 0.0))
     thr = gtsam.ISAM2ThresholdMap()
     base = float(p.isam2_relinearize_threshold)

@@ -437,6 +437,14 @@ class SlamRegime:
         return out
 
 
+def windowed_mode(mode: str, p: SmootherParams) -> bool:
+    """Whether ``mode`` ("batch", "isam2", "fixed_lag") runs windowed — a fixed-lag window that
+    marginalises (fixed-lag; iSAM2 with ``isam2_history_s``): one constant camera mount, no drift
+    chain, no full-history SLAM follow. The one place that decides it (smoother.mode_params, Problem,
+    the online loop read it)."""
+    return mode == "fixed_lag" or (mode == "isam2" and p.isam2_history_s is not None)
+
+
 def resolve_slam_regime(p: SmootherParams, *, online: bool, windowed: bool, links: int = 0,
                         pose_interval_s: float | None = None) -> SlamRegime:
     """The camera-rate regime of a run with resolved parameters ``p`` (:meth:`SmootherParams.resolved`):

@@ -33,7 +33,14 @@ from ..sequence_setup import (
 from ..types import Sequence
 from . import factors as fx
 from . import handeye
-from .params import Characterisation, SmootherParams, characterise, declination_rad, resolve_slam_regime
+from .params import (
+    Characterisation,
+    SmootherParams,
+    characterise,
+    declination_rad,
+    resolve_slam_regime,
+    windowed_mode,
+)
 from .preintegration import Preintegrated, preintegrate
 
 log = logging.getLogger(__name__)
@@ -159,9 +166,13 @@ class Problem:
                  char: Characterisation | None = None, origin_t: float | None = None,
                  cache: ContentCache | None = None, mag_delay_track: np.ndarray | None = None,
                  known_interval_q: np.ndarray | None = None, prepare_from_t: float | None = None,
-                 gravity_sums: GravitySums | None = None, offsets: tuple[int, int] = (0, 0)):
+                 gravity_sums: GravitySums | None = None, offsets: tuple[int, int] = (0, 0),
+                 mode: str | None = None):
         # how far past t_k the measurements of X_k's factors may reach: None (batch: the whole
         # sequence), 0 (iSAM2: causal, no sample after t_k), > 0 (fixed-lag: within its lag);
+        # ``mode``: the solver's ("batch", "isam2", "fixed_lag"; None: the look-ahead's — None batch,
+        # 0 iSAM2, > 0 fixed-lag), whether windowed decided from it (params.windowed_mode), the online
+        # loop reads both;
         # ``cache``: the caller's, for what every mode computes alike per recording (the
         # magnetometer's running delay estimate)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
@@ -169,13 +180,17 @@ class Problem:
         # from this one (graph/iron_joint's IMU-only graph: cache=prob.cache) prepares the stream once
         self.cache = cache if cache is not None else ContentCache(1)
         self._cache_given = cache is not None
-        # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they
-        # differ, the windowed modes' as smoother.mode_params tells them, here from the look-ahead:
-        # > 0 is fixed-lag's, 0 iSAM2's (windowed with isam2_history_s)
         look = self.lookahead_s
-        # (the windowed modes, decided here once: the profile's defaults and the camera-rate regime read it)
-        self._windowed = look is not None and (look > 0 or p.isam2_history_s is not None)
-        p = p.resolved(seq, online=look is not None, windowed=self._windowed)
+        if mode is None:
+            mode = "batch" if look is None else ("fixed_lag" if look > 0 else "isam2")
+        elif mode not in ("batch", "isam2", "fixed_lag") or (mode == "batch") != (look is None):
+            raise ValueError(f"{seq.name}: mode {mode!r} with lookahead_s {look}: batch reads the whole sequence "
+                             "(lookahead_s None), the online modes 'isam2' and 'fixed_lag' a look-ahead ≥ 0")
+        self.mode = mode
+        # the profile's defaults ("auto": "real" unless meta holds "sim"), the online modes' where they
+        # differ, the windowed modes' (the camera-rate regime reads it too)
+        self.windowed = windowed_mode(mode, p)
+        p = p.resolved(seq, online=look is not None, windowed=self.windowed)
         self.seq, self.p = seq, p
         imu = seq.imu
         # the integrator steps [t_i, t_{i+1}] with self.gyr[i] (forward); a backward recording's
@@ -775,7 +790,7 @@ class Problem:
                     known = self.slam_known_t <= self.slam_known_t[first]
                 dt = np.diff(ts[known])
                 interval = float(np.median(dt)) if len(dt) >= 2 else None
-        self.slam_regime = resolve_slam_regime(self.p, online=self.lookahead_s is not None, windowed=self._windowed,
+        self.slam_regime = resolve_slam_regime(self.p, online=self.lookahead_s is not None, windowed=self.windowed,
                                                links=links, pose_interval_s=interval)
         self.slam_camera_rate = self.slam_regime.camera_rate
         self.bias_walk = self.slam_regime.bias_walk_rad_s_per_sqrt_s

@@ -44,7 +44,7 @@ from .builder import KEY_A, KEY_C, _bias_per_kf, _inclination, _rot_matrices, ak
 from .iron_joint import theta_to_calibration
 from .iron_online import to_nav_frame
 from .online import _online
-from .params import Characterisation, SmootherParams, default_lookahead_s
+from .params import Characterisation, SmootherParams, default_lookahead_s, windowed_mode
 from .problem import Problem
 
 log = logging.getLogger(__name__)
@@ -93,7 +93,7 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
     rest window (s) or None): shared by :func:`smooth` and the live graph
     (``fgfusion.device.live_graph``)."""
     drift = params.slam_drift_rad_per_sqrt_s
-    windowed = mode == "fixed_lag" or (mode == "isam2" and params.isam2_history_s is not None)
+    windowed = windowed_mode(mode, params)
     if windowed and drift:
         # GTSAM 4.3's IncrementalFixedLagSmoother fails on the marginalised drift chain
         # ("Requested to eliminate a key that is not in the factors", borglab/gtsam#1752): the
@@ -145,7 +145,7 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
     timings: dict = {}
     t0 = time.perf_counter()
     params, look, prep_s = mode_params(sequence, params, mode)
-    prob = Problem(sequence, params, lookahead_s=look, cache=cache)
+    prob = Problem(sequence, params, lookahead_s=look, cache=cache, mode=mode)
     timings["prepare_s"] = time.perf_counter() - t0
     K = prob.n_kf
     A_hist = C_hist = None
