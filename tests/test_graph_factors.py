@@ -536,3 +536,35 @@ def test_slam_whitening_is_the_inverse_cholesky_factor_bit_for_bit_where_diagona
     assert np.array_equal(Wf, np.linalg.inv(np.linalg.cholesky(full)))
     for Ws, S in ((W, diag), (Wf, full)):
         assert np.allclose(Ws @ S @ np.swapaxes(Ws, 1, 2), np.eye(3), atol=1e-10)
+
+
+def test_slam_whitening_refuses_a_covariance_that_is_not_positive_definite():
+    """A Σ with an exactly-zero variance (or a singular full Σ) has no whitening: a clear error naming
+    what and the sample, where the diagonal path gave inf (and LAPACK's Cholesky an unnamed error)
+    before; failed before."""
+    from fgfusion.graph.problem import whitening
+
+    diag = np.broadcast_to(np.diag([1e-6, 2e-6, 3e-6]), (5, 3, 3)).copy()
+    diag[3, 1, 1] = 0.0
+    with pytest.raises(ValueError, match=r"SLAM pose covariance: not positive definite at sample 13: variances \[1e-06, 0\.0, 3e-06\]"):
+        whitening(diag, label="SLAM pose covariance", index=np.arange(10, 15))
+    full = np.broadcast_to(np.diag([1e-6, 2e-6, 3e-6]), (5, 3, 3)).copy()
+    full[2] = np.outer([1e-3, 2e-3, 0.0], [1e-3, 2e-3, 0.0]) + np.diag([0.0, 0.0, 1e-6])  # rank 2
+    with pytest.raises(ValueError, match="Σ: not positive definite at sample 2: "):
+        whitening(full, label="Σ")
+
+
+def test_a_slam_pose_reported_exact_with_no_floor_is_refused_naming_the_sample():
+    """slam_floor_rad=0 and a reported variance of exactly 0: smooth says which field and which pose
+    (it solved with an infinite weight before: failed before); the default floor makes it finite."""
+    from fgfusion.graph import SmootherParams, smooth
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(5, rest_s=4.0, segment_s=4.0)
+    cov = seq.slam.cov.copy()
+    cov[40, 2, 2] = 0.0
+    seq.slam.cov = cov
+    with pytest.raises(ValueError, match=r"slam\.cov .*slam_floor_rad.*sample 40 \(t = "):
+        smooth(seq, SmootherParams(keyframe_every=10, covariance=False, slam_floor_rad=0.0), "batch")
+    r = smooth(seq, SmootherParams(keyframe_every=10, covariance=False), "batch")
+    assert np.isfinite(r.track.quat_wxyz).all()

@@ -763,7 +763,11 @@ class Problem:
             w = (self.gyr[j] - self.bias_rest) @ fx.mat(al.q_imu_cam_wxyz)  # rows: (Cᵀω)ᵀ
             sd = al.time_offset_sigma_track[ok]
             cov += (sd**2)[:, None, None] * np.einsum("ni,nj->nij", w, w)
-        self.slam_W = whitening(cov)
+        what = ("slam.cov (as reported)" if self.p.slam_cov == "reported" and slam.cov is not None
+                else "the SLAM's jitter at rest (slam_cov)")
+        self.slam_W = whitening(cov, label=f"{self.seq.name}: {what} + slam_floor_rad² ({self.p.slam_floor_rad:g} rad)"
+                                + (" + the clock offset's" if al.time_offset_sigma_track is not None else ""),
+                                index=self.slam_idx, t=slam.t[ok])
         self.slam_dR_from_bias(self.bias_rest)
         self._resolve_slam_regime(np.unique(self.slam_drift_key))
         self.slam_heading_walk = self._slam_heading_walk(np.asarray(al.q_imu_cam_wxyz, float))
@@ -974,18 +978,42 @@ class Problem:
         return handeye.initial_alignment(self, Xk, upto_t, segments, mount_required, tilts)
 
 
-def whitening(cov: np.ndarray) -> np.ndarray:
+def whitening(cov: np.ndarray, label: str = "covariance", index: np.ndarray | None = None,
+              t: np.ndarray | None = None) -> np.ndarray:
     """W with W Σ Wᵀ = I for each Σ of ``cov`` (n, 3, 3): the inverse of its Cholesky factor.
     Where every Σ is diagonal (the rest's jitter with no clock-offset term: the simulator's poses)
     W = diag(1/√σ²), the numbers LAPACK's Cholesky and inverse give there, without their
-    per-matrix calls (6 M instructions for sim:thesis's 954 poses)."""
+    per-matrix calls (6 M instructions for sim:thesis's 954 poses). A Σ that is not positive
+    definite (a variance of exactly 0: W would be infinite) is refused, naming ``label`` and the
+    sample (``index``: each row's sample number, default the row; ``t``: each row's time, s)."""
     cov = np.asarray(cov, float)
     if (cov[:, [0, 0, 1, 1, 2, 2], [1, 2, 0, 2, 0, 1]] == 0.0).all():
+        var = np.diagonal(cov, axis1=1, axis2=2)
+        bad = ~(var > 0.0).all(axis=1)
+        if bad.any():
+            _not_positive_definite(cov, int(np.flatnonzero(bad)[0]), label, index, t)
         W = np.zeros_like(cov)
         for i in range(3):
-            W[:, i, i] = 1.0 / np.sqrt(cov[:, i, i])
+            W[:, i, i] = 1.0 / np.sqrt(var[:, i])
         return W
-    return np.linalg.inv(np.linalg.cholesky(cov))
+    try:
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        for r in range(len(cov)):  # (the error path only: which one)
+            try:
+                np.linalg.cholesky(cov[r])
+            except np.linalg.LinAlgError:
+                _not_positive_definite(cov, r, label, index, t)
+        raise
+    return np.linalg.inv(L)
+
+
+def _not_positive_definite(cov: np.ndarray, r: int, label: str, index: np.ndarray | None,
+                           t: np.ndarray | None) -> None:
+    at = f"sample {r if index is None else int(index[r])}" + ("" if t is None else f" (t = {float(t[r]):.3f} s)")
+    raise ValueError(f"{label}: not positive definite at {at}: variances {np.diagonal(cov[r]).tolist()} rad², "
+                     f"eigenvalues {np.linalg.eigvalsh(cov[r]).tolist()}; a pose needs an uncertainty > 0 "
+                     "about every axis")
 
 
 def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
