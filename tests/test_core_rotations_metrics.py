@@ -195,3 +195,30 @@ def test_z_rotation_matrix_matches_scipy_and_the_quaternion():
     np.testing.assert_allclose(rot.z_rotation_matrix(a), Rotation.from_euler("z", a[:, None]).as_matrix(), atol=1e-15)
     np.testing.assert_allclose(rot.z_rotation_matrix(0.7), rot.to_matrix(rot.z_rotation(0.7)), atol=1e-15)
     assert rot.z_rotation_matrix(0.7).shape == (3, 3)
+
+
+def test_from_matrix_skips_scipys_checks_only_where_they_pass():
+    """rot.from_matrix equals scipy's validated from_matrix bit for bit: on orthonormal matrices
+    (where it skips the checks), on matrices off by more than scipy's tolerance (scipy orthonormalises
+    them by an SVD: the fast path must not be taken), a lone matrix, none; and it still refuses a
+    left-handed one as scipy does."""
+    rng = np.random.default_rng(5)
+    good = Rotation.random(50, random_state=rng).as_matrix()
+    prods = good @ good[::-1] @ good  # products of rotations: round-off away from orthonormal
+    off = good + 2e-11 * rng.standard_normal(good.shape)  # outside scipy's 1e-12: SVD'd
+    near = good + 2e-15 * rng.standard_normal(good.shape)
+    mixed = np.concatenate([good[:3], off[:1], good[3:5]])
+
+    def scipy_q(m):
+        return rot.canonical(rot.xyzw_to_wxyz(Rotation.from_matrix(m).as_quat()))
+
+    unchecked = rot.canonical(rot.xyzw_to_wxyz(Rotation.from_matrix(off, assume_valid=True).as_quat()))
+    assert not np.array_equal(unchecked, scipy_q(off))  # (where the checks fail, skipping them would differ)
+    for m in (good, prods, off, near, mixed, good[0], good[:1]):
+        assert np.array_equal(rot.from_matrix(m), scipy_q(m))
+    assert rot._orthonormal(good) and rot._orthonormal(prods) and rot._orthonormal(near)
+    assert not rot._orthonormal(off) and not rot._orthonormal(mixed)
+    assert not rot._orthonormal(np.full((3, 3), np.nan)) and not rot._orthonormal(-good[:2])
+    assert rot.from_matrix(np.zeros((0, 3, 3))).shape == (0, 4)
+    with pytest.raises(ValueError, match="determinant"):
+        rot.from_matrix(-good[0])
