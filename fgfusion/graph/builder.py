@@ -125,11 +125,15 @@ class GraphBuilder:
     def mount_prior(self, key: int, R: np.ndarray) -> gtsam.PriorFactorRot3:
         """C_0's prior at ``R``: ``slam_known_mount_sigma_rad`` where the mount is known (the poses
         are of the IMU body, or the calibration's: ``camera_to_imu`` resolved "identity" / "known"),
-        else the loose ``align_prior_sigma_rad`` of an estimated one. A loose C beside a level A
-        leaves a near-null direction (C about the body's vertical against the heading) while the
-        SLAM has turned little: at its join on EuRoC keyframe run 0 fg-isam2's C went 12° off."""
-        s = float(self.prob.p.slam_known_mount_sigma_rad or 0.0)
-        if s > 0 and self.prob.slam_alignment.camera_to_imu in ("identity", "known"):
+        ``slam_hand_eye_mount_sigma_rad`` where it is estimated (the windowed modes: the hand-eye on
+        the poses before the join, which they cannot attach), else (0) the loose
+        ``align_prior_sigma_rad``. A loose C beside a level A leaves a near-null direction (C about
+        the body's vertical against the heading) while the SLAM has turned little: at its join on
+        EuRoC keyframe run 0 fg-isam2's C went 12° off; sim:thesis seed 2's fg-fixed-lag C 16°."""
+        p, how = self.prob.p, self.prob.slam_alignment.camera_to_imu
+        s = float((p.slam_known_mount_sigma_rad if how in ("identity", "known") else
+                   p.slam_hand_eye_mount_sigma_rad if how == "estimated" else 0.0) or 0.0)
+        if s > 0:
             return gtsam.PriorFactorRot3(key, fx.rot3(R), gtsam.noiseModel.Isotropic.Sigma(3, s))
         return self.align_prior(key, R)
 

@@ -35,6 +35,15 @@ SLAM_DRIFT_DEFAULT = {"full_history": 0.05 * DEG, "windowed": 0.0}
 # chain, absorbs the SLAM's slow excursions (held at 1°, fixed-lag lost 0.4-0.7°: docs/smoother.md)
 SLAM_WORLD_TILT_DEFAULT = {"full_history": 0.03 * DEG, "windowed": 0.03 * DEG}
 SLAM_KNOWN_MOUNT_DEFAULT = {"full_history": 1.0 * DEG, "windowed": 0.0}
+# slam_hand_eye_mount_sigma_rad when None, rad: an estimated mount's C_0 prior at the hand-eye on what
+# is known at the join, in the windowed modes only — the poses before the join cannot be attached there
+# (their keyframes are marginalised), so the prior carries what the hand-eye fitted on them; with the
+# loose align_prior_sigma_rad alone, motion about one body axis after the join left C's component about
+# it held only against A's heading (sim:thesis seed 2: fg-fixed-lag's C 16° off by the end, attitude
+# unchanged). 5°: the hand-eye at the join is 0.8-2.4° off (sim:thesis, EuRoC camera run 1); seeds 0-4
+# fg-fixed-lag 0.2005 -> 0.2005°, C at the end 6.0 -> 1.2° mean (2° / 1°: 0.2005 / 0.2004, C 1.0°);
+# batch and full-history iSAM2 attach every pose: the loose prior (0)
+SLAM_HAND_EYE_MOUNT_DEFAULT = {"full_history": 0.0, "windowed": 5.0 * DEG}
 
 
 @dataclass
@@ -207,6 +216,10 @@ class SmootherParams:
     # C_0's prior σ (rad) instead of align_prior_sigma_rad's; 0: the loose prior; None:
     # SLAM_KNOWN_MOUNT_DEFAULT (by mode)
     slam_known_mount_sigma_rad: float | None = None
+    # an estimated mount (camera_to_imu resolved "estimated"): C_0's prior σ (rad) at the hand-eye on what
+    # is known when the poses join, instead of align_prior_sigma_rad's; 0: the loose prior; None:
+    # SLAM_HAND_EYE_MOUNT_DEFAULT (by mode: 5° in the windowed modes, 0 elsewhere)
+    slam_hand_eye_mount_sigma_rad: float | None = None
     # --- solvers
     n_outer: int = 3                        # batch: whole LM passes re-linearising the linearised factors (at most; after the single steps)
     # batch: no further re-linearisation once a pass moved no keyframe's rotation by more than this
@@ -285,7 +298,8 @@ class SmootherParams:
         if self.slam_drift_rad_per_sqrt_s is None:
             vals["slam_drift_rad_per_sqrt_s"] = SLAM_DRIFT_DEFAULT["windowed" if windowed else "full_history"]
         for name, default in (("slam_world_tilt_sigma_rad", SLAM_WORLD_TILT_DEFAULT),
-                              ("slam_known_mount_sigma_rad", SLAM_KNOWN_MOUNT_DEFAULT)):
+                              ("slam_known_mount_sigma_rad", SLAM_KNOWN_MOUNT_DEFAULT),
+                              ("slam_hand_eye_mount_sigma_rad", SLAM_HAND_EYE_MOUNT_DEFAULT)):
             if getattr(self, name) is None:
                 vals[name] = default["windowed" if windowed else "full_history"]
         if not vals and prof == self.profile:
@@ -349,7 +363,7 @@ class SmootherParams:
         if w is not None and w not in HEADING_WALK_RULES and (isinstance(w, str) or not w >= 0):
             raise ValueError(f"slam_heading_walk_rad_per_sqrt_s: expected 'estimate', 'camera-rate' or >= 0 rad/√s, "
                              f"got {w!r}")
-        for k in ("slam_world_tilt_sigma_rad", "slam_known_mount_sigma_rad"):
+        for k in ("slam_world_tilt_sigma_rad", "slam_known_mount_sigma_rad", "slam_hand_eye_mount_sigma_rad"):
             v = getattr(self, k)
             if v is not None and not v >= 0:
                 raise ValueError(f"{k}: expected >= 0 rad (0: off) or None (by mode), got {v}")
