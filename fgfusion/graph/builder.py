@@ -331,6 +331,44 @@ class GraphBuilder:
             return fx.stacked_linear_factors(self.slam_keys[ss], blocks, b, lin_values, runs)
         return fx.linear_factors(self.slam_keys[ss], blocks, b, lin_values)
 
+    def slam_alignment_factors(self, ss: np.ndarray, Xk: np.ndarray, As: dict, Cs: dict,
+                               lin_values: gtsam.Values, runs=None) -> list:
+        """SLAM samples ``ss`` as factors on their alignment keys alone (A_j, C_m), each sample's
+        keyframe held at ``Xk`` (len(ss), 3, 3): :meth:`slam_factors`' whitened, Huber-weighted rows
+        at the same point without the X block (the residual's Jacobians in A and C do not depend
+        on which keys are free). ``runs``: where in ``ss`` each factor's samples start (they share
+        one drift key, hence one A_j and one C_m); None: a factor per run of one drift key.
+        ``lin_values`` holds the A and C keys. Full-history iSAM2's backlog at the SLAM's join
+        (online.py): the samples of keyframes estimated long before inform A and C without
+        re-eliminating the history they lie on."""
+        prob = self.prob
+        ss = np.asarray(ss, int)
+        dkey, mkey = prob.slam_drift_key[ss], prob.slam_mount_key[ss]
+        uk, inv = np.unique(dkey, return_inverse=True)
+        A = np.array([As[int(j)] for j in uk])[inv]
+        um, inv = np.unique(mkey, return_inverse=True)
+        C = np.array([Cs[int(m)] for m in um])[inv]
+        _, blocks, b = fx.slam_whitened_system(Xk, prob.slam_dR[ss], A, C, prob.slam_Z[ss], prob.slam_W[ss],
+                                               prob.p.slam_huber_k)
+        if runs is None:
+            runs = self.slam_alignment_runs(ss)
+        bounds = np.append(np.asarray(runs, int), len(ss)).tolist()
+        keys = self.slam_keys[ss][:, 1:].tolist()
+        out = []
+        for s0, s1 in zip(bounds[:-1], bounds[1:]):
+            n = 3 * (s1 - s0)
+            ka, kc = keys[s0]
+            jf = gtsam.JacobianFactor(ka, blocks[1][s0:s1].reshape(n, 3), kc, blocks[2][s0:s1].reshape(n, 3),
+                                      b[s0:s1].reshape(n), fx.unit_noise(n))
+            out.append(gtsam.LinearContainerFactor(jf, lin_values))
+        return out
+
+    def slam_alignment_runs(self, ss: np.ndarray) -> np.ndarray:
+        """Where in ``ss`` (SLAM samples in time order) each run of one drift key starts (one
+        :meth:`slam_alignment_factors` factor's keys)."""
+        dk = self.prob.slam_drift_key[np.asarray(ss, int)]
+        return np.flatnonzero(np.r_[True, dk[1:] != dk[:-1]])
+
     def slam_runs(self, ss: np.ndarray) -> np.ndarray:
         """Where in ``ss`` (SLAM samples in time order) each run of samples of one keyframe and
         drift key (one factor's keys: a drift key has one mount key) starts."""

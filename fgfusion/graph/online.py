@@ -400,6 +400,37 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     D = dR_all[i - 1]
                     rec_cov[i] = D.T @ rec_cov[i - 1] @ D + dQ[i - 1]
 
+    # (full-history iSAM2) the SLAM's backlog at its join: the samples of keyframes solved more than
+    # this long before the join's keyframe enter on A and C alone (held_backlog)
+    backlog_s = None if p.online_slam_backlog_s is None else float(p.online_slam_backlog_s)
+    join_info: dict = {}  # the join's update: samples held on A and C, variables re-eliminated (info)
+
+    def held_backlog(ss):
+        """The join's SLAM samples ``ss`` less those of keyframes the solver estimated more than
+        ``backlog_s`` before t_k, which are added here as factors on their A_j and C_m alone, each
+        keyframe held at the solver's estimate now (what is known now: causal). On its keyframe each
+        would make the join's update re-eliminate the whole history with A and C in every
+        separator (iSAM2's batch step); the keyframes' records are made already, what their samples
+        still tell is the alignment (sim:thesis seeds 0-4: docs/smoother.md). Returns the rest."""
+        kf_s = prob.slam_kf[ss]
+        held = (kf_s <= solved_upto) & (prob.kf_t[kf_s] < kf_t[k] - backlog_s - 1e-9)
+        if not held.any():
+            return ss
+        sh = ss[held]
+        kfs = np.unique(prob.slam_kf[sh]).tolist()
+        # (the full back-substitution's: calculateEstimate's old keys are wildfire-stale by up to
+        # isam2_wildfire_threshold, by how the tree is shaped; once a run, ~0.3 ms on sim:thesis)
+        est = solver.calculateBestEstimate()
+        Xd = dict(zip(kfs, _rot_matrices(est, [X(i) for i in kfs])))
+        join_info["slam_backlog_held"] = len(sh)
+        Xh = np.array([Xd[i] for i in prob.slam_kf[sh].tolist()])
+        runs = gb.slam_alignment_runs(sh) if stack_rows else np.arange(len(sh))
+        bounds = runs.tolist() + [len(sh)]
+        for s0, s1, f in zip(bounds, bounds[1:], gb.slam_alignment_factors(sh, Xh, As, Cs, lin_store, runs=runs)):
+            new_kinds.append((("a", tuple(sh[s0:s1].tolist())), nf.size()))
+            nf.add(f)
+        return ss[~held]
+
     for k in itertools.count():
         while k >= K and not final:  # every keyframe of this problem is in: the caller's next one
             n_rec = (min(window) if window else K) if fixed_lag else K
@@ -522,17 +553,21 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         for f in gb.drift_between(c_last, jc, As[c_last]):
                             nf.add(f)
                         c_last = jc
-                Xs = x_lin(prob.slam_kf[ss])
-                runs = gb.slam_runs(ss) if stack_rows else np.arange(len(ss))
-                bounds = runs.tolist() + [len(ss)]  # (each factor's samples as a slice of the list)
                 if lin_store is not None:  # (this update's keyframes and new A, C: in its new values)
                     lin_store.insert_or_assign(nv)
-                for s0, s1, f in zip(bounds, bounds[1:], gb.slam_factors(ss, Xs, As, Cs, runs=runs, lin_values=lin_store)):
-                    new_kinds.append((("s", tuple(slam_pending[s0:s1])), nf.size()))
-                    nf.add(f)
-                    if follow is not None:
-                        jd, md = int(prob.slam_drift_key[ss[s0]]), int(prob.slam_mount_key[ss[s0]])
-                        new_slam_lin.append((len(new_kinds) - 1, int(prob.slam_kf[ss[s0]]), jd, md, Xs[s0], As[jd], Cs[md]))
+                if lin_store is not None and backlog_s is not None and not was_aligned:
+                    ss = held_backlog(ss)
+                    slam_pending = ss.tolist()
+                if ss.size:
+                    Xs = x_lin(prob.slam_kf[ss])
+                    runs = gb.slam_runs(ss) if stack_rows else np.arange(len(ss))
+                    bounds = runs.tolist() + [len(ss)]  # (each factor's samples as a slice of the list)
+                    for s0, s1, f in zip(bounds, bounds[1:], gb.slam_factors(ss, Xs, As, Cs, runs=runs, lin_values=lin_store)):
+                        new_kinds.append((("s", tuple(slam_pending[s0:s1])), nf.size()))
+                        nf.add(f)
+                        if follow is not None:
+                            jd, md = int(prob.slam_drift_key[ss[s0]]), int(prob.slam_mount_key[ss[s0]])
+                            new_slam_lin.append((len(new_kinds) - 1, int(prob.slam_kf[ss[s0]]), jd, md, Xs[s0], As[jd], Cs[md]))
                 slam_pending = []
             if gauge_to_A:  # the heading gauge, now on A (after the SLAM factors: the slots' order)
                 nf.add(gb.heading_prior(0, As[c_first], key=akey(c_first)))
@@ -581,6 +616,9 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             was_aligned = aligned
             swap = follow.add_stale(gb, prob, view, lin_kinds, lin_slots, nf) if follow is not None else None
             res = solver.update(nf, nv, drop + (swap[0] if swap else []), _newest_last(newest) if backlog else None)
+            if backlog:
+                join_info["slam_join_reeliminated"] = int(res.getVariablesReeliminated())
+                join_info.setdefault("slam_backlog_held", 0)
             if drop:
                 hp_slot = None
             new_idx = list(res.getNewFactorsIndices())
@@ -688,6 +726,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                      "updates": int(um.size), "update_every": int(every),
                      "slam_relinearized_at_s": relins,
                      "slam_factors_followed": follow.n_swapped if follow is not None else 0,
+                     **join_info,
                      # (iSAM2: the factors in its graph, the stacked rows' count of GTSAM objects)
                      "factors": None if windowed else int(solver.getFactorsUnsafe().nrFactors())}}
 
@@ -778,16 +817,21 @@ def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> gtsam.V
     ``newest``: the keys kept at the root (the latest keyframe's). Returns that estimate (None:
     no SLAM factor yet)."""
     pos = [i for i, (kind, _) in enumerate(lin_kinds) if kind == "s"]
-    if not pos:
+    held = [i for i, (kind, _) in enumerate(lin_kinds) if kind == "a"]  # (the backlog's on A and C alone)
+    if not pos and not held:
         return None
     est = solver.calculateEstimate()
-    sk, runs = _slam_runs_of(lin_kinds[i][1] for i in pos)
-    Xk = _rot_matrices(est, [X(int(i)) for i in prob.slam_kf[sk]])
-    As = {int(j): est.atRot3(akey(int(j))).matrix() for j in np.unique(prob.slam_drift_key[sk])}
-    Cs = {int(m): est.atRot3(ckey(int(m))).matrix() for m in np.unique(prob.slam_mount_key[sk])}
     nf = gtsam.NonlinearFactorGraph()
-    for f in gb.slam_factors(sk, Xk, As, Cs, runs=runs, lin_values=est):  # (est holds every point)
-        nf.add(f)
+    for idx, build in ((pos, gb.slam_factors), (held, gb.slam_alignment_factors)):
+        if not idx:
+            continue
+        sk, runs = _slam_runs_of(lin_kinds[i][1] for i in idx)
+        Xk = _rot_matrices(est, [X(int(i)) for i in prob.slam_kf[sk]])
+        As = {int(j): est.atRot3(akey(int(j))).matrix() for j in np.unique(prob.slam_drift_key[sk])}
+        Cs = {int(m): est.atRot3(ckey(int(m))).matrix() for m in np.unique(prob.slam_mount_key[sk])}
+        for f in build(sk, Xk, As, Cs, runs=runs, lin_values=est):  # (est holds every point)
+            nf.add(f)
+    pos = pos + held
     res = solver.update(nf, gtsam.Values(), [lin_slots[i] for i in pos], _newest_last(newest))
     for i, slot in zip(pos, list(res.getNewFactorsIndices())):
         lin_slots[i] = int(slot)
@@ -900,6 +944,17 @@ def _isam2_relinearize(solver, gb, prob, est, lin_indices, lin_slots, aligned, n
     factors of the keyframes the online calibration decided kept as they were built (its field,
     σ or refusal: ``calibrated_used``, keyframe -> (field, extra σ) or None)."""
     calibrated_used = calibrated_used or {}
+    if any(kind == "a" for kind, _ in lin_indices):
+        # the backlog's samples held on A and C alone (online_slam_backlog_s): on their keyframes
+        # again, a factor per keyframe's run as the others (final = batch); their slots removed below
+        expanded = []
+        for kind, g in lin_indices:
+            if kind == "a":
+                bounds = gb.slam_runs(np.array(g, int)).tolist() + [len(g)]
+                expanded += [("s", g[s0:s1]) for s0, s1 in zip(bounds, bounds[1:])]
+            else:
+                expanded.append((kind, g))
+        lin_indices[:] = expanded
     for _ in range(max(1, n_outer - 1)):
         K = prob.n_kf
         Rk = _rot_matrices(est, [X(i) for i in range(K)])

@@ -185,6 +185,13 @@ class SmootherParams:
     # 1.260 deg at 2 s, against the stale-factor default's 1.157 then (docs/smoother.md); ~2.5x the
     # CPU; online_slam_follow_rad (below) is the cheaper consistent path, 1.048 deg there
     online_slam_relinearize_every_s: float = 0.0
+    # full-history iSAM2, the SLAM's backlog when it joins (the samples that arrived before the
+    # alignment was known): those of keyframes within this many seconds before the join's (and any
+    # not solved yet) on their keyframes; the older ones inform A and C only, their keyframes held
+    # at the solver's estimate then (each on its keyframe, they made the join's update re-eliminate
+    # the whole history, A and C in every separator: sim:thesis 13 of a run's 150 ms). None: every
+    # one on its keyframe (the final re-linearisation, isam2_final_relinearize, puts them there)
+    online_slam_backlog_s: float | None = 1.0
     # full-history iSAM2 with a SLAM stream: a SLAM factor linearised again at the current estimate
     # once one of its keys (X_k, A_j, C_m) that an update touched has moved this far (rad) from
     # where the factor was linearised, so that the SLAM factors follow the keys iSAM2 relinearises
@@ -323,6 +330,8 @@ class SmootherParams:
             raise ValueError(f"online_slam_follow_rad: expected None or >= 0 rad (0: off), got {self.online_slam_follow_rad}")
         if self.online_slam_relinearize_every_s < 0:
             raise ValueError(f"online_slam_relinearize_every_s: expected >= 0 (0: off), got {self.online_slam_relinearize_every_s}")
+        if self.online_slam_backlog_s is not None and not self.online_slam_backlog_s >= 0:
+            raise ValueError(f"online_slam_backlog_s: expected None or >= 0 s, got {self.online_slam_backlog_s}")
         if self.profile not in ("auto", "sim", "real"):
             raise ValueError(f"profile: expected 'auto', 'sim' or 'real', got {self.profile!r}")
         for k in ("gravity_kernel", "mag_kernel"):
