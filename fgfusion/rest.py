@@ -14,7 +14,7 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["TIME_TOL_S", "causal_rest", "detect_rest", "rest_samples", "rest_windows", "samples_within"]
+__all__ = ["TIME_TOL_S", "causal_rest", "detect_rest", "rest_mask", "rest_samples", "rest_windows", "samples_within"]
 
 # a sample this close to a window's end is inside it: timestamps are sums or differences of
 # floats (index / rate, less the first stamp), so a sample meant to lie exactly on the boundary
@@ -27,6 +27,12 @@ def samples_within(t: np.ndarray, span_s: float) -> int:
     """How many of the (sorted) times ``t`` lie within ``span_s`` of the first, the boundary
     included up to :data:`TIME_TOL_S`: the same count however the clock was offset."""
     return int(np.searchsorted(t, t[0] + float(span_s) + TIME_TOL_S, side="right"))
+
+
+def rest_mask(t: np.ndarray, rest_s: float) -> np.ndarray:
+    """The samples of the initial rest of ``rest_s`` seconds (the loaders' ``meta["rest_mask"]``): the
+    first :func:`samples_within` of ``t``, as the graph's characterisation and the peers cut it."""
+    return np.arange(len(t)) < samples_within(t, rest_s)
 
 
 def rest_windows(imu: ImuData, window_s: float, max_s: float, use_mag: bool):

@@ -125,3 +125,23 @@ def test_the_graph_and_protocol_rest_windows_do_not_depend_on_where_the_clock_st
         assert characterise(shifted, p).samples == 1001, k
         rest_s, mask = sequence_setup.measured_rest(shifted)
         assert rest_s == 20.0 and mask.sum() == 1001 and mask[:1001].all(), k
+
+
+def test_the_loaders_rest_mask_is_the_graphs_rest_whatever_the_clock_start(tmp_path):
+    """The loaders' ``meta["rest_mask"]`` (EuRoC's truth tilt fix, the benches' rest means) cuts the rest
+    as the graph and the peers do (rest.rest_mask: rest.samples_within, the end included up to
+    TIME_TOL_S). It failed: ``t < t[0] + rest_s`` left out the sample on the end — 1000 of the graph's
+    1001 at a 20 s rest at 50 Hz from 0, and 1000 or 1001 by the counter's start."""
+    from fgfusion.io import csvfile
+
+    n = 1500
+    rng = np.random.default_rng(0)
+    g, a = rng.normal(0, 1e-3, (n, 3)), rng.normal([0, 0, 9.81], 1e-2, (n, 3))
+    for k in (0, 113, 138):
+        t = (np.arange(n) + k) / 50.0
+        p = tmp_path / f"rest{k}.csv"
+        np.savetxt(p, np.column_stack([t, g, a]), delimiter=",", header="time,gx,gy,gz,ax,ay,az", comments="")
+        s = csvfile.load(p, gyr="rad/s", acc="m/s2", rest_s=20.0)[0]
+        mask = s.meta["rest_mask"]
+        assert mask.sum() == rest.samples_within(s.imu.t, 20.0) == 1001 and mask[:1001].all(), k
+        np.testing.assert_array_equal(rest.rest_mask(s.imu.t, 20.0), mask)

@@ -24,7 +24,7 @@ Metadata (``Sequence.meta``):
   ``attached_magnet``, …); ``description`` from the same file;
 * ``rest_s`` — duration of the initial rest (s): the earlier of the first ``movement`` sample and
   the first gyro activity (0.1 s mean of ``|gyr|`` above 0.1 rad/s), minus a 0.5 s margin;
-  ``rest_mask`` (N,) bool marks ``t < rest_s``;
+  ``rest_mask`` (N,) bool marks the first ``rest_s`` seconds (rest.rest_mask: the end included);
 * ``sampling_rate_hz``, ``file``, ``format`` ("hdf5" | "mat"), ``info`` (the file's own text),
   ``body_frame``, ``nav_frame``, ``licence``, ``sensor``, ``mag_unit``.
 """
@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..rest import rest_mask
 from ..types import ImuData, OrientationTrack, Sequence
 from .repair import check_on_invalid, check_units, repair_imu
 
@@ -227,7 +228,7 @@ def load_trial(path, *, trials_info: dict | None = None, on_invalid: str = "mask
         "groups": groups,
         "description": description,
         "rest_s": rest_s,
-        "rest_mask": t < t[0] + rest_s,
+        "rest_mask": rest_mask(t, rest_s),
         "sampling_rate_hz": rate,
         "file": str(path),
         "format": fmt,

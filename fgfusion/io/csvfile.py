@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..rest import rest_mask
 from ..sequence_setup import G  # standard gravity, defined once
 from ..types import ImuData, Sequence
 from .repair import check_on_invalid, check_units, gyro_scale_from_motion, repair_imu
@@ -366,7 +367,7 @@ def load(path, *, columns=None, time: str = "auto", gyr: str = "auto", acc: str 
     from ..rest import detect_rest
 
     rest = float(rest_s) if rest_s is not None else detect_rest(imu)
-    meta = {"rest_s": rest, "rest_mask": imu.t < imu.t[0] + rest, "dataset": "csv", "file": str(path), "columns": mapping, "columns_how": how, "units": units,
+    meta = {"rest_s": rest, "rest_mask": rest_mask(imu.t, rest), "dataset": "csv", "file": str(path), "columns": mapping, "columns_how": how, "units": units,
             "unit_warnings": warnings, "repairs": {"imu": rep.as_dict()}, "malformed_lines": malformed[:10],
             "malformed": len(malformed), "body_frame": frame, "nav_frame": nav, "mag_unit": mag_unit,
             "sampling_rate_hz": imu.rate_hz, "heading_observable": imu.mag is not None}

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import rotations as rot
+from ..rest import rest_mask
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from . import trajectory
 from .repair import check_on_invalid, check_units, repair_imu
@@ -331,12 +332,12 @@ def _camera(mav0: Path, name: str = "cam0", scale: float = 1.0) -> tuple[CameraS
     return cam, {f"{name}_missing": missing, f"{name}_files": [str(f) for f in files]}
 
 
-def _rest_tilt(imu: ImuData, truth: OrientationTrack, rest_mask: np.ndarray):
+def _rest_tilt(imu: ImuData, truth: OrientationTrack, at_rest: np.ndarray):
     """During the initial rest: the body-frame up direction per the accelerometer (mean specific
     force) and per the truth, and the angle between them (deg). None when they do not overlap."""
     from ..metrics import resample
 
-    use = rest_mask & (imu.t >= truth.t[0]) & (imu.t <= truth.t[-1])
+    use = at_rest & (imu.t >= truth.t[0]) & (imu.t <= truth.t[-1])
     if use.sum() < 10:
         return None
     q, _, _ = resample(truth, imu.t[use])
@@ -442,7 +443,7 @@ def load(path, *, camera: bool = True, groundtruth=None, truth_tilt_fix: bool = 
         return [Sequence(imu=None, name=name, nav_frame=NAV_FRAME, truth=truth, meta=meta, camera=cam)]
     rest_s = _rest_duration(imu)
     meta["rest_s"] = rest_s
-    meta["rest_mask"] = imu.t < imu.t[0] + rest_s
+    meta["rest_mask"] = rest_mask(imu.t, rest_s)
     if truth is not None:
         tilt = _rest_tilt(imu, truth, meta["rest_mask"])
         if tilt is not None:

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import rotations as rot
+from ..rest import rest_mask
 from ..types import ImuData, OrientationTrack, Sequence
 from .repair import check_units, repair_imu
 
@@ -168,7 +169,7 @@ def load(path, *, nav: str = "auto", on_invalid: str = "mask", max_mask_s: float
     rest_s = _rest_duration(t, gyr, np.zeros(len(t), bool), 1.0 / float(np.median(d_t)))
     meta = {
         "rest_s": rest_s,
-        "rest_mask": t < t[0] + rest_s,
+        "rest_mask": rest_mask(t, rest_s),
         "dataset": "repoimu",
         "file": str(path),
         "masked_rows": masked,

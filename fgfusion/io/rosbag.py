@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import rotations as rot
+from ..rest import rest_mask
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from .repair import check_on_invalid, check_units, repair_imu
 
@@ -456,7 +457,7 @@ def load(path, *, imu=None, mag=None, slam=None, truth=None, camera=None, camera
 
     rest = float(rest_s) if rest_s is not None else detect_rest(imu_data)
     p = Path(path)
-    meta = {"rest_s": rest, "rest_mask": imu_data.t < imu_data.t[0] + rest, "dataset": "rosbag", "file": str(p), "topics": {"imu": imu_topic, "mag": mag_topic, "truth": truth_topic,
+    meta = {"rest_s": rest, "rest_mask": rest_mask(imu_data.t, rest), "dataset": "rosbag", "file": str(p), "topics": {"imu": imu_topic, "mag": mag_topic, "truth": truth_topic,
                                                             "slam": slam_topic, "camera": cam_topic},
             "stamp_source": stamp_source, "frames": FRAMES_NOTE.format(nav=nav), "body_frame": body,
             "nav_frame": nav, "mag_unit": "uT", "mag_resampled": mag_resampled,
