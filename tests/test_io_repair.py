@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fgfusion import estimators
+from fgfusion import rotations as rot
 from fgfusion.io.repair import repair_imu
 from fgfusion.types import ImuData, Sequence
 
@@ -189,3 +190,28 @@ def test_each_field_repaired_on_its_own():
     # drop: only the rows whose inertial sample is missing go; a missing mag never drops a row
     t3, f3, mask3, rep3 = repair_imu("x", t, {"gyr": gyr, "acc": a, "mag": m}, on_invalid="drop")
     assert len(t3) == len(t) - 3 and rep3.dropped_invalid == 3 and rep3.not_measured == {"mag": 5}
+
+
+def test_gyro_scale_residuals_are_exact_to_round_off_on_a_consistent_log():
+    """The gyro-unit check's residuals (the gravity direction carried by the gyro against the measured
+    one) as rotations.angle_between_vectors (atan2), exact to round-off: on a noise-free log whose gyro
+    integrates to the accelerometer's tilt exactly, 'as read' leaves ~1e-14°. Failed before: the
+    arccos of the unit vectors' dot product read 1.5e-6° there (blind below ~1e-6°)."""
+    from fgfusion.io.repair import gyro_scale_from_motion
+
+    rate, L, nw = 100.0, 50, 12
+    n = 10 + nw * L + 70
+    gyr = np.zeros((n, 3))
+    rng = np.random.default_rng(1)
+    for w in range(nw):  # a tilt in the middle of each 0.5 s window, still at its ends
+        s = 10 + w * L
+        ax = np.append(rng.normal(size=2), 0.0)
+        gyr[s + 10:s + 40] = ax / np.linalg.norm(ax) * np.radians(rng.uniform(20, 40)) * (1 if w % 2 else -1)
+    q = np.tile([1.0, 0, 0, 0], (n, 1))
+    for i in range(n - 1):  # (the check's own integration: exp steps, forward)
+        q[i + 1] = rot.mul(q[i], rot.exp(gyr[i] / rate))
+    acc = rot.rotate(rot.conj(q), np.array([0.0, 0.0, 9.81]))
+    r = gyro_scale_from_motion(np.arange(n) / rate, gyr, acc)
+    assert r["scale"] == "as read" and r["windows"] == nw
+    assert r["residual_deg"]["as read"] < 1e-9, r["residual_deg"]
+    assert r["residual_deg"]["deg/s read as rad/s"] > 1.0

@@ -343,8 +343,8 @@ def _gyro_scale_from_motion(t, gyr, acc, window_s, smooth_s, min_tilt_deg):
             q = rot.mul(q, rot.exp(scale * gyr[i] * np.minimum(dt[i], 5 * med)[:, None]))
         # a fixed (nav) direction seen in the body: v_end = R_se^T v_start, R_se the start->end rotation
         pred = rot.rotate(rot.conj(q), u[starts])
-        res[name] = np.degrees(np.arccos(np.clip(np.sum(pred * u[starts + L], axis=1), -1, 1)))
-    measured_tilt = np.degrees(np.arccos(np.clip(np.sum(u[starts] * u[starts + L], axis=1), -1, 1)))
+        res[name] = np.degrees(rot.angle_between_vectors(pred, u[starts + L]))
+    measured_tilt = np.degrees(rot.angle_between_vectors(u[starts], u[starts + L]))
     # only where the accelerometer sees the tilt change: a still log says nothing about the unit
     # (a wrong scale's predicted turn alone is no evidence: a bias read 57x too large predicts one)
     moving = (measured_tilt > min_tilt_deg) & quiet[starts] & quiet[starts + L]
