@@ -30,6 +30,7 @@ from . import __version__, datasets, estimators, sequence_setup
 from . import rotations as rot
 from .fingerprints import ContentCache, code_digest, code_identity, jsonable, sequence_digest
 from .metrics import Scores, score
+from .rest import TIME_TOL_S, samples_within
 from .types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
@@ -254,14 +255,17 @@ def run_bench(sequences: list[Sequence], methods: list[str | tuple[str, dict]] |
 
 
 def cut_sequence(seq: Sequence, t_cut: float) -> Sequence:
-    """``seq`` up to ``t_cut`` (s from its first IMU sample): IMU, SLAM and truth."""
+    """``seq`` up to ``t_cut`` (s from its first IMU sample): IMU, SLAM and truth, the end included up
+    to :data:`fgfusion.rest.TIME_TOL_S` (as :func:`fgfusion.rest.samples_within`: the same samples
+    however the clock's counter started)."""
     t0 = seq.imu.t[0]
-    n = int(np.searchsorted(seq.imu.t, t0 + t_cut, side="right"))
+    end = t0 + float(t_cut) + TIME_TOL_S  # (the truth's and the SLAM's end, as the IMU's)
+    n = samples_within(seq.imu.t, t_cut)
     out = replace(seq, imu=seq.imu.slice(0, n),
-                  truth=None if seq.truth is None else seq.truth.subset(seq.truth.t <= t0 + t_cut))
+                  truth=None if seq.truth is None else seq.truth.subset(seq.truth.t <= end))
     if seq.slam is not None:
         s = seq.slam
-        keep = s.t <= t0 + t_cut
+        keep = s.t <= end
         out.slam = OrientationTrack(s.t[keep], s.quat_wxyz[keep], None if s.cov is None else s.cov[keep], s.frame,
                                     s.valid[keep], {}, s.name)
     if "score_mask" in seq.meta:

@@ -145,3 +145,21 @@ def test_the_loaders_rest_mask_is_the_graphs_rest_whatever_the_clock_start(tmp_p
         mask = s.meta["rest_mask"]
         assert mask.sum() == rest.samples_within(s.imu.t, 20.0) == 1001 and mask[:1001].all(), k
         np.testing.assert_array_equal(rest.rest_mask(s.imu.t, 20.0), mask)
+
+
+def test_a_cut_recording_ends_on_its_boundary_whatever_the_clock_start():
+    """bench.cut_sequence (the future-cut test's recording) keeps the samples within ``t_cut`` of the
+    first, the end included up to TIME_TOL_S, as rest.samples_within: the same samples however the
+    counter started. It failed: ``searchsorted(t, t0 + t_cut, "right")`` kept 1001 or 1000 samples of
+    a 20 s cut at 50 Hz by the start (and the SLAM and truth cut by a bare ``<=`` alike)."""
+    from fgfusion.bench import cut_sequence
+    from fgfusion.types import OrientationTrack
+
+    seq = simulate_thesis(0, duration_s=30.0, rest_s=5.0)
+    n = len(seq.imu)
+    for k in (0, 1, 47, 72, 113, 138, 163, 188):
+        t = (np.arange(n) + k) / 50.0
+        slam = OrientationTrack(t[::5], seq.truth.quat_wxyz[::5], frame="slam", name="slam")
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=slam)
+        cut = cut_sequence(shifted, 20.0)
+        assert len(cut.imu) == 1001 and len(cut.truth) == 1001 and len(cut.slam) == 201, k
