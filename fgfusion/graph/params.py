@@ -223,8 +223,9 @@ class SmootherParams:
     # C_0's prior σ (rad) instead of align_prior_sigma_rad's; 0: the loose prior; None:
     # SLAM_KNOWN_MOUNT_DEFAULT (by mode)
     slam_known_mount_sigma_rad: float | None = None
-    # an estimated mount (camera_to_imu resolved "estimated"): C_0's prior σ (rad) at the hand-eye on what
-    # is known when the poses join, instead of align_prior_sigma_rad's; 0: the loose prior; None:
+    # an estimated mount (camera_to_imu resolved "estimated"): C_0's prior σ (rad) at the mount the poses
+    # join at (the hand-eye on what is known then, else the gyro's checked provisional mount), instead of
+    # align_prior_sigma_rad's; 0: the loose prior; None:
     # SLAM_HAND_EYE_MOUNT_DEFAULT (by mode: 5° in the windowed modes, 0 elsewhere)
     slam_hand_eye_mount_sigma_rad: float | None = None
     # --- solvers
