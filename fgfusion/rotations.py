@@ -312,9 +312,10 @@ def exp_matrix(rotvec: np.ndarray) -> np.ndarray:
             a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t2
         else:
             a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
-        return np.array([[1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
-                         [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
-                         [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)]])
+        # (a flat list reshaped: numpy's conversion of nested lists was a third of the call)
+        return np.array([1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z,
+                         a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z,
+                         -a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)]).reshape(3, 3)
     th = np.linalg.norm(v, axis=-1)[..., None, None]
     k = skew(v)
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -75,18 +75,17 @@ def insert_rot3(values: gtsam.Values, key: int, m: np.ndarray) -> None:
     """``values.insert(key, Rot3(m))`` with the overload named (``rot3=``): pybind then skips the
     twelve overloads before ``Rot3``'s instead of trying each (17 -> 5 µs an insert; the online
     modes insert a key per keyframe); the key positional (pybind looks each overload's argument
-    names up in the keywords given: 36.0 -> 34.2 k instructions an insert); the Rot3 from nine
-    floats (the same matrix: 19 k -> 7 k instructions, pybind's array conversion and Rot3's
-    overloads skipped)."""
-    values.insert(key, rot3=gtsam.Rot3(*np.asarray(m, dtype=float).ravel().tolist()))
+    names up in the keywords given: 36.0 -> 34.2 k instructions an insert); the Rot3 from the
+    matrix itself (its second overload; the same matrix: a float64 array 7.9 k instructions, the
+    nine floats of ``np.asarray(m, dtype=float).ravel().tolist()`` 13.1 k)."""
+    values.insert(key, rot3=gtsam.Rot3(m))
 
 
 def insert_rot3s(values: gtsam.Values, keys, m: np.ndarray) -> None:
-    """:func:`insert_rot3` for each of ``keys`` (ints) and rotation matrices ``m`` (len(keys), 3, 3):
-    each Rot3 from nine floats (the same matrix; the array's conversion was a fifth of an insert)."""
+    """:func:`insert_rot3` for each of ``keys`` (ints) and rotation matrices ``m`` (len(keys), 3, 3)."""
     rot3 = gtsam.Rot3
-    for key, r in zip(keys, np.asarray(m, dtype=float).reshape(-1, 9).tolist()):
-        values.insert(key, rot3=rot3(*r))
+    for key, r in zip(keys, np.asarray(m, dtype=float)):
+        values.insert(key, rot3=rot3(r))
 
 
 def _log(m: np.ndarray) -> np.ndarray:
