@@ -362,3 +362,30 @@ def test_the_world_residual_names_the_magnetometer_when_the_gyro_agrees(caplog):
     turned = replace(seq, slam=replace(seq.slam, quat_wxyz=rot.mul(qz, seq.slam.quat_wxyz)))
     msgs = _world_warnings(caplog, turned)
     assert len(msgs) == 1 and "quaternion order" in msgs[0] and "against the gyro's rotations alone" in msgs[0], msgs
+
+
+def test_lag_pairs_and_the_hand_eye_do_not_depend_on_where_the_clock_started():
+    """A stream on a grid (EuRoC's 50 ms, stamped in ns) has a sample exactly ``lag_s`` after each: its
+    pair is that sample whatever the counter's start (lag_pairs: up to rest.TIME_TOL_S), and so the
+    hand-eye on a noise-free 20 Hz stream is the same to round-off. Failed before: float round-off put
+    t_i + lag either side of the sample, and the hand-eye moved by ~0.1° between clock starts."""
+    from fgfusion.alignment.association import lag_pairs
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(0)
+    q_true = np.asarray(seq.meta["sim"]["q_imu_cam_wxyz"], float)
+    k = np.arange(760)
+    n_imu = int(np.searchsorted(seq.imu.t, 38.2))
+    pairs, he = [], []
+    for start_ns in (0, 113_000_000, 1_403_636_579_758_555_392, 12_345_678_900_000_000):
+        ts = (start_ns + k * 50_000_000) / 1e9
+        t_imu = (start_ns + np.arange(n_imu) * 20_000_000) / 1e9
+        truth = OrientationTrack(t_imu, seq.truth.quat_wxyz[:n_imu], frame=seq.truth.frame)
+        q_nb = al.TrackInterpolator(truth)(ts)
+        q_sc = rot.mul(q_nb, q_true)
+        pairs.append(lag_pairs(ts, 0.5)[1] - np.arange(len(lag_pairs(ts, 0.5)[1])))
+        he.append(al.estimate_camera_to_imu(q_nb, q_sc, ts, lag_s=(0.5, 1.0, 2.0, 4.0))["q_imu_cam_wxyz"])
+    for p, q in zip(pairs[1:], he[1:]):
+        assert np.array_equal(p, pairs[0])
+        assert np.degrees(rot.angle_between(q, he[0])) < 1e-6
+    assert np.all(pairs[0] == 10)  # (0.5 s at 20 Hz: ten samples on)

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .. import rotations as rot
+from ..rest import TIME_TOL_S
 from ..types import OrientationTrack
 
 __all__ = ["gyro_track", "lag_pairs", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
@@ -55,9 +56,11 @@ def gyro_track(t: np.ndarray, gyr_rad_s: np.ndarray, bias_rad_s=None, frame: str
 
 def lag_pairs(t: np.ndarray, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs ``(i, j)``: ``j`` the first sample at least ``lag_s`` after ``i`` (those with
-    one). A prefix's pairs (the first n samples) are the ones with ``j < n``."""
+    one), a sample ``lag_s`` after ``i`` up to :data:`fgfusion.rest.TIME_TOL_S` taken (a stream on a
+    grid — EuRoC's 50 ms in ns — has one there, which float round-off put either side by where the
+    clock started). A prefix's pairs (the first n samples) are the ones with ``j < n``."""
     t = np.asarray(t, dtype=float)
-    j = np.searchsorted(t, t + lag_s, side="left")
+    j = np.searchsorted(t, t + lag_s - TIME_TOL_S, side="left")
     ok = j < len(t)
     return np.flatnonzero(ok), j[ok]
 
