@@ -8,6 +8,7 @@ extra to install named.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import inspect
 import numbers
@@ -130,12 +131,20 @@ _KINDS = {"int": (numbers.Integral, "an integer"), "float": (numbers.Real, "a nu
           "str": (str, "a string"), "bool": (bool, "true or false")}
 
 
+@functools.cache
+def _annotation_kinds(annotation: str) -> tuple[str, ...] | None:
+    """The kinds an annotation such as ``"float | None"`` names, None where it names another type
+    (parsed once per annotation: a SmootherParams validates its 84 fields on every copy)."""
+    kinds = tuple(k.strip() for k in annotation.split("|"))
+    return kinds if all(k in _KINDS or k == "None" for k in kinds) else None
+
+
 def check_value(name: str, annotation: str, value) -> None:
     """``ValueError`` unless ``value`` fits an annotation such as ``"int"`` or ``"float | None"``
     (a bool is not a number here: ``keyframe_every=true`` is a mistake). Annotations naming other
     types (a path, a dict, a tuple) are not checked."""
-    kinds = [k.strip() for k in annotation.split("|")]
-    if not all(k in _KINDS or k == "None" for k in kinds):
+    kinds = _annotation_kinds(annotation)
+    if kinds is None:
         return
     if value is None:
         if "None" in kinds:

@@ -73,3 +73,57 @@ def test_as_params_give_the_regime_explicitly():
     again = resolve_slam_regime(used, online=True, windowed=False, links=90, pose_interval_s=0.05)
     assert not again.camera_rate  # (the rule is a number now)
     assert (again.bias_walk_rad_s_per_sqrt_s, again.follow_rad) == (r.bias_walk_rad_s_per_sqrt_s, r.follow_rad)
+
+
+def _check_value_reference(name, annotation, value):
+    """registry.check_value as it was written before its annotation parse was memoised."""
+    from fgfusion.registry import _KINDS
+
+    kinds = [k.strip() for k in annotation.split("|")]
+    if not all(k in _KINDS or k == "None" for k in kinds):
+        return
+    if value is None:
+        if "None" in kinds:
+            return
+    elif any(k in _KINDS and isinstance(value, _KINDS[k][0])
+             and (k == "bool" or not isinstance(value, bool)) for k in kinds):
+        return
+    want = " or ".join(_KINDS[k][1] if k in _KINDS else "unset (none)" for k in kinds)
+    raise ValueError(f"{name}: expected {want}, got {value!r}")
+
+
+def test_check_value_accepts_and_refuses_as_before():
+    """The memoised annotation parse: every annotation x value accepted or refused (with the same
+    message) as by the parse per call."""
+    import numpy as np
+
+    from fgfusion.registry import check_value
+
+    annotations = ["int", "float", "str", "bool", "float | None", "int | None", "str | None", "bool | None",
+                   "float | str | None", "Path | None", "dict", "tuple[float, float] | None"]
+    values = [None, 0, 3, 2.5, np.float64(1.5), np.int64(2), True, False, "x", [1.0], {"a": 1}]
+
+    def outcome(f, a, v):
+        try:
+            f("field", a, v)
+            return "ok"
+        except ValueError as exc:
+            return str(exc)
+
+    for a in annotations:
+        for v in values:
+            assert outcome(check_value, a, v) == outcome(_check_value_reference, a, v), (a, v)
+
+
+def test_resolved_sets_extra_fields_in_the_one_copy():
+    """``resolved(**changes)``: the same params as resolving then replacing (the online modes' rest
+    window, smoother.mode_params), and a copy whatever the profile had resolved already."""
+    from dataclasses import replace
+
+    p = SmootherParams(profile="real")
+    assert p.resolved(None, online=True, rest_s=2.5) == replace(p.resolved(None, online=True), rest_s=2.5)
+    done = p.resolved(None, online=True)
+    assert done.resolved(None, online=True) is done
+    assert done.resolved(None, online=True, rest_s=1.0).rest_s == 1.0
+    with pytest.raises(ValueError, match="rest_s"):
+        p.resolved(None, online=True, rest_s=-1.0)

@@ -286,13 +286,15 @@ class SmootherParams:
         check_fields(cls, options, "smoother")
         return cls(**options)
 
-    def resolved(self, sequence=None, online: bool = False, windowed: bool = False) -> SmootherParams:
+    def resolved(self, sequence=None, online: bool = False, windowed: bool = False, **changes) -> SmootherParams:
         """A copy with every profile-dependent ``None`` field set from the profile
         (``profile="auto"``: "sim" if ``sequence.meta`` holds ``"sim"``, else "real");
         ``online``: for an online mode (a look-ahead: fg-isam2, fg-fixed-lag), whose defaults
         differ where SLAM_HEADING_WALK_DEFAULT says; ``windowed``: for a windowed mode (fixed-lag,
         iSAM2 with ``isam2_history_s``), where SLAM_DRIFT_DEFAULT says (``smoother.mode_params``
-        passes both from the mode; a Problem from its look-ahead: > 0 fixed-lag, 0 iSAM2)."""
+        passes both from the mode; a Problem from its look-ahead: > 0 fixed-lag, 0 iSAM2);
+        ``changes``: other fields set in the same copy (one copy, one validation: the online
+        modes' rest window, ``smoother.mode_params``)."""
         from dataclasses import replace
         prof = self.profile
         if prof == "auto":
@@ -310,6 +312,7 @@ class SmootherParams:
                               ("slam_hand_eye_mount_sigma_rad", SLAM_HAND_EYE_MOUNT_DEFAULT)):
             if getattr(self, name) is None:
                 vals[name] = default["windowed" if windowed else "full_history"]
+        vals.update(changes)
         if not vals and prof == self.profile:
             return self  # resolved already (live resolves once; a copy costs a validation, ~1 ms)
         out = replace(self, profile=prof, **vals)

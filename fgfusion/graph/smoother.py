@@ -100,13 +100,14 @@ def mode_params(sequence: Sequence, params: SmootherParams, mode: str) -> tuple[
         # windowed modes keep one constant C, whose marginal prior then carries the drift
         raise ValueError(f"slam_drift_rad_per_sqrt_s: the {mode} mode (a fixed-lag window) supports "
                          f"no SLAM drift chain (GTSAM #1752); leave it unset or 0, got {drift}")
-    # the profile's and the mode's defaults (params.SLAM_DRIFT_DEFAULT, SLAM_HEADING_WALK_DEFAULT)
-    params = params.resolved(sequence, online=mode != "batch", windowed=windowed)
-    prep_s = None
+    prep_s, changes = None, {}
     if mode != "batch":
-        # the rest window as an online method knows it, decided on a prefix (its preparation)
-        rest_s, prep_s = sequence_setup.rest_preparation(sequence, params.rest_s)
-        params = replace(params, rest_s=rest_s)
+        # the rest window as an online method knows it, decided on a prefix (its preparation; no
+        # profile default: the field as given)
+        changes["rest_s"], prep_s = sequence_setup.rest_preparation(sequence, params.rest_s)
+    # the profile's and the mode's defaults (params.SLAM_DRIFT_DEFAULT, SLAM_HEADING_WALK_DEFAULT),
+    # with the rest window in the same copy
+    params = params.resolved(sequence, online=mode != "batch", windowed=windowed, **changes)
     look = None
     if mode == "isam2":
         look = 0.0
