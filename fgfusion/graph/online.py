@@ -813,7 +813,8 @@ def _newest_last(keys) -> gtsam.KeyGroupMap:
 
 
 def _relinearize_slam(solver, gb, prob, lin_kinds, lin_slots, newest) -> gtsam.Values | None:
-    """Swap iSAM2's SLAM factors for ones linearised at its current estimate (X, A, C);
+    """Swap iSAM2's SLAM factors for ones linearised at its current estimate (X, A, C) — the
+    join's held backlog (kind "a") again on A and C alone, its keyframes held at that estimate;
     ``newest``: the keys kept at the root (the latest keyframe's). Returns that estimate (None:
     no SLAM factor yet)."""
     pos = [i for i, (kind, _) in enumerate(lin_kinds) if kind == "s"]
