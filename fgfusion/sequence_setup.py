@@ -37,7 +37,7 @@ import numpy as np
 
 from kalman_baseline.sensors import G  # 9.80665 m/s², standard gravity (the thesis's constant too)
 
-from .rest import causal_rest, detect_rest, samples_within
+from .rest import causal_rest, detect_rest, rest_mask
 from .types import Sequence
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ def measured_rest(sequence: Sequence, causal: bool = False) -> tuple[float, np.n
     imu = sequence.imu
     rest = rest_preparation(sequence)[0] if causal else rest_window_s(sequence)
     measured = np.ones(len(imu), bool) if imu.mask is None else imu.mask
-    return rest, measured & (np.arange(len(imu)) < samples_within(imu.t, rest))
+    return rest, measured & rest_mask(imu.t, rest)
 
 
 def rest_inputs(sequence: Sequence, rest_calibration: str | None = "auto", causal: bool = False) -> str:

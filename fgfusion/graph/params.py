@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import sequence_setup as setup
 from ..registry import check_fields, check_value
-from ..rest import samples_within
+from ..rest import rest_mask
 from ..sequence_setup import G  # the one gravity constant
 
 log = logging.getLogger(__name__)
@@ -549,7 +549,7 @@ def characterise(sequence, params: SmootherParams) -> Characterisation:
     imu = sequence.imu
     rest = rest_window_s(sequence, params)
     # the rest's samples, its end included whatever the clock's start (rest.samples_within)
-    sel = np.arange(len(imu)) < samples_within(imu.t, rest)
+    sel = rest_mask(imu.t, rest)
     if sel.sum() < 10:
         raise ValueError(f"{sequence.name}: rest window of {rest} s holds {int(sel.sum())} IMU samples; "
                          "need at least 10 (set rest_s)")
