@@ -389,3 +389,27 @@ def test_lag_pairs_and_the_hand_eye_do_not_depend_on_where_the_clock_started():
         assert np.array_equal(p, pairs[0])
         assert np.degrees(rot.angle_between(q, he[0])) < 1e-6
     assert np.all(pairs[0] == 10)  # (0.5 s at 20 Hz: ten samples on)
+
+
+def test_the_online_hand_eye_does_not_depend_on_where_the_clock_started():
+    """align_causal's hand-eye is fitted on the poses stamped up to its time less ``max_offset_s``, the
+    window preparation_time accepted: on a 20 Hz grid stream that bound lands on a sample, kept up to
+    rest.TIME_TOL_S in both (and in _choose_mount's prefix). Failed before: one of three clock starts
+    left the sample out, its hand-eye 0.05° from the others'."""
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(0)
+    q_true = np.asarray(seq.meta["sim"]["q_imu_cam_wxyz"], float)
+    k = np.arange(1280)
+    he = []
+    for start_ns in np.random.default_rng(0).integers(0, 2**62, 3):
+        ts = (int(start_ns) + k * 50_000_000) / 1e9
+        t_imu = (int(start_ns) + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        q_nb = al.TrackInterpolator(OrientationTrack(t_imu, seq.truth.quat_wxyz, frame=seq.truth.frame))(ts)
+        slam = OrientationTrack(ts, rot.mul(q_nb, q_true), frame="slam", name="slam")
+        rel = al.gyro_track(t_imu, seq.imu.gyr, np.zeros(3), "gyro")
+        out = al.align_causal(rel, slam, fallback_q_imu_cam_wxyz=q_true)
+        assert out.info["hand_eye_at_s"] - ts[0] == pytest.approx(38.0, abs=1e-6)
+        he.append(out.info["q_imu_cam_hand_eye_wxyz"])
+    for q in he[1:]:
+        assert np.degrees(rot.angle_between(q, he[0])) < 1e-4

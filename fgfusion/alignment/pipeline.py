@@ -16,6 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from .. import rotations as rot
+from ..rest import TIME_TOL_S
 from ..types import OrientationTrack
 from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
@@ -247,7 +248,7 @@ def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: b
     cond = PrefixConditioning(q, ts, lag_s, min_angle_rad) if hand_eye else None
 
     def accept(w):
-        n = int(np.searchsorted(ts, t0 + w - max_offset_s, side="right"))
+        n = int(np.searchsorted(ts, t0 + w - max_offset_s + TIME_TOL_S, side="right"))
         ok = n > 2
         if ok and offset:
             ok = int(fast[n - 2]) >= min_intervals  # (the n − 1 intervals of the first n samples)
@@ -325,7 +326,7 @@ def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates:
     res = [pair_residuals(rel_at, slam.t, slam.quat_wxyz, q, 0.0, i0, i1) for q in uniq]
     T = float(slam.t[0]) + max_offset_s + 1.0
     while T <= rel_at.t1:
-        n = int(np.searchsorted(slam.t[i1], T - max_offset_s, side="right"))
+        n = int(np.searchsorted(slam.t[i1], T - max_offset_s + TIME_TOL_S, side="right"))
         if n >= min_pairs:
             r = np.array([np.median(rq[:n]) for rq in res])
             b = int(np.argmin(r))
@@ -376,7 +377,7 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
         q_he = None
         if t_he < rel.t[-1]:
             rel_past = rel.subset(rel.t <= t_he)
-            past = slam.valid & (slam.t <= t_he - max_offset_s)
+            past = slam.valid & (slam.t <= t_he - max_offset_s + TIME_TOL_S)
             try:
                 head = align(rel_past, slam.subset(past), camera_to_imu=camera_to_imu, relative_ref=rel_at.upto(t_he),
                              time_offset=time_offset, failures=False, fallback_q_imu_cam_wxyz=fallback_q_imu_cam_wxyz,
