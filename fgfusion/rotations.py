@@ -123,7 +123,8 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
     determinant and a Gram test per matrix, ~12x the conversion itself (651 matrices 386 -> 29 µs,
     one 90 -> 13 µs) — which they pass: the same quaternions, bit for bit."""
     m = np.asarray(m, dtype=float)
-    return from_rotation(Rotation.from_matrix(m, assume_valid=m.size > 0 and _orthonormal(m)))
+    valid = m.size > 0 and m.shape[-2:] == (3, 3) and _orthonormal(m)  # (else scipy's checks and messages)
+    return from_rotation(Rotation.from_matrix(m, assume_valid=valid))
 
 
 def angle_between_matrices(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -222,3 +222,5 @@ def test_from_matrix_skips_scipys_checks_only_where_they_pass():
     assert rot.from_matrix(np.zeros((0, 3, 3))).shape == (0, 4)
     with pytest.raises(ValueError, match="determinant"):
         rot.from_matrix(-good[0])
+    with pytest.raises(ValueError, match="to have shape"):  # (scipy's message, not a reshape's)
+        rot.from_matrix(np.zeros((2, 3)))
