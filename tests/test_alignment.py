@@ -413,3 +413,38 @@ def test_the_online_hand_eye_does_not_depend_on_where_the_clock_started():
         he.append(out.info["q_imu_cam_hand_eye_wxyz"])
     for q in he[1:]:
         assert np.degrees(rot.angle_between(q, he[0])) < 1e-4
+
+
+def _grid_streams(start_ns: int, n_slam: int = 1280):
+    """sim:thesis seed 0's truth and gyro restamped from ``start_ns`` (ns, 50 Hz) and a noise-free
+    camera stream at EuRoC's 20 Hz grid from the same start (stamps in ns, read as seconds)."""
+    from fgfusion.sim.thesis import simulate_thesis
+
+    seq = simulate_thesis(0)
+    q_true = np.asarray(seq.meta["sim"]["q_imu_cam_wxyz"], float)
+    ts = (int(start_ns) + np.arange(n_slam) * 50_000_000) / 1e9
+    t_imu = (int(start_ns) + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+    truth = OrientationTrack(t_imu, seq.truth.quat_wxyz, frame=seq.truth.frame)
+    q_nb = al.TrackInterpolator(truth)(ts)
+    slam = OrientationTrack(ts, rot.mul(q_nb, q_true), frame="slam", name="slam")
+    return seq, q_true, truth, slam, al.gyro_track(t_imu, seq.imu.gyr, np.zeros(3), "gyro")
+
+
+# a counter a few seconds after boot, in ns: these starts put t0 + 10/12/20/40 s (float) short of the
+# sample stamped there (found by a scan; ~1 start in 100 does it), the others on it
+_STARTS_NS = (0, 113_000_000, 2_255_555_533, 4_122_222_181, 8_244_444_362, 1_403_636_579_758_555_392)
+
+
+def test_the_alignment_window_ends_on_its_boundary_whatever_the_clock_start():
+    """align()'s hand-eye window (``window_s`` from the SLAM's first sample) holds the sample on its
+    end up to rest.TIME_TOL_S: 801 poses of a 40 s window at 20 Hz, and so the same hand-eye, whatever
+    the counter's start. Failed before: a bare ``slam.t <= t0 + window_s`` kept 801 or 800."""
+    counts, he = [], []
+    for start in _STARTS_NS:
+        _, _, truth, slam, _ = _grid_streams(start)
+        out = al.align(truth, slam, window_s=40.0, world=False, failures=False)
+        counts.append(out.info["window_samples"])
+        he.append(out.q_imu_cam_wxyz)
+    assert counts == [801] * len(_STARTS_NS), counts
+    for q in he[1:]:
+        assert np.degrees(rot.angle_between(q, he[0])) < 1e-6

@@ -90,7 +90,7 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
     if window_s is None:
         window_s = auto_window(ref, slam, lag_s=lag_s, min_angle_rad=min_angle_rad)
     t1 = t0 + float(window_s)
-    m = inside & (slam.t >= t0) & (slam.t <= t1)
+    m = inside & (slam.t >= t0) & (slam.t <= t1 + TIME_TOL_S)  # (its end up to TIME_TOL_S: whatever the clock's start)
     if m.sum() < 3:
         raise ValueError(f"alignment window [{t0:.3f}, {t1:.3f}] s holds {int(m.sum())} valid SLAM "
                          "samples inside the reference's span; at least 3 are needed")
