@@ -448,3 +448,21 @@ def test_the_alignment_window_ends_on_its_boundary_whatever_the_clock_start():
     assert counts == [801] * len(_STARTS_NS), counts
     for q in he[1:]:
         assert np.degrees(rot.angle_between(q, he[0])) < 1e-6
+
+
+def test_auto_window_takes_the_sample_on_its_boundary_whatever_the_clock_start():
+    """auto_window's prefixes end at t0 + w up to rest.TIME_TOL_S: a camera that turns about x at 5 s
+    and about y only at the sample 12 s after the first is conditioned by the 12 s window whatever the
+    counter's start. Failed before: ``searchsorted(ts, t0 + w, "right")`` left that sample out at
+    some starts (14 s)."""
+    k = np.arange(400)
+    qx = Rotation.from_rotvec([np.radians(10.0), 0, 0])
+    qy = Rotation.from_rotvec([0, np.radians(30.0), 0])
+    r = [Rotation.identity() if i < 100 else (qx if i < 240 else qx * qy) for i in k]
+    q = np.array([x.as_quat(scalar_first=True) for x in r])
+    windows = []
+    for start in _STARTS_NS:
+        ts = (int(start) + k * 50_000_000) / 1e9
+        track = OrientationTrack(ts, q, frame="slam", name="slam")
+        windows.append(al.auto_window(track, track))
+    assert windows == [12.0] * len(_STARTS_NS), windows
