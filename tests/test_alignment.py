@@ -1,5 +1,7 @@
 """Alignment fits against known rotations (with noise), checked against truth and scipy."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -466,3 +468,19 @@ def test_auto_window_takes_the_sample_on_its_boundary_whatever_the_clock_start()
         track = OrientationTrack(ts, q, frame="slam", name="slam")
         windows.append(al.auto_window(track, track))
     assert windows == [12.0] * len(_STARTS_NS), windows
+
+
+def test_the_heading_window_does_not_depend_on_where_the_clock_started():
+    """fit_world's heading window (``heading_window_s`` from a segment's first pose) holds the pose on
+    its end up to rest.TIME_TOL_S, as rest.samples_within: with the camera's poses noisy, the world
+    rotation is the same whatever the counter's start. Failed before: a bare ``ts <= ts[0] + w``
+    kept that pose or not."""
+    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.5), (1280, 3)))
+    qn = []
+    for start in _STARTS_NS:
+        _, q_true, truth, slam, _ = _grid_streams(start)
+        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
+        out = al.align(truth, noisy, q_imu_cam_wxyz=q_true, failures=False, heading_window_s=10.0)
+        qn.append(out.q_nav_slam_wxyz)
+    for q in qn[1:]:
+        assert np.degrees(rot.angle_between(q, qn[0])) < 1e-9

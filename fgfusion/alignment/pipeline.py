@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S
+from ..rest import TIME_TOL_S, samples_within
 from ..types import OrientationTrack
 from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
@@ -199,7 +199,7 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
         hm = None
         if heading_window_s is not None:
             ts = slam.t[sm]
-            hm = ts <= ts[0] + heading_window_s
+            hm = np.arange(len(ts)) < samples_within(ts, heading_window_s)  # (its end up to TIME_TOL_S)
         wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic, gravity=mode, heading_mask=hm)
         seg_q.append(wn.q_nav_slam_wxyz)
         rms_all.append(wn.rms_rad)
