@@ -484,3 +484,26 @@ def test_the_heading_window_does_not_depend_on_where_the_clock_started():
         qn.append(out.q_nav_slam_wxyz)
     for q in qn[1:]:
         assert np.degrees(rot.angle_between(q, qn[0])) < 1e-9
+
+
+def test_the_running_clock_offset_does_not_depend_on_where_the_clock_started():
+    """running_time_offset's re-run at T reads the gyro up to T (TrackInterpolator.upto): T = the
+    SLAM's end + max_offset_s lands on a gyro sample of a grid stream, which has arrived up to
+    rest.TIME_TOL_S, so with noisy 20 Hz poses the estimates' pair counts and offsets are the same
+    whatever the counter's start. Failed before: a bare ``searchsorted(t, T, "right")`` left the
+    gyro's last sample out at the EuRoC-like start, and with it the SLAM's last interval (528 vs 529
+    pairs)."""
+    from fgfusion.alignment.clock import running_time_offset
+
+    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.2), (1280, 3)))
+    outs = []
+    for start in _STARTS_NS:
+        _, q_true, truth, slam, _ = _grid_streams(start)
+        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
+        run = running_time_offset(truth, noisy, q_true)
+        outs.append((run.t_known - slam.t[0], run.offset_s, run.pairs))
+    assert len(outs[0][2]) >= 1, outs[0]
+    for tk, off, n in outs[1:]:
+        assert np.array_equal(n, outs[0][2]), (n, outs[0][2])
+        np.testing.assert_allclose(tk, outs[0][0], atol=1e-6)
+        np.testing.assert_allclose(off, outs[0][1], atol=1e-6)
