@@ -163,3 +163,29 @@ def test_a_cut_recording_ends_on_its_boundary_whatever_the_clock_start():
         shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=slam)
         cut = cut_sequence(shifted, 20.0)
         assert len(cut.imu) == 1001 and len(cut.truth) == 1001 and len(cut.slam) == 201, k
+
+
+def test_the_rest_fields_reference_does_not_depend_on_where_the_clock_started():
+    """The magnetometer's reference from the rest window's keyframes (the online supervisor's norm and
+    dip, the joint iron fit's Earth field) takes the keyframe on the window's end up to TIME_TOL_S, as
+    rest.samples_within: the same reference whatever the counter's start (ns, 50 Hz). Failed before:
+    a bare ``kf_t <= kf_t[0] + window_s`` kept 200 or 201 keyframes of the 20 s rest (start
+    4122222181 ns: the reference norm 40.9981 vs 40.9967 µT)."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.iron_joint import nav_field
+    from fgfusion.graph.problem import Problem
+
+    seq = simulate_thesis(0)
+    p = SmootherParams(profile="real")
+    refs, fields = [], []
+    for start_ns in (0, 113_000_000, 4_122_222_181, 1_403_636_579_758_555_392):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=None,
+                          meta={k: v for k, v in seq.meta.items() if k != "rest_mask"})
+        prob = Problem(shifted, p, lookahead_s=0.0)
+        refs.append(prob.mag_supervisor(np.eye(3)).ref_first)
+        R = np.broadcast_to(np.eye(3), (len(prob.kf_t), 3, 3))
+        fields.append(nav_field(prob, R, np.arange(len(prob.kf_t))))
+    for r, f in zip(refs[1:], fields[1:]):
+        np.testing.assert_allclose(r, refs[0], rtol=1e-9)
+        np.testing.assert_allclose(f, fields[0], rtol=1e-9)

@@ -412,7 +412,7 @@ def _plain_track(prob, out: dict):
 def nav_field(prob, R: np.ndarray, clean: np.ndarray) -> np.ndarray:
     """The Earth's field in the navigation frame: the rest window's raw magnitude, the dip of the
     clean keyframes (at the plain solution's attitudes R), the declination's heading."""
-    ks = np.flatnonzero(prob.mag_aiding & (prob.kf_t <= prob.kf_t[0] + prob.char.window_s))
+    ks = prob.rest_mag_keyframes()
     F = float(np.median(prob.mag_norm[ks])) if len(ks) else float(prob.mag_norm_ref)
     dip = float(np.median(prob.mag_dip(R[clean], clean)))
     down = -prob.up

@@ -26,6 +26,7 @@ import numpy as np
 from .. import rotations as rot
 from ..fingerprints import ContentCache, content_digest
 from ..magnetometer.supervisor import MagDelayEstimate, MagSupervisor, delay_rotation, estimate_mag_delay
+from ..rest import samples_within
 from ..sequence_setup import (
     G,  # standard gravity, defined once
     gyro_rates,
@@ -628,13 +629,19 @@ class Problem:
             ok &= np.abs(self.mag_dip(R, ks) - self.mag_dip_ref) <= p.mag_gate_dip_rad
         return ok
 
+    def rest_mag_keyframes(self) -> np.ndarray:
+        """The magnetometer-aided keyframes of the rest window (``char.window_s`` from the first), its
+        end included up to :data:`fgfusion.rest.TIME_TOL_S` (:func:`fgfusion.rest.samples_within`:
+        the same keyframes however the clock's counter started): the field's reference."""
+        return np.flatnonzero(self.mag_aiding[:samples_within(self.kf_t, self.char.window_s)])
+
     def mag_supervisor(self, R_first: np.ndarray) -> MagSupervisor | None:
         """The online modes' disturbance state machine, its reference from the rest window (the
         keyframes in it, at the first keyframe's orientation: at rest the body does not turn)."""
         p = self.p
         if not (self.use_mag and (p.mag_gate_norm or p.mag_gate_dip_rad)):
             return None
-        ks = np.flatnonzero(self.mag_aiding & (self.kf_t <= self.kf_t[0] + self.char.window_s))
+        ks = self.rest_mag_keyframes()
         if len(ks) == 0:
             ks = np.array([0])
         dip = self.mag_dip(np.broadcast_to(R_first, (len(ks), 3, 3)), ks)
