@@ -189,3 +189,29 @@ def test_the_rest_fields_reference_does_not_depend_on_where_the_clock_started():
     for r, f in zip(refs[1:], fields[1:]):
         np.testing.assert_allclose(r, refs[0], rtol=1e-9)
         np.testing.assert_allclose(f, fields[0], rtol=1e-9)
+
+
+def test_the_slams_jitter_at_rest_does_not_depend_on_where_the_clock_started():
+    """slam_cov="rest" measures the SLAM's jitter over the poses of the rest window (up to
+    ``char.window_s`` after the IMU's first sample), the pose on its end included up to TIME_TOL_S:
+    the same σ whatever the counter's start (IMU at 50 Hz, poses at 20 Hz, in ns, no clock offset).
+    Failed before: a bare ``ts <= t[0] + window_s`` kept that pose or not (start 4122222181 ns: the
+    whitening 325.64 vs 326.01 /rad)."""
+    from fgfusion import alignment as al
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.types import OrientationTrack
+
+    seq = simulate_thesis(0)
+    p = SmootherParams(slam_cov="rest", slam_time_offset=0.0)
+    k = np.arange(int((seq.slam.t[-1] - 0.1) * 20))
+    q = al.TrackInterpolator(seq.slam)(k / 20.0)
+    W = []
+    for start_ns in (0, 113_000_000, 4_122_222_181, 1_403_636_579_758_555_392):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        slam = OrientationTrack((start_ns + k * 50_000_000) / 1e9, q, frame="slam", name="slam")
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=slam,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        W.append(Problem(shifted, p, lookahead_s=0.0).slam_W)
+    for w in W[1:]:
+        np.testing.assert_allclose(w, W[0], rtol=1e-9)
