@@ -98,9 +98,9 @@ class TrackInterpolator:
 
     def upto(self, t_end: float) -> TrackInterpolator:
         """The interpolator of the track's samples up to ``t_end`` (what has arrived by then: the
-        same slerp on them, clamped to the last; a sample on ``t_end`` up to
-        :data:`fgfusion.rest.TIME_TOL_S` has, whatever the clock's start), sharing this one's arrays (a running estimate
-        re-run as data arrives builds no new one)."""
+        same slerp on them, clamped to the last; a sample stamped on ``t_end``, up to
+        :data:`fgfusion.rest.TIME_TOL_S` after it, has arrived whatever the clock's start), sharing
+        this one's arrays (a running estimate re-run as data arrives builds no new one)."""
         arrays = self._numpy_arrays()
         view = TrackInterpolator.__new__(TrackInterpolator)
         view._slerp, view._arrays, view.t0 = self._slerp, arrays, self.t0
