@@ -14,7 +14,7 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["TIME_TOL_S", "causal_rest", "detect_rest", "rest_mask", "rest_samples", "rest_windows", "samples_within"]
+__all__ = ["TIME_TOL_S", "causal_rest", "count_upto", "detect_rest", "rest_mask", "rest_samples", "rest_windows", "samples_within"]
 
 # a sample this close to a window's end is inside it: timestamps are sums or differences of
 # floats (index / rate, less the first stamp), so a sample meant to lie exactly on the boundary
@@ -23,10 +23,16 @@ __all__ = ["TIME_TOL_S", "causal_rest", "detect_rest", "rest_mask", "rest_sample
 TIME_TOL_S = 1e-6
 
 
+def count_upto(t: np.ndarray, t_end: float) -> int:
+    """How many of the (sorted) times ``t`` lie at or before ``t_end``, the boundary included up to
+    :data:`TIME_TOL_S`: the same count however the clock was offset (every window's end and
+    prefix cut in the package goes through here)."""
+    return int(np.searchsorted(t, t_end + TIME_TOL_S, side="right"))
+
+
 def samples_within(t: np.ndarray, span_s: float) -> int:
-    """How many of the (sorted) times ``t`` lie within ``span_s`` of the first, the boundary
-    included up to :data:`TIME_TOL_S`: the same count however the clock was offset."""
-    return int(np.searchsorted(t, t[0] + float(span_s) + TIME_TOL_S, side="right"))
+    """How many of the (sorted) times ``t`` lie within ``span_s`` of the first (:func:`count_upto`)."""
+    return count_upto(t, t[0] + float(span_s))
 
 
 def rest_mask(t: np.ndarray, rest_s: float) -> np.ndarray:

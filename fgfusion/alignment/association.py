@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S
+from ..rest import TIME_TOL_S, count_upto
 from ..types import OrientationTrack
 
 __all__ = ["gyro_track", "lag_pairs", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
@@ -104,7 +104,7 @@ class TrackInterpolator:
         arrays = self._numpy_arrays()
         view = TrackInterpolator.__new__(TrackInterpolator)
         view._slerp, view._arrays, view.t0 = self._slerp, arrays, self.t0
-        view.t1 = float(arrays[0][max(int(np.searchsorted(arrays[0], t_end + TIME_TOL_S, side="right")) - 1, 0)])
+        view.t1 = float(arrays[0][max(count_upto(arrays[0], t_end) - 1, 0)])
         return view
 
     def _numpy_arrays(self):

@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S, samples_within
+from ..rest import TIME_TOL_S, count_upto, samples_within
 from ..types import OrientationTrack
 from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
@@ -248,7 +248,7 @@ def preparation_time(rel: OrientationTrack, slam: OrientationTrack, *, offset: b
     cond = PrefixConditioning(q, ts, lag_s, min_angle_rad) if hand_eye else None
 
     def accept(w):
-        n = int(np.searchsorted(ts, t0 + w - max_offset_s + TIME_TOL_S, side="right"))
+        n = count_upto(ts, t0 + w - max_offset_s)
         ok = n > 2
         if ok and offset:
             ok = int(fast[n - 2]) >= min_intervals  # (the n − 1 intervals of the first n samples)
@@ -326,7 +326,7 @@ def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates:
     res = [pair_residuals(rel_at, slam.t, slam.quat_wxyz, q, 0.0, i0, i1) for q in uniq]
     T = float(slam.t[0]) + max_offset_s + 1.0
     while T <= rel_at.t1:
-        n = int(np.searchsorted(slam.t[i1], T - max_offset_s + TIME_TOL_S, side="right"))
+        n = count_upto(slam.t[i1], T - max_offset_s)
         if n >= min_pairs:
             r = np.array([np.median(rq[:n]) for rq in res])
             b = int(np.argmin(r))

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S
+from ..rest import count_upto
 from ..types import OrientationTrack
 from .association import lag_pairs, relative_rotation_pairs
 from .result import WARN_RESIDUAL_DEG, HandEye, WorldFit
@@ -267,7 +267,7 @@ def auto_window(ref: OrientationTrack, slam: OrientationTrack, *, min_s: float =
     cond = PrefixConditioning(slam.quat_wxyz[sel], ts, lag_s, min_angle_rad)
 
     def accept(w):
-        n = int(np.searchsorted(ts, t0 + w + TIME_TOL_S, side="right"))  # the window's samples: a prefix
+        n = count_upto(ts, t0 + w)  # the window's samples: a prefix
         return n > 2 and cond(n) >= conditioning
     w = growing_window(t0, t_end, accept, min_s=min_s, step_s=step_s)
     return float(t_end - t0) if w is None else w
