@@ -14,7 +14,7 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["TIME_TOL_S", "causal_rest", "count_upto", "detect_rest", "rest_mask", "rest_samples", "rest_windows", "samples_within"]
+__all__ = ["TIME_TOL_S", "causal_rest", "count_before", "count_upto", "detect_rest", "rest_mask", "rest_samples", "rest_windows", "samples_within"]
 
 # a sample this close to a window's end is inside it: timestamps are sums or differences of
 # floats (index / rate, less the first stamp), so a sample meant to lie exactly on the boundary
@@ -23,11 +23,21 @@ __all__ = ["TIME_TOL_S", "causal_rest", "count_upto", "detect_rest", "rest_mask"
 TIME_TOL_S = 1e-6
 
 
-def count_upto(t: np.ndarray, t_end: float) -> int:
+def count_upto(t: np.ndarray, t_end):
     """How many of the (sorted) times ``t`` lie at or before ``t_end``, the boundary included up to
     :data:`TIME_TOL_S`: the same count however the clock was offset (every window's end and
-    prefix cut in the package goes through here)."""
-    return int(np.searchsorted(t, t_end + TIME_TOL_S, side="right"))
+    prefix cut in the package goes through here). An int; an array of counts for an array of ends."""
+    n = np.searchsorted(t, t_end + TIME_TOL_S, side="right")
+    return int(n) if np.ndim(n) == 0 else n
+
+
+def count_before(t: np.ndarray, t_start):
+    """How many of the (sorted) times ``t`` lie before ``t_start``, a sample on it up to
+    :data:`TIME_TOL_S` not among them: the index of a window's first sample, so that
+    ``t[count_before(t, a):count_upto(t, b)]`` is [a, b] with both ends included whatever the clock's
+    start. An int; an array of indices for an array of starts."""
+    n = np.searchsorted(t, t_start - TIME_TOL_S, side="left")
+    return int(n) if np.ndim(n) == 0 else n
 
 
 def samples_within(t: np.ndarray, span_s: float) -> int:

@@ -215,3 +215,36 @@ def test_the_slams_jitter_at_rest_does_not_depend_on_where_the_clock_started():
         W.append(Problem(shifted, p, lookahead_s=0.0).slam_W)
     for w in W[1:]:
         np.testing.assert_allclose(w, W[0], rtol=1e-9)
+
+
+@pytest.mark.parametrize("lookahead_s, mode, edge", [(0.0, "isam2", "start"), (0.5, "fixed_lag", "start"),
+                                                      (0.5, "fixed_lag", "end")])
+def test_the_rest_keyframes_do_not_depend_on_where_the_clock_started(lookahead_s, mode, edge):
+    """The online modes' rest detection (``rest_sigma_rad``) judges each keyframe on the samples of
+    [t_k − (rest_min_s − h), t_k + h], both ends included up to TIME_TOL_S: a gyro spike on the sample
+    on that window's start (or end) is in it — the keyframe is not at rest — whatever the counter's
+    start (ns, 50 Hz). Failed before: the bare ``searchsorted`` bounds left the sample out or kept it
+    by the start (the start's spike: keyframe 22 at rest at 0 ns, not at 4122222181 ns; the end's:
+    keyframe 17 at rest at 113000000 ns)."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.problem import Problem
+
+    seq = simulate_thesis(0)
+    p = SmootherParams(rest_sigma_rad=1e-3)
+    h = min(0.5 * p.rest_min_s, lookahead_s)
+    k = 22 if edge == "start" else 17  # (in the initial rest; keyframes every 5 samples)
+    j = 5 * k + (round(50 * h) if edge == "end" else -round(50 * (p.rest_min_s - h)))
+    gyr = seq.imu.gyr.copy()
+    gyr[j] += 0.5  # rad/s on one sample: the window's 2σ far above rest_gyr_rad_s
+    verdicts = []
+    for start_ns in (0, 113_000_000, 4_122_222_181, 1_403_636_579_758_555_392):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        shifted = replace(seq, imu=replace(seq.imu, t=t, gyr=gyr), truth=replace(seq.truth, t=t), slam=None,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        prob = Problem(shifted, p, lookahead_s=lookahead_s, mode=mode)
+        # the neighbour whose window the spike is just outside of is at rest, k is not
+        assert prob.kf_idx[k] == 5 * k and prob.rest_kf[k + 1 if edge == "start" else k - 1], start_ns
+        assert not prob.rest_kf[k], start_ns
+        verdicts.append(prob.rest_kf)
+    for v in verdicts[1:]:
+        np.testing.assert_array_equal(v, verdicts[0])

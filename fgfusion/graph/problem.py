@@ -26,7 +26,7 @@ import numpy as np
 from .. import rotations as rot
 from ..fingerprints import ContentCache, content_digest
 from ..magnetometer.supervisor import MagDelayEstimate, MagSupervisor, delay_rotation, estimate_mag_delay
-from ..rest import TIME_TOL_S, samples_within
+from ..rest import TIME_TOL_S, count_before, count_upto, samples_within
 from ..sequence_setup import (
     G,  # standard gravity, defined once
     gyro_rates,
@@ -574,8 +574,8 @@ class Problem:
         p, t = self.p, self.t
         T = float(p.rest_min_s)
         h = 0.5 * T if self.lookahead_s is None else min(0.5 * T, self.lookahead_s)
-        a = np.searchsorted(t, self.kf_t - (T - h), side="left")
-        b = np.searchsorted(t, self.kf_t + h, side="right")
+        # both ends' samples in, up to TIME_TOL_S: the same verdicts whatever the clock's start
+        a, b = count_before(t, self.kf_t - (T - h)), count_upto(t, self.kf_t + h)
         n = np.maximum(b - a, 1)[:, None]
 
         def mean_dev(x):
