@@ -12,6 +12,11 @@ dependencies (a ``.pth`` line; nothing is downloaded but the build backend), so 
 the project's own first-run costs and not a dependency download. With ``--no-install`` the
 clone runs from ``PYTHONPATH`` and its first run builds the kernels itself.
 
+The runs see this process's environment but for ``PYTHONDONTWRITEBYTECODE`` (:func:`child_env`):
+a host that sets it (this project's shared machine does) would have every run compile the
+package's source again, ~1.1 G instructions of a warm run's 7.3 G (15 %, callgrind), so no run
+would be warm in the way a user's second run is.
+
 Timed (wall and the child's CPU seconds): the install, run 1 (cold: bytecode, kernels, every
 cache empty), run 2, then ``--warm`` runs (median), then ``--warm`` runs of ``--methods vqf``
 (median). Printed: each, and the ratios the issue asks for (first / warm, second / warm,
@@ -51,6 +56,17 @@ def _timed(cmd: list[str], env: dict, cwd: Path) -> tuple[float, float, str]:
     return wall, cpu, proc.stdout
 
 
+def child_env(environ: dict[str, str], data_root: str) -> dict[str, str]:
+    """The runs' environment: ``environ`` with the data root set (when it is not), without
+    ``PYTHONPATH`` (the clone's install is what runs) and without ``PYTHONDONTWRITEBYTECODE``
+    (the first run writes the clone's bytecode, as a user's does, and the later runs read it)."""
+    env = dict(environ)
+    env.setdefault(datapath.ENV_ROOT, data_root)  # this checkout's data, for --args
+    env.pop("PYTHONPATH", None)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
 def _table(stdout: str) -> list[str]:
     """The rows of the bench table without the timing columns (runtime differs run to run)."""
     lines = [ln for ln in stdout.splitlines() if ln.startswith("sim:") or ln.startswith("broad:")]
@@ -69,9 +85,7 @@ def main() -> None:
         tmp = Path(tmp)
         clone = tmp / "repo"
         subprocess.run(["git", "clone", "-q", args.repo, str(clone)], check=True)
-        env = dict(os.environ)
-        env.setdefault(datapath.ENV_ROOT, str(datapath.data_root()))  # this checkout's data, for --args
-        env.pop("PYTHONPATH", None)
+        env = child_env(dict(os.environ), str(datapath.data_root()))
         if args.no_install:
             python = sys.executable
             env["PYTHONPATH"] = str(clone)

@@ -1,0 +1,34 @@
+"""benchmarks/bench_first_run.py's runs: the environment they see (the timings themselves are the
+script's, never a test's)."""
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+from fgfusion import datapath
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_first_run.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("bench_first_run", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_runs_write_and_read_bytecode_whatever_the_host_sets():
+    """A host with PYTHONDONTWRITEBYTECODE=1 (this project's machine) made every run compile the
+    package's source again (~15 % of a warm run's instructions): no run was bytecode-warm. The
+    runs' interpreter must write bytecode; PYTHONPATH is dropped (the clone's install runs); the
+    data root is kept when given and set when not."""
+    child_env = _script().child_env
+    host = {"PATH": "/usr/bin:/bin", "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": "/elsewhere"}
+    env = child_env(host, "/data/root")
+    assert "PYTHONPATH" not in env and env[datapath.ENV_ROOT] == "/data/root"
+    assert host["PYTHONDONTWRITEBYTECODE"] == "1"  # the caller's mapping is left alone
+    out = subprocess.run([sys.executable, "-c", "import sys; print(sys.dont_write_bytecode)"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
+    assert child_env({**host, datapath.ENV_ROOT: "/mine"}, "/data/root")[datapath.ENV_ROOT] == "/mine"
