@@ -25,6 +25,8 @@ __all__ = ["ImuData", "OrientationTrack", "CameraStream", "Sequence", "validate_
 
 # unit quaternions must be unit to this tolerance; loaders normalise and report before this
 _QUAT_NORM_TOL = 1e-6
+# a norm this close to 1 is unit to round-off: the quaternion is kept as given (4 ulps of 1)
+_QUAT_ROUNDOFF = 4 * np.finfo(float).eps
 
 
 def _first_bad_row(mask: np.ndarray) -> int:
@@ -168,7 +170,12 @@ class OrientationTrack:
             i = int(np.flatnonzero(bad)[0])
             raise ValueError(f"{self._label}.quat_wxyz: not a unit quaternion at index {i} "
                              f"(norm {norm[i]:.6g}); normalise it or mark it invalid")
-        self.quat_wxyz = q / norm[:, None]
+        # normalised where the norm is off 1 by more than round-off: dividing by a norm computed as
+        # 1 ± 1 ulp moves a unit quaternion by an ulp (normalisation is not idempotent in floating
+        # point), so a subset or a copy of a track would not hold its numbers (a cut stream's running
+        # clock offset then differed from the uncut one's by 2.8e-15 s)
+        off = np.abs(norm - 1.0) > _QUAT_ROUNDOFF
+        self.quat_wxyz = np.where(off[:, None], q / norm[:, None], q) if off.any() else np.array(q, float)
         if self.cov is not None:
             c = validate_array(f"{self._label}.cov", self.cov, (3, 3), n)
             # |C − Cᵀ| is largest at one of the three off-diagonal pairs; the scale (the largest

@@ -60,3 +60,23 @@ def test_sequence_truth_frame_must_match():
     truth = OrientationTrack(imu.t, np.tile([1.0, 0, 0, 0], (3, 1)), frame="ENU")
     with pytest.raises(ValueError, match="truth is in frame 'ENU'"):
         Sequence(imu, nav_frame="NED", truth=truth)
+
+
+def test_a_track_of_unit_quaternions_keeps_them_bit_for_bit():
+    """A track normalises its quaternions once: a subset of it (an online consumer's prefix, the
+    causal tests' cut stream), or a new track of its quaternions, holds the same numbers. Dividing
+    by a norm computed as 1 ± 1 ulp moved them by an ulp (normalisation is not idempotent in
+    floating point): sim:thesis's SLAM stream cut at T gave the running clock offset 2.8e-15 s
+    apart from the uncut one's, and test_online_reinit's exact causality check failed on an
+    AVX-512 machine."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(20000, 4))
+    q[::3] *= 1.0 + rng.uniform(-1e-7, 1e-7, size=(len(q[::3]), 1))  # near-unit input, normalised too
+    tr = OrientationTrack(np.arange(len(q)) * 0.01, q / np.linalg.norm(q, axis=1, keepdims=True))
+    assert np.allclose(np.linalg.norm(tr.quat_wxyz, axis=1), 1.0, atol=1e-15)
+    keep = np.arange(len(q)) < 15000
+    assert np.array_equal(tr.subset(keep).quat_wxyz, tr.quat_wxyz[keep])
+    assert np.array_equal(OrientationTrack(tr.t, tr.quat_wxyz).quat_wxyz, tr.quat_wxyz)
+    # a quaternion off unit by more than round-off is still normalised (to round-off)
+    off = OrientationTrack(np.arange(3.0), np.tile([1.0 + 1e-9, 0, 0, 0], (3, 1)))
+    assert np.array_equal(off.quat_wxyz, np.tile([1.0, 0, 0, 0], (3, 1)))
