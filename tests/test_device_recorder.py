@@ -289,3 +289,17 @@ def test_ctrl_c_leaves_a_complete_file(sim, tmp_path):
     assert r["foreign"] == 0 and r["written_twice"] == 0
     # everything the board sent before the Stop ACK is on disk
     assert r["missing_ok"] == 0
+
+
+def test_the_emulator_removes_the_directory_it_made_and_keeps_a_given_one(tmp_path):
+    """Each emulator without a ``link_dir`` makes a temporary directory for its port's link: closed,
+    it leaves nothing behind (it left an empty /tmp/fgfusion-inemo-* per emulator); a directory
+    the caller gave is the caller's and stays."""
+    emu = InemoEmulator().open()
+    made = os.path.dirname(emu.port)
+    assert os.path.islink(emu.port)
+    emu.close()
+    assert not os.path.exists(made)
+    given = InemoEmulator(link_dir=str(tmp_path)).open()
+    given.close()
+    assert tmp_path.is_dir() and not os.path.exists(given.port)

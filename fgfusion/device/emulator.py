@@ -144,6 +144,7 @@ class InemoEmulator:
         self.mag_rate_hz = mag_rate_hz
         self.rng = np.random.default_rng(seed)
         self._dir = link_dir or tempfile.mkdtemp(prefix="fgfusion-inemo-")
+        self._own_dir = link_dir is None  # made here: removed by close(); a given one is the caller's
         self.port = os.path.join(self._dir, "ttyINEMO0")
         self.sent: list[SentFrame] = []
         self.events: list[tuple[float, str]] = []  # (board time s, what)
@@ -181,6 +182,11 @@ class InemoEmulator:
             os.unlink(self.port)
         except FileNotFoundError:
             pass
+        if self._own_dir:
+            try:
+                os.rmdir(self._dir)
+            except OSError:  # gone already, or something else was put there: left as it is
+                pass
 
     def __enter__(self) -> InemoEmulator:
         return self.start()
