@@ -464,3 +464,25 @@ def test_fixed_lag_with_no_look_ahead_is_windowed_in_problem_and_loop_alike():
         online._online(prob, "isam2", {})  # a loop told another mode than its problem's
     with pytest.raises(ValueError, match="lookahead_s"):
         Problem(seq, p, lookahead_s=None, mode="fixed_lag")
+
+
+def test_imu_rate_takes_the_keyframes_as_matrices_or_quaternions(thesis0):
+    """smooth() converts its keyframe matrices to quaternions once and hands those to imu_rate
+    (before, both converted the same matrices): the same numbers as from the matrices, bit for
+    bit, for every sample and for a subset (the live graph's)."""
+    from fgfusion.graph.builder import imu_rate
+    from fgfusion.graph.smoother import mode_params
+
+    seq, res = thesis0
+    params, look, _ = mode_params(seq, SmootherParams(), "batch")
+    prob = Problem(seq, params, lookahead_s=look, mode="batch")
+    Rk = rot.to_matrix(res.keyframe_quat_wxyz)
+    qk = rot.from_matrix(Rk)
+    for samples in (None, np.arange(3, len(prob.t), 7)):
+        by_matrix = imu_rate(prob, Rk, res.keyframe_cov, res.keyframe_bias_rad_s, samples=samples)
+        by_quat = imu_rate(prob, qk, res.keyframe_cov, res.keyframe_bias_rad_s, samples=samples)
+        for a, b in zip(by_matrix, by_quat):
+            assert np.array_equal(a, b)
+    # the result's keyframes are the ones its track starts each keyframe from
+    k0 = prob.kf_idx
+    assert np.allclose(np.abs(np.sum(res.track.quat_wxyz[k0] * res.keyframe_quat_wxyz, axis=1)), 1.0, atol=1e-12)

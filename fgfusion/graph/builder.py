@@ -443,7 +443,9 @@ def _inclination(prob: Problem, R: np.ndarray) -> float | None:
 def imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np.ndarray,
              samples: np.ndarray | None = None):
     """Per-sample quaternions (bias-corrected gyro from the keyframe) and propagated covariance;
-    ``samples``: those samples only (live: the ones to emit; the same numbers as all's)."""
+    ``Rk``: the keyframes' rotations, (K, 3, 3) matrices or (K, 4) quaternions wxyz (a caller that
+    has converted them already: the same numbers); ``samples``: those samples only (live: the ones
+    to emit; the same numbers as all's)."""
     if samples is None:
         i = np.arange(len(prob.t))
         k = prob.kf_of_sample
@@ -455,7 +457,8 @@ def imu_rate(prob: Problem, Rk: np.ndarray, cov_k: np.ndarray | None, bias_k: np
         Q = prob.interval_rotations(bias_k, rows=ks)
     jj = i - prob.kf_idx[k]
     dq = Q[row, jj]
-    q = rot.normalize(rot.mul(rot.from_matrix(Rk)[k], dq))
+    qk = Rk if Rk.shape[-1] == 4 else rot.from_matrix(Rk)
+    q = rot.normalize(rot.mul(qk[k], dq))
     cov = None
     if cov_k is not None:
         cov = _propagated_cov(fx.mat(dq), cov_k, k, prob.t[i] - prob.kf_t[k], prob.gyro_cov_ct)

@@ -193,7 +193,8 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
             qC = rot.from_matrix(values.atRot3(ckey(out["m_first"])).matrix())
             A_hist, C_hist = out["rec_A"], out["rec_C"]
     t1 = time.perf_counter()
-    q, cov, bias = imu_rate(prob, Rk, cov_k, bias_k)
+    qk = rot.from_matrix(Rk)  # (the keyframes' quaternions: the IMU-rate output's and the result's)
+    q, cov, bias = imu_rate(prob, qk, cov_k, bias_k)
     extras = {"gyro_bias": bias, "heading_free": np.full(len(q), out["heading_free"])}
     if A_hist is not None:
         k_of = prob.kf_of_sample
@@ -234,8 +235,9 @@ def smooth(sequence: Sequence, params: SmootherParams | dict | None = None, mode
         info["slam_preparation_cpu_s"] = prob.slam_preparation_cpu_s
     info["slam_regime"] = asdict(prob.slam_regime)  # (the camera-rate regime: whether, why, its values)
     return SmootherResult(
-        track=track, mode=mode, keyframe_t=prob.kf_t, keyframe_quat_wxyz=rot.from_matrix(Rk),
-        keyframe_cov=cov_k, keyframe_bias_rad_s=bias_k, final_keyframe_quat_wxyz=rot.from_matrix(final_R),
+        track=track, mode=mode, keyframe_t=prob.kf_t, keyframe_quat_wxyz=qk,
+        keyframe_cov=cov_k, keyframe_bias_rad_s=bias_k,
+        final_keyframe_quat_wxyz=qk.copy() if final_R is Rk else rot.from_matrix(final_R),
         final_bias_rad_s=final_b, q_nav_slam_wxyz=qA, q_imu_cam_wxyz=qC, align_cov=align_cov,
         mag_inclination_rad=incl, mag_declination_rad=prob.decl, heading_free=out["heading_free"],
         characterisation=prob.char, timings=timings, info=info, params=_used_params(prob, mode, out["info"]),
