@@ -2,6 +2,7 @@
 script's, never a test's)."""
 
 import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,17 +19,18 @@ def _script():
     return mod
 
 
-def test_runs_write_and_read_bytecode_whatever_the_host_sets():
+def test_runs_write_and_read_bytecode_whatever_the_host_sets(tmp_path):
     """A host with PYTHONDONTWRITEBYTECODE=1 (this project's machine) made every run compile the
     package's source again (~15 % of a warm run's instructions): no run was bytecode-warm. The
     runs' interpreter must write bytecode; PYTHONPATH is dropped (the clone's install runs); the
     data root is kept when given and set when not."""
     child_env = _script().child_env
-    host = {"PATH": "/usr/bin:/bin", "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": "/elsewhere"}
-    env = child_env(host, "/data/root")
-    assert "PYTHONPATH" not in env and env[datapath.ENV_ROOT] == "/data/root"
+    root, mine = str(tmp_path / "data"), str(tmp_path / "mine")
+    host = {"PATH": os.environ["PATH"], "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(tmp_path)}
+    env = child_env(host, root)
+    assert "PYTHONPATH" not in env and env[datapath.ENV_ROOT] == root
     assert host["PYTHONDONTWRITEBYTECODE"] == "1"  # the caller's mapping is left alone
     out = subprocess.run([sys.executable, "-c", "import sys; print(sys.dont_write_bytecode)"],
                          env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False"
-    assert child_env({**host, datapath.ENV_ROOT: "/mine"}, "/data/root")[datapath.ENV_ROOT] == "/mine"
+    assert child_env({**host, datapath.ENV_ROOT: mine}, root)[datapath.ENV_ROOT] == mine
