@@ -40,3 +40,20 @@ def test_smoother_result_reports_them(thesis):
     sig = np.degrees(np.sqrt(np.diag(res.align_cov["q_nav_slam"])))
     assert "q_imu_cam" in res.align_cov and np.all((sig > 0) & (sig < 5.0))
     assert dict(estimators.run("fg-isam2", thesis, full=True, covariance=False).align_cov).keys() == {"q_nav_slam", "q_imu_cam"}
+
+
+def test_a_kept_result_lets_the_solver_go_once_align_cov_is_read(thesis):
+    """Until read, align_cov holds the finished iSAM2 solver (most of a kept result's memory, the
+    SmootherResult docstring and docs/smoother.md say); read once, nothing references it any more
+    and the covariances stay as read."""
+    import gc
+    import weakref
+
+    res = estimators.run("fg-isam2", thesis, full=True)
+    solver = weakref.ref(res.align_cov._solver)
+    gc.collect()
+    assert solver() is not None  # held by the result alone
+    read = {name: cov.copy() for name, cov in res.align_cov.items()}
+    gc.collect()
+    assert solver() is None
+    assert all(np.array_equal(res.align_cov[name], cov) for name, cov in read.items())

@@ -67,7 +67,9 @@ class SmootherResult:
     q_nav_slam_wxyz: np.ndarray | None      # final estimates of the alignment rotations
     q_imu_cam_wxyz: np.ndarray | None
     # covariances of the alignment (q_nav_slam, q_imu_cam) and fg-batch's last bias key; the online
-    # modes' a Mapping computed when first read (online.FinalMarginals)
+    # modes' a Mapping computed when first read (online.FinalMarginals: ~4 % of a run the bench's
+    # rows never pay), which holds the finished iSAM2 solver until then — 6.5 MB on sim:thesis,
+    # 16.9 MB on EuRoC camera run 1, ~70 % of a kept result: read it before keeping many results
     align_cov: dict = field(default_factory=dict)
     mag_inclination_rad: float | None = None
     mag_declination_rad: float | None = None
