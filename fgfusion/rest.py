@@ -14,7 +14,8 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["TIME_TOL_S", "causal_rest", "count_before", "count_upto", "detect_rest", "rest_mask", "rest_samples", "rest_windows", "samples_within"]
+__all__ = ["TIME_TOL_S", "causal_rest", "count_before", "count_upto", "detect_rest", "from_mask", "rest_mask",
+           "rest_samples", "rest_windows", "samples_within", "upto_mask"]
 
 # a sample this close to a window's end is inside it: timestamps are sums or differences of
 # floats (index / rate, less the first stamp), so a sample meant to lie exactly on the boundary
@@ -38,6 +39,18 @@ def count_before(t: np.ndarray, t_start):
     start. An int; an array of indices for an array of starts."""
     n = np.searchsorted(t, t_start - TIME_TOL_S, side="left")
     return int(n) if np.ndim(n) == 0 else n
+
+
+def upto_mask(t: np.ndarray, t_end) -> np.ndarray:
+    """The times ``t`` at or before ``t_end``, the boundary included up to :data:`TIME_TOL_S` (the
+    mask :func:`count_upto` counts on sorted times; ``t`` need not be sorted)."""
+    return t <= t_end + TIME_TOL_S
+
+
+def from_mask(t: np.ndarray, t_start) -> np.ndarray:
+    """The times ``t`` at or after ``t_start``, the boundary included up to :data:`TIME_TOL_S` (the
+    complement of :func:`count_before`'s samples on sorted times)."""
+    return t >= t_start - TIME_TOL_S
 
 
 def samples_within(t: np.ndarray, span_s: float) -> int:

@@ -507,3 +507,46 @@ def test_the_running_clock_offset_does_not_depend_on_where_the_clock_started():
         assert np.array_equal(n, outs[0][2]), (n, outs[0][2])
         np.testing.assert_allclose(tk, outs[0][0], atol=1e-6)
         np.testing.assert_allclose(off, outs[0][1], atol=1e-6)
+
+
+def test_the_offset_searchs_intervals_do_not_depend_on_where_the_clock_started():
+    """estimate_time_offset compares the SLAM samples stamped within [t0 + max_offset_s, t1 −
+    max_offset_s] of the gyro's span (every interval shifted by up to ±max_offset_s inside it), both
+    ends included up to rest.TIME_TOL_S: with the gyro from the sample 23.6 s on to the one 55.8 s on
+    (50 Hz) and 20 Hz poses, a pose lies on each end, and the pairs and the offset are the same
+    whatever the counter's start. Failed before: bare ``>=``/``<=`` left 379 of the 381 pairs at
+    start 8244444362 ns."""
+    from fgfusion.alignment.clock import estimate_time_offset
+
+    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.2), (1280, 3)))
+    outs = []
+    for start in _STARTS_NS:
+        _, q_true, truth, slam, _ = _grid_streams(start)
+        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
+        est = estimate_time_offset(truth.subset(np.arange(1180, 2791)), noisy, q_true, warn=False)
+        outs.append((est.pairs, est.offset_s))
+    for n, off in outs[1:]:
+        assert n == outs[0][0], [o[0] for o in outs]
+        assert abs(off - outs[0][1]) < 1e-6, [o[1] for o in outs]
+
+
+def test_the_running_offsets_poses_do_not_depend_on_where_the_clock_started():
+    """running_time_offset's estimate at T reads the SLAM samples stamped up to T − max_offset_s, the
+    pose on that bound included up to rest.TIME_TOL_S: with T − max_offset_s on a 20 Hz pose (first_s
+    30.05 s, growth 2: and T on a 50 Hz gyro sample), each estimate's pairs are the same whatever the
+    counter's start. Failed before (with the search's interval window already tolerant): a bare
+    ``t <= T - max_offset_s`` left that pose out at the EuRoC-like start (82 vs 83 pairs at 30.3 s)."""
+    from fgfusion.alignment.clock import running_time_offset
+
+    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.02), (1280, 3)))
+    outs = []
+    for start in _STARTS_NS:
+        _, q_true, truth, slam, _ = _grid_streams(start)
+        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
+        run = running_time_offset(truth, noisy, q_true, first_s=30.05, growth=2.0)
+        outs.append((run.t_known - slam.t[0], run.offset_s, run.pairs))
+    assert len(outs[0][2]) >= 2, outs[0]
+    for tk, off, n in outs[1:]:
+        assert np.array_equal(n, outs[0][2]), (n, outs[0][2])
+        np.testing.assert_allclose(tk, outs[0][0], atol=1e-6)
+        np.testing.assert_allclose(off, outs[0][1], atol=1e-6)

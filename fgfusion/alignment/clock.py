@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import rotations as rot
+from ..rest import from_mask, upto_mask
 from ..types import OrientationTrack
 from .association import (
     TrackInterpolator,
@@ -77,8 +78,10 @@ def estimate_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Or
     t = slam.t
     if pair_s is None:
         pair_s = offset_pair_s(t[slam.valid])
-    i0, i1 = _intervals(t, slam.valid & (t >= rel_ref.t0 + max_offset_s) & (t <= rel_ref.t1 - max_offset_s),
-                        max_pair_s, pair_s)
+    # the samples whose interval shifted by up to ±max_offset_s lies inside the gyro's span (the ends'
+    # up to TIME_TOL_S: the same intervals whatever the clock's start)
+    inside = from_mask(t, rel_ref.t0 + max_offset_s) & upto_mask(t, rel_ref.t1 - max_offset_s)
+    i0, i1 = _intervals(t, slam.valid & inside, max_pair_s, pair_s)
     if len(i0) >= 3:
         rate = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) / (t[i1] - t[i0])
         fast = rate >= min_rate_rad_s
@@ -276,7 +279,7 @@ def running_time_offset(rel_ref: OrientationTrack | TrackInterpolator, slam: Ori
     # of CPU on a 20 Hz EuRoC run)
     memo: dict = {}
     for T in times:
-        past = v & (t <= T - max_offset_s)
+        past = v & upto_mask(t, T - max_offset_s)  # (the pose on the bound, whatever the clock's start)
         if past.sum() < 6:
             continue
         q_T = mount(T)
