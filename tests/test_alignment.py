@@ -550,3 +550,24 @@ def test_the_running_offsets_poses_do_not_depend_on_where_the_clock_started():
         assert np.array_equal(n, outs[0][2]), (n, outs[0][2])
         np.testing.assert_allclose(tk, outs[0][0], atol=1e-6)
         np.testing.assert_allclose(off, outs[0][1], atol=1e-6)
+
+
+def test_the_online_hand_eyes_gyro_prefix_does_not_depend_on_where_the_clock_started():
+    """align_causal fits the hand-eye on the gyro up to its time t_he (and the poses up to t_he −
+    max_offset_s), the sample on t_he included up to rest.TIME_TOL_S as in rel_at.upto(t_he): with
+    ``max_offset_s=0`` the last pose is the one on t_he, inside the gyro's span, whatever the
+    counter's start. Failed before: a bare ``rel.t <= t_he`` left the gyro's sample on t_he out at
+    start 2255555533 ns, so align()'s overlap (poses up to the gyro's last) dropped the pose there: a
+    hand-eye 0.49° from the other starts' (with the default 0.25 s the poses end before the gyro's
+    last sample: it cannot matter)."""
+    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.2), (1280, 3)))
+    he = []
+    for start in _STARTS_NS:
+        _, q_true, _, slam, rel = _grid_streams(start)
+        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
+        noisy = noisy.subset(np.arange(364, len(slam)))  # (the SLAM from 18.2 s: t_he 18 s later)
+        out = al.align_causal(rel, noisy, fallback_q_imu_cam_wxyz=q_true, max_offset_s=0.0)
+        assert out.info["hand_eye_at_s"] - noisy.t[0] == pytest.approx(18.0, abs=1e-6)
+        he.append(out.info["q_imu_cam_hand_eye_wxyz"])
+    for q in he[1:]:
+        assert np.degrees(rot.angle_between(q, he[0])) < 1e-4

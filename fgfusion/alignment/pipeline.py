@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S, count_upto, samples_within
+from ..rest import TIME_TOL_S, count_upto, samples_within, upto_mask
 from ..types import OrientationTrack
 from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
@@ -376,8 +376,9 @@ def align_causal(rel: OrientationTrack, slam: OrientationTrack, *, q_imu_cam_wxy
         t_he = preparation_time(rel, slam, offset=False, hand_eye=True, max_offset_s=max_offset_s)
         q_he = None
         if t_he < rel.t[-1]:
-            rel_past = rel.subset(rel.t <= t_he)
-            past = slam.valid & (slam.t <= t_he - max_offset_s + TIME_TOL_S)
+            # what has arrived by t_he, the samples on its bounds included (whatever the clock's start)
+            rel_past = rel.subset(upto_mask(rel.t, t_he))
+            past = slam.valid & upto_mask(slam.t, t_he - max_offset_s)
             try:
                 head = align(rel_past, slam.subset(past), camera_to_imu=camera_to_imu, relative_ref=rel_at.upto(t_he),
                              time_offset=time_offset, failures=False, fallback_q_imu_cam_wxyz=fallback_q_imu_cam_wxyz,
