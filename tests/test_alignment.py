@@ -571,3 +571,25 @@ def test_the_online_hand_eyes_gyro_prefix_does_not_depend_on_where_the_clock_sta
         he.append(out.info["q_imu_cam_hand_eye_wxyz"])
     for q in he[1:]:
         assert np.degrees(rot.angle_between(q, he[0])) < 1e-4
+
+
+def test_the_last_growing_window_does_not_depend_on_where_the_clock_started():
+    """growing_window tries every window ``w`` with t0 + w up to the data's end, that end included up
+    to rest.TIME_TOL_S: a camera turning about x from 5 s and about y only in its last poses (20 Hz,
+    the last at 19.75 s: the data's end for the preparation, + max_offset_s, is t0 + 20 s) is prepared
+    at 20 s whatever the counter's start. Failed before: a bare ``t0 + w <= t_end`` skipped that last
+    window at the EuRoC-like start, so preparation_time gave the gyro's end (29.98 s: no SLAM)."""
+    from fgfusion.alignment.pipeline import preparation_time
+
+    k = np.arange(396)
+    qx = Rotation.from_rotvec([np.radians(10.0), 0, 0])
+    qy = Rotation.from_rotvec([0, np.radians(30.0), 0])
+    q = np.array([(Rotation.identity() if i < 100 else (qx if i < 390 else qx * qy)).as_quat(scalar_first=True)
+                  for i in k])
+    for start in _STARTS_NS:
+        ts = (int(start) + k * 50_000_000) / 1e9
+        tg = (int(start) + np.arange(1500) * 20_000_000) / 1e9
+        slam = OrientationTrack(ts, q, frame="slam", name="slam")
+        rel = OrientationTrack(tg, np.tile([1.0, 0.0, 0.0, 0.0], (len(tg), 1)), frame="nav")
+        t_prep = preparation_time(rel, slam, offset=False, hand_eye=True)
+        assert t_prep - ts[0] == pytest.approx(20.0, abs=1e-6), start

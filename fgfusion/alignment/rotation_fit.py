@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .. import rotations as rot
-from ..rest import count_upto
+from ..rest import TIME_TOL_S, count_upto
 from ..types import OrientationTrack
 from .association import lag_pairs, relative_rotation_pairs
 from .result import WARN_RESIDUAL_DEG, HandEye, WorldFit
@@ -217,11 +217,11 @@ def warn_world_residual(rms_rad: float, reference: str, q_nb_gyro, q_slam_cam: n
 
 def growing_window(t0: float, t_end: float, accept, *, min_s: float = 10.0, step_s: float = 2.0) -> float | None:
     """The shortest initial window ``w`` = ``min_s``, ``min_s + step_s``, ... (with ``t0 + w ≤
-    t_end``) that ``accept(w)`` takes; None when none does. The one growing-window search: the
-    hand-eye fit's window (:func:`auto_window`) and the online preparation's start
-    (:func:`fgfusion.alignment.pipeline.preparation_time`)."""
+    t_end`` up to :data:`fgfusion.rest.TIME_TOL_S`) that ``accept(w)`` takes; None when none does.
+    The one growing-window search: the hand-eye fit's window (:func:`auto_window`) and the online
+    preparation's start (:func:`fgfusion.alignment.pipeline.preparation_time`)."""
     w = min_s
-    while t0 + w <= t_end:
+    while t0 + w <= t_end + TIME_TOL_S:  # (the window ending on t_end, whatever the clock's start)
         if accept(w):
             return float(w)
         w += step_s
