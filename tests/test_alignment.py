@@ -475,12 +475,10 @@ def test_the_heading_window_does_not_depend_on_where_the_clock_started():
     its end up to rest.TIME_TOL_S, as rest.samples_within: with the camera's poses noisy, the world
     rotation is the same whatever the counter's start. Failed before: a bare ``ts <= ts[0] + w``
     kept that pose or not."""
-    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.5), (1280, 3)))
     qn = []
     for start in _STARTS_NS:
         _, q_true, truth, slam, _ = _grid_streams(start)
-        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
-        out = al.align(truth, noisy, q_imu_cam_wxyz=q_true, failures=False, heading_window_s=10.0)
+        out = al.align(truth, _with_pose_noise(slam, 0.5), q_imu_cam_wxyz=q_true, failures=False, heading_window_s=10.0)
         qn.append(out.q_nav_slam_wxyz)
     for q in qn[1:]:
         assert np.degrees(rot.angle_between(q, qn[0])) < 1e-9
@@ -493,16 +491,26 @@ def test_the_running_clock_offset_does_not_depend_on_where_the_clock_started():
     whatever the counter's start. Failed before: a bare ``searchsorted(t, T, "right")`` left the
     gyro's last sample out at the EuRoC-like start, and with it the SLAM's last interval (528 vs 529
     pairs)."""
+    _assert_the_running_offset_is_the_same_at_every_start(0.2, 1)
+
+
+def _with_pose_noise(slam, sigma_deg):
+    """``slam`` with one fixed draw of rotation noise (σ per axis, deg) on its poses."""
+    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(sigma_deg), (len(slam), 3)))
+    return replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
+
+
+def _assert_the_running_offset_is_the_same_at_every_start(sigma_deg, min_estimates, **options):
+    """running_time_offset on the grid streams (poses with ``sigma_deg`` noise) at every start of
+    _STARTS_NS: the same pairs per estimate, its times (from the first pose) and offsets to 1 µs."""
     from fgfusion.alignment.clock import running_time_offset
 
-    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.2), (1280, 3)))
     outs = []
     for start in _STARTS_NS:
         _, q_true, truth, slam, _ = _grid_streams(start)
-        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
-        run = running_time_offset(truth, noisy, q_true)
+        run = running_time_offset(truth, _with_pose_noise(slam, sigma_deg), q_true, **options)
         outs.append((run.t_known - slam.t[0], run.offset_s, run.pairs))
-    assert len(outs[0][2]) >= 1, outs[0]
+    assert len(outs[0][2]) >= min_estimates, outs[0]
     for tk, off, n in outs[1:]:
         assert np.array_equal(n, outs[0][2]), (n, outs[0][2])
         np.testing.assert_allclose(tk, outs[0][0], atol=1e-6)
@@ -518,12 +526,10 @@ def test_the_offset_searchs_intervals_do_not_depend_on_where_the_clock_started()
     start 8244444362 ns."""
     from fgfusion.alignment.clock import estimate_time_offset
 
-    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.2), (1280, 3)))
     outs = []
     for start in _STARTS_NS:
         _, q_true, truth, slam, _ = _grid_streams(start)
-        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
-        est = estimate_time_offset(truth.subset(np.arange(1180, 2791)), noisy, q_true, warn=False)
+        est = estimate_time_offset(truth.subset(np.arange(1180, 2791)), _with_pose_noise(slam, 0.2), q_true, warn=False)
         outs.append((est.pairs, est.offset_s))
     for n, off in outs[1:]:
         assert n == outs[0][0], [o[0] for o in outs]
@@ -536,20 +542,7 @@ def test_the_running_offsets_poses_do_not_depend_on_where_the_clock_started():
     30.05 s, growth 2: and T on a 50 Hz gyro sample), each estimate's pairs are the same whatever the
     counter's start. Failed before (with the search's interval window already tolerant): a bare
     ``t <= T - max_offset_s`` left that pose out at the EuRoC-like start (82 vs 83 pairs at 30.3 s)."""
-    from fgfusion.alignment.clock import running_time_offset
-
-    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.02), (1280, 3)))
-    outs = []
-    for start in _STARTS_NS:
-        _, q_true, truth, slam, _ = _grid_streams(start)
-        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
-        run = running_time_offset(truth, noisy, q_true, first_s=30.05, growth=2.0)
-        outs.append((run.t_known - slam.t[0], run.offset_s, run.pairs))
-    assert len(outs[0][2]) >= 2, outs[0]
-    for tk, off, n in outs[1:]:
-        assert np.array_equal(n, outs[0][2]), (n, outs[0][2])
-        np.testing.assert_allclose(tk, outs[0][0], atol=1e-6)
-        np.testing.assert_allclose(off, outs[0][1], atol=1e-6)
+    _assert_the_running_offset_is_the_same_at_every_start(0.02, 2, first_s=30.05, growth=2.0)
 
 
 def test_the_online_hand_eyes_gyro_prefix_does_not_depend_on_where_the_clock_started():
@@ -560,12 +553,10 @@ def test_the_online_hand_eyes_gyro_prefix_does_not_depend_on_where_the_clock_sta
     start 2255555533 ns, so align()'s overlap (poses up to the gyro's last) dropped the pose there: a
     hand-eye 0.49° from the other starts' (with the default 0.25 s the poses end before the gyro's
     last sample: it cannot matter)."""
-    noise = Rotation.from_rotvec(np.random.default_rng(3).normal(0, np.radians(0.2), (1280, 3)))
     he = []
     for start in _STARTS_NS:
         _, q_true, _, slam, rel = _grid_streams(start)
-        noisy = replace(slam, quat_wxyz=rot.mul(slam.quat_wxyz, noise.as_quat(scalar_first=True)))
-        noisy = noisy.subset(np.arange(364, len(slam)))  # (the SLAM from 18.2 s: t_he 18 s later)
+        noisy = _with_pose_noise(slam, 0.2).subset(np.arange(364, len(slam)))  # (the SLAM from 18.2 s: t_he 18 s later)
         out = al.align_causal(rel, noisy, fallback_q_imu_cam_wxyz=q_true, max_offset_s=0.0)
         assert out.info["hand_eye_at_s"] - noisy.t[0] == pytest.approx(18.0, abs=1e-6)
         he.append(out.info["q_imu_cam_hand_eye_wxyz"])
