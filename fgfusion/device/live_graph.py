@@ -48,6 +48,7 @@ from ..graph.problem import GravitySums, Problem
 from ..graph.smoother import estimate_lookahead_s, mode_params, uncalibrated_online_warning
 from ..magnetometer.regimes import measured_mag
 from ..magnetometer.supervisor import MagDelayEstimate
+from ..rest import count_upto
 from ..sequence_setup import gyro_rates
 from ..types import ImuData, Sequence
 from .samples import Estimate, LiveSample
@@ -261,7 +262,7 @@ class LiveGraph:
             dt = np.append(np.diff(tw), np.median(np.diff(tw)) if n - w0 > 1 else 0.0)
             if len(self._tau_run) < n:
                 self._tau_run = np.concatenate([self._tau_run, np.zeros(len(self._t) - len(self._tau_run))])
-            ready = int(np.searchsorted(t[:n], t[n - 1] - self.reach_s + 1e-12, side="right"))  # rows whose gyro is in
+            ready = count_upto(t[:n], t[n - 1] - self.reach_s)  # rows whose gyro is in
             if ready > self.delay.done:
                 start = self.delay.done
                 self._tau_run[start:ready] = self.delay.update(tw, gyr, dt, self._mag[w0:n], None, ready, first=w0)
@@ -323,7 +324,7 @@ class LiveGraph:
             if glob[local[0]] > kf.n_kf:
                 raise RuntimeError("live graph: a keyframe was skipped (the tail too short)")
             kf.put(prob, local, glob[local], samples[local], self._iron)
-        self._final = int(np.searchsorted(kf.kf_t[:kf.n_kf], t_end - float(self.look or 0.0) + 1e-12, side="right"))
+        self._final = count_upto(kf.kf_t[:kf.n_kf], t_end - float(self.look or 0.0))
         self._prob, self._idx = prob, idx
         if self.graph is None:
             self.graph = OnlineGraph(kf, self.mode)

@@ -13,6 +13,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
+from ..rest import count_before
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron_online import online_iron, to_nav_frame
@@ -167,7 +168,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
             due[(due == K - 1) & (prob.kf_t[K - 1] < prob.kf_t + t_look - 1e-9)] = K
         due_first = int(due[0])  # (the first update waits for it: read per keyframe)
         # (only those not in the graph yet: keyframes within the look-ahead before k_from on)
-        i_lo = 0 if k_from == 0 else int(np.searchsorted(prob.kf_t, prob.kf_t[k_from - 1] - t_look - 1e-6))
+        i_lo = 0 if k_from == 0 else count_before(prob.kf_t, prob.kf_t[k_from - 1] - t_look)
         aid = i_lo + np.flatnonzero(prob.aiding[i_lo:])
         aid = aid[due[aid] >= k_from]
         grav = dict(zip(aid.tolist(), gb.gravity_factors(aid))) if aid.size else {}

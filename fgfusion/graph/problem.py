@@ -284,7 +284,7 @@ class Problem:
         self.interval_q = self._rest_interval_rotations(known_interval_q)
         self.kf_step_q = self.interval_q[np.arange(self.n_kf), self.interval_len]  # k -> k+1 (the last unused)
         self._keyframe_measurements(0 if prepare_from_t is None
-                                    else int(np.searchsorted(self.kf_t, prepare_from_t - 1e-9)))
+                                    else count_before(self.kf_t, prepare_from_t))
         self.rest_kf = self._rest_detection() if p.rest_sigma_rad else np.zeros(self.n_kf, bool)
         # bias keys
         if p.bias_model == "constant":
