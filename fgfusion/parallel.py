@@ -496,7 +496,7 @@ def bench_parallel(specs: list[str], methods: list[tuple[str, dict]], *, workers
                    calibration: str | None = None, slam: str | None = None, progress: bool | None = None,
                    fail_fast: bool = False) -> bench.BenchResult:
     """The bench through the engine: rows as :func:`fgfusion.bench.run_bench` gives them."""
-    st = ResultStore(store) if store else None
+    st = ResultStore(store, rows=resume) if store else None  # (without --resume: append only)
     with Engine(workers, scheduler, security=security) as engine:
         res = run_runs(specs, methods, engine=engine, calibration=calibration, slam=slam, store=st,
                        resume=resume, progress=progress, fail_fast=fail_fast)

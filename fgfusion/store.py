@@ -143,20 +143,24 @@ class ResultStore:
 
     ``done(key)`` is true for rows without ``error``: failed rows (including tasks whose worker
     died) run again on ``--resume``; the later line of a key wins. ``runs[key]`` is the row's
-    :func:`run_identity`, ``codes[digest]`` the :func:`code_identity` it names."""
+    :func:`run_identity`, ``codes[digest]`` the :func:`code_identity` it names.
 
-    def __init__(self, path: str | os.PathLike):
+    ``rows=False``: a store opened to append to only (a run without ``--resume``): its code
+    identities are read, its rows are not (``rows``, ``runs`` hold this run's alone): a parsed bench
+    row is ~9 kB of memory and ~27 µs, which every later run paid for every row of the runs before it."""
+
+    def __init__(self, path: str | os.PathLike, *, rows: bool = True):
         self.path = Path(path)
         self.rows: dict[str, dict] = {}
         self.runs: dict[str, dict] = {}
         self.codes: dict[str, dict] = {}
         if self.path.exists():
-            self._read()
+            self._read(rows)
 
-    def _read(self) -> None:
+    def _read(self, rows: bool = True) -> None:
         with self.path.open("r", encoding="utf-8") as f:
             for lineno, line in enumerate(f, 1):
-                if not line.strip():
+                if not line.strip() or (not rows and line.startswith('{"key"')):
                     continue
                 try:
                     rec = json.loads(line)

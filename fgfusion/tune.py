@@ -179,7 +179,7 @@ def tune(method_spec: str, specs: list[str], grid: dict[str, list], *, workers: 
     _check_grid_names(name, grid)
     points = grid_points(grid)
     runs = [(name, {**fixed, **p}) for p in points]
-    st = ResultStore(store) if store else None
+    st = ResultStore(store, rows=resume) if store else None  # (without --resume: append only)
     with Engine(workers, scheduler, security=security) as engine:
         res = run_runs(specs, runs, engine=engine, calibration=calibration, slam=slam, store=st, resume=resume,
                        chunk=chunk, euler=False, progress=progress)

@@ -325,3 +325,35 @@ def test_the_run_stops_at_once_when_any_worker_runs_other_code(tmp_path, monkeyp
         with pytest.raises(RuntimeError, match="other fgfusion code") as exc:
             run_runs([SIM], [("madgwick", {})], engine=eng, progress=False)
     assert worker in str(exc.value)
+
+
+def test_a_run_without_resume_parses_none_of_the_rows_before_it(tmp_path, monkeypatch):
+    """Without --resume the store is appended to only: opening it read (json-parsed) and held every
+    row of every earlier run (~9 kB and ~27 µs a bench row), work that grew with the runs before
+    (failed before: 0, 1, 2 runs' rows parsed). Its code identity is still read (written once), and
+    --resume still reads and serves the rows."""
+    parsed = []
+
+    class CountingJson:  # the store module's json, counting the row lines it parses
+        dumps = staticmethod(json.dumps)
+        JSONDecodeError = json.JSONDecodeError
+
+        @staticmethod
+        def loads(text):
+            rec = json.loads(text)
+            parsed.append("row" in rec)
+            return rec
+
+    monkeypatch.setattr(store, "json", CountingJson)
+    st = tmp_path / "s.jsonl"
+    rows_parsed = []
+    for _ in range(3):
+        parsed.clear()
+        assert main(["bench", "--dataset", SIM, "--methods", "vqf", "--store", str(st)]) == 0
+        rows_parsed.append(sum(parsed))
+    assert rows_parsed == [0, 0, 0]
+    recs = _lines(st)
+    assert sum("code" in r and "row" not in r for r in recs) == 1 and len(_rows(st)) == 3
+    parsed.clear()
+    assert main(["bench", "--dataset", SIM, "--methods", "vqf", "--store", str(st), "--resume"]) == 0
+    assert sum(parsed) == 3 and len(_rows(st)) == 3  # read, the row served, nothing appended
