@@ -248,3 +248,34 @@ def test_the_rest_keyframes_do_not_depend_on_where_the_clock_started(lookahead_s
         verdicts.append(prob.rest_kf)
     for v in verdicts[1:]:
         np.testing.assert_array_equal(v, verdicts[0])
+
+
+def test_the_bias_blocks_and_drift_slots_do_not_depend_on_where_the_clock_started():
+    """Problem's bias keys (one per ``bias_every_s`` from the first keyframe) and the SLAM's drift
+    slots (one per ``slam_drift_every_s`` from its first sample) take a keyframe or sample on a
+    block's start up to TIME_TOL_S into that block: with 0.3 s blocks (not a power-of-two multiple
+    of an absolute stamp's ulp) every keyframe's block is the one its stamp in integer ns gives,
+    whatever the counter's start. Failed before: ``floor(Δt / every + 1e-9)`` — 1e-9 is below one ulp
+    of a stamp ~1.4e9 s — put 87 of 651 keyframes and 86 SLAM samples in the block before theirs at
+    the EuRoC-like start."""
+    from fgfusion import alignment as al
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.types import OrientationTrack
+
+    seq = simulate_thesis(0)
+    k = np.arange(int((seq.slam.t[-1] - 0.1) * 20))
+    q = al.TrackInterpolator(seq.slam)(k / 20.0)
+    p = SmootherParams(slam_time_offset=0.0, bias_every_s=0.3, slam_drift_every_s=0.3,
+                       slam_drift_rad_per_sqrt_s=np.radians(0.05))
+    for start_ns in (0, 4_122_222_181, 1_403_636_579_758_555_392):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        slam = OrientationTrack((start_ns + k * 50_000_000) / 1e9, q, frame="slam", name="slam")
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=slam,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        prob = Problem(shifted, p)
+        kf_ns = (prob.kf_idx - prob.kf_idx[0]) * 20_000_000
+        np.testing.assert_array_equal(prob.bias_of_kf, kf_ns // 300_000_000, err_msg=str(start_ns))
+        j = np.round((prob.slam_t - start_ns / 1e9) * 20).astype(int)  # each sample's index on the 20 Hz grid
+        np.testing.assert_array_equal(prob.slam_mount_key, (j - j[0]) * 50_000_000 // 300_000_000,
+                                      err_msg=str(start_ns))

@@ -13,7 +13,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
-from ..rest import count_before
+from ..rest import TIME_TOL_S, count_before
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron_online import online_iron, to_nav_frame
@@ -165,7 +165,8 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         # goes on: not before it has)
         due = prob.aiding_due()
         if not final and t_look > 0:
-            due[(due == K - 1) & (prob.kf_t[K - 1] < prob.kf_t + t_look - 1e-9)] = K
+            # (the last keyframe before t_i + the look-ahead, up to TIME_TOL_S as aiding_due reads it)
+            due[(due == K - 1) & (prob.kf_t[K - 1] < prob.kf_t + t_look - TIME_TOL_S)] = K
         due_first = int(due[0])  # (the first update waits for it: read per keyframe)
         # (only those not in the graph yet: keyframes within the look-ahead before k_from on)
         i_lo = 0 if k_from == 0 else count_before(prob.kf_t, prob.kf_t[k_from - 1] - t_look)
@@ -414,7 +415,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
         separator (iSAM2's batch step); the keyframes' records are made already, what their samples
         still tell is the alignment (sim:thesis seeds 0-4: docs/smoother.md). Returns the rest."""
         kf_s = prob.slam_kf[ss]
-        held = (kf_s <= solved_upto) & (prob.kf_t[kf_s] < kf_t[k] - backlog_s - 1e-9)
+        held = (kf_s <= solved_upto) & (prob.kf_t[kf_s] < kf_t[k] - backlog_s - TIME_TOL_S)
         if not held.any():
             return ss
         sh = ss[held]

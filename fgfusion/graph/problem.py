@@ -291,7 +291,8 @@ class Problem:
             self.bias_of_kf = np.zeros(self.n_kf, int)
         else:
             t0 = self.kf_t[0] if origin_t is None else float(origin_t)
-            self.bias_of_kf = np.floor((self.kf_t - t0) / p.bias_every_s + 1e-9).astype(int)
+            # (a keyframe on a block's start up to TIME_TOL_S is in that block, whatever the clock's start)
+            self.bias_of_kf = np.floor((self.kf_t - t0 + TIME_TOL_S) / p.bias_every_s).astype(int)
         if self.use_slam:
             self._slam_measurements(self.cache)
 
@@ -596,7 +597,7 @@ class Problem:
         aiding factors: itself (causal), or the first keyframe at or past t_k + look-ahead."""
         if not self.lookahead_s:
             return np.arange(self.n_kf)
-        due = np.searchsorted(self.kf_t, self.kf_t + self.lookahead_s - 1e-9, side="left")
+        due = count_before(self.kf_t, self.kf_t + self.lookahead_s)  # (t_k + look-ahead up to TIME_TOL_S)
         return np.minimum(due, self.n_kf - 1)
 
     def mag_dip(self, R: np.ndarray, ks) -> np.ndarray:
@@ -735,7 +736,7 @@ class Problem:
         p = self.p
         if p.slam_drift_rad_per_sqrt_s > 0 and len(ts):
             # non-decreasing in stream order (a running offset may move a stamp back)
-            slot = np.maximum.accumulate(np.floor((ts - ts[0]) / p.slam_drift_every_s + 1e-9).astype(int))
+            slot = np.maximum.accumulate(np.floor((ts - ts[0] + TIME_TOL_S) / p.slam_drift_every_s).astype(int))
         else:
             slot = np.zeros(len(ts), int)
         # a drift key (A_j: one per slam_drift_every_s) never straddles a re-initialisation (its A
