@@ -30,7 +30,7 @@ from . import __version__, datasets, estimators, sequence_setup
 from . import rotations as rot
 from .fingerprints import ContentCache, code_digest, code_identity, jsonable, sequence_digest
 from .metrics import Scores, score
-from .rest import TIME_TOL_S, samples_within
+from .rest import samples_within, upto_mask
 from .types import OrientationTrack, Sequence
 
 log = logging.getLogger(__name__)
@@ -259,13 +259,13 @@ def cut_sequence(seq: Sequence, t_cut: float) -> Sequence:
     to :data:`fgfusion.rest.TIME_TOL_S` (as :func:`fgfusion.rest.samples_within`: the same samples
     however the clock's counter started)."""
     t0 = seq.imu.t[0]
-    end = t0 + float(t_cut) + TIME_TOL_S  # (the truth's and the SLAM's end, as the IMU's)
+    end = t0 + float(t_cut)  # (the truth's and the SLAM's end, as the IMU's)
     n = samples_within(seq.imu.t, t_cut)
     out = replace(seq, imu=seq.imu.slice(0, n),
-                  truth=None if seq.truth is None else seq.truth.subset(seq.truth.t <= end))
+                  truth=None if seq.truth is None else seq.truth.subset(upto_mask(seq.truth.t, end)))
     if seq.slam is not None:
         s = seq.slam
-        keep = s.t <= end
+        keep = upto_mask(s.t, end)
         out.slam = OrientationTrack(s.t[keep], s.quat_wxyz[keep], None if s.cov is None else s.cov[keep], s.frame,
                                     s.valid[keep], {}, s.name)
     if "score_mask" in seq.meta:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .types import ImuData
 
-__all__ = ["TIME_TOL_S", "causal_rest", "count_before", "count_upto", "detect_rest", "from_mask", "rest_mask",
+__all__ = ["TIME_TOL_S", "causal_rest", "count_before", "count_upto", "detect_rest", "from_mask", "leading_mask", "rest_mask",
            "rest_samples", "rest_windows", "samples_within", "upto_mask"]
 
 # a sample this close to a window's end is inside it: timestamps are sums or differences of
@@ -58,10 +58,17 @@ def samples_within(t: np.ndarray, span_s: float) -> int:
     return count_upto(t, t[0] + float(span_s))
 
 
+def leading_mask(t: np.ndarray, span_s: float) -> np.ndarray:
+    """The (sorted) times ``t`` within ``span_s`` of the first, the end included up to
+    :data:`TIME_TOL_S`: the first :func:`samples_within` of them (a recording's rest, a heading
+    window from a segment's first pose)."""
+    return np.arange(len(t)) < samples_within(t, span_s)
+
+
 def rest_mask(t: np.ndarray, rest_s: float) -> np.ndarray:
     """The samples of the initial rest of ``rest_s`` seconds (the loaders' ``meta["rest_mask"]``): the
-    first :func:`samples_within` of ``t``, as the graph's characterisation and the peers cut it."""
-    return np.arange(len(t)) < samples_within(t, rest_s)
+    :func:`leading_mask` of ``t``, as the graph's characterisation and the peers cut it."""
+    return leading_mask(t, rest_s)
 
 
 def rest_windows(imu: ImuData, window_s: float, max_s: float, use_mag: bool):

@@ -279,3 +279,23 @@ def test_the_bias_blocks_and_drift_slots_do_not_depend_on_where_the_clock_starte
         j = np.round((prob.slam_t - start_ns / 1e9) * 20).astype(int)  # each sample's index on the 20 Hz grid
         np.testing.assert_array_equal(prob.slam_mount_key, (j - j[0]) * 50_000_000 // 300_000_000,
                                       err_msg=str(start_ns))
+
+
+def test_the_window_helpers_select_what_the_integer_stamps_do_whatever_the_clock_start():
+    """rest.count_before / count_upto / upto_mask / from_mask / leading_mask against the same windows
+    in integer nanoseconds (the recording's own clock): the samples of [a, b] (both ends in) and of
+    the first span_s, for windows whose ends lie on samples, at starts where the float stamps
+    (ns / 1e9) land either side of those ends."""
+    n = 1000
+    for start_ns in (0, 113_000_000, 2_255_555_533, 4_122_222_181, 1_403_636_579_758_555_392):
+        ns = start_ns + np.arange(n) * 20_000_000
+        t = ns / 1e9
+        for i, j in ((3, 40), (17, 500), (250, 999)):
+            a_ns, b_ns = int(ns[0]) + i * 20_000_000, int(ns[0]) + j * 20_000_000
+            a, b = t[0] + i * 0.02, t[0] + j * 0.02  # (the float windows a caller computes)
+            inside = (ns >= a_ns) & (ns <= b_ns)
+            assert np.array_equal(np.arange(n)[rest.count_before(t, a):rest.count_upto(t, b)], np.flatnonzero(inside))
+            np.testing.assert_array_equal(rest.from_mask(t, a) & rest.upto_mask(t, b), inside)
+            np.testing.assert_array_equal(rest.leading_mask(t, j * 0.02), ns - ns[0] <= j * 20_000_000)
+        np.testing.assert_array_equal(rest.count_upto(t, t[[5, 50]] + 0.1), [11, 56])  # (arrays of ends)
+        np.testing.assert_array_equal(rest.count_before(t, t[[5, 50]] - 0.1), [0, 45])

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S, count_upto
+from ..rest import count_before, count_upto
 from ..types import OrientationTrack
 
 __all__ = ["gyro_track", "lag_pairs", "relative_rotation_pairs", "consecutive_pairs", "pair_residuals",
@@ -60,7 +60,7 @@ def lag_pairs(t: np.ndarray, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
     grid — EuRoC's 50 ms in ns — has one there, which float round-off put either side by where the
     clock started). A prefix's pairs (the first n samples) are the ones with ``j < n``."""
     t = np.asarray(t, dtype=float)
-    j = np.searchsorted(t, t + lag_s - TIME_TOL_S, side="left")
+    j = count_before(t, t + lag_s)
     ok = j < len(t)
     return np.flatnonzero(ok), j[ok]
 

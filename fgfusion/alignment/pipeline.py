@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S, count_upto, samples_within, upto_mask
+from ..rest import count_upto, leading_mask, upto_mask
 from ..types import OrientationTrack
 from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
@@ -90,7 +90,7 @@ def align(ref: OrientationTrack, slam: OrientationTrack, *, window_s: float | No
     if window_s is None:
         window_s = auto_window(ref, slam, lag_s=lag_s, min_angle_rad=min_angle_rad)
     t1 = t0 + float(window_s)
-    m = inside & (slam.t >= t0) & (slam.t <= t1 + TIME_TOL_S)  # (its end up to TIME_TOL_S: whatever the clock's start)
+    m = inside & (slam.t >= t0) & upto_mask(slam.t, t1)  # (its end up to TIME_TOL_S: whatever the clock's start)
     if m.sum() < 3:
         raise ValueError(f"alignment window [{t0:.3f}, {t1:.3f}] s holds {int(m.sum())} valid SLAM "
                          "samples inside the reference's span; at least 3 are needed")
@@ -199,7 +199,7 @@ def fit_world(ref: OrientationTrack, slam: OrientationTrack, al: Alignment, *, g
         hm = None
         if heading_window_s is not None:
             ts = slam.t[sm]
-            hm = np.arange(len(ts)) < samples_within(ts, heading_window_s)  # (its end up to TIME_TOL_S)
+            hm = leading_mask(ts, heading_window_s)  # (its end up to TIME_TOL_S)
         wn = estimate_world_to_nav(q_nb_all[sm], slam.quat_wxyz[sm], q_ic, gravity=mode, heading_mask=hm)
         seg_q.append(wn.q_nav_slam_wxyz)
         rms_all.append(wn.rms_rad)

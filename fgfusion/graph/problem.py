@@ -26,7 +26,7 @@ import numpy as np
 from .. import rotations as rot
 from ..fingerprints import ContentCache, content_digest
 from ..magnetometer.supervisor import MagDelayEstimate, MagSupervisor, delay_rotation, estimate_mag_delay
-from ..rest import TIME_TOL_S, count_before, count_upto, samples_within
+from ..rest import TIME_TOL_S, count_before, count_upto, samples_within, upto_mask
 from ..sequence_setup import (
     G,  # standard gravity, defined once
     gyro_rates,
@@ -755,7 +755,7 @@ class Problem:
             cov = slam.cov[ok].copy()
         else:
             # jitter at rest: the spread of the SLAM's relative rotation over the rest window
-            rest = ts <= self.t[0] + self.char.window_s + TIME_TOL_S  # (the pose on its end, whatever the clock's start)
+            rest = upto_mask(ts, self.t[0] + self.char.window_s)  # (the pose on its end, whatever the clock's start)
             if rest.sum() >= 5:
                 q = slam.quat_wxyz[ok][rest]
                 d = rot.log(rot.mul(rot.conj(rot.average(q)), q))
