@@ -299,3 +299,34 @@ def test_the_window_helpers_select_what_the_integer_stamps_do_whatever_the_clock
             np.testing.assert_array_equal(rest.leading_mask(t, j * 0.02), ns - ns[0] <= j * 20_000_000)
         np.testing.assert_array_equal(rest.count_upto(t, t[[5, 50]] + 0.1), [11, 56])  # (arrays of ends)
         np.testing.assert_array_equal(rest.count_before(t, t[[5, 50]] - 0.1), [0, 45])
+
+
+@pytest.mark.parametrize("edge", ["start", "end"])
+def test_the_gravity_window_does_not_depend_on_where_the_clock_started(edge):
+    """The real profile's gravity direction of keyframe k integrates the specific force over
+    [t_k − (gravity_window_s − h), t_k + h], both ends' samples in up to TIME_TOL_S: a 10 m/s² spike
+    on the sample on that window's start (or end) is in it whatever the counter's start (ns, 50 Hz;
+    batch, h = 1 s). Failed before: the bare ``searchsorted`` bounds kept it or left it out by the
+    start (the start's spike, keyframe 22: out at 0 and 113000000 ns, in at 4122222181 ns; the end's,
+    keyframe 17: in at 113000000 ns only), the gravity direction 0.58° apart."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+
+    seq = simulate_thesis(0)
+    k = 22 if edge == "start" else 17  # (keyframes every 5 samples)
+    j = 5 * k + (50 if edge == "end" else -50)
+    acc = seq.imu.acc.copy()
+    acc[j] += (10.0, 0.0, 0.0)
+    grav = []
+    for start_ns in (0, 113_000_000, 4_122_222_181):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        shifted = replace(seq, imu=replace(seq.imu, t=t, acc=acc), truth=replace(seq.truth, t=t), slam=None,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        p, look, _ = mode_params(shifted, SmootherParams(profile="real"), "batch")
+        assert p.gravity_window_s == 2.0 and look is None
+        prob = Problem(shifted, p, lookahead_s=look, mode="batch")
+        assert prob.kf_idx[k] == 5 * k
+        grav.append(prob.kf_grav[k] / np.linalg.norm(prob.kf_grav[k]))
+    for g in grav[1:]:
+        assert np.degrees(np.arctan2(np.linalg.norm(np.cross(g, grav[0])), g @ grav[0])) < 1e-6, (grav, edge)

@@ -554,8 +554,8 @@ class Problem:
         Tw = float(p.gravity_window_s)
         # centred, or reaching past t_k as far as the look-ahead allows (iSAM2: ends at t_k)
         h = 0.5 * Tw if self.lookahead_s is None else min(0.5 * Tw, self.lookahead_s)
-        a = np.searchsorted(t, self.kf_t - (Tw - h), side="left")
-        b = np.searchsorted(t, self.kf_t + h, side="right")
+        # both ends' samples in, up to TIME_TOL_S: the same window whatever the clock's start
+        a, b = count_before(t, self.kf_t - (Tw - h)), count_upto(t, self.kf_t + h)
         F = np.einsum("kji,kj->ki", P, S[b] - S[a])
         T = np.maximum(tsum[b] - tsum[a], 1e-9)
         ns = (b - a).astype(float)
