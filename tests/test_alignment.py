@@ -584,3 +584,46 @@ def test_the_last_growing_window_does_not_depend_on_where_the_clock_started():
         rel = OrientationTrack(tg, np.tile([1.0, 0.0, 0.0, 0.0], (len(tg), 1)), frame="nav")
         t_prep = preparation_time(rel, slam, offset=False, hand_eye=True)
         assert t_prep - ts[0] == pytest.approx(20.0, abs=1e-6), start
+
+
+def _camera_rate_stream(q_ic: np.ndarray, cam_hz: float = 20.0, seconds: float = 30.0):
+    """A body swinging about three axes (≤ 2.2° between 20 Hz poses), its exact gyro at
+    200 Hz (forward intervals) and its camera's poses at ``cam_hz`` through the mount ``q_ic``."""
+    t_imu = np.arange(int(seconds * 200)) / 200.0
+    roll = 0.5 * np.sin(2 * np.pi * 0.2 * t_imu)
+    pitch = 0.4 * np.sin(2 * np.pi * 0.13 * t_imu + 1.0)
+    yaw = -2.0 + 1.0 * np.sin(2 * np.pi * 0.07 * t_imu)
+    q_nb = rot.from_euler_zyx(roll, pitch, yaw)
+    gyr = rot.log(rot.mul(rot.conj(q_nb[:-1]), q_nb[1:])) * 200.0
+    gyr = np.vstack([gyr, gyr[-1:]])
+    rel = al.gyro_track(t_imu, gyr, np.zeros(3), "gyro")
+    ts = np.arange(0.1, seconds - 1.0, 1.0 / cam_hz)
+    q_b = al.TrackInterpolator(OrientationTrack(t_imu, q_nb, frame="nav"))(ts)
+    return rel, OrientationTrack(ts, rot.mul(q_b, q_ic), frame="slam", name="slam")
+
+
+@pytest.mark.parametrize("true_first", [False, True])
+def test_the_gyro_chooses_the_mount_of_camera_rate_poses(true_first):
+    """Poses at a camera's rate (20 Hz) whose kind is not said: the provisional mount is the
+    calibration or identity, whichever the gyro agrees with. Old code: it judged single steps
+    turning ≥ 3°, and no 50 ms step turns that far here (nor on EuRoC V1_01's camera-rate runs), so
+    nothing was chosen (the end of the data, unchecked). Now intervals of a few steps that turn 3°
+    (within 1 s): the true mount, checked, in the first seconds — whichever candidate comes first."""
+    from fgfusion.alignment.pipeline import _choose_mount, turning_intervals
+    q_true = rot.normalize(np.array([0.9, 0.2, -0.3, 0.25]))
+    q_cal = rot.mul(q_true, rot.exp(np.array([np.pi / 2, 0.0, 0.0])))  # 90° off, as body poses read with the camera's
+    rel, slam = _camera_rate_stream(q_true)
+    steps = rot.angle_between(slam.quat_wxyz[:-1], slam.quat_wxyz[1:])
+    assert steps.max() < np.radians(2.5)  # (the case: no single step turns 3°)
+    i0, i1 = turning_intervals(slam.t, slam.quat_wxyz, slam.valid, np.radians(3.0), 1.0)
+    turned = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1])
+    assert len(i0) > 50 and np.all(turned >= np.radians(3.0)) and np.all(slam.t[i1] - slam.t[i0] <= 1.0 + 1e-9)
+    assert np.all(i0[1:] >= i1[:-1])  # end to end, in time order
+    cands = [q_true, q_cal] if true_first else [q_cal, q_true]
+    T, q, checked = _choose_mount(al.TrackInterpolator(rel), slam, cands, 0.25)
+    assert checked and np.degrees(rot.angle_between(q, q_true)) < 1e-9
+    assert T - slam.t[0] < 5.0
+    # causal: the stream cut at T (poses and gyro up to then) makes the same choice at the same time
+    cut = slam.subset(slam.t <= T)
+    T_cut, q_cut, checked_cut = _choose_mount(al.TrackInterpolator(rel.subset(rel.t <= T)), cut, cands, 0.25)
+    assert (T_cut, checked_cut) == (T, True) and np.array_equal(q_cut, q)

@@ -76,6 +76,16 @@ def test_mount_of_unsaid_poses_chosen_from_the_first_turns(data_root, data):
     assert al.outlier.sum() <= 2  # the check with the right mount flags (almost) nothing
 
 
+def _slam_world_heading_spread_deg(track) -> float:
+    """Peak to peak of the reported SLAM world's (A's) heading over the keyframes it is known at
+    (asserting the SLAM joined for more than half the recording)."""
+    qA = track.extras["q_nav_slam_wxyz"]
+    ok = np.isfinite(qA[:, 0])
+    assert ok.mean() > 0.5  # the SLAM joined
+    R = rot.to_matrix(qA[ok])
+    return float(np.ptp(np.degrees(np.unwrap(np.arctan2(R[:, 1, 0], R[:, 0, 0])))))
+
+
 def test_isam2_heading_gauge_stays_on_the_slam_world(data_root, data):
     """Without a magnetometer the heading is a gauge. Once the SLAM joins, iSAM2 drops X_0's
     heading prior; with only A's loose (0.5 rad) prior left, the solver let the near-null
@@ -85,12 +95,7 @@ def test_isam2_heading_gauge_stays_on_the_slam_world(data_root, data):
     heading, so the reported SLAM world keeps its heading."""
     seq = load_all_real(data_root, data, KEYFRAME_RATE)
     track = estimators.run("fg-isam2", seq)
-    qA = track.extras["q_nav_slam_wxyz"]
-    ok = np.isfinite(qA[:, 0])
-    assert ok.mean() > 0.5  # the SLAM joined
-    R = rot.to_matrix(qA[ok])
-    psi = np.degrees(np.unwrap(np.arctan2(R[:, 1, 0], R[:, 0, 0])))
-    assert np.ptp(psi) < 0.5
+    assert _slam_world_heading_spread_deg(track) < 0.5
     assert metrics.score(track, seq.truth, align_heading=True).total_rmse_deg < 1.4
 
 
@@ -258,23 +263,52 @@ def camera_rate_unsaid(data_root, data):
     return _load(data_root, data, CAMERA_RATE, "unknown")
 
 
-def test_unsaid_camera_rate_poses_join_at_the_hand_eye(camera_rate_unsaid):
-    """Camera-rate poses whose kind is not said: the gyro never chooses between the calibration
-    and identity here, so the provisional mount stays unchecked and its "choice" time is the end
-    of the data (106 s, after the last pose). Old code: every sample waited for that time, so the
-    online modes never used the SLAM (whole-recording error 4.42°, the IMU alone). Now a sample
-    waits for a mount that is determined: the hand-eye's, ~10 s after the first pose."""
+def test_unsaid_camera_rate_poses_join_at_the_gyros_choice(camera_rate_unsaid):
+    """Camera-rate poses whose kind is not said (these are the IMU body's; the calibration is the
+    fallback, 89° off). The gyro chooses identity, checked, in the SLAM's first seconds, on
+    intervals of two steps turning 3° (no single 50 ms step does). Old code: judged single steps,
+    never chose (the choice's time the end of the data, unchecked), and every pose waited for the
+    hand-eye, 10 s after the first pose. A sample waits for the choice, not longer."""
     seq = camera_rate_unsaid
     al = Problem(seq, SmootherParams(covariance=False), lookahead_s=0.0).slam_alignment
     info, t = al.info, seq.slam.t
-    assert al.camera_to_imu == "estimated" and not info["provisional_mount_checked"]
-    assert info["provisional_mount_at_s"] > t[-1]  # (none decided: the end of the data)
-    t_he = info["hand_eye_at_s"]
-    assert t_he - t[0] < 20.0
+    assert al.camera_to_imu == "estimated" and info["provisional_mount_checked"]
+    assert np.degrees(rot.angle_between(al.q_imu_cam_wxyz, np.array([1.0, 0.0, 0.0, 0.0]))) < 1e-9
+    t_choice = info["provisional_mount_at_s"]
+    assert t_choice - t[0] < 8.0 and t_choice < info["hand_eye_at_s"]
     usable = np.isfinite(al.known_t) & (al.known_t <= t[-1])
     assert usable.mean() > 0.95
-    assert np.all(al.known_t[usable] >= t_he)  # nothing joins before its mount is determined
-    assert np.min(al.known_t) < t_he + 1.0
+    assert np.all(al.known_t[usable] >= t_choice)  # nothing joins before its mount is determined
+    assert np.min(al.known_t) < t_choice + 1.0
+
+
+def test_the_poses_join_at_the_gyros_choice_not_a_hand_eye_on_the_motion_so_far(data_root, data):
+    """Once the gyro has chosen the provisional mount (identity for these body poses of unsaid kind)
+    the online join's C is that mount: the candidates are exact where they hold. Old code: a join
+    40 s in took the hand-eye on the keyframes so far, 1.9° off identity here (on camera run 4, 6 s in,
+    4° off: fg-isam2 1.66° over the SLAM's span, at identity 1.24°)."""
+    seq = _load(data_root, data, KEYFRAME_RATE, "unknown")
+    prob = Problem(seq, SmootherParams(covariance=False), lookahead_s=0.0)
+    assert prob.slam_alignment.info["provisional_mount_checked"]
+    X0 = prob.initial_guess()
+    for dt in (20.0, 40.0):
+        A, C, ok = prob.handeye(X0, upto_t=seq.slam.t[0] + dt, mount_required=True)
+        assert ok and np.degrees(rot.angle_between_matrices(C, np.eye(3))) < 1e-9
+
+
+def test_fixed_lag_holds_the_slam_worlds_heading_at_its_join(camera_rate_unsaid):
+    """No magnetometer, the mount estimated, poses at a camera's rate: the fixed-lag window's heading
+    gauge (X_0's prior) is marginalised long before the SLAM joins, and with A's loose prior alone
+    A's heading and the window's drifted together after the join (old code, camera run 4: 19° within
+    3 s; run 1 here: 8.9° peak to peak). A's heading is now held at its fit (σ 1.1°; 1.25° peak to
+    peak) and the estimate is below 0.9× the SLAM (old 1.641° against the SLAM's 1.636°)."""
+    seq = camera_rate_unsaid
+    track = estimators.run("fg-fixed-lag", seq)
+    assert _slam_world_heading_spread_deg(track) < 2.5
+    slam = estimators.run("slam", seq, sync="own-time")
+    span = (seq.truth.t >= slam.t[0]) & (seq.truth.t <= slam.t[-1])
+    err = metrics.score(track, seq.truth, span, align_heading=True).total_rmse_deg
+    assert err < 0.9 * metrics.score(slam, seq.truth, span, align_heading=True).total_rmse_deg
 
 
 def test_unsaid_camera_rate_poses_known_times_are_causal(camera_rate_unsaid):

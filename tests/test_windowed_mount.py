@@ -37,7 +37,9 @@ def test_fixed_lag_mount_stays_near_the_hand_eye_after_the_join(seed2):
     err = _mount_error_deg(seed2, r.track)
     assert err.max() < 3.0, err.max()
     loose = smooth(seed2, SmootherParams(slam_hand_eye_mount_sigma_rad=0.0), "fixed_lag")
-    assert _mount_error_deg(seed2, loose.track)[-1] > 10.0  # (0: the loose prior alone, as before)
+    # (0: the loose prior alone, as before: 16° off at the end when the poses joined at the hand-eye,
+    # 7.5° since they join at the gyro's choice, the simulator's exact calibration)
+    assert _mount_error_deg(seed2, loose.track)[-1] > 5.0
     qc = loose.track.extras["q_imu_cam_wxyz"][-1]
     drift = rot.log(rot.mul(qc, rot.conj(np.asarray(seed2.meta["sim"]["q_imu_cam_wxyz"], float))))
     assert abs(drift[2]) > 0.9 * np.linalg.norm(drift)  # (the loose C's error: about the body's z)

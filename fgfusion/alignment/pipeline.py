@@ -305,23 +305,57 @@ def _judged_at_the_hand_eye(fd, fd_he, known, t_he: float):
     return replace(fd, segment=segment, outlier=outlier, decided_t=decided), t_check
 
 
+def turning_intervals(t: np.ndarray, q: np.ndarray, valid: np.ndarray, min_angle_rad: float, max_span_s: float,
+                      max_gap_s: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(i0, i1)`` of valid samples between which the stream turns by ≥
+    ``min_angle_rad``, end to end in time order: each interval starts at the last one's end and
+    closes at the first sample that has turned that far from its start, its start moved on while
+    it spans more than ``max_span_s`` (a single step may span more: consecutive samples up to
+    ``max_gap_s`` apart, which also breaks the chain). At a camera's rate no step turns 3°
+    (EuRoC V1_01: median 0.6° in 50 ms) but a few steps do; each pair depends only on the samples
+    up to its end (a prefix of the stream gives a prefix of the pairs)."""
+    v = np.flatnonzero(valid)
+    tv, qv = t[v].tolist(), rot.normalize(np.asarray(q, float)[v]).tolist()
+    cos_half = float(np.cos(min_angle_rad / 2.0))
+    i0, i1 = [], []
+    a = 0
+    for b in range(1, len(v)):
+        if tv[b] - tv[b - 1] > max_gap_s:
+            a = b
+            continue
+        while a < b - 1 and tv[b] - tv[a] > max_span_s:
+            a += 1
+        qa, qb = qv[a], qv[b]
+        if abs(qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3]) <= cos_half:  # (q and −q alike)
+            i0.append(v[a])
+            i1.append(v[b])
+            a = b
+    return np.array(i0, int), np.array(i1, int)
+
+
 def _choose_mount(rel_at: TrackInterpolator, slam: OrientationTrack, candidates: list, max_offset_s: float,
-                  min_pairs: int = 5, min_angle_rad: float = np.radians(3.0), ratio: float = 0.5):
-    """The first IMU time T (in 1 s steps from the SLAM's first stamp) at which, on the consecutive
-    SLAM intervals stamped up to T − ``max_offset_s`` turning by ≥ ``min_angle_rad`` (at least
-    ``min_pairs``), one candidate mount's median disagreement with the gyro is below ``ratio`` ×
+                  min_pairs: int = 5, min_angle_rad: float = np.radians(3.0), ratio: float = 0.5,
+                  max_span_s: float = 0.1):
+    """The first IMU time T (in 1 s steps from the SLAM's first stamp) at which, on the SLAM
+    intervals stamped up to T − ``max_offset_s`` turning by ≥ ``min_angle_rad`` (at least
+    ``min_pairs``; :func:`turning_intervals`: a step, or a few consecutive ones within
+    ``max_span_s``), one candidate mount's median disagreement with the gyro is below ``ratio`` ×
     every other's; ``(T, that mount, True)``. None decides: ``(end of the data, the first candidate,
-    False)``; a single distinct candidate: ``(the first stamp, it, False)`` (nothing to choose)."""
-    from .association import consecutive_pairs, pair_residuals
+    False)``; a single distinct candidate: ``(the first stamp, it, False)`` (nothing to choose).
+
+    ``max_span_s`` 0.1 s (two steps at 20 Hz): single steps never turn 3° at EuRoC V1_01's camera
+    rate (the choice never came; camera runs 1 / 2 / 4 choose identity, checked, at 5.25 / 6.25 /
+    6.25 s of SLAM); longer spans choose earlier on sim:thesis too (15 Hz, its choice at 53–61 s: 0.1 s
+    53–54 s, 0.15 s 49–53 s, 1 s 23–24 s, which cost its online modes 0.2406 → 0.2524° / 0.2005 →
+    0.2210°: joining its SLAM before its hand-eye; docs/smoother.md)."""
+    from .association import pair_residuals
     uniq = [candidates[0]] + [q for q in candidates[1:] if rot.angle_between(q, candidates[0]) > np.radians(5.0)]
     if len(uniq) == 1:
         return float(slam.t[0]), uniq[0], False
     v = slam.valid & (slam.t >= rel_at.t0 + max_offset_s)
-    i0, i1 = consecutive_pairs(slam.t, v, 2.0)
+    i0, i1 = turning_intervals(slam.t, slam.quat_wxyz, v, min_angle_rad, max_span_s)
     if not len(i0):
         return float(rel_at.t1), uniq[0], False
-    turn = rot.angle_between(slam.quat_wxyz[i0], slam.quat_wxyz[i1]) >= min_angle_rad
-    i0, i1 = i0[turn], i1[turn]
     # each T's intervals are a prefix of these (in time order): their residuals once per candidate
     res = [pair_residuals(rel_at, slam.t, slam.quat_wxyz, q, 0.0, i0, i1) for q in uniq]
     T = float(slam.t[0]) + max_offset_s + 1.0

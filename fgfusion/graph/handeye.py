@@ -13,7 +13,8 @@ from . import factors as fx
 
 def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segments: dict | None = None,
                       mount_required: bool = False, tilts: dict | None = None):
-    """Initial C (camera -> IMU; the prepared stream's: known, identity or hand-eye) and A per
+    """Initial C (camera -> IMU; the prepared stream's: known, identity, the gyro's choice of the
+    provisional mount (online, once made) or hand-eye) and A per
     re-initialisation segment (:func:`fgfusion.alignment.estimate_world_to_nav` on
     ``X C Z⁻¹``, gravity-aligned when the SLAM source is: :func:`fgfusion.alignment.resolve_gravity`).
     Returns (A of the first segment, C, ok); every segment's A goes into the caller's ``segments``
@@ -38,7 +39,13 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
     q_nb = rot.from_matrix(prob.slam_imu_at(Xk, idx))
     q_sc = prob.slam_q_sc[idx]  # (rot.from_matrix(prob.slam_Z[idx]), computed once per stream)
     q_ic = prob.slam_alignment.q_imu_cam_wxyz
-    if prob.slam_alignment.camera_to_imu == "estimated" and upto_t is not None:
+    info = prob.slam_alignment.info
+    # online, once the gyro has chosen the provisional mount (the calibration or identity: exact where
+    # the poses are of the camera or of the IMU body) the poses join at it, not at a hand-eye on the
+    # motion so far (on EuRoC V1_01's camera-rate poses, 6 s in, that was 4° off identity: camera
+    # run 4 fg-isam2 1.66° over the SLAM's span, at identity 1.24°; docs/smoother.md)
+    chosen = bool(info.get("provisional_mount_checked")) and upto_t is not None and upto_t >= info["provisional_mount_at_s"]
+    if prob.slam_alignment.camera_to_imu == "estimated" and upto_t is not None and not chosen:
         # online: the mount from what is known at upto_t (causal), on the solver's keyframe
         # estimates: relative rotations pooled over four lags, 10°–143° of camera rotation
         # (the online modes keep C nearly fixed, so its first value matters)
@@ -47,9 +54,7 @@ def initial_alignment(prob, Xk: np.ndarray, upto_t: float | None = None, segment
                                           min_angle_rad=prob.p.handeye_min_rotation_rad, max_angle_rad=2.5,
                                           min_conditioning=0.05, min_pairs=5)["q_imu_cam_wxyz"]
         except ValueError:
-            info = prob.slam_alignment.info
-            if mount_required and not (info.get("provisional_mount_checked")
-                                       and upto_t >= info["provisional_mount_at_s"]):
+            if mount_required:
                 return None, None, False
             # not determined by the motion so far: the stream's provisional mount (the graph's C
             # refines it as rotation accumulates)

@@ -17,9 +17,21 @@ from ..rest import TIME_TOL_S, count_before
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron_online import online_iron, to_nav_frame
+from .params import SLAM_CAMERA_RATE_HZ
 from .problem import Problem
 
 FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)
+# the windowed modes without a magnetometer, an estimated mount, poses at a camera's rate: A's heading
+# prior at its fit when the SLAM joins (rad; full-history iSAM2 moves X_0's gauge onto A instead).
+# EuRoC V1_01 --pose unknown, chosen on camera run 1 and keyframe run 0 (0.01 / 0.02 / 0.05 rad; camera
+# runs 2 and 4 held out): docs/smoother.md
+WINDOWED_A_HEADING_SIGMA_RAD = 0.02
+
+
+def _camera_rate(t: np.ndarray) -> bool:
+    """Whether poses stamped ``t`` come at a camera's rate (their median interval ≤ 1 /
+    SLAM_CAMERA_RATE_HZ, the camera-rate regime's rule; fewer than three: no)."""
+    return len(t) >= 3 and float(np.median(np.diff(t))) <= 1.0 / SLAM_CAMERA_RATE_HZ
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
@@ -540,6 +552,13 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         nf.add(tilt)
                     C_ref = C0
                     gauge_to_A = heading_free and not windowed  # X_0's prior is dropped (below)
+                    if (heading_free and windowed and prob.slam_alignment.camera_to_imu == "estimated"
+                            and _camera_rate(prob.slam_t[slam_pending])):
+                        # (windowed, no magnetometer, an estimated mount, poses at a camera's rate: A's
+                        # heading held at its fit. X_0's gauge is marginalised long before; with A's loose
+                        # prior alone, A's heading and the window's drifted together after the join: EuRoC
+                        # camera run 4, poses of unsaid kind joined at the gyro's choice, 19° within 3 s)
+                        nf.add(gb.heading_prior(0, A, key=akey(c_first), sigma=WINDOWED_A_HEADING_SIGMA_RAD))
             if aligned and windowed:  # a sample judged late may belong to a marginalised keyframe
                 slam_pending = [s_ for s_ in slam_pending if int(prob.slam_kf[s_]) in window]
             if aligned and slam_pending:
