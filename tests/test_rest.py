@@ -330,3 +330,35 @@ def test_the_gravity_window_does_not_depend_on_where_the_clock_started(edge):
         grav.append(prob.kf_grav[k] / np.linalg.norm(prob.kf_grav[k]))
     for g in grav[1:]:
         assert np.degrees(np.arctan2(np.linalg.norm(np.cross(g, grav[0])), g @ grav[0])) < 1e-6, (grav, edge)
+
+
+def test_the_slams_heading_walk_estimate_does_not_depend_on_where_the_clock_started():
+    """slam_heading_walk_rad_per_sqrt_s="estimate" fits the SLAM's heading walk over pose pairs ~1 s
+    and ~2 s apart, a pose exactly that far on taken up to TIME_TOL_S (alignment.lag_pairs): with
+    noisy 20 Hz poses the walk per drift key is the same whatever the counter's start. Failed before:
+    a bare ``searchsorted(ts, ts + span)`` paired a pose with the one 1 s later or the next by the
+    start, the walk up to 1.4e-4 rad/√s (~5 %) apart between five starts."""
+    from fgfusion import alignment as al
+    from fgfusion import rotations as rot
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.types import OrientationTrack
+
+    seq = simulate_thesis(0)
+    k = np.arange(int((seq.slam.t[-1] - 0.1) * 20))
+    q = rot.mul(al.TrackInterpolator(seq.slam)(k / 20.0),
+                rot.exp(np.random.default_rng(5).normal(0, np.radians(0.2), (len(k), 3))))
+    q_imu_cam = np.asarray(seq.meta["sim"]["q_imu_cam_wxyz"], float)
+    p = SmootherParams(slam_time_offset=0.0, slam_heading_walk_rad_per_sqrt_s="estimate",
+                       slam_drift_rad_per_sqrt_s=np.radians(0.05))
+    walks = []
+    for start_ns in (0, 113_000_000, 2_255_555_533, 4_122_222_181, 8_244_444_362):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        slam = OrientationTrack((start_ns + k * 50_000_000) / 1e9, q, frame="slam", name="slam")
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=slam,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        walk = Problem(shifted, p)._slam_heading_walk(q_imu_cam)
+        walks.append(np.array([walk[j] for j in sorted(walk)]))
+    assert len(walks[0]) > 10 and (walks[0] > 0).all()
+    for w in walks[1:]:
+        np.testing.assert_allclose(w, walks[0], rtol=1e-9)

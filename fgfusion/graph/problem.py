@@ -827,7 +827,9 @@ class Problem:
             return {int(j): walk for j in keys} if self.slam_regime.camera_rate else None
         if spec != "estimate":
             return {int(j): float(spec) for j in keys}
-        ts, n = self.slam_t, len(self.slam_t)
+        from ..alignment.association import lag_pairs
+
+        ts = self.slam_t
         # the gyro's orientation (the SLAM preparation's dead reckoning) and the SLAM's body orientation at each pose
         rel = self.gyro_dead_reckoning.quat_wxyz
         j = self._slam_j
@@ -837,9 +839,7 @@ class Problem:
         up_b = up_b / np.maximum(np.linalg.norm(up_b, axis=1, keepdims=True), 1e-12)
         rows = []
         for span in (1.0, 2.0):
-            k = np.searchsorted(ts, ts + span)
-            i = np.flatnonzero(k < n)
-            k = k[i]
+            i, k = lag_pairs(ts, span)  # (a pose span later up to TIME_TOL_S taken: whatever the clock's start)
             H = ts[k] - ts[i]
             keep = (H <= 1.5 * span) & (self.slam_reinit[i] == self.slam_reinit[k])
             i, k, H = i[keep], k[keep], H[keep]
