@@ -362,3 +362,28 @@ def test_the_slams_heading_walk_estimate_does_not_depend_on_where_the_clock_star
     assert len(walks[0]) > 10 and (walks[0] > 0).all()
     for w in walks[1:]:
         np.testing.assert_allclose(w, walks[0], rtol=1e-9)
+
+
+def test_the_online_magnetometer_delay_does_not_depend_on_where_the_clock_started():
+    """mag_delay_s="estimate" online: sample i takes the running delay estimate of the last sample j
+    known by t_i (+ the look-ahead), known from t_j + reach_s on (one 50 Hz period), the sample on
+    that bound up to TIME_TOL_S: the delay rotations are the same whatever the counter's start (fg-isam2,
+    real profile). Failed before: a bare ``searchsorted(t, t + look - reach_s, "right")`` took sample
+    i − 1's or i − 2's estimate by the start (4122222181 ns: a quaternion component 0.017 apart where the
+    estimate switches from 0 to 60 ms)."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+
+    seq = simulate_thesis(0)
+    qs = []
+    for start_ns in (0, 113_000_000, 4_122_222_181):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=None,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        p, look, _ = mode_params(shifted, SmootherParams(profile="real", mag_delay_s="estimate"), "isam2")
+        prob = Problem(shifted, p, lookahead_s=look, mode="isam2")
+        assert prob.mag_delay_s > 0.01  # (an estimate, not 0 throughout)
+        qs.append(prob.mag_delay_q)
+    for q in qs[1:]:
+        np.testing.assert_allclose(q, qs[0], atol=1e-12)

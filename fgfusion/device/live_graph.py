@@ -271,7 +271,7 @@ class LiveGraph:
             return np.zeros(n - lo)
         # (as Problem indexes the recording's run: sample j's estimate known from t_j + its reach on,
         # also at the end, where nothing more is waited for)
-        j = np.searchsorted(t[:known], t[lo:n] + float(self.look or 0.0) - self.delay.reach_s, side="right") - 1
+        j = count_upto(t[:known], t[lo:n] + float(self.look or 0.0) - self.delay.reach_s) - 1
         return np.where(j >= 0, self._tau_run[np.clip(j, 0, known - 1)], 0.0)
 
     # ---- each keyframe -----------------------------------------------------------------------

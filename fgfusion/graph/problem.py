@@ -249,9 +249,9 @@ class Problem:
                 else:
                     # online: as known when the sample's factor is built (at t_i, or + look-ahead):
                     # sample j's estimate reads the gyro up to ``reach_s`` past t_j (a negative
-                    # delay), so it is known from t_j + reach_s on; 0 before any is
-                    idx = np.searchsorted(self.t, self.t + self.lookahead_s - MagDelayEstimate().reach_s,
-                                          side="right") - 1
+                    # delay), so it is known from t_j + reach_s on (up to TIME_TOL_S: whatever the clock's
+                    # start); 0 before any is
+                    idx = count_upto(self.t, self.t + self.lookahead_s - MagDelayEstimate().reach_s) - 1
                     tau = np.where(idx >= 0, run[np.maximum(idx, 0)], 0.0)
             else:
                 tau = np.full(n_imu, float(p.mag_delay_s))
