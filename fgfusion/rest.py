@@ -1,4 +1,7 @@
-"""The initial rest of a recording: where it ends (:func:`detect_rest`) and its samples.
+"""The initial rest of a recording: where it ends (:func:`detect_rest`) and its samples; and the one
+rule for a time window's bounds (:data:`TIME_TOL_S`: :func:`count_before`, :func:`count_upto`,
+:func:`upto_mask`, :func:`from_mask`, :func:`leading_mask`), which every window and prefix cut in
+the package goes through.
 
 Its own module because both the calibration (:mod:`fgfusion.calibration`, which characterises the
 rest) and the per-sequence facts (:mod:`fgfusion.sequence_setup`, which needs its length) use it,
@@ -20,7 +23,8 @@ __all__ = ["TIME_TOL_S", "causal_rest", "count_before", "count_upto", "detect_re
 # a sample this close to a window's end is inside it: timestamps are sums or differences of
 # floats (index / rate, less the first stamp), so a sample meant to lie exactly on the boundary
 # (6.000 s after the first at 50 Hz) lands 1e-15 s either side of it depending on where the
-# recording's counter started; 1 µs is far below any IMU's period
+# recording's counter started — up to 1.2e-7 s for absolute stamps (ns / 1e9 ~ 1.4e9 s: one ulp
+# 2.4e-7 s, so 1e-9 or 1e-12 is no tolerance there); 1 µs is far below any IMU's period
 TIME_TOL_S = 1e-6
 
 
