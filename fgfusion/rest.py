@@ -1,7 +1,7 @@
 """The initial rest of a recording: where it ends (:func:`detect_rest`) and its samples; and the one
 rule for a time window's bounds (:data:`TIME_TOL_S`: :func:`count_before`, :func:`count_upto`,
-:func:`upto_mask`, :func:`from_mask`, :func:`leading_mask`), which every window and prefix cut in
-the package goes through.
+:func:`upto_mask`, :func:`from_mask`, :func:`leading_mask`): a sample on a bound is in the window
+whatever the clock's start. A new window or prefix cut on time stamps goes through them.
 
 Its own module because both the calibration (:mod:`fgfusion.calibration`, which characterises the
 rest) and the per-sequence facts (:mod:`fgfusion.sequence_setup`, which needs its length) use it,
@@ -30,8 +30,8 @@ TIME_TOL_S = 1e-6
 
 def count_upto(t: np.ndarray, t_end):
     """How many of the (sorted) times ``t`` lie at or before ``t_end``, the boundary included up to
-    :data:`TIME_TOL_S`: the same count however the clock was offset (every window's end and
-    prefix cut in the package goes through here). An int; an array of counts for an array of ends."""
+    :data:`TIME_TOL_S`: the same count however the clock was offset (a window's end, a prefix
+    cut). An int; an array of counts for an array of ends."""
     n = np.searchsorted(t, t_end + TIME_TOL_S, side="right")
     return int(n) if np.ndim(n) == 0 else n
 
