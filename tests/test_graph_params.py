@@ -4,12 +4,16 @@ the stream's A chain and its pose rate."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from fgfusion.graph.params import (
     DEG,
+    SLAM_CAMERA_RATE_HZ,
     SLAM_HEADING_WALK_CAMERA_RATE,
     SmootherParams,
+    at_camera_rate,
+    median_pose_interval_s,
     resolve_slam_regime,
 )
 
@@ -127,3 +131,13 @@ def test_resolved_sets_extra_fields_in_the_one_copy():
     assert done.resolved(None, online=True, rest_s=1.0).rest_s == 1.0
     with pytest.raises(ValueError, match="rest_s"):
         p.resolved(None, online=True, rest_s=-1.0)
+
+
+def test_the_camera_rate_rule_is_one_median_interval_against_the_one_rate():
+    """At a camera's rate: the poses' median interval at most 1 / SLAM_CAMERA_RATE_HZ (the regime and the
+    windowed join read the same rule); fewer than three poses: not decided, not camera rate."""
+    dt = 1.0 / SLAM_CAMERA_RATE_HZ
+    t = np.cumsum([0.0, dt, dt, 3 * dt])  # intervals dt, dt, 3 dt: median dt
+    assert median_pose_interval_s(t) == pytest.approx(dt) and at_camera_rate(median_pose_interval_s(t))
+    assert not at_camera_rate(median_pose_interval_s(np.cumsum([0.0, 1.5 * dt, 1.5 * dt, dt])))
+    assert median_pose_interval_s(t[:2]) is None and not at_camera_rate(None)

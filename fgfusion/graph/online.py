@@ -17,7 +17,7 @@ from ..rest import TIME_TOL_S, count_before
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron_online import online_iron, to_nav_frame
-from .params import SLAM_CAMERA_RATE_HZ
+from .params import at_camera_rate, median_pose_interval_s
 from .problem import Problem
 
 FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyframes (update_every=None; below)
@@ -26,12 +26,6 @@ FIXED_LAG_UPDATE_S = 0.6  # fixed-lag: one solver update per this much of keyfra
 # EuRoC V1_01 --pose unknown, chosen on camera run 1 and keyframe run 0 (0.01 / 0.02 / 0.05 rad; camera
 # runs 2 and 4 held out): docs/smoother.md
 WINDOWED_A_HEADING_SIGMA_RAD = 0.02
-
-
-def _camera_rate(t: np.ndarray) -> bool:
-    """Whether poses stamped ``t`` come at a camera's rate (their median interval ≤ 1 /
-    SLAM_CAMERA_RATE_HZ, the camera-rate regime's rule; fewer than three: no)."""
-    return len(t) >= 3 and float(np.median(np.diff(t))) <= 1.0 / SLAM_CAMERA_RATE_HZ
 
 
 def _online(prob: Problem, mode: str, timings: dict) -> dict:
@@ -553,7 +547,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                     C_ref = C0
                     gauge_to_A = heading_free and not windowed  # X_0's prior is dropped (below)
                     if (heading_free and windowed and prob.slam_alignment.camera_to_imu == "estimated"
-                            and _camera_rate(prob.slam_t[slam_pending])):
+                            and at_camera_rate(median_pose_interval_s(prob.slam_t[slam_pending]))):
                         # (windowed, no magnetometer, an estimated mount, poses at a camera's rate: A's
                         # heading held at its fit. X_0's gauge is marginalised long before; with A's loose
                         # prior alone, A's heading and the window's drifted together after the join: EuRoC

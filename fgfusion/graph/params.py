@@ -435,6 +435,18 @@ SLAM_HEADING_WALK_CAMERA_RATE = 0.25 * DEG
 SLAM_CAMERA_RATE_HZ = 10.0
 
 
+def median_pose_interval_s(t: np.ndarray) -> float | None:
+    """The median interval of poses stamped ``t`` (s); None for fewer than three poses."""
+    return float(np.median(np.diff(t))) if len(t) >= 3 else None
+
+
+def at_camera_rate(pose_interval_s: float | None) -> bool:
+    """Whether poses whose median interval is ``pose_interval_s`` come at a camera's rate (≥
+    SLAM_CAMERA_RATE_HZ; None, too few poses: no) — the one rule (the camera-rate regime,
+    :func:`resolve_slam_regime`, and the windowed modes' A heading at the join, online.py)."""
+    return pose_interval_s is not None and bool(pose_interval_s <= 1.0 / SLAM_CAMERA_RATE_HZ)
+
+
 @dataclass(frozen=True)
 class SlamRegime:
     """The "camera-rate" regime as resolved for one run (:func:`resolve_slam_regime`, the one place that
@@ -497,7 +509,7 @@ def resolve_slam_regime(p: SmootherParams, *, online: bool, windowed: bool, link
         on, why, walk = False, "'camera-rate' rule: fewer than three poses known when the first A link joins", 0.0
     else:
         rate = 1.0 / pose_interval_s if pose_interval_s > 0 else np.inf
-        on = bool(pose_interval_s <= 1.0 / SLAM_CAMERA_RATE_HZ)
+        on = at_camera_rate(pose_interval_s)
         why = (f"'camera-rate' rule: poses at {rate:.1f} Hz (median interval of those known when the first A link "
                f"joins) {'>=' if on else '<'} {SLAM_CAMERA_RATE_HZ:g} Hz")
         walk = SLAM_HEADING_WALK_CAMERA_RATE if on else 0.0

@@ -39,6 +39,7 @@ from .params import (
     SmootherParams,
     characterise,
     declination_rad,
+    median_pose_interval_s,
     resolve_slam_regime,
     windowed_mode,
 )
@@ -800,8 +801,7 @@ class Problem:
                 else:
                     first = int(np.searchsorted(self.slam_drift_key, keys[linked[0]]))
                     known = self.slam_known_t <= self.slam_known_t[first]
-                dt = np.diff(ts[known])
-                interval = float(np.median(dt)) if len(dt) >= 2 else None
+                interval = median_pose_interval_s(ts[known])
         self.slam_regime = resolve_slam_regime(self.p, online=self.lookahead_s is not None, windowed=self.windowed,
                                                links=links, pose_interval_s=interval)
         self.slam_camera_rate = self.slam_regime.camera_rate
