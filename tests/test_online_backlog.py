@@ -112,9 +112,10 @@ def test_the_join_holds_the_old_backlog_on_the_alignment(thesis_runs):
     the join's update re-eliminates every keyframe; held on A and C (1 s, the default; 0), only
     the last second's keyframes and the alignment keys, and the more samples held, the fewer. The
     records before the join are the same (what was known then); after it they and A, C stay
-    within a tenth or two of a degree of the unheld run's."""
+    within a tenth or two of a degree of the unheld run's, C no further from the truth."""
     seq, runs = thesis_runs
     K = len(runs[None].keyframe_t)
+    q_true = np.asarray(seq.meta["sim"]["q_imu_cam_wxyz"], float)
     info = {s: r.info for s, r in runs.items()}
     assert info[None]["slam_backlog_held"] == 0 and info[None]["slam_join_reeliminated"] > K
     assert 0 < info[1.0]["slam_backlog_held"] < info[0.0]["slam_backlog_held"]
@@ -129,8 +130,12 @@ def test_the_join_holds_the_old_backlog_on_the_alignment(thesis_runs):
         # (an estimate change: the held keyframes no longer move with the alignment; 0.11° at most
         # on keyframes after the join, the seeds' RMSE ~0.24°: docs/smoother.md for the accuracy)
         assert np.degrees(_angle(r.keyframe_quat_wxyz, runs[None].keyframe_quat_wxyz)).max() < 0.2
-        for name in ("q_nav_slam_wxyz", "q_imu_cam_wxyz"):
-            assert np.degrees(_angle(getattr(r, name), getattr(runs[None], name))) < 0.1
+        assert np.degrees(_angle(r.q_nav_slam_wxyz, runs[None].q_nav_slam_wxyz)) < 0.1
+        # C within a tenth or two of the unheld run's, and no further from the simulator's mount (the
+        # unheld run's C is the one that moves with the join: a5dc917's join at the gyro's choice took
+        # it 0.313 -> 0.344° from the truth, the held runs' stayed at 0.249 / 0.253°)
+        assert np.degrees(_angle(r.q_imu_cam_wxyz, runs[None].q_imu_cam_wxyz)) < 0.2
+        assert _angle(r.q_imu_cam_wxyz, q_true) <= _angle(runs[None].q_imu_cam_wxyz, q_true) + np.radians(0.02)
 
 
 def test_held_backlog_samples_return_to_their_keyframes_in_the_final_relinearisation():
