@@ -387,3 +387,24 @@ def test_the_online_magnetometer_delay_does_not_depend_on_where_the_clock_starte
         qs.append(prob.mag_delay_q)
     for q in qs[1:]:
         np.testing.assert_allclose(q, qs[0], atol=1e-12)
+
+
+def test_the_fixed_lag_covariances_do_not_depend_on_where_the_clock_started():
+    """fg-fixed-lag reads the marginals of the keyframes leaving within ``covariance_every_s`` (0.3 s)
+    from one state, a keyframe exactly that far on up to TIME_TOL_S starting the next group: the
+    covariances are the same whatever the counter's start. Failed before: ``< covariance_every_s −
+    1e-9``, 1e-9 below one ulp of a stamp ~2e7 s (a counter 231 days after boot, in ns), grouped by
+    the stamps' round-off: 225 of 1501 samples' covariances up to 25 % apart from start 0's (now
+    within 2e-6, the stamps' own round-off in the steps)."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.smoother import smooth
+
+    seq = simulate_thesis(0, duration_s=30.0)
+    covs = []
+    for start_ns in (0, 20_000_000_000_000_000):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=None,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        covs.append(smooth(shifted, SmootherParams(), mode="fixed_lag").track.cov)
+    rel = np.abs(covs[1] - covs[0]).max(axis=(1, 2)) / np.abs(covs[0]).max(axis=(1, 2))
+    assert rel.max() < 1e-4, (rel.max(), int((rel > 1e-4).sum()))

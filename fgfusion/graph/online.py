@@ -395,7 +395,7 @@ def _online_loop(prob: Problem, mode: str, timings: dict):
                         continue
                     j = i
                     while (j + 1 <= solved_upto and j + 1 in window
-                           and prob.kf_t[j + 1] - prob.kf_t[i] < cov_every_s - 1e-9):
+                           and prob.kf_t[j + 1] - prob.kf_t[i] < cov_every_s - TIME_TOL_S):
                         j += 1
                     for m in range(i, j + 1):
                         rec_cov[m] = solver.marginalCovariance(X(m))
