@@ -408,3 +408,30 @@ def test_the_fixed_lag_covariances_do_not_depend_on_where_the_clock_started():
         covs.append(smooth(shifted, SmootherParams(), mode="fixed_lag").track.cov)
     rel = np.abs(covs[1] - covs[0]).max(axis=(1, 2)) / np.abs(covs[0]).max(axis=(1, 2))
     assert rel.max() < 1e-4, (rel.max(), int((rel > 1e-4).sum()))
+
+
+def test_the_fixed_lag_field_norms_ahead_do_not_depend_on_where_the_clock_started():
+    """fg-fixed-lag's magnetometer supervisor checks the field norms of the keyframes up to
+    ``span_s`` after t_i (graph.online._norms_ahead), a keyframe exactly that far on included up to
+    TIME_TOL_S: the lowest and highest norms ahead are the same whatever the counter's start (real
+    profile, 50 Hz, 0.5 s). Failed before: a bare ``searchsorted(t, t + span_s, "right")`` kept or left
+    out that keyframe by the start, the lowest norm ahead 0.17 / 0.26 / 0.33 µT apart from start 0's at
+    three of the four other starts."""
+    from fgfusion.graph import SmootherParams
+    from fgfusion.graph.online import _norms_ahead
+    from fgfusion.graph.problem import Problem
+    from fgfusion.graph.smoother import mode_params
+
+    seq = simulate_thesis(0)
+    out = []
+    for start_ns in (0, 113_000_000, 2_255_555_533, 4_122_222_181, 8_244_444_362):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=None,
+                          meta={key: v for key, v in seq.meta.items() if key != "rest_mask"})
+        p, look, _ = mode_params(shifted, SmootherParams(profile="real"), "fixed_lag")
+        prob = Problem(shifted, p, lookahead_s=look, mode="fixed_lag")
+        out.append(_norms_ahead(prob, prob.aiding_due(), 0.5))
+    assert np.isfinite(out[0][0]).sum() > 500
+    for lo, hi in out[1:]:
+        np.testing.assert_allclose(lo, out[0][0], rtol=1e-12)
+        np.testing.assert_allclose(hi, out[0][1], rtol=1e-12)

@@ -13,7 +13,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, X
 
 from .. import rotations as rot
-from ..rest import TIME_TOL_S, count_before
+from ..rest import TIME_TOL_S, count_before, count_upto
 from . import factors as fx
 from .builder import FEW_MAG_FACTORS, GraphBuilder, _bias_per_kf, _rot_matrices, akey, ckey
 from .iron_online import online_iron, to_nav_frame
@@ -755,7 +755,7 @@ def _norms_ahead(prob: Problem, due: np.ndarray, span_s: float) -> tuple[np.ndar
     t = prob.kf_t
     K = len(t)
     idx = np.arange(K)
-    last = np.minimum(np.searchsorted(t, np.minimum(t + span_s, t[due]), side="right") - 1, due)
+    last = np.minimum(count_upto(t, np.minimum(t + span_s, t[due])) - 1, due)  # (t_i + span_s up to TIME_TOL_S)
     lo, hi = np.full(K, np.inf), np.full(K, -np.inf)
     has = prob.kf_mag_count > 0
     for d in range(1, int((last - idx).max(initial=0)) + 1):
