@@ -492,6 +492,7 @@ def test_norms_ahead_are_the_extremes_of_the_norms_the_supervisor_reads():
     from fgfusion.graph.online import _norms_ahead
     from fgfusion.graph.params import SmootherParams
     from fgfusion.graph.problem import Problem
+    from fgfusion.rest import TIME_TOL_S
     from fgfusion.sim.thesis import simulate_thesis
 
     seq = simulate_thesis(3, rest_s=4.0, segment_s=4.0)
@@ -509,7 +510,7 @@ def test_norms_ahead_are_the_extremes_of_the_norms_the_supervisor_reads():
         top = min(t[i] + span, t[due[i]])
         sel = np.arange(i + 1, due[i] + 1)
         sel = sel[prob.kf_mag_count[sel] > 0]
-        ahead = prob.mag_norm[sel[t[sel] <= top]]
+        ahead = prob.mag_norm[sel[t[sel] <= top + TIME_TOL_S]]  # (a keyframe on t_i + span: in, whatever the clock's start)
         if len(ahead):
             n_some += 1
             assert lo[i] == ahead.min() and hi[i] == ahead.max(), i
