@@ -435,3 +435,23 @@ def test_the_fixed_lag_field_norms_ahead_do_not_depend_on_where_the_clock_starte
     for lo, hi in out[1:]:
         np.testing.assert_allclose(lo, out[0][0], rtol=1e-12)
         np.testing.assert_allclose(hi, out[0][1], rtol=1e-12)
+
+
+def test_a_slice_and_a_bags_head_do_not_depend_on_where_the_clock_started():
+    """magnetometer.estimators.slice_sequence (``t_from <= t − t0 <= t_to``, the calibration's span)
+    and io.rosbag.head (the first ``seconds``) keep the samples on their bounds up to TIME_TOL_S:
+    the same samples whatever the counter's start (ns, 50 Hz; poses every 5th sample). Failed
+    before: bare searchsorted / ``<=`` bounds gave 520 or 519 of the 521 samples of 10.3-20.7 s at
+    two of six starts, and 1195 of the 1196 samples (239 of 240 poses) of a 23.9 s head at three."""
+    from fgfusion.io import rosbag
+    from fgfusion.magnetometer.estimators import slice_sequence
+    from fgfusion.types import OrientationTrack
+
+    seq = simulate_thesis(0, duration_s=30.0, rest_s=5.0)
+    for start_ns in (0, 113_000_000, 2_255_555_533, 4_122_222_181, 8_244_444_362, 1_403_636_579_758_555_392):
+        t = (start_ns + np.arange(len(seq.imu)) * 20_000_000) / 1e9
+        slam = OrientationTrack(t[::5], seq.truth.quat_wxyz[::5], frame="slam", name="slam")
+        shifted = replace(seq, imu=replace(seq.imu, t=t), truth=replace(seq.truth, t=t), slam=slam)
+        assert len(slice_sequence(shifted, 10.3, 20.7).imu) == 521, start_ns
+        head = rosbag.head(shifted, 23.9)
+        assert (len(head.imu), len(head.truth), len(head.slam)) == (1196, 1196, 240), start_ns

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import rotations as rot
-from ..rest import rest_mask
+from ..rest import rest_mask, samples_within, upto_mask
 from ..types import CameraStream, ImuData, OrientationTrack, Sequence
 from .repair import check_on_invalid, check_units, repair_imu
 
@@ -544,11 +544,11 @@ def _ns(t: np.ndarray) -> np.ndarray:
 def head(seq: Sequence, seconds: float) -> Sequence:
     """The first ``seconds`` of a sequence (IMU, truth, SLAM; no camera, meta dropped): e.g. to write
     a short bag of a long recording."""
-    t_end = seq.imu.t[0] + float(seconds)
-    n = int(np.searchsorted(seq.imu.t, t_end, side="right"))
+    t_end = seq.imu.t[0] + float(seconds)  # (its samples included up to TIME_TOL_S: whatever the clock's start)
+    n = samples_within(seq.imu.t, seconds)
 
     def cut(tr):
-        return None if tr is None else tr.subset(np.flatnonzero(tr.t <= t_end))
+        return None if tr is None else tr.subset(np.flatnonzero(upto_mask(tr.t, t_end)))
 
     return Sequence(seq.imu.slice(0, n), seq.name, seq.nav_frame, slam=cut(seq.slam), truth=cut(seq.truth), meta={})
 

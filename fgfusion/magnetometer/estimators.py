@@ -45,6 +45,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .. import rotations as rot
+from ..rest import count_before, count_upto
 from ..types import OrientationTrack, Sequence
 from .model import PARAM_NAMES, MagCalibration, soft_iron_matrix, soft_iron_params
 from .regimes import measured_mag, moving_samples, norm_spread_pct, regimes, window_mean
@@ -397,8 +398,9 @@ def slice_sequence(seq: Sequence, t_from: float | None = None, t_to: float | Non
     """The part of ``seq`` with ``t_from <= t - t_0 <= t_to`` (s from the start; the IMU, truth and
     the per-sample meta masks). A slice that does not start at 0 loses the initial rest."""
     t = seq.imu.t - seq.imu.t[0]
-    a = 0 if t_from is None else int(np.searchsorted(t, float(t_from), side="left"))
-    b = len(t) if t_to is None else int(np.searchsorted(t, float(t_to), side="right"))
+    # (both ends' samples in up to TIME_TOL_S: the same span whatever the clock's start)
+    a = 0 if t_from is None else count_before(t, float(t_from))
+    b = len(t) if t_to is None else count_upto(t, float(t_to))
     if b - a < 20:
         raise ValueError(f"{seq.name}: the span {t_from}..{t_to} s holds {b - a} samples; need at least 20")
     imu = seq.imu.slice(a, b)
