@@ -627,3 +627,22 @@ def test_the_gyro_chooses_the_mount_of_camera_rate_poses(true_first):
     cut = slam.subset(slam.t <= T)
     T_cut, q_cut, checked_cut = _choose_mount(al.TrackInterpolator(rel.subset(rel.t <= T)), cut, cands, 0.25)
     assert (T_cut, checked_cut) == (T, True) and np.array_equal(q_cut, q)
+
+
+def test_the_turning_intervals_do_not_depend_on_where_the_clock_started():
+    """At EuRoC's 20 Hz, stamped in ns, two steps span exactly max_span_s (0.1 s): whether they may
+    form one interval must not depend on the counter's start (up to rest.TIME_TOL_S). Failed before:
+    float round-off put t_b − t_a either side of 0.1 s, and the intervals the gyro judges the mount
+    on changed with the clock's start."""
+    from fgfusion.alignment.pipeline import turning_intervals
+    q_true = rot.normalize(np.array([0.9, 0.2, -0.3, 0.25]))
+    _, slam = _camera_rate_stream(q_true)
+    k = np.arange(len(slam))
+    got = []
+    for start_ns in (0, 113_000_000, 1_403_636_579_758_555_392, 12_345_678_900_000_000, 4_122_222_181):
+        ts = (start_ns + k * 50_000_000) / 1e9
+        got.append(turning_intervals(ts, slam.quat_wxyz, slam.valid, np.radians(3.0), 0.1))
+    spans = np.diff(np.stack(got[0]), axis=0)[0]
+    assert (spans == 2).sum() > 20  # (the case: intervals of two steps, spanning 0.1 s)
+    for i0, i1 in got[1:]:
+        assert np.array_equal(i0, got[0][0]) and np.array_equal(i1, got[0][1])

@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from .. import rotations as rot
-from ..rest import count_upto, leading_mask, upto_mask
+from ..rest import TIME_TOL_S, count_upto, leading_mask, upto_mask
 from ..types import OrientationTrack
 from .association import TrackInterpolator, as_interpolator
 from .clock import estimate_time_offset
@@ -320,10 +320,11 @@ def turning_intervals(t: np.ndarray, q: np.ndarray, valid: np.ndarray, min_angle
     i0, i1 = [], []
     a = 0
     for b in range(1, len(v)):
-        if tv[b] - tv[b - 1] > max_gap_s:
+        # (spans up to the bound's TIME_TOL_S: two 20 Hz steps span max_span_s 0.1 s whatever the clock's start)
+        if tv[b] - tv[b - 1] > max_gap_s + TIME_TOL_S:
             a = b
             continue
-        while a < b - 1 and tv[b] - tv[a] > max_span_s:
+        while a < b - 1 and tv[b] - tv[a] > max_span_s + TIME_TOL_S:
             a += 1
         qa, qb = qv[a], qv[b]
         if abs(qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3]) <= cos_half:  # (q and −q alike)
