@@ -152,11 +152,12 @@ def _fuzz_stream(rng: random.Random, mode: p.OutputMode):
             segs.append(("garbage", g))
     segs.append(("ack", p.ack(p.MSG_STOP)))
     whole = {b[3:] for k, b in segs if k == "frame"}
-    # must: followed by a whole frame continuing its counter (look-ahead and counter chain hold)
+    # must: followed by a whole frame continuing its counter (look-ahead and counter chain hold),
+    # or by a reply whatever its counter did (a board resuming after a hang, answering a command)
     must = {segs[i][1][3:] for i in range(len(segs) - 1)
-            if segs[i][0] == "frame" and segs[i + 1][0] == "frame"
+            if segs[i][0] == "frame" and (segs[i + 1][0] == "ack" or segs[i + 1][0] == "frame"
             and (int.from_bytes(segs[i + 1][1][3:5], "big") - int.from_bytes(segs[i][1][3:5], "big"))
-            % 65536 <= 64}
+            % 65536 <= 64)}
     trunc_at, off = set(), 0
     for k, b in segs:
         if k == "trunc":

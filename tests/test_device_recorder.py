@@ -32,7 +32,10 @@ def faulty_run(sim, tmp_path_factory):
     """120 board seconds at 20x: garbage, drops, duplicates, cut frames, a short stall (a gap), a
     long stall (the recorder reopens), an unplug; the counter starts near the u16 wrap. (At 40x with
     a 0.2 s stall timeout a loaded CI machine once starved the reader long enough to look like a
-    stall, so the recorder reopened mid-stream and lost 3 frames: a test artefact, not a 50 Hz one.)"""
+    stall, so the recorder reopened mid-stream and lost 3 frames: a test artefact, not a 50 Hz one.)
+    The long stall, 0.8 s here, is the recorder's stall timeout + backoff + a timed-out Stop +
+    backoff: the retried Stop reaches the board a few frames after the stall ends, and under load
+    once right after its first one (test_the_first_frame_after_a_hang_... makes that certain)."""
     path = str(tmp_path_factory.mktemp("rec") / "faulty.log")
     faults = Faults.parse("garbage=6,drop=0.01,dup=0.01,truncate=0.003,"
                           "stall=30:0.5;50:16,disconnect=80:4")
@@ -303,3 +306,93 @@ def test_the_emulator_removes_the_directory_it_made_and_keeps_a_given_one(tmp_pa
     given = InemoEmulator(link_dir=str(tmp_path)).open()
     given.close()
     assert tmp_path.is_dir() and not os.path.exists(given.port)
+
+
+class _HangingBoard(_FastBoard):
+    """A :class:`_FastBoard` that hangs after ``hang_after`` frames for ``hang_s`` (no frames, commands
+    unread) while its counter runs on by ``jump``, and resumes when the first command after that
+    reaches it: its first frame, then the command's reply. What the emulator does when the retried
+    handshake's Stop reaches it one frame after a stall ends (the faulty run's 16 s stall at 20x is
+    0.8 s, the recorder's stall timeout + backoff + command timeout + backoff: the Stop lands within
+    a few frames of the stall's end, and under load once right after its first frame)."""
+
+    def __init__(self, hang_after=10, hang_s=0.3, jump=100, **kw):
+        super().__init__(**kw)
+        self.hang_after, self.hang_s, self.jump = hang_after, hang_s, jump
+        self.hang_until, self.hung = None, False
+
+    def write(self, data, timeout=1.0):
+        if self.hang_until is not None:
+            if time.monotonic() < self.hang_until:
+                return  # a hung board reads no commands
+            self.hang_until = None
+            self.counter += self.jump
+            self._frame()  # its first frame after the hang, then the reply to the command
+        super().write(data, timeout)
+
+    def read(self, n=4096, timeout=0.1):
+        if not self.hung and self.streaming and len(self.sent[-1]) == self.hang_after:
+            self.hung, self.hang_until = True, time.monotonic() + self.hang_s
+        if self.hang_until is not None:
+            data = bytes(self.out[:n])  # what it sent before it hung, then nothing
+            del self.out[:n]
+            if not data:
+                time.sleep(min(timeout, 0.005))
+            return data
+        return super().read(n, timeout)
+
+
+def test_the_first_frame_after_a_hang_answered_by_the_retried_handshake_is_recorded(tmp_path):
+    """A board resuming after a hang sends one frame (its counter run on past the look-ahead's
+    64-step window) and then the reply to the Stop the recorder's retried handshake had just
+    sent, so no frame follows to continue its counter. The parser dropped it: a whole frame the
+    emulator counts "ok" (followed by an ACK) missing from disk with no gap to say so — the faulty
+    run's rare missing_ok 1 next to a stall's close and reopen. It is the session's last sample,
+    after a gap of the hang's slots."""
+    from fgfusion.device.recorder import Recorder
+
+    board = _HangingBoard(first=10, hang_after=10, hang_s=0.3, jump=100)
+    path = str(tmp_path / "hang.log")
+    rec = Recorder("hang", path, max_samples=30, stall_timeout_s=0.1, cmd_timeout_s=0.05,
+                   reopen_backoff_s=0.01, open_port_fn=lambda _: board)
+    summary = rec.run()
+    d = read_log(path)
+    rows = d["rows"]
+    assert summary.stalls == 1 and summary.sessions == len(board.sent) == 2, summary
+    first = board.sent[0]
+    assert first[-1] == first[-2] + 1 + 100 and len(first) == 11, first
+    got = rows[rows[:, 0] == 1, 2].astype(int).tolist()
+    assert got == first, (got, first)  # every frame of the first session on disk, once
+    assert [tuple(g[:3]) for g in d["gaps"]] == [(1, first[-2] + 1, 100)], d["gaps"]
+
+
+def test_a_host_close_with_frames_in_flight_loses_none_of_them(sim):
+    """What the accounting assumes: a frame the emulator wrote is either read by the host or, at the
+    board's unplug, counted "lost". A host that closes the port with frames unread and reopens it
+    finds them still there (the emulator holds the pty's slave open, so the host's close is not the
+    tty's last: its input queue stays), so the emulator needs no word of the host's close."""
+    from fgfusion.device.port import open_port
+
+    with InemoEmulator(sim.imu, seed=7, speed=20) as emu:
+        host = open_port(emu.port)
+        for cmd in (p.cmd_connect(), p.cmd_set_output(p.OutputMode()), p.cmd_start()):
+            host.write(cmd)
+        got = bytearray()
+        for _ in range(3):  # read a little, close with the board streaming on, wait, reopen
+            t_end = time.monotonic() + 0.1
+            while time.monotonic() < t_end:
+                got += host.read(100, 0.01)
+            host.close()
+            time.sleep(0.2)  # ~200 frames written meanwhile
+            host = open_port(emu.port)
+        host.write(p.cmd_stop())
+        par = p.FrameParser(mode=p.OutputMode())
+        frames = par.feed(got)
+        t_end = time.monotonic() + 5
+        while not any(f.kind == "ack" and f.msg_id == p.MSG_STOP for f in frames) and time.monotonic() < t_end:
+            frames += par.feed(host.read(4096, 0.05))
+        host.close()
+    data = [f.payload for f in frames + par.flush() if f.kind == "data"]
+    sent = [f.payload for f in emu.sent]
+    assert {f.fate for f in emu.sent} == {"ok"} and len(sent) > 500
+    assert data == sent  # every frame the board wrote, in order, once

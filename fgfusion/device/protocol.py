@@ -16,7 +16,9 @@ there is **no sync byte and no checksum**. :class:`FrameParser` therefore accept
 3. for data frames, the u16 sample counter continues the last accepted one
    (``0 ≤ Δ ≤ sync_counter_step``, Δ = 0 being a duplicate the caller drops), or else the next
    frame is a data frame continuing *this* one (a restart or a long gap: garbage would have to
-   fake two counters). One wrong counter therefore never locks out later frames.
+   fake two counters), or a reply (a board resuming after a hang answers the host's command right
+   after its first frame: nothing follows to continue the counter). One wrong counter therefore
+   never locks out later frames.
 
 Control frames (ACK/NACK/commands) are accepted without look-ahead: the other side is waiting.
 A candidate failing a check loses its first byte and the parser retries (resynchronisation).
@@ -503,7 +505,14 @@ class FrameParser:
             step = self._counter_step(buf[3:5])
             if step is None or step > self.sync_counter_step:
                 # the counter does not continue: accept only if the next frame continues this one
-                # (a restart or a long gap); garbage would have to fake two counters
+                # (a restart or a long gap); garbage would have to fake two counters. Or when a
+                # reply follows it: a board resuming after a hang (counter run on) that answers the
+                # command the host has just sent, e.g. a retried handshake's Stop, sends nothing
+                # after that reply to continue the counter (garbage would have to fake a data
+                # header exactly one frame before a reply's plausible header)
+                if buf[length] in (CTRL_ACK, CTRL_NACK):
+                    out.append(self._take(length))
+                    continue
                 if buf[length] not in (CTRL_DATA, CTRL_DATA_QOS1):
                     self.stats.rejected_counter += 1
                     self._drop()
