@@ -56,7 +56,8 @@ def test_every_surviving_frame_on_disk_once_and_every_drop_reported(faulty_run):
     assert r["ambiguous_payloads"] == 0, r
     assert r["foreign"] == 0, r
     assert r["written_twice"] == 0, (r, _twice(path, emu))
-    assert r["missing_ok"] == 0 and r["must_be_on_disk"] > 4000, (r, _missing(path, emu))
+    # the missing frames and the events first: a long message is cut at its end
+    assert r["missing_ok"] == 0 and r["must_be_on_disk"] > 4000, (_missing(path, emu), r)
     assert r["on_disk_but_faulted"] == 0, r
     assert r["gap_mismatch"] == 0, r
     assert r["drops_not_reported"] == 0 and r["drops_in_sessions"] >= fates["dropped"] - 5, r
