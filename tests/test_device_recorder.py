@@ -397,3 +397,32 @@ def test_a_host_close_with_frames_in_flight_loses_none_of_them(sim):
     sent = [f.payload for f in emu.sent]
     assert {f.fate for f in emu.sent} == {"ok"} and len(sent) > 500
     assert data == sent  # every frame the board wrote, in order, once
+
+
+def test_the_emulators_first_frame_after_a_stall_followed_by_a_reply_reaches_the_host(sim):
+    """The same crossing with the emulator itself, stepped slot by slot: a stall, its first frame
+    after (the counter run on by 100), then the reply to a Stop the host sends just then. The
+    emulator calls that frame "ok" (followed by a reply); the recorder's parser must yield it
+    (it did not: the faulty run's "ok" frame missing from disk)."""
+    from fgfusion.device.port import open_port
+
+    emu = InemoEmulator(sim.imu, faults=Faults.parse("stall=1:2"), seed=3).open()
+    try:
+        host = open_port(emu.port)
+        for cmd in (p.cmd_connect(), p.cmd_set_output(p.OutputMode()), p.cmd_start()):
+            host.write(cmd)
+            emu.step(0)
+        emu.step(round((3.0 - emu.board_time_s) * emu.rate_hz) + 1)  # to the stall's end, and its first frame
+        host.write(p.cmd_stop())
+        emu.step(5)  # the Stop's ACK, then nothing (stopped)
+        data, t_end = bytearray(), time.monotonic() + 5
+        while not data.endswith(p.ack(p.MSG_STOP)) and time.monotonic() < t_end:
+            data += host.read(4096, 0.05)
+        host.close()
+    finally:
+        emu.close()
+    after = [f for f in emu.sent if f.fate != "stalled" and f.slot >= 3.0 * emu.rate_hz]
+    assert len(after) == 1 and after[0].fate == "ok" and data.endswith(p.ack(p.MSG_STOP)), (after, data[-6:])
+    par = p.FrameParser(mode=p.OutputMode())
+    got = [f.payload for f in par.feed(data) + par.flush() if f.kind == "data"]
+    assert got == [f.payload for f in emu.sent if f.fate == "ok"], (len(got), emu.summary())

@@ -173,6 +173,21 @@ class InemoEmulator:
         self._thread.start()
         return self
 
+    def step(self, n_slots: int = 1) -> InemoEmulator:
+        """Without the thread (after :meth:`open`, not :meth:`start`): read the host's commands,
+        then run ``n_slots`` board slots. Tests use it for an exact interleaving of the host's
+        commands with the board's frames."""
+        if self._thread is not None:
+            raise RuntimeError("step() drives an emulator without its thread; this one was started")
+        if self.imu is None:
+            self.imu = default_motion(self.seed)
+        self.open()
+        self._poll_input()
+        for _ in range(n_slots):
+            self._tick()
+            self._slot += 1
+        return self
+
     def close(self) -> None:
         self._stop.set()
         if self._thread is not None:
