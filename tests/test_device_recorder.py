@@ -297,8 +297,8 @@ def test_ctrl_c_leaves_a_complete_file(sim, tmp_path):
 
 def test_the_emulator_removes_the_directory_it_made_and_keeps_a_given_one(tmp_path):
     """Each emulator without a ``link_dir`` makes a temporary directory for its port's link: closed,
-    it leaves nothing behind (it left an empty /tmp/fgfusion-inemo-* per emulator); a directory
-    the caller gave is the caller's and stays."""
+    it leaves nothing behind (it left an empty fgfusion-inemo-* directory in the temporary directory per
+    emulator); a directory the caller gave is the caller's and stays."""
     emu = InemoEmulator().open()
     made = os.path.dirname(emu.port)
     assert os.path.islink(emu.port)
